@@ -1,0 +1,149 @@
+"""The base-learner interface that ELIRL's per-task step consumes (spec section 2).
+
+A base learner fits one task's demonstrations and returns a :class:`TaskFit`:
+the single-task optimum ``alpha`` of its negative log-likelihood and the
+PER-DEMONSTRATION Hessian ``H = (1/n) * hess NLL(alpha)`` there (spec section 1),
+already symmetrised and projected onto the PSD cone (spec 2, step 2).
+
+Implementations: :class:`elirl_ros.core.maxent.MaxEntIRL` (discrete MDPs,
+spec 3) and, later, AME-IRL (continuous tasks, spec 4), where ``task`` is a
+continuous task object and ``demos`` are ``(states, actions)`` float arrays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Optional, Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = [
+    "TaskFit",
+    "BaseLearner",
+    "FitError",
+    "ConvergenceWarning",
+    "project_psd",
+]
+
+
+class FitError(RuntimeError):
+    """A base learner produced a non-finite result (NaN/inf in alpha or H)."""
+
+
+class ConvergenceWarning(UserWarning):
+    """A base learner stopped before its convergence test was met."""
+
+
+def project_psd(hessian: np.ndarray) -> np.ndarray:
+    """Symmetrise a square matrix and clip its negative eigenvalues to 0.
+
+    Parameters
+    ----------
+    hessian : ndarray of shape (d, d)
+
+    Returns
+    -------
+    ndarray of shape (d, d)
+        ``V max(w, 0) V^T`` for the eigendecomposition ``(H + H^T)/2 = V w V^T``
+        (spec 2, step 2), exactly symmetric.
+
+    Raises
+    ------
+    ValueError
+        If the matrix is not square or holds NaN/inf.
+    """
+    hessian = np.asarray(hessian, dtype=np.float64)
+    if hessian.ndim != 2 or hessian.shape[0] != hessian.shape[1]:
+        raise ValueError(f"hessian must be square (d, d); got shape {hessian.shape}")
+    if not np.all(np.isfinite(hessian)):
+        raise ValueError("hessian must be finite; got NaN or inf entries")
+    sym = 0.5 * (hessian + hessian.T)
+    w, V = np.linalg.eigh(sym)
+    if w.size and w.min() >= 0.0:
+        return sym
+    out = (V * np.maximum(w, 0.0)) @ V.T
+    return 0.5 * (out + out.T)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskFit:
+    """Result of fitting one task with a base learner.
+
+    Attributes
+    ----------
+    alpha : ndarray of shape (d,)
+        Single-task optimum of the learner's objective.
+    hessian : ndarray of shape (d, d)
+        Per-demonstration Hessian ``(1/n) hess NLL(alpha)`` (or the method's
+        substitute, e.g. a feature-count covariance), symmetric PSD.
+    n_demos : int
+        Number of demonstrations ``n`` the fit used.
+    nll : float
+        Negative log-likelihood at ``alpha`` (summed over all demonstration
+        steps, prior excluded).
+    iterations : int
+        Optimiser iterations used.
+    converged : bool
+        Whether the optimiser's convergence test was met (False when it hit
+        the iteration cap or failed its line search away from a stationary point).
+    message : str
+        The optimiser's termination message.
+    grad_norm : float
+        ``max |grad J(alpha)|`` of the minimised objective ``J`` (prior included).
+    hessian_method : str
+        How ``hessian`` was computed ("exact", "covariance", "sampled", "identity").
+    objective : float
+        Value of the minimised objective ``J(alpha)`` (NLL plus prior).
+    n_evaluations : int
+        Objective/gradient evaluations used.
+    """
+
+    alpha: np.ndarray
+    hessian: np.ndarray
+    n_demos: int
+    nll: float
+    iterations: int
+    converged: bool
+    message: str = ""
+    grad_norm: float = float("nan")
+    hessian_method: str = "exact"
+    objective: float = float("nan")
+    n_evaluations: int = 0
+
+    def __post_init__(self):
+        alpha = np.array(self.alpha, dtype=np.float64, copy=True)
+        hessian = np.array(self.hessian, dtype=np.float64, copy=True)
+        if alpha.ndim != 1:
+            raise ValueError(f"alpha must have shape (d,); got shape {alpha.shape}")
+        d = alpha.shape[0]
+        if hessian.shape != (d, d):
+            raise ValueError(
+                f"hessian must have shape ({d}, {d}) to match alpha; got shape "
+                f"{hessian.shape}")
+        if int(self.n_demos) < 1:
+            raise ValueError(f"n_demos must be >= 1; got {self.n_demos!r}")
+        alpha.setflags(write=False)
+        hessian.setflags(write=False)
+        object.__setattr__(self, "alpha", alpha)
+        object.__setattr__(self, "hessian", hessian)
+        object.__setattr__(self, "n_demos", int(self.n_demos))
+        object.__setattr__(self, "iterations", int(self.iterations))
+        object.__setattr__(self, "converged", bool(self.converged))
+
+    @property
+    def n_features(self) -> int:
+        """Dimension ``d`` of alpha."""
+        return self.alpha.shape[0]
+
+
+@runtime_checkable
+class BaseLearner(Protocol):
+    """What ELIRL needs from a single-task learner.
+
+    ``fit(task, demos, init=None)`` validates its input, fits the task (warm
+    started from ``init``, an ndarray of shape (d,), when given) and returns a
+    :class:`TaskFit` whose ``hessian`` is per demonstration and PSD.
+    """
+
+    def fit(self, task: Any, demos: Any, init: Optional[np.ndarray] = None) -> TaskFit:
+        ...

@@ -1,0 +1,775 @@
+"""Maximum-entropy IRL on tabular MDPs with its exact Hessian (spec section 3).
+
+Ziebart et al. (2008, 2010) as used by Mendez, Shivkumar & Eaton, "Lifelong
+Inverse Reinforcement Learning" (NeurIPS 2018).  The reward is state-only and
+linear, ``r = F @ theta`` with ``F`` of shape (S, d).
+
+Discounted MDPs (spec 3.1)
+    Soft value iteration ``Q[s, a] = r[s] + gamma * sum_s' P[s'|s, a] V[s']``,
+    ``V[s] = logsumexp_a Q[s, a]``, ``pi[s, a] = exp(Q[s, a] - V[s])``.
+    We run sweeps from ``V = 0`` and finish with soft policy-iteration
+    (Newton) steps ``V <- (I - gamma P_pi)^{-1} (r + entropy(pi))``, so the
+    fixed point is met to ~1e-12 and the analytic gradient is exact.
+    NLL ``= -sum_i log pi(a_i|s_i)`` over all demonstration steps (not divided
+    by n), gradient ``F^T D - mu_E`` with ``D = D0 + gamma P_pi^T D``,
+    ``D0[s] = #visits(s) - gamma sum_i P(s|s_i, a_i)``.
+
+Finite horizon H (spec 3.2, maximum causal entropy)
+    ``Q[t, s, a] = r[s] + sum_s' P[s'|s, a] V[t+1, s']``, ``V[H] = 0``,
+    ``pi[t]`` acts at time t.  A demo's step t uses ``pi[t]``.  NLL
+    ``= -sum_i log pi[t_i](a_i|s_i)``; its exact gradient is
+    ``F^T sum_t D[t] - mu_E`` with ``D[0] = b[0]``,
+    ``D[t] = b[t] + P_{pi[t-1]}^T D[t-1]`` and sources
+    ``b[t, s] = #visits(s at t) - sum_{i: t_i = t-1} P(s|s_i, a_i)``.  For
+    deterministic dynamics and demos of length H, ``b[t] = 0`` for t >= 1 and
+    ``D`` is exactly the forward visitation from the demonstrations' empirical
+    start distribution (times n), as computed by the ``imitation`` library's
+    MCE IRL (see :func:`visitation`); with stochastic dynamics it adds the
+    zero-mean correction that makes the gradient exact for the NLL above.
+
+Hessians (spec 3.3), all returned PER DEMONSTRATION (divided by n, spec 1)
+    ``exact``: with ``G = dV/dtheta`` (``G = F + gamma P_pi G``) and the
+    feature advantage ``Delta[s, a] = gamma (P_a(s, .) - P_pi(s, .)) G`` the
+    spec's ``F^T X`` simplifies (because ``sum_a pi Delta = 0``) to the
+    weighted Gram matrix::
+
+        hess NLL = sum_{s, a} D[s] pi[s, a] Delta[s, a] Delta[s, a]^T
+
+    and, for finite horizon, ``sum_t sum_{s,a} D[t, s] pi[t, s, a]
+    Delta_t Delta_t^T`` with ``Delta_t[s, a] = (P_a(s,.) - P_{pi_t}(s,.)) G[t+1]``,
+    ``G[t] = F + P_{pi_t} G[t+1]``, ``G[H] = 0``.  It is symmetric by
+    construction, PSD whenever D >= 0 (e.g. deterministic dynamics), and is
+    projected onto the PSD cone before use.
+    ``covariance``: exact covariance of feature counts of the soft policy's
+    chain from the uniform start (closed form of spec 3.3; for finite horizon
+    the counts are ``sum_{t<H} phi(s_t)``).
+    ``sampled``: sample covariance of ``10 n`` rollouts (spec 3.3).
+    ``identity``.
+
+The L2 prior: :class:`MaxEntIRL` minimises ``J = NLL + (l2 / 2) ||alpha||^2``
+(default ``l2 = 1e-2``, on every weight, bias included: the NLL is flat along
+the bias direction, which the prior pins at 0).  ``TaskFit.hessian`` does NOT
+include the prior's ``l2 * I`` (it is ``(1/n) hess NLL``, spec section 1).
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import warnings
+from typing import List, NamedTuple, Optional, Sequence, Tuple
+
+import numpy as np
+import scipy.optimize
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from elirl_ros.core.base import (BaseLearner, ConvergenceWarning, FitError,
+                                 TaskFit, project_psd)
+from elirl_ros.core.mdp import (Demo, TabularMDP, policy_transition,
+                                sample_trajectories, validate_demos)
+
+__all__ = [
+    "soft_value_iteration",
+    "soft_policy",
+    "state_visitation",
+    "discounted_occupancy",
+    "visitation",
+    "negative_log_likelihood",
+    "hessian_at",
+    "HESSIAN_METHODS",
+    "MaxEntIRL",
+    "sampled_horizon",
+]
+
+#: Accepted values of ``hessian`` / ``method``.
+HESSIAN_METHODS = ("exact", "covariance", "sampled", "identity")
+
+_DEFAULT_VI_TOL = 1e-10
+_NEWTON_SWITCH = 1e-2   # sweeps until max|dV| < this, then Newton steps
+_MAX_SWEEPS = 100       # at most this many sweeps before Newton regardless
+_MAX_NEWTON = 100
+
+
+# ---------------------------------------------------------------------- #
+# small helpers
+def _check_mdp(mdp) -> TabularMDP:
+    if not isinstance(mdp, TabularMDP):
+        raise ValueError(f"mdp must be a TabularMDP; got {type(mdp).__name__}")
+    return mdp
+
+
+def _check_vector(mdp: TabularMDP, theta, name: str = "theta") -> np.ndarray:
+    try:
+        theta = np.array(theta, dtype=np.float64, copy=True)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric array; {exc}") from None
+    if theta.shape != (mdp.n_features,):
+        raise ValueError(
+            f"{name} must have shape ({mdp.n_features},) (n_features); got shape "
+            f"{theta.shape}")
+    if not np.all(np.isfinite(theta)):
+        raise ValueError(f"{name} must be finite; got {theta!r}")
+    return theta
+
+
+def _check_reward(mdp: TabularMDP, reward) -> np.ndarray:
+    reward = np.asarray(reward, dtype=np.float64)
+    if reward.shape != (mdp.n_states,):
+        raise ValueError(
+            f"reward must have shape ({mdp.n_states},) (n_states); got shape "
+            f"{reward.shape}")
+    if not np.all(np.isfinite(reward)):
+        raise ValueError("reward must be finite; got NaN or inf entries")
+    return reward
+
+
+def _check_tol(tol, name: str) -> float:
+    if isinstance(tol, bool) or not isinstance(tol, numbers.Real) or not tol > 0:
+        raise ValueError(f"{name} must be a positive float; got {tol!r}")
+    return float(tol)
+
+
+def _logsumexp_rows(Q: np.ndarray) -> np.ndarray:
+    m = Q.max(axis=-1)
+    return m + np.log(np.exp(Q - m[..., None]).sum(axis=-1))
+
+
+def _check_pi(mdp: TabularMDP, pi) -> np.ndarray:
+    pi = np.asarray(pi, dtype=np.float64)
+    S, A = mdp.n_states, mdp.n_actions
+    shape = (mdp.horizon, S, A) if mdp.is_finite_horizon else (S, A)
+    if pi.shape != shape:
+        raise ValueError(f"pi must have shape {shape}; got shape {pi.shape}")
+    return pi
+
+
+def _check_start(mdp: TabularMDP, start) -> np.ndarray:
+    S = mdp.n_states
+    if start is None:
+        return np.full(S, 1.0 / S)
+    start = np.asarray(start, dtype=np.float64)
+    if start.shape != (S,) or not np.all(np.isfinite(start)):
+        raise ValueError(
+            f"start must be a finite ndarray of shape ({S},); got shape {start.shape}")
+    return start
+
+
+# ---------------------------------------------------------------------- #
+# soft value iteration
+class _Solution(NamedTuple):
+    V: np.ndarray            # (S,) or (H, S)
+    Q: np.ndarray            # (S, A) or (H, S, A)
+    pi: np.ndarray           # (S, A) or (H, S, A)
+    lu: object               # splu of (I - gamma P_pi) (discounted) or None
+    residual: float          # max |T V - V| (0 for finite horizon)
+    n_sweeps: int
+    n_newton: int
+
+
+def _bellman(mdp: TabularMDP, r: np.ndarray, V: np.ndarray, scale: float) -> np.ndarray:
+    return r[:, None] + scale * (mdp.P @ V).reshape(mdp.n_states, mdp.n_actions)
+
+
+def _factor(mdp: TabularMDP, pi: np.ndarray, coef: float):
+    """splu of ``I - coef * P_pi`` (CSC), shape (S, S)."""
+    P_pi = policy_transition(mdp, pi)
+    M = sp.identity(mdp.n_states, format="csc") - coef * P_pi.tocsc()
+    return spla.splu(M.tocsc())
+
+
+def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
+                      V0: Optional[np.ndarray] = None) -> _Solution:
+    gamma = mdp.discount
+    S = mdp.n_states
+    V = np.zeros(S) if V0 is None else np.array(V0, dtype=np.float64)
+    n_sweeps = 0
+    # Sweeps: cheap contraction until close enough for Newton's quadratic phase.
+    while n_sweeps < _MAX_SWEEPS:
+        Q = _bellman(mdp, r, V, gamma)
+        V_new = _logsumexp_rows(Q)
+        delta = np.max(np.abs(V_new - V))
+        V = V_new
+        n_sweeps += 1
+        if delta < max(_NEWTON_SWITCH, tol):
+            break
+    n_newton = 0
+    while True:
+        Q = _bellman(mdp, r, V, gamma)
+        V_new = _logsumexp_rows(Q)
+        residual = float(np.max(np.abs(V_new - V)))
+        tol_eff = max(tol, 1e-13 * max(1.0, float(np.max(np.abs(V_new)))))
+        if residual < tol_eff or n_newton >= _MAX_NEWTON:
+            if residual >= tol_eff:
+                warnings.warn(
+                    f"soft value iteration stopped after {n_newton} Newton steps "
+                    f"with residual {residual:.3g} >= tol {tol_eff:.3g}",
+                    ConvergenceWarning, stacklevel=3)
+            V = V_new
+            Q = _bellman(mdp, r, V, gamma)
+            V = _logsumexp_rows(Q)
+            pi = np.exp(Q - V[:, None])
+            lu = _factor(mdp, pi, gamma)
+            return _Solution(V, Q, pi, lu, residual, n_sweeps, n_newton)
+        # Newton step = soft policy evaluation of pi(V_new):
+        # V = (I - gamma P_pi)^{-1} (r + H(pi)), H(pi) = -sum_a pi log pi.
+        logpi = Q - V_new[:, None]
+        pi = np.exp(logpi)
+        entropy = -(pi * logpi).sum(axis=1)
+        lu = _factor(mdp, pi, gamma)
+        V = lu.solve(r + entropy)
+        n_newton += 1
+
+
+def _solve_finite(mdp: TabularMDP, r: np.ndarray) -> _Solution:
+    H, S, A = mdp.horizon, mdp.n_states, mdp.n_actions
+    V = np.zeros((H + 1, S))
+    Q = np.empty((H, S, A))
+    for t in range(H - 1, -1, -1):
+        Q[t] = _bellman(mdp, r, V[t + 1], 1.0)
+        V[t] = _logsumexp_rows(Q[t])
+    pi = np.exp(Q - V[:H, :, None])
+    return _Solution(V[:H], Q, pi, None, 0.0, H, 0)
+
+
+def _solve(mdp: TabularMDP, r: np.ndarray, tol: float,
+           V0: Optional[np.ndarray] = None) -> _Solution:
+    if mdp.is_finite_horizon:
+        return _solve_finite(mdp, r)
+    return _solve_discounted(mdp, r, tol, V0)
+
+
+def soft_value_iteration(mdp: TabularMDP, reward, tol: float = _DEFAULT_VI_TOL,
+                         V0=None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Soft (maximum-entropy) value iteration, spec 3.1 / 3.2.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    reward : ndarray of shape (S,)
+        State reward ``r[s]``.
+    tol : float, default 1e-10
+        Discounted only: stop when ``max_s |(T V)[s] - V[s]| < tol`` (floored at
+        1e-13 * max|V| for round-off).  Sweeps from ``V0`` (default 0) run
+        until ``max|dV| < 1e-2``, then exact soft policy-iteration (Newton)
+        steps finish; the finite-horizon recursion is exact and ignores tol.
+    V0 : ndarray of shape (S,), optional
+        Discounted warm start.
+
+    Returns
+    -------
+    V : ndarray of shape (S,) — discounted — or (H, S) — ``V[t, s]``, t < H.
+    Q : ndarray of shape (S, A) or (H, S, A) — ``Q[t, s, a]``.
+    pi : ndarray of shape (S, A) or (H, S, A) — ``pi[t, s, a] = exp(Q - V)``.
+    """
+    mdp = _check_mdp(mdp)
+    r = _check_reward(mdp, reward)
+    tol = _check_tol(tol, "tol")
+    if V0 is not None:
+        if mdp.is_finite_horizon:
+            raise ValueError("V0 is only used for discounted MDPs; got V0 for a "
+                             f"finite-horizon MDP (H={mdp.horizon})")
+        V0 = _check_reward(mdp, V0)
+    sol = _solve(mdp, r, tol, V0)
+    return sol.V, sol.Q, sol.pi
+
+
+def soft_policy(mdp: TabularMDP, theta, tol: float = _DEFAULT_VI_TOL) -> np.ndarray:
+    """Soft-optimal policy of the reward ``r = F @ theta``.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    theta : ndarray of shape (d,)
+    tol : float
+        Value-iteration tolerance (discounted), see :func:`soft_value_iteration`.
+
+    Returns
+    -------
+    pi : ndarray of shape (S, A) (discounted) or (H, S, A) (finite horizon;
+        ``pi[t]`` acts at time t); rows sum to 1.
+    """
+    mdp = _check_mdp(mdp)
+    theta = _check_vector(mdp, theta)
+    return soft_value_iteration(mdp, mdp.features @ theta, tol)[2]
+
+
+# ---------------------------------------------------------------------- #
+# demonstrations -> sources
+class _DemoStats(NamedTuple):
+    n_demos: int
+    n_steps: int
+    mu_E: np.ndarray            # (d,)  sum_i phi(s_i)
+    state_idx: np.ndarray       # (N,) s_i
+    row_idx: np.ndarray         # (N,) s_i * A + a_i
+    time_idx: np.ndarray        # (N,) t_i
+    source: np.ndarray          # (S,) D0 (discounted) or (H, S) b (finite)
+
+
+def _demo_stats(mdp: TabularMDP, demos: Sequence[Demo]) -> _DemoStats:
+    S, A = mdp.n_states, mdp.n_actions
+    states = np.concatenate([d[0] for d in demos])
+    actions = np.concatenate([d[1] for d in demos])
+    times = np.concatenate([np.arange(d[0].shape[0]) for d in demos])
+    rows = states * A + actions
+    mu_E = mdp.features[states].sum(axis=0)
+    if mdp.is_finite_horizon:
+        H = mdp.horizon
+        visits = np.bincount(times * S + states, minlength=H * S).reshape(H, S)
+        row_counts = sp.csr_matrix(
+            (np.ones(rows.shape[0]), (times, rows)), shape=(H, S * A))
+        predicted = np.asarray((row_counts @ mdp.P).todense())  # (H, S)
+        source = visits.astype(np.float64)
+        source[1:] -= predicted[:-1]
+    else:
+        visits = np.bincount(states, minlength=S).astype(np.float64)
+        row_counts = np.bincount(rows, minlength=S * A).astype(np.float64)
+        source = visits - mdp.discount * (mdp.PT @ row_counts)
+    return _DemoStats(len(demos), int(states.shape[0]), mu_E, states, rows, times,
+                      source)
+
+
+def _nll_value(mdp: TabularMDP, sol: _Solution, stats: _DemoStats) -> float:
+    S, A = mdp.n_states, mdp.n_actions
+    if mdp.is_finite_horizon:
+        q = sol.Q.reshape(-1)[stats.time_idx * S * A + stats.row_idx]
+        v = sol.V.reshape(-1)[stats.time_idx * S + stats.state_idx]
+    else:
+        q = sol.Q.reshape(-1)[stats.row_idx]
+        v = sol.V[stats.state_idx]
+    return float(np.sum(v - q))
+
+
+def _visitation_from_sources(mdp: TabularMDP, sol: _Solution,
+                             source: np.ndarray) -> np.ndarray:
+    """Solve ``D = source + gamma P_pi^T D`` (discounted, D (S,)) or the forward
+    recursion ``D[t] = source[t] + P_{pi[t-1]}^T D[t-1]`` (finite, D (H, S))."""
+    if not mdp.is_finite_horizon:
+        return sol.lu.solve(source, trans="T")
+    H = mdp.horizon
+    D = np.empty_like(source)
+    D[0] = source[0]
+    for t in range(1, H):
+        D[t] = source[t] + mdp.PT @ (D[t - 1][:, None] * sol.pi[t - 1]).ravel()
+    return D
+
+
+def _nll_and_grad(mdp: TabularMDP, sol: _Solution, stats: _DemoStats):
+    D = _visitation_from_sources(mdp, sol, stats.source)
+    D_total = D.sum(axis=0) if mdp.is_finite_horizon else D
+    grad = mdp.features.T @ D_total - stats.mu_E
+    return _nll_value(mdp, sol, stats), grad, D
+
+
+def state_visitation(mdp: TabularMDP, pi, demos) -> np.ndarray:
+    """Expected visitation ``D`` whose ``F^T D - mu_E`` is the exact NLL gradient.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    pi : ndarray of shape (S, A) or (H, S, A)
+        The soft policy (from :func:`soft_policy`) at which to differentiate.
+    demos : sequence of (states, actions)
+
+    Returns
+    -------
+    D : ndarray of shape (S,) (discounted) solving ``D = D0 + gamma P_pi^T D``
+        with ``D0[s] = #visits(s) - gamma sum_i P(s|s_i, a_i)`` (spec 3.1); or
+        of shape (H, S) (finite horizon) with ``D[0] = b[0]`` and
+        ``D[t] = b[t] + P_{pi[t-1]}^T D[t-1]``,
+        ``b[t, s] = #visits(s at t) - sum_{i: t_i = t-1} P(s|s_i, a_i)``
+        (spec 3.2; see the module docstring).  Gradient:
+        ``F^T D - mu_E`` resp. ``F^T D.sum(0) - mu_E``.
+    """
+    mdp = _check_mdp(mdp)
+    pi = _check_pi(mdp, pi)
+    demos = validate_demos(mdp, demos)
+    stats = _demo_stats(mdp, demos)
+    lu = None if mdp.is_finite_horizon else _factor(mdp, pi, mdp.discount)
+    sol = _Solution(None, None, pi, lu, 0.0, 0, 0)
+    return _visitation_from_sources(mdp, sol, stats.source)
+
+
+def discounted_occupancy(mdp: TabularMDP, pi, start=None) -> np.ndarray:
+    """Discounted state occupancy of a stationary policy (spec 6.5).
+
+    Parameters
+    ----------
+    mdp : TabularMDP (discounted)
+    pi : ndarray of shape (S, A)
+    start : ndarray of shape (S,), optional
+        Start distribution ``mu0`` (uniform ``1/S`` if None).
+
+    Returns
+    -------
+    D : ndarray of shape (S,) solving ``D = start + gamma P_pi^T D`` (sparse
+        LU); sums to ``sum(start) / (1 - gamma)``.
+    """
+    mdp = _check_mdp(mdp)
+    if mdp.is_finite_horizon:
+        raise ValueError(
+            f"discounted_occupancy needs a discounted MDP; got horizon={mdp.horizon} "
+            "(use visitation)")
+    pi = _check_pi(mdp, pi)
+    start = _check_start(mdp, start)
+    return _factor(mdp, pi, mdp.discount).solve(start, trans="T")
+
+
+def visitation(mdp: TabularMDP, pi, start=None) -> np.ndarray:
+    """Finite-horizon state visitation (``imitation``'s MCE occupancy, spec 3.2).
+
+    Parameters
+    ----------
+    mdp : TabularMDP (finite horizon H)
+    pi : ndarray of shape (H, S, A)
+    start : ndarray of shape (S,), optional
+        Start distribution (uniform if None).
+
+    Returns
+    -------
+    D : ndarray of shape (H, S), ``D[0] = start``,
+        ``D[t+1, s'] = sum_{s,a} D[t, s] pi[t, s, a] P(s'|s, a)``.
+    """
+    mdp = _check_mdp(mdp)
+    if not mdp.is_finite_horizon:
+        raise ValueError(
+            f"visitation needs a finite-horizon MDP; got discount={mdp.discount} "
+            "(use discounted_occupancy)")
+    pi = _check_pi(mdp, pi)
+    start = _check_start(mdp, start)
+    source = np.zeros((mdp.horizon, mdp.n_states))
+    source[0] = start
+    sol = _Solution(None, None, pi, None, 0.0, 0, 0)
+    return _visitation_from_sources(mdp, sol, source)
+
+
+def negative_log_likelihood(mdp: TabularMDP, demos, theta,
+                            vi_tol: float = _DEFAULT_VI_TOL) -> Tuple[float, np.ndarray]:
+    """MaxEnt NLL of the demonstrations and its exact gradient (spec 3.1 / 3.2).
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    demos : sequence of (states, actions)
+    theta : ndarray of shape (d,)
+    vi_tol : float
+        Soft value-iteration tolerance (discounted).
+
+    Returns
+    -------
+    value : float
+        ``-sum_i log pi(a_i|s_i)`` (discounted) or ``-sum_i log pi[t_i](a_i|s_i)``
+        over all demonstration steps, not divided by n.
+    gradient : ndarray of shape (d,)
+        ``F^T D - mu_E`` with ``D`` from :func:`state_visitation`.
+    """
+    mdp = _check_mdp(mdp)
+    demos = validate_demos(mdp, demos)
+    theta = _check_vector(mdp, theta)
+    vi_tol = _check_tol(vi_tol, "vi_tol")
+    sol = _solve(mdp, mdp.features @ theta, vi_tol)
+    value, grad, _ = _nll_and_grad(mdp, sol, _demo_stats(mdp, demos))
+    return value, grad
+
+
+# ---------------------------------------------------------------------- #
+# Hessians (spec 3.3); all return hess NLL-scale quantities, see callers
+def _sensitivity_G(mdp: TabularMDP, sol: _Solution) -> np.ndarray:
+    """``G = dV/dtheta``: (S, d) discounted, (H + 1, S, d) finite (G[H] = 0)."""
+    F = mdp.features
+    if not mdp.is_finite_horizon:
+        return sol.lu.solve(F)
+    H, S, A, d = mdp.horizon, mdp.n_states, mdp.n_actions, mdp.n_features
+    G = np.zeros((H + 1, S, d))
+    for t in range(H - 1, -1, -1):
+        PG = (mdp.P @ G[t + 1]).reshape(S, A, d)
+        G[t] = F + np.einsum("sa,sad->sd", sol.pi[t], PG)
+    return G
+
+
+def _exact_hessian_sum(mdp: TabularMDP, sol: _Solution, D: np.ndarray,
+                       G: np.ndarray) -> np.ndarray:
+    """``hess NLL = sum D pi Delta Delta^T`` (not divided by n), shape (d, d)."""
+    S, A, d = mdp.n_states, mdp.n_actions, mdp.n_features
+
+    def gram(pi_t, D_t, G_next, scale):
+        PG = (mdp.P @ G_next).reshape(S, A, d)
+        mean = np.einsum("sa,sad->sd", pi_t, PG)
+        delta = (scale * (PG - mean[:, None, :])).reshape(S * A, d)
+        w = (D_t[:, None] * pi_t).reshape(S * A)
+        keep = w != 0.0
+        dk = delta[keep]
+        return dk.T @ (w[keep, None] * dk)
+
+    if not mdp.is_finite_horizon:
+        Hs = gram(sol.pi, D, G, mdp.discount)
+    else:
+        Hs = np.zeros((d, d))
+        for t in range(mdp.horizon - 1):  # Delta at t = H-1 is 0 (G[H] = 0)
+            Hs += gram(sol.pi[t], D[t], G[t + 1], 1.0)
+    return 0.5 * (Hs + Hs.T)
+
+
+def _covariance_hessian(mdp: TabularMDP, sol: _Solution, G: np.ndarray) -> np.ndarray:
+    """Closed-form covariance of feature counts from the uniform start, (d, d)."""
+    F = mdp.features
+    S = mdp.n_states
+    mu0 = np.full(S, 1.0 / S)
+    if not mdp.is_finite_horizon:
+        # x = sum_t gamma^t phi(s_t);  D2 = (I - gamma^2 P_pi^T)^{-1} mu0
+        D2 = _factor(mdp, sol.pi, mdp.discount ** 2).solve(mu0, trans="T")
+        Ex = mu0 @ G
+        FD = F.T * D2
+        Exx = FD @ G + (FD @ G).T - FD @ F
+    else:
+        # x = sum_{t<H} phi(s_t); p_t forward from mu0, G[t] = E[sum_{u>=t} phi | s_t]
+        H = mdp.horizon
+        p = visitation(mdp, sol.pi, mu0)
+        Ex = mu0 @ G[0]
+        Exx = np.zeros((F.shape[1], F.shape[1]))
+        for t in range(H):
+            FD = F.T * p[t]
+            FG = FD @ G[t]
+            Exx += FG + FG.T - FD @ F
+    cov = Exx - np.outer(Ex, Ex)
+    return 0.5 * (cov + cov.T)
+
+
+def sampled_horizon(discount: float) -> int:
+    """``T_h = ceil(log(1e-4) / log(gamma))`` (88 for gamma = 0.9), spec 3.3."""
+    return int(math.ceil(math.log(1e-4) / math.log(discount)))
+
+
+def _sampled_hessian(mdp: TabularMDP, sol: _Solution, n_samples: int,
+                     rng: np.random.Generator) -> np.ndarray:
+    """Sample covariance (ddof=1) of feature counts of ``n_samples`` rollouts."""
+    F = mdp.features
+    if mdp.is_finite_horizon:
+        length = mdp.horizon
+        weights = np.ones(length)
+    else:
+        length = sampled_horizon(mdp.discount)
+        weights = mdp.discount ** np.arange(length + 1)
+    states, _ = sample_trajectories(mdp, sol.pi, n_samples, length, rng)
+    X = np.zeros((n_samples, F.shape[1]))
+    for t in range(weights.shape[0]):
+        X += weights[t] * F[states[:, t]]
+    cov = np.cov(X, rowvar=False, ddof=1).reshape(F.shape[1], F.shape[1])
+    return 0.5 * (cov + cov.T)
+
+
+def _hessian(mdp: TabularMDP, sol: _Solution, stats: _DemoStats, method: str,
+             D: Optional[np.ndarray], n_sampled: Optional[int],
+             rng: np.random.Generator) -> np.ndarray:
+    """Per-demonstration Hessian (before PSD projection), shape (d, d)."""
+    d = mdp.n_features
+    if method == "identity":
+        return np.eye(d)
+    if method == "sampled":
+        n = 10 * stats.n_demos if n_sampled is None else n_sampled
+        return _sampled_hessian(mdp, sol, n, rng)
+    G = _sensitivity_G(mdp, sol)
+    if method == "covariance":
+        return _covariance_hessian(mdp, sol, G)
+    if D is None:
+        D = _visitation_from_sources(mdp, sol, stats.source)
+    return _exact_hessian_sum(mdp, sol, D, G) / stats.n_demos
+
+
+def _check_method(method) -> str:
+    if method not in HESSIAN_METHODS:
+        raise ValueError(
+            f"hessian method must be one of {HESSIAN_METHODS}; got {method!r}")
+    return method
+
+
+def _check_n_sampled(n_sampled) -> Optional[int]:
+    if n_sampled is None:
+        return None
+    if (isinstance(n_sampled, bool) or not isinstance(n_sampled, numbers.Integral)
+            or n_sampled < 2):
+        raise ValueError(f"n_sampled must be None or an integer >= 2; got {n_sampled!r}")
+    return int(n_sampled)
+
+
+def hessian_at(mdp: TabularMDP, demos, theta, method: str = "exact", *,
+               n_sampled: Optional[int] = None, seed=0,
+               vi_tol: float = _DEFAULT_VI_TOL, project: bool = True) -> np.ndarray:
+    """Per-demonstration Hessian of the MaxEnt NLL at ``theta`` (spec 1, 3.3).
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    demos : sequence of (states, actions)
+    theta : ndarray of shape (d,)
+    method : {"exact", "covariance", "sampled", "identity"}
+        ``exact``: ``(1/n) hess NLL(theta)`` (module docstring);
+        ``covariance``: closed-form covariance of discounted (finite horizon:
+        summed) feature counts of the soft policy from the uniform start;
+        ``sampled``: sample covariance of ``n_sampled`` (default ``10 n``)
+        rollouts of ``T_h = ceil(log 1e-4 / log gamma)`` steps (finite
+        horizon: H steps) from uniform starts; ``identity``.
+    n_sampled : int, optional
+        Rollouts for ``sampled`` (>= 2).
+    seed : int or numpy.random.Generator
+        Randomness for ``sampled``.
+    vi_tol : float
+        Soft value-iteration tolerance.
+    project : bool, default True
+        Symmetrise and clip negative eigenvalues (spec 2, step 2); with False
+        the symmetric matrix is returned as computed.
+
+    Returns
+    -------
+    ndarray of shape (d, d)
+    """
+    mdp = _check_mdp(mdp)
+    demos = validate_demos(mdp, demos)
+    theta = _check_vector(mdp, theta)
+    method = _check_method(method)
+    n_sampled = _check_n_sampled(n_sampled)
+    vi_tol = _check_tol(vi_tol, "vi_tol")
+    sol = _solve(mdp, mdp.features @ theta, vi_tol)
+    stats = _demo_stats(mdp, demos)
+    hess = _hessian(mdp, sol, stats, method, None, n_sampled, np.random.default_rng(seed))
+    if not np.all(np.isfinite(hess)):
+        raise FitError(f"{method} Hessian is not finite at theta={theta!r}")
+    return project_psd(hess) if project else hess
+
+
+# ---------------------------------------------------------------------- #
+class MaxEntIRL(BaseLearner):
+    """Single-task MaxEnt IRL with L-BFGS and a Hessian for ELIRL (spec 3).
+
+    Minimises ``J(alpha) = NLL(alpha) + (l2 / 2) ||alpha||^2`` where NLL is
+    summed over all demonstration steps (spec 3.1 / 3.2), then computes the
+    per-demonstration Hessian ``H`` (spec 1, 3.3) at the optimum.
+
+    Parameters
+    ----------
+    hessian : {"exact", "covariance", "sampled", "identity"}, default "exact"
+    l2 : float, default 1e-2
+        Weight of the L2 prior on every entry of alpha (bias included).
+        ``TaskFit.hessian`` does not include the prior's ``l2 * I``.
+        With ``l2 = 0`` the NLL may have no finite minimiser; the fit still
+        stops (tolerance / ``max_iter``) and reports ``converged``.
+    tol : float, default 1e-9
+        Relative tolerance: L-BFGS stops when the relative reduction of J is
+        below ``tol`` (scipy's ``ftol``) or ``max|grad J| <= tol * max(1, |J|)``.
+    max_iter : int, default 500
+        L-BFGS iteration cap.
+    vi_tol : float, default 1e-10
+        Soft value-iteration tolerance (discounted MDPs).
+    n_sampled : int, optional
+        Rollouts for ``hessian="sampled"`` (default ``10 n``).
+    seed : int, default 0
+        Seed for ``hessian="sampled"``.
+    """
+
+    def __init__(self, hessian: str = "exact", *, l2: float = 1e-2, tol: float = 1e-9,
+                 max_iter: int = 500, vi_tol: float = _DEFAULT_VI_TOL,
+                 n_sampled: Optional[int] = None, seed=0):
+        self.hessian = hessian
+        self.l2 = l2
+        self.tol = tol
+        self.max_iter = max_iter
+        self.vi_tol = vi_tol
+        self.n_sampled = n_sampled
+        self.seed = seed
+
+    def __repr__(self) -> str:
+        return (f"MaxEntIRL(hessian={self.hessian!r}, l2={self.l2!r}, tol={self.tol!r}, "
+                f"max_iter={self.max_iter!r}, vi_tol={self.vi_tol!r}, "
+                f"n_sampled={self.n_sampled!r}, seed={self.seed!r})")
+
+    def _validate_params(self):
+        method = _check_method(self.hessian)
+        l2 = self.l2
+        if (isinstance(l2, bool) or not isinstance(l2, numbers.Real)
+                or not np.isfinite(l2) or l2 < 0):
+            raise ValueError(f"l2 must be a finite float >= 0; got l2={l2!r}")
+        tol = _check_tol(self.tol, "tol")
+        if (isinstance(self.max_iter, bool) or not isinstance(self.max_iter, numbers.Integral)
+                or self.max_iter < 1):
+            raise ValueError(f"max_iter must be an integer >= 1; got {self.max_iter!r}")
+        vi_tol = _check_tol(self.vi_tol, "vi_tol")
+        n_sampled = _check_n_sampled(self.n_sampled)
+        return method, float(l2), tol, int(self.max_iter), vi_tol, n_sampled
+
+    def fit(self, mdp: TabularMDP, demos, init=None) -> TaskFit:
+        """Fit alpha and the Hessian on one task.
+
+        Parameters
+        ----------
+        mdp : TabularMDP
+        demos : sequence of (states, actions)
+            Validated with :func:`elirl_ros.core.mdp.validate_demos`.
+        init : ndarray of shape (d,), optional
+            Warm start (default zeros).
+
+        Returns
+        -------
+        TaskFit
+            Also stored as ``self.result_``.
+
+        Raises
+        ------
+        ValueError
+            On invalid parameters or input.
+        FitError
+            If alpha, the NLL or the Hessian is not finite.
+        """
+        method, l2, tol, max_iter, vi_tol, n_sampled = self._validate_params()
+        mdp = _check_mdp(mdp)
+        demos = validate_demos(mdp, demos)
+        x0 = np.zeros(mdp.n_features) if init is None else _check_vector(mdp, init, "init")
+        stats = _demo_stats(mdp, demos)
+        F = mdp.features
+        cache = {"V": None, "n_eval": 0}
+
+        def objective(theta):
+            cache["n_eval"] += 1
+            if not np.all(np.isfinite(theta)):
+                raise FitError(f"L-BFGS produced a non-finite alpha: {theta!r}")
+            sol = _solve(mdp, F @ theta, vi_tol, cache["V"])
+            if not np.all(np.isfinite(sol.V)):
+                return np.inf, np.zeros_like(theta)
+            if not mdp.is_finite_horizon:
+                cache["V"] = sol.V
+            value, grad, _ = _nll_and_grad(mdp, sol, stats)
+            return value + 0.5 * l2 * theta @ theta, grad + l2 * theta
+
+        f0 = objective(x0)[0]
+        gtol = tol * max(1.0, abs(f0))
+        res = scipy.optimize.minimize(
+            objective, x0, jac=True, method="L-BFGS-B",
+            options={"maxiter": max_iter, "ftol": tol, "gtol": gtol,
+                     "maxfun": 20 * max_iter + 20, "maxcor": 20})
+        alpha = np.asarray(res.x, dtype=np.float64)
+        if not np.all(np.isfinite(alpha)):
+            raise FitError(f"MaxEnt IRL produced a non-finite alpha: {alpha!r}")
+        sol = _solve(mdp, F @ alpha, vi_tol, cache["V"])
+        nll, grad_nll, D = _nll_and_grad(mdp, sol, stats)
+        grad = grad_nll + l2 * alpha
+        objective_value = nll + 0.5 * l2 * alpha @ alpha
+        grad_norm = float(np.max(np.abs(grad)))
+        if not (np.isfinite(nll) and np.isfinite(grad_norm)):
+            raise FitError(f"MaxEnt IRL NLL is not finite at alpha (nll={nll!r})")
+        converged = bool(res.success) or grad_norm <= gtol
+        message = str(res.message)
+        if not converged:
+            warnings.warn(
+                f"MaxEnt IRL did not converge after {res.nit} iterations "
+                f"(max|grad J| = {grad_norm:.3g}, {message})",
+                ConvergenceWarning, stacklevel=2)
+        hess = _hessian(mdp, sol, stats, method, D, n_sampled,
+                        np.random.default_rng(self.seed))
+        if not np.all(np.isfinite(hess)):
+            raise FitError(f"{method} Hessian is not finite at alpha={alpha!r}")
+        result = TaskFit(
+            alpha=alpha, hessian=project_psd(hess), n_demos=stats.n_demos,
+            nll=nll, iterations=int(res.nit), converged=converged, message=message,
+            grad_norm=grad_norm, hessian_method=method, objective=float(objective_value),
+            n_evaluations=cache["n_eval"])
+        self.result_ = result
+        return result

@@ -1,0 +1,512 @@
+"""Tabular MDPs, demonstrations and trajectory sampling (numpy/scipy only).
+
+A task's MDP in the sense of spec section 3: ``|S|`` states, ``|A|`` actions,
+sparse transitions ``P(s'|s,a)``, state features ``F`` of shape ``(S, d)``
+(callers append the bias column themselves) and either a discount ``gamma``
+(spec 3.1) or a finite horizon ``H`` (spec 3.2).  The reward is state-only,
+``r(s) = F[s] @ theta``, shared across actions.
+
+Transitions are stored as a CSR matrix of shape ``(S*A, S)`` whose row
+``s*A + a`` holds ``P(.|s, a)``; with it ``P @ V`` gives the expected next
+value of every (state, action) pair in one sparse product.
+
+Demonstrations are a sequence of ``(states, actions)`` pairs of equal-length
+integer arrays; ``actions[t]`` was taken in ``states[t]`` at time ``t``.
+:func:`validate_demos` turns them into the canonical list of int64 tuples that
+the learners use.
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = [
+    "TabularMDP",
+    "Demo",
+    "validate_demos",
+    "policy_transition",
+    "sample_trajectories",
+    "sample_demos",
+]
+
+#: A validated demonstration: ``(states, actions)``, int64 arrays of shape (T,).
+Demo = Tuple[np.ndarray, np.ndarray]
+
+_ROW_SUM_TOL = 1e-8
+
+
+def _readonly(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+class TabularMDP:
+    """A finite MDP with sparse transitions and linear state features.
+
+    Parameters
+    ----------
+    P : ndarray of shape (S, A, S), or sparse matrix / ndarray of shape (S*A, S)
+        Transition probabilities. Dense 3-D input is indexed ``P[s, a, s']``;
+        2-D input (scipy sparse or dense) holds ``P(.|s, a)`` in row
+        ``s*A + a``. Every row must be non-negative, finite and sum to 1
+        within 1e-8. Stored as CSR of shape (S*A, S) without explicit zeros.
+    features : ndarray of shape (S, d)
+        State features ``F[s] = phi(s)``, used as given (append a bias column
+        yourself). Must be finite, d >= 1.
+    discount : float, optional
+        Discount ``gamma`` with ``0 < gamma < 1`` (spec 3.1).
+    horizon : int, optional
+        Finite horizon ``H >= 1`` (spec 3.2). Exactly one of ``discount`` and
+        ``horizon`` must be given.
+
+    Raises
+    ------
+    ValueError
+        On any shape mismatch, negative / non-finite probability, a row not
+        summing to 1, non-finite features, or an invalid discount / horizon;
+        the message repeats the bad value and what was expected.
+    """
+
+    def __init__(self, P, features, discount: Optional[float] = None,
+                 horizon: Optional[int] = None):
+        features = self._check_features(features)
+        n_states = features.shape[0]
+        self._P = self._check_transitions(P, n_states)
+        self._n_states = n_states
+        self._n_actions = self._P.shape[0] // n_states
+        self._features = _readonly(features)
+        self._discount, self._horizon = self._check_time(discount, horizon)
+        self._PT = None  # lazily built CSR of P.T, shape (S, S*A)
+
+    # ------------------------------------------------------------------ #
+    # construction helpers
+    @classmethod
+    def from_triples(cls, n_states: int, n_actions: int, rows, cols, probs,
+                     features, discount: Optional[float] = None,
+                     horizon: Optional[int] = None) -> "TabularMDP":
+        """Build an MDP from sparse ``(row, col, prob)`` triples.
+
+        Parameters
+        ----------
+        n_states, n_actions : int
+            ``S`` and ``A``.
+        rows : array-like of int, shape (nnz,)
+            Row index ``s*A + a`` in ``[0, S*A)``.
+        cols : array-like of int, shape (nnz,)
+            Next state ``s'`` in ``[0, S)``.
+        probs : array-like of float, shape (nnz,)
+            ``P(s'|s, a)``; duplicate ``(row, col)`` entries are summed.
+        features, discount, horizon
+            As in :class:`TabularMDP`.
+        """
+        n_states = _check_positive_int(n_states, "n_states")
+        n_actions = _check_positive_int(n_actions, "n_actions")
+        rows = _as_index_array(rows, "rows")
+        cols = _as_index_array(cols, "cols")
+        probs = np.asarray(probs, dtype=np.float64)
+        if probs.ndim != 1:
+            raise ValueError(f"probs must be 1-D; got shape {probs.shape}")
+        if not (rows.shape == cols.shape == probs.shape):
+            raise ValueError(
+                "rows, cols and probs must have the same length; got "
+                f"{rows.shape[0]}, {cols.shape[0]} and {probs.shape[0]}")
+        n_rows = n_states * n_actions
+        if rows.size and (rows.min() < 0 or rows.max() >= n_rows):
+            bad = rows[(rows < 0) | (rows >= n_rows)][0]
+            raise ValueError(
+                f"rows must lie in [0, n_states*n_actions) = [0, {n_rows}); "
+                f"got row {bad}")
+        if cols.size and (cols.min() < 0 or cols.max() >= n_states):
+            bad = cols[(cols < 0) | (cols >= n_states)][0]
+            raise ValueError(
+                f"cols must lie in [0, n_states) = [0, {n_states}); got col {bad}")
+        P = sp.coo_matrix((probs, (rows, cols)), shape=(n_rows, n_states)).tocsr()
+        P.sum_duplicates()
+        return cls(P, features, discount=discount, horizon=horizon)
+
+    # ------------------------------------------------------------------ #
+    # validation
+    @staticmethod
+    def _check_features(features) -> np.ndarray:
+        try:
+            features = np.array(features, dtype=np.float64, copy=True)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"features must be a numeric array; {exc}") from None
+        if features.ndim != 2:
+            raise ValueError(
+                f"features must have shape (S, d); got shape {features.shape}")
+        if features.shape[0] < 1 or features.shape[1] < 1:
+            raise ValueError(
+                f"features must have at least one state and one feature; "
+                f"got shape {features.shape}")
+        if not np.all(np.isfinite(features)):
+            bad = np.argwhere(~np.isfinite(features))[0]
+            raise ValueError(
+                f"features must be finite; got {features[tuple(bad)]} at "
+                f"features[{bad[0]}, {bad[1]}]")
+        return features
+
+    @staticmethod
+    def _check_transitions(P, n_states: int) -> sp.csr_matrix:
+        if sp.issparse(P):
+            if P.ndim != 2:
+                raise ValueError(f"sparse P must be 2-D (S*A, S); got {P.shape}")
+            P = sp.csr_matrix(P, dtype=np.float64, copy=True)
+        else:
+            try:
+                P = np.asarray(P, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"P must be a numeric array; {exc}") from None
+            if P.ndim == 3:
+                if P.shape[0] != P.shape[2]:
+                    raise ValueError(
+                        "dense P must have shape (S, A, S); got shape "
+                        f"{P.shape}")
+                P = P.reshape(P.shape[0] * P.shape[1], P.shape[2])
+            elif P.ndim != 2:
+                raise ValueError(
+                    "P must have shape (S, A, S) or (S*A, S); got shape "
+                    f"{P.shape}")
+            P = sp.csr_matrix(P)
+        n_rows, n_cols = P.shape
+        if n_cols != n_states:
+            raise ValueError(
+                f"P has {n_cols} next states but features has {n_states} rows "
+                "(states); they must agree")
+        if n_rows == 0 or n_rows % n_cols != 0:
+            raise ValueError(
+                f"P must have S*A rows for S={n_cols} states; got {n_rows} rows")
+        data = P.data
+        if not np.all(np.isfinite(data)):
+            raise ValueError(
+                f"P must be finite; got {data[~np.isfinite(data)][0]}")
+        if np.any(data < 0):
+            raise ValueError(
+                f"P must be non-negative; got probability {data[data < 0].min()}")
+        P.eliminate_zeros()
+        P.sort_indices()
+        sums = np.asarray(P.sum(axis=1)).ravel()
+        bad = np.flatnonzero(np.abs(sums - 1.0) > _ROW_SUM_TOL)
+        if bad.size:
+            row = int(bad[0])
+            n_actions = n_rows // n_cols
+            raise ValueError(
+                f"each row of P must sum to 1 (within {_ROW_SUM_TOL:g}); row "
+                f"{row} (state {row // n_actions}, action {row % n_actions}) "
+                f"sums to {sums[row]!r}")
+        return P
+
+    @staticmethod
+    def _check_time(discount, horizon):
+        if (discount is None) == (horizon is None):
+            raise ValueError(
+                "exactly one of discount and horizon must be given; got "
+                f"discount={discount!r}, horizon={horizon!r}")
+        if discount is not None:
+            if isinstance(discount, bool) or not isinstance(discount, numbers.Real):
+                raise ValueError(f"discount must be a float; got {discount!r}")
+            discount = float(discount)
+            if not (0.0 < discount < 1.0):
+                raise ValueError(
+                    f"discount must satisfy 0 < discount < 1; got {discount!r}")
+            return discount, None
+        if isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral):
+            raise ValueError(f"horizon must be an integer >= 1; got {horizon!r}")
+        if horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1; got {horizon!r}")
+        return None, int(horizon)
+
+    # ------------------------------------------------------------------ #
+    # properties
+    @property
+    def n_states(self) -> int:
+        """Number of states ``S``."""
+        return self._n_states
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions ``A``."""
+        return self._n_actions
+
+    @property
+    def n_features(self) -> int:
+        """Feature dimension ``d`` (bias included if the caller added one)."""
+        return self._features.shape[1]
+
+    @property
+    def P(self) -> sp.csr_matrix:
+        """CSR matrix of shape (S*A, S); row ``s*A + a`` is ``P(.|s, a)``.
+
+        Treat as read-only."""
+        return self._P
+
+    @property
+    def PT(self) -> sp.csr_matrix:
+        """CSR matrix of shape (S, S*A), the transpose of :attr:`P` (cached)."""
+        if self._PT is None:
+            self._PT = self._P.T.tocsr()
+        return self._PT
+
+    @property
+    def features(self) -> np.ndarray:
+        """Read-only ndarray of shape (S, d): ``features[s] = phi(s)``."""
+        return self._features
+
+    @property
+    def discount(self) -> Optional[float]:
+        """Discount ``gamma`` (None for a finite-horizon MDP)."""
+        return self._discount
+
+    @property
+    def horizon(self) -> Optional[int]:
+        """Horizon ``H`` (None for a discounted MDP)."""
+        return self._horizon
+
+    @property
+    def is_finite_horizon(self) -> bool:
+        """True when the MDP has a finite horizon (spec 3.2)."""
+        return self._horizon is not None
+
+    def transition(self, s: int, a: int) -> np.ndarray:
+        """Dense ndarray of shape (S,): ``P(.|s, a)`` (for tests and tools)."""
+        return self._P[s * self._n_actions + a].toarray().ravel()
+
+    def reward(self, theta) -> np.ndarray:
+        """ndarray of shape (S,): ``r = F @ theta`` for theta of shape (d,)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        if theta.shape != (self.n_features,):
+            raise ValueError(
+                f"theta must have shape ({self.n_features},); got shape "
+                f"{theta.shape}")
+        return self._features @ theta
+
+    def __repr__(self) -> str:
+        time = (f"horizon={self._horizon}" if self.is_finite_horizon
+                else f"discount={self._discount}")
+        return (f"TabularMDP(n_states={self.n_states}, n_actions={self.n_actions}, "
+                f"n_features={self.n_features}, nnz={self._P.nnz}, {time})")
+
+
+# ---------------------------------------------------------------------- #
+def _check_positive_int(value, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1; got {value!r}")
+    return int(value)
+
+
+def _as_index_array(values, name: str) -> np.ndarray:
+    arr = np.asarray(values)
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be 1-D; got shape {arr.shape}")
+    if arr.size == 0:
+        return arr.astype(np.int64)
+    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"{name} must be integers; got dtype {arr.dtype}")
+    return arr.astype(np.int64)
+
+
+def validate_demos(mdp: TabularMDP, demos) -> List[Demo]:
+    """Check demonstrations against ``mdp`` and return them canonically.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    demos : sequence of (states, actions)
+        Each pair holds two equal-length 1-D integer arrays of shape (T,)
+        with ``0 <= states[t] < S`` and ``0 <= actions[t] < A``; for a
+        finite-horizon MDP ``T <= H``.
+
+    Returns
+    -------
+    list of (ndarray of shape (T,), ndarray of shape (T,)), int64 copies.
+
+    Raises
+    ------
+    ValueError
+        If ``demos`` is empty, a demo is not a pair, is empty, has arrays of
+        different lengths or non-integer dtype, an index is out of range, or a
+        demo is longer than the horizon; the message names the demo index and
+        the bad value.
+    """
+    if not isinstance(mdp, TabularMDP):
+        raise ValueError(f"mdp must be a TabularMDP; got {type(mdp).__name__}")
+    if isinstance(demos, np.ndarray) or not isinstance(demos, Sequence):
+        try:
+            demos = list(demos)
+        except TypeError:
+            raise ValueError(
+                "demos must be a sequence of (states, actions) pairs; got "
+                f"{type(demos).__name__}") from None
+    if len(demos) == 0:
+        raise ValueError("demos is empty; at least one demonstration is required")
+    out: List[Demo] = []
+    S, A = mdp.n_states, mdp.n_actions
+    for i, demo in enumerate(demos):
+        try:
+            states, actions = demo
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"demo {i} must be a (states, actions) pair; got "
+                f"{type(demo).__name__}") from None
+        pair = []
+        for name, values, limit in (("states", states, S), ("actions", actions, A)):
+            arr = np.asarray(values)
+            if arr.ndim != 1:
+                raise ValueError(
+                    f"demo {i}: {name} must be 1-D; got shape {arr.shape}")
+            if arr.size and (arr.dtype == bool
+                             or not np.issubdtype(arr.dtype, np.integer)):
+                raise ValueError(
+                    f"demo {i}: {name} must be integers; got dtype {arr.dtype} "
+                    f"(first value {arr[0]!r})")
+            arr = arr.astype(np.int64)
+            bad = np.flatnonzero((arr < 0) | (arr >= limit))
+            if bad.size:
+                t = int(bad[0])
+                raise ValueError(
+                    f"demo {i}: {name}[{t}] = {arr[t]} is out of range; expected "
+                    f"0 <= {name[:-1]} < {limit}")
+            pair.append(arr)
+        states, actions = pair
+        if states.shape[0] != actions.shape[0]:
+            raise ValueError(
+                f"demo {i}: states and actions must have equal lengths; got "
+                f"{states.shape[0]} states and {actions.shape[0]} actions")
+        if states.shape[0] == 0:
+            raise ValueError(f"demo {i} is empty; got 0 steps")
+        if mdp.is_finite_horizon and states.shape[0] > mdp.horizon:
+            raise ValueError(
+                f"demo {i} has {states.shape[0]} steps, longer than the horizon "
+                f"H={mdp.horizon}")
+        out.append((states, actions))
+    return out
+
+
+def policy_transition(mdp: TabularMDP, pi: np.ndarray) -> sp.csr_matrix:
+    """State-to-state transition matrix of a stationary policy.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    pi : ndarray of shape (S, A)
+        ``pi[s, a] = pi(a|s)``.
+
+    Returns
+    -------
+    P_pi : csr_matrix of shape (S, S)
+        ``P_pi[s, s'] = sum_a pi(a|s) P(s'|s, a)``.
+    """
+    S, A = mdp.n_states, mdp.n_actions
+    pi = np.asarray(pi, dtype=np.float64)
+    if pi.shape != (S, A):
+        raise ValueError(f"pi must have shape ({S}, {A}); got shape {pi.shape}")
+    R = sp.csr_matrix((pi.ravel(), np.arange(S * A), np.arange(0, S * A + 1, A)),
+                      shape=(S, S * A))
+    return (R @ mdp.P).tocsr()
+
+
+class _RowSampler:
+    """Vectorised sampling of next states from the CSR rows of ``P``."""
+
+    def __init__(self, P: sp.csr_matrix):
+        self._indptr = P.indptr
+        self._indices = P.indices
+        self._cum = np.cumsum(P.data)
+        self._start = np.concatenate(([0.0], self._cum))[P.indptr[:-1]]
+        self._total = self._cum[P.indptr[1:] - 1] - self._start
+
+    def sample(self, rows: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        target = self._start[rows] + rng.random(rows.shape[0]) * self._total[rows]
+        k = np.searchsorted(self._cum, target, side="right")
+        k = np.clip(k, self._indptr[rows], self._indptr[rows + 1] - 1)
+        return self._indices[k]
+
+
+def _sample_actions(pi_t: np.ndarray, states: np.ndarray,
+                    rng: np.random.Generator) -> np.ndarray:
+    cum = np.cumsum(pi_t[states], axis=1)
+    u = rng.random(states.shape[0]) * cum[:, -1]
+    a = (cum < u[:, None]).sum(axis=1)
+    return np.minimum(a, pi_t.shape[1] - 1)
+
+
+def sample_trajectories(mdp: TabularMDP, pi: np.ndarray, n_trajectories: int,
+                        length: int, rng, start=None) -> Tuple[np.ndarray, np.ndarray]:
+    """Roll out a (soft) policy, all trajectories at once.
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+    pi : ndarray of shape (S, A) (stationary) or (H, S, A) (time-indexed;
+        ``pi[t]`` acts at time t, requires ``length <= H``)
+    n_trajectories : int
+    length : int
+        Number of steps ``T`` (actions) per trajectory.
+    rng : numpy.random.Generator or int seed
+    start : None, int, or ndarray of shape (S,)
+        Start state distribution (uniform if None) or a fixed start state.
+
+    Returns
+    -------
+    states : ndarray of shape (n_trajectories, T + 1), int64
+        ``states[:, t]`` for t = 0..T (the last is the state reached).
+    actions : ndarray of shape (n_trajectories, T), int64
+    """
+    rng = np.random.default_rng(rng)
+    S, A = mdp.n_states, mdp.n_actions
+    n = _check_positive_int(n_trajectories, "n_trajectories")
+    if isinstance(length, bool) or not isinstance(length, numbers.Integral) or length < 0:
+        raise ValueError(f"length must be an integer >= 0; got {length!r}")
+    pi = np.asarray(pi, dtype=np.float64)
+    if pi.shape == (S, A):
+        def pi_at(t):
+            return pi
+    elif pi.ndim == 3 and pi.shape[1:] == (S, A):
+        if length > pi.shape[0]:
+            raise ValueError(
+                f"length {length} exceeds the policy's horizon {pi.shape[0]}")
+
+        def pi_at(t):
+            return pi[t]
+    else:
+        raise ValueError(
+            f"pi must have shape ({S}, {A}) or (H, {S}, {A}); got {pi.shape}")
+    if start is None:
+        s = rng.integers(0, S, size=n)
+    elif isinstance(start, numbers.Integral) and not isinstance(start, bool):
+        if not 0 <= start < S:
+            raise ValueError(f"start state must lie in [0, {S}); got {start}")
+        s = np.full(n, int(start), dtype=np.int64)
+    else:
+        p0 = np.asarray(start, dtype=np.float64)
+        if p0.shape != (S,) or np.any(p0 < 0) or abs(p0.sum() - 1) > 1e-8:
+            raise ValueError(
+                f"start must be a state index or a distribution of shape ({S},); "
+                f"got {start!r}")
+        s = rng.choice(S, size=n, p=p0 / p0.sum())
+    sampler = _RowSampler(mdp.P)
+    states = np.empty((n, length + 1), dtype=np.int64)
+    actions = np.empty((n, length), dtype=np.int64)
+    states[:, 0] = s
+    for t in range(length):
+        a = _sample_actions(pi_at(t), s, rng)
+        s = sampler.sample(s * A + a, rng)
+        actions[:, t] = a
+        states[:, t + 1] = s
+    return states, actions
+
+
+def sample_demos(mdp: TabularMDP, pi: np.ndarray, n_demos: int, length: int,
+                 rng, start=None) -> List[Demo]:
+    """Sample demonstrations from a policy (e.g. ``maxent.soft_policy``).
+
+    Same parameters as :func:`sample_trajectories`; returns a list of
+    ``n_demos`` ``(states, actions)`` pairs, each of shape (length,), ready for
+    :func:`validate_demos` and the learners (the final state is dropped).
+    """
+    states, actions = sample_trajectories(mdp, pi, n_demos, length, rng, start)
+    return [(states[i, :-1].copy(), actions[i].copy()) for i in range(states.shape[0])]
