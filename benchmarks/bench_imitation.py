@@ -1,0 +1,99 @@
+#!/usr/bin/env python3
+"""Peer side of the core benchmark: the `imitation` library's MCE IRL passes.
+
+Runs under the private interpreter ``benchmarks/.peer_env/bin/python`` (made by
+``benchmarks/setup_imitation_env.sh``), never under the package's Python, and
+imports nothing from elirl_ros: ``bench_core.py`` starts it as a subprocess::
+
+    .peer_env/bin/python bench_imitation.py IN.npz OUT.npz
+
+IN.npz holds the finite-horizon problem (keys below); OUT.npz receives
+
+* ``D`` : ndarray of shape (H + 1, S), imitation's ``D[t, s]`` (row H is the
+  state after the last action: imitation propagates one step further than a
+  demonstration of H state-action pairs reaches),
+* ``Dcum`` : ndarray of shape (S,), imitation's ``Dcum`` (undiscounted sum of
+  all H + 1 rows),
+* ``pi`` : ndarray of shape (H, S, A), imitation's soft policy ``pi[t, s, a]``,
+* ``times_partition``, ``times_occupancy`` : ndarray of shape (repeats,),
+  seconds for ``mce_partition_fh`` and for ``mce_occupancy_measures`` given pi,
+* ``versions`` : JSON string of the peer environment's package versions.
+
+Keys of IN.npz: ``P`` (S, A, S) dense transition tensor ``P[s, a, s']``,
+``features`` (S, d), ``reward`` (S,) (= features @ theta), ``horizon`` (),
+``initial_state_dist`` (S,), ``repeats`` ().
+"""
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import importlib.metadata  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import types  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from imitation.algorithms import mce_irl  # noqa: E402
+
+
+def _versions():
+    out = {"python": sys.version.split()[0]}
+    for name in ("imitation", "torch", "numpy", "scipy", "gymnasium",
+                 "stable-baselines3", "seals"):
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    out["torch_threads"] = torch.get_num_threads()
+    return out
+
+
+def tabular_env(P, features, reward, horizon, initial_state_dist):
+    """Duck-typed stand-in for ``seals.base_envs.TabularModelPOMDP``.
+
+    ``mce_partition_fh`` and ``mce_occupancy_measures`` read exactly these
+    attributes (imitation 1.0.1): ``horizon``, ``state_dim``, ``action_dim``,
+    ``transition_matrix`` (S, A, S), ``reward_matrix`` (S,),
+    ``initial_state_dist`` (S,), plus ``observation_matrix`` (S, d) for MCEIRL.
+    """
+    n_states, n_actions, _ = P.shape
+    return types.SimpleNamespace(
+        horizon=int(horizon), state_dim=n_states, action_dim=n_actions,
+        transition_matrix=P, reward_matrix=reward,
+        initial_state_dist=initial_state_dist, observation_matrix=features)
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 2:
+        raise SystemExit("usage: bench_imitation.py IN.npz OUT.npz")
+    torch.set_num_threads(1)
+    with np.load(argv[0], allow_pickle=False) as data:
+        P = np.ascontiguousarray(data["P"], dtype=np.float64)
+        features = data["features"]
+        reward = data["reward"]
+        horizon = int(data["horizon"])
+        start = data["initial_state_dist"]
+        repeats = int(data["repeats"])
+    env = tabular_env(P, features, reward, horizon, start)
+
+    t_part, t_occ = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        _, _, pi = mce_irl.mce_partition_fh(env, reward=reward)
+        t1 = time.perf_counter()
+        D, Dcum = mce_irl.mce_occupancy_measures(env, reward=reward, pi=pi)
+        t2 = time.perf_counter()
+        t_part.append(t1 - t0)
+        t_occ.append(t2 - t1)
+    np.savez(argv[1], D=D, Dcum=Dcum, pi=pi,
+             times_partition=np.asarray(t_part), times_occupancy=np.asarray(t_occ),
+             versions=np.asarray(json.dumps(_versions())))
+
+
+if __name__ == "__main__":
+    main()
