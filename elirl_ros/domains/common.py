@@ -1,0 +1,283 @@
+"""Shared pieces of the benchmark domains: the task record and demonstration sampling.
+
+A :class:`Task` bundles one benchmark task: its tabular MDP
+(:class:`elirl_ros.core.mdp.TabularMDP`), the true reward weights ``theta_true``
+(so that ``r(s) = features[s] @ theta_true`` exactly), the demonstrations sampled
+from the soft-optimal policy of that reward (spec 6.1-6.3) and domain metadata.
+
+Demonstrations are ``(states, actions)`` pairs of integer arrays of equal length
+T: ``actions[t]`` is taken in ``states[t]`` (the layout of the
+``elirl_msgs/Demonstration`` message; the state reached after the last action is
+not stored).
+
+Transitions are handled as a scipy CSR matrix of shape (S*A, S) whose row
+``s * A + a`` is ``P(. | s, a)`` (the layout ``TabularMDP`` accepts).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = [
+    "Task",
+    "sample_trajectories",
+    "slip_transitions",
+    "transition_csr",
+]
+
+
+def _readonly(array: np.ndarray) -> np.ndarray:
+    array = np.array(array, copy=True)
+    array.setflags(write=False)
+    return array
+
+
+@dataclass(frozen=True, eq=False)
+class Task:
+    """One benchmark task (immutable record).
+
+    Parameters
+    ----------
+    task_id : str
+        Non-empty unique id (used as ``TaskDescription.task_id``).
+    mdp : TabularMDP
+        The task's MDP; ``mdp.features`` has shape (S, d), bias column included.
+    theta_true : ndarray of shape (d,)
+        True reward weights; the true reward is ``mdp.features @ theta_true``.
+    demos : sequence of (ndarray of shape (T,), ndarray of shape (T,))
+        Demonstrations ``(states, actions)``, integer arrays; stored as a tuple of
+        read-only int64 arrays.
+    meta : dict
+        Domain metadata (layout, reward parameters, seeds); see each generator.
+    """
+
+    task_id: str
+    mdp: Any
+    theta_true: np.ndarray
+    demos: tuple = ()
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not isinstance(self.task_id, str) or not self.task_id:
+            raise ValueError(f"task_id must be a non-empty str; got task_id={self.task_id!r}")
+        features = np.asarray(self.mdp.features)
+        n_states, d = features.shape
+        n_actions = transition_csr(self.mdp).shape[0] // n_states
+        theta = np.asarray(self.theta_true, dtype=float)
+        if theta.shape != (d,):
+            raise ValueError(
+                f"theta_true must have shape ({d},) to match features of shape "
+                f"{features.shape}; got shape {theta.shape}")
+        object.__setattr__(self, "theta_true", _readonly(theta))
+        demos = []
+        for i, demo in enumerate(self.demos):
+            if len(demo) != 2:
+                raise ValueError(
+                    f"demos[{i}] must be a (states, actions) pair; got {len(demo)} items")
+            states = np.asarray(demo[0])
+            actions = np.asarray(demo[1])
+            if states.ndim != 1 or states.shape != actions.shape or states.size == 0:
+                raise ValueError(
+                    f"demos[{i}]: states and actions must be non-empty 1-D arrays of equal "
+                    f"length; got shapes {states.shape} and {actions.shape}")
+            for name, arr, bound in (("states", states, n_states),
+                                     ("actions", actions, n_actions)):
+                if not np.issubdtype(arr.dtype, np.integer):
+                    raise ValueError(
+                        f"demos[{i}] {name} must be integers; got dtype {arr.dtype}")
+                if arr.min() < 0 or arr.max() >= bound:
+                    raise ValueError(
+                        f"demos[{i}] {name} must lie in [0, {bound}); got values in "
+                        f"[{arr.min()}, {arr.max()}]")
+            demos.append((_readonly(states.astype(np.int64)),
+                          _readonly(actions.astype(np.int64))))
+        object.__setattr__(self, "demos", tuple(demos))
+        object.__setattr__(self, "meta", dict(self.meta))
+
+    @property
+    def reward(self) -> np.ndarray:
+        """True state reward, ndarray of shape (S,): ``features @ theta_true``."""
+        return np.asarray(self.mdp.features) @ self.theta_true
+
+
+def transition_csr(P, n_states: int | None = None, n_actions: int | None = None):
+    """Return transitions as a CSR matrix of shape (S*A, S).
+
+    Parameters
+    ----------
+    P : TabularMDP, ndarray of shape (S, A, S) or sparse matrix of shape (S*A, S)
+        A ``TabularMDP`` (its ``P`` attribute is used), dense transitions
+        ``P[s, a, s']`` or sparse rows ``s * A + a``.
+    n_states, n_actions : int, optional
+        Needed only to check a sparse matrix's shape.
+
+    Returns
+    -------
+    csr_matrix of shape (S*A, S)
+    """
+    if hasattr(P, "features") and hasattr(P, "P"):
+        P = P.P
+    if sp.issparse(P):
+        P = sp.csr_matrix(P, dtype=float)
+        if n_states is not None and n_actions is not None and \
+                P.shape != (n_states * n_actions, n_states):
+            raise ValueError(
+                f"sparse P must have shape ({n_states * n_actions}, {n_states}); "
+                f"got {P.shape}")
+        P.sum_duplicates()
+        return P
+    P = np.asarray(P, dtype=float)
+    if P.ndim != 3 or P.shape[0] != P.shape[2]:
+        raise ValueError(f"dense P must have shape (S, A, S); got shape {P.shape}")
+    S, A, _ = P.shape
+    return sp.csr_matrix(P.reshape(S * A, S))
+
+
+def slip_transitions(successors: np.ndarray, p_intended: float = 0.7) -> sp.csr_matrix:
+    """Transitions where the intended action's move happens with ``p_intended``.
+
+    Each other action's move happens with ``(1 - p_intended) / (A - 1)``
+    (spec 6.1 and 6.2: 0.7 / 0.075 with A = 5).
+
+    Parameters
+    ----------
+    successors : ndarray of shape (S, A)
+        ``successors[s, b]`` is the state reached when the move of action b
+        happens in state s.
+    p_intended : float
+        Probability of the intended move, in [0, 1].
+
+    Returns
+    -------
+    csr_matrix of shape (S*A, S)
+        Row ``s * A + a`` is ``P(. | s, a)``; duplicate successors are summed.
+    """
+    successors = np.asarray(successors)
+    if successors.ndim != 2 or not np.issubdtype(successors.dtype, np.integer):
+        raise ValueError(
+            f"successors must be an integer array of shape (S, A); got shape "
+            f"{successors.shape}, dtype {successors.dtype}")
+    if not 0.0 <= p_intended <= 1.0:
+        raise ValueError(f"p_intended must be in [0, 1]; got p_intended={p_intended}")
+    S, A = successors.shape
+    if A < 2:
+        raise ValueError(f"slip transitions need at least 2 actions; got A={A}")
+    p_other = (1.0 - p_intended) / (A - 1)
+    # rows[s, a, b] = s*A + a ; cols[s, a, b] = successors[s, b]
+    rows = np.broadcast_to(np.arange(S * A).reshape(S, A, 1), (S, A, A))
+    cols = np.broadcast_to(successors[:, None, :], (S, A, A))
+    probs = np.where(np.eye(A, dtype=bool), p_intended, p_other)
+    probs = np.broadcast_to(probs[None], (S, A, A))
+    P = sp.coo_matrix((probs.ravel(), (rows.ravel(), cols.ravel())), shape=(S * A, S))
+    P = P.tocsr()
+    P.sum_duplicates()
+    P.eliminate_zeros()
+    return P
+
+
+def _padded_rows(P: sp.csr_matrix):
+    """Pad CSR rows to equal length: (cols, cdf) of shape (S*A, K)."""
+    counts = np.diff(P.indptr)
+    K = max(int(counts.max()), 1)
+    n_rows = P.shape[0]
+    slot = np.arange(P.nnz) - np.repeat(P.indptr[:-1], counts)
+    row_of = np.repeat(np.arange(n_rows), counts)
+    cols = np.zeros((n_rows, K), dtype=np.int64)
+    probs = np.zeros((n_rows, K))
+    cols[row_of, slot] = P.indices
+    probs[row_of, slot] = P.data
+    # pad a row with its last column so an index past the mass stays valid
+    last = np.take_along_axis(cols, np.maximum(counts - 1, 0)[:, None], axis=1)
+    cols = np.where(np.arange(K)[None, :] < counts[:, None], cols, last)
+    cdf = np.cumsum(probs, axis=1)
+    return cols, cdf
+
+
+def _inverse_cdf(cdf: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Index k with cdf[k-1] <= u * total < cdf[k], row-wise (vectorised)."""
+    total = cdf[:, -1]
+    k = (u[:, None] * total[:, None] >= cdf).sum(axis=1)
+    return np.minimum(k, cdf.shape[1] - 1)
+
+
+def sample_trajectories(mdp, pi, n: int, length: int, rng, start=None):
+    """Sample ``n`` trajectories of ``length`` steps from policy ``pi``.
+
+    All trajectories advance together (vectorised over n): actions are drawn by
+    inverse CDF over ``pi[s]``, next states by inverse CDF over the sparse row
+    ``P[s * A + a]``.
+
+    Parameters
+    ----------
+    mdp : TabularMDP, ndarray of shape (S, A, S) or sparse matrix of shape (S*A, S)
+        The dynamics.
+    pi : ndarray of shape (S, A)
+        Stochastic policy, rows sum to 1.
+    n : int
+        Number of trajectories (>= 0).
+    length : int
+        Steps per trajectory, T >= 1.
+    rng : np.random.Generator or int
+        Source of randomness (an int seeds a new generator).
+    start : None, ndarray of shape (S,) float, or ndarray of shape (n,) int
+        ``None``: uniform random start states. A float array of shape (S,): a start
+        distribution. An integer array of shape (n,): the start state of each
+        trajectory.
+
+    Returns
+    -------
+    list of (ndarray of shape (T,), ndarray of shape (T,))
+        ``(states, actions)`` int64 pairs; ``actions[t]`` is taken in ``states[t]``.
+    """
+    rng = np.random.default_rng(rng)
+    P = transition_csr(mdp)
+    pi = np.asarray(pi, dtype=float)
+    n_rows, S = P.shape
+    if pi.ndim != 2 or pi.shape[0] != S or n_rows != S * pi.shape[1]:
+        raise ValueError(
+            f"pi must have shape (S, A) = ({S}, {n_rows // max(S, 1)}) to match P of "
+            f"shape {P.shape}; got shape {pi.shape}")
+    A = pi.shape[1]
+    if np.any(pi < 0) or not np.allclose(pi.sum(axis=1), 1.0, atol=1e-8):
+        raise ValueError("pi must be non-negative with rows summing to 1")
+    if isinstance(n, bool) or int(n) != n or n < 0:
+        raise ValueError(f"n must be a non-negative integer; got n={n!r}")
+    if isinstance(length, bool) or int(length) != length or length < 1:
+        raise ValueError(f"length must be a positive integer; got length={length!r}")
+    n, length = int(n), int(length)
+
+    if start is None:
+        s = rng.integers(0, S, size=n)
+    else:
+        start = np.asarray(start)
+        if np.issubdtype(start.dtype, np.integer):
+            if start.shape != (n,) or start.min(initial=0) < 0 or start.max(initial=0) >= S:
+                raise ValueError(
+                    f"integer start must be n={n} states in [0, {S}); got shape "
+                    f"{start.shape}")
+            s = start.astype(np.int64)
+        else:
+            if start.shape != (S,) or np.any(start < 0) or \
+                    not np.isclose(start.sum(), 1.0):
+                raise ValueError(
+                    f"start distribution must be non-negative of shape ({S},) summing "
+                    f"to 1; got shape {start.shape}")
+            s = _inverse_cdf(np.broadcast_to(np.cumsum(start), (n, S)), rng.random(n))
+
+    cols, cdf = _padded_rows(P)
+    pi_cdf = np.cumsum(pi, axis=1)
+    states = np.empty((n, length), dtype=np.int64)
+    actions = np.empty((n, length), dtype=np.int64)
+    for t in range(length):
+        a = _inverse_cdf(pi_cdf[s], rng.random(n))
+        states[:, t] = s
+        actions[:, t] = a
+        if t + 1 < length:
+            row = s * A + a
+            k = _inverse_cdf(cdf[row], rng.random(n))
+            s = cols[row, k]
+    return [(states[i], actions[i]) for i in range(n)]
