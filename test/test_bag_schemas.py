@@ -1,0 +1,137 @@
+"""Tests for elirl_ros.bag.schemas: .msg parsing, rosbag2 schema text, RIHS01 hashes."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from elirl_ros.bag import schemas
+from elirl_ros.bag.schemas import Field, SchemaError
+
+ROOT = Path(__file__).resolve().parents[1]
+MSG_DIR = ROOT / 'msg_schemas' / 'msg'
+SEP = '\n' + '=' * 80 + '\nMSG: '
+ELIRL_TYPES = [f'elirl_msgs/msg/{p.stem}' for p in sorted(MSG_DIR.glob('*.msg'))]
+
+
+def test_embedded_texts_match_msg_schemas():
+    """_msg_texts.py must be regenerated whenever msg_schemas/ changes."""
+    assert ELIRL_TYPES, 'no .msg files found'
+    for path in sorted(MSG_DIR.glob('*.msg')):
+        assert schemas.get_msg_text(f'elirl_msgs/msg/{path.stem}') == \
+            path.read_text(encoding='utf-8'), path.name
+    assert set(ELIRL_TYPES) <= set(schemas.known_types())
+
+
+def test_known_jazzy_hashes():
+    # Values rosidl writes into share/std_msgs/msg/Header.json (Jazzy).
+    assert schemas.type_hash('std_msgs/msg/Header') == \
+        'RIHS01_f49fb3ae2cf070f793645ff749683ac6b06203e41c891e17701b1cb597ce6a01'
+    assert schemas.type_hash('builtin_interfaces/msg/Time') == \
+        'RIHS01_b106235e25a4c5ed35098aa0a61a3ee9c9b18d197f398b0e4206cea9acf9c197'
+
+
+@pytest.mark.parametrize('type_name', ELIRL_TYPES)
+def test_hash_matches_rosbags(type_name):
+    rosbags_typesys = pytest.importorskip('rosbags.typesys')
+    store = rosbags_typesys.get_typestore(rosbags_typesys.Stores.ROS2_JAZZY)
+    for t in ELIRL_TYPES:
+        store.register(rosbags_typesys.get_types_from_msg(schemas.get_msg_text(t), t))
+    assert schemas.type_hash(type_name) == store.hash_rihs01(type_name)
+
+
+@pytest.mark.parametrize('type_name', ELIRL_TYPES)
+def test_hash_matches_rosidl_json(type_name):
+    """rosidl's own type description files, when the interfaces have been built."""
+    name = type_name.split('/')[-1]
+    candidates = [ROOT / 'install' / 'elirl_msgs' / 'share' / 'elirl_msgs' / 'msg' /
+                  f'{name}.json']
+    path = next((p for p in candidates if p.is_file()), None)
+    if path is None:
+        pytest.skip('elirl_msgs not built (no install/elirl_msgs/share/.../*.json)')
+    hashes = {h['type_name']: h['hash_string']
+              for h in json.loads(path.read_text())['type_hashes']}
+    assert schemas.type_hash(type_name) == hashes[type_name]
+
+
+def test_schema_text_layout_demonstration():
+    text = schemas.schema_text('elirl_msgs/msg/Demonstration')
+    demo = (MSG_DIR / 'Demonstration.msg').read_text()
+    expected = (demo + SEP + 'std_msgs/Header\n' + schemas.get_msg_text('std_msgs/msg/Header')
+                + SEP + 'builtin_interfaces/Time\n'
+                + schemas.get_msg_text('builtin_interfaces/msg/Time'))
+    assert text == expected
+
+
+def test_schema_text_layout_knowledge_base_sorted_depth_first():
+    text = schemas.schema_text('elirl_msgs/msg/KnowledgeBase')
+    kb = (MSG_DIR / 'KnowledgeBase.msg').read_text()
+    # Dependencies in sorted order (elirl_msgs/... < std_msgs/...), each followed
+    # by its own dependencies; every type emitted once.
+    expected = (kb + SEP + 'elirl_msgs/GroupProjection\n'
+                + (MSG_DIR / 'GroupProjection.msg').read_text()
+                + SEP + 'std_msgs/Header\n' + schemas.get_msg_text('std_msgs/msg/Header')
+                + SEP + 'builtin_interfaces/Time\n'
+                + schemas.get_msg_text('builtin_interfaces/msg/Time'))
+    assert text == expected
+    assert text.count('MSG: ') == 3
+
+
+def test_schema_text_no_dependencies():
+    assert schemas.schema_text('elirl_msgs/msg/GroupProjection') == \
+        (MSG_DIR / 'GroupProjection.msg').read_text()
+
+
+def test_parse_fields_and_constants():
+    spec = schemas.get_spec('elirl_msgs/msg/TaskDescription')
+    names = [f.name for f in spec.fields]
+    assert names[:4] == ['header', 'task_id', 'group_id', 'kind']
+    assert spec.fields[0] == Field('header', 'std_msgs/msg/Header')
+    byname = {f.name: f for f in spec.fields}
+    assert byname['features'] == Field('features', 'float64', 0, 'sequence', 0)
+    assert byname['horizon'] == Field('horizon', 'uint32')
+    assert ('uint8', 'KIND_DISCRETE', '0') in spec.constants
+    assert ('uint8', 'KIND_CONTINUOUS', '1') in spec.constants
+
+
+def test_parse_array_forms_and_defaults():
+    text = ('int32[3] fixed\nfloat64[<=4] bounded\nstring<=5 name\nstring<=5[] names\n'
+            'Other nested  # same package\nuint8 X=3\nstring S = "a # b"\n'
+            'int32 with_default 7\n')
+    spec = schemas.parse_msg('pkg/Thing', text)
+    assert spec.type_name == 'pkg/msg/Thing'
+    assert spec.fields == (
+        Field('fixed', 'int32', 0, 'fixed', 3),
+        Field('bounded', 'float64', 0, 'bounded', 4),
+        Field('name', 'string', 5),
+        Field('names', 'string', 5, 'sequence', 0),
+        Field('nested', 'pkg/msg/Other'),
+        Field('with_default', 'int32'),
+    )
+    assert spec.constants == (('uint8', 'X', '3'), ('string', 'S', '"a # b"'))
+
+
+def test_parse_errors():
+    with pytest.raises(SchemaError, match=r'expected "TYPE NAME"'):
+        schemas.parse_msg('pkg/msg/T', 'float64\n')
+    with pytest.raises(SchemaError, match='cannot parse field'):
+        schemas.parse_msg('pkg/msg/T', 'float64[x] a\n')
+    with pytest.raises(SchemaError, match='only strings take'):
+        schemas.parse_msg('pkg/msg/T', 'int32<=3 a\n')
+
+
+def test_type_name_errors():
+    assert schemas.normalize_type_name('std_msgs/Header') == 'std_msgs/msg/Header'
+    with pytest.raises(SchemaError, match="type name must look like 'pkg/msg/Type'"):
+        schemas.normalize_type_name('Header')
+    with pytest.raises(SchemaError, match='no message definition for'):
+        schemas.get_msg_text('nope_msgs/msg/Missing')
+
+
+def test_ament_lookup(tmp_path, monkeypatch):
+    share = tmp_path / 'share' / 'demo_msgs' / 'msg'
+    share.mkdir(parents=True)
+    (share / 'Point.msg').write_text('float64 x\nfloat64 y\n')
+    monkeypatch.setenv('AMENT_PREFIX_PATH', str(tmp_path))
+    assert schemas.get_msg_text('demo_msgs/msg/Point') == 'float64 x\nfloat64 y\n'
+    assert schemas.type_hash('demo_msgs/msg/Point').startswith('RIHS01_')
