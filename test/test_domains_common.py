@@ -76,6 +76,7 @@ def test_task_is_immutable_and_validated():
     (dict(demos=[(np.array([4]), np.array([0]))]), r"states must lie in \[0, 4\)"),
     (dict(demos=[(np.array([0]), np.array([3]))]), r"actions must lie in \[0, 3\)"),
     (dict(demos=[(np.array([0]),)]), "must be a \\(states, actions\\) pair"),
+    (dict(mdp="mdp"), "mdp must be a TabularMDP"),
 ])
 def test_task_errors(kwargs, match):
     mdp = _random_mdp(np.random.default_rng(2))

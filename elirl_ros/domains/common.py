@@ -17,10 +17,11 @@ Transitions are handled as a scipy CSR matrix of shape (S*A, S) whose row
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
+
+from elirl_ros.core.mdp import TabularMDP
 
 __all__ = [
     "Task",
@@ -45,7 +46,8 @@ class Task:
     task_id : str
         Non-empty unique id (used as ``TaskDescription.task_id``).
     mdp : TabularMDP
-        The task's MDP; ``mdp.features`` has shape (S, d), bias column included.
+        The task's MDP (:class:`elirl_ros.core.mdp.TabularMDP`); ``mdp.features``
+        has shape (S, d), bias column included.
     theta_true : ndarray of shape (d,)
         True reward weights; the true reward is ``mdp.features @ theta_true``.
     demos : sequence of (ndarray of shape (T,), ndarray of shape (T,))
@@ -56,7 +58,7 @@ class Task:
     """
 
     task_id: str
-    mdp: Any
+    mdp: TabularMDP
     theta_true: np.ndarray
     demos: tuple = ()
     meta: dict = field(default_factory=dict)
@@ -64,9 +66,11 @@ class Task:
     def __post_init__(self):
         if not isinstance(self.task_id, str) or not self.task_id:
             raise ValueError(f"task_id must be a non-empty str; got task_id={self.task_id!r}")
-        features = np.asarray(self.mdp.features)
+        if not isinstance(self.mdp, TabularMDP):
+            raise ValueError(f"mdp must be a TabularMDP; got {type(self.mdp).__name__}")
+        features = self.mdp.features
         n_states, d = features.shape
-        n_actions = transition_csr(self.mdp).shape[0] // n_states
+        n_actions = self.mdp.n_actions
         theta = np.asarray(self.theta_true, dtype=float)
         if theta.shape != (d,):
             raise ValueError(
@@ -110,7 +114,7 @@ def transition_csr(P, n_states: int | None = None, n_actions: int | None = None)
     Parameters
     ----------
     P : TabularMDP, ndarray of shape (S, A, S) or sparse matrix of shape (S*A, S)
-        A ``TabularMDP`` (its ``P`` attribute is used), dense transitions
+        A ``TabularMDP`` (its ``P`` is returned as is, not copied), dense transitions
         ``P[s, a, s']`` or sparse rows ``s * A + a``.
     n_states, n_actions : int, optional
         Needed only to check a sparse matrix's shape.
@@ -119,8 +123,8 @@ def transition_csr(P, n_states: int | None = None, n_actions: int | None = None)
     -------
     csr_matrix of shape (S*A, S)
     """
-    if hasattr(P, "features") and hasattr(P, "P"):
-        P = P.P
+    if isinstance(P, TabularMDP):
+        return P.P                       # already canonical CSR (treat as read-only)
     if sp.issparse(P):
         P = sp.csr_matrix(P, dtype=float)
         if n_states is not None and n_actions is not None and \
