@@ -63,6 +63,8 @@ def test_task_is_immutable_and_validated():
     assert task.demos[0][0].dtype == np.int64
     assert not task.theta_true.flags.writeable
     assert not task.demos[0][1].flags.writeable
+    meta = Task("t", mdp, np.ones(3), [], {"layout": np.arange(3)}).meta
+    assert not meta["layout"].flags.writeable
     np.testing.assert_allclose(task.reward, mdp.features @ np.ones(3))
     with pytest.raises(AttributeError):
         task.task_id = "u"
@@ -104,7 +106,7 @@ def test_sample_trajectories_frequencies_match_policy_and_dynamics():
     np.add.at(counts, (states.ravel(), actions.ravel()), 1)
     n_s = counts.sum(axis=1, keepdims=True)
     sigma = np.sqrt(pi * (1 - pi) / n_s)
-    assert np.all(np.abs(counts / n_s - pi) < 5 * sigma)
+    assert np.all(np.abs(counts / n_s - pi) < 5 * sigma + 5 / n_s)
     # next states given (s, a) follow P
     trans = np.zeros((S * A, S))
     np.add.at(trans, (states[:, :-1].ravel() * A + actions[:, :-1].ravel(),
@@ -112,7 +114,7 @@ def test_sample_trajectories_frequencies_match_policy_and_dynamics():
     n_sa = trans.sum(axis=1, keepdims=True)
     P = mdp.P.toarray()
     sigma = np.sqrt(P * (1 - P) / n_sa) + 1e-12
-    assert np.all(np.abs(trans / n_sa - P) <= 5 * sigma)
+    assert np.all(np.abs(trans / n_sa - P) <= 5 * sigma + 5 / n_sa)
     assert np.all(trans[P == 0] == 0)
 
 

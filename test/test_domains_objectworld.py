@@ -5,6 +5,7 @@ import time
 import numpy as np
 import pytest
 
+from elirl_ros.core.maxent import soft_policy
 from elirl_ros.domains.objectworld import (REWARD_DELTA, feature_index, grid_successors,
                                            objectworld_features, objectworld_layout,
                                            objectworld_reward_weights, objectworld_task,
@@ -143,6 +144,22 @@ def test_default_tasks_have_demos():
     assert len(tasks[0].demos) == 32
     assert all(s.shape == a.shape == (16,) for s, a in tasks[0].demos)
     assert tasks[0].task_id == "objectworld-000"
+
+
+def test_demos_follow_the_soft_optimal_policy_of_the_true_reward():
+    task = small_objectworld_tasks(1, n_demos=6000, demo_len=2, seed=5)[0]
+    pi = soft_policy(task.mdp, task.theta_true)
+    states = np.concatenate([s for s, _ in task.demos])
+    actions = np.concatenate([a for _, a in task.demos])
+    counts = np.zeros_like(pi)
+    np.add.at(counts, (states, actions), 1)
+    n_s = counts.sum(axis=1, keepdims=True)
+    assert n_s.min() > 100
+    sigma = np.sqrt(pi * (1 - pi) / n_s)
+    assert np.all(np.abs(counts / n_s - pi) < 5 * sigma + 5 / n_s)   # 5 sigma, + 5 counts
+    # and not from the policy of some other reward
+    other = soft_policy(task.mdp, -task.theta_true)
+    assert np.any(np.abs(counts / n_s - other) > 5 * sigma + 5 / n_s)
 
 
 def test_tasks_are_deterministic_and_seed_dependent():

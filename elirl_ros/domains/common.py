@@ -54,7 +54,8 @@ class Task:
         Demonstrations ``(states, actions)``, integer arrays; stored as a tuple of
         read-only int64 arrays.
     meta : dict
-        Domain metadata (layout, reward parameters, seeds); see each generator.
+        Domain metadata (layout, reward parameters); see each generator. Stored as a
+        shallow copy whose ndarray values are read-only copies.
     """
 
     task_id: str
@@ -100,7 +101,8 @@ class Task:
             demos.append((_readonly(states.astype(np.int64)),
                           _readonly(actions.astype(np.int64))))
         object.__setattr__(self, "demos", tuple(demos))
-        object.__setattr__(self, "meta", dict(self.meta))
+        object.__setattr__(self, "meta", {
+            k: _readonly(v) if isinstance(v, np.ndarray) else v for k, v in self.meta.items()})
 
     @property
     def reward(self) -> np.ndarray:
