@@ -165,6 +165,38 @@ def sample_demos(succ, pi, n_demos, length, rng):
 # worker: one grid size
 # ----------------------------------------------------------------------------
 
+def make_problem(n, args):
+    """Build one benchmark task.
+
+    Returns
+    -------
+    P : scipy.sparse.csr_matrix of shape (S*A, S)
+    features : ndarray of shape (S, d)
+    theta_true : ndarray of shape (d,)
+    demos : list of (states, actions) int64 arrays of length ``args.demo_len``
+    """
+    from elirl_ros.core.maxent import soft_policy
+    from elirl_ros.core.mdp import TabularMDP
+
+    rng = np.random.default_rng([args.seed, n])
+    if args.domain == "objectworld":
+        from elirl_ros.domains.objectworld import objectworld_task
+        task = objectworld_task("bench", rng, size=n, n_demos=args.n_demos,
+                                demo_len=args.demo_len)
+        if task.mdp.discount != args.discount:
+            raise ValueError(f"objectworld has discount {task.mdp.discount}; "
+                             f"got --discount {args.discount}")
+        return (task.mdp.P, np.asarray(task.mdp.features), np.asarray(task.theta_true),
+                [(np.asarray(st), np.asarray(ac)) for st, ac in task.demos])
+    succ = grid_successors(n)
+    P = slip_matrix(succ)
+    features = disc_features(n, args.n_features, rng)
+    theta_true = sparse_theta(args.n_features, rng)
+    pi_true = soft_policy(TabularMDP(P, features, discount=args.discount), theta_true)
+    demos = sample_demos(succ, np.asarray(pi_true), args.n_demos, args.demo_len, rng)
+    return P, features, theta_true, demos
+
+
 def _timed(fn, repeats):
     """Run ``fn`` ``repeats`` times; return (last result, list of seconds)."""
     out, times = None, []
@@ -199,17 +231,12 @@ def run_size(n, args):
 
     rss_start = _maxrss_mib()
     repeats = args.repeats
-    rng = np.random.default_rng([args.seed, n])
-    d, H = args.n_features, args.demo_len
-    succ = grid_successors(n)
-    P = slip_matrix(succ)
-    features = disc_features(n, d, rng)
-    theta_true = sparse_theta(d, rng)
+    H = args.demo_len
+    P, features, theta_true, demos = make_problem(n, args)
+    d = features.shape[1]
     mdp = TabularMDP(P, features, discount=args.discount)
-    pi_true = soft_policy(mdp, theta_true)
-    demos = sample_demos(succ, np.asarray(pi_true), args.n_demos, H, rng)
     S, A = mdp.n_states, mdp.n_actions
-    res = {"n": n, "n_states": S, "n_actions": A, "n_features": d,
+    res = {"n": n, "domain": args.domain, "n_states": S, "n_actions": A, "n_features": d,
            "nnz": int(P.nnz), "times": {}, "info": {}}
     T = res["times"]
 
@@ -372,7 +399,6 @@ def _median(xs):
 
 
 def render(results, args, command):
-    sizes = [r["n"] for r in results]
     states = [r["n_states"] for r in results]
     first, last = results[0], results[-1]
     lines = []
@@ -389,15 +415,27 @@ def render(results, args, command):
         f"importing numpy; every time is the median of {args.repeats} runs "
         "(min in the JSON); each size runs in its own worker process.")
     add("")
-    add(f"Problem: n×n slip grid (5 actions, intended move 0.7, others 0.075), d = "
-        f"{args.n_features} random binary disc features (last = bias), γ = {args.discount}, "
-        f"{args.n_demos} demonstrations of length {args.demo_len} from the soft policy of a "
-        f"sparse true reward (3 active features), uniform random starts; seed {args.seed}. "
-        f"ELIRL: k = {args.k}, μ = {args.mu}, λ = {args.lam}, {args.prior_tasks} prior "
-        "tasks observed before the timed one. Finite horizon: H = demonstration length, "
-        "start distribution = the demonstrations' empirical one, reward = the true one.")
+    if args.domain == "objectworld":
+        add("Problem: Objectworld (spec 6.1, `elirl_ros.domains.objectworld.objectworld_task`): "
+            "n×n grid, 5 actions, intended move 0.7, others 0.075, 5 outer + 2 inner "
+            "colours, d = 7(n−1) + 1 binary distance features incl. bias (so d grows with "
+            f"n), γ = {args.discount}, {args.n_demos} demonstrations of length "
+            f"{args.demo_len} from the soft-optimal policy of the true reward, uniform "
+            f"random starts; seed {args.seed}.")
+    else:
+        add(f"Problem: n×n slip grid (5 actions, intended move 0.7, others 0.075), d = "
+            f"{args.n_features} random binary disc features (last = bias) at every size, "
+            f"γ = {args.discount}, {args.n_demos} demonstrations of length {args.demo_len} "
+            "from the soft policy of a sparse true reward (3 active features), uniform "
+            f"random starts; seed {args.seed}.")
+    add(f"MaxEnt IRL: the package defaults (`MaxEntIRL(hessian=...)`). ELIRL: k = {args.k}, "
+        f"μ = {args.mu}, λ = {args.lam}, {args.prior_tasks} prior tasks (perturbed copies "
+        "of the fitted α, H) observed before the timed one. Finite horizon: H = "
+        "demonstration length, start distribution = the demonstrations' empirical one, "
+        "reward = the true one.")
     add("")
-    head = ["operation"] + [f"{n}×{n} ({s})" for n, s in zip(sizes, states)]
+    head = ["operation"] + [f"{r['n']}×{r['n']} (S={r['n_states']}, d={r['n_features']})"
+                            for r in results]
     if len(results) > 1:
         head.append(f"growth {states[0]}→{states[-1]} (exponent)")
     head.append(f"target @ {TARGET_STATES}")
@@ -495,7 +533,11 @@ def parse_args(argv):
     p.add_argument("--sizes", type=int, nargs="+", default=[16, 32, 64],
                    help="grid side lengths n (n×n states); default 16 32 64")
     p.add_argument("--repeats", type=int, default=5, help="runs per measurement (median)")
-    p.add_argument("--n-features", type=int, default=218, help="d, bias included")
+    p.add_argument("--domain", choices=["objectworld", "grid"], default="objectworld",
+                   help="objectworld: spec 6.1 generator (d = 7(n-1)+1, 218 at 32×32); "
+                        "grid: slip grid with --n-features random disc features")
+    p.add_argument("--n-features", type=int, default=218,
+                   help="d for --domain grid, bias included")
     p.add_argument("--n-demos", type=int, default=32)
     p.add_argument("--demo-len", type=int, default=16, help="also the finite horizon H")
     p.add_argument("--discount", type=float, default=0.9)
@@ -522,12 +564,16 @@ def parse_args(argv):
     args = p.parse_args(argv)
     if args.quick:
         args.sizes, args.repeats, args.n_features = [6], 1, 12
+        if "--domain" not in argv:
+            args.domain = "grid"
         args.n_demos, args.demo_len, args.prior_tasks, args.k = 4, 5, 3, 2
     for name in ("repeats", "n_features", "n_demos", "demo_len", "k"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1; got {getattr(args, name)}")
     if any(n < 2 for n in args.sizes):
         p.error(f"--sizes must all be >= 2; got {args.sizes}")
+    if args.domain == "objectworld" and any(n < 4 for n in args.sizes):
+        p.error(f"--domain objectworld needs --sizes >= 4; got {args.sizes}")
     if args.n_features < 2:
         p.error(f"--n-features must be >= 2 (one disc + bias); got {args.n_features}")
     if not 0.0 < args.discount < 1.0:

@@ -43,6 +43,7 @@ def test_quick_run_without_peer(tmp_path):
     assert "OPENBLAS_NUM_THREADS=OMP_NUM_THREADS=MKL_NUM_THREADS=1" in md
     assert "imitation peer: not run" in md
     (res,) = raw["results"]
+    assert res["domain"] == "grid"
     assert res["n_states"] == 36 and res["n_features"] == 12
     expected = {key for key, _ in bench_core.ROWS} - {"fh_imitation"}
     assert expected <= set(res["times"])
@@ -110,8 +111,14 @@ def test_demos_follow_the_policy_and_dynamics():
 @pytest.mark.skipif(not PEER_PYTHON.exists(),
                     reason="imitation peer env absent (bash benchmarks/setup_imitation_env.sh)")
 def test_quick_run_with_imitation_peer_agrees(tmp_path):
-    _, raw, md = _run(tmp_path, "--peer", "on")
+    try:
+        import elirl_ros.domains.objectworld  # noqa: F401
+        domain = "objectworld"
+    except ImportError:
+        domain = "grid"
+    _, raw, md = _run(tmp_path, "--peer", "on", "--domain", domain)
     (res,) = raw["results"]
+    assert res["domain"] == domain
     peer = res["peer"]
     assert peer["ok"], peer
     assert peer["versions"]["imitation"] == "1.0.1"
