@@ -1,0 +1,29 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>elirl_ros</name>
+  <version>0.1.0</version>
+  <description>Lifelong inverse reinforcement learning (ELIRL, Mendez, Shivkumar and Eaton, NeurIPS 2018) as a ROS 2 node: learns a shared reward basis online from demonstrations of many tasks, publishes each task's reward, answers reward queries and records/replays demonstrations as MCAP bags.</description>
+  <maintainer email="maintainers@elirl-ros.org">elirl_ros maintainers</maintainer>
+  <license>BSD-3-Clause</license>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>std_srvs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>elirl_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <!-- MCAP bag I/O (elirl_ros.bag). rosdep key of the pip package `mcap`
+       (python3-mcap on distributions that package it). -->
+  <exec_depend>python3-mcap</exec_depend>
+
+  <test_depend>ament_copyright</test_depend>
+  <test_depend>ament_flake8</test_depend>
+  <test_depend>ament_pep257</test_depend>
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

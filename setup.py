@@ -1,0 +1,33 @@
+"""Build script of the elirl_ros ament_python package."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'elirl_ros'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', sorted(glob('config/*.yaml'))),
+        ('share/' + package_name + '/bags', sorted(glob('bags/*.mcap'))),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='elirl_ros maintainers',
+    maintainer_email='maintainers@elirl-ros.org',
+    description='Lifelong inverse reinforcement learning (ELIRL) as a ROS 2 node.',
+    license='BSD-3-Clause',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'learner = elirl_ros.node.learner:main',
+            'record = elirl_ros.node.record:main',
+            'replay = elirl_ros.node.replay:main',
+        ],
+    },
+)

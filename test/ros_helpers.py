@@ -1,0 +1,421 @@
+"""Helpers for tests that run ROS 2 nodes, in this process or in child processes.
+
+Import from a test (``test/`` is on ``sys.path`` via ``test/conftest.py``)::
+
+    from ros_helpers import RosProcess, require_ros, spawn_python
+
+and from a child started with :func:`spawn_python` (its ``PYTHONPATH`` includes
+``test/``)::
+
+    from ros_helpers import emit, reliable_qos, spin_until, wait_for_subscribers
+
+Conventions
+-----------
+- Children report to the test as JSON lines on stdout, each an object with an
+  ``"event"`` key (:func:`emit`); anything else they print is kept as text.
+- Every wait is bounded and polls a real condition (matched subscribers, a
+  service being available, a count of received messages); none is a sleep.
+- The environment (``ROS_DOMAIN_ID`` per test run, ``ROS_AUTOMATIC_DISCOVERY_RANGE
+  =LOCALHOST``) is set by ``test/conftest.py`` in ``os.environ``, so children
+  inherit it; :func:`ros_env` adds ``test/`` and the repo root to ``PYTHONPATH``.
+
+This module imports neither rclpy nor pytest at import time, so ROS-free tests
+and child processes can import it cheaply.
+"""
+
+import array
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+TEST_DIR = os.path.dirname(os.path.abspath(__file__))
+REPO_ROOT = os.path.dirname(TEST_DIR)
+INSTALL_DIR = os.path.join(REPO_ROOT, 'install')
+#: Where colcon installs the package's executables (where ``ros2 run`` looks).
+LIB_DIR = os.path.join(INSTALL_DIR, 'elirl_ros', 'lib', 'elirl_ros')
+
+DEFAULT_TIMEOUT = 30.0
+
+
+# ---------------------------------------------------------------- availability
+
+def ros_available():
+    """Return True when rclpy and the built elirl_msgs can be imported."""
+    try:
+        import elirl_msgs.msg  # noqa: F401
+        import rclpy  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def require_ros():
+    """Skip the calling test (or module, at import) unless rclpy and elirl_msgs import.
+
+    Use at module level in tests that need ROS::
+
+        rclpy = require_ros()
+
+    Returns
+    -------
+    module
+        The ``rclpy`` module.
+    """
+    import pytest
+
+    rclpy = pytest.importorskip(
+        'rclpy', reason='rclpy not importable: run inside the dev env (make test, '
+                        'or source tools/env.sh)')
+    pytest.importorskip(
+        'elirl_msgs.msg', reason='elirl_msgs not built/importable: run make setup')
+    return rclpy
+
+
+def executable(name):
+    """Return the path of an installed elirl_ros executable (``learner``, ``record``, ...).
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``install/elirl_ros/lib/elirl_ros/<name>`` does not exist (run ``make setup``).
+    """
+    path = os.path.join(LIB_DIR, name)
+    if not os.path.exists(path):
+        raise FileNotFoundError(
+            f'executable {name!r} not found at {path}; expected colcon to install it '
+            "there (run 'make setup')")
+    return path
+
+
+# ---------------------------------------------------------------- environment
+
+def ros_env(extra=None):
+    """Return a copy of ``os.environ`` for a ROS child process.
+
+    Adds ``test/`` and the repo root to ``PYTHONPATH`` (so children can import
+    :mod:`ros_helpers` and ``elirl_ros``), forces unbuffered output and keeps
+    the test run's ``ROS_DOMAIN_ID`` / ``ROS_AUTOMATIC_DISCOVERY_RANGE``.
+
+    Parameters
+    ----------
+    extra : dict of str to str, optional
+        Variables to set on top.
+    """
+    env = dict(os.environ)
+    parts = [TEST_DIR, REPO_ROOT] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
+    seen = []
+    for p in parts:
+        if p not in seen:
+            seen.append(p)
+    env['PYTHONPATH'] = os.pathsep.join(seen)
+    env['PYTHONUNBUFFERED'] = '1'
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    if extra:
+        env.update({k: str(v) for k, v in extra.items()})
+    return env
+
+
+# ---------------------------------------------------------------- child processes
+
+class RosProcess:
+    """A child process whose stdout JSON lines are read in the background.
+
+    Prefer the constructors :func:`spawn_python`, :func:`spawn_module` and
+    :func:`spawn_executable`. Use as a context manager: leaving it stops the
+    child (SIGINT, then SIGTERM, then SIGKILL).
+
+    Parameters
+    ----------
+    cmd : list of str
+        The command line.
+    name : str, optional
+        Used in error messages.
+    env : dict, optional
+        Environment; defaults to :func:`ros_env`.
+    cwd : str, optional
+        Working directory; defaults to the repo root.
+    """
+
+    def __init__(self, cmd, name=None, env=None, cwd=None):
+        self.cmd = list(cmd)
+        self.name = name or os.path.basename(self.cmd[0])
+        self.events = []          # every JSON object line received, in order
+        self.text = []            # stdout lines that were not JSON objects
+        self._stderr = []
+        self._taken = set()       # indices into events already returned by wait_event
+        self._cond = threading.Condition()
+        self._eof = False
+        self.proc = subprocess.Popen(
+            self.cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+            env=ros_env() if env is None else env, cwd=cwd or REPO_ROOT, text=True,
+            bufsize=1)
+        self._threads = [
+            threading.Thread(target=self._read_stdout, daemon=True),
+            threading.Thread(target=self._read_stderr, daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+
+    def _read_stdout(self):
+        for line in self.proc.stdout:
+            line = line.rstrip('\n')
+            try:
+                obj = json.loads(line)
+            except ValueError:
+                obj = None
+            with self._cond:
+                if isinstance(obj, dict):
+                    self.events.append(obj)
+                else:
+                    self.text.append(line)
+                self._cond.notify_all()
+        with self._cond:
+            self._eof = True
+            self._cond.notify_all()
+
+    def _read_stderr(self):
+        for line in self.proc.stderr:
+            self._stderr.append(line)
+
+    @property
+    def stderr(self):
+        """Everything the child wrote to stderr so far (str)."""
+        return ''.join(self._stderr)
+
+    def describe(self, tail=40):
+        """Return a multi-line summary (command, exit code, output tails) for failures."""
+        err = ''.join(self._stderr[-tail:])
+        out = '\n'.join(self.text[-tail:])
+        return (f'{self.name}: cmd={self.cmd!r} returncode={self.proc.poll()!r}\n'
+                f'--- stdout (non-JSON) tail ---\n{out}\n--- stderr tail ---\n{err}')
+
+    def wait_event(self, event, timeout=DEFAULT_TIMEOUT):
+        """Wait for a JSON line whose ``"event"`` equals ``event``; return it.
+
+        Each call returns the next such line not returned before; all lines
+        received stay in :attr:`events`.
+
+        Raises
+        ------
+        TimeoutError
+            If it does not arrive within ``timeout`` seconds.
+        RuntimeError
+            If the child's stdout closes first (it exited).
+        """
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                for k, obj in enumerate(self.events):
+                    if k not in self._taken and obj.get('event') == event:
+                        self._taken.add(k)
+                        return obj
+                if self._eof:
+                    break
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(
+                        f'no {event!r} event from {self.name} within {timeout} s\n'
+                        + self.describe())
+                self._cond.wait(left)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(timeout=5)
+        raise RuntimeError(f'{self.name} exited before sending {event!r}\n' + self.describe())
+
+    def finish(self, timeout=DEFAULT_TIMEOUT):
+        """Wait for the child to exit by itself and its output to be read; return the exit code."""
+        rc = self.wait(timeout)
+        for t in self._threads:
+            t.join(timeout=5)
+        return rc
+
+    def send(self, obj):
+        """Write ``obj`` as one JSON line to the child's stdin."""
+        self.proc.stdin.write(json.dumps(obj) + '\n')
+        self.proc.stdin.flush()
+
+    def wait(self, timeout=DEFAULT_TIMEOUT):
+        """Wait for the child to exit by itself; return its exit code."""
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise TimeoutError(
+                f'{self.name} still running after {timeout} s\n' + self.describe()) from None
+
+    def stop(self, timeout=10.0):
+        """Stop the child: SIGINT (clean rclpy shutdown), then SIGTERM, then SIGKILL.
+
+        Returns
+        -------
+        int
+            The exit code.
+        """
+        if self.proc.poll() is None:
+            with contextlib.suppress(OSError):
+                self.proc.stdin.close()
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+                if self.proc.poll() is not None:
+                    break
+                with contextlib.suppress(ProcessLookupError):
+                    self.proc.send_signal(sig)
+                try:
+                    self.proc.wait(timeout=timeout / 2)
+                except subprocess.TimeoutExpired:
+                    continue
+        rc = self.proc.wait()
+        for t in self._threads:
+            t.join(timeout=2)
+        return rc
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+def spawn_python(code, *args, name=None, env=None):
+    """Run ``python -c code args...`` (this interpreter) as a :class:`RosProcess`."""
+    return RosProcess([sys.executable, '-c', code, *map(str, args)],
+                      name=name or 'python -c', env=env)
+
+
+def spawn_module(module, *args, name=None, env=None):
+    """Run ``python -m module args...`` as a :class:`RosProcess`."""
+    return RosProcess([sys.executable, '-m', module, *map(str, args)],
+                      name=name or module, env=env)
+
+
+def spawn_executable(exe, *args, name=None, env=None):
+    """Run an installed elirl_ros executable (see :func:`executable`) as a :class:`RosProcess`."""
+    return RosProcess([executable(exe), *map(str, args)], name=name or exe, env=env)
+
+
+# ---------------------------------------------------------------- used inside children
+
+def emit(event, **fields):
+    """Print one JSON line ``{"event": event, **fields}`` on stdout and flush it."""
+    print(json.dumps({'event': event, **fields}, default=_jsonable), flush=True)
+
+
+def _jsonable(value):
+    if isinstance(value, array.array):
+        return value.tolist()
+    if hasattr(value, 'tolist'):  # numpy arrays and scalars
+        return value.tolist()
+    if hasattr(value, 'get_fields_and_field_types'):
+        return message_to_dict(value)
+    raise TypeError(f'not JSON serialisable: {type(value).__name__}')
+
+
+def message_to_dict(msg):
+    """Convert a ROS message to plain Python (dicts, lists, numbers, str), recursively.
+
+    Arrays (``array.array``, numpy) become lists; nested messages become dicts.
+    """
+    if not hasattr(msg, 'get_fields_and_field_types'):
+        if isinstance(msg, (list, tuple)):
+            return [message_to_dict(v) for v in msg]
+        if isinstance(msg, array.array) or hasattr(msg, 'tolist'):
+            return msg.tolist()
+        return msg
+    return {name: message_to_dict(getattr(msg, name))
+            for name in msg.get_fields_and_field_types()}
+
+
+def reliable_qos(depth=10, transient_local=False):
+    """Return a reliable QoS profile (keep last ``depth``), optionally transient_local."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if transient_local
+                    else DurabilityPolicy.VOLATILE))
+
+
+def wait_until(predicate, timeout=DEFAULT_TIMEOUT, interval=0.02):
+    """Poll ``predicate()`` until it is true or ``timeout`` seconds pass; return its last value."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if value or time.monotonic() >= deadline:
+            return value
+        time.sleep(interval)
+
+
+def wait_for_subscribers(publisher, count=1, timeout=DEFAULT_TIMEOUT):
+    """Wait until ``publisher`` has at least ``count`` matched subscriptions; return bool.
+
+    DDS discovery on loopback takes up to a few seconds; a message published
+    before the match is lost on a volatile topic.
+    """
+    return bool(wait_until(lambda: publisher.get_subscription_count() >= count, timeout))
+
+
+def wait_for_publishers(subscription, count=1, timeout=DEFAULT_TIMEOUT):
+    """Wait until ``subscription`` has at least ``count`` matched publishers; return bool."""
+    return bool(wait_until(lambda: subscription.get_publisher_count() >= count, timeout))
+
+
+def spin_until(node_or_executor, predicate, timeout=DEFAULT_TIMEOUT, step=0.05):
+    """Spin (``spin_once``) until ``predicate()`` is true or ``timeout`` passes; return bool."""
+    import rclpy
+
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return bool(predicate())
+        if hasattr(node_or_executor, 'spin_once'):
+            node_or_executor.spin_once(timeout_sec=min(step, left))
+        else:
+            rclpy.spin_once(node_or_executor, timeout_sec=min(step, left))
+    return True
+
+
+@contextlib.contextmanager
+def ros_context():
+    """Yield an initialised, private ``rclpy.Context``; shut it down afterwards.
+
+    Create nodes in it with ``rclpy.create_node(name, context=ctx)`` and spin them
+    with an executor made with ``SingleThreadedExecutor(context=ctx)``.
+    """
+    import rclpy
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        yield ctx
+    finally:
+        if ctx.ok():
+            rclpy.shutdown(context=ctx)
+
+
+# ---------------------------------------------------------------- sample messages
+
+def sample_demonstration(i, length=5):
+    """Return deterministic elirl_msgs/Demonstration number ``i`` (all fields set).
+
+    Every field depends on ``i``, so a lost, repeated or reordered message is
+    detected by comparing :func:`message_to_dict` results.
+    """
+    from elirl_msgs.msg import Demonstration
+
+    msg = Demonstration()
+    msg.header.stamp.sec = 1000 + i
+    msg.header.stamp.nanosec = 7 * i
+    msg.header.frame_id = f'frame{i}'
+    msg.task_id = f'task-{i % 3}'
+    msg.kind = Demonstration.KIND_DISCRETE if i % 2 == 0 else Demonstration.KIND_CONTINUOUS
+    msg.states = [(i + t) % 11 for t in range(length)]
+    msg.actions = [(i * t) % 4 for t in range(length)]
+    msg.state_dim = 2
+    msg.action_dim = 1
+    msg.state_sequence = [0.25 * i + 0.5 * t for t in range(2 * length)]
+    msg.action_sequence = [-1.0 / (1 + i + t) for t in range(length)]
+    return msg

@@ -1,0 +1,142 @@
+"""The package is installable: metadata, set-up scripts and the colcon install tree."""
+
+import os
+import re
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+
+import pytest
+
+import ros_helpers
+
+ROOT = ros_helpers.REPO_ROOT
+sys.path.insert(0, os.path.join(ROOT, 'tools'))
+import fix_wheel_cmake  # noqa: E402
+
+REQUIRED_EXEC_DEPENDS = {'rclpy', 'std_msgs', 'std_srvs', 'diagnostic_msgs', 'elirl_msgs',
+                         'python3-numpy', 'python3-scipy', 'python3-mcap'}
+
+
+def _package_xml(path):
+    return ET.parse(os.path.join(ROOT, path)).getroot()
+
+
+# ------------------------------------------------------------ ROS-free checks
+
+def test_package_xml_declares_format3_ament_python_and_dependencies():
+    root = _package_xml('package.xml')
+    assert root.get('format') == '3'
+    assert root.findtext('name') == 'elirl_ros'
+    assert root.findtext('export/build_type') == 'ament_python'
+    exec_deps = {e.text for e in root.findall('exec_depend')}
+    assert REQUIRED_EXEC_DEPENDS <= exec_deps, REQUIRED_EXEC_DEPENDS - exec_deps
+    test_deps = {e.text for e in root.findall('test_depend')}
+    assert {'ament_flake8', 'ament_pep257', 'ament_copyright', 'python3-pytest'} <= test_deps
+
+
+@pytest.mark.parametrize('path', ['package.xml', 'msg_schemas/package.xml'])
+def test_maintainer_email_is_accepted_by_catkin_pkg(path):
+    # catkin_pkg's own pattern (catkin_pkg/package.py) is used when it is installed
+    emails = [m.get('email') for m in _package_xml(path).findall('maintainer')]
+    assert emails
+    try:
+        from catkin_pkg.package import parse_package
+    except ImportError:
+        pattern = (r'^[-a-zA-Z0-9_%+]+(\.[-a-zA-Z0-9_%+]+)*'
+                   r'@[-a-zA-Z0-9%]+(\.[-a-zA-Z0-9%]+)*\.[a-zA-Z]{2,}$')
+        assert all(re.match(pattern, e) for e in emails), emails
+    else:
+        pkg = parse_package(os.path.join(ROOT, path))
+        pkg.validate()
+
+
+def test_setup_cfg_puts_scripts_where_ros2_run_looks():
+    import configparser
+    cfg = configparser.ConfigParser()
+    cfg.read(os.path.join(ROOT, 'setup.cfg'))
+    assert cfg['develop']['script_dir'] == '$base/lib/elirl_ros'
+    assert cfg['install']['install_scripts'] == '$base/lib/elirl_ros'
+
+
+def test_setup_py_declares_the_console_scripts():
+    text = open(os.path.join(ROOT, 'setup.py')).read()
+    for entry in ('learner = elirl_ros.node.learner:main',
+                  'record = elirl_ros.node.record:main',
+                  'replay = elirl_ros.node.replay:main'):
+        assert entry in text
+
+
+def test_fix_wheel_cmake_rewrites_build_machine_paths_idempotently():
+    src = ('INTERFACE_INCLUDE_DIRECTORIES "/opt/python/cp311-cp311/include/python3.11;'
+           '/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include"')
+    once = fix_wheel_cmake.rewrite(src, '/py/inc', '/np/inc')
+    assert once == 'INTERFACE_INCLUDE_DIRECTORIES "/py/inc;/np/inc"'
+    assert fix_wheel_cmake.rewrite(once, '/py/inc', '/np/inc') == once
+    untouched = 'set(x "/opt/other/include")'
+    assert fix_wheel_cmake.rewrite(untouched, '/a', '/b') == untouched
+
+
+def test_fix_wheel_cmake_rejects_a_prefix_without_share(tmp_path):
+    pytest.importorskip('numpy')
+    with pytest.raises(SystemExit, match='is not a directory'):
+        fix_wheel_cmake.main([str(tmp_path / 'missing')])
+
+
+def test_fix_wheel_cmake_main_rewrites_files_under_share(tmp_path):
+    pytest.importorskip('numpy')
+    cm = tmp_path / 'share' / 'x_msgs' / 'cmake'
+    cm.mkdir(parents=True)
+    f = cm / 'export_x_msgs__rosidl_generator_pyExport.cmake'
+    f.write_text('"/opt/python/cp311-cp311/include/python3.11"\n')
+    assert fix_wheel_cmake.main([str(tmp_path)]) == 0
+    assert '/opt/python' not in f.read_text()
+
+
+def test_ci_run_fails_when_no_test_ran():
+    text = open(os.path.join(ROOT, '.ci', 'run')).read()
+    assert 'set -euo pipefail' in text
+    assert 'make test' in text
+
+
+def test_test_isolation_environment_is_set():
+    # conftest.py sets these for this process and every child it starts
+    assert 1 <= int(os.environ['ROS_DOMAIN_ID']) <= 101
+    assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+
+
+# ------------------------------------------------------------ the colcon install tree
+
+@pytest.mark.ros
+def test_install_tree_has_executables_and_ament_index():
+    ros_helpers.require_ros()
+    for exe in ('learner', 'record', 'replay'):
+        assert os.path.isfile(os.path.join(ros_helpers.LIB_DIR, exe)), exe
+    from ament_index_python.packages import get_package_prefix, get_package_share_directory
+    assert get_package_prefix('elirl_ros') == os.path.join(ros_helpers.INSTALL_DIR, 'elirl_ros')
+    share = get_package_share_directory('elirl_ros')
+    assert os.path.isfile(os.path.join(share, 'package.xml'))
+    msgs_share = get_package_share_directory('elirl_msgs')
+    assert os.path.isfile(os.path.join(msgs_share, 'msg', 'Demonstration.msg'))
+
+
+@pytest.mark.ros
+def test_learner_executable_smoke_run():
+    ros_helpers.require_ros()
+    with ros_helpers.spawn_executable('learner', '--smoke', '--timeout', 20) as proc:
+        rc = proc.finish(60)
+    assert rc == 0, proc.describe()
+    assert proc.events, proc.describe()
+    assert proc.events[-1]['ok'] is True
+    assert proc.events[-1]['service'] == '/elirl_learner/list_tasks'
+
+
+@pytest.mark.ros
+def test_elirl_msgs_imports_in_a_fresh_interpreter():
+    ros_helpers.require_ros()
+    out = subprocess.run([sys.executable, '-c', 'import elirl_msgs.msg, elirl_msgs.srv; '
+                          'print(elirl_msgs.msg.Demonstration.__name__)'],
+                         env=ros_helpers.ros_env(), capture_output=True, text=True, timeout=60,
+                         cwd='/')
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == 'Demonstration'

@@ -1,0 +1,118 @@
+#!/usr/bin/env bash
+# Idempotent set-up of elirl_ros's development environment (called by `make setup`).
+#
+#   1. check   : python3 3.11, cmake, a C/C++ compiler
+#   2. venv    : .venv with the pinned wheels (requirements.txt + constraints.txt)
+#   3. fixcmake: rewrite the wheels' build-machine Python paths (tools/fix_wheel_cmake.py)
+#   4. build   : colcon build --symlink-install of elirl_msgs (msg_schemas/) and
+#                elirl_ros (.) into install/
+#
+# Steps 2-3 are skipped when .venv/.elirl-stamp holds the hash of the pins and the
+# interpreter; step 4 when install/.elirl-stamp holds the hash of the message
+# sources, the package metadata, the data files and the venv stamp. Python sources
+# need no rebuild: --symlink-install links the elirl_ros package directory.
+# Each step logs to log/setup-<step>.log; on failure the step, its exit code and
+# the log's tail are printed. FORCE=1 ignores the stamps.
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+PYTHON="${PYTHON:-python3}"
+VENV="$ROOT/.venv"
+LOG="$ROOT/log"
+mkdir -p "$LOG"
+
+# Several shells (people, helpers, CI) may run `make` in one tree at once.
+exec 9>"$LOG/setup.lock"
+flock 9
+
+say() { printf '[setup] %s\n' "$*"; }
+
+# step NAME DESCRIPTION CMD...: run CMD with output to log/setup-NAME.log.
+step() {
+    local name="$1" what="$2"
+    shift 2
+    local log="$LOG/setup-$name.log" t0=$SECONDS rc=0
+    say "$name: $what"
+    "$@" >"$log" 2>&1 || rc=$?
+    if [ "$rc" -ne 0 ]; then
+        {
+            echo "[setup] FAILED step '$name' ($what), exit code $rc."
+            echo "[setup] command: $*"
+            echo "[setup] last 40 lines of $log:"
+            tail -n 40 "$log" | sed 's/^/    /'
+        } >&2
+        exit "$rc"
+    fi
+    say "$name: done in $((SECONDS - t0)) s (log: ${log#"$ROOT"/})"
+}
+
+hash_files() { cat "$@" | sha256sum | cut -c1-16; }
+
+check_tools() {
+    "$PYTHON" - <<'EOF'
+import sys
+if sys.version_info[:2] != (3, 11):
+    sys.exit(f'need CPython 3.11 (the pinned ROS Jazzy wheels are cp311); '
+             f'{sys.executable} is {sys.version.split()[0]}. Set PYTHON=/path/to/python3.11')
+import sysconfig, os
+inc = sysconfig.get_paths()['include']
+if not os.path.exists(os.path.join(inc, 'Python.h')):
+    sys.exit(f'Python headers missing: {inc}/Python.h (install python3.11-dev)')
+print(sys.executable, sys.version.split()[0], inc)
+EOF
+    for tool in cmake cc c++ make; do
+        command -v "$tool" >/dev/null || { echo "missing tool: $tool (apt-get install cmake build-essential)"; return 1; }
+    done
+    cmake --version | head -n 1
+}
+
+make_venv() {
+    rm -rf "$VENV"
+    "$PYTHON" -m venv "$VENV"
+    "$VENV/bin/python" -m pip install --disable-pip-version-check \
+        -r requirements.txt -c constraints.txt
+    "$VENV/bin/python" -m pip check || true
+}
+
+colcon_build() {
+    # shellcheck source=tools/env.sh
+    source "$ROOT/tools/env.sh"
+    colcon --log-base "$LOG/colcon" build --symlink-install \
+        --paths msg_schemas . \
+        --build-base build --install-base install \
+        --event-handlers console_direct- console_cohesion+ \
+        --cmake-args -DBUILD_TESTING=OFF -DCMAKE_BUILD_TYPE=Release
+}
+
+T0=$SECONDS
+[ "${FORCE:-0}" = 1 ] && rm -f "$VENV/.elirl-stamp" "$ROOT/install/.elirl-stamp"
+
+step check "python3, cmake and a compiler" check_tools
+
+venv_hash="$( { cat requirements.txt constraints.txt tools/fix_wheel_cmake.py;
+                "$PYTHON" -c 'import sys; print(sys.version)'; } | sha256sum | cut -c1-16)"
+if [ "$(cat "$VENV/.elirl-stamp" 2>/dev/null)" = "$venv_hash" ]; then
+    say "venv: up to date (.venv, pins $venv_hash)"
+else
+    rm -rf "$ROOT/build" "$ROOT/install"
+    step venv "create .venv with the pinned wheels (pip; uses ~/.cache/pip)" make_venv
+    step fixcmake "rewrite build-machine Python include paths in the wheels' CMake files" \
+        "$VENV/bin/python" tools/fix_wheel_cmake.py "$VENV"
+    echo "$venv_hash" >"$VENV/.elirl-stamp"
+fi
+
+build_inputs=$(find msg_schemas package.xml setup.py setup.cfg resource config bags \
+    -type f ! -name '*.pyc' 2>/dev/null | LC_ALL=C sort)
+# shellcheck disable=SC2086
+build_hash="$( { echo "$venv_hash"; echo "$build_inputs"; cat $build_inputs; } \
+    | sha256sum | cut -c1-16)"
+if [ "$(cat "$ROOT/install/.elirl-stamp" 2>/dev/null)" = "$build_hash" ] \
+        && [ -e "$ROOT/install/elirl_ros/lib/elirl_ros/learner" ]; then
+    say "build: up to date (install/, inputs $build_hash)"
+else
+    rm -f "$ROOT/install/.elirl-stamp"
+    step build "colcon build elirl_msgs + elirl_ros into install/" colcon_build
+    echo "$build_hash" >"$ROOT/install/.elirl-stamp"
+fi
+say "environment ready in $((SECONDS - T0)) s; use it with: source tools/env.sh"
