@@ -161,7 +161,7 @@ class _Solution(NamedTuple):
     V: np.ndarray            # (S,) or (H, S)
     Q: np.ndarray            # (S, A) or (H, S, A)
     pi: np.ndarray           # (S, A) or (H, S, A)
-    lu: object               # splu of (I - gamma P_pi) (discounted) or None
+    lu: object               # _PolicySystem of I - gamma P_pi (discounted) or None
     residual: float          # max |T V - V| (0 for finite horizon)
     n_sweeps: int
     n_newton: int
@@ -175,17 +175,145 @@ def _factor(mdp: TabularMDP, pi: np.ndarray, coef: float):
     """splu of ``I - coef * P_pi`` (CSC), shape (S, S)."""
     P_pi = policy_transition(mdp, pi)
     M = sp.identity(mdp.n_states, format="csc") - coef * P_pi.tocsc()
-    return spla.splu(M.tocsc())
+    return spla.splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A")
+
+
+class _FactorCache:
+    """Holds the most recent sparse LU, reused as a preconditioner.
+
+    Successive L-BFGS evaluations have nearby policies, so the LU of an earlier
+    ``I - gamma P_pi`` is an excellent right preconditioner for GMRES on the
+    current one; a fresh factorisation is made only when GMRES stalls.
+    """
+
+    def __init__(self):
+        self.lu = None
+        self.n_factor = 0
+        self.n_gmres = 0
+
+
+_GMRES_MAX_ITER = 12   # Krylov steps before giving up on a stale preconditioner
+_GMRES_REFRESH = 4     # more steps than this: refactor so later solves are cheap
+_SOLVE_RTOL = 1e-13
+
+
+def _gmres(matvec, precond, b: np.ndarray, rtol: float):
+    """Right-preconditioned GMRES (Givens rotations, no restart).
+
+    Solves ``A x = b`` with ``matvec(v) = A v`` and ``precond(v) ~ A^{-1} v``.
+    Returns ``(x, n_iter)``, ``x`` None when the true residual
+    ``max|b - A x| <= rtol * max|b|`` is not reached within _GMRES_MAX_ITER steps.
+    """
+    bnorm = np.max(np.abs(b))
+    if bnorm == 0.0:
+        return np.zeros_like(b), 0
+    x0 = precond(b)
+    r = b - matvec(x0)
+    if np.max(np.abs(r)) <= rtol * bnorm:
+        return x0, 0
+    m = _GMRES_MAX_ITER
+    beta = np.linalg.norm(r)
+    Vk = np.empty((m + 1, b.shape[0]))
+    Hk = np.zeros((m + 1, m))
+    cs = np.zeros(m)
+    sn = np.zeros(m)
+    g = np.zeros(m + 1)
+    g[0] = beta
+    Vk[0] = r / beta
+    # the 2-norm target is a little tighter than the max-norm test below
+    target = 0.1 * rtol * bnorm
+    k_used = 0
+    for k in range(m):
+        w = matvec(precond(Vk[k]))
+        for _ in range(2):                        # classical Gram-Schmidt, twice
+            h = Vk[:k + 1] @ w
+            Hk[:k + 1, k] += h
+            w -= h @ Vk[:k + 1]
+        hnext = np.linalg.norm(w)
+        for j in range(k):                        # apply previous rotations
+            t = cs[j] * Hk[j, k] + sn[j] * Hk[j + 1, k]
+            Hk[j + 1, k] = -sn[j] * Hk[j, k] + cs[j] * Hk[j + 1, k]
+            Hk[j, k] = t
+        denom = math.hypot(Hk[k, k], hnext)
+        cs[k], sn[k] = Hk[k, k] / denom, hnext / denom
+        Hk[k, k] = denom
+        g[k + 1] = -sn[k] * g[k]
+        g[k] = cs[k] * g[k]
+        k_used = k + 1
+        if abs(g[k + 1]) <= target or hnext <= 1e-300:
+            break
+        Vk[k + 1] = w / hnext
+    y = np.linalg.solve(np.triu(Hk[:k_used, :k_used]), g[:k_used])
+    x = x0 + precond(y @ Vk[:k_used])
+    r = b - matvec(x)
+    if np.max(np.abs(r)) <= rtol * bnorm:
+        return x, k_used
+    return None, k_used
+
+
+class _PolicySystem:
+    """The linear system ``I - coef * P_pi`` of one policy, shape (S, S).
+
+    ``solve(b, trans)`` solves ``(I - coef P_pi) x = b`` (``trans="N"``) or the
+    transposed system (``"T"``), for b of shape (S,) or (S, k): through GMRES
+    preconditioned by the cache's LU when one exists (vector right-hand
+    sides), else through a fresh sparse LU, which then becomes the cache's.
+    Results are accurate to ~1e-13 relative residual either way.
+    """
+
+    def __init__(self, mdp: TabularMDP, pi: np.ndarray, coef: float,
+                 cache: Optional[_FactorCache] = None):
+        self._mdp = mdp
+        self._pi = pi
+        self._coef = coef
+        self._cache = cache if cache is not None else _FactorCache()
+        self._lu = None
+        self._P_pi = policy_transition(mdp, pi)
+        self._P_piT = None
+
+    def _own_lu(self):
+        if self._lu is None:
+            S = self._mdp.n_states
+            M = sp.identity(S, format="csc") - self._coef * self._P_pi.tocsc()
+            self._lu = spla.splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A")
+            self._cache.lu = self._lu
+            self._cache.n_factor += 1
+        return self._lu
+
+    def solve(self, b: np.ndarray, trans: str = "N") -> np.ndarray:
+        b = np.asarray(b, dtype=np.float64)
+        pre = self._cache.lu
+        if self._lu is None and pre is not None and b.ndim == 1:
+            c = self._coef
+            if trans == "T":
+                if self._P_piT is None:
+                    self._P_piT = self._P_pi.T.tocsr()
+                P = self._P_piT
+            else:
+                P = self._P_pi
+            x, n_iter = _gmres(lambda v: v - c * (P @ v),
+                               lambda v: pre.solve(v, trans=trans), b, _SOLVE_RTOL)
+            self._cache.n_gmres += 1
+            if x is not None:
+                if n_iter > _GMRES_REFRESH:
+                    self._own_lu()   # stale preconditioner: refresh for later solves
+                return x
+        return self._own_lu().solve(b, trans=trans)
 
 
 def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
-                      V0: Optional[np.ndarray] = None) -> _Solution:
+                      V0: Optional[np.ndarray] = None,
+                      cache: Optional[_FactorCache] = None) -> _Solution:
     gamma = mdp.discount
     S = mdp.n_states
+    cache = cache if cache is not None else _FactorCache()
     V = np.zeros(S) if V0 is None else np.array(V0, dtype=np.float64)
     n_sweeps = 0
     # Sweeps: cheap contraction until close enough for Newton's quadratic phase.
-    while n_sweeps < _MAX_SWEEPS:
+    # A warm start goes straight to Newton: pi(V) does not depend on the
+    # (state-only) reward, so the first Newton step from the previous fixed
+    # point is its linear prediction V0 + (I - gamma P_pi)^{-1} (r - r_old).
+    while V0 is None and n_sweeps < _MAX_SWEEPS:
         Q = _bellman(mdp, r, V, gamma)
         V_new = _logsumexp_rows(Q)
         delta = np.max(np.abs(V_new - V))
@@ -209,15 +337,14 @@ def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
             Q = _bellman(mdp, r, V, gamma)
             V = _logsumexp_rows(Q)
             pi = np.exp(Q - V[:, None])
-            lu = _factor(mdp, pi, gamma)
-            return _Solution(V, Q, pi, lu, residual, n_sweeps, n_newton)
+            return _Solution(V, Q, pi, _PolicySystem(mdp, pi, gamma, cache), residual,
+                             n_sweeps, n_newton)
         # Newton step = soft policy evaluation of pi(V_new):
         # V = (I - gamma P_pi)^{-1} (r + H(pi)), H(pi) = -sum_a pi log pi.
         logpi = Q - V_new[:, None]
         pi = np.exp(logpi)
         entropy = -(pi * logpi).sum(axis=1)
-        lu = _factor(mdp, pi, gamma)
-        V = lu.solve(r + entropy)
+        V = _PolicySystem(mdp, pi, gamma, cache).solve(r + entropy)
         n_newton += 1
 
 
@@ -233,10 +360,11 @@ def _solve_finite(mdp: TabularMDP, r: np.ndarray) -> _Solution:
 
 
 def _solve(mdp: TabularMDP, r: np.ndarray, tol: float,
-           V0: Optional[np.ndarray] = None) -> _Solution:
+           V0: Optional[np.ndarray] = None,
+           cache: Optional[_FactorCache] = None) -> _Solution:
     if mdp.is_finite_horizon:
         return _solve_finite(mdp, r)
-    return _solve_discounted(mdp, r, tol, V0)
+    return _solve_discounted(mdp, r, tol, V0, cache)
 
 
 def soft_value_iteration(mdp: TabularMDP, reward, tol: float = _DEFAULT_VI_TOL,
@@ -385,7 +513,7 @@ def state_visitation(mdp: TabularMDP, pi, demos) -> np.ndarray:
     pi = _check_pi(mdp, pi)
     demos = validate_demos(mdp, demos)
     stats = _demo_stats(mdp, demos)
-    lu = None if mdp.is_finite_horizon else _factor(mdp, pi, mdp.discount)
+    lu = None if mdp.is_finite_horizon else _PolicySystem(mdp, pi, mdp.discount)
     sol = _Solution(None, None, pi, lu, 0.0, 0, 0)
     return _visitation_from_sources(mdp, sol, stats.source)
 
@@ -653,7 +781,7 @@ class MaxEntIRL(BaseLearner):
         ``TaskFit.hessian`` does not include the prior's ``l2 * I``.
         With ``l2 = 0`` the NLL may have no finite minimiser; the fit still
         stops (tolerance / ``max_iter``) and reports ``converged``.
-    tol : float, default 1e-9
+    tol : float, default 1e-8
         Relative tolerance: L-BFGS stops when the relative reduction of J is
         below ``tol`` (scipy's ``ftol``) or ``max|grad J| <= tol * max(1, |J|)``.
     max_iter : int, default 500
@@ -666,7 +794,7 @@ class MaxEntIRL(BaseLearner):
         Seed for ``hessian="sampled"``.
     """
 
-    def __init__(self, hessian: str = "exact", *, l2: float = 1e-2, tol: float = 1e-9,
+    def __init__(self, hessian: str = "exact", *, l2: float = 1e-2, tol: float = 1e-8,
                  max_iter: int = 500, vi_tol: float = _DEFAULT_VI_TOL,
                  n_sampled: Optional[int] = None, seed=0):
         self.hessian = hessian
@@ -725,13 +853,13 @@ class MaxEntIRL(BaseLearner):
         x0 = np.zeros(mdp.n_features) if init is None else _check_vector(mdp, init, "init")
         stats = _demo_stats(mdp, demos)
         F = mdp.features
-        cache = {"V": None, "n_eval": 0}
+        cache = {"V": None, "n_eval": 0, "lu": _FactorCache()}
 
         def objective(theta):
             cache["n_eval"] += 1
             if not np.all(np.isfinite(theta)):
                 raise FitError(f"L-BFGS produced a non-finite alpha: {theta!r}")
-            sol = _solve(mdp, F @ theta, vi_tol, cache["V"])
+            sol = _solve(mdp, F @ theta, vi_tol, cache["V"], cache["lu"])
             if not np.all(np.isfinite(sol.V)):
                 return np.inf, np.zeros_like(theta)
             if not mdp.is_finite_horizon:

@@ -197,7 +197,7 @@ class TabularMDP:
             raise ValueError(
                 f"each row of P must sum to 1 (within {_ROW_SUM_TOL:g}); row "
                 f"{row} (state {row // n_actions}, action {row % n_actions}) "
-                f"sums to {sums[row]!r}")
+                f"sums to {float(sums[row])!r}")
         return P
 
     @staticmethod
@@ -362,7 +362,7 @@ def validate_demos(mdp: TabularMDP, demos) -> List[Demo]:
                              or not np.issubdtype(arr.dtype, np.integer)):
                 raise ValueError(
                     f"demo {i}: {name} must be integers; got dtype {arr.dtype} "
-                    f"(first value {arr[0]!r})")
+                    f"(first value {arr.flat[0].item()!r})")
             arr = arr.astype(np.int64)
             bad = np.flatnonzero((arr < 0) | (arr >= limit))
             if bad.size:
@@ -508,5 +508,7 @@ def sample_demos(mdp: TabularMDP, pi: np.ndarray, n_demos: int, length: int,
     ``n_demos`` ``(states, actions)`` pairs, each of shape (length,), ready for
     :func:`validate_demos` and the learners (the final state is dropped).
     """
+    if isinstance(length, bool) or not isinstance(length, numbers.Integral) or length < 1:
+        raise ValueError(f"length must be an integer >= 1; got {length!r}")
     states, actions = sample_trajectories(mdp, pi, n_demos, length, rng, start)
     return [(states[i, :-1].copy(), actions[i].copy()) for i in range(states.shape[0])]
