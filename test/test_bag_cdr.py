@@ -9,7 +9,8 @@ from elirl_ros.bag import cdr, schemas
 from elirl_ros.bag.cdr import CdrError
 
 ROOT = Path(__file__).resolve().parents[1]
-ELIRL_TYPES = [f'elirl_msgs/msg/{p.stem}' for p in sorted((ROOT / 'msg_schemas/msg').glob('*.msg'))]
+ELIRL_TYPES = [f'elirl_msgs/msg/{p.stem}'
+               for p in sorted((ROOT / 'msg_schemas/msg').glob('*.msg'))]
 
 
 def _header(sec=3, nanosec=4, frame_id='map'):
@@ -131,8 +132,14 @@ def test_bytes_match_rclpy(type_name):
         return obj
 
     ros_msg = build(type_name, msg)
-    theirs = serialization.serialize_message(ros_msg)
-    assert cdr.serialize(msg, type_name) == theirs
+    theirs = np.frombuffer(serialization.serialize_message(ros_msg), dtype=np.uint8)
+    ours = np.frombuffer(cdr.serialize(msg, type_name), dtype=np.uint8)
+    # Fast-CDR leaves alignment padding uninitialised: compare every other byte.
+    padding = ours != np.frombuffer(cdr.serialize(msg, type_name, _pad=b'\xff'), np.uint8)
+    # rmw_serialize sizes its buffer by an estimate: junk may follow the message.
+    assert theirs.size >= ours.size
+    assert np.array_equal(theirs[:ours.size][~padding], ours[~padding])
+    _assert_same(cdr.deserialize(theirs.tobytes(), type_name), msg)
     back = serialization.deserialize_message(cdr.serialize(msg, type_name), type(ros_msg))
     assert back == ros_msg
 
@@ -161,7 +168,8 @@ def test_decode_errors():
     with pytest.raises(CdrError, match='truncated or not this type'):
         cdr.deserialize(data[:-3], t)
     with pytest.raises(CdrError, match='bytes left after the message'):
-        cdr.deserialize(data + b'\x00' * 8, t)
+        cdr.deserialize(data + b'\x00' * 8, t, strict=True)
+    assert cdr.deserialize(data + b'junk' * 4, t).data[0] == 2.0  # rclpy-style tail
     bad = bytearray(data)
     bad[4:8] = (5).to_bytes(4, 'little')  # string length past its NUL
     with pytest.raises(CdrError):

@@ -151,7 +151,7 @@ def _read_struct(r: _Reader, type_name: str, prefix: str) -> CdrMessage:
     return CdrMessage(_type=spec.type_name, **values)
 
 
-def deserialize(data: bytes, type_name: str) -> CdrMessage:
+def deserialize(data: bytes, type_name: str, *, strict: bool = False) -> CdrMessage:
     """Decode CDR bytes of ``type_name``.
 
     Parameters
@@ -160,6 +160,10 @@ def deserialize(data: bytes, type_name: str) -> CdrMessage:
         The serialized message, encapsulation header included.
     type_name : str
         ``pkg/msg/Type``.
+    strict : bool
+        Also reject more than 3 bytes after the message. Off by default:
+        ``rclpy.serialization.serialize_message`` (rmw_fastrtps) returns a
+        buffer of the *estimated* size, with junk after the message.
 
     Returns
     -------
@@ -168,7 +172,7 @@ def deserialize(data: bytes, type_name: str) -> CdrMessage:
     Raises
     ------
     CdrError
-        On a bad header, truncated data, or more than 3 bytes of trailing data.
+        On a bad header or truncated data (or trailing data when ``strict``).
     """
     full = normalize_type_name(type_name)
     data = bytes(data)
@@ -180,7 +184,7 @@ def deserialize(data: bytes, type_name: str) -> CdrMessage:
             'or 0000 (CDR BE)')
     r = _Reader(data, '<' if data[1] == 1 else '>', full)
     msg = _read_struct(r, full, '')
-    if r.end - r.pos > 3:
+    if strict and r.end - r.pos > 3:
         raise CdrError(
             f'{full}: {r.end - r.pos} bytes left after the message; not this type?')
     return msg
@@ -189,17 +193,18 @@ def deserialize(data: bytes, type_name: str) -> CdrMessage:
 # --------------------------------------------------------------------------- encode
 
 class _Writer:
-    __slots__ = ('parts', 'pos', 'type_name')
+    __slots__ = ('parts', 'pos', 'type_name', 'pad')
 
-    def __init__(self, type_name: str):
+    def __init__(self, type_name: str, pad: bytes = b'\x00'):
         self.parts = [CDR_LE_HEADER]
         self.pos = 0
         self.type_name = type_name
+        self.pad = pad
 
     def align(self, size: int) -> None:
         rem = self.pos % size
         if rem:
-            self.parts.append(b'\x00' * (size - rem))
+            self.parts.append(self.pad * (size - rem))
             self.pos += size - rem
 
     def raw(self, b: bytes) -> None:
@@ -333,7 +338,7 @@ def _write_value(w: _Writer, field: Field, value: Any, what: str) -> None:
             _write_scalar(w, field.base_type, item, f'{what}[{i}]')
 
 
-def serialize(message: Any, type_name: str) -> bytes:
+def serialize(message: Any, type_name: str, *, _pad: bytes = b'\x00') -> bytes:
     """Encode a message (object with the fields as attributes, or a dict) as CDR LE.
 
     Parameters
@@ -347,7 +352,8 @@ def serialize(message: Any, type_name: str) -> bytes:
     Returns
     -------
     bytes
-        Encapsulation header + payload, no trailing padding.
+        Encapsulation header + payload, no trailing padding. Alignment padding
+        is zero (rclpy leaves it uninitialised; readers ignore it).
 
     Raises
     ------
@@ -356,7 +362,7 @@ def serialize(message: Any, type_name: str) -> bytes:
         wrong fixed-array length.
     """
     full = normalize_type_name(type_name)
-    w = _Writer(full)
+    w = _Writer(full, _pad)
     _write_struct(w, full, message, '')
     return b''.join(w.parts)
 
