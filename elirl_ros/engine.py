@@ -428,6 +428,7 @@ class LearnerEngine:
         self._last_error = ''
         self._dirty = False
         self._generation = 0
+        self._task_files: Dict[str, Tuple[str, str]] = {}
         if config.knowledge_base is not None:
             self._kb = Path(config.knowledge_base)
             if (self._kb / 'MANIFEST.json').exists():
@@ -754,24 +755,32 @@ class LearnerEngine:
         self._dirty = False
         if self._kb is None:
             return
-        self._kb.mkdir(parents=True, exist_ok=True)
+        (self._kb / 'tasks').mkdir(parents=True, exist_ok=True)
         gen = self._generation + 1
-        files = {}
+        # Task descriptions are immutable: each is written once, on first save.
+        for i, (tid, t) in enumerate(self._tasks.items()):
+            if tid not in self._task_files:
+                name = f'tasks/task-{i:06d}.npz'
+                data = _task_file_bytes(t.spec)
+                _atomic_write(self._kb / name, data)
+                self._task_files[tid] = (name, hashlib.sha256(data).hexdigest())
+        files, digests = {}, {}
         if self._elirl is not None:
             name = f'elirl-{gen:08d}.npz'
             self._elirl.save(str(self._kb / name))
             if not (self._kb / name).is_file():
                 raise KnowledgeBaseError(f'ELIRL.save did not create {self._kb / name}')
-            files['elirl'] = name
+            files['elirl'], digests['elirl'] = name, _sha256_file(self._kb / name)
         name = f'engine-{gen:08d}.npz'
-        _atomic_write(self._kb / name, self._engine_state_bytes())
-        files['engine'] = name
-        manifest = {'format': _FORMAT, 'generation': gen, 'files': files,
-                    'sha256': {k: _sha256_file(self._kb / v) for k, v in files.items()}}
+        data = self._engine_state_bytes()
+        _atomic_write(self._kb / name, data)
+        files['engine'], digests['engine'] = name, hashlib.sha256(data).hexdigest()
+        manifest = {'format': _FORMAT, 'generation': gen, 'files': files, 'sha256': digests,
+                    'tasks': [list(self._task_files[t]) for t in self._tasks]}
         _atomic_write(self._kb / 'MANIFEST.json',
                       json.dumps(manifest, indent=1, sort_keys=True).encode())
         self._generation = gen
-        keep = set(files.values()) | {'MANIFEST.json'}
+        keep = set(files.values())
         for p in self._kb.iterdir():
             if p.name not in keep and p.name.startswith(('elirl-', 'engine-')) \
                     and p.suffix == '.npz':
@@ -784,11 +793,6 @@ class LearnerEngine:
         arrays: Dict[str, np.ndarray] = {}
         tasks_meta = []
         for i, (tid, t) in enumerate(self._tasks.items()):
-            spec = t.spec
-            scal = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)
-                    if f.name not in TaskSpec._ARRAYS}
-            for name in TaskSpec._ARRAYS:
-                arrays[f't{i}.{name}'] = np.asarray(getattr(spec, name))
             lengths = np.array([len(s) for s, _ in t.demos], dtype=np.int64)
             arrays[f't{i}.demo_lengths'] = lengths
             arrays[f't{i}.demo_states'] = (np.concatenate([s for s, _ in t.demos])
@@ -797,25 +801,17 @@ class LearnerEngine:
                                             if t.demos else np.zeros(0, np.int64))
             if t.alpha is not None:
                 arrays[f't{i}.alpha'] = t.alpha
-            tasks_meta.append({'spec': scal, 'n_fit': t.n_fit, 'converged': t.converged,
+            tasks_meta.append({'task_id': tid, 'n_fit': t.n_fit, 'converged': t.converged,
                                'nll': _json_float(t.nll), 'iterations': t.iterations,
                                'fitted': t.fitted, 'has_alpha': t.alpha is not None})
-        buffered_meta = []
-        for j, d in enumerate(self._buffered):
-            buffered_meta.append({f: getattr(d, f) for f in
-                                  ('task_id', 'kind', 'state_dim', 'action_dim', 'stamp_ns')})
-            for name in ('states', 'actions', 'state_sequence', 'action_sequence'):
-                arrays[f'b{j}.{name}'] = np.asarray(getattr(d, name))
-        pending_meta = []  # normally empty after a step; kept for completeness
-        k = 0
-        for tid, demos in self._pending.items():
-            for d in demos:
-                pending_meta.append({f: getattr(d, f) for f in
-                                     ('task_id', 'kind', 'state_dim', 'action_dim',
-                                      'stamp_ns')})
-                for name in ('states', 'actions', 'state_sequence', 'action_sequence'):
-                    arrays[f'p{k}.{name}'] = np.asarray(getattr(d, name))
-                k += 1
+        demo_meta = {}
+        for prefix, demos in (('b', self._buffered),
+                              ('p', [d for ds in self._pending.values() for d in ds])):
+            demo_meta[prefix] = []
+            for j, d in enumerate(demos):
+                demo_meta[prefix].append({f: getattr(d, f) for f in _DEMO_SCALARS})
+                for name in _DEMO_ARRAYS:
+                    arrays[f'{prefix}{j}.{name}'] = np.asarray(getattr(d, name))
         meta = {
             'format': _FORMAT,
             'config': self.config.learning_params(),
@@ -823,47 +819,34 @@ class LearnerEngine:
             'demos_accepted': self._demos_accepted,
             'rejects': dict(self._rejects), 'last_error': self._last_error,
             'groups': self._groups, 'tasks': tasks_meta,
-            'buffered': buffered_meta, 'pending': pending_meta,
+            'buffered': demo_meta['b'], 'pending': demo_meta['p'],
         }
-        arrays['meta'] = np.array(json.dumps(meta, sort_keys=True))
-        arrays['checksum'] = np.array(_checksum(arrays))
-        buf = io.BytesIO()
-        np.savez(buf, **arrays)
-        return buf.getvalue()
+        return _npz_bytes(arrays, meta)
 
     def _load(self) -> None:
         kb = self._kb
+        mpath = kb / 'MANIFEST.json'
         try:
-            manifest = json.loads((kb / 'MANIFEST.json').read_text())
+            manifest = json.loads(mpath.read_text())
         except (OSError, ValueError) as exc:
-            raise KnowledgeBaseError(f'{kb / "MANIFEST.json"} is unreadable: {exc}') from None
+            raise KnowledgeBaseError(f'{mpath} is unreadable: {exc}') from None
         if not isinstance(manifest, dict) or manifest.get('format') != _FORMAT:
-            raise KnowledgeBaseError(
-                f'{kb / "MANIFEST.json"} has format {manifest.get("format")!r}; '
-                f'expected {_FORMAT!r}' if isinstance(manifest, dict) else
-                f'{kb / "MANIFEST.json"} is not a JSON object')
+            got = manifest.get('format') if isinstance(manifest, dict) else manifest
+            raise KnowledgeBaseError(f'{mpath} has format {got!r}; expected {_FORMAT!r}')
         files = manifest.get('files', {})
-        for key, name in files.items():
-            path = kb / name
+        checks = [(kb / name, manifest['sha256'].get(key)) for key, name in files.items()]
+        checks += [(kb / name, digest) for name, digest in manifest.get('tasks', [])]
+        for path, digest in checks:
             if not path.is_file():
                 raise KnowledgeBaseError(f'knowledge base file {path} is missing')
-            if _sha256_file(path) != manifest['sha256'].get(key):
+            if _sha256_file(path) != digest:
                 raise KnowledgeBaseError(
                     f'knowledge base file {path} does not match its SHA-256 in MANIFEST.json '
                     '(corrupt or modified)')
         if 'engine' not in files:
-            raise KnowledgeBaseError(f'{kb / "MANIFEST.json"} names no engine state file')
-        try:
-            with np.load(kb / files['engine'], allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except (OSError, ValueError) as exc:
-            raise KnowledgeBaseError(f'{kb / files["engine"]} is unreadable: {exc}') from None
-        checksum = str(arrays.pop('checksum', ''))
-        if checksum != _checksum(arrays):
-            raise KnowledgeBaseError(f'{kb / files["engine"]} fails its checksum')
-        meta = json.loads(str(arrays['meta']))
-        saved = meta['config']
-        now = self.config.learning_params()
+            raise KnowledgeBaseError(f'{mpath} names no engine state file')
+        arrays, meta = _read_npz(kb / files['engine'])
+        saved, now = meta['config'], self.config.learning_params()
         if saved != now:
             diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
             raise KnowledgeBaseError(
@@ -871,11 +854,18 @@ class LearnerEngine:
                 f'(saved {[saved.get(k) for k in diff]}, configured '
                 f'{[now.get(k) for k in diff]}); '
                 'use another knowledge_base directory or the same parameters')
+        if len(manifest.get('tasks', [])) != len(meta['tasks']):
+            raise KnowledgeBaseError(f'{mpath} lists {len(manifest.get("tasks", []))} task '
+                                     f'files; the engine state has {len(meta["tasks"])} tasks')
         if 'elirl' in files:
             from elirl_ros.core.elirl import ELIRL
             self._elirl = ELIRL.load(str(kb / files['elirl']))
-        for i, tm in enumerate(meta['tasks']):
-            spec = TaskSpec(**tm['spec'], **{n: arrays[f't{i}.{n}'] for n in TaskSpec._ARRAYS})
+        for i, (tm, (tname, tdigest)) in enumerate(zip(meta['tasks'], manifest['tasks'])):
+            tarrays, tmeta = _read_npz(kb / tname)
+            spec = TaskSpec(**tmeta['spec'], **{n: tarrays[n] for n in TaskSpec._ARRAYS})
+            if spec.task_id != tm['task_id']:
+                raise KnowledgeBaseError(
+                    f'{kb / tname} holds task {spec.task_id!r}; expected {tm["task_id"]!r}')
             task = _Task(spec, self._build_mdp(spec))
             lengths = arrays[f't{i}.demo_lengths']
             bounds = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
@@ -889,11 +879,10 @@ class LearnerEngine:
             task.iterations = tm['iterations']
             task.fitted = tm['fitted']
             self._tasks[spec.task_id] = task
+            self._task_files[spec.task_id] = (tname, tdigest)
 
         def demo(prefix, dm):
-            return DemoRecord(**dm, **{n: arrays[f'{prefix}.{n}'] for n in
-                                       ('states', 'actions', 'state_sequence',
-                                        'action_sequence')})
+            return DemoRecord(**dm, **{n: arrays[f'{prefix}.{n}'] for n in _DEMO_ARRAYS})
 
         self._buffered = [demo(f'b{j}', dm) for j, dm in enumerate(meta['buffered'])]
         for k, dm in enumerate(meta['pending']):
@@ -905,6 +894,42 @@ class LearnerEngine:
         self._rejects = Counter(meta['rejects'])
         self._last_error = meta['last_error']
         self._generation = int(manifest.get('generation', 0))
+
+
+_DEMO_SCALARS = ('task_id', 'kind', 'state_dim', 'action_dim', 'stamp_ns')
+_DEMO_ARRAYS = ('states', 'actions', 'state_sequence', 'action_sequence')
+
+
+def _task_file_bytes(spec: TaskSpec) -> bytes:
+    scal = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)
+            if f.name not in TaskSpec._ARRAYS}
+    return _npz_bytes({n: np.asarray(getattr(spec, n)) for n in TaskSpec._ARRAYS},
+                      {'format': _FORMAT, 'spec': scal})
+
+
+def _npz_bytes(arrays: Dict[str, np.ndarray], meta: dict) -> bytes:
+    arrays = dict(arrays)
+    arrays['meta'] = np.array(json.dumps(meta, sort_keys=True))
+    arrays['checksum'] = np.array(_checksum(arrays))
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def _read_npz(path: Path):
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise KnowledgeBaseError(f'{path} is unreadable: {exc}') from None
+    checksum = str(arrays.pop('checksum', ''))
+    if 'meta' not in arrays or checksum != _checksum(arrays):
+        raise KnowledgeBaseError(f'{path} fails its checksum (corrupt or modified)')
+    meta = json.loads(str(arrays.pop('meta')))
+    if meta.get('format') != _FORMAT:
+        raise KnowledgeBaseError(f'{path} has format {meta.get("format")!r}; '
+                                 f'expected {_FORMAT!r}')
+    return arrays, meta
 
 
 class _DemoReject(Exception):

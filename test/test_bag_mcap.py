@@ -320,3 +320,19 @@ def test_all_message_types_recordable(tmp_path):
     with BagReader(path) as r:
         assert [m.type_name for m in r.messages()] == ELIRL_TYPES
         assert Path(path).stat().st_size > 0
+
+
+def test_qos_from_rclpy():
+    qos = pytest.importorskip('rclpy.qos')
+    duration = pytest.importorskip('rclpy.duration')
+    p = qos.QoSProfile(depth=3, durability=qos.DurabilityPolicy.TRANSIENT_LOCAL,
+                       reliability=qos.ReliabilityPolicy.BEST_EFFORT,
+                       deadline=duration.Duration(seconds=2, nanoseconds=5))
+    q = QosProfile.from_rclpy(p)
+    assert (q.history, q.depth, q.reliability, q.durability) == \
+        ('keep_last', 3, 'best_effort', 'transient_local')
+    assert q.deadline == (2, 5)
+    v = q.rmw_values()
+    back = qos.QoSProfile(history=v['history'], depth=v['depth'],
+                          reliability=v['reliability'], durability=v['durability'])
+    assert back.reliability == p.reliability and back.durability == p.durability
