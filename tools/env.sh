@@ -52,7 +52,7 @@ _elirl_prepend PATH "$_elirl_venv/bin"
 
 # Library dirs of the wheels (what ros_wheels_bootstrapper would compute).
 for _elirl_d in "$_elirl_venv"/lib/python3*/site-packages/ros_*.libs; do
-    [ -d "$_elirl_d" ] && _elirl_prepend LD_LIBRARY_PATH "$_elirl_d"
+    if [ -d "$_elirl_d" ]; then _elirl_prepend LD_LIBRARY_PATH "$_elirl_d"; fi
 done
 _elirl_prepend LD_LIBRARY_PATH "$_elirl_venv/lib"
 export _ROS_WHEELS_BOOTSTRAP_COMPLETE=1
@@ -62,10 +62,10 @@ _elirl_prepend CMAKE_PREFIX_PATH "$_elirl_venv"
 for _elirl_pkg in elirl_msgs elirl_ros; do
     _elirl_p="$ELIRL_ROOT/install/$_elirl_pkg"
     _elirl_prepend AMENT_PREFIX_PATH "$_elirl_p"
-    [ "$_elirl_pkg" = elirl_msgs ] && _elirl_prepend CMAKE_PREFIX_PATH "$_elirl_p"
+    if [ "$_elirl_pkg" = elirl_msgs ]; then _elirl_prepend CMAKE_PREFIX_PATH "$_elirl_p"; fi
     _elirl_prepend LD_LIBRARY_PATH "$_elirl_p/lib"
     for _elirl_d in "$_elirl_p"/lib/python3*/site-packages; do
-        [ -d "$_elirl_d" ] && _elirl_prepend PYTHONPATH "$_elirl_d"
+        if [ -d "$_elirl_d" ]; then _elirl_prepend PYTHONPATH "$_elirl_d"; fi
     done
 done
 # colcon --symlink-install of an ament_python package: the package (a symlink to

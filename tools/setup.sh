@@ -27,6 +27,7 @@ exec 9>"$LOG/setup.lock"
 flock 9
 
 say() { printf '[setup] %s\n' "$*"; }
+trap 'echo "[setup] FAILED: tools/setup.sh line $LINENO: $BASH_COMMAND (exit $?)" >&2' ERR
 
 # step NAME DESCRIPTION CMD...: run CMD with output to log/setup-NAME.log.
 step() {
@@ -102,8 +103,11 @@ else
     echo "$venv_hash" >"$VENV/.elirl-stamp"
 fi
 
-build_inputs=$(find msg_schemas package.xml setup.py setup.cfg resource config bags \
-    -type f ! -name '*.pyc' 2>/dev/null | LC_ALL=C sort)
+build_paths=()
+for p in msg_schemas package.xml setup.py setup.cfg resource config bags; do
+    if [ -e "$p" ]; then build_paths+=("$p"); fi
+done
+build_inputs=$(find "${build_paths[@]}" -type f ! -name '*.pyc' | LC_ALL=C sort)
 # shellcheck disable=SC2086
 build_hash="$( { echo "$venv_hash"; echo "$build_inputs"; cat $build_inputs; } \
     | sha256sum | cut -c1-16)"
