@@ -1,0 +1,350 @@
+"""Sparse-code encoder of ELIRL: the weighted lasso of spec section 2, step 3.
+
+The code of a task with single-task optimum ``alpha`` (shape (d,)) and
+per-demonstration Hessian ``hessian`` (shape (d, d), symmetric PSD) against a
+basis ``L`` (shape (d, k)) is::
+
+    s = argmin_s  (alpha - L s)^T H (alpha - L s) + mu * ||s||_1          (spec 2.3)
+
+With ``Q = L^T H L`` (k, k) and ``c = L^T H alpha`` (k,) this is, up to the
+constant ``alpha^T H alpha``::
+
+    s = argmin_s  s^T Q s - 2 c^T s + mu * ||s||_1
+
+and, with ``M = H^{1/2}``, the same minimiser as the lasso
+``1/2 ||M alpha - M L s||^2 + (mu/2) ||s||_1`` (the original code's SPAMS LARS
+with lambda = mu/2).
+
+Optimality (KKT) conditions, with ``g = 2 (Q s - c)`` the gradient of the
+smooth part::
+
+    s_j != 0  ->  g_j + mu * sign(s_j) = 0
+    s_j == 0  ->  |g_j| <= mu
+
+The solver (:func:`solve_quadratic_lasso`) is deterministic: feature-sign
+search, an exact finite active-set method that solves the KKT system on the
+active set with fixed signs at every step, so its result satisfies the KKT
+conditions to rounding error (far below 1e-6).
+
+Edge cases:
+
+* a rank-deficient ``H`` (or ``L``) makes ``Q`` singular; the minimiser may then
+  not be unique and any minimiser satisfying the KKT conditions is returned
+  (coordinates with zero curvature ``Q_jj = 0`` get ``s_j = 0``);
+* an all-zero ``H`` gives ``s = 0``;
+* ``mu = 0`` is plain least squares ``Q s = c``; the minimum-norm solution is
+  returned (``numpy.linalg.lstsq`` on ``M L``, ``M alpha``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "encode",
+    "kkt_violation",
+    "lasso_objective",
+    "solve_quadratic_lasso",
+    "quadratic_kkt_violation",
+    "psd_sqrt",
+]
+
+# A symmetric H with an eigenvalue below -_PSD_RTOL * max|eig| is not PSD.
+_PSD_RTOL = 1e-8
+
+
+def _as_float_array(name, value, ndim):
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim != ndim:
+        raise ValueError(
+            f"{name} must be a {ndim}-d array; got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite; got non-finite entries in {name}")
+    return arr
+
+
+def _validate(alpha, hessian, L, mu):
+    """Check shapes, finiteness and mu; return float arrays and symmetric H."""
+    alpha = _as_float_array("alpha", alpha, 1)
+    hessian = _as_float_array("hessian", hessian, 2)
+    L = _as_float_array("L", L, 2)
+    d = alpha.shape[0]
+    if hessian.shape != (d, d):
+        raise ValueError(
+            f"hessian must have shape ({d}, {d}) to match alpha of shape ({d},); "
+            f"got {hessian.shape}")
+    if L.shape[0] != d or L.shape[1] < 1:
+        raise ValueError(
+            f"L must have shape ({d}, k) with k >= 1 to match alpha of shape ({d},); "
+            f"got {L.shape}")
+    mu = _check_mu(mu)
+    return alpha, 0.5 * (hessian + hessian.T), L, mu
+
+
+def _check_mu(mu):
+    try:
+        mu_f = float(mu)
+    except (TypeError, ValueError):
+        raise ValueError(f"mu must be a real number >= 0; got mu={mu!r}") from None
+    if not np.isfinite(mu_f) or mu_f < 0:
+        raise ValueError(f"mu must be a finite number >= 0; got mu={mu!r}")
+    return mu_f
+
+
+def _check_psd(hessian):
+    w = np.linalg.eigvalsh(hessian)
+    top = float(np.max(np.abs(w))) if w.size else 0.0
+    if w.size and w[0] < -_PSD_RTOL * max(top, 1e-300):
+        raise ValueError(
+            "hessian must be symmetric positive semi-definite; got smallest "
+            f"eigenvalue {w[0]:.3g} (largest magnitude {top:.3g}); project it first "
+            "(elirl_ros.core.elirl.project_psd)")
+    return w
+
+
+def psd_sqrt(hessian):
+    """Symmetric square root ``M = H^{1/2}`` of a symmetric PSD matrix.
+
+    Parameters
+    ----------
+    hessian : ndarray of shape (d, d)
+        Symmetric positive semi-definite (negative eigenvalues are clipped).
+
+    Returns
+    -------
+    M : ndarray of shape (d, d)
+        Symmetric, ``M @ M ~= H``.
+    """
+    hessian = np.asarray(hessian, dtype=float)
+    w, V = np.linalg.eigh(0.5 * (hessian + hessian.T))
+    return (V * np.sqrt(np.clip(w, 0.0, None))) @ V.T
+
+
+def lasso_objective(s, alpha, hessian, L, mu):
+    """Objective of spec 2.3: ``(alpha - L s)^T H (alpha - L s) + mu ||s||_1``.
+
+    Parameters
+    ----------
+    s : ndarray of shape (k,)
+    alpha : ndarray of shape (d,)
+    hessian : ndarray of shape (d, d)
+    L : ndarray of shape (d, k)
+    mu : float
+
+    Returns
+    -------
+    float
+    """
+    alpha, hessian, L, mu = _validate(alpha, hessian, L, mu)
+    s = np.asarray(s, dtype=float)
+    r = alpha - L @ s
+    return float(r @ hessian @ r + mu * np.sum(np.abs(s)))
+
+
+def quadratic_kkt_violation(s, Q, c, mu):
+    """Largest KKT violation of ``min_s s^T Q s - 2 c^T s + mu ||s||_1``.
+
+    Parameters
+    ----------
+    s : ndarray of shape (k,)
+    Q : ndarray of shape (k, k), symmetric PSD
+    c : ndarray of shape (k,)
+    mu : float >= 0
+
+    Returns
+    -------
+    float
+        ``max_j`` of ``|g_j + mu sign(s_j)|`` for ``s_j != 0`` and
+        ``max(0, |g_j| - mu)`` for ``s_j == 0``, with ``g = 2 (Q s - c)``
+        (absolute, in the objective's units).
+    """
+    s = np.asarray(s, dtype=float)
+    g = 2.0 * (np.asarray(Q, dtype=float) @ s - np.asarray(c, dtype=float))
+    nz = s != 0
+    viol = np.where(nz, np.abs(g + mu * np.sign(s)), np.maximum(np.abs(g) - mu, 0.0))
+    return float(np.max(viol)) if viol.size else 0.0
+
+
+def kkt_violation(s, alpha, hessian, L, mu):
+    """Largest KKT violation of ``s`` for the encoder problem of spec 2.3.
+
+    Parameters
+    ----------
+    s : ndarray of shape (k,)
+    alpha : ndarray of shape (d,)
+    hessian : ndarray of shape (d, d), symmetric PSD
+    L : ndarray of shape (d, k)
+    mu : float >= 0
+
+    Returns
+    -------
+    float
+        See :func:`quadratic_kkt_violation`; 0 at an exact minimiser.
+    """
+    alpha, hessian, L, mu = _validate(alpha, hessian, L, mu)
+    s = np.asarray(s, dtype=float)
+    if s.shape != (L.shape[1],):
+        raise ValueError(f"s must have shape ({L.shape[1]},); got {s.shape}")
+    HL = hessian @ L
+    return quadratic_kkt_violation(s, L.T @ HL, HL.T @ alpha, mu)
+
+
+def solve_quadratic_lasso(Q, c, mu, *, max_iter=None):
+    """Minimise ``s^T Q s - 2 c^T s + mu ||s||_1`` (Q symmetric PSD).
+
+    Feature-sign search (Lee, Battle, Raina & Ng, NIPS 2006): an exact,
+    finite active-set method.  Each step solves the KKT system on the active
+    set with fixed signs and line-searches over the zero crossings between
+    the current point and that solution, so the objective never increases.
+    To keep every active block solvable when ``Q`` is singular, the blocks are
+    solved with ``Q + eps I``, ``eps = 1e-13 * max(diag Q)``; along a null
+    direction this moves until a coefficient hits zero, which is how a
+    minimiser with linearly independent active columns is reached.  The
+    added term changes the KKT residual by at most ``2 eps |s_j|``.
+
+    Parameters
+    ----------
+    Q : ndarray of shape (k, k)
+        Symmetric positive semi-definite.
+    c : ndarray of shape (k,)
+    mu : float >= 0
+        For ``mu = 0`` the minimum-norm solution of ``Q s = c`` is returned.
+    max_iter : int or None
+        Cap on feature-sign steps (default ``50 * k + 100``; a finite method,
+        the cap only guards against rounding-induced cycling: the iterate
+        with the smallest KKT violation is returned).
+
+    Returns
+    -------
+    s : ndarray of shape (k,)
+    """
+    Q = np.asarray(Q, dtype=float)
+    c = np.asarray(c, dtype=float)
+    k = c.shape[0]
+    if Q.shape != (k, k):
+        raise ValueError(f"Q must have shape ({k}, {k}); got {Q.shape}")
+    mu = _check_mu(mu)
+    if mu == 0.0:
+        return np.linalg.lstsq(Q, c, rcond=None)[0]
+    s = np.zeros(k)
+    diag = np.diag(Q)
+    dmax = float(diag.max()) if k else 0.0
+    if dmax <= 0.0:
+        return s
+    if max_iter is None:
+        max_iter = 50 * k + 100
+    Qe = Q + (1e-13 * dmax) * np.eye(k)
+    half_mu = 0.5 * mu
+    best, best_viol = s.copy(), quadratic_kkt_violation(s, Q, c, mu)
+    for _ in range(max_iter):
+        g = 2.0 * (Qe @ s - c)
+        scale = max(float(np.max(np.abs(c))), mu, float(np.max(np.abs(Q @ s))))
+        tol = 1e-12 * scale
+        nz = s != 0
+        signs = np.sign(s)
+        nz_viol = np.abs(g[nz] + mu * signs[nz])
+        if nz_viol.size == 0 or float(np.max(nz_viol)) <= tol:
+            zero_viol = np.where(nz, -np.inf, np.abs(g) - mu)
+            i = int(np.argmax(zero_viol))
+            if zero_viol[i] <= tol:
+                break
+            signs[i] = -np.sign(g[i])
+            nz = nz.copy()
+            nz[i] = True
+        act = np.flatnonzero(nz)
+        th = signs[act]
+        x0 = s[act]
+        x1 = np.linalg.solve(Qe[np.ix_(act, act)], c[act] - half_mu * th)
+        # Candidate points: x1 and each zero crossing of a nonzero x0_j on the segment.
+        cands = []
+        step = x1 - x0
+        cross = (x0 != 0) & (np.sign(x1) != np.sign(x0))
+        for j in np.flatnonzero(cross):
+            t = x0[j] / (x0[j] - x1[j])
+            x = x0 + t * step
+            x[j] = 0.0
+            cands.append(x)
+        cands.append(x1)
+        # Objective change relative to s, in a form that keeps its precision
+        # when the change is tiny compared with the objective itself.
+        g_act = g[act]
+        l1_cur = float(np.sum(np.abs(x0)))
+        d_best, x_best = np.inf, None
+        for x in cands:
+            delta = x - x0
+            d_f = float(delta @ Qe[np.ix_(act, act)] @ delta + g_act @ delta
+                        + mu * (np.sum(np.abs(x)) - l1_cur))
+            if d_f < d_best:
+                d_best, x_best = d_f, x
+        if not d_best < 0.0:
+            break
+        s = np.zeros(k)
+        s[act] = x_best
+        viol = quadratic_kkt_violation(s, Q, c, mu)
+        if viol < best_viol:
+            best, best_viol = s.copy(), viol
+    # Polish on the final support with the unregularised Q (removes the eps term).
+    polished = _polish(Q, c, mu, best)
+    if polished is not None and quadratic_kkt_violation(polished, Q, c, mu) < best_viol:
+        best = polished
+    return best
+
+
+def _polish(Q, c, mu, s):
+    """Newton polish on the support of ``s`` with its signs; None if a sign flips."""
+    act = np.flatnonzero(s)
+    if act.size == 0:
+        return None
+    th = np.sign(s[act])
+    Qaa = Q[np.ix_(act, act)]
+    rhs = c[act] - 0.5 * mu * th
+    x = s[act].copy()
+    for _ in range(2):
+        x = x + np.linalg.lstsq(Qaa, rhs - Qaa @ x, rcond=None)[0]
+    if not np.array_equal(np.sign(x), th):
+        return None
+    out = np.zeros_like(s)
+    out[act] = x
+    return out
+
+
+def encode(alpha, hessian, L, mu):
+    """Sparse code of one task against the basis ``L`` (spec 2.3).
+
+    ``s = argmin_s (alpha - L s)^T H (alpha - L s) + mu ||s||_1``.
+
+    Parameters
+    ----------
+    alpha : ndarray of shape (d,)
+        Single-task optimum of the base learner.
+    hessian : ndarray of shape (d, d)
+        Per-demonstration Hessian at ``alpha``; symmetric positive
+        semi-definite (it is symmetrised; a clearly negative eigenvalue is an
+        error: project with ``elirl_ros.core.elirl.project_psd`` first).
+    L : ndarray of shape (d, k)
+        Shared basis.
+    mu : float >= 0
+        Weight of the L1 penalty; ``mu = 0`` gives the minimum-norm least
+        squares code.
+
+    Returns
+    -------
+    s : ndarray of shape (k,)
+        Satisfies the KKT conditions (see :func:`kkt_violation`) to well below
+        1e-6.
+
+    Raises
+    ------
+    ValueError
+        On shape mismatch, non-finite input, ``mu < 0`` or a non-PSD ``hessian``.
+    """
+    alpha, hessian, L, mu = _validate(alpha, hessian, L, mu)
+    _check_psd(hessian)
+    if mu == 0.0:
+        M = psd_sqrt(hessian)
+        return np.linalg.lstsq(M @ L, M @ alpha, rcond=None)[0]
+    HL = hessian @ L
+    Q = L.T @ HL
+    Q = 0.5 * (Q + Q.T)
+    c = HL.T @ alpha
+    return solve_quadratic_lasso(Q, c, mu)
