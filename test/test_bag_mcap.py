@@ -112,6 +112,11 @@ def test_layout_with_mcap_reader(tmp_path):
         metas = list(reader.iter_metadata())
         assert [m.name for m in metas] == ['rosbag2']
         assert set(metas[0].metadata) == {'serialized_metadata'}
+    # A linear pass that validates every CRC (chunks, data section, summary).
+    from mcap.reader import NonSeekingReader
+    with open(path, 'rb') as f:
+        n = sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages())
+    assert n == 2 * len(TOPICS)
 
 
 def test_independent_reader_rosbags(tmp_path):
