@@ -113,11 +113,17 @@ def psd_sqrt(hessian):
     Returns
     -------
     M : ndarray of shape (d, d)
-        Symmetric, ``M @ M ~= H``.
+        Exactly symmetric, ``M @ M ~= H``; eigenvalues below
+        ``d * eps * max|eig|`` are treated as 0.
     """
     hessian = np.asarray(hessian, dtype=float)
     w, V = np.linalg.eigh(0.5 * (hessian + hessian.T))
-    return (V * np.sqrt(np.clip(w, 0.0, None))) @ V.T
+    if w.size:
+        # Eigenvalues at rounding level are zero (their square roots would not be).
+        w = np.where(w > w.size * np.finfo(float).eps * max(float(np.max(np.abs(w))), 0.0),
+                     w, 0.0)
+    M = (V * np.sqrt(w)) @ V.T
+    return 0.5 * (M + M.T)
 
 
 def lasso_objective(s, alpha, hessian, L, mu):
