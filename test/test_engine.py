@@ -241,8 +241,8 @@ def test_revisit_refits_on_all_demos():
     msgs = stream(n_tasks=2, n_demos=1, revisit=False)
     feed(eng, msgs)
     n_tasks = eng.elirl.n_tasks
-    (u,) = [feed(eng, [make_demo('t0', 77)]) and eng.reward('t0')]
-    assert u.n_demos == 2
+    feed(eng, [make_demo('t0', 77)])
+    assert eng.reward('t0').n_demos == 2
     assert eng.elirl.n_tasks == n_tasks  # T does not grow on a revisit
     assert eng.list_tasks()[0].n_demos == 2
 
