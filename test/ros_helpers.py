@@ -77,7 +77,7 @@ def require_ros():
 
 
 def executable(name):
-    """Return the path of an installed elirl_ros executable (``learner``, ``record``, ...).
+    """Return the installed path of elirl_ros's program ``name`` (``learner``, ``record``, ...).
 
     Raises
     ------
@@ -376,6 +376,24 @@ def spin_until(node_or_executor, predicate, timeout=DEFAULT_TIMEOUT, step=0.05):
         else:
             rclpy.spin_once(node_or_executor, timeout_sec=min(step, left))
     return True
+
+
+def call_service(node, client, request, timeout=DEFAULT_TIMEOUT):
+    """Wait for the service, call it and spin ``node`` until the response arrives.
+
+    Returns
+    -------
+    response or None
+        The response, or None when the service was not available or did not
+        answer within ``timeout`` seconds (each).
+    """
+    import rclpy
+
+    if not client.wait_for_service(timeout_sec=timeout):
+        return None
+    future = client.call_async(request)
+    rclpy.spin_until_future_complete(node, future, timeout_sec=timeout)
+    return future.result() if future.done() else None
 
 
 @contextlib.contextmanager
