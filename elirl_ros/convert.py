@@ -17,11 +17,12 @@ from typing import Any, Dict
 
 import numpy as np
 
-from elirl_ros.engine import DemoRecord, TaskReward, TaskSpec, TaskUpdate
+from elirl_ros.engine import DemoRecord, KnowledgeBaseState, TaskReward, TaskSpec, TaskUpdate
 
 __all__ = [
     'stamp_to_ns', 'ns_to_stamp', 'task_spec_from_msg', 'demo_from_msg',
-    'fill_task_reward', 'task_spec_to_dict', 'demo_to_dict', 'task_spec_from_mdp',
+    'fill_task_reward', 'fill_knowledge_base', 'task_spec_to_dict', 'demo_to_dict',
+    'task_spec_from_mdp',
 ]
 
 
@@ -89,6 +90,28 @@ def fill_task_reward(msg: Any, reward, stamp_ns: int = 0) -> Any:
     msg.version = int(reward.version)
     msg.converged = bool(reward.converged)
     msg.nll = float(reward.nll)
+    if stamp_ns and getattr(msg, 'header', None) is not None:
+        st = ns_to_stamp(stamp_ns)
+        msg.header.stamp.sec = st['sec']
+        msg.header.stamp.nanosec = st['nanosec']
+    return msg
+
+
+def fill_knowledge_base(msg: Any, kb: KnowledgeBaseState, stamp_ns: int = 0) -> Any:
+    """Copy a :class:`KnowledgeBaseState` into a KnowledgeBase message (returns ``msg``).
+
+    Sets ``rows, cols, basis`` (L row-major), ``task_ids``, ``codes`` (row-major),
+    ``num_tasks_trained`` and ``version``; ``projections`` is left as is (single
+    domain: empty).
+    """
+    if not isinstance(kb, KnowledgeBaseState):
+        raise TypeError(f'kb must be a KnowledgeBaseState; got {type(kb).__name__}')
+    msg.rows, msg.cols = int(kb.L.shape[0]), int(kb.L.shape[1])
+    msg.basis = [float(x) for x in np.ascontiguousarray(kb.L).reshape(-1)]
+    msg.task_ids = list(kb.task_ids)
+    msg.codes = [float(x) for x in np.ascontiguousarray(kb.codes).reshape(-1)]
+    msg.num_tasks_trained = int(kb.n_tasks_trained)
+    msg.version = int(kb.version)
     if stamp_ns and getattr(msg, 'header', None) is not None:
         st = ns_to_stamp(stamp_ns)
         msg.header.stamp.sec = st['sec']

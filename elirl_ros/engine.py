@@ -53,7 +53,8 @@ import numpy as np
 
 __all__ = [
     'KIND_DISCRETE', 'KIND_CONTINUOUS', 'EngineConfig', 'TaskSpec', 'DemoRecord',
-    'Submission', 'TaskUpdate', 'TaskReward', 'TaskSummary', 'LearnerEngine',
+    'Submission', 'TaskUpdate', 'TaskReward', 'TaskSummary', 'KnowledgeBaseState',
+    'LearnerEngine',
     'KnowledgeBaseError', 'UnknownTaskError', 'REJECT_REASONS',
 ]
 
@@ -177,6 +178,14 @@ class EngineConfig:
         unknown = sorted(set(values) - names)
         if unknown:
             raise ValueError(f'unknown config keys {unknown}; expected some of {sorted(names)}')
+        values = dict(values)
+        for key in ('mu', 'lam', 'l2', 'tol', 'vi_tol'):
+            # YAML 1.1 (PyYAML) reads "1e-2" as a string; accept numeric strings.
+            if isinstance(values.get(key), str):
+                try:
+                    values[key] = float(values[key])
+                except ValueError:
+                    pass
         return cls(**values)
 
     def learning_params(self) -> Dict[str, Any]:
@@ -361,6 +370,20 @@ class TaskReward(NamedTuple):
     converged: bool
     nll: float
     state_rewards: np.ndarray
+
+
+class KnowledgeBaseState(NamedTuple):
+    """The shared knowledge (what the KnowledgeBase message carries).
+
+    ``L`` has shape (d, k) (empty (0, 0) before the first fit); ``codes`` shape
+    (len(task_ids), k), row i the code of ``task_ids[i]``.
+    """
+
+    L: np.ndarray
+    task_ids: Tuple[str, ...]
+    codes: np.ndarray
+    n_tasks_trained: int
+    version: int
 
 
 class TaskSummary(NamedTuple):
@@ -726,6 +749,16 @@ class LearnerEngine:
         """Estimates of every task that has one, in arrival order."""
         return [self.reward(t) for t, task in self._tasks.items() if task.fitted]
 
+    def knowledge_base(self) -> KnowledgeBaseState:
+        """Return L, the tasks that updated it (arrival order), their codes and the version."""
+        if self._elirl is None or self._elirl.L is None:
+            return KnowledgeBaseState(np.zeros((0, 0)), (), np.zeros((0, 0)), 0, self._version)
+        ids = tuple(self._elirl.task_ids)
+        L = np.array(self._elirl.L, dtype=np.float64)
+        codes = np.array([self._elirl.code(t) for t in ids], dtype=np.float64).reshape(
+            len(ids), L.shape[1])
+        return KnowledgeBaseState(L, ids, codes, int(self._elirl.n_tasks), self._version)
+
     def list_tasks(self) -> List[TaskSummary]:
         """Every described task in arrival order."""
         return [TaskSummary(t, task.spec.group_id, task.n_fit, task.fitted)
@@ -752,8 +785,8 @@ class LearnerEngine:
 
     # ---------------------------------------------------------------- persistence
     def _save(self) -> None:
-        self._dirty = False
         if self._kb is None:
+            self._dirty = False
             return
         (self._kb / 'tasks').mkdir(parents=True, exist_ok=True)
         gen = self._generation + 1
@@ -780,6 +813,7 @@ class LearnerEngine:
         _atomic_write(self._kb / 'MANIFEST.json',
                       json.dumps(manifest, indent=1, sort_keys=True).encode())
         self._generation = gen
+        self._dirty = False
         keep = set(files.values())
         for p in self._kb.iterdir():
             if p.name not in keep and p.name.startswith(('elirl-', 'engine-')) \

@@ -79,6 +79,9 @@ def test_config_validation():
     with pytest.raises(ValueError, match=r"unknown config keys \['kk'\]"):
         EngineConfig.from_dict({'kk': 3})
     assert EngineConfig.from_dict({'k': 3}).k == 3
+    assert EngineConfig.from_dict({'lam': '1e-2'}).lam == 0.01  # PyYAML reads 1e-2 as str
+    with pytest.raises(ValueError, match="lam must be a finite number > 0; got lam='x'"):
+        EngineConfig.from_dict({'lam': 'x'})
 
 
 def test_bad_tasks_rejected_with_reasons():
@@ -231,6 +234,11 @@ def test_updates_and_queries():
         [('a', 1, True), ('b', 2, True)]
     st = eng.stats()
     assert st['fits'] == 2 and st['version'] == 2 and st['demos_accepted'] == 3
+    kb = eng.knowledge_base()
+    assert kb.task_ids == ('b', 'a') and kb.n_tasks_trained == 2 and kb.version == 2
+    assert np.array_equal(kb.L, eng.elirl.L)
+    assert np.array_equal(kb.codes[1], r.s)
+    assert LearnerEngine(config()).knowledge_base().L.shape == (0, 0)
     eng.reoptimize()
     assert eng.version == 3
 
@@ -396,6 +404,10 @@ def test_crash_during_save_keeps_previous_generation(tmp_path, monkeypatch):
     back = LearnerEngine(config(knowledge_base=str(kb)))
     assert back.reward('a').n_demos == 1
     assert np.array_equal(back.reward('a').theta, saved)
+    # The failed save is retried by the next step of the original engine.
+    assert eng.step() == []
+    again = LearnerEngine(config(knowledge_base=str(kb)))
+    assert again.reward('a').n_demos == 2
 
 
 # --------------------------------------------------------------------------- offline path

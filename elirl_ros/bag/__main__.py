@@ -68,7 +68,7 @@ def learn_from_bag(bag: str, config, *, log=None):
     -------
     engine : LearnerEngine
     counts : dict
-        Messages seen per kind ('tasks', 'demos', 'skipped').
+        Messages read per kind ('tasks', 'demos'; 'skipped': on other topics).
     """
     from elirl_ros.bag.mcap_io import BagReader
     from elirl_ros.convert import demo_from_msg, task_spec_from_msg
@@ -79,6 +79,7 @@ def learn_from_bag(bag: str, config, *, log=None):
         topics = [t for t, info in r.topics.items() if info.type_name in (TASK_TYPE, DEMO_TYPE)]
         if not topics:
             return engine, counts
+        counts['skipped'] = r.message_count - sum(r.topics[t].message_count for t in topics)
         for m, msg in r.read_messages(topics):
             if m.type_name == TASK_TYPE:
                 sub = engine.submit_task(task_spec_from_msg(msg))
