@@ -300,6 +300,17 @@ class _FailingLearner:
         return self.inner.fit(mdp, demos, init=init)
 
 
+def test_finite_horizon_task():
+    needs_elirl()
+    eng = LearnerEngine(config())
+    assert eng.submit_task(make_spec('h', 1, discount=0.0, horizon=4)).status == 'accepted'
+    sub = eng.submit_demo(make_demo('h', 2, length=5))
+    assert sub.reason == 'invalid_demo' and 'longer than the horizon H=4' in sub.message
+    eng.submit_demo(make_demo('h', 3, length=4))
+    (u,) = eng.step()
+    assert u.n_demos == 1 and np.all(np.isfinite(u.theta))
+
+
 def test_fit_failure_is_counted_and_harmless():
     needs_elirl()
     from elirl_ros.core.maxent import MaxEntIRL
@@ -448,5 +459,10 @@ def test_offline_bag_learning_matches_live_rule(tmp_path):
     for k in td:
         assert np.array_equal(got[k], td[k])
     assert main(['learn', str(path), '--out', str(out)]) == 2
+    kb = tmp_path / 'kb'
+    assert main(['learn', str(path), '--knowledge-base', str(kb)]) == 0
+    resumed = LearnerEngine(EngineConfig(knowledge_base=str(kb)))
+    assert resumed.version == LearnerEngine(EngineConfig()).version + direct.version
+    assert main(['learn', str(path), '--knowledge-base', str(kb)]) == 2
     assert main(['info', str(path)]) == 0
     assert main(['learn', str(tmp_path / 'missing.mcap')]) == 1

@@ -108,6 +108,10 @@ def cmd_learn(args) -> int:
     from elirl_ros.engine import EngineConfig
     config = _load_config(args.config)
     if args.knowledge_base is not None:
+        if (Path(args.knowledge_base) / 'MANIFEST.json').exists():
+            print(f'error: knowledge base {args.knowledge_base} already exists; replaying the '
+                  'bag into it would add its demonstrations a second time', file=sys.stderr)
+            return 2
         config = EngineConfig(**{**config.__dict__, 'knowledge_base': args.knowledge_base})
     if args.out is not None and Path(args.out).exists() and not args.force:
         print(f'error: {args.out} exists; refusing to overwrite it (use --force)',
@@ -203,7 +207,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     pl.add_argument('--config', help='YAML: EngineConfig keys, or a ROS parameter file')
     pl.add_argument('--out', help='write rewards as JSON here (not overwritten)')
     pl.add_argument('--force', action='store_true', help='overwrite --out')
-    pl.add_argument('--knowledge-base', help='persist to / resume from this directory')
+    pl.add_argument('--knowledge-base',
+                    help='save the learned state to this new directory (the node can start '
+                         'from it)')
     pl.add_argument('--reoptimize', action='store_true',
                     help='re-encode every task against the final L at the end')
     pl.add_argument('--verbose', action='store_true', help='show convergence warnings')
