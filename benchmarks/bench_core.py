@@ -36,8 +36,9 @@ Usage::
 
 import os
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+if __name__ == "__main__":  # before numpy is imported; an importer keeps its settings
+    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[_var] = "1"
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402
@@ -237,7 +238,9 @@ def run_size(n, args):
     mdp = TabularMDP(P, features, discount=args.discount)
     S, A = mdp.n_states, mdp.n_actions
     res = {"n": n, "domain": args.domain, "n_states": S, "n_actions": A, "n_features": d,
-           "nnz": int(P.nnz), "times": {}, "info": {}}
+           "nnz": int(P.nnz), "times": {}, "info": {},
+           "env": {v: os.environ.get(v) for v in
+                   ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}}
     T = res["times"]
 
     # --- discounted MaxEnt IRL -------------------------------------------------
@@ -246,7 +249,8 @@ def run_size(n, args):
     alpha = np.asarray(fit.alpha)
     res["info"]["fit"] = {"iterations": int(fit.iterations),
                           "converged": bool(fit.converged),
-                          "nll": float(fit.nll)}
+                          "nll": float(fit.nll), "message": str(fit.message),
+                          "grad_norm": float(fit.grad_norm)}
     full = MaxEntIRL(hessian="exact")
     fit_h, T["fit_exact"] = _timed(lambda: full.fit(mdp, demos), repeats)
     res["info"]["fit_exact"] = {"iterations": int(fit_h.iterations),

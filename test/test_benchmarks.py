@@ -37,10 +37,12 @@ def _run(tmp_path, *extra):
     return proc.stdout, json.loads(out_json.read_text()), out_md.read_text()
 
 
+@pytest.mark.slow
 def test_quick_run_without_peer(tmp_path):
     stdout, raw, md = _run(tmp_path, "--peer", "off")
     assert stdout == md
     assert "OPENBLAS_NUM_THREADS=OMP_NUM_THREADS=MKL_NUM_THREADS=1" in md
+    assert raw["results"][0]["env"]["OPENBLAS_NUM_THREADS"] == "1"
     assert "imitation peer: not run" in md
     (res,) = raw["results"]
     assert res["domain"] == "grid"
@@ -108,6 +110,7 @@ def test_demos_follow_the_policy_and_dynamics():
     assert 0.6 < frac < 0.8                          # intended move w.p. 0.7
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not PEER_PYTHON.exists(),
                     reason="imitation peer env absent (bash benchmarks/setup_imitation_env.sh)")
 def test_quick_run_with_imitation_peer_agrees(tmp_path):
