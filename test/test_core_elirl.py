@@ -493,3 +493,82 @@ def test_save_is_atomic(tmp_path, monkeypatch):
 
 def test_state_file_error_is_value_error():
     assert issubclass(StateFileError, ValueError)
+
+
+# ------------------------------------------------- recovery (needs MaxEnt IRL)
+def _grid_transitions(n, p_intended=0.7):
+    """Dense P[s, a, s'] of an n x n grid, actions stay/+y/+x/-y/-x, slip."""
+    moves = [(0, 0), (0, 1), (1, 0), (0, -1), (-1, 0)]
+    S, A = n * n, len(moves)
+    xs, ys = np.divmod(np.arange(S), n)
+    succ = np.stack([np.clip(xs + dx, 0, n - 1) * n + np.clip(ys + dy, 0, n - 1)
+                     for dx, dy in moves], axis=1)                       # (S, A)
+    P = np.zeros((S, A, S))
+    p_other = (1.0 - p_intended) / (A - 1)
+    for a in range(A):
+        for b in range(A):
+            P[np.arange(S), a, succ[:, b]] += p_intended if a == b else p_other
+    return P
+
+
+def _normalised_distance(F, theta_a, theta_b):
+    def z(r):
+        r = r - r.mean()
+        sd = np.sqrt(np.mean(r * r))
+        return r / sd if sd > 1e-12 else np.zeros_like(r)
+    return float(np.linalg.norm(z(F @ theta_a) - z(F @ theta_b)))
+
+
+def _recovery_run(seed, n_tasks=20, d_raw=8, k=3, n_demos=2, length=10):
+    """Synthetic family theta*_t = L* s*_t (sparse s*), random 5x5 grid tasks."""
+    import warnings
+
+    maxent = pytest.importorskip("elirl_ros.core.maxent")
+    from elirl_ros.core.mdp import TabularMDP, sample_demos
+
+    rng = np.random.default_rng(seed)
+    P = _grid_transitions(5)
+    d = d_raw + 1
+    L_star = rng.standard_normal((d, k))
+    L_star[-1] = 0.0                                   # the bias carries no preference
+    learner = maxent.MaxEntIRL(hessian="covariance", l2=1e-2)
+    model = ELIRL(k, 0.1, 1e-2, seed=seed)
+    tasks = []
+    for t in range(n_tasks):
+        F = np.hstack([(rng.random((25, d_raw)) < 0.3).astype(float), np.ones((25, 1))])
+        s_star = np.zeros(k)
+        idx = rng.choice(k, size=int(rng.integers(1, 3)), replace=False)
+        s_star[idx] = rng.uniform(0.5, 1.5, idx.size) * rng.choice([-1.0, 1.0], idx.size)
+        theta_star = 4.0 * L_star @ s_star
+        mdp = TabularMDP(P, F, discount=0.9)
+        demos = sample_demos(mdp, maxent.soft_policy(mdp, theta_star), n_demos, length, rng)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fit = learner.fit(mdp, demos)
+        model.observe(t, fit.alpha, fit.hessian)
+        tasks.append((F, theta_star, np.asarray(fit.alpha)))
+    single = np.mean([_normalised_distance(F, th, a) for F, th, a in tasks])
+    online = np.mean([_normalised_distance(F, th, model.theta(t))
+                      for t, (F, th, _) in enumerate(tasks)])
+    model.reencode_all()
+    reopt = np.mean([_normalised_distance(F, th, model.theta(t))
+                     for t, (F, th, _) in enumerate(tasks)])
+    return single, online, reopt
+
+
+@pytest.mark.slow
+def test_elirl_recovers_shared_structure_better_than_single_task_maxent():
+    """With 2 demos per task, ELIRL (covariance H) beats single-task MaxEnt.
+
+    Measured at writing (seeds 0-3, means): single 2.95, online ELIRL 2.69,
+    re-optimised 2.57 (normalised reward distance, at most 10); re-optimised
+    won on every seed, online on 3 of 4.  With the ``exact`` Hessian the
+    gain was not reliable (see the helper's report), so this test uses
+    ``covariance``.
+    """
+    pytest.importorskip("elirl_ros.core.maxent")
+    results = np.array([_recovery_run(seed) for seed in range(4)])
+    single, online, reopt = results.mean(axis=0)
+    assert reopt < single - 0.2, results
+    assert online < single, results
+    assert np.sum(results[:, 2] < results[:, 0]) >= 3, results
