@@ -198,14 +198,28 @@ def make_problem(n, args):
     return P, features, theta_true, demos
 
 
-def _timed(fn, repeats):
-    """Run ``fn`` ``repeats`` times; return (last result, list of seconds)."""
-    out, times = None, []
+def _stamp():
+    """(wall-clock, process CPU) time in seconds."""
+    return time.perf_counter(), time.process_time()
+
+
+def _record(res, key, wall, cpu):
+    res["times"].setdefault(key, []).append(wall)
+    res["cpu_times"].setdefault(key, []).append(cpu)
+
+
+def _timed(res, key, fn, repeats):
+    """Run ``fn`` ``repeats`` times, recording wall and CPU seconds under ``key``.
+
+    Returns the last result.
+    """
+    out = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        w0, c0 = _stamp()
         out = fn()
-        times.append(time.perf_counter() - t0)
-    return out, times
+        w1, c1 = _stamp()
+        _record(res, key, w1 - w0, c1 - c0)
+    return out
 
 
 def _maxrss_mib():
@@ -231,6 +245,7 @@ def run_size(n, args):
     from elirl_ros.core.mdp import TabularMDP
 
     rss_start = _maxrss_mib()
+    load_start = os.getloadavg()[0]
     repeats = args.repeats
     H = args.demo_len
     P, features, theta_true, demos = make_problem(n, args)
@@ -238,27 +253,26 @@ def run_size(n, args):
     mdp = TabularMDP(P, features, discount=args.discount)
     S, A = mdp.n_states, mdp.n_actions
     res = {"n": n, "domain": args.domain, "n_states": S, "n_actions": A, "n_features": d,
-           "nnz": int(P.nnz), "times": {}, "info": {},
+           "nnz": int(P.nnz), "times": {}, "cpu_times": {}, "info": {},
            "env": {v: os.environ.get(v) for v in
                    ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}}
-    T = res["times"]
 
     # --- discounted MaxEnt IRL -------------------------------------------------
     learner = MaxEntIRL(hessian="identity")
-    fit, T["fit"] = _timed(lambda: learner.fit(mdp, demos), repeats)
+    fit = _timed(res, "fit", lambda: learner.fit(mdp, demos), repeats)
     alpha = np.asarray(fit.alpha)
     res["info"]["fit"] = {"iterations": int(fit.iterations),
                           "converged": bool(fit.converged),
                           "nll": float(fit.nll), "message": str(fit.message),
                           "grad_norm": float(fit.grad_norm)}
     full = MaxEntIRL(hessian="exact")
-    fit_h, T["fit_exact"] = _timed(lambda: full.fit(mdp, demos), repeats)
+    fit_h = _timed(res, "fit_exact", lambda: full.fit(mdp, demos), repeats)
     res["info"]["fit_exact"] = {"iterations": int(fit_h.iterations),
                                 "converged": bool(fit_h.converged)}
-    _, T["nll_grad"] = _timed(lambda: negative_log_likelihood(mdp, demos, alpha), repeats)
+    _timed(res, "nll_grad", lambda: negative_log_likelihood(mdp, demos, alpha), repeats)
     for method in ("exact", "covariance", "sampled"):
-        _, T["hessian_" + method] = _timed(
-            lambda m=method: _hessian(hessian_at, mdp, demos, alpha, m, args.seed), repeats)
+        _timed(res, "hessian_" + method,
+               lambda m=method: _hessian(hessian_at, mdp, demos, alpha, m, args.seed), repeats)
 
     # --- ELIRL update ----------------------------------------------------------
     try:
@@ -286,9 +300,9 @@ def run_size(n, args):
         pi = soft_policy(mdp_fh, theta_true)
         return pi, visitation(mdp_fh, pi, start)
 
-    (pi_fh, D_fh), T["fh_ours"] = _timed(ours_fh, repeats)
+    pi_fh, D_fh = _timed(res, "fh_ours", ours_fh, repeats)
     pi_fh, D_fh = np.asarray(pi_fh), np.asarray(D_fh)
-    _, T["fh_fit"] = _timed(lambda: MaxEntIRL(hessian="identity").fit(mdp_fh, demos), repeats)
+    _timed(res, "fh_fit", lambda: MaxEntIRL(hessian="identity").fit(mdp_fh, demos), repeats)
 
     # --- finite horizon: imitation peer -----------------------------------------
     peer = None
@@ -298,8 +312,8 @@ def run_size(n, args):
         if peer.get("ok"):
             D_imit = peer.pop("D")
             pi_imit = peer.pop("pi")
-            T["fh_imitation"] = [a + b for a, b in zip(peer["times_partition"],
-                                                       peer["times_occupancy"])]
+            for w, c in zip(peer["times"], peer["cpu_times"]):
+                _record(res, "fh_imitation", w, c)
             peer["shapes"] = {"ours_D": list(D_fh.shape), "imitation_D": list(D_imit.shape)}
             peer["max_abs_diff_D_t"] = float(np.max(np.abs(D_imit[:H] - D_fh)))
             peer["max_abs_diff_D_sum"] = float(np.max(np.abs(D_imit[:H].sum(0) - D_fh.sum(0))))
@@ -307,12 +321,13 @@ def run_size(n, args):
             peer["imitation_Dcum_total"] = float(peer.pop("Dcum").sum())
             peer["ours_D_total"] = float(D_fh.sum())
     res["peer"] = peer
+    res["loadavg"] = [load_start, os.getloadavg()[0]]
     return res
 
 
 def run_elirl(ELIRL, fit_h, args, res):
     """Time ELIRL.observe (new task, then a revisit) and ELIRL.encode into ``res``."""
-    T, d, repeats = res["times"], res["n_features"], args.repeats
+    d, repeats = res["n_features"], args.repeats
     hess = np.asarray(fit_h.hessian)
     alpha_h = np.asarray(fit_h.alpha)
     prior = []
@@ -328,20 +343,18 @@ def run_elirl(ELIRL, fit_h, args, res):
             model.observe(task_id, a_j, h_j)
         return model
 
-    t_obs, t_rev, t_enc = [], [], []
     for _ in range(repeats):
         model = fresh_elirl()
-        t0 = time.perf_counter()
+        t0 = _stamp()
         model.observe("bench", alpha_h, hess)
-        t1 = time.perf_counter()
+        t1 = _stamp()
         model.observe("bench", alpha_h, hess)
-        t2 = time.perf_counter()
+        t2 = _stamp()
         model.encode(alpha_h, hess)
-        t3 = time.perf_counter()
-        t_obs.append(t1 - t0)
-        t_rev.append(t2 - t1)
-        t_enc.append(t3 - t2)
-    T["elirl_observe"], T["elirl_revisit"], T["elirl_encode"] = t_obs, t_rev, t_enc
+        t3 = _stamp()
+        for key, (a, b) in (("elirl_observe", (t0, t1)), ("elirl_revisit", (t1, t2)),
+                            ("elirl_encode", (t2, t3))):
+            _record(res, key, b[0] - a[0], b[1] - a[1])
     res["info"]["elirl"] = {"k": args.k, "mu": args.mu, "lam": args.lam,
                             "prior_tasks": args.prior_tasks}
 
@@ -363,6 +376,7 @@ def run_peer(peer_python, P_dense, features, reward, horizon, start, repeats, ti
                                           f"{proc.stderr.strip()[-2000:]}"}
         with np.load(dst, allow_pickle=False) as out:
             return {"ok": True, "D": out["D"], "Dcum": out["Dcum"], "pi": out["pi"],
+                    "times": out["times"].tolist(), "cpu_times": out["cpu_times"].tolist(),
                     "times_partition": out["times_partition"].tolist(),
                     "times_occupancy": out["times_occupancy"].tolist(),
                     "versions": json.loads(str(out["versions"]))}
@@ -416,8 +430,14 @@ def render(results, args, command):
         f"({_cpu_model()}), Python {platform.python_version()}, numpy {np.__version__}, "
         f"scipy {scipy.__version__}.")
     add("OPENBLAS_NUM_THREADS=OMP_NUM_THREADS=MKL_NUM_THREADS=1 set by the script before "
-        f"importing numpy; every time is the median of {args.repeats} runs "
-        "(min in the JSON); each size runs in its own worker process.")
+        f"importing numpy; every cell is the median of {args.repeats} runs, wall-clock time "
+        "with the process CPU time in brackets (they differ when other processes share "
+        "the cores); the growth column uses CPU times; targets are judged on wall-clock "
+        "time. Each size runs in its own worker process; raw times with --json.")
+    loads = ", ".join(f"{r['n']}×{r['n']}: {r['loadavg'][0]:.2f} → {r['loadavg'][1]:.2f}"
+                      for r in results if "loadavg" in r)
+    if loads:
+        add(f"1-minute load average at the start → end of each worker: {loads}.")
     add("")
     if args.domain == "objectworld":
         add("Problem: Objectworld (spec 6.1, `elirl_ros.domains.objectworld.objectworld_task`): "
@@ -442,25 +462,28 @@ def render(results, args, command):
                             for r in results]
     if len(results) > 1:
         head.append(f"growth {states[0]}→{states[-1]} (exponent)")
-    head.append(f"target @ {TARGET_STATES}")
+    head.append(f"target @ S={TARGET_STATES}")
     add("| " + " | ".join(head) + " |")
     add("|" + "---|" * len(head))
     for key, label in ROWS:
         meds = [_median(r["times"].get(key, [])) for r in results]
-        row = [label] + [_fmt_time(m) for m in meds]
+        cpus = [_median(r["cpu_times"].get(key, [])) for r in results]
+        row = [label] + [_fmt_time(m) if c is None else f"{_fmt_time(m)} ({_fmt_time(c)})"
+                         for m, c in zip(meds, cpus)]
         if len(results) > 1:
-            if meds[0] and meds[-1]:
-                ratio = meds[-1] / meds[0]
+            if cpus[0] and cpus[-1]:
+                ratio = cpus[-1] / cpus[0]
                 expo = math.log(ratio) / math.log(states[-1] / states[0])
                 row.append(f"×{ratio:.1f} (S^{expo:.2f})")
             else:
                 row.append("—")
         target = TARGETS.get(key)
         if target is not None:
-            at = [m for r, m in zip(results, meds) if r["n_states"] == TARGET_STATES]
             verdict = ""
-            if at and at[0] is not None:
-                verdict = " ✓" if at[0] < target else " ✗ (missed)"
+            for r, m, c in zip(results, meds, cpus):
+                if r["n_states"] == TARGET_STATES and m is not None:
+                    verdict = (f": wall {'✓' if m < target else '✗'}, "
+                               f"CPU {'✓' if c is not None and c < target else '✗'}")
             row.append(f"< {_fmt_time(target)}{verdict}")
         else:
             row.append("")
@@ -477,8 +500,9 @@ def render(results, args, command):
         extra = [""] if len(results) == 1 else ["", ""]
         add("| " + " | ".join([label] + vals + extra) + " |")
 
-    derived("imitation / ours time ratio (finite horizon)",
-            lambda r: _median(r["times"]["fh_imitation"]) / _median(r["times"]["fh_ours"]),
+    derived("imitation / ours, finite-horizon pass (CPU time ratio)",
+            lambda r: (_median(r["cpu_times"]["fh_imitation"])
+                       / _median(r["cpu_times"]["fh_ours"])),
             lambda v: f"{v:.1f}×")
     derived("max abs. difference of D[t] (t < H), ours vs imitation",
             lambda r: r["peer"]["max_abs_diff_D_t"], lambda v: f"{v:.1e}")

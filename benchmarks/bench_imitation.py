@@ -16,7 +16,8 @@ IN.npz holds the finite-horizon problem (keys below); OUT.npz receives
   all H + 1 rows),
 * ``pi`` : ndarray of shape (H, S, A), imitation's soft policy ``pi[t, s, a]``,
 * ``times_partition``, ``times_occupancy`` : ndarray of shape (repeats,),
-  seconds for ``mce_partition_fh`` and for ``mce_occupancy_measures`` given pi,
+  wall seconds for ``mce_partition_fh`` and for ``mce_occupancy_measures``
+  given pi; ``times``, ``cpu_times``: wall and process-CPU seconds of both,
 * ``versions`` : JSON string of the peer environment's package versions.
 
 Keys of IN.npz: ``P`` (S, A, S) dense transition tensor ``P[s, a, s']``,
@@ -81,17 +82,20 @@ def main(argv=None):
         repeats = int(data["repeats"])
     env = tabular_env(P, features, reward, horizon, start)
 
-    t_part, t_occ = [], []
+    t_part, t_occ, t_all, c_all = [], [], [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         _, _, pi = mce_irl.mce_partition_fh(env, reward=reward)
         t1 = time.perf_counter()
         D, Dcum = mce_irl.mce_occupancy_measures(env, reward=reward, pi=pi)
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         t_part.append(t1 - t0)
         t_occ.append(t2 - t1)
+        t_all.append(t2 - t0)
+        c_all.append(c2 - c0)
     np.savez(argv[1], D=D, Dcum=Dcum, pi=pi,
              times_partition=np.asarray(t_part), times_occupancy=np.asarray(t_occ),
+             times=np.asarray(t_all), cpu_times=np.asarray(c_all),
              versions=np.asarray(json.dumps(_versions())))
 
 
