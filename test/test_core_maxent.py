@@ -503,7 +503,8 @@ def test_input_errors():
         MaxEntIRL().fit(P, demos)
     with pytest.raises(ValueError, match="demos is empty"):
         MaxEntIRL().fit(mdp, [])
-    with pytest.raises(ValueError, match=r"theta must have shape \(4,\) \(n_features\); got shape \(2,\)"):
+    with pytest.raises(ValueError,
+                       match=r"theta must have shape \(4,\) \(n_features\); got shape \(2,\)"):
         negative_log_likelihood(mdp, demos, np.zeros(2))
     with pytest.raises(ValueError, match=r"reward must have shape \(9,\)"):
         soft_value_iteration(mdp, np.zeros(4))

@@ -141,9 +141,11 @@ def test_bad_time_raises(small, kwargs, match):
 
 def test_from_triples_errors(small):
     _, F = small
-    with pytest.raises(ValueError, match=r"rows must lie in \[0, n_states\*n_actions\) = \[0, 12\); got row 12"):
+    with pytest.raises(ValueError, match=(r"rows must lie in \[0, n_states\*n_actions\) = "
+                                          r"\[0, 12\); got row 12")):
         TabularMDP.from_triples(6, 2, [12], [0], [1.0], F, discount=0.9)
-    with pytest.raises(ValueError, match=r"cols must lie in \[0, n_states\) = \[0, 6\); got col -1"):
+    with pytest.raises(ValueError,
+                       match=r"cols must lie in \[0, n_states\) = \[0, 6\); got col -1"):
         TabularMDP.from_triples(6, 2, [0], [-1], [1.0], F, discount=0.9)
     with pytest.raises(ValueError, match="same length; got 2, 1 and 1"):
         TabularMDP.from_triples(6, 2, [0, 1], [0], [1.0], F, discount=0.9)
@@ -176,10 +178,13 @@ def test_validate_demos_canonical(small):
 @pytest.mark.parametrize("demos, match", [
     ([], "demos is empty"),
     ([([0], [0]), ([], [])], "demo 1 is empty"),
-    ([([0, 1], [0])], "demo 0: states and actions must have equal lengths; got 2 states and 1 actions"),
-    ([([0], [0]), ([6], [0])], r"demo 1: states\[0\] = 6 is out of range; expected 0 <= state < 6"),
+    ([([0, 1], [0])],
+     "demo 0: states and actions must have equal lengths; got 2 states and 1 actions"),
+    ([([0], [0]), ([6], [0])],
+     r"demo 1: states\[0\] = 6 is out of range; expected 0 <= state < 6"),
     ([([0, -1], [0, 0])], r"demo 0: states\[1\] = -1 is out of range"),
-    ([([0, 1], [0, 3])], r"demo 0: actions\[1\] = 3 is out of range; expected 0 <= action < 3"),
+    ([([0, 1], [0, 3])],
+     r"demo 0: actions\[1\] = 3 is out of range; expected 0 <= action < 3"),
     ([([0.0, 1.0], [0, 0])], "demo 0: states must be integers; got dtype float64"),
     ([([True], [0])], "demo 0: states must be integers; got dtype bool"),
     ([([[0]], [[0]])], r"demo 0: states must be 1-D; got shape \(1, 1\)"),

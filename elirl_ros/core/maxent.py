@@ -57,7 +57,7 @@ from __future__ import annotations
 import math
 import numbers
 import warnings
-from typing import List, NamedTuple, Optional, Sequence, Tuple
+from typing import NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 import scipy.optimize
@@ -66,8 +66,7 @@ import scipy.sparse.linalg as spla
 
 from elirl_ros.core.base import (BaseLearner, ConvergenceWarning, FitError,
                                  TaskFit, project_psd)
-from elirl_ros.core.mdp import (Demo, TabularMDP, policy_transition,
-                                sample_trajectories, validate_demos)
+from elirl_ros.core.mdp import Demo, TabularMDP, sample_trajectories, validate_demos
 
 __all__ = [
     "soft_value_iteration",
@@ -171,13 +170,6 @@ def _bellman(mdp: TabularMDP, r: np.ndarray, V: np.ndarray, scale: float) -> np.
     return r[:, None] + scale * (mdp.P @ V).reshape(mdp.n_states, mdp.n_actions)
 
 
-def _factor(mdp: TabularMDP, pi: np.ndarray, coef: float):
-    """splu of ``I - coef * P_pi`` (CSC), shape (S, S)."""
-    P_pi = policy_transition(mdp, pi)
-    M = sp.identity(mdp.n_states, format="csc") - coef * P_pi.tocsc()
-    return spla.splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A")
-
-
 class _FactorCache:
     """Holds the most recent sparse LU, reused as a preconditioner.
 
@@ -193,21 +185,25 @@ class _FactorCache:
 
 
 _GMRES_MAX_ITER = 12   # Krylov steps before giving up on a stale preconditioner
-_GMRES_REFRESH = 4     # more steps than this: refactor so later solves are cheap
+_GMRES_REFRESH = 8     # more steps than this: refactor so later solves are cheap
 _SOLVE_RTOL = 1e-13
 
 
-def _gmres(matvec, precond, b: np.ndarray, rtol: float):
+def _gmres(matvec, precond, b: np.ndarray, rtol: float, x0=None):
     """Right-preconditioned GMRES (Givens rotations, no restart).
 
-    Solves ``A x = b`` with ``matvec(v) = A v`` and ``precond(v) ~ A^{-1} v``.
+    Solves ``A x = b`` with ``matvec(v) = A v`` and ``precond(v) ~ A^{-1} v``,
+    from the initial guess ``x0 + precond(b - A x0)`` (x0 defaults to 0).
     Returns ``(x, n_iter)``, ``x`` None when the true residual
     ``max|b - A x| <= rtol * max|b|`` is not reached within _GMRES_MAX_ITER steps.
     """
     bnorm = np.max(np.abs(b))
     if bnorm == 0.0:
         return np.zeros_like(b), 0
-    x0 = precond(b)
+    if x0 is None:
+        x0 = precond(b)
+    else:
+        x0 = x0 + precond(b - matvec(x0))
     r = b - matvec(x0)
     if np.max(np.abs(r)) <= rtol * bnorm:
         return x0, 0
@@ -252,53 +248,58 @@ def _gmres(matvec, precond, b: np.ndarray, rtol: float):
 
 
 class _PolicySystem:
-    """The linear system ``I - coef * P_pi`` of one policy, shape (S, S).
+    """The linear system ``M = I - coef * P_pi`` of one policy, shape (S, S).
 
-    ``solve(b, trans)`` solves ``(I - coef P_pi) x = b`` (``trans="N"``) or the
-    transposed system (``"T"``), for b of shape (S,) or (S, k): through GMRES
-    preconditioned by the cache's LU when one exists (vector right-hand
-    sides), else through a fresh sparse LU, which then becomes the cache's.
-    Results are accurate to ~1e-13 relative residual either way.
+    ``solve(b, trans)`` solves ``M x = b`` (``trans="N"``) or ``M^T x = b``
+    (``"T"``), for b of shape (S,) or (S, k): through GMRES preconditioned by
+    the cache's LU when one exists (vector right-hand sides), else through a
+    fresh sparse LU, which then becomes the cache's. Results are accurate to
+    ~1e-13 relative residual either way.
+
+    ``M`` is assembled straight into CSR from the MDP's cached pattern; the
+    LU is that of ``M^T`` (whose CSC arrays are M's CSR arrays), so the
+    ``trans`` flags are swapped when it is applied.
     """
 
     def __init__(self, mdp: TabularMDP, pi: np.ndarray, coef: float,
                  cache: Optional[_FactorCache] = None):
-        self._mdp = mdp
-        self._pi = pi
-        self._coef = coef
+        S = mdp.n_states
+        indptr, indices, entry_pos, diag_pos, entry_row = mdp.policy_pattern()
+        data = np.bincount(entry_pos, weights=mdp.P.data * pi.reshape(-1)[entry_row],
+                           minlength=indices.shape[0])
+        data *= -coef
+        data[diag_pos] += 1.0
+        self._arrays = (data, indices, indptr)
+        self._M = sp.csr_matrix(self._arrays, shape=(S, S))
         self._cache = cache if cache is not None else _FactorCache()
         self._lu = None
-        self._P_pi = policy_transition(mdp, pi)
-        self._P_piT = None
 
     def _own_lu(self):
         if self._lu is None:
-            S = self._mdp.n_states
-            M = sp.identity(S, format="csc") - self._coef * self._P_pi.tocsc()
-            self._lu = spla.splu(M.tocsc(), permc_spec="MMD_AT_PLUS_A")
+            S = self._M.shape[0]
+            MT = sp.csc_matrix(self._arrays, shape=(S, S))     # CSC of M^T
+            self._lu = spla.splu(MT, permc_spec="MMD_AT_PLUS_A")
             self._cache.lu = self._lu
             self._cache.n_factor += 1
         return self._lu
 
-    def solve(self, b: np.ndarray, trans: str = "N") -> np.ndarray:
+    def solve(self, b: np.ndarray, trans: str = "N", x0: Optional[np.ndarray] = None,
+              rtol: float = _SOLVE_RTOL) -> np.ndarray:
+        """Solve with M (``trans="N"``) or M^T (``"T"``); ``x0`` is an initial
+        guess and ``rtol`` the relative residual accepted from GMRES."""
         b = np.asarray(b, dtype=np.float64)
+        lu_trans = "N" if trans == "T" else "T"      # the LUs are of M^T
         pre = self._cache.lu
         if self._lu is None and pre is not None and b.ndim == 1:
-            c = self._coef
-            if trans == "T":
-                if self._P_piT is None:
-                    self._P_piT = self._P_pi.T.tocsr()
-                P = self._P_piT
-            else:
-                P = self._P_pi
-            x, n_iter = _gmres(lambda v: v - c * (P @ v),
-                               lambda v: pre.solve(v, trans=trans), b, _SOLVE_RTOL)
+            M = self._M.T if trans == "T" else self._M
+            x, n_iter = _gmres(M.__matmul__, lambda v: pre.solve(v, trans=lu_trans),
+                               b, rtol, x0)
             self._cache.n_gmres += 1
             if x is not None:
                 if n_iter > _GMRES_REFRESH:
                     self._own_lu()   # stale preconditioner: refresh for later solves
                 return x
-        return self._own_lu().solve(b, trans=trans)
+        return self._own_lu().solve(b, trans=lu_trans)
 
 
 def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
@@ -341,11 +342,20 @@ def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
                              n_sweeps, n_newton)
         # Newton step = soft policy evaluation of pi(V_new):
         # V = (I - gamma P_pi)^{-1} (r + H(pi)), H(pi) = -sum_a pi log pi.
+        # Inexact Newton: the solve need only be as accurate as the quadratic
+        # convergence can use (rho^2); the stopping test above is exact.
         logpi = Q - V_new[:, None]
         pi = np.exp(logpi)
-        entropy = -(pi * logpi).sum(axis=1)
-        V = _PolicySystem(mdp, pi, gamma, cache).solve(r + entropy)
+        b = r + entropy_of(pi, logpi)
+        rho = residual / max(1.0, float(np.max(np.abs(b))))
+        V = _PolicySystem(mdp, pi, gamma, cache).solve(
+            b, x0=V_new, rtol=max(_SOLVE_RTOL, min(1e-6, rho * rho)))
         n_newton += 1
+
+
+def entropy_of(pi: np.ndarray, logpi: np.ndarray) -> np.ndarray:
+    """ndarray of shape (S,): ``-sum_a pi log pi`` given both (0 log 0 = 0)."""
+    return -(pi * logpi).sum(axis=-1)
 
 
 def _solve_finite(mdp: TabularMDP, r: np.ndarray) -> _Solution:
@@ -540,7 +550,7 @@ def discounted_occupancy(mdp: TabularMDP, pi, start=None) -> np.ndarray:
             "(use visitation)")
     pi = _check_pi(mdp, pi)
     start = _check_start(mdp, start)
-    return _factor(mdp, pi, mdp.discount).solve(start, trans="T")
+    return _PolicySystem(mdp, pi, mdp.discount).solve(start, trans="T")
 
 
 def visitation(mdp: TabularMDP, pi, start=None) -> np.ndarray:
@@ -645,7 +655,7 @@ def _covariance_hessian(mdp: TabularMDP, sol: _Solution, G: np.ndarray) -> np.nd
     mu0 = np.full(S, 1.0 / S)
     if not mdp.is_finite_horizon:
         # x = sum_t gamma^t phi(s_t);  D2 = (I - gamma^2 P_pi^T)^{-1} mu0
-        D2 = _factor(mdp, sol.pi, mdp.discount ** 2).solve(mu0, trans="T")
+        D2 = _PolicySystem(mdp, sol.pi, mdp.discount ** 2).solve(mu0, trans="T")
         Ex = mu0 @ G
         FD = F.T * D2
         Exx = FD @ G + (FD @ G).T - FD @ F

@@ -81,6 +81,7 @@ class TabularMDP:
         self._features = _readonly(features)
         self._discount, self._horizon = self._check_time(discount, horizon)
         self._PT = None  # lazily built CSR of P.T, shape (S, S*A)
+        self._pattern = None  # lazily built sparsity pattern of P_pi (+ diagonal)
 
     # ------------------------------------------------------------------ #
     # construction helpers
@@ -271,6 +272,30 @@ class TabularMDP:
         """True when the MDP has a finite horizon (spec 3.2)."""
         return self._horizon is not None
 
+    def policy_pattern(self):
+        """Sparsity pattern of every ``P_pi`` (diagonal included), cached.
+
+        Returns ``(indptr, indices, entry_pos, diag_pos, entry_row)``: CSR
+        arrays of the (S, S) pattern; for each stored entry of :attr:`P`, the
+        position of its (s, s') in that pattern and its row ``s*A + a``; and
+        the position of each diagonal (s, s). With it, ``P_pi``'s data is one
+        ``bincount`` (see :func:`policy_transition`).
+        """
+        if self._pattern is None:
+            S, A = self._n_states, self._n_actions
+            P = self._P
+            entry_row = np.repeat(np.arange(S * A, dtype=np.int64), np.diff(P.indptr))
+            keys = np.concatenate([(entry_row // A) * S + P.indices,
+                                   np.arange(S, dtype=np.int64) * (S + 1)])
+            uniq, inverse = np.unique(keys, return_inverse=True)
+            indptr = np.searchsorted(uniq // S, np.arange(S + 1)).astype(np.int32)
+            indices = (uniq % S).astype(np.int32)
+            nnz = P.nnz
+            self._pattern = tuple(_readonly(a) for a in (
+                indptr, indices, inverse[:nnz].astype(np.int64),
+                inverse[nnz:].astype(np.int64), entry_row))
+        return self._pattern
+
     def transition(self, s: int, a: int) -> np.ndarray:
         """Dense ndarray of shape (S,): ``P(.|s, a)`` (for tests and tools)."""
         return self._P[s * self._n_actions + a].toarray().ravel()
@@ -404,9 +429,10 @@ def policy_transition(mdp: TabularMDP, pi: np.ndarray) -> sp.csr_matrix:
     pi = np.asarray(pi, dtype=np.float64)
     if pi.shape != (S, A):
         raise ValueError(f"pi must have shape ({S}, {A}); got shape {pi.shape}")
-    R = sp.csr_matrix((pi.ravel(), np.arange(S * A), np.arange(0, S * A + 1, A)),
-                      shape=(S, S * A))
-    return (R @ mdp.P).tocsr()
+    indptr, indices, entry_pos, _, entry_row = mdp.policy_pattern()
+    data = np.bincount(entry_pos, weights=mdp.P.data * pi.reshape(-1)[entry_row],
+                       minlength=indices.shape[0])
+    return sp.csr_matrix((data, indices, indptr), shape=(S, S))
 
 
 class _RowSampler:
