@@ -572,3 +572,18 @@ def test_elirl_recovers_shared_structure_better_than_single_task_maxent():
     assert reopt < single - 0.2, results
     assert online < single, results
     assert np.sum(results[:, 2] < results[:, 0]) >= 3, results
+
+
+def test_save_load_without_last_task_state(tmp_path):
+    """A learner lacking the 'state without the last task' (A, b stored in full)."""
+    m = _trained()
+    m._without = None
+    m.save(tmp_path / "kb.npz")
+    loaded = ELIRL.load(tmp_path / "kb.npz")
+    _assert_equal_learners(m, loaded)
+    assert loaded._without is None
+    extra = _tasks(74, 2, 5)
+    for tid, (alpha, H) in zip(("t3", "z"), extra):   # revisit by subtraction, new task
+        m.observe(tid, alpha, H)
+        loaded.observe(tid, alpha, H)
+        _assert_equal_learners(m, loaded)

@@ -28,8 +28,9 @@ when the first task arrives (``d`` taken from it).  With
 
 Revisits (spec 2, "Revisiting a task"): the task's stored contribution is
 removed from ``A`` and ``b``, ``L`` is re-solved with ``T - 1`` tasks (steps
-5-6), the new ``(alpha, H)`` is encoded against that ``L``, added back and ``L``
-re-solved with ``T`` tasks; ``T`` does not grow.  Choices made here:
+5-6, so zero columns are re-drawn from the generator), the new ``(alpha, H)`` is
+encoded against that ``L``, added back and ``L`` re-solved with ``T`` tasks;
+``T`` does not grow.  Choices made here:
 
 * a task that got a one-hot code on arrival (``init_with_first_k`` and arrival
   index < k) keeps that one-hot code on every revisit, so a revisit gives what
@@ -60,7 +61,7 @@ from __future__ import annotations
 import numbers
 import types
 from dataclasses import dataclass
-from typing import Any, Mapping, NamedTuple, Optional, Union
+from typing import Mapping, NamedTuple, Optional, Union
 
 import numpy as np
 import scipy.linalg
@@ -274,42 +275,42 @@ class ELIRL:
     # ------------------------------------------------------------------ state
     @property
     def d(self):
-        """int or None: feature dimension (None before the first task)."""
+        """Feature dimension (int; None before the first task)."""
         return self._d
 
     @property
     def L(self):
-        """ndarray of shape (d, k), read-only; None before the first task."""
+        """Shared basis, ndarray of shape (d, k), read-only; None before the first task."""
         return self._L
 
     @property
     def A(self):
-        """ndarray of shape (d*k, d*k), read-only: sum of (s s^T) kron H; None before."""
+        """Accumulator sum of (s s^T) kron H, ndarray of shape (d*k, d*k), read-only."""
         return self._A
 
     @property
     def b(self):
-        """ndarray of shape (d*k,), read-only: sum of vec(H alpha s^T); None before."""
+        """Accumulator sum of vec(H alpha s^T), ndarray of shape (d*k,), read-only."""
         return self._b
 
     @property
     def L0(self):
-        """ndarray of shape (d, k), read-only: the initial random draw; None before."""
+        """Initial random draw of L, ndarray of shape (d, k), read-only; None before."""
         return self._L0
 
     @property
     def task_ids(self):
-        """tuple: ids of the tasks seen, in arrival order."""
+        """Ids of the tasks seen (tuple), in arrival order."""
         return tuple(self._order)
 
     @property
     def n_tasks(self):
-        """int: T, the number of distinct tasks that have updated ``L``."""
+        """T (int): the number of distinct tasks that have updated ``L``."""
         return len(self._order)
 
     @property
     def update_count(self):
-        """int: version counter, +1 on every observe and every reencode_all."""
+        """Version counter (int): +1 on every observe and every reencode_all."""
         return self._update_count
 
     def __contains__(self, task_id):
@@ -325,11 +326,11 @@ class ELIRL:
                 + (" ..." if len(self._order) > 20 else "")) from None
 
     def code(self, task_id):
-        """Current code ``s_t``, ndarray of shape (k,) (KeyError if unknown)."""
+        """Return the current code ``s_t``, ndarray of shape (k,) (KeyError if unknown)."""
         return self.task(task_id).s
 
     def theta(self, task_id):
-        """Reward parameters ``theta_t = L s_t``, ndarray of shape (d,) (KeyError if unknown)."""
+        """Return ``theta_t = L s_t``, ndarray of shape (d,) (KeyError if unknown)."""
         rec = self.task(task_id)
         return self._L @ rec.s
 
@@ -356,7 +357,7 @@ class ELIRL:
 
     # ---------------------------------------------------------------- algebra
     def _solve(self, A, b, T, rng, d):
-        """Steps 5-6: vec(L) = (A/T + lam I)^{-1} (b/T), then zero columns re-drawn."""
+        """Solve vec(L) = (A/T + lam I)^{-1} (b/T), then re-draw zero columns (steps 5-6)."""
         k = self.k
         M = A / T
         M[np.diag_indices_from(M)] += self.lam
@@ -460,8 +461,7 @@ class ELIRL:
         else:
             s = lasso.encode(alpha, hessian, L, self.mu)
         # ---- accumulate and solve (steps 4-6)
-        A_new = A + np.kron(np.outer(s, s), hessian)
-        b_new = b + np.kron(s, hessian @ alpha)
+        A_new, b_new = _add_contribution(A, b, (s, hessian, alpha))
         L_new = self._solve(A_new, b_new, T_base + 1, rng, d)
         if not np.all(np.isfinite(L_new)):  # pragma: no cover - guarded by validation
             raise FloatingPointError("non-finite basis after the update")
@@ -544,16 +544,20 @@ class ELIRL:
             tasks.append({"task_id": tid, "index": rec.index,
                           "n_observations": rec.n_observations,
                           "meta_scalars": scalars, "meta_arrays": array_keys})
-        if self._L is not None:
-            arrays["L"], arrays["L0"], arrays["A"], arrays["b"] = (
-                self._L, self._L0, self._A, self._b)
         without = None
+        derived = False
         if self._without is not None:
-            arrays["without_A"] = self._without.A
-            arrays["without_b"] = self._without.b
-            arrays["without_L"] = self._without.L
-            without = {"task_id": self._without.task_id,
-                       "rng_state": self._without.rng_state}
+            w = self._without
+            arrays["without_A"], arrays["without_b"], arrays["without_L"] = w.A, w.b, w.L
+            without = {"task_id": w.task_id, "rng_state": w.rng_state}
+            # A and b are the state without the last task plus its contribution;
+            # when that recomputation is bit-exact, store A and b only once.
+            A_re, b_re = _add_contribution(w.A, w.b, self._records[w.task_id])
+            derived = np.array_equal(A_re, self._A) and np.array_equal(b_re, self._b)
+        if self._L is not None:
+            arrays["L"], arrays["L0"] = self._L, self._L0
+            if not derived:
+                arrays["A"], arrays["b"] = self._A, self._b
         header = {
             "format": FORMAT_NAME,
             "version": FORMAT_VERSION,
@@ -564,6 +568,7 @@ class ELIRL:
             "rng_state": self._rng.bit_generator.state,
             "tasks": tasks,
             "without": without,
+            "A_b_derived": derived,
         }
         write_checked_npz(path, header, arrays)
 
@@ -601,14 +606,16 @@ class ELIRL:
         obj._rng.bit_generator.state = header["rng_state"]
         obj._update_count = int(header["update_count"])
         d = header["d"]
+        w = header["without"]
+        if w is not None:
+            obj._without = _Without(w["task_id"], _readonly(arrays["without_A"]),
+                                    _readonly(arrays["without_b"]),
+                                    _readonly(arrays["without_L"]), w["rng_state"])
         if d is not None:
             obj._d = int(d)
             obj._L, obj._L0 = _readonly(arrays["L"]), _readonly(arrays["L0"])
-            obj._A, obj._b = _readonly(arrays["A"]), _readonly(arrays["b"])
-            dk = obj._d * obj.k
-            if (obj._L.shape != (obj._d, obj.k) or obj._A.shape != (dk, dk)
-                    or obj._b.shape != (dk,)):
-                raise ValueError("array shapes disagree with d and k")
+            if not header["A_b_derived"]:
+                obj._A, obj._b = _readonly(arrays["A"]), _readonly(arrays["b"])
         for i, t in enumerate(header["tasks"]):
             meta = {}
             for key, (kind, value) in t["meta_scalars"].items():
@@ -625,12 +632,30 @@ class ELIRL:
                 metadata=_check_metadata(meta))
             obj._records[tid] = rec
             obj._order.append(tid)
-        w = header["without"]
-        if w is not None:
-            obj._without = _Without(w["task_id"], _readonly(arrays["without_A"]),
-                                    _readonly(arrays["without_b"]),
-                                    _readonly(arrays["without_L"]), w["rng_state"])
+        if d is not None:
+            if header["A_b_derived"]:
+                A, b = _add_contribution(obj._without.A, obj._without.b,
+                                         obj._records[obj._without.task_id])
+                obj._A, obj._b = _readonly(A), _readonly(b)
+            dk = obj._d * obj.k
+            if (obj._L.shape != (obj._d, obj.k) or obj._A.shape != (dk, dk)
+                    or obj._b.shape != (dk,)):
+                raise ValueError("array shapes disagree with d and k")
         return obj
+
+
+def _add_contribution(A, b, rec):
+    """Return ``A + (s s^T) kron H`` and ``b + vec(H alpha s^T)`` (spec 2 step 4).
+
+    ``rec`` is a :class:`TaskRecord` (its ``s_basis``) or a tuple
+    ``(s, hessian, alpha)``.  ``vec(H alpha s^T) = s kron (H alpha)``
+    (column-major vec).
+    """
+    if isinstance(rec, TaskRecord):
+        s, hessian, alpha = rec.s_basis, rec.hessian, rec.alpha
+    else:
+        s, hessian, alpha = rec
+    return A + np.kron(np.outer(s, s), hessian), b + np.kron(s, hessian @ alpha)
 
 
 def _replace(rec, **changes):
