@@ -93,10 +93,34 @@ def test_fix_wheel_cmake_main_rewrites_files_under_share(tmp_path):
     assert '/opt/python' not in f.read_text()
 
 
-def test_ci_run_fails_when_no_test_ran():
+def test_ci_run_is_strict_bash():
     text = open(os.path.join(ROOT, '.ci', 'run')).read()
+    assert text.startswith('#!/usr/bin/env bash')
     assert 'set -euo pipefail' in text
     assert 'make test' in text
+
+
+def _ci_run(tmp_path, pytest_args):
+    env = dict(os.environ, PYTEST_ARGS=pytest_args,
+               ELIRL_CI_JUNIT=str(tmp_path / 'junit.xml'))
+    return subprocess.run(['bash', os.path.join(ROOT, '.ci', 'run')], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.parametrize('pytest_args, ok, expect', [
+    ('-k test_fix_wheel_cmake_rewrites_build_machine_paths_idempotently',
+     True, '.ci/run: 1 tests ran'),
+    ('-k no_test_is_named_like_this_zzz', False, 'FAILED'),
+    ('-k test_package_xml_is_well_formed --deselect test/test_lint.py', False, 'FAILED'),
+], ids=['one-test-passes', 'none-collected-fails', 'all-deselected-fails'])
+def test_ci_run_exit_code(tmp_path, pytest_args, ok, expect):
+    # runs inside the dev env only: outside it, .ci/run would first build .venv
+    ros_helpers.require_ros()
+    out = _ci_run(tmp_path, pytest_args)
+    assert (out.returncode == 0) == ok, out.stdout[-3000:] + out.stderr[-3000:]
+    assert expect in out.stdout + out.stderr
 
 
 def test_test_isolation_environment_is_set():
