@@ -164,3 +164,16 @@ def test_elirl_msgs_imports_in_a_fresh_interpreter():
                          cwd='/')
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == 'Demonstration'
+
+
+def test_env_sh_is_idempotent_and_safe_under_set_eu():
+    script = ('set -eu; source tools/env.sh; a="$PATH|$PYTHONPATH|$LD_LIBRARY_PATH|'
+              '$AMENT_PREFIX_PATH"; source tools/env.sh; '
+              'b="$PATH|$PYTHONPATH|$LD_LIBRARY_PATH|$AMENT_PREFIX_PATH"; '
+              '[ "$a" = "$b" ] && echo "$AMENT_PREFIX_PATH"')
+    out = subprocess.run(['bash', '-c', script], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    prefixes = out.stdout.strip().split(':')
+    assert prefixes[:3] == [os.path.join(ROOT, p) for p in
+                            ('install/elirl_ros', 'install/elirl_msgs', '.venv')]
