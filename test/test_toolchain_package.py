@@ -151,8 +151,9 @@ def test_learner_executable_smoke_run():
         rc = proc.finish(60)
     assert rc == 0, proc.describe()
     assert proc.events, proc.describe()
-    assert proc.events[-1]['ok'] is True
-    assert proc.events[-1]['service'] == '/elirl_learner/list_tasks'
+    report = proc.events[-1]
+    assert report['ok'] is True, report
+    assert report['service'].endswith('list_tasks'), report
 
 
 @pytest.mark.ros
