@@ -556,3 +556,80 @@ def test_task_fit_validation():
     with pytest.raises(ValueError, match="n_demos must be >= 1; got 0"):
         TaskFit(alpha=np.zeros(2), hessian=np.eye(2), n_demos=0, nll=0, iterations=0,
                 converged=True)
+
+
+# ---------------------------------------------------------------------- #
+# the linear-solver internals (GMRES with a reused LU, LU fallback)
+def test_policy_system_solves_accurately_with_stale_or_no_preconditioner():
+    mdp, P, _, theta, rng = make_task(22, S=30, A=4, discount=0.99)
+    S, A = 30, 4
+    uniform = np.full((S, A), 1 / A)
+    greedy = np.eye(A)[rng.integers(0, A, size=S)]
+    cache = maxent._FactorCache()
+    maxent._PolicySystem(mdp, uniform, 0.99, cache).solve(np.ones(S))    # factors
+    assert cache.n_factor == 1 and cache.lu is not None
+    b = rng.normal(size=S)
+    M = np.eye(S) - 0.99 * np.einsum("sa,sat->st", greedy, P)
+    for trans, Mt in (("N", M), ("T", M.T)):
+        system = maxent._PolicySystem(mdp, greedy, 0.99, cache)
+        x = system.solve(b, trans=trans)
+        assert np.max(np.abs(Mt @ x - b)) <= 1e-12 * np.max(np.abs(b))
+        X = system.solve(np.c_[b, 2 * b], trans=trans)                  # matrix rhs: LU
+        np.testing.assert_allclose(X[:, 1], 2 * X[:, 0], rtol=1e-10)
+        np.testing.assert_allclose(X[:, 0], x, rtol=1e-9, atol=1e-12)
+    assert cache.n_gmres >= 1
+
+
+def test_gmres_reports_failure_and_success():
+    rng = np.random.default_rng(23)
+    n = 60
+    A = np.eye(n) + np.diag(rng.uniform(1, 1e4, size=n))     # ill-conditioned for no precond
+    A[0, 1] = 5.0
+    b = rng.normal(size=n)
+    x, k = maxent._gmres(lambda v: A @ v, lambda v: v, b, 1e-13)
+    assert x is None and k == maxent._GMRES_MAX_ITER
+    inv = np.linalg.inv(A)
+    x, k = maxent._gmres(lambda v: A @ v, lambda v: inv @ v, b, 1e-13)
+    assert k == 0 and np.max(np.abs(A @ x - b)) <= 1e-13 * np.max(np.abs(b))
+    approx = np.linalg.inv(A + 1e-3 * np.diag(np.diag(A)))
+    x, k = maxent._gmres(lambda v: A @ v, lambda v: approx @ v, b, 1e-13, x0=np.zeros(n))
+    assert 0 < k <= maxent._GMRES_MAX_ITER and np.max(np.abs(A @ x - b)) <= 1e-13 * np.abs(b).max()
+
+
+def grid_task(n=10, d=12, seed=24):
+    """An n x n slip grid (stay/up/right/down/left, 0.7 intended), random binary features."""
+    rng = np.random.default_rng(seed)
+    S, A = n * n, 5
+    moves = [(0, 0), (1, 0), (0, 1), (-1, 0), (0, -1)]
+    rows, cols, probs = [], [], []
+    for s in range(S):
+        x, y = divmod(s, n)
+        for a in range(A):
+            for b, (dx, dy) in enumerate(moves):
+                t = min(max(x + dx, 0), n - 1) * n + min(max(y + dy, 0), n - 1)
+                rows.append(s * A + a)
+                cols.append(t)
+                probs.append(0.7 if a == b else 0.075)
+    F = np.c_[(rng.random((S, d - 1)) < 0.2).astype(float), np.ones(S)]
+    mdp = TabularMDP.from_triples(S, A, rows, cols, probs, F, discount=0.9)
+    theta = np.r_[rng.normal(size=d - 1) * 2, 0.0]
+    demos = sample_demos(mdp, soft_policy(mdp, theta), 16, 12, rng)
+    return mdp, demos, theta, rng
+
+
+def test_grid_fit_and_directional_hessian_check():
+    mdp, demos, theta, rng = grid_task()
+    fit = MaxEntIRL().fit(mdp, demos)
+    assert fit.converged and np.all(np.isfinite(fit.alpha))
+    # directional finite differences of the gradient at alpha, 3 random directions
+    H = hessian_at(mdp, demos, fit.alpha, "exact", vi_tol=TIGHT, project=False) * len(demos)
+    for _ in range(3):
+        u = rng.normal(size=mdp.n_features)
+        u /= np.linalg.norm(u)
+        eps = 1e-5
+        gp = negative_log_likelihood(mdp, demos, fit.alpha + eps * u, vi_tol=TIGHT)[1]
+        gm = negative_log_likelihood(mdp, demos, fit.alpha - eps * u, vi_tol=TIGHT)[1]
+        assert rel_err(H @ u, (gp - gm) / (2 * eps)) < 1e-5
+    # the optimum is a stationary point of J = NLL + l2/2 |alpha|^2
+    _, g = negative_log_likelihood(mdp, demos, fit.alpha)
+    assert np.max(np.abs(g + 1e-2 * fit.alpha)) == pytest.approx(fit.grad_norm, rel=1e-6)

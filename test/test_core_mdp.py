@@ -29,7 +29,8 @@ def test_dense_and_sparse_construction_agree(small):
     dense = TabularMDP(P, F, discount=0.9)
     sparse = TabularMDP(sp.csr_matrix(P.reshape(S * A, S)), F, discount=0.9)
     flat = TabularMDP(P.reshape(S * A, S), F, discount=0.9)
-    for mdp in (dense, sparse, flat):
+    coo = TabularMDP(sp.coo_array(P.reshape(S * A, S)), F, discount=0.9)
+    for mdp in (dense, sparse, flat, coo):
         assert mdp.n_states == S and mdp.n_actions == A and mdp.n_features == F.shape[1]
         assert sp.isspmatrix_csr(mdp.P) and mdp.P.shape == (S * A, S)
         np.testing.assert_allclose(mdp.P.toarray(), P.reshape(S * A, S), rtol=0, atol=0)
