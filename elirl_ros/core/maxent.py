@@ -9,7 +9,10 @@ Discounted MDPs (spec 3.1)
     ``V[s] = logsumexp_a Q[s, a]``, ``pi[s, a] = exp(Q[s, a] - V[s])``.
     We run sweeps from ``V = 0`` and finish with soft policy-iteration
     (Newton) steps ``V <- (I - gamma P_pi)^{-1} (r + entropy(pi))``, so the
-    fixed point is met to ~1e-12 and the analytic gradient is exact.
+    fixed point is met to ~1e-12 and the analytic gradient is exact.  The
+    sparse systems ``I - gamma P_pi`` are solved by GMRES preconditioned with
+    the LU of a recent policy's system (re-factorised when GMRES needs more
+    than a few steps); during a fit each evaluation warm-starts from the last.
     NLL ``= -sum_i log pi(a_i|s_i)`` over all demonstration steps (not divided
     by n), gradient ``F^T D - mu_E`` with ``D = D0 + gamma P_pi^T D``,
     ``D0[s] = #visits(s) - gamma sum_i P(s|s_i, a_i)``.
@@ -346,14 +349,14 @@ def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
         # convergence can use (rho^2); the stopping test above is exact.
         logpi = Q - V_new[:, None]
         pi = np.exp(logpi)
-        b = r + entropy_of(pi, logpi)
+        b = r + _entropy(pi, logpi)
         rho = residual / max(1.0, float(np.max(np.abs(b))))
         V = _PolicySystem(mdp, pi, gamma, cache).solve(
             b, x0=V_new, rtol=max(_SOLVE_RTOL, min(1e-6, rho * rho)))
         n_newton += 1
 
 
-def entropy_of(pi: np.ndarray, logpi: np.ndarray) -> np.ndarray:
+def _entropy(pi: np.ndarray, logpi: np.ndarray) -> np.ndarray:
     """ndarray of shape (S,): ``-sum_a pi log pi`` given both (0 log 0 = 0)."""
     return -(pi * logpi).sum(axis=-1)
 
