@@ -187,3 +187,9 @@ def test_psd_sqrt():
     M = psd_sqrt(H)
     np.testing.assert_allclose(M @ M, H, atol=1e-12)
     np.testing.assert_array_equal(M, M.T)
+
+
+def test_check_psd_can_be_skipped_for_projected_input():
+    rng = np.random.default_rng(7)
+    alpha, H, L = _problem(rng, 6, 3, 6)
+    assert np.array_equal(encode(alpha, H, L, 0.1), encode(alpha, H, L, 0.1, check_psd=False))

@@ -361,7 +361,7 @@ class ELIRL:
         k = self.k
         M = A / T
         M[np.diag_indices_from(M)] += self.lam
-        factor = scipy.linalg.cho_factor(M, lower=False, check_finite=False)
+        factor = scipy.linalg.cho_factor(M, lower=False, overwrite_a=True, check_finite=False)
         vec_L = scipy.linalg.cho_solve(factor, b / T, check_finite=False)
         L = vec_L.reshape((d, k), order="F").copy()
         for j in range(k):
@@ -391,7 +391,7 @@ class ELIRL:
         if self._L is None:
             raise ValueError("no task observed yet: the basis L is not initialised")
         alpha, hessian = self._check_pair(alpha, hessian)
-        return lasso.encode(alpha, hessian, self._L, self.mu)
+        return lasso.encode(alpha, hessian, self._L, self.mu, check_psd=False)
 
     def observe(self, task_id, alpha, hessian, metadata=None):
         """Add a task, or revisit one, and update ``L`` (spec 2 steps 2-6).
@@ -459,7 +459,7 @@ class ELIRL:
             s = np.zeros(k)
             s[index] = 1.0
         else:
-            s = lasso.encode(alpha, hessian, L, self.mu)
+            s = lasso.encode(alpha, hessian, L, self.mu, check_psd=False)
         # ---- accumulate and solve (steps 4-6)
         A_new, b_new = _add_contribution(A, b, (s, hessian, alpha))
         L_new = self._solve(A_new, b_new, T_base + 1, rng, d)
@@ -504,7 +504,7 @@ class ELIRL:
         """
         if self._L is None:
             return {}
-        new = {tid: lasso.encode(rec.alpha, rec.hessian, self._L, self.mu)
+        new = {tid: lasso.encode(rec.alpha, rec.hessian, self._L, self.mu, check_psd=False)
                for tid, rec in self._records.items()}
         for tid, s in new.items():
             self._records[tid] = _replace(self._records[tid], s=_readonly(s))

@@ -314,7 +314,7 @@ def _polish(Q, c, mu, s):
     return out
 
 
-def encode(alpha, hessian, L, mu):
+def encode(alpha, hessian, L, mu, *, check_psd=True):
     """Sparse code of one task against the basis ``L`` (spec 2.3).
 
     ``s = argmin_s (alpha - L s)^T H (alpha - L s) + mu ||s||_1``.
@@ -332,6 +332,9 @@ def encode(alpha, hessian, L, mu):
     mu : float >= 0
         Weight of the L1 penalty; ``mu = 0`` gives the minimum-norm least
         squares code.
+    check_psd : bool, default True
+        Verify that ``hessian`` is PSD (one eigen-decomposition); callers that
+        projected it already (ELIRL) may skip this.
 
     Returns
     -------
@@ -345,7 +348,8 @@ def encode(alpha, hessian, L, mu):
         On shape mismatch, non-finite input, ``mu < 0`` or a non-PSD ``hessian``.
     """
     alpha, hessian, L, mu = _validate(alpha, hessian, L, mu)
-    _check_psd(hessian)
+    if check_psd:
+        _check_psd(hessian)
     if mu == 0.0:
         M = psd_sqrt(hessian)
         return np.linalg.lstsq(M @ L, M @ alpha, rcond=None)[0]
