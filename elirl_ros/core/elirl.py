@@ -119,6 +119,13 @@ def _readonly(arr):
     return arr
 
 
+def _freeze(arr):
+    """Mark a fresh float64 array that nobody else holds as read-only (no copy)."""
+    assert arr.dtype == np.float64
+    arr.flags.writeable = False
+    return arr
+
+
 @dataclass(frozen=True)
 class TaskRecord:
     """What ELIRL stores about one task (all arrays read-only).
@@ -429,10 +436,9 @@ class ELIRL:
         L0 = self._L0
         # ---- the state without this task
         if self._L is None:
-            L = rng.standard_normal((d, k))
-            L0 = _readonly(L)
-            A = np.zeros((d * k, d * k))
-            b = np.zeros(d * k)
+            L = L0 = _freeze(rng.standard_normal((d, k)))
+            A = _freeze(np.zeros((d * k, d * k)))
+            b = _freeze(np.zeros(d * k))
             T_base = 0
         elif old is None:
             A, b, L, T_base = self._A, self._b, self._L, self.n_tasks
@@ -443,16 +449,16 @@ class ELIRL:
         else:
             T_base = self.n_tasks - 1
             if T_base == 0:
-                A = np.zeros((d * k, d * k))
-                b = np.zeros(d * k)
+                A = _freeze(np.zeros((d * k, d * k)))
+                b = _freeze(np.zeros(d * k))
                 L = self._L0
             else:
                 s_o, H_o = old.s_basis, old.hessian
-                A = self._A - np.kron(np.outer(s_o, s_o), H_o)
-                b = self._b - np.kron(s_o, H_o @ old.alpha)
-                L = self._solve(A, b, T_base, rng, d)
+                A = _freeze(self._A - np.kron(np.outer(s_o, s_o), H_o))
+                b = _freeze(self._b - np.kron(s_o, H_o @ old.alpha))
+                L = _freeze(self._solve(A, b, T_base, rng, d))
         without = _Without(task_id, _readonly(A), _readonly(b), _readonly(L),
-                           rng.bit_generator.state)
+                           rng.bit_generator.state)   # no copies: fresh or frozen
         # ---- encode (step 3, or one-hot initialisation)
         index = old.index if old is not None else len(self._order)
         if self.init_with_first_k and index < k:
@@ -478,9 +484,9 @@ class ELIRL:
             self._order.append(task_id)
         self._d = d
         self._L0 = L0
-        self._L = _readonly(L_new)
-        self._A = _readonly(A_new)
-        self._b = _readonly(b_new)
+        self._L = _freeze(L_new)
+        self._A = _freeze(A_new)
+        self._b = _freeze(b_new)
         self._rng = rng
         self._without = without
         self._update_count += 1
