@@ -587,3 +587,25 @@ def test_save_load_without_last_task_state(tmp_path):
         m.observe(tid, alpha, H)
         loaded.observe(tid, alpha, H)
         _assert_equal_learners(m, loaded)
+
+
+@pytest.mark.parametrize("init_with_first_k", [True, False])
+def test_random_revisit_sequences_keep_the_accumulator_invariant(init_with_first_k):
+    """After any mix of new tasks and revisits, A and b equal the sum over records."""
+    d, k, lam = 4, 3, 0.05
+    rng = np.random.default_rng(80)
+    m = ELIRL(k, 0.02, lam, seed=3, init_with_first_k=init_with_first_k)
+    for _ in range(40):
+        tid = int(rng.integers(0, 8))
+        m.observe(tid, *_task(rng, d, rank=int(rng.integers(1, d + 1))))
+        if rng.random() < 0.1:
+            m.reencode_all()
+    recs = [m.task(t) for t in m.task_ids]
+    A = sum(_contribution(r.s_basis, r.hessian, r.alpha)[0] for r in recs)
+    b = sum(_contribution(r.s_basis, r.hessian, r.alpha)[1] for r in recs)
+    np.testing.assert_allclose(m.A, A, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(m.b, b, rtol=1e-10, atol=1e-10)
+    L = _direct_solve(A, b, m.n_tasks, lam, d, k)
+    np.testing.assert_allclose(m.L, L, rtol=1e-8, atol=1e-10)
+    assert m.n_tasks == len(set(m.task_ids)) <= 8
+    assert sum(r.n_observations for r in recs) == 40
