@@ -1,0 +1,169 @@
+"""Tests of the spec 6.6 protocol pieces (elirl_ros.experiments.protocol/evaluation/report)."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from elirl_ros.core.elirl import ELIRL
+from elirl_ros.domains.objectworld import objectworld_tasks
+from elirl_ros.eval import expected_value_difference
+from elirl_ros.experiments.evaluation import TaskEvaluator, batched_policies
+from elirl_ros.experiments.protocol import (ExperimentConfig, Variant, evaluate_tasks,
+                                            fit_tasks, hessians_for, mean_se, run_experiment,
+                                            run_ordering)
+from elirl_ros.experiments.report import render_markdown, write_report
+
+
+@pytest.fixture(scope="module")
+def tiny_tasks():
+    return objectworld_tasks(5, size=5, n_outer=2, n_inner=1, n_demos=2, demo_len=8, seed=4)
+
+
+@pytest.fixture(scope="module")
+def tiny_fits(tiny_tasks):
+    fits = fit_tasks(tiny_tasks, l2=1e-2, maxent_kwargs={"tol": 1e-6})
+    hessians_for(tiny_tasks, fits, "covariance")
+    hessians_for(tiny_tasks, fits, "identity")
+    return fits
+
+
+@pytest.mark.parametrize("policy", ["soft", "greedy"])
+def test_task_evaluator_equals_expected_value_difference(tiny_tasks, policy):
+    task = tiny_tasks[0]
+    d = task.mdp.n_features
+    rng = np.random.default_rng(0)
+    thetas = np.vstack([np.zeros(d), 2.5 * task.theta_true, task.theta_true,
+                        rng.normal(size=(4, d))])
+    ev = TaskEvaluator(task.mdp, task.theta_true)
+    got = ev.evd(thetas, policy)
+    ref = np.array([expected_value_difference(task.mdp, task.theta_true, th, policy)
+                    for th in thetas])
+    np.testing.assert_allclose(got, ref, rtol=1e-8, atol=1e-8)
+    assert got[2] == pytest.approx(0.0, abs=1e-8)
+
+
+def test_batched_policies_errors(tiny_tasks):
+    mdp = tiny_tasks[0].mdp
+    with pytest.raises(ValueError, match="policy must be 'soft' or 'greedy'; got policy='hard'"):
+        batched_policies(mdp, np.zeros((mdp.n_states, 1)), "hard")
+    with pytest.raises(ValueError, match=r"rewards must have shape \(25, R\)"):
+        batched_policies(mdp, np.zeros(mdp.n_states), "soft")
+    with pytest.raises(ValueError, match="theta_true must have shape"):
+        TaskEvaluator(mdp, np.zeros(3))
+
+
+def test_evaluate_tasks_dedupes_and_matches_direct(tiny_tasks):
+    evs = [TaskEvaluator(t.mdp, t.theta_true) for t in tiny_tasks[:2]]
+    d = tiny_tasks[0].mdp.n_features
+    rng = np.random.default_rng(1)
+    thetas = rng.normal(size=(3, 2, d))
+    thetas[2] = thetas[0]                           # duplicates are evaluated once
+    out = evaluate_tasks(evs, thetas, ("soft",))["soft"]
+    assert out.shape == (3, 2)
+    for i in range(3):
+        for t in range(2):
+            assert out[i, t] == pytest.approx(evs[t].evd(thetas[i, t][None])[0], abs=1e-10)
+    np.testing.assert_array_equal(out[2], out[0])
+
+
+def test_run_ordering_checkpoints_equal_independent_runs(tiny_fits):
+    order = np.array([3, 0, 4, 1, 2])
+    variant = Variant("v", k=2, mu=1e-2, lam=1e-2, hessian="covariance")
+    run = run_ordering(tiny_fits, order, variant, [2, 5], seed=9)
+    for c, n in enumerate([2, 5]):
+        model = ELIRL(2, 1e-2, 1e-2, seed=9)
+        for t in order[:n]:
+            model.observe(f"t{t}", tiny_fits[t].alpha, tiny_fits[t].hessians["covariance"])
+        for t in range(5):
+            s = model.encode(tiny_fits[t].alpha, tiny_fits[t].hessians["covariance"])
+            np.testing.assert_allclose(run["theta_reopt"][c, t], model.L @ s, atol=1e-12)
+            if t in order[:n]:
+                np.testing.assert_allclose(run["theta_elirl"][c, t], model.theta(f"t{t}"),
+                                           atol=1e-12)
+            else:      # untrained tasks are only encoded
+                np.testing.assert_array_equal(run["theta_elirl"][c, t], run["theta_reopt"][c, t])
+        assert run["trained"][c].sum() == n
+    assert np.all(np.isfinite(run["observe_seconds"]))
+    # theta right after learning: the first task's theta after one observe.
+    model = ELIRL(2, 1e-2, 1e-2, seed=9)
+    model.observe("t3", tiny_fits[3].alpha, tiny_fits[3].hessians["covariance"])
+    np.testing.assert_allclose(run["theta_learned"][3], model.theta("t3"), atol=1e-12)
+
+
+def test_run_ordering_bad_checkpoints(tiny_fits):
+    with pytest.raises(ValueError, match="checkpoints must be increasing"):
+        run_ordering(tiny_fits, np.arange(5), Variant("v", 2, 1.0, 1e-2, "identity"), [3, 2],
+                     seed=0)
+
+
+def test_mean_se():
+    assert mean_se([1.0, 3.0]) == (2.0, pytest.approx(1.0))
+    assert mean_se([4.0]) == (4.0, 0.0)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(domain="gridworld"), "domain must be one of"),
+    (dict(n_tasks=0), "n_tasks must be an int >= 1; got n_tasks=0"),
+    (dict(n_orderings=0), "n_orderings must be an int >= 1"),
+    (dict(fractions=(0.5, 0.3)), "fractions must be strictly increasing"),
+    (dict(fractions=(0.0, 1.0)), "fractions must be strictly increasing values in"),
+    (dict(variants=()), "variants must be a non-empty tuple of Variant"),
+    (dict(variants=(Variant("a", 2, 1.0, 1.0), Variant("a", 3, 1.0, 1.0))),
+     "variant names must be unique"),
+    (dict(policies=("soft", "hard")), "policies must be a non-empty subset"),
+    (dict(l2=-1.0), "l2 must be finite and >= 0; got l2=-1.0"),
+])
+def test_config_errors(kwargs, match):
+    base = dict(name="x", domain="objectworld", n_tasks=3, domain_kwargs={},
+                variants=(Variant("a", 2, 1.0, 1e-2),))
+    base.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        ExperimentConfig(**base)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(k=0), "k must be an int >= 1; got k=0"),
+    (dict(mu=-1.0), "mu must be finite and >= 0; got mu=-1.0"),
+    (dict(lam=0.0), "lam must be finite and > 0; got lam=0.0"),
+    (dict(hessian="fisher"), "hessian must be one of"),
+    (dict(name=""), "variant name must be a non-empty str"),
+])
+def test_variant_errors(kwargs, match):
+    base = dict(name="a", k=2, mu=1.0, lam=1e-2)
+    base.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        Variant(**base)
+
+
+def test_run_experiment_and_report(tmp_path):
+    config = ExperimentConfig(
+        name="tiny", domain="objectworld", n_tasks=4,
+        domain_kwargs=dict(size=4, n_outer=2, n_inner=1, n_demos=2, demo_len=6),
+        variants=(Variant("a", k=2, mu=1e-2, lam=1e-2, hessian="covariance"),),
+        n_orderings=2, fractions=(0.5, 1.0), maxent_kwargs={"tol": 1e-5})
+    summary, raw = run_experiment(config)
+    summary2, _ = run_experiment(config)
+    assert summary["variants"]["a"]["evd"] == summary2["variants"]["a"]["evd"]   # seeded
+    table = summary["variants"]["a"]["evd"]["train"]["soft"]["elirl_reopt"]
+    assert set(table) == {"0.5", "1"}
+    assert table["0.5"]["n_trained"] == 2
+    assert raw["evd/train/soft/a/elirl"].shape == (2, 2, 4)
+    assert "elirl_reopt" in summary["variants"]["a"]["reverse_transfer"]
+    out = tmp_path / "rep"
+    paths = write_report(summary, raw, str(out), "python -m elirl_ros.experiments tiny")
+    for name in ("report.md", "summary.json", "raw.npz", "evd_train_soft.png",
+                 "evd_transfer_greedy.png", "reverse_transfer.png"):
+        assert os.path.exists(out / name), name
+    assert len(paths) == 8
+    text = (out / "report.md").read_text()
+    assert "python -m elirl_ros.experiments tiny" in text and "ELIRL re-optimised [a]" in text
+    loaded = json.loads((out / "summary.json").read_text())
+    assert loaded["variants"]["a"]["evd"]["train"]["soft"]["elirl"]["1"]["mean"] == \
+        pytest.approx(summary["variants"]["a"]["evd"]["train"]["soft"]["elirl"]["1"]["mean"])
+    with np.load(out / "raw.npz") as z:
+        assert "evd__train__soft__a__elirl" in z.files
+    with pytest.raises(FileExistsError, match="refusing to overwrite"):
+        write_report(summary, raw, str(out), "again")
+    assert "REDUCED" in render_markdown(dict(summary, label="REDUCED RUN: x"), "cmd")
