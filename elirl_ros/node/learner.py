@@ -1,81 +1,680 @@
-"""Lifelong IRL learner node (PLACEHOLDER: smoke entry point only).
+"""The lifelong IRL learner node ``elirl_learner`` (``ros2 run elirl_ros learner``).
 
-The real learner node replaces this module's body; ``main()`` stays the console
-entry point (``ros2 run elirl_ros learner``). For now the node only proves that
-the package installs and that rclpy, elirl_msgs and DDS work: it advertises the
-``~/list_tasks`` service (elirl_msgs/srv/ListTasks, answering with no tasks),
-latches an empty elirl_msgs/KnowledgeBase on ``knowledge_base`` and, with
-``--smoke``, calls its own service once, prints what it did as one JSON line on
-stdout and exits.
+A thin rclpy adapter over :class:`elirl_ros.engine.LearnerEngine`, which holds
+all of ELIRL's online loop (spec 2): messages are converted at the edge
+(:mod:`elirl_ros.node.convert`) and handed to the engine in arrival order.
+
+Interfaces (relative names, so namespaces and remapping work; QoS from
+:mod:`elirl_ros.node.qos`)
+---------------------------------------------------------------------------
+Subscriptions
+    ``tasks`` (elirl_msgs/TaskDescription; reliable, transient_local, 1000),
+    ``demonstrations`` (elirl_msgs/Demonstration; reliable, volatile, 1000).
+Publications
+    ``task_rewards`` (elirl_msgs/TaskReward; reliable, transient_local, 1000):
+    after every update of L, EVERY task's reward (theta_t = L s_t changes for all
+    tasks), the refit tasks first, each with the new ``version``; so the last
+    ``num_tasks`` samples latch every task's current estimate.
+    ``knowledge_base`` (elirl_msgs/KnowledgeBase; latched, depth 1): after every
+    update. ``/diagnostics`` (diagnostic_msgs/DiagnosticArray): every
+    ``diagnostics_period`` seconds and right after a batch with a reject or a
+    failed fit (level WARN after a reject, ERROR after a failed fit).
+Services
+    ``get_task_reward`` (elirl_msgs/GetTaskReward), ``list_tasks``
+    (elirl_msgs/ListTasks), ``reoptimize`` (std_srvs/Trigger: re-encode every
+    task against the current L -- "ELIRL re-optimised" -- and republish),
+    ``save_knowledge_base`` (std_srvs/Trigger).
+
+Threading
+---------
+Subscription callbacks only append the message to a queue. One worker thread
+owns the engine: it takes EVERYTHING queued, submits it in arrival order and
+runs one ``engine.step()`` (so demonstrations that arrived while a fit ran are
+coalesced into the next fit of their task: the engine's determinism rule, see
+:mod:`elirl_ros.engine`), publishes, and then replaces an immutable
+:class:`Snapshot`. Queries (``get_task_reward``, ``list_tasks``, diagnostics)
+read the current snapshot and never wait for a fit. ``reoptimize`` and
+``save_knowledge_base`` are queued behind the messages received before them
+and answered when the worker has run them (their callback group is separate,
+so they never block the queries).
+
+Bit-identical replay: a sender that waits, after each demonstration, for the
+``task_rewards`` sample of that task with the new ``num_demonstrations`` (or
+for a /diagnostics reject report) never makes the learner coalesce, and the
+learner then computes exactly what ``python -m elirl_ros.bag learn`` computes.
+
+Parameters are listed in :data:`PARAMETERS` (also ``config/learner.yaml``);
+learning parameters are read-only (they are fixed for a knowledge base).
 """
 
 import argparse
-import json
+import array
+import collections
+import math
 import sys
+import threading
+import time
+from typing import Any, Dict, NamedTuple, Optional, Tuple
 
+import numpy as np
+
+from elirl_ros.engine import REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine
+from elirl_ros.node import qos
+from elirl_ros.convert import (demo_from_msg, fill_knowledge_base, fill_task_reward,
+                               task_spec_from_msg)
+
+NODE_NAME = 'elirl_learner'
+HESSIANS = ('exact', 'covariance', 'sampled', 'identity')
+
+#: Node-level reject reasons (the engine's are in ``elirl_ros.engine.REJECT_REASONS``).
+NODE_REJECT_REASONS = (
+    'malformed_message',   # the message could not be converted to an engine record
+    'queue_overflow',      # more than max_queued_messages waiting for the worker
+)
+
+
+class _Param(NamedTuple):
+    default: Any
+    description: str
+    lo: Optional[float] = None      # inclusive bounds (a FloatingPoint/IntegerRange)
+    hi: Optional[float] = None
+    read_only: bool = True
+    check: Optional[Any] = None     # extra check: value -> error text or None
+    constraints: str = ''
+
+
+def _positive(v):
+    return None if v > 0 else 'must be > 0'
+
+
+def _hessian(v):
+    return None if v in HESSIANS else f'must be one of {list(HESSIANS)}'
+
+
+#: Every parameter: name -> (default, description, range, read_only, check).
+#: Engine parameters keep EngineConfig's names so that the same YAML file also
+#: configures ``python -m elirl_ros.bag learn --config config/learner.yaml``.
+PARAMETERS: Dict[str, _Param] = {
+    'k': _Param(5, 'ELIRL latent dimension: columns of the shared basis L (spec 1)', 1, 10000),
+    'mu': _Param(1.0, 'lasso weight on each task code s_t (spec 1)', 0.0, 1e9),
+    'lam': _Param(1e-2, 'ridge weight on L (spec 1); > 0', 0.0, 1e9, check=_positive),
+    'seed': _Param(0, 'seed of ELIRL generator (L initialisation, column re-draws)',
+                   0, 2**31 - 1),
+    'init_with_first_k': _Param(True, 'one-hot codes for the first k tasks (spec 2, orig)'),
+    'hessian': _Param('exact', 'base-learner Hessian (spec 3.3): exact, covariance, sampled '
+                               'or identity', check=_hessian,
+                      constraints='one of exact, covariance, sampled, identity'),
+    'l2': _Param(1e-2, 'MaxEnt IRL L2 prior weight', 0.0, 1e9),
+    'tol': _Param(1e-9, 'MaxEnt IRL relative tolerance; > 0', 0.0, 1.0, check=_positive),
+    'max_iter': _Param(500, 'MaxEnt IRL L-BFGS iteration cap', 1, 10**7),
+    'vi_tol': _Param(0.0, 'soft value-iteration tolerance; 0 = the base learner default',
+                     0.0, 1.0),
+    'n_sampled': _Param(0, "rollouts for hessian='sampled'; 0 = the base learner default",
+                        0, 10**7),
+    'warm_start': _Param(True, "start each refit from the task's previous alpha"),
+    'max_buffered_demos': _Param(1000, 'demonstrations held for tasks not described yet '
+                                       '(oldest dropped on overflow)', 0, 10**7),
+    'knowledge_base': _Param('', 'directory to persist to and resume from; empty = no '
+                                 'persistence'),
+    'max_queued_messages': _Param(100000, 'messages waiting for the worker before new ones '
+                                          'are dropped (queue_overflow)', 1, 10**8,
+                                  read_only=False),
+    'diagnostics_period': _Param(1.0, 'seconds between periodic /diagnostics messages',
+                                 0.01, 3600.0, read_only=False),
+}
+
+#: Parameters that go into :class:`elirl_ros.engine.EngineConfig` (0 / '' = None).
+ENGINE_PARAMETERS = ('k', 'mu', 'lam', 'seed', 'init_with_first_k', 'hessian', 'l2', 'tol',
+                     'max_iter', 'vi_tol', 'n_sampled', 'warm_start', 'max_buffered_demos',
+                     'knowledge_base')
+
+
+def check_parameter(name, value):
+    """Return why ``value`` is invalid for parameter ``name``, or None if it is valid.
+
+    Checks the type (bool, int, float or str as the default's), the inclusive
+    range and the extra constraint of :data:`PARAMETERS`. Used both at start-up
+    and by the on-set-parameters callback.
+    """
+    spec = PARAMETERS.get(name)
+    if spec is None:
+        return None
+    expected = type(spec.default)
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if type(value) is not expected:
+        return (f'parameter {name} must be of type {expected.__name__}; got {name}={value!r} '
+                f'({type(value).__name__})')
+    if expected is float and not math.isfinite(value):
+        return f'parameter {name} must be finite; got {name}={value!r}'
+    if spec.lo is not None and not (spec.lo <= value <= spec.hi):
+        return f'parameter {name} must be in [{spec.lo}, {spec.hi}]; got {name}={value!r}'
+    if spec.check is not None:
+        err = spec.check(value)
+        if err:
+            return f'parameter {name} {err}; got {name}={value!r}'
+    return None
+
+
+def engine_config(values):
+    """Build the :class:`EngineConfig` from parameter values (dict name -> value).
+
+    ``vi_tol`` / ``n_sampled`` 0 and ``knowledge_base`` '' mean None (defaults /
+    no persistence). Raises ``ValueError`` (with the reason) on invalid values.
+    """
+    kw = {n: values[n] for n in ENGINE_PARAMETERS if n in values}
+    for n in ('vi_tol', 'n_sampled'):
+        if n in kw and not kw[n]:
+            kw[n] = None
+    if 'knowledge_base' in kw and not kw['knowledge_base']:
+        kw['knowledge_base'] = None
+    return EngineConfig(**kw)
+
+
+class Snapshot(NamedTuple):
+    """Immutable view of the learner state that queries read (built by the worker).
+
+    ``rewards`` maps task_id -> :class:`elirl_ros.engine.TaskReward` (arrays
+    read-only), ``tasks`` is the engine's ``list_tasks()``, ``kb`` its
+    ``knowledge_base()``, ``stats`` its ``stats()`` merged with the node's own
+    counters.
+    """
+
+    rewards: Dict[str, Any]
+    tasks: Tuple[Any, ...]
+    kb: Any
+    stats: Dict[str, Any]
+    version: int
+
+
+def _frozen(a):
+    a = np.array(a, dtype=np.float64, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+def _doubles(a):
+    """float64 sequence for an rclpy message field (array.array 'd': no per-item copy)."""
+    return array.array('d', np.ascontiguousarray(a, dtype=np.float64).tobytes())
+
+
+class LearnerNode:
+    """The ``elirl_learner`` node: see the module docstring.
+
+    Parameters
+    ----------
+    context : rclpy.Context, optional
+    parameter_overrides : list of rclpy.parameter.Parameter, optional
+        For in-process use (tests); normally from ``--ros-args``.
+    node_name, namespace : str, optional
+
+    Raises
+    ------
+    rclpy.exceptions.ParameterException
+        An invalid parameter value (the exception text gives the reason).
+    ValueError
+        Inconsistent parameters (from :class:`EngineConfig`), or a knowledge
+        base that cannot be resumed (:class:`KnowledgeBaseError`).
+    """
+
+    def __init__(self, *, context=None, parameter_overrides=None, node_name=NODE_NAME,
+                 namespace=None):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from elirl_msgs.msg import Demonstration, KnowledgeBase, TaskDescription, TaskReward
+        from elirl_msgs.srv import GetTaskReward, ListTasks
+        from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+        from rclpy.node import Node
+        from std_srvs.srv import Trigger
+
+        self.node = Node(node_name, context=context, namespace=namespace,
+                         parameter_overrides=parameter_overrides or [])
+        self._msg = {'TaskReward': TaskReward, 'KnowledgeBase': KnowledgeBase,
+                     'DiagnosticArray': DiagnosticArray}
+        self.log = self.node.get_logger()
+        # Validation runs for declarations too: an invalid start-up value raises.
+        self.node.add_on_set_parameters_callback(self._on_set_parameters)
+        self._declare_parameters()
+        values = {n: self.node.get_parameter(n).value for n in PARAMETERS}
+        self.params = values
+        self.engine = LearnerEngine(engine_config(values))
+
+        self._cv = threading.Condition()
+        self._queue = collections.deque()
+        self._stopping = False
+        self._busy_since = None          # monotonic time the running batch started
+        self._batches = 0
+        self._node_rejects = collections.Counter()
+        self._last_error = self.engine.stats()['last_error']
+        self._last_fit_s = 0.0
+        self._level_hint = 0             # worst level since the last periodic report
+        self._pub_lock = threading.Lock()
+
+        self.pub_rewards = self.node.create_publisher(
+            TaskReward, qos.TOPIC_TASK_REWARDS, qos.task_rewards_qos())
+        self.pub_kb = self.node.create_publisher(
+            KnowledgeBase, qos.TOPIC_KNOWLEDGE_BASE, qos.knowledge_base_qos())
+        self.pub_diag = self.node.create_publisher(
+            DiagnosticArray, qos.TOPIC_DIAGNOSTICS, qos.diagnostics_qos())
+        self._snapshot = self._build_snapshot()
+        self._publish_all(updated=())   # latched state of a resumed knowledge base
+
+        self.sub_tasks = self.node.create_subscription(
+            TaskDescription, qos.TOPIC_TASKS, lambda m: self._enqueue('task', m),
+            qos.tasks_qos())
+        self.sub_demos = self.node.create_subscription(
+            Demonstration, qos.TOPIC_DEMONSTRATIONS, lambda m: self._enqueue('demo', m),
+            qos.demonstrations_qos())
+        self.srv_reward = self.node.create_service(
+            GetTaskReward, qos.SERVICE_GET_TASK_REWARD, self._on_get_task_reward)
+        self.srv_list = self.node.create_service(
+            ListTasks, qos.SERVICE_LIST_TASKS, self._on_list_tasks)
+        slow = MutuallyExclusiveCallbackGroup()
+        self.srv_reopt = self.node.create_service(
+            Trigger, qos.SERVICE_REOPTIMIZE, self._on_reoptimize, callback_group=slow)
+        self.srv_save = self.node.create_service(
+            Trigger, qos.SERVICE_SAVE_KNOWLEDGE_BASE, self._on_save, callback_group=slow)
+        self._timer = self.node.create_timer(values['diagnostics_period'],
+                                             self._on_diagnostics_timer)
+        self._worker = threading.Thread(target=self._run, name='elirl_learner_worker',
+                                        daemon=True)
+        self._worker.start()
+        kb = values['knowledge_base'] or '(no persistence)'
+        s = self._snapshot.stats
+        self.log.info(f'learner up: k={values["k"]} mu={values["mu"]} lam={values["lam"]} '
+                      f'hessian={values["hessian"]}; knowledge base {kb}; '
+                      f'{s["tasks"]} tasks, version {s["version"]}')
+
+    # ---------------------------------------------------------------- parameters
+    def _declare_parameters(self):
+        from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                        ParameterType)
+        types = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+                 float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+        for name, p in PARAMETERS.items():
+            desc = ParameterDescriptor(name=name, type=types[type(p.default)],
+                                       description=p.description, read_only=p.read_only,
+                                       additional_constraints=p.constraints)
+            if p.lo is not None and isinstance(p.default, float):
+                desc.floating_point_range = [FloatingPointRange(
+                    from_value=float(p.lo), to_value=float(p.hi), step=0.0)]
+            elif p.lo is not None:
+                desc.integer_range = [IntegerRange(from_value=int(p.lo), to_value=int(p.hi),
+                                                   step=1)]
+            self.node.declare_parameter(name, p.default, desc)
+
+    def _on_set_parameters(self, params):
+        from rcl_interfaces.msg import SetParametersResult
+        for p in params:
+            err = check_parameter(p.name, p.value)
+            if err:
+                self.log.warning(f'rejected parameter change: {err}')
+                return SetParametersResult(successful=False, reason=err)
+        for p in params:
+            if p.name == 'diagnostics_period' and hasattr(self, '_timer'):
+                self._timer.timer_period_ns = int(p.value * 1e9)
+                self._timer.reset()
+            if hasattr(self, 'params') and p.name in self.params:
+                self.params[p.name] = p.value
+        return SetParametersResult(successful=True)
+
+    # ---------------------------------------------------------------- input
+    def _enqueue(self, kind, msg, done=None):
+        with self._cv:
+            if kind in ('task', 'demo') and len(self._queue) >= self.params['max_queued_messages']:
+                self._node_reject('queue_overflow',
+                                  f'dropped a {kind} message for task '
+                                  f'{getattr(msg, "task_id", "?")!r}: '
+                                  f'{len(self._queue)} messages already queued '
+                                  f'(max_queued_messages={self.params["max_queued_messages"]})')
+                return False
+            self._queue.append((kind, msg, done))
+            self._cv.notify()
+        return True
+
+    def _node_reject(self, reason, message):
+        self._node_rejects[reason] += 1
+        self._last_error = f'{reason}: {message}'
+        self._level_hint = max(self._level_hint, 1)
+        self.log.warning(f'rejected ({reason}): {message}')
+
+    # ---------------------------------------------------------------- worker
+    def _run(self):
+        while True:
+            with self._cv:
+                while not self._queue and not self._stopping:
+                    self._cv.wait()
+                if not self._queue:
+                    return
+                batch = list(self._queue)
+                self._queue.clear()
+                self._busy_since = time.monotonic()
+            try:
+                self._process(batch)
+            except Exception as exc:   # keep the node alive; report it
+                self._last_error = f'internal error: {type(exc).__name__}: {exc}'
+                self._level_hint = 2
+                self.log.error(f'worker: {self._last_error}')
+                self._snapshot = self._build_snapshot()
+                for _, _, done in batch:
+                    if done is not None and not done[0].is_set():
+                        done[1].update(success=False, message=self._last_error)
+                        done[0].set()
+            finally:
+                with self._cv:
+                    self._busy_since = None
+                    self._batches += 1
+                    self._cv.notify_all()
+
+    def _process(self, batch):
+        eng = self.engine
+        before = eng.stats()
+        updates = []
+        need_step = False
+        for kind, msg, done in batch:
+            if kind == 'command':
+                if need_step:
+                    updates += self._step()
+                    need_step = False
+                self._command(msg, done, updates)
+                updates = []
+                continue
+            try:
+                record = task_spec_from_msg(msg) if kind == 'task' else demo_from_msg(msg)
+            except (ValueError, TypeError) as exc:
+                self._node_reject('malformed_message',
+                                  f'{kind} message for task {getattr(msg, "task_id", "?")!r}: '
+                                  f'{exc}')
+                continue
+            sub = eng.submit_task(record) if kind == 'task' else eng.submit_demo(record)
+            if not sub.accepted:
+                self._last_error = f'{sub.reason}: {sub.message}'
+                self.log.warning(f'rejected {kind} for task {sub.task_id!r} '
+                                 f'({sub.reason}): {sub.message}')
+            need_step = True
+        if need_step:
+            updates += self._step()
+        after = eng.stats()
+        if updates:
+            self._publish_all(updated=[u.task_id for u in updates])
+        failed = (after['rejects'].get('fit_failed', 0)
+                  - before['rejects'].get('fit_failed', 0))
+        rejected = after['rejected_total'] - before['rejected_total'] - failed
+        if failed:
+            self._last_error = after['last_error']
+            self.log.error(f'fit failed: {after["last_error"]}')
+            self._level_hint = 2
+        elif rejected:
+            self._last_error = after['last_error']
+            self._level_hint = max(self._level_hint, 1)
+        self._snapshot = self._build_snapshot()
+        if failed or rejected:
+            self._publish_diagnostics(level=2 if failed else 1)
+
+    def _step(self):
+        t0 = time.perf_counter()
+        updates = self.engine.step()
+        if updates:
+            self._last_fit_s = time.perf_counter() - t0
+        return updates
+
+    def _command(self, name, done, updates):
+        event, result = done
+        try:
+            if updates:
+                self._publish_all(updated=[u.task_id for u in updates])
+            if name == 'reoptimize':
+                if self.engine.elirl is None:
+                    result.update(success=False, message='nothing to re-optimise: no task '
+                                                         'has been fitted yet')
+                else:
+                    self.engine.reoptimize()
+                    self._publish_all(updated=())
+                    result.update(success=True,
+                                  message=f're-encoded {len(self.engine.rewards())} tasks '
+                                          f'against the current L; version '
+                                          f'{self.engine.version}')
+            elif name == 'save':
+                kb = self.engine.config.knowledge_base
+                if kb is None:
+                    result.update(success=False, message='persistence is off: the '
+                                                         'knowledge_base parameter is empty')
+                else:
+                    self.engine.step()    # nothing pending here: saves if anything changed
+                    result.update(success=True, message=f'knowledge base saved in {kb} '
+                                                        f'(version {self.engine.version})')
+            self._snapshot = self._build_snapshot()
+        finally:
+            event.set()
+
+    def _build_snapshot(self):
+        eng = self.engine
+        rewards = {}
+        for r in eng.rewards():
+            rewards[r.task_id] = r._replace(theta=_frozen(r.theta), s=_frozen(r.s),
+                                            alpha=_frozen(r.alpha),
+                                            state_rewards=_frozen(r.state_rewards))
+        stats = dict(eng.stats())
+        stats['rejects'] = dict(stats['rejects'])
+        for reason, n in self._node_rejects.items():
+            stats['rejects'][reason] = n
+        stats['rejected_total'] += sum(self._node_rejects.values())
+        stats['last_error'] = self._last_error
+        return Snapshot(rewards, tuple(eng.list_tasks()), eng.knowledge_base(), stats,
+                        eng.version)
+
+    # ---------------------------------------------------------------- output
+    def _now_ns(self):
+        return self.node.get_clock().now().nanoseconds
+
+    def _publish_all(self, updated):
+        """Publish every task's reward (``updated`` first) and the knowledge base."""
+        eng = self.engine
+        rewards = {r.task_id: r for r in eng.rewards()}
+        order = [t for t in updated if t in rewards]
+        order += [t for t in rewards if t not in set(order)]
+        stamp = self._now_ns()
+        for t in order:
+            msg = fill_task_reward(self._msg['TaskReward'](), rewards[t], stamp)
+            self.pub_rewards.publish(msg)
+        kb = eng.knowledge_base()
+        if kb.L.size or rewards:
+            self.pub_kb.publish(fill_knowledge_base(self._msg['KnowledgeBase'](), kb, stamp))
+
+    def diagnostics_status(self, level=None):
+        """Return the learner's ``diagnostic_msgs/DiagnosticStatus`` (from the snapshot)."""
+        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+        snap = self._snapshot
+        s = snap.stats
+        if level is None:
+            level = self._level_hint
+        with self._cv:
+            queued = len(self._queue)
+            busy = self._busy_since
+        values = {
+            'tasks': s['tasks'], 'tasks_with_reward': s['tasks_with_reward'],
+            'demonstrations_accepted': s['demos_accepted'],
+            'demonstrations_pending': s['demos_pending'],
+            'demonstrations_buffered': s['demos_buffered'],
+            'fits': s['fits'], 'version': s['version'],
+            'rejected_total': s['rejected_total'],
+            'queued_messages': queued, 'batches': self._batches,
+            'busy_seconds': 0.0 if busy is None else round(time.monotonic() - busy, 3),
+            'last_fit_seconds': round(self._last_fit_s, 4),
+            'knowledge_base': self.params['knowledge_base'],
+            'last_error': s['last_error'],
+        }
+        for reason in REJECT_REASONS + NODE_REJECT_REASONS:
+            values[f'rejects.{reason}'] = s['rejects'].get(reason, 0)
+        status = DiagnosticStatus()
+        status.level = bytes([level])
+        status.name = f'{self.node.get_fully_qualified_name()}: lifelong IRL'
+        status.hardware_id = ''
+        if level == 0:
+            status.message = f'ok: {s["tasks"]} tasks, {s["fits"]} fits'
+        else:
+            status.message = s['last_error'] or 'rejected input'
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        return status
+
+    def _publish_diagnostics(self, level=None):
+        msg = self._msg['DiagnosticArray']()
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        msg.status = [self.diagnostics_status(level)]
+        with self._pub_lock:
+            self.pub_diag.publish(msg)
+
+    def _on_diagnostics_timer(self):
+        self._publish_diagnostics()
+        self._level_hint = 0
+
+    # ---------------------------------------------------------------- services
+    def _on_get_task_reward(self, request, response):
+        snap = self._snapshot
+        r = snap.rewards.get(request.task_id)
+        if r is None:
+            response.found = False
+            known = any(t.task_id == request.task_id for t in snap.tasks)
+            response.message = (f'task {request.task_id!r} has no reward estimate yet '
+                                '(no demonstration fitted)' if known else
+                                f'task {request.task_id!r} is unknown')
+            return response
+        response.found = True
+        response.message = ''
+        fill_task_reward(response.reward, r, self._now_ns())
+        response.state_rewards = _doubles(r.state_rewards)
+        return response
+
+    def _on_list_tasks(self, request, response):
+        snap = self._snapshot
+        response.task_ids = [t.task_id for t in snap.tasks]
+        response.group_ids = [t.group_id for t in snap.tasks]
+        response.num_demonstrations = [int(t.n_demos) for t in snap.tasks]
+        response.has_reward = [bool(t.has_reward) for t in snap.tasks]
+        response.version = int(snap.version)
+        return response
+
+    def _run_command(self, name, response, timeout=300.0):
+        done = (threading.Event(), {})
+        self._enqueue('command', name, done)
+        if not done[0].wait(timeout):
+            response.success = False
+            response.message = f'{name} did not finish within {timeout} s (learner busy)'
+            return response
+        response.success = bool(done[1].get('success', False))
+        response.message = str(done[1].get('message', ''))
+        return response
+
+    def _on_reoptimize(self, request, response):
+        return self._run_command('reoptimize', response)
+
+    def _on_save(self, request, response):
+        return self._run_command('save', response)
+
+    # ---------------------------------------------------------------- lifecycle
+    @property
+    def snapshot(self):
+        """The current :class:`Snapshot`."""
+        return self._snapshot
+
+    def wait_idle(self, timeout=None):
+        """Block until the queue is empty and no batch runs; return whether it became idle."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cv:
+            while self._queue or self._busy_since is not None:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return False
+                self._cv.wait(left)
+        return True
+
+    def shutdown(self, timeout=30.0):
+        """Stop the worker after it has processed what is queued (saves when persistent).
+
+        Returns False if the worker did not finish within ``timeout`` seconds (the
+        last saved generation on disk stays valid).
+        """
+        with self._cv:
+            self._stopping = True
+            self._cv.notify_all()
+        self._worker.join(timeout)
+        if self._worker.is_alive():
+            self.log.warning(f'learner worker still busy after {timeout} s; exiting with the '
+                             'last saved knowledge base')
+            return False
+        return True
+
+    def destroy(self):
+        """Destroy the underlying rclpy node."""
+        self.node.destroy_node()
+
+
+# -------------------------------------------------------------------- executable
 
 def _parse(argv):
-    parser = argparse.ArgumentParser(prog='learner', description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog='learner', description='ELIRL lifelong IRL learner node (elirl_learner).',
+        epilog='ROS arguments: --ros-args --params-file config/learner.yaml -p k:=3 ...')
     parser.add_argument('--smoke', action='store_true',
-                        help='start, call the own ListTasks service once, print JSON, exit')
+                        help='start, call the own list_tasks service once, print JSON, exit')
     parser.add_argument('--timeout', type=float, default=20.0,
                         help='seconds to wait for the service in --smoke mode (default 20)')
+    parser.add_argument('--shutdown-timeout', type=float, default=30.0,
+                        help='seconds to let a running fit finish on shutdown (default 30)')
     return parser.parse_args(argv)
 
 
 def main(argv=None):
-    """Run the (placeholder) learner node; ``--smoke`` runs one self-check and exits."""
+    """Run the learner until Ctrl-C / SIGTERM; return the exit status.
+
+    Exit status 2 when the parameters are invalid or the knowledge base cannot
+    be resumed (the reason is logged), 0 after a clean shutdown.
+    """
     import rclpy
-    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.exceptions import ParameterException
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
-    from elirl_msgs.msg import KnowledgeBase
-    from elirl_msgs.srv import ListTasks
-
-    argv = sys.argv if argv is None else argv
+    argv = list(sys.argv if argv is None else argv)
     args = _parse(rclpy.utilities.remove_ros_args(argv)[1:])
     rclpy.init(args=argv)
-    node = rclpy.create_node('elirl_learner')
-    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    kb_pub = node.create_publisher(KnowledgeBase, 'knowledge_base', latched)
-
-    def on_list_tasks(request, response):
-        response.version = 0
-        return response
-
-    srv = node.create_service(ListTasks, '~/list_tasks', on_list_tasks)
-    service_name = node.resolve_service_name(srv.srv_name)
-    kb = KnowledgeBase()
-    kb.header.stamp = node.get_clock().now().to_msg()
-    kb_pub.publish(kb)
-    node.get_logger().info(f'placeholder learner up; service {service_name}')
+    try:
+        learner = LearnerNode()
+    except (ParameterException, ValueError, KnowledgeBaseError) as exc:
+        rclpy.logging.get_logger(NODE_NAME).error(f'cannot start: {exc}')
+        print(f'learner: cannot start: {exc}', file=sys.stderr, flush=True)
+        rclpy.try_shutdown()
+        return 2
+    executor = MultiThreadedExecutor(num_threads=3)
+    executor.add_node(learner.node)
+    status = 0
     try:
         if args.smoke:
-            report = _smoke(node, service_name, args.timeout)
+            import json
+            report = _smoke(learner.node, executor, args.timeout)
             print(json.dumps(report), flush=True)
-            return 0 if report['ok'] else 1
-        rclpy.spin(node)
-    except KeyboardInterrupt:
+            status = 0 if report['ok'] else 1
+        else:
+            executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return 0
+        learner.shutdown(args.shutdown_timeout)
+        executor.shutdown(timeout_sec=1.0)
+        learner.destroy()
+        rclpy.try_shutdown()
+    return status
 
 
-def _smoke(node, service_name, timeout):
+def _smoke(node, executor, timeout):
     """Call the node's own ListTasks service once; return a dict of what happened."""
-    import rclpy
     from elirl_msgs.srv import ListTasks
-
-    client = node.create_client(ListTasks, service_name)
-    report = {'node': node.get_fully_qualified_name(), 'service': service_name, 'ok': False}
+    name = node.resolve_service_name(qos.SERVICE_LIST_TASKS)
+    client = node.create_client(ListTasks, name)
+    report = {'node': node.get_fully_qualified_name(), 'service': name, 'ok': False}
     if not client.wait_for_service(timeout_sec=timeout):
-        report['error'] = f'service {service_name} not available after {timeout} s'
+        report['error'] = f'service {name} not available after {timeout} s'
         return report
     future = client.call_async(ListTasks.Request())
-    rclpy.spin_until_future_complete(node, future, timeout_sec=timeout)
+    executor.spin_until_future_complete(future, timeout_sec=timeout)
     if not future.done():
         report['error'] = f'no ListTasks response after {timeout} s'
         return report

@@ -1,0 +1,30 @@
+# Parameters of the ELIRL learner node (elirl_learner):
+#   ros2 run elirl_ros learner --ros-args --params-file config/learner.yaml
+# (installed to share/elirl_ros/config/learner.yaml). Engine keys use the names of
+# elirl_ros.engine.EngineConfig, so the same file configures offline learning:
+#   python -m elirl_ros.bag learn BAG.mcap --config config/learner.yaml
+# Learning parameters are read-only at runtime (a knowledge base is tied to them).
+elirl_learner:
+  ros__parameters:
+    # ELIRL (spec 1, 2)
+    k: 5                      # latent dimension: columns of the shared basis L
+    mu: 1.0                   # lasso weight on the codes s_t
+    lam: 0.01                 # ridge weight on L (> 0)
+    seed: 0                   # ELIRL's generator (L initialisation, column re-draws)
+    init_with_first_k: true   # one-hot codes for the first k tasks
+    # MaxEnt IRL base learner (spec 3)
+    hessian: exact            # exact | covariance | sampled | identity (spec 3.3)
+    l2: 0.01                  # L2 prior weight
+    tol: 1.0e-09              # relative tolerance (> 0)
+    max_iter: 500             # L-BFGS iteration cap
+    warm_start: true          # refit from the task's previous alpha
+    # vi_tol: 1.0e-10         # soft value-iteration tolerance (omit / 0 = default)
+    # n_sampled: 100          # rollouts for hessian: sampled (omit / 0 = default)
+    # Buffers
+    max_buffered_demos: 1000  # demonstrations held for tasks not described yet
+    max_queued_messages: 100000   # messages waiting for the worker (runtime-settable)
+    # Persistence: a directory; omit or '' for none. Every update is saved atomically
+    # and a restarted learner resumes from it.
+    # knowledge_base: /var/lib/elirl/kb
+    # Reporting (runtime-settable)
+    diagnostics_period: 1.0   # seconds between /diagnostics reports
