@@ -91,6 +91,9 @@ _DEFAULT_VI_TOL = 1e-10
 _NEWTON_SWITCH = 1e-2   # sweeps until max|dV| < this, then Newton steps
 _MAX_SWEEPS = 100       # at most this many sweeps before Newton regardless
 _MAX_NEWTON = 100
+# L-BFGS memory: the nested-threshold features make the NLL ill-conditioned;
+# a long memory halves the evaluations on 32x32 Objectworld (d = 218).
+_LBFGS_MEMORY = 100
 
 
 # ---------------------------------------------------------------------- #
@@ -795,8 +798,9 @@ class MaxEntIRL(BaseLearner):
         With ``l2 = 0`` the NLL may have no finite minimiser; the fit still
         stops (tolerance / ``max_iter``) and reports ``converged``.
     tol : float, default 1e-8
-        Relative tolerance: L-BFGS stops when the relative reduction of J is
-        below ``tol`` (scipy's ``ftol``) or ``max|grad J| <= tol * max(1, |J|)``.
+        Relative tolerance: L-BFGS (scipy's L-BFGS-B, memory 100) stops when
+        the relative reduction of J is below ``tol`` (scipy's ``ftol``) or
+        ``max|grad J| <= tol * max(1, |J(init)|)``.
     max_iter : int, default 500
         L-BFGS iteration cap.
     vi_tol : float, default 1e-10
@@ -885,7 +889,7 @@ class MaxEntIRL(BaseLearner):
         res = scipy.optimize.minimize(
             objective, x0, jac=True, method="L-BFGS-B",
             options={"maxiter": max_iter, "ftol": tol, "gtol": gtol,
-                     "maxfun": 20 * max_iter + 20, "maxcor": 20})
+                     "maxfun": 20 * max_iter + 20, "maxcor": _LBFGS_MEMORY})
         alpha = np.asarray(res.x, dtype=np.float64)
         if not np.all(np.isfinite(alpha)):
             raise FitError(f"MaxEnt IRL produced a non-finite alpha: {alpha!r}")
