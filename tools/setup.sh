@@ -51,7 +51,9 @@ step() {
 hash_files() { cat "$@" | sha256sum | cut -c1-16; }
 
 check_tools() {
-    "$PYTHON" - <<'EOF'
+    # (functions run by step() are in an `||` context, where set -e is off:
+    # every command that can fail checks its status explicitly)
+    "$PYTHON" - <<'EOF' || return 1
 import sys
 if sys.version_info[:2] != (3, 11):
     sys.exit(f'need CPython 3.11 (the pinned ROS Jazzy wheels are cp311); '
@@ -65,20 +67,20 @@ EOF
     for tool in cmake cc c++ make; do
         command -v "$tool" >/dev/null || { echo "missing tool: $tool (apt-get install cmake build-essential)"; return 1; }
     done
-    cmake --version | head -n 1
+    cmake --version | head -n 1 || return 1
 }
 
 make_venv() {
-    rm -rf "$VENV"
-    "$PYTHON" -m venv "$VENV"
+    rm -rf "$VENV" || return 1
+    "$PYTHON" -m venv "$VENV" || return 1
     "$VENV/bin/python" -m pip install --disable-pip-version-check \
-        -r requirements.txt -c constraints.txt
-    "$VENV/bin/python" -m pip check || true
+        -r requirements.txt -c constraints.txt || return 1
+    "$VENV/bin/python" -m pip check || true   # report only: the ROS wheels' metadata is loose
 }
 
 colcon_build() {
     # shellcheck source=tools/env.sh
-    source "$ROOT/tools/env.sh"
+    source "$ROOT/tools/env.sh" || return 1
     colcon --log-base "$LOG/colcon" build --symlink-install \
         --paths msg_schemas . \
         --build-base build --install-base install \
