@@ -125,12 +125,15 @@ def test_generate_deterministic_bytes(tmp_path):
     ('objectworld', 8, (64, 5, 7 * 7 + 1)),        # spec 6.1: 7 colours x delta 1..n-1 + bias
     ('objectworld_small', 5, (25, 5, 5 * 4 + 1)),  # spec 6.3: 3 + 2 colours
     ('highway', 32, (384, 5, 72)),                 # spec 6.2
+    ('chain', 4, (4, 2, 5)),                       # tiny ring: one-hot + bias
 ])
 def test_make_tasks_domains(domain, size, shape):
     tasks = make_tasks(domain, 2, n_demos=1, size=size, demo_len=4, seed=1)
     S, A, d = shape
     assert [t.mdp.features.shape for t in tasks] == [(S, d)] * 2
     assert all(t.mdp.n_actions == A and len(t.demos) == 1 for t in tasks)
+    assert tasks[0].task_id != tasks[1].task_id
+    assert not np.array_equal(tasks[0].theta_true, tasks[1].theta_true)
     assert all(len(t.demos[0][0]) == 4 for t in tasks)
     assert make_tasks(domain, 1, n_demos=1, size=size, demo_len=4, seed=1)[0].task_id == \
         tasks[0].task_id

@@ -48,7 +48,7 @@ from elirl_ros.node import qos as _qos
 
 __all__ = [
     'DOMAINS', 'TASK_TYPE', 'DEMO_TYPE', 'REWARD_TYPE', 'TASK_QOS', 'DEMO_QOS', 'TRUTH_QOS',
-    'make_tasks', 'write_tasks_bag', 'read_true_rewards', 'topic_names', 'main',
+    'make_tasks', 'chain_tasks', 'write_tasks_bag', 'read_true_rewards', 'topic_names', 'main',
 ]
 
 TASK_TYPE = 'elirl_msgs/msg/TaskDescription'
@@ -69,6 +69,8 @@ DOMAINS = {
                           'layout shared by all tasks; --size is the grid side', 8, 5),
     'highway': ('Highway (spec 6.2): 3 lanes x 4 speeds, 17 cars placed per task; '
                 '--size is the road length', 32, 16),
+    'chain': ('tiny ring MDP for load tests and benchmarks (fits take milliseconds): '
+              '--size states, 2 actions, one-hot features + bias', 4, 5),
 }
 
 
@@ -84,7 +86,7 @@ def make_tasks(domain: str, n_tasks: int, n_demos: Optional[int] = None,
 
     Parameters
     ----------
-    domain : {'objectworld', 'objectworld_small', 'highway'}
+    domain : {'objectworld', 'objectworld_small', 'highway', 'chain'}
     n_tasks : int
         Number of tasks (>= 1).
     n_demos : int, optional
@@ -123,8 +125,49 @@ def make_tasks(domain: str, n_tasks: int, n_demos: Optional[int] = None,
         from elirl_ros.domains.objectworld import small_objectworld_tasks
         return small_objectworld_tasks(n_tasks, size=size, n_demos=n_demos,
                                        demo_len=demo_len, seed=seed)
+    if domain == 'chain':
+        return chain_tasks(n_tasks, n_demos=n_demos, size=size, demo_len=demo_len, seed=seed)
     from elirl_ros.domains.highway import highway_tasks
     return highway_tasks(n_tasks, n_demos=n_demos, demo_len=demo_len, seed=seed, length=size)
+
+
+def chain_tasks(n_tasks: int, n_demos: int = 5, size: int = 4, demo_len: int = 16,
+                seed: int = 0) -> list:
+    """Tiny ring-MDP tasks (load tests, latency benchmarks; not a paper domain).
+
+    ``size`` states on a ring; action 0 stays, action 1 moves to the next state
+    with probability 0.9 (else stays); features are one-hot states plus a bias
+    column (d = size + 1); theta_true ~ N(0, 1) per task; gamma = 0.9.
+    Demonstrations come from the soft-optimal policy of theta_true, uniform
+    random start states. Task i uses a generator spawned from
+    ``SeedSequence(seed)``.
+
+    Returns
+    -------
+    list of elirl_ros.domains.Task
+        ids ``"chain-{i:03d}"``; ``meta["domain"]`` is "chain".
+    """
+    from elirl_ros.core.maxent import soft_policy
+    from elirl_ros.core.mdp import TabularMDP
+    from elirl_ros.domains.common import Task, sample_trajectories
+
+    n_tasks = _check_int('n_tasks', n_tasks, 1)
+    size = _check_int('size', size, 2)
+    S = size
+    P = np.zeros((S, 2, S))
+    P[np.arange(S), 0, np.arange(S)] = 1.0
+    P[np.arange(S), 1, (np.arange(S) + 1) % S] = 0.9
+    P[np.arange(S), 1, np.arange(S)] += 0.1
+    features = np.hstack([np.eye(S), np.ones((S, 1))])
+    mdp = TabularMDP(P, features, discount=0.9)
+    tasks = []
+    for i, child in enumerate(np.random.SeedSequence(seed).spawn(n_tasks)):
+        rng = np.random.default_rng(child)
+        theta = rng.normal(size=S + 1)
+        demos = sample_trajectories(mdp, soft_policy(mdp, theta), n_demos, demo_len, rng) \
+            if n_demos else []
+        tasks.append(Task(f'chain-{i:03d}', mdp, theta, demos, {'domain': 'chain', 'size': S}))
+    return tasks
 
 
 def topic_names(namespace: str = '/') -> Dict[str, str]:
