@@ -1,0 +1,91 @@
+"""ROS-free checks of the node layer's parameters and QoS table (system python is enough)."""
+
+import dataclasses
+import os
+
+import pytest
+
+from elirl_ros.engine import EngineConfig
+from elirl_ros.node import qos
+from elirl_ros.node.learner import (ENGINE_PARAMETERS, PARAMETERS, check_parameter,
+                                    engine_config)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+YAML = os.path.join(ROOT, 'config', 'learner.yaml')
+
+
+def test_defaults_are_valid_and_match_engine_config():
+    for name, p in PARAMETERS.items():
+        assert check_parameter(name, p.default) is None, name
+    cfg = engine_config({n: p.default for n, p in PARAMETERS.items()})
+    assert cfg == EngineConfig()
+    assert set(ENGINE_PARAMETERS) == {f.name for f in dataclasses.fields(EngineConfig)}
+
+
+@pytest.mark.parametrize('name, value, match', [
+    ('k', 0, r'k must be in \[1, 10000\]; got k=0'),
+    ('k', 2.5, r'k must be of type int; got k=2.5'),
+    ('k', True, r'k must be of type int'),
+    ('mu', -0.5, r'mu must be in \[0.0, 1000000000.0\]; got mu=-0.5'),
+    ('mu', float('nan'), r'mu must be finite'),
+    ('lam', 0.0, r'lam must be > 0; got lam=0.0'),
+    ('tol', 0.0, r'tol must be > 0'),
+    ('hessian', 'bfgs', r"hessian must be one of \['exact', 'covariance', 'sampled', "
+                        r"'identity'\]; got hessian='bfgs'"),
+    ('hessian', 3, r'hessian must be of type str'),
+    ('diagnostics_period', 0.0, r'diagnostics_period must be in \[0.01, 3600.0\]'),
+    ('max_queued_messages', 0, r'max_queued_messages must be in'),
+    ('knowledge_base', 5, r'knowledge_base must be of type str'),
+])
+def test_check_parameter_reasons(name, value, match):
+    import re
+    err = check_parameter(name, value)
+    assert err is not None and re.search(match, err), err
+
+
+def test_check_parameter_accepts_ints_for_floats_and_unknown_names():
+    assert check_parameter('mu', 2) is None
+    assert check_parameter('no_such_parameter', object()) is None
+
+
+def test_engine_config_zero_means_none():
+    values = {n: p.default for n, p in PARAMETERS.items()}
+    values.update(vi_tol=1e-6, n_sampled=50, knowledge_base='/tmp/kb')
+    cfg = engine_config(values)
+    assert (cfg.vi_tol, cfg.n_sampled, cfg.knowledge_base) == (1e-6, 50, '/tmp/kb')
+    with pytest.raises(ValueError, match='lam must be a finite number > 0'):
+        engine_config({**values, 'lam': 0.0})
+
+
+def test_params_file_is_valid_and_configures_offline_learning_identically():
+    yaml = pytest.importorskip('yaml')
+    with open(YAML) as f:
+        doc = yaml.safe_load(f)
+    params = doc['elirl_learner']['ros__parameters']
+    assert set(params) <= set(PARAMETERS)
+    for name, value in params.items():
+        assert check_parameter(name, value) is None, (name, value)
+    from elirl_ros.bag.__main__ import _load_config
+    values = {n: p.default for n, p in PARAMETERS.items()}
+    values.update(params)
+    assert _load_config(YAML) == engine_config(values)
+
+
+def test_qos_table():
+    assert set(qos.PROFILES) == set(qos.TOPIC_TYPES)
+    bp = qos.bag_profile('task_rewards')
+    assert (bp.reliability, bp.durability, bp.depth) == ('reliable', 'transient_local',
+                                                         qos.TASK_REWARDS_DEPTH)
+    assert qos.bag_profile('/ns/demonstrations').durability == 'volatile'
+    assert qos.bag_profile('knowledge_base').depth == 1
+    with pytest.raises(ValueError, match=r"unknown QoS profile name 'rewards'; expected one of"):
+        qos.bag_profile('rewards')
+
+
+def test_qos_rclpy_profiles_match_bag_profiles():
+    pytest.importorskip('rclpy')
+    from elirl_ros.bag.mcap_io import QosProfile
+    for name in qos.PROFILES:
+        a, b = QosProfile.from_rclpy(qos.profile(name)), qos.bag_profile(name)
+        for policy in ('history', 'depth', 'reliability', 'durability'):
+            assert getattr(a, policy) == getattr(b, policy), (name, policy)
