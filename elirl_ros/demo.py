@@ -1,0 +1,277 @@
+"""``make demo``: ELIRL live over DDS on the sample Objectworld bag.
+
+    python -m elirl_ros.demo [--bag BAG.mcap] [--params-file config/learner.yaml]
+                             [--out results/demo] [--maps 3] [--domain-id N]
+
+1. starts the learner (the installed ``learner`` executable, a subprocess) with
+   the parameter file;
+2. replays the bag into it over DDS with the ``replay`` executable (waiting for
+   each reward, so the result is bit-identical to offline learning);
+3. queries every task's reward through ``get_task_reward``;
+4. fits single-task MaxEnt IRL on the same demonstrations in-process (the core,
+   same base-learner settings) and prints, per task, the number of
+   demonstrations, the expected value difference (spec 6.5, soft policies, EVD
+   of ``elirl_ros.eval``) of ELIRL and of MaxEnt against the bag's true reward,
+   and the times;
+5. writes a PNG of true vs learned reward maps of a few tasks to ``--out``.
+
+Needs the dev environment (``source tools/env.sh``; ``make demo`` does it).
+"""
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+import warnings
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(HERE)
+
+
+def _say(text):
+    print(text, flush=True)
+
+
+def _find(kind, name):
+    """An installed file of elirl_ros (``lib``/``share``) or the source tree's copy."""
+    candidates = []
+    try:
+        from ament_index_python.packages import get_package_prefix, get_package_share_directory
+        if kind == 'lib':
+            candidates.append(os.path.join(get_package_prefix('elirl_ros'), 'lib', 'elirl_ros',
+                                           name))
+        else:
+            candidates.append(os.path.join(get_package_share_directory('elirl_ros'), name))
+    except Exception:   # not installed / no ament index: fall back to the tree
+        pass
+    if kind == 'lib':
+        candidates.append(os.path.join(REPO, 'install', 'elirl_ros', 'lib', 'elirl_ros', name))
+    else:
+        candidates.insert(0, os.path.join(REPO, name))
+    for c in candidates:
+        if os.path.exists(c):
+            return c
+    raise FileNotFoundError(f'{name!r} not found (looked in {candidates}); run make setup')
+
+
+def read_tasks(bag):
+    """Task MDPs and demonstrations of a bag, in recorded order.
+
+    Returns
+    -------
+    mdps : dict of str to TabularMDP
+    demos : dict of str to list of (ndarray of shape (T,), ndarray of shape (T,))
+    """
+    from elirl_ros.bag.mcap_io import BagReader
+    from elirl_ros.convert import demo_from_msg, task_spec_from_msg
+    from elirl_ros.core.mdp import TabularMDP
+    mdps, demos = {}, {}
+    with BagReader(bag) as r:
+        topics = [t for t, i in r.topics.items()
+                  if i.type_name.endswith(('/TaskDescription', '/Demonstration'))]
+        for m, msg in r.read_messages(topics):
+            if m.type_name.endswith('/TaskDescription'):
+                s = task_spec_from_msg(msg)
+                mdps[s.task_id] = TabularMDP.from_triples(
+                    s.num_states, s.num_actions, s.transition_rows, s.transition_cols,
+                    s.transition_probs, s.features.reshape(s.num_states, s.feature_dim),
+                    discount=s.discount or None, horizon=s.horizon or None)
+                demos.setdefault(s.task_id, [])
+            else:
+                d = demo_from_msg(msg)
+                demos.setdefault(d.task_id, []).append((d.states, d.actions))
+    return mdps, demos
+
+
+def _load_params(path):
+    import yaml
+    with open(path) as f:
+        doc = yaml.safe_load(f) or {}
+    for v in doc.values():
+        if isinstance(v, dict) and 'ros__parameters' in v:
+            return dict(v['ros__parameters'] or {})
+    return {}
+
+
+class _Client:
+    """In-process rclpy client of the learner's services."""
+
+    def __init__(self):
+        import rclpy
+        from elirl_msgs.srv import GetTaskReward, ListTasks
+        from rclpy.executors import SingleThreadedExecutor
+        self._ctx = rclpy.Context()
+        rclpy.init(context=self._ctx)
+        self.node = rclpy.create_node('elirl_demo_client', context=self._ctx)
+        self.executor = SingleThreadedExecutor(context=self._ctx)
+        self.executor.add_node(self.node)
+        self.GetTaskReward, self.ListTasks = GetTaskReward, ListTasks
+        self.reward_cli = self.node.create_client(GetTaskReward, 'get_task_reward')
+        self.list_cli = self.node.create_client(ListTasks, 'list_tasks')
+
+    def _call(self, cli, req, timeout=30.0):
+        deadline = time.monotonic() + timeout
+        while not cli.service_is_ready():
+            if time.monotonic() > deadline:
+                raise RuntimeError(f'service {cli.srv_name} not available after {timeout} s')
+            self.executor.spin_once(timeout_sec=0.05)
+        future = cli.call_async(req)
+        self.executor.spin_until_future_complete(future, timeout_sec=timeout)
+        if not future.done():
+            raise RuntimeError(f'no answer from {cli.srv_name} within {timeout} s')
+        return future.result()
+
+    def wait_ready(self, timeout=30.0):
+        return self._call(self.list_cli, self.ListTasks.Request(), timeout)
+
+    def reward(self, task_id):
+        return self._call(self.reward_cli, self.GetTaskReward.Request(task_id=task_id))
+
+    def close(self):
+        import rclpy
+        self.executor.shutdown(timeout_sec=1)
+        self.node.destroy_node()
+        rclpy.shutdown(context=self._ctx)
+
+
+def _plot(path, tasks, mdps, true, learned, maxent, evd):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    rows = len(tasks)
+    fig, axes = plt.subplots(rows, 3, figsize=(9, 3 * rows), squeeze=False)
+    for i, t in enumerate(tasks):
+        F = mdps[t].features
+        side = int(round(np.sqrt(F.shape[0])))
+        maps = [('true', F @ true[t]), ('ELIRL', F @ learned[t]), ('MaxEnt', F @ maxent[t])]
+        for j, (name, r) in enumerate(maps):
+            ax = axes[i, j]
+            r = r - r.mean()
+            r = r / (np.abs(r).max() or 1.0)
+            shape = (side, side) if side * side == r.size else (1, r.size)
+            ax.imshow(r.reshape(shape), cmap='viridis', interpolation='nearest')
+            title = f'{t}: {name}'
+            if name != 'true':
+                title += f'\nEVD {evd[t][name]:.3f}'
+            ax.set_title(title, fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.suptitle('reward maps (centred, scaled to [-1, 1])', fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _parse(argv):
+    p = argparse.ArgumentParser(prog='python -m elirl_ros.demo', description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--bag', default=None, help='default: bags/objectworld_sample.mcap')
+    p.add_argument('--params-file', default=None, help='default: config/learner.yaml')
+    p.add_argument('--out', default=os.path.join('results', 'demo'),
+                   help='directory for the PNG (default results/demo)')
+    p.add_argument('--maps', type=int, default=3, help='tasks to draw (default 3)')
+    p.add_argument('--domain-id', type=int, default=None,
+                   help='ROS_DOMAIN_ID for the demo (default: from the pid, 101..200)')
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    """Run the demo; return the exit status."""
+    args = _parse(sys.argv[1:] if argv is None else argv)
+    bag = args.bag or _find('share', os.path.join('bags', 'objectworld_sample.mcap'))
+    params_file = args.params_file or _find('share', os.path.join('config', 'learner.yaml'))
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(args.domain_id if args.domain_id is not None
+                               else 101 + os.getpid() % 100)
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env.setdefault('OPENBLAS_NUM_THREADS', '1')
+    env['PYTHONUNBUFFERED'] = '1'
+    os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
+    warnings.simplefilter('ignore')
+
+    from elirl_ros.bag.generate import read_true_rewards
+    from elirl_ros.core.maxent import MaxEntIRL
+    from elirl_ros.eval.metrics import expected_value_difference
+
+    _say(f'[demo] bag {bag}; parameters {params_file}; ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}')
+    mdps, demos = read_tasks(bag)
+    true = read_true_rewards(bag)
+    params = _load_params(params_file)
+    S, A, d = mdps[next(iter(mdps))].n_states, mdps[next(iter(mdps))].n_actions, \
+        mdps[next(iter(mdps))].n_features
+    _say(f'[demo] {len(mdps)} tasks, {sum(map(len, demos.values()))} demonstrations; '
+         f'S={S} A={A} d={d}; k={params.get("k")} mu={params.get("mu")} '
+         f'lam={params.get("lam")} hessian={params.get("hessian")}')
+
+    learner = subprocess.Popen(
+        [_find('lib', 'learner'), '--ros-args', '--params-file', params_file],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    client = None
+    try:
+        client = _Client()
+        client.wait_ready()
+        _say('[demo] learner up; replaying the bag (waiting for each reward) ...')
+        t0 = time.monotonic()
+        rep = subprocess.run([_find('lib', 'replay'), bag], env=env, capture_output=True,
+                             text=True, timeout=1800)
+        replay_s = time.monotonic() - t0
+        if rep.returncode != 0:
+            _say(rep.stdout + rep.stderr)
+            raise RuntimeError(f'replay failed with exit status {rep.returncode}')
+        _say('[demo] ' + rep.stdout.strip().splitlines()[0])
+        learned, query_ms, ndemos = {}, {}, {}
+        for t in mdps:
+            q0 = time.perf_counter()
+            resp = client.reward(t)
+            query_ms[t] = (time.perf_counter() - q0) * 1e3
+            if not resp.found:
+                raise RuntimeError(f'learner has no reward for {t}: {resp.message}')
+            learned[t] = np.array(resp.reward.theta)
+            ndemos[t] = resp.reward.num_demonstrations
+        _say(f'[demo] queried {len(learned)} rewards through get_task_reward')
+    finally:
+        if client is not None:
+            client.close()
+        learner.terminate()
+        try:
+            learner.wait(30)
+        except subprocess.TimeoutExpired:
+            learner.kill()
+    _say('[demo] single-task MaxEnt IRL on the same demonstrations (in-process) ...')
+    base = MaxEntIRL(hessian=params.get('hessian', 'exact'), l2=params.get('l2', 1e-2),
+                     tol=params.get('tol', 1e-9), max_iter=params.get('max_iter', 500))
+    maxent, maxent_s, evd = {}, {}, {}
+    for t in mdps:
+        m0 = time.perf_counter()
+        maxent[t] = np.asarray(base.fit(mdps[t], demos[t]).alpha)
+        maxent_s[t] = time.perf_counter() - m0
+        evd[t] = {'ELIRL': expected_value_difference(mdps[t], true[t], learned[t]),
+                  'MaxEnt': expected_value_difference(mdps[t], true[t], maxent[t])}
+    head = (f'{"task":24} {"demos":>5} {"EVD ELIRL":>10} {"EVD MaxEnt":>10} '
+            f'{"MaxEnt s":>9} {"query ms":>9}')
+    _say('')
+    _say(head)
+    _say('-' * len(head))
+    for t in mdps:
+        _say(f'{t:24} {ndemos[t]:>5} {evd[t]["ELIRL"]:>10.4f} {evd[t]["MaxEnt"]:>10.4f} '
+             f'{maxent_s[t]:>9.2f} {query_ms[t]:>9.1f}')
+    mean_e = float(np.mean([evd[t]['ELIRL'] for t in mdps]))
+    mean_m = float(np.mean([evd[t]['MaxEnt'] for t in mdps]))
+    _say('-' * len(head))
+    _say(f'{"mean":24} {"":>5} {mean_e:>10.4f} {mean_m:>10.4f} '
+         f'{sum(maxent_s.values()):>9.2f} {np.mean(list(query_ms.values())):>9.1f}')
+    _say(f'ELIRL over DDS (all tasks, replay + learning): {replay_s:.1f} s; single-task '
+         f'MaxEnt: {sum(maxent_s.values()):.1f} s. EVD: soft-optimal policies, lower is '
+         'better (spec 6.5).')
+    os.makedirs(args.out, exist_ok=True)
+    png = os.path.join(args.out, 'reward_maps.png')
+    _plot(png, list(mdps)[:max(0, args.maps)], mdps, true, learned, maxent, evd)
+    _say(f'[demo] wrote {png}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
