@@ -109,8 +109,33 @@ class _Client:
         self.executor = SingleThreadedExecutor(context=self._ctx)
         self.executor.add_node(self.node)
         self.GetTaskReward, self.ListTasks = GetTaskReward, ListTasks
-        self.reward_cli = self.node.create_client(GetTaskReward, 'get_task_reward')
-        self.list_cli = self.node.create_client(ListTasks, 'list_tasks')
+        from elirl_msgs.msg import TaskReward
+        from std_srvs.srv import Trigger
+        from elirl_ros.node import qos
+        self.Trigger = Trigger
+        self.reward_cli = self.node.create_client(GetTaskReward, qos.SERVICE_GET_TASK_REWARD)
+        self.list_cli = self.node.create_client(ListTasks, qos.SERVICE_LIST_TASKS)
+        self.reopt_cli = self.node.create_client(Trigger, qos.SERVICE_REOPTIMIZE)
+        #: (arrival time, task_id, version) of the first reward of every new version:
+        #: the learner publishes the refit task first.
+        self.updates = []
+        self.node.create_subscription(TaskReward, qos.TOPIC_TASK_REWARDS, self._on_reward,
+                                      qos.task_rewards_qos())
+
+    def _on_reward(self, msg):
+        if not self.updates or msg.version > self.updates[-1][2]:
+            self.updates.append((time.monotonic(), msg.task_id, msg.version))
+
+    def spin(self, seconds):
+        self.executor.spin_once(timeout_sec=seconds)
+
+    def fit_seconds(self, t_start):
+        """Per task: summed time from the previous update (or ``t_start``) to its own."""
+        out, prev = {}, t_start
+        for t, task_id, _ in self.updates:
+            out[task_id] = out.get(task_id, 0.0) + (t - prev)
+            prev = t
+        return out
 
     def _call(self, cli, req, timeout=30.0):
         deadline = time.monotonic() + timeout
@@ -123,6 +148,9 @@ class _Client:
         if not future.done():
             raise RuntimeError(f'no answer from {cli.srv_name} within {timeout} s')
         return future.result()
+
+    def reoptimize(self):
+        return self._call(self.reopt_cli, self.Trigger.Request(), 300.0)
 
     def wait_ready(self, timeout=30.0):
         return self._call(self.list_cli, self.ListTasks.Request(), timeout)
@@ -147,6 +175,7 @@ def _plot(path, tasks, mdps, true, learned, maxent, evd):
         F = mdps[t].features
         side = int(round(np.sqrt(F.shape[0])))
         maps = [('true', F @ true[t]), ('ELIRL', F @ learned[t]), ('MaxEnt', F @ maxent[t])]
+        evd_t = evd[t]
         for j, (name, r) in enumerate(maps):
             ax = axes[i, j]
             r = r - r.mean()
@@ -155,7 +184,7 @@ def _plot(path, tasks, mdps, true, learned, maxent, evd):
             ax.imshow(r.reshape(shape), cmap='viridis', interpolation='nearest')
             title = f'{t}: {name}'
             if name != 'true':
-                title += f'\nEVD {evd[t][name]:.3f}'
+                title += f'\nEVD {evd_t[name]:.3f}'
             ax.set_title(title, fontsize=8)
             ax.set_xticks([])
             ax.set_yticks([])
@@ -215,22 +244,39 @@ def main(argv=None):
         client.wait_ready()
         _say('[demo] learner up; replaying the bag (waiting for each reward) ...')
         t0 = time.monotonic()
-        rep = subprocess.run([_find('lib', 'replay'), bag], env=env, capture_output=True,
-                             text=True, timeout=1800)
+        rep = subprocess.Popen([_find('lib', 'replay'), bag], env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+        n_seen = 0
+        while rep.poll() is None:
+            client.spin(0.05)
+            if len(client.updates) >= n_seen + 8:
+                n_seen = len(client.updates)
+                _say(f'[demo]   {n_seen} updates of L so far ({time.monotonic() - t0:.1f} s)')
+        out = rep.stdout.read()
         replay_s = time.monotonic() - t0
         if rep.returncode != 0:
-            _say(rep.stdout + rep.stderr)
+            _say(out)
             raise RuntimeError(f'replay failed with exit status {rep.returncode}')
-        _say('[demo] ' + rep.stdout.strip().splitlines()[0])
-        learned, query_ms, ndemos = {}, {}, {}
-        for t in mdps:
-            q0 = time.perf_counter()
-            resp = client.reward(t)
-            query_ms[t] = (time.perf_counter() - q0) * 1e3
-            if not resp.found:
-                raise RuntimeError(f'learner has no reward for {t}: {resp.message}')
-            learned[t] = np.array(resp.reward.theta)
-            ndemos[t] = resp.reward.num_demonstrations
+        client.spin(0.2)
+        lines = [ln for ln in out.splitlines() if ln.startswith('replayed')]
+        _say('[demo] ' + (lines[0] if lines else f'replay done in {replay_s:.1f} s'))
+        elirl_s = client.fit_seconds(t0)
+
+        def query():
+            thetas, ms, nd = {}, {}, {}
+            for t in mdps:
+                q0 = time.perf_counter()
+                resp = client.reward(t)
+                ms[t] = (time.perf_counter() - q0) * 1e3
+                if not resp.found:
+                    raise RuntimeError(f'learner has no reward for {t}: {resp.message}')
+                thetas[t] = np.array(resp.reward.theta)
+                nd[t] = resp.reward.num_demonstrations
+            return thetas, ms, nd
+        learned, query_ms, ndemos = query()
+        r = client.reoptimize()
+        _say(f'[demo] reoptimize: {r.message}')
+        reopt, _, _ = query()
         _say(f'[demo] queried {len(learned)} rewards through get_task_reward')
     finally:
         if client is not None:
@@ -249,23 +295,28 @@ def main(argv=None):
         maxent[t] = np.asarray(base.fit(mdps[t], demos[t]).alpha)
         maxent_s[t] = time.perf_counter() - m0
         evd[t] = {'ELIRL': expected_value_difference(mdps[t], true[t], learned[t]),
+                  'reopt': expected_value_difference(mdps[t], true[t], reopt[t]),
                   'MaxEnt': expected_value_difference(mdps[t], true[t], maxent[t])}
-    head = (f'{"task":24} {"demos":>5} {"EVD ELIRL":>10} {"EVD MaxEnt":>10} '
-            f'{"MaxEnt s":>9} {"query ms":>9}')
+    head = (f'{"task":20} {"demos":>5} {"EVD ELIRL":>10} {"EVD reopt":>10} {"EVD MaxEnt":>10} '
+            f'{"ELIRL s":>8} {"MaxEnt s":>8} {"query ms":>8}')
     _say('')
     _say(head)
     _say('-' * len(head))
     for t in mdps:
-        _say(f'{t:24} {ndemos[t]:>5} {evd[t]["ELIRL"]:>10.4f} {evd[t]["MaxEnt"]:>10.4f} '
-             f'{maxent_s[t]:>9.2f} {query_ms[t]:>9.1f}')
-    mean_e = float(np.mean([evd[t]['ELIRL'] for t in mdps]))
-    mean_m = float(np.mean([evd[t]['MaxEnt'] for t in mdps]))
+        _say(f'{t:20} {ndemos[t]:>5} {evd[t]["ELIRL"]:>10.4f} {evd[t]["reopt"]:>10.4f} '
+             f'{evd[t]["MaxEnt"]:>10.4f} {elirl_s.get(t, 0.0):>8.2f} {maxent_s[t]:>8.2f} '
+             f'{query_ms[t]:>8.1f}')
+    mean = {k: float(np.mean([evd[t][k] for t in mdps])) for k in ('ELIRL', 'reopt', 'MaxEnt')}
     _say('-' * len(head))
-    _say(f'{"mean":24} {"":>5} {mean_e:>10.4f} {mean_m:>10.4f} '
-         f'{sum(maxent_s.values()):>9.2f} {np.mean(list(query_ms.values())):>9.1f}')
-    _say(f'ELIRL over DDS (all tasks, replay + learning): {replay_s:.1f} s; single-task '
-         f'MaxEnt: {sum(maxent_s.values()):.1f} s. EVD: soft-optimal policies, lower is '
-         'better (spec 6.5).')
+    _say(f'{"mean":20} {"":>5} {mean["ELIRL"]:>10.4f} {mean["reopt"]:>10.4f} '
+         f'{mean["MaxEnt"]:>10.4f} {sum(elirl_s.values()):>8.2f} '
+         f'{sum(maxent_s.values()):>8.2f} {np.mean(list(query_ms.values())):>8.1f}')
+    _say(f'EVD: soft-optimal policies on the training layout, lower is better (spec 6.5). '
+         f'ELIRL s: live, from the previous update to the task\'s reward arriving over DDS '
+         f'(fit + L update + transport), summed over its {max(ndemos.values())} updates; '
+         f'whole replay {replay_s:.1f} s. MaxEnt s: single-task fit on all demonstrations, '
+         'in-process. reopt: after the reoptimize service (every task re-encoded on the '
+         'final L).')
     os.makedirs(args.out, exist_ok=True)
     png = os.path.join(args.out, 'reward_maps.png')
     _plot(png, list(mdps)[:max(0, args.maps)], mdps, true, learned, maxent, evd)
