@@ -418,7 +418,6 @@ def _median(xs):
 
 def render(results, args, command):
     states = [r["n_states"] for r in results]
-    first, last = results[0], results[-1]
     lines = []
     add = lines.append
     add("# Core benchmark: MaxEnt IRL, Hessians, ELIRL update, MCE IRL peer")
@@ -442,8 +441,9 @@ def render(results, args, command):
     if args.domain == "objectworld":
         add("Problem: Objectworld (spec 6.1, `elirl_ros.domains.objectworld.objectworld_task`): "
             "n×n grid, 5 actions, intended move 0.7, others 0.075, 5 outer + 2 inner "
-            "colours, d = 7(n−1) + 1 binary distance features incl. bias (so d grows with "
-            f"n), γ = {args.discount}, {args.n_demos} demonstrations of length "
+            "colours, d = 7(n−1) + 1 binary distance features incl. bias (d grows with "
+            f"n, so the growth column mixes S and d), γ = {args.discount}, "
+            f"{args.n_demos} demonstrations of length "
             f"{args.demo_len} from the soft-optimal policy of the true reward, uniform "
             f"random starts; seed {args.seed}.")
     else:
