@@ -93,7 +93,7 @@ def test_run_ordering_checkpoints_equal_independent_runs(tiny_fits):
 
 
 def test_run_ordering_bad_checkpoints(tiny_fits):
-    with pytest.raises(ValueError, match="checkpoints must be increasing"):
+    with pytest.raises(ValueError, match="checkpoints must be non-decreasing"):
         run_ordering(tiny_fits, np.arange(5), Variant("v", 2, 1.0, 1e-2, "identity"), [3, 2],
                      seed=0)
 
@@ -167,3 +167,50 @@ def test_run_experiment_and_report(tmp_path):
     with pytest.raises(FileExistsError, match="refusing to overwrite"):
         write_report(summary, raw, str(out), "again")
     assert "REDUCED" in render_markdown(dict(summary, label="REDUCED RUN: x"), "cmd")
+
+
+def test_select_by_validation_picks_lowest_mean_soft_evd(tiny_tasks, tiny_fits):
+    from elirl_ros.experiments.protocol import grid_points, select_by_validation
+
+    evs = [TaskEvaluator(t.mdp, t.theta_true) for t in tiny_tasks]
+    points = grid_points(dict(k=(1, 2), mu=(1e-2, 1.0), lam=(1e-2,)))
+    assert len(points) == 4 and points[0] == dict(k=1, mu=1e-2, lam=1e-2)
+    order = np.arange(5)
+    best, scores, evd = select_by_validation(tiny_fits, evs, points, "covariance", 3,
+                                             order=order)
+    assert evd.shape == (4, 5) and best == int(np.argmin(scores))
+    # Score of one point recomputed directly.
+    run = run_ordering(tiny_fits, order, Variant("x", hessian="covariance", **points[3]), [5],
+                       seed=__import__("elirl_ros.experiments.protocol", fromlist=["x"])
+                       ._child_seed(3, 2))
+    direct = np.mean([evs[t].evd(run["theta_reopt"][0, t][None])[0] for t in range(5)])
+    assert scores[3] == pytest.approx(direct, abs=1e-10)
+
+
+def test_cv_config_needs_distinct_seed():
+    base = dict(name="x", domain="objectworld", n_tasks=3, domain_kwargs={},
+                variants=(Variant("a", 2, 1.0, 1e-2),))
+    grid = dict(k=(2,), mu=(1.0,), lam=(1e-2,))
+    with pytest.raises(ValueError, match="cv seed must differ from the evaluation seed"):
+        ExperimentConfig(**base, cv=dict(grid=grid, hessians=["exact"], n_tasks=3, seed=0))
+    with pytest.raises(ValueError, match="missing"):
+        ExperimentConfig(**base, cv=dict(grid=grid))
+
+
+def test_regime_study_tiny(tmp_path):
+    from elirl_ros.experiments import regimes
+
+    regime = regimes.Regime("tiny", size=4, n_demos=2, n_tasks=4, n_outer=2, n_inner=1,
+                            demo_len=6, hessians=("covariance",))
+    grid = dict(k=(2,), mu=(1e-2, 1.0), lam=(1e-2,))
+    summary = regimes.main(out_dir=str(tmp_path / "reg"), command="cmd", regimes=(regime,),
+                           grid=grid)
+    cell = summary["results"][0]["hessians"]["covariance"]
+    scores = [e["tune_soft"] for e in cell["tune_grid"]]
+    assert cell["chosen"]["point"] == cell["tune_grid"][int(np.argmin(scores))]["point"]
+    assert summary["seeds"]["tune"] != summary["seeds"]["eval"]
+    text = (tmp_path / "reg" / "report.md").read_text()
+    assert "| tiny | covariance |" in text
+    assert (tmp_path / "reg" / "evd_ratio.png").exists()
+    with pytest.raises(FileExistsError, match="refusing to overwrite"):
+        regimes.main(out_dir=str(tmp_path / "reg"), regimes=(regime,), grid=grid)

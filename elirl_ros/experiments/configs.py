@@ -31,13 +31,16 @@ def _objectworld():
         seed=0, n_orderings=3, l2=1e-2, maxent_kwargs=dict(MAXENT))
 
 
+QUICK_CV_GRID = dict(k=[5, 10], mu=[0.1, 1.0], lam=[1e-2, 1e-1])
+
+
 def _objectworld_quick():
     return ExperimentConfig(
-        name="objectworld_quick", domain="objectworld", n_tasks=12,
-        domain_kwargs=dict(size=8, n_outer=5, n_inner=2, n_demos=2, demo_len=16),
-        variants=(Variant("paper", k=5, mu=1.0, lam=1e-2, hessian="exact"),
-                  Variant("cv-cov", k=5, mu=1e-1, lam=1e-2, hessian="covariance")),
-        seed=0, n_orderings=2, l2=1e-2, maxent_kwargs=dict(MAXENT))
+        name="objectworld_quick", domain="objectworld", n_tasks=32,
+        domain_kwargs=dict(size=8, n_outer=5, n_inner=2, n_demos=4, demo_len=16),
+        variants=(Variant("paper", k=5, mu=1.0, lam=1e-2, hessian="exact"),),
+        seed=0, n_orderings=2, l2=1e-2, maxent_kwargs=dict(MAXENT),
+        cv=dict(grid=QUICK_CV_GRID, hessians=["covariance"], n_tasks=32, seed=1000))
 
 
 def _highway():

@@ -138,6 +138,12 @@ class ExperimentConfig:
     mtmlirl : dict or None
         If given, run the MTMLIRL baseline (``MTMLIRL`` keyword arguments plus
         ``n_inits``, the number of initialisation seeds); needs one shared MDP.
+    cv : dict or None
+        If given, choose (k, mu, lam) per Hessian method by validation over
+        tasks (:func:`select_by_validation`) on a separate tuning task set and
+        add a variant ``cv-<hessian>`` for each. Keys: ``grid`` (dict with
+        lists ``k``, ``mu``, ``lam``), ``hessians`` (list), ``n_tasks``
+        (tuning tasks) and ``seed`` (tuning seed; must differ from ``seed``).
     """
 
     name: str
@@ -153,6 +159,7 @@ class ExperimentConfig:
     transfer: bool = True
     policies: tuple = POLICIES
     mtmlirl: Optional[dict] = None
+    cv: Optional[dict] = None
 
     def __post_init__(self):
         if self.domain not in DOMAINS:
@@ -185,6 +192,15 @@ class ExperimentConfig:
         object.__setattr__(self, "policies", tuple(self.policies))
         if not (np.isfinite(self.l2) and self.l2 >= 0):
             raise ValueError(f"l2 must be finite and >= 0; got l2={self.l2!r}")
+        if self.cv is not None:
+            missing = {"grid", "hessians", "n_tasks", "seed"} - set(self.cv)
+            if missing:
+                raise ValueError(f"cv needs keys grid, hessians, n_tasks, seed; missing "
+                                 f"{sorted(missing)}")
+            if int(self.cv["seed"]) == int(self.seed):
+                raise ValueError(
+                    "cv seed must differ from the evaluation seed (never tune on the "
+                    f"evaluation tasks); got cv seed={self.cv['seed']!r}, seed={self.seed!r}")
 
     def n_train(self, fraction):
         """Number of tasks that update L at ``fraction`` (at least 1)."""
@@ -351,7 +367,7 @@ def run_ordering(fits, order, variant, checkpoints, seed):
         Permutation of task indices (arrival order).
     variant : Variant
     checkpoints : sequence of int
-        Numbers of trained tasks at which to snapshot (increasing, <= T).
+        Numbers of trained tasks at which to snapshot (non-decreasing, <= T).
     seed : int
         ELIRL seed (L initialisation, column re-initialisations).
 
@@ -405,11 +421,65 @@ def run_ordering(fits, order, variant, checkpoints, seed):
                 theta_elirl[c, u] = model.theta(ids[u]) if is_trained[u] else L @ s
             trained[c] = is_trained
             c += 1
+            while c < C and checkpoints[c] == checkpoints[c - 1]:   # e.g. 10 % and 30 % of 3
+                for arr in (theta_elirl, theta_reopt, trained, zero_code):
+                    arr[c] = arr[c - 1]
+                c += 1
     if c != C:
-        raise ValueError(f"checkpoints must be increasing and <= {T}; got {list(checkpoints)}")
+        raise ValueError(
+            f"checkpoints must be non-decreasing and <= {T}; got {list(checkpoints)}")
     return dict(theta_elirl=theta_elirl, theta_reopt=theta_reopt, trained=trained,
                 theta_learned=theta_learned, observe_seconds=observe_seconds,
                 encode_seconds=encode_seconds, zero_code=zero_code)
+
+
+def grid_points(grid):
+    """All (k, mu, lam) combinations of a grid dict, k slowest."""
+    return [dict(k=int(k), mu=float(mu), lam=float(lam))
+            for k in grid["k"] for mu in grid["mu"] for lam in grid["lam"]]
+
+
+def select_by_validation(fits, evaluators, points, hessian, seed, order=None):
+    """Choose (k, mu, lam) by validation over tasks (the original's procedure).
+
+    ELIRL is run over the *tuning* tasks (one ordering, all tasks train L) for
+    every grid point; each task is re-encoded with the final L and scored by
+    soft EVD on its training layout. The point with the lowest mean wins. The
+    tuning tasks must be disjoint from the tasks that are reported.
+
+    Parameters
+    ----------
+    fits : list of FitRecord
+        Fits of the tuning tasks (with ``hessian`` computed).
+    evaluators : list of TaskEvaluator
+        The tuning tasks' evaluators.
+    points : list of dict
+        Grid points ``{"k", "mu", "lam"}``.
+    hessian : str
+    seed : int
+        Seeds the ordering (if not given) and ELIRL.
+    order : ndarray of shape (T,), optional
+
+    Returns
+    -------
+    best : int
+        Index of the chosen point.
+    scores : ndarray of shape (G,)
+        Mean soft EVD per point.
+    evd : ndarray of shape (G, T)
+        Per-task soft EVD per point.
+    """
+    T = len(fits)
+    if order is None:
+        order = np.random.default_rng(_child_seed(seed, 17)).permutation(T)
+    thetas = []
+    for point in points:
+        run = run_ordering(fits, order, Variant("grid", hessian=hessian, **point), [T],
+                           _child_seed(seed, 2))
+        thetas.append(run["theta_reopt"][0])
+    evd = evaluate_tasks(evaluators, np.stack(thetas), ("soft",))["soft"]
+    scores = evd.mean(axis=1)
+    return int(np.argmin(scores)), scores, evd
 
 
 def evaluate_tasks(evaluators, thetas, policies):
@@ -510,13 +580,22 @@ def run_experiment(config: ExperimentConfig, progress: Callable[[str], None] = _
             raw[f"evd/{inst}/{p}/maxent"] = vals[p][0]
             evd[inst][p] = _stats(vals[p][0])
     progress("evaluated single-task MaxEnt IRL")
+    variants = list(config.variants)
+    cv_summary = None
+    if config.cv is not None:
+        cv_summary = _cross_validate(config, progress)
+        for h, entry in cv_summary["chosen"].items():
+            variants.append(Variant(f"cv-{h}", hessian=h, **entry["point"]))
+            if h not in fits[0].hessians:
+                hessians_for(tasks, fits, h, config.maxent_kwargs,
+                             seed=_child_seed(config.seed, 5))
     checkpoints = [config.n_train(f) for f in config.fractions]
     ordering_rng = np.random.default_rng(_child_seed(config.seed, 1))
     orders = np.stack([ordering_rng.permutation(T) for _ in range(config.n_orderings)])
     raw["orders"] = orders
     features = [t.mdp.features for t in tasks]
     variants_summary = {}
-    for vi, variant in enumerate(config.variants):
+    for vi, variant in enumerate(variants):
         runs = []
         for o, order in enumerate(orders):
             runs.append(run_ordering(fits, order, variant, checkpoints,
@@ -583,10 +662,37 @@ def run_experiment(config: ExperimentConfig, progress: Callable[[str], None] = _
                    "mean_iterations": float(np.mean([f.iterations for f in fits]))},
         "variants": variants_summary,
     }
+    if cv_summary is not None:
+        summary["cv"] = cv_summary
     if config.mtmlirl is not None:
         summary["mtmlirl"] = _run_mtmlirl(config, tasks, instances, raw, progress)
     summary["total_seconds"] = time.perf_counter() - t_total
     return summary, raw
+
+
+def _cross_validate(config, progress):
+    """Select (k, mu, lam) per Hessian method on a separate tuning task set."""
+    cv = config.cv
+    tune_seed = int(cv["seed"])
+    tasks, _ = make_tasks(config.domain, int(cv["n_tasks"]), config.domain_kwargs, tune_seed,
+                          transfer=False)
+    fits = fit_tasks(tasks, config.l2, config.maxent_kwargs, progress,
+                     seed=_child_seed(tune_seed, 3))
+    evaluators = [TaskEvaluator(t.mdp, t.theta_true) for t in tasks]
+    maxent = evaluate_tasks(evaluators, np.stack([f.alpha for f in fits])[None],
+                            ("soft",))["soft"][0]
+    points = grid_points(cv["grid"])
+    out = {"n_tasks": int(cv["n_tasks"]), "seed": tune_seed,
+           "grid": {k: list(v) for k, v in cv["grid"].items()},
+           "maxent_tune_soft": float(maxent.mean()), "chosen": {}, "scores": {}}
+    for h in cv["hessians"]:
+        hessians_for(tasks, fits, h, config.maxent_kwargs, seed=_child_seed(tune_seed, 5))
+        best, scores, _ = select_by_validation(fits, evaluators, points, h, tune_seed)
+        out["chosen"][h] = {"point": points[best], "tune_soft": float(scores[best])}
+        out["scores"][h] = [dict(point=p, tune_soft=float(s)) for p, s in zip(points, scores)]
+        progress(f"cv {h}: chose {points[best]} (tuning soft EVD {scores[best]:.3g}, "
+                 f"MaxEnt {maxent.mean():.3g})")
+    return out
 
 
 def _by_position(rt, positions, n_bins=5):

@@ -21,23 +21,25 @@ tasks. Every regime draws two disjoint task sets from different seeds:
 Diagnostics reported per cell (to say *why* it fails where it fails): fraction
 of tasks where ELIRL beats MaxEnt, mean and median EVD, the worst task, the
 fraction of zero codes (theta = 0), the Hessian scale (median trace(H)/d, which
-sets what mu and lam mean), and the normalised reward distance to the truth of
+sets what mu and lam mean) and its effective rank tr(H)²/‖H‖_F² (how many feature
+directions the curvature constrains), and the normalised reward distance to the truth of
 alpha and of L s (is ELIRL's reward closer to the truth even where its EVD is not?).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import json
 import os
 import time
 
 import numpy as np
 
+from elirl_ros.core.lasso import encode
 from elirl_ros.experiments.evaluation import TaskEvaluator
 from elirl_ros.experiments.protocol import (Variant, _child_seed, _silent, evaluate_tasks,
-                                            fit_tasks, hessians_for, mean_se, run_ordering)
+                                            fit_tasks, grid_points, hessians_for, mean_se,
+                                            run_ordering, select_by_validation)
 from elirl_ros.experiments.report import write_json
 
 __all__ = ["Regime", "GRID", "QUICK_GRID", "REGIMES", "QUICK_REGIMES", "study_regime", "main"]
@@ -111,6 +113,20 @@ QUICK_REGIMES = (
 )
 
 
+TRUE_BASIS_MU = 1e-3
+
+
+def _true_basis(regime, d):
+    """L* of shape (d, n_outer): unit columns on the delta = 3 outer-colour features."""
+    from elirl_ros.domains.objectworld import feature_index
+
+    n_colours = regime.n_outer + regime.n_inner
+    L = np.zeros((d, regime.n_outer))
+    for c in range(regime.n_outer):
+        L[feature_index(c, 3, n_colours), c] = 1.0
+    return L
+
+
 def regime_tasks(regime, seed):
     """The regime's tasks from ``seed`` (Objectworld generator, spec 6.1 / 6.3)."""
     from elirl_ros.domains.objectworld import objectworld_tasks, small_objectworld_tasks
@@ -119,11 +135,6 @@ def regime_tasks(regime, seed):
     return make(regime.n_tasks, size=regime.size, n_outer=regime.n_outer,
                 n_inner=regime.n_inner, n_demos=regime.n_demos, demo_len=regime.demo_len,
                 seed=seed)
-
-
-def _grid_points(grid):
-    return [dict(k=k, mu=mu, lam=lam)
-            for k, mu, lam in itertools.product(grid["k"], grid["mu"], grid["lam"])]
 
 
 def _run_points(fits, points, hessian, order, seed):
@@ -150,7 +161,7 @@ def study_regime(regime, grid=GRID, *, tune_seed=1000, eval_seed=0, n_orderings=
     from elirl_ros.eval import normalised_reward_distance
 
     t0 = time.perf_counter()
-    points = _grid_points(grid)
+    points = grid_points(grid)
     sets = {}
     for role, seed in (("tune", tune_seed), ("eval", eval_seed)):
         tasks = regime_tasks(regime, seed)
@@ -180,11 +191,8 @@ def study_regime(regime, grid=GRID, *, tune_seed=1000, eval_seed=0, n_orderings=
         order_rng = np.random.default_rng(_child_seed(eval_seed, 17))
         # Selection on the tuning tasks (one ordering).
         tu = sets["tune"]
-        tune_order = np.random.default_rng(_child_seed(tune_seed, 17)).permutation(T)
-        reopt, _, _ = _run_points(tu["fits"], points, h, tune_order, _child_seed(tune_seed, 2))
-        tune_evd = evaluate_tasks(tu["evaluators"], reopt, ("soft",))["soft"]    # (G, T)
-        tune_mean = tune_evd.mean(axis=1)
-        chosen = int(np.argmin(tune_mean))
+        chosen, tune_mean, _ = select_by_validation(tu["fits"], tu["evaluators"], points, h,
+                                                    tune_seed)
         # Whole grid on the evaluation tasks (one ordering): oracle + sensitivity.
         eval_order = order_rng.permutation(T)
         reopt_e, _, _ = _run_points(ev["fits"], points, h, eval_order, _child_seed(eval_seed, 2))
@@ -213,14 +221,25 @@ def study_regime(regime, grid=GRID, *, tune_seed=1000, eval_seed=0, n_orderings=
                 zero_code_fraction=float(np.mean([r["zero_code"][0] for r in runs])),
                 distance=_describe_stats(dist),
                 per_task_soft=per_task["soft"].tolist())
+        # Encoding against the TRUE latent basis (the delta=3 outer-colour features):
+        # separates a failure to learn L from a failure of the H-weighted encoding.
+        true_basis = _true_basis(regime, d)
+        th_true_basis = np.stack([true_basis @ encode(f.alpha, f.hessians[h], true_basis,
+                                                      TRUE_BASIS_MU) for f in ev["fits"]])
+        tb_evd = evaluate_tasks(ev["evaluators"], th_true_basis[None], ("soft",))["soft"][0]
         trace = np.array([np.trace(f.hessians[h]) / d for f in ev["fits"]])
+        eff_rank = np.array([
+            np.trace(f.hessians[h]) ** 2 / max(np.sum(f.hessians[h] ** 2), 1e-300)
+            for f in ev["fits"]])
         out["hessians"][h] = dict(
             chosen=cells["chosen"], paper=cells["paper"],
             tune_grid=[dict(point=p, tune_soft=float(m)) for p, m in zip(points, tune_mean)],
             eval_grid=[dict(point=p, eval_soft=float(m))
                        for p, m in zip(points, grid_evd.mean(axis=1))],
             oracle=dict(point=points[oracle], eval_soft=float(grid_evd.mean(axis=1)[oracle])),
-            hessian_trace_per_d=_describe_stats(trace))
+            true_basis=_describe_stats(tb_evd),
+            hessian_trace_per_d=_describe_stats(trace),
+            hessian_effective_rank=_describe_stats(eff_rank))
         progress(f"regime {regime.name}, {h}: chosen {points[chosen]} -> "
                  f"{cells['chosen']['reopt']['soft']['mean']:.3g} vs MaxEnt "
                  f"{out['maxent']['soft']['mean']:.3g} "
@@ -255,8 +274,8 @@ def render(results, command, grid, seeds, notes=""):
              "(post hoc, one ordering; an upper bound, not a result).", "",
              "## Summary", "",
              "| regime | Hessian | MaxEnt | ELIRL chosen | chosen point | ELIRL paper | oracle "
-             "(post hoc) | wins | zero codes |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "(post hoc) | true L | wins | zero codes |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         for h, c in r["hessians"].items():
             ch = c["chosen"]
@@ -265,10 +284,14 @@ def render(results, command, grid, seeds, notes=""):
                 f"| {r['regime']['name']} | {h} | {_fmt(r['maxent']['soft'])} | "
                 f"{better}{_fmt(ch['reopt']['soft'])}{better} | {_point(ch['point'])} | "
                 f"{_fmt(c['paper']['reopt']['soft'])} | {c['oracle']['eval_soft']:.3g} "
-                f"({_point(c['oracle']['point'])}) | {100 * ch['win_fraction']:.0f} % | "
+                f"({_point(c['oracle']['point'])}) | {_fmt(c['true_basis'])} | "
+                f"{100 * ch['win_fraction']:.0f} % | "
                 f"{100 * ch['zero_code_fraction']:.0f} % |")
     lines += ["", "Bold: the CV-chosen ELIRL has a lower mean soft EVD than MaxEnt. `wins`: "
-              "fraction of evaluation tasks where the chosen ELIRL's soft EVD is below MaxEnt's.",
+              "fraction of evaluation tasks where the chosen ELIRL's soft EVD is below MaxEnt's. "
+              "`true L`: each task's alpha encoded (same H, mu = 1e-3) against the TRUE latent "
+              "basis (unit columns on the δ = 3 outer-colour features, which span every true "
+              "reward): if this is bad too, the H-weighted encoding, not the learned L, fails.",
               "", "![ratio](evd_ratio.png)", "", "## Regimes", ""]
     for r in results:
         lines += [f"### {r['regime']['name']}: {r['description']}", "",
@@ -278,8 +301,9 @@ def render(results, command, grid, seeds, notes=""):
                   f"truth {_fmt(r['maxent_distance'])}; fit {r['fit_seconds']:.2f} s per task.",
                   "",
                   "| Hessian | cell | point | soft EVD (re-opt) | greedy EVD (re-opt) | soft EVD "
-                  "(held code) | worst task | distance to truth | median tr(H)/d |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  "(held code) | worst task | distance to truth | median tr(H)/d | median "
+                  "eff. rank of H |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for h, c in r["hessians"].items():
             for label in ("chosen", "paper"):
                 cell = c[label]
@@ -287,7 +311,8 @@ def render(results, command, grid, seeds, notes=""):
                     f"| {h} | {label} | {_point(cell['point'])} | {_fmt(cell['reopt']['soft'])} | "
                     f"{_fmt(cell['reopt']['greedy'])} | {_fmt(cell['held']['soft'])} | "
                     f"{cell['reopt']['soft']['max']:.3g} | {_fmt(cell['distance'])} | "
-                    f"{c['hessian_trace_per_d']['median']:.3g} |")
+                    f"{c['hessian_trace_per_d']['median']:.3g} | "
+                    f"{c['hessian_effective_rank']['median']:.3g} |")
         lines.append("")
     if notes:
         lines += ["## Findings", "", notes.strip(), ""]

@@ -93,6 +93,24 @@ def render_markdown(summary, command, notes=""):
     for name, vs in summary["variants"].items():
         v = vs["variant"]
         lines.append(f"| {name} | {v['k']} | {v['mu']:g} | {v['lam']:g} | {v['hessian']} |")
+    if "cv" in summary:
+        cv = summary["cv"]
+        g = cv["grid"]
+        lines += ["", f"`cv-<Hessian>` variants: (k, mu, lam) chosen by validation over tasks on "
+                  f"a separate tuning set of {cv['n_tasks']} tasks (seed {cv['seed']}, never the "
+                  f"evaluation tasks) from the grid k ∈ {g['k']}, mu ∈ {g['mu']}, lam ∈ "
+                  f"{g['lam']}: ELIRL over the tuning tasks (one ordering, all trained), "
+                  "each re-encoded with the final L, lowest mean soft EVD wins. MaxEnt on the "
+                  f"tuning set: {cv['maxent_tune_soft']:.3g}.", "",
+                  "| Hessian | chosen | tuning soft EVD | best 3 points (tuning EVD) |",
+                  "|---|---|---|---|"]
+        for h, entry in cv["chosen"].items():
+            ranked = sorted(cv["scores"][h], key=lambda e: e["tune_soft"])[:3]
+            top = "; ".join(f"k={e['point']['k']}, mu={e['point']['mu']:g}, "
+                            f"lam={e['point']['lam']:g} ({e['tune_soft']:.3g})" for e in ranked)
+            p = entry["point"]
+            lines.append(f"| {h} | k={p['k']}, mu={p['mu']:g}, lam={p['lam']:g} | "
+                         f"{entry['tune_soft']:.3g} | {top} |")
     lines += ["", "Tables: mean ± standard error over tasks (each task's EVD first averaged "
               "over orderings), median in parentheses. Columns: percent of tasks that "
               f"updated L (tasks trained at each: {summary['checkpoints']}); the others were "
