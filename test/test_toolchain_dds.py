@@ -6,6 +6,8 @@ wait for matched subscribers and for acknowledgement, QoS is reliable and
 transient_local, and every wait polls a real condition with a bound.
 """
 
+import os
+
 import pytest
 
 from ros_helpers import message_to_dict, require_ros, spawn_python
@@ -14,6 +16,8 @@ require_ros()
 
 N_MESSAGES = 25
 TIMEOUT = 30.0
+# names unique to this run: even a run that shared our domain could not interfere
+SUFFIX = f'_{os.getpid()}'
 
 SUBSCRIBER = r'''
 import sys
@@ -67,6 +71,8 @@ from rclpy.executors import ExternalShutdownException
 from ros_helpers import emit
 from elirl_msgs.srv import GetTaskReward
 
+import sys
+
 THETA = {'task-a': [1.0, -2.0, 0.5]}
 FEATURES = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 2.0]]   # phi(s), 3 states
 calls = []
@@ -90,7 +96,7 @@ def handle(request, response):
 
 rclpy.init()
 node = rclpy.create_node('toolchain_server')
-srv = node.create_service(GetTaskReward, 'get_task_reward', handle)
+srv = node.create_service(GetTaskReward, sys.argv[1], handle)
 emit('ready', service=srv.srv_name)
 try:
     rclpy.spin(node)
@@ -104,10 +110,10 @@ import rclpy
 from ros_helpers import emit, message_to_dict
 from elirl_msgs.srv import GetTaskReward
 
-timeout = float(sys.argv[1])
+service, timeout = sys.argv[1], float(sys.argv[2])
 rclpy.init()
 node = rclpy.create_node('toolchain_client')
-client = node.create_client(GetTaskReward, 'get_task_reward')
+client = node.create_client(GetTaskReward, service)
 available = client.wait_for_service(timeout_sec=timeout)
 results = {}
 if available:
@@ -123,7 +129,7 @@ rclpy.shutdown()
 
 @pytest.mark.ros
 def test_demonstrations_cross_process_nothing_lost():
-    topic = 'toolchain_demos'
+    topic = 'toolchain_demos' + SUFFIX
     with spawn_python(SUBSCRIBER, topic, N_MESSAGES, TIMEOUT, name='subscriber') as sub:
         sub.wait_event('ready', TIMEOUT)
         with spawn_python(PUBLISHER, topic, N_MESSAGES, TIMEOUT, name='publisher') as pub:
@@ -141,9 +147,10 @@ def test_demonstrations_cross_process_nothing_lost():
 
 @pytest.mark.ros
 def test_get_task_reward_service_cross_process():
-    with spawn_python(SERVER, name='server') as server:
+    service = 'toolchain_get_task_reward' + SUFFIX
+    with spawn_python(SERVER, service, name='server') as server:
         server.wait_event('ready', TIMEOUT)
-        with spawn_python(CLIENT, TIMEOUT, name='client') as client:
+        with spawn_python(CLIENT, service, TIMEOUT, name='client') as client:
             done = client.wait_event('done', 3 * TIMEOUT)
             assert client.wait(TIMEOUT) == 0, client.describe()
     assert done['available'], done

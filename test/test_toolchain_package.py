@@ -178,3 +178,16 @@ def test_env_sh_is_idempotent_and_safe_under_set_eu():
     prefixes = out.stdout.strip().split(':')
     assert prefixes[:3] == [os.path.join(ROOT, p) for p in
                             ('install/elirl_ros', 'install/elirl_msgs', '.venv')]
+
+
+def test_concurrent_runs_get_different_domain_ids():
+    # a second run started now (the child) must not get this run's domain
+    env = {k: v for k, v in os.environ.items() if k != 'ELIRL_TEST_DOMAIN_ID'}
+    env['PYTHONPATH'] = os.path.join(ROOT, 'test')
+    out = subprocess.run([sys.executable, '-c', 'import os, conftest; '
+                          'print(os.environ["ROS_DOMAIN_ID"])'],
+                         env=env, capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    if 'ELIRL_TEST_DOMAIN_ID' not in os.environ:
+        assert out.stdout.strip() != os.environ['ROS_DOMAIN_ID']
+    assert 1 <= int(out.stdout.strip()) <= 100
