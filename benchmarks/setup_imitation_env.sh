@@ -9,11 +9,12 @@
 # dependencies.
 #
 # Usage:  bash benchmarks/setup_imitation_env.sh [PYTHON]
+#         (PEER_ENV_DIR=DIR installs elsewhere; bench_core.py --peer-python DIR/bin/python)
 #         (PYTHON defaults to python3; re-running reuses an existing venv)
 set -euo pipefail
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
-env_dir="${here}/.peer_env"
+env_dir="${PEER_ENV_DIR:-${here}/.peer_env}"
 python="${1:-python3}"
 
 if [ ! -x "${env_dir}/bin/python" ]; then
@@ -21,7 +22,9 @@ if [ ! -x "${env_dir}/bin/python" ]; then
 fi
 pip=("${env_dir}/bin/python" -m pip)
 
-# 1. torch, CPU build only.  --only-binary keeps pip from building anything.
+# 1. torch, CPU build only: peer_constraints.txt pins torch==2.13.0+cpu, so pip
+#    can take only the CPU wheel (here: the local file in pip's find-links) and
+#    fails instead of fetching a CUDA build.  --only-binary: never build.
 "${pip[@]}" install --only-binary=:all: -c "${here}/peer_constraints.txt" "torch==2.13.0"
 "${env_dir}/bin/python" - <<'PY'
 import torch
