@@ -302,18 +302,26 @@ def run_size(n, args):
 
     pi_fh, D_fh = _timed(res, "fh_ours", ours_fh, repeats)
     pi_fh, D_fh = np.asarray(pi_fh), np.asarray(D_fh)
+    _timed(res, "fh_nll_grad", lambda: negative_log_likelihood(mdp_fh, demos, theta_true),
+           repeats)
     _timed(res, "fh_fit", lambda: MaxEntIRL(hessian="identity").fit(mdp_fh, demos), repeats)
 
     # --- finite horizon: imitation peer -----------------------------------------
     peer = None
     if args.peer_python is not None:
+        # imitation's demonstration occupancy: state counts over the demos' H steps
+        # plus the state after the last one (H + 1 per demo), per demonstration
+        visits = np.bincount(np.concatenate([st for st, _ in demos]), minlength=S)
+        demo_om = visits * (H + 1) / (H * len(demos))
         peer = run_peer(args.peer_python, P.toarray().reshape(S, A, S), features,
-                        reward, H, start, repeats, args.peer_timeout)
+                        reward, H, start, demo_om, repeats, args.peer_timeout)
         if peer.get("ok"):
             D_imit = peer.pop("D")
             pi_imit = peer.pop("pi")
             for w, c in zip(peer["times"], peer["cpu_times"]):
                 _record(res, "fh_imitation", w, c)
+            for w, c in zip(peer["step_times"], peer["step_cpu_times"]):
+                _record(res, "fh_imitation_step", w, c)
             peer["shapes"] = {"ours_D": list(D_fh.shape), "imitation_D": list(D_imit.shape)}
             peer["max_abs_diff_D_t"] = float(np.max(np.abs(D_imit[:H] - D_fh)))
             peer["max_abs_diff_D_sum"] = float(np.max(np.abs(D_imit[:H].sum(0) - D_fh.sum(0))))
@@ -359,13 +367,14 @@ def run_elirl(ELIRL, fit_h, args, res):
                             "prior_tasks": args.prior_tasks}
 
 
-def run_peer(peer_python, P_dense, features, reward, horizon, start, repeats, timeout):
+def run_peer(peer_python, P_dense, features, reward, horizon, start, demo_state_om,
+             repeats, timeout):
     """Run bench_imitation.py under the peer interpreter; return its results."""
     with tempfile.TemporaryDirectory(prefix="elirl_bench_") as tmp:
         src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
         np.savez(src, P=P_dense, features=features, reward=reward,
                  horizon=np.asarray(horizon), initial_state_dist=start,
-                 repeats=np.asarray(repeats))
+                 demo_state_om=demo_state_om, repeats=np.asarray(repeats))
         try:
             proc = subprocess.run([str(peer_python), str(PEER_SCRIPT), str(src), str(dst)],
                                   capture_output=True, text=True, timeout=timeout)
@@ -377,6 +386,9 @@ def run_peer(peer_python, P_dense, features, reward, horizon, start, repeats, ti
         with np.load(dst, allow_pickle=False) as out:
             return {"ok": True, "D": out["D"], "Dcum": out["Dcum"], "pi": out["pi"],
                     "times": out["times"].tolist(), "cpu_times": out["cpu_times"].tolist(),
+                    "step_times": out["step_times"].tolist(),
+                    "step_cpu_times": out["step_cpu_times"].tolist(),
+                    "step_error": str(out["step_error"]),
                     "times_partition": out["times_partition"].tolist(),
                     "times_occupancy": out["times_occupancy"].tolist(),
                     "versions": json.loads(str(out["versions"]))}
@@ -399,6 +411,8 @@ ROWS = [
     ("fh_fit", "finite-horizon MaxEnt fit (ours)"),
     ("fh_ours", "finite-horizon soft_policy + visitation (ours)"),
     ("fh_imitation", "imitation mce_partition_fh + mce_occupancy_measures"),
+    ("fh_nll_grad", "finite-horizon NLL + gradient (ours)"),
+    ("fh_imitation_step", "imitation MCEIRL iteration (linear reward net)"),
 ]
 
 
@@ -504,6 +518,10 @@ def render(results, args, command):
             lambda r: (_median(r["cpu_times"]["fh_imitation"])
                        / _median(r["cpu_times"]["fh_ours"])),
             lambda v: f"{v:.1f}×")
+    derived("imitation iteration / our NLL + gradient (CPU time ratio)",
+            lambda r: (_median(r["cpu_times"]["fh_imitation_step"])
+                       / _median(r["cpu_times"]["fh_nll_grad"])),
+            lambda v: f"{v:.1f}×")
     derived("max abs. difference of D[t] (t < H), ours vs imitation",
             lambda r: r["peer"]["max_abs_diff_D_t"], lambda v: f"{v:.1e}")
     derived("max abs. difference of π[t], ours vs imitation",
@@ -531,6 +549,9 @@ def render(results, args, command):
             p = r.get("peer")
             if p and not p.get("ok"):
                 add(f"imitation peer failed at {r['n']}×{r['n']}: {p['error']}")
+            elif p and p.get("step_error"):
+                add(f"imitation MCEIRL iteration not timed at {r['n']}×{r['n']}: "
+                    f"{p['step_error']}")
         ok = [p for p in peers if p.get("ok")]
         if ok:
             v = ok[0]["versions"]

@@ -18,11 +18,18 @@ IN.npz holds the finite-horizon problem (keys below); OUT.npz receives
 * ``times_partition``, ``times_occupancy`` : ndarray of shape (repeats,),
   wall seconds for ``mce_partition_fh`` and for ``mce_occupancy_measures``
   given pi; ``times``, ``cpu_times``: wall and process-CPU seconds of both,
+* ``step_times``, ``step_cpu_times`` : ndarray of shape (repeats,), wall and
+  CPU seconds of one ``MCEIRL`` training iteration (``MCEIRL._train_step``,
+  the body of ``MCEIRL.train``'s loop: soft planning, occupancy, torch
+  backward and an Adam step) with a linear reward net on the features, after
+  one untimed warm-up iteration,
+* ``step_error`` : str, empty unless the MCEIRL timing failed,
 * ``versions`` : JSON string of the peer environment's package versions.
 
 Keys of IN.npz: ``P`` (S, A, S) dense transition tensor ``P[s, a, s']``,
 ``features`` (S, d), ``reward`` (S,) (= features @ theta), ``horizon`` (),
-``initial_state_dist`` (S,), ``repeats`` ().
+``initial_state_dist`` (S,), ``demo_state_om`` (S,) (demonstrations' state
+occupancy for MCEIRL), ``repeats`` ().
 """
 
 import os
@@ -68,6 +75,30 @@ def tabular_env(P, features, reward, horizon, initial_state_dist):
         initial_state_dist=initial_state_dist, observation_matrix=features)
 
 
+def time_mceirl_steps(env, features, demo_state_om, repeats):
+    """Wall and CPU seconds of ``repeats`` MCEIRL iterations (linear reward net)."""
+    import gymnasium as gym
+    from imitation.rewards import reward_nets
+
+    n_states, d = features.shape
+    env.state_space = gym.spaces.Discrete(n_states)
+    env.action_space = gym.spaces.Discrete(env.action_dim)
+    env.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(d,))
+    net = reward_nets.BasicRewardNet(env.observation_space, env.action_space, hid_sizes=[],
+                                     use_action=False, use_next_state=False, use_done=False)
+    trainer = mce_irl.MCEIRL(demo_state_om, env, net, rng=np.random.default_rng(0),
+                             log_interval=None)
+    obs = torch.as_tensor(features, dtype=net.dtype)
+    trainer._train_step(obs)  # untimed warm-up: torch's one-off lazy initialisation
+    walls, cpus = [], []
+    for _ in range(repeats):
+        c0, t0 = time.process_time(), time.perf_counter()
+        trainer._train_step(obs)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return walls, cpus
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 2:
@@ -79,6 +110,7 @@ def main(argv=None):
         reward = data["reward"]
         horizon = int(data["horizon"])
         start = data["initial_state_dist"]
+        demo_state_om = data["demo_state_om"]
         repeats = int(data["repeats"])
     env = tabular_env(P, features, reward, horizon, start)
 
@@ -93,7 +125,14 @@ def main(argv=None):
         t_occ.append(t2 - t1)
         t_all.append(t2 - t0)
         c_all.append(c2 - c0)
+    step_error = ""
+    try:
+        s_wall, s_cpu = time_mceirl_steps(env, features, demo_state_om, repeats)
+    except Exception as exc:  # noqa: BLE001 - reported, the pass timings still count
+        s_wall, s_cpu, step_error = [], [], f"{type(exc).__name__}: {exc}"
     np.savez(argv[1], D=D, Dcum=Dcum, pi=pi,
+             step_times=np.asarray(s_wall, dtype=float),
+             step_cpu_times=np.asarray(s_cpu, dtype=float), step_error=np.asarray(step_error),
              times_partition=np.asarray(t_part), times_occupancy=np.asarray(t_occ),
              times=np.asarray(t_all), cpu_times=np.asarray(c_all),
              versions=np.asarray(json.dumps(_versions())))

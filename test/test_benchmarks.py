@@ -47,7 +47,7 @@ def test_quick_run_without_peer(tmp_path):
     (res,) = raw["results"]
     assert res["domain"] == "grid"
     assert res["n_states"] == 36 and res["n_features"] == 12
-    expected = {key for key, _ in bench_core.ROWS} - {"fh_imitation"}
+    expected = {key for key, _ in bench_core.ROWS} - {"fh_imitation", "fh_imitation_step"}
     assert expected <= set(res["times"])
     for key in expected:
         (t,) = res["times"][key]
@@ -128,6 +128,8 @@ def test_quick_run_with_imitation_peer_agrees(tmp_path):
     assert peer["max_abs_diff_D_t"] < 1e-8
     assert peer["max_abs_diff_D_sum"] < 1e-8
     assert peer["max_abs_diff_pi"] < 1e-8
+    assert peer["step_error"] == ""
+    assert len(res["times"]["fh_imitation"]) == len(res["times"]["fh_imitation_step"]) == 1
     # imitation's D has one more row (state after the last action)
     assert peer["shapes"]["imitation_D"][0] == peer["shapes"]["ours_D"][0] + 1
     assert "agrees to 1e-8" in md
