@@ -54,10 +54,10 @@ def engine_config(**over):
 class Client:
     """Test-side node: publishes tasks/demos, follows rewards and diagnostics, calls services."""
 
-    def __init__(self, ctx, name='test_client'):
+    def __init__(self, ctx, name='test_client', namespace=None):
         from rclpy.executors import SingleThreadedExecutor
         from diagnostic_msgs.msg import DiagnosticArray
-        self.node = rclpy.create_node(name, context=ctx)
+        self.node = rclpy.create_node(name, context=ctx, namespace=namespace)
         self.executor = SingleThreadedExecutor(context=ctx)
         self.executor.add_node(self.node)
         self.pub_tasks = self.node.create_publisher(TaskDescription, 'tasks', qos.tasks_qos())
@@ -312,6 +312,60 @@ def test_node_sigkill_and_resume_from_knowledge_base(client, sample, tmp_path):
         assert np.array_equal(live[r.task_id], r.theta), r.task_id
 
 
+def test_node_sigterm_saves_and_resumes_and_checks_parameters(sample, tmp_path):
+    # a fresh participant per learner incarnation (see the SIGKILL test)
+    path, tasks = sample
+    messages = bag_messages(path)
+    kb = tmp_path / 'kb'
+    offline, _ = learn_from_bag(str(path), engine_config())
+    with ros_context() as ctx, start_learner({'knowledge_base': str(kb)}) as p:
+        client = Client(ctx, 'test_client_a')
+        client.connect()
+        for kind, msg in messages:
+            client.send(kind, msg)
+        resp = client.call(client.cli_save, Trigger.Request())
+        assert resp.success and str(kb) in resp.message, resp.message
+        version = client.list_tasks().version
+        client.destroy()
+        p.proc.terminate()
+        assert p.proc.wait(20) == 0, p.describe()
+    assert (kb / 'MANIFEST.json').is_file()
+    # other learning parameters: refuses to resume, says why, exits non-zero
+    with start_learner({'knowledge_base': str(kb), 'k': 4}) as p:
+        assert p.wait(TIMEOUT) == 2
+    assert 'different parameters' in p.stderr and "'k'" in p.stderr, p.stderr
+    with ros_context() as ctx, start_learner({'knowledge_base': str(kb)}):
+        client = Client(ctx, 'test_client_b')
+        client.connect()
+        assert client.list_tasks().version == version
+        ids = [t.task_id for t in tasks]
+        # latched on start-up: every task's reward and the knowledge base
+        assert client.spin_until(lambda: all(t in client.rewards for t in ids) and client.kbs)
+        assert client.kbs[-1].version == version
+        live = final_thetas(client, ids)
+        client.destroy()
+    for r in offline.rewards():
+        assert np.array_equal(live[r.task_id], r.theta), r.task_id
+        assert np.array_equal(np.array(client.rewards[r.task_id].theta), r.theta)
+
+
+def test_node_relative_names_follow_the_namespace(ros_context, sample):
+    path, tasks = sample
+    all_messages = bag_messages(path)
+    first = all_messages[0][1].task_id
+    messages = [all_messages[0], next(m for m in all_messages
+                                      if m[0] == 'demo' and m[1].task_id == first)]
+    with start_learner({}, '-r', '__ns:=/robot1'):
+        client = Client(ros_context, 'test_client_ns', namespace='/robot1')
+        client.connect()
+        for kind, msg in messages:
+            client.send(kind, msg)
+        assert client.reward(messages[0][1].task_id).found
+        names = dict(client.node.get_service_names_and_types())
+        assert '/robot1/get_task_reward' in names and '/robot1/reoptimize' in names
+        client.destroy()
+
+
 def _bad_inputs(task):
     """(kind, message, expected reason, text in the reason) for every bad-input case."""
     from elirl_ros.convert import task_spec_from_mdp
@@ -392,20 +446,22 @@ def test_node_bad_input_rejected_reported_and_harmless(client, sample):
         for kind, msg, reason, text in _bad_inputs(task):
             n_reason = int(client.diag_values()[0][f'rejects.{reason}'])
             n_total = client.rejected_total()
+            n_diags = len(client.diags)
             client.send(kind, msg, wait=False)
 
-            def reported():
-                if not client.diags:
-                    return False
-                values, _ = client.diag_values()
-                return int(values[f'rejects.{reason}']) > n_reason
-            assert client.spin_until(reported, 20), (reason, text, client.diag_values()[0])
-            # the report right after the reject is a WARN naming the reason
-            warn = [d.status[0] for d in client.diags
-                    if d.status[0].level == bytes([1]) and reason in d.status[0].message]
-            assert warn, reason
-            assert text in warn[-1].message, (text, warn[-1].message)
-            assert client.rejected_total() == n_total + 1, reason
+            def warned():
+                # the report right after the reject: WARN, naming the reason, counted
+                for d in client.diags[n_diags:]:
+                    st = d.status[0]
+                    values = {kv.key: kv.value for kv in st.values}
+                    if (st.level == bytes([1]) and st.message.startswith(reason)
+                            and int(values[f'rejects.{reason}']) == n_reason + 1):
+                        return st, values
+                return None
+            assert client.spin_until(warned, 20), (reason, text, client.diag_values()[0])
+            st, values = warned()
+            assert text in st.message, (text, st.message)
+            assert int(values['rejected_total']) == n_total + 1, reason
             # alive, and what was learned is unchanged
             after = client.reward('good')
             assert after.found
@@ -417,6 +473,44 @@ def test_node_bad_input_rejected_reported_and_harmless(client, sample):
         n = len(client.diags)
         assert client.spin_until(lambda: len(client.diags) > n + 1
                                  and client.diags[-1].status[0].level == bytes([0]))
+
+
+def test_node_failed_fit_is_an_error_on_diagnostics(client, sample):
+    """A fit that fails (features of 1e200: L-BFGS diverges) is reported at ERROR level."""
+    path, tasks = sample
+    task = tasks[0]
+    from elirl_ros.convert import task_spec_from_mdp
+    spec = task_spec_from_mdp('x', task.mdp)
+
+    def desc(task_id, scale):
+        return TaskDescription(task_id=task_id, num_states=spec.num_states,
+                               num_actions=spec.num_actions, feature_dim=spec.feature_dim,
+                               features=[float(x) * scale for x in spec.features],
+                               transition_rows=[int(x) for x in spec.transition_rows],
+                               transition_cols=[int(x) for x in spec.transition_cols],
+                               transition_probs=[float(x) for x in spec.transition_probs],
+                               discount=spec.discount)
+    states, actions = (list(map(int, x)) for x in task.demos[0])
+    with start_learner({'diagnostics_period': 0.2}) as learner:
+        client.connect()
+        client.send('task', desc('good', 1.0))
+        client.send('demo', Demonstration(task_id='good', states=states, actions=actions))
+        before = client.reward('good')
+        client.send('task', desc('huge', 1e200))
+        client.send('demo', Demonstration(task_id='huge', states=states, actions=actions))
+
+        def errors():
+            return [d.status[0] for d in client.diags if d.status[0].level == bytes([2])]
+        assert client.spin_until(errors)
+        st = errors()[0]
+        assert st.message.startswith('fit_failed') and 'huge' in st.message, st.message
+        assert {kv.key: kv.value for kv in st.values}['rejects.fit_failed'] == '1'
+        resp = client.reward('huge')
+        assert not resp.found and 'no reward estimate yet' in resp.message
+        after = client.reward('good')
+        assert list(after.reward.theta) == list(before.reward.theta)
+        assert after.reward.version == before.reward.version
+        assert learner.proc.poll() is None
 
 
 def test_node_buffers_demos_of_undescribed_tasks(client, sample):
