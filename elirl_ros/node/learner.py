@@ -255,8 +255,7 @@ class LearnerNode:
             KnowledgeBase, qos.TOPIC_KNOWLEDGE_BASE, qos.knowledge_base_qos())
         self.pub_diag = self.node.create_publisher(
             DiagnosticArray, qos.TOPIC_DIAGNOSTICS, qos.diagnostics_qos())
-        self._snapshot = self._build_snapshot()
-        self._publish_all(updated=())   # latched state of a resumed knowledge base
+        self._commit(updated=())        # latched state of a resumed knowledge base
 
         self.sub_tasks = self.node.create_subscription(
             TaskDescription, qos.TOPIC_TASKS, lambda m: self._enqueue('task', m),
@@ -394,8 +393,6 @@ class LearnerNode:
         if need_step:
             updates += self._step()
         after = eng.stats()
-        if updates:
-            self._publish_all(updated=[u.task_id for u in updates])
         failed = (after['rejects'].get('fit_failed', 0)
                   - before['rejects'].get('fit_failed', 0))
         rejected = after['rejected_total'] - before['rejected_total'] - failed
@@ -406,7 +403,7 @@ class LearnerNode:
         elif rejected:
             self._last_error = after['last_error']
             self._level_hint = max(self._level_hint, 1)
-        self._snapshot = self._build_snapshot()
+        self._commit(updated=[u.task_id for u in updates] if updates else None)
         if failed or rejected:
             self._publish_diagnostics(level=2 if failed else 1)
 
@@ -421,14 +418,14 @@ class LearnerNode:
         event, result = done
         try:
             if updates:
-                self._publish_all(updated=[u.task_id for u in updates])
+                self._commit(updated=[u.task_id for u in updates])
             if name == 'reoptimize':
                 if self.engine.elirl is None:
                     result.update(success=False, message='nothing to re-optimise: no task '
                                                          'has been fitted yet')
                 else:
                     self.engine.reoptimize()
-                    self._publish_all(updated=())
+                    self._commit(updated=())
                     result.update(success=True,
                                   message=f're-encoded {len(self.engine.rewards())} tasks '
                                           f'against the current L; version '
@@ -466,19 +463,30 @@ class LearnerNode:
     def _now_ns(self):
         return self.node.get_clock().now().nanoseconds
 
-    def _publish_all(self, updated):
+    def _commit(self, updated=None):
+        """Replace the snapshot; then, unless ``updated`` is None, publish from it.
+
+        Publishing after the swap means that a client which received version v
+        and then queries a service sees version v or later, never an older one.
+        """
+        snap = self._build_snapshot()
+        self._snapshot = snap
+        if updated is not None:
+            self._publish_all(snap, updated)
+
+    def _publish_all(self, snap, updated):
         """Publish every task's reward (``updated`` first) and the knowledge base."""
-        eng = self.engine
-        rewards = {r.task_id: r for r in eng.rewards()}
+        rewards = snap.rewards
         order = [t for t in updated if t in rewards]
-        order += [t for t in rewards if t not in set(order)]
+        first = set(order)
+        order += [t for t in rewards if t not in first]
         stamp = self._now_ns()
         for t in order:
             msg = fill_task_reward(self._msg['TaskReward'](), rewards[t], stamp)
             self.pub_rewards.publish(msg)
-        kb = eng.knowledge_base()
-        if kb.L.size or rewards:
-            self.pub_kb.publish(fill_knowledge_base(self._msg['KnowledgeBase'](), kb, stamp))
+        if snap.kb.L.size or rewards:
+            self.pub_kb.publish(fill_knowledge_base(self._msg['KnowledgeBase'](), snap.kb,
+                                                    stamp))
 
     def diagnostics_status(self, level=None):
         """Return the learner's ``diagnostic_msgs/DiagnosticStatus`` (from the snapshot)."""
