@@ -607,6 +607,24 @@ def test_node_queries_answer_within_100ms_during_a_fit(client):
         assert max(during) < 0.1, sorted(during)[-5:]
 
 
+def test_node_coalesces_demonstrations_that_arrive_during_a_fit(client):
+    tasks, messages = _big_task_messages(size=16)
+    mine = [m for m in messages if m[1].task_id == tasks[0].task_id]   # desc + 6 demos
+    with start_learner({'diagnostics_period': 0.1}):
+        client.connect()
+        for kind, msg in mine:
+            client.send(kind, msg, wait=False)
+        assert client.spin_until(lambda: tasks[0].task_id in client.rewards
+                                 and client.rewards[tasks[0].task_id].num_demonstrations == 6)
+        assert client.spin_until(lambda: client.diags and int(
+            client.diag_values()[0]['demonstrations_accepted']) == 6)
+        values, _ = client.diag_values()
+        fits = int(values['fits'])
+        assert 1 <= fits < 6, values          # several demonstrations shared one fit
+        assert list(client.list_tasks().num_demonstrations) == [6]
+        assert values['demonstrations_pending'] == '0'
+
+
 # ----------------------------------------------------------------------------- parameters
 
 @pytest.mark.parametrize('override, reason', [
