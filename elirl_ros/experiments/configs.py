@@ -22,13 +22,17 @@ __all__ = ["EXPERIMENTS", "get_config"]
 MAXENT = {"tol": 1e-5, "max_iter": 500}
 
 
+CV_GRID = dict(k=[5, 10], mu=[0.1, 1.0], lam=[1e-2, 1e-1])
+
+
 def _objectworld():
     return ExperimentConfig(
         name="objectworld", domain="objectworld", n_tasks=100,
         domain_kwargs=dict(size=32, n_outer=5, n_inner=2, n_demos=32, demo_len=16),
         variants=(Variant("paper", k=5, mu=1.0, lam=1e-2, hessian="exact"),
                   Variant("paper-cov", k=5, mu=1.0, lam=1e-2, hessian="covariance")),
-        seed=0, n_orderings=3, l2=1e-2, maxent_kwargs=dict(MAXENT))
+        seed=0, n_orderings=3, l2=1e-2, maxent_kwargs=dict(MAXENT),
+        cv=dict(grid=CV_GRID, hessians=["exact", "covariance"], n_tasks=20, seed=1000))
 
 
 QUICK_CV_GRID = dict(k=[5, 10], mu=[0.1, 1.0], lam=[1e-2, 1e-1])
@@ -49,7 +53,9 @@ def _highway():
         domain_kwargs=dict(n_demos=256, demo_len=16),
         variants=(Variant("paper", k=4, mu=1.0, lam=1e-2, hessian="exact"),
                   Variant("paper-cov", k=4, mu=1.0, lam=1e-2, hessian="covariance")),
-        seed=0, n_orderings=3, l2=1e-2, maxent_kwargs=dict(MAXENT))
+        seed=0, n_orderings=3, l2=1e-2, maxent_kwargs=dict(MAXENT),
+        cv=dict(grid=dict(k=[4, 8], mu=[0.1, 1.0], lam=[1e-2, 1e-1]),
+                hessians=["exact", "covariance"], n_tasks=20, seed=1000))
 
 
 def _highway_quick():
@@ -71,7 +77,9 @@ def _objectworld_small():
         variants=(Variant("appendix-b", k=5, mu=1e-3, lam=1e-1, hessian="exact"),
                   Variant("appendix-b-cov", k=5, mu=1e-3, lam=1e-1, hessian="covariance")),
         seed=0, n_orderings=20, l2=1e-2, maxent_kwargs=dict(MAXENT),
-        mtmlirl=dict(MTMLIRL_PAPER, n_inits=10))
+        mtmlirl=dict(MTMLIRL_PAPER, n_inits=10),
+        cv=dict(grid=dict(k=[3, 5, 10], mu=[1e-3, 1e-1, 1.0], lam=[1e-2, 1e-1]),
+                hessians=["exact", "covariance"], n_tasks=30, seed=1000))
 
 
 def _objectworld_small_quick():

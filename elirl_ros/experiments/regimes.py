@@ -92,20 +92,25 @@ class Regime:
                 f"l2={self.l2:g}, {layout}")
 
 
+_TWO = ("exact", "covariance")
 REGIMES = (
+    # demonstrations per task (8x8, 32 tasks), all four Hessian methods
     Regime("8x8-d1", size=8, n_demos=1),
     Regime("8x8-d2", size=8, n_demos=2),
     Regime("8x8-d4", size=8, n_demos=4),
-    Regime("8x8-d16", size=8, n_demos=16, hessians=("exact", "covariance")),
-    Regime("8x8-d2-T8", size=8, n_demos=2, n_tasks=8, hessians=("exact", "covariance")),
-    Regime("8x8-d2-T64", size=8, n_demos=2, n_tasks=64, hessians=("exact", "covariance")),
-    Regime("8x8-d2-l2=0.1", size=8, n_demos=2, l2=1e-1, hessians=("exact", "covariance")),
-    Regime("8x8-d2-l2=1", size=8, n_demos=2, l2=1.0, hessians=("exact", "covariance")),
-    Regime("8x8-d2-l2=1e-3", size=8, n_demos=2, l2=1e-3, hessians=("exact", "covariance")),
-    Regime("8x8-d2-shared", size=8, n_demos=2, shared_layout=True,
-           hessians=("exact", "covariance")),
-    Regime("16x16-d2", size=16, n_demos=2, n_tasks=24, hessians=("exact", "covariance")),
-    Regime("16x16-d8", size=16, n_demos=8, n_tasks=24, hessians=("exact", "covariance")),
+    Regime("8x8-d16", size=8, n_demos=16, hessians=_TWO),
+    # number of tasks, around the regime of the quick experiment (8x8, 4 demos)
+    Regime("8x8-d4-T8", size=8, n_demos=4, n_tasks=8, hessians=_TWO),
+    Regime("8x8-d4-T64", size=8, n_demos=4, n_tasks=64, hessians=_TWO),
+    # MaxEnt's L2 prior on alpha
+    Regime("8x8-d4-l2=1e-3", size=8, n_demos=4, l2=1e-3, hessians=_TWO),
+    Regime("8x8-d4-l2=0.1", size=8, n_demos=4, l2=1e-1, hessians=_TWO),
+    Regime("8x8-d4-l2=1", size=8, n_demos=4, l2=1.0, hessians=_TWO),
+    # one object layout for all tasks (spec 6.3's assumption)
+    Regime("8x8-d4-shared", size=8, n_demos=4, shared_layout=True, hessians=_TWO),
+    # larger maps: demonstrations cover less of the state space
+    Regime("16x16-d2", size=16, n_demos=2, n_tasks=24, hessians=_TWO),
+    Regime("16x16-d8", size=16, n_demos=8, n_tasks=24, hessians=_TWO),
 )
 
 QUICK_REGIMES = (

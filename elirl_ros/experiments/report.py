@@ -24,7 +24,7 @@ import tempfile
 
 import numpy as np
 
-__all__ = ["write_report", "format_mean_se", "render_markdown", "write_json"]
+__all__ = ["write_report", "rerender_report", "format_mean_se", "render_markdown", "write_json"]
 
 METHOD_LABELS = {"maxent": "MaxEnt IRL (single task)", "elirl": "ELIRL",
                  "elirl_reopt": "ELIRL re-optimised", "mtmlirl": "MTMLIRL"}
@@ -290,3 +290,15 @@ def write_report(summary, raw, out_dir, command, notes="", overwrite=False):
     with open(report_path, "w") as fh:
         fh.write(render_markdown(summary, command, notes))
     return written + [os.path.join(out_dir, n) for n in ("summary.json", "raw.npz", "report.md")]
+
+
+def rerender_report(out_dir, notes=""):
+    """Rewrite ``out_dir/report.md`` from its ``summary.json`` (e.g. to add notes).
+
+    The numbers, plots and raw arrays are left as they are; only the Markdown is
+    regenerated, with the recorded command and ``notes`` as the Notes section.
+    """
+    with open(os.path.join(out_dir, "summary.json")) as fh:
+        summary = json.load(fh)
+    with open(os.path.join(out_dir, "report.md"), "w") as fh:
+        fh.write(render_markdown(summary, summary["command"], notes))
