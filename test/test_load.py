@@ -150,3 +150,27 @@ def test_burst_of_1000_demonstrations_from_4_publishers(tmp_path, ros_context):
             for p in pubs:
                 p.stop()
     node.destroy_node()
+
+
+@pytest.mark.slow
+def test_bench_node_quick(tmp_path):
+    """benchmarks/bench_node.py --quick runs end to end and prints its table."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import ros_helpers as h
+    h.require_ros()
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / 'node.md'
+    proc = subprocess.run(
+        [sys.executable, str(repo / 'benchmarks' / 'bench_node.py'), '--quick',
+         '--output', str(out), '--domain-id', os.environ['ROS_DOMAIN_ID']],
+        cwd=repo, env=h.ros_env(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = out.read_text()
+    assert proc.stdout.strip() == text.strip()
+    assert '| chain (ring MDP) | 4 | 5 |' in text
+    assert '| objectworld sample bag | 256 | 106 | 2 |' in text
+    assert 'OPENBLAS_NUM_THREADS=1' in text

@@ -172,17 +172,24 @@ def test_generator_errors(tmp_path):
         read_true_rewards(bare)
 
 
-def test_generate_cli_module(tmp_path):
-    """``python -m elirl_ros.bag.generate`` (no ROS needed) prints what it wrote."""
-    out = tmp_path / 'cli.mcap'
+@pytest.mark.parametrize('module', [['elirl_ros.bag.generate'], ['elirl_ros.bag', 'generate']])
+def test_generate_cli(tmp_path, module):
+    """``python -m elirl_ros.bag.generate`` and ``python -m elirl_ros.bag generate`` (no ROS
+    needed) write the same bag as the library and print what they wrote."""
+    (tmp_path / 'cli').mkdir()
+    out = tmp_path / 'cli' / 'g.mcap'
     proc = subprocess.run(
-        [sys.executable, '-m', 'elirl_ros.bag.generate', '--domain', 'objectworld_small',
-         '--tasks', '2', '--demos', '1', '--size', '5', str(out)],
+        [sys.executable, '-m', *module, '--domain', 'objectworld_small',
+         '--tasks', '2', '--demos', '1', '--size', '5', '--seed', '2', str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=120,
         env={**os.environ, 'PYTHONPATH': str(REPO)})
     assert proc.returncode == 0, proc.stderr
     assert 'wrote' in proc.stdout and '/demonstrations' in proc.stdout
     assert len(bag_messages(out)) == 2 + 2 + 2
+    (tmp_path / 'lib').mkdir()
+    assert generate_main(['--domain', 'objectworld_small', '--tasks', '2', '--demos', '1',
+                          '--size', '5', '--seed', '2', str(tmp_path / 'lib' / 'g.mcap')]) == 0
+    assert (tmp_path / 'lib' / 'g.mcap').read_bytes() == out.read_bytes()
 
 
 def test_generated_bag_rosbags_reader(tmp_path):

@@ -4,6 +4,9 @@
     python -m elirl_ros.bag learn BAG.mcap [--config CFG.yaml] [--out rewards.json]
                                          [--knowledge-base DIR] [--reoptimize]
     python -m elirl_ros.bag synth OUT.mcap [--tasks N] [--size 8] [--demos 5] [--seed 0]
+    python -m elirl_ros.bag generate OUT.mcap --domain objectworld|objectworld_small|highway|chain
+                                     [--tasks N] [--demos M] [--size N] [--seed S] ...
+                                     (see elirl_ros.bag.generate; true rewards included)
 
 ``learn`` needs no ROS: it decodes TaskDescription / Demonstration messages (on
 any topic of those types) with :mod:`elirl_ros.bag.cdr` and feeds a
@@ -223,6 +226,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     ps.add_argument('--interleave', action='store_true',
                     help='all descriptions first, then demonstrations round-robin')
     ps.set_defaults(func=cmd_synth)
+    from elirl_ros.bag import generate as _generate
+    pg = sub.add_parser('generate', help='write a demonstration bag (with true rewards) from a '
+                                         'benchmark domain')
+    _generate.add_arguments(pg)
+    pg.set_defaults(func=_generate.run)
     args = p.parse_args(argv)
     from elirl_ros.bag.mcap_io import BagError
     from elirl_ros.engine import KnowledgeBaseError

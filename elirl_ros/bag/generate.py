@@ -1,8 +1,10 @@
 """Write demonstration bags from the benchmark domains (ROS-free).
 
-    python -m elirl_ros.bag.generate --domain objectworld|objectworld_small|highway
+    python -m elirl_ros.bag.generate --domain objectworld|objectworld_small|highway|chain
         [--tasks N] [--demos M] [--demo-len T] [--size N] [--seed S]
         [--namespace /] [--interleave] [--compression zstd|none|lz4] OUT.mcap
+
+(also ``python -m elirl_ros.bag generate ...``).
 
 The bag holds, in this order per task (or, with ``--interleave``, all descriptions
 first and then the demonstrations round-robin over tasks):
