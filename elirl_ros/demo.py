@@ -25,7 +25,12 @@ import sys
 import time
 import warnings
 
-import numpy as np
+# One BLAS thread, here and in the learner (inherited): the machine's cores are
+# shared, and bit-identical live == offline rewards need the same BLAS threading
+# in both processes (multi-threaded reductions round differently).
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+
+import numpy as np  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
@@ -216,7 +221,6 @@ def main(argv=None):
     env['ROS_DOMAIN_ID'] = str(args.domain_id if args.domain_id is not None
                                else 101 + os.getpid() % 100)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    env.setdefault('OPENBLAS_NUM_THREADS', '1')
     env['PYTHONUNBUFFERED'] = '1'
     os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
     warnings.simplefilter('ignore')
@@ -286,6 +290,12 @@ def main(argv=None):
             learner.wait(30)
         except subprocess.TimeoutExpired:
             learner.kill()
+    _say('[demo] offline learning from the same bag (python -m elirl_ros.bag learn) ...')
+    from elirl_ros.bag.__main__ import _load_config, learn_from_bag
+    offline, _ = learn_from_bag(bag, _load_config(params_file))
+    same = all(np.array_equal(r.theta, learned[r.task_id]) for r in offline.rewards())
+    _say(f'[demo] live rewards {"==" if same else "!="} offline rewards '
+         f'({"bit-identical" if same else "DIFFERENT"}, {len(learned)} tasks)')
     _say('[demo] single-task MaxEnt IRL on the same demonstrations (in-process) ...')
     base = MaxEntIRL(hessian=params.get('hessian', 'exact'), l2=params.get('l2', 1e-2),
                      tol=params.get('tol', 1e-9), max_iter=params.get('max_iter', 500))
