@@ -126,6 +126,15 @@ class _Client:
         self.updates = []
         self.node.create_subscription(TaskReward, qos.TOPIC_TASK_REWARDS, self._on_reward,
                                       qos.task_rewards_qos())
+        from elirl_msgs.msg import TaskDescription
+        #: when the first task description was seen (the replay has started publishing)
+        self.first_task_time = None
+        self.node.create_subscription(TaskDescription, qos.TOPIC_TASKS, self._on_task,
+                                      qos.tasks_qos())
+
+    def _on_task(self, msg):
+        if self.first_task_time is None:
+            self.first_task_time = time.monotonic()
 
     def _on_reward(self, msg):
         if not self.updates or msg.version > self.updates[-1][2]:
@@ -264,7 +273,7 @@ def main(argv=None):
         client.spin(0.2)
         lines = [ln for ln in out.splitlines() if ln.startswith('replayed')]
         _say('[demo] ' + (lines[0] if lines else f'replay done in {replay_s:.1f} s'))
-        elirl_s = client.fit_seconds(t0)
+        elirl_s = client.fit_seconds(client.first_task_time or t0)
 
         def query():
             thetas, ms, nd = {}, {}, {}
@@ -318,12 +327,13 @@ def main(argv=None):
              f'{query_ms[t]:>8.1f}')
     mean = {k: float(np.mean([evd[t][k] for t in mdps])) for k in ('ELIRL', 'reopt', 'MaxEnt')}
     _say('-' * len(head))
-    _say(f'{"mean":20} {"":>5} {mean["ELIRL"]:>10.4f} {mean["reopt"]:>10.4f} '
+    _say(f'{"mean | total s":20} {"":>5} {mean["ELIRL"]:>10.4f} {mean["reopt"]:>10.4f} '
          f'{mean["MaxEnt"]:>10.4f} {sum(elirl_s.values()):>8.2f} '
          f'{sum(maxent_s.values()):>8.2f} {np.mean(list(query_ms.values())):>8.1f}')
     _say(f'EVD: soft-optimal policies on the training layout, lower is better (spec 6.5). '
-         f'ELIRL s: live, from the previous update to the task\'s reward arriving over DDS '
-         f'(fit + L update + transport), summed over its {max(ndemos.values())} updates; '
+         f'ELIRL s: live, from the previous update (or the first task description) to '
+         f'the task\'s reward arriving over DDS (fit + L update + transport + replay), '
+         f'summed over its {max(ndemos.values())} updates; '
          f'whole replay {replay_s:.1f} s. MaxEnt s: single-task fit on all demonstrations, '
          'in-process. reopt: after the reoptimize service (every task re-encoded on the '
          'final L).')
