@@ -608,3 +608,35 @@ def test_replay_qos_unit():
     assert (mixed.depth, mixed.durability, mixed.reliability, mixed.history) == (
         9, DurabilityPolicy.VOLATILE, ReliabilityPolicy.BEST_EFFORT, HistoryPolicy.KEEP_LAST)
     assert replay_qos([], '/a/demonstrations').depth == 1000
+
+
+def test_namespaced_learner_record_replay(tmp_path):
+    """Relative names: a bag on /robot1/... replays into a learner in namespace /robot1
+    (rewards and list_tasks found there), recorded by a recorder in the same namespace."""
+    h = _ros()
+    gen = tmp_path / 'ns.mcap'
+    write_tasks_bag(gen, tiny_tasks(n_tasks=2, n_demos=2), namespace='/robot1')
+    offline, version = _offline_rewards(gen)
+    ns = ['--ros-args', '-r', '__ns:=/robot1']
+    out = tmp_path / 'rec.mcap'
+    with h.spawn_executable('learner', *ns, name='learner'):
+        with h.spawn_executable('record', str(out), '--json', *ns, name='record') as rec:
+            ready = rec.wait_event('ready', timeout=60)
+            assert ready['topics'] == ['/robot1/tasks', '/robot1/demonstrations',
+                                       '/robot1/task_rewards', '/robot1/knowledge_base']
+            proc = run_exe(h, 'replay', gen, '--wait-for', 2, '--json')
+            assert proc.returncode == 0, proc.stderr + proc.stdout
+            events = [json.loads(x) for x in proc.stdout.splitlines()]
+            assert events[-1]['rewards_waited'] == 4 and events[-1]['reward_timeouts'] == 0
+            wait_recorded(rec, {'/robot1/tasks': 2, '/robot1/demonstrations': 4,
+                                '/robot1/task_rewards': 1 + 1 + 2 + 2})
+            rec.stop()
+        with h.spawn_python(_QUERY.replace("'list_tasks'", "'/robot1/list_tasks'").replace(
+                "'get_task_reward'", "'/robot1/get_task_reward'"), name='query') as q:
+            ev = q.wait_event('rewards', timeout=60)
+    assert ev['version'] == version
+    for t, (theta, _, n) in offline.items():
+        assert bytes.fromhex(ev['tasks'][t]['theta']) == theta.tobytes()
+    with BagReader(out) as r:
+        assert {'/robot1/tasks', '/robot1/demonstrations', '/robot1/task_rewards'} <= set(
+            r.topics)
