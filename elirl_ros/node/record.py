@@ -23,8 +23,11 @@ How it records
   only if every publisher offers it, as rosbag2 does).
 * A topic enters the bag with its first message; its ``offered_qos_profiles``
   metadata are the profiles of its publishers at that moment
-  (``get_publishers_info_by_topic``), falling back to our subscription's
-  profile if the graph does not list one yet.
+  (``get_publishers_info_by_topic``; as in rosbag2, DDS discovery reports
+  history ``unknown`` and depth 0 for them), falling back to our
+  subscription's profile if the graph does not list one yet; its
+  ``topic_type_hash`` is the RIHS01 hash the publishers announce (else the one
+  :mod:`elirl_ros.bag.schemas` computes).
 * It stops on SIGINT / SIGTERM, after ``--count`` messages or after
   ``--duration`` seconds; the bag is finalised (summary, rosbag2 metadata) in
   every case, and a summary of what was recorded is printed.
@@ -150,6 +153,7 @@ class Recorder:
         self._types: Dict[str, str] = {}
         self._subs: Dict[str, object] = {}
         self._added: set = set()
+        self._failed: set = set()
         self._waiting: List[str] = []
         resolved = []
         for name in topics:
@@ -205,22 +209,33 @@ class Recorder:
         if not self._waiting and self._timer is not None:
             self._timer.cancel()
 
-    def _offered(self, topic: str) -> List[QosProfile]:
+    def _offered(self, topic: str):
+        """The publishers' offered profiles and the type hash they announce."""
         out: List[QosProfile] = []
+        type_hash = None
         for info in self.node.get_publishers_info_by_topic(topic):
+            digest = str(getattr(info, 'topic_type_hash', ''))
+            if type_hash is None and digest.startswith('RIHS01_'):
+                type_hash = digest
             try:
                 out.append(QosProfile.from_rclpy(info.qos_profile))
             except ValueError:
                 continue
         if not out:
             out.append(QosProfile.from_rclpy(self._subs[topic].qos_profile))
-        return out
+        return out, type_hash
 
     def _on_message(self, topic: str, data: bytes) -> None:
-        if self.done or self.writer.closed:
+        if self.done or self.writer.closed or topic in self._failed:
             return
         if topic not in self._added:
-            self.writer.add_topic(topic, self._types[topic], self._offered(topic))
+            profiles, type_hash = self._offered(topic)
+            try:
+                self.writer.add_topic(topic, self._types[topic], profiles, type_hash=type_hash)
+            except ValueError as exc:   # e.g. no .msg definition found for the schema
+                self._failed.add(topic)
+                self.node.get_logger().error(f'cannot record {topic}: {exc}')
+                return
             self._added.add(topic)
         self.writer.write(topic, bytes(data), self.node.get_clock().now().nanoseconds)
         self.counts[topic] += 1
