@@ -29,6 +29,8 @@ from elirl_ros.domains.objectworld import small_objectworld_tasks  # noqa: E402
 from elirl_ros.engine import EngineConfig  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
 
+pytestmark = pytest.mark.ros
+
 TIMEOUT = 60.0
 #: Learner settings of these tests (fast fits on small MDPs).
 PARAMS = {'k': 3, 'mu': 0.1, 'lam': 1e-2, 'seed': 3, 'hessian': 'exact', 'tol': 1e-8,

@@ -82,6 +82,7 @@ def test_qos_table():
         qos.bag_profile('rewards')
 
 
+@pytest.mark.ros
 def test_qos_rclpy_profiles_match_bag_profiles():
     pytest.importorskip('rclpy')
     from elirl_ros.bag.mcap_io import QosProfile
