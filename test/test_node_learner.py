@@ -218,10 +218,24 @@ def direct_core_thetas(messages, config):
 # ----------------------------------------------------------------------------- tests
 
 def test_node_replay_matches_offline_and_core(client, sample, tmp_path):
+    import json
+    import subprocess
+    import sys
     path, tasks = sample
     messages = bag_messages(path)
     offline, _ = learn_from_bag(str(path), engine_config())
-    with start_learner() as learner:
+    # one ROS parameter file for the node and for the offline command line
+    params_file = tmp_path / 'learner.yaml'
+    params_file.write_text('elirl_learner:\n  ros__parameters:\n' + ''.join(
+        f'    {k}: {v!r}\n' if not isinstance(v, str) else f'    {k}: {v}\n'
+        for k, v in PARAMS.items()))
+    out = tmp_path / 'rewards.json'
+    cli = subprocess.run([sys.executable, '-m', 'elirl_ros.bag', 'learn', str(path), '--config',
+                          str(params_file), '--out', str(out)], capture_output=True, text=True,
+                         timeout=300)
+    assert cli.returncode == 0, cli.stderr
+    cli_theta = {t['task_id']: np.array(t['theta']) for t in json.loads(out.read_text())['tasks']}
+    with spawn_executable('learner', '--ros-args', '--params-file', str(params_file)) as learner:
         client.connect()
         for kind, msg in messages:
             client.send(kind, msg)
@@ -243,6 +257,7 @@ def test_node_replay_matches_offline_and_core(client, sample, tmp_path):
     for r in offline.rewards():
         assert np.array_equal(live[r.task_id], r.theta), r.task_id       # bit-identical
         assert np.array_equal(core[r.task_id], r.theta), r.task_id
+        assert np.array_equal(cli_theta[r.task_id], r.theta), r.task_id
     # the latest published reward of every task carries the final theta too
     for t in ids:
         assert np.array_equal(np.array(client.rewards[t].theta), live[t])
