@@ -25,7 +25,8 @@ Usage (inside the dev env: ``source tools/env.sh``)::
 
     python benchmarks/bench_node.py
     python benchmarks/bench_node.py --output benchmarks/results/node.md --overwrite
-    python benchmarks/bench_node.py --quick           # smoke run
+    python benchmarks/bench_node.py --quick           # smoke run (1 repeat)
+    python benchmarks/bench_node.py --repeats 5
 
 ``OPENBLAS_NUM_THREADS`` (and OMP/MKL) are set to 1 here and for the learner.
 Timings are printed, never asserted.
@@ -260,28 +261,43 @@ def _progress(text):
     print(f'[{time.strftime("%H:%M:%S")}] {text}', file=sys.stderr, flush=True)
 
 
-def run_scenario(name, env, descs, latency_demos, burst_demos, info, burst_descs=None):
-    _progress(f'{name}: latency, {len(latency_demos)} demonstrations one at a time')
-    lat = measure_latency(env, descs, latency_demos)
-    _progress(f'{name}: in-process engine steps')
-    steps = engine_step_times(descs, latency_demos)
-    _progress(f'{name}: burst of {len(burst_demos)} demonstrations')
-    burst_s, fits, n = measure_burst(env, burst_descs or descs, burst_demos)
-    return {'name': name, **info, 'latency': lat, 'engine': steps, 'burst_s': burst_s,
-            'burst_n': n, 'burst_fits': fits}
+def run_scenario(name, env, descs, latency_demos, burst_demos, info, burst_descs=None,
+                 repeats=1):
+    """Measure one scenario ``repeats`` times (fresh learners each time).
+
+    Latency and engine samples are pooled over the repeats; burst times and
+    fit counts are kept per repeat (the table shows their medians).
+    """
+    lat, steps, bursts, fits = [], [], [], []
+    for rep in range(repeats):
+        tag = f'{name} [{rep + 1}/{repeats}]'
+        _progress(f'{tag}: latency, {len(latency_demos)} demonstrations one at a time')
+        lat += measure_latency(env, descs, latency_demos)
+        _progress(f'{tag}: in-process engine steps')
+        steps += engine_step_times(descs, latency_demos)
+        _progress(f'{tag}: burst of {len(burst_demos)} demonstrations')
+        burst_s, n_fits, n = measure_burst(env, burst_descs or descs, burst_demos)
+        bursts.append(burst_s)
+        fits.append(n_fits)
+    return {'name': name, **info, 'latency': lat, 'engine': steps, 'burst_s': bursts,
+            'burst_n': len(burst_demos), 'burst_fits': fits, 'repeats': repeats}
 
 
 def table(results):
-    head = ('| scenario | S | d | tasks | latency demos | latency median (ms) | p90 (ms) '
+    head = ('| scenario | S | d | tasks | latency samples | latency median (ms) | p90 (ms) '
             '| engine step median (ms) | burst demos | burst consumed (s) '
             '| throughput (demos/s) | fits in burst |')
     lines = [head, '|' + '---|' * 12]
     for r in results:
+        burst = statistics.median(r['burst_s'])
+        spread = (f' ({min(r["burst_s"]):.2f}-{max(r["burst_s"]):.2f})'
+                  if len(r['burst_s']) > 1 else '')
+        fits = statistics.median(r['burst_fits'])
         lines.append(
             f"| {r['name']} | {r['S']} | {r['d']} | {r['tasks']} | {len(r['latency'])} "
             f"| {1e3 * statistics.median(r['latency']):.1f} | {1e3 * _p90(r['latency']):.1f} "
             f"| {1e3 * statistics.median(r['engine']):.1f} | {r['burst_n']} "
-            f"| {r['burst_s']:.2f} | {r['burst_n'] / r['burst_s']:.0f} | {r['burst_fits']} |")
+            f"| {burst:.2f}{spread} | {r['burst_n'] / burst:.0f} | {fits:g} |")
     return '\n'.join(lines)
 
 
@@ -302,6 +318,9 @@ def main(argv=None):
     p.add_argument('--quick', action='store_true', help='tiny smoke run')
     p.add_argument('--scenarios', nargs='+', default=['chain', 'objectworld'],
                    choices=['chain', 'objectworld'])
+    p.add_argument('--repeats', type=int, default=3,
+                   help='times each scenario is measured, fresh learners each time '
+                        '(default 3; --quick: 1)')
     p.add_argument('--output', help='also write the report (markdown) here')
     p.add_argument('--overwrite', action='store_true', help='overwrite --output')
     p.add_argument('--domain-id', type=int, default=None,
@@ -309,6 +328,9 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.output and Path(args.output).exists() and not args.overwrite:
         p.error(f'{args.output} exists; pass --overwrite')
+    if args.repeats < 1:
+        p.error(f'--repeats must be >= 1; got {args.repeats}')
+    repeats = 1 if args.quick else args.repeats
     warnings.simplefilter('ignore')
     env = dict(os.environ)
     env['ROS_DOMAIN_ID'] = str(args.domain_id if args.domain_id is not None
@@ -328,7 +350,8 @@ def main(argv=None):
         print(f'chain: latency over {len(lat_demos)} demonstrations, burst of {len(demos)} '
               f'over {n_tasks} tasks ...', file=sys.stderr, flush=True)
         r = run_scenario('chain (ring MDP)', env, lat_descs, lat_demos, demos,
-                         {**info, 'tasks': f'10 / {n_tasks}'}, burst_descs=descs)
+                         {**info, 'tasks': f'10 / {n_tasks}'}, burst_descs=descs,
+                         repeats=repeats)
         results.append(r)
     if 'objectworld' in args.scenarios:
         descs, demos, info = bag_workload(SAMPLE)
@@ -339,7 +362,8 @@ def main(argv=None):
             info['tasks'] = len(descs)
         print(f'objectworld sample: latency and burst over {len(demos)} demonstrations ...',
               file=sys.stderr, flush=True)
-        results.append(run_scenario('objectworld sample bag', env, descs, demos, demos, info))
+        results.append(run_scenario('objectworld sample bag', env, descs, demos, demos, info,
+                                    repeats=repeats))
     cmd = 'python benchmarks/bench_node.py ' + ' '.join(shlex.quote(a) for a in (argv or
                                                                                  sys.argv[1:]))
     report = '\n'.join([
@@ -352,6 +376,11 @@ def main(argv=None):
         '',
         table(results),
         '',
+        *[f"* {r['name']}: node overhead (median latency - median engine step) "
+          f"{1e3 * (statistics.median(r['latency']) - statistics.median(r['engine'])):+.1f} ms"
+          for r in results],
+        f'* Each scenario measured {repeats} time(s) with fresh learners: latency samples '
+        'pooled over the repeats; burst: median (min-max) of the repeats.',
         '* latency: publish one Demonstration -> the TaskReward of the refit arrives '
         '(learner in its own process, one demonstration in flight; each fit uses all the '
         "task's demonstrations so far). engine step: the same sequence through an "
@@ -363,7 +392,8 @@ def main(argv=None):
         '10 tasks round-robin, burst over the "tasks" after the slash. objectworld: '
         '`bags/objectworld_sample.mcap` (16x16, 8 tasks x 4 demos) in bag order.',
         '* The machine is shared (2 cores, other jobs running): absolute times vary '
-        'run to run; medians are more stable than p90.',
+        'run to run (a few 10 % between runs); medians are more stable than p90, and the '
+        'overhead estimate is within that noise when fits are slow.',
         ''])
     print(report)
     if args.output:
