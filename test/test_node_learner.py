@@ -642,6 +642,29 @@ def test_node_coalesces_demonstrations_that_arrive_during_a_fit(client):
         assert values['demonstrations_pending'] == '0'
 
 
+def test_node_queue_overflow_is_counted(client):
+    tasks, messages = _big_task_messages(size=16)
+    mine = [m for m in messages if m[1].task_id == tasks[0].task_id]   # desc + 6 demos
+    with start_learner({'max_queued_messages': 2, 'diagnostics_period': 0.1}) as learner:
+        client.connect()
+        client.send(*mine[0])
+        client.send(*mine[1])                       # fitted: the task exists
+        for kind, msg in mine[2:] * 3:              # 15 demos while the learner is idle ...
+            client.send(kind, msg, wait=False)      # ... then busy with the first of them
+
+        def settled():
+            if not client.diags:
+                return None
+            v, st = client.diag_values()
+            n = int(v['demonstrations_accepted']) + int(v['rejects.queue_overflow'])
+            return (v, st) if n == 16 and v['queued_messages'] == '0' else None
+        assert client.spin_until(settled)
+        values, _ = settled()
+        assert int(values['rejects.queue_overflow']) >= 1, values
+        assert 'max_queued_messages=2' in values['last_error']
+        assert learner.proc.poll() is None
+
+
 # ----------------------------------------------------------------------------- parameters
 
 @pytest.mark.parametrize('override, reason', [
