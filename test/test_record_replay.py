@@ -640,3 +640,29 @@ def test_namespaced_learner_record_replay(tmp_path):
     with BagReader(out) as r:
         assert {'/robot1/tasks', '/robot1/demonstrations', '/robot1/task_rewards'} <= set(
             r.topics)
+
+
+@pytest.mark.slow
+def test_replay_fast_mode_loses_nothing(tmp_path):
+    """``--no-wait-for-rewards``: 1000 demonstrations as fast as possible (with the
+    acknowledgement flow control) all reach the learner."""
+    h = _ros()
+    from elirl_ros.bag.generate import chain_tasks
+    path = tmp_path / 'burst.mcap'
+    write_tasks_bag(path, chain_tasks(20, n_demos=50, size=4, demo_len=8), step_ns=0)
+    with start_learner(h) as learner:
+        proc = run_exe(h, 'replay', path, '--no-wait-for-rewards', '--json')
+        assert proc.returncode == 0, proc.stderr + proc.stdout
+        done = json.loads(proc.stdout.splitlines()[-1])
+        assert done['counts'] == {'/tasks': 20, '/demonstrations': 1000}
+        import time
+        deadline = time.monotonic() + 120
+        while True:
+            tasks, version = query_learner(h)
+            total = sum(n for _, _, n in tasks.values())
+            if total == 1000 or time.monotonic() > deadline:
+                break
+        assert total == 1000 and len(tasks) == 20
+        assert all(n == 50 for _, _, n in tasks.values())
+        assert version <= 1000      # coalesced: usually far fewer fits than messages
+        assert learner.proc.poll() is None
