@@ -370,7 +370,8 @@ def main(argv=None):
         '# Learner node: end-to-end latency and throughput',
         '',
         f'Measured {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC with '
-        f'`{cmd.strip()}` ({time.monotonic() - t_start:.0f} s).',
+        f'`{cmd.strip()}` in the dev env (`source tools/env.sh`) '
+        f'({time.monotonic() - t_start:.0f} s).',
         '',
         f'Machine: {machine_notes()}.',
         '',
