@@ -62,7 +62,8 @@ def _highway_quick():
     return ExperimentConfig(
         name="highway_quick", domain="highway", n_tasks=10,
         domain_kwargs=dict(n_demos=16, demo_len=16),
-        variants=(Variant("paper", k=4, mu=1.0, lam=1e-2, hessian="exact"),),
+        variants=(Variant("paper", k=4, mu=1.0, lam=1e-2, hessian="exact"),
+                  Variant("paper-cov", k=4, mu=1.0, lam=1e-2, hessian="covariance")),
         seed=0, n_orderings=2, l2=1e-2, maxent_kwargs=dict(MAXENT))
 
 
@@ -86,7 +87,8 @@ def _objectworld_small_quick():
     return ExperimentConfig(
         name="objectworld_small_quick", domain="objectworld_small", n_tasks=10,
         domain_kwargs=dict(size=8, n_outer=3, n_inner=2, n_demos=5, demo_len=16),
-        variants=(Variant("appendix-b", k=5, mu=1e-3, lam=1e-1, hessian="exact"),),
+        variants=(Variant("appendix-b", k=5, mu=1e-3, lam=1e-1, hessian="exact"),
+                  Variant("appendix-b-cov", k=5, mu=1e-3, lam=1e-1, hessian="covariance")),
         seed=0, n_orderings=4, l2=1e-2, maxent_kwargs=dict(MAXENT),
         mtmlirl=dict(MTMLIRL_PAPER, n_em_iter=5, n_inits=2))
 
