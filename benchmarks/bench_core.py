@@ -442,6 +442,7 @@ def render(results, args, command):
         f"machine: {platform.machine()}, {os.cpu_count()} logical cores "
         f"({_cpu_model()}), Python {platform.python_version()}, numpy {np.__version__}, "
         f"scipy {scipy.__version__}.")
+    add(f"Code measured: {args.code_version or _code_version()}.")
     add("OPENBLAS_NUM_THREADS=OMP_NUM_THREADS=MKL_NUM_THREADS=1 set by the script before "
         f"importing numpy; every cell is the median of {args.repeats} runs, wall-clock time "
         "with the process CPU time in brackets (they differ when other processes share "
@@ -566,6 +567,21 @@ def render(results, args, command):
     return "\n".join(lines) + "\n"
 
 
+def _code_version():
+    """Commit of this checkout, and whether elirl_ros/ has uncommitted changes."""
+    try:
+        head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, timeout=30)
+        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--",
+                                "elirl_ros"], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown (git not available)"
+    if head.returncode != 0:
+        return "unknown (not a git checkout)"
+    state = "with uncommitted changes in elirl_ros/" if dirty.stdout.strip() else "clean"
+    return f"git {head.stdout.strip()} ({state})"
+
+
 def _cpu_model():
     try:
         with open("/proc/cpuinfo") as fh:
@@ -609,6 +625,9 @@ def parse_args(argv):
                         "unless --overwrite)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--json", type=Path, default=None, help="write raw results as JSON")
+    p.add_argument("--code-version", default=None,
+                   help="what code was measured, for the table header (default: "
+                        "git describe of this checkout, if it is one)")
     p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.quick:
