@@ -1,4 +1,5 @@
-"""Conversions between elirl_msgs messages and the engine's plain records.
+"""
+Conversions between elirl_msgs messages and the engine's plain records.
 
 Only attribute access is used, so these work on rclpy message objects, on the
 :class:`elirl_ros.bag.cdr.CdrMessage` objects the bag reader decodes, and on any
@@ -72,7 +73,8 @@ def demo_from_msg(msg: Any) -> DemoRecord:
 
 
 def fill_task_reward(msg: Any, reward, stamp_ns: int = 0) -> Any:
-    """Copy a :class:`TaskReward` / :class:`TaskUpdate` into a TaskReward message.
+    """
+    Copy a :class:`TaskReward` / :class:`TaskUpdate` into a TaskReward message.
 
     Sets ``task_id, group_id, theta, code, alpha, num_demonstrations, version,
     converged, nll`` and, when ``stamp_ns`` is given and ``msg.header.stamp``
@@ -98,7 +100,8 @@ def fill_task_reward(msg: Any, reward, stamp_ns: int = 0) -> Any:
 
 
 def fill_knowledge_base(msg: Any, kb: KnowledgeBaseState, stamp_ns: int = 0) -> Any:
-    """Copy a :class:`KnowledgeBaseState` into a KnowledgeBase message (returns ``msg``).
+    """
+    Copy a :class:`KnowledgeBaseState` into a KnowledgeBase message (returns ``msg``).
 
     Sets ``rows, cols, basis`` (L row-major), ``task_ids``, ``codes`` (row-major),
     ``num_tasks_trained`` and ``version``; ``projections`` is left as is (single
@@ -146,7 +149,8 @@ def demo_to_dict(demo: DemoRecord, frame_id: str = '') -> Dict[str, Any]:
 
 
 def task_spec_from_mdp(task_id: str, mdp, group_id: str = '') -> TaskSpec:
-    """Describe a :class:`elirl_ros.core.mdp.TabularMDP` as a discrete :class:`TaskSpec`.
+    """
+    Describe a :class:`elirl_ros.core.mdp.TabularMDP` as a discrete :class:`TaskSpec`.
 
     Transitions are taken from the CSR matrix (row ``s*A + a``, col ``s'``) in
     CSR order; features row-major.

@@ -1,4 +1,5 @@
-"""``make demo``: ELIRL live over DDS on the sample Objectworld bag.
+"""
+``make demo``: ELIRL live over DDS on the sample Objectworld bag.
 
     python -m elirl_ros.demo [--bag BAG.mcap] [--params-file config/learner.yaml]
                              [--out results/demo] [--maps 3] [--domain-id N]
@@ -41,7 +42,7 @@ def _say(text):
 
 
 def _find(kind, name):
-    """An installed file of elirl_ros (``lib``/``share``) or the source tree's copy."""
+    """Find an installed file of elirl_ros (``lib``/``share``) or the source tree's copy."""
     candidates = []
     try:
         from ament_index_python.packages import get_package_prefix, get_package_share_directory
@@ -63,12 +64,14 @@ def _find(kind, name):
 
 
 def read_tasks(bag):
-    """Task MDPs and demonstrations of a bag, in recorded order.
+    """
+    Task MDPs and demonstrations of a bag, in recorded order.
 
     Returns
     -------
     mdps : dict of str to TabularMDP
     demos : dict of str to list of (ndarray of shape (T,), ndarray of shape (T,))
+
     """
     from elirl_ros.bag.mcap_io import BagReader
     from elirl_ros.convert import demo_from_msg, task_spec_from_msg

@@ -1,4 +1,5 @@
-"""The lifelong learner engine: the one place ELIRL's online loop lives (ROS-free).
+"""
+The lifelong learner engine: the one place ELIRL's online loop lives (ROS-free).
 
 The ROS node and the offline bag learner (``python -m elirl_ros.bag learn``) are
 thin adapters: they convert messages to :class:`TaskSpec` / :class:`DemoRecord`
@@ -93,7 +94,8 @@ class UnknownTaskError(KeyError):
 
 @dataclasses.dataclass(frozen=True)
 class EngineConfig:
-    """Hyper-parameters of the engine, ELIRL and the base learner.
+    """
+    Hyper-parameters of the engine, ELIRL and the base learner.
 
     Parameters
     ----------
@@ -119,6 +121,7 @@ class EngineConfig:
         the oldest is dropped (counted as ``buffer_overflow``).
     knowledge_base : str, optional
         Directory to persist to / resume from.
+
     """
 
     k: int = 5
@@ -217,7 +220,8 @@ def _int_array(values, name: str) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class TaskSpec:
-    """A task description, mirroring ``elirl_msgs/TaskDescription`` (header excluded).
+    """
+    A task description, mirroring ``elirl_msgs/TaskDescription`` (header excluded).
 
     Arrays are flat, as in the message: ``features`` has shape (S * d,) row-major,
     ``transition_rows/cols/probs`` shape (nnz,). Equality compares every field
@@ -290,7 +294,8 @@ class TaskSpec:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class DemoRecord:
-    """One demonstration, mirroring ``elirl_msgs/Demonstration``.
+    """
+    One demonstration, mirroring ``elirl_msgs/Demonstration``.
 
     ``states``/``actions`` (discrete) have shape (T,); ``state_sequence`` /
     ``action_sequence`` (continuous) are flat (T * dim,). ``stamp_ns`` is kept for
@@ -319,7 +324,8 @@ class DemoRecord:
 
 
 class Submission(NamedTuple):
-    """Outcome of submitting a message.
+    """
+    Outcome of submitting a message.
 
     ``status`` is 'accepted', 'buffered' (demo for an undescribed task),
     'duplicate' (identical re-sent description; no-op) or 'rejected'
@@ -338,7 +344,8 @@ class Submission(NamedTuple):
 
 
 class TaskUpdate(NamedTuple):
-    """A task refit by :meth:`LearnerEngine.step`.
+    """
+    A task refit by :meth:`LearnerEngine.step`.
 
     ``theta`` (d,) = L s with L after this update; ``s`` (k,); ``alpha`` (d,).
     """
@@ -355,7 +362,8 @@ class TaskUpdate(NamedTuple):
 
 
 class TaskReward(NamedTuple):
-    """A task's current reward estimate (what GetTaskReward returns).
+    """
+    A task's current reward estimate (what GetTaskReward returns).
 
     ``state_rewards`` has shape (S,) = F theta for discrete tasks, else (0,).
     """
@@ -373,7 +381,8 @@ class TaskReward(NamedTuple):
 
 
 class KnowledgeBaseState(NamedTuple):
-    """The shared knowledge (what the KnowledgeBase message carries).
+    """
+    The shared knowledge (what the KnowledgeBase message carries).
 
     ``L`` has shape (d, k) (empty (0, 0) before the first fit); ``codes`` shape
     (len(task_ids), k), row i the code of ``task_ids[i]``.
@@ -416,7 +425,8 @@ class _Task:
 # --------------------------------------------------------------------------- engine
 
 class LearnerEngine:
-    """Online ELIRL over a stream of task descriptions and demonstrations.
+    """
+    Online ELIRL over a stream of task descriptions and demonstrations.
 
     Parameters
     ----------
@@ -428,6 +438,7 @@ class LearnerEngine:
     Notes
     -----
     Not thread-safe: one thread (the node's worker) must own the engine.
+
     """
 
     def __init__(self, config=None, *, base_learner=None):
@@ -522,7 +533,8 @@ class LearnerEngine:
             horizon=spec.horizon if has_horizon else None)
 
     def submit_task(self, spec: TaskSpec) -> Submission:
-        """Register a task description.
+        """
+        Register a task description.
 
         A re-sent identical description is a no-op ('duplicate'); a different
         one for a known task id is rejected ('conflicting_task'). Demonstrations
@@ -611,7 +623,8 @@ class LearnerEngine:
         return Submission('accepted', demo.task_id)
 
     def submit_demo(self, demo: DemoRecord) -> Submission:
-        """Queue a demonstration for the next :meth:`step`.
+        """
+        Queue a demonstration for the next :meth:`step`.
 
         A demonstration of a task not yet described is buffered (bounded by
         ``config.max_buffered_demos``; on overflow the oldest buffered one is
@@ -649,7 +662,8 @@ class LearnerEngine:
 
     # ---------------------------------------------------------------- learning
     def step(self) -> List[TaskUpdate]:
-        """Fit every task with new demonstrations once and update ELIRL.
+        """
+        Fit every task with new demonstrations once and update ELIRL.
 
         Returns
         -------
@@ -661,6 +675,7 @@ class LearnerEngine:
         A failed fit (base learner or ELIRL error) drops that task's new
         demonstrations ('fit_failed', ``last_error``) and leaves the task and L
         as they were; other tasks are still processed.
+
         """
         pending, self._pending = self._pending, OrderedDict()
         updates: List[TaskUpdate] = []
@@ -710,7 +725,8 @@ class LearnerEngine:
                           self._version, task.converged, task.nll)
 
     def reoptimize(self) -> None:
-        """Re-encode every task against the final L ("ELIRL re-optimised", spec 2).
+        """
+        Re-encode every task against the final L ("ELIRL re-optimised", spec 2).
 
         A, b and L stay untouched; codes (and so theta) change. Bumps the version.
         """
@@ -723,12 +739,14 @@ class LearnerEngine:
 
     # ---------------------------------------------------------------- queries
     def reward(self, task_id: str) -> TaskReward:
-        """Return the current estimate of one task.
+        """
+        Return the current estimate of one task.
 
         Raises
         ------
         UnknownTaskError
             If the task is unknown or has no estimate yet (message says which).
+
         """
         task = self._tasks.get(task_id)
         if task is None:

@@ -1,4 +1,5 @@
-"""Test-run set-up shared by every test in test/.
+"""
+Test-run set-up shared by every test in test/.
 
 - Puts ``test/`` and the repo root on ``sys.path`` (so ``import ros_helpers`` and
   ``import elirl_ros`` work whatever pytest's import mode or the cwd).

@@ -1,4 +1,5 @@
-"""Helpers for tests that run ROS 2 nodes, in this process or in child processes.
+"""
+Helpers for tests that run ROS 2 nodes, in this process or in child processes.
 
 Import from a test (``test/`` is on ``sys.path`` via ``test/conftest.py``)::
 
@@ -55,7 +56,8 @@ def ros_available():
 
 
 def require_ros():
-    """Skip the calling test (or module, at import) unless rclpy and elirl_msgs import.
+    """
+    Skip the calling test (or module, at import) unless rclpy and elirl_msgs import.
 
     Use at module level in tests that need ROS::
 
@@ -65,6 +67,7 @@ def require_ros():
     -------
     module
         The ``rclpy`` module.
+
     """
     import pytest
 
@@ -77,12 +80,14 @@ def require_ros():
 
 
 def executable(name):
-    """Return the installed path of elirl_ros's program ``name`` (``learner``, ``record``, ...).
+    """
+    Return the installed path of elirl_ros's program ``name`` (``learner``, ``record``, ...).
 
     Raises
     ------
     FileNotFoundError
         If ``install/elirl_ros/lib/elirl_ros/<name>`` does not exist (run ``make setup``).
+
     """
     path = os.path.join(LIB_DIR, name)
     if not os.path.exists(path):
@@ -95,7 +100,8 @@ def executable(name):
 # ---------------------------------------------------------------- environment
 
 def ros_env(extra=None):
-    """Return a copy of ``os.environ`` for a ROS child process.
+    """
+    Return a copy of ``os.environ`` for a ROS child process.
 
     Adds ``test/`` and the repo root to ``PYTHONPATH`` (so children can import
     :mod:`ros_helpers` and ``elirl_ros``), forces unbuffered output and keeps
@@ -105,6 +111,7 @@ def ros_env(extra=None):
     ----------
     extra : dict of str to str, optional
         Variables to set on top.
+
     """
     env = dict(os.environ)
     parts = [TEST_DIR, REPO_ROOT] + [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
@@ -123,7 +130,8 @@ def ros_env(extra=None):
 # ---------------------------------------------------------------- child processes
 
 class RosProcess:
-    """A child process whose stdout JSON lines are read in the background.
+    """
+    A child process whose stdout JSON lines are read in the background.
 
     Prefer the constructors :func:`spawn_python`, :func:`spawn_module` and
     :func:`spawn_executable`. Use as a context manager: leaving it stops the
@@ -139,6 +147,7 @@ class RosProcess:
         Environment; defaults to :func:`ros_env`.
     cwd : str, optional
         Working directory; defaults to the repo root.
+
     """
 
     def __init__(self, cmd, name=None, env=None, cwd=None):
@@ -195,7 +204,8 @@ class RosProcess:
                 f'--- stdout (non-JSON) tail ---\n{out}\n--- stderr tail ---\n{err}')
 
     def wait_event(self, event, timeout=DEFAULT_TIMEOUT):
-        """Wait for a JSON line whose ``"event"`` equals ``event``; return it.
+        """
+        Wait for a JSON line whose ``"event"`` equals ``event``; return it.
 
         Each call returns the next such line not returned before; all lines
         received stay in :attr:`events`.
@@ -206,6 +216,7 @@ class RosProcess:
             If it does not arrive within ``timeout`` seconds.
         RuntimeError
             If the child's stdout closes first (it exited).
+
         """
         deadline = time.monotonic() + timeout
         with self._cond:
@@ -247,12 +258,14 @@ class RosProcess:
                 f'{self.name} still running after {timeout} s\n' + self.describe()) from None
 
     def stop(self, timeout=10.0):
-        """Stop the child: SIGINT (clean rclpy shutdown), then SIGTERM, then SIGKILL.
+        """
+        Stop the child: SIGINT (clean rclpy shutdown), then SIGTERM, then SIGKILL.
 
         Returns
         -------
         int
             The exit code.
+
         """
         if self.proc.poll() is None:
             with contextlib.suppress(OSError):
@@ -313,7 +326,8 @@ def _jsonable(value):
 
 
 def message_to_dict(msg):
-    """Convert a ROS message to plain Python (dicts, lists, numbers, str), recursively.
+    """
+    Convert a ROS message to plain Python (dicts, lists, numbers, str), recursively.
 
     Arrays (``array.array``, numpy) become lists; nested messages become dicts.
     """
@@ -349,7 +363,8 @@ def wait_until(predicate, timeout=DEFAULT_TIMEOUT, interval=0.02):
 
 
 def wait_for_subscribers(publisher, count=1, timeout=DEFAULT_TIMEOUT):
-    """Wait until ``publisher`` has at least ``count`` matched subscriptions; return bool.
+    """
+    Wait until ``publisher`` has at least ``count`` matched subscriptions; return bool.
 
     DDS discovery on loopback takes up to a few seconds; a message published
     before the match is lost on a volatile topic.
@@ -379,13 +394,15 @@ def spin_until(node_or_executor, predicate, timeout=DEFAULT_TIMEOUT, step=0.05):
 
 
 def call_service(node, client, request, timeout=DEFAULT_TIMEOUT):
-    """Wait for the service, call it and spin ``node`` until the response arrives.
+    """
+    Wait for the service, call it and spin ``node`` until the response arrives.
 
     Returns
     -------
     response or None
         The response, or None when the service was not available or did not
         answer within ``timeout`` seconds (each).
+
     """
     import rclpy
 
@@ -398,7 +415,8 @@ def call_service(node, client, request, timeout=DEFAULT_TIMEOUT):
 
 @contextlib.contextmanager
 def ros_context():
-    """Yield an initialised, private ``rclpy.Context``; shut it down afterwards.
+    """
+    Yield an initialised, private ``rclpy.Context``; shut it down afterwards.
 
     Create nodes in it with ``rclpy.create_node(name, context=ctx)`` and spin them
     with an executor made with ``SingleThreadedExecutor(context=ctx)``.
@@ -417,7 +435,8 @@ def ros_context():
 # ---------------------------------------------------------------- sample messages
 
 def sample_demonstration(i, length=5):
-    """Return deterministic elirl_msgs/Demonstration number ``i`` (all fields set).
+    """
+    Return deterministic elirl_msgs/Demonstration number ``i`` (all fields set).
 
     Every field depends on ``i``, so a lost, repeated or reordered message is
     detected by comparing :func:`message_to_dict` results.

@@ -120,7 +120,7 @@ def test_layout_with_mcap_reader(tmp_path):
 
 
 def test_independent_reader_rosbags(tmp_path):
-    """rosbags reads the file, its QoS metadata, and decodes with the schema in the file."""
+    """Read with rosbags: the file, its QoS metadata, decoding with the file's schema."""
     pytest.importorskip('rosbags')
     from rosbags.highlevel import AnyReader
     from rosbags.rosbag2 import Reader

@@ -42,7 +42,7 @@ def test_hash_matches_rosbags(type_name):
 
 @pytest.mark.parametrize('type_name', ELIRL_TYPES)
 def test_hash_matches_rosidl_json(type_name):
-    """rosidl's own type description files, when the interfaces have been built."""
+    """Compare with rosidl's own type description files, when the interfaces are built."""
     name = type_name.split('/')[-1]
     candidates = [ROOT / 'install' / 'elirl_msgs' / 'share' / 'elirl_msgs' / 'msg' /
                   f'{name}.json']

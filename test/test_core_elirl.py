@@ -558,7 +558,8 @@ def _recovery_run(seed, n_tasks=20, d_raw=8, k=3, n_demos=2, length=10):
 
 @pytest.mark.slow
 def test_elirl_recovers_shared_structure_better_than_single_task_maxent():
-    """With 2 demos per task, ELIRL (covariance H) beats single-task MaxEnt.
+    """
+    With 2 demos per task, ELIRL (covariance H) beats single-task MaxEnt.
 
     Measured at writing (seeds 0-3, means): single 2.95, online ELIRL 2.69,
     re-optimised 2.57 (normalised reward distance, at most 10); re-optimised

@@ -1,4 +1,5 @@
-"""Tests for elirl_ros.core.maxent (spec 3) and elirl_ros.core.base.
+"""
+Tests for elirl_ros.core.maxent (spec 3) and elirl_ros.core.base.
 
 Every analytic quantity is checked against an independent computation:
 central finite differences (gradients, Hessians), dense fixed-point loops
@@ -165,8 +166,12 @@ def reference_visitation(P, pi, start):
 
 
 def test_visitation_matches_imitation_style_loop_and_nll_sources():
-    """imitation's mce_occupancy_measures recursion; on deterministic dynamics with
-    full-length demos the NLL's exact sources reduce to it (times n)."""
+    """
+    Check the visitation against the ``imitation``-style forward loop.
+
+    That is imitation's mce_occupancy_measures recursion; on deterministic dynamics
+    with full-length demos the NLL's exact sources reduce to it (times n).
+    """
     rng = np.random.default_rng(7)
     S, A, H = 5, 3, 4
     nxt = rng.integers(0, S, size=(S, A))
@@ -411,10 +416,12 @@ def test_fit_finite_horizon():
 
 
 def avoiding_task():
-    """A 3-state line; the demonstrator never enters state 2 although it could.
+    """
+    Build a 3-state line; the demonstrator never enters state 2 although it could.
 
     The only feature is 1[s = 2], so with l2 = 0 the NLL decreases forever as its
-    weight goes to -inf: no finite minimiser."""
+    weight goes to -inf: no finite minimiser.
+    """
     S, A = 3, 3                                     # actions: left, stay, right
     P = np.zeros((S, A, S))
     for s in range(S):
@@ -597,7 +604,7 @@ def test_gmres_reports_failure_and_success():
 
 
 def grid_task(n=10, d=12, seed=24):
-    """An n x n slip grid (stay/up/right/down/left, 0.7 intended), random binary features."""
+    """Build an n x n slip grid (stay/up/right/down/left, 0.7 intended), binary features."""
     rng = np.random.default_rng(seed)
     S, A = n * n, 5
     moves = [(0, 0), (1, 0), (0, 1), (-1, 0), (0, -1)]

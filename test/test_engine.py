@@ -36,7 +36,7 @@ def make_demo(task_id, seed, length=6):
 
 
 def stream(n_tasks=3, n_demos=2, revisit=True):
-    """A message stream: descriptions interleaved with demos, plus a revisit."""
+    """Build a message stream: descriptions interleaved with demos, plus a revisit."""
     msgs = []
     for t in range(n_tasks):
         msgs.append(make_spec(f't{t}', 100 + t))
@@ -48,7 +48,7 @@ def stream(n_tasks=3, n_demos=2, revisit=True):
 
 
 def feed(engine, msgs):
-    """The engine's processing rule: one step after every message."""
+    """Feed messages by the engine's processing rule: one step after every message."""
     out = []
     for m in msgs:
         sub = engine.submit_task(m) if isinstance(m, TaskSpec) else engine.submit_demo(m)

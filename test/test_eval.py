@@ -11,7 +11,8 @@ GAMMA = 0.9
 
 
 def _two_state_mdp():
-    """States 0, 1; action 0 stays, action 1 switches, deterministically.
+    """
+    States 0, 1; action 0 stays, action 1 switches, deterministically.
 
     One-hot features, so r = theta.
     """

@@ -1,7 +1,9 @@
-"""Linters run as tests (as ament_flake8 would) over the package's build/set-up files.
+"""
+Linters run as tests (as ament_flake8 / ament_pep257 would) over the whole package.
 
-Scope is the skeleton's files (set-up tools, test helpers, setup.py); other
-modules can add themselves to ``FILES`` once they are flake8-clean.
+flake8 uses the project's ``setup.cfg`` (max line length 99); pydocstyle uses
+ament_pep257's "ament" convention: every check except ``AMENT_PEP257_IGNORE``.
+The paths in ``EXCLUDE`` are not linted yet.
 """
 
 import os
@@ -11,15 +13,74 @@ import sys
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-FILES = ['setup.py', 'tools', 'test/conftest.py', 'test/ros_helpers.py', 'test/test_lint.py',
-         'test/test_toolchain_dds.py', 'test/test_toolchain_package.py',
-         'test/test_toolchain_serialization.py']
+ROOTS = ['elirl_ros', 'test', 'tools', 'setup.py']
+
+# EXCLUDE: paths (relative to the repository root) not linted yet, because they
+# were still being written when the lint test was widened to the whole package.
+# Drop an entry once its files are flake8/pep257 clean.
+EXCLUDE = [
+    'elirl_ros/experiments',
+    'elirl_ros/baselines',
+    'benchmarks',
+    'test/test_experiments.py',
+    'test/test_experiments_protocol.py',
+    'test/test_mtmlirl.py',
+    'test/test_benchmarks.py',
+]
+
+# ament_pep257's default ("ament") convention: all pydocstyle checks but these
+# (ament_pep257.main._ament_ignore; checked against it below when installed).
+AMENT_PEP257_IGNORE = ['D100', 'D101', 'D102', 'D103', 'D104', 'D105', 'D106', 'D107',
+                       'D203', 'D212', 'D404']
+
+
+def _excluded(rel):
+    return any(rel == e or rel.startswith(e + '/') for e in EXCLUDE)
+
+
+def python_files():
+    """Return the linted ``.py`` files, relative to the root, sorted."""
+    out = []
+    for top in ROOTS:
+        if top.endswith('.py'):
+            out.append(top)
+            continue
+        for dirpath, dirnames, filenames in os.walk(os.path.join(ROOT, top)):
+            rel_dir = os.path.relpath(dirpath, ROOT)
+            dirnames[:] = [d for d in dirnames if not d.startswith(('.', '__'))
+                           and not _excluded(os.path.join(rel_dir, d))]
+            out += [os.path.join(rel_dir, f) for f in filenames if f.endswith('.py')]
+    return sorted(f for f in out if not _excluded(f))
+
+
+def test_lint_scope():
+    files = python_files()
+    assert 'setup.py' in files and 'test/test_lint.py' in files
+    assert 'elirl_ros/core/mdp.py' in files and 'elirl_ros/node/learner.py' in files
+    assert not any(f.startswith(('elirl_ros/experiments/', 'elirl_ros/baselines/'))
+                   for f in files)
 
 
 def test_flake8_clean():
     pytest.importorskip('flake8', reason='flake8 not installed (it is in the dev env)')
-    out = subprocess.run([sys.executable, '-m', 'flake8', '--max-line-length', '99', *FILES],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, '-m', 'flake8', '--config',
+                          os.path.join(ROOT, 'setup.cfg'), '--max-line-length', '99',
+                          *python_files()],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_ament_ignore_list_matches_ament_pep257():
+    main = pytest.importorskip('ament_pep257.main', reason='ament_pep257 not installed')
+    assert sorted(main._ament_ignore) == AMENT_PEP257_IGNORE
+
+
+def test_pep257_clean():
+    pytest.importorskip('pydocstyle', reason='pydocstyle not installed (it is in the dev env)')
+    # --match as ament_pep257 passes it: pydocstyle's default pattern skips test_*.py.
+    out = subprocess.run([sys.executable, '-m', 'pydocstyle', r'--match=.*\.py',
+                          '--ignore=' + ','.join(AMENT_PEP257_IGNORE), *python_files()],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stdout + out.stderr
 
 

@@ -1,5 +1,8 @@
-"""Load test of the learner node: a burst of 1,000 demonstrations over 20 tasks from
-4 publisher processes is consumed completely (nothing dropped, counts match).
+"""
+Load test of the learner node.
+
+A burst of 1,000 demonstrations over 20 tasks from 4 publisher processes is
+consumed completely (nothing dropped, counts match).
 
 Real processes over DDS on loopback: the installed ``learner`` executable and
 four ``python -c`` publishers, each owning 5 tasks (tiny ring MDPs from

@@ -1,4 +1,5 @@
-"""The learner node over DDS: real ``learner`` processes on loopback, a client in this process.
+"""
+The learner node over DDS: real ``learner`` processes on loopback, a client in this process.
 
 - replay of a bag (wait-for-reward rule) gives bit-identical theta to offline
   learning (``elirl_ros.bag.__main__.learn_from_bag``) and to the core called directly;
@@ -123,7 +124,8 @@ class Client:
         return int(self.diag_values()[0]['rejected_total']) if self.diags else 0
 
     def send(self, kind, msg, wait=True, timeout=TIMEOUT):
-        """Publish one message; with ``wait`` follow the wait-for-reward rule.
+        """
+        Publish one message; with ``wait`` follow the wait-for-reward rule.
 
         After a demonstration, wait until the learner published the task's
         reward with all its sent demonstrations, or reported a new reject.
@@ -171,7 +173,7 @@ def bag_messages(path):
 
 @pytest.fixture(scope='module')
 def sample(tmp_path_factory):
-    """A small Objectworld bag: 4 tasks (6x6) x 3 demonstrations, interleaved."""
+    """Write a small Objectworld bag: 4 tasks (6x6) x 3 demonstrations, interleaved."""
     path = tmp_path_factory.mktemp('bag') / 'ow.mcap'
     tasks = small_objectworld_tasks(n_tasks=4, size=6, n_demos=3, seed=5)
     write_task_bag(path, tasks, interleave=True)
@@ -188,7 +190,7 @@ def final_thetas(client, task_ids):
 
 
 def direct_core_thetas(messages, config):
-    """The online loop written out with the core only (MaxEntIRL + ELIRL)."""
+    """Run the online loop written out with the core only (MaxEntIRL + ELIRL)."""
     from elirl_ros.convert import task_spec_from_msg
     from elirl_ros.core.elirl import ELIRL
     from elirl_ros.core.maxent import MaxEntIRL
@@ -580,8 +582,12 @@ def _big_task_messages(size=32, seed=1):
 
 
 def test_node_queries_answer_within_100ms_during_a_fit(client):
-    """A query counts as 'during a fit' when the /diagnostics reports just before and
-    just after it both show the same batch running (same ``batches``, busy > 0)."""
+    """
+    Check that reward queries answer within 100 ms while a fit runs.
+
+    A query counts as 'during a fit' when the /diagnostics reports just before and
+    just after it both show the same batch running (same ``batches``, busy > 0).
+    """
     tasks, messages = _big_task_messages()
     first = [m for m in messages if m[1].task_id == tasks[0].task_id]
     second = [m for m in messages if m[1].task_id == tasks[1].task_id]

@@ -1,5 +1,7 @@
-"""Tests for the bag generator (elirl_ros.bag.generate), the sample bags and the
-record / replay executables (elirl_ros.node.record, elirl_ros.node.replay).
+"""
+Tests for the bag generator, the sample bags and the record / replay executables.
+
+Modules: elirl_ros.bag.generate, elirl_ros.node.record, elirl_ros.node.replay.
 
 The generator and sample-bag tests are ROS-free. The record/replay tests start
 real processes (the installed ``record``, ``replay`` and ``learner``
@@ -35,7 +37,8 @@ def tiny_tasks(n_tasks=3, n_demos=3, seed=0):
 
 
 def wire(data):
-    """``data`` as rmw_fastrtps puts it on the wire: zero-padded to a multiple of 4 bytes.
+    """
+    Pad ``data`` as rmw_fastrtps puts it on the wire: zeros to a multiple of 4 bytes.
 
     ``rclpy.serialization.serialize_message`` returns the unpadded CDR stream; the
     DDS payload (what a raw subscription receives and rosbag2 records) carries up
@@ -174,8 +177,12 @@ def test_generator_errors(tmp_path):
 
 @pytest.mark.parametrize('module', [['elirl_ros.bag.generate'], ['elirl_ros.bag', 'generate']])
 def test_generate_cli(tmp_path, module):
-    """``python -m elirl_ros.bag.generate`` and ``python -m elirl_ros.bag generate`` (no ROS
-    needed) write the same bag as the library and print what they wrote."""
+    """
+    Check the generator's command lines.
+
+    ``python -m elirl_ros.bag.generate`` and ``python -m elirl_ros.bag generate`` (no ROS
+    needed) write the same bag as the library and print what they wrote.
+    """
     (tmp_path / 'cli').mkdir()
     out = tmp_path / 'cli' / 'g.mcap'
     proc = subprocess.run(
@@ -208,7 +215,8 @@ def test_generated_bag_rosbags_reader(tmp_path):
 
 
 def check_rosbags(path, counts, qos=None, raw=None):
-    """Read ``path`` with rosbags: topic counts, types, QoS and (optionally) raw bytes.
+    """
+    Read ``path`` with rosbags: topic counts, types, QoS and (optionally) raw bytes.
 
     ``qos`` maps topic -> (reliability, durability) expected for every offered
     profile; ``raw`` maps topic -> list of expected CDR byte strings.
@@ -374,8 +382,12 @@ input()   # keep the publisher alive until the test is done
 
 
 def test_record_published_messages_byte_for_byte(tmp_path):
-    """Messages published by another process are recorded raw, in order, byte for byte,
-    with the publisher's offered QoS; ``--count`` ends the recording by itself."""
+    """
+    Record another process's messages byte for byte.
+
+    Messages published by another process are recorded raw, in order, byte for byte,
+    with the publisher's offered QoS; ``--count`` ends the recording by itself.
+    """
     h = _ros()
     out = tmp_path / 'rec.mcap'
     n = 40
@@ -436,8 +448,12 @@ def test_record_duration_and_errors(tmp_path):
 
 
 def test_record_discovers_other_topics(tmp_path):
-    """A topic outside the named ones is subscribed when its publisher appears, with
-    the publisher's type and a compatible (here transient_local) QoS."""
+    """
+    Record a topic discovered at run time.
+
+    A topic outside the named ones is subscribed when its publisher appears, with
+    the publisher's type and a compatible (here transient_local) QoS.
+    """
     h = _ros()
     out = tmp_path / 'disc.mcap'
     code = r'''
@@ -476,10 +492,13 @@ input()
 
 @pytest.mark.slow
 def test_record_replay_round_trip_matches_offline(tmp_path):
-    """Replay a generated bag into a learner while recording: the recording holds every
-    replayed message byte for byte (plus the learner's rewards), the learner's rewards
-    are bit-identical to offline learning, and replaying the RECORDING into a fresh
-    learner gives the same rewards again."""
+    """
+    Replay a generated bag into a learner while recording.
+
+    The recording holds every replayed message byte for byte (plus the learner's
+    rewards), the learner's rewards are bit-identical to offline learning, and
+    replaying the RECORDING into a fresh learner gives the same rewards again.
+    """
     h = _ros()
     gen = tmp_path / 'gen.mcap'
     tasks = tiny_tasks(n_tasks=3, n_demos=3)
@@ -535,8 +554,12 @@ def test_record_replay_round_trip_matches_offline(tmp_path):
 
 
 def test_replay_buffered_demos_and_timing(tmp_path):
-    """Demonstrations before their description are buffered (no reward to wait for) and
-    released by it into one fit, as offline; ``--timing`` keeps recorded gaps."""
+    """
+    Replay demonstrations that come before their description, and with ``--timing``.
+
+    Demonstrations before their description are buffered (no reward to wait for) and
+    released by it into one fit, as offline; ``--timing`` keeps recorded gaps.
+    """
     h = _ros()
     tasks = tiny_tasks(n_tasks=2, n_demos=2)
     from elirl_ros.convert import demo_to_dict, task_spec_to_dict
@@ -611,8 +634,12 @@ def test_replay_qos_unit():
 
 
 def test_namespaced_learner_record_replay(tmp_path):
-    """Relative names: a bag on /robot1/... replays into a learner in namespace /robot1
-    (rewards and list_tasks found there), recorded by a recorder in the same namespace."""
+    """
+    Replay and record with relative names.
+
+    A bag on /robot1/... replays into a learner in namespace /robot1 (rewards and
+    list_tasks found there), recorded by a recorder in the same namespace.
+    """
     h = _ros()
     gen = tmp_path / 'ns.mcap'
     write_tasks_bag(gen, tiny_tasks(n_tasks=2, n_demos=2), namespace='/robot1')
@@ -644,8 +671,12 @@ def test_namespaced_learner_record_replay(tmp_path):
 
 @pytest.mark.slow
 def test_replay_fast_mode_loses_nothing(tmp_path):
-    """``--no-wait-for-rewards``: 1000 demonstrations as fast as possible (with the
-    acknowledgement flow control) all reach the learner."""
+    """
+    Replay with ``--no-wait-for-rewards`` and lose nothing.
+
+    1000 demonstrations as fast as possible (with the acknowledgement flow control)
+    all reach the learner.
+    """
     h = _ros()
     from elirl_ros.bag.generate import chain_tasks
     path = tmp_path / 'burst.mcap'

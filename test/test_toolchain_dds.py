@@ -1,4 +1,5 @@
-"""DDS on loopback between processes: elirl_msgs topics and services work end to end.
+"""
+DDS on loopback between processes: elirl_msgs topics and services work end to end.
 
 Each test starts TWO child processes (publisher/subscriber, server/client) that
 talk over DDS in this run's private ROS_DOMAIN_ID (see conftest.py). Publishers

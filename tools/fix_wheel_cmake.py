@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Rewrite build-machine Python paths in the ROS wheels' exported CMake files.
+"""
+Rewrite build-machine Python paths in the ROS wheels' exported CMake files.
 
 The ros-jazzy-* wheels are built in a manylinux container whose Python lives in
 ``/opt/python/cp311-cp311``. Their exported ``*__rosidl_generator_pyExport.cmake``
@@ -29,7 +30,8 @@ _PY_INC = re.compile(r'/opt/python/cp3\d+-cp3\d+t?/include/python3\.\d+t?')
 
 
 def rewrite(text, py_include, numpy_include):
-    """Return ``text`` with the build machine's include paths replaced.
+    """
+    Return ``text`` with the build machine's include paths replaced.
 
     Parameters
     ----------
@@ -42,6 +44,7 @@ def rewrite(text, py_include, numpy_include):
     -------
     str
         The rewritten text (identical to ``text`` when nothing matched).
+
     """
     text = _NUMPY_INC.sub(lambda m: numpy_include, text)
     return _PY_INC.sub(lambda m: py_include, text)

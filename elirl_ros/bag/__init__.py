@@ -1,4 +1,5 @@
-"""rosbag2-compatible MCAP bags for elirl_ros (ROS-free).
+"""
+rosbag2-compatible MCAP bags for elirl_ros (ROS-free).
 
 * :mod:`elirl_ros.bag.mcap_io` -- :class:`BagWriter` / :class:`BagReader`;
 * :mod:`elirl_ros.bag.schemas` -- ``.msg`` texts, rosbag2 schema layout, RIHS01 hashes;

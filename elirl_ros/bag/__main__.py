@@ -1,4 +1,5 @@
-"""Command line: inspect bags, learn offline from them, synthesise demo bags.
+"""
+Command line: inspect bags, learn offline from them, synthesise demo bags.
 
     python -m elirl_ros.bag info  BAG.mcap
     python -m elirl_ros.bag learn BAG.mcap [--config CFG.yaml] [--out rewards.json]
@@ -65,13 +66,15 @@ def cmd_info(args) -> int:
 
 
 def learn_from_bag(bag: str, config, *, log=None):
-    """Replay a bag into a fresh engine with the engine's processing rule.
+    """
+    Replay a bag into a fresh engine with the engine's processing rule.
 
     Returns
     -------
     engine : LearnerEngine
     counts : dict
         Messages read per kind ('tasks', 'demos'; 'skipped': on other topics).
+
     """
     from elirl_ros.bag.mcap_io import BagReader
     from elirl_ros.convert import demo_from_msg, task_spec_from_msg
@@ -151,7 +154,8 @@ def cmd_learn(args) -> int:
 
 def write_task_bag(path, tasks, *, start_ns: int = 1_000_000_000, step_ns: int = 1_000_000,
                    interleave: bool = False):
-    """Write domain tasks (``elirl_ros.domains.Task``) as a bag.
+    """
+    Write domain tasks (``elirl_ros.domains.Task``) as a bag.
 
     Each task's description comes first, then its demonstrations, one message
     per ``step_ns``; with ``interleave`` all descriptions come first and the

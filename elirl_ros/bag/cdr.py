@@ -1,4 +1,5 @@
-"""Minimal ROS 2 CDR (XCDR1 / plain CDR) codec driven by ``.msg`` definitions.
+"""
+Minimal ROS 2 CDR (XCDR1 / plain CDR) codec driven by ``.msg`` definitions.
 
 Why this exists: the offline learner (``python -m elirl_ros.bag learn``) and the
 bag tests must run with plain Python, without rclpy or a built ``elirl_msgs``.
@@ -152,7 +153,8 @@ def _read_struct(r: _Reader, type_name: str, prefix: str) -> CdrMessage:
 
 
 def deserialize(data: bytes, type_name: str, *, strict: bool = False) -> CdrMessage:
-    """Decode CDR bytes of ``type_name``.
+    """
+    Decode CDR bytes of ``type_name``.
 
     Parameters
     ----------
@@ -173,6 +175,7 @@ def deserialize(data: bytes, type_name: str, *, strict: bool = False) -> CdrMess
     ------
     CdrError
         On a bad header or truncated data (or trailing data when ``strict``).
+
     """
     full = normalize_type_name(type_name)
     data = bytes(data)
@@ -339,7 +342,8 @@ def _write_value(w: _Writer, field: Field, value: Any, what: str) -> None:
 
 
 def serialize(message: Any, type_name: str, *, _pad: bytes = b'\x00') -> bytes:
-    """Encode a message (object with the fields as attributes, or a dict) as CDR LE.
+    """
+    Encode a message (object with the fields as attributes, or a dict) as CDR LE.
 
     Parameters
     ----------
@@ -360,6 +364,7 @@ def serialize(message: Any, type_name: str, *, _pad: bytes = b'\x00') -> bytes:
     CdrError
         On a missing field, a value of the wrong kind or out of range, or a
         wrong fixed-array length.
+
     """
     full = normalize_type_name(type_name)
     w = _Writer(full, _pad)

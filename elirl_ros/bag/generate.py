@@ -1,4 +1,5 @@
-"""Write demonstration bags from the benchmark domains (ROS-free).
+"""
+Write demonstration bags from the benchmark domains (ROS-free).
 
     python -m elirl_ros.bag.generate --domain objectworld|objectworld_small|highway|chain
         [--tasks N] [--demos M] [--demo-len T] [--size N] [--seed S]
@@ -84,11 +85,13 @@ def _check_int(name: str, value, minimum: int) -> int:
 
 def make_tasks(domain: str, n_tasks: int, n_demos: Optional[int] = None,
                size: Optional[int] = None, demo_len: int = 16, seed: int = 0) -> list:
-    """Generate ``n_tasks`` tasks of ``domain`` with demonstrations.
+    """
+    Generate ``n_tasks`` tasks of ``domain`` with demonstrations.
 
     Parameters
     ----------
     domain : {'objectworld', 'objectworld_small', 'highway', 'chain'}
+        Domain name (a key of :data:`DOMAINS`).
     n_tasks : int
         Number of tasks (>= 1).
     n_demos : int, optional
@@ -110,6 +113,7 @@ def make_tasks(domain: str, n_tasks: int, n_demos: Optional[int] = None,
     ------
     ValueError
         On an unknown domain or an out-of-range count.
+
     """
     if domain not in DOMAINS:
         raise ValueError(f'domain must be one of {sorted(DOMAINS)}; got domain={domain!r}')
@@ -135,7 +139,8 @@ def make_tasks(domain: str, n_tasks: int, n_demos: Optional[int] = None,
 
 def chain_tasks(n_tasks: int, n_demos: int = 5, size: int = 4, demo_len: int = 16,
                 seed: int = 0) -> list:
-    """Tiny ring-MDP tasks (load tests, latency benchmarks; not a paper domain).
+    """
+    Tiny ring-MDP tasks (load tests, latency benchmarks; not a paper domain).
 
     ``size`` states on a ring; action 0 stays, action 1 moves to the next state
     with probability 0.9 (else stays); features are one-hot states plus a bias
@@ -148,6 +153,7 @@ def chain_tasks(n_tasks: int, n_demos: int = 5, size: int = 4, demo_len: int = 1
     -------
     list of elirl_ros.domains.Task
         ids ``"chain-{i:03d}"``; ``meta["domain"]`` is "chain".
+
     """
     from elirl_ros.core.maxent import soft_policy
     from elirl_ros.core.mdp import TabularMDP
@@ -173,12 +179,14 @@ def chain_tasks(n_tasks: int, n_demos: int = 5, size: int = 4, demo_len: int = 1
 
 
 def topic_names(namespace: str = '/') -> Dict[str, str]:
-    """Absolute topic names under ``namespace``: keys 'tasks', 'demonstrations', 'true_rewards'.
+    """
+    Absolute topic names under ``namespace``: keys 'tasks', 'demonstrations', 'true_rewards'.
 
     Raises
     ------
     ValueError
         If ``namespace`` is not absolute (``'/'`` or ``'/name'``).
+
     """
     if not isinstance(namespace, str) or not namespace.startswith('/') or \
             (len(namespace) > 1 and namespace.endswith('/')) or '//' in namespace:
@@ -193,13 +201,15 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
                     start_ns: int = 1_000_000_000, step_ns: int = 10_000_000,
                     compression: str = 'zstd', true_rewards: bool = True,
                     custom_data: Optional[Dict[str, str]] = None) -> Dict[str, int]:
-    """Write domain tasks as a rosbag2 MCAP bag (see the module docstring).
+    """
+    Write domain tasks as a rosbag2 MCAP bag (see the module docstring).
 
     Parameters
     ----------
     path : str or Path
         The ``.mcap`` file to create (never overwritten).
     tasks : sequence of elirl_ros.domains.Task
+        The tasks to write, e.g. from :func:`make_tasks`.
     namespace : str
         Topic namespace (``'/'``: ``/tasks``, ``/demonstrations``, ``/true_rewards``).
     interleave : bool
@@ -223,6 +233,7 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
     ValueError
         Empty ``tasks``, duplicate task ids, bad namespace or times;
         :class:`elirl_ros.bag.BagExistsError` if ``path`` exists.
+
     """
     from elirl_ros.convert import demo_to_dict, ns_to_stamp, task_spec_from_mdp, task_spec_to_dict
     from elirl_ros.engine import DemoRecord
@@ -281,7 +292,8 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
 
 
 def read_true_rewards(path, topic: Optional[str] = None) -> Dict[str, np.ndarray]:
-    """Read the true rewards written by :func:`write_tasks_bag`.
+    """
+    Read the true rewards written by :func:`write_tasks_bag`.
 
     Parameters
     ----------
@@ -300,6 +312,7 @@ def read_true_rewards(path, topic: Optional[str] = None) -> Dict[str, np.ndarray
     ------
     ValueError
         If the bag has no (or more than one) such topic.
+
     """
     with BagReader(path) as r:
         if topic is None:

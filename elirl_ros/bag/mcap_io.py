@@ -1,4 +1,5 @@
-"""rosbag2-compatible MCAP bags: :class:`BagWriter` and :class:`BagReader`.
+"""
+rosbag2-compatible MCAP bags: :class:`BagWriter` and :class:`BagReader`.
 
 Files are laid out the way rosbag2 (Jazzy, ``rosbag2_storage_mcap``, bag metadata
 version 9) writes them, so ``ros2 bag info/play`` and independent readers
@@ -103,7 +104,8 @@ def _duration(value: Any, what: str) -> Tuple[int, int]:
 
 @dataclass(frozen=True)
 class QosProfile:
-    """One offered QoS profile as rosbag2 stores it (v9: policy names as strings).
+    """
+    One offered QoS profile as rosbag2 stores it (v9: policy names as strings).
 
     The defaults are what Jazzy records for an rclpy publisher created with
     ``depth=10`` and otherwise default policies: keep_last 10, reliable,
@@ -270,7 +272,8 @@ def _emit(value: Any, indent: int) -> List[str]:
 
 @dataclass(frozen=True)
 class TopicInfo:
-    """A recorded topic.
+    """
+    A recorded topic.
 
     Attributes
     ----------
@@ -285,6 +288,7 @@ class TopicInfo:
     message_count : int
     schema_text : str
         The ``ros2msg`` schema data.
+
     """
 
     name: str
@@ -310,7 +314,8 @@ class BagMessage(NamedTuple):
 # --------------------------------------------------------------------------- writer
 
 class BagWriter:
-    """Write a rosbag2-compatible ``.mcap`` file. A context manager.
+    """
+    Write a rosbag2-compatible ``.mcap`` file. A context manager.
 
     Parameters
     ----------
@@ -329,6 +334,7 @@ class BagWriter:
     ------
     BagExistsError
         If ``path`` exists.
+
     """
 
     def __init__(self, path, *, compression: str = 'none',
@@ -381,7 +387,8 @@ class BagWriter:
     def add_topic(self, topic: str, type_name: str,
                   qos: Optional[Sequence[QosProfile]] = None, *,
                   schema: Optional[str] = None, type_hash: Optional[str] = None) -> None:
-        """Declare a topic (creates its schema and channel).
+        """
+        Declare a topic (creates its schema and channel).
 
         Parameters
         ----------
@@ -397,6 +404,7 @@ class BagWriter:
 
         Re-declaring a topic with the same type is a no-op (as in rosbag2);
         with another type it is an error.
+
         """
         self._check_open()
         if not isinstance(topic, str) or not topic.startswith('/'):
@@ -431,7 +439,8 @@ class BagWriter:
 
     def write(self, topic: str, data: bytes, log_time_ns: int,
               publish_time_ns: Optional[int] = None, sequence: Optional[int] = None) -> None:
-        """Append one serialized (CDR) message.
+        """
+        Append one serialized (CDR) message.
 
         Parameters
         ----------
@@ -445,6 +454,7 @@ class BagWriter:
             Send time; defaults to ``log_time_ns``.
         sequence : int, optional
             Defaults to a per-topic counter starting at 1.
+
         """
         self._check_open()
         info = self._topics.get(topic)
@@ -470,7 +480,8 @@ class BagWriter:
                                                                         log_time_ns)
 
     def write_message(self, topic: str, message: Any, log_time_ns: int, **kwargs) -> bytes:
-        """Serialize ``message`` (object or dict) as the topic's type and write it.
+        """
+        Serialize ``message`` (object or dict) as the topic's type and write it.
 
         Returns the CDR bytes written.
         """
@@ -514,7 +525,8 @@ class BagWriter:
         return '\n'.join(_emit(meta, 0))
 
     def close(self) -> None:
-        """Write the rosbag2 metadata record and the MCAP summary; close the file.
+        """
+        Write the rosbag2 metadata record and the MCAP summary; close the file.
 
         Safe to call twice. Called by ``__exit__`` also when the block raised,
         so everything written so far stays readable.
@@ -535,7 +547,8 @@ class BagWriter:
 # --------------------------------------------------------------------------- reader
 
 class BagReader:
-    """Read a rosbag2 MCAP file. A context manager.
+    """
+    Read a rosbag2 MCAP file. A context manager.
 
     Parameters
     ----------
@@ -557,6 +570,7 @@ class BagReader:
     start_time_ns, end_time_ns : int
         First and last log time (0, 0 for an empty bag).
     library : str
+
     """
 
     def __init__(self, path):
@@ -645,7 +659,8 @@ class BagReader:
 
     def messages(self, topics: Optional[Iterable[str]] = None, *,
                  log_time_order: bool = False) -> Iterator[BagMessage]:
-        """Iterate messages in recorded (file) order, or by log time.
+        """
+        Iterate messages in recorded (file) order, or by log time.
 
         Parameters
         ----------
@@ -658,6 +673,7 @@ class BagReader:
         ------
         BagMessage
             ``(topic, type_name, data, log_time_ns, publish_time_ns, sequence)``.
+
         """
         if self._file is None:
             raise BagError(f'bag {str(self.path)!r} is closed')

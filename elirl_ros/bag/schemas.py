@@ -1,4 +1,5 @@
-r"""ROS 2 ``.msg`` definitions: parsing, rosbag2 schema text and REP-2011 type hashes.
+r"""
+ROS 2 ``.msg`` definitions: parsing, rosbag2 schema text and REP-2011 type hashes.
 
 This module is ROS-free. It knows the message definitions the project records
 (``elirl_msgs`` plus the few dependencies ``std_msgs/msg/Header`` and
@@ -90,7 +91,8 @@ _CONSTANT_RE = re.compile(r'^(\S+)\s+([A-Za-z][A-Za-z0-9_]*)\s*=(.*)$')
 
 @dataclass(frozen=True)
 class Field:
-    """One field of a message.
+    """
+    One field of a message.
 
     Attributes
     ----------
@@ -105,6 +107,7 @@ class Field:
         ``'sequence'`` (``T[]``).
     array_size : int
         ``N`` for fixed/bounded arrays, else 0.
+
     """
 
     name: str
@@ -129,12 +132,14 @@ class MsgSpec:
 
 
 def normalize_type_name(type_name: str) -> str:
-    """Return ``pkg/msg/Type`` for ``pkg/Type`` or ``pkg/msg/Type``.
+    """
+    Return ``pkg/msg/Type`` for ``pkg/Type`` or ``pkg/msg/Type``.
 
     Raises
     ------
     SchemaError
         If the name has neither form.
+
     """
     m = _TYPE_NAME_RE.match(type_name or '')
     if not m:
@@ -149,7 +154,8 @@ def _strip_comment(line: str) -> str:
 
 
 def parse_msg(type_name: str, text: str) -> MsgSpec:
-    """Parse ``.msg`` text into a :class:`MsgSpec`.
+    """
+    Parse ``.msg`` text into a :class:`MsgSpec`.
 
     Nested types are resolved to their full name; a type without a package
     refers to ``type_name``'s package. Default values are accepted and ignored
@@ -159,6 +165,7 @@ def parse_msg(type_name: str, text: str) -> MsgSpec:
     ------
     SchemaError
         On a line that is neither a field, a constant, a comment nor blank.
+
     """
     type_name = normalize_type_name(type_name)
     package = type_name.split('/')[0]
@@ -233,12 +240,14 @@ def _ament_lookup(type_name: str) -> Optional[str]:
 
 
 def get_msg_text(type_name: str) -> str:
-    """Return the ``.msg`` file text of a type (embedded first, then ament share).
+    """
+    Return the ``.msg`` file text of a type (embedded first, then ament share).
 
     Raises
     ------
     SchemaError
         If no definition is found.
+
     """
     full = normalize_type_name(type_name)
     text = _embedded().get(full)
@@ -281,13 +290,15 @@ def _text_dependencies(text: str, package: str) -> List[str]:
 
 
 def schema_text(type_name: str) -> str:
-    r"""Return the MCAP ``ros2msg`` schema data of a type, in rosbag2's layout.
+    r"""
+    Return the MCAP ``ros2msg`` schema data of a type, in rosbag2's layout.
 
     Returns
     -------
     str
         The type's ``.msg`` text followed by every (transitive) dependency,
         each introduced by ``"\\n" + "=" * 80 + "\\nMSG: <pkg/Type>\\n"``.
+
     """
     full = normalize_type_name(type_name)
     seen = set()
@@ -339,13 +350,15 @@ def _individual_description(type_name: str) -> dict:
 
 
 def type_description(type_name: str) -> dict:
-    """REP-2011 hashable type description: the type and every referenced type.
+    """
+    REP-2011 hashable type description: the type and every referenced type.
 
     Returns
     -------
     dict
         ``{'type_description': ..., 'referenced_type_descriptions': [...]}``,
         referenced types sorted by name, ``default_value`` omitted (not hashed).
+
     """
     full = normalize_type_name(type_name)
     referenced: Dict[str, dict] = {}
@@ -363,7 +376,8 @@ def type_description(type_name: str) -> dict:
 
 
 def type_hash(type_name: str) -> str:
-    """``RIHS01_<sha256 hex>`` type hash of REP-2011, as rosidl computes it.
+    """
+    ``RIHS01_<sha256 hex>`` type hash of REP-2011, as rosidl computes it.
 
     The hash is SHA-256 over the compact JSON (``json.dumps`` default separators)
     of :func:`type_description`.
@@ -376,7 +390,8 @@ def type_hash(type_name: str) -> str:
 # --------------------------------------------------------------------------- generator
 
 def write_embedded_module(msg_dir: Path, extra_texts: Dict[str, str], out: Path) -> None:
-    """(Re)generate ``_msg_texts.py`` from ``msg_schemas/msg`` plus dependency texts.
+    """
+    (Re)generate ``_msg_texts.py`` from ``msg_schemas/msg`` plus dependency texts.
 
     Parameters
     ----------
@@ -386,6 +401,7 @@ def write_embedded_module(msg_dir: Path, extra_texts: Dict[str, str], out: Path)
         Full type name -> ``.msg`` text for dependencies (std_msgs, builtin_interfaces).
     out : Path
         The module to write.
+
     """
     texts = dict(extra_texts)
     for path in sorted(Path(msg_dir).glob('*.msg')):

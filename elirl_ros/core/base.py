@@ -1,4 +1,5 @@
-"""The base-learner interface that ELIRL's per-task step consumes (spec section 2).
+"""
+The base-learner interface that ELIRL's per-task step consumes (spec section 2).
 
 A base learner fits one task's demonstrations and returns a :class:`TaskFit`:
 the single-task optimum ``alpha`` of its negative log-likelihood and the
@@ -35,11 +36,13 @@ class ConvergenceWarning(UserWarning):
 
 
 def project_psd(hessian: np.ndarray) -> np.ndarray:
-    """Symmetrise a square matrix and clip its negative eigenvalues to 0.
+    """
+    Symmetrise a square matrix and clip its negative eigenvalues to 0.
 
     Parameters
     ----------
     hessian : ndarray of shape (d, d)
+        Matrix to project (the raw per-demonstration Hessian).
 
     Returns
     -------
@@ -51,6 +54,7 @@ def project_psd(hessian: np.ndarray) -> np.ndarray:
     ------
     ValueError
         If the matrix is not square or holds NaN/inf.
+
     """
     hessian = np.asarray(hessian, dtype=np.float64)
     if hessian.ndim != 2 or hessian.shape[0] != hessian.shape[1]:
@@ -67,7 +71,8 @@ def project_psd(hessian: np.ndarray) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class TaskFit:
-    """Result of fitting one task with a base learner.
+    """
+    Result of fitting one task with a base learner.
 
     Attributes
     ----------
@@ -96,6 +101,7 @@ class TaskFit:
         Value of the minimised objective ``J(alpha)`` (NLL plus prior).
     n_evaluations : int
         Objective/gradient evaluations used.
+
     """
 
     alpha: np.ndarray
@@ -138,7 +144,8 @@ class TaskFit:
 
 @runtime_checkable
 class BaseLearner(Protocol):
-    """What ELIRL needs from a single-task learner.
+    """
+    What ELIRL needs from a single-task learner.
 
     ``fit(task, demos, init=None)`` validates its input, fits the task (warm
     started from ``init``, an ndarray of shape (d,), when given) and returns a

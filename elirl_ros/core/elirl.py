@@ -1,4 +1,5 @@
-"""ELIRL: online shared reward basis (Mendez, Shivkumar & Eaton, NeurIPS 2018).
+"""
+ELIRL: online shared reward basis (Mendez, Shivkumar & Eaton, NeurIPS 2018).
 
 Implements spec sections 1 and 2 (``/work/shared/spec/ELIRL.md``).  ELIRL
 consumes per-task ``(alpha, hessian)`` pairs from any base learner (MaxEnt
@@ -85,7 +86,8 @@ class ELIRLStateError(StateFileError):
 
 
 def project_psd(hessian):
-    """Symmetrise and clip negative eigenvalues to 0 (spec 2 step 2).
+    """
+    Symmetrise and clip negative eigenvalues to 0 (spec 2 step 2).
 
     Parameters
     ----------
@@ -97,6 +99,7 @@ def project_psd(hessian):
     ndarray of shape (d, d)
         Exactly symmetric PSD matrix; ``0.5 (H + H^T)`` itself when that has
         no negative eigenvalue (so PSD input is not perturbed).
+
     """
     hessian = np.asarray(hessian, dtype=float)
     sym = 0.5 * (hessian + hessian.T)
@@ -108,7 +111,8 @@ def project_psd(hessian):
 
 
 def _readonly(arr):
-    """Read-only float64 array; shares memory with an array that already is one.
+    """
+    Read-only float64 array; shares memory with an array that already is one.
 
     Internal arrays are never modified in place, so sharing is safe.
     """
@@ -128,7 +132,8 @@ def _freeze(arr):
 
 @dataclass(frozen=True)
 class TaskRecord:
-    """What ELIRL stores about one task (all arrays read-only).
+    """
+    What ELIRL stores about one task (all arrays read-only).
 
     Attributes
     ----------
@@ -147,6 +152,7 @@ class TaskRecord:
         How many times :meth:`ELIRL.observe` was called for this task.
     metadata : mapping of str -> ndarray or str or int or float or bool
         Free-form per-task data (read-only view).
+
     """
 
     task_id: TaskId
@@ -219,7 +225,8 @@ def _copy_rng(rng):
 
 
 class ELIRL:
-    """Efficient Lifelong IRL: online shared basis ``L`` and sparse codes (spec 2).
+    """
+    Efficient Lifelong IRL: online shared basis ``L`` and sparse codes (spec 2).
 
     Parameters
     ----------
@@ -239,6 +246,7 @@ class ELIRL:
     ------
     ValueError
         If ``k < 1``, ``mu < 0``, ``lam <= 0``, or a parameter has the wrong type.
+
     """
 
     def __init__(self, k, mu, lam, seed=0, init_with_first_k=True):
@@ -377,14 +385,17 @@ class ELIRL:
         return L
 
     def encode(self, alpha, hessian):
-        """Code of ``(alpha, hessian)`` against the current ``L``; no state change.
+        """
+        Code of ``(alpha, hessian)`` against the current ``L``; no state change.
 
         Steps 2-3 of spec 2 (the experiments' "only encoded" tasks).
 
         Parameters
         ----------
         alpha : ndarray of shape (d,)
+            Single-task optimum of the task (spec 2, step 1).
         hessian : ndarray of shape (d, d)
+            Per-demonstration Hessian at ``alpha`` (symmetric PSD).
 
         Returns
         -------
@@ -394,6 +405,7 @@ class ELIRL:
         ------
         ValueError
             Before the first task (no ``L`` yet), or on bad input.
+
         """
         if self._L is None:
             raise ValueError("no task observed yet: the basis L is not initialised")
@@ -401,11 +413,13 @@ class ELIRL:
         return lasso.encode(alpha, hessian, self._L, self.mu, check_psd=False)
 
     def observe(self, task_id, alpha, hessian, metadata=None):
-        """Add a task, or revisit one, and update ``L`` (spec 2 steps 2-6).
+        """
+        Add a task, or revisit one, and update ``L`` (spec 2 steps 2-6).
 
         Parameters
         ----------
         task_id : str or int
+            Task identifier (a new one adds the task).
         alpha : ndarray of shape (d,)
             Single-task optimum of the base learner on ALL the task's
             demonstrations so far.
@@ -426,6 +440,7 @@ class ELIRL:
         ValueError
             On a bad task_id, wrong d, non-square hessian, NaN/inf or bad
             metadata.  The learner's state is unchanged on any error.
+
         """
         task_id = _check_task_id(task_id)
         alpha, hessian = self._check_pair(alpha, hessian)
@@ -499,7 +514,8 @@ class ELIRL:
         self._records[rec.task_id] = _replace(rec, metadata=meta)
 
     def reencode_all(self):
-        """Re-run step 3 for every task against the final ``L`` ("ELIRL re-optimised").
+        """
+        Re-run step 3 for every task against the final ``L`` ("ELIRL re-optimised").
 
         ``A``, ``b`` and ``L`` are untouched; ``code``/``theta`` change.
 
@@ -507,6 +523,7 @@ class ELIRL:
         -------
         dict of task_id -> ndarray of shape (k,)
             The new codes.
+
         """
         if self._L is None:
             return {}
@@ -519,7 +536,8 @@ class ELIRL:
 
     # ------------------------------------------------------------ persistence
     def save(self, path):
-        """Write the whole learner state to ``path`` atomically (no pickle).
+        """
+        Write the whole learner state to ``path`` atomically (no pickle).
 
         The file (see :mod:`elirl_ros.core.io`) holds ``L``, ``L0``, ``A``,
         ``b``, every task's record and metadata, the exact state without the
@@ -530,6 +548,7 @@ class ELIRL:
         ----------
         path : str or os.PathLike
             Replaced atomically if it exists.
+
         """
         arrays = {}
         tasks = []
@@ -580,7 +599,8 @@ class ELIRL:
 
     @classmethod
     def load(cls, path):
-        """Read a learner written by :meth:`save`.
+        """
+        Read a learner written by :meth:`save`.
 
         Raises
         ------
@@ -589,6 +609,7 @@ class ELIRL:
         ELIRLStateError
             (a ``ValueError``) if the file is truncated, corrupt, tampered
             with, of another format or of an unsupported version.
+
         """
         try:
             header, arrays = read_checked_npz(
@@ -651,7 +672,8 @@ class ELIRL:
 
 
 def _add_contribution(A, b, rec):
-    """Return ``A + (s s^T) kron H`` and ``b + vec(H alpha s^T)`` (spec 2 step 4).
+    """
+    Return ``A + (s s^T) kron H`` and ``b + vec(H alpha s^T)`` (spec 2 step 4).
 
     ``rec`` is a :class:`TaskRecord` (its ``s_basis``) or a tuple
     ``(s, hessian, alpha)``.  ``vec(H alpha s^T) = s kron (H alpha)``

@@ -1,4 +1,5 @@
-"""Checked, atomic array files for core state (no pickle).
+"""
+Checked, atomic array files for core state (no pickle).
 
 A file is an uncompressed ``.npz`` archive (``numpy.savez``) holding the
 caller's arrays plus two members:
@@ -50,7 +51,8 @@ def _digest(header_bytes, arrays):
 
 
 def write_checked_npz(path, header, arrays):
-    """Atomically write ``arrays`` and a JSON ``header`` with a SHA-256 digest.
+    """
+    Atomically write ``arrays`` and a JSON ``header`` with a SHA-256 digest.
 
     Parameters
     ----------
@@ -65,6 +67,7 @@ def write_checked_npz(path, header, arrays):
     ------
     ValueError
         On a reserved or non-string array name or an object-dtype array.
+
     """
     path = os.fspath(path)
     for name, arr in arrays.items():
@@ -108,11 +111,13 @@ def write_checked_npz(path, header, arrays):
 
 
 def read_checked_npz(path, *, expected_format, supported_versions):
-    """Read a file written by :func:`write_checked_npz` and verify it.
+    """
+    Read a file written by :func:`write_checked_npz` and verify it.
 
     Parameters
     ----------
     path : str or os.PathLike
+        The ``.npz`` file to read.
     expected_format : str
         The header's ``"format"`` must equal this.
     supported_versions : collection of int
@@ -130,6 +135,7 @@ def read_checked_npz(path, *, expected_format, supported_versions):
     StateFileError
         If the file is not a readable archive, lacks header or digest, the
         digest does not match, or format / version are not the expected ones.
+
     """
     path = os.fspath(path)
     if not os.path.exists(path):

@@ -1,4 +1,5 @@
-"""Sparse-code encoder of ELIRL: the weighted lasso of spec section 2, step 3.
+"""
+Sparse-code encoder of ELIRL: the weighted lasso of spec section 2, step 3.
 
 The code of a task with single-task optimum ``alpha`` (shape (d,)) and
 per-demonstration Hessian ``hessian`` (shape (d, d), symmetric PSD) against a
@@ -103,7 +104,8 @@ def _check_psd(hessian):
 
 
 def psd_sqrt(hessian):
-    """Symmetric square root ``M = H^{1/2}`` of a symmetric PSD matrix.
+    """
+    Symmetric square root ``M = H^{1/2}`` of a symmetric PSD matrix.
 
     Parameters
     ----------
@@ -115,6 +117,7 @@ def psd_sqrt(hessian):
     M : ndarray of shape (d, d)
         Exactly symmetric, ``M @ M ~= H``; eigenvalues below
         ``d * eps * max|eig|`` are treated as 0.
+
     """
     hessian = np.asarray(hessian, dtype=float)
     w, V = np.linalg.eigh(0.5 * (hessian + hessian.T))
@@ -127,19 +130,26 @@ def psd_sqrt(hessian):
 
 
 def lasso_objective(s, alpha, hessian, L, mu):
-    """Objective of spec 2.3: ``(alpha - L s)^T H (alpha - L s) + mu ||s||_1``.
+    """
+    Objective of spec 2.3: ``(alpha - L s)^T H (alpha - L s) + mu ||s||_1``.
 
     Parameters
     ----------
     s : ndarray of shape (k,)
+        Task code.
     alpha : ndarray of shape (d,)
+        Single-task optimum.
     hessian : ndarray of shape (d, d)
+        Per-demonstration Hessian at ``alpha``.
     L : ndarray of shape (d, k)
+        Shared latent basis.
     mu : float
+        Weight of the L1 penalty on ``s``.
 
     Returns
     -------
     float
+
     """
     alpha, hessian, L, mu = _validate(alpha, hessian, L, mu)
     s = np.asarray(s, dtype=float)
@@ -148,14 +158,19 @@ def lasso_objective(s, alpha, hessian, L, mu):
 
 
 def quadratic_kkt_violation(s, Q, c, mu):
-    """Largest KKT violation of ``min_s s^T Q s - 2 c^T s + mu ||s||_1``.
+    """
+    Largest KKT violation of ``min_s s^T Q s - 2 c^T s + mu ||s||_1``.
 
     Parameters
     ----------
     s : ndarray of shape (k,)
+        Candidate solution.
     Q : ndarray of shape (k, k), symmetric PSD
+        Quadratic term of the objective.
     c : ndarray of shape (k,)
+        Linear term of the objective.
     mu : float >= 0
+        Weight of the L1 penalty on ``s``.
 
     Returns
     -------
@@ -163,6 +178,7 @@ def quadratic_kkt_violation(s, Q, c, mu):
         ``max_j`` of ``|g_j + mu sign(s_j)|`` for ``s_j != 0`` and
         ``max(0, |g_j| - mu)`` for ``s_j == 0``, with ``g = 2 (Q s - c)``
         (absolute, in the objective's units).
+
     """
     s = np.asarray(s, dtype=float)
     g = 2.0 * (np.asarray(Q, dtype=float) @ s - np.asarray(c, dtype=float))
@@ -172,20 +188,27 @@ def quadratic_kkt_violation(s, Q, c, mu):
 
 
 def kkt_violation(s, alpha, hessian, L, mu):
-    """Largest KKT violation of ``s`` for the encoder problem of spec 2.3.
+    """
+    Largest KKT violation of ``s`` for the encoder problem of spec 2.3.
 
     Parameters
     ----------
     s : ndarray of shape (k,)
+        Candidate task code.
     alpha : ndarray of shape (d,)
+        Single-task optimum.
     hessian : ndarray of shape (d, d), symmetric PSD
+        Per-demonstration Hessian at ``alpha``.
     L : ndarray of shape (d, k)
+        Shared latent basis.
     mu : float >= 0
+        Weight of the L1 penalty on ``s``.
 
     Returns
     -------
     float
         See :func:`quadratic_kkt_violation`; 0 at an exact minimiser.
+
     """
     alpha, hessian, L, mu = _validate(alpha, hessian, L, mu)
     s = np.asarray(s, dtype=float)
@@ -196,7 +219,8 @@ def kkt_violation(s, alpha, hessian, L, mu):
 
 
 def solve_quadratic_lasso(Q, c, mu, *, max_iter=None):
-    """Minimise ``s^T Q s - 2 c^T s + mu ||s||_1`` (Q symmetric PSD).
+    """
+    Minimise ``s^T Q s - 2 c^T s + mu ||s||_1`` (Q symmetric PSD).
 
     Feature-sign search (Lee, Battle, Raina & Ng, NIPS 2006): an exact,
     finite active-set method.  Each step solves the KKT system on the active
@@ -213,6 +237,7 @@ def solve_quadratic_lasso(Q, c, mu, *, max_iter=None):
     Q : ndarray of shape (k, k)
         Symmetric positive semi-definite.
     c : ndarray of shape (k,)
+        Linear term of the objective.
     mu : float >= 0
         For ``mu = 0`` the minimum-norm solution of ``Q s = c`` is returned.
     max_iter : int or None
@@ -223,6 +248,7 @@ def solve_quadratic_lasso(Q, c, mu, *, max_iter=None):
     Returns
     -------
     s : ndarray of shape (k,)
+
     """
     Q = np.asarray(Q, dtype=float)
     c = np.asarray(c, dtype=float)
@@ -315,7 +341,8 @@ def _polish(Q, c, mu, s):
 
 
 def encode(alpha, hessian, L, mu, *, check_psd=True):
-    """Sparse code of one task against the basis ``L`` (spec 2.3).
+    """
+    Sparse code of one task against the basis ``L`` (spec 2.3).
 
     ``s = argmin_s (alpha - L s)^T H (alpha - L s) + mu ||s||_1``.
 
@@ -346,6 +373,7 @@ def encode(alpha, hessian, L, mu, *, check_psd=True):
     ------
     ValueError
         On shape mismatch, non-finite input, ``mu < 0`` or a non-PSD ``hessian``.
+
     """
     alpha, hessian, L, mu = _validate(alpha, hessian, L, mu)
     if check_psd:

@@ -1,4 +1,5 @@
-"""Maximum-entropy IRL on tabular MDPs with its exact Hessian (spec section 3).
+"""
+Maximum-entropy IRL on tabular MDPs with its exact Hessian (spec section 3).
 
 Ziebart et al. (2008, 2010) as used by Mendez, Shivkumar & Eaton, "Lifelong
 Inverse Reinforcement Learning" (NeurIPS 2018).  The reward is state-only and
@@ -177,7 +178,8 @@ def _bellman(mdp: TabularMDP, r: np.ndarray, V: np.ndarray, scale: float) -> np.
 
 
 class _FactorCache:
-    """Holds the most recent sparse LU, reused as a preconditioner.
+    """
+    Holds the most recent sparse LU, reused as a preconditioner.
 
     Successive L-BFGS evaluations have nearby policies, so the LU of an earlier
     ``I - gamma P_pi`` is an excellent right preconditioner for GMRES on the
@@ -196,7 +198,8 @@ _SOLVE_RTOL = 1e-13
 
 
 def _gmres(matvec, precond, b: np.ndarray, rtol: float, x0=None):
-    """Right-preconditioned GMRES (Givens rotations, no restart).
+    """
+    Right-preconditioned GMRES (Givens rotations, no restart).
 
     Solves ``A x = b`` with ``matvec(v) = A v`` and ``precond(v) ~ A^{-1} v``,
     from the initial guess ``x0 + precond(b - A x0)`` (x0 defaults to 0).
@@ -254,7 +257,8 @@ def _gmres(matvec, precond, b: np.ndarray, rtol: float, x0=None):
 
 
 class _PolicySystem:
-    """The linear system ``M = I - coef * P_pi`` of one policy, shape (S, S).
+    """
+    The linear system ``M = I - coef * P_pi`` of one policy, shape (S, S).
 
     ``solve(b, trans)`` solves ``M x = b`` (``trans="N"``) or ``M^T x = b``
     (``"T"``), for b of shape (S,) or (S, k): through GMRES preconditioned by
@@ -291,8 +295,12 @@ class _PolicySystem:
 
     def solve(self, b: np.ndarray, trans: str = "N", x0: Optional[np.ndarray] = None,
               rtol: float = _SOLVE_RTOL) -> np.ndarray:
-        """Solve with M (``trans="N"``) or M^T (``"T"``); ``x0`` is an initial
-        guess and ``rtol`` the relative residual accepted from GMRES."""
+        """
+        Solve with M (``trans="N"``) or M^T (``"T"``).
+
+        ``x0`` is an initial guess and ``rtol`` the relative residual accepted
+        from GMRES.
+        """
         b = np.asarray(b, dtype=np.float64)
         lu_trans = "N" if trans == "T" else "T"      # the LUs are of M^T
         pre = self._cache.lu
@@ -360,7 +368,7 @@ def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
 
 
 def _entropy(pi: np.ndarray, logpi: np.ndarray) -> np.ndarray:
-    """ndarray of shape (S,): ``-sum_a pi log pi`` given both (0 log 0 = 0)."""
+    """Return ``-sum_a pi log pi`` given both (0 log 0 = 0), ndarray of shape (S,)."""
     return -(pi * logpi).sum(axis=-1)
 
 
@@ -385,11 +393,13 @@ def _solve(mdp: TabularMDP, r: np.ndarray, tol: float,
 
 def soft_value_iteration(mdp: TabularMDP, reward, tol: float = _DEFAULT_VI_TOL,
                          V0=None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Soft (maximum-entropy) value iteration, spec 3.1 / 3.2.
+    """
+    Soft (maximum-entropy) value iteration, spec 3.1 / 3.2.
 
     Parameters
     ----------
     mdp : TabularMDP
+        The task's MDP (discounted or finite horizon).
     reward : ndarray of shape (S,)
         State reward ``r[s]``.
     tol : float, default 1e-10
@@ -405,6 +415,7 @@ def soft_value_iteration(mdp: TabularMDP, reward, tol: float = _DEFAULT_VI_TOL,
     V : ndarray of shape (S,) — discounted — or (H, S) — ``V[t, s]``, t < H.
     Q : ndarray of shape (S, A) or (H, S, A) — ``Q[t, s, a]``.
     pi : ndarray of shape (S, A) or (H, S, A) — ``pi[t, s, a] = exp(Q - V)``.
+
     """
     mdp = _check_mdp(mdp)
     r = _check_reward(mdp, reward)
@@ -419,12 +430,15 @@ def soft_value_iteration(mdp: TabularMDP, reward, tol: float = _DEFAULT_VI_TOL,
 
 
 def soft_policy(mdp: TabularMDP, theta, tol: float = _DEFAULT_VI_TOL) -> np.ndarray:
-    """Soft-optimal policy of the reward ``r = F @ theta``.
+    """
+    Soft-optimal policy of the reward ``r = F @ theta``.
 
     Parameters
     ----------
     mdp : TabularMDP
+        The task's MDP.
     theta : ndarray of shape (d,)
+        Reward weights, ``r = features @ theta``.
     tol : float
         Value-iteration tolerance (discounted), see :func:`soft_value_iteration`.
 
@@ -432,6 +446,7 @@ def soft_policy(mdp: TabularMDP, theta, tol: float = _DEFAULT_VI_TOL) -> np.ndar
     -------
     pi : ndarray of shape (S, A) (discounted) or (H, S, A) (finite horizon;
         ``pi[t]`` acts at time t); rows sum to 1.
+
     """
     mdp = _check_mdp(mdp)
     theta = _check_vector(mdp, theta)
@@ -486,8 +501,12 @@ def _nll_value(mdp: TabularMDP, sol: _Solution, stats: _DemoStats) -> float:
 
 def _visitation_from_sources(mdp: TabularMDP, sol: _Solution,
                              source: np.ndarray) -> np.ndarray:
-    """Solve ``D = source + gamma P_pi^T D`` (discounted, D (S,)) or the forward
-    recursion ``D[t] = source[t] + P_{pi[t-1]}^T D[t-1]`` (finite, D (H, S))."""
+    """
+    Propagate a visitation source through the policy's transitions.
+
+    Solve ``D = source + gamma P_pi^T D`` (discounted, D (S,)) or the forward
+    recursion ``D[t] = source[t] + P_{pi[t-1]}^T D[t-1]`` (finite, D (H, S)).
+    """
     if not mdp.is_finite_horizon:
         return sol.lu.solve(source, trans="T")
     H = mdp.horizon
@@ -506,14 +525,17 @@ def _nll_and_grad(mdp: TabularMDP, sol: _Solution, stats: _DemoStats):
 
 
 def state_visitation(mdp: TabularMDP, pi, demos) -> np.ndarray:
-    """Expected visitation ``D`` whose ``F^T D - mu_E`` is the exact NLL gradient.
+    """
+    Compute the expected visitation ``D`` whose ``F^T D - mu_E`` is the exact NLL gradient.
 
     Parameters
     ----------
     mdp : TabularMDP
+        The task's MDP.
     pi : ndarray of shape (S, A) or (H, S, A)
         The soft policy (from :func:`soft_policy`) at which to differentiate.
     demos : sequence of (states, actions)
+        The task's demonstrations (their visits and transitions give ``D0``).
 
     Returns
     -------
@@ -524,6 +546,7 @@ def state_visitation(mdp: TabularMDP, pi, demos) -> np.ndarray:
         ``b[t, s] = #visits(s at t) - sum_{i: t_i = t-1} P(s|s_i, a_i)``
         (spec 3.2; see the module docstring).  Gradient:
         ``F^T D - mu_E`` resp. ``F^T D.sum(0) - mu_E``.
+
     """
     mdp = _check_mdp(mdp)
     pi = _check_pi(mdp, pi)
@@ -535,12 +558,15 @@ def state_visitation(mdp: TabularMDP, pi, demos) -> np.ndarray:
 
 
 def discounted_occupancy(mdp: TabularMDP, pi, start=None) -> np.ndarray:
-    """Discounted state occupancy of a stationary policy (spec 6.5).
+    """
+    Discounted state occupancy of a stationary policy (spec 6.5).
 
     Parameters
     ----------
     mdp : TabularMDP (discounted)
+        The task's MDP.
     pi : ndarray of shape (S, A)
+        Stationary policy ``pi[s, a]``.
     start : ndarray of shape (S,), optional
         Start distribution ``mu0`` (uniform ``1/S`` if None).
 
@@ -548,6 +574,7 @@ def discounted_occupancy(mdp: TabularMDP, pi, start=None) -> np.ndarray:
     -------
     D : ndarray of shape (S,) solving ``D = start + gamma P_pi^T D`` (sparse
         LU); sums to ``sum(start) / (1 - gamma)``.
+
     """
     mdp = _check_mdp(mdp)
     if mdp.is_finite_horizon:
@@ -560,12 +587,15 @@ def discounted_occupancy(mdp: TabularMDP, pi, start=None) -> np.ndarray:
 
 
 def visitation(mdp: TabularMDP, pi, start=None) -> np.ndarray:
-    """Finite-horizon state visitation (``imitation``'s MCE occupancy, spec 3.2).
+    """
+    Compute the finite-horizon state visitation, ``imitation``'s MCE occupancy (spec 3.2).
 
     Parameters
     ----------
     mdp : TabularMDP (finite horizon H)
+        The task's MDP.
     pi : ndarray of shape (H, S, A)
+        Time-indexed policy ``pi[t, s, a]``.
     start : ndarray of shape (S,), optional
         Start distribution (uniform if None).
 
@@ -573,6 +603,7 @@ def visitation(mdp: TabularMDP, pi, start=None) -> np.ndarray:
     -------
     D : ndarray of shape (H, S), ``D[0] = start``,
         ``D[t+1, s'] = sum_{s,a} D[t, s] pi[t, s, a] P(s'|s, a)``.
+
     """
     mdp = _check_mdp(mdp)
     if not mdp.is_finite_horizon:
@@ -589,13 +620,17 @@ def visitation(mdp: TabularMDP, pi, start=None) -> np.ndarray:
 
 def negative_log_likelihood(mdp: TabularMDP, demos, theta,
                             vi_tol: float = _DEFAULT_VI_TOL) -> Tuple[float, np.ndarray]:
-    """MaxEnt NLL of the demonstrations and its exact gradient (spec 3.1 / 3.2).
+    """
+    Compute the MaxEnt NLL of the demonstrations and its exact gradient (spec 3.1 / 3.2).
 
     Parameters
     ----------
     mdp : TabularMDP
+        The task's MDP.
     demos : sequence of (states, actions)
+        The task's demonstrations (int arrays).
     theta : ndarray of shape (d,)
+        Reward weights, ``r = features @ theta``.
     vi_tol : float
         Soft value-iteration tolerance (discounted).
 
@@ -606,6 +641,7 @@ def negative_log_likelihood(mdp: TabularMDP, demos, theta,
         over all demonstration steps, not divided by n.
     gradient : ndarray of shape (d,)
         ``F^T D - mu_E`` with ``D`` from :func:`state_visitation`.
+
     """
     mdp = _check_mdp(mdp)
     demos = validate_demos(mdp, demos)
@@ -739,13 +775,17 @@ def _check_n_sampled(n_sampled) -> Optional[int]:
 def hessian_at(mdp: TabularMDP, demos, theta, method: str = "exact", *,
                n_sampled: Optional[int] = None, seed=0,
                vi_tol: float = _DEFAULT_VI_TOL, project: bool = True) -> np.ndarray:
-    """Per-demonstration Hessian of the MaxEnt NLL at ``theta`` (spec 1, 3.3).
+    """
+    Per-demonstration Hessian of the MaxEnt NLL at ``theta`` (spec 1, 3.3).
 
     Parameters
     ----------
     mdp : TabularMDP
+        The task's MDP.
     demos : sequence of (states, actions)
+        The task's demonstrations (int arrays).
     theta : ndarray of shape (d,)
+        Reward weights at which to evaluate the Hessian.
     method : {"exact", "covariance", "sampled", "identity"}
         ``exact``: ``(1/n) hess NLL(theta)`` (module docstring);
         ``covariance``: closed-form covariance of discounted (finite horizon:
@@ -766,6 +806,7 @@ def hessian_at(mdp: TabularMDP, demos, theta, method: str = "exact", *,
     Returns
     -------
     ndarray of shape (d, d)
+
     """
     mdp = _check_mdp(mdp)
     demos = validate_demos(mdp, demos)
@@ -783,7 +824,8 @@ def hessian_at(mdp: TabularMDP, demos, theta, method: str = "exact", *,
 
 # ---------------------------------------------------------------------- #
 class MaxEntIRL(BaseLearner):
-    """Single-task MaxEnt IRL with L-BFGS and a Hessian for ELIRL (spec 3).
+    """
+    Single-task MaxEnt IRL with L-BFGS and a Hessian for ELIRL (spec 3).
 
     Minimises ``J(alpha) = NLL(alpha) + (l2 / 2) ||alpha||^2`` where NLL is
     summed over all demonstration steps (spec 3.1 / 3.2), then computes the
@@ -809,6 +851,7 @@ class MaxEntIRL(BaseLearner):
         Rollouts for ``hessian="sampled"`` (default ``10 n``).
     seed : int, default 0
         Seed for ``hessian="sampled"``.
+
     """
 
     def __init__(self, hessian: str = "exact", *, l2: float = 1e-2, tol: float = 1e-8,
@@ -842,11 +885,13 @@ class MaxEntIRL(BaseLearner):
         return method, float(l2), tol, int(self.max_iter), vi_tol, n_sampled
 
     def fit(self, mdp: TabularMDP, demos, init=None) -> TaskFit:
-        """Fit alpha and the Hessian on one task.
+        """
+        Fit alpha and the Hessian on one task.
 
         Parameters
         ----------
         mdp : TabularMDP
+            The task's MDP.
         demos : sequence of (states, actions)
             Validated with :func:`elirl_ros.core.mdp.validate_demos`.
         init : ndarray of shape (d,), optional
@@ -863,6 +908,7 @@ class MaxEntIRL(BaseLearner):
             On invalid parameters or input.
         FitError
             If alpha, the NLL or the Hessian is not finite.
+
         """
         method, l2, tol, max_iter, vi_tol, n_sampled = self._validate_params()
         mdp = _check_mdp(mdp)

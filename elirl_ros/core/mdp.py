@@ -1,4 +1,5 @@
-"""Tabular MDPs, demonstrations and trajectory sampling (numpy/scipy only).
+"""
+Tabular MDPs, demonstrations and trajectory sampling (numpy/scipy only).
 
 A task's MDP in the sense of spec section 3: ``|S|`` states, ``|A|`` actions,
 sparse transitions ``P(s'|s,a)``, state features ``F`` of shape ``(S, d)``
@@ -45,7 +46,8 @@ def _readonly(array: np.ndarray) -> np.ndarray:
 
 
 class TabularMDP:
-    """A finite MDP with sparse transitions and linear state features.
+    """
+    A finite MDP with sparse transitions and linear state features.
 
     Parameters
     ----------
@@ -69,6 +71,7 @@ class TabularMDP:
         On any shape mismatch, negative / non-finite probability, a row not
         summing to 1, non-finite features, or an invalid discount / horizon;
         the message repeats the bad value and what was expected.
+
     """
 
     def __init__(self, P, features, discount: Optional[float] = None,
@@ -89,7 +92,8 @@ class TabularMDP:
     def from_triples(cls, n_states: int, n_actions: int, rows, cols, probs,
                      features, discount: Optional[float] = None,
                      horizon: Optional[int] = None) -> "TabularMDP":
-        """Build an MDP from sparse ``(row, col, prob)`` triples.
+        """
+        Build an MDP from sparse ``(row, col, prob)`` triples.
 
         Parameters
         ----------
@@ -103,6 +107,7 @@ class TabularMDP:
             ``P(s'|s, a)``; duplicate ``(row, col)`` entries are summed.
         features, discount, horizon
             As in :class:`TabularMDP`.
+
         """
         n_states = _check_positive_int(n_states, "n_states")
         n_actions = _check_positive_int(n_actions, "n_actions")
@@ -240,9 +245,11 @@ class TabularMDP:
 
     @property
     def P(self) -> sp.csr_matrix:
-        """CSR matrix of shape (S*A, S); row ``s*A + a`` is ``P(.|s, a)``.
+        """
+        Transition matrix, CSR of shape (S*A, S); row ``s*A + a`` is the next-state law.
 
-        Treat as read-only."""
+        ``P[s*A + a, s2] = P(s2|s, a)``. Treat as read-only.
+        """
         return self._P
 
     @property
@@ -273,7 +280,8 @@ class TabularMDP:
         return self._horizon is not None
 
     def policy_pattern(self):
-        """Sparsity pattern of every ``P_pi`` (diagonal included), cached.
+        """
+        Sparsity pattern of every ``P_pi`` (diagonal included), cached.
 
         Returns ``(indptr, indices, entry_pos, diag_pos, entry_row)``: CSR
         arrays of the (S, S) pattern; for each stored entry of :attr:`P`, the
@@ -301,7 +309,7 @@ class TabularMDP:
         return self._P[s * self._n_actions + a].toarray().ravel()
 
     def reward(self, theta) -> np.ndarray:
-        """ndarray of shape (S,): ``r = F @ theta`` for theta of shape (d,)."""
+        """Return the state reward ``r = F @ theta``, ndarray of shape (S,), for theta (d,)."""
         theta = np.asarray(theta, dtype=np.float64)
         if theta.shape != (self.n_features,):
             raise ValueError(
@@ -335,11 +343,13 @@ def _as_index_array(values, name: str) -> np.ndarray:
 
 
 def validate_demos(mdp: TabularMDP, demos) -> List[Demo]:
-    """Check demonstrations against ``mdp`` and return them canonically.
+    """
+    Check demonstrations against ``mdp`` and return them canonically.
 
     Parameters
     ----------
     mdp : TabularMDP
+        The MDP the demonstrations must live in.
     demos : sequence of (states, actions)
         Each pair holds two equal-length 1-D integer arrays of shape (T,)
         with ``0 <= states[t] < S`` and ``0 <= actions[t] < A``; for a
@@ -356,6 +366,7 @@ def validate_demos(mdp: TabularMDP, demos) -> List[Demo]:
         different lengths or non-integer dtype, an index is out of range, or a
         demo is longer than the horizon; the message names the demo index and
         the bad value.
+
     """
     if not isinstance(mdp, TabularMDP):
         raise ValueError(f"mdp must be a TabularMDP; got {type(mdp).__name__}")
@@ -412,11 +423,13 @@ def validate_demos(mdp: TabularMDP, demos) -> List[Demo]:
 
 
 def policy_transition(mdp: TabularMDP, pi: np.ndarray) -> sp.csr_matrix:
-    """State-to-state transition matrix of a stationary policy.
+    """
+    State-to-state transition matrix of a stationary policy.
 
     Parameters
     ----------
     mdp : TabularMDP
+        The MDP.
     pi : ndarray of shape (S, A)
         ``pi[s, a] = pi(a|s)``.
 
@@ -424,6 +437,7 @@ def policy_transition(mdp: TabularMDP, pi: np.ndarray) -> sp.csr_matrix:
     -------
     P_pi : csr_matrix of shape (S, S)
         ``P_pi[s, s'] = sum_a pi(a|s) P(s'|s, a)``.
+
     """
     S, A = mdp.n_states, mdp.n_actions
     pi = np.asarray(pi, dtype=np.float64)
@@ -462,17 +476,21 @@ def _sample_actions(pi_t: np.ndarray, states: np.ndarray,
 
 def sample_trajectories(mdp: TabularMDP, pi: np.ndarray, n_trajectories: int,
                         length: int, rng, start=None) -> Tuple[np.ndarray, np.ndarray]:
-    """Roll out a (soft) policy, all trajectories at once.
+    """
+    Roll out a (soft) policy, all trajectories at once.
 
     Parameters
     ----------
     mdp : TabularMDP
+        The MDP to roll out in.
     pi : ndarray of shape (S, A) (stationary) or (H, S, A) (time-indexed;
         ``pi[t]`` acts at time t, requires ``length <= H``)
     n_trajectories : int
+        Number of trajectories (>= 1).
     length : int
         Number of steps ``T`` (actions) per trajectory.
     rng : numpy.random.Generator or int seed
+        Source of randomness.
     start : None, int, or ndarray of shape (S,)
         Start state distribution (uniform if None) or a fixed start state.
 
@@ -481,6 +499,7 @@ def sample_trajectories(mdp: TabularMDP, pi: np.ndarray, n_trajectories: int,
     states : ndarray of shape (n_trajectories, T + 1), int64
         ``states[:, t]`` for t = 0..T (the last is the state reached).
     actions : ndarray of shape (n_trajectories, T), int64
+
     """
     rng = np.random.default_rng(rng)
     S, A = mdp.n_states, mdp.n_actions
@@ -528,7 +547,8 @@ def sample_trajectories(mdp: TabularMDP, pi: np.ndarray, n_trajectories: int,
 
 def sample_demos(mdp: TabularMDP, pi: np.ndarray, n_demos: int, length: int,
                  rng, start=None) -> List[Demo]:
-    """Sample demonstrations from a policy (e.g. ``maxent.soft_policy``).
+    """
+    Sample demonstrations from a policy (e.g. ``maxent.soft_policy``).
 
     Same parameters as :func:`sample_trajectories`; returns a list of
     ``n_demos`` ``(states, actions)`` pairs, each of shape (length,), ready for

@@ -1,4 +1,5 @@
-"""Benchmark domains (spec 6.1-6.3): Objectworld, small Objectworld and Highway.
+"""
+Benchmark domains (spec 6.1-6.3): Objectworld, small Objectworld and Highway.
 
 Each generator returns :class:`~elirl_ros.domains.common.Task` records (tabular
 MDP, true reward weights, demonstrations from the soft-optimal policy, metadata),

@@ -1,4 +1,5 @@
-"""Shared pieces of the benchmark domains: the task record and demonstration sampling.
+"""
+Shared pieces of the benchmark domains: the task record and demonstration sampling.
 
 A :class:`Task` bundles one benchmark task: its tabular MDP
 (:class:`elirl_ros.core.mdp.TabularMDP`), the true reward weights ``theta_true``
@@ -39,7 +40,8 @@ def _readonly(array: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class Task:
-    """One benchmark task (immutable record).
+    """
+    One benchmark task (immutable record).
 
     Parameters
     ----------
@@ -56,6 +58,7 @@ class Task:
     meta : dict
         Domain metadata (layout, reward parameters); see each generator. Stored as a
         shallow copy whose ndarray values are read-only copies.
+
     """
 
     task_id: str
@@ -111,7 +114,8 @@ class Task:
 
 
 def transition_csr(P, n_states: int | None = None, n_actions: int | None = None):
-    """Return transitions as a CSR matrix of shape (S*A, S).
+    """
+    Return transitions as a CSR matrix of shape (S*A, S).
 
     Parameters
     ----------
@@ -124,6 +128,7 @@ def transition_csr(P, n_states: int | None = None, n_actions: int | None = None)
     Returns
     -------
     csr_matrix of shape (S*A, S)
+
     """
     if isinstance(P, TabularMDP):
         return P.P                       # already canonical CSR (treat as read-only)
@@ -144,7 +149,8 @@ def transition_csr(P, n_states: int | None = None, n_actions: int | None = None)
 
 
 def slip_transitions(successors: np.ndarray, p_intended: float = 0.7) -> sp.csr_matrix:
-    """Transitions where the intended action's move happens with ``p_intended``.
+    """
+    Transitions where the intended action's move happens with ``p_intended``.
 
     Each other action's move happens with ``(1 - p_intended) / (A - 1)``
     (spec 6.1 and 6.2: 0.7 / 0.075 with A = 5).
@@ -161,6 +167,7 @@ def slip_transitions(successors: np.ndarray, p_intended: float = 0.7) -> sp.csr_
     -------
     csr_matrix of shape (S*A, S)
         Row ``s * A + a`` is ``P(. | s, a)``; duplicate successors are summed.
+
     """
     successors = np.asarray(successors)
     if successors.ndim != 2 or not np.issubdtype(successors.dtype, np.integer):
@@ -211,7 +218,8 @@ def _inverse_cdf(cdf: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 
 def sample_trajectories(mdp, pi, n: int, length: int, rng, start=None):
-    """Sample ``n`` trajectories of ``length`` steps from policy ``pi``.
+    """
+    Sample ``n`` trajectories of ``length`` steps from policy ``pi``.
 
     All trajectories advance together (vectorised over n): actions are drawn by
     inverse CDF over ``pi[s]``, next states by inverse CDF over the sparse row
@@ -238,6 +246,7 @@ def sample_trajectories(mdp, pi, n: int, length: int, rng, start=None):
     -------
     list of (ndarray of shape (T,), ndarray of shape (T,))
         ``(states, actions)`` int64 pairs; ``actions[t]`` is taken in ``states[t]``.
+
     """
     rng = np.random.default_rng(rng)
     P = transition_csr(mdp)

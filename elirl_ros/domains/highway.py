@@ -1,4 +1,5 @@
-"""Highway (spec 6.2, the original ELIRL ``highway2`` domain).
+"""
+Highway (spec 6.2, the original ELIRL ``highway2`` domain).
 
 Modelling choices (where the spec is silent we follow the original code):
 
@@ -100,12 +101,14 @@ def highway_state(x, lane, speed, lanes: int = LANES, speeds: int = SPEEDS):
 
 def highway_cars(rng, length: int = LENGTH, lanes: int = LANES,
                  n_cars: int = N_CARS) -> np.ndarray:
-    """Place the other cars (module docstring), bool ndarray of shape (length, lanes).
+    """
+    Place the other cars (module docstring), bool ndarray of shape (length, lanes).
 
     Raises
     ------
     ValueError
         If ``n_cars`` cars cannot be placed within ``400 * n_cars`` attempts.
+
     """
     length = _check_int("length", length, 3)
     lanes = _check_int("lanes", lanes, 1)
@@ -136,13 +139,16 @@ def highway_cars(rng, length: int = LENGTH, lanes: int = LANES,
 
 
 def highway_successors(occ: np.ndarray, speeds: int = SPEEDS) -> np.ndarray:
-    """Deterministic move of each action, ndarray of shape (S, 5) (module docstring).
+    """
+    Deterministic move of each action, ndarray of shape (S, 5) (module docstring).
 
     Parameters
     ----------
     occ : bool ndarray of shape (length, lanes)
         Car occupancy from :func:`highway_cars`.
     speeds : int
+        Number of speed levels.
+
     """
     occ = np.asarray(occ, dtype=bool)
     if occ.ndim != 2:
@@ -168,16 +174,20 @@ def highway_successors(occ: np.ndarray, speeds: int = SPEEDS) -> np.ndarray:
 
 
 def highway_features(occ: np.ndarray, speeds: int = SPEEDS) -> np.ndarray:
-    """Features of every state (module docstring), ndarray of shape (S, 72).
+    """
+    Features of every state (module docstring), ndarray of shape (S, 72).
 
     Parameters
     ----------
     occ : bool ndarray of shape (length, lanes)
+        Car occupancy from :func:`highway_cars`.
     speeds : int
+        Number of speed levels.
 
     Returns
     -------
     ndarray of shape (length * lanes * speeds, speeds + lanes + 64 + 1), float64
+
     """
     occ = np.asarray(occ, dtype=bool)
     if occ.ndim != 2:
@@ -220,7 +230,8 @@ def highway_reward_params(rng) -> dict:
 
 def highway_theta(fav_lane: int, fav_speed: int, r_lane: float, r_speed: float,
                   lanes: int = LANES, speeds: int = SPEEDS) -> np.ndarray:
-    """theta_true of shape (72,) with ``F @ theta`` the spec 6.2 reward.
+    """
+    theta_true of shape (72,) with ``F @ theta`` the spec 6.2 reward.
 
     ``fav_lane`` in 1..lanes and ``fav_speed`` in 1..speeds (spec numbering).
     """
@@ -240,11 +251,13 @@ def highway_theta(fav_lane: int, fav_speed: int, r_lane: float, r_speed: float,
 def highway_task(task_id: str, rng, *, n_demos: int = 256, demo_len: int = 16,
                  length: int = LENGTH, lanes: int = LANES, speeds: int = SPEEDS,
                  n_cars: int = N_CARS, reward=None, occ=None) -> Task:
-    """Build one Highway task.
+    """
+    Build one Highway task.
 
     Parameters
     ----------
     task_id : str
+        Name of the task.
     rng : np.random.Generator or int
         Draws, in order: the traffic (unless ``occ``), the reward (unless
         ``reward``), the demonstrations.
@@ -265,6 +278,7 @@ def highway_task(task_id: str, rng, *, n_demos: int = 256, demo_len: int = 16,
         ``meta``: ``domain`` ("highway"), ``occ``, ``length``, ``lanes``,
         ``speeds``, ``n_cars``, ``fav_lane``, ``fav_speed``, ``r_lane``,
         ``r_speed``, ``corner``, ``discount``.
+
     """
     n_demos = _check_int("n_demos", n_demos, 0)
     demo_len = _check_int("demo_len", demo_len, 1)
@@ -298,7 +312,8 @@ def _task_rngs(seed, n_tasks):
 
 def highway_tasks(n_tasks: int, n_demos: int = 256, demo_len: int = 16, seed: int = 0,
                   **kwargs) -> list:
-    """Highway benchmark tasks (spec 6.2): new traffic and a new reward per task.
+    """
+    Highway benchmark tasks (spec 6.2): new traffic and a new reward per task.
 
     Task i uses its own generator spawned from ``SeedSequence(seed)``. Extra
     keyword arguments go to :func:`highway_task` (``length``, ``lanes``, ...).
@@ -307,6 +322,7 @@ def highway_tasks(n_tasks: int, n_demos: int = 256, demo_len: int = 16, seed: in
     -------
     list of Task
         ids ``"highway-{i:03d}"``.
+
     """
     n_tasks = _check_int("n_tasks", n_tasks, 0)
     return [highway_task(f"highway-{i:03d}", rng, n_demos=n_demos, demo_len=demo_len, **kwargs)

@@ -1,4 +1,5 @@
-"""Objectworld (spec 6.1, the original ELIRL variant) and small Objectworld (spec 6.3).
+"""
+Objectworld (spec 6.1, the original ELIRL variant) and small Objectworld (spec 6.3).
 
 Grid and dynamics
     An n x n grid; state ``s = y * n + x`` (x is the fast index, 0-based).
@@ -73,7 +74,8 @@ def feature_index(colour: int, delta: int, n_colours: int) -> int:
 
 
 def grid_successors(size: int) -> np.ndarray:
-    """Deterministic move of each action, ndarray of shape (size**2, 5).
+    """
+    Deterministic move of each action, ndarray of shape (size**2, 5).
 
     Actions 0 stay, 1 +y, 2 +x, 3 -y, 4 -x, clamped; state ``s = y * size + x``.
     """
@@ -87,7 +89,8 @@ def grid_successors(size: int) -> np.ndarray:
 
 
 def objectworld_layout(size: int, n_outer: int, n_inner: int, rng):
-    """Place coloured objects (spec 6.1, the original's rounds).
+    """
+    Place coloured objects (spec 6.1, the original's rounds).
 
     Parameters
     ----------
@@ -96,6 +99,7 @@ def objectworld_layout(size: int, n_outer: int, n_inner: int, rng):
     n_outer, n_inner : int
         Numbers of outer (c1 >= 1) and inner (c2 >= 1) colours.
     rng : np.random.Generator or int
+        Source of randomness.
 
     Returns
     -------
@@ -103,6 +107,7 @@ def objectworld_layout(size: int, n_outer: int, n_inner: int, rng):
         Outer colour of the object in each cell, -1 where empty.
     inner : ndarray of shape (size**2,), int64
         Inner colour, -1 where empty.
+
     """
     size = _check_int("size", size, 2)
     n_outer = _check_int("n_outer", n_outer, 1)
@@ -138,17 +143,20 @@ def _squared_distances(outer, inner, size, n_outer, n_inner):
 
 
 def objectworld_features(outer, inner, size: int, n_outer: int, n_inner: int) -> np.ndarray:
-    """Binary distance features plus bias (module docstring), shape (S, C (n-1) + 1).
+    """
+    Binary distance features plus bias (module docstring), shape (S, C (n-1) + 1).
 
     Parameters
     ----------
     outer, inner : ndarray of shape (size**2,)
         Layout from :func:`objectworld_layout`.
     size, n_outer, n_inner : int
+        Grid side and numbers of outer and inner colours.
 
     Returns
     -------
     ndarray of shape (size**2, (n_outer + n_inner) * (size - 1) + 1), float64
+
     """
     size = _check_int("size", size, 2)
     outer = np.asarray(outer)
@@ -167,7 +175,8 @@ def objectworld_features(outer, inner, size: int, n_outer: int, n_inner: int) ->
 
 
 def objectworld_reward_weights(n_outer: int, rng) -> np.ndarray:
-    """Outer-colour reward weights (spec 6.1), ndarray of shape (n_outer,).
+    """
+    Outer-colour reward weights (spec 6.1), ndarray of shape (n_outer,).
 
     m ~ U{2, 3, 4} (capped at n_outer) colours get ``5 (3u - 2)``, the rest 0.
     """
@@ -196,11 +205,13 @@ def objectworld_theta(weights, size: int, n_inner: int) -> np.ndarray:
 def objectworld_task(task_id: str, rng, *, size: int = 32, n_outer: int = 5,
                      n_inner: int = 2, n_demos: int = 32, demo_len: int = 16,
                      weights=None, layout=None) -> Task:
-    """Build one Objectworld task.
+    """
+    Build one Objectworld task.
 
     Parameters
     ----------
     task_id : str
+        Name of the task.
     rng : np.random.Generator or int
         Draws, in order: the layout (unless given), the weights (unless given),
         the demonstrations.
@@ -220,6 +231,7 @@ def objectworld_task(task_id: str, rng, *, size: int = 32, n_outer: int = 5,
         ``meta`` holds ``domain`` ("objectworld"), ``size``, ``n_outer``,
         ``n_inner``, ``outer`` (S,), ``inner`` (S,), ``weights`` (n_outer,),
         ``reward_delta`` (3) and ``discount``.
+
     """
     size = _check_int("size", size, REWARD_DELTA + 1)
     n_outer = _check_int("n_outer", n_outer, 1)
@@ -260,7 +272,8 @@ def _task_rngs(seed, n_tasks):
 
 def objectworld_tasks(n_tasks: int, size: int = 32, n_outer: int = 5, n_inner: int = 2,
                       n_demos: int = 32, demo_len: int = 16, seed: int = 0) -> list:
-    """Objectworld benchmark tasks (spec 6.1): each a new layout and a new reward.
+    """
+    Objectworld benchmark tasks (spec 6.1): each a new layout and a new reward.
 
     Task i uses its own generator spawned from ``SeedSequence(seed)``, so a task
     does not depend on ``n_tasks`` (the first 3 of 10 tasks equal 3 tasks).
@@ -269,6 +282,7 @@ def objectworld_tasks(n_tasks: int, size: int = 32, n_outer: int = 5, n_inner: i
     -------
     list of Task
         ids ``"objectworld-{i:03d}"``; see :func:`objectworld_task`.
+
     """
     n_tasks = _check_int("n_tasks", n_tasks, 0)
     return [objectworld_task(f"objectworld-{i:03d}", rng, size=size, n_outer=n_outer,
@@ -277,7 +291,8 @@ def objectworld_tasks(n_tasks: int, size: int = 32, n_outer: int = 5, n_inner: i
 
 
 def objectworld_transfer_task(task: Task, rng, n_demos: int = 0, demo_len: int = 16) -> Task:
-    """The transfer-evaluation instance of an Objectworld task (spec 6.5).
+    """
+    Build the transfer-evaluation instance of an Objectworld task (spec 6.5).
 
     Same reward weights, freshly sampled layout; ``task_id`` gets ``"/transfer"``.
     By default it has no demonstrations (it is only evaluated).
@@ -302,7 +317,8 @@ def objectworld_transfer_tasks(tasks, seed: int = 1, n_demos: int = 0,
 def small_objectworld_tasks(n_tasks: int = 30, size: int = 8, n_outer: int = 3,
                             n_inner: int = 2, n_demos: int = 5, demo_len: int = 16,
                             seed: int = 0) -> list:
-    """Small Objectworld (spec 6.3 / Appendix B): one object layout shared by all tasks.
+    """
+    Small Objectworld (spec 6.3 / Appendix B): one object layout shared by all tasks.
 
     The layout comes from a generator spawned from ``SeedSequence(seed)`` before
     the per-task ones; each task draws new reward weights and demonstrations.
@@ -311,6 +327,7 @@ def small_objectworld_tasks(n_tasks: int = 30, size: int = 8, n_outer: int = 3,
     -------
     list of Task
         ids ``"small-objectworld-{i:03d}"``; ``meta["domain"]`` is "objectworld".
+
     """
     n_tasks = _check_int("n_tasks", n_tasks, 0)
     layout_seq, task_seq = np.random.SeedSequence(seed).spawn(2)

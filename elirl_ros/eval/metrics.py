@@ -1,4 +1,5 @@
-"""Evaluation metrics: expected value difference (spec 6.5) and reward distance (spec 6.6).
+"""
+Evaluation metrics: expected value difference (spec 6.5) and reward distance (spec 6.6).
 
 Both work on discounted :class:`~elirl_ros.core.mdp.TabularMDP` tasks with
 state rewards ``r = F @ theta``.
@@ -40,7 +41,8 @@ def _check_theta(name, theta, d):
 
 
 def greedy_policy(mdp: TabularMDP, reward, tol: float = 1e-12, max_iter: int = 10_000):
-    """Optimal deterministic policy for a state reward (standard value iteration).
+    """
+    Optimal deterministic policy for a state reward (standard value iteration).
 
     ``Q(s, a) = r(s) + gamma sum_s' P(s'|s, a) V(s')``, ``V = max_a Q`` from
     ``V = 0`` until ``max|dV| < tol (1 + max|V|)``; then policy iteration (exact
@@ -53,8 +55,11 @@ def greedy_policy(mdp: TabularMDP, reward, tol: float = 1e-12, max_iter: int = 1
     mdp : TabularMDP
         Discounted.
     reward : ndarray of shape (S,)
+        State reward ``r(s)``.
     tol : float
+        Relative tolerance of the value iteration stage.
     max_iter : int
+        Most value iteration sweeps.
 
     Returns
     -------
@@ -62,6 +67,7 @@ def greedy_policy(mdp: TabularMDP, reward, tol: float = 1e-12, max_iter: int = 1
         Value of the returned policy.
     pi : ndarray of shape (S, A)
         One-hot rows.
+
     """
     _check_discounted(mdp)
     S, A, gamma = mdp.n_states, mdp.n_actions, mdp.discount
@@ -98,7 +104,8 @@ def greedy_policy(mdp: TabularMDP, reward, tol: float = 1e-12, max_iter: int = 1
 
 def expected_value_difference(mdp: TabularMDP, true_theta, learned_theta,
                               policy: str = "soft") -> float:
-    """Expected value difference (spec 6.5).
+    """
+    Compute the expected value difference (spec 6.5).
 
     ``EVD = sum_s D*(s) r_true(s) - sum_s D_hat(s) r_true(s)`` with
     ``r_true = F @ true_theta`` and D*, D_hat the discounted state occupancies
@@ -118,11 +125,14 @@ def expected_value_difference(mdp: TabularMDP, true_theta, learned_theta,
     mdp : TabularMDP
         Discounted; the task's MDP (the training layout or a transfer instance).
     true_theta, learned_theta : ndarray of shape (d,)
+        True and learned reward weights.
     policy : {"soft", "greedy"}
+        Which optimal policies to compare (see above).
 
     Returns
     -------
     float
+
     """
     _check_discounted(mdp)
     if policy not in _POLICIES:
@@ -151,7 +161,8 @@ def _normalise(r, constant_tol=1e-12):
 
 
 def normalised_reward_distance(mdp_or_features, theta_a, theta_b) -> float:
-    """Distance between two rewards after standardisation (spec 6.6).
+    """
+    Distance between two rewards after standardisation (spec 6.6).
 
     Each reward ``r = F @ theta`` over the states is centred and scaled to unit
     (population) standard deviation, ``z = (r - mean(r)) / std(r)``; the result is
@@ -163,11 +174,14 @@ def normalised_reward_distance(mdp_or_features, theta_a, theta_b) -> float:
     Parameters
     ----------
     mdp_or_features : TabularMDP or ndarray of shape (S, d)
+        The MDP or its state features ``F``.
     theta_a, theta_b : ndarray of shape (d,)
+        The two reward weight vectors.
 
     Returns
     -------
     float
+
     """
     if isinstance(mdp_or_features, TabularMDP):
         F = mdp_or_features.features

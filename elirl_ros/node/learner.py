@@ -1,4 +1,5 @@
-"""The lifelong IRL learner node ``elirl_learner`` (``ros2 run elirl_ros learner``).
+"""
+The lifelong IRL learner node ``elirl_learner`` (``ros2 run elirl_ros learner``).
 
 A thin rclpy adapter over :class:`elirl_ros.engine.LearnerEngine`, which holds
 all of ELIRL's online loop (spec 2): messages are converted at the edge
@@ -133,7 +134,8 @@ ENGINE_PARAMETERS = ('k', 'mu', 'lam', 'seed', 'init_with_first_k', 'hessian', '
 
 
 def check_parameter(name, value):
-    """Return why ``value`` is invalid for parameter ``name``, or None if it is valid.
+    """
+    Return why ``value`` is invalid for parameter ``name``, or None if it is valid.
 
     Checks the type (bool, int, float or str as the default's), the inclusive
     range and the extra constraint of :data:`PARAMETERS`. Used both at start-up
@@ -160,7 +162,8 @@ def check_parameter(name, value):
 
 
 def engine_config(values):
-    """Build the :class:`EngineConfig` from parameter values (dict name -> value).
+    """
+    Build the :class:`EngineConfig` from parameter values (dict name -> value).
 
     ``vi_tol`` / ``n_sampled`` 0 and ``knowledge_base`` '' mean None (defaults /
     no persistence). Raises ``ValueError`` (with the reason) on invalid values.
@@ -175,7 +178,8 @@ def engine_config(values):
 
 
 class Snapshot(NamedTuple):
-    """Immutable view of the learner state that queries read (built by the worker).
+    """
+    Immutable view of the learner state that queries read (built by the worker).
 
     ``rewards`` maps task_id -> :class:`elirl_ros.engine.TaskReward` (arrays
     read-only), ``tasks`` is the engine's ``list_tasks()``, ``kb`` its
@@ -202,7 +206,8 @@ def _doubles(a):
 
 
 class LearnerNode:
-    """The ``elirl_learner`` node: see the module docstring.
+    """
+    The ``elirl_learner`` node: see the module docstring.
 
     Parameters
     ----------
@@ -218,6 +223,7 @@ class LearnerNode:
     ValueError
         Inconsistent parameters (from :class:`EngineConfig`), or a knowledge
         base that cannot be resumed (:class:`KnowledgeBaseError`).
+
     """
 
     def __init__(self, *, context=None, parameter_overrides=None, node_name=NODE_NAME,
@@ -467,7 +473,8 @@ class LearnerNode:
         return self.node.get_clock().now().nanoseconds
 
     def _commit(self, updated=None):
-        """Replace the snapshot; then, unless ``updated`` is None, publish from it.
+        """
+        Replace the snapshot; then, unless ``updated`` is None, publish from it.
 
         Publishing after the swap means that a client which received version v
         and then queries a service sees version v or later, never an older one.
@@ -599,7 +606,8 @@ class LearnerNode:
         return True
 
     def shutdown(self, timeout=30.0):
-        """Stop the worker after it has processed what is queued (saves when persistent).
+        """
+        Stop the worker after it has processed what is queued (saves when persistent).
 
         Returns False if the worker did not finish within ``timeout`` seconds (the
         last saved generation on disk stays valid).
@@ -635,7 +643,8 @@ def _parse(argv):
 
 
 def main(argv=None):
-    """Run the learner until Ctrl-C / SIGTERM; return the exit status.
+    """
+    Run the learner until Ctrl-C / SIGTERM; return the exit status.
 
     Exit status 2 when the parameters are invalid or the knowledge base cannot
     be resumed (the reason is logged), 0 after a clean shutdown.

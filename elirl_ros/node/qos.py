@@ -1,4 +1,5 @@
-"""Named QoS profiles and topic/service names of the elirl_ros node layer.
+"""
+Named QoS profiles and topic/service names of the elirl_ros node layer.
 
 Shared by the learner (:mod:`elirl_ros.node.learner`) and by record/replay so
 that every publisher and subscriber of a topic agrees on its policies. Every
@@ -79,7 +80,8 @@ def _entry(name):
 
 
 def profile(name):
-    """Return the rclpy ``QoSProfile`` of topic ``name``.
+    """
+    Return the rclpy ``QoSProfile`` of topic ``name``.
 
     Parameters
     ----------
@@ -97,6 +99,7 @@ def profile(name):
     ------
     ValueError
         If ``name`` names no profile.
+
     """
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -109,7 +112,8 @@ def profile(name):
 
 
 def bag_profile(name):
-    """Return the bag-metadata QoS (:class:`elirl_ros.bag.mcap_io.QosProfile`) of ``name``.
+    """
+    Return the bag-metadata QoS (:class:`elirl_ros.bag.mcap_io.QosProfile`) of ``name``.
 
     Same policies as :func:`profile`, without importing rclpy (for bag writers
     and generators). Raises ``ValueError`` for an unknown name.
@@ -121,25 +125,25 @@ def bag_profile(name):
 
 
 def tasks_qos():
-    """rclpy QoS of ``tasks``: reliable, transient_local, keep_last 1000."""
+    """Return the rclpy QoS of ``tasks``: reliable, transient_local, keep_last 1000."""
     return profile('tasks')
 
 
 def demonstrations_qos():
-    """rclpy QoS of ``demonstrations``: reliable, volatile, keep_last 1000."""
+    """Return the rclpy QoS of ``demonstrations``: reliable, volatile, keep_last 1000."""
     return profile('demonstrations')
 
 
 def task_rewards_qos():
-    """rclpy QoS of ``task_rewards``: reliable, transient_local, keep_last 1000."""
+    """Return the rclpy QoS of ``task_rewards``: reliable, transient_local, keep_last 1000."""
     return profile('task_rewards')
 
 
 def knowledge_base_qos():
-    """rclpy QoS of ``knowledge_base``: reliable, transient_local, keep_last 1."""
+    """Return the rclpy QoS of ``knowledge_base``: reliable, transient_local, keep_last 1."""
     return profile('knowledge_base')
 
 
 def diagnostics_qos():
-    """rclpy QoS of ``/diagnostics``: reliable, volatile, keep_last 10."""
+    """Return the rclpy QoS of ``/diagnostics``: reliable, volatile, keep_last 10."""
     return profile('diagnostics')

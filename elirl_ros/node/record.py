@@ -1,4 +1,5 @@
-"""Record elirl_ros topics into a rosbag2-compatible MCAP bag (``ros2 run elirl_ros record``).
+"""
+Record elirl_ros topics into a rosbag2-compatible MCAP bag (``ros2 run elirl_ros record``).
 
     record OUT.mcap [--topics T [T ...]] [--count N] [--duration S]
                     [--compression none|zstd|lz4] [--json] [--ros-args ...]
@@ -60,12 +61,14 @@ DEFAULT_TOPICS = (_qos.TOPIC_TASKS, _qos.TOPIC_DEMONSTRATIONS, _qos.TOPIC_TASK_R
 
 
 def message_class(type_name: str):
-    """Import the rclpy message class of ``type_name`` (``pkg/msg/Type`` or ``pkg/Type``).
+    """
+    Import the rclpy message class of ``type_name`` (``pkg/msg/Type`` or ``pkg/Type``).
 
     Raises
     ------
     ValueError
         If the name is malformed or the package is not importable.
+
     """
     parts = type_name.split('/')
     if len(parts) == 2:
@@ -87,7 +90,8 @@ def _known_name(topic: str) -> Optional[str]:
 
 
 def adapted_qos(offered: Sequence, depth: int = 1000):
-    """A subscription QoS compatible with every offered profile (rosbag2's rule).
+    """
+    Choose a subscription QoS compatible with every offered profile (rosbag2's rule).
 
     Parameters
     ----------
@@ -102,6 +106,7 @@ def adapted_qos(offered: Sequence, depth: int = 1000):
         Reliable if every publisher is reliable (else best effort),
         transient_local if every publisher is (else volatile); an empty
         ``offered`` gives reliable + volatile.
+
     """
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -116,7 +121,8 @@ def adapted_qos(offered: Sequence, depth: int = 1000):
 
 
 class Recorder:
-    """Subscribe (raw) to topics and write what arrives into a bag.
+    """
+    Subscribe (raw) to topics and write what arrives into a bag.
 
     Parameters
     ----------
@@ -137,6 +143,7 @@ class Recorder:
         Messages recorded per resolved topic.
     done : bool
         True once ``max_count`` messages were recorded.
+
     """
 
     def __init__(self, node, writer: BagWriter, topics: Sequence[str] = DEFAULT_TOPICS, *,
@@ -210,7 +217,7 @@ class Recorder:
             self._timer.cancel()
 
     def _offered(self, topic: str):
-        """The publishers' offered profiles and the type hash they announce."""
+        """Return the publishers' offered profiles and the type hash they announce."""
         out: List[QosProfile] = []
         type_hash = None
         for info in self.node.get_publishers_info_by_topic(topic):

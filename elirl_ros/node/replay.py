@@ -1,4 +1,5 @@
-"""Replay a bag's messages over ROS 2 (``ros2 run elirl_ros replay``).
+"""
+Replay a bag's messages over ROS 2 (``ros2 run elirl_ros replay``).
 
     replay BAG.mcap [--rate R | --timing] [--topics T [T ...]] [--wait-for N]
                     [--wait-timeout S] [--no-wait-for-rewards] [--reward-timeout S]
@@ -98,7 +99,8 @@ class ReplayError(RuntimeError):
 
 
 def replay_qos(profiles: Sequence[QosProfile], topic: str = ''):
-    """The rclpy QoS to publish a recorded topic with.
+    """
+    Return the rclpy QoS to publish a recorded topic with.
 
     Parameters
     ----------
@@ -116,6 +118,7 @@ def replay_qos(profiles: Sequence[QosProfile], topic: str = ''):
         (keep_all if any is keep_all). A recorded history 'unknown' / depth 0
         (what DDS discovery reports for live publishers) gets the named
         profile's depth, or 1000.
+
     """
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -164,7 +167,8 @@ def _namespace_of(topic: str) -> str:
 
 
 class Replayer:
-    """Publish a bag's messages (see the module docstring for the rules).
+    """
+    Publish a bag's messages (see the module docstring for the rules).
 
     Parameters
     ----------
@@ -199,6 +203,7 @@ class Replayer:
     ------
     ValueError
         Bad arguments, unknown topics, types not importable.
+
     """
 
     def __init__(self, node, executor, bag, *, topics: Optional[Sequence[str]] = None,
@@ -299,12 +304,14 @@ class Replayer:
         return int(res.version), set(res.task_ids)
 
     def wait_for_subscribers(self) -> None:
-        """Wait until every publisher has ``wait_for`` matched subscriptions.
+        """
+        Wait until every publisher has ``wait_for`` matched subscriptions.
 
         Raises
         ------
         ReplayError
             Naming the topics that were not matched in time.
+
         """
         if self.wait_for == 0:
             return
@@ -320,7 +327,8 @@ class Replayer:
 
     # ----------------------------------------------------------------- plan
     def plan(self, known_tasks=()) -> List[Tuple[bool, Optional[int]]]:
-        """Decide, per replayed message, whether the learner will fit after it.
+        """
+        Decide, per replayed message, whether the learner will fit after it.
 
         Runs the shadow engine (validation only, never stepped) over the bag.
 
@@ -338,6 +346,7 @@ class Replayer:
             a description that releases buffered demonstrations, how many
             demonstrations (accepted + buffered, counted from the start of the
             replay) the learner must have taken in before it is sent (else None).
+
         """
         from elirl_ros.bag import cdr
         from elirl_ros.convert import demo_from_msg, task_spec_from_msg
@@ -383,13 +392,15 @@ class Replayer:
 
     # ----------------------------------------------------------------- run
     def run(self) -> Dict[str, int]:
-        """Publish the bag; return messages published per topic.
+        """
+        Publish the bag; return messages published per topic.
 
         Raises
         ------
         ReplayError
             No subscriber matched in time, or no learner service when waiting
             for rewards.
+
         """
         from rclpy.duration import Duration
 
