@@ -213,7 +213,7 @@ def _plots(summary, out_dir):
     written = []
     for inst in summary["maxent"]["evd"]:
         for pol in cfg["policies"]:
-            fig, ax = plt.subplots(figsize=(6, 4))
+            fig, ax = plt.subplots(figsize=(8, 4.5))
             me = summary["maxent"]["evd"][inst][pol]
             ax.axhline(me["mean"], color="k", ls="--", label="MaxEnt IRL")
             ax.axhspan(me["mean"] - me["se"], me["mean"] + me["se"], color="k", alpha=0.1)
@@ -228,17 +228,18 @@ def _plots(summary, out_dir):
                 mt = summary["mtmlirl"]["evd"][inst][pol]
                 ax.axhline(mt["mean"], color="tab:red", ls="-.", label="MTMLIRL")
             ax.set_xlabel("% of tasks trained")
-            ax.set_ylabel(f"EVD ({pol})")
+            ax.set_ylabel(f"EVD ({pol}; symmetric log scale)")
+            ax.set_yscale("symlog", linthresh=0.1)
             ax.set_title(f"{summary['name']}: {inst} layout")
             ax.set_xticks(x)
-            ax.legend(fontsize=7)
+            ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
             fig.tight_layout()
             path = os.path.join(out_dir, f"evd_{inst}_{pol}.png")
             fig.savefig(path, dpi=100)
             plt.close(fig)
             written.append(path)
     if any(vs["reverse_transfer"] for vs in summary["variants"].values()):
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = plt.subplots(figsize=(8, 4.5))
         for name, vs in summary["variants"].items():
             for method, rt in vs["reverse_transfer"].items():
                 ax.plot(np.arange(1, len(rt["by_position"]) + 1), rt["by_position"], marker="o",
@@ -247,7 +248,7 @@ def _plots(summary, out_dir):
         ax.set_xlabel("arrival position (fifth of the ordering)")
         ax.set_ylabel("reward distance: after learning − after all tasks")
         ax.set_title(f"{summary['name']}: reverse transfer")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
         fig.tight_layout()
         path = os.path.join(out_dir, "reverse_transfer.png")
         fig.savefig(path, dpi=100)
@@ -293,12 +294,13 @@ def write_report(summary, raw, out_dir, command, notes="", overwrite=False):
 
 
 def rerender_report(out_dir, notes=""):
-    """Rewrite ``out_dir/report.md`` from its ``summary.json`` (e.g. to add notes).
+    """Rewrite ``out_dir/report.md`` and its plots from ``summary.json`` (e.g. to add notes).
 
-    The numbers, plots and raw arrays are left as they are; only the Markdown is
-    regenerated, with the recorded command and ``notes`` as the Notes section.
+    The numbers and raw arrays are left as they are; the Markdown (with the
+    recorded command and ``notes`` as the Notes section) and the PNGs are redrawn.
     """
     with open(os.path.join(out_dir, "summary.json")) as fh:
         summary = json.load(fh)
+    _plots(summary, out_dir)
     with open(os.path.join(out_dir, "report.md"), "w") as fh:
         fh.write(render_markdown(summary, summary["command"], notes))
