@@ -26,10 +26,14 @@ import sys
 import time
 import warnings
 
-# One BLAS thread, here and in the learner (inherited): the machine's cores are
-# shared, and bit-identical live == offline rewards need the same BLAS threading
-# in both processes (multi-threaded reductions round differently).
-os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+# One BLAS thread, here and in the learner (inherited), unless the caller chose
+# otherwise; set before numpy is imported (OpenBLAS/OpenMP/MKL read these once,
+# when loaded). The machine's cores are shared, and bit-identical live == offline
+# rewards need the same BLAS threading in both processes (multi-threaded
+# reductions round differently).
+for _var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
+    os.environ.setdefault(_var, '1')
+del _var
 
 import numpy as np  # noqa: E402
 

@@ -20,12 +20,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
 from typing import List, Optional
 
-import numpy as np
+# One BLAS thread unless the caller chose otherwise, set before numpy is imported
+# (OpenBLAS/OpenMP/MKL read these once, when loaded): multi-threaded reductions
+# round differently, and live learning (the learner node) equals offline learning
+# (``learn`` here) bit for bit only with the same BLAS threading in both processes.
+for _var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
+    os.environ.setdefault(_var, '1')
+del _var
+
+import numpy as np  # noqa: E402
 
 TASK_TYPE = 'elirl_msgs/msg/TaskDescription'
 DEMO_TYPE = 'elirl_msgs/msg/Demonstration'
