@@ -1,4 +1,5 @@
-"""End-to-end test of ``python -m elirl_ros.experiments objectworld --quick`` (issue 4).
+"""
+End-to-end test of ``python -m elirl_ros.experiments objectworld --quick`` (issue 4).
 
 * The quick Objectworld run is deterministic from its seed and its numbers equal
   those of the committed quick report (``results/objectworld_quick/summary.json``).

@@ -1,4 +1,5 @@
-"""Baseline IRL methods the experiments compare ELIRL against (ROS-free).
+"""
+Baseline IRL methods the experiments compare ELIRL against (ROS-free).
 
 * :class:`~elirl_ros.baselines.mtmlirl.MTMLIRL`: multi-task maximum-likelihood
   IRL (Babes et al. 2011), the batch peer of Appendix B / spec 6.3.

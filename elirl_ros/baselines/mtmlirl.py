@@ -1,4 +1,5 @@
-"""MTMLIRL: multi-task maximum-likelihood IRL by EM over reward clusters.
+"""
+MTMLIRL: multi-task maximum-likelihood IRL by EM over reward clusters.
 
 Babes, Marivate, Subramanian & Littman (2011), "Apprenticeship learning about
 multiple intentions", ICML; the batch peer of ELIRL in the paper's Appendix B
@@ -45,7 +46,8 @@ _DENSE_MAX_STATES = 400
 
 
 class DemoStatistics:
-    """Sufficient statistics of demonstration units on one discounted MDP.
+    """
+    Sufficient statistics of demonstration units on one discounted MDP.
 
     Parameters
     ----------
@@ -62,6 +64,7 @@ class DemoStatistics:
         Undiscounted empirical feature counts ``Σ_i φ(s_i)`` per unit.
     step_unit, step_state, step_action : ndarray of shape (N,)
         Unit, state and action of every demonstrated step.
+
     """
 
     def __init__(self, mdp, units):
@@ -125,7 +128,8 @@ def _lse_rows(Q):
 
 
 def _soft_vi_dense(P, r, gamma, tol, V0=None, max_sweeps=100000):
-    """Soft value iteration on a dense P (S, A, S): sweeps, then Newton steps.
+    """
+    Soft value iteration on a dense P (S, A, S): sweeps, then Newton steps.
 
     The fixed point of ``V = logsumexp_a (r + γ P V)`` (spec 3.1) to ``tol``,
     the same fixed point as :func:`elirl_ros.core.maxent.soft_value_iteration`,
@@ -135,6 +139,7 @@ def _soft_vi_dense(P, r, gamma, tol, V0=None, max_sweeps=100000):
     Returns
     -------
     V : (S,), Q : (S, A), pi : (S, A), P_pi : (S, S)
+
     """
     S = P.shape[0]
     if V0 is None:      # sweeps to get near the fixed point; warm starts skip them
@@ -174,7 +179,8 @@ def _policy_matrix(mdp, pi):
 
 def weighted_log_likelihood(mdp, stats, theta, weights, vi_tol=1e-10, V0=None,
                             return_value=False):
-    """Per-unit log-likelihoods and the gradient of their weighted sum.
+    """
+    Per-unit log-likelihoods and the gradient of their weighted sum.
 
     Parameters
     ----------
@@ -201,6 +207,7 @@ def weighted_log_likelihood(mdp, stats, theta, weights, vi_tol=1e-10, V0=None,
         ``∇_θ Σ_u weights[u] · unit_ll[u]`` (spec 3.1 gradient, sign flipped).
     V : ndarray of shape (S,)
         Only with ``return_value=True``.
+
     """
     features = np.asarray(mdp.features, dtype=float)
     theta = np.asarray(theta, dtype=float)
@@ -234,7 +241,8 @@ def weighted_log_likelihood(mdp, stats, theta, weights, vi_tol=1e-10, V0=None,
 
 
 class MTMLIRL:
-    """Multi-task maximum-likelihood IRL (EM over reward clusters), in batch.
+    """
+    Multi-task maximum-likelihood IRL (EM over reward clusters), in batch.
 
     Parameters
     ----------
@@ -275,6 +283,7 @@ class MTMLIRL:
         each M-step and after the last one.
     fit_time_ : float
         Wall-clock seconds of ``fit``.
+
     """
 
     def __init__(self, *, n_clusters=8, n_em_iter=20, n_steps=50, learning_rate=0.003,
@@ -324,7 +333,8 @@ class MTMLIRL:
         return ll
 
     def fit(self, mdp, task_demos):
-        """Fit K reward clusters to all tasks' demonstrations (batch).
+        """
+        Fit K reward clusters to all tasks' demonstrations (batch).
 
         Parameters
         ----------
@@ -336,6 +346,7 @@ class MTMLIRL:
         Returns
         -------
         self
+
         """
         self._validate()
         if len(task_demos) == 0:

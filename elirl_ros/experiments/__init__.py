@@ -1,4 +1,5 @@
-"""The paper's experiments (spec 6.6) as reproducible, reported runs (ROS-free).
+"""
+The paper's experiments (spec 6.6) as reproducible, reported runs (ROS-free).
 
 ``python -m elirl_ros.experiments <name> [--quick]`` with ``name`` in
 ``objectworld``, ``highway``, ``objectworld_small`` (the protocol of

@@ -1,4 +1,5 @@
-"""Named experiment configurations (full and ``--quick``).
+"""
+Named experiment configurations (full and ``--quick``).
 
 Full runs follow the paper's setting (spec 6.1-6.3, 6.6) with the paper's
 hyper-parameters (spec 2 table); extra ELIRL variants (another Hessian method,
@@ -101,7 +102,7 @@ EXPERIMENTS = {
 
 
 def get_config(name, quick=False):
-    """The ExperimentConfig of experiment ``name`` (``quick`` variant or full)."""
+    """Return the ExperimentConfig of experiment ``name`` (``quick`` variant or full)."""
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r}; expected one of {sorted(EXPERIMENTS)}")
     return EXPERIMENTS[name][1 if quick else 0]()

@@ -1,4 +1,5 @@
-"""Batched expected value difference (spec 6.5) for the experiments.
+"""
+Batched expected value difference (spec 6.5) for the experiments.
 
 :func:`elirl_ros.eval.expected_value_difference` evaluates one learned reward
 at a time and recomputes the true reward's policy each call. The protocol needs
@@ -40,7 +41,8 @@ def _check_mdp(mdp):
 
 
 def batched_policies(mdp, rewards, policy="soft", tol=1e-12, max_iter=100000):
-    """Soft-optimal or greedy policies of many rewards on one discounted MDP.
+    """
+    Soft-optimal or greedy policies of many rewards on one discounted MDP.
 
     Parameters
     ----------
@@ -49,9 +51,11 @@ def batched_policies(mdp, rewards, policy="soft", tol=1e-12, max_iter=100000):
     rewards : ndarray of shape (S, R)
         State rewards, one column per reward.
     policy : {"soft", "greedy"}
+        Soft-optimal (logsumexp backup) or optimal deterministic policies.
     tol : float
         Stop when ``max |ΔV| < tol``.
     max_iter : int
+        Sweep cap.
 
     Returns
     -------
@@ -59,6 +63,7 @@ def batched_policies(mdp, rewards, policy="soft", tol=1e-12, max_iter=100000):
         ``pi[s, a, r]``; greedy policies are one-hot (ties as in
         :func:`elirl_ros.eval.greedy_policy`: the lowest action index whose Q
         is within ``1e-10 (1 + max|Q|)`` of the state's maximum).
+
     """
     _check_mdp(mdp)
     if policy not in ("soft", "greedy"):
@@ -100,7 +105,8 @@ def _greedy_from_q(Q):
 
 
 def _dense_policy_iteration(P, rewards, gamma, policy, tol, max_iter=1000):
-    """Batched (soft) policy iteration with dense solves, for small MDPs.
+    """
+    Batched (soft) policy iteration with dense solves, for small MDPs.
 
     Soft: ``pi = softmax(Q)``, ``V = (I − γ P_pi)⁻¹ (r − Σ_a pi log pi)``
     (Newton's method on the soft Bellman equation, globally convergent);
@@ -135,22 +141,30 @@ def _dense_policy_iteration(P, rewards, gamma, policy, tol, max_iter=1000):
 
 
 def batched_policy_values(mdp, pi, reward, start=None, tol=1e-12, max_iter=100000):
-    """``Σ_s D_π(s) r(s)`` for many policies: value of each policy under ``reward``.
+    """
+    ``Σ_s D_π(s) r(s)`` for many policies: value of each policy under ``reward``.
 
     Parameters
     ----------
     mdp : TabularMDP
+        Discounted MDP.
     pi : ndarray of shape (S, A, R)
+        Policies ``pi[s, a, r]``.
     reward : ndarray of shape (S,)
         The reward the policies are scored on (the true one).
     start : ndarray of shape (S,), optional
         Start distribution (default uniform 1/S).
+    tol : float
+        Policy evaluation tolerance (sparse sweeps on larger MDPs).
+    max_iter : int
+        Sweep cap.
 
     Returns
     -------
     ndarray of shape (R,)
         ``startᵀ V^π`` where ``V^π = r + γ P_π V^π`` (iterative policy
         evaluation, batched; equals ``Σ_s D(s) r(s)``).
+
     """
     _check_mdp(mdp)
     S, A = mdp.n_states, mdp.n_actions
@@ -176,7 +190,8 @@ def batched_policy_values(mdp, pi, reward, start=None, tol=1e-12, max_iter=10000
 
 
 class TaskEvaluator:
-    """EVD of learned rewards on one task instance (cached true-reward values).
+    """
+    EVD of learned rewards on one task instance (cached true-reward values).
 
     Parameters
     ----------
@@ -186,6 +201,7 @@ class TaskEvaluator:
         True reward weights.
     tol : float
         Value iteration / policy evaluation tolerance.
+
     """
 
     def __init__(self, mdp, theta_true, tol=1e-12):

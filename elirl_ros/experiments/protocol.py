@@ -1,4 +1,5 @@
-"""The paper's evaluation protocol (spec 6.6), ROS-free.
+"""
+The paper's evaluation protocol (spec 6.6), ROS-free.
 
 For each random task ordering, the first p % of the tasks (p in {10, 30, 70,
 100}) update ELIRL's shared basis L; the remaining tasks are only encoded
@@ -66,7 +67,8 @@ POLICIES = ("soft", "greedy")
 
 @dataclasses.dataclass(frozen=True)
 class Variant:
-    """One ELIRL setting run over the protocol.
+    """
+    One ELIRL setting run over the protocol.
 
     Parameters
     ----------
@@ -80,6 +82,7 @@ class Variant:
         Ridge weight of L (spec 1).
     hessian : {"exact", "covariance", "sampled", "identity"}
         Hessian method of spec 3.3 used for H_t (scale: per demonstration).
+
     """
 
     name: str
@@ -106,7 +109,8 @@ class Variant:
 
 @dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
-    """Everything that defines one run of the protocol (spec 6.6).
+    """
+    Everything that defines one run of the protocol (spec 6.6).
 
     Parameters
     ----------
@@ -144,6 +148,7 @@ class ExperimentConfig:
         add a variant ``cv-<hessian>`` for each. Keys: ``grid`` (dict with
         lists ``k``, ``mu``, ``lam``), ``hessians`` (list), ``n_tasks``
         (tuning tasks) and ``seed`` (tuning seed; must differ from ``seed``).
+
     """
 
     name: str
@@ -203,7 +208,7 @@ class ExperimentConfig:
                     f"evaluation tasks); got cv seed={self.cv['seed']!r}, seed={self.seed!r}")
 
     def n_train(self, fraction):
-        """Number of tasks that update L at ``fraction`` (at least 1)."""
+        """Return the number of tasks that update L at ``fraction`` (at least 1)."""
         return max(1, int(math.floor(fraction * self.n_tasks + 0.5)))
 
     def to_dict(self):
@@ -231,27 +236,32 @@ def _silent(message):
 
 
 def _child_seed(seed, *tags):
-    """A 32-bit seed derived from the root seed and integer tags (stable)."""
+    """Derive a stable 32-bit seed from the root seed and integer tags."""
     return int(np.random.SeedSequence([int(seed), *map(int, tags)]).generate_state(1)[0])
 
 
 def make_tasks(domain, n_tasks, domain_kwargs, seed, transfer=True):
-    """Tasks and (optionally) their transfer instances.
+    """
+    Tasks and (optionally) their transfer instances.
 
     Parameters
     ----------
     domain : {"objectworld", "highway", "objectworld_small"}
+        Generator (spec 6.1, 6.2, 6.3).
     n_tasks : int
+        Number of tasks.
     domain_kwargs : dict
         Generator keyword arguments.
     seed : int
         Tasks use ``seed``; transfer layouts a seed derived from it.
     transfer : bool
+        Also build each task's transfer instance (fresh layout, same reward).
 
     Returns
     -------
     tasks : list of Task
     transfer_tasks : list of Task or None
+
     """
     from elirl_ros.domains import highway, objectworld
 
@@ -274,7 +284,8 @@ def make_tasks(domain, n_tasks, domain_kwargs, seed, transfer=True):
 
 @dataclasses.dataclass(frozen=True)
 class FitRecord:
-    """A task's single-task fit, shared by every ordering and variant.
+    """
+    A task's single-task fit, shared by every ordering and variant.
 
     Attributes
     ----------
@@ -288,6 +299,7 @@ class FitRecord:
     converged : bool
     iterations : int
     n_demos : int
+
     """
 
     alpha: np.ndarray
@@ -300,22 +312,26 @@ class FitRecord:
 
 
 def fit_tasks(tasks, l2, maxent_kwargs=None, progress=_silent, seed=0):
-    """Fit every task once with MaxEnt IRL (exact Hessian at alpha).
+    """
+    Fit every task once with MaxEnt IRL (exact Hessian at alpha).
 
     Parameters
     ----------
     tasks : list of Task
+        Tasks to fit.
     l2 : float
         MaxEnt L2 prior weight.
     maxent_kwargs : dict, optional
         Further ``MaxEntIRL`` arguments.
     progress : callable(str)
+        Receives progress lines.
     seed : int
         ``MaxEntIRL`` seed (initialisation / sampled Hessian).
 
     Returns
     -------
     list of FitRecord
+
     """
     kwargs = dict(maxent_kwargs or {})
     learner = MaxEntIRL(hessian="exact", l2=l2, seed=seed, **kwargs)
@@ -336,7 +352,8 @@ def fit_tasks(tasks, l2, maxent_kwargs=None, progress=_silent, seed=0):
 
 
 def hessians_for(tasks, fits, method, maxent_kwargs=None, seed=0):
-    """Add Hessians of ``method`` at each task's alpha (in place; cached).
+    """
+    Add Hessians of ``method`` at each task's alpha (in place; cached).
 
     ``sampled`` uses a per-task seed derived from ``seed`` and the task index.
     """
@@ -357,7 +374,8 @@ def hessians_for(tasks, fits, method, maxent_kwargs=None, seed=0):
 
 
 def run_ordering(fits, order, variant, checkpoints, seed):
-    """One pass of ELIRL over an ordering, with snapshots at checkpoints.
+    """
+    One pass of ELIRL over an ordering, with snapshots at checkpoints.
 
     Parameters
     ----------
@@ -366,6 +384,7 @@ def run_ordering(fits, order, variant, checkpoints, seed):
     order : ndarray of shape (T,)
         Permutation of task indices (arrival order).
     variant : Variant
+        ELIRL setting (k, mu, lam, Hessian method).
     checkpoints : sequence of int
         Numbers of trained tasks at which to snapshot (non-decreasing, <= T).
     seed : int
@@ -387,6 +406,7 @@ def run_ordering(fits, order, variant, checkpoints, seed):
             time to only encode each task against the final L.
         ``zero_code`` : ndarray of shape (C, T) of bool
             whether the re-optimised code is all zero (theta = 0).
+
     """
     T = len(fits)
     d = fits[0].alpha.shape[0]
@@ -440,7 +460,8 @@ def grid_points(grid):
 
 
 def select_by_validation(fits, evaluators, points, hessian, seed, order=None):
-    """Choose (k, mu, lam) by validation over tasks (the original's procedure).
+    """
+    Choose (k, mu, lam) by validation over tasks (the original's procedure).
 
     ELIRL is run over the *tuning* tasks (one ordering, all tasks train L) for
     every grid point; each task is re-encoded with the final L and scored by
@@ -456,9 +477,11 @@ def select_by_validation(fits, evaluators, points, hessian, seed, order=None):
     points : list of dict
         Grid points ``{"k", "mu", "lam"}``.
     hessian : str
+        Hessian method (must be in every fit's ``hessians``).
     seed : int
         Seeds the ordering (if not given) and ELIRL.
     order : ndarray of shape (T,), optional
+        Arrival order (default: a permutation seeded from ``seed``).
 
     Returns
     -------
@@ -468,6 +491,7 @@ def select_by_validation(fits, evaluators, points, hessian, seed, order=None):
         Mean soft EVD per point.
     evd : ndarray of shape (G, T)
         Per-task soft EVD per point.
+
     """
     T = len(fits)
     if order is None:
@@ -483,7 +507,8 @@ def select_by_validation(fits, evaluators, points, hessian, seed, order=None):
 
 
 def evaluate_tasks(evaluators, thetas, policies):
-    """EVD of many rewards per task, each distinct reward evaluated once.
+    """
+    EVD of many rewards per task, each distinct reward evaluated once.
 
     Parameters
     ----------
@@ -492,10 +517,12 @@ def evaluate_tasks(evaluators, thetas, policies):
     thetas : ndarray of shape (..., T, d)
         Learned rewards, task axis second to last.
     policies : tuple of str
+        EVD variants ("soft", "greedy").
 
     Returns
     -------
     dict of str -> ndarray of shape (..., T)
+
     """
     thetas = np.asarray(thetas, dtype=float)
     lead = thetas.shape[:-2]
@@ -536,11 +563,13 @@ def _stats(values):
 
 def run_experiment(config: ExperimentConfig, progress: Callable[[str], None] = _silent,
                    tasks=None, transfer_tasks=None):
-    """Run the spec 6.6 protocol; returns (summary dict, raw arrays dict).
+    """
+    Run the spec 6.6 protocol; returns (summary dict, raw arrays dict).
 
     Parameters
     ----------
     config : ExperimentConfig
+        The run's definition.
     progress : callable(str)
         Receives progress lines.
     tasks, transfer_tasks : list of Task, optional
@@ -552,6 +581,7 @@ def run_experiment(config: ExperimentConfig, progress: Callable[[str], None] = _
         JSON-serialisable tables (see :mod:`elirl_ros.experiments.report`).
     raw : dict of str -> ndarray
         Per-task arrays (EVDs per ordering and checkpoint, times, reverse transfer).
+
     """
     t_total = time.perf_counter()
     if tasks is None:

@@ -1,4 +1,5 @@
-"""When does transfer help? The regime study (issue 4).
+"""
+When does transfer help? The regime study (issue 4).
 
 For each *regime* (Objectworld size, colours, demonstrations per task, number
 of tasks, shared or per-task layout, MaxEnt's L2 prior on alpha) and each
@@ -52,7 +53,8 @@ QUICK_GRID = dict(k=(5,), mu=(1e-2, 1e-1, 1.0), lam=(1e-2,))
 
 @dataclasses.dataclass(frozen=True)
 class Regime:
-    """One data regime of Objectworld (spec 6.1 generator).
+    """
+    One data regime of Objectworld (spec 6.1 generator).
 
     Parameters
     ----------
@@ -72,6 +74,7 @@ class Regime:
         One object layout for all tasks (the small Objectworld of spec 6.3).
     hessians : tuple of str
         Hessian methods studied in this regime.
+
     """
 
     name: str
@@ -133,7 +136,7 @@ def _true_basis(regime, d):
 
 
 def regime_tasks(regime, seed):
-    """The regime's tasks from ``seed`` (Objectworld generator, spec 6.1 / 6.3)."""
+    """Build the regime's tasks from ``seed`` (Objectworld generator, spec 6.1 / 6.3)."""
     from elirl_ros.domains.objectworld import objectworld_tasks, small_objectworld_tasks
 
     make = small_objectworld_tasks if regime.shared_layout else objectworld_tasks

@@ -1,4 +1,5 @@
-"""Markdown + PNG report of a protocol run (issue 4, part 4).
+"""
+Markdown + PNG report of a protocol run (issue 4, part 4).
 
 :func:`write_report` writes, under ``out_dir``:
 
@@ -70,7 +71,7 @@ def _json_default(obj):
 
 
 def render_markdown(summary, command, notes=""):
-    """The report's Markdown text from a summary dict."""
+    """Render the report's Markdown text from a summary dict."""
     cfg = summary["config"]
     fractions = [f"{f:g}" for f in cfg["fractions"]]
     lines = [f"# Experiment `{summary['name']}`", ""]
@@ -258,13 +259,15 @@ def _plots(summary, out_dir):
 
 
 def write_report(summary, raw, out_dir, command, notes="", overwrite=False):
-    """Write report.md, summary.json, raw.npz and PNG plots under ``out_dir``.
+    """
+    Write report.md, summary.json, raw.npz and PNG plots under ``out_dir``.
 
     Parameters
     ----------
     summary : dict
         From :func:`elirl_ros.experiments.protocol.run_experiment`.
     raw : dict of str -> ndarray
+        Per-task arrays, saved to ``raw.npz``.
     out_dir : str
         Created if missing; if it already holds a report, ``overwrite`` must be True.
     command : str
@@ -272,11 +275,13 @@ def write_report(summary, raw, out_dir, command, notes="", overwrite=False):
     notes : str
         Free text appended as the report's "Notes" section.
     overwrite : bool
+        Replace an existing report.
 
     Returns
     -------
     list of str
         Paths written.
+
     """
     report_path = os.path.join(out_dir, "report.md")
     if os.path.exists(report_path) and not overwrite:
@@ -294,7 +299,8 @@ def write_report(summary, raw, out_dir, command, notes="", overwrite=False):
 
 
 def rerender_report(out_dir, notes=""):
-    """Rewrite ``out_dir/report.md`` and its plots from ``summary.json`` (e.g. to add notes).
+    """
+    Rewrite ``out_dir/report.md`` and its plots from ``summary.json`` (e.g. to add notes).
 
     The numbers and raw arrays are left as they are; the Markdown (with the
     recorded command and ``notes`` as the Notes section) and the PNGs are redrawn.
