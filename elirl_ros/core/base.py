@@ -48,7 +48,8 @@ def project_psd(hessian: np.ndarray) -> np.ndarray:
     -------
     ndarray of shape (d, d)
         ``V max(w, 0) V^T`` for the eigendecomposition ``(H + H^T)/2 = V w V^T``
-        (spec 2, step 2), exactly symmetric.
+        (spec 2, step 2), exactly symmetric; ``(H + H^T)/2`` itself when that
+        has no negative eigenvalue (so PSD input is not perturbed).
 
     Raises
     ------

@@ -68,6 +68,7 @@ import numpy as np
 import scipy.linalg
 
 from elirl_ros.core import lasso
+from elirl_ros.core.base import project_psd
 from elirl_ros.core.io import StateFileError, read_checked_npz, write_checked_npz
 
 __all__ = ["ELIRL", "TaskRecord", "ELIRLStateError", "project_psd"]
@@ -83,31 +84,6 @@ MetaValue = Union[np.ndarray, str, int, float, bool]
 
 class ELIRLStateError(StateFileError):
     """A saved ELIRL state file is corrupt, tampered with or of another version."""
-
-
-def project_psd(hessian):
-    """
-    Symmetrise and clip negative eigenvalues to 0 (spec 2 step 2).
-
-    Parameters
-    ----------
-    hessian : ndarray of shape (d, d)
-        Finite square matrix.
-
-    Returns
-    -------
-    ndarray of shape (d, d)
-        Exactly symmetric PSD matrix; ``0.5 (H + H^T)`` itself when that has
-        no negative eigenvalue (so PSD input is not perturbed).
-
-    """
-    hessian = np.asarray(hessian, dtype=float)
-    sym = 0.5 * (hessian + hessian.T)
-    w, V = np.linalg.eigh(sym)
-    if w.size == 0 or w[0] >= 0.0:
-        return sym
-    out = (V * np.clip(w, 0.0, None)) @ V.T
-    return 0.5 * (out + out.T)
 
 
 def _readonly(arr):

@@ -99,7 +99,7 @@ def _check_psd(hessian):
         raise ValueError(
             "hessian must be symmetric positive semi-definite; got smallest "
             f"eigenvalue {w[0]:.3g} (largest magnitude {top:.3g}); project it first "
-            "(elirl_ros.core.elirl.project_psd)")
+            "(elirl_ros.core.base.project_psd)")
     return w
 
 
@@ -353,7 +353,7 @@ def encode(alpha, hessian, L, mu, *, check_psd=True):
     hessian : ndarray of shape (d, d)
         Per-demonstration Hessian at ``alpha``; symmetric positive
         semi-definite (it is symmetrised; a clearly negative eigenvalue is an
-        error: project with ``elirl_ros.core.elirl.project_psd`` first).
+        error: project with ``elirl_ros.core.base.project_psd`` first).
     L : ndarray of shape (d, k)
         Shared basis.
     mu : float >= 0
