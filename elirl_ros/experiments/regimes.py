@@ -322,9 +322,32 @@ def render(results, command, grid, seeds, notes=""):
                     f"{c['hessian_trace_per_d']['median']:.3g} | "
                     f"{c['hessian_effective_rank']['median']:.3g} |")
         lines.append("")
+    lines += _sensitivity(results, grid)
     if notes:
         lines += ["## Findings", "", notes.strip(), ""]
     return "\n".join(lines) + "\n"
+
+
+def _sensitivity(results, grid):
+    """Markdown: best evaluation-set soft EVD per value of k, mu and lam (post hoc)."""
+    heads = ([f"k={k}" for k in grid["k"]] + [f"μ={m:g}" for m in grid["mu"]]
+             + [f"λ={lam:g}" for lam in grid["lam"]])
+    lines = ["## Sensitivity to k, μ, λ (post hoc, evaluation tasks, one ordering)", "",
+             "Lowest mean soft EVD over the grid with one hyper-parameter fixed (the others "
+             "free); compare with the MaxEnt column. Not used for any selection.", "",
+             "| regime | Hessian | MaxEnt | " + " | ".join(heads) + " |",
+             "|---" * (len(heads) + 3) + "|"]
+    for r in results:
+        for h, c in r["hessians"].items():
+            cells = []
+            for key, values in (("k", grid["k"]), ("mu", grid["mu"]), ("lam", grid["lam"])):
+                for v in values:
+                    vals = [e["eval_soft"] for e in c["eval_grid"]
+                            if np.isclose(e["point"][key], v)]
+                    cells.append(f"{min(vals):.3g}" if vals else "–")
+            lines.append(f"| {r['regime']['name']} | {h} | {r['maxent']['soft']['mean']:.3g} | "
+                         + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def _plot(results, out_dir):
