@@ -117,7 +117,7 @@ REGIMES = (
 )
 
 QUICK_REGIMES = (
-    Regime("8x8-d2", size=8, n_demos=2, n_tasks=10, hessians=("exact", "covariance")),
+    Regime("8x8-d4", size=8, n_demos=4, n_tasks=10, hessians=("exact", "covariance")),
 )
 
 
