@@ -274,3 +274,47 @@ def test_sample_demos_roundtrip(small):
         sample_demos(mdp, pi, 2, 3, 0, start=6)
     with pytest.raises(ValueError, match="length must be an integer >= 1; got 0"):
         sample_demos(mdp, pi, 2, 0, 0)
+
+
+def test_one_sampler_serves_demos_trajectories_and_domains(small):
+    from elirl_ros.domains.common import sample_trajectories as domain_sampler
+    P, F = small
+    S, A, _ = P.shape
+    mdp = TabularMDP(P, F, discount=0.9)
+    pi = np.random.default_rng(1).dirichlet(np.ones(A), size=S)
+    for start in (None, 3, np.array([5, 0, 2, 2]), np.full(S, 1 / S)):
+        demos = sample_demos(mdp, pi, 4, 6, 9, start=start)
+        # the same draws from the transitions alone (sparse rows) and the domain API
+        again = sample_demos(mdp.P, pi, 4, 6, np.random.default_rng(9), start=start)
+        dom = domain_sampler(P, pi, 4, 6, 9, start=start)
+        # with the final states: one more draw at the very end, nothing else changes
+        states, actions = sample_trajectories(mdp, pi, 4, 6, 9, start=start)
+        assert states.shape == (4, 7) and actions.shape == (4, 6)
+        for i, (s, a) in enumerate(demos):
+            assert s.dtype == a.dtype == np.int64 and s.shape == a.shape == (6,)
+            for other in (again[i], dom[i], (states[i, :-1], actions[i])):
+                np.testing.assert_array_equal(other[0], s)
+                np.testing.assert_array_equal(other[1], a)
+        if start is not None and np.ndim(start) == 0:
+            assert np.all(states[:, 0] == start)
+        elif start is not None and start.dtype.kind == 'i':
+            np.testing.assert_array_equal(states[:, 0], start)
+    assert sample_demos(mdp, pi, 0, 3, 0) == []
+    states, actions = sample_trajectories(mdp, pi, 3, 0, 0, start=1)
+    assert states.tolist() == [[1], [1], [1]] and actions.shape == (3, 0)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(n_demos=-1), "n_demos must be an integer >= 0; got -1"),
+    (dict(pi=np.full((6, 3), 0.5)), "rows summing to 1"),
+    (dict(pi=np.full((3, 6), 1 / 6)), r"pi must have shape \(S, A\) = \(6, 3\)"),
+    (dict(start=np.array([0, 6])), "integer start must be n=2 states in"),
+    (dict(mdp=np.zeros((18, 6))), "mdp must be a TabularMDP or a sparse matrix"),
+])
+def test_sample_demos_errors(small, kwargs, match):
+    P, F = small
+    args = dict(mdp=TabularMDP(P, F, discount=0.9), pi=np.full((6, 3), 1 / 3), n_demos=2,
+                length=3, rng=0)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        sample_demos(**args)

@@ -449,77 +449,77 @@ def policy_transition(mdp: TabularMDP, pi: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((data, indices, indptr), shape=(S, S))
 
 
-class _RowSampler:
-    """Vectorised sampling of next states from the CSR rows of ``P``."""
-
-    def __init__(self, P: sp.csr_matrix):
-        self._indptr = P.indptr
-        self._indices = P.indices
-        self._cum = np.cumsum(P.data)
-        self._start = np.concatenate(([0.0], self._cum))[P.indptr[:-1]]
-        self._total = self._cum[P.indptr[1:] - 1] - self._start
-
-    def sample(self, rows: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        target = self._start[rows] + rng.random(rows.shape[0]) * self._total[rows]
-        k = np.searchsorted(self._cum, target, side="right")
-        k = np.clip(k, self._indptr[rows], self._indptr[rows + 1] - 1)
-        return self._indices[k]
-
-
-def _sample_actions(pi_t: np.ndarray, states: np.ndarray,
-                    rng: np.random.Generator) -> np.ndarray:
-    cum = np.cumsum(pi_t[states], axis=1)
-    u = rng.random(states.shape[0]) * cum[:, -1]
-    a = (cum < u[:, None]).sum(axis=1)
-    return np.minimum(a, pi_t.shape[1] - 1)
+def _padded_rows(P: sp.csr_matrix):
+    """Pad CSR rows to equal length: (cols, cdf) of shape (S*A, K)."""
+    counts = np.diff(P.indptr)
+    K = max(int(counts.max()), 1)
+    n_rows = P.shape[0]
+    slot = np.arange(P.nnz) - np.repeat(P.indptr[:-1], counts)
+    row_of = np.repeat(np.arange(n_rows), counts)
+    cols = np.zeros((n_rows, K), dtype=np.int64)
+    probs = np.zeros((n_rows, K))
+    cols[row_of, slot] = P.indices
+    probs[row_of, slot] = P.data
+    # pad a row with its last column so an index past the mass stays valid
+    last = np.take_along_axis(cols, np.maximum(counts - 1, 0)[:, None], axis=1)
+    cols = np.where(np.arange(K)[None, :] < counts[:, None], cols, last)
+    cdf = np.cumsum(probs, axis=1)
+    return cols, cdf
 
 
-def sample_trajectories(mdp: TabularMDP, pi: np.ndarray, n_trajectories: int,
-                        length: int, rng, start=None) -> Tuple[np.ndarray, np.ndarray]:
+def _inverse_cdf(cdf: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Index k with cdf[k-1] <= u * total < cdf[k], row-wise (vectorised)."""
+    total = cdf[:, -1]
+    k = (u[:, None] * total[:, None] >= cdf).sum(axis=1)
+    return np.minimum(k, cdf.shape[1] - 1)
+
+
+def _check_count(value, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}; got {value!r}")
+    return int(value)
+
+
+def _rollout(mdp, pi, n: int, length: int, rng, start, final_state: bool):
     """
-    Roll out a (soft) policy, all trajectories at once.
+    Roll out ``n`` trajectories of ``length`` actions together (the one sampler).
 
-    Parameters
-    ----------
-    mdp : TabularMDP
-        The MDP to roll out in.
-    pi : ndarray of shape (S, A) (stationary) or (H, S, A) (time-indexed;
-        ``pi[t]`` acts at time t, requires ``length <= H``)
-    n_trajectories : int
-        Number of trajectories (>= 1).
-    length : int
-        Number of steps ``T`` (actions) per trajectory.
-    rng : numpy.random.Generator or int seed
-        Source of randomness.
-    start : None, int, or ndarray of shape (S,)
-        Start state distribution (uniform if None) or a fixed start state.
+    ``mdp`` is a :class:`TabularMDP` or a sparse matrix of shape (S*A, S); ``n``
+    and ``length`` are already checked. Draw order (fixed: the domain generators'
+    output, and so the committed sample bags, depend on it): the start states
+    (``integers`` if uniform, one ``random(n)`` if a distribution, none if
+    given), then per step ``t`` one ``random(n)`` for the actions and, unless
+    ``t`` is the last step and ``final_state`` is False, one ``random(n)`` for
+    the next states. Actions and next states are drawn by inverse CDF over
+    ``pi[s]`` and over the sparse row ``P[s * A + a]``.
 
-    Returns
-    -------
-    states : ndarray of shape (n_trajectories, T + 1), int64
-        ``states[:, t]`` for t = 0..T (the last is the state reached).
-    actions : ndarray of shape (n_trajectories, T), int64
-
+    Returns ``states`` of shape (n, T + 1) if ``final_state`` else (n, T) and
+    ``actions`` of shape (n, T), int64.
     """
     rng = np.random.default_rng(rng)
-    S, A = mdp.n_states, mdp.n_actions
-    n = _check_positive_int(n_trajectories, "n_trajectories")
-    if isinstance(length, bool) or not isinstance(length, numbers.Integral) or length < 0:
-        raise ValueError(f"length must be an integer >= 0; got {length!r}")
-    pi = np.asarray(pi, dtype=np.float64)
-    if pi.shape == (S, A):
-        def pi_at(t):
-            return pi
-    elif pi.ndim == 3 and pi.shape[1:] == (S, A):
-        if length > pi.shape[0]:
-            raise ValueError(
-                f"length {length} exceeds the policy's horizon {pi.shape[0]}")
-
-        def pi_at(t):
-            return pi[t]
+    if isinstance(mdp, TabularMDP):
+        P = mdp.P
+    elif sp.issparse(mdp) and mdp.ndim == 2:
+        P = sp.csr_matrix(mdp)
     else:
         raise ValueError(
-            f"pi must have shape ({S}, {A}) or (H, {S}, {A}); got {pi.shape}")
+            f"mdp must be a TabularMDP or a sparse matrix of shape (S*A, S); got "
+            f"{type(mdp).__name__}")
+    n_rows, S = P.shape
+    pi = np.asarray(pi, dtype=np.float64)
+    A = pi.shape[-1] if pi.ndim in (2, 3) else 0
+    if isinstance(mdp, TabularMDP):
+        A = mdp.n_actions
+    shape_ok = pi.ndim in (2, 3) and pi.shape[-2:] == (S, A) and n_rows == S * A
+    if not shape_ok:
+        raise ValueError(
+            f"pi must have shape (S, A) = ({S}, {n_rows // max(S, 1)}) or (H, S, A) to "
+            f"match P of shape {P.shape}; got shape {pi.shape}")
+    if pi.ndim == 3 and length > pi.shape[0]:
+        raise ValueError(f"length {length} exceeds the policy's horizon {pi.shape[0]}")
+    if np.any(pi < 0) or not np.allclose(pi.sum(axis=-1), 1.0, atol=1e-8):
+        raise ValueError("pi must be non-negative with rows summing to 1")
+
     if start is None:
         s = rng.integers(0, S, size=n)
     elif isinstance(start, numbers.Integral) and not isinstance(start, bool):
@@ -527,22 +527,80 @@ def sample_trajectories(mdp: TabularMDP, pi: np.ndarray, n_trajectories: int,
             raise ValueError(f"start state must lie in [0, {S}); got {start}")
         s = np.full(n, int(start), dtype=np.int64)
     else:
-        p0 = np.asarray(start, dtype=np.float64)
-        if p0.shape != (S,) or np.any(p0 < 0) or abs(p0.sum() - 1) > 1e-8:
-            raise ValueError(
-                f"start must be a state index or a distribution of shape ({S},); "
-                f"got {start!r}")
-        s = rng.choice(S, size=n, p=p0 / p0.sum())
-    sampler = _RowSampler(mdp.P)
-    states = np.empty((n, length + 1), dtype=np.int64)
+        start = np.asarray(start)
+        if np.issubdtype(start.dtype, np.integer):
+            if start.shape != (n,) or start.min(initial=0) < 0 or start.max(initial=0) >= S:
+                raise ValueError(
+                    f"integer start must be n={n} states in [0, {S}); got shape "
+                    f"{start.shape}")
+            s = start.astype(np.int64)
+        else:
+            start = start.astype(np.float64)
+            if start.shape != (S,) or np.any(start < 0) or not abs(start.sum() - 1) <= 1e-8:
+                raise ValueError(
+                    f"start must be a state index or a distribution of shape ({S},) "
+                    f"(or n integer start states); a start distribution must be "
+                    f"non-negative and sum to 1; got shape {start.shape}")
+            s = _inverse_cdf(np.broadcast_to(np.cumsum(start), (n, S)), rng.random(n))
+
+    cols, cdf = _padded_rows(P)
+    pi_cdf = np.cumsum(pi, axis=-1)
+    states = np.empty((n, length + 1 if final_state else length), dtype=np.int64)
     actions = np.empty((n, length), dtype=np.int64)
-    states[:, 0] = s
+    if final_state:
+        states[:, 0] = s
     for t in range(length):
-        a = _sample_actions(pi_at(t), s, rng)
-        s = sampler.sample(s * A + a, rng)
+        a = _inverse_cdf((pi_cdf if pi.ndim == 2 else pi_cdf[t])[s], rng.random(n))
+        if not final_state:
+            states[:, t] = s
         actions[:, t] = a
-        states[:, t + 1] = s
+        if final_state or t + 1 < length:
+            row = s * A + a
+            k = _inverse_cdf(cdf[row], rng.random(n))
+            s = cols[row, k]
+            if final_state:
+                states[:, t + 1] = s
     return states, actions
+
+
+def sample_trajectories(mdp: TabularMDP, pi: np.ndarray, n_trajectories: int,
+                        length: int, rng, start=None) -> Tuple[np.ndarray, np.ndarray]:
+    """
+    Roll out a (soft) policy, all trajectories at once, with the final states.
+
+    Parameters
+    ----------
+    mdp : TabularMDP or sparse matrix of shape (S*A, S)
+        The MDP (or its transitions, row ``s*A + a`` is ``P(.|s, a)``) to roll out in.
+    pi : ndarray of shape (S, A) (stationary) or (H, S, A) (time-indexed;
+        ``pi[t]`` acts at time t, requires ``length <= H``)
+        Rows non-negative, summing to 1.
+    n_trajectories : int
+        Number of trajectories (>= 0).
+    length : int
+        Number of steps ``T`` (actions) per trajectory (>= 0).
+    rng : numpy.random.Generator or int seed
+        Source of randomness.
+    start : None, int, ndarray of shape (n_trajectories,) int, or ndarray of shape (S,)
+        ``None``: uniform random start states; an int: that start state for all;
+        an integer array: the start state of each trajectory; a float array of
+        shape (S,): a start distribution.
+
+    Returns
+    -------
+    states : ndarray of shape (n_trajectories, T + 1), int64
+        ``states[:, t]`` for t = 0..T (the last is the state reached).
+    actions : ndarray of shape (n_trajectories, T), int64
+
+    Raises
+    ------
+    ValueError
+        On a bad count, length, policy shape or rows, horizon or start.
+
+    """
+    n = _check_count(n_trajectories, "n_trajectories", 0)
+    length = _check_count(length, "length", 0)
+    return _rollout(mdp, pi, n, length, rng, start, final_state=True)
 
 
 def sample_demos(mdp: TabularMDP, pi: np.ndarray, n_demos: int, length: int,
@@ -550,11 +608,13 @@ def sample_demos(mdp: TabularMDP, pi: np.ndarray, n_demos: int, length: int,
     """
     Sample demonstrations from a policy (e.g. ``maxent.soft_policy``).
 
-    Same parameters as :func:`sample_trajectories`; returns a list of
-    ``n_demos`` ``(states, actions)`` pairs, each of shape (length,), ready for
-    :func:`validate_demos` and the learners (the final state is dropped).
+    Same parameters as :func:`sample_trajectories` (``n_demos >= 0``,
+    ``length >= 1``); returns a list of ``n_demos`` ``(states, actions)`` pairs
+    of int64 arrays, each of shape (length,), ready for :func:`validate_demos`
+    and the learners: ``actions[t]`` is taken in ``states[t]``. The state
+    reached after the last action is not drawn.
     """
-    if isinstance(length, bool) or not isinstance(length, numbers.Integral) or length < 1:
-        raise ValueError(f"length must be an integer >= 1; got {length!r}")
-    states, actions = sample_trajectories(mdp, pi, n_demos, length, rng, start)
-    return [(states[i, :-1].copy(), actions[i].copy()) for i in range(states.shape[0])]
+    n = _check_count(n_demos, "n_demos", 0)
+    length = _check_count(length, "length", 1)
+    states, actions = _rollout(mdp, pi, n, length, rng, start, final_state=False)
+    return [(states[i], actions[i]) for i in range(n)]

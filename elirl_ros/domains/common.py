@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from elirl_ros.core.mdp import TabularMDP
+from elirl_ros.core.mdp import TabularMDP, sample_demos
 
 __all__ = [
     "Task",
@@ -192,36 +192,13 @@ def slip_transitions(successors: np.ndarray, p_intended: float = 0.7) -> sp.csr_
     return P
 
 
-def _padded_rows(P: sp.csr_matrix):
-    """Pad CSR rows to equal length: (cols, cdf) of shape (S*A, K)."""
-    counts = np.diff(P.indptr)
-    K = max(int(counts.max()), 1)
-    n_rows = P.shape[0]
-    slot = np.arange(P.nnz) - np.repeat(P.indptr[:-1], counts)
-    row_of = np.repeat(np.arange(n_rows), counts)
-    cols = np.zeros((n_rows, K), dtype=np.int64)
-    probs = np.zeros((n_rows, K))
-    cols[row_of, slot] = P.indices
-    probs[row_of, slot] = P.data
-    # pad a row with its last column so an index past the mass stays valid
-    last = np.take_along_axis(cols, np.maximum(counts - 1, 0)[:, None], axis=1)
-    cols = np.where(np.arange(K)[None, :] < counts[:, None], cols, last)
-    cdf = np.cumsum(probs, axis=1)
-    return cols, cdf
-
-
-def _inverse_cdf(cdf: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Index k with cdf[k-1] <= u * total < cdf[k], row-wise (vectorised)."""
-    total = cdf[:, -1]
-    k = (u[:, None] * total[:, None] >= cdf).sum(axis=1)
-    return np.minimum(k, cdf.shape[1] - 1)
-
-
 def sample_trajectories(mdp, pi, n: int, length: int, rng, start=None):
     """
     Sample ``n`` trajectories of ``length`` steps from policy ``pi``.
 
-    All trajectories advance together (vectorised over n): actions are drawn by
+    A thin wrapper of :func:`elirl_ros.core.mdp.sample_demos` (the one
+    vectorised sampler; its draw order is fixed) that also takes dense or
+    sparse transitions: all trajectories advance together, actions are drawn by
     inverse CDF over ``pi[s]``, next states by inverse CDF over the sparse row
     ``P[s * A + a]``.
 
@@ -229,18 +206,18 @@ def sample_trajectories(mdp, pi, n: int, length: int, rng, start=None):
     ----------
     mdp : TabularMDP, ndarray of shape (S, A, S) or sparse matrix of shape (S*A, S)
         The dynamics.
-    pi : ndarray of shape (S, A)
-        Stochastic policy, rows sum to 1.
+    pi : ndarray of shape (S, A) or (H, S, A)
+        Stochastic policy (time-indexed: ``pi[t]`` acts at time t), rows sum to 1.
     n : int
         Number of trajectories (>= 0).
     length : int
         Steps per trajectory, T >= 1.
     rng : np.random.Generator or int
         Source of randomness (an int seeds a new generator).
-    start : None, ndarray of shape (S,) float, or ndarray of shape (n,) int
-        ``None``: uniform random start states. A float array of shape (S,): a start
-        distribution. An integer array of shape (n,): the start state of each
-        trajectory.
+    start : None, int, ndarray of shape (S,) float, or ndarray of shape (n,) int
+        ``None``: uniform random start states. An int: that start state for all.
+        A float array of shape (S,): a start distribution. An integer array of
+        shape (n,): the start state of each trajectory.
 
     Returns
     -------
@@ -248,51 +225,8 @@ def sample_trajectories(mdp, pi, n: int, length: int, rng, start=None):
         ``(states, actions)`` int64 pairs; ``actions[t]`` is taken in ``states[t]``.
 
     """
-    rng = np.random.default_rng(rng)
-    P = transition_csr(mdp)
-    pi = np.asarray(pi, dtype=float)
-    n_rows, S = P.shape
-    if pi.ndim != 2 or pi.shape[0] != S or n_rows != S * pi.shape[1]:
-        raise ValueError(
-            f"pi must have shape (S, A) = ({S}, {n_rows // max(S, 1)}) to match P of "
-            f"shape {P.shape}; got shape {pi.shape}")
-    A = pi.shape[1]
-    if np.any(pi < 0) or not np.allclose(pi.sum(axis=1), 1.0, atol=1e-8):
-        raise ValueError("pi must be non-negative with rows summing to 1")
     if isinstance(n, bool) or int(n) != n or n < 0:
         raise ValueError(f"n must be a non-negative integer; got n={n!r}")
     if isinstance(length, bool) or int(length) != length or length < 1:
         raise ValueError(f"length must be a positive integer; got length={length!r}")
-    n, length = int(n), int(length)
-
-    if start is None:
-        s = rng.integers(0, S, size=n)
-    else:
-        start = np.asarray(start)
-        if np.issubdtype(start.dtype, np.integer):
-            if start.shape != (n,) or start.min(initial=0) < 0 or start.max(initial=0) >= S:
-                raise ValueError(
-                    f"integer start must be n={n} states in [0, {S}); got shape "
-                    f"{start.shape}")
-            s = start.astype(np.int64)
-        else:
-            if start.shape != (S,) or np.any(start < 0) or \
-                    not np.isclose(start.sum(), 1.0):
-                raise ValueError(
-                    f"start distribution must be non-negative of shape ({S},) summing "
-                    f"to 1; got shape {start.shape}")
-            s = _inverse_cdf(np.broadcast_to(np.cumsum(start), (n, S)), rng.random(n))
-
-    cols, cdf = _padded_rows(P)
-    pi_cdf = np.cumsum(pi, axis=1)
-    states = np.empty((n, length), dtype=np.int64)
-    actions = np.empty((n, length), dtype=np.int64)
-    for t in range(length):
-        a = _inverse_cdf(pi_cdf[s], rng.random(n))
-        states[:, t] = s
-        actions[:, t] = a
-        if t + 1 < length:
-            row = s * A + a
-            k = _inverse_cdf(cdf[row], rng.random(n))
-            s = cols[row, k]
-    return [(states[i], actions[i]) for i in range(n)]
+    return sample_demos(transition_csr(mdp), pi, int(n), int(length), rng, start)
