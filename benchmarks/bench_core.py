@@ -446,8 +446,8 @@ def render(results, args, command):
     add("OPENBLAS_NUM_THREADS=OMP_NUM_THREADS=MKL_NUM_THREADS=1 set by the script before "
         f"importing numpy; every cell is the median of {args.repeats} runs, wall-clock time "
         "with the process CPU time in brackets (they differ when other processes share "
-        "the cores); the growth column uses CPU times; targets are judged on wall-clock "
-        "time. Each size runs in its own worker process; raw times with --json.")
+        "the cores); the growth column and the ratios use CPU times; targets are judged "
+        "on both. Each size runs in its own worker process; raw times with --json.")
     loads = ", ".join(f"{r['n']}×{r['n']}: {r['loadavg'][0]:.2f} → {r['loadavg'][1]:.2f}"
                       for r in results if "loadavg" in r)
     if loads:
