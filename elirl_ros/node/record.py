@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import signal
 import sys
 import time
@@ -52,6 +51,7 @@ from typing import Dict, List, Optional, Sequence
 
 from elirl_ros.bag.mcap_io import BagWriter, QosProfile
 from elirl_ros.node import qos as _qos
+from elirl_ros.node._cli import counts_text, event_printer
 
 __all__ = ['DEFAULT_TOPICS', 'Recorder', 'message_class', 'adapted_qos', 'main']
 
@@ -293,11 +293,7 @@ def main(argv=None):
     argv = sys.argv if argv is None else argv
     args = _parse(rclpy.utilities.remove_ros_args(argv)[1:])
 
-    def say(event, text, **fields):
-        if args.json:
-            print(json.dumps({'event': event, **fields}), flush=True)
-        elif text:
-            print(text, flush=True)
+    say = event_printer(args.json)
 
     try:
         writer = BagWriter(args.out, compression=args.compression)
@@ -340,9 +336,9 @@ def main(argv=None):
             executor.spin_once(timeout_sec=0.05)
         recorder.close()
         counts = {t: n for t, n in recorder.counts.items()}
-        lines = [f'recorded {recorder.total} messages to {args.out} (stopped: {reason})']
-        lines += [f'  {t:40} {n:6d}' for t, n in counts.items()]
-        say('done', '\n'.join(lines), path=args.out, counts=counts, messages=recorder.total,
+        text = counts_text(f'recorded {recorder.total} messages to {args.out} '
+                           f'(stopped: {reason})', counts)
+        say('done', text, path=args.out, counts=counts, messages=recorder.total,
             reason=reason)
         return 0
     finally:

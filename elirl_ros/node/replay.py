@@ -71,13 +71,13 @@ learner may then coalesce demonstrations and theta may differ from offline).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from elirl_ros.bag.mcap_io import BagReader, QosProfile
 from elirl_ros.node import qos as _qos
+from elirl_ros.node._cli import counts_text, event_printer
 
 __all__ = ['OUTPUT_TYPES', 'Replayer', 'ReplayError', 'replay_qos', 'main']
 
@@ -538,11 +538,7 @@ def main(argv=None):
     argv = sys.argv if argv is None else argv
     args = _parse(rclpy.utilities.remove_ros_args(argv)[1:])
 
-    def say(event, text, **fields):
-        if args.json:
-            print(json.dumps({'event': event, **fields}), flush=True)
-        elif text:
-            print(text, flush=True)
+    say = event_printer(args.json)
 
     rclpy.init(args=argv)
     node = rclpy.create_node('elirl_replay')
@@ -565,9 +561,7 @@ def main(argv=None):
             late = (f', {replayer.reward_timeouts} timed out' if replayer.reward_timeouts
                     else '')
             head += f' ({replayer.rewards_waited} rewards waited for{late})'
-        lines = [head]
-        lines += [f'  {t:40} {n:6d}' for t, n in counts.items()]
-        say('done', '\n'.join(lines), counts=counts, messages=total, seconds=elapsed,
+        say('done', counts_text(head, counts), counts=counts, messages=total, seconds=elapsed,
             rewards_waited=replayer.rewards_waited, reward_timeouts=replayer.reward_timeouts)
         return 0
     except (ValueError, BagError, ReplayError) as exc:
