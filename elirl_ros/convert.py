@@ -72,6 +72,15 @@ def demo_from_msg(msg: Any) -> DemoRecord:
         stamp_ns=_header_ns(msg))
 
 
+def _set_stamp(msg: Any, stamp_ns: int) -> Any:
+    """Set ``msg.header.stamp`` from ``stamp_ns`` when both exist; return ``msg``."""
+    if stamp_ns and getattr(msg, 'header', None) is not None:
+        st = ns_to_stamp(stamp_ns)
+        msg.header.stamp.sec = st['sec']
+        msg.header.stamp.nanosec = st['nanosec']
+    return msg
+
+
 def fill_task_reward(msg: Any, reward, stamp_ns: int = 0) -> Any:
     """
     Copy a :class:`TaskReward` / :class:`TaskUpdate` into a TaskReward message.
@@ -92,11 +101,7 @@ def fill_task_reward(msg: Any, reward, stamp_ns: int = 0) -> Any:
     msg.version = int(reward.version)
     msg.converged = bool(reward.converged)
     msg.nll = float(reward.nll)
-    if stamp_ns and getattr(msg, 'header', None) is not None:
-        st = ns_to_stamp(stamp_ns)
-        msg.header.stamp.sec = st['sec']
-        msg.header.stamp.nanosec = st['nanosec']
-    return msg
+    return _set_stamp(msg, stamp_ns)
 
 
 def fill_knowledge_base(msg: Any, kb: KnowledgeBaseState, stamp_ns: int = 0) -> Any:
@@ -115,11 +120,7 @@ def fill_knowledge_base(msg: Any, kb: KnowledgeBaseState, stamp_ns: int = 0) -> 
     msg.codes = [float(x) for x in np.ascontiguousarray(kb.codes).reshape(-1)]
     msg.num_tasks_trained = int(kb.n_tasks_trained)
     msg.version = int(kb.version)
-    if stamp_ns and getattr(msg, 'header', None) is not None:
-        st = ns_to_stamp(stamp_ns)
-        msg.header.stamp.sec = st['sec']
-        msg.header.stamp.nanosec = st['nanosec']
-    return msg
+    return _set_stamp(msg, stamp_ns)
 
 
 def task_spec_to_dict(spec: TaskSpec, stamp_ns: int = 0, frame_id: str = '') -> Dict[str, Any]:

@@ -44,13 +44,13 @@ import io
 import json
 import math
 import numbers
-import os
-import tempfile
 from collections import OrderedDict, Counter
 from pathlib import Path
 from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
+
+from elirl_ros.core.io import atomic_write
 
 __all__ = [
     'KIND_DISCRETE', 'KIND_CONTINUOUS', 'EngineConfig', 'TaskSpec', 'DemoRecord',
@@ -1015,26 +1015,6 @@ def _sha256_file(path: Path) -> str:
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    """Write via a temp file in the same directory, fsync, os.replace, fsync dir."""
+    """Write ``data`` atomically (:func:`elirl_ros.core.io.atomic_write`)."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
-    try:
-        with os.fdopen(fd, 'wb') as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    try:
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
+    atomic_write(path, lambda f: f.write(data), prefix=f'.{path.name}.', suffix='.tmp')

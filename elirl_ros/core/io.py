@@ -27,7 +27,7 @@ import zipfile
 
 import numpy as np
 
-__all__ = ["StateFileError", "write_checked_npz", "read_checked_npz"]
+__all__ = ["StateFileError", "write_checked_npz", "read_checked_npz", "atomic_write"]
 
 _HEADER = "__header__"
 _DIGEST = "__sha256__"
@@ -84,11 +84,34 @@ def write_checked_npz(path, header, arrays):
     members = dict(arrays)
     members[_HEADER] = np.frombuffer(header_bytes, dtype=np.uint8)
     members[_DIGEST] = np.frombuffer(digest.encode("ascii"), dtype=np.uint8)
+    atomic_write(path, lambda fh: np.savez(fh, **members), prefix=".tmp-", suffix=".npz")
+
+
+def atomic_write(path, write, *, prefix=".tmp-", suffix=".tmp"):
+    """
+    Write a file atomically: ``write(fh)`` fills a temporary file, then it replaces ``path``.
+
+    The temporary file is created in the target's directory (named
+    ``prefix + random + suffix``), flushed and fsynced, moved into place with
+    ``os.replace`` and the directory fsynced, so a crash mid-write leaves the
+    previous file intact; on any error the temporary file is removed.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Target file (replaced if it exists).
+    write : callable
+        Called once with the open binary file object.
+    prefix, suffix : str
+        Name parts of the temporary file.
+
+    """
+    path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=directory)
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=directory)
     try:
         with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **members)
+            write(fh)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
