@@ -173,16 +173,8 @@ def write_task_bag(path, tasks, *, start_ns: int = 1_000_000_000, step_ns: int =
     from elirl_ros.bag.mcap_io import BagWriter, QosProfile
     from elirl_ros.convert import demo_to_dict, task_spec_from_mdp, task_spec_to_dict
     from elirl_ros.engine import DemoRecord
-    order = []
-    if interleave:
-        order += [('task', t, None) for t in tasks]
-        n = max((len(t.demos) for t in tasks), default=0)
-        for i in range(n):
-            order += [('demo', t, t.demos[i]) for t in tasks if i < len(t.demos)]
-    else:
-        for t in tasks:
-            order.append(('task', t, None))
-            order += [('demo', t, d) for d in t.demos]
+    from elirl_ros.bag.generate import message_order
+    order = message_order(tasks, interleave)
     with BagWriter(path) as w:
         w.add_topic('/elirl/tasks', TASK_TYPE, [QosProfile.latched(depth=1000)])
         w.add_topic('/elirl/demonstrations', DEMO_TYPE, [QosProfile(depth=100)])

@@ -51,7 +51,8 @@ from elirl_ros.node import qos as _qos
 
 __all__ = [
     'DOMAINS', 'TASK_TYPE', 'DEMO_TYPE', 'REWARD_TYPE', 'TASK_QOS', 'DEMO_QOS', 'TRUTH_QOS',
-    'make_tasks', 'chain_tasks', 'write_tasks_bag', 'read_true_rewards', 'topic_names', 'main',
+    'make_tasks', 'chain_tasks', 'message_order', 'write_tasks_bag', 'read_true_rewards',
+    'topic_names', 'main',
 ]
 
 TASK_TYPE = 'elirl_msgs/msg/TaskDescription'
@@ -197,6 +198,38 @@ def topic_names(namespace: str = '/') -> Dict[str, str]:
     return {name: f'{prefix}/{name}' for name in ('tasks', 'demonstrations', 'true_rewards')}
 
 
+def message_order(tasks: Sequence, interleave: bool) -> List[tuple]:
+    """
+    Order in which a bag carries the tasks' descriptions and demonstrations.
+
+    Parameters
+    ----------
+    tasks : sequence of elirl_ros.domains.Task
+        The tasks (each with ``demos``).
+    interleave : bool
+        All descriptions first, then the demonstrations round-robin over tasks
+        (``demos[0]`` of every task, then ``demos[1]``, ...); otherwise each
+        task's description followed by its demonstrations.
+
+    Returns
+    -------
+    list of tuple
+        ``('task', task, None)`` and ``('demo', task, (states, actions))`` items.
+
+    """
+    order: List[tuple] = []
+    if interleave:
+        order += [('task', t, None) for t in tasks]
+        n = max((len(t.demos) for t in tasks), default=0)
+        for i in range(n):
+            order += [('demo', t, t.demos[i]) for t in tasks if i < len(t.demos)]
+    else:
+        for t in tasks:
+            order.append(('task', t, None))
+            order += [('demo', t, d) for d in t.demos]
+    return order
+
+
 def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: bool = False,
                     start_ns: int = 1_000_000_000, step_ns: int = 10_000_000,
                     compression: str = 'zstd', true_rewards: bool = True,
@@ -249,16 +282,7 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
     step_ns = _check_int('step_ns', step_ns, 0)
     names = topic_names(namespace)
 
-    order: List[tuple] = []
-    if interleave:
-        order += [('task', t, None) for t in tasks]
-        n = max(len(t.demos) for t in tasks)
-        for i in range(n):
-            order += [('demo', t, t.demos[i]) for t in tasks if i < len(t.demos)]
-    else:
-        for t in tasks:
-            order.append(('task', t, None))
-            order += [('demo', t, d) for d in t.demos]
+    order = message_order(tasks, interleave)
     if true_rewards:
         order += [('truth', t, None) for t in tasks]
 

@@ -138,6 +138,15 @@ def highway_cars(rng, length: int = LENGTH, lanes: int = LANES,
     return occ
 
 
+def _check_occ(occ, speeds):
+    """Validate a car occupancy and a speed count; return ``(occ, length, lanes, speeds)``."""
+    occ = np.asarray(occ, dtype=bool)
+    if occ.ndim != 2:
+        raise ValueError(f"occ must have shape (length, lanes); got shape {occ.shape}")
+    length, lanes = occ.shape
+    return occ, length, lanes, _check_int("speeds", speeds, 1)
+
+
 def highway_successors(occ: np.ndarray, speeds: int = SPEEDS) -> np.ndarray:
     """
     Deterministic move of each action, ndarray of shape (S, 5) (module docstring).
@@ -150,11 +159,7 @@ def highway_successors(occ: np.ndarray, speeds: int = SPEEDS) -> np.ndarray:
         Number of speed levels.
 
     """
-    occ = np.asarray(occ, dtype=bool)
-    if occ.ndim != 2:
-        raise ValueError(f"occ must have shape (length, lanes); got shape {occ.shape}")
-    length, lanes = occ.shape
-    speeds = _check_int("speeds", speeds, 1)
+    occ, length, lanes, speeds = _check_occ(occ, speeds)
     x, lane, v = (a.reshape(-1, 1) for a in np.meshgrid(
         np.arange(length), np.arange(lanes), np.arange(speeds), indexing="ij"))
     # desired lane and speed for each of the 5 actions
@@ -189,11 +194,7 @@ def highway_features(occ: np.ndarray, speeds: int = SPEEDS) -> np.ndarray:
     ndarray of shape (length * lanes * speeds, speeds + lanes + 64 + 1), float64
 
     """
-    occ = np.asarray(occ, dtype=bool)
-    if occ.ndim != 2:
-        raise ValueError(f"occ must have shape (length, lanes); got shape {occ.shape}")
-    length, lanes = occ.shape
-    speeds = _check_int("speeds", speeds, 1)
+    occ, length, lanes, speeds = _check_occ(occ, speeds)
     pos = np.arange(length)
     # front[x, l] / back[x, l]: distance from column x to the nearest car in lane l
     offset = (pos[None, :] - pos[:, None]) % length               # (x, x_car)
