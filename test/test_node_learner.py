@@ -441,18 +441,23 @@ def _bad_inputs(task):
     ]
 
 
+def description_msg(task_id, spec, scale=1.0):
+    """Build a TaskDescription of ``spec`` (an engine TaskSpec), features times ``scale``."""
+    return TaskDescription(task_id=task_id, num_states=spec.num_states,
+                           num_actions=spec.num_actions, feature_dim=spec.feature_dim,
+                           features=[float(x) * scale for x in spec.features],
+                           transition_rows=[int(x) for x in spec.transition_rows],
+                           transition_cols=[int(x) for x in spec.transition_cols],
+                           transition_probs=[float(x) for x in spec.transition_probs],
+                           discount=spec.discount)
+
+
 def test_node_bad_input_rejected_reported_and_harmless(client, sample):
     path, tasks = sample
     task = tasks[0]
     from elirl_ros.convert import task_spec_from_mdp
     spec = task_spec_from_mdp('good', task.mdp)
-    good = TaskDescription(task_id='good', num_states=spec.num_states,
-                           num_actions=spec.num_actions, feature_dim=spec.feature_dim,
-                           features=[float(x) for x in spec.features],
-                           transition_rows=[int(x) for x in spec.transition_rows],
-                           transition_cols=[int(x) for x in spec.transition_cols],
-                           transition_probs=[float(x) for x in spec.transition_probs],
-                           discount=spec.discount)
+    good = description_msg('good', spec)
     with start_learner({'diagnostics_period': 0.2}) as learner:
         client.connect()
         client.send('task', good)
@@ -500,22 +505,13 @@ def test_node_failed_fit_is_an_error_on_diagnostics(client, sample):
     task = tasks[0]
     from elirl_ros.convert import task_spec_from_mdp
     spec = task_spec_from_mdp('x', task.mdp)
-
-    def desc(task_id, scale):
-        return TaskDescription(task_id=task_id, num_states=spec.num_states,
-                               num_actions=spec.num_actions, feature_dim=spec.feature_dim,
-                               features=[float(x) * scale for x in spec.features],
-                               transition_rows=[int(x) for x in spec.transition_rows],
-                               transition_cols=[int(x) for x in spec.transition_cols],
-                               transition_probs=[float(x) for x in spec.transition_probs],
-                               discount=spec.discount)
     states, actions = (list(map(int, x)) for x in task.demos[0])
     with start_learner({'diagnostics_period': 0.2}) as learner:
         client.connect()
-        client.send('task', desc('good', 1.0))
+        client.send('task', description_msg('good', spec))
         client.send('demo', Demonstration(task_id='good', states=states, actions=actions))
         before = client.reward('good')
-        client.send('task', desc('huge', 1e200))
+        client.send('task', description_msg('huge', spec, scale=1e200))
         client.send('demo', Demonstration(task_id='huge', states=states, actions=actions))
 
         def errors():
@@ -546,13 +542,7 @@ def test_node_buffers_demos_of_undescribed_tasks(client, sample):
             client.diag_values()[0]['rejects.buffer_overflow']) == 1)
         resp = client.reward('late')
         assert not resp.found and 'unknown' in resp.message
-        msg = TaskDescription(task_id='late', num_states=spec.num_states,
-                              num_actions=spec.num_actions, feature_dim=spec.feature_dim,
-                              features=[float(x) for x in spec.features],
-                              transition_rows=[int(x) for x in spec.transition_rows],
-                              transition_cols=[int(x) for x in spec.transition_cols],
-                              transition_probs=[float(x) for x in spec.transition_probs],
-                              discount=spec.discount)
+        msg = description_msg('late', spec)
         client.send('task', msg)
         assert client.spin_until(lambda: 'late' in client.rewards)
         assert client.rewards['late'].num_demonstrations == 2
