@@ -156,9 +156,8 @@ def chain_tasks(n_tasks: int, n_demos: int = 5, size: int = 4, demo_len: int = 1
         ids ``"chain-{i:03d}"``; ``meta["domain"]`` is "chain".
 
     """
-    from elirl_ros.core.maxent import soft_policy
     from elirl_ros.core.mdp import TabularMDP
-    from elirl_ros.domains.common import Task, sample_trajectories
+    from elirl_ros.domains.common import Task, soft_optimal_demos, task_rngs
 
     n_tasks = _check_int('n_tasks', n_tasks, 1)
     size = _check_int('size', size, 2)
@@ -170,11 +169,9 @@ def chain_tasks(n_tasks: int, n_demos: int = 5, size: int = 4, demo_len: int = 1
     features = np.hstack([np.eye(S), np.ones((S, 1))])
     mdp = TabularMDP(P, features, discount=0.9)
     tasks = []
-    for i, child in enumerate(np.random.SeedSequence(seed).spawn(n_tasks)):
-        rng = np.random.default_rng(child)
+    for i, rng in enumerate(task_rngs(seed, n_tasks)):
         theta = rng.normal(size=S + 1)
-        demos = sample_trajectories(mdp, soft_policy(mdp, theta), n_demos, demo_len, rng) \
-            if n_demos else []
+        demos = soft_optimal_demos(mdp, theta, n_demos, demo_len, rng)
         tasks.append(Task(f'chain-{i:03d}', mdp, theta, demos, {'domain': 'chain', 'size': S}))
     return tasks
 

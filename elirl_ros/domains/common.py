@@ -22,11 +22,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from elirl_ros.core.maxent import soft_policy
 from elirl_ros.core.mdp import TabularMDP, sample_demos
 
 __all__ = [
     "Task",
     "sample_trajectories",
+    "soft_optimal_demos",
+    "task_rngs",
     "slip_transitions",
     "transition_csr",
 ]
@@ -230,3 +233,36 @@ def sample_trajectories(mdp, pi, n: int, length: int, rng, start=None):
     if isinstance(length, bool) or int(length) != length or length < 1:
         raise ValueError(f"length must be a positive integer; got length={length!r}")
     return sample_demos(transition_csr(mdp), pi, int(n), int(length), rng, start)
+
+
+def soft_optimal_demos(mdp: TabularMDP, theta, n_demos: int, length: int, rng) -> list:
+    """
+    Sample demonstrations from the soft-optimal policy of ``theta`` (spec 6.1-6.3).
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+        The task's MDP.
+    theta : ndarray of shape (d,)
+        The true reward weights.
+    n_demos : int
+        Number of demonstrations; 0 draws nothing (and solves nothing).
+    length : int
+        Steps per demonstration.
+    rng : np.random.Generator or int
+        Source of randomness.
+
+    Returns
+    -------
+    list of (ndarray of shape (length,), ndarray of shape (length,))
+        As :func:`sample_trajectories`, uniform random start states.
+
+    """
+    if not n_demos:
+        return []
+    return sample_trajectories(mdp, soft_policy(mdp, theta), n_demos, length, rng)
+
+
+def task_rngs(seed, n_tasks: int) -> list:
+    """Return one generator per task, spawned from ``SeedSequence(seed)`` (in task order)."""
+    return [np.random.default_rng(child) for child in np.random.SeedSequence(seed).spawn(n_tasks)]

@@ -53,9 +53,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from elirl_ros.core.maxent import soft_policy
 from elirl_ros.core.mdp import TabularMDP
-from elirl_ros.domains.common import Task, sample_trajectories, slip_transitions
+from elirl_ros.domains.common import Task, slip_transitions, soft_optimal_demos, task_rngs
 
 __all__ = [
     "ACTIONS",
@@ -298,17 +297,10 @@ def highway_task(task_id: str, rng, *, n_demos: int = 256, demo_len: int = 16,
     features = highway_features(occ, speeds)
     P = slip_transitions(highway_successors(occ, speeds), P_INTENDED)
     mdp = TabularMDP(P, features, discount=DISCOUNT)
-    demos = []
-    if n_demos:
-        pi = soft_policy(mdp, theta)
-        demos = sample_trajectories(mdp, pi, n_demos, demo_len, rng)
+    demos = soft_optimal_demos(mdp, theta, n_demos, demo_len, rng)
     meta = dict(domain="highway", occ=occ, length=length, lanes=lanes, speeds=speeds,
                 n_cars=int(occ.sum()), discount=DISCOUNT, **reward)
     return Task(task_id, mdp, theta, demos, meta)
-
-
-def _task_rngs(seed, n_tasks):
-    return [np.random.default_rng(child) for child in np.random.SeedSequence(seed).spawn(n_tasks)]
 
 
 def highway_tasks(n_tasks: int, n_demos: int = 256, demo_len: int = 16, seed: int = 0,
@@ -327,7 +319,7 @@ def highway_tasks(n_tasks: int, n_demos: int = 256, demo_len: int = 16, seed: in
     """
     n_tasks = _check_int("n_tasks", n_tasks, 0)
     return [highway_task(f"highway-{i:03d}", rng, n_demos=n_demos, demo_len=demo_len, **kwargs)
-            for i, rng in enumerate(_task_rngs(seed, n_tasks))]
+            for i, rng in enumerate(task_rngs(seed, n_tasks))]
 
 
 def highway_transfer_task(task: Task, rng, n_demos: int = 0, demo_len: int = 16) -> Task:
@@ -345,4 +337,4 @@ def highway_transfer_tasks(tasks, seed: int = 1, n_demos: int = 0, demo_len: int
     """:func:`highway_transfer_task` for each task, generators spawned from ``seed``."""
     tasks = list(tasks)
     return [highway_transfer_task(t, rng, n_demos, demo_len)
-            for t, rng in zip(tasks, _task_rngs(seed, len(tasks)))]
+            for t, rng in zip(tasks, task_rngs(seed, len(tasks)))]

@@ -34,9 +34,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from elirl_ros.core.maxent import soft_policy
 from elirl_ros.core.mdp import TabularMDP
-from elirl_ros.domains.common import Task, sample_trajectories, slip_transitions
+from elirl_ros.domains.common import Task, slip_transitions, soft_optimal_demos, task_rngs
 
 __all__ = [
     "DISCOUNT",
@@ -256,18 +255,11 @@ def objectworld_task(task_id: str, rng, *, size: int = 32, n_outer: int = 5,
     P = slip_transitions(grid_successors(size), P_INTENDED)
     mdp = TabularMDP(P, features, discount=DISCOUNT)
     theta = objectworld_theta(weights, size, n_inner)
-    demos = []
-    if n_demos:
-        pi = soft_policy(mdp, theta)
-        demos = sample_trajectories(mdp, pi, n_demos, demo_len, rng)
+    demos = soft_optimal_demos(mdp, theta, n_demos, demo_len, rng)
     meta = dict(domain="objectworld", size=size, n_outer=n_outer, n_inner=n_inner,
                 outer=outer, inner=inner, weights=weights.copy(),
                 reward_delta=REWARD_DELTA, discount=DISCOUNT)
     return Task(task_id, mdp, theta, demos, meta)
-
-
-def _task_rngs(seed, n_tasks):
-    return [np.random.default_rng(child) for child in np.random.SeedSequence(seed).spawn(n_tasks)]
 
 
 def objectworld_tasks(n_tasks: int, size: int = 32, n_outer: int = 5, n_inner: int = 2,
@@ -287,7 +279,7 @@ def objectworld_tasks(n_tasks: int, size: int = 32, n_outer: int = 5, n_inner: i
     n_tasks = _check_int("n_tasks", n_tasks, 0)
     return [objectworld_task(f"objectworld-{i:03d}", rng, size=size, n_outer=n_outer,
                              n_inner=n_inner, n_demos=n_demos, demo_len=demo_len)
-            for i, rng in enumerate(_task_rngs(seed, n_tasks))]
+            for i, rng in enumerate(task_rngs(seed, n_tasks))]
 
 
 def objectworld_transfer_task(task: Task, rng, n_demos: int = 0, demo_len: int = 16) -> Task:
@@ -311,7 +303,7 @@ def objectworld_transfer_tasks(tasks, seed: int = 1, n_demos: int = 0,
     """:func:`objectworld_transfer_task` for each task, generators spawned from ``seed``."""
     tasks = list(tasks)
     return [objectworld_transfer_task(t, rng, n_demos, demo_len)
-            for t, rng in zip(tasks, _task_rngs(seed, len(tasks)))]
+            for t, rng in zip(tasks, task_rngs(seed, len(tasks)))]
 
 
 def small_objectworld_tasks(n_tasks: int = 30, size: int = 8, n_outer: int = 3,
