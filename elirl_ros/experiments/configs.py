@@ -31,7 +31,8 @@ def _objectworld():
         name="objectworld", domain="objectworld", n_tasks=100,
         domain_kwargs=dict(size=32, n_outer=5, n_inner=2, n_demos=32, demo_len=16),
         variants=(Variant("paper", k=5, mu=1.0, lam=1e-2, hessian="exact"),
-                  Variant("paper-cov", k=5, mu=1.0, lam=1e-2, hessian="covariance")),
+                  Variant("paper-cov", k=5, mu=1.0, lam=1e-2, hessian="covariance"),
+                  Variant("paper-sampled", k=5, mu=1.0, lam=1e-2, hessian="sampled")),
         seed=0, n_orderings=3, l2=1e-2, maxent_kwargs=dict(MAXENT),
         cv=dict(grid=CV_GRID, hessians=["exact", "covariance"], n_tasks=20, seed=1000))
 
@@ -53,7 +54,8 @@ def _highway():
         name="highway", domain="highway", n_tasks=100,
         domain_kwargs=dict(n_demos=256, demo_len=16),
         variants=(Variant("paper", k=4, mu=1.0, lam=1e-2, hessian="exact"),
-                  Variant("paper-cov", k=4, mu=1.0, lam=1e-2, hessian="covariance")),
+                  Variant("paper-cov", k=4, mu=1.0, lam=1e-2, hessian="covariance"),
+                  Variant("paper-sampled", k=4, mu=1.0, lam=1e-2, hessian="sampled")),
         seed=0, n_orderings=3, l2=1e-2, maxent_kwargs=dict(MAXENT),
         cv=dict(grid=dict(k=[4, 8], mu=[0.1, 1.0], lam=[1e-2, 1e-1]),
                 hessians=["exact", "covariance"], n_tasks=20, seed=1000))
