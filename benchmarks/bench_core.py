@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Core benchmarks: MaxEnt IRL fit, Hessians, ELIRL update, memory, MCE IRL peer.
+"""
+Core benchmarks: MaxEnt IRL fit, Hessians, ELIRL update, memory, MCE IRL peer.
 
 Measures, on an n×n slip grid (5 actions stay/+y/+x/−y/−x, intended move with
 probability 0.7, each other move 0.075; d random binary "disc" features, the
@@ -82,13 +83,15 @@ TARGET_STATES = 1024
 # ----------------------------------------------------------------------------
 
 def grid_successors(n):
-    """Successor table of the n×n grid.
+    """
+    Successor table of the n×n grid.
 
     Returns
     -------
     succ : ndarray of shape (n*n, 5)
         ``succ[s, m]`` is the cell reached from s by move m (clamped at the
         edges), state ``s = x*n + y``.
+
     """
     s = np.arange(n * n)
     xy = np.stack([s // n, s % n], axis=1)
@@ -97,7 +100,8 @@ def grid_successors(n):
 
 
 def slip_matrix(succ):
-    """Slip dynamics as CSR of shape (S*A, S): row ``s*A + a`` is P(·|s, a).
+    """
+    Slip dynamics as CSR of shape (S*A, S): row ``s*A + a`` is P(·|s, a).
 
     The intended move happens with probability 0.7, each other move with
     (1 − 0.7)/4 = 0.075; coinciding successors (edges) are summed.
@@ -113,13 +117,15 @@ def slip_matrix(succ):
 
 
 def disc_features(n, d, rng):
-    """Random binary features ``1[‖pos(s) − c_j‖ < r_j]`` plus a bias column.
+    """
+    Random binary features ``1[‖pos(s) − c_j‖ < r_j]`` plus a bias column.
 
     Returns
     -------
     features : ndarray of shape (n*n, d)
         d − 1 random discs (centres uniform over cells, radii U[1, n/2)) and
         a constant last column.
+
     """
     s = np.arange(n * n)
     xy = np.stack([s // n, s % n], axis=1).astype(float)
@@ -132,7 +138,7 @@ def disc_features(n, d, rng):
 
 
 def sparse_theta(d, rng, n_active=3):
-    """True reward weights: ``n_active`` disc features with weight 5(3u − 2)."""
+    """Draw true reward weights: ``n_active`` disc features with weight 5(3u − 2)."""
     theta = np.zeros(d)
     idx = rng.choice(d - 1, size=min(n_active, d - 1), replace=False)
     theta[idx] = 5.0 * (3.0 * rng.uniform(size=idx.size) - 2.0)
@@ -140,7 +146,8 @@ def sparse_theta(d, rng, n_active=3):
 
 
 def sample_demos(succ, pi, n_demos, length, rng):
-    """Roll out the stationary policy ``pi`` (S, A) on the slip grid.
+    """
+    Roll out the stationary policy ``pi`` (S, A) on the slip grid.
 
     Returns a list of ``n_demos`` (states, actions) int64 arrays of
     ``length`` steps, uniform random start states.
@@ -167,7 +174,8 @@ def sample_demos(succ, pi, n_demos, length, rng):
 # ----------------------------------------------------------------------------
 
 def make_problem(n, args):
-    """Build one benchmark task.
+    """
+    Build one benchmark task.
 
     Returns
     -------
@@ -175,6 +183,7 @@ def make_problem(n, args):
     features : ndarray of shape (S, d)
     theta_true : ndarray of shape (d,)
     demos : list of (states, actions) int64 arrays of length ``args.demo_len``
+
     """
     from elirl_ros.core.maxent import soft_policy
     from elirl_ros.core.mdp import TabularMDP
@@ -209,7 +218,8 @@ def _record(res, key, wall, cpu):
 
 
 def _timed(res, key, fn, repeats):
-    """Run ``fn`` ``repeats`` times, recording wall and CPU seconds under ``key``.
+    """
+    Run ``fn`` ``repeats`` times, recording wall and CPU seconds under ``key``.
 
     Returns the last result.
     """
@@ -594,7 +604,7 @@ def _cpu_model():
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.strip().split("\n")[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[16, 32, 64],
                    help="grid side lengths n (n×n states); default 16 32 64")
     p.add_argument("--repeats", type=int, default=5, help="runs per measurement (median)")

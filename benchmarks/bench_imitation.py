@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Peer side of the core benchmark: the `imitation` library's MCE IRL passes.
+"""
+Peer side of the core benchmark: the `imitation` library's MCE IRL passes.
 
 Runs under the private interpreter ``benchmarks/.peer_env/bin/python`` (made by
 ``benchmarks/setup_imitation_env.sh``), never under the package's Python, and
@@ -61,7 +62,8 @@ def _versions():
 
 
 def tabular_env(P, features, reward, horizon, initial_state_dist):
-    """Duck-typed stand-in for ``seals.base_envs.TabularModelPOMDP``.
+    """
+    Duck-typed stand-in for ``seals.base_envs.TabularModelPOMDP``.
 
     ``mce_partition_fh`` and ``mce_occupancy_measures`` read exactly these
     attributes (imitation 1.0.1): ``horizon``, ``state_dim``, ``action_dim``,

@@ -1,4 +1,5 @@
-"""Smoke tests for benchmarks/bench_core.py (toy size, ROS-free).
+"""
+Smoke tests for benchmarks/bench_core.py (toy size, ROS-free).
 
 The benchmark is run as a subprocess with ``--quick`` (one 6×6 grid, 1 repeat),
 exactly as a person would run it; timings are never asserted.  The imitation
