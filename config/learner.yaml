@@ -18,7 +18,8 @@ elirl_learner:
     seed: 0                   # ELIRL's generator (L initialisation, column re-draws)
     init_with_first_k: true   # one-hot codes for the first k tasks
     # MaxEnt IRL base learner (spec 3)
-    hessian: exact            # exact | covariance | sampled | identity (spec 3.3)
+    # covariance: ELIRL transfers with it; with exact it does not (results/README.md)
+    hessian: covariance       # exact | covariance | sampled | identity (spec 3.3)
     l2: 0.01                  # L2 prior weight
     tol: 1.0e-09              # relative tolerance (> 0)
     max_iter: 500             # L-BFGS iteration cap

@@ -280,7 +280,13 @@ def main(argv=None):
         client.spin(0.2)
         lines = [ln for ln in out.splitlines() if ln.startswith('replayed')]
         _say('[demo] ' + (lines[0] if lines else f'replay done in {replay_s:.1f} s'))
-        elirl_s = client.fit_seconds(client.first_task_time or t0)
+        # The first task description can reach this client after the learner's first
+        # reward (they come from different publishers, discovered separately); then
+        # the replay's start is the only safe origin.
+        start = client.first_task_time
+        if start is None or (client.updates and start > client.updates[0][0]):
+            start = t0
+        elirl_s = client.fit_seconds(start)
 
         def query():
             thetas, ms, nd = {}, {}, {}
@@ -313,7 +319,7 @@ def main(argv=None):
     _say(f'[demo] live rewards {"==" if same else "!="} offline rewards '
          f'({"bit-identical" if same else "DIFFERENT"}, {len(learned)} tasks)')
     _say('[demo] single-task MaxEnt IRL on the same demonstrations (in-process) ...')
-    base = MaxEntIRL(hessian=params.get('hessian', 'exact'), l2=params.get('l2', 1e-2),
+    base = MaxEntIRL(hessian=params.get('hessian', 'covariance'), l2=params.get('l2', 1e-2),
                      tol=params.get('tol', 1e-9), max_iter=params.get('max_iter', 500))
     maxent, maxent_s, evd = {}, {}, {}
     for t in mdps:

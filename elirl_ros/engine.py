@@ -107,7 +107,10 @@ class EngineConfig:
     init_with_first_k : bool
         One-hot codes for the first k tasks (spec 2, *orig*).
     hessian : {'exact', 'covariance', 'sampled', 'identity'}
-        Base-learner Hessian (spec 3.3).
+        Base-learner Hessian (spec 3.3). Default ``'covariance'``: with the
+        ``exact`` Hessian ELIRL's shared basis does not transfer (its rewards are
+        worse than single-task MaxEnt IRL's on every benchmark we ran), with the
+        closed-form covariance it does; see ``results/README.md``.
     l2, tol, max_iter : float, float, int
         MaxEnt IRL L2 prior weight, relative tolerance, L-BFGS iteration cap.
     vi_tol : float, optional
@@ -129,7 +132,7 @@ class EngineConfig:
     lam: float = 1e-2
     seed: int = 0
     init_with_first_k: bool = True
-    hessian: str = 'exact'
+    hessian: str = 'covariance'
     l2: float = 1e-2
     tol: float = 1e-9
     max_iter: int = 500

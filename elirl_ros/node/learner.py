@@ -118,8 +118,8 @@ PARAMETERS: Dict[str, _Param] = {
     'seed': _Param(0, 'seed of ELIRL generator (L initialisation, column re-draws)',
                    0, 2**31 - 1),
     'init_with_first_k': _Param(True, 'one-hot codes for the first k tasks (spec 2, orig)'),
-    'hessian': _Param('exact', 'base-learner Hessian (spec 3.3): exact, covariance, sampled '
-                               'or identity', check=_hessian,
+    'hessian': _Param('covariance', 'base-learner Hessian (spec 3.3): exact, covariance, '
+                                    'sampled or identity', check=_hessian,
                       constraints='one of exact, covariance, sampled, identity'),
     'l2': _Param(1e-2, 'MaxEnt IRL L2 prior weight', 0.0, 1e9),
     'tol': _Param(1e-9, 'MaxEnt IRL relative tolerance; > 0', 0.0, 1.0, check=_positive),
