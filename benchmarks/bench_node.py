@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""End-to-end benchmark of the learner node: latency and throughput over DDS.
+"""
+End-to-end benchmark of the learner node: latency and throughput over DDS.
 
 Starts the installed ``learner`` executable (a separate process, as in use) in a
 private ROS domain on loopback and talks to it from this process:
@@ -236,7 +237,7 @@ def measure_burst(env, descs, demos):
 
 
 def engine_step_times(descs, demos):
-    """The learning part: the same sequence through an in-process engine."""
+    """Time the learning part: the same sequence through an in-process engine."""
     from elirl_ros.bag import cdr
     from elirl_ros.convert import demo_from_msg, task_spec_from_msg
     from elirl_ros.engine import LearnerEngine
@@ -263,7 +264,8 @@ def _progress(text):
 
 def run_scenario(name, env, descs, latency_demos, burst_demos, info, burst_descs=None,
                  repeats=1):
-    """Measure one scenario ``repeats`` times (fresh learners each time).
+    """
+    Measure one scenario ``repeats`` times (fresh learners each time).
 
     Latency and engine samples are pooled over the repeats; burst times and
     fit counts are kept per repeat (the table shows their medians).

@@ -3,7 +3,7 @@ Linters run as tests (as ament_flake8 / ament_pep257 would) over the whole packa
 
 flake8 uses the project's ``setup.cfg`` (max line length 99); pydocstyle uses
 ament_pep257's "ament" convention: every check except ``AMENT_PEP257_IGNORE``.
-The paths in ``EXCLUDE`` are not linted yet.
+The paths in ``EXCLUDE`` (none at present) are not linted.
 """
 
 import os
@@ -13,20 +13,11 @@ import sys
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-ROOTS = ['elirl_ros', 'test', 'tools', 'setup.py']
+ROOTS = ['elirl_ros', 'test', 'tools', 'benchmarks', 'setup.py']
 
-# EXCLUDE: paths (relative to the repository root) not linted yet, because they
-# were still being written when the lint test was widened to the whole package.
-# Drop an entry once its files are flake8/pep257 clean.
-EXCLUDE = [
-    'elirl_ros/experiments',
-    'elirl_ros/baselines',
-    'benchmarks',
-    'test/test_experiments.py',
-    'test/test_experiments_protocol.py',
-    'test/test_mtmlirl.py',
-    'test/test_benchmarks.py',
-]
+# EXCLUDE: paths (relative to the repository root) that are not linted. Empty:
+# everything in ROOTS is flake8 and pep257 clean.
+EXCLUDE = []
 
 # ament_pep257's default ("ament") convention: all pydocstyle checks but these
 # (ament_pep257.main._ament_ignore; checked against it below when installed).
@@ -57,8 +48,8 @@ def test_lint_scope():
     files = python_files()
     assert 'setup.py' in files and 'test/test_lint.py' in files
     assert 'elirl_ros/core/mdp.py' in files and 'elirl_ros/node/learner.py' in files
-    assert not any(f.startswith(('elirl_ros/experiments/', 'elirl_ros/baselines/'))
-                   for f in files)
+    assert 'elirl_ros/experiments/protocol.py' in files
+    assert 'benchmarks/bench_core.py' in files
 
 
 def test_flake8_clean():
