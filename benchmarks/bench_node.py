@@ -19,8 +19,8 @@ private ROS domain on loopback and talks to it from this process:
   needed (it coalesces what queued while it was busy).
 
 Scenarios: ``chain`` (tiny ring MDP, S = 4, d = 5: the node's overhead) and
-``objectworld`` (``bags/objectworld_sample.mcap``: 16x16 Objectworld, S = 256,
-d = 106, 8 tasks x 4 demonstrations, replayed in bag order).
+``objectworld`` (``bags/objectworld_sample.mcap``: 8x8 Objectworld, S = 64,
+d = 50, 16 tasks x 4 demonstrations, replayed in bag order).
 
 Usage (inside the dev env: ``source tools/env.sh``)::
 
@@ -316,7 +316,7 @@ def machine_notes():
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     p.add_argument('--quick', action='store_true', help='tiny smoke run')
     p.add_argument('--scenarios', nargs='+', default=['chain', 'objectworld'],
                    choices=['chain', 'objectworld'])
@@ -393,7 +393,7 @@ def main(argv=None):
         'what queued during a fit (fits in burst < demos).',
         '* chain: ring MDP S = 4, 2 actions, one-hot + bias features; latency over '
         '10 tasks round-robin, burst over the "tasks" after the slash. objectworld: '
-        '`bags/objectworld_sample.mcap` (16x16, 8 tasks x 4 demos) in bag order.',
+        '`bags/objectworld_sample.mcap` (8x8, 16 tasks x 4 demos) in bag order.',
         '* The machine is shared (2 cores, other jobs running): absolute times vary '
         'run to run (a few 10 % between runs); medians are more stable than p90, and the '
         'overhead estimate is within that noise when fits are slow.',

@@ -175,5 +175,5 @@ def test_bench_node_quick(tmp_path):
     text = out.read_text()
     assert proc.stdout.strip() == text.strip()
     assert '| chain (ring MDP) | 4 | 5 |' in text
-    assert '| objectworld sample bag | 256 | 106 | 2 |' in text
+    assert '| objectworld sample bag | 64 | 50 | 2 |' in text
     assert 'OPENBLAS_NUM_THREADS=1' in text
