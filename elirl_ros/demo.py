@@ -243,6 +243,7 @@ def main(argv=None):
 
     from elirl_ros.bag.generate import read_true_rewards
     from elirl_ros.core.maxent import MaxEntIRL
+    from elirl_ros.engine import EngineConfig
     from elirl_ros.eval.metrics import expected_value_difference
 
     _say(f'[demo] bag {bag}; parameters {params_file}; ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}')
@@ -319,8 +320,10 @@ def main(argv=None):
     _say(f'[demo] live rewards {"==" if same else "!="} offline rewards '
          f'({"bit-identical" if same else "DIFFERENT"}, {len(learned)} tasks)')
     _say('[demo] single-task MaxEnt IRL on the same demonstrations (in-process) ...')
-    base = MaxEntIRL(hessian=params.get('hessian', 'covariance'), l2=params.get('l2', 1e-2),
-                     tol=params.get('tol', 1e-9), max_iter=params.get('max_iter', 500))
+    default = EngineConfig()   # the learner's defaults for what the params file omits
+    base = MaxEntIRL(hessian=params.get('hessian', default.hessian),
+                     l2=params.get('l2', default.l2), tol=params.get('tol', default.tol),
+                     max_iter=params.get('max_iter', default.max_iter))
     maxent, maxent_s, evd = {}, {}, {}
     for t in mdps:
         m0 = time.perf_counter()

@@ -108,29 +108,34 @@ def _hessian(v):
     return None if v in HESSIANS else f'must be one of {list(HESSIANS)}'
 
 
+#: The learning parameters' defaults are EngineConfig's (one source of truth).
+_DEF = EngineConfig()
+
 #: Every parameter: name -> (default, description, range, read_only, check).
 #: Engine parameters keep EngineConfig's names so that the same YAML file also
 #: configures ``python -m elirl_ros.bag learn --config config/learner.yaml``.
 PARAMETERS: Dict[str, _Param] = {
-    'k': _Param(5, 'ELIRL latent dimension: columns of the shared basis L (spec 1)', 1, 10000),
-    'mu': _Param(1.0, 'lasso weight on each task code s_t (spec 1)', 0.0, 1e9),
-    'lam': _Param(1e-2, 'ridge weight on L (spec 1); > 0', 0.0, 1e9, check=_positive),
-    'seed': _Param(0, 'seed of ELIRL generator (L initialisation, column re-draws)',
+    'k': _Param(_DEF.k, 'ELIRL latent dimension: columns of the shared basis L (spec 1)',
+                1, 10000),
+    'mu': _Param(_DEF.mu, 'lasso weight on each task code s_t (spec 1)', 0.0, 1e9),
+    'lam': _Param(_DEF.lam, 'ridge weight on L (spec 1); > 0', 0.0, 1e9, check=_positive),
+    'seed': _Param(_DEF.seed, 'seed of ELIRL generator (L initialisation, column re-draws)',
                    0, 2**31 - 1),
-    'init_with_first_k': _Param(True, 'one-hot codes for the first k tasks (spec 2, orig)'),
-    'hessian': _Param('covariance', 'base-learner Hessian (spec 3.3): exact, covariance, '
+    'init_with_first_k': _Param(_DEF.init_with_first_k,
+                                'one-hot codes for the first k tasks (spec 2, orig)'),
+    'hessian': _Param(_DEF.hessian, 'base-learner Hessian (spec 3.3): exact, covariance, '
                                     'sampled or identity', check=_hessian,
                       constraints='one of exact, covariance, sampled, identity'),
-    'l2': _Param(1e-2, 'MaxEnt IRL L2 prior weight', 0.0, 1e9),
-    'tol': _Param(1e-9, 'MaxEnt IRL relative tolerance; > 0', 0.0, 1.0, check=_positive),
-    'max_iter': _Param(500, 'MaxEnt IRL L-BFGS iteration cap', 1, 10**7),
+    'l2': _Param(_DEF.l2, 'MaxEnt IRL L2 prior weight', 0.0, 1e9),
+    'tol': _Param(_DEF.tol, 'MaxEnt IRL relative tolerance; > 0', 0.0, 1.0, check=_positive),
+    'max_iter': _Param(_DEF.max_iter, 'MaxEnt IRL L-BFGS iteration cap', 1, 10**7),
     'vi_tol': _Param(0.0, 'soft value-iteration tolerance; 0 = the base learner default',
                      0.0, 1.0),
     'n_sampled': _Param(0, "rollouts for hessian='sampled'; 0 = the base learner default",
                         0, 10**7),
-    'warm_start': _Param(True, "start each refit from the task's previous alpha"),
-    'max_buffered_demos': _Param(1000, 'demonstrations held for tasks not described yet '
-                                       '(oldest dropped on overflow)', 0, 10**7),
+    'warm_start': _Param(_DEF.warm_start, "start each refit from the task's previous alpha"),
+    'max_buffered_demos': _Param(_DEF.max_buffered_demos, 'demonstrations held for tasks not '
+                                 'described yet (oldest dropped on overflow)', 0, 10**7),
     'knowledge_base': _Param('', 'directory to persist to and resume from; empty = no '
                                  'persistence'),
     'max_queued_messages': _Param(100000, 'messages waiting for the worker before new ones '
