@@ -79,6 +79,95 @@ def require_ros():
     return rclpy
 
 
+def ros2_command():
+    """
+    Return the path of the real ``ros2`` command line, or None when it is not installed.
+
+    It is a test tool (ros2cli, launch, launch_testing installed into ``.venv`` by
+    ``tools/setup.sh`` when ``../shared/ros2cli`` exists), never a dependency.
+    """
+    import shutil
+
+    exe = shutil.which('ros2')
+    if exe is None:
+        return None
+    try:
+        import ros2cli  # noqa: F401
+    except ImportError:
+        return None
+    return exe
+
+
+def require_ros2():
+    """
+    Skip the calling test unless ROS (see :func:`require_ros`) and the ``ros2`` CLI exist.
+
+    Returns
+    -------
+    str
+        The path of the ``ros2`` executable.
+
+    """
+    import pytest
+
+    require_ros()
+    exe = ros2_command()
+    if exe is None:
+        pytest.skip('the ros2 command line is not installed: tools/setup.sh installs it '
+                    'into .venv when ../shared/ros2cli exists (or set ELIRL_ROS2CLI=DIR)')
+    return exe
+
+
+def run_ros2(*args, timeout=DEFAULT_TIMEOUT, env=None, check=True, cwd=None):
+    """
+    Run ``ros2 ARGS...`` to completion; return the ``subprocess.CompletedProcess``.
+
+    The child gets :func:`ros_env` (the test run's ``ROS_DOMAIN_ID`` and
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) unless ``env`` is given. Graph
+    queries need ``--no-daemon --spin-time N`` from the caller (see the ros2cli
+    README: discovery takes longer than 0.5 s under load).
+
+    Raises
+    ------
+    AssertionError
+        With the command, exit code and output, when ``check`` and it fails.
+
+    """
+    cmd = ['ros2', *map(str, args)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
+                          env=ros_env() if env is None else env, cwd=cwd or REPO_ROOT)
+    if check and proc.returncode != 0:
+        raise AssertionError(f'{cmd!r} exited {proc.returncode}\n--- stdout ---\n'
+                             f'{proc.stdout}\n--- stderr ---\n{proc.stderr}')
+    return proc
+
+
+def ros2_until(predicate, *args, timeout=DEFAULT_TIMEOUT, attempt_timeout=30.0):
+    """
+    Repeat ``ros2 ARGS...`` until ``predicate(completed_process)`` is true; return it.
+
+    For graph queries (``node list``, ``param list``, ``service list``): a fresh
+    ``ros2`` process must discover the graph first, so one run can miss an
+    endpoint under load; this polls the real condition rather than sleeping.
+
+    Raises
+    ------
+    AssertionError
+        If the predicate is still false after ``timeout`` seconds (the last
+        output is in the message).
+
+    """
+    deadline = time.monotonic() + timeout
+    while True:
+        proc = run_ros2(*args, timeout=attempt_timeout, check=False)
+        if predicate(proc):
+            return proc
+        if time.monotonic() >= deadline:
+            raise AssertionError(f'ros2 {" ".join(map(str, args))}: condition not met within '
+                                 f'{timeout} s; last exit {proc.returncode}\n--- stdout ---\n'
+                                 f'{proc.stdout}\n--- stderr ---\n{proc.stderr}')
+
+
 def executable(name):
     """
     Return the installed path of elirl_ros's program ``name`` (``learner``, ``record``, ...).
@@ -143,6 +232,10 @@ class RosProcess:
         The command line.
     name : str, optional
         Used in error messages.
+    group : bool, optional
+        Start the child in its own process group and signal the whole group
+        on :meth:`stop` (for ``ros2 run`` / ``ros2 launch``, whose wrapper does
+        not forward signals to the node).
     env : dict, optional
         Environment; defaults to :func:`ros_env`.
     cwd : str, optional
@@ -150,8 +243,9 @@ class RosProcess:
 
     """
 
-    def __init__(self, cmd, name=None, env=None, cwd=None):
+    def __init__(self, cmd, name=None, env=None, cwd=None, group=False):
         self.cmd = list(cmd)
+        self.group = group        # own process group; stop() signals all of it
         self.name = name or os.path.basename(self.cmd[0])
         self.events = []          # every JSON object line received, in order
         self.text = []            # stdout lines that were not JSON objects
@@ -162,7 +256,7 @@ class RosProcess:
         self.proc = subprocess.Popen(
             self.cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             env=ros_env() if env is None else env, cwd=cwd or REPO_ROOT, text=True,
-            bufsize=1)
+            bufsize=1, start_new_session=group)
         self._threads = [
             threading.Thread(target=self._read_stdout, daemon=True),
             threading.Thread(target=self._read_stderr, daemon=True),
@@ -274,7 +368,10 @@ class RosProcess:
                 if self.proc.poll() is not None:
                     break
                 with contextlib.suppress(ProcessLookupError):
-                    self.proc.send_signal(sig)
+                    if self.group:
+                        os.killpg(self.proc.pid, sig)
+                    else:
+                        self.proc.send_signal(sig)
                 try:
                     self.proc.wait(timeout=timeout / 2)
                 except subprocess.TimeoutExpired:
@@ -301,6 +398,12 @@ def spawn_module(module, *args, name=None, env=None):
     """Run ``python -m module args...`` as a :class:`RosProcess`."""
     return RosProcess([sys.executable, '-m', module, *map(str, args)],
                       name=name or module, env=env)
+
+
+def spawn_ros2(*args, name=None, env=None):
+    """Run ``ros2 ARGS...`` (e.g. ``run elirl_ros learner``) in its own process group."""
+    return RosProcess(['ros2', *map(str, args)], name=name or f'ros2 {args[0]}', env=env,
+                      group=True)
 
 
 def spawn_executable(exe, *args, name=None, env=None):

@@ -6,6 +6,11 @@
 #   3. fixcmake: rewrite the wheels' build-machine Python paths (tools/fix_wheel_cmake.py)
 #   4. build   : colcon build --symlink-install of elirl_msgs (msg_schemas/) and
 #                elirl_ros (.) into install/
+#   5. ros2cli : when ../shared/ros2cli exists (the CI/workspace layout; override
+#                with ELIRL_ROS2CLI=DIR, disable with ELIRL_ROS2CLI=none), install the
+#                real `ros2` command line, launch and launch_testing into .venv with
+#                its install.sh (a test tool only, never a dependency; idempotent,
+#                its own stamp). Without it the tests that need `ros2` skip and say so.
 #
 # Steps 2-3 are skipped when .venv/.elirl-stamp holds the hash of the pins and the
 # interpreter; step 4 when install/.elirl-stamp holds the hash of the message
@@ -120,5 +125,14 @@ else
     rm -f "$ROOT/install/.elirl-stamp"
     step build "colcon build elirl_msgs + elirl_ros into install/" colcon_build
     echo "$build_hash" >"$ROOT/install/.elirl-stamp"
+fi
+ros2cli_dir="${ELIRL_ROS2CLI:-$ROOT/../shared/ros2cli}"
+if [ "$ros2cli_dir" = none ]; then
+    say "ros2cli: skipped (ELIRL_ROS2CLI=none)"
+elif [ -x "$ros2cli_dir/install.sh" ] && [ -d "$ros2cli_dir/src" ]; then
+    step ros2cli "ros2 command line, launch, launch_testing from $ros2cli_dir (test tool)" \
+        bash "$ros2cli_dir/install.sh" "$ROOT" "$ros2cli_dir/src"
+else
+    say "ros2cli: $ros2cli_dir not found; tests that need the ros2 command will skip"
 fi
 say "environment ready in $((SECONDS - T0)) s; use it with: source tools/env.sh"
