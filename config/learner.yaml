@@ -9,7 +9,10 @@
 # README's parameter table) makes the learner exit with status 2 and says why.
 # Live rewards equal offline learning's bit for bit only with the same BLAS threading in
 # both processes: set OPENBLAS_NUM_THREADS (e.g. 1) the same way for each.
-elirl_learner:
+# The key /** applies the values to the learner under any namespace and node name
+# (-r __ns:=/robot1, a launch file's namespace). A key the learner does not declare
+# (a typo such as hesian) is ignored with a WARN naming the closest parameter.
+/**:
   ros__parameters:
     # ELIRL (spec 1, 2)
     k: 5                      # latent dimension: columns of the shared basis L

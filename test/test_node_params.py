@@ -8,7 +8,8 @@ import pytest
 from elirl_ros.engine import EngineConfig
 from elirl_ros.node import qos
 from elirl_ros.node.learner import (ENGINE_PARAMETERS, PARAMETERS, check_parameter,
-                                    engine_config)
+                                    constraint_text, engine_config, params_file_error,
+                                    unknown_parameter_message)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 YAML = os.path.join(ROOT, 'config', 'learner.yaml')
@@ -61,7 +62,8 @@ def test_params_file_is_valid_and_configures_offline_learning_identically():
     yaml = pytest.importorskip('yaml')
     with open(YAML) as f:
         doc = yaml.safe_load(f)
-    params = doc['elirl_learner']['ros__parameters']
+    assert list(doc) == ['/**'], 'the file must apply under any namespace'
+    params = doc['/**']['ros__parameters']
     assert set(params) <= set(PARAMETERS)
     for name, value in params.items():
         assert check_parameter(name, value) is None, (name, value)
@@ -90,3 +92,38 @@ def test_qos_rclpy_profiles_match_bag_profiles():
         a, b = QosProfile.from_rclpy(qos.profile(name)), qos.bag_profile(name)
         for policy in ('history', 'depth', 'reliability', 'durability'):
             assert getattr(a, policy) == getattr(b, policy), (name, policy)
+
+
+def test_descriptors_say_what_is_enforced():
+    assert constraint_text('lam') == 'lam > 0 and lam <= 1e+09'
+    assert constraint_text('tol') == 'tol > 0 and tol <= 1'
+    assert constraint_text('k') == '1 <= k <= 10000'
+    assert constraint_text('hessian') == 'one of exact, covariance, sampled, identity'
+    # every range-checked parameter states its rule, and each rule is what
+    # check_parameter enforces at the boundary
+    for name, p in PARAMETERS.items():
+        if p.lo is not None:
+            assert constraint_text(name), name
+            assert check_parameter(name, p.hi) is None, name
+            assert (check_parameter(name, p.lo) is None) == (p.check is None), name
+
+
+def test_unknown_parameter_names_the_closest_one():
+    msg = unknown_parameter_message('hesian')
+    assert "parameter 'hesian'" in msg and "did you mean 'hessian'?" in msg
+    assert "did you mean 'max_iter'" in unknown_parameter_message('max_iters')
+    far = unknown_parameter_message('zzzqqq')
+    assert 'did you mean' not in far and 'knowledge_base' in far
+
+
+def test_params_file_error(tmp_path):
+    ok = tmp_path / 'p.yaml'
+    ok.write_text('/**:\n  ros__parameters: {k: 3}\n')
+    assert params_file_error(['learner', '--ros-args', '--params-file', str(ok)]) is None
+    missing = str(tmp_path / 'nope.yaml')
+    assert params_file_error(['learner', '--ros-args', '--params-file', missing]) == (
+        f"params file '{missing}' does not exist")
+    assert params_file_error(['learner', '--ros-args', '--params-file']) == (
+        '--params-file needs a file name')
+    # outside --ros-args it is not a ROS argument
+    assert params_file_error(['learner', '--params-file', missing]) is None

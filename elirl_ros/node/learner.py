@@ -104,6 +104,29 @@ def _positive(v):
     return None if v > 0 else 'must be > 0'
 
 
+def _fmt(x):
+    return f'{x:g}' if isinstance(x, float) else str(x)
+
+
+def constraint_text(name: str) -> str:
+    """
+    Return what the node enforces for parameter ``name``, as shown by ``ros2 param describe``.
+
+    The declared ROS range is inclusive; the extra checks (``lam > 0``, the
+    Hessian names) are not expressible as a range, so the descriptor's
+    ``additional_constraints`` states the whole rule, e.g. ``'lam > 0 and lam
+    <= 1e+09'``. Raises ``KeyError`` for an unknown name.
+    """
+    p = PARAMETERS[name]
+    if p.constraints:
+        return p.constraints
+    if p.check is _positive:
+        return f'{name} > 0 and {name} <= {_fmt(p.hi)}'
+    if p.lo is not None:
+        return f'{_fmt(p.lo)} <= {name} <= {_fmt(p.hi)}'
+    return ''
+
+
 def _hessian(v):
     return None if v in HESSIANS else f'must be one of {list(HESSIANS)}'
 
@@ -122,7 +145,8 @@ PARAMETERS: Dict[str, _Param] = {
     'seed': _Param(_DEF.seed, 'seed of ELIRL generator (L initialisation, column re-draws)',
                    0, 2**31 - 1),
     'init_with_first_k': _Param(_DEF.init_with_first_k,
-                                'one-hot codes for the first k tasks (spec 2, orig)'),
+                                'one-hot codes for the first k tasks (spec 2, orig)',
+                                constraints='true or false'),
     'hessian': _Param(_DEF.hessian, 'base-learner Hessian (spec 3.3): exact, covariance, '
                                     'sampled or identity', check=_hessian,
                       constraints='one of exact, covariance, sampled, identity'),
@@ -133,11 +157,13 @@ PARAMETERS: Dict[str, _Param] = {
                      0.0, 1.0),
     'n_sampled': _Param(0, "rollouts for hessian='sampled'; 0 = the base learner default",
                         0, 10**7),
-    'warm_start': _Param(_DEF.warm_start, "start each refit from the task's previous alpha"),
+    'warm_start': _Param(_DEF.warm_start, "start each refit from the task's previous alpha",
+                         constraints='true or false'),
     'max_buffered_demos': _Param(_DEF.max_buffered_demos, 'demonstrations held for tasks not '
                                  'described yet (oldest dropped on overflow)', 0, 10**7),
     'knowledge_base': _Param('', 'directory to persist to and resume from; empty = no '
-                                 'persistence'),
+                                 'persistence',
+                             constraints='a directory path (created if missing), or empty'),
     'max_queued_messages': _Param(100000, 'messages waiting for the worker before new ones '
                                           'are dropped (queue_overflow)', 1, 10**8,
                                   read_only=False),
@@ -177,6 +203,36 @@ def check_parameter(name, value):
         if err:
             return f'parameter {name} {err}; got {name}={value!r}'
     return None
+
+
+def unknown_parameter_message(name: str, node_name: str = NODE_NAME) -> str:
+    """
+    Return the WARN text for an override ``name`` that the node does not declare.
+
+    Names the closest real parameter (:func:`difflib.get_close_matches`), e.g.
+    ``hesian`` -> ``hessian``; without a close one, lists every parameter.
+    """
+    import difflib
+
+    close = difflib.get_close_matches(name, list(PARAMETERS), n=1, cutoff=0.6)
+    hint = (f"did you mean '{close[0]}'?" if close else
+            f'the parameters are: {", ".join(PARAMETERS)}')
+    return (f"parameter '{name}' (from a params file or -p) is not a parameter of "
+            f'{node_name} and is ignored; {hint}')
+
+
+def undeclared_overrides(node: Any) -> list:
+    """
+    Return the names of ``node``'s parameter overrides that it never declared.
+
+    rclpy keeps the overrides of ``--params-file`` / ``-p`` that apply to the
+    node (its name or ``/**``) and ignores undeclared ones silently; the ones
+    rclpy itself declares (``use_sim_time``, ...) and ``qos_overrides.*`` are
+    not reported.
+    """
+    overrides = getattr(node, '_parameter_overrides', None) or {}
+    return [n for n in overrides
+            if not node.has_parameter(n) and not n.startswith('qos_overrides.')]
 
 
 def engine_config(values):
@@ -258,9 +314,13 @@ class LearnerNode:
         self._msg = {'TaskReward': TaskReward, 'KnowledgeBase': KnowledgeBase,
                      'DiagnosticArray': DiagnosticArray}
         self.log = self.node.get_logger()
-        # Validation runs for declarations too: an invalid start-up value raises.
+        # Validation runs for declarations too: an invalid start-up value raises
+        # (and is reported once, by main(), not also as a refused runtime change).
+        self._starting = True
         self.node.add_on_set_parameters_callback(self._on_set_parameters)
         self._declare_parameters()
+        self._starting = False
+        self._warn_undeclared_overrides()
         values = {n: self.node.get_parameter(n).value for n in PARAMETERS}
         self.params = values
         self.engine = LearnerEngine(engine_config(values))
@@ -317,9 +377,11 @@ class LearnerNode:
         types = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
                  float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
         for name, p in PARAMETERS.items():
+            what = p.description + ('; read-only: fixed for a knowledge base' if p.read_only
+                                    else '; settable at runtime')
             desc = ParameterDescriptor(name=name, type=types[type(p.default)],
-                                       description=p.description, read_only=p.read_only,
-                                       additional_constraints=p.constraints)
+                                       description=what, read_only=p.read_only,
+                                       additional_constraints=constraint_text(name))
             if p.lo is not None and isinstance(p.default, float):
                 desc.floating_point_range = [FloatingPointRange(
                     from_value=float(p.lo), to_value=float(p.hi), step=0.0)]
@@ -328,12 +390,18 @@ class LearnerNode:
                                                    step=1)]
             self.node.declare_parameter(name, p.default, desc)
 
+    def _warn_undeclared_overrides(self):
+        """WARN once for each override (params file or ``-p``) that names no parameter."""
+        for name in sorted(undeclared_overrides(self.node)):
+            self.log.warning(unknown_parameter_message(name, self.node.get_name()))
+
     def _on_set_parameters(self, params):
         from rcl_interfaces.msg import SetParametersResult
         for p in params:
             err = check_parameter(p.name, p.value)
             if err:
-                self.log.warning(f'rejected parameter change: {err}')
+                if not self._starting:
+                    self.log.warning(f'rejected parameter change: {err}')
                 return SetParametersResult(successful=False, reason=err)
         for p in params:
             if p.name == 'diagnostics_period' and hasattr(self, '_timer'):
@@ -672,12 +740,21 @@ def main(argv=None):
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
     argv = list(sys.argv if argv is None else argv)
-    args = _parse(rclpy.utilities.remove_ros_args(argv)[1:])
+    err = params_file_error(argv)
+    if err is None:
+        try:
+            ros_free = rclpy.utilities.remove_ros_args(argv)
+        except Exception as exc:   # RCLInvalidROSArgsError (not importable by name)
+            err = ' '.join(str(exc).split(', at /')[0].split())
+    if err is not None:
+        print(f'learner: cannot start: {err}', file=sys.stderr, flush=True)
+        return 2
+    args = _parse(ros_free[1:])
     rclpy.init(args=argv)
     try:
         learner = LearnerNode()
     except (ParameterException, ValueError, KnowledgeBaseError) as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(f'cannot start: {exc}')
+        # one line, once (the parameter callback stays silent during start-up)
         print(f'learner: cannot start: {exc}', file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         return 2
@@ -700,6 +777,29 @@ def main(argv=None):
         learner.destroy()
         rclpy.try_shutdown()
     return status
+
+
+def params_file_error(argv: list) -> Optional[str]:
+    """
+    Return why a ``--params-file`` in the ROS arguments of ``argv`` cannot be read, or None.
+
+    Checked before rclpy parses the arguments, whose own error is a traceback.
+    """
+    in_ros = False
+    for k, a in enumerate(argv):
+        if a == '--ros-args':
+            in_ros = True
+        elif a == '--':
+            in_ros = False
+        elif in_ros and a == '--params-file':
+            if k + 1 >= len(argv):
+                return '--params-file needs a file name'
+            path = argv[k + 1]
+            if not os.path.isfile(path):
+                return f"params file '{path}' does not exist"
+            if not os.access(path, os.R_OK):
+                return f"params file '{path}' is not readable"
+    return None
 
 
 def _smoke(node, executor, timeout):

@@ -1,0 +1,219 @@
+"""
+The learner as a ROS user meets it, through the real ``ros2`` command line.
+
+``ros2`` (ros2cli, from ``../shared/ros2cli``; installed into ``.venv`` by
+``tools/setup.sh``) is a test tool: these tests skip with the reason where it is
+not installed. One learner, started with ``ros2 run`` in the namespace ``/cli``
+with a params file under the ``/**`` key, serves the module; the sample bag is
+replayed into it once. Graph queries poll (``ros2_until``) with ``--no-daemon
+--spin-time``: a fresh ``ros2`` process must discover the graph first.
+"""
+
+import os
+import re
+
+import pytest
+
+import ros_helpers
+from ros_helpers import run_ros2, ros2_until, spawn_ros2, wait_until
+
+pytestmark = [pytest.mark.ros, pytest.mark.ros2cli, pytest.mark.slow]
+
+NS = '/cli'
+NODE = f'{NS}/elirl_learner'
+SPIN = ('--no-daemon', '--spin-time', '3')
+BAG = os.path.join(ros_helpers.REPO_ROOT, 'bags', 'objectworld_sample.mcap')
+TIMEOUT = 90.0
+
+MSG_TYPES = ['elirl_msgs/msg/Demonstration', 'elirl_msgs/msg/GroupProjection',
+             'elirl_msgs/msg/KnowledgeBase', 'elirl_msgs/msg/TaskDescription',
+             'elirl_msgs/msg/TaskReward', 'elirl_msgs/srv/GetTaskReward',
+             'elirl_msgs/srv/ListTasks']
+
+
+@pytest.fixture(scope='module')
+def ros2():
+    """Skip unless the ros2 command line is installed; return its path."""
+    return ros_helpers.require_ros2()
+
+
+@pytest.fixture(scope='module')
+def learner(ros2, tmp_path_factory):
+    """``ros2 run elirl_ros learner`` under /cli with a ``/**`` params file."""
+    d = tmp_path_factory.mktemp('cli')
+    params = d / 'params.yaml'
+    # k and diagnostics_period differ from the defaults so `ros2 param get` proves the
+    # file is in effect under the namespace; `hesian` is a typo the node must name.
+    params.write_text('/**:\n  ros__parameters:\n    k: 4\n    diagnostics_period: 5.0\n'
+                      '    hesian: exact\n')
+    proc = spawn_ros2('run', 'elirl_ros', 'learner', '--ros-args', '-r', f'__ns:={NS}',
+                      '--params-file', params, '-p', f'knowledge_base:={d / "kb"}',
+                      name='ros2 run learner')
+    with proc:
+        assert wait_until(lambda: 'learner up' in proc.stderr or proc.proc.poll() is not None,
+                          TIMEOUT), proc.describe()
+        assert proc.proc.poll() is None, proc.describe()
+        proc.kb = d / 'kb'
+        yield proc
+
+
+def test_pkg_executables(ros2):
+    out = run_ros2('pkg', 'executables', 'elirl_ros').stdout.split('\n')
+    assert {'elirl_ros learner', 'elirl_ros record', 'elirl_ros replay'} <= set(out), out
+
+
+@pytest.mark.parametrize('type_name', MSG_TYPES)
+def test_interface_show_every_type(ros2, type_name):
+    name = type_name.rsplit('/', 1)[-1]
+    path = os.path.join(ros_helpers.REPO_ROOT, 'msg_schemas', type_name.split('/')[1],
+                        name + ('.msg' if '/msg/' in type_name else '.srv'))
+    out = run_ros2('interface', 'show', type_name).stdout
+    # every field line of the source definition appears in what ros2 shows
+    with open(path) as f:
+        fields = [ln.split('#')[0].split() for ln in f if ln.split('#')[0].strip()]
+    for words in fields:
+        pattern = r'(?m)^\s*' + r'\s+'.join(map(re.escape, words)) + r'(\s|$)'
+        assert re.search(pattern, out), (words, out)
+
+
+def test_missing_params_file_is_one_line_and_exit_2(ros2, tmp_path):
+    missing = tmp_path / 'nope.yaml'
+    proc = run_ros2('run', 'elirl_ros', 'learner', '--ros-args', '--params-file', missing,
+                    check=False, timeout=60)
+    assert proc.returncode == 2, proc
+    # (ros2 run adds its own '[ros2run]: Process exited with failure 2')
+    lines = [ln for ln in (proc.stdout + proc.stderr).splitlines()
+             if ln.strip() and not ln.startswith('[ros2run]')]
+    assert lines == [f"learner: cannot start: params file '{missing}' does not exist"], lines
+
+
+def test_refused_start_value_is_reported_once(ros2):
+    proc = run_ros2('run', 'elirl_ros', 'learner', '--ros-args', '-p', 'lam:=0.0',
+                    check=False, timeout=60)
+    assert proc.returncode == 2, proc
+    text = proc.stdout + proc.stderr
+    assert text.count('lam must be > 0') == 1, text
+    assert 'rejected parameter change' not in text, text
+    assert 'Traceback' not in text, text
+
+
+def test_typo_in_params_file_is_named(learner):
+    assert ("parameter 'hesian' (from a params file or -p) is not a parameter of "
+            "elirl_learner and is ignored; did you mean 'hessian'?") in learner.stderr
+
+
+def test_node_list_and_info(learner):
+    ros2_until(lambda p: NODE in p.stdout.split(), 'node', 'list', *SPIN, timeout=TIMEOUT)
+    info = ros2_until(lambda p: 'Service Servers:' in p.stdout and f'{NS}/list_tasks' in p.stdout,
+                      'node', 'info', NODE, *SPIN, timeout=TIMEOUT).stdout
+    for line in (f'{NS}/tasks: elirl_msgs/msg/TaskDescription',
+                 f'{NS}/demonstrations: elirl_msgs/msg/Demonstration',
+                 f'{NS}/task_rewards: elirl_msgs/msg/TaskReward',
+                 f'{NS}/knowledge_base: elirl_msgs/msg/KnowledgeBase',
+                 '/diagnostics: diagnostic_msgs/msg/DiagnosticArray',
+                 f'{NS}/get_task_reward: elirl_msgs/srv/GetTaskReward',
+                 f'{NS}/reoptimize: std_srvs/srv/Trigger'):
+        assert line in info, info
+
+
+def test_topic_and_service_list_with_types(learner):
+    topics = ros2_until(lambda p: f'{NS}/knowledge_base' in p.stdout, 'topic', 'list', '-t',
+                        *SPIN, timeout=TIMEOUT).stdout
+    for line in (f'{NS}/tasks [elirl_msgs/msg/TaskDescription]',
+                 f'{NS}/demonstrations [elirl_msgs/msg/Demonstration]',
+                 f'{NS}/task_rewards [elirl_msgs/msg/TaskReward]',
+                 f'{NS}/knowledge_base [elirl_msgs/msg/KnowledgeBase]'):
+        assert line in topics, topics
+    services = ros2_until(lambda p: f'{NS}/save_knowledge_base' in p.stdout, 'service', 'list',
+                          '-t', *SPIN, timeout=TIMEOUT).stdout
+    for line in (f'{NS}/get_task_reward [elirl_msgs/srv/GetTaskReward]',
+                 f'{NS}/list_tasks [elirl_msgs/srv/ListTasks]',
+                 f'{NS}/reoptimize [std_srvs/srv/Trigger]',
+                 f'{NS}/save_knowledge_base [std_srvs/srv/Trigger]'):
+        assert line in services, services
+
+
+def test_param_list_get_describe(learner):
+    names = ros2_until(lambda p: 'knowledge_base' in p.stdout, 'param', 'list', NODE, *SPIN,
+                       timeout=TIMEOUT).stdout.split()
+    from elirl_ros.node.learner import PARAMETERS
+    assert set(PARAMETERS) <= set(names), names
+    # the namespaced params-file values are in effect (the /** key)
+    assert run_ros2('param', 'get', NODE, 'k', *SPIN).stdout.strip() == 'Integer value is: 4'
+    assert run_ros2('param', 'get', NODE, 'diagnostics_period',
+                    *SPIN).stdout.strip() == 'Double value is: 5.0'
+    desc = run_ros2('param', 'describe', NODE, 'lam', *SPIN).stdout
+    assert 'Additional constraints: lam > 0 and lam <= 1e+09' in desc, desc
+    assert 'Read only: true' in desc or 'Read only: True' in desc, desc
+    desc = run_ros2('param', 'describe', NODE, 'hessian', *SPIN).stdout
+    assert 'one of exact, covariance, sampled, identity' in desc, desc
+
+
+def test_param_set_refusals_and_accepted_change(learner, ros_context):
+    out = _param_set('k', '3')
+    assert 'Setting parameter failed' in out and 'read-only' in out, out
+    out = _param_set('diagnostics_period', '-1.0')
+    assert ('Setting parameter failed' in out
+            and 'diagnostics_period out of range Min: 0.01, Max: 3600.0' in out), out
+    out = _param_set('max_queued_messages', '0')
+    assert 'Setting parameter failed' in out and 'max_queued_messages' in out, out
+
+    # an accepted change takes effect: 5 s -> 0.2 s between /diagnostics reports
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import SingleThreadedExecutor
+    node = rclpy.create_node('cli_diag_listener', context=ros_context)
+    got = []
+    node.create_subscription(
+        DiagnosticArray, '/diagnostics',
+        lambda m: got.extend(s for s in m.status if s.name.startswith(NODE)),
+        ros_helpers.reliable_qos(10))
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    assert ros_helpers.spin_until(ex, lambda: node.count_publishers('/diagnostics') > 0, TIMEOUT)
+    out = _param_set('diagnostics_period', '0.2')
+    assert out.strip() == 'Set parameter successful', out
+    assert run_ros2('param', 'get', NODE, 'diagnostics_period',
+                    *SPIN).stdout.strip() == 'Double value is: 0.2'
+    n = len(got)
+    # at 5 s a report takes 5 s; at 0.2 s, ten arrive in 2 s (bounded wait, not a sleep)
+    assert ros_helpers.spin_until(ex, lambda: len(got) >= n + 10, 20.0), len(got) - n
+    run_ros2('param', 'set', NODE, 'diagnostics_period', '5.0', *SPIN)
+    ex.shutdown()
+    node.destroy_node()
+
+
+def _param_set(*args):
+    proc = run_ros2('param', 'set', NODE, *args, *SPIN, check=False)
+    return proc.stdout + proc.stderr
+
+
+def _replay(learner):
+    if getattr(learner, 'replayed', None) is None:
+        proc = ros_helpers.RosProcess(
+            [ros_helpers.executable('replay'), BAG, '--json', '--ros-args',
+             '-r', f'/tasks:={NS}/tasks', '-r', f'/demonstrations:={NS}/demonstrations'],
+            name='replay')
+        rc = proc.finish(300)
+        assert rc == 0, proc.describe()
+        learner.replayed = proc.events[-1]
+    return learner.replayed
+
+
+def test_service_call_every_service(learner):
+    summary = _replay(learner)
+    assert summary['reward_timeouts'] == 0, summary
+    out = run_ros2('service', 'call', f'{NS}/list_tasks', 'elirl_msgs/srv/ListTasks').stdout
+    assert "task_ids=['objectworld-000', 'objectworld-001'" in out, out
+    assert 'version=64' in out, out
+    out = run_ros2('service', 'call', f'{NS}/get_task_reward', 'elirl_msgs/srv/GetTaskReward',
+                   '{task_id: objectworld-003}').stdout
+    assert 'found=True' in out and "task_id='objectworld-003'" in out, out
+    out = run_ros2('service', 'call', f'{NS}/get_task_reward', 'elirl_msgs/srv/GetTaskReward',
+                   '{task_id: nope}').stdout
+    assert 'found=False' in out and "task 'nope' is unknown" in out, out
+    out = run_ros2('service', 'call', f'{NS}/reoptimize', 'std_srvs/srv/Trigger').stdout
+    assert ('success=True' in out
+            and "message='re-encoded 16 tasks against the current L; version 65'" in out), out
+    out = run_ros2('service', 'call', f'{NS}/save_knowledge_base', 'std_srvs/srv/Trigger').stdout
+    assert 'success=True' in out and f'knowledge base saved in {learner.kb}' in out, out
