@@ -14,9 +14,12 @@
   <exec_depend>elirl_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
-  <!-- MCAP bag I/O (elirl_ros.bag). rosdep key of the pip package `mcap`
-       (python3-mcap on distributions that package it). -->
-  <exec_depend>python3-mcap</exec_depend>
+  <!-- The launch files (share/elirl_ros/launch/) use launch_ros; `ros2 launch` is ros2launch. -->
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ros2launch</exec_depend>
+  <!-- Pip-only run dependency, no rosdep key (checked against ros/rosdistro
+       rosdep/python.yaml): mcap (MCAP bag I/O, elirl_ros.bag): pip install mcap.
+       Every key below resolves: ROS package names and rosdistro's python.yaml keys. -->
   <!-- PyYAML: bag metadata (elirl_ros.bag.mcap_io), parameter files read by
        the offline learner (python -m elirl_ros.bag learn, option config) and the demo. -->
   <exec_depend>python3-yaml</exec_depend>
@@ -28,10 +31,10 @@
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
-  <!-- rosbags: independent cross-check reader of our MCAP bags (the tests skip
-       without it). rosdep pip key of the PyPI package `rosbags`; if your rosdep
-       sources lack it: pip install rosbags. -->
-  <test_depend>python3-rosbags-pip</test_depend>
+  <test_depend>launch_testing</test_depend>
+  <test_depend>launch_testing_ros</test_depend>
+  <!-- Pip-only test dependency, no rosdep key: rosbags (independent cross-check
+       reader of our MCAP bags; the tests skip without it): pip install rosbags. -->
 
   <export>
     <build_type>ament_python</build_type>

@@ -15,7 +15,16 @@ sys.path.insert(0, os.path.join(ROOT, 'tools'))
 import fix_wheel_cmake  # noqa: E402
 
 REQUIRED_EXEC_DEPENDS = {'rclpy', 'std_msgs', 'std_srvs', 'diagnostic_msgs', 'elirl_msgs',
-                         'python3-numpy', 'python3-scipy', 'python3-mcap'}
+                         'python3-numpy', 'python3-scipy', 'python3-yaml'}
+
+#: Keys of rosdistro's rosdep/python.yaml used by the package.xml files, checked against
+#: ros/rosdistro (master); every other key must be a ROS package name. mcap and rosbags
+#: have no rosdep key: they are pip-only (README, "On a real ROS 2 Jazzy install").
+ROSDEP_PYTHON_KEYS = {'python3-numpy', 'python3-scipy', 'python3-yaml', 'python3-matplotlib',
+                      'python3-pytest'}
+LAUNCH_PACKAGES = {'launch_ros', 'ros2launch', 'launch_testing', 'launch_testing_ros'}
+DEPEND_TAGS = ('depend', 'build_depend', 'buildtool_depend', 'exec_depend', 'test_depend',
+               'build_export_depend')
 
 
 def _package_xml(path):
@@ -33,6 +42,31 @@ def test_package_xml_declares_format3_ament_python_and_dependencies():
     assert REQUIRED_EXEC_DEPENDS <= exec_deps, REQUIRED_EXEC_DEPENDS - exec_deps
     test_deps = {e.text for e in root.findall('test_depend')}
     assert {'ament_flake8', 'ament_pep257', 'ament_copyright', 'python3-pytest'} <= test_deps
+
+
+@pytest.mark.parametrize('path', ['package.xml', 'msg_schemas/package.xml'])
+def test_every_dependency_is_a_real_rosdep_key(path):
+    keys = {e.text for tag in DEPEND_TAGS for e in _package_xml(path).findall(tag)}
+    python_keys = {k for k in keys if k.startswith('python')}
+    assert python_keys <= ROSDEP_PYTHON_KEYS, python_keys - ROSDEP_PYTHON_KEYS
+    assert not any(k.endswith('-pip') for k in keys), keys
+    ros_names = keys - python_keys - {'elirl_msgs'}
+    assert all(re.fullmatch(r'[a-z][a-z0-9_]*', k) for k in ros_names), ros_names
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+    except ImportError:
+        return
+    missing = []
+    for k in sorted(ros_names):
+        try:
+            get_package_prefix(k)
+        except PackageNotFoundError:
+            missing.append(k)
+    if ros_helpers.ros2_command() is None:
+        # the launch packages come with the ros2 CLI (tools/setup.sh installs it when
+        # ../shared/ros2cli exists); a real Jazzy install has them
+        missing = [k for k in missing if k not in LAUNCH_PACKAGES]
+    assert not missing, f'not ROS packages of this Jazzy environment: {missing}'
 
 
 @pytest.mark.parametrize('path', ['package.xml', 'msg_schemas/package.xml'])
