@@ -13,7 +13,7 @@ import sys
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-ROOTS = ['elirl_ros', 'test', 'tools', 'benchmarks', 'setup.py']
+ROOTS = ['elirl_ros', 'test', 'tools', 'benchmarks', 'launch', 'setup.py']
 
 # EXCLUDE: paths (relative to the repository root) that are not linted. Empty:
 # everything in ROOTS is flake8 and pep257 clean.

@@ -217,3 +217,51 @@ def test_service_call_every_service(learner):
             and "message='re-encoded 16 tasks against the current L; version 65'" in out), out
     out = run_ros2('service', 'call', f'{NS}/save_knowledge_base', 'std_srvs/srv/Trigger').stdout
     assert 'success=True' in out and f'knowledge base saved in {learner.kb}' in out, out
+
+
+# ----------------------------------------------------------------------------- ros2 launch
+
+def _stop_cleanly(proc):
+    """SIGINT to the launch's process group (a terminal's Ctrl-C); return the output."""
+    rc = proc.stop(timeout=60)
+    text = '\n'.join(proc.text) + proc.stderr
+    assert rc == 0, text
+    assert 'Traceback' not in text and 'process has died' not in text, text
+    return text
+
+
+def test_ros2_launch_learner_with_arguments(ros2, tmp_path):
+    params = tmp_path / 'params.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    k: 3\n')
+    kb = tmp_path / 'kb'
+    node = '/launched/elirl_learner'
+    proc = spawn_ros2('launch', 'elirl_ros', 'learner.launch.py', 'namespace:=launched',
+                      f'params_file:={params}', f'knowledge_base:={kb}', 'log_level:=warn')
+    with proc:
+        ros2_until(lambda p: p.stdout.strip() == 'Integer value is: 3', 'param', 'get', node,
+                   'k', *SPIN, timeout=TIMEOUT)
+        out = run_ros2('param', 'get', node, 'knowledge_base', *SPIN).stdout.strip()
+        assert out == f'String value is: {kb}', out
+        text = _stop_cleanly(proc)
+    assert 'process has finished cleanly' in text, text
+    # log_level:=warn: the INFO start-up line is not printed
+    assert 'learner up' not in text, text
+
+
+def test_ros2_launch_multi_robot(ros2, tmp_path):
+    proc = spawn_ros2('launch', 'elirl_ros', 'multi_robot.launch.py',
+                      f'knowledge_base_root:={tmp_path}')
+    with proc:
+        nodes = ros2_until(lambda p: {'/robot1/elirl_learner', '/robot2/elirl_learner'}
+                           <= set(p.stdout.split()), 'node', 'list', *SPIN,
+                           timeout=TIMEOUT).stdout
+        assert nodes
+        for robot in ('robot1', 'robot2'):
+            out = run_ros2('param', 'get', f'/{robot}/elirl_learner', 'knowledge_base',
+                           *SPIN).stdout.strip()
+            assert out == f'String value is: {tmp_path / robot}', out
+        services = ros2_until(lambda p: '/robot2/list_tasks' in p.stdout, 'service', 'list',
+                              *SPIN, timeout=TIMEOUT).stdout
+        assert '/robot1/list_tasks' in services, services
+        text = _stop_cleanly(proc)
+    assert text.count('process has finished cleanly') == 2, text

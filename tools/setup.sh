@@ -111,7 +111,7 @@ else
 fi
 
 build_paths=()
-for p in msg_schemas package.xml setup.py setup.cfg resource config bags; do
+for p in msg_schemas package.xml setup.py setup.cfg resource config launch bags; do
     if [ -e "$p" ]; then build_paths+=("$p"); fi
 done
 build_inputs=$(find "${build_paths[@]}" -type f ! -name '*.pyc' | LC_ALL=C sort)

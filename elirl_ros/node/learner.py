@@ -772,6 +772,12 @@ def main(argv=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        # A Ctrl-C in a terminal reaches every process of the foreground group, and
+        # `ros2 launch` forwards its own SIGINT too: the second one must not abort
+        # the clean shutdown (the running fit finishes, the knowledge base is saved).
+        # --shutdown-timeout bounds it; SIGTERM/SIGKILL still stop the process.
+        import signal
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         learner.shutdown(args.shutdown_timeout)
         executor.shutdown(timeout_sec=1.0)
         learner.destroy()

@@ -1,0 +1,82 @@
+"""
+launch_testing integration test of ``learner.launch.py`` (the ROS convention).
+
+launch_testing's pytest plugin (installed with the ros2 CLI, see
+``test/ros_helpers.py::require_ros2``) collects this module because it defines
+``generate_test_description``: it launches the installed launch file in the
+namespace ``/lt``, runs the active tests while it runs (the learner answers
+``list_tasks``; the params file's values are in effect), shuts it down with SIGINT
+and runs the post-shutdown tests (every process exited 0). Without launch_testing
+the module is skipped.
+"""
+
+import os
+import unittest
+
+import pytest
+
+launch_testing = pytest.importorskip(
+    'launch_testing', reason='launch_testing is not installed: tools/setup.sh installs it '
+                             'with the ros2 CLI when ../shared/ros2cli exists')
+pytest.importorskip('elirl_msgs.msg', reason='elirl_msgs not built: run make setup')
+import launch  # noqa: E402
+import launch_testing.actions  # noqa: E402
+import launch_testing.asserts  # noqa: E402
+from ament_index_python.packages import get_package_share_directory  # noqa: E402
+from launch.launch_description_sources import PythonLaunchDescriptionSource  # noqa: E402
+
+pytestmark = [pytest.mark.ros, pytest.mark.ros2cli, pytest.mark.slow]
+
+NAMESPACE = 'lt'
+
+
+@pytest.mark.launch_test
+def generate_test_description():
+    """Include the installed learner.launch.py under /lt, then signal ReadyToTest."""
+    share = get_package_share_directory('elirl_ros')
+    learner = launch.actions.IncludeLaunchDescription(
+        PythonLaunchDescriptionSource(os.path.join(share, 'launch', 'learner.launch.py')),
+        launch_arguments={'namespace': NAMESPACE, 'log_level': 'info'}.items())
+    return launch.LaunchDescription([learner, launch_testing.actions.ReadyToTest()])
+
+
+class TestLearnerRuns(unittest.TestCase):
+    """Active tests: run while the launched learner runs."""
+
+    def test_learner_up_and_answers_list_tasks(self, proc_output):
+        """The learner logs its start-up line and answers /lt/list_tasks."""
+        proc_output.assertWaitFor('learner up: k=5', timeout=60, stream='stderr')
+        import rclpy
+        from elirl_msgs.srv import ListTasks
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx)
+        try:
+            node = rclpy.create_node('lt_client', context=ctx)
+            client = node.create_client(ListTasks, f'/{NAMESPACE}/list_tasks')
+            self.assertTrue(client.wait_for_service(timeout_sec=60.0))
+            future = client.call_async(ListTasks.Request())
+            from rclpy.executors import SingleThreadedExecutor
+            ex = SingleThreadedExecutor(context=ctx)
+            ex.add_node(node)
+            ex.spin_until_future_complete(future, timeout_sec=60.0)
+            self.assertTrue(future.done())
+            self.assertEqual(list(future.result().task_ids), [])
+            self.assertEqual(future.result().version, 0)
+            ex.shutdown()
+            node.destroy_node()
+        finally:
+            rclpy.shutdown(context=ctx)
+
+
+@launch_testing.post_shutdown_test()
+class TestLearnerStopsCleanly(unittest.TestCase):
+    """Post-shutdown tests: the learner stopped cleanly on launch's SIGINT."""
+
+    def test_exit_codes(self, proc_info):
+        """Every launched process exited with status 0."""
+        launch_testing.asserts.assertExitCodes(proc_info)
+
+    def test_no_traceback(self, proc_output):
+        """Nothing the learner wrote is a traceback."""
+        for out in proc_output:
+            self.assertNotIn('Traceback', out.text.decode(errors='replace'))
