@@ -1,12 +1,12 @@
-"""
+r"""
 Start the ELIRL learner (``elirl_learner``) with the installed parameters.
 
-    ros2 launch elirl_ros learner.launch.py [namespace:=robot1] \\
-        [params_file:=/path/to/learner.yaml] [knowledge_base:=/var/lib/elirl/kb] \\
+    ros2 launch elirl_ros learner.launch.py [namespace:=robot1] \
+        [params_file:=/path/to/learner.yaml] [knowledge_base:=/var/lib/elirl/kb] \
         [log_level:=info]
 
-Arguments
----------
+Launch arguments, each NAME:=VALUE:
+
 namespace       the learner's namespace; every name but /diagnostics is relative, so
                 its topics and services move under it (default: none)
 params_file     parameters file (default: share/elirl_ros/config/learner.yaml; its

@@ -1,7 +1,7 @@
-"""
-Two robots, two learners: one ELIRL learner per robot namespace.
+r"""
+Start one ELIRL learner per robot namespace (two robots, two learners).
 
-    ros2 launch elirl_ros multi_robot.launch.py [robots:=robot1,robot2] \\
+    ros2 launch elirl_ros multi_robot.launch.py [robots:=robot1,robot2] \
         [knowledge_base_root:=/var/lib/elirl] [params_file:=...] [log_level:=info]
 
 Design: a learner's shared basis L is learned from every task it hears, so one

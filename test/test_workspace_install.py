@@ -58,7 +58,7 @@ def _copy_tree(dst):
 
 
 def _clean_env():
-    """The dev env (venv = the ROS install) without this checkout's install/ and build/."""
+    """Return the dev env (venv = the ROS install) minus this checkout's install/, build/."""
     env = dict(os.environ)
     mine = (os.path.join(ROOT, 'install'), os.path.join(ROOT, 'build'), ROOT,
             ros_helpers.TEST_DIR)
