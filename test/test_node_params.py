@@ -9,7 +9,7 @@ from elirl_ros.engine import EngineConfig
 from elirl_ros.node import qos
 from elirl_ros.node.learner import (ENGINE_PARAMETERS, PARAMETERS, check_parameter,
                                     constraint_text, engine_config, params_file_error,
-                                    unknown_parameter_message)
+                                    unknown_parameter_message, update_line)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 YAML = os.path.join(ROOT, 'config', 'learner.yaml')
@@ -127,3 +127,11 @@ def test_params_file_error(tmp_path):
         '--params-file needs a file name')
     # outside --ros-args it is not a ROS argument
     assert params_file_error(['learner', '--params-file', missing]) is None
+
+
+def test_update_line():
+    from elirl_ros.engine import TaskUpdate
+    u = TaskUpdate('t1', '', None, None, None, 3, 17, True, 1.5)
+    assert update_line(u, 0.1234, 1, 5) == ("update: task 't1', 3 demos, fit + ELIRL update "
+                                            '0.123 s, version 17, 5 tasks')
+    assert '(one step, 2 tasks)' in update_line(u, 0.5, 2, 5)

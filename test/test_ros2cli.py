@@ -191,13 +191,31 @@ def _param_set(*args):
 def _replay(learner):
     if getattr(learner, 'replayed', None) is None:
         proc = ros_helpers.RosProcess(
-            [ros_helpers.executable('replay'), BAG, '--json', '--ros-args',
+            [ros_helpers.executable('replay'), BAG, '--json', '--progress-every', '0.5',
+             '--ros-args',
              '-r', f'/tasks:={NS}/tasks', '-r', f'/demonstrations:={NS}/demonstrations'],
             name='replay')
         rc = proc.finish(300)
         assert rc == 0, proc.describe()
         learner.replayed = proc.events[-1]
+        learner.replay_events = proc.events
     return learner.replayed
+
+
+def test_replay_progress_and_one_info_line_per_update(learner):
+    summary = _replay(learner)
+    assert summary['event'] == 'done' and summary['rewards_waited'] == 64, summary
+    progress = [e for e in learner.replay_events if e['event'] == 'progress']
+    # 64 fits take seconds: a line every 0.5 s, counts increasing, within the total
+    assert progress, learner.replay_events
+    sent = [e['sent'] for e in progress]
+    assert sent == sorted(sent) and all(0 < n <= e['total'] for n, e in zip(sent, progress))
+    lines = re.findall(r"\[INFO\] \[[0-9.]+\] \[cli\.elirl_learner\]: (update: .*)",
+                       learner.stderr)
+    assert len(lines) == 64, lines
+    assert re.fullmatch(r"update: task 'objectworld-000', 1 demos, fit \+ ELIRL update "
+                        r"[0-9.]+ s, version 1, [0-9]+ tasks", lines[0]), lines[0]
+    assert lines[-1].endswith(', version 64, 16 tasks'), lines[-1]
 
 
 def test_service_call_every_service(learner):

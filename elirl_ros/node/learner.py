@@ -235,6 +235,19 @@ def undeclared_overrides(node: Any) -> list:
             if not node.has_parameter(n) and not n.startswith('qos_overrides.')]
 
 
+def update_line(update: Any, seconds: float, n_updates: int = 1, n_tasks: int = 0) -> str:
+    """
+    Return the learner's INFO line for one update (one refit task).
+
+    ``update`` is an :class:`elirl_ros.engine.TaskUpdate`; ``seconds`` is the
+    wall time of the step (base-learner fit + ELIRL update + save) that produced
+    it, shared by ``n_updates`` tasks when demonstrations were coalesced.
+    """
+    shared = f' (one step, {n_updates} tasks)' if n_updates > 1 else ''
+    return (f'update: task {update.task_id!r}, {update.n_demos} demos, fit + ELIRL update '
+            f'{seconds:.3f} s{shared}, version {update.version}, {n_tasks} tasks')
+
+
 def engine_config(values):
     """
     Build the :class:`EngineConfig` from parameter values (dict name -> value).
@@ -507,6 +520,9 @@ class LearnerNode:
         updates = self.engine.step()
         if updates:
             self._last_fit_s = time.perf_counter() - t0
+            n_tasks = len(self.engine.list_tasks())
+            for u in updates:
+                self.log.info(update_line(u, self._last_fit_s, len(updates), n_tasks))
         return updates
 
     def _command(self, name, done, updates):

@@ -210,7 +210,7 @@ class Replayer:
                  rate: Optional[float] = None, wait_for: int = 1, wait_timeout: float = 30.0,
                  wait_for_rewards: bool = True, reward_timeout: float = 120.0,
                  learner_namespace: Optional[str] = None, max_buffered_demos: int = 1000,
-                 log=None):
+                 log=None, progress_every: float = 5.0):
         from elirl_ros.node.record import message_class
 
         if rate is not None and not (isinstance(rate, (int, float)) and rate > 0):
@@ -229,6 +229,10 @@ class Replayer:
         self.wait_for_rewards = bool(wait_for_rewards)
         self.reward_timeout = float(reward_timeout)
         self.max_buffered_demos = max_buffered_demos
+        if not (isinstance(progress_every, (int, float)) and progress_every >= 0):
+            raise ValueError(f'progress_every must be a number >= 0 (0: never); got '
+                             f'progress_every={progress_every!r}')
+        self.progress_every = float(progress_every)
         self.log = log or (lambda event, text, **kw: None)
         with BagReader(self.bag) as r:
             self.bag_topics = dict(r.topics)
@@ -422,8 +426,14 @@ class Replayer:
         since_ack = {t: 0 for t in self.topics}
         t0_wall = time.monotonic()
         t0_bag = None
+        total = sum(self.bag_topics[t].message_count for t in self.topics)
+        next_progress = t0_wall + self.progress_every
         with BagReader(self.bag) as r:
             for i, m in enumerate(r.messages(self.topics)):
+                now = time.monotonic()
+                if self.progress_every and now >= next_progress:
+                    next_progress = now + self.progress_every
+                    self._progress(i, total, now - t0_wall)
                 if self.rate is not None:
                     if t0_bag is None:
                         t0_bag = m.log_time_ns
@@ -462,6 +472,17 @@ class Replayer:
                 self.log('unacked', f'warning: {t}: not every message was acknowledged '
                          f'within {self.wait_timeout} s', topic=t)
         return dict(self.counts)
+
+    def _progress(self, done: int, total: int, elapsed: float) -> None:
+        """Report how far the replay is: messages sent of ``total``, rewards, ETA."""
+        eta = elapsed / done * (total - done) if done else float('nan')
+        rewards = (f', {self.rewards_waited} rewards received' if self.wait_for_rewards
+                   else '')
+        late = f', {self.reward_timeouts} timed out' if self.reward_timeouts else ''
+        self.log('progress', f'progress: {done}/{total} messages ({100.0 * done / total:.0f} %)'
+                 f'{rewards}{late} in {elapsed:.1f} s; about {eta:.0f} s left',
+                 sent=done, total=total, seconds=round(elapsed, 3),
+                 rewards_waited=self.rewards_waited, reward_timeouts=self.reward_timeouts)
 
     def _start_diagnostics(self) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
@@ -517,8 +538,12 @@ def _parse(argv):
                    help='namespace of the learner (default: that of the demonstrations topic)')
     p.add_argument('--max-buffered-demos', type=int, default=1000,
                    help="the learner's max_buffered_demos parameter (default 1000)")
+    p.add_argument('--progress-every', type=float, default=5.0, metavar='S',
+                   help='print progress every S seconds of a long replay (default 5; 0: never)')
     p.add_argument('--json', action='store_true', help='print JSON event lines')
     args = p.parse_args(argv)
+    if args.progress_every < 0:
+        p.error(f'--progress-every must be >= 0; got {args.progress_every}')
     if args.rate is not None and not args.rate > 0:
         p.error(f'--rate must be > 0; got {args.rate}')
     if args.timing:
@@ -551,7 +576,8 @@ def main(argv=None):
             wait_for=args.wait_for, wait_timeout=args.wait_timeout,
             wait_for_rewards=args.wait_for_rewards, reward_timeout=args.reward_timeout,
             learner_namespace=args.learner_namespace,
-            max_buffered_demos=args.max_buffered_demos, log=say)
+            max_buffered_demos=args.max_buffered_demos, log=say,
+            progress_every=args.progress_every)
         t0 = time.monotonic()
         counts = replayer.run()
         elapsed = time.monotonic() - t0
