@@ -70,8 +70,12 @@ class Client:
         self.reward_log = []
         self.kbs = []
         self.diags = []
-        self.node.create_subscription(TaskReward, 'task_rewards', self._on_reward,
-                                      qos.task_rewards_qos())
+        # the writer latches one sample (depth 1); a deeper reader history keeps every
+        # reward of a coalesced multi-task update until the executor takes them
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        self.node.create_subscription(TaskReward, 'task_rewards', self._on_reward, QoSProfile(
+            depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.node.create_subscription(KnowledgeBase, 'knowledge_base', self.kbs.append,
                                       qos.knowledge_base_qos())
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self.diags.append,
@@ -260,9 +264,15 @@ def test_node_replay_matches_offline_and_core(client, sample, tmp_path):
         assert np.array_equal(live[r.task_id], r.theta), r.task_id       # bit-identical
         assert np.array_equal(core[r.task_id], r.theta), r.task_id
         assert np.array_equal(cli_theta[r.task_id], r.theta), r.task_id
-    # the latest published reward of every task carries the final theta too
+    # the latched knowledge base gives every task's final theta (theta_t = L s_t), and
+    # task_rewards' one latched sample is the last update's, current
+    kb_theta = qos.rewards_from_knowledge_base(client.kbs[-1])
+    assert list(kb_theta) == ids
     for t in ids:
-        assert np.array_equal(np.array(client.rewards[t].theta), live[t])
+        assert np.array_equal(kb_theta[t], live[t]), t
+    last = client.reward_log[-1]
+    assert last.version == listing.version
+    assert np.array_equal(np.array(last.theta), live[last.task_id])
 
 
 def test_node_reoptimize_and_save_services(client, sample, tmp_path):
@@ -278,12 +288,16 @@ def test_node_reoptimize_and_save_services(client, sample, tmp_path):
         assert not resp.success and 'knowledge_base parameter is empty' in resp.message
         for kind, msg in messages:
             client.send(kind, msg)
-        n_before = len(client.reward_log)
         resp = client.call(client.cli_reopt, Trigger.Request())
         assert resp.success, resp.message
-        # every task republished after the re-encoding
-        assert client.spin_until(lambda: len(client.reward_log) >= n_before + len(tasks))
+        version = client.list_tasks().version
+        # after the re-encoding: the knowledge base and one current reward, new version
+        assert client.spin_until(lambda: client.kbs and client.kbs[-1].version == version
+                                 and client.reward_log[-1].version == version)
         live = final_thetas(client, [t.task_id for t in tasks])
+        kb_theta = qos.rewards_from_knowledge_base(client.kbs[-1])
+        for t in live:
+            assert np.array_equal(kb_theta[t], live[t]), t
     for r in offline.rewards():
         assert np.array_equal(live[r.task_id], r.theta), r.task_id
 
@@ -312,9 +326,10 @@ def test_node_sigkill_and_resume_from_knowledge_base(client, sample, tmp_path):
         client.connect()
         listing = client.list_tasks()
         done = dict(zip(listing.task_ids, listing.num_demonstrations))
-        # resumed: latched rewards republished on start-up for every fitted task
+        # resumed: the latched knowledge base holds every fitted task on start-up
         fitted = [t for t, has in zip(listing.task_ids, listing.has_reward) if has]
-        assert client.spin_until(lambda: all(t in client.rewards for t in fitted))
+        assert client.spin_until(lambda: client.kbs and set(fitted)
+                                 <= set(client.kbs[-1].task_ids))
         seen, rest = {}, []
         for kind, msg in messages:
             if kind == 'demo':
@@ -358,14 +373,15 @@ def test_node_sigterm_saves_and_resumes_and_checks_parameters(sample, tmp_path):
         client.connect()
         assert client.list_tasks().version == version
         ids = [t.task_id for t in tasks]
-        # latched on start-up: every task's reward and the knowledge base
-        assert client.spin_until(lambda: all(t in client.rewards for t in ids) and client.kbs)
-        assert client.kbs[-1].version == version
+        # latched on start-up: the knowledge base (every task) and one current reward
+        assert client.spin_until(lambda: client.kbs and client.reward_log)
+        assert client.kbs[-1].version == version == client.reward_log[-1].version
         live = final_thetas(client, ids)
+        kb_theta = qos.rewards_from_knowledge_base(client.kbs[-1])
         client.destroy()
     for r in offline.rewards():
         assert np.array_equal(live[r.task_id], r.theta), r.task_id
-        assert np.array_equal(np.array(client.rewards[r.task_id].theta), r.theta)
+        assert np.array_equal(kb_theta[r.task_id], r.theta), r.task_id
 
 
 def test_node_relative_names_follow_the_namespace(ros_context, sample):

@@ -518,8 +518,9 @@ def test_record_replay_round_trip_matches_offline(tmp_path):
             live, live_version = query_learner(h)
             assert live_version == version
             assert_same_rewards(live, offline)
-            # every fit republishes all fitted tasks' rewards: 1+1+1+2+2+2+3+3+3
-            wait_recorded(rec, {'/tasks': 3, '/demonstrations': 9, '/task_rewards': 18})
+            # each fit publishes the refit task's reward (what changed) and the knowledge base
+            wait_recorded(rec, {'/tasks': 3, '/demonstrations': 9, '/task_rewards': 9,
+                                '/knowledge_base': 9})
             rec.stop()
         assert learner.proc.poll() is None, learner.describe()
     replayed = {t: [d for _, _, d in bag_messages(gen, [t])]
@@ -536,13 +537,17 @@ def test_record_replay_round_trip_matches_offline(tmp_path):
     check_rosbags(rec_path, counts, qos={'/tasks': ('reliable', 'transient_local'),
                                          '/demonstrations': ('reliable', 'volatile')},
                   raw=replayed)
-    # The last recorded reward of each task is the learner's final estimate.
-    last = {}
-    for m, msg in BagReader(rec_path).read_messages(['/task_rewards']):
-        last[msg.task_id] = msg
+    # The last recorded knowledge base holds every task's final estimate (theta = L s),
+    # and each recorded reward is its task's estimate at that update's version.
+    from elirl_ros.node.qos import rewards_from_knowledge_base
+    kbs = [msg for _, msg in BagReader(rec_path).read_messages(['/knowledge_base'])]
+    rewards = [msg for _, msg in BagReader(rec_path).read_messages(['/task_rewards'])]
+    assert [m.version for m in kbs] == [m.version for m in rewards] == list(range(1, 10))
+    final = rewards_from_knowledge_base(kbs[-1])
     for t, (theta, s, n) in offline.items():
-        assert np.asarray(last[t].theta).tobytes() == theta.tobytes()
-        assert last[t].version == version and last[t].num_demonstrations == n
+        assert final[t].tobytes() == theta.tobytes()
+    assert rewards[-1].version == version
+    assert np.asarray(rewards[-1].theta).tobytes() == offline[rewards[-1].task_id][0].tobytes()
     # Replay the recording (its task_rewards / knowledge_base outputs are skipped).
     with start_learner(h):
         proc = run_exe(h, 'replay', rec_path)
@@ -656,7 +661,7 @@ def test_namespaced_learner_record_replay(tmp_path):
             events = [json.loads(x) for x in proc.stdout.splitlines()]
             assert events[-1]['rewards_waited'] == 4 and events[-1]['reward_timeouts'] == 0
             wait_recorded(rec, {'/robot1/tasks': 2, '/robot1/demonstrations': 4,
-                                '/robot1/task_rewards': 1 + 1 + 2 + 2})
+                                '/robot1/task_rewards': 4})
             rec.stop()
         with h.spawn_python(_QUERY.replace("'list_tasks'", "'/robot1/list_tasks'").replace(
                 "'get_task_reward'", "'/robot1/get_task_reward'"), name='query') as q:

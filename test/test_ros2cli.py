@@ -283,3 +283,76 @@ def test_ros2_launch_multi_robot(ros2, tmp_path):
         assert '/robot1/list_tasks' in services, services
         text = _stop_cleanly(proc)
     assert text.count('process has finished cleanly') == 2, text
+
+
+# ----------------------------------------------------------------------------- late subscriber
+
+def test_late_subscriber_gets_exactly_the_current_rewards(learner, ros_context):
+    """
+    After the replay (and the reoptimize above), a new subscriber gets one current state.
+
+    ``knowledge_base`` (latched, depth 1): exactly one message, at the learner's
+    version, whose theta_t = L s_t is ``get_task_reward``'s theta for every task;
+    ``task_rewards`` (latched, depth 1): exactly one message, the latest update's,
+    equal to ``get_task_reward``'s answer for its task. The reader asks for a deep
+    history (1000): whatever the learner latches, it would receive.
+    """
+    _replay(learner)
+    import numpy as np
+    import rclpy
+    from elirl_msgs.msg import KnowledgeBase, TaskReward
+    from elirl_msgs.srv import GetTaskReward, ListTasks
+    from rclpy.executors import SingleThreadedExecutor
+
+    from elirl_ros.node.qos import rewards_from_knowledge_base
+    node = rclpy.create_node('cli_late_subscriber', context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    deep = ros_helpers.reliable_qos(1000, transient_local=True)
+    kbs, rewards = [], []
+    node.create_subscription(KnowledgeBase, f'{NS}/knowledge_base', kbs.append, deep)
+    node.create_subscription(TaskReward, f'{NS}/task_rewards', rewards.append, deep)
+    assert ros_helpers.spin_until(ex, lambda: kbs and rewards, TIMEOUT), (len(kbs), len(rewards))
+    # nothing superseded follows (a bounded check for absence, not a synchronisation)
+    ros_helpers.spin_until(ex, lambda: len(kbs) > 1 or len(rewards) > 1, 2.0)
+    assert (len(kbs), len(rewards)) == (1, 1)
+
+    def call(client, request):
+        assert client.wait_for_service(timeout_sec=TIMEOUT), client.srv_name
+        future = client.call_async(request)
+        ex.spin_until_future_complete(future, timeout_sec=TIMEOUT)
+        assert future.done(), f'no answer from {client.srv_name}'
+        return future.result()
+
+    listing = call(node.create_client(ListTasks, f'{NS}/list_tasks'), ListTasks.Request())
+    assert kbs[0].version == rewards[0].version == listing.version
+    theta = rewards_from_knowledge_base(kbs[0])
+    assert list(theta) == list(listing.task_ids) and len(theta) == 16
+    get = node.create_client(GetTaskReward, f'{NS}/get_task_reward')
+    for t in listing.task_ids:
+        resp = call(get, GetTaskReward.Request(task_id=t))
+        assert resp.found and resp.reward.version == listing.version
+        assert np.array_equal(theta[t], np.array(resp.reward.theta)), t
+        if t == rewards[0].task_id:
+            for field in ('theta', 'code', 'alpha'):
+                assert np.array_equal(getattr(rewards[0], field), getattr(resp.reward, field))
+            assert rewards[0].num_demonstrations == resp.reward.num_demonstrations
+    ex.shutdown()
+    node.destroy_node()
+
+
+def test_topic_echo_once_returns_the_current_reward(learner):
+    _replay(learner)
+    version = re.search(r'version=(\d+)', run_ros2('service', 'call', f'{NS}/list_tasks',
+                                                   'elirl_msgs/srv/ListTasks').stdout).group(1)
+    # the README's command: an explicit type subscribes volatile unless the QoS is given
+    out = run_ros2('topic', 'echo', '--once', '--qos-durability', 'transient_local',
+                   '--qos-reliability', 'reliable', f'{NS}/task_rewards',
+                   'elirl_msgs/msg/TaskReward', timeout=TIMEOUT).stdout
+    assert re.search(rf'^version: {version}$', out, re.M), out
+    assert re.search(r"^task_id: objectworld-0\d\d$", out, re.M), out
+    out = run_ros2('topic', 'echo', '--once', '--qos-durability', 'transient_local',
+                   '--qos-reliability', 'reliable', f'{NS}/knowledge_base',
+                   'elirl_msgs/msg/KnowledgeBase', '--field', 'version',
+                   timeout=TIMEOUT).stdout
+    assert out.split()[0] == version, out

@@ -63,7 +63,7 @@ REWARD_TYPE = 'elirl_msgs/msg/TaskReward'
 #: named profiles (:mod:`elirl_ros.node.qos`, importable without rclpy).
 TASK_QOS = _qos.bag_profile(_qos.TOPIC_TASKS)
 DEMO_QOS = _qos.bag_profile(_qos.TOPIC_DEMONSTRATIONS)
-TRUTH_QOS = _qos.bag_profile(_qos.TOPIC_TASK_REWARDS)
+TRUTH_QOS = _qos.bag_profile('true_rewards')
 
 #: Domain name -> (generator description, default size, default demos per task).
 DOMAINS = {

@@ -12,12 +12,13 @@ Subscriptions
     ``tasks`` (elirl_msgs/TaskDescription; reliable, transient_local, 1000),
     ``demonstrations`` (elirl_msgs/Demonstration; reliable, volatile, 1000).
 Publications
-    ``task_rewards`` (elirl_msgs/TaskReward; reliable, transient_local, 1000):
-    after every update of L, EVERY task's reward (theta_t = L s_t changes for all
-    tasks), the refit tasks first, each with the new ``version``; so the last
-    ``num_tasks`` samples latch every task's current estimate.
+    ``task_rewards`` (elirl_msgs/TaskReward; reliable, transient_local, depth 1):
+    after every update, the reward of each refit task (only what changed), with
+    the new ``version``; the one latched sample is the latest update's, current.
     ``knowledge_base`` (elirl_msgs/KnowledgeBase; latched, depth 1): after every
-    update. ``/diagnostics`` (diagnostic_msgs/DiagnosticArray): every
+    update, L and every task's code: a late subscriber gets exactly one message,
+    the current one, and every task's theta_t = L s_t from it.
+    ``/diagnostics`` (diagnostic_msgs/DiagnosticArray): every
     ``diagnostics_period`` seconds and right after a batch with a reject or a
     failed fit (level WARN after a reject, ERROR after a failed fit).
 Services
@@ -348,6 +349,7 @@ class LearnerNode:
         self._last_fit_s = 0.0
         self._level_hint = 0             # worst level since the last periodic report
         self._pub_lock = threading.Lock()
+        self._last_refit = None          # task whose reward task_rewards latches
 
         self.pub_rewards = self.node.create_publisher(
             TaskReward, qos.TOPIC_TASK_REWARDS, qos.task_rewards_qos())
@@ -587,11 +589,27 @@ class LearnerNode:
             self._publish_all(snap, updated)
 
     def _publish_all(self, snap, updated):
-        """Publish every task's reward (``updated`` first) and the knowledge base."""
+        """
+        Publish what changed: the refit tasks' rewards, then the knowledge base.
+
+        ``task_rewards`` gets the rewards of ``updated`` (the refit tasks); with
+        ``updated`` empty (a resumed knowledge base, ``reoptimize``) it gets the
+        most recently refit task's again, so its one latched sample always
+        carries the current ``version``. ``knowledge_base`` (L and every code)
+        follows; from it a late subscriber has every task's current theta_t = L
+        s_t (:func:`elirl_ros.node.qos.rewards_from_knowledge_base`). Bytes per
+        update: the refit tasks' TaskReward plus O(d k + T k), never the T
+        TaskRewards of every task (see the README, "Rewards a late subscriber can
+        trust").
+        """
         rewards = snap.rewards
         order = [t for t in updated if t in rewards]
-        first = set(order)
-        order += [t for t in rewards if t not in first]
+        if not order and self._last_refit in rewards:
+            order = [self._last_refit]
+        elif not order and not updated and rewards:
+            order = [next(reversed(rewards))]
+        if order:
+            self._last_refit = order[-1]
         stamp = self._now_ns()
         for t in order:
             msg = fill_task_reward(self._msg['TaskReward'](), rewards[t], stamp)

@@ -11,7 +11,7 @@ topic (relative)       type                            durability       depth
 =====================  ==============================  ===============  =====
 ``tasks``              elirl_msgs/TaskDescription      transient_local  1000
 ``demonstrations``     elirl_msgs/Demonstration        volatile         1000
-``task_rewards``       elirl_msgs/TaskReward           transient_local  1000
+``task_rewards``       elirl_msgs/TaskReward           transient_local     1
 ``knowledge_base``     elirl_msgs/KnowledgeBase        transient_local     1
 ``/diagnostics``       diagnostic_msgs/DiagnosticArray volatile           10
 =====================  ==============================  ===============  =====
@@ -23,13 +23,16 @@ Why these depths
 - ``demonstrations``: volatile (a demonstration is an event, not state; a late
   learner must not silently learn from a stale backlog), with a deep queue so a
   burst is not dropped while the learner's executor is busy.
-- ``task_rewards``: one topic carries every task's reward, and DDS keeps the
-  last ``depth`` samples of the topic (not per task). The learner republishes
-  every known task's reward after each update of the shared basis L (all
-  theta_t = L s_t change then), so the latest ``num_tasks`` samples always hold
-  every task's latest estimate; depth 1000 therefore latches the current reward
-  of up to 1000 tasks for a late subscriber.
-- ``knowledge_base``: only the latest L matters: depth 1.
+- ``task_rewards``: after each update the learner publishes the reward of the
+  refit task(s) only, with the new version (what changed); depth 1, so the
+  one latched sample is the latest update's and is current. Every other
+  task's theta_t = L s_t changes too when L does, but republishing them all
+  would make the bytes per update grow with the number of tasks and, in a
+  KEEP_LAST history of one unkeyed topic, leave superseded samples for a late
+  subscriber (depth 1000 held 560 stale samples of versions 1-65).
+- ``knowledge_base``: only the latest L and codes matter: depth 1. It is the
+  complete current state: a late subscriber gets exactly one message and
+  every task's current reward from it (:func:`rewards_from_knowledge_base`).
 
 Use :func:`profile` (rclpy ``QoSProfile``) in nodes and :func:`bag_profile`
 (:class:`elirl_ros.bag.mcap_io.QosProfile`, no rclpy needed) for bag metadata.
@@ -48,8 +51,11 @@ SERVICE_SAVE_KNOWLEDGE_BASE = 'save_knowledge_base'
 
 TASKS_DEPTH = 1000
 DEMONSTRATIONS_DEPTH = 1000
-TASK_REWARDS_DEPTH = 1000
+TASK_REWARDS_DEPTH = 1
 KNOWLEDGE_BASE_DEPTH = 1
+#: the generator's ``true_rewards`` (one TaskReward per task, written once, for
+#: evaluation): every task's sample is kept, so it keeps its own depth.
+TRUE_REWARDS_DEPTH = 1000
 DIAGNOSTICS_DEPTH = 10
 
 #: name -> (durability, depth); every profile is reliable, keep_last.
@@ -58,6 +64,7 @@ PROFILES = {
     'demonstrations': ('volatile', DEMONSTRATIONS_DEPTH),
     'task_rewards': ('transient_local', TASK_REWARDS_DEPTH),
     'knowledge_base': ('transient_local', KNOWLEDGE_BASE_DEPTH),
+    'true_rewards': ('transient_local', TRUE_REWARDS_DEPTH),
     'diagnostics': ('volatile', DIAGNOSTICS_DEPTH),
 }
 
@@ -67,6 +74,7 @@ TOPIC_TYPES = {
     'demonstrations': 'elirl_msgs/msg/Demonstration',
     'task_rewards': 'elirl_msgs/msg/TaskReward',
     'knowledge_base': 'elirl_msgs/msg/KnowledgeBase',
+    'true_rewards': 'elirl_msgs/msg/TaskReward',
     'diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
 }
 
@@ -135,7 +143,7 @@ def demonstrations_qos():
 
 
 def task_rewards_qos():
-    """Return the rclpy QoS of ``task_rewards``: reliable, transient_local, keep_last 1000."""
+    """Return the rclpy QoS of ``task_rewards``: reliable, transient_local, keep_last 1."""
     return profile('task_rewards')
 
 
@@ -147,3 +155,45 @@ def knowledge_base_qos():
 def diagnostics_qos():
     """Return the rclpy QoS of ``/diagnostics``: reliable, volatile, keep_last 10."""
     return profile('diagnostics')
+
+
+def rewards_from_knowledge_base(msg):
+    """
+    Return every task's current reward parameters from a KnowledgeBase message.
+
+    theta_t = L s_t (spec 1) with ``L`` = ``basis`` reshaped (rows, cols) and s_t
+    = row t of ``codes`` reshaped (len(task_ids), cols): the same product the
+    learner computes, so the values equal ``get_task_reward``'s ``theta``.
+    Single-domain only (``projections`` empty).
+
+    Parameters
+    ----------
+    msg : elirl_msgs/msg/KnowledgeBase (or any object with its fields)
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        task_id -> theta, shape (rows,), in the message's task order.
+
+    Raises
+    ------
+    ValueError
+        If ``basis`` or ``codes`` do not have the sizes ``rows``, ``cols`` and
+        ``task_ids`` say.
+
+    """
+    import numpy as np
+
+    rows, cols = int(msg.rows), int(msg.cols)
+    ids = list(msg.task_ids)
+    L = np.asarray(msg.basis, dtype=np.float64)
+    codes = np.asarray(msg.codes, dtype=np.float64)
+    if L.size != rows * cols:
+        raise ValueError(f'basis must have rows*cols = {rows}*{cols} = {rows * cols} values; '
+                         f'got {L.size}')
+    if codes.size != len(ids) * cols:
+        raise ValueError(f'codes must have len(task_ids)*cols = {len(ids)}*{cols} values; '
+                         f'got {codes.size}')
+    L = L.reshape(rows, cols)
+    codes = codes.reshape(len(ids), cols)
+    return {t: L @ codes[i] for i, t in enumerate(ids)}
