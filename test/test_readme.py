@@ -29,7 +29,7 @@ def section(heading):
 
 
 def blocks(heading, lang=None):
-    """Return the fenced code blocks (text) under ``heading``; ``lang`` filters by tag."""
+    """Return the fenced code blocks under a heading, optionally only those tagged ``lang``."""
     found = re.findall(r'^```(\w*)\n(.*?)^```', section(heading), re.M | re.S)
     return [body for tag, body in found if lang is None or tag == lang]
 

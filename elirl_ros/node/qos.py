@@ -168,7 +168,8 @@ def rewards_from_knowledge_base(msg):
 
     Parameters
     ----------
-    msg : elirl_msgs/msg/KnowledgeBase (or any object with its fields)
+    msg : elirl_msgs/msg/KnowledgeBase
+        The message (or any object with its fields: a bag-decoded one).
 
     Returns
     -------
