@@ -135,6 +135,10 @@ def task_spec_to_dict(spec: TaskSpec, stamp_ns: int = 0, frame_id: str = '') -> 
         'horizon': spec.horizon, 'state_dim': spec.state_dim, 'action_dim': spec.action_dim,
         'dynamics': spec.dynamics, 'dynamics_params': spec.dynamics_params,
         'feature_family': spec.feature_family, 'feature_params': spec.feature_params,
+        # grid geometry: not part of the engine's TaskSpec; 0 = not a grid (see
+        # TaskDescription.msg); the generator sets it for grid domains
+        'grid_width': 0, 'grid_height': 0, 'grid_resolution': 0.0, 'grid_origin_x': 0.0,
+        'grid_origin_y': 0.0,
     }
 
 

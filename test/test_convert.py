@@ -26,6 +26,11 @@ def test_task_spec_through_cdr():
     assert convert.task_spec_from_msg(msg) == spec
     fields = convert.task_spec_to_dict(spec)
     del fields['header']
+    # the message's grid geometry is not part of TaskSpec (0 = not a grid)
+    assert {k: fields.pop(k) for k in ('grid_width', 'grid_height', 'grid_resolution',
+                                       'grid_origin_x', 'grid_origin_y')} == {
+        'grid_width': 0, 'grid_height': 0, 'grid_resolution': 0.0, 'grid_origin_x': 0.0,
+        'grid_origin_y': 0.0}
     other = TaskSpec(**{**fields, 'discount': 0.5})
     assert other.differences(spec) == ['discount']
 

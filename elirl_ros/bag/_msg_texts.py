@@ -99,6 +99,17 @@ MSG_TEXTS = {
         "float64[] dynamics_params   # the family's parameters (e.g. [dt, mass]); meaning set by the family\n"
         'string feature_family       # feature family by name, e.g. "gaussian_bumps"\n'
         "float64[] feature_params    # the family's parameters (e.g. bump centres and widths, flattened)\n"
+        '\n'
+        '# Grid geometry (optional; discrete tasks). When grid_width * grid_height == num_states,\n'
+        '# the states are the cells of a grid: state s is the cell at column x = s % grid_width,\n'
+        "# row y = s // grid_width (row-major from the origin, x fastest: nav_msgs/OccupancyGrid's\n"
+        "# order), and the learner publishes the task's reward as a map (reward_map). 0 (the\n"
+        '# default) = not a grid; every message without these fields stays valid.\n'
+        'uint32 grid_width           # cells along x\n'
+        'uint32 grid_height          # cells along y\n'
+        'float64 grid_resolution     # metres per cell; 0 = 1.0\n'
+        'float64 grid_origin_x       # map-frame position of the corner of cell (0, 0), metres\n'
+        'float64 grid_origin_y\n'
     ),
     'elirl_msgs/msg/TaskReward': (
         '# What the lifelong learner currently believes one task rewards.\n'

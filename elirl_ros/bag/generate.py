@@ -42,7 +42,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -56,6 +56,9 @@ __all__ = [
 ]
 
 TASK_TYPE = 'elirl_msgs/msg/TaskDescription'
+#: Domains whose states are the cells of a square grid (s = y * size + x): their task
+#: descriptions carry the grid geometry (1 m cells, origin 0), so the learner maps them.
+GRID_DOMAINS = ('objectworld', 'objectworld_small')
 DEMO_TYPE = 'elirl_msgs/msg/Demonstration'
 REWARD_TYPE = 'elirl_msgs/msg/TaskReward'
 
@@ -230,7 +233,8 @@ def message_order(tasks: Sequence, interleave: bool) -> List[tuple]:
 def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: bool = False,
                     start_ns: int = 1_000_000_000, step_ns: int = 10_000_000,
                     compression: str = 'zstd', true_rewards: bool = True,
-                    custom_data: Optional[Dict[str, str]] = None) -> Dict[str, int]:
+                    custom_data: Optional[Dict[str, str]] = None,
+                    grid: Optional[Tuple[int, int]] = None) -> Dict[str, int]:
     """
     Write domain tasks as a rosbag2 MCAP bag (see the module docstring).
 
@@ -252,6 +256,9 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
         Also write the ``true_rewards`` topic (after everything else).
     custom_data : dict of str to str, optional
         Stored as rosbag2 ``custom_data``.
+    grid : (int, int), optional
+        ``(grid_width, grid_height)`` written into every task description (1 m
+        cells, origin 0) when the states are a grid's cells; None: not a grid.
 
     Returns
     -------
@@ -295,6 +302,9 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
             if kind == 'task':
                 spec = task_spec_from_mdp(task.task_id, task.mdp)
                 topic, msg = names['tasks'], task_spec_to_dict(spec, ts)
+                if grid is not None:
+                    msg.update(grid_width=int(grid[0]), grid_height=int(grid[1]),
+                               grid_resolution=1.0)
             elif kind == 'demo':
                 rec = DemoRecord(task_id=task.task_id, states=demo[0], actions=demo[1],
                                  stamp_ns=ts)
@@ -394,12 +404,17 @@ def run(args) -> int:
         return 2
     tasks = make_tasks(args.domain, args.tasks, args.demos, args.size, args.demo_len,
                        args.seed)
+    grid = None
+    if args.domain in GRID_DOMAINS:
+        side = int(round(tasks[0].mdp.n_states ** 0.5))
+        if side * side == tasks[0].mdp.n_states:
+            grid = (side, side)
     counts = write_tasks_bag(
         args.out, tasks, namespace=args.namespace, interleave=args.interleave,
         step_ns=args.step_ns, compression=args.compression,
         true_rewards=not args.no_true_rewards,
         custom_data={'generator': 'elirl_ros.bag.generate', 'domain': args.domain,
-                     'seed': str(args.seed)})
+                     'seed': str(args.seed)}, grid=grid)
     mdp = tasks[0].mdp
     size = Path(args.out).stat().st_size
     print(f'wrote {args.out} ({size / 1024:.1f} KiB): {len(tasks)} {args.domain} tasks '

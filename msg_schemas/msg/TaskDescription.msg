@@ -34,3 +34,14 @@ string dynamics             # dynamics family by name, e.g. "point_mass", "doubl
 float64[] dynamics_params   # the family's parameters (e.g. [dt, mass]); meaning set by the family
 string feature_family       # feature family by name, e.g. "gaussian_bumps"
 float64[] feature_params    # the family's parameters (e.g. bump centres and widths, flattened)
+
+# Grid geometry (optional; discrete tasks). When grid_width * grid_height == num_states,
+# the states are the cells of a grid: state s is the cell at column x = s % grid_width,
+# row y = s // grid_width (row-major from the origin, x fastest: nav_msgs/OccupancyGrid's
+# order), and the learner publishes the task's reward as a map (reward_map). 0 (the
+# default) = not a grid; every message without these fields stays valid.
+uint32 grid_width           # cells along x
+uint32 grid_height          # cells along y
+float64 grid_resolution     # metres per cell; 0 = 1.0
+float64 grid_origin_x       # map-frame position of the corner of cell (0, 0), metres
+float64 grid_origin_y
