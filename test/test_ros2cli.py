@@ -356,3 +356,44 @@ def test_topic_echo_once_returns_the_current_reward(learner):
                    'elirl_msgs/msg/KnowledgeBase', '--field', 'version',
                    timeout=TIMEOUT).stdout
     assert out.split()[0] == version, out
+
+
+# ----------------------------------------------------------------------------- reward map
+
+def test_reward_map_of_the_latest_grid_task(learner, ros_context):
+    """The latched OccupancyGrid is the latest refit task's reward, F theta, scaled 0..100."""
+    _replay(learner)
+    import numpy as np
+    import rclpy
+    from elirl_msgs.msg import TaskReward
+    from elirl_msgs.srv import GetTaskReward
+    from nav_msgs.msg import OccupancyGrid
+    from rclpy.executors import SingleThreadedExecutor
+
+    from elirl_ros.bag.mcap_io import BagReader
+    node = rclpy.create_node('cli_map_subscriber', context=ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(node)
+    latched = ros_helpers.reliable_qos(1, transient_local=True)
+    maps, rewards = [], []
+    node.create_subscription(OccupancyGrid, f'{NS}/reward_map', maps.append, latched)
+    node.create_subscription(TaskReward, f'{NS}/task_rewards', rewards.append, latched)
+    assert ros_helpers.spin_until(ex, lambda: maps and rewards, TIMEOUT)
+    grid = maps[0]
+    assert (grid.info.width, grid.info.height, grid.info.resolution) == (8, 8, 1.0)
+    assert grid.header.frame_id == 'map'
+    task_id = rewards[0].task_id              # the most recently refit task
+    get = node.create_client(GetTaskReward, f'{NS}/get_task_reward')
+    assert get.wait_for_service(timeout_sec=TIMEOUT)
+    future = get.call_async(GetTaskReward.Request(task_id=task_id))
+    ex.spin_until_future_complete(future, timeout_sec=TIMEOUT)
+    theta = np.array(future.result().reward.theta)
+    # the task's features from the bag's description: cells = scaled(features @ theta)
+    with BagReader(BAG) as r:
+        desc = next(m for _, m in r.read_messages(['/tasks']) if m.task_id == task_id)
+    F = np.asarray(desc.features, dtype=np.float64).reshape(desc.num_states, desc.feature_dim)
+    rew = F @ theta
+    expected = np.rint(100 * (rew - rew.min()) / (rew.max() - rew.min())).astype(np.int8)
+    np.testing.assert_array_equal(np.array(grid.data, dtype=np.int8), expected)
+    ex.shutdown()
+    node.destroy_node()

@@ -170,6 +170,8 @@ PARAMETERS: Dict[str, _Param] = {
                                   read_only=False),
     'diagnostics_period': _Param(1.0, 'seconds between periodic /diagnostics messages',
                                  0.01, 3600.0, read_only=False),
+    'frame_id': _Param('map', 'frame of the reward_map OccupancyGrid (grid tasks)',
+                       read_only=False, constraints='a TF frame name'),
 }
 
 #: Parameters that go into :class:`elirl_ros.engine.EngineConfig` (0 / '' = None).
@@ -319,6 +321,7 @@ class LearnerNode:
         from diagnostic_msgs.msg import DiagnosticArray
         from elirl_msgs.msg import Demonstration, KnowledgeBase, TaskDescription, TaskReward
         from elirl_msgs.srv import GetTaskReward, ListTasks
+        from nav_msgs.msg import OccupancyGrid
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
         from rclpy.node import Node
         from std_srvs.srv import Trigger
@@ -326,7 +329,7 @@ class LearnerNode:
         self.node = Node(node_name, context=context, namespace=namespace,
                          parameter_overrides=parameter_overrides or [])
         self._msg = {'TaskReward': TaskReward, 'KnowledgeBase': KnowledgeBase,
-                     'DiagnosticArray': DiagnosticArray}
+                     'DiagnosticArray': DiagnosticArray, 'OccupancyGrid': OccupancyGrid}
         self.log = self.node.get_logger()
         # Validation runs for declarations too: an invalid start-up value raises
         # (and is reported once, by main(), not also as a refused runtime change).
@@ -350,11 +353,15 @@ class LearnerNode:
         self._level_hint = 0             # worst level since the last periodic report
         self._pub_lock = threading.Lock()
         self._last_refit = None          # task whose reward task_rewards latches
+        self._grids = {}                 # task_id -> reward_map.GridGeometry
+        self._last_map = None            # grid task whose reward reward_map latches
 
         self.pub_rewards = self.node.create_publisher(
             TaskReward, qos.TOPIC_TASK_REWARDS, qos.task_rewards_qos())
         self.pub_kb = self.node.create_publisher(
             KnowledgeBase, qos.TOPIC_KNOWLEDGE_BASE, qos.knowledge_base_qos())
+        self.pub_map = self.node.create_publisher(
+            OccupancyGrid, qos.TOPIC_REWARD_MAP, qos.profile('reward_map'))
         self.pub_diag = self.node.create_publisher(
             DiagnosticArray, qos.TOPIC_DIAGNOSTICS, qos.diagnostics_qos())
         self._commit(updated=())        # latched state of a resumed knowledge base
@@ -495,6 +502,8 @@ class LearnerNode:
                                   f'{exc}')
                 continue
             sub = eng.submit_task(record) if kind == 'task' else eng.submit_demo(record)
+            if kind == 'task' and sub.accepted:
+                self._note_grid(msg)
             if not sub.accepted:
                 self._last_error = f'{sub.reason}: {sub.message}'
                 self.log.warning(f'rejected {kind} for task {sub.task_id!r} '
@@ -516,6 +525,18 @@ class LearnerNode:
         self._commit(updated=[u.task_id for u in updates] if updates else None)
         if failed or rejected:
             self._publish_diagnostics(level=2 if failed else 1)
+
+    def _note_grid(self, msg):
+        """Remember an accepted description's grid geometry (``reward_map``), if any."""
+        from elirl_ros.node.reward_map import grid_geometry
+        try:
+            geometry = grid_geometry(msg)
+        except ValueError as exc:
+            self.log.warning(f'task {msg.task_id!r}: grid geometry ignored (no reward_map): '
+                             f'{exc}')
+            return
+        if geometry is not None:
+            self._grids[msg.task_id] = geometry
 
     def _step(self):
         t0 = time.perf_counter()
@@ -617,6 +638,28 @@ class LearnerNode:
         if snap.kb.L.size or rewards:
             self.pub_kb.publish(fill_knowledge_base(self._msg['KnowledgeBase'](), snap.kb,
                                                     stamp))
+        self._publish_map(rewards, [t for t in order if t in self._grids])
+
+    def _publish_map(self, rewards, grid_tasks):
+        """
+        Publish the reward map of the most recently refit grid task (latched, depth 1).
+
+        One topic for the task whose reward just changed by its own fit: RViz /
+        Foxglove show learning as it happens, at O(S) bytes per update whatever
+        the number of tasks; any task's map follows from ``get_task_reward``'s
+        ``state_rewards``. With no grid task refit (resume, reoptimize), the
+        latched task's map is republished so it stays current.
+        """
+        from elirl_ros.node.reward_map import fill_reward_map
+        if grid_tasks:
+            self._last_map = grid_tasks[-1]
+        t = self._last_map
+        if t is None or t not in rewards or t not in self._grids:
+            return
+        msg = fill_reward_map(self._msg['OccupancyGrid'](), self._grids[t],
+                              rewards[t].state_rewards, self.params['frame_id'],
+                              self.node.get_clock().now().to_msg())
+        self.pub_map.publish(msg)
 
     def diagnostics_status(self, level=None):
         """Return the learner's ``diagnostic_msgs/DiagnosticStatus`` (from the snapshot)."""

@@ -13,6 +13,7 @@ topic (relative)       type                            durability       depth
 ``demonstrations``     elirl_msgs/Demonstration        volatile         1000
 ``task_rewards``       elirl_msgs/TaskReward           transient_local     1
 ``knowledge_base``     elirl_msgs/KnowledgeBase        transient_local     1
+``reward_map``         nav_msgs/OccupancyGrid          transient_local     1
 ``/diagnostics``       diagnostic_msgs/DiagnosticArray volatile           10
 =====================  ==============================  ===============  =====
 
@@ -42,6 +43,7 @@ TOPIC_TASKS = 'tasks'
 TOPIC_DEMONSTRATIONS = 'demonstrations'
 TOPIC_TASK_REWARDS = 'task_rewards'
 TOPIC_KNOWLEDGE_BASE = 'knowledge_base'
+TOPIC_REWARD_MAP = 'reward_map'
 TOPIC_DIAGNOSTICS = '/diagnostics'
 
 SERVICE_GET_TASK_REWARD = 'get_task_reward'
@@ -56,6 +58,8 @@ KNOWLEDGE_BASE_DEPTH = 1
 #: the generator's ``true_rewards`` (one TaskReward per task, written once, for
 #: evaluation): every task's sample is kept, so it keeps its own depth.
 TRUE_REWARDS_DEPTH = 1000
+#: ``reward_map``: the most recently refit grid task's reward as an OccupancyGrid.
+REWARD_MAP_DEPTH = 1
 DIAGNOSTICS_DEPTH = 10
 
 #: name -> (durability, depth); every profile is reliable, keep_last.
@@ -65,6 +69,7 @@ PROFILES = {
     'task_rewards': ('transient_local', TASK_REWARDS_DEPTH),
     'knowledge_base': ('transient_local', KNOWLEDGE_BASE_DEPTH),
     'true_rewards': ('transient_local', TRUE_REWARDS_DEPTH),
+    'reward_map': ('transient_local', REWARD_MAP_DEPTH),
     'diagnostics': ('volatile', DIAGNOSTICS_DEPTH),
 }
 
@@ -75,6 +80,7 @@ TOPIC_TYPES = {
     'task_rewards': 'elirl_msgs/msg/TaskReward',
     'knowledge_base': 'elirl_msgs/msg/KnowledgeBase',
     'true_rewards': 'elirl_msgs/msg/TaskReward',
+    'reward_map': 'nav_msgs/msg/OccupancyGrid',
     'diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
 }
 

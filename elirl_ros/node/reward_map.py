@@ -1,0 +1,89 @@
+"""
+The reward of a grid task as a ``nav_msgs/OccupancyGrid`` (topic ``reward_map``).
+
+A discrete task whose ``TaskDescription`` gives a grid geometry (``grid_width *
+grid_height == num_states``; state s is cell x = s % grid_width, y = s //
+grid_width) has its per-state reward r = F theta (spec 1: r(s) = phi(s)^T
+theta_t) drawn as a map RViz and Foxglove show directly.
+
+Scaling (OccupancyGrid cells are int8 in 0..100): cell s = round(100 (r(s) -
+min r) / (max r - min r)), so 0 is the task's lowest reward and 100 its highest
+(a constant reward maps to 0). The absolute values are in ``get_task_reward``'s
+``state_rewards``. Numpy only here; the message is filled by the caller's
+classes (:func:`fill_reward_map`), so this module imports no ROS package.
+"""
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+
+class GridGeometry(NamedTuple):
+    """A task's grid: width x height cells of resolution metres from (origin_x, origin_y)."""
+
+    width: int
+    height: int
+    resolution: float
+    origin_x: float
+    origin_y: float
+
+
+def grid_geometry(msg: Any) -> 'GridGeometry | None':
+    """
+    Return a TaskDescription's grid geometry, or None when it declares none.
+
+    Raises
+    ------
+    ValueError
+        If it declares a grid whose cells are not its states (``grid_width *
+        grid_height != num_states``) or a negative / non-finite resolution.
+
+    """
+    w, h = int(msg.grid_width), int(msg.grid_height)
+    if w == 0 and h == 0:
+        return None
+    if w * h != int(msg.num_states):
+        raise ValueError(f'grid_width * grid_height must equal num_states; got {w} * {h} != '
+                         f'{int(msg.num_states)}')
+    res = float(msg.grid_resolution)
+    if not np.isfinite(res) or res < 0:
+        raise ValueError(f'grid_resolution must be a finite number >= 0 (0 = 1.0); got {res}')
+    return GridGeometry(w, h, res or 1.0, float(msg.grid_origin_x), float(msg.grid_origin_y))
+
+
+def reward_map_cells(state_rewards: np.ndarray) -> np.ndarray:
+    """
+    Scale per-state rewards, shape (S,), to OccupancyGrid cells, int8 of shape (S,).
+
+    cell = round(100 (r - min r) / (max r - min r)); all equal -> 0.
+    """
+    r = np.asarray(state_rewards, dtype=np.float64)
+    if r.ndim != 1 or r.size == 0 or not np.all(np.isfinite(r)):
+        raise ValueError(f'state_rewards must be a non-empty finite 1-D array; got shape '
+                         f'{r.shape}')
+    span = r.max() - r.min()
+    if span <= 0:
+        return np.zeros(r.size, dtype=np.int8)
+    return np.rint(100.0 * (r - r.min()) / span).astype(np.int8)
+
+
+def fill_reward_map(msg: Any, geometry: GridGeometry, state_rewards: np.ndarray,
+                    frame_id: str, stamp: Any) -> Any:
+    """
+    Fill a ``nav_msgs/OccupancyGrid`` with the scaled reward map (returns ``msg``).
+
+    ``stamp`` is a ``builtin_interfaces/Time`` (header stamp and map_load_time).
+    """
+    import array
+
+    cells = reward_map_cells(state_rewards)
+    msg.header.frame_id = frame_id
+    msg.header.stamp = stamp
+    msg.info.map_load_time = stamp
+    msg.info.resolution = float(geometry.resolution)
+    msg.info.width, msg.info.height = int(geometry.width), int(geometry.height)
+    msg.info.origin.position.x = float(geometry.origin_x)
+    msg.info.origin.position.y = float(geometry.origin_y)
+    msg.info.origin.orientation.w = 1.0
+    msg.data = array.array('b', cells.tobytes())
+    return msg
