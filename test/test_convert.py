@@ -42,11 +42,11 @@ def test_demo_through_cdr():
 
 def test_task_spec_from_mdp():
     from elirl_ros.core.mdp import TabularMDP
-    from elirl_ros.engine import LearnerEngine
+    from elirl_ros.engine import DiscreteKind
     spec = make_spec('m', 8)
-    mdp = LearnerEngine()._build_mdp(spec)
+    mdp = DiscreteKind().build_model(spec)
     again = convert.task_spec_from_mdp('m', mdp)
-    mdp2 = LearnerEngine()._build_mdp(again)
+    mdp2 = DiscreteKind().build_model(again)
     assert isinstance(mdp2, TabularMDP)
     assert (mdp.P != mdp2.P).nnz == 0
     assert np.array_equal(mdp.features, mdp2.features)

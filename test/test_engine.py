@@ -395,7 +395,7 @@ def test_knowledge_base_errors(tmp_path):
 
 def test_crash_during_save_keeps_previous_generation(tmp_path, monkeypatch):
     needs_elirl()
-    import elirl_ros.engine as engine_mod
+    import elirl_ros.engine.store as engine_mod
     kb = tmp_path / 'kb'
     eng = LearnerEngine(config(knowledge_base=str(kb)))
     feed(eng, [make_spec('a', 1), make_demo('a', 1)])

@@ -1,0 +1,63 @@
+"""
+The lifelong learner engine (ROS-free), as a package whose modules show its parts.
+
+* :mod:`~elirl_ros.engine.records`: the plain records (:class:`TaskSpec`,
+  :class:`DemoRecord`, the result types, :class:`EngineConfig`, the errors);
+  numpy only, importable without the learning loop.
+* :mod:`~elirl_ros.engine.kinds`: the task-kind seam (:class:`TaskKind`, one object
+  per kind, a registry keyed by ``TaskSpec.kind``).
+* :mod:`~elirl_ros.engine.lifelong`: the :class:`LifelongLearner` protocol the loop
+  holds ELIRL through, and its factory.
+* :mod:`~elirl_ros.engine.store`: the knowledge base on disk, on
+  :mod:`elirl_ros.core.io`.
+* :mod:`~elirl_ros.engine.loop`: :class:`LearnerEngine`, the online loop.
+
+Importing this package imports the records only; the loop, the kinds and the
+learner protocol load on first use of their names, and the learning code
+(``core.maxent`` / ``core.elirl``) when a task is first fitted.
+"""
+
+from typing import TYPE_CHECKING, Any
+
+from elirl_ros.engine.records import (
+    HESSIAN_METHODS, KIND_CONTINUOUS, KIND_DISCRETE, REJECT_REASONS, DemoRecord,
+    DemoRejected, EngineConfig, KnowledgeBaseError, KnowledgeBaseState, Submission,
+    TaskReward, TaskSpec, TaskSummary, TaskUpdate, UnknownTaskError,
+)
+
+if TYPE_CHECKING:  # pragma: no cover - the lazy names below, for type checkers
+    from elirl_ros.engine.kinds import (
+        DiscreteKind, TaskKind, find_kind, register_kind, registered_kinds,
+    )
+    from elirl_ros.engine.lifelong import ELIRLFactory, LearnerFactory, LifelongLearner
+    from elirl_ros.engine.loop import LearnerEngine
+
+#: Names imported on first use (PEP 562), so that ``from elirl_ros.engine import
+#: DemoRecord`` (convert, the bag layer, replay) does not load the loop.
+_LAZY = {
+    'LearnerEngine': 'loop',
+    'TaskKind': 'kinds', 'DiscreteKind': 'kinds', 'register_kind': 'kinds',
+    'find_kind': 'kinds', 'registered_kinds': 'kinds',
+    'LifelongLearner': 'lifelong', 'LearnerFactory': 'lifelong', 'ELIRLFactory': 'lifelong',
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
+    import importlib
+    value = getattr(importlib.import_module(f'{__name__}.{module}'), name)
+    globals()[name] = value
+    return value
+
+
+__all__ = [
+    'KIND_DISCRETE', 'KIND_CONTINUOUS', 'EngineConfig', 'TaskSpec', 'DemoRecord',
+    'Submission', 'TaskUpdate', 'TaskReward', 'TaskSummary', 'KnowledgeBaseState',
+    'LearnerEngine',
+    'KnowledgeBaseError', 'UnknownTaskError', 'REJECT_REASONS',
+    'HESSIAN_METHODS', 'DemoRejected',
+    'TaskKind', 'DiscreteKind', 'register_kind', 'find_kind', 'registered_kinds',
+    'LifelongLearner', 'LearnerFactory', 'ELIRLFactory',
+]

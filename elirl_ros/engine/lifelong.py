@@ -1,0 +1,87 @@
+"""
+What the engine needs from a lifelong learner, and how it makes one.
+
+:class:`LifelongLearner` is the protocol :class:`~elirl_ros.engine.loop.LearnerEngine`
+holds its shared-knowledge model through: ``observe`` one task's base-learner
+result (alpha, per-demonstration Hessian; spec section 2), read back ``theta`` and
+the ``code`` of a task, ``reencode_all`` against the final L, and ``save`` /
+``load`` the whole state. :class:`elirl_ros.core.elirl.ELIRL` satisfies it; a
+cross-domain learner (one L per group behind a shared basis) will too.
+
+A :class:`LearnerFactory` makes a fresh learner from the config and loads a saved
+one; :class:`ELIRLFactory` is the default.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Optional, Protocol, Sequence
+
+import numpy as np
+
+from elirl_ros.engine.records import EngineConfig
+
+__all__ = ['LifelongLearner', 'LearnerFactory', 'ELIRLFactory']
+
+
+class LifelongLearner(Protocol):
+    """
+    A lifelong IRL model over tasks that share a basis L (spec section 2).
+
+    ``L`` is (d, k) or None before the first task; ``task_ids`` the tasks that
+    updated it in arrival order; ``n_tasks`` their number.
+    """
+
+    @property
+    def L(self) -> Optional[np.ndarray]:
+        """Shared basis, shape (d, k); None before the first observed task."""
+
+    @property
+    def task_ids(self) -> Sequence[Any]:
+        """Observed tasks, in arrival order."""
+
+    @property
+    def n_tasks(self) -> int:
+        """Number of observed tasks."""
+
+    def observe(self, task_id: str, alpha: np.ndarray, hessian: np.ndarray) -> np.ndarray:
+        """Add or revisit a task with alpha (d,) and Hessian (d, d); return its code s (k,)."""
+
+    def theta(self, task_id: str) -> np.ndarray:
+        """Return theta = L s of a task, shape (d,)."""
+
+    def code(self, task_id: str) -> np.ndarray:
+        """Return the code s of a task, shape (k,)."""
+
+    def reencode_all(self) -> Any:
+        """Re-encode every task against the current L (L itself unchanged)."""
+
+    def save(self, path: str) -> None:
+        """Write the whole state to ``path`` (a checked :mod:`elirl_ros.core.io` file)."""
+
+
+class LearnerFactory(Protocol):
+    """Makes the engine's lifelong learner: fresh from the config, or loaded from a file."""
+
+    def new(self, config: EngineConfig) -> LifelongLearner:
+        """Return a learner with no tasks, configured by ``config``."""
+
+    def load(self, path: str) -> LifelongLearner:
+        """Return the learner saved at ``path`` by :meth:`LifelongLearner.save`."""
+
+
+class ELIRLFactory:
+    """The default factory: :class:`elirl_ros.core.elirl.ELIRL` (k, mu, lam, seed, first-k)."""
+
+    def new(self, config: EngineConfig) -> LifelongLearner:
+        """Return ``ELIRL(k, mu, lam, seed, init_with_first_k)`` from the config."""
+        from elirl_ros.core.elirl import ELIRL
+        learner: LifelongLearner = ELIRL(
+            k=config.k, mu=config.mu, lam=config.lam, seed=config.seed,
+            init_with_first_k=config.init_with_first_k)
+        return learner
+
+    def load(self, path: str) -> LifelongLearner:
+        """Return the ELIRL model saved at ``path`` (``ELIRL.load``)."""
+        from elirl_ros.core.elirl import ELIRL
+        learner: LifelongLearner = ELIRL.load(path)
+        return learner

@@ -1,0 +1,390 @@
+"""
+Plain records of the learner engine: what goes in, what comes out, the config.
+
+:class:`TaskSpec` and :class:`DemoRecord` mirror the ``elirl_msgs`` task
+description and demonstration messages; :class:`Submission`,
+:class:`TaskUpdate`, :class:`TaskReward`, :class:`KnowledgeBaseState` and
+:class:`TaskSummary` are the engine's answers; :class:`EngineConfig` holds its
+hyper-parameters. This module imports numpy only (no learning code), so
+:mod:`elirl_ros.convert`, the bag layer and the replay tool can use the records
+without pulling in the learning loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from typing import Any, Dict, List, NamedTuple, Optional, Tuple
+
+import numpy as np
+
+__all__ = [
+    'KIND_DISCRETE', 'KIND_CONTINUOUS', 'HESSIAN_METHODS', 'EngineConfig', 'TaskSpec',
+    'DemoRecord', 'Submission', 'TaskUpdate', 'TaskReward', 'TaskSummary',
+    'KnowledgeBaseState', 'KnowledgeBaseError', 'UnknownTaskError', 'DemoRejected',
+    'REJECT_REASONS',
+]
+
+KIND_DISCRETE = 0
+KIND_CONTINUOUS = 1
+
+#: Every reason a submission or a fit can be rejected for (keys of ``stats()['rejects']``).
+REJECT_REASONS = (
+    'empty_task_id',       # task_id is ''
+    'unsupported_kind',    # kind not in {0, 1}, or continuous (AME-IRL not available yet)
+    'invalid_task',        # sizes, feature length, non-finite values, bad transitions
+    'conflicting_task',    # a re-sent description that differs from the first one
+    'group_dim_mismatch',  # feature_dim differs from the group's
+    'feature_dim_mismatch',  # feature_dim differs from L's rows (cross-domain not enabled)
+    'kind_mismatch',       # demonstration kind differs from its task's
+    'invalid_demo',        # indices out of range, unequal lengths, empty, too long
+    'buffer_overflow',     # oldest buffered demo (for an undescribed task) dropped
+    'fit_failed',          # base learner or ELIRL update raised; the demos are dropped
+)
+
+#: The base-learner Hessians of spec 3.3 (``MaxEntIRL(hessian=...)``); the one list
+#: the node's parameter check, the experiments and :class:`EngineConfig` use.
+HESSIAN_METHODS = ('exact', 'covariance', 'sampled', 'identity')
+
+
+class KnowledgeBaseError(ValueError):
+    """The knowledge base on disk is missing pieces, corrupt, or from another config."""
+
+
+class UnknownTaskError(KeyError):
+    """The task is unknown or has no reward estimate yet."""
+
+    def __str__(self) -> str:  # KeyError quotes its argument; keep messages readable
+        return str(self.args[0]) if self.args else ''
+
+
+# --------------------------------------------------------------------------- config
+
+@dataclasses.dataclass(frozen=True)
+class EngineConfig:
+    """
+    Hyper-parameters of the engine, ELIRL and the base learner.
+
+    Parameters
+    ----------
+    k, mu, lam : int, float, float
+        ELIRL latent dimension, lasso weight and ridge weight on L (spec 1). The
+        per-demonstration Hessian scale (spec 1) sets their meaning.
+    seed : int
+        Seed of ELIRL's generator (L initialisation, column re-initialisation).
+    init_with_first_k : bool
+        One-hot codes for the first k tasks (spec 2, *orig*).
+    hessian : {'exact', 'covariance', 'sampled', 'identity'}
+        Base-learner Hessian (spec 3.3). Default ``'covariance'``: with the
+        ``exact`` Hessian ELIRL's shared basis does not transfer (its rewards are
+        worse than single-task MaxEnt IRL's on every benchmark we ran), with the
+        closed-form covariance it does; see ``results/README.md``.
+    l2, tol, max_iter : float, float, int
+        MaxEnt IRL L2 prior weight, relative tolerance, L-BFGS iteration cap.
+    vi_tol : float, optional
+        Soft value-iteration tolerance (None: MaxEnt IRL's default).
+    n_sampled : int, optional
+        Rollouts for ``hessian='sampled'``.
+    warm_start : bool
+        Start each refit from the task's previous alpha.
+    max_buffered_demos : int
+        Bound on demonstrations held for tasks not yet described; on overflow
+        the oldest is dropped (counted as ``buffer_overflow``).
+    knowledge_base : str, optional
+        Directory to persist to / resume from.
+
+    """
+
+    k: int = 5
+    mu: float = 1.0
+    lam: float = 1e-2
+    seed: int = 0
+    init_with_first_k: bool = True
+    hessian: str = 'covariance'
+    l2: float = 1e-2
+    tol: float = 1e-9
+    max_iter: int = 500
+    vi_tol: Optional[float] = None
+    n_sampled: Optional[int] = None
+    warm_start: bool = True
+    max_buffered_demos: int = 1000
+    knowledge_base: Optional[str] = None
+
+    def __post_init__(self) -> None:
+        def integer(name: str, lo: int) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < lo:
+                raise ValueError(f'{name} must be an integer >= {lo}; got {name}={v!r}')
+
+        def real(name: str, lo: float, strict: bool) -> None:
+            v = getattr(self, name)
+            ok = (not isinstance(v, bool) and isinstance(v, numbers.Real)
+                  and math.isfinite(v) and (float(v) > lo if strict else float(v) >= lo))
+            if not ok:
+                op = '>' if strict else '>='
+                raise ValueError(f'{name} must be a finite number {op} {lo}; got {name}={v!r}')
+
+        integer('k', 1)
+        integer('seed', 0)
+        integer('max_iter', 1)
+        integer('max_buffered_demos', 0)
+        real('mu', 0, False)
+        real('lam', 0, True)
+        real('l2', 0, False)
+        real('tol', 0, True)
+        if self.vi_tol is not None:
+            real('vi_tol', 0, True)
+        if self.n_sampled is not None:
+            integer('n_sampled', 1)
+        if self.hessian not in HESSIAN_METHODS:
+            raise ValueError(
+                f'hessian must be one of {", ".join(map(repr, HESSIAN_METHODS))}; '
+                f'got hessian={self.hessian!r}')
+
+    @classmethod
+    def from_dict(cls, values: Optional[Dict[str, Any]]) -> 'EngineConfig':
+        """Build from a mapping (e.g. a YAML file); unknown keys are an error."""
+        if values is None:
+            return cls()
+        if not isinstance(values, dict):
+            raise ValueError(f'config must be a mapping; got {type(values).__name__}')
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f'unknown config keys {unknown}; expected some of {sorted(names)}')
+        values = dict(values)
+        for key in ('mu', 'lam', 'l2', 'tol', 'vi_tol'):
+            # YAML 1.1 (PyYAML) reads "1e-2" as a string; accept numeric strings.
+            if isinstance(values.get(key), str):
+                try:
+                    values[key] = float(values[key])
+                except ValueError:
+                    pass
+        return cls(**values)
+
+    def learning_params(self) -> Dict[str, Any]:
+        """Return the parameters that determine what is learned (checked on resume)."""
+        d = dataclasses.asdict(self)
+        for key in ('knowledge_base', 'max_buffered_demos'):
+            d.pop(key)
+        return d
+
+
+# --------------------------------------------------------------------------- records
+
+#: Default of the array fields: any array-like is accepted on construction and
+#: ``__post_init__`` stores a read-only flat ndarray (an empty one by default).
+_EMPTY: Any = ()
+
+
+def _array(values: Any, dtype: Any) -> np.ndarray:
+    arr = np.array(values if values is not None else [], dtype=dtype, copy=True).reshape(-1)
+    arr.setflags(write=False)
+    return arr
+
+
+def _int_array(values: Any, name: str) -> np.ndarray:
+    arr = np.asarray(values if values is not None else [])
+    if arr.size and (arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer)):
+        if np.issubdtype(arr.dtype, np.floating) and np.all(np.isfinite(arr)) \
+                and np.all(arr == np.round(arr)):
+            pass
+        else:
+            raise ValueError(f'{name} must hold integers; got dtype {arr.dtype}')
+    return _array(arr, np.int64)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TaskSpec:
+    """
+    A task description, mirroring ``elirl_msgs/TaskDescription`` (header excluded).
+
+    Arrays are flat, as in the message: ``features`` has shape (S * d,) row-major,
+    ``transition_rows/cols/probs`` shape (nnz,). Equality compares every field
+    exactly (arrays element-wise), so a re-sent identical description is equal.
+    """
+
+    task_id: str
+    kind: int = KIND_DISCRETE
+    group_id: str = ''
+    num_states: int = 0
+    num_actions: int = 0
+    feature_dim: int = 0
+    features: np.ndarray = _EMPTY
+    transition_rows: np.ndarray = _EMPTY
+    transition_cols: np.ndarray = _EMPTY
+    transition_probs: np.ndarray = _EMPTY
+    discount: float = 0.0
+    horizon: int = 0
+    state_dim: int = 0
+    action_dim: int = 0
+    dynamics: str = ''
+    dynamics_params: np.ndarray = _EMPTY
+    feature_family: str = ''
+    feature_params: np.ndarray = _EMPTY
+
+    _ARRAYS = ('features', 'transition_rows', 'transition_cols', 'transition_probs',
+               'dynamics_params', 'feature_params')
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, 'task_id', str(self.task_id))
+        set_(self, 'group_id', str(self.group_id))
+        set_(self, 'dynamics', str(self.dynamics))
+        set_(self, 'feature_family', str(self.feature_family))
+        for name in ('kind', 'num_states', 'num_actions', 'feature_dim', 'horizon',
+                     'state_dim', 'action_dim'):
+            set_(self, name, int(getattr(self, name)))
+        set_(self, 'discount', float(self.discount))
+        for name in ('features', 'transition_probs', 'dynamics_params', 'feature_params'):
+            set_(self, name, _array(getattr(self, name), np.float64))
+        for name in ('transition_rows', 'transition_cols'):
+            set_(self, name, _int_array(getattr(self, name), name))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, TaskSpec):
+            return NotImplemented
+        for f in dataclasses.fields(self):
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            if isinstance(a, np.ndarray):
+                if a.shape != b.shape or not np.array_equal(a, b):
+                    return False
+            elif a != b:
+                return False
+        return True
+
+    __hash__ = None  # type: ignore[assignment]  # mutable arrays: unhashable, like ndarray
+
+    def differences(self, other: 'TaskSpec') -> List[str]:
+        """Names of the fields that differ from ``other``."""
+        out: List[str] = []
+        for f in dataclasses.fields(self):
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            if isinstance(a, np.ndarray):
+                if a.shape != b.shape or not np.array_equal(a, b):
+                    out.append(f.name)
+            elif a != b:
+                out.append(f.name)
+        return out
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DemoRecord:
+    """
+    One demonstration, mirroring ``elirl_msgs/Demonstration``.
+
+    ``states``/``actions`` (discrete) have shape (T,); ``state_sequence`` /
+    ``action_sequence`` (continuous) are flat (T * dim,). ``stamp_ns`` is kept for
+    the record only; it never influences learning.
+    """
+
+    task_id: str
+    kind: int = KIND_DISCRETE
+    states: np.ndarray = _EMPTY
+    actions: np.ndarray = _EMPTY
+    state_dim: int = 0
+    action_dim: int = 0
+    state_sequence: np.ndarray = _EMPTY
+    action_sequence: np.ndarray = _EMPTY
+    stamp_ns: int = 0
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, 'task_id', str(self.task_id))
+        for name in ('kind', 'state_dim', 'action_dim', 'stamp_ns'):
+            set_(self, name, int(getattr(self, name)))
+        set_(self, 'states', _int_array(self.states, 'states'))
+        set_(self, 'actions', _int_array(self.actions, 'actions'))
+        set_(self, 'state_sequence', _array(self.state_sequence, np.float64))
+        set_(self, 'action_sequence', _array(self.action_sequence, np.float64))
+
+
+class Submission(NamedTuple):
+    """
+    Outcome of submitting a message.
+
+    ``status`` is 'accepted', 'buffered' (demo for an undescribed task),
+    'duplicate' (identical re-sent description; no-op) or 'rejected'
+    (``reason`` from :data:`REJECT_REASONS`, ``message`` says why).
+    """
+
+    status: str
+    task_id: str
+    reason: str = ''
+    message: str = ''
+
+    @property
+    def accepted(self) -> bool:
+        """True unless rejected."""
+        return self.status != 'rejected'
+
+
+class TaskUpdate(NamedTuple):
+    """
+    A task refit by :meth:`LearnerEngine.step`.
+
+    ``theta`` (d,) = L s with L after this update; ``s`` (k,); ``alpha`` (d,).
+    """
+
+    task_id: str
+    group_id: str
+    theta: np.ndarray
+    s: np.ndarray
+    alpha: np.ndarray
+    n_demos: int
+    version: int
+    converged: bool
+    nll: float
+
+
+class TaskReward(NamedTuple):
+    """
+    A task's current reward estimate (what GetTaskReward returns).
+
+    ``state_rewards`` has shape (S,) = F theta for discrete tasks, else (0,).
+    """
+
+    task_id: str
+    group_id: str
+    theta: np.ndarray
+    s: np.ndarray
+    alpha: np.ndarray
+    n_demos: int
+    version: int
+    converged: bool
+    nll: float
+    state_rewards: np.ndarray
+
+
+class KnowledgeBaseState(NamedTuple):
+    """
+    The shared knowledge (what the KnowledgeBase message carries).
+
+    ``L`` has shape (d, k) (empty (0, 0) before the first fit); ``codes`` shape
+    (len(task_ids), k), row i the code of ``task_ids[i]``.
+    """
+
+    L: np.ndarray
+    task_ids: Tuple[str, ...]
+    codes: np.ndarray
+    n_tasks_trained: int
+    version: int
+
+
+class TaskSummary(NamedTuple):
+    """One row of :meth:`LearnerEngine.list_tasks`."""
+
+    task_id: str
+    group_id: str
+    n_demos: int
+    has_reward: bool
+
+
+class DemoRejected(Exception):
+    """A task kind refused a demonstration: ``reason`` from :data:`REJECT_REASONS`."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+        self.message = message

@@ -1,0 +1,381 @@
+"""
+The knowledge-base store: the engine's state on disk, on top of :mod:`elirl_ros.core.io`.
+
+A knowledge base is a directory. Each save writes a new generation:
+
+* ``elirl-<gen>.npz``: the lifelong learner (``LifelongLearner.save``; for ELIRL a
+  checked :mod:`elirl_ros.core.io` file of format ``elirl_ros.core.elirl``);
+* ``engine-<gen>.npz``: the engine state (per-task statistics, alpha and stored
+  demonstrations, buffered and pending demonstrations, counters, the learning
+  parameters), a checked file of format :data:`STATE_FORMAT`;
+* ``tasks/spec-<i>.npz``: each task description, written once (descriptions are
+  immutable), format :data:`TASK_FORMAT`;
+
+and then atomically replaces ``MANIFEST.json`` (format :data:`FORMAT`), which names
+those files with their SHA-256. A crash at any point leaves the previous
+generation loadable. Every array file is written and verified by
+:func:`elirl_ros.core.io.write_checked_npz` / :func:`~elirl_ros.core.io.read_checked_npz`
+(the project's one checked file format); the manifest's digests also tie the files
+of one generation together.
+
+Files of the previous layout (manifest format :data:`LEGACY_FORMAT`, written by the
+single-module engine up to this version: npz archives with their own ``meta`` and
+``checksum`` members) are verified with that layout's checksum, loaded, and
+migrated: the store rewrites them in the current layout at once and removes the
+old files. Any other manifest format is refused with a message naming both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from collections import Counter, OrderedDict
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Tuple
+
+import numpy as np
+
+from elirl_ros.core.io import StateFileError, atomic_write, read_checked_npz, write_checked_npz
+from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
+from elirl_ros.engine.lifelong import LearnerFactory, LifelongLearner
+from elirl_ros.engine.records import (
+    DemoRecord, EngineConfig, KnowledgeBaseError, TaskSpec,
+)
+
+__all__ = ['FORMAT', 'LEGACY_FORMAT', 'STATE_FORMAT', 'TASK_FORMAT', 'VERSION',
+           'TaskState', 'EngineState', 'KnowledgeBaseStore', 'build_task']
+
+#: Manifest format written now; :data:`LEGACY_FORMAT` manifests are migrated on load.
+FORMAT = 'elirl_ros.engine/2'
+LEGACY_FORMAT = 'elirl_ros.engine/1'
+#: :mod:`elirl_ros.core.io` formats of the engine-state and task files, and their version.
+STATE_FORMAT = 'elirl_ros.engine.state'
+TASK_FORMAT = 'elirl_ros.engine.task'
+VERSION = 2
+
+_DEMO_SCALARS = ('task_id', 'kind', 'state_dim', 'action_dim', 'stamp_ns')
+_DEMO_ARRAYS = ('states', 'actions', 'state_sequence', 'action_sequence')
+
+
+@dataclasses.dataclass
+class TaskState:
+    """
+    Engine-side state of one described task.
+
+    ``model`` is what its kind built from ``spec`` (not stored: rebuilt on load);
+    ``demos`` the validated demonstrations fitted so far; ``alpha`` (d,) the last
+    base-learner optimum (None before the first fit).
+    """
+
+    spec: TaskSpec
+    model: Any
+    demos: List[Demo] = dataclasses.field(default_factory=list)
+    alpha: Optional[np.ndarray] = None
+    n_fit: int = 0
+    converged: bool = False
+    nll: float = float('nan')
+    iterations: int = 0
+    fitted: bool = False
+
+
+@dataclasses.dataclass
+class EngineState:
+    """Everything the engine persists besides the lifelong learner."""
+
+    tasks: 'OrderedDict[str, TaskState]' = dataclasses.field(default_factory=OrderedDict)
+    groups: Dict[str, int] = dataclasses.field(default_factory=dict)
+    pending: 'OrderedDict[str, List[DemoRecord]]' = dataclasses.field(
+        default_factory=OrderedDict)
+    buffered: List[DemoRecord] = dataclasses.field(default_factory=list)
+    version: int = 0
+    fits: int = 0
+    demos_accepted: int = 0
+    rejects: 'Counter[str]' = dataclasses.field(default_factory=Counter)
+    last_error: str = ''
+
+
+def build_task(spec: TaskSpec) -> TaskState:
+    """Build a task's state from its description (ValueError if its kind is unknown)."""
+    kind = find_kind(spec.kind)
+    if kind is None:
+        raise ValueError(unsupported_message(spec.task_id, spec.kind))
+    return TaskState(spec, kind.build_model(spec))
+
+
+def _json_float(x: float) -> Any:
+    return x if math.isfinite(x) else repr(x)
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, 'rb') as f:
+        for block in iter(lambda: f.read(1 << 20), b''):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` with :func:`elirl_ros.core.io.atomic_write`."""
+    path = Path(path)
+    atomic_write(path, lambda f: f.write(data), prefix=f'.{path.name}.', suffix='.tmp')
+
+
+def _read(path: Path, fmt: str) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
+    try:
+        header: Dict[str, Any]
+        arrays: Dict[str, np.ndarray]
+        header, arrays = read_checked_npz(path, expected_format=fmt,
+                                          supported_versions=(VERSION,))
+    except (StateFileError, OSError) as exc:
+        raise KnowledgeBaseError(f'knowledge base file {path}: {exc}') from None
+    return header, arrays
+
+
+class KnowledgeBaseStore:
+    """
+    Saves and loads an :class:`EngineState` and its learner in one directory.
+
+    Parameters
+    ----------
+    directory : str or Path
+        The knowledge base (created on the first save).
+    config : EngineConfig
+        Its :meth:`~EngineConfig.learning_params` are stored and must match on load.
+    factory : LearnerFactory
+        Loads the saved lifelong learner.
+
+    """
+
+    def __init__(self, directory: 'str | Path', config: EngineConfig,
+                 factory: LearnerFactory) -> None:
+        self.directory = Path(directory)
+        self.config = config
+        self.factory = factory
+        self.generation = 0
+        self._task_files: Dict[str, Tuple[str, str]] = {}
+
+    @property
+    def manifest_path(self) -> Path:
+        """``<directory>/MANIFEST.json``."""
+        return self.directory / 'MANIFEST.json'
+
+    def exists(self) -> bool:
+        """Whether a knowledge base has been saved here."""
+        return self.manifest_path.exists()
+
+    # ---------------------------------------------------------------- save
+    def save(self, state: EngineState, learner: Optional[LifelongLearner]) -> None:
+        """Write a new generation, then the manifest naming it; drop older generations."""
+        kb = self.directory
+        (kb / 'tasks').mkdir(parents=True, exist_ok=True)
+        gen = self.generation + 1
+        for i, (tid, t) in enumerate(state.tasks.items()):
+            if tid not in self._task_files:
+                name = f'tasks/spec-{i:06d}.npz'
+                self._write_task(kb / name, t.spec)
+                self._task_files[tid] = (name, _sha256_file(kb / name))
+        files: Dict[str, str] = {}
+        digests: Dict[str, str] = {}
+        if learner is not None:
+            name = f'elirl-{gen:08d}.npz'
+            learner.save(str(kb / name))
+            if not (kb / name).is_file():
+                raise KnowledgeBaseError(f'the learner did not save {kb / name}')
+            files['elirl'], digests['elirl'] = name, _sha256_file(kb / name)
+        name = f'engine-{gen:08d}.npz'
+        header, arrays = self._state_members(state)
+        write_checked_npz(kb / name, header, arrays)
+        files['engine'], digests['engine'] = name, _sha256_file(kb / name)
+        manifest = {'format': FORMAT, 'generation': gen, 'files': files, 'sha256': digests,
+                    'tasks': [list(self._task_files[t]) for t in state.tasks]}
+        _atomic_write(self.manifest_path,
+                      json.dumps(manifest, indent=1, sort_keys=True).encode())
+        self.generation = gen
+        keep = set(files.values())
+        for p in kb.iterdir():
+            if p.name not in keep and p.name.startswith(('elirl-', 'engine-')) \
+                    and p.suffix == '.npz':
+                try:
+                    p.unlink()
+                except OSError:
+                    pass
+
+    @staticmethod
+    def _write_task(path: Path, spec: TaskSpec) -> None:
+        scalars = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)
+                   if f.name not in TaskSpec._ARRAYS}
+        write_checked_npz(path, {'format': TASK_FORMAT, 'version': VERSION, 'spec': scalars},
+                          {n: np.asarray(getattr(spec, n)) for n in TaskSpec._ARRAYS})
+
+    def _state_members(self, state: EngineState
+                       ) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
+        arrays: Dict[str, np.ndarray] = {}
+        tasks_meta = []
+        for i, (tid, t) in enumerate(state.tasks.items()):
+            kind = find_kind(t.spec.kind)
+            assert kind is not None, t.spec.kind  # only registered kinds are stored
+            for name, arr in kind.pack_demos(t.demos).items():
+                arrays[f't{i}.{name}'] = arr
+            if t.alpha is not None:
+                arrays[f't{i}.alpha'] = t.alpha
+            tasks_meta.append({'task_id': tid, 'n_fit': t.n_fit, 'converged': t.converged,
+                               'nll': _json_float(t.nll), 'iterations': t.iterations,
+                               'fitted': t.fitted, 'has_alpha': t.alpha is not None})
+        demo_meta: Dict[str, List[Dict[str, Any]]] = {}
+        pending = [d for ds in state.pending.values() for d in ds]
+        for prefix, demos in (('b', state.buffered), ('p', pending)):
+            demo_meta[prefix] = []
+            for j, d in enumerate(demos):
+                demo_meta[prefix].append({f: getattr(d, f) for f in _DEMO_SCALARS})
+                for name in _DEMO_ARRAYS:
+                    arrays[f'{prefix}{j}.{name}'] = np.asarray(getattr(d, name))
+        header = {
+            'format': STATE_FORMAT, 'version': VERSION,
+            'config': self.config.learning_params(),
+            'state_version': state.version, 'fits': state.fits,
+            'demos_accepted': state.demos_accepted,
+            'rejects': dict(state.rejects), 'last_error': state.last_error,
+            'groups': state.groups, 'tasks': tasks_meta,
+            'buffered': demo_meta['b'], 'pending': demo_meta['p'],
+        }
+        return header, arrays
+
+    # ---------------------------------------------------------------- load
+    def load(self) -> Tuple[EngineState, Optional[LifelongLearner]]:
+        """
+        Read the generation the manifest names (migrating a legacy one).
+
+        Raises
+        ------
+        KnowledgeBaseError
+            If a file is missing, unreadable or fails its digest, the manifest has
+            another format, or the knowledge base was learned with other parameters.
+
+        """
+        kb, mpath = self.directory, self.manifest_path
+        try:
+            manifest = json.loads(mpath.read_text())
+        except (OSError, ValueError) as exc:
+            raise KnowledgeBaseError(f'{mpath} is unreadable: {exc}') from None
+        fmt = manifest.get('format') if isinstance(manifest, dict) else manifest
+        if fmt not in (FORMAT, LEGACY_FORMAT):
+            raise KnowledgeBaseError(
+                f'{mpath} has format {fmt!r}; expected {LEGACY_FORMAT!r} (the previous '
+                f'layout, migrated on load) or {FORMAT!r}')
+        files = manifest.get('files', {})
+        checks = [(kb / name, manifest['sha256'].get(key)) for key, name in files.items()]
+        checks += [(kb / name, digest) for name, digest in manifest.get('tasks', [])]
+        for path, digest in checks:
+            if not path.is_file():
+                raise KnowledgeBaseError(f'knowledge base file {path} is missing')
+            if _sha256_file(path) != digest:
+                raise KnowledgeBaseError(
+                    f'knowledge base file {path} does not match its SHA-256 in MANIFEST.json '
+                    '(corrupt or modified)')
+        if 'engine' not in files:
+            raise KnowledgeBaseError(f'{mpath} names no engine state file')
+        legacy = fmt == LEGACY_FORMAT
+        if legacy:
+            header, arrays = _read_legacy(kb / files['engine'])
+            header['state_version'] = header.pop('version')
+        else:
+            header, arrays = _read(kb / files['engine'], STATE_FORMAT)
+        saved, now = header['config'], self.config.learning_params()
+        if saved != now:
+            diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+            raise KnowledgeBaseError(
+                f'knowledge base {kb} was learned with different parameters {diff} '
+                f'(saved {[saved.get(k) for k in diff]}, configured '
+                f'{[now.get(k) for k in diff]}); '
+                'use another knowledge_base directory or the same parameters')
+        task_files = manifest.get('tasks', [])
+        if len(task_files) != len(header['tasks']):
+            raise KnowledgeBaseError(f'{mpath} lists {len(task_files)} task files; the '
+                                     f'engine state has {len(header["tasks"])} tasks')
+        learner = self.factory.load(str(kb / files['elirl'])) if 'elirl' in files else None
+        state = EngineState()
+        for i, (tm, (tname, tdigest)) in enumerate(zip(header['tasks'], task_files)):
+            if legacy:
+                tmeta, tarrays = _read_legacy(kb / tname)
+            else:
+                tmeta, tarrays = _read(kb / tname, TASK_FORMAT)
+            fields: Dict[str, Any] = dict(tmeta['spec'])
+            fields.update((n, tarrays[n]) for n in TaskSpec._ARRAYS)
+            spec = TaskSpec(**fields)
+            if spec.task_id != tm['task_id']:
+                raise KnowledgeBaseError(
+                    f'{kb / tname} holds task {spec.task_id!r}; expected {tm["task_id"]!r}')
+            try:
+                task = build_task(spec)
+            except ValueError as exc:
+                raise KnowledgeBaseError(f'{kb / tname}: {exc}') from None
+            kind = find_kind(spec.kind)
+            assert kind is not None
+            prefix = f't{i}.'
+            task.demos = kind.unpack_demos({k[len(prefix):]: v for k, v in arrays.items()
+                                            if k.startswith(prefix)})
+            task.alpha = arrays[f't{i}.alpha'].copy() if tm['has_alpha'] else None
+            task.n_fit = tm['n_fit']
+            task.converged = tm['converged']
+            task.nll = float(tm['nll'])
+            task.iterations = tm['iterations']
+            task.fitted = tm['fitted']
+            state.tasks[spec.task_id] = task
+            if not legacy:
+                self._task_files[spec.task_id] = (tname, tdigest)
+
+        def demo(prefix: str, dm: Mapping[str, Any]) -> DemoRecord:
+            fields: Dict[str, Any] = dict(dm)
+            fields.update((n, arrays[f'{prefix}.{n}']) for n in _DEMO_ARRAYS)
+            return DemoRecord(**fields)
+
+        state.buffered = [demo(f'b{j}', dm) for j, dm in enumerate(header['buffered'])]
+        for k, dm in enumerate(header['pending']):
+            state.pending.setdefault(dm['task_id'], []).append(demo(f'p{k}', dm))
+        state.groups = dict(header['groups'])
+        state.version = header['state_version']
+        state.fits = header['fits']
+        state.demos_accepted = header['demos_accepted']
+        state.rejects = Counter(header['rejects'])
+        state.last_error = header['last_error']
+        self.generation = int(manifest.get('generation', 0))
+        if legacy:  # migrate: rewrite in the current layout, then drop the old task files
+            self.save(state, learner)
+            for tname, _ in task_files:
+                try:
+                    (kb / tname).unlink()
+                except OSError:
+                    pass
+        return state, learner
+
+
+# ------------------------------------------------------------------ legacy layout
+
+def _legacy_checksum(arrays: Mapping[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for key in sorted(arrays):
+        a = np.ascontiguousarray(arrays[key])
+        h.update(key.encode())
+        h.update(str(a.dtype).encode())
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _read_legacy(path: Path) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
+    """Read and verify an ``elirl_ros.engine/1`` npz (``meta`` JSON + ``checksum``)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise KnowledgeBaseError(f'{path} is unreadable: {exc}') from None
+    checksum = str(arrays.pop('checksum', ''))
+    if 'meta' not in arrays or checksum != _legacy_checksum(arrays):
+        raise KnowledgeBaseError(f'{path} fails its checksum (corrupt or modified)')
+    meta: Dict[str, Any] = json.loads(str(arrays.pop('meta')))
+    if meta.get('format') != LEGACY_FORMAT:
+        raise KnowledgeBaseError(f'{path} has format {meta.get("format")!r}; '
+                                 f'expected {LEGACY_FORMAT!r}')
+    return meta, arrays

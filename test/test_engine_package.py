@@ -1,0 +1,222 @@
+"""Tests for the parts of elirl_ros.engine: records, the kind seam, the store and its migration."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from elirl_ros.core.io import read_checked_npz
+from elirl_ros.engine import (
+    DemoRecord, DiscreteKind, KnowledgeBaseError, LearnerEngine, TaskSpec, find_kind,
+    register_kind,
+)
+from elirl_ros.engine import kinds as kinds_mod
+from elirl_ros.engine import store as store_mod
+from test_engine import config, feed, make_demo, make_spec, needs_elirl, stream, thetas
+
+#: A knowledge base written by the single-module engine (manifest format
+#: 'elirl_ros.engine/1'; engine.py at commit 5f887eb): tasks t0 and t1 described
+#: with two demonstrations each (k=2, mu=0.1, lam=1e-2), plus one demonstration
+#: buffered for the undescribed task 'late'. Made with make_spec(f't{t}', 100 + t,
+#: group_id='') and make_demo(f't{t}', 1000 + 10 t + i), make_demo('late', 7).
+LEGACY_KB = Path(__file__).parent / 'data' / 'kb_engine_v1'
+
+
+def legacy_stream():
+    msgs = []
+    for t in range(2):
+        msgs.append(make_spec(f't{t}', 100 + t))
+        msgs += [make_demo(f't{t}', 1000 + 10 * t + i) for i in range(2)]
+    return msgs + [make_demo('late', 7)]
+
+
+def test_records_import_without_the_learning_loop():
+    code = ('import sys; import elirl_ros.engine.records as r; '
+            'bad = [m for m in ("elirl_ros.core.maxent", "elirl_ros.core.elirl", '
+            '"elirl_ros.engine.loop", "scipy") if m in sys.modules]; '
+            'assert not bad, bad; print("ok")')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == 'ok'
+
+
+def test_discrete_kind_pack_unpack_round_trip():
+    kind = DiscreteKind()
+    demos = [(np.array([0, 3, 2], np.int64), np.array([1, 0, 1], np.int64)),
+             (np.array([5], np.int64), np.array([0], np.int64))]
+    back = kind.unpack_demos(kind.pack_demos(demos))
+    assert len(back) == 2
+    for (s, a), (s2, a2) in zip(demos, back):
+        assert np.array_equal(s, s2) and np.array_equal(a, a2)
+        assert s2.dtype == np.int64
+    assert kind.unpack_demos(kind.pack_demos([])) == []
+
+
+def test_discrete_kind_state_rewards_and_rejects():
+    kind = find_kind(0)
+    assert isinstance(kind, DiscreteKind)
+    spec = make_spec('a', 1)
+    mdp = kind.build_model(spec)
+    theta = np.array([0.5, -1.0, 2.0])
+    assert np.array_equal(kind.state_rewards(mdp, theta),
+                          spec.features.reshape(spec.num_states, -1) @ theta)
+    with pytest.raises(ValueError, match='features must have num_states'):
+        kind.build_model(TaskSpec('b', num_states=2, num_actions=1, feature_dim=2,
+                                  features=[1.0], discount=0.9))
+
+
+class _EchoKind(DiscreteKind):
+    """A discrete kind under another code: the loop needs no change to accept it."""
+
+    code = 7
+    name = 'echo'
+
+
+def test_registering_a_kind_is_all_it_takes(monkeypatch):
+    needs_elirl()
+    monkeypatch.setattr(kinds_mod, '_REGISTRY', dict(kinds_mod._REGISTRY))
+    spec = make_spec('e', 3)
+    fields = {f: getattr(spec, f) for f in spec.__dataclass_fields__}
+    seven = TaskSpec(**{**fields, 'kind': 7})
+    demo = make_demo('e', 4)
+    demo7 = DemoRecord('e', kind=7, states=demo.states, actions=demo.actions)
+    eng = LearnerEngine(config())
+    sub = eng.submit_task(seven)
+    assert sub.reason == 'unsupported_kind'
+    assert sub.message == "task 'e' has kind=7; expected 0 (discrete) or 1 (continuous)"
+    register_kind(_EchoKind())
+    assert eng.submit_task(seven).status == 'accepted'
+    assert eng.submit_demo(demo).reason == 'kind_mismatch'
+    assert eng.submit_demo(demo7).status == 'accepted'
+    (update,) = eng.step()
+    ref = LearnerEngine(config())
+    feed(ref, [spec, demo])
+    assert np.array_equal(update.theta, ref.reward('e').theta)
+    with pytest.raises(ValueError, match='must be a TaskKind'):
+        register_kind(object())
+
+
+def test_continuous_is_unsupported_until_registered():
+    eng = LearnerEngine(config())
+    sub = eng.submit_task(TaskSpec('c', kind=1, state_dim=2, action_dim=1))
+    assert (sub.reason, sub.message) == (
+        'unsupported_kind',
+        "task 'c' is continuous (kind=1): the AME-IRL base learner is not available yet")
+
+
+def test_store_files_are_core_io_files(tmp_path):
+    needs_elirl()
+    kb = tmp_path / 'kb'
+    eng = LearnerEngine(config(knowledge_base=str(kb)))
+    feed(eng, [make_spec('a', 1), make_demo('a', 1), make_demo('late', 2)])
+    manifest = json.loads((kb / 'MANIFEST.json').read_text())
+    assert manifest['format'] == store_mod.FORMAT
+    header, arrays = read_checked_npz(kb / manifest['files']['engine'],
+                                      expected_format=store_mod.STATE_FORMAT,
+                                      supported_versions=(store_mod.VERSION,))
+    assert header['tasks'][0]['task_id'] == 'a'
+    assert arrays['t0.demo_lengths'].tolist() == [6]
+    ((tname, _),) = manifest['tasks']
+    theader, tarrays = read_checked_npz(kb / tname, expected_format=store_mod.TASK_FORMAT,
+                                        supported_versions=(store_mod.VERSION,))
+    assert theader['spec']['task_id'] == 'a'
+    assert np.array_equal(tarrays['features'], make_spec('a', 1).features)
+
+
+def test_store_refuses_a_task_file_of_another_format(tmp_path):
+    needs_elirl()
+    kb = tmp_path / 'kb'
+    eng = LearnerEngine(config(knowledge_base=str(kb)))
+    feed(eng, [make_spec('a', 1), make_demo('a', 1)])
+    manifest = json.loads((kb / 'MANIFEST.json').read_text())
+    # Swap the task file for a valid checked file of another format, digest updated.
+    tname = manifest['tasks'][0][0]
+    shutil.copy(kb / manifest['files']['engine'], kb / tname)
+    manifest['tasks'][0][1] = store_mod._sha256_file(kb / tname)
+    (kb / 'MANIFEST.json').write_text(json.dumps(manifest))
+    with pytest.raises(KnowledgeBaseError, match="expected 'elirl_ros.engine.task'"):
+        LearnerEngine(config(knowledge_base=str(kb)))
+
+
+def test_legacy_knowledge_base_is_migrated_on_load(tmp_path):
+    needs_elirl()
+    kb = tmp_path / 'kb'
+    shutil.copytree(LEGACY_KB, kb)
+    assert json.loads((kb / 'MANIFEST.json').read_text())['format'] == 'elirl_ros.engine/1'
+    msgs = legacy_stream()
+    ref = LearnerEngine(config())
+    feed(ref, msgs)
+    eng = LearnerEngine(config(knowledge_base=str(kb)))
+    # Same state as the engine that wrote it ...
+    assert eng.version == ref.version
+    assert eng.stats() == ref.stats()
+    tr, te = thetas(ref), thetas(eng)
+    assert tr.keys() == te.keys() == {'t0', 't1'}
+    for k in tr:
+        assert np.array_equal(tr[k], te[k]), k
+    # ... rewritten at once in the current layout, the old files gone.
+    manifest = json.loads((kb / 'MANIFEST.json').read_text())
+    assert manifest['format'] == store_mod.FORMAT
+    names = sorted(str(p.relative_to(kb)) for p in kb.rglob('*.npz'))
+    assert names == sorted([manifest['files']['elirl'], manifest['files']['engine']]
+                           + [t for t, _ in manifest['tasks']])
+    assert not (kb / 'tasks' / 'task-000000.npz').exists()
+    # Continuing after the migration (a revisit, the buffered task described, a new
+    # restart) is bit-identical to never having stopped.
+    more = [make_demo('t0', 5000), make_spec('late', 3), make_demo('t1', 5001)]
+    feed(ref, more)
+    feed(eng, more[:2])
+    again = LearnerEngine(config(knowledge_base=str(kb)))
+    feed(again, more[2:])
+    tr, ta = thetas(ref), thetas(again)
+    assert tr.keys() == ta.keys() == {'t0', 't1', 'late'}
+    for k in tr:
+        assert np.array_equal(tr[k], ta[k]), k
+    assert np.array_equal(ref.elirl.L, again.elirl.L)
+
+
+def test_legacy_knowledge_base_with_a_bad_checksum_is_refused(tmp_path):
+    needs_elirl()
+    kb = tmp_path / 'kb'
+    shutil.copytree(LEGACY_KB, kb)
+    manifest = json.loads((kb / 'MANIFEST.json').read_text())
+    # A tampered engine file whose manifest digest was updated too: the old
+    # layout's own checksum still catches it.
+    path = kb / manifest['files']['engine']
+    with np.load(path) as z:
+        members = {k: z[k] for k in z.files}
+    members['t0.alpha'] = members['t0.alpha'] + 1.0
+    with open(path, 'wb') as f:
+        np.savez(f, **members)
+    manifest['sha256']['engine'] = store_mod._sha256_file(path)
+    (kb / 'MANIFEST.json').write_text(json.dumps(manifest))
+    with pytest.raises(KnowledgeBaseError, match='fails its checksum'):
+        LearnerEngine(config(knowledge_base=str(kb)))
+
+
+def test_unknown_manifest_format_names_both_accepted(tmp_path):
+    kb = tmp_path / 'kb'
+    kb.mkdir()
+    (kb / 'MANIFEST.json').write_text('{"format": "elirl_ros.engine/0"}')
+    with pytest.raises(KnowledgeBaseError) as info:
+        LearnerEngine(config(knowledge_base=str(kb)))
+    msg = str(info.value)
+    assert "'elirl_ros.engine/0'" in msg
+    assert "'elirl_ros.engine/1'" in msg and "'elirl_ros.engine/2'" in msg
+
+
+def test_stream_fixture_matches_test_engine():
+    # The legacy fixture's messages are the first two tasks of test_engine.stream().
+    a, b = legacy_stream()[:-1], stream(n_tasks=2, n_demos=2, revisit=False)
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert type(x) is type(y)
+        if isinstance(x, TaskSpec):
+            assert x == y
+        else:
+            assert np.array_equal(x.states, y.states) and x.task_id == y.task_id
