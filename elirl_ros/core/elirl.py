@@ -483,12 +483,6 @@ class ELIRL:
         self._update_count += 1
         return s_ro
 
-    def set_metadata(self, task_id, metadata):
-        """Replace the metadata dict of a known task (KeyError if unknown)."""
-        rec = self.task(task_id)
-        meta = _check_metadata(metadata)
-        self._records[rec.task_id] = _replace(rec, metadata=meta)
-
     def reencode_all(self):
         """
         Re-run step 3 for every task against the final ``L`` ("ELIRL re-optimised").
