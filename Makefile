@@ -26,14 +26,9 @@ setup:
 test: setup
 	@cd $(ROOT) && $(ENV) $(PY) -m pytest --timeout=$(PYTEST_TIMEOUT) $(PYTEST_ARGS)
 
-# The main job. Until elirl_ros/demo.py exists this is a smoke run of the learner
-# executable: it starts the node, calls its own service and prints what it did.
+# The main job: live learner + replay + queries + EVD table + PNG (elirl_ros/demo.py).
 demo: setup
-	@cd $(ROOT) && if [ -f elirl_ros/demo.py ]; then \
-		$(ENV) $(PY) -m elirl_ros.demo $(DEMO_ARGS); \
-	else \
-		$(ENV) install/elirl_ros/lib/elirl_ros/learner --smoke; \
-	fi
+	@cd $(ROOT) && $(ENV) $(PY) -m elirl_ros.demo $(DEMO_ARGS)
 
 lint: setup
 	@cd $(ROOT) && $(ENV) $(PY) -m flake8 elirl_ros test tools setup.py

@@ -23,6 +23,9 @@
   <!-- Matplotlib (imported at run time, Agg backend): the demo's reward maps and
        the experiment reports' plots. -->
   <exec_depend>python3-matplotlib</exec_depend>
+  <!-- threadpoolctl: one BLAS thread in-process for the learning entry points
+       (elirl_ros.blas: the learner node, python -m elirl_ros.bag, the demo). -->
+  <exec_depend>python3-threadpoolctl</exec_depend>
 
   <test_depend>ament_copyright</test_depend>
   <test_depend>ament_flake8</test_depend>

@@ -26,14 +26,13 @@ import sys
 import time
 import warnings
 
-# One BLAS thread, here and in the learner (inherited), unless the caller chose
-# otherwise; set before numpy is imported (OpenBLAS/OpenMP/MKL read these once,
-# when loaded). The machine's cores are shared, and bit-identical live == offline
-# rewards need the same BLAS threading in both processes (multi-threaded
-# reductions round differently).
-for _var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
-    os.environ.setdefault(_var, '1')
-del _var
+# One BLAS thread, here (threadpoolctl) and in the learner (the environment it
+# inherits), unless the caller chose otherwise (elirl_ros.blas). The machine's
+# cores are shared, and bit-identical live == offline rewards need the same BLAS
+# threading in both processes (multi-threaded reductions round differently).
+from elirl_ros.blas import hold_blas_threads
+
+hold_blas_threads()
 
 import numpy as np  # noqa: E402
 
@@ -96,16 +95,6 @@ def read_tasks(bag):
                 d = demo_from_msg(msg)
                 demos.setdefault(d.task_id, []).append((d.states, d.actions))
     return mdps, demos
-
-
-def _load_params(path):
-    import yaml
-    with open(path) as f:
-        doc = yaml.safe_load(f) or {}
-    for v in doc.values():
-        if isinstance(v, dict) and 'ros__parameters' in v:
-            return dict(v['ros__parameters'] or {})
-    return {}
 
 
 class _Client:
@@ -241,15 +230,16 @@ def main(argv=None):
     os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
     warnings.simplefilter('ignore')
 
-    from elirl_ros.bag.generate import read_true_rewards
     from elirl_ros.core.maxent import MaxEntIRL
     from elirl_ros.engine import EngineConfig
+    from elirl_ros.engine.params import read_params_file
     from elirl_ros.eval.metrics import expected_value_difference
+    from elirl_ros.offline.generate import read_true_rewards
 
     _say(f'[demo] bag {bag}; parameters {params_file}; ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}')
     mdps, demos = read_tasks(bag)
     true = read_true_rewards(bag)
-    params = _load_params(params_file)
+    params = read_params_file(params_file)
     S, A, d = mdps[next(iter(mdps))].n_states, mdps[next(iter(mdps))].n_actions, \
         mdps[next(iter(mdps))].n_features
     _say(f'[demo] {len(mdps)} tasks, {sum(map(len, demos.values()))} demonstrations; '
@@ -314,8 +304,9 @@ def main(argv=None):
         except subprocess.TimeoutExpired:
             learner.kill()
     _say('[demo] offline learning from the same bag (python -m elirl_ros.bag learn) ...')
-    from elirl_ros.bag.__main__ import _load_config, learn_from_bag
-    offline, _ = learn_from_bag(bag, _load_config(params_file))
+    from elirl_ros.engine.params import config_from_params_file
+    from elirl_ros.offline.learn import learn_from_bag
+    offline, _ = learn_from_bag(bag, config_from_params_file(params_file))
     same = all(np.array_equal(r.theta, learned[r.task_id]) for r in offline.rewards())
     _say(f'[demo] live rewards {"==" if same else "!="} offline rewards '
          f'({"bit-identical" if same else "DIFFERENT"}, {len(learned)} tasks)')

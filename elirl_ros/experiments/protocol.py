@@ -44,6 +44,7 @@ import numpy as np
 
 from elirl_ros.core.elirl import ELIRL
 from elirl_ros.core.maxent import MaxEntIRL, hessian_at
+from elirl_ros.engine.records import HESSIAN_METHODS
 from elirl_ros.experiments.evaluation import TaskEvaluator
 
 __all__ = [
@@ -61,7 +62,7 @@ __all__ = [
 ]
 
 DOMAINS = ("objectworld", "highway", "objectworld_small")
-HESSIANS = ("exact", "covariance", "sampled", "identity")
+HESSIANS = HESSIAN_METHODS
 POLICIES = ("soft", "greedy")
 
 

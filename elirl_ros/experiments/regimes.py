@@ -30,7 +30,6 @@ alpha and of L s (is ELIRL's reward closer to the truth even where its EVD is no
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 
@@ -400,12 +399,3 @@ def main(quick=False, out_dir="results/regimes", command="", progress=_silent, s
     with open(report, "w") as fh:
         fh.write(render(results, command, grid, seeds, notes))
     return summary
-
-
-def rerender(out_dir, notes=""):
-    """Rewrite report.md from an existing summary.json (e.g. to add findings)."""
-    with open(os.path.join(out_dir, "summary.json")) as fh:
-        summary = json.load(fh)
-    with open(os.path.join(out_dir, "report.md"), "w") as fh:
-        fh.write(render(summary["results"], summary["command"], summary["grid"],
-                        summary["seeds"], notes))

@@ -45,9 +45,10 @@ for a /diagnostics reject report) never makes the learner coalesce, and the
 learner then computes exactly what ``python -m elirl_ros.bag learn`` computes --
 given the same BLAS threading in both processes (``OPENBLAS_NUM_THREADS``:
 multi-threaded reductions round differently, so e.g. 1 thread vs 2 differ in
-the last bits). Both therefore default to one BLAS thread (this module, and
-``elirl_ros.bag.__main__``, set ``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS``
-and ``MKL_NUM_THREADS`` to 1 before numpy is imported unless already set).
+the last bits). Both therefore default to one BLAS thread: this module and
+``elirl_ros.bag.__main__`` call :func:`elirl_ros.blas.hold_blas_threads`
+(threadpoolctl in-process; ``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS`` and
+``MKL_NUM_THREADS`` set to 1 for child processes unless already set).
 
 Parameters are listed in :data:`PARAMETERS` (also ``config/learner.yaml``);
 learning parameters are read-only (they are fixed for a knowledge base).
@@ -57,31 +58,28 @@ import argparse
 import array
 import collections
 import math
-import os
 import sys
 import threading
 import time
 from typing import Any, Dict, NamedTuple, Optional, Tuple
 
-# One BLAS thread unless the caller chose otherwise, set before numpy is imported
-# (OpenBLAS/OpenMP/MKL read these once, when loaded): multi-threaded reductions
-# round differently, and live learning (the learner node) equals offline learning
-# (``python -m elirl_ros.bag learn``, the demo) bit for bit only with the same
-# BLAS threading in both processes.
-for _var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
-    os.environ.setdefault(_var, '1')
-del _var
+# One BLAS thread unless the caller chose otherwise (elirl_ros.blas): live learning
+# (the learner node) equals offline learning (``python -m elirl_ros.bag learn``, the
+# demo) bit for bit only with the same BLAS threading in both processes.
+from elirl_ros.blas import hold_blas_threads
+
+hold_blas_threads()
 
 import numpy as np  # noqa: E402
 
 from elirl_ros.engine import (  # noqa: E402
-    REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine)
+    HESSIAN_METHODS, REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine)
 from elirl_ros.node import qos  # noqa: E402
 from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
                                fill_task_reward, task_spec_from_msg)
 
 NODE_NAME = 'elirl_learner'
-HESSIANS = ('exact', 'covariance', 'sampled', 'identity')
+HESSIANS = HESSIAN_METHODS
 
 #: Node-level reject reasons (the engine's are in ``elirl_ros.engine.REJECT_REASONS``).
 NODE_REJECT_REASONS = (

@@ -75,14 +75,15 @@ import sys
 import time
 from typing import Dict, List, Optional, Sequence, Tuple
 
+from elirl_ros import interfaces
 from elirl_ros.bag.mcap_io import BagReader, QosProfile
 from elirl_ros.node import qos as _qos
 from elirl_ros.node._cli import counts_text, event_printer
 
 __all__ = ['OUTPUT_TYPES', 'Replayer', 'ReplayError', 'replay_qos', 'main']
 
-TASK_TYPE = 'elirl_msgs/msg/TaskDescription'
-DEMO_TYPE = 'elirl_msgs/msg/Demonstration'
+TASK_TYPE = interfaces.TASK_TYPE
+DEMO_TYPE = interfaces.DEMO_TYPE
 #: The learner's /diagnostics keys (elirl_ros.node.learner): demonstrations queued
 #: for described tasks (released buffered ones included) and demonstrations held
 #: for tasks not described yet. Their sum only grows (a released demonstration
@@ -91,7 +92,7 @@ DEMO_TYPE = 'elirl_msgs/msg/Demonstration'
 DIAG_ACCEPTED = 'demonstrations_accepted'
 DIAG_BUFFERED = 'demonstrations_buffered'
 #: Types of learner outputs, not replayed unless named with ``topics``.
-OUTPUT_TYPES = ('elirl_msgs/msg/TaskReward', 'elirl_msgs/msg/KnowledgeBase')
+OUTPUT_TYPES = (interfaces.REWARD_TYPE, interfaces.KNOWLEDGE_BASE_TYPE)
 
 
 class ReplayError(RuntimeError):

@@ -1,0 +1,138 @@
+"""
+The table of elirl_ros's ROS interfaces: topic and service names, message types, QoS.
+
+Plain data, no ROS and no other elirl_ros import: the node layer builds its rclpy
+profiles from it (:mod:`elirl_ros.node.qos`), the bag layer and the offline
+applications record the same policies in bag metadata
+(:func:`elirl_ros.bag.qos.bag_profile`), and the tests read it. Every topic is
+RELIABLE and KEEP_LAST; the latched ones are TRANSIENT_LOCAL so that a node started
+late still receives the current state.
+
+=====================  ===============================  ===============  =====
+topic (relative)       type                             durability       depth
+=====================  ===============================  ===============  =====
+``tasks``              elirl_msgs/msg/TaskDescription   transient_local  1000
+``demonstrations``     elirl_msgs/msg/Demonstration     volatile         1000
+``task_rewards``       elirl_msgs/msg/TaskReward        transient_local  1000
+``knowledge_base``     elirl_msgs/msg/KnowledgeBase     transient_local     1
+``/diagnostics``       diagnostic_msgs/msg/Diagnostic   volatile           10
+                       Array
+``true_rewards``       elirl_msgs/msg/TaskReward        transient_local  1000
+=====================  ===============================  ===============  =====
+
+``true_rewards`` is written by the bag generator only (the true reward of each
+task, for evaluation); it has the profile of ``task_rewards``.
+
+Why these depths
+----------------
+- ``tasks``: descriptions are latched so a learner started after the senders
+  still learns every task; 1000 bounds how many a late joiner can receive.
+- ``demonstrations``: volatile (a demonstration is an event, not state; a late
+  learner must not silently learn from a stale backlog), with a deep queue so a
+  burst is not dropped while the learner's executor is busy.
+- ``task_rewards``: one topic carries every task's reward, and DDS keeps the
+  last ``depth`` samples of the topic (not per task). The learner republishes
+  every known task's reward after each update of the shared basis L (all
+  theta_t = L s_t change then), so the latest ``num_tasks`` samples always hold
+  every task's latest estimate; depth 1000 therefore latches the current reward
+  of up to 1000 tasks for a late subscriber.
+- ``knowledge_base``: only the latest L matters: depth 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Dict, Tuple
+
+__all__ = [
+    'Qos', 'Topic', 'TASK_TYPE', 'DEMO_TYPE', 'REWARD_TYPE', 'KNOWLEDGE_BASE_TYPE',
+    'DIAGNOSTICS_TYPE', 'TOPICS', 'NODE_TOPICS', 'SERVICES', 'topic', 'qos',
+]
+
+TASK_TYPE = 'elirl_msgs/msg/TaskDescription'
+DEMO_TYPE = 'elirl_msgs/msg/Demonstration'
+REWARD_TYPE = 'elirl_msgs/msg/TaskReward'
+KNOWLEDGE_BASE_TYPE = 'elirl_msgs/msg/KnowledgeBase'
+DIAGNOSTICS_TYPE = 'diagnostic_msgs/msg/DiagnosticArray'
+
+
+@dataclasses.dataclass(frozen=True)
+class Qos:
+    """
+    A QoS profile as plain data (rosbag2 / rclpy policy names, lower case).
+
+    ``reliability`` 'reliable' or 'best_effort'; ``durability`` 'volatile' or
+    'transient_local'; ``history`` 'keep_last' or 'keep_all'; ``depth`` >= 0.
+    """
+
+    durability: str
+    depth: int
+    reliability: str = 'reliable'
+    history: str = 'keep_last'
+
+    def __post_init__(self) -> None:
+        choices = {'durability': ('volatile', 'transient_local'),
+                   'reliability': ('reliable', 'best_effort'),
+                   'history': ('keep_last', 'keep_all')}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f'{name} must be one of {allowed}; '
+                                 f'got {name}={getattr(self, name)!r}')
+        if isinstance(self.depth, bool) or not isinstance(self.depth, int) or self.depth < 0:
+            raise ValueError(f'depth must be an integer >= 0; got depth={self.depth!r}')
+
+
+@dataclasses.dataclass(frozen=True)
+class Topic:
+    """One topic: ``name`` (relative to the node's namespace unless it starts with '/')."""
+
+    name: str
+    type: str
+    qos: Qos
+
+
+#: Profile key -> topic. The key is the name's last component.
+TOPICS: Dict[str, Topic] = {
+    'tasks': Topic('tasks', TASK_TYPE, Qos('transient_local', 1000)),
+    'demonstrations': Topic('demonstrations', DEMO_TYPE, Qos('volatile', 1000)),
+    'task_rewards': Topic('task_rewards', REWARD_TYPE, Qos('transient_local', 1000)),
+    'knowledge_base': Topic('knowledge_base', KNOWLEDGE_BASE_TYPE, Qos('transient_local', 1)),
+    'diagnostics': Topic('/diagnostics', DIAGNOSTICS_TYPE, Qos('volatile', 10)),
+    'true_rewards': Topic('true_rewards', REWARD_TYPE, Qos('transient_local', 1000)),
+}
+
+#: The learner node's topics (keys of :data:`TOPICS`); ``true_rewards`` is the
+#: generator's only.
+NODE_TOPICS = ('tasks', 'demonstrations', 'task_rewards', 'knowledge_base', 'diagnostics')
+
+#: Service key -> (relative name, type).
+SERVICES: Dict[str, Tuple[str, str]] = {
+    'get_task_reward': ('get_task_reward', 'elirl_msgs/srv/GetTaskReward'),
+    'list_tasks': ('list_tasks', 'elirl_msgs/srv/ListTasks'),
+    'reoptimize': ('reoptimize', 'std_srvs/srv/Trigger'),
+    'save_knowledge_base': ('save_knowledge_base', 'std_srvs/srv/Trigger'),
+}
+
+
+def topic(name: str) -> Topic:
+    """
+    Return the table entry of a profile key or of a topic name ending in one.
+
+    ``'tasks'``, ``'/robot1/task_rewards'`` and ``'/diagnostics'`` are accepted.
+
+    Raises
+    ------
+    ValueError
+        If the name's last component is no key of :data:`TOPICS`.
+
+    """
+    key = name.strip('/').rsplit('/', 1)[-1]
+    if key not in TOPICS:
+        raise ValueError(f'unknown QoS profile name {name!r}; expected one of {sorted(TOPICS)} '
+                         '(a topic name ending in one of them is accepted too)')
+    return TOPICS[key]
+
+
+def qos(name: str) -> Qos:
+    """Return the QoS of :func:`topic` ``(name)`` (ValueError for an unknown name)."""
+    return topic(name).qos

@@ -1,0 +1,113 @@
+"""
+Learn rewards offline from a bag: what the live learner node computes, without ROS.
+
+:func:`learn_from_bag` decodes TaskDescription / Demonstration messages (on any
+topic of those types) and feeds a :class:`elirl_ros.engine.LearnerEngine` in
+recorded order with the engine's processing rule (one ``step()`` after every
+message), which is what the live learner node does. :func:`cmd_learn` is the
+``python -m elirl_ros.bag learn`` command.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Tuple
+
+import numpy as np
+
+from elirl_ros.bag.mcap_io import BagReader
+from elirl_ros.convert import demo_from_msg, task_spec_from_msg
+from elirl_ros.engine import EngineConfig, LearnerEngine
+from elirl_ros.engine.params import config_from_params_file
+from elirl_ros.interfaces import DEMO_TYPE, TASK_TYPE
+
+__all__ = ['learn_from_bag', 'cmd_learn', 'reward_json', 'config_from_params_file']
+
+
+def learn_from_bag(bag: str, config: Any, *, log: Optional[Callable[[str], Any]] = None
+                   ) -> Tuple[LearnerEngine, Dict[str, int]]:
+    """
+    Replay a bag into a fresh engine with the engine's processing rule.
+
+    Returns
+    -------
+    engine : LearnerEngine
+    counts : dict
+        Messages read per kind ('tasks', 'demos'; 'skipped': on other topics).
+
+    """
+    engine = LearnerEngine(config)
+    counts = {'tasks': 0, 'demos': 0, 'skipped': 0}
+    with BagReader(bag) as r:
+        topics = [t for t, info in r.topics.items() if info.type_name in (TASK_TYPE, DEMO_TYPE)]
+        if not topics:
+            return engine, counts
+        counts['skipped'] = r.message_count - sum(r.topics[t].message_count for t in topics)
+        for m, msg in r.read_messages(topics):
+            if m.type_name == TASK_TYPE:
+                sub = engine.submit_task(task_spec_from_msg(msg))
+                counts['tasks'] += 1
+            else:
+                sub = engine.submit_demo(demo_from_msg(msg))
+                counts['demos'] += 1
+            if not sub.accepted and log is not None:
+                log(f'rejected ({sub.reason}) at {m.log_time_ns} ns: {sub.message}')
+            engine.step()
+    return engine, counts
+
+
+def reward_json(engine: LearnerEngine) -> List[Dict[str, Any]]:
+    """Every task's reward estimate as JSON-ready dicts (``learn --out``)."""
+    tasks = []
+    for rw in engine.rewards():
+        tasks.append({
+            'task_id': rw.task_id, 'group_id': rw.group_id,
+            'theta': rw.theta.tolist(), 'code': rw.s.tolist(), 'alpha': rw.alpha.tolist(),
+            'num_demonstrations': rw.n_demos, 'converged': rw.converged,
+            'nll': rw.nll, 'state_rewards': rw.state_rewards.tolist()})
+    return tasks
+
+
+def cmd_learn(args: Any) -> int:
+    """Run ``learn`` with parsed arguments; return the exit code."""
+    config = config_from_params_file(args.config)
+    if args.knowledge_base is not None:
+        if (Path(args.knowledge_base) / 'MANIFEST.json').exists():
+            print(f'error: knowledge base {args.knowledge_base} already exists; replaying the '
+                  'bag into it would add its demonstrations a second time', file=sys.stderr)
+            return 2
+        config = EngineConfig(**{**config.__dict__, 'knowledge_base': args.knowledge_base})
+    if args.out is not None and Path(args.out).exists() and not args.force:
+        print(f'error: {args.out} exists; refusing to overwrite it (use --force)',
+              file=sys.stderr)
+        return 2
+    if not args.verbose:
+        warnings.simplefilter('ignore')
+    engine, counts = learn_from_bag(args.bag, config,
+                                    log=lambda s: print(s, file=sys.stderr))
+    if args.reoptimize:
+        engine.reoptimize()
+    stats = engine.stats()
+    print(f'{counts["tasks"]} task descriptions, {counts["demos"]} demonstrations read; '
+          f'{stats["fits"]} fits, version {stats["version"]}, '
+          f'{stats["rejected_total"]} rejected {stats["rejects"] or ""}')
+    print(f'{"task":24} {"group":10} {"demos":>5} {"conv":>5} {"nll":>12} '
+          f'{"|theta|":>10}  code')
+    for rw in engine.rewards():
+        code = ' '.join(f'{x:+.3g}' for x in rw.s)
+        print(f'{rw.task_id:24} {rw.group_id or "-":10} {rw.n_demos:>5} '
+              f'{"yes" if rw.converged else "NO":>5} {rw.nll:>12.4f} '
+              f'{float(np.linalg.norm(rw.theta)):>10.4f}  {code}')
+    for t in engine.list_tasks():
+        if not t.has_reward:
+            print(f'{t.task_id:24} {t.group_id or "-":10} {"(no demonstrations)":>5}')
+    if args.out is not None:
+        doc = {'bag': str(args.bag), 'version': engine.version,
+               'config': engine.config.learning_params(), 'reoptimized': bool(args.reoptimize),
+               'stats': stats, 'tasks': reward_json(engine)}
+        Path(args.out).write_text(json.dumps(doc, indent=1) + '\n')
+        print(f'wrote {args.out}')
+    return 0
