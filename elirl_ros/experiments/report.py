@@ -21,9 +21,10 @@ from __future__ import annotations
 import json
 import os
 import platform
-import tempfile
 
 import numpy as np
+
+from elirl_ros.core.io import atomic_write
 
 __all__ = ["write_report", "rerender_report", "format_mean_se", "render_markdown", "write_json"]
 
@@ -48,18 +49,9 @@ def _fmt_seconds(entry):
 
 
 def write_json(path, obj):
-    """Atomically write JSON (temp file in the same folder, then rename)."""
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=1, sort_keys=True, default=_json_default)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Atomically write JSON (:func:`elirl_ros.core.io.atomic_write`)."""
+    text = json.dumps(obj, indent=1, sort_keys=True, default=_json_default) + "\n"
+    atomic_write(path, lambda fh: fh.write(text.encode("utf-8")), suffix=".tmp")
 
 
 def _json_default(obj):

@@ -3,7 +3,7 @@ The lifelong IRL learner node ``elirl_learner`` (``ros2 run elirl_ros learner``)
 
 A thin rclpy adapter over :class:`elirl_ros.engine.LearnerEngine`, which holds
 all of ELIRL's online loop (spec 2): messages are converted at the edge
-(:mod:`elirl_ros.node.convert`) and handed to the engine in arrival order.
+(:mod:`elirl_ros.convert`) and handed to the engine in arrival order.
 
 Interfaces (relative names, so namespaces and remapping work; QoS from
 :mod:`elirl_ros.node.qos`)
