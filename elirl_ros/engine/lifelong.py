@@ -8,8 +8,9 @@ the ``code`` of a task, ``reencode_all`` against the final L, and ``save`` /
 ``load`` the whole state. :class:`elirl_ros.core.elirl.ELIRL` satisfies it; a
 cross-domain learner (one L per group behind a shared basis) will too.
 
-A :class:`LearnerFactory` makes a fresh learner from the config and loads a saved
-one; :class:`ELIRLFactory` is the default.
+A :class:`LearnerFactory` makes a fresh learner from the config (constructors
+differ between learners) and loads a saved one; :class:`ELIRLFactory` is the
+default.
 """
 
 from __future__ import annotations
@@ -57,6 +58,10 @@ class LifelongLearner(Protocol):
 
     def save(self, path: str) -> None:
         """Write the whole state to ``path`` (a checked :mod:`elirl_ros.core.io` file)."""
+
+    @classmethod
+    def load(cls, path: str) -> 'LifelongLearner':
+        """Return the learner :meth:`save` wrote to ``path``."""
 
 
 class LearnerFactory(Protocol):
