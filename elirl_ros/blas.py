@@ -53,6 +53,6 @@ def hold_blas_threads() -> Dict[str, int]:
     env = child_env()
     n = _threads(env)
     import numpy  # noqa: F401  (loads the BLAS that threadpoolctl then limits)
-    from threadpoolctl import threadpool_limits
+    from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]  # no stubs
     threadpool_limits(limits=n, user_api='blas')
     return {'threads': n}

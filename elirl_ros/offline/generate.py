@@ -173,7 +173,8 @@ def chain_tasks(n_tasks: int, n_demos: int = 5, size: int = 4, demo_len: int = 1
     for i, rng in enumerate(task_rngs(seed, n_tasks)):
         theta = rng.normal(size=S + 1)
         demos = soft_optimal_demos(mdp, theta, n_demos, demo_len, rng)
-        tasks.append(Task(f'chain-{i:03d}', mdp, theta, demos, {'domain': 'chain', 'size': S}))
+        tasks.append(Task(f'chain-{i:03d}', mdp, theta, tuple(demos),
+                          {'domain': 'chain', 'size': S}))
     return tasks
 
 
