@@ -52,6 +52,10 @@ def __getattr__(name: str) -> Any:
     return value
 
 
+def __dir__() -> 'list[str]':
+    return sorted(set(globals()) | set(_LAZY))
+
+
 __all__ = [
     'KIND_DISCRETE', 'KIND_CONTINUOUS', 'EngineConfig', 'TaskSpec', 'DemoRecord',
     'Submission', 'TaskUpdate', 'TaskReward', 'TaskSummary', 'KnowledgeBaseState',
