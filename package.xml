@@ -18,8 +18,9 @@
   <!-- The launch files (share/elirl_ros/launch/) use launch_ros; `ros2 launch` is ros2launch. -->
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>ros2launch</exec_depend>
-  <!-- Pip-only run dependency, no rosdep key (checked against ros/rosdistro
-       rosdep/python.yaml): mcap (MCAP bag I/O, elirl_ros.bag): pip install mcap.
+  <!-- Pip-only run dependencies, no rosdep key (checked against ros/rosdistro
+       rosdep/python.yaml): mcap (MCAP bag I/O, elirl_ros.bag): pip install mcap;
+       threadpoolctl (below).
        Every key below resolves: ROS package names and rosdistro's python.yaml keys. -->
   <!-- PyYAML: bag metadata (elirl_ros.bag.mcap_io), parameter files read by
        the offline learner (python -m elirl_ros.bag learn, option config) and the demo. -->
@@ -27,6 +28,8 @@
   <!-- Matplotlib (imported at run time, Agg backend): the demo's reward maps and
        the experiment reports' plots. -->
   <exec_depend>python3-matplotlib</exec_depend>
+  <!-- Pip-only, no rosdep key either: threadpoolctl (one BLAS thread in-process for
+       the learning entry points, elirl_ros.blas): pip install threadpoolctl. -->
 
   <test_depend>ament_copyright</test_depend>
   <test_depend>ament_flake8</test_depend>

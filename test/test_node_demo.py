@@ -46,6 +46,7 @@ def test_plot_writes_a_png(sample, tmp_path):
 def test_params_file_is_found_in_the_tree():
     assert demo._find('share', os.path.join('config', 'learner.yaml')).endswith(
         os.path.join('config', 'learner.yaml'))
-    assert demo._load_params(os.path.join(ROOT, 'config', 'learner.yaml'))['k'] == 5
+    from elirl_ros.engine.params import read_params_file
+    assert read_params_file(os.path.join(ROOT, 'config', 'learner.yaml'))['k'] == 5
     with pytest.raises(FileNotFoundError, match="'no_such_file' not found"):
         demo._find('share', 'no_such_file')

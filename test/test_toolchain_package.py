@@ -18,8 +18,8 @@ REQUIRED_EXEC_DEPENDS = {'rclpy', 'std_msgs', 'std_srvs', 'diagnostic_msgs', 'el
                          'python3-numpy', 'python3-scipy', 'python3-yaml'}
 
 #: Keys of rosdistro's rosdep/python.yaml used by the package.xml files, checked against
-#: ros/rosdistro (master); every other key must be a ROS package name. mcap and rosbags
-#: have no rosdep key: they are pip-only (README, "On a real ROS 2 Jazzy install").
+#: ros/rosdistro (master); every other key must be a ROS package name. mcap, threadpoolctl
+#: and rosbags have no rosdep key: they are pip-only (README, "On a real ROS 2 Jazzy install").
 ROSDEP_PYTHON_KEYS = {'python3-numpy', 'python3-scipy', 'python3-yaml', 'python3-matplotlib',
                       'python3-pytest'}
 LAUNCH_PACKAGES = {'launch_ros', 'ros2launch', 'launch_testing', 'launch_testing_ros'}

@@ -1,99 +1,58 @@
 """
-Named QoS profiles and topic/service names of the elirl_ros node layer.
+The rclpy adapter of the interface table (:mod:`elirl_ros.interfaces`).
 
-Shared by the learner (:mod:`elirl_ros.node.learner`) and by record/replay so
-that every publisher and subscriber of a topic agrees on its policies. Every
-topic is RELIABLE; the latched ones are TRANSIENT_LOCAL so that a node started
-late still receives the current state.
-
-=====================  ==============================  ===============  =====
-topic (relative)       type                            durability       depth
-=====================  ==============================  ===============  =====
-``tasks``              elirl_msgs/TaskDescription      transient_local  1000
-``demonstrations``     elirl_msgs/Demonstration        volatile         1000
-``task_rewards``       elirl_msgs/TaskReward           transient_local     1
-``knowledge_base``     elirl_msgs/KnowledgeBase        transient_local     1
-``reward_map``         nav_msgs/OccupancyGrid          transient_local     1
-``/diagnostics``       diagnostic_msgs/DiagnosticArray volatile           10
-=====================  ==============================  ===============  =====
-
-Why these depths
-----------------
-- ``tasks``: descriptions are latched so a learner started after the senders
-  still learns every task; 1000 bounds how many a late joiner can receive.
-- ``demonstrations``: volatile (a demonstration is an event, not state; a late
-  learner must not silently learn from a stale backlog), with a deep queue so a
-  burst is not dropped while the learner's executor is busy.
-- ``task_rewards``: after each update the learner publishes the reward of the
-  refit task(s) only, with the new version (what changed); depth 1, so the
-  one latched sample is the latest update's and is current. Every other
-  task's theta_t = L s_t changes too when L does, but republishing them all
-  would make the bytes per update grow with the number of tasks and, in a
-  KEEP_LAST history of one unkeyed topic, leave superseded samples for a late
-  subscriber (depth 1000 held 560 stale samples of versions 1-65).
-- ``knowledge_base``: only the latest L and codes matter: depth 1. It is the
-  complete current state: a late subscriber gets exactly one message and
-  every task's current reward from it (:func:`rewards_from_knowledge_base`).
+Topic and service names, depths and policies are defined once, ROS-free, in
+:mod:`elirl_ros.interfaces` (see its table and why the depths are what they
+are); this module turns an entry into an rclpy ``QoSProfile`` for the learner
+(:mod:`elirl_ros.node.learner`), record and replay, so that every publisher and
+subscriber of a topic agrees on its policies. The names below are the table's,
+kept here for the node code.
 
 Use :func:`profile` (rclpy ``QoSProfile``) in nodes and :func:`bag_profile`
 (:class:`elirl_ros.bag.mcap_io.QosProfile`, no rclpy needed) for bag metadata.
 """
 
-TOPIC_TASKS = 'tasks'
-TOPIC_DEMONSTRATIONS = 'demonstrations'
-TOPIC_TASK_REWARDS = 'task_rewards'
-TOPIC_KNOWLEDGE_BASE = 'knowledge_base'
-TOPIC_REWARD_MAP = 'reward_map'
-TOPIC_DIAGNOSTICS = '/diagnostics'
+from typing import Any, Dict, Tuple
 
-SERVICE_GET_TASK_REWARD = 'get_task_reward'
-SERVICE_LIST_TASKS = 'list_tasks'
-SERVICE_REOPTIMIZE = 'reoptimize'
-SERVICE_SAVE_KNOWLEDGE_BASE = 'save_knowledge_base'
+from elirl_ros import interfaces as _table
 
-TASKS_DEPTH = 1000
-DEMONSTRATIONS_DEPTH = 1000
-TASK_REWARDS_DEPTH = 1
-KNOWLEDGE_BASE_DEPTH = 1
-#: the generator's ``true_rewards`` (one TaskReward per task, written once, for
-#: evaluation): every task's sample is kept, so it keeps its own depth.
-TRUE_REWARDS_DEPTH = 1000
-#: ``reward_map``: the most recently refit grid task's reward as an OccupancyGrid.
-REWARD_MAP_DEPTH = 1
-DIAGNOSTICS_DEPTH = 10
+TOPIC_TASKS = _table.TOPICS['tasks'].name
+TOPIC_DEMONSTRATIONS = _table.TOPICS['demonstrations'].name
+TOPIC_TASK_REWARDS = _table.TOPICS['task_rewards'].name
+TOPIC_KNOWLEDGE_BASE = _table.TOPICS['knowledge_base'].name
+TOPIC_DIAGNOSTICS = _table.TOPICS['diagnostics'].name
+TOPIC_REWARD_MAP = _table.TOPICS['reward_map'].name
 
-#: name -> (durability, depth); every profile is reliable, keep_last.
-PROFILES = {
-    'tasks': ('transient_local', TASKS_DEPTH),
-    'demonstrations': ('volatile', DEMONSTRATIONS_DEPTH),
-    'task_rewards': ('transient_local', TASK_REWARDS_DEPTH),
-    'knowledge_base': ('transient_local', KNOWLEDGE_BASE_DEPTH),
-    'true_rewards': ('transient_local', TRUE_REWARDS_DEPTH),
-    'reward_map': ('transient_local', REWARD_MAP_DEPTH),
-    'diagnostics': ('volatile', DIAGNOSTICS_DEPTH),
-}
+SERVICE_GET_TASK_REWARD = _table.SERVICES['get_task_reward'][0]
+SERVICE_LIST_TASKS = _table.SERVICES['list_tasks'][0]
+SERVICE_REOPTIMIZE = _table.SERVICES['reoptimize'][0]
+SERVICE_SAVE_KNOWLEDGE_BASE = _table.SERVICES['save_knowledge_base'][0]
+
+TASKS_DEPTH = _table.TOPICS['tasks'].qos.depth
+DEMONSTRATIONS_DEPTH = _table.TOPICS['demonstrations'].qos.depth
+TASK_REWARDS_DEPTH = _table.TOPICS['task_rewards'].qos.depth
+KNOWLEDGE_BASE_DEPTH = _table.TOPICS['knowledge_base'].qos.depth
+DIAGNOSTICS_DEPTH = _table.TOPICS['diagnostics'].qos.depth
+REWARD_MAP_DEPTH = _table.TOPICS['reward_map'].qos.depth
+
+#: name -> (durability, depth) of the node's topics; every profile is reliable, keep_last.
+PROFILES: Dict[str, Tuple[str, int]] = {
+    key: (_table.TOPICS[key].qos.durability, _table.TOPICS[key].qos.depth)
+    for key in _table.NODE_TOPICS}
 
 #: Message type (``package/msg/Name``) of each topic profile.
-TOPIC_TYPES = {
-    'tasks': 'elirl_msgs/msg/TaskDescription',
-    'demonstrations': 'elirl_msgs/msg/Demonstration',
-    'task_rewards': 'elirl_msgs/msg/TaskReward',
-    'knowledge_base': 'elirl_msgs/msg/KnowledgeBase',
-    'true_rewards': 'elirl_msgs/msg/TaskReward',
-    'reward_map': 'nav_msgs/msg/OccupancyGrid',
-    'diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
-}
+TOPIC_TYPES: Dict[str, str] = {key: _table.TOPICS[key].type for key in _table.NODE_TOPICS}
 
 
-def _entry(name):
+def _entry(name: str) -> _table.Qos:
     key = name.strip('/').rsplit('/', 1)[-1]
     if key not in PROFILES:
         raise ValueError(f'unknown QoS profile name {name!r}; expected one of {sorted(PROFILES)} '
                          '(a topic name ending in one of them is accepted too)')
-    return PROFILES[key]
+    return _table.qos(key)
 
 
-def profile(name):
+def profile(name: str) -> Any:
     """
     Return the rclpy ``QoSProfile`` of topic ``name``.
 
@@ -107,7 +66,7 @@ def profile(name):
     Returns
     -------
     rclpy.qos.QoSProfile
-        Reliable, keep_last ``depth``, with the table's durability.
+        The table's history, depth, reliability and durability.
 
     Raises
     ------
@@ -117,53 +76,56 @@ def profile(name):
     """
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    durability, depth = _entry(name)
+    q = _entry(name)
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=depth,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=(DurabilityPolicy.TRANSIENT_LOCAL if durability == 'transient_local'
+        history=(HistoryPolicy.KEEP_LAST if q.history == 'keep_last'
+                 else HistoryPolicy.KEEP_ALL),
+        depth=q.depth,
+        reliability=(ReliabilityPolicy.RELIABLE if q.reliability == 'reliable'
+                     else ReliabilityPolicy.BEST_EFFORT),
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if q.durability == 'transient_local'
                     else DurabilityPolicy.VOLATILE))
 
 
-def bag_profile(name):
+def bag_profile(name: str) -> Any:
     """
     Return the bag-metadata QoS (:class:`elirl_ros.bag.mcap_io.QosProfile`) of ``name``.
 
-    Same policies as :func:`profile`, without importing rclpy (for bag writers
-    and generators). Raises ``ValueError`` for an unknown name.
+    Same policies as :func:`profile`, without importing rclpy
+    (:func:`elirl_ros.bag.qos.bag_profile` of the node's profile names). Raises
+    ``ValueError`` for an unknown name.
     """
-    from elirl_ros.bag.mcap_io import QosProfile
+    from elirl_ros.bag.qos import to_bag
 
-    durability, depth = _entry(name)
-    return QosProfile(depth=depth, durability=durability)
+    return to_bag(_entry(name))
 
 
-def tasks_qos():
+def tasks_qos() -> Any:
     """Return the rclpy QoS of ``tasks``: reliable, transient_local, keep_last 1000."""
     return profile('tasks')
 
 
-def demonstrations_qos():
+def demonstrations_qos() -> Any:
     """Return the rclpy QoS of ``demonstrations``: reliable, volatile, keep_last 1000."""
     return profile('demonstrations')
 
 
-def task_rewards_qos():
+def task_rewards_qos() -> Any:
     """Return the rclpy QoS of ``task_rewards``: reliable, transient_local, keep_last 1."""
     return profile('task_rewards')
 
 
-def knowledge_base_qos():
+def knowledge_base_qos() -> Any:
     """Return the rclpy QoS of ``knowledge_base``: reliable, transient_local, keep_last 1."""
     return profile('knowledge_base')
 
 
-def diagnostics_qos():
+def diagnostics_qos() -> Any:
     """Return the rclpy QoS of ``/diagnostics``: reliable, volatile, keep_last 10."""
     return profile('diagnostics')
 
 
-def rewards_from_knowledge_base(msg):
+def rewards_from_knowledge_base(msg: Any) -> Dict[str, Any]:
     """
     Return every task's current reward parameters from a KnowledgeBase message.
 
