@@ -175,33 +175,120 @@ class _Client:
         rclpy.shutdown(context=self._ctx)
 
 
-def _plot(path, tasks, mdps, true, learned, maxent, evd):
+def _plot(path, tasks, mdps, true, learned, maxent, evd, demos=None):
+    """
+    Draw the reward maps of ``tasks`` (true, ELIRL, MaxEnt) into the PNG ``path``.
+
+    Grid tasks (S a square number: Objectworld, s = y * side + x) are images with
+    the demonstrations drawn on them (white lines, start marked); other tasks
+    (Highway) are r(s) against the state index, with the demonstrated states
+    marked. Each map is centred and scaled to [-1, 1]; every row has a colour bar.
+    """
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
     rows = len(tasks)
-    fig, axes = plt.subplots(rows, 3, figsize=(9, 3 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, 3, figsize=(10, 3.2 * rows), squeeze=False)
     for i, t in enumerate(tasks):
         F = mdps[t].features
         side = int(round(np.sqrt(F.shape[0])))
+        grid = side * side == F.shape[0]
         maps = [('true', F @ true[t]), ('ELIRL', F @ learned[t]), ('MaxEnt', F @ maxent[t])]
-        evd_t = evd[t]
+        image = None
         for j, (name, r) in enumerate(maps):
             ax = axes[i, j]
             r = r - r.mean()
             r = r / (np.abs(r).max() or 1.0)
-            shape = (side, side) if side * side == r.size else (1, r.size)
-            ax.imshow(r.reshape(shape), cmap='viridis', interpolation='nearest')
             title = f'{t}: {name}'
             if name != 'true':
-                title += f'\nEVD {evd_t[name]:.3f}'
+                title += f'\nEVD {evd[t][name]:.3f}'
             ax.set_title(title, fontsize=8)
-            ax.set_xticks([])
-            ax.set_yticks([])
-    fig.suptitle('reward maps (centred, scaled to [-1, 1])', fontsize=10)
+            if grid:
+                image = ax.imshow(r.reshape(side, side), cmap='viridis', vmin=-1, vmax=1,
+                                  interpolation='nearest', origin='lower')
+                for states, _ in (demos or {}).get(t, ()):
+                    y, x = np.divmod(np.asarray(states), side)
+                    ax.plot(x, y, '-', color='white', lw=0.8, alpha=0.8)
+                    ax.plot(x[:1], y[:1], 'o', color='white', ms=2.5)
+                ax.set_xticks([])
+                ax.set_yticks([])
+            else:
+                ax.plot(np.arange(r.size), r, lw=0.6, color='tab:blue')
+                visited = np.unique(np.concatenate(
+                    [np.asarray(s) for s, _ in (demos or {}).get(t, ())] or [[]])).astype(int)
+                if visited.size:
+                    ax.plot(visited, r[visited], '.', color='tab:red', ms=2,
+                            label='demonstrated')
+                ax.set_ylim(-1.05, 1.05)
+                ax.set_xlabel('state', fontsize=7)
+                ax.tick_params(labelsize=6)
+        if image is not None:
+            fig.colorbar(image, ax=list(axes[i]), fraction=0.02, pad=0.01,
+                         label='reward (centred, scaled)')
+    fig.suptitle('reward maps (centred, scaled to [-1, 1]); white: demonstrations',
+                 fontsize=10)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _plot_evd_curve(path, curve, maxent_mean):
+    """Plot mean EVD over the tasks seen so far against the number of tasks seen."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    n = [c[0] for c in curve]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(n, [c[1] for c in curve], 'o-', ms=3, label='ELIRL (tasks seen so far)')
+    ax.plot(n, [c[2] for c in curve], 's--', ms=3, label='single-task MaxEnt IRL')
+    ax.set_xlabel('tasks seen')
+    ax.set_ylabel('mean soft EVD')
+    ax.set_title('EVD against the number of tasks seen', fontsize=9)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def evd_curve(bag, config, mdps, true, maxent_evd):
+    """
+    Return mean soft EVD against the number of tasks seen, replaying ``bag`` offline.
+
+    The bag's messages go into a fresh :class:`elirl_ros.engine.LearnerEngine` in
+    recorded order, one ``step()`` each (what the live learner computes); just
+    before a task gets its first fit (and at the end) the current rewards of the
+    n tasks fitted so far are evaluated (spec 6.5). Returns a list of ``(n, mean
+    EVD of ELIRL over those tasks, mean EVD of single-task MaxEnt over them)``.
+    """
+    from elirl_ros.bag.mcap_io import BagReader
+    from elirl_ros.convert import demo_from_msg, task_spec_from_msg
+    from elirl_ros.engine import LearnerEngine
+    from elirl_ros.eval.metrics import expected_value_difference
+    from elirl_ros.interfaces import DEMO_TYPE, TASK_TYPE
+
+    with BagReader(bag) as r:
+        topics = [t for t, i in r.topics.items() if i.type_name in (TASK_TYPE, DEMO_TYPE)]
+        messages = [(m.type_name, msg) for m, msg in r.read_messages(topics)]
+    engine = LearnerEngine(config)
+    curve, fitted = [], set()
+
+    def record():
+        ids = [t.task_id for t in engine.rewards()]
+        curve.append((len(ids), float(np.mean([
+            expected_value_difference(mdps[t.task_id], true[t.task_id], t.theta)
+            for t in engine.rewards()])), float(np.mean([maxent_evd[t] for t in ids]))))
+
+    for kind, msg in messages:
+        if kind == DEMO_TYPE and msg.task_id not in fitted and fitted:
+            record()                      # n tasks seen; the next demo starts task n + 1
+        if kind == TASK_TYPE:
+            engine.submit_task(task_spec_from_msg(msg))
+        else:
+            engine.submit_demo(demo_from_msg(msg))
+            fitted.add(msg.task_id)
+        engine.step()
+    if fitted:
+        record()
+    return curve
 
 
 def _parse(argv):
@@ -346,7 +433,14 @@ def main(argv=None):
          'final L).')
     os.makedirs(args.out, exist_ok=True)
     png = os.path.join(args.out, 'reward_maps.png')
-    _plot(png, list(mdps)[:max(0, args.maps)], mdps, true, learned, maxent, evd)
+    _plot(png, list(mdps)[:max(0, args.maps)], mdps, true, learned, maxent, evd, demos)
+    _say(f'[demo] wrote {png}')
+    curve = evd_curve(bag, config_from_params_file(params_file), mdps, true,
+                      {t: evd[t]['MaxEnt'] for t in mdps})
+    png = os.path.join(args.out, 'evd_vs_tasks.png')
+    _plot_evd_curve(png, curve, mean['MaxEnt'])
+    _say('[demo] EVD against tasks seen: ' + ', '.join(
+        f'{n}: {e:.3f}' for n, e, _ in curve[::max(1, len(curve) // 4)] + curve[-1:]))
     _say(f'[demo] wrote {png}')
     return 0
 

@@ -32,15 +32,54 @@ def test_read_tasks_matches_the_generator(sample):
 
 def test_plot_writes_a_png(sample, tmp_path):
     pytest.importorskip('matplotlib')
-    mdps, _ = sample
+    mdps, demos = sample
     tasks = list(mdps)[:2]
     d = mdps[tasks[0]].n_features
     rng = np.random.default_rng(0)
     thetas = [{t: rng.normal(size=d) for t in tasks} for _ in range(3)]
     evd = {t: {'ELIRL': 1.0, 'MaxEnt': 2.0} for t in tasks}
     out = tmp_path / 'maps.png'
-    demo._plot(str(out), tasks, mdps, *thetas, evd)
+    demo._plot(str(out), tasks, mdps, *thetas, evd, {t: demos[t] for t in tasks})
     assert out.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+def test_plot_handles_non_grid_tasks_and_the_evd_curve(tmp_path):
+    pytest.importorskip('matplotlib')
+    from elirl_ros.core.mdp import TabularMDP
+    rng = np.random.default_rng(1)
+    S, A, d = 12, 2, 3                                # 12 states: not a square grid
+    P = rng.dirichlet(np.ones(S), size=(S, A))
+    mdps = {'strip': TabularMDP(P, rng.normal(size=(S, d)), discount=0.9)}
+    thetas = [{'strip': rng.normal(size=d)} for _ in range(3)]
+    demos = {'strip': [(np.array([0, 3, 5]), np.array([1, 0, 1]))]}
+    out = tmp_path / 'strip.png'
+    demo._plot(str(out), ['strip'], mdps, *thetas, {'strip': {'ELIRL': 1.0, 'MaxEnt': 2.0}},
+               demos)
+    assert out.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    curve = tmp_path / 'curve.png'
+    demo._plot_evd_curve(str(curve), [(1, 2.0, 3.0), (2, 1.5, 2.5)], 2.5)
+    assert curve.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+def test_evd_curve_counts_tasks_seen(sample):
+    from elirl_ros.engine import EngineConfig
+    from elirl_ros.offline.generate import read_true_rewards
+    mdps, demos = sample
+    keep = list(mdps)[:3]
+    true = read_true_rewards(BAG)
+    # three tasks of the sample bag, written as a small bag of their own
+    import tempfile
+
+    from elirl_ros.domains.common import Task
+    from elirl_ros.offline.generate import write_tasks_bag
+    tasks = [Task(t, mdps[t], true[t], tuple(demos[t])) for t in keep]
+    with tempfile.TemporaryDirectory() as d:
+        path = os.path.join(d, 'three.mcap')
+        write_tasks_bag(path, tasks)
+        curve = demo.evd_curve(path, EngineConfig(k=2, max_iter=50), mdps, true,
+                               {t: 1.0 for t in keep})
+    assert [n for n, _, _ in curve] == [1, 2, 3]
+    assert all(np.isfinite(e) and m == 1.0 for _, e, m in curve)
 
 
 def test_params_file_is_found_in_the_tree():
