@@ -1,13 +1,19 @@
 """
 README.md's command blocks, executed (so the README cannot go stale).
 
-Each test takes a block from the README by its section heading, runs it the way a
-user would and checks its quoted output. Blocks that need a running learner get
-one (the installed executable, in this test run's private ROS domain).
+Every fenced ``bash`` / ``python`` block a user runs is listed in :data:`REGISTRY`
+under (section heading, first line), with the test that runs it (here or in
+another module) or, for the two blocks no test can run, the reason;
+:func:`test_every_command_block_is_registered` fails on a block that is not
+listed, so a new block needs a test. The tests here run blocks the way a user
+would and compare the README's quoted output (``quoted_output_matches``: exact
+text and numbers, ``...`` lines and ``...`` inside a line skipped, timings free).
 """
 
 import os
 import re
+import subprocess
+import sys
 
 import pytest
 
@@ -17,39 +23,290 @@ ROOT = ros_helpers.REPO_ROOT
 README = os.path.join(ROOT, 'README.md')
 TIMEOUT = 90.0
 
+#: (heading, first line of the block) -> the test that runs it, or 'exempt: why'.
+REGISTRY = {
+    ('## Quick start', 'make demo     # set up (first time: a few minutes), then run the demo'):
+        'test_readme.py::test_make_demo_output (make demo); make test: exempt: it runs this '
+        'suite, which cannot run itself (.ci/run, its CI form, is tested in '
+        'test_toolchain_package.py::test_ci_run_exit_code)',
+    ('## Quick start', 'source tools/env.sh'): 'test_readme.py::test_env_block_smoke',
+    ('## On a real ROS 2 Jazzy install', 'source /opt/ros/jazzy/setup.bash'):
+        'test_workspace_install.py::test_readme_workspace_commands_build_both_packages_and_run',
+    ('## Using the learner', 'source tools/env.sh'):
+        'test_ros2cli.py::learner (ros2 run ... --params-file), '
+        'test_ros2cli.py::test_ros2_launch_learner_with_arguments, '
+        'test_ros2cli.py::test_ros2_launch_multi_robot',
+    ('### Rewards a late subscriber can trust',
+     'ros2 topic echo --once --qos-durability transient_local --qos-reliability reliable \\'):
+        'test_ros2cli.py::test_topic_echo_once_returns_the_current_reward',
+    ('### Rewards a late subscriber can trust', 'import rclpy'):
+        'test_readme.py::test_python_publish_example_and_late_subscriber_example',
+    ('### Sending tasks and demonstrations from Python', 'import rclpy'):
+        'test_readme.py::test_python_publish_example_and_late_subscriber_example',
+    ('### Services', 'import rclpy'): 'test_readme.py::test_services_python_block_output',
+    ('### Services', 'ros2 service call /list_tasks elirl_msgs/srv/ListTasks'):
+        'test_ros2cli.py::test_service_call_every_service, '
+        'test_ros2cli.py::test_param_list_get_describe, '
+        'test_ros2cli.py::test_param_set_refusals_and_accepted_change',
+    ('## Bags', "# record the learner's four topics (relative names: tasks, demonstrations,"):
+        'test_readme.py::test_record_and_replay_output',
+    ('## Bags', 'python -m elirl_ros.bag info bags/objectworld_sample.mcap      '
+                '# topics, types, counts, QoS'):
+        'test_readme.py::test_bag_info_and_learn_output (info, learn); generate, synth: '
+        'test_record_replay.py::test_generate_cli',
+    ('## The algorithm core as a library', 'import numpy as np'):
+        'test_readme.py::test_core_library_block_output',
+    ('## Experiments and results',
+     'python -m elirl_ros.experiments objectworld|highway|objectworld_small|regimes '
+     '[--quick] \\'):
+        'test_experiments.py (python -m elirl_ros.experiments objectworld --quick)',
+    ('## Tests', 'make test                                          # everything, inside '
+                 'the env'):
+        'exempt: it runs this suite (make test PYTEST_ARGS=... selections are how these '
+        'tests are run); .ci/run: test_toolchain_package.py::test_ci_run_exit_code',
+}
 
-def section(heading):
-    """Return the README text under ``heading`` (a full heading line) up to the next one."""
-    text = open(README).read()
-    start = text.index(heading + '\n')
-    level = heading.split(' ')[0]
-    rest = text[start + len(heading) + 1:]
-    m = re.search(rf'^#{{1,{len(level)}}} ', rest, re.M)
-    return rest[:m.start()] if m else rest
+
+def fenced_blocks(text=None):
+    """Return ``(heading, tag, body, end)`` of every fenced block, in order."""
+    text = open(README).read() if text is None else text
+    out, heading, pos = [], '', 0
+    fence = re.compile(r'^```(\w*)\n(.*?)^```', re.M | re.S)
+    head = re.compile(r'^(#{1,6} .*)$', re.M)
+    while True:
+        m = fence.search(text, pos)
+        heads = [h.group(1) for h in head.finditer(text, pos, m.start() if m else len(text))]
+        if heads:
+            heading = heads[-1]
+        if not m:
+            return out
+        out.append((heading, m.group(1), m.group(2), m.end()))
+        pos = m.end()
 
 
 def blocks(heading, lang=None):
-    """Return the fenced code blocks under a heading, optionally only those tagged ``lang``."""
-    found = re.findall(r'^```(\w*)\n(.*?)^```', section(heading), re.M | re.S)
-    return [body for tag, body in found if lang is None or tag == lang]
+    """Return the bodies of the fenced blocks under a heading, optionally of one tag."""
+    return [b for h, tag, b, _ in fenced_blocks() if h == heading
+            and (lang is None or tag == lang)]
 
+
+def output_after(heading, first):
+    """Return the untagged block that follows the command block (heading, first line)."""
+    bl = fenced_blocks()
+    for i, (h, tag, body, _) in enumerate(bl):
+        if h == heading and body.splitlines()[0] == first:
+            for h2, tag2, body2, _ in bl[i + 1:]:
+                if tag2 == '':
+                    return body2
+    raise AssertionError(f'no output block after {heading!r} / {first!r}')
+
+
+_NUM = re.compile(r'(?<![\w.])[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?')
+
+
+def _line_regex(quoted, free):
+    parts, pos, k = [], 0, 0
+    for m in _NUM.finditer(quoted):
+        parts.append(re.escape(quoted[pos:m.start()]))
+        parts.append(r'[-+]?[\d.]+(?:e[-+]?\d+)?' if free(quoted, k) else re.escape(m.group()))
+        pos, k = m.end(), k + 1
+    parts.append(re.escape(quoted[pos:]))
+    rx = ''.join(parts).replace(re.escape('...'), '.*')
+    return re.compile(r'\s+'.join(p for p in re.split(r'(?:\\ )+', rx)) + r'\s*$')
+
+
+def timing(quoted, k):
+    """Numbers followed by a unit of time are timings: free."""
+    nums = list(_NUM.finditer(quoted))
+    tail = quoted[nums[k].end():]
+    return bool(re.match(r'\s*(s|ms)\b', tail))
+
+
+def quoted_output_matches(quoted, actual, free=timing):
+    """
+    Assert that the quoted output's lines occur in ``actual``, in order.
+
+    A line ``...`` skips any number of lines; ``...`` inside a line matches
+    anything; a number ``free(line, k)`` says is timing-dependent matches any
+    number; every other character and number must be equal (runs of spaces
+    match runs of spaces).
+    """
+    lines = [ln for ln in actual.splitlines()]
+    at = 0
+    for q in quoted.rstrip('\n').splitlines():
+        if q.strip() in ('...', ''):
+            continue
+        rx = _line_regex(q.rstrip(), free)
+        while at < len(lines) and not rx.match(lines[at].rstrip()):
+            at += 1
+        assert at < len(lines), f'quoted line not found (in order): {q!r}\nin:\n{actual}'
+        at += 1
+
+
+# ----------------------------------------------------------------------------- registry
+
+def test_every_command_block_is_registered():
+    found = {(h, body.splitlines()[0]) for h, tag, body, _ in fenced_blocks()
+             if tag in ('bash', 'python')}
+    missing = sorted(found - set(REGISTRY))
+    assert not missing, f'README command blocks without a test (add them to REGISTRY): {missing}'
+    stale = sorted(set(REGISTRY) - found)
+    assert not stale, f'REGISTRY entries no README block has any more: {stale}'
+    # every named test exists
+    for where in REGISTRY.values():
+        for module, name in re.findall(r'(test_\w+\.py)::(\w+)', where):
+            text = open(os.path.join(ros_helpers.TEST_DIR, module)).read()
+            assert re.search(rf'^def {name}\(|^def {name}\b', text, re.M), (module, name)
+
+
+def test_quoted_output_matcher():
+    quoted = 'a 1 b 2.50 s\n...\nc ... d 3\n'
+    quoted_output_matches(quoted, 'x\na 1  b 9.99 s\ny\nc zzz d 3\n')
+    with pytest.raises(AssertionError, match='quoted line not found'):
+        quoted_output_matches(quoted, 'a 2 b 2.50 s\nc z d 3\n')
+
+
+# ----------------------------------------------------------------------------- ROS-free blocks
+
+def _run_python(code, timeout=300):
+    env = dict(os.environ, OPENBLAS_NUM_THREADS='1', PYTHONPATH=os.pathsep.join(
+        [ROOT] + [p for p in os.environ.get('PYTHONPATH', '').split(os.pathsep) if p]))
+    proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
+
+
+def test_core_library_block_output():
+    code, = blocks('## The algorithm core as a library', 'python')
+    quoted = output_after('## The algorithm core as a library', 'import numpy as np')
+    quoted_output_matches(quoted, _run_python(code))
+
+
+@pytest.mark.slow
+def test_bag_info_and_learn_output(tmp_path):
+    head = '## Bags'
+    quoted = [b for h, tag, b, _ in fenced_blocks() if h == head and tag == ''
+              and b.startswith('$ python -m elirl_ros.bag info')]
+    assert len(quoted) == 1, 'the bag info / learn output block moved'
+    text = quoted[0]
+    info_q, learn_q = text.split('\n$ ')
+    info_q = info_q.split('\n', 1)[1]
+    learn_cmd, learn_q = learn_q.split('\n', 1)
+    env = dict(os.environ, OPENBLAS_NUM_THREADS='1')
+    info = subprocess.run([sys.executable, '-m', 'elirl_ros.bag', 'info',
+                           'bags/objectworld_sample.mcap'], capture_output=True, text=True,
+                          cwd=ROOT, env=env, timeout=120)
+    assert info.returncode == 0, info.stderr
+    quoted_output_matches(info_q, info.stdout)
+    assert learn_cmd.startswith('OPENBLAS_NUM_THREADS=1 python -m elirl_ros.bag learn ')
+    args = learn_cmd.split()[5:]
+    out = tmp_path / 'rewards.json'
+    args[args.index('rewards.json')] = str(out)
+    learn = subprocess.run([sys.executable, '-m', 'elirl_ros.bag', 'learn', *args],
+                           capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
+    assert learn.returncode == 0, learn.stderr
+    quoted_output_matches(learn_q.replace('wrote rewards.json', f'wrote {out}'), learn.stdout)
+
+
+def test_env_block_smoke():
+    ros_helpers.require_ros()
+    code, = blocks('## Quick start', 'bash')[1:]
+    proc = subprocess.run(['bash', '-c', 'set -e\n' + code], capture_output=True, text=True,
+                          cwd=ROOT, timeout=120, env=ros_helpers.ros_env())
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert '"ok": true' in proc.stdout, proc.stdout
+
+
+# ----------------------------------------------------------------------------- ROS blocks
 
 @pytest.mark.ros
 @pytest.mark.slow
 def test_python_publish_example_and_late_subscriber_example():
     ros_helpers.require_ros()
     publish, = blocks('### Sending tasks and demonstrations from Python', 'python')
-    python_blocks = blocks('### Rewards a late subscriber can trust', 'python')
-    late, = python_blocks
+    late, = blocks('### Rewards a late subscriber can trust', 'python')
     with ros_helpers.spawn_executable('learner', name='learner') as learner:
         assert ros_helpers.wait_until(lambda: 'learner up' in learner.stderr, TIMEOUT), \
             learner.describe()
         pub = ros_helpers.spawn_python(publish, name='README publish example')
         assert pub.finish(TIMEOUT) == 0, pub.describe()
-        line = ("update: task 'two-states', 1 demos, fit + ELIRL update ")
+        line = "update: task 'two-states', 1 demos, fit + ELIRL update "
         assert ros_helpers.wait_until(lambda: line in learner.stderr, TIMEOUT), \
             learner.describe()
         assert re.search(r"fit \+ ELIRL update [0-9.]+ s, version 1, 1 tasks", learner.stderr)
         sub = ros_helpers.spawn_python(late, name='README late subscriber example')
         assert sub.finish(TIMEOUT) == 0, sub.describe()
         assert sub.text == ['version 1 tasks 1'], sub.describe()
+
+
+def _replay_sample(*extra):
+    proc = ros_helpers.RosProcess([ros_helpers.executable('replay'),
+                                   'bags/objectworld_sample.mcap', *extra], name='replay')
+    assert proc.finish(600) == 0, proc.describe()
+    return proc
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_services_python_block_output(tmp_path):
+    """The learner as the README starts it, the sample bag replayed, the block's output."""
+    ros_helpers.require_ros()
+    code, = blocks('### Services', 'python')
+    quoted = output_after('### Services', 'import rclpy')
+    kb = '/tmp/kb' if not os.path.exists('/tmp/kb') else str(tmp_path / 'kb')
+    quoted = quoted.replace('/tmp/kb', kb)
+    with ros_helpers.spawn_executable('learner', '--ros-args', '--params-file',
+                                      'config/learner.yaml', '-p', f'knowledge_base:={kb}',
+                                      name='learner') as learner:
+        _replay_sample()
+        client = ros_helpers.spawn_python(code, name='README services example')
+        assert client.finish(TIMEOUT) == 0, client.describe()
+        quoted_output_matches(quoted, '\n'.join(client.text))
+        assert learner.proc.poll() is None
+    if kb == '/tmp/kb':
+        import shutil
+        shutil.rmtree(kb, ignore_errors=True)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_record_and_replay_output(tmp_path):
+    """A learner, a recorder and a replay of the Highway bag, as the Bags section says."""
+    ros_helpers.require_ros()
+    quoted = output_after('## Bags', "# record the learner's four topics (relative names: "
+                                     'tasks, demonstrations,')
+    rec_path = tmp_path / 'run.mcap'
+    with ros_helpers.spawn_executable('learner', name='learner'):
+        # --count instead of the README's --duration 25: stops as soon as all arrived
+        with ros_helpers.spawn_executable('record', rec_path, '--count', 100,
+                                          name='record') as rec:
+            assert ros_helpers.wait_until(lambda: any('recording' in t for t in rec.text),
+                                          TIMEOUT), rec.describe()
+            rep = ros_helpers.RosProcess([ros_helpers.executable('replay'),
+                                          'bags/highway_sample.mcap', '--wait-for', '2'],
+                                         name='replay')
+            assert rep.finish(600) == 0, rep.describe()
+            assert rec.finish(TIMEOUT) == 0, rec.describe()
+    actual = '\n'.join(rep.text + rec.text).replace(str(rec_path), 'run.mcap')
+    quoted = quoted.replace('(stopped: duration)', '(stopped: count)')
+    quoted_output_matches(quoted, actual)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_make_demo_output(tmp_path):
+    """``make demo`` (set-up is a no-op here) and the quoted lines, timings excepted."""
+    ros_helpers.require_ros()
+    quoted, = [b for h, tag, b, _ in fenced_blocks() if h == '## What `make demo` does']
+
+    def free(line, k):
+        if line.startswith(('objectworld-', 'mean |')):
+            return k >= len(_NUM.findall(line)) - 3      # the three timing columns
+        return timing(line, k)
+    proc = subprocess.run(['make', 'demo', f'DEMO_ARGS=--out {tmp_path}'], cwd=ROOT,
+                          capture_output=True, text=True, timeout=900,
+                          env=dict(ros_helpers.ros_env(), OPENBLAS_NUM_THREADS='1'))
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    quoted_output_matches(quoted, proc.stdout, free)
+    assert (tmp_path / 'reward_maps.png').is_file() and (tmp_path / 'evd_vs_tasks.png').is_file()
