@@ -31,7 +31,7 @@ demo: setup
 	@cd $(ROOT) && $(ENV) $(PY) -m elirl_ros.demo $(DEMO_ARGS)
 
 lint: setup
-	@cd $(ROOT) && $(ENV) $(PY) -m flake8 elirl_ros test tools setup.py
+	@cd $(ROOT) && $(ENV) $(PY) -m flake8 elirl_ros test tools benchmarks launch setup.py
 
 # Regenerate constraints.txt (full pin set) from a fresh resolve of requirements.txt.
 lock:
