@@ -22,12 +22,20 @@ Scenarios: ``chain`` (tiny ring MDP, S = 4, d = 5: the node's overhead) and
 ``objectworld`` (``bags/objectworld_sample.mcap``: 8x8 Objectworld, S = 64,
 d = 50, 16 tasks x 4 demonstrations, replayed in bag order).
 
+``--decode`` (no ROS, no learner): the bag layer's decoding speed instead, in
+messages per second over every sample bag in ``bags/``: reading the raw
+messages (:meth:`BagReader.messages`) and decoding each one
+(:func:`elirl_ros.bag.cdr.deserialize`), the work ``learn`` and ``replay`` do
+per message; median of ``--repeats`` (default 5) timed passes, each pass
+decoding the bag's messages as many times as fit in 0.2 s.
+
 Usage (inside the dev env: ``source tools/env.sh``)::
 
     python benchmarks/bench_node.py
     python benchmarks/bench_node.py --output benchmarks/results/node.md --overwrite
     python benchmarks/bench_node.py --quick           # smoke run (1 repeat)
     python benchmarks/bench_node.py --repeats 5
+    python benchmarks/bench_node.py --decode --output benchmarks/results/decode.md
 
 ``OPENBLAS_NUM_THREADS`` (and OMP/MKL) are set to 1 here and for the learner.
 Timings are printed, never asserted.
@@ -236,6 +244,101 @@ def measure_burst(env, descs, demos):
     return _session(run, env)
 
 
+# ----------------------------------------------------------------------------- decoding
+
+def _timed_passes(fn, repeats, min_time=0.2):
+    """Seconds per call of ``fn``: ``repeats`` passes, each calling it for >= ``min_time``."""
+    fn()  # warm-up (type registration, code generation, file cache)
+    out = []
+    for _ in range(repeats):
+        n, t0 = 0, time.perf_counter()
+        while True:
+            fn()
+            n += 1
+            elapsed = time.perf_counter() - t0
+            if elapsed >= min_time:
+                break
+        out.append(elapsed / n)
+    return out
+
+
+def measure_decode(paths, repeats):
+    """Per bag: message count, bytes, and the seconds per pass of read / read + decode."""
+    from elirl_ros.bag import cdr
+    from elirl_ros.bag.mcap_io import BagReader
+    rows = []
+    for path in paths:
+        with BagReader(path) as r:
+            raw = [(m.data, m.type_name) for m in r.messages()]
+
+        def read(path=path):
+            with BagReader(path) as r:
+                for _ in r.messages():
+                    pass
+
+        def decode(raw=raw):
+            for data, type_name in raw:
+                cdr.deserialize(data, type_name)
+
+        def read_decode(path=path):
+            with BagReader(path) as r:
+                for m in r.messages():
+                    cdr.deserialize(m.data, m.type_name)
+
+        rows.append({'bag': path.name, 'messages': len(raw),
+                     'bytes': sum(len(d) for d, _ in raw),
+                     'read': _timed_passes(read, repeats),
+                     'decode': _timed_passes(decode, repeats),
+                     'read_decode': _timed_passes(read_decode, repeats)})
+    return rows
+
+
+def decode_table(rows):
+    head = ('| bag | messages | CDR bytes | decode only (msg/s) | read only (msg/s) '
+            '| read + decode (msg/s) | read + decode per message (us) |')
+    lines = [head, '|' + '---|' * 7]
+    for r in rows:
+        med = {k: statistics.median(r[k]) for k in ('read', 'decode', 'read_decode')}
+        lines.append(
+            f"| {r['bag']} | {r['messages']} | {r['bytes']} "
+            f"| {r['messages'] / med['decode']:,.0f} | {r['messages'] / med['read']:,.0f} "
+            f"| {r['messages'] / med['read_decode']:,.0f} "
+            f"| {1e6 * med['read_decode'] / r['messages']:.1f} |")
+    return '\n'.join(lines)
+
+
+def decode_main(args, argv):
+    """``--decode``: the decoding table over the sample bags."""
+    paths = sorted((REPO / 'bags').glob('*.mcap'))
+    t_start = time.monotonic()
+    rows = measure_decode(paths, args.repeats)
+    cmd = 'python benchmarks/bench_node.py ' + ' '.join(shlex.quote(a) for a in argv)
+    try:
+        rev = subprocess.run(['git', '-C', str(REPO), 'rev-parse', '--short', 'HEAD'],
+                             capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        rev = '?'
+    report = '\n'.join([
+        '# Bag layer: decoding speed',
+        '',
+        f'Measured {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC at '
+        f'commit {rev} with `{cmd.strip()}` in the dev env ({time.monotonic() - t_start:.0f} s).',
+        '',
+        f'Machine: {machine_notes()}.',
+        '',
+        decode_table(rows),
+        '',
+        f'* Median of {args.repeats} timed passes; each pass repeats the work for at least '
+        '0.2 s. decode only: `cdr.deserialize` over the messages already in memory; read '
+        'only: `BagReader(path).messages()` (open, index, decompress, CRC check); read + '
+        'decode: both, what `python -m elirl_ros.bag learn` and `replay` do per message.',
+        ''])
+    print(report)
+    if args.output:
+        Path(args.output).write_text(report)
+    return 0
+
+
 def engine_step_times(descs, demos):
     """Time the learning part: the same sequence through an in-process engine."""
     from elirl_ros.bag import cdr
@@ -320,9 +423,11 @@ def main(argv=None):
     p.add_argument('--quick', action='store_true', help='tiny smoke run')
     p.add_argument('--scenarios', nargs='+', default=['chain', 'objectworld'],
                    choices=['chain', 'objectworld'])
-    p.add_argument('--repeats', type=int, default=3,
+    p.add_argument('--repeats', type=int, default=None,
                    help='times each scenario is measured, fresh learners each time '
-                        '(default 3; --quick: 1)')
+                        '(default 3; --quick: 1; --decode: 5 timed passes)')
+    p.add_argument('--decode', action='store_true',
+                   help='measure the bag decoding speed instead (no ROS, no learner)')
     p.add_argument('--output', help='also write the report (markdown) here')
     p.add_argument('--overwrite', action='store_true', help='overwrite --output')
     p.add_argument('--domain-id', type=int, default=None,
@@ -330,9 +435,12 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.output and Path(args.output).exists() and not args.overwrite:
         p.error(f'{args.output} exists; pass --overwrite')
-    if args.repeats < 1:
+    if args.repeats is not None and args.repeats < 1:
         p.error(f'--repeats must be >= 1; got {args.repeats}')
-    repeats = 1 if args.quick else args.repeats
+    if args.decode:
+        args.repeats = args.repeats or (1 if args.quick else 5)
+        return decode_main(args, sys.argv[1:] if argv is None else argv)
+    repeats = 1 if args.quick else (args.repeats or 3)
     warnings.simplefilter('ignore')
     env = dict(os.environ)
     env['ROS_DOMAIN_ID'] = str(args.domain_id if args.domain_id is not None
