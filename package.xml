@@ -14,11 +14,17 @@
   <exec_depend>elirl_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
-  <!-- MCAP bag I/O (elirl_ros.bag). rosdep key of the pip package `mcap`
-       (python3-mcap on distributions that package it). -->
+  <!-- MCAP bag I/O (elirl_ros.bag): the MCAP container. rosdep key of the pip
+       package `mcap` (python3-mcap on distributions that package it). -->
   <exec_depend>python3-mcap</exec_depend>
-  <!-- PyYAML: bag metadata (elirl_ros.bag.mcap_io), parameter files read by
-       the offline learner (python -m elirl_ros.bag learn, option config) and the demo. -->
+  <!-- rosbags (pure Python, Apache-2.0): CDR serialization, .msg parsing and
+       RIHS01 type hashes of the bag layer (elirl_ros.bag.cdr / schemas). rosdep
+       pip key python3-rosbags-pip (ros/rosdistro#37795); if your rosdep sources
+       lack it: pip install rosbags. -->
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <!-- PyYAML: the rosbag2 QoS / bag-metadata YAML (elirl_ros.bag.mcap_io),
+       parameter files read by the offline learner (python -m elirl_ros.bag learn,
+       option config) and the demo. -->
   <exec_depend>python3-yaml</exec_depend>
   <!-- Matplotlib (imported at run time, Agg backend): the demo's reward maps and
        the experiment reports' plots. -->
@@ -28,10 +34,6 @@
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
-  <!-- rosbags: independent cross-check reader of our MCAP bags (the tests skip
-       without it). rosdep pip key of the PyPI package `rosbags`; if your rosdep
-       sources lack it: pip install rosbags. -->
-  <test_depend>python3-rosbags-pip</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

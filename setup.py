@@ -15,7 +15,15 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', sorted(glob('config/*.yaml'))),
         ('share/' + package_name + '/bags', sorted(glob('bags/*.mcap'))),
+        # The elirl_msgs definitions, read at run time by the ROS-free bag layer
+        # (elirl_ros.bag.schemas), so bags are written and read without elirl_msgs built.
+        ('share/' + package_name + '/interfaces/elirl_msgs/msg',
+         sorted(glob('msg_schemas/msg/*.msg'))),
+        ('share/' + package_name + '/interfaces/elirl_msgs/srv',
+         sorted(glob('msg_schemas/srv/*.srv'))),
     ],
+    # std_msgs/Header and builtin_interfaces/Time (Jazzy files), the dependencies.
+    package_data={'elirl_ros.bag': ['msg_deps/*/msg/*.msg']},
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='elirl_ros maintainers',

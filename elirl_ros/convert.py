@@ -2,7 +2,7 @@
 Conversions between elirl_msgs messages and the engine's plain records.
 
 Only attribute access is used, so these work on rclpy message objects, on the
-:class:`elirl_ros.bag.cdr.CdrMessage` objects the bag reader decodes, and on any
+rosbags message objects :func:`elirl_ros.bag.cdr.deserialize` returns, and on any
 object with the same attributes -- no rclpy import here.
 
 * :func:`task_spec_from_msg` / :func:`demo_from_msg` -- message -> engine input;

@@ -1,4 +1,4 @@
-"""Tests for elirl_ros.bag.cdr against rosbags' CDR (and rclpy's, when present)."""
+"""Tests for elirl_ros.bag.cdr: checked input, rosbags' CDR, and rclpy's bytes when present."""
 
 from pathlib import Path
 
@@ -69,7 +69,7 @@ def test_round_trip(type_name):
     data = cdr.serialize(msg, type_name)
     assert data[:4] == cdr.CDR_LE_HEADER
     back = cdr.deserialize(data, type_name)
-    assert back._type == type_name
+    assert back.__msgtype__ == type_name
     _assert_same(back, msg)
     assert cdr.serialize(back, type_name) == data  # decoded objects re-encode identically
 
@@ -134,12 +134,16 @@ def test_bytes_match_rclpy(type_name):
     ros_msg = build(type_name, msg)
     theirs = np.frombuffer(serialization.serialize_message(ros_msg), dtype=np.uint8)
     ours = np.frombuffer(cdr.serialize(msg, type_name), dtype=np.uint8)
-    # Fast-CDR leaves alignment padding uninitialised: compare every other byte.
-    padding = ours != np.frombuffer(cdr.serialize(msg, type_name, _pad=b'\xff'), np.uint8)
     # rmw_serialize sizes its buffer by an estimate: junk may follow the message.
     assert theirs.size >= ours.size
-    assert np.array_equal(theirs[:ours.size][~padding], ours[~padding])
+    # Fast-CDR leaves alignment padding uninitialised (ours is zero): every byte
+    # that is not zero in ours is the same in theirs ...
+    nonzero = ours != 0
+    assert np.array_equal(theirs[:ours.size][nonzero], ours[nonzero])
+    # ... and rclpy's bytes decode to exactly our message, padding aside.
     _assert_same(cdr.deserialize(theirs.tobytes(), type_name), msg)
+    assert cdr.serialize(cdr.deserialize(theirs.tobytes(), type_name), type_name) == \
+        ours.tobytes()
     back = serialization.deserialize_message(cdr.serialize(msg, type_name), type(ros_msg))
     assert back == ros_msg
 
@@ -147,15 +151,21 @@ def test_bytes_match_rclpy(type_name):
 def test_empty_sequence_not_aligned():
     # uint8 after an empty float64[]: Fast-CDR aligns array data only when non-empty.
     spec_text = 'float64[] a\nuint8 b\n'
-    schemas._SPEC_CACHE['t_msgs/msg/A'] = schemas.parse_msg('t_msgs/msg/A', spec_text)
-    try:
-        data = cdr.serialize({'a': [], 'b': 7}, 't_msgs/msg/A')
-        assert data == cdr.CDR_LE_HEADER + b'\x00\x00\x00\x00\x07'
-        assert cdr.deserialize(data, 't_msgs/msg/A').b == 7
-        data = cdr.serialize({'a': [1.0], 'b': 7}, 't_msgs/msg/A')
-        assert len(data) == 4 + 4 + 4 + 8 + 1  # count, pad to 8, double, byte
-    finally:
-        del schemas._SPEC_CACHE['t_msgs/msg/A']
+    assert schemas.register_msg('t_msgs/A', spec_text) == 't_msgs/msg/A'
+    data = cdr.serialize({'a': [], 'b': 7}, 't_msgs/msg/A')
+    assert data == cdr.CDR_LE_HEADER + b'\x00\x00\x00\x00\x07'
+    assert cdr.deserialize(data, 't_msgs/msg/A').b == 7
+    data = cdr.serialize({'a': [1.0], 'b': 7}, 't_msgs/msg/A')
+    assert len(data) == 4 + 4 + 4 + 8 + 1  # count, pad to 8, double, byte
+
+
+def test_empty_message_has_one_byte():
+    # rosidl gives an empty message a uint8 member; callers need not pass it.
+    assert schemas.register_msg('t_msgs/msg/Empty', '# nothing\n') == 't_msgs/msg/Empty'
+    data = cdr.serialize({}, 't_msgs/msg/Empty')
+    assert data == cdr.CDR_LE_HEADER + b'\x00'
+    assert cdr.serialize(cdr.deserialize(data, 't_msgs/msg/Empty', strict=True),
+                         't_msgs/msg/Empty') == data
 
 
 def test_decode_errors():

@@ -8,7 +8,7 @@ import pytest
 from elirl_ros.bag import cdr, schemas
 from elirl_ros.bag.mcap_io import (
     DURATION_INFINITE, BagError, BagExistsError, BagNotFoundError, BagReader, BagWriter,
-    QosProfile, dump_qos_profiles, parse_qos_profiles,
+    QosProfile, dump_qos_profiles, dump_yaml, parse_qos_profiles,
 )
 
 from test_bag_cdr import ELIRL_TYPES, sample_messages
@@ -287,6 +287,26 @@ def test_qos_yaml_format():
     assert dump_qos_profiles([]) == '[]'
     two = [QosProfile(), QosProfile.latched()]
     assert parse_qos_profiles(dump_qos_profiles(two)) == tuple(two)
+
+
+def test_metadata_yaml_layout():
+    """rosbag2's (yaml-cpp) block layout from PyYAML, and it reads back as written."""
+    long = 'x' * 200 + ' y' * 60
+    meta = {'version': 9, 'name': 'objectworld_sample.mcap', 'empty': '', 'word': 'yes',
+            'spaced': 'unit test', 'none': None, 'map': {}, 'list': [], 'flag': False,
+            'qos': '- history: keep_last\n  depth: 10', 'long': long, 'uni': 'é',
+            'topics': [{'topic_metadata': {'name': '/t', 'hash': 'RIHS01_ab'},
+                        'message_count': 3}]}
+    text = dump_yaml(meta)
+    assert text == (
+        'version: 9\nname: objectworld_sample.mcap\nempty: ""\nword: "yes"\n'
+        'spaced: "unit test"\nnone: ~\nmap: ~\nlist: []\nflag: false\n'
+        'qos: "- history: keep_last\\n  depth: 10"\n'
+        f'long: "{long}"\nuni: "é"\n'
+        'topics:\n  - topic_metadata:\n      name: /t\n      hash: RIHS01_ab\n'
+        '    message_count: 3')
+    import yaml
+    assert yaml.safe_load(text) == {**meta, 'map': None}
 
 
 def test_qos_parse_v8_integers_and_errors():

@@ -1,6 +1,8 @@
-"""Tests for elirl_ros.bag.schemas: .msg parsing, rosbag2 schema text, RIHS01 hashes."""
+"""Tests for elirl_ros.bag.schemas: .msg texts, rosbags' parse and hashes, rosbag2 schema text."""
 
 import json
+import os
+import runpy
 from pathlib import Path
 
 import pytest
@@ -14,13 +16,73 @@ SEP = '\n' + '=' * 80 + '\nMSG: '
 ELIRL_TYPES = [f'elirl_msgs/msg/{p.stem}' for p in sorted(MSG_DIR.glob('*.msg'))]
 
 
-def test_embedded_texts_match_msg_schemas():
-    """_msg_texts.py must be regenerated whenever msg_schemas/ changes."""
+def test_msg_texts_are_the_msg_schemas_files():
+    """The definitions are read from msg_schemas/ at run time (no embedded copy)."""
     assert ELIRL_TYPES, 'no .msg files found'
     for path in sorted(MSG_DIR.glob('*.msg')):
         assert schemas.get_msg_text(f'elirl_msgs/msg/{path.stem}') == \
             path.read_text(encoding='utf-8'), path.name
     assert set(ELIRL_TYPES) <= set(schemas.known_types())
+    assert {'std_msgs/msg/Header', 'builtin_interfaces/msg/Time'} <= set(schemas.known_types())
+
+
+def test_dependency_texts_are_the_jazzy_files():
+    """std_msgs/Header and builtin_interfaces/Time ship as package data, equal to Jazzy's."""
+    deps = ROOT / 'elirl_ros' / 'bag' / 'msg_deps'
+    for name in ('std_msgs/msg/Header', 'builtin_interfaces/msg/Time'):
+        text = (deps / f'{name}.msg').read_text(encoding='utf-8')
+        assert schemas.get_msg_text(name) == text
+        for prefix in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
+            jazzy = Path(prefix) / 'share' / f'{name}.msg'
+            if prefix and jazzy.is_file():   # the ROS wheels' own file, where installed
+                assert jazzy.read_text(encoding='utf-8') == text
+
+
+def test_setup_installs_the_interfaces():
+    """setup.py ships every msg_schemas .msg/.srv to share/elirl_ros/interfaces/elirl_msgs."""
+    setuptools = pytest.importorskip('setuptools')
+    seen = {}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(setuptools, 'setup', lambda **kwargs: seen.update(kwargs))
+        mp.chdir(ROOT)
+        runpy.run_path(str(ROOT / 'setup.py'))
+    data_files = dict(seen['data_files'])
+    for sub in ('msg', 'srv'):
+        assert data_files[f'share/elirl_ros/interfaces/elirl_msgs/{sub}'] == \
+            sorted(f'msg_schemas/{sub}/{p.name}' for p in (ROOT / 'msg_schemas' / sub).glob('*'))
+    deps = seen['package_data']['elirl_ros.bag']
+    assert sorted(str(p.relative_to(ROOT / 'elirl_ros' / 'bag'))
+                  for g in deps for p in (ROOT / 'elirl_ros' / 'bag').glob(g)) == \
+        ['msg_deps/builtin_interfaces/msg/Time.msg', 'msg_deps/std_msgs/msg/Header.msg']
+    share = ROOT / 'install' / 'elirl_ros' / 'share' / 'elirl_ros' / 'interfaces' / 'elirl_msgs'
+    if not share.is_dir():
+        pytest.skip('elirl_ros not built (no install/elirl_ros/share/elirl_ros/interfaces)')
+    for sub in ('msg', 'srv'):
+        src = sorted(p.name for p in (ROOT / 'msg_schemas' / sub).glob(f'*.{sub}'))
+        assert src and sorted(p.name for p in (share / sub).glob(f'*.{sub}')) == src
+        for name in src:
+            assert (share / sub / name).read_bytes() == \
+                (ROOT / 'msg_schemas' / sub / name).read_bytes()
+
+
+def test_installed_interfaces_found_without_source_tree(tmp_path, monkeypatch):
+    """An install without the source tree reads share/elirl_ros/interfaces (ament_index)."""
+    share = tmp_path / 'share'
+    (share / 'ament_index' / 'resource_index' / 'packages').mkdir(parents=True)
+    (share / 'ament_index' / 'resource_index' / 'packages' / 'elirl_ros').write_text('')
+    msg_dir = share / 'elirl_ros' / 'interfaces' / 'elirl_msgs' / 'msg'
+    msg_dir.mkdir(parents=True)
+    (msg_dir / 'GroupProjection.msg').write_text('# installed copy\nstring group_id\n')
+    monkeypatch.setattr(schemas, '_SOURCE_ROOT', tmp_path / 'no-source-tree')
+    monkeypatch.setattr(schemas, '_TEXTS', {})
+    monkeypatch.setenv('AMENT_PREFIX_PATH', str(tmp_path))
+    assert schemas.get_msg_text('elirl_msgs/msg/GroupProjection') == \
+        '# installed copy\nstring group_id\n'
+    assert 'elirl_msgs/msg/GroupProjection' in schemas.known_types()
+    # The dependency texts come with the Python package itself.
+    assert schemas.get_msg_text('std_msgs/msg/Header').startswith('# Standard metadata')
+    with pytest.raises(SchemaError, match="no message definition for 'elirl_msgs/msg/TaskReward'"):
+        schemas.get_msg_text('elirl_msgs/msg/TaskReward')
 
 
 def test_known_jazzy_hashes():
@@ -90,8 +152,8 @@ def test_parse_fields_and_constants():
     byname = {f.name: f for f in spec.fields}
     assert byname['features'] == Field('features', 'float64', 0, 'sequence', 0)
     assert byname['horizon'] == Field('horizon', 'uint32')
-    assert ('uint8', 'KIND_DISCRETE', '0') in spec.constants
-    assert ('uint8', 'KIND_CONTINUOUS', '1') in spec.constants
+    assert ('uint8', 'KIND_DISCRETE', 0) in spec.constants
+    assert ('uint8', 'KIND_CONTINUOUS', 1) in spec.constants
 
 
 def test_parse_array_forms_and_defaults():
@@ -108,16 +170,19 @@ def test_parse_array_forms_and_defaults():
         Field('nested', 'pkg/msg/Other'),
         Field('with_default', 'int32'),
     )
-    assert spec.constants == (('uint8', 'X', '3'), ('string', 'S', '"a # b"'))
+    assert spec.constants == (('uint8', 'X', 3), ('string', 'S', 'a # b'))
 
 
 def test_parse_errors():
-    with pytest.raises(SchemaError, match=r'expected "TYPE NAME"'):
+    # rosbags' parser rejects them; the error names the type and the text it stopped at.
+    with pytest.raises(SchemaError, match=r'pkg/msg/T: cannot parse .* float64$'):
         schemas.parse_msg('pkg/msg/T', 'float64\n')
-    with pytest.raises(SchemaError, match='cannot parse field'):
+    with pytest.raises(SchemaError, match=r'cannot parse .*float64\[x\] a'):
         schemas.parse_msg('pkg/msg/T', 'float64[x] a\n')
-    with pytest.raises(SchemaError, match='only strings take'):
+    with pytest.raises(SchemaError, match=r'cannot parse .*int32<=3 a'):
         schemas.parse_msg('pkg/msg/T', 'int32<=3 a\n')
+    with pytest.raises(SchemaError, match='already present with different definition'):
+        schemas.register_msg('std_msgs/msg/Header', 'uint8 other\n')
 
 
 def test_type_name_errors():

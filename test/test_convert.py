@@ -88,7 +88,7 @@ def test_fill_real_messages():
     k = convert.fill_knowledge_base(msgs.KnowledgeBase(), kb)
     back = cdr.deserialize(serialization.serialize_message(k), 'elirl_msgs/msg/KnowledgeBase')
     assert list(back.task_ids) == ['a'] and back.version == 3
-    # And rclpy messages convert to engine records like CdrMessage objects do.
+    # And rclpy messages convert to engine records like the decoded bag messages do.
     spec = make_spec('r', 1)
     d = msgs.TaskDescription()
     for key, value in convert.task_spec_to_dict(spec).items():

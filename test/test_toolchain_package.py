@@ -15,7 +15,8 @@ sys.path.insert(0, os.path.join(ROOT, 'tools'))
 import fix_wheel_cmake  # noqa: E402
 
 REQUIRED_EXEC_DEPENDS = {'rclpy', 'std_msgs', 'std_srvs', 'diagnostic_msgs', 'elirl_msgs',
-                         'python3-numpy', 'python3-scipy', 'python3-mcap'}
+                         'python3-numpy', 'python3-scipy', 'python3-mcap',
+                         'python3-rosbags-pip', 'python3-yaml'}
 
 
 def _package_xml(path):

@@ -2,8 +2,9 @@
 rosbag2-compatible MCAP bags for elirl_ros (ROS-free).
 
 * :mod:`elirl_ros.bag.mcap_io` -- :class:`BagWriter` / :class:`BagReader`;
-* :mod:`elirl_ros.bag.schemas` -- ``.msg`` texts, rosbag2 schema layout, RIHS01 hashes;
-* :mod:`elirl_ros.bag.cdr` -- a CDR codec for the recorded message types;
+* :mod:`elirl_ros.bag.schemas` -- ``.msg`` texts, rosbag2 schema layout, RIHS01
+  hashes (rosbags' type system);
+* :mod:`elirl_ros.bag.cdr` -- CDR (rosbags' serializer) with checked input;
 * ``python -m elirl_ros.bag info|learn`` -- inspect a bag / learn offline from it.
 
 The names below are imported lazily (PEP 562): importing the package alone pulls
@@ -15,7 +16,7 @@ import importlib
 
 #: Public name -> the submodule that defines it.
 _EXPORTS = {
-    'CdrError': 'cdr', 'CdrMessage': 'cdr', 'deserialize': 'cdr', 'serialize': 'cdr',
+    'CdrError': 'cdr', 'deserialize': 'cdr', 'serialize': 'cdr',
     'BagError': 'mcap_io', 'BagExistsError': 'mcap_io', 'BagMessage': 'mcap_io',
     'BagNotFoundError': 'mcap_io', 'BagReader': 'mcap_io', 'BagWriter': 'mcap_io',
     'QosProfile': 'mcap_io', 'TopicInfo': 'mcap_io',

@@ -25,12 +25,13 @@ The library string is ours (``elirl_ros.bag ...``); rosbag2 itself writes
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Dict, Iterable, Iterator, List, NamedTuple, Optional, Sequence, Tuple
+from typing import IO, Any, Dict, Iterable, Iterator, NamedTuple, Optional, Sequence, Tuple
+
+import yaml
 
 from elirl_ros.bag import cdr as _cdr
 from elirl_ros.bag import schemas as _schemas
@@ -39,6 +40,7 @@ __all__ = [
     'BagError', 'BagExistsError', 'BagNotFoundError',
     'QosProfile', 'TopicInfo', 'BagMessage', 'BagWriter', 'BagReader',
     'DURATION_INFINITE', 'METADATA_VERSION', 'dump_qos_profiles', 'parse_qos_profiles',
+    'dump_yaml',
 ]
 
 #: rosbag2 bag-metadata version written (Jazzy).
@@ -168,35 +170,25 @@ class QosProfile:
         }
 
 
+def _qos_dict(p: QosProfile) -> Dict[str, Any]:
+    return {
+        'history': p.history, 'depth': p.depth, 'reliability': p.reliability,
+        'durability': p.durability,
+        'deadline': {'sec': p.deadline[0], 'nsec': p.deadline[1]},
+        'lifespan': {'sec': p.lifespan[0], 'nsec': p.lifespan[1]},
+        'liveliness': p.liveliness,
+        'liveliness_lease_duration': {'sec': p.liveliness_lease_duration[0],
+                                      'nsec': p.liveliness_lease_duration[1]},
+        'avoid_ros_namespace_conventions': p.avoid_ros_namespace_conventions,
+    }
+
+
 def dump_qos_profiles(profiles: Sequence[QosProfile]) -> str:
     """Serialize profiles as rosbag2 Jazzy does (yaml-cpp block style, no final newline)."""
-    if not profiles:
-        return '[]'
-    items = []
-    for p in profiles:
-        lines = [
-            f'- history: {p.history}',
-            f'  depth: {p.depth}',
-            f'  reliability: {p.reliability}',
-            f'  durability: {p.durability}',
-            '  deadline:', f'    sec: {p.deadline[0]}', f'    nsec: {p.deadline[1]}',
-            '  lifespan:', f'    sec: {p.lifespan[0]}', f'    nsec: {p.lifespan[1]}',
-            f'  liveliness: {p.liveliness}',
-            '  liveliness_lease_duration:',
-            f'    sec: {p.liveliness_lease_duration[0]}',
-            f'    nsec: {p.liveliness_lease_duration[1]}',
-            f'  avoid_ros_namespace_conventions: '
-            f'{"true" if p.avoid_ros_namespace_conventions else "false"}',
-        ]
-        items.append('\n'.join(lines))
-    return '\n'.join(items)
+    return dump_yaml([_qos_dict(p) for p in profiles])
 
 
 def _load_yaml(text: str, what: str) -> Any:
-    try:
-        import yaml
-    except ImportError:  # pragma: no cover - PyYAML ships with every ROS 2 install
-        raise BagError(f'reading {what} needs PyYAML (pip install pyyaml)') from None
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -226,46 +218,52 @@ def parse_qos_profiles(text: str) -> Tuple[QosProfile, ...]:
 
 # --------------------------------------------------------------------------- YAML out
 
+# Strings yaml-cpp leaves plain; everything else is double-quoted, as it does.
 _PLAIN_RE = re.compile(r'^[A-Za-z_/][A-Za-z0-9_/.\-]*$')
 _YAML_WORDS = {'true', 'false', 'null', 'yes', 'no', 'on', 'off', 'y', 'n', '~'}
 
 
-def _scalar(value: Any) -> str:
-    if value is None:
-        return '~'
-    if isinstance(value, bool):
-        return 'true' if value else 'false'
-    if isinstance(value, int):
-        return str(value)
-    s = str(value)
-    if _PLAIN_RE.match(s) and s.lower() not in _YAML_WORDS:
-        return s
-    return json.dumps(s)  # a JSON string is a valid YAML double-quoted scalar
+class _Rosbag2Dumper(yaml.SafeDumper):
+    """PyYAML in yaml-cpp's block style, the layout rosbag2 writes its YAML in."""
+
+    def increase_indent(self, flow: bool = False, indentless: bool = False) -> None:
+        # yaml-cpp indents a sequence under a mapping key; PyYAML by default does not.
+        return super().increase_indent(flow, False)
 
 
-def _emit(value: Any, indent: int) -> List[str]:
-    """yaml-cpp-like block emitter for dicts/lists/scalars (value lines only)."""
-    pad = ' ' * indent
-    lines: List[str] = []
-    if isinstance(value, dict):
-        for k, v in value.items():
-            if isinstance(v, (dict, list)) and v:
-                lines.append(f'{pad}{k}:')
-                lines.extend(_emit(v, indent + 2))
-            elif isinstance(v, list):
-                lines.append(f'{pad}{k}: []')
-            elif isinstance(v, dict):
-                lines.append(f'{pad}{k}: ~')  # yaml-cpp: an empty map node is null
-            else:
-                lines.append(f'{pad}{k}: {_scalar(v)}')
-    elif isinstance(value, list):
-        for item in value:
-            sub = _emit(item, indent + 2) if isinstance(item, (dict, list)) else \
-                [pad + '  ' + _scalar(item)]
-            first = sub[0][indent + 2:]
-            lines.append(f'{pad}- {first}')
-            lines.extend(sub[1:])
-    return lines
+def _represent_str(dumper: yaml.SafeDumper, value: str) -> yaml.ScalarNode:
+    plain = _PLAIN_RE.match(value) and value.lower() not in _YAML_WORDS
+    return dumper.represent_scalar('tag:yaml.org,2002:str', value,
+                                   style=None if plain else '"')
+
+
+def _represent_none(dumper: yaml.SafeDumper, _value: None) -> yaml.ScalarNode:
+    return dumper.represent_scalar('tag:yaml.org,2002:null', '~')
+
+
+def _represent_dict(dumper: yaml.SafeDumper, value: dict) -> yaml.Node:
+    if not value:  # yaml-cpp writes an empty map node as null
+        return _represent_none(dumper, None)
+    return dumper.represent_mapping('tag:yaml.org,2002:map', value.items())
+
+
+_Rosbag2Dumper.add_representer(str, _represent_str)
+_Rosbag2Dumper.add_representer(type(None), _represent_none)
+_Rosbag2Dumper.add_representer(dict, _represent_dict)
+
+
+def dump_yaml(value: Any) -> str:
+    """
+    Dump ``value`` (dicts, lists, str, int, bool, None) as rosbag2's YAML.
+
+    Block style with sequences indented under their key, mapping keys in
+    insertion order, plain strings where yaml-cpp writes them plain and
+    double-quoted otherwise, ``~`` for None and empty maps, ``[]`` for empty
+    lists, lines never wrapped, no final newline.
+    """
+    text = yaml.dump(value, Dumper=_Rosbag2Dumper, default_flow_style=False,
+                     sort_keys=False, allow_unicode=True, width=2**31 - 1, indent=2)
+    return text[:-1] if text.endswith('\n') else text
 
 
 # --------------------------------------------------------------------------- records
@@ -522,7 +520,7 @@ class BagWriter:
             'custom_data': self._custom_data,
             'ros_distro': self._ros_distro,
         }
-        return '\n'.join(_emit(meta, 0))
+        return dump_yaml(meta)
 
     def close(self) -> None:
         """
