@@ -26,8 +26,8 @@ d = 50, 16 tasks x 4 demonstrations, replayed in bag order).
 messages per second over every sample bag in ``bags/``: reading the raw
 messages (:meth:`BagReader.messages`) and decoding each one
 (:func:`elirl_ros.bag.cdr.deserialize`), the work ``learn`` and ``replay`` do
-per message; median of ``--repeats`` (default 5) timed passes, each pass
-decoding the bag's messages as many times as fit in 0.2 s.
+per message; median of ``--repeats`` (default 5) timed passes of process CPU
+time, each pass decoding the bag's messages as many times as fit in 0.2 s.
 
 Usage (inside the dev env: ``source tools/env.sh``)::
 
@@ -247,15 +247,21 @@ def measure_burst(env, descs, demos):
 # ----------------------------------------------------------------------------- decoding
 
 def _timed_passes(fn, repeats, min_time=0.2):
-    """Seconds per call of ``fn``: ``repeats`` passes, each calling it for >= ``min_time``."""
+    """
+    CPU seconds per call of ``fn``: ``repeats`` passes, each calling it for >= ``min_time``.
+
+    Process CPU time (``time.process_time``), not wall time: the work is
+    single-threaded, and on the shared machine wall time mostly measures the
+    other jobs.
+    """
     fn()  # warm-up (type registration, code generation, file cache)
     out = []
     for _ in range(repeats):
-        n, t0 = 0, time.perf_counter()
+        n, t0 = 0, time.process_time()
         while True:
             fn()
             n += 1
-            elapsed = time.perf_counter() - t0
+            elapsed = time.process_time() - t0
             if elapsed >= min_time:
                 break
         out.append(elapsed / n)
@@ -328,9 +334,11 @@ def decode_main(args, argv):
         '',
         decode_table(rows),
         '',
-        f'* Median of {args.repeats} timed passes; each pass repeats the work for at least '
-        '0.2 s. decode only: `cdr.deserialize` over the messages already in memory; read '
-        'only: `BagReader(path).messages()` (open, index, decompress, CRC check); read + '
+        f'* Median of {args.repeats} timed passes of process CPU time (single-threaded work; '
+        'wall time on the shared machine mostly measures the other jobs); each pass repeats '
+        'the work for at least 0.2 s. decode only: `cdr.deserialize` over the messages '
+        'already in memory; read only: `BagReader(path).messages()` (open, index, '
+        'decompress, CRC check); read + '
         'decode: both, what `python -m elirl_ros.bag learn` and `replay` do per message.',
         ''])
     print(report)

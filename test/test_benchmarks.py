@@ -134,3 +134,18 @@ def test_quick_run_with_imitation_peer_agrees(tmp_path):
     # imitation's D has one more row (state after the last action)
     assert peer["shapes"]["imitation_D"][0] == peer["shapes"]["ours_D"][0] + 1
     assert "agrees to 1e-8" in md
+
+
+def test_bench_node_decode_quick(tmp_path):
+    """``bench_node.py --decode --quick`` (ROS-free) prints its table for every sample bag."""
+    out = tmp_path / 'decode.md'
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "bench_node.py"), "--decode", "--quick",
+         "--output", str(out)],
+        capture_output=True, text=True, timeout=300, cwd=str(REPO))
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    text = out.read_text()
+    assert proc.stdout.strip() == text.strip()
+    for bag in sorted((REPO / "bags").glob("*.mcap")):
+        assert f"| {bag.name} |" in text
+    assert "OPENBLAS_NUM_THREADS=1" in text
