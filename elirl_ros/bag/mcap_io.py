@@ -145,10 +145,12 @@ class QosProfile:
     def from_rclpy(cls, profile: Any) -> 'QosProfile':
         """Build from an ``rclpy.qos.QoSProfile`` (attribute access only, no import)."""
         return cls(
-            history=int(profile.history), depth=int(profile.depth),
-            reliability=int(profile.reliability), durability=int(profile.durability),
+            history=_policy(_HISTORY, int(profile.history), 'history'),
+            depth=int(profile.depth),
+            reliability=_policy(_RELIABILITY, int(profile.reliability), 'reliability'),
+            durability=_policy(_DURABILITY, int(profile.durability), 'durability'),
             deadline=profile.deadline, lifespan=profile.lifespan,
-            liveliness=int(profile.liveliness),
+            liveliness=_policy(_LIVELINESS, int(profile.liveliness), 'liveliness'),
             liveliness_lease_duration=profile.liveliness_lease_duration,
             avoid_ros_namespace_conventions=profile.avoid_ros_namespace_conventions)
 
@@ -493,7 +495,8 @@ class BagWriter:
 
     def _serialized_metadata(self) -> str:
         start = self._min_time or 0
-        duration = 0 if self._min_time is None else self._max_time - self._min_time
+        duration = 0 if self._min_time is None or self._max_time is None \
+            else self._max_time - self._min_time
         name = self.path.name
         meta = {
             'version': METADATA_VERSION,

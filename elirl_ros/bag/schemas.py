@@ -38,7 +38,7 @@ import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Tuple
+from typing import Any, Dict, List, Set, Tuple
 
 from rosbags.interfaces import Nodetype
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -211,7 +211,7 @@ def get_msg_text(type_name: str) -> str:
 
 def known_types() -> List[str]:
     """Full names of the message types the package ships definitions for."""
-    names = set()
+    names: Set[str] = set()
     if (_SOURCE_ROOT / 'msg_schemas' / 'package.xml').is_file():
         names.update(f'elirl_msgs/msg/{p.stem}' for p in
                      (_SOURCE_ROOT / 'msg_schemas' / 'msg').glob('*.msg'))
@@ -230,7 +230,7 @@ def typestore() -> Typestore:
     return _STORE
 
 
-def _parse(full: str, text: str) -> Tuple[list, list]:
+def _parse(full: str, text: str) -> Tuple[List[Any], List[Any]]:
     try:
         types = get_types_from_msg(text, full)
     except TypesysError as exc:
@@ -239,7 +239,7 @@ def _parse(full: str, text: str) -> Tuple[list, list]:
     return types[full]
 
 
-def _nested(fields: list) -> List[str]:
+def _nested(fields: List[Any]) -> List[str]:
     out = []
     for _name, desc in fields:
         if desc[0] in (Nodetype.ARRAY, Nodetype.SEQUENCE):
@@ -295,7 +295,7 @@ def ensure_type(type_name: str) -> str:
     return full
 
 
-def _field(name: str, desc: tuple) -> Field:
+def _field(name: str, desc: Any) -> Field:
     array, size = '', 0
     if desc[0] == Nodetype.ARRAY:
         array, size, desc = 'fixed', desc[1][1], desc[1][0]
