@@ -2,6 +2,7 @@
 Command line: inspect bags, learn offline from them, synthesise demo bags.
 
     python -m elirl_ros.bag info  BAG.mcap
+    python -m elirl_ros.bag recover BAG.mcap OUT.mcap  (a bag not closed -> a closed copy)
     python -m elirl_ros.bag learn BAG.mcap [--config CFG.yaml] [--out rewards.json]
                                          [--knowledge-base DIR] [--reoptimize]
     python -m elirl_ros.bag synth OUT.mcap [--tasks N] [--size 8] [--demos 5] [--seed 0]
@@ -14,6 +15,11 @@ any topic of those types) with :mod:`elirl_ros.bag.cdr` and feeds a
 :class:`elirl_ros.engine.LearnerEngine` in recorded order with the engine's
 processing rule (one ``step()`` after every message), which is what the live
 learner node does.
+
+A bag that was not closed (the recorder was killed, the disk filled up) is read
+as far as its complete chunks go: ``info`` and ``learn`` say so and how many
+messages that recovered; ``recover`` writes those messages to a new, closed and
+indexed bag (never in place, never over an existing file).
 """
 
 from __future__ import annotations
@@ -58,10 +64,13 @@ def _load_config(path: Optional[str]):
 
 def cmd_info(args) -> int:
     from elirl_ros.bag.mcap_io import BagReader
-    with BagReader(args.bag) as r:
+    with BagReader(args.bag, recover=True) as r:
         dur = (r.end_time_ns - r.start_time_ns) / 1e9 if r.message_count else 0.0
         meta = r.metadata or {}
         print(f'bag:        {args.bag}')
+        if r.recovery is not None:
+            print(f'WARNING:    {r.recovery.describe()}; `python -m elirl_ros.bag recover '
+                  f'{args.bag} OUT.mcap` writes a closed copy')
         print(f'library:    {r.library}')
         print(f'ros_distro: {meta.get("ros_distro", "?")}  metadata version: '
               f'{meta.get("version", "?")}')
@@ -90,7 +99,9 @@ def learn_from_bag(bag: str, config, *, log=None):
     from elirl_ros.engine import LearnerEngine
     engine = LearnerEngine(config)
     counts = {'tasks': 0, 'demos': 0, 'skipped': 0}
-    with BagReader(bag) as r:
+    with BagReader(bag, recover=True) as r:
+        if r.recovery is not None and log is not None:
+            log(f'warning: {bag}: {r.recovery.describe()}')
         topics = [t for t, info in r.topics.items() if info.type_name in (TASK_TYPE, DEMO_TYPE)]
         if not topics:
             return engine, counts
@@ -161,6 +172,17 @@ def cmd_learn(args) -> int:
     return 0
 
 
+def cmd_recover(args) -> int:
+    from elirl_ros.bag.mcap_io import recover_bag
+    recovery, n = recover_bag(args.bag, args.out)
+    if recovery is None:
+        print(f'{args.bag} was closed; copied its {n} messages to {args.out}')
+    else:
+        print(f'{args.bag}: {recovery.describe()}')
+        print(f'wrote {args.out}: {n} messages, closed and indexed')
+    return 0
+
+
 def write_task_bag(path, tasks, *, start_ns: int = 1_000_000_000, step_ns: int = 1_000_000,
                    interleave: bool = False):
     """
@@ -210,6 +232,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     pi = sub.add_parser('info', help='topics, types, counts and QoS of a bag')
     pi.add_argument('bag')
     pi.set_defaults(func=cmd_info)
+    pr = sub.add_parser('recover', help='copy what is readable of a bag that was not closed '
+                                        '(crash, full disk) to a new closed bag')
+    pr.add_argument('bag')
+    pr.add_argument('out', help='the .mcap file to create (never overwritten)')
+    pr.set_defaults(func=cmd_recover)
     pl = sub.add_parser('learn', help='learn rewards offline from a bag')
     pl.add_argument('bag')
     pl.add_argument('--config', help='YAML: EngineConfig keys, or a ROS parameter file')

@@ -25,11 +25,16 @@ The library string is ours (``elirl_ros.bag ...``); rosbag2 itself writes
 
 from __future__ import annotations
 
+import functools
+import io
 import os
 import re
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Dict, Iterable, Iterator, NamedTuple, Optional, Sequence, Tuple
+from typing import (
+    IO, Any, Dict, Iterable, Iterator, List, NamedTuple, Optional, Sequence, Tuple,
+)
 
 import yaml
 
@@ -40,7 +45,7 @@ __all__ = [
     'BagError', 'BagExistsError', 'BagNotFoundError',
     'QosProfile', 'TopicInfo', 'BagMessage', 'BagWriter', 'BagReader',
     'DURATION_INFINITE', 'METADATA_VERSION', 'dump_qos_profiles', 'parse_qos_profiles',
-    'dump_yaml',
+    'dump_yaml', 'Recovery', 'recover_bag',
 ]
 
 #: rosbag2 bag-metadata version written (Jazzy).
@@ -190,15 +195,20 @@ def dump_qos_profiles(profiles: Sequence[QosProfile]) -> str:
     return dump_yaml([_qos_dict(p) for p in profiles])
 
 
+#: libyaml's safe loader where PyYAML was built with it (same results, ~10x faster).
+_SafeLoader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+
+
 def _load_yaml(text: str, what: str) -> Any:
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=_SafeLoader)
     except yaml.YAMLError as exc:
         raise BagError(f'{what} is not valid YAML: {exc}') from None
 
 
+@functools.lru_cache(maxsize=256)
 def parse_qos_profiles(text: str) -> Tuple[QosProfile, ...]:
-    """Parse an ``offered_qos_profiles`` string (v9 names or pre-v9 integers)."""
+    """Parse an ``offered_qos_profiles`` string (v9 names or pre-v9 integers; cached)."""
     if not text or not text.strip():
         return ()
     items = _load_yaml(text, 'offered_qos_profiles')
@@ -329,17 +339,34 @@ class BagWriter:
         Stored in the bag metadata.
     custom_data : dict of str to str, optional
         rosbag2 ``custom_data``.
+    flush_every : int, optional
+        Close the open chunk and write it to the file (:meth:`flush`) after this
+        many messages (None: only when it reaches ``chunk_size``).
+    flush_interval_s : float, optional
+        Likewise once this many seconds passed since the last flush, checked on
+        :meth:`write` and :meth:`maybe_flush` (call it from a timer).
 
     Raises
     ------
     BagExistsError
         If ``path`` exists.
 
+    Notes
+    -----
+    What a crash (SIGKILL, power loss after the OS wrote the pages, a full
+    disk) can lose is the open chunk: at most ``flush_every`` messages, those
+    of the last ``flush_interval_s`` seconds (plus the timer period), and at
+    most ``chunk_size`` bytes. Everything in closed chunks is read back by
+    ``BagReader(path, recover=True)`` and copied to a closed bag by
+    :func:`recover_bag`.
+
     """
 
     def __init__(self, path, *, compression: str = 'none',
                  chunk_size: int = DEFAULT_CHUNK_SIZE, ros_distro: str = 'jazzy',
-                 custom_data: Optional[Dict[str, str]] = None):
+                 custom_data: Optional[Dict[str, str]] = None,
+                 flush_every: Optional[int] = None,
+                 flush_interval_s: Optional[float] = None):
         from mcap.writer import CompressionType, Writer
         comp = {'none': CompressionType.NONE, 'zstd': CompressionType.ZSTD,
                 'lz4': CompressionType.LZ4}.get(compression)
@@ -351,6 +378,9 @@ class BagWriter:
         if custom_data is not None and not all(
                 isinstance(k, str) and isinstance(v, str) for k, v in custom_data.items()):
             raise BagError(f'custom_data must map str to str; got {custom_data!r}')
+        self._flush_every: Optional[int] = None
+        self._flush_interval: Optional[float] = None
+        self.set_flush_policy(flush_every, flush_interval_s)
         self.path = Path(path)
         try:
             self._file: Optional[IO[bytes]] = open(self.path, 'xb')
@@ -367,6 +397,73 @@ class BagWriter:
         self._min_time: Optional[int] = None
         self._max_time: Optional[int] = None
         self._count = 0
+        self._unflushed = 0
+        self._last_flush = time.monotonic()
+
+    def set_flush_policy(self, flush_every: Optional[int] = None,
+                         flush_interval_s: Optional[float] = None) -> None:
+        """
+        Set when chunks are closed early (see the class parameters; None: never).
+
+        Raises
+        ------
+        BagError
+            If ``flush_every`` is not an integer >= 1 or ``flush_interval_s`` not > 0.
+
+        """
+        if flush_every is not None and (isinstance(flush_every, bool)
+                                        or not isinstance(flush_every, int) or flush_every < 1):
+            raise BagError(f'flush_every must be an integer >= 1 or None; got {flush_every!r}')
+        interval = flush_interval_s
+        if interval is not None and (
+                isinstance(interval, bool) or not isinstance(interval, (int, float))
+                or not interval > 0 or interval != interval):
+            raise BagError(
+                f'flush_interval_s must be a number > 0 or None; got {flush_interval_s!r}')
+        self._flush_every = flush_every
+        self._flush_interval = None if flush_interval_s is None else float(flush_interval_s)
+
+    @property
+    def flush_every(self) -> Optional[int]:
+        """Messages after which the open chunk is closed (None: only by size)."""
+        return self._flush_every
+
+    @property
+    def flush_interval_s(self) -> Optional[float]:
+        """Seconds after which the open chunk is closed (None: only by size or count)."""
+        return self._flush_interval
+
+    @property
+    def unflushed(self) -> int:
+        """Messages written since the last flush (in the open chunk: what a crash loses)."""
+        return self._unflushed
+
+    def flush(self, *, fsync: bool = False) -> None:
+        """
+        Close the open chunk and hand everything written so far to the OS.
+
+        After this a crash of the process loses nothing written before; with
+        ``fsync`` the data also survive a crash of the machine.
+        """
+        self._check_open()
+        assert self._file is not None
+        self._writer.flush()        # finalises the chunk, flushes the stream
+        self._file.flush()
+        if fsync:
+            os.fsync(self._file.fileno())
+        self._unflushed = 0
+        self._last_flush = time.monotonic()
+
+    def maybe_flush(self) -> bool:
+        """Flush if the policy says so (messages pending past the interval); return whether."""
+        if self._file is None or not self._unflushed:
+            return False
+        due = (self._flush_every is not None and self._unflushed >= self._flush_every) or (
+            self._flush_interval is not None
+            and time.monotonic() - self._last_flush >= self._flush_interval)
+        if due:
+            self.flush()
+        return due
 
     # -- context manager
     def __enter__(self) -> 'BagWriter':
@@ -474,10 +571,13 @@ class BagWriter:
             sequence=seq & 0xFFFFFFFF)
         info['count'] += 1
         self._count += 1
+        self._unflushed += 1
         self._min_time = log_time_ns if self._min_time is None else min(self._min_time,
                                                                         log_time_ns)
         self._max_time = log_time_ns if self._max_time is None else max(self._max_time,
                                                                         log_time_ns)
+        if self._flush_every is not None or self._flush_interval is not None:
+            self.maybe_flush()
 
     def write_message(self, topic: str, message: Any, log_time_ns: int, **kwargs) -> bytes:
         """
@@ -547,6 +647,60 @@ class BagWriter:
 
 # --------------------------------------------------------------------------- reader
 
+_MCAP_MAGIC = b'\x89MCAP0\r\n'
+_OP_HEADER = 0x01
+#: Opcodes 0x01-0x10 are MCAP's; a reader skips others.
+_OP_LAST_KNOWN = 0x10
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """
+    How a bag that was not closed (no MCAP summary) was read.
+
+    Attributes
+    ----------
+    file_size : int
+        Bytes in the file.
+    readable_bytes : int
+        End of the last complete record: what the scan used.
+    messages : int
+        Messages recovered: those of every complete chunk, in file order (a
+        prefix of what was written).
+    chunks : int
+        Complete data records (chunks, or messages outside chunks) that held them.
+    stopped : str
+        Why the scan stopped (where the file is cut off, or a corrupt record).
+
+    """
+
+    file_size: int
+    readable_bytes: int
+    messages: int
+    chunks: int
+    stopped: str
+
+    def describe(self) -> str:
+        """One line for a person: the bag was not closed, what was recovered."""
+        return (f'the bag was not closed (no MCAP summary: the recorder crashed or the disk '
+                f'filled up); recovered {self.messages} messages from {self.chunks} complete '
+                f'chunks ({self.readable_bytes} of {self.file_size} bytes; {self.stopped})')
+
+
+def _records(body: bytes) -> List[Any]:
+    """Parse one complete top-level record (chunks decompressed, CRCs checked)."""
+    from mcap.exceptions import EndOfFile
+    from mcap.stream_reader import StreamReader
+    out: List[Any] = []
+    it = StreamReader(io.BytesIO(body), skip_magic=True, validate_crcs=True).records
+    try:
+        for rec in it:
+            out.append(rec)
+    except EndOfFile:   # after the record: StreamReader reads on until a footer
+        pass
+    return out
+
+
 class BagReader:
     """
     Read a rosbag2 MCAP file. A context manager.
@@ -554,13 +708,19 @@ class BagReader:
     Parameters
     ----------
     path : str or Path
+    recover : bool
+        Read a bag that was not closed (a recorder killed, a disk full: no MCAP
+        summary) by scanning it from the start: the messages of every complete
+        chunk are read, in file order, and :attr:`recovery` says what was found.
+        Without it such a bag is an error.
 
     Raises
     ------
     BagNotFoundError
         If the file does not exist.
     BagError
-        If it is not an MCAP file, not of profile ``ros2``, or truncated/corrupt.
+        If it is not an MCAP file, not of profile ``ros2``, or truncated/corrupt
+        (with ``recover``: only if not even the MCAP magic and header are there).
 
     Attributes
     ----------
@@ -571,10 +731,12 @@ class BagReader:
     start_time_ns, end_time_ns : int
         First and last log time (0, 0 for an empty bag).
     library : str
+    recovery : Recovery or None
+        None for a closed bag; else what the recovery scan found.
 
     """
 
-    def __init__(self, path):
+    def __init__(self, path, *, recover: bool = False):
         from mcap.reader import SeekingReader
         self.path = Path(path)
         if not self.path.exists():
@@ -583,20 +745,34 @@ class BagReader:
             raise BagError(
                 f'{str(self.path)!r} is a directory; pass the .mcap file inside it')
         self._file: Optional[IO[bytes]] = open(self.path, 'rb')
+        self._reader: Any = None
+        self._data_records: List[Tuple[int, int]] = []
+        self.recovery: Optional[Recovery] = None
+        self.metadata: Optional[dict] = None
+        problem = None
         try:
             self._reader = SeekingReader(self._file, validate_crcs=True)
             header = self._reader.get_header()
             summary = self._reader.get_summary()
+            if summary is None:
+                problem = ('has no MCAP summary: it is truncated (the writer did not close it) '
+                           'or corrupt')
         except Exception as exc:  # mcap raises many exception types on bad input
-            self.close()
-            raise BagError(
-                f'bag {str(self.path)!r} is not a readable MCAP file (truncated or corrupt?): '
-                f'{type(exc).__name__}: {exc}') from None
-        if summary is None:
-            self.close()
-            raise BagError(
-                f'bag {str(self.path)!r} has no MCAP summary: it is truncated (the writer '
-                'did not close it) or corrupt')
+            problem = (f'is not a readable MCAP file (truncated or corrupt?): '
+                       f'{type(exc).__name__}: {exc}')
+        if problem is not None:
+            if not recover:
+                self.close()
+                raise BagError(
+                    f'bag {str(self.path)!r} {problem}; `python -m elirl_ros.bag recover '
+                    f'{self.path} OUT.mcap` copies its complete chunks to a closed bag')
+            self._reader = None
+            try:
+                self._scan()
+            except BaseException:
+                self.close()
+                raise
+            return
         if header.profile != 'ros2':
             self.close()
             raise BagError(
@@ -607,10 +783,31 @@ class BagReader:
         self.message_count = stats.message_count if stats else 0
         self.start_time_ns = stats.message_start_time if stats and self.message_count else 0
         self.end_time_ns = stats.message_end_time if stats and self.message_count else 0
+        self._set_topics(summary.channels, summary.schemas, counts)
+        try:
+            for rec in self._reader.iter_metadata():
+                self._take_metadata(rec)
+        except BagError:
+            self.close()
+            raise
+        except Exception as exc:
+            self.close()
+            raise BagError(
+                f'bag {str(self.path)!r}: cannot read metadata records: '
+                f'{type(exc).__name__}: {exc}') from None
+
+    def _take_metadata(self, rec: Any) -> None:
+        if rec.name == 'rosbag2' and 'serialized_metadata' in rec.metadata:
+            self.metadata = _load_yaml(rec.metadata['serialized_metadata'],
+                                       'rosbag2 serialized_metadata')
+
+    def _set_topics(self, channels: Dict[int, Any], schemas: Dict[int, Any],
+                    counts: Dict[int, int]) -> None:
         self._types: Dict[int, str] = {}
+        self._topic_of: Dict[int, str] = {}
         self.topics: Dict[str, TopicInfo] = {}
-        for cid, ch in sorted(summary.channels.items()):
-            schema = summary.schemas.get(ch.schema_id)
+        for cid, ch in sorted(channels.items()):
+            schema = schemas.get(ch.schema_id)
             if schema is None:
                 self.close()
                 raise BagError(f'bag {str(self.path)!r}: channel {ch.topic!r} has no schema')
@@ -626,25 +823,102 @@ class BagReader:
                 self.close()
                 raise BagError(f'bag {str(self.path)!r}: topic {ch.topic!r}: {exc}') from None
             self._types[cid] = schema.name
+            self._topic_of[cid] = ch.topic
             self.topics[ch.topic] = TopicInfo(
                 name=ch.topic, type_name=schema.name, serialization_format=ch.message_encoding,
                 qos=qos, type_hash=ch.metadata.get('topic_type_hash', ''),
                 message_count=int(counts.get(cid, 0)),
                 schema_text=schema.data.decode('utf-8', errors='replace'))
-        self.metadata: Optional[dict] = None
-        try:
-            for rec in self._reader.iter_metadata():
-                if rec.name == 'rosbag2' and 'serialized_metadata' in rec.metadata:
-                    self.metadata = _load_yaml(rec.metadata['serialized_metadata'],
-                                               'rosbag2 serialized_metadata')
-        except BagError:
-            self.close()
-            raise
-        except Exception as exc:
-            self.close()
+
+    def _scan(self) -> None:
+        """Read a bag without summary record by record; keep every complete one."""
+        from mcap.records import Channel, DataEnd, Footer, Header, Message, Metadata, Schema
+        assert self._file is not None
+        f = self._file
+        size = os.fstat(f.fileno()).st_size
+        f.seek(0)
+        if f.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
             raise BagError(
-                f'bag {str(self.path)!r}: cannot read metadata records: '
-                f'{type(exc).__name__}: {exc}') from None
+                f'bag {str(self.path)!r} is not a readable MCAP file: it does not start with '
+                f'the MCAP magic ({size} bytes; empty, cut off in the first 8 bytes, or not '
+                'MCAP)')
+        header = None
+        schemas: Dict[int, Any] = {}
+        channels: Dict[int, Any] = {}
+        counts: Dict[int, int] = {}
+        n = 0
+        times: List[int] = []
+        pos = len(_MCAP_MAGIC)
+        data_end = False
+        stopped = f'the file ends at byte {size} after a complete record'
+        while True:
+            f.seek(pos)
+            head = f.read(9)
+            if not head:
+                break
+            if len(head) < 9:
+                stopped = f'the record at byte {pos} is cut off at byte {size}'
+                break
+            opcode, length = head[0], int.from_bytes(head[1:], 'little')
+            if pos + 9 + length > size:
+                stopped = (f'the record at byte {pos} (opcode 0x{opcode:02x}, {9 + length} '
+                           f'bytes) is cut off at byte {size}')
+                break
+            if header is None and opcode != _OP_HEADER:
+                raise BagError(
+                    f'bag {str(self.path)!r} is not a readable MCAP file: the first record '
+                    f'is not a header (opcode 0x{opcode:02x})')
+            try:
+                records = _records(head + f.read(length))
+                if not records and opcode <= _OP_LAST_KNOWN:
+                    raise ValueError('the record does not parse')
+                known = set(channels)
+                for rec in records:
+                    if isinstance(rec, Channel):
+                        known.add(rec.id)
+                    elif isinstance(rec, Message) and rec.channel_id not in known:
+                        raise ValueError(f'message on unknown channel {rec.channel_id}')
+            except Exception as exc:
+                stopped = (f'the record at byte {pos} is corrupt '
+                           f'({type(exc).__name__}: {exc})')
+                break
+            messages = 0
+            for rec in records:
+                if isinstance(rec, Header):
+                    header = rec
+                elif isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    messages += 1
+                    counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
+                    times.append(int(rec.log_time))
+                elif isinstance(rec, Metadata):
+                    self._take_metadata(rec)
+            if messages:
+                n += messages
+                self._data_records.append((pos, 9 + length))
+            pos += 9 + length
+            data_end = data_end or any(isinstance(rec, DataEnd) for rec in records)
+            if any(isinstance(rec, Footer) for rec in records):
+                stopped = 'the footer was reached'
+                break
+        if data_end:
+            stopped = f'every data record is complete; in the summary after them, {stopped}'
+        if header is None:
+            raise BagError(
+                f'bag {str(self.path)!r} is not a readable MCAP file: it is cut off before '
+                f'the end of its header record ({size} bytes)')
+        if header.profile != 'ros2':
+            raise BagError(
+                f"bag {str(self.path)!r} has MCAP profile {header.profile!r}; expected 'ros2'")
+        self.library = header.library
+        self.message_count = n
+        self.start_time_ns = min(times) if times else 0
+        self.end_time_ns = max(times) if times else 0
+        self._set_topics(channels, schemas, counts)
+        self.recovery = Recovery(size, pos, n, len(self._data_records), stopped)
 
     def __enter__(self) -> 'BagReader':
         return self
@@ -685,7 +959,10 @@ class BagReader:
             if unknown:
                 raise BagError(f'topics {unknown} are not in the bag; it has '
                                f'{sorted(self.topics)}')
-        it = self._reader.iter_messages(topics=wanted, log_time_order=log_time_order)
+        if self._reader is None:   # recovered: the complete records the scan kept
+            it: Iterator[Any] = self._recovered(wanted, log_time_order)
+        else:
+            it = self._reader.iter_messages(topics=wanted, log_time_order=log_time_order)
         while True:
             try:
                 item = next(it)
@@ -699,6 +976,26 @@ class BagReader:
             yield BagMessage(channel.topic, self._types[channel.id], bytes(msg.data),
                              int(msg.log_time), int(msg.publish_time), int(msg.sequence))
 
+    def _recovered(self, wanted: Optional[List[str]],
+                   log_time_order: bool) -> Iterator[Tuple[None, Any, Any]]:
+        from mcap.records import Message
+        assert self._file is not None
+        channels = {cid: _ChannelRef(cid, topic) for cid, topic in self._topic_of.items()}
+        out = []
+        for pos, length in self._data_records:
+            self._file.seek(pos)
+            for rec in _records(self._file.read(length)):
+                if isinstance(rec, Message) and (
+                        wanted is None or channels[rec.channel_id].topic in wanted):
+                    item = (None, channels[rec.channel_id], rec)
+                    if not log_time_order:
+                        yield item
+                    else:
+                        out.append(item)
+        if log_time_order:
+            out.sort(key=lambda item: item[2].log_time)   # stable: file order on ties
+            yield from out
+
     def read_messages(self, topics: Optional[Iterable[str]] = None) -> Iterator[
             Tuple[BagMessage, Any]]:
         """Like :meth:`messages`, also decoding each with :mod:`elirl_ros.bag.cdr`."""
@@ -709,3 +1006,57 @@ class BagReader:
                 raise BagError(
                     f'bag {str(self.path)!r}: message on {m.topic!r} at {m.log_time_ns} ns: '
                     f'{exc}') from None
+
+
+class _ChannelRef(NamedTuple):
+    id: int
+    topic: str
+
+
+# --------------------------------------------------------------------------- recovery
+
+def recover_bag(src, dst) -> Tuple[Optional[Recovery], int]:
+    """
+    Copy what is readable of ``src`` (a bag maybe not closed) to a new closed bag ``dst``.
+
+    Every topic, with its type, schema text, type hash and offered QoS, and
+    every message of the complete chunks, with its times and sequence number,
+    in file order; the rosbag2 metadata are written anew (``custom_data`` and
+    ``ros_distro`` kept when ``src`` still has them). Never in place and never
+    over an existing file.
+
+    Returns
+    -------
+    recovery : Recovery or None
+        What the scan of ``src`` found; None if ``src`` was a closed bag (then
+        ``dst`` is a plain copy of its messages).
+    messages : int
+        Messages written to ``dst``.
+
+    Raises
+    ------
+    BagExistsError
+        If ``dst`` exists (``src`` itself included).
+    BagError
+        If ``src`` has not even an MCAP header.
+
+    """
+    src, dst = Path(src), Path(dst)
+    if dst.exists():
+        same = dst.resolve() == src.resolve()
+        raise BagExistsError(
+            f'{str(dst)!r} ' + ('is the bag to recover; write the copy to a new file'
+                                if same else 'already exists; refusing to overwrite it'))
+    with BagReader(src, recover=True) as r:
+        meta = r.metadata or {}
+        custom = meta.get('custom_data') if isinstance(meta.get('custom_data'), dict) else {}
+        with BagWriter(dst, ros_distro=str(meta.get('ros_distro') or 'jazzy'),
+                       custom_data={str(k): str(v) for k, v in (custom or {}).items()}) as w:
+            for name, info in r.topics.items():
+                w.add_topic(name, info.type_name, info.qos, schema=info.schema_text,
+                            type_hash=info.type_hash)
+            n = 0
+            for m in r.messages():
+                w.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns, m.sequence)
+                n += 1
+        return r.recovery, n

@@ -33,11 +33,29 @@ How it records
   ``--duration`` seconds; the bag is finalised (summary, rosbag2 metadata) in
   every case, and a summary of what was recorded is printed.
 
+What a crash can lose
+---------------------
+Messages are written into MCAP chunks; a chunk is closed and handed to the OS
+(so it survives SIGKILL of the recorder; ``fsync`` only at the end) after
+``flush_every_messages`` messages, or once ``flush_interval_s`` seconds passed
+since the last flush (checked on every message and every 0.1 s), or at 768 KiB.
+A recorder killed (or a disk that fills up) loses at most the open chunk: fewer
+than ``flush_every_messages`` messages, received in the last
+``flush_interval_s`` + 0.1 s. The rest is read back with ``python -m
+elirl_ros.bag info|learn`` (which say the bag was not closed and how many
+messages they recovered) and copied to a closed bag with ``python -m
+elirl_ros.bag recover BAG OUT``. ROS parameters (``--ros-args -p NAME:=VALUE``):
+
+* ``flush_every_messages`` (int, default 100; 0: no count bound);
+* ``flush_interval_s`` (float, default 1.0; 0: no time bound).
+
 With ``--json`` it prints one JSON line per event instead of text:
 ``{"event": "ready", "topics": [...]}`` once subscribed to the named topics,
 ``{"event": "subscribed", "topic": ..., "type": ...}`` for each subscription,
-``{"event": "message", "topic": ..., "size": ...}`` for each recorded message
-and ``{"event": "done", "path": ..., "counts": {...}, "messages": N}``.
+``{"event": "message", "topic": ..., "size": ...}`` for each recorded message,
+``{"event": "flushed", "messages": N}`` each time the first N messages are safe
+on disk (a chunk closed) and ``{"event": "done", "path": ..., "counts": {...},
+"messages": N}``.
 """
 
 from __future__ import annotations
@@ -47,17 +65,29 @@ import importlib
 import signal
 import sys
 import time
-from typing import Dict, List, Optional, Sequence
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
 
 from elirl_ros.bag.mcap_io import BagWriter, QosProfile
 from elirl_ros.node import qos as _qos
 from elirl_ros.node._cli import counts_text, event_printer
 
-__all__ = ['DEFAULT_TOPICS', 'Recorder', 'message_class', 'adapted_qos', 'main']
+__all__ = ['DEFAULT_TOPICS', 'PARAMETERS', 'Recorder', 'message_class', 'adapted_qos',
+           'main']
 
 #: Topics recorded by default (relative names).
 DEFAULT_TOPICS = (_qos.TOPIC_TASKS, _qos.TOPIC_DEMONSTRATIONS, _qos.TOPIC_TASK_REWARDS,
                   _qos.TOPIC_KNOWLEDGE_BASE)
+
+#: The recorder's ROS parameters: name -> (default, description).
+PARAMETERS = {
+    'flush_every_messages': (100, 'close the open MCAP chunk (safe from a crash) after this '
+                                  'many messages; 0: only by time and size'),
+    'flush_interval_s': (1.0, 'close the open MCAP chunk once this many seconds passed since '
+                              'the last one; 0: only by count and size'),
+}
+#: How often the recorder checks ``flush_interval_s`` between messages (seconds).
+FLUSH_CHECK_PERIOD_S = 0.1
 
 
 def message_class(type_name: str):
@@ -158,7 +188,7 @@ class Recorder:
         self.total = 0
         self.done = False
         self._types: Dict[str, str] = {}
-        self._subs: Dict[str, object] = {}
+        self._subs: Dict[str, Any] = {}
         self._added: set = set()
         self._failed: set = set()
         self._waiting: List[str] = []
@@ -177,6 +207,11 @@ class Recorder:
         self._timer = None
         if self._waiting:
             self._timer = node.create_timer(0.1, self._discover)
+        self.flushed = 0
+        self._flush_timer = None
+        if writer.flush_interval_s is not None:
+            self._flush_timer = node.create_timer(
+                min(FLUSH_CHECK_PERIOD_S, writer.flush_interval_s), self._check_flush)
 
     @property
     def subscribed(self) -> tuple:
@@ -216,6 +251,17 @@ class Recorder:
         if not self._waiting and self._timer is not None:
             self._timer.cancel()
 
+    def _check_flush(self) -> None:
+        """Flush when the writer's policy says so; report what is now safe on disk."""
+        if not self.writer.closed:
+            self.writer.maybe_flush()
+            self._note_flushed()
+
+    def _note_flushed(self) -> None:
+        if not self.writer.closed and self.writer.unflushed == 0 and self.total > self.flushed:
+            self.flushed = self.total
+            self.on_event('flushed', messages=self.flushed)
+
     def _offered(self, topic: str):
         """Return the publishers' offered profiles and the type hash they announce."""
         out: List[QosProfile] = []
@@ -248,6 +294,7 @@ class Recorder:
         self.counts[topic] += 1
         self.total += 1
         self.on_event('message', topic=topic, size=len(data))
+        self._note_flushed()
         if self.max_count is not None and self.total >= self.max_count:
             self.done = True
 
@@ -256,16 +303,19 @@ class Recorder:
         for sub in self._subs.values():
             self.node.destroy_subscription(sub)
         self._subs = {}
-        if self._timer is not None:
-            self.node.destroy_timer(self._timer)
-            self._timer = None
+        for name in ('_timer', '_flush_timer'):
+            if getattr(self, name) is not None:
+                self.node.destroy_timer(getattr(self, name))
+                setattr(self, name, None)
         self.writer.close()
 
 
 def _parse(argv):
+    params = '; '.join(f'{k} (default {d}): {text}' for k, (d, text) in PARAMETERS.items())
     p = argparse.ArgumentParser(
         prog='record', description='Record elirl_ros topics (raw CDR) into a rosbag2 '
-        'MCAP bag.', epilog=f'default topics: {" ".join(DEFAULT_TOPICS)}')
+        'MCAP bag.', epilog=f'default topics: {" ".join(DEFAULT_TOPICS)}. ROS parameters '
+        f'(--ros-args -p NAME:=VALUE): {params}.')
     p.add_argument('out', help='the .mcap file to create (never overwritten)')
     p.add_argument('--topics', nargs='+', default=None, metavar='TOPIC',
                    help='topics to record (relative names resolve in the node namespace)')
@@ -282,6 +332,31 @@ def _parse(argv):
     if args.duration is not None and not args.duration > 0:
         p.error(f'--duration must be > 0; got {args.duration}')
     return args
+
+
+def _flush_parameters(node) -> tuple:
+    """
+    Declare the recorder's parameters; return ``(flush_every, flush_interval_s)`` for the writer.
+
+    Raises
+    ------
+    ValueError
+        On a negative value or a value of the wrong type, naming the parameter.
+
+    """
+    from rcl_interfaces.msg import ParameterDescriptor
+    kinds = {int: ('an integer', (int,)), float: ('a number', (int, float))}
+    values = {}
+    for name, (default, text) in PARAMETERS.items():
+        what, types = kinds[type(default)]
+        value = node.declare_parameter(
+            name, default, ParameterDescriptor(description=text, dynamic_typing=True)).value
+        if isinstance(value, bool) or not isinstance(value, types) or value < 0:
+            raise ValueError(f'parameter {name} must be {what} >= 0 (default {default}); '
+                             f'got {value!r}')
+        values[name] = value
+    every, interval = values['flush_every_messages'], values['flush_interval_s']
+    return (every or None), (float(interval) or None)
 
 
 def main(argv=None):
@@ -301,7 +376,7 @@ def main(argv=None):
         print(f'record: error: {exc}', file=sys.stderr)
         return 2
 
-    stop = {'signal': None}
+    stop: Dict[str, Optional[str]] = {'signal': None}
 
     def on_signal(signum, _frame):
         stop['signal'] = signal.Signals(signum).name
@@ -312,9 +387,16 @@ def main(argv=None):
     recorder = None
     try:
         node = rclpy.create_node('elirl_recorder')
+        try:
+            writer.set_flush_policy(*_flush_parameters(node))
+        except ValueError as exc:
+            print(f'record: error: {exc}', file=sys.stderr)
+            writer.close()
+            Path(args.out).unlink(missing_ok=True)   # the empty bag created above
+            return 2
 
         def on_event(name, **fields):
-            if args.json:   # 'subscribed' and, per recorded message, 'message'
+            if args.json:   # 'subscribed', 'message' per recorded message, 'flushed'
                 say(name, None, **fields)
 
         recorder = Recorder(node, writer, args.topics or DEFAULT_TOPICS, max_count=args.count,
