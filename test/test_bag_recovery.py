@@ -350,3 +350,63 @@ def test_recorder_rejects_bad_flush_parameters(tmp_path):
     assert 'parameter flush_every_messages must be an integer >= 0 (default 100); got -1' \
         in rec.stderr
     assert not Path(out).exists()       # the empty bag it had created is removed
+
+
+# ---------------------------------------------------------------- a full disk
+
+_FILL = r'''
+import json, resource, signal, sys
+from elirl_ros.bag.mcap_io import BagWriteError, BagWriter
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)      # EFBIG instead of being killed
+resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[2]), resource.RLIM_INFINITY))
+w = BagWriter(sys.argv[1], flush_every=2)
+w.add_topic('/g', 'elirl_msgs/msg/GroupProjection')
+n = 0
+try:
+    for i in range(1000):
+        w.write_message('/g', {'group_id': 'g' * 50, 'rows': i, 'cols': 1,
+                               'data': [float(i)] * 8}, 1000 + i)
+        n += 1
+    w.close()
+except BagWriteError as exc:
+    print(json.dumps({'written': n, 'error': str(exc), 'closed': w.closed}))
+'''
+
+
+def test_full_disk_loses_only_the_open_chunk(tmp_path):
+    """A file-size limit (EFBIG, as a full disk gives ENOSPC): a BagWriteError, a prefix kept."""
+    import json
+    import subprocess
+    import sys
+    out = tmp_path / 'full.mcap'
+    proc = subprocess.run([sys.executable, '-c', _FILL, str(out), '6000'],
+                          capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert report['closed'] and 'could not be written' in report['error']
+    safe = int(report['error'].split('the ')[1].split(' messages flushed')[0])
+    assert 0 < safe <= report['written'] and report['written'] - safe < 2   # bound: flush_every
+    assert out.stat().st_size <= 6000
+    with BagReader(out, recover=True) as r:
+        rows = [m.log_time_ns for m in r.messages()]
+    assert rows == [1000 + i for i in range(safe)]
+
+
+def test_recorder_on_a_full_disk(tmp_path):
+    """The real recorder under a file-size limit stops at once (exit 1), keeps what it flushed."""
+    h = _ros()
+    out = tmp_path / 'full.mcap'
+    cmd = (f"trap '' XFSZ; ulimit -f 12; exec {h.executable('record')} {out} --json "
+           '--ros-args -p flush_every_messages:=4 -p flush_interval_s:=0.0')
+    rec = h.RosProcess(['bash', '-c', cmd], name='record')
+    with rec, h.spawn_python(_PUBLISH, 80, name='publisher') as pub:   # < its depth 100
+        rec.wait_event('ready', timeout=60)
+        sent = [_wire(bytes.fromhex(x)) for x in pub.wait_event('sent', timeout=60)['data']]
+        done = rec.wait_event('done', timeout=60)
+        assert rec.finish(timeout=30) == 1
+    assert done['reason'] == 'write error' and 0 < done['flushed'] < len(sent)
+    assert 'could not be written' in rec.stderr and 'recover' in rec.stderr
+    with BagReader(out, recover=True) as r:
+        got = [m.data for m in r.messages()]
+    assert got == sent[:done['flushed']]

@@ -5,7 +5,8 @@ rosbag2-compatible MCAP bags for elirl_ros (ROS-free).
 * :mod:`elirl_ros.bag.schemas` -- ``.msg`` texts, rosbag2 schema layout, RIHS01
   hashes (rosbags' type system);
 * :mod:`elirl_ros.bag.cdr` -- CDR (rosbags' serializer) with checked input;
-* ``python -m elirl_ros.bag info|learn`` -- inspect a bag / learn offline from it.
+* ``python -m elirl_ros.bag info|learn|recover`` -- inspect a bag, learn offline from it,
+  copy a bag that was not closed (crash, full disk) to a closed one.
 
 The names below are imported lazily (PEP 562): importing the package alone pulls
 in no numpy, so ``python -m elirl_ros.bag`` can fix the BLAS threading in its
@@ -18,6 +19,7 @@ import importlib
 _EXPORTS = {
     'CdrError': 'cdr', 'deserialize': 'cdr', 'serialize': 'cdr',
     'BagError': 'mcap_io', 'BagExistsError': 'mcap_io', 'BagMessage': 'mcap_io',
+    'BagWriteError': 'mcap_io', 'Recovery': 'mcap_io', 'recover_bag': 'mcap_io',
     'BagNotFoundError': 'mcap_io', 'BagReader': 'mcap_io', 'BagWriter': 'mcap_io',
     'QosProfile': 'mcap_io', 'TopicInfo': 'mcap_io',
     'SchemaError': 'schemas', 'schema_text': 'schemas', 'type_hash': 'schemas',

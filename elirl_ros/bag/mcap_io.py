@@ -42,7 +42,7 @@ from elirl_ros.bag import cdr as _cdr
 from elirl_ros.bag import schemas as _schemas
 
 __all__ = [
-    'BagError', 'BagExistsError', 'BagNotFoundError',
+    'BagError', 'BagExistsError', 'BagNotFoundError', 'BagWriteError',
     'QosProfile', 'TopicInfo', 'BagMessage', 'BagWriter', 'BagReader',
     'DURATION_INFINITE', 'METADATA_VERSION', 'dump_qos_profiles', 'parse_qos_profiles',
     'dump_yaml', 'Recovery', 'recover_bag',
@@ -67,6 +67,15 @@ class BagExistsError(BagError, FileExistsError):
 
 class BagNotFoundError(BagError, FileNotFoundError):
     """The bag file does not exist."""
+
+
+class BagWriteError(BagError, OSError):
+    """
+    The file could not be written (a full disk, a file-size limit, an I/O error).
+
+    The writer is closed without summary: what reached closed chunks before is
+    read with ``BagReader(path, recover=True)`` / :func:`recover_bag`.
+    """
 
 
 # --------------------------------------------------------------------------- QoS
@@ -447,12 +456,30 @@ class BagWriter:
         """
         self._check_open()
         assert self._file is not None
-        self._writer.flush()        # finalises the chunk, flushes the stream
-        self._file.flush()
-        if fsync:
-            os.fsync(self._file.fileno())
+        try:
+            self._writer.flush()        # finalises the chunk, flushes the stream
+            self._file.flush()
+            if fsync:
+                os.fsync(self._file.fileno())
+        except OSError as exc:
+            self._fail(exc)
         self._unflushed = 0
         self._last_flush = time.monotonic()
+
+    def _fail(self, exc: OSError) -> None:
+        """Give up on a file that cannot be written; leave it recoverable; raise."""
+        safe = self._count - self._unflushed
+        file, self._file = self._file, None
+        if file is not None:
+            try:
+                file.close()        # flushing the buffer fails again: ignored
+            except OSError:
+                pass
+        raise BagWriteError(
+            f'bag {str(self.path)!r} could not be written ({exc}); the {safe} messages '
+            f'flushed before are in closed chunks (`python -m elirl_ros.bag recover '
+            f'{self.path} OUT.mcap` copies them to a closed bag), the {self._unflushed} '
+            'after them are lost') from exc
 
     def maybe_flush(self) -> bool:
         """Flush if the policy says so (messages pending past the interval); return whether."""
@@ -565,10 +592,14 @@ class BagWriter:
                 raise BagError(f'{what} must be an integer in [0, 2**64); got {t!r}')
         info['seq'] += 1
         seq = info['seq'] if sequence is None else int(sequence)
-        self._writer.add_message(
-            channel_id=info['channel'], log_time=log_time_ns, data=bytes(data),
-            publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
-            sequence=seq & 0xFFFFFFFF)
+        try:
+            self._writer.add_message(
+                channel_id=info['channel'], log_time=log_time_ns, data=bytes(data),
+                publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+                sequence=seq & 0xFFFFFFFF)
+        except OSError as exc:      # a chunk reached chunk_size and could not be written
+            self._unflushed += 1
+            self._fail(exc)
         info['count'] += 1
         self._count += 1
         self._unflushed += 1
@@ -640,9 +671,12 @@ class BagWriter:
             self._writer.finish()
             self._file.flush()
             os.fsync(self._file.fileno())
+        except OSError as exc:
+            self._fail(exc)
         finally:
-            self._file.close()
-            self._file = None
+            if self._file is not None:
+                self._file.close()
+                self._file = None
 
 
 # --------------------------------------------------------------------------- reader

@@ -31,7 +31,9 @@ How it records
   :mod:`elirl_ros.bag.schemas` computes).
 * It stops on SIGINT / SIGTERM, after ``--count`` messages or after
   ``--duration`` seconds; the bag is finalised (summary, rosbag2 metadata) in
-  every case, and a summary of what was recorded is printed.
+  every case, and a summary of what was recorded is printed. If the bag cannot
+  be written (a full disk) it stops at once with exit code 1, saying how many
+  messages are safe in closed chunks.
 
 What a crash can lose
 ---------------------
@@ -68,7 +70,7 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
-from elirl_ros.bag.mcap_io import BagWriter, QosProfile
+from elirl_ros.bag.mcap_io import BagWriteError, BagWriter, QosProfile
 from elirl_ros.node import qos as _qos
 from elirl_ros.node._cli import counts_text, event_printer
 
@@ -172,7 +174,10 @@ class Recorder:
     counts : dict of str to int
         Messages recorded per resolved topic.
     done : bool
-        True once ``max_count`` messages were recorded.
+        True once ``max_count`` messages were recorded, or the bag could not be
+        written (then ``error`` holds why).
+    flushed : int
+        Messages safe on disk (in closed chunks) so far.
 
     """
 
@@ -208,6 +213,7 @@ class Recorder:
         if self._waiting:
             self._timer = node.create_timer(0.1, self._discover)
         self.flushed = 0
+        self.error: Optional[BagWriteError] = None
         self._flush_timer = None
         if writer.flush_interval_s is not None:
             self._flush_timer = node.create_timer(
@@ -254,8 +260,17 @@ class Recorder:
     def _check_flush(self) -> None:
         """Flush when the writer's policy says so; report what is now safe on disk."""
         if not self.writer.closed:
-            self.writer.maybe_flush()
+            try:
+                self.writer.maybe_flush()
+            except BagWriteError as exc:
+                self._write_failed(exc)
+                return
             self._note_flushed()
+
+    def _write_failed(self, exc: BagWriteError) -> None:
+        self.error = exc
+        self.done = True
+        self.node.get_logger().error(str(exc))
 
     def _note_flushed(self) -> None:
         if not self.writer.closed and self.writer.unflushed == 0 and self.total > self.flushed:
@@ -290,7 +305,11 @@ class Recorder:
                 self.node.get_logger().error(f'cannot record {topic}: {exc}')
                 return
             self._added.add(topic)
-        self.writer.write(topic, bytes(data), self.node.get_clock().now().nanoseconds)
+        try:
+            self.writer.write(topic, bytes(data), self.node.get_clock().now().nanoseconds)
+        except BagWriteError as exc:    # disk full, file too large, I/O error: stop
+            self._write_failed(exc)
+            return
         self.counts[topic] += 1
         self.total += 1
         self.on_event('message', topic=topic, size=len(data))
@@ -416,18 +435,30 @@ def main(argv=None):
                 reason = 'duration'
                 break
             executor.spin_once(timeout_sec=0.05)
-        recorder.close()
+        if recorder.error is not None:
+            reason = 'write error'
+        try:
+            recorder.close()
+        except BagWriteError as exc:    # the summary could not be written
+            recorder.error = recorder.error or exc
+            reason = 'write error'
         counts = {t: n for t, n in recorder.counts.items()}
         text = counts_text(f'recorded {recorder.total} messages to {args.out} '
                            f'(stopped: {reason})', counts)
         say('done', text, path=args.out, counts=counts, messages=recorder.total,
-            reason=reason)
+            reason=reason, flushed=recorder.flushed)
+        if recorder.error is not None:
+            print(f'record: error: {recorder.error}', file=sys.stderr)
+            return 1
         return 0
     finally:
-        if recorder is not None:
-            recorder.close()
-        else:
-            writer.close()
+        try:
+            if recorder is not None:
+                recorder.close()
+            else:
+                writer.close()
+        except BagWriteError:
+            pass                        # reported above, or the run failed already
         if node is not None:
             node.destroy_node()
         if rclpy.ok():
