@@ -410,3 +410,21 @@ def test_recorder_on_a_full_disk(tmp_path):
     with BagReader(out, recover=True) as r:
         got = [m.data for m in r.messages()]
     assert got == sent[:done['flushed']]
+
+
+@pytest.mark.parametrize('compression', ['zstd', 'lz4'])
+def test_recover_compressed_chunks(tmp_path, compression):
+    full = tmp_path / 'full.mcap'
+    written = write_small_bag(full, n=10, flush_every=3, compression=compression)
+    data = full.read_bytes()
+    seen = set()
+    cut = tmp_path / 'cut.mcap'
+    shutil.copy(full, cut)
+    for size in range(len(data) - 1, 100, -7):      # every 7th byte, the header kept
+        os.truncate(cut, size)
+        with BagReader(cut, recover=True) as r:
+            rows = _rows(r)
+        assert rows == written[:len(rows)]                  # a prefix
+        assert len(rows) % 3 == 0 or len(rows) == 10        # whole chunks of 3
+        seen.add(len(rows))
+    assert {0, 3, 6, 9, 10} <= seen
