@@ -18,12 +18,17 @@
   <!-- The launch files (share/elirl_ros/launch/) use launch_ros; `ros2 launch` is ros2launch. -->
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>ros2launch</exec_depend>
-  <!-- Pip-only run dependencies, no rosdep key (checked against ros/rosdistro
-       rosdep/python.yaml): mcap (MCAP bag I/O, elirl_ros.bag): pip install mcap;
-       threadpoolctl (below).
-       Every key below resolves: ROS package names and rosdistro's python.yaml keys. -->
-  <!-- PyYAML: bag metadata (elirl_ros.bag.mcap_io), parameter files read by
-       the offline learner (python -m elirl_ros.bag learn, option config) and the demo. -->
+  <!-- Pip-only run dependencies, no rosdep key (none in ros/rosdistro rosdep/python.yaml):
+       mcap (the MCAP container of elirl_ros.bag): pip install mcap; threadpoolctl (below).
+       Every key in this file resolves: ROS package names and rosdistro python.yaml keys. -->
+  <!-- rosbags (pure Python, Apache-2.0): CDR serialization, .msg parsing and
+       RIHS01 type hashes of the bag layer (elirl_ros.bag.cdr / schemas). rosdep
+       pip key python3-rosbags-pip (ros/rosdistro#37795); if your rosdep sources
+       lack it: pip install rosbags. -->
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <!-- PyYAML: the rosbag2 QoS / bag-metadata YAML (elirl_ros.bag.mcap_io),
+       parameter files read by the offline learner (python -m elirl_ros.bag learn,
+       option config) and the demo. -->
   <exec_depend>python3-yaml</exec_depend>
   <!-- Matplotlib (imported at run time, Agg backend): the demo's reward maps and
        the experiment reports' plots. -->
@@ -37,8 +42,6 @@
   <test_depend>python3-pytest</test_depend>
   <test_depend>launch_testing</test_depend>
   <test_depend>launch_testing_ros</test_depend>
-  <!-- Pip-only test dependency, no rosdep key: rosbags (independent cross-check
-       reader of our MCAP bags; the tests skip without it): pip install rosbags. -->
 
   <export>
     <build_type>ament_python</build_type>

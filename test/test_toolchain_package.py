@@ -15,13 +15,15 @@ sys.path.insert(0, os.path.join(ROOT, 'tools'))
 import fix_wheel_cmake  # noqa: E402
 
 REQUIRED_EXEC_DEPENDS = {'rclpy', 'std_msgs', 'std_srvs', 'diagnostic_msgs', 'elirl_msgs',
-                         'python3-numpy', 'python3-scipy', 'python3-yaml'}
+                         'python3-numpy', 'python3-scipy', 'python3-rosbags-pip',
+                         'python3-yaml'}
 
-#: Keys of rosdistro's rosdep/python.yaml used by the package.xml files, checked against
-#: ros/rosdistro (master); every other key must be a ROS package name. mcap, threadpoolctl
-#: and rosbags have no rosdep key: they are pip-only (README, "On a real ROS 2 Jazzy install").
+#: Keys of rosdistro's rosdep/python.yaml used by the package.xml files (checked against
+#: ros/rosdistro: python.yaml, and PR #37795 for python3-rosbags-pip); every other key must
+#: be a ROS package name. mcap and threadpoolctl have no rosdep key: they are pip-only
+#: (README, "On a real ROS 2 Jazzy install").
 ROSDEP_PYTHON_KEYS = {'python3-numpy', 'python3-scipy', 'python3-yaml', 'python3-matplotlib',
-                      'python3-pytest'}
+                      'python3-pytest', 'python3-rosbags-pip'}
 LAUNCH_PACKAGES = {'launch_ros', 'ros2launch', 'launch_testing', 'launch_testing_ros'}
 DEPEND_TAGS = ('depend', 'build_depend', 'buildtool_depend', 'exec_depend', 'test_depend',
                'build_export_depend')
@@ -49,7 +51,6 @@ def test_every_dependency_is_a_real_rosdep_key(path):
     keys = {e.text for tag in DEPEND_TAGS for e in _package_xml(path).findall(tag)}
     python_keys = {k for k in keys if k.startswith('python')}
     assert python_keys <= ROSDEP_PYTHON_KEYS, python_keys - ROSDEP_PYTHON_KEYS
-    assert not any(k.endswith('-pip') for k in keys), keys
     ros_names = keys - python_keys - {'elirl_msgs'}
     assert all(re.fullmatch(r'[a-z][a-z0-9_]*', k) for k in ros_names), ros_names
     try:

@@ -60,6 +60,7 @@ import array
 import collections
 import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -826,6 +827,20 @@ def main(argv=None):
         print(f'learner: cannot start: {err}', file=sys.stderr, flush=True)
         return 2
     args = _parse(ros_free[1:])
+    # A Ctrl-C in a terminal reaches every process of the foreground group, and `ros2
+    # launch` forwards its own SIGINT too: only the first one stops the node; later ones
+    # must not abort the clean shutdown (the running fit finishes, the knowledge base is
+    # saved; --shutdown-timeout bounds it, SIGTERM/SIGKILL still stop the process).
+    # Installed before rclpy.init, whose handler chains to it.
+    interrupted = [False]
+
+    def on_sigint(signum, frame):
+        if interrupted[0]:
+            return
+        interrupted[0] = True
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, on_sigint)
     rclpy.init(args=argv)
     try:
         learner = LearnerNode()
@@ -848,12 +863,7 @@ def main(argv=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        # A Ctrl-C in a terminal reaches every process of the foreground group, and
-        # `ros2 launch` forwards its own SIGINT too: the second one must not abort
-        # the clean shutdown (the running fit finishes, the knowledge base is saved).
-        # --shutdown-timeout bounds it; SIGTERM/SIGKILL still stop the process.
-        import signal
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        interrupted[0] = True           # from now on SIGINT is ignored (see below)
         learner.shutdown(args.shutdown_timeout)
         executor.shutdown(timeout_sec=1.0)
         learner.destroy()
