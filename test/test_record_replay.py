@@ -609,12 +609,14 @@ def test_replay_errors(tmp_path):
     assert proc.returncode == 2 and 'does not exist' in proc.stderr
     proc = run_exe(h, 'replay', gen, '--rate', '0')
     assert proc.returncode == 2 and '--rate must be > 0; got 0.0' in proc.stderr
-    # a subscriber but no learner service: waiting for rewards is impossible
+    # a subscriber but no learner service: waiting for rewards is impossible. The
+    # timeout also bounds discovering the recorder's subscriptions, which under load
+    # took more than 2 s (the test then failed on the subscriber wait): 15 s.
     with h.spawn_executable('record', str(tmp_path / 'r.mcap'), '--json', name='record') as rec:
         rec.wait_event('ready', timeout=60)
-        proc = run_exe(h, 'replay', gen, '--wait-timeout', '2')
+        proc = run_exe(h, 'replay', gen, '--wait-timeout', '15')
     assert proc.returncode == 2
-    assert 'no learner service /list_tasks within 2.0 s' in proc.stderr
+    assert 'no learner service /list_tasks within 15.0 s' in proc.stderr, proc.stderr
 
 
 def test_replay_qos_unit():
