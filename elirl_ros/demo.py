@@ -25,6 +25,7 @@ import subprocess
 import sys
 import time
 import warnings
+from typing import Any, Dict, List, Set, Tuple
 
 # One BLAS thread, here (threadpoolctl) and in the learner (the environment it
 # inherits), unless the caller chose otherwise (elirl_ros.blas). The machine's
@@ -79,7 +80,8 @@ def read_tasks(bag):
     from elirl_ros.bag.mcap_io import BagReader
     from elirl_ros.convert import demo_from_msg, task_spec_from_msg
     from elirl_ros.core.mdp import TabularMDP
-    mdps, demos = {}, {}
+    mdps: Dict[str, Any] = {}
+    demos: Dict[str, list] = {}
     with BagReader(bag) as r:
         topics = [t for t, i in r.topics.items()
                   if i.type_name.endswith(('/TaskDescription', '/Demonstration'))]
@@ -141,7 +143,8 @@ class _Client:
 
     def fit_seconds(self, t_start):
         """Per task: summed time from the previous update (or ``t_start``) to its own."""
-        out, prev = {}, t_start
+        out: Dict[str, float] = {}
+        prev = t_start
         for t, task_id, _ in self.updates:
             out[task_id] = out.get(task_id, 0.0) + (t - prev)
             prev = t
@@ -214,8 +217,8 @@ def _plot(path, tasks, mdps, true, learned, maxent, evd, demos=None):
                 ax.set_yticks([])
             else:
                 ax.plot(np.arange(r.size), r, lw=0.6, color='tab:blue')
-                visited = np.unique(np.concatenate(
-                    [np.asarray(s) for s, _ in (demos or {}).get(t, ())] or [[]])).astype(int)
+                seen = [np.asarray(s, dtype=int) for s, _ in (demos or {}).get(t, ())]
+                visited = np.unique(np.concatenate(seen)) if seen else np.zeros(0, int)
                 if visited.size:
                     ax.plot(visited, r[visited], '.', color='tab:red', ms=2,
                             label='demonstrated')
@@ -269,7 +272,8 @@ def evd_curve(bag, config, mdps, true, maxent_evd):
         topics = [t for t, i in r.topics.items() if i.type_name in (TASK_TYPE, DEMO_TYPE)]
         messages = [(m.type_name, msg) for m, msg in r.read_messages(topics)]
     engine = LearnerEngine(config)
-    curve, fitted = [], set()
+    curve: List[Tuple[int, float, float]] = []
+    fitted: Set[str] = set()
 
     def record():
         ids = [t.task_id for t in engine.rewards()]
@@ -350,7 +354,7 @@ def main(argv=None):
             if len(client.updates) >= n_seen + 8:
                 n_seen = len(client.updates)
                 _say(f'[demo]   {n_seen} updates of L so far ({time.monotonic() - t0:.1f} s)')
-        out = rep.stdout.read()
+        out = rep.stdout.read() if rep.stdout is not None else ''
         replay_s = time.monotonic() - t0
         if rep.returncode != 0:
             _say(out)

@@ -76,7 +76,7 @@ hold_blas_threads()
 import numpy as np  # noqa: E402
 
 from elirl_ros.engine import (  # noqa: E402
-    HESSIAN_METHODS, REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine)
+    HESSIAN_METHODS, REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine, TaskSpec)
 from elirl_ros.node import qos  # noqa: E402
 from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
                                fill_task_reward, task_spec_from_msg)
@@ -343,11 +343,11 @@ class LearnerNode:
         self.engine = LearnerEngine(engine_config(values))
 
         self._cv = threading.Condition()
-        self._queue = collections.deque()
+        self._queue: collections.deque = collections.deque()
         self._stopping = False
         self._busy_since = None          # monotonic time the running batch started
         self._batches = 0
-        self._node_rejects = collections.Counter()
+        self._node_rejects: collections.Counter = collections.Counter()
         self._last_error = self.engine.stats()['last_error']
         self._last_fit_s = 0.0
         self._level_hint = 0             # worst level since the last periodic report
@@ -404,10 +404,10 @@ class LearnerNode:
             desc = ParameterDescriptor(name=name, type=types[type(p.default)],
                                        description=what, read_only=p.read_only,
                                        additional_constraints=constraint_text(name))
-            if p.lo is not None and isinstance(p.default, float):
+            if p.lo is not None and p.hi is not None and isinstance(p.default, float):
                 desc.floating_point_range = [FloatingPointRange(
                     from_value=float(p.lo), to_value=float(p.hi), step=0.0)]
-            elif p.lo is not None:
+            elif p.lo is not None and p.hi is not None:
                 desc.integer_range = [IntegerRange(from_value=int(p.lo), to_value=int(p.hi),
                                                    step=1)]
             self.node.declare_parameter(name, p.default, desc)
@@ -501,7 +501,8 @@ class LearnerNode:
                                   f'{kind} message for task {getattr(msg, "task_id", "?")!r}: '
                                   f'{exc}')
                 continue
-            sub = eng.submit_task(record) if kind == 'task' else eng.submit_demo(record)
+            sub = (eng.submit_task(record) if isinstance(record, TaskSpec)
+                   else eng.submit_demo(record))
             if kind == 'task' and sub.accepted:
                 self._note_grid(msg)
             if not sub.accepted:
@@ -735,7 +736,7 @@ class LearnerNode:
         return response
 
     def _run_command(self, name, response, timeout=300.0):
-        done = (threading.Event(), {})
+        done: Tuple[threading.Event, Dict[str, Any]] = (threading.Event(), {})
         self._enqueue('command', name, done)
         if not done[0].wait(timeout):
             response.success = False

@@ -73,7 +73,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from elirl_ros import interfaces
 from elirl_ros.bag.mcap_io import BagReader, QosProfile
@@ -144,7 +144,7 @@ def replay_qos(profiles: Sequence[QosProfile], topic: str = ''):
             depth = _qos.profile(topic).depth
         except ValueError:
             depth = 1000
-    kwargs = {}
+    kwargs: Dict[str, Any] = {}
     if len(profiles) == 1:
         v = profiles[0].rmw_values()
         from rclpy.duration import Duration
@@ -247,7 +247,7 @@ class Replayer:
                 raise ValueError(f'topics {unknown} are not in bag {self.bag!r}; it has '
                                  f'{sorted(self.bag_topics)}')
         self.topics = tuple(chosen)
-        self.publishers: Dict[str, object] = {}
+        self.publishers: Dict[str, Any] = {}
         for t in self.topics:
             info = self.bag_topics[t]
             cls = message_class(info.type_name)
@@ -263,11 +263,11 @@ class Replayer:
         self.rewards_waited = 0
         self.reward_timeouts = 0
         self._latest_version = -1
-        self._learner_taken = None
+        self._learner_taken: Optional[int] = None
         self._taken0 = 0
         self._diag_sub = None
-        self._reward_sub = None
-        self._list_client = None
+        self._reward_sub: Any = None
+        self._list_client: Any = None
         if self.wait_for_rewards and demo_topics:
             from elirl_msgs.msg import TaskReward
             from elirl_msgs.srv import ListTasks
@@ -497,7 +497,7 @@ class Replayer:
                 f'{DIAG_BUFFERED} in a '
                 f'status named {self._diag_prefix}...), which did not arrive within '
                 f'{self.wait_timeout} s')
-        self._taken0 = self._learner_taken
+        self._taken0 = int(self._learner_taken or 0)
 
     def close(self) -> None:
         """Destroy the publishers, subscription and client."""
