@@ -177,10 +177,10 @@ def test_revisit_of_older_task_follows_the_spec_procedure(revisited):
             for t, r in records.items() if t != revisited)
     L_without = _direct_solve(A, b, len(tasks) - 1, lam, d, k)
     assert np.all(np.sum(L_without ** 2, axis=0) >= 1e-10)
-    if revisited < k:        # one-hot tasks keep their code
-        s_new = np.eye(k)[revisited]
-    else:
-        s_new = encode(alpha_new, H_new, L_without, mu)
+    # T = 6 > k: the initialisation phase is over, so a revisit of one of the
+    # first k tasks is re-encoded against L without it like any other task.
+    s_new = encode(alpha_new, H_new, L_without, mu)
+    assert np.count_nonzero(s_new) > 1 or not np.array_equal(s_new, np.eye(k)[revisited])
     dA, db = _contribution(s_new, H_new, alpha_new)
     L_new = _direct_solve(A + dA, b + db, len(tasks), lam, d, k)
     s = m.observe(revisited, alpha_new, H_new)
@@ -192,6 +192,44 @@ def test_revisit_of_older_task_follows_the_spec_procedure(revisited):
     assert m.task_ids == tuple(range(len(tasks)))
     assert m.task(revisited).index == revisited
     np.testing.assert_array_equal(m.task(revisited).alpha, alpha_new)
+
+
+def test_revisit_of_a_first_k_task_is_re_encoded_once_the_initialisation_is_over():
+    """Spec 2, revisits: encode against the current L, also for a one-hot task."""
+    d, k, mu, lam = 5, 3, 0.01, 0.1
+    tasks = _tasks(21, 5, d)
+    m = ELIRL(k, mu, lam, seed=2)
+    for t, (alpha, H) in enumerate(tasks):
+        m.observe(t, alpha, H)
+    np.testing.assert_array_equal(m.code(0), np.eye(k)[0])     # one-hot on arrival
+    alpha_new, H_new = _task(np.random.default_rng(98), d)
+    s = m.observe(0, alpha_new, H_new)
+    assert not np.array_equal(s, np.eye(k)[0])
+    L_without = m._without.L
+    assert kkt_violation(s, alpha_new, H_new, L_without, mu) < 1e-9
+    np.testing.assert_array_equal(s, encode(alpha_new, H_new, L_without, mu))
+    # consecutive revisits still depend only on the last one
+    s2 = m.observe(0, alpha_new, H_new)
+    np.testing.assert_array_equal(s, s2)
+
+
+@pytest.mark.parametrize("revisited", [0, 1, 2])
+def test_revisit_during_the_initialisation_phase_keeps_the_one_hot_code(revisited):
+    """
+    Documented exception: while T <= k the basis without the task is random there.
+
+    The column the task's one-hot code filled is re-drawn at random in the
+    basis without it, so encoding against that would fit noise; the code stays
+    e_index, and a revisit of the most recent task equals its first arrival.
+    """
+    d, k = 4, 3
+    tasks = _tasks(22, 3, d)
+    m = ELIRL(k, 0.01, 0.1, seed=2)
+    for t, (alpha, H) in enumerate(tasks):
+        m.observe(t, alpha, H)
+    alpha_new, H_new = _task(np.random.default_rng(97), d)
+    s = m.observe(revisited, alpha_new, H_new)
+    np.testing.assert_array_equal(s, np.eye(k)[revisited])
 
 
 # ------------------------------------------------------------ re-optimisation

@@ -1,13 +1,16 @@
 """Tests for the ELIRL encoder (elirl_ros.core.lasso, spec 2 step 3)."""
 
 import itertools
+import warnings
 
 import numpy as np
 import pytest
 import scipy.optimize
 
-from elirl_ros.core.lasso import (encode, kkt_violation, lasso_objective, psd_sqrt,
-                                  quadratic_kkt_violation, solve_quadratic_lasso)
+from elirl_ros.core.lasso import (LassoConvergenceWarning, LassoKKTError, encode,
+                                  kkt_violation, lasso_objective, psd_sqrt,
+                                  quadratic_kkt_violation, relative_kkt_violation,
+                                  solve_quadratic_lasso)
 
 
 def _problem(rng, d, k, rank, scale=1.0, alpha_scale=1.0):
@@ -193,3 +196,32 @@ def test_check_psd_can_be_skipped_for_projected_input():
     rng = np.random.default_rng(7)
     alpha, H, L = _problem(rng, 6, 3, 6)
     assert np.array_equal(encode(alpha, H, L, 0.1), encode(alpha, H, L, 0.1, check_psd=False))
+
+
+# ------------------------------------------------------- KKT check on return
+def test_solver_warns_when_its_result_violates_kkt():
+    """A capped solve that stops short must say so, not return its best iterate silently."""
+    rng = np.random.default_rng(5)
+    alpha, H, L = _problem(rng, 8, 6, 8)
+    Q, c = L.T @ H @ L, L.T @ H @ alpha
+    with pytest.warns(LassoConvergenceWarning, match=r"relative KKT violation .* > 1e-06"):
+        s = solve_quadratic_lasso(Q, c, 1e-3, max_iter=1)
+    assert quadratic_kkt_violation(s, Q, c, 1e-3) > 1e-6 * np.max(np.abs(2 * c))
+    with pytest.raises(LassoKKTError, match=r"relative KKT violation .* > 1e-06"):
+        solve_quadratic_lasso(Q, c, 1e-3, max_iter=1, on_violation="raise")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        solve_quadratic_lasso(Q, c, 1e-3, max_iter=1, on_violation="ignore")
+        s_full = solve_quadratic_lasso(Q, c, 1e-3)      # uncapped: exact, no warning
+    assert relative_kkt_violation(s_full, Q, c, 1e-3) < 1e-12
+    with pytest.raises(ValueError, match="on_violation must be one of"):
+        solve_quadratic_lasso(Q, c, 1e-3, on_violation="loud")
+
+
+def test_encode_never_warns_on_random_problems():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for seed in range(20):
+            rng = np.random.default_rng(100 + seed)
+            alpha, H, L = _problem(rng, 6, 4, int(rng.integers(0, 7)), scale=10.0 ** seed % 7)
+            encode(alpha, H, L, 10.0 ** -(seed % 5))

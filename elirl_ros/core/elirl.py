@@ -34,8 +34,13 @@ encoded against that ``L``, added back and ``L`` re-solved with ``T`` tasks;
 ``T`` does not grow.  Choices made here:
 
 * a task that got a one-hot code on arrival (``init_with_first_k`` and arrival
-  index < k) keeps that one-hot code on every revisit, so a revisit gives what
-  its first arrival with all demonstrations would have given;
+  index < k) is, on a revisit, re-encoded against the basis without it like any
+  other task (spec 2), once the initialisation phase is over (``T > k``: some
+  task beyond the first k has arrived).  Exception, while ``T <= k``: the
+  column its one-hot code filled holds no other task's information in the
+  basis without it (it is re-drawn at random, step 6), so encoding against it
+  would fit noise; such a revisit keeps the one-hot code ``e_index``, which is
+  also what its first arrival with all demonstrations would have given;
 * if the revisited task is the only one (``T - 1 == 0``) the "basis without
   it" is the initial random draw ``L0`` (stored), with ``A = 0``, ``b = 0``;
 * the learner keeps the exact state it had just before the most recent
@@ -452,7 +457,8 @@ class ELIRL:
                            rng.bit_generator.state)   # no copies: fresh or frozen
         # ---- encode (step 3, or one-hot initialisation)
         index = old.index if old is not None else len(self._order)
-        if self.init_with_first_k and index < k:
+        in_init_phase = old is None or self.n_tasks <= k
+        if self.init_with_first_k and index < k and in_init_phase:
             s = np.zeros(k)
             s[index] = 1.0
         else:

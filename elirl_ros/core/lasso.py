@@ -25,7 +25,11 @@ smooth part::
 The solver (:func:`solve_quadratic_lasso`) is deterministic: feature-sign
 search, an exact finite active-set method that solves the KKT system on the
 active set with fixed signs at every step, so its result satisfies the KKT
-conditions to rounding error (far below 1e-6).
+conditions to rounding error (far below 1e-6).  It checks that on return:
+when the relative violation (:func:`relative_kkt_violation`) exceeds
+``KKT_RTOL = 1e-6`` (an iteration cap, or rounding on a very ill-conditioned
+``Q``) it warns with :class:`LassoConvergenceWarning` (default) or raises
+:class:`LassoKKTError` (``on_violation="raise"``), naming the violation.
 
 Edge cases:
 
@@ -39,11 +43,19 @@ Edge cases:
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
+from elirl_ros.core.base import ConvergenceWarning
+
 __all__ = [
+    "KKT_RTOL",
+    "LassoConvergenceWarning",
+    "LassoKKTError",
     "encode",
     "kkt_violation",
+    "relative_kkt_violation",
     "lasso_objective",
     "solve_quadratic_lasso",
     "quadratic_kkt_violation",
@@ -52,6 +64,17 @@ __all__ = [
 
 # A symmetric H with an eigenvalue below -_PSD_RTOL * max|eig| is not PSD.
 _PSD_RTOL = 1e-8
+#: Largest relative KKT violation accepted from the solver (spec 2 step 3).
+KKT_RTOL = 1e-6
+_ON_VIOLATION = ("warn", "raise", "ignore")
+
+
+class LassoConvergenceWarning(ConvergenceWarning):
+    """The encoder's result violates the lasso KKT conditions by more than KKT_RTOL."""
+
+
+class LassoKKTError(RuntimeError):
+    """Raised instead of the warning with ``on_violation="raise"``."""
 
 
 def _as_float_array(name, value, ndim):
@@ -187,6 +210,58 @@ def quadratic_kkt_violation(s, Q, c, mu):
     return float(np.max(viol)) if viol.size else 0.0
 
 
+def relative_kkt_violation(s, Q, c, mu):
+    """
+    KKT violation of :func:`quadratic_kkt_violation` relative to the problem's scale.
+
+    Parameters
+    ----------
+    s : ndarray of shape (k,)
+        Candidate solution.
+    Q : ndarray of shape (k, k), symmetric PSD
+        Quadratic term of the objective.
+    c : ndarray of shape (k,)
+        Linear term of the objective.
+    mu : float >= 0
+        Weight of the L1 penalty on ``s``.
+
+    Returns
+    -------
+    float
+        ``quadratic_kkt_violation(s, Q, c, mu) / scale`` with
+        ``scale = max(mu, max|2 c|, max|2 Q s|)`` (the size of the terms
+        that must cancel in ``g + mu sign(s)``); 0 when all of them are 0.
+
+    """
+    s = np.asarray(s, dtype=float)
+    Q = np.asarray(Q, dtype=float)
+    c = np.asarray(c, dtype=float)
+    viol = quadratic_kkt_violation(s, Q, c, mu)
+    terms = [float(mu)]
+    if c.size:
+        terms += [2.0 * float(np.max(np.abs(c))), 2.0 * float(np.max(np.abs(Q @ s)))]
+    scale = max(terms)
+    if scale == 0.0:
+        return 0.0 if viol == 0.0 else float("inf")
+    return viol / scale
+
+
+def _check_kkt(s, Q, c, mu, on_violation, n_steps):
+    """Warn or raise when ``s`` violates the KKT conditions by more than KKT_RTOL."""
+    if on_violation == "ignore":
+        return
+    rel = relative_kkt_violation(s, Q, c, mu)
+    if not rel > KKT_RTOL:
+        return
+    message = (f"lasso encoder: relative KKT violation {rel:.3g} > {KKT_RTOL:g} after "
+               f"{n_steps} feature-sign steps (k={c.shape[0]}, mu={mu:g}, "
+               f"absolute {quadratic_kkt_violation(s, Q, c, mu):.3g}); the code returned is "
+               "the best iterate, not a minimiser")
+    if on_violation == "raise":
+        raise LassoKKTError(message)
+    warnings.warn(message, LassoConvergenceWarning, stacklevel=3)
+
+
 def kkt_violation(s, alpha, hessian, L, mu):
     """
     Largest KKT violation of ``s`` for the encoder problem of spec 2.3.
@@ -218,7 +293,7 @@ def kkt_violation(s, alpha, hessian, L, mu):
     return quadratic_kkt_violation(s, L.T @ HL, HL.T @ alpha, mu)
 
 
-def solve_quadratic_lasso(Q, c, mu, *, max_iter=None):
+def solve_quadratic_lasso(Q, c, mu, *, max_iter=None, on_violation="warn"):
     """
     Minimise ``s^T Q s - 2 c^T s + mu ||s||_1`` (Q symmetric PSD).
 
@@ -244,10 +319,22 @@ def solve_quadratic_lasso(Q, c, mu, *, max_iter=None):
         Cap on feature-sign steps (default ``50 * k + 100``; a finite method,
         the cap only guards against rounding-induced cycling: the iterate
         with the smallest KKT violation is returned).
+    on_violation : {"warn", "raise", "ignore"}, default "warn"
+        What to do when the returned ``s`` has a relative KKT violation
+        (:func:`relative_kkt_violation`) above ``KKT_RTOL = 1e-6``: warn with
+        :class:`LassoConvergenceWarning`, raise :class:`LassoKKTError`, or
+        nothing.
 
     Returns
     -------
     s : ndarray of shape (k,)
+
+    Raises
+    ------
+    ValueError
+        On a shape mismatch, a bad ``mu`` or a bad ``on_violation``.
+    LassoKKTError
+        With ``on_violation="raise"``, see above.
 
     """
     Q = np.asarray(Q, dtype=float)
@@ -256,8 +343,13 @@ def solve_quadratic_lasso(Q, c, mu, *, max_iter=None):
     if Q.shape != (k, k):
         raise ValueError(f"Q must have shape ({k}, {k}); got {Q.shape}")
     mu = _check_mu(mu)
+    if on_violation not in _ON_VIOLATION:
+        raise ValueError(
+            f"on_violation must be one of {_ON_VIOLATION}; got on_violation={on_violation!r}")
     if mu == 0.0:
-        return np.linalg.lstsq(Q, c, rcond=None)[0]
+        s_ls = np.linalg.lstsq(Q, c, rcond=None)[0]
+        _check_kkt(s_ls, Q, c, mu, on_violation, 0)
+        return s_ls
     s = np.zeros(k)
     diag = np.diag(Q)
     dmax = float(diag.max()) if k else 0.0
@@ -268,7 +360,8 @@ def solve_quadratic_lasso(Q, c, mu, *, max_iter=None):
     Qe = Q + (1e-13 * dmax) * np.eye(k)
     half_mu = 0.5 * mu
     best, best_viol = s.copy(), quadratic_kkt_violation(s, Q, c, mu)
-    for _ in range(max_iter):
+    n_steps = 0
+    for n_steps in range(1, max_iter + 1):
         g = 2.0 * (Qe @ s - c)
         scale = max(float(np.max(np.abs(c))), mu, float(np.max(np.abs(Q @ s))))
         tol = 1e-12 * scale
@@ -319,6 +412,7 @@ def solve_quadratic_lasso(Q, c, mu, *, max_iter=None):
     polished = _polish(Q, c, mu, best)
     if polished is not None and quadratic_kkt_violation(polished, Q, c, mu) < best_viol:
         best = polished
+    _check_kkt(best, Q, c, mu, on_violation, n_steps)
     return best
 
 
@@ -340,7 +434,7 @@ def _polish(Q, c, mu, s):
     return out
 
 
-def encode(alpha, hessian, L, mu, *, check_psd=True):
+def encode(alpha, hessian, L, mu, *, check_psd=True, on_violation="warn"):
     """
     Sparse code of one task against the basis ``L`` (spec 2.3).
 
@@ -362,6 +456,8 @@ def encode(alpha, hessian, L, mu, *, check_psd=True):
     check_psd : bool, default True
         Verify that ``hessian`` is PSD (one eigen-decomposition); callers that
         projected it already (ELIRL) may skip this.
+    on_violation : {"warn", "raise", "ignore"}, default "warn"
+        See :func:`solve_quadratic_lasso`: the KKT check on return.
 
     Returns
     -------
@@ -376,13 +472,18 @@ def encode(alpha, hessian, L, mu, *, check_psd=True):
 
     """
     alpha, hessian, L, mu = _validate(alpha, hessian, L, mu)
+    if on_violation not in _ON_VIOLATION:
+        raise ValueError(
+            f"on_violation must be one of {_ON_VIOLATION}; got on_violation={on_violation!r}")
     if check_psd:
         _check_psd(hessian)
-    if mu == 0.0:
-        M = psd_sqrt(hessian)
-        return np.linalg.lstsq(M @ L, M @ alpha, rcond=None)[0]
     HL = hessian @ L
     Q = L.T @ HL
     Q = 0.5 * (Q + Q.T)
     c = HL.T @ alpha
-    return solve_quadratic_lasso(Q, c, mu)
+    if mu == 0.0:
+        M = psd_sqrt(hessian)
+        s = np.linalg.lstsq(M @ L, M @ alpha, rcond=None)[0]
+        _check_kkt(s, Q, c, mu, on_violation, 0)
+        return s
+    return solve_quadratic_lasso(Q, c, mu, on_violation=on_violation)
