@@ -640,3 +640,90 @@ def test_grid_fit_and_directional_hessian_check():
     # the optimum is a stationary point of J = NLL + l2/2 |alpha|^2
     _, g = negative_log_likelihood(mdp, demos, fit.alpha)
     assert np.max(np.abs(g + 1e-2 * fit.alpha)) == pytest.approx(fit.grad_norm, rel=1e-6)
+
+
+# ---------------------------------------------------------------------- #
+# edge cases (issue 8, item 6)
+def test_fit_reports_divergence_even_when_the_optimiser_says_converged():
+    """No finite minimiser: L-BFGS 'converges' on the flat tail; TaskFit says diverged."""
+    mdp, demos = avoiding_task()
+    with pytest.warns(ConvergenceWarning, match="no finite minimiser"):
+        fit = MaxEntIRL(l2=0.0).fit(mdp, demos)
+    assert fit.diverged and not fit.converged
+    assert fit.alpha[0] < -5.0
+    # a finite minimiser (the prior) is not a divergence
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)
+        prior = MaxEntIRL(l2=1e-1).fit(mdp, demos)
+        # nor is a problem with a finite NLL minimiser and a flat bias direction
+        mdp2, _, demos2, _, _ = make_task(15, discount=0.9, n_demos=20, length=8)
+        plain = MaxEntIRL(l2=0.0).fit(mdp2, demos2)
+    assert not prior.diverged and prior.converged
+    assert not plain.diverged and plain.converged
+
+
+def test_fit_stopped_by_the_iteration_cap_on_a_finite_problem_is_not_diverged():
+    mdp, _, demos, _, _ = make_task(15, discount=0.9, n_demos=20, length=8)
+    with pytest.warns(ConvergenceWarning, match="did not converge after 2 iterations"):
+        fit = MaxEntIRL(l2=0.0, max_iter=2).fit(mdp, demos)
+    assert not fit.converged and not fit.diverged
+
+
+def test_soft_vi_stops_on_stagnation_at_rounding_level_without_warning():
+    """At |V| ~ 1e5 the Newton residual stalls near 1e-11 |V|: converged, no warning."""
+    mdp, P, _, theta, _ = make_task(1, S=30, discount=0.99)
+    r = mdp.features @ theta * 1e3
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)
+        V, Q, pi = soft_value_iteration(mdp, r)
+    assert np.max(np.abs(V)) > 1e4
+    Q2 = r[:, None] + 0.99 * P @ V
+    m = Q2.max(1)
+    V2 = m + np.log(np.exp(Q2 - m[:, None]).sum(1))
+    assert np.max(np.abs(V2 - V)) < 1e-10 * np.max(np.abs(V))
+    sol = maxent._solve(mdp, r, 1e-10)
+    assert sol.n_newton < maxent._MAX_NEWTON
+
+
+def test_soft_vi_still_warns_when_it_cannot_converge(monkeypatch):
+    mdp, P, _, theta, _ = make_task(1, S=30, discount=0.99)
+    monkeypatch.setattr(maxent, "_MAX_NEWTON", 1)
+    monkeypatch.setattr(maxent, "_MAX_SWEEPS", 1)
+    with pytest.warns(ConvergenceWarning, match="soft value iteration stopped"):
+        soft_value_iteration(mdp, mdp.features @ theta, tol=1e-12)
+
+
+def _imitation_gradient(mdp, demos, theta):
+    """``imitation``'s MCE IRL gradient: F^T sum_t n D_t - mu_E, D_t from the empirical start."""
+    n = len(demos)
+    start = np.bincount([s[0] for s, _ in demos], minlength=mdp.n_states) / n
+    D = visitation(mdp, soft_policy(mdp, theta), start)
+    mu_E = sum(mdp.features[s].sum(0) for s, _ in demos)
+    return mdp.features.T @ (n * D.sum(0)) - mu_E
+
+
+def test_finite_horizon_gradient_is_the_exact_one_not_imitations():
+    """
+    Spec 3.2 pinned: the gradient is that of -sum log pi_t(a|s) (finite differences).
+
+    Under stochastic dynamics imitation's forward-visitation gradient differs per
+    sample (it is only equal in expectation); with deterministic dynamics and
+    full-length demonstrations the two coincide.
+    """
+    mdp, P, demos, _, rng = make_task(41, horizon=5, n_demos=8, length=5)
+    theta = rng.normal(size=mdp.n_features)
+    _, grad = negative_log_likelihood(mdp, demos, theta)
+    fd = fd_grad(lambda th: negative_log_likelihood(mdp, demos, th)[0], theta)
+    assert rel_err(grad, fd) < 1e-6
+    imitation = _imitation_gradient(mdp, demos, theta)
+    assert rel_err(imitation, fd) > 1e-2          # a different vector, not rounding
+    # deterministic dynamics, full-length demos: the two agree
+    S, A = 6, 3
+    nxt = rng.integers(0, S, size=(S, A))
+    Pd = np.zeros((S, A, S))
+    Pd[np.arange(S)[:, None], np.arange(A)[None, :], nxt] = 1.0
+    det = TabularMDP(Pd, np.c_[rng.normal(size=(S, 2)), np.ones(S)], horizon=4)
+    th = rng.normal(size=3)
+    det_demos = sample_demos(det, soft_policy(det, th), 6, 4, rng)
+    _, g_det = negative_log_likelihood(det, det_demos, th)
+    np.testing.assert_allclose(g_det, _imitation_gradient(det, det_demos, th), atol=1e-12)

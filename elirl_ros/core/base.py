@@ -91,7 +91,8 @@ class TaskFit:
         Optimiser iterations used.
     converged : bool
         Whether the optimiser's convergence test was met (False when it hit
-        the iteration cap or failed its line search away from a stationary point).
+        the iteration cap or failed its line search away from a stationary
+        point) and the fit did not diverge.
     message : str
         The optimiser's termination message.
     grad_norm : float
@@ -102,6 +103,11 @@ class TaskFit:
         Value of the minimised objective ``J(alpha)`` (NLL plus prior).
     n_evaluations : int
         Objective/gradient evaluations used.
+    diverged : bool
+        The minimised objective has no finite minimiser: alpha grew without
+        bound while the objective flattened (the optimiser's own test may have
+        been met on the flat tail); ``alpha`` is where the fit stopped.  Then
+        ``converged`` is False.  Only possible without a prior (``l2 = 0``).
 
     """
 
@@ -116,8 +122,9 @@ class TaskFit:
     hessian_method: str = "exact"
     objective: float = float("nan")
     n_evaluations: int = 0
+    diverged: bool = False
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         alpha = np.array(self.alpha, dtype=np.float64, copy=True)
         hessian = np.array(self.hessian, dtype=np.float64, copy=True)
         if alpha.ndim != 1:
@@ -136,6 +143,10 @@ class TaskFit:
         object.__setattr__(self, "n_demos", int(self.n_demos))
         object.__setattr__(self, "iterations", int(self.iterations))
         object.__setattr__(self, "converged", bool(self.converged))
+        object.__setattr__(self, "diverged", bool(self.diverged))
+        if self.diverged and self.converged:
+            raise ValueError("a diverged fit cannot be converged; got diverged=True, "
+                             "converged=True")
 
     @property
     def n_features(self) -> int:

@@ -92,6 +92,8 @@ _DEFAULT_VI_TOL = 1e-10
 _NEWTON_SWITCH = 1e-2   # sweeps until max|dV| < this, then Newton steps
 _MAX_SWEEPS = 100       # at most this many sweeps before Newton regardless
 _MAX_NEWTON = 100
+_STALL_STEPS = 3        # Newton steps without halving the residual: stagnation ...
+_STALL_RTOL = 1e-9      # ... accepted as converged when residual <= this * max|V|
 # L-BFGS memory: the nested-threshold features make the NLL ill-conditioned;
 # a long memory halves the evaluations on 32x32 Objectworld (d = 218).
 _LBFGS_MEMORY = 100
@@ -337,13 +339,24 @@ def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
         if delta < max(_NEWTON_SWITCH, tol):
             break
     n_newton = 0
+    best_residual, n_stalled = np.inf, 0
     while True:
         Q = _bellman(mdp, r, V, gamma)
         V_new = _logsumexp_rows(Q)
         residual = float(np.max(np.abs(V_new - V)))
-        tol_eff = max(tol, 1e-13 * max(1.0, float(np.max(np.abs(V_new)))))
-        if residual < tol_eff or n_newton >= _MAX_NEWTON:
-            if residual >= tol_eff:
+        v_scale = max(1.0, float(np.max(np.abs(V_new))))
+        tol_eff = max(tol, 1e-13 * v_scale)
+        # Stagnation: Newton converges quadratically, so a residual that has not
+        # halved for _STALL_STEPS steps is the floor set by rounding in the
+        # linear solves (~ eps |V| / (1 - gamma)); below _STALL_RTOL * |V| that
+        # floor is accepted as convergence, without a warning.
+        if residual < 0.5 * best_residual:
+            best_residual, n_stalled = residual, 0
+        else:
+            n_stalled += 1
+        stalled = n_stalled >= _STALL_STEPS and best_residual <= _STALL_RTOL * v_scale
+        if residual < tol_eff or stalled or n_newton >= _MAX_NEWTON:
+            if residual >= tol_eff and not stalled:
                 warnings.warn(
                     f"soft value iteration stopped after {n_newton} Newton steps "
                     f"with residual {residual:.3g} >= tol {tol_eff:.3g}",
@@ -404,7 +417,11 @@ def soft_value_iteration(mdp: TabularMDP, reward, tol: float = _DEFAULT_VI_TOL,
         State reward ``r[s]``.
     tol : float, default 1e-10
         Discounted only: stop when ``max_s |(T V)[s] - V[s]| < tol`` (floored at
-        1e-13 * max|V| for round-off).  Sweeps from ``V0`` (default 0) run
+        1e-13 * max|V| for round-off), or when the Newton residual stagnates
+        (not halved in 3 steps) at rounding level (<= 1e-9 * max|V|; large
+        rewards put the floor of the linear solves above 1e-13 |V|); a
+        ConvergenceWarning only when neither holds after 100 Newton steps.
+        Sweeps from ``V0`` (default 0) run
         until ``max|dV| < 1e-2``, then exact soft policy-iteration (Newton)
         steps finish; the finite-horizon recursion is exact and ignores tol.
     V0 : ndarray of shape (S,), optional
@@ -642,6 +659,19 @@ def negative_log_likelihood(mdp: TabularMDP, demos, theta,
     gradient : ndarray of shape (d,)
         ``F^T D - mu_E`` with ``D`` from :func:`state_visitation`.
 
+    Notes
+    -----
+    Finite horizon, the choice spec 3.2 leaves open: this is the EXACT
+    gradient of ``-sum_i log pi[t_i](a_i|s_i)``, whose visitation sources
+    telescope through the DEMONSTRATED next states
+    (``b[t] = #visits at t - sum_{i: t_i = t-1} P(.|s_i, a_i)``), so it equals
+    finite differences of the value and is consistent with the Hessian.  It is
+    NOT the ``imitation`` library's MCE IRL gradient ``F^T sum_t n D_t - mu_E``
+    (``D_t`` forward from the empirical start distribution): the two agree
+    for deterministic dynamics with full-length demonstrations, and only in
+    expectation under stochastic dynamics (test:
+    ``test_finite_horizon_gradient_is_the_exact_one_not_imitations``).
+
     """
     mdp = _check_mdp(mdp)
     demos = validate_demos(mdp, demos)
@@ -823,6 +853,48 @@ def hessian_at(mdp: TabularMDP, demos, theta, method: str = "exact", *,
 
 
 # ---------------------------------------------------------------------- #
+# divergence test
+_RECEDE_REACH = 10.0   # probe this many times the fit's drift beyond alpha
+
+
+def _recedes(mdp: TabularMDP, stats: _DemoStats, vi_tol: float, alpha: np.ndarray,
+             iterates: Sequence[np.ndarray], nll: float) -> bool:
+    """
+    Whether the NLL has no finite minimiser along the fit's drift (divergence).
+
+    With ``u`` the drift over the second half of the iterates
+    (``alpha - iterates[len // 2]``, else ``alpha - iterates[0]``) and
+    ``R = _RECEDE_REACH``, the fit diverged when the NLL is still no larger at
+    ``alpha + R u`` and at ``alpha + 2 R u`` than at ``alpha`` (to within
+    ``1e-9 max(1, |NLL|)``, the accuracy of the value iteration), i.e. alpha
+    moved along a direction in which the NLL keeps flattening toward its
+    infimum.  At a finite minimiser the NLL rises along every non-flat
+    direction and a fit stopped short moves less than R times its drift
+    from its optimum, so neither counts.  Directions in which the NLL is exactly
+    flat (the bias) are never drift directions (their gradient is zero).
+    """
+    ref = iterates[len(iterates) // 2] if len(iterates) > 2 else iterates[0]
+    u = alpha - ref
+    if not np.any(u):
+        u = alpha - iterates[0]
+        if not np.any(u):
+            return False
+    noise = 1e-9 * max(1.0, abs(nll))
+    F = mdp.features
+    previous = nll
+    for reach in (_RECEDE_REACH, 2.0 * _RECEDE_REACH):
+        theta = alpha + reach * u
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            sol = _solve(mdp, F @ theta, vi_tol)
+        value = _nll_value(mdp, sol, stats)
+        if not np.isfinite(value) or value > previous + noise:
+            return False
+        previous = value
+    return True
+
+
+# ---------------------------------------------------------------------- #
 class MaxEntIRL(BaseLearner):
     """
     Single-task MaxEnt IRL with L-BFGS and a Hessian for ELIRL (spec 3).
@@ -932,8 +1004,10 @@ class MaxEntIRL(BaseLearner):
 
         f0 = objective(x0)[0]
         gtol = tol * max(1.0, abs(f0))
+        iterates = [x0]
         res = scipy.optimize.minimize(
             objective, x0, jac=True, method="L-BFGS-B",
+            callback=lambda xk: iterates.append(np.array(xk, dtype=np.float64)),
             options={"maxiter": max_iter, "ftol": tol, "gtol": gtol,
                      "maxfun": 20 * max_iter + 20, "maxcor": _LBFGS_MEMORY})
         alpha = np.asarray(res.x, dtype=np.float64)
@@ -948,7 +1022,17 @@ class MaxEntIRL(BaseLearner):
             raise FitError(f"MaxEnt IRL NLL is not finite at alpha (nll={nll!r})")
         converged = bool(res.success) or grad_norm <= gtol
         message = str(res.message)
-        if not converged:
+        diverged = l2 == 0.0 and _recedes(mdp, stats, vi_tol, alpha, iterates, nll)
+        if diverged:
+            converged = False
+            message = ("diverged: the NLL has no finite minimiser (it keeps decreasing "
+                       f"along the fit's drift direction); optimiser: {message}")
+            warnings.warn(
+                f"MaxEnt IRL did not converge after {res.nit} iterations: the NLL has no "
+                "finite minimiser (alpha grows without bound while the NLL flattens; "
+                f"stopped at max|alpha| = {float(np.max(np.abs(alpha))):.3g}); "
+                "use l2 > 0 for a finite alpha", ConvergenceWarning, stacklevel=2)
+        elif not converged:
             warnings.warn(
                 f"MaxEnt IRL did not converge after {res.nit} iterations "
                 f"(max|grad J| = {grad_norm:.3g}, {message})",
@@ -959,7 +1043,8 @@ class MaxEntIRL(BaseLearner):
             raise FitError(f"{method} Hessian is not finite at alpha={alpha!r}")
         result = TaskFit(
             alpha=alpha, hessian=project_psd(hess), n_demos=stats.n_demos,
-            nll=nll, iterations=int(res.nit), converged=converged, message=message,
+            nll=nll, iterations=int(res.nit), converged=converged, diverged=diverged,
+            message=message,
             grad_norm=grad_norm, hessian_method=method, objective=float(objective_value),
             n_evaluations=cache["n_eval"])
         self.result_ = result
