@@ -648,3 +648,109 @@ def test_random_revisit_sequences_keep_the_accumulator_invariant(init_with_first
     np.testing.assert_allclose(m.L, L, rtol=1e-8, atol=1e-10)
     assert m.n_tasks == len(set(m.task_ids)) <= 8
     assert sum(r.n_observations for r in recs) == 40
+
+
+# ------------------------------------------------- the objective itself (item 7)
+def _lifelong_objective(L, records, lam):
+    """Spec 1 with the codes fixed (those in A, b): 1/T sum r^T H r + lam |L|^2, r = a - L s."""
+    total = 0.0
+    for r in records:
+        res = r.alpha - L @ r.s_basis
+        total += res @ r.hessian @ res
+    return total / len(records) + lam * np.sum(L * L)
+
+
+@pytest.mark.parametrize("init_with_first_k", [True, False])
+def test_basis_update_is_a_stationary_point_of_the_lifelong_objective(init_with_first_k):
+    """Central finite differences of the objective itself vanish at the updated L."""
+    d, k, lam = 5, 3, 0.07
+    m = ELIRL(k, 0.05, lam, seed=6, init_with_first_k=init_with_first_k)
+    for t, (alpha, H) in enumerate(_tasks(60, 7, d, rank=4)):
+        m.observe(t, alpha, H)
+    m.observe(2, *_task(np.random.default_rng(61), d))        # a revisit as well
+    records = [m.task(t) for t in m.task_ids]
+    L = np.array(m.L)
+    eps = 1e-5
+    grad = np.zeros_like(L)
+    for i in range(d):
+        for j in range(k):
+            E = np.zeros_like(L)
+            E[i, j] = eps
+            grad[i, j] = (_lifelong_objective(L + E, records, lam)
+                          - _lifelong_objective(L - E, records, lam)) / (2 * eps)
+    scale = 2 * lam * np.max(np.abs(L))
+    assert np.max(np.abs(grad)) < 1e-7 * max(scale, 1.0)
+    # ... and a minimum: every random perturbation increases the objective
+    f0 = _lifelong_objective(L, records, lam)
+    rng = np.random.default_rng(62)
+    for _ in range(20):
+        assert _lifelong_objective(L + 1e-3 * rng.standard_normal(L.shape), records, lam) > f0
+
+
+@pytest.mark.parametrize("init_with_first_k", [True, False])
+def test_one_task_mu_zero_small_lam_reproduces_alpha_on_the_range_of_H(init_with_first_k):
+    d, k = 6, 3
+    rng = np.random.default_rng(63)
+    alpha, H = _task(rng, d, rank=3)          # H singular: rank 3 of 6
+    for lam in (1e-4, 1e-7, 1e-10):
+        m = ELIRL(k, 0.0, lam, seed=1, init_with_first_k=init_with_first_k)
+        m.observe("only", alpha, H)
+        theta = m.theta("only")
+        w, V = np.linalg.eigh(H)
+        rng_H = V[:, w > 1e-10 * w.max()]                   # orthonormal basis of range(H)
+        err = np.max(np.abs(rng_H.T @ (theta - alpha))) / np.max(np.abs(rng_H.T @ alpha))
+        assert err < 1e3 * lam
+        assert np.max(np.abs(H @ (theta - alpha))) < 1e3 * lam * np.max(np.abs(H @ alpha))
+
+
+def _grid_mdp(rng, n=3, slip=0.2):
+    """An n x n grid, 4 moves with slip, 2 random features plus the bias (d = 3)."""
+    from elirl_ros.core.mdp import TabularMDP
+    S, A = n * n, 4
+    P = np.zeros((S, A, S))
+    moves = [(0, 1), (1, 0), (0, -1), (-1, 0)]
+    for s in range(S):
+        x, y = divmod(s, n)
+        for a in range(A):
+            for b, (dx, dy) in enumerate(moves):
+                nx, ny = min(max(x + dx, 0), n - 1), min(max(y + dy, 0), n - 1)
+                P[s, a, nx * n + ny] += (1 - slip) if a == b else slip / (A - 1)
+    F = np.c_[rng.random((S, 2)) < 0.4, np.ones(S)].astype(float)
+    return TabularMDP(P, F, discount=0.9)
+
+
+def test_end_to_end_exact_hessian_codes_satisfy_kkt_with_d_less_than_k():
+    """
+    Check KKT end to end: exact Hessians (singular along the bias), d = 3 < k = 4.
+
+    With a zero Hessian among the first k tasks, every code satisfies the lasso
+    KKT conditions against the L it was encoded with, and after reencode_all
+    against the final L.
+    """
+    from elirl_ros.core.maxent import MaxEntIRL, soft_policy
+    from elirl_ros.core.mdp import sample_demos
+    d, k, mu, lam = 3, 4, 1e-3, 1e-2
+    rng = np.random.default_rng(64)
+    m = ELIRL(k, mu, lam, seed=5)
+    learner = MaxEntIRL("exact", l2=1e-2)
+    for t in range(9):
+        mdp = _grid_mdp(rng)
+        theta_true = np.r_[rng.normal(size=2) * 2, 0.0]
+        demos = sample_demos(mdp, soft_policy(mdp, theta_true), 4, 6, rng)
+        fit = learner.fit(mdp, demos)
+        bias = np.eye(d)[-1]
+        assert np.max(np.abs(fit.hessian @ bias)) < 1e-8 * np.max(np.abs(fit.hessian))
+        H = np.zeros((d, d)) if t == 1 else fit.hessian
+        L_before = None if m.L is None else np.array(m.L)
+        s = m.observe(t, fit.alpha, H)
+        if t < k:
+            np.testing.assert_array_equal(s, np.eye(k)[t])
+        else:
+            assert kkt_violation(s, fit.alpha, H, L_before, mu) < 1e-6 * max(mu, 1.0)
+        assert np.all(np.isfinite(m.L)) and np.all(np.sum(m.L ** 2, axis=0) >= 1e-10)
+    codes = m.reencode_all()
+    for t in m.task_ids:
+        rec = m.task(t)
+        assert kkt_violation(codes[t], rec.alpha, rec.hessian, m.L, mu) < 1e-6 * max(mu, 1.0)
+    np.testing.assert_array_equal(codes[1], np.zeros(k))     # H = 0 gives s = 0
+    assert all(np.all(np.isfinite(m.theta(t))) for t in m.task_ids)
