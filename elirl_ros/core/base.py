@@ -17,6 +17,12 @@ import dataclasses
 from typing import Any, Optional, Protocol, runtime_checkable
 
 import numpy as np
+import numpy.typing as npt
+
+#: Float arrays of the core (alpha, hessian, L, s, theta, ...).
+FloatArray = npt.NDArray[np.float64]
+#: Integer arrays (states, actions).
+IntArray = npt.NDArray[np.int64]
 
 __all__ = [
     "TaskFit",
@@ -24,7 +30,15 @@ __all__ = [
     "FitError",
     "ConvergenceWarning",
     "project_psd",
+    "FloatArray",
+    "IntArray",
+    "f64",
 ]
+
+
+def f64(x: npt.ArrayLike) -> FloatArray:
+    """Return ``x`` as a float64 ndarray (the same object when it already is one)."""
+    return np.asarray(x, dtype=np.float64)
 
 
 class FitError(RuntimeError):
@@ -35,7 +49,7 @@ class ConvergenceWarning(UserWarning):
     """A base learner stopped before its convergence test was met."""
 
 
-def project_psd(hessian: np.ndarray) -> np.ndarray:
+def project_psd(hessian: npt.ArrayLike) -> FloatArray:
     """
     Symmetrise a square matrix and clip its negative eigenvalues to 0.
 
@@ -62,11 +76,11 @@ def project_psd(hessian: np.ndarray) -> np.ndarray:
         raise ValueError(f"hessian must be square (d, d); got shape {hessian.shape}")
     if not np.all(np.isfinite(hessian)):
         raise ValueError("hessian must be finite; got NaN or inf entries")
-    sym = 0.5 * (hessian + hessian.T)
+    sym: FloatArray = 0.5 * (hessian + hessian.T)
     w, V = np.linalg.eigh(sym)
     if w.size and w.min() >= 0.0:
         return sym
-    out = (V * np.maximum(w, 0.0)) @ V.T
+    out: FloatArray = (V * np.maximum(w, 0.0)) @ V.T
     return 0.5 * (out + out.T)
 
 
@@ -111,8 +125,8 @@ class TaskFit:
 
     """
 
-    alpha: np.ndarray
-    hessian: np.ndarray
+    alpha: FloatArray
+    hessian: FloatArray
     n_demos: int
     nll: float
     iterations: int
@@ -151,7 +165,7 @@ class TaskFit:
     @property
     def n_features(self) -> int:
         """Dimension ``d`` of alpha."""
-        return self.alpha.shape[0]
+        return int(self.alpha.shape[0])
 
 
 @runtime_checkable
@@ -164,5 +178,5 @@ class BaseLearner(Protocol):
     :class:`TaskFit` whose ``hessian`` is per demonstration and PSD.
     """
 
-    def fit(self, task: Any, demos: Any, init: Optional[np.ndarray] = None) -> TaskFit:
+    def fit(self, task: Any, demos: Any, init: Optional[FloatArray] = None) -> TaskFit:
         ...

@@ -67,14 +67,16 @@ from __future__ import annotations
 import numbers
 import types
 from dataclasses import dataclass
-from typing import Mapping, NamedTuple, Optional, Union
+from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Tuple, Union
 
 import numpy as np
+import numpy.typing as npt
 import scipy.linalg
 
 from elirl_ros.core import lasso
-from elirl_ros.core.base import project_psd
-from elirl_ros.core.io import StateFileError, read_checked_npz, write_checked_npz
+from elirl_ros.core.base import FloatArray, f64, project_psd
+from elirl_ros.core.io import (PathArg, StateFileError, read_checked_npz,
+                               write_checked_npz)
 
 __all__ = ["ELIRL", "TaskRecord", "ELIRLStateError", "project_psd"]
 
@@ -84,14 +86,16 @@ FORMAT_VERSION = 1
 ZERO_COLUMN_TOL = 1e-10
 
 TaskId = Union[str, int]
-MetaValue = Union[np.ndarray, str, int, float, bool]
+MetaValue = Union[npt.NDArray[Any], str, int, float, bool]
+#: A task's contribution to A and b: a TaskRecord or ``(s, hessian, alpha)``.
+Contribution = Union["TaskRecord", Tuple[FloatArray, FloatArray, FloatArray]]
 
 
 class ELIRLStateError(StateFileError):
     """A saved ELIRL state file is corrupt, tampered with or of another version."""
 
 
-def _readonly(arr):
+def _readonly(arr: npt.ArrayLike) -> FloatArray:
     """
     Read-only float64 array; shares memory with an array that already is one.
 
@@ -99,12 +103,12 @@ def _readonly(arr):
     """
     if isinstance(arr, np.ndarray) and arr.dtype == np.float64 and not arr.flags.writeable:
         return arr
-    arr = np.array(arr, dtype=np.float64, copy=True)
-    arr.flags.writeable = False
-    return arr
+    out = np.array(arr, dtype=np.float64, copy=True)
+    out.flags.writeable = False
+    return out
 
 
-def _freeze(arr):
+def _freeze(arr: FloatArray) -> FloatArray:
     """Mark a fresh float64 array that nobody else holds as read-only (no copy)."""
     assert arr.dtype == np.float64
     arr.flags.writeable = False
@@ -138,10 +142,10 @@ class TaskRecord:
 
     task_id: TaskId
     index: int
-    alpha: np.ndarray
-    hessian: np.ndarray
-    s: np.ndarray
-    s_basis: np.ndarray
+    alpha: FloatArray
+    hessian: FloatArray
+    s: FloatArray
+    s_basis: FloatArray
     n_observations: int
     metadata: Mapping[str, MetaValue]
 
@@ -150,13 +154,13 @@ class _Without(NamedTuple):
     """Exact learner state without ``task_id``, from which its last observe started."""
 
     task_id: TaskId
-    A: np.ndarray
-    b: np.ndarray
-    L: np.ndarray
-    rng_state: dict
+    A: FloatArray
+    b: FloatArray
+    L: FloatArray
+    rng_state: Dict[str, Any]
 
 
-def _check_task_id(task_id):
+def _check_task_id(task_id: object) -> TaskId:
     if isinstance(task_id, bool) or not isinstance(task_id, (str, numbers.Integral)):
         raise ValueError(
             f"task_id must be a str or an int; got {task_id!r} of type {type(task_id).__name__}")
@@ -167,13 +171,13 @@ def _check_task_id(task_id):
     return int(task_id)
 
 
-def _check_metadata(metadata):
+def _check_metadata(metadata: object) -> Optional[Mapping[str, MetaValue]]:
     """Validate and freeze a metadata dict (str -> ndarray/str/int/float/bool)."""
     if metadata is None:
         return None
     if not isinstance(metadata, Mapping):
         raise ValueError(f"metadata must be a dict; got {type(metadata).__name__}")
-    out = {}
+    out: Dict[str, MetaValue] = {}
     for key, value in metadata.items():
         if not isinstance(key, str) or not key:
             raise ValueError(f"metadata keys must be non-empty strings; got {key!r}")
@@ -199,7 +203,7 @@ def _check_metadata(metadata):
     return types.MappingProxyType(out)
 
 
-def _copy_rng(rng):
+def _copy_rng(rng: np.random.Generator) -> np.random.Generator:
     bit_gen = type(rng.bit_generator)()
     bit_gen.state = rng.bit_generator.state
     return np.random.Generator(bit_gen)
@@ -230,7 +234,8 @@ class ELIRL:
 
     """
 
-    def __init__(self, k, mu, lam, seed=0, init_with_first_k=True):
+    def __init__(self, k: int, mu: float, lam: float, seed: int = 0,
+                 init_with_first_k: bool = True) -> None:
         if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
             raise ValueError(f"k must be an integer >= 1; got k={k!r}")
         try:
@@ -247,72 +252,72 @@ class ELIRL:
         if not isinstance(init_with_first_k, (bool, np.bool_)):
             raise ValueError(
                 f"init_with_first_k must be a bool; got init_with_first_k={init_with_first_k!r}")
-        self.k = int(k)
-        self.mu = mu_f
-        self.lam = lam_f
-        self.seed = int(seed)
-        self.init_with_first_k = bool(init_with_first_k)
-        self._rng = np.random.default_rng(self.seed)
+        self.k: int = int(k)
+        self.mu: float = mu_f
+        self.lam: float = lam_f
+        self.seed: int = int(seed)
+        self.init_with_first_k: bool = bool(init_with_first_k)
+        self._rng: np.random.Generator = np.random.default_rng(self.seed)
         self._d: Optional[int] = None
         self._L: Optional[np.ndarray] = None
         self._L0: Optional[np.ndarray] = None
         self._A: Optional[np.ndarray] = None
         self._b: Optional[np.ndarray] = None
-        self._records: dict = {}
-        self._order: list = []
-        self._update_count = 0
+        self._records: Dict[TaskId, TaskRecord] = {}
+        self._order: List[TaskId] = []
+        self._update_count: int = 0
         self._without: Optional[_Without] = None
 
-    def __repr__(self):
+    def __repr__(self) -> str:
         return (f"ELIRL(k={self.k}, mu={self.mu!r}, lam={self.lam!r}, seed={self.seed}, "
                 f"init_with_first_k={self.init_with_first_k}; d={self._d}, "
                 f"n_tasks={self.n_tasks})")
 
     # ------------------------------------------------------------------ state
     @property
-    def d(self):
+    def d(self) -> Optional[int]:
         """Feature dimension (int; None before the first task)."""
         return self._d
 
     @property
-    def L(self):
+    def L(self) -> Optional[FloatArray]:
         """Shared basis, ndarray of shape (d, k), read-only; None before the first task."""
         return self._L
 
     @property
-    def A(self):
+    def A(self) -> Optional[FloatArray]:
         """Accumulator sum of (s s^T) kron H, ndarray of shape (d*k, d*k), read-only."""
         return self._A
 
     @property
-    def b(self):
+    def b(self) -> Optional[FloatArray]:
         """Accumulator sum of vec(H alpha s^T), ndarray of shape (d*k,), read-only."""
         return self._b
 
     @property
-    def L0(self):
+    def L0(self) -> Optional[FloatArray]:
         """Initial random draw of L, ndarray of shape (d, k), read-only; None before."""
         return self._L0
 
     @property
-    def task_ids(self):
+    def task_ids(self) -> Tuple[TaskId, ...]:
         """Ids of the tasks seen (tuple), in arrival order."""
         return tuple(self._order)
 
     @property
-    def n_tasks(self):
+    def n_tasks(self) -> int:
         """T (int): the number of distinct tasks that have updated ``L``."""
         return len(self._order)
 
     @property
-    def update_count(self):
+    def update_count(self) -> int:
         """Version counter (int): +1 on every observe and every reencode_all."""
         return self._update_count
 
-    def __contains__(self, task_id):
+    def __contains__(self, task_id: object) -> bool:
         return task_id in self._records
 
-    def task(self, task_id):
+    def task(self, task_id: TaskId) -> TaskRecord:
         """Return the frozen :class:`TaskRecord` of ``task_id`` (KeyError if unknown)."""
         try:
             return self._records[task_id]
@@ -321,51 +326,56 @@ class ELIRL:
                 f"unknown task_id {task_id!r}; known tasks: {list(self._order)[:20]}"
                 + (" ..." if len(self._order) > 20 else "")) from None
 
-    def code(self, task_id):
+    def code(self, task_id: TaskId) -> FloatArray:
         """Return the current code ``s_t``, ndarray of shape (k,) (KeyError if unknown)."""
         return self.task(task_id).s
 
-    def theta(self, task_id):
+    def theta(self, task_id: TaskId) -> FloatArray:
         """Return ``theta_t = L s_t``, ndarray of shape (d,) (KeyError if unknown)."""
         rec = self.task(task_id)
+        assert self._L is not None   # a known task implies a basis
         return self._L @ rec.s
 
     # ------------------------------------------------------------- validation
-    def _check_pair(self, alpha, hessian):
-        alpha = np.asarray(alpha, dtype=float)
-        hessian = np.asarray(hessian, dtype=float)
-        if alpha.ndim != 1 or alpha.shape[0] < 1:
-            raise ValueError(f"alpha must have shape (d,) with d >= 1; got shape {alpha.shape}")
-        d = alpha.shape[0]
+    def _check_pair(self, alpha: npt.ArrayLike, hessian: npt.ArrayLike
+                    ) -> Tuple[FloatArray, FloatArray]:
+        alpha_a = np.asarray(alpha, dtype=np.float64)
+        H = np.asarray(hessian, dtype=np.float64)
+        if alpha_a.ndim != 1 or alpha_a.shape[0] < 1:
+            raise ValueError(
+                f"alpha must have shape (d,) with d >= 1; got shape {alpha_a.shape}")
+        d = alpha_a.shape[0]
         if self._d is not None and d != self._d:
             raise ValueError(
-                f"alpha must have shape ({self._d},) (the learner's d); got shape {alpha.shape}")
-        if hessian.ndim != 2 or hessian.shape[0] != hessian.shape[1]:
-            raise ValueError(f"hessian must be a square matrix; got shape {hessian.shape}")
-        if hessian.shape != (d, d):
+                f"alpha must have shape ({self._d},) (the learner's d); got shape "
+                f"{alpha_a.shape}")
+        if H.ndim != 2 or H.shape[0] != H.shape[1]:
+            raise ValueError(f"hessian must be a square matrix; got shape {H.shape}")
+        if H.shape != (d, d):
             raise ValueError(
-                f"hessian must have shape ({d}, {d}) to match alpha; got {hessian.shape}")
-        if not np.all(np.isfinite(alpha)):
-            raise ValueError(f"alpha must be finite; got {alpha}")
-        if not np.all(np.isfinite(hessian)):
+                f"hessian must have shape ({d}, {d}) to match alpha; got {H.shape}")
+        if not np.all(np.isfinite(alpha_a)):
+            raise ValueError(f"alpha must be finite; got {alpha_a}")
+        if not np.all(np.isfinite(H)):
             raise ValueError("hessian must be finite; got NaN or inf entries")
-        return alpha.copy(), project_psd(hessian)
+        return alpha_a.copy(), project_psd(H)
 
     # ---------------------------------------------------------------- algebra
-    def _solve(self, A, b, T, rng, d):
+    def _solve(self, A: FloatArray, b: FloatArray, T: int, rng: np.random.Generator,
+               d: int) -> FloatArray:
         """Solve vec(L) = (A/T + lam I)^{-1} (b/T), then re-draw zero columns (steps 5-6)."""
         k = self.k
         M = A / T
         M[np.diag_indices_from(M)] += self.lam
         factor = scipy.linalg.cho_factor(M, lower=False, overwrite_a=True, check_finite=False)
-        vec_L = scipy.linalg.cho_solve(factor, b / T, check_finite=False)
+        vec_L = f64(scipy.linalg.cho_solve(factor, b / T, check_finite=False))
         L = vec_L.reshape((d, k), order="F").copy()
         for j in range(k):
             if L[:, j] @ L[:, j] < ZERO_COLUMN_TOL:
                 L[:, j] = rng.standard_normal(d)
         return L
 
-    def encode(self, alpha, hessian):
+    def encode(self, alpha: npt.ArrayLike, hessian: npt.ArrayLike) -> FloatArray:
         """
         Code of ``(alpha, hessian)`` against the current ``L``; no state change.
 
@@ -390,10 +400,11 @@ class ELIRL:
         """
         if self._L is None:
             raise ValueError("no task observed yet: the basis L is not initialised")
-        alpha, hessian = self._check_pair(alpha, hessian)
-        return lasso.encode(alpha, hessian, self._L, self.mu, check_psd=False)
+        alpha_a, H = self._check_pair(alpha, hessian)
+        return lasso.encode(alpha_a, H, self._L, self.mu, check_psd=False)
 
-    def observe(self, task_id, alpha, hessian, metadata=None):
+    def observe(self, task_id: TaskId, alpha: npt.ArrayLike, hessian: npt.ArrayLike,
+                metadata: Optional[Mapping[str, MetaValue]] = None) -> FloatArray:
         """
         Add a task, or revisit one, and update ``L`` (spec 2 steps 2-6).
 
@@ -424,14 +435,21 @@ class ELIRL:
 
         """
         task_id = _check_task_id(task_id)
-        alpha, hessian = self._check_pair(alpha, hessian)
-        meta = _check_metadata(metadata)
+        alpha_a, H = self._check_pair(alpha, hessian)
+        return self._observe(task_id, alpha_a, H, _check_metadata(metadata))
+
+    def _observe(self, task_id: TaskId, alpha: FloatArray, hessian: FloatArray,
+                 meta: Optional[Mapping[str, MetaValue]]) -> FloatArray:
+        """Implement :meth:`observe` on validated input."""
         d, k = alpha.shape[0], self.k
         rng = _copy_rng(self._rng)
         old = self._records.get(task_id)
         L0 = self._L0
         # ---- the state without this task
-        if self._L is None:
+        A: FloatArray
+        b: FloatArray
+        L: FloatArray
+        if self._L is None or self._A is None or self._b is None or L0 is None:
             L = L0 = _freeze(rng.standard_normal((d, k)))
             A = _freeze(np.zeros((d * k, d * k)))
             b = _freeze(np.zeros(d * k))
@@ -447,14 +465,14 @@ class ELIRL:
             if T_base == 0:
                 A = _freeze(np.zeros((d * k, d * k)))
                 b = _freeze(np.zeros(d * k))
-                L = self._L0
+                L = L0
             else:
                 s_o, H_o = old.s_basis, old.hessian
                 A = _freeze(self._A - np.kron(np.outer(s_o, s_o), H_o))
                 b = _freeze(self._b - np.kron(s_o, H_o @ old.alpha))
                 L = _freeze(self._solve(A, b, T_base, rng, d))
         without = _Without(task_id, _readonly(A), _readonly(b), _readonly(L),
-                           rng.bit_generator.state)   # no copies: fresh or frozen
+                           dict(rng.bit_generator.state))   # arrays: fresh or frozen
         # ---- encode (step 3, or one-hot initialisation)
         index = old.index if old is not None else len(self._order)
         in_init_phase = old is None or self.n_tasks <= k
@@ -489,13 +507,15 @@ class ELIRL:
         self._update_count += 1
         return s_ro
 
-    def set_metadata(self, task_id, metadata):
+    def set_metadata(self, task_id: TaskId, metadata: Optional[Mapping[str, MetaValue]]
+                     ) -> None:
         """Replace the metadata dict of a known task (KeyError if unknown)."""
         rec = self.task(task_id)
         meta = _check_metadata(metadata)
-        self._records[rec.task_id] = _replace(rec, metadata=meta)
+        self._records[rec.task_id] = _replace(
+            rec, metadata=meta if meta is not None else types.MappingProxyType({}))
 
-    def reencode_all(self):
+    def reencode_all(self) -> Dict[TaskId, FloatArray]:
         """
         Re-run step 3 for every task against the final ``L`` ("ELIRL re-optimised").
 
@@ -517,7 +537,7 @@ class ELIRL:
         return {tid: self._records[tid].s for tid in self._order}
 
     # ------------------------------------------------------------ persistence
-    def save(self, path):
+    def save(self, path: PathArg) -> None:
         """
         Write the whole learner state to ``path`` atomically (no pickle).
 
@@ -532,15 +552,16 @@ class ELIRL:
             Replaced atomically if it exists.
 
         """
-        arrays = {}
-        tasks = []
+        arrays: Dict[str, npt.NDArray[Any]] = {}
+        tasks: List[Dict[str, Any]] = []
         for i, tid in enumerate(self._order):
             rec = self._records[tid]
             arrays[f"t{i}_alpha"] = rec.alpha
             arrays[f"t{i}_hessian"] = rec.hessian
             arrays[f"t{i}_s"] = rec.s
             arrays[f"t{i}_s_basis"] = rec.s_basis
-            scalars, array_keys = {}, []
+            scalars: Dict[str, List[Any]] = {}
+            array_keys: List[List[str]] = []
             for j, (key, value) in enumerate(rec.metadata.items()):
                 if isinstance(value, np.ndarray):
                     arrays[f"t{i}_meta{j}"] = value
@@ -551,7 +572,7 @@ class ELIRL:
             tasks.append({"task_id": tid, "index": rec.index,
                           "n_observations": rec.n_observations,
                           "meta_scalars": scalars, "meta_arrays": array_keys})
-        without = None
+        without: Optional[Dict[str, Any]] = None
         derived = False
         if self._without is not None:
             w = self._without
@@ -560,10 +581,11 @@ class ELIRL:
             # A and b are the state without the last task plus its contribution;
             # when that recomputation is bit-exact, store A and b only once.
             A_re, b_re = _add_contribution(w.A, w.b, self._records[w.task_id])
-            derived = np.array_equal(A_re, self._A) and np.array_equal(b_re, self._b)
-        if self._L is not None:
+            derived = bool(np.array_equal(A_re, np.asarray(self._A))
+                           and np.array_equal(b_re, np.asarray(self._b)))
+        if self._L is not None and self._L0 is not None:
             arrays["L"], arrays["L0"] = self._L, self._L0
-            if not derived:
+            if not derived and self._A is not None and self._b is not None:
                 arrays["A"], arrays["b"] = self._A, self._b
         header = {
             "format": FORMAT_NAME,
@@ -580,7 +602,7 @@ class ELIRL:
         write_checked_npz(path, header, arrays)
 
     @classmethod
-    def load(cls, path):
+    def load(cls, path: PathArg) -> "ELIRL":
         """
         Read a learner written by :meth:`save`.
 
@@ -608,7 +630,8 @@ class ELIRL:
                 f"contents: {exc!r}") from exc
 
     @classmethod
-    def _from_state(cls, header, arrays):
+    def _from_state(cls, header: Dict[str, Any], arrays: Dict[str, npt.NDArray[Any]]
+                    ) -> "ELIRL":
         p = header["params"]
         obj = cls(k=p["k"], mu=p["mu"], lam=p["lam"], seed=p["seed"],
                   init_with_first_k=p["init_with_first_k"])
@@ -626,7 +649,7 @@ class ELIRL:
             if not header["A_b_derived"]:
                 obj._A, obj._b = _readonly(arrays["A"]), _readonly(arrays["b"])
         for i, t in enumerate(header["tasks"]):
-            meta = {}
+            meta: Dict[str, MetaValue] = {}
             for key, (kind, value) in t["meta_scalars"].items():
                 meta[key] = {"str": str, "int": int, "float": float, "bool": bool}[kind](value)
             for key, name in t["meta_arrays"]:
@@ -638,22 +661,25 @@ class ELIRL:
                 hessian=_readonly(arrays[f"t{i}_hessian"]),
                 s=_readonly(arrays[f"t{i}_s"]), s_basis=_readonly(arrays[f"t{i}_s_basis"]),
                 n_observations=int(t["n_observations"]),
-                metadata=_check_metadata(meta))
+                metadata=_check_metadata(meta) or types.MappingProxyType({}))
             obj._records[tid] = rec
             obj._order.append(tid)
         if d is not None:
             if header["A_b_derived"]:
+                if obj._without is None:
+                    raise ValueError("A and b are derived but the file has no 'without' state")
                 A, b = _add_contribution(obj._without.A, obj._without.b,
                                          obj._records[obj._without.task_id])
                 obj._A, obj._b = _readonly(A), _readonly(b)
-            dk = obj._d * obj.k
-            if (obj._L.shape != (obj._d, obj.k) or obj._A.shape != (dk, dk)
-                    or obj._b.shape != (dk,)):
+            dk = int(d) * obj.k
+            if (obj._L is None or obj._L.shape != (int(d), obj.k) or obj._A is None or obj._b is None
+                    or obj._A.shape != (dk, dk) or obj._b.shape != (dk,)):
                 raise ValueError("array shapes disagree with d and k")
         return obj
 
 
-def _add_contribution(A, b, rec):
+def _add_contribution(A: FloatArray, b: FloatArray, rec: Contribution
+                      ) -> Tuple[FloatArray, FloatArray]:
     """
     Return ``A + (s s^T) kron H`` and ``b + vec(H alpha s^T)`` (spec 2 step 4).
 
@@ -668,6 +694,6 @@ def _add_contribution(A, b, rec):
     return A + np.kron(np.outer(s, s), hessian), b + np.kron(s, hessian @ alpha)
 
 
-def _replace(rec, **changes):
+def _replace(rec: TaskRecord, **changes: Any) -> TaskRecord:
     from dataclasses import replace
     return replace(rec, **changes)

@@ -25,7 +25,13 @@ import os
 import tempfile
 import zipfile
 
+from typing import IO, Any, Callable, Collection, Dict, Mapping, Tuple, Union
+
 import numpy as np
+import numpy.typing as npt
+
+#: A path argument: str or os.PathLike.
+PathArg = Union[str, "os.PathLike[str]"]
 
 __all__ = ["StateFileError", "write_checked_npz", "read_checked_npz", "atomic_write"]
 
@@ -37,7 +43,7 @@ class StateFileError(ValueError):
     """A state file is missing pieces, corrupt, tampered with or of another format."""
 
 
-def _digest(header_bytes, arrays):
+def _digest(header_bytes: bytes, arrays: Mapping[str, npt.ArrayLike]) -> str:
     h = hashlib.sha256()
     h.update(len(header_bytes).to_bytes(8, "little"))
     h.update(header_bytes)
@@ -50,7 +56,8 @@ def _digest(header_bytes, arrays):
     return h.hexdigest()
 
 
-def write_checked_npz(path, header, arrays):
+def write_checked_npz(path: PathArg, header: Mapping[str, Any],
+                      arrays: Mapping[str, npt.ArrayLike]) -> None:
     """
     Atomically write ``arrays`` and a JSON ``header`` with a SHA-256 digest.
 
@@ -79,15 +86,16 @@ def write_checked_npz(path, header, arrays):
     if "format" not in header or "version" not in header:
         raise ValueError("header must contain 'format' and 'version'")
     header_bytes = json.dumps(header, sort_keys=True).encode("utf-8")
-    arrays = {name: np.ascontiguousarray(arr) for name, arr in arrays.items()}
-    digest = _digest(header_bytes, arrays)
-    members = dict(arrays)
+    contiguous = {name: np.ascontiguousarray(arr) for name, arr in arrays.items()}
+    digest = _digest(header_bytes, contiguous)
+    members: Dict[str, Any] = dict(contiguous)
     members[_HEADER] = np.frombuffer(header_bytes, dtype=np.uint8)
     members[_DIGEST] = np.frombuffer(digest.encode("ascii"), dtype=np.uint8)
     atomic_write(path, lambda fh: np.savez(fh, **members), prefix=".tmp-", suffix=".npz")
 
 
-def atomic_write(path, write, *, prefix=".tmp-", suffix=".tmp"):
+def atomic_write(path: PathArg, write: Callable[[IO[bytes]], object], *,
+                 prefix: str = ".tmp-", suffix: str = ".tmp") -> None:
     """
     Write a file atomically: ``write(fh)`` fills a temporary file, then it replaces ``path``.
 
@@ -133,7 +141,8 @@ def atomic_write(path, write, *, prefix=".tmp-", suffix=".tmp"):
         os.close(dir_fd)
 
 
-def read_checked_npz(path, *, expected_format, supported_versions):
+def read_checked_npz(path: PathArg, *, expected_format: str, supported_versions: Collection[int]
+                     ) -> Tuple[Dict[str, Any], Dict[str, np.ndarray[Any, Any]]]:
     """
     Read a file written by :func:`write_checked_npz` and verify it.
 
@@ -182,7 +191,7 @@ def read_checked_npz(path, *, expected_format, supported_versions):
         raise StateFileError(
             f"state file {path!r} failed its checksum (corrupt or tampered with)")
     try:
-        header = json.loads(header_bytes.decode("utf-8"))
+        header: Dict[str, Any] = json.loads(header_bytes.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:  # pragma: no cover
         raise StateFileError(f"state file {path!r} has an unreadable header") from exc
     if header.get("format") != expected_format:

@@ -45,9 +45,12 @@ from __future__ import annotations
 
 import warnings
 
-import numpy as np
+from typing import Optional
 
-from elirl_ros.core.base import ConvergenceWarning
+import numpy as np
+import numpy.typing as npt
+
+from elirl_ros.core.base import ConvergenceWarning, FloatArray, f64
 
 __all__ = [
     "KKT_RTOL",
@@ -77,8 +80,8 @@ class LassoKKTError(RuntimeError):
     """Raised instead of the warning with ``on_violation="raise"``."""
 
 
-def _as_float_array(name, value, ndim):
-    arr = np.asarray(value, dtype=float)
+def _as_float_array(name: str, value: npt.ArrayLike, ndim: int) -> FloatArray:
+    arr = np.asarray(value, dtype=np.float64)
     if arr.ndim != ndim:
         raise ValueError(
             f"{name} must be a {ndim}-d array; got shape {arr.shape}")
@@ -87,27 +90,27 @@ def _as_float_array(name, value, ndim):
     return arr
 
 
-def _validate(alpha, hessian, L, mu):
+def _validate(alpha: npt.ArrayLike, hessian: npt.ArrayLike, L: npt.ArrayLike, mu: float
+              ) -> tuple[FloatArray, FloatArray, FloatArray, float]:
     """Check shapes, finiteness and mu; return float arrays and symmetric H."""
-    alpha = _as_float_array("alpha", alpha, 1)
-    hessian = _as_float_array("hessian", hessian, 2)
-    L = _as_float_array("L", L, 2)
-    d = alpha.shape[0]
-    if hessian.shape != (d, d):
+    alpha_a = _as_float_array("alpha", alpha, 1)
+    H = _as_float_array("hessian", hessian, 2)
+    L_a = _as_float_array("L", L, 2)
+    d = alpha_a.shape[0]
+    if H.shape != (d, d):
         raise ValueError(
             f"hessian must have shape ({d}, {d}) to match alpha of shape ({d},); "
-            f"got {hessian.shape}")
-    if L.shape[0] != d or L.shape[1] < 1:
+            f"got {H.shape}")
+    if L_a.shape[0] != d or L_a.shape[1] < 1:
         raise ValueError(
             f"L must have shape ({d}, k) with k >= 1 to match alpha of shape ({d},); "
-            f"got {L.shape}")
-    mu = _check_mu(mu)
-    return alpha, 0.5 * (hessian + hessian.T), L, mu
+            f"got {L_a.shape}")
+    return alpha_a, 0.5 * (H + H.T), L_a, _check_mu(mu)
 
 
-def _check_mu(mu):
+def _check_mu(mu: object) -> float:
     try:
-        mu_f = float(mu)
+        mu_f = float(mu)  # type: ignore[arg-type]
     except (TypeError, ValueError):
         raise ValueError(f"mu must be a real number >= 0; got mu={mu!r}") from None
     if not np.isfinite(mu_f) or mu_f < 0:
@@ -115,7 +118,7 @@ def _check_mu(mu):
     return mu_f
 
 
-def _check_psd(hessian):
+def _check_psd(hessian: FloatArray) -> FloatArray:
     w = np.linalg.eigvalsh(hessian)
     top = float(np.max(np.abs(w))) if w.size else 0.0
     if w.size and w[0] < -_PSD_RTOL * max(top, 1e-300):
@@ -123,10 +126,10 @@ def _check_psd(hessian):
             "hessian must be symmetric positive semi-definite; got smallest "
             f"eigenvalue {w[0]:.3g} (largest magnitude {top:.3g}); project it first "
             "(elirl_ros.core.base.project_psd)")
-    return w
+    return f64(w)
 
 
-def psd_sqrt(hessian):
+def psd_sqrt(hessian: npt.ArrayLike) -> FloatArray:
     """
     Symmetric square root ``M = H^{1/2}`` of a symmetric PSD matrix.
 
@@ -142,17 +145,18 @@ def psd_sqrt(hessian):
         ``d * eps * max|eig|`` are treated as 0.
 
     """
-    hessian = np.asarray(hessian, dtype=float)
-    w, V = np.linalg.eigh(0.5 * (hessian + hessian.T))
+    H = np.asarray(hessian, dtype=np.float64)
+    w, V = np.linalg.eigh(0.5 * (H + H.T))
     if w.size:
         # Eigenvalues at rounding level are zero (their square roots would not be).
         w = np.where(w > w.size * np.finfo(float).eps * max(float(np.max(np.abs(w))), 0.0),
                      w, 0.0)
-    M = (V * np.sqrt(w)) @ V.T
+    M: FloatArray = (V * np.sqrt(w)) @ V.T
     return 0.5 * (M + M.T)
 
 
-def lasso_objective(s, alpha, hessian, L, mu):
+def lasso_objective(s: npt.ArrayLike, alpha: npt.ArrayLike, hessian: npt.ArrayLike,
+                    L: npt.ArrayLike, mu: float) -> float:
     """
     Objective of spec 2.3: ``(alpha - L s)^T H (alpha - L s) + mu ||s||_1``.
 
@@ -174,13 +178,14 @@ def lasso_objective(s, alpha, hessian, L, mu):
     float
 
     """
-    alpha, hessian, L, mu = _validate(alpha, hessian, L, mu)
-    s = np.asarray(s, dtype=float)
-    r = alpha - L @ s
-    return float(r @ hessian @ r + mu * np.sum(np.abs(s)))
+    alpha_a, H, L_a, mu_f = _validate(alpha, hessian, L, mu)
+    s_a = np.asarray(s, dtype=np.float64)
+    r = alpha_a - L_a @ s_a
+    return float(r @ H @ r + mu_f * np.sum(np.abs(s_a)))
 
 
-def quadratic_kkt_violation(s, Q, c, mu):
+def quadratic_kkt_violation(s: npt.ArrayLike, Q: npt.ArrayLike, c: npt.ArrayLike,
+                            mu: float) -> float:
     """
     Largest KKT violation of ``min_s s^T Q s - 2 c^T s + mu ||s||_1``.
 
@@ -203,14 +208,15 @@ def quadratic_kkt_violation(s, Q, c, mu):
         (absolute, in the objective's units).
 
     """
-    s = np.asarray(s, dtype=float)
-    g = 2.0 * (np.asarray(Q, dtype=float) @ s - np.asarray(c, dtype=float))
-    nz = s != 0
-    viol = np.where(nz, np.abs(g + mu * np.sign(s)), np.maximum(np.abs(g) - mu, 0.0))
+    s_a = np.asarray(s, dtype=np.float64)
+    g = 2.0 * (np.asarray(Q, dtype=np.float64) @ s_a - np.asarray(c, dtype=np.float64))
+    nz = s_a != 0
+    viol = np.where(nz, np.abs(g + mu * np.sign(s_a)), np.maximum(np.abs(g) - mu, 0.0))
     return float(np.max(viol)) if viol.size else 0.0
 
 
-def relative_kkt_violation(s, Q, c, mu):
+def relative_kkt_violation(s: npt.ArrayLike, Q: npt.ArrayLike, c: npt.ArrayLike,
+                           mu: float) -> float:
     """
     KKT violation of :func:`quadratic_kkt_violation` relative to the problem's scale.
 
@@ -233,20 +239,21 @@ def relative_kkt_violation(s, Q, c, mu):
         that must cancel in ``g + mu sign(s)``); 0 when all of them are 0.
 
     """
-    s = np.asarray(s, dtype=float)
-    Q = np.asarray(Q, dtype=float)
-    c = np.asarray(c, dtype=float)
-    viol = quadratic_kkt_violation(s, Q, c, mu)
+    s_a = np.asarray(s, dtype=np.float64)
+    Q_a = np.asarray(Q, dtype=np.float64)
+    c_a = np.asarray(c, dtype=np.float64)
+    viol = quadratic_kkt_violation(s_a, Q_a, c_a, mu)
     terms = [float(mu)]
-    if c.size:
-        terms += [2.0 * float(np.max(np.abs(c))), 2.0 * float(np.max(np.abs(Q @ s)))]
+    if c_a.size:
+        terms += [2.0 * float(np.max(np.abs(c_a))), 2.0 * float(np.max(np.abs(Q_a @ s_a)))]
     scale = max(terms)
     if scale == 0.0:
         return 0.0 if viol == 0.0 else float("inf")
     return viol / scale
 
 
-def _check_kkt(s, Q, c, mu, on_violation, n_steps):
+def _check_kkt(s: FloatArray, Q: FloatArray, c: FloatArray, mu: float, on_violation: str,
+               n_steps: int) -> None:
     """Warn or raise when ``s`` violates the KKT conditions by more than KKT_RTOL."""
     if on_violation == "ignore":
         return
@@ -262,7 +269,8 @@ def _check_kkt(s, Q, c, mu, on_violation, n_steps):
     warnings.warn(message, LassoConvergenceWarning, stacklevel=3)
 
 
-def kkt_violation(s, alpha, hessian, L, mu):
+def kkt_violation(s: npt.ArrayLike, alpha: npt.ArrayLike, hessian: npt.ArrayLike,
+                  L: npt.ArrayLike, mu: float) -> float:
     """
     Largest KKT violation of ``s`` for the encoder problem of spec 2.3.
 
@@ -285,15 +293,17 @@ def kkt_violation(s, alpha, hessian, L, mu):
         See :func:`quadratic_kkt_violation`; 0 at an exact minimiser.
 
     """
-    alpha, hessian, L, mu = _validate(alpha, hessian, L, mu)
-    s = np.asarray(s, dtype=float)
-    if s.shape != (L.shape[1],):
-        raise ValueError(f"s must have shape ({L.shape[1]},); got {s.shape}")
-    HL = hessian @ L
-    return quadratic_kkt_violation(s, L.T @ HL, HL.T @ alpha, mu)
+    alpha_a, H, L_a, mu_f = _validate(alpha, hessian, L, mu)
+    s_a = np.asarray(s, dtype=np.float64)
+    if s_a.shape != (L_a.shape[1],):
+        raise ValueError(f"s must have shape ({L_a.shape[1]},); got {s_a.shape}")
+    HL = H @ L_a
+    return quadratic_kkt_violation(s_a, L_a.T @ HL, HL.T @ alpha_a, mu_f)
 
 
-def solve_quadratic_lasso(Q, c, mu, *, max_iter=None, on_violation="warn"):
+def solve_quadratic_lasso(Q: npt.ArrayLike, c: npt.ArrayLike, mu: float, *,
+                          max_iter: Optional[int] = None,
+                          on_violation: str = "warn") -> FloatArray:
     """
     Minimise ``s^T Q s - 2 c^T s + mu ||s||_1`` (Q symmetric PSD).
 
@@ -337,17 +347,22 @@ def solve_quadratic_lasso(Q, c, mu, *, max_iter=None, on_violation="warn"):
         With ``on_violation="raise"``, see above.
 
     """
-    Q = np.asarray(Q, dtype=float)
-    c = np.asarray(c, dtype=float)
+    return _solve_quadratic_lasso(np.asarray(Q, dtype=np.float64),
+                                  np.asarray(c, dtype=np.float64), mu, max_iter, on_violation)
+
+
+def _solve_quadratic_lasso(Q: FloatArray, c: FloatArray, mu_in: float,
+                           max_iter: Optional[int], on_violation: str) -> FloatArray:
+    """Implement :func:`solve_quadratic_lasso` on float arrays."""
     k = c.shape[0]
     if Q.shape != (k, k):
         raise ValueError(f"Q must have shape ({k}, {k}); got {Q.shape}")
-    mu = _check_mu(mu)
+    mu = _check_mu(mu_in)
     if on_violation not in _ON_VIOLATION:
         raise ValueError(
             f"on_violation must be one of {_ON_VIOLATION}; got on_violation={on_violation!r}")
     if mu == 0.0:
-        s_ls = np.linalg.lstsq(Q, c, rcond=None)[0]
+        s_ls = f64(np.linalg.lstsq(Q, c, rcond=None)[0])
         _check_kkt(s_ls, Q, c, mu, on_violation, 0)
         return s_ls
     s = np.zeros(k)
@@ -381,7 +396,7 @@ def solve_quadratic_lasso(Q, c, mu, *, max_iter=None, on_violation="warn"):
         x0 = s[act]
         x1 = np.linalg.solve(Qe[np.ix_(act, act)], c[act] - half_mu * th)
         # Candidate points: x1 and each zero crossing of a nonzero x0_j on the segment.
-        cands = []
+        cands: list[FloatArray] = []
         step = x1 - x0
         cross = (x0 != 0) & (np.sign(x1) != np.sign(x0))
         for j in np.flatnonzero(cross):
@@ -389,12 +404,12 @@ def solve_quadratic_lasso(Q, c, mu, *, max_iter=None, on_violation="warn"):
             x = x0 + t * step
             x[j] = 0.0
             cands.append(x)
-        cands.append(x1)
+        cands.append(f64(x1))
         # Objective change relative to s, in a form that keeps its precision
         # when the change is tiny compared with the objective itself.
         g_act = g[act]
         l1_cur = float(np.sum(np.abs(x0)))
-        d_best, x_best = np.inf, None
+        d_best, x_best = np.inf, cands[-1]
         for x in cands:
             delta = x - x0
             d_f = float(delta @ Qe[np.ix_(act, act)] @ delta + g_act @ delta
@@ -416,7 +431,7 @@ def solve_quadratic_lasso(Q, c, mu, *, max_iter=None, on_violation="warn"):
     return best
 
 
-def _polish(Q, c, mu, s):
+def _polish(Q: FloatArray, c: FloatArray, mu: float, s: FloatArray) -> Optional[FloatArray]:
     """Newton polish on the support of ``s`` with its signs; None if a sign flips."""
     act = np.flatnonzero(s)
     if act.size == 0:
@@ -434,7 +449,8 @@ def _polish(Q, c, mu, s):
     return out
 
 
-def encode(alpha, hessian, L, mu, *, check_psd=True, on_violation="warn"):
+def encode(alpha: npt.ArrayLike, hessian: npt.ArrayLike, L: npt.ArrayLike, mu: float, *,
+           check_psd: bool = True, on_violation: str = "warn") -> FloatArray:
     """
     Sparse code of one task against the basis ``L`` (spec 2.3).
 
@@ -471,19 +487,19 @@ def encode(alpha, hessian, L, mu, *, check_psd=True, on_violation="warn"):
         On shape mismatch, non-finite input, ``mu < 0`` or a non-PSD ``hessian``.
 
     """
-    alpha, hessian, L, mu = _validate(alpha, hessian, L, mu)
+    alpha_a, H, L_a, mu_f = _validate(alpha, hessian, L, mu)
     if on_violation not in _ON_VIOLATION:
         raise ValueError(
             f"on_violation must be one of {_ON_VIOLATION}; got on_violation={on_violation!r}")
     if check_psd:
-        _check_psd(hessian)
-    HL = hessian @ L
-    Q = L.T @ HL
+        _check_psd(H)
+    HL = H @ L_a
+    Q = L_a.T @ HL
     Q = 0.5 * (Q + Q.T)
-    c = HL.T @ alpha
-    if mu == 0.0:
-        M = psd_sqrt(hessian)
-        s = np.linalg.lstsq(M @ L, M @ alpha, rcond=None)[0]
-        _check_kkt(s, Q, c, mu, on_violation, 0)
+    c = HL.T @ alpha_a
+    if mu_f == 0.0:
+        M = psd_sqrt(H)
+        s = f64(np.linalg.lstsq(M @ L_a, M @ alpha_a, rcond=None)[0])
+        _check_kkt(s, Q, c, mu_f, on_violation, 0)
         return s
-    return solve_quadratic_lasso(Q, c, mu, on_violation=on_violation)
+    return _solve_quadratic_lasso(Q, c, mu_f, None, on_violation)

@@ -20,10 +20,19 @@ the learners use.
 from __future__ import annotations
 
 import numbers
-from typing import List, Optional, Sequence, Tuple
+from typing import Any, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
+import numpy.typing as npt
 import scipy.sparse as sp
+
+from elirl_ros.core.base import FloatArray, IntArray, f64
+
+#: Randomness argument: a generator or an int seed (``np.random.default_rng``).
+RngLike = Union[np.random.Generator, int, None]
+#: The cached sparsity pattern of ``P_pi``, see :meth:`TabularMDP.policy_pattern`.
+PolicyPattern = Tuple[npt.NDArray[np.int32], npt.NDArray[np.int32], IntArray, IntArray,
+                      IntArray]
 
 __all__ = [
     "TabularMDP",
@@ -35,12 +44,12 @@ __all__ = [
 ]
 
 #: A validated demonstration: ``(states, actions)``, int64 arrays of shape (T,).
-Demo = Tuple[np.ndarray, np.ndarray]
+Demo = Tuple[IntArray, IntArray]
 
 _ROW_SUM_TOL = 1e-8
 
 
-def _readonly(array: np.ndarray) -> np.ndarray:
+def _readonly(array: npt.NDArray[Any]) -> npt.NDArray[Any]:
     array.setflags(write=False)
     return array
 
@@ -74,23 +83,25 @@ class TabularMDP:
 
     """
 
-    def __init__(self, P, features, discount: Optional[float] = None,
-                 horizon: Optional[int] = None):
-        features = self._check_features(features)
-        n_states = features.shape[0]
-        self._P = self._check_transitions(P, n_states)
+    def __init__(self, P: Any, features: npt.ArrayLike, discount: Optional[float] = None,
+                 horizon: Optional[int] = None) -> None:
+        checked = self._check_features(features)
+        n_states = int(checked.shape[0])
+        self._P: Any = self._check_transitions(P, n_states)
         self._n_states = n_states
-        self._n_actions = self._P.shape[0] // n_states
-        self._features = _readonly(features)
+        self._n_actions = int(self._P.shape[0]) // n_states
+        self._features: FloatArray = _readonly(checked)
         self._discount, self._horizon = self._check_time(discount, horizon)
-        self._PT = None  # lazily built CSR of P.T, shape (S, S*A)
-        self._pattern = None  # lazily built sparsity pattern of P_pi (+ diagonal)
+        self._PT: Any = None  # lazily built CSR of P.T, shape (S, S*A)
+        # lazily built sparsity pattern of P_pi (+ diagonal)
+        self._pattern: Optional[PolicyPattern] = None
 
     # ------------------------------------------------------------------ #
     # construction helpers
     @classmethod
-    def from_triples(cls, n_states: int, n_actions: int, rows, cols, probs,
-                     features, discount: Optional[float] = None,
+    def from_triples(cls, n_states: int, n_actions: int, rows: npt.ArrayLike,
+                     cols: npt.ArrayLike, probs: npt.ArrayLike,
+                     features: npt.ArrayLike, discount: Optional[float] = None,
                      horizon: Optional[int] = None) -> "TabularMDP":
         """
         Build an MDP from sparse ``(row, col, prob)`` triples.
@@ -137,7 +148,7 @@ class TabularMDP:
     # ------------------------------------------------------------------ #
     # validation
     @staticmethod
-    def _check_features(features) -> np.ndarray:
+    def _check_features(features: npt.ArrayLike) -> FloatArray:
         try:
             features = np.array(features, dtype=np.float64, copy=True)
         except (TypeError, ValueError) as exc:
@@ -157,7 +168,7 @@ class TabularMDP:
         return features
 
     @staticmethod
-    def _check_transitions(P, n_states: int) -> sp.csr_matrix:
+    def _check_transitions(P: Any, n_states: int) -> Any:
         if sp.issparse(P):
             if P.ndim != 2:
                 raise ValueError(f"sparse P must be 2-D (S*A, S); got {P.shape}")
@@ -207,7 +218,8 @@ class TabularMDP:
         return P
 
     @staticmethod
-    def _check_time(discount, horizon):
+    def _check_time(discount: object, horizon: object
+                    ) -> Tuple[Optional[float], Optional[int]]:
         if (discount is None) == (horizon is None):
             raise ValueError(
                 "exactly one of discount and horizon must be given; got "
@@ -222,7 +234,7 @@ class TabularMDP:
             return discount, None
         if isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral):
             raise ValueError(f"horizon must be an integer >= 1; got {horizon!r}")
-        if horizon < 1:
+        if int(horizon) < 1:
             raise ValueError(f"horizon must be an integer >= 1; got {horizon!r}")
         return None, int(horizon)
 
@@ -241,10 +253,10 @@ class TabularMDP:
     @property
     def n_features(self) -> int:
         """Feature dimension ``d`` (bias included if the caller added one)."""
-        return self._features.shape[1]
+        return int(self._features.shape[1])
 
     @property
-    def P(self) -> sp.csr_matrix:
+    def P(self) -> Any:
         """
         Transition matrix, CSR of shape (S*A, S); row ``s*A + a`` is the next-state law.
 
@@ -253,14 +265,14 @@ class TabularMDP:
         return self._P
 
     @property
-    def PT(self) -> sp.csr_matrix:
+    def PT(self) -> Any:
         """CSR matrix of shape (S, S*A), the transpose of :attr:`P` (cached)."""
         if self._PT is None:
             self._PT = self._P.T.tocsr()
         return self._PT
 
     @property
-    def features(self) -> np.ndarray:
+    def features(self) -> FloatArray:
         """Read-only ndarray of shape (S, d): ``features[s] = phi(s)``."""
         return self._features
 
@@ -279,7 +291,7 @@ class TabularMDP:
         """True when the MDP has a finite horizon (spec 3.2)."""
         return self._horizon is not None
 
-    def policy_pattern(self):
+    def policy_pattern(self) -> PolicyPattern:
         """
         Sparsity pattern of every ``P_pi`` (diagonal included), cached.
 
@@ -299,23 +311,23 @@ class TabularMDP:
             indptr = np.searchsorted(uniq // S, np.arange(S + 1)).astype(np.int32)
             indices = (uniq % S).astype(np.int32)
             nnz = P.nnz
-            self._pattern = tuple(_readonly(a) for a in (
-                indptr, indices, inverse[:nnz].astype(np.int64),
-                inverse[nnz:].astype(np.int64), entry_row))
+            self._pattern = (_readonly(indptr), _readonly(indices),
+                             _readonly(inverse[:nnz].astype(np.int64)),
+                             _readonly(inverse[nnz:].astype(np.int64)), _readonly(entry_row))
         return self._pattern
 
-    def transition(self, s: int, a: int) -> np.ndarray:
+    def transition(self, s: int, a: int) -> FloatArray:
         """Dense ndarray of shape (S,): ``P(.|s, a)`` (for tests and tools)."""
-        return self._P[s * self._n_actions + a].toarray().ravel()
+        return f64(self._P[s * self._n_actions + a].toarray().ravel())
 
-    def reward(self, theta) -> np.ndarray:
+    def reward(self, theta: npt.ArrayLike) -> FloatArray:
         """Return the state reward ``r = F @ theta``, ndarray of shape (S,), for theta (d,)."""
-        theta = np.asarray(theta, dtype=np.float64)
-        if theta.shape != (self.n_features,):
+        th = np.asarray(theta, dtype=np.float64)
+        if th.shape != (self.n_features,):
             raise ValueError(
                 f"theta must have shape ({self.n_features},); got shape "
-                f"{theta.shape}")
-        return self._features @ theta
+                f"{th.shape}")
+        return self._features @ th
 
     def __repr__(self) -> str:
         time = (f"horizon={self._horizon}" if self.is_finite_horizon
@@ -325,13 +337,13 @@ class TabularMDP:
 
 
 # ---------------------------------------------------------------------- #
-def _check_positive_int(value, name: str) -> int:
+def _check_positive_int(value: Any, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
         raise ValueError(f"{name} must be an integer >= 1; got {value!r}")
     return int(value)
 
 
-def _as_index_array(values, name: str) -> np.ndarray:
+def _as_index_array(values: npt.ArrayLike, name: str) -> IntArray:
     arr = np.asarray(values)
     if arr.ndim != 1:
         raise ValueError(f"{name} must be 1-D; got shape {arr.shape}")
@@ -342,7 +354,7 @@ def _as_index_array(values, name: str) -> np.ndarray:
     return arr.astype(np.int64)
 
 
-def validate_demos(mdp: TabularMDP, demos) -> List[Demo]:
+def validate_demos(mdp: TabularMDP, demos: Any) -> List[Demo]:
     """
     Check demonstrations against ``mdp`` and return them canonically.
 
@@ -422,7 +434,7 @@ def validate_demos(mdp: TabularMDP, demos) -> List[Demo]:
     return out
 
 
-def policy_transition(mdp: TabularMDP, pi: np.ndarray) -> sp.csr_matrix:
+def policy_transition(mdp: TabularMDP, pi: npt.ArrayLike) -> Any:
     """
     State-to-state transition matrix of a stationary policy.
 
@@ -440,16 +452,16 @@ def policy_transition(mdp: TabularMDP, pi: np.ndarray) -> sp.csr_matrix:
 
     """
     S, A = mdp.n_states, mdp.n_actions
-    pi = np.asarray(pi, dtype=np.float64)
-    if pi.shape != (S, A):
-        raise ValueError(f"pi must have shape ({S}, {A}); got shape {pi.shape}")
+    pi_a = np.asarray(pi, dtype=np.float64)
+    if pi_a.shape != (S, A):
+        raise ValueError(f"pi must have shape ({S}, {A}); got shape {pi_a.shape}")
     indptr, indices, entry_pos, _, entry_row = mdp.policy_pattern()
-    data = np.bincount(entry_pos, weights=mdp.P.data * pi.reshape(-1)[entry_row],
+    data = np.bincount(entry_pos, weights=mdp.P.data * pi_a.reshape(-1)[entry_row],
                        minlength=indices.shape[0])
     return sp.csr_matrix((data, indices, indptr), shape=(S, S))
 
 
-def _padded_rows(P: sp.csr_matrix):
+def _padded_rows(P: Any) -> Tuple[IntArray, FloatArray]:
     """Pad CSR rows to equal length: (cols, cdf) of shape (S*A, K)."""
     counts = np.diff(P.indptr)
     K = max(int(counts.max()), 1)
@@ -467,20 +479,21 @@ def _padded_rows(P: sp.csr_matrix):
     return cols, cdf
 
 
-def _inverse_cdf(cdf: np.ndarray, u: np.ndarray) -> np.ndarray:
+def _inverse_cdf(cdf: FloatArray, u: FloatArray) -> IntArray:
     """Index k with cdf[k-1] <= u * total < cdf[k], row-wise (vectorised)."""
     total = cdf[:, -1]
-    k = (u[:, None] * total[:, None] >= cdf).sum(axis=1)
-    return np.minimum(k, cdf.shape[1] - 1)
+    k: IntArray = (u[:, None] * total[:, None] >= cdf).sum(axis=1)
+    return np.asarray(np.minimum(k, cdf.shape[1] - 1), dtype=np.int64)
 
 
-def _check_count(value, name: str, minimum: int) -> int:
+def _check_count(value: Any, name: str, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}; got {value!r}")
     return int(value)
 
 
-def _rollout(mdp, pi, n: int, length: int, rng, start, final_state: bool):
+def _rollout(mdp: Any, pi: npt.ArrayLike, n: int, length: int, rng_in: RngLike, start: Any,
+             final_state: bool) -> Tuple[IntArray, IntArray]:
     """
     Roll out ``n`` trajectories of ``length`` actions together (the one sampler).
 
@@ -496,7 +509,7 @@ def _rollout(mdp, pi, n: int, length: int, rng, start, final_state: bool):
     Returns ``states`` of shape (n, T + 1) if ``final_state`` else (n, T) and
     ``actions`` of shape (n, T), int64.
     """
-    rng = np.random.default_rng(rng)
+    rng = np.random.default_rng(rng_in)
     if isinstance(mdp, TabularMDP):
         P = mdp.P
     elif sp.issparse(mdp) and mdp.ndim == 2:
@@ -506,7 +519,7 @@ def _rollout(mdp, pi, n: int, length: int, rng, start, final_state: bool):
             f"mdp must be a TabularMDP or a sparse matrix of shape (S*A, S); got "
             f"{type(mdp).__name__}")
     n_rows, S = P.shape
-    pi = np.asarray(pi, dtype=np.float64)
+    pi = f64(pi)
     A = pi.shape[-1] if pi.ndim in (2, 3) else 0
     if isinstance(mdp, TabularMDP):
         A = mdp.n_actions
@@ -523,7 +536,7 @@ def _rollout(mdp, pi, n: int, length: int, rng, start, final_state: bool):
     if start is None:
         s = rng.integers(0, S, size=n)
     elif isinstance(start, numbers.Integral) and not isinstance(start, bool):
-        if not 0 <= start < S:
+        if not 0 <= int(start) < S:
             raise ValueError(f"start state must lie in [0, {S}); got {start}")
         s = np.full(n, int(start), dtype=np.int64)
     else:
@@ -563,8 +576,9 @@ def _rollout(mdp, pi, n: int, length: int, rng, start, final_state: bool):
     return states, actions
 
 
-def sample_trajectories(mdp: TabularMDP, pi: np.ndarray, n_trajectories: int,
-                        length: int, rng, start=None) -> Tuple[np.ndarray, np.ndarray]:
+def sample_trajectories(mdp: Any, pi: npt.ArrayLike, n_trajectories: int,
+                        length: int, rng: RngLike, start: Any = None
+                        ) -> Tuple[IntArray, IntArray]:
     """
     Roll out a (soft) policy, all trajectories at once, with the final states.
 
@@ -603,8 +617,8 @@ def sample_trajectories(mdp: TabularMDP, pi: np.ndarray, n_trajectories: int,
     return _rollout(mdp, pi, n, length, rng, start, final_state=True)
 
 
-def sample_demos(mdp: TabularMDP, pi: np.ndarray, n_demos: int, length: int,
-                 rng, start=None) -> List[Demo]:
+def sample_demos(mdp: Any, pi: npt.ArrayLike, n_demos: int, length: int,
+                 rng: RngLike, start: Any = None) -> List[Demo]:
     """
     Sample demonstrations from a policy (e.g. ``maxent.soft_policy``).
 
