@@ -672,7 +672,8 @@ class ELIRL:
                                          obj._records[obj._without.task_id])
                 obj._A, obj._b = _readonly(A), _readonly(b)
             dk = int(d) * obj.k
-            if (obj._L is None or obj._L.shape != (int(d), obj.k) or obj._A is None or obj._b is None
+            if (obj._L is None or obj._L.shape != (int(d), obj.k)
+                    or obj._A is None or obj._b is None
                     or obj._A.shape != (dk, dk) or obj._b.shape != (dk,)):
                 raise ValueError("array shapes disagree with d and k")
         return obj

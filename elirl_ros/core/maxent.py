@@ -61,16 +61,18 @@ from __future__ import annotations
 import math
 import numbers
 import warnings
-from typing import NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Callable, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
+import numpy.typing as npt
 import scipy.optimize
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from elirl_ros.core.base import (BaseLearner, ConvergenceWarning, FitError,
-                                 TaskFit, project_psd)
-from elirl_ros.core.mdp import Demo, TabularMDP, sample_trajectories, validate_demos
+from elirl_ros.core.base import (BaseLearner, ConvergenceWarning, FitError, FloatArray,
+                                 IntArray, TaskFit, f64, project_psd)
+from elirl_ros.core.mdp import (Demo, RngLike, TabularMDP, sample_trajectories,
+                                validate_demos)
 
 __all__ = [
     "soft_value_iteration",
@@ -101,28 +103,28 @@ _LBFGS_MEMORY = 100
 
 # ---------------------------------------------------------------------- #
 # small helpers
-def _check_mdp(mdp) -> TabularMDP:
+def _check_mdp(mdp: object) -> TabularMDP:
     if not isinstance(mdp, TabularMDP):
         raise ValueError(f"mdp must be a TabularMDP; got {type(mdp).__name__}")
     return mdp
 
 
-def _check_vector(mdp: TabularMDP, theta, name: str = "theta") -> np.ndarray:
+def _check_vector(mdp: TabularMDP, theta: npt.ArrayLike, name: str = "theta") -> FloatArray:
     try:
-        theta = np.array(theta, dtype=np.float64, copy=True)
+        out = np.array(theta, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be a numeric array; {exc}") from None
-    if theta.shape != (mdp.n_features,):
+    if out.shape != (mdp.n_features,):
         raise ValueError(
             f"{name} must have shape ({mdp.n_features},) (n_features); got shape "
-            f"{theta.shape}")
-    if not np.all(np.isfinite(theta)):
-        raise ValueError(f"{name} must be finite; got {theta!r}")
-    return theta
+            f"{out.shape}")
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"{name} must be finite; got {out!r}")
+    return out
 
 
-def _check_reward(mdp: TabularMDP, reward) -> np.ndarray:
-    reward = np.asarray(reward, dtype=np.float64)
+def _check_reward(mdp: TabularMDP, reward_in: npt.ArrayLike) -> FloatArray:
+    reward = np.asarray(reward_in, dtype=np.float64)
     if reward.shape != (mdp.n_states,):
         raise ValueError(
             f"reward must have shape ({mdp.n_states},) (n_states); got shape "
@@ -132,31 +134,43 @@ def _check_reward(mdp: TabularMDP, reward) -> np.ndarray:
     return reward
 
 
-def _check_tol(tol, name: str) -> float:
-    if isinstance(tol, bool) or not isinstance(tol, numbers.Real) or not tol > 0:
+def _check_tol(tol: object, name: str) -> float:
+    if isinstance(tol, bool) or not isinstance(tol, numbers.Real) or not float(tol) > 0:
         raise ValueError(f"{name} must be a positive float; got {tol!r}")
     return float(tol)
 
 
-def _logsumexp_rows(Q: np.ndarray) -> np.ndarray:
+def _gamma(mdp: TabularMDP) -> float:
+    """The discount of a discounted MDP (callers checked ``not is_finite_horizon``)."""
+    assert mdp.discount is not None
+    return mdp.discount
+
+
+def _horizon(mdp: TabularMDP) -> int:
+    """The horizon of a finite-horizon MDP (callers checked ``is_finite_horizon``)."""
+    assert mdp.horizon is not None
+    return mdp.horizon
+
+
+def _logsumexp_rows(Q: FloatArray) -> FloatArray:
     m = Q.max(axis=-1)
-    return m + np.log(np.exp(Q - m[..., None]).sum(axis=-1))
+    return f64(m + np.log(np.exp(Q - m[..., None]).sum(axis=-1)))
 
 
-def _check_pi(mdp: TabularMDP, pi) -> np.ndarray:
-    pi = np.asarray(pi, dtype=np.float64)
+def _check_pi(mdp: TabularMDP, pi_in: npt.ArrayLike) -> FloatArray:
+    pi = np.asarray(pi_in, dtype=np.float64)
     S, A = mdp.n_states, mdp.n_actions
-    shape = (mdp.horizon, S, A) if mdp.is_finite_horizon else (S, A)
+    shape = (_horizon(mdp), S, A) if mdp.is_finite_horizon else (S, A)
     if pi.shape != shape:
         raise ValueError(f"pi must have shape {shape}; got shape {pi.shape}")
     return pi
 
 
-def _check_start(mdp: TabularMDP, start) -> np.ndarray:
+def _check_start(mdp: TabularMDP, start_in: Optional[npt.ArrayLike]) -> FloatArray:
     S = mdp.n_states
-    if start is None:
+    if start_in is None:
         return np.full(S, 1.0 / S)
-    start = np.asarray(start, dtype=np.float64)
+    start = np.asarray(start_in, dtype=np.float64)
     if start.shape != (S,) or not np.all(np.isfinite(start)):
         raise ValueError(
             f"start must be a finite ndarray of shape ({S},); got shape {start.shape}")
@@ -166,17 +180,17 @@ def _check_start(mdp: TabularMDP, start) -> np.ndarray:
 # ---------------------------------------------------------------------- #
 # soft value iteration
 class _Solution(NamedTuple):
-    V: np.ndarray            # (S,) or (H, S)
-    Q: np.ndarray            # (S, A) or (H, S, A)
-    pi: np.ndarray           # (S, A) or (H, S, A)
-    lu: object               # _PolicySystem of I - gamma P_pi (discounted) or None
+    V: FloatArray            # (S,) or (H, S)
+    Q: FloatArray            # (S, A) or (H, S, A)
+    pi: FloatArray           # (S, A) or (H, S, A)
+    lu: Optional["_PolicySystem"]   # of I - gamma P_pi (discounted) or None
     residual: float          # max |T V - V| (0 for finite horizon)
     n_sweeps: int
     n_newton: int
 
 
-def _bellman(mdp: TabularMDP, r: np.ndarray, V: np.ndarray, scale: float) -> np.ndarray:
-    return r[:, None] + scale * (mdp.P @ V).reshape(mdp.n_states, mdp.n_actions)
+def _bellman(mdp: TabularMDP, r: FloatArray, V: FloatArray, scale: float) -> FloatArray:
+    return f64(r[:, None] + scale * (mdp.P @ V).reshape(mdp.n_states, mdp.n_actions))
 
 
 class _FactorCache:
@@ -188,18 +202,21 @@ class _FactorCache:
     current one; a fresh factorisation is made only when GMRES stalls.
     """
 
-    def __init__(self):
-        self.lu = None
+    def __init__(self) -> None:
+        self.lu: Any = None
         self.n_factor = 0
         self.n_gmres = 0
 
 
+_EMPTY: FloatArray = np.empty(0)   # placeholder V, Q where only pi is needed
 _GMRES_MAX_ITER = 12   # Krylov steps before giving up on a stale preconditioner
 _GMRES_REFRESH = 8     # more steps than this: refactor so later solves are cheap
 _SOLVE_RTOL = 1e-13
 
 
-def _gmres(matvec, precond, b: np.ndarray, rtol: float, x0=None):
+def _gmres(matvec: Callable[[FloatArray], FloatArray],
+           precond: Callable[[FloatArray], FloatArray], b: FloatArray, rtol: float,
+           x0: Optional[FloatArray] = None) -> Tuple[Optional[FloatArray], int]:
     """
     Right-preconditioned GMRES (Givens rotations, no restart).
 
@@ -273,20 +290,20 @@ class _PolicySystem:
     ``trans`` flags are swapped when it is applied.
     """
 
-    def __init__(self, mdp: TabularMDP, pi: np.ndarray, coef: float,
+    def __init__(self, mdp: TabularMDP, pi: FloatArray, coef: float,
                  cache: Optional[_FactorCache] = None):
         S = mdp.n_states
         indptr, indices, entry_pos, diag_pos, entry_row = mdp.policy_pattern()
-        data = np.bincount(entry_pos, weights=mdp.P.data * pi.reshape(-1)[entry_row],
-                           minlength=indices.shape[0])
+        data = f64(np.bincount(entry_pos, weights=mdp.P.data * pi.reshape(-1)[entry_row],
+                               minlength=indices.shape[0]))
         data *= -coef
         data[diag_pos] += 1.0
         self._arrays = (data, indices, indptr)
         self._M = sp.csr_matrix(self._arrays, shape=(S, S))
         self._cache = cache if cache is not None else _FactorCache()
-        self._lu = None
+        self._lu: Any = None
 
-    def _own_lu(self):
+    def _own_lu(self) -> Any:
         if self._lu is None:
             S = self._M.shape[0]
             MT = sp.csc_matrix(self._arrays, shape=(S, S))     # CSC of M^T
@@ -295,8 +312,8 @@ class _PolicySystem:
             self._cache.n_factor += 1
         return self._lu
 
-    def solve(self, b: np.ndarray, trans: str = "N", x0: Optional[np.ndarray] = None,
-              rtol: float = _SOLVE_RTOL) -> np.ndarray:
+    def solve(self, b: FloatArray, trans: str = "N", x0: Optional[FloatArray] = None,
+              rtol: float = _SOLVE_RTOL) -> FloatArray:
         """
         Solve with M (``trans="N"``) or M^T (``"T"``).
 
@@ -315,13 +332,13 @@ class _PolicySystem:
                 if n_iter > _GMRES_REFRESH:
                     self._own_lu()   # stale preconditioner: refresh for later solves
                 return x
-        return self._own_lu().solve(b, trans=lu_trans)
+        return f64(self._own_lu().solve(b, trans=lu_trans))
 
 
-def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
-                      V0: Optional[np.ndarray] = None,
+def _solve_discounted(mdp: TabularMDP, r: FloatArray, tol: float,
+                      V0: Optional[FloatArray] = None,
                       cache: Optional[_FactorCache] = None) -> _Solution:
-    gamma = mdp.discount
+    gamma = _gamma(mdp)
     S = mdp.n_states
     cache = cache if cache is not None else _FactorCache()
     V = np.zeros(S) if V0 is None else np.array(V0, dtype=np.float64)
@@ -380,13 +397,13 @@ def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
         n_newton += 1
 
 
-def _entropy(pi: np.ndarray, logpi: np.ndarray) -> np.ndarray:
+def _entropy(pi: FloatArray, logpi: FloatArray) -> FloatArray:
     """Return ``-sum_a pi log pi`` given both (0 log 0 = 0), ndarray of shape (S,)."""
-    return -(pi * logpi).sum(axis=-1)
+    return f64(-(pi * logpi).sum(axis=-1))
 
 
-def _solve_finite(mdp: TabularMDP, r: np.ndarray) -> _Solution:
-    H, S, A = mdp.horizon, mdp.n_states, mdp.n_actions
+def _solve_finite(mdp: TabularMDP, r: FloatArray) -> _Solution:
+    H, S, A = _horizon(mdp), mdp.n_states, mdp.n_actions
     V = np.zeros((H + 1, S))
     Q = np.empty((H, S, A))
     for t in range(H - 1, -1, -1):
@@ -396,16 +413,17 @@ def _solve_finite(mdp: TabularMDP, r: np.ndarray) -> _Solution:
     return _Solution(V[:H], Q, pi, None, 0.0, H, 0)
 
 
-def _solve(mdp: TabularMDP, r: np.ndarray, tol: float,
-           V0: Optional[np.ndarray] = None,
+def _solve(mdp: TabularMDP, r: FloatArray, tol: float,
+           V0: Optional[FloatArray] = None,
            cache: Optional[_FactorCache] = None) -> _Solution:
     if mdp.is_finite_horizon:
         return _solve_finite(mdp, r)
     return _solve_discounted(mdp, r, tol, V0, cache)
 
 
-def soft_value_iteration(mdp: TabularMDP, reward, tol: float = _DEFAULT_VI_TOL,
-                         V0=None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def soft_value_iteration(mdp: TabularMDP, reward: npt.ArrayLike,
+                         tol: float = _DEFAULT_VI_TOL, V0: Optional[npt.ArrayLike] = None
+                         ) -> Tuple[FloatArray, FloatArray, FloatArray]:
     """
     Soft (maximum-entropy) value iteration, spec 3.1 / 3.2.
 
@@ -441,12 +459,12 @@ def soft_value_iteration(mdp: TabularMDP, reward, tol: float = _DEFAULT_VI_TOL,
         if mdp.is_finite_horizon:
             raise ValueError("V0 is only used for discounted MDPs; got V0 for a "
                              f"finite-horizon MDP (H={mdp.horizon})")
-        V0 = _check_reward(mdp, V0)
-    sol = _solve(mdp, r, tol, V0)
+    sol = _solve(mdp, r, tol, None if V0 is None else _check_reward(mdp, V0))
     return sol.V, sol.Q, sol.pi
 
 
-def soft_policy(mdp: TabularMDP, theta, tol: float = _DEFAULT_VI_TOL) -> np.ndarray:
+def soft_policy(mdp: TabularMDP, theta: npt.ArrayLike,
+                tol: float = _DEFAULT_VI_TOL) -> FloatArray:
     """
     Soft-optimal policy of the reward ``r = F @ theta``.
 
@@ -466,8 +484,7 @@ def soft_policy(mdp: TabularMDP, theta, tol: float = _DEFAULT_VI_TOL) -> np.ndar
 
     """
     mdp = _check_mdp(mdp)
-    theta = _check_vector(mdp, theta)
-    return soft_value_iteration(mdp, mdp.features @ theta, tol)[2]
+    return soft_value_iteration(mdp, mdp.features @ _check_vector(mdp, theta), tol)[2]
 
 
 # ---------------------------------------------------------------------- #
@@ -475,11 +492,11 @@ def soft_policy(mdp: TabularMDP, theta, tol: float = _DEFAULT_VI_TOL) -> np.ndar
 class _DemoStats(NamedTuple):
     n_demos: int
     n_steps: int
-    mu_E: np.ndarray            # (d,)  sum_i phi(s_i)
-    state_idx: np.ndarray       # (N,) s_i
-    row_idx: np.ndarray         # (N,) s_i * A + a_i
-    time_idx: np.ndarray        # (N,) t_i
-    source: np.ndarray          # (S,) D0 (discounted) or (H, S) b (finite)
+    mu_E: FloatArray            # (d,)  sum_i phi(s_i)
+    state_idx: IntArray         # (N,) s_i
+    row_idx: IntArray           # (N,) s_i * A + a_i
+    time_idx: IntArray          # (N,) t_i
+    source: FloatArray          # (S,) D0 (discounted) or (H, S) b (finite)
 
 
 def _demo_stats(mdp: TabularMDP, demos: Sequence[Demo]) -> _DemoStats:
@@ -490,7 +507,7 @@ def _demo_stats(mdp: TabularMDP, demos: Sequence[Demo]) -> _DemoStats:
     rows = states * A + actions
     mu_E = mdp.features[states].sum(axis=0)
     if mdp.is_finite_horizon:
-        H = mdp.horizon
+        H = _horizon(mdp)
         visits = np.bincount(times * S + states, minlength=H * S).reshape(H, S)
         row_counts = sp.csr_matrix(
             (np.ones(rows.shape[0]), (times, rows)), shape=(H, S * A))
@@ -500,7 +517,7 @@ def _demo_stats(mdp: TabularMDP, demos: Sequence[Demo]) -> _DemoStats:
     else:
         visits = np.bincount(states, minlength=S).astype(np.float64)
         row_counts = np.bincount(rows, minlength=S * A).astype(np.float64)
-        source = visits - mdp.discount * (mdp.PT @ row_counts)
+        source = visits - _gamma(mdp) * (mdp.PT @ row_counts)
     return _DemoStats(len(demos), int(states.shape[0]), mu_E, states, rows, times,
                       source)
 
@@ -517,7 +534,7 @@ def _nll_value(mdp: TabularMDP, sol: _Solution, stats: _DemoStats) -> float:
 
 
 def _visitation_from_sources(mdp: TabularMDP, sol: _Solution,
-                             source: np.ndarray) -> np.ndarray:
+                             source: FloatArray) -> FloatArray:
     """
     Propagate a visitation source through the policy's transitions.
 
@@ -525,8 +542,9 @@ def _visitation_from_sources(mdp: TabularMDP, sol: _Solution,
     recursion ``D[t] = source[t] + P_{pi[t-1]}^T D[t-1]`` (finite, D (H, S)).
     """
     if not mdp.is_finite_horizon:
+        assert sol.lu is not None
         return sol.lu.solve(source, trans="T")
-    H = mdp.horizon
+    H = _horizon(mdp)
     D = np.empty_like(source)
     D[0] = source[0]
     for t in range(1, H):
@@ -534,14 +552,15 @@ def _visitation_from_sources(mdp: TabularMDP, sol: _Solution,
     return D
 
 
-def _nll_and_grad(mdp: TabularMDP, sol: _Solution, stats: _DemoStats):
+def _nll_and_grad(mdp: TabularMDP, sol: _Solution, stats: _DemoStats
+                  ) -> Tuple[float, FloatArray, FloatArray]:
     D = _visitation_from_sources(mdp, sol, stats.source)
     D_total = D.sum(axis=0) if mdp.is_finite_horizon else D
     grad = mdp.features.T @ D_total - stats.mu_E
     return _nll_value(mdp, sol, stats), grad, D
 
 
-def state_visitation(mdp: TabularMDP, pi, demos) -> np.ndarray:
+def state_visitation(mdp: TabularMDP, pi: npt.ArrayLike, demos: Any) -> FloatArray:
     """
     Compute the expected visitation ``D`` whose ``F^T D - mu_E`` is the exact NLL gradient.
 
@@ -566,15 +585,15 @@ def state_visitation(mdp: TabularMDP, pi, demos) -> np.ndarray:
 
     """
     mdp = _check_mdp(mdp)
-    pi = _check_pi(mdp, pi)
-    demos = validate_demos(mdp, demos)
-    stats = _demo_stats(mdp, demos)
-    lu = None if mdp.is_finite_horizon else _PolicySystem(mdp, pi, mdp.discount)
-    sol = _Solution(None, None, pi, lu, 0.0, 0, 0)
+    pi_a = _check_pi(mdp, pi)
+    stats = _demo_stats(mdp, validate_demos(mdp, demos))
+    lu = None if mdp.is_finite_horizon else _PolicySystem(mdp, pi_a, _gamma(mdp))
+    sol = _Solution(_EMPTY, _EMPTY, pi_a, lu, 0.0, 0, 0)
     return _visitation_from_sources(mdp, sol, stats.source)
 
 
-def discounted_occupancy(mdp: TabularMDP, pi, start=None) -> np.ndarray:
+def discounted_occupancy(mdp: TabularMDP, pi: npt.ArrayLike,
+                         start: Optional[npt.ArrayLike] = None) -> FloatArray:
     """
     Discounted state occupancy of a stationary policy (spec 6.5).
 
@@ -598,12 +617,12 @@ def discounted_occupancy(mdp: TabularMDP, pi, start=None) -> np.ndarray:
         raise ValueError(
             f"discounted_occupancy needs a discounted MDP; got horizon={mdp.horizon} "
             "(use visitation)")
-    pi = _check_pi(mdp, pi)
-    start = _check_start(mdp, start)
-    return _PolicySystem(mdp, pi, mdp.discount).solve(start, trans="T")
+    return _PolicySystem(mdp, _check_pi(mdp, pi), _gamma(mdp)).solve(
+        _check_start(mdp, start), trans="T")
 
 
-def visitation(mdp: TabularMDP, pi, start=None) -> np.ndarray:
+def visitation(mdp: TabularMDP, pi: npt.ArrayLike,
+               start: Optional[npt.ArrayLike] = None) -> FloatArray:
     """
     Compute the finite-horizon state visitation, ``imitation``'s MCE occupancy (spec 3.2).
 
@@ -627,16 +646,15 @@ def visitation(mdp: TabularMDP, pi, start=None) -> np.ndarray:
         raise ValueError(
             f"visitation needs a finite-horizon MDP; got discount={mdp.discount} "
             "(use discounted_occupancy)")
-    pi = _check_pi(mdp, pi)
-    start = _check_start(mdp, start)
-    source = np.zeros((mdp.horizon, mdp.n_states))
-    source[0] = start
-    sol = _Solution(None, None, pi, None, 0.0, 0, 0)
+    pi_a = _check_pi(mdp, pi)
+    source = np.zeros((_horizon(mdp), mdp.n_states))
+    source[0] = _check_start(mdp, start)
+    sol = _Solution(_EMPTY, _EMPTY, pi_a, None, 0.0, 0, 0)
     return _visitation_from_sources(mdp, sol, source)
 
 
-def negative_log_likelihood(mdp: TabularMDP, demos, theta,
-                            vi_tol: float = _DEFAULT_VI_TOL) -> Tuple[float, np.ndarray]:
+def negative_log_likelihood(mdp: TabularMDP, demos: Any, theta: npt.ArrayLike,
+                            vi_tol: float = _DEFAULT_VI_TOL) -> Tuple[float, FloatArray]:
     """
     Compute the MaxEnt NLL of the demonstrations and its exact gradient (spec 3.1 / 3.2).
 
@@ -674,22 +692,23 @@ def negative_log_likelihood(mdp: TabularMDP, demos, theta,
 
     """
     mdp = _check_mdp(mdp)
-    demos = validate_demos(mdp, demos)
-    theta = _check_vector(mdp, theta)
+    checked = validate_demos(mdp, demos)
+    theta_a = _check_vector(mdp, theta)
     vi_tol = _check_tol(vi_tol, "vi_tol")
-    sol = _solve(mdp, mdp.features @ theta, vi_tol)
-    value, grad, _ = _nll_and_grad(mdp, sol, _demo_stats(mdp, demos))
+    sol = _solve(mdp, mdp.features @ theta_a, vi_tol)
+    value, grad, _ = _nll_and_grad(mdp, sol, _demo_stats(mdp, checked))
     return value, grad
 
 
 # ---------------------------------------------------------------------- #
 # Hessians (spec 3.3); all return hess NLL-scale quantities, see callers
-def _sensitivity_G(mdp: TabularMDP, sol: _Solution) -> np.ndarray:
+def _sensitivity_G(mdp: TabularMDP, sol: _Solution) -> FloatArray:
     """``G = dV/dtheta``: (S, d) discounted, (H + 1, S, d) finite (G[H] = 0)."""
     F = mdp.features
     if not mdp.is_finite_horizon:
+        assert sol.lu is not None
         return sol.lu.solve(F)
-    H, S, A, d = mdp.horizon, mdp.n_states, mdp.n_actions, mdp.n_features
+    H, S, A, d = _horizon(mdp), mdp.n_states, mdp.n_actions, mdp.n_features
     G = np.zeros((H + 1, S, d))
     for t in range(H - 1, -1, -1):
         PG = (mdp.P @ G[t + 1]).reshape(S, A, d)
@@ -697,43 +716,44 @@ def _sensitivity_G(mdp: TabularMDP, sol: _Solution) -> np.ndarray:
     return G
 
 
-def _exact_hessian_sum(mdp: TabularMDP, sol: _Solution, D: np.ndarray,
-                       G: np.ndarray) -> np.ndarray:
+def _exact_hessian_sum(mdp: TabularMDP, sol: _Solution, D: FloatArray,
+                       G: FloatArray) -> FloatArray:
     """``hess NLL = sum D pi Delta Delta^T`` (not divided by n), shape (d, d)."""
     S, A, d = mdp.n_states, mdp.n_actions, mdp.n_features
 
-    def gram(pi_t, D_t, G_next, scale):
+    def gram(pi_t: FloatArray, D_t: FloatArray, G_next: FloatArray,
+             scale: float) -> FloatArray:
         PG = (mdp.P @ G_next).reshape(S, A, d)
         mean = np.einsum("sa,sad->sd", pi_t, PG)
         delta = (scale * (PG - mean[:, None, :])).reshape(S * A, d)
         w = (D_t[:, None] * pi_t).reshape(S * A)
         keep = w != 0.0
         dk = delta[keep]
-        return dk.T @ (w[keep, None] * dk)
+        return f64(dk.T @ (w[keep, None] * dk))
 
     if not mdp.is_finite_horizon:
-        Hs = gram(sol.pi, D, G, mdp.discount)
+        Hs = gram(sol.pi, D, G, _gamma(mdp))
     else:
         Hs = np.zeros((d, d))
-        for t in range(mdp.horizon - 1):  # Delta at t = H-1 is 0 (G[H] = 0)
+        for t in range(_horizon(mdp) - 1):  # Delta at t = H-1 is 0 (G[H] = 0)
             Hs += gram(sol.pi[t], D[t], G[t + 1], 1.0)
     return 0.5 * (Hs + Hs.T)
 
 
-def _covariance_hessian(mdp: TabularMDP, sol: _Solution, G: np.ndarray) -> np.ndarray:
+def _covariance_hessian(mdp: TabularMDP, sol: _Solution, G: FloatArray) -> FloatArray:
     """Closed-form covariance of feature counts from the uniform start, (d, d)."""
     F = mdp.features
     S = mdp.n_states
     mu0 = np.full(S, 1.0 / S)
     if not mdp.is_finite_horizon:
         # x = sum_t gamma^t phi(s_t);  D2 = (I - gamma^2 P_pi^T)^{-1} mu0
-        D2 = _PolicySystem(mdp, sol.pi, mdp.discount ** 2).solve(mu0, trans="T")
+        D2 = _PolicySystem(mdp, sol.pi, _gamma(mdp) ** 2).solve(mu0, trans="T")
         Ex = mu0 @ G
         FD = F.T * D2
         Exx = FD @ G + (FD @ G).T - FD @ F
     else:
         # x = sum_{t<H} phi(s_t); p_t forward from mu0, G[t] = E[sum_{u>=t} phi | s_t]
-        H = mdp.horizon
+        H = _horizon(mdp)
         p = visitation(mdp, sol.pi, mu0)
         Ex = mu0 @ G[0]
         Exx = np.zeros((F.shape[1], F.shape[1]))
@@ -751,15 +771,15 @@ def sampled_horizon(discount: float) -> int:
 
 
 def _sampled_hessian(mdp: TabularMDP, sol: _Solution, n_samples: int,
-                     rng: np.random.Generator) -> np.ndarray:
+                     rng: np.random.Generator) -> FloatArray:
     """Sample covariance (ddof=1) of feature counts of ``n_samples`` rollouts."""
     F = mdp.features
     if mdp.is_finite_horizon:
-        length = mdp.horizon
+        length = _horizon(mdp)
         weights = np.ones(length)
     else:
-        length = sampled_horizon(mdp.discount)
-        weights = mdp.discount ** np.arange(length + 1)
+        length = sampled_horizon(_gamma(mdp))
+        weights = f64(_gamma(mdp) ** np.arange(length + 1))
     states, _ = sample_trajectories(mdp, sol.pi, n_samples, length, rng)
     X = np.zeros((n_samples, F.shape[1]))
     for t in range(weights.shape[0]):
@@ -769,8 +789,8 @@ def _sampled_hessian(mdp: TabularMDP, sol: _Solution, n_samples: int,
 
 
 def _hessian(mdp: TabularMDP, sol: _Solution, stats: _DemoStats, method: str,
-             D: Optional[np.ndarray], n_sampled: Optional[int],
-             rng: np.random.Generator) -> np.ndarray:
+             D: Optional[FloatArray], n_sampled: Optional[int],
+             rng: np.random.Generator) -> FloatArray:
     """Per-demonstration Hessian (before PSD projection), shape (d, d)."""
     d = mdp.n_features
     if method == "identity":
@@ -786,14 +806,14 @@ def _hessian(mdp: TabularMDP, sol: _Solution, stats: _DemoStats, method: str,
     return _exact_hessian_sum(mdp, sol, D, G) / stats.n_demos
 
 
-def _check_method(method) -> str:
+def _check_method(method: object) -> str:
     if method not in HESSIAN_METHODS:
         raise ValueError(
             f"hessian method must be one of {HESSIAN_METHODS}; got {method!r}")
     return method
 
 
-def _check_n_sampled(n_sampled) -> Optional[int]:
+def _check_n_sampled(n_sampled: object) -> Optional[int]:
     if n_sampled is None:
         return None
     if (isinstance(n_sampled, bool) or not isinstance(n_sampled, numbers.Integral)
@@ -802,9 +822,9 @@ def _check_n_sampled(n_sampled) -> Optional[int]:
     return int(n_sampled)
 
 
-def hessian_at(mdp: TabularMDP, demos, theta, method: str = "exact", *,
-               n_sampled: Optional[int] = None, seed=0,
-               vi_tol: float = _DEFAULT_VI_TOL, project: bool = True) -> np.ndarray:
+def hessian_at(mdp: TabularMDP, demos: Any, theta: npt.ArrayLike, method: str = "exact", *,
+               n_sampled: Optional[int] = None, seed: RngLike = 0,
+               vi_tol: float = _DEFAULT_VI_TOL, project: bool = True) -> FloatArray:
     """
     Per-demonstration Hessian of the MaxEnt NLL at ``theta`` (spec 1, 3.3).
 
@@ -839,16 +859,16 @@ def hessian_at(mdp: TabularMDP, demos, theta, method: str = "exact", *,
 
     """
     mdp = _check_mdp(mdp)
-    demos = validate_demos(mdp, demos)
-    theta = _check_vector(mdp, theta)
+    checked = validate_demos(mdp, demos)
+    theta_a = _check_vector(mdp, theta)
     method = _check_method(method)
-    n_sampled = _check_n_sampled(n_sampled)
+    n_checked = _check_n_sampled(n_sampled)
     vi_tol = _check_tol(vi_tol, "vi_tol")
-    sol = _solve(mdp, mdp.features @ theta, vi_tol)
-    stats = _demo_stats(mdp, demos)
-    hess = _hessian(mdp, sol, stats, method, None, n_sampled, np.random.default_rng(seed))
+    sol = _solve(mdp, mdp.features @ theta_a, vi_tol)
+    stats = _demo_stats(mdp, checked)
+    hess = _hessian(mdp, sol, stats, method, None, n_checked, np.random.default_rng(seed))
     if not np.all(np.isfinite(hess)):
-        raise FitError(f"{method} Hessian is not finite at theta={theta!r}")
+        raise FitError(f"{method} Hessian is not finite at theta={theta_a!r}")
     return project_psd(hess) if project else hess
 
 
@@ -857,8 +877,8 @@ def hessian_at(mdp: TabularMDP, demos, theta, method: str = "exact", *,
 _RECEDE_REACH = 10.0   # probe this many times the fit's drift beyond alpha
 
 
-def _recedes(mdp: TabularMDP, stats: _DemoStats, vi_tol: float, alpha: np.ndarray,
-             iterates: Sequence[np.ndarray], nll: float) -> bool:
+def _recedes(mdp: TabularMDP, stats: _DemoStats, vi_tol: float, alpha: FloatArray,
+             iterates: Sequence[FloatArray], nll: float) -> bool:
     """
     Whether the NLL has no finite minimiser along the fit's drift (divergence).
 
@@ -892,6 +912,15 @@ def _recedes(mdp: TabularMDP, stats: _DemoStats, vi_tol: float, alpha: np.ndarra
             return False
         previous = value
     return True
+
+
+class _FitCache:
+    """State shared by one fit's objective evaluations (warm starts, counts)."""
+
+    def __init__(self) -> None:
+        self.V: Optional[FloatArray] = None
+        self.n_eval = 0
+        self.lu = _FactorCache()
 
 
 # ---------------------------------------------------------------------- #
@@ -928,7 +957,7 @@ class MaxEntIRL(BaseLearner):
 
     def __init__(self, hessian: str = "exact", *, l2: float = 1e-2, tol: float = 1e-8,
                  max_iter: int = 500, vi_tol: float = _DEFAULT_VI_TOL,
-                 n_sampled: Optional[int] = None, seed=0):
+                 n_sampled: Optional[int] = None, seed: int = 0) -> None:
         self.hessian = hessian
         self.l2 = l2
         self.tol = tol
@@ -942,7 +971,7 @@ class MaxEntIRL(BaseLearner):
                 f"max_iter={self.max_iter!r}, vi_tol={self.vi_tol!r}, "
                 f"n_sampled={self.n_sampled!r}, seed={self.seed!r})")
 
-    def _validate_params(self):
+    def _validate_params(self) -> Tuple[str, float, float, int, float, Optional[int]]:
         method = _check_method(self.hessian)
         l2 = self.l2
         if (isinstance(l2, bool) or not isinstance(l2, numbers.Real)
@@ -956,7 +985,8 @@ class MaxEntIRL(BaseLearner):
         n_sampled = _check_n_sampled(self.n_sampled)
         return method, float(l2), tol, int(self.max_iter), vi_tol, n_sampled
 
-    def fit(self, mdp: TabularMDP, demos, init=None) -> TaskFit:
+    def fit(self, mdp: TabularMDP, demos: Any, init: Optional[npt.ArrayLike] = None
+            ) -> TaskFit:
         """
         Fit alpha and the Hessian on one task.
 
@@ -984,23 +1014,23 @@ class MaxEntIRL(BaseLearner):
         """
         method, l2, tol, max_iter, vi_tol, n_sampled = self._validate_params()
         mdp = _check_mdp(mdp)
-        demos = validate_demos(mdp, demos)
+        checked = validate_demos(mdp, demos)
         x0 = np.zeros(mdp.n_features) if init is None else _check_vector(mdp, init, "init")
-        stats = _demo_stats(mdp, demos)
+        stats = _demo_stats(mdp, checked)
         F = mdp.features
-        cache = {"V": None, "n_eval": 0, "lu": _FactorCache()}
+        cache = _FitCache()
 
-        def objective(theta):
-            cache["n_eval"] += 1
+        def objective(theta: FloatArray) -> Tuple[float, FloatArray]:
+            cache.n_eval += 1
             if not np.all(np.isfinite(theta)):
                 raise FitError(f"L-BFGS produced a non-finite alpha: {theta!r}")
-            sol = _solve(mdp, F @ theta, vi_tol, cache["V"], cache["lu"])
+            sol = _solve(mdp, F @ theta, vi_tol, cache.V, cache.lu)
             if not np.all(np.isfinite(sol.V)):
                 return np.inf, np.zeros_like(theta)
             if not mdp.is_finite_horizon:
-                cache["V"] = sol.V
+                cache.V = sol.V
             value, grad, _ = _nll_and_grad(mdp, sol, stats)
-            return value + 0.5 * l2 * theta @ theta, grad + l2 * theta
+            return float(value + 0.5 * l2 * theta @ theta), grad + l2 * theta
 
         f0 = objective(x0)[0]
         gtol = tol * max(1.0, abs(f0))
@@ -1013,7 +1043,7 @@ class MaxEntIRL(BaseLearner):
         alpha = np.asarray(res.x, dtype=np.float64)
         if not np.all(np.isfinite(alpha)):
             raise FitError(f"MaxEnt IRL produced a non-finite alpha: {alpha!r}")
-        sol = _solve(mdp, F @ alpha, vi_tol, cache["V"])
+        sol = _solve(mdp, F @ alpha, vi_tol, cache.V)
         nll, grad_nll, D = _nll_and_grad(mdp, sol, stats)
         grad = grad_nll + l2 * alpha
         objective_value = nll + 0.5 * l2 * alpha @ alpha
@@ -1046,6 +1076,6 @@ class MaxEntIRL(BaseLearner):
             nll=nll, iterations=int(res.nit), converged=converged, diverged=diverged,
             message=message,
             grad_norm=grad_norm, hessian_method=method, objective=float(objective_value),
-            n_evaluations=cache["n_eval"])
+            n_evaluations=cache.n_eval)
         self.result_ = result
         return result
