@@ -300,7 +300,7 @@ def highway_task(task_id: str, rng, *, n_demos: int = 256, demo_len: int = 16,
     demos = soft_optimal_demos(mdp, theta, n_demos, demo_len, rng)
     meta = dict(domain="highway", occ=occ, length=length, lanes=lanes, speeds=speeds,
                 n_cars=int(occ.sum()), discount=DISCOUNT, **reward)
-    return Task(task_id, mdp, theta, demos, meta)
+    return Task(task_id, mdp, theta, tuple(demos), meta)
 
 
 def highway_tasks(n_tasks: int, n_demos: int = 256, demo_len: int = 16, seed: int = 0,

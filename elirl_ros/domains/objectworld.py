@@ -259,7 +259,7 @@ def objectworld_task(task_id: str, rng, *, size: int = 32, n_outer: int = 5,
     meta = dict(domain="objectworld", size=size, n_outer=n_outer, n_inner=n_inner,
                 outer=outer, inner=inner, weights=weights.copy(),
                 reward_delta=REWARD_DELTA, discount=DISCOUNT)
-    return Task(task_id, mdp, theta, demos, meta)
+    return Task(task_id, mdp, theta, tuple(demos), meta)
 
 
 def objectworld_tasks(n_tasks: int, size: int = 32, n_outer: int = 5, n_inner: int = 2,

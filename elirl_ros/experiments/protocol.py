@@ -38,7 +38,7 @@ import dataclasses
 import math
 import sys
 import time
-from typing import Callable, Optional
+from typing import Any, Callable, Dict, Optional
 
 import numpy as np
 
@@ -544,9 +544,9 @@ def mean_se(values, axis=None):
     if axis is None:
         values = values.reshape(-1)
         n = values.size
-        mean = float(values.mean()) if n else float("nan")
-        se = float(values.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
-        return mean, se
+        mean_all = float(values.mean()) if n else float("nan")
+        se_all = float(values.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+        return mean_all, se_all
     n = values.shape[axis]
     se = values.std(axis=axis, ddof=1) / math.sqrt(n) if n > 1 else np.zeros(
         np.delete(values.shape, axis))
@@ -603,7 +603,7 @@ def run_experiment(config: ExperimentConfig, progress: Callable[[str], None] = _
     raw = {"alpha": alpha, "theta_true": np.stack([t.theta_true for t in tasks]),
            "fit_seconds": np.array([f.fit_seconds for f in fits]),
            "fit_converged": np.array([f.converged for f in fits])}
-    evd = {inst: {} for inst in instances}
+    evd: Dict[str, Dict[str, Any]] = {inst: {} for inst in instances}
     for inst, evs in instances.items():
         vals = evaluate_tasks(evs, alpha[None], config.policies)
         for p in config.policies:
@@ -712,9 +712,10 @@ def _cross_validate(config, progress):
     maxent = evaluate_tasks(evaluators, np.stack([f.alpha for f in fits])[None],
                             ("soft",))["soft"][0]
     points = grid_points(cv["grid"])
-    out = {"n_tasks": int(cv["n_tasks"]), "seed": tune_seed,
-           "grid": {k: list(v) for k, v in cv["grid"].items()},
-           "maxent_tune_soft": float(maxent.mean()), "chosen": {}, "scores": {}}
+    out: Dict[str, Any] = {
+        "n_tasks": int(cv["n_tasks"]), "seed": tune_seed,
+        "grid": {k: list(v) for k, v in cv["grid"].items()},
+        "maxent_tune_soft": float(maxent.mean()), "chosen": {}, "scores": {}}
     for h in cv["hessians"]:
         hessians_for(tasks, fits, h, config.maxent_kwargs, seed=_child_seed(tune_seed, 5))
         best, scores, _ = select_by_validation(fits, evaluators, points, h, tune_seed)
@@ -748,18 +749,19 @@ def _run_mtmlirl(config, tasks, instances, raw, progress):
         if not np.array_equal(np.asarray(t.mdp.features), F0):
             raise ValueError("MTMLIRL needs tasks sharing one MDP (same features and "
                              f"transitions); task {t.task_id!r} differs")
-    thetas, seconds = [], []
+    theta_list, seconds = [], []
     for i in range(n_inits):
         model = MTMLIRL(seed=_child_seed(config.seed, 13, i), **kwargs)
         model.fit(mdp, [t.demos for t in tasks])
-        thetas.append(model.task_theta_)
+        theta_list.append(model.task_theta_)
         seconds.append(model.fit_time_)
         progress(f"MTMLIRL init {i + 1}/{n_inits}: {model.fit_time_:.1f} s, "
                  f"final log-lik {model.log_likelihood_[-1]:.1f}")
-    thetas = np.stack(thetas)                         # (I, T, d)
-    out = {"evd": {}, "n_inits": n_inits, "kwargs": kwargs,
-           "time": {"per_task": _stats(np.array(seconds) / len(tasks)),
-                    "total": _stats(np.array(seconds))}}
+    thetas = np.stack(theta_list)                     # (I, T, d)
+    out: Dict[str, Any] = {
+        "evd": {}, "n_inits": n_inits, "kwargs": kwargs,
+        "time": {"per_task": _stats(np.array(seconds) / len(tasks)),
+                 "total": _stats(np.array(seconds))}}
     for inst, evs in instances.items():
         vals = evaluate_tasks(evs, thetas, config.policies)
         out["evd"][inst] = {}

@@ -22,6 +22,7 @@ import json
 import os
 import platform
 import tempfile
+from typing import Any, Dict
 
 import numpy as np
 
@@ -291,8 +292,8 @@ def write_report(summary, raw, out_dir, command, notes="", overwrite=False):
     summary = dict(summary, command=command)
     written = _plots(summary, out_dir)
     write_json(os.path.join(out_dir, "summary.json"), summary)
-    np.savez_compressed(os.path.join(out_dir, "raw.npz"),
-                        **{k.replace("/", "__"): np.asarray(v) for k, v in raw.items()})
+    members: Dict[str, Any] = {k.replace("/", "__"): np.asarray(v) for k, v in raw.items()}
+    np.savez_compressed(os.path.join(out_dir, "raw.npz"), **members)
     with open(report_path, "w") as fh:
         fh.write(render_markdown(summary, command, notes))
     return written + [os.path.join(out_dir, n) for n in ("summary.json", "raw.npz", "report.md")]
