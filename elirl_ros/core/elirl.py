@@ -56,6 +56,23 @@ against the final ``L``; ``A``, ``b`` and ``L`` are untouched, and the codes
 that are in ``A`` and ``b`` are kept separately (``TaskRecord.s_basis``) so
 later revisits subtract exactly what was added.
 
+Encoding modes (``encoding``, beyond the paper; :mod:`elirl_ros.core.variants`):
+
+* ``"paper"`` (default): step 3 as above, on the task's ``(alpha, H)``;
+* ``"direct"``: the code minimises ``(2/n) NLL_t(L s) + mu ||s||_1`` on the
+  task's actual likelihood (:func:`~elirl_ros.core.variants.direct_encode`,
+  warm started from the paper's code), given as ``objective=`` to
+  :meth:`ELIRL.observe` / :meth:`ELIRL.encode` / :meth:`ELIRL.reencode_all`;
+  the basis update keeps the ``(alpha, H)`` form with that code;
+* ``"map"``: the encoder is the paper's, but :meth:`ELIRL.observe_task` fits
+  ``alpha`` as a MAP estimate with a prior at ``L s``
+  (:func:`~elirl_ros.core.variants.basis_informed_fit`, weight
+  ``prior_weight``, ``map_rounds`` alternations) before observing it.
+
+Tasks that get a one-hot code are the same in every mode (no basis to use).
+:meth:`ELIRL.observe` never calls a base learner; :meth:`ELIRL.observe_task`
+is the mode-aware convenience that does (fit, then observe).
+
 Persistence: :meth:`ELIRL.save` / :meth:`ELIRL.load` (atomic, no pickle,
 SHA-256 checked, see :mod:`elirl_ros.core.io`) round-trip everything,
 including the generator state, so a loaded learner behaves bit-identically to
@@ -73,8 +90,8 @@ import numpy as np
 import numpy.typing as npt
 import scipy.linalg
 
-from elirl_ros.core import lasso
-from elirl_ros.core.base import FloatArray, f64, project_psd
+from elirl_ros.core import lasso, variants
+from elirl_ros.core.base import FloatArray, TaskFit, f64, project_psd
 from elirl_ros.core.io import (PathArg, StateFileError, read_checked_npz,
                                write_checked_npz)
 
@@ -226,16 +243,26 @@ class ELIRL:
         Seed of the generator for ``L``'s initial draw and column re-draws.
     init_with_first_k : bool
         Give the first ``k`` distinct tasks the one-hot codes ``e_t``.
+    encoding : {"paper", "direct", "map"}, default "paper"
+        Encoding mode (module docstring).
+    prior_weight : float >= 0, default 1.0
+        ``"map"`` only: weight ``w`` of the prior ``(w/2) ||alpha - L s||^2``
+        (units of the summed NLL).
+    map_rounds : int >= 1, default 2
+        ``"map"`` only: alternations of ``s`` and ``alpha``.
 
     Raises
     ------
     ValueError
-        If ``k < 1``, ``mu < 0``, ``lam <= 0``, or a parameter has the wrong type.
+        If ``k < 1``, ``mu < 0``, ``lam <= 0``, an unknown ``encoding``, a
+        negative ``prior_weight``, ``map_rounds < 1``, or a parameter has the
+        wrong type.
 
     """
 
     def __init__(self, k: int, mu: float, lam: float, seed: int = 0,
-                 init_with_first_k: bool = True) -> None:
+                 init_with_first_k: bool = True, *, encoding: str = "paper",
+                 prior_weight: float = 1.0, map_rounds: int = 2) -> None:
         if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
             raise ValueError(f"k must be an integer >= 1; got k={k!r}")
         try:
@@ -252,6 +279,21 @@ class ELIRL:
         if not isinstance(init_with_first_k, (bool, np.bool_)):
             raise ValueError(
                 f"init_with_first_k must be a bool; got init_with_first_k={init_with_first_k!r}")
+        if encoding not in variants.ENCODINGS:
+            raise ValueError(
+                f"encoding must be one of {variants.ENCODINGS}; got encoding={encoding!r}")
+        try:
+            w = float(prior_weight)
+        except (TypeError, ValueError):
+            raise ValueError(f"prior_weight must be a real number; got {prior_weight!r}") from None
+        if not np.isfinite(w) or w < 0:
+            raise ValueError(f"prior_weight must be a finite number >= 0; got {prior_weight!r}")
+        if (isinstance(map_rounds, bool) or not isinstance(map_rounds, numbers.Integral)
+                or map_rounds < 1):
+            raise ValueError(f"map_rounds must be an integer >= 1; got map_rounds={map_rounds!r}")
+        self.encoding: str = str(encoding)
+        self.prior_weight: float = w
+        self.map_rounds: int = int(map_rounds)
         self.k: int = int(k)
         self.mu: float = mu_f
         self.lam: float = lam_f
@@ -269,8 +311,12 @@ class ELIRL:
         self._without: Optional[_Without] = None
 
     def __repr__(self) -> str:
+        mode = "" if self.encoding == "paper" else (
+            f", encoding={self.encoding!r}" + (
+                f", prior_weight={self.prior_weight!r}, map_rounds={self.map_rounds}"
+                if self.encoding == "map" else ""))
         return (f"ELIRL(k={self.k}, mu={self.mu!r}, lam={self.lam!r}, seed={self.seed}, "
-                f"init_with_first_k={self.init_with_first_k}; d={self._d}, "
+                f"init_with_first_k={self.init_with_first_k}{mode}; d={self._d}, "
                 f"n_tasks={self.n_tasks})")
 
     # ------------------------------------------------------------------ state
@@ -375,7 +421,29 @@ class ELIRL:
                 L[:, j] = rng.standard_normal(d)
         return L
 
-    def encode(self, alpha: npt.ArrayLike, hessian: npt.ArrayLike) -> FloatArray:
+    def _code(self, alpha: FloatArray, hessian: FloatArray, L: FloatArray,
+              objective: Optional[variants.EncodingObjective]) -> FloatArray:
+        """Step 3 in this learner's mode: the paper's code, refined directly if asked."""
+        s = lasso.encode(alpha, hessian, L, self.mu, check_psd=False)
+        if self.encoding == "direct":
+            if objective is None:
+                raise ValueError("encoding='direct' needs the task's objective "
+                                 "(objective=..., e.g. MaxEntIRL().encoding_objective(mdp, "
+                                 "demos)); got objective=None")
+            s = variants.direct_encode(objective, L, self.mu, s0=s).s
+        return s
+
+    def _one_hot_index(self, task_id: TaskId) -> Optional[int]:
+        """The arrival index whose one-hot code ``task_id`` would get now, or None."""
+        old = self._records.get(task_id)
+        index = old.index if old is not None else len(self._order)
+        in_init_phase = old is None or self.n_tasks <= self.k
+        if self.init_with_first_k and index < self.k and in_init_phase:
+            return index
+        return None
+
+    def encode(self, alpha: npt.ArrayLike, hessian: npt.ArrayLike,
+               objective: Optional[variants.EncodingObjective] = None) -> FloatArray:
         """
         Code of ``(alpha, hessian)`` against the current ``L``; no state change.
 
@@ -387,6 +455,8 @@ class ELIRL:
             Single-task optimum of the task (spec 2, step 1).
         hessian : ndarray of shape (d, d)
             Per-demonstration Hessian at ``alpha`` (symmetric PSD).
+        objective : EncodingObjective, optional
+            The task's ``(2/n) NLL`` (``encoding="direct"``, where it is required).
 
         Returns
         -------
@@ -401,10 +471,11 @@ class ELIRL:
         if self._L is None:
             raise ValueError("no task observed yet: the basis L is not initialised")
         alpha_a, H = self._check_pair(alpha, hessian)
-        return lasso.encode(alpha_a, H, self._L, self.mu, check_psd=False)
+        return self._code(alpha_a, H, self._L, objective)
 
     def observe(self, task_id: TaskId, alpha: npt.ArrayLike, hessian: npt.ArrayLike,
-                metadata: Optional[Mapping[str, MetaValue]] = None) -> FloatArray:
+                metadata: Optional[Mapping[str, MetaValue]] = None, *,
+                objective: Optional[variants.EncodingObjective] = None) -> FloatArray:
         """
         Add a task, or revisit one, and update ``L`` (spec 2 steps 2-6).
 
@@ -421,6 +492,9 @@ class ELIRL:
         metadata : dict or None
             Per-task data to store (str -> ndarray/str/int/float/bool);
             replaces the stored dict, None keeps it (empty for a new task).
+        objective : EncodingObjective, optional
+            The task's ``(2/n) NLL`` on ALL its demonstrations; required with
+            ``encoding="direct"`` unless the task gets a one-hot code.
 
         Returns
         -------
@@ -436,10 +510,11 @@ class ELIRL:
         """
         task_id = _check_task_id(task_id)
         alpha_a, H = self._check_pair(alpha, hessian)
-        return self._observe(task_id, alpha_a, H, _check_metadata(metadata))
+        return self._observe(task_id, alpha_a, H, _check_metadata(metadata), objective)
 
     def _observe(self, task_id: TaskId, alpha: FloatArray, hessian: FloatArray,
-                 meta: Optional[Mapping[str, MetaValue]]) -> FloatArray:
+                 meta: Optional[Mapping[str, MetaValue]],
+                 objective: Optional[variants.EncodingObjective]) -> FloatArray:
         """Implement :meth:`observe` on validated input."""
         d, k = alpha.shape[0], self.k
         rng = _copy_rng(self._rng)
@@ -475,12 +550,12 @@ class ELIRL:
                            dict(rng.bit_generator.state))   # arrays: fresh or frozen
         # ---- encode (step 3, or one-hot initialisation)
         index = old.index if old is not None else len(self._order)
-        in_init_phase = old is None or self.n_tasks <= k
-        if self.init_with_first_k and index < k and in_init_phase:
+        one_hot = self._one_hot_index(task_id)
+        if one_hot is not None:
             s = np.zeros(k)
-            s[index] = 1.0
+            s[one_hot] = 1.0
         else:
-            s = lasso.encode(alpha, hessian, L, self.mu, check_psd=False)
+            s = self._code(alpha, hessian, L, objective)
         # ---- accumulate and solve (steps 4-6)
         A_new, b_new = _add_contribution(A, b, (s, hessian, alpha))
         L_new = self._solve(A_new, b_new, T_base + 1, rng, d)
@@ -507,6 +582,56 @@ class ELIRL:
         self._update_count += 1
         return s_ro
 
+    def observe_task(self, task_id: TaskId, learner: Any, task: Any, demos: Any,
+                     metadata: Optional[Mapping[str, MetaValue]] = None, *,
+                     start: Optional[TaskFit] = None) -> Tuple[TaskFit, FloatArray]:
+        """
+        Fit a task with ``learner`` the way this learner's mode needs, then observe it.
+
+        ``"paper"``: ``learner.fit(task, demos)``, then :meth:`observe`.
+        ``"direct"``: the same fit, observed with
+        ``objective=learner.encoding_objective(task, demos)``.  ``"map"``: the
+        plain fit, then (unless the task gets a one-hot code)
+        :func:`~elirl_ros.core.variants.basis_informed_fit` against the current
+        ``L`` (for a revisit that ``L`` still holds the task's previous
+        contribution; the code itself is encoded against the basis without it,
+        as in :meth:`observe`).
+
+        Parameters
+        ----------
+        task_id : str or int
+            Task identifier.
+        learner : BaseLearner
+            E.g. :class:`elirl_ros.core.maxent.MaxEntIRL` (``"direct"`` needs its
+            ``encoding_objective``, ``"map"`` its ``fit(..., prior_mean=,
+            prior_weight=)``).
+        task, demos
+            What ``learner.fit`` takes (ALL the task's demonstrations).
+        metadata : dict or None
+            As in :meth:`observe`.
+        start : TaskFit, optional
+            The plain fit, if already computed.
+
+        Returns
+        -------
+        fit : TaskFit
+            The fit whose ``(alpha, hessian)`` was observed.
+        s : ndarray of shape (k,)
+            The task's code.
+
+        """
+        fit = start if start is not None else learner.fit(task, demos)
+        if self.encoding == "direct":
+            s = self.observe(task_id, fit.alpha, fit.hessian, metadata,
+                             objective=learner.encoding_objective(task, demos))
+            return fit, s
+        if (self.encoding == "map" and self._L is not None
+                and self._one_hot_index(_check_task_id(task_id)) is None):
+            fit, _ = variants.basis_informed_fit(
+                learner, task, demos, self._L, self.mu, prior_weight=self.prior_weight,
+                rounds=self.map_rounds, start=fit)
+        return fit, self.observe(task_id, fit.alpha, fit.hessian, metadata)
+
     def set_metadata(self, task_id: TaskId, metadata: Optional[Mapping[str, MetaValue]]
                      ) -> None:
         """Replace the metadata dict of a known task (KeyError if unknown)."""
@@ -515,21 +640,41 @@ class ELIRL:
         self._records[rec.task_id] = _replace(
             rec, metadata=meta if meta is not None else types.MappingProxyType({}))
 
-    def reencode_all(self) -> Dict[TaskId, FloatArray]:
+    def reencode_all(self, objectives: Optional[Mapping[TaskId, variants.EncodingObjective]]
+                     = None) -> Dict[TaskId, FloatArray]:
         """
         Re-run step 3 for every task against the final ``L`` ("ELIRL re-optimised").
 
         ``A``, ``b`` and ``L`` are untouched; ``code``/``theta`` change.
+
+        Parameters
+        ----------
+        objectives : mapping of task_id -> EncodingObjective, optional
+            ``encoding="direct"``: each task's objective (required for every
+            task); ignored in the other modes.
 
         Returns
         -------
         dict of task_id -> ndarray of shape (k,)
             The new codes.
 
+        Raises
+        ------
+        ValueError
+            With ``encoding="direct"`` and a task missing from ``objectives``.
+
         """
         if self._L is None:
             return {}
-        new = {tid: lasso.encode(rec.alpha, rec.hessian, self._L, self.mu, check_psd=False)
+        L = self._L
+        if self.encoding == "direct":
+            missing = [tid for tid in self._order if objectives is None or tid not in objectives]
+            if missing:
+                raise ValueError(
+                    "encoding='direct': reencode_all needs objectives for every task; "
+                    f"missing {missing[:10]}")
+        obj = objectives or {}
+        new = {tid: self._code(rec.alpha, rec.hessian, L, obj.get(tid))
                for tid, rec in self._records.items()}
         for tid, s in new.items():
             self._records[tid] = _replace(self._records[tid], s=_readonly(s))
@@ -591,7 +736,9 @@ class ELIRL:
             "format": FORMAT_NAME,
             "version": FORMAT_VERSION,
             "params": {"k": self.k, "mu": self.mu, "lam": self.lam, "seed": self.seed,
-                       "init_with_first_k": self.init_with_first_k},
+                       "init_with_first_k": self.init_with_first_k,
+                       "encoding": self.encoding, "prior_weight": self.prior_weight,
+                       "map_rounds": self.map_rounds},
             "d": self._d,
             "update_count": self._update_count,
             "rng_state": self._rng.bit_generator.state,
@@ -633,8 +780,11 @@ class ELIRL:
     def _from_state(cls, header: Dict[str, Any], arrays: Dict[str, npt.NDArray[Any]]
                     ) -> "ELIRL":
         p = header["params"]
+        # files from before the encoding modes have none of the three keys: "paper"
         obj = cls(k=p["k"], mu=p["mu"], lam=p["lam"], seed=p["seed"],
-                  init_with_first_k=p["init_with_first_k"])
+                  init_with_first_k=p["init_with_first_k"],
+                  encoding=p.get("encoding", "paper"),
+                  prior_weight=p.get("prior_weight", 1.0), map_rounds=p.get("map_rounds", 2))
         obj._rng.bit_generator.state = header["rng_state"]
         obj._update_count = int(header["update_count"])
         d = header["d"]

@@ -84,6 +84,7 @@ __all__ = [
     "hessian_at",
     "HESSIAN_METHODS",
     "MaxEntIRL",
+    "NLLObjective",
     "sampled_horizon",
 ]
 
@@ -914,6 +915,70 @@ def _recedes(mdp: TabularMDP, stats: _DemoStats, vi_tol: float, alpha: FloatArra
     return True
 
 
+class NLLObjective:
+    """
+    A task's MaxEnt NLL at ELIRL's scale, ``f(theta) = scale * NLL(theta)``.
+
+    The :class:`elirl_ros.core.variants.EncodingObjective` of direct encoding:
+    ``scale`` defaults to ``2 / n`` (n demonstrations), so that a quadratic
+    NLL gives ELIRL's encoder exactly (see :mod:`elirl_ros.core.variants`).
+    ``f(theta)`` returns ``(value, gradient)``; ``f.hessian(theta)`` the exact
+    Hessian ``scale * hess NLL(theta)`` (spec 3.3 ``exact``, not projected).
+    Every evaluation solves value iteration from scratch (``warm_start=False``,
+    the default), so ``f`` is a pure function of ``theta`` and direct
+    encoding is deterministic whatever was evaluated before; with
+    ``warm_start=True`` each solve starts from the previous one (faster,
+    results then depend on the evaluation history at rounding level).
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+        The task's MDP.
+    demos : sequence of (states, actions)
+        The task's demonstrations.
+    scale : float, optional
+        Default ``2 / n``.
+    vi_tol : float
+        Soft value-iteration tolerance.
+    warm_start : bool, default False
+        See above.
+
+    """
+
+    def __init__(self, mdp: TabularMDP, demos: Any, *, scale: Optional[float] = None,
+                 vi_tol: float = _DEFAULT_VI_TOL, warm_start: bool = False) -> None:
+        self.warm_start = bool(warm_start)
+        self.mdp = _check_mdp(mdp)
+        self._stats = _demo_stats(self.mdp, validate_demos(self.mdp, demos))
+        self.scale = 2.0 / self._stats.n_demos if scale is None else float(scale)
+        if not (math.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(f"scale must be a positive float; got scale={scale!r}")
+        self.vi_tol = _check_tol(vi_tol, "vi_tol")
+        self._V: Optional[FloatArray] = None
+        self._cache = _FactorCache()
+
+    def _solution(self, theta: npt.ArrayLike) -> _Solution:
+        th = _check_vector(self.mdp, theta)
+        if not self.warm_start:
+            return _solve(self.mdp, self.mdp.features @ th, self.vi_tol)
+        sol = _solve(self.mdp, self.mdp.features @ th, self.vi_tol, self._V, self._cache)
+        if not self.mdp.is_finite_horizon:
+            self._V = sol.V
+        return sol
+
+    def __call__(self, theta: FloatArray) -> Tuple[float, FloatArray]:
+        """Return ``(scale * NLL(theta), scale * grad NLL(theta))``."""
+        value, grad, _ = _nll_and_grad(self.mdp, self._solution(theta), self._stats)
+        return self.scale * value, self.scale * grad
+
+    def hessian(self, theta: FloatArray) -> FloatArray:
+        """Return ``scale * hess NLL(theta)``, ndarray of shape (d, d) (exact, symmetric)."""
+        sol = self._solution(theta)
+        rng = np.random.default_rng(0)          # unused by "exact"
+        per_demo = _hessian(self.mdp, sol, self._stats, "exact", None, None, rng)
+        return (self.scale * self._stats.n_demos) * per_demo
+
+
 class _FitCache:
     """State shared by one fit's objective evaluations (warm starts, counts)."""
 
@@ -985,10 +1050,15 @@ class MaxEntIRL(BaseLearner):
         n_sampled = _check_n_sampled(self.n_sampled)
         return method, float(l2), tol, int(self.max_iter), vi_tol, n_sampled
 
-    def fit(self, mdp: TabularMDP, demos: Any, init: Optional[npt.ArrayLike] = None
+    def encoding_objective(self, mdp: TabularMDP, demos: Any) -> NLLObjective:
+        """Return the task's :class:`NLLObjective` (``(2/n) NLL``) for direct encoding."""
+        return NLLObjective(mdp, demos, vi_tol=_check_tol(self.vi_tol, "vi_tol"))
+
+    def fit(self, mdp: TabularMDP, demos: Any, init: Optional[npt.ArrayLike] = None, *,
+            prior_mean: Optional[npt.ArrayLike] = None, prior_weight: float = 0.0
             ) -> TaskFit:
         """
-        Fit alpha and the Hessian on one task.
+        Fit alpha and the Hessian on one task (optionally a MAP fit).
 
         Parameters
         ----------
@@ -998,6 +1068,15 @@ class MaxEntIRL(BaseLearner):
             Validated with :func:`elirl_ros.core.mdp.validate_demos`.
         init : ndarray of shape (d,), optional
             Warm start (default zeros).
+        prior_mean : ndarray of shape (d,), optional
+            Centre ``m`` of a Gaussian prior: the fit minimises
+            ``NLL + (l2/2) ||alpha||^2 + (prior_weight/2) ||alpha - m||^2``
+            (the MAP base learner of :mod:`elirl_ros.core.variants`, with
+            ``m = L s``).  ``prior_weight`` is in units of the summed NLL.
+            ``TaskFit.hessian`` stays the NLL's; ``TaskFit.objective`` and
+            ``grad_norm`` include the prior.  With ``prior_weight = 0`` (or
+            no mean) the fit is the plain one, bit for bit.
+        prior_weight : float >= 0, default 0
 
         Returns
         -------
@@ -1019,6 +1098,21 @@ class MaxEntIRL(BaseLearner):
         stats = _demo_stats(mdp, checked)
         F = mdp.features
         cache = _FitCache()
+        w = float(prior_weight)
+        if not (math.isfinite(w) and w >= 0):
+            raise ValueError(f"prior_weight must be a finite float >= 0; got {prior_weight!r}")
+        if w > 0.0 and prior_mean is not None:
+            m = _check_vector(mdp, prior_mean, "prior_mean")
+
+            def penalty(theta: FloatArray) -> Tuple[float, FloatArray]:
+                r = theta - m
+                return (float(0.5 * l2 * theta @ theta + 0.5 * w * r @ r),
+                        l2 * theta + w * r)
+        else:
+            w = 0.0
+
+            def penalty(theta: FloatArray) -> Tuple[float, FloatArray]:
+                return float(0.5 * l2 * theta @ theta), l2 * theta
 
         def objective(theta: FloatArray) -> Tuple[float, FloatArray]:
             cache.n_eval += 1
@@ -1030,7 +1124,8 @@ class MaxEntIRL(BaseLearner):
             if not mdp.is_finite_horizon:
                 cache.V = sol.V
             value, grad, _ = _nll_and_grad(mdp, sol, stats)
-            return float(value + 0.5 * l2 * theta @ theta), grad + l2 * theta
+            pen_value, pen_grad = penalty(theta)
+            return float(value + pen_value), grad + pen_grad
 
         f0 = objective(x0)[0]
         gtol = tol * max(1.0, abs(f0))
@@ -1045,14 +1140,15 @@ class MaxEntIRL(BaseLearner):
             raise FitError(f"MaxEnt IRL produced a non-finite alpha: {alpha!r}")
         sol = _solve(mdp, F @ alpha, vi_tol, cache.V)
         nll, grad_nll, D = _nll_and_grad(mdp, sol, stats)
-        grad = grad_nll + l2 * alpha
-        objective_value = nll + 0.5 * l2 * alpha @ alpha
+        pen_value, pen_grad = penalty(alpha)
+        grad = grad_nll + pen_grad
+        objective_value = nll + pen_value
         grad_norm = float(np.max(np.abs(grad)))
         if not (np.isfinite(nll) and np.isfinite(grad_norm)):
             raise FitError(f"MaxEnt IRL NLL is not finite at alpha (nll={nll!r})")
         converged = bool(res.success) or grad_norm <= gtol
         message = str(res.message)
-        diverged = l2 == 0.0 and _recedes(mdp, stats, vi_tol, alpha, iterates, nll)
+        diverged = l2 == 0.0 and w == 0.0 and _recedes(mdp, stats, vi_tol, alpha, iterates, nll)
         if diverged:
             converged = False
             message = ("diverged: the NLL has no finite minimiser (it keeps decreasing "

@@ -1,0 +1,322 @@
+"""
+Beyond the paper: two ELIRL variants for tasks with one or two demonstrations.
+
+ELIRL encodes a task through the second-order expansion of its NLL around the
+single-task optimum ``alpha_t`` (spec 1-2).  With one or two demonstrations
+``alpha_t`` is poorly determined (the NLL is flat) and that expansion is a poor
+model away from it.  Both variants keep ELIRL's basis update (spec 2 steps
+4-6, the ``(alpha, H)`` form) and change only what goes into it:
+
+``direct`` encoding (:func:`direct_encode`)
+    The code minimises the task's ACTUAL likelihood with ``L`` fixed::
+
+        s_t = argmin_s  f_t(L s) + mu ||s||_1,     f_t = (2 / n_t) NLL_t   (k dims)
+
+    The factor ``2 / n`` puts ``f`` at the scale of ELIRL's encoder: for a
+    quadratic NLL, ``(1/n) NLL(theta) = c + 1/2 (theta - alpha)^T H (theta -
+    alpha)``, so ``f(L s) = 2c + (alpha - L s)^T H (alpha - L s)`` and the
+    minimiser is ELIRL's code exactly (same ``mu``).  Gradient ``L^T grad f(L s)``.
+    Solver: proximal Newton (Lee, Sun & Saunders, "Proximal Newton-type
+    methods for minimizing composite functions", SIAM J. Optim. 2014): the
+    model ``g^T p + 1/2 p^T B p`` with ``B = L^T [hess f(L s)]_+ L`` (the
+    objective's Hessian projected to PSD) is minimised with the exact lasso
+    solver of :mod:`elirl_ros.core.lasso`, then a backtracking line search on
+    ``f(L s) + mu ||s||_1`` with sufficient decrease; damping ``tau I`` is
+    added to ``B`` when a step fails.  Warm start: ELIRL's own code.  It stops
+    when the subgradient KKT conditions (:func:`direct_kkt_violation`) hold to
+    ``kkt_tol`` (default 1e-7 absolute, inside the required 1e-6; the
+    objective's own accuracy, set by value iteration, is ~1e-10).  The
+    sufficient-decrease test allows a rounding-level slack ``4 eps |F|`` so
+    that the final, KKT-improving Newton steps are not refused for changes in
+    ``F`` below its precision.
+
+``map`` base learner (:func:`basis_informed_fit`)
+    Once ``L`` exists, the task's ``alpha_t`` is a MAP estimate under a
+    Gaussian prior centred at the basis' reconstruction ``L s``::
+
+        alpha_t = argmin_a  NLL_t(a) + (l2 / 2) ||a||^2 + (w / 2) ||a - L s||^2
+
+    alternating ``s`` (ELIRL's encoder at the new ``(alpha, H)``) and ``alpha``
+    for ``rounds`` rounds, so the expansion point is no longer the flat
+    single-task optimum.  ``w`` (``prior_weight``) is in units of the summed
+    NLL, so the prior's pull does not grow with the number of demonstrations
+    (the data's does): ``w = 1`` is a unit-variance prior ``N(L s, I)`` on
+    ``alpha``.  ``H_t`` stays the NLL's (per demonstration, prior excluded,
+    spec 1): the prior's information is ``L``'s own, counting it in ``A``
+    would count it twice.  A maximum-a-posteriori estimate centred on a shared
+    model is the hierarchical-Bayes reading of multi-task IRL (Dimitrakakis &
+    Rothkopf, "Bayesian multitask inverse reinforcement learning", EWRL 2011;
+    Choi & Kim, "Nonparametric Bayesian inverse reinforcement learning for
+    multiple reward functions", NeurIPS 2012); here the shared model is ELIRL's
+    ``L s``.
+
+Both are deterministic functions of their inputs.  :class:`ELIRL`
+(``encoding="direct"`` / ``"map"``) uses them; the paper's encoder stays the
+default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+from typing import Any, Optional, Protocol, Tuple, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+
+from elirl_ros.core import lasso
+from elirl_ros.core.base import ConvergenceWarning, FloatArray, TaskFit, f64, project_psd
+
+__all__ = [
+    "ENCODINGS",
+    "EncodingObjective",
+    "DirectCode",
+    "direct_encode",
+    "direct_kkt_violation",
+    "PriorLearner",
+    "basis_informed_fit",
+]
+
+#: ELIRL's encoding modes: the paper's, direct encoding, the MAP base learner.
+ENCODINGS = ("paper", "direct", "map")
+
+
+@runtime_checkable
+class EncodingObjective(Protocol):
+    """
+    A task's smooth objective ``f(theta)`` at ELIRL's scale, ``(2 / n) NLL(theta)``.
+
+    ``f(theta)`` returns ``(value, gradient)`` (float, ndarray of shape (d,));
+    ``f.hessian(theta)`` returns its Hessian, ndarray of shape (d, d) (may be
+    indefinite: the solver projects it).
+    """
+
+    def __call__(self, theta: FloatArray) -> Tuple[float, FloatArray]:
+        ...
+
+    def hessian(self, theta: FloatArray) -> FloatArray:
+        ...
+
+
+@dataclasses.dataclass(frozen=True)
+class DirectCode:
+    """
+    Result of :func:`direct_encode`.
+
+    Attributes
+    ----------
+    s : ndarray of shape (k,)
+        The code.
+    objective : float
+        ``f(L s) + mu ||s||_1``.
+    kkt : float
+        Subgradient KKT violation at ``s`` (:func:`direct_kkt_violation`).
+    iterations : int
+        Proximal Newton steps taken.
+    n_evaluations : int
+        Objective evaluations (line search included).
+    converged : bool
+        ``kkt <= kkt_tol``.
+
+    """
+
+    s: FloatArray
+    objective: float
+    kkt: float
+    iterations: int
+    n_evaluations: int
+    converged: bool
+
+
+def direct_kkt_violation(s: npt.ArrayLike, grad_s: npt.ArrayLike, mu: float) -> float:
+    """
+    Largest subgradient KKT violation of ``min_s f(L s) + mu ||s||_1``.
+
+    Parameters
+    ----------
+    s : ndarray of shape (k,)
+        Candidate code.
+    grad_s : ndarray of shape (k,)
+        ``L^T grad f(L s)``.
+    mu : float >= 0
+        L1 weight.
+
+    Returns
+    -------
+    float
+        ``max_j |g_j + mu sign(s_j)|`` over ``s_j != 0`` and
+        ``max(0, |g_j| - mu)`` over ``s_j == 0`` (0 at a minimiser of a convex
+        ``f``; a stationary point otherwise).
+
+    """
+    s_a = f64(s)
+    g = f64(grad_s)
+    viol = np.where(s_a != 0, np.abs(g + mu * np.sign(s_a)), np.maximum(np.abs(g) - mu, 0.0))
+    return float(np.max(viol)) if viol.size else 0.0
+
+
+def direct_encode(objective: EncodingObjective, L: npt.ArrayLike, mu: float, *,
+                  s0: Optional[npt.ArrayLike] = None, kkt_tol: float = 1e-7,
+                  max_iter: int = 100) -> DirectCode:
+    """
+    Direct encoding: ``s = argmin_s f(L s) + mu ||s||_1`` by proximal Newton.
+
+    See the module docstring for the method.
+
+    Parameters
+    ----------
+    objective : EncodingObjective
+        ``f`` and its Hessian, at ELIRL's scale (``(2/n) NLL``).
+    L : ndarray of shape (d, k)
+        The basis (fixed).
+    mu : float >= 0
+        L1 weight (the same ``mu`` as ELIRL's encoder).
+    s0 : ndarray of shape (k,), optional
+        Start (default zeros; ELIRL passes its own code).
+    kkt_tol : float, default 1e-7
+        Absolute subgradient KKT tolerance.
+    max_iter : int, default 100
+        Proximal Newton step cap; a ConvergenceWarning when it is hit.
+
+    Returns
+    -------
+    DirectCode
+
+    Raises
+    ------
+    ValueError
+        On a bad ``L``, ``mu``, ``s0``, tolerance or a non-finite objective
+        at the start.
+
+    """
+    L_a = f64(L)
+    if L_a.ndim != 2 or L_a.shape[1] < 1 or not np.all(np.isfinite(L_a)):
+        raise ValueError(f"L must be a finite (d, k) array with k >= 1; got shape {L_a.shape}")
+    if not (math.isfinite(float(mu)) and float(mu) >= 0):
+        raise ValueError(f"mu must be a finite number >= 0; got mu={mu!r}")
+    if not (math.isfinite(float(kkt_tol)) and float(kkt_tol) > 0):
+        raise ValueError(f"kkt_tol must be a positive float; got kkt_tol={kkt_tol!r}")
+    if int(max_iter) < 0:
+        raise ValueError(f"max_iter must be >= 0; got max_iter={max_iter!r}")
+    mu = float(mu)
+    k = L_a.shape[1]
+    s = np.zeros(k) if s0 is None else np.array(s0, dtype=np.float64)
+    if s.shape != (k,) or not np.all(np.isfinite(s)):
+        raise ValueError(f"s0 must be a finite array of shape ({k},); got shape {s.shape}")
+
+    n_eval = 0
+
+    def evaluate(code: FloatArray) -> Tuple[float, FloatArray]:
+        nonlocal n_eval
+        n_eval += 1
+        value, grad = objective(L_a @ code)
+        return float(value) + mu * float(np.sum(np.abs(code))), L_a.T @ f64(grad)
+
+    F, g = evaluate(s)
+    if not (math.isfinite(F) and np.all(np.isfinite(g))):
+        raise ValueError(f"the objective is not finite at the start s0={s!r}")
+    kkt = direct_kkt_violation(s, g, mu)
+    it = 0
+    tau = 0.0
+    while kkt > kkt_tol and it < int(max_iter):
+        it += 1
+        B = L_a.T @ project_psd(objective.hessian(L_a @ s)) @ L_a
+        B = 0.5 * (B + B.T)
+        scale = max(float(np.max(np.abs(np.diag(B)))), 1e-300)
+        accepted = False
+        for _ in range(8):                        # damping escalations
+            Bd = B + (tau * scale) * np.eye(k)
+            s_hat = lasso.solve_quadratic_lasso(0.5 * Bd, 0.5 * (Bd @ s - g), mu,
+                                                on_violation="ignore")
+            p = s_hat - s
+            delta = float(g @ p) + mu * (float(np.sum(np.abs(s_hat))) - float(np.sum(np.abs(s))))
+            if not delta < 0.0:
+                break                                 # no descent left in the model
+            t = 1.0
+            for _ in range(30):
+                s_new = s + t * p
+                F_new, g_new = evaluate(s_new)
+                slack = 4.0 * np.finfo(float).eps * abs(F)
+                if math.isfinite(F_new) and F_new <= F + 1e-4 * t * delta + slack:
+                    accepted = True
+                    break
+                t *= 0.5
+            if accepted:
+                break
+            tau = max(10.0 * tau, 1e-6)
+        if not accepted:
+            break
+        s, F, g = s_new, F_new, g_new
+        kkt = direct_kkt_violation(s, g, mu)
+        tau = 0.1 * tau if tau > 1e-6 else 0.0
+    converged = kkt <= kkt_tol
+    if not converged:
+        warnings.warn(
+            f"direct encoding stopped after {it} proximal Newton steps with KKT violation "
+            f"{kkt:.3g} > {kkt_tol:g} (k={k}, mu={mu:g})", ConvergenceWarning, stacklevel=2)
+    return DirectCode(s=s, objective=F, kkt=kkt, iterations=it, n_evaluations=n_eval,
+                      converged=converged)
+
+
+@runtime_checkable
+class PriorLearner(Protocol):
+    """A base learner whose ``fit`` accepts a Gaussian prior (``prior_mean``, ``prior_weight``)."""
+
+    def fit(self, task: Any, demos: Any, init: Optional[npt.ArrayLike] = None, *,
+            prior_mean: Optional[npt.ArrayLike] = None,
+            prior_weight: float = 0.0) -> TaskFit:
+        ...
+
+
+def basis_informed_fit(learner: PriorLearner, task: Any, demos: Any, L: npt.ArrayLike,
+                       mu: float, *, prior_weight: float, rounds: int = 2,
+                       start: Optional[TaskFit] = None) -> Tuple[TaskFit, FloatArray]:
+    """
+    MAP base learner with a prior centred at ``L s``, alternating ``s`` and ``alpha``.
+
+    Parameters
+    ----------
+    learner : PriorLearner
+        E.g. :class:`elirl_ros.core.maxent.MaxEntIRL`.
+    task, demos
+        What ``learner.fit`` takes.
+    L : ndarray of shape (d, k)
+        The current basis.
+    mu : float >= 0
+        ELIRL's L1 weight (the encoder of each round).
+    prior_weight : float >= 0
+        ``w`` of the module docstring; 0 returns the plain fit.
+    rounds : int >= 1
+        Alternations: encode ``s`` at the current ``(alpha, H)``, refit alpha
+        with the prior at ``L s`` (warm started), ``rounds`` times.
+    start : TaskFit, optional
+        The plain fit, if already computed (else ``learner.fit(task, demos)``).
+
+    Returns
+    -------
+    fit : TaskFit
+        The last MAP fit (its ``hessian`` is the NLL's, per demonstration).
+    s : ndarray of shape (k,)
+        ELIRL's code of that fit against ``L``.
+
+    Raises
+    ------
+    ValueError
+        On a negative ``prior_weight`` or ``rounds < 1``.
+
+    """
+    w = float(prior_weight)
+    if not (math.isfinite(w) and w >= 0):
+        raise ValueError(f"prior_weight must be a finite number >= 0; got {prior_weight!r}")
+    if int(rounds) < 1:
+        raise ValueError(f"rounds must be an integer >= 1; got rounds={rounds!r}")
+    L_a = f64(L)
+    fit = start if start is not None else learner.fit(task, demos)
+    s = lasso.encode(fit.alpha, fit.hessian, L_a, mu, check_psd=False)
+    if w == 0.0:
+        return fit, s
+    for _ in range(int(rounds)):
+        fit = learner.fit(task, demos, init=fit.alpha, prior_mean=L_a @ s, prior_weight=w)
+        s = lasso.encode(fit.alpha, fit.hessian, L_a, mu, check_psd=False)
+    return fit, s
