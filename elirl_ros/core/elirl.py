@@ -434,7 +434,7 @@ class ELIRL:
         return s
 
     def _one_hot_index(self, task_id: TaskId) -> Optional[int]:
-        """The arrival index whose one-hot code ``task_id`` would get now, or None."""
+        """Return the arrival index whose one-hot code ``task_id`` would get now, or None."""
         old = self._records.get(task_id)
         index = old.index if old is not None else len(self._order)
         in_init_phase = old is None or self.n_tasks <= self.k

@@ -142,13 +142,13 @@ def _check_tol(tol: object, name: str) -> float:
 
 
 def _gamma(mdp: TabularMDP) -> float:
-    """The discount of a discounted MDP (callers checked ``not is_finite_horizon``)."""
+    """Return the discount of a discounted MDP (callers checked it is one)."""
     assert mdp.discount is not None
     return mdp.discount
 
 
 def _horizon(mdp: TabularMDP) -> int:
-    """The horizon of a finite-horizon MDP (callers checked ``is_finite_horizon``)."""
+    """Return the horizon of a finite-horizon MDP (callers checked it is one)."""
     assert mdp.horizon is not None
     return mdp.horizon
 
