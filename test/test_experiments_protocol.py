@@ -214,3 +214,29 @@ def test_regime_study_tiny(tmp_path):
     assert (tmp_path / "reg" / "evd_ratio.png").exists()
     with pytest.raises(FileExistsError, match="refusing to overwrite"):
         regimes.main(out_dir=str(tmp_path / "reg"), regimes=(regime,), grid=grid)
+
+
+@pytest.mark.parametrize("encoding", ["direct", "map"])
+def test_run_ordering_with_an_encoding_mode(tiny_tasks, tiny_fits, encoding):
+    """The non-paper modes run over an ordering, deterministically, and differ from the paper."""
+    variant = Variant("v", k=2, mu=0.05, lam=0.1, hessian="covariance", encoding=encoding,
+                      prior_weight=2.0)
+    order = np.array([3, 0, 4, 1, 2])
+    kw = dict(tasks=tiny_tasks, l2=1e-2, maxent_kwargs={"tol": 1e-6})
+    run = run_ordering(tiny_fits, order, variant, [3, 5], seed=1, **kw)
+    again = run_ordering(tiny_fits, order, variant, [3, 5], seed=1, **kw)
+    for key in run:
+        if not key.endswith("_seconds"):
+            np.testing.assert_array_equal(run[key], again[key])
+    paper = run_ordering(tiny_fits, order, Variant("p", k=2, mu=0.05, lam=0.1,
+                                                   hessian="covariance"), [3, 5], seed=1)
+    assert run["theta_reopt"].shape == paper["theta_reopt"].shape == (2, 5, 13)
+    assert not np.allclose(run["theta_reopt"][1], paper["theta_reopt"][1])
+    assert np.all(np.isfinite(run["theta_reopt"])) and np.all(run["trained"][1])
+    with pytest.raises(ValueError, match="needs the tasks"):
+        run_ordering(tiny_fits, order, variant, [5], seed=1)
+    assert Variant("p", k=2, mu=0.1, lam=0.1).to_dict().keys() == {
+        "name", "k", "mu", "lam", "hessian"}
+    assert variant.to_dict()["encoding"] == encoding
+    with pytest.raises(ValueError, match="encoding must be one of"):
+        Variant("x", k=2, mu=0.1, lam=0.1, encoding="taylor")

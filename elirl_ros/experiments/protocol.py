@@ -42,8 +42,10 @@ from typing import Any, Callable, Dict, Optional
 
 import numpy as np
 
+from elirl_ros.core.base import TaskFit
 from elirl_ros.core.elirl import ELIRL
 from elirl_ros.core.maxent import MaxEntIRL, hessian_at
+from elirl_ros.core.variants import ENCODINGS, basis_informed_fit
 from elirl_ros.experiments.evaluation import TaskEvaluator
 
 __all__ = [
@@ -82,6 +84,13 @@ class Variant:
         Ridge weight of L (spec 1).
     hessian : {"exact", "covariance", "sampled", "identity"}
         Hessian method of spec 3.3 used for H_t (scale: per demonstration).
+    encoding : {"paper", "direct", "map"}, default "paper"
+        ELIRL's encoding mode (:mod:`elirl_ros.core.variants`); the two
+        non-paper modes need the tasks in :func:`run_ordering`.
+    prior_weight : float, default 1.0
+        ``"map"``: weight of the prior at ``L s`` (units of the summed NLL).
+    map_rounds : int, default 2
+        ``"map"``: alternations of ``s`` and ``alpha``.
 
     """
 
@@ -90,6 +99,9 @@ class Variant:
     mu: float
     lam: float
     hessian: str = "exact"
+    encoding: str = "paper"
+    prior_weight: float = 1.0
+    map_rounds: int = 2
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -102,9 +114,16 @@ class Variant:
             raise ValueError(f"lam must be finite and > 0; got lam={self.lam!r}")
         if self.hessian not in HESSIANS:
             raise ValueError(f"hessian must be one of {HESSIANS}; got hessian={self.hessian!r}")
+        if self.encoding not in ENCODINGS:
+            raise ValueError(
+                f"encoding must be one of {ENCODINGS}; got encoding={self.encoding!r}")
 
     def to_dict(self):
-        return dataclasses.asdict(self)
+        out = dataclasses.asdict(self)
+        if self.encoding == "paper":      # reports written before the modes stay identical
+            for key in ("encoding", "prior_weight", "map_rounds"):
+                del out[key]
+        return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -373,7 +392,8 @@ def hessians_for(tasks, fits, method, maxent_kwargs=None, seed=0):
         fit.hessian_seconds[method] = time.perf_counter() - t0
 
 
-def run_ordering(fits, order, variant, checkpoints, seed):
+def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
+                 maxent_kwargs=None):
     """
     One pass of ELIRL over an ordering, with snapshots at checkpoints.
 
@@ -389,6 +409,14 @@ def run_ordering(fits, order, variant, checkpoints, seed):
         Numbers of trained tasks at which to snapshot (non-decreasing, <= T).
     seed : int
         ELIRL seed (L initialisation, column re-initialisations).
+    tasks : list of Task, optional
+        Required by the ``"direct"`` and ``"map"`` encodings (their
+        likelihoods / refits), with the ``l2`` and ``maxent_kwargs`` of
+        the fits.
+    l2 : float
+        MaxEnt's L2 prior weight (``"map"`` refits).
+    maxent_kwargs : dict, optional
+        Further ``MaxEntIRL`` arguments (``"direct"``, ``"map"``).
 
     Returns
     -------
@@ -408,6 +436,9 @@ def run_ordering(fits, order, variant, checkpoints, seed):
             whether the re-optimised code is all zero (theta = 0).
 
     """
+    if variant.encoding != "paper":
+        return _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2,
+                                     maxent_kwargs)
     T = len(fits)
     d = fits[0].alpha.shape[0]
     H = [f.hessians[variant.hessian] for f in fits]
@@ -442,6 +473,83 @@ def run_ordering(fits, order, variant, checkpoints, seed):
             trained[c] = is_trained
             c += 1
             while c < C and checkpoints[c] == checkpoints[c - 1]:   # e.g. 10 % and 30 % of 3
+                for arr in (theta_elirl, theta_reopt, trained, zero_code):
+                    arr[c] = arr[c - 1]
+                c += 1
+    if c != C:
+        raise ValueError(
+            f"checkpoints must be non-decreasing and <= {T}; got {list(checkpoints)}")
+    return dict(theta_elirl=theta_elirl, theta_reopt=theta_reopt, trained=trained,
+                theta_learned=theta_learned, observe_seconds=observe_seconds,
+                encode_seconds=encode_seconds, zero_code=zero_code)
+
+
+def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, maxent_kwargs):
+    """:func:`run_ordering` for the ``"direct"`` and ``"map"`` encodings (same outputs).
+
+    Differences: a task's observe goes through :meth:`ELIRL.observe_task`
+    from its plain fit (so ``observe_seconds`` includes the direct encoding or
+    the MAP refits); at a checkpoint, a trained task is re-encoded from the
+    ``(alpha, H)`` ELIRL stores for it (the MAP fit in ``"map"``), an
+    untrained one from its plain fit (``"direct"``: with its likelihood;
+    ``"map"``: after a MAP fit against the checkpoint's L).
+    """
+    if tasks is None or len(tasks) != len(fits):
+        raise ValueError(f"encoding={variant.encoding!r} needs the tasks (one per fit); got "
+                         f"{None if tasks is None else len(tasks)} for {len(fits)} fits")
+    T = len(fits)
+    d = fits[0].alpha.shape[0]
+    kwargs = dict(maxent_kwargs or {})
+    kwargs.pop("hessian", None)
+    learner = MaxEntIRL(hessian=variant.hessian, l2=l2, seed=_child_seed(seed, 23), **kwargs)
+    model = ELIRL(variant.k, variant.mu, variant.lam, seed=seed, encoding=variant.encoding,
+                  prior_weight=variant.prior_weight, map_rounds=variant.map_rounds)
+    starts = [TaskFit(alpha=f.alpha, hessian=f.hessians[variant.hessian], n_demos=f.n_demos,
+                      nll=float("nan"), iterations=f.iterations, converged=f.converged)
+              for f in fits]
+    C = len(checkpoints)
+    theta_elirl = np.zeros((C, T, d))
+    theta_reopt = np.zeros((C, T, d))
+    trained = np.zeros((C, T), dtype=bool)
+    zero_code = np.zeros((C, T), dtype=bool)
+    theta_learned = np.full((T, d), np.nan)
+    observe_seconds = np.full(T, np.nan)
+    encode_seconds = np.full(T, np.nan)
+    ids = [f"task-{t}" for t in range(T)]
+
+    def code(u, is_trained, L):
+        task, start = tasks[u], starts[u]
+        if variant.encoding == "direct":
+            return model.encode(start.alpha, start.hessian,
+                                objective=learner.encoding_objective(task.mdp, task.demos))
+        if is_trained:
+            rec = model.task(ids[u])
+            return model.encode(rec.alpha, rec.hessian)
+        return basis_informed_fit(learner, task.mdp, task.demos, L, variant.mu,
+                                  prior_weight=variant.prior_weight,
+                                  rounds=variant.map_rounds, start=start)[1]
+
+    c = 0
+    for i, t in enumerate(order):
+        t0 = time.perf_counter()
+        model.observe_task(ids[t], learner, tasks[t].mdp, tasks[t].demos, start=starts[t])
+        observe_seconds[t] = time.perf_counter() - t0
+        theta_learned[t] = model.theta(ids[t])
+        if c < C and i + 1 == checkpoints[c]:
+            L = np.array(model.L)
+            is_trained = np.zeros(T, dtype=bool)
+            is_trained[order[:i + 1]] = True
+            for u in range(T):
+                t1 = time.perf_counter()
+                s = np.asarray(code(u, is_trained[u], L))
+                if c == C - 1:
+                    encode_seconds[u] = time.perf_counter() - t1
+                theta_reopt[c, u] = L @ s
+                zero_code[c, u] = not np.any(s)
+                theta_elirl[c, u] = model.theta(ids[u]) if is_trained[u] else L @ s
+            trained[c] = is_trained
+            c += 1
+            while c < C and checkpoints[c] == checkpoints[c - 1]:
                 for arr in (theta_elirl, theta_reopt, trained, zero_code):
                     arr[c] = arr[c - 1]
                 c += 1
@@ -629,7 +737,8 @@ def run_experiment(config: ExperimentConfig, progress: Callable[[str], None] = _
         runs = []
         for o, order in enumerate(orders):
             runs.append(run_ordering(fits, order, variant, checkpoints,
-                                     seed=_child_seed(config.seed, 2, o)))
+                                     seed=_child_seed(config.seed, 2, o), tasks=tasks,
+                                     l2=config.l2, maxent_kwargs=config.maxent_kwargs))
             progress(f"variant {variant.name}: ordering {o + 1}/{len(orders)} trained")
         stack = {key: np.stack([r[key] for r in runs]) for key in runs[0]}
         vs = {"variant": variant.to_dict(), "evd": {}, "time": {}, "reverse_transfer": {},
