@@ -24,8 +24,9 @@ model away from it.  Both variants keep ELIRL's basis update (spec 2 steps
     ``f(L s) + mu ||s||_1`` with sufficient decrease; damping ``tau I`` is
     added to ``B`` when a step fails.  Warm start: ELIRL's own code.  It stops
     when the subgradient KKT conditions (:func:`direct_kkt_violation`) hold to
-    ``kkt_tol`` (default 1e-7 absolute, inside the required 1e-6; the
-    objective's own accuracy, set by value iteration, is ~1e-10).  The
+    ``kkt_tol`` (default 1e-7, relative to the gradient's size at the start,
+    inside the required 1e-6; the objective's own accuracy, set by value
+    iteration, is ~1e-10 relative).  The
     sufficient-decrease test allows a rounding-level slack ``4 eps |F|`` so
     that the final, KKT-improving Newton steps are not refused for changes in
     ``F`` below its precision.
@@ -117,7 +118,7 @@ class DirectCode:
     n_evaluations : int
         Objective evaluations (line search included).
     converged : bool
-        ``kkt <= kkt_tol``.
+        ``kkt`` within the tolerance (see :func:`direct_encode`).
 
     """
 
@@ -175,7 +176,8 @@ def direct_encode(objective: EncodingObjective, L: npt.ArrayLike, mu: float, *,
     s0 : ndarray of shape (k,), optional
         Start (default zeros; ELIRL passes its own code).
     kkt_tol : float, default 1e-7
-        Absolute subgradient KKT tolerance.
+        Subgradient KKT tolerance, relative to ``max(1, mu, max|g(s0)|)`` with
+        ``g(s0) = L^T grad f(L s0)`` at the start.
     max_iter : int, default 100
         Proximal Newton step cap; a ConvergenceWarning when it is hit.
 
@@ -217,9 +219,10 @@ def direct_encode(objective: EncodingObjective, L: npt.ArrayLike, mu: float, *,
     if not (math.isfinite(F) and np.all(np.isfinite(g))):
         raise ValueError(f"the objective is not finite at the start s0={s!r}")
     kkt = direct_kkt_violation(s, g, mu)
+    tol = float(kkt_tol) * max(1.0, mu, float(np.max(np.abs(g))))
     it = 0
     tau = 0.0
-    while kkt > kkt_tol and it < int(max_iter):
+    while kkt > tol and it < int(max_iter):
         it += 1
         B = L_a.T @ project_psd(objective.hessian(L_a @ s)) @ L_a
         B = 0.5 * (B + B.T)
@@ -250,11 +253,11 @@ def direct_encode(objective: EncodingObjective, L: npt.ArrayLike, mu: float, *,
         s, F, g = s_new, F_new, g_new
         kkt = direct_kkt_violation(s, g, mu)
         tau = 0.1 * tau if tau > 1e-6 else 0.0
-    converged = kkt <= kkt_tol
+    converged = kkt <= tol
     if not converged:
         warnings.warn(
             f"direct encoding stopped after {it} proximal Newton steps with KKT violation "
-            f"{kkt:.3g} > {kkt_tol:g} (k={k}, mu={mu:g})", ConvergenceWarning, stacklevel=2)
+            f"{kkt:.3g} > {tol:.3g} (k={k}, mu={mu:g})", ConvergenceWarning, stacklevel=2)
     return DirectCode(s=s, objective=F, kkt=kkt, iterations=it, n_evaluations=n_eval,
                       converged=converged)
 

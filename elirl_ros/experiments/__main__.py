@@ -8,7 +8,7 @@ import os
 import shlex
 import sys
 
-NAMES = ("objectworld", "highway", "objectworld_small", "regimes")
+NAMES = ("objectworld", "highway", "objectworld_small", "regimes", "variants")
 
 
 def _parser():
@@ -29,6 +29,8 @@ def _parser():
     p.add_argument("--notes", default=None, help="Markdown file appended as the report's notes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--regime", action="append", default=None,
+                   help="variants study only: run just this regime (repeatable), e.g. 8x8-d2")
     return p
 
 
@@ -43,6 +45,23 @@ def main(argv=None):
     if args.notes:
         with open(args.notes) as fh:
             notes = fh.read()
+    if args.name == "variants":
+        from elirl_ros.experiments import variants_study
+        out = args.out or os.path.join("results", "variants_quick" if args.quick else "variants")
+        chosen = None
+        if args.regime:
+            known = {r.name: r for r in variants_study.STUDY_REGIMES}
+            unknown = sorted(set(args.regime) - set(known))
+            if unknown:
+                print(f"error: unknown regime(s) {unknown}; known: {sorted(known)}",
+                      file=sys.stderr)
+                return 2
+            chosen = [known[name] for name in args.regime]
+        variants_study.main(quick=args.quick, out_dir=out, command=command, progress=progress,
+                            seed=args.seed, notes=notes, overwrite=args.overwrite,
+                            regimes=chosen)
+        print(os.path.join(out, "report.md"))
+        return 0
     if args.name == "regimes":
         from elirl_ros.experiments import regimes
         out = args.out or os.path.join("results", "regimes_quick" if args.quick else "regimes")

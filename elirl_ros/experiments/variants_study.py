@@ -1,0 +1,328 @@
+"""
+ELIRL with one, two or four demonstrations per task: the encoding variants (issue 14).
+
+Compares, on Objectworld (spec 6.1 generator, a new layout per task):
+
+* ``maxent``: single-task MaxEnt IRL (``theta_t = alpha_t``);
+* ``paper``: ELIRL as in the paper (Taylor expansion around ``alpha_t``);
+* ``direct``: ELIRL with direct encoding of the task's likelihood;
+* ``map``: ELIRL with the basis-informed MAP base learner;
+
+(:mod:`elirl_ros.core.variants`), all three ELIRL modes with the ``covariance``
+Hessian (spec 3.3; settled by the regime study) for the basis update, all tasks
+training L, rewards re-optimised (``reencode_all``) at the end.
+
+Hyper-parameters come from a separate *tuning* task set only (seed
+``tune_seed``), one ordering: ``paper`` over the grid ``k x mu x lam``;
+``direct`` over ``mu`` with ``(k, lam)`` fixed at the paper mode's choice;
+``map`` over ``mu x prior_weight`` with the same ``(k, lam)``.  The lowest
+mean soft EVD on the tuning tasks wins.  The chosen settings are then run on
+``len(eval_seeds)`` disjoint *evaluation* task sets (``n_orderings``
+orderings each) and reported as mean ± standard error over tasks (each task
+averaged over its orderings; tasks pooled over the evaluation seeds): soft and
+greedy EVD on the training layout and on a freshly sampled layout with the
+same reward (``transfer``), the per-task ELIRL cost (observe, which includes
+the direct encoding or the MAP refits) beside MaxEnt's fit time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from typing import Any, Callable, Dict, List, Optional, Sequence
+
+import numpy as np
+
+from elirl_ros.experiments.evaluation import TaskEvaluator
+from elirl_ros.experiments.protocol import (Variant, _child_seed, _silent, evaluate_tasks,
+                                            fit_tasks, hessians_for, mean_se, run_ordering)
+from elirl_ros.experiments.report import write_json
+
+__all__ = ["StudyRegime", "STUDY_REGIMES", "QUICK_STUDY_REGIMES", "STUDY_GRID",
+           "study_regime", "render", "main", "METHODS"]
+
+MAXENT = {"tol": 1e-5, "max_iter": 500}
+INTRO = ("Objectworld (spec 6.1 generator, a new layout per task, γ = 0.9). Methods: "
+         "single-task MaxEnt IRL (`maxent`, θ = α); ELIRL as in the paper (`paper`, Taylor "
+         "expansion of the NLL around α); ELIRL with direct encoding of the task's likelihood "
+         "(`direct`); ELIRL with the basis-informed MAP base learner (`map`). All ELIRL modes "
+         "use the `covariance` Hessian (per demonstration) for the basis update, every task "
+         "trains L, and rewards are re-optimised against the final L. Hyper-parameters are "
+         "chosen on a separate tuning task set only (one ordering): `paper` over k × μ × λ; "
+         "`direct` over μ and `map` over μ × w with the paper mode's (k, λ). Numbers are mean ± "
+         "standard error over the evaluation tasks (each averaged over its orderings, tasks "
+         "pooled over the evaluation seeds).")
+L2 = 1e-2
+HESSIAN = "covariance"
+METHODS = ("maxent", "paper", "direct", "map")
+STUDY_GRID = dict(k=(5, 10), mu=(1e-2, 1e-1, 1.0), lam=(1e-2, 1e-1),
+                  prior_weight=(0.3, 3.0))
+QUICK_GRID = dict(k=(5,), mu=(1e-1, 1.0), lam=(1e-1,), prior_weight=(1.0,))
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyRegime:
+    """One Objectworld regime: map size, demonstrations per task, tasks per set."""
+
+    name: str
+    size: int
+    n_demos: int
+    n_tasks: int
+    n_outer: int = 5
+    n_inner: int = 2
+    demo_len: int = 16
+
+    def describe(self) -> str:
+        return (f"{self.size}×{self.size}, {self.n_outer}+{self.n_inner} colours, "
+                f"{self.n_tasks} tasks per set, {self.n_demos} demos × {self.demo_len} steps")
+
+
+STUDY_REGIMES = tuple(
+    [StudyRegime(f"8x8-d{n}", 8, n, 16) for n in (1, 2, 4)]
+    + [StudyRegime(f"16x16-d{n}", 16, n, 12) for n in (1, 2, 4)])
+QUICK_STUDY_REGIMES = (StudyRegime("8x8-d2", 8, 2, 6),)
+
+
+def _tasks(regime: StudyRegime, seed: int, transfer: bool):
+    from elirl_ros.domains.objectworld import objectworld_tasks, objectworld_transfer_tasks
+    tasks = objectworld_tasks(regime.n_tasks, size=regime.size, n_outer=regime.n_outer,
+                              n_inner=regime.n_inner, n_demos=regime.n_demos,
+                              demo_len=regime.demo_len, seed=seed)
+    fresh = objectworld_transfer_tasks(tasks, seed=_child_seed(seed, 29)) if transfer else None
+    return tasks, fresh
+
+
+def _task_set(regime, seed, transfer):
+    tasks, fresh = _tasks(regime, seed, transfer)
+    fits = fit_tasks(tasks, L2, MAXENT, seed=_child_seed(seed, 3))
+    hessians_for(tasks, fits, HESSIAN, MAXENT, seed=_child_seed(seed, 5))
+    evaluators = {"train": [TaskEvaluator(t.mdp, t.theta_true) for t in tasks]}
+    if fresh is not None:
+        evaluators["transfer"] = [TaskEvaluator(t.mdp, t.theta_true) for t in fresh]
+    return dict(tasks=tasks, fits=fits, evaluators=evaluators)
+
+
+def _variant(method: str, point: Dict[str, Any]) -> Variant:
+    return Variant(method, k=int(point["k"]), mu=float(point["mu"]), lam=float(point["lam"]),
+                   hessian=HESSIAN, encoding=method,
+                   prior_weight=float(point.get("prior_weight", 1.0)))
+
+
+def _run(method, point, s, order, seed):
+    return run_ordering(s["fits"], order, _variant(method, point), [len(s["fits"])], seed,
+                        tasks=s["tasks"], l2=L2, maxent_kwargs=MAXENT)
+
+
+def _tune(method, points, tune, seed):
+    """Mean soft EVD on the tuning tasks per point; returns (best point, scores)."""
+    order = np.random.default_rng(_child_seed(seed, 17)).permutation(len(tune["fits"]))
+    thetas = [_run(method, p, tune, order, _child_seed(seed, 2))["theta_reopt"][0]
+              for p in points]
+    scores = evaluate_tasks(tune["evaluators"]["train"], np.stack(thetas),
+                            ("soft",))["soft"].mean(axis=1)
+    return points[int(np.argmin(scores))], scores
+
+
+def _stats(values) -> Dict[str, float]:
+    values = np.asarray(values, dtype=float)
+    mean, se = mean_se(values)
+    return dict(mean=mean, se=se, median=float(np.median(values)))
+
+
+def study_regime(regime: StudyRegime, grid: Dict[str, Sequence[float]], *, tune_seed: int,
+                 eval_seeds: Sequence[int], n_orderings: int, transfer: bool = True,
+                 progress: Callable[[str], None] = _silent) -> Dict[str, Any]:
+    """Tune on ``tune_seed``, evaluate on ``eval_seeds``; returns a JSON-able dict."""
+    t0 = time.perf_counter()
+    tune = _task_set(regime, tune_seed, transfer=False)
+    base = [dict(k=k, mu=m, lam=lam) for k in grid["k"] for m in grid["mu"]
+            for lam in grid["lam"]]
+    chosen: Dict[str, Dict[str, Any]] = {}
+    tune_scores: Dict[str, List[Dict[str, Any]]] = {}
+    maxent_tune = float(evaluate_tasks(
+        tune["evaluators"]["train"], np.stack([f.alpha for f in tune["fits"]])[None],
+        ("soft",))["soft"].mean())
+    for method in ("paper", "direct", "map"):
+        if method == "paper":
+            points = base
+        else:
+            kl = dict(k=chosen["paper"]["k"], lam=chosen["paper"]["lam"])
+            weights = grid["prior_weight"] if method == "map" else (1.0,)
+            points = [dict(kl, mu=m, prior_weight=w) for m in grid["mu"] for w in weights]
+        best, scores = _tune(method, points, tune, tune_seed)
+        chosen[method] = best
+        tune_scores[method] = [dict(point=p, tune_soft=float(v)) for p, v in zip(points, scores)]
+        progress(f"{regime.name}: tuned {method} -> {best} (tuning soft EVD "
+                 f"{float(np.min(scores)):.3g}; MaxEnt {maxent_tune:.3g}; "
+                 f"{time.perf_counter() - t0:.0f} s)")
+    per_task: Dict[str, Dict[str, List[float]]] = {m: {} for m in METHODS}
+    seconds: Dict[str, List[float]] = {m: [] for m in METHODS}
+    for seed in eval_seeds:
+        ev = _task_set(regime, seed, transfer=transfer)
+        T = len(ev["fits"])
+        alpha = np.stack([f.alpha for f in ev["fits"]])
+        for inst, evs in ev["evaluators"].items():
+            vals = evaluate_tasks(evs, alpha[None], ("soft", "greedy"))
+            for p, v in vals.items():
+                per_task["maxent"].setdefault(f"{inst}/{p}", []).extend(v[0].tolist())
+        seconds["maxent"].extend(f.fit_seconds for f in ev["fits"])
+        rng = np.random.default_rng(_child_seed(seed, 17))
+        orders = [rng.permutation(T) for _ in range(n_orderings)]
+        for method in ("paper", "direct", "map"):
+            runs = [_run(method, chosen[method], ev, o, _child_seed(seed, 2, i))
+                    for i, o in enumerate(orders)]
+            thetas = np.stack([r["theta_reopt"][0] for r in runs])          # (O, T, d)
+            for inst, evs in ev["evaluators"].items():
+                vals = evaluate_tasks(evs, thetas, ("soft", "greedy"))
+                for p, v in vals.items():
+                    per_task[method].setdefault(f"{inst}/{p}", []).extend(
+                        v.mean(axis=0).tolist())
+            seconds[method].extend(np.nanmean([r["observe_seconds"] for r in runs],
+                                              axis=0).tolist())
+        progress(f"{regime.name}: evaluated seed {seed} ({time.perf_counter() - t0:.0f} s)")
+    out: Dict[str, Any] = dict(regime=dataclasses.asdict(regime), description=regime.describe(),
+                               chosen=chosen, tune=tune_scores, maxent_tune_soft=maxent_tune,
+                               evd={}, seconds={}, per_task=per_task)
+    for method in METHODS:
+        out["evd"][method] = {key: _stats(v) for key, v in per_task[method].items()}
+        out["seconds"][method] = _stats(seconds[method])
+    soft = np.array(per_task["maxent"]["train/soft"])
+    for method in ("paper", "direct", "map"):
+        diff = np.array(per_task[method]["train/soft"]) - soft
+        out["evd"][method]["train/soft-minus-maxent"] = _stats(diff)
+    out["seconds_total"] = time.perf_counter() - t0
+    return out
+
+
+def _fmt(e: Dict[str, float]) -> str:
+    return f"{e['mean']:.3g} ± {e['se']:.2g}"
+
+
+def _point(p: Dict[str, Any]) -> str:
+    s = f"k={p['k']}, μ={p['mu']:g}, λ={p['lam']:g}"
+    if "prior_weight" in p and p.get("prior_weight") not in (None, 1.0):
+        s += f", w={p['prior_weight']:g}"
+    return s
+
+
+def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "") -> str:
+    """Markdown report of the study."""
+    lines = ["# ELIRL with few demonstrations per task: encoding variants vs the paper", "",
+             "Produced by:", "", "```", meta["command"], "```", "",
+             INTRO, "",
+             f"Seeds: tuning {meta['tune_seed']}, evaluation {list(meta['eval_seeds'])}, "
+             f"{meta['n_orderings']} orderings per evaluation set. Grid: "
+             f"k ∈ {list(meta['grid']['k'])}, μ ∈ {list(meta['grid']['mu'])}, "
+             f"λ ∈ {list(meta['grid']['lam'])}, prior weight w ∈ "
+             f"{list(meta['grid']['prior_weight'])} (map). MaxEnt L2 prior {L2:g}; "
+             f"Hessian {HESSIAN}.", "",
+             "## Mean soft EVD, training layout (ratio to MaxEnt in parentheses)", "",
+             "| regime | MaxEnt | ELIRL paper | ELIRL direct | ELIRL map | best |",
+             "|---|---|---|---|---|---|"]
+    for r in results:
+        ev = r["evd"]
+        m = ev["maxent"]["train/soft"]["mean"]
+        cells = []
+        for method in ("paper", "direct", "map"):
+            e = ev[method]["train/soft"]
+            cells.append(f"{_fmt(e)} ({e['mean'] / m:.2f}×)")
+        best = min(METHODS, key=lambda k: ev[k]["train/soft"]["mean"])
+        lines.append(f"| {r['regime']['name']} | {_fmt(ev['maxent']['train/soft'])} | "
+                     + " | ".join(cells) + f" | {best} |")
+    for inst, title in (("train", "training layout"), ("transfer", "fresh layout (transfer)")):
+        for pol in ("soft", "greedy"):
+            key = f"{inst}/{pol}"
+            if key not in results[0]["evd"]["maxent"] or (inst, pol) == ("train", "soft"):
+                continue
+            lines += ["", f"## Mean {pol} EVD, {title}", "",
+                      "| regime | MaxEnt | ELIRL paper | ELIRL direct | ELIRL map |",
+                      "|---|---|---|---|---|"]
+            for r in results:
+                ev = r["evd"]
+                lines.append(f"| {r['regime']['name']} | "
+                             + " | ".join(_fmt(ev[mm][key]) for mm in METHODS) + " |")
+    lines += ["", "## Paired difference to MaxEnt (soft EVD, training layout, per task)", "",
+              "Mean ± SE over tasks of (method − MaxEnt); negative is better than MaxEnt.", "",
+              "| regime | paper | direct | map |", "|---|---|---|---|"]
+    for r in results:
+        ev = r["evd"]
+        lines.append(f"| {r['regime']['name']} | " + " | ".join(
+            _fmt(ev[mm]["train/soft-minus-maxent"]) for mm in ("paper", "direct", "map")) + " |")
+    lines += ["", "## Chosen hyper-parameters (tuning tasks only) and per-task cost", "",
+              "| regime | paper | direct | map | MaxEnt fit s | paper observe s | direct "
+              "observe s | map observe s |", "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        c, sec = r["chosen"], r["seconds"]
+        lines.append(f"| {r['regime']['name']} | {_point(c['paper'])} | {_point(c['direct'])} "
+                     f"| {_point(c['map'])} | "
+                     + " | ".join(f"{sec[mm]['median']:.3g}" for mm in METHODS) + " |")
+    lines += ["", "Costs are medians over tasks, wall-clock on a shared 2-core machine "
+              "(OPENBLAS_NUM_THREADS=1): MaxEnt's fit (optimisation + exact Hessian; the "
+              "covariance Hessian adds little); ELIRL's observe (paper: encode + L update; "
+              "direct: plus the proximal Newton encoding; map: plus the MAP refits).", "",
+              "![soft EVD ratio to MaxEnt](evd_ratio.png)", ""]
+    if notes:
+        lines += ["## Findings", "", notes.strip(), ""]
+    return "\n".join(lines) + "\n"
+
+
+def _plot(results: List[Dict[str, Any]], out_dir: str) -> str:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [r["regime"]["name"] for r in results]
+    x = np.arange(len(names))
+    fig, axes = plt.subplots(1, 2, figsize=(max(8, 1.6 * len(names)), 4), sharey=True)
+    for ax, key in zip(axes, ("train/soft", "train/greedy")):
+        for i, method in enumerate(("paper", "direct", "map")):
+            ratio = [r["evd"][method][key]["mean"] / r["evd"]["maxent"][key]["mean"]
+                     for r in results]
+            err = [r["evd"][method][key]["se"] / r["evd"]["maxent"][key]["mean"]
+                   for r in results]
+            ax.bar(x + (i - 1) * 0.27, ratio, 0.27, yerr=err, label=f"ELIRL {method}",
+                   capsize=2)
+        ax.axhline(1.0, color="k", lw=1)
+        ax.axhline(0.7, color="grey", lw=1, ls="--")
+        ax.set_xticks(x)
+        ax.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
+        ax.set_title(f"mean {key.split('/')[1]} EVD / MaxEnt's (training layout)", fontsize=9)
+    axes[0].set_ylabel("ratio (below 1: better than single-task MaxEnt)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    path = os.path.join(out_dir, "evd_ratio.png")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def main(quick: bool = False, out_dir: str = "results/variants", command: str = "",
+         progress: Callable[[str], None] = _silent, seed: Optional[int] = None,
+         notes: str = "", overwrite: bool = False,
+         regimes: Optional[Sequence[StudyRegime]] = None,
+         grid: Optional[Dict[str, Sequence[float]]] = None,
+         eval_seeds: Optional[Sequence[int]] = None, n_orderings: Optional[int] = None
+         ) -> Dict[str, Any]:
+    """Run the study and write report.md, summary.json and evd_ratio.png under ``out_dir``."""
+    report = os.path.join(out_dir, "report.md")
+    if os.path.exists(report) and not overwrite:
+        raise FileExistsError(f"{report} exists; refusing to overwrite (pass --overwrite)")
+    regimes = tuple(regimes or (QUICK_STUDY_REGIMES if quick else STUDY_REGIMES))
+    grid = dict(grid or (QUICK_GRID if quick else STUDY_GRID))
+    root = 0 if seed is None else int(seed)
+    eval_seeds = tuple(eval_seeds or ((root,) if quick else (root, root + 1)))
+    n_orderings = int(n_orderings or (1 if quick else 2))
+    meta = dict(command=command, tune_seed=root + 1000, eval_seeds=list(eval_seeds),
+                n_orderings=n_orderings, grid={k: list(v) for k, v in grid.items()})
+    results = []
+    for regime in regimes:
+        results.append(study_regime(regime, grid, tune_seed=meta["tune_seed"],
+                                    eval_seeds=eval_seeds, n_orderings=n_orderings,
+                                    progress=progress))
+        os.makedirs(out_dir, exist_ok=True)
+        write_json(os.path.join(out_dir, "summary.json"), dict(meta, results=results))
+    _plot(results, out_dir)
+    with open(report, "w") as fh:
+        fh.write(render(results, meta, notes))
+    return dict(meta, results=results)
