@@ -93,7 +93,7 @@ def test_direct_encoding_of_a_quadratic_nll_equals_elirls_encoder():
         alpha, L = rng.normal(size=d), rng.normal(size=(d, k))
         for mu in (1e-3, 0.3, 3.0):
             paper = lasso.encode(alpha, H, L, mu)
-            cold = direct_encode(_Quadratic(alpha, H), L, mu)
+            cold = direct_encode(_Quadratic(alpha, H), L, mu, kkt_tol=1e-13)
             np.testing.assert_allclose(cold.s, paper, rtol=1e-9, atol=1e-12)
             warm = direct_encode(_Quadratic(alpha, H), L, mu, s0=paper)
             np.testing.assert_array_equal(warm.s, paper)        # already optimal: exact

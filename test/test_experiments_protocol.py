@@ -240,3 +240,23 @@ def test_run_ordering_with_an_encoding_mode(tiny_tasks, tiny_fits, encoding):
     assert variant.to_dict()["encoding"] == encoding
     with pytest.raises(ValueError, match="encoding must be one of"):
         Variant("x", k=2, mu=0.1, lam=0.1, encoding="taylor")
+
+
+def test_variants_study_tiny(tmp_path):
+    """The encoding-variants study runs end to end on a tiny regime and writes its report."""
+    from elirl_ros.experiments import variants_study
+
+    regime = variants_study.StudyRegime("5x5-d1", size=5, n_demos=1, n_tasks=4, n_outer=2,
+                                        n_inner=1, demo_len=6)
+    grid = dict(k=(2,), mu=(0.1,), lam=(0.1,), prior_weight=(1.0,))
+    out = variants_study.main(out_dir=str(tmp_path / "v"), command="test", regimes=[regime],
+                              grid=grid, eval_seeds=(0,), n_orderings=1)
+    (r,) = out["results"]
+    assert set(r["evd"]) == set(variants_study.METHODS)
+    for method in variants_study.METHODS:
+        for key in ("train/soft", "train/greedy", "transfer/soft", "transfer/greedy"):
+            assert np.isfinite(r["evd"][method][key]["mean"])
+    text = (tmp_path / "v" / "report.md").read_text()
+    assert "| 5x5-d1 |" in text and (tmp_path / "v" / "evd_ratio.png").exists()
+    with pytest.raises(FileExistsError):
+        variants_study.main(out_dir=str(tmp_path / "v"), regimes=[regime], grid=grid)

@@ -3,7 +3,8 @@ ELIRL: online shared reward basis (Mendez, Shivkumar & Eaton, NeurIPS 2018).
 
 Implements spec sections 1 and 2 (``/work/shared/spec/ELIRL.md``).  ELIRL
 consumes per-task ``(alpha, hessian)`` pairs from any base learner (MaxEnt
-IRL, AME-IRL) and never calls the base learner itself.  Each task's reward is
+IRL, AME-IRL); :meth:`ELIRL.observe` never calls the base learner itself (the
+mode-aware convenience :meth:`ELIRL.observe_task` does).  Each task's reward is
 ``theta_t = L s_t`` with a shared basis ``L`` of shape (d, k) and a sparse code
 ``s_t`` of shape (k,).  The lifelong objective (spec 1) is::
 

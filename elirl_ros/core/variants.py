@@ -22,12 +22,14 @@ model away from it.  Both variants keep ELIRL's basis update (spec 2 steps
     objective's Hessian projected to PSD) is minimised with the exact lasso
     solver of :mod:`elirl_ros.core.lasso`, then a backtracking line search on
     ``f(L s) + mu ||s||_1`` with sufficient decrease; damping ``tau I`` is
-    added to ``B`` when a step fails.  Warm start: ELIRL's own code.  It stops
-    when the subgradient KKT conditions (:func:`direct_kkt_violation`) hold to
-    ``kkt_tol`` (default 1e-7, relative to the gradient's size at the start,
-    inside the required 1e-6; the objective's own accuracy, set by value
-    iteration, is ~1e-10 relative).  The
-    sufficient-decrease test allows a rounding-level slack ``4 eps |F|`` so
+    added to ``B`` when a step fails or is longer than a trust radius (which
+    doubles after every full step), so flat directions of a one-demonstration
+    likelihood do not send the trial point to rewards of 1e12.  Warm start:
+    ELIRL's own code.  It stops when the subgradient KKT conditions
+    (:func:`direct_kkt_violation`) hold to ``kkt_tol`` (default 1e-7,
+    relative to the gradient's size at the start, inside the required 1e-6;
+    the objective's own accuracy, set by value iteration, is ~1e-10
+    relative).  The sufficient-decrease test allows a rounding-level slack ``4 eps |F|`` so
     that the final, KKT-improving Newton steps are not refused for changes in
     ``F`` below its precision.
 
@@ -222,17 +224,22 @@ def direct_encode(objective: EncodingObjective, L: npt.ArrayLike, mu: float, *,
     tol = float(kkt_tol) * max(1.0, mu, float(np.max(np.abs(g))))
     it = 0
     tau = 0.0
+    radius = max(1.0, 2.0 * float(np.max(np.abs(s))))
     while kkt > tol and it < int(max_iter):
         it += 1
         B = L_a.T @ project_psd(objective.hessian(L_a @ s)) @ L_a
         B = 0.5 * (B + B.T)
         scale = max(float(np.max(np.abs(np.diag(B)))), 1e-300)
         accepted = False
-        for _ in range(8):                        # damping escalations
+        for _ in range(40):                       # damping escalations
             Bd = B + (tau * scale) * np.eye(k)
             s_hat = lasso.solve_quadratic_lasso(0.5 * Bd, 0.5 * (Bd @ s - g), mu,
                                                 on_violation="ignore")
             p = s_hat - s
+            step = float(np.max(np.abs(p)))
+            if step > radius:                     # flat directions: damp, do not leap
+                tau = max(10.0 * tau, 1e-6)
+                continue
             delta = float(g @ p) + mu * (float(np.sum(np.abs(s_hat))) - float(np.sum(np.abs(s))))
             if not delta < 0.0:
                 break                                 # no descent left in the model
@@ -246,6 +253,7 @@ def direct_encode(objective: EncodingObjective, L: npt.ArrayLike, mu: float, *,
                     break
                 t *= 0.5
             if accepted:
+                radius = 2.0 * radius if t == 1.0 else max(t * step, 1e-12)
                 break
             tau = max(10.0 * tau, 1e-6)
         if not accepted:
