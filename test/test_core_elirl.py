@@ -704,7 +704,7 @@ def test_one_task_mu_zero_small_lam_reproduces_alpha_on_the_range_of_H(init_with
 
 
 def _grid_mdp(rng, n=3, slip=0.2):
-    """An n x n grid, 4 moves with slip, 2 random features plus the bias (d = 3)."""
+    """Build an n x n grid: 4 moves with slip, 2 random features plus the bias (d = 3)."""
     from elirl_ros.core.mdp import TabularMDP
     S, A = n * n, 4
     P = np.zeros((S, A, S))

@@ -26,7 +26,7 @@ pytest.importorskip('mypy', reason='mypy not installed (it is pinned in the dev 
 
 
 def _engine_path():
-    """The engine as a package (``engine/``) or a module (``engine.py``)."""
+    """Return the engine as a package (``engine/``) or a module (``engine.py``)."""
     for rel in ('elirl_ros/engine', 'elirl_ros/engine.py'):
         if os.path.exists(os.path.join(ROOT, rel)):
             return rel

@@ -1077,6 +1077,7 @@ class MaxEntIRL(BaseLearner):
             ``grad_norm`` include the prior.  With ``prior_weight = 0`` (or
             no mean) the fit is the plain one, bit for bit.
         prior_weight : float >= 0, default 0
+            Weight of that prior (0: no prior).
 
         Returns
         -------

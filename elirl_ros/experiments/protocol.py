@@ -485,7 +485,8 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
 
 
 def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, maxent_kwargs):
-    """:func:`run_ordering` for the ``"direct"`` and ``"map"`` encodings (same outputs).
+    """
+    Run :func:`run_ordering` for the ``"direct"`` and ``"map"`` encodings (same outputs).
 
     Differences: a task's observe goes through :meth:`ELIRL.observe_task`
     from its plain fit (so ``observe_seconds`` includes the direct encoding or
