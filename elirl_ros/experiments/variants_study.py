@@ -40,7 +40,7 @@ from elirl_ros.experiments.protocol import (Variant, _child_seed, _silent, evalu
 from elirl_ros.experiments.report import write_json
 
 __all__ = ["StudyRegime", "STUDY_REGIMES", "QUICK_STUDY_REGIMES", "STUDY_GRID",
-           "study_regime", "render", "main", "METHODS"]
+           "study_regime", "render", "rerender", "main", "METHODS"]
 
 MAXENT = {"tol": 1e-5, "max_iter": 500}
 INTRO = ("Objectworld (spec 6.1 generator, a new layout per task, γ = 0.9). Methods: "
@@ -326,3 +326,14 @@ def main(quick: bool = False, out_dir: str = "results/variants", command: str = 
     with open(report, "w") as fh:
         fh.write(render(results, meta, notes))
     return dict(meta, results=results)
+
+
+def rerender(out_dir: str, notes: str = "") -> None:
+    """Rewrite report.md and the plot from an existing summary.json (e.g. to add findings)."""
+    import json
+    with open(os.path.join(out_dir, "summary.json")) as fh:
+        summary = json.load(fh)
+    results = summary.pop("results")
+    _plot(results, out_dir)
+    with open(os.path.join(out_dir, "report.md"), "w") as fh:
+        fh.write(render(results, summary, notes))
