@@ -313,11 +313,13 @@ def main(quick: bool = False, out_dir: str = "results/variants", command: str = 
     root = 0 if seed is None else int(seed)
     eval_seeds = tuple(eval_seeds or ((root,) if quick else (root, root + 1)))
     n_orderings = int(n_orderings or (1 if quick else 2))
-    meta = dict(command=command, tune_seed=root + 1000, eval_seeds=list(eval_seeds),
-                n_orderings=n_orderings, grid={k: list(v) for k, v in grid.items()})
+    tune_seed = root + 1000
+    meta: Dict[str, Any] = dict(command=command, tune_seed=tune_seed,
+                                eval_seeds=list(eval_seeds), n_orderings=n_orderings,
+                                grid={k: list(v) for k, v in grid.items()})
     results = []
     for regime in regimes:
-        results.append(study_regime(regime, grid, tune_seed=meta["tune_seed"],
+        results.append(study_regime(regime, grid, tune_seed=tune_seed,
                                     eval_seeds=eval_seeds, n_orderings=n_orderings,
                                     progress=progress))
         os.makedirs(out_dir, exist_ok=True)
