@@ -248,7 +248,7 @@ def test_variants_study_tiny(tmp_path):
 
     regime = variants_study.StudyRegime("5x5-d1", size=5, n_demos=1, n_tasks=4, n_outer=2,
                                         n_inner=1, demo_len=6)
-    grid = dict(k=(2,), mu=(0.1,), lam=(0.1,), prior_weight=(1.0,))
+    grid = dict(k=(2,), mu=(0.1,), lam=(0.1,), mu_direct=(1.0,), prior_weight=(1.0,))
     out = variants_study.main(out_dir=str(tmp_path / "v"), command="test", regimes=[regime],
                               grid=grid, eval_seeds=(0,), n_orderings=1)
     (r,) = out["results"]

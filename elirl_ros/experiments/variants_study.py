@@ -14,8 +14,9 @@ training L, rewards re-optimised (``reencode_all``) at the end.
 
 Hyper-parameters come from a separate *tuning* task set only (seed
 ``tune_seed``), one ordering: ``paper`` over the grid ``k x mu x lam``;
-``direct`` over ``mu`` with ``(k, lam)`` fixed at the paper mode's choice;
-``map`` over ``mu x prior_weight`` with the same ``(k, lam)``.  The lowest
+``direct`` over its own ``mu`` grid with ``(k, lam)`` fixed at the paper
+mode's choice; ``map`` over ``mu x prior_weight`` (``prior_weight = 0`` is the
+paper's mode exactly) with the same ``(k, lam)``.  The lowest
 mean soft EVD on the tuning tasks wins.  The chosen settings are then run on
 ``len(eval_seeds)`` disjoint *evaluation* task sets (``n_orderings``
 orderings each) and reported as mean ± standard error over tasks (each task
@@ -50,15 +51,21 @@ INTRO = ("Objectworld (spec 6.1 generator, a new layout per task, γ = 0.9). Met
          "use the `covariance` Hessian (per demonstration) for the basis update, every task "
          "trains L, and rewards are re-optimised against the final L. Hyper-parameters are "
          "chosen on a separate tuning task set only (one ordering): `paper` over k × μ × λ; "
-         "`direct` over μ and `map` over μ × w with the paper mode's (k, λ). Numbers are mean ± "
+         "`direct` over its own μ grid and `map` over μ × w (w = 0 is exactly the paper's mode) "
+         "with the paper mode's (k, λ). Numbers are mean ± "
          "standard error over the evaluation tasks (each averaged over its orderings, tasks "
          "pooled over the evaluation seeds).")
 L2 = 1e-2
 HESSIAN = "covariance"
 METHODS = ("maxent", "paper", "direct", "map")
+#: ``mu_direct``: direct encoding's own mu grid (its likelihood is at another scale than
+#: the quadratic code's, and larger mu was chosen at the edge of the shared grid);
+#: ``prior_weight`` includes 0, where ``map`` is exactly the paper's mode.
 STUDY_GRID = dict(k=(5, 10), mu=(1e-2, 1e-1, 1.0), lam=(1e-2, 1e-1),
-                  prior_weight=(0.3, 3.0))
-QUICK_GRID = dict(k=(5,), mu=(1e-1, 1.0), lam=(1e-1,), prior_weight=(1.0,))
+                  mu_direct=(1e-1, 1.0, 10.0, 100.0),
+                  prior_weight=(0.0, 0.03, 0.1, 0.3, 1.0))
+QUICK_GRID = dict(k=(5,), mu=(1e-1, 1.0), lam=(1e-1,), mu_direct=(1.0,),
+                  prior_weight=(0.0, 1.0))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,8 +155,11 @@ def study_regime(regime: StudyRegime, grid: Dict[str, Sequence[float]], *, tune_
             points = base
         else:
             kl = dict(k=chosen["paper"]["k"], lam=chosen["paper"]["lam"])
-            weights = grid["prior_weight"] if method == "map" else (1.0,)
-            points = [dict(kl, mu=m, prior_weight=w) for m in grid["mu"] for w in weights]
+            if method == "map":
+                points = [dict(kl, mu=m, prior_weight=w) for m in grid["mu"]
+                          for w in grid["prior_weight"]]
+            else:
+                points = [dict(kl, mu=m) for m in grid.get("mu_direct", grid["mu"])]
         best, scores = _tune(method, points, tune, tune_seed)
         chosen[method] = best
         tune_scores[method] = [dict(point=p, tune_soft=float(v)) for p, v in zip(points, scores)]
@@ -201,7 +211,7 @@ def _fmt(e: Dict[str, float]) -> str:
 
 def _point(p: Dict[str, Any]) -> str:
     s = f"k={p['k']}, μ={p['mu']:g}, λ={p['lam']:g}"
-    if "prior_weight" in p and p.get("prior_weight") not in (None, 1.0):
+    if "prior_weight" in p:
         s += f", w={p['prior_weight']:g}"
     return s
 
@@ -214,7 +224,8 @@ def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "")
              f"Seeds: tuning {meta['tune_seed']}, evaluation {list(meta['eval_seeds'])}, "
              f"{meta['n_orderings']} orderings per evaluation set. Grid: "
              f"k ∈ {list(meta['grid']['k'])}, μ ∈ {list(meta['grid']['mu'])}, "
-             f"λ ∈ {list(meta['grid']['lam'])}, prior weight w ∈ "
+             f"λ ∈ {list(meta['grid']['lam'])}; direct μ ∈ "
+             f"{list(meta['grid'].get('mu_direct', meta['grid']['mu']))}; prior weight w ∈ "
              f"{list(meta['grid']['prior_weight'])} (map). MaxEnt L2 prior {L2:g}; "
              f"Hessian {HESSIAN}.", "",
              "## Mean soft EVD, training layout (ratio to MaxEnt in parentheses)", "",
