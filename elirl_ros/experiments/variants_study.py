@@ -238,7 +238,9 @@ def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "")
         for method in ("paper", "direct", "map"):
             e = ev[method]["train/soft"]
             cells.append(f"{_fmt(e)} ({e['mean'] / m:.2f}×)")
-        best = min(METHODS, key=lambda k: ev[k]["train/soft"]["mean"])
+        low = min(ev[k]["train/soft"]["mean"] for k in METHODS)
+        # ties (e.g. map with w = 0 is the paper's mode) go to the simpler method
+        best = next(k for k in METHODS if ev[k]["train/soft"]["mean"] <= low * (1 + 1e-9))
         lines.append(f"| {r['regime']['name']} | {_fmt(ev['maxent']['train/soft'])} | "
                      + " | ".join(cells) + f" | {best} |")
     for inst, title in (("train", "training layout"), ("transfer", "fresh layout (transfer)")):
