@@ -61,16 +61,18 @@ from __future__ import annotations
 import math
 import numbers
 import warnings
-from typing import NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Callable, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
+import numpy.typing as npt
 import scipy.optimize
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from elirl_ros.core.base import (BaseLearner, ConvergenceWarning, FitError,
-                                 TaskFit, project_psd)
-from elirl_ros.core.mdp import Demo, TabularMDP, sample_trajectories, validate_demos
+from elirl_ros.core.base import (BaseLearner, ConvergenceWarning, FitError, FloatArray,
+                                 IntArray, TaskFit, f64, project_psd)
+from elirl_ros.core.mdp import (Demo, RngLike, TabularMDP, sample_trajectories,
+                                validate_demos)
 
 __all__ = [
     "soft_value_iteration",
@@ -82,6 +84,7 @@ __all__ = [
     "hessian_at",
     "HESSIAN_METHODS",
     "MaxEntIRL",
+    "NLLObjective",
     "sampled_horizon",
 ]
 
@@ -92,6 +95,8 @@ _DEFAULT_VI_TOL = 1e-10
 _NEWTON_SWITCH = 1e-2   # sweeps until max|dV| < this, then Newton steps
 _MAX_SWEEPS = 100       # at most this many sweeps before Newton regardless
 _MAX_NEWTON = 100
+_STALL_STEPS = 3        # Newton steps without halving the residual: stagnation ...
+_STALL_RTOL = 1e-9      # ... accepted as converged when residual <= this * max|V|
 # L-BFGS memory: the nested-threshold features make the NLL ill-conditioned;
 # a long memory halves the evaluations on 32x32 Objectworld (d = 218).
 _LBFGS_MEMORY = 100
@@ -99,28 +104,28 @@ _LBFGS_MEMORY = 100
 
 # ---------------------------------------------------------------------- #
 # small helpers
-def _check_mdp(mdp) -> TabularMDP:
+def _check_mdp(mdp: object) -> TabularMDP:
     if not isinstance(mdp, TabularMDP):
         raise ValueError(f"mdp must be a TabularMDP; got {type(mdp).__name__}")
     return mdp
 
 
-def _check_vector(mdp: TabularMDP, theta, name: str = "theta") -> np.ndarray:
+def _check_vector(mdp: TabularMDP, theta: npt.ArrayLike, name: str = "theta") -> FloatArray:
     try:
-        theta = np.array(theta, dtype=np.float64, copy=True)
+        out = np.array(theta, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be a numeric array; {exc}") from None
-    if theta.shape != (mdp.n_features,):
+    if out.shape != (mdp.n_features,):
         raise ValueError(
             f"{name} must have shape ({mdp.n_features},) (n_features); got shape "
-            f"{theta.shape}")
-    if not np.all(np.isfinite(theta)):
-        raise ValueError(f"{name} must be finite; got {theta!r}")
-    return theta
+            f"{out.shape}")
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"{name} must be finite; got {out!r}")
+    return out
 
 
-def _check_reward(mdp: TabularMDP, reward) -> np.ndarray:
-    reward = np.asarray(reward, dtype=np.float64)
+def _check_reward(mdp: TabularMDP, reward_in: npt.ArrayLike) -> FloatArray:
+    reward = np.asarray(reward_in, dtype=np.float64)
     if reward.shape != (mdp.n_states,):
         raise ValueError(
             f"reward must have shape ({mdp.n_states},) (n_states); got shape "
@@ -130,31 +135,43 @@ def _check_reward(mdp: TabularMDP, reward) -> np.ndarray:
     return reward
 
 
-def _check_tol(tol, name: str) -> float:
-    if isinstance(tol, bool) or not isinstance(tol, numbers.Real) or not tol > 0:
+def _check_tol(tol: object, name: str) -> float:
+    if isinstance(tol, bool) or not isinstance(tol, numbers.Real) or not float(tol) > 0:
         raise ValueError(f"{name} must be a positive float; got {tol!r}")
     return float(tol)
 
 
-def _logsumexp_rows(Q: np.ndarray) -> np.ndarray:
+def _gamma(mdp: TabularMDP) -> float:
+    """Return the discount of a discounted MDP (callers checked it is one)."""
+    assert mdp.discount is not None
+    return mdp.discount
+
+
+def _horizon(mdp: TabularMDP) -> int:
+    """Return the horizon of a finite-horizon MDP (callers checked it is one)."""
+    assert mdp.horizon is not None
+    return mdp.horizon
+
+
+def _logsumexp_rows(Q: FloatArray) -> FloatArray:
     m = Q.max(axis=-1)
-    return m + np.log(np.exp(Q - m[..., None]).sum(axis=-1))
+    return f64(m + np.log(np.exp(Q - m[..., None]).sum(axis=-1)))
 
 
-def _check_pi(mdp: TabularMDP, pi) -> np.ndarray:
-    pi = np.asarray(pi, dtype=np.float64)
+def _check_pi(mdp: TabularMDP, pi_in: npt.ArrayLike) -> FloatArray:
+    pi = np.asarray(pi_in, dtype=np.float64)
     S, A = mdp.n_states, mdp.n_actions
-    shape = (mdp.horizon, S, A) if mdp.is_finite_horizon else (S, A)
+    shape = (_horizon(mdp), S, A) if mdp.is_finite_horizon else (S, A)
     if pi.shape != shape:
         raise ValueError(f"pi must have shape {shape}; got shape {pi.shape}")
     return pi
 
 
-def _check_start(mdp: TabularMDP, start) -> np.ndarray:
+def _check_start(mdp: TabularMDP, start_in: Optional[npt.ArrayLike]) -> FloatArray:
     S = mdp.n_states
-    if start is None:
+    if start_in is None:
         return np.full(S, 1.0 / S)
-    start = np.asarray(start, dtype=np.float64)
+    start = np.asarray(start_in, dtype=np.float64)
     if start.shape != (S,) or not np.all(np.isfinite(start)):
         raise ValueError(
             f"start must be a finite ndarray of shape ({S},); got shape {start.shape}")
@@ -164,17 +181,17 @@ def _check_start(mdp: TabularMDP, start) -> np.ndarray:
 # ---------------------------------------------------------------------- #
 # soft value iteration
 class _Solution(NamedTuple):
-    V: np.ndarray            # (S,) or (H, S)
-    Q: np.ndarray            # (S, A) or (H, S, A)
-    pi: np.ndarray           # (S, A) or (H, S, A)
-    lu: object               # _PolicySystem of I - gamma P_pi (discounted) or None
+    V: FloatArray            # (S,) or (H, S)
+    Q: FloatArray            # (S, A) or (H, S, A)
+    pi: FloatArray           # (S, A) or (H, S, A)
+    lu: Optional["_PolicySystem"]   # of I - gamma P_pi (discounted) or None
     residual: float          # max |T V - V| (0 for finite horizon)
     n_sweeps: int
     n_newton: int
 
 
-def _bellman(mdp: TabularMDP, r: np.ndarray, V: np.ndarray, scale: float) -> np.ndarray:
-    return r[:, None] + scale * (mdp.P @ V).reshape(mdp.n_states, mdp.n_actions)
+def _bellman(mdp: TabularMDP, r: FloatArray, V: FloatArray, scale: float) -> FloatArray:
+    return f64(r[:, None] + scale * (mdp.P @ V).reshape(mdp.n_states, mdp.n_actions))
 
 
 class _FactorCache:
@@ -186,18 +203,21 @@ class _FactorCache:
     current one; a fresh factorisation is made only when GMRES stalls.
     """
 
-    def __init__(self):
-        self.lu = None
+    def __init__(self) -> None:
+        self.lu: Any = None
         self.n_factor = 0
         self.n_gmres = 0
 
 
+_EMPTY: FloatArray = np.empty(0)   # placeholder V, Q where only pi is needed
 _GMRES_MAX_ITER = 12   # Krylov steps before giving up on a stale preconditioner
 _GMRES_REFRESH = 8     # more steps than this: refactor so later solves are cheap
 _SOLVE_RTOL = 1e-13
 
 
-def _gmres(matvec, precond, b: np.ndarray, rtol: float, x0=None):
+def _gmres(matvec: Callable[[FloatArray], FloatArray],
+           precond: Callable[[FloatArray], FloatArray], b: FloatArray, rtol: float,
+           x0: Optional[FloatArray] = None) -> Tuple[Optional[FloatArray], int]:
     """
     Right-preconditioned GMRES (Givens rotations, no restart).
 
@@ -271,20 +291,20 @@ class _PolicySystem:
     ``trans`` flags are swapped when it is applied.
     """
 
-    def __init__(self, mdp: TabularMDP, pi: np.ndarray, coef: float,
+    def __init__(self, mdp: TabularMDP, pi: FloatArray, coef: float,
                  cache: Optional[_FactorCache] = None):
         S = mdp.n_states
         indptr, indices, entry_pos, diag_pos, entry_row = mdp.policy_pattern()
-        data = np.bincount(entry_pos, weights=mdp.P.data * pi.reshape(-1)[entry_row],
-                           minlength=indices.shape[0])
+        data = f64(np.bincount(entry_pos, weights=mdp.P.data * pi.reshape(-1)[entry_row],
+                               minlength=indices.shape[0]))
         data *= -coef
         data[diag_pos] += 1.0
         self._arrays = (data, indices, indptr)
         self._M = sp.csr_matrix(self._arrays, shape=(S, S))
         self._cache = cache if cache is not None else _FactorCache()
-        self._lu = None
+        self._lu: Any = None
 
-    def _own_lu(self):
+    def _own_lu(self) -> Any:
         if self._lu is None:
             S = self._M.shape[0]
             MT = sp.csc_matrix(self._arrays, shape=(S, S))     # CSC of M^T
@@ -293,8 +313,8 @@ class _PolicySystem:
             self._cache.n_factor += 1
         return self._lu
 
-    def solve(self, b: np.ndarray, trans: str = "N", x0: Optional[np.ndarray] = None,
-              rtol: float = _SOLVE_RTOL) -> np.ndarray:
+    def solve(self, b: FloatArray, trans: str = "N", x0: Optional[FloatArray] = None,
+              rtol: float = _SOLVE_RTOL) -> FloatArray:
         """
         Solve with M (``trans="N"``) or M^T (``"T"``).
 
@@ -313,13 +333,13 @@ class _PolicySystem:
                 if n_iter > _GMRES_REFRESH:
                     self._own_lu()   # stale preconditioner: refresh for later solves
                 return x
-        return self._own_lu().solve(b, trans=lu_trans)
+        return f64(self._own_lu().solve(b, trans=lu_trans))
 
 
-def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
-                      V0: Optional[np.ndarray] = None,
+def _solve_discounted(mdp: TabularMDP, r: FloatArray, tol: float,
+                      V0: Optional[FloatArray] = None,
                       cache: Optional[_FactorCache] = None) -> _Solution:
-    gamma = mdp.discount
+    gamma = _gamma(mdp)
     S = mdp.n_states
     cache = cache if cache is not None else _FactorCache()
     V = np.zeros(S) if V0 is None else np.array(V0, dtype=np.float64)
@@ -337,13 +357,24 @@ def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
         if delta < max(_NEWTON_SWITCH, tol):
             break
     n_newton = 0
+    best_residual, n_stalled = np.inf, 0
     while True:
         Q = _bellman(mdp, r, V, gamma)
         V_new = _logsumexp_rows(Q)
         residual = float(np.max(np.abs(V_new - V)))
-        tol_eff = max(tol, 1e-13 * max(1.0, float(np.max(np.abs(V_new)))))
-        if residual < tol_eff or n_newton >= _MAX_NEWTON:
-            if residual >= tol_eff:
+        v_scale = max(1.0, float(np.max(np.abs(V_new))))
+        tol_eff = max(tol, 1e-13 * v_scale)
+        # Stagnation: Newton converges quadratically, so a residual that has not
+        # halved for _STALL_STEPS steps is the floor set by rounding in the
+        # linear solves (~ eps |V| / (1 - gamma)); below _STALL_RTOL * |V| that
+        # floor is accepted as convergence, without a warning.
+        if residual < 0.5 * best_residual:
+            best_residual, n_stalled = residual, 0
+        else:
+            n_stalled += 1
+        stalled = n_stalled >= _STALL_STEPS and best_residual <= _STALL_RTOL * v_scale
+        if residual < tol_eff or stalled or n_newton >= _MAX_NEWTON:
+            if residual >= tol_eff and not stalled:
                 warnings.warn(
                     f"soft value iteration stopped after {n_newton} Newton steps "
                     f"with residual {residual:.3g} >= tol {tol_eff:.3g}",
@@ -367,13 +398,13 @@ def _solve_discounted(mdp: TabularMDP, r: np.ndarray, tol: float,
         n_newton += 1
 
 
-def _entropy(pi: np.ndarray, logpi: np.ndarray) -> np.ndarray:
+def _entropy(pi: FloatArray, logpi: FloatArray) -> FloatArray:
     """Return ``-sum_a pi log pi`` given both (0 log 0 = 0), ndarray of shape (S,)."""
-    return -(pi * logpi).sum(axis=-1)
+    return f64(-(pi * logpi).sum(axis=-1))
 
 
-def _solve_finite(mdp: TabularMDP, r: np.ndarray) -> _Solution:
-    H, S, A = mdp.horizon, mdp.n_states, mdp.n_actions
+def _solve_finite(mdp: TabularMDP, r: FloatArray) -> _Solution:
+    H, S, A = _horizon(mdp), mdp.n_states, mdp.n_actions
     V = np.zeros((H + 1, S))
     Q = np.empty((H, S, A))
     for t in range(H - 1, -1, -1):
@@ -383,16 +414,17 @@ def _solve_finite(mdp: TabularMDP, r: np.ndarray) -> _Solution:
     return _Solution(V[:H], Q, pi, None, 0.0, H, 0)
 
 
-def _solve(mdp: TabularMDP, r: np.ndarray, tol: float,
-           V0: Optional[np.ndarray] = None,
+def _solve(mdp: TabularMDP, r: FloatArray, tol: float,
+           V0: Optional[FloatArray] = None,
            cache: Optional[_FactorCache] = None) -> _Solution:
     if mdp.is_finite_horizon:
         return _solve_finite(mdp, r)
     return _solve_discounted(mdp, r, tol, V0, cache)
 
 
-def soft_value_iteration(mdp: TabularMDP, reward, tol: float = _DEFAULT_VI_TOL,
-                         V0=None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def soft_value_iteration(mdp: TabularMDP, reward: npt.ArrayLike,
+                         tol: float = _DEFAULT_VI_TOL, V0: Optional[npt.ArrayLike] = None
+                         ) -> Tuple[FloatArray, FloatArray, FloatArray]:
     """
     Soft (maximum-entropy) value iteration, spec 3.1 / 3.2.
 
@@ -404,7 +436,11 @@ def soft_value_iteration(mdp: TabularMDP, reward, tol: float = _DEFAULT_VI_TOL,
         State reward ``r[s]``.
     tol : float, default 1e-10
         Discounted only: stop when ``max_s |(T V)[s] - V[s]| < tol`` (floored at
-        1e-13 * max|V| for round-off).  Sweeps from ``V0`` (default 0) run
+        1e-13 * max|V| for round-off), or when the Newton residual stagnates
+        (not halved in 3 steps) at rounding level (<= 1e-9 * max|V|; large
+        rewards put the floor of the linear solves above 1e-13 |V|); a
+        ConvergenceWarning only when neither holds after 100 Newton steps.
+        Sweeps from ``V0`` (default 0) run
         until ``max|dV| < 1e-2``, then exact soft policy-iteration (Newton)
         steps finish; the finite-horizon recursion is exact and ignores tol.
     V0 : ndarray of shape (S,), optional
@@ -424,12 +460,12 @@ def soft_value_iteration(mdp: TabularMDP, reward, tol: float = _DEFAULT_VI_TOL,
         if mdp.is_finite_horizon:
             raise ValueError("V0 is only used for discounted MDPs; got V0 for a "
                              f"finite-horizon MDP (H={mdp.horizon})")
-        V0 = _check_reward(mdp, V0)
-    sol = _solve(mdp, r, tol, V0)
+    sol = _solve(mdp, r, tol, None if V0 is None else _check_reward(mdp, V0))
     return sol.V, sol.Q, sol.pi
 
 
-def soft_policy(mdp: TabularMDP, theta, tol: float = _DEFAULT_VI_TOL) -> np.ndarray:
+def soft_policy(mdp: TabularMDP, theta: npt.ArrayLike,
+                tol: float = _DEFAULT_VI_TOL) -> FloatArray:
     """
     Soft-optimal policy of the reward ``r = F @ theta``.
 
@@ -449,8 +485,7 @@ def soft_policy(mdp: TabularMDP, theta, tol: float = _DEFAULT_VI_TOL) -> np.ndar
 
     """
     mdp = _check_mdp(mdp)
-    theta = _check_vector(mdp, theta)
-    return soft_value_iteration(mdp, mdp.features @ theta, tol)[2]
+    return soft_value_iteration(mdp, mdp.features @ _check_vector(mdp, theta), tol)[2]
 
 
 # ---------------------------------------------------------------------- #
@@ -458,11 +493,11 @@ def soft_policy(mdp: TabularMDP, theta, tol: float = _DEFAULT_VI_TOL) -> np.ndar
 class _DemoStats(NamedTuple):
     n_demos: int
     n_steps: int
-    mu_E: np.ndarray            # (d,)  sum_i phi(s_i)
-    state_idx: np.ndarray       # (N,) s_i
-    row_idx: np.ndarray         # (N,) s_i * A + a_i
-    time_idx: np.ndarray        # (N,) t_i
-    source: np.ndarray          # (S,) D0 (discounted) or (H, S) b (finite)
+    mu_E: FloatArray            # (d,)  sum_i phi(s_i)
+    state_idx: IntArray         # (N,) s_i
+    row_idx: IntArray           # (N,) s_i * A + a_i
+    time_idx: IntArray          # (N,) t_i
+    source: FloatArray          # (S,) D0 (discounted) or (H, S) b (finite)
 
 
 def _demo_stats(mdp: TabularMDP, demos: Sequence[Demo]) -> _DemoStats:
@@ -473,7 +508,7 @@ def _demo_stats(mdp: TabularMDP, demos: Sequence[Demo]) -> _DemoStats:
     rows = states * A + actions
     mu_E = mdp.features[states].sum(axis=0)
     if mdp.is_finite_horizon:
-        H = mdp.horizon
+        H = _horizon(mdp)
         visits = np.bincount(times * S + states, minlength=H * S).reshape(H, S)
         row_counts = sp.csr_matrix(
             (np.ones(rows.shape[0]), (times, rows)), shape=(H, S * A))
@@ -483,7 +518,7 @@ def _demo_stats(mdp: TabularMDP, demos: Sequence[Demo]) -> _DemoStats:
     else:
         visits = np.bincount(states, minlength=S).astype(np.float64)
         row_counts = np.bincount(rows, minlength=S * A).astype(np.float64)
-        source = visits - mdp.discount * (mdp.PT @ row_counts)
+        source = visits - _gamma(mdp) * (mdp.PT @ row_counts)
     return _DemoStats(len(demos), int(states.shape[0]), mu_E, states, rows, times,
                       source)
 
@@ -500,7 +535,7 @@ def _nll_value(mdp: TabularMDP, sol: _Solution, stats: _DemoStats) -> float:
 
 
 def _visitation_from_sources(mdp: TabularMDP, sol: _Solution,
-                             source: np.ndarray) -> np.ndarray:
+                             source: FloatArray) -> FloatArray:
     """
     Propagate a visitation source through the policy's transitions.
 
@@ -508,8 +543,9 @@ def _visitation_from_sources(mdp: TabularMDP, sol: _Solution,
     recursion ``D[t] = source[t] + P_{pi[t-1]}^T D[t-1]`` (finite, D (H, S)).
     """
     if not mdp.is_finite_horizon:
+        assert sol.lu is not None
         return sol.lu.solve(source, trans="T")
-    H = mdp.horizon
+    H = _horizon(mdp)
     D = np.empty_like(source)
     D[0] = source[0]
     for t in range(1, H):
@@ -517,14 +553,15 @@ def _visitation_from_sources(mdp: TabularMDP, sol: _Solution,
     return D
 
 
-def _nll_and_grad(mdp: TabularMDP, sol: _Solution, stats: _DemoStats):
+def _nll_and_grad(mdp: TabularMDP, sol: _Solution, stats: _DemoStats
+                  ) -> Tuple[float, FloatArray, FloatArray]:
     D = _visitation_from_sources(mdp, sol, stats.source)
     D_total = D.sum(axis=0) if mdp.is_finite_horizon else D
     grad = mdp.features.T @ D_total - stats.mu_E
     return _nll_value(mdp, sol, stats), grad, D
 
 
-def state_visitation(mdp: TabularMDP, pi, demos) -> np.ndarray:
+def state_visitation(mdp: TabularMDP, pi: npt.ArrayLike, demos: Any) -> FloatArray:
     """
     Compute the expected visitation ``D`` whose ``F^T D - mu_E`` is the exact NLL gradient.
 
@@ -549,15 +586,15 @@ def state_visitation(mdp: TabularMDP, pi, demos) -> np.ndarray:
 
     """
     mdp = _check_mdp(mdp)
-    pi = _check_pi(mdp, pi)
-    demos = validate_demos(mdp, demos)
-    stats = _demo_stats(mdp, demos)
-    lu = None if mdp.is_finite_horizon else _PolicySystem(mdp, pi, mdp.discount)
-    sol = _Solution(None, None, pi, lu, 0.0, 0, 0)
+    pi_a = _check_pi(mdp, pi)
+    stats = _demo_stats(mdp, validate_demos(mdp, demos))
+    lu = None if mdp.is_finite_horizon else _PolicySystem(mdp, pi_a, _gamma(mdp))
+    sol = _Solution(_EMPTY, _EMPTY, pi_a, lu, 0.0, 0, 0)
     return _visitation_from_sources(mdp, sol, stats.source)
 
 
-def discounted_occupancy(mdp: TabularMDP, pi, start=None) -> np.ndarray:
+def discounted_occupancy(mdp: TabularMDP, pi: npt.ArrayLike,
+                         start: Optional[npt.ArrayLike] = None) -> FloatArray:
     """
     Discounted state occupancy of a stationary policy (spec 6.5).
 
@@ -581,12 +618,12 @@ def discounted_occupancy(mdp: TabularMDP, pi, start=None) -> np.ndarray:
         raise ValueError(
             f"discounted_occupancy needs a discounted MDP; got horizon={mdp.horizon} "
             "(use visitation)")
-    pi = _check_pi(mdp, pi)
-    start = _check_start(mdp, start)
-    return _PolicySystem(mdp, pi, mdp.discount).solve(start, trans="T")
+    return _PolicySystem(mdp, _check_pi(mdp, pi), _gamma(mdp)).solve(
+        _check_start(mdp, start), trans="T")
 
 
-def visitation(mdp: TabularMDP, pi, start=None) -> np.ndarray:
+def visitation(mdp: TabularMDP, pi: npt.ArrayLike,
+               start: Optional[npt.ArrayLike] = None) -> FloatArray:
     """
     Compute the finite-horizon state visitation, ``imitation``'s MCE occupancy (spec 3.2).
 
@@ -610,16 +647,15 @@ def visitation(mdp: TabularMDP, pi, start=None) -> np.ndarray:
         raise ValueError(
             f"visitation needs a finite-horizon MDP; got discount={mdp.discount} "
             "(use discounted_occupancy)")
-    pi = _check_pi(mdp, pi)
-    start = _check_start(mdp, start)
-    source = np.zeros((mdp.horizon, mdp.n_states))
-    source[0] = start
-    sol = _Solution(None, None, pi, None, 0.0, 0, 0)
+    pi_a = _check_pi(mdp, pi)
+    source = np.zeros((_horizon(mdp), mdp.n_states))
+    source[0] = _check_start(mdp, start)
+    sol = _Solution(_EMPTY, _EMPTY, pi_a, None, 0.0, 0, 0)
     return _visitation_from_sources(mdp, sol, source)
 
 
-def negative_log_likelihood(mdp: TabularMDP, demos, theta,
-                            vi_tol: float = _DEFAULT_VI_TOL) -> Tuple[float, np.ndarray]:
+def negative_log_likelihood(mdp: TabularMDP, demos: Any, theta: npt.ArrayLike,
+                            vi_tol: float = _DEFAULT_VI_TOL) -> Tuple[float, FloatArray]:
     """
     Compute the MaxEnt NLL of the demonstrations and its exact gradient (spec 3.1 / 3.2).
 
@@ -642,24 +678,38 @@ def negative_log_likelihood(mdp: TabularMDP, demos, theta,
     gradient : ndarray of shape (d,)
         ``F^T D - mu_E`` with ``D`` from :func:`state_visitation`.
 
+    Notes
+    -----
+    Finite horizon, the choice spec 3.2 leaves open: this is the EXACT
+    gradient of ``-sum_i log pi[t_i](a_i|s_i)``, whose visitation sources
+    telescope through the DEMONSTRATED next states
+    (``b[t] = #visits at t - sum_{i: t_i = t-1} P(.|s_i, a_i)``), so it equals
+    finite differences of the value and is consistent with the Hessian.  It is
+    NOT the ``imitation`` library's MCE IRL gradient ``F^T sum_t n D_t - mu_E``
+    (``D_t`` forward from the empirical start distribution): the two agree
+    for deterministic dynamics with full-length demonstrations, and only in
+    expectation under stochastic dynamics (test:
+    ``test_finite_horizon_gradient_is_the_exact_one_not_imitations``).
+
     """
     mdp = _check_mdp(mdp)
-    demos = validate_demos(mdp, demos)
-    theta = _check_vector(mdp, theta)
+    checked = validate_demos(mdp, demos)
+    theta_a = _check_vector(mdp, theta)
     vi_tol = _check_tol(vi_tol, "vi_tol")
-    sol = _solve(mdp, mdp.features @ theta, vi_tol)
-    value, grad, _ = _nll_and_grad(mdp, sol, _demo_stats(mdp, demos))
+    sol = _solve(mdp, mdp.features @ theta_a, vi_tol)
+    value, grad, _ = _nll_and_grad(mdp, sol, _demo_stats(mdp, checked))
     return value, grad
 
 
 # ---------------------------------------------------------------------- #
 # Hessians (spec 3.3); all return hess NLL-scale quantities, see callers
-def _sensitivity_G(mdp: TabularMDP, sol: _Solution) -> np.ndarray:
+def _sensitivity_G(mdp: TabularMDP, sol: _Solution) -> FloatArray:
     """``G = dV/dtheta``: (S, d) discounted, (H + 1, S, d) finite (G[H] = 0)."""
     F = mdp.features
     if not mdp.is_finite_horizon:
+        assert sol.lu is not None
         return sol.lu.solve(F)
-    H, S, A, d = mdp.horizon, mdp.n_states, mdp.n_actions, mdp.n_features
+    H, S, A, d = _horizon(mdp), mdp.n_states, mdp.n_actions, mdp.n_features
     G = np.zeros((H + 1, S, d))
     for t in range(H - 1, -1, -1):
         PG = (mdp.P @ G[t + 1]).reshape(S, A, d)
@@ -667,43 +717,44 @@ def _sensitivity_G(mdp: TabularMDP, sol: _Solution) -> np.ndarray:
     return G
 
 
-def _exact_hessian_sum(mdp: TabularMDP, sol: _Solution, D: np.ndarray,
-                       G: np.ndarray) -> np.ndarray:
+def _exact_hessian_sum(mdp: TabularMDP, sol: _Solution, D: FloatArray,
+                       G: FloatArray) -> FloatArray:
     """``hess NLL = sum D pi Delta Delta^T`` (not divided by n), shape (d, d)."""
     S, A, d = mdp.n_states, mdp.n_actions, mdp.n_features
 
-    def gram(pi_t, D_t, G_next, scale):
+    def gram(pi_t: FloatArray, D_t: FloatArray, G_next: FloatArray,
+             scale: float) -> FloatArray:
         PG = (mdp.P @ G_next).reshape(S, A, d)
         mean = np.einsum("sa,sad->sd", pi_t, PG)
         delta = (scale * (PG - mean[:, None, :])).reshape(S * A, d)
         w = (D_t[:, None] * pi_t).reshape(S * A)
         keep = w != 0.0
         dk = delta[keep]
-        return dk.T @ (w[keep, None] * dk)
+        return f64(dk.T @ (w[keep, None] * dk))
 
     if not mdp.is_finite_horizon:
-        Hs = gram(sol.pi, D, G, mdp.discount)
+        Hs = gram(sol.pi, D, G, _gamma(mdp))
     else:
         Hs = np.zeros((d, d))
-        for t in range(mdp.horizon - 1):  # Delta at t = H-1 is 0 (G[H] = 0)
+        for t in range(_horizon(mdp) - 1):  # Delta at t = H-1 is 0 (G[H] = 0)
             Hs += gram(sol.pi[t], D[t], G[t + 1], 1.0)
     return 0.5 * (Hs + Hs.T)
 
 
-def _covariance_hessian(mdp: TabularMDP, sol: _Solution, G: np.ndarray) -> np.ndarray:
+def _covariance_hessian(mdp: TabularMDP, sol: _Solution, G: FloatArray) -> FloatArray:
     """Closed-form covariance of feature counts from the uniform start, (d, d)."""
     F = mdp.features
     S = mdp.n_states
     mu0 = np.full(S, 1.0 / S)
     if not mdp.is_finite_horizon:
         # x = sum_t gamma^t phi(s_t);  D2 = (I - gamma^2 P_pi^T)^{-1} mu0
-        D2 = _PolicySystem(mdp, sol.pi, mdp.discount ** 2).solve(mu0, trans="T")
+        D2 = _PolicySystem(mdp, sol.pi, _gamma(mdp) ** 2).solve(mu0, trans="T")
         Ex = mu0 @ G
         FD = F.T * D2
         Exx = FD @ G + (FD @ G).T - FD @ F
     else:
         # x = sum_{t<H} phi(s_t); p_t forward from mu0, G[t] = E[sum_{u>=t} phi | s_t]
-        H = mdp.horizon
+        H = _horizon(mdp)
         p = visitation(mdp, sol.pi, mu0)
         Ex = mu0 @ G[0]
         Exx = np.zeros((F.shape[1], F.shape[1]))
@@ -721,15 +772,15 @@ def sampled_horizon(discount: float) -> int:
 
 
 def _sampled_hessian(mdp: TabularMDP, sol: _Solution, n_samples: int,
-                     rng: np.random.Generator) -> np.ndarray:
+                     rng: np.random.Generator) -> FloatArray:
     """Sample covariance (ddof=1) of feature counts of ``n_samples`` rollouts."""
     F = mdp.features
     if mdp.is_finite_horizon:
-        length = mdp.horizon
+        length = _horizon(mdp)
         weights = np.ones(length)
     else:
-        length = sampled_horizon(mdp.discount)
-        weights = mdp.discount ** np.arange(length + 1)
+        length = sampled_horizon(_gamma(mdp))
+        weights = f64(_gamma(mdp) ** np.arange(length + 1))
     states, _ = sample_trajectories(mdp, sol.pi, n_samples, length, rng)
     X = np.zeros((n_samples, F.shape[1]))
     for t in range(weights.shape[0]):
@@ -739,8 +790,8 @@ def _sampled_hessian(mdp: TabularMDP, sol: _Solution, n_samples: int,
 
 
 def _hessian(mdp: TabularMDP, sol: _Solution, stats: _DemoStats, method: str,
-             D: Optional[np.ndarray], n_sampled: Optional[int],
-             rng: np.random.Generator) -> np.ndarray:
+             D: Optional[FloatArray], n_sampled: Optional[int],
+             rng: np.random.Generator) -> FloatArray:
     """Per-demonstration Hessian (before PSD projection), shape (d, d)."""
     d = mdp.n_features
     if method == "identity":
@@ -756,14 +807,14 @@ def _hessian(mdp: TabularMDP, sol: _Solution, stats: _DemoStats, method: str,
     return _exact_hessian_sum(mdp, sol, D, G) / stats.n_demos
 
 
-def _check_method(method) -> str:
+def _check_method(method: object) -> str:
     if method not in HESSIAN_METHODS:
         raise ValueError(
             f"hessian method must be one of {HESSIAN_METHODS}; got {method!r}")
     return method
 
 
-def _check_n_sampled(n_sampled) -> Optional[int]:
+def _check_n_sampled(n_sampled: object) -> Optional[int]:
     if n_sampled is None:
         return None
     if (isinstance(n_sampled, bool) or not isinstance(n_sampled, numbers.Integral)
@@ -772,9 +823,9 @@ def _check_n_sampled(n_sampled) -> Optional[int]:
     return int(n_sampled)
 
 
-def hessian_at(mdp: TabularMDP, demos, theta, method: str = "exact", *,
-               n_sampled: Optional[int] = None, seed=0,
-               vi_tol: float = _DEFAULT_VI_TOL, project: bool = True) -> np.ndarray:
+def hessian_at(mdp: TabularMDP, demos: Any, theta: npt.ArrayLike, method: str = "exact", *,
+               n_sampled: Optional[int] = None, seed: RngLike = 0,
+               vi_tol: float = _DEFAULT_VI_TOL, project: bool = True) -> FloatArray:
     """
     Per-demonstration Hessian of the MaxEnt NLL at ``theta`` (spec 1, 3.3).
 
@@ -809,17 +860,132 @@ def hessian_at(mdp: TabularMDP, demos, theta, method: str = "exact", *,
 
     """
     mdp = _check_mdp(mdp)
-    demos = validate_demos(mdp, demos)
-    theta = _check_vector(mdp, theta)
+    checked = validate_demos(mdp, demos)
+    theta_a = _check_vector(mdp, theta)
     method = _check_method(method)
-    n_sampled = _check_n_sampled(n_sampled)
+    n_checked = _check_n_sampled(n_sampled)
     vi_tol = _check_tol(vi_tol, "vi_tol")
-    sol = _solve(mdp, mdp.features @ theta, vi_tol)
-    stats = _demo_stats(mdp, demos)
-    hess = _hessian(mdp, sol, stats, method, None, n_sampled, np.random.default_rng(seed))
+    sol = _solve(mdp, mdp.features @ theta_a, vi_tol)
+    stats = _demo_stats(mdp, checked)
+    hess = _hessian(mdp, sol, stats, method, None, n_checked, np.random.default_rng(seed))
     if not np.all(np.isfinite(hess)):
-        raise FitError(f"{method} Hessian is not finite at theta={theta!r}")
+        raise FitError(f"{method} Hessian is not finite at theta={theta_a!r}")
     return project_psd(hess) if project else hess
+
+
+# ---------------------------------------------------------------------- #
+# divergence test
+_RECEDE_REACH = 10.0   # probe this many times the fit's drift beyond alpha
+
+
+def _recedes(mdp: TabularMDP, stats: _DemoStats, vi_tol: float, alpha: FloatArray,
+             iterates: Sequence[FloatArray], nll: float) -> bool:
+    """
+    Whether the NLL has no finite minimiser along the fit's drift (divergence).
+
+    With ``u`` the drift over the second half of the iterates
+    (``alpha - iterates[len // 2]``, else ``alpha - iterates[0]``) and
+    ``R = _RECEDE_REACH``, the fit diverged when the NLL is still no larger at
+    ``alpha + R u`` and at ``alpha + 2 R u`` than at ``alpha`` (to within
+    ``1e-9 max(1, |NLL|)``, the accuracy of the value iteration), i.e. alpha
+    moved along a direction in which the NLL keeps flattening toward its
+    infimum.  At a finite minimiser the NLL rises along every non-flat
+    direction and a fit stopped short moves less than R times its drift
+    from its optimum, so neither counts.  Directions in which the NLL is exactly
+    flat (the bias) are never drift directions (their gradient is zero).
+    """
+    ref = iterates[len(iterates) // 2] if len(iterates) > 2 else iterates[0]
+    u = alpha - ref
+    if not np.any(u):
+        u = alpha - iterates[0]
+        if not np.any(u):
+            return False
+    noise = 1e-9 * max(1.0, abs(nll))
+    F = mdp.features
+    previous = nll
+    for reach in (_RECEDE_REACH, 2.0 * _RECEDE_REACH):
+        theta = alpha + reach * u
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            sol = _solve(mdp, F @ theta, vi_tol)
+        value = _nll_value(mdp, sol, stats)
+        if not np.isfinite(value) or value > previous + noise:
+            return False
+        previous = value
+    return True
+
+
+class NLLObjective:
+    """
+    A task's MaxEnt NLL at ELIRL's scale, ``f(theta) = scale * NLL(theta)``.
+
+    The :class:`elirl_ros.core.variants.EncodingObjective` of direct encoding:
+    ``scale`` defaults to ``2 / n`` (n demonstrations), so that a quadratic
+    NLL gives ELIRL's encoder exactly (see :mod:`elirl_ros.core.variants`).
+    ``f(theta)`` returns ``(value, gradient)``; ``f.hessian(theta)`` the exact
+    Hessian ``scale * hess NLL(theta)`` (spec 3.3 ``exact``, not projected).
+    Every evaluation solves value iteration from scratch (``warm_start=False``,
+    the default), so ``f`` is a pure function of ``theta`` and direct
+    encoding is deterministic whatever was evaluated before; with
+    ``warm_start=True`` each solve starts from the previous one (faster,
+    results then depend on the evaluation history at rounding level).
+
+    Parameters
+    ----------
+    mdp : TabularMDP
+        The task's MDP.
+    demos : sequence of (states, actions)
+        The task's demonstrations.
+    scale : float, optional
+        Default ``2 / n``.
+    vi_tol : float
+        Soft value-iteration tolerance.
+    warm_start : bool, default False
+        See above.
+
+    """
+
+    def __init__(self, mdp: TabularMDP, demos: Any, *, scale: Optional[float] = None,
+                 vi_tol: float = _DEFAULT_VI_TOL, warm_start: bool = False) -> None:
+        self.warm_start = bool(warm_start)
+        self.mdp = _check_mdp(mdp)
+        self._stats = _demo_stats(self.mdp, validate_demos(self.mdp, demos))
+        self.scale = 2.0 / self._stats.n_demos if scale is None else float(scale)
+        if not (math.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(f"scale must be a positive float; got scale={scale!r}")
+        self.vi_tol = _check_tol(vi_tol, "vi_tol")
+        self._V: Optional[FloatArray] = None
+        self._cache = _FactorCache()
+
+    def _solution(self, theta: npt.ArrayLike) -> _Solution:
+        th = _check_vector(self.mdp, theta)
+        if not self.warm_start:
+            return _solve(self.mdp, self.mdp.features @ th, self.vi_tol)
+        sol = _solve(self.mdp, self.mdp.features @ th, self.vi_tol, self._V, self._cache)
+        if not self.mdp.is_finite_horizon:
+            self._V = sol.V
+        return sol
+
+    def __call__(self, theta: FloatArray) -> Tuple[float, FloatArray]:
+        """Return ``(scale * NLL(theta), scale * grad NLL(theta))``."""
+        value, grad, _ = _nll_and_grad(self.mdp, self._solution(theta), self._stats)
+        return self.scale * value, self.scale * grad
+
+    def hessian(self, theta: FloatArray) -> FloatArray:
+        """Return ``scale * hess NLL(theta)``, ndarray of shape (d, d) (exact, symmetric)."""
+        sol = self._solution(theta)
+        rng = np.random.default_rng(0)          # unused by "exact"
+        per_demo = _hessian(self.mdp, sol, self._stats, "exact", None, None, rng)
+        return (self.scale * self._stats.n_demos) * per_demo
+
+
+class _FitCache:
+    """State shared by one fit's objective evaluations (warm starts, counts)."""
+
+    def __init__(self) -> None:
+        self.V: Optional[FloatArray] = None
+        self.n_eval = 0
+        self.lu = _FactorCache()
 
 
 # ---------------------------------------------------------------------- #
@@ -856,7 +1022,7 @@ class MaxEntIRL(BaseLearner):
 
     def __init__(self, hessian: str = "exact", *, l2: float = 1e-2, tol: float = 1e-8,
                  max_iter: int = 500, vi_tol: float = _DEFAULT_VI_TOL,
-                 n_sampled: Optional[int] = None, seed=0):
+                 n_sampled: Optional[int] = None, seed: int = 0) -> None:
         self.hessian = hessian
         self.l2 = l2
         self.tol = tol
@@ -870,7 +1036,7 @@ class MaxEntIRL(BaseLearner):
                 f"max_iter={self.max_iter!r}, vi_tol={self.vi_tol!r}, "
                 f"n_sampled={self.n_sampled!r}, seed={self.seed!r})")
 
-    def _validate_params(self):
+    def _validate_params(self) -> Tuple[str, float, float, int, float, Optional[int]]:
         method = _check_method(self.hessian)
         l2 = self.l2
         if (isinstance(l2, bool) or not isinstance(l2, numbers.Real)
@@ -884,9 +1050,15 @@ class MaxEntIRL(BaseLearner):
         n_sampled = _check_n_sampled(self.n_sampled)
         return method, float(l2), tol, int(self.max_iter), vi_tol, n_sampled
 
-    def fit(self, mdp: TabularMDP, demos, init=None) -> TaskFit:
+    def encoding_objective(self, mdp: TabularMDP, demos: Any) -> NLLObjective:
+        """Return the task's :class:`NLLObjective` (``(2/n) NLL``) for direct encoding."""
+        return NLLObjective(mdp, demos, vi_tol=_check_tol(self.vi_tol, "vi_tol"))
+
+    def fit(self, mdp: TabularMDP, demos: Any, init: Optional[npt.ArrayLike] = None, *,
+            prior_mean: Optional[npt.ArrayLike] = None, prior_weight: float = 0.0
+            ) -> TaskFit:
         """
-        Fit alpha and the Hessian on one task.
+        Fit alpha and the Hessian on one task (optionally a MAP fit).
 
         Parameters
         ----------
@@ -896,6 +1068,16 @@ class MaxEntIRL(BaseLearner):
             Validated with :func:`elirl_ros.core.mdp.validate_demos`.
         init : ndarray of shape (d,), optional
             Warm start (default zeros).
+        prior_mean : ndarray of shape (d,), optional
+            Centre ``m`` of a Gaussian prior: the fit minimises
+            ``NLL + (l2/2) ||alpha||^2 + (prior_weight/2) ||alpha - m||^2``
+            (the MAP base learner of :mod:`elirl_ros.core.variants`, with
+            ``m = L s``).  ``prior_weight`` is in units of the summed NLL.
+            ``TaskFit.hessian`` stays the NLL's; ``TaskFit.objective`` and
+            ``grad_norm`` include the prior.  With ``prior_weight = 0`` (or
+            no mean) the fit is the plain one, bit for bit.
+        prior_weight : float >= 0, default 0
+            Weight of that prior (0: no prior).
 
         Returns
         -------
@@ -912,43 +1094,72 @@ class MaxEntIRL(BaseLearner):
         """
         method, l2, tol, max_iter, vi_tol, n_sampled = self._validate_params()
         mdp = _check_mdp(mdp)
-        demos = validate_demos(mdp, demos)
+        checked = validate_demos(mdp, demos)
         x0 = np.zeros(mdp.n_features) if init is None else _check_vector(mdp, init, "init")
-        stats = _demo_stats(mdp, demos)
+        stats = _demo_stats(mdp, checked)
         F = mdp.features
-        cache = {"V": None, "n_eval": 0, "lu": _FactorCache()}
+        cache = _FitCache()
+        w = float(prior_weight)
+        if not (math.isfinite(w) and w >= 0):
+            raise ValueError(f"prior_weight must be a finite float >= 0; got {prior_weight!r}")
+        if w > 0.0 and prior_mean is not None:
+            m = _check_vector(mdp, prior_mean, "prior_mean")
 
-        def objective(theta):
-            cache["n_eval"] += 1
+            def penalty(theta: FloatArray) -> Tuple[float, FloatArray]:
+                r = theta - m
+                return (float(0.5 * l2 * theta @ theta + 0.5 * w * r @ r),
+                        l2 * theta + w * r)
+        else:
+            w = 0.0
+
+            def penalty(theta: FloatArray) -> Tuple[float, FloatArray]:
+                return float(0.5 * l2 * theta @ theta), l2 * theta
+
+        def objective(theta: FloatArray) -> Tuple[float, FloatArray]:
+            cache.n_eval += 1
             if not np.all(np.isfinite(theta)):
                 raise FitError(f"L-BFGS produced a non-finite alpha: {theta!r}")
-            sol = _solve(mdp, F @ theta, vi_tol, cache["V"], cache["lu"])
+            sol = _solve(mdp, F @ theta, vi_tol, cache.V, cache.lu)
             if not np.all(np.isfinite(sol.V)):
                 return np.inf, np.zeros_like(theta)
             if not mdp.is_finite_horizon:
-                cache["V"] = sol.V
+                cache.V = sol.V
             value, grad, _ = _nll_and_grad(mdp, sol, stats)
-            return value + 0.5 * l2 * theta @ theta, grad + l2 * theta
+            pen_value, pen_grad = penalty(theta)
+            return float(value + pen_value), grad + pen_grad
 
         f0 = objective(x0)[0]
         gtol = tol * max(1.0, abs(f0))
+        iterates = [x0]
         res = scipy.optimize.minimize(
             objective, x0, jac=True, method="L-BFGS-B",
+            callback=lambda xk: iterates.append(np.array(xk, dtype=np.float64)),
             options={"maxiter": max_iter, "ftol": tol, "gtol": gtol,
                      "maxfun": 20 * max_iter + 20, "maxcor": _LBFGS_MEMORY})
         alpha = np.asarray(res.x, dtype=np.float64)
         if not np.all(np.isfinite(alpha)):
             raise FitError(f"MaxEnt IRL produced a non-finite alpha: {alpha!r}")
-        sol = _solve(mdp, F @ alpha, vi_tol, cache["V"])
+        sol = _solve(mdp, F @ alpha, vi_tol, cache.V)
         nll, grad_nll, D = _nll_and_grad(mdp, sol, stats)
-        grad = grad_nll + l2 * alpha
-        objective_value = nll + 0.5 * l2 * alpha @ alpha
+        pen_value, pen_grad = penalty(alpha)
+        grad = grad_nll + pen_grad
+        objective_value = nll + pen_value
         grad_norm = float(np.max(np.abs(grad)))
         if not (np.isfinite(nll) and np.isfinite(grad_norm)):
             raise FitError(f"MaxEnt IRL NLL is not finite at alpha (nll={nll!r})")
         converged = bool(res.success) or grad_norm <= gtol
         message = str(res.message)
-        if not converged:
+        diverged = l2 == 0.0 and w == 0.0 and _recedes(mdp, stats, vi_tol, alpha, iterates, nll)
+        if diverged:
+            converged = False
+            message = ("diverged: the NLL has no finite minimiser (it keeps decreasing "
+                       f"along the fit's drift direction); optimiser: {message}")
+            warnings.warn(
+                f"MaxEnt IRL did not converge after {res.nit} iterations: the NLL has no "
+                "finite minimiser (alpha grows without bound while the NLL flattens; "
+                f"stopped at max|alpha| = {float(np.max(np.abs(alpha))):.3g}); "
+                "use l2 > 0 for a finite alpha", ConvergenceWarning, stacklevel=2)
+        elif not converged:
             warnings.warn(
                 f"MaxEnt IRL did not converge after {res.nit} iterations "
                 f"(max|grad J| = {grad_norm:.3g}, {message})",
@@ -959,8 +1170,9 @@ class MaxEntIRL(BaseLearner):
             raise FitError(f"{method} Hessian is not finite at alpha={alpha!r}")
         result = TaskFit(
             alpha=alpha, hessian=project_psd(hess), n_demos=stats.n_demos,
-            nll=nll, iterations=int(res.nit), converged=converged, message=message,
+            nll=nll, iterations=int(res.nit), converged=converged, diverged=diverged,
+            message=message,
             grad_norm=grad_norm, hessian_method=method, objective=float(objective_value),
-            n_evaluations=cache["n_eval"])
+            n_evaluations=cache.n_eval)
         self.result_ = result
         return result
