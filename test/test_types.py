@@ -76,11 +76,6 @@ def test_core_is_strict_clean(strict_errors):
     assert not errors, 'mypy --strict on elirl_ros/core:\n' + '\n'.join(errors)
 
 
-# The engine is being split into a package (issue 8 item 1) and made strict-clean
-# there; on a branch where it is not yet, this part is expected to fail.
-# LEAD: remove this xfail once elirl_ros/engine/ is merged and strict-clean.
-@pytest.mark.xfail(reason='engine not strict-clean before the engine split lands '
-                          '(remove this mark after merging it)', strict=False)
 def test_engine_is_strict_clean(strict_errors):
     path = _engine_path()
     if path is None:
@@ -97,8 +92,10 @@ REST = [
     pytest.param('elirl_ros/baselines', id='baselines'),
     pytest.param('elirl_ros/experiments', id='experiments'),
     pytest.param('elirl_ros/convert.py', id='convert'),
-    pytest.param('elirl_ros/bag', id='bag',
-                 marks=pytest.mark.xfail(reason=_OTHERS_REASON, strict=False)),
+    pytest.param('elirl_ros/interfaces.py', id='interfaces'),
+    pytest.param('elirl_ros/blas.py', id='blas'),
+    pytest.param('elirl_ros/bag', id='bag'),
+    pytest.param('elirl_ros/offline', id='offline'),
     pytest.param('elirl_ros/node', id='node',
                  marks=pytest.mark.xfail(reason=_OTHERS_REASON, strict=False)),
     pytest.param('elirl_ros/demo.py', id='demo',
