@@ -10,8 +10,6 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*']),
-    # PEP 561: the package is typed (mypy runs as a test, test/test_types.py)
-    package_data={package_name: ['py.typed']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -24,8 +22,12 @@ setup(
         ('share/' + package_name + '/interfaces/elirl_msgs/srv',
          sorted(glob('msg_schemas/srv/*.srv'))),
     ],
-    # std_msgs/Header and builtin_interfaces/Time (Jazzy files), the dependencies.
-    package_data={'elirl_ros.bag': ['msg_deps/*/msg/*.msg']},
+    package_data={
+        # PEP 561: the package is typed (mypy runs as a test, test/test_types.py)
+        package_name: ['py.typed'],
+        # std_msgs/Header and builtin_interfaces/Time (Jazzy files), the dependencies.
+        'elirl_ros.bag': ['msg_deps/*/msg/*.msg'],
+    },
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='elirl_ros maintainers',
