@@ -84,8 +84,6 @@ def test_engine_is_strict_clean(strict_errors):
     assert not errors, f'mypy --strict on {path}:\n' + '\n'.join(errors)
 
 
-_OTHERS_REASON = ('--check-untyped-defs errors in files other helpers edit (bag/, node/, '
-                  'demo.py); LEAD: remove this mark once they are fixed')
 REST = [
     pytest.param('elirl_ros/domains', id='domains'),
     pytest.param('elirl_ros/eval', id='eval'),
@@ -96,10 +94,8 @@ REST = [
     pytest.param('elirl_ros/blas.py', id='blas'),
     pytest.param('elirl_ros/bag', id='bag'),
     pytest.param('elirl_ros/offline', id='offline'),
-    pytest.param('elirl_ros/node', id='node',
-                 marks=pytest.mark.xfail(reason=_OTHERS_REASON, strict=False)),
-    pytest.param('elirl_ros/demo.py', id='demo',
-                 marks=pytest.mark.xfail(reason=_OTHERS_REASON, strict=False)),
+    pytest.param('elirl_ros/node', id='node'),
+    pytest.param('elirl_ros/demo.py', id='demo'),
 ]
 
 
