@@ -19,11 +19,12 @@ from typing import Any, Dict
 import numpy as np
 
 from elirl_ros.engine import DemoRecord, KnowledgeBaseState, TaskReward, TaskSpec, TaskUpdate
+from elirl_ros.engine.fits import FitRecord
 
 __all__ = [
     'stamp_to_ns', 'ns_to_stamp', 'task_spec_from_msg', 'demo_from_msg',
     'fill_task_reward', 'fill_knowledge_base', 'task_spec_to_dict', 'demo_to_dict',
-    'task_spec_from_mdp',
+    'task_spec_from_mdp', 'fit_from_msg', 'fill_task_fit', 'fit_to_dict',
 ]
 
 
@@ -165,3 +166,41 @@ def task_spec_from_mdp(task_id: str, mdp, group_id: str = '') -> TaskSpec:
         transition_rows=P.row[order], transition_cols=P.col[order],
         transition_probs=P.data[order],
         discount=mdp.discount or 0.0, horizon=mdp.horizon or 0)
+
+
+def fit_from_msg(msg: Any) -> FitRecord:
+    """``elirl_msgs/TaskFit`` -> :class:`FitRecord` (stamp kept, not used)."""
+    return FitRecord(
+        task_id=msg.task_id, group_id=msg.group_id, base_learner=msg.base_learner,
+        alpha=np.asarray(msg.alpha, dtype=np.float64),
+        hessian=np.asarray(msg.hessian, dtype=np.float64),
+        n_demos=msg.num_demonstrations, nll=msg.nll, converged=msg.converged,
+        fitter_id=msg.fitter_id, task_digest=msg.task_digest, stamp_ns=_header_ns(msg))
+
+
+def fill_task_fit(msg: Any, fit: FitRecord, stamp_ns: int = 0) -> Any:
+    """Copy a :class:`FitRecord` into a TaskFit message (returns ``msg``)."""
+    if not isinstance(fit, FitRecord):
+        raise TypeError(f'fit must be a FitRecord; got {type(fit).__name__}')
+    msg.task_id = fit.task_id
+    msg.group_id = fit.group_id
+    msg.base_learner = fit.base_learner
+    msg.alpha = [float(x) for x in fit.alpha]
+    msg.hessian = [float(x) for x in fit.hessian]
+    msg.num_demonstrations = int(fit.n_demos)
+    msg.nll = float(fit.nll)
+    msg.converged = bool(fit.converged)
+    msg.fitter_id = fit.fitter_id
+    msg.task_digest = fit.task_digest
+    return _set_stamp(msg, stamp_ns or fit.stamp_ns)
+
+
+def fit_to_dict(fit: FitRecord, frame_id: str = '') -> Dict[str, Any]:
+    """:class:`FitRecord` -> field dict of ``elirl_msgs/TaskFit``."""
+    return {
+        'header': {'stamp': ns_to_stamp(fit.stamp_ns), 'frame_id': frame_id},
+        'task_id': fit.task_id, 'group_id': fit.group_id, 'base_learner': fit.base_learner,
+        'alpha': fit.alpha, 'hessian': fit.hessian, 'num_demonstrations': fit.n_demos,
+        'nll': fit.nll, 'converged': fit.converged, 'fitter_id': fit.fitter_id,
+        'task_digest': fit.task_digest,
+    }

@@ -18,6 +18,7 @@ topic (relative)       type                             durability       depth
 ``/diagnostics``       diagnostic_msgs/msg/Diagnostic   volatile           10
                        Array
 ``true_rewards``       elirl_msgs/msg/TaskReward        transient_local  1000
+``task_fits``          elirl_msgs/msg/TaskFit           volatile         1000
 =====================  ===============================  ===============  =====
 
 ``true_rewards`` is written by the bag generator only (the true reward of each
@@ -37,6 +38,11 @@ Why these depths
   every task's latest estimate; depth 1000 therefore latches the current reward
   of up to 1000 tasks for a late subscriber.
 - ``knowledge_base``: only the latest L matters: depth 1.
+- ``task_fits``: base-learner fits from ``fitter`` nodes (fits where the data
+  is): events like demonstrations (volatile: a learner started late must not
+  apply a stale backlog twice), reliable and deep (1000) so a burst from many
+  fitters, or a link that was down for a while, is delivered in full; the
+  learner applies each fit as one ELIRL update in arrival order.
 """
 
 from __future__ import annotations
@@ -46,7 +52,8 @@ from typing import Dict, Tuple
 
 __all__ = [
     'Qos', 'Topic', 'TASK_TYPE', 'DEMO_TYPE', 'REWARD_TYPE', 'KNOWLEDGE_BASE_TYPE',
-    'DIAGNOSTICS_TYPE', 'TOPICS', 'NODE_TOPICS', 'SERVICES', 'topic', 'qos',
+    'DIAGNOSTICS_TYPE', 'FIT_TYPE', 'TOPICS', 'NODE_TOPICS', 'FITTER_TOPICS', 'SERVICES',
+    'topic', 'qos',
 ]
 
 TASK_TYPE = 'elirl_msgs/msg/TaskDescription'
@@ -54,6 +61,7 @@ DEMO_TYPE = 'elirl_msgs/msg/Demonstration'
 REWARD_TYPE = 'elirl_msgs/msg/TaskReward'
 KNOWLEDGE_BASE_TYPE = 'elirl_msgs/msg/KnowledgeBase'
 DIAGNOSTICS_TYPE = 'diagnostic_msgs/msg/DiagnosticArray'
+FIT_TYPE = 'elirl_msgs/msg/TaskFit'
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,11 +107,17 @@ TOPICS: Dict[str, Topic] = {
     'knowledge_base': Topic('knowledge_base', KNOWLEDGE_BASE_TYPE, Qos('transient_local', 1)),
     'diagnostics': Topic('/diagnostics', DIAGNOSTICS_TYPE, Qos('volatile', 10)),
     'true_rewards': Topic('true_rewards', REWARD_TYPE, Qos('transient_local', 1000)),
+    'task_fits': Topic('task_fits', FIT_TYPE, Qos('volatile', 1000)),
 }
 
 #: The learner node's topics (keys of :data:`TOPICS`); ``true_rewards`` is the
 #: generator's only.
-NODE_TOPICS = ('tasks', 'demonstrations', 'task_rewards', 'knowledge_base', 'diagnostics')
+NODE_TOPICS = ('tasks', 'demonstrations', 'task_rewards', 'knowledge_base', 'diagnostics',
+               'task_fits')
+
+#: The ``fitter`` node's topics: it hears ``tasks`` and ``demonstrations`` and
+#: publishes ``task_fits`` (relative names: a robot's namespace).
+FITTER_TOPICS = ('tasks', 'demonstrations', 'task_fits', 'diagnostics')
 
 #: Service key -> (relative name, type).
 SERVICES: Dict[str, Tuple[str, str]] = {

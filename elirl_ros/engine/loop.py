@@ -25,6 +25,12 @@ replays a bag with exactly this rule, so a live run that never queues (e.g. a
 replay that waits for each reward before sending the next demonstration) and
 the offline run give bit-identical theta.
 
+Fits made elsewhere (spec 2 step 2 done by a fitter where the demonstrations
+are, :mod:`elirl_ros.engine.fitter`) enter through :meth:`LearnerEngine.submit_fit`:
+checked (:func:`elirl_ros.engine.fits.check_fit`), then one ELIRL update each,
+in arrival order, never coalesced. A task takes either fits or raw
+demonstrations (``source_conflict`` otherwise).
+
 Diagnostics: :meth:`LearnerEngine.stats` (tasks, demonstrations accepted,
 rejects by reason, fits, last error, version).
 
@@ -38,11 +44,13 @@ without it.
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import Any, Dict, List, Optional, Sequence, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
 from elirl_ros.core.base import BaseLearner
+from elirl_ros.engine.fits import FitRecord, FitRejected, base_learner_name, check_fit, task_digest
+from elirl_ros.engine.fitter import FitPool, fit_task
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
 from elirl_ros.engine.lifelong import ELIRLFactory, LearnerFactory, LifelongLearner
 from elirl_ros.engine.records import (
@@ -66,6 +74,11 @@ class LearnerEngine:
         task; default: each kind's own (``MaxEntIRL`` from the config for discrete).
     learner_factory : LearnerFactory, optional
         Makes / loads the lifelong learner; default :class:`ELIRLFactory`.
+    fit_workers : int, default 1
+        Base-learner fits of the tasks of one step run in this many worker
+        processes (:class:`~elirl_ros.engine.fitter.FitPool`) when > 1; the ELIRL
+        updates are applied in the same fixed order either way, so the rewards do
+        not depend on it (bit for bit). Not a learning parameter (not stored).
 
     Notes
     -----
@@ -75,7 +88,8 @@ class LearnerEngine:
 
     def __init__(self, config: Union[EngineConfig, Dict[str, Any], None] = None, *,
                  base_learner: Optional[BaseLearner] = None,
-                 learner_factory: Optional[LearnerFactory] = None) -> None:
+                 learner_factory: Optional[LearnerFactory] = None,
+                 fit_workers: int = 1) -> None:
         if config is None:
             config = EngineConfig()
         elif isinstance(config, dict):
@@ -84,16 +98,30 @@ class LearnerEngine:
             raise ValueError(f'config must be an EngineConfig or dict; got {config!r}')
         self.config = config
         self._base_learner = base_learner
-        self._learners: Dict[int, BaseLearner] = {}
         self._factory: LearnerFactory = learner_factory or ELIRLFactory()
         self._elirl: Optional[LifelongLearner] = None
         self._s = EngineState()
         self._dirty = False
+        self._pool = FitPool(fit_workers)  # validates; starts processes on first use only
+        self.fit_workers = fit_workers
+        self._seq = 0                      # arrival counter of queued demos and fits
+        self._pending_seq: Dict[str, int] = {}
+        self._digests: Dict[str, str] = {}
         self._store: Optional[KnowledgeBaseStore] = None
         if config.knowledge_base is not None:
             self._store = KnowledgeBaseStore(config.knowledge_base, config, self._factory)
             if self._store.exists():
                 self._s, self._elirl = self._store.load()
+                for tid in self._s.pending:
+                    self._pending_seq[tid] = self._next_seq()
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    def close(self) -> None:
+        """Stop the fit worker processes (if any were started)."""
+        self._pool.close()
 
     def _reject(self, reason: str, task_id: str, message: str) -> Submission:
         assert reason in REJECT_REASONS, reason
@@ -159,6 +187,10 @@ class LearnerEngine:
         self._s.buffered = [d for d in self._s.buffered if d.task_id != tid]
         for demo in mine:
             self._queue_demo(tasks[tid], demo)
+        fits = [f for f in self._s.buffered_fits if f.task_id == tid]
+        self._s.buffered_fits = [f for f in self._s.buffered_fits if f.task_id != tid]
+        for fit in fits:
+            self._queue_fit(tasks[tid], fit)
         return Submission('accepted', tid)
 
     # ---------------------------------------------------------------- demos
@@ -172,10 +204,17 @@ class LearnerEngine:
         return kind.validate_demo(task.model, demo)
 
     def _queue_demo(self, task: TaskState, demo: DemoRecord) -> Submission:
+        if task.source == 'fits' or self._has_pending_fit(demo.task_id):
+            return self._reject('source_conflict', demo.task_id,
+                                f'task {demo.task_id!r} is learned from TaskFit messages (a '
+                                'fitter holds its demonstrations); a raw demonstration for it '
+                                'is refused (one source per task)')
         try:
             self._validate_demo(task, demo)
         except DemoRejected as exc:
             return self._reject(exc.reason, demo.task_id, exc.message)
+        if demo.task_id not in self._s.pending:
+            self._pending_seq[demo.task_id] = self._next_seq()
         self._s.pending.setdefault(demo.task_id, []).append(demo)
         self._s.demos_accepted += 1
         self._dirty = True
@@ -219,6 +258,69 @@ class LearnerEngine:
         """Demonstrations held for tasks not yet described."""
         return len(self._s.buffered)
 
+    # ---------------------------------------------------------------- fits
+    def _has_pending_fit(self, task_id: str) -> bool:
+        return any(f.task_id == task_id for _, f in self._s.pending_fits)
+
+    def _expected_base_learner(self, spec: TaskSpec) -> str:
+        kind = find_kind(spec.kind)
+        assert kind is not None
+        return base_learner_name(kind.name, self.config.hessian)
+
+    def _check_fit(self, task: TaskState, fit: FitRecord) -> Tuple[np.ndarray, np.ndarray]:
+        tid = fit.task_id
+        digest = self._digests.get(tid)
+        if digest is None:
+            digest = self._digests[tid] = task_digest(task.spec)
+        return check_fit(fit, task.spec, digest, self._expected_base_learner(task.spec))
+
+    def _queue_fit(self, task: TaskState, fit: FitRecord) -> Submission:
+        if task.source == 'demos' or fit.task_id in self._s.pending:
+            return self._reject('source_conflict', fit.task_id,
+                                f'task {fit.task_id!r} is learned from raw demonstrations '
+                                'here; a TaskFit for it is refused (one source per task)')
+        try:
+            self._check_fit(task, fit)
+        except FitRejected as exc:
+            return self._reject(exc.reason, fit.task_id, exc.message)
+        self._s.pending_fits.append((self._next_seq(), fit))
+        self._s.fits_accepted += 1
+        self._dirty = True
+        return Submission('accepted', fit.task_id)
+
+    def submit_fit(self, fit: FitRecord) -> Submission:
+        """
+        Queue a base-learner fit made elsewhere (a ``TaskFit``) for the next :meth:`step`.
+
+        The fit is checked against the task (:func:`~elirl_ros.engine.fits.check_fit`:
+        digest of the description, base learner, dimensions, finite values,
+        symmetric PSD Hessian); a bad one is rejected with its reason. An accepted
+        fit is applied by :meth:`step` as one ELIRL update (spec 2 steps 3-6; a
+        later fit of the same task is a revisit), never merged with another, so
+        what is learned does not depend on how fits are batched. A fit of a task
+        not described yet is held (with the demonstrations, bounded by
+        ``config.max_buffered_demos``) until its description arrives.
+        """
+        if not isinstance(fit, FitRecord):
+            raise TypeError(f'fit must be a FitRecord; got {type(fit).__name__}')
+        if not fit.task_id:
+            return self._reject('empty_task_id', '', 'fit task_id must be non-empty')
+        task = self._s.tasks.get(fit.task_id)
+        if task is not None:
+            return self._queue_fit(task, fit)
+        held, limit = self._s.buffered_fits, self.config.max_buffered_demos
+        held.append(fit)
+        self._dirty = True
+        while len(held) > limit:
+            old = held.pop(0)
+            self._reject('buffer_overflow', old.task_id,
+                         f'dropped the oldest held fit (task {old.task_id!r}, not described '
+                         f'yet): more than {limit} held')
+            if old is fit:
+                return Submission('rejected', fit.task_id, 'buffer_overflow',
+                                  self._s.last_error)
+        return Submission('buffered', fit.task_id)
+
     # ---------------------------------------------------------------- learning
     def step(self) -> List[TaskUpdate]:
         """
@@ -231,50 +333,97 @@ class LearnerEngine:
             changes when L does: publish all of :meth:`rewards` after a non-empty
             step.
 
+        Received fits (:meth:`submit_fit`) are applied in the same pass, each as
+        its own ELIRL update; updates follow arrival order (a task with new
+        demonstrations at its first new one). The base-learner fits of the step's
+        tasks run first, in ``fit_workers`` processes when > 1.
+
         A failed fit (base learner or ELIRL error) drops that task's new
-        demonstrations ('fit_failed', ``last_error``) and leaves the task and L
-        as they were; other tasks are still processed.
+        demonstrations (or the received fit) ('fit_failed', ``last_error``) and
+        leaves the task and L as they were; other tasks are still processed.
 
         """
         pending, self._s.pending = self._s.pending, OrderedDict()
+        fits, self._s.pending_fits = self._s.pending_fits, []
+        seqs, self._pending_seq = self._pending_seq, {}
+        # Work in arrival order: a task with new demonstrations at the arrival of
+        # its first one, a received fit at its own arrival.
+        work: List[Tuple[int, str, Any]] = [(seqs.get(t, 0), t, new)
+                                            for t, new in pending.items()]
+        work += [(seq, fit.task_id, fit) for seq, fit in fits]
+        work.sort(key=lambda w: w[0])
+        local = self._base_fits(pending)
         updates: List[TaskUpdate] = []
-        for tid, new in pending.items():
+        for _, tid, item in work:
+            task = self._s.tasks[tid]
             try:
-                updates.append(self._fit(self._s.tasks[tid], new))
-            except (ValueError, RuntimeError, ArithmeticError, np.linalg.LinAlgError) as exc:
-                self._s.rejects['fit_failed'] += len(new)
-                self._s.last_error = (f'fit_failed: task {tid!r} with {len(new)} new '
-                                      f'demonstration(s): {type(exc).__name__}: {exc}')
+                if isinstance(item, FitRecord):
+                    alpha, hessian = self._check_fit(task, item)
+                    updates.append(self._update(task, alpha, hessian, item.n_demos,
+                                                item.converged, item.nll, 0, None))
+                else:
+                    demos, fit = local[tid]
+                    if isinstance(fit, BaseException):
+                        raise fit
+                    updates.append(self._update(
+                        task, np.asarray(fit.alpha, dtype=np.float64),
+                        np.asarray(fit.hessian, dtype=np.float64), fit.n_demos,
+                        fit.converged, fit.nll, fit.iterations, demos))
+            except (ValueError, RuntimeError, ArithmeticError, np.linalg.LinAlgError,
+                    FitRejected) as exc:
+                n = 1 if isinstance(item, FitRecord) else len(item)
+                what = 'received fit' if isinstance(item, FitRecord) else \
+                    f'{n} new demonstration(s)'
+                self._s.rejects['fit_failed'] += n
+                self._s.last_error = (f'fit_failed: task {tid!r} with {what}: '
+                                      f'{type(exc).__name__}: {exc}')
         if self._dirty or updates:
             self._save()
         return updates
 
-    def _base(self, code: int) -> BaseLearner:
-        if self._base_learner is not None:
-            return self._base_learner
-        if code not in self._learners:
-            kind = find_kind(code)
-            assert kind is not None
-            self._learners[code] = kind.make_learner(self.config)
-        return self._learners[code]
+    def _base_fits(self, pending: 'OrderedDict[str, List[DemoRecord]]'
+                   ) -> Dict[str, Tuple[List[Demo], Any]]:
+        """Fit every task with new demonstrations: tid -> (all demos, TaskFit or the error)."""
+        jobs = []
+        for tid, new in pending.items():
+            task = self._s.tasks[tid]
+            demos = list(task.demos) + [self._validate_demo(task, d) for d in new]
+            init = task.alpha if (self.config.warm_start and task.alpha is not None) else None
+            jobs.append((tid, demos, (task.spec.kind, task.model, demos, init, self.config,
+                                      self._base_learner)))
+        out: Dict[str, Tuple[List[Demo], Any]] = {}
+        errors = (ValueError, RuntimeError, ArithmeticError, np.linalg.LinAlgError)
+        if self.fit_workers > 1 and jobs:
+            futures = [(tid, demos, self._pool.submit(*args)) for tid, demos, args in jobs]
+            for tid, demos, fut in futures:
+                try:
+                    out[tid] = (demos, fut.result())
+                except errors as exc:
+                    out[tid] = (demos, exc)
+            return out
+        for tid, demos, args in jobs:
+            try:
+                out[tid] = (demos, fit_task(*args))
+            except errors as exc:
+                out[tid] = (demos, exc)
+        return out
 
-    def _fit(self, task: TaskState, new: Sequence[DemoRecord]) -> TaskUpdate:
-        demos = list(task.demos) + [self._validate_demo(task, d) for d in new]
-        init = task.alpha if (self.config.warm_start and task.alpha is not None) else None
-        fit = self._base(task.spec.kind).fit(task.model, demos, init=init)
-        alpha = np.asarray(fit.alpha, dtype=np.float64)
-        hessian = np.asarray(fit.hessian, dtype=np.float64)
-        if not (np.all(np.isfinite(alpha)) and np.all(np.isfinite(hessian))):
-            raise ValueError('base learner returned non-finite alpha or Hessian')
+    def _update(self, task: TaskState, alpha: np.ndarray, hessian: np.ndarray, n_demos: int,
+                converged: bool, nll: float, iterations: int,
+                demos: Optional[List[Demo]]) -> TaskUpdate:
+        """One ELIRL update (spec 2 steps 3-6) with a task's fit; commit only on success."""
         elirl = self._elirl if self._elirl is not None else self._factory.new(self.config)
         s = elirl.observe(task.spec.task_id, alpha, hessian)
-        # Commit only after every step succeeded.
         self._elirl = elirl
-        task.demos = demos
+        if demos is not None:
+            task.demos = demos
+            task.source = 'demos'
+            self._s.fits += 1
+        else:
+            task.source = 'fits'
         task.alpha = alpha.copy()
-        task.n_fit, task.converged = int(fit.n_demos), bool(fit.converged)
-        task.nll, task.iterations, task.fitted = float(fit.nll), int(fit.iterations), True
-        self._s.fits += 1
+        task.n_fit, task.converged = int(n_demos), bool(converged)
+        task.nll, task.iterations, task.fitted = float(nll), int(iterations), True
         self._s.version += 1
         self._dirty = True
         return TaskUpdate(task.spec.task_id, task.spec.group_id,
@@ -369,6 +518,9 @@ class LearnerEngine:
             'rejects': {r: s.rejects[r] for r in REJECT_REASONS if s.rejects[r]},
             'rejected_total': sum(s.rejects.values()),
             'fits': s.fits,
+            'fits_accepted': s.fits_accepted,
+            'fits_pending': len(s.pending_fits),
+            'fits_buffered': len(s.buffered_fits),
             'version': s.version,
             'last_error': s.last_error,
         }

@@ -41,6 +41,10 @@ REJECT_REASONS = (
     'invalid_demo',        # indices out of range, unequal lengths, empty, too long
     'buffer_overflow',     # oldest buffered demo (for an undescribed task) dropped
     'fit_failed',          # base learner or ELIRL update raised; the demos are dropped
+    'invalid_fit',         # a TaskFit with bad dimensions, non-finite values, non-PSD Hessian
+    'digest_mismatch',     # a TaskFit made on another description of its task
+    'base_learner_mismatch',  # a TaskFit of another base learner / Hessian method
+    'source_conflict',     # fits and raw demonstrations for one task (one source per task)
 )
 
 #: The base-learner Hessians of spec 3.3 (``MaxEntIRL(hessian=...)``); the one list

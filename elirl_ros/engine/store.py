@@ -38,6 +38,7 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 
 from elirl_ros.core.io import StateFileError, atomic_write, read_checked_npz, write_checked_npz
+from elirl_ros.engine.fits import FitRecord
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
 from elirl_ros.engine.lifelong import LearnerFactory, LifelongLearner
 from elirl_ros.engine.records import (
@@ -57,6 +58,8 @@ VERSION = 2
 
 _DEMO_SCALARS = ('task_id', 'kind', 'state_dim', 'action_dim', 'stamp_ns')
 _DEMO_ARRAYS = ('states', 'actions', 'state_sequence', 'action_sequence')
+_FIT_SCALARS = ('task_id', 'group_id', 'base_learner', 'n_demos', 'nll', 'converged',
+                'fitter_id', 'task_digest', 'stamp_ns')
 
 
 @dataclasses.dataclass
@@ -78,6 +81,9 @@ class TaskState:
     nll: float = float('nan')
     iterations: int = 0
     fitted: bool = False
+    #: Where its (alpha, hessian) come from: '' (not yet), 'demos' (fitted here) or
+    #: 'fits' (TaskFit messages from a fitter); one source per task.
+    source: str = ''
 
 
 @dataclasses.dataclass
@@ -94,6 +100,12 @@ class EngineState:
     demos_accepted: int = 0
     rejects: 'Counter[str]' = dataclasses.field(default_factory=Counter)
     last_error: str = ''
+    #: Fits (FitRecord) accepted, and those held for tasks not described yet.
+    fits_accepted: int = 0
+    buffered_fits: List[FitRecord] = dataclasses.field(default_factory=list)
+    #: (arrival sequence number, FitRecord) accepted and not yet applied. Always
+    #: empty when saved: the engine saves at the end of a step.
+    pending_fits: List[Tuple[int, FitRecord]] = dataclasses.field(default_factory=list)
 
 
 def build_task(spec: TaskSpec) -> TaskState:
@@ -222,7 +234,8 @@ class KnowledgeBaseStore:
                 arrays[f't{i}.alpha'] = t.alpha
             tasks_meta.append({'task_id': tid, 'n_fit': t.n_fit, 'converged': t.converged,
                                'nll': _json_float(t.nll), 'iterations': t.iterations,
-                               'fitted': t.fitted, 'has_alpha': t.alpha is not None})
+                               'fitted': t.fitted, 'has_alpha': t.alpha is not None,
+                               'source': t.source})
         demo_meta: Dict[str, List[Dict[str, Any]]] = {}
         pending = [d for ds in state.pending.values() for d in ds]
         for prefix, demos in (('b', state.buffered), ('p', pending)):
@@ -231,6 +244,12 @@ class KnowledgeBaseStore:
                 demo_meta[prefix].append({f: getattr(d, f) for f in _DEMO_SCALARS})
                 for name in _DEMO_ARRAYS:
                     arrays[f'{prefix}{j}.{name}'] = np.asarray(getattr(d, name))
+        fit_meta = []
+        for j, fit in enumerate(state.buffered_fits):
+            fit_meta.append({f: getattr(fit, f) for f in _FIT_SCALARS})
+            fit_meta[-1]['nll'] = _json_float(fit.nll)
+            arrays[f'f{j}.alpha'] = fit.alpha
+            arrays[f'f{j}.hessian'] = fit.hessian
         header = {
             'format': STATE_FORMAT, 'version': VERSION,
             'config': self.config.learning_params(),
@@ -239,6 +258,7 @@ class KnowledgeBaseStore:
             'rejects': dict(state.rejects), 'last_error': state.last_error,
             'groups': state.groups, 'tasks': tasks_meta,
             'buffered': demo_meta['b'], 'pending': demo_meta['p'],
+            'fits_accepted': state.fits_accepted, 'buffered_fits': fit_meta,
         }
         return header, arrays
 
@@ -322,6 +342,7 @@ class KnowledgeBaseStore:
             task.nll = float(tm['nll'])
             task.iterations = tm['iterations']
             task.fitted = tm['fitted']
+            task.source = str(tm.get('source', 'demos' if tm['fitted'] else ''))
             state.tasks[spec.task_id] = task
             if not legacy:
                 self._task_files[spec.task_id] = (tname, tdigest)
@@ -340,6 +361,11 @@ class KnowledgeBaseStore:
         state.demos_accepted = header['demos_accepted']
         state.rejects = Counter(header['rejects'])
         state.last_error = header['last_error']
+        state.fits_accepted = int(header.get('fits_accepted', 0))
+        state.buffered_fits = [
+            FitRecord(**{**fm, 'nll': float(fm['nll'])}, alpha=arrays[f'f{j}.alpha'],
+                      hessian=arrays[f'f{j}.hessian'])
+            for j, fm in enumerate(header.get('buffered_fits', []))]
         self.generation = int(manifest.get('generation', 0))
         if legacy:  # migrate: rewrite in the current layout, then drop the old task files
             self.save(state, learner)

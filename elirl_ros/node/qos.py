@@ -21,6 +21,7 @@ TOPIC_DEMONSTRATIONS = _table.TOPICS['demonstrations'].name
 TOPIC_TASK_REWARDS = _table.TOPICS['task_rewards'].name
 TOPIC_KNOWLEDGE_BASE = _table.TOPICS['knowledge_base'].name
 TOPIC_DIAGNOSTICS = _table.TOPICS['diagnostics'].name
+TOPIC_TASK_FITS = _table.TOPICS['task_fits'].name
 
 SERVICE_GET_TASK_REWARD = _table.SERVICES['get_task_reward'][0]
 SERVICE_LIST_TASKS = _table.SERVICES['list_tasks'][0]
@@ -32,6 +33,7 @@ DEMONSTRATIONS_DEPTH = _table.TOPICS['demonstrations'].qos.depth
 TASK_REWARDS_DEPTH = _table.TOPICS['task_rewards'].qos.depth
 KNOWLEDGE_BASE_DEPTH = _table.TOPICS['knowledge_base'].qos.depth
 DIAGNOSTICS_DEPTH = _table.TOPICS['diagnostics'].qos.depth
+TASK_FITS_DEPTH = _table.TOPICS['task_fits'].qos.depth
 
 #: name -> (durability, depth) of the node's topics; every profile is reliable, keep_last.
 PROFILES: Dict[str, Tuple[str, int]] = {
@@ -121,3 +123,8 @@ def knowledge_base_qos() -> Any:
 def diagnostics_qos() -> Any:
     """Return the rclpy QoS of ``/diagnostics``: reliable, volatile, keep_last 10."""
     return profile('diagnostics')
+
+
+def task_fits_qos() -> Any:
+    """Return the rclpy QoS of ``task_fits``: reliable, volatile, keep_last 1000."""
+    return profile('task_fits')

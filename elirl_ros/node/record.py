@@ -57,7 +57,7 @@ __all__ = ['DEFAULT_TOPICS', 'Recorder', 'message_class', 'adapted_qos', 'main']
 
 #: Topics recorded by default (relative names).
 DEFAULT_TOPICS = (_qos.TOPIC_TASKS, _qos.TOPIC_DEMONSTRATIONS, _qos.TOPIC_TASK_REWARDS,
-                  _qos.TOPIC_KNOWLEDGE_BASE)
+                  _qos.TOPIC_KNOWLEDGE_BASE, _qos.TOPIC_TASK_FITS)
 
 
 def message_class(type_name: str):

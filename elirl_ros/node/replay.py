@@ -84,6 +84,7 @@ __all__ = ['OUTPUT_TYPES', 'Replayer', 'ReplayError', 'replay_qos', 'main']
 
 TASK_TYPE = interfaces.TASK_TYPE
 DEMO_TYPE = interfaces.DEMO_TYPE
+FIT_TYPE = interfaces.FIT_TYPE
 #: The learner's /diagnostics keys (elirl_ros.node.learner): demonstrations queued
 #: for described tasks (released buffered ones included) and demonstrations held
 #: for tasks not described yet. Their sum only grows (a released demonstration
@@ -248,7 +249,8 @@ class Replayer:
             info = self.bag_topics[t]
             cls = message_class(info.type_name)
             self.publishers[t] = node.create_publisher(cls, t, replay_qos(info.qos, t))
-        demo_topics = [t for t in self.topics if self.bag_topics[t].type_name == DEMO_TYPE]
+        demo_topics = [t for t in self.topics
+                       if self.bag_topics[t].type_name in (DEMO_TYPE, FIT_TYPE)]
         if learner_namespace is None:
             if demo_topics:
                 learner_namespace = _namespace_of(self.publishers[demo_topics[0]].topic_name)
@@ -350,7 +352,7 @@ class Replayer:
 
         """
         from elirl_ros.bag import cdr
-        from elirl_ros.convert import demo_from_msg, task_spec_from_msg
+        from elirl_ros.convert import demo_from_msg, fit_from_msg, task_spec_from_msg
         from elirl_ros.engine import EngineConfig, LearnerEngine
 
         known = set(known_tasks)
@@ -358,16 +360,22 @@ class Replayer:
         out: List[Tuple[bool, Optional[int]]] = []
         with BagReader(self.bag) as r:
             for m in r.messages(self.topics):
-                if m.type_name not in (TASK_TYPE, DEMO_TYPE):
+                if m.type_name not in (TASK_TYPE, DEMO_TYPE, FIT_TYPE):
                     out.append((False, None))
                     continue
-                pending = shadow.n_pending
+                pending = shadow.n_pending + shadow.stats()['fits_pending']
                 taken = shadow.stats()['demos_accepted'] + shadow.n_buffered
                 msg = cdr.deserialize(m.data, m.type_name)
                 if m.type_name == TASK_TYPE:
                     shadow.submit_task(task_spec_from_msg(msg))
-                    fits = shadow.n_pending > pending
+                    fits = shadow.n_pending + shadow.stats()['fits_pending'] > pending
                     out.append((fits, taken if fits else None))
+                elif m.type_name == FIT_TYPE:
+                    # A received fit is one ELIRL update (never coalesced).
+                    sub = shadow.submit_fit(fit_from_msg(msg))
+                    fits = sub.status == 'accepted' or (
+                        sub.status == 'buffered' and str(msg.task_id) in known)
+                    out.append((fits, None))
                 else:
                     sub = shadow.submit_demo(demo_from_msg(msg))
                     fits = shadow.n_pending > pending or (

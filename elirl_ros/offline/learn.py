@@ -1,8 +1,8 @@
 """
 Learn rewards offline from a bag: what the live learner node computes, without ROS.
 
-:func:`learn_from_bag` decodes TaskDescription / Demonstration messages (on any
-topic of those types) and feeds a :class:`elirl_ros.engine.LearnerEngine` in
+:func:`learn_from_bag` decodes TaskDescription / Demonstration / TaskFit messages
+(on any topic of those types) and feeds a :class:`elirl_ros.engine.LearnerEngine` in
 recorded order with the engine's processing rule (one ``step()`` after every
 message), which is what the live learner node does. :func:`cmd_learn` is the
 ``python -m elirl_ros.bag learn`` command.
@@ -19,10 +19,10 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 import numpy as np
 
 from elirl_ros.bag.mcap_io import BagReader
-from elirl_ros.convert import demo_from_msg, task_spec_from_msg
+from elirl_ros.convert import demo_from_msg, fit_from_msg, task_spec_from_msg
 from elirl_ros.engine import EngineConfig, LearnerEngine
 from elirl_ros.engine.params import config_from_params_file
-from elirl_ros.interfaces import DEMO_TYPE, TASK_TYPE
+from elirl_ros.interfaces import DEMO_TYPE, FIT_TYPE, TASK_TYPE
 
 __all__ = ['learn_from_bag', 'cmd_learn', 'reward_json', 'config_from_params_file']
 
@@ -36,13 +36,17 @@ def learn_from_bag(bag: str, config: Any, *, log: Optional[Callable[[str], Any]]
     -------
     engine : LearnerEngine
     counts : dict
-        Messages read per kind ('tasks', 'demos'; 'skipped': on other topics).
+        Messages read per kind ('tasks', 'demos'; 'fits' when the bag has a TaskFit
+        topic; 'skipped': on other topics).
 
     """
     engine = LearnerEngine(config)
     counts = {'tasks': 0, 'demos': 0, 'skipped': 0}
+    types = (TASK_TYPE, DEMO_TYPE, FIT_TYPE)
     with BagReader(bag) as r:
-        topics = [t for t, info in r.topics.items() if info.type_name in (TASK_TYPE, DEMO_TYPE)]
+        topics = [t for t, info in r.topics.items() if info.type_name in types]
+        if any(r.topics[t].type_name == FIT_TYPE for t in topics):
+            counts['fits'] = 0
         if not topics:
             return engine, counts
         counts['skipped'] = r.message_count - sum(r.topics[t].message_count for t in topics)
@@ -50,6 +54,9 @@ def learn_from_bag(bag: str, config: Any, *, log: Optional[Callable[[str], Any]]
             if m.type_name == TASK_TYPE:
                 sub = engine.submit_task(task_spec_from_msg(msg))
                 counts['tasks'] += 1
+            elif m.type_name == FIT_TYPE:
+                sub = engine.submit_fit(fit_from_msg(msg))
+                counts['fits'] += 1
             else:
                 sub = engine.submit_demo(demo_from_msg(msg))
                 counts['demos'] += 1
@@ -91,7 +98,8 @@ def cmd_learn(args: Any) -> int:
     if args.reoptimize:
         engine.reoptimize()
     stats = engine.stats()
-    print(f'{counts["tasks"]} task descriptions, {counts["demos"]} demonstrations read; '
+    fits = f', {counts["fits"]} fits' if counts.get('fits') else ''
+    print(f'{counts["tasks"]} task descriptions, {counts["demos"]} demonstrations{fits} read; '
           f'{stats["fits"]} fits, version {stats["version"]}, '
           f'{stats["rejected_total"]} rejected {stats["rejects"] or ""}')
     print(f'{"task":24} {"group":10} {"demos":>5} {"conv":>5} {"nll":>12} '
