@@ -28,6 +28,7 @@ setup(
             'learner = elirl_ros.node.learner:main',
             'record = elirl_ros.node.record:main',
             'replay = elirl_ros.node.replay:main',
+            'fitter = elirl_ros.node.fitter:main',
         ],
     },
 )

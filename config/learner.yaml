@@ -32,5 +32,8 @@ elirl_learner:
     # Persistence: a directory; omit or '' for none. Every update is saved atomically
     # and a restarted learner resumes from it.
     # knowledge_base: /var/lib/elirl/kb
+    # Parallel base-learner fits: worker processes for the tasks of one batch (ELIRL
+    # updates stay in arrival order: rewards are the same for any value)
+    fit_workers: 1
     # Reporting (runtime-settable)
     diagnostics_period: 1.0   # seconds between /diagnostics reports

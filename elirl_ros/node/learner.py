@@ -10,7 +10,11 @@ Interfaces (relative names, so namespaces and remapping work; QoS from
 ---------------------------------------------------------------------------
 Subscriptions
     ``tasks`` (elirl_msgs/TaskDescription; reliable, transient_local, 1000),
-    ``demonstrations`` (elirl_msgs/Demonstration; reliable, volatile, 1000).
+    ``demonstrations`` (elirl_msgs/Demonstration; reliable, volatile, 1000),
+    ``task_fits`` (elirl_msgs/TaskFit; reliable, volatile, 1000): base-learner
+    fits made by ``fitter`` nodes where the demonstrations are; each accepted fit
+    is one ELIRL update (no base-learner fit here), see
+    :meth:`elirl_ros.engine.LearnerEngine.submit_fit`.
 Publications
     ``task_rewards`` (elirl_msgs/TaskReward; reliable, transient_local, 1000):
     after every update of L, EVERY task's reward (theta_t = L s_t changes for all
@@ -76,7 +80,7 @@ from elirl_ros.engine import (  # noqa: E402
     HESSIAN_METHODS, REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine)
 from elirl_ros.node import qos  # noqa: E402
 from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
-                               fill_task_reward, task_spec_from_msg)
+                               fill_task_reward, fit_from_msg, task_spec_from_msg)
 
 NODE_NAME = 'elirl_learner'
 HESSIANS = HESSIAN_METHODS
@@ -141,6 +145,9 @@ PARAMETERS: Dict[str, _Param] = {
                                   read_only=False),
     'diagnostics_period': _Param(1.0, 'seconds between periodic /diagnostics messages',
                                  0.01, 3600.0, read_only=False),
+    'fit_workers': _Param(1, 'worker processes for the base-learner fits of one batch '
+                             '(different tasks in parallel; ELIRL updates stay in arrival '
+                             'order, so rewards do not depend on it)', 1, 256),
 }
 
 #: Parameters that go into :class:`elirl_ros.engine.EngineConfig` (0 / '' = None).
@@ -245,7 +252,8 @@ class LearnerNode:
     def __init__(self, *, context=None, parameter_overrides=None, node_name=NODE_NAME,
                  namespace=None):
         from diagnostic_msgs.msg import DiagnosticArray
-        from elirl_msgs.msg import Demonstration, KnowledgeBase, TaskDescription, TaskReward
+        from elirl_msgs.msg import (Demonstration, KnowledgeBase, TaskDescription, TaskFit,
+                                    TaskReward)
         from elirl_msgs.srv import GetTaskReward, ListTasks
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
         from rclpy.node import Node
@@ -261,7 +269,7 @@ class LearnerNode:
         self._declare_parameters()
         values = {n: self.node.get_parameter(n).value for n in PARAMETERS}
         self.params = values
-        self.engine = LearnerEngine(engine_config(values))
+        self.engine = LearnerEngine(engine_config(values), fit_workers=values['fit_workers'])
 
         self._cv = threading.Condition()
         self._queue = collections.deque()
@@ -288,6 +296,9 @@ class LearnerNode:
         self.sub_demos = self.node.create_subscription(
             Demonstration, qos.TOPIC_DEMONSTRATIONS, lambda m: self._enqueue('demo', m),
             qos.demonstrations_qos())
+        self.sub_fits = self.node.create_subscription(
+            TaskFit, qos.TOPIC_TASK_FITS, lambda m: self._enqueue('fit', m),
+            qos.task_fits_qos())
         self.srv_reward = self.node.create_service(
             GetTaskReward, qos.SERVICE_GET_TASK_REWARD, self._on_get_task_reward)
         self.srv_list = self.node.create_service(
@@ -344,7 +355,7 @@ class LearnerNode:
     # ---------------------------------------------------------------- input
     def _enqueue(self, kind, msg, done=None):
         with self._cv:
-            if kind in ('task', 'demo') and len(self._queue) >= self.params['max_queued_messages']:
+            if kind != 'command' and len(self._queue) >= self.params['max_queued_messages']:
                 self._node_reject('queue_overflow',
                                   f'dropped a {kind} message for task '
                                   f'{getattr(msg, "task_id", "?")!r}: '
@@ -402,14 +413,18 @@ class LearnerNode:
                 self._command(msg, done, updates)
                 updates = []
                 continue
+            convert = {'task': task_spec_from_msg, 'demo': demo_from_msg,
+                       'fit': fit_from_msg}[kind]
             try:
-                record = task_spec_from_msg(msg) if kind == 'task' else demo_from_msg(msg)
+                record = convert(msg)
             except (ValueError, TypeError) as exc:
                 self._node_reject('malformed_message',
                                   f'{kind} message for task {getattr(msg, "task_id", "?")!r}: '
                                   f'{exc}')
                 continue
-            sub = eng.submit_task(record) if kind == 'task' else eng.submit_demo(record)
+            submit = {'task': eng.submit_task, 'demo': eng.submit_demo,
+                      'fit': eng.submit_fit}[kind]
+            sub = submit(record)
             if not sub.accepted:
                 self._last_error = f'{sub.reason}: {sub.message}'
                 self.log.warning(f'rejected {kind} for task {sub.task_id!r} '
@@ -530,6 +545,8 @@ class LearnerNode:
             'demonstrations_pending': s['demos_pending'],
             'demonstrations_buffered': s['demos_buffered'],
             'fits': s['fits'], 'version': s['version'],
+            'fits_accepted': s['fits_accepted'], 'fits_buffered': s['fits_buffered'],
+            'fit_workers': self.params['fit_workers'],
             'rejected_total': s['rejected_total'],
             'queued_messages': queued, 'batches': self._batches,
             'busy_seconds': 0.0 if busy is None else round(time.monotonic() - busy, 3),
@@ -632,6 +649,8 @@ class LearnerNode:
             self._stopping = True
             self._cv.notify_all()
         self._worker.join(timeout)
+        if not self._worker.is_alive():
+            self.engine.close()
         if self._worker.is_alive():
             self.log.warning(f'learner worker still busy after {timeout} s; exiting with the '
                              'last saved knowledge base')

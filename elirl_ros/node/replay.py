@@ -371,10 +371,12 @@ class Replayer:
                     fits = shadow.n_pending + shadow.stats()['fits_pending'] > pending
                     out.append((fits, taken if fits else None))
                 elif m.type_name == FIT_TYPE:
-                    # A received fit is one ELIRL update (never coalesced).
+                    # A received fit is one ELIRL update (never coalesced). The
+                    # shadow does not know the learner's base learner: a fit it
+                    # refuses only for that is expected to be applied.
                     sub = shadow.submit_fit(fit_from_msg(msg))
-                    fits = sub.status == 'accepted' or (
-                        sub.status == 'buffered' and str(msg.task_id) in known)
+                    fits = (sub.status == 'accepted' or sub.reason == 'base_learner_mismatch'
+                            or (sub.status == 'buffered' and str(msg.task_id) in known))
                     out.append((fits, None))
                 else:
                     sub = shadow.submit_demo(demo_from_msg(msg))

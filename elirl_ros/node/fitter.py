@@ -1,0 +1,254 @@
+"""
+The fitter node ``elirl_fitter`` (``ros2 run elirl_ros fitter``): fits where the data is.
+
+Runs the base learner (spec 2 step 2; MaxEnt IRL for discrete tasks) for the
+tasks and demonstrations it hears and publishes one ``elirl_msgs/TaskFit`` per
+refit task; a learner (``elirl_learner``) subscribed to the same ``task_fits``
+topic does only the ELIRL update for each (spec 2 steps 3-6). Start one fitter
+per robot, in the robot's namespace, and remap its ``task_fits`` to the
+learner's (or run the learner in the same namespace)::
+
+    fitter --ros-args -r __ns:=/robot1 -r task_fits:=/fleet/task_fits \\
+        --params-file config/learner.yaml
+    learner --ros-args -r __ns:=/fleet --params-file config/learner.yaml
+
+Interfaces (relative names; QoS from :mod:`elirl_ros.node.qos`)
+-----------------------------------------------------------------
+Subscriptions
+    ``tasks`` (TaskDescription; reliable, transient_local, 1000),
+    ``demonstrations`` (Demonstration; reliable, volatile, 1000).
+Publications
+    ``task_fits`` (TaskFit; reliable, volatile, 1000), ``/diagnostics``.
+
+The ROS-free work is :class:`elirl_ros.engine.fitter.TaskFitter`: a worker thread
+takes every queued message, submits them in arrival order, runs one
+``step()`` (demonstrations that arrived during a fit are coalesced into their
+task's next fit, as in the learner) and publishes the fits. The base-learner
+parameters (``hessian``, ``l2``, ``tol``, ``max_iter``, ``vi_tol``,
+``n_sampled``, ``seed``, ``warm_start``, ``max_buffered_demos``) have the
+learner's names and defaults, so one parameter file configures both; the
+learner refuses fits of another Hessian method (``base_learner_mismatch``).
+``fitter_id`` (default: the node's fully qualified name) is put in every fit.
+"""
+
+import argparse
+import collections
+import sys
+import threading
+import time
+from typing import Any, Dict, List, Optional
+
+from elirl_ros.blas import hold_blas_threads
+
+hold_blas_threads()
+
+from elirl_ros.convert import (demo_from_msg, fill_task_fit,  # noqa: E402
+                               task_spec_from_msg)
+from elirl_ros.engine.fitter import TaskFitter  # noqa: E402
+from elirl_ros.node import qos  # noqa: E402
+from elirl_ros.node.learner import (PARAMETERS as _LEARNER_PARAMETERS,  # noqa: E402
+                                    _Param, check_parameter, engine_config)
+
+NODE_NAME = 'elirl_fitter'
+
+#: The fitter's parameters: the learner's base-learner ones plus its own.
+PARAMETERS: Dict[str, _Param] = {
+    name: _LEARNER_PARAMETERS[name]
+    for name in ('seed', 'hessian', 'l2', 'tol', 'max_iter', 'vi_tol', 'n_sampled',
+                 'warm_start', 'max_buffered_demos', 'max_queued_messages',
+                 'diagnostics_period')}
+PARAMETERS['fitter_id'] = _Param('', "put in every fit's fitter_id; empty = the node's fully "
+                                     'qualified name')
+
+
+class FitterNode:
+    """
+    The ``elirl_fitter`` node: see the module docstring.
+
+    Parameters
+    ----------
+    context : rclpy.Context, optional
+    parameter_overrides : list of rclpy.parameter.Parameter, optional
+    node_name, namespace : str, optional
+
+    Raises
+    ------
+    ValueError
+        An invalid parameter value (the message gives the reason).
+
+    """
+
+    def __init__(self, *, context: Any = None, parameter_overrides: Any = None,
+                 node_name: str = NODE_NAME, namespace: Optional[str] = None) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from elirl_msgs.msg import Demonstration, TaskDescription, TaskFit
+        from rcl_interfaces.msg import ParameterDescriptor
+        from rclpy.node import Node
+
+        self.node = Node(node_name, context=context, namespace=namespace,
+                         parameter_overrides=parameter_overrides or [])
+        self.log = self.node.get_logger()
+        values: Dict[str, Any] = {}
+        for name, p in PARAMETERS.items():
+            self.node.declare_parameter(name, p.default, ParameterDescriptor(
+                name=name, description=p.description, read_only=True))
+            values[name] = self.node.get_parameter(name).value
+            err = check_parameter(name, values[name]) if name in _LEARNER_PARAMETERS else None
+            if err:
+                raise ValueError(err)
+        self.params = values
+        fitter_id = values['fitter_id'] or self.node.get_fully_qualified_name()
+        cfg_values = {k: v for k, v in values.items() if k in _LEARNER_PARAMETERS}
+        self.fitter = TaskFitter(engine_config(cfg_values), fitter_id=fitter_id)
+        self._TaskFit = TaskFit
+        self._DiagnosticArray = DiagnosticArray
+        self._cv = threading.Condition()
+        self._queue: collections.deque = collections.deque()
+        self._stopping = False
+        self._busy = False
+        self.published = 0
+        self.dropped = 0
+        self.pub_fits = self.node.create_publisher(TaskFit, qos.TOPIC_TASK_FITS,
+                                                   qos.task_fits_qos())
+        self.pub_diag = self.node.create_publisher(DiagnosticArray, qos.TOPIC_DIAGNOSTICS,
+                                                   qos.diagnostics_qos())
+        self.sub_tasks = self.node.create_subscription(
+            TaskDescription, qos.TOPIC_TASKS, lambda m: self._enqueue('task', m),
+            qos.tasks_qos())
+        self.sub_demos = self.node.create_subscription(
+            Demonstration, qos.TOPIC_DEMONSTRATIONS, lambda m: self._enqueue('demo', m),
+            qos.demonstrations_qos())
+        self._timer = self.node.create_timer(values['diagnostics_period'],
+                                             self._publish_diagnostics)
+        self._worker = threading.Thread(target=self._run, name='elirl_fitter_worker',
+                                        daemon=True)
+        self._worker.start()
+        self.log.info(f'fitter up: fitter_id={fitter_id} hessian={values["hessian"]}; '
+                      f'publishing {self.pub_fits.topic_name}')
+
+    def _enqueue(self, kind: str, msg: Any) -> None:
+        with self._cv:
+            if len(self._queue) >= self.params['max_queued_messages']:
+                self.dropped += 1
+                self.log.warning(f'dropped a {kind} message: queue full')
+                return
+            self._queue.append((kind, msg))
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._queue and not self._stopping:
+                    self._cv.wait()
+                if not self._queue:
+                    return
+                batch = list(self._queue)
+                self._queue.clear()
+                self._busy = True
+            try:
+                self._process(batch)
+            except Exception as exc:  # keep the node alive; report it
+                self.log.error(f'worker: internal error: {type(exc).__name__}: {exc}')
+            finally:
+                with self._cv:
+                    self._busy = False
+                    self._cv.notify_all()
+
+    def _process(self, batch: List[Any]) -> None:
+        for kind, msg in batch:
+            try:
+                if kind == 'task':
+                    sub = self.fitter.submit_task(task_spec_from_msg(msg))
+                else:
+                    sub = self.fitter.submit_demo(demo_from_msg(msg))
+            except (ValueError, TypeError) as exc:
+                self.log.warning(f'malformed {kind} message: {exc}')
+                continue
+            if not sub.accepted:
+                self.log.warning(f'rejected {kind} for task {sub.task_id!r} ({sub.reason}): '
+                                 f'{sub.message}')
+        t0 = time.perf_counter()
+        fits = self.fitter.step()
+        stamp = self.node.get_clock().now().nanoseconds
+        for fit in fits:
+            self.pub_fits.publish(fill_task_fit(self._TaskFit(), fit, stamp))
+            self.published += 1
+        if fits:
+            self.log.info(f'published {len(fits)} fit(s) in {time.perf_counter() - t0:.3f} s: '
+                          f'{", ".join(f"{f.task_id} ({f.n_demos} demos)" for f in fits)}')
+
+    def _publish_diagnostics(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+        s = self.fitter.stats()
+        status = DiagnosticStatus()
+        status.level = bytes([1 if s['rejected_total'] else 0])
+        status.name = f'{self.node.get_fully_qualified_name()}: task fitter'
+        status.message = s['last_error'] or f'ok: {s["tasks"]} tasks, {s["fits"]} fits'
+        values = {'tasks': s['tasks'], 'fits': s['fits'], 'fits_published': self.published,
+                  'demonstrations_pending': s['demos_pending'],
+                  'demonstrations_buffered': s['demos_buffered'],
+                  'rejected_total': s['rejected_total'], 'dropped_messages': self.dropped}
+        values.update({f'rejects.{k}': v for k, v in s['rejects'].items()})
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        msg = self._DiagnosticArray()
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        msg.status = [status]
+        self.pub_diag.publish(msg)
+
+    def wait_idle(self, timeout: Optional[float] = None) -> bool:
+        """Block until nothing is queued or running; return whether it became idle."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cv:
+            while self._queue or self._busy:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return False
+                self._cv.wait(left)
+        return True
+
+    def shutdown(self, timeout: float = 30.0) -> None:
+        """Stop the worker after what is queued."""
+        with self._cv:
+            self._stopping = True
+            self._cv.notify_all()
+        self._worker.join(timeout)
+
+    def destroy(self) -> None:
+        """Destroy the rclpy node."""
+        self.node.destroy_node()
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Run the fitter until Ctrl-C / SIGTERM; exit status 2 on invalid parameters."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+
+    argv = list(sys.argv if argv is None else argv)
+    argparse.ArgumentParser(
+        prog='fitter', description='Base-learner fits where the demonstrations are '
+        '(elirl_fitter): publishes elirl_msgs/TaskFit on task_fits.',
+        epilog='ROS arguments: --ros-args -r __ns:=/robot1 --params-file config/learner.yaml'
+    ).parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
+    rclpy.init(args=argv)
+    try:
+        fitter = FitterNode()
+    except Exception as exc:  # ParameterException, ValueError
+        print(f'fitter: cannot start: {exc}', file=sys.stderr, flush=True)
+        rclpy.try_shutdown()
+        return 2
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(fitter.node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        fitter.shutdown()
+        executor.shutdown(timeout_sec=1.0)
+        fitter.destroy()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

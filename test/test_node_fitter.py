@@ -1,0 +1,207 @@
+"""The fitter node and the learner's task_fits input, as real processes (rclpy, elirl_msgs)."""
+
+import time
+
+import numpy as np
+import pytest
+
+from ros_helpers import require_ros, spawn_executable
+
+require_ros()
+
+import rclpy  # noqa: E402
+from elirl_msgs.msg import Demonstration, TaskDescription, TaskFit, TaskReward  # noqa: E402
+from elirl_msgs.srv import GetTaskReward  # noqa: E402
+
+from elirl_ros.convert import fill_task_fit, fit_from_msg  # noqa: E402
+from elirl_ros.node import qos  # noqa: E402
+from elirl_ros.offline.learn import learn_from_bag  # noqa: E402
+
+from test_node_learner import PARAMS, bag_messages, engine_config, ros_args  # noqa: E402
+
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+TIMEOUT = 120.0
+#: The base-learner parameters the fitter takes (the learner's names).
+FITTER_PARAMS = {k: v for k, v in PARAMS.items() if k in ('seed', 'hessian', 'tol', 'max_iter')}
+
+
+class FleetClient:
+    """Publishes shared tasks on /fleet, a robot's demos on /robot1; follows /fleet rewards."""
+
+    def __init__(self, ctx):
+        from rclpy.executors import SingleThreadedExecutor
+        self.node = rclpy.create_node('fleet_test_client', context=ctx)
+        self.executor = SingleThreadedExecutor(context=ctx)
+        self.executor.add_node(self.node)
+        self.pub_tasks = self.node.create_publisher(TaskDescription, '/fleet/tasks',
+                                                    qos.tasks_qos())
+        self.pub_demos = self.node.create_publisher(Demonstration, '/robot1/demonstrations',
+                                                    qos.demonstrations_qos())
+        self.pub_fits = self.node.create_publisher(TaskFit, '/fleet/task_fits',
+                                                   qos.task_fits_qos())
+        self.fits = []
+        self.rewards = {}
+        self.node.create_subscription(TaskFit, '/fleet/task_fits', self.fits.append,
+                                      qos.task_fits_qos())
+        self.node.create_subscription(TaskReward, '/fleet/task_rewards', self._on_reward,
+                                      qos.task_rewards_qos())
+        self.cli_reward = self.node.create_client(GetTaskReward, '/fleet/get_task_reward')
+
+    def _on_reward(self, msg):
+        self.rewards[msg.task_id] = msg
+
+    def spin_until(self, pred, timeout=TIMEOUT):
+        deadline = time.monotonic() + timeout
+        while not pred():
+            if time.monotonic() > deadline:
+                return bool(pred())
+            self.executor.spin_once(timeout_sec=0.02)
+        return True
+
+    def reward(self, task_id):
+        assert self.spin_until(self.cli_reward.service_is_ready)
+        future = self.cli_reward.call_async(GetTaskReward.Request(task_id=task_id))
+        self.executor.spin_until_future_complete(future, timeout_sec=TIMEOUT)
+        assert future.done()
+        return future.result()
+
+    def destroy(self):
+        self.executor.shutdown(timeout_sec=1)
+        self.node.destroy_node()
+
+
+@pytest.fixture(scope='module')
+def sample(tmp_path_factory):
+    """The learner tests' sample: 4 Objectworld tasks (6x6) x 3 demonstrations, interleaved."""
+    from elirl_ros.domains.objectworld import small_objectworld_tasks
+    from elirl_ros.offline.generate import write_synth_bag
+    path = tmp_path_factory.mktemp('bag') / 'ow.mcap'
+    tasks = small_objectworld_tasks(n_tasks=4, size=6, n_demos=3, seed=5)
+    write_synth_bag(path, tasks, interleave=True)
+    return path, tasks
+
+
+@pytest.fixture
+def fleet(ros_context):
+    c = FleetClient(ros_context)
+    yield c
+    c.destroy()
+
+
+def test_fitter_to_learner_equals_offline_and_bad_fits_are_rejected(fleet, sample,
+                                                                    tmp_path):
+    """
+    Demonstrations on a robot's topic -> fitter -> TaskFit -> learner (fit_workers=2).
+
+    Sent one at a time (waiting for each reward), the learner's rewards equal
+    offline learning from the same demonstrations, bit for bit; a fit with a
+    wrong digest is rejected and changes nothing.
+    """
+    path, tasks = sample
+    messages = bag_messages(path)
+    offline, _ = learn_from_bag(str(path), engine_config())
+    learner_args = ros_args({**PARAMS, 'fit_workers': 2}) + ['-r', '__ns:=/fleet']
+    fitter_args = ros_args(FITTER_PARAMS) + ['-r', '__ns:=/robot1', '-r', 'tasks:=/fleet/tasks',
+                                             '-r', 'task_fits:=/fleet/task_fits']
+    n_tasks = sum(k == 'task' for k, _ in messages)
+    recorded = tmp_path / 'fits.mcap'
+    with spawn_executable('learner', '--shutdown-timeout', 5, *learner_args) as learner, \
+            spawn_executable('fitter', *fitter_args, name='fitter') as fitter, \
+            spawn_executable('record', recorded, '--topics', '/fleet/tasks', '/fleet/task_fits',
+                             '--count', len(messages), '--json', name='record') as rec:
+        assert fleet.spin_until(lambda: fleet.pub_tasks.get_subscription_count() >= 3
+                                and fleet.pub_demos.get_subscription_count() >= 1
+                                and fleet.pub_fits.get_subscription_count() >= 2
+                                and fleet.cli_reward.service_is_ready()), \
+            f'nodes not discovered\n{learner.describe()}\n{fitter.describe()}'
+        sent = {}
+        for kind, msg in messages:
+            if kind == 'task':
+                fleet.pub_tasks.publish(msg)
+                continue
+            fleet.pub_demos.publish(msg)
+            sent[msg.task_id] = sent.get(msg.task_id, 0) + 1
+            want = sent[msg.task_id]
+            ok = fleet.spin_until(lambda: msg.task_id in fleet.rewards and
+                                  fleet.rewards[msg.task_id].num_demonstrations >= want)
+            assert ok, f'no reward for {msg.task_id}\n{learner.describe()}\n{fitter.describe()}'
+        live = {}
+        for t in tasks:
+            resp = fleet.reward(t.task_id)
+            assert resp.found, resp.message
+            live[t.task_id] = np.array(resp.reward.theta)
+        assert len(fleet.fits) == sum(sent.values())
+        assert all(f.fitter_id == '/robot1/elirl_fitter' for f in fleet.fits)
+        assert all(f.base_learner == f'maxent_irl/{PARAMS["hessian"]}' for f in fleet.fits)
+        # a fit with a wrong digest: rejected, counted, nothing changes
+        bad = fit_from_msg(fleet.fits[-1])
+        import dataclasses
+        bad = dataclasses.replace(bad, task_digest='f' * 64)
+        version = fleet.rewards[bad.task_id].version
+        fleet.pub_fits.publish(fill_task_fit(TaskFit(), bad))
+        fleet.spin_until(lambda: False, timeout=2.0)
+        assert fleet.reward(bad.task_id).reward.version == version
+        assert learner.proc.poll() is None and fitter.proc.poll() is None
+        # the recorder stops by itself after the tasks and the fits (not the bad one)
+        assert rec.wait_event('done', timeout=TIMEOUT)['messages'] == len(messages)
+        assert rec.finish(timeout=30) == 0
+    for r in offline.rewards():
+        assert np.array_equal(live[r.task_id], r.theta), r.task_id      # bit-identical
+    # offline learning from the recorded fits equals live too
+    from_fits, counts = learn_from_bag(str(recorded), engine_config())
+    assert counts == {'tasks': n_tasks, 'demos': 0, 'fits': len(messages) - n_tasks,
+                      'skipped': 0}
+    for r in from_fits.rewards():
+        assert np.array_equal(live[r.task_id], r.theta), r.task_id
+
+
+def test_replaying_a_bag_of_fits_equals_offline(sample, tmp_path):
+    """``replay`` of a bag of fits (offline fit_bag) into a learner == offline learning."""
+    import json
+    import subprocess
+    from elirl_ros.offline.fit import fit_bag
+    from ros_helpers import executable, ros_env
+    path, tasks = sample
+    fits_bag = tmp_path / 'fits.mcap'
+    fit_bag(str(path), str(fits_bag), engine_config(), fitter_id='offline', namespace='/fleet')
+    offline, _ = learn_from_bag(str(fits_bag), engine_config())
+    from_demos, _ = learn_from_bag(str(path), engine_config())
+    with spawn_executable('learner', '--shutdown-timeout', 5, *ros_args(PARAMS),
+                          '-r', '__ns:=/fleet'):
+        proc = subprocess.run([executable('replay'), str(fits_bag), '--json'],
+                              capture_output=True, text=True, timeout=300, env=ros_env())
+        assert proc.returncode == 0, proc.stderr
+        events = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith('{')]
+        learner_event = next(e for e in events if e['event'] == 'learner')
+        assert learner_event['fits'] == len(from_demos.rewards()) * 3   # one wait per fit
+        with rclpy_client() as (node, executor):
+            live = {}
+            cli = node.create_client(GetTaskReward, '/fleet/get_task_reward')
+            assert cli.wait_for_service(timeout_sec=TIMEOUT)
+            for t in tasks:
+                fut = cli.call_async(GetTaskReward.Request(task_id=t.task_id))
+                executor.spin_until_future_complete(fut, timeout_sec=TIMEOUT)
+                live[t.task_id] = np.array(fut.result().reward.theta)
+    for a, b in zip(offline.rewards(), from_demos.rewards()):
+        assert np.array_equal(live[a.task_id], a.theta), a.task_id
+        assert np.array_equal(a.theta, b.theta), a.task_id
+
+
+class rclpy_client:
+    """A private context with one node and an executor (context manager)."""
+
+    def __enter__(self):
+        from rclpy.executors import SingleThreadedExecutor
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node('fits_replay_check', context=self.ctx)
+        self.executor = SingleThreadedExecutor(context=self.ctx)
+        self.executor.add_node(self.node)
+        return self.node, self.executor
+
+    def __exit__(self, *exc):
+        self.executor.shutdown(timeout_sec=1)
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.ctx)
