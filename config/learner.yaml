@@ -32,6 +32,7 @@ elirl_learner:
     # Persistence: a directory; omit or '' for none. Every update is saved atomically
     # and a restarted learner resumes from it.
     # knowledge_base: /var/lib/elirl/kb
+    # snapshot_every: 1000    # full snapshot every n updates, append-only log in between
     # Parallel base-learner fits: worker processes for the tasks of one batch (ELIRL
     # updates stay in arrival order: rewards are the same for any value)
     fit_workers: 1

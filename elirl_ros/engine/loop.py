@@ -51,6 +51,7 @@ import numpy as np
 from elirl_ros.core.base import BaseLearner
 from elirl_ros.engine.fits import FitRecord, FitRejected, base_learner_name, check_fit, task_digest
 from elirl_ros.engine.fitter import FitPool, fit_task
+from elirl_ros.engine.journal import Delta, Update
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
 from elirl_ros.engine.lifelong import ELIRLFactory, LearnerFactory, LifelongLearner
 from elirl_ros.engine.records import (
@@ -79,6 +80,10 @@ class LearnerEngine:
         processes (:class:`~elirl_ros.engine.fitter.FitPool`) when > 1; the ELIRL
         updates are applied in the same fixed order either way, so the rewards do
         not depend on it (bit for bit). Not a learning parameter (not stored).
+    snapshot_every : int, default 1
+        With a knowledge base: a full snapshot every this many updates, the
+        update log in between (:class:`~elirl_ros.engine.store.KnowledgeBaseStore`);
+        1 writes a snapshot on every save.
 
     Notes
     -----
@@ -89,7 +94,7 @@ class LearnerEngine:
     def __init__(self, config: Union[EngineConfig, Dict[str, Any], None] = None, *,
                  base_learner: Optional[BaseLearner] = None,
                  learner_factory: Optional[LearnerFactory] = None,
-                 fit_workers: int = 1) -> None:
+                 fit_workers: int = 1, snapshot_every: int = 1) -> None:
         if config is None:
             config = EngineConfig()
         elif isinstance(config, dict):
@@ -107,9 +112,11 @@ class LearnerEngine:
         self._seq = 0                      # arrival counter of queued demos and fits
         self._pending_seq: Dict[str, int] = {}
         self._digests: Dict[str, str] = {}
+        self._delta = Delta()              # changes since the last save (the update log)
         self._store: Optional[KnowledgeBaseStore] = None
         if config.knowledge_base is not None:
-            self._store = KnowledgeBaseStore(config.knowledge_base, config, self._factory)
+            self._store = KnowledgeBaseStore(config.knowledge_base, config, self._factory,
+                                             snapshot_every=snapshot_every)
             if self._store.exists():
                 self._s, self._elirl = self._store.load()
                 for tid in self._s.pending:
@@ -182,13 +189,18 @@ class LearnerEngine:
             return self._reject('invalid_task', tid, f'task {tid!r}: {exc}')
         self._s.groups.setdefault(spec.group_id, spec.feature_dim)
         self._dirty = True
+        self._delta.new_tasks.append(tid)
         # Release demonstrations buffered for this task, in arrival order.
         mine = [d for d in self._s.buffered if d.task_id == tid]
         self._s.buffered = [d for d in self._s.buffered if d.task_id != tid]
+        if mine:
+            self._delta.buffers_changed = True
         for demo in mine:
             self._queue_demo(tasks[tid], demo)
         fits = [f for f in self._s.buffered_fits if f.task_id == tid]
         self._s.buffered_fits = [f for f in self._s.buffered_fits if f.task_id != tid]
+        if fits:
+            self._delta.buffers_changed = True
         for fit in fits:
             self._queue_fit(tasks[tid], fit)
         return Submission('accepted', tid)
@@ -238,6 +250,7 @@ class LearnerEngine:
         buffered, limit = self._s.buffered, self.config.max_buffered_demos
         buffered.append(demo)
         self._dirty = True
+        self._delta.buffers_changed = True
         while len(buffered) > limit:
             old = buffered.pop(0)
             self._reject('buffer_overflow', old.task_id,
@@ -311,6 +324,7 @@ class LearnerEngine:
         held, limit = self._s.buffered_fits, self.config.max_buffered_demos
         held.append(fit)
         self._dirty = True
+        self._delta.buffers_changed = True
         while len(held) > limit:
             old = held.pop(0)
             self._reject('buffer_overflow', old.task_id,
@@ -415,7 +429,12 @@ class LearnerEngine:
         elirl = self._elirl if self._elirl is not None else self._factory.new(self.config)
         s = elirl.observe(task.spec.task_id, alpha, hessian)
         self._elirl = elirl
+        new_demos: Dict[str, np.ndarray] = {}
         if demos is not None:
+            if self._store is not None:
+                kind = find_kind(task.spec.kind)
+                assert kind is not None
+                new_demos = kind.pack_demos(demos[len(task.demos):])
             task.demos = demos
             task.source = 'demos'
             self._s.fits += 1
@@ -424,6 +443,10 @@ class LearnerEngine:
         task.alpha = alpha.copy()
         task.n_fit, task.converged = int(n_demos), bool(converged)
         task.nll, task.iterations, task.fitted = float(nll), int(iterations), True
+        if self._store is not None:
+            self._delta.updates.append(Update(
+                task.spec.task_id, alpha, hessian, task.n_fit, task.converged, task.nll,
+                task.iterations, task.source, new_demos))
         self._s.version += 1
         self._dirty = True
         return TaskUpdate(task.spec.task_id, task.spec.group_id,
@@ -440,14 +463,28 @@ class LearnerEngine:
         if self._elirl is None:
             return
         self._elirl.reencode_all()
+        self._delta.reencoded = True
         self._s.version += 1
         self._dirty = True
         self._save()
 
     def _save(self) -> None:
         if self._store is not None:
-            self._store.save(self._s, self._elirl)
+            self._store.commit(self._s, self._elirl, self._delta)
+        self._delta = Delta()
         self._dirty = False
+
+    def snapshot(self) -> None:
+        """Write a full snapshot of the knowledge base now (no-op without one)."""
+        if self._store is not None:
+            self._store.save(self._s, self._elirl)
+        self._delta = Delta()
+        self._dirty = False
+
+    @property
+    def store(self) -> Optional[KnowledgeBaseStore]:
+        """The knowledge-base store (None without persistence)."""
+        return self._store
 
     # ---------------------------------------------------------------- queries
     def reward(self, task_id: str) -> TaskReward:

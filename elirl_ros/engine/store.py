@@ -39,6 +39,7 @@ import numpy as np
 
 from elirl_ros.core.io import StateFileError, atomic_write, read_checked_npz, write_checked_npz
 from elirl_ros.engine.fits import FitRecord
+from elirl_ros.engine.journal import Delta, LogError, append_record, encode_record, read_log
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
 from elirl_ros.engine.lifelong import LearnerFactory, LifelongLearner
 from elirl_ros.engine.records import (
@@ -120,6 +121,21 @@ def _json_float(x: float) -> Any:
     return x if math.isfinite(x) else repr(x)
 
 
+def _counters(state: EngineState) -> Dict[str, Any]:
+    return {'version': state.version, 'fits': state.fits,
+            'demos_accepted': state.demos_accepted, 'fits_accepted': state.fits_accepted,
+            'rejects': dict(state.rejects), 'last_error': state.last_error}
+
+
+def _set_counters(state: EngineState, c: Mapping[str, Any]) -> None:
+    state.version = int(c['version'])
+    state.fits = int(c['fits'])
+    state.demos_accepted = int(c['demos_accepted'])
+    state.fits_accepted = int(c['fits_accepted'])
+    state.rejects = Counter(c['rejects'])
+    state.last_error = str(c['last_error'])
+
+
 def _sha256_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, 'rb') as f:
@@ -157,16 +173,85 @@ class KnowledgeBaseStore:
         Its :meth:`~EngineConfig.learning_params` are stored and must match on load.
     factory : LearnerFactory
         Loads the saved lifelong learner.
+    snapshot_every : int, default 1
+        Write a full snapshot every this many updates of L; in between,
+        :meth:`commit` appends the step to the update log
+        (:mod:`elirl_ros.engine.journal`), so the bytes written per update do not
+        grow with the number of tasks. 1: every save is a snapshot (no log).
 
     """
 
     def __init__(self, directory: 'str | Path', config: EngineConfig,
-                 factory: LearnerFactory) -> None:
+                 factory: LearnerFactory, *, snapshot_every: int = 1) -> None:
+        if isinstance(snapshot_every, bool) or not isinstance(snapshot_every, int) \
+                or snapshot_every < 1:
+            raise ValueError(f'snapshot_every must be an integer >= 1; got '
+                             f'snapshot_every={snapshot_every!r}')
         self.directory = Path(directory)
         self.config = config
         self.factory = factory
+        self.snapshot_every = snapshot_every
         self.generation = 0
         self._task_files: Dict[str, Tuple[str, str]] = {}
+        self._logged = 0              # updates in the log since the snapshot
+        self._log_bytes: Optional[int] = None   # valid length of the log (None: none yet)
+        self._must_snapshot = False   # after a failed append
+        #: bytes written by the last :meth:`commit` (snapshot or log record)
+        self.last_write_bytes = 0
+
+    @property
+    def log_path(self) -> Path:
+        """The update log of the current generation, ``log-<generation>.bin``."""
+        return self.directory / f'log-{self.generation:08d}.bin'
+
+    def commit(self, state: EngineState, learner: Optional[LifelongLearner],
+               delta: Delta) -> None:
+        """
+        Persist a step: append ``delta`` to the update log, or write a snapshot.
+
+        A snapshot (:meth:`save`) is written when there is none yet, when
+        ``snapshot_every`` updates are logged, or after a failed append (whose
+        torn record, if any, the new generation leaves behind).
+        """
+        n = len(delta.updates)
+        if (self.snapshot_every <= 1 or self.generation == 0 or self._must_snapshot
+                or self._logged + n >= self.snapshot_every):
+            self.save(state, learner)
+            return
+        kb = self.directory
+        tasks = list(state.tasks)
+        new = []
+        for tid in delta.new_tasks:
+            if tid not in self._task_files:
+                name = f'tasks/spec-{tasks.index(tid):06d}.npz'
+                self._write_task(kb / name, state.tasks[tid].spec)
+                self._task_files[tid] = (name, _sha256_file(kb / name))
+            new.append([tid, *self._task_files[tid]])
+        header: Dict[str, Any] = {
+            'kind': 'step', 'new_tasks': new, 'reencoded': delta.reencoded,
+            'updates': [], 'counters': _counters(state)}
+        arrays: Dict[str, np.ndarray] = {}
+        for i, u in enumerate(delta.updates):
+            header['updates'].append({'task_id': u.task_id, 'n_fit': u.n_fit,
+                                      'converged': u.converged, 'nll': _json_float(u.nll),
+                                      'iterations': u.iterations, 'source': u.source,
+                                      'demo_arrays': sorted(u.new_demos)})
+            arrays[f'u{i}.alpha'] = u.alpha
+            arrays[f'u{i}.hessian'] = u.hessian
+            for name, arr in u.new_demos.items():
+                arrays[f'u{i}.{name}'] = arr
+        if delta.buffers_changed:
+            bh, ba = self._buffer_members(state)
+            header['buffers'] = bh
+            arrays.update(ba)
+        record = encode_record(header, arrays)
+        try:
+            self._log_bytes = append_record(self.log_path, record, valid_bytes=self._log_bytes)
+        except OSError:
+            self._must_snapshot = True
+            raise
+        self._logged += n
+        self.last_write_bytes = len(record)
 
     @property
     def manifest_path(self) -> Path:
@@ -205,14 +290,94 @@ class KnowledgeBaseStore:
         _atomic_write(self.manifest_path,
                       json.dumps(manifest, indent=1, sort_keys=True).encode())
         self.generation = gen
+        self._logged, self._log_bytes, self._must_snapshot = 0, None, False
+        self.last_write_bytes = sum((kb / f).stat().st_size for f in files.values())
         keep = set(files.values())
         for p in kb.iterdir():
-            if p.name not in keep and p.name.startswith(('elirl-', 'engine-')) \
-                    and p.suffix == '.npz':
+            if p.name not in keep and (p.name.startswith(('elirl-', 'engine-'))
+                                       and p.suffix == '.npz'
+                                       or p.name.startswith('log-') and p.suffix == '.bin'):
                 try:
                     p.unlink()
                 except OSError:
                     pass
+
+    @staticmethod
+    def _buffer_members(state: EngineState) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
+        """The held demonstrations and fits (tasks not described yet), for a log record."""
+        arrays: Dict[str, np.ndarray] = {}
+        demos, fits = [], []
+        for j, d in enumerate(state.buffered):
+            demos.append({f: getattr(d, f) for f in _DEMO_SCALARS})
+            for name in _DEMO_ARRAYS:
+                arrays[f'b{j}.{name}'] = np.asarray(getattr(d, name))
+        for j, fit in enumerate(state.buffered_fits):
+            fits.append({f: getattr(fit, f) for f in _FIT_SCALARS})
+            fits[-1]['nll'] = _json_float(fit.nll)
+            arrays[f'f{j}.alpha'] = fit.alpha
+            arrays[f'f{j}.hessian'] = fit.hessian
+        return {'demos': demos, 'fits': fits}, arrays
+
+    @staticmethod
+    def _load_buffers(state: EngineState, header: Mapping[str, Any],
+                      arrays: Mapping[str, np.ndarray]) -> None:
+        state.buffered = [
+            DemoRecord(**{**dm, **{n: arrays[f'b{j}.{n}'] for n in _DEMO_ARRAYS}})
+            for j, dm in enumerate(header['demos'])]
+        state.buffered_fits = [
+            FitRecord(**{**fm, 'nll': float(fm['nll'])}, alpha=arrays[f'f{j}.alpha'],
+                      hessian=arrays[f'f{j}.hessian'])
+            for j, fm in enumerate(header['fits'])]
+
+    def _replay_log(self, state: EngineState, learner: Optional[LifelongLearner]
+                    ) -> Optional[LifelongLearner]:
+        """Re-apply the update log of the loaded generation (see :mod:`.journal`)."""
+        path = self.log_path
+        if not path.exists():
+            return learner
+        try:
+            records, valid, _torn = read_log(path)
+        except (LogError, OSError, ValueError, KeyError) as exc:
+            raise KnowledgeBaseError(f'update log {path}: {exc}') from None
+        kb = self.directory
+        for header, arrays in records:
+            for tid, tname, tdigest in header['new_tasks']:
+                if _sha256_file(kb / tname) != tdigest:
+                    raise KnowledgeBaseError(f'knowledge base file {kb / tname} does not '
+                                             'match its SHA-256 in the update log')
+                tmeta, tarrays = _read(kb / tname, TASK_FORMAT)
+                fields: Dict[str, Any] = dict(tmeta['spec'])
+                fields.update((n, tarrays[n]) for n in TaskSpec._ARRAYS)
+                spec = TaskSpec(**fields)
+                if spec.task_id != tid:
+                    raise KnowledgeBaseError(f'{kb / tname} holds task {spec.task_id!r}; '
+                                             f'the update log expects {tid!r}')
+                state.tasks[tid] = build_task(spec)
+                state.groups.setdefault(spec.group_id, spec.feature_dim)
+                self._task_files[tid] = (tname, tdigest)
+            for i, u in enumerate(header['updates']):
+                task = state.tasks[u['task_id']]
+                if learner is None:
+                    learner = self.factory.new(self.config)
+                alpha = arrays[f'u{i}.alpha']
+                learner.observe(u['task_id'], alpha, arrays[f'u{i}.hessian'])
+                if u['demo_arrays']:
+                    kind = find_kind(task.spec.kind)
+                    assert kind is not None
+                    task.demos = list(task.demos) + kind.unpack_demos(
+                        {n: arrays[f'u{i}.{n}'] for n in u['demo_arrays']})
+                task.alpha = alpha.copy()
+                task.n_fit, task.converged = int(u['n_fit']), bool(u['converged'])
+                task.nll, task.iterations = float(u['nll']), int(u['iterations'])
+                task.fitted, task.source = True, str(u['source'])
+                self._logged += 1
+            if header['reencoded'] and learner is not None:
+                learner.reencode_all()
+            if 'buffers' in header:
+                self._load_buffers(state, header['buffers'], arrays)
+            _set_counters(state, header['counters'])
+        self._log_bytes = valid
+        return learner
 
     @staticmethod
     def _write_task(path: Path, spec: TaskSpec) -> None:
@@ -367,6 +532,8 @@ class KnowledgeBaseStore:
                       hessian=arrays[f'f{j}.hessian'])
             for j, fm in enumerate(header.get('buffered_fits', []))]
         self.generation = int(manifest.get('generation', 0))
+        if not legacy:
+            learner = self._replay_log(state, learner)
         if legacy:  # migrate: rewrite in the current layout, then drop the old task files
             self.save(state, learner)
             for tname, _ in task_files:

@@ -148,6 +148,9 @@ PARAMETERS: Dict[str, _Param] = {
     'fit_workers': _Param(1, 'worker processes for the base-learner fits of one batch '
                              '(different tasks in parallel; ELIRL updates stay in arrival '
                              'order, so rewards do not depend on it)', 1, 256),
+    'snapshot_every': _Param(1, 'with a knowledge_base: a full snapshot every this many '
+                                'updates, an append-only update log in between (1 = a '
+                                'snapshot on every update)', 1, 10**9),
 }
 
 #: Parameters that go into :class:`elirl_ros.engine.EngineConfig` (0 / '' = None).
@@ -269,7 +272,8 @@ class LearnerNode:
         self._declare_parameters()
         values = {n: self.node.get_parameter(n).value for n in PARAMETERS}
         self.params = values
-        self.engine = LearnerEngine(engine_config(values), fit_workers=values['fit_workers'])
+        self.engine = LearnerEngine(engine_config(values), fit_workers=values['fit_workers'],
+                                    snapshot_every=values['snapshot_every'])
 
         self._cv = threading.Condition()
         self._queue = collections.deque()
@@ -477,6 +481,8 @@ class LearnerNode:
                                                          'knowledge_base parameter is empty')
                 else:
                     self.engine.step()    # nothing pending here: saves if anything changed
+                    if self.params['snapshot_every'] > 1:
+                        self.engine.snapshot()   # and folds the update log into a snapshot
                     result.update(success=True, message=f'knowledge base saved in {kb} '
                                                         f'(version {self.engine.version})')
             self._snapshot = self._build_snapshot()

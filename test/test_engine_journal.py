@@ -1,0 +1,168 @@
+"""The knowledge base's update log (elirl_ros.engine.journal) and snapshot_every in the store."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from elirl_ros.engine import KnowledgeBaseError, LearnerEngine, TaskSpec
+from elirl_ros.engine.fits import FitRecord
+from elirl_ros.engine.journal import LOG_MAGIC, LogError, encode_record, read_log
+
+from test_engine import config, make_demo, make_spec, stream
+from test_engine_fits import assert_same_rewards, fits_of
+
+
+def feed_any(engine, msgs):
+    for m in msgs:
+        if isinstance(m, TaskSpec):
+            engine.submit_task(m)
+        elif isinstance(m, FitRecord):
+            engine.submit_fit(m)
+        else:
+            engine.submit_demo(m)
+        engine.step()
+
+
+def mixed_stream():
+    """Local demos, a late description (buffered demos), remote fits, revisits."""
+    cfg = config()
+    msgs = stream(n_tasks=3, n_demos=2)
+    remote, _ = fits_of([make_spec('r0', 300), make_demo('r0', 31), make_demo('r0', 32)], cfg)
+    late = [make_demo('late', 41), make_demo('late', 42), make_spec('late', 400)]
+    return msgs[:5] + late + remote + msgs[5:] + [make_demo('late', 43)]
+
+
+def test_record_codec_round_trip_and_damage(tmp_path):
+    arrays = {'a': np.arange(3.0), 'i': np.arange(4, dtype=np.int64).reshape(2, 2),
+              'b': np.array([True, False])}
+    rec = encode_record({'kind': 'x', 'n': 1}, arrays)
+    path = tmp_path / 'log.bin'
+    path.write_bytes(LOG_MAGIC + rec + rec)
+    records, valid, torn = read_log(path)
+    assert len(records) == 2 and valid == path.stat().st_size and not torn
+    header, got = records[1]
+    assert header == {'kind': 'x', 'n': 1}
+    for k, v in arrays.items():
+        assert got[k].dtype == v.dtype and np.array_equal(got[k], v)
+    # a record cut short at the end: dropped, the prefix kept
+    for cut in (1, 10, len(rec) - 1):
+        path.write_bytes(LOG_MAGIC + rec + rec[:cut])
+        records, valid, torn = read_log(path)
+        assert len(records) == 1 and torn and valid == len(LOG_MAGIC) + len(rec)
+    # damage before the end: an error
+    bad = bytearray(rec)
+    bad[-1] ^= 0xFF
+    path.write_bytes(LOG_MAGIC + bytes(bad) + rec)
+    with pytest.raises(LogError, match='fails its SHA-256'):
+        read_log(path)
+    path.write_bytes(b'NOTALOG!' + rec)
+    with pytest.raises(LogError, match='not an update log'):
+        read_log(path)
+
+
+def test_snapshot_every_validation(tmp_path):
+    with pytest.raises(ValueError, match=r'snapshot_every must be an integer >= 1; got '
+                                         r'snapshot_every=0'):
+        LearnerEngine(config(knowledge_base=str(tmp_path / 'kb')), snapshot_every=0)
+
+
+@pytest.mark.parametrize('every', [2, 5, 1000])
+def test_log_resume_is_bit_identical_at_every_cut(tmp_path, every):
+    msgs = mixed_stream()
+    ref = LearnerEngine(config())
+    feed_any(ref, msgs)
+    for cut in range(0, len(msgs) + 1, 3):
+        kb = str(tmp_path / f'kb{every}-{cut}')
+        e1 = LearnerEngine(config(knowledge_base=kb), snapshot_every=every)
+        feed_any(e1, msgs[:cut])
+        e2 = LearnerEngine(config(knowledge_base=kb), snapshot_every=every)
+        assert e2.stats() == e1.stats(), cut
+        feed_any(e2, msgs[cut:])
+        assert_same_rewards(ref, e2)
+        assert e2.stats() == ref.stats()
+        # a second restart after the end reads the log again, same state
+        e3 = LearnerEngine(config(knowledge_base=kb), snapshot_every=every)
+        assert_same_rewards(ref, e3)
+
+
+def test_log_bytes_per_update_do_not_grow_with_tasks(tmp_path):
+    kb = tmp_path / 'kb'
+    eng = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=10 ** 6)
+    sizes = []
+    for t in range(30):
+        eng.submit_task(make_spec(f't{t}', 100 + t))
+        eng.step()
+        eng.submit_demo(make_demo(f't{t}', t))
+        eng.step()
+        sizes.append(eng.store.last_write_bytes)
+    # the same record every time (one 6-step demo, d = 3), whatever the number of tasks
+    assert max(sizes[1:]) - min(sizes[1:]) <= 8, sizes
+    assert len([p for p in kb.iterdir() if p.name.startswith('engine-')]) == 1
+    assert eng.store.log_path.is_file()
+
+
+def test_snapshot_every_n_updates_starts_a_new_log(tmp_path):
+    kb = tmp_path / 'kb'
+    eng = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=3)
+    msgs = stream(n_tasks=3, n_demos=2)        # 8 updates
+    feed_any(eng, msgs)
+    gens = eng.store.generation
+    assert gens >= 3
+    logs = sorted(p.name for p in kb.iterdir() if p.name.startswith('log-'))
+    assert logs == [f'log-{gens:08d}.bin'] or logs == []
+
+
+def test_torn_log_tail_loses_only_the_unsaved_step(tmp_path):
+    msgs = stream(n_tasks=2, n_demos=2, revisit=False)
+    kb = tmp_path / 'kb'
+    eng = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=1000)
+    feed_any(eng, msgs[:-1])
+    before = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=1000)
+    feed_any(eng, msgs[-1:])
+    log = eng.store.log_path
+    data = log.read_bytes()
+    log.write_bytes(data[:-5])                 # a crash while appending the last record
+    back = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=1000)
+    assert_same_rewards(before, back)
+    # ... and the engine continues from there, appending after the valid prefix
+    feed_any(back, msgs[-1:])
+    again = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=1000)
+    assert_same_rewards(eng, again)
+    # damage in the middle is refused with the file named
+    data = bytearray(log.read_bytes())
+    data[len(LOG_MAGIC) + 60] ^= 0xFF
+    log.write_bytes(bytes(data))
+    with pytest.raises(KnowledgeBaseError, match=r'update log .*log-.*\.bin'):
+        LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=1000)
+
+
+def test_failed_append_is_followed_by_a_snapshot(tmp_path, monkeypatch):
+    import elirl_ros.engine.store as store_mod
+    msgs = stream(n_tasks=2, n_demos=2, revisit=False)
+    kb = tmp_path / 'kb'
+    eng = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=1000)
+    feed_any(eng, msgs[:4])
+    real = store_mod.append_record
+
+    def full(*args, **kwargs):
+        raise OSError('disk full (simulated)')
+
+    monkeypatch.setattr(store_mod, 'append_record', full)
+    eng.submit_demo(msgs[4])
+    with pytest.raises(OSError, match='simulated'):
+        eng.step()
+    monkeypatch.setattr(store_mod, 'append_record', real)
+    gen = eng.store.generation
+    feed_any(eng, msgs[5:])
+    assert eng.store.generation == gen + 1     # the retry was a snapshot
+    back = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=1000)
+    assert_same_rewards(eng, back)
+
+
+def test_config_change_is_still_refused_with_a_log(tmp_path):
+    kb = str(tmp_path / 'kb')
+    eng = LearnerEngine(config(knowledge_base=kb), snapshot_every=100)
+    feed_any(eng, stream(n_tasks=1, n_demos=2, revisit=False))
+    with pytest.raises(KnowledgeBaseError, match=r"different parameters \['k'\]"):
+        LearnerEngine(dataclasses.replace(config(knowledge_base=kb), k=3), snapshot_every=100)
