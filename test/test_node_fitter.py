@@ -205,3 +205,23 @@ class rclpy_client:
         self.executor.shutdown(timeout_sec=1)
         self.node.destroy_node()
         rclpy.shutdown(context=self.ctx)
+
+
+def test_learner_with_fit_workers_replays_bit_identically(sample):
+    """A learner with fit_workers=2 (fits in worker processes) == offline, bit for bit."""
+    import subprocess
+    from ros_helpers import executable, ros_env
+    path, tasks = sample
+    offline, _ = learn_from_bag(str(path), engine_config())
+    with spawn_executable('learner', '--shutdown-timeout', 5,
+                          *ros_args({**PARAMS, 'fit_workers': 2})):
+        proc = subprocess.run([executable('replay'), str(path), '--json'],
+                              capture_output=True, text=True, timeout=300, env=ros_env())
+        assert proc.returncode == 0, proc.stderr
+        with rclpy_client() as (node, executor):
+            cli = node.create_client(GetTaskReward, '/get_task_reward')
+            assert cli.wait_for_service(timeout_sec=TIMEOUT)
+            for r in offline.rewards():
+                fut = cli.call_async(GetTaskReward.Request(task_id=r.task_id))
+                executor.spin_until_future_complete(fut, timeout_sec=TIMEOUT)
+                assert np.array_equal(np.array(fut.result().reward.theta), r.theta), r.task_id

@@ -96,7 +96,13 @@ def fit_task(kind_code: int, model: Any, demos: Sequence[Demo], init: Optional[n
 
 def _worker_init() -> None:
     from elirl_ros.blas import hold_blas_threads
+    from elirl_ros.engine.kinds import registered_kinds
     hold_blas_threads()  # the rule of the parent: one thread unless set (elirl_ros.blas)
+    # Import every kind's learning code now, not during the first timed fit.
+    for code in registered_kinds():
+        kind = find_kind(code)
+        if kind is not None:
+            kind.make_learner(EngineConfig())
 
 
 class FitPool:

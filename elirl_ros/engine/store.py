@@ -219,13 +219,14 @@ class KnowledgeBaseStore:
             self.save(state, learner)
             return
         kb = self.directory
-        tasks = list(state.tasks)
-        new = []
+        new, spec_bytes = [], 0
         for tid in delta.new_tasks:
             if tid not in self._task_files:
-                name = f'tasks/spec-{tasks.index(tid):06d}.npz'
+                # tasks only ever append: every earlier task has its file already
+                name = f'tasks/spec-{len(self._task_files):06d}.npz'
                 self._write_task(kb / name, state.tasks[tid].spec)
                 self._task_files[tid] = (name, _sha256_file(kb / name))
+                spec_bytes += (kb / name).stat().st_size
             new.append([tid, *self._task_files[tid]])
         header: Dict[str, Any] = {
             'kind': 'step', 'new_tasks': new, 'reencoded': delta.reencoded,
@@ -251,7 +252,7 @@ class KnowledgeBaseStore:
             self._must_snapshot = True
             raise
         self._logged += n
-        self.last_write_bytes = len(record)
+        self.last_write_bytes = len(record) + spec_bytes
 
     @property
     def manifest_path(self) -> Path:

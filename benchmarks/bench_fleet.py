@@ -1,0 +1,375 @@
+#!/usr/bin/env python3
+"""
+Fleet benchmark (ROS-free engine): parallel fits, fits from fitters, many tasks.
+
+Three parts, all through :class:`elirl_ros.engine.LearnerEngine` in this process:
+
+* **burst** -- tasks per second of a burst: ``n`` small Objectworld tasks (with
+  their demonstrations) submitted at once, then one ``step()`` (what the node's
+  worker does with a queue full of demonstrations of different tasks), with
+  ``fit_workers`` = 1 and 2 (worker processes started and warmed before timing;
+  median of the repeats). The rewards of the 1- and 2-worker runs are checked
+  bit-identical.
+* **stream** -- a synthetic stream of fits as ``fitter`` nodes send them
+  (``submit_fit`` + ``step()`` per fit, every fit of a new task): d in {50, 218},
+  k in {5, 10}, up to 100 / 1,000 / 10,000 tasks, with a knowledge base in log
+  mode (``snapshot_every``). At each milestone: update latency p50 / p99 over the
+  last updates (steps that wrote a snapshot excluded and reported apart), RSS
+  and its growth per task against the stated bytes per task, bytes written per
+  update (the log record; and amortised with the snapshots), bytes a reward
+  output of only what changed publishes per update (one ``TaskReward`` in CDR)
+  beside a ``KnowledgeBase`` message (its codes grow as T k), and tasks per
+  second through the learner.
+* **resume** -- constructing a learner on the knowledge base at the end of the
+  largest stream run (snapshot load plus the update log's replay).
+
+Usage (inside the dev env: ``source tools/env.sh``)::
+
+    python benchmarks/bench_fleet.py                      # default grid (a few minutes)
+    python benchmarks/bench_fleet.py --quick              # smoke run (seconds)
+    python benchmarks/bench_fleet.py --full               # 10,000 tasks for every (d, k)
+    python benchmarks/bench_fleet.py --output benchmarks/results/fleet.md --overwrite
+
+``OPENBLAS_NUM_THREADS`` (and OMP/MKL) are 1 here and in the fit workers.
+Timings are printed, never asserted.
+"""
+
+import os
+
+if __name__ == '__main__':  # before numpy is imported
+    for _var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
+        os.environ[_var] = '1'
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import shutil  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from elirl_ros.blas import hold_blas_threads  # noqa: E402
+
+hold_blas_threads()
+
+from elirl_ros.engine import DemoRecord, EngineConfig, LearnerEngine, TaskSpec  # noqa: E402
+from elirl_ros.engine.fits import FitRecord, task_digest  # noqa: E402
+
+
+def rss_bytes():
+    """Resident set size of this process (Linux /proc), bytes."""
+    with open('/proc/self/status') as f:
+        for line in f:
+            if line.startswith('VmRSS:'):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+_PROBE = None
+
+
+def probe_ms():
+    """
+    Median time (ms) of a fixed piece of work: the machine's speed right now.
+
+    The Cholesky factorisation and solve of one 500 x 500 SPD matrix (the ELIRL
+    update's kind of work), median of 7. The machine is shared: dividing a
+    latency by the probe measured at the same moment removes most of the load's
+    effect from a comparison across milestones.
+    """
+    global _PROBE
+    import scipy.linalg
+    if _PROBE is None:
+        g = np.random.default_rng(0).normal(size=(500, 500))
+        _PROBE = g @ g.T + 500 * np.eye(500)
+    ts = []
+    for _ in range(7):
+        t0 = time.perf_counter()
+        c = scipy.linalg.cho_factor(_PROBE)
+        scipy.linalg.cho_solve(c, np.ones(500))
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(ts))
+
+
+def stated_bytes_per_task(d, k):
+    """
+    Memory one task holds, by construction (float64 = 8 bytes), for a synthetic task.
+
+    ELIRL's record: alpha (d), the per-demonstration Hessian (d x d, kept for
+    revisits and re-encoding), s and s_basis (k each); the engine's: alpha (d),
+    the description's features (d) and its model's copy (d) and a one-entry
+    transition matrix; plus about 3 KB of Python objects (dicts, records,
+    the digest string). The Hessian dominates: 8 d^2.
+    """
+    return 8 * (d * d + 4 * d + 2 * k) + 3000
+
+
+# --------------------------------------------------------------------------- burst
+
+def burst(n_tasks, size, n_demos, repeats, workers_list):
+    """Tasks per second of one step over ``n_tasks`` tasks, per worker count."""
+    from elirl_ros.convert import task_spec_from_mdp
+    from elirl_ros.domains.objectworld import small_objectworld_tasks
+    tasks = small_objectworld_tasks(n_tasks=n_tasks, size=size, n_demos=n_demos, seed=3)
+    msgs = []
+    for t in tasks:
+        msgs.append(task_spec_from_mdp(t.task_id, t.mdp))
+        msgs += [DemoRecord(t.task_id, states=s, actions=a) for s, a in t.demos]
+    cfg = EngineConfig()
+    out, thetas = {}, {}
+    for workers in workers_list:
+        times = []
+        for _ in range(repeats):
+            eng = LearnerEngine(cfg, fit_workers=workers)
+            try:
+                if workers > 1:   # start and warm the worker processes (not timed)
+                    warm = LearnerEngine(cfg, fit_workers=workers)
+                    warm._pool = eng._pool
+                    for m in msgs[:2 * (n_demos + 1)]:
+                        warm.submit_task(m) if isinstance(m, TaskSpec) else warm.submit_demo(m)
+                    warm.step()
+                for m in msgs:
+                    eng.submit_task(m) if isinstance(m, TaskSpec) else eng.submit_demo(m)
+                t0 = time.perf_counter()
+                updates = eng.step()
+                times.append(time.perf_counter() - t0)
+                assert len(updates) == n_tasks
+            finally:
+                eng.close()
+        thetas[workers] = {r.task_id: r.theta for r in eng.rewards()}
+        out[workers] = float(np.median(times))
+    base = thetas[workers_list[0]]
+    identical = all(all(np.array_equal(base[t], th[t]) for t in base) for th in thetas.values())
+    return out, identical, tasks[0].mdp.n_states, tasks[0].mdp.n_features
+
+
+# --------------------------------------------------------------------------- stream
+
+def synthetic(i, d, rng):
+    """Task ``i`` (a one-state description with d features) and a fit for it."""
+    spec = TaskSpec(task_id=f'task-{i:05d}', num_states=1, num_actions=1, feature_dim=d,
+                    features=rng.normal(size=d), transition_rows=[0], transition_cols=[0],
+                    transition_probs=[1.0], discount=0.9)
+    B = rng.normal(size=(d, 10))
+    H = B @ B.T / 10.0                         # rank-10 PSD, like a feature covariance
+    fit = FitRecord(task_id=spec.task_id, base_learner='maxent_irl/covariance',
+                    alpha=rng.normal(size=d), hessian=H.reshape(-1), n_demos=4, nll=1.0,
+                    converged=True, fitter_id='/robot/elirl_fitter',
+                    task_digest=task_digest(spec))
+    return spec, fit
+
+
+def cdr_bytes(d, k, n_tasks):
+    """CDR sizes: one TaskReward (d, k) and a KnowledgeBase with ``n_tasks`` codes."""
+    from elirl_ros.bag.cdr import serialize
+    header = {'stamp': {'sec': 0, 'nanosec': 0}, 'frame_id': ''}
+    reward = serialize({'header': header, 'task_id': 'task-00000', 'group_id': '',
+                        'theta': np.zeros(d), 'code': np.zeros(k), 'alpha': np.zeros(d),
+                        'num_demonstrations': 4, 'version': 1, 'converged': True,
+                        'nll': 1.0}, 'elirl_msgs/msg/TaskReward')
+    kb = serialize({'header': header, 'rows': d, 'cols': k, 'basis': np.zeros(d * k),
+                    'task_ids': [f'task-{i:05d}' for i in range(n_tasks)],
+                    'codes': np.zeros(n_tasks * k), 'num_tasks_trained': n_tasks,
+                    'version': 1, 'projections': []}, 'elirl_msgs/msg/KnowledgeBase')
+    return len(reward), len(kb)
+
+
+def stream(d, k, milestones, snapshot_every, kb_dir, window=100):
+    """Feed fits of new tasks up to the last milestone; measure at each milestone."""
+    rng = np.random.default_rng(d * 100 + k)
+    cfg = EngineConfig(k=k, knowledge_base=str(kb_dir))
+    eng = LearnerEngine(cfg, snapshot_every=snapshot_every)
+    rows = []
+    lat, snaps, logs = [], [], []
+    written = 0
+    rss0 = rss_bytes()
+    t_start = time.perf_counter()
+    prev = None
+    for i in range(milestones[-1]):
+        spec, fit = synthetic(i, d, rng)
+        gen = eng.store.generation
+        t0 = time.perf_counter()
+        eng.submit_task(spec)
+        sub = eng.submit_fit(fit)
+        eng.step()
+        dt = time.perf_counter() - t0
+        assert sub.accepted, sub.message
+        nbytes = eng.store.last_write_bytes
+        written += nbytes
+        if eng.store.generation != gen:
+            snaps.append((i + 1, dt, nbytes))
+        else:
+            lat.append(dt)
+            logs.append(nbytes)
+        if i + 1 in milestones:
+            n = i + 1
+            rss = rss_bytes()
+            w = np.array(lat[-window:])
+            reward_b, kb_b = cdr_bytes(d, k, n)
+            probe = probe_ms()
+            growth = None if prev is None else (rss - prev[1]) / (n - prev[0])
+            rows.append({
+                'd': d, 'k': k, 'tasks': n, 'p50_ms': 1e3 * float(np.median(w)),
+                'p99_ms': 1e3 * float(np.percentile(w, 99)), 'probe_ms': probe,
+                'tasks_per_s': float(len(w) / w.sum()),
+                'rss_mib': rss / 2 ** 20, 'rss_growth_per_task': growth,
+                'stated_per_task': stated_bytes_per_task(d, k),
+                'log_bytes_per_update': int(np.median(logs[-window:])) if logs else 0,
+                'written_per_update': written / n,
+                'snapshots': len(snaps),
+                'last_snapshot_s': snaps[-1][1] if snaps else None,
+                'last_snapshot_bytes': snaps[-1][2] if snaps else None,
+                'reward_msg_bytes': reward_b, 'kb_msg_bytes': kb_b,
+                'elapsed_s': time.perf_counter() - t_start})
+            prev = (n, rss)
+            print(f'  d={d} k={k} {n:>6} tasks: p50 {rows[-1]["p50_ms"]:.1f} ms, '
+                  f'RSS {rows[-1]["rss_mib"]:.0f} MiB', flush=True)
+    eng.close()
+    del eng
+    return rows, rss0
+
+
+def resume_time(d, k, snapshot_every, kb_dir):
+    """Seconds to construct a learner on ``kb_dir`` (snapshot + log replay)."""
+    cfg = EngineConfig(k=k, knowledge_base=str(kb_dir))
+    t0 = time.perf_counter()
+    eng = LearnerEngine(cfg, snapshot_every=snapshot_every)
+    dt = time.perf_counter() - t0
+    n, logged = eng.stats()['tasks'], eng.store._logged
+    return dt, n, logged
+
+
+# --------------------------------------------------------------------------- report
+
+def fmt(x, spec):
+    return '-' if x is None else format(x, spec)
+
+
+def report(res, args, elapsed):
+    lines = ['# Fleet: parallel fits, fits from fitters, many tasks (ROS-free engine)', '']
+    lines.append(f'Measured {time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())} with '
+                 f'`python benchmarks/bench_fleet.py {" ".join(args.argv)}` '
+                 f'({elapsed:.0f} s).')
+    lines.append('')
+    lines.append(f'Machine: {platform.platform()}, Python {platform.python_version()}, '
+                 f'{os.cpu_count()} CPUs (shared), load average '
+                 f'{", ".join(f"{x:.2f}" for x in os.getloadavg())}; '
+                 'OPENBLAS_NUM_THREADS=OMP_NUM_THREADS=MKL_NUM_THREADS=1 (also in the fit '
+                 'workers).')
+    b = res['burst']
+    lines += ['', '## Burst: tasks per second of one step, by fit_workers', '',
+              '| tasks | S | d | demos/task | fit_workers | step (s) | tasks/s | speed-up |',
+              '|---|---|---|---|---|---|---|---|']
+    t1 = b['times']['1']
+    for w, t in b['times'].items():
+        lines.append(f'| {b["n_tasks"]} | {b["S"]} | {b["d"]} | {b["n_demos"]} | {w} | '
+                     f'{t:.2f} | {b["n_tasks"] / t:.1f} | {t1 / t:.2f}x |')
+    lines += ['', f'* Rewards bit-identical for every fit_workers value: '
+              f'{"yes" if b["identical"] else "NO"}. Median of {b["repeats"]} repeat(s); '
+              'worker processes (forkserver) started and warmed before timing.']
+    lines += ['', '## Stream of fits from fitters (submit_fit + step per fit, a new task each)',
+              '', '| d | k | tasks | p50 (ms) | p99 (ms) | probe (ms) | p50 / probe | tasks/s | '
+              'RSS (MiB) | RSS growth '
+              '/task (B) | stated /task (B) | log B/update | written B/update (amortised) | '
+              'snapshots | last snapshot (s, MB) | TaskReward B | KnowledgeBase B |',
+              '|' + '---|' * 17]
+    for r in res['stream']:
+        snap = '-' if r['last_snapshot_s'] is None else \
+            f'{r["last_snapshot_s"]:.2f}, {r["last_snapshot_bytes"] / 1e6:.1f}'
+        lines.append(
+            f'| {r["d"]} | {r["k"]} | {r["tasks"]} | {r["p50_ms"]:.1f} | {r["p99_ms"]:.1f} | '
+            f'{r["probe_ms"]:.2f} | {r["p50_ms"] / r["probe_ms"]:.1f} | '
+            f'{r["tasks_per_s"]:.1f} | {r["rss_mib"]:.0f} | '
+            f'{fmt(r["rss_growth_per_task"], ".0f")} | {r["stated_per_task"]} | '
+            f'{r["log_bytes_per_update"]} | {r["written_per_update"]:.0f} | {r["snapshots"]} | '
+            f'{snap} | {r["reward_msg_bytes"]} | {r["kb_msg_bytes"]} |')
+    lines += ['', f'* Knowledge base in log mode, snapshot_every={args.snapshot_every}: a '
+              'full snapshot (core.io checked files) every that many updates, one '
+              'checksummed log record per update in between. p50/p99: the last 100 updates '
+              'before the milestone that wrote a log record (snapshot steps apart: count, '
+              'duration and size of the last one).',
+              '* probe: the median time of a fixed Cholesky factorisation and solve (500 x 500) '
+              'measured at the milestone; p50 / probe compares milestones under a changing '
+              'machine load (the machine is shared).',
+              '* RSS growth /task: (RSS at this milestone - RSS at the previous one) / tasks '
+              'added; stated /task: 8 (d^2 + 4 d + 2 k) + 3000 B (the per-task Hessian kept '
+              'for revisits and re-encoding dominates).',
+              '* TaskReward B: the CDR bytes an output of only what changed publishes per '
+              'update (the updated task). KnowledgeBase B: the latched KnowledgeBase message, '
+              'whose task_ids and codes grow as T k (what ELIRL itself needs).',
+              '* tasks/s: 1 / mean update time of those updates: the learner\'s rate for '
+              'fits arriving from fitters (the sequential dk x dk update of L is the work).']
+    r = res['resume']
+    if r:
+        lines += ['', '## Resume', '', f'Learner constructed on the knowledge base of the '
+                  f'd={r["d"]}, k={r["k"]} run ({r["tasks"]} tasks, {r["logged"]} updates in '
+                  f'the log after the last snapshot): {r["seconds"]:.2f} s.']
+    return '\n'.join(lines) + '\n'
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    p.add_argument('--quick', action='store_true', help='smoke run (small sizes, 1 repeat)')
+    p.add_argument('--full', action='store_true', help='10,000 tasks for every (d, k)')
+    p.add_argument('--repeats', type=int, default=3)
+    p.add_argument('--snapshot-every', type=int, default=1000)
+    p.add_argument('--output', type=Path, default=None, help='write the Markdown table here')
+    p.add_argument('--json', type=Path, default=None, help='write the raw results here')
+    p.add_argument('--overwrite', action='store_true')
+    args = p.parse_args(argv)
+    args.argv = argv
+    for path in (args.output, args.json):
+        if path is not None and path.exists() and not args.overwrite:
+            p.error(f'{path} exists; pass --overwrite')
+    t0 = time.perf_counter()
+    if args.quick:
+        grid = [(20, 3, [10, 50])]
+        bt = burst(4, 6, 2, 1, [1, 2])
+        repeats = 1
+    else:
+        big = [100, 1000, 10000]
+        grid = [(50, 5, big), (50, 10, big if args.full else big[:2]),
+                (218, 5, big if args.full else big[:2]),
+                (218, 10, big if args.full else big[:1])]
+        repeats = args.repeats
+        bt = burst(8, 16, 4, repeats, [1, 2])
+    times, identical, S, d = bt
+    res = {'burst': {'times': {str(w): t for w, t in times.items()}, 'identical': identical,
+                     'n_tasks': 4 if args.quick else 8, 'S': S, 'd': d,
+                     'n_demos': 2 if args.quick else 4, 'repeats': repeats},
+           'stream': [], 'resume': None}
+    print(f'burst: {res["burst"]}', flush=True)
+    tmp = Path(tempfile.mkdtemp(prefix='bench_fleet_'))
+    try:
+        resume_case = None
+        for d_, k_, ms in grid:
+            kb = tmp / f'kb-{d_}-{k_}'
+            rows, _ = stream(d_, k_, ms, args.snapshot_every, kb)
+            res['stream'] += rows
+            if resume_case is None or ms[-1] > resume_case[2]:
+                resume_case = (d_, k_, ms[-1], kb)
+            elif kb.exists():
+                shutil.rmtree(kb)
+        d_, k_, n, kb = resume_case
+        sec, tasks, logged = resume_time(d_, k_, args.snapshot_every, kb)
+        res['resume'] = {'d': d_, 'k': k_, 'tasks': tasks, 'logged': logged, 'seconds': sec}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    text = report(res, args, time.perf_counter() - t0)
+    print(text)
+    if args.output is not None:
+        args.output.write_text(text)
+    if args.json is not None:
+        args.json.write_text(json.dumps(res, indent=1) + '\n')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
