@@ -236,13 +236,36 @@ def stream(d, k, milestones, snapshot_every, kb_dir, window=100):
 
 
 def resume_time(d, k, snapshot_every, kb_dir):
-    """Seconds to construct a learner on ``kb_dir`` (snapshot + log replay)."""
+    """Seconds to construct a learner on ``kb_dir``: total, and the log replay's part."""
+    import elirl_ros.engine.store as store_mod
     cfg = EngineConfig(k=k, knowledge_base=str(kb_dir))
-    t0 = time.perf_counter()
-    eng = LearnerEngine(cfg, snapshot_every=snapshot_every)
-    dt = time.perf_counter() - t0
+    real = store_mod.KnowledgeBaseStore._replay_log
+    spent = []
+
+    def timed(self, *args):
+        t0 = time.perf_counter()
+        try:
+            return real(self, *args)
+        finally:
+            spent.append(time.perf_counter() - t0)
+
+    store_mod.KnowledgeBaseStore._replay_log = timed
+    try:
+        t0 = time.perf_counter()
+        eng = LearnerEngine(cfg, snapshot_every=snapshot_every)
+        dt = time.perf_counter() - t0
+    finally:
+        store_mod.KnowledgeBaseStore._replay_log = real
     n, logged = eng.stats()['tasks'], eng.store._logged
-    return dt, n, logged
+    return dt, sum(spent), n, logged
+
+
+def _isolated(fn, *args):
+    """Run ``fn(*args)`` in a fresh (spawned) process, so RSS is that run's alone."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context('spawn')) as ex:
+        return ex.submit(fn, *args).result()
 
 
 # --------------------------------------------------------------------------- report
@@ -297,9 +320,10 @@ def report(res, args, elapsed):
               '* probe: the median time of a fixed Cholesky factorisation and solve (500 x 500) '
               'measured at the milestone; p50 / probe compares milestones under a changing '
               'machine load (the machine is shared).',
-              '* RSS growth /task: (RSS at this milestone - RSS at the previous one) / tasks '
-              'added; stated /task: 8 (d^2 + 4 d + 2 k) + 3000 B (the per-task Hessian kept '
-              'for revisits and re-encoding dominates).',
+              '* RSS growth /task (each (d, k) run in a fresh process): (RSS at this '
+              'milestone - RSS at the previous one) / tasks added; stated /task: '
+              '8 (d^2 + 4 d + 2 k) + 3000 B (the per-task Hessian kept for revisits and '
+              're-encoding dominates).',
               '* TaskReward B: the CDR bytes an output of only what changed publishes per '
               'update (the updated task). KnowledgeBase B: the latched KnowledgeBase message, '
               'whose task_ids and codes grow as T k (what ELIRL itself needs).',
@@ -309,7 +333,10 @@ def report(res, args, elapsed):
     if r:
         lines += ['', '## Resume', '', f'Learner constructed on the knowledge base of the '
                   f'd={r["d"]}, k={r["k"]} run ({r["tasks"]} tasks, {r["logged"]} updates in '
-                  f'the log after the last snapshot): {r["seconds"]:.2f} s.']
+                  f'the log after the last snapshot): {r["seconds"]:.2f} s, of which '
+                  f'{r["replay_seconds"]:.2f} s re-applying the log; the rest loads the '
+                  'snapshot (its ELIRL and engine files and one checked file per task '
+                  'description).']
     return '\n'.join(lines) + '\n'
 
 
@@ -351,15 +378,16 @@ def main(argv=None):
         resume_case = None
         for d_, k_, ms in grid:
             kb = tmp / f'kb-{d_}-{k_}'
-            rows, _ = stream(d_, k_, ms, args.snapshot_every, kb)
+            rows, _ = _isolated(stream, d_, k_, ms, args.snapshot_every, kb)
             res['stream'] += rows
             if resume_case is None or ms[-1] > resume_case[2]:
                 resume_case = (d_, k_, ms[-1], kb)
             elif kb.exists():
                 shutil.rmtree(kb)
         d_, k_, n, kb = resume_case
-        sec, tasks, logged = resume_time(d_, k_, args.snapshot_every, kb)
-        res['resume'] = {'d': d_, 'k': k_, 'tasks': tasks, 'logged': logged, 'seconds': sec}
+        sec, replay, tasks, logged = _isolated(resume_time, d_, k_, args.snapshot_every, kb)
+        res['resume'] = {'d': d_, 'k': k_, 'tasks': tasks, 'logged': logged, 'seconds': sec,
+                         'replay_seconds': replay}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     text = report(res, args, time.perf_counter() - t0)

@@ -74,7 +74,7 @@ class FleetClient:
 
 @pytest.fixture(scope='module')
 def sample(tmp_path_factory):
-    """The learner tests' sample: 4 Objectworld tasks (6x6) x 3 demonstrations, interleaved."""
+    """Write the learner tests' sample: 4 Objectworld tasks (6x6) x 3 demos, interleaved."""
     from elirl_ros.domains.objectworld import small_objectworld_tasks
     from elirl_ros.offline.generate import write_synth_bag
     path = tmp_path_factory.mktemp('bag') / 'ow.mcap'
@@ -214,12 +214,12 @@ def test_learner_with_fit_workers_replays_bit_identically(sample):
     path, tasks = sample
     offline, _ = learn_from_bag(str(path), engine_config())
     with spawn_executable('learner', '--shutdown-timeout', 5,
-                          *ros_args({**PARAMS, 'fit_workers': 2})):
+                          *ros_args({**PARAMS, 'fit_workers': 2}), '-r', '__ns:=/elirl'):
         proc = subprocess.run([executable('replay'), str(path), '--json'],
                               capture_output=True, text=True, timeout=300, env=ros_env())
         assert proc.returncode == 0, proc.stderr
         with rclpy_client() as (node, executor):
-            cli = node.create_client(GetTaskReward, '/get_task_reward')
+            cli = node.create_client(GetTaskReward, '/elirl/get_task_reward')
             assert cli.wait_for_service(timeout_sec=TIMEOUT)
             for r in offline.rewards():
                 fut = cli.call_async(GetTaskReward.Request(task_id=r.task_id))

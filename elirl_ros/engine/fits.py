@@ -165,6 +165,7 @@ def check_fit(fit: FitRecord, spec: TaskSpec, digest: str, expected_base_learner
     Parameters
     ----------
     fit : FitRecord
+        The received fit.
     spec : TaskSpec
         The learner's description of ``fit.task_id``.
     digest : str

@@ -66,7 +66,9 @@ def fit_task(kind_code: int, model: Any, demos: Sequence[Demo], init: Optional[n
     init : ndarray of shape (d,) or None
         Warm start (the task's previous alpha).
     config : EngineConfig
+        The base learner's parameters.
     base_learner : BaseLearner, optional
+        Used instead of the kind's own.
 
     Returns
     -------

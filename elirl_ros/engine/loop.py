@@ -483,7 +483,7 @@ class LearnerEngine:
 
     @property
     def store(self) -> Optional[KnowledgeBaseStore]:
-        """The knowledge-base store (None without persistence)."""
+        """Return the :class:`KnowledgeBaseStore`, or None without persistence."""
         return self._store
 
     # ---------------------------------------------------------------- queries

@@ -305,7 +305,7 @@ class KnowledgeBaseStore:
 
     @staticmethod
     def _buffer_members(state: EngineState) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
-        """The held demonstrations and fits (tasks not described yet), for a log record."""
+        """Return the held demonstrations and fits (tasks not described yet) for a log record."""
         arrays: Dict[str, np.ndarray] = {}
         demos, fits = [], []
         for j, d in enumerate(state.buffered):

@@ -1,4 +1,4 @@
-"""
+r"""
 The fitter node ``elirl_fitter`` (``ros2 run elirl_ros fitter``): fits where the data is.
 
 Runs the base learner (spec 2 step 2; MaxEnt IRL for discrete tasks) for the

@@ -78,8 +78,10 @@ __all__ = ['DEFAULT_TOPICS', 'PARAMETERS', 'Recorder', 'message_class', 'adapted
            'main']
 
 #: Topics recorded by default (relative names).
+#: ``task_fits`` (fits from fitters) is recorded when named (``--topics ... task_fits``):
+#: its type and QoS come from the interface table like the defaults'.
 DEFAULT_TOPICS = (_qos.TOPIC_TASKS, _qos.TOPIC_DEMONSTRATIONS, _qos.TOPIC_TASK_REWARDS,
-                  _qos.TOPIC_KNOWLEDGE_BASE, _qos.TOPIC_TASK_FITS)
+                  _qos.TOPIC_KNOWLEDGE_BASE)
 
 #: The recorder's ROS parameters: name -> (default, description).
 PARAMETERS = {
