@@ -371,8 +371,8 @@ class LearnerEngine:
         for _, tid, item in work:
             task = self._s.tasks[tid]
             try:
-                if isinstance(item, FitRecord):
-                    alpha, hessian = self._check_fit(task, item)
+                if isinstance(item, FitRecord):   # checked when it was queued
+                    alpha, hessian = item.alpha.copy(), item.hessian_matrix().copy()
                     updates.append(self._update(task, alpha, hessian, item.n_demos,
                                                 item.converged, item.nll, 0, None))
                 else:
