@@ -135,7 +135,7 @@ def test_test_isolation_environment_is_set():
 @pytest.mark.ros
 def test_install_tree_has_executables_and_ament_index():
     ros_helpers.require_ros()
-    for exe in ('learner', 'record', 'replay'):
+    for exe in ('learner', 'record', 'replay', 'fitter'):
         assert os.path.isfile(os.path.join(ros_helpers.LIB_DIR, exe)), exe
     from ament_index_python.packages import get_package_prefix, get_package_share_directory
     assert get_package_prefix('elirl_ros') == os.path.join(ros_helpers.INSTALL_DIR, 'elirl_ros')
