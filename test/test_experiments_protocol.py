@@ -214,3 +214,49 @@ def test_regime_study_tiny(tmp_path):
     assert (tmp_path / "reg" / "evd_ratio.png").exists()
     with pytest.raises(FileExistsError, match="refusing to overwrite"):
         regimes.main(out_dir=str(tmp_path / "reg"), regimes=(regime,), grid=grid)
+
+
+@pytest.mark.parametrize("encoding", ["direct", "map"])
+def test_run_ordering_with_an_encoding_mode(tiny_tasks, tiny_fits, encoding):
+    """The non-paper modes run over an ordering, deterministically, and differ from the paper."""
+    variant = Variant("v", k=2, mu=0.05, lam=0.1, hessian="covariance", encoding=encoding,
+                      prior_weight=2.0)
+    order = np.array([3, 0, 4, 1, 2])
+    kw = dict(tasks=tiny_tasks, l2=1e-2, maxent_kwargs={"tol": 1e-6})
+    run = run_ordering(tiny_fits, order, variant, [3, 5], seed=1, **kw)
+    again = run_ordering(tiny_fits, order, variant, [3, 5], seed=1, **kw)
+    for key in run:
+        if not key.endswith("_seconds"):
+            np.testing.assert_array_equal(run[key], again[key])
+    paper = run_ordering(tiny_fits, order, Variant("p", k=2, mu=0.05, lam=0.1,
+                                                   hessian="covariance"), [3, 5], seed=1)
+    assert run["theta_reopt"].shape == paper["theta_reopt"].shape == (2, 5, 13)
+    assert not np.allclose(run["theta_reopt"][1], paper["theta_reopt"][1])
+    assert np.all(np.isfinite(run["theta_reopt"])) and np.all(run["trained"][1])
+    with pytest.raises(ValueError, match="needs the tasks"):
+        run_ordering(tiny_fits, order, variant, [5], seed=1)
+    assert Variant("p", k=2, mu=0.1, lam=0.1).to_dict().keys() == {
+        "name", "k", "mu", "lam", "hessian"}
+    assert variant.to_dict()["encoding"] == encoding
+    with pytest.raises(ValueError, match="encoding must be one of"):
+        Variant("x", k=2, mu=0.1, lam=0.1, encoding="taylor")
+
+
+def test_variants_study_tiny(tmp_path):
+    """The encoding-variants study runs end to end on a tiny regime and writes its report."""
+    from elirl_ros.experiments import variants_study
+
+    regime = variants_study.StudyRegime("5x5-d1", size=5, n_demos=1, n_tasks=4, n_outer=2,
+                                        n_inner=1, demo_len=6)
+    grid = dict(k=(2,), mu=(0.1,), lam=(0.1,), mu_direct=(1.0,), prior_weight=(1.0,))
+    out = variants_study.main(out_dir=str(tmp_path / "v"), command="test", regimes=[regime],
+                              grid=grid, eval_seeds=(0,), n_orderings=1)
+    (r,) = out["results"]
+    assert set(r["evd"]) == set(variants_study.METHODS)
+    for method in variants_study.METHODS:
+        for key in ("train/soft", "train/greedy", "transfer/soft", "transfer/greedy"):
+            assert np.isfinite(r["evd"][method][key]["mean"])
+    text = (tmp_path / "v" / "report.md").read_text()
+    assert "| 5x5-d1 |" in text and (tmp_path / "v" / "evd_ratio.png").exists()
+    with pytest.raises(FileExistsError):
+        variants_study.main(out_dir=str(tmp_path / "v"), regimes=[regime], grid=grid)

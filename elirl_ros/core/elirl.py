@@ -3,7 +3,8 @@ ELIRL: online shared reward basis (Mendez, Shivkumar & Eaton, NeurIPS 2018).
 
 Implements spec sections 1 and 2 (``/work/shared/spec/ELIRL.md``).  ELIRL
 consumes per-task ``(alpha, hessian)`` pairs from any base learner (MaxEnt
-IRL, AME-IRL) and never calls the base learner itself.  Each task's reward is
+IRL, AME-IRL); :meth:`ELIRL.observe` never calls the base learner itself (the
+mode-aware convenience :meth:`ELIRL.observe_task` does).  Each task's reward is
 ``theta_t = L s_t`` with a shared basis ``L`` of shape (d, k) and a sparse code
 ``s_t`` of shape (k,).  The lifelong objective (spec 1) is::
 
@@ -34,8 +35,13 @@ encoded against that ``L``, added back and ``L`` re-solved with ``T`` tasks;
 ``T`` does not grow.  Choices made here:
 
 * a task that got a one-hot code on arrival (``init_with_first_k`` and arrival
-  index < k) keeps that one-hot code on every revisit, so a revisit gives what
-  its first arrival with all demonstrations would have given;
+  index < k) is, on a revisit, re-encoded against the basis without it like any
+  other task (spec 2), once the initialisation phase is over (``T > k``: some
+  task beyond the first k has arrived).  Exception, while ``T <= k``: the
+  column its one-hot code filled holds no other task's information in the
+  basis without it (it is re-drawn at random, step 6), so encoding against it
+  would fit noise; such a revisit keeps the one-hot code ``e_index``, which is
+  also what its first arrival with all demonstrations would have given;
 * if the revisited task is the only one (``T - 1 == 0``) the "basis without
   it" is the initial random draw ``L0`` (stored), with ``A = 0``, ``b = 0``;
 * the learner keeps the exact state it had just before the most recent
@@ -51,6 +57,23 @@ against the final ``L``; ``A``, ``b`` and ``L`` are untouched, and the codes
 that are in ``A`` and ``b`` are kept separately (``TaskRecord.s_basis``) so
 later revisits subtract exactly what was added.
 
+Encoding modes (``encoding``, beyond the paper; :mod:`elirl_ros.core.variants`):
+
+* ``"paper"`` (default): step 3 as above, on the task's ``(alpha, H)``;
+* ``"direct"``: the code minimises ``(2/n) NLL_t(L s) + mu ||s||_1`` on the
+  task's actual likelihood (:func:`~elirl_ros.core.variants.direct_encode`,
+  warm started from the paper's code), given as ``objective=`` to
+  :meth:`ELIRL.observe` / :meth:`ELIRL.encode` / :meth:`ELIRL.reencode_all`;
+  the basis update keeps the ``(alpha, H)`` form with that code;
+* ``"map"``: the encoder is the paper's, but :meth:`ELIRL.observe_task` fits
+  ``alpha`` as a MAP estimate with a prior at ``L s``
+  (:func:`~elirl_ros.core.variants.basis_informed_fit`, weight
+  ``prior_weight``, ``map_rounds`` alternations) before observing it.
+
+Tasks that get a one-hot code are the same in every mode (no basis to use).
+:meth:`ELIRL.observe` never calls a base learner; :meth:`ELIRL.observe_task`
+is the mode-aware convenience that does (fit, then observe).
+
 Persistence: :meth:`ELIRL.save` / :meth:`ELIRL.load` (atomic, no pickle,
 SHA-256 checked, see :mod:`elirl_ros.core.io`) round-trip everything,
 including the generator state, so a loaded learner behaves bit-identically to
@@ -62,14 +85,16 @@ from __future__ import annotations
 import numbers
 import types
 from dataclasses import dataclass
-from typing import Mapping, NamedTuple, Optional, Union
+from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Tuple, Union
 
 import numpy as np
+import numpy.typing as npt
 import scipy.linalg
 
-from elirl_ros.core import lasso
-from elirl_ros.core.base import project_psd
-from elirl_ros.core.io import StateFileError, read_checked_npz, write_checked_npz
+from elirl_ros.core import lasso, variants
+from elirl_ros.core.base import FloatArray, TaskFit, f64, project_psd
+from elirl_ros.core.io import (PathArg, StateFileError, read_checked_npz,
+                               write_checked_npz)
 
 __all__ = ["ELIRL", "TaskRecord", "ELIRLStateError", "project_psd"]
 
@@ -79,14 +104,16 @@ FORMAT_VERSION = 1
 ZERO_COLUMN_TOL = 1e-10
 
 TaskId = Union[str, int]
-MetaValue = Union[np.ndarray, str, int, float, bool]
+MetaValue = Union[npt.NDArray[Any], str, int, float, bool]
+#: A task's contribution to A and b: a TaskRecord or ``(s, hessian, alpha)``.
+Contribution = Union["TaskRecord", Tuple[FloatArray, FloatArray, FloatArray]]
 
 
 class ELIRLStateError(StateFileError):
     """A saved ELIRL state file is corrupt, tampered with or of another version."""
 
 
-def _readonly(arr):
+def _readonly(arr: npt.ArrayLike) -> FloatArray:
     """
     Read-only float64 array; shares memory with an array that already is one.
 
@@ -94,12 +121,12 @@ def _readonly(arr):
     """
     if isinstance(arr, np.ndarray) and arr.dtype == np.float64 and not arr.flags.writeable:
         return arr
-    arr = np.array(arr, dtype=np.float64, copy=True)
-    arr.flags.writeable = False
-    return arr
+    out = np.array(arr, dtype=np.float64, copy=True)
+    out.flags.writeable = False
+    return out
 
 
-def _freeze(arr):
+def _freeze(arr: FloatArray) -> FloatArray:
     """Mark a fresh float64 array that nobody else holds as read-only (no copy)."""
     assert arr.dtype == np.float64
     arr.flags.writeable = False
@@ -133,10 +160,10 @@ class TaskRecord:
 
     task_id: TaskId
     index: int
-    alpha: np.ndarray
-    hessian: np.ndarray
-    s: np.ndarray
-    s_basis: np.ndarray
+    alpha: FloatArray
+    hessian: FloatArray
+    s: FloatArray
+    s_basis: FloatArray
     n_observations: int
     metadata: Mapping[str, MetaValue]
 
@@ -145,13 +172,13 @@ class _Without(NamedTuple):
     """Exact learner state without ``task_id``, from which its last observe started."""
 
     task_id: TaskId
-    A: np.ndarray
-    b: np.ndarray
-    L: np.ndarray
-    rng_state: dict
+    A: FloatArray
+    b: FloatArray
+    L: FloatArray
+    rng_state: Dict[str, Any]
 
 
-def _check_task_id(task_id):
+def _check_task_id(task_id: object) -> TaskId:
     if isinstance(task_id, bool) or not isinstance(task_id, (str, numbers.Integral)):
         raise ValueError(
             f"task_id must be a str or an int; got {task_id!r} of type {type(task_id).__name__}")
@@ -162,13 +189,13 @@ def _check_task_id(task_id):
     return int(task_id)
 
 
-def _check_metadata(metadata):
+def _check_metadata(metadata: object) -> Optional[Mapping[str, MetaValue]]:
     """Validate and freeze a metadata dict (str -> ndarray/str/int/float/bool)."""
     if metadata is None:
         return None
     if not isinstance(metadata, Mapping):
         raise ValueError(f"metadata must be a dict; got {type(metadata).__name__}")
-    out = {}
+    out: Dict[str, MetaValue] = {}
     for key, value in metadata.items():
         if not isinstance(key, str) or not key:
             raise ValueError(f"metadata keys must be non-empty strings; got {key!r}")
@@ -194,7 +221,7 @@ def _check_metadata(metadata):
     return types.MappingProxyType(out)
 
 
-def _copy_rng(rng):
+def _copy_rng(rng: np.random.Generator) -> np.random.Generator:
     bit_gen = type(rng.bit_generator)()
     bit_gen.state = rng.bit_generator.state
     return np.random.Generator(bit_gen)
@@ -217,15 +244,26 @@ class ELIRL:
         Seed of the generator for ``L``'s initial draw and column re-draws.
     init_with_first_k : bool
         Give the first ``k`` distinct tasks the one-hot codes ``e_t``.
+    encoding : {"paper", "direct", "map"}, default "paper"
+        Encoding mode (module docstring).
+    prior_weight : float >= 0, default 1.0
+        ``"map"`` only: weight ``w`` of the prior ``(w/2) ||alpha - L s||^2``
+        (units of the summed NLL).
+    map_rounds : int >= 1, default 2
+        ``"map"`` only: alternations of ``s`` and ``alpha``.
 
     Raises
     ------
     ValueError
-        If ``k < 1``, ``mu < 0``, ``lam <= 0``, or a parameter has the wrong type.
+        If ``k < 1``, ``mu < 0``, ``lam <= 0``, an unknown ``encoding``, a
+        negative ``prior_weight``, ``map_rounds < 1``, or a parameter has the
+        wrong type.
 
     """
 
-    def __init__(self, k, mu, lam, seed=0, init_with_first_k=True):
+    def __init__(self, k: int, mu: float, lam: float, seed: int = 0,
+                 init_with_first_k: bool = True, *, encoding: str = "paper",
+                 prior_weight: float = 1.0, map_rounds: int = 2) -> None:
         if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
             raise ValueError(f"k must be an integer >= 1; got k={k!r}")
         try:
@@ -242,72 +280,91 @@ class ELIRL:
         if not isinstance(init_with_first_k, (bool, np.bool_)):
             raise ValueError(
                 f"init_with_first_k must be a bool; got init_with_first_k={init_with_first_k!r}")
-        self.k = int(k)
-        self.mu = mu_f
-        self.lam = lam_f
-        self.seed = int(seed)
-        self.init_with_first_k = bool(init_with_first_k)
-        self._rng = np.random.default_rng(self.seed)
+        if encoding not in variants.ENCODINGS:
+            raise ValueError(
+                f"encoding must be one of {variants.ENCODINGS}; got encoding={encoding!r}")
+        try:
+            w = float(prior_weight)
+        except (TypeError, ValueError):
+            raise ValueError(f"prior_weight must be a real number; got {prior_weight!r}") from None
+        if not np.isfinite(w) or w < 0:
+            raise ValueError(f"prior_weight must be a finite number >= 0; got {prior_weight!r}")
+        if (isinstance(map_rounds, bool) or not isinstance(map_rounds, numbers.Integral)
+                or map_rounds < 1):
+            raise ValueError(f"map_rounds must be an integer >= 1; got map_rounds={map_rounds!r}")
+        self.encoding: str = str(encoding)
+        self.prior_weight: float = w
+        self.map_rounds: int = int(map_rounds)
+        self.k: int = int(k)
+        self.mu: float = mu_f
+        self.lam: float = lam_f
+        self.seed: int = int(seed)
+        self.init_with_first_k: bool = bool(init_with_first_k)
+        self._rng: np.random.Generator = np.random.default_rng(self.seed)
         self._d: Optional[int] = None
         self._L: Optional[np.ndarray] = None
         self._L0: Optional[np.ndarray] = None
         self._A: Optional[np.ndarray] = None
         self._b: Optional[np.ndarray] = None
-        self._records: dict = {}
-        self._order: list = []
-        self._update_count = 0
+        self._records: Dict[TaskId, TaskRecord] = {}
+        self._order: List[TaskId] = []
+        self._update_count: int = 0
         self._without: Optional[_Without] = None
 
-    def __repr__(self):
+    def __repr__(self) -> str:
+        mode = "" if self.encoding == "paper" else (
+            f", encoding={self.encoding!r}" + (
+                f", prior_weight={self.prior_weight!r}, map_rounds={self.map_rounds}"
+                if self.encoding == "map" else ""))
         return (f"ELIRL(k={self.k}, mu={self.mu!r}, lam={self.lam!r}, seed={self.seed}, "
-                f"init_with_first_k={self.init_with_first_k}; d={self._d}, "
+                f"init_with_first_k={self.init_with_first_k}{mode}; d={self._d}, "
                 f"n_tasks={self.n_tasks})")
 
     # ------------------------------------------------------------------ state
     @property
-    def d(self):
+    def d(self) -> Optional[int]:
         """Feature dimension (int; None before the first task)."""
         return self._d
 
     @property
-    def L(self):
+    def L(self) -> Optional[FloatArray]:
         """Shared basis, ndarray of shape (d, k), read-only; None before the first task."""
         return self._L
 
     @property
-    def A(self):
+    def A(self) -> Optional[FloatArray]:
         """Accumulator sum of (s s^T) kron H, ndarray of shape (d*k, d*k), read-only."""
         return self._A
 
     @property
-    def b(self):
+    def b(self) -> Optional[FloatArray]:
         """Accumulator sum of vec(H alpha s^T), ndarray of shape (d*k,), read-only."""
         return self._b
 
     @property
-    def L0(self):
+    def L0(self) -> Optional[FloatArray]:
         """Initial random draw of L, ndarray of shape (d, k), read-only; None before."""
         return self._L0
 
     @property
-    def task_ids(self):
+    def task_ids(self) -> Tuple[TaskId, ...]:
         """Ids of the tasks seen (tuple), in arrival order."""
         return tuple(self._order)
 
     @property
-    def n_tasks(self):
+    def n_tasks(self) -> int:
         """T (int): the number of distinct tasks that have updated ``L``."""
         return len(self._order)
 
     @property
-    def update_count(self):
+    def update_count(self) -> int:
         """Version counter (int): +1 on every observe and every reencode_all."""
         return self._update_count
 
-    def __contains__(self, task_id):
+    def __contains__(self, task_id: object) -> bool:
         return task_id in self._records
 
-    def task(self, task_id):
+    def task(self, task_id: TaskId) -> TaskRecord:
         """Return the frozen :class:`TaskRecord` of ``task_id`` (KeyError if unknown)."""
         try:
             return self._records[task_id]
@@ -316,51 +373,78 @@ class ELIRL:
                 f"unknown task_id {task_id!r}; known tasks: {list(self._order)[:20]}"
                 + (" ..." if len(self._order) > 20 else "")) from None
 
-    def code(self, task_id):
+    def code(self, task_id: TaskId) -> FloatArray:
         """Return the current code ``s_t``, ndarray of shape (k,) (KeyError if unknown)."""
         return self.task(task_id).s
 
-    def theta(self, task_id):
+    def theta(self, task_id: TaskId) -> FloatArray:
         """Return ``theta_t = L s_t``, ndarray of shape (d,) (KeyError if unknown)."""
         rec = self.task(task_id)
+        assert self._L is not None   # a known task implies a basis
         return self._L @ rec.s
 
     # ------------------------------------------------------------- validation
-    def _check_pair(self, alpha, hessian):
-        alpha = np.asarray(alpha, dtype=float)
-        hessian = np.asarray(hessian, dtype=float)
-        if alpha.ndim != 1 or alpha.shape[0] < 1:
-            raise ValueError(f"alpha must have shape (d,) with d >= 1; got shape {alpha.shape}")
-        d = alpha.shape[0]
+    def _check_pair(self, alpha: npt.ArrayLike, hessian: npt.ArrayLike
+                    ) -> Tuple[FloatArray, FloatArray]:
+        alpha_a = np.asarray(alpha, dtype=np.float64)
+        H = np.asarray(hessian, dtype=np.float64)
+        if alpha_a.ndim != 1 or alpha_a.shape[0] < 1:
+            raise ValueError(
+                f"alpha must have shape (d,) with d >= 1; got shape {alpha_a.shape}")
+        d = alpha_a.shape[0]
         if self._d is not None and d != self._d:
             raise ValueError(
-                f"alpha must have shape ({self._d},) (the learner's d); got shape {alpha.shape}")
-        if hessian.ndim != 2 or hessian.shape[0] != hessian.shape[1]:
-            raise ValueError(f"hessian must be a square matrix; got shape {hessian.shape}")
-        if hessian.shape != (d, d):
+                f"alpha must have shape ({self._d},) (the learner's d); got shape "
+                f"{alpha_a.shape}")
+        if H.ndim != 2 or H.shape[0] != H.shape[1]:
+            raise ValueError(f"hessian must be a square matrix; got shape {H.shape}")
+        if H.shape != (d, d):
             raise ValueError(
-                f"hessian must have shape ({d}, {d}) to match alpha; got {hessian.shape}")
-        if not np.all(np.isfinite(alpha)):
-            raise ValueError(f"alpha must be finite; got {alpha}")
-        if not np.all(np.isfinite(hessian)):
+                f"hessian must have shape ({d}, {d}) to match alpha; got {H.shape}")
+        if not np.all(np.isfinite(alpha_a)):
+            raise ValueError(f"alpha must be finite; got {alpha_a}")
+        if not np.all(np.isfinite(H)):
             raise ValueError("hessian must be finite; got NaN or inf entries")
-        return alpha.copy(), project_psd(hessian)
+        return alpha_a.copy(), project_psd(H)
 
     # ---------------------------------------------------------------- algebra
-    def _solve(self, A, b, T, rng, d):
+    def _solve(self, A: FloatArray, b: FloatArray, T: int, rng: np.random.Generator,
+               d: int) -> FloatArray:
         """Solve vec(L) = (A/T + lam I)^{-1} (b/T), then re-draw zero columns (steps 5-6)."""
         k = self.k
         M = A / T
         M[np.diag_indices_from(M)] += self.lam
         factor = scipy.linalg.cho_factor(M, lower=False, overwrite_a=True, check_finite=False)
-        vec_L = scipy.linalg.cho_solve(factor, b / T, check_finite=False)
+        vec_L = f64(scipy.linalg.cho_solve(factor, b / T, check_finite=False))
         L = vec_L.reshape((d, k), order="F").copy()
         for j in range(k):
             if L[:, j] @ L[:, j] < ZERO_COLUMN_TOL:
                 L[:, j] = rng.standard_normal(d)
         return L
 
-    def encode(self, alpha, hessian):
+    def _code(self, alpha: FloatArray, hessian: FloatArray, L: FloatArray,
+              objective: Optional[variants.EncodingObjective]) -> FloatArray:
+        """Step 3 in this learner's mode: the paper's code, refined directly if asked."""
+        s = lasso.encode(alpha, hessian, L, self.mu, check_psd=False)
+        if self.encoding == "direct":
+            if objective is None:
+                raise ValueError("encoding='direct' needs the task's objective "
+                                 "(objective=..., e.g. MaxEntIRL().encoding_objective(mdp, "
+                                 "demos)); got objective=None")
+            s = variants.direct_encode(objective, L, self.mu, s0=s).s
+        return s
+
+    def _one_hot_index(self, task_id: TaskId) -> Optional[int]:
+        """Return the arrival index whose one-hot code ``task_id`` would get now, or None."""
+        old = self._records.get(task_id)
+        index = old.index if old is not None else len(self._order)
+        in_init_phase = old is None or self.n_tasks <= self.k
+        if self.init_with_first_k and index < self.k and in_init_phase:
+            return index
+        return None
+
+    def encode(self, alpha: npt.ArrayLike, hessian: npt.ArrayLike,
+               objective: Optional[variants.EncodingObjective] = None) -> FloatArray:
         """
         Code of ``(alpha, hessian)`` against the current ``L``; no state change.
 
@@ -372,6 +456,8 @@ class ELIRL:
             Single-task optimum of the task (spec 2, step 1).
         hessian : ndarray of shape (d, d)
             Per-demonstration Hessian at ``alpha`` (symmetric PSD).
+        objective : EncodingObjective, optional
+            The task's ``(2/n) NLL`` (``encoding="direct"``, where it is required).
 
         Returns
         -------
@@ -385,10 +471,12 @@ class ELIRL:
         """
         if self._L is None:
             raise ValueError("no task observed yet: the basis L is not initialised")
-        alpha, hessian = self._check_pair(alpha, hessian)
-        return lasso.encode(alpha, hessian, self._L, self.mu, check_psd=False)
+        alpha_a, H = self._check_pair(alpha, hessian)
+        return self._code(alpha_a, H, self._L, objective)
 
-    def observe(self, task_id, alpha, hessian, metadata=None):
+    def observe(self, task_id: TaskId, alpha: npt.ArrayLike, hessian: npt.ArrayLike,
+                metadata: Optional[Mapping[str, MetaValue]] = None, *,
+                objective: Optional[variants.EncodingObjective] = None) -> FloatArray:
         """
         Add a task, or revisit one, and update ``L`` (spec 2 steps 2-6).
 
@@ -405,6 +493,9 @@ class ELIRL:
         metadata : dict or None
             Per-task data to store (str -> ndarray/str/int/float/bool);
             replaces the stored dict, None keeps it (empty for a new task).
+        objective : EncodingObjective, optional
+            The task's ``(2/n) NLL`` on ALL its demonstrations; required with
+            ``encoding="direct"`` unless the task gets a one-hot code.
 
         Returns
         -------
@@ -419,14 +510,22 @@ class ELIRL:
 
         """
         task_id = _check_task_id(task_id)
-        alpha, hessian = self._check_pair(alpha, hessian)
-        meta = _check_metadata(metadata)
+        alpha_a, H = self._check_pair(alpha, hessian)
+        return self._observe(task_id, alpha_a, H, _check_metadata(metadata), objective)
+
+    def _observe(self, task_id: TaskId, alpha: FloatArray, hessian: FloatArray,
+                 meta: Optional[Mapping[str, MetaValue]],
+                 objective: Optional[variants.EncodingObjective]) -> FloatArray:
+        """Implement :meth:`observe` on validated input."""
         d, k = alpha.shape[0], self.k
         rng = _copy_rng(self._rng)
         old = self._records.get(task_id)
         L0 = self._L0
         # ---- the state without this task
-        if self._L is None:
+        A: FloatArray
+        b: FloatArray
+        L: FloatArray
+        if self._L is None or self._A is None or self._b is None or L0 is None:
             L = L0 = _freeze(rng.standard_normal((d, k)))
             A = _freeze(np.zeros((d * k, d * k)))
             b = _freeze(np.zeros(d * k))
@@ -442,21 +541,22 @@ class ELIRL:
             if T_base == 0:
                 A = _freeze(np.zeros((d * k, d * k)))
                 b = _freeze(np.zeros(d * k))
-                L = self._L0
+                L = L0
             else:
                 s_o, H_o = old.s_basis, old.hessian
                 A = _freeze(self._A - np.kron(np.outer(s_o, s_o), H_o))
                 b = _freeze(self._b - np.kron(s_o, H_o @ old.alpha))
                 L = _freeze(self._solve(A, b, T_base, rng, d))
         without = _Without(task_id, _readonly(A), _readonly(b), _readonly(L),
-                           rng.bit_generator.state)   # no copies: fresh or frozen
+                           dict(rng.bit_generator.state))   # arrays: fresh or frozen
         # ---- encode (step 3, or one-hot initialisation)
         index = old.index if old is not None else len(self._order)
-        if self.init_with_first_k and index < k:
+        one_hot = self._one_hot_index(task_id)
+        if one_hot is not None:
             s = np.zeros(k)
-            s[index] = 1.0
+            s[one_hot] = 1.0
         else:
-            s = lasso.encode(alpha, hessian, L, self.mu, check_psd=False)
+            s = self._code(alpha, hessian, L, objective)
         # ---- accumulate and solve (steps 4-6)
         A_new, b_new = _add_contribution(A, b, (s, hessian, alpha))
         L_new = self._solve(A_new, b_new, T_base + 1, rng, d)
@@ -483,21 +583,91 @@ class ELIRL:
         self._update_count += 1
         return s_ro
 
-    def reencode_all(self):
+    def observe_task(self, task_id: TaskId, learner: Any, task: Any, demos: Any,
+                     metadata: Optional[Mapping[str, MetaValue]] = None, *,
+                     start: Optional[TaskFit] = None) -> Tuple[TaskFit, FloatArray]:
+        """
+        Fit a task with ``learner`` the way this learner's mode needs, then observe it.
+
+        ``"paper"``: ``learner.fit(task, demos)``, then :meth:`observe`.
+        ``"direct"``: the same fit, observed with
+        ``objective=learner.encoding_objective(task, demos)``.  ``"map"``: the
+        plain fit, then (unless the task gets a one-hot code)
+        :func:`~elirl_ros.core.variants.basis_informed_fit` against the current
+        ``L`` (for a revisit that ``L`` still holds the task's previous
+        contribution; the code itself is encoded against the basis without it,
+        as in :meth:`observe`).
+
+        Parameters
+        ----------
+        task_id : str or int
+            Task identifier.
+        learner : BaseLearner
+            E.g. :class:`elirl_ros.core.maxent.MaxEntIRL` (``"direct"`` needs its
+            ``encoding_objective``, ``"map"`` its ``fit(..., prior_mean=,
+            prior_weight=)``).
+        task, demos
+            What ``learner.fit`` takes (ALL the task's demonstrations).
+        metadata : dict or None
+            As in :meth:`observe`.
+        start : TaskFit, optional
+            The plain fit, if already computed.
+
+        Returns
+        -------
+        fit : TaskFit
+            The fit whose ``(alpha, hessian)`` was observed.
+        s : ndarray of shape (k,)
+            The task's code.
+
+        """
+        fit = start if start is not None else learner.fit(task, demos)
+        if self.encoding == "direct":
+            s = self.observe(task_id, fit.alpha, fit.hessian, metadata,
+                             objective=learner.encoding_objective(task, demos))
+            return fit, s
+        if (self.encoding == "map" and self._L is not None
+                and self._one_hot_index(_check_task_id(task_id)) is None):
+            fit, _ = variants.basis_informed_fit(
+                learner, task, demos, self._L, self.mu, prior_weight=self.prior_weight,
+                rounds=self.map_rounds, start=fit)
+        return fit, self.observe(task_id, fit.alpha, fit.hessian, metadata)
+
+    def reencode_all(self, objectives: Optional[Mapping[TaskId, variants.EncodingObjective]]
+                     = None) -> Dict[TaskId, FloatArray]:
         """
         Re-run step 3 for every task against the final ``L`` ("ELIRL re-optimised").
 
         ``A``, ``b`` and ``L`` are untouched; ``code``/``theta`` change.
+
+        Parameters
+        ----------
+        objectives : mapping of task_id -> EncodingObjective, optional
+            ``encoding="direct"``: each task's objective (required for every
+            task); ignored in the other modes.
 
         Returns
         -------
         dict of task_id -> ndarray of shape (k,)
             The new codes.
 
+        Raises
+        ------
+        ValueError
+            With ``encoding="direct"`` and a task missing from ``objectives``.
+
         """
         if self._L is None:
             return {}
-        new = {tid: lasso.encode(rec.alpha, rec.hessian, self._L, self.mu, check_psd=False)
+        L = self._L
+        if self.encoding == "direct":
+            missing = [tid for tid in self._order if objectives is None or tid not in objectives]
+            if missing:
+                raise ValueError(
+                    "encoding='direct': reencode_all needs objectives for every task; "
+                    f"missing {missing[:10]}")
+        obj = objectives or {}
+        new = {tid: self._code(rec.alpha, rec.hessian, L, obj.get(tid))
                for tid, rec in self._records.items()}
         for tid, s in new.items():
             self._records[tid] = _replace(self._records[tid], s=_readonly(s))
@@ -505,7 +675,7 @@ class ELIRL:
         return {tid: self._records[tid].s for tid in self._order}
 
     # ------------------------------------------------------------ persistence
-    def save(self, path):
+    def save(self, path: PathArg) -> None:
         """
         Write the whole learner state to ``path`` atomically (no pickle).
 
@@ -520,15 +690,16 @@ class ELIRL:
             Replaced atomically if it exists.
 
         """
-        arrays = {}
-        tasks = []
+        arrays: Dict[str, npt.NDArray[Any]] = {}
+        tasks: List[Dict[str, Any]] = []
         for i, tid in enumerate(self._order):
             rec = self._records[tid]
             arrays[f"t{i}_alpha"] = rec.alpha
             arrays[f"t{i}_hessian"] = rec.hessian
             arrays[f"t{i}_s"] = rec.s
             arrays[f"t{i}_s_basis"] = rec.s_basis
-            scalars, array_keys = {}, []
+            scalars: Dict[str, List[Any]] = {}
+            array_keys: List[List[str]] = []
             for j, (key, value) in enumerate(rec.metadata.items()):
                 if isinstance(value, np.ndarray):
                     arrays[f"t{i}_meta{j}"] = value
@@ -539,7 +710,7 @@ class ELIRL:
             tasks.append({"task_id": tid, "index": rec.index,
                           "n_observations": rec.n_observations,
                           "meta_scalars": scalars, "meta_arrays": array_keys})
-        without = None
+        without: Optional[Dict[str, Any]] = None
         derived = False
         if self._without is not None:
             w = self._without
@@ -548,16 +719,19 @@ class ELIRL:
             # A and b are the state without the last task plus its contribution;
             # when that recomputation is bit-exact, store A and b only once.
             A_re, b_re = _add_contribution(w.A, w.b, self._records[w.task_id])
-            derived = np.array_equal(A_re, self._A) and np.array_equal(b_re, self._b)
-        if self._L is not None:
+            derived = bool(np.array_equal(A_re, np.asarray(self._A))
+                           and np.array_equal(b_re, np.asarray(self._b)))
+        if self._L is not None and self._L0 is not None:
             arrays["L"], arrays["L0"] = self._L, self._L0
-            if not derived:
+            if not derived and self._A is not None and self._b is not None:
                 arrays["A"], arrays["b"] = self._A, self._b
         header = {
             "format": FORMAT_NAME,
             "version": FORMAT_VERSION,
             "params": {"k": self.k, "mu": self.mu, "lam": self.lam, "seed": self.seed,
-                       "init_with_first_k": self.init_with_first_k},
+                       "init_with_first_k": self.init_with_first_k,
+                       "encoding": self.encoding, "prior_weight": self.prior_weight,
+                       "map_rounds": self.map_rounds},
             "d": self._d,
             "update_count": self._update_count,
             "rng_state": self._rng.bit_generator.state,
@@ -568,7 +742,7 @@ class ELIRL:
         write_checked_npz(path, header, arrays)
 
     @classmethod
-    def load(cls, path):
+    def load(cls, path: PathArg) -> "ELIRL":
         """
         Read a learner written by :meth:`save`.
 
@@ -596,10 +770,14 @@ class ELIRL:
                 f"contents: {exc!r}") from exc
 
     @classmethod
-    def _from_state(cls, header, arrays):
+    def _from_state(cls, header: Dict[str, Any], arrays: Dict[str, npt.NDArray[Any]]
+                    ) -> "ELIRL":
         p = header["params"]
+        # files from before the encoding modes have none of the three keys: "paper"
         obj = cls(k=p["k"], mu=p["mu"], lam=p["lam"], seed=p["seed"],
-                  init_with_first_k=p["init_with_first_k"])
+                  init_with_first_k=p["init_with_first_k"],
+                  encoding=p.get("encoding", "paper"),
+                  prior_weight=p.get("prior_weight", 1.0), map_rounds=p.get("map_rounds", 2))
         obj._rng.bit_generator.state = header["rng_state"]
         obj._update_count = int(header["update_count"])
         d = header["d"]
@@ -614,7 +792,7 @@ class ELIRL:
             if not header["A_b_derived"]:
                 obj._A, obj._b = _readonly(arrays["A"]), _readonly(arrays["b"])
         for i, t in enumerate(header["tasks"]):
-            meta = {}
+            meta: Dict[str, MetaValue] = {}
             for key, (kind, value) in t["meta_scalars"].items():
                 meta[key] = {"str": str, "int": int, "float": float, "bool": bool}[kind](value)
             for key, name in t["meta_arrays"]:
@@ -626,22 +804,26 @@ class ELIRL:
                 hessian=_readonly(arrays[f"t{i}_hessian"]),
                 s=_readonly(arrays[f"t{i}_s"]), s_basis=_readonly(arrays[f"t{i}_s_basis"]),
                 n_observations=int(t["n_observations"]),
-                metadata=_check_metadata(meta))
+                metadata=_check_metadata(meta) or types.MappingProxyType({}))
             obj._records[tid] = rec
             obj._order.append(tid)
         if d is not None:
             if header["A_b_derived"]:
+                if obj._without is None:
+                    raise ValueError("A and b are derived but the file has no 'without' state")
                 A, b = _add_contribution(obj._without.A, obj._without.b,
                                          obj._records[obj._without.task_id])
                 obj._A, obj._b = _readonly(A), _readonly(b)
-            dk = obj._d * obj.k
-            if (obj._L.shape != (obj._d, obj.k) or obj._A.shape != (dk, dk)
-                    or obj._b.shape != (dk,)):
+            dk = int(d) * obj.k
+            if (obj._L is None or obj._L.shape != (int(d), obj.k)
+                    or obj._A is None or obj._b is None
+                    or obj._A.shape != (dk, dk) or obj._b.shape != (dk,)):
                 raise ValueError("array shapes disagree with d and k")
         return obj
 
 
-def _add_contribution(A, b, rec):
+def _add_contribution(A: FloatArray, b: FloatArray, rec: Contribution
+                      ) -> Tuple[FloatArray, FloatArray]:
     """
     Return ``A + (s s^T) kron H`` and ``b + vec(H alpha s^T)`` (spec 2 step 4).
 
@@ -656,6 +838,6 @@ def _add_contribution(A, b, rec):
     return A + np.kron(np.outer(s, s), hessian), b + np.kron(s, hessian @ alpha)
 
 
-def _replace(rec, **changes):
+def _replace(rec: TaskRecord, **changes: Any) -> TaskRecord:
     from dataclasses import replace
     return replace(rec, **changes)
