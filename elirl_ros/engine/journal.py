@@ -149,7 +149,8 @@ def read_log(path: 'str | Path') -> Tuple[List[Tuple[Dict[str, Any], Dict[str, n
         return [], 0, bool(data)
     if data[:len(LOG_MAGIC)] != LOG_MAGIC:
         raise LogError(f'{path} does not start with {LOG_MAGIC!r}: not an update log')
-    pos, out = len(LOG_MAGIC), []
+    pos = len(LOG_MAGIC)
+    out: List[Tuple[Dict[str, Any], Dict[str, np.ndarray]]] = []
     while pos < len(data):
         if len(data) - pos < _HEAD.size:
             return out, pos, True

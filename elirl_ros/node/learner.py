@@ -417,18 +417,18 @@ class LearnerNode:
                 self._command(msg, done, updates)
                 updates = []
                 continue
-            convert = {'task': task_spec_from_msg, 'demo': demo_from_msg,
-                       'fit': fit_from_msg}[kind]
             try:
-                record = convert(msg)
+                if kind == 'task':
+                    sub = eng.submit_task(task_spec_from_msg(msg))
+                elif kind == 'fit':
+                    sub = eng.submit_fit(fit_from_msg(msg))
+                else:
+                    sub = eng.submit_demo(demo_from_msg(msg))
             except (ValueError, TypeError) as exc:
                 self._node_reject('malformed_message',
                                   f'{kind} message for task {getattr(msg, "task_id", "?")!r}: '
                                   f'{exc}')
                 continue
-            submit = {'task': eng.submit_task, 'demo': eng.submit_demo,
-                      'fit': eng.submit_fit}[kind]
-            sub = submit(record)
             if not sub.accepted:
                 self._last_error = f'{sub.reason}: {sub.message}'
                 self.log.warning(f'rejected {kind} for task {sub.task_id!r} '
