@@ -1,0 +1,612 @@
+"""
+AME-IRL: Laplace-approximated maximum-entropy IRL in continuous spaces (spec 4).
+
+Levine & Koltun (2012), "Continuous inverse optimal control with locally
+optimal examples", as Appendix D of Mendez, Shivkumar & Eaton (NeurIPS 2018)
+uses it.  For one demonstration (start ``x0``, actions ``u``, ``d_u = T m``)
+with ``g_i = dR_i/du`` and ``H_i = d^2 R_i/du^2`` (through the dynamics,
+:mod:`elirl_ros.core.continuous`), ``g_r = sum_i theta_i g_i`` and
+``H_r = sum_i theta_i H_i``, the Laplace log-likelihood (spec 4, Appendix D.1) is::
+
+    log P(u | theta) = 1/2 g_r^T H_r^{-1} g_r + 1/2 log|-H_r| - (d_u / 2) log 2 pi
+
+It is the exact log-density of ``u`` under ``P(u) ∝ exp(R(u))`` when ``R`` is
+quadratic in ``u`` (linear dynamics, quadratic features).  It is defined only
+where ``-H_r`` is positive definite (the feasible set Theta_+, convex because
+``H_r`` is linear in theta); towards its boundary ``log|-H_r| -> -inf``, so the
+NLL is a barrier and its minimiser lies inside.
+
+Evaluation in O(T) (per likelihood evaluation: linear in T)
+    ``R`` is exactly quadratic in ``du`` along the linear-dynamics chain of
+    :func:`elirl_ros.core.continuous.stage_terms`, so ``-log P`` is the log of a
+    Gaussian integral over ``du[0], ..., du[T-1]``, done backward in time (a
+    Riccati recursion, the block-LDL^T of ``H_r`` in reverse time order)::
+
+        Q_xx = C_xx + A^T P A   Q_xu = C_xu + A^T P B   Q_uu = C_uu + B^T P B
+        q_x  = c_x + A^T p      q_u  = c_u + B^T p      M = -Q_uu   (must be PD)
+        P <- Q_xx + Q_xu M^{-1} Q_ux,   p <- q_x + Q_xu M^{-1} q_u
+        log P(u) = sum_t [ -1/2 q_u^T M^{-1} q_u + 1/2 log|M| - (m/2) log 2 pi ]
+
+    ``-H_r`` is PD exactly when every ``M[t]`` is.  The gradient,
+    ``dlogP/dtheta_i = g_i^T h - 1/2 h^T H_i h + 1/2 tr(H_r^{-1} H_i)`` with
+    ``h = H_r^{-1} g_r``, comes from a forward pass: the Newton step
+    ``z* = (dx*, du*)`` (``du*[t] = M^{-1}(q_u + Q_ux dx*[t])``, ``h = -du*``) and
+    the covariances ``Sigma[t] = Cov z[t]`` of the Gaussian ``∝ exp(model)``
+    (``tr(H_r^{-1} H_i) = -sum_t <C_i[t], Sigma[t]>``)::
+
+        dlogP/dtheta_i = -sum_t ( c_i[t].z*[t] + 1/2 z*[t]^T C_i[t] z*[t]
+                                  + 1/2 <C_i[t], Sigma[t]> )
+
+    Cost O(T d (n+m)^2 + T (n+m)^3) per demonstration and evaluation, the
+    stage terms computed once per fit (O(T d (n+m)^2)).
+
+Hessians handed to ELIRL (``TaskFit.hessian``, per demonstration, PSD)
+    ``exact``: ``(1/n) hess NLL(alpha)``, the observed information.  With
+    ``v_i = g_i - H_i h``, differentiating the gradient above gives::
+
+        d^2 log P / dtheta_i dtheta_j = v_j^T H_r^{-1} v_i - 1/2 tr(H_r^{-1} H_i H_r^{-1} H_j)
+
+    SIGN OF THE TRACE TERM: Appendix D's printed D.2 has ``+1/2 tr(...)``; the
+    finite-difference test ``test_core_ameirl.py::test_nll_hessian_matches_fd``
+    settles it as MINUS (the printed sign gives an error of ~200 %), as spec 4
+    says.  So ``hess NLL = V^T (-H_r)^{-1} V + 1/2 [<X_i, X_j>]`` with
+    ``X_i = L^{-1} H_i L^{-T}``, ``-H_r = L L^T``: a sum of two Gram matrices, PSD.
+    Computed densely once per fit: O(d T^2 m^2) to build ``g``, ``H`` and
+    O(d (T m)^3) for the ``X_i`` (the only cubic step; it runs once, not per
+    evaluation).
+    ``covariance``: the sample covariance of the feature counts
+    ``Phi(u') = sum_t phi(x'[t+1], u'[t])`` of action sequences ``u'`` drawn
+    from each demonstration's Laplace model ``N(u - h, (-H_r)^{-1})`` at alpha,
+    rolled out through the NONLINEAR dynamics and features, averaged over the
+    demonstrations.  It is the continuous counterpart of the discrete
+    ``covariance``/``sampled`` Hessian: for ``P(u) ∝ exp(theta^T Phi(u))`` the
+    NLL Hessian per demonstration is ``Cov_P[Phi]``; the exact one equals the
+    covariance only in the quadratic model, the sampled one also sees how the
+    features vary away from the demonstration (``spread`` scales the sample
+    standard deviation).
+    ``identity``.
+
+Where ``-H_r`` is not PD (documented behaviour, never NaN)
+    :func:`laplace_log_likelihood` raises :class:`NotNegativeDefiniteError`
+    (a ``ValueError``) naming the demonstration and time step.  ``AMEIRL.fit``
+    only ever evaluates feasible theta: it starts from ``init`` (or zeros) and,
+    if that is infeasible, increases the weights of the concave features
+    (``control_cost``, ``goal_distance``) geometrically until ``-H_r`` is PD
+    for every demonstration (a :class:`~elirl_ros.core.base.FitError` when no
+    such start exists); its line search halves any step that would leave the
+    feasible set.  So alpha is always a feasible, finite point.
+
+The fit minimises ``J = NLL + (l2 / 2) |alpha|^2`` (default ``l2 = 1e-2``): an
+exactly optimal demonstration has ``g_r = 0`` and ``log P = 1/2 log|-H_r|``
+grows without bound with the reward's scale, so the prior sets the scale.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import warnings
+from typing import List, NamedTuple, Optional, Sequence, Tuple
+
+import numpy as np
+import scipy.linalg
+
+from elirl_ros.core.base import (BaseLearner, ConvergenceWarning, FitError, TaskFit,
+                                 project_psd)
+from elirl_ros.core.continuous import (ContinuousTask, StageTerms, reward_derivatives,
+                                       feature_counts, stage_terms,
+                                       validate_continuous_demos)
+
+__all__ = [
+    "AME_HESSIAN_METHODS",
+    "NotNegativeDefiniteError",
+    "DemoTerms",
+    "demo_terms",
+    "laplace_log_likelihood",
+    "dense_log_likelihood",
+    "nll_hessian",
+    "AMEIRL",
+]
+
+#: Accepted values of ``AMEIRL(hessian=...)``.
+AME_HESSIAN_METHODS = ("exact", "covariance", "identity")
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+class NotNegativeDefiniteError(ValueError):
+    """``-H_r`` is not positive definite: the Laplace likelihood is undefined."""
+
+
+class DemoTerms(NamedTuple):
+    """Stage terms of demonstrations of equal length, stacked (leading axis N)."""
+
+    index: np.ndarray   # (N,) positions of these demos in the fit's demo list
+    A: np.ndarray       # (N, T, n, n)
+    B: np.ndarray       # (N, T, n, m)
+    c: np.ndarray       # (N, d, T, q)
+    C: np.ndarray       # (N, d, T, q, q)
+
+
+def demo_terms(task: ContinuousTask, demos) -> Tuple[List[DemoTerms], List[StageTerms]]:
+    """
+    Stage terms of every demonstration, batched by length.
+
+    Parameters
+    ----------
+    task : ContinuousTask
+        The continuous task (dynamics and features).
+    demos : list of (states (T, n), actions (T, m))
+        Validated demonstrations; ``states[0]`` is the start.
+
+    Returns
+    -------
+    batches : list of DemoTerms
+        One per distinct T.
+    terms : list of StageTerms
+        Per demonstration, in input order.
+
+    """
+    terms = [stage_terms(task, xs[0], us) for xs, us in demos]
+    by_T = {}
+    for k, (_, us) in enumerate(demos):
+        by_T.setdefault(us.shape[0], []).append(k)
+    batches = []
+    for T in sorted(by_T):
+        idx = by_T[T]
+        batches.append(DemoTerms(
+            index=np.array(idx), A=np.stack([terms[k].A for k in idx]),
+            B=np.stack([terms[k].B for k in idx]), c=np.stack([terms[k].c for k in idx]),
+            C=np.stack([terms[k].C for k in idx])))
+    return batches, terms
+
+
+def _batch_loglik(theta: np.ndarray, b: DemoTerms, need_grad: bool):
+    """Riccati pass over one batch: (log P (N,), grad (N, d) or None)."""
+    N, d, T, q = b.c.shape
+    n = b.A.shape[2]
+    c = np.einsum("i,nitq->ntq", theta, b.c)
+    C = np.einsum("i,nitab->ntab", theta, b.C)
+    A, B = b.A, b.B
+    At, Bt = A.transpose(0, 1, 3, 2), B.transpose(0, 1, 3, 2)
+    P = np.zeros((N, n, n))
+    p = np.zeros((N, n))
+    logp = np.zeros(N)
+    K = np.empty((T, N, q - n, n))
+    k = np.empty((T, N, q - n))
+    Minv = np.empty((T, N, q - n, q - n))
+    m = q - n
+    for t in range(T - 1, -1, -1):
+        PA = P @ A[:, t]
+        PB = P @ B[:, t]
+        Qxx = C[:, t, :n, :n] + At[:, t] @ PA
+        Qxu = C[:, t, :n, n:] + At[:, t] @ PB
+        Quu = C[:, t, n:, n:] + Bt[:, t] @ PB
+        qx = c[:, t, :n] + np.einsum("nji,nj->ni", A[:, t], p)
+        qu = c[:, t, n:] + np.einsum("nji,nj->ni", B[:, t], p)
+        M = -0.5 * (Quu + Quu.transpose(0, 2, 1))
+        try:
+            Lc = np.linalg.cholesky(M)
+        except np.linalg.LinAlgError:
+            bad = [int(b.index[j]) for j in range(N)
+                   if np.linalg.eigvalsh(M[j]).min() <= 0 or not np.all(np.isfinite(M[j]))]
+            raise NotNegativeDefiniteError(
+                f"-H_r is not positive definite for demonstration(s) {bad} (time step {t}): "
+                "the Laplace likelihood is undefined at this theta") from None
+        Mi = np.linalg.inv(M)
+        Mi = 0.5 * (Mi + Mi.transpose(0, 2, 1))
+        kt = np.einsum("nab,nb->na", Mi, qu)
+        Kt = Mi @ Qxu.transpose(0, 2, 1)
+        logp += (-0.5 * np.einsum("na,na->n", qu, kt)
+                 + np.log(np.diagonal(Lc, axis1=1, axis2=2)).sum(axis=1) - 0.5 * m * _LOG_2PI)
+        P = Qxx + Qxu @ Kt
+        P = 0.5 * (P + P.transpose(0, 2, 1))
+        p = qx + np.einsum("nab,nb->na", Qxu, kt)
+        K[t], k[t], Minv[t] = Kt, kt, Mi
+    if not need_grad:
+        return logp, None
+    Z = np.empty((N, T, q))
+    S = np.empty((N, T, q, q))
+    dx = np.zeros((N, n))
+    Sx = np.zeros((N, n, n))
+    for t in range(T):
+        du = k[t] + np.einsum("nab,nb->na", K[t], dx)
+        Z[:, t, :n], Z[:, t, n:] = dx, du
+        SxK = Sx @ K[t].transpose(0, 2, 1)
+        S[:, t, :n, :n] = Sx
+        S[:, t, :n, n:] = SxK
+        S[:, t, n:, :n] = SxK.transpose(0, 2, 1)
+        S[:, t, n:, n:] = K[t] @ SxK + Minv[t]
+        AB = np.concatenate([A[:, t], B[:, t]], axis=2)            # (N, n, q)
+        dx = np.einsum("naq,nq->na", AB, Z[:, t])
+        Sx = AB @ S[:, t] @ AB.transpose(0, 2, 1)
+        Sx = 0.5 * (Sx + Sx.transpose(0, 2, 1))
+    lin = np.einsum("nitq,ntq->ni", b.c, Z)
+    quad = np.einsum("nitab,ntab->ni", b.C, 0.5 * (Z[..., :, None] * Z[..., None, :] + S))
+    return logp, -(lin + quad)
+
+
+def laplace_log_likelihood(theta: np.ndarray, batches: Sequence[DemoTerms],
+                           need_grad: bool = True):
+    """
+    Laplace log-likelihood of every demonstration and its gradient in theta.
+
+    Parameters
+    ----------
+    theta : ndarray of shape (d,)
+        Reward weights.
+    batches : list of DemoTerms
+        From :func:`demo_terms`.
+    need_grad : bool
+        Whether to compute the gradient (the forward pass).
+
+    Returns
+    -------
+    logp : ndarray of shape (n_demos,)
+        ``log P(u_k | theta)`` per demonstration (input order).
+    grad : ndarray of shape (n_demos, d) or None
+        ``d log P(u_k | theta) / d theta``.
+
+    Raises
+    ------
+    NotNegativeDefiniteError
+        If ``-H_r`` is not positive definite for some demonstration.
+
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    n_demos = sum(b.index.size for b in batches)
+    d = batches[0].c.shape[1]
+    logp = np.empty(n_demos)
+    grad = np.empty((n_demos, d)) if need_grad else None
+    for b in batches:
+        lp, gr = _batch_loglik(theta, b, need_grad)
+        logp[b.index] = lp
+        if need_grad:
+            grad[b.index] = gr
+    return logp, grad
+
+
+def dense_log_likelihood(theta: np.ndarray, g: np.ndarray, H: np.ndarray) -> float:
+    """
+    Compute the Laplace log-likelihood from dense ``g`` and ``H`` (reference, O((Tm)^3)).
+
+    Parameters
+    ----------
+    theta : ndarray of shape (d,)
+        Reward weights.
+    g : ndarray of shape (d, D)
+        Per-feature gradients ``g[i] = dR_i/du``.
+    H : ndarray of shape (d, D, D)
+        Per-feature Hessians ``H[i] = d^2 R_i/du^2``.
+
+    Returns
+    -------
+    float
+        ``1/2 g_r^T H_r^{-1} g_r + 1/2 log|-H_r| - (D/2) log 2 pi``.
+
+    Raises
+    ------
+    NotNegativeDefiniteError
+        If ``-H_r`` is not positive definite.
+
+    """
+    g_r = theta @ g
+    M = -np.tensordot(theta, H, axes=1)
+    try:
+        Lc = np.linalg.cholesky(0.5 * (M + M.T))
+    except np.linalg.LinAlgError:
+        raise NotNegativeDefiniteError("-H_r is not positive definite") from None
+    w = scipy.linalg.solve_triangular(Lc, g_r, lower=True)
+    D = g_r.size
+    return float(-0.5 * w @ w + np.log(np.diag(Lc)).sum() - 0.5 * D * _LOG_2PI)
+
+
+def nll_hessian(theta: np.ndarray, g: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """
+    Hessian in theta of one demonstration's NLL (observed information).
+
+    ``hess NLL = V^T (-H_r)^{-1} V + 1/2 [tr(H_r^{-1} H_i H_r^{-1} H_j)]_{ij}``,
+    ``V = [g_i - H_i h]_i``, ``h = H_r^{-1} g_r`` (module docstring; the minus
+    sign of the trace term in ``hess log P`` is the finite-difference-checked one).
+
+    Parameters
+    ----------
+    theta : ndarray of shape (d,)
+        Reward weights.
+    g : ndarray of shape (d, D)
+        Per-feature gradients ``g[i] = dR_i/du``.
+    H : ndarray of shape (d, D, D)
+        Per-feature Hessians ``H[i] = d^2 R_i/du^2``.
+
+    Returns
+    -------
+    ndarray of shape (d, d), symmetric PSD
+
+    Raises
+    ------
+    NotNegativeDefiniteError
+        If ``-H_r`` is not positive definite.
+
+    """
+    d, D = g.shape
+    g_r = theta @ g
+    M = -np.tensordot(theta, H, axes=1)
+    try:
+        Lc = np.linalg.cholesky(0.5 * (M + M.T))
+    except np.linalg.LinAlgError:
+        raise NotNegativeDefiniteError("-H_r is not positive definite") from None
+    h = -scipy.linalg.cho_solve((Lc, True), g_r)                  # H_r^{-1} g_r
+    V = g - H @ h                                                  # (d, D)
+    W = scipy.linalg.solve_triangular(Lc, V.T, lower=True)         # (D, d)
+    # X_i = L^{-1} H_i L^{-T}
+    Y = scipy.linalg.solve_triangular(Lc, H.transpose(1, 0, 2).reshape(D, d * D), lower=True)
+    Y = Y.reshape(D, d, D).transpose(1, 2, 0).reshape(d * D, D)    # rows: (i, col) of H_i L^-T
+    X = scipy.linalg.solve_triangular(Lc, Y.T, lower=True)          # (D, d*D)
+    X = X.reshape(D, d, D).transpose(1, 0, 2).reshape(d, D * D)
+    out = W.T @ W + 0.5 * (X @ X.T)
+    return 0.5 * (out + out.T)
+
+
+def _check_vector(theta, d: int, name: str) -> np.ndarray:
+    try:
+        theta = np.array(theta, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a numeric array of shape ({d},)") from None
+    if theta.shape != (d,) or not np.all(np.isfinite(theta)):
+        raise ValueError(f"{name} must be a finite ndarray of shape ({d},) (n_features); "
+                         f"got {theta!r}")
+    return theta
+
+
+class AMEIRL(BaseLearner):
+    """
+    Single-task AME-IRL with a Hessian for ELIRL (spec 4).
+
+    Minimises ``J(alpha) = -sum_k log P(u_k | alpha) + (l2 / 2) |alpha|^2`` over
+    the feasible set (``-H_r`` PD for every demonstration) by L-BFGS with a
+    backtracking (Armijo) line search that halves steps leaving the feasible set,
+    then computes the per-demonstration Hessian (module docstring).
+
+    Parameters
+    ----------
+    hessian : {"exact", "covariance", "identity"}, default "covariance"
+        ``covariance`` is the continuous default: the navigation experiment
+        (``results/navigation/``) found it to transfer and ``exact`` not.
+    l2 : float, default 1e-2
+        Prior weight (``TaskFit.hessian`` excludes it).
+    tol : float, default 1e-6
+        Stop when ``max|grad J| <= tol * max(1, |J(init)|)`` or the relative
+        decrease of J over an iteration is below ``tol * 1e-3``.
+    max_iter : int, default 500
+        L-BFGS-B iteration cap per restart.
+    memory : int, default 20
+        L-BFGS memory.
+    n_samples : int, default 200
+        Samples per demonstration for ``hessian="covariance"``.
+    spread : float, default 1.0
+        Standard-deviation scale of those samples.
+    seed : int, default 0
+        Seed of the covariance samples.
+    check_rollout : bool, default True
+        Check that each demonstration's states are the rollout of its actions.
+
+    """
+
+    def __init__(self, hessian: str = "covariance", *, l2: float = 1e-2, tol: float = 1e-6,
+                 max_iter: int = 500, memory: int = 20, n_samples: int = 200,
+                 spread: float = 1.0, seed: int = 0, check_rollout: bool = True):
+        self.hessian = hessian
+        self.l2 = l2
+        self.tol = tol
+        self.max_iter = max_iter
+        self.memory = memory
+        self.n_samples = n_samples
+        self.spread = spread
+        self.seed = seed
+        self.check_rollout = check_rollout
+
+    def __repr__(self) -> str:
+        return (f"AMEIRL(hessian={self.hessian!r}, l2={self.l2!r}, tol={self.tol!r}, "
+                f"max_iter={self.max_iter!r}, memory={self.memory!r}, "
+                f"n_samples={self.n_samples!r}, spread={self.spread!r}, seed={self.seed!r})")
+
+    def _validate_params(self):
+        if self.hessian not in AME_HESSIAN_METHODS:
+            raise ValueError(f"hessian must be one of {AME_HESSIAN_METHODS}; got "
+                             f"hessian={self.hessian!r}")
+        for name, low in (("l2", 0.0), ("tol", None), ("spread", None)):
+            value = getattr(self, name)
+            ok = (isinstance(value, numbers.Real) and not isinstance(value, bool)
+                  and np.isfinite(value) and (value >= low if low is not None else value > 0))
+            if not ok:
+                want = ">= 0" if low is not None else "> 0"
+                raise ValueError(f"{name} must be a finite float {want}; got {name}={value!r}")
+        for name, low in (("max_iter", 1), ("memory", 1), ("n_samples", 2)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}; got {name}={value!r}")
+
+    # ------------------------------------------------------------------ #
+    def fit(self, task: ContinuousTask, demos, init: Optional[np.ndarray] = None) -> TaskFit:
+        """
+        Fit alpha and the Hessian on one continuous task.
+
+        Parameters
+        ----------
+        task : ContinuousTask
+            The continuous task (dynamics and features).
+        demos : sequence of (states (T, n), actions (T, m))
+            Checked with :func:`~elirl_ros.core.continuous.validate_continuous_demos`.
+        init : ndarray of shape (d,), optional
+            Warm start (default zeros; made feasible if it is not).
+
+        Returns
+        -------
+        TaskFit
+            Also stored as ``self.result_``; ``nll`` is ``-sum_k log P(u_k|alpha)``.
+
+        Raises
+        ------
+        ValueError
+            On invalid parameters or input.
+        FitError
+            If no feasible start exists or a result is not finite.
+
+        """
+        self._validate_params()
+        if not isinstance(task, ContinuousTask):
+            raise ValueError(f"task must be a ContinuousTask; got {type(task).__name__}")
+        demos = validate_continuous_demos(task, demos, check_rollout=self.check_rollout)
+        d = task.n_features
+        x0 = np.zeros(d) if init is None else _check_vector(init, d, "init")
+        batches, terms = demo_terms(task, demos)
+        l2 = float(self.l2)
+        n_eval = [0]
+
+        def objective(theta, need_grad=True):
+            n_eval[0] += 1
+            lp, gr = laplace_log_likelihood(theta, batches, need_grad)
+            value = -lp.sum() + 0.5 * l2 * theta @ theta
+            if not need_grad:
+                return value, None
+            return value, -gr.sum(axis=0) + l2 * theta
+
+        theta = self._feasible_start(task, objective, x0)
+        theta, info = _lbfgs(objective, theta, tol=float(self.tol), max_iter=int(self.max_iter),
+                             memory=int(self.memory))
+        alpha = theta
+        value, grad = objective(alpha)
+        lp, _ = laplace_log_likelihood(alpha, batches, need_grad=False)
+        nll = float(-lp.sum())
+        grad_norm = float(np.max(np.abs(grad)))
+        if not (np.all(np.isfinite(alpha)) and np.isfinite(nll) and np.isfinite(grad_norm)):
+            raise FitError(f"AME-IRL produced a non-finite result (alpha={alpha!r}, nll={nll!r})")
+        if not info["converged"]:
+            warnings.warn(f"AME-IRL did not converge after {info['iterations']} iterations "
+                          f"(max|grad J| = {grad_norm:.3g}, {info['message']})",
+                          ConvergenceWarning, stacklevel=2)
+        hess = self._hessian(task, demos, terms, alpha)
+        if not np.all(np.isfinite(hess)):
+            raise FitError(f"{self.hessian} Hessian is not finite at alpha={alpha!r}")
+        result = TaskFit(alpha=alpha, hessian=project_psd(hess), n_demos=len(demos), nll=nll,
+                         iterations=info["iterations"], converged=info["converged"],
+                         message=info["message"], grad_norm=grad_norm,
+                         hessian_method=self.hessian, objective=float(value),
+                         n_evaluations=n_eval[0])
+        self.result_ = result
+        return result
+
+    @staticmethod
+    def _feasible_start(task: ContinuousTask, objective, theta0: np.ndarray) -> np.ndarray:
+        try:
+            objective(theta0, need_grad=False)
+            return theta0
+        except NotNegativeDefiniteError:
+            pass
+        concave = task.features.index("control_cost") + task.features.index("goal_distance")
+        direction = np.zeros_like(theta0)
+        if concave:
+            direction[concave] = 1.0
+        else:
+            direction[:] = 1.0
+        scale = 1e-3
+        for _ in range(60):
+            theta = theta0 + scale * direction
+            try:
+                objective(theta, need_grad=False)
+                return theta
+            except NotNegativeDefiniteError:
+                scale *= 2.0
+        raise FitError(
+            "AME-IRL found no feasible start: -H_r is not positive definite for some "
+            "demonstration at init + s * e for s up to 1e15 (e = the control_cost / "
+            "goal_distance weights); add a control_cost feature or pass a feasible init")
+
+    def _hessian(self, task, demos, terms, alpha) -> np.ndarray:
+        d = task.n_features
+        if self.hessian == "identity":
+            return np.eye(d)
+        n = len(demos)
+        if self.hessian == "exact":
+            out = np.zeros((d, d))
+            for (xs, us), st in zip(demos, terms):
+                g, H = reward_derivatives(task, xs[0], us, terms=st)
+                out += nll_hessian(alpha, g, H)
+            return out / n
+        rng = np.random.default_rng(self.seed)
+        out = np.zeros((d, d))
+        for (xs, us), st in zip(demos, terms):
+            g, H = reward_derivatives(task, xs[0], us, terms=st)
+            g_r = alpha @ g
+            M = -np.tensordot(alpha, H, axes=1)
+            Lc = np.linalg.cholesky(0.5 * (M + M.T))
+            mode = us.reshape(-1) + scipy.linalg.cho_solve((Lc, True), g_r)   # u - h
+            eps = rng.standard_normal((self.n_samples, mode.size))
+            samples = mode + self.spread * scipy.linalg.solve_triangular(
+                Lc, eps.T, lower=True, trans="T").T
+            counts = feature_counts(task, xs[0], samples.reshape(self.n_samples, *us.shape))
+            out += np.cov(counts, rowvar=False).reshape(d, d)
+        return out / n
+
+
+def _lbfgs(objective, theta: np.ndarray, *, tol: float, max_iter: int, memory: int):
+    """L-BFGS with Armijo backtracking that treats infeasible points as too long a step."""
+    f, g = objective(theta)
+    gtol = tol * max(1.0, abs(f))
+    S, Y = [], []
+    message = "iteration cap reached"
+    converged = False
+    it = 0
+    small = 0
+    for it in range(1, max_iter + 1):
+        if np.max(np.abs(g)) <= gtol:
+            converged, message = True, "gradient below tolerance"
+            it -= 1
+            break
+        # two-loop recursion
+        q = g.copy()
+        alphas = []
+        for s, y in zip(reversed(S), reversed(Y)):
+            a = (s @ q) / (y @ s)
+            alphas.append(a)
+            q -= a * y
+        if S:
+            q *= (S[-1] @ Y[-1]) / (Y[-1] @ Y[-1])
+        else:
+            q /= max(1.0, np.linalg.norm(g))
+        for (s, y), a in zip(zip(S, Y), reversed(alphas)):
+            q += s * (a - (y @ q) / (y @ s))
+        direction = -q
+        slope = g @ direction
+        if slope >= 0:
+            direction, slope = -g, -(g @ g)
+            S, Y = [], []
+        step = 1.0
+        for _ in range(60):
+            new = theta + step * direction
+            try:
+                f_new, g_new = objective(new)
+            except NotNegativeDefiniteError:
+                step *= 0.5
+                continue
+            if f_new <= f + 1e-4 * step * slope:
+                break
+            step *= 0.5
+        else:
+            message = "line search failed"
+            converged = np.max(np.abs(g)) <= 1e3 * gtol
+            break
+        s, y = new - theta, g_new - g
+        if s @ y > 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):
+            S.append(s)
+            Y.append(y)
+            if len(S) > memory:
+                S.pop(0)
+                Y.pop(0)
+        rel = (f - f_new) / max(1.0, abs(f))
+        theta, f, g = new, f_new, g_new
+        small = small + 1 if rel < 1e-3 * tol else 0
+        if small >= 3:
+            converged, message = True, "relative decrease below tolerance"
+            break
+    return theta, {"iterations": it, "converged": converged, "message": message}
