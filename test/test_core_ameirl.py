@@ -151,7 +151,7 @@ def test_no_feasible_start_is_a_fit_error():
         AMEIRL("exact").fit(task, [(rollout(task, np.zeros(4), u)[:-1], u)])
 
 
-@pytest.mark.parametrize("method", ["exact", "covariance", "identity"])
+@pytest.mark.parametrize("method", ["exact", "covariance", "perturbed", "identity"])
 def test_fit_returns_psd_per_demo_hessian(method):
     task, demos = _demos("point_mass", n=4)
     learner = AMEIRL(method, seed=3)
@@ -168,7 +168,7 @@ def test_fit_returns_psd_per_demo_hessian(method):
         by_hand = np.mean([nll_hessian(fit.alpha, *reward_derivatives(task, xs[0], us))
                            for xs, us in demos], axis=0)
         assert np.allclose(H, by_hand, rtol=1e-10, atol=1e-12)
-    if method == "covariance":     # reproducible from the seed
+    if method in ("covariance", "perturbed"):     # reproducible from the seed
         again = AMEIRL(method, seed=3).fit(task, demos)
         assert np.array_equal(again.hessian, H)
 
@@ -182,7 +182,8 @@ def test_fit_warm_start_reaches_same_alpha():
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"hessian": "sampled"}, r"hessian must be one of \('exact', 'covariance', 'identity'\)"),
+    ({"hessian": "sampled"},
+     r"hessian must be one of \('exact', 'covariance', 'perturbed', 'identity'\)"),
     ({"l2": -1.0}, r"l2 must be a finite float >= 0; got l2=-1.0"),
     ({"tol": 0.0}, r"tol must be a finite float > 0"),
     ({"max_iter": 0}, r"max_iter must be an integer >= 1"),

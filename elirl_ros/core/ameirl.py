@@ -64,6 +64,13 @@ Hessians handed to ELIRL (``TaskFit.hessian``, per demonstration, PSD)
     covariance only in the quadratic model, the sampled one also sees how the
     features vary away from the demonstration (``spread`` scales the sample
     standard deviation).
+    ``perturbed``: the sample covariance of ``Phi(u + spread * eps)``,
+    ``eps ~ N(0, I)``, over each demonstration's actions perturbed by noise of a
+    FIXED size (``spread`` in action units), averaged over demonstrations.  It
+    does not shrink as the fitted reward sharpens, so features near (not only
+    on) the demonstrated paths get curvature: a more global measure, like the
+    discrete ``covariance``.  Its scale is that of the feature counts, not of
+    ``1/|alpha|^2`` as for ``exact``.
     ``identity``.
 
 Where ``-H_r`` is not PD (documented behaviour, never NaN)
@@ -109,7 +116,7 @@ __all__ = [
 ]
 
 #: Accepted values of ``AMEIRL(hessian=...)``.
-AME_HESSIAN_METHODS = ("exact", "covariance", "identity")
+AME_HESSIAN_METHODS = ("exact", "covariance", "perturbed", "identity")
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -369,7 +376,7 @@ class AMEIRL(BaseLearner):
 
     Parameters
     ----------
-    hessian : {"exact", "covariance", "identity"}, default "covariance"
+    hessian : {"exact", "covariance", "perturbed", "identity"}, default "covariance"
         ``covariance`` is the continuous default: the navigation experiment
         (``results/navigation/``) found it to transfer and ``exact`` not.
     l2 : float, default 1e-2
@@ -382,9 +389,10 @@ class AMEIRL(BaseLearner):
     memory : int, default 20
         L-BFGS memory.
     n_samples : int, default 200
-        Samples per demonstration for ``hessian="covariance"``.
+        Samples per demonstration for ``hessian="covariance"`` / ``"perturbed"``.
     spread : float, default 1.0
-        Standard-deviation scale of those samples.
+        Standard-deviation scale of the ``covariance`` samples; the noise
+        standard deviation (action units) of the ``perturbed`` ones.
     seed : int, default 0
         Seed of the covariance samples.
     check_rollout : bool, default True
@@ -496,6 +504,34 @@ class AMEIRL(BaseLearner):
         self.result_ = result
         return result
 
+    def hessian_at(self, task: ContinuousTask, demos, alpha: np.ndarray) -> np.ndarray:
+        """
+        Compute this learner's Hessian method at a given alpha (no fit).
+
+        Parameters
+        ----------
+        task : ContinuousTask
+            The task model.
+        demos : sequence of (states (T, n), actions (T, m))
+            The demonstrations alpha was fitted on.
+        alpha : ndarray of shape (d,)
+            A feasible point (``-H_r`` PD for every demonstration).
+
+        Returns
+        -------
+        ndarray of shape (d, d)
+            Per-demonstration, symmetric PSD (projected).
+
+        """
+        self._validate_params()
+        demos = validate_continuous_demos(task, demos, check_rollout=self.check_rollout)
+        alpha = _check_vector(alpha, task.n_features, "alpha")
+        terms = [stage_terms(task, xs[0], us) for xs, us in demos]
+        hess = self._hessian(task, demos, terms, alpha)
+        if not np.all(np.isfinite(hess)):
+            raise FitError(f"{self.hessian} Hessian is not finite at alpha={alpha!r}")
+        return project_psd(hess)
+
     @staticmethod
     def _feasible_start(task: ContinuousTask, objective, theta0: np.ndarray) -> np.ndarray:
         try:
@@ -535,6 +571,12 @@ class AMEIRL(BaseLearner):
             return out / n
         rng = np.random.default_rng(self.seed)
         out = np.zeros((d, d))
+        if self.hessian == "perturbed":
+            for xs, us in demos:
+                eps = rng.standard_normal((self.n_samples,) + us.shape)
+                counts = feature_counts(task, xs[0], us + self.spread * eps)
+                out += np.cov(counts, rowvar=False).reshape(d, d)
+            return out / n
         for (xs, us), st in zip(demos, terms):
             g, H = reward_derivatives(task, xs[0], us, terms=st)
             g_r = alpha @ g

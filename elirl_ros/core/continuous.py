@@ -295,8 +295,8 @@ class FeatureComponent:
         """``phi`` of shape (..., k) for ``x`` (..., n) and ``u`` (..., m)."""
         raise NotImplementedError
 
-    def derivatives(self, x, u):
-        """``(phi, phi_x, phi_u, hess)``; see the class docstring."""
+    def derivatives(self, x, u, hessian: bool = True):
+        """``(phi, phi_x, phi_u, hess)`` (class docstring); ``hess`` is None without hessian."""
         raise NotImplementedError
 
 
@@ -332,7 +332,7 @@ class GaussianBumps(FeatureComponent):
         diff = x[..., None, :2] - self.centres
         return np.exp(-0.5 * np.sum(diff * diff, axis=-1) / self.widths ** 2)
 
-    def derivatives(self, x, u):
+    def derivatives(self, x, u, hessian=True):
         """Bump values and derivatives in the position (zero in the rest of z)."""
         T, n = x.shape
         m = u.shape[1]
@@ -342,6 +342,8 @@ class GaussianBumps(FeatureComponent):
         phi = np.exp(-0.5 * np.sum(diff * diff, axis=-1) * inv)    # (T, k)
         phi_x = np.zeros((T, k, n))
         phi_x[:, :, :2] = -(phi * inv)[:, :, None] * diff
+        if not hessian:
+            return phi, phi_x, np.zeros((T, k, m)), None
         hess = np.zeros((T, k, n + m, n + m))
         outer = diff[:, :, :, None] * diff[:, :, None, :] * (inv ** 2)[:, None, None]
         hess[:, :, :2, :2] = phi[:, :, None, None] * (outer - inv[:, None, None] * np.eye(2))
@@ -367,10 +369,12 @@ class ControlCost(FeatureComponent):
         """``-|u|^2 / 2`` of shape (..., 1)."""
         return -0.5 * np.sum(u * u, axis=-1, keepdims=True)
 
-    def derivatives(self, x, u):
+    def derivatives(self, x, u, hessian=True):
         """Gradient ``-u``, Hessian ``-I`` in the action block."""
         T, n = x.shape
         m = u.shape[1]
+        if not hessian:
+            return self.values(x, u), np.zeros((T, 1, n)), -u[:, None, :], None
         hess = np.zeros((T, 1, n + m, n + m))
         hess[:, 0, n:, n:] = -np.eye(m)
         return (self.values(x, u), np.zeros((T, 1, n)), -u[:, None, :], hess)
@@ -400,12 +404,14 @@ class GoalDistance(FeatureComponent):
         diff = x[..., :2] - self.goal
         return -0.5 * np.sum(diff * diff, axis=-1, keepdims=True)
 
-    def derivatives(self, x, u):
+    def derivatives(self, x, u, hessian=True):
         """Gradient ``-(p - g)``, Hessian ``-I`` in the position block."""
         T, n = x.shape
         m = u.shape[1]
         phi_x = np.zeros((T, 1, n))
         phi_x[:, 0, :2] = -(x[:, :2] - self.goal)
+        if not hessian:
+            return self.values(x, u), phi_x, np.zeros((T, 1, m)), None
         hess = np.zeros((T, 1, n + m, n + m))
         hess[:, 0, 0, 0] = hess[:, 0, 1, 1] = -1.0
         return self.values(x, u), phi_x, np.zeros((T, 1, m)), hess
@@ -439,10 +445,12 @@ class Features:
         """``phi(x, u)`` of shape (..., d) for ``x`` (..., n), ``u`` (..., m)."""
         return np.concatenate([c.values(x, u) for c in self.components], axis=-1)
 
-    def derivatives(self, x: np.ndarray, u: np.ndarray):
-        """``(phi (T, d), phi_x (T, d, n), phi_u (T, d, m), hess (T, d, n+m, n+m))``."""
-        parts = [c.derivatives(x, u) for c in self.components]
-        return tuple(np.concatenate([p[i] for p in parts], axis=1) for i in range(4))
+    def derivatives(self, x: np.ndarray, u: np.ndarray, hessian: bool = True):
+        """``(phi (T, d), phi_x (T, d, n), phi_u (T, d, m), hess (T, d, n+m, n+m) or None)``."""
+        parts = [c.derivatives(x, u, hessian) for c in self.components]
+        out = [np.concatenate([p[i] for p in parts], axis=1) for i in range(3)]
+        out.append(np.concatenate([p[3] for p in parts], axis=1) if hessian else None)
+        return tuple(out)
 
     def index(self, name: str) -> List[int]:
         """Feature indices of every component called ``name``."""
@@ -812,7 +820,7 @@ def reward_and_gradient(task: ContinuousTask, theta: np.ndarray, x0: np.ndarray,
 
 
 def _first_derivatives(features: Features, x, u):
-    return features.derivatives(x, u)
+    return features.derivatives(x, u, hessian=False)
 
 
 def optimise_actions(task: ContinuousTask, theta: np.ndarray, x0: np.ndarray, T: int, *,

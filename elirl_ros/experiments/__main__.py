@@ -8,7 +8,7 @@ import os
 import shlex
 import sys
 
-NAMES = ("objectworld", "highway", "objectworld_small", "regimes")
+NAMES = ("objectworld", "highway", "objectworld_small", "regimes", "navigation")
 
 
 def _parser():
@@ -43,6 +43,17 @@ def main(argv=None):
     if args.notes:
         with open(args.notes) as fh:
             notes = fh.read()
+    if args.name == "navigation":
+        from elirl_ros.experiments import navigation
+        try:
+            path = navigation.main(quick=args.quick, out_dir=args.out, command=command,
+                                   progress=progress, seed=args.seed, notes=notes,
+                                   overwrite=args.overwrite)
+        except FileExistsError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(path)
+        return 0
     if args.name == "regimes":
         from elirl_ros.experiments import regimes
         out = args.out or os.path.join("results", "regimes_quick" if args.quick else "regimes")
