@@ -23,7 +23,7 @@ from elirl_ros.engine import DemoRecord, KnowledgeBaseState, TaskReward, TaskSpe
 __all__ = [
     'stamp_to_ns', 'ns_to_stamp', 'task_spec_from_msg', 'demo_from_msg',
     'fill_task_reward', 'fill_knowledge_base', 'task_spec_to_dict', 'demo_to_dict',
-    'task_spec_from_mdp',
+    'task_spec_from_mdp', 'task_spec_from_continuous', 'demo_from_continuous',
 ]
 
 
@@ -165,3 +165,28 @@ def task_spec_from_mdp(task_id: str, mdp, group_id: str = '') -> TaskSpec:
         transition_rows=P.row[order], transition_cols=P.col[order],
         transition_probs=P.data[order],
         discount=mdp.discount or 0.0, horizon=mdp.horizon or 0)
+
+
+def task_spec_from_continuous(task_id: str, task, group_id: str = '') -> TaskSpec:
+    """
+    Describe a :class:`elirl_ros.core.continuous.ContinuousTask` as a continuous TaskSpec.
+
+    ``state_dim``, ``action_dim`` and ``feature_dim`` are the task's; the family
+    names and parameter vectors are those it was built from.
+    """
+    return TaskSpec(
+        task_id=task_id, group_id=group_id, kind=1, feature_dim=task.n_features,
+        state_dim=task.state_dim, action_dim=task.action_dim,
+        dynamics=task.dynamics.name, dynamics_params=np.asarray(task.dynamics.params),
+        feature_family=task.features.family,
+        feature_params=np.concatenate([c.params for c in task.features.components]))
+
+
+def demo_from_continuous(task_id: str, states: np.ndarray, actions: np.ndarray,
+                         stamp_ns: int = 0) -> DemoRecord:
+    """Make a continuous :class:`DemoRecord` from ``states`` (T, n) and ``actions`` (T, m)."""
+    states = np.asarray(states, dtype=np.float64)
+    actions = np.asarray(actions, dtype=np.float64)
+    return DemoRecord(task_id=task_id, kind=1, state_dim=states.shape[1],
+                      action_dim=actions.shape[1], state_sequence=states.reshape(-1),
+                      action_sequence=actions.reshape(-1), stamp_ns=stamp_ns)

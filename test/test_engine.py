@@ -90,7 +90,8 @@ def test_bad_tasks_rejected_with_reasons():
     assert eng.submit_task(good).status == 'accepted'
     cases = [
         (make_spec('', 2), 'empty_task_id', 'task_id must be non-empty'),
-        (TaskSpec('c', kind=1, state_dim=2, action_dim=1), 'unsupported_kind', 'AME-IRL'),
+        (TaskSpec('c', kind=1, feature_dim=3, state_dim=2, action_dim=1), 'invalid_task',
+         "unknown dynamics family ''"),
         (TaskSpec('c', kind=7), 'unsupported_kind', 'kind=7'),
         (TaskSpec(**{**_fields(make_spec('c', 3)), 'features': np.ones(5)}),
          'invalid_task', r'features must have num_states \* feature_dim = 6 \* 3 = 18'),
@@ -117,8 +118,8 @@ def test_bad_tasks_rejected_with_reasons():
     st = eng.stats()
     assert st['tasks'] == 1
     assert st['rejected_total'] == len(cases)
-    assert st['rejects']['invalid_task'] == 6
-    assert st['rejects']['unsupported_kind'] == 2
+    assert st['rejects']['invalid_task'] == 7
+    assert st['rejects']['unsupported_kind'] == 1
     assert st['last_error'].startswith('conflicting_task:')
     assert set(st['rejects']) <= set(REJECT_REASONS)
 

@@ -101,12 +101,12 @@ def test_registering_a_kind_is_all_it_takes(monkeypatch):
         register_kind(object())
 
 
-def test_continuous_is_unsupported_until_registered():
+def test_continuous_kind_is_registered():
+    """Continuous descriptions reach ContinuousKind (test_engine_continuous.py has more)."""
     eng = LearnerEngine(config())
     sub = eng.submit_task(TaskSpec('c', kind=1, state_dim=2, action_dim=1))
-    assert (sub.reason, sub.message) == (
-        'unsupported_kind',
-        "task 'c' is continuous (kind=1): the AME-IRL base learner is not available yet")
+    assert sub.reason == 'invalid_task'
+    assert sub.message.startswith("task 'c': unknown dynamics family ''; known: ")
 
 
 def test_store_files_are_core_io_files(tmp_path):

@@ -427,7 +427,7 @@ def _bad_inputs(task):
          'feature_dim_mismatch', 'rows'),
         ('task', desc(features=[1.0] * (S * d - 1)), 'invalid_task', 'entries'),
         ('task', desc(task_id='good', discount=0.5), 'conflicting_task', 'discount'),
-        ('task', desc(kind=1), 'unsupported_kind', 'continuous'),
+        ('task', desc(kind=1), 'invalid_task', 'unknown dynamics family'),
         ('task', desc(kind=7), 'unsupported_kind', 'kind=7'),
         ('task', desc(discount=0.0), 'invalid_task', 'discount'),
         ('demo', demo(states=[0, S], actions=[0, 0]), 'invalid_demo', str(S)),

@@ -330,7 +330,8 @@ class LearnerEngine:
         rewards = kind.state_rewards(task.model, theta)
         return TaskReward(task_id, task.spec.group_id, theta, s, task.alpha.copy(),
                           task.n_fit, self._s.version, task.converged, task.nll,
-                          np.zeros(0) if rewards is None else rewards)
+                          np.zeros(0) if rewards is None else rewards,
+                          kind.learner_name(self._base(task.spec.kind)))
 
     def rewards(self) -> List[TaskReward]:
         """Estimates of every task that has one, in arrival order."""

@@ -32,7 +32,7 @@ KIND_CONTINUOUS = 1
 #: Every reason a submission or a fit can be rejected for (keys of ``stats()['rejects']``).
 REJECT_REASONS = (
     'empty_task_id',       # task_id is ''
-    'unsupported_kind',    # kind not in {0, 1}, or continuous (AME-IRL not available yet)
+    'unsupported_kind',    # kind not registered (not 0 discrete / 1 continuous)
     'invalid_task',        # sizes, feature length, non-finite values, bad transitions
     'conflicting_task',    # a re-sent description that differs from the first one
     'group_dim_mismatch',  # feature_dim differs from the group's
@@ -41,6 +41,7 @@ REJECT_REASONS = (
     'invalid_demo',        # indices out of range, unequal lengths, empty, too long
     'buffer_overflow',     # oldest buffered demo (for an undescribed task) dropped
     'fit_failed',          # base learner or ELIRL update raised; the demos are dropped
+    'rollout_mismatch',    # continuous demo: states are not the rollout of its actions
 )
 
 #: The base-learner Hessians of spec 3.3 (``MaxEntIRL(hessian=...)``); the one list
@@ -343,6 +344,8 @@ class TaskReward(NamedTuple):
     A task's current reward estimate (what GetTaskReward returns).
 
     ``state_rewards`` has shape (S,) = F theta for discrete tasks, else (0,).
+    ``base_learner`` names the base learner that fitted alpha, e.g.
+    ``'MaxEntIRL(hessian=covariance)'`` or ``'AMEIRL(hessian=covariance)'``.
     """
 
     task_id: str
@@ -355,6 +358,7 @@ class TaskReward(NamedTuple):
     converged: bool
     nll: float
     state_rewards: np.ndarray
+    base_learner: str = ''
 
 
 class KnowledgeBaseState(NamedTuple):

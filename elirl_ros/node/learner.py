@@ -573,7 +573,7 @@ class LearnerNode:
                                 f'task {request.task_id!r} is unknown')
             return response
         response.found = True
-        response.message = ''
+        response.message = f'fitted by {r.base_learner}' if r.base_learner else ''
         fill_task_reward(response.reward, r, self._now_ns())
         response.state_rewards = _doubles(r.state_rewards)
         return response
