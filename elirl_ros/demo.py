@@ -14,7 +14,15 @@
    demonstrations, the expected value difference (spec 6.5, soft policies, EVD
    of ``elirl_ros.eval``) of ELIRL and of MaxEnt against the bag's true reward,
    and the times;
-5. writes a PNG of true vs learned reward maps of a few tasks to ``--out``.
+5. writes a PNG of true vs learned reward maps of a few tasks to ``--out``;
+6. does the same for continuous tasks on ``bags/navigation_sample.mcap`` (a fresh
+   learner: one learner holds one feature space): live replay, every reward
+   through ``get_task_reward`` (which names the base learner, AME-IRL), live ==
+   offline bit for bit, single-task AME-IRL in-process, a continuous-EVD table
+   (true return of plans under the true reward minus under the learned one,
+   from held-out starts) and ``reward_fields.png`` (true, single-task and ELIRL
+   reward fields with the demonstrated and the re-planned paths).
+   ``--continuous-bag none`` skips it.
 
 Needs the dev environment (``source tools/env.sh``; ``make demo`` does it).
 """
@@ -214,6 +222,8 @@ def _parse(argv):
     p.add_argument('--maps', type=int, default=3, help='tasks to draw (default 3)')
     p.add_argument('--domain-id', type=int, default=None,
                    help='ROS_DOMAIN_ID for the demo (default: from the pid, 101..200)')
+    p.add_argument('--continuous-bag', default=None,
+                   help="default: bags/navigation_sample.mcap; 'none' skips the continuous part")
     return p.parse_args(argv)
 
 
@@ -348,7 +358,136 @@ def main(argv=None):
     png = os.path.join(args.out, 'reward_maps.png')
     _plot(png, list(mdps)[:max(0, args.maps)], mdps, true, learned, maxent, evd)
     _say(f'[demo] wrote {png}')
+    if args.continuous_bag != 'none':
+        cbag = args.continuous_bag or _find('share', os.path.join('bags',
+                                                                  'navigation_sample.mcap'))
+        continuous_demo(cbag, params_file, env, args.out, args.maps)
     return 0
+
+
+def read_continuous_tasks(bag):
+    """
+    Continuous task models and demonstrations of a bag, in recorded order.
+
+    Returns
+    -------
+    tasks : dict of str to ContinuousTask
+    demos : dict of str to list of (ndarray of shape (T, n), ndarray of shape (T, m))
+
+    """
+    from elirl_ros.bag.mcap_io import BagReader
+    from elirl_ros.convert import demo_from_msg, task_spec_from_msg
+    from elirl_ros.core.continuous import make_task
+    tasks, demos = {}, {}
+    with BagReader(bag) as r:
+        topics = [t for t, i in r.topics.items()
+                  if i.type_name.endswith(('/TaskDescription', '/Demonstration'))]
+        for m, msg in r.read_messages(topics):
+            if m.type_name.endswith('/TaskDescription'):
+                s = task_spec_from_msg(msg)
+                tasks[s.task_id] = make_task(s.dynamics, s.dynamics_params, s.feature_family,
+                                             s.feature_params, s.state_dim, s.action_dim)
+                demos.setdefault(s.task_id, [])
+            else:
+                d = demo_from_msg(msg)
+                demos.setdefault(d.task_id, []).append(
+                    (d.state_sequence.reshape(-1, d.state_dim),
+                     d.action_sequence.reshape(-1, d.action_dim)))
+    return tasks, demos
+
+
+def continuous_demo(bag, params_file, env, out_dir, n_maps=3, n_starts=3):
+    """Step 6 of the module docstring: continuous tasks live, checked, evaluated, drawn."""
+    from elirl_ros.core.ameirl import AMEIRL
+    from elirl_ros.domains.navigation import NavigationConfig, NavigationTask, random_starts
+    from elirl_ros.engine.kinds import CONTINUOUS_HESSIAN
+    from elirl_ros.engine.params import config_from_params_file
+    from elirl_ros.experiments.navigation import _Evaluator, _field_features, plot_reward_fields
+    from elirl_ros.offline.generate import read_true_rewards
+    from elirl_ros.offline.learn import learn_from_bag
+
+    tasks, demos = read_continuous_tasks(bag)
+    true = read_true_rewards(bag)
+    first = next(iter(tasks))
+    T = demos[first][0][1].shape[0]
+    _say(f'[demo] continuous: bag {bag}: {len(tasks)} tasks, '
+         f'{sum(map(len, demos.values()))} demonstrations of T={T}; '
+         f'{tasks[first].dynamics.name}, d={tasks[first].n_features}')
+    learner = subprocess.Popen(
+        [_find('lib', 'learner'), '--ros-args', '--params-file', params_file],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    client = None
+    try:
+        client = _Client()
+        client.wait_ready()
+        t0 = time.monotonic()
+        rep = subprocess.run([_find('lib', 'replay'), bag], env=env, capture_output=True,
+                             text=True, timeout=600)
+        if rep.returncode != 0:
+            _say(rep.stdout + rep.stderr)
+            raise RuntimeError(f'replay failed with exit status {rep.returncode}')
+        lines = [ln for ln in rep.stdout.splitlines() if ln.startswith('replayed')]
+        _say('[demo] ' + (lines[0] if lines else f'replayed in {time.monotonic() - t0:.1f} s'))
+        learned, fitted_by = {}, set()
+        for t in tasks:
+            resp = client.reward(t)
+            if not resp.found:
+                raise RuntimeError(f'learner has no reward for {t}: {resp.message}')
+            learned[t] = np.array(resp.reward.theta)
+            fitted_by.add(resp.message)
+            assert len(resp.state_rewards) == 0
+        _say(f'[demo] queried {len(learned)} rewards through get_task_reward: '
+             f'{", ".join(sorted(fitted_by))}; state_rewards empty')
+    finally:
+        if client is not None:
+            client.close()
+        learner.terminate()
+        try:
+            learner.wait(30)
+        except subprocess.TimeoutExpired:
+            learner.kill()
+    config = config_from_params_file(params_file)
+    offline, _ = learn_from_bag(bag, config)
+    same = all(np.array_equal(r.theta, learned[r.task_id]) for r in offline.rewards())
+    _say(f'[demo] continuous live rewards {"==" if same else "!="} offline rewards '
+         f'({"bit-identical" if same else "DIFFERENT"}, {len(learned)} tasks)')
+    nav = NavigationConfig(horizon=T, n_eval_starts=n_starts)
+    starts = random_starts(nav, np.random.default_rng(0), n_starts)
+    base = AMEIRL(CONTINUOUS_HESSIAN, l2=config.l2, max_iter=config.max_iter, seed=config.seed)
+    records, single, single_s = [], {}, {}
+    for t, task in tasks.items():
+        m0 = time.perf_counter()
+        single[t] = base.fit(task, demos[t]).alpha
+        single_s[t] = time.perf_counter() - m0
+        records.append(NavigationTask(t, task, true[t], np.zeros(1), tuple(demos[t]), starts,
+                                      nav))
+    ev = _Evaluator(records, nav, seed=1)
+    head = f'{"task":12} {"demos":>5} {"EVD ELIRL":>10} {"EVD AME-IRL":>12} {"AME-IRL s":>9}'
+    _say('')
+    _say(head)
+    _say('-' * len(head))
+    rows = []
+    for i, t in enumerate(tasks):
+        rows.append((ev.evd(i, learned[t]), ev.evd(i, single[t])))
+        _say(f'{t:12} {len(demos[t]):>5} {rows[-1][0]:>10.3f} {rows[-1][1]:>12.3f} '
+             f'{single_s[t]:>9.2f}')
+    _say('-' * len(head))
+    _say(f'{"mean":12} {"":>5} {np.mean([r[0] for r in rows]):>10.3f} '
+         f'{np.mean([r[1] for r in rows]):>12.3f} {sum(single_s.values()):>9.2f}')
+    _say(f'continuous EVD: true return of {T}-step plans under the true reward minus under '
+         f'the learned one, mean over {n_starts} held-out starts (lower is better); mean '
+         f'true return of the true plans '
+         f'{np.mean([o.true_return.mean() for o in ev.optimal]):.2f}.')
+    lin, feats = _field_features(nav, records[0].task)
+    k = max(1, min(n_maps, len(records)))
+    fields = {'lin': lin, 'grid_features': feats, 'tasks': records[:k], 'evaluator': ev,
+              'theta': {'true': [r.theta_true for r in records[:k]],
+                        'single-task AME-IRL': [single[r.task_id] for r in records[:k]],
+                        'ELIRL (live)': [learned[r.task_id] for r in records[:k]]}}
+    os.makedirs(out_dir, exist_ok=True)
+    png = plot_reward_fields(fields, os.path.join(out_dir, 'reward_fields.png'))
+    _say(f'[demo] wrote {png}')
+    return same
 
 
 if __name__ == '__main__':

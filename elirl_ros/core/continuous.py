@@ -177,6 +177,29 @@ class PointMass(Dynamics):
         return (np.broadcast_to(self._A, (T, 4, 4)).copy(),
                 np.broadcast_to(self._B, (T, 4, 2)).copy())
 
+    def rollout_matrices(self, T: int) -> Tuple[np.ndarray, np.ndarray]:
+        """
+        ``Phi`` (T*4, 4) and ``Gamma`` (T*4, T*2) with ``x[1:T+1] = Phi x0 + Gamma u``.
+
+        Row block t is ``x[t+1]``: ``Phi[t] = A^(t+1)``, ``Gamma[t, s] = A^(t-s) B``
+        (s <= t). Cached per T (the dynamics are linear and time-invariant).
+        """
+        cache = self.__dict__.setdefault("_rollout_cache", {})
+        if T not in cache:
+            n, m = 4, 2
+            powers = [np.eye(n)]
+            for _ in range(T):
+                powers.append(self._A @ powers[-1])
+            Phi = np.concatenate(powers[1:], axis=0)
+            Gam = np.zeros((T * n, T * m))
+            for t in range(T):
+                for s_ in range(t + 1):
+                    Gam[t * n:(t + 1) * n, s_ * m:(s_ + 1) * m] = powers[t - s_] @ self._B
+            Phi.setflags(write=False)
+            Gam.setflags(write=False)
+            cache[T] = (Phi, Gam)
+        return cache[T]
+
 
 class Unicycle(Dynamics):
     """
@@ -604,9 +627,15 @@ def rollout(task: ContinuousTask, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
     """
     x0, u = _check_x0_u(task, x0, u)
     T = u.shape[-2]
+    n = task.state_dim
     lead = np.broadcast_shapes(x0.shape[:-1], u.shape[:-2])
-    xs = np.empty(lead + (T + 1, task.state_dim))
+    xs = np.empty(lead + (T + 1, n))
     xs[..., 0, :] = x0
+    if hasattr(task.dynamics, "rollout_matrices"):     # linear time-invariant: one product
+        Phi, Gam = task.dynamics.rollout_matrices(T)
+        flat = x0 @ Phi.T + u.reshape(u.shape[:-2] + (-1,)) @ Gam.T
+        xs[..., 1:, :] = flat.reshape(flat.shape[:-1] + (T, n))
+        return xs
     for t in range(T):
         xs[..., t + 1, :] = task.dynamics.step(xs[..., t, :], u[..., t, :])
     return xs
@@ -806,17 +835,21 @@ def reward_and_gradient(task: ContinuousTask, theta: np.ndarray, x0: np.ndarray,
     x0, u = _check_x0_u(task, x0, u)
     T = u.shape[0]
     xs = rollout(task, x0, u)
-    A, B = task.dynamics.jacobians(xs[:-1], u)
     phi, phi_x, phi_u, _ = _first_derivatives(task.features, xs[1:], u)
     r_x = np.einsum("i,tin->tn", theta, phi_x)
     r_u = np.einsum("i,tim->tm", theta, phi_u)
+    value = float(phi.sum(axis=0) @ theta)
+    if hasattr(task.dynamics, "rollout_matrices"):     # the adjoint pass is Gamma^T r_x
+        _, Gam = task.dynamics.rollout_matrices(T)
+        return value, (r_x.reshape(-1) @ Gam).reshape(u.shape) + r_u
+    A, B = task.dynamics.jacobians(xs[:-1], u)
     grad = np.empty_like(u)
     a = r_x[T - 1]
     for t in range(T - 1, -1, -1):
         grad[t] = a @ B[t] + r_u[t]
         if t:
             a = r_x[t - 1] + a @ A[t]
-    return float(phi.sum(axis=0) @ theta), grad
+    return value, grad
 
 
 def _first_derivatives(features: Features, x, u):

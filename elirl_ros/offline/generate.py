@@ -1,7 +1,8 @@
 """
 Write demonstration bags from the benchmark domains (ROS-free).
 
-    python -m elirl_ros.bag generate --domain objectworld|objectworld_small|highway|chain
+    python -m elirl_ros.bag generate
+        --domain objectworld|objectworld_small|highway|chain|navigation
         [--tasks N] [--demos M] [--demo-len T] [--size N] [--seed S]
         [--namespace /] [--interleave] [--compression zstd|none|lz4] OUT.mcap
 
@@ -76,6 +77,9 @@ DOMAINS = {
                 '--size is the road length', 32, 16),
     'chain': ('tiny ring MDP for load tests and benchmarks (fits take milliseconds): '
               '--size states, 2 actions, one-hot features + bias', 4, 5),
+    'navigation': ('continuous navigation (spec 6.4): point mass, --size x --size Gaussian '
+                   'bumps + control cost, latent weights, optimised demonstrations with '
+                   'action noise 0.1; --demo-len is T', 3, 2),
 }
 
 
@@ -107,9 +111,11 @@ def make_tasks(domain: str, n_tasks: int, n_demos: Optional[int] = None,
 
     Returns
     -------
-    list of elirl_ros.domains.Task
+    list of elirl_ros.domains.Task (or NavigationTask for 'navigation')
         Each with ``mdp`` (S states, features (S, d)), ``theta_true`` (d,) and
-        ``demos`` (``n_demos`` pairs of int arrays of shape (T,)).
+        ``demos`` (``n_demos`` pairs of int arrays of shape (T,)); a
+        navigation task has ``task`` (a ContinuousTask) instead of ``mdp`` and
+        demos of float arrays (T, n), (T, m).
 
     Raises
     ------
@@ -135,6 +141,13 @@ def make_tasks(domain: str, n_tasks: int, n_demos: Optional[int] = None,
                                        demo_len=demo_len, seed=seed)
     if domain == 'chain':
         return chain_tasks(n_tasks, n_demos=n_demos, size=size, demo_len=demo_len, seed=seed)
+    if domain == 'navigation':
+        from elirl_ros.domains.navigation import NavigationConfig, navigation_tasks
+        if n_demos < 1:
+            raise ValueError(f'n_demos must be >= 1 for navigation; got n_demos={n_demos}')
+        config = NavigationConfig(grid=size, horizon=demo_len, n_demos=n_demos, noise=0.1,
+                                  k=min(4, size * size + 1))
+        return navigation_tasks(n_tasks, config, seed=seed)[0]
     from elirl_ros.domains.highway import highway_tasks
     return highway_tasks(n_tasks, n_demos=n_demos, demo_len=demo_len, seed=seed, length=size)
 
@@ -268,7 +281,9 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
         :class:`elirl_ros.bag.BagExistsError` if ``path`` exists.
 
     """
-    from elirl_ros.convert import demo_to_dict, ns_to_stamp, task_spec_from_mdp, task_spec_to_dict
+    from elirl_ros.convert import (demo_from_continuous, demo_to_dict, ns_to_stamp,
+                                   task_spec_from_continuous, task_spec_from_mdp,
+                                   task_spec_to_dict)
     from elirl_ros.engine import DemoRecord
 
     tasks = list(tasks)
@@ -295,12 +310,16 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
             counts[names['true_rewards']] = 0
         for i, (kind, task, demo) in enumerate(order):
             ts = start_ns + i * step_ns
+            continuous = not hasattr(task, 'mdp')     # a NavigationTask (spec 6.4)
             if kind == 'task':
-                spec = task_spec_from_mdp(task.task_id, task.mdp)
+                spec = (task_spec_from_continuous(task.task_id, task.task) if continuous
+                        else task_spec_from_mdp(task.task_id, task.mdp))
                 topic, msg = names['tasks'], task_spec_to_dict(spec, ts)
             elif kind == 'demo':
-                rec = DemoRecord(task_id=task.task_id, states=demo[0], actions=demo[1],
-                                 stamp_ns=ts)
+                rec = (demo_from_continuous(task.task_id, demo[0], demo[1], stamp_ns=ts)
+                       if continuous else
+                       DemoRecord(task_id=task.task_id, states=demo[0], actions=demo[1],
+                                  stamp_ns=ts))
                 topic, msg = names['demonstrations'], demo_to_dict(rec)
             else:
                 theta = np.asarray(task.theta_true, dtype=np.float64)
@@ -417,11 +436,16 @@ def run(args) -> int:
         # The generator's historical name: kept so that regenerated bags stay byte-identical.
         custom_data={'generator': 'elirl_ros.bag.generate', 'domain': args.domain,
                      'seed': str(args.seed)})
-    mdp = tasks[0].mdp
     size = Path(args.out).stat().st_size
+    if hasattr(tasks[0], 'mdp'):
+        mdp = tasks[0].mdp
+        dims = f'S={mdp.n_states}, A={mdp.n_actions}, d={mdp.n_features}'
+    else:
+        task = tasks[0].task
+        dims = (f'{task.dynamics.name}, n={task.state_dim}, m={task.action_dim}, '
+                f'd={task.n_features}')
     print(f'wrote {args.out} ({size / 1024:.1f} KiB): {len(tasks)} {args.domain} tasks '
-          f'(S={mdp.n_states}, A={mdp.n_actions}, d={mdp.n_features}), '
-          f'{len(tasks[0].demos)} demonstrations of length {args.demo_len} each, '
+          f'({dims}), {len(tasks[0].demos)} demonstrations of length {args.demo_len} each, '
           f'seed {args.seed}')
     for topic, n in counts.items():
         print(f'  {topic:32} {n:6d} messages')
