@@ -73,6 +73,11 @@ Hessians handed to ELIRL (``TaskFit.hessian``, per demonstration, PSD)
     ``1/|alpha|^2`` as for ``exact``.
     ``identity``.
 
+    For features quadratic in ``u`` the ``covariance`` Hessian's expectation IS
+    the exact one (Gaussian moments: ``Cov[Phi_i, Phi_j] = v_i^T (-H_r)^{-1} v_j
+    + 1/2 tr(H_r^{-1} H_i H_r^{-1} H_j)``); they differ by the non-quadratic
+    features' higher-order terms and by sampling noise.
+
 Where ``-H_r`` is not PD (documented behaviour, never NaN)
     :func:`laplace_log_likelihood` raises :class:`NotNegativeDefiniteError`
     (a ``ValueError``) naming the demonstration and time step.  ``AMEIRL.fit``
@@ -377,8 +382,11 @@ class AMEIRL(BaseLearner):
     Parameters
     ----------
     hessian : {"exact", "covariance", "perturbed", "identity"}, default "covariance"
-        ``covariance`` is the continuous default: the navigation experiment
-        (``results/navigation/``) found it to transfer and ``exact`` not.
+        ``covariance`` is the continuous default: in the navigation experiment
+        (``results/navigation/``) ELIRL transfers with it (re-optimised EVD 0.39x
+        single-task AME-IRL's) and much less with ``exact`` (0.89x), although the
+        two agree to second order (the covariance adds the variance of the
+        non-quadratic features under the Laplace Gaussian).
     l2 : float, default 1e-2
         Prior weight (``TaskFit.hessian`` excludes it).
     tol : float, default 1e-6

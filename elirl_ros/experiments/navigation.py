@@ -457,6 +457,8 @@ def plot_reward_fields(fields: dict, path: str) -> str:
                 path_xy = rollout(t.task, x0, u)
                 ax.plot(path_xy[:, 0], path_xy[:, 1], color="k", lw=1.0)
                 ax.plot(x0[0], x0[1], "k.", ms=5)
+            ax.set_xlim(lin[0], lin[-1])
+            ax.set_ylim(lin[0], lin[-1])
             if r == 0:
                 ax.set_title(name, fontsize=9)
             if c == 0:
