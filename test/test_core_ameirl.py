@@ -204,3 +204,17 @@ def test_bad_input():
     with pytest.raises(ValueError, match="states are not the rollout"):
         xs, us = demos[0]
         AMEIRL().fit(task, [(xs + 1.0, us)])
+
+
+def test_covariance_hessian_estimates_the_exact_one_for_quadratic_features():
+    """For features quadratic in u the Laplace-model covariance of Phi IS the exact Hessian."""
+    task = make_task("point_mass", [0.1, 0.3], "control_cost+goal_distance", [0.7, -0.4])
+    rng = np.random.default_rng(2)
+    demos = []
+    for _ in range(2):
+        u = 0.4 * rng.standard_normal((6, 2))
+        demos.append((rollout(task, np.array([0.2, 0.1, -0.5, 0.3]), u)[:-1], u))
+    alpha = np.array([0.8, 2.5])
+    exact = AMEIRL("exact").hessian_at(task, demos, alpha)
+    cov = AMEIRL("covariance", n_samples=40000, seed=0).hessian_at(task, demos, alpha)
+    assert np.allclose(cov, exact, rtol=0.05, atol=0.02 * np.abs(exact).max())
