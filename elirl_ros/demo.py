@@ -16,9 +16,10 @@
    and the times;
 5. writes a PNG of true vs learned reward maps of a few tasks to ``--out``;
 6. does the same for continuous tasks on ``bags/navigation_sample.mcap`` (a fresh
-   learner: one learner holds one feature space): live replay, every reward
+   learner, ``config/learner_continuous.yaml``: one learner holds one feature
+   space): live replay, every reward
    through ``get_task_reward`` (which names the base learner, AME-IRL), live ==
-   offline bit for bit, single-task AME-IRL in-process, a continuous-EVD table
+   offline bit for bit, ``reoptimize``, single-task AME-IRL in-process, a continuous-EVD table
    (true return of plans under the true reward minus under the learned one,
    from held-out starts) and ``reward_fields.png`` (true, single-task and ELIRL
    reward fields with the demonstrated and the re-planned paths).
@@ -224,6 +225,8 @@ def _parse(argv):
                    help='ROS_DOMAIN_ID for the demo (default: from the pid, 101..200)')
     p.add_argument('--continuous-bag', default=None,
                    help="default: bags/navigation_sample.mcap; 'none' skips the continuous part")
+    p.add_argument('--continuous-params-file', default=None,
+                   help='default: config/learner_continuous.yaml')
     return p.parse_args(argv)
 
 
@@ -361,7 +364,9 @@ def main(argv=None):
     if args.continuous_bag != 'none':
         cbag = args.continuous_bag or _find('share', os.path.join('bags',
                                                                   'navigation_sample.mcap'))
-        continuous_demo(cbag, params_file, env, args.out, args.maps)
+        cparams = args.continuous_params_file or _find(
+            'share', os.path.join('config', 'learner_continuous.yaml'))
+        continuous_demo(cbag, cparams, env, args.out, args.maps)
     return 0
 
 
@@ -428,16 +433,23 @@ def continuous_demo(bag, params_file, env, out_dir, n_maps=3, n_starts=3):
             raise RuntimeError(f'replay failed with exit status {rep.returncode}')
         lines = [ln for ln in rep.stdout.splitlines() if ln.startswith('replayed')]
         _say('[demo] ' + (lines[0] if lines else f'replayed in {time.monotonic() - t0:.1f} s'))
-        learned, fitted_by = {}, set()
-        for t in tasks:
-            resp = client.reward(t)
-            if not resp.found:
-                raise RuntimeError(f'learner has no reward for {t}: {resp.message}')
-            learned[t] = np.array(resp.reward.theta)
-            fitted_by.add(resp.message)
-            assert len(resp.state_rewards) == 0
+
+        def query():
+            thetas, fitted_by = {}, set()
+            for t in tasks:
+                resp = client.reward(t)
+                if not resp.found:
+                    raise RuntimeError(f'learner has no reward for {t}: {resp.message}')
+                thetas[t] = np.array(resp.reward.theta)
+                fitted_by.add(resp.message)
+                if len(resp.state_rewards):
+                    raise RuntimeError(f'{t}: a continuous task got state_rewards')
+            return thetas, fitted_by
+        learned, fitted_by = query()
         _say(f'[demo] queried {len(learned)} rewards through get_task_reward: '
              f'{", ".join(sorted(fitted_by))}; state_rewards empty')
+        _say(f'[demo] reoptimize: {client.reoptimize().message}')
+        reopt, _ = query()
     finally:
         if client is not None:
             client.close()
@@ -462,18 +474,20 @@ def continuous_demo(bag, params_file, env, out_dir, n_maps=3, n_starts=3):
         records.append(NavigationTask(t, task, true[t], np.zeros(1), tuple(demos[t]), starts,
                                       nav))
     ev = _Evaluator(records, nav, seed=1)
-    head = f'{"task":12} {"demos":>5} {"EVD ELIRL":>10} {"EVD AME-IRL":>12} {"AME-IRL s":>9}'
+    head = (f'{"task":12} {"demos":>5} {"EVD ELIRL":>10} {"EVD reopt":>10} '
+            f'{"EVD AME-IRL":>12} {"AME-IRL s":>9}')
     _say('')
     _say(head)
     _say('-' * len(head))
     rows = []
     for i, t in enumerate(tasks):
-        rows.append((ev.evd(i, learned[t]), ev.evd(i, single[t])))
-        _say(f'{t:12} {len(demos[t]):>5} {rows[-1][0]:>10.3f} {rows[-1][1]:>12.3f} '
-             f'{single_s[t]:>9.2f}')
+        rows.append((ev.evd(i, learned[t]), ev.evd(i, reopt[t]), ev.evd(i, single[t])))
+        _say(f'{t:12} {len(demos[t]):>5} {rows[-1][0]:>10.3f} {rows[-1][1]:>10.3f} '
+             f'{rows[-1][2]:>12.3f} {single_s[t]:>9.2f}')
     _say('-' * len(head))
-    _say(f'{"mean":12} {"":>5} {np.mean([r[0] for r in rows]):>10.3f} '
-         f'{np.mean([r[1] for r in rows]):>12.3f} {sum(single_s.values()):>9.2f}')
+    means = np.mean(rows, axis=0)
+    _say(f'{"mean | total":12} {"":>5} {means[0]:>10.3f} {means[1]:>10.3f} {means[2]:>12.3f} '
+         f'{sum(single_s.values()):>9.2f}')
     _say(f'continuous EVD: true return of {T}-step plans under the true reward minus under '
          f'the learned one, mean over {n_starts} held-out starts (lower is better); mean '
          f'true return of the true plans '
@@ -483,7 +497,8 @@ def continuous_demo(bag, params_file, env, out_dir, n_maps=3, n_starts=3):
     fields = {'lin': lin, 'grid_features': feats, 'tasks': records[:k], 'evaluator': ev,
               'theta': {'true': [r.theta_true for r in records[:k]],
                         'single-task AME-IRL': [single[r.task_id] for r in records[:k]],
-                        'ELIRL (live)': [learned[r.task_id] for r in records[:k]]}}
+                        'ELIRL (live)': [learned[r.task_id] for r in records[:k]],
+                        'ELIRL re-optimised': [reopt[r.task_id] for r in records[:k]]}}
     os.makedirs(out_dir, exist_ok=True)
     png = plot_reward_fields(fields, os.path.join(out_dir, 'reward_fields.png'))
     _say(f'[demo] wrote {png}')
