@@ -2,6 +2,7 @@
 Command line: inspect bags, learn offline from them, synthesise demo bags.
 
     python -m elirl_ros.bag info  BAG.mcap
+    python -m elirl_ros.bag recover BAG.mcap OUT.mcap  (a bag not closed -> a closed copy)
     python -m elirl_ros.bag learn BAG.mcap [--config CFG.yaml] [--out rewards.json]
                                          [--knowledge-base DIR] [--reoptimize]
     python -m elirl_ros.bag synth OUT.mcap [--tasks N] [--size 8] [--demos 5] [--seed 0]
@@ -15,6 +16,11 @@ recorded order with the engine's processing rule (one ``step()`` after every
 message), which is what the live learner node does
 (:mod:`elirl_ros.offline.learn`). ``synth`` and ``generate`` write their bags
 with the one task-bag writer, :func:`elirl_ros.offline.generate.write_tasks_bag`.
+
+A bag that was not closed (the recorder was killed, the disk filled up) is read
+as far as its complete chunks go: ``info`` and ``learn`` say so and how many
+messages that recovered; ``recover`` (:mod:`elirl_ros.bag.info`) writes those
+messages to a new, closed and indexed bag (never in place, never over a file).
 """
 
 from __future__ import annotations
@@ -43,8 +49,8 @@ def cmd_synth(args: Any) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """Return the ``python -m elirl_ros.bag`` parser (subcommands info, learn, synth, generate)."""
-    from elirl_ros.bag.info import cmd_info
+    """Return the ``python -m elirl_ros.bag`` parser (info, recover, learn, synth, generate)."""
+    from elirl_ros.bag.info import cmd_info, cmd_recover
     from elirl_ros.offline import generate as _generate
     from elirl_ros.offline.learn import cmd_learn
     p = argparse.ArgumentParser(prog='python -m elirl_ros.bag', description=__doc__,
@@ -53,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
     pi = sub.add_parser('info', help='topics, types, counts and QoS of a bag')
     pi.add_argument('bag')
     pi.set_defaults(func=cmd_info)
+    pr = sub.add_parser('recover', help='copy what is readable of a bag that was not closed '
+                                        '(crash, full disk) to a new closed bag')
+    pr.add_argument('bag')
+    pr.add_argument('out', help='the .mcap file to create (never overwritten)')
+    pr.set_defaults(func=cmd_recover)
     pl = sub.add_parser('learn', help='learn rewards offline from a bag')
     pl.add_argument('bag')
     pl.add_argument('--config', help='YAML: EngineConfig keys, or a ROS parameter file')

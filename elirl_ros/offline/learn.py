@@ -32,6 +32,9 @@ def learn_from_bag(bag: str, config: Any, *, log: Optional[Callable[[str], Any]]
     """
     Replay a bag into a fresh engine with the engine's processing rule.
 
+    A bag that was not closed (a recorder killed, a full disk) is read as far
+    as its complete chunks go; ``log`` is told so, with the messages recovered.
+
     Returns
     -------
     engine : LearnerEngine
@@ -41,7 +44,9 @@ def learn_from_bag(bag: str, config: Any, *, log: Optional[Callable[[str], Any]]
     """
     engine = LearnerEngine(config)
     counts = {'tasks': 0, 'demos': 0, 'skipped': 0}
-    with BagReader(bag) as r:
+    with BagReader(bag, recover=True) as r:
+        if r.recovery is not None and log is not None:
+            log(f'warning: {bag}: {r.recovery.describe()}')
         topics = [t for t, info in r.topics.items() if info.type_name in (TASK_TYPE, DEMO_TYPE)]
         if not topics:
             return engine, counts
