@@ -34,6 +34,7 @@ import subprocess
 import sys
 import time
 import warnings
+from typing import Dict, List, Tuple
 
 # One BLAS thread, here (threadpoolctl) and in the learner (the environment it
 # inherits), unless the caller chose otherwise (elirl_ros.blas). The machine's
@@ -382,8 +383,9 @@ def read_continuous_tasks(bag):
     """
     from elirl_ros.bag.mcap_io import BagReader
     from elirl_ros.convert import demo_from_msg, task_spec_from_msg
-    from elirl_ros.core.continuous import make_task
-    tasks, demos = {}, {}
+    from elirl_ros.core.continuous import ContinuousTask, make_task
+    tasks: Dict[str, ContinuousTask] = {}
+    demos: Dict[str, List[Tuple[np.ndarray, np.ndarray]]] = {}
     with BagReader(bag) as r:
         topics = [t for t, i in r.topics.items()
                   if i.type_name.endswith(('/TaskDescription', '/Demonstration'))]

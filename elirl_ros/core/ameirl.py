@@ -98,7 +98,7 @@ from __future__ import annotations
 import math
 import numbers
 import warnings
-from typing import List, NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 import scipy.linalg
@@ -125,6 +125,9 @@ AME_HESSIAN_METHODS = ("exact", "covariance", "perturbed", "identity")
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
+#: ``objective(theta) -> (J, grad J)``.
+_Objective = Callable[[np.ndarray], Tuple[float, np.ndarray]]
+
 
 class NotNegativeDefiniteError(ValueError):
     """``-H_r`` is not positive definite: the Laplace likelihood is undefined."""
@@ -133,14 +136,15 @@ class NotNegativeDefiniteError(ValueError):
 class DemoTerms(NamedTuple):
     """Stage terms of demonstrations of equal length, stacked (leading axis N)."""
 
-    index: np.ndarray   # (N,) positions of these demos in the fit's demo list
+    positions: np.ndarray   # (N,) positions of these demos in the fit's demo list
     A: np.ndarray       # (N, T, n, n)
     B: np.ndarray       # (N, T, n, m)
     c: np.ndarray       # (N, d, T, q)
     C: np.ndarray       # (N, d, T, q, q)
 
 
-def demo_terms(task: ContinuousTask, demos) -> Tuple[List[DemoTerms], List[StageTerms]]:
+def demo_terms(task: ContinuousTask, demos: Sequence[Tuple[np.ndarray, np.ndarray]]
+               ) -> Tuple[List[DemoTerms], List[StageTerms]]:
     """
     Stage terms of every demonstration, batched by length.
 
@@ -160,20 +164,21 @@ def demo_terms(task: ContinuousTask, demos) -> Tuple[List[DemoTerms], List[Stage
 
     """
     terms = [stage_terms(task, xs[0], us) for xs, us in demos]
-    by_T = {}
+    by_T: Dict[int, List[int]] = {}
     for k, (_, us) in enumerate(demos):
         by_T.setdefault(us.shape[0], []).append(k)
     batches = []
     for T in sorted(by_T):
         idx = by_T[T]
         batches.append(DemoTerms(
-            index=np.array(idx), A=np.stack([terms[k].A for k in idx]),
+            positions=np.array(idx), A=np.stack([terms[k].A for k in idx]),
             B=np.stack([terms[k].B for k in idx]), c=np.stack([terms[k].c for k in idx]),
             C=np.stack([terms[k].C for k in idx])))
     return batches, terms
 
 
-def _batch_loglik(theta: np.ndarray, b: DemoTerms, need_grad: bool):
+def _batch_loglik(theta: np.ndarray, b: DemoTerms, need_grad: bool
+                  ) -> Tuple[np.ndarray, Optional[np.ndarray]]:
     """Riccati pass over one batch: (log P (N,), grad (N, d) or None)."""
     N, d, T, q = b.c.shape
     n = b.A.shape[2]
@@ -200,7 +205,7 @@ def _batch_loglik(theta: np.ndarray, b: DemoTerms, need_grad: bool):
         try:
             Lc = np.linalg.cholesky(M)
         except np.linalg.LinAlgError:
-            bad = [int(b.index[j]) for j in range(N)
+            bad = [int(b.positions[j]) for j in range(N)
                    if np.linalg.eigvalsh(M[j]).min() <= 0 or not np.all(np.isfinite(M[j]))]
             raise NotNegativeDefiniteError(
                 f"-H_r is not positive definite for demonstration(s) {bad} (time step {t}): "
@@ -239,7 +244,7 @@ def _batch_loglik(theta: np.ndarray, b: DemoTerms, need_grad: bool):
 
 
 def laplace_log_likelihood(theta: np.ndarray, batches: Sequence[DemoTerms],
-                           need_grad: bool = True):
+                           need_grad: bool = True) -> Tuple[np.ndarray, Optional[np.ndarray]]:
     """
     Laplace log-likelihood of every demonstration and its gradient in theta.
 
@@ -266,15 +271,15 @@ def laplace_log_likelihood(theta: np.ndarray, batches: Sequence[DemoTerms],
 
     """
     theta = np.asarray(theta, dtype=np.float64)
-    n_demos = sum(b.index.size for b in batches)
+    n_demos = sum(b.positions.size for b in batches)
     d = batches[0].c.shape[1]
     logp = np.empty(n_demos)
     grad = np.empty((n_demos, d)) if need_grad else None
     for b in batches:
         lp, gr = _batch_loglik(theta, b, need_grad)
-        logp[b.index] = lp
-        if need_grad:
-            grad[b.index] = gr
+        logp[b.positions] = lp
+        if grad is not None:
+            grad[b.positions] = gr
     return logp, grad
 
 
@@ -355,11 +360,12 @@ def nll_hessian(theta: np.ndarray, g: np.ndarray, H: np.ndarray) -> np.ndarray:
     Y = Y.reshape(D, d, D).transpose(1, 2, 0).reshape(d * D, D)    # rows: (i, col) of H_i L^-T
     X = scipy.linalg.solve_triangular(Lc, Y.T, lower=True)          # (D, d*D)
     X = X.reshape(D, d, D).transpose(1, 0, 2).reshape(d, D * D)
-    out = W.T @ W + 0.5 * (X @ X.T)
-    return 0.5 * (out + out.T)
+    out: np.ndarray = W.T @ W + 0.5 * (X @ X.T)
+    out = 0.5 * (out + out.T)
+    return out
 
 
-def _check_vector(theta, d: int, name: str) -> np.ndarray:
+def _check_vector(theta: object, d: int, name: str) -> np.ndarray:
     try:
         theta = np.array(theta, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
@@ -426,14 +432,16 @@ class AMEIRL(BaseLearner):
                 f"max_iter={self.max_iter!r}, memory={self.memory!r}, "
                 f"n_samples={self.n_samples!r}, spread={self.spread!r}, seed={self.seed!r})")
 
-    def _validate_params(self):
+    def _validate_params(self) -> None:
         if self.hessian not in AME_HESSIAN_METHODS:
             raise ValueError(f"hessian must be one of {AME_HESSIAN_METHODS}; got "
                              f"hessian={self.hessian!r}")
         for name, low in (("l2", 0.0), ("tol", None), ("spread", None)):
             value = getattr(self, name)
-            ok = (isinstance(value, numbers.Real) and not isinstance(value, bool)
-                  and np.isfinite(value) and (value >= low if low is not None else value > 0))
+            ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+            if ok:
+                v = float(value)
+                ok = math.isfinite(v) and (v >= low if low is not None else v > 0)
             if not ok:
                 want = ">= 0" if low is not None else "> 0"
                 raise ValueError(f"{name} must be a finite float {want}; got {name}={value!r}")
@@ -443,7 +451,8 @@ class AMEIRL(BaseLearner):
                 raise ValueError(f"{name} must be an integer >= {low}; got {name}={value!r}")
 
     # ------------------------------------------------------------------ #
-    def fit(self, task: ContinuousTask, demos, init: Optional[np.ndarray] = None) -> TaskFit:
+    def fit(self, task: ContinuousTask, demos: Sequence[Tuple[np.ndarray, np.ndarray]],
+            init: Optional[np.ndarray] = None) -> TaskFit:
         """
         Fit alpha and the Hessian on one continuous task.
 
@@ -479,15 +488,18 @@ class AMEIRL(BaseLearner):
         l2 = float(self.l2)
         n_eval = [0]
 
-        def objective(theta, need_grad=True):
+        def value_only(theta: np.ndarray) -> float:
             n_eval[0] += 1
-            lp, gr = laplace_log_likelihood(theta, batches, need_grad)
-            value = -lp.sum() + 0.5 * l2 * theta @ theta
-            if not need_grad:
-                return value, None
-            return value, -gr.sum(axis=0) + l2 * theta
+            lp, _ = laplace_log_likelihood(theta, batches, need_grad=False)
+            return float(-lp.sum() + 0.5 * l2 * theta @ theta)
 
-        theta = self._feasible_start(task, objective, x0)
+        def objective(theta: np.ndarray) -> Tuple[float, np.ndarray]:
+            n_eval[0] += 1
+            lp, gr = laplace_log_likelihood(theta, batches, need_grad=True)
+            assert gr is not None
+            return float(-lp.sum() + 0.5 * l2 * theta @ theta), -gr.sum(axis=0) + l2 * theta
+
+        theta = self._feasible_start(task, value_only, x0)
         theta, info = _lbfgs(objective, theta, tol=float(self.tol), max_iter=int(self.max_iter),
                              memory=int(self.memory))
         alpha = theta
@@ -512,7 +524,8 @@ class AMEIRL(BaseLearner):
         self.result_ = result
         return result
 
-    def hessian_at(self, task: ContinuousTask, demos, alpha: np.ndarray) -> np.ndarray:
+    def hessian_at(self, task: ContinuousTask, demos: Sequence[Tuple[np.ndarray, np.ndarray]],
+                   alpha: np.ndarray) -> np.ndarray:
         """
         Compute this learner's Hessian method at a given alpha (no fit).
 
@@ -541,9 +554,10 @@ class AMEIRL(BaseLearner):
         return project_psd(hess)
 
     @staticmethod
-    def _feasible_start(task: ContinuousTask, objective, theta0: np.ndarray) -> np.ndarray:
+    def _feasible_start(task: ContinuousTask, value_only: Callable[[np.ndarray], float],
+                        theta0: np.ndarray) -> np.ndarray:
         try:
-            objective(theta0, need_grad=False)
+            value_only(theta0)
             return theta0
         except NotNegativeDefiniteError:
             pass
@@ -557,7 +571,7 @@ class AMEIRL(BaseLearner):
         for _ in range(60):
             theta = theta0 + scale * direction
             try:
-                objective(theta, need_grad=False)
+                value_only(theta)
                 return theta
             except NotNegativeDefiniteError:
                 scale *= 2.0
@@ -566,7 +580,8 @@ class AMEIRL(BaseLearner):
             "demonstration at init + s * e for s up to 1e15 (e = the control_cost / "
             "goal_distance weights); add a control_cost feature or pass a feasible init")
 
-    def _hessian(self, task, demos, terms, alpha) -> np.ndarray:
+    def _hessian(self, task: ContinuousTask, demos: Sequence[Tuple[np.ndarray, np.ndarray]],
+                 terms: Sequence[StageTerms], alpha: np.ndarray) -> np.ndarray:
         d = task.n_features
         if self.hessian == "identity":
             return np.eye(d)
@@ -599,11 +614,13 @@ class AMEIRL(BaseLearner):
         return out / n
 
 
-def _lbfgs(objective, theta: np.ndarray, *, tol: float, max_iter: int, memory: int):
+def _lbfgs(objective: _Objective, theta: np.ndarray, *, tol: float, max_iter: int,
+           memory: int) -> Tuple[np.ndarray, Dict[str, Any]]:
     """L-BFGS with Armijo backtracking that treats infeasible points as too long a step."""
     f, g = objective(theta)
     gtol = tol * max(1.0, abs(f))
-    S, Y = [], []
+    S: List[np.ndarray] = []
+    Y: List[np.ndarray] = []
     message = "iteration cap reached"
     converged = False
     it = 0

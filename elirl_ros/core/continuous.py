@@ -42,7 +42,7 @@ Laplace likelihood by a Riccati recursion in O(T) (:mod:`elirl_ros.core.ameirl`)
 from __future__ import annotations
 
 import dataclasses
-from typing import List, NamedTuple, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple, Type
 
 import numpy as np
 
@@ -80,12 +80,15 @@ __all__ = [
 DEFAULT_ROLLOUT_ATOL = 1e-6
 DEFAULT_ROLLOUT_RTOL = 1e-6
 
+#: ``(phi, phi_x, phi_u, hess)`` of a feature block (``hess`` None when not asked for).
+Derivatives = Tuple[np.ndarray, np.ndarray, np.ndarray, Optional[np.ndarray]]
+
 #: A validated demonstration: ``(states, actions)`` float64 arrays of shapes
 #: (T, state_dim) and (T, action_dim); ``states[0]`` is the start ``x[0]``.
 ContinuousDemo = Tuple[np.ndarray, np.ndarray]
 
 
-def _params(params, family: str, expected: str) -> np.ndarray:
+def _params(params: object, family: str, expected: str) -> np.ndarray:
     try:
         out = np.array(params, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
@@ -154,7 +157,7 @@ class PointMass(Dynamics):
     action_dim = 2
     linear = True
 
-    def __init__(self, params: np.ndarray):
+    def __init__(self, params: object):
         expected = "[dt, damping] with dt > 0 and damping >= 0"
         params = _params(params, self.name, expected)
         if params.shape != (2,) or not params[0] > 0 or not params[1] >= 0:
@@ -167,11 +170,12 @@ class PointMass(Dynamics):
         self._A = np.block([[eye, dt * a * eye], [np.zeros((2, 2)), a * eye]])
         self._B = np.vstack([dt * dt * eye, dt * eye])
 
-    def step(self, x, u):
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Next state, ``x`` of shape (..., 4), ``u`` of shape (..., 2) -> (..., 4)."""
-        return x @ self._A.T + u @ self._B.T
+        out: np.ndarray = x @ self._A.T + u @ self._B.T
+        return out
 
-    def jacobians(self, x, u):
+    def jacobians(self, x: np.ndarray, u: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """Constant ``A`` (T, 4, 4) and ``B`` (T, 4, 2)."""
         T = x.shape[0]
         return (np.broadcast_to(self._A, (T, 4, 4)).copy(),
@@ -184,7 +188,8 @@ class PointMass(Dynamics):
         Row block t is ``x[t+1]``: ``Phi[t] = A^(t+1)``, ``Gamma[t, s] = A^(t-s) B``
         (s <= t). Cached per T (the dynamics are linear and time-invariant).
         """
-        cache = self.__dict__.setdefault("_rollout_cache", {})
+        cache: Dict[int, Tuple[np.ndarray, np.ndarray]] = self.__dict__.setdefault(
+            "_rollout_cache", {})
         if T not in cache:
             n, m = 4, 2
             powers = [np.eye(n)]
@@ -214,7 +219,7 @@ class Unicycle(Dynamics):
     action_dim = 2
     linear = False
 
-    def __init__(self, params: np.ndarray):
+    def __init__(self, params: object):
         expected = "[dt] with dt > 0"
         params = _params(params, self.name, expected)
         if params.shape != (1,) or not params[0] > 0:
@@ -222,14 +227,14 @@ class Unicycle(Dynamics):
                              f"{params.tolist()!r}")
         super().__init__(params)
 
-    def step(self, x, u):
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Next state, ``x`` of shape (..., 3), ``u`` of shape (..., 2) -> (..., 3)."""
         dt = self.params[0]
         h, v, w = x[..., 2], u[..., 0], u[..., 1]
         return np.stack([x[..., 0] + dt * v * np.cos(h), x[..., 1] + dt * v * np.sin(h),
                          h + dt * w], axis=-1)
 
-    def jacobians(self, x, u):
+    def jacobians(self, x: np.ndarray, u: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """Return ``A`` (T, 3, 3) and ``B`` (T, 3, 2) at each (x[t], u[t])."""
         dt = self.params[0]
         T = x.shape[0]
@@ -244,7 +249,7 @@ class Unicycle(Dynamics):
         B[:, 2, 1] = dt
         return A, B
 
-    def second_derivatives(self, x, u):
+    def second_derivatives(self, x: np.ndarray, u: np.ndarray) -> Optional[np.ndarray]:
         """Nonzero: (h, h) and (h, speed) entries of px' and py'; shape (T, 3, 5, 5)."""
         dt = self.params[0]
         T = x.shape[0]
@@ -260,11 +265,11 @@ class Unicycle(Dynamics):
 
 
 #: Dynamics families by name.
-DYNAMICS_FAMILIES = {"point_mass": PointMass, "double_integrator": PointMass,
-                     "unicycle": Unicycle}
+DYNAMICS_FAMILIES: Dict[str, Callable[[object], Dynamics]] = {
+    "point_mass": PointMass, "double_integrator": PointMass, "unicycle": Unicycle}
 
 
-def make_dynamics(name: str, params) -> Dynamics:
+def make_dynamics(name: str, params: object) -> Dynamics:
     """
     Build dynamics from a family name and its parameter vector.
 
@@ -300,11 +305,16 @@ class FeatureComponent:
     """
 
     name = ""
-    n_params = 0
+    expected = ""
 
     def __init__(self, params: np.ndarray):
         self.params = params
         self.params.setflags(write=False)
+
+    @classmethod
+    def take(cls, params: np.ndarray) -> int:
+        """Length of this component's block at the start of ``params`` (ValueError if bad)."""
+        raise NotImplementedError
 
     n_features = 0
 
@@ -318,7 +328,7 @@ class FeatureComponent:
         """``phi`` of shape (..., k) for ``x`` (..., n) and ``u`` (..., m)."""
         raise NotImplementedError
 
-    def derivatives(self, x, u, hessian: bool = True):
+    def derivatives(self, x: np.ndarray, u: np.ndarray, hessian: bool = True) -> Derivatives:
         """``(phi, phi_x, phi_u, hess)`` (class docstring); ``hess`` is None without hessian."""
         raise NotImplementedError
 
@@ -350,12 +360,13 @@ class GaussianBumps(FeatureComponent):
                              f"{params[:n].tolist()!r}")
         return n
 
-    def values(self, x, u):
+    def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Bump values of shape (..., m)."""
         diff = x[..., None, :2] - self.centres
-        return np.exp(-0.5 * np.sum(diff * diff, axis=-1) / self.widths ** 2)
+        out: np.ndarray = np.exp(-0.5 * np.sum(diff * diff, axis=-1) / self.widths ** 2)
+        return out
 
-    def derivatives(self, x, u, hessian=True):
+    def derivatives(self, x: np.ndarray, u: np.ndarray, hessian: bool = True) -> Derivatives:
         """Bump values and derivatives in the position (zero in the rest of z)."""
         T, n = x.shape
         m = u.shape[1]
@@ -385,14 +396,15 @@ class ControlCost(FeatureComponent):
         """No parameters."""
         return 0
 
-    def check_dims(self, state_dim, action_dim):
+    def check_dims(self, state_dim: int, action_dim: int) -> None:
         """Any dimensions."""
 
-    def values(self, x, u):
+    def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``-|u|^2 / 2`` of shape (..., 1)."""
-        return -0.5 * np.sum(u * u, axis=-1, keepdims=True)
+        out: np.ndarray = -0.5 * np.sum(u * u, axis=-1, keepdims=True)
+        return out
 
-    def derivatives(self, x, u, hessian=True):
+    def derivatives(self, x: np.ndarray, u: np.ndarray, hessian: bool = True) -> Derivatives:
         """Gradient ``-u``, Hessian ``-I`` in the action block."""
         T, n = x.shape
         m = u.shape[1]
@@ -422,12 +434,13 @@ class GoalDistance(FeatureComponent):
                              f"{params.tolist()!r}")
         return 2
 
-    def values(self, x, u):
+    def values(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``-|p - g|^2 / 2`` of shape (..., 1)."""
         diff = x[..., :2] - self.goal
-        return -0.5 * np.sum(diff * diff, axis=-1, keepdims=True)
+        out: np.ndarray = -0.5 * np.sum(diff * diff, axis=-1, keepdims=True)
+        return out
 
-    def derivatives(self, x, u, hessian=True):
+    def derivatives(self, x: np.ndarray, u: np.ndarray, hessian: bool = True) -> Derivatives:
         """Gradient ``-(p - g)``, Hessian ``-I`` in the position block."""
         T, n = x.shape
         m = u.shape[1]
@@ -441,8 +454,8 @@ class GoalDistance(FeatureComponent):
 
 
 #: Feature families by name (compose with ``+``).
-FEATURE_FAMILIES = {"gaussian_bumps": GaussianBumps, "control_cost": ControlCost,
-                    "goal_distance": GoalDistance}
+FEATURE_FAMILIES: Dict[str, Type[FeatureComponent]] = {
+    "gaussian_bumps": GaussianBumps, "control_cost": ControlCost, "goal_distance": GoalDistance}
 
 
 class Features:
@@ -468,16 +481,19 @@ class Features:
         """``phi(x, u)`` of shape (..., d) for ``x`` (..., n), ``u`` (..., m)."""
         return np.concatenate([c.values(x, u) for c in self.components], axis=-1)
 
-    def derivatives(self, x: np.ndarray, u: np.ndarray, hessian: bool = True):
+    def derivatives(self, x: np.ndarray, u: np.ndarray, hessian: bool = True) -> Derivatives:
         """``(phi (T, d), phi_x (T, d, n), phi_u (T, d, m), hess (T, d, n+m, n+m) or None)``."""
         parts = [c.derivatives(x, u, hessian) for c in self.components]
-        out = [np.concatenate([p[i] for p in parts], axis=1) for i in range(3)]
-        out.append(np.concatenate([p[3] for p in parts], axis=1) if hessian else None)
-        return tuple(out)
+        phi, phi_x, phi_u = (np.concatenate([p[i] for p in parts], axis=1) for i in range(3))
+        hess = None
+        if hessian:
+            hess = np.concatenate([p[3] for p in parts if p[3] is not None], axis=1)
+        return phi, phi_x, phi_u, hess
 
     def index(self, name: str) -> List[int]:
         """Feature indices of every component called ``name``."""
-        out, start = [], 0
+        out: List[int] = []
+        start = 0
         for c in self.components:
             if c.name == name:
                 out.extend(range(start, start + c.n_features))
@@ -485,7 +501,7 @@ class Features:
         return out
 
 
-def make_features(family: str, params) -> Features:
+def make_features(family: str, params: object) -> Features:
     """
     Build (composed) features from ``feature_family`` and ``feature_params``.
 
@@ -542,7 +558,7 @@ class ContinuousTask:
     dynamics: Dynamics
     features: Features
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if not isinstance(self.dynamics, Dynamics):
             raise ValueError(f"dynamics must be a Dynamics; got {type(self.dynamics).__name__}")
         if not isinstance(self.features, Features):
@@ -566,7 +582,8 @@ class ContinuousTask:
         return self.features.n_features
 
 
-def make_task(dynamics: str, dynamics_params, feature_family: str, feature_params,
+def make_task(dynamics: str, dynamics_params: object, feature_family: str,
+              feature_params: object,
               state_dim: Optional[int] = None,
               action_dim: Optional[int] = None) -> ContinuousTask:
     """
@@ -595,7 +612,7 @@ def make_task(dynamics: str, dynamics_params, feature_family: str, feature_param
 
 # ---------------------------------------------------------------------- #
 # rollouts and derivatives
-def _check_x0_u(task: ContinuousTask, x0, u) -> Tuple[np.ndarray, np.ndarray]:
+def _check_x0_u(task: ContinuousTask, x0: object, u: object) -> Tuple[np.ndarray, np.ndarray]:
     x0 = np.asarray(x0, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
     n, m = task.state_dim, task.action_dim
@@ -661,8 +678,9 @@ def feature_counts(task: ContinuousTask, x0: np.ndarray, u: np.ndarray) -> np.nd
     """
     xs = rollout(task, x0, u)
     u = np.asarray(u, dtype=np.float64)
-    return task.features.values(xs[..., 1:, :], np.broadcast_to(
+    out: np.ndarray = task.features.values(xs[..., 1:, :], np.broadcast_to(
         u, xs.shape[:-2] + u.shape[-2:])).sum(axis=-2)
+    return out
 
 
 class StageTerms(NamedTuple):
@@ -728,6 +746,7 @@ def stage_terms(task: ContinuousTask, x0: np.ndarray, u: np.ndarray) -> StageTer
     G[:, n:, n:] = np.eye(m)
     grad = np.concatenate([phi_x, phi_u], axis=2)                  # (T, d, n+m)
     c = np.einsum("tji,tdj->dti", G, grad)                         # G^T grad
+    assert hess is not None
     C = np.einsum("tja,tdjk,tkb->dtab", G, hess, G, optimize=True)
     F2 = task.dynamics.second_derivatives(xs[:-1], u)
     if F2 is not None:
@@ -741,7 +760,7 @@ def stage_terms(task: ContinuousTask, x0: np.ndarray, u: np.ndarray) -> StageTer
 
 
 def reward_derivatives(task: ContinuousTask, x0: np.ndarray, u: np.ndarray,
-                       terms: Optional[StageTerms] = None):
+                       terms: Optional[StageTerms] = None) -> Tuple[np.ndarray, np.ndarray]:
     """
     Dense gradient and Hessian of every feature's return in the actions.
 
@@ -852,7 +871,7 @@ def reward_and_gradient(task: ContinuousTask, theta: np.ndarray, x0: np.ndarray,
     return value, grad
 
 
-def _first_derivatives(features: Features, x, u):
+def _first_derivatives(features: Features, x: np.ndarray, u: np.ndarray) -> Derivatives:
     return features.derivatives(x, u, hessian=False)
 
 
@@ -902,7 +921,7 @@ def optimise_actions(task: ContinuousTask, theta: np.ndarray, x0: np.ndarray, T:
     if not inits:
         raise ValueError("inits must hold at least one initial action sequence")
 
-    def negative(flat):
+    def negative(flat: np.ndarray) -> Tuple[float, np.ndarray]:
         value, grad = reward_and_gradient(task, theta, x0, flat.reshape(T, m))
         return -value, -grad.reshape(-1)
 
@@ -916,12 +935,13 @@ def optimise_actions(task: ContinuousTask, theta: np.ndarray, x0: np.ndarray, T:
                                                "maxiter": max_iter})
         if -res.fun > best_value:
             best, best_value = res.x.reshape(T, m).copy(), float(-res.fun)
+    assert best is not None
     return best, best_value
 
 
 # ---------------------------------------------------------------------- #
 # demonstrations
-def validate_continuous_demos(task: ContinuousTask, demos, *,
+def validate_continuous_demos(task: ContinuousTask, demos: Sequence[ContinuousDemo], *,
                               atol: float = DEFAULT_ROLLOUT_ATOL,
                               rtol: float = DEFAULT_ROLLOUT_RTOL,
                               check_rollout: bool = True) -> List[ContinuousDemo]:

@@ -284,7 +284,7 @@ def navigation_tasks(n_tasks: int, config: Optional[NavigationConfig] = None, *,
         rng = np.random.default_rng(code_ss)
         s = np.zeros(config.k)
         s[0] = 1.0
-        used = rng.choice(np.arange(1, config.k), size=min(config.k - 1, rng.integers(1, 3)),
+        used = rng.choice(np.arange(1, config.k), size=min(config.k - 1, int(rng.integers(1, 3))),
                           replace=False)
         s[used] = rng.uniform(0.5, 1.5, size=used.size)
         theta = L @ s

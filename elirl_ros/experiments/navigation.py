@@ -64,6 +64,8 @@ class ContinuousVariant:
     lam : float
     hessian : str
         One of :data:`elirl_ros.core.ameirl.AME_HESSIAN_METHODS`.
+    encoding : str
+        Always ``"paper"`` here (protocol.Variant's other modes refit discrete tasks).
 
     """
 
@@ -72,6 +74,7 @@ class ContinuousVariant:
     mu: float
     lam: float
     hessian: str = "covariance"
+    encoding: str = "paper"   # the paper's ELIRL encoding (protocol.Variant.encoding)
 
 
 @dataclasses.dataclass(frozen=True)
