@@ -48,7 +48,7 @@ def sample_messages(rng):
                             {'group_id': 'g2', 'rows': 0, 'cols': 2, 'data': []}]},
         'elirl_msgs/msg/TaskFit': {
             'header': _header(), 'task_id': 'f', 'group_id': 'g',
-            'base_learner': 'maxent_irl/covariance', 'alpha': rng.normal(size=d),
+            'base_learner': 'MaxEntIRL(hessian=covariance)', 'alpha': rng.normal(size=d),
             'hessian': np.eye(d).reshape(-1), 'num_demonstrations': 3, 'nll': 4.25,
             'converged': False, 'fitter_id': '/robot1/elirl_fitter', 'task_digest': 'ab' * 32},
     }

@@ -1,6 +1,7 @@
 """Tests for fits made elsewhere: elirl_ros.engine.fits / fitter and LearnerEngine.submit_fit."""
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -69,7 +70,10 @@ PINNED_TINY_DIGEST = '8335bc308706e791768abe5bc7009ba1c0860d04bc792108e03b4b00af
 
 
 def test_base_learner_name():
-    assert base_learner_name('discrete', 'covariance') == 'maxent_irl/covariance'
+    from elirl_ros.engine.kinds import find_kind
+    kind = find_kind(0)
+    assert base_learner_name(kind, EngineConfig()) == 'MaxEntIRL(hessian=covariance)'
+    assert base_learner_name(kind, EngineConfig(hessian='exact')) == 'MaxEntIRL(hessian=exact)'
 
 
 # --------------------------------------------------------------------------- equality
@@ -80,7 +84,8 @@ def test_learning_from_fits_equals_learning_from_demos_bit_for_bit():
     fit_msgs, fitter = fits_of(msgs, cfg)
     assert fitter.stats()['fits'] == 8 and not fitter.stats()['rejects']
     fit = next(m for m in fit_msgs if isinstance(m, FitRecord))
-    assert fit.fitter_id == '/robot1/elirl_fitter' and fit.base_learner == 'maxent_irl/covariance'
+    assert fit.fitter_id == '/robot1/elirl_fitter'
+    assert fit.base_learner == 'MaxEntIRL(hessian=covariance)'
     local, remote = LearnerEngine(cfg), LearnerEngine(cfg)
     feed(local, msgs)
     subs = feed_fits(remote, fit_msgs)
@@ -148,7 +153,8 @@ def _bad_fits(fit, spec):
     return [
         (r(fit, task_digest='0' * 64), 'digest_mismatch', 'digest'),
         (r(fit, task_digest=task_digest(r(spec, discount=0.8))), 'digest_mismatch', 'digest'),
-        (r(fit, base_learner='maxent_irl/exact'), 'base_learner_mismatch', 'maxent_irl/exact'),
+        (r(fit, base_learner='MaxEntIRL(hessian=exact)'), 'base_learner_mismatch',
+         r'MaxEntIRL\(hessian=exact\)'),
         (r(fit, group_id='other'), 'invalid_fit', "group_id='other'"),
         (r(fit, alpha=fit.alpha[:-1]), 'invalid_fit', 'alpha must have length feature_dim'),
         (r(fit, hessian=fit.hessian[:-1]), 'invalid_fit', 'hessian must have feature_dim'),
@@ -168,10 +174,10 @@ def test_bad_fits_are_rejected_with_their_reason_and_change_nothing():
     eng.step()
     for bad, reason, text in _bad_fits(fit, spec):
         with pytest.raises(Exception, match=text):
-            check_fit(bad, spec, task_digest(spec), 'maxent_irl/covariance')
+            check_fit(bad, spec, task_digest(spec), 'MaxEntIRL(hessian=covariance)')
         sub = eng.submit_fit(bad)
         assert (sub.status, sub.reason) == ('rejected', reason), (reason, sub.message)
-        assert text in sub.message
+        assert re.search(text, sub.message), sub.message
         assert eng.step() == []
     st = eng.stats()
     assert st['fits_accepted'] == 0 and st['version'] == 0

@@ -134,7 +134,7 @@ def test_fitter_to_learner_equals_offline_and_bad_fits_are_rejected(fleet, sampl
             live[t.task_id] = np.array(resp.reward.theta)
         assert len(fleet.fits) == sum(sent.values())
         assert all(f.fitter_id == '/robot1/elirl_fitter' for f in fleet.fits)
-        assert all(f.base_learner == f'maxent_irl/{PARAMS["hessian"]}' for f in fleet.fits)
+        assert all(f.base_learner == f'MaxEntIRL(hessian={PARAMS["hessian"]})' for f in fleet.fits)
         # a fit with a wrong digest: rejected, counted, nothing changes
         bad = fit_from_msg(fleet.fits[-1])
         import dataclasses

@@ -27,7 +27,7 @@ import dataclasses
 import hashlib
 import math
 import struct
-from typing import Tuple
+from typing import Any, Tuple
 
 import numpy as np
 
@@ -44,15 +44,18 @@ SYMMETRY_RTOL = 1e-8
 PSD_RTOL = 1e-8
 
 
-def base_learner_name(kind_name: str, hessian: str) -> str:
+def base_learner_name(kind: Any, config: Any, base_learner: Any = None) -> str:
     """
-    Return the ``base_learner`` string of a fit: ``'<learner>/<hessian method>'``.
+    Return the ``base_learner`` string of a fit of a task of ``kind``.
 
-    Discrete tasks (kind name ``'discrete'``) are fitted by MaxEnt IRL:
-    ``base_learner_name('discrete', 'covariance') == 'maxent_irl/covariance'``.
+    ``kind.learner_name`` of the learner that fits it (``base_learner``, else the
+    one ``kind.make_learner(config)`` makes), as ``TaskReward.base_learner`` says
+    it: ``'MaxEntIRL(hessian=covariance)'`` for a discrete task with the default
+    config.
     """
-    learner = {'discrete': 'maxent_irl', 'continuous': 'ame_irl'}.get(kind_name, kind_name)
-    return f'{learner}/{hessian}'
+    learner = base_learner if base_learner is not None else kind.make_learner(config)
+    name: str = kind.learner_name(learner)
+    return name
 
 
 def _lp(data: bytes) -> bytes:

@@ -187,6 +187,7 @@ class TaskFitter:
         self._tasks: 'OrderedDict[str, _FitterTask]' = OrderedDict()
         self._pending: 'OrderedDict[str, List[DemoRecord]]' = OrderedDict()
         self._buffered: List[DemoRecord] = []
+        self._names: Dict[int, str] = {}
         self.rejects: Dict[str, int] = {}
         self.fits = 0
         self.last_error = ''
@@ -289,7 +290,8 @@ class TaskFitter:
             self.fits += 1
             out.append(FitRecord(
                 task_id=tid, group_id=task.spec.group_id,
-                base_learner=base_learner_name(kind.name, self.config.hessian),
+                base_learner=self._names.setdefault(
+                    task.spec.kind, base_learner_name(kind, self.config, self._base_learner)),
                 alpha=task.alpha, hessian=np.asarray(fit.hessian, np.float64).reshape(-1),
                 n_demos=int(fit.n_demos), nll=float(fit.nll), converged=bool(fit.converged),
                 fitter_id=self.fitter_id, task_digest=task.digest))

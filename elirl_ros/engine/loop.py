@@ -107,6 +107,7 @@ class LearnerEngine:
         self._elirl: Optional[LifelongLearner] = None
         self._s = EngineState()
         self._dirty = False
+        self._learners: Dict[int, BaseLearner] = {}
         self._pool = FitPool(fit_workers)  # validates; starts processes on first use only
         self.fit_workers = fit_workers
         self._seq = 0                      # arrival counter of queued demos and fits
@@ -275,10 +276,20 @@ class LearnerEngine:
     def _has_pending_fit(self, task_id: str) -> bool:
         return any(f.task_id == task_id for _, f in self._s.pending_fits)
 
+    def _base(self, code: int) -> BaseLearner:
+        """Return the base learner of a kind (for its name; fits use :func:`fit_task`)."""
+        if self._base_learner is not None:
+            return self._base_learner
+        if code not in self._learners:
+            kind = find_kind(code)
+            assert kind is not None
+            self._learners[code] = kind.make_learner(self.config)
+        return self._learners[code]
+
     def _expected_base_learner(self, spec: TaskSpec) -> str:
         kind = find_kind(spec.kind)
         assert kind is not None
-        return base_learner_name(kind.name, self.config.hessian)
+        return base_learner_name(kind, self.config, self._base(spec.kind))
 
     def _check_fit(self, task: TaskState, fit: FitRecord) -> Tuple[np.ndarray, np.ndarray]:
         tid = fit.task_id
@@ -516,7 +527,8 @@ class LearnerEngine:
         rewards = kind.state_rewards(task.model, theta)
         return TaskReward(task_id, task.spec.group_id, theta, s, task.alpha.copy(),
                           task.n_fit, self._s.version, task.converged, task.nll,
-                          np.zeros(0) if rewards is None else rewards)
+                          np.zeros(0) if rewards is None else rewards,
+                          kind.learner_name(self._base(task.spec.kind)))
 
     def rewards(self) -> List[TaskReward]:
         """Estimates of every task that has one, in arrival order."""

@@ -6,7 +6,7 @@
 std_msgs/Header header      # stamp: when the fit was made
 string task_id              # the task it fits (see TaskDescription.task_id)
 string group_id             # the task's group (as in its description)
-string base_learner         # what fitted it and how, e.g. "maxent_irl/covariance"; the learner
+string base_learner         # what fitted it and how, e.g. "MaxEntIRL(hessian=covariance)"; the learner
                             # accepts only fits of the base learner it is configured with
 float64[] alpha             # single-task optimum alpha_t on ALL the task's demonstrations, length d
 float64[] hessian           # per-demonstration Hessian at alpha_t, shape (d, d), row-major;
