@@ -294,3 +294,37 @@ def test_bag_of_fits_round_trip_and_offline_learning_equals_demos(tmp_path):
     assert c == {'tasks': 3, 'demos': 0, 'fits': 8, 'skipped': 0}
     from_demos, _ = learn_from_bag(str(tmp_path / 'demos.mcap'), cfg)
     assert_same_rewards(from_demos, from_fits)
+
+
+# --------------------------------------------------------------------------- continuous
+
+@pytest.mark.slow
+def test_continuous_fits_equal_continuous_demos_and_log_resume(tmp_path):
+    """AME-IRL fits from a fitter (and 2 fit workers, and the update log) == local demos."""
+    from elirl_ros.convert import demo_from_continuous, task_spec_from_continuous
+    from elirl_ros.domains.navigation import NavigationConfig, navigation_tasks
+    tasks, _ = navigation_tasks(2, NavigationConfig(grid=3, horizon=12, n_demos=2, k=3,
+                                                    noise=0.1), seed=0)
+    cfg = EngineConfig(k=3, mu=0.1, lam=0.1)
+    msgs = []
+    for t in tasks:
+        msgs.append(task_spec_from_continuous(t.task_id, t.task))
+        msgs += [demo_from_continuous(t.task_id, xs, us) for xs, us in t.demos]
+    local = LearnerEngine(cfg)
+    feed(local, msgs)
+    fit_msgs, fitter = fits_of(msgs, cfg)
+    assert fitter.stats()['fits'] == 4
+    assert all(f.base_learner.startswith('AMEIRL(') for f in fit_msgs
+               if isinstance(f, FitRecord))
+    kb = str(tmp_path / 'kb')
+    remote = LearnerEngine(dataclasses.replace(cfg, knowledge_base=kb), snapshot_every=100)
+    feed_fits(remote, fit_msgs)
+    assert_same_rewards(local, remote)
+    resumed = LearnerEngine(dataclasses.replace(cfg, knowledge_base=kb), snapshot_every=100)
+    assert_same_rewards(local, resumed)
+    workers = LearnerEngine(cfg, fit_workers=2)
+    try:
+        feed(workers, msgs)
+    finally:
+        workers.close()
+    assert_same_rewards(local, workers)
