@@ -22,6 +22,7 @@ TOPIC_TASK_REWARDS = _table.TOPICS['task_rewards'].name
 TOPIC_KNOWLEDGE_BASE = _table.TOPICS['knowledge_base'].name
 TOPIC_DIAGNOSTICS = _table.TOPICS['diagnostics'].name
 TOPIC_REWARD_MAP = _table.TOPICS['reward_map'].name
+TOPIC_TASK_FITS = _table.TOPICS['task_fits'].name
 
 SERVICE_GET_TASK_REWARD = _table.SERVICES['get_task_reward'][0]
 SERVICE_LIST_TASKS = _table.SERVICES['list_tasks'][0]
@@ -34,6 +35,7 @@ TASK_REWARDS_DEPTH = _table.TOPICS['task_rewards'].qos.depth
 KNOWLEDGE_BASE_DEPTH = _table.TOPICS['knowledge_base'].qos.depth
 DIAGNOSTICS_DEPTH = _table.TOPICS['diagnostics'].qos.depth
 REWARD_MAP_DEPTH = _table.TOPICS['reward_map'].qos.depth
+TASK_FITS_DEPTH = _table.TOPICS['task_fits'].qos.depth
 
 #: name -> (durability, depth) of the node's topics; every profile is reliable, keep_last.
 PROFILES: Dict[str, Tuple[str, int]] = {
@@ -166,3 +168,8 @@ def rewards_from_knowledge_base(msg: Any) -> Dict[str, Any]:
     L = L.reshape(rows, cols)
     codes = codes.reshape(len(ids), cols)
     return {t: L @ codes[i] for i, t in enumerate(ids)}
+
+
+def task_fits_qos() -> Any:
+    """Return the rclpy QoS of ``task_fits``: reliable, volatile, keep_last 1000."""
+    return profile('task_fits')
