@@ -54,6 +54,10 @@ REGISTRY = {
                 '# topics, types, counts, QoS'):
         'test_readme.py::test_bag_info_and_learn_output (info, learn); generate, synth: '
         'test_record_replay.py::test_generate_cli',
+    ('## A fleet: fitters, parallel fits, many tasks',
+     'install/elirl_ros/lib/elirl_ros/learner --ros-args -r __ns:=/fleet \\'):
+        'test_node_fitter.py::test_fitter_to_learner_equals_offline_and_bad_fits_are_rejected '
+        '(a learner under /fleet and a fitter under /robot1 remapped into it)',
     ('## The algorithm core as a library', 'import numpy as np'):
         'test_readme.py::test_core_library_block_output',
     ('## Experiments and results',

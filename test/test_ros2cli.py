@@ -26,6 +26,7 @@ BAG = os.path.join(ros_helpers.REPO_ROOT, 'bags', 'objectworld_sample.mcap')
 TIMEOUT = 90.0
 
 MSG_TYPES = ['elirl_msgs/msg/Demonstration', 'elirl_msgs/msg/GroupProjection',
+             'elirl_msgs/msg/TaskFit',
              'elirl_msgs/msg/KnowledgeBase', 'elirl_msgs/msg/TaskDescription',
              'elirl_msgs/msg/TaskReward', 'elirl_msgs/srv/GetTaskReward',
              'elirl_msgs/srv/ListTasks']
