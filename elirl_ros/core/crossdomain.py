@@ -103,8 +103,8 @@ from elirl_ros.core.io import read_checked_npz as _read_untyped
 from elirl_ros.core.io import write_checked_npz as _write_untyped
 
 __all__ = ["CrossDomainELIRL", "CrossDomainTaskRecord", "GroupState",
-           "CrossDomainStateError", "RoundStats", "ridge_psi", "basis_system",
-           "basis_column_sweeps"]
+           "CrossDomainStateError", "RoundStats", "ridge_psi", "project_group",
+           "basis_system", "basis_column_sweeps"]
 
 FloatArray = npt.NDArray[np.float64]
 TaskId = Union[str, int]
@@ -345,6 +345,52 @@ def ridge_psi(A: FloatArray, b: FloatArray, L: FloatArray, n_tasks: int,
     return psi
 
 
+def project_group(psi: FloatArray, A: FloatArray, b: FloatArray,
+                  k: int) -> Tuple[FloatArray, FloatArray]:
+    """
+    Project a group's accumulators onto ``vec(L)``.
+
+    Parameters
+    ----------
+    psi : ndarray of shape (d_g, d)
+        The group's projection.
+    A : ndarray of shape (d_g k, d_g k)
+        The group's ``sum (s s^T) kron H~``.
+    b : ndarray of shape (d_g k,)
+        The group's ``sum vec(H~ alpha s^T)``.
+    k : int
+        Columns of ``L``.
+
+    Returns
+    -------
+    PAP : ndarray of shape (d k, d k)
+        ``(I_k kron Psi^T) A (I_k kron Psi)``.
+    Pb : ndarray of shape (d k,)
+        ``(I_k kron Psi^T) b = vec(Psi^T B)`` with ``vec(B) = b``.
+
+    """
+    dg, d = psi.shape
+    A4 = A.reshape(k, dg, k, dg)
+    # [(j, p), (i, q)] = sum_{a, b'} Psi[a, p] A4[j, a, i, b'] Psi[b', q]
+    PAP = np.asarray(np.einsum("ap,jaib,bq->jpiq", psi, A4, psi, optimize=True),
+                     dtype=np.float64).reshape(k * d, k * d)
+    Pb = np.asarray((psi.T @ b.reshape(k, dg).T).reshape(-1, order="F"), dtype=np.float64)
+    return PAP, Pb
+
+
+def _assemble(projected: List[Tuple[FloatArray, FloatArray, int]], d: int, k: int,
+              basis_ridge: float) -> Tuple[FloatArray, FloatArray]:
+    M: FloatArray = np.zeros((k * d, k * d))
+    r: FloatArray = np.zeros(k * d)
+    G = len(projected)
+    for PAP, Pb, T_g in projected:
+        M += PAP / (G * T_g)
+        r += Pb / (G * T_g)
+    M = 0.5 * (M + M.T)
+    M[np.diag_indices_from(M)] += basis_ridge
+    return M, r
+
+
 def basis_system(groups: List[Tuple[FloatArray, FloatArray, FloatArray, int]], d: int, k: int,
                  basis_ridge: float) -> Tuple[FloatArray, FloatArray]:
     """
@@ -364,20 +410,8 @@ def basis_system(groups: List[Tuple[FloatArray, FloatArray, FloatArray, int]], d
         mu_3.
 
     """
-    M: FloatArray = np.zeros((k * d, k * d))
-    r: FloatArray = np.zeros(k * d)
-    G = len(groups)
-    for psi, A, b, T_g in groups:
-        dg = psi.shape[0]
-        A4 = A.reshape(k, dg, k, dg)
-        # [(j, p), (i, q)] = sum_{a, b'} Psi[a, p] A4[j, a, i, b'] Psi[b', q]
-        M += np.einsum("ap,jaib,bq->jpiq", psi, A4, psi, optimize=True).reshape(
-            k * d, k * d) / (G * T_g)
-        B = b.reshape(k, dg).T
-        r += (psi.T @ B).reshape(-1, order="F") / (G * T_g)
-    M = 0.5 * (M + M.T)
-    M[np.diag_indices_from(M)] += basis_ridge
-    return M, r
+    projected = [project_group(psi, A, b, k) + (T_g,) for psi, A, b, T_g in groups]
+    return _assemble(projected, d, k, basis_ridge)
 
 
 def basis_column_sweeps(M: FloatArray, r: FloatArray, L: FloatArray, *, tol: float,
@@ -503,6 +537,8 @@ class CrossDomainELIRL:
         self._last_round: Optional[RoundStats] = None
         self._psi_kept = 0
         self._unconverged_rounds = 0
+        # Derived, not saved: project_group of the GroupState object held (identity).
+        self._cache: Dict[GroupId, Tuple[GroupState, FloatArray, FloatArray]] = {}
 
     def __repr__(self) -> str:
         return (f"CrossDomainELIRL(k={self.k}, latent_dim={self.latent_dim}, mu={self.mu!r}, "
@@ -727,6 +763,15 @@ class CrossDomainELIRL:
             return 1.0
         return 1.0 / quad
 
+    def _projected(self, g: GroupState) -> Tuple[FloatArray, FloatArray]:
+        """:func:`project_group` of ``g``, cached per group (a pure function of ``g``)."""
+        hit = self._cache.get(g.group)
+        if hit is not None and hit[0] is g:
+            return hit[1], hit[2]
+        PAP, Pb = project_group(g.psi, g.A, g.b, self.k)
+        self._cache[g.group] = (g, PAP, Pb)
+        return PAP, Pb
+
     def _round(self, groups: Dict[GroupId, GroupState], gid: GroupId, L: FloatArray,
                rng: np.random.Generator) -> Tuple[GroupState, FloatArray, RoundStats]:
         """One update round: ridge ``Psi_g`` (if learned), then L's columns, then step 6."""
@@ -740,13 +785,15 @@ class CrossDomainELIRL:
                 kept = True
             else:
                 g = dataclasses.replace(g, psi=_ro(psi))
-        active = [(h.psi, h.A, h.b, h.n_tasks)
-                  for h in (g if key == gid else groups[key] for key in groups)
-                  if h.n_tasks]
         d, k = self.latent_dim, self.k
-        if not active:
+        projected = []
+        for key in groups:
+            h = g if key == gid else groups[key]
+            if h.n_tasks:
+                projected.append(self._projected(h) + (h.n_tasks,))
+        if not projected:
             return g, self._L0, RoundStats(0, True, 0.0, kept)
-        M, r = basis_system(active, d, k, self.basis_ridge)
+        M, r = _assemble(projected, d, k, self.basis_ridge)
         L_new, sweeps, converged, rel = basis_column_sweeps(
             M, r, L, tol=self.basis_tol, max_sweeps=self.basis_max_sweeps)
         L_new = np.array(L_new, copy=True)
