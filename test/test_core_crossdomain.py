@@ -48,7 +48,8 @@ def _objective(m, L, psis):
             H = rec.hessian * rec.hessian_scale
             res = rec.alpha - psis[gid] @ L @ rec.s_basis
             part += res @ H @ res + m.mu * np.abs(rec.s_basis).sum()
-        total += part / len(ids) + m.psi_ridge * np.sum(psis[gid] ** 2)
+        centre = m.group(gid).psi0 if m.psi_prior == "initial" else 0.0
+        total += part / len(ids) + m.psi_ridge * np.sum((psis[gid] - centre) ** 2)
     return total / max(G, 1) + m.basis_ridge * np.sum(L ** 2)
 
 
@@ -97,10 +98,17 @@ def test_ridge_psi_equals_lstsq_on_the_stacked_system():
     vec = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
     psi = cd.ridge_psi(A, b, L, T, ridge)
     np.testing.assert_allclose(psi, vec.reshape((dg, d), order="F"), rtol=1e-9, atol=1e-11)
+    # Centred at a prior P: the ridge rows ask sqrt(ridge) vec(Psi) = sqrt(ridge) vec(P).
+    P = rng.standard_normal((dg, d))
+    rhs[-1] = np.sqrt(ridge) * P.reshape(-1, order="F")
+    vec = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+    np.testing.assert_allclose(cd.ridge_psi(A, b, L, T, ridge, P),
+                               vec.reshape((dg, d), order="F"), rtol=1e-9, atol=1e-11)
 
 
-def test_learner_psi_update_is_the_ridge_solution_of_its_records():
-    m = _learner()
+@pytest.mark.parametrize("psi_prior", ["zero", "initial"])
+def test_learner_psi_update_is_the_ridge_solution_of_its_records(psi_prior):
+    m = _learner(psi_prior=psi_prior)
     for tid, g, alpha, H in _stream(1, 9, (5, 3)):
         L_before = m.L.copy()
         m.observe(tid, alpha, H, group=g)
@@ -114,7 +122,8 @@ def test_learner_psi_update_is_the_ridge_solution_of_its_records():
             rows.append(root @ np.kron(u[None, :], np.eye(grp.dim)) / np.sqrt(grp.n_tasks))
             rhs.append(root @ rec.alpha / np.sqrt(grp.n_tasks))
         rows.append(np.sqrt(m.psi_ridge) * np.eye(grp.dim * m.d))
-        rhs.append(np.zeros(grp.dim * m.d))
+        centre = grp.psi0 if psi_prior == "initial" else np.zeros_like(grp.psi0)
+        rhs.append(np.sqrt(m.psi_ridge) * centre.reshape(-1, order="F"))
         vec = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
         np.testing.assert_allclose(grp.psi, vec.reshape((grp.dim, m.d), order="F"),
                                    rtol=1e-8, atol=1e-10)
@@ -175,12 +184,13 @@ def test_column_sweeps_converge_to_the_cholesky_solution():
     assert sweeps == 2 and not conv
 
 
+@pytest.mark.filterwarnings("ignore::elirl_ros.core.base.ConvergenceWarning")
 @pytest.mark.parametrize("seed", range(40))
 def test_objective_never_increases_over_an_update_round(seed):
     rng = np.random.default_rng(100 + seed)
     dims = tuple(int(x) for x in rng.integers(2, 7, size=int(rng.integers(1, 4))))
     m = _learner(mu=float(rng.choice([1e-3, 0.01, 0.1])), seed=seed,
-                 rescale_hessian=bool(seed % 2))
+                 rescale_hessian=bool(seed % 2), psi_prior=("zero", "initial")[seed // 20])
     for tid, g, alpha, H in _stream(seed, 8, dims):
         L_before = m.L.copy()
         psis = {gg: m.group(gg).psi.copy() for gg in m.groups}
@@ -428,6 +438,7 @@ def test_bad_observe_raises_and_leaves_state_unchanged(kwargs, match):
     (dict(basis_max_sweeps=0), "basis_max_sweeps"),
     (dict(rescale_hessian=1), "rescale_hessian must be a bool"),
     (dict(seed=-1), "seed must be"),
+    (dict(psi_prior="random"), "psi_prior must be 'zero' or 'initial'"),
 ])
 def test_bad_hyper_parameters(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -464,7 +475,7 @@ def test_zero_codes_keep_the_previous_projection():
 # ------------------------------------------------------------ persistence
 @pytest.mark.parametrize("last_is_revisit", [False, True])
 def test_save_load_round_trip_and_identical_continuation(tmp_path, last_is_revisit):
-    m = _trained()
+    m = _trained(psi_prior="initial" if last_is_revisit else "zero")
     m.fix_projection("fixed", np.eye(4))
     rng = np.random.default_rng(17)
     m.observe("f0", *_pair(rng, 4), group="fixed", metadata={"x": np.arange(3), "n": "s",
@@ -479,7 +490,7 @@ def test_save_load_round_trip_and_identical_continuation(tmp_path, last_is_revis
     assert r.task("f0").metadata["n"] == "s" and r.task("f0").metadata["b"] is True
     np.testing.assert_array_equal(r.task("f0").metadata["x"], np.arange(3))
     assert r.group("fixed").fixed and not r.group("g0").fixed
-    assert r.last_round == m.last_round
+    assert r.last_round == m.last_round and r.psi_prior == m.psi_prior
     for tid, g, alpha, H in _stream(18, 6, (5, 3, 6, 4)) + [("f0", "fixed") + _pair(rng, 4)]:
         g = "fixed" if g == "g3" else g
         m.observe("c" + tid, alpha, H, group=g)

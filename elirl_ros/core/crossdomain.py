@@ -301,15 +301,15 @@ def _contribution(s: FloatArray, hessian: FloatArray,
 
 
 def ridge_psi(A: FloatArray, b: FloatArray, L: FloatArray, n_tasks: int,
-              psi_ridge: float) -> FloatArray:
+              psi_ridge: float, prior: Optional[FloatArray] = None) -> FloatArray:
     """
     Closed-form ridge update of ``vec(Psi_g)`` (codes and ``L`` fixed).
 
-    Solves ``(K A K^T / T_g + psi_ridge I) vec(Psi) = K b / T_g`` with
-    ``K = L kron I_{d_g}`` by Cholesky: the minimiser over ``Psi`` of
+    Solves ``(K A K^T / T_g + psi_ridge I) vec(Psi) = K b / T_g + psi_ridge vec(P)``
+    with ``K = L kron I_{d_g}`` by Cholesky: the minimiser over ``Psi`` of
     ``1/T_g sum_t (alpha_t - Psi L s_t)^T H_t (alpha_t - Psi L s_t)
-    + psi_ridge ||Psi||_F^2`` given ``A = sum (s s^T) kron H`` and
-    ``b = sum vec(H alpha s^T)``.
+    + psi_ridge ||Psi - P||_F^2`` given ``A = sum (s s^T) kron H`` and
+    ``b = sum vec(H alpha s^T)``; ``P = 0`` (C.1) unless ``prior`` is given.
 
     Parameters
     ----------
@@ -323,6 +323,8 @@ def ridge_psi(A: FloatArray, b: FloatArray, L: FloatArray, n_tasks: int,
         ``T_g``.
     psi_ridge : float > 0
         mu_2.
+    prior : ndarray of shape (d_g, d), optional
+        Centre ``P`` of the ridge (default 0).
 
     Returns
     -------
@@ -339,6 +341,8 @@ def ridge_psi(A: FloatArray, b: FloatArray, L: FloatArray, n_tasks: int,
     M[np.diag_indices_from(M)] += psi_ridge
     B = b.reshape(k, dg).T                          # vec(B) = b, B of shape (d_g, k)
     rhs = (B @ L.T).reshape(-1, order="F") / n_tasks   # vec(B L^T) = K b
+    if prior is not None:
+        rhs = rhs + psi_ridge * prior.reshape(-1, order="F")
     factor = scipy.linalg.cho_factor(M, lower=False, overwrite_a=True, check_finite=False)
     vec_psi = scipy.linalg.cho_solve(factor, rhs, check_finite=False)
     psi: FloatArray = np.asarray(vec_psi, dtype=np.float64).reshape((dg, d), order="F")
@@ -500,6 +504,15 @@ class CrossDomainELIRL:
         Relative tolerance of the block-coordinate update of ``L``.
     basis_max_sweeps : int >= 1
         Sweep cap of that update.
+    psi_prior : {"zero", "initial"}
+        Centre of the ridge on ``Psi_g``: ``"zero"`` is C.1 (the original);
+        ``"initial"`` (ours, beyond the spec) penalises
+        ``psi_ridge ||Psi_g - Psi0_g||_F^2`` instead.  With the zero centre the
+        ridge solution's row space lies in the span of the group's ``L s_t``,
+        so its rank is at most the number of distinct code directions the
+        group has produced, and codes encoded against a rank-r ``Psi_g L``
+        tend to stay in that span: a group can stay at rank 1.  The random
+        initial ``Psi0_g`` keeps the other directions alive.
 
     Raises
     ------
@@ -511,7 +524,8 @@ class CrossDomainELIRL:
     def __init__(self, k: int = 6, latent_dim: int = 6, *, mu: float = 10.0,
                  psi_ridge: float = 10.0, basis_ridge: float = 1e-3, seed: int = 0,
                  init_with_first_k: bool = True, rescale_hessian: bool = True,
-                 basis_tol: float = 1e-3, basis_max_sweeps: int = 100) -> None:
+                 basis_tol: float = 1e-3, basis_max_sweeps: int = 100,
+                 psi_prior: str = "zero") -> None:
         self.k = _int("k", k, 1)
         self.latent_dim = _int("latent_dim", latent_dim, 1)
         self.mu = _real("mu", mu, positive=False)
@@ -526,6 +540,9 @@ class CrossDomainELIRL:
         self.rescale_hessian = bool(rescale_hessian)
         self.basis_tol = _real("basis_tol", basis_tol, positive=False)
         self.basis_max_sweeps = _int("basis_max_sweeps", basis_max_sweeps, 1)
+        if psi_prior not in ("zero", "initial"):
+            raise ValueError(f"psi_prior must be 'zero' or 'initial'; got psi_prior={psi_prior!r}")
+        self.psi_prior = str(psi_prior)
         self._rng = np.random.default_rng(self.seed)
         self._L0: FloatArray = _ro(self._rng.standard_normal((self.latent_dim, self.k)))
         self._L: FloatArray = self._L0
@@ -642,6 +659,8 @@ class CrossDomainELIRL:
         """
         Value of C.1 at the stored codes (``s_basis``), ``Psi_g`` and ``L``.
 
+        With ``psi_prior="initial"`` the ridge term is ``||Psi_g - Psi0_g||_F^2``.
+
         Computed directly from the task records, not from ``A_g``, ``b_g``.
         """
         total = 0.0
@@ -653,7 +672,8 @@ class CrossDomainELIRL:
                 res = rec.alpha - g.psi @ (self._L @ rec.s_basis)
                 part += float(res @ rec.scaled_hessian @ res) + self.mu * float(
                     np.abs(rec.s_basis).sum())
-            total += part / g.n_tasks + self.psi_ridge * float(np.sum(g.psi ** 2))
+            centre = g.psi - g.psi0 if self.psi_prior == "initial" else g.psi
+            total += part / g.n_tasks + self.psi_ridge * float(np.sum(centre ** 2))
         if active:
             total /= len(active)
         return total + self.basis_ridge * float(np.sum(self._L ** 2))
@@ -780,7 +800,8 @@ class CrossDomainELIRL:
         if g.n_tasks == 0:
             g = dataclasses.replace(g, psi=g.psi0)
         elif not g.fixed:
-            psi = ridge_psi(g.A, g.b, L, g.n_tasks, self.psi_ridge)
+            psi = ridge_psi(g.A, g.b, L, g.n_tasks, self.psi_ridge,
+                            g.psi0 if self.psi_prior == "initial" else None)
             if float(np.sum(psi ** 2)) < ZERO_PSI_TOL:
                 kept = True
             else:
@@ -995,6 +1016,7 @@ class CrossDomainELIRL:
         header = {
             "format": FORMAT_NAME, "version": FORMAT_VERSION,
             "params": {"k": self.k, "latent_dim": self.latent_dim, "mu": self.mu,
+                       "psi_prior": self.psi_prior,
                        "psi_ridge": self.psi_ridge, "basis_ridge": self.basis_ridge,
                        "seed": self.seed, "init_with_first_k": self.init_with_first_k,
                        "rescale_hessian": self.rescale_hessian, "basis_tol": self.basis_tol,

@@ -8,7 +8,7 @@ import os
 import shlex
 import sys
 
-NAMES = ("objectworld", "highway", "objectworld_small", "regimes")
+NAMES = ("objectworld", "highway", "objectworld_small", "regimes", "crossdomain")
 
 
 def _parser():
@@ -49,6 +49,17 @@ def main(argv=None):
         regimes.main(quick=args.quick, out_dir=out, command=command, progress=progress,
                      seed=args.seed, notes=notes, overwrite=args.overwrite)
         print(os.path.join(out, "report.md"))
+        return 0
+    if args.name == "crossdomain":
+        from elirl_ros.experiments import crossdomain
+        try:
+            path = crossdomain.main(quick=args.quick, out_dir=args.out, command=command,
+                                    progress=progress, seed=args.seed, notes=notes,
+                                    overwrite=args.overwrite)
+        except FileExistsError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(path)
         return 0
     from elirl_ros.experiments.configs import get_config
     from elirl_ros.experiments.protocol import run_experiment
