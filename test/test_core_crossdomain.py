@@ -239,6 +239,12 @@ def test_rescaling_is_guarded_against_zero(alpha):
     assert np.all(np.isfinite(m.L)) and np.all(np.isfinite(m.projection("g")))
 
 
+def test_the_empty_string_is_a_group_id():
+    m = _learner()
+    m.observe("a", *_pair(np.random.default_rng(0), 3), group="")
+    assert m.groups == ("",) and m.group_of("a") == ""
+
+
 def test_new_group_projection_is_random_seeded_and_not_zero():
     m1, m2, m3 = _learner(), _learner(), _learner(seed=4)
     rng = np.random.default_rng(9)
@@ -409,7 +415,6 @@ def test_unknown_group_or_task_in_a_query_is_a_key_error():
 @pytest.mark.parametrize("kwargs, match", [
     (dict(task_id="x"), "needs its group="),
     (dict(task_id="t0", group="g_other"), "belongs to group"),
-    (dict(task_id="x", group=""), "non-empty"),
     (dict(task_id="x", group=1.5), "str or an int"),
     (dict(task_id=None, group="g0"), "task_id must be"),
     (dict(task_id="x", group="g0", alpha=np.full(5, np.nan)), "alpha must be finite"),

@@ -156,9 +156,7 @@ def _check_group_id(group: Any) -> GroupId:
         raise ValueError(
             f"group must be a str or an int; got {group!r} of type {type(group).__name__}")
     if isinstance(group, str):
-        if not group:
-            raise ValueError("group must be a non-empty string; got ''")
-        return group
+        return group                    # '' is a valid id: the default group
     return int(group)
 
 

@@ -1,0 +1,141 @@
+"""
+Tests of the cross-domain experiment (``python -m elirl_ros.experiments crossdomain``).
+
+* Orderings come in rounds (one task of every group per round) and configurations
+  are validated.
+* The quick run is deterministic: its numbers equal the committed quick report
+  (``results/crossdomain_quick/summary.json``).
+* Across seeds, the quick run prints cross-domain against per-group ELIRL's mean
+  EVD on the groups' first tasks (1 and 2 tasks seen per group) and checks the
+  diagnosis the report gives for C.1's result: the ridge centred at 0 leaves the
+  projections Psi_g of low rank; centred at the random initial draw they keep full
+  rank.
+"""
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from elirl_ros.experiments import crossdomain as X
+from elirl_ros.experiments.__main__ import main
+
+ROOT = Path(__file__).resolve().parents[1]
+QUICK_SUMMARY = ROOT / "results" / "crossdomain_quick" / "summary.json"
+
+
+def test_round_orderings_hold_one_task_of_every_group_per_round():
+    gidx = [0, 0, 0, 1, 1, 2, 2, 2, 2]
+    orders = X.round_orderings(gidx, 3, seed=5)
+    assert len(orders) == 3
+    for rounds in orders:
+        flat = [t for r in rounds for t in r]
+        assert sorted(flat) == list(range(len(gidx)))
+        for r, members in enumerate(rounds):
+            groups = [gidx[t] for t in members]
+            assert len(groups) == len(set(groups))
+            assert set(groups) == {g for g in set(gidx) if gidx.count(g) > r}
+    assert orders[0] != orders[1]
+    assert X.round_orderings(gidx, 3, seed=5) == orders
+
+
+@pytest.mark.parametrize("change, match", [
+    (dict(groups=((3, 3),)), "groups must be"),
+    (dict(rounds=(2, 1)), "rounds must increase"),
+    (dict(rounds=(1, 99)), "rounds must increase"),
+    (dict(tasks_per_group=0), "tasks_per_group must be"),
+    (dict(seed=1000), "tuning seed must differ"),
+])
+def test_bad_config_is_refused(change, match):
+    cfg = X.get_crossdomain_config(quick=True)
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(cfg, **change)
+
+
+def test_full_config_is_spec_5s_group_structure():
+    cfg = X.get_crossdomain_config()
+    assert len(cfg.groups) == 40 and cfg.tasks_per_group == 10
+    assert {n for n, _ in cfg.groups} == set(range(5, 25))
+    assert {c for _, c in cfg.groups} == {3, 5}
+    assert int(cfg.tuning["seed"]) != cfg.seed
+    assert "scaled down" in cfg.label
+
+
+def _numbers(summary):
+    out = {}
+
+    def walk(prefix, obj):
+        if isinstance(obj, dict):
+            for key, value in obj.items():
+                walk(f"{prefix}/{key}", value)
+        elif isinstance(obj, list):
+            for i, value in enumerate(obj):
+                walk(f"{prefix}/{i}", value)
+        elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
+            out[prefix] = float(obj)
+
+    walk("evd", summary["evd"])
+    walk("tuning", {m: summary["tuning"][m]["scores"] for m in X.LIFELONG})
+    return out
+
+
+@pytest.fixture(scope="module")
+def quick_run():
+    return X.run_crossdomain(X.get_crossdomain_config(quick=True))
+
+
+@pytest.mark.slow
+def test_quick_crossdomain_equals_committed_report(quick_run):
+    summary, _ = quick_run
+    committed = json.loads(QUICK_SUMMARY.read_text())
+    assert committed["config"] == summary["config"]
+    assert committed["params"] == json.loads(json.dumps(summary["params"]))
+    got, want = _numbers(summary), _numbers(committed)
+    assert set(got) == set(want)
+    bad = {k: (got[k], want[k]) for k in want
+           if not math.isclose(got[k], want[k], rel_tol=1e-6, abs_tol=1e-9)}
+    assert not bad, f"quick run differs from the committed report: {bad}"
+
+
+@pytest.mark.slow
+def test_quick_crossdomain_cli_writes_a_report_and_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "cd"
+    assert main(["crossdomain", "--quick", "--quiet", "--out", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    assert "tasks seen per group" in text and "cross-domain" in text
+    assert (out / "evd_train_soft.png").stat().st_size > 1000
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["params"]) == set(X.LIFELONG)
+    assert main(["crossdomain", "--quick", "--quiet", "--out", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_quick_crossdomain_few_tasks_per_group_across_seeds(quick_run, capsys):
+    params = quick_run[0]["params"]          # chosen on the tuning seed, never these
+    cfg = X.get_crossdomain_config(quick=True)
+    rows = []
+    for seed in (1, 2, 3):
+        summary, _ = X.run_crossdomain(dataclasses.replace(cfg, seed=seed), params=params)
+        for r in ("1", "2"):
+            c = summary["evd"]["train"]["soft"][r]["all"]
+            rows.append((seed, r) + tuple(c[k]["mean"] for k in (
+                "maxent", "pergroup/elirl_reopt", "crossdomain/elirl_reopt",
+                "crossdomain_psi0/elirl_reopt")))
+        ranks = {d["method"]: d for d in summary["crossdomain_diagnostics"]}
+        latent = params["crossdomain_psi0"]["latent_dim"]
+        # The diagnosis of the report: C.1's ridge (centred at 0) leaves Psi_g low rank
+        # after 4 tasks per group; centred at Psi0 it keeps full rank.
+        assert ranks["crossdomain"]["psi_rank_mean"] < min(latent, params["crossdomain"]["k"])
+        assert ranks["crossdomain_psi0"]["psi_rank_min"] == latent
+    with capsys.disabled():
+        print("\nquick cross-domain, mean soft EVD over all tasks (training layouts)")
+        print(f"{'seed':>4} {'seen':>4} {'MaxEnt':>8} {'per-group':>10} {'cross C.1':>10} "
+              f"{'cross Psi0':>10}")
+        for row in rows:
+            print(f"{row[0]:>4} {row[1]:>4} " + " ".join(f"{v:>10.3f}" for v in row[2:]))
+    values = np.array([row[2:] for row in rows])
+    assert np.all(np.isfinite(values))
