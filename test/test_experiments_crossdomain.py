@@ -55,11 +55,13 @@ def test_bad_config_is_refused(change, match):
         dataclasses.replace(cfg, **change)
 
 
-def test_full_config_is_spec_5s_group_structure():
+def test_full_config_is_spec_5s_group_structure_scaled_down():
+    assert len(X.FULL_GROUPS) == 40
+    assert {n for n, _ in X.FULL_GROUPS} == set(range(5, 25))
     cfg = X.get_crossdomain_config()
-    assert len(cfg.groups) == 40 and cfg.tasks_per_group == 10
-    assert {n for n, _ in cfg.groups} == set(range(5, 25))
-    assert {c for _, c in cfg.groups} == {3, 5}
+    assert set(cfg.groups) <= set(X.FULL_GROUPS) and len(cfg.groups) == 16
+    assert cfg.tasks_per_group == 10
+    assert {n for n, _ in cfg.groups} >= {24, 5} and {c for _, c in cfg.groups} == {3, 5}
     assert int(cfg.tuning["seed"]) != cfg.seed
     assert "scaled down" in cfg.label
 

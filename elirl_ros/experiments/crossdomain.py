@@ -152,23 +152,26 @@ class CrossDomainConfig:
 #: smaller ridges: with H rescaled so that alpha^T H alpha = 1, theta = 0 costs 1 per
 #: task, so a ridge on Psi_g of order 1 already shrinks every reward towards 0.
 _CD_GRID = ([dict(k=6, latent_dim=6, mu=10.0, psi_ridge=10.0, basis_ridge=1e-3)]
-            + [dict(k=5, latent_dim=ld, mu=mu, psi_ridge=pr, basis_ridge=1e-3)
-               for ld in (5, 10) for mu in (0.1, 1.0) for pr in (1e-4, 1e-2)])
-_CD0_GRID = [dict(k=5, latent_dim=ld, mu=mu, psi_ridge=pr, basis_ridge=1e-3,
+            + [dict(k=5, latent_dim=ld, mu=0.1, psi_ridge=pr, basis_ridge=1e-3)
+               for ld in (5, 10) for pr in (1e-4, 1e-2)])
+_CD0_GRID = [dict(k=5, latent_dim=ld, mu=0.1, psi_ridge=pr, basis_ridge=1e-3,
                   psi_prior="initial")
-             for ld in (5, 10) for mu in (0.1, 1.0) for pr in (1e-2, 1.0)]
-_PG_GRID = [dict(k=k, mu=mu, lam=lam) for k in (3, 5) for mu in (0.1, 1.0)
-            for lam in (1e-2, 1e-1)]
+             for ld in (5, 10) for pr in (1e-2, 1.0)]
+_PG_GRID = [dict(k=k, mu=mu, lam=0.1) for k in (3, 5) for mu in (0.1, 1.0)]
+#: Spec 5's shapes thinned to 16 groups (8 sizes from 24 down to 5, both colour counts).
+FULL_RUN_GROUPS = tuple((n, c1) for n in (24, 20, 16, 13, 10, 8, 6, 5) for c1 in (3, 5))
+TUNING_GROUPS = tuple((n, c1) for n in (22, 12, 7, 5) for c1 in (3, 5))
 
 
 def get_crossdomain_config(quick: bool = False) -> CrossDomainConfig:
     """
     Return the full (scaled-down, see ``label``) or ``--quick`` configuration.
 
-    Full: the spec's 40 groups (n = 24 .. 5, c1 = 3 and 5, c2 = 1) with 10 tasks
-    of 8 demonstrations each, as spec 5 describes, but 2 orderings and
-    checkpoints after 1, 2, 3, 5 and 10 tasks per group, so it fits in 15
-    minutes on one shared core; tuned on 10 other groups x 10 tasks (seed 1000).
+    Full: spec 5's 40 groups (n = 24 .. 5, c1 = 3 and 5, c2 = 1) of 10 tasks,
+    scaled down (see ``label``) to 16 of those group shapes, 8 demonstrations
+    per task, 2 orderings, checkpoints after 1, 2, 3, 5 and 10 tasks per group,
+    training layouts only, so that it finishes in about 15 minutes on one
+    shared core; tuned on 8 other group shapes x 6 tasks (seed 1000).
     """
     if quick:
         groups = ((10, 3), (8, 5), (7, 3), (6, 5), (5, 3), (5, 5))
@@ -185,13 +188,16 @@ def get_crossdomain_config(quick: bool = False) -> CrossDomainConfig:
             label="quick: 6 small groups x 4 tasks, 4 demos, 2 orderings, no transfer "
                   "layouts, 2-point tuning grids")
     return CrossDomainConfig(
-        name="crossdomain", groups=FULL_GROUPS, tasks_per_group=10, n_demos=8,
-        rounds=(1, 2, 3, 5, 10), seed=0, n_orderings=2, transfer=True,
-        tuning=dict(seed=1000, groups=FULL_GROUPS[1::4], tasks_per_group=10,
+        name="crossdomain", groups=FULL_RUN_GROUPS, tasks_per_group=10, n_demos=8,
+        rounds=(1, 2, 3, 5, 10), seed=0, n_orderings=2, transfer=False,
+        tuning=dict(seed=1000, groups=TUNING_GROUPS, tasks_per_group=6,
                     grids=dict(pergroup=_PG_GRID, crossdomain=_CD_GRID,
                                crossdomain_psi0=_CD0_GRID)),
-        label="spec 5's 40 groups x 10 tasks; scaled down to 2 orderings, 8 demonstrations "
-              "per task and tuning on 10 of the 40 group shapes (another seed)")
+        label="scaled down from spec 5 (40 groups x 10 tasks, n = 24 .. 5, c1 = 3 or 5) to "
+              "16 groups x 10 tasks (n = 24, 20, 16, 13, 10, 8, 6, 5; c1 = 3 and 5), "
+              "2 orderings, training layouts only (no transfer layouts), tuning on 8 other "
+              "group shapes x 6 tasks (seed 1000) with 4-5-point grids, so that it finishes "
+              "in about 15 minutes on one shared core")
 
 
 # ------------------------------------------------------------------ tasks
