@@ -170,8 +170,8 @@ def get_crossdomain_config(quick: bool = False) -> CrossDomainConfig:
     Full: spec 5's 40 groups (n = 24 .. 5, c1 = 3 and 5, c2 = 1) of 10 tasks,
     scaled down (see ``label``) to 16 of those group shapes, 8 demonstrations
     per task, 2 orderings, checkpoints after 1, 2, 3, 5 and 10 tasks per group,
-    training layouts only, so that it finishes in about 15 minutes on one
-    shared core; tuned on 8 other group shapes x 6 tasks (seed 1000).
+    training and fresh (transfer) layouts, so that it finishes in about 15
+    minutes on one shared core; tuned on 8 other group shapes x 6 tasks (seed 1000).
     """
     if quick:
         groups = ((10, 3), (8, 5), (7, 3), (6, 5), (5, 3), (5, 5))
@@ -189,13 +189,13 @@ def get_crossdomain_config(quick: bool = False) -> CrossDomainConfig:
                   "layouts, 2-point tuning grids")
     return CrossDomainConfig(
         name="crossdomain", groups=FULL_RUN_GROUPS, tasks_per_group=10, n_demos=8,
-        rounds=(1, 2, 3, 5, 10), seed=0, n_orderings=2, transfer=False,
+        rounds=(1, 2, 3, 5, 10), seed=0, n_orderings=2, transfer=True,
         tuning=dict(seed=1000, groups=TUNING_GROUPS, tasks_per_group=6,
                     grids=dict(pergroup=_PG_GRID, crossdomain=_CD_GRID,
                                crossdomain_psi0=_CD0_GRID)),
         label="scaled down from spec 5 (40 groups x 10 tasks, n = 24 .. 5, c1 = 3 or 5) to "
               "16 groups x 10 tasks (n = 24, 20, 16, 13, 10, 8, 6, 5; c1 = 3 and 5), "
-              "2 orderings, training layouts only (no transfer layouts), tuning on 8 other "
+              "2 orderings, tuning on 8 other "
               "group shapes x 6 tasks (seed 1000) with 4-5-point grids, so that it finishes "
               "in about 15 minutes on one shared core")
 
