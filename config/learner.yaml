@@ -26,6 +26,13 @@ elirl_learner:
     warm_start: true          # refit from the task's previous alpha
     # vi_tol: 1.0e-10         # soft value-iteration tolerance (omit / 0 = default)
     # n_sampled: 100          # rollouts for hessian: sampled (omit / 0 = default)
+    # Cross-domain transfer (spec 5, Appendix C): groups (TaskDescription.group_id) of
+    # different feature dimensions share L through per-group projections Psi_g
+    cross_domain: false       # off: one ELIRL basis, as without these keys
+    latent_dim: 5             # cross_domain only: rows d of L
+    psi_ridge: 0.01           # cross_domain only: ridge on each Psi_g (> 0)
+    psi_prior: zero           # cross_domain only: zero (spec C.1) | initial (results/crossdomain)
+    rescale_hessian: true     # cross_domain only: H / (alpha^T H alpha) after encoding
     # Buffers
     max_buffered_demos: 1000  # demonstrations held for tasks not described yet
     max_queued_messages: 100000   # messages waiting for the worker (runtime-settable)

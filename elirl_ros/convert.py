@@ -109,8 +109,10 @@ def fill_knowledge_base(msg: Any, kb: KnowledgeBaseState, stamp_ns: int = 0) -> 
     Copy a :class:`KnowledgeBaseState` into a KnowledgeBase message (returns ``msg``).
 
     Sets ``rows, cols, basis`` (L row-major), ``task_ids``, ``codes`` (row-major),
-    ``num_tasks_trained`` and ``version``; ``projections`` is left as is (single
-    domain: empty).
+    ``num_tasks_trained`` and ``version``; ``projections`` gets one
+    ``elirl_msgs/GroupProjection`` (``group_id``, ``rows`` = d_g, ``cols`` = d,
+    ``data`` row-major) per cross-domain group, and is left as is (empty) for one
+    domain.
     """
     if not isinstance(kb, KnowledgeBaseState):
         raise TypeError(f'kb must be a KnowledgeBaseState; got {type(kb).__name__}')
@@ -120,6 +122,15 @@ def fill_knowledge_base(msg: Any, kb: KnowledgeBaseState, stamp_ns: int = 0) -> 
     msg.codes = [float(x) for x in np.ascontiguousarray(kb.codes).reshape(-1)]
     msg.num_tasks_trained = int(kb.n_tasks_trained)
     msg.version = int(kb.version)
+    if kb.projections:
+        from elirl_msgs.msg import GroupProjection
+        out = []
+        for group_id, psi in kb.projections:
+            psi = np.ascontiguousarray(psi, dtype=np.float64)
+            out.append(GroupProjection(group_id=str(group_id), rows=int(psi.shape[0]),
+                                       cols=int(psi.shape[1]),
+                                       data=[float(x) for x in psi.reshape(-1)]))
+        msg.projections = out
     return _set_stamp(msg, stamp_ns)
 
 

@@ -137,10 +137,17 @@ class CrossDomainStateError(StateFileError):
 
 
 def _ro(arr: Any) -> FloatArray:
-    """Read-only float64 array; shares memory with one that already is read-only."""
-    if isinstance(arr, np.ndarray) and arr.dtype == np.float64 and not arr.flags.writeable:
+    """
+    Read-only C-ordered float64 array; shares memory with one that already is that.
+
+    C order everywhere: a loaded state (``.npz`` arrays are C-ordered) then
+    computes with the same memory layouts, hence the same rounding, as the
+    learner that saved it.
+    """
+    if (isinstance(arr, np.ndarray) and arr.dtype == np.float64 and not arr.flags.writeable
+            and arr.flags.c_contiguous):
         return arr
-    out: FloatArray = np.array(arr, dtype=np.float64, copy=True)
+    out: FloatArray = np.array(arr, dtype=np.float64, copy=True, order="C")
     out.flags.writeable = False
     return out
 
@@ -343,7 +350,8 @@ def ridge_psi(A: FloatArray, b: FloatArray, L: FloatArray, n_tasks: int,
         rhs = rhs + psi_ridge * prior.reshape(-1, order="F")
     factor = scipy.linalg.cho_factor(M, lower=False, overwrite_a=True, check_finite=False)
     vec_psi = scipy.linalg.cho_solve(factor, rhs, check_finite=False)
-    psi: FloatArray = np.asarray(vec_psi, dtype=np.float64).reshape((dg, d), order="F")
+    psi: FloatArray = np.ascontiguousarray(
+        np.asarray(vec_psi, dtype=np.float64).reshape((dg, d), order="F"))
     return psi
 
 

@@ -29,7 +29,9 @@ if TYPE_CHECKING:  # pragma: no cover - the lazy names below, for type checkers
     from elirl_ros.engine.kinds import (
         DiscreteKind, TaskKind, find_kind, register_kind, registered_kinds,
     )
-    from elirl_ros.engine.lifelong import ELIRLFactory, LearnerFactory, LifelongLearner
+    from elirl_ros.engine.lifelong import (
+        CrossDomainFactory, ELIRLFactory, GroupedLearner, LearnerFactory, LifelongLearner,
+    )
     from elirl_ros.engine.loop import LearnerEngine
 
 #: Names imported on first use (PEP 562), so that ``from elirl_ros.engine import
@@ -39,6 +41,7 @@ _LAZY = {
     'TaskKind': 'kinds', 'DiscreteKind': 'kinds', 'register_kind': 'kinds',
     'find_kind': 'kinds', 'registered_kinds': 'kinds',
     'LifelongLearner': 'lifelong', 'LearnerFactory': 'lifelong', 'ELIRLFactory': 'lifelong',
+    'CrossDomainFactory': 'lifelong', 'GroupedLearner': 'lifelong',
 }
 
 
@@ -63,5 +66,5 @@ __all__ = [
     'KnowledgeBaseError', 'UnknownTaskError', 'REJECT_REASONS',
     'HESSIAN_METHODS', 'DemoRejected',
     'TaskKind', 'DiscreteKind', 'register_kind', 'find_kind', 'registered_kinds',
-    'LifelongLearner', 'LearnerFactory', 'ELIRLFactory',
+    'LifelongLearner', 'LearnerFactory', 'ELIRLFactory', 'CrossDomainFactory', 'GroupedLearner',
 ]

@@ -5,8 +5,11 @@ What the engine needs from a lifelong learner, and how it makes one.
 holds its shared-knowledge model through: ``observe`` one task's base-learner
 result (alpha, per-demonstration Hessian; spec section 2), read back ``theta`` and
 the ``code`` of a task, ``reencode_all`` against the final L, and ``save`` /
-``load`` the whole state. :class:`elirl_ros.core.elirl.ELIRL` satisfies it; a
-cross-domain learner (one L per group behind a shared basis) will too.
+``load`` the whole state. :class:`elirl_ros.core.elirl.ELIRL` satisfies it, and so
+does :class:`elirl_ros.core.crossdomain.CrossDomainELIRL` (one L shared by groups of
+different feature spaces through per-group projections Psi_g), which also
+satisfies :class:`GroupedLearner`: its ``observe`` takes the task's group, and it
+exposes every ``projection``.
 
 A :class:`LearnerFactory` makes a fresh learner from the config (constructors
 differ between learners) and loads a saved one; :class:`ELIRLFactory` is the
@@ -21,7 +24,8 @@ import numpy as np
 
 from elirl_ros.engine.records import EngineConfig
 
-__all__ = ['LifelongLearner', 'LearnerFactory', 'ELIRLFactory']
+__all__ = ['LifelongLearner', 'GroupedLearner', 'LearnerFactory', 'ELIRLFactory',
+           'CrossDomainFactory', 'default_factory']
 
 
 class LifelongLearner(Protocol):
@@ -64,6 +68,21 @@ class LifelongLearner(Protocol):
         """Return the learner :meth:`save` wrote to ``path``."""
 
 
+class GroupedLearner(LifelongLearner, Protocol):
+    """A lifelong learner over groups of tasks (cross-domain, spec 5)."""
+
+    @property
+    def groups(self) -> Sequence[Any]:
+        """Groups seen, in order of their first task."""
+
+    def observe(self, task_id: str, alpha: np.ndarray, hessian: np.ndarray,
+                metadata: Any = None, *, group: Any = None) -> np.ndarray:
+        """Add or revisit a task of ``group`` (alpha (d_g,), Hessian (d_g, d_g)); return s."""
+
+    def projection(self, group: Any) -> np.ndarray:
+        """Return Psi_g of a known group, shape (d_g, d)."""
+
+
 class LearnerFactory(Protocol):
     """Makes the engine's lifelong learner: fresh from the config, or loaded from a file."""
 
@@ -90,3 +109,28 @@ class ELIRLFactory:
         from elirl_ros.core.elirl import ELIRL
         learner: LifelongLearner = ELIRL.load(path)
         return learner
+
+
+class CrossDomainFactory:
+    """Makes :class:`elirl_ros.core.crossdomain.CrossDomainELIRL` (``config.cross_domain``)."""
+
+    def new(self, config: EngineConfig) -> LifelongLearner:
+        """Return ``CrossDomainELIRL`` with k, latent_dim, mu, psi_ridge, lam as basis ridge."""
+        from elirl_ros.core.crossdomain import CrossDomainELIRL
+        learner: LifelongLearner = CrossDomainELIRL(
+            k=config.k, latent_dim=config.latent_dim, mu=config.mu,
+            psi_ridge=config.psi_ridge, basis_ridge=config.lam, seed=config.seed,
+            init_with_first_k=config.init_with_first_k,
+            rescale_hessian=config.rescale_hessian, psi_prior=config.psi_prior)
+        return learner
+
+    def load(self, path: str) -> LifelongLearner:
+        """Return the cross-domain model saved at ``path`` (``CrossDomainELIRL.load``)."""
+        from elirl_ros.core.crossdomain import CrossDomainELIRL
+        learner: LifelongLearner = CrossDomainELIRL.load(path)
+        return learner
+
+
+def default_factory(config: EngineConfig) -> LearnerFactory:
+    """Return the factory ``config`` asks for: cross-domain or plain ELIRL."""
+    return CrossDomainFactory() if config.cross_domain else ELIRLFactory()

@@ -38,13 +38,14 @@ without it.
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import Any, Dict, List, Optional, Sequence, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union, cast
 
 import numpy as np
 
 from elirl_ros.core.base import BaseLearner
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
-from elirl_ros.engine.lifelong import ELIRLFactory, LearnerFactory, LifelongLearner
+from elirl_ros.engine.lifelong import (
+    GroupedLearner, LearnerFactory, LifelongLearner, default_factory)
 from elirl_ros.engine.records import (
     REJECT_REASONS, DemoRecord, DemoRejected, EngineConfig, KnowledgeBaseState, Submission,
     TaskReward, TaskSpec, TaskSummary, TaskUpdate, UnknownTaskError,
@@ -65,7 +66,9 @@ class LearnerEngine:
         Anything with ``fit(task, demos, init=None) -> TaskFit``, used for every
         task; default: each kind's own (``MaxEntIRL`` from the config for discrete).
     learner_factory : LearnerFactory, optional
-        Makes / loads the lifelong learner; default :class:`ELIRLFactory`.
+        Makes / loads the lifelong learner; default :class:`ELIRLFactory`, or
+        :class:`CrossDomainFactory` when ``config.cross_domain`` (groups of
+        different feature dimensions learned together, spec 5).
 
     Notes
     -----
@@ -85,7 +88,7 @@ class LearnerEngine:
         self.config = config
         self._base_learner = base_learner
         self._learners: Dict[int, BaseLearner] = {}
-        self._factory: LearnerFactory = learner_factory or ELIRLFactory()
+        self._factory: LearnerFactory = learner_factory or default_factory(config)
         self._elirl: Optional[LifelongLearner] = None
         self._s = EngineState()
         self._dirty = False
@@ -141,9 +144,9 @@ class LearnerEngine:
             return self._reject(
                 'group_dim_mismatch', tid,
                 f'task {tid!r} has feature_dim={spec.feature_dim} but group '
-                f'{spec.group_id!r} has feature_dim={gdim}')
+                f'{spec.group_id!r} has feature_dim={gdim} (fixed by its first task)')
         ddim = next((t.spec.feature_dim for t in tasks.values()), None)
-        if ddim is not None and ddim != spec.feature_dim:
+        if not self.config.cross_domain and ddim is not None and ddim != spec.feature_dim:
             return self._reject(
                 'feature_dim_mismatch', tid,
                 f'task {tid!r} has feature_dim={spec.feature_dim} but the shared basis L '
@@ -267,7 +270,11 @@ class LearnerEngine:
         if not (np.all(np.isfinite(alpha)) and np.all(np.isfinite(hessian))):
             raise ValueError('base learner returned non-finite alpha or Hessian')
         elirl = self._elirl if self._elirl is not None else self._factory.new(self.config)
-        s = elirl.observe(task.spec.task_id, alpha, hessian)
+        if self.config.cross_domain:
+            grouped = cast(GroupedLearner, elirl)
+            s = grouped.observe(task.spec.task_id, alpha, hessian, group=task.spec.group_id)
+        else:
+            s = elirl.observe(task.spec.task_id, alpha, hessian)
         # Commit only after every step succeeded.
         self._elirl = elirl
         task.demos = demos
@@ -346,7 +353,13 @@ class LearnerEngine:
         L = np.array(elirl.L, dtype=np.float64)
         codes = np.array([elirl.code(t) for t in ids], dtype=np.float64).reshape(
             len(ids), L.shape[1])
-        return KnowledgeBaseState(L, ids, codes, int(elirl.n_tasks), self._s.version)
+        projections: Tuple[Tuple[str, np.ndarray], ...] = ()
+        if self.config.cross_domain:
+            grouped = cast(GroupedLearner, elirl)
+            projections = tuple((str(g), np.array(grouped.projection(g), dtype=np.float64))
+                                for g in grouped.groups)
+        return KnowledgeBaseState(L, ids, codes, int(elirl.n_tasks), self._s.version,
+                                  projections)
 
     def list_tasks(self) -> List[TaskSummary]:
         """Every described task in arrival order."""

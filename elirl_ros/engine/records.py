@@ -93,6 +93,25 @@ class EngineConfig:
         the oldest is dropped (counted as ``buffer_overflow``).
     knowledge_base : str, optional
         Directory to persist to / resume from.
+    cross_domain : bool
+        Learn groups of different feature dimensions together with
+        :class:`elirl_ros.core.crossdomain.CrossDomainELIRL` (spec 5, Appendix C):
+        ``theta_t = Psi_g L s_t`` in the task's own feature space, the group from
+        ``TaskSpec.group_id``; the first task of a group fixes its ``d_g``. Off by
+        default: one ELIRL basis over tasks of one feature dimension, exactly as
+        before (the cross-domain keys below are then unused and not part of
+        :meth:`learning_params`). In this mode ``k`` and ``mu`` are the basis
+        columns and the lasso weight mu_1, ``lam`` the ridge on L (mu_3).
+    latent_dim : int
+        Cross-domain only: rows d of the shared L (the latent feature dimension).
+    psi_ridge : float
+        Cross-domain only: ridge weight mu_2 on every projection Psi_g.
+    psi_prior : {'zero', 'initial'}
+        Cross-domain only: centre of that ridge (``'zero'`` is C.1; ``'initial'``
+        centres it at the group's random initial Psi_g, see
+        ``results/crossdomain/report.md``).
+    rescale_hessian : bool
+        Cross-domain only: rescale H by 1/(alpha^T H alpha) after encoding (orig).
 
     """
 
@@ -110,6 +129,14 @@ class EngineConfig:
     warm_start: bool = True
     max_buffered_demos: int = 1000
     knowledge_base: Optional[str] = None
+    cross_domain: bool = False
+    latent_dim: int = 5
+    psi_ridge: float = 1e-2
+    psi_prior: str = 'zero'
+    rescale_hessian: bool = True
+
+    #: The fields that only the cross-domain learner reads.
+    CROSS_DOMAIN_FIELDS = ('latent_dim', 'psi_ridge', 'psi_prior', 'rescale_hessian')
 
     def __post_init__(self) -> None:
         def integer(name: str, lo: int) -> None:
@@ -137,6 +164,14 @@ class EngineConfig:
             real('vi_tol', 0, True)
         if self.n_sampled is not None:
             integer('n_sampled', 1)
+        integer('latent_dim', 1)
+        real('psi_ridge', 0, True)
+        for name in ('cross_domain', 'rescale_hessian'):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f'{name} must be a bool; got {name}={getattr(self, name)!r}')
+        if self.psi_prior not in ('zero', 'initial'):
+            raise ValueError(f"psi_prior must be 'zero' or 'initial'; got "
+                             f"psi_prior={self.psi_prior!r}")
         if self.hessian not in HESSIAN_METHODS:
             raise ValueError(
                 f'hessian must be one of {", ".join(map(repr, HESSIAN_METHODS))}; '
@@ -154,7 +189,7 @@ class EngineConfig:
         if unknown:
             raise ValueError(f'unknown config keys {unknown}; expected some of {sorted(names)}')
         values = dict(values)
-        for key in ('mu', 'lam', 'l2', 'tol', 'vi_tol'):
+        for key in ('mu', 'lam', 'l2', 'tol', 'vi_tol', 'psi_ridge'):
             # YAML 1.1 (PyYAML) reads "1e-2" as a string; accept numeric strings.
             if isinstance(values.get(key), str):
                 try:
@@ -164,10 +199,19 @@ class EngineConfig:
         return cls(**values)
 
     def learning_params(self) -> Dict[str, Any]:
-        """Return the parameters that determine what is learned (checked on resume)."""
+        """
+        Return the parameters that determine what is learned (checked on resume).
+
+        Single-domain (``cross_domain`` False): exactly the keys of the
+        single-domain engine, so knowledge bases saved before the cross-domain
+        mode existed still resume.
+        """
         d = dataclasses.asdict(self)
         for key in ('knowledge_base', 'max_buffered_demos'):
             d.pop(key)
+        if not self.cross_domain:
+            for key in ('cross_domain',) + self.CROSS_DOMAIN_FIELDS:
+                d.pop(key)
         return d
 
 
@@ -362,7 +406,9 @@ class KnowledgeBaseState(NamedTuple):
     The shared knowledge (what the KnowledgeBase message carries).
 
     ``L`` has shape (d, k) (empty (0, 0) before the first fit); ``codes`` shape
-    (len(task_ids), k), row i the code of ``task_ids[i]``.
+    (len(task_ids), k), row i the code of ``task_ids[i]``; ``projections`` the
+    cross-domain ``(group_id, Psi_g)`` pairs, Psi_g of shape (d_g, d), in order
+    of each group's first task (empty for one domain).
     """
 
     L: np.ndarray
@@ -370,6 +416,7 @@ class KnowledgeBaseState(NamedTuple):
     codes: np.ndarray
     n_tasks_trained: int
     version: int
+    projections: Tuple[Tuple[str, np.ndarray], ...] = ()
 
 
 class TaskSummary(NamedTuple):

@@ -106,6 +106,10 @@ def _hessian(v):
     return None if v in HESSIANS else f'must be one of {list(HESSIANS)}'
 
 
+def _psi_prior(v):
+    return None if v in ('zero', 'initial') else "must be one of ['zero', 'initial']"
+
+
 #: The learning parameters' defaults are EngineConfig's (one source of truth).
 _DEF = EngineConfig()
 
@@ -136,6 +140,18 @@ PARAMETERS: Dict[str, _Param] = {
                                  'described yet (oldest dropped on overflow)', 0, 10**7),
     'knowledge_base': _Param('', 'directory to persist to and resume from; empty = no '
                                  'persistence'),
+    'cross_domain': _Param(_DEF.cross_domain, 'learn groups of different feature dimensions '
+                           'together (spec 5): theta = Psi_g L s in each task\'s own space, '
+                           'group from TaskDescription.group_id; off = one ELIRL basis'),
+    'latent_dim': _Param(_DEF.latent_dim, 'cross_domain only: rows d of the shared L', 1,
+                         10000),
+    'psi_ridge': _Param(_DEF.psi_ridge, 'cross_domain only: ridge weight on each Psi_g '
+                        '(mu_2); > 0', 0.0, 1e9, check=_positive),
+    'psi_prior': _Param(_DEF.psi_prior, "cross_domain only: centre of the Psi_g ridge, 'zero' "
+                        "(spec C.1) or 'initial' (the group's random first Psi_g)",
+                        check=_psi_prior, constraints='one of zero, initial'),
+    'rescale_hessian': _Param(_DEF.rescale_hessian, 'cross_domain only: rescale H by '
+                              '1/(alpha^T H alpha) after encoding (orig)'),
     'max_queued_messages': _Param(100000, 'messages waiting for the worker before new ones '
                                           'are dropped (queue_overflow)', 1, 10**8,
                                   read_only=False),
@@ -146,7 +162,8 @@ PARAMETERS: Dict[str, _Param] = {
 #: Parameters that go into :class:`elirl_ros.engine.EngineConfig` (0 / '' = None).
 ENGINE_PARAMETERS = ('k', 'mu', 'lam', 'seed', 'init_with_first_k', 'hessian', 'l2', 'tol',
                      'max_iter', 'vi_tol', 'n_sampled', 'warm_start', 'max_buffered_demos',
-                     'knowledge_base')
+                     'knowledge_base', 'cross_domain', 'latent_dim', 'psi_ridge', 'psi_prior',
+                     'rescale_hessian')
 
 
 def check_parameter(name, value):
@@ -304,8 +321,12 @@ class LearnerNode:
         self._worker.start()
         kb = values['knowledge_base'] or '(no persistence)'
         s = self._snapshot.stats
+        mode = ''
+        if values['cross_domain']:
+            mode = (f' cross_domain latent_dim={values["latent_dim"]} '
+                    f'psi_ridge={values["psi_ridge"]} psi_prior={values["psi_prior"]};')
         self.log.info(f'learner up: k={values["k"]} mu={values["mu"]} lam={values["lam"]} '
-                      f'hessian={values["hessian"]}; knowledge base {kb}; '
+                      f'hessian={values["hessian"]};{mode} knowledge base {kb}; '
                       f'{s["tasks"]} tasks, version {s["version"]}')
 
     # ---------------------------------------------------------------- parameters

@@ -242,7 +242,8 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
     path : str or Path
         The ``.mcap`` file to create (never overwritten).
     tasks : sequence of elirl_ros.domains.Task
-        The tasks to write, e.g. from :func:`make_tasks`.
+        The tasks to write, e.g. from :func:`make_tasks`; a task's
+        ``meta['group_id']`` (default '') becomes its description's ``group_id``.
     namespace : str
         Topic namespace (``'/'``: ``/tasks``, ``/demonstrations``, ``/true_rewards``).
     interleave : bool
@@ -296,7 +297,8 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
         for i, (kind, task, demo) in enumerate(order):
             ts = start_ns + i * step_ns
             if kind == 'task':
-                spec = task_spec_from_mdp(task.task_id, task.mdp)
+                spec = task_spec_from_mdp(task.task_id, task.mdp,
+                                          str(task.meta.get('group_id', '')))
                 topic, msg = names['tasks'], task_spec_to_dict(spec, ts)
             elif kind == 'demo':
                 rec = DemoRecord(task_id=task.task_id, states=demo[0], actions=demo[1],
@@ -306,7 +308,8 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
                 theta = np.asarray(task.theta_true, dtype=np.float64)
                 topic = names['true_rewards']
                 msg = {'header': {'stamp': ns_to_stamp(ts), 'frame_id': ''},
-                       'task_id': task.task_id, 'group_id': '', 'theta': theta,
+                       'task_id': task.task_id,
+                       'group_id': str(task.meta.get('group_id', '')), 'theta': theta,
                        'code': np.zeros(0), 'alpha': theta,
                        'num_demonstrations': len(task.demos), 'version': 0,
                        'converged': True, 'nll': 0.0}
