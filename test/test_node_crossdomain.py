@@ -2,7 +2,9 @@
 The learner node in cross-domain mode over DDS (issue 10 item 2): ``-p cross_domain:=true``.
 
 - a bag with two groups of different feature dimensions, replayed with the
-  wait-for-reward rule, gives bit-identical theta to offline learning, each theta in
+  wait-for-reward rule into a learner started with a params file, gives bit-identical
+  theta to offline learning (in-process and ``python -m elirl_ros.bag learn --config``
+  with the same file), each theta in
   its task's own feature space (``get_task_reward``: length d_g, state rewards F theta);
 - ``KnowledgeBase.projections`` carries every Psi_g;
 - a later task of a group with another dimension is rejected (``group_dim_mismatch``,
@@ -70,11 +72,26 @@ def description_msg(spec):
                            discount=spec.discount)
 
 
-def test_node_cross_domain_replay_matches_offline(sample):
+def test_node_cross_domain_replay_matches_offline(sample, tmp_path):
+    import json
+    import subprocess
+    import sys
     path, tasks = sample
     messages = bag_messages(path)
     offline, _ = learn_from_bag(str(path), engine_config())
-    with ros_context() as ctx, start_learner({'diagnostics_period': 0.2}) as learner:
+    # one ROS parameter file for the node and for the offline command line
+    params_file = tmp_path / 'learner.yaml'
+    params_file.write_text('elirl_learner:\n  ros__parameters:\n' + ''.join(
+        f'    {k}: {str(v).lower() if isinstance(v, bool) else v}\n'
+        for k, v in {**PARAMS, 'diagnostics_period': 0.2}.items()))
+    out = tmp_path / 'rewards.json'
+    cli = subprocess.run([sys.executable, '-m', 'elirl_ros.bag', 'learn', str(path), '--config',
+                          str(params_file), '--out', str(out)], capture_output=True, text=True,
+                         timeout=300)
+    assert cli.returncode == 0, cli.stderr
+    cli_theta = {t['task_id']: np.array(t['theta']) for t in json.loads(out.read_text())['tasks']}
+    with ros_context() as ctx, spawn_executable('learner', '--ros-args', '--params-file',
+                                                str(params_file)) as learner:
         client = Client(ctx)
         client.connect()
         for kind, msg in messages:
@@ -84,6 +101,7 @@ def test_node_cross_domain_replay_matches_offline(sample):
         for t in tasks:
             r = offline.reward(t.task_id)
             assert np.array_equal(live[t.task_id], r.theta), t.task_id       # bit for bit
+            assert np.array_equal(cli_theta[t.task_id], r.theta), t.task_id
             assert live[t.task_id].shape == (t.mdp.n_features,)
             resp = client.reward(t.task_id)
             assert resp.reward.group_id == t.meta['group_id']
