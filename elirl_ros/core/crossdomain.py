@@ -685,8 +685,7 @@ class CrossDomainELIRL:
         return total + self.basis_ridge * float(np.sum(self._L ** 2))
 
     # ------------------------------------------------------------- validation
-    def _check_pair(self, alpha: Any, hessian: Any,
-                    dim: Optional[int]) -> Tuple[FloatArray, FloatArray]:
+    def _check_pair(self, alpha: Any, hessian: Any) -> Tuple[FloatArray, FloatArray]:
         a = np.asarray(alpha, dtype=np.float64)
         h = np.asarray(hessian, dtype=np.float64)
         if a.ndim != 1 or a.shape[0] < 1:
@@ -774,10 +773,11 @@ class CrossDomainELIRL:
 
         """
         g = self.group(group)
-        a, h = self._check_pair(alpha, hessian, g.dim)
-        if a.shape[0] != g.dim:
+        shape = np.shape(alpha)
+        if len(shape) == 1 and shape[0] != g.dim:
             raise ValueError(f"group {group!r} has feature dimension {g.dim}; "
-                             f"got alpha of dimension {a.shape[0]}")
+                             f"got alpha of dimension {shape[0]}")
+        a, h = self._check_pair(alpha, hessian)
         return _encode(a, h, g.psi @ self._L, self.mu, check_psd=False)
 
     def _hessian_scale(self, alpha: FloatArray, hessian: FloatArray) -> float:
@@ -876,11 +876,12 @@ class CrossDomainELIRL:
                 raise ValueError(f"task {tid!r} belongs to group {old.group!r}; got "
                                  f"group={gid!r} (a task cannot change group)")
         known = self._groups.get(gid)
-        a, h = self._check_pair(alpha, hessian, None if known is None else known.dim)
-        if known is not None and a.shape[0] != known.dim:
+        shape = np.shape(alpha)
+        if known is not None and len(shape) == 1 and shape[0] != known.dim:
             raise ValueError(
                 f"group {gid!r} has feature dimension d_g={known.dim} (fixed by its first "
-                f"task); got alpha of dimension {a.shape[0]} for task {tid!r}")
+                f"task); got alpha of dimension {shape[0]} for task {tid!r}")
+        a, h = self._check_pair(alpha, hessian)
         meta = _check_metadata(metadata)
         k = self.k
         rng = _copy_rng(self._rng)
