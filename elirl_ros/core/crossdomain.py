@@ -59,7 +59,9 @@ drawn from the same generator as ``N(0, 1/d)^{d_g x d}`` when its first task
 arrives (random, not zeros: the original started group 1 at zeros, which
 makes every code 0 and keeps ``Psi`` at 0).  With ``init_with_first_k`` the
 first ``k`` distinct tasks (over all groups) get the one-hot codes
-``e_0 .. e_{k-1}``.  A ridge solve that would leave ``Psi_g`` numerically zero
+``e_0 .. e_{k-1}``; a revisit of one of them keeps its one-hot code only while
+no more than ``k`` tasks have arrived, as in :class:`~elirl_ros.core.elirl.ELIRL`.
+A ridge solve that would leave ``Psi_g`` numerically zero
 (``||Psi_g||_F^2 < 1e-10``: every code of the group is 0) keeps the previous
 ``Psi_g`` instead (counted in :attr:`CrossDomainELIRL.psi_kept`), since a zero
 projection could never be left again.
@@ -88,28 +90,27 @@ import numbers
 import os
 import types
 import warnings
-from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Tuple, Union
+from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Tuple, Union
 
 import numpy as np
 import numpy.typing as npt
-import scipy.linalg  # type: ignore[import-untyped]  # no scipy stubs pinned
+import scipy.linalg
 
-from elirl_ros.core import elirl as _elirl
-from elirl_ros.core import lasso as _lasso
 from elirl_ros.core.base import ConvergenceWarning
-from elirl_ros.core.base import project_psd as _project_psd_untyped
+from elirl_ros.core.base import project_psd as _project_psd
+from elirl_ros.core.elirl import MetaValue, TaskId
+from elirl_ros.core.elirl import _check_metadata, _check_task_id
 from elirl_ros.core.io import StateFileError
-from elirl_ros.core.io import read_checked_npz as _read_untyped
-from elirl_ros.core.io import write_checked_npz as _write_untyped
+from elirl_ros.core.io import read_checked_npz as _read_checked_npz
+from elirl_ros.core.io import write_checked_npz as _write_checked_npz
+from elirl_ros.core.lasso import encode as _encode
 
 __all__ = ["CrossDomainELIRL", "CrossDomainTaskRecord", "GroupState",
            "CrossDomainStateError", "RoundStats", "ridge_psi", "project_group",
            "basis_system", "basis_column_sweeps"]
 
 FloatArray = npt.NDArray[np.float64]
-TaskId = Union[str, int]
 GroupId = Union[str, int]
-MetaValue = Union[FloatArray, npt.NDArray[Any], str, int, float, bool]
 
 FORMAT_NAME = "elirl_ros.core.crossdomain.CrossDomainELIRL"
 FORMAT_VERSION = 1
@@ -122,14 +123,6 @@ RESCALE_FLOOR = 1e-12
 #: A fixed projection whose smallest singular value is below this times its
 #: largest is singular.
 SINGULAR_RTOL = 1e-10
-
-# The helpers reused from the (not yet annotated) core modules, typed here.
-_encode: Callable[..., FloatArray] = _lasso.encode
-_project_psd: Callable[[FloatArray], FloatArray] = _project_psd_untyped
-_check_task_id: Callable[[Any], TaskId] = _elirl._check_task_id
-_check_metadata: Callable[[Any], Optional[Mapping[str, MetaValue]]] = _elirl._check_metadata
-_write_checked_npz: Callable[[Any, Dict[str, Any], Dict[str, Any]], None] = _write_untyped
-_read_checked_npz: Callable[..., Tuple[Dict[str, Any], Dict[str, FloatArray]]] = _read_untyped
 
 
 class CrossDomainStateError(StateFileError):
@@ -911,7 +904,10 @@ class CrossDomainELIRL:
         without = _Without(tid, g, L, rng.bit_generator.state)
         # ---- encode against Psi_g L (or one-hot initialisation), then rescale H
         index = old.index if old is not None else len(self._order)
-        if self.init_with_first_k and index < k:
+        # One-hot codes as in ELIRL: the first k arrivals, and their revisits only
+        # while T <= k (later the basis without the task holds others' information).
+        in_init_phase = old is None or self.n_tasks <= k
+        if self.init_with_first_k and index < k and in_init_phase:
             s: FloatArray = np.zeros(k)
             s[index] = 1.0
         else:

@@ -294,6 +294,7 @@ def _pass(method: str, params: Dict[str, Any], fits: list, hessian: str,
                 th_e = model.theta(t) if seen[t] else th_r
             else:
                 m = models[g]
+                assert m.L is not None       # every group has a task from round 1 on
                 th_r = m.L @ m.encode(f.alpha, f.hessians[hessian])
                 th_e = m.theta(t) if seen[t] else th_r
             row_e.append(np.asarray(th_e, dtype=float))
@@ -402,6 +403,7 @@ def run_crossdomain(config: CrossDomainConfig,
                  seed=_child_seed(config.seed, 5))
     instances = {"train": [TaskEvaluator(t.mdp, t.theta_true) for t in tasks]}
     if config.transfer:
+        assert transfer_tasks is not None
         instances["transfer"] = [TaskEvaluator(t.mdp, t.theta_true) for t in transfer_tasks]
     orders = round_orderings(gidx, config.n_orderings, config.seed)
     C, T = len(config.rounds), len(tasks)
@@ -620,8 +622,8 @@ def write_crossdomain_report(summary: Dict[str, Any], raw: Dict[str, np.ndarray]
     summary = dict(summary, command=command)
     written = _plots(summary, out_dir)
     write_json(os.path.join(out_dir, "summary.json"), summary)
-    np.savez_compressed(os.path.join(out_dir, "raw.npz"),
-                        **{k.replace("/", "__"): np.asarray(v) for k, v in raw.items()})
+    members: Dict[str, Any] = {k.replace("/", "__"): np.asarray(v) for k, v in raw.items()}
+    np.savez_compressed(os.path.join(out_dir, "raw.npz"), **members)
     with open(report, "w") as fh:
         fh.write(render_markdown(summary, command, notes))
     return written + [os.path.join(out_dir, n) for n in ("summary.json", "raw.npz", "report.md")]
