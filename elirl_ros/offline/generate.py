@@ -1,7 +1,8 @@
 """
 Write demonstration bags from the benchmark domains (ROS-free).
 
-    python -m elirl_ros.bag generate --domain objectworld|objectworld_small|highway|chain
+    python -m elirl_ros.bag generate
+        --domain objectworld|objectworld_small|highway|chain|navigation
         [--tasks N] [--demos M] [--demo-len T] [--size N] [--seed S]
         [--namespace /] [--interleave] [--compression zstd|none|lz4] OUT.mcap
 
@@ -46,7 +47,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -76,6 +77,9 @@ DOMAINS = {
                 '--size is the road length', 32, 16),
     'chain': ('tiny ring MDP for load tests and benchmarks (fits take milliseconds): '
               '--size states, 2 actions, one-hot features + bias', 4, 5),
+    'navigation': ('continuous navigation (spec 6.4): point mass, --size x --size Gaussian '
+                   'bumps + control cost, latent weights, optimised demonstrations with '
+                   'action noise 0.1; --demo-len is T', 3, 2),
 }
 
 
@@ -107,9 +111,11 @@ def make_tasks(domain: str, n_tasks: int, n_demos: Optional[int] = None,
 
     Returns
     -------
-    list of elirl_ros.domains.Task
+    list of elirl_ros.domains.Task (or NavigationTask for 'navigation')
         Each with ``mdp`` (S states, features (S, d)), ``theta_true`` (d,) and
-        ``demos`` (``n_demos`` pairs of int arrays of shape (T,)).
+        ``demos`` (``n_demos`` pairs of int arrays of shape (T,)); a
+        navigation task has ``task`` (a ContinuousTask) instead of ``mdp`` and
+        demos of float arrays (T, n), (T, m).
 
     Raises
     ------
@@ -135,6 +141,13 @@ def make_tasks(domain: str, n_tasks: int, n_demos: Optional[int] = None,
                                        demo_len=demo_len, seed=seed)
     if domain == 'chain':
         return chain_tasks(n_tasks, n_demos=n_demos, size=size, demo_len=demo_len, seed=seed)
+    if domain == 'navigation':
+        from elirl_ros.domains.navigation import NavigationConfig, navigation_tasks
+        if n_demos < 1:
+            raise ValueError(f'n_demos must be >= 1 for navigation; got n_demos={n_demos}')
+        config = NavigationConfig(grid=size, horizon=demo_len, n_demos=n_demos, noise=0.1,
+                                  k=min(4, size * size + 1))
+        return navigation_tasks(n_tasks, config, seed=seed)[0]
     from elirl_ros.domains.highway import highway_tasks
     return highway_tasks(n_tasks, n_demos=n_demos, demo_len=demo_len, seed=seed, length=size)
 
@@ -230,10 +243,19 @@ def message_order(tasks: Sequence, interleave: bool) -> List[tuple]:
     return order
 
 
+def _group_of(task: Any, group_ids: Optional[Dict[str, str]]) -> str:
+    """Return a task's group id: ``group_ids[task_id]``, else ``meta['group_id']``, else ''."""
+    if group_ids and task.task_id in group_ids:
+        return str(group_ids[task.task_id])
+    meta = getattr(task, 'meta', None) or {}
+    return str(meta.get('group_id', ''))
+
+
 def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: bool = False,
                     start_ns: int = 1_000_000_000, step_ns: int = 10_000_000,
                     compression: str = 'zstd', true_rewards: bool = True,
-                    custom_data: Optional[Dict[str, str]] = None) -> Dict[str, int]:
+                    custom_data: Optional[Dict[str, str]] = None,
+                    group_ids: Optional[Dict[str, str]] = None) -> Dict[str, int]:
     """
     Write domain tasks as a rosbag2 MCAP bag (see the module docstring).
 
@@ -242,8 +264,8 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
     path : str or Path
         The ``.mcap`` file to create (never overwritten).
     tasks : sequence of elirl_ros.domains.Task
-        The tasks to write, e.g. from :func:`make_tasks`; a task's
-        ``meta['group_id']`` (default '') becomes its description's ``group_id``.
+        The tasks to write, e.g. from :func:`make_tasks` (discrete ``Task`` or
+        continuous ``NavigationTask``).
     namespace : str
         Topic namespace (``'/'``: ``/tasks``, ``/demonstrations``, ``/true_rewards``).
     interleave : bool
@@ -256,6 +278,9 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
         Also write the ``true_rewards`` topic (after everything else).
     custom_data : dict of str to str, optional
         Stored as rosbag2 ``custom_data``.
+    group_ids : dict of str to str, optional
+        Each task's ``group_id`` (cross-domain groups) by task id; a task not in it
+        takes ``task.meta['group_id']`` if it has one, else '' (the default group).
 
     Returns
     -------
@@ -269,7 +294,9 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
         :class:`elirl_ros.bag.BagExistsError` if ``path`` exists.
 
     """
-    from elirl_ros.convert import demo_to_dict, ns_to_stamp, task_spec_from_mdp, task_spec_to_dict
+    from elirl_ros.convert import (demo_from_continuous, demo_to_dict, ns_to_stamp,
+                                   task_spec_from_continuous, task_spec_from_mdp,
+                                   task_spec_to_dict)
     from elirl_ros.engine import DemoRecord
 
     tasks = list(tasks)
@@ -296,20 +323,24 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
             counts[names['true_rewards']] = 0
         for i, (kind, task, demo) in enumerate(order):
             ts = start_ns + i * step_ns
+            continuous = not hasattr(task, 'mdp')     # a NavigationTask (spec 6.4)
             if kind == 'task':
-                spec = task_spec_from_mdp(task.task_id, task.mdp,
-                                          str(task.meta.get('group_id', '')))
+                group = _group_of(task, group_ids)
+                spec = (task_spec_from_continuous(task.task_id, task.task, group) if continuous
+                        else task_spec_from_mdp(task.task_id, task.mdp, group))
                 topic, msg = names['tasks'], task_spec_to_dict(spec, ts)
             elif kind == 'demo':
-                rec = DemoRecord(task_id=task.task_id, states=demo[0], actions=demo[1],
-                                 stamp_ns=ts)
+                rec = (demo_from_continuous(task.task_id, demo[0], demo[1], stamp_ns=ts)
+                       if continuous else
+                       DemoRecord(task_id=task.task_id, states=demo[0], actions=demo[1],
+                                  stamp_ns=ts))
                 topic, msg = names['demonstrations'], demo_to_dict(rec)
             else:
                 theta = np.asarray(task.theta_true, dtype=np.float64)
                 topic = names['true_rewards']
                 msg = {'header': {'stamp': ns_to_stamp(ts), 'frame_id': ''},
                        'task_id': task.task_id,
-                       'group_id': str(task.meta.get('group_id', '')), 'theta': theta,
+                       'group_id': _group_of(task, group_ids), 'theta': theta,
                        'code': np.zeros(0), 'alpha': theta,
                        'num_demonstrations': len(task.demos), 'version': 0,
                        'converged': True, 'nll': 0.0}
@@ -420,11 +451,16 @@ def run(args) -> int:
         # The generator's historical name: kept so that regenerated bags stay byte-identical.
         custom_data={'generator': 'elirl_ros.bag.generate', 'domain': args.domain,
                      'seed': str(args.seed)})
-    mdp = tasks[0].mdp
     size = Path(args.out).stat().st_size
+    if hasattr(tasks[0], 'mdp'):
+        mdp = tasks[0].mdp
+        dims = f'S={mdp.n_states}, A={mdp.n_actions}, d={mdp.n_features}'
+    else:
+        task = tasks[0].task
+        dims = (f'{task.dynamics.name}, n={task.state_dim}, m={task.action_dim}, '
+                f'd={task.n_features}')
     print(f'wrote {args.out} ({size / 1024:.1f} KiB): {len(tasks)} {args.domain} tasks '
-          f'(S={mdp.n_states}, A={mdp.n_actions}, d={mdp.n_features}), '
-          f'{len(tasks[0].demos)} demonstrations of length {args.demo_len} each, '
+          f'({dims}), {len(tasks[0].demos)} demonstrations of length {args.demo_len} each, '
           f'seed {args.seed}')
     for topic, n in counts.items():
         print(f'  {topic:32} {n:6d} messages')
