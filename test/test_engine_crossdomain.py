@@ -178,3 +178,54 @@ def test_from_dict_reads_cross_domain_keys():
     cfg = EngineConfig.from_dict({'cross_domain': True, 'psi_ridge': '1e-3', 'latent_dim': 7,
                                   'psi_prior': 'initial'})
     assert cfg.cross_domain and cfg.psi_ridge == 1e-3 and cfg.latent_dim == 7
+
+
+# ------------------------------------------------- discrete and continuous (item 4)
+def test_one_learner_learns_a_discrete_and_a_continuous_group(groups, tmp_path):
+    """Objectworld (MaxEnt IRL) and navigation (AME-IRL) tasks behind one L."""
+    from elirl_ros.convert import demo_from_continuous, task_spec_from_continuous
+    from elirl_ros.domains.navigation import NavigationConfig, navigation_tasks
+    from elirl_ros.engine import find_kind
+
+    nav, _ = navigation_tasks(2, NavigationConfig(grid=3, horizon=10, k=2, n_demos=2,
+                                                  noise=0.1, n_eval_starts=1), seed=4)
+    discrete = [(g, t) for g, t in groups if g == 'small']
+    msgs = [('task', task_spec_from_mdp(t.task_id, t.mdp, 'grid')) for _, t in discrete]
+    msgs += [('task', task_spec_from_continuous(t.task_id, t.task, 'nav')) for t in nav]
+    for j in range(2):
+        for _, t in discrete:
+            s, a = t.demos[j]
+            msgs.append(('demo', DemoRecord(task_id=t.task_id, states=s, actions=a)))
+        for t in nav:
+            xs, us = t.demos[j]
+            msgs.append(('demo', demo_from_continuous(t.task_id, xs, us)))
+    cfg = config(psi_prior='initial', knowledge_base=str(tmp_path / 'kb'))
+    eng = LearnerEngine(cfg)
+    assert all(s.accepted for s in run(eng, msgs))
+    # The engine's seam written out: each kind's model and base learner, one core learner.
+    core = CrossDomainFactory().new(cfg)
+    models, demos, alpha, group = {}, {}, {}, {}
+    for kind, m in msgs:
+        if kind == 'task':
+            k = find_kind(m.kind)
+            models[m.task_id], group[m.task_id] = (k, k.build_model(m)), m.group_id
+            continue
+        k, model = models[m.task_id]
+        demos.setdefault(m.task_id, []).append(k.validate_demo(model, m))
+        fit = k.make_learner(cfg).fit(model, demos[m.task_id], init=alpha.get(m.task_id))
+        alpha[m.task_id] = np.asarray(fit.alpha)
+        core.observe(m.task_id, fit.alpha, fit.hessian, group=group[m.task_id])
+    for t_id, (k, model) in models.items():
+        r = eng.reward(t_id)
+        d_g = model.n_features
+        assert r.theta.shape == (d_g,) and np.all(np.isfinite(r.theta))
+        np.testing.assert_array_equal(r.theta, core.theta(t_id))           # bit for bit
+        assert r.state_rewards.shape == ((model.n_states,) if group[t_id] == 'grid' else (0,))
+    kb = eng.knowledge_base()
+    dims = {g: psi.shape for g, psi in kb.projections}
+    assert dims == {'grid': (discrete[0][1].mdp.n_features, cfg.latent_dim),
+                    'nav': (nav[0].task.n_features, cfg.latent_dim)}
+    # Resume: both groups and both kinds come back.
+    again = LearnerEngine(cfg)
+    for t_id in models:
+        np.testing.assert_array_equal(again.reward(t_id).theta, eng.reward(t_id).theta)
