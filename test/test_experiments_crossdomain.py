@@ -141,3 +141,17 @@ def test_quick_crossdomain_few_tasks_per_group_across_seeds(quick_run, capsys):
             print(f"{row[0]:>4} {row[1]:>4} " + " ".join(f"{v:>10.3f}" for v in row[2:]))
     values = np.array([row[2:] for row in rows])
     assert np.all(np.isfinite(values))
+
+
+@pytest.mark.slow
+def test_mixed_quick_learns_a_discrete_and_a_continuous_group(tmp_path, capsys):
+    out = tmp_path / "mixed"
+    assert main(["crossdomain", "--mixed", "--quick", "--quiet", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["groups"]) == {"grid", "nav"}
+    for name, entry in summary["groups"].items():
+        assert set(entry["evd"]) == set(X.LIFELONG)
+        for m in X.LIFELONG:
+            assert len(entry["evd"][m]) == len(summary["rounds"])
+            assert all(math.isfinite(c["mean"]) for c in entry["evd"][m]), (name, m)
+    assert "Group `nav`" in (out / "report.md").read_text()

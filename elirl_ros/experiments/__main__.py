@@ -30,6 +30,8 @@ def _parser():
     p.add_argument("--notes", default=None, help="Markdown file appended as the report's notes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--mixed", action="store_true",
+                   help="crossdomain only: one discrete and one continuous group behind one L")
     p.add_argument("--regime", action="append", default=None,
                    help="variants study only: run just this regime (repeatable), e.g. 8x8-d2")
     return p
@@ -83,10 +85,10 @@ def main(argv=None):
         return 0
     if args.name == "crossdomain":
         from elirl_ros.experiments import crossdomain
+        run = crossdomain.mixed_main if args.mixed else crossdomain.main
         try:
-            path = crossdomain.main(quick=args.quick, out_dir=args.out, command=command,
-                                    progress=progress, seed=args.seed, notes=notes,
-                                    overwrite=args.overwrite)
+            path = run(quick=args.quick, out_dir=args.out, command=command, progress=progress,
+                       seed=args.seed, notes=notes, overwrite=args.overwrite)
         except FileExistsError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2

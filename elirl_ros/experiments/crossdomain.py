@@ -651,3 +651,144 @@ def main(quick: bool, out_dir: Optional[str], command: str, progress: Progress,
     write_crossdomain_report(summary, raw, out, command, notes=notes, overwrite=overwrite)
     progress(f"wrote {out}/report.md")
     return os.path.join(out, "report.md")
+
+
+# ------------------------------------------------ discrete + continuous (item 4)
+#: Learner settings of the mixed study, taken from elsewhere (not tuned on its tasks):
+#: the Objectworld cross-domain tuning (seed 1000, ``results/crossdomain``) for the
+#: cross-domain learners and a per-group point between that tuning's and the
+#: navigation experiment's (k = 4, mu = 0.1, lam = 0.1).
+MIXED_PARAMS = {
+    "pergroup": dict(k=5, mu=0.1, lam=0.1),
+    "crossdomain": dict(k=5, latent_dim=5, mu=0.1, psi_ridge=1e-2, basis_ridge=1e-3),
+    "crossdomain_psi0": dict(k=5, latent_dim=10, mu=0.1, psi_ridge=1e-2, basis_ridge=1e-3,
+                             psi_prior="initial"),
+}
+
+
+def run_mixed(quick: bool = False, seed: int = 0,
+              progress: Callable[[str], None] = lambda m: None) -> Dict[str, Any]:
+    """
+    One discrete and one continuous group behind one L (issue 10 item 4).
+
+    Group ``grid``: Objectworld 8 x 8, c1 = 3, c2 = 1 (d = 29), 4 demonstrations of 16
+    steps, MaxEnt IRL with the covariance Hessian. Group ``nav``: the navigation domain
+    (spec 6.4, ``NavigationConfig(n_demos=2, noise=0.1, n_eval_starts=3)``, d = 17),
+    AME-IRL with the covariance Hessian. Rounds as in :func:`run_crossdomain`; every
+    task re-encoded against the current basis and evaluated by its own EVD (soft EVD
+    on the training layout; the navigation experiment's continuous EVD).
+
+    Returns
+    -------
+    dict
+        ``rounds``, and per group and method the mean ± standard error EVD at each
+        round (``evd``) and the paired difference to per-group ELIRL (``diff``).
+
+    """
+    from elirl_ros.domains.navigation import NavigationConfig, navigation_tasks
+    from elirl_ros.domains.objectworld import objectworld_tasks
+    from elirl_ros.experiments.navigation import _Evaluator, fit_all
+
+    n = 4 if quick else 10
+    rounds = (1, 2, 4) if quick else (1, 2, 3, 5, 10)
+    n_orderings = 1 if quick else 5
+    t0 = time.perf_counter()
+    grid = objectworld_tasks(n, size=8, n_outer=3, n_inner=1, n_demos=4, demo_len=16,
+                             seed=_child_seed(seed, 31))
+    nav_cfg = NavigationConfig(n_demos=2, noise=0.1, n_eval_starts=3)
+    nav, _ = navigation_tasks(n, nav_cfg, seed=_child_seed(seed, 32))
+    fits = fit_tasks(grid, 1e-2, {"tol": 1e-5, "max_iter": 500}, seed=_child_seed(seed, 3))
+    hessians_for(grid, fits, "covariance", seed=_child_seed(seed, 5))
+    fits += fit_all(nav, ["covariance"], 1e-2, 0.5)
+    progress(f"mixed: fitted {n} Objectworld and {n} navigation tasks")
+    gidx = [0] * n + [1] * n
+    grid_evs = [TaskEvaluator(t.mdp, t.theta_true) for t in grid]
+    nav_ev = _Evaluator(nav, nav_cfg, seed=_child_seed(seed, 33))
+
+    def evd(t: int, theta: np.ndarray) -> float:
+        if t < n:
+            return float(grid_evs[t].evd(theta[None], policy="soft")[0])
+        return nav_ev.evd(t - n, theta)
+
+    single = np.array([evd(t, f.alpha) for t, f in enumerate(fits)])
+    orders = round_orderings(gidx, n_orderings, seed)
+    vals: Dict[str, np.ndarray] = {m: np.empty((n_orderings, len(rounds), 2 * n))
+                                   for m in LIFELONG}
+    for o, order in enumerate(orders):
+        for m in LIFELONG:
+            run = _pass(m, MIXED_PARAMS[m], fits, "covariance", gidx, order, rounds,
+                        _child_seed(seed, 2, o))
+            for c in range(len(rounds)):
+                vals[m][o, c] = [evd(t, run["theta_reopt"][c][t]) for t in range(2 * n)]
+        progress(f"mixed: ordering {o + 1}/{n_orderings} done")
+    out: Dict[str, Any] = {"rounds": list(rounds), "n_tasks_per_group": n,
+                           "n_orderings": n_orderings, "params": MIXED_PARAMS, "groups": {}}
+    for g, name in enumerate(("grid", "nav")):
+        sel = slice(g * n, (g + 1) * n)
+        entry: Dict[str, Any] = {"single": _stats(single[sel]), "evd": {}, "diff": {}}
+        for m in LIFELONG:
+            per_task = vals[m][:, :, sel].mean(axis=0)              # (C, n)
+            entry["evd"][m] = [_stats(per_task[c]) for c in range(len(rounds))]
+            if m != "pergroup":
+                base = vals["pergroup"][:, :, sel].mean(axis=0)
+                entry["diff"][m] = [_stats(per_task[c] - base[c]) for c in range(len(rounds))]
+        out["groups"][name] = entry
+    out["total_seconds"] = time.perf_counter() - t0
+    return out
+
+
+def render_mixed(mixed: Dict[str, Any], command: str, notes: str = "") -> str:
+    """Render the mixed study's Markdown."""
+    lines = ["# Discrete and continuous groups behind one L (issue 10 item 4)", "",
+             f"Command: `{command}` (`OPENBLAS_NUM_THREADS=1`); total "
+             f"{mixed['total_seconds']:.0f} s on the shared 2-core development machine.", "",
+             f"Group `grid`: {mixed['n_tasks_per_group']} Objectworld 8×8 tasks (c1 = 3, "
+             "c2 = 1, d = 29, 4 demonstrations of 16 steps; MaxEnt IRL, covariance Hessian; "
+             "soft EVD). Group `nav`: "
+             f"{mixed['n_tasks_per_group']} navigation tasks (spec 6.4, d = 17, 2 "
+             "demonstrations; AME-IRL, covariance Hessian; continuous EVD from 3 held-out "
+             f"starts). {mixed['n_orderings']} orderings in rounds (one task of each group per "
+             "round); after each round every task is re-encoded against the current basis. "
+             "`single` = the single-task learner of the kind (MaxEnt IRL or AME-IRL). "
+             "Mean ± standard error over tasks; differences paired per task.", "",
+             "Learner settings (taken from `results/crossdomain/`'s tuning and the navigation "
+             "experiment, not tuned on these tasks): "
+             + "; ".join(f"{m} `{p}`" for m, p in mixed["params"].items()) + ".", ""]
+    cross = [m for m in LIFELONG if m != "pergroup"]
+    for name, entry in mixed["groups"].items():
+        lines += [f"## Group `{name}` (single-task EVD {_cell(entry['single'])})", "",
+                  "| tasks seen per group | " + " | ".join(LIFELONG) + " | "
+                  + " | ".join(f"{m} − pergroup" for m in cross) + " |",
+                  "|" + "---|" * (1 + len(LIFELONG) + len(cross))]
+        for c, r in enumerate(mixed["rounds"]):
+            cells = [_cell(entry["evd"][m][c]) for m in LIFELONG]
+            cells += [_cell(entry["diff"][m][c]) for m in cross]
+            lines.append(f"| {r} | " + " | ".join(cells) + " |")
+        lines.append("")
+    if notes:
+        lines += ["## Notes", "", notes.strip(), ""]
+    return "\n".join(lines)
+
+
+def mixed_main(quick: bool, out_dir: Optional[str], command: str, progress: Progress,
+               seed: Optional[int] = None, notes: str = "", overwrite: bool = False) -> str:
+    """Run the mixed study; write ``report.md`` and ``summary.json``; return the report path."""
+    out = out_dir or os.path.join("results", "crossdomain_mixed_quick" if quick
+                                  else "crossdomain_mixed")
+    report = os.path.join(out, "report.md")
+    if os.path.exists(report) and not overwrite:
+        raise FileExistsError(f"{report} exists; pass --overwrite to replace it")
+    mixed = run_mixed(quick, seed=0 if seed is None else seed, progress=progress)
+    os.makedirs(out, exist_ok=True)
+    write_json(os.path.join(out, "summary.json"), dict(mixed, command=command))
+    with open(report, "w") as fh:
+        fh.write(render_mixed(mixed, command, notes))
+    return report
+
+
+def rerender_mixed_report(out_dir: str, notes: str = "") -> None:
+    """Rewrite the mixed study's report.md from its ``summary.json`` (numbers untouched)."""
+    with open(os.path.join(out_dir, "summary.json")) as fh:
+        mixed = json.load(fh)
+    with open(os.path.join(out_dir, "report.md"), "w") as fh:
+        fh.write(render_mixed(mixed, mixed["command"], notes))
