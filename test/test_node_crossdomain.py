@@ -9,7 +9,9 @@ The learner node in cross-domain mode over DDS (issue 10 item 2): ``-p cross_dom
 - ``KnowledgeBase.projections`` carries every Psi_g;
 - a later task of a group with another dimension is rejected (``group_dim_mismatch``,
   counted on /diagnostics) and changes nothing;
-- SIGTERM + restart from the knowledge base resumes groups and rewards exactly.
+- SIGTERM + restart from the knowledge base resumes groups and rewards exactly;
+- a discrete (Objectworld) and a continuous (navigation) group learn together in one
+  live learner, bit-identical to offline learning (issue 10 item 4).
 """
 
 import dataclasses
@@ -167,3 +169,34 @@ def test_node_cross_domain_sigterm_and_resume(sample, tmp_path):
         client.destroy()
     for r in offline.rewards():
         assert np.array_equal(live[r.task_id], r.theta), r.task_id
+
+
+def test_node_cross_domain_discrete_and_continuous_groups(tmp_path):
+    """A discrete (Objectworld) and a continuous (navigation) group in one live learner."""
+    from elirl_ros.domains.navigation import NavigationConfig, navigation_tasks
+    grid = objectworld_tasks(2, size=5, n_outer=2, n_inner=1, n_demos=2, seed=1)
+    nav, _ = navigation_tasks(2, NavigationConfig(grid=3, horizon=10, k=2, n_demos=2,
+                                                  noise=0.1, n_eval_starts=1), seed=4)
+    groups = {**{t.task_id: 'grid' for t in grid}, **{t.task_id: 'nav' for t in nav}}
+    path = tmp_path / 'mixed.mcap'
+    write_task_bag(path, list(grid) + list(nav), interleave=True, group_ids=groups)
+    messages = bag_messages(path)
+    offline, _ = learn_from_bag(str(path), engine_config())
+    assert {r.task_id for r in offline.rewards()} == set(groups)
+    with ros_context() as ctx, start_learner() as learner:
+        client = Client(ctx)
+        client.connect()
+        for kind, msg in messages:
+            client.send(kind, msg)
+        live = final_thetas(client, list(groups))
+        for t, g in groups.items():
+            assert np.array_equal(live[t], offline.reward(t).theta), t       # bit for bit
+            resp = client.reward(t)
+            assert resp.reward.group_id == g
+            assert len(resp.state_rewards) == (25 if g == 'grid' else 0)
+        assert client.spin_until(lambda: client.kbs and len(client.kbs[-1].projections) == 2)
+        dims = {p.group_id: (p.rows, p.cols) for p in client.kbs[-1].projections}
+        assert dims == {'grid': (grid[0].mdp.n_features, PARAMS['latent_dim']),
+                        'nav': (nav[0].task.n_features, PARAMS['latent_dim'])}
+        assert learner.proc.poll() is None
+        client.destroy()

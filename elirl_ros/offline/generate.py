@@ -350,16 +350,17 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
 
 
 def write_synth_bag(path, tasks: Sequence, *, interleave: bool = False,
-                    start_ns: int = 1_000_000_000, step_ns: int = 1_000_000) -> Dict[str, int]:
+                    start_ns: int = 1_000_000_000, step_ns: int = 1_000_000,
+                    group_ids: Optional[Dict[str, str]] = None) -> Dict[str, int]:
     """
     Write the ``synth`` command's bag with :func:`write_tasks_bag`.
 
     Topics under ``/elirl`` (``/elirl/tasks``, ``/elirl/demonstrations``), messages
-    ``step_ns`` apart (1 ms), uncompressed, no true rewards.
+    ``step_ns`` apart (1 ms), uncompressed, no true rewards; ``group_ids`` as there.
     """
     return write_tasks_bag(path, tasks, namespace='/elirl', interleave=interleave,
                            start_ns=start_ns, step_ns=step_ns, compression='none',
-                           true_rewards=False)
+                           true_rewards=False, group_ids=group_ids)
 
 
 def read_true_rewards(path, topic: Optional[str] = None) -> Dict[str, np.ndarray]:
