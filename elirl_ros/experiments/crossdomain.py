@@ -658,7 +658,7 @@ def main(quick: bool, out_dir: Optional[str], command: str, progress: Progress,
 #: the Objectworld cross-domain tuning (seed 1000, ``results/crossdomain``) for the
 #: cross-domain learners and a per-group point between that tuning's and the
 #: navigation experiment's (k = 4, mu = 0.1, lam = 0.1).
-MIXED_PARAMS = {
+MIXED_PARAMS: Dict[str, Dict[str, Any]] = {
     "pergroup": dict(k=5, mu=0.1, lam=0.1),
     "crossdomain": dict(k=5, latent_dim=5, mu=0.1, psi_ridge=1e-2, basis_ridge=1e-3),
     "crossdomain_psi0": dict(k=5, latent_dim=10, mu=0.1, psi_ridge=1e-2, basis_ridge=1e-3,
