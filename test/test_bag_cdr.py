@@ -46,6 +46,11 @@ def sample_messages(rng):
             'version': 9,
             'projections': [{'group_id': 'g1', 'rows': 1, 'cols': 2, 'data': [1.0, 0.0]},
                             {'group_id': 'g2', 'rows': 0, 'cols': 2, 'data': []}]},
+        'elirl_msgs/msg/TaskFit': {
+            'header': _header(), 'task_id': 'f', 'group_id': 'g',
+            'base_learner': 'MaxEntIRL(hessian=covariance)', 'alpha': rng.normal(size=d),
+            'hessian': np.eye(d).reshape(-1), 'num_demonstrations': 3, 'nll': 4.25,
+            'converged': False, 'fitter_id': '/robot1/elirl_fitter', 'task_digest': 'ab' * 32},
     }
 
 

@@ -18,14 +18,14 @@ default.
 
 from __future__ import annotations
 
-from typing import Any, Optional, Protocol, Sequence
+from typing import Any, Optional, Protocol, Sequence, cast
 
 import numpy as np
 
 from elirl_ros.engine.records import EngineConfig
 
 __all__ = ['LifelongLearner', 'GroupedLearner', 'LearnerFactory', 'ELIRLFactory',
-           'CrossDomainFactory', 'default_factory']
+           'CrossDomainFactory', 'default_factory', 'observe_task']
 
 
 class LifelongLearner(Protocol):
@@ -134,3 +134,17 @@ class CrossDomainFactory:
 def default_factory(config: EngineConfig) -> LearnerFactory:
     """Return the factory ``config`` asks for: cross-domain or plain ELIRL."""
     return CrossDomainFactory() if config.cross_domain else ELIRLFactory()
+
+
+def observe_task(learner: LifelongLearner, config: EngineConfig, task_id: str, group_id: str,
+                 alpha: np.ndarray, hessian: np.ndarray) -> np.ndarray:
+    """
+    Apply one update: ``learner.observe`` with the task's group in cross-domain mode.
+
+    The one place the engine's live loop and the update-log replay make the call, so
+    both make exactly the same one. Returns the task's code s (k,).
+    """
+    if config.cross_domain:
+        grouped = cast(GroupedLearner, learner)
+        return grouped.observe(task_id, alpha, hessian, group=group_id)
+    return learner.observe(task_id, alpha, hessian)
