@@ -162,6 +162,25 @@ def test_knowledge_base_resume_covers_groups(groups, tmp_path):
         LearnerEngine(config(knowledge_base=kb, psi_ridge=0.5))
 
 
+@pytest.mark.parametrize('snapshot_every', [3, 100])
+def test_resume_through_the_update_log_covers_groups(groups, tmp_path, snapshot_every):
+    """Resume from a snapshot plus the append-only update log (new groups in the log)."""
+    msgs = messages(groups)
+    straight = LearnerEngine(config())
+    run(straight, msgs)
+    kb = str(tmp_path / 'kb')
+    first = LearnerEngine(config(knowledge_base=kb), snapshot_every=snapshot_every)
+    run(first, msgs[:len(msgs) - 3])
+    resumed = LearnerEngine(config(knowledge_base=kb), snapshot_every=snapshot_every)
+    run(resumed, msgs[len(msgs) - 3:])
+    for r in straight.rewards():
+        np.testing.assert_array_equal(resumed.reward(r.task_id).theta, r.theta)
+    for (g1, p1), (g2, p2) in zip(straight.knowledge_base().projections,
+                                  resumed.knowledge_base().projections):
+        assert g1 == g2
+        np.testing.assert_array_equal(p1, p2)
+
+
 @pytest.mark.parametrize('over, match', [
     (dict(latent_dim=0), 'latent_dim must be an integer >= 1'),
     (dict(psi_ridge=0.0), 'psi_ridge must be a finite number > 0'),
