@@ -294,8 +294,17 @@ input()   # keep the publisher alive until the test is done
 '''
 
 
-def _wire(data):
-    return data + b'\x00' * (-len(data) % 4)     # rmw_fastrtps pads the payload to 4 bytes
+def _canonical(data):
+    """
+    Re-encode a Demonstration's CDR bytes with zeroed alignment padding.
+
+    rmw_fastrtps does not zero the CDR alignment bytes (nor the final padding to 4
+    bytes) of what it puts on the wire, so raw wire bytes differ from rclpy's
+    ``serialize_message`` in those bytes now and then; the messages are equal.
+    """
+    from elirl_ros.bag.cdr import deserialize, serialize
+    t = 'elirl_msgs/msg/Demonstration'
+    return serialize(deserialize(data, t), t)
 
 
 def _ros():
@@ -322,7 +331,7 @@ def test_sigkill_recorder_mid_stream(tmp_path, every, interval, n, expect):
                              '-p', f'flush_interval_s:={interval}', name='record')
     with rec, h.spawn_python(_PUBLISH, n, name='publisher') as pub:
         rec.wait_event('ready', timeout=60)
-        sent = [_wire(bytes.fromhex(x)) for x in pub.wait_event('sent', timeout=60)['data']]
+        sent = [_canonical(bytes.fromhex(x)) for x in pub.wait_event('sent', timeout=60)['data']]
         h.wait_until(lambda: _count(rec, 'message') >= n and
                      _count(rec, 'flushed', 'messages') >= expect, timeout=60)
         rec.proc.send_signal(signal.SIGKILL)
@@ -331,13 +340,13 @@ def test_sigkill_recorder_mid_stream(tmp_path, every, interval, n, expect):
         BagReader(out)
     with BagReader(out, recover=True) as r:
         assert r.recovery is not None
-        got = [m.data for m in r.messages()]
+        got = [_canonical(m.data) for m in r.messages()]
     assert got == sent[:len(got)]                     # a prefix of what was published
     assert len(got) == expect, (len(got), expect)     # exactly what the recorder flushed
     fixed = tmp_path / 'fixed.mcap'
     assert recover_bag(out, fixed)[1] == expect
     with BagReader(fixed) as r:
-        assert [m.data for m in r.messages()] == sent[:expect]
+        assert [_canonical(m.data) for m in r.messages()] == sent[:expect]
         assert r.topics['/demonstrations'].type_name == 'elirl_msgs/msg/Demonstration'
 
 
@@ -402,7 +411,7 @@ def test_recorder_on_a_full_disk(tmp_path):
     rec = h.RosProcess(['bash', '-c', cmd], name='record')
     with rec, h.spawn_python(_PUBLISH, 80, name='publisher') as pub:   # < its depth 100
         rec.wait_event('ready', timeout=60)
-        sent = [_wire(bytes.fromhex(x)) for x in pub.wait_event('sent', timeout=60)['data']]
+        sent = [_canonical(bytes.fromhex(x)) for x in pub.wait_event('sent', timeout=60)['data']]
         done = rec.wait_event('done', timeout=60)
         assert rec.finish(timeout=30) == 1
     assert done['reason'] == 'write error' and 0 < done['flushed'] < len(sent)
