@@ -135,3 +135,21 @@ def test_update_line():
     assert update_line(u, 0.1234, 1, 5) == ("update: task 't1', 3 demos, fit + ELIRL update "
                                             '0.123 s, version 17, 5 tasks')
     assert '(one step, 2 tasks)' in update_line(u, 0.5, 2, 5)
+
+
+def test_rewards_from_knowledge_base():
+    from types import SimpleNamespace
+
+    import numpy as np
+    L = np.arange(6.0).reshape(3, 2)
+    codes = np.array([[1.0, 0.0], [0.5, -2.0]])
+    kb = SimpleNamespace(rows=3, cols=2, basis=L.ravel(), task_ids=['a', 'b'],
+                         codes=codes.ravel(), projections=[])
+    theta = qos.rewards_from_knowledge_base(kb)
+    assert list(theta) == ['a', 'b']
+    np.testing.assert_array_equal(theta['b'], L @ codes[1])
+    with pytest.raises(ValueError, match='codes must have len'):
+        qos.rewards_from_knowledge_base(SimpleNamespace(**{**kb.__dict__, 'codes': [1.0]}))
+    with pytest.raises(ValueError, match='cross-domain knowledge base'):
+        qos.rewards_from_knowledge_base(SimpleNamespace(**{**kb.__dict__,
+                                                           'projections': [object()]}))

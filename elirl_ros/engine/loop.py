@@ -44,7 +44,7 @@ without it.
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import Any, Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple, Union, cast
 
 import numpy as np
 
@@ -53,7 +53,8 @@ from elirl_ros.engine.fits import FitRecord, FitRejected, base_learner_name, che
 from elirl_ros.engine.fitter import FitPool, fit_task
 from elirl_ros.engine.journal import Delta, Update
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
-from elirl_ros.engine.lifelong import ELIRLFactory, LearnerFactory, LifelongLearner
+from elirl_ros.engine.lifelong import (
+    GroupedLearner, LearnerFactory, LifelongLearner, default_factory, observe_task)
 from elirl_ros.engine.records import (
     REJECT_REASONS, DemoRecord, DemoRejected, EngineConfig, KnowledgeBaseState, Submission,
     TaskReward, TaskSpec, TaskSummary, TaskUpdate, UnknownTaskError,
@@ -74,7 +75,9 @@ class LearnerEngine:
         Anything with ``fit(task, demos, init=None) -> TaskFit``, used for every
         task; default: each kind's own (``MaxEntIRL`` from the config for discrete).
     learner_factory : LearnerFactory, optional
-        Makes / loads the lifelong learner; default :class:`ELIRLFactory`.
+        Makes / loads the lifelong learner; default :class:`ELIRLFactory`, or
+        :class:`CrossDomainFactory` when ``config.cross_domain`` (groups of
+        different feature dimensions learned together, spec 5).
     fit_workers : int, default 1
         Base-learner fits of the tasks of one step run in this many worker
         processes (:class:`~elirl_ros.engine.fitter.FitPool`) when > 1; the ELIRL
@@ -103,7 +106,7 @@ class LearnerEngine:
             raise ValueError(f'config must be an EngineConfig or dict; got {config!r}')
         self.config = config
         self._base_learner = base_learner
-        self._factory: LearnerFactory = learner_factory or ELIRLFactory()
+        self._factory: LearnerFactory = learner_factory or default_factory(config)
         self._elirl: Optional[LifelongLearner] = None
         self._s = EngineState()
         self._dirty = False
@@ -177,9 +180,9 @@ class LearnerEngine:
             return self._reject(
                 'group_dim_mismatch', tid,
                 f'task {tid!r} has feature_dim={spec.feature_dim} but group '
-                f'{spec.group_id!r} has feature_dim={gdim}')
+                f'{spec.group_id!r} has feature_dim={gdim} (fixed by its first task)')
         ddim = next((t.spec.feature_dim for t in tasks.values()), None)
-        if ddim is not None and ddim != spec.feature_dim:
+        if not self.config.cross_domain and ddim is not None and ddim != spec.feature_dim:
             return self._reject(
                 'feature_dim_mismatch', tid,
                 f'task {tid!r} has feature_dim={spec.feature_dim} but the shared basis L '
@@ -438,7 +441,8 @@ class LearnerEngine:
                 demos: Optional[List[Demo]]) -> TaskUpdate:
         """One ELIRL update (spec 2 steps 3-6) with a task's fit; commit only on success."""
         elirl = self._elirl if self._elirl is not None else self._factory.new(self.config)
-        s = elirl.observe(task.spec.task_id, alpha, hessian)
+        s = observe_task(elirl, self.config, task.spec.task_id, task.spec.group_id, alpha,
+                         hessian)
         self._elirl = elirl
         new_demos: Dict[str, np.ndarray] = {}
         if demos is not None:
@@ -544,7 +548,13 @@ class LearnerEngine:
         L = np.array(elirl.L, dtype=np.float64)
         codes = np.array([elirl.code(t) for t in ids], dtype=np.float64).reshape(
             len(ids), L.shape[1])
-        return KnowledgeBaseState(L, ids, codes, int(elirl.n_tasks), self._s.version)
+        projections: Tuple[Tuple[str, np.ndarray], ...] = ()
+        if self.config.cross_domain:
+            grouped = cast(GroupedLearner, elirl)
+            projections = tuple((str(g), np.array(grouped.projection(g), dtype=np.float64))
+                                for g in grouped.groups)
+        return KnowledgeBaseState(L, ids, codes, int(elirl.n_tasks), self._s.version,
+                                  projections)
 
     def list_tasks(self) -> List[TaskSummary]:
         """Every described task in arrival order."""

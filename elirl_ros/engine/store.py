@@ -41,7 +41,7 @@ from elirl_ros.core.io import StateFileError, atomic_write, read_checked_npz, wr
 from elirl_ros.engine.fits import FitRecord
 from elirl_ros.engine.journal import Delta, LogError, append_record, encode_record, read_log
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
-from elirl_ros.engine.lifelong import LearnerFactory, LifelongLearner
+from elirl_ros.engine.lifelong import LearnerFactory, LifelongLearner, observe_task
 from elirl_ros.engine.records import (
     DemoRecord, EngineConfig, KnowledgeBaseError, TaskSpec,
 )
@@ -361,7 +361,8 @@ class KnowledgeBaseStore:
                 if learner is None:
                     learner = self.factory.new(self.config)
                 alpha = arrays[f'u{i}.alpha']
-                learner.observe(u['task_id'], alpha, arrays[f'u{i}.hessian'])
+                observe_task(learner, self.config, u['task_id'], task.spec.group_id, alpha,
+                             arrays[f'u{i}.hessian'])
                 if u['demo_arrays']:
                     kind = find_kind(task.spec.kind)
                     assert kind is not None

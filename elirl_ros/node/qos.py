@@ -134,7 +134,8 @@ def rewards_from_knowledge_base(msg: Any) -> Dict[str, Any]:
     theta_t = L s_t (spec 1) with ``L`` = ``basis`` reshaped (rows, cols) and s_t
     = row t of ``codes`` reshaped (len(task_ids), cols): the same product the
     learner computes, so the values equal ``get_task_reward``'s ``theta``.
-    Single-domain only (``projections`` empty).
+    Single-domain only: a cross-domain knowledge base (``projections`` set) raises
+    ``ValueError``.
 
     Parameters
     ----------
@@ -150,11 +151,15 @@ def rewards_from_knowledge_base(msg: Any) -> Dict[str, Any]:
     ------
     ValueError
         If ``basis`` or ``codes`` do not have the sizes ``rows``, ``cols`` and
-        ``task_ids`` say.
+        ``task_ids`` say, or ``projections`` is not empty (cross-domain).
 
     """
     import numpy as np
 
+    if list(getattr(msg, 'projections', None) or []):
+        raise ValueError('a cross-domain knowledge base (projections set): theta_t = Psi_g L '
+                         's_t needs each task group, which KnowledgeBase does not carry; use '
+                         'get_task_reward (or list_tasks for the groups)')
     rows, cols = int(msg.rows), int(msg.cols)
     ids = list(msg.task_ids)
     L = np.asarray(msg.basis, dtype=np.float64)
