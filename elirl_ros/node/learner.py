@@ -171,11 +171,8 @@ PARAMETERS: Dict[str, _Param] = {
     'max_buffered_demos': _Param(_DEF.max_buffered_demos, 'demonstrations held for tasks not '
                                  'described yet (oldest dropped on overflow)', 0, 10**7),
     'knowledge_base': _Param('', 'directory to persist to and resume from; empty = no '
-<<<<<<< HEAD
                                  'persistence',
                              constraints='a directory path (created if missing), or empty'),
-=======
-                                 'persistence'),
     'cross_domain': _Param(_DEF.cross_domain, 'learn groups of different feature dimensions '
                            'together (spec 5): theta = Psi_g L s in each task\'s own space, '
                            'group from TaskDescription.group_id; off = one ELIRL basis'),
@@ -188,7 +185,6 @@ PARAMETERS: Dict[str, _Param] = {
                         check=_psi_prior, constraints='one of zero, initial'),
     'rescale_hessian': _Param(_DEF.rescale_hessian, 'cross_domain only: rescale H by '
                               '1/(alpha^T H alpha) after encoding (orig)'),
->>>>>>> main
     'max_queued_messages': _Param(100000, 'messages waiting for the worker before new ones '
                                           'are dropped (queue_overflow)', 1, 10**8,
                                   read_only=False),
