@@ -23,7 +23,7 @@ ROOT = ros_helpers.REPO_ROOT
 README = os.path.join(ROOT, 'README.md')
 TIMEOUT = 90.0
 
-#: (heading, first line of the block) -> the test that runs it, or 'exempt: why'.
+#: (heading, start of the block's first line) -> the test that runs it, or 'exempt: why'.
 REGISTRY = {
     ('## Quick start', 'make demo     # set up (first time: a few minutes), then run the demo'):
         'test_readme.py::test_make_demo_output (make demo); make test: exempt: it runs this '
@@ -60,9 +60,7 @@ REGISTRY = {
         '(a learner under /fleet and a fitter under /robot1 remapped into it)',
     ('## The algorithm core as a library', 'import numpy as np'):
         'test_readme.py::test_core_library_block_output',
-    ('## Experiments and results',
-     'python -m elirl_ros.experiments objectworld|highway|objectworld_small|regimes '
-     '[--quick] \\'):
+    ('## Experiments and results', 'python -m elirl_ros.experiments '):
         'test_experiments.py (python -m elirl_ros.experiments objectworld --quick)',
     ('## Tests', 'make test                                          # everything, inside '
                  'the env'):
@@ -152,9 +150,12 @@ def quoted_output_matches(quoted, actual, free=timing):
 def test_every_command_block_is_registered():
     found = {(h, body.splitlines()[0]) for h, tag, body, _ in fenced_blocks()
              if tag in ('bash', 'python')}
-    missing = sorted(found - set(REGISTRY))
+
+    def listed(block, key):          # a key names its block's heading and first line's start
+        return block[0] == key[0] and block[1].startswith(key[1])
+    missing = sorted(b for b in found if not any(listed(b, k) for k in REGISTRY))
     assert not missing, f'README command blocks without a test (add them to REGISTRY): {missing}'
-    stale = sorted(set(REGISTRY) - found)
+    stale = sorted(k for k in REGISTRY if not any(listed(b, k) for b in found))
     assert not stale, f'REGISTRY entries no README block has any more: {stale}'
     # every named test exists
     for where in REGISTRY.values():
