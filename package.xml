@@ -11,12 +11,16 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>nav_msgs</exec_depend>
   <exec_depend>elirl_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
-  <!-- MCAP bag I/O (elirl_ros.bag): the MCAP container. rosdep key of the pip
-       package `mcap` (python3-mcap on distributions that package it). -->
-  <exec_depend>python3-mcap</exec_depend>
+  <!-- The launch files (share/elirl_ros/launch/) use launch_ros; `ros2 launch` is ros2launch. -->
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ros2launch</exec_depend>
+  <!-- Pip-only run dependencies, no rosdep key (none in ros/rosdistro rosdep/python.yaml):
+       mcap (the MCAP container of elirl_ros.bag): pip install mcap; threadpoolctl (below).
+       Every key in this file resolves: ROS package names and rosdistro python.yaml keys. -->
   <!-- rosbags (pure Python, Apache-2.0): CDR serialization, .msg parsing and
        RIHS01 type hashes of the bag layer (elirl_ros.bag.cdr / schemas). rosdep
        pip key python3-rosbags-pip (ros/rosdistro#37795); if your rosdep sources
@@ -29,14 +33,15 @@
   <!-- Matplotlib (imported at run time, Agg backend): the demo's reward maps and
        the experiment reports' plots. -->
   <exec_depend>python3-matplotlib</exec_depend>
-  <!-- threadpoolctl: one BLAS thread in-process for the learning entry points
-       (elirl_ros.blas: the learner node, python -m elirl_ros.bag, the demo). -->
-  <exec_depend>python3-threadpoolctl</exec_depend>
+  <!-- Pip-only, no rosdep key either: threadpoolctl (one BLAS thread in-process for
+       the learning entry points, elirl_ros.blas): pip install threadpoolctl. -->
 
   <test_depend>ament_copyright</test_depend>
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
+  <test_depend>launch_testing</test_depend>
+  <test_depend>launch_testing_ros</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

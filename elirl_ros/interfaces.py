@@ -13,8 +13,9 @@ topic (relative)       type                             durability       depth
 =====================  ===============================  ===============  =====
 ``tasks``              elirl_msgs/msg/TaskDescription   transient_local  1000
 ``demonstrations``     elirl_msgs/msg/Demonstration     volatile         1000
-``task_rewards``       elirl_msgs/msg/TaskReward        transient_local  1000
+``task_rewards``       elirl_msgs/msg/TaskReward        transient_local     1
 ``knowledge_base``     elirl_msgs/msg/KnowledgeBase     transient_local     1
+``reward_map``         nav_msgs/msg/OccupancyGrid       transient_local     1
 ``/diagnostics``       diagnostic_msgs/msg/Diagnostic   volatile           10
                        Array
 ``true_rewards``       elirl_msgs/msg/TaskReward        transient_local  1000
@@ -22,7 +23,8 @@ topic (relative)       type                             durability       depth
 =====================  ===============================  ===============  =====
 
 ``true_rewards`` is written by the bag generator only (the true reward of each
-task, for evaluation); it has the profile of ``task_rewards``.
+task, for evaluation, one sample per task): depth 1000, so every task's sample
+stays latched.
 
 Why these depths
 ----------------
@@ -31,13 +33,19 @@ Why these depths
 - ``demonstrations``: volatile (a demonstration is an event, not state; a late
   learner must not silently learn from a stale backlog), with a deep queue so a
   burst is not dropped while the learner's executor is busy.
-- ``task_rewards``: one topic carries every task's reward, and DDS keeps the
-  last ``depth`` samples of the topic (not per task). The learner republishes
-  every known task's reward after each update of the shared basis L (all
-  theta_t = L s_t change then), so the latest ``num_tasks`` samples always hold
-  every task's latest estimate; depth 1000 therefore latches the current reward
-  of up to 1000 tasks for a late subscriber.
-- ``knowledge_base``: only the latest L matters: depth 1.
+- ``task_rewards``: after each update the learner publishes the reward of the
+  refit task(s) only, with the new version (what changed); depth 1, so the
+  one latched sample is the latest update's and is current. Every other
+  task's theta_t = L s_t changes too when L does, but republishing them all
+  would make the bytes per update grow with the number of tasks and, in a
+  KEEP_LAST history of one unkeyed topic, leave superseded samples for a late
+  subscriber (depth 1000 held 560 stale samples of versions 1-65).
+- ``knowledge_base``: only the latest L and codes matter: depth 1. It is the
+  complete current state: a late subscriber gets exactly one message and
+  every task's current reward from it
+  (:func:`elirl_ros.node.qos.rewards_from_knowledge_base`).
+- ``reward_map``: the most recently refit grid task's reward as an
+  OccupancyGrid (:mod:`elirl_ros.node.reward_map`): depth 1.
 - ``task_fits``: base-learner fits from ``fitter`` nodes (fits where the data
   is): events like demonstrations (volatile: a learner started late must not
   apply a stale backlog twice), reliable and deep (1000) so a burst from many
@@ -52,8 +60,8 @@ from typing import Dict, Tuple
 
 __all__ = [
     'Qos', 'Topic', 'TASK_TYPE', 'DEMO_TYPE', 'REWARD_TYPE', 'KNOWLEDGE_BASE_TYPE',
-    'DIAGNOSTICS_TYPE', 'FIT_TYPE', 'TOPICS', 'NODE_TOPICS', 'FITTER_TOPICS', 'SERVICES',
-    'topic', 'qos',
+    'DIAGNOSTICS_TYPE', 'REWARD_MAP_TYPE', 'FIT_TYPE', 'TOPICS', 'NODE_TOPICS',
+    'FITTER_TOPICS', 'SERVICES', 'topic', 'qos',
 ]
 
 TASK_TYPE = 'elirl_msgs/msg/TaskDescription'
@@ -61,6 +69,7 @@ DEMO_TYPE = 'elirl_msgs/msg/Demonstration'
 REWARD_TYPE = 'elirl_msgs/msg/TaskReward'
 KNOWLEDGE_BASE_TYPE = 'elirl_msgs/msg/KnowledgeBase'
 DIAGNOSTICS_TYPE = 'diagnostic_msgs/msg/DiagnosticArray'
+REWARD_MAP_TYPE = 'nav_msgs/msg/OccupancyGrid'
 FIT_TYPE = 'elirl_msgs/msg/TaskFit'
 
 
@@ -103,8 +112,9 @@ class Topic:
 TOPICS: Dict[str, Topic] = {
     'tasks': Topic('tasks', TASK_TYPE, Qos('transient_local', 1000)),
     'demonstrations': Topic('demonstrations', DEMO_TYPE, Qos('volatile', 1000)),
-    'task_rewards': Topic('task_rewards', REWARD_TYPE, Qos('transient_local', 1000)),
+    'task_rewards': Topic('task_rewards', REWARD_TYPE, Qos('transient_local', 1)),
     'knowledge_base': Topic('knowledge_base', KNOWLEDGE_BASE_TYPE, Qos('transient_local', 1)),
+    'reward_map': Topic('reward_map', REWARD_MAP_TYPE, Qos('transient_local', 1)),
     'diagnostics': Topic('/diagnostics', DIAGNOSTICS_TYPE, Qos('volatile', 10)),
     'true_rewards': Topic('true_rewards', REWARD_TYPE, Qos('transient_local', 1000)),
     'task_fits': Topic('task_fits', FIT_TYPE, Qos('volatile', 1000)),
@@ -112,8 +122,8 @@ TOPICS: Dict[str, Topic] = {
 
 #: The learner node's topics (keys of :data:`TOPICS`); ``true_rewards`` is the
 #: generator's only.
-NODE_TOPICS = ('tasks', 'demonstrations', 'task_rewards', 'knowledge_base', 'diagnostics',
-               'task_fits')
+NODE_TOPICS = ('tasks', 'demonstrations', 'task_rewards', 'knowledge_base', 'reward_map',
+               'diagnostics', 'task_fits')
 
 #: The ``fitter`` node's topics: it hears ``tasks`` and ``demonstrations`` and
 #: publishes ``task_fits`` (relative names: a robot's namespace).

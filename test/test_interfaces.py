@@ -20,7 +20,10 @@ def test_table_entries():
     assert interfaces.topic('/robot1/task_rewards') is interfaces.TOPICS['task_rewards']
     assert interfaces.qos('knowledge_base') == interfaces.Qos('transient_local', 1)
     assert interfaces.TOPICS['diagnostics'].name == '/diagnostics'
-    assert interfaces.TOPICS['true_rewards'].qos == interfaces.TOPICS['task_rewards'].qos
+    # the learner latches one (current) reward; the generator's truth keeps one per task
+    assert interfaces.qos('task_rewards') == interfaces.Qos('transient_local', 1)
+    assert interfaces.qos('true_rewards') == interfaces.Qos('transient_local', 1000)
+    assert interfaces.TOPICS['reward_map'].type == 'nav_msgs/msg/OccupancyGrid'
     with pytest.raises(ValueError, match=r"unknown QoS profile name 'rewards'; expected one of"):
         interfaces.topic('rewards')
     with pytest.raises(ValueError, match=r"durability must be one of .*got durability='latched'"):

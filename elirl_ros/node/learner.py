@@ -16,12 +16,13 @@ Subscriptions
     is one ELIRL update (no base-learner fit here), see
     :meth:`elirl_ros.engine.LearnerEngine.submit_fit`.
 Publications
-    ``task_rewards`` (elirl_msgs/TaskReward; reliable, transient_local, 1000):
-    after every update of L, EVERY task's reward (theta_t = L s_t changes for all
-    tasks), the refit tasks first, each with the new ``version``; so the last
-    ``num_tasks`` samples latch every task's current estimate.
+    ``task_rewards`` (elirl_msgs/TaskReward; reliable, transient_local, depth 1):
+    after every update, the reward of each refit task (only what changed), with
+    the new ``version``; the one latched sample is the latest update's, current.
     ``knowledge_base`` (elirl_msgs/KnowledgeBase; latched, depth 1): after every
-    update. ``/diagnostics`` (diagnostic_msgs/DiagnosticArray): every
+    update, L and every task's code: a late subscriber gets exactly one message,
+    the current one, and every task's theta_t = L s_t from it.
+    ``/diagnostics`` (diagnostic_msgs/DiagnosticArray): every
     ``diagnostics_period`` seconds and right after a batch with a reject or a
     failed fit (level WARN after a reject, ERROR after a failed fit).
 Services
@@ -62,6 +63,8 @@ import argparse
 import array
 import collections
 import math
+import os
+import signal
 import sys
 import threading
 import time
@@ -106,6 +109,29 @@ def _positive(v):
     return None if v > 0 else 'must be > 0'
 
 
+def _fmt(x):
+    return f'{x:g}' if isinstance(x, float) else str(x)
+
+
+def constraint_text(name: str) -> str:
+    """
+    Return what the node enforces for parameter ``name``, as shown by ``ros2 param describe``.
+
+    The declared ROS range is inclusive; the extra checks (``lam > 0``, the
+    Hessian names) are not expressible as a range, so the descriptor's
+    ``additional_constraints`` states the whole rule, e.g. ``'lam > 0 and lam
+    <= 1e+09'``. Raises ``KeyError`` for an unknown name.
+    """
+    p = PARAMETERS[name]
+    if p.constraints:
+        return p.constraints
+    if p.check is _positive:
+        return f'{name} > 0 and {name} <= {_fmt(p.hi)}'
+    if p.lo is not None:
+        return f'{_fmt(p.lo)} <= {name} <= {_fmt(p.hi)}'
+    return ''
+
+
 def _hessian(v):
     return None if v in HESSIANS else f'must be one of {list(HESSIANS)}'
 
@@ -128,7 +154,8 @@ PARAMETERS: Dict[str, _Param] = {
     'seed': _Param(_DEF.seed, 'seed of ELIRL generator (L initialisation, column re-draws)',
                    0, 2**31 - 1),
     'init_with_first_k': _Param(_DEF.init_with_first_k,
-                                'one-hot codes for the first k tasks (spec 2, orig)'),
+                                'one-hot codes for the first k tasks (spec 2, orig)',
+                                constraints='true or false'),
     'hessian': _Param(_DEF.hessian, 'base-learner Hessian (spec 3.3): exact, covariance, '
                                     'sampled or identity', check=_hessian,
                       constraints='one of exact, covariance, sampled, identity'),
@@ -139,11 +166,13 @@ PARAMETERS: Dict[str, _Param] = {
                      0.0, 1.0),
     'n_sampled': _Param(0, "rollouts for hessian='sampled'; 0 = the base learner default",
                         0, 10**7),
-    'warm_start': _Param(_DEF.warm_start, "start each refit from the task's previous alpha"),
+    'warm_start': _Param(_DEF.warm_start, "start each refit from the task's previous alpha",
+                         constraints='true or false'),
     'max_buffered_demos': _Param(_DEF.max_buffered_demos, 'demonstrations held for tasks not '
                                  'described yet (oldest dropped on overflow)', 0, 10**7),
     'knowledge_base': _Param('', 'directory to persist to and resume from; empty = no '
-                                 'persistence'),
+                                 'persistence',
+                             constraints='a directory path (created if missing), or empty'),
     'cross_domain': _Param(_DEF.cross_domain, 'learn groups of different feature dimensions '
                            'together (spec 5): theta = Psi_g L s in each task\'s own space, '
                            'group from TaskDescription.group_id; off = one ELIRL basis'),
@@ -161,6 +190,8 @@ PARAMETERS: Dict[str, _Param] = {
                                   read_only=False),
     'diagnostics_period': _Param(1.0, 'seconds between periodic /diagnostics messages',
                                  0.01, 3600.0, read_only=False),
+    'frame_id': _Param('map', 'frame of the reward_map OccupancyGrid (grid tasks)',
+                       read_only=False, constraints='a TF frame name'),
     'fit_workers': _Param(1, 'worker processes for the base-learner fits of one batch '
                              '(different tasks in parallel; ELIRL updates stay in arrival '
                              'order, so rewards do not depend on it)', 1, 256),
@@ -202,6 +233,49 @@ def check_parameter(name, value):
         if err:
             return f'parameter {name} {err}; got {name}={value!r}'
     return None
+
+
+def unknown_parameter_message(name: str, node_name: str = NODE_NAME) -> str:
+    """
+    Return the WARN text for an override ``name`` that the node does not declare.
+
+    Names the closest real parameter (:func:`difflib.get_close_matches`), e.g.
+    ``hesian`` -> ``hessian``; without a close one, lists every parameter.
+    """
+    import difflib
+
+    close = difflib.get_close_matches(name, list(PARAMETERS), n=1, cutoff=0.6)
+    hint = (f"did you mean '{close[0]}'?" if close else
+            f'the parameters are: {", ".join(PARAMETERS)}')
+    return (f"parameter '{name}' (from a params file or -p) is not a parameter of "
+            f'{node_name} and is ignored; {hint}')
+
+
+def undeclared_overrides(node: Any) -> list:
+    """
+    Return the names of ``node``'s parameter overrides that it never declared.
+
+    rclpy keeps the overrides of ``--params-file`` / ``-p`` that apply to the
+    node (its name or ``/**``) and ignores undeclared ones silently; the ones
+    rclpy itself declares (``use_sim_time``, ...) and ``qos_overrides.*`` are
+    not reported.
+    """
+    overrides = getattr(node, '_parameter_overrides', None) or {}
+    return [n for n in overrides
+            if not node.has_parameter(n) and not n.startswith('qos_overrides.')]
+
+
+def update_line(update: Any, seconds: float, n_updates: int = 1, n_tasks: int = 0) -> str:
+    """
+    Return the learner's INFO line for one update (one refit task).
+
+    ``update`` is an :class:`elirl_ros.engine.TaskUpdate`; ``seconds`` is the
+    wall time of the step (base-learner fit + ELIRL update + save) that produced
+    it, shared by ``n_updates`` tasks when demonstrations were coalesced.
+    """
+    shared = f' (one step, {n_updates} tasks)' if n_updates > 1 else ''
+    return (f'update: task {update.task_id!r}, {update.n_demos} demos, fit + ELIRL update '
+            f'{seconds:.3f} s{shared}, version {update.version}, {n_tasks} tasks')
 
 
 def engine_config(values):
@@ -275,6 +349,7 @@ class LearnerNode:
         from elirl_msgs.msg import (Demonstration, KnowledgeBase, TaskDescription, TaskFit,
                                     TaskReward)
         from elirl_msgs.srv import GetTaskReward, ListTasks
+        from nav_msgs.msg import OccupancyGrid
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
         from rclpy.node import Node
         from std_srvs.srv import Trigger
@@ -282,31 +357,40 @@ class LearnerNode:
         self.node = Node(node_name, context=context, namespace=namespace,
                          parameter_overrides=parameter_overrides or [])
         self._msg = {'TaskReward': TaskReward, 'KnowledgeBase': KnowledgeBase,
-                     'DiagnosticArray': DiagnosticArray}
+                     'DiagnosticArray': DiagnosticArray, 'OccupancyGrid': OccupancyGrid}
         self.log = self.node.get_logger()
-        # Validation runs for declarations too: an invalid start-up value raises.
+        # Validation runs for declarations too: an invalid start-up value raises
+        # (and is reported once, by main(), not also as a refused runtime change).
+        self._starting = True
         self.node.add_on_set_parameters_callback(self._on_set_parameters)
         self._declare_parameters()
+        self._starting = False
+        self._warn_undeclared_overrides()
         values = {n: self.node.get_parameter(n).value for n in PARAMETERS}
         self.params = values
         self.engine = LearnerEngine(engine_config(values), fit_workers=values['fit_workers'],
                                     snapshot_every=values['snapshot_every'])
 
         self._cv = threading.Condition()
-        self._queue = collections.deque()
+        self._queue: collections.deque = collections.deque()
         self._stopping = False
         self._busy_since = None          # monotonic time the running batch started
         self._batches = 0
-        self._node_rejects = collections.Counter()
+        self._node_rejects: collections.Counter = collections.Counter()
         self._last_error = self.engine.stats()['last_error']
         self._last_fit_s = 0.0
         self._level_hint = 0             # worst level since the last periodic report
         self._pub_lock = threading.Lock()
+        self._last_refit = None          # task whose reward task_rewards latches
+        self._grids = {}                 # task_id -> reward_map.GridGeometry
+        self._last_map = None            # grid task whose reward reward_map latches
 
         self.pub_rewards = self.node.create_publisher(
             TaskReward, qos.TOPIC_TASK_REWARDS, qos.task_rewards_qos())
         self.pub_kb = self.node.create_publisher(
             KnowledgeBase, qos.TOPIC_KNOWLEDGE_BASE, qos.knowledge_base_qos())
+        self.pub_map = self.node.create_publisher(
+            OccupancyGrid, qos.TOPIC_REWARD_MAP, qos.profile('reward_map'))
         self.pub_diag = self.node.create_publisher(
             DiagnosticArray, qos.TOPIC_DIAGNOSTICS, qos.diagnostics_qos())
         self._commit(updated=())        # latched state of a resumed knowledge base
@@ -351,23 +435,31 @@ class LearnerNode:
         types = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
                  float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
         for name, p in PARAMETERS.items():
+            what = p.description + ('; read-only: fixed for a knowledge base' if p.read_only
+                                    else '; settable at runtime')
             desc = ParameterDescriptor(name=name, type=types[type(p.default)],
-                                       description=p.description, read_only=p.read_only,
-                                       additional_constraints=p.constraints)
-            if p.lo is not None and isinstance(p.default, float):
+                                       description=what, read_only=p.read_only,
+                                       additional_constraints=constraint_text(name))
+            if p.lo is not None and p.hi is not None and isinstance(p.default, float):
                 desc.floating_point_range = [FloatingPointRange(
                     from_value=float(p.lo), to_value=float(p.hi), step=0.0)]
-            elif p.lo is not None:
+            elif p.lo is not None and p.hi is not None:
                 desc.integer_range = [IntegerRange(from_value=int(p.lo), to_value=int(p.hi),
                                                    step=1)]
             self.node.declare_parameter(name, p.default, desc)
+
+    def _warn_undeclared_overrides(self):
+        """WARN once for each override (params file or ``-p``) that names no parameter."""
+        for name in sorted(undeclared_overrides(self.node)):
+            self.log.warning(unknown_parameter_message(name, self.node.get_name()))
 
     def _on_set_parameters(self, params):
         from rcl_interfaces.msg import SetParametersResult
         for p in params:
             err = check_parameter(p.name, p.value)
             if err:
-                self.log.warning(f'rejected parameter change: {err}')
+                if not self._starting:
+                    self.log.warning(f'rejected parameter change: {err}')
                 return SetParametersResult(successful=False, reason=err)
         for p in params:
             if p.name == 'diagnostics_period' and hasattr(self, '_timer'):
@@ -450,6 +542,8 @@ class LearnerNode:
                                   f'{kind} message for task {getattr(msg, "task_id", "?")!r}: '
                                   f'{exc}')
                 continue
+            if kind == 'task' and sub.accepted:
+                self._note_grid(msg)
             if not sub.accepted:
                 self._last_error = f'{sub.reason}: {sub.message}'
                 self.log.warning(f'rejected {kind} for task {sub.task_id!r} '
@@ -472,11 +566,26 @@ class LearnerNode:
         if failed or rejected:
             self._publish_diagnostics(level=2 if failed else 1)
 
+    def _note_grid(self, msg):
+        """Remember an accepted description's grid geometry (``reward_map``), if any."""
+        from elirl_ros.node.reward_map import grid_geometry
+        try:
+            geometry = grid_geometry(msg)
+        except ValueError as exc:
+            self.log.warning(f'task {msg.task_id!r}: grid geometry ignored (no reward_map): '
+                             f'{exc}')
+            return
+        if geometry is not None:
+            self._grids[msg.task_id] = geometry
+
     def _step(self):
         t0 = time.perf_counter()
         updates = self.engine.step()
         if updates:
             self._last_fit_s = time.perf_counter() - t0
+            n_tasks = len(self.engine.list_tasks())
+            for u in updates:
+                self.log.info(update_line(u, self._last_fit_s, len(updates), n_tasks))
         return updates
 
     def _command(self, name, done, updates):
@@ -543,11 +652,27 @@ class LearnerNode:
             self._publish_all(snap, updated)
 
     def _publish_all(self, snap, updated):
-        """Publish every task's reward (``updated`` first) and the knowledge base."""
+        """
+        Publish what changed: the refit tasks' rewards, then the knowledge base.
+
+        ``task_rewards`` gets the rewards of ``updated`` (the refit tasks); with
+        ``updated`` empty (a resumed knowledge base, ``reoptimize``) it gets the
+        most recently refit task's again, so its one latched sample always
+        carries the current ``version``. ``knowledge_base`` (L and every code)
+        follows; from it a late subscriber has every task's current theta_t = L
+        s_t (:func:`elirl_ros.node.qos.rewards_from_knowledge_base`). Bytes per
+        update: the refit tasks' TaskReward plus O(d k + T k), never the T
+        TaskRewards of every task (see the README, "Rewards a late subscriber can
+        trust").
+        """
         rewards = snap.rewards
         order = [t for t in updated if t in rewards]
-        first = set(order)
-        order += [t for t in rewards if t not in first]
+        if not order and self._last_refit in rewards:
+            order = [self._last_refit]
+        elif not order and not updated and rewards:
+            order = [next(reversed(rewards))]
+        if order:
+            self._last_refit = order[-1]
         stamp = self._now_ns()
         for t in order:
             msg = fill_task_reward(self._msg['TaskReward'](), rewards[t], stamp)
@@ -555,6 +680,28 @@ class LearnerNode:
         if snap.kb.L.size or rewards:
             self.pub_kb.publish(fill_knowledge_base(self._msg['KnowledgeBase'](), snap.kb,
                                                     stamp))
+        self._publish_map(rewards, [t for t in order if t in self._grids])
+
+    def _publish_map(self, rewards, grid_tasks):
+        """
+        Publish the reward map of the most recently refit grid task (latched, depth 1).
+
+        One topic for the task whose reward just changed by its own fit: RViz /
+        Foxglove show learning as it happens, at O(S) bytes per update whatever
+        the number of tasks; any task's map follows from ``get_task_reward``'s
+        ``state_rewards``. With no grid task refit (resume, reoptimize), the
+        latched task's map is republished so it stays current.
+        """
+        from elirl_ros.node.reward_map import fill_reward_map
+        if grid_tasks:
+            self._last_map = grid_tasks[-1]
+        t = self._last_map
+        if t is None or t not in rewards or t not in self._grids:
+            return
+        msg = fill_reward_map(self._msg['OccupancyGrid'](), self._grids[t],
+                              rewards[t].state_rewards, self.params['frame_id'],
+                              self.node.get_clock().now().to_msg())
+        self.pub_map.publish(msg)
 
     def diagnostics_status(self, level=None):
         """Return the learner's ``diagnostic_msgs/DiagnosticStatus`` (from the snapshot)."""
@@ -632,7 +779,7 @@ class LearnerNode:
         return response
 
     def _run_command(self, name, response, timeout=300.0):
-        done = (threading.Event(), {})
+        done: Tuple[threading.Event, Dict[str, Any]] = (threading.Event(), {})
         self._enqueue('command', name, done)
         if not done[0].wait(timeout):
             response.success = False
@@ -716,12 +863,35 @@ def main(argv=None):
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
     argv = list(sys.argv if argv is None else argv)
-    args = _parse(rclpy.utilities.remove_ros_args(argv)[1:])
+    err = params_file_error(argv)
+    if err is None:
+        try:
+            ros_free = rclpy.utilities.remove_ros_args(argv)
+        except Exception as exc:   # RCLInvalidROSArgsError (not importable by name)
+            err = ' '.join(str(exc).split(', at /')[0].split())
+    if err is not None:
+        print(f'learner: cannot start: {err}', file=sys.stderr, flush=True)
+        return 2
+    args = _parse(ros_free[1:])
+    # A Ctrl-C in a terminal reaches every process of the foreground group, and `ros2
+    # launch` forwards its own SIGINT too: only the first one stops the node; later ones
+    # must not abort the clean shutdown (the running fit finishes, the knowledge base is
+    # saved; --shutdown-timeout bounds it, SIGTERM/SIGKILL still stop the process).
+    # Installed before rclpy.init, whose handler chains to it.
+    interrupted = [False]
+
+    def on_sigint(signum, frame):
+        if interrupted[0]:
+            return
+        interrupted[0] = True
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, on_sigint)
     rclpy.init(args=argv)
     try:
         learner = LearnerNode()
     except (ParameterException, ValueError, KnowledgeBaseError) as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(f'cannot start: {exc}')
+        # one line, once (the parameter callback stays silent during start-up)
         print(f'learner: cannot start: {exc}', file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         return 2
@@ -739,11 +909,35 @@ def main(argv=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        interrupted[0] = True           # from now on SIGINT is ignored (see below)
         learner.shutdown(args.shutdown_timeout)
         executor.shutdown(timeout_sec=1.0)
         learner.destroy()
         rclpy.try_shutdown()
     return status
+
+
+def params_file_error(argv: list) -> Optional[str]:
+    """
+    Return why a ``--params-file`` in the ROS arguments of ``argv`` cannot be read, or None.
+
+    Checked before rclpy parses the arguments, whose own error is a traceback.
+    """
+    in_ros = False
+    for k, a in enumerate(argv):
+        if a == '--ros-args':
+            in_ros = True
+        elif a == '--':
+            in_ros = False
+        elif in_ros and a == '--params-file':
+            if k + 1 >= len(argv):
+                return '--params-file needs a file name'
+            path = argv[k + 1]
+            if not os.path.isfile(path):
+                return f"params file '{path}' does not exist"
+            if not os.access(path, os.R_OK):
+                return f"params file '{path}' is not readable"
+    return None
 
 
 def _smoke(node, executor, timeout):

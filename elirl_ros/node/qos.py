@@ -21,6 +21,7 @@ TOPIC_DEMONSTRATIONS = _table.TOPICS['demonstrations'].name
 TOPIC_TASK_REWARDS = _table.TOPICS['task_rewards'].name
 TOPIC_KNOWLEDGE_BASE = _table.TOPICS['knowledge_base'].name
 TOPIC_DIAGNOSTICS = _table.TOPICS['diagnostics'].name
+TOPIC_REWARD_MAP = _table.TOPICS['reward_map'].name
 TOPIC_TASK_FITS = _table.TOPICS['task_fits'].name
 
 SERVICE_GET_TASK_REWARD = _table.SERVICES['get_task_reward'][0]
@@ -33,6 +34,7 @@ DEMONSTRATIONS_DEPTH = _table.TOPICS['demonstrations'].qos.depth
 TASK_REWARDS_DEPTH = _table.TOPICS['task_rewards'].qos.depth
 KNOWLEDGE_BASE_DEPTH = _table.TOPICS['knowledge_base'].qos.depth
 DIAGNOSTICS_DEPTH = _table.TOPICS['diagnostics'].qos.depth
+REWARD_MAP_DEPTH = _table.TOPICS['reward_map'].qos.depth
 TASK_FITS_DEPTH = _table.TOPICS['task_fits'].qos.depth
 
 #: name -> (durability, depth) of the node's topics; every profile is reliable, keep_last.
@@ -111,7 +113,7 @@ def demonstrations_qos() -> Any:
 
 
 def task_rewards_qos() -> Any:
-    """Return the rclpy QoS of ``task_rewards``: reliable, transient_local, keep_last 1000."""
+    """Return the rclpy QoS of ``task_rewards``: reliable, transient_local, keep_last 1."""
     return profile('task_rewards')
 
 
@@ -123,6 +125,54 @@ def knowledge_base_qos() -> Any:
 def diagnostics_qos() -> Any:
     """Return the rclpy QoS of ``/diagnostics``: reliable, volatile, keep_last 10."""
     return profile('diagnostics')
+
+
+def rewards_from_knowledge_base(msg: Any) -> Dict[str, Any]:
+    """
+    Return every task's current reward parameters from a KnowledgeBase message.
+
+    theta_t = L s_t (spec 1) with ``L`` = ``basis`` reshaped (rows, cols) and s_t
+    = row t of ``codes`` reshaped (len(task_ids), cols): the same product the
+    learner computes, so the values equal ``get_task_reward``'s ``theta``.
+    Single-domain only: a cross-domain knowledge base (``projections`` set) raises
+    ``ValueError``.
+
+    Parameters
+    ----------
+    msg : elirl_msgs/msg/KnowledgeBase
+        The message (or any object with its fields: a bag-decoded one).
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        task_id -> theta, shape (rows,), in the message's task order.
+
+    Raises
+    ------
+    ValueError
+        If ``basis`` or ``codes`` do not have the sizes ``rows``, ``cols`` and
+        ``task_ids`` say, or ``projections`` is not empty (cross-domain).
+
+    """
+    import numpy as np
+
+    if list(getattr(msg, 'projections', None) or []):
+        raise ValueError('a cross-domain knowledge base (projections set): theta_t = Psi_g L '
+                         's_t needs each task group, which KnowledgeBase does not carry; use '
+                         'get_task_reward (or list_tasks for the groups)')
+    rows, cols = int(msg.rows), int(msg.cols)
+    ids = list(msg.task_ids)
+    L = np.asarray(msg.basis, dtype=np.float64)
+    codes = np.asarray(msg.codes, dtype=np.float64)
+    if L.size != rows * cols:
+        raise ValueError(f'basis must have rows*cols = {rows}*{cols} = {rows * cols} values; '
+                         f'got {L.size}')
+    if codes.size != len(ids) * cols:
+        raise ValueError(f'codes must have len(task_ids)*cols = {len(ids)}*{cols} values; '
+                         f'got {codes.size}')
+    L = L.reshape(rows, cols)
+    codes = codes.reshape(len(ids), cols)
+    return {t: L @ codes[i] for i, t in enumerate(ids)}
 
 
 def task_fits_qos() -> Any:

@@ -47,7 +47,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -66,6 +66,10 @@ __all__ = [
 TASK_QOS = bag_profile('tasks')
 DEMO_QOS = bag_profile('demonstrations')
 TRUTH_QOS = bag_profile('true_rewards')
+
+#: Domains whose states are the cells of a square grid (s = y * size + x): their task
+#: descriptions carry the grid geometry (1 m cells, origin 0), so the learner maps them.
+GRID_DOMAINS = ('objectworld', 'objectworld_small')
 
 #: Domain name -> (generator description, default size, default demos per task).
 DOMAINS = {
@@ -255,7 +259,8 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
                     start_ns: int = 1_000_000_000, step_ns: int = 10_000_000,
                     compression: str = 'zstd', true_rewards: bool = True,
                     custom_data: Optional[Dict[str, str]] = None,
-                    group_ids: Optional[Dict[str, str]] = None) -> Dict[str, int]:
+                    group_ids: Optional[Dict[str, str]] = None,
+                    grid: Optional[Tuple[int, int]] = None) -> Dict[str, int]:
     """
     Write domain tasks as a rosbag2 MCAP bag (see the module docstring).
 
@@ -281,6 +286,9 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
     group_ids : dict of str to str, optional
         Each task's ``group_id`` (cross-domain groups) by task id; a task not in it
         takes ``task.meta['group_id']`` if it has one, else '' (the default group).
+    grid : (int, int), optional
+        ``(grid_width, grid_height)`` written into every task description (1 m
+        cells, origin 0) when the states are a grid's cells; None: not a grid.
 
     Returns
     -------
@@ -329,6 +337,9 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
                 spec = (task_spec_from_continuous(task.task_id, task.task, group) if continuous
                         else task_spec_from_mdp(task.task_id, task.mdp, group))
                 topic, msg = names['tasks'], task_spec_to_dict(spec, ts)
+                if grid is not None:
+                    msg.update(grid_width=int(grid[0]), grid_height=int(grid[1]),
+                               grid_resolution=1.0)
             elif kind == 'demo':
                 rec = (demo_from_continuous(task.task_id, demo[0], demo[1], stamp_ns=ts)
                        if continuous else
@@ -445,13 +456,18 @@ def run(args) -> int:
         return 2
     tasks = make_tasks(args.domain, args.tasks, args.demos, args.size, args.demo_len,
                        args.seed)
+    grid = None
+    if args.domain in GRID_DOMAINS:
+        side = int(round(tasks[0].mdp.n_states ** 0.5))
+        if side * side == tasks[0].mdp.n_states:
+            grid = (side, side)
     counts = write_tasks_bag(
         args.out, tasks, namespace=args.namespace, interleave=args.interleave,
         step_ns=args.step_ns, compression=args.compression,
         true_rewards=not args.no_true_rewards,
         # The generator's historical name: kept so that regenerated bags stay byte-identical.
         custom_data={'generator': 'elirl_ros.bag.generate', 'domain': args.domain,
-                     'seed': str(args.seed)})
+                     'seed': str(args.seed)}, grid=grid)
     size = Path(args.out).stat().st_size
     if hasattr(tasks[0], 'mdp'):
         mdp = tasks[0].mdp
