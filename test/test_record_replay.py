@@ -47,6 +47,22 @@ def wire(data):
     return data + b'\x00' * (-len(data) % 4)
 
 
+def same_cdr(got, expected, type_name):
+    """
+    Whether two lists of CDR payloads hold the same messages, byte length for length.
+
+    rmw_fastrtps does not zero the CDR alignment bytes of a payload (between a
+    4-byte count and a float64 array, and the trailing pad), so a recorded payload
+    can differ from rclpy's ``serialize_message`` + :func:`wire` in bytes that carry
+    no field. Each payload must have the expected length and re-encode (decoded,
+    then serialised with zeroed padding) to the expected payload's re-encoding.
+    """
+    def canon(data):
+        return cdr.serialize(cdr.deserialize(data, type_name), type_name)
+    return ([len(d) for d in got] == [len(d) for d in expected]
+            and [canon(d) for d in got] == [canon(d) for d in expected])
+
+
 def bag_messages(path, topics=None):
     with BagReader(path) as r:
         return [(m.topic, m.type_name, m.data) for m in r.messages(topics)]
@@ -241,7 +257,7 @@ def check_rosbags(path, counts, qos=None, raw=None):
             got.setdefault(c.topic, []).append(bytes(data))
             assert c.msgtype == schemas.normalize_type_name(c.msgtype)
     for t, expected in (raw or {}).items():
-        assert got.get(t, []) == expected, t
+        assert same_cdr(got.get(t, []), expected, conns[t].msgtype), t
 
 
 # =========================================================================== sample bags
@@ -397,7 +413,7 @@ def test_record_published_messages_byte_for_byte(tmp_path):
         done = rec.wait_event('done', timeout=60)
         assert rec.finish(timeout=30) == 0
     assert done['counts']['/demonstrations'] == n and done['reason'] == 'count'
-    assert [d for _, _, d in bag_messages(out)] == sent
+    assert same_cdr([d for _, _, d in bag_messages(out)], sent, DEMO_TYPE)
     with BagReader(out) as r:
         assert set(r.topics) == {'/demonstrations'}   # topics enter with their first message
         info = r.topics['/demonstrations']
@@ -526,7 +542,8 @@ def test_record_replay_round_trip_matches_offline(tmp_path):
     replayed = {t: [d for _, _, d in bag_messages(gen, [t])]
                 for t in ('/tasks', '/demonstrations')}
     recorded = {t: [d for _, _, d in bag_messages(rec_path, [t])] for t in replayed}
-    assert recorded == replayed
+    assert all(same_cdr(recorded[t], replayed[t], ty)
+               for t, ty in (('/tasks', TASK_TYPE), ('/demonstrations', DEMO_TYPE)))
     with BagReader(rec_path) as r:
         qos = {t: [(q.reliability, q.durability) for q in i.qos] for t, i in r.topics.items()}
         assert qos['/tasks'] == [('reliable', 'transient_local')]
