@@ -18,6 +18,7 @@ topic (relative)       type                             durability       depth
 ``/diagnostics``       diagnostic_msgs/msg/Diagnostic   volatile           10
                        Array
 ``true_rewards``       elirl_msgs/msg/TaskReward        transient_local  1000
+``rejections``         elirl_msgs/msg/Rejection         volatile         1000
 =====================  ===============================  ===============  =====
 
 ``true_rewards`` is written by the bag generator only (the true reward of each
@@ -37,6 +38,13 @@ Why these depths
   every task's latest estimate; depth 1000 therefore latches the current reward
   of up to 1000 tasks for a late subscriber.
 - ``knowledge_base``: only the latest L matters: depth 1.
+- ``rejections``: the learner publishes one sample per rejected input (task or
+  demonstration) as soon as it decides, so a sender (``replay``, any client)
+  can stop waiting for it: it matches ``source``, ``task_id`` and
+  ``source_header.stamp`` to what it sent. Volatile (an event: a sender cares
+  about rejects of what it sends from now on), reliable, and 1000 deep like
+  ``demonstrations``, so a burst of rejects as large as a full demonstration
+  queue reaches a reader that is busy for a while.
 """
 
 from __future__ import annotations
@@ -46,7 +54,7 @@ from typing import Dict, Tuple
 
 __all__ = [
     'Qos', 'Topic', 'TASK_TYPE', 'DEMO_TYPE', 'REWARD_TYPE', 'KNOWLEDGE_BASE_TYPE',
-    'DIAGNOSTICS_TYPE', 'TOPICS', 'NODE_TOPICS', 'SERVICES', 'topic', 'qos',
+    'DIAGNOSTICS_TYPE', 'REJECTION_TYPE', 'TOPICS', 'NODE_TOPICS', 'SERVICES', 'topic', 'qos',
 ]
 
 TASK_TYPE = 'elirl_msgs/msg/TaskDescription'
@@ -54,6 +62,7 @@ DEMO_TYPE = 'elirl_msgs/msg/Demonstration'
 REWARD_TYPE = 'elirl_msgs/msg/TaskReward'
 KNOWLEDGE_BASE_TYPE = 'elirl_msgs/msg/KnowledgeBase'
 DIAGNOSTICS_TYPE = 'diagnostic_msgs/msg/DiagnosticArray'
+REJECTION_TYPE = 'elirl_msgs/msg/Rejection'
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,11 +108,13 @@ TOPICS: Dict[str, Topic] = {
     'knowledge_base': Topic('knowledge_base', KNOWLEDGE_BASE_TYPE, Qos('transient_local', 1)),
     'diagnostics': Topic('/diagnostics', DIAGNOSTICS_TYPE, Qos('volatile', 10)),
     'true_rewards': Topic('true_rewards', REWARD_TYPE, Qos('transient_local', 1000)),
+    'rejections': Topic('rejections', REJECTION_TYPE, Qos('volatile', 1000)),
 }
 
 #: The learner node's topics (keys of :data:`TOPICS`); ``true_rewards`` is the
 #: generator's only.
-NODE_TOPICS = ('tasks', 'demonstrations', 'task_rewards', 'knowledge_base', 'diagnostics')
+NODE_TOPICS = ('tasks', 'demonstrations', 'task_rewards', 'knowledge_base', 'diagnostics',
+               'rejections')
 
 #: Service key -> (relative name, type).
 SERVICES: Dict[str, Tuple[str, str]] = {

@@ -11,6 +11,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/TaskReward.msg"
   "msg/GroupProjection.msg"
   "msg/KnowledgeBase.msg"
+  "msg/Rejection.msg"
   "srv/GetTaskReward.srv"
   "srv/ListTasks.srv"
   DEPENDENCIES std_msgs

@@ -409,14 +409,17 @@ def test_crash_during_save_keeps_previous_generation(tmp_path, monkeypatch):
 
     monkeypatch.setattr(engine_mod, '_atomic_write', crash)
     eng.submit_demo(make_demo('a', 2))
-    with pytest.raises(OSError, match='simulated'):
-        eng.step()
+    # A failed save does not raise from step: the update is returned and kept in memory.
+    updates = eng.step()
+    assert [u.task_id for u in updates] == ['a'] and eng.reward('a').n_demos == 2
+    assert 'simulated' in eng.save_error and eng.unsaved and eng.save_failures == 1
     monkeypatch.setattr(engine_mod, '_atomic_write', real)
     back = LearnerEngine(config(knowledge_base=str(kb)))
     assert back.reward('a').n_demos == 1
     assert np.array_equal(back.reward('a').theta, saved)
     # The failed save is retried by the next step of the original engine.
     assert eng.step() == []
+    assert eng.save_error is None and not eng.unsaved
     again = LearnerEngine(config(knowledge_base=str(kb)))
     assert again.reward('a').n_demos == 2
 

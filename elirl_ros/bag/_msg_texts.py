@@ -62,6 +62,23 @@ MSG_TEXTS = {
         'uint64 version              # learner update counter\n'
         'elirl_msgs/GroupProjection[] projections  # Psi_g per group (cross-domain); empty for one domain\n'
     ),
+    'elirl_msgs/msg/Rejection': (
+        '# One input message the learner rejected (topic `rejections`: reliable, volatile,\n'
+        '# keep_last 1000), published as soon as the learner decided, so that any sender can\n'
+        '# match it to what it sent: `source` names the topic, `task_id` and\n'
+        "# `source_header.stamp` (the rejected message's own header stamp) identify the message.\n"
+        '\n'
+        'uint8 SOURCE_TASK = 0           # a TaskDescription (topic `tasks`)\n'
+        'uint8 SOURCE_DEMONSTRATION = 1  # a Demonstration (topic `demonstrations`)\n'
+        '\n'
+        'std_msgs/Header header          # stamp: when the learner rejected the message\n'
+        'uint8 source                    # SOURCE_TASK or SOURCE_DEMONSTRATION\n'
+        "string task_id                  # the rejected message's task_id\n"
+        "std_msgs/Header source_header   # the rejected message's header (stamp; frame_id when known)\n"
+        "string reason                   # a reject reason: the engine's REJECT_REASONS or the node's\n"
+        '                                # (malformed_message, queue_overflow)\n'
+        'string message                  # why, in words\n'
+    ),
     'elirl_msgs/msg/TaskDescription': (
         '# One task for the lifelong learner: its MDP (discrete tasks) or its dynamics and\n'
         '# feature family (continuous tasks). Publish on a transient_local, reliable topic\n'

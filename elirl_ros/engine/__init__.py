@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 from elirl_ros.engine.records import (
     HESSIAN_METHODS, KIND_CONTINUOUS, KIND_DISCRETE, REJECT_REASONS, DemoRecord,
-    DemoRejected, EngineConfig, KnowledgeBaseError, KnowledgeBaseState, Submission,
+    DemoRejected, EngineConfig, KnowledgeBaseError, KnowledgeBaseState, Rejection, Submission,
     TaskReward, TaskSpec, TaskSummary, TaskUpdate, UnknownTaskError,
 )
 
@@ -31,6 +31,7 @@ if TYPE_CHECKING:  # pragma: no cover - the lazy names below, for type checkers
     )
     from elirl_ros.engine.lifelong import ELIRLFactory, LearnerFactory, LifelongLearner
     from elirl_ros.engine.loop import LearnerEngine
+    from elirl_ros.engine.store import KnowledgeBaseLockedError
 
 #: Names imported on first use (PEP 562), so that ``from elirl_ros.engine import
 #: DemoRecord`` (convert, the bag layer, replay) does not load the loop.
@@ -39,6 +40,7 @@ _LAZY = {
     'TaskKind': 'kinds', 'DiscreteKind': 'kinds', 'register_kind': 'kinds',
     'find_kind': 'kinds', 'registered_kinds': 'kinds',
     'LifelongLearner': 'lifelong', 'LearnerFactory': 'lifelong', 'ELIRLFactory': 'lifelong',
+    'KnowledgeBaseLockedError': 'store',
 }
 
 
@@ -60,8 +62,8 @@ __all__ = [
     'KIND_DISCRETE', 'KIND_CONTINUOUS', 'EngineConfig', 'TaskSpec', 'DemoRecord',
     'Submission', 'TaskUpdate', 'TaskReward', 'TaskSummary', 'KnowledgeBaseState',
     'LearnerEngine',
-    'KnowledgeBaseError', 'UnknownTaskError', 'REJECT_REASONS',
+    'KnowledgeBaseError', 'UnknownTaskError', 'REJECT_REASONS', 'Rejection',
     'HESSIAN_METHODS', 'DemoRejected',
     'TaskKind', 'DiscreteKind', 'register_kind', 'find_kind', 'registered_kinds',
-    'LifelongLearner', 'LearnerFactory', 'ELIRLFactory',
+    'LifelongLearner', 'LearnerFactory', 'ELIRLFactory', 'KnowledgeBaseLockedError',
 ]

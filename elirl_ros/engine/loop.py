@@ -32,12 +32,18 @@ Persistence: with ``config.knowledge_base`` set (a directory), the engine saves
 after every step that changed state and loads on construction
 (:class:`~elirl_ros.engine.store.KnowledgeBaseStore`). A restart resumes with the
 same L, tasks, codes and statistics, and a revisit after the restart behaves as
-without it.
+without it. With ``lock_knowledge_base=True`` (the learner node, the offline
+learner) the directory is checked for writability and locked on construction
+(:meth:`KnowledgeBaseStore.acquire`; :meth:`LearnerEngine.close` releases it). A
+save that fails with an ``OSError`` (full disk, read-only file system) does not
+raise from :meth:`~LearnerEngine.step`: the in-memory state and the step's updates
+are kept, :attr:`~LearnerEngine.save_error` says why, and the next step or
+:meth:`~LearnerEngine.save` retries; the previous generation on disk stays valid.
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from typing import Any, Dict, List, Optional, Sequence, Union
 
 import numpy as np
@@ -46,12 +52,15 @@ from elirl_ros.core.base import BaseLearner
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
 from elirl_ros.engine.lifelong import ELIRLFactory, LearnerFactory, LifelongLearner
 from elirl_ros.engine.records import (
-    REJECT_REASONS, DemoRecord, DemoRejected, EngineConfig, KnowledgeBaseState, Submission,
-    TaskReward, TaskSpec, TaskSummary, TaskUpdate, UnknownTaskError,
+    REJECT_REASONS, DemoRecord, DemoRejected, EngineConfig, KnowledgeBaseState, Rejection,
+    Submission, TaskReward, TaskSpec, TaskSummary, TaskUpdate, UnknownTaskError,
 )
 from elirl_ros.engine.store import EngineState, KnowledgeBaseStore, TaskState, build_task
 
-__all__ = ['LearnerEngine']
+__all__ = ['LearnerEngine', 'MAX_REJECTIONS']
+
+#: Rejections :meth:`LearnerEngine.take_rejections` holds at most (oldest dropped).
+MAX_REJECTIONS = 10000
 
 
 class LearnerEngine:
@@ -66,6 +75,11 @@ class LearnerEngine:
         task; default: each kind's own (``MaxEntIRL`` from the config for discrete).
     learner_factory : LearnerFactory, optional
         Makes / loads the lifelong learner; default :class:`ELIRLFactory`.
+    lock_knowledge_base : bool
+        Check that ``config.knowledge_base`` is writable and lock it before
+        loading (raises :class:`KnowledgeBaseError`, or
+        :class:`~elirl_ros.engine.store.KnowledgeBaseLockedError` naming the
+        holder's PID); release with :meth:`close`.
 
     Notes
     -----
@@ -75,7 +89,8 @@ class LearnerEngine:
 
     def __init__(self, config: Union[EngineConfig, Dict[str, Any], None] = None, *,
                  base_learner: Optional[BaseLearner] = None,
-                 learner_factory: Optional[LearnerFactory] = None) -> None:
+                 learner_factory: Optional[LearnerFactory] = None,
+                 lock_knowledge_base: bool = False) -> None:
         if config is None:
             config = EngineConfig()
         elif isinstance(config, dict):
@@ -89,17 +104,47 @@ class LearnerEngine:
         self._elirl: Optional[LifelongLearner] = None
         self._s = EngineState()
         self._dirty = False
+        self._rejections: 'deque[Rejection]' = deque(maxlen=MAX_REJECTIONS)
         self._store: Optional[KnowledgeBaseStore] = None
+        self._save_error: Optional[str] = None
+        self.save_failures = 0
         if config.knowledge_base is not None:
-            self._store = KnowledgeBaseStore(config.knowledge_base, config, self._factory)
-            if self._store.exists():
-                self._s, self._elirl = self._store.load()
+            store = KnowledgeBaseStore(config.knowledge_base, config, self._factory)
+            if lock_knowledge_base:
+                store.acquire()
+            try:
+                if store.exists():
+                    self._s, self._elirl = store.load()
+            except BaseException:
+                store.release()
+                raise
+            self._store = store
 
-    def _reject(self, reason: str, task_id: str, message: str) -> Submission:
+    def close(self) -> None:
+        """Release the knowledge base's lock (if held); the engine stays usable."""
+        if self._store is not None:
+            self._store.release()
+
+    def _reject(self, reason: str, task_id: str, message: str, source: str = 'demonstration',
+                stamp_ns: int = 0) -> Submission:
         assert reason in REJECT_REASONS, reason
         self._s.rejects[reason] += 1
         self._s.last_error = f'{reason}: {message}'
+        self._rejections.append(Rejection(source, task_id, reason, message, int(stamp_ns)))
         return Submission('rejected', task_id, reason, message)
+
+    def take_rejections(self) -> List[Rejection]:
+        """
+        Return the inputs rejected since the last call (arrival order) and forget them.
+
+        Every counted reject is reported once, including demonstrations dropped
+        after they were taken in ('buffer_overflow', 'fit_failed', a released
+        buffered demonstration that its task refuses), each with its own
+        ``stamp_ns``. At most :data:`MAX_REJECTIONS` are held between calls.
+        """
+        out = list(self._rejections)
+        self._rejections.clear()
+        return out
 
     @property
     def version(self) -> int:
@@ -124,7 +169,7 @@ class LearnerEngine:
             raise TypeError(f'spec must be a TaskSpec; got {type(spec).__name__}')
         tid, tasks = spec.task_id, self._s.tasks
         if not tid:
-            return self._reject('empty_task_id', tid, 'task_id must be non-empty')
+            return self._reject('empty_task_id', tid, 'task_id must be non-empty', 'task')
         known = tasks.get(tid)
         if known is not None:
             if known.spec == spec:
@@ -133,25 +178,26 @@ class LearnerEngine:
                 'conflicting_task', tid,
                 f'task {tid!r} was already described differently (fields '
                 f'{known.spec.differences(spec)} differ); a re-sent description must be '
-                'identical')
+                'identical', source='task')
         if find_kind(spec.kind) is None:
-            return self._reject('unsupported_kind', tid, unsupported_message(tid, spec.kind))
+            return self._reject('unsupported_kind', tid, unsupported_message(tid, spec.kind),
+                                'task')
         gdim = self._s.groups.get(spec.group_id)
         if gdim is not None and gdim != spec.feature_dim:
             return self._reject(
                 'group_dim_mismatch', tid,
                 f'task {tid!r} has feature_dim={spec.feature_dim} but group '
-                f'{spec.group_id!r} has feature_dim={gdim}')
+                f'{spec.group_id!r} has feature_dim={gdim}', source='task')
         ddim = next((t.spec.feature_dim for t in tasks.values()), None)
         if ddim is not None and ddim != spec.feature_dim:
             return self._reject(
                 'feature_dim_mismatch', tid,
                 f'task {tid!r} has feature_dim={spec.feature_dim} but the shared basis L '
-                f'has {ddim} rows (cross-domain transfer is not enabled)')
+                f'has {ddim} rows (cross-domain transfer is not enabled)', source='task')
         try:
             tasks[tid] = build_task(spec)
         except ValueError as exc:
-            return self._reject('invalid_task', tid, f'task {tid!r}: {exc}')
+            return self._reject('invalid_task', tid, f'task {tid!r}: {exc}', 'task')
         self._s.groups.setdefault(spec.group_id, spec.feature_dim)
         self._dirty = True
         # Release demonstrations buffered for this task, in arrival order.
@@ -175,7 +221,8 @@ class LearnerEngine:
         try:
             self._validate_demo(task, demo)
         except DemoRejected as exc:
-            return self._reject(exc.reason, demo.task_id, exc.message)
+            return self._reject(exc.reason, demo.task_id, exc.message,
+                                stamp_ns=demo.stamp_ns)
         self._s.pending.setdefault(demo.task_id, []).append(demo)
         self._s.demos_accepted += 1
         self._dirty = True
@@ -192,7 +239,8 @@ class LearnerEngine:
         if not isinstance(demo, DemoRecord):
             raise TypeError(f'demo must be a DemoRecord; got {type(demo).__name__}')
         if not demo.task_id:
-            return self._reject('empty_task_id', '', 'demonstration task_id must be non-empty')
+            return self._reject('empty_task_id', '', 'demonstration task_id must be non-empty',
+                                stamp_ns=demo.stamp_ns)
         task = self._s.tasks.get(demo.task_id)
         if task is not None:
             return self._queue_demo(task, demo)
@@ -203,7 +251,8 @@ class LearnerEngine:
             old = buffered.pop(0)
             self._reject('buffer_overflow', old.task_id,
                          f'dropped the oldest buffered demonstration (task {old.task_id!r}, '
-                         f'not described yet): more than {limit} buffered')
+                         f'not described yet): more than {limit} buffered',
+                         stamp_ns=old.stamp_ns)
             if old is demo:
                 return Submission('rejected', demo.task_id, 'buffer_overflow',
                                   self._s.last_error)
@@ -245,6 +294,9 @@ class LearnerEngine:
                 self._s.rejects['fit_failed'] += len(new)
                 self._s.last_error = (f'fit_failed: task {tid!r} with {len(new)} new '
                                       f'demonstration(s): {type(exc).__name__}: {exc}')
+                self._rejections.extend(
+                    Rejection('demonstration', tid, 'fit_failed', self._s.last_error,
+                              int(d.stamp_ns)) for d in new)
         if self._dirty or updates:
             self._save()
         return updates
@@ -297,8 +349,36 @@ class LearnerEngine:
 
     def _save(self) -> None:
         if self._store is not None:
-            self._store.save(self._s, self._elirl)
+            try:
+                self._store.save(self._s, self._elirl)
+            except OSError as exc:   # full disk, read-only fs, ...: keep state; retry later
+                self._save_error = (f'saving the knowledge base {self._store.directory} '
+                                    f'failed: {type(exc).__name__}: {exc}')
+                self.save_failures += 1
+                return
+        self._save_error = None
         self._dirty = False
+
+    def save(self) -> bool:
+        """
+        Save now if anything changed since the last successful save; return success.
+
+        True without persistence or with nothing to save. On failure the state is
+        kept and :attr:`save_error` says why.
+        """
+        if self._store is not None and self._dirty:
+            self._save()
+        return self._save_error is None
+
+    @property
+    def save_error(self) -> Optional[str]:
+        """Why the last save failed, or None (the last save succeeded / none was tried)."""
+        return self._save_error
+
+    @property
+    def unsaved(self) -> bool:
+        """Whether a persistent engine has state its knowledge base does not hold yet."""
+        return self._store is not None and self._dirty
 
     # ---------------------------------------------------------------- queries
     def reward(self, task_id: str) -> TaskReward:

@@ -23,7 +23,7 @@ __all__ = [
     'KIND_DISCRETE', 'KIND_CONTINUOUS', 'HESSIAN_METHODS', 'EngineConfig', 'TaskSpec',
     'DemoRecord', 'Submission', 'TaskUpdate', 'TaskReward', 'TaskSummary',
     'KnowledgeBaseState', 'KnowledgeBaseError', 'UnknownTaskError', 'DemoRejected',
-    'REJECT_REASONS',
+    'REJECT_REASONS', 'Rejection',
 ]
 
 KIND_DISCRETE = 0
@@ -318,6 +318,27 @@ class Submission(NamedTuple):
     def accepted(self) -> bool:
         """True unless rejected."""
         return self.status != 'rejected'
+
+
+class Rejection(NamedTuple):
+    """
+    One rejected input, as :meth:`LearnerEngine.take_rejections` reports it.
+
+    ``source`` is 'task' (a description) or 'demonstration'; ``task_id`` the
+    rejected record's task id; ``reason`` from :data:`REJECT_REASONS`;
+    ``message`` says why; ``stamp_ns`` is the demonstration's
+    :attr:`DemoRecord.stamp_ns` (its identity for the sender together with
+    ``task_id``; 0 for a description, whose sender knows it from the message).
+    A demonstration dropped after it was first taken in (released from the
+    buffer and then invalid, pushed out of a full buffer, or whose fit failed)
+    is reported when that happens, with its own stamp.
+    """
+
+    source: str
+    task_id: str
+    reason: str
+    message: str
+    stamp_ns: int = 0
 
 
 class TaskUpdate(NamedTuple):

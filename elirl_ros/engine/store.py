@@ -23,14 +23,34 @@ single-module engine up to this version: npz archives with their own ``meta`` an
 ``checksum`` members) are verified with that layout's checksum, loaded, and
 migrated: the store rewrites them in the current layout at once and removes the
 old files. Any other manifest format is refused with a message naming both.
+
+Guarding the directory (:meth:`KnowledgeBaseStore.acquire`): a learner that owns a
+knowledge base first checks that the directory can be created and written (a
+probe file is written, fsynced and removed, so a read-only mount, a full disk or a
+path below a regular file are found at start-up, also for root, whom permission
+bits do not stop), then takes an exclusive ``fcntl.flock`` on
+``<directory>/LOCK`` (:data:`LOCK_NAME`) and writes its PID into it. The lock
+belongs to the open file, so the kernel releases it when the process dies, even
+by SIGKILL: a stale LOCK file never blocks a restart. A second learner on the
+same directory gets :class:`KnowledgeBaseLockedError` naming the holder's PID.
+The lock is advisory: only stores that :meth:`~KnowledgeBaseStore.acquire`
+respect it (the learner node and ``python -m elirl_ros.bag learn`` do).
+
+A failed save (an ``OSError`` such as ENOSPC) leaves the previous generation
+intact: the manifest is replaced last, and only after every file of the new
+generation was written.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
+import fcntl
 import hashlib
 import json
 import math
+import os
+import tempfile
 from collections import Counter, OrderedDict
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Tuple
@@ -44,8 +64,21 @@ from elirl_ros.engine.records import (
     DemoRecord, EngineConfig, KnowledgeBaseError, TaskSpec,
 )
 
-__all__ = ['FORMAT', 'LEGACY_FORMAT', 'STATE_FORMAT', 'TASK_FORMAT', 'VERSION',
-           'TaskState', 'EngineState', 'KnowledgeBaseStore', 'build_task']
+__all__ = ['FORMAT', 'LEGACY_FORMAT', 'STATE_FORMAT', 'TASK_FORMAT', 'VERSION', 'LOCK_NAME',
+           'TaskState', 'EngineState', 'KnowledgeBaseStore', 'KnowledgeBaseLockedError',
+           'build_task']
+
+#: The lock file of a knowledge-base directory (holds the owner's PID).
+LOCK_NAME = 'LOCK'
+
+
+class KnowledgeBaseLockedError(KnowledgeBaseError):
+    """Another process holds the knowledge base's lock (``pid``: its PID, or None)."""
+
+    def __init__(self, message: str, pid: Optional[int]) -> None:
+        super().__init__(message)
+        self.pid = pid
+
 
 #: Manifest format written now; :data:`LEGACY_FORMAT` manifests are migrated on load.
 FORMAT = 'elirl_ros.engine/2'
@@ -104,6 +137,14 @@ def build_task(spec: TaskSpec) -> TaskState:
     return TaskState(spec, kind.build_model(spec))
 
 
+def _read_pid(fd: int) -> Optional[int]:
+    try:
+        text = os.pread(fd, 64, 0).decode('ascii', 'replace').strip()
+        return int(text) if text else None
+    except (OSError, ValueError):
+        return None
+
+
 def _json_float(x: float) -> Any:
     return x if math.isfinite(x) else repr(x)
 
@@ -155,6 +196,95 @@ class KnowledgeBaseStore:
         self.factory = factory
         self.generation = 0
         self._task_files: Dict[str, Tuple[str, str]] = {}
+        self._lock_fd: Optional[int] = None
+
+    # ---------------------------------------------------------------- guard
+    @property
+    def lock_path(self) -> Path:
+        """``<directory>/LOCK``."""
+        return self.directory / LOCK_NAME
+
+    @property
+    def locked(self) -> bool:
+        """Whether this store holds the directory's lock."""
+        return self._lock_fd is not None
+
+    def check_writable(self) -> None:
+        """
+        Create the directory if needed and write, fsync and remove a probe file there.
+
+        Raises
+        ------
+        KnowledgeBaseError
+            Naming the directory and the OS error if it cannot be created or written.
+
+        """
+        d = self.directory
+        if d.exists() and not d.is_dir():
+            raise KnowledgeBaseError(f'knowledge base {d} is not a directory')
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise KnowledgeBaseError(
+                f'knowledge base directory {d} cannot be created: {exc.strerror or exc} '
+                f'({type(exc).__name__})') from None
+        try:
+            fd, probe = tempfile.mkstemp(prefix='.write-probe-', dir=d)
+            try:
+                os.write(fd, b'elirl_ros write probe\n')
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+                os.unlink(probe)
+        except OSError as exc:
+            raise KnowledgeBaseError(
+                f'knowledge base directory {d} is not writable: {exc.strerror or exc} '
+                f'({type(exc).__name__}, errno {exc.errno})') from None
+
+    def acquire(self) -> None:
+        """
+        Check the directory is writable, then take its exclusive lock (see the module doc).
+
+        Idempotent. Raises :class:`KnowledgeBaseError` if the directory is not
+        writable and :class:`KnowledgeBaseLockedError` (naming the holder's PID) if
+        another process holds the lock.
+        """
+        if self._lock_fd is not None:
+            return
+        self.check_writable()
+        path = self.lock_path
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise KnowledgeBaseError(f'cannot open the lock file {path}: {exc}') from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            holder = _read_pid(fd)
+            os.close(fd)
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise KnowledgeBaseError(f'cannot lock {path}: {exc}') from None
+            who = f'PID {holder}' if holder is not None else 'a process of unknown PID'
+            raise KnowledgeBaseLockedError(
+                f'knowledge base {self.directory} is in use by another learner ({who} holds '
+                f'{path}); stop it or use another knowledge_base directory', holder) from None
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f'{os.getpid()}\n'.encode(), 0)
+            os.fsync(fd)
+        except OSError as exc:
+            os.close(fd)
+            raise KnowledgeBaseError(f'cannot write the lock file {path}: {exc}') from None
+        self._lock_fd = fd
+
+    def release(self) -> None:
+        """Release the lock if held (the LOCK file stays; a dead holder's lock is void)."""
+        fd, self._lock_fd = self._lock_fd, None
+        if fd is not None:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_UN)
+            finally:
+                os.close(fd)
 
     @property
     def manifest_path(self) -> Path:

@@ -20,6 +20,12 @@ Publications
     update. ``/diagnostics`` (diagnostic_msgs/DiagnosticArray): every
     ``diagnostics_period`` seconds and right after a batch with a reject or a
     failed fit (level WARN after a reject, ERROR after a failed fit).
+    ``rejections`` (elirl_msgs/Rejection; reliable, volatile, 1000): one sample
+    per rejected task description or demonstration, as soon as it is rejected
+    (at arrival, or later for a buffered demonstration dropped or a failed fit),
+    carrying ``source``, ``task_id``, the rejected message's header
+    (``source_header``), ``reason`` and ``message``, so that any sender can
+    match it to what it sent and stop waiting for a reward (``replay`` does).
 Services
     ``get_task_reward`` (elirl_msgs/GetTaskReward), ``list_tasks``
     (elirl_msgs/ListTasks), ``reoptimize`` (std_srvs/Trigger: re-encode every
@@ -50,6 +56,29 @@ the last bits). Both therefore default to one BLAS thread: this module and
 (threadpoolctl in-process; ``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS`` and
 ``MKL_NUM_THREADS`` set to 1 for child processes unless already set).
 
+Knowledge base
+--------------
+With ``knowledge_base`` set, start-up checks the directory is writable and takes
+its lock (:meth:`elirl_ros.engine.store.KnowledgeBaseStore.acquire`: an
+``fcntl.flock`` on ``<dir>/LOCK`` that the kernel drops when the process dies, so
+SIGKILL leaves no stale lock); an unwritable directory or one locked by another
+learner (its PID named) makes ``main`` exit with status 2 and the reason. A save
+that fails (full disk, read-only file system) is ERROR on ``/diagnostics``
+(``save_error``, ``save_failures``) and is retried by the worker with backoff
+(:data:`SAVE_RETRY_MIN_S` doubling up to :data:`SAVE_RETRY_MAX_S`); learning,
+rewards and queries go on from the in-memory state, and the last saved
+generation stays valid on disk.
+
+Services and discovery
+----------------------
+Every service callback first waits (at most :data:`REPLY_DISCOVERY_WAIT_S`) until
+the learner's graph shows as many response readers on the service's reply topic
+as request writers on its request topic: rmw_fastrtps writes a response only to
+the client's response reader once it is matched and waits just 100 ms for that,
+so a request that arrives before the server has discovered the client's response
+reader (a fresh client on a loaded machine) would otherwise lose its response
+and leave the client waiting forever.
+
 Parameters are listed in :data:`PARAMETERS` (also ``config/learner.yaml``);
 learning parameters are read-only (they are fixed for a knowledge base).
 """
@@ -79,6 +108,11 @@ from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
                                fill_task_reward, task_spec_from_msg)
 
 NODE_NAME = 'elirl_learner'
+#: Backoff of knowledge-base save retries after a failed save (seconds).
+SAVE_RETRY_MIN_S = 0.5
+SAVE_RETRY_MAX_S = 30.0
+#: Longest wait of a service callback for the client's response reader (seconds).
+REPLY_DISCOVERY_WAIT_S = 5.0
 HESSIANS = HESSIAN_METHODS
 
 #: Node-level reject reasons (the engine's are in ``elirl_ros.engine.REJECT_REASONS``).
@@ -245,7 +279,8 @@ class LearnerNode:
     def __init__(self, *, context=None, parameter_overrides=None, node_name=NODE_NAME,
                  namespace=None):
         from diagnostic_msgs.msg import DiagnosticArray
-        from elirl_msgs.msg import Demonstration, KnowledgeBase, TaskDescription, TaskReward
+        from elirl_msgs.msg import (Demonstration, KnowledgeBase, Rejection, TaskDescription,
+                                    TaskReward)
         from elirl_msgs.srv import GetTaskReward, ListTasks
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
         from rclpy.node import Node
@@ -254,14 +289,17 @@ class LearnerNode:
         self.node = Node(node_name, context=context, namespace=namespace,
                          parameter_overrides=parameter_overrides or [])
         self._msg = {'TaskReward': TaskReward, 'KnowledgeBase': KnowledgeBase,
-                     'DiagnosticArray': DiagnosticArray}
+                     'DiagnosticArray': DiagnosticArray, 'Rejection': Rejection}
         self.log = self.node.get_logger()
         # Validation runs for declarations too: an invalid start-up value raises.
         self.node.add_on_set_parameters_callback(self._on_set_parameters)
         self._declare_parameters()
         values = {n: self.node.get_parameter(n).value for n in PARAMETERS}
         self.params = values
-        self.engine = LearnerEngine(engine_config(values))
+        self.engine = LearnerEngine(engine_config(values), lock_knowledge_base=True)
+        self._save_retry_at = None       # monotonic time of the next save retry
+        self._save_backoff = SAVE_RETRY_MIN_S
+        self._reported_save_error = None
 
         self._cv = threading.Condition()
         self._queue = collections.deque()
@@ -280,6 +318,8 @@ class LearnerNode:
             KnowledgeBase, qos.TOPIC_KNOWLEDGE_BASE, qos.knowledge_base_qos())
         self.pub_diag = self.node.create_publisher(
             DiagnosticArray, qos.TOPIC_DIAGNOSTICS, qos.diagnostics_qos())
+        self.pub_rejections = self.node.create_publisher(
+            Rejection, qos.TOPIC_REJECTIONS, qos.rejections_qos())
         self._commit(updated=())        # latched state of a resumed knowledge base
 
         self.sub_tasks = self.node.create_subscription(
@@ -349,37 +389,103 @@ class LearnerNode:
                                   f'dropped a {kind} message for task '
                                   f'{getattr(msg, "task_id", "?")!r}: '
                                   f'{len(self._queue)} messages already queued '
-                                  f'(max_queued_messages={self.params["max_queued_messages"]})')
+                                  f'(max_queued_messages={self.params["max_queued_messages"]})',
+                                  kind, msg)
                 return False
             self._queue.append((kind, msg, done))
             self._cv.notify()
         return True
 
-    def _node_reject(self, reason, message):
+    def _node_reject(self, reason, message, kind, msg):
         self._node_rejects[reason] += 1
         self._last_error = f'{reason}: {message}'
         self._level_hint = max(self._level_hint, 1)
         self.log.warning(f'rejected ({reason}): {message}')
+        self._publish_rejection('task' if kind == 'task' else 'demonstration',
+                                str(getattr(msg, 'task_id', '')), reason, message,
+                                header=getattr(msg, 'header', None))
+
+    def _publish_rejection(self, source, task_id, reason, message, header=None, stamp_ns=0):
+        """
+        Publish one ``elirl_msgs/Rejection`` on ``rejections``.
+
+        ``header`` is the rejected message's header (copied to ``source_header``);
+        without one, ``source_header.stamp`` is set from ``stamp_ns``.
+        """
+        from elirl_ros.convert import ns_to_stamp
+        R = self._msg['Rejection']
+        out = R()
+        out.header.stamp = self.node.get_clock().now().to_msg()
+        out.source = R.SOURCE_TASK if source == 'task' else R.SOURCE_DEMONSTRATION
+        out.task_id = task_id
+        if header is not None and hasattr(header, 'stamp'):
+            out.source_header.stamp.sec = int(header.stamp.sec)
+            out.source_header.stamp.nanosec = int(header.stamp.nanosec)
+            out.source_header.frame_id = str(getattr(header, 'frame_id', ''))
+        else:
+            t = ns_to_stamp(int(stamp_ns))
+            out.source_header.stamp.sec = int(t['sec'])
+            out.source_header.stamp.nanosec = int(t['nanosec'])
+        out.reason = reason
+        out.message = message
+        with self._pub_lock:
+            self.pub_rejections.publish(out)
+
+    def _report_engine_rejections(self, kind=None, msg=None):
+        """
+        Publish what the engine rejected since the last call.
+
+        A rejection of the message just submitted (``kind``, ``msg``) carries that
+        message's header; others (buffered demonstrations dropped, failed fits)
+        their ``DemoRecord.stamp_ns``.
+        """
+        from elirl_ros.convert import stamp_to_ns
+        mine_ns = None
+        if msg is not None and getattr(msg, 'header', None) is not None:
+            mine_ns = stamp_to_ns(msg.header.stamp)
+        for r in self.engine.take_rejections():
+            same = (msg is not None and r.task_id == str(getattr(msg, 'task_id', ''))
+                    and ((kind == 'task' and r.source == 'task')
+                         or (kind == 'demo' and r.source == 'demonstration'
+                             and r.stamp_ns == mine_ns)))
+            self._publish_rejection(r.source, r.task_id, r.reason, r.message,
+                                    header=msg.header if same else None, stamp_ns=r.stamp_ns)
 
     # ---------------------------------------------------------------- worker
     def _run(self):
         while True:
             with self._cv:
                 while not self._queue and not self._stopping:
-                    self._cv.wait()
-                if not self._queue:
+                    if self._save_retry_at is None:
+                        self._cv.wait()
+                        continue
+                    left = self._save_retry_at - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cv.wait(left)
+                if not self._queue and not self._stopping:
+                    batch = None             # a save retry is due
+                elif not self._queue:
+                    if self.engine.unsaved:  # last try before exiting
+                        self.engine.save()
+                        self._check_save()
                     return
-                batch = list(self._queue)
-                self._queue.clear()
+                else:
+                    batch = list(self._queue)
+                    self._queue.clear()
                 self._busy_since = time.monotonic()
             try:
-                self._process(batch)
+                if batch is None:
+                    self.engine.save()
+                else:
+                    self._process(batch)
+                self._check_save()
             except Exception as exc:   # keep the node alive; report it
                 self._last_error = f'internal error: {type(exc).__name__}: {exc}'
                 self._level_hint = 2
                 self.log.error(f'worker: {self._last_error}')
                 self._snapshot = self._build_snapshot()
-                for _, _, done in batch:
+                for _, _, done in batch or ():
                     if done is not None and not done[0].is_set():
                         done[1].update(success=False, message=self._last_error)
                         done[0].set()
@@ -407,9 +513,10 @@ class LearnerNode:
             except (ValueError, TypeError) as exc:
                 self._node_reject('malformed_message',
                                   f'{kind} message for task {getattr(msg, "task_id", "?")!r}: '
-                                  f'{exc}')
+                                  f'{exc}', kind, msg)
                 continue
             sub = eng.submit_task(record) if kind == 'task' else eng.submit_demo(record)
+            self._report_engine_rejections(kind, msg)
             if not sub.accepted:
                 self._last_error = f'{sub.reason}: {sub.message}'
                 self.log.warning(f'rejected {kind} for task {sub.task_id!r} '
@@ -432,9 +539,36 @@ class LearnerNode:
         if failed or rejected:
             self._publish_diagnostics(level=2 if failed else 1)
 
+    def _check_save(self):
+        """After a save attempt: report a failed save (ERROR) and schedule its retry."""
+        err = self.engine.save_error
+        if err is None or not self.engine.unsaved:
+            if self._reported_save_error is not None:
+                self.log.info(f'knowledge base saved again after '
+                              f'{self.engine.save_failures} failed attempt(s)')
+                self._reported_save_error = None
+                self._snapshot = self._build_snapshot()
+                self._publish_diagnostics()
+            self._save_retry_at = None
+            self._save_backoff = SAVE_RETRY_MIN_S
+            return
+        first = self._reported_save_error != err
+        self._reported_save_error = err
+        self._last_error = err
+        self._level_hint = 2
+        wait = self._save_backoff
+        self._save_retry_at = time.monotonic() + wait
+        self._save_backoff = min(SAVE_RETRY_MAX_S, wait * 2)
+        (self.log.error if first else self.log.warning)(
+            f'{err}; the in-memory state is kept; retrying in {wait:.1f} s '
+            f'(attempt {self.engine.save_failures})')
+        self._snapshot = self._build_snapshot()
+        self._publish_diagnostics(level=2)
+
     def _step(self):
         t0 = time.perf_counter()
         updates = self.engine.step()
+        self._report_engine_rejections()
         if updates:
             self._last_fit_s = time.perf_counter() - t0
         return updates
@@ -461,9 +595,12 @@ class LearnerNode:
                     result.update(success=False, message='persistence is off: the '
                                                          'knowledge_base parameter is empty')
                 else:
-                    self.engine.step()    # nothing pending here: saves if anything changed
-                    result.update(success=True, message=f'knowledge base saved in {kb} '
-                                                        f'(version {self.engine.version})')
+                    if self.engine.save():   # saves if anything changed
+                        result.update(success=True, message=f'knowledge base saved in {kb} '
+                                                            f'(version {self.engine.version})')
+                    else:
+                        result.update(success=False, message=f'{self.engine.save_error} '
+                                      '(the in-memory state is kept; retried with backoff)')
             self._snapshot = self._build_snapshot()
         finally:
             event.set()
@@ -481,6 +618,8 @@ class LearnerNode:
             stats['rejects'][reason] = n
         stats['rejected_total'] += sum(self._node_rejects.values())
         stats['last_error'] = self._last_error
+        stats['save_error'] = eng.save_error or ''
+        stats['save_failures'] = eng.save_failures
         return Snapshot(rewards, tuple(eng.list_tasks()), eng.knowledge_base(), stats,
                         eng.version)
 
@@ -521,6 +660,8 @@ class LearnerNode:
         s = snap.stats
         if level is None:
             level = self._level_hint
+        if s.get('save_error'):
+            level = 2
         with self._cv:
             queued = len(self._queue)
             busy = self._busy_since
@@ -536,6 +677,8 @@ class LearnerNode:
             'last_fit_seconds': round(self._last_fit_s, 4),
             'knowledge_base': self.params['knowledge_base'],
             'last_error': s['last_error'],
+            'save_error': s.get('save_error', ''),
+            'save_failures': s.get('save_failures', 0),
         }
         for reason in REJECT_REASONS + NODE_REJECT_REASONS:
             values[f'rejects.{reason}'] = s['rejects'].get(reason, 0)
@@ -545,6 +688,8 @@ class LearnerNode:
         status.hardware_id = ''
         if level == 0:
             status.message = f'ok: {s["tasks"]} tasks, {s["fits"]} fits'
+        elif s.get('save_error'):
+            status.message = s['save_error']
         else:
             status.message = s['last_error'] or 'rejected input'
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
@@ -562,7 +707,34 @@ class LearnerNode:
         self._level_hint = 0
 
     # ---------------------------------------------------------------- services
+    def _await_reply_reader(self, service):
+        """
+        Wait until every client that can send ``service`` a request can receive a reply.
+
+        The learner's graph must show as many readers on the service's reply topic
+        (``rr<name>Reply``: each client's response reader) as writers on its
+        request topic (``rq<name>Request``); see the module docstring. Gives up
+        after :data:`REPLY_DISCOVERY_WAIT_S` seconds (the answer is then sent
+        anyway); returns whether the counts matched.
+        """
+        name = service.service_name
+        deadline = time.monotonic() + REPLY_DISCOVERY_WAIT_S
+        while True:
+            writers = len(self.node.get_publishers_info_by_topic(f'rq{name}Request',
+                                                                 no_mangle=True))
+            readers = len(self.node.get_subscriptions_info_by_topic(f'rr{name}Reply',
+                                                                    no_mangle=True))
+            if readers >= writers:
+                return True
+            if time.monotonic() >= deadline:
+                self.log.warning(f'{name}: {writers} client request writer(s) but only '
+                                 f'{readers} response reader(s) discovered after '
+                                 f'{REPLY_DISCOVERY_WAIT_S} s; answering anyway')
+                return False
+            time.sleep(0.005)
+
     def _on_get_task_reward(self, request, response):
+        self._await_reply_reader(self.srv_reward)
         snap = self._snapshot
         r = snap.rewards.get(request.task_id)
         if r is None:
@@ -579,6 +751,7 @@ class LearnerNode:
         return response
 
     def _on_list_tasks(self, request, response):
+        self._await_reply_reader(self.srv_list)
         snap = self._snapshot
         response.task_ids = [t.task_id for t in snap.tasks]
         response.group_ids = [t.group_id for t in snap.tasks]
@@ -599,9 +772,11 @@ class LearnerNode:
         return response
 
     def _on_reoptimize(self, request, response):
+        self._await_reply_reader(self.srv_reopt)
         return self._run_command('reoptimize', response)
 
     def _on_save(self, request, response):
+        self._await_reply_reader(self.srv_save)
         return self._run_command('save', response)
 
     # ---------------------------------------------------------------- lifecycle
@@ -636,6 +811,7 @@ class LearnerNode:
             self.log.warning(f'learner worker still busy after {timeout} s; exiting with the '
                              'last saved knowledge base')
             return False
+        self.engine.close()          # release the knowledge base's lock
         return True
 
     def destroy(self):

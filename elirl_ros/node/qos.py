@@ -21,6 +21,7 @@ TOPIC_DEMONSTRATIONS = _table.TOPICS['demonstrations'].name
 TOPIC_TASK_REWARDS = _table.TOPICS['task_rewards'].name
 TOPIC_KNOWLEDGE_BASE = _table.TOPICS['knowledge_base'].name
 TOPIC_DIAGNOSTICS = _table.TOPICS['diagnostics'].name
+TOPIC_REJECTIONS = _table.TOPICS['rejections'].name
 
 SERVICE_GET_TASK_REWARD = _table.SERVICES['get_task_reward'][0]
 SERVICE_LIST_TASKS = _table.SERVICES['list_tasks'][0]
@@ -32,6 +33,7 @@ DEMONSTRATIONS_DEPTH = _table.TOPICS['demonstrations'].qos.depth
 TASK_REWARDS_DEPTH = _table.TOPICS['task_rewards'].qos.depth
 KNOWLEDGE_BASE_DEPTH = _table.TOPICS['knowledge_base'].qos.depth
 DIAGNOSTICS_DEPTH = _table.TOPICS['diagnostics'].qos.depth
+REJECTIONS_DEPTH = _table.TOPICS['rejections'].qos.depth
 
 #: name -> (durability, depth) of the node's topics; every profile is reliable, keep_last.
 PROFILES: Dict[str, Tuple[str, int]] = {
@@ -58,7 +60,7 @@ def profile(name: str) -> Any:
     ----------
     name : str
         A profile name (``'tasks'``, ``'demonstrations'``, ``'task_rewards'``,
-        ``'knowledge_base'``, ``'diagnostics'``) or a topic name whose last
+        ``'knowledge_base'``, ``'diagnostics'``, ``'rejections'``) or a topic name whose last
         component is one (``'/robot1/task_rewards'``).
 
     Returns
@@ -121,3 +123,8 @@ def knowledge_base_qos() -> Any:
 def diagnostics_qos() -> Any:
     """Return the rclpy QoS of ``/diagnostics``: reliable, volatile, keep_last 10."""
     return profile('diagnostics')
+
+
+def rejections_qos() -> Any:
+    """Return the rclpy QoS of ``rejections``: reliable, volatile, keep_last 1000."""
+    return profile('rejections')

@@ -64,6 +64,19 @@ the namespace of the replayed ``Demonstration`` topic). If an expected reward
 does not come within ``--reward-timeout`` (e.g. the learner's fit failed), the
 replayer warns, re-reads the learner's version and goes on.
 
+Rejected messages (fail fast)
+-----------------------------
+The learner reports every rejected description or demonstration on
+``rejections`` in its namespace (``elirl_msgs/Rejection``: source, task_id, the
+rejected message's header stamp, reason, message). The replayer matches each
+report to the message it sent (source, task_id, ``header.stamp``; the earliest
+unmatched one of equal identity), prints which message was rejected and why,
+and stops waiting for its reward at once. A description rejected for a task the
+learner did not know means that task's demonstrations are only buffered by the
+learner and never fitted: the replayer waits for none of them (they count as
+rejected, reason ``task_rejected:<reason>``). The summary at the end counts
+messages sent, rewarded, rejected and timed out.
+
 ``--no-wait-for-rewards`` turns this off (pure rosbag2-style playback; the
 learner may then coalesce demonstrations and theta may differ from offline).
 """
@@ -71,6 +84,7 @@ learner may then coalesce demonstrations and theta may differ from offline).
 from __future__ import annotations
 
 import argparse
+import collections
 import sys
 import time
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -81,6 +95,9 @@ from elirl_ros.node import qos as _qos
 from elirl_ros.node._cli import counts_text, event_printer
 
 __all__ = ['OUTPUT_TYPES', 'Replayer', 'ReplayError', 'replay_qos', 'main']
+
+#: Rejection.source values (elirl_msgs/Rejection SOURCE_TASK, SOURCE_DEMONSTRATION).
+_SOURCE_TASK, _SOURCE_DEMO = 0, 1
 
 TASK_TYPE = interfaces.TASK_TYPE
 DEMO_TYPE = interfaces.DEMO_TYPE
@@ -258,6 +275,15 @@ class Replayer:
         self.counts: Dict[str, int] = {t: 0 for t in self.topics}
         self.rewards_waited = 0
         self.reward_timeouts = 0
+        self.rewarded = 0
+        #: message index -> (reason, message) of every sent message the learner rejected
+        self.rejected: Dict[int, Tuple[str, str]] = {}
+        self._identity: Dict[Tuple[int, str, int], List[int]] = {}
+        self._ident_of: List[Optional[Tuple[int, str, int]]] = []
+        self._rejected_tasks: Dict[str, str] = {}
+        self._known: set = set()
+        self._demo_rejects_taken = 0   # demo rejects that lower the learner's taken count
+        self._rejection_sub = None
         self._latest_version = -1
         self._learner_taken = None
         self._taken0 = 0
@@ -274,6 +300,10 @@ class Replayer:
                 TaskReward, self.reward_topic, self._on_reward, _qos.task_rewards_qos())
             self._list_client = node.create_client(ListTasks, self.list_service)
             self._diag_prefix = f'{prefix}/'
+            from elirl_msgs.msg import Rejection
+            self.rejection_topic = f'{prefix}/{_qos.TOPIC_REJECTIONS}'
+            self._rejection_sub = node.create_subscription(
+                Rejection, self.rejection_topic, self._on_rejection, _qos.rejections_qos())
         else:
             self.wait_for_rewards = False
 
@@ -281,6 +311,46 @@ class Replayer:
     def _on_reward(self, msg) -> None:
         if msg.version > self._latest_version:
             self._latest_version = int(msg.version)
+
+    def identities(self) -> List[Optional[Tuple[int, str, int]]]:
+        """
+        Return, per replayed message, its identity ``(source, task_id, stamp_ns)``.
+
+        ``source`` is 0 for a ``TaskDescription`` and 1 for a ``Demonstration``
+        (``elirl_msgs/Rejection``'s SOURCE_* values), ``stamp_ns`` its
+        ``header.stamp``; None for messages of other types.
+        """
+        from elirl_ros.bag import cdr
+        from elirl_ros.convert import stamp_to_ns
+
+        out: List[Optional[Tuple[int, str, int]]] = []
+        with BagReader(self.bag) as r:
+            for m in r.messages(self.topics):
+                if m.type_name not in (TASK_TYPE, DEMO_TYPE):
+                    out.append(None)
+                    continue
+                msg = cdr.deserialize(m.data, m.type_name)
+                source = _SOURCE_TASK if m.type_name == TASK_TYPE else _SOURCE_DEMO
+                out.append((source, str(msg.task_id), stamp_to_ns(msg.header.stamp)))
+        return out
+
+    def _on_rejection(self, msg) -> None:
+        from elirl_ros.convert import stamp_to_ns
+        key = (int(msg.source), str(msg.task_id), stamp_to_ns(msg.source_header.stamp))
+        waiting = self._identity.get(key)
+        if not waiting:
+            return          # not one of ours (another sender), or not sent yet
+        i = waiting.pop(0)
+        reason, text = str(msg.reason), str(msg.message)
+        self.rejected[i] = (reason, text)
+        what = 'task description' if key[0] == _SOURCE_TASK else 'demonstration'
+        if key[0] == _SOURCE_TASK and key[1] not in self._known:
+            self._rejected_tasks.setdefault(key[1], reason)
+        if key[0] == _SOURCE_DEMO and reason != 'fit_failed':
+            self._demo_rejects_taken += 1
+        self.log('rejected', f'message {i + 1} ({what} of task {key[1]!r}, stamp {key[2]}) '
+                 f'rejected by the learner ({reason}): {text}', index=i + 1, source=what,
+                 task_id=key[1], stamp_ns=key[2], reason=reason, message=text)
 
     def _spin_until(self, predicate, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
@@ -389,7 +459,8 @@ class Replayer:
         """Wait until the learner's diagnostics show ``n`` more demonstrations taken in."""
         return self._spin_until(
             lambda: self._learner_taken is not None
-            and self._learner_taken >= self._taken0 + n, self.reward_timeout)
+            and self._learner_taken + self._demo_rejects_taken >= self._taken0 + n,
+            self.reward_timeout)
 
     # ----------------------------------------------------------------- run
     def run(self) -> Dict[str, int]:
@@ -408,8 +479,10 @@ class Replayer:
         self.wait_for_subscribers()
         plan = None
         expected = 0
+        idents = self.identities() if self.wait_for_rewards else []
         if self.wait_for_rewards:
             base, known = self._learner_state()
+            self._known = set(known)
             expected = base
             self._latest_version = max(self._latest_version, base)
             plan = self.plan(known)
@@ -437,14 +510,29 @@ class Replayer:
                              f'warning: the learner did not report {barrier} demonstration(s) '
                              f'taken in on /diagnostics within {self.reward_timeout} s '
                              f'before message {i + 1} ({m.topic}); going on', expected=barrier)
+                ident = idents[i] if idents else None
+                if ident is not None:
+                    self._identity.setdefault(ident, []).append(i)
                 pub = self.publishers[m.topic]
                 pub.publish(m.data)
                 self.counts[m.topic] += 1
+                if fits and ident is not None and ident[0] == _SOURCE_DEMO \
+                        and ident[1] in self._rejected_tasks:
+                    # Its task's description was rejected: the learner only buffers it.
+                    reason = f'task_rejected:{self._rejected_tasks[ident[1]]}'
+                    self.rejected[i] = (reason, f'the description of task {ident[1]!r} was '
+                                                'rejected; the learner buffers its '
+                                                'demonstrations and fits none')
+                    self._identity[ident].remove(i)
+                    fits = False
                 if fits:
                     expected += 1
                     self.rewards_waited += 1
-                    if not self._spin_until(lambda: self._latest_version >= expected,
-                                            self.reward_timeout):
+                    if not self._spin_until(
+                            lambda: self._latest_version >= expected or i in self.rejected
+                            or (ident is not None and ident[0] == _SOURCE_DEMO
+                                and ident[1] in self._rejected_tasks),
+                            self.reward_timeout):
                         self.reward_timeouts += 1
                         base, _ = self._learner_state()
                         self.log('reward_timeout',
@@ -453,6 +541,17 @@ class Replayer:
                                  f'message {i + 1} ({m.topic}); learner at version {base}; '
                                  'going on', expected=expected, version=base)
                         expected = base
+                    elif self._latest_version >= expected:
+                        self.rewarded += 1
+                    else:          # rejected: the learner will not fit for it
+                        expected -= 1
+                        if i not in self.rejected:
+                            reason = f'task_rejected:{self._rejected_tasks[ident[1]]}'
+                            self.rejected[i] = (reason, f'the description of task '
+                                                        f'{ident[1]!r} was rejected')
+                        self.log('not_waiting', f'message {i + 1} ({m.topic}) will not be '
+                                 f'fitted ({self.rejected[i][0]}); not waiting for its '
+                                 'reward', index=i + 1, reason=self.rejected[i][0])
                 elif plan is None and self.rate is None:
                     since_ack[m.topic] += 1
                     if since_ack[m.topic] >= max(1, pub.qos_profile.depth // 2):
@@ -462,7 +561,21 @@ class Replayer:
             if not pub.wait_for_all_acked(Duration(seconds=self.wait_timeout)):
                 self.log('unacked', f'warning: {t}: not every message was acknowledged '
                          f'within {self.wait_timeout} s', topic=t)
+        if self._rejection_sub is not None:   # rejects of the last messages still in flight
+            self._spin_until(lambda: False, 0.3)
         return dict(self.counts)
+
+    def summary(self) -> Dict[str, int]:
+        """
+        Return the counts after :meth:`run`.
+
+        Messages ``sent``, ``rewarded`` (fit-triggering messages whose reward
+        came), ``rejected`` (messages the learner rejected, and demonstrations of
+        a task whose description it rejected) and ``timed_out`` (rewards not
+        received within ``reward_timeout``).
+        """
+        return {'sent': sum(self.counts.values()), 'rewarded': self.rewarded,
+                'rejected': len(self.rejected), 'timed_out': self.reward_timeouts}
 
     def _start_diagnostics(self) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
@@ -492,6 +605,9 @@ class Replayer:
         if self._diag_sub is not None:
             self.node.destroy_subscription(self._diag_sub)
             self._diag_sub = None
+        if self._rejection_sub is not None:
+            self.node.destroy_subscription(self._rejection_sub)
+            self._rejection_sub = None
 
 
 def _parse(argv):
@@ -558,12 +674,19 @@ def main(argv=None):
         elapsed = time.monotonic() - t0
         total = sum(counts.values())
         head = f'replayed {total} messages from {args.bag} in {elapsed:.2f} s'
+        summary = replayer.summary()
         if replayer.wait_for_rewards:
             late = (f', {replayer.reward_timeouts} timed out' if replayer.reward_timeouts
                     else '')
             head += f' ({replayer.rewards_waited} rewards waited for{late})'
+            reasons = collections.Counter(r for r, _ in replayer.rejected.values())
+            why = (' (' + ', '.join(f'{n} {r}' for r, n in sorted(reasons.items())) + ')'
+                   if reasons else '')
+            head += (f'; summary: {summary["sent"]} sent, {summary["rewarded"]} rewarded, '
+                     f'{summary["rejected"]} rejected{why}, {summary["timed_out"]} timed out')
         say('done', counts_text(head, counts), counts=counts, messages=total, seconds=elapsed,
-            rewards_waited=replayer.rewards_waited, reward_timeouts=replayer.reward_timeouts)
+            rewards_waited=replayer.rewards_waited, reward_timeouts=replayer.reward_timeouts,
+            **summary)
         return 0
     except (ValueError, BagError, ReplayError) as exc:
         print(f'replay: error: {exc}', file=sys.stderr)
