@@ -1,0 +1,164 @@
+"""Reported rejects and fail-fast replay (issue 12 item 2)."""
+
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from elirl_ros.engine import DemoRecord, EngineConfig, LearnerEngine, Rejection, TaskSpec
+
+REPO = Path(__file__).resolve().parents[1]
+S, A, D = 6, 2, 3
+
+
+def make_spec(task_id, seed, d=D):
+    rng = np.random.default_rng(seed)
+    P = rng.random((S, A, S)) ** 3
+    P /= P.sum(axis=2, keepdims=True)
+    s, a, s2 = np.nonzero(P)
+    F = np.hstack([rng.normal(size=(S, d - 1)), np.ones((S, 1))])
+    return TaskSpec(task_id=task_id, group_id='', kind=0, num_states=S, num_actions=A,
+                    feature_dim=d, features=F.reshape(-1), transition_rows=s * A + a,
+                    transition_cols=s2, transition_probs=P[s, a, s2], discount=0.9)
+
+
+def make_demo(task_id, stamp, states=None):
+    rng = np.random.default_rng(stamp)
+    states = rng.integers(0, S, 5) if states is None else np.asarray(states)
+    return DemoRecord(task_id=task_id, states=states, actions=rng.integers(0, A, len(states)),
+                      stamp_ns=stamp)
+
+
+def test_engine_reports_every_reject_once_with_its_identity():
+    eng = LearnerEngine(EngineConfig(k=2, max_buffered_demos=1, hessian='exact'))
+    eng.submit_task(make_spec('a', 1))
+    eng.submit_task(make_spec('b', 2, d=4))                      # group_dim_mismatch
+    eng.submit_demo(make_demo('a', 11, states=[0, S + 3]))       # invalid_demo
+    eng.submit_demo(make_demo('u', 12))                          # buffered
+    eng.submit_demo(make_demo('u', 13))                          # pushes 12 out
+    got = eng.take_rejections()
+    assert got[0] == Rejection('task', 'b', 'group_dim_mismatch',
+                               "task 'b' has feature_dim=4 but group '' has feature_dim=3", 0)
+    assert got[1:] == [like('demonstration', 'a', 'invalid_demo', 11),
+                       like('demonstration', 'u', 'buffer_overflow', 12)]
+    assert eng.take_rejections() == []
+    assert eng.stats()['rejected_total'] == 3
+
+
+class like:
+    """Equal to a Rejection with these fields (any message)."""
+
+    def __init__(self, source, task_id, reason, stamp_ns):
+        self.key = (source, task_id, reason, stamp_ns)
+
+    def __eq__(self, other):
+        return (other.source, other.task_id, other.reason, other.stamp_ns) == self.key
+
+    def __repr__(self):
+        return f'Rejection{self.key}'
+
+
+def test_engine_reports_failed_fits_per_demonstration():
+    class Failing:
+        def fit(self, task, demos, init=None):
+            raise RuntimeError('boom')
+
+    eng = LearnerEngine(EngineConfig(k=2), base_learner=Failing())
+    eng.submit_task(make_spec('a', 1))
+    eng.submit_demo(make_demo('a', 21))
+    eng.submit_demo(make_demo('a', 22))
+    assert eng.take_rejections() == []
+    assert eng.step() == []
+    got = eng.take_rejections()
+    assert got == [like('demonstration', 'a', 'fit_failed', 21),
+                   like('demonstration', 'a', 'fit_failed', 22)]
+    assert 'RuntimeError: boom' in got[0].message
+
+
+# ------------------------------------------------------------------ ROS
+
+def _ros():
+    import ros_helpers
+    ros_helpers.require_ros()
+    return ros_helpers
+
+
+def _run(h, name, *args, timeout=300):
+    return subprocess.run([h.executable(name), *map(str, args)], env=h.ros_env(), cwd=REPO,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.ros
+def test_replay_of_rejected_tasks_finishes_fast_and_reports(tmp_path):
+    """
+    The README's sequence: an Objectworld learner, then the Highway sample bag.
+
+    Every Highway description is rejected (group_dim_mismatch: d = 72 against the
+    group's 21), so none of its 32 demonstrations is fitted: replay must say so at
+    once instead of waiting --reward-timeout per demonstration, and count them.
+    """
+    h = _ros()
+    from elirl_ros.bag.generate import make_tasks
+    from elirl_ros.offline.generate import write_tasks_bag
+    ow = tmp_path / 'ow.mcap'
+    write_tasks_bag(ow, make_tasks('objectworld_small', 2, n_demos=2, size=5, demo_len=8,
+                                   seed=0))
+    with h.spawn_executable('learner', '--ros-args', '--log-level', 'error', name='learner'):
+        first = _run(h, 'replay', ow, '--json')
+        assert first.returncode == 0, first.stderr + first.stdout
+        done = json.loads(first.stdout.splitlines()[-1])
+        assert (done['rewarded'], done['rejected'], done['timed_out']) == (4, 0, 0)
+        t0 = time.monotonic()
+        proc = _run(h, 'replay', REPO / 'bags' / 'highway_sample.mcap', '--json',
+                    '--reward-timeout', '120')
+        elapsed = time.monotonic() - t0
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    events = [json.loads(line) for line in proc.stdout.splitlines()]
+    done = events[-1]
+    assert done['event'] == 'done'
+    assert (done['sent'], done['rewarded'], done['rejected'], done['timed_out']) == \
+        (36, 0, 36, 0)
+    rejected = [e for e in events if e['event'] == 'rejected']
+    assert len(rejected) == 4 and all(e['reason'] == 'group_dim_mismatch' for e in rejected)
+    assert all(e['source'] == 'task description' for e in rejected)
+    assert "has feature_dim=72 but group '' has feature_dim=21" in rejected[0]['message']
+    assert elapsed < 60, elapsed        # was 32 x 120 s
+
+
+_CLIENT = r'''
+import sys
+import rclpy
+from elirl_msgs.msg import Demonstration, Rejection
+from ros_helpers import emit, sample_demonstration, spin_until, wait_for_subscribers
+from elirl_ros.node import qos
+rclpy.init()
+node = rclpy.create_node('rejection_client')
+got = []
+node.create_subscription(Rejection, 'rejections', got.append, qos.rejections_qos())
+pub = node.create_publisher(Demonstration, 'demonstrations', qos.demonstrations_qos())
+assert wait_for_subscribers(pub, 1, timeout=60)
+assert spin_until(node, lambda: node.count_publishers('rejections') >= 1, timeout=60)
+bad = sample_demonstration(0)
+bad.task_id = ''
+bad.header.stamp.sec, bad.header.stamp.nanosec = 42, 7
+bad.header.frame_id = 'mine'
+pub.publish(bad)
+assert spin_until(node, lambda: got, timeout=60), 'no rejection'
+r = got[0]
+emit('rejection', source=int(r.source), task_id=r.task_id, reason=r.reason,
+     message=r.message, sec=int(r.source_header.stamp.sec),
+     nanosec=int(r.source_header.stamp.nanosec), frame_id=r.source_header.frame_id)
+'''
+
+
+@pytest.mark.ros
+def test_any_client_can_match_its_rejected_message(tmp_path):
+    h = _ros()
+    with h.spawn_executable('learner', '--ros-args', '--log-level', 'error', name='learner'):
+        with h.spawn_python(_CLIENT, name='client') as c:
+            ev = c.wait_event('rejection', timeout=90)
+    assert (ev['source'], ev['task_id'], ev['reason']) == (1, '', 'empty_task_id')
+    assert (ev['sec'], ev['nanosec'], ev['frame_id']) == (42, 7, 'mine')
