@@ -6,6 +6,8 @@
 #
 #   make test PYTEST_ARGS="-k roundtrip"      one test / a selection
 #   make test PYTEST_ARGS="test/test_toolchain_dds.py -x"
+#   make soak                                 the ROS tests 20 times under CPU load
+#   make soak SOAK_N=3 SOAK_ARGS="test/test_node_learner.py"
 #   make setup FORCE=1                        rebuild .venv and install/ from scratch
 #   source tools/env.sh                       use the environment in your shell
 
@@ -16,7 +18,7 @@ PY := python
 PYTEST_ARGS ?=
 PYTEST_TIMEOUT ?= 900
 
-.PHONY: all setup demo test lint lock clean distclean
+.PHONY: all setup demo test soak lint lock clean distclean
 
 all: test
 
@@ -25,6 +27,14 @@ setup:
 
 test: setup
 	@cd $(ROOT) && $(ENV) $(PY) -m pytest --timeout=$(PYTEST_TIMEOUT) $(PYTEST_ARGS)
+
+# Flakiness check: SOAK_N runs (default 20) of the ROS tests (SOAK_ARGS, default -m ros)
+# in a row, with busy loops on every core (SOAK_LOAD, default nproc) started and stopped
+# by tools/soak.sh; fails if any run fails (logs: log/soak/run-<i>.log).
+SOAK_N ?= 20
+SOAK_ARGS ?= -m ros
+soak: setup
+	@bash $(ROOT)/tools/soak.sh $(SOAK_N) $(SOAK_ARGS)
 
 # The main job: live learner + replay + queries + EVD table + PNG (elirl_ros/demo.py).
 demo: setup

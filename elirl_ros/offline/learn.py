@@ -20,17 +20,22 @@ import numpy as np
 
 from elirl_ros.bag.mcap_io import BagReader
 from elirl_ros.convert import demo_from_msg, task_spec_from_msg
-from elirl_ros.engine import EngineConfig, LearnerEngine
+from elirl_ros.engine import EngineConfig, KnowledgeBaseError, LearnerEngine
 from elirl_ros.engine.params import config_from_params_file
 from elirl_ros.interfaces import DEMO_TYPE, TASK_TYPE
 
 __all__ = ['learn_from_bag', 'cmd_learn', 'reward_json', 'config_from_params_file']
 
 
-def learn_from_bag(bag: str, config: Any, *, log: Optional[Callable[[str], Any]] = None
+def learn_from_bag(bag: str, config: Any, *, log: Optional[Callable[[str], Any]] = None,
+                   lock_knowledge_base: bool = False
                    ) -> Tuple[LearnerEngine, Dict[str, int]]:
     """
     Replay a bag into a fresh engine with the engine's processing rule.
+
+    ``lock_knowledge_base`` checks and locks ``config.knowledge_base`` as the
+    learner node does (``learn --knowledge-base`` sets it); release with
+    ``engine.close()``.
 
     Returns
     -------
@@ -39,7 +44,7 @@ def learn_from_bag(bag: str, config: Any, *, log: Optional[Callable[[str], Any]]
         Messages read per kind ('tasks', 'demos'; 'skipped': on other topics).
 
     """
-    engine = LearnerEngine(config)
+    engine = LearnerEngine(config, lock_knowledge_base=lock_knowledge_base)
     counts = {'tasks': 0, 'demos': 0, 'skipped': 0}
     with BagReader(bag) as r:
         topics = [t for t, info in r.topics.items() if info.type_name in (TASK_TYPE, DEMO_TYPE)]
@@ -86,10 +91,17 @@ def cmd_learn(args: Any) -> int:
         return 2
     if not args.verbose:
         warnings.simplefilter('ignore')
-    engine, counts = learn_from_bag(args.bag, config,
-                                    log=lambda s: print(s, file=sys.stderr))
+    try:
+        engine, counts = learn_from_bag(args.bag, config,
+                                        log=lambda s: print(s, file=sys.stderr),
+                                        lock_knowledge_base=args.knowledge_base is not None)
+    except KnowledgeBaseError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return 2
     if args.reoptimize:
         engine.reoptimize()
+    unsaved = engine.save_error if not engine.save() else None
+    engine.close()
     stats = engine.stats()
     print(f'{counts["tasks"]} task descriptions, {counts["demos"]} demonstrations read; '
           f'{stats["fits"]} fits, version {stats["version"]}, '
@@ -110,4 +122,8 @@ def cmd_learn(args: Any) -> int:
                'stats': stats, 'tasks': reward_json(engine)}
         Path(args.out).write_text(json.dumps(doc, indent=1) + '\n')
         print(f'wrote {args.out}')
+    if unsaved is not None:
+        print(f'error: {unsaved}; the knowledge base holds the last generation saved',
+              file=sys.stderr)
+        return 1
     return 0

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# Run the ROS tests N times in a row under parallel CPU load; fail on any failure.
+#
+#   bash tools/soak.sh [N] [pytest args...]     (make soak SOAK_N=20 SOAK_ARGS="-m ros")
+#
+# SOAK_LOAD busy loops (default: one per CPU core, `nproc`) run for the whole
+# soak at normal priority, started here and killed on exit (also on Ctrl-C or
+# failure). Each run's output is in log/soak/run-<i>.log; the
+# summary line counts passed and failed runs. Exit status 0 only if every run
+# passed.
+set -u
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+N="${1:-20}"
+shift || true
+ARGS=("$@")
+[ ${#ARGS[@]} -eq 0 ] && ARGS=(-m ros)
+LOAD="${SOAK_LOAD:-$(nproc)}"
+LOGDIR="$ROOT/log/soak"
+mkdir -p "$LOGDIR"
+# shellcheck disable=SC1091
+source "$ROOT/tools/env.sh"
+
+LOADERS=()
+stop_load() {
+    for pid in "${LOADERS[@]}"; do kill "$pid" 2>/dev/null; done
+    for pid in "${LOADERS[@]}"; do wait "$pid" 2>/dev/null; done
+    LOADERS=()
+}
+trap stop_load EXIT INT TERM
+for _ in $(seq 1 "$LOAD"); do
+    ( while :; do :; done ) &
+    LOADERS+=("$!")
+done
+echo "[soak] $N run(s) of: pytest ${ARGS[*]}  (under $LOAD busy loop(s); logs in $LOGDIR)"
+
+passed=0; failed=0; t0=$SECONDS
+for i in $(seq 1 "$N"); do
+    s=$SECONDS
+    if (cd "$ROOT" && OPENBLAS_NUM_THREADS=1 python -m pytest -q -p no:cacheprovider \
+            "${ARGS[@]}" > "$LOGDIR/run-$i.log" 2>&1); then
+        passed=$((passed + 1)); verdict=ok
+    else
+        failed=$((failed + 1)); verdict=FAILED
+    fi
+    echo "[soak] run $i/$N: $verdict in $((SECONDS - s)) s ($(tail -n 1 "$LOGDIR/run-$i.log"))"
+done
+stop_load
+echo "[soak] $passed passed, $failed failed of $N run(s) in $((SECONDS - t0)) s"
+[ "$failed" -eq 0 ]
