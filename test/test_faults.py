@@ -196,3 +196,44 @@ def test_flood_beyond_the_queue_bound_counts_drops_and_learns_the_rest(small):
     report(fault='flood', publishers=n_pub, sent=n_pub * per, accepted=accepted - 1,
            dropped=dropped, data_lost=n_pub * per - (accepted - 1) - dropped,
            recover_s=round(settle_s, 2))
+
+
+def test_full_disk_is_an_error_retried_and_loses_nothing(small, tmp_path):
+    """A learner whose knowledge base fills up (512 KiB tmpfs) learns on, says ERROR, recovers."""
+    from test_kb_guard import _fill_disk, mounted_tmpfs
+    from elirl_ros.engine import LearnerEngine
+    path, tasks, _ = small
+    messages = bag_messages(path)
+    mine = [m for m in messages if m[1].task_id == tasks[0].task_id]      # desc + 3 demos
+    kb = tmp_path / 'kb'
+    with mounted_tmpfs(kb, size='512k') as ok:
+        if not ok:
+            pytest.skip('mount -t tmpfs not allowed here (the engine test injects ENOSPC)')
+        with ros_context() as ctx, start_learner({'knowledge_base': str(kb),
+                                                  'diagnostics_period': 0.2}):
+            client = connect_fresh(ctx, 'disk_client')
+            for kind, msg in mine[:2]:
+                client.send(kind, msg)
+            _fill_disk(kb)
+            t0 = time.monotonic()
+            client.send(*mine[2])                       # still learned and rewarded
+            assert client.rewards[tasks[0].task_id].num_demonstrations == 2
+
+            def level(want):
+                def check():
+                    if not client.diags:
+                        return False
+                    v, st = client.diag_values()
+                    return st.level == bytes([want]) and (want == 0) == (v['save_error'] == '')
+                return check
+            assert client.spin_until(level(2), 30), client.diag_values()
+            v, st = client.diag_values()
+            assert 'No space left on device' in st.message and int(v['save_failures']) >= 1
+            for p in kb.glob('.filler-*'):
+                p.unlink()
+            assert client.spin_until(level(0), 60), client.diag_values()   # retried, saved
+            recover_s = time.monotonic() - t0
+            client.destroy()
+        back = LearnerEngine(engine_config(knowledge_base=str(kb)))
+        assert back.reward(tasks[0].task_id).n_demos == 2
+    report(fault='disk_full', data_lost=0, recover_s=round(recover_s, 2))

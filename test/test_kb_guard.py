@@ -208,3 +208,41 @@ def test_full_disk_loses_nothing_saved_and_retries(tmp_path, monkeypatch):
         for t, theta in theta_mem.items():
             assert np.array_equal(again.reward(t).theta, theta), t
         assert not [p for p in kb.iterdir() if p.name.startswith('.') and p.suffix == '.tmp']
+
+
+# ------------------------------------------------------------------ the learner node
+
+def _learner(h, kb, *extra):
+    return h.spawn_executable('learner', '--shutdown-timeout', '5', *extra, '--ros-args',
+                              '--log-level', 'warn', '-p', f'knowledge_base:={kb!s}',
+                              '-p', 'diagnostics_period:=0.2', name='learner')
+
+
+def _ros():
+    import ros_helpers
+    ros_helpers.require_ros()
+    return ros_helpers
+
+
+@pytest.mark.ros
+def test_learner_refuses_unwritable_and_locked_knowledge_bases(tmp_path):
+    h = _ros()
+    blocker = tmp_path / 'file'
+    blocker.write_text('x')
+    with _learner(h, blocker / 'kb') as p:
+        assert p.finish(60) == 2
+        assert 'cannot start: knowledge base directory' in p.stderr and \
+            'Not a directory' in p.stderr
+    kb = tmp_path / 'kb'
+    with _learner(h, kb) as first:
+        assert h.wait_until(lambda: (kb / LOCK_NAME).exists()
+                            and (kb / LOCK_NAME).read_text().strip() == str(first.proc.pid),
+                            timeout=60)
+        with _learner(h, kb) as second:
+            assert second.finish(60) == 2
+            assert (f'is in use by another learner (PID {first.proc.pid} holds'
+                    in second.stderr), second.stderr
+        first.proc.kill()
+        assert first.proc.wait(10) == -9
+    with _learner(h, kb, '--smoke') as again:          # SIGKILL left no stale lock
+        assert again.finish(90) == 0, again.describe()
