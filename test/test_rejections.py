@@ -162,3 +162,14 @@ def test_any_client_can_match_its_rejected_message(tmp_path):
             ev = c.wait_event('rejection', timeout=90)
     assert (ev['source'], ev['task_id'], ev['reason']) == (1, '', 'empty_task_id')
     assert (ev['sec'], ev['nanosec'], ev['frame_id']) == (42, 7, 'mine')
+
+
+def test_rejections_topic_in_the_interface_table():
+    from elirl_ros import interfaces
+    from elirl_ros.node import qos
+    t = interfaces.TOPICS['rejections']
+    assert (t.name, t.type, t.qos) == ('rejections', 'elirl_msgs/msg/Rejection',
+                                       interfaces.Qos('volatile', 1000))
+    assert 'rejections' in interfaces.NODE_TOPICS
+    assert qos.TOPIC_REJECTIONS == 'rejections' and qos.REJECTIONS_DEPTH == 1000
+    assert qos.bag_profile('/robot1/rejections').reliability == 'reliable'

@@ -52,8 +52,9 @@ from elirl_ros.core.base import BaseLearner
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
 from elirl_ros.engine.lifelong import ELIRLFactory, LearnerFactory, LifelongLearner
 from elirl_ros.engine.records import (
-    REJECT_REASONS, DemoRecord, DemoRejected, EngineConfig, KnowledgeBaseState, Rejection,
-    Submission, TaskReward, TaskSpec, TaskSummary, TaskUpdate, UnknownTaskError,
+    REJECT_REASONS, DemoRecord, DemoRejected, EngineConfig, KnowledgeBaseError,
+    KnowledgeBaseState, Rejection, Submission, TaskReward, TaskSpec, TaskSummary, TaskUpdate,
+    UnknownTaskError,
 )
 from elirl_ros.engine.store import EngineState, KnowledgeBaseStore, TaskState, build_task
 
@@ -115,6 +116,10 @@ class LearnerEngine:
             try:
                 if store.exists():
                     self._s, self._elirl = store.load()
+            except OSError as exc:      # e.g. migrating a legacy knowledge base on a full disk
+                store.release()
+                raise KnowledgeBaseError(f'knowledge base {store.directory}: '
+                                         f'{type(exc).__name__}: {exc}') from None
             except BaseException:
                 store.release()
                 raise
