@@ -7,6 +7,7 @@
 #   make test PYTEST_ARGS="-k roundtrip"      one test / a selection
 #   make test PYTEST_ARGS="test/test_toolchain_dds.py -x"
 #   make soak                                 the ROS tests 20 times under CPU load
+#   make soak SOAK_N=3 SOAK_ARGS="-m ros"     only the tests marked ros
 #   make soak SOAK_N=3 SOAK_ARGS="test/test_node_learner.py"
 #   make setup FORCE=1                        rebuild .venv and install/ from scratch
 #   source tools/env.sh                       use the environment in your shell
@@ -28,11 +29,13 @@ setup:
 test: setup
 	@cd $(ROOT) && $(ENV) $(PY) -m pytest --timeout=$(PYTEST_TIMEOUT) $(PYTEST_ARGS)
 
-# Flakiness check: SOAK_N runs (default 20) of the ROS tests (SOAK_ARGS, default -m ros)
-# in a row, with busy loops on every core (SOAK_LOAD, default nproc) started and stopped
-# by tools/soak.sh; fails if any run fails (logs: log/soak/run-<i>.log).
+# Flakiness check: SOAK_N runs (default 20) of the ROS tests (SOAK_ARGS, default: every
+# module that starts ROS processes; the `ros` marker alone misses test_record_replay's
+# and test_load's) in a row, with busy loops on every core (SOAK_LOAD, default nproc)
+# started and stopped by tools/soak.sh; fails if any run fails (log/soak/run-<i>.log).
 SOAK_N ?= 20
-SOAK_ARGS ?= -m ros
+SOAK_ARGS ?= test/test_node_learner.py test/test_record_replay.py test/test_faults.py \
+	test/test_rejections.py test/test_kb_guard.py test/test_toolchain_dds.py test/test_load.py
 soak: setup
 	@bash $(ROOT)/tools/soak.sh $(SOAK_N) $(SOAK_ARGS)
 
