@@ -47,7 +47,7 @@ so they never block the queries).
 
 Bit-identical replay: a sender that waits, after each demonstration, for the
 ``task_rewards`` sample of that task with the new ``num_demonstrations`` (or
-for a /diagnostics reject report) never makes the learner coalesce, and the
+for its ``rejections`` sample) never makes the learner coalesce, and the
 learner then computes exactly what ``python -m elirl_ros.bag learn`` computes --
 given the same BLAS threading in both processes (``OPENBLAS_NUM_THREADS``:
 multi-threaded reductions round differently, so e.g. 1 thread vs 2 differ in
