@@ -15,7 +15,19 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', sorted(glob('config/*.yaml'))),
         ('share/' + package_name + '/bags', sorted(glob('bags/*.mcap'))),
+        # The elirl_msgs definitions, read at run time by the ROS-free bag layer
+        # (elirl_ros.bag.schemas), so bags are written and read without elirl_msgs built.
+        ('share/' + package_name + '/interfaces/elirl_msgs/msg',
+         sorted(glob('msg_schemas/msg/*.msg'))),
+        ('share/' + package_name + '/interfaces/elirl_msgs/srv',
+         sorted(glob('msg_schemas/srv/*.srv'))),
     ],
+    package_data={
+        # PEP 561: the package is typed (mypy runs as a test, test/test_types.py)
+        package_name: ['py.typed'],
+        # std_msgs/Header and builtin_interfaces/Time (Jazzy files), the dependencies.
+        'elirl_ros.bag': ['msg_deps/*/msg/*.msg'],
+    },
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='elirl_ros maintainers',

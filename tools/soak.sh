@@ -26,7 +26,8 @@ stop_load() {
     for pid in "${LOADERS[@]}"; do wait "$pid" 2>/dev/null; done
     LOADERS=()
 }
-trap stop_load EXIT INT TERM
+trap stop_load EXIT
+trap 'stop_load; exit 130' INT TERM
 for _ in $(seq 1 "$LOAD"); do
     ( while :; do :; done ) &
     LOADERS+=("$!")

@@ -17,6 +17,12 @@ import dataclasses
 from typing import Any, Optional, Protocol, runtime_checkable
 
 import numpy as np
+import numpy.typing as npt
+
+#: Float arrays of the core (alpha, hessian, L, s, theta, ...).
+FloatArray = npt.NDArray[np.float64]
+#: Integer arrays (states, actions).
+IntArray = npt.NDArray[np.int64]
 
 __all__ = [
     "TaskFit",
@@ -24,7 +30,15 @@ __all__ = [
     "FitError",
     "ConvergenceWarning",
     "project_psd",
+    "FloatArray",
+    "IntArray",
+    "f64",
 ]
+
+
+def f64(x: npt.ArrayLike) -> FloatArray:
+    """Return ``x`` as a float64 ndarray (the same object when it already is one)."""
+    return np.asarray(x, dtype=np.float64)
 
 
 class FitError(RuntimeError):
@@ -35,7 +49,7 @@ class ConvergenceWarning(UserWarning):
     """A base learner stopped before its convergence test was met."""
 
 
-def project_psd(hessian: np.ndarray) -> np.ndarray:
+def project_psd(hessian: npt.ArrayLike) -> FloatArray:
     """
     Symmetrise a square matrix and clip its negative eigenvalues to 0.
 
@@ -62,11 +76,11 @@ def project_psd(hessian: np.ndarray) -> np.ndarray:
         raise ValueError(f"hessian must be square (d, d); got shape {hessian.shape}")
     if not np.all(np.isfinite(hessian)):
         raise ValueError("hessian must be finite; got NaN or inf entries")
-    sym = 0.5 * (hessian + hessian.T)
+    sym: FloatArray = 0.5 * (hessian + hessian.T)
     w, V = np.linalg.eigh(sym)
     if w.size and w.min() >= 0.0:
         return sym
-    out = (V * np.maximum(w, 0.0)) @ V.T
+    out: FloatArray = (V * np.maximum(w, 0.0)) @ V.T
     return 0.5 * (out + out.T)
 
 
@@ -91,7 +105,8 @@ class TaskFit:
         Optimiser iterations used.
     converged : bool
         Whether the optimiser's convergence test was met (False when it hit
-        the iteration cap or failed its line search away from a stationary point).
+        the iteration cap or failed its line search away from a stationary
+        point) and the fit did not diverge.
     message : str
         The optimiser's termination message.
     grad_norm : float
@@ -102,11 +117,16 @@ class TaskFit:
         Value of the minimised objective ``J(alpha)`` (NLL plus prior).
     n_evaluations : int
         Objective/gradient evaluations used.
+    diverged : bool
+        The minimised objective has no finite minimiser: alpha grew without
+        bound while the objective flattened (the optimiser's own test may have
+        been met on the flat tail); ``alpha`` is where the fit stopped.  Then
+        ``converged`` is False.  Only possible without a prior (``l2 = 0``).
 
     """
 
-    alpha: np.ndarray
-    hessian: np.ndarray
+    alpha: FloatArray
+    hessian: FloatArray
     n_demos: int
     nll: float
     iterations: int
@@ -116,8 +136,9 @@ class TaskFit:
     hessian_method: str = "exact"
     objective: float = float("nan")
     n_evaluations: int = 0
+    diverged: bool = False
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         alpha = np.array(self.alpha, dtype=np.float64, copy=True)
         hessian = np.array(self.hessian, dtype=np.float64, copy=True)
         if alpha.ndim != 1:
@@ -136,11 +157,15 @@ class TaskFit:
         object.__setattr__(self, "n_demos", int(self.n_demos))
         object.__setattr__(self, "iterations", int(self.iterations))
         object.__setattr__(self, "converged", bool(self.converged))
+        object.__setattr__(self, "diverged", bool(self.diverged))
+        if self.diverged and self.converged:
+            raise ValueError("a diverged fit cannot be converged; got diverged=True, "
+                             "converged=True")
 
     @property
     def n_features(self) -> int:
         """Dimension ``d`` of alpha."""
-        return self.alpha.shape[0]
+        return int(self.alpha.shape[0])
 
 
 @runtime_checkable
@@ -153,5 +178,5 @@ class BaseLearner(Protocol):
     :class:`TaskFit` whose ``hessian`` is per demonstration and PSD.
     """
 
-    def fit(self, task: Any, demos: Any, init: Optional[np.ndarray] = None) -> TaskFit:
+    def fit(self, task: Any, demos: Any, init: Optional[FloatArray] = None) -> TaskFit:
         ...

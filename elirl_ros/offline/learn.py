@@ -33,6 +33,8 @@ def learn_from_bag(bag: str, config: Any, *, log: Optional[Callable[[str], Any]]
     """
     Replay a bag into a fresh engine with the engine's processing rule.
 
+    A bag that was not closed (a recorder killed, a full disk) is read as far
+    as its complete chunks go; ``log`` is told so, with the messages recovered.
     ``lock_knowledge_base`` checks and locks ``config.knowledge_base`` as the
     learner node does (``learn --knowledge-base`` sets it); release with
     ``engine.close()``.
@@ -46,7 +48,9 @@ def learn_from_bag(bag: str, config: Any, *, log: Optional[Callable[[str], Any]]
     """
     engine = LearnerEngine(config, lock_knowledge_base=lock_knowledge_base)
     counts = {'tasks': 0, 'demos': 0, 'skipped': 0}
-    with BagReader(bag) as r:
+    with BagReader(bag, recover=True) as r:
+        if r.recovery is not None and log is not None:
+            log(f'warning: {bag}: {r.recovery.describe()}')
         topics = [t for t, info in r.topics.items() if info.type_name in (TASK_TYPE, DEMO_TYPE)]
         if not topics:
             return engine, counts
