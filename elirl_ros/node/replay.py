@@ -545,7 +545,7 @@ class Replayer:
                         self.rewarded += 1
                     else:          # rejected: the learner will not fit for it
                         expected -= 1
-                        if i not in self.rejected:
+                        if i not in self.rejected and ident is not None:
                             reason = f'task_rejected:{self._rejected_tasks[ident[1]]}'
                             self.rejected[i] = (reason, f'the description of task '
                                                         f'{ident[1]!r} was rejected')
