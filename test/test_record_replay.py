@@ -604,12 +604,14 @@ def test_replay_errors(tmp_path):
     assert proc.returncode == 2 and 'does not exist' in proc.stderr
     proc = run_exe(h, 'replay', gen, '--rate', '0')
     assert proc.returncode == 2 and '--rate must be > 0; got 0.0' in proc.stderr
-    # a subscriber but no learner service: waiting for rewards is impossible
+    # a subscriber but no learner service: waiting for rewards is impossible. The
+    # timeout also bounds the replayer's discovery of the recorder's subscriptions,
+    # which takes seconds on a loaded machine (make soak): 2 s failed there.
     with h.spawn_executable('record', str(tmp_path / 'r.mcap'), '--json', name='record') as rec:
         rec.wait_event('ready', timeout=60)
-        proc = run_exe(h, 'replay', gen, '--wait-timeout', '2')
-    assert proc.returncode == 2
-    assert 'no learner service /list_tasks within 2.0 s' in proc.stderr
+        proc = run_exe(h, 'replay', gen, '--wait-timeout', '15')
+    assert proc.returncode == 2, proc.stderr
+    assert 'no learner service /list_tasks within 15.0 s' in proc.stderr
 
 
 def test_replay_qos_unit():
