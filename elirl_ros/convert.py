@@ -19,11 +19,13 @@ from typing import Any, Dict
 import numpy as np
 
 from elirl_ros.engine import DemoRecord, KnowledgeBaseState, TaskReward, TaskSpec, TaskUpdate
+from elirl_ros.engine.fits import FitRecord
 
 __all__ = [
     'stamp_to_ns', 'ns_to_stamp', 'task_spec_from_msg', 'demo_from_msg',
     'fill_task_reward', 'fill_knowledge_base', 'task_spec_to_dict', 'demo_to_dict',
-    'task_spec_from_mdp', 'task_spec_from_continuous', 'demo_from_continuous',
+    'task_spec_from_mdp', 'fit_from_msg', 'fill_task_fit', 'fit_to_dict',
+    'task_spec_from_continuous', 'demo_from_continuous',
 ]
 
 
@@ -109,8 +111,10 @@ def fill_knowledge_base(msg: Any, kb: KnowledgeBaseState, stamp_ns: int = 0) -> 
     Copy a :class:`KnowledgeBaseState` into a KnowledgeBase message (returns ``msg``).
 
     Sets ``rows, cols, basis`` (L row-major), ``task_ids``, ``codes`` (row-major),
-    ``num_tasks_trained`` and ``version``; ``projections`` is left as is (single
-    domain: empty).
+    ``num_tasks_trained`` and ``version``; ``projections`` gets one
+    ``elirl_msgs/GroupProjection`` (``group_id``, ``rows`` = d_g, ``cols`` = d,
+    ``data`` row-major) per cross-domain group, and is left as is (empty) for one
+    domain.
     """
     if not isinstance(kb, KnowledgeBaseState):
         raise TypeError(f'kb must be a KnowledgeBaseState; got {type(kb).__name__}')
@@ -120,6 +124,15 @@ def fill_knowledge_base(msg: Any, kb: KnowledgeBaseState, stamp_ns: int = 0) -> 
     msg.codes = [float(x) for x in np.ascontiguousarray(kb.codes).reshape(-1)]
     msg.num_tasks_trained = int(kb.n_tasks_trained)
     msg.version = int(kb.version)
+    if kb.projections:
+        from elirl_msgs.msg import GroupProjection
+        out = []
+        for group_id, psi in kb.projections:
+            psi = np.ascontiguousarray(psi, dtype=np.float64)
+            out.append(GroupProjection(group_id=str(group_id), rows=int(psi.shape[0]),
+                                       cols=int(psi.shape[1]),
+                                       data=[float(x) for x in psi.reshape(-1)]))
+        msg.projections = out
     return _set_stamp(msg, stamp_ns)
 
 
@@ -165,6 +178,44 @@ def task_spec_from_mdp(task_id: str, mdp, group_id: str = '') -> TaskSpec:
         transition_rows=P.row[order], transition_cols=P.col[order],
         transition_probs=P.data[order],
         discount=mdp.discount or 0.0, horizon=mdp.horizon or 0)
+
+
+def fit_from_msg(msg: Any) -> FitRecord:
+    """``elirl_msgs/TaskFit`` -> :class:`FitRecord` (stamp kept, not used)."""
+    return FitRecord(
+        task_id=msg.task_id, group_id=msg.group_id, base_learner=msg.base_learner,
+        alpha=np.asarray(msg.alpha, dtype=np.float64),
+        hessian=np.asarray(msg.hessian, dtype=np.float64),
+        n_demos=msg.num_demonstrations, nll=msg.nll, converged=msg.converged,
+        fitter_id=msg.fitter_id, task_digest=msg.task_digest, stamp_ns=_header_ns(msg))
+
+
+def fill_task_fit(msg: Any, fit: FitRecord, stamp_ns: int = 0) -> Any:
+    """Copy a :class:`FitRecord` into a TaskFit message (returns ``msg``)."""
+    if not isinstance(fit, FitRecord):
+        raise TypeError(f'fit must be a FitRecord; got {type(fit).__name__}')
+    msg.task_id = fit.task_id
+    msg.group_id = fit.group_id
+    msg.base_learner = fit.base_learner
+    msg.alpha = [float(x) for x in fit.alpha]
+    msg.hessian = [float(x) for x in fit.hessian]
+    msg.num_demonstrations = int(fit.n_demos)
+    msg.nll = float(fit.nll)
+    msg.converged = bool(fit.converged)
+    msg.fitter_id = fit.fitter_id
+    msg.task_digest = fit.task_digest
+    return _set_stamp(msg, stamp_ns or fit.stamp_ns)
+
+
+def fit_to_dict(fit: FitRecord, frame_id: str = '') -> Dict[str, Any]:
+    """:class:`FitRecord` -> field dict of ``elirl_msgs/TaskFit``."""
+    return {
+        'header': {'stamp': ns_to_stamp(fit.stamp_ns), 'frame_id': frame_id},
+        'task_id': fit.task_id, 'group_id': fit.group_id, 'base_learner': fit.base_learner,
+        'alpha': fit.alpha, 'hessian': fit.hessian, 'num_demonstrations': fit.n_demos,
+        'nll': fit.nll, 'converged': fit.converged, 'fitter_id': fit.fitter_id,
+        'task_digest': fit.task_digest,
+    }
 
 
 def task_spec_from_continuous(task_id: str, task, group_id: str = '') -> TaskSpec:

@@ -18,6 +18,7 @@ topic (relative)       type                             durability       depth
 ``/diagnostics``       diagnostic_msgs/msg/Diagnostic   volatile           10
                        Array
 ``true_rewards``       elirl_msgs/msg/TaskReward        transient_local  1000
+``task_fits``          elirl_msgs/msg/TaskFit           volatile         1000
 ``rejections``         elirl_msgs/msg/Rejection         volatile         1000
 =====================  ===============================  ===============  =====
 
@@ -38,6 +39,11 @@ Why these depths
   every task's latest estimate; depth 1000 therefore latches the current reward
   of up to 1000 tasks for a late subscriber.
 - ``knowledge_base``: only the latest L matters: depth 1.
+- ``task_fits``: base-learner fits from ``fitter`` nodes (fits where the data
+  is): events like demonstrations (volatile: a learner started late must not
+  apply a stale backlog twice), reliable and deep (1000) so a burst from many
+  fitters, or a link that was down for a while, is delivered in full; the
+  learner applies each fit as one ELIRL update in arrival order.
 - ``rejections``: the learner publishes one sample per rejected input (task or
   demonstration) as soon as it decides, so a sender (``replay``, any client)
   can stop waiting for it: it matches ``source``, ``task_id`` and
@@ -54,7 +60,8 @@ from typing import Dict, Tuple
 
 __all__ = [
     'Qos', 'Topic', 'TASK_TYPE', 'DEMO_TYPE', 'REWARD_TYPE', 'KNOWLEDGE_BASE_TYPE',
-    'DIAGNOSTICS_TYPE', 'REJECTION_TYPE', 'TOPICS', 'NODE_TOPICS', 'SERVICES', 'topic', 'qos',
+    'DIAGNOSTICS_TYPE', 'FIT_TYPE', 'REJECTION_TYPE', 'TOPICS', 'NODE_TOPICS', 'FITTER_TOPICS',
+    'SERVICES', 'topic', 'qos',
 ]
 
 TASK_TYPE = 'elirl_msgs/msg/TaskDescription'
@@ -62,6 +69,7 @@ DEMO_TYPE = 'elirl_msgs/msg/Demonstration'
 REWARD_TYPE = 'elirl_msgs/msg/TaskReward'
 KNOWLEDGE_BASE_TYPE = 'elirl_msgs/msg/KnowledgeBase'
 DIAGNOSTICS_TYPE = 'diagnostic_msgs/msg/DiagnosticArray'
+FIT_TYPE = 'elirl_msgs/msg/TaskFit'
 REJECTION_TYPE = 'elirl_msgs/msg/Rejection'
 
 
@@ -108,13 +116,18 @@ TOPICS: Dict[str, Topic] = {
     'knowledge_base': Topic('knowledge_base', KNOWLEDGE_BASE_TYPE, Qos('transient_local', 1)),
     'diagnostics': Topic('/diagnostics', DIAGNOSTICS_TYPE, Qos('volatile', 10)),
     'true_rewards': Topic('true_rewards', REWARD_TYPE, Qos('transient_local', 1000)),
+    'task_fits': Topic('task_fits', FIT_TYPE, Qos('volatile', 1000)),
     'rejections': Topic('rejections', REJECTION_TYPE, Qos('volatile', 1000)),
 }
 
 #: The learner node's topics (keys of :data:`TOPICS`); ``true_rewards`` is the
 #: generator's only.
 NODE_TOPICS = ('tasks', 'demonstrations', 'task_rewards', 'knowledge_base', 'diagnostics',
-               'rejections')
+               'task_fits', 'rejections')
+
+#: The ``fitter`` node's topics: it hears ``tasks`` and ``demonstrations`` and
+#: publishes ``task_fits`` (relative names: a robot's namespace).
+FITTER_TOPICS = ('tasks', 'demonstrations', 'task_fits', 'diagnostics')
 
 #: Service key -> (relative name, type).
 SERVICES: Dict[str, Tuple[str, str]] = {

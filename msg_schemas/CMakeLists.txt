@@ -12,6 +12,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/GroupProjection.msg"
   "msg/KnowledgeBase.msg"
   "msg/Rejection.msg"
+  "msg/TaskFit.msg"
   "srv/GetTaskReward.srv"
   "srv/ListTasks.srv"
   DEPENDENCIES std_msgs

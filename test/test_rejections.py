@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from elirl_ros.engine import DemoRecord, EngineConfig, LearnerEngine, Rejection, TaskSpec
+from elirl_ros.engine import DemoRecord, EngineConfig, LearnerEngine, TaskSpec
 
 REPO = Path(__file__).resolve().parents[1]
 S, A, D = 6, 2, 3
@@ -40,8 +40,8 @@ def test_engine_reports_every_reject_once_with_its_identity():
     eng.submit_demo(make_demo('u', 12))                          # buffered
     eng.submit_demo(make_demo('u', 13))                          # pushes 12 out
     got = eng.take_rejections()
-    assert got[0] == Rejection('task', 'b', 'group_dim_mismatch',
-                               "task 'b' has feature_dim=4 but group '' has feature_dim=3", 0)
+    assert got[0][:3] == ('task', 'b', 'group_dim_mismatch') and got[0].stamp_ns == 0
+    assert got[0].message.startswith("task 'b' has feature_dim=4 but group '' has feature_dim=3")
     assert got[1:] == [like('demonstration', 'a', 'invalid_demo', 11),
                        like('demonstration', 'u', 'buffer_overflow', 12)]
     assert eng.take_rejections() == []

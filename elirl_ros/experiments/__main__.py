@@ -8,7 +8,8 @@ import os
 import shlex
 import sys
 
-NAMES = ("objectworld", "highway", "objectworld_small", "regimes", "variants", "navigation")
+NAMES = ("objectworld", "highway", "objectworld_small", "regimes", "variants", "navigation",
+         "crossdomain")
 
 
 def _parser():
@@ -29,6 +30,8 @@ def _parser():
     p.add_argument("--notes", default=None, help="Markdown file appended as the report's notes")
     p.add_argument("--overwrite", action="store_true", help="replace an existing report")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--mixed", action="store_true",
+                   help="crossdomain only: one discrete and one continuous group behind one L")
     p.add_argument("--regime", action="append", default=None,
                    help="variants study only: run just this regime (repeatable), e.g. 8x8-d2")
     return p
@@ -79,6 +82,17 @@ def main(argv=None):
         regimes.main(quick=args.quick, out_dir=out, command=command, progress=progress,
                      seed=args.seed, notes=notes, overwrite=args.overwrite)
         print(os.path.join(out, "report.md"))
+        return 0
+    if args.name == "crossdomain":
+        from elirl_ros.experiments import crossdomain
+        run = crossdomain.mixed_main if args.mixed else crossdomain.main
+        try:
+            path = run(quick=args.quick, out_dir=args.out, command=command, progress=progress,
+                       seed=args.seed, notes=notes, overwrite=args.overwrite)
+        except FileExistsError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(path)
         return 0
     from elirl_ros.experiments.configs import get_config
     from elirl_ros.experiments.protocol import run_experiment

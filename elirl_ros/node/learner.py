@@ -10,7 +10,11 @@ Interfaces (relative names, so namespaces and remapping work; QoS from
 ---------------------------------------------------------------------------
 Subscriptions
     ``tasks`` (elirl_msgs/TaskDescription; reliable, transient_local, 1000),
-    ``demonstrations`` (elirl_msgs/Demonstration; reliable, volatile, 1000).
+    ``demonstrations`` (elirl_msgs/Demonstration; reliable, volatile, 1000),
+    ``task_fits`` (elirl_msgs/TaskFit; reliable, volatile, 1000): base-learner
+    fits made by ``fitter`` nodes where the demonstrations are; each accepted fit
+    is one ELIRL update (no base-learner fit here), see
+    :meth:`elirl_ros.engine.LearnerEngine.submit_fit`.
 Publications
     ``task_rewards`` (elirl_msgs/TaskReward; reliable, transient_local, 1000):
     after every update of L, EVERY task's reward (theta_t = L s_t changes for all
@@ -105,7 +109,7 @@ from elirl_ros.engine import (  # noqa: E402
     HESSIAN_METHODS, REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine)
 from elirl_ros.node import qos  # noqa: E402
 from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
-                               fill_task_reward, task_spec_from_msg)
+                               fill_task_reward, fit_from_msg, task_spec_from_msg)
 
 NODE_NAME = 'elirl_learner'
 #: Backoff of knowledge-base save retries after a failed save (seconds).
@@ -140,6 +144,10 @@ def _hessian(v):
     return None if v in HESSIANS else f'must be one of {list(HESSIANS)}'
 
 
+def _psi_prior(v):
+    return None if v in ('zero', 'initial') else "must be one of ['zero', 'initial']"
+
+
 #: The learning parameters' defaults are EngineConfig's (one source of truth).
 _DEF = EngineConfig()
 
@@ -170,17 +178,36 @@ PARAMETERS: Dict[str, _Param] = {
                                  'described yet (oldest dropped on overflow)', 0, 10**7),
     'knowledge_base': _Param('', 'directory to persist to and resume from; empty = no '
                                  'persistence'),
+    'cross_domain': _Param(_DEF.cross_domain, 'learn groups of different feature dimensions '
+                           'together (spec 5): theta = Psi_g L s in each task\'s own space, '
+                           'group from TaskDescription.group_id; off = one ELIRL basis'),
+    'latent_dim': _Param(_DEF.latent_dim, 'cross_domain only: rows d of the shared L', 1,
+                         10000),
+    'psi_ridge': _Param(_DEF.psi_ridge, 'cross_domain only: ridge weight on each Psi_g '
+                        '(mu_2); > 0', 0.0, 1e9, check=_positive),
+    'psi_prior': _Param(_DEF.psi_prior, "cross_domain only: centre of the Psi_g ridge, 'zero' "
+                        "(spec C.1) or 'initial' (the group's random first Psi_g)",
+                        check=_psi_prior, constraints='one of zero, initial'),
+    'rescale_hessian': _Param(_DEF.rescale_hessian, 'cross_domain only: rescale H by '
+                              '1/(alpha^T H alpha) after encoding (orig)'),
     'max_queued_messages': _Param(100000, 'messages waiting for the worker before new ones '
                                           'are dropped (queue_overflow)', 1, 10**8,
                                   read_only=False),
     'diagnostics_period': _Param(1.0, 'seconds between periodic /diagnostics messages',
                                  0.01, 3600.0, read_only=False),
+    'fit_workers': _Param(1, 'worker processes for the base-learner fits of one batch '
+                             '(different tasks in parallel; ELIRL updates stay in arrival '
+                             'order, so rewards do not depend on it)', 1, 256),
+    'snapshot_every': _Param(1, 'with a knowledge_base: a full snapshot every this many '
+                                'updates, an append-only update log in between (1 = a '
+                                'snapshot on every update)', 1, 10**9),
 }
 
 #: Parameters that go into :class:`elirl_ros.engine.EngineConfig` (0 / '' = None).
 ENGINE_PARAMETERS = ('k', 'mu', 'lam', 'seed', 'init_with_first_k', 'hessian', 'l2', 'tol',
                      'max_iter', 'vi_tol', 'n_sampled', 'warm_start', 'max_buffered_demos',
-                     'knowledge_base')
+                     'knowledge_base', 'cross_domain', 'latent_dim', 'psi_ridge', 'psi_prior',
+                     'rescale_hessian')
 
 
 def check_parameter(name, value):
@@ -280,7 +307,7 @@ class LearnerNode:
                  namespace=None):
         from diagnostic_msgs.msg import DiagnosticArray
         from elirl_msgs.msg import (Demonstration, KnowledgeBase, Rejection, TaskDescription,
-                                    TaskReward)
+                                    TaskFit, TaskReward)
         from elirl_msgs.srv import GetTaskReward, ListTasks
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
         from rclpy.node import Node
@@ -296,7 +323,9 @@ class LearnerNode:
         self._declare_parameters()
         values = {n: self.node.get_parameter(n).value for n in PARAMETERS}
         self.params = values
-        self.engine = LearnerEngine(engine_config(values), lock_knowledge_base=True)
+        self.engine = LearnerEngine(engine_config(values), fit_workers=values['fit_workers'],
+                                    snapshot_every=values['snapshot_every'],
+                                    lock_knowledge_base=True)
         self._save_retry_at = None       # monotonic time of the next save retry
         self._save_backoff = SAVE_RETRY_MIN_S
         self._reported_save_error = None
@@ -328,6 +357,9 @@ class LearnerNode:
         self.sub_demos = self.node.create_subscription(
             Demonstration, qos.TOPIC_DEMONSTRATIONS, lambda m: self._enqueue('demo', m),
             qos.demonstrations_qos())
+        self.sub_fits = self.node.create_subscription(
+            TaskFit, qos.TOPIC_TASK_FITS, lambda m: self._enqueue('fit', m),
+            qos.task_fits_qos())
         self.srv_reward = self.node.create_service(
             GetTaskReward, qos.SERVICE_GET_TASK_REWARD, self._on_get_task_reward)
         self.srv_list = self.node.create_service(
@@ -344,8 +376,12 @@ class LearnerNode:
         self._worker.start()
         kb = values['knowledge_base'] or '(no persistence)'
         s = self._snapshot.stats
+        mode = ''
+        if values['cross_domain']:
+            mode = (f' cross_domain latent_dim={values["latent_dim"]} '
+                    f'psi_ridge={values["psi_ridge"]} psi_prior={values["psi_prior"]};')
         self.log.info(f'learner up: k={values["k"]} mu={values["mu"]} lam={values["lam"]} '
-                      f'hessian={values["hessian"]}; knowledge base {kb}; '
+                      f'hessian={values["hessian"]};{mode} knowledge base {kb}; '
                       f'{s["tasks"]} tasks, version {s["version"]}')
 
     # ---------------------------------------------------------------- parameters
@@ -384,7 +420,7 @@ class LearnerNode:
     # ---------------------------------------------------------------- input
     def _enqueue(self, kind, msg, done=None):
         with self._cv:
-            if kind in ('task', 'demo') and len(self._queue) >= self.params['max_queued_messages']:
+            if kind != 'command' and len(self._queue) >= self.params['max_queued_messages']:
                 self._node_reject('queue_overflow',
                                   f'dropped a {kind} message for task '
                                   f'{getattr(msg, "task_id", "?")!r}: '
@@ -509,13 +545,17 @@ class LearnerNode:
                 updates = []
                 continue
             try:
-                record = task_spec_from_msg(msg) if kind == 'task' else demo_from_msg(msg)
+                if kind == 'task':
+                    sub = eng.submit_task(task_spec_from_msg(msg))
+                elif kind == 'fit':
+                    sub = eng.submit_fit(fit_from_msg(msg))
+                else:
+                    sub = eng.submit_demo(demo_from_msg(msg))
             except (ValueError, TypeError) as exc:
                 self._node_reject('malformed_message',
                                   f'{kind} message for task {getattr(msg, "task_id", "?")!r}: '
                                   f'{exc}', kind, msg)
                 continue
-            sub = eng.submit_task(record) if kind == 'task' else eng.submit_demo(record)
             self._report_engine_rejections(kind, msg)
             if not sub.accepted:
                 self._last_error = f'{sub.reason}: {sub.message}'
@@ -595,12 +635,20 @@ class LearnerNode:
                     result.update(success=False, message='persistence is off: the '
                                                          'knowledge_base parameter is empty')
                 else:
-                    if self.engine.save():   # saves if anything changed
+                    ok = self.engine.save()     # saves if anything changed
+                    if ok and self.params['snapshot_every'] > 1:
+                        try:
+                            self.engine.snapshot()   # and folds the update log into a snapshot
+                        except OSError as exc:
+                            ok = False
+                            err = f'saving a snapshot failed: {type(exc).__name__}: {exc}'
+                    if ok:
                         result.update(success=True, message=f'knowledge base saved in {kb} '
                                                             f'(version {self.engine.version})')
                     else:
-                        result.update(success=False, message=f'{self.engine.save_error} '
-                                      '(the in-memory state is kept; retried with backoff)')
+                        err = self.engine.save_error or err
+                        result.update(success=False, message=f'{err} (the in-memory state '
+                                      'is kept; retried with backoff)')
             self._snapshot = self._build_snapshot()
         finally:
             event.set()
@@ -671,6 +719,8 @@ class LearnerNode:
             'demonstrations_pending': s['demos_pending'],
             'demonstrations_buffered': s['demos_buffered'],
             'fits': s['fits'], 'version': s['version'],
+            'fits_accepted': s['fits_accepted'], 'fits_buffered': s['fits_buffered'],
+            'fit_workers': self.params['fit_workers'],
             'rejected_total': s['rejected_total'],
             'queued_messages': queued, 'batches': self._batches,
             'busy_seconds': 0.0 if busy is None else round(time.monotonic() - busy, 3),
@@ -807,6 +857,8 @@ class LearnerNode:
             self._stopping = True
             self._cv.notify_all()
         self._worker.join(timeout)
+        if not self._worker.is_alive():
+            self.engine.close()
         if self._worker.is_alive():
             self.log.warning(f'learner worker still busy after {timeout} s; exiting with the '
                              'last saved knowledge base')

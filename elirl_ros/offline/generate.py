@@ -47,7 +47,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
@@ -243,10 +243,19 @@ def message_order(tasks: Sequence, interleave: bool) -> List[tuple]:
     return order
 
 
+def _group_of(task: Any, group_ids: Optional[Dict[str, str]]) -> str:
+    """Return a task's group id: ``group_ids[task_id]``, else ``meta['group_id']``, else ''."""
+    if group_ids and task.task_id in group_ids:
+        return str(group_ids[task.task_id])
+    meta = getattr(task, 'meta', None) or {}
+    return str(meta.get('group_id', ''))
+
+
 def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: bool = False,
                     start_ns: int = 1_000_000_000, step_ns: int = 10_000_000,
                     compression: str = 'zstd', true_rewards: bool = True,
-                    custom_data: Optional[Dict[str, str]] = None) -> Dict[str, int]:
+                    custom_data: Optional[Dict[str, str]] = None,
+                    group_ids: Optional[Dict[str, str]] = None) -> Dict[str, int]:
     """
     Write domain tasks as a rosbag2 MCAP bag (see the module docstring).
 
@@ -255,7 +264,8 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
     path : str or Path
         The ``.mcap`` file to create (never overwritten).
     tasks : sequence of elirl_ros.domains.Task
-        The tasks to write, e.g. from :func:`make_tasks`.
+        The tasks to write, e.g. from :func:`make_tasks` (discrete ``Task`` or
+        continuous ``NavigationTask``).
     namespace : str
         Topic namespace (``'/'``: ``/tasks``, ``/demonstrations``, ``/true_rewards``).
     interleave : bool
@@ -268,6 +278,9 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
         Also write the ``true_rewards`` topic (after everything else).
     custom_data : dict of str to str, optional
         Stored as rosbag2 ``custom_data``.
+    group_ids : dict of str to str, optional
+        Each task's ``group_id`` (cross-domain groups) by task id; a task not in it
+        takes ``task.meta['group_id']`` if it has one, else '' (the default group).
 
     Returns
     -------
@@ -312,8 +325,9 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
             ts = start_ns + i * step_ns
             continuous = not hasattr(task, 'mdp')     # a NavigationTask (spec 6.4)
             if kind == 'task':
-                spec = (task_spec_from_continuous(task.task_id, task.task) if continuous
-                        else task_spec_from_mdp(task.task_id, task.mdp))
+                group = _group_of(task, group_ids)
+                spec = (task_spec_from_continuous(task.task_id, task.task, group) if continuous
+                        else task_spec_from_mdp(task.task_id, task.mdp, group))
                 topic, msg = names['tasks'], task_spec_to_dict(spec, ts)
             elif kind == 'demo':
                 rec = (demo_from_continuous(task.task_id, demo[0], demo[1], stamp_ns=ts)
@@ -325,7 +339,8 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
                 theta = np.asarray(task.theta_true, dtype=np.float64)
                 topic = names['true_rewards']
                 msg = {'header': {'stamp': ns_to_stamp(ts), 'frame_id': ''},
-                       'task_id': task.task_id, 'group_id': '', 'theta': theta,
+                       'task_id': task.task_id,
+                       'group_id': _group_of(task, group_ids), 'theta': theta,
                        'code': np.zeros(0), 'alpha': theta,
                        'num_demonstrations': len(task.demos), 'version': 0,
                        'converged': True, 'nll': 0.0}
@@ -335,16 +350,17 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
 
 
 def write_synth_bag(path, tasks: Sequence, *, interleave: bool = False,
-                    start_ns: int = 1_000_000_000, step_ns: int = 1_000_000) -> Dict[str, int]:
+                    start_ns: int = 1_000_000_000, step_ns: int = 1_000_000,
+                    group_ids: Optional[Dict[str, str]] = None) -> Dict[str, int]:
     """
     Write the ``synth`` command's bag with :func:`write_tasks_bag`.
 
     Topics under ``/elirl`` (``/elirl/tasks``, ``/elirl/demonstrations``), messages
-    ``step_ns`` apart (1 ms), uncompressed, no true rewards.
+    ``step_ns`` apart (1 ms), uncompressed, no true rewards; ``group_ids`` as there.
     """
     return write_tasks_bag(path, tasks, namespace='/elirl', interleave=interleave,
                            start_ns=start_ns, step_ns=step_ns, compression='none',
-                           true_rewards=False)
+                           true_rewards=False, group_ids=group_ids)
 
 
 def read_true_rewards(path, topic: Optional[str] = None) -> Dict[str, np.ndarray]:
