@@ -20,6 +20,7 @@ topic (relative)       type                             durability       depth
                        Array
 ``true_rewards``       elirl_msgs/msg/TaskReward        transient_local  1000
 ``task_fits``          elirl_msgs/msg/TaskFit           volatile         1000
+``rejections``         elirl_msgs/msg/Rejection         volatile         1000
 =====================  ===============================  ===============  =====
 
 ``true_rewards`` is written by the bag generator only (the true reward of each
@@ -51,6 +52,13 @@ Why these depths
   apply a stale backlog twice), reliable and deep (1000) so a burst from many
   fitters, or a link that was down for a while, is delivered in full; the
   learner applies each fit as one ELIRL update in arrival order.
+- ``rejections``: the learner publishes one sample per rejected input (task or
+  demonstration) as soon as it decides, so a sender (``replay``, any client)
+  can stop waiting for it: it matches ``source``, ``task_id`` and
+  ``source_header.stamp`` to what it sent. Volatile (an event: a sender cares
+  about rejects of what it sends from now on), reliable, and 1000 deep like
+  ``demonstrations``, so a burst of rejects as large as a full demonstration
+  queue reaches a reader that is busy for a while.
 """
 
 from __future__ import annotations
@@ -60,8 +68,8 @@ from typing import Dict, Tuple
 
 __all__ = [
     'Qos', 'Topic', 'TASK_TYPE', 'DEMO_TYPE', 'REWARD_TYPE', 'KNOWLEDGE_BASE_TYPE',
-    'DIAGNOSTICS_TYPE', 'REWARD_MAP_TYPE', 'FIT_TYPE', 'TOPICS', 'NODE_TOPICS',
-    'FITTER_TOPICS', 'SERVICES', 'topic', 'qos',
+    'DIAGNOSTICS_TYPE', 'REWARD_MAP_TYPE', 'FIT_TYPE', 'REJECTION_TYPE', 'TOPICS',
+    'NODE_TOPICS', 'FITTER_TOPICS', 'SERVICES', 'topic', 'qos',
 ]
 
 TASK_TYPE = 'elirl_msgs/msg/TaskDescription'
@@ -71,6 +79,7 @@ KNOWLEDGE_BASE_TYPE = 'elirl_msgs/msg/KnowledgeBase'
 DIAGNOSTICS_TYPE = 'diagnostic_msgs/msg/DiagnosticArray'
 REWARD_MAP_TYPE = 'nav_msgs/msg/OccupancyGrid'
 FIT_TYPE = 'elirl_msgs/msg/TaskFit'
+REJECTION_TYPE = 'elirl_msgs/msg/Rejection'
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,12 +127,13 @@ TOPICS: Dict[str, Topic] = {
     'diagnostics': Topic('/diagnostics', DIAGNOSTICS_TYPE, Qos('volatile', 10)),
     'true_rewards': Topic('true_rewards', REWARD_TYPE, Qos('transient_local', 1000)),
     'task_fits': Topic('task_fits', FIT_TYPE, Qos('volatile', 1000)),
+    'rejections': Topic('rejections', REJECTION_TYPE, Qos('volatile', 1000)),
 }
 
 #: The learner node's topics (keys of :data:`TOPICS`); ``true_rewards`` is the
 #: generator's only.
 NODE_TOPICS = ('tasks', 'demonstrations', 'task_rewards', 'knowledge_base', 'reward_map',
-               'diagnostics', 'task_fits')
+               'diagnostics', 'task_fits', 'rejections')
 
 #: The ``fitter`` node's topics: it hears ``tasks`` and ``demonstrations`` and
 #: publishes ``task_fits`` (relative names: a robot's namespace).

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 from elirl_ros.engine.records import (
     HESSIAN_METHODS, KIND_CONTINUOUS, KIND_DISCRETE, REJECT_REASONS, DemoRecord,
-    DemoRejected, EngineConfig, KnowledgeBaseError, KnowledgeBaseState, Submission,
+    DemoRejected, EngineConfig, KnowledgeBaseError, KnowledgeBaseState, Rejection, Submission,
     TaskReward, TaskSpec, TaskSummary, TaskUpdate, UnknownTaskError,
 )
 
@@ -33,6 +33,7 @@ if TYPE_CHECKING:  # pragma: no cover - the lazy names below, for type checkers
         CrossDomainFactory, ELIRLFactory, GroupedLearner, LearnerFactory, LifelongLearner,
     )
     from elirl_ros.engine.loop import LearnerEngine
+    from elirl_ros.engine.store import KnowledgeBaseLockedError
 
 #: Names imported on first use (PEP 562), so that ``from elirl_ros.engine import
 #: DemoRecord`` (convert, the bag layer, replay) does not load the loop.
@@ -42,6 +43,7 @@ _LAZY = {
     'find_kind': 'kinds', 'registered_kinds': 'kinds',
     'LifelongLearner': 'lifelong', 'LearnerFactory': 'lifelong', 'ELIRLFactory': 'lifelong',
     'CrossDomainFactory': 'lifelong', 'GroupedLearner': 'lifelong',
+    'KnowledgeBaseLockedError': 'store',
 }
 
 
@@ -63,8 +65,9 @@ __all__ = [
     'KIND_DISCRETE', 'KIND_CONTINUOUS', 'EngineConfig', 'TaskSpec', 'DemoRecord',
     'Submission', 'TaskUpdate', 'TaskReward', 'TaskSummary', 'KnowledgeBaseState',
     'LearnerEngine',
-    'KnowledgeBaseError', 'UnknownTaskError', 'REJECT_REASONS',
+    'KnowledgeBaseError', 'UnknownTaskError', 'REJECT_REASONS', 'Rejection',
     'HESSIAN_METHODS', 'DemoRejected',
     'TaskKind', 'DiscreteKind', 'register_kind', 'find_kind', 'registered_kinds',
     'LifelongLearner', 'LearnerFactory', 'ELIRLFactory', 'CrossDomainFactory', 'GroupedLearner',
+    'KnowledgeBaseLockedError',
 ]

@@ -23,6 +23,7 @@ TOPIC_KNOWLEDGE_BASE = _table.TOPICS['knowledge_base'].name
 TOPIC_DIAGNOSTICS = _table.TOPICS['diagnostics'].name
 TOPIC_REWARD_MAP = _table.TOPICS['reward_map'].name
 TOPIC_TASK_FITS = _table.TOPICS['task_fits'].name
+TOPIC_REJECTIONS = _table.TOPICS['rejections'].name
 
 SERVICE_GET_TASK_REWARD = _table.SERVICES['get_task_reward'][0]
 SERVICE_LIST_TASKS = _table.SERVICES['list_tasks'][0]
@@ -36,6 +37,7 @@ KNOWLEDGE_BASE_DEPTH = _table.TOPICS['knowledge_base'].qos.depth
 DIAGNOSTICS_DEPTH = _table.TOPICS['diagnostics'].qos.depth
 REWARD_MAP_DEPTH = _table.TOPICS['reward_map'].qos.depth
 TASK_FITS_DEPTH = _table.TOPICS['task_fits'].qos.depth
+REJECTIONS_DEPTH = _table.TOPICS['rejections'].qos.depth
 
 #: name -> (durability, depth) of the node's topics; every profile is reliable, keep_last.
 PROFILES: Dict[str, Tuple[str, int]] = {
@@ -62,7 +64,7 @@ def profile(name: str) -> Any:
     ----------
     name : str
         A profile name (``'tasks'``, ``'demonstrations'``, ``'task_rewards'``,
-        ``'knowledge_base'``, ``'diagnostics'``) or a topic name whose last
+        ``'knowledge_base'``, ``'diagnostics'``, ``'rejections'``) or a topic name whose last
         component is one (``'/robot1/task_rewards'``).
 
     Returns
@@ -178,3 +180,8 @@ def rewards_from_knowledge_base(msg: Any) -> Dict[str, Any]:
 def task_fits_qos() -> Any:
     """Return the rclpy QoS of ``task_fits``: reliable, volatile, keep_last 1000."""
     return profile('task_fits')
+
+
+def rejections_qos() -> Any:
+    """Return the rclpy QoS of ``rejections``: reliable, volatile, keep_last 1000."""
+    return profile('rejections')
