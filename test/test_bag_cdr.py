@@ -52,6 +52,10 @@ def sample_messages(rng):
             'base_learner': 'MaxEntIRL(hessian=covariance)', 'alpha': rng.normal(size=d),
             'hessian': np.eye(d).reshape(-1), 'num_demonstrations': 3, 'nll': 4.25,
             'converged': False, 'fitter_id': '/robot1/elirl_fitter', 'task_digest': 'ab' * 32},
+        'elirl_msgs/msg/Rejection': {
+            'header': _header(), 'source': 1, 'task_id': 'r',
+            'source_header': _header(-1, 999999999, 'frame0'), 'reason': 'group_dim_mismatch',
+            'message': "task 'r' has feature_dim=72 but group '' has feature_dim=21"},
     }
 
 

@@ -150,8 +150,10 @@ def test_failed_append_is_followed_by_a_snapshot(tmp_path, monkeypatch):
 
     monkeypatch.setattr(store_mod, 'append_record', full)
     eng.submit_demo(msgs[4])
-    with pytest.raises(OSError, match='simulated'):
-        eng.step()
+    # a failed commit no longer raises from step (issue 12): the update is returned,
+    # the error kept for the node to report, and the state kept for the retry
+    assert eng.step()
+    assert 'simulated' in str(eng.save_error) and eng.unsaved
     monkeypatch.setattr(store_mod, 'append_record', real)
     gen = eng.store.generation
     feed_any(eng, msgs[5:])
