@@ -286,6 +286,29 @@ class LearnerEngine:
         self._dirty = True
         return Submission('accepted', demo.task_id)
 
+    def _hold(self, held: List[Any], item: Any, what: str) -> Submission:
+        """
+        Hold a demonstration or fit (``item``) of a task not described yet.
+
+        ``held`` is the buffer (``self._s.buffered`` or ``buffered_fits``),
+        bounded by ``config.max_buffered_demos``; on overflow the oldest is
+        dropped and rejected as 'buffer_overflow' (``what`` names it).
+        """
+        limit = self.config.max_buffered_demos
+        held.append(item)
+        self._dirty = True
+        self._delta.buffers_changed = True
+        while len(held) > limit:
+            old = held.pop(0)
+            self._reject('buffer_overflow', old.task_id,
+                         f'dropped the oldest {what} (task {old.task_id!r}, not described '
+                         f'yet): more than {limit} held',
+                         stamp_ns=getattr(old, 'stamp_ns', 0))
+            if old is item:
+                return Submission('rejected', item.task_id, 'buffer_overflow',
+                                  self._s.last_error)
+        return Submission('buffered', item.task_id)
+
     def submit_demo(self, demo: DemoRecord) -> Submission:
         """
         Queue a demonstration for the next :meth:`step`.
@@ -302,20 +325,7 @@ class LearnerEngine:
         task = self._s.tasks.get(demo.task_id)
         if task is not None:
             return self._queue_demo(task, demo)
-        buffered, limit = self._s.buffered, self.config.max_buffered_demos
-        buffered.append(demo)
-        self._dirty = True
-        self._delta.buffers_changed = True
-        while len(buffered) > limit:
-            old = buffered.pop(0)
-            self._reject('buffer_overflow', old.task_id,
-                         f'dropped the oldest buffered demonstration (task {old.task_id!r}, '
-                         f'not described yet): more than {limit} buffered',
-                         stamp_ns=old.stamp_ns)
-            if old is demo:
-                return Submission('rejected', demo.task_id, 'buffer_overflow',
-                                  self._s.last_error)
-        return Submission('buffered', demo.task_id)
+        return self._hold(self._s.buffered, demo, 'buffered demonstration')
 
     @property
     def n_pending(self) -> int:
@@ -387,19 +397,7 @@ class LearnerEngine:
         task = self._s.tasks.get(fit.task_id)
         if task is not None:
             return self._queue_fit(task, fit)
-        held, limit = self._s.buffered_fits, self.config.max_buffered_demos
-        held.append(fit)
-        self._dirty = True
-        self._delta.buffers_changed = True
-        while len(held) > limit:
-            old = held.pop(0)
-            self._reject('buffer_overflow', old.task_id,
-                         f'dropped the oldest held fit (task {old.task_id!r}, not described '
-                         f'yet): more than {limit} held')
-            if old is fit:
-                return Submission('rejected', fit.task_id, 'buffer_overflow',
-                                  self._s.last_error)
-        return Submission('buffered', fit.task_id)
+        return self._hold(self._s.buffered_fits, fit, 'held fit')
 
     # ---------------------------------------------------------------- learning
     def step(self) -> List[TaskUpdate]:
