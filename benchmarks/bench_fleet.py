@@ -158,7 +158,7 @@ def synthetic(i, d, rng):
                     transition_probs=[1.0], discount=0.9)
     B = rng.normal(size=(d, 10))
     H = B @ B.T / 10.0                         # rank-10 PSD, like a feature covariance
-    fit = FitRecord(task_id=spec.task_id, base_learner='maxent_irl/covariance',
+    fit = FitRecord(task_id=spec.task_id, base_learner='MaxEntIRL(hessian=covariance)',
                     alpha=rng.normal(size=d), hessian=H.reshape(-1), n_demos=4, nll=1.0,
                     converged=True, fitter_id='/robot/elirl_fitter',
                     task_digest=task_digest(spec))
@@ -242,10 +242,10 @@ def resume_time(d, k, snapshot_every, kb_dir):
     real = store_mod.KnowledgeBaseStore._replay_log
     spent = []
 
-    def timed(self, *args):
+    def timed(self, *args, **kw):
         t0 = time.perf_counter()
         try:
-            return real(self, *args)
+            return real(self, *args, **kw)
         finally:
             spent.append(time.perf_counter() - t0)
 

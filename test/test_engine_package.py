@@ -16,6 +16,7 @@ from elirl_ros.engine import (
 )
 from elirl_ros.engine import kinds as kinds_mod
 from elirl_ros.engine import store as store_mod
+from elirl_ros.engine.journal import LOG_MAGIC, read_log
 from test_engine import config, feed, make_demo, make_spec, needs_elirl, stream, thetas
 
 #: A knowledge base written by the single-module engine (manifest format
@@ -24,6 +25,18 @@ from test_engine import config, feed, make_demo, make_spec, needs_elirl, stream,
 #: buffered for the undescribed task 'late'. Made with make_spec(f't{t}', 100 + t,
 #: group_id='') and make_demo(f't{t}', 1000 + 10 t + i), make_demo('late', 7).
 LEGACY_KB = Path(__file__).parent / 'data' / 'kb_engine_v1'
+#: A knowledge base of the 'elirl_ros.engine/2' layout (one checked file per task
+#: description, tasks/spec-<i>.npz; per-task members in the engine file), written
+#: by main's engine at commit 07d4c55 from v2_stream() with snapshot_every=7: a
+#: snapshot holding 4 tasks, then an update log of 9 records (2 new tasks, whose
+#: records name their description files, revisits, a held demonstration).
+V2_KB = Path(__file__).parent / 'data' / 'kb_engine_v2'
+
+
+def v2_stream():
+    from test_engine_journal import mixed_stream
+    return mixed_stream() + [make_spec('t9', 900), make_demo('t9', 91),
+                             make_demo('undescribed', 9)]
 
 
 def legacy_stream():
@@ -120,26 +133,49 @@ def test_store_files_are_core_io_files(tmp_path):
                                       expected_format=store_mod.STATE_FORMAT,
                                       supported_versions=(store_mod.VERSION,))
     assert header['tasks'][0]['task_id'] == 'a'
-    assert arrays['t0.demo_lengths'].tolist() == [6]
-    ((tname, _),) = manifest['tasks']
-    theader, tarrays = read_checked_npz(kb / tname, expected_format=store_mod.TASK_FORMAT,
-                                        supported_versions=(store_mod.VERSION,))
-    assert theader['spec']['task_id'] == 'a'
-    assert np.array_equal(tarrays['features'], make_spec('a', 1).features)
+    # per-task arrays are stacked: one member per array name, not per task
+    assert header['tasks'][0]['demos'][0] == ['demo_lengths', '<i8', [1]]
+    assert arrays['demos.demo_lengths.<i8'].tolist() == [6]
+    assert arrays['task.alpha'].shape == (3,)
+    # the descriptions: one append-only task log, its length in the manifest
+    assert manifest['tasks'] == {'log': store_mod.TASKS_LOG, 'count': 1,
+                                 'bytes': (kb / store_mod.TASKS_LOG).stat().st_size}
+    ((theader, tarrays),), _, torn = read_log(kb / store_mod.TASKS_LOG)
+    assert not torn and theader['specs'][0]['task_id'] == 'a'
+    assert np.array_equal(tarrays['s0.features'], make_spec('a', 1).features)
+    assert not (kb / 'tasks').exists()
 
 
-def test_store_refuses_a_task_file_of_another_format(tmp_path):
+def test_task_log_is_appended_once_per_snapshot_and_checked(tmp_path):
     needs_elirl()
     kb = tmp_path / 'kb'
     eng = LearnerEngine(config(knowledge_base=str(kb)))
-    feed(eng, [make_spec('a', 1), make_demo('a', 1)])
-    manifest = json.loads((kb / 'MANIFEST.json').read_text())
-    # Swap the task file for a valid checked file of another format, digest updated.
-    tname = manifest['tasks'][0][0]
-    shutil.copy(kb / manifest['files']['engine'], kb / tname)
-    manifest['tasks'][0][1] = store_mod._sha256_file(kb / tname)
-    (kb / 'MANIFEST.json').write_text(json.dumps(manifest))
-    with pytest.raises(KnowledgeBaseError, match="expected 'elirl_ros.engine.task'"):
+    feed(eng, [make_spec('a', 1), make_demo('a', 1), make_spec('b', 2), make_demo('b', 3)])
+    records, valid, _ = read_log(kb / store_mod.TASKS_LOG)
+    assert [[m['task_id'] for m in h['specs']] for h, _ in records] == [['a'], ['b']]
+    ref = {t.task_id: t.theta for t in eng.rewards()}
+    log = kb / store_mod.TASKS_LOG
+    # bytes after the manifest's length (a crash after an append): ignored, then cut off
+    with open(log, 'ab') as f:
+        f.write(b'ELR1 torn tail of an interrupted snapshot')
+    back = LearnerEngine(config(knowledge_base=str(kb)))
+    assert {t.task_id: t.theta for t in back.rewards()}.keys() == ref.keys()
+    for t, theta in ref.items():
+        assert np.array_equal(back.reward(t).theta, theta), t
+    feed(back, [make_spec('c', 4), make_demo('c', 5)])
+    assert read_log(log)[2] is False and len(read_log(log)[0]) == 3
+    # cut short or modified before the manifest's length: refused, naming the file
+    data = log.read_bytes()
+    log.write_bytes(data[:valid - 3])
+    with pytest.raises(KnowledgeBaseError, match='task log .*tasks.bin'):
+        LearnerEngine(config(knowledge_base=str(kb)))
+    damaged = bytearray(data)
+    damaged[len(LOG_MAGIC) + 60] ^= 0xFF
+    log.write_bytes(bytes(damaged))
+    with pytest.raises(KnowledgeBaseError, match='fails its SHA-256'):
+        LearnerEngine(config(knowledge_base=str(kb)))
+    log.unlink()
+    with pytest.raises(KnowledgeBaseError, match='tasks.bin is missing'):
         LearnerEngine(config(knowledge_base=str(kb)))
 
 
@@ -163,9 +199,8 @@ def test_legacy_knowledge_base_is_migrated_on_load(tmp_path):
     manifest = json.loads((kb / 'MANIFEST.json').read_text())
     assert manifest['format'] == store_mod.FORMAT
     names = sorted(str(p.relative_to(kb)) for p in kb.rglob('*.npz'))
-    assert names == sorted([manifest['files']['elirl'], manifest['files']['engine']]
-                           + [t for t, _ in manifest['tasks']])
-    assert not (kb / 'tasks' / 'task-000000.npz').exists()
+    assert names == sorted([manifest['files']['elirl'], manifest['files']['engine']])
+    assert manifest['tasks']['count'] == 2 and not (kb / 'tasks').exists()
     # Continuing after the migration (a revisit, the buffered task described, a new
     # restart) is bit-identical to never having stopped.
     more = [make_demo('t0', 5000), make_spec('late', 3), make_demo('t1', 5001)]
@@ -197,6 +232,43 @@ def test_legacy_knowledge_base_with_a_bad_checksum_is_refused(tmp_path):
     (kb / 'MANIFEST.json').write_text(json.dumps(manifest))
     with pytest.raises(KnowledgeBaseError, match='fails its checksum'):
         LearnerEngine(config(knowledge_base=str(kb)))
+
+
+def test_v2_knowledge_base_with_a_log_is_migrated_on_load(tmp_path):
+    needs_elirl()
+    from test_engine_fits import assert_same_rewards
+    from test_engine_journal import feed_any
+    kb = tmp_path / 'kb'
+    shutil.copytree(V2_KB, kb)
+    assert json.loads((kb / 'MANIFEST.json').read_text())['format'] == store_mod.V2_FORMAT
+    msgs = v2_stream()
+    ref = LearnerEngine(config())
+    feed_any(ref, msgs)
+    eng = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=7)
+    # the same state as the engine that wrote it (snapshot + replayed log) ...
+    assert eng.stats() == ref.stats() and eng.version == ref.version
+    assert_same_rewards(ref, eng)
+    assert [t.task_id for t in eng.list_tasks()] == [t.task_id for t in ref.list_tasks()]
+    # ... rewritten at once in the current layout, the old files gone
+    manifest = json.loads((kb / 'MANIFEST.json').read_text())
+    assert manifest['format'] == store_mod.FORMAT
+    assert manifest['tasks']['count'] == len(ref.list_tasks()) == 6
+    assert not (kb / 'tasks').exists()
+    assert sorted(p.name for p in kb.iterdir() if p.name != 'LOCK') == sorted(
+        [manifest['files']['elirl'], manifest['files']['engine'], 'MANIFEST.json',
+         store_mod.TASKS_LOG])
+    # continuing (a revisit, the held demonstration's task described, a new fit
+    # task), with restarts in log mode, is bit-identical to never having stopped
+    more = [make_demo('t0', 5000), make_spec('undescribed', 7), make_demo('t9', 92),
+            make_spec('n1', 11), make_demo('n1', 12)]
+    feed_any(ref, more)
+    feed_any(eng, more[:2])
+    again = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=7)
+    feed_any(again, more[2:])
+    assert_same_rewards(ref, again)
+    last = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=7)
+    assert last.stats() == ref.stats()
+    assert_same_rewards(ref, last)
 
 
 def test_unknown_manifest_format_names_both_accepted(tmp_path):

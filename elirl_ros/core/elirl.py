@@ -412,7 +412,10 @@ class ELIRL:
                d: int) -> FloatArray:
         """Solve vec(L) = (A/T + lam I)^{-1} (b/T), then re-draw zero columns (steps 5-6)."""
         k = self.k
-        M = A / T
+        # M in Fortran order, so LAPACK factors it in place: the same values as
+        # ``A / T`` (one division per entry), without f2py's slow transposing copy.
+        M = np.array(A, dtype=np.float64, order="F", copy=True)
+        M /= T
         M[np.diag_indices_from(M)] += self.lam
         factor = scipy.linalg.cho_factor(M, lower=False, overwrite_a=True, check_finite=False)
         vec_L = f64(scipy.linalg.cho_solve(factor, b / T, check_finite=False))
@@ -544,7 +547,7 @@ class ELIRL:
                 L = L0
             else:
                 s_o, H_o = old.s_basis, old.hessian
-                A = _freeze(self._A - np.kron(np.outer(s_o, s_o), H_o))
+                A = _freeze(_kron_update(self._A, s_o, H_o, np.subtract))
                 b = _freeze(self._b - np.kron(s_o, H_o @ old.alpha))
                 L = _freeze(self._solve(A, b, T_base, rng, d))
         without = _Without(task_id, _readonly(A), _readonly(b), _readonly(L),
@@ -835,7 +838,30 @@ def _add_contribution(A: FloatArray, b: FloatArray, rec: Contribution
         s, hessian, alpha = rec.s_basis, rec.hessian, rec.alpha
     else:
         s, hessian, alpha = rec
-    return A + np.kron(np.outer(s, s), hessian), b + np.kron(s, hessian @ alpha)
+    return _kron_update(A, s, hessian, np.add), b + np.kron(s, hessian @ alpha)
+
+
+def _kron_update(A: FloatArray, s: FloatArray, hessian: FloatArray, op: Any) -> FloatArray:
+    """
+    Return ``op(A, (s s^T) kron H)``, ``op`` being ``np.add`` or ``np.subtract``.
+
+    Bit-identical to ``op(A, np.kron(np.outer(s, s), hessian))`` (every entry is
+    the same product ``(s_i s_j) H_ab`` combined with the same entry of ``A``),
+    but built block by block in one (d*k, d*k) array through its
+    (k, d, k, d) view, without ``kron``'s temporaries.
+
+    Parameters
+    ----------
+    A : ndarray of shape (d*k, d*k)
+    s : ndarray of shape (k,)
+    hessian : ndarray of shape (d, d)
+    """
+    k, d = s.shape[0], hessian.shape[0]
+    ss = np.outer(s, s)
+    out = np.empty((d * k, d * k))
+    np.multiply(ss[:, None, :, None], hessian[None, :, None, :], out=out.reshape(k, d, k, d))
+    op(A, out, out=out)
+    return out
 
 
 def _replace(rec: TaskRecord, **changes: Any) -> TaskRecord:

@@ -124,10 +124,10 @@ def _decode_body(body: bytes) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
     return header, arrays
 
 
-def read_log(path: 'str | Path') -> Tuple[List[Tuple[Dict[str, Any], Dict[str, np.ndarray]]],
-                                          int, bool]:
+def read_log(path: 'str | Path', limit: Optional[int] = None
+             ) -> Tuple[List[Tuple[Dict[str, Any], Dict[str, np.ndarray]]], int, bool]:
     """
-    Read every complete record of a log.
+    Read every complete record of a log (of its first ``limit`` bytes if given).
 
     Returns
     -------
@@ -144,7 +144,8 @@ def read_log(path: 'str | Path') -> Tuple[List[Tuple[Dict[str, Any], Dict[str, n
         it (damage, not a crash while appending).
 
     """
-    data = Path(path).read_bytes()
+    with open(path, 'rb') as f:
+        data = f.read() if limit is None else f.read(limit)
     if len(data) < len(LOG_MAGIC):
         return [], 0, bool(data)
     if data[:len(LOG_MAGIC)] != LOG_MAGIC:

@@ -1,28 +1,49 @@
 """
 The knowledge-base store: the engine's state on disk, on top of :mod:`elirl_ros.core.io`.
 
-A knowledge base is a directory. Each save writes a new generation:
+A knowledge base is a directory. Each save (a *snapshot*) writes a new generation:
 
+* ``tasks.bin`` (:data:`TASKS_LOG`): the task descriptions, written once each
+  (descriptions are immutable) into ONE append-only file of checksummed records
+  (the :mod:`elirl_ros.engine.journal` framing: magic, then records of a length, a
+  SHA-256 and a body); a snapshot appends one record with the tasks described
+  since the previous one;
 * ``elirl-<gen>.npz``: the lifelong learner (``LifelongLearner.save``; for ELIRL a
   checked :mod:`elirl_ros.core.io` file of format ``elirl_ros.core.elirl``);
 * ``engine-<gen>.npz``: the engine state (per-task statistics, alpha and stored
-  demonstrations, buffered and pending demonstrations, counters, the learning
-  parameters), a checked file of format :data:`STATE_FORMAT`;
-* ``tasks/spec-<i>.npz``: each task description, written once (descriptions are
-  immutable), format :data:`TASK_FORMAT`;
+  demonstrations, stacked into a few arrays rather than members per task;
+  buffered and pending demonstrations, counters, the learning parameters), a
+  checked file of format :data:`STATE_FORMAT`;
 
 and then atomically replaces ``MANIFEST.json`` (format :data:`FORMAT`), which names
-those files with their SHA-256. A crash at any point leaves the previous
-generation loadable. Every array file is written and verified by
-:func:`elirl_ros.core.io.write_checked_npz` / :func:`~elirl_ros.core.io.read_checked_npz`
-(the project's one checked file format); the manifest's digests also tie the files
-of one generation together.
+the learner and engine files with their SHA-256 and the task log's valid length
+and number of descriptions. A crash at any point leaves the previous
+generation loadable (bytes of the task log beyond the length the manifest names
+are ignored, and cut off by the next append). Every array file is written and
+verified by :func:`elirl_ros.core.io.write_checked_npz` /
+:func:`~elirl_ros.core.io.read_checked_npz` (the project's checked file format);
+the manifest's digests also tie the files of one generation together.
 
-Files of the previous layout (manifest format :data:`LEGACY_FORMAT`, written by the
-single-module engine up to this version: npz archives with their own ``meta`` and
-``checksum`` members) are verified with that layout's checksum, loaded, and
-migrated: the store rewrites them in the current layout at once and removes the
-old files. Any other manifest format is refused with a message naming both.
+Between snapshots (``snapshot_every`` > 1), :meth:`KnowledgeBaseStore.commit`
+appends one record per saved step to ``log-<gen>.bin`` (:mod:`.journal`),
+carrying the descriptions of the tasks it added; loading replays it.
+
+Loading reads three files and the task log's prefix whatever the number of
+tasks (no file per task), and builds a task's model (its MDP) only when it is
+first used.
+
+Earlier layouts are verified, loaded and migrated (rewritten in the current
+layout at once, the old files removed):
+
+* :data:`V2_FORMAT`: one checked file per task description
+  (``tasks/spec-<i>.npz``, format :data:`TASK_FORMAT` version 2, named with
+  their SHA-256 in the manifest and in the update log's records), per-task
+  members in the engine file (version 2);
+* :data:`LEGACY_FORMAT`, written by the single-module engine: npz archives with
+  their own ``meta`` and ``checksum`` members, verified with that layout's
+  checksum.
+
+Any other manifest format is refused with a message naming the accepted ones.
 
 Guarding the directory (:meth:`KnowledgeBaseStore.acquire`): a learner that owns a
 knowledge base first checks that the directory can be created and written (a
@@ -47,6 +68,7 @@ import dataclasses
 import errno
 import fcntl
 import hashlib
+import itertools
 import json
 import math
 import os
@@ -66,7 +88,8 @@ from elirl_ros.engine.records import (
     DemoRecord, EngineConfig, KnowledgeBaseError, TaskSpec,
 )
 
-__all__ = ['FORMAT', 'LEGACY_FORMAT', 'STATE_FORMAT', 'TASK_FORMAT', 'VERSION', 'LOCK_NAME',
+__all__ = ['FORMAT', 'V2_FORMAT', 'LEGACY_FORMAT', 'STATE_FORMAT', 'TASK_FORMAT', 'VERSION',
+           'TASKS_LOG', 'LOCK_NAME',
            'TaskState', 'EngineState', 'KnowledgeBaseStore', 'KnowledgeBaseLockedError',
            'build_task']
 
@@ -82,18 +105,25 @@ class KnowledgeBaseLockedError(KnowledgeBaseError):
         self.pid = pid
 
 
-#: Manifest format written now; :data:`LEGACY_FORMAT` manifests are migrated on load.
-FORMAT = 'elirl_ros.engine/2'
+#: Manifest format written now; :data:`V2_FORMAT` and :data:`LEGACY_FORMAT` manifests
+#: are migrated on load.
+FORMAT = 'elirl_ros.engine/3'
+V2_FORMAT = 'elirl_ros.engine/2'
 LEGACY_FORMAT = 'elirl_ros.engine/1'
-#: :mod:`elirl_ros.core.io` formats of the engine-state and task files, and their version.
+#: :mod:`elirl_ros.core.io` format of the engine-state file, and its version (the
+#: task files of :data:`V2_FORMAT` had :data:`TASK_FORMAT`, version 2).
 STATE_FORMAT = 'elirl_ros.engine.state'
 TASK_FORMAT = 'elirl_ros.engine.task'
-VERSION = 2
+VERSION = 3
+#: The append-only log of task descriptions (:mod:`elirl_ros.engine.journal` records).
+TASKS_LOG = 'tasks.bin'
 
 _DEMO_SCALARS = ('task_id', 'kind', 'state_dim', 'action_dim', 'stamp_ns')
 _DEMO_ARRAYS = ('states', 'actions', 'state_sequence', 'action_sequence')
 _FIT_SCALARS = ('task_id', 'group_id', 'base_learner', 'n_demos', 'nll', 'converged',
                 'fitter_id', 'task_digest', 'stamp_ns')
+_SPEC_SCALARS = tuple(f.name for f in dataclasses.fields(TaskSpec)
+                      if f.name not in TaskSpec._ARRAYS)
 
 
 @dataclasses.dataclass
@@ -101,13 +131,14 @@ class TaskState:
     """
     Engine-side state of one described task.
 
-    ``model`` is what its kind built from ``spec`` (not stored: rebuilt on load);
+    ``model`` is what its kind builds from ``spec`` (not stored: a loaded task
+    builds it on first use, so resuming does not build every task's model);
     ``demos`` the validated demonstrations fitted so far; ``alpha`` (d,) the last
     base-learner optimum (None before the first fit).
     """
 
     spec: TaskSpec
-    model: Any
+    _model: Any = dataclasses.field(default=None, repr=False)
     demos: List[Demo] = dataclasses.field(default_factory=list)
     alpha: Optional[np.ndarray] = None
     n_fit: int = 0
@@ -118,6 +149,16 @@ class TaskState:
     #: Where its (alpha, hessian) come from: '' (not yet), 'demos' (fitted here) or
     #: 'fits' (TaskFit messages from a fitter); one source per task.
     source: str = ''
+
+    @property
+    def model(self) -> Any:
+        """The kind's model of ``spec`` (built on first use)."""
+        if self._model is None:
+            kind = find_kind(self.spec.kind)
+            if kind is None:
+                raise ValueError(unsupported_message(self.spec.task_id, self.spec.kind))
+            self._model = kind.build_model(self.spec)
+        return self._model
 
 
 @dataclasses.dataclass
@@ -191,12 +232,13 @@ def _atomic_write(path: Path, data: bytes) -> None:
     atomic_write(path, lambda f: f.write(data), prefix=f'.{path.name}.', suffix='.tmp')
 
 
-def _read(path: Path, fmt: str) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
+def _read(path: Path, fmt: str, versions: Tuple[int, ...] = (VERSION,)
+          ) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
     try:
         header: Dict[str, Any]
         arrays: Dict[str, np.ndarray]
         header, arrays = read_checked_npz(path, expected_format=fmt,
-                                          supported_versions=(VERSION,))
+                                          supported_versions=versions)
     except (StateFileError, OSError) as exc:
         raise KnowledgeBaseError(f'knowledge base file {path}: {exc}') from None
     return header, arrays
@@ -233,7 +275,8 @@ class KnowledgeBaseStore:
         self.factory = factory
         self.snapshot_every = snapshot_every
         self.generation = 0
-        self._task_files: Dict[str, Tuple[str, str]] = {}
+        self._tasks_logged = 0        # descriptions in the task log's valid prefix
+        self._tasks_bytes: Optional[int] = None  # that prefix's length (None: no log yet)
         self._logged = 0              # updates in the log since the snapshot
         self._log_bytes: Optional[int] = None   # valid length of the log (None: none yet)
         self._must_snapshot = False   # after a failed append
@@ -341,27 +384,21 @@ class KnowledgeBaseStore:
 
         A snapshot (:meth:`save`) is written when there is none yet, when
         ``snapshot_every`` updates are logged, or after a failed append (whose
-        torn record, if any, the new generation leaves behind).
+        torn record, if any, the new generation leaves behind). A log record
+        carries the descriptions of the step's new tasks itself (one file
+        appended and fsynced per step); the next snapshot moves them to the
+        task log.
         """
         n = len(delta.updates)
         if (self.snapshot_every <= 1 or self.generation == 0 or self._must_snapshot
                 or self._logged + n >= self.snapshot_every):
             self.save(state, learner)
             return
-        kb = self.directory
-        new, spec_bytes = [], 0
-        for tid in delta.new_tasks:
-            if tid not in self._task_files:
-                # tasks only ever append: every earlier task has its file already
-                name = f'tasks/spec-{len(self._task_files):06d}.npz'
-                self._write_task(kb / name, state.tasks[tid].spec)
-                self._task_files[tid] = (name, _sha256_file(kb / name))
-                spec_bytes += (kb / name).stat().st_size
-            new.append([tid, *self._task_files[tid]])
+        specs = [state.tasks[tid].spec for tid in delta.new_tasks]
+        spec_meta, arrays = _spec_members(specs, 'n')
         header: Dict[str, Any] = {
-            'kind': 'step', 'new_tasks': new, 'reencoded': delta.reencoded,
-            'updates': [], 'counters': _counters(state)}
-        arrays: Dict[str, np.ndarray] = {}
+            'kind': 'step', 'new_tasks': list(delta.new_tasks), 'specs': spec_meta,
+            'reencoded': delta.reencoded, 'updates': [], 'counters': _counters(state)}
         for i, u in enumerate(delta.updates):
             header['updates'].append({'task_id': u.task_id, 'n_fit': u.n_fit,
                                       'converged': u.converged, 'nll': _json_float(u.nll),
@@ -382,12 +419,17 @@ class KnowledgeBaseStore:
             self._must_snapshot = True
             raise
         self._logged += n
-        self.last_write_bytes = len(record) + spec_bytes
+        self.last_write_bytes = len(record)
 
     @property
     def manifest_path(self) -> Path:
         """``<directory>/MANIFEST.json``."""
         return self.directory / 'MANIFEST.json'
+
+    @property
+    def tasks_path(self) -> Path:
+        """The append-only log of task descriptions, ``<directory>/tasks.bin``."""
+        return self.directory / TASKS_LOG
 
     def exists(self) -> bool:
         """Whether a knowledge base has been saved here."""
@@ -395,15 +437,25 @@ class KnowledgeBaseStore:
 
     # ---------------------------------------------------------------- save
     def save(self, state: EngineState, learner: Optional[LifelongLearner]) -> None:
-        """Write a new generation, then the manifest naming it; drop older generations."""
+        """
+        Write a new generation, then the manifest naming it; drop older generations.
+
+        The descriptions of tasks the task log does not hold yet are appended to
+        it first (one record); the manifest names the log's valid length.
+        """
         kb = self.directory
-        (kb / 'tasks').mkdir(parents=True, exist_ok=True)
+        kb.mkdir(parents=True, exist_ok=True)
         gen = self.generation + 1
-        for i, (tid, t) in enumerate(state.tasks.items()):
-            if tid not in self._task_files:
-                name = f'tasks/spec-{i:06d}.npz'
-                self._write_task(kb / name, t.spec)
-                self._task_files[tid] = (name, _sha256_file(kb / name))
+        written = 0
+        if self._tasks_logged < len(state.tasks):
+            new = [t.spec for t in itertools.islice(state.tasks.values(),
+                                                    self._tasks_logged, None)]
+            meta, arrays = _spec_members(new, 's')
+            record = encode_record({'kind': 'tasks', 'specs': meta}, arrays)
+            self._tasks_bytes = append_record(self.tasks_path, record,
+                                              valid_bytes=self._tasks_bytes)
+            self._tasks_logged += len(new)
+            written += len(record)
         files: Dict[str, str] = {}
         digests: Dict[str, str] = {}
         if learner is not None:
@@ -417,12 +469,13 @@ class KnowledgeBaseStore:
         write_checked_npz(kb / name, header, arrays)
         files['engine'], digests['engine'] = name, _sha256_file(kb / name)
         manifest = {'format': FORMAT, 'generation': gen, 'files': files, 'sha256': digests,
-                    'tasks': [list(self._task_files[t]) for t in state.tasks]}
+                    'tasks': {'log': TASKS_LOG, 'count': self._tasks_logged,
+                              'bytes': self._tasks_bytes or 0}}
         _atomic_write(self.manifest_path,
                       json.dumps(manifest, indent=1, sort_keys=True).encode())
         self.generation = gen
         self._logged, self._log_bytes, self._must_snapshot = 0, None, False
-        self.last_write_bytes = sum((kb / f).stat().st_size for f in files.values())
+        self.last_write_bytes = written + sum((kb / f).stat().st_size for f in files.values())
         keep = set(files.values())
         for p in kb.iterdir():
             if p.name not in keep and (p.name.startswith(('elirl-', 'engine-'))
@@ -460,9 +513,15 @@ class KnowledgeBaseStore:
                       hessian=arrays[f'f{j}.hessian'])
             for j, fm in enumerate(header['fits'])]
 
-    def _replay_log(self, state: EngineState, learner: Optional[LifelongLearner]
-                    ) -> Optional[LifelongLearner]:
-        """Re-apply the update log of the loaded generation (see :mod:`.journal`)."""
+    def _replay_log(self, state: EngineState, learner: Optional[LifelongLearner],
+                    v2: bool = False) -> Optional[LifelongLearner]:
+        """
+        Re-apply the update log of the loaded generation (see :mod:`.journal`).
+
+        ``v2``: a log of the ``elirl_ros.engine/2`` layout, whose records name
+        each new task's description file (``[task_id, file, sha256]``) instead
+        of carrying the description.
+        """
         path = self.log_path
         if not path.exists():
             return learner
@@ -472,20 +531,17 @@ class KnowledgeBaseStore:
             raise KnowledgeBaseError(f'update log {path}: {exc}') from None
         kb = self.directory
         for header, arrays in records:
-            for tid, tname, tdigest in header['new_tasks']:
-                if _sha256_file(kb / tname) != tdigest:
-                    raise KnowledgeBaseError(f'knowledge base file {kb / tname} does not '
-                                             'match its SHA-256 in the update log')
-                tmeta, tarrays = _read(kb / tname, TASK_FORMAT)
-                fields: Dict[str, Any] = dict(tmeta['spec'])
-                fields.update((n, tarrays[n]) for n in TaskSpec._ARRAYS)
-                spec = TaskSpec(**fields)
-                if spec.task_id != tid:
-                    raise KnowledgeBaseError(f'{kb / tname} holds task {spec.task_id!r}; '
-                                             f'the update log expects {tid!r}')
-                state.tasks[tid] = build_task(spec)
+            if v2:
+                specs = [_read_spec_file(kb, tname, tdigest, tid)
+                         for tid, tname, tdigest in header['new_tasks']]
+            else:
+                specs = _specs_from(header['specs'], arrays, 'n')
+                if [s.task_id for s in specs] != list(header['new_tasks']):
+                    raise KnowledgeBaseError(f'update log {path}: the descriptions do not '
+                                             'match the record\'s new tasks')
+            for spec in specs:
+                state.tasks[spec.task_id] = _lazy_task(spec, f'update log {path}')
                 state.groups.setdefault(spec.group_id, spec.feature_dim)
-                self._task_files[tid] = (tname, tdigest)
             for i, u in enumerate(header['updates']):
                 task = state.tasks[u['task_id']]
                 if learner is None:
@@ -511,34 +567,46 @@ class KnowledgeBaseStore:
         self._log_bytes = valid
         return learner
 
-    @staticmethod
-    def _write_task(path: Path, spec: TaskSpec) -> None:
-        scalars = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)
-                   if f.name not in TaskSpec._ARRAYS}
-        write_checked_npz(path, {'format': TASK_FORMAT, 'version': VERSION, 'spec': scalars},
-                          {n: np.asarray(getattr(spec, n)) for n in TaskSpec._ARRAYS})
-
     def _state_members(self, state: EngineState
                        ) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
+        """
+        Return the engine file's header and arrays.
+
+        Per-task arrays are stacked, not one member per task: ``task.alpha`` is
+        the tasks' alphas concatenated (``alpha_len`` entries each, in the task
+        list), and each packed demonstration array ``name`` (of dtype ``dt``)
+        of every task is flattened into ``demos.<name>.<dt>``, the task's
+        ``demos`` entry listing ``[name, dt, shape]``.
+        """
         arrays: Dict[str, np.ndarray] = {}
         tasks_meta = []
-        for i, (tid, t) in enumerate(state.tasks.items()):
-            kind = find_kind(t.spec.kind)
-            assert kind is not None, t.spec.kind  # only registered kinds are stored
-            for name, arr in kind.pack_demos(t.demos).items():
-                arrays[f't{i}.{name}'] = arr
+        alphas: List[np.ndarray] = []
+        stacks: Dict[str, List[np.ndarray]] = {}
+        for tid, t in state.tasks.items():
+            demo_meta = []
+            if t.demos:
+                kind = find_kind(t.spec.kind)
+                assert kind is not None, t.spec.kind  # only registered kinds are stored
+                for name, arr in kind.pack_demos(t.demos).items():
+                    arr = np.asarray(arr)
+                    key = f'demos.{name}.{arr.dtype.str}'
+                    stacks.setdefault(key, []).append(arr.reshape(-1))
+                    demo_meta.append([name, arr.dtype.str, list(arr.shape)])
             if t.alpha is not None:
-                arrays[f't{i}.alpha'] = t.alpha
+                alphas.append(np.asarray(t.alpha, dtype=np.float64).reshape(-1))
             tasks_meta.append({'task_id': tid, 'n_fit': t.n_fit, 'converged': t.converged,
                                'nll': _json_float(t.nll), 'iterations': t.iterations,
-                               'fitted': t.fitted, 'has_alpha': t.alpha is not None,
-                               'source': t.source})
-        demo_meta: Dict[str, List[Dict[str, Any]]] = {}
+                               'fitted': t.fitted, 'source': t.source, 'demos': demo_meta,
+                               'alpha_len': -1 if t.alpha is None else int(t.alpha.size)})
+        arrays['task.alpha'] = np.concatenate(alphas) if alphas else np.zeros(0)
+        for key, parts in stacks.items():
+            arrays[key] = np.concatenate(parts)
+        demo_meta_bp: Dict[str, List[Dict[str, Any]]] = {}
         pending = [d for ds in state.pending.values() for d in ds]
         for prefix, demos in (('b', state.buffered), ('p', pending)):
-            demo_meta[prefix] = []
+            demo_meta_bp[prefix] = []
             for j, d in enumerate(demos):
-                demo_meta[prefix].append({f: getattr(d, f) for f in _DEMO_SCALARS})
+                demo_meta_bp[prefix].append({f: getattr(d, f) for f in _DEMO_SCALARS})
                 for name in _DEMO_ARRAYS:
                     arrays[f'{prefix}{j}.{name}'] = np.asarray(getattr(d, name))
         fit_meta = []
@@ -554,15 +622,39 @@ class KnowledgeBaseStore:
             'demos_accepted': state.demos_accepted,
             'rejects': dict(state.rejects), 'last_error': state.last_error,
             'groups': state.groups, 'tasks': tasks_meta,
-            'buffered': demo_meta['b'], 'pending': demo_meta['p'],
+            'buffered': demo_meta_bp['b'], 'pending': demo_meta_bp['p'],
             'fits_accepted': state.fits_accepted, 'buffered_fits': fit_meta,
         }
         return header, arrays
 
     # ---------------------------------------------------------------- load
+    def _read_task_log(self, entry: Any) -> List[TaskSpec]:
+        """Read the first ``entry['bytes']`` bytes of the task log: ``entry['count']`` specs."""
+        if not isinstance(entry, dict) or entry.get('log') != TASKS_LOG:
+            raise KnowledgeBaseError(f'{self.manifest_path} names no task log ({entry!r})')
+        count, nbytes = int(entry['count']), int(entry['bytes'])
+        if count == 0:
+            return []
+        path = self.tasks_path
+        try:
+            records, valid, torn = read_log(path, limit=nbytes)
+        except FileNotFoundError:
+            raise KnowledgeBaseError(f'knowledge base file {path} is missing') from None
+        except (LogError, OSError, ValueError, KeyError) as exc:
+            raise KnowledgeBaseError(f'task log {path}: {exc}') from None
+        specs: List[TaskSpec] = []
+        for header, arrays in records:
+            specs += _specs_from(header['specs'], arrays, 's')
+        if torn or valid != nbytes or len(specs) != count:
+            raise KnowledgeBaseError(
+                f'task log {path} holds {len(specs)} complete descriptions in {valid} bytes; '
+                f'MANIFEST.json expects {count} in {nbytes} bytes (cut short or modified)')
+        self._tasks_logged, self._tasks_bytes = count, nbytes
+        return specs
+
     def load(self) -> Tuple[EngineState, Optional[LifelongLearner]]:
         """
-        Read the generation the manifest names (migrating a legacy one).
+        Read the generation the manifest names (migrating an older layout).
 
         Raises
         ------
@@ -577,13 +669,15 @@ class KnowledgeBaseStore:
         except (OSError, ValueError) as exc:
             raise KnowledgeBaseError(f'{mpath} is unreadable: {exc}') from None
         fmt = manifest.get('format') if isinstance(manifest, dict) else manifest
-        if fmt not in (FORMAT, LEGACY_FORMAT):
+        if fmt not in (FORMAT, V2_FORMAT, LEGACY_FORMAT):
             raise KnowledgeBaseError(
-                f'{mpath} has format {fmt!r}; expected {LEGACY_FORMAT!r} (the previous '
-                f'layout, migrated on load) or {FORMAT!r}')
+                f'{mpath} has format {fmt!r}; expected {LEGACY_FORMAT!r} or {V2_FORMAT!r} '
+                f'(earlier layouts, migrated on load) or {FORMAT!r}')
+        legacy, v2 = fmt == LEGACY_FORMAT, fmt == V2_FORMAT
         files = manifest.get('files', {})
         checks = [(kb / name, manifest['sha256'].get(key)) for key, name in files.items()]
-        checks += [(kb / name, digest) for name, digest in manifest.get('tasks', [])]
+        task_files: List[Any] = manifest.get('tasks', []) if legacy or v2 else []
+        checks += [(kb / name, digest) for name, digest in task_files]
         for path, digest in checks:
             if not path.is_file():
                 raise KnowledgeBaseError(f'knowledge base file {path} is missing')
@@ -593,12 +687,11 @@ class KnowledgeBaseStore:
                     '(corrupt or modified)')
         if 'engine' not in files:
             raise KnowledgeBaseError(f'{mpath} names no engine state file')
-        legacy = fmt == LEGACY_FORMAT
         if legacy:
             header, arrays = _read_legacy(kb / files['engine'])
             header['state_version'] = header.pop('version')
         else:
-            header, arrays = _read(kb / files['engine'], STATE_FORMAT)
+            header, arrays = _read(kb / files['engine'], STATE_FORMAT, (2,) if v2 else (VERSION,))
         saved, now = header['config'], self.config.learning_params()
         if saved != now:
             diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
@@ -607,42 +700,24 @@ class KnowledgeBaseStore:
                 f'(saved {[saved.get(k) for k in diff]}, configured '
                 f'{[now.get(k) for k in diff]}); '
                 'use another knowledge_base directory or the same parameters')
-        task_files = manifest.get('tasks', [])
-        if len(task_files) != len(header['tasks']):
-            raise KnowledgeBaseError(f'{mpath} lists {len(task_files)} task files; the '
-                                     f'engine state has {len(header["tasks"])} tasks')
+        if legacy or v2:
+            if len(task_files) != len(header['tasks']):
+                raise KnowledgeBaseError(f'{mpath} lists {len(task_files)} task files; the '
+                                         f'engine state has {len(header["tasks"])} tasks')
+            specs = [_read_spec_file(kb, tname, None, None, legacy=legacy)
+                     for tname, _ in task_files]
+        else:
+            specs = self._read_task_log(manifest.get('tasks'))
+            if len(specs) != len(header['tasks']):
+                raise KnowledgeBaseError(f'{self.tasks_path} holds {len(specs)} task '
+                                         f'descriptions; the engine state has '
+                                         f'{len(header["tasks"])} tasks')
         learner = self.factory.load(str(kb / files['elirl'])) if 'elirl' in files else None
         state = EngineState()
-        for i, (tm, (tname, tdigest)) in enumerate(zip(header['tasks'], task_files)):
-            if legacy:
-                tmeta, tarrays = _read_legacy(kb / tname)
-            else:
-                tmeta, tarrays = _read(kb / tname, TASK_FORMAT)
-            fields: Dict[str, Any] = dict(tmeta['spec'])
-            fields.update((n, tarrays[n]) for n in TaskSpec._ARRAYS)
-            spec = TaskSpec(**fields)
-            if spec.task_id != tm['task_id']:
-                raise KnowledgeBaseError(
-                    f'{kb / tname} holds task {spec.task_id!r}; expected {tm["task_id"]!r}')
-            try:
-                task = build_task(spec)
-            except ValueError as exc:
-                raise KnowledgeBaseError(f'{kb / tname}: {exc}') from None
-            kind = find_kind(spec.kind)
-            assert kind is not None
-            prefix = f't{i}.'
-            task.demos = kind.unpack_demos({k[len(prefix):]: v for k, v in arrays.items()
-                                            if k.startswith(prefix)})
-            task.alpha = arrays[f't{i}.alpha'].copy() if tm['has_alpha'] else None
-            task.n_fit = tm['n_fit']
-            task.converged = tm['converged']
-            task.nll = float(tm['nll'])
-            task.iterations = tm['iterations']
-            task.fitted = tm['fitted']
-            task.source = str(tm.get('source', 'demos' if tm['fitted'] else ''))
-            state.tasks[spec.task_id] = task
-            if not legacy:
-                self._task_files[spec.task_id] = (tname, tdigest)
+        if legacy or v2:
+            _load_tasks_v2(state, header, arrays, specs, kb)
+        else:
+            _load_tasks(state, header, arrays, specs, kb / files['engine'])
 
         def demo(prefix: str, dm: Mapping[str, Any]) -> DemoRecord:
             fields: Dict[str, Any] = dict(dm)
@@ -665,15 +740,138 @@ class KnowledgeBaseStore:
             for j, fm in enumerate(header.get('buffered_fits', []))]
         self.generation = int(manifest.get('generation', 0))
         if not legacy:
-            learner = self._replay_log(state, learner)
-        if legacy:  # migrate: rewrite in the current layout, then drop the old task files
+            learner = self._replay_log(state, learner, v2=v2)
+        if legacy or v2:  # migrate: rewrite in the current layout, then drop the old files
+            self._tasks_logged, self._tasks_bytes = 0, None
+            if self.tasks_path.exists():   # left by an interrupted migration
+                self.tasks_path.unlink()
             self.save(state, learner)
-            for tname, _ in task_files:
+            # the manifest's task files, and (v2) those only the update log named
+            old = {kb / tname for tname, _ in task_files}
+            old.update((kb / 'tasks').glob('spec-*.npz') if v2 else ())
+            for path in old:
                 try:
-                    (kb / tname).unlink()
+                    path.unlink()
                 except OSError:
                     pass
+            try:
+                (kb / 'tasks').rmdir()
+            except OSError:
+                pass
         return state, learner
+
+
+def _spec_members(specs: List[TaskSpec], prefix: str
+                  ) -> Tuple[List[Dict[str, Any]], Dict[str, np.ndarray]]:
+    """Return task descriptions as record members: scalars (JSON) and ``<prefix><j>.<array>``."""
+    meta: List[Dict[str, Any]] = []
+    arrays: Dict[str, np.ndarray] = {}
+    for j, spec in enumerate(specs):
+        meta.append({name: getattr(spec, name) for name in _SPEC_SCALARS})
+        for name in TaskSpec._ARRAYS:
+            arrays[f'{prefix}{j}.{name}'] = np.asarray(getattr(spec, name))
+    return meta, arrays
+
+
+def _specs_from(meta: List[Mapping[str, Any]], arrays: Mapping[str, np.ndarray],
+                prefix: str) -> List[TaskSpec]:
+    """Invert :func:`_spec_members`."""
+    out = []
+    for j, m in enumerate(meta):
+        fields: Dict[str, Any] = dict(m)
+        fields.update((n, arrays[f'{prefix}{j}.{n}']) for n in TaskSpec._ARRAYS)
+        out.append(TaskSpec(**fields))
+    return out
+
+
+def _lazy_task(spec: TaskSpec, where: Any) -> TaskState:
+    """Return a loaded task's state; its model is built on first use (checked when saved)."""
+    if find_kind(spec.kind) is None:
+        raise KnowledgeBaseError(f'{where}: {unsupported_message(spec.task_id, spec.kind)}')
+    return TaskState(spec, None)
+
+
+def _load_tasks(state: EngineState, header: Mapping[str, Any],
+                arrays: Mapping[str, np.ndarray], specs: List[TaskSpec], where: Path) -> None:
+    """Fill ``state.tasks`` from an engine file of this layout (stacked arrays)."""
+    alphas = arrays['task.alpha']
+    apos = 0
+    pos: Dict[str, int] = {}
+    for tm, spec in zip(header['tasks'], specs):
+        if spec.task_id != tm['task_id']:
+            raise KnowledgeBaseError(f'the task log holds task {spec.task_id!r} where {where} '
+                                     f'expects {tm["task_id"]!r}')
+        task = _lazy_task(spec, where)
+        if tm['demos']:
+            kind = find_kind(spec.kind)
+            assert kind is not None
+            packed = {}
+            for name, dt, shape in tm['demos']:
+                key = f'demos.{name}.{dt}'
+                start = pos.get(key, 0)
+                n = int(np.prod(shape)) if shape else 1
+                packed[name] = arrays[key][start:start + n].reshape(shape)
+                pos[key] = start + n
+            task.demos = kind.unpack_demos(packed)
+        if tm['alpha_len'] >= 0:
+            task.alpha = alphas[apos:apos + tm['alpha_len']].copy()
+            apos += tm['alpha_len']
+        _set_task_stats(task, tm)
+        state.tasks[spec.task_id] = task
+
+
+def _load_tasks_v2(state: EngineState, header: Mapping[str, Any],
+                   arrays: Mapping[str, np.ndarray], specs: List[TaskSpec], kb: Path) -> None:
+    """Fill ``state.tasks`` from an engine file of the v1 / v2 layouts (members per task)."""
+    per_task: Dict[str, Dict[str, np.ndarray]] = {}
+    for key, value in arrays.items():   # one pass: 't<i>.<name>' -> per_task['t<i>'][name]
+        head, dot, name = key.partition('.')
+        if dot and head.startswith('t'):
+            per_task.setdefault(head, {})[name] = value
+    for i, (tm, spec) in enumerate(zip(header['tasks'], specs)):
+        if spec.task_id != tm['task_id']:
+            raise KnowledgeBaseError(
+                f'{kb}: task file {i} holds task {spec.task_id!r}; expected {tm["task_id"]!r}')
+        try:
+            task = build_task(spec)
+        except ValueError as exc:
+            raise KnowledgeBaseError(f'{kb}: {exc}') from None
+        kind = find_kind(spec.kind)
+        assert kind is not None
+        members = dict(per_task.get(f't{i}', {}))
+        alpha = members.pop('alpha', None)
+        task.demos = kind.unpack_demos(members)
+        task.alpha = alpha.copy() if tm['has_alpha'] and alpha is not None else None
+        _set_task_stats(task, tm)
+        state.tasks[spec.task_id] = task
+
+
+def _set_task_stats(task: TaskState, tm: Mapping[str, Any]) -> None:
+    task.n_fit = tm['n_fit']
+    task.converged = tm['converged']
+    task.nll = float(tm['nll'])
+    task.iterations = tm['iterations']
+    task.fitted = tm['fitted']
+    task.source = str(tm.get('source', 'demos' if tm['fitted'] else ''))
+
+
+def _read_spec_file(kb: Path, tname: str, digest: Optional[str], tid: Optional[str], *,
+                    legacy: bool = False) -> TaskSpec:
+    """Read one task-description file of the v1 / v2 layouts (``digest``: check it first)."""
+    if digest is not None and _sha256_file(kb / tname) != digest:
+        raise KnowledgeBaseError(f'knowledge base file {kb / tname} does not match its '
+                                 'SHA-256 in the update log')
+    if legacy:
+        tmeta, tarrays = _read_legacy(kb / tname)
+    else:
+        tmeta, tarrays = _read(kb / tname, TASK_FORMAT, (2,))
+    fields: Dict[str, Any] = dict(tmeta['spec'])
+    fields.update((n, tarrays[n]) for n in TaskSpec._ARRAYS)
+    spec = TaskSpec(**fields)
+    if tid is not None and spec.task_id != tid:
+        raise KnowledgeBaseError(f'{kb / tname} holds task {spec.task_id!r}; '
+                                 f'the update log expects {tid!r}')
+    return spec
 
 
 # ------------------------------------------------------------------ legacy layout

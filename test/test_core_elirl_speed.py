@@ -1,0 +1,84 @@
+"""The ELIRL update's fast paths give bit-identical results to the plain formulas."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from elirl_ros.core import elirl as elirl_mod
+from elirl_ros.core.elirl import ELIRL, ZERO_COLUMN_TOL
+
+
+def reference_add(A, b, rec):
+    """Spec 2 step 4 as written: ``A + (s s^T) kron H``, ``b + s kron (H alpha)``."""
+    if isinstance(rec, elirl_mod.TaskRecord):
+        s, hessian, alpha = rec.s_basis, rec.hessian, rec.alpha
+    else:
+        s, hessian, alpha = rec
+    return A + np.kron(np.outer(s, s), hessian), b + np.kron(s, hessian @ alpha)
+
+
+def reference_solve(self, A, b, T, rng, d):
+    """Spec 2 steps 5-6 as written: ``M = A / T + lam I`` factored from C order."""
+    M = A / T
+    M[np.diag_indices_from(M)] += self.lam
+    factor = scipy.linalg.cho_factor(M, lower=False, overwrite_a=True, check_finite=False)
+    vec_L = scipy.linalg.cho_solve(factor, b / T, check_finite=False)
+    L = vec_L.reshape((d, self.k), order='F').copy()
+    for j in range(self.k):
+        if L[:, j] @ L[:, j] < ZERO_COLUMN_TOL:
+            L[:, j] = rng.standard_normal(d)
+    return L
+
+
+def psd(rng, d, rank):
+    B = rng.normal(size=(d, rank))
+    return B @ B.T / rank
+
+
+@pytest.mark.parametrize('order', ['C', 'F'])
+@pytest.mark.parametrize('op', [np.add, np.subtract])
+def test_kron_update_equals_kron_bit_for_bit(op, order):
+    rng = np.random.default_rng(1)
+    d, k = 7, 3
+    A = np.asarray(rng.normal(size=(d * k, d * k)), order=order)
+    s, H = rng.normal(size=k), rng.normal(size=(d, d))   # not even symmetric
+    got = elirl_mod._kron_update(A, s, H, op)
+    assert got.shape == (d * k, d * k)
+    assert np.array_equal(got, op(A, np.kron(np.outer(s, s), H)))
+
+
+@pytest.mark.parametrize('symmetric', [True, False])
+def test_solve_equals_the_c_order_formula_bit_for_bit(symmetric):
+    rng = np.random.default_rng(2)
+    d, k, T = 9, 4, 3
+    G = rng.normal(size=(d * k, d * k))
+    A = G @ G.T + (0 if symmetric else 1e-3 * rng.normal(size=G.shape))
+    b = rng.normal(size=d * k)
+    learner = ELIRL(k=k, mu=0.1, lam=1e-2)
+    got = learner._solve(A.copy(), b, T, np.random.default_rng(5), d)
+    want = reference_solve(learner, A.copy(), b, T, np.random.default_rng(5), d)
+    assert np.array_equal(got, want)
+
+
+def test_observe_and_revisits_match_the_reference_formulas(monkeypatch):
+    rng = np.random.default_rng(3)
+    d, k = 11, 3
+    stream = [(f't{i % 6}', rng.normal(size=d), psd(rng, d, 4)) for i in range(14)]
+
+    def run():
+        learner = ELIRL(k=k, mu=0.05, lam=1e-3, seed=4)
+        codes = [learner.observe(t, a, H).copy() for t, a, H in stream]
+        learner.reencode_all()
+        return learner, codes
+
+    fast, fast_codes = run()
+    monkeypatch.setattr(elirl_mod, '_add_contribution', reference_add)
+    monkeypatch.setattr(ELIRL, '_solve', reference_solve)
+    ref, ref_codes = run()
+    for a, b in zip(fast_codes, ref_codes):
+        assert np.array_equal(a, b)
+    for name in ('L', 'A', 'b', 'L0'):
+        assert np.array_equal(getattr(fast, name), getattr(ref, name)), name
+    for t in ref.task_ids:
+        assert np.array_equal(fast.code(t), ref.code(t)) and np.array_equal(
+            fast.theta(t), ref.theta(t))
