@@ -82,3 +82,50 @@ def test_observe_and_revisits_match_the_reference_formulas(monkeypatch):
     for t in ref.task_ids:
         assert np.array_equal(fast.code(t), ref.code(t)) and np.array_equal(
             fast.theta(t), ref.theta(t))
+
+
+def _unstack_to_v1(header, arrays):
+    """The same state in format version 1: four members per task."""
+    arrays = dict(arrays)
+    for name in ('alpha', 'hessian', 's', 's_basis'):
+        stack = arrays.pop(f'task_{name}')
+        for i in range(len(header['tasks'])):
+            arrays[f't{i}_{name}'] = stack[i]
+    return dict(header, version=1), arrays
+
+
+def test_save_stacks_task_arrays_and_version_1_files_still_load(tmp_path):
+    from elirl_ros.core.io import read_checked_npz, write_checked_npz
+    rng = np.random.default_rng(6)
+    d, k = 5, 2
+    learner = ELIRL(k=k, mu=0.05, lam=1e-3, seed=1)
+    for i in range(7):
+        learner.observe(f't{i % 4}', rng.normal(size=d), psd(rng, d, 2),
+                        metadata={'w': np.arange(2.0), 'n': i})
+    path = tmp_path / 'v2.npz'
+    learner.save(path)
+    header, arrays = read_checked_npz(path, expected_format=elirl_mod.FORMAT_NAME,
+                                      supported_versions={2})
+    assert arrays['task_hessian'].shape == (4, d, d)
+    assert not any(name.endswith('_hessian') and name.startswith('t0') for name in arrays)
+    write_checked_npz(tmp_path / 'v1.npz', *_unstack_to_v1(header, arrays))
+    a, b = rng.normal(size=d), psd(rng, d, 2)
+    for other in (ELIRL.load(path), ELIRL.load(tmp_path / 'v1.npz')):
+        for name in ('L', 'A', 'b', 'L0'):
+            assert np.array_equal(getattr(other, name), getattr(learner, name)), name
+        for t in learner.task_ids:
+            mine, theirs = learner.task(t), other.task(t)
+            for f in ('alpha', 'hessian', 's', 's_basis'):
+                assert np.array_equal(getattr(mine, f), getattr(theirs, f)), (t, f)
+                assert not getattr(theirs, f).flags.writeable
+            assert dict(theirs.metadata).keys() == dict(mine.metadata).keys()
+        # continuing after the load is bit-identical (a revisit and a new task)
+        other.observe('t1', a, b)
+        other.observe('new', a, b)
+        ref = ELIRL.load(path)
+        ref.observe('t1', a, b)
+        ref.observe('new', a, b)
+        assert np.array_equal(other.L, ref.L) and np.array_equal(other.A, ref.A)
+    empty = ELIRL(k=k, mu=0.1, lam=1e-2)
+    empty.save(tmp_path / 'empty.npz')
+    assert ELIRL.load(tmp_path / 'empty.npz').n_tasks == 0

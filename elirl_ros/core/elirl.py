@@ -99,7 +99,11 @@ from elirl_ros.core.io import (PathArg, StateFileError, read_checked_npz,
 __all__ = ["ELIRL", "TaskRecord", "ELIRLStateError", "project_psd"]
 
 FORMAT_NAME = "elirl_ros.core.elirl.ELIRL"
-FORMAT_VERSION = 1
+#: Version 2 stacks the per-task arrays (``task_alpha`` (T, d), ``task_hessian``
+#: (T, d, d), ``task_s`` / ``task_s_basis`` (T, k)) instead of four members per task,
+#: so loading does not grow with the archive's member count; version 1 files load too.
+FORMAT_VERSION = 2
+SUPPORTED_VERSIONS = (1, 2)
 #: Squared column norm under which a column of L is re-drawn (spec 2 step 6).
 ZERO_COLUMN_TOL = 1e-10
 
@@ -695,12 +699,12 @@ class ELIRL:
         """
         arrays: Dict[str, npt.NDArray[Any]] = {}
         tasks: List[Dict[str, Any]] = []
+        records = [self._records[tid] for tid in self._order]
+        if records:
+            for name in ("alpha", "hessian", "s", "s_basis"):
+                arrays[f"task_{name}"] = np.stack([getattr(r, name) for r in records])
         for i, tid in enumerate(self._order):
             rec = self._records[tid]
-            arrays[f"t{i}_alpha"] = rec.alpha
-            arrays[f"t{i}_hessian"] = rec.hessian
-            arrays[f"t{i}_s"] = rec.s
-            arrays[f"t{i}_s_basis"] = rec.s_basis
             scalars: Dict[str, List[Any]] = {}
             array_keys: List[List[str]] = []
             for j, (key, value) in enumerate(rec.metadata.items()):
@@ -760,7 +764,7 @@ class ELIRL:
         """
         try:
             header, arrays = read_checked_npz(
-                path, expected_format=FORMAT_NAME, supported_versions={FORMAT_VERSION})
+                path, expected_format=FORMAT_NAME, supported_versions=SUPPORTED_VERSIONS)
         except ELIRLStateError:
             raise
         except StateFileError as exc:
@@ -794,6 +798,16 @@ class ELIRL:
             obj._L, obj._L0 = _readonly(arrays["L"]), _readonly(arrays["L0"])
             if not header["A_b_derived"]:
                 obj._A, obj._b = _readonly(arrays["A"]), _readonly(arrays["b"])
+        stacked = int(header["version"]) >= 2 and bool(header["tasks"])
+        if stacked:
+            for name in ("alpha", "hessian", "s", "s_basis"):
+                arrays[f"task_{name}"].flags.writeable = False   # rows are shared views
+
+        def row(i: int, name: str) -> FloatArray:
+            if stacked:
+                return _readonly(arrays[f"task_{name}"][i])
+            return _readonly(arrays[f"t{i}_{name}"])
+
         for i, t in enumerate(header["tasks"]):
             meta: Dict[str, MetaValue] = {}
             for key, (kind, value) in t["meta_scalars"].items():
@@ -803,9 +817,8 @@ class ELIRL:
             tid = t["task_id"]
             rec = TaskRecord(
                 task_id=tid, index=int(t["index"]),
-                alpha=_readonly(arrays[f"t{i}_alpha"]),
-                hessian=_readonly(arrays[f"t{i}_hessian"]),
-                s=_readonly(arrays[f"t{i}_s"]), s_basis=_readonly(arrays[f"t{i}_s_basis"]),
+                alpha=row(i, "alpha"), hessian=row(i, "hessian"),
+                s=row(i, "s"), s_basis=row(i, "s_basis"),
                 n_observations=int(t["n_observations"]),
                 metadata=_check_metadata(meta) or types.MappingProxyType({}))
             obj._records[tid] = rec
