@@ -180,8 +180,17 @@ def cdr_bytes(d, k, n_tasks):
     return len(reward), len(kb)
 
 
-def stream(d, k, milestones, snapshot_every, kb_dir, window=100):
-    """Feed fits of new tasks up to the last milestone; measure at each milestone."""
+def stream(d, k, milestones, snapshot_every, kb_dir, window=100, blas_threads=1):
+    """
+    Feed fits of new tasks up to the last milestone; measure at each milestone.
+
+    ``blas_threads`` > 1 lets BLAS (the L solve's Cholesky) use that many threads
+    in this process (``threadpoolctl``): an option measured beside the default of
+    one thread, whose rewards differ in the last bits from a 1-thread run.
+    """
+    if blas_threads != 1:
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(limits=blas_threads, user_api='blas')
     rng = np.random.default_rng(d * 100 + k)
     cfg = EngineConfig(k=k, knowledge_base=str(kb_dir))
     eng = LearnerEngine(cfg, snapshot_every=snapshot_every)
@@ -215,7 +224,8 @@ def stream(d, k, milestones, snapshot_every, kb_dir, window=100):
             probe = probe_ms()
             growth = None if prev is None else (rss - prev[1]) / (n - prev[0])
             rows.append({
-                'd': d, 'k': k, 'tasks': n, 'p50_ms': 1e3 * float(np.median(w)),
+                'd': d, 'k': k, 'blas_threads': blas_threads, 'tasks': n,
+                'p50_ms': 1e3 * float(np.median(w)),
                 'p99_ms': 1e3 * float(np.percentile(w, 99)), 'probe_ms': probe,
                 'tasks_per_s': float(len(w) / w.sum()),
                 'rss_mib': rss / 2 ** 20, 'rss_growth_per_task': growth,
@@ -228,8 +238,9 @@ def stream(d, k, milestones, snapshot_every, kb_dir, window=100):
                 'reward_msg_bytes': reward_b, 'kb_msg_bytes': kb_b,
                 'elapsed_s': time.perf_counter() - t_start})
             prev = (n, rss)
-            print(f'  d={d} k={k} {n:>6} tasks: p50 {rows[-1]["p50_ms"]:.1f} ms, '
-                  f'RSS {rows[-1]["rss_mib"]:.0f} MiB', flush=True)
+            print(f'  d={d} k={k} BLAS {blas_threads} {n:>6} tasks: p50 '
+                  f'{rows[-1]["p50_ms"]:.1f} ms, RSS {rows[-1]["rss_mib"]:.0f} MiB, '
+                  f'{rows[-1]["elapsed_s"]:.0f} s', flush=True)
     eng.close()
     del eng
     return rows, rss0
@@ -297,16 +308,17 @@ def report(res, args, elapsed):
               f'{"yes" if b["identical"] else "NO"}. Median of {b["repeats"]} repeat(s); '
               'worker processes (forkserver) started and warmed before timing.']
     lines += ['', '## Stream of fits from fitters (submit_fit + step per fit, a new task each)',
-              '', '| d | k | tasks | p50 (ms) | p99 (ms) | probe (ms) | p50 / probe | tasks/s | '
-              'RSS (MiB) | RSS growth '
+              '', '| d | k | BLAS threads | tasks | p50 (ms) | p99 (ms) | probe (ms) | '
+              'p50 / probe | tasks/s | RSS (MiB) | RSS growth '
               '/task (B) | stated /task (B) | log B/update | written B/update (amortised) | '
               'snapshots | last snapshot (s, MB) | TaskReward B | KnowledgeBase B |',
-              '|' + '---|' * 17]
+              '|' + '---|' * 18]
     for r in res['stream']:
         snap = '-' if r['last_snapshot_s'] is None else \
             f'{r["last_snapshot_s"]:.2f}, {r["last_snapshot_bytes"] / 1e6:.1f}'
         lines.append(
-            f'| {r["d"]} | {r["k"]} | {r["tasks"]} | {r["p50_ms"]:.1f} | {r["p99_ms"]:.1f} | '
+            f'| {r["d"]} | {r["k"]} | {r.get("blas_threads", 1)} | {r["tasks"]} | '
+            f'{r["p50_ms"]:.1f} | {r["p99_ms"]:.1f} | '
             f'{r["probe_ms"]:.2f} | {r["p50_ms"] / r["probe_ms"]:.1f} | '
             f'{r["tasks_per_s"]:.1f} | {r["rss_mib"]:.0f} | '
             f'{fmt(r["rss_growth_per_task"], ".0f")} | {r["stated_per_task"]} | '
@@ -328,15 +340,20 @@ def report(res, args, elapsed):
               'update (the updated task). KnowledgeBase B: the latched KnowledgeBase message, '
               'whose task_ids and codes grow as T k (what ELIRL itself needs).',
               '* tasks/s: 1 / mean update time of those updates: the learner\'s rate for '
-              'fits arriving from fitters (the sequential dk x dk update of L is the work).']
+              'fits arriving from fitters (the sequential dk x dk update of L is the work).',
+              '* BLAS threads 2: the same stream with BLAS allowed 2 threads in the learner '
+              '(threadpoolctl): an option for large d k; its rewards differ from a 1-thread '
+              'run in the last bits (live and offline learning must then use the same '
+              'setting).']
     r = res['resume']
     if r:
         lines += ['', '## Resume', '', f'Learner constructed on the knowledge base of the '
                   f'd={r["d"]}, k={r["k"]} run ({r["tasks"]} tasks, {r["logged"]} updates in '
                   f'the log after the last snapshot): {r["seconds"]:.2f} s, of which '
                   f'{r["replay_seconds"]:.2f} s re-applying the log; the rest loads the '
-                  'snapshot (its ELIRL and engine files and one checked file per task '
-                  'description).']
+                  'snapshot: the ELIRL and engine files (per-task arrays stacked) and the '
+                  'task log (all descriptions in one append-only file of checksummed '
+                  'records); task models are built on first use.']
     return '\n'.join(lines) + '\n'
 
 
@@ -357,14 +374,15 @@ def main(argv=None):
             p.error(f'{path} exists; pass --overwrite')
     t0 = time.perf_counter()
     if args.quick:
-        grid = [(20, 3, [10, 50])]
+        grid = [(20, 3, [10, 50], 1), (20, 3, [10], 2)]
         bt = burst(4, 6, 2, 1, [1, 2])
         repeats = 1
     else:
         big = [100, 1000, 10000]
-        grid = [(50, 5, big), (50, 10, big if args.full else big[:2]),
-                (218, 5, big if args.full else big[:2]),
-                (218, 10, big if args.full else big[:1])]
+        grid = [(50, 5, big, 1), (50, 10, big if args.full else big[:2], 1),
+                (218, 5, big if args.full else big[:2], 1),
+                (218, 5, big if args.full else big[:2], 2),
+                (218, 10, big if args.full else big[:1], 1)]
         repeats = args.repeats
         bt = burst(8, 16, 4, repeats, [1, 2])
     times, identical, S, d = bt
@@ -376,9 +394,9 @@ def main(argv=None):
     tmp = Path(tempfile.mkdtemp(prefix='bench_fleet_'))
     try:
         resume_case = None
-        for d_, k_, ms in grid:
-            kb = tmp / f'kb-{d_}-{k_}'
-            rows, _ = _isolated(stream, d_, k_, ms, args.snapshot_every, kb)
+        for d_, k_, ms, threads in grid:
+            kb = tmp / f'kb-{d_}-{k_}-{threads}'
+            rows, _ = _isolated(stream, d_, k_, ms, args.snapshot_every, kb, 100, threads)
             res['stream'] += rows
             if resume_case is None or ms[-1] > resume_case[2]:
                 resume_case = (d_, k_, ms[-1], kb)

@@ -40,9 +40,13 @@
     max_buffered_demos: 1000  # demonstrations held for tasks not described yet
     max_queued_messages: 100000   # messages waiting for the worker (runtime-settable)
     # Persistence: a directory; omit or '' for none. Every update is saved atomically
-    # and a restarted learner resumes from it.
+    # and a restarted learner resumes from it (exactly).
     # knowledge_base: /var/lib/elirl/kb
-    # snapshot_every: 1000    # full snapshot every n updates, append-only log in between
+    # snapshot_every (default 1000): a full snapshot every n updates, one checksummed
+    # log record per update in between (O(d^2) bytes). A snapshot costs O(T d^2)
+    # (about 6 s at 10,000 tasks, d = 50); a resume replays up to n updates (about
+    # 10 ms each at d = 50, 40 ms at d = 218). 1 = a snapshot on every update.
+    # snapshot_every: 1000
     # Parallel base-learner fits: worker processes for the tasks of one batch (ELIRL
     # updates stay in arrival order: rewards are the same for any value)
     fit_workers: 1

@@ -229,9 +229,11 @@ PARAMETERS: Dict[str, _Param] = {
     'fit_workers': _Param(1, 'worker processes for the base-learner fits of one batch '
                              '(different tasks in parallel; ELIRL updates stay in arrival '
                              'order, so rewards do not depend on it)', 1, 256),
-    'snapshot_every': _Param(1, 'with a knowledge_base: a full snapshot every this many '
-                                'updates, an append-only update log in between (1 = a '
-                                'snapshot on every update)', 1, 10**9),
+    'snapshot_every': _Param(1000, 'with a knowledge_base: a full snapshot every this many '
+                                   'updates, an append-only update log in between (1 = a '
+                                   'snapshot on every update; 1000 keeps the amortised '
+                                   'snapshot cost and the resume replay both small, see '
+                                   'benchmarks/results/fleet.md)', 1, 10**9),
 }
 
 #: Parameters that go into :class:`elirl_ros.engine.EngineConfig` (0 / '' = None).
