@@ -233,6 +233,7 @@ def stream(d, k, milestones, snapshot_every, kb_dir, window=100, blas_threads=1)
                 'log_bytes_per_update': int(np.median(logs[-window:])) if logs else 0,
                 'written_per_update': written / n,
                 'snapshots': len(snaps),
+                'snapshot_ms_per_update': 1e3 * sum(x[1] for x in snaps) / n,
                 'last_snapshot_s': snaps[-1][1] if snaps else None,
                 'last_snapshot_bytes': snaps[-1][2] if snaps else None,
                 'reward_msg_bytes': reward_b, 'kb_msg_bytes': kb_b,
@@ -311,8 +312,9 @@ def report(res, args, elapsed):
               '', '| d | k | BLAS threads | tasks | p50 (ms) | p99 (ms) | probe (ms) | '
               'p50 / probe | tasks/s | RSS (MiB) | RSS growth '
               '/task (B) | stated /task (B) | log B/update | written B/update (amortised) | '
-              'snapshots | last snapshot (s, MB) | TaskReward B | KnowledgeBase B |',
-              '|' + '---|' * 18]
+              'snapshots | last snapshot (s, MB) | snapshot ms/update (amortised) | '
+              'TaskReward B | KnowledgeBase B |',
+              '|' + '---|' * 19]
     for r in res['stream']:
         snap = '-' if r['last_snapshot_s'] is None else \
             f'{r["last_snapshot_s"]:.2f}, {r["last_snapshot_bytes"] / 1e6:.1f}'
@@ -323,12 +325,14 @@ def report(res, args, elapsed):
             f'{r["tasks_per_s"]:.1f} | {r["rss_mib"]:.0f} | '
             f'{fmt(r["rss_growth_per_task"], ".0f")} | {r["stated_per_task"]} | '
             f'{r["log_bytes_per_update"]} | {r["written_per_update"]:.0f} | {r["snapshots"]} | '
-            f'{snap} | {r["reward_msg_bytes"]} | {r["kb_msg_bytes"]} |')
+            f'{snap} | {fmt(r.get("snapshot_ms_per_update"), ".1f")} | '
+            f'{r["reward_msg_bytes"]} | {r["kb_msg_bytes"]} |')
     lines += ['', f'* Knowledge base in log mode, snapshot_every={args.snapshot_every}: a '
               'full snapshot (core.io checked files) every that many updates, one '
               'checksummed log record per update in between. p50/p99: the last 100 updates '
               'before the milestone that wrote a log record (snapshot steps apart: count, '
-              'duration and size of the last one).',
+              'duration and size of the last one, and all snapshot time divided by the '
+              'updates so far).',
               '* probe: the median time of a fixed Cholesky factorisation and solve (500 x 500) '
               'measured at the milestone; p50 / probe compares milestones under a changing '
               'machine load (the machine is shared).',

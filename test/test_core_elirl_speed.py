@@ -87,14 +87,19 @@ def test_observe_and_revisits_match_the_reference_formulas(monkeypatch):
 def _unstack_to_v1(header, arrays):
     """The same state in format version 1: four members per task."""
     arrays = dict(arrays)
-    for name in ('alpha', 'hessian', 's', 's_basis'):
-        stack = arrays.pop(f'task_{name}')
+    for name, rows in header['task_rows'].items():
         for i in range(len(header['tasks'])):
-            arrays[f't{i}_{name}'] = stack[i]
+            arrays[f't{i}_{name}'] = arrays[f'task_{name}_{i // rows}'][i % rows]
+    for key in [k for k in arrays if k.startswith('task_')]:
+        del arrays[key]
+    header = {k: v for k, v in header.items() if k != 'task_rows'}
     return dict(header, version=1), arrays
 
 
-def test_save_stacks_task_arrays_and_version_1_files_still_load(tmp_path):
+@pytest.mark.parametrize('stack_bytes', [elirl_mod.STACK_BYTES, 250])
+def test_save_stacks_task_arrays_and_version_1_files_still_load(
+        tmp_path, monkeypatch, stack_bytes):
+    monkeypatch.setattr(elirl_mod, 'STACK_BYTES', stack_bytes)
     from elirl_ros.core.io import read_checked_npz, write_checked_npz
     rng = np.random.default_rng(6)
     d, k = 5, 2
@@ -106,7 +111,10 @@ def test_save_stacks_task_arrays_and_version_1_files_still_load(tmp_path):
     learner.save(path)
     header, arrays = read_checked_npz(path, expected_format=elirl_mod.FORMAT_NAME,
                                       supported_versions={2})
-    assert arrays['task_hessian'].shape == (4, d, d)
+    rows = header['task_rows']['hessian']
+    assert rows == stack_bytes // (8 * d * d)               # 200 bytes per Hessian
+    assert arrays['task_hessian_0'].shape == (min(rows, 4), d, d)
+    assert len([k for k in arrays if k.startswith('task_hessian_')]) == -(-4 // rows)
     assert not any(name.endswith('_hessian') and name.startswith('t0') for name in arrays)
     write_checked_npz(tmp_path / 'v1.npz', *_unstack_to_v1(header, arrays))
     a, b = rng.normal(size=d), psd(rng, d, 2)

@@ -244,7 +244,7 @@ def test_files_without_the_encoding_keys_load_as_paper(tmp_path):
     m.save(tmp_path / "new.npz")
     header, arrays = read_checked_npz(tmp_path / "new.npz",
                                       expected_format="elirl_ros.core.elirl.ELIRL",
-                                      supported_versions={1})
+                                      supported_versions={1, 2})
     for key in ("encoding", "prior_weight", "map_rounds"):
         del header["params"][key]
     write_checked_npz(tmp_path / "old.npz", header, arrays)

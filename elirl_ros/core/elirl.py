@@ -99,11 +99,15 @@ from elirl_ros.core.io import (PathArg, StateFileError, read_checked_npz,
 __all__ = ["ELIRL", "TaskRecord", "ELIRLStateError", "project_psd"]
 
 FORMAT_NAME = "elirl_ros.core.elirl.ELIRL"
-#: Version 2 stacks the per-task arrays (``task_alpha`` (T, d), ``task_hessian``
-#: (T, d, d), ``task_s`` / ``task_s_basis`` (T, k)) instead of four members per task,
-#: so loading does not grow with the archive's member count; version 1 files load too.
+#: Version 2 stacks the per-task arrays (alpha (d,), hessian (d, d), s and s_basis
+#: (k,)) into members ``task_<name>_<c>`` of at most :data:`STACK_BYTES` bytes each
+#: (``task_rows[name]`` tasks per member, arrival order) instead of four members per
+#: task, so loading does not grow with the archive's member count and saving needs
+#: no copy of all Hessians at once; version 1 files load too.
 FORMAT_VERSION = 2
 SUPPORTED_VERSIONS = (1, 2)
+STACK_BYTES = 32 << 20
+_TASK_ARRAYS = ("alpha", "hessian", "s", "s_basis")
 #: Squared column norm under which a column of L is re-drawn (spec 2 step 6).
 ZERO_COLUMN_TOL = 1e-10
 
@@ -417,9 +421,10 @@ class ELIRL:
         """Solve vec(L) = (A/T + lam I)^{-1} (b/T), then re-draw zero columns (steps 5-6)."""
         k = self.k
         # M in Fortran order, so LAPACK factors it in place: the same values as
-        # ``A / T`` (one division per entry), without f2py's slow transposing copy.
-        M = np.array(A, dtype=np.float64, order="F", copy=True)
-        M /= T
+        # ``A / T`` (one division per entry), without f2py's slow transposing copy
+        # (A itself is kept in Fortran order, so this division is one plain pass).
+        M = np.empty((A.shape[0], A.shape[1]), order="F")
+        np.divide(A, T, out=M)
         M[np.diag_indices_from(M)] += self.lam
         factor = scipy.linalg.cho_factor(M, lower=False, overwrite_a=True, check_finite=False)
         vec_L = f64(scipy.linalg.cho_solve(factor, b / T, check_finite=False))
@@ -534,7 +539,7 @@ class ELIRL:
         L: FloatArray
         if self._L is None or self._A is None or self._b is None or L0 is None:
             L = L0 = _freeze(rng.standard_normal((d, k)))
-            A = _freeze(np.zeros((d * k, d * k)))
+            A = _freeze(np.zeros((d * k, d * k), order="F"))
             b = _freeze(np.zeros(d * k))
             T_base = 0
         elif old is None:
@@ -546,7 +551,7 @@ class ELIRL:
         else:
             T_base = self.n_tasks - 1
             if T_base == 0:
-                A = _freeze(np.zeros((d * k, d * k)))
+                A = _freeze(np.zeros((d * k, d * k), order="F"))
                 b = _freeze(np.zeros(d * k))
                 L = L0
             else:
@@ -700,9 +705,14 @@ class ELIRL:
         arrays: Dict[str, npt.NDArray[Any]] = {}
         tasks: List[Dict[str, Any]] = []
         records = [self._records[tid] for tid in self._order]
+        task_rows: Dict[str, int] = {}
         if records:
-            for name in ("alpha", "hessian", "s", "s_basis"):
-                arrays[f"task_{name}"] = np.stack([getattr(r, name) for r in records])
+            for name in _TASK_ARRAYS:
+                rows = task_rows[name] = max(1, STACK_BYTES // max(
+                    1, getattr(records[0], name).nbytes))
+                for c in range(0, len(records), rows):
+                    arrays[f"task_{name}_{c // rows}"] = np.stack(
+                        [getattr(r, name) for r in records[c:c + rows]])
         for i, tid in enumerate(self._order):
             rec = self._records[tid]
             scalars: Dict[str, List[Any]] = {}
@@ -745,6 +755,7 @@ class ELIRL:
             "tasks": tasks,
             "without": without,
             "A_b_derived": derived,
+            "task_rows": task_rows,
         }
         write_checked_npz(path, header, arrays)
 
@@ -798,14 +809,15 @@ class ELIRL:
             obj._L, obj._L0 = _readonly(arrays["L"]), _readonly(arrays["L0"])
             if not header["A_b_derived"]:
                 obj._A, obj._b = _readonly(arrays["A"]), _readonly(arrays["b"])
-        stacked = int(header["version"]) >= 2 and bool(header["tasks"])
-        if stacked:
-            for name in ("alpha", "hessian", "s", "s_basis"):
-                arrays[f"task_{name}"].flags.writeable = False   # rows are shared views
+        rows: Dict[str, int] = header.get("task_rows", {}) if int(header["version"]) >= 2 else {}
+        for key, arr in arrays.items():
+            if key.startswith("task_"):
+                arr.flags.writeable = False   # the tasks' arrays are read-only views of it
 
         def row(i: int, name: str) -> FloatArray:
-            if stacked:
-                return _readonly(arrays[f"task_{name}"][i])
+            if rows:
+                n = int(rows[name])
+                return _readonly(arrays[f"task_{name}_{i // n}"][i % n])
             return _readonly(arrays[f"t{i}_{name}"])
 
         for i, t in enumerate(header["tasks"]):
@@ -860,8 +872,11 @@ def _kron_update(A: FloatArray, s: FloatArray, hessian: FloatArray, op: Any) -> 
 
     Bit-identical to ``op(A, np.kron(np.outer(s, s), hessian))`` (every entry is
     the same product ``(s_i s_j) H_ab`` combined with the same entry of ``A``),
-    but built block by block in one (d*k, d*k) array through its
-    (k, d, k, d) view, without ``kron``'s temporaries.
+    but built block by block in one (d*k, d*k) array through a (k, d, k, d)
+    view, without ``kron``'s temporaries. The result is in Fortran order (the
+    order LAPACK factors in place, see :meth:`ELIRL._solve`): entry
+    ``(i d + a, j d + b)`` is ``out.T[j d + b, i d + a]``, so the C-order view
+    of ``out.T`` is filled with ``ss[j, i] H[b, a]``.
 
     Parameters
     ----------
@@ -870,9 +885,10 @@ def _kron_update(A: FloatArray, s: FloatArray, hessian: FloatArray, op: Any) -> 
     hessian : ndarray of shape (d, d)
     """
     k, d = s.shape[0], hessian.shape[0]
-    ss = np.outer(s, s)
-    out = np.empty((d * k, d * k))
-    np.multiply(ss[:, None, :, None], hessian[None, :, None, :], out=out.reshape(k, d, k, d))
+    ss_t = np.ascontiguousarray(np.outer(s, s).T)
+    h_t = np.ascontiguousarray(np.asarray(hessian).T)
+    out = np.empty((d * k, d * k), order="F")
+    np.multiply(ss_t[:, None, :, None], h_t[None, :, None, :], out=out.T.reshape(k, d, k, d))
     op(A, out, out=out)
     return out
 
