@@ -385,7 +385,7 @@ def main(argv=None):
         big = [100, 1000, 10000]
         grid = [(50, 5, big, 1), (50, 10, big if args.full else big[:2], 1),
                 (218, 5, big if args.full else big[:2], 1),
-                (218, 5, big if args.full else big[:2], 2),
+                (218, 5, big if args.full else big[:1], 2),
                 (218, 10, big if args.full else big[:1], 1)]
         repeats = args.repeats
         bt = burst(8, 16, 4, repeats, [1, 2])
