@@ -8,6 +8,11 @@
 # failure). Each run's output is in log/soak/run-<i>.log; the
 # summary line counts passed and failed runs. Exit status 0 only if every run
 # passed.
+#
+# SOAK_PAUSE_FILE (optional): while that file exists, the soak waits between two
+# runs with its busy loops stopped (meanwhile it touches SOAK_PAUSED_FILE, default
+# "$SOAK_PAUSE_FILE.paused"),
+# so a benchmark can borrow a quiet machine without breaking the series.
 set -u
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 N="${1:-20}"
@@ -28,14 +33,31 @@ stop_load() {
 }
 trap stop_load EXIT
 trap 'stop_load; exit 130' INT TERM
-for _ in $(seq 1 "$LOAD"); do
-    ( while :; do :; done ) &
-    LOADERS+=("$!")
-done
-echo "[soak] $N run(s) of: pytest ${ARGS[*]}  (under $LOAD busy loop(s); logs in $LOGDIR)"
+start_load() {
+    for _ in $(seq 1 "$LOAD"); do
+        ( while :; do :; done ) &
+        LOADERS+=("$!")
+    done
+}
+pause_if_asked() {
+    local f="${SOAK_PAUSE_FILE:-}"
+    [ -n "$f" ] && [ -e "$f" ] || return 0
+    stop_load
+    local marker="${SOAK_PAUSED_FILE:-$f.paused}"
+    touch "$marker"
+    echo "[soak] paused while $f exists"
+    local p=$SECONDS
+    while [ -e "$f" ]; do sleep 5; done
+    rm -f "$marker"
+    echo "[soak] resumed after $((SECONDS - p)) s"
+    start_load
+}
 
+echo "[soak] $N run(s) of: pytest ${ARGS[*]}  (under $LOAD busy loop(s); logs in $LOGDIR)"
+start_load
 passed=0; failed=0; t0=$SECONDS
 for i in $(seq 1 "$N"); do
+    pause_if_asked
     s=$SECONDS
     if (cd "$ROOT" && OPENBLAS_NUM_THREADS=1 python -m pytest -q -p no:cacheprovider \
             "${ARGS[@]}" > "$LOGDIR/run-$i.log" 2>&1); then
