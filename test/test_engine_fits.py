@@ -328,3 +328,48 @@ def test_continuous_fits_equal_continuous_demos_and_log_resume(tmp_path):
     finally:
         workers.close()
     assert_same_rewards(local, workers)
+
+
+def test_rejected_fits_are_reported_as_fits_with_their_stamp():
+    """Every reject of a received fit is a Rejection with source 'fit' and the fit's stamp."""
+    cfg = config()
+    spec, fit = _one_fit(cfg)
+    r = dataclasses.replace
+    eng = LearnerEngine(dataclasses.replace(cfg, max_buffered_demos=1))
+    eng.submit_task(spec)
+    eng.step()
+    eng.take_rejections()
+    eng.submit_fit(r(fit, task_digest='0' * 64, stamp_ns=101))        # digest_mismatch
+    eng.submit_fit(r(fit, task_id='', stamp_ns=102))                   # empty_task_id
+    eng.submit_fit(r(fit, task_id='later', stamp_ns=103))              # held
+    eng.submit_fit(r(fit, task_id='later', stamp_ns=104))              # pushes 103 out
+    got = eng.take_rejections()
+    assert [(g.source, g.task_id, g.reason, g.stamp_ns) for g in got] == [
+        ('fit', 't0', 'digest_mismatch', 101), ('fit', '', 'empty_task_id', 102),
+        ('fit', 'later', 'buffer_overflow', 103)]
+    eng2 = LearnerEngine(cfg)
+    feed(eng2, [spec, make_demo('t0', 1)])
+    eng2.take_rejections()
+    eng2.submit_fit(r(fit, stamp_ns=105))                              # source_conflict
+    assert [(g.source, g.reason, g.stamp_ns) for g in eng2.take_rejections()] == [
+        ('fit', 'source_conflict', 105)]
+
+
+def test_a_received_fit_whose_update_fails_is_reported_as_a_fit():
+    cfg = config()
+    spec, fit = _one_fit(cfg)
+    eng = LearnerEngine(cfg)
+    eng.submit_task(spec)
+    eng.step()
+    assert eng.submit_fit(dataclasses.replace(fit, stamp_ns=7)).accepted
+    eng.take_rejections()
+
+    def boom(*args, **kwargs):
+        raise np.linalg.LinAlgError('singular')
+
+    eng._update = boom   # the ELIRL update of this fit fails
+    assert eng.step() == []
+    got = eng.take_rejections()
+    assert [(g.source, g.task_id, g.reason, g.stamp_ns) for g in got] == [
+        ('fit', 't0', 'fit_failed', 7)]
+    assert 'LinAlgError: singular' in got[0].message

@@ -164,6 +164,75 @@ def test_any_client_can_match_its_rejected_message(tmp_path):
     assert (ev['sec'], ev['nanosec'], ev['frame_id']) == (42, 7, 'mine')
 
 
+@pytest.mark.ros
+def test_replay_without_waiting_still_counts_rejections(tmp_path):
+    """``--no-wait-for-rewards`` does not wait, but its summary still counts what was rejected."""
+    h = _ros()
+    from elirl_ros.bag.generate import make_tasks
+    from elirl_ros.offline.generate import write_tasks_bag
+    ow = tmp_path / 'ow.mcap'
+    write_tasks_bag(ow, make_tasks('objectworld_small', 1, n_demos=1, size=5, demo_len=8,
+                                   seed=0))
+    with h.spawn_executable('learner', '--ros-args', '--log-level', 'error', name='learner'):
+        first = _run(h, 'replay', ow, '--json')
+        assert first.returncode == 0, first.stderr + first.stdout
+        proc = _run(h, 'replay', REPO / 'bags' / 'highway_sample.mcap', '--json',
+                    '--no-wait-for-rewards')
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    events = [json.loads(line) for line in proc.stdout.splitlines()]
+    done = events[-1]
+    assert done['event'] == 'done'
+    # The 4 descriptions are rejected (group_dim_mismatch); their 32 demonstrations
+    # are only buffered by the learner, which is no reject of its own.
+    assert (done['sent'], done['rewarded'], done['rejected'], done['timed_out']) == \
+        (36, 0, 4, 0)
+    rejected = [e for e in events if e['event'] == 'rejected']
+    assert all(e['reason'] == 'group_dim_mismatch' for e in rejected)
+
+
+_FIT_CLIENT = r'''
+import rclpy
+from elirl_msgs.msg import Rejection, TaskDescription, TaskFit
+from ros_helpers import emit, spin_until, wait_for_subscribers
+from elirl_ros.convert import fill_task_fit
+from elirl_ros.engine import EngineConfig
+from elirl_ros.engine.fits import FitRecord, base_learner_name
+from elirl_ros.node import qos
+import numpy as np
+rclpy.init()
+node = rclpy.create_node('fit_client')
+got = []
+node.create_subscription(Rejection, 'rejections', got.append, qos.rejections_qos())
+pub = node.create_publisher(TaskFit, 'task_fits', qos.task_fits_qos())
+assert wait_for_subscribers(pub, 1, timeout=60)
+assert spin_until(node, lambda: node.count_publishers('rejections') >= 1, timeout=60)
+d = 3
+bad = FitRecord(task_id='unknown_task', group_id='', base_learner='MaxEntIRL(hessian=covariance)',
+                alpha=np.zeros(d), hessian=np.eye(d).reshape(-1), n_demos=1, nll=0.0,
+                converged=True, fitter_id='/fit_client', task_digest='0' * 64)
+msg = fill_task_fit(TaskFit(), bad)
+msg.task_id = ''
+msg.header.stamp.sec, msg.header.stamp.nanosec = 43, 9
+pub.publish(msg)
+assert spin_until(node, lambda: got, timeout=60), 'no rejection'
+r = got[0]
+emit('rejection', source=int(r.source), fit_source=int(Rejection.SOURCE_FIT),
+     task_id=r.task_id, reason=r.reason, sec=int(r.source_header.stamp.sec),
+     nanosec=int(r.source_header.stamp.nanosec))
+'''
+
+
+@pytest.mark.ros
+def test_a_rejected_fit_is_reported_as_a_fit():
+    h = _ros()
+    with h.spawn_executable('learner', '--ros-args', '--log-level', 'error', name='learner'):
+        with h.spawn_python(_FIT_CLIENT, name='fit_client') as c:
+            ev = c.wait_event('rejection', timeout=90)
+    assert ev['fit_source'] == 2
+    assert (ev['source'], ev['task_id'], ev['reason']) == (2, '', 'empty_task_id')
+    assert (ev['sec'], ev['nanosec']) == (43, 9)
+
+
 def test_rejections_topic_in_the_interface_table():
     from elirl_ros import interfaces
     from elirl_ros.node import qos

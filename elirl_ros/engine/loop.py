@@ -286,13 +286,14 @@ class LearnerEngine:
         self._dirty = True
         return Submission('accepted', demo.task_id)
 
-    def _hold(self, held: List[Any], item: Any, what: str) -> Submission:
+    def _hold(self, held: List[Any], item: Any, what: str, source: str) -> Submission:
         """
         Hold a demonstration or fit (``item``) of a task not described yet.
 
         ``held`` is the buffer (``self._s.buffered`` or ``buffered_fits``),
         bounded by ``config.max_buffered_demos``; on overflow the oldest is
-        dropped and rejected as 'buffer_overflow' (``what`` names it).
+        dropped and rejected as 'buffer_overflow' (``what`` names it; ``source``
+        is the :class:`Rejection` source, 'demonstration' or 'fit').
         """
         limit = self.config.max_buffered_demos
         held.append(item)
@@ -302,8 +303,7 @@ class LearnerEngine:
             old = held.pop(0)
             self._reject('buffer_overflow', old.task_id,
                          f'dropped the oldest {what} (task {old.task_id!r}, not described '
-                         f'yet): more than {limit} held',
-                         stamp_ns=getattr(old, 'stamp_ns', 0))
+                         f'yet): more than {limit} held', source, old.stamp_ns)
             if old is item:
                 return Submission('rejected', item.task_id, 'buffer_overflow',
                                   self._s.last_error)
@@ -325,7 +325,7 @@ class LearnerEngine:
         task = self._s.tasks.get(demo.task_id)
         if task is not None:
             return self._queue_demo(task, demo)
-        return self._hold(self._s.buffered, demo, 'buffered demonstration')
+        return self._hold(self._s.buffered, demo, 'buffered demonstration', 'demonstration')
 
     @property
     def n_pending(self) -> int:
@@ -367,11 +367,12 @@ class LearnerEngine:
         if task.source == 'demos' or fit.task_id in self._s.pending:
             return self._reject('source_conflict', fit.task_id,
                                 f'task {fit.task_id!r} is learned from raw demonstrations '
-                                'here; a TaskFit for it is refused (one source per task)')
+                                'here; a TaskFit for it is refused (one source per task)',
+                                'fit', fit.stamp_ns)
         try:
             self._check_fit(task, fit)
         except FitRejected as exc:
-            return self._reject(exc.reason, fit.task_id, exc.message)
+            return self._reject(exc.reason, fit.task_id, exc.message, 'fit', fit.stamp_ns)
         self._s.pending_fits.append((self._next_seq(), fit))
         self._s.fits_accepted += 1
         self._dirty = True
@@ -393,11 +394,12 @@ class LearnerEngine:
         if not isinstance(fit, FitRecord):
             raise TypeError(f'fit must be a FitRecord; got {type(fit).__name__}')
         if not fit.task_id:
-            return self._reject('empty_task_id', '', 'fit task_id must be non-empty')
+            return self._reject('empty_task_id', '', 'fit task_id must be non-empty', 'fit',
+                                fit.stamp_ns)
         task = self._s.tasks.get(fit.task_id)
         if task is not None:
             return self._queue_fit(task, fit)
-        return self._hold(self._s.buffered_fits, fit, 'held fit')
+        return self._hold(self._s.buffered_fits, fit, 'held fit', 'fit')
 
     # ---------------------------------------------------------------- learning
     def step(self) -> List[TaskUpdate]:
@@ -455,7 +457,10 @@ class LearnerEngine:
                 self._s.rejects['fit_failed'] += n
                 self._s.last_error = (f'fit_failed: task {tid!r} with {what}: '
                                       f'{type(exc).__name__}: {exc}')
-                if not isinstance(item, FitRecord):
+                if isinstance(item, FitRecord):
+                    self._rejections.append(Rejection('fit', tid, 'fit_failed',
+                                                      self._s.last_error, int(item.stamp_ns)))
+                else:
                     self._rejections.extend(
                         Rejection('demonstration', tid, 'fit_failed', self._s.last_error,
                                   int(d.stamp_ns)) for d in item)

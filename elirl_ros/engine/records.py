@@ -373,10 +373,11 @@ class Rejection(NamedTuple):
     """
     One rejected input, as :meth:`LearnerEngine.take_rejections` reports it.
 
-    ``source`` is 'task' (a description) or 'demonstration'; ``task_id`` the
-    rejected record's task id; ``reason`` from :data:`REJECT_REASONS`;
-    ``message`` says why; ``stamp_ns`` is the demonstration's
-    :attr:`DemoRecord.stamp_ns` (its identity for the sender together with
+    ``source`` is 'task' (a description), 'demonstration' or 'fit' (a received
+    :class:`FitRecord`); ``task_id`` the rejected record's task id; ``reason``
+    from :data:`REJECT_REASONS`; ``message`` says why; ``stamp_ns`` is the
+    demonstration's :attr:`DemoRecord.stamp_ns` or the fit's
+    :attr:`FitRecord.stamp_ns` (its identity for the sender together with
     ``task_id``; 0 for a description, whose sender knows it from the message).
     A demonstration dropped after it was first taken in (released from the
     buffer and then invalid, pushed out of a full buffer, or whose fit failed)

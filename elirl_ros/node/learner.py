@@ -530,7 +530,7 @@ class LearnerNode:
         self._last_error = f'{reason}: {message}'
         self._level_hint = max(self._level_hint, 1)
         self.log.warning(f'rejected ({reason}): {message}')
-        self._publish_rejection('task' if kind == 'task' else 'demonstration',
+        self._publish_rejection({'task': 'task', 'fit': 'fit'}.get(kind, 'demonstration'),
                                 str(getattr(msg, 'task_id', '')), reason, message,
                                 header=getattr(msg, 'header', None))
 
@@ -545,7 +545,8 @@ class LearnerNode:
         R = self._msg['Rejection']
         out = R()
         out.header.stamp = self.node.get_clock().now().to_msg()
-        out.source = R.SOURCE_TASK if source == 'task' else R.SOURCE_DEMONSTRATION
+        out.source = {'task': R.SOURCE_TASK, 'fit': R.SOURCE_FIT}.get(
+            source, R.SOURCE_DEMONSTRATION)
         out.task_id = task_id
         if header is not None and hasattr(header, 'stamp'):
             out.source_header.stamp.sec = int(header.stamp.sec)
@@ -576,6 +577,8 @@ class LearnerNode:
             same = (msg is not None and r.task_id == str(getattr(msg, 'task_id', ''))
                     and ((kind == 'task' and r.source == 'task')
                          or (kind == 'demo' and r.source == 'demonstration'
+                             and r.stamp_ns == mine_ns)
+                         or (kind == 'fit' and r.source == 'fit'
                              and r.stamp_ns == mine_ns)))
             self._publish_rejection(r.source, r.task_id, r.reason, r.message,
                                     header=msg.header if same else None, stamp_ns=r.stamp_ns)

@@ -96,8 +96,10 @@ from elirl_ros.node._cli import counts_text, event_printer
 
 __all__ = ['OUTPUT_TYPES', 'Replayer', 'ReplayError', 'replay_qos', 'main']
 
-#: Rejection.source values (elirl_msgs/Rejection SOURCE_TASK, SOURCE_DEMONSTRATION).
-_SOURCE_TASK, _SOURCE_DEMO = 0, 1
+#: Rejection.source values (elirl_msgs/Rejection SOURCE_TASK, SOURCE_DEMONSTRATION, SOURCE_FIT).
+_SOURCE_TASK, _SOURCE_DEMO, _SOURCE_FIT = 0, 1, 2
+_SOURCE_NAMES = {_SOURCE_TASK: 'task description', _SOURCE_DEMO: 'demonstration',
+                 _SOURCE_FIT: 'fit'}
 
 TASK_TYPE = interfaces.TASK_TYPE
 DEMO_TYPE = interfaces.DEMO_TYPE
@@ -207,7 +209,10 @@ class Replayer:
     wait_timeout : float
         Seconds to wait for them (and for the learner's service).
     wait_for_rewards : bool
-        Wait for the learner's reward after every fit-triggering message.
+        Wait for the learner's reward after every fit-triggering message. Either
+        way, the learner's ``rejections`` are heard and counted in
+        :meth:`summary`; without waiting, those that arrive while publishing and
+        up to :attr:`NO_WAIT_SETTLE_S` after the last message was acknowledged.
     reward_timeout : float
         Seconds to wait for one reward before warning and going on.
     learner_namespace : str, optional
@@ -224,6 +229,10 @@ class Replayer:
         Bad arguments, unknown topics, types not importable.
 
     """
+
+    #: Seconds to keep listening for rejections after the last message when not
+    #: waiting for rewards (the learner may still be working through its queue).
+    NO_WAIT_SETTLE_S = 2.0
 
     def __init__(self, node, executor, bag, *, topics: Optional[Sequence[str]] = None,
                  rate: Optional[float] = None, wait_for: int = 1, wait_timeout: float = 30.0,
@@ -306,12 +315,16 @@ class Replayer:
                 TaskReward, self.reward_topic, self._on_reward, _qos.task_rewards_qos())
             self._list_client = node.create_client(ListTasks, self.list_service)
             self._diag_prefix = f'{prefix}/'
+        else:
+            self.wait_for_rewards = False
+        if demo_topics:
+            # Rejections are heard also without waiting for rewards: the summary
+            # counts them either way (any sender can match them, see Rejection.msg).
             from elirl_msgs.msg import Rejection
+            prefix = '' if learner_namespace == '/' else learner_namespace.rstrip('/')
             self.rejection_topic = f'{prefix}/{_qos.TOPIC_REJECTIONS}'
             self._rejection_sub = node.create_subscription(
                 Rejection, self.rejection_topic, self._on_rejection, _qos.rejections_qos())
-        else:
-            self.wait_for_rewards = False
 
     # ----------------------------------------------------------------- helpers
     def _on_reward(self, msg) -> None:
@@ -322,9 +335,9 @@ class Replayer:
         """
         Return, per replayed message, its identity ``(source, task_id, stamp_ns)``.
 
-        ``source`` is 0 for a ``TaskDescription`` and 1 for a ``Demonstration``
-        (``elirl_msgs/Rejection``'s SOURCE_* values), ``stamp_ns`` its
-        ``header.stamp``; None for messages of other types.
+        ``source`` is 0 for a ``TaskDescription``, 1 for a ``Demonstration`` and
+        2 for a ``TaskFit`` (``elirl_msgs/Rejection``'s SOURCE_* values),
+        ``stamp_ns`` its ``header.stamp``; None for messages of other types.
         """
         from elirl_ros.bag import cdr
         from elirl_ros.convert import stamp_to_ns
@@ -332,11 +345,12 @@ class Replayer:
         out: List[Optional[Tuple[int, str, int]]] = []
         with BagReader(self.bag) as r:
             for m in r.messages(self.topics):
-                if m.type_name not in (TASK_TYPE, DEMO_TYPE):
+                if m.type_name not in (TASK_TYPE, DEMO_TYPE, FIT_TYPE):
                     out.append(None)
                     continue
                 msg = cdr.deserialize(m.data, m.type_name)
-                source = _SOURCE_TASK if m.type_name == TASK_TYPE else _SOURCE_DEMO
+                source = {TASK_TYPE: _SOURCE_TASK, DEMO_TYPE: _SOURCE_DEMO}.get(
+                    m.type_name, _SOURCE_FIT)
                 out.append((source, str(msg.task_id), stamp_to_ns(msg.header.stamp)))
         return out
 
@@ -349,7 +363,7 @@ class Replayer:
         i = waiting.pop(0)
         reason, text = str(msg.reason), str(msg.message)
         self.rejected[i] = (reason, text)
-        what = 'task description' if key[0] == _SOURCE_TASK else 'demonstration'
+        what = _SOURCE_NAMES.get(key[0], f'source {key[0]}')
         if key[0] == _SOURCE_TASK and key[1] not in self._known:
             self._rejected_tasks.setdefault(key[1], reason)
         if key[0] == _SOURCE_DEMO and reason != 'fit_failed':
@@ -493,7 +507,7 @@ class Replayer:
         self.wait_for_subscribers()
         plan = None
         expected = 0
-        idents = self.identities() if self.wait_for_rewards else []
+        idents = self.identities() if self._rejection_sub is not None else []
         if self.wait_for_rewards:
             base, known = self._learner_state()
             self._known = set(known)
@@ -536,7 +550,7 @@ class Replayer:
                 pub = self.publishers[m.topic]
                 pub.publish(m.data)
                 self.counts[m.topic] += 1
-                if fits and ident is not None and ident[0] == _SOURCE_DEMO \
+                if fits and ident is not None and ident[0] in (_SOURCE_DEMO, _SOURCE_FIT) \
                         and ident[1] in self._rejected_tasks:
                     # Its task's description was rejected: the learner only buffers it.
                     reason = f'task_rejected:{self._rejected_tasks[ident[1]]}'
@@ -550,7 +564,7 @@ class Replayer:
                     self.rewards_waited += 1
                     if not self._spin_until(
                             lambda: self._latest_version >= expected or i in self.rejected
-                            or (ident is not None and ident[0] == _SOURCE_DEMO
+                            or (ident is not None and ident[0] in (_SOURCE_DEMO, _SOURCE_FIT)
                                 and ident[1] in self._rejected_tasks),
                             self.reward_timeout):
                         self.reward_timeouts += 1
@@ -581,8 +595,11 @@ class Replayer:
             if not pub.wait_for_all_acked(Duration(seconds=self.wait_timeout)):
                 self.log('unacked', f'warning: {t}: not every message was acknowledged '
                          f'within {self.wait_timeout} s', topic=t)
-        if self._rejection_sub is not None:   # rejects of the last messages still in flight
-            self._spin_until(lambda: False, 0.3)
+        if self._rejection_sub is not None:
+            # Rejects of the last messages still in flight. Not waiting for rewards,
+            # the learner may still be working through its queue: listen longer.
+            self._spin_until(lambda: False,
+                             0.3 if self.wait_for_rewards else self.NO_WAIT_SETTLE_S)
         return dict(self.counts)
 
     def _progress(self, done: int, total: int, elapsed: float) -> None:
