@@ -166,12 +166,18 @@ def _bad_fits(fit, spec):
     ]
 
 
-def test_bad_fits_are_rejected_with_their_reason_and_change_nothing():
-    cfg = config()
+def _engine_holding_the_task(cfg):
+    """An engine that holds _one_fit's task (described, no fit yet), that task and the fit."""
     spec, fit = _one_fit(cfg)
     eng = LearnerEngine(cfg)
     eng.submit_task(spec)
     eng.step()
+    return eng, spec, fit
+
+
+def test_bad_fits_are_rejected_with_their_reason_and_change_nothing():
+    cfg = config()
+    eng, spec, fit = _engine_holding_the_task(cfg)
     for bad, reason, text in _bad_fits(fit, spec):
         with pytest.raises(Exception, match=text):
             check_fit(bad, spec, task_digest(spec), 'MaxEntIRL(hessian=covariance)')
@@ -333,11 +339,8 @@ def test_continuous_fits_equal_continuous_demos_and_log_resume(tmp_path):
 def test_rejected_fits_are_reported_as_fits_with_their_stamp():
     """Every reject of a received fit is a Rejection with source 'fit' and the fit's stamp."""
     cfg = config()
-    spec, fit = _one_fit(cfg)
     r = dataclasses.replace
-    eng = LearnerEngine(dataclasses.replace(cfg, max_buffered_demos=1))
-    eng.submit_task(spec)
-    eng.step()
+    eng, spec, fit = _engine_holding_the_task(r(cfg, max_buffered_demos=1))
     eng.take_rejections()
     eng.submit_fit(r(fit, task_digest='0' * 64, stamp_ns=101))        # digest_mismatch
     eng.submit_fit(r(fit, task_id='', stamp_ns=102))                   # empty_task_id
@@ -356,11 +359,7 @@ def test_rejected_fits_are_reported_as_fits_with_their_stamp():
 
 
 def test_a_received_fit_whose_update_fails_is_reported_as_a_fit():
-    cfg = config()
-    spec, fit = _one_fit(cfg)
-    eng = LearnerEngine(cfg)
-    eng.submit_task(spec)
-    eng.step()
+    eng, _, fit = _engine_holding_the_task(config())
     assert eng.submit_fit(dataclasses.replace(fit, stamp_ns=7)).accepted
     eng.take_rejections()
 

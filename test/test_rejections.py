@@ -91,6 +91,31 @@ def _run(h, name, *args, timeout=300):
                           capture_output=True, text=True, timeout=timeout)
 
 
+def _highway_into_an_objectworld_learner(tmp_path, n_tasks, *replay_args):
+    """
+    Replay ``n_tasks`` Objectworld tasks (2 demonstrations each) into a fresh learner,
+    then the Highway sample bag with ``replay_args``; return the second replay's
+    JSON events (the last is its 'done' summary).
+    """
+    h = _ros()
+    from elirl_ros.bag.generate import make_tasks
+    from elirl_ros.offline.generate import write_tasks_bag
+    ow = tmp_path / 'ow.mcap'
+    write_tasks_bag(ow, make_tasks('objectworld_small', n_tasks, n_demos=2, size=5,
+                                   demo_len=8, seed=0))
+    with h.spawn_executable('learner', '--ros-args', '--log-level', 'error', name='learner'):
+        first = _run(h, 'replay', ow, '--json')
+        assert first.returncode == 0, first.stderr + first.stdout
+        done = json.loads(first.stdout.splitlines()[-1])
+        assert (done['rewarded'], done['rejected'], done['timed_out']) == (2 * n_tasks, 0, 0)
+        proc = _run(h, 'replay', REPO / 'bags' / 'highway_sample.mcap', '--json',
+                    *replay_args)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    events = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert events[-1]['event'] == 'done'
+    return events
+
+
 @pytest.mark.ros
 def test_replay_of_rejected_tasks_finishes_fast_and_reports(tmp_path):
     """
@@ -100,25 +125,10 @@ def test_replay_of_rejected_tasks_finishes_fast_and_reports(tmp_path):
     group's 21), so none of its 32 demonstrations is fitted: replay must say so at
     once instead of waiting --reward-timeout per demonstration, and count them.
     """
-    h = _ros()
-    from elirl_ros.bag.generate import make_tasks
-    from elirl_ros.offline.generate import write_tasks_bag
-    ow = tmp_path / 'ow.mcap'
-    write_tasks_bag(ow, make_tasks('objectworld_small', 2, n_demos=2, size=5, demo_len=8,
-                                   seed=0))
-    with h.spawn_executable('learner', '--ros-args', '--log-level', 'error', name='learner'):
-        first = _run(h, 'replay', ow, '--json')
-        assert first.returncode == 0, first.stderr + first.stdout
-        done = json.loads(first.stdout.splitlines()[-1])
-        assert (done['rewarded'], done['rejected'], done['timed_out']) == (4, 0, 0)
-        t0 = time.monotonic()
-        proc = _run(h, 'replay', REPO / 'bags' / 'highway_sample.mcap', '--json',
-                    '--reward-timeout', '120')
-        elapsed = time.monotonic() - t0
-    assert proc.returncode == 0, proc.stderr + proc.stdout
-    events = [json.loads(line) for line in proc.stdout.splitlines()]
+    t0 = time.monotonic()
+    events = _highway_into_an_objectworld_learner(tmp_path, 2, '--reward-timeout', '120')
+    elapsed = time.monotonic() - t0
     done = events[-1]
-    assert done['event'] == 'done'
     assert (done['sent'], done['rewarded'], done['rejected'], done['timed_out']) == \
         (36, 0, 36, 0)
     rejected = [e for e in events if e['event'] == 'rejected']
@@ -167,21 +177,8 @@ def test_any_client_can_match_its_rejected_message(tmp_path):
 @pytest.mark.ros
 def test_replay_without_waiting_still_counts_rejections(tmp_path):
     """``--no-wait-for-rewards`` does not wait, but its summary still counts what was rejected."""
-    h = _ros()
-    from elirl_ros.bag.generate import make_tasks
-    from elirl_ros.offline.generate import write_tasks_bag
-    ow = tmp_path / 'ow.mcap'
-    write_tasks_bag(ow, make_tasks('objectworld_small', 1, n_demos=1, size=5, demo_len=8,
-                                   seed=0))
-    with h.spawn_executable('learner', '--ros-args', '--log-level', 'error', name='learner'):
-        first = _run(h, 'replay', ow, '--json')
-        assert first.returncode == 0, first.stderr + first.stdout
-        proc = _run(h, 'replay', REPO / 'bags' / 'highway_sample.mcap', '--json',
-                    '--no-wait-for-rewards')
-    assert proc.returncode == 0, proc.stderr + proc.stdout
-    events = [json.loads(line) for line in proc.stdout.splitlines()]
+    events = _highway_into_an_objectworld_learner(tmp_path, 1, '--no-wait-for-rewards')
     done = events[-1]
-    assert done['event'] == 'done'
     # The 4 descriptions are rejected (group_dim_mismatch); their 32 demonstrations
     # are only buffered by the learner, which is no reject of its own.
     assert (done['sent'], done['rewarded'], done['rejected'], done['timed_out']) == \
