@@ -35,9 +35,6 @@ Usage::
 
 import os
 
-if __name__ == "__main__":  # before numpy is imported; an importer keeps its settings
-    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[_var] = "1"
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402
@@ -48,6 +45,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from elirl_ros.blas import hold_blas_threads  # noqa: E402
 from elirl_ros.core.ameirl import (AMEIRL, demo_terms, dense_log_likelihood,  # noqa: E402
                                    laplace_log_likelihood, nll_hessian)
 from elirl_ros.core.continuous import (make_task, optimise_actions,  # noqa: E402
@@ -159,4 +157,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    hold_blas_threads(threads=1)   # timings with one BLAS thread (say so in the table)
     sys.exit(main())

@@ -37,9 +37,6 @@ Usage::
 
 import os
 
-if __name__ == "__main__":  # before numpy is imported; an importer keeps its settings
-    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[_var] = "1"
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402
@@ -65,6 +62,8 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 if str(REPO) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(REPO))
+
+from elirl_ros.blas import hold_blas_threads  # noqa: E402
 
 DEFAULT_PEER_PYTHON = HERE / ".peer_env" / "bin" / "python"
 PEER_SCRIPT = HERE / "bench_imitation.py"
@@ -702,4 +701,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    hold_blas_threads(threads=1)   # timings with one BLAS thread (say so in the table)
     sys.exit(main())

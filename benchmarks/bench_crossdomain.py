@@ -28,9 +28,6 @@ Usage::
 
 import os
 
-if __name__ == "__main__":  # before numpy is imported
-    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[_var] = "1"
 
 import argparse  # noqa: E402
 import json  # noqa: E402
@@ -45,6 +42,8 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(REPO))
+
+from elirl_ros.blas import hold_blas_threads  # noqa: E402
 
 from elirl_ros.core.crossdomain import CrossDomainELIRL  # noqa: E402
 from elirl_ros.core.elirl import ELIRL  # noqa: E402
@@ -137,4 +136,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    hold_blas_threads(threads=1)   # timings with one BLAS thread (say so in the table)
     sys.exit(main())

@@ -43,9 +43,6 @@ Timings are printed, never asserted.
 
 import os
 
-if __name__ == '__main__':  # before numpy is imported
-    for _var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
-        os.environ[_var] = '1'
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402
@@ -65,6 +62,8 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+
+from elirl_ros.blas import hold_blas_threads  # noqa: E402
 
 LEARNER = REPO / 'install' / 'elirl_ros' / 'lib' / 'elirl_ros' / 'learner'
 SAMPLE = REPO / 'bags' / 'objectworld_sample.mcap'
@@ -521,4 +520,5 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
+    hold_blas_threads(threads=1)   # timings with one BLAS thread (say so in the table)
     sys.exit(main())

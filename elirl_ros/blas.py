@@ -40,9 +40,15 @@ def _threads(env: MutableMapping[str, str]) -> int:
     return n if n >= 1 else 1
 
 
-def hold_blas_threads() -> Dict[str, int]:
+def hold_blas_threads(threads: Optional[int] = None) -> Dict[str, int]:
     """
     Hold BLAS to one thread (or the caller's ``OPENBLAS_NUM_THREADS``), here and in children.
+
+    Parameters
+    ----------
+    threads : int, optional
+        Force this many threads whatever the caller's environment (each of
+        :data:`BLAS_VARS` is then set to it): the benchmarks time with 1.
 
     Returns
     -------
@@ -50,8 +56,13 @@ def hold_blas_threads() -> Dict[str, int]:
         ``{'threads': n}``, the limit applied in-process.
 
     """
-    env = child_env()
-    n = _threads(env)
+    if threads is None:
+        n = _threads(child_env())
+    else:
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f'threads must be an integer >= 1; got threads={threads!r}')
+        n = threads
+        os.environ.update({var: str(n) for var in BLAS_VARS})
     import numpy  # noqa: F401  (loads the BLAS that threadpoolctl then limits)
     from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]  # no stubs
     threadpool_limits(limits=n, user_api='blas')

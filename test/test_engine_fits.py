@@ -167,7 +167,7 @@ def _bad_fits(fit, spec):
 
 
 def _engine_holding_the_task(cfg):
-    """An engine that holds _one_fit's task (described, no fit yet), that task and the fit."""
+    """Return an engine holding _one_fit's task (described, no fit yet), that task and the fit."""
     spec, fit = _one_fit(cfg)
     eng = LearnerEngine(cfg)
     eng.submit_task(spec)

@@ -104,3 +104,29 @@ def test_hold_blas_threads_limits_in_process(env_value, expect):
     assert omp == '1' and openblas.strip() == str(expect)
     if blas != '[]':     # a BLAS threadpoolctl can see
         assert blas == f'[{expect}]'
+
+
+def test_hold_blas_threads_forced_count_overrides_the_environment():
+    pytest.importorskip('threadpoolctl')
+    code = ('import os, threadpoolctl\n'
+            'from elirl_ros.blas import hold_blas_threads\n'
+            'out = hold_blas_threads(threads=1)\n'
+            'blas = [i["num_threads"] for i in threadpoolctl.threadpool_info()\n'
+            '        if i["user_api"] == "blas"]\n'
+            'print(out["threads"], sorted(set(blas)), os.environ["OPENBLAS_NUM_THREADS"],\n'
+            '      os.environ["MKL_NUM_THREADS"])\n'
+            'for bad in (0, True, 1.5):\n'
+            '    try:\n'
+            '        hold_blas_threads(threads=bad)\n'
+            '    except ValueError as exc:\n'
+            '        assert "threads must be an integer >= 1" in str(exc)\n'
+            '    else:\n'
+            '        raise SystemExit(f"accepted threads={bad!r}")\n')
+    env = dict(os.environ, OPENBLAS_NUM_THREADS='2', MKL_NUM_THREADS='2')
+    proc = subprocess.run([sys.executable, '-c', code], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    n, blas, openblas, mkl = proc.stdout.split(maxsplit=3)
+    assert (int(n), openblas, mkl.strip()) == (1, '1', '1')
+    if blas != '[]':
+        assert blas == '[1]'

@@ -93,9 +93,11 @@ def _run(h, name, *args, timeout=300):
 
 def _highway_into_an_objectworld_learner(tmp_path, n_tasks, *replay_args):
     """
-    Replay ``n_tasks`` Objectworld tasks (2 demonstrations each) into a fresh learner,
-    then the Highway sample bag with ``replay_args``; return the second replay's
-    JSON events (the last is its 'done' summary).
+    Replay Objectworld tasks into a fresh learner, then the Highway sample bag.
+
+    ``n_tasks`` tasks of 2 demonstrations each, then the Highway bag with
+    ``replay_args``; return the second replay's JSON events (the last is its
+    'done' summary).
     """
     h = _ros()
     from elirl_ros.bag.generate import make_tasks
