@@ -56,7 +56,7 @@ sys.path.insert(0, str(REPO))
 
 from elirl_ros.blas import hold_blas_threads  # noqa: E402
 
-hold_blas_threads()
+hold_blas_threads(threads=1)
 
 from elirl_ros.engine import DemoRecord, EngineConfig, LearnerEngine, TaskSpec  # noqa: E402
 from elirl_ros.engine.fits import FitRecord, task_digest  # noqa: E402
