@@ -85,7 +85,7 @@ def test_observe_and_revisits_match_the_reference_formulas(monkeypatch):
 
 
 def _unstack_to_v1(header, arrays):
-    """The same state in format version 1: four members per task."""
+    """Return the same state in format version 1: four members per task."""
     arrays = dict(arrays)
     for name, rows in header['task_rows'].items():
         for i in range(len(header['tasks'])):

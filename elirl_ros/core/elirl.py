@@ -881,8 +881,14 @@ def _kron_update(A: FloatArray, s: FloatArray, hessian: FloatArray, op: Any) -> 
     Parameters
     ----------
     A : ndarray of shape (d*k, d*k)
+        The accumulator (any memory order).
     s : ndarray of shape (k,)
+        The task's code.
     hessian : ndarray of shape (d, d)
+        The task's (projected) Hessian.
+    op : numpy ufunc
+        ``np.add`` (add the contribution) or ``np.subtract`` (remove it).
+
     """
     k, d = s.shape[0], hessian.shape[0]
     ss_t = np.ascontiguousarray(np.outer(s, s).T)
