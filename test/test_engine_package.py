@@ -179,6 +179,20 @@ def test_task_log_is_appended_once_per_snapshot_and_checked(tmp_path):
         LearnerEngine(config(knowledge_base=str(kb)))
 
 
+def test_task_log_left_by_a_crashed_first_snapshot_is_replaced(tmp_path):
+    needs_elirl()
+    kb = tmp_path / 'kb'
+    eng = LearnerEngine(config(knowledge_base=str(kb)))
+    feed(eng, [make_spec('old', 9), make_demo('old', 9)])
+    (kb / 'MANIFEST.json').unlink()          # as if the first save died before its manifest
+    eng = LearnerEngine(config(knowledge_base=str(kb)))
+    assert eng.stats()['tasks'] == 0
+    feed(eng, [make_spec('a', 1), make_demo('a', 1)])
+    back = LearnerEngine(config(knowledge_base=str(kb)))
+    assert [t.task_id for t in back.list_tasks()] == ['a']
+    assert np.array_equal(back.reward('a').theta, eng.reward('a').theta)
+
+
 def test_legacy_knowledge_base_is_migrated_on_load(tmp_path):
     needs_elirl()
     kb = tmp_path / 'kb'

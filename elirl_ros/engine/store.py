@@ -452,6 +452,8 @@ class KnowledgeBaseStore:
                                                     self._tasks_logged, None)]
             meta, arrays = _spec_members(new, 's')
             record = encode_record({'kind': 'tasks', 'specs': meta}, arrays)
+            if self._tasks_bytes is None and self.tasks_path.exists():
+                self.tasks_path.unlink()   # no manifest names it: left by a crashed first save
             self._tasks_bytes = append_record(self.tasks_path, record,
                                               valid_bytes=self._tasks_bytes)
             self._tasks_logged += len(new)
