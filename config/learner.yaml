@@ -36,6 +36,12 @@
     psi_ridge: 0.01           # cross_domain only: ridge on each Psi_g (> 0)
     psi_prior: zero           # cross_domain only: zero (spec C.1) | initial (results/crossdomain)
     rescale_hessian: true     # cross_domain only: H / (alpha^T H alpha) after encoding
+    # ELIRL's encoding mode (beyond the paper; which to use: README "Which encoding mode
+    # to use", numbers in results/variants/report.md). A knowledge base keeps its mode:
+    # resuming it with another encoding / prior_weight / map_rounds is refused.
+    encoding: paper           # paper | direct | map
+    prior_weight: 1.0         # map only: weight of the prior at L s on alpha (>= 0; 0 = paper)
+    map_rounds: 2             # map only: code / MAP-fit alternations per update (>= 1)
     # Buffers
     max_buffered_demos: 1000  # demonstrations held for tasks not described yet
     max_queued_messages: 100000   # messages waiting for the worker (runtime-settable)

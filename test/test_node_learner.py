@@ -275,6 +275,28 @@ def test_node_replay_matches_offline_and_core(client, sample, tmp_path):
     assert np.array_equal(np.array(last.theta), live[last.task_id])
 
 
+def test_node_map_encoding_learns_the_readme_sample_bag_as_offline(client):
+    """A learner started with encoding:=map equals offline learning in that mode, bit for bit."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.path.join(root, 'bags', 'objectworld_sample.mcap')
+    mode = {'encoding': 'map', 'prior_weight': 0.1, 'map_rounds': 2}
+    offline, _ = learn_from_bag(path, EngineConfig(**mode))
+    assert offline.elirl.encoding == 'map'
+    messages = bag_messages(path)
+    with spawn_executable('learner', '--shutdown-timeout', 5,
+                          *ros_args(mode)) as learner:
+        client.connect()
+        for kind, msg in messages:
+            client.send(kind, msg)
+        ids = [r.task_id for r in offline.rewards()]
+        live = final_thetas(client, ids)
+        assert learner.proc.poll() is None
+    for r in offline.rewards():
+        assert np.array_equal(live[r.task_id], r.theta), r.task_id       # bit-identical
+    paper, _ = learn_from_bag(path, EngineConfig())
+    assert any(not np.allclose(p.theta, live[p.task_id]) for p in paper.rewards())
+
+
 def test_node_reoptimize_and_save_services(client, sample, tmp_path):
     path, tasks = sample
     messages = bag_messages(path)
@@ -687,6 +709,7 @@ def test_node_queue_overflow_is_counted(client):
     ({'tol': 0.0}, 'tol must be > 0'),
     ({'mu': 1}, "expecting type 'DOUBLE'"),
     ({'diagnostics_period': 0.0}, 'diagnostics_period out of range'),
+    ({'encoding': 'taylor'}, "encoding must be one of ['paper', 'direct', 'map']"),
 ])
 def test_node_invalid_start_parameters_exit_with_reason(override, reason):
     with start_learner(override) as proc:

@@ -37,6 +37,10 @@ def test_defaults_are_valid_and_match_engine_config():
     ('diagnostics_period', 0.0, r'diagnostics_period must be in \[0.01, 3600.0\]'),
     ('max_queued_messages', 0, r'max_queued_messages must be in'),
     ('knowledge_base', 5, r'knowledge_base must be of type str'),
+    ('encoding', 'taylor', r"encoding must be one of \['paper', 'direct', 'map'\]; "
+                           r"got encoding='taylor'"),
+    ('prior_weight', -0.1, r'prior_weight must be in \[0.0, 1000000000.0\]'),
+    ('map_rounds', 0, r'map_rounds must be in \[1, 1000\]'),
 ])
 def test_check_parameter_reasons(name, value, match):
     import re
@@ -99,6 +103,7 @@ def test_descriptors_say_what_is_enforced():
     assert constraint_text('tol') == 'tol > 0 and tol <= 1'
     assert constraint_text('k') == '1 <= k <= 10000'
     assert constraint_text('hessian') == 'one of exact, covariance, sampled, identity'
+    assert constraint_text('encoding') == 'one of paper, direct, map'
     # every range-checked parameter states its rule, and each rule is what
     # check_parameter enforces at the boundary
     for name, p in PARAMETERS.items():

@@ -14,6 +14,12 @@ exposes every ``projection``.
 A :class:`LearnerFactory` makes a fresh learner from the config (constructors
 differ between learners) and loads a saved one; :class:`ELIRLFactory` is the
 default.
+
+ELIRL's encoding mode (``config.encoding``, :mod:`elirl_ros.core.variants`):
+:func:`observe_task` takes the task's likelihood (``objective``) for
+``'direct'``, built by :func:`direct_objective`; ``'map'`` refits happen in the
+engine before the update (:meth:`ELIRL.observe_task`), and what is observed is
+the MAP fit, so the update log replays it as a plain ``observe``.
 """
 
 from __future__ import annotations
@@ -25,7 +31,8 @@ import numpy as np
 from elirl_ros.engine.records import EngineConfig
 
 __all__ = ['LifelongLearner', 'GroupedLearner', 'LearnerFactory', 'ELIRLFactory',
-           'CrossDomainFactory', 'default_factory', 'observe_task']
+           'CrossDomainFactory', 'default_factory', 'observe_task', 'direct_objective',
+           'reencode_all']
 
 
 class LifelongLearner(Protocol):
@@ -94,14 +101,15 @@ class LearnerFactory(Protocol):
 
 
 class ELIRLFactory:
-    """The default factory: :class:`elirl_ros.core.elirl.ELIRL` (k, mu, lam, seed, first-k)."""
+    """The default factory: :class:`elirl_ros.core.elirl.ELIRL` (k, mu, lam, seed, mode)."""
 
     def new(self, config: EngineConfig) -> LifelongLearner:
-        """Return ``ELIRL(k, mu, lam, seed, init_with_first_k)`` from the config."""
+        """Return ``ELIRL(k, mu, lam, seed, init_with_first_k, encoding=...)`` from the config."""
         from elirl_ros.core.elirl import ELIRL
         learner: LifelongLearner = ELIRL(
             k=config.k, mu=config.mu, lam=config.lam, seed=config.seed,
-            init_with_first_k=config.init_with_first_k)
+            init_with_first_k=config.init_with_first_k, encoding=config.encoding,
+            prior_weight=config.prior_weight, map_rounds=config.map_rounds)
         return learner
 
     def load(self, path: str) -> LifelongLearner:
@@ -137,14 +145,52 @@ def default_factory(config: EngineConfig) -> LearnerFactory:
 
 
 def observe_task(learner: LifelongLearner, config: EngineConfig, task_id: str, group_id: str,
-                 alpha: np.ndarray, hessian: np.ndarray) -> np.ndarray:
+                 alpha: np.ndarray, hessian: np.ndarray, objective: Any = None) -> np.ndarray:
     """
     Apply one update: ``learner.observe`` with the task's group in cross-domain mode.
 
     The one place the engine's live loop and the update-log replay make the call, so
-    both make exactly the same one. Returns the task's code s (k,).
+    both make exactly the same one. ``objective``: the task's likelihood
+    (:func:`direct_objective`), passed on with ``config.encoding == 'direct'``.
+    Returns the task's code s (k,).
     """
     if config.cross_domain:
         grouped = cast(GroupedLearner, learner)
         return grouped.observe(task_id, alpha, hessian, group=group_id)
+    if config.encoding == 'direct':
+        s: np.ndarray = cast(Any, learner).observe(task_id, alpha, hessian,
+                                                   objective=objective)
+        return s
     return learner.observe(task_id, alpha, hessian)
+
+
+def direct_objective(config: EngineConfig, kind_code: int, model: Any, demos: Sequence[Any],
+                     base_learner: Any = None) -> Any:
+    """
+    Return a task's ``(2/n) NLL`` for ``encoding='direct'`` (``encoding_objective``).
+
+    ``base_learner`` (default: the kind's own, from ``config``) must have
+    ``encoding_objective(model, demos)``, as ``MaxEntIRL`` has; ``demos`` are ALL
+    the task's demonstrations. Raises ``ValueError`` if it has none.
+    """
+    learner = base_learner
+    if learner is None:
+        from elirl_ros.engine.kinds import find_kind
+        kind = find_kind(kind_code)
+        if kind is None:
+            raise ValueError(f'kind={kind_code} is not registered')
+        learner = kind.make_learner(config)
+    make = getattr(learner, 'encoding_objective', None)
+    if make is None:
+        raise ValueError(f"encoding='direct' needs a base learner with encoding_objective "
+                         f'(the task likelihood); {type(learner).__name__} has none')
+    return make(model, list(demos))
+
+
+def reencode_all(learner: LifelongLearner, config: EngineConfig,
+                 objectives: Optional[Any] = None) -> None:
+    """Re-encode every task (``learner.reencode_all``), with their likelihoods in ``'direct'``."""
+    if config.encoding == 'direct' and not config.cross_domain:
+        cast(Any, learner).reencode_all(objectives)
+    else:
+        learner.reencode_all()

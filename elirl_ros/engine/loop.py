@@ -54,13 +54,14 @@ from typing import Any, Dict, List, Optional, Tuple, Union, cast
 
 import numpy as np
 
-from elirl_ros.core.base import BaseLearner
+from elirl_ros.core.base import BaseLearner, TaskFit
 from elirl_ros.engine.fits import FitRecord, FitRejected, base_learner_name, check_fit, task_digest
 from elirl_ros.engine.fitter import FitPool, fit_task
 from elirl_ros.engine.journal import Delta, Update
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
 from elirl_ros.engine.lifelong import (
-    GroupedLearner, LearnerFactory, LifelongLearner, default_factory, observe_task)
+    GroupedLearner, LearnerFactory, LifelongLearner, default_factory, direct_objective,
+    observe_task, reencode_all)
 from elirl_ros.engine.records import (
     REJECT_REASONS, DemoRecord, DemoRejected, EngineConfig, KnowledgeBaseError,
     KnowledgeBaseState, Rejection, Submission, TaskReward, TaskSpec, TaskSummary, TaskUpdate,
@@ -69,6 +70,17 @@ from elirl_ros.engine.records import (
 from elirl_ros.engine.store import EngineState, KnowledgeBaseStore, TaskState, build_task
 
 __all__ = ['LearnerEngine', 'MAX_REJECTIONS']
+
+
+def _accepts_prior(base: Any) -> bool:
+    """Whether ``base.fit`` takes ``prior_mean`` and ``prior_weight`` (``encoding='map'``)."""
+    import inspect
+    try:
+        params = inspect.signature(base.fit).parameters
+    except (TypeError, ValueError):
+        return False
+    return 'prior_mean' in params and 'prior_weight' in params
+
 
 #: Rejections :meth:`LearnerEngine.take_rejections` holds at most (oldest dropped).
 MAX_REJECTIONS = 10000
@@ -364,6 +376,11 @@ class LearnerEngine:
         return check_fit(fit, task.spec, digest, self._expected_base_learner(task.spec))
 
     def _queue_fit(self, task: TaskState, fit: FitRecord) -> Submission:
+        if self.config.encoding == 'direct':
+            return self._reject('invalid_fit', fit.task_id,
+                                f"TaskFit for {fit.task_id!r} refused: encoding='direct' "
+                                "encodes each task by its likelihood, which needs the "
+                                "task's demonstrations, not a fit")
         if task.source == 'demos' or fit.task_id in self._s.pending:
             return self._reject('source_conflict', fit.task_id,
                                 f'task {fit.task_id!r} is learned from raw demonstrations '
@@ -446,7 +463,7 @@ class LearnerEngine:
                     updates.append(self._update(
                         task, np.asarray(fit.alpha, dtype=np.float64),
                         np.asarray(fit.hessian, dtype=np.float64), fit.n_demos,
-                        fit.converged, fit.nll, fit.iterations, demos))
+                        fit.converged, fit.nll, fit.iterations, demos, fit=fit))
             except (ValueError, RuntimeError, ArithmeticError, np.linalg.LinAlgError,
                     FitRejected) as exc:
                 n = 1 if isinstance(item, FitRecord) else len(item)
@@ -492,11 +509,37 @@ class LearnerEngine:
 
     def _update(self, task: TaskState, alpha: np.ndarray, hessian: np.ndarray, n_demos: int,
                 converged: bool, nll: float, iterations: int,
-                demos: Optional[List[Demo]]) -> TaskUpdate:
-        """One ELIRL update (spec 2 steps 3-6) with a task's fit; commit only on success."""
+                demos: Optional[List[Demo]], fit: Optional[TaskFit] = None) -> TaskUpdate:
+        """
+        One ELIRL update (spec 2 steps 3-6) with a task's fit; commit only on success.
+
+        In ``encoding='map'`` a task fitted here (``demos``) is refitted first
+        (:meth:`ELIRL.observe_task`: MAP fits with the prior at ``L s``), and that
+        fit is what is observed, stored and logged; ``'direct'`` passes the task's
+        likelihood on all ``demos``.
+        """
         elirl = self._elirl if self._elirl is not None else self._factory.new(self.config)
-        s = observe_task(elirl, self.config, task.spec.task_id, task.spec.group_id, alpha,
-                         hessian)
+        mode = self.config.encoding if not self.config.cross_domain else 'paper'
+        if mode == 'map' and demos is not None:
+            start = fit if fit is not None else TaskFit(
+                alpha=alpha, hessian=hessian, n_demos=int(n_demos), nll=float(nll),
+                iterations=int(iterations), converged=bool(converged))
+            base = self._base(task.spec.kind)
+            if not _accepts_prior(base):
+                raise ValueError(f"encoding='map' needs a base learner whose fit takes "
+                                 f'prior_mean / prior_weight; {type(base).__name__} does not')
+            mapped, s = cast(Any, elirl).observe_task(task.spec.task_id, base, task.model,
+                                                      demos, start=start)
+            alpha = np.asarray(mapped.alpha, dtype=np.float64)
+            hessian = np.asarray(mapped.hessian, dtype=np.float64)
+            converged, nll, iterations = mapped.converged, mapped.nll, mapped.iterations
+        else:
+            objective = None
+            if mode == 'direct' and demos is not None:
+                objective = direct_objective(self.config, task.spec.kind, task.model, demos,
+                                             self._base(task.spec.kind))
+            s = observe_task(elirl, self.config, task.spec.task_id, task.spec.group_id,
+                             alpha, hessian, objective)
         self._elirl = elirl
         new_demos: Dict[str, np.ndarray] = {}
         if demos is not None:
@@ -531,7 +574,12 @@ class LearnerEngine:
         """
         if self._elirl is None:
             return
-        self._elirl.reencode_all()
+        objectives = None
+        if self.config.encoding == 'direct':
+            objectives = {tid: direct_objective(self.config, t.spec.kind, t.model, t.demos,
+                                                self._base(t.spec.kind))
+                          for tid, t in self._s.tasks.items() if t.fitted}
+        reencode_all(self._elirl, self.config, objectives)
         self._delta.reencoded = True
         self._s.version += 1
         self._dirty = True

@@ -20,7 +20,8 @@ from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 import numpy as np
 
 __all__ = [
-    'KIND_DISCRETE', 'KIND_CONTINUOUS', 'HESSIAN_METHODS', 'EngineConfig', 'TaskSpec',
+    'KIND_DISCRETE', 'KIND_CONTINUOUS', 'HESSIAN_METHODS', 'ENCODING_MODES', 'EngineConfig',
+    'TaskSpec',
     'DemoRecord', 'Submission', 'TaskUpdate', 'TaskReward', 'TaskSummary',
     'KnowledgeBaseState', 'KnowledgeBaseError', 'UnknownTaskError', 'DemoRejected',
     'REJECT_REASONS', 'Rejection',
@@ -51,6 +52,10 @@ REJECT_REASONS = (
 #: The base-learner Hessians of spec 3.3 (``MaxEntIRL(hessian=...)``); the one list
 #: the node's parameter check, the experiments and :class:`EngineConfig` use.
 HESSIAN_METHODS = ('exact', 'covariance', 'sampled', 'identity')
+
+#: ELIRL's encoding modes (``elirl_ros.core.variants.ENCODINGS``; repeated here so that
+#: this module imports numpy only): the paper's, direct encoding, the MAP base learner.
+ENCODING_MODES = ('paper', 'direct', 'map')
 
 
 class KnowledgeBaseError(ValueError):
@@ -117,6 +122,20 @@ class EngineConfig:
         ``results/crossdomain/report.md``).
     rescale_hessian : bool
         Cross-domain only: rescale H by 1/(alpha^T H alpha) after encoding (orig).
+    encoding : {'paper', 'direct', 'map'}
+        ELIRL's encoding mode (``ELIRL(encoding=...)``, beyond the paper; see
+        :mod:`elirl_ros.core.variants` and ``results/variants/report.md``):
+        ``'paper'`` (default) the paper's Taylor-expansion code; ``'direct'`` the
+        code minimises the task's actual likelihood with L fixed (needs each
+        task's demonstrations: a received TaskFit is refused); ``'map'`` each
+        task's alpha is refitted as a MAP estimate with a prior at ``L s`` before
+        it is observed (a received TaskFit is observed as it is). Single-domain
+        only. Not ``'paper'``: part of :meth:`learning_params`.
+    prior_weight : float
+        ``encoding='map'`` only: weight w of the prior ``(w/2) ||alpha - L s||^2``
+        (units of the summed NLL); 0 makes ``'map'`` the paper's mode.
+    map_rounds : int
+        ``encoding='map'`` only: alternations of the code and the MAP fit.
 
     """
 
@@ -139,9 +158,14 @@ class EngineConfig:
     psi_ridge: float = 1e-2
     psi_prior: str = 'zero'
     rescale_hessian: bool = True
+    encoding: str = 'paper'
+    prior_weight: float = 1.0
+    map_rounds: int = 2
 
     #: The fields that only the cross-domain learner reads.
     CROSS_DOMAIN_FIELDS = ('latent_dim', 'psi_ridge', 'psi_prior', 'rescale_hessian')
+    #: The fields that only ``encoding='map'`` reads.
+    MAP_FIELDS = ('prior_weight', 'map_rounds')
 
     def __post_init__(self) -> None:
         def integer(name: str, lo: int) -> None:
@@ -181,6 +205,15 @@ class EngineConfig:
             raise ValueError(
                 f'hessian must be one of {", ".join(map(repr, HESSIAN_METHODS))}; '
                 f'got hessian={self.hessian!r}')
+        real('prior_weight', 0, False)
+        integer('map_rounds', 1)
+        if self.encoding not in ENCODING_MODES:
+            raise ValueError(
+                f'encoding must be one of {", ".join(map(repr, ENCODING_MODES))}; '
+                f'got encoding={self.encoding!r}')
+        if self.cross_domain and self.encoding != 'paper':
+            raise ValueError(f"encoding={self.encoding!r} needs the single-domain ELIRL; "
+                             "with cross_domain=True only encoding='paper' is available")
 
     @classmethod
     def from_dict(cls, values: Optional[Dict[str, Any]]) -> 'EngineConfig':
@@ -194,7 +227,7 @@ class EngineConfig:
         if unknown:
             raise ValueError(f'unknown config keys {unknown}; expected some of {sorted(names)}')
         values = dict(values)
-        for key in ('mu', 'lam', 'l2', 'tol', 'vi_tol', 'psi_ridge'):
+        for key in ('mu', 'lam', 'l2', 'tol', 'vi_tol', 'psi_ridge', 'prior_weight'):
             # YAML 1.1 (PyYAML) reads "1e-2" as a string; accept numeric strings.
             if isinstance(values.get(key), str):
                 try:
@@ -209,13 +242,22 @@ class EngineConfig:
 
         Single-domain (``cross_domain`` False): exactly the keys of the
         single-domain engine, so knowledge bases saved before the cross-domain
-        mode existed still resume.
+        mode existed still resume. Likewise the encoding keys appear only when
+        ``encoding`` is not ``'paper'`` (``prior_weight`` and ``map_rounds`` only
+        with ``'map'``), so a knowledge base of the paper's mode saved before
+        the modes existed resumes, and one learned in another mode does not
+        resume under different settings.
         """
         d = dataclasses.asdict(self)
         for key in ('knowledge_base', 'max_buffered_demos'):
             d.pop(key)
         if not self.cross_domain:
             for key in ('cross_domain',) + self.CROSS_DOMAIN_FIELDS:
+                d.pop(key)
+        if self.encoding == 'paper':
+            d.pop('encoding')
+        if self.encoding != 'map':
+            for key in self.MAP_FIELDS:
                 d.pop(key)
         return d
 

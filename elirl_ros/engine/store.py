@@ -61,7 +61,8 @@ from elirl_ros.core.io import StateFileError, atomic_write, read_checked_npz, wr
 from elirl_ros.engine.fits import FitRecord
 from elirl_ros.engine.journal import Delta, LogError, append_record, encode_record, read_log
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
-from elirl_ros.engine.lifelong import LearnerFactory, LifelongLearner, observe_task
+from elirl_ros.engine.lifelong import (LearnerFactory, LifelongLearner, direct_objective,
+                                       observe_task, reencode_all)
 from elirl_ros.engine.records import (
     DemoRecord, EngineConfig, KnowledgeBaseError, TaskSpec,
 )
@@ -491,20 +492,27 @@ class KnowledgeBaseStore:
                 if learner is None:
                     learner = self.factory.new(self.config)
                 alpha = arrays[f'u{i}.alpha']
-                observe_task(learner, self.config, u['task_id'], task.spec.group_id, alpha,
-                             arrays[f'u{i}.hessian'])
                 if u['demo_arrays']:
                     kind = find_kind(task.spec.kind)
                     assert kind is not None
                     task.demos = list(task.demos) + kind.unpack_demos(
                         {n: arrays[f'u{i}.{n}'] for n in u['demo_arrays']})
+                # 'direct': the update's likelihood, on all demonstrations up to it
+                objective = (direct_objective(self.config, task.spec.kind, task.model,
+                                              task.demos)
+                             if self.config.encoding == 'direct' else None)
+                observe_task(learner, self.config, u['task_id'], task.spec.group_id, alpha,
+                             arrays[f'u{i}.hessian'], objective)
                 task.alpha = alpha.copy()
                 task.n_fit, task.converged = int(u['n_fit']), bool(u['converged'])
                 task.nll, task.iterations = float(u['nll']), int(u['iterations'])
                 task.fitted, task.source = True, str(u['source'])
                 self._logged += 1
             if header['reencoded'] and learner is not None:
-                learner.reencode_all()
+                objectives = ({tid: direct_objective(self.config, t.spec.kind, t.model, t.demos)
+                               for tid, t in state.tasks.items() if t.fitted}
+                              if self.config.encoding == 'direct' else None)
+                reencode_all(learner, self.config, objectives)
             if 'buffers' in header:
                 self._load_buffers(state, header['buffers'], arrays)
             _set_counters(state, header['counters'])

@@ -110,6 +110,7 @@ import numpy as np  # noqa: E402
 
 from elirl_ros.engine import (  # noqa: E402
     HESSIAN_METHODS, REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine)
+from elirl_ros.engine.records import ENCODING_MODES  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
 from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
                                fill_task_reward, fit_from_msg, task_spec_from_msg)
@@ -174,6 +175,10 @@ def _psi_prior(v):
     return None if v in ('zero', 'initial') else "must be one of ['zero', 'initial']"
 
 
+def _encoding(v):
+    return None if v in ENCODING_MODES else f'must be one of {list(ENCODING_MODES)}'
+
+
 #: The learning parameters' defaults are EngineConfig's (one source of truth).
 _DEF = EngineConfig()
 
@@ -219,6 +224,17 @@ PARAMETERS: Dict[str, _Param] = {
                         check=_psi_prior, constraints='one of zero, initial'),
     'rescale_hessian': _Param(_DEF.rescale_hessian, 'cross_domain only: rescale H by '
                               '1/(alpha^T H alpha) after encoding (orig)'),
+    'encoding': _Param(_DEF.encoding, "ELIRL's encoding mode (beyond the paper, "
+                       "results/variants/report.md): 'paper' (the paper's Taylor code), "
+                       "'direct' (code from the task likelihood with L fixed; TaskFit "
+                       "messages refused) or 'map' (alpha refitted as a MAP estimate with a "
+                       "prior at L s before each update); single-domain only",
+                       check=_encoding, constraints='one of paper, direct, map'),
+    'prior_weight': _Param(_DEF.prior_weight, "encoding 'map' only: weight w of the prior "
+                           '(w/2)|alpha - L s|^2 (units of the summed NLL); 0 = the paper',
+                           0.0, 1e9),
+    'map_rounds': _Param(_DEF.map_rounds, "encoding 'map' only: alternations of the code "
+                         'and the MAP fit per update', 1, 1000),
     'max_queued_messages': _Param(100000, 'messages waiting for the worker before new ones '
                                           'are dropped (queue_overflow)', 1, 10**8,
                                   read_only=False),
@@ -238,7 +254,7 @@ PARAMETERS: Dict[str, _Param] = {
 ENGINE_PARAMETERS = ('k', 'mu', 'lam', 'seed', 'init_with_first_k', 'hessian', 'l2', 'tol',
                      'max_iter', 'vi_tol', 'n_sampled', 'warm_start', 'max_buffered_demos',
                      'knowledge_base', 'cross_domain', 'latent_dim', 'psi_ridge', 'psi_prior',
-                     'rescale_hessian')
+                     'rescale_hessian', 'encoding', 'prior_weight', 'map_rounds')
 
 
 def check_parameter(name, value):
@@ -465,6 +481,12 @@ class LearnerNode:
         if values['cross_domain']:
             mode = (f' cross_domain latent_dim={values["latent_dim"]} '
                     f'psi_ridge={values["psi_ridge"]} psi_prior={values["psi_prior"]};')
+        if values['encoding'] != 'paper':
+            mode += f' encoding={values["encoding"]}'
+            if values['encoding'] == 'map':
+                mode += (f' prior_weight={values["prior_weight"]} '
+                         f'map_rounds={values["map_rounds"]}')
+            mode += ';'
         self.log.info(f'learner up: k={values["k"]} mu={values["mu"]} lam={values["lam"]} '
                       f'hessian={values["hessian"]};{mode} knowledge base {kb}; '
                       f'{s["tasks"]} tasks, version {s["version"]}')

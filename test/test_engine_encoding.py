@@ -1,0 +1,168 @@
+"""The engine's ELIRL encoding modes (``EngineConfig.encoding``, issue 14; ROS-free)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from elirl_ros.engine import EngineConfig, KnowledgeBaseError, LearnerEngine, TaskSpec
+from elirl_ros.engine.records import ENCODING_MODES
+
+from test_engine import config, feed, stream, thetas
+
+
+def core_thetas(msgs, cfg):
+    """The engine's rule written out with the core only: MaxEntIRL + ELIRL(encoding=...)."""
+    from elirl_ros.core.elirl import ELIRL
+    from elirl_ros.core.maxent import MaxEntIRL
+    from elirl_ros.core.mdp import TabularMDP, validate_demos
+    base = MaxEntIRL(hessian=cfg.hessian, l2=cfg.l2, tol=cfg.tol, max_iter=cfg.max_iter,
+                     n_sampled=cfg.n_sampled, seed=cfg.seed)
+    model = ELIRL(k=cfg.k, mu=cfg.mu, lam=cfg.lam, seed=cfg.seed,
+                  init_with_first_k=cfg.init_with_first_k, encoding=cfg.encoding,
+                  prior_weight=cfg.prior_weight, map_rounds=cfg.map_rounds)
+    mdps, demos, alpha = {}, {}, {}
+    for m in msgs:
+        if isinstance(m, TaskSpec):
+            mdps[m.task_id] = TabularMDP.from_triples(
+                m.num_states, m.num_actions, m.transition_rows, m.transition_cols,
+                m.transition_probs, m.features.reshape(m.num_states, m.feature_dim),
+                discount=m.discount or None, horizon=m.horizon or None)
+            demos[m.task_id] = []
+            continue
+        t = m.task_id
+        demos[t] += validate_demos(mdps[t], [(np.asarray(m.states), np.asarray(m.actions))])
+        fit = base.fit(mdps[t], demos[t], init=alpha.get(t))
+        fit, _ = model.observe_task(t, base, mdps[t], demos[t], start=fit)
+        alpha[t] = np.asarray(fit.alpha, dtype=np.float64)
+    return {t: np.asarray(model.theta(t)) for t in demos}, model
+
+
+def write_bag(path, msgs):
+    from elirl_ros.bag.mcap_io import BagWriter
+    from elirl_ros.convert import demo_to_dict, task_spec_to_dict
+    with BagWriter(path) as w:
+        w.add_topic('/elirl/tasks', 'elirl_msgs/msg/TaskDescription')
+        w.add_topic('/elirl/demonstrations', 'elirl_msgs/msg/Demonstration')
+        for i, m in enumerate(msgs):
+            if isinstance(m, TaskSpec):
+                w.write_message('/elirl/tasks', task_spec_to_dict(m), 1000 + i)
+            else:
+                w.write_message('/elirl/demonstrations', demo_to_dict(m), 1000 + i)
+
+
+def test_encoding_config_validation_and_learning_params():
+    from elirl_ros.core.variants import ENCODINGS
+    assert ENCODING_MODES == ENCODINGS
+    with pytest.raises(ValueError, match=r"encoding must be one of 'paper', 'direct', 'map'; "
+                                         r"got encoding='taylor'"):
+        EngineConfig(encoding='taylor')
+    with pytest.raises(ValueError, match=r'prior_weight must be a finite number >= 0'):
+        EngineConfig(encoding='map', prior_weight=-1.0)
+    with pytest.raises(ValueError, match=r'map_rounds must be an integer >= 1'):
+        EngineConfig(encoding='map', map_rounds=0)
+    with pytest.raises(ValueError, match=r"with cross_domain=True only encoding='paper'"):
+        EngineConfig(encoding='map', cross_domain=True)
+    # the paper's mode stores no encoding keys (older knowledge bases resume), the
+    # others store theirs
+    assert not {'encoding', 'prior_weight', 'map_rounds'} & set(EngineConfig().learning_params())
+    assert EngineConfig(encoding='direct').learning_params()['encoding'] == 'direct'
+    assert 'prior_weight' not in EngineConfig(encoding='direct').learning_params()
+    lp = EngineConfig(encoding='map', prior_weight=0.5).learning_params()
+    assert (lp['encoding'], lp['prior_weight'], lp['map_rounds']) == ('map', 0.5, 2)
+    assert EngineConfig.from_dict({'encoding': 'map', 'prior_weight': '1e-1'}).prior_weight == 0.1
+
+
+@pytest.mark.parametrize('encoding', ['map', 'direct'])
+def test_offline_learning_in_a_mode_equals_the_core_learner_bit_for_bit(tmp_path, encoding):
+    pytest.importorskip('elirl_ros.core.elirl')
+    from elirl_ros.bag.__main__ import learn_from_bag, main
+    msgs = stream()
+    cfg = config(encoding=encoding, prior_weight=0.5)
+    path = tmp_path / 'stream.mcap'
+    write_bag(path, msgs)
+    offline, _ = learn_from_bag(str(path), cfg)
+    core, model = core_thetas(msgs, cfg)
+    got = thetas(offline)
+    assert got.keys() == core.keys() == {'t0', 't1', 't2'}
+    for t in core:
+        assert np.array_equal(got[t], core[t]), t                    # bit for bit
+    assert np.array_equal(offline.elirl.L, model.L)
+    assert offline.elirl.encoding == encoding
+    # the mode matters here: the paper's mode learns other rewards
+    paper = thetas(learn_from_bag(str(path), config())[0])
+    assert any(not np.allclose(paper[t], got[t]) for t in got)
+    # the offline command line takes the mode from its --config file
+    yaml = tmp_path / 'cfg.yaml'
+    yaml.write_text('learner:\n  ros__parameters:\n    k: 2\n    mu: 0.1\n    lam: 0.01\n'
+                    f'    encoding: {encoding}\n    prior_weight: 0.5\n')
+    out = tmp_path / 'rewards.json'
+    assert main(['learn', str(path), '--config', str(yaml), '--out', str(out)]) == 0
+    doc = json.loads(out.read_text())
+    for t in doc['tasks']:
+        assert np.array_equal(np.array(t['theta']), core[t['task_id']]), t['task_id']
+
+
+@pytest.mark.parametrize('encoding', ['map', 'direct'])
+def test_knowledge_base_keeps_the_mode_and_refuses_other_settings(tmp_path, encoding):
+    pytest.importorskip('elirl_ros.core.elirl')
+    msgs = stream(n_tasks=3, n_demos=2, revisit=True)
+    cfg = dict(encoding=encoding, prior_weight=0.5)
+    ref = LearnerEngine(config(**cfg))
+    feed(ref, msgs)
+    ref.reoptimize()
+    kb = tmp_path / 'kb'
+    cut = 7
+    # snapshot_every > 1: the resumed state is replayed from the update log
+    e1 = LearnerEngine(config(knowledge_base=str(kb), **cfg), snapshot_every=4)
+    feed(e1, msgs[:cut])
+    del e1
+    e2 = LearnerEngine(config(knowledge_base=str(kb), **cfg), snapshot_every=4)
+    assert e2.elirl.encoding == encoding
+    feed(e2, msgs[cut:])
+    e2.reoptimize()
+    del e2
+    e3 = LearnerEngine(config(knowledge_base=str(kb), **cfg), snapshot_every=4)
+    tr, t3 = thetas(ref), thetas(e3)
+    assert tr.keys() == t3.keys()
+    for k in tr:
+        assert np.array_equal(tr[k], t3[k]), k
+    assert np.array_equal(ref.elirl.L, e3.elirl.L)
+    del e3
+    with pytest.raises(KnowledgeBaseError, match=r"different parameters \['encoding'"):
+        LearnerEngine(config(knowledge_base=str(kb)))
+    if encoding == 'map':
+        with pytest.raises(KnowledgeBaseError, match=r"different parameters \['prior_weight'\]"):
+            LearnerEngine(config(knowledge_base=str(kb), encoding='map', prior_weight=0.1))
+    # and a knowledge base of the paper's mode is not resumed in another mode
+    kb2 = tmp_path / 'kb2'
+    feed(LearnerEngine(config(knowledge_base=str(kb2))), msgs[:3])
+    with pytest.raises(KnowledgeBaseError, match=r"different parameters \['encoding'"):
+        LearnerEngine(config(knowledge_base=str(kb2), **cfg))
+
+
+def test_map_mode_needs_a_prior_base_learner_and_direct_refuses_received_fits():
+    pytest.importorskip('elirl_ros.core.elirl')
+    from elirl_ros.core.maxent import MaxEntIRL
+
+    class NoPrior:
+        def __init__(self):
+            self.inner = MaxEntIRL()
+
+        def fit(self, mdp, demos, init=None):
+            return self.inner.fit(mdp, demos, init=init)
+
+    eng = LearnerEngine(config(encoding='map', k=1), base_learner=NoPrior())
+    feed(eng, stream(n_tasks=2, n_demos=1, revisit=False))
+    st = eng.stats()
+    assert st['rejects'] == {'fit_failed': 2}       # every update, one-hot ones included
+    assert "encoding='map' needs a base learner whose fit takes prior_mean" in st['last_error']
+    from elirl_ros.engine.fits import FitRecord
+    spec = stream(n_tasks=1, n_demos=0, revisit=False)[0]
+    d = spec.feature_dim
+    eng = LearnerEngine(config(encoding='direct'))
+    eng.submit_task(spec)
+    fit = FitRecord(task_id=spec.task_id, alpha=np.zeros(d), hessian=np.eye(d).ravel(),
+                    n_demos=1)
+    sub = eng.submit_fit(fit)
+    assert sub.reason == 'invalid_fit' and "encoding='direct'" in sub.message
