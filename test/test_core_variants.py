@@ -13,7 +13,7 @@ from elirl_ros.core.io import read_checked_npz, write_checked_npz
 from elirl_ros.core.maxent import MaxEntIRL, NLLObjective, negative_log_likelihood, soft_policy
 from elirl_ros.core.mdp import TabularMDP, sample_demos
 from elirl_ros.core.variants import (DirectCode, basis_informed_fit, direct_encode,
-                                     direct_kkt_violation)
+                                     direct_kkt_violation, revisit_tasks)
 
 
 def _random_task(seed, S=9, A=3, d=4, n_demos=2, length=6):
@@ -251,3 +251,88 @@ def test_files_without_the_encoding_keys_load_as_paper(tmp_path):
     old = ELIRL.load(tmp_path / "old.npz")
     assert old.encoding == "paper"
     np.testing.assert_array_equal(old.L, m.L)
+
+
+# ------------------------------------- revisiting every task with the final basis
+def _revisit_setup(encoding, seed=0, n=6):
+    tasks = [_random_task(40 + 7 * seed + i, n_demos=2)[:2] for i in range(n)]
+    learner = MaxEntIRL(hessian="covariance")
+    fits = [learner.fit(*t) for t in tasks]
+    model = ELIRL(2, 0.05, 0.1, seed=3, encoding=encoding, prior_weight=2.0)
+    for t, (mdp, demos) in enumerate(tasks):
+        model.observe_task(t, learner, mdp, demos, start=fits[t])
+    data = {t: (tasks[t][0], tasks[t][1], fits[t]) for t in range(n)}
+    return model, learner, data
+
+
+def _batch_objective(m):
+    """Spec 1's multi-task objective at the stored (alpha, H, s_basis) and L."""
+    L, total = m.L, 0.0
+    for t in m.task_ids:
+        r = m.task(t)
+        e = r.alpha - L @ r.s_basis
+        total += float(e @ r.hessian @ e) + m.mu * float(np.sum(np.abs(r.s_basis)))
+    return total / m.n_tasks + m.lam * float(np.sum(L ** 2))
+
+
+def test_revisit_zero_rounds_changes_nothing():
+    model, learner, data = _revisit_setup("map")
+    L, A = np.array(model.L), np.array(model.A)
+    codes = revisit_tasks(model, learner, data, 0)
+    np.testing.assert_array_equal(model.L, L)
+    np.testing.assert_array_equal(model.A, A)
+    assert list(codes) == list(model.task_ids)
+
+
+def test_revisit_in_the_paper_mode_is_the_spec_revisit_of_every_task():
+    a, learner, data = _revisit_setup("paper")
+    b, _, _ = _revisit_setup("paper")
+    revisit_tasks(a, learner, data, 2)
+    for _ in range(2):
+        for t in b.task_ids:
+            fit = data[t][2]
+            b.observe(t, fit.alpha, fit.hessian)
+    _same(a, b)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_revisit_rounds_lower_the_batch_objective_and_keep_L_optimal(seed):
+    model, learner, data = _revisit_setup("paper", seed=seed)
+    values = [_batch_objective(model)]
+    for _ in range(3):
+        revisit_tasks(model, learner, data, 1)
+        values.append(_batch_objective(model))
+        # L is the exact minimiser given the codes: (A/T + lam I) vec L = b/T
+        T, d, k = model.n_tasks, model.d, model.k
+        M = model.A / T + model.lam * np.eye(d * k)
+        resid = M @ model.L.reshape(-1, order="F") - model.b / T
+        assert np.max(np.abs(resid)) <= 1e-10 * max(1.0, np.max(np.abs(model.b / T)))
+    assert all(b <= a + 1e-12 for a, b in zip(values, values[1:])), values
+    assert values[-1] < values[0]
+
+
+def test_revisit_in_the_map_mode_is_deterministic_and_round_trips(tmp_path):
+    a, learner, data = _revisit_setup("map")
+    b, _, _ = _revisit_setup("map")
+    c, _, _ = _revisit_setup("map")
+    revisit_tasks(a, learner, data, 2)
+    revisit_tasks(b, learner, data, 2)
+    _same(a, b)
+    revisit_tasks(c, learner, data, 1)
+    c.save(tmp_path / "m.npz")
+    d = ELIRL.load(tmp_path / "m.npz")
+    revisit_tasks(d, learner, data, 1)
+    _same(a, d)
+    # the MAP refits moved every task's alpha off its plain fit
+    e, _, _ = _revisit_setup("map")
+    assert any(not np.array_equal(e.task(t).alpha, a.task(t).alpha) for t in a.task_ids)
+
+
+def test_revisit_errors():
+    model, learner, data = _revisit_setup("paper", n=3)
+    with pytest.raises(ValueError, match=r"rounds must be an integer >= 0; got rounds=-1"):
+        revisit_tasks(model, learner, data, -1)
+    L = np.array(model.L)
+    with pytest.raises(ValueError, match=r"missing \[2\]"):
+        revisit_tasks(model, learner, {t: data[t] for t in (0, 1)}, 1)
+    np.testing.assert_array_equal(model.L, L)                 # checked before any change

@@ -242,6 +242,37 @@ def test_run_ordering_with_an_encoding_mode(tiny_tasks, tiny_fits, encoding):
         Variant("x", k=2, mu=0.1, lam=0.1, encoding="taylor")
 
 
+@pytest.mark.parametrize("encoding", ["paper", "map"])
+def test_run_ordering_with_revisit_rounds(tiny_tasks, tiny_fits, encoding):
+    """revisit_rounds > 0 revisits every task after the last arrival, deterministically."""
+    from elirl_ros.core.elirl import ELIRL
+    base = dict(k=2, mu=0.05, lam=0.1, hessian="covariance", encoding=encoding,
+                prior_weight=2.0)
+    order = np.array([3, 0, 4, 1, 2])
+    kw = dict(tasks=tiny_tasks, l2=1e-2, maxent_kwargs={"tol": 1e-6})
+    once = run_ordering(tiny_fits, order, Variant("r", revisit_rounds=1, **base), [5], seed=1,
+                        **kw)
+    again = run_ordering(tiny_fits, order, Variant("r", revisit_rounds=1, **base), [5], seed=1,
+                         **kw)
+    plain = run_ordering(tiny_fits, order, Variant("p", **base), [5], seed=1, **kw)
+    np.testing.assert_array_equal(once["theta_reopt"], again["theta_reopt"])
+    assert not np.allclose(once["theta_reopt"], plain["theta_reopt"])
+    assert once["revisit_seconds"] > 0 and plain["revisit_seconds"] == 0.0
+    if encoding == "paper":      # the spec-2 revisit of every stored task, written out
+        model = ELIRL(2, 0.05, 0.1, seed=1)
+        H = [f.hessians["covariance"] for f in tiny_fits]
+        for t in list(order) + list(order):
+            model.observe(f"task-{t}", tiny_fits[t].alpha, H[t])
+        for t in range(5):
+            rec = model.task(f"task-{t}")
+            s = model.encode(rec.alpha, rec.hessian)
+            np.testing.assert_array_equal(once["theta_reopt"][0, t], np.asarray(model.L) @ s)
+    assert Variant("r", revisit_rounds=1, **base).to_dict()["revisit_rounds"] == 1
+    assert "revisit_rounds" not in Variant("p", **base).to_dict()
+    with pytest.raises(ValueError, match="revisit_rounds must be an int >= 0"):
+        Variant("x", k=2, mu=0.1, lam=0.1, revisit_rounds=-1)
+
+
 def test_variants_study_tiny(tmp_path):
     """The encoding-variants study runs end to end on a tiny regime and writes its report."""
     from elirl_ros.experiments import variants_study

@@ -56,6 +56,24 @@ model away from it.  Both variants keep ELIRL's basis update (spec 2 steps
 Both are deterministic functions of their inputs.  :class:`ELIRL`
 (``encoding="direct"`` / ``"map"``) uses them; the paper's encoder stays the
 default.
+
+Revisiting every task with the final basis (:func:`revisit_tasks`)
+    ELIRL is an online approximation of the batch multi-task objective
+    (spec 1; paper eq. 2-3): each task is encoded once, against the basis of
+    its arrival, and never again.  Revisiting every stored task, in arrival
+    order, for a few rounds after the last arrival (each revisit: the task's
+    contribution removed from ``A`` and ``b``, the task fitted and encoded in
+    the learner's mode against the basis without it, ``A``, ``b`` and ``L``
+    updated; spec 2, "revisiting a task") is alternating minimisation over
+    ``(L, s_1..s_T)`` from ELIRL's online solution (the GO-MTL alternation,
+    Kumar & Daume, "Learning task grouping and overlap in multi-task
+    learning", ICML 2012, which ELIRL's ELLA ancestor approximates online).
+    With ``encoding="map"`` every revisit also refits ``alpha_t`` with the
+    prior at the reconstruction of the current ``L`` (the basis-informed base
+    learner above), so the early tasks, fitted when there was no basis or a
+    poor one, get the prior of the final basis as well.  The cost is one
+    revisit (mode fit + two basis solves) per task per round; it changes no
+    model of the paper, only how far its objective is optimised.
 """
 
 from __future__ import annotations
@@ -63,13 +81,17 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
-from typing import Any, Optional, Protocol, Tuple, runtime_checkable
+from typing import (TYPE_CHECKING, Any, Dict, Mapping, Optional, Protocol, Tuple, Union,
+                    runtime_checkable)
 
 import numpy as np
 import numpy.typing as npt
 
 from elirl_ros.core import lasso
 from elirl_ros.core.base import ConvergenceWarning, FloatArray, TaskFit, f64, project_psd
+
+if TYPE_CHECKING:  # pragma: no cover - typing only (elirl imports this module)
+    from elirl_ros.core.elirl import ELIRL
 
 __all__ = [
     "ENCODINGS",
@@ -79,6 +101,7 @@ __all__ = [
     "direct_kkt_violation",
     "PriorLearner",
     "basis_informed_fit",
+    "revisit_tasks",
 ]
 
 #: ELIRL's encoding modes: the paper's, direct encoding, the MAP base learner.
@@ -331,3 +354,54 @@ def basis_informed_fit(learner: PriorLearner, task: Any, demos: Any, L: npt.Arra
         fit = learner.fit(task, demos, init=fit.alpha, prior_mean=L_a @ s, prior_weight=w)
         s = lasso.encode(fit.alpha, fit.hessian, L_a, mu, check_psd=False)
     return fit, s
+
+
+def revisit_tasks(model: "ELIRL", learner: Any,
+                  data: Mapping[Union[str, int], Tuple[Any, Any, Optional[TaskFit]]],
+                  rounds: int = 1) -> Dict[Union[str, int], FloatArray]:
+    """
+    Revisit every task of ``model`` ``rounds`` times in arrival order (module docstring).
+
+    Each revisit is ``model.observe_task(task_id, learner, task, demos,
+    start=fit)``: the learner's own mode (``"paper"``: the stored fit again,
+    so only the codes and ``L`` move; ``"map"``: a MAP refit with the prior at
+    the current ``L s``; ``"direct"``: direct encoding) against the basis
+    without the task, then the basis update.
+
+    Parameters
+    ----------
+    model : ELIRL
+        The learner (changed in place).
+    learner : BaseLearner
+        What :meth:`ELIRL.observe_task` takes (e.g. ``MaxEntIRL``).
+    data : mapping of task_id -> (task, demos, fit or None)
+        Every stored task's base-learner input and, optionally, its plain fit
+        (the ``start`` of :meth:`ELIRL.observe_task`; None refits it).
+    rounds : int >= 0
+        Passes over all tasks (0: nothing changes).
+
+    Returns
+    -------
+    dict of task_id -> ndarray of shape (k,)
+        The codes after the last round (``model.code``).
+
+    Raises
+    ------
+    ValueError
+        On ``rounds < 0`` or a stored task missing from ``data`` (checked
+        before anything changes).  An error of the base learner part-way
+        leaves the tasks revisited so far revisited.
+
+    """
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or rounds < 0:
+        raise ValueError(f"rounds must be an integer >= 0; got rounds={rounds!r}")
+    order = model.task_ids
+    missing = [tid for tid in order if tid not in data]
+    if missing:
+        raise ValueError(f"revisit_tasks needs every stored task in data; missing "
+                         f"{missing[:10]}")
+    for _ in range(rounds):
+        for tid in order:
+            task, demos, start = data[tid]
+            model.observe_task(tid, learner, task, demos, start=start)
+    return {tid: model.code(tid) for tid in order}

@@ -45,7 +45,7 @@ import numpy as np
 from elirl_ros.core.base import TaskFit
 from elirl_ros.core.elirl import ELIRL
 from elirl_ros.core.maxent import MaxEntIRL, hessian_at
-from elirl_ros.core.variants import ENCODINGS, basis_informed_fit
+from elirl_ros.core.variants import ENCODINGS, basis_informed_fit, revisit_tasks
 from elirl_ros.engine.records import HESSIAN_METHODS
 from elirl_ros.experiments.evaluation import TaskEvaluator
 
@@ -92,6 +92,10 @@ class Variant:
         ``"map"``: weight of the prior at ``L s`` (units of the summed NLL).
     map_rounds : int, default 2
         ``"map"``: alternations of ``s`` and ``alpha``.
+    revisit_rounds : int, default 0
+        Passes over all tasks after the last arrival, each task revisited in
+        the learner's mode (:func:`elirl_ros.core.variants.revisit_tasks`);
+        > 0 needs the tasks in :func:`run_ordering`.
 
     """
 
@@ -103,6 +107,7 @@ class Variant:
     encoding: str = "paper"
     prior_weight: float = 1.0
     map_rounds: int = 2
+    revisit_rounds: int = 0
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -118,12 +123,19 @@ class Variant:
         if self.encoding not in ENCODINGS:
             raise ValueError(
                 f"encoding must be one of {ENCODINGS}; got encoding={self.encoding!r}")
+        if (isinstance(self.revisit_rounds, bool)
+                or not isinstance(self.revisit_rounds, (int, np.integer))
+                or self.revisit_rounds < 0):
+            raise ValueError(
+                f"revisit_rounds must be an int >= 0; got revisit_rounds={self.revisit_rounds!r}")
 
     def to_dict(self):
         out = dataclasses.asdict(self)
         if self.encoding == "paper":      # reports written before the modes stay identical
             for key in ("encoding", "prior_weight", "map_rounds"):
                 del out[key]
+        if not self.revisit_rounds:
+            del out["revisit_rounds"]
         return out
 
 
@@ -435,9 +447,11 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
             time to only encode each task against the final L.
         ``zero_code`` : ndarray of shape (C, T) of bool
             whether the re-optimised code is all zero (theta = 0).
+        ``revisit_seconds`` : float
+            time of the revisit rounds after the last arrival (0 without).
 
     """
-    if variant.encoding != "paper":
+    if variant.encoding != "paper" or variant.revisit_rounds:
         return _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2,
                                      maxent_kwargs)
     T = len(fits)
@@ -482,12 +496,17 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
             f"checkpoints must be non-decreasing and <= {T}; got {list(checkpoints)}")
     return dict(theta_elirl=theta_elirl, theta_reopt=theta_reopt, trained=trained,
                 theta_learned=theta_learned, observe_seconds=observe_seconds,
-                encode_seconds=encode_seconds, zero_code=zero_code)
+                encode_seconds=encode_seconds, zero_code=zero_code, revisit_seconds=0.0)
 
 
 def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, maxent_kwargs):
     """
     Run :func:`run_ordering` for the ``"direct"`` and ``"map"`` encodings (same outputs).
+
+    Also for any encoding with ``revisit_rounds > 0``: after the last arrival
+    every task is revisited that many rounds
+    (:func:`~elirl_ros.core.variants.revisit_tasks`, from its plain fit)
+    before the last checkpoint's snapshot.
 
     Differences: a task's observe goes through :meth:`ELIRL.observe_task`
     from its plain fit (so ``observe_seconds`` includes the direct encoding or
@@ -527,16 +546,24 @@ def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, ma
         if is_trained:
             rec = model.task(ids[u])
             return model.encode(rec.alpha, rec.hessian)
+        if variant.encoding == "paper":
+            return model.encode(start.alpha, start.hessian)
         return basis_informed_fit(learner, task.mdp, task.demos, L, variant.mu,
                                   prior_weight=variant.prior_weight,
                                   rounds=variant.map_rounds, start=start)[1]
 
     c = 0
+    revisit_seconds = 0.0
     for i, t in enumerate(order):
         t0 = time.perf_counter()
         model.observe_task(ids[t], learner, tasks[t].mdp, tasks[t].demos, start=starts[t])
         observe_seconds[t] = time.perf_counter() - t0
         theta_learned[t] = model.theta(ids[t])
+        if variant.revisit_rounds and i + 1 == len(order):
+            t0 = time.perf_counter()
+            revisit_tasks(model, learner, {ids[u]: (tasks[u].mdp, tasks[u].demos, starts[u])
+                                           for u in order}, int(variant.revisit_rounds))
+            revisit_seconds = time.perf_counter() - t0
         if c < C and i + 1 == checkpoints[c]:
             L = np.array(model.L)
             is_trained = np.zeros(T, dtype=bool)
@@ -560,7 +587,8 @@ def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, ma
             f"checkpoints must be non-decreasing and <= {T}; got {list(checkpoints)}")
     return dict(theta_elirl=theta_elirl, theta_reopt=theta_reopt, trained=trained,
                 theta_learned=theta_learned, observe_seconds=observe_seconds,
-                encode_seconds=encode_seconds, zero_code=zero_code)
+                encode_seconds=encode_seconds, zero_code=zero_code,
+                revisit_seconds=revisit_seconds)
 
 
 def grid_points(grid):

@@ -7,8 +7,12 @@ Compares, on Objectworld (spec 6.1 generator, a new layout per task):
 * ``paper``: ELIRL as in the paper (Taylor expansion around ``alpha_t``);
 * ``direct``: ELIRL with direct encoding of the task's likelihood;
 * ``map``: ELIRL with the basis-informed MAP base learner;
+* ``refine``: ``map`` followed by ``REVISIT_ROUNDS`` passes revisiting every
+  task with the basis of the previous pass
+  (:func:`elirl_ros.core.variants.revisit_tasks`; its prior weight grid
+  includes 0, where the passes only re-optimise the paper's codes and L);
 
-(:mod:`elirl_ros.core.variants`), all three ELIRL modes with the ``covariance``
+(:mod:`elirl_ros.core.variants`), all ELIRL modes with the ``covariance``
 Hessian (spec 3.3; settled by the regime study) for the basis update, all tasks
 training L, rewards re-optimised (``reencode_all``) at the end.
 
@@ -16,7 +20,9 @@ Hyper-parameters come from a separate *tuning* task set only (seed
 ``tune_seed``), one ordering: ``paper`` over the grid ``k x mu x lam``;
 ``direct`` over its own ``mu`` grid with ``(k, lam)`` fixed at the paper
 mode's choice; ``map`` over ``mu x prior_weight`` (``prior_weight = 0`` is the
-paper's mode exactly) with the same ``(k, lam)``.  The lowest
+paper's mode exactly) with the same ``(k, lam)`` (regimes with ``map_mu="paper"``:
+``mu`` fixed at the paper mode's, only the prior weight tuned); ``refine``
+over the prior weight with the paper mode's ``(k, mu, lam)``.  The lowest
 mean soft EVD on the tuning tasks wins.  The chosen settings are then run on
 ``len(eval_seeds)`` disjoint *evaluation* task sets (``n_orderings``
 orderings each) and reported as mean ± standard error over tasks (each task
@@ -31,7 +37,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-from typing import Any, Callable, Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -47,17 +53,24 @@ MAXENT = {"tol": 1e-5, "max_iter": 500}
 INTRO = ("Objectworld (spec 6.1 generator, a new layout per task, γ = 0.9). Methods: "
          "single-task MaxEnt IRL (`maxent`, θ = α); ELIRL as in the paper (`paper`, Taylor "
          "expansion of the NLL around α); ELIRL with direct encoding of the task's likelihood "
-         "(`direct`); ELIRL with the basis-informed MAP base learner (`map`). All ELIRL modes "
+         "(`direct`); ELIRL with the basis-informed MAP base learner (`map`); `map` followed "
+         "by passes that revisit every task with the basis of the previous pass (`refine`, "
+         "`elirl_ros.core.variants.revisit_tasks`: alternating minimisation of the paper's "
+         "multi-task objective, with the MAP refit in each revisit). All ELIRL modes "
          "use the `covariance` Hessian (per demonstration) for the basis update, every task "
          "trains L, and rewards are re-optimised against the final L. Hyper-parameters are "
          "chosen on a separate tuning task set only (one ordering): `paper` over k × μ × λ; "
          "`direct` over its own μ grid and `map` over μ × w (w = 0 is exactly the paper's mode) "
-         "with the paper mode's (k, λ). Numbers are mean ± "
+         "with the paper mode's (k, λ) (32×32: μ fixed at the paper mode's); `refine` over w "
+         "with the paper mode's (k, μ, λ). Numbers are mean ± "
          "standard error over the evaluation tasks (each averaged over its orderings, tasks "
          "pooled over the evaluation seeds).")
 L2 = 1e-2
 HESSIAN = "covariance"
-METHODS = ("maxent", "paper", "direct", "map")
+METHODS = ("maxent", "paper", "direct", "map", "refine")
+ELIRL_METHODS = METHODS[1:]
+#: passes over all tasks after the last arrival (``refine``)
+REVISIT_ROUNDS = 2
 #: ``mu_direct``: direct encoding's own mu grid (its likelihood is at another scale than
 #: the quadratic code's, and larger mu was chosen at the edge of the shared grid);
 #: ``prior_weight`` includes 0, where ``map`` is exactly the paper's mode.
@@ -79,6 +92,10 @@ class StudyRegime:
     n_outer: int = 5
     n_inner: int = 2
     demo_len: int = 16
+    #: the ELIRL methods run (``direct`` is skipped where its cost is prohibitive)
+    methods: Tuple[str, ...] = ELIRL_METHODS
+    #: ``"grid"``: ``map`` tunes mu x prior weight; ``"paper"``: mu is the paper mode's
+    map_mu: str = "grid"
 
     def describe(self) -> str:
         return (f"{self.size}×{self.size}, {self.n_outer}+{self.n_inner} colours, "
@@ -87,7 +104,13 @@ class StudyRegime:
 
 STUDY_REGIMES = tuple(
     [StudyRegime(f"8x8-d{n}", 8, n, 16) for n in (1, 2, 4)]
-    + [StudyRegime(f"16x16-d{n}", 16, n, 12) for n in (1, 2, 4)])
+    + [StudyRegime(f"16x16-d{n}", 16, n, 12) for n in (1, 2, 4)]
+    # the extension (issue 14 item 2): 8 demonstrations, many tasks, the target
+    # regime with 24 tasks per set, 32x32 (d = 218) without direct encoding
+    + [StudyRegime("8x8-d8", 8, 8, 16), StudyRegime("8x8-d2-T48", 8, 2, 48),
+       StudyRegime("16x16-d2-T24", 16, 2, 24)]
+    + [StudyRegime(f"32x32-d{n}", 32, n, 12, methods=("paper", "map", "refine"),
+                   map_mu="paper") for n in (1, 2)])
 QUICK_STUDY_REGIMES = (StudyRegime("8x8-d2", 8, 2, 6),)
 
 
@@ -111,9 +134,11 @@ def _task_set(regime, seed, transfer):
 
 
 def _variant(method: str, point: Dict[str, Any]) -> Variant:
+    refine = method == "refine"
     return Variant(method, k=int(point["k"]), mu=float(point["mu"]), lam=float(point["lam"]),
-                   hessian=HESSIAN, encoding=method,
-                   prior_weight=float(point.get("prior_weight", 1.0)))
+                   hessian=HESSIAN, encoding="map" if refine else method,
+                   prior_weight=float(point.get("prior_weight", 1.0)),
+                   revisit_rounds=REVISIT_ROUNDS if refine else 0)
 
 
 def _run(method, point, s, order, seed):
@@ -150,13 +175,18 @@ def study_regime(regime: StudyRegime, grid: Dict[str, Sequence[float]], *, tune_
     maxent_tune = float(evaluate_tasks(
         tune["evaluators"]["train"], np.stack([f.alpha for f in tune["fits"]])[None],
         ("soft",))["soft"].mean())
-    for method in ("paper", "direct", "map"):
+    methods = ("paper",) + tuple(m for m in regime.methods if m != "paper")
+    for method in methods:
         if method == "paper":
             points = base
         else:
             kl = dict(k=chosen["paper"]["k"], lam=chosen["paper"]["lam"])
             if method == "map":
-                points = [dict(kl, mu=m, prior_weight=w) for m in grid["mu"]
+                mus = grid["mu"] if regime.map_mu == "grid" else (chosen["paper"]["mu"],)
+                points = [dict(kl, mu=m, prior_weight=w) for m in mus
+                          for w in grid["prior_weight"]]
+            elif method == "refine":
+                points = [dict(kl, mu=chosen["paper"]["mu"], prior_weight=w)
                           for w in grid["prior_weight"]]
             else:
                 points = [dict(kl, mu=m) for m in grid.get("mu_direct", grid["mu"])]
@@ -166,8 +196,9 @@ def study_regime(regime: StudyRegime, grid: Dict[str, Sequence[float]], *, tune_
         progress(f"{regime.name}: tuned {method} -> {best} (tuning soft EVD "
                  f"{float(np.min(scores)):.3g}; MaxEnt {maxent_tune:.3g}; "
                  f"{time.perf_counter() - t0:.0f} s)")
-    per_task: Dict[str, Dict[str, List[float]]] = {m: {} for m in METHODS}
-    seconds: Dict[str, List[float]] = {m: [] for m in METHODS}
+    run_methods = ("maxent",) + methods
+    per_task: Dict[str, Dict[str, List[float]]] = {m: {} for m in run_methods}
+    seconds: Dict[str, List[float]] = {m: [] for m in run_methods}
     for seed in eval_seeds:
         ev = _task_set(regime, seed, transfer=transfer)
         T = len(ev["fits"])
@@ -179,7 +210,7 @@ def study_regime(regime: StudyRegime, grid: Dict[str, Sequence[float]], *, tune_
         seconds["maxent"].extend(f.fit_seconds for f in ev["fits"])
         rng = np.random.default_rng(_child_seed(seed, 17))
         orders = [rng.permutation(T) for _ in range(n_orderings)]
-        for method in ("paper", "direct", "map"):
+        for method in methods:
             runs = [_run(method, chosen[method], ev, o, _child_seed(seed, 2, i))
                     for i, o in enumerate(orders)]
             thetas = np.stack([r["theta_reopt"][0] for r in runs])          # (O, T, d)
@@ -188,36 +219,52 @@ def study_regime(regime: StudyRegime, grid: Dict[str, Sequence[float]], *, tune_
                 for p, v in vals.items():
                     per_task[method].setdefault(f"{inst}/{p}", []).extend(
                         v.mean(axis=0).tolist())
-            seconds[method].extend(np.nanmean([r["observe_seconds"] for r in runs],
-                                              axis=0).tolist())
+            # per task: its observe plus its share of the revisit passes (refine)
+            seconds[method].extend(np.nanmean(
+                [r["observe_seconds"] + r["revisit_seconds"] / T for r in runs],
+                axis=0).tolist())
         progress(f"{regime.name}: evaluated seed {seed} ({time.perf_counter() - t0:.0f} s)")
     out: Dict[str, Any] = dict(regime=dataclasses.asdict(regime), description=regime.describe(),
                                chosen=chosen, tune=tune_scores, maxent_tune_soft=maxent_tune,
                                evd={}, seconds={}, per_task=per_task)
-    for method in METHODS:
+    for method in run_methods:
         out["evd"][method] = {key: _stats(v) for key, v in per_task[method].items()}
         out["seconds"][method] = _stats(seconds[method])
     soft = np.array(per_task["maxent"]["train/soft"])
-    for method in ("paper", "direct", "map"):
+    for method in methods:
         diff = np.array(per_task[method]["train/soft"]) - soft
         out["evd"][method]["train/soft-minus-maxent"] = _stats(diff)
     out["seconds_total"] = time.perf_counter() - t0
     return out
 
 
-def _fmt(e: Dict[str, float]) -> str:
-    return f"{e['mean']:.3g} ± {e['se']:.2g}"
+def _fmt(e: Optional[Dict[str, float]]) -> str:
+    return "—" if e is None else f"{e['mean']:.3g} ± {e['se']:.2g}"
 
 
-def _point(p: Dict[str, Any]) -> str:
+def _get(r: Dict[str, Any], method: str, key: str) -> Optional[Dict[str, float]]:
+    """Stats of ``method`` under ``key`` in one regime's result, None if not run."""
+    value: Optional[Dict[str, float]] = r["evd"].get(method, {}).get(key)
+    return value
+
+
+def _point(p: Optional[Dict[str, Any]]) -> str:
+    if p is None:
+        return "—"
     s = f"k={p['k']}, μ={p['mu']:g}, λ={p['lam']:g}"
     if "prior_weight" in p:
         s += f", w={p['prior_weight']:g}"
     return s
 
 
+TITLES = {"paper": "ELIRL paper", "direct": "ELIRL direct", "map": "ELIRL map",
+          "refine": "ELIRL refine"}
+
+
 def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "") -> str:
-    """Markdown report of the study."""
+    """Markdown report of the study (methods a regime did not run show "—")."""
+    heads = " | ".join(TITLES[m] for m in ELIRL_METHODS)
+    rule = "|---" * (len(METHODS) + 1) + "|"
     lines = ["# ELIRL with few demonstrations per task: encoding variants vs the paper", "",
              "Produced by:", "", "```", meta["command"], "```", "",
              INTRO, "",
@@ -226,54 +273,65 @@ def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "")
              f"k ∈ {list(meta['grid']['k'])}, μ ∈ {list(meta['grid']['mu'])}, "
              f"λ ∈ {list(meta['grid']['lam'])}; direct μ ∈ "
              f"{list(meta['grid'].get('mu_direct', meta['grid']['mu']))}; prior weight w ∈ "
-             f"{list(meta['grid']['prior_weight'])} (map). MaxEnt L2 prior {L2:g}; "
-             f"Hessian {HESSIAN}.", "",
+             f"{list(meta['grid']['prior_weight'])} (map, refine); refine revisits every "
+             f"task {REVISIT_ROUNDS} times. MaxEnt L2 prior {L2:g}; Hessian {HESSIAN}.", "",
+             "Regimes: " + "; ".join(f"`{r['regime']['name']}` {r['description']}"
+                                     for r in results) + ".", "",
              "## Mean soft EVD, training layout (ratio to MaxEnt in parentheses)", "",
-             "| regime | MaxEnt | ELIRL paper | ELIRL direct | ELIRL map | best |",
-             "|---|---|---|---|---|---|"]
+             f"| regime | MaxEnt | {heads} | best |", rule + "---|"]
     for r in results:
-        ev = r["evd"]
-        m = ev["maxent"]["train/soft"]["mean"]
+        m = r["evd"]["maxent"]["train/soft"]["mean"]
         cells = []
-        for method in ("paper", "direct", "map"):
-            e = ev[method]["train/soft"]
-            cells.append(f"{_fmt(e)} ({e['mean'] / m:.2f}×)")
-        low = min(ev[k]["train/soft"]["mean"] for k in METHODS)
+        for method in ELIRL_METHODS:
+            e = _get(r, method, "train/soft")
+            cells.append("—" if e is None else f"{_fmt(e)} ({e['mean'] / m:.2f}×)")
+        ran = [k for k in METHODS if _get(r, k, "train/soft") is not None]
+        low = min(r["evd"][k]["train/soft"]["mean"] for k in ran)
         # ties (e.g. map with w = 0 is the paper's mode) go to the simpler method
-        best = next(k for k in METHODS if ev[k]["train/soft"]["mean"] <= low * (1 + 1e-9))
-        lines.append(f"| {r['regime']['name']} | {_fmt(ev['maxent']['train/soft'])} | "
+        best = next(k for k in ran if r["evd"][k]["train/soft"]["mean"] <= low * (1 + 1e-9))
+        lines.append(f"| {r['regime']['name']} | {_fmt(r['evd']['maxent']['train/soft'])} | "
                      + " | ".join(cells) + f" | {best} |")
     for inst, title in (("train", "training layout"), ("transfer", "fresh layout (transfer)")):
         for pol in ("soft", "greedy"):
             key = f"{inst}/{pol}"
             if key not in results[0]["evd"]["maxent"] or (inst, pol) == ("train", "soft"):
                 continue
-            lines += ["", f"## Mean {pol} EVD, {title}", "",
-                      "| regime | MaxEnt | ELIRL paper | ELIRL direct | ELIRL map |",
-                      "|---|---|---|---|---|"]
+            lines += ["", f"## Mean {pol} EVD, {title} (ratio to MaxEnt in parentheses)", "",
+                      f"| regime | MaxEnt | {heads} |", rule]
             for r in results:
-                ev = r["evd"]
-                lines.append(f"| {r['regime']['name']} | "
-                             + " | ".join(_fmt(ev[mm][key]) for mm in METHODS) + " |")
+                m = r["evd"]["maxent"][key]["mean"]
+                cells = []
+                for method in ELIRL_METHODS:
+                    e = _get(r, method, key)
+                    cells.append("—" if e is None else f"{_fmt(e)} ({e['mean'] / m:.2f}×)")
+                lines.append(f"| {r['regime']['name']} | {_fmt(r['evd']['maxent'][key])} | "
+                             + " | ".join(cells) + " |")
     lines += ["", "## Paired difference to MaxEnt (soft EVD, training layout, per task)", "",
               "Mean ± SE over tasks of (method − MaxEnt); negative is better than MaxEnt.", "",
-              "| regime | paper | direct | map |", "|---|---|---|---|"]
+              "| regime | " + " | ".join(ELIRL_METHODS) + " |",
+              "|---" * (len(ELIRL_METHODS) + 1) + "|"]
     for r in results:
-        ev = r["evd"]
         lines.append(f"| {r['regime']['name']} | " + " | ".join(
-            _fmt(ev[mm]["train/soft-minus-maxent"]) for mm in ("paper", "direct", "map")) + " |")
-    lines += ["", "## Chosen hyper-parameters (tuning tasks only) and per-task cost", "",
-              "| regime | paper | direct | map | MaxEnt fit s | paper observe s | direct "
-              "observe s | map observe s |", "|---|---|---|---|---|---|---|---|"]
+            _fmt(_get(r, mm, "train/soft-minus-maxent")) for mm in ELIRL_METHODS) + " |")
+    lines += ["", "## Chosen hyper-parameters (tuning tasks only)", "",
+              f"| regime | {' | '.join(ELIRL_METHODS)} |",
+              "|---" * (len(ELIRL_METHODS) + 1) + "|"]
     for r in results:
-        c, sec = r["chosen"], r["seconds"]
-        lines.append(f"| {r['regime']['name']} | {_point(c['paper'])} | {_point(c['direct'])} "
-                     f"| {_point(c['map'])} | "
-                     + " | ".join(f"{sec[mm]['median']:.3g}" for mm in METHODS) + " |")
+        c = r["chosen"]
+        lines.append(f"| {r['regime']['name']} | "
+                     + " | ".join(_point(c.get(mm)) for mm in ELIRL_METHODS) + " |")
+    lines += ["", "## Per-task cost (seconds, median over tasks)", "",
+              "| regime | MaxEnt fit | " + " | ".join(f"{mm} observe" for mm in ELIRL_METHODS)
+              + " |", rule]
+    for r in results:
+        sec = r["seconds"]
+        lines.append(f"| {r['regime']['name']} | " + " | ".join(
+            f"{sec[mm]['median']:.3g}" if mm in sec else "—" for mm in METHODS) + " |")
     lines += ["", "Costs are medians over tasks, wall-clock on a shared 2-core machine "
               "(OPENBLAS_NUM_THREADS=1): MaxEnt's fit (optimisation + exact Hessian; the "
               "covariance Hessian adds little); ELIRL's observe (paper: encode + L update; "
-              "direct: plus the proximal Newton encoding; map: plus the MAP refits).", "",
+              "direct: plus the proximal Newton encoding; map: plus the MAP refits; refine: "
+              "map's plus its share of the revisit passes, i.e. their total / T).", "",
               "![soft EVD ratio to MaxEnt](evd_ratio.png)", ""]
     if notes:
         lines += ["## Findings", "", notes.strip(), ""]
@@ -287,22 +345,26 @@ def _plot(results: List[Dict[str, Any]], out_dir: str) -> str:
 
     names = [r["regime"]["name"] for r in results]
     x = np.arange(len(names))
-    fig, axes = plt.subplots(1, 2, figsize=(max(8, 1.6 * len(names)), 4), sharey=True)
+    n_m = len(ELIRL_METHODS)
+    width = 0.8 / n_m
+    fig, axes = plt.subplots(2, 1, figsize=(max(8, 0.9 * len(names)), 7), sharex=True)
     for ax, key in zip(axes, ("train/soft", "train/greedy")):
-        for i, method in enumerate(("paper", "direct", "map")):
-            ratio = [r["evd"][method][key]["mean"] / r["evd"]["maxent"][key]["mean"]
-                     for r in results]
-            err = [r["evd"][method][key]["se"] / r["evd"]["maxent"][key]["mean"]
-                   for r in results]
-            ax.bar(x + (i - 1) * 0.27, ratio, 0.27, yerr=err, label=f"ELIRL {method}",
-                   capsize=2)
+        for i, method in enumerate(ELIRL_METHODS):
+            ratio, err = [], []
+            for r in results:
+                e, m = _get(r, method, key), r["evd"]["maxent"][key]["mean"]
+                ratio.append(np.nan if e is None else e["mean"] / m)
+                err.append(np.nan if e is None else e["se"] / m)
+            ax.bar(x + (i - (n_m - 1) / 2) * width, ratio, width, yerr=err,
+                   label=f"ELIRL {method}", capsize=2)
         ax.axhline(1.0, color="k", lw=1)
         ax.axhline(0.7, color="grey", lw=1, ls="--")
-        ax.set_xticks(x)
-        ax.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
-        ax.set_title(f"mean {key.split('/')[1]} EVD / MaxEnt's (training layout)", fontsize=9)
-    axes[0].set_ylabel("ratio (below 1: better than single-task MaxEnt)")
-    axes[0].legend(fontsize=8)
+        ax.set_title(f"mean {key.split('/')[1]} EVD / MaxEnt's (training layout; dashed: "
+                     "the 0.7x target)", fontsize=9)
+        ax.set_ylabel("ratio (< 1: better than MaxEnt)", fontsize=8)
+    axes[1].set_xticks(x)
+    axes[1].set_xticklabels(names, rotation=30, ha="right", fontsize=8)
+    axes[0].legend(fontsize=8, ncol=n_m)
     fig.tight_layout()
     path = os.path.join(out_dir, "evd_ratio.png")
     fig.savefig(path, dpi=100)
