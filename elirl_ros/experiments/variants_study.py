@@ -108,9 +108,15 @@ STUDY_REGIMES = tuple(
     # the extension (issue 14 item 2): 8 demonstrations, many tasks, the target
     # regime with 24 tasks per set, 32x32 (d = 218) without direct encoding
     + [StudyRegime("8x8-d8", 8, 8, 16), StudyRegime("8x8-d2-T48", 8, 2, 48),
-       StudyRegime("16x16-d2-T24", 16, 2, 24)]
+       StudyRegime("16x16-d2-T24", 16, 2, 24), StudyRegime("16x16-d2-T48", 16, 2, 48)]
     + [StudyRegime(f"32x32-d{n}", 32, n, 12, methods=("paper", "map", "refine"),
-                   map_mu="paper") for n in (1, 2)])
+                   map_mu="paper") for n in (1, 2)]
+    # direct encoding on 32x32-d2's tasks (same seeds, so the same tasks and paper choice),
+    # run on its own and reported in 32x32-d2's row
+    + [StudyRegime("32x32-d2-direct", 32, 2, 12, methods=("paper", "direct"))]
+    # refine on the first study's six regimes (same tasks; reported in their rows)
+    + [StudyRegime(f"{size}x{size}-d{n}-refine", size, n, 16 if size == 8 else 12,
+                   methods=("paper", "refine")) for size in (8, 16) for n in (1, 2, 4)])
 QUICK_STUDY_REGIMES = (StudyRegime("8x8-d2", 8, 2, 6),)
 
 
@@ -313,6 +319,24 @@ def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "")
     for r in results:
         lines.append(f"| {r['regime']['name']} | " + " | ".join(
             _fmt(_get(r, mm, "train/soft-minus-maxent")) for mm in ELIRL_METHODS) + " |")
+    others = [m for m in ELIRL_METHODS if m != "paper"]
+    lines += ["", "## Paired difference to the paper mode (per task)", "",
+              "Mean ± SE over tasks of (method − paper) soft / greedy EVD, training layout; "
+              "negative is better than the paper's ELIRL (the default-mode criterion).", "",
+              "| regime | " + " | ".join(others) + " |", "|---" * (len(others) + 1) + "|"]
+    for r in results:
+        cells = []
+        for mm in others:
+            if mm not in r["per_task"]:
+                cells.append("—")
+                continue
+            pair = []
+            for key in ("train/soft", "train/greedy"):
+                diff = (np.asarray(r["per_task"][mm][key])
+                        - np.asarray(r["per_task"]["paper"][key]))
+                pair.append(_fmt(_stats(diff)))
+            cells.append(" / ".join(pair))
+        lines.append(f"| {r['regime']['name']} | " + " | ".join(cells) + " |")
     lines += ["", "## Chosen hyper-parameters (tuning tasks only)", "",
               f"| regime | {' | '.join(ELIRL_METHODS)} |",
               "|---" * (len(ELIRL_METHODS) + 1) + "|"]

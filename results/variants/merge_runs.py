@@ -1,0 +1,63 @@
+"""
+Merge the extension's per-regime runs into results/variants/ and re-render the report.
+
+Usage (from the repository root)::
+
+    python results/variants/merge_runs.py RUNS_DIR NAME [NAME ...]
+
+``RUNS_DIR/NAME/summary.json`` is what ``python -m elirl_ros.experiments variants
+--regime NAME --out RUNS_DIR/NAME`` wrote. The first study's six regimes in
+``results/variants/summary.json`` are kept; the named runs are appended in the
+given order, except ``X-direct`` / ``X-refine`` (one method on regime X's tasks),
+whose method is folded into X's row after checking that the paper mode's choice
+and the MaxEnt numbers are identical (the same tasks) and printing how closely
+the paper mode was reproduced. The findings are ``results/variants/findings.md``.
+"""
+import json
+import os
+import sys
+
+from elirl_ros.experiments import variants_study as v
+from elirl_ros.experiments.report import write_json
+
+OUT = os.path.join("results", "variants")
+FIRST = ("8x8-d1", "8x8-d2", "8x8-d4", "16x16-d1", "16x16-d2", "16x16-d4")
+
+runs, names = sys.argv[1], sys.argv[2:]
+with open(os.path.join(OUT, "summary.json")) as fh:
+    old = json.load(fh)
+base_command = old.get("base_command", old["command"])
+results = [r for r in old["results"] if r["regime"]["name"] in FIRST]
+for name in names:
+    with open(os.path.join(runs, name, "summary.json")) as fh:
+        run = json.load(fh)
+    assert run["grid"] == old["grid"], name
+    assert (run["tune_seed"], run["eval_seeds"]) == (old["tune_seed"], old["eval_seeds"]), name
+    base, _, method = name.rpartition("-")
+    if method in ("direct", "refine"):
+        (extra,) = run["results"]
+        (row,) = [r for r in results if r["regime"]["name"] == base]
+        assert extra["chosen"]["paper"] == row["chosen"]["paper"], f"{name}: other tasks"
+        assert extra["evd"]["maxent"] == row["evd"]["maxent"], f"{name}: other tasks"
+        gap = max(abs(a - b) for key in extra["per_task"]["paper"]
+                  for a, b in zip(extra["per_task"]["paper"][key], row["per_task"]["paper"][key]))
+        print(f"{name}: paper mode reproduced to {gap:.2g} (per-task EVD)")
+        for key in ("evd", "seconds", "chosen", "tune", "per_task"):
+            row[key][method] = extra[key][method]
+        methods = row["regime"].get("methods", ["paper", "direct", "map"])
+        row["regime"]["methods"] = list(methods) + [method]
+        row[f"seconds_total_{method}"] = extra["seconds_total"]
+    else:
+        results += run["results"]
+meta = {k: old[k] for k in ("tune_seed", "eval_seeds", "n_orderings", "grid")}
+meta["base_command"] = base_command
+meta["command"] = "\n".join(
+    ["# the first six regimes (the first study's runs, unchanged):", base_command,
+     "# the extension: one process per regime, at most two at once, OPENBLAS_NUM_THREADS=1",
+     "# (RUNS is any folder), then merged into this report:"]
+    + [f"python -m elirl_ros.experiments variants --regime {n} --out RUNS/{n}" for n in names]
+    + ["python results/variants/merge_runs.py RUNS " + " ".join(names)])
+write_json(os.path.join(OUT, "summary.json"), dict(meta, results=results))
+with open(os.path.join(OUT, "findings.md")) as fh:
+    v.rerender(OUT, fh.read())
+print(f"merged {len(results)} regimes into {OUT}")
