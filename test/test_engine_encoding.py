@@ -12,7 +12,7 @@ from test_engine import config, feed, stream, thetas
 
 
 def core_thetas(msgs, cfg):
-    """The engine's rule written out with the core only: MaxEntIRL + ELIRL(encoding=...)."""
+    """Run the engine's rule written out with the core only: MaxEntIRL + ELIRL(encoding=...)."""
     from elirl_ros.core.elirl import ELIRL
     from elirl_ros.core.maxent import MaxEntIRL
     from elirl_ros.core.mdp import TabularMDP, validate_demos
