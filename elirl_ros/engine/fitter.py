@@ -19,25 +19,39 @@ Base-learner fits away from the lifelong learner: one function, a pool, a fitter
   config and the same processing rule (one :meth:`TaskFitter.step` after every
   message) a learner fed its fits learns exactly what a learner fed the
   demonstrations learns.
+* :class:`FitterState` is a :class:`TaskFitter`'s memory on disk (``state_dir``):
+  a killed and restarted fitter resumes with every task's demonstrations and
+  the last fit it published of each, so its next fit of a task is again made
+  from ALL the task's demonstrations (see the class docstring for the format,
+  the fsync policy and what a crash at each point loses).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import multiprocessing
+import os
 from collections import OrderedDict
 from concurrent.futures import Future, ProcessPoolExecutor
-from typing import Any, Dict, List, Optional, Sequence
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from elirl_ros.core.base import BaseLearner, TaskFit
+from elirl_ros.engine import journal
 from elirl_ros.engine.fits import FitRecord, base_learner_name, task_digest
 from elirl_ros.engine.kinds import Demo, find_kind
+from elirl_ros.engine.lifelong import default_factory
 from elirl_ros.engine.records import (
-    REJECT_REASONS, DemoRecord, DemoRejected, EngineConfig, Submission, TaskSpec,
+    REJECT_REASONS, DemoRecord, DemoRejected, EngineConfig, KnowledgeBaseError, Submission,
+    TaskSpec,
 )
+from elirl_ros.engine.store import KnowledgeBaseLockedError, KnowledgeBaseStore
 
-__all__ = ['fit_task', 'FitPool', 'TaskFitter', 'FITTER_REJECT_REASONS']
+__all__ = ['fit_task', 'FitPool', 'TaskFitter', 'FITTER_REJECT_REASONS', 'FitterState',
+           'FitterStateError', 'ResumeReport', 'STATE_LOG_NAME', 'STATE_FORMAT']
 
 #: Reasons :class:`TaskFitter` rejects a message for (a subset of the engine's).
 FITTER_REJECT_REASONS = tuple(r for r in REJECT_REASONS if r in (
@@ -144,6 +158,236 @@ class FitPool:
             self._pool = None
 
 
+#: The fitter state's log inside ``state_dir`` (the records of :mod:`elirl_ros.engine.journal`).
+STATE_LOG_NAME = 'fitter-log.bin'
+#: ``format`` of the log's first record (the configuration record).
+STATE_FORMAT = 'elirl_ros.fitter.state/1'
+
+_RECORD_TYPES = ('config', 'task', 'demo', 'fit', 'published', 'failed')
+
+
+class FitterStateError(KnowledgeBaseError):
+    """
+    The fitter's ``state_dir`` is locked, damaged or from another configuration.
+
+    ``pid``: the PID holding the directory's lock (when that is the reason), else None.
+    """
+
+    def __init__(self, message: str, pid: Optional[int] = None) -> None:
+        super().__init__(message)
+        self.pid = pid
+
+
+@dataclasses.dataclass
+class ResumeReport:
+    """
+    What a :class:`TaskFitter` with a ``state_dir`` found there on start-up.
+
+    ``records``: complete records read; ``tasks``, ``demos``: descriptions and
+    demonstrations restored; ``fits``: fits published before the restart (none is
+    refitted); ``pending``: restored demonstrations without a published fit (the
+    crash came before their fit was published): the next :meth:`TaskFitter.step`
+    fits them; ``unconfirmed``: tasks whose fit was written but not confirmed as
+    published (the crash came between the two records): refitted and published
+    again, identical, perhaps a second time; ``torn_bytes``: length of the cut-short
+    last record that was dropped (0: none).
+    """
+
+    state_dir: str
+    new: bool = True
+    records: int = 0
+    tasks: int = 0
+    demos: int = 0
+    fits: int = 0
+    pending: int = 0
+    unconfirmed: List[str] = dataclasses.field(default_factory=list)
+    torn_bytes: int = 0
+
+    def summary(self) -> str:
+        """One line for the log."""
+        if self.new:
+            return f'fitter state {self.state_dir}: new (no earlier state)'
+        text = (f'fitter state {self.state_dir}: resumed {self.tasks} task(s), {self.demos} '
+                f'demonstration(s), {self.fits} published fit(s) from {self.records} '
+                f'record(s); {self.pending} demonstration(s) to fit')
+        if self.unconfirmed:
+            text += (f'; fit(s) of {self.unconfirmed} not confirmed as published: '
+                     'published again')
+        if self.torn_bytes:
+            text += (f'; dropped a torn last record ({self.torn_bytes} bytes, cut short '
+                     'by a crash while it was written)')
+        return text
+
+
+def _spec_record(spec: TaskSpec) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
+    scalars = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)
+               if f.name not in TaskSpec._ARRAYS}
+    return ({'type': 'task', 'spec': scalars},
+            {n: np.asarray(getattr(spec, n)) for n in TaskSpec._ARRAYS})
+
+
+_DEMO_ARRAY_FIELDS = ('states', 'actions', 'state_sequence', 'action_sequence')
+
+
+def _demo_record(demo: DemoRecord) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
+    scalars = {f.name: getattr(demo, f.name) for f in dataclasses.fields(demo)
+               if f.name not in _DEMO_ARRAY_FIELDS}
+    return ({'type': 'demo', 'demo': scalars},
+            {n: np.asarray(getattr(demo, n)) for n in _DEMO_ARRAY_FIELDS})
+
+
+class FitterState:
+    """
+    A fitter's state on disk: one append-only log of checksummed records in ``directory``.
+
+    The log ``<directory>/fitter-log.bin`` (:data:`STATE_LOG_NAME`) has the
+    format of the knowledge base's update log (:mod:`elirl_ros.engine.journal`:
+    magic, then records ``magic | length | SHA-256 | body``). Its records, in the
+    order the fitter made them:
+
+    * ``config``: first; :data:`STATE_FORMAT` and the base learner's parameters
+      (``EngineConfig.learning_params``), which must match on restart;
+    * ``task``: a task description it accepted;
+    * ``demo``: a demonstration it accepted or buffered, written before it is fitted;
+    * ``fit``: the fit number ``seq`` (1, 2, ... over the fitter's life) of a task
+      with ``n_demos`` demonstrations and its alpha (the next fit's warm start),
+      written before the fit is published;
+    * ``published``: ``seq``, written after the fit was handed to the publisher;
+    * ``failed``: a task's new demonstrations whose fit failed (dropped, as live).
+
+    fsync policy: every record is flushed and fsynced before the call that wrote
+    it returns (one ``os.fsync`` per demonstration, two per fit), and the
+    directory once when the log is created. Hence, for a crash (SIGKILL, power
+    loss) at any point: a demonstration whose record was written is never lost;
+    a fit whose ``published`` record was written is never made again; a fit
+    written without its ``published`` record is made again (the same fit, bit for
+    bit: the base learner is a pure function of the demonstrations and the warm
+    start) and published, so it reaches the learner at least once (twice if the
+    crash fell between publishing and the ``published`` record). A record cut
+    short by the crash is dropped and reported (:attr:`ResumeReport.torn_bytes`);
+    a record damaged before the end of the log is an error.
+
+    The directory is guarded by the knowledge base's lock
+    (:meth:`elirl_ros.engine.store.KnowledgeBaseStore.acquire`: a writable probe,
+    then an ``fcntl.flock`` on ``<directory>/LOCK`` holding the PID, released by
+    the kernel when the process dies): a second fitter, or a learner, on the same
+    directory gets :class:`FitterStateError` naming the holder's PID.
+
+    Parameters
+    ----------
+    directory : str or Path
+        The state directory (created if missing).
+    config : EngineConfig
+        The fitter's configuration (its learning parameters are recorded).
+
+    """
+
+    def __init__(self, directory: 'str | Path', config: EngineConfig) -> None:
+        self.directory = Path(directory)
+        self.path = self.directory / STATE_LOG_NAME
+        self.config = config
+        self._guard = KnowledgeBaseStore(self.directory, config, default_factory(config))
+
+    @property
+    def locked(self) -> bool:
+        """Whether this process holds the directory's lock."""
+        return self._guard.locked
+
+    def _params(self) -> Dict[str, Any]:
+        loaded: Dict[str, Any] = json.loads(json.dumps(self.config.learning_params()))
+        return loaded
+
+    def open(self) -> Tuple[List[Tuple[Dict[str, Any], Dict[str, np.ndarray]]], ResumeReport]:
+        """
+        Lock the directory, read the log (dropping a torn last record), check its config.
+
+        Returns
+        -------
+        records : list of (header, arrays)
+            Every record after the ``config`` one, in order.
+        report : ResumeReport
+            ``new``, ``records`` and ``torn_bytes`` filled in.
+
+        Raises
+        ------
+        FitterStateError
+            The directory is locked by another process (its PID named), cannot be
+            written, or holds a damaged log or one from another configuration.
+
+        """
+        d = self.directory
+        try:
+            self._guard.acquire()
+        except KnowledgeBaseLockedError as exc:
+            who = f'PID {exc.pid}' if exc.pid is not None else 'a process of unknown PID'
+            raise FitterStateError(
+                f'fitter state_dir {d} is in use by another process ({who} holds '
+                f'{self._guard.lock_path}); stop it or use another state_dir', exc.pid) from None
+        except KnowledgeBaseError as exc:
+            raise FitterStateError(f'fitter state_dir: {exc}') from None
+        try:
+            return self._read()
+        except BaseException:
+            self.close()
+            raise
+
+    def _read(self) -> Tuple[List[Tuple[Dict[str, Any], Dict[str, np.ndarray]]], ResumeReport]:
+        report = ResumeReport(str(self.directory))
+        records: List[Tuple[Dict[str, Any], Dict[str, np.ndarray]]] = []
+        if self.path.exists():
+            try:
+                records, valid, torn = journal.read_log(self.path)
+            except (journal.LogError, OSError, ValueError, KeyError) as exc:
+                raise FitterStateError(f'fitter state {self.path} is damaged: {exc}; move it '
+                                       'away to start without state') from None
+            size = self.path.stat().st_size
+            if torn:
+                report.torn_bytes = size - valid
+            if valid < len(journal.LOG_MAGIC) or not records:
+                self.path.unlink()       # nothing complete: start afresh
+            elif torn:
+                with open(self.path, 'r+b') as f:
+                    f.truncate(valid)
+                    f.flush()
+                    os.fsync(f.fileno())
+        if not records:
+            self.append({'type': 'config', 'format': STATE_FORMAT, 'params': self._params()})
+            fd = os.open(self.directory, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            return [], report
+        head = records[0][0]
+        if head.get('type') != 'config' or head.get('format') != STATE_FORMAT:
+            raise FitterStateError(f'fitter state {self.path} does not start with a '
+                                   f'{STATE_FORMAT!r} config record (got {head!r})')
+        saved, now = head['params'], self._params()
+        if saved != now:
+            diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+            raise FitterStateError(
+                f'fitter state {self.path} was made with different parameters {diff} (saved '
+                f'{[saved.get(k) for k in diff]}, configured {[now.get(k) for k in diff]}); '
+                'use another state_dir or the same parameters')
+        for header, _ in records[1:]:
+            if header.get('type') not in _RECORD_TYPES:
+                raise FitterStateError(f'fitter state {self.path}: unknown record type '
+                                       f'{header.get("type")!r}')
+        report.new = False
+        report.records = len(records)
+        return records[1:], report
+
+    def append(self, header: Dict[str, Any],
+               arrays: Optional[Dict[str, np.ndarray]] = None) -> None:
+        """Append one record and fsync it (see the class docstring)."""
+        journal.append_record(self.path, journal.encode_record(header, arrays or {}),
+                              fsync=True)
+
+    def close(self) -> None:
+        """Release the directory's lock (the log stays)."""
+        self._guard.release()
+
+
 class _FitterTask:
     __slots__ = ('spec', 'model', 'digest', 'demos', 'alpha')
 
@@ -165,6 +409,13 @@ class TaskFitter:
     ``config.max_buffered_demos``); :meth:`step` refits each task with new
     demonstrations once, tasks in the order of their first new demonstration.
 
+    With a ``state_dir`` it keeps what it accepted on disk (:class:`FitterState`)
+    and, made again on the same directory after a crash, resumes: every task's
+    description, demonstrations and last published alpha are restored (nothing
+    published is refitted; :attr:`resumed` says what was found), and the next
+    fit of a task is made from ALL its demonstrations, as if it had never
+    stopped. Call :meth:`close` to release the directory.
+
     Parameters
     ----------
     config : EngineConfig, optional
@@ -174,11 +425,20 @@ class TaskFitter:
         Put in every fit (the ``fitter`` node uses its fully qualified name).
     base_learner : BaseLearner, optional
         Overrides the kind's base learner.
+    state_dir : str or Path, optional
+        Where to keep the state (None: keep none; a restart forgets every task).
+
+    Raises
+    ------
+    FitterStateError
+        ``state_dir`` is locked by another process (its PID named), not writable,
+        damaged, or was written with other base-learner parameters.
 
     """
 
     def __init__(self, config: Optional[EngineConfig] = None, *, fitter_id: str = '',
-                 base_learner: Optional[BaseLearner] = None) -> None:
+                 base_learner: Optional[BaseLearner] = None,
+                 state_dir: 'Optional[str | Path]' = None) -> None:
         self.config = config if config is not None else EngineConfig()
         if not isinstance(self.config, EngineConfig):
             raise ValueError(f'config must be an EngineConfig; got {self.config!r}')
@@ -191,6 +451,81 @@ class TaskFitter:
         self.rejects: Dict[str, int] = {}
         self.fits = 0
         self.last_error = ''
+        self._state: Optional[FitterState] = None
+        #: What ``state_dir`` held at start-up (None without a ``state_dir``).
+        self.resumed: Optional[ResumeReport] = None
+        if state_dir is not None:
+            state = FitterState(state_dir, self.config)
+            records, report = state.open()
+            try:
+                self._replay(records, report)
+            except BaseException:
+                state.close()
+                raise
+            self.resumed = report
+            self._state = state
+
+    def _log(self, header: Dict[str, Any],
+             arrays: Optional[Dict[str, np.ndarray]] = None) -> None:
+        if self._state is not None:
+            self._state.append(header, arrays)
+
+    def _replay(self, records: List[Tuple[Dict[str, Any], Dict[str, np.ndarray]]],
+                report: ResumeReport) -> None:
+        """Rebuild the state from the log's records (no fit is run)."""
+        where = str(report.state_dir)
+        intents: Dict[int, Tuple[str, int, np.ndarray]] = {}
+        for header, arrays in records:
+            kind = header['type']
+            if kind == 'task':
+                spec = TaskSpec(**{**header['spec'], **arrays})
+                if self.submit_task(spec).status != 'accepted':
+                    raise FitterStateError(f'fitter state {where}: the logged description of '
+                                           f'task {spec.task_id!r} is refused on replay '
+                                           f'({self.last_error})')
+                report.tasks += 1
+            elif kind == 'demo':
+                self.submit_demo(DemoRecord(**{**header['demo'], **arrays}))
+                report.demos += 1
+            elif kind == 'fit':
+                intents[int(header['seq'])] = (str(header['task_id']), int(header['n_demos']),
+                                               arrays['alpha'])
+            elif kind == 'published':
+                seq = int(header['seq'])
+                if seq not in intents:
+                    raise FitterStateError(f'fitter state {where}: fit {seq} is marked '
+                                           'published but was never recorded')
+                tid, n_demos, alpha = intents.pop(seq)
+                self._restore_fit(tid, n_demos, alpha, where)
+                self.fits = max(self.fits, seq)
+                report.fits += 1
+            elif kind == 'failed':
+                self._pending.pop(str(header['task_id']), None)
+        report.unconfirmed = [tid for tid, _, _ in intents.values()]
+        report.pending = self.n_pending
+        self.rejects = {}          # the earlier run's counters; this run counts afresh
+        self.last_error = ''
+
+    def _restore_fit(self, tid: str, n_demos: int, alpha: np.ndarray, where: str) -> None:
+        task = self._tasks.get(tid)
+        new = self._pending.pop(tid, [])
+        if task is None:
+            raise FitterStateError(f'fitter state {where}: a published fit of task {tid!r}, '
+                                   'which was never described')
+        kind = find_kind(task.spec.kind)
+        assert kind is not None
+        demos = list(task.demos) + [kind.validate_demo(task.model, d) for d in new]
+        if len(demos) != n_demos:
+            raise FitterStateError(f'fitter state {where}: the published fit of task {tid!r} '
+                                   f'had {n_demos} demonstrations; the log holds {len(demos)}')
+        task.demos = demos
+        task.alpha = np.asarray(alpha, dtype=np.float64).copy()
+
+    def close(self) -> None:
+        """Release ``state_dir`` (a no-op without one); the state stays on disk."""
+        if self._state is not None:
+            self._state.close()
+            self._state = None
 
     def _reject(self, reason: str, task_id: str, message: str) -> Submission:
         self.rejects[reason] = self.rejects.get(reason, 0) + 1
@@ -224,6 +559,7 @@ class TaskFitter:
             self._tasks[tid] = _FitterTask(spec, kind.build_model(spec))
         except ValueError as exc:
             return self._reject('invalid_task', tid, f'task {tid!r}: {exc}')
+        self._log(*_spec_record(spec))
         mine = [d for d in self._buffered if d.task_id == tid]
         self._buffered = [d for d in self._buffered if d.task_id != tid]
         for demo in mine:
@@ -252,7 +588,10 @@ class TaskFitter:
             return self._reject('empty_task_id', '', 'demonstration task_id must be non-empty')
         task = self._tasks.get(demo.task_id)
         if task is not None:
-            return self._queue(task, demo)
+            sub = self._queue(task, demo)
+            if sub.accepted:
+                self._log(*_demo_record(demo))
+            return sub
         self._buffered.append(demo)
         limit = self.config.max_buffered_demos
         while len(self._buffered) > limit:
@@ -262,13 +601,24 @@ class TaskFitter:
                                f'{old.task_id!r}): more than {limit} buffered')
             if old is demo:
                 return sub
+        self._log(*_demo_record(demo))
         return Submission('buffered', demo.task_id)
 
-    def step(self) -> List[FitRecord]:
+    def step(self, publish: Optional[Callable[[FitRecord], None]] = None) -> List[FitRecord]:
         """
         Refit every task with new demonstrations once; return their fits in order.
 
         A failed fit drops that task's new demonstrations (``fit_failed``).
+
+        Parameters
+        ----------
+        publish : callable, optional
+            Called with each fit as soon as it is made. With a ``state_dir`` the
+            fit is recorded before the call and confirmed after it, so a crash
+            never loses a fit handed to ``publish`` (:class:`FitterState`);
+            without ``publish`` a fit is confirmed when it is made, before the
+            caller sees it.
+
         """
         pending, self._pending = self._pending, OrderedDict()
         out: List[FitRecord] = []
@@ -284,17 +634,24 @@ class TaskFitter:
             except (ValueError, RuntimeError, ArithmeticError, np.linalg.LinAlgError) as exc:
                 self._reject('fit_failed', tid, f'task {tid!r} with {len(new)} new '
                              f'demonstration(s): {type(exc).__name__}: {exc}')
+                self._log({'type': 'failed', 'task_id': tid, 'n_new': len(new)})
                 continue
             task.demos = demos
             task.alpha = np.asarray(fit.alpha, dtype=np.float64).copy()
             self.fits += 1
-            out.append(FitRecord(
+            self._log({'type': 'fit', 'seq': self.fits, 'task_id': tid, 'n_demos': len(demos)},
+                      {'alpha': task.alpha})
+            record = FitRecord(
                 task_id=tid, group_id=task.spec.group_id,
                 base_learner=self._names.setdefault(
                     task.spec.kind, base_learner_name(kind, self.config, self._base_learner)),
                 alpha=task.alpha, hessian=np.asarray(fit.hessian, np.float64).reshape(-1),
                 n_demos=int(fit.n_demos), nll=float(fit.nll), converged=bool(fit.converged),
-                fitter_id=self.fitter_id, task_digest=task.digest))
+                fitter_id=self.fitter_id, task_digest=task.digest)
+            if publish is not None:
+                publish(record)
+            self._log({'type': 'published', 'seq': self.fits})
+            out.append(record)
         return out
 
     def stats(self) -> Dict[str, Any]:
