@@ -11,7 +11,7 @@ require_ros()
 
 import rclpy  # noqa: E402
 from elirl_msgs.msg import Demonstration, TaskDescription, TaskFit, TaskReward  # noqa: E402
-from elirl_msgs.srv import GetTaskReward  # noqa: E402
+from elirl_msgs.srv import GetTaskReward, ListTasks  # noqa: E402
 
 from elirl_ros.convert import fill_task_fit, fit_from_msg  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
@@ -144,6 +144,7 @@ def test_fitter_to_learner_equals_offline_and_bad_fits_are_rejected(fleet, sampl
         fleet.spin_until(lambda: False, timeout=2.0)
         assert fleet.reward(bad.task_id).reward.version == version
         assert learner.proc.poll() is None and fitter.proc.poll() is None
+        assert 'state_dir is empty: this fitter keeps no state' in fitter.stderr
         # the recorder stops by itself after the tasks and the fits (not the bad one)
         assert rec.wait_event('done', timeout=TIMEOUT)['messages'] == len(messages)
         assert rec.finish(timeout=30) == 0
@@ -225,3 +226,213 @@ def test_learner_with_fit_workers_replays_bit_identically(sample):
                 fut = cli.call_async(GetTaskReward.Request(task_id=r.task_id))
                 executor.spin_until_future_complete(fut, timeout_sec=TIMEOUT)
                 assert np.array_equal(np.array(fut.result().reward.theta), r.theta), r.task_id
+
+
+# --------------------------------------------------------------------------- restart
+
+#: Runs the fitter node in a child that kills itself (SIGKILL) at an injected point:
+#: ``mid_fit N``: inside its N-th base-learner fit (the demonstration is on disk);
+#: ``torn_demo N`` / ``torn_fit N``: while writing its N-th demonstration / fit
+#: record (half of it is written and fsynced, then SIGKILL); ``none 0``: no fault.
+_FAULTY_FITTER = r'''
+import json, os, signal, struct, sys
+mode, n = sys.argv[1], int(sys.argv[2])
+import elirl_ros.engine.fitter as fitter_mod
+from elirl_ros.engine import journal
+count = [0]
+
+def die():
+    os.kill(os.getpid(), signal.SIGKILL)
+
+if mode == 'mid_fit':
+    real_fit = fitter_mod.fit_task
+
+    def fit_task(*args, **kw):
+        count[0] += 1
+        if count[0] == n:
+            die()
+        return real_fit(*args, **kw)
+    fitter_mod.fit_task = fit_task
+elif mode.startswith('torn_'):
+    real_append = journal.append_record
+
+    def append_record(path, record, **kw):
+        (size,) = struct.unpack_from('<Q', record, 44)
+        if json.loads(record[52:52 + size])['header']['type'] == mode[5:]:
+            count[0] += 1
+            if count[0] == n:
+                with open(path, 'ab') as f:
+                    f.write(record[:len(record) // 2])
+                    f.flush()
+                    os.fsync(f.fileno())
+                die()
+        return real_append(path, record, **kw)
+    journal.append_record = append_record
+from elirl_ros.node.fitter import main
+sys.exit(main(['fitter', *sys.argv[3:]]))
+'''
+
+
+class RestartClient:
+    """
+    Tasks on /fleet, demos on /robot1; follows rewards and the fitter's diagnostics.
+
+    No ``task_fits`` subscription: the fitter's ``task_fits_subscribers`` then
+    counts the learner only.
+    """
+
+    def __init__(self, ctx, name):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.executors import SingleThreadedExecutor
+        self.node = rclpy.create_node(name, context=ctx)
+        self.executor = SingleThreadedExecutor(context=ctx)
+        self.executor.add_node(self.node)
+        self.pub_tasks = self.node.create_publisher(TaskDescription, '/fleet/tasks',
+                                                    qos.tasks_qos())
+        self.pub_demos = self.node.create_publisher(Demonstration, '/robot1/demonstrations',
+                                                    qos.demonstrations_qos())
+        self.rewards = {}
+        self.fitter_diag = None
+        self.node.create_subscription(TaskReward, '/fleet/task_rewards', self._on_reward,
+                                      qos.task_rewards_qos())
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag,
+                                      qos.diagnostics_qos())
+        self.cli_reward = self.node.create_client(GetTaskReward, '/fleet/get_task_reward')
+        self.cli_list = self.node.create_client(ListTasks, '/fleet/list_tasks')
+
+    def _on_reward(self, msg):
+        self.rewards[msg.task_id] = msg
+
+    def counts(self):
+        """Return the learner's demonstrations per task (``list_tasks``)."""
+        assert self.spin_until(self.cli_list.service_is_ready)
+        future = self.cli_list.call_async(ListTasks.Request())
+        self.executor.spin_until_future_complete(future, timeout_sec=TIMEOUT)
+        res = future.result()
+        return dict(zip(res.task_ids, map(int, res.num_demonstrations)))
+
+    def wait_counts(self, want, timeout=TIMEOUT):
+        """Wait until the learner holds ``want`` (task -> demonstrations); return the last."""
+        deadline = time.monotonic() + timeout
+        got = self.counts()
+        while any(got.get(t, 0) != c for t, c in want.items()) and time.monotonic() < deadline:
+            self.spin_until(lambda: False, timeout=0.3)
+            got = self.counts()
+        return got
+
+    def _on_diag(self, msg):
+        for status in msg.status:
+            if status.name.endswith('task fitter'):
+                self.fitter_diag = {kv.key: kv.value for kv in status.values}
+
+    def n_rewarded(self, task_id):
+        r = self.rewards.get(task_id)
+        return 0 if r is None else int(r.num_demonstrations)
+
+    spin_until = FleetClient.spin_until
+    reward = FleetClient.reward
+    destroy = FleetClient.destroy
+
+
+#: (fault, demonstration number N, 1-based): where the first fitter dies.
+RESTART_CASES = [('after_fit', 5), ('mid_fit', 7), ('torn_demo', 4), ('torn_fit', 10)]
+
+
+@pytest.mark.parametrize('fault,n', RESTART_CASES, ids=[f'{f}-{n}' for f, n in RESTART_CASES])
+def test_fitter_killed_and_restarted_on_its_state_dir_resumes(sample, tmp_path, fault, n):
+    """
+    SIGKILL of the fitter mid-stream, restart on the same state_dir: as if never stopped.
+
+    The first fitter dies after demonstration ``n``'s fit reached the learner
+    (``after_fit``: kill -9 from here), inside its fit (``mid_fit``), or while
+    writing its record (``torn_demo``: the demonstration is lost and sent again;
+    ``torn_fit``: the fit's record, before publishing). The restarted fitter
+    refits nothing it had published, publishes what it had accepted and not
+    published, and the learner's final rewards equal offline learning from the
+    same demonstrations (the uninterrupted run, test above), bit for bit. A
+    second fitter on the same state_dir exits 2 naming the holder's PID.
+    """
+    import signal
+    from ros_helpers import ros_context, spawn_python
+    path, tasks = sample
+    messages = bag_messages(path)
+    offline, _ = learn_from_bag(str(path), engine_config())
+    state = tmp_path / 'fitter_state'
+    fitter_args = ros_args({**FITTER_PARAMS, 'state_dir': str(state),
+                            'diagnostics_period': 0.3}) + [
+        '-r', '__ns:=/robot1', '-r', 'tasks:=/fleet/tasks', '-r', 'task_fits:=/fleet/task_fits']
+    task_msgs = [m for k, m in messages if k == 'task']
+    demo_msgs = [m for k, m in messages if k == 'demo']
+    injected = fault if fault != 'after_fit' else 'none'
+
+    def wait_ready(client, fitter, learner, published):
+        """Wait until the fitter matched the client and the learner and published all."""
+        def ready():
+            d = client.fitter_diag
+            return (client.pub_demos.get_subscription_count() >= 1 and d is not None
+                    and int(d['task_fits_subscribers']) >= 1
+                    and d['demonstrations_pending'] == '0'
+                    and int(d['fits_published']) == published
+                    and client.cli_reward.service_is_ready())
+        assert client.spin_until(ready), (client.fitter_diag, fitter.describe(),
+                                          learner.describe())
+
+    def send(client, msg, want, fitter, learner):
+        client.pub_demos.publish(msg)
+        ok = client.spin_until(lambda: client.n_rewarded(msg.task_id) >= want)
+        assert ok, f'no reward for {msg.task_id}\n{fitter.describe()}\n{learner.describe()}'
+
+    with spawn_executable('learner', '--shutdown-timeout', 5, *ros_args(PARAMS),
+                          '-r', '__ns:=/fleet') as learner:
+        sent = {}
+        with ros_context() as ctx, spawn_python(_FAULTY_FITTER, injected, n, *fitter_args,
+                                                name='fitter') as first:
+            client = RestartClient(ctx, 'restart_client_a')
+            for m in task_msgs:
+                client.pub_tasks.publish(m)
+            wait_ready(client, first, learner, 0)
+            for i, msg in enumerate(demo_msgs[:n], start=1):
+                sent[msg.task_id] = sent.get(msg.task_id, 0) + 1
+                if i == n and fault != 'after_fit':
+                    client.pub_demos.publish(msg)
+                    assert first.proc.wait(TIMEOUT) == -signal.SIGKILL, first.describe()
+                else:
+                    send(client, msg, sent[msg.task_id], first, learner)
+            if fault == 'after_fit':
+                first.proc.send_signal(signal.SIGKILL)
+                assert first.proc.wait(10) == -signal.SIGKILL
+            client.destroy()
+        # the demonstration the first fitter had when it died: kept unless its record tore
+        kept = dict(sent)
+        last = demo_msgs[n - 1].task_id
+        if fault == 'torn_demo':
+            kept[last] -= 1
+        republished = 1 if fault in ('mid_fit', 'torn_fit') else 0
+        with ros_context() as ctx, spawn_executable('fitter', *fitter_args,
+                                                    name='fitter2') as second:
+            client = RestartClient(ctx, 'restart_client_b')    # a fresh participant
+            for m in task_msgs:                                # re-sent: duplicates, no-ops
+                client.pub_tasks.publish(m)
+            wait_ready(client, second, learner, republished)
+            got = client.wait_counts(kept)
+            assert all(got.get(t, 0) == c for t, c in kept.items()), \
+                f'{got} != {kept}\n{second.describe()}\n{learner.describe()}'
+
+            if fault.startswith('torn_'):
+                assert 'dropped a torn last record' in second.stderr, second.describe()
+            # a second fitter on the same state_dir: exit 2, naming the holder
+            with spawn_executable('fitter', *fitter_args[:-6], '-r', '__ns:=/robot9',
+                                  name='fitter3') as third:
+                assert third.wait(TIMEOUT) == 2, third.describe()
+                assert f'PID {second.proc.pid}' in third.stderr, third.describe()
+            # finish the stream: what the learner does not hold yet
+            seen = {}
+            for msg in demo_msgs:
+                seen[msg.task_id] = seen.get(msg.task_id, 0) + 1
+                if seen[msg.task_id] > kept.get(msg.task_id, 0):
+                    send(client, msg, seen[msg.task_id], second, learner)
+            live = {t.task_id: np.array(client.reward(t.task_id).reward.theta) for t in tasks}
+            assert client.fitter_diag is not None
+            client.destroy()
+    for r in offline.rewards():
+        assert np.array_equal(live[r.task_id], r.theta), r.task_id      # bit-identical

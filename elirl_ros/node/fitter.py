@@ -29,6 +29,30 @@ parameters (``hessian``, ``l2``, ``tol``, ``max_iter``, ``vi_tol``,
 learner's names and defaults, so one parameter file configures both; the
 learner refuses fits of another Hessian method (``base_learner_mismatch``).
 ``fitter_id`` (default: the node's fully qualified name) is put in every fit.
+
+State and restart
+-----------------
+``state_dir`` (default empty: no state, and a WARN at start-up) names a
+directory where the fitter keeps what it accepted: the task descriptions, every
+demonstration (written and fsynced before it is fitted) and, per fit, its
+sequence number and alpha, recorded before it is published and confirmed after
+(:class:`elirl_ros.engine.fitter.FitterState`: checksummed append-only records
+in the format of the knowledge base's update log, locked with the knowledge
+base's ``LOCK``). Killed (even by SIGKILL) and restarted on the same directory,
+the fitter reloads it, refits nothing it had published, fits and publishes the
+demonstrations it had accepted but not yet published a fit of (once
+``task_fits`` has had a subscriber for :data:`RESUME_MATCH_SETTLE_S`), and
+fits every later demonstration of a task together with ALL the task's earlier
+ones. A record cut short by the kill is
+dropped and reported (WARN); a damaged log, other base-learner parameters or a
+directory locked by another process (a second fitter: its PID is named) make
+``main`` exit with status 2. Without a ``state_dir`` a restarted fitter has
+lost every task's earlier demonstrations, and its next fit of a task (from the
+new demonstrations only) would replace the learner's better one.
+
+Demonstrations are volatile: those published while no fitter runs are not
+received. A sender that must not lose any waits for the (restarted) fitter's
+subscription to match before publishing, as ``replay`` does.
 """
 
 import argparse
@@ -59,6 +83,20 @@ PARAMETERS: Dict[str, _Param] = {
                  'diagnostics_period')}
 PARAMETERS['fitter_id'] = _Param('', "put in every fit's fitter_id; empty = the node's fully "
                                      'qualified name')
+PARAMETERS['state_dir'] = _Param('', 'directory where the fitter keeps its tasks, '
+                                     'demonstrations and published fits, and resumes from '
+                                     'after a restart; empty = keep no state')
+
+#: Seconds a ``task_fits`` subscription must have been matched before the fits of
+#: restored demonstrations are published: DDS matches the two ends one after the
+#: other, and a sample sent before the learner's end matched is lost (volatile).
+RESUME_MATCH_SETTLE_S = 1.0
+
+#: The WARN of a fitter started without a ``state_dir``.
+NO_STATE_WARNING = ('state_dir is empty: this fitter keeps no state. Killed and restarted, '
+                    "it forgets every task's earlier demonstrations, and its next fit of a "
+                    'task (from the new demonstrations only) replaces the learner\'s fit from '
+                    'all of them. Set state_dir to resume after a restart.')
 
 
 class FitterNode:
@@ -99,7 +137,14 @@ class FitterNode:
         self.params = values
         fitter_id = values['fitter_id'] or self.node.get_fully_qualified_name()
         cfg_values = {k: v for k, v in values.items() if k in _LEARNER_PARAMETERS}
-        self.fitter = TaskFitter(engine_config(cfg_values), fitter_id=fitter_id)
+        self.fitter = TaskFitter(engine_config(cfg_values), fitter_id=fitter_id,
+                                 state_dir=values['state_dir'] or None)
+        if self.fitter.resumed is None:
+            self.log.warning(NO_STATE_WARNING)
+        elif self.fitter.resumed.torn_bytes or self.fitter.resumed.unconfirmed:
+            self.log.warning(self.fitter.resumed.summary())
+        else:
+            self.log.info(self.fitter.resumed.summary())
         self._TaskFit = TaskFit
         self._DiagnosticArray = DiagnosticArray
         self._cv = threading.Condition()
@@ -108,6 +153,8 @@ class FitterNode:
         self._busy = False
         self.published = 0
         self.dropped = 0
+        self._stamp = 0
+        self._matched_since: Optional[float] = None
         self.pub_fits = self.node.create_publisher(TaskFit, qos.TOPIC_TASK_FITS,
                                                    qos.task_fits_qos())
         self.pub_diag = self.node.create_publisher(DiagnosticArray, qos.TOPIC_DIAGNOSTICS,
@@ -123,7 +170,8 @@ class FitterNode:
         self._worker = threading.Thread(target=self._run, name='elirl_fitter_worker',
                                         daemon=True)
         self._worker.start()
-        self.log.info(f'fitter up: fitter_id={fitter_id} hessian={values["hessian"]}; '
+        self.log.info(f'fitter up: fitter_id={fitter_id} hessian={values["hessian"]} '
+                      f'state_dir={values["state_dir"] or "(none)"}; '
                       f'publishing {self.pub_fits.topic_name}')
 
     def _enqueue(self, kind: str, msg: Any) -> None:
@@ -138,9 +186,10 @@ class FitterNode:
     def _run(self) -> None:
         while True:
             with self._cv:
-                while not self._queue and not self._stopping:
-                    self._cv.wait()
-                if not self._queue:
+                while not self._queue and not self._stopping and not self._resume_ready():
+                    # restored demonstrations wait (polled) for a task_fits subscriber
+                    self._cv.wait(0.25 if self.fitter.n_pending else None)
+                if not self._queue and self._stopping:
                     return
                 batch = list(self._queue)
                 self._queue.clear()
@@ -153,6 +202,22 @@ class FitterNode:
                 with self._cv:
                     self._busy = False
                     self._cv.notify_all()
+
+    def _resume_ready(self) -> bool:
+        """Whether restored demonstrations (state_dir) can be fitted and published now."""
+        if not self.fitter.n_pending:
+            return False
+        if self.pub_fits.get_subscription_count() == 0:
+            self._matched_since = None
+            return False
+        now = time.monotonic()
+        if self._matched_since is None:
+            self._matched_since = now
+        return now - self._matched_since >= RESUME_MATCH_SETTLE_S
+
+    def _publish_fit(self, fit: Any) -> None:
+        self.pub_fits.publish(fill_task_fit(self._TaskFit(), fit, self._stamp))
+        self.published += 1
 
     def _process(self, batch: List[Any]) -> None:
         for kind, msg in batch:
@@ -168,11 +233,8 @@ class FitterNode:
                 self.log.warning(f'rejected {kind} for task {sub.task_id!r} ({sub.reason}): '
                                  f'{sub.message}')
         t0 = time.perf_counter()
-        fits = self.fitter.step()
-        stamp = self.node.get_clock().now().nanoseconds
-        for fit in fits:
-            self.pub_fits.publish(fill_task_fit(self._TaskFit(), fit, stamp))
-            self.published += 1
+        self._stamp = self.node.get_clock().now().nanoseconds
+        fits = self.fitter.step(self._publish_fit)
         if fits:
             self.log.info(f'published {len(fits)} fit(s) in {time.perf_counter() - t0:.3f} s: '
                           f'{", ".join(f"{f.task_id} ({f.n_demos} demos)" for f in fits)}')
@@ -187,7 +249,9 @@ class FitterNode:
         values = {'tasks': s['tasks'], 'fits': s['fits'], 'fits_published': self.published,
                   'demonstrations_pending': s['demos_pending'],
                   'demonstrations_buffered': s['demos_buffered'],
-                  'rejected_total': s['rejected_total'], 'dropped_messages': self.dropped}
+                  'rejected_total': s['rejected_total'], 'dropped_messages': self.dropped,
+                  'task_fits_subscribers': self.pub_fits.get_subscription_count(),
+                  'state_dir': self.params['state_dir'] or '(none)'}
         values.update({f'rejects.{k}': v for k, v in s['rejects'].items()})
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         msg = self._DiagnosticArray()
@@ -214,12 +278,18 @@ class FitterNode:
         self._worker.join(timeout)
 
     def destroy(self) -> None:
-        """Destroy the rclpy node."""
+        """Destroy the rclpy node and release ``state_dir``."""
         self.node.destroy_node()
+        self.fitter.close()
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    """Run the fitter until Ctrl-C / SIGTERM; exit status 2 on invalid parameters."""
+    """
+    Run the fitter until Ctrl-C / SIGTERM.
+
+    Exit status 2 on invalid parameters or a ``state_dir`` that cannot be used
+    (locked by another process, damaged, other parameters; the reason is printed).
+    """
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
