@@ -57,7 +57,9 @@ REGISTRY = {
     ('## A fleet: fitters, parallel fits, many tasks',
      'install/elirl_ros/lib/elirl_ros/learner --ros-args -r __ns:=/fleet \\'):
         'test_node_fitter.py::test_fitter_to_learner_equals_offline_and_bad_fits_are_rejected '
-        '(a learner under /fleet and a fitter under /robot1 remapped into it)',
+        '(a learner under /fleet and a fitter under /robot1 remapped into it); with '
+        'state_dir: test_node_fitter.py::test_fitter_killed_and_restarted_on_its_state_dir_'
+        'resumes',
     ('## The algorithm core as a library', 'import numpy as np'):
         'test_readme.py::test_core_library_block_output',
     ('## Experiments and results', 'python -m elirl_ros.experiments '):
