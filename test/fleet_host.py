@@ -5,9 +5,13 @@ One "host" of the network-namespace fleet test (test_node_fleet_netns.py), run i
         publish the bag's task descriptions on /fleet/tasks (latched), once N
         subscriptions matched; then follow /fleet/list_tasks until every task has
         all its demonstrations fitted; print one JSON line with the listing.
-    python fleet_host.py robot BAG NAMESPACE TASK_ID [TASK_ID ...]
+    python fleet_host.py robot BAG NAMESPACE [--pause-after K] TASK_ID [TASK_ID ...]
         publish the demonstrations of the named tasks on NAMESPACE/demonstrations,
         one every 0.5 s once the fitter matched; print a JSON line per message.
+        With --pause-after K: after K demonstrations (all acknowledged) print
+        ``paused`` and wait for a line on stdin (the test restarts the fitter),
+        then go on from a fresh participant once the (new) fitter matched it:
+        demonstrations are volatile, a sender waits for the restarted fitter.
 """
 
 import json
@@ -75,8 +79,11 @@ def tasks(bag, n_subs, timeout):
          version=None if res is None else int(res.version))
 
 
-def robot(bag, namespace, task_ids):
+def robot(bag, namespace, task_ids, pause_after=None):
+    import rclpy
     from elirl_msgs.msg import Demonstration
+    from rclpy.duration import Duration
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.serialization import deserialize_message
 
     from elirl_ros.bag.mcap_io import BagReader
@@ -93,12 +100,25 @@ def robot(bag, namespace, task_ids):
                 continue
             if deserialize_message(m.data, Demonstration).task_id not in task_ids:
                 continue
+            if i == pause_after:
+                emit('paused', acked=bool(pub.wait_for_all_acked(Duration(seconds=60))))
+                sys.stdin.readline()
+                # a fresh participant: the old one still counts the killed fitter's
+                # reader as matched until its lease expires
+                ctx = rclpy.Context()
+                rclpy.init(context=ctx)
+                node = rclpy.create_node('fleet_robot_b', context=ctx)
+                ex = SingleThreadedExecutor(context=ctx)
+                ex.add_node(node)
+                pub = node.create_publisher(Demonstration, f'{namespace}/demonstrations',
+                                            qos.demonstrations_qos())
+                ok = _spin_until(ex, lambda: pub.get_subscription_count() >= 1, 60.0)
+                emit('matched', ok=ok)
             pub.publish(m.data)
             emit('sent', i=i)
             i += 1
             _spin_until(ex, lambda: False, 0.5)
     # stay until every sample is acknowledged (a link may be down for a while)
-    from rclpy.duration import Duration
     acked = pub.wait_for_all_acked(Duration(seconds=60))
     emit('done', sent=i, acked=bool(acked))
 
@@ -108,4 +128,7 @@ if __name__ == '__main__':
     if mode == 'tasks':
         tasks(sys.argv[2], int(sys.argv[3]), float(sys.argv[4]))
     else:
-        robot(sys.argv[2], sys.argv[3], set(sys.argv[4:]))
+        rest, pause = sys.argv[4:], None
+        if rest[:1] == ['--pause-after']:
+            pause, rest = int(rest[1]), rest[2:]
+        robot(sys.argv[2], sys.argv[3], set(rest), pause)

@@ -8,13 +8,19 @@ demonstrations. The veth ends of h1 and h2 meet on a bridge in h0 (one subnet,
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET``, UDPv4 only: ``FASTDDS_BUILTIN_TRANSPORTS
 =UDPv4``, or shared memory would bypass the links). Mid-stream h1's link is
 taken down for 5 s and brought back: reliable QoS (depth 1000) delivers what was
-published meanwhile, so every demonstration ends as a reward on h0.
+published meanwhile, so every demonstration ends as a reward on h0. h2's fitter
+has a ``state_dir``: after robot2's third demonstration it is killed (SIGKILL)
+and restarted on the same directory, robot2 waits for it to match (demonstrations
+are volatile) and sends the rest, and the learner ends with every task fitted on
+all 3 of its demonstrations (a fitter that had lost its state would send fits of
+1 or 2).
 
 The namespaces and links are created here and removed afterwards; the test is
 skipped, with the reason, where the kernel or the user may not create them.
 """
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -104,10 +110,13 @@ def test_fleet_across_hosts_with_a_link_down(hosts, tmp_path):
     fitter_params = {k: v for k, v in PARAMS.items() if k in keys}
     learner = spawn(h0, [executable('learner'), '--shutdown-timeout', 5, *ros_args(PARAMS),
                          '-r', '__ns:=/fleet'], 'learner')
-    fitters = [spawn(ns, [executable('fitter'), *ros_args(fitter_params), '-r',
-                          f'__ns:=/robot{i}', '-r', 'tasks:=/fleet/tasks', '-r',
-                          'task_fits:=/fleet/task_fits'], f'fitter{i}')
-               for i, ns in ((1, h1), (2, h2))]
+    state = {1: {}, 2: {'state_dir': str(tmp_path / 'fitter2_state')}}
+
+    def fitter_cmd(i):
+        return [executable('fitter'), *ros_args({**fitter_params, **state[i]}), '-r',
+                f'__ns:=/robot{i}', '-r', 'tasks:=/fleet/tasks', '-r',
+                'task_fits:=/fleet/task_fits']
+    fitters = [spawn(ns, fitter_cmd(i), f'fitter{i}') for i, ns in ((1, h1), (2, h2))]
     procs = [learner, *fitters]
     try:
         host0 = spawn(h0, [sys.executable, os.path.join(HERE, 'fleet_host.py'), 'tasks', bag, 3,
@@ -115,8 +124,9 @@ def test_fleet_across_hosts_with_a_link_down(hosts, tmp_path):
         procs.append(host0)
         matched = host0.wait_event('matched', timeout=120)
         assert matched['ok'], (matched, learner.describe(), fitters[0].describe())
+        pause = {1: [], 2: ['--pause-after', 3]}
         robots = [spawn(ns, [sys.executable, os.path.join(HERE, 'fleet_host.py'), 'robot', bag,
-                             f'/robot{i}', *ids[2 * (i - 1):2 * i]], f'robot{i}')
+                             f'/robot{i}', *pause[i], *ids[2 * (i - 1):2 * i]], f'robot{i}')
                   for i, ns in ((1, h1), (2, h2))]
         procs += robots
         robots[0].wait_event('sent', timeout=120)
@@ -128,12 +138,21 @@ def test_fleet_across_hosts_with_a_link_down(hosts, tmp_path):
             assert in_ns(h1, 'ping', '-c', '1', '-W', '1', '10.77.0.1').returncode != 0
         time.sleep(max(0.0, 5.0 - (time.monotonic() - t_down)))
         in_ns(h1, 'ip', 'link', 'set', link, 'up')
+        # h2's fitter: SIGKILL after robot2's 3rd demonstration, restart on its state_dir
+        paused = robots[1].wait_event('paused', timeout=120)
+        assert paused['acked'], robots[1].describe()
+        time.sleep(2.0)                            # let it fit and publish what it has
+        fitters[1].proc.send_signal(signal.SIGKILL)
+        assert fitters[1].proc.wait(10) == -signal.SIGKILL
+        fitters.append(spawn(h2, fitter_cmd(2), 'fitter2b'))
+        procs.append(fitters[-1])
+        robots[1].send('go')
         for r in robots:
             done = r.wait_event('done', timeout=180)
             assert done['sent'] == 6 and done['acked'], (done, r.describe())
         result = host0.wait_event('done', timeout=300)
         assert result['listing'] == {t: 3 for t in ids}, \
-            (result, learner.describe(), fitters[0].describe(), fitters[1].describe())
+            (result, learner.describe(), *(f.describe() for f in fitters))
         # a burst after the link came back may be coalesced by the fitter: <= 12 fits
         assert 4 <= result['version'] <= 12
     finally:
