@@ -239,3 +239,84 @@ def test_a_failed_fit_drops_its_demonstrations_on_restart_too(tmp_path, monkeypa
     assert second.resumed.pending == 0 and second.rejects == {}
     got += run(second, msgs[3:])
     assert [f.n_demos for f in got] == [1, 2]
+
+
+class Node:
+    """
+    The fitter node's processing rule, without ROS.
+
+    Messages are recorded as they arrive (``receive``) and queued; ``work``
+    submits the queue (``received=True``) and steps; ``during`` arrive while the
+    step publishes its first fit (as with the node's callback threads).
+    """
+
+    def __init__(self, fitter):
+        self.fitter, self.queue, self.out = fitter, [], []
+
+    def arrive(self, m):
+        self.fitter.receive(m)
+        self.queue.append(m)
+
+    def work(self, during=()):
+        batch, self.queue = self.queue, []
+        for m in batch:
+            if isinstance(m, TaskSpec):
+                self.fitter.submit_task(m, received=True)
+            else:
+                self.fitter.submit_demo(m, received=True)
+        during = list(during)
+
+        def publish(fit):
+            self.out.append(fit)
+            while during:
+                self.arrive(during.pop(0))
+        self.fitter.step(publish)
+
+
+def node_stream(node, upto=None):
+    """Descriptions, a1, then b1, a2, c1 arriving during a1's fit, a step, then more."""
+    script = [('arrive', make_spec(t, 10 + i)) for i, t in enumerate('abc')]
+    script += [('work', ()), ('arrive', make_demo('a', 1)),
+               ('work', (make_demo('b', 2), make_demo('a', 3), make_demo('c', 4))),
+               ('work', ()), ('arrive', make_demo('b', 5)), ('work', ())]
+    for op, arg in script[:upto]:
+        node.arrive(arg) if op == 'arrive' else node.work(arg)
+    return script[upto:] if upto is not None else []
+
+
+def test_messages_received_but_still_queued_survive_in_their_order(tmp_path):
+    """
+    Killed with b1, a2, c1 recorded but still in the node's queue: nothing lost.
+
+    They were received during a1's fit (so logged between its fit and published
+    records); restarted, the fitter has them pending in their queue order (b, a,
+    c: not the order of the tasks' first demonstrations) and its fits equal the
+    uninterrupted run's, bit for bit.
+    """
+    want = Node(TaskFitter(config()))
+    node_stream(want)
+    first = Node(TaskFitter(config(), state_dir=tmp_path))
+    rest = node_stream(first, upto=6)
+    assert [m.task_id for m in first.queue] == ['b', 'a', 'c']   # received, not submitted
+    first.fitter.close()
+    second = Node(TaskFitter(config(), state_dir=tmp_path))
+    assert second.fitter.resumed.pending == 3 and second.fitter.resumed.fits == 1
+    second.fitter.step(second.out.append)          # the node steps restored demos first
+    assert rest[0] == ('work', ())
+    for op, arg in rest[1:]:
+        second.arrive(arg) if op == 'arrive' else second.work(arg)
+    assert [f.task_id for f in first.out + second.out] == ['a', 'b', 'a', 'c', 'b']
+    assert_same_fits(first.out + second.out, want.out)
+
+
+def test_an_identical_description_is_recorded_once(tmp_path):
+    fitter = TaskFitter(config(), state_dir=tmp_path)
+    spec = make_spec('a', 1)
+    for _ in range(3):
+        fitter.submit_task(spec)
+    fitter.close()
+    fitter = TaskFitter(config(), state_dir=tmp_path)
+    fitter.receive(make_spec('a', 1))              # latched again after a restart
+    assert records(tmp_path) == ['config', 'task']
+    with pytest.raises(TypeError, match='TaskSpec or DemoRecord'):
+        fitter.receive('a')

@@ -32,6 +32,7 @@ import dataclasses
 import json
 import multiprocessing
 import os
+import threading
 from collections import OrderedDict
 from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
@@ -189,7 +190,7 @@ class ResumeReport:
     crash came before their fit was published): the next :meth:`TaskFitter.step`
     fits them; ``unconfirmed``: tasks whose fit was written but not confirmed as
     published (the crash came between the two records): refitted and published
-    again, identical, perhaps a second time; ``torn_bytes``: length of the cut-short
+    again, perhaps a second time; ``torn_bytes``: length of the cut-short
     last record that was dropped (0: none).
     """
 
@@ -247,23 +248,33 @@ class FitterState:
 
     * ``config``: first; :data:`STATE_FORMAT` and the base learner's parameters
       (``EngineConfig.learning_params``), which must match on restart;
-    * ``task``: a task description it accepted;
-    * ``demo``: a demonstration it accepted or buffered, written before it is fitted;
+    * ``task``: a task description it received (an identical re-sent one only once);
+    * ``demo``: a demonstration it received (:meth:`TaskFitter.receive`), written
+      before it is queued, so before it is validated and fitted;
     * ``fit``: the fit number ``seq`` (1, 2, ... over the fitter's life) of a task
       with ``n_demos`` demonstrations and its alpha (the next fit's warm start),
       written before the fit is published;
     * ``published``: ``seq``, written after the fit was handed to the publisher;
     * ``failed``: a task's new demonstrations whose fit failed (dropped, as live).
 
+    Replaying the records re-submits the descriptions and demonstrations in the
+    order they were received (the outcome of each submission is a function of
+    that order), applies each published fit to the first ``n_demos`` of its
+    task's demonstrations and leaves the rest pending, in the order they were
+    queued: exactly the state the live fitter had, whatever the interleaving of
+    receptions and fits.
+
     fsync policy: every record is flushed and fsynced before the call that wrote
     it returns (one ``os.fsync`` per demonstration, two per fit), and the
     directory once when the log is created. Hence, for a crash (SIGKILL, power
     loss) at any point: a demonstration whose record was written is never lost;
     a fit whose ``published`` record was written is never made again; a fit
-    written without its ``published`` record is made again (the same fit, bit for
-    bit: the base learner is a pure function of the demonstrations and the warm
-    start) and published, so it reaches the learner at least once (twice if the
-    crash fell between publishing and the ``published`` record). A record cut
+    written without its ``published`` record is made again and published, so it
+    reaches the learner at least once (twice if the crash fell between
+    publishing and the ``published`` record). Made again, it is the same fit,
+    bit for bit (the base learner is a pure function of the demonstrations and
+    the warm start), unless more demonstrations of that task were received while
+    it was being published: then it is made from those too. A record cut
     short by the crash is dropped and reported (:attr:`ResumeReport.torn_bytes`);
     a record damaged before the end of the log is an error.
 
@@ -287,6 +298,7 @@ class FitterState:
         self.path = self.directory / STATE_LOG_NAME
         self.config = config
         self._guard = KnowledgeBaseStore(self.directory, config, default_factory(config))
+        self._lock = threading.Lock()
 
     @property
     def locked(self) -> bool:
@@ -379,9 +391,10 @@ class FitterState:
 
     def append(self, header: Dict[str, Any],
                arrays: Optional[Dict[str, np.ndarray]] = None) -> None:
-        """Append one record and fsync it (see the class docstring)."""
-        journal.append_record(self.path, journal.encode_record(header, arrays or {}),
-                              fsync=True)
+        """Append one record and fsync it (see the class docstring); thread-safe."""
+        record = journal.encode_record(header, arrays or {})
+        with self._lock:
+            journal.append_record(self.path, record, fsync=True)
 
     def close(self) -> None:
         """Release the directory's lock (the log stays)."""
@@ -452,6 +465,9 @@ class TaskFitter:
         self.fits = 0
         self.last_error = ''
         self._state: Optional[FitterState] = None
+        self._logged_specs: Dict[str, TaskSpec] = {}
+        self._queued_at: Optional[Dict[int, int]] = None   # replay: id(demo) -> record index
+        self._replay_index = 0
         #: What ``state_dir`` held at start-up (None without a ``state_dir``).
         self.resumed: Optional[ResumeReport] = None
         if state_dir is not None:
@@ -470,23 +486,49 @@ class TaskFitter:
         if self._state is not None:
             self._state.append(header, arrays)
 
+    def receive(self, item: 'TaskSpec | DemoRecord') -> None:
+        """
+        Record a description or demonstration as received, before it is submitted.
+
+        With a ``state_dir`` the message is written (and fsynced) to the log; a
+        description identical to one already logged is not written again. A node
+        that queues messages for a worker calls this as each one arrives and
+        later submits it with ``received=True``: a crash while the message waits
+        in the queue then loses nothing. Without a ``state_dir`` a no-op.
+        Thread-safe with respect to :meth:`step` and itself (not to ``submit_*``
+        run concurrently from several threads, which the node does not do).
+        """
+        if self._state is None:
+            return
+        if isinstance(item, TaskSpec):
+            with self._state._lock:
+                known = self._logged_specs.get(item.task_id)
+                if known is not None and known == item:
+                    return
+                self._logged_specs[item.task_id] = item
+            self._log(*_spec_record(item))
+        elif isinstance(item, DemoRecord):
+            self._log(*_demo_record(item))
+        else:
+            raise TypeError(f'item must be a TaskSpec or DemoRecord; got {type(item).__name__}')
+
     def _replay(self, records: List[Tuple[Dict[str, Any], Dict[str, np.ndarray]]],
                 report: ResumeReport) -> None:
         """Rebuild the state from the log's records (no fit is run)."""
         where = str(report.state_dir)
         intents: Dict[int, Tuple[str, int, np.ndarray]] = {}
-        for header, arrays in records:
+        self._queued_at = {}
+        for self._replay_index, (header, arrays) in enumerate(records):
             kind = header['type']
             if kind == 'task':
                 spec = TaskSpec(**{**header['spec'], **arrays})
-                if self.submit_task(spec).status != 'accepted':
-                    raise FitterStateError(f'fitter state {where}: the logged description of '
-                                           f'task {spec.task_id!r} is refused on replay '
-                                           f'({self.last_error})')
-                report.tasks += 1
+                self._logged_specs[spec.task_id] = spec
+                if self.submit_task(spec, received=True).status == 'accepted':
+                    report.tasks += 1
             elif kind == 'demo':
-                self.submit_demo(DemoRecord(**{**header['demo'], **arrays}))
-                report.demos += 1
+                if self.submit_demo(DemoRecord(**{**header['demo'], **arrays}),
+                                    received=True).accepted:
+                    report.demos += 1
             elif kind == 'fit':
                 intents[int(header['seq'])] = (str(header['task_id']), int(header['n_demos']),
                                                arrays['alpha'])
@@ -500,24 +542,39 @@ class TaskFitter:
                 self.fits = max(self.fits, seq)
                 report.fits += 1
             elif kind == 'failed':
-                self._pending.pop(str(header['task_id']), None)
+                self._take_pending(str(header['task_id']), int(header['n_new']), where)
+        # what is left pending, in the order the live fitter queued it
+        order = self._queued_at
+        self._pending = OrderedDict(sorted(self._pending.items(),
+                                           key=lambda item: order[id(item[1][0])]))
+        self._queued_at = None
         report.unconfirmed = [tid for tid, _, _ in intents.values()]
         report.pending = self.n_pending
         self.rejects = {}          # the earlier run's counters; this run counts afresh
         self.last_error = ''
 
+    def _take_pending(self, tid: str, n: int, where: str) -> List[DemoRecord]:
+        """Remove and return the first ``n`` pending demonstrations of ``tid`` (replay)."""
+        queued = self._pending.get(tid, [])
+        if len(queued) < n:
+            raise FitterStateError(f'fitter state {where}: a fit of task {tid!r} took {n} new '
+                                   f'demonstration(s); the log holds {len(queued)}')
+        taken, rest = queued[:n], queued[n:]
+        if rest:
+            self._pending[tid] = rest
+        else:
+            self._pending.pop(tid, None)
+        return taken
+
     def _restore_fit(self, tid: str, n_demos: int, alpha: np.ndarray, where: str) -> None:
         task = self._tasks.get(tid)
-        new = self._pending.pop(tid, [])
         if task is None:
             raise FitterStateError(f'fitter state {where}: a published fit of task {tid!r}, '
                                    'which was never described')
+        new = self._take_pending(tid, n_demos - len(task.demos), where)
         kind = find_kind(task.spec.kind)
         assert kind is not None
         demos = list(task.demos) + [kind.validate_demo(task.model, d) for d in new]
-        if len(demos) != n_demos:
-            raise FitterStateError(f'fitter state {where}: the published fit of task {tid!r} '
-                                   f'had {n_demos} demonstrations; the log holds {len(demos)}')
         task.demos = demos
         task.alpha = np.asarray(alpha, dtype=np.float64).copy()
 
@@ -537,10 +594,16 @@ class TaskFitter:
         """Demonstrations of described tasks not yet fitted."""
         return sum(len(v) for v in self._pending.values())
 
-    def submit_task(self, spec: TaskSpec) -> Submission:
-        """Register a task description (releases its buffered demonstrations)."""
+    def submit_task(self, spec: TaskSpec, *, received: bool = False) -> Submission:
+        """
+        Register a task description (releases its buffered demonstrations).
+
+        ``received``: it was already recorded by :meth:`receive` (else it is now).
+        """
         if not isinstance(spec, TaskSpec):
             raise TypeError(f'spec must be a TaskSpec; got {type(spec).__name__}')
+        if not received:
+            self.receive(spec)
         tid = spec.task_id
         if not tid:
             return self._reject('empty_task_id', tid, 'task_id must be non-empty')
@@ -559,7 +622,6 @@ class TaskFitter:
             self._tasks[tid] = _FitterTask(spec, kind.build_model(spec))
         except ValueError as exc:
             return self._reject('invalid_task', tid, f'task {tid!r}: {exc}')
-        self._log(*_spec_record(spec))
         mine = [d for d in self._buffered if d.task_id == tid]
         self._buffered = [d for d in self._buffered if d.task_id != tid]
         for demo in mine:
@@ -578,20 +640,25 @@ class TaskFitter:
         except DemoRejected as exc:
             return self._reject(exc.reason, demo.task_id, exc.message)
         self._pending.setdefault(demo.task_id, []).append(demo)
+        if self._queued_at is not None:
+            self._queued_at[id(demo)] = self._replay_index
         return Submission('accepted', demo.task_id)
 
-    def submit_demo(self, demo: DemoRecord) -> Submission:
-        """Queue a demonstration for the next :meth:`step` (buffered if its task is unknown)."""
+    def submit_demo(self, demo: DemoRecord, *, received: bool = False) -> Submission:
+        """
+        Queue a demonstration for the next :meth:`step` (buffered if its task is unknown).
+
+        ``received``: it was already recorded by :meth:`receive` (else it is now).
+        """
         if not isinstance(demo, DemoRecord):
             raise TypeError(f'demo must be a DemoRecord; got {type(demo).__name__}')
+        if not received:
+            self.receive(demo)
         if not demo.task_id:
             return self._reject('empty_task_id', '', 'demonstration task_id must be non-empty')
         task = self._tasks.get(demo.task_id)
         if task is not None:
-            sub = self._queue(task, demo)
-            if sub.accepted:
-                self._log(*_demo_record(demo))
-            return sub
+            return self._queue(task, demo)
         self._buffered.append(demo)
         limit = self.config.max_buffered_demos
         while len(self._buffered) > limit:
@@ -601,7 +668,6 @@ class TaskFitter:
                                f'{old.task_id!r}): more than {limit} buffered')
             if old is demo:
                 return sub
-        self._log(*_demo_record(demo))
         return Submission('buffered', demo.task_id)
 
     def step(self, publish: Optional[Callable[[FitRecord], None]] = None) -> List[FitRecord]:

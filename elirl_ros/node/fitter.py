@@ -33,22 +33,23 @@ learner refuses fits of another Hessian method (``base_learner_mismatch``).
 State and restart
 -----------------
 ``state_dir`` (default empty: no state, and a WARN at start-up) names a
-directory where the fitter keeps what it accepted: the task descriptions, every
-demonstration (written and fsynced before it is fitted) and, per fit, its
-sequence number and alpha, recorded before it is published and confirmed after
+directory where the fitter keeps what it received: the task descriptions and
+every demonstration (written and fsynced by the subscription callback, before
+the message waits in the worker's queue) and, per fit, its sequence number and
+alpha, recorded before it is published and confirmed after
 (:class:`elirl_ros.engine.fitter.FitterState`: checksummed append-only records
 in the format of the knowledge base's update log, locked with the knowledge
 base's ``LOCK``). Killed (even by SIGKILL) and restarted on the same directory,
 the fitter reloads it, refits nothing it had published, fits and publishes the
-demonstrations it had accepted but not yet published a fit of (once
+demonstrations it had received but not yet published a fit of (once
 ``task_fits`` has had a subscriber for :data:`RESUME_MATCH_SETTLE_S`), and
 fits every later demonstration of a task together with ALL the task's earlier
-ones. A record cut short by the kill is
-dropped and reported (WARN); a damaged log, other base-learner parameters or a
-directory locked by another process (a second fitter: its PID is named) make
-``main`` exit with status 2. Without a ``state_dir`` a restarted fitter has
-lost every task's earlier demonstrations, and its next fit of a task (from the
-new demonstrations only) would replace the learner's better one.
+ones. A record cut short by the kill is dropped and reported (WARN); a damaged
+log, other base-learner parameters or a directory locked by another process (a
+second fitter: its PID is named) make ``main`` exit with status 2. Without a
+``state_dir`` a restarted fitter has lost every task's earlier demonstrations,
+and its next fit of a task (from the new demonstrations only) would replace the
+learner's better one.
 
 Demonstrations are volatile: those published while no fitter runs are not
 received. A sender that must not lose any waits for the (restarted) fitter's
@@ -90,7 +91,7 @@ PARAMETERS['state_dir'] = _Param('', 'directory where the fitter keeps its tasks
 #: Seconds a ``task_fits`` subscription must have been matched before the fits of
 #: restored demonstrations are published: DDS matches the two ends one after the
 #: other, and a sample sent before the learner's end matched is lost (volatile).
-RESUME_MATCH_SETTLE_S = 1.0
+RESUME_MATCH_SETTLE_S = 3.0
 
 #: The WARN of a fitter started without a ``state_dir``.
 NO_STATE_WARNING = ('state_dir is empty: this fitter keeps no state. Killed and restarted, '
@@ -175,12 +176,22 @@ class FitterNode:
                       f'publishing {self.pub_fits.topic_name}')
 
     def _enqueue(self, kind: str, msg: Any) -> None:
+        try:
+            record = task_spec_from_msg(msg) if kind == 'task' else demo_from_msg(msg)
+        except (ValueError, TypeError) as exc:
+            self.log.warning(f'malformed {kind} message: {exc}')
+            return
         with self._cv:
             if len(self._queue) >= self.params['max_queued_messages']:
                 self.dropped += 1
                 self.log.warning(f'dropped a {kind} message: queue full')
                 return
-            self._queue.append((kind, msg))
+            try:   # on disk (state_dir) before it waits in the queue
+                self.fitter.receive(record)
+            except OSError as exc:
+                self.log.error(f'state_dir: cannot record a {kind} message ({exc}); a restart '
+                               'would not have it')
+            self._queue.append((kind, record))
             self._cv.notify()
 
     def _run(self) -> None:
@@ -220,15 +231,11 @@ class FitterNode:
         self.published += 1
 
     def _process(self, batch: List[Any]) -> None:
-        for kind, msg in batch:
-            try:
-                if kind == 'task':
-                    sub = self.fitter.submit_task(task_spec_from_msg(msg))
-                else:
-                    sub = self.fitter.submit_demo(demo_from_msg(msg))
-            except (ValueError, TypeError) as exc:
-                self.log.warning(f'malformed {kind} message: {exc}')
-                continue
+        for kind, record in batch:
+            if kind == 'task':
+                sub = self.fitter.submit_task(record, received=True)
+            else:
+                sub = self.fitter.submit_demo(record, received=True)
             if not sub.accepted:
                 self.log.warning(f'rejected {kind} for task {sub.task_id!r} ({sub.reason}): '
                                  f'{sub.message}')
