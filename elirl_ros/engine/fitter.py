@@ -422,7 +422,7 @@ class TaskFitter:
     ``config.max_buffered_demos``); :meth:`step` refits each task with new
     demonstrations once, tasks in the order of their first new demonstration.
 
-    With a ``state_dir`` it keeps what it accepted on disk (:class:`FitterState`)
+    With a ``state_dir`` it keeps what it received on disk (:class:`FitterState`)
     and, made again on the same directory after a crash, resumes: every task's
     description, demonstrations and last published alpha are restored (nothing
     published is refitted; :attr:`resumed` says what was found), and the next
