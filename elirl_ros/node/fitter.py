@@ -42,7 +42,8 @@ in the format of the knowledge base's update log, locked with the knowledge
 base's ``LOCK``). Killed (even by SIGKILL) and restarted on the same directory,
 the fitter reloads it, refits nothing it had published, fits and publishes the
 demonstrations it had received but not yet published a fit of (once
-``task_fits`` has had a subscriber for :data:`RESUME_MATCH_SETTLE_S`), and
+``task_fits`` has had a subscriber for :data:`RESUME_MATCH_SETTLE_S`; until then
+it publishes no fit, and what arrives meanwhile is fitted then, with them), and
 fits every later demonstration of a task together with ALL the task's earlier
 ones. A record cut short by the kill is dropped and reported (WARN); a damaged
 log, other base-learner parameters or a directory locked by another process (a
@@ -156,6 +157,8 @@ class FitterNode:
         self.dropped = 0
         self._stamp = 0
         self._matched_since: Optional[float] = None
+        # restored demonstrations: no fit is published before task_fits has settled
+        self._hold_fits = bool(self.fitter.n_pending)
         self.pub_fits = self.node.create_publisher(TaskFit, qos.TOPIC_TASK_FITS,
                                                    qos.task_fits_qos())
         self.pub_diag = self.node.create_publisher(DiagnosticArray, qos.TOPIC_DIAGNOSTICS,
@@ -239,6 +242,10 @@ class FitterNode:
             if not sub.accepted:
                 self.log.warning(f'rejected {kind} for task {sub.task_id!r} ({sub.reason}): '
                                  f'{sub.message}')
+        if self._hold_fits:
+            if not self._resume_ready():
+                return          # fitted once task_fits has settled (_run polls)
+            self._hold_fits = False
         t0 = time.perf_counter()
         self._stamp = self.node.get_clock().now().nanoseconds
         fits = self.fitter.step(self._publish_fit)
