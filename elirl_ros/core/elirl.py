@@ -99,7 +99,15 @@ from elirl_ros.core.io import (PathArg, StateFileError, read_checked_npz,
 __all__ = ["ELIRL", "TaskRecord", "ELIRLStateError", "project_psd"]
 
 FORMAT_NAME = "elirl_ros.core.elirl.ELIRL"
-FORMAT_VERSION = 1
+#: Version 2 stacks the per-task arrays (alpha (d,), hessian (d, d), s and s_basis
+#: (k,)) into members ``task_<name>_<c>`` of at most :data:`STACK_BYTES` bytes each
+#: (``task_rows[name]`` tasks per member, arrival order) instead of four members per
+#: task, so loading does not grow with the archive's member count and saving needs
+#: no copy of all Hessians at once; version 1 files load too.
+FORMAT_VERSION = 2
+SUPPORTED_VERSIONS = (1, 2)
+STACK_BYTES = 32 << 20
+_TASK_ARRAYS = ("alpha", "hessian", "s", "s_basis")
 #: Squared column norm under which a column of L is re-drawn (spec 2 step 6).
 ZERO_COLUMN_TOL = 1e-10
 
@@ -412,7 +420,11 @@ class ELIRL:
                d: int) -> FloatArray:
         """Solve vec(L) = (A/T + lam I)^{-1} (b/T), then re-draw zero columns (steps 5-6)."""
         k = self.k
-        M = A / T
+        # M in Fortran order, so LAPACK factors it in place: the same values as
+        # ``A / T`` (one division per entry), without f2py's slow transposing copy
+        # (A itself is kept in Fortran order, so this division is one plain pass).
+        M = np.empty((A.shape[0], A.shape[1]), order="F")
+        np.divide(A, T, out=M)
         M[np.diag_indices_from(M)] += self.lam
         factor = scipy.linalg.cho_factor(M, lower=False, overwrite_a=True, check_finite=False)
         vec_L = f64(scipy.linalg.cho_solve(factor, b / T, check_finite=False))
@@ -527,7 +539,7 @@ class ELIRL:
         L: FloatArray
         if self._L is None or self._A is None or self._b is None or L0 is None:
             L = L0 = _freeze(rng.standard_normal((d, k)))
-            A = _freeze(np.zeros((d * k, d * k)))
+            A = _freeze(np.zeros((d * k, d * k), order="F"))
             b = _freeze(np.zeros(d * k))
             T_base = 0
         elif old is None:
@@ -539,12 +551,12 @@ class ELIRL:
         else:
             T_base = self.n_tasks - 1
             if T_base == 0:
-                A = _freeze(np.zeros((d * k, d * k)))
+                A = _freeze(np.zeros((d * k, d * k), order="F"))
                 b = _freeze(np.zeros(d * k))
                 L = L0
             else:
                 s_o, H_o = old.s_basis, old.hessian
-                A = _freeze(self._A - np.kron(np.outer(s_o, s_o), H_o))
+                A = _freeze(_kron_update(self._A, s_o, H_o, np.subtract))
                 b = _freeze(self._b - np.kron(s_o, H_o @ old.alpha))
                 L = _freeze(self._solve(A, b, T_base, rng, d))
         without = _Without(task_id, _readonly(A), _readonly(b), _readonly(L),
@@ -692,12 +704,17 @@ class ELIRL:
         """
         arrays: Dict[str, npt.NDArray[Any]] = {}
         tasks: List[Dict[str, Any]] = []
+        records = [self._records[tid] for tid in self._order]
+        task_rows: Dict[str, int] = {}
+        if records:
+            for name in _TASK_ARRAYS:
+                rows = task_rows[name] = max(1, STACK_BYTES // max(
+                    1, getattr(records[0], name).nbytes))
+                for c in range(0, len(records), rows):
+                    arrays[f"task_{name}_{c // rows}"] = np.stack(
+                        [getattr(r, name) for r in records[c:c + rows]])
         for i, tid in enumerate(self._order):
             rec = self._records[tid]
-            arrays[f"t{i}_alpha"] = rec.alpha
-            arrays[f"t{i}_hessian"] = rec.hessian
-            arrays[f"t{i}_s"] = rec.s
-            arrays[f"t{i}_s_basis"] = rec.s_basis
             scalars: Dict[str, List[Any]] = {}
             array_keys: List[List[str]] = []
             for j, (key, value) in enumerate(rec.metadata.items()):
@@ -738,6 +755,7 @@ class ELIRL:
             "tasks": tasks,
             "without": without,
             "A_b_derived": derived,
+            "task_rows": task_rows,
         }
         write_checked_npz(path, header, arrays)
 
@@ -757,7 +775,7 @@ class ELIRL:
         """
         try:
             header, arrays = read_checked_npz(
-                path, expected_format=FORMAT_NAME, supported_versions={FORMAT_VERSION})
+                path, expected_format=FORMAT_NAME, supported_versions=SUPPORTED_VERSIONS)
         except ELIRLStateError:
             raise
         except StateFileError as exc:
@@ -791,6 +809,17 @@ class ELIRL:
             obj._L, obj._L0 = _readonly(arrays["L"]), _readonly(arrays["L0"])
             if not header["A_b_derived"]:
                 obj._A, obj._b = _readonly(arrays["A"]), _readonly(arrays["b"])
+        rows: Dict[str, int] = header.get("task_rows", {}) if int(header["version"]) >= 2 else {}
+        for key, arr in arrays.items():
+            if key.startswith("task_"):
+                arr.flags.writeable = False   # the tasks' arrays are read-only views of it
+
+        def row(i: int, name: str) -> FloatArray:
+            if rows:
+                n = int(rows[name])
+                return _readonly(arrays[f"task_{name}_{i // n}"][i % n])
+            return _readonly(arrays[f"t{i}_{name}"])
+
         for i, t in enumerate(header["tasks"]):
             meta: Dict[str, MetaValue] = {}
             for key, (kind, value) in t["meta_scalars"].items():
@@ -800,9 +829,8 @@ class ELIRL:
             tid = t["task_id"]
             rec = TaskRecord(
                 task_id=tid, index=int(t["index"]),
-                alpha=_readonly(arrays[f"t{i}_alpha"]),
-                hessian=_readonly(arrays[f"t{i}_hessian"]),
-                s=_readonly(arrays[f"t{i}_s"]), s_basis=_readonly(arrays[f"t{i}_s_basis"]),
+                alpha=row(i, "alpha"), hessian=row(i, "hessian"),
+                s=row(i, "s"), s_basis=row(i, "s_basis"),
                 n_observations=int(t["n_observations"]),
                 metadata=_check_metadata(meta) or types.MappingProxyType({}))
             obj._records[tid] = rec
@@ -835,7 +863,40 @@ def _add_contribution(A: FloatArray, b: FloatArray, rec: Contribution
         s, hessian, alpha = rec.s_basis, rec.hessian, rec.alpha
     else:
         s, hessian, alpha = rec
-    return A + np.kron(np.outer(s, s), hessian), b + np.kron(s, hessian @ alpha)
+    return _kron_update(A, s, hessian, np.add), b + np.kron(s, hessian @ alpha)
+
+
+def _kron_update(A: FloatArray, s: FloatArray, hessian: FloatArray, op: Any) -> FloatArray:
+    """
+    Return ``op(A, (s s^T) kron H)``, ``op`` being ``np.add`` or ``np.subtract``.
+
+    Bit-identical to ``op(A, np.kron(np.outer(s, s), hessian))`` (every entry is
+    the same product ``(s_i s_j) H_ab`` combined with the same entry of ``A``),
+    but built block by block in one (d*k, d*k) array through a (k, d, k, d)
+    view, without ``kron``'s temporaries. The result is in Fortran order (the
+    order LAPACK factors in place, see :meth:`ELIRL._solve`): entry
+    ``(i d + a, j d + b)`` is ``out.T[j d + b, i d + a]``, so the C-order view
+    of ``out.T`` is filled with ``ss[j, i] H[b, a]``.
+
+    Parameters
+    ----------
+    A : ndarray of shape (d*k, d*k)
+        The accumulator (any memory order).
+    s : ndarray of shape (k,)
+        The task's code.
+    hessian : ndarray of shape (d, d)
+        The task's (projected) Hessian.
+    op : numpy ufunc
+        ``np.add`` (add the contribution) or ``np.subtract`` (remove it).
+
+    """
+    k, d = s.shape[0], hessian.shape[0]
+    ss_t = np.ascontiguousarray(np.outer(s, s).T)
+    h_t = np.ascontiguousarray(np.asarray(hessian).T)
+    out = np.empty((d * k, d * k), order="F")
+    np.multiply(ss_t[:, None, :, None], h_t[None, :, None, :], out=out.T.reshape(k, d, k, d))
+    op(A, out, out=out)
+    return out
 
 
 def _replace(rec: TaskRecord, **changes: Any) -> TaskRecord:
