@@ -372,3 +372,39 @@ def test_a_received_fit_whose_update_fails_is_reported_as_a_fit():
     assert [(g.source, g.task_id, g.reason, g.stamp_ns) for g in got] == [
         ('fit', 't0', 'fit_failed', 7)]
     assert 'LinAlgError: singular' in got[0].message
+
+
+def test_a_repeated_or_older_fit_is_refused_as_stale_and_changes_nothing(tmp_path):
+    """Exactly once: a fit on no more demonstrations than the task's (applied or queued) one."""
+    cfg = config()
+    msgs = [make_spec('t0', 100), make_demo('t0', 1), make_demo('t0', 2), make_demo('t0', 3)]
+    out, _ = fits_of(msgs, cfg)
+    spec = out[0]
+    f1, f2, f3 = [m for m in out if isinstance(m, FitRecord)]
+    assert (f1.n_demos, f2.n_demos, f3.n_demos) == (1, 2, 3)
+    eng = LearnerEngine(dataclasses.replace(cfg, knowledge_base=tmp_path / 'kb'))
+    feed_fits(eng, [spec, f1, f2])
+    before = eng.rewards()
+    for repeat in (f2, f1, dataclasses.replace(f2, stamp_ns=99)):
+        sub = eng.submit_fit(repeat)
+        assert (sub.status, sub.reason) == ('rejected', 'stale_fit'), sub
+        assert 'rests on' in sub.message and 'already has a fit of this task on 2' in sub.message
+    assert eng.step() == []
+    assert_same_rewards_dict(before, eng.rewards())
+    got = eng.take_rejections()
+    assert [(g.source, g.reason) for g in got][-3:] == [('fit', 'stale_fit')] * 3
+    # a queued fit counts too: f3 twice in one step is applied once
+    assert eng.submit_fit(f3).accepted
+    assert eng.submit_fit(f3).reason == 'stale_fit'
+    assert len(eng.step()) == 1
+    eng.close()
+    # the rule survives a restart (n_demos of the applied fit is persisted)
+    again = LearnerEngine(dataclasses.replace(cfg, knowledge_base=tmp_path / 'kb'))
+    assert again.submit_fit(f3).reason == 'stale_fit'
+    again.close()
+
+
+def assert_same_rewards_dict(a, b):
+    assert [r.task_id for r in a] == [r.task_id for r in b]
+    for ra, rb in zip(a, b):
+        assert np.array_equal(ra.theta, rb.theta), ra.task_id

@@ -380,7 +380,7 @@ class LearnerEngine:
             return self._reject('invalid_fit', fit.task_id,
                                 f"TaskFit for {fit.task_id!r} refused: encoding='direct' "
                                 "encodes each task by its likelihood, which needs the "
-                                "task's demonstrations, not a fit")
+                                "task's demonstrations, not a fit", 'fit', fit.stamp_ns)
         if task.source == 'demos' or fit.task_id in self._s.pending:
             return self._reject('source_conflict', fit.task_id,
                                 f'task {fit.task_id!r} is learned from raw demonstrations '
@@ -390,6 +390,20 @@ class LearnerEngine:
             self._check_fit(task, fit)
         except FitRejected as exc:
             return self._reject(exc.reason, fit.task_id, exc.message, 'fit', fit.stamp_ns)
+        # A fitter refits a task on all its demonstrations, so its fits of a task rest
+        # on ever more of them: one on no more than the learner already has (applied
+        # or queued) is a repeat (a fitter restarted between publishing a fit and
+        # logging that it did) or out of date. Applying it would be a second revisit
+        # with the same data (or a worse fit): exactly once, it is refused.
+        have = max([task.n_fit if task.source == 'fits' else 0]
+                   + [f.n_demos for _, f in self._s.pending_fits if f.task_id == fit.task_id])
+        if fit.n_demos <= have:
+            return self._reject('stale_fit', fit.task_id,
+                                f'TaskFit for {fit.task_id!r} rests on {fit.n_demos} '
+                                f'demonstration(s); the learner already has a fit of this '
+                                f'task on {have}: a repeat or out of date, not applied '
+                                '(a fitter refits a task on all its demonstrations)',
+                                'fit', fit.stamp_ns)
         self._s.pending_fits.append((self._next_seq(), fit))
         self._s.fits_accepted += 1
         self._dirty = True

@@ -47,6 +47,7 @@ REJECT_REASONS = (
     'digest_mismatch',     # a TaskFit made on another description of its task
     'base_learner_mismatch',  # a TaskFit of another base learner / Hessian method
     'source_conflict',     # fits and raw demonstrations for one task (one source per task)
+    'stale_fit',           # a TaskFit on no more demonstrations than the task's fit has
 )
 
 #: The base-learner Hessians of spec 3.3 (``MaxEntIRL(hessian=...)``); the one list

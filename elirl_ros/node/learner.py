@@ -438,6 +438,7 @@ class LearnerNode:
         self._last_fit_s = 0.0
         self._level_hint = 0             # worst level since the last periodic report
         self._pub_lock = threading.Lock()
+        self._diag_lock = threading.Lock()   # one diagnostics report at a time, in order
         self._last_refit = None          # task whose reward task_rewards latches
         self._grids = {}                 # task_id -> reward_map.GridGeometry
         self._last_map = None            # grid task whose reward reward_map latches
@@ -921,11 +922,16 @@ class LearnerNode:
         return status
 
     def _publish_diagnostics(self, level=None):
-        msg = self._msg['DiagnosticArray']()
-        msg.header.stamp = self.node.get_clock().now().to_msg()
-        msg.status = [self.diagnostics_status(level)]
-        with self._pub_lock:
-            self.pub_diag.publish(msg)
+        # Built and published under one lock: the periodic timer and the worker both
+        # report, and a report built from an older snapshot must never go out after
+        # a newer one (the counters a client reads would go backwards). Lock order:
+        # _diag_lock, then _cv (inside diagnostics_status), then _pub_lock.
+        with self._diag_lock:
+            msg = self._msg['DiagnosticArray']()
+            msg.header.stamp = self.node.get_clock().now().to_msg()
+            msg.status = [self.diagnostics_status(level)]
+            with self._pub_lock:
+                self.pub_diag.publish(msg)
 
     def _on_diagnostics_timer(self):
         self._publish_diagnostics()
