@@ -35,7 +35,8 @@ test: setup
 # started and stopped by tools/soak.sh; fails if any run fails (log/soak/run-<i>.log).
 SOAK_N ?= 20
 SOAK_ARGS ?= test/test_node_learner.py test/test_record_replay.py test/test_faults.py \
-	test/test_rejections.py test/test_kb_guard.py test/test_toolchain_dds.py test/test_load.py
+	test/test_rejections.py test/test_kb_guard.py test/test_toolchain_dds.py test/test_load.py \
+	test/test_node_fitter.py
 soak: setup
 	@bash $(ROOT)/tools/soak.sh $(SOAK_N) $(SOAK_ARGS)
 
