@@ -66,6 +66,9 @@ class ContinuousVariant:
         One of :data:`elirl_ros.core.ameirl.AME_HESSIAN_METHODS`.
     encoding : str
         Always ``"paper"`` here (protocol.Variant's other modes refit discrete tasks).
+    revisit_rounds : int
+        Always 0 here: no revisit of every task with the final basis
+        (protocol.Variant.revisit_rounds).
 
     """
 
@@ -75,6 +78,7 @@ class ContinuousVariant:
     lam: float
     hessian: str = "covariance"
     encoding: str = "paper"   # the paper's ELIRL encoding (protocol.Variant.encoding)
+    revisit_rounds: int = 0   # no final revisit rounds (protocol.Variant.revisit_rounds)
 
 
 @dataclasses.dataclass(frozen=True)

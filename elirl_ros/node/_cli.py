@@ -1,7 +1,8 @@
-"""Output helpers shared by the ``record`` and ``replay`` executables (no ROS imports)."""
+"""Helpers shared by the node executables: output, and Ctrl-C handling (no ROS imports)."""
 
 import json
-from typing import Callable, Mapping, Optional
+import signal
+from typing import Callable, List, Mapping, Optional
 
 
 def event_printer(json_lines: bool) -> Callable[..., None]:
@@ -23,3 +24,38 @@ def event_printer(json_lines: bool) -> Callable[..., None]:
 def counts_text(head: str, counts: Mapping[str, int]) -> str:
     """Return ``head`` followed by one ``topic  count`` line per topic."""
     return '\n'.join([head] + [f'  {t:40} {n:6d}' for t, n in counts.items()])
+
+
+def first_sigint_only() -> List[bool]:
+    """
+    Make only the first SIGINT stop the process; return the flag that says it came.
+
+    A Ctrl-C in a terminal reaches every process of the foreground group, and
+    ``ros2 launch`` forwards its own SIGINT too: the first raises
+    KeyboardInterrupt (the executor's spin ends), later ones must not abort the
+    clean shutdown. Install it before ``rclpy.init`` (whose handler chains to
+    it); set ``flag[0] = True`` when shutting down for another reason, and call
+    :func:`ignore_sigint` when done.
+    """
+    interrupted = [False]
+
+    def on_sigint(signum, frame):
+        if interrupted[0]:
+            return
+        interrupted[0] = True
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, on_sigint)
+    return interrupted
+
+
+def ignore_sigint() -> None:
+    """
+    Ignore SIGINT until the process exits (call after ``rclpy.try_shutdown``).
+
+    At interpreter exit Python resets a SIGINT handler that is a function to the
+    default action, so a late second SIGINT (``ros2 launch``'s, forwarded after
+    the terminal's) would kill the process during finalisation: ``process has
+    died [exit code -2]`` after a clean shutdown. SIG_IGN is kept at exit.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)

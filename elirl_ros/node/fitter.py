@@ -72,6 +72,7 @@ from elirl_ros.convert import (demo_from_msg, fill_task_fit,  # noqa: E402
                                task_spec_from_msg)
 from elirl_ros.engine.fitter import TaskFitter  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
+from elirl_ros.node._cli import first_sigint_only, ignore_sigint  # noqa: E402
 from elirl_ros.node.learner import (PARAMETERS as _LEARNER_PARAMETERS,  # noqa: E402
                                     _Param, check_parameter, engine_config)
 
@@ -313,6 +314,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         '(elirl_fitter): publishes elirl_msgs/TaskFit on task_fits.',
         epilog='ROS arguments: --ros-args -r __ns:=/robot1 --params-file config/learner.yaml'
     ).parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
+    interrupted = first_sigint_only()   # a second Ctrl-C does not abort the shutdown
     rclpy.init(args=argv)
     try:
         fitter = FitterNode()
@@ -327,10 +329,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        interrupted[0] = True
         fitter.shutdown()
         executor.shutdown(timeout_sec=1.0)
         fitter.destroy()
         rclpy.try_shutdown()
+        ignore_sigint()                 # also while the interpreter exits
     return 0
 
 

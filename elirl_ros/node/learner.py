@@ -93,7 +93,6 @@ import array
 import collections
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -112,6 +111,7 @@ from elirl_ros.engine import (  # noqa: E402
     HESSIAN_METHODS, REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine)
 from elirl_ros.engine.records import ENCODING_MODES  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
+from elirl_ros.node._cli import first_sigint_only, ignore_sigint  # noqa: E402
 from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
                                fill_task_reward, fit_from_msg, task_spec_from_msg)
 
@@ -1089,20 +1089,10 @@ def main(argv=None):
         print(f'learner: cannot start: {err}', file=sys.stderr, flush=True)
         return 2
     args = _parse(ros_free[1:])
-    # A Ctrl-C in a terminal reaches every process of the foreground group, and `ros2
-    # launch` forwards its own SIGINT too: only the first one stops the node; later ones
-    # must not abort the clean shutdown (the running fit finishes, the knowledge base is
-    # saved; --shutdown-timeout bounds it, SIGTERM/SIGKILL still stop the process).
-    # Installed before rclpy.init, whose handler chains to it.
-    interrupted = [False]
-
-    def on_sigint(signum, frame):
-        if interrupted[0]:
-            return
-        interrupted[0] = True
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGINT, on_sigint)
+    # Only the first SIGINT stops the node; later ones must not abort the clean
+    # shutdown (the running fit finishes, the knowledge base is saved;
+    # --shutdown-timeout bounds it, SIGTERM/SIGKILL still stop the process).
+    interrupted = first_sigint_only()
     rclpy.init(args=argv)
     try:
         learner = LearnerNode()
@@ -1125,11 +1115,12 @@ def main(argv=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        interrupted[0] = True           # from now on SIGINT is ignored (see below)
+        interrupted[0] = True           # from now on SIGINT is ignored
         learner.shutdown(args.shutdown_timeout)
         executor.shutdown(timeout_sec=1.0)
         learner.destroy()
         rclpy.try_shutdown()
+        ignore_sigint()                 # also while the interpreter exits
     return status
 
 

@@ -1,4 +1,4 @@
-"""The learner's /diagnostics reports never go backwards (timer and worker both report)."""
+"""Process rules of the node executables: /diagnostics never go backwards; Ctrl-C handling."""
 
 import threading
 import time
@@ -66,3 +66,38 @@ def test_reports_go_out_in_the_order_they_were_built():
         t.join()
     assert published == sorted(published), 'a report went out after a newer one'
     assert published[-1] == 100
+
+
+def test_only_the_first_sigint_stops_and_sigint_is_ignored_at_exit():
+    """
+    The executables' Ctrl-C rule (node/_cli.py), in a child process.
+
+    The first SIGINT raises KeyboardInterrupt, a second one is swallowed, and after
+    ignore_sigint() a SIGINT is ignored also while the interpreter exits (Python
+    would reset a function handler to the default action there: a late SIGINT from
+    ``ros2 launch`` killed a cleanly stopped learner with exit code -2 in CI).
+    """
+    import subprocess
+    import sys
+    code = (
+        'import os, signal, sys, threading, time\n'
+        'from elirl_ros.node._cli import first_sigint_only, ignore_sigint\n'
+        'flag = first_sigint_only()\n'
+        'try:\n'
+        '    os.kill(os.getpid(), signal.SIGINT); time.sleep(0.5)\n'
+        '    sys.exit("no KeyboardInterrupt")\n'
+        'except KeyboardInterrupt:\n'
+        '    pass\n'
+        'assert flag[0]\n'
+        'os.kill(os.getpid(), signal.SIGINT); time.sleep(0.2)   # swallowed\n'
+        'ignore_sigint()\n'
+        'assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN\n'
+        '# a late SIGINT while the interpreter finalises\n'
+        'threading.Thread(target=lambda: (time.sleep(0.05),\n'
+        '                 os.kill(os.getpid(), signal.SIGINT)), daemon=True).start()\n'
+        'print("done", flush=True)\n'
+        'time.sleep(0.02)\n')
+    proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          timeout=60)
+    assert (proc.returncode, proc.stdout.strip()) == (0, 'done'), (proc.returncode,
+                                                                   proc.stderr)
