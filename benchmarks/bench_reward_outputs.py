@@ -31,10 +31,6 @@ never asserted.
 
 import os
 
-if __name__ == '__main__':  # before numpy is imported
-    for _var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
-        os.environ[_var] = '1'
-
 import argparse  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
@@ -133,4 +129,6 @@ def main(argv=None):
 
 
 if __name__ == '__main__':
+    from elirl_ros.blas import hold_blas_threads
+    hold_blas_threads(threads=1)   # timings with one BLAS thread (say so in the table)
     sys.exit(main())
