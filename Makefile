@@ -36,7 +36,7 @@ test: setup
 SOAK_N ?= 20
 SOAK_ARGS ?= test/test_node_learner.py test/test_record_replay.py test/test_faults.py \
 	test/test_rejections.py test/test_kb_guard.py test/test_toolchain_dds.py test/test_load.py \
-	test/test_node_fitter.py test/test_ros2cli.py
+	test/test_node_fitter.py test/test_ros2cli.py test/test_node_fleet_netns.py
 soak: setup
 	@bash $(ROOT)/tools/soak.sh $(SOAK_N) $(SOAK_ARGS)
 

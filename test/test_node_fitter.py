@@ -228,6 +228,59 @@ def test_learner_with_fit_workers_replays_bit_identically(sample):
                 assert np.array_equal(np.array(fut.result().reward.theta), r.theta), r.task_id
 
 
+def test_fitter_holds_its_fits_until_task_fits_has_a_subscriber(sample):
+    """
+    No fit is published into the void: demonstrations that arrive while
+    ``task_fits`` has no subscriber are fitted (coalesced per task) when one matches.
+
+    The fitter hears two demonstrations of one task with nobody on ``task_fits``
+    (its diagnostics say it waits, nothing is published); a subscriber that
+    appears afterwards receives one fit of that task on both. Publishing at once
+    (the old behaviour) lost those fits: a volatile sample reaches only the
+    subscriptions matched when it is written (what failed the netns fleet test
+    after a fitter restart).
+    """
+    from ros_helpers import ros_context
+    path, _ = sample
+    messages = bag_messages(path)
+    task_msgs = [m for k, m in messages if k == 'task']
+    first = next(m for k, m in messages if k == 'demo')
+    demos = [m for k, m in messages if k == 'demo' and m.task_id == first.task_id][:2]
+    fitter_args = ros_args({**FITTER_PARAMS, 'diagnostics_period': 0.2}) + [
+        '-r', '__ns:=/robot1', '-r', 'tasks:=/fleet/tasks', '-r', 'task_fits:=/fleet/task_fits']
+    with ros_context() as ctx, spawn_executable('fitter', *fitter_args, name='fitter') as fitter:
+        client = RestartClient(ctx, 'hold_client')      # no task_fits subscription
+        for m in task_msgs:
+            client.pub_tasks.publish(m)
+        assert client.spin_until(lambda: client.pub_demos.get_subscription_count() >= 1
+                                 and client.fitter_diag is not None
+                                 and client.fitter_diag['tasks'] == str(len(task_msgs))), \
+            (client.fitter_diag, fitter.describe())
+        for m in demos:
+            client.pub_demos.publish(m)
+
+        def waiting():
+            d = client.fitter_diag
+            return d['demonstrations_pending'] == '2' and d['task_fits_subscribers'] == '0'
+        assert client.spin_until(waiting), (client.fitter_diag, fitter.describe())
+        client.spin_until(lambda: False, timeout=1.0)     # several diagnostics periods
+        assert client.fitter_diag['fits_published'] == '0', client.fitter_diag
+        assert client.fitter_message.startswith('waiting for a task_fits subscriber: 2 '), \
+            client.fitter_message
+        # a subscriber matches (a fresh node): it gets the held fit, on both demonstrations
+        fits = []
+        late = rclpy.create_node('late_fits_subscriber', context=ctx)
+        client.executor.add_node(late)
+        late.create_subscription(TaskFit, '/fleet/task_fits', fits.append, qos.task_fits_qos())
+        assert client.spin_until(lambda: len(fits) >= 1), (client.fitter_diag, fitter.describe())
+        client.spin_until(lambda: False, timeout=1.0)
+        assert [(f.task_id, f.num_demonstrations) for f in fits] == [(first.task_id, 2)]
+        assert client.spin_until(lambda: client.fitter_diag['fits_published'] == '1'
+                                 and client.fitter_diag['demonstrations_pending'] == '0')
+        client.destroy()
+        late.destroy_node()
+
+
 # --------------------------------------------------------------------------- restart
 
 #: Runs the fitter node in a child that kills itself (SIGKILL) at an injected point:
@@ -293,6 +346,7 @@ class RestartClient:
                                                     qos.demonstrations_qos())
         self.rewards = {}
         self.fitter_diag = None
+        self.fitter_message = None
         self.node.create_subscription(TaskReward, '/fleet/task_rewards', self._on_reward,
                                       qos.task_rewards_qos())
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag,
@@ -324,6 +378,7 @@ class RestartClient:
         for status in msg.status:
             if status.name.endswith('task fitter'):
                 self.fitter_diag = {kv.key: kv.value for kv in status.values}
+                self.fitter_message = status.message
 
     def n_rewarded(self, task_id):
         r = self.rewards.get(task_id)

@@ -41,18 +41,35 @@ alpha, recorded before it is published and confirmed after
 in the format of the knowledge base's update log, locked with the knowledge
 base's ``LOCK``). Killed (even by SIGKILL) and restarted on the same directory,
 the fitter reloads it, refits nothing it had published, fits and publishes the
-demonstrations it had received but not yet published a fit of (once
-``task_fits`` has had a subscriber for :data:`RESUME_MATCH_SETTLE_S`; until then
-it publishes no fit, and what arrives meanwhile is fitted then, with them), and
-fits every later demonstration of a task together with ALL the task's earlier
-ones. A record cut short by the kill is dropped and reported (WARN); a damaged
-log, other base-learner parameters or a directory locked by another process (a
-second fitter: its PID is named) make ``main`` exit with status 2. Without a
+demonstrations it had received but not yet published a fit of, and fits every
+later demonstration of a task together with ALL the task's earlier ones. A record
+cut short by the kill is dropped and reported (WARN); a damaged log, other
+base-learner parameters or a directory locked by another process (a second
+fitter: its PID is named) make ``main`` exit with status 2. Without a
 ``state_dir`` a restarted fitter has lost every task's earlier demonstrations,
 and its next fit of a task (from the new demonstrations only) would replace the
 learner's better one.
 
-Demonstrations are volatile: those published while no fitter runs are not
+No fit is sent into the void
+-----------------------------
+``task_fits`` is volatile: a fit published while no subscription is matched
+reaches nobody, not even a learner that matches a moment later. So the fitter
+publishes only while ``task_fits`` has a matched subscription (the publisher's
+*matched* event wakes it): until then, demonstrations and task descriptions are
+received, recorded (``state_dir``) and queued as usual, and fitted, coalesced per
+task, as soon as a subscriber matches; ``/diagnostics`` says
+``waiting for a task_fits subscriber`` meanwhile. A sample published once the
+subscription is matched on the fitter's side is delivered reliably (RTPS: the
+subscriber that has not yet matched the fitter asks for it on the first
+heartbeat). This matters most after a restart on a ``state_dir``: the restored
+tasks let the fitter fit the first new demonstration at once, often before the
+learner (on another host) has discovered the new process.
+
+A subscriber other than the learner (a recorder) also counts as matched: a
+learner that starts later gets only later fits (a fitter refits a task on all its
+demonstrations, so its next fit of each task catches up).
+
+Demonstrations are volatile too: those published while no fitter runs are not
 received. A sender that must not lose any waits for the (restarted) fitter's
 subscription to match before publishing, as ``replay`` does.
 """
@@ -90,10 +107,13 @@ PARAMETERS['state_dir'] = _Param('', 'directory where the fitter keeps its tasks
                                      'demonstrations and published fits, and resumes from '
                                      'after a restart; empty = keep no state')
 
-#: Seconds a ``task_fits`` subscription must have been matched before the fits of
-#: restored demonstrations are published: DDS matches the two ends one after the
-#: other, and a sample sent before the learner's end matched is lost (volatile).
-RESUME_MATCH_SETTLE_S = 3.0
+#: Seconds between checks of the ``task_fits`` match count while fits wait for a
+#: subscriber, besides the publisher's matched event (a safety net, not a delay:
+#: the event wakes the worker at once).
+UNMATCHED_POLL_S = 1.0
+
+#: The ``/diagnostics`` message while fits wait for a ``task_fits`` subscriber.
+WAITING_MESSAGE = 'waiting for a task_fits subscriber'
 
 #: The WARN of a fitter started without a ``state_dir``.
 NO_STATE_WARNING = ('state_dir is empty: this fitter keeps no state. Killed and restarted, '
@@ -124,6 +144,7 @@ class FitterNode:
         from diagnostic_msgs.msg import DiagnosticArray
         from elirl_msgs.msg import Demonstration, TaskDescription, TaskFit
         from rcl_interfaces.msg import ParameterDescriptor
+        from rclpy.event_handler import PublisherEventCallbacks
         from rclpy.node import Node
 
         self.node = Node(node_name, context=context, namespace=namespace,
@@ -157,11 +178,10 @@ class FitterNode:
         self.published = 0
         self.dropped = 0
         self._stamp = 0
-        self._matched_since: Optional[float] = None
-        # restored demonstrations: no fit is published before task_fits has settled
-        self._hold_fits = bool(self.fitter.n_pending)
-        self.pub_fits = self.node.create_publisher(TaskFit, qos.TOPIC_TASK_FITS,
-                                                   qos.task_fits_qos())
+        self._waiting_logged = False
+        self.pub_fits = self.node.create_publisher(
+            TaskFit, qos.TOPIC_TASK_FITS, qos.task_fits_qos(),
+            event_callbacks=PublisherEventCallbacks(matched=self._on_fits_matched))
         self.pub_diag = self.node.create_publisher(DiagnosticArray, qos.TOPIC_DIAGNOSTICS,
                                                    qos.diagnostics_qos())
         self.sub_tasks = self.node.create_subscription(
@@ -201,9 +221,11 @@ class FitterNode:
     def _run(self) -> None:
         while True:
             with self._cv:
-                while not self._queue and not self._stopping and not self._resume_ready():
-                    # restored demonstrations wait (polled) for a task_fits subscriber
-                    self._cv.wait(0.25 if self.fitter.n_pending else None)
+                while not self._queue and not self._stopping and not self._can_fit():
+                    # pending demonstrations wait for a task_fits subscriber: woken by
+                    # the matched event (_on_fits_matched), checked again at least
+                    # every UNMATCHED_POLL_S
+                    self._cv.wait(UNMATCHED_POLL_S if self.fitter.n_pending else None)
                 if not self._queue and self._stopping:
                     return
                 batch = list(self._queue)
@@ -218,17 +240,19 @@ class FitterNode:
                     self._busy = False
                     self._cv.notify_all()
 
-    def _resume_ready(self) -> bool:
-        """Whether restored demonstrations (state_dir) can be fitted and published now."""
-        if not self.fitter.n_pending:
-            return False
-        if self.pub_fits.get_subscription_count() == 0:
-            self._matched_since = None
-            return False
-        now = time.monotonic()
-        if self._matched_since is None:
-            self._matched_since = now
-        return now - self._matched_since >= RESUME_MATCH_SETTLE_S
+    def _subscribed(self) -> bool:
+        """Whether ``task_fits`` has a matched subscription (a fit published now arrives)."""
+        return self.pub_fits.get_subscription_count() > 0
+
+    def _can_fit(self) -> bool:
+        """Whether demonstrations wait to be fitted and their fits can be published now."""
+        return bool(self.fitter.n_pending) and self._subscribed()
+
+    def _on_fits_matched(self, info: Any) -> None:
+        """Publisher matched event: wake the worker when a subscriber arrived."""
+        if info.current_count_change > 0:
+            with self._cv:
+                self._cv.notify_all()
 
     def _publish_fit(self, fit: Any) -> None:
         self.pub_fits.publish(fill_task_fit(self._TaskFit(), fit, self._stamp))
@@ -243,15 +267,22 @@ class FitterNode:
             if not sub.accepted:
                 self.log.warning(f'rejected {kind} for task {sub.task_id!r} ({sub.reason}): '
                                  f'{sub.message}')
-        if self._hold_fits:
-            if not self._resume_ready():
-                return          # fitted once task_fits has settled (_run polls)
-            self._hold_fits = False
+        if not self._subscribed():
+            # a fit published now would reach nobody: fitted (coalesced per task)
+            # once a subscriber matches; _run waits for it
+            if self.fitter.n_pending and not self._waiting_logged:
+                self.log.info(f'{WAITING_MESSAGE}: {self.fitter.n_pending} '
+                              'demonstration(s) wait to be fitted')
+                self._waiting_logged = True
+            return
+        self._waiting_logged = False
         t0 = time.perf_counter()
         self._stamp = self.node.get_clock().now().nanoseconds
         fits = self.fitter.step(self._publish_fit)
         if fits:
-            self.log.info(f'published {len(fits)} fit(s) in {time.perf_counter() - t0:.3f} s: '
+            self.log.info(f'published {len(fits)} fit(s) to '
+                          f'{self.pub_fits.get_subscription_count()} subscriber(s) '
+                          f'in {time.perf_counter() - t0:.3f} s: '
                           f'{", ".join(f"{f.task_id} ({f.n_demos} demos)" for f in fits)}')
 
     def _publish_diagnostics(self) -> None:
@@ -260,7 +291,10 @@ class FitterNode:
         status = DiagnosticStatus()
         status.level = bytes([1 if s['rejected_total'] else 0])
         status.name = f'{self.node.get_fully_qualified_name()}: task fitter'
-        status.message = s['last_error'] or f'ok: {s["tasks"]} tasks, {s["fits"]} fits'
+        waiting = bool(s['demos_pending']) and not self._subscribed()
+        status.message = s['last_error'] or (
+            f'{WAITING_MESSAGE}: {s["demos_pending"]} demonstration(s) to fit' if waiting
+            else f'ok: {s["tasks"]} tasks, {s["fits"]} fits')
         values = {'tasks': s['tasks'], 'fits': s['fits'], 'fits_published': self.published,
                   'demonstrations_pending': s['demos_pending'],
                   'demonstrations_buffered': s['demos_buffered'],
