@@ -60,6 +60,7 @@ hold_blas_threads(threads=1)
 
 from elirl_ros.engine import DemoRecord, EngineConfig, LearnerEngine, TaskSpec  # noqa: E402
 from elirl_ros.engine.fits import FitRecord, task_digest  # noqa: E402
+from elirl_ros.engine.records import task_memory_bytes  # noqa: E402
 
 
 def rss_bytes():
@@ -97,17 +98,23 @@ def probe_ms():
     return 1e3 * float(np.median(ts))
 
 
-def stated_bytes_per_task(d, k):
+def held_rss_bytes():
     """
-    Memory one task holds, by construction (float64 = 8 bytes), for a synthetic task.
+    RSS after a garbage collection and ``malloc_trim(0)``: the memory held, bytes.
 
-    ELIRL's record: alpha (d), the per-demonstration Hessian (d x d, kept for
-    revisits and re-encoding), s and s_basis (k each); the engine's: alpha (d),
-    the description's features (d) and its model's copy (d) and a one-entry
-    transition matrix; plus about 3 KB of Python objects (dicts, records,
-    the digest string). The Hessian dominates: 8 d^2.
+    Without the trim, RSS also counts heap pages glibc keeps after ``free`` (a
+    snapshot's buffers, say) until it needs them again: growth between two
+    milestones then depends on where the last snapshot fell. ``None`` where
+    glibc's ``malloc_trim`` is not available.
     """
-    return 8 * (d * d + 4 * d + 2 * k) + 3000
+    import ctypes
+    import gc
+    gc.collect()
+    try:
+        ctypes.CDLL('libc.so.6').malloc_trim(0)
+    except (OSError, AttributeError):
+        return None
+    return rss_bytes()
 
 
 # --------------------------------------------------------------------------- burst
@@ -195,6 +202,13 @@ def stream(d, k, milestones, snapshot_every, kb_dir, window=100, blas_threads=1)
     cfg = EngineConfig(k=k, knowledge_base=str(kb_dir))
     eng = LearnerEngine(cfg, snapshot_every=snapshot_every)
     rows = []
+    # the probe and the message sizes run in a helper process: their temporaries
+    # (2 MB matrices) raise glibc's mmap threshold and would add megabytes to this
+    # process's RSS between two milestones
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    helper = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context('spawn'))
+    helper.submit(probe_ms).result()
     lat, snaps, logs = [], [], []
     written = 0
     rss0 = rss_bytes()
@@ -219,17 +233,21 @@ def stream(d, k, milestones, snapshot_every, kb_dir, window=100, blas_threads=1)
         if i + 1 in milestones:
             n = i + 1
             rss = rss_bytes()
+            held = held_rss_bytes()
             w = np.array(lat[-window:])
-            reward_b, kb_b = cdr_bytes(d, k, n)
-            probe = probe_ms()
+            reward_b, kb_b = helper.submit(cdr_bytes, d, k, n).result()
+            probe = helper.submit(probe_ms).result()
             growth = None if prev is None else (rss - prev[1]) / (n - prev[0])
+            held_growth = (None if prev is None or held is None or prev[2] is None
+                           else (held - prev[2]) / (n - prev[0]))
             rows.append({
                 'd': d, 'k': k, 'blas_threads': blas_threads, 'tasks': n,
                 'p50_ms': 1e3 * float(np.median(w)),
                 'p99_ms': 1e3 * float(np.percentile(w, 99)), 'probe_ms': probe,
                 'tasks_per_s': float(len(w) / w.sum()),
                 'rss_mib': rss / 2 ** 20, 'rss_growth_per_task': growth,
-                'stated_per_task': stated_bytes_per_task(d, k),
+                'held_rss_growth_per_task': held_growth,
+                'stated_per_task': task_memory_bytes(d, k),
                 'log_bytes_per_update': int(np.median(logs[-window:])) if logs else 0,
                 'written_per_update': written / n,
                 'snapshots': len(snaps),
@@ -238,12 +256,13 @@ def stream(d, k, milestones, snapshot_every, kb_dir, window=100, blas_threads=1)
                 'last_snapshot_bytes': snaps[-1][2] if snaps else None,
                 'reward_msg_bytes': reward_b, 'kb_msg_bytes': kb_b,
                 'elapsed_s': time.perf_counter() - t_start})
-            prev = (n, rss)
+            prev = (n, rss, held)
             print(f'  d={d} k={k} BLAS {blas_threads} {n:>6} tasks: p50 '
                   f'{rows[-1]["p50_ms"]:.1f} ms, RSS {rows[-1]["rss_mib"]:.0f} MiB, '
                   f'{rows[-1]["elapsed_s"]:.0f} s', flush=True)
     eng.close()
     del eng
+    helper.shutdown()
     return rows, rss0
 
 
@@ -311,10 +330,11 @@ def report(res, args, elapsed):
     lines += ['', '## Stream of fits from fitters (submit_fit + step per fit, a new task each)',
               '', '| d | k | BLAS threads | tasks | p50 (ms) | p99 (ms) | probe (ms) | '
               'p50 / probe | tasks/s | RSS (MiB) | RSS growth '
-              '/task (B) | stated /task (B) | log B/update | written B/update (amortised) | '
+              '/task (B) | held RSS growth /task (B) | stated /task (B) | log B/update | '
+              'written B/update (amortised) | '
               'snapshots | last snapshot (s, MB) | snapshot ms/update (amortised) | '
               'TaskReward B | KnowledgeBase B |',
-              '|' + '---|' * 19]
+              '|' + '---|' * 20]
     for r in res['stream']:
         snap = '-' if r['last_snapshot_s'] is None else \
             f'{r["last_snapshot_s"]:.2f}, {r["last_snapshot_bytes"] / 1e6:.1f}'
@@ -323,7 +343,8 @@ def report(res, args, elapsed):
             f'{r["p50_ms"]:.1f} | {r["p99_ms"]:.1f} | '
             f'{r["probe_ms"]:.2f} | {r["p50_ms"] / r["probe_ms"]:.1f} | '
             f'{r["tasks_per_s"]:.1f} | {r["rss_mib"]:.0f} | '
-            f'{fmt(r["rss_growth_per_task"], ".0f")} | {r["stated_per_task"]} | '
+            f'{fmt(r["rss_growth_per_task"], ".0f")} | '
+            f'{fmt(r.get("held_rss_growth_per_task"), ".0f")} | {r["stated_per_task"]} | '
             f'{r["log_bytes_per_update"]} | {r["written_per_update"]:.0f} | {r["snapshots"]} | '
             f'{snap} | {fmt(r.get("snapshot_ms_per_update"), ".1f")} | '
             f'{r["reward_msg_bytes"]} | {r["kb_msg_bytes"]} |')
@@ -334,12 +355,17 @@ def report(res, args, elapsed):
               'duration and size of the last one, and all snapshot time divided by the '
               'updates so far).',
               '* probe: the median time of a fixed Cholesky factorisation and solve (500 x 500) '
-              'measured at the milestone; p50 / probe compares milestones under a changing '
+              'measured at the milestone (in a helper process, so that its temporaries stay out '
+              'of the RSS columns); p50 / probe compares milestones under a changing '
               'machine load (the machine is shared).',
               '* RSS growth /task (each (d, k) run in a fresh process): (RSS at this '
-              'milestone - RSS at the previous one) / tasks added; stated /task: '
-              '8 (d^2 + 4 d + 2 k) + 3000 B (the per-task Hessian kept for revisits and '
-              're-encoding dominates).',
+              'milestone - RSS at the previous one) / tasks added. held RSS: the same after '
+              'a garbage collection and malloc_trim(0), i.e. without the freed heap pages '
+              'glibc keeps (a snapshot just written leaves its buffers there). stated /task: '
+              '`engine.records.task_memory_bytes(d, k)` = 8 (d^2 + 4 d + 2 k) + 4200 + 2000 '
+              'B (arrays, of which the per-task Hessian kept for revisits and re-encoding '
+              'dominates; Python objects, checked with tracemalloc by '
+              'test/test_engine_memory.py; malloc overhead).',
               '* TaskReward B: the CDR bytes an output of only what changed publishes per '
               'update (the updated task). KnowledgeBase B: the latched KnowledgeBase message, '
               'whose task_ids and codes grow as T k (what ELIRL itself needs).',

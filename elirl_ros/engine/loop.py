@@ -50,7 +50,7 @@ are kept, :attr:`~LearnerEngine.save_error` says why, and the next step or
 from __future__ import annotations
 
 from collections import OrderedDict, deque
-from typing import Any, Dict, List, Optional, Tuple, Union, cast
+from typing import Any, Callable, Dict, List, Optional, Tuple, Union, cast
 
 import numpy as np
 
@@ -447,7 +447,9 @@ class LearnerEngine:
         Received fits (:meth:`submit_fit`) are applied in the same pass, each as
         its own ELIRL update; updates follow arrival order (a task with new
         demonstrations at its first new one). The base-learner fits of the step's
-        tasks run first, in ``fit_workers`` processes when > 1.
+        tasks start first; with ``fit_workers`` > 1 they run in worker processes
+        while the updates are applied, each update waiting for its own task's fit
+        only (fits and updates overlap; the result does not depend on it).
 
         A failed fit (base learner or ELIRL error) drops that task's new
         demonstrations (or the received fit) ('fit_failed', ``last_error``) and
@@ -473,7 +475,8 @@ class LearnerEngine:
                     updates.append(self._update(task, alpha, hessian, item.n_demos,
                                                 item.converged, item.nll, 0, None))
                 else:
-                    demos, fit = local[tid]
+                    demos, result = local[tid]
+                    fit = result()
                     if isinstance(fit, BaseException):
                         raise fit
                     updates.append(self._update(
@@ -500,8 +503,17 @@ class LearnerEngine:
         return updates
 
     def _base_fits(self, pending: 'OrderedDict[str, List[DemoRecord]]'
-                   ) -> Dict[str, Tuple[List[Demo], Any]]:
-        """Fit every task with new demonstrations: tid -> (all demos, TaskFit or the error)."""
+                   ) -> Dict[str, Tuple[List[Demo], Callable[[], Any]]]:
+        """
+        Start the fit of every task with new demonstrations.
+
+        Returns tid -> (all demos, ``result``): ``result()`` returns the task's
+        TaskFit, or the error the fit raised. With ``fit_workers`` > 1 the fits run
+        in the worker processes, submitted in arrival order, and ``result()`` waits
+        for that one fit only: :meth:`step` applies the ELIRL update of the first
+        task while the later tasks are still being fitted (the updates' order, and
+        so every bit of the result, is that of one worker).
+        """
         jobs = []
         for tid, new in pending.items():
             task = self._s.tasks[tid]
@@ -509,21 +521,30 @@ class LearnerEngine:
             init = task.alpha if (self.config.warm_start and task.alpha is not None) else None
             jobs.append((tid, demos, (task.spec.kind, task.model, demos, init, self.config,
                                       self._base_learner)))
-        out: Dict[str, Tuple[List[Demo], Any]] = {}
+        out: Dict[str, Tuple[List[Demo], Callable[[], Any]]] = {}
         errors = (ValueError, RuntimeError, ArithmeticError, np.linalg.LinAlgError)
-        if self.fit_workers > 1 and jobs:
-            futures = [(tid, demos, self._pool.submit(*args)) for tid, demos, args in jobs]
-            for tid, demos, fut in futures:
+
+        def resolved(value: Any) -> Callable[[], Any]:
+            return lambda: value
+
+        def waited(fut: Any) -> Callable[[], Any]:
+            def result() -> Any:
                 try:
-                    out[tid] = (demos, fut.result())
-                except errors as exc:
-                    out[tid] = (demos, exc)
+                    return fut.result()
+                except errors as exc:   # BrokenProcessPool (a dead worker) is one
+                    return exc
+                except Exception as exc:  # e.g. unpicklable: that task's fit failed
+                    return RuntimeError(f'fit worker: {type(exc).__name__}: {exc}')
+            return result
+        if self.fit_workers > 1 and jobs:
+            for tid, demos, args in jobs:
+                out[tid] = (demos, waited(self._pool.submit(*args)))
             return out
         for tid, demos, args in jobs:
             try:
-                out[tid] = (demos, fit_task(*args))
+                out[tid] = (demos, resolved(fit_task(*args)))
             except errors as exc:
-                out[tid] = (demos, exc)
+                out[tid] = (demos, resolved(exc))
         return out
 
     def _update(self, task: TaskState, alpha: np.ndarray, hessian: np.ndarray, n_demos: int,

@@ -24,7 +24,8 @@ __all__ = [
     'TaskSpec',
     'DemoRecord', 'Submission', 'TaskUpdate', 'TaskReward', 'TaskSummary',
     'KnowledgeBaseState', 'KnowledgeBaseError', 'UnknownTaskError', 'DemoRejected',
-    'REJECT_REASONS', 'Rejection',
+    'REJECT_REASONS', 'Rejection', 'TASK_OBJECT_BYTES', 'TASK_ALLOCATOR_BYTES',
+    'task_memory_bytes',
 ]
 
 KIND_DISCRETE = 0
@@ -53,6 +54,47 @@ REJECT_REASONS = (
 #: The base-learner Hessians of spec 3.3 (``MaxEntIRL(hessian=...)``); the one list
 #: the node's parameter check, the experiments and :class:`EngineConfig` use.
 HESSIAN_METHODS = ('exact', 'covariance', 'sampled', 'identity')
+
+#: Bytes of Python objects the engine and ELIRL hold per task besides its arrays:
+#: the records (TaskState, TaskRecord, the fit), their dicts and slots, the task id
+#: and digest strings, numpy array headers; measured with tracemalloc at 4.0-4.1 KB
+#: for d = 50, 100 and 218 (``test/test_engine_memory.py`` checks it).
+TASK_OBJECT_BYTES = 4200
+
+#: What RSS adds to that per task and tracemalloc does not see: glibc malloc's
+#: overhead on the ~76 heap blocks a task's objects and arrays take (16 bytes each:
+#: the chunk header and 16-byte alignment, ~1.2 KB) and heap fragmentation by the
+#: dk x dk temporaries of the L update. Set from the fleet benchmark, where RSS
+#: (after ``malloc_trim``) grew by 1.1-1.9 KB per task more than tracemalloc saw.
+TASK_ALLOCATOR_BYTES = 2000
+
+
+def task_memory_bytes(d: int, k: int) -> int:
+    """
+    Memory one task holds in a :class:`~elirl_ros.engine.loop.LearnerEngine`, in bytes.
+
+    ``8 (d^2 + 4 d + 2 k)`` bytes of float64 arrays -- ELIRL's record: alpha (d),
+    the per-demonstration Hessian (d x d, kept to handle revisits and re-encoding:
+    it dominates), the code s and its basis copy (k each); the engine's alpha (d);
+    a one-state description's features (d) and its model's copy (d) -- plus
+    :data:`TASK_OBJECT_BYTES` and :data:`TASK_ALLOCATOR_BYTES`. A real task adds
+    its description's and model's arrays (features S x d, transitions) and its
+    stored demonstrations.
+
+    Parameters
+    ----------
+    d : int
+        Feature dimension (length of theta).
+    k : int
+        Number of basis columns (latent components).
+
+    Returns
+    -------
+    int
+        Bytes; at d = 50, k = 5: 27,880; at d = 218, k = 5: 393,448.
+    """
+    return 8 * (d * d + 4 * d + 2 * k) + TASK_OBJECT_BYTES + TASK_ALLOCATOR_BYTES
+
 
 #: ELIRL's encoding modes (``elirl_ros.core.variants.ENCODINGS``; repeated here so that
 #: this module imports numpy only): the paper's, direct encoding, the MAP base learner.
