@@ -230,11 +230,12 @@ def test_learner_with_fit_workers_replays_bit_identically(sample):
 
 def test_fitter_holds_its_fits_until_task_fits_has_a_subscriber(sample):
     """
-    No fit is published into the void: demonstrations that arrive while
-    ``task_fits`` has no subscriber are fitted (coalesced per task) when one matches.
+    No fit is published into the void: held until ``task_fits`` has a subscriber.
 
-    The fitter hears two demonstrations of one task with nobody on ``task_fits``
-    (its diagnostics say it waits, nothing is published); a subscriber that
+    Demonstrations that arrive while ``task_fits`` has no subscriber are fitted
+    (coalesced per task) when one matches. The fitter hears two demonstrations
+    of one task with nobody on ``task_fits`` (its diagnostics say it waits,
+    nothing is published); a subscriber that
     appears afterwards receives one fit of that task on both. Publishing at once
     (the old behaviour) lost those fits: a volatile sample reaches only the
     subscriptions matched when it is written (what failed the netns fleet test

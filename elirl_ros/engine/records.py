@@ -92,6 +92,7 @@ def task_memory_bytes(d: int, k: int) -> int:
     -------
     int
         Bytes; at d = 50, k = 5: 27,880; at d = 218, k = 5: 393,448.
+
     """
     return 8 * (d * d + 4 * d + 2 * k) + TASK_OBJECT_BYTES + TASK_ALLOCATOR_BYTES
 

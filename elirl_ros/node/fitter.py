@@ -249,7 +249,7 @@ class FitterNode:
         return bool(self.fitter.n_pending) and self._subscribed()
 
     def _on_fits_matched(self, info: Any) -> None:
-        """Publisher matched event: wake the worker when a subscriber arrived."""
+        """Wake the worker when a subscriber matched (the publisher's matched event)."""
         if info.current_count_change > 0:
             with self._cv:
                 self._cv.notify_all()
