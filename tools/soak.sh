@@ -13,6 +13,13 @@
 # runs with its busy loops stopped (meanwhile it touches SOAK_PAUSED_FILE, default
 # "$SOAK_PAUSE_FILE.paused"),
 # so a benchmark can borrow a quiet machine without breaking the series.
+#
+# A run that crashes (a segfault in the middleware, say) leaves a core file where
+# the kernel's core_pattern allows it (the soak raises the core limit for its
+# runs): the soak writes gdb's backtrace of every thread next to the run's log
+# (run-<i>.gdb.txt, when gdb is installed) and deletes the core. (A segfault of
+# the pytest process in rclpy's destroy_node was seen once; faulthandler gives
+# only its Python stack.)
 set -u
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 N="${1:-20}"
@@ -59,12 +66,26 @@ passed=0; failed=0; t0=$SECONDS
 for i in $(seq 1 "$N"); do
     pause_if_asked
     s=$SECONDS
-    if (cd "$ROOT" && OPENBLAS_NUM_THREADS=1 python -m pytest -q -p no:cacheprovider \
+    touch "$LOGDIR/.run-start"
+    if (cd "$ROOT" && ulimit -c unlimited 2>/dev/null; \
+            OPENBLAS_NUM_THREADS=1 python -m pytest -q -p no:cacheprovider \
             "${ARGS[@]}" > "$LOGDIR/run-$i.log" 2>&1); then
         passed=$((passed + 1)); verdict=ok
     else
         failed=$((failed + 1)); verdict=FAILED
     fi
+    # a core dumped by this run (core_pattern "core" or "core.PID": the crashing
+    # process's working directory, the repository root for pytest and its children)
+    for core in "$ROOT"/core "$ROOT"/core.[0-9]*; do
+        [ -f "$core" ] && [ "$core" -nt "$LOGDIR/.run-start" ] || continue
+        if command -v gdb > /dev/null; then
+            exe="$(file -b "$core" | sed -n "s/.*execfn: '\([^']*\)'.*/\1/p")"
+            gdb -batch -ex 'info sharedlibrary' -ex 'thread apply all bt' \
+                "${exe:-$(command -v python)}" "$core" >> "$LOGDIR/run-$i.gdb.txt" 2>&1
+            verdict="$verdict (core dumped: backtrace in $LOGDIR/run-$i.gdb.txt)"
+        fi
+        rm -f "$core"
+    done
     echo "[soak] run $i/$N: $verdict in $((SECONDS - s)) s ($(tail -n 1 "$LOGDIR/run-$i.log"))"
 done
 stop_load
