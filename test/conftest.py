@@ -10,6 +10,13 @@ Test-run set-up shared by every test in test/.
   ``$TMPDIR/elirl_ros_test_domain_<id>.lock`` held for the whole run, so
   concurrent runs on one machine never share a domain. Set
   ``ELIRL_TEST_DOMAIN_ID`` to choose the domain yourself.
+- Removes Fast DDS's zombie shared-memory segments and ports at the start of the
+  run (``fastdds shm clean``, from the ROS wheels: only those whose owner process
+  is dead). The tests SIGKILL learners, fitters and recorders on purpose, and each
+  killed process leaves its segments in /dev/shm; thousands of them had piled up
+  on the development machine, and a new participant then hung for good in
+  ``rclpy.create_node`` (spin-waiting in ``SharedMemGlobal::open_port_internal``)
+  and several ROS tests timed out.
 - Offers a ``ros_context`` fixture: a private, initialised rclpy Context.
 """
 
@@ -50,6 +57,65 @@ os.environ['ROS_DOMAIN_ID'] = os.environ.get('ELIRL_TEST_DOMAIN_ID') or str(_res
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.pop('ROS_STATIC_PEERS', None)
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+
+
+def _open_shm_files():
+    """Return the /dev/shm paths some live process has open (from /proc/*/fd)."""
+    held = set()
+    for pid in os.listdir('/proc'):
+        if not pid.isdigit():
+            continue
+        fd_dir = f'/proc/{pid}/fd'
+        try:
+            for fd in os.listdir(fd_dir):
+                try:
+                    target = os.readlink(f'{fd_dir}/{fd}')
+                except OSError:
+                    continue
+                if target.startswith('/dev/shm/'):
+                    held.add(target)
+        except OSError:
+            continue
+    return held
+
+
+def _clean_fastdds_shm(min_age_s=30.0):
+    """
+    Remove Fast DDS shared memory left by dead processes.
+
+    ``fastdds shm clean`` (the ROS wheels' tool) removes zombie segments and ports
+    whose lock file no live process holds. It leaves a segment whose creator was
+    killed between creating and sizing it (0 or 1 byte, no lock file): a new
+    participant opening that port spin-waits for its size forever. Those are
+    removed here when no process has them open and they are ``min_age_s`` old.
+    """
+    import glob
+    import shutil
+    import subprocess
+    import time
+    exe = os.path.join(os.path.dirname(sys.executable), 'fastdds')
+    exe = exe if os.path.exists(exe) else shutil.which('fastdds')
+    if exe is not None:
+        try:
+            subprocess.run([exe, 'shm', 'clean'], capture_output=True, timeout=120, check=False)
+        except (OSError, subprocess.TimeoutExpired):
+            pass
+    held = _open_shm_files()
+    now = time.time()
+    for path in glob.glob('/dev/shm/fastrtps_*'):
+        if path.endswith('_el') or path in held:
+            continue
+        try:
+            st = os.stat(path)
+            if st.st_size <= 1 and now - st.st_mtime > min_age_s:
+                os.unlink(path)
+        except OSError:
+            continue
+
+
+def pytest_sessionstart(session):
+    """Start every run without Fast DDS shared memory left by killed processes."""
+    _clean_fastdds_shm()
 
 
 def pytest_report_header(config):
