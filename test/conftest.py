@@ -17,6 +17,10 @@ Test-run set-up shared by every test in test/.
   on the development machine, and a new participant then hung for good in
   ``rclpy.create_node`` (spin-waiting in ``SharedMemGlobal::open_port_internal``)
   and several ROS tests timed out.
+- Fails the test (or, for a module fixture's child, the run) during which a child
+  process started through ``ros_helpers`` died of a fatal signal (a segfault at
+  shutdown, say), with the child's stderr: the tests stop children with SIGINT,
+  SIGTERM or SIGKILL, so a passing test must not hide a crash.
 - Offers a ``ros_context`` fixture: a private, initialised rclpy Context.
 """
 
@@ -116,6 +120,32 @@ def _clean_fastdds_shm(min_age_s=30.0):
 def pytest_sessionstart(session):
     """Start every run without Fast DDS shared memory left by killed processes."""
     _clean_fastdds_shm()
+
+
+def _take_crashes():
+    import ros_helpers
+
+    crashed, ros_helpers.CRASHED[:] = list(ros_helpers.CRASHED), []
+    return crashed
+
+
+@pytest.fixture(autouse=True)
+def _no_child_crashed():
+    """Fail the test if a child it started died of a fatal signal (ros_helpers.CRASHED)."""
+    yield
+    crashed = _take_crashes()
+    if crashed:
+        pytest.fail('a child process crashed during this test (or while the previous '
+                    "module's fixtures were torn down):\n" + '\n\n'.join(crashed), pytrace=False)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Fail the run if a child stopped after the last test's teardown crashed."""
+    crashed = _take_crashes()
+    if crashed:
+        sys.stderr.write('\nA child process crashed after its test had finished '
+                         '(a module-scoped fixture\'s child):\n' + '\n\n'.join(crashed) + '\n')
+        session.exitstatus = 1
 
 
 def pytest_report_header(config):

@@ -42,6 +42,12 @@ LIB_DIR = os.path.join(INSTALL_DIR, 'elirl_ros', 'lib', 'elirl_ros')
 
 DEFAULT_TIMEOUT = 30.0
 
+#: Signals no test sends to a child: a child that dies of one crashed.
+FATAL_SIGNALS = (signal.SIGSEGV, signal.SIGABRT, signal.SIGBUS, signal.SIGFPE, signal.SIGILL)
+#: describe() of every child seen dying of one of FATAL_SIGNALS, not yet reported
+#: (conftest fails the test that was running, or the run, with them).
+CRASHED = []
+
 
 # ---------------------------------------------------------------- availability
 
@@ -346,10 +352,20 @@ class RosProcess:
     def wait(self, timeout=DEFAULT_TIMEOUT):
         """Wait for the child to exit by itself; return its exit code."""
         try:
-            return self.proc.wait(timeout=timeout)
+            return self._exited(self.proc.wait(timeout=timeout))
         except subprocess.TimeoutExpired:
             raise TimeoutError(
                 f'{self.name} still running after {timeout} s\n' + self.describe()) from None
+
+    def _exited(self, rc):
+        """Return ``rc``; first note a death by a fatal signal in :data:`CRASHED` (once)."""
+        if rc is not None and -rc in FATAL_SIGNALS and not getattr(self, '_crash_noted', False):
+            self._crash_noted = True
+            for t in self._threads:      # the crash report (faulthandler) is on stderr
+                t.join(timeout=2)
+            CRASHED.append(f'{self.name} died of {signal.Signals(-rc).name}\n'
+                           + self.describe(tail=400))
+        return rc
 
     def stop(self, timeout=10.0):
         """
@@ -379,7 +395,7 @@ class RosProcess:
         rc = self.proc.wait()
         for t in self._threads:
             t.join(timeout=2)
-        return rc
+        return self._exited(rc)
 
     def __enter__(self):
         return self

@@ -80,6 +80,12 @@ for i in $(seq 1 "$N"); do
         [ -f "$core" ] && [ "$core" -nt "$LOGDIR/.run-start" ] || continue
         if command -v gdb > /dev/null; then
             exe="$(file -b "$core" | sed -n "s/.*execfn: '\([^']*\)'.*/\1/p")"
+            # a script (the learner's entry point): gdb needs its interpreter
+            if [ -f "$exe" ] && [ "$(head -c 2 "$exe")" = '#!' ]; then
+                exe="$(head -n 1 "$exe" | sed 's/^#![[:space:]]*//; s/[[:space:]].*//')"
+            fi
+            echo "core of $(file -b "$core" | sed -n "s/.*from '\([^']*\)'.*/\1/p")," \
+                "written $(date -r "$core" '+%F %T')" >> "$LOGDIR/run-$i.gdb.txt"
             gdb -batch -ex 'info sharedlibrary' -ex 'thread apply all bt' \
                 "${exe:-$(command -v python)}" "$core" >> "$LOGDIR/run-$i.gdb.txt" 2>&1
             verdict="$verdict (core dumped: backtrace in $LOGDIR/run-$i.gdb.txt)"

@@ -1,7 +1,9 @@
-"""Helpers shared by the node executables: output, and Ctrl-C handling (no ROS imports)."""
+"""Helpers shared by the node executables: output, crash reports, Ctrl-C (no ROS imports)."""
 
+import faulthandler
 import json
 import signal
+import sys
 from typing import Callable, List, Mapping, Optional
 
 
@@ -19,6 +21,20 @@ def event_printer(json_lines: bool) -> Callable[..., None]:
         elif text:
             print(text, flush=True)
     return say
+
+
+def report_crashes() -> None:
+    """
+    Print every Python thread's stack to stderr if the process dies of a fatal signal.
+
+    Call first in an executable's ``main``. A segfault in the middleware (seen
+    once in a learner during shutdown under load) then says which Python code
+    each thread was running (:mod:`faulthandler`: SIGSEGV, SIGFPE, SIGABRT,
+    SIGBUS, SIGILL); the process still dies of the signal (exit code -11 for a
+    segfault, a core dump where the core limit allows it).
+    """
+    if not faulthandler.is_enabled():
+        faulthandler.enable(file=sys.stderr, all_threads=True)
 
 
 def counts_text(head: str, counts: Mapping[str, int]) -> str:

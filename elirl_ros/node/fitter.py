@@ -89,7 +89,8 @@ from elirl_ros.convert import (demo_from_msg, fill_task_fit,  # noqa: E402
                                task_spec_from_msg)
 from elirl_ros.engine.fitter import TaskFitter  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
-from elirl_ros.node._cli import first_sigint_only, ignore_sigint  # noqa: E402
+from elirl_ros.node._cli import (first_sigint_only, ignore_sigint,  # noqa: E402
+                                 report_crashes)
 from elirl_ros.node.learner import (PARAMETERS as _LEARNER_PARAMETERS,  # noqa: E402
                                     _Param, check_parameter, engine_config)
 
@@ -339,6 +340,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     Exit status 2 on invalid parameters or a ``state_dir`` that cannot be used
     (locked by another process, damaged, other parameters; the reason is printed).
     """
+    report_crashes()
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 

@@ -111,7 +111,8 @@ from elirl_ros.engine import (  # noqa: E402
     HESSIAN_METHODS, REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine)
 from elirl_ros.engine.records import ENCODING_MODES  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
-from elirl_ros.node._cli import first_sigint_only, ignore_sigint  # noqa: E402
+from elirl_ros.node._cli import (first_sigint_only, ignore_sigint,  # noqa: E402
+                                 report_crashes)
 from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
                                fill_task_reward, fit_from_msg, task_spec_from_msg)
 
@@ -1074,6 +1075,7 @@ def main(argv=None):
     Exit status 2 when the parameters are invalid or the knowledge base cannot
     be resumed (the reason is logged), 0 after a clean shutdown.
     """
+    report_crashes()
     import rclpy
     from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor

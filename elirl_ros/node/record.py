@@ -72,7 +72,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 from elirl_ros.bag.mcap_io import BagWriteError, BagWriter, QosProfile
 from elirl_ros.node import qos as _qos
-from elirl_ros.node._cli import counts_text, event_printer
+from elirl_ros.node._cli import counts_text, event_printer, report_crashes
 
 __all__ = ['DEFAULT_TOPICS', 'PARAMETERS', 'Recorder', 'message_class', 'adapted_qos',
            'main']
@@ -382,6 +382,7 @@ def _flush_parameters(node) -> tuple:
 
 def main(argv=None):
     """Entry point of ``ros2 run elirl_ros record``; returns the exit code."""
+    report_crashes()
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions

@@ -92,7 +92,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 from elirl_ros import interfaces
 from elirl_ros.bag.mcap_io import BagReader, QosProfile
 from elirl_ros.node import qos as _qos
-from elirl_ros.node._cli import counts_text, event_printer
+from elirl_ros.node._cli import counts_text, event_printer, report_crashes
 
 __all__ = ['OUTPUT_TYPES', 'Replayer', 'ReplayError', 'replay_qos', 'main']
 
@@ -699,6 +699,7 @@ def _parse(argv):
 
 def main(argv=None):
     """Entry point of ``ros2 run elirl_ros replay``; returns the exit code."""
+    report_crashes()
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
