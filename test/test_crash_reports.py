@@ -55,8 +55,11 @@ def test_a_child_that_segfaults_is_noted_with_every_threads_python_stack():
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM, signal.SIGKILL])
 def test_children_stopped_by_the_tests_signals_are_not_crashes(sig):
     ros_helpers.CRASHED.clear()
-    proc = ros_helpers.spawn_python("import time\nprint('ready', flush=True)\ntime.sleep(60)\n",
-                                    name='sleeper')
+    # SIGINT's default action restored: a child of a background job (make soak
+    # under nohup &) inherits SIGINT ignored, and Python then keeps it ignored
+    code = ('import signal, time\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n'
+            "print('ready', flush=True)\ntime.sleep(60)\n")
+    proc = ros_helpers.spawn_python(code, name='sleeper')
     _wait_for_text(proc, 'ready')
     proc.proc.send_signal(sig)
     rc = proc.wait(timeout=20.0)

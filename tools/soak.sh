@@ -3,6 +3,10 @@
 #
 #   bash tools/soak.sh [N] [pytest args...]     (make soak SOAK_N=20 SOAK_ARGS="-m ros")
 #
+# SOAK_JOBS (default 1): with 2 or more, each run spreads the test modules over
+# that many pytest-xdist workers (-n SOAK_JOBS --dist loadfile: a module stays
+# in one worker, each worker on its own ROS domain), more load and shorter runs.
+#
 # SOAK_LOAD busy loops (default: one per CPU core, `nproc`) run for the whole
 # soak at normal priority, started here and killed on exit (also on Ctrl-C or
 # failure). Each run's output is in log/soak/run-<i>.log; the
@@ -27,6 +31,8 @@ shift || true
 ARGS=("$@")
 [ ${#ARGS[@]} -eq 0 ] && ARGS=(-m ros)
 LOAD="${SOAK_LOAD:-$(nproc)}"
+JOBS="${SOAK_JOBS:-1}"
+if [ "$JOBS" -gt 1 ]; then ARGS=(-n "$JOBS" --dist loadfile "${ARGS[@]}"); fi
 LOGDIR="$ROOT/log/soak"
 mkdir -p "$LOGDIR"
 # shellcheck disable=SC1091
