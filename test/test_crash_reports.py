@@ -18,9 +18,10 @@ import conftest
 import ros_helpers
 
 CRASHING_CHILD = r'''
-import os, signal, threading, time
+import os, resource, signal, threading, time
 from elirl_ros.node._cli import report_crashes
 
+resource.setrlimit(resource.RLIMIT_CORE, (0, 0))   # a crash on purpose: no core file
 report_crashes()
 def busy_worker():
     time.sleep(60)
