@@ -63,8 +63,9 @@ os.environ.pop('ROS_STATIC_PEERS', None)
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
 
-def _open_shm_files():
-    """Return the /dev/shm paths some live process has open (from /proc/*/fd)."""
+def _open_shm_files(shm_dir='/dev/shm'):
+    """Return the paths under ``shm_dir`` some live process has open (from /proc/*/fd)."""
+    prefix = os.path.join(os.path.realpath(shm_dir), '')
     held = set()
     for pid in os.listdir('/proc'):
         if not pid.isdigit():
@@ -76,27 +77,23 @@ def _open_shm_files():
                     target = os.readlink(f'{fd_dir}/{fd}')
                 except OSError:
                     continue
-                if target.startswith('/dev/shm/'):
+                if target.startswith(prefix):
                     held.add(target)
         except OSError:
             continue
     return held
 
 
-def _clean_fastdds_shm(min_age_s=30.0):
+def _clean_fastdds_shm():
     """
     Remove Fast DDS shared memory left by dead processes.
 
     ``fastdds shm clean`` (the ROS wheels' tool) removes zombie segments and ports
-    whose lock file no live process holds. It leaves a segment whose creator was
-    killed between creating and sizing it (0 or 1 byte, no lock file): a new
-    participant opening that port spin-waits for its size forever. Those are
-    removed here when no process has them open and they are ``min_age_s`` old.
+    whose lock file no live process holds; :func:`_remove_unsized_shm` removes
+    what it leaves.
     """
-    import glob
     import shutil
     import subprocess
-    import time
     exe = os.path.join(os.path.dirname(sys.executable), 'fastdds')
     exe = exe if os.path.exists(exe) else shutil.which('fastdds')
     if exe is not None:
@@ -104,17 +101,35 @@ def _clean_fastdds_shm(min_age_s=30.0):
             subprocess.run([exe, 'shm', 'clean'], capture_output=True, timeout=120, check=False)
         except (OSError, subprocess.TimeoutExpired):
             pass
-    held = _open_shm_files()
+    _remove_unsized_shm()
+
+
+def _remove_unsized_shm(shm_dir='/dev/shm', min_age_s=30.0):
+    """
+    Remove Fast DDS segments and ports that were created but never sized; return them.
+
+    ``fastdds shm clean`` leaves a segment whose creator was killed between
+    creating and sizing it (0 or 1 byte, no lock file): a new participant opening
+    that port spin-waits for its size forever. Such ``fastrtps_*`` files (not the
+    ``*_el`` lock files) are removed when no process has them open and they are
+    ``min_age_s`` seconds old (a live creator sizes its file at once).
+    """
+    import glob
+    import time
+    held = _open_shm_files(shm_dir)
     now = time.time()
-    for path in glob.glob('/dev/shm/fastrtps_*'):
-        if path.endswith('_el') or path in held:
+    removed = []
+    for path in glob.glob(os.path.join(shm_dir, 'fastrtps_*')):
+        if path.endswith('_el') or os.path.realpath(path) in held:
             continue
         try:
             st = os.stat(path)
             if st.st_size <= 1 and now - st.st_mtime > min_age_s:
                 os.unlink(path)
+                removed.append(path)
         except OSError:
             continue
+    return removed
 
 
 def pytest_sessionstart(session):
