@@ -259,6 +259,7 @@ class RosProcess:
         self._taken = set()       # indices into events already returned by wait_event
         self._cond = threading.Condition()
         self._eof = False
+        self._crash_noted = False  # a death by a fatal signal was put in CRASHED
         self.proc = subprocess.Popen(
             self.cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             env=ros_env() if env is None else env, cwd=cwd or REPO_ROOT, text=True,
@@ -359,7 +360,7 @@ class RosProcess:
 
     def _exited(self, rc):
         """Return ``rc``; first note a death by a fatal signal in :data:`CRASHED` (once)."""
-        if rc is not None and -rc in FATAL_SIGNALS and not getattr(self, '_crash_noted', False):
+        if rc is not None and -rc in FATAL_SIGNALS and not self._crash_noted:
             self._crash_noted = True
             for t in self._threads:      # the crash report (faulthandler) is on stderr
                 t.join(timeout=2)
