@@ -10,6 +10,7 @@ The learner node over DDS: real ``learner`` processes on loopback, a client in t
 """
 
 import os
+import signal
 import time
 
 import numpy as np
@@ -404,6 +405,43 @@ def test_node_sigterm_saves_and_resumes_and_checks_parameters(sample, tmp_path):
     for r in offline.rewards():
         assert np.array_equal(live[r.task_id], r.theta), r.task_id
         assert np.array_equal(kb_theta[r.task_id], r.theta), r.task_id
+
+
+def test_node_signals_during_the_clean_shutdown_neither_cut_it_short_nor_crash(tmp_path):
+    """
+    SIGINT during a long fit, then SIGTERM and SIGINT while the learner shuts down.
+
+    The running fit finishes and is saved, and the learner exits 0. rclpy's signal
+    thread is taken down first (``end_ros_signal_handling``): a SIGTERM that reached
+    it while a fitter destroyed its node once crashed the fitter (SIGSEGV in
+    ``rcl_trigger_guard_condition``).
+    """
+    tasks, messages = _big_task_messages()
+    first = [m for m in messages if m[1].task_id == tasks[0].task_id]
+    kb = tmp_path / 'kb'
+    params = {**PARAMS, 'hessian': 'exact', 'knowledge_base': str(kb),
+              'diagnostics_period': 0.05}
+    with ros_context() as ctx, spawn_executable('learner', '--shutdown-timeout', 120,
+                                                *ros_args(params)) as p:
+        client = Client(ctx, 'test_client_signals')
+        client.connect()
+        client.send(*first[0])
+        client.send(*first[1], wait=False)           # a long fit starts
+
+        def fitting():        # the demonstration's fit (the description's batch is short)
+            return bool(client.diags) and float(client.diag_values()[0]['busy_seconds']) >= 0.5
+        assert client.spin_until(fitting, TIMEOUT), p.describe()
+        client.destroy()
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGINT, signal.SIGTERM):
+            p.proc.send_signal(sig)
+            time.sleep(0.1)
+        assert p.wait(150) == 0, p.describe()
+    with ros_context() as ctx, start_learner({**params, 'diagnostics_period': 1.0}):
+        client = Client(ctx, 'test_client_signals_b')
+        client.connect()
+        listing = client.list_tasks()
+        client.destroy()
+    assert dict(zip(listing.task_ids, listing.num_demonstrations)) == {tasks[0].task_id: 1}
 
 
 def test_node_relative_names_follow_the_namespace(ros_context, sample):

@@ -37,6 +37,29 @@ def report_crashes() -> None:
         faulthandler.enable(file=sys.stderr, all_threads=True)
 
 
+def end_ros_signal_handling() -> None:
+    """
+    Take down rclpy's signal handling; call first when an executable starts its shutdown.
+
+    ``rclpy.init`` starts a thread that, on SIGINT or SIGTERM, triggers the guard
+    condition of every executor. A signal that arrives while the executable
+    destroys its executor and node (``ros2 launch`` and the tests send SIGTERM
+    when a clean shutdown takes longer than their grace period) had that thread
+    trigger a guard condition being destroyed: a fitter died of SIGSEGV in
+    ``rcl_trigger_guard_condition`` while its main thread was in
+    ``Node.destroy_node`` (make soak, under load). Uninstalling the handlers
+    joins that thread first. From then on a SIGTERM is ignored, as rclpy's
+    handler did at this point (it only shut the context down); SIGINT stays
+    with :func:`first_sigint_only`'s handler, and SIGKILL stops the process.
+    """
+    try:
+        from rclpy.signals import uninstall_signal_handlers
+        uninstall_signal_handlers()
+    except Exception:                   # no rclpy, or its handlers not installed
+        pass
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def counts_text(head: str, counts: Mapping[str, int]) -> str:
     """Return ``head`` followed by one ``topic  count`` line per topic."""
     return '\n'.join([head] + [f'  {t:40} {n:6d}' for t, n in counts.items()])

@@ -89,8 +89,8 @@ from elirl_ros.convert import (demo_from_msg, fill_task_fit,  # noqa: E402
                                task_spec_from_msg)
 from elirl_ros.engine.fitter import TaskFitter  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
-from elirl_ros.node._cli import (first_sigint_only, ignore_sigint,  # noqa: E402
-                                 report_crashes)
+from elirl_ros.node._cli import (end_ros_signal_handling, first_sigint_only,  # noqa: E402
+                                 ignore_sigint, report_crashes)
 from elirl_ros.node.learner import (PARAMETERS as _LEARNER_PARAMETERS,  # noqa: E402
                                     _Param, check_parameter, engine_config)
 
@@ -366,6 +366,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         pass
     finally:
         interrupted[0] = True
+        end_ros_signal_handling()       # before anything is destroyed
         fitter.shutdown()
         executor.shutdown(timeout_sec=1.0)
         fitter.destroy()

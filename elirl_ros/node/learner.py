@@ -111,8 +111,8 @@ from elirl_ros.engine import (  # noqa: E402
     HESSIAN_METHODS, REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine)
 from elirl_ros.engine.records import ENCODING_MODES  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
-from elirl_ros.node._cli import (first_sigint_only, ignore_sigint,  # noqa: E402
-                                 report_crashes)
+from elirl_ros.node._cli import (end_ros_signal_handling, first_sigint_only,  # noqa: E402
+                                 ignore_sigint, report_crashes)
 from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
                                fill_task_reward, fit_from_msg, task_spec_from_msg)
 
@@ -1091,9 +1091,9 @@ def main(argv=None):
         print(f'learner: cannot start: {err}', file=sys.stderr, flush=True)
         return 2
     args = _parse(ros_free[1:])
-    # Only the first SIGINT stops the node; later ones must not abort the clean
-    # shutdown (the running fit finishes, the knowledge base is saved;
-    # --shutdown-timeout bounds it, SIGTERM/SIGKILL still stop the process).
+    # Only the first SIGINT (or SIGTERM) stops the node; later ones must not abort
+    # the clean shutdown (the running fit finishes, the knowledge base is saved;
+    # --shutdown-timeout bounds it, SIGKILL still stops the process).
     interrupted = first_sigint_only()
     rclpy.init(args=argv)
     try:
@@ -1118,6 +1118,7 @@ def main(argv=None):
         pass
     finally:
         interrupted[0] = True           # from now on SIGINT is ignored
+        end_ros_signal_handling()       # and SIGTERM; before anything is destroyed
         learner.shutdown(args.shutdown_timeout)
         executor.shutdown(timeout_sec=1.0)
         learner.destroy()

@@ -92,7 +92,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 from elirl_ros import interfaces
 from elirl_ros.bag.mcap_io import BagReader, QosProfile
 from elirl_ros.node import qos as _qos
-from elirl_ros.node._cli import counts_text, event_printer, report_crashes
+from elirl_ros.node._cli import (counts_text, end_ros_signal_handling, event_printer,
+                                 report_crashes)
 
 __all__ = ['OUTPUT_TYPES', 'Replayer', 'ReplayError', 'replay_qos', 'main']
 
@@ -749,6 +750,7 @@ def main(argv=None):
         print('replay: interrupted', file=sys.stderr)
         return 130
     finally:
+        end_ros_signal_handling()       # before anything is destroyed
         if replayer is not None:
             replayer.close()
         node.destroy_node()
