@@ -13,7 +13,8 @@ from elirl_ros.core.io import read_checked_npz, write_checked_npz
 from elirl_ros.core.maxent import MaxEntIRL, NLLObjective, negative_log_likelihood, soft_policy
 from elirl_ros.core.mdp import TabularMDP, sample_demos
 from elirl_ros.core.variants import (DirectCode, basis_informed_fit, direct_encode,
-                                     direct_kkt_violation, revisit_tasks)
+                                     direct_kkt_violation, revisit_tasks, row_group_kkt_violation,
+                                     row_sparse_basis)
 
 
 def _random_task(seed, S=9, A=3, d=4, n_demos=2, length=6):
@@ -245,11 +246,11 @@ def test_files_without_the_encoding_keys_load_as_paper(tmp_path):
     header, arrays = read_checked_npz(tmp_path / "new.npz",
                                       expected_format="elirl_ros.core.elirl.ELIRL",
                                       supported_versions={1, 2})
-    for key in ("encoding", "prior_weight", "map_rounds"):
+    for key in ("encoding", "prior_weight", "map_rounds", "rho"):
         del header["params"][key]
     write_checked_npz(tmp_path / "old.npz", header, arrays)
     old = ELIRL.load(tmp_path / "old.npz")
-    assert old.encoding == "paper"
+    assert old.encoding == "paper" and old.rho == 0.0
     np.testing.assert_array_equal(old.L, m.L)
 
 
@@ -336,3 +337,114 @@ def test_revisit_errors():
     with pytest.raises(ValueError, match=r"missing \[2\]"):
         revisit_tasks(model, learner, {t: data[t] for t in (0, 1)}, 1)
     np.testing.assert_array_equal(model.L, L)                 # checked before any change
+
+
+# ------------------------------------------------- a row-sparse basis (group lasso)
+def _spd_problem(seed, d=7, k=3):
+    rng = np.random.default_rng(seed)
+    n = d * k
+    B = rng.normal(size=(n, n))
+    return B @ B.T / n + 0.05 * np.eye(n), rng.normal(size=n), d, k
+
+
+def _group_objective(M, c, rho, L):
+    v = np.ravel(L, order="F")
+    return float(v @ M @ v - 2 * c @ v + rho * np.sum(np.linalg.norm(L, axis=1)))
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("rho", [0.1, 0.5, 2.0])
+def test_row_sparse_basis_satisfies_the_group_lasso_kkt_conditions(seed, rho):
+    M, c, d, k = _spd_problem(seed)
+    res = row_sparse_basis(M, c, rho, d, k, kkt_tol=1e-9)
+    G = (2 * (M @ np.ravel(res.L, order="F") - c)).reshape((d, k), order="F")
+    assert res.converged and row_group_kkt_violation(res.L, G, rho) <= 1e-6
+    assert res.objective == pytest.approx(_group_objective(M, c, rho, res.L), rel=1e-12)
+    # a minimiser: no perturbation (of all rows, or with a row left alone) does better,
+    # nor does zeroing a row
+    rng = np.random.default_rng(seed)
+    for _ in range(50):
+        P = rng.normal(size=(d, k)) * 1e-3
+        if rng.random() < 0.5:
+            P[rng.integers(d)] = 0.0
+        assert _group_objective(M, c, rho, res.L + P) >= res.objective - 1e-12
+    for i in range(d):
+        Z = res.L.copy()
+        Z[i] = 0.0
+        assert _group_objective(M, c, rho, Z) >= res.objective - 1e-12
+
+
+def test_row_sparse_basis_edge_cases():
+    M, c, d, k = _spd_problem(9)
+    plain = row_sparse_basis(M, c, 0.0, d, k)
+    np.testing.assert_allclose(np.ravel(plain.L, order="F"), np.linalg.solve(M, c), atol=1e-12)
+    # L = 0 is optimal exactly when every row of the gradient at 0, -2c, is within rho
+    rho0 = float(np.max(np.linalg.norm((2 * c).reshape((d, k), order="F"), axis=1)))
+    assert not np.any(row_sparse_basis(M, c, rho0 * 1.0001, d, k).L)
+    assert np.any(row_sparse_basis(M, c, rho0 * 0.9, d, k).L)
+    # rows drop out as rho grows
+    nz = [int(np.sum(np.linalg.norm(row_sparse_basis(M, c, r, d, k).L, axis=1) > 0))
+          for r in np.linspace(0, rho0 * 1.0001, 8)]
+    assert nz[0] == d and nz[-1] == 0 and any(0 < n < d for n in nz), nz
+    # the start does not change the answer
+    a = row_sparse_basis(M, c, 0.5, d, k, kkt_tol=1e-10)
+    b = row_sparse_basis(M, c, 0.5, d, k, kkt_tol=1e-10, start=np.zeros((d, k)))
+    np.testing.assert_allclose(a.L, b.L, atol=1e-7)
+    with pytest.warns(ConvergenceWarning, match="FISTA"):
+        assert not row_sparse_basis(M, c, 0.5, d, k, max_iter=1).converged
+    for rho, tol in ((-1.0, 1e-7), (float("nan"), 1e-7), (0.5, 0.0)):
+        with pytest.raises(ValueError):
+            row_sparse_basis(M, c, rho, d, k, kkt_tol=tol)
+    with pytest.raises(ValueError, match="must be"):
+        row_sparse_basis(M[:-1, :-1], c, 0.5, d, k)
+
+
+def _quadratic_stream(n_tasks=8, d=6, seed=0):
+    rng = np.random.default_rng(seed)
+    W = rng.normal(size=(d, 2)) * (np.arange(d) < 3)[:, None]      # 3 relevant features
+    out = []
+    for _ in range(n_tasks):
+        B = rng.normal(size=(d, d))
+        out.append((W @ rng.normal(size=2) + 0.05 * rng.normal(size=d), B @ B.T / d))
+    return out
+
+
+def _kkt_of_l_step(m, lam, rho):
+    T, d, k = m.n_tasks, m.d, m.k
+    M = np.asarray(m.A) / T + lam * np.eye(d * k)
+    G = (2 * (M @ np.ravel(m.L, order="F") - m.b / T)).reshape((d, k), order="F")
+    return row_group_kkt_violation(m.L, G, rho) / max(1.0, np.abs(G).max())
+
+
+def test_elirl_with_rho_keeps_the_row_sparse_l_step_optimal_and_round_trips(tmp_path):
+    stream = _quadratic_stream()
+    paper = ELIRL(2, 0.05, 0.1, seed=1)
+    zero = ELIRL(2, 0.05, 0.1, seed=1, rho=0.0)
+    sparse = ELIRL(2, 0.05, 0.1, seed=1, rho=0.3)
+    for t, (alpha, H) in enumerate(stream):
+        for m in (paper, zero, sparse):
+            m.observe(t, alpha, H)
+        np.testing.assert_array_equal(zero.L, paper.L)          # rho = 0: the paper's step
+        if t >= 1:               # after one task the unused column is re-drawn (step 6)
+            assert _kkt_of_l_step(sparse, 0.1, 0.3) <= 1e-6
+    assert "rho=0.3" in repr(sparse) and "rho" not in repr(paper)
+    rows, rows_paper = np.linalg.norm(sparse.L, axis=1), np.linalg.norm(paper.L, axis=1)
+    assert np.sum(rows == 0) >= 2 and np.all(rows_paper > 0), rows   # rows drop out
+    share = lambda r: np.sum(r[3:] ** 2) / np.sum(r ** 2)            # noqa: E731
+    assert share(rows) < 0.5 * share(rows_paper)        # ... mostly the irrelevant features
+    # deterministic, and save after 5 tasks + load + continue = never saving
+    again = ELIRL(2, 0.05, 0.1, seed=1, rho=0.3)
+    for t, (alpha, H) in enumerate(stream[:5]):
+        again.observe(t, alpha, H)
+    again.save(tmp_path / "m.npz")
+    loaded = ELIRL.load(tmp_path / "m.npz")
+    assert loaded.rho == 0.3
+    for t, (alpha, H) in list(enumerate(stream))[5:]:
+        loaded.observe(t, alpha, H)
+    _same(sparse, loaded)
+    # revisiting a task keeps the step optimal (the basis without it, then with it)
+    loaded.observe(2, *stream[2])
+    assert _kkt_of_l_step(loaded, 0.1, 0.3) <= 1e-6
+    for bad in (-0.1, float("inf"), True, "x"):
+        with pytest.raises(ValueError, match="rho"):
+            ELIRL(2, 0.05, 0.1, rho=bad)

@@ -273,6 +273,37 @@ def test_run_ordering_with_revisit_rounds(tiny_tasks, tiny_fits, encoding):
         Variant("x", k=2, mu=0.1, lam=0.1, revisit_rounds=-1)
 
 
+def test_run_ordering_with_a_row_sparse_basis(tiny_tasks, tiny_fits):
+    """rho > 0 is ELIRL(rho=...) in both run paths; rho = 0 is the paper's run exactly."""
+    from elirl_ros.core.elirl import ELIRL
+    base = dict(k=2, mu=0.05, lam=0.1, hessian="covariance")
+    order = np.array([3, 0, 4, 1, 2])
+    paper = run_ordering(tiny_fits, order, Variant("p", **base), [5], seed=1)
+    zero = run_ordering(tiny_fits, order, Variant("z", rho=0.0, **base), [5], seed=1)
+    sparse = run_ordering(tiny_fits, order, Variant("s", rho=0.05, **base), [5], seed=1)
+    np.testing.assert_array_equal(zero["theta_reopt"], paper["theta_reopt"])
+    assert not np.allclose(sparse["theta_reopt"], paper["theta_reopt"])
+    model = ELIRL(2, 0.05, 0.1, seed=1, rho=0.05)
+    for t in order:
+        model.observe(f"task-{t}", tiny_fits[t].alpha, tiny_fits[t].hessians["covariance"])
+    for t in range(5):
+        rec = model.task(f"task-{t}")
+        np.testing.assert_allclose(sparse["theta_reopt"][0, t],        # to rounding (BLAS)
+                                   np.asarray(model.L) @ model.encode(rec.alpha, rec.hessian),
+                                   rtol=1e-12, atol=1e-14)
+    # the variant path (revisits) builds the same learner
+    kw = dict(tasks=tiny_tasks, l2=1e-2, maxent_kwargs={"tol": 1e-6})
+    revisit = run_ordering(tiny_fits, order, Variant("r", rho=0.05, revisit_rounds=1, **base),
+                           [5], seed=1, **kw)
+    assert np.all(np.isfinite(revisit["theta_reopt"]))
+    assert not np.allclose(revisit["theta_reopt"], sparse["theta_reopt"])
+    assert Variant("s", rho=0.05, **base).to_dict()["rho"] == 0.05
+    assert "rho" not in Variant("p", **base).to_dict()
+    for bad in (-1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="rho must be finite"):
+            Variant("x", rho=bad, **base)
+
+
 def test_variants_study_tiny(tmp_path):
     """The encoding-variants study runs end to end on a tiny regime and writes its report."""
     from elirl_ros.experiments import variants_study

@@ -259,19 +259,24 @@ class ELIRL:
         (units of the summed NLL).
     map_rounds : int >= 1, default 2
         ``"map"`` only: alternations of ``s`` and ``alpha``.
+    rho : float >= 0, default 0.0
+        Weight of a group lasso over the rows of ``L`` in the L step
+        (:func:`elirl_ros.core.variants.row_sparse_basis`: shared feature
+        selection, beyond the paper; any encoding mode).  0 is the paper's
+        L step exactly.
 
     Raises
     ------
     ValueError
         If ``k < 1``, ``mu < 0``, ``lam <= 0``, an unknown ``encoding``, a
-        negative ``prior_weight``, ``map_rounds < 1``, or a parameter has the
-        wrong type.
+        negative ``prior_weight``, ``map_rounds < 1``, a negative ``rho``, or
+        a parameter has the wrong type.
 
     """
 
     def __init__(self, k: int, mu: float, lam: float, seed: int = 0,
                  init_with_first_k: bool = True, *, encoding: str = "paper",
-                 prior_weight: float = 1.0, map_rounds: int = 2) -> None:
+                 prior_weight: float = 1.0, map_rounds: int = 2, rho: float = 0.0) -> None:
         if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
             raise ValueError(f"k must be an integer >= 1; got k={k!r}")
         try:
@@ -300,6 +305,13 @@ class ELIRL:
         if (isinstance(map_rounds, bool) or not isinstance(map_rounds, numbers.Integral)
                 or map_rounds < 1):
             raise ValueError(f"map_rounds must be an integer >= 1; got map_rounds={map_rounds!r}")
+        try:
+            rho_f = float(rho)
+        except (TypeError, ValueError):
+            raise ValueError(f"rho must be a real number; got rho={rho!r}") from None
+        if isinstance(rho, bool) or not np.isfinite(rho_f) or rho_f < 0:
+            raise ValueError(f"rho must be a finite number >= 0; got rho={rho!r}")
+        self.rho: float = rho_f
         self.encoding: str = str(encoding)
         self.prior_weight: float = w
         self.map_rounds: int = int(map_rounds)
@@ -324,6 +336,8 @@ class ELIRL:
             f", encoding={self.encoding!r}" + (
                 f", prior_weight={self.prior_weight!r}, map_rounds={self.map_rounds}"
                 if self.encoding == "map" else ""))
+        if self.rho:
+            mode += f", rho={self.rho!r}"
         return (f"ELIRL(k={self.k}, mu={self.mu!r}, lam={self.lam!r}, seed={self.seed}, "
                 f"init_with_first_k={self.init_with_first_k}{mode}; d={self._d}, "
                 f"n_tasks={self.n_tasks})")
@@ -418,7 +432,13 @@ class ELIRL:
     # ---------------------------------------------------------------- algebra
     def _solve(self, A: FloatArray, b: FloatArray, T: int, rng: np.random.Generator,
                d: int) -> FloatArray:
-        """Solve vec(L) = (A/T + lam I)^{-1} (b/T), then re-draw zero columns (steps 5-6)."""
+        """
+        Solve vec(L) = (A/T + lam I)^{-1} (b/T), then re-draw zero columns (steps 5-6).
+
+        With ``rho > 0`` that solution starts the row-sparse L step
+        (:func:`elirl_ros.core.variants.row_sparse_basis`), so the step stays a
+        pure function of ``(A, b, T)``.
+        """
         k = self.k
         # M in Fortran order, so LAPACK factors it in place: the same values as
         # ``A / T`` (one division per entry), without f2py's slow transposing copy
@@ -429,6 +449,10 @@ class ELIRL:
         factor = scipy.linalg.cho_factor(M, lower=False, overwrite_a=True, check_finite=False)
         vec_L = f64(scipy.linalg.cho_solve(factor, b / T, check_finite=False))
         L = vec_L.reshape((d, k), order="F").copy()
+        if self.rho > 0.0 and T > 0:
+            M_rho = np.divide(A, T)
+            M_rho[np.diag_indices_from(M_rho)] += self.lam
+            L = variants.row_sparse_basis(M_rho, b / T, self.rho, d, k, start=L).L
         for j in range(k):
             if L[:, j] @ L[:, j] < ZERO_COLUMN_TOL:
                 L[:, j] = rng.standard_normal(d)
@@ -748,7 +772,7 @@ class ELIRL:
             "params": {"k": self.k, "mu": self.mu, "lam": self.lam, "seed": self.seed,
                        "init_with_first_k": self.init_with_first_k,
                        "encoding": self.encoding, "prior_weight": self.prior_weight,
-                       "map_rounds": self.map_rounds},
+                       "map_rounds": self.map_rounds, "rho": self.rho},
             "d": self._d,
             "update_count": self._update_count,
             "rng_state": self._rng.bit_generator.state,
@@ -795,7 +819,8 @@ class ELIRL:
         obj = cls(k=p["k"], mu=p["mu"], lam=p["lam"], seed=p["seed"],
                   init_with_first_k=p["init_with_first_k"],
                   encoding=p.get("encoding", "paper"),
-                  prior_weight=p.get("prior_weight", 1.0), map_rounds=p.get("map_rounds", 2))
+                  prior_weight=p.get("prior_weight", 1.0), map_rounds=p.get("map_rounds", 2),
+                  rho=p.get("rho", 0.0))
         obj._rng.bit_generator.state = header["rng_state"]
         obj._update_count = int(header["update_count"])
         d = header["d"]

@@ -53,6 +53,30 @@ model away from it.  Both variants keep ELIRL's basis update (spec 2 steps
     multiple reward functions", NeurIPS 2012); here the shared model is ELIRL's
     ``L s``.
 
+A row-sparse basis (:func:`row_sparse_basis`, ``ELIRL(rho=...)``)
+    ELIRL's L step (spec 2 step 5) has a Frobenius penalty, which is rotation
+    invariant: nothing in it makes the tasks agree on WHICH features matter,
+    and with one or two demonstrations per task the basis spreads over
+    features that no task needs.  A group lasso over the rows of ``L`` (one
+    group per feature) adds that agreement, multi-task feature selection
+    (Obozinski, Taskar & Jordan, "Joint covariate selection and joint subspace
+    selection for multiple classification problems", Stat. Comput. 2010;
+    Argyriou, Evgeniou & Pontil, "Convex multi-task feature learning", Mach.
+    Learn. 2008)::
+
+        L = argmin_L  vec(L)^T M vec(L) - 2 c^T vec(L) + rho sum_i ||L_i,:||_2,
+        M = A / T + lam I,   c = b / T
+
+    the paper's quadratic with the same sufficient statistics ``A`` and ``b``;
+    ``rho = 0`` is the paper's linear solve.  Convex; solved by FISTA (Beck &
+    Teboulle, SIAM J. Imaging Sci. 2009) with backtracking and adaptive
+    restart (O'Donoghue & Candes, Found. Comput. Math. 2015) from the
+    ``rho = 0`` solution, so the step is a pure function of ``(A, b, T)`` like
+    the paper's, until the group-lasso KKT conditions
+    (:func:`row_group_kkt_violation`) hold to ``kkt_tol``.  Checked on the
+    target regime (``results/variants/rowsparse_check.py``) before it became
+    an option.
+
 Both are deterministic functions of their inputs.  :class:`ELIRL`
 (``encoding="direct"`` / ``"map"``) uses them; the paper's encoder stays the
 default.
@@ -102,6 +126,9 @@ __all__ = [
     "PriorLearner",
     "basis_informed_fit",
     "revisit_tasks",
+    "RowSparseBasis",
+    "row_sparse_basis",
+    "row_group_kkt_violation",
 ]
 
 #: ELIRL's encoding modes: the paper's, direct encoding, the MAP base learner.
@@ -405,3 +432,182 @@ def revisit_tasks(model: "ELIRL", learner: Any,
             task, demos, start = data[tid]
             model.observe_task(tid, learner, task, demos, start=start)
     return {tid: model.code(tid) for tid in order}
+
+
+@dataclasses.dataclass(frozen=True)
+class RowSparseBasis:
+    """
+    Result of :func:`row_sparse_basis`.
+
+    Attributes
+    ----------
+    L : ndarray of shape (d, k)
+        The basis.
+    objective : float
+        ``vec(L)^T M vec(L) - 2 c^T vec(L) + rho sum_i ||L_i,:||_2``.
+    kkt : float
+        Group-lasso KKT violation at ``L`` (:func:`row_group_kkt_violation`).
+    iterations : int
+        FISTA iterations taken.
+    converged : bool
+        ``kkt`` within the tolerance.
+
+    """
+
+    L: FloatArray
+    objective: float
+    kkt: float
+    iterations: int
+    converged: bool
+
+
+def row_group_kkt_violation(L: npt.ArrayLike, G: npt.ArrayLike, rho: float) -> float:
+    """
+    Largest KKT violation of ``min_L f(L) + rho sum_i ||L_i,:||_2`` (rows as groups).
+
+    Parameters
+    ----------
+    L : ndarray of shape (d, k)
+        Candidate basis.
+    G : ndarray of shape (d, k)
+        Gradient of the smooth part ``f`` at ``L``.
+    rho : float >= 0
+        Group weight.
+
+    Returns
+    -------
+    float
+        ``max_i ||G_i + rho L_i / ||L_i||||`` over non-zero rows and
+        ``max(0, ||G_i|| - rho)`` over zero rows (0 at the minimiser of a
+        convex ``f``).
+
+    """
+    L_a, G_a = f64(L), f64(G)
+    norms = np.linalg.norm(L_a, axis=1)
+    nz = norms > 0
+    viol = np.maximum(np.linalg.norm(G_a, axis=1) - float(rho), 0.0)
+    if np.any(nz):
+        viol[nz] = np.linalg.norm(G_a[nz] + float(rho) * L_a[nz] / norms[nz, None], axis=1)
+    return float(np.max(viol)) if viol.size else 0.0
+
+
+def _row_prox(Z: FloatArray, threshold: float) -> FloatArray:
+    """Proximal map of ``threshold * sum_i ||Z_i,:||``: shrink every row's norm."""
+    norms = np.linalg.norm(Z, axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shrink = np.where(norms > threshold, 1.0 - threshold / norms, 0.0)
+    return Z * shrink
+
+
+def row_sparse_basis(M: npt.ArrayLike, c: npt.ArrayLike, rho: float, d: int, k: int, *,
+                     start: Optional[npt.ArrayLike] = None, kkt_tol: float = 1e-7,
+                     max_iter: int = 20000) -> RowSparseBasis:
+    """
+    ELIRL's L step with a group lasso over the rows of ``L`` (module docstring).
+
+    Minimises ``v^T M v - 2 c^T v + rho sum_i ||L_i,:||_2`` over
+    ``v = vec(L)`` (column-major, the layout of ELIRL's ``A`` and ``b``).
+
+    Parameters
+    ----------
+    M : ndarray of shape (d*k, d*k)
+        Symmetric positive definite (ELIRL: ``A / T + lam I``).
+    c : ndarray of shape (d*k,)
+        ELIRL: ``b / T``.
+    rho : float >= 0
+        Group weight (0: the plain quadratic, ``M v = c``).
+    d, k : int
+        Shape of ``L``.
+    start : ndarray of shape (d, k), optional
+        Start of the iteration (default: the ``rho = 0`` solution).
+    kkt_tol : float, default 1e-7
+        Stop when the KKT violation is at most ``kkt_tol * max(1, rho,
+        max_i ||2 c_i||)``.
+    max_iter : int, default 20000
+        FISTA iteration cap; a ConvergenceWarning when it is hit.
+
+    Returns
+    -------
+    RowSparseBasis
+
+    Raises
+    ------
+    ValueError
+        On bad shapes, a negative or non-finite ``rho`` or tolerance.
+
+    """
+    M_a, c_a = f64(M), f64(c)
+    n = int(d) * int(k)
+    if M_a.shape != (n, n) or c_a.shape != (n,):
+        raise ValueError(f"M must be ({n}, {n}) and c ({n},) for d={d}, k={k}; got "
+                         f"{M_a.shape} and {c_a.shape}")
+    if not (math.isfinite(float(rho)) and float(rho) >= 0):
+        raise ValueError(f"rho must be a finite number >= 0; got rho={rho!r}")
+    if not (math.isfinite(float(kkt_tol)) and float(kkt_tol) > 0):
+        raise ValueError(f"kkt_tol must be a positive float; got kkt_tol={kkt_tol!r}")
+    rho = float(rho)
+
+    def mat(v: FloatArray) -> FloatArray:
+        return v.reshape((d, k), order="F")
+
+    def vec(L: FloatArray) -> FloatArray:
+        return np.ravel(L, order="F")
+
+    if start is None:
+        x = np.linalg.solve(M_a, c_a)
+    else:
+        x = vec(np.array(start, dtype=np.float64))
+        if x.shape != (n,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"start must be a finite ({d}, {k}) array")
+    Mx = M_a @ x
+    tol = float(kkt_tol) * max(1.0, rho, float(np.max(np.linalg.norm(mat(2.0 * c_a), axis=1))))
+
+    def kkt_at(v: FloatArray, Mv: FloatArray) -> float:
+        return row_group_kkt_violation(mat(v), mat(2.0 * (Mv - c_a)), rho)
+
+    kkt = kkt_at(x, Mx)
+    # Lipschitz constant of the smooth part's gradient, 2 lambda_max(M): a power
+    # iteration's estimate; the backtracking below doubles it where it is too small
+    u = np.ones(n) / math.sqrt(n)
+    for _ in range(20):
+        w = M_a @ u
+        norm = float(np.linalg.norm(w))
+        if norm == 0.0:
+            break
+        u = w / norm
+    lip = max(2.0 * float(u @ (M_a @ u)), 1e-300)
+    y, My, x_prev, Mx_prev, t = x.copy(), Mx.copy(), x.copy(), Mx.copy(), 1.0
+    it = 0
+    while kkt > tol and it < int(max_iter):
+        it += 1
+        g = 2.0 * (My - c_a)
+        f_y = float(y @ My) - 2.0 * float(c_a @ y)
+        for _ in range(60):
+            x_new = vec(_row_prox(mat(y - g / lip), rho / lip))
+            Mx_new = M_a @ x_new
+            f_x = float(x_new @ Mx_new) - 2.0 * float(c_a @ x_new)
+            diff = x_new - y
+            bound = f_y + float(g @ diff) + 0.5 * lip * float(diff @ diff)
+            if f_x <= bound + 8.0 * np.finfo(float).eps * max(abs(f_y), 1.0):
+                break
+            lip *= 2.0
+        if float((y - x_new) @ (x_new - x)) > 0.0:       # adaptive restart
+            t = 1.0
+        t_new = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
+        beta = (t - 1.0) / t_new
+        x_prev, Mx_prev, x, Mx = x, Mx, x_new, Mx_new
+        y = x + beta * (x - x_prev)
+        My = Mx + beta * (Mx - Mx_prev)
+        t = t_new
+        kkt = kkt_at(x, Mx)
+    L = mat(x).copy()
+    L[np.linalg.norm(L, axis=1) == 0.0] = 0.0
+    objective = (float(x @ Mx) - 2.0 * float(c_a @ x)
+                 + rho * float(np.sum(np.linalg.norm(L, axis=1))))
+    converged = kkt <= tol
+    if not converged:
+        warnings.warn(f"row-sparse basis stopped after {it} FISTA iterations with KKT "
+                      f"violation {kkt:.3g} > {tol:.3g} (d={d}, k={k}, rho={rho:g})",
+                      ConvergenceWarning, stacklevel=2)
+    return RowSparseBasis(L=L, objective=objective, kkt=kkt, iterations=it,
+                          converged=converged)

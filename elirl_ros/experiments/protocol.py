@@ -96,6 +96,10 @@ class Variant:
         Passes over all tasks after the last arrival, each task revisited in
         the learner's mode (:func:`elirl_ros.core.variants.revisit_tasks`);
         > 0 needs the tasks in :func:`run_ordering`.
+    rho : float, default 0.0
+        Group-lasso weight over the rows of L in ELIRL's L step (shared
+        feature selection, :func:`elirl_ros.core.variants.row_sparse_basis`);
+        0 is the paper's step.
 
     """
 
@@ -108,6 +112,7 @@ class Variant:
     prior_weight: float = 1.0
     map_rounds: int = 2
     revisit_rounds: int = 0
+    rho: float = 0.0
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -128,6 +133,8 @@ class Variant:
                 or self.revisit_rounds < 0):
             raise ValueError(
                 f"revisit_rounds must be an int >= 0; got revisit_rounds={self.revisit_rounds!r}")
+        if isinstance(self.rho, bool) or not (np.isfinite(self.rho) and self.rho >= 0):
+            raise ValueError(f"rho must be finite and >= 0; got rho={self.rho!r}")
 
     def to_dict(self):
         out = dataclasses.asdict(self)
@@ -136,6 +143,8 @@ class Variant:
                 del out[key]
         if not self.revisit_rounds:
             del out["revisit_rounds"]
+        if not self.rho:
+            del out["rho"]
         return out
 
 
@@ -457,7 +466,7 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
     T = len(fits)
     d = fits[0].alpha.shape[0]
     H = [f.hessians[variant.hessian] for f in fits]
-    model = ELIRL(variant.k, variant.mu, variant.lam, seed=seed)
+    model = ELIRL(variant.k, variant.mu, variant.lam, seed=seed, rho=variant.rho)
     C = len(checkpoints)
     theta_elirl = np.zeros((C, T, d))
     theta_reopt = np.zeros((C, T, d))
@@ -524,7 +533,8 @@ def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, ma
     kwargs.pop("hessian", None)
     learner = MaxEntIRL(hessian=variant.hessian, l2=l2, seed=_child_seed(seed, 23), **kwargs)
     model = ELIRL(variant.k, variant.mu, variant.lam, seed=seed, encoding=variant.encoding,
-                  prior_weight=variant.prior_weight, map_rounds=variant.map_rounds)
+                  prior_weight=variant.prior_weight, map_rounds=variant.map_rounds,
+                  rho=variant.rho)
     starts = [TaskFit(alpha=f.alpha, hessian=f.hessians[variant.hessian], n_demos=f.n_demos,
                       nll=float("nan"), iterations=f.iterations, converged=f.converged)
               for f in fits]

@@ -11,6 +11,9 @@ Compares, on Objectworld (spec 6.1 generator, a new layout per task):
   task with the basis of the previous pass
   (:func:`elirl_ros.core.variants.revisit_tasks`; its prior weight grid
   includes 0, where the passes only re-optimise the paper's codes and L);
+* ``rowsparse``: the paper's ELIRL with a group lasso over the rows of L in
+  its L step (``ELIRL(rho=...)``: shared feature selection,
+  :func:`elirl_ros.core.variants.row_sparse_basis`);
 
 (:mod:`elirl_ros.core.variants`), all ELIRL modes with the ``covariance``
 Hessian (spec 3.3; settled by the regime study) for the basis update, all tasks
@@ -19,8 +22,10 @@ training L, rewards re-optimised (``reencode_all``) at the end.
 Hyper-parameters come from a separate *tuning* task set only (seed
 ``tune_seed``), one ordering: ``paper`` over the grid ``k x mu x lam``;
 ``direct`` over its own ``mu`` grid with ``(k, lam)`` fixed at the paper
-mode's choice; ``map`` over ``mu x prior_weight`` (``prior_weight = 0`` is the
-paper's mode exactly) with the same ``(k, lam)`` (regimes with ``map_mu="paper"``:
+mode's choice; ``rowsparse`` over ``k x rho`` with the paper mode's
+``(mu, lam)`` (``rho = 0`` with the paper's ``k`` is the paper's mode);
+``map`` over ``mu x prior_weight`` (``prior_weight = 0`` is the paper's mode
+exactly) with the same ``(k, lam)`` (regimes with ``map_mu="paper"``:
 ``mu`` fixed at the paper mode's, only the prior weight tuned); ``refine``
 over the prior weight with the paper mode's ``(k, mu, lam)``.  The lowest
 mean soft EVD on the tuning tasks wins.  The chosen settings are then run on
@@ -56,18 +61,21 @@ INTRO = ("Objectworld (spec 6.1 generator, a new layout per task, γ = 0.9). Met
          "(`direct`); ELIRL with the basis-informed MAP base learner (`map`); `map` followed "
          "by passes that revisit every task with the basis of the previous pass (`refine`, "
          "`elirl_ros.core.variants.revisit_tasks`: alternating minimisation of the paper's "
-         "multi-task objective, with the MAP refit in each revisit). All ELIRL modes "
+         "multi-task objective, with the MAP refit in each revisit); ELIRL with a group lasso "
+         "over the rows of L in its L step (`rowsparse`, shared feature selection, "
+         "`elirl_ros.core.variants.row_sparse_basis`). All ELIRL modes "
          "use the `covariance` Hessian (per demonstration) for the basis update, every task "
          "trains L, and rewards are re-optimised against the final L. Hyper-parameters are "
          "chosen on a separate tuning task set only (one ordering): `paper` over k × μ × λ; "
          "`direct` over its own μ grid and `map` over μ × w (w = 0 is exactly the paper's mode) "
          "with the paper mode's (k, λ) (32×32: μ fixed at the paper mode's); `refine` over w "
-         "with the paper mode's (k, μ, λ). Numbers are mean ± "
+         "with the paper mode's (k, μ, λ); `rowsparse` over k × ρ with the paper mode's "
+         "(μ, λ). Numbers are mean ± "
          "standard error over the evaluation tasks (each averaged over its orderings, tasks "
          "pooled over the evaluation seeds).")
 L2 = 1e-2
 HESSIAN = "covariance"
-METHODS = ("maxent", "paper", "direct", "map", "refine")
+METHODS = ("maxent", "paper", "direct", "map", "refine", "rowsparse")
 ELIRL_METHODS = METHODS[1:]
 #: passes over all tasks after the last arrival (``refine``)
 REVISIT_ROUNDS = 2
@@ -76,9 +84,12 @@ REVISIT_ROUNDS = 2
 #: ``prior_weight`` includes 0, where ``map`` is exactly the paper's mode.
 STUDY_GRID = dict(k=(5, 10), mu=(1e-2, 1e-1, 1.0), lam=(1e-2, 1e-1),
                   mu_direct=(1e-1, 1.0, 10.0, 100.0),
-                  prior_weight=(0.0, 0.03, 0.1, 0.3, 1.0))
+                  prior_weight=(0.0, 0.03, 0.1, 0.3, 1.0),
+                  rho=(0.0, 0.3, 1.0, 3.0, 10.0))
 QUICK_GRID = dict(k=(5,), mu=(1e-1, 1.0), lam=(1e-1,), mu_direct=(1.0,),
-                  prior_weight=(0.0, 1.0))
+                  prior_weight=(0.0, 1.0), rho=(0.0, 1.0))
+#: ``rho`` grid for grids without one (reports written before ``rowsparse``)
+RHO_DEFAULT = (0.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,7 +127,13 @@ STUDY_REGIMES = tuple(
     + [StudyRegime("32x32-d2-direct", 32, 2, 12, methods=("paper", "direct"))]
     # refine on the first study's six regimes (same tasks; reported in their rows)
     + [StudyRegime(f"{size}x{size}-d{n}-refine", size, n, 16 if size == 8 else 12,
-                   methods=("paper", "refine")) for size in (8, 16) for n in (1, 2, 4)])
+                   methods=("paper", "refine")) for size in (8, 16) for n in (1, 2, 4)]
+    # the row-sparse basis on regimes already reported (same tasks; in their rows)
+    + [StudyRegime(f"{name}-rowsparse", size, n, T, methods=("paper", "rowsparse"))
+       for name, size, n, T in (("16x16-d2-T24", 16, 2, 24), ("16x16-d2", 16, 2, 12),
+                                ("16x16-d1", 16, 1, 12), ("16x16-d4", 16, 4, 12),
+                                ("8x8-d1", 8, 1, 16), ("8x8-d2", 8, 2, 16),
+                                ("8x8-d4", 8, 4, 16), ("16x16-d2-T48", 16, 2, 48))])
 QUICK_STUDY_REGIMES = (StudyRegime("8x8-d2", 8, 2, 6),)
 
 
@@ -141,10 +158,12 @@ def _task_set(regime, seed, transfer):
 
 def _variant(method: str, point: Dict[str, Any]) -> Variant:
     refine = method == "refine"
+    encoding = "map" if refine else "paper" if method == "rowsparse" else method
     return Variant(method, k=int(point["k"]), mu=float(point["mu"]), lam=float(point["lam"]),
-                   hessian=HESSIAN, encoding="map" if refine else method,
+                   hessian=HESSIAN, encoding=encoding,
                    prior_weight=float(point.get("prior_weight", 1.0)),
-                   revisit_rounds=REVISIT_ROUNDS if refine else 0)
+                   revisit_rounds=REVISIT_ROUNDS if refine else 0,
+                   rho=float(point.get("rho", 0.0)))
 
 
 def _run(method, point, s, order, seed):
@@ -194,6 +213,9 @@ def study_regime(regime: StudyRegime, grid: Dict[str, Sequence[float]], *, tune_
             elif method == "refine":
                 points = [dict(kl, mu=chosen["paper"]["mu"], prior_weight=w)
                           for w in grid["prior_weight"]]
+            elif method == "rowsparse":
+                points = [dict(k=k, mu=chosen["paper"]["mu"], lam=chosen["paper"]["lam"],
+                               rho=r) for k in grid["k"] for r in grid.get("rho", RHO_DEFAULT)]
             else:
                 points = [dict(kl, mu=m) for m in grid.get("mu_direct", grid["mu"])]
         best, scores = _tune(method, points, tune, tune_seed)
@@ -260,11 +282,13 @@ def _point(p: Optional[Dict[str, Any]]) -> str:
     s = f"k={p['k']}, μ={p['mu']:g}, λ={p['lam']:g}"
     if "prior_weight" in p:
         s += f", w={p['prior_weight']:g}"
+    if "rho" in p:
+        s += f", ρ={p['rho']:g}"
     return s
 
 
 TITLES = {"paper": "ELIRL paper", "direct": "ELIRL direct", "map": "ELIRL map",
-          "refine": "ELIRL refine"}
+          "refine": "ELIRL refine", "rowsparse": "ELIRL rowsparse"}
 
 
 def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "") -> str:
@@ -280,7 +304,9 @@ def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "")
              f"λ ∈ {list(meta['grid']['lam'])}; direct μ ∈ "
              f"{list(meta['grid'].get('mu_direct', meta['grid']['mu']))}; prior weight w ∈ "
              f"{list(meta['grid']['prior_weight'])} (map, refine); refine revisits every "
-             f"task {REVISIT_ROUNDS} times. MaxEnt L2 prior {L2:g}; Hessian {HESSIAN}.", "",
+             f"task {REVISIT_ROUNDS} times; row weight ρ ∈ "
+             f"{list(meta['grid'].get('rho', RHO_DEFAULT))} (rowsparse). MaxEnt L2 prior "
+             f"{L2:g}; Hessian {HESSIAN}.", "",
              "Regimes: " + "; ".join(f"`{r['regime']['name']}` {r['description']}"
                                      for r in results) + ".", "",
              "## Mean soft EVD, training layout (ratio to MaxEnt in parentheses)", "",
@@ -355,7 +381,8 @@ def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "")
               "(OPENBLAS_NUM_THREADS=1): MaxEnt's fit (optimisation + exact Hessian; the "
               "covariance Hessian adds little); ELIRL's observe (paper: encode + L update; "
               "direct: plus the proximal Newton encoding; map: plus the MAP refits; refine: "
-              "map's plus its share of the revisit passes, i.e. their total / T).", "",
+              "map's plus its share of the revisit passes, i.e. their total / T; rowsparse: "
+              "the paper's with the group-lasso L step).", "",
               "![soft EVD ratio to MaxEnt](evd_ratio.png)", ""]
     if notes:
         lines += ["## Findings", "", notes.strip(), ""]
