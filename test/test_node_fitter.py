@@ -28,9 +28,15 @@ FITTER_PARAMS = {k: v for k, v in PARAMS.items() if k in ('seed', 'hessian', 'to
 
 
 class FleetClient:
-    """Publishes shared tasks on /fleet, a robot's demos on /robot1; follows /fleet rewards."""
+    """
+    Publishes shared tasks on /fleet, a robot's demos on /robot1; follows /fleet rewards.
+
+    Also follows the fitter's diagnostics (``fitter_diag``): only the fitter knows
+    which ``task_fits`` subscriptions its publisher has matched.
+    """
 
     def __init__(self, ctx):
+        from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.executors import SingleThreadedExecutor
         self.node = rclpy.create_node('fleet_test_client', context=ctx)
         self.executor = SingleThreadedExecutor(context=ctx)
@@ -47,10 +53,22 @@ class FleetClient:
                                       qos.task_fits_qos())
         self.node.create_subscription(TaskReward, '/fleet/task_rewards', self._on_reward,
                                       qos.task_rewards_qos())
+        self.fitter_diag = None
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag,
+                                      qos.diagnostics_qos())
         self.cli_reward = self.node.create_client(GetTaskReward, '/fleet/get_task_reward')
 
     def _on_reward(self, msg):
         self.rewards[msg.task_id] = msg
+
+    def _on_diag(self, msg):
+        for status in msg.status:
+            if status.name.endswith('task fitter'):
+                self.fitter_diag = {kv.key: kv.value for kv in status.values}
+
+    def fitter_matched(self, n):
+        """Whether the fitter's last diagnostics count ``n`` or more task_fits subscribers."""
+        return self.fitter_diag is not None and int(self.fitter_diag['task_fits_subscribers']) >= n
 
     def spin_until(self, pred, timeout=TIMEOUT):
         deadline = time.monotonic() + timeout
@@ -98,6 +116,14 @@ def test_fitter_to_learner_equals_offline_and_bad_fits_are_rejected(fleet, sampl
     Sent one at a time (waiting for each reward), the learner's rewards equal
     offline learning from the same demonstrations, bit for bit; a fit with a
     wrong digest is rejected and changes nothing.
+
+    ``task_fits`` is volatile, so the recorder gets every fit only if the
+    fitter's publisher has matched it before the first fit: the fitter's own
+    diagnostics must count the learner, this client and the recorder. (That
+    the client's publishers matched the recorder says nothing about the
+    fitter's: discovery is per pair of endpoints. Waiting for the client's
+    side only lost the first fits for the recorder once, in make soak run 10
+    at f1961be, under load: no 'done' event.)
     """
     path, tasks = sample
     messages = bag_messages(path)
@@ -114,8 +140,10 @@ def test_fitter_to_learner_equals_offline_and_bad_fits_are_rejected(fleet, sampl
         assert fleet.spin_until(lambda: fleet.pub_tasks.get_subscription_count() >= 3
                                 and fleet.pub_demos.get_subscription_count() >= 1
                                 and fleet.pub_fits.get_subscription_count() >= 2
-                                and fleet.cli_reward.service_is_ready()), \
-            f'nodes not discovered\n{learner.describe()}\n{fitter.describe()}'
+                                and fleet.cli_reward.service_is_ready()
+                                and fleet.fitter_matched(3)), \
+            (f'nodes not discovered (fitter: {fleet.fitter_diag})\n{learner.describe()}\n'
+             f'{fitter.describe()}\n{rec.describe()}')
         sent = {}
         for kind, msg in messages:
             if kind == 'task':
