@@ -26,6 +26,7 @@ Test-run set-up shared by every test in test/.
 
 import fcntl
 import os
+import subprocess
 import sys
 import tempfile
 
@@ -155,12 +156,24 @@ def _no_child_crashed():
 
 
 def pytest_sessionfinish(session, exitstatus):
-    """Fail the run if a child stopped after the last test's teardown crashed."""
+    """Stop this run's ros2 daemon; fail the run if a child crashed after its test."""
+    _stop_ros2_daemon()
     crashed = _take_crashes()
     if crashed:
         sys.stderr.write('\nA child process crashed after its test had finished '
                          '(a module-scoped fixture\'s child):\n' + '\n\n'.join(crashed) + '\n')
         session.exitstatus = 1
+
+
+def _stop_ros2_daemon():
+    """Stop the ros2 daemon a ``ros2`` command of this run started (ros_helpers)."""
+    helpers = sys.modules.get('ros_helpers')
+    if helpers is None:
+        return
+    try:
+        helpers.stop_ros2_daemon()
+    except (OSError, subprocess.SubprocessError) as exc:
+        sys.stderr.write(f'\nros2 daemon stop failed: {exc!r}\n')
 
 
 def pytest_report_header(config):

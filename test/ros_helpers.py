@@ -124,6 +124,32 @@ def require_ros2():
     return exe
 
 
+#: Set once this process has run a ``ros2`` command: some verbs (``service call``,
+#: ``topic echo``, ``param``...) start a ros2 daemon for the run's domain, which
+#: outlives the test run unless :func:`stop_ros2_daemon` stops it.
+ROS2_USED = False
+
+
+def stop_ros2_daemon(timeout=60):
+    """
+    Stop the ros2 daemon of this run's ``ROS_DOMAIN_ID`` (``ros2 daemon stop``).
+
+    A no-op unless this process ran a ``ros2`` command (:data:`ROS2_USED`).
+    Without it every test run left one daemon process (a DDS participant) behind:
+    one per ``make soak`` run, for good.
+
+    Returns
+    -------
+    subprocess.CompletedProcess or None
+        The ``ros2 daemon stop`` run, None when nothing was run.
+
+    """
+    if not ROS2_USED or ros2_command() is None:
+        return None
+    return subprocess.run(['ros2', 'daemon', 'stop'], capture_output=True, text=True,
+                          timeout=timeout, env=ros_env(), cwd=REPO_ROOT)
+
+
 def run_ros2(*args, timeout=DEFAULT_TIMEOUT, env=None, check=True, cwd=None):
     """
     Run ``ros2 ARGS...`` to completion; return the ``subprocess.CompletedProcess``.
@@ -139,6 +165,8 @@ def run_ros2(*args, timeout=DEFAULT_TIMEOUT, env=None, check=True, cwd=None):
         With the command, exit code and output, when ``check`` and it fails.
 
     """
+    global ROS2_USED
+    ROS2_USED = True
     cmd = ['ros2', *map(str, args)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
                           env=ros_env() if env is None else env, cwd=cwd or REPO_ROOT)
@@ -419,6 +447,8 @@ def spawn_module(module, *args, name=None, env=None):
 
 def spawn_ros2(*args, name=None, env=None):
     """Run ``ros2 ARGS...`` (e.g. ``run elirl_ros learner``) in its own process group."""
+    global ROS2_USED
+    ROS2_USED = True
     return RosProcess(['ros2', *map(str, args)], name=name or f'ros2 {args[0]}', env=env,
                       group=True)
 

@@ -398,3 +398,33 @@ def test_reward_map_of_the_latest_grid_task(learner, ros_context):
     np.testing.assert_array_equal(np.array(grid.data, dtype=np.int8), expected)
     ex.shutdown()
     node.destroy_node()
+
+
+def _daemon_pids():
+    """PIDs of ros2 daemons of this run's ROS_DOMAIN_ID (from /proc)."""
+    domain = ['--ros-domain-id', os.environ['ROS_DOMAIN_ID']]
+    pids = []
+    for pid in filter(str.isdigit, os.listdir('/proc')):
+        try:
+            with open(f'/proc/{pid}/cmdline', 'rb') as fh:
+                argv = fh.read().decode(errors='replace').split('\0')
+        except OSError:
+            continue
+        if any('ros2cli.daemon.daemonize' in a for a in argv) and any(
+                argv[i:i + 2] == domain for i in range(len(argv))):
+            pids.append(int(pid))
+    return pids
+
+
+def test_the_test_run_stops_the_ros2_daemon_it_started(ros2):
+    """
+    ``ros_helpers.stop_ros2_daemon`` (called by conftest when a run ends) stops it.
+
+    ``ros2 service call`` and other verbs start a daemon for the domain, which
+    outlives the run: before, every ``make soak`` run left one behind.
+    """
+    run_ros2('daemon', 'start')
+    assert wait_until(_daemon_pids, 30), 'no ros2 daemon for this domain after daemon start'
+    proc = ros_helpers.stop_ros2_daemon()
+    assert proc is not None and proc.returncode == 0, proc
+    assert wait_until(lambda: not _daemon_pids(), 30), _daemon_pids()
