@@ -20,7 +20,7 @@ def core_thetas(msgs, cfg):
                      n_sampled=cfg.n_sampled, seed=cfg.seed)
     model = ELIRL(k=cfg.k, mu=cfg.mu, lam=cfg.lam, seed=cfg.seed,
                   init_with_first_k=cfg.init_with_first_k, encoding=cfg.encoding,
-                  prior_weight=cfg.prior_weight, map_rounds=cfg.map_rounds)
+                  prior_weight=cfg.prior_weight, map_rounds=cfg.map_rounds, rho=cfg.rho)
     mdps, demos, alpha = {}, {}, {}
     for m in msgs:
         if isinstance(m, TaskSpec):
@@ -139,6 +139,41 @@ def test_knowledge_base_keeps_the_mode_and_refuses_other_settings(tmp_path, enco
     feed(LearnerEngine(config(knowledge_base=str(kb2))), msgs[:3])
     with pytest.raises(KnowledgeBaseError, match=r"different parameters \['encoding'"):
         LearnerEngine(config(knowledge_base=str(kb2), **cfg))
+
+
+def test_rho_config_validation_and_learning_params():
+    with pytest.raises(ValueError, match=r'rho must be a finite number >= 0'):
+        EngineConfig(rho=-0.1)
+    with pytest.raises(ValueError, match=r'with cross_domain=True rho must be 0'):
+        EngineConfig(rho=0.1, cross_domain=True)
+    assert 'rho' not in EngineConfig().learning_params()          # old knowledge bases resume
+    assert EngineConfig(rho=0.5).learning_params()['rho'] == 0.5
+    assert EngineConfig.from_dict({'rho': '1e-1'}).rho == 0.1
+
+
+def test_rho_offline_equals_the_core_learner_and_a_knowledge_base_keeps_it(tmp_path):
+    pytest.importorskip('elirl_ros.core.elirl')
+    from elirl_ros.bag.__main__ import learn_from_bag
+    msgs = stream()
+    cfg = config(rho=0.05)
+    path = tmp_path / 'stream.mcap'
+    write_bag(path, msgs)
+    offline, _ = learn_from_bag(str(path), cfg)
+    core, model = core_thetas(msgs, cfg)
+    got = thetas(offline)
+    for t in core:
+        assert np.array_equal(got[t], core[t]), t                    # bit for bit
+    assert np.array_equal(offline.elirl.L, model.L) and offline.elirl.rho == 0.05
+    paper = thetas(learn_from_bag(str(path), config())[0])
+    assert any(not np.allclose(paper[t], got[t]) for t in got)     # rho matters here
+    kb = tmp_path / 'kb'
+    feed(LearnerEngine(config(knowledge_base=str(kb), rho=0.05)), msgs)
+    resumed = LearnerEngine(config(knowledge_base=str(kb), rho=0.05))
+    assert resumed.elirl.rho == 0.05 and np.array_equal(resumed.elirl.L, offline.elirl.L)
+    del resumed
+    for other in (config(knowledge_base=str(kb)), config(knowledge_base=str(kb), rho=0.1)):
+        with pytest.raises(KnowledgeBaseError, match=r"different parameters \['rho'\]"):
+            LearnerEngine(other)
 
 
 def test_map_mode_needs_a_prior_base_learner_and_direct_refuses_received_fits():

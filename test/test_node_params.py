@@ -41,6 +41,7 @@ def test_defaults_are_valid_and_match_engine_config():
                            r"got encoding='taylor'"),
     ('prior_weight', -0.1, r'prior_weight must be in \[0.0, 1000000000.0\]'),
     ('map_rounds', 0, r'map_rounds must be in \[1, 1000\]'),
+    ('rho', -1.0, r'rho must be in \[0.0, 1000000000.0\]'),
 ])
 def test_check_parameter_reasons(name, value, match):
     import re
@@ -60,6 +61,7 @@ def test_engine_config_zero_means_none():
     assert (cfg.vi_tol, cfg.n_sampled, cfg.knowledge_base) == (1e-6, 50, '/tmp/kb')
     with pytest.raises(ValueError, match='lam must be a finite number > 0'):
         engine_config({**values, 'lam': 0.0})
+    assert cfg.rho == 0.0 and engine_config({**values, 'rho': 0.5}).rho == 0.5
 
 
 def test_params_file_is_valid_and_configures_offline_learning_identically():

@@ -104,12 +104,12 @@ class ELIRLFactory:
     """The default factory: :class:`elirl_ros.core.elirl.ELIRL` (k, mu, lam, seed, mode)."""
 
     def new(self, config: EngineConfig) -> LifelongLearner:
-        """Return ``ELIRL(k, mu, lam, seed, init_with_first_k, encoding=...)`` from the config."""
+        """Return ``ELIRL(k, mu, lam, seed, init_with_first_k, encoding=..., rho=...)``."""
         from elirl_ros.core.elirl import ELIRL
         learner: LifelongLearner = ELIRL(
             k=config.k, mu=config.mu, lam=config.lam, seed=config.seed,
             init_with_first_k=config.init_with_first_k, encoding=config.encoding,
-            prior_weight=config.prior_weight, map_rounds=config.map_rounds)
+            prior_weight=config.prior_weight, map_rounds=config.map_rounds, rho=config.rho)
         return learner
 
     def load(self, path: str) -> LifelongLearner:

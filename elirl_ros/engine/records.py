@@ -180,6 +180,12 @@ class EngineConfig:
         (units of the summed NLL); 0 makes ``'map'`` the paper's mode.
     map_rounds : int
         ``encoding='map'`` only: alternations of the code and the MAP fit.
+    rho : float
+        Weight of a group lasso over the rows of ``L`` in ELIRL's L step
+        (``ELIRL(rho=...)``: shared feature selection, beyond the paper;
+        :func:`elirl_ros.core.variants.row_sparse_basis`); 0 (default) is the
+        paper's step. Single-domain only; part of :meth:`learning_params` when
+        not 0.
 
     """
 
@@ -205,6 +211,7 @@ class EngineConfig:
     encoding: str = 'paper'
     prior_weight: float = 1.0
     map_rounds: int = 2
+    rho: float = 0.0
 
     #: The fields that only the cross-domain learner reads.
     CROSS_DOMAIN_FIELDS = ('latent_dim', 'psi_ridge', 'psi_prior', 'rescale_hessian')
@@ -251,6 +258,7 @@ class EngineConfig:
                 f'got hessian={self.hessian!r}')
         real('prior_weight', 0, False)
         integer('map_rounds', 1)
+        real('rho', 0, False)
         if self.encoding not in ENCODING_MODES:
             raise ValueError(
                 f'encoding must be one of {", ".join(map(repr, ENCODING_MODES))}; '
@@ -258,6 +266,9 @@ class EngineConfig:
         if self.cross_domain and self.encoding != 'paper':
             raise ValueError(f"encoding={self.encoding!r} needs the single-domain ELIRL; "
                              "with cross_domain=True only encoding='paper' is available")
+        if self.cross_domain and self.rho:
+            raise ValueError(f'rho={self.rho!r} needs the single-domain ELIRL; with '
+                             'cross_domain=True rho must be 0')
 
     @classmethod
     def from_dict(cls, values: Optional[Dict[str, Any]]) -> 'EngineConfig':
@@ -271,7 +282,7 @@ class EngineConfig:
         if unknown:
             raise ValueError(f'unknown config keys {unknown}; expected some of {sorted(names)}')
         values = dict(values)
-        for key in ('mu', 'lam', 'l2', 'tol', 'vi_tol', 'psi_ridge', 'prior_weight'):
+        for key in ('mu', 'lam', 'l2', 'tol', 'vi_tol', 'psi_ridge', 'prior_weight', 'rho'):
             # YAML 1.1 (PyYAML) reads "1e-2" as a string; accept numeric strings.
             if isinstance(values.get(key), str):
                 try:
@@ -290,7 +301,7 @@ class EngineConfig:
         ``encoding`` is not ``'paper'`` (``prior_weight`` and ``map_rounds`` only
         with ``'map'``), so a knowledge base of the paper's mode saved before
         the modes existed resumes, and one learned in another mode does not
-        resume under different settings.
+        resume under different settings; ``rho`` likewise only when not 0.
         """
         d = dataclasses.asdict(self)
         for key in ('knowledge_base', 'max_buffered_demos'):
@@ -303,6 +314,8 @@ class EngineConfig:
         if self.encoding != 'map':
             for key in self.MAP_FIELDS:
                 d.pop(key)
+        if not self.rho:
+            d.pop('rho')
         return d
 
 

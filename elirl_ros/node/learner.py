@@ -236,6 +236,9 @@ PARAMETERS: Dict[str, _Param] = {
                            0.0, 1e9),
     'map_rounds': _Param(_DEF.map_rounds, "encoding 'map' only: alternations of the code "
                          'and the MAP fit per update', 1, 1000),
+    'rho': _Param(_DEF.rho, 'weight of a group lasso over the rows of L in the L step '
+                  '(shared feature selection, beyond the paper, results/variants/report.md); '
+                  '0 = the paper; single-domain only', 0.0, 1e9),
     'max_queued_messages': _Param(100000, 'messages waiting for the worker before new ones '
                                           'are dropped (queue_overflow)', 1, 10**8,
                                   read_only=False),
@@ -257,7 +260,7 @@ PARAMETERS: Dict[str, _Param] = {
 ENGINE_PARAMETERS = ('k', 'mu', 'lam', 'seed', 'init_with_first_k', 'hessian', 'l2', 'tol',
                      'max_iter', 'vi_tol', 'n_sampled', 'warm_start', 'max_buffered_demos',
                      'knowledge_base', 'cross_domain', 'latent_dim', 'psi_ridge', 'psi_prior',
-                     'rescale_hessian', 'encoding', 'prior_weight', 'map_rounds')
+                     'rescale_hessian', 'encoding', 'prior_weight', 'map_rounds', 'rho')
 
 
 def check_parameter(name, value):
@@ -491,6 +494,8 @@ class LearnerNode:
                 mode += (f' prior_weight={values["prior_weight"]} '
                          f'map_rounds={values["map_rounds"]}')
             mode += ';'
+        if values['rho']:
+            mode += f' rho={values["rho"]};'
         self.log.info(f'learner up: k={values["k"]} mu={values["mu"]} lam={values["lam"]} '
                       f'hessian={values["hessian"]};{mode} knowledge base {kb}; '
                       f'{s["tasks"]} tasks, version {s["version"]}')
