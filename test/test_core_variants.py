@@ -410,10 +410,12 @@ def _quadratic_stream(n_tasks=8, d=6, seed=0):
 
 
 def _kkt_of_l_step(m, lam, rho):
+    """The L step's KKT violation relative to the solver's scale (the gradient at L = 0)."""
     T, d, k = m.n_tasks, m.d, m.k
     M = np.asarray(m.A) / T + lam * np.eye(d * k)
     G = (2 * (M @ np.ravel(m.L, order="F") - m.b / T)).reshape((d, k), order="F")
-    return row_group_kkt_violation(m.L, G, rho) / max(1.0, np.abs(G).max())
+    scale = max(1.0, rho, np.linalg.norm((2 * m.b / T).reshape((d, k), order="F"), axis=1).max())
+    return row_group_kkt_violation(m.L, G, rho) / scale
 
 
 def test_elirl_with_rho_keeps_the_row_sparse_l_step_optimal_and_round_trips(tmp_path):

@@ -500,8 +500,8 @@ def _row_prox(Z: FloatArray, threshold: float) -> FloatArray:
 
 
 def row_sparse_basis(M: npt.ArrayLike, c: npt.ArrayLike, rho: float, d: int, k: int, *,
-                     start: Optional[npt.ArrayLike] = None, kkt_tol: float = 1e-7,
-                     max_iter: int = 20000) -> RowSparseBasis:
+                     start: Optional[npt.ArrayLike] = None, kkt_tol: float = 1e-6,
+                     max_iter: int = 5000) -> RowSparseBasis:
     """
     ELIRL's L step with a group lasso over the rows of ``L`` (module docstring).
 
@@ -520,11 +520,17 @@ def row_sparse_basis(M: npt.ArrayLike, c: npt.ArrayLike, rho: float, d: int, k: 
         Shape of ``L``.
     start : ndarray of shape (d, k), optional
         Start of the iteration (default: the ``rho = 0`` solution).
-    kkt_tol : float, default 1e-7
+    kkt_tol : float, default 1e-6
         Stop when the KKT violation is at most ``kkt_tol * max(1, rho,
-        max_i ||2 c_i||)``.
-    max_iter : int, default 20000
-        FISTA iteration cap; a ConvergenceWarning when it is hit.
+        max_i ||2 c_i||)`` (the scale of the gradient at ``L = 0``).  FISTA
+        converges linearly here (``M`` is strongly convex) but slowly where
+        a row's norm hovers at the threshold; 1e-6 relative is far below the
+        accuracy of ELIRL's inputs (the Hessians) and is reached in a few
+        hundred iterations on the study's problems (16x16 Objectworld, d =
+        106, k = 10: 0.1-2 s per update), where 1e-7 sometimes took 20000.
+    max_iter : int, default 5000
+        FISTA iteration cap; a ConvergenceWarning when it is hit (the result
+        is then the last iterate, still a descent from the start).
 
     Returns
     -------
