@@ -85,7 +85,7 @@ REVISIT_ROUNDS = 2
 STUDY_GRID = dict(k=(5, 10), mu=(1e-2, 1e-1, 1.0), lam=(1e-2, 1e-1),
                   mu_direct=(1e-1, 1.0, 10.0, 100.0),
                   prior_weight=(0.0, 0.03, 0.1, 0.3, 1.0),
-                  rho=(0.0, 0.3, 1.0, 3.0, 10.0))
+                  rho=(0.0, 0.3, 1.0, 3.0, 10.0, 30.0))
 QUICK_GRID = dict(k=(5,), mu=(1e-1, 1.0), lam=(1e-1,), mu_direct=(1.0,),
                   prior_weight=(0.0, 1.0), rho=(0.0, 1.0))
 #: ``rho`` grid for grids without one (reports written before ``rowsparse``)

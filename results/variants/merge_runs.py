@@ -4,6 +4,7 @@ Merge the extension's per-regime runs into results/variants/ and re-render the r
 Usage (from the repository root)::
 
     python results/variants/merge_runs.py RUNS_DIR NAME [NAME ...]
+    python results/variants/merge_runs.py --fold RUNS_DIR X-METHOD [X-METHOD ...]
 
 ``RUNS_DIR/NAME/summary.json`` is what ``python -m elirl_ros.experiments variants
 --regime NAME --out RUNS_DIR/NAME`` wrote. The first study's six regimes in
@@ -12,6 +13,10 @@ given order, except ``X-direct`` / ``X-refine`` (one method on regime X's tasks)
 whose method is folded into X's row after checking that the paper mode's choice
 and the MaxEnt numbers are identical (the same tasks) and printing how closely
 the paper mode was reproduced. The findings are ``results/variants/findings.md``.
+
+``--fold`` keeps every regime of the current summary and only folds the named
+one-method runs (e.g. ``16x16-d2-T24-rowsparse``) into their regimes' rows; a
+run's grid may add keys to the summary's (``rho``), not change its values.
 """
 import json
 import os
@@ -23,18 +28,24 @@ from elirl_ros.experiments.report import write_json
 OUT = os.path.join("results", "variants")
 FIRST = ("8x8-d1", "8x8-d2", "8x8-d4", "16x16-d1", "16x16-d2", "16x16-d4")
 
-runs, names = sys.argv[1], sys.argv[2:]
+args = sys.argv[1:]
+fold = args[:1] == ["--fold"]
+runs, names = (args[1], args[2:]) if fold else (args[0], args[1:])
 with open(os.path.join(OUT, "summary.json")) as fh:
     old = json.load(fh)
 base_command = old.get("base_command", old["command"])
-results = [r for r in old["results"] if r["regime"]["name"] in FIRST]
+results = list(old["results"]) if fold else [r for r in old["results"]
+                                             if r["regime"]["name"] in FIRST]
+grid = dict(old["grid"])
 for name in names:
     with open(os.path.join(runs, name, "summary.json")) as fh:
         run = json.load(fh)
-    assert run["grid"] == old["grid"], name
+    assert all(run["grid"][key] == value for key, value in old["grid"].items()), name
+    grid.update(run["grid"])
     assert (run["tune_seed"], run["eval_seeds"]) == (old["tune_seed"], old["eval_seeds"]), name
     base, _, method = name.rpartition("-")
-    if method in ("direct", "refine"):
+    assert not fold or method in ("direct", "refine", "rowsparse"), name
+    if method in ("direct", "refine", "rowsparse"):
         (extra,) = run["results"]
         (row,) = [r for r in results if r["regime"]["name"] == base]
         assert extra["chosen"]["paper"] == row["chosen"]["paper"], f"{name}: other tasks"
@@ -49,14 +60,24 @@ for name in names:
         row[f"seconds_total_{method}"] = extra["seconds_total"]
     else:
         results += run["results"]
-meta = {k: old[k] for k in ("tune_seed", "eval_seeds", "n_orderings", "grid")}
+meta = {k: old[k] for k in ("tune_seed", "eval_seeds", "n_orderings")}
+meta["grid"] = grid
 meta["base_command"] = base_command
-meta["command"] = "\n".join(
-    ["# the first six regimes (the first study's runs, unchanged):", base_command,
-     "# the extension: one process per regime, at most two at once, OPENBLAS_NUM_THREADS=1",
-     "# (RUNS is any folder), then merged into this report:"]
-    + [f"python -m elirl_ros.experiments variants --regime {n} --out RUNS/{n}" for n in names]
-    + ["python results/variants/merge_runs.py RUNS " + " ".join(names)])
+if fold:
+    meta["extension_command"] = old.get("extension_command", old["command"])
+    meta["command"] = "\n".join(
+        [meta["extension_command"], "# then, folded into their regimes' rows:"]
+        + [f"python -m elirl_ros.experiments variants --regime {n} --out RUNS/{n}"
+           for n in names]
+        + ["python results/variants/merge_runs.py --fold RUNS " + " ".join(names)])
+else:
+    meta["command"] = "\n".join(
+        ["# the first six regimes (the first study's runs, unchanged):", base_command,
+         "# the extension: one process per regime, at most two at once, "
+         "OPENBLAS_NUM_THREADS=1", "# (RUNS is any folder), then merged into this report:"]
+        + [f"python -m elirl_ros.experiments variants --regime {n} --out RUNS/{n}"
+           for n in names]
+        + ["python results/variants/merge_runs.py RUNS " + " ".join(names)])
 write_json(os.path.join(OUT, "summary.json"), dict(meta, results=results))
 with open(os.path.join(OUT, "findings.md")) as fh:
     v.rerender(OUT, fh.read())
