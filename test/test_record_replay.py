@@ -357,6 +357,32 @@ def start_recorder(h, out, *args):
     return rec
 
 
+def wait_matched(rec, topics, timeout=60):
+    """
+    Wait until the recorder's subscriptions to ``topics`` are matched with a publisher.
+
+    The learner publishes ``task_rewards`` and ``knowledge_base`` latched with a
+    small depth: a recorder that matches the learner after its first updates
+    gets only the latest. That the replay's publishers matched the recorder
+    says nothing about the learner's (discovery is per pair of endpoints): the
+    round-trip test once recorded 8 of 9 rewards that way (make soak run 10 at
+    fae055b, under load).
+    """
+    import time
+    deadline = time.monotonic() + timeout
+    while True:
+        last = {}
+        for e in list(rec.events):
+            if e.get('event') == 'matched':
+                last[e['topic']] = e['publishers']
+        if all(last.get(t, 0) >= 1 for t in topics):
+            return last
+        if time.monotonic() > deadline:
+            raise TimeoutError(f'recorder matched {last}, expected {list(topics)}\n'
+                               + rec.describe())
+        time.sleep(0.05)
+
+
 def wait_recorded(rec, counts, timeout=60):
     """Wait until the recorder's 'message' events reach ``counts`` per topic."""
     import time
@@ -525,6 +551,7 @@ def test_record_replay_round_trip_matches_offline(tmp_path):
     with start_learner(h) as learner:
         rec = start_recorder(h, rec_path)
         with rec:
+            wait_matched(rec, ['/task_rewards', '/knowledge_base'])
             proc = run_exe(h, 'replay', gen, '--wait-for', 2, '--json')
             assert proc.returncode == 0, proc.stderr + proc.stdout
             done = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith('{')][-1]
@@ -675,6 +702,7 @@ def test_namespaced_learner_record_replay(tmp_path):
             ready = rec.wait_event('ready', timeout=60)
             assert ready['topics'] == ['/robot1/tasks', '/robot1/demonstrations',
                                        '/robot1/task_rewards', '/robot1/knowledge_base']
+            wait_matched(rec, ['/robot1/task_rewards', '/robot1/knowledge_base'])
             proc = run_exe(h, 'replay', gen, '--wait-for', 2, '--json')
             assert proc.returncode == 0, proc.stderr + proc.stdout
             events = [json.loads(x) for x in proc.stdout.splitlines()]

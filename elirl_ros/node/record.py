@@ -54,6 +54,10 @@ elirl_ros.bag recover BAG OUT``. ROS parameters (``--ros-args -p NAME:=VALUE``):
 With ``--json`` it prints one JSON line per event instead of text:
 ``{"event": "ready", "topics": [...]}`` once subscribed to the named topics,
 ``{"event": "subscribed", "topic": ..., "type": ...}`` for each subscription,
+``{"event": "matched", "topic": ..., "publishers": N}`` each time the number of
+publishers a subscription is connected to changes (a publisher's samples reach
+the bag only once it is matched: a client that must not lose the first messages
+of a volatile topic, or of a latched one with depth 1, waits for this),
 ``{"event": "message", "topic": ..., "size": ...}`` for each recorded message,
 ``{"event": "flushed", "messages": N}`` each time the first N messages are safe
 on disk (a chunk closed) and ``{"event": "done", "path": ..., "counts": {...},
@@ -169,7 +173,8 @@ class Recorder:
     max_count : int, optional
         Stop (``done`` becomes True) after this many messages.
     on_event : callable, optional
-        Called as ``on_event(name, **fields)`` for 'subscribed' / 'message'.
+        Called as ``on_event(name, **fields)`` for 'subscribed' / 'matched' /
+        'message' / 'flushed'.
 
     Attributes
     ----------
@@ -232,11 +237,16 @@ class Recorder:
         return tuple(self._waiting)
 
     def _subscribe(self, topic: str, type_name: str, profile) -> None:
+        from rclpy.event_handler import SubscriptionEventCallbacks
         cls = message_class(type_name)
         self._types[topic] = type_name
         self.counts.setdefault(topic, 0)
+
+        def matched(info, t=topic):
+            self.on_event('matched', topic=t, publishers=int(info.current_count))
         self._subs[topic] = self.node.create_subscription(
-            cls, topic, lambda data, t=topic: self._on_message(t, data), profile, raw=True)
+            cls, topic, lambda data, t=topic: self._on_message(t, data), profile, raw=True,
+            event_callbacks=SubscriptionEventCallbacks(matched=matched))
         self.on_event('subscribed', topic=topic, type=type_name)
 
     def _discover(self) -> None:
@@ -418,7 +428,7 @@ def main(argv=None):
             return 2
 
         def on_event(name, **fields):
-            if args.json:   # 'subscribed', 'message' per recorded message, 'flushed'
+            if args.json:   # 'subscribed', 'matched', 'message' per message, 'flushed'
                 say(name, None, **fields)
 
         recorder = Recorder(node, writer, args.topics or DEFAULT_TOPICS, max_count=args.count,
