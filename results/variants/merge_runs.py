@@ -56,7 +56,7 @@ for name in names:
         for key in ("evd", "seconds", "chosen", "tune", "per_task"):
             row[key][method] = extra[key][method]
         methods = row["regime"].get("methods", ["paper", "direct", "map"])
-        row["regime"]["methods"] = list(methods) + [method]
+        row["regime"]["methods"] = list(methods) + [m for m in [method] if m not in methods]
         row[f"seconds_total_{method}"] = extra["seconds_total"]
     else:
         results += run["results"]
