@@ -226,3 +226,29 @@ def test_concurrent_runs_get_different_domain_ids():
     if 'ELIRL_TEST_DOMAIN_ID' not in os.environ:
         assert out.stdout.strip() != os.environ['ROS_DOMAIN_ID']
     assert 1 <= int(out.stdout.strip()) <= 100
+
+
+def test_setup_never_builds_the_venv_with_its_own_interpreter(tmp_path):
+    """
+    With tools/env.sh sourced, ``python3`` is .venv's own; setup uses the base one.
+
+    Otherwise a pin change made ``make setup`` delete .venv and then fail to run
+    the interpreter it had just deleted ("No such file or directory"), leaving
+    no venv at all.
+    """
+    import shutil
+    (tmp_path / 'tools').mkdir()
+    shutil.copy(os.path.join(ros_helpers.REPO_ROOT, 'tools', 'setup.sh'), tmp_path / 'tools')
+    venv = tmp_path / '.venv'
+    subprocess.run([sys.executable, '-m', 'venv', '--without-pip', str(venv)], check=True,
+                   timeout=120)
+    env = dict(os.environ, PATH=f"{venv / 'bin'}{os.pathsep}{os.environ['PATH']}")
+    env.pop('PYTHON', None)
+    for extra in ({}, {'PYTHON': str(venv / 'bin' / 'python3')}):
+        out = subprocess.run(['bash', str(tmp_path / 'tools' / 'setup.sh'), '--print-python'],
+                             env=dict(env, **extra), capture_output=True, text=True,
+                             timeout=60, check=True).stdout.strip()
+        assert out and not out.startswith(str(venv)), (extra, out)
+        version = subprocess.run([out, '-c', 'import sys; print(sys.prefix)'],
+                                 capture_output=True, text=True, check=True).stdout.strip()
+        assert not version.startswith(str(venv)), version      # not the venv's environment

@@ -25,6 +25,26 @@ cd "$ROOT"
 PYTHON="${PYTHON:-python3}"
 VENV="$ROOT/.venv"
 LOG="$ROOT/log"
+
+# The interpreter that creates .venv must not be .venv's own: with tools/env.sh
+# sourced, `python3` is .venv/bin/python3, and make_venv deletes .venv first (a
+# pin change then destroyed the venv and failed with "No such file or
+# directory"). Such a PYTHON is replaced by the interpreter the venv was made from.
+base_python() {
+    local p
+    p="$(command -v "$PYTHON" 2>/dev/null)" || { printf '%s' "$PYTHON"; return 0; }
+    case "$p" in
+        "$VENV"/*)
+            p="$(sed -n 's/^executable = //p' "$VENV/pyvenv.cfg" 2>/dev/null || true)"
+            [ -n "$p" ] || p="$(readlink -f "$(command -v "$PYTHON")")" ;;
+    esac
+    printf '%s' "$p"
+}
+PYTHON="$(base_python)"
+if [ "${1:-}" = "--print-python" ]; then    # what the steps below would use (tests)
+    printf '%s\n' "$PYTHON"
+    exit 0
+fi
 mkdir -p "$LOG"
 
 # Several shells (people, helpers, CI) may run `make` in one tree at once.
