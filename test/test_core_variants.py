@@ -410,7 +410,7 @@ def _quadratic_stream(n_tasks=8, d=6, seed=0):
 
 
 def _kkt_of_l_step(m, lam, rho):
-    """The L step's KKT violation relative to the solver's scale (the gradient at L = 0)."""
+    """Return the L step's KKT violation relative to the solver's scale (gradient at L = 0)."""
     T, d, k = m.n_tasks, m.d, m.k
     M = np.asarray(m.A) / T + lam * np.eye(d * k)
     G = (2 * (M @ np.ravel(m.L, order="F") - m.b / T)).reshape((d, k), order="F")

@@ -274,7 +274,7 @@ def test_run_ordering_with_revisit_rounds(tiny_tasks, tiny_fits, encoding):
 
 
 def test_run_ordering_with_a_row_sparse_basis(tiny_tasks, tiny_fits):
-    """rho > 0 is ELIRL(rho=...) in both run paths; rho = 0 is the paper's run exactly."""
+    """A positive rho is ELIRL(rho=...) in both run paths; rho = 0 is the paper's run exactly."""
     from elirl_ros.core.elirl import ELIRL
     base = dict(k=2, mu=0.05, lam=0.1, hessian="covariance")
     order = np.array([3, 0, 4, 1, 2])

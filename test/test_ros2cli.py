@@ -401,7 +401,7 @@ def test_reward_map_of_the_latest_grid_task(learner, ros_context):
 
 
 def _daemon_pids():
-    """PIDs of ros2 daemons of this run's ROS_DOMAIN_ID (from /proc)."""
+    """Return the PIDs of the ros2 daemons of this run's ROS_DOMAIN_ID (from /proc)."""
     domain = ['--ros-domain-id', os.environ['ROS_DOMAIN_ID']]
     pids = []
     for pid in filter(str.isdigit, os.listdir('/proc')):

@@ -503,7 +503,7 @@ def row_sparse_basis(M: npt.ArrayLike, c: npt.ArrayLike, rho: float, d: int, k: 
                      start: Optional[npt.ArrayLike] = None, kkt_tol: float = 1e-6,
                      max_iter: int = 5000) -> RowSparseBasis:
     """
-    ELIRL's L step with a group lasso over the rows of ``L`` (module docstring).
+    Solve ELIRL's L step with a group lasso over the rows of ``L`` (module docstring).
 
     Minimises ``v^T M v - 2 c^T v + rho sum_i ||L_i,:||_2`` over
     ``v = vec(L)`` (column-major, the layout of ELIRL's ``A`` and ``b``).
