@@ -559,8 +559,9 @@ def row_sparse_basis(M: npt.ArrayLike, c: npt.ArrayLike, rho: float, d: int, k: 
     def vec(L: FloatArray) -> FloatArray:
         return np.ravel(L, order="F")
 
+    x: FloatArray
     if start is None:
-        x = np.linalg.solve(M_a, c_a)
+        x = f64(np.linalg.solve(M_a, c_a))
     else:
         x = vec(np.array(start, dtype=np.float64))
         if x.shape != (n,) or not np.all(np.isfinite(x)):
