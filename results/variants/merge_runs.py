@@ -65,11 +65,14 @@ meta["grid"] = grid
 meta["base_command"] = base_command
 if fold:
     meta["extension_command"] = old.get("extension_command", old["command"])
+    folded = list(old.get("folded", []))
+    folded += [n for n in names if n not in folded]
+    meta["folded"] = folded
     meta["command"] = "\n".join(
         [meta["extension_command"], "# then, folded into their regimes' rows:"]
         + [f"python -m elirl_ros.experiments variants --regime {n} --out RUNS/{n}"
-           for n in names]
-        + ["python results/variants/merge_runs.py --fold RUNS " + " ".join(names)])
+           for n in folded]
+        + ["python results/variants/merge_runs.py --fold RUNS " + " ".join(folded)])
 else:
     meta["command"] = "\n".join(
         ["# the first six regimes (the first study's runs, unchanged):", base_command,
