@@ -54,6 +54,7 @@ class FleetClient:
         self.node.create_subscription(TaskReward, '/fleet/task_rewards', self._on_reward,
                                       qos.task_rewards_qos())
         self.fitter_diag = None
+        self.fitter_message = None
         self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag,
                                       qos.diagnostics_qos())
         self.cli_reward = self.node.create_client(GetTaskReward, '/fleet/get_task_reward')
@@ -65,6 +66,7 @@ class FleetClient:
         for status in msg.status:
             if status.name.endswith('task fitter'):
                 self.fitter_diag = {kv.key: kv.value for kv in status.values}
+                self.fitter_message = status.message
 
     def fitter_matched(self, n):
         """Whether the fitter's last diagnostics count ``n`` or more task_fits subscribers."""
@@ -403,16 +405,11 @@ class RestartClient:
             got = self.counts()
         return got
 
-    def _on_diag(self, msg):
-        for status in msg.status:
-            if status.name.endswith('task fitter'):
-                self.fitter_diag = {kv.key: kv.value for kv in status.values}
-                self.fitter_message = status.message
-
     def n_rewarded(self, task_id):
         r = self.rewards.get(task_id)
         return 0 if r is None else int(r.num_demonstrations)
 
+    _on_diag = FleetClient._on_diag
     spin_until = FleetClient.spin_until
     reward = FleetClient.reward
     destroy = FleetClient.destroy

@@ -368,19 +368,14 @@ def wait_matched(rec, topics, timeout=60):
     round-trip test once recorded 8 of 9 rewards that way (make soak run 10 at
     fae055b, under load).
     """
-    import time
-    deadline = time.monotonic() + timeout
-    while True:
-        last = {}
-        for e in list(rec.events):
-            if e.get('event') == 'matched':
-                last[e['topic']] = e['publishers']
-        if all(last.get(t, 0) >= 1 for t in topics):
-            return last
-        if time.monotonic() > deadline:
-            raise TimeoutError(f'recorder matched {last}, expected {list(topics)}\n'
-                               + rec.describe())
-        time.sleep(0.05)
+    def last():
+        return {e['topic']: e['publishers'] for e in list(rec.events)
+                if e.get('event') == 'matched'}
+    h = _ros()
+    if not h.wait_until(lambda: all(last().get(t, 0) >= 1 for t in topics), timeout):
+        raise TimeoutError(f'recorder matched {last()}, expected {list(topics)}\n'
+                           + rec.describe())
+    return last()
 
 
 def wait_recorded(rec, counts, timeout=60):
