@@ -12,9 +12,10 @@ Usage: ``python results/variants/basis_check.py`` (OPENBLAS_NUM_THREADS=1).
 import numpy as np
 
 from elirl_ros.core.elirl import ELIRL
-from elirl_ros.domains.objectworld import feature_index
 from elirl_ros.experiments import variants_study as v
 from elirl_ros.experiments.protocol import fit_tasks, hessians_for
+
+from checks import true_basis
 
 SETTINGS = {24: dict(k=10, mu=1.0, lam=0.1), 48: dict(k=10, mu=1.0, lam=0.01)}
 for n_tasks, p in SETTINGS.items():
@@ -26,9 +27,7 @@ for n_tasks, p in SETTINGS.items():
     order = np.random.default_rng(v._child_seed(seed, 17)).permutation(n_tasks)
     model = ELIRL(p["k"], p["mu"], p["lam"], seed=v._child_seed(seed, 2, 0))
     d = fits[0].alpha.size
-    L_true = np.zeros((d, regime.n_outer))
-    for c in range(regime.n_outer):
-        L_true[feature_index(c, 3, regime.n_outer + regime.n_inner), c] = 1.0
+    L_true = true_basis(regime, d)
     for i, t in enumerate(order, 1):
         model.observe(int(t), fits[t].alpha, fits[t].hessians["covariance"])
         if i in (n_tasks // 4, n_tasks // 2, n_tasks):

@@ -32,10 +32,11 @@ from elirl_ros.core.base import ConvergenceWarning
 from elirl_ros.core.elirl import ELIRL
 from elirl_ros.core.maxent import NLLObjective
 from elirl_ros.core.variants import direct_encode
-from elirl_ros.domains.objectworld import feature_index
 from elirl_ros.experiments import variants_study as v
 from elirl_ros.experiments.evaluation import TaskEvaluator
-from elirl_ros.experiments.protocol import evaluate_tasks, fit_tasks, hessians_for
+from elirl_ros.experiments.protocol import fit_tasks, hessians_for
+
+from checks import captured, evd, print_summary, true_basis
 
 warnings.simplefilter("ignore", ConvergenceWarning)
 size, n_demos, n_tasks = (int(a) for a in sys.argv[1:4])
@@ -94,21 +95,6 @@ def joint(objs, L, S, mu, lam, rounds, l_iters=30, log=None):
     return L, S
 
 
-def captured(L, d):
-    """Fraction of the true basis inside span(L): ||P_L L*||_F^2 / ||L*||_F^2."""
-    n_colours = regime.n_outer + regime.n_inner
-    L_true = np.zeros((d, regime.n_outer))
-    for c in range(regime.n_outer):
-        L_true[feature_index(c, 3, n_colours), c] = 1.0
-    Q, _ = np.linalg.qr(L)
-    return float(np.sum((Q.T @ L_true) ** 2) / np.sum(L_true ** 2))
-
-
-def evd(evals, thetas):
-    vals = evaluate_tasks(evals, np.stack(thetas)[None], ("soft", "greedy"))
-    return {p: np.asarray(vals[p][0]) for p in ("soft", "greedy")}
-
-
 def say(msg):
     print(f"[{time.perf_counter() - t0:6.0f} s] {msg}", flush=True)
 
@@ -122,8 +108,8 @@ pap = evd(tune[3], list((L0 @ S0.T).T))
 say(f"tuning: maxent soft {base['soft'].mean():.3g} greedy {base['greedy'].mean():.3g}; "
     f"paper {pap['soft'].mean() / base['soft'].mean():.2f}x / "
     f"{pap['greedy'].mean() / base['greedy'].mean():.2f}x")
-d = L0.shape[0]
-say(f"paper L (k={PAPER['k']}): true basis in span {captured(L0, d):.2f}")
+L_true = true_basis(regime, L0.shape[0])
+say(f"paper L (k={PAPER['k']}): true basis in span {captured(L0, L_true):.2f}")
 scores = {}
 starts = {}
 for k in KS:
@@ -134,7 +120,7 @@ for k in KS:
         scores[(k, mu, lam)] = r["soft"].mean()
         say(f"tuning k={k} mu={mu} lam={lam}: soft {r['soft'].mean() / base['soft'].mean():.2f}x "
             f"greedy {r['greedy'].mean() / base['greedy'].mean():.2f}x, "
-            f"true basis in span {captured(L, d):.2f}")
+            f"true basis in span {captured(L, L_true):.2f}")
 k, mu, lam = min(scores, key=scores.get)
 say(f"chosen k={k} mu={mu} lam={lam}")
 out = {m: {"soft": [], "greedy": []} for m in ("maxent", "paper", "joint")}
@@ -143,19 +129,12 @@ for seed in (0, 1):
     L0, S0 = paper_solution(fits, **PAPER)
     L, S = joint(objs, *paper_solution(fits, k, PAPER["mu"], PAPER["lam"]), mu, lam, rounds,
                  log=say)
-    say(f"seed {seed}: true basis in span: paper {captured(L0, d):.2f}, "
-        f"joint {captured(L, d):.2f}")
+    say(f"seed {seed}: true basis in span: paper {captured(L0, L_true):.2f}, "
+        f"joint {captured(L, L_true):.2f}")
     for m, th in (("maxent", [f.alpha for f in fits]), ("paper", list((L0 @ S0.T).T)),
                   ("joint", list((L @ S.T).T))):
         r = evd(evals, th)
         for p in r:
             out[m][p].extend(r[p].tolist())
     say(f"evaluation seed {seed} done")
-for m, per in out.items():
-    txt = []
-    for p, x in per.items():
-        x = np.asarray(x)
-        ref = np.mean(out["maxent"][p])
-        txt.append(f"{p} {x.mean():.3g} ± {x.std(ddof=1) / np.sqrt(x.size):.2g} "
-                   f"({x.mean() / ref:.2f}x)")
-    print(m, "; ".join(txt))
+print_summary(out)

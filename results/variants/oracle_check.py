@@ -23,14 +23,14 @@ import numpy as np
 from elirl_ros.core import lasso
 from elirl_ros.core.maxent import MaxEntIRL
 from elirl_ros.core.mdp import TabularMDP
-from elirl_ros.domains.objectworld import feature_index
 from elirl_ros.experiments import variants_study as v
 from elirl_ros.experiments.evaluation import TaskEvaluator
 from elirl_ros.experiments.protocol import evaluate_tasks, fit_tasks, hessians_for
 
+from checks import true_basis
+
 size, n_demos, n_tasks = (int(a) for a in sys.argv[1:4])
 regime = v.StudyRegime("oracle", size, n_demos, n_tasks)
-n_colours = regime.n_outer + regime.n_inner
 keys = ("maxent", "paper_code_mu0", "paper_code_mu1", "span_map")
 out = {k: {"soft": [], "greedy": []} for k in keys}
 t0 = time.perf_counter()
@@ -39,9 +39,7 @@ for seed in (0, 1):
     fits = fit_tasks(tasks, v.L2, v.MAXENT, seed=v._child_seed(seed, 3))
     hessians_for(tasks, fits, v.HESSIAN, v.MAXENT, seed=v._child_seed(seed, 5))
     d = fits[0].alpha.size
-    L_true = np.zeros((d, regime.n_outer))
-    for c in range(regime.n_outer):
-        L_true[feature_index(c, 3, n_colours), c] = 1.0
+    L_true = true_basis(regime, d)
     evaluators = [TaskEvaluator(t.mdp, t.theta_true) for t in tasks]
     thetas = {k: [] for k in keys}
     learner = MaxEntIRL(hessian="exact", l2=v.L2, tol=1e-5, max_iter=500)

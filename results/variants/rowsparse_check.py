@@ -29,10 +29,11 @@ from elirl_ros.core import lasso
 from elirl_ros.core.maxent import NLLObjective
 from elirl_ros.core.variants import direct_encode
 from elirl_ros.core.elirl import ELIRL
-from elirl_ros.domains.objectworld import feature_index
 from elirl_ros.experiments import variants_study as v
 from elirl_ros.experiments.evaluation import TaskEvaluator
-from elirl_ros.experiments.protocol import evaluate_tasks, fit_tasks, hessians_for
+from elirl_ros.experiments.protocol import fit_tasks, hessians_for
+
+from checks import captured, evd, print_summary, true_basis
 
 size, n_demos, n_tasks = (int(a) for a in sys.argv[1:4])
 rounds = int(sys.argv[4]) if len(sys.argv) > 4 else 10
@@ -107,22 +108,6 @@ def alternate(alphas, Hs, L, S, mu, lam, rho, rounds):
     return L, S
 
 
-def captured(L, d):
-    n_colours = regime.n_outer + regime.n_inner
-    L_true = np.zeros((d, regime.n_outer))
-    for c in range(regime.n_outer):
-        L_true[feature_index(c, 3, n_colours), c] = 1.0
-    if not np.any(L):
-        return 0.0
-    Q, _ = np.linalg.qr(L)
-    return float(np.sum((Q.T @ L_true) ** 2) / np.sum(L_true ** 2))
-
-
-def evd(evals, thetas):
-    vals = evaluate_tasks(evals, np.stack(thetas)[None], ("soft", "greedy"))
-    return {p: np.asarray(vals[p][0]) for p in ("soft", "greedy")}
-
-
 def say(msg):
     print(f"[{time.perf_counter() - t0:6.0f} s] {msg}", flush=True)
 
@@ -130,6 +115,7 @@ def say(msg):
 t0 = time.perf_counter()
 alphas, Hs, evals, objs = task_set(1000)
 d = alphas[0].size
+L_true = true_basis(regime, d)
 base = evd(evals, alphas)
 scores = {}
 for k, mu, lam in itertools.product(KS, MUS, LAMS):
@@ -142,7 +128,7 @@ for k, mu, lam in itertools.product(KS, MUS, LAMS):
         say(f"tuning k={k} mu={mu} lam={lam} rho={rho}: soft "
             f"{r['soft'].mean() / base['soft'].mean():.2f}x greedy "
             f"{r['greedy'].mean() / base['greedy'].mean():.2f}x, rows {rows}/{d}, "
-            f"true basis in span {captured(L, d):.2f}")
+            f"true basis in span {captured(L, L_true):.2f}")
 best = min(scores, key=scores.get)
 best0 = min((p for p in scores if p[3] == 0.0), key=scores.get)
 say(f"chosen {best}; best with rho = 0: {best0}")
@@ -174,17 +160,10 @@ for seed in (0, 1):
     r = evd(evals, alphas)
     for p in r:
         out["maxent"][p].extend(r[p].tolist())
-    say(f"seed {seed}: true basis in span paper {captured(Lp, d):.2f}, rowsparse "
-        f"{captured(L, d):.2f}")
+    say(f"seed {seed}: true basis in span paper {captured(Lp, L_true):.2f}, rowsparse "
+        f"{captured(L, L_true):.2f}")
 paired = {p: np.asarray(out["rowsparse"][p]) - np.asarray(out["paper"][p])
           for p in ("soft", "greedy")}
 print("paired rowsparse - paper: " + "; ".join(
     f"{p} {x.mean():.3g} ± {x.std(ddof=1) / np.sqrt(x.size):.2g}" for p, x in paired.items()))
-for m, per in out.items():
-    txt = []
-    for p, x in per.items():
-        x = np.asarray(x)
-        ref = np.mean(out["maxent"][p])
-        txt.append(f"{p} {x.mean():.3g} ± {x.std(ddof=1) / np.sqrt(x.size):.2g} "
-                   f"({x.mean() / ref:.2f}x)")
-    print(m, "; ".join(txt))
+print_summary(out)
