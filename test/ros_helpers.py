@@ -570,6 +570,12 @@ def ros_context():
 
     Create nodes in it with ``rclpy.create_node(name, context=ctx)`` and spin them
     with an executor made with ``SingleThreadedExecutor(context=ctx)``.
+
+    On exit every node still alive in the context is destroyed first. Shutting a
+    context down does not destroy its nodes, and a test that fails keeps its nodes
+    referenced from the traceback: their DDS participants lived on, and a latched
+    ``tasks`` message of a failed test reached the learners of the next dozen
+    tests (seen in CI: one failure became twelve).
     """
     import rclpy
 
@@ -578,8 +584,23 @@ def ros_context():
     try:
         yield ctx
     finally:
+        destroy_nodes_of(ctx)
         if ctx.ok():
             rclpy.shutdown(context=ctx)
+
+
+def destroy_nodes_of(ctx):
+    """Destroy every live ``rclpy`` node of context ``ctx`` (found by the garbage collector)."""
+    import gc
+
+    from rclpy.node import Node
+
+    for obj in gc.get_objects():
+        if isinstance(obj, Node) and obj.context is ctx:
+            try:
+                obj.destroy_node()
+            except Exception:   # destroyed already: its handle is gone
+                pass
 
 
 # ---------------------------------------------------------------- sample messages

@@ -426,11 +426,19 @@ def test_node_signals_during_the_clean_shutdown_neither_cut_it_short_nor_crash(t
         client = Client(ctx, 'test_client_signals')
         client.connect()
         client.send(*first[0])
-        client.send(*first[1], wait=False)           # a long fit starts
 
-        def fitting():        # the demonstration's fit (the description's batch is short)
-            return bool(client.diags) and float(client.diag_values()[0]['busy_seconds']) >= 0.5
-        assert client.spin_until(fitting, TIMEOUT), p.describe()
+        def state():
+            if not client.diags:
+                return -1, -1, 1.0
+            values, _ = client.diag_values()
+            return int(values['tasks']), int(values['batches']), float(values['busy_seconds'])
+        # The description's batch first, on its own: a batch running after it is the fit.
+        # (Waiting for a fit to have run 0.5 s instead failed where the fit took < 0.5 s.)
+        assert client.spin_until(lambda: state()[0] == 1 and state()[2] == 0.0), p.describe()
+        described = state()[1]
+        client.send(*first[1], wait=False)           # the demonstration's fit starts
+        assert client.spin_until(lambda: state()[1] == described and state()[2] > 0.0,
+                                 TIMEOUT), p.describe()
         client.destroy()
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGINT, signal.SIGTERM):
             p.proc.send_signal(sig)

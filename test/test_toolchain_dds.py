@@ -164,3 +164,29 @@ def test_get_task_reward_service_cross_process():
     assert hit['state_rewards'] == [1.0, -2.0, 0.0]  # phi(s)^T theta per state
     assert miss['found'] is False
     assert "unknown task_id 'nope'" in miss['message']
+
+
+def test_ros_context_destroys_the_nodes_a_failed_test_left_behind():
+    """
+    A test that fails inside ``ros_context`` leaves no DDS participant behind.
+
+    The traceback keeps the failed test's node alive; before ``ros_context``
+    destroyed its nodes, the node's latched ``tasks`` publisher went on feeding the
+    learners of later tests.
+    """
+    import rclpy
+    from elirl_msgs.msg import Demonstration
+
+    from ros_helpers import ros_context, wait_until
+    topic = f'leak_check{SUFFIX}'
+    kept = []
+    with pytest.raises(AssertionError):
+        with ros_context() as ctx:
+            node = rclpy.create_node('leaky_test_node', context=ctx)
+            kept.append(node)                       # as a traceback's frame would
+            node.create_publisher(Demonstration, topic, 1)
+            assert False, 'the test fails here'
+    with ros_context() as ctx:
+        observer = rclpy.create_node('leak_observer', context=ctx)
+        # a live participant in this process is discovered well within 3 s
+        assert not wait_until(lambda: observer.count_publishers(topic) > 0, 3.0)
