@@ -69,6 +69,9 @@ class ContinuousVariant:
     revisit_rounds : int
         Always 0 here: no revisit of every task with the final basis
         (protocol.Variant.revisit_rounds).
+    rho : float
+        Always 0.0 here: the paper's L step, no row-sparse basis
+        (protocol.Variant.rho).
 
     """
 
@@ -79,6 +82,7 @@ class ContinuousVariant:
     hessian: str = "covariance"
     encoding: str = "paper"   # the paper's ELIRL encoding (protocol.Variant.encoding)
     revisit_rounds: int = 0   # no final revisit rounds (protocol.Variant.revisit_rounds)
+    rho: float = 0.0          # the paper's L step (protocol.Variant.rho)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -466,9 +466,7 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
     T = len(fits)
     d = fits[0].alpha.shape[0]
     H = [f.hessians[variant.hessian] for f in fits]
-    # getattr: variants of other domains (navigation's ContinuousVariant) have no rho
-    model = ELIRL(variant.k, variant.mu, variant.lam, seed=seed,
-                  rho=getattr(variant, "rho", 0.0))
+    model = ELIRL(variant.k, variant.mu, variant.lam, seed=seed, rho=variant.rho)
     C = len(checkpoints)
     theta_elirl = np.zeros((C, T, d))
     theta_reopt = np.zeros((C, T, d))
@@ -536,7 +534,7 @@ def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, ma
     learner = MaxEntIRL(hessian=variant.hessian, l2=l2, seed=_child_seed(seed, 23), **kwargs)
     model = ELIRL(variant.k, variant.mu, variant.lam, seed=seed, encoding=variant.encoding,
                   prior_weight=variant.prior_weight, map_rounds=variant.map_rounds,
-                  rho=getattr(variant, "rho", 0.0))
+                  rho=variant.rho)
     starts = [TaskFit(alpha=f.alpha, hessian=f.hessians[variant.hessian], n_demos=f.n_demos,
                       nll=float("nan"), iterations=f.iterations, converged=f.converged)
               for f in fits]
