@@ -101,3 +101,50 @@ def test_only_the_first_sigint_stops_and_sigint_is_ignored_at_exit():
                           timeout=60)
     assert (proc.returncode, proc.stdout.strip()) == (0, 'done'), (proc.returncode,
                                                                    proc.stderr)
+
+
+def test_run_then_shut_down_keeps_the_safe_order_and_the_status():
+    """
+    The learner's and the fitter's shutdown: one sequence, in one order, whatever ends the spin.
+
+    rclpy's signal thread must be down before anything is destroyed (a SIGTERM that
+    reached it during ``destroy_node`` once crashed a fitter), and the node's work
+    (a running fit, the save) must finish before the executor and the node go.
+    """
+    import signal
+
+    import pytest
+    from rclpy.executors import ExternalShutdownException
+
+    from elirl_ros.node import _cli
+
+    calls = []
+
+    class _Executor:
+        def shutdown(self, timeout_sec):
+            calls.append('executor.shutdown')
+
+    real_end = _cli.end_ros_signal_handling
+    _cli.end_ros_signal_handling = lambda: calls.append('end_ros_signal_handling')
+    old = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    try:
+        for body, status in ((lambda: 3, 3), (lambda: (_ for _ in ()).throw(KeyboardInterrupt), 0),
+                             (lambda: (_ for _ in ()).throw(ExternalShutdownException), 0)):
+            calls.clear()
+            flag = [False]
+            assert _cli.run_then_shut_down(body, flag, _Executor(),
+                                           stop=lambda: calls.append('stop'),
+                                           destroy=lambda: calls.append('destroy')) == status
+            assert flag == [True]
+            assert calls == ['end_ros_signal_handling', 'stop', 'executor.shutdown', 'destroy']
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        calls.clear()
+        with pytest.raises(ValueError):            # other errors still propagate, after
+            _cli.run_then_shut_down(lambda: int('x'), [False], _Executor(),   # the shutdown
+                                    stop=lambda: calls.append('stop'),
+                                    destroy=lambda: calls.append('destroy'))
+        assert calls == ['end_ros_signal_handling', 'stop', 'executor.shutdown', 'destroy']
+    finally:
+        _cli.end_ros_signal_handling = real_end
+        signal.signal(signal.SIGINT, old[0])
+        signal.signal(signal.SIGTERM, old[1])

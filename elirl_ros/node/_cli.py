@@ -1,4 +1,8 @@
-"""Helpers shared by the node executables: output, crash reports, Ctrl-C (no ROS imports)."""
+"""
+Helpers shared by the node executables: output, crash reports, Ctrl-C, shutdown order.
+
+No ROS import at module level (rclpy is imported where a helper needs it).
+"""
 
 import faulthandler
 import json
@@ -54,10 +58,56 @@ def end_ros_signal_handling() -> None:
     """
     try:
         from rclpy.signals import uninstall_signal_handlers
-        uninstall_signal_handlers()
-    except Exception:                   # no rclpy, or its handlers not installed
+    except ImportError:                 # no rclpy: no handlers to take down
         pass
+    else:
+        uninstall_signal_handlers()     # a no-op when they are not installed
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def run_then_shut_down(body: Callable[[], int], interrupted: List[bool], executor,
+                       stop: Callable[[], object], destroy: Callable[[], object]) -> int:
+    """
+    Run ``body()`` (the executor's spin), then shut a node down in the one safe order.
+
+    Ctrl-C, SIGTERM and an external ``rclpy`` shutdown end ``body`` quietly; its
+    return value is the exit status (0 when it was interrupted). The order, the same
+    for every long-running executable: SIGINT ignored from now on (``interrupted``,
+    from :func:`first_sigint_only`), rclpy's signal thread taken down
+    (:func:`end_ros_signal_handling`) before anything is destroyed, ``stop()`` (the
+    node finishes its work: a running fit, a save), the executor, ``destroy()`` (the
+    node), the context, and SIGINT ignored until the interpreter has exited
+    (:func:`ignore_sigint`).
+
+    Parameters
+    ----------
+    body : callable returning int
+        Typically ``lambda: executor.spin() or 0``.
+    interrupted : list of bool
+        The flag :func:`first_sigint_only` returned.
+    executor : rclpy.executors.Executor
+        The executor ``body`` spins.
+    stop, destroy : callable
+        Finish the node's work; destroy its rclpy node.
+
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    status = 0
+    try:
+        status = body()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        interrupted[0] = True
+        end_ros_signal_handling()
+        stop()
+        executor.shutdown(timeout_sec=1.0)
+        destroy()
+        rclpy.try_shutdown()
+        ignore_sigint()
+    return status
 
 
 def counts_text(head: str, counts: Mapping[str, int]) -> str:

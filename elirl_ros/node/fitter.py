@@ -89,8 +89,8 @@ from elirl_ros.convert import (demo_from_msg, fill_task_fit,  # noqa: E402
                                task_spec_from_msg)
 from elirl_ros.engine.fitter import TaskFitter  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
-from elirl_ros.node._cli import (end_ros_signal_handling, first_sigint_only,  # noqa: E402
-                                 ignore_sigint, report_crashes)
+from elirl_ros.node._cli import (first_sigint_only, report_crashes,  # noqa: E402
+                                 run_then_shut_down)
 from elirl_ros.node.learner import (PARAMETERS as _LEARNER_PARAMETERS,  # noqa: E402
                                     _Param, check_parameter, engine_config)
 
@@ -342,7 +342,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     """
     report_crashes()
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import MultiThreadedExecutor
 
     argv = list(sys.argv if argv is None else argv)
     argparse.ArgumentParser(
@@ -360,19 +360,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     executor = MultiThreadedExecutor(num_threads=2)
     executor.add_node(fitter.node)
-    try:
+
+    def body():
         executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        interrupted[0] = True
-        end_ros_signal_handling()       # before anything is destroyed
-        fitter.shutdown()
-        executor.shutdown(timeout_sec=1.0)
-        fitter.destroy()
-        rclpy.try_shutdown()
-        ignore_sigint()                 # also while the interpreter exits
-    return 0
+        return 0
+    return run_then_shut_down(body, interrupted, executor, stop=fitter.shutdown,
+                              destroy=fitter.destroy)
 
 
 if __name__ == '__main__':

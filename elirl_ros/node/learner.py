@@ -111,8 +111,8 @@ from elirl_ros.engine import (  # noqa: E402
     HESSIAN_METHODS, REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine)
 from elirl_ros.engine.records import ENCODING_MODES  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
-from elirl_ros.node._cli import (end_ros_signal_handling, first_sigint_only,  # noqa: E402
-                                 ignore_sigint, report_crashes)
+from elirl_ros.node._cli import (first_sigint_only, report_crashes,  # noqa: E402
+                                 run_then_shut_down)
 from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
                                fill_task_reward, fit_from_msg, task_spec_from_msg)
 
@@ -1083,7 +1083,7 @@ def main(argv=None):
     report_crashes()
     import rclpy
     from rclpy.exceptions import ParameterException
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import MultiThreadedExecutor
 
     argv = list(sys.argv if argv is None else argv)
     err = params_file_error(argv)
@@ -1110,26 +1110,18 @@ def main(argv=None):
         return 2
     executor = MultiThreadedExecutor(num_threads=3)
     executor.add_node(learner.node)
-    status = 0
-    try:
-        if args.smoke:
-            import json
-            report = _smoke(learner.node, executor, args.timeout)
-            print(json.dumps(report), flush=True)
-            status = 0 if report['ok'] else 1
-        else:
+
+    def body():
+        if not args.smoke:
             executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        interrupted[0] = True           # from now on SIGINT is ignored
-        end_ros_signal_handling()       # and SIGTERM; before anything is destroyed
-        learner.shutdown(args.shutdown_timeout)
-        executor.shutdown(timeout_sec=1.0)
-        learner.destroy()
-        rclpy.try_shutdown()
-        ignore_sigint()                 # also while the interpreter exits
-    return status
+            return 0
+        import json
+        report = _smoke(learner.node, executor, args.timeout)
+        print(json.dumps(report), flush=True)
+        return 0 if report['ok'] else 1
+    return run_then_shut_down(body, interrupted, executor,
+                              stop=lambda: learner.shutdown(args.shutdown_timeout),
+                              destroy=learner.destroy)
 
 
 def params_file_error(argv: list) -> Optional[str]:
