@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from elirl_ros.core import lasso
+from elirl_ros.core import lasso, variants
 from elirl_ros.core.base import ConvergenceWarning
 from elirl_ros.core.elirl import ELIRL
 from elirl_ros.core.io import read_checked_npz, write_checked_npz
@@ -390,13 +390,80 @@ def test_row_sparse_basis_edge_cases():
     a = row_sparse_basis(M, c, 0.5, d, k, kkt_tol=1e-10)
     b = row_sparse_basis(M, c, 0.5, d, k, kkt_tol=1e-10, start=np.zeros((d, k)))
     np.testing.assert_allclose(a.L, b.L, atol=1e-7)
-    with pytest.warns(ConvergenceWarning, match="FISTA"):
-        assert not row_sparse_basis(M, c, 0.5, d, k, max_iter=1).converged
+    # one FISTA step, then the active-set Newton finish: the same minimiser
+    c1 = row_sparse_basis(M, c, 0.5, d, k, kkt_tol=1e-10, max_iter=1)
+    assert c1.converged and c1.iterations == 1
+    np.testing.assert_allclose(c1.L, a.L, atol=1e-7)
     for rho, tol in ((-1.0, 1e-7), (float("nan"), 1e-7), (0.5, 0.0)):
         with pytest.raises(ValueError):
             row_sparse_basis(M, c, rho, d, k, kkt_tol=tol)
     with pytest.raises(ValueError, match="must be"):
         row_sparse_basis(M[:-1, :-1], c, 0.5, d, k)
+
+
+def _ill_conditioned_problem(seed, d=12, k=3, cond=1e7):
+    """Return a random rotation of a spectrum spanning ``cond`` (FISTA: rate ~ 1 - 1/cond)."""
+    rng = np.random.default_rng(seed)
+    n = d * k
+    Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    ev = np.logspace(0, np.log10(cond), n)
+    M = (Q * ev) @ Q.T
+    M = (M + M.T) / 2
+    c = rng.normal(size=n) * np.sqrt(ev.mean())
+    rho0 = float(np.max(np.linalg.norm((2 * c).reshape((d, k), order="F"), axis=1)))
+    return M, c, d, k, 0.8 * rho0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_block_minimiser_satisfies_its_kkt_and_beats_brute_force(seed):
+    """One row's exact minimiser (the active-set finish's block sweep)."""
+    rng = np.random.default_rng(seed)
+    B = rng.normal(size=(3, 3))
+    A = B @ B.T + 0.1 * np.eye(3) * 10.0 ** rng.uniform(-2, 2)
+    g = rng.normal(size=3) * 3.0
+    for rho in (0.0, 0.5 * np.linalg.norm(g), 0.99 * np.linalg.norm(g), 1.01 * np.linalg.norm(g)):
+        x = variants._block_minimiser(A, g, rho)
+
+        def F(v):
+            return float(v @ A @ v + g @ v + rho * np.linalg.norm(v))
+        if np.linalg.norm(g) <= rho:
+            assert not np.any(x)
+        else:
+            assert np.linalg.norm(2 * A @ x + g + rho * x / np.linalg.norm(x)) <= 1e-9 * (
+                1 + np.linalg.norm(g))
+        best = scipy.optimize.minimize(F, rng.normal(size=3), method="Nelder-Mead",
+                                       options=dict(xatol=1e-10, fatol=1e-12, maxiter=20000))
+        assert F(x) <= best.fun + 1e-9
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_row_sparse_basis_finishes_badly_conditioned_steps_by_newton(seed, monkeypatch):
+    """
+    FISTA alone stops far from the minimiser at condition number 1e7; Newton finishes.
+
+    Seen in the study: about 30 L steps at 8x8 with one demonstration hit FISTA's cap
+    with a relative KKT violation of ~1e-3 (and a ConvergenceWarning).
+    """
+    M, c, d, k, rho = _ill_conditioned_problem(seed)
+    with monkeypatch.context() as mp:            # FISTA alone: the old behaviour
+        mp.setattr(variants, "_active_set_newton",
+                   lambda M, c, rho, d, k, x, tol: (x, float("inf"), 0))
+        with pytest.warns(ConvergenceWarning, match="FISTA iterations and 0 Newton"):
+            fista = row_sparse_basis(M, c, rho, d, k, max_iter=2000)
+    assert not fista.converged
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)
+        res = row_sparse_basis(M, c, rho, d, k, max_iter=2000)
+    G = (2 * (M @ np.ravel(res.L, order="F") - c)).reshape((d, k), order="F")
+    scale = max(1.0, rho, float(np.max(np.linalg.norm((2 * c).reshape((d, k), order="F"),
+                                                      axis=1))))
+    assert res.converged and row_group_kkt_violation(res.L, G, rho) <= 1e-6 * scale
+    assert res.objective <= fista.objective
+    assert 0 < int(np.sum(np.linalg.norm(res.L, axis=1) > 0)) < d      # a real support
+    for i in range(d):                                                  # no row to drop
+        Z = res.L.copy()
+        Z[i] = 0.0
+        assert _group_objective(M, c, rho, Z) >= res.objective - 1e-9 * abs(res.objective)
 
 
 def _quadratic_stream(n_tasks=8, d=6, seed=0):

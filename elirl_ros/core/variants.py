@@ -73,7 +73,13 @@ A row-sparse basis (:func:`row_sparse_basis`, ``ELIRL(rho=...)``)
     restart (O'Donoghue & Candes, Found. Comput. Math. 2015) from the
     ``rho = 0`` solution, so the step is a pure function of ``(A, b, T)`` like
     the paper's, until the group-lasso KKT conditions
-    (:func:`row_group_kkt_violation`) hold to ``kkt_tol``.  Checked on the
+    (:func:`row_group_kkt_violation`) hold to ``kkt_tol``.  Where FISTA's
+    linear rate is too slow (a badly conditioned ``M``: condition numbers of
+    1e7 were seen), an active-set Newton method finishes from its last
+    iterate (:func:`_active_set_newton`: Newton's method on the non-zero rows,
+    where the objective is smooth, rows moved in and out of the support by
+    the KKT conditions; the "active set" strategy of Roth & Fischer, "The
+    group-lasso for generalized linear models", ICML 2008).  Checked on the
     target regime (``results/variants/rowsparse_check.py``) before it became
     an option.
 
@@ -499,6 +505,182 @@ def _row_prox(Z: FloatArray, threshold: float) -> FloatArray:
     return Z * shrink
 
 
+def _block_minimiser(A: FloatArray, g: FloatArray, rho: float) -> FloatArray:
+    """
+    Return the minimiser of ``x^T A x + g^T x + rho ||x||_2`` over ``x`` in R^k (``A`` SPD).
+
+    Zero when ``||g|| <= rho``; otherwise ``x = -(2 A + (rho / r) I)^-1 g`` with
+    ``r = ||x|| > 0`` the root of ``sum_j beta_j^2 / (2 a_j + rho / r)^2 = r^2``
+    (``A = Q diag(a) Q^T``, ``beta = Q^T g``), found by bisection on ``r``: the
+    left side minus the right is decreasing in ``r`` (one root).
+    """
+    g_norm = float(np.linalg.norm(g))
+    if g_norm <= rho:
+        return np.zeros_like(g)
+    a, Q = np.linalg.eigh(A)
+    beta = Q.T @ g
+
+    def excess(r: float) -> float:
+        return float(np.sqrt(np.sum((beta / (2.0 * a + rho / r)) ** 2))) - r
+
+    lo, hi = 0.0, (g_norm - rho) / (2.0 * float(a[0]))   # excess(hi) <= 0 <= excess(0+)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid <= lo or mid >= hi:
+            break
+        if excess(mid) > 0.0:
+            lo = mid
+        else:
+            hi = mid
+    r = hi
+    out: FloatArray = -(Q @ (beta / (2.0 * a + rho / r)))
+    return out
+
+
+def _newton_on_rows(M: FloatArray, c: FloatArray, rho: float, d: int, k: int,
+                    x: FloatArray, rows: npt.NDArray[np.int_], gtol: float,
+                    max_newton: int) -> Tuple[FloatArray, npt.NDArray[np.int_], int]:
+    """
+    Take damped Newton steps on the rows ``rows`` of ``x`` (all non-zero), others held.
+
+    See :func:`_active_set_newton`.  Stops when the gradient on those rows is at
+    most ``gtol`` per row, the line search fails, or rows collapse towards zero
+    (their norm falls below 1e-8 of its start: their kink, which the next block
+    sweep handles); those rows are returned (set to zero).
+
+    Returns
+    -------
+    x : ndarray of shape (d*k,)
+    collapsed : ndarray of int
+        Rows set to zero.
+    steps : int
+
+    """
+    cols = d * np.arange(k)
+    idx = (rows[:, None] + cols[None, :]).ravel()          # row-major over the rows
+    held = np.ones(x.size, dtype=bool)
+    held[idx] = False
+    M_S = M[np.ix_(idx, idx)]
+    c_S = c[idx] - M[np.ix_(idx, np.flatnonzero(held))] @ x[held]
+    n_rows = rows.size
+
+    def F_S(z: FloatArray) -> float:
+        return (float(z @ (M_S @ z)) - 2.0 * float(c_S @ z)
+                + rho * float(np.sum(np.linalg.norm(z.reshape((n_rows, k)), axis=1))))
+
+    def grad_S(z: FloatArray) -> FloatArray:
+        Z = z.reshape((n_rows, k))
+        out: FloatArray = (2.0 * (M_S @ z - c_S)
+                           + rho * (Z / np.linalg.norm(Z, axis=1)[:, None]).ravel())
+        return out
+
+    x = x.copy()
+    z = x[idx]
+    start = np.linalg.norm(z.reshape((n_rows, k)), axis=1)
+    steps = 0
+    collapsed = np.zeros(0, dtype=int)
+    for _ in range(max_newton):
+        Z = z.reshape((n_rows, k))
+        norms = np.linalg.norm(Z, axis=1)
+        grad = grad_S(z)
+        if float(np.max(np.linalg.norm(grad.reshape((n_rows, k)), axis=1))) <= gtol:
+            break
+        H = 2.0 * M_S
+        for r in range(n_rows):
+            u = Z[r] / norms[r]
+            b = slice(r * k, (r + 1) * k)
+            H[b, b] += rho * (np.eye(k) - np.outer(u, u)) / norms[r]
+        try:
+            step = -np.linalg.solve(H, grad)
+        except np.linalg.LinAlgError:
+            break
+        f0, slope, t = F_S(z), float(grad @ step), 1.0
+        z_new = z + step
+        # Armijo; at t = 1 also a halved gradient (near the minimiser F's decrease
+        # drowns in rounding while the gradient still shrinks)
+        ok = (F_S(z_new) <= f0 + 1e-4 * slope
+              or float(np.linalg.norm(grad_S(z_new))) < 0.5 * float(np.linalg.norm(grad)))
+        while not ok and t > 1e-10:
+            t *= 0.5
+            z_new = z + t * step
+            ok = F_S(z_new) <= f0 + 1e-4 * t * slope
+        if not ok:
+            break
+        z = z_new
+        steps += 1
+        small = np.linalg.norm(z.reshape((n_rows, k)), axis=1) <= 1e-8 * start
+        if np.any(small):
+            z.reshape((n_rows, k))[small] = 0.0
+            collapsed = rows[small]
+            break
+    x[idx] = z
+    return x, collapsed, steps
+
+
+def _active_set_newton(M: FloatArray, c: FloatArray, rho: float, d: int, k: int,
+                       x: FloatArray, tol: float, max_outer: int = 50,
+                       max_newton: int = 30) -> Tuple[FloatArray, float, int]:
+    """
+    Finish :func:`row_sparse_basis` from ``x``: block sweeps, then Newton on the active rows.
+
+    Each round is one sweep of exact block minimisation over the rows
+    (:func:`_block_minimiser`: a row becomes exactly zero where zero is its best
+    value given the others, a zero row comes back where it is not; a descent
+    that converges for this convex, row-separable problem: Tseng, J. Optim.
+    Theory Appl. 2001), which fixes the support, then damped Newton steps on the
+    non-zero rows, where ``F(v) = v^T M v - 2 c^T v + rho sum_i ||v_i||`` is
+    smooth (gradient ``2 (M v - c)_S + rho u_i``, ``u_i = v_i / ||v_i||``;
+    Hessian ``2 M_SS + rho blockdiag((I - u_i u_i^T) / ||v_i||)``, positive
+    definite), which converge fast where the sweep alone crawls (a badly
+    conditioned ``M`` couples the rows).  Until the KKT conditions
+    (:func:`row_group_kkt_violation`) hold to ``tol``.  Row ``i`` of ``L`` is
+    ``v[i + d j]``, ``j < k`` (column-major ``vec``).
+
+    Returns
+    -------
+    x : ndarray of shape (d*k,)
+        The last iterate.
+    kkt : float
+        Its KKT violation.
+    iterations : int
+        Newton steps taken.
+
+    """
+    cols = d * np.arange(k)
+    blocks = [i + cols for i in range(d)]
+    M_blocks = [M[np.ix_(ii, ii)] for ii in blocks]
+
+    def kkt_of(v: FloatArray) -> float:
+        return row_group_kkt_violation(v.reshape((d, k), order="F"),
+                                       (2.0 * (M @ v - c)).reshape((d, k), order="F"), rho)
+
+    x = x.copy()
+    steps = 0
+    kkt = kkt_of(x)
+    for _ in range(max_outer):
+        if kkt <= tol:
+            break
+        for i, ii in enumerate(blocks):            # one sweep of exact block minimisation
+            # F as a function of row i alone: x_i^T M_ii x_i + g^T x_i + rho ||x_i||
+            g = 2.0 * (M[ii] @ x - c[ii]) - 2.0 * (M_blocks[i] @ x[ii])
+            x[ii] = _block_minimiser(M_blocks[i], g, rho)
+        row_norms = np.linalg.norm(x.reshape((d, k), order="F"), axis=1)
+        # rows near their kink (tiny next to the largest) stay where the sweep put
+        # them: in Newton's Hessian their rho / ||v_i|| would swamp everything else
+        rows = np.flatnonzero(row_norms > 1e-6 * float(np.max(row_norms, initial=0.0)))
+        for _ in range(5):                 # rows that collapse leave S; Newton goes on
+            if not rows.size:
+                break
+            x, collapsed, n = _newton_on_rows(M, c, rho, d, k, x, rows, 0.1 * tol,
+                                              max_newton)
+            steps += n
+            if not collapsed.size:
+                break
+            rows = np.setdiff1d(rows, collapsed)
+        kkt = kkt_of(x)
+    return x, kkt, steps
+
+
 def row_sparse_basis(M: npt.ArrayLike, c: npt.ArrayLike, rho: float, d: int, k: int, *,
                      start: Optional[npt.ArrayLike] = None, kkt_tol: float = 1e-6,
                      max_iter: int = 5000) -> RowSparseBasis:
@@ -529,8 +711,9 @@ def row_sparse_basis(M: npt.ArrayLike, c: npt.ArrayLike, rho: float, d: int, k: 
         hundred iterations on the study's problems (16x16 Objectworld, d =
         106, k = 10: 0.1-2 s per update), where 1e-7 sometimes took 20000.
     max_iter : int, default 5000
-        FISTA iteration cap; a ConvergenceWarning when it is hit (the result
-        is then the last iterate, still a descent from the start).
+        FISTA iteration cap.  When it is hit, :func:`_active_set_newton`
+        finishes from FISTA's last iterate; a ConvergenceWarning only if that
+        fails too (the result is then the last iterate).
 
     Returns
     -------
@@ -607,14 +790,19 @@ def row_sparse_basis(M: npt.ArrayLike, c: npt.ArrayLike, rho: float, d: int, k: 
         My = Mx + beta * (Mx - Mx_prev)
         t = t_new
         kkt = kkt_at(x, Mx)
+    newton = 0
+    if kkt > tol:                 # FISTA too slow here: finish by Newton on the support
+        x, kkt, newton = _active_set_newton(M_a, c_a, rho, int(d), int(k), x, tol)
+        Mx = M_a @ x
     L = mat(x).copy()
     L[np.linalg.norm(L, axis=1) == 0.0] = 0.0
     objective = (float(x @ Mx) - 2.0 * float(c_a @ x)
                  + rho * float(np.sum(np.linalg.norm(L, axis=1))))
     converged = kkt <= tol
     if not converged:
-        warnings.warn(f"row-sparse basis stopped after {it} FISTA iterations with KKT "
-                      f"violation {kkt:.3g} > {tol:.3g} (d={d}, k={k}, rho={rho:g})",
+        warnings.warn(f"row-sparse basis stopped after {it} FISTA iterations and {newton} "
+                      f"Newton steps with KKT violation {kkt:.3g} > {tol:.3g} (d={d}, k={k}, "
+                      f"rho={rho:g})",
                       ConvergenceWarning, stacklevel=2)
     return RowSparseBasis(L=L, objective=objective, kkt=kkt, iterations=it,
                           converged=converged)
