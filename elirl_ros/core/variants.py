@@ -75,11 +75,12 @@ A row-sparse basis (:func:`row_sparse_basis`, ``ELIRL(rho=...)``)
     the paper's, until the group-lasso KKT conditions
     (:func:`row_group_kkt_violation`) hold to ``kkt_tol``.  Where FISTA's
     linear rate is too slow (a badly conditioned ``M``: condition numbers of
-    1e7 were seen), an active-set Newton method finishes from its last
-    iterate (:func:`_active_set_newton`: Newton's method on the non-zero rows,
-    where the objective is smooth, rows moved in and out of the support by
-    the KKT conditions; the "active set" strategy of Roth & Fischer, "The
-    group-lasso for generalized linear models", ICML 2008).  Checked on the
+    1e7 were seen), an active-set method finishes from its last iterate
+    (:func:`_active_set_newton`: sweeps of exact one-row minimisation move rows
+    in and out of the support, Newton's method converges on the non-zero rows,
+    where the objective is smooth; in the spirit of the active-set strategy of
+    Roth & Fischer, "The group-lasso for generalized linear models", ICML
+    2008).  Checked on the
     target regime (``results/variants/rowsparse_check.py``) before it became
     an option.
 
