@@ -124,8 +124,10 @@ def test_run_then_shut_down_keeps_the_safe_order_and_the_status():
         def shutdown(self, timeout_sec):
             calls.append('executor.shutdown')
 
-    real_end = _cli.end_ros_signal_handling
+    real_end, real_arm = _cli.end_ros_signal_handling, _cli._arm_shutdown_watchdog
     _cli.end_ros_signal_handling = lambda: calls.append('end_ros_signal_handling')
+    # (the real watchdog would end this test process 10 s later)
+    _cli._arm_shutdown_watchdog = lambda seconds: calls.append(f'watchdog {seconds:g}')
     old = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:
         for body, status in ((lambda: 3, 3), (lambda: (_ for _ in ()).throw(KeyboardInterrupt), 0),
@@ -134,17 +136,53 @@ def test_run_then_shut_down_keeps_the_safe_order_and_the_status():
             flag = [False]
             assert _cli.run_then_shut_down(body, flag, _Executor(),
                                            stop=lambda: calls.append('stop'),
-                                           destroy=lambda: calls.append('destroy')) == status
+                                           destroy=lambda: calls.append('destroy'),
+                                           stop_budget_s=30.0) == status
             assert flag == [True]
-            assert calls == ['end_ros_signal_handling', 'stop', 'executor.shutdown', 'destroy']
+            assert calls == ['watchdog 40', 'end_ros_signal_handling', 'stop', 'watchdog 10',
+                             'executor.shutdown', 'destroy']
             assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
         calls.clear()
         with pytest.raises(ValueError):            # other errors still propagate, after
             _cli.run_then_shut_down(lambda: int('x'), [False], _Executor(),   # the shutdown
                                     stop=lambda: calls.append('stop'),
                                     destroy=lambda: calls.append('destroy'))
-        assert calls == ['end_ros_signal_handling', 'stop', 'executor.shutdown', 'destroy']
+        assert calls == ['watchdog 10', 'end_ros_signal_handling', 'stop', 'watchdog 10',
+                         'executor.shutdown', 'destroy']
     finally:
-        _cli.end_ros_signal_handling = real_end
+        _cli.end_ros_signal_handling, _cli._arm_shutdown_watchdog = real_end, real_arm
         signal.signal(signal.SIGINT, old[0])
         signal.signal(signal.SIGTERM, old[1])
+
+
+def test_a_hung_shutdown_prints_every_stack_and_exits():
+    """
+    A teardown that never returns ends the process within the watchdog's grace, with stacks.
+
+    In a child: ``run_then_shut_down`` whose ``destroy`` blocks for good (as a learner
+    stopped by ``ros2 launch`` once did in CI, ignoring SIGINT and SIGTERM, without a
+    word). The process exits with status 1 about ``TEARDOWN_GRACE_S`` after ``stop``
+    returned, and stderr holds the blocked frame.
+    """
+    import subprocess
+    import sys
+    import time as _time
+
+    from elirl_ros.node import _cli
+    code = (
+        'import threading\n'
+        'from elirl_ros.node import _cli\n'
+        'class Executor:\n'
+        '    def shutdown(self, timeout_sec):\n'
+        '        pass\n'
+        'def destroy_that_hangs():\n'
+        '    threading.Event().wait()\n'
+        '_cli.run_then_shut_down(lambda: 0, [False], Executor(), stop=lambda: None,\n'
+        '                        destroy=destroy_that_hangs, stop_budget_s=1.0)\n')
+    t0 = _time.monotonic()
+    proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          timeout=60)
+    took = _time.monotonic() - t0
+    assert proc.returncode == 1, (proc.returncode, proc.stderr)
+    assert 'destroy_that_hangs' in proc.stderr and 'Timeout' in proc.stderr, proc.stderr
+    assert _cli.TEARDOWN_GRACE_S <= took < _cli.TEARDOWN_GRACE_S + 30, took

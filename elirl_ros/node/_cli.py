@@ -35,10 +35,14 @@ def report_crashes() -> None:
     once in a learner during shutdown under load) then says which Python code
     each thread was running (:mod:`faulthandler`: SIGSEGV, SIGFPE, SIGABRT,
     SIGBUS, SIGILL); the process still dies of the signal (exit code -11 for a
-    segfault, a core dump where the core limit allows it).
+    segfault, a core dump where the core limit allows it). ``kill -USR1 <pid>``
+    prints the same stacks at any time and the process goes on: where a hung
+    executable is waiting.
     """
     if not faulthandler.is_enabled():
         faulthandler.enable(file=sys.stderr, all_threads=True)
+    # ``kill -USR1 <pid>``: every thread's stack now, the process goes on (a hang)
+    faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
 
 
 def end_ros_signal_handling() -> None:
@@ -65,8 +69,15 @@ def end_ros_signal_handling() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
+#: seconds the middleware teardown and the interpreter's exit may take once the
+#: node's own work is done (:func:`run_then_shut_down`); ``ros2 launch`` escalates
+#: to SIGTERM 5 s after its SIGINT (ignored by then) and to SIGKILL 10 s later
+TEARDOWN_GRACE_S = 10.0
+
+
 def run_then_shut_down(body: Callable[[], int], interrupted: List[bool], executor,
-                       stop: Callable[[], object], destroy: Callable[[], object]) -> int:
+                       stop: Callable[[], object], destroy: Callable[[], object],
+                       stop_budget_s: Optional[float] = None) -> int:
     """
     Run ``body()`` (the executor's spin), then shut a node down in the one safe order.
 
@@ -89,6 +100,16 @@ def run_then_shut_down(body: Callable[[], int], interrupted: List[bool], executo
         The executor ``body`` spins.
     stop, destroy : callable
         Finish the node's work; destroy its rclpy node.
+    stop_budget_s : float, optional
+        How long ``stop`` may take (the learner's ``--shutdown-timeout``).
+
+    A shutdown cannot hang for good: a watchdog (:func:`faulthandler.dump_traceback_later`)
+    is armed for ``stop_budget_s`` plus :data:`TEARDOWN_GRACE_S` when the shutdown
+    starts, and re-armed for :data:`TEARDOWN_GRACE_S` once ``stop`` has returned
+    (the knowledge base is saved by then). It stays armed through the interpreter's
+    exit; if it fires, the process prints every thread's stack to stderr and exits
+    with status 1 (a hang once seen in CI: a learner stopped by ``ros2 launch``
+    ignored its SIGINT and SIGTERM until launch killed it, with no output).
 
     """
     import rclpy
@@ -101,13 +122,21 @@ def run_then_shut_down(body: Callable[[], int], interrupted: List[bool], executo
         pass
     finally:
         interrupted[0] = True
+        _arm_shutdown_watchdog((stop_budget_s or 0.0) + TEARDOWN_GRACE_S)
         end_ros_signal_handling()
         stop()
+        _arm_shutdown_watchdog(TEARDOWN_GRACE_S)
         executor.shutdown(timeout_sec=1.0)
         destroy()
         rclpy.try_shutdown()
         ignore_sigint()
     return status
+
+
+def _arm_shutdown_watchdog(seconds: float) -> None:
+    """(Re-)arm the shutdown watchdog of :func:`run_then_shut_down`."""
+    sys.stderr.flush()
+    faulthandler.dump_traceback_later(seconds, exit=True, file=sys.stderr)
 
 
 def counts_text(head: str, counts: Mapping[str, int]) -> str:

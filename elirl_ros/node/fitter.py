@@ -365,7 +365,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         executor.spin()
         return 0
     return run_then_shut_down(body, interrupted, executor, stop=fitter.shutdown,
-                              destroy=fitter.destroy)
+                              destroy=fitter.destroy, stop_budget_s=30.0)
 
 
 if __name__ == '__main__':

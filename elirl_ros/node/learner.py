@@ -1121,7 +1121,7 @@ def main(argv=None):
         return 0 if report['ok'] else 1
     return run_then_shut_down(body, interrupted, executor,
                               stop=lambda: learner.shutdown(args.shutdown_timeout),
-                              destroy=learner.destroy)
+                              destroy=learner.destroy, stop_budget_s=args.shutdown_timeout)
 
 
 def params_file_error(argv: list) -> Optional[str]:
