@@ -110,6 +110,15 @@ class Client:
 
     def call(self, client, request, timeout=TIMEOUT):
         assert self.spin_until(client.service_is_ready, timeout), 'service not available'
+        # service_is_ready says the server's request reader matched this client; the
+        # reply goes the other way, and a reply sent before the server's reply writer
+        # has discovered this client's reply reader is dropped (CI: "no response" from
+        # rclpy's own set_parameters, which does not wait as the learner's services do).
+        # Wait until this side has discovered that writer too: discovery of the two
+        # endpoints is one exchange between the participants
+        reply = f'rr{self.node.resolve_service_name(client.srv_name)}Reply'
+        assert self.spin_until(lambda: self.node.get_publishers_info_by_topic(
+            reply, no_mangle=True), timeout), f'no reply writer on {reply}'
         future = client.call_async(request)
         self.executor.spin_until_future_complete(future, timeout_sec=timeout)
         assert future.done(), 'no response'
