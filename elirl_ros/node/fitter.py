@@ -123,6 +123,10 @@ NO_STATE_WARNING = ('state_dir is empty: this fitter keeps no state. Killed and 
                     'all of them. Set state_dir to resume after a restart.')
 
 
+#: seconds the fitter's shutdown lets its worker finish what is queued
+SHUTDOWN_TIMEOUT_S = 30.0
+
+
 class FitterNode:
     """
     The ``elirl_fitter`` node: see the module docstring.
@@ -320,7 +324,7 @@ class FitterNode:
                 self._cv.wait(left)
         return True
 
-    def shutdown(self, timeout: float = 30.0) -> None:
+    def shutdown(self, timeout: float = SHUTDOWN_TIMEOUT_S) -> None:
         """Stop the worker after what is queued."""
         with self._cv:
             self._stopping = True
@@ -365,7 +369,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         executor.spin()
         return 0
     return run_then_shut_down(body, interrupted, executor, stop=fitter.shutdown,
-                              destroy=fitter.destroy, stop_budget_s=30.0)
+                              destroy=fitter.destroy, stop_budget_s=SHUTDOWN_TIMEOUT_S)
 
 
 if __name__ == '__main__':
