@@ -53,15 +53,14 @@ class TestLearnerRuns(unittest.TestCase):
         try:
             node = rclpy.create_node('lt_client', context=ctx)
             client = node.create_client(ListTasks, f'/{NAMESPACE}/list_tasks')
-            self.assertTrue(client.wait_for_service(timeout_sec=60.0))
-            future = client.call_async(ListTasks.Request())
             from rclpy.executors import SingleThreadedExecutor
+            from ros_helpers import call_service
             ex = SingleThreadedExecutor(context=ctx)
             ex.add_node(node)
-            ex.spin_until_future_complete(future, timeout_sec=60.0)
-            self.assertTrue(future.done())
-            self.assertEqual(list(future.result().task_ids), [])
-            self.assertEqual(future.result().version, 0)
+            listing = call_service(ex, client, ListTasks.Request(), 60.0)
+            self.assertIsNotNone(listing, 'no response from list_tasks')
+            self.assertEqual(list(listing.task_ids), [])
+            self.assertEqual(listing.version, 0)
             ex.shutdown()
             node.destroy_node()
         finally:

@@ -102,10 +102,9 @@ def test_burst_of_1000_demonstrations_from_4_publishers(tmp_path, ros_context):
     lister = node.create_client(ListTasks, qos.SERVICE_LIST_TASKS)
 
     def list_tasks():
-        assert lister.wait_for_service(timeout_sec=30)
-        fut = lister.call_async(ListTasks.Request())
-        executor.spin_until_future_complete(fut, timeout_sec=30)
-        return fut.result()
+        res = h.call_service(executor, lister, ListTasks.Request(), 30)
+        assert res is not None, 'no response from list_tasks'
+        return res
 
     with h.spawn_executable('learner', '--ros-args', '-p', 'diagnostics_period:=0.25',
                             name='learner') as learner:

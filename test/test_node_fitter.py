@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from ros_helpers import require_ros, spawn_executable
+from ros_helpers import call_service, require_ros, spawn_executable
 
 require_ros()
 
@@ -81,11 +81,10 @@ class FleetClient:
         return True
 
     def reward(self, task_id):
-        assert self.spin_until(self.cli_reward.service_is_ready)
-        future = self.cli_reward.call_async(GetTaskReward.Request(task_id=task_id))
-        self.executor.spin_until_future_complete(future, timeout_sec=TIMEOUT)
-        assert future.done()
-        return future.result()
+        resp = call_service(self.executor, self.cli_reward,
+                            GetTaskReward.Request(task_id=task_id), TIMEOUT)
+        assert resp is not None, 'no response from get_task_reward'
+        return resp
 
     def destroy(self):
         self.executor.shutdown(timeout_sec=1)
@@ -210,11 +209,11 @@ def test_replaying_a_bag_of_fits_equals_offline(sample, tmp_path):
         with rclpy_client() as (node, executor):
             live = {}
             cli = node.create_client(GetTaskReward, '/fleet/get_task_reward')
-            assert cli.wait_for_service(timeout_sec=TIMEOUT)
             for t in tasks:
-                fut = cli.call_async(GetTaskReward.Request(task_id=t.task_id))
-                executor.spin_until_future_complete(fut, timeout_sec=TIMEOUT)
-                live[t.task_id] = np.array(fut.result().reward.theta)
+                resp = call_service(executor, cli, GetTaskReward.Request(task_id=t.task_id),
+                                    TIMEOUT)
+                assert resp is not None, t.task_id
+                live[t.task_id] = np.array(resp.reward.theta)
     for a, b in zip(offline.rewards(), from_demos.rewards()):
         assert np.array_equal(live[a.task_id], a.theta), a.task_id
         assert np.array_equal(a.theta, b.theta), a.task_id
@@ -251,11 +250,11 @@ def test_learner_with_fit_workers_replays_bit_identically(sample):
         assert proc.returncode == 0, proc.stderr
         with rclpy_client() as (node, executor):
             cli = node.create_client(GetTaskReward, '/elirl/get_task_reward')
-            assert cli.wait_for_service(timeout_sec=TIMEOUT)
             for r in offline.rewards():
-                fut = cli.call_async(GetTaskReward.Request(task_id=r.task_id))
-                executor.spin_until_future_complete(fut, timeout_sec=TIMEOUT)
-                assert np.array_equal(np.array(fut.result().reward.theta), r.theta), r.task_id
+                resp = call_service(executor, cli, GetTaskReward.Request(task_id=r.task_id),
+                                    TIMEOUT)
+                assert resp is not None, r.task_id
+                assert np.array_equal(np.array(resp.reward.theta), r.theta), r.task_id
 
 
 def test_fitter_holds_its_fits_until_task_fits_has_a_subscriber(sample):
@@ -390,10 +389,8 @@ class RestartClient:
 
     def counts(self):
         """Return the learner's demonstrations per task (``list_tasks``)."""
-        assert self.spin_until(self.cli_list.service_is_ready)
-        future = self.cli_list.call_async(ListTasks.Request())
-        self.executor.spin_until_future_complete(future, timeout_sec=TIMEOUT)
-        res = future.result()
+        res = call_service(self.executor, self.cli_list, ListTasks.Request(), TIMEOUT)
+        assert res is not None, 'no response from list_tasks'
         return dict(zip(res.task_ids, map(int, res.num_demonstrations)))
 
     def wait_counts(self, want, timeout=TIMEOUT):

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from ros_helpers import require_ros, ros_context, spawn_executable
+from ros_helpers import RESEND_AFTER, call_service, require_ros, ros_context, spawn_executable
 
 rclpy = require_ros()
 
@@ -108,21 +108,12 @@ class Client:
                              and self.cli_list.service_is_ready(), timeout)
         assert ok, 'learner not discovered'
 
-    def call(self, client, request, timeout=TIMEOUT):
-        assert self.spin_until(client.service_is_ready, timeout), 'service not available'
-        # service_is_ready says the server's request reader matched this client; the
-        # reply goes the other way, and a reply sent before the server's reply writer
-        # has discovered this client's reply reader is dropped (CI: "no response" from
-        # rclpy's own set_parameters, which does not wait as the learner's services do).
-        # Wait until this side has discovered that writer too: discovery of the two
-        # endpoints is one exchange between the participants
-        reply = f'rr{self.node.resolve_service_name(client.srv_name)}Reply'
-        assert self.spin_until(lambda: self.node.get_publishers_info_by_topic(
-            reply, no_mangle=True), timeout), f'no reply writer on {reply}'
-        future = client.call_async(request)
-        self.executor.spin_until_future_complete(future, timeout_sec=timeout)
-        assert future.done(), 'no response'
-        return future.result()
+    def call(self, client, request, timeout=TIMEOUT, idempotent=True):
+        """Call ``client``'s service; an idempotent request is resent if its reply is lost."""
+        resp = call_service(self.executor, client, request, timeout,
+                            resend_after=RESEND_AFTER if idempotent else None)
+        assert resp is not None, f'no response from {client.srv_name}'
+        return resp
 
     def reward(self, task_id):
         return self.call(self.cli_reward, GetTaskReward.Request(task_id=task_id))
@@ -320,7 +311,7 @@ def test_node_reoptimize_and_save_services(client, sample, tmp_path):
         assert not resp.success and 'knowledge_base parameter is empty' in resp.message
         for kind, msg in messages:
             client.send(kind, msg)
-        resp = client.call(client.cli_reopt, Trigger.Request())
+        resp = client.call(client.cli_reopt, Trigger.Request(), idempotent=False)
         assert resp.success, resp.message
         version = client.list_tasks().version
         # after the re-encoding: the knowledge base and one current reward, new version

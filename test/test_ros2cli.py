@@ -319,11 +319,9 @@ def test_late_subscriber_gets_exactly_the_current_rewards(learner, ros_context):
     assert (len(kbs), len(rewards)) == (1, 1)
 
     def call(client, request):
-        assert client.wait_for_service(timeout_sec=TIMEOUT), client.srv_name
-        future = client.call_async(request)
-        ex.spin_until_future_complete(future, timeout_sec=TIMEOUT)
-        assert future.done(), f'no answer from {client.srv_name}'
-        return future.result()
+        resp = ros_helpers.call_service(ex, client, request, TIMEOUT)
+        assert resp is not None, f'no answer from {client.srv_name}'
+        return resp
 
     listing = call(node.create_client(ListTasks, f'{NS}/list_tasks'), ListTasks.Request())
     assert kbs[0].version == rewards[0].version == listing.version
@@ -385,10 +383,9 @@ def test_reward_map_of_the_latest_grid_task(learner, ros_context):
     assert grid.header.frame_id == 'map'
     task_id = rewards[0].task_id              # the most recently refit task
     get = node.create_client(GetTaskReward, f'{NS}/get_task_reward')
-    assert get.wait_for_service(timeout_sec=TIMEOUT)
-    future = get.call_async(GetTaskReward.Request(task_id=task_id))
-    ex.spin_until_future_complete(future, timeout_sec=TIMEOUT)
-    theta = np.array(future.result().reward.theta)
+    resp = ros_helpers.call_service(ex, get, GetTaskReward.Request(task_id=task_id), TIMEOUT)
+    assert resp is not None, 'no answer from get_task_reward'
+    theta = np.array(resp.reward.theta)
     # the task's features from the bag's description: cells = scaled(features @ theta)
     with BagReader(BAG) as r:
         desc = next(m for _, m in r.read_messages(['/tasks']) if m.task_id == task_id)
