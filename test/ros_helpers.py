@@ -176,33 +176,6 @@ def run_ros2(*args, timeout=DEFAULT_TIMEOUT, env=None, check=True, cwd=None):
     return proc
 
 
-def ros2_call(*args, timeout=60.0, attempt_timeout=20.0, check=True):
-    """
-    Run a ``ros2`` verb that calls a service (``param get/set``, ``service call``).
-
-    The verbs wait for the reply without a bound, and a fresh ``ros2`` process's
-    first call can lose its reply (see :func:`call_service`), so an attempt that
-    has not finished within ``attempt_timeout`` seconds is killed and the command
-    run again until ``timeout``: only for idempotent requests. Returns the
-    ``CompletedProcess``; ``check`` as :func:`run_ros2`.
-
-    Raises
-    ------
-    AssertionError
-        If no attempt finished within ``timeout`` seconds, or as :func:`run_ros2`.
-
-    """
-    deadline = time.monotonic() + timeout
-    while True:
-        left = deadline - time.monotonic()
-        try:
-            return run_ros2(*args, timeout=max(1.0, min(attempt_timeout, left)), check=check)
-        except subprocess.TimeoutExpired:
-            if time.monotonic() >= deadline:
-                raise AssertionError(f'ros2 {" ".join(map(str, args))}: no attempt finished '
-                                     f'within {timeout} s') from None
-
-
 def ros2_until(predicate, *args, timeout=DEFAULT_TIMEOUT, attempt_timeout=30.0):
     """
     Repeat ``ros2 ARGS...`` until ``predicate(completed_process)`` is true; return it.

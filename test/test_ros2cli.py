@@ -15,7 +15,7 @@ import re
 import pytest
 
 import ros_helpers
-from ros_helpers import ros2_call, run_ros2, ros2_until, spawn_ros2, wait_until
+from ros_helpers import run_ros2, ros2_until, spawn_ros2, wait_until
 
 pytestmark = [pytest.mark.ros, pytest.mark.ros2cli, pytest.mark.slow]
 
@@ -140,13 +140,13 @@ def test_param_list_get_describe(learner):
     from elirl_ros.node.learner import PARAMETERS
     assert set(PARAMETERS) <= set(names), names
     # the namespaced params-file values are in effect (the /** key)
-    assert ros2_call('param', 'get', NODE, 'k', *SPIN).stdout.strip() == 'Integer value is: 4'
-    assert ros2_call('param', 'get', NODE, 'diagnostics_period',
-                     *SPIN).stdout.strip() == 'Double value is: 5.0'
-    desc = ros2_call('param', 'describe', NODE, 'lam', *SPIN).stdout
+    assert run_ros2('param', 'get', NODE, 'k', *SPIN).stdout.strip() == 'Integer value is: 4'
+    assert run_ros2('param', 'get', NODE, 'diagnostics_period',
+                    *SPIN).stdout.strip() == 'Double value is: 5.0'
+    desc = run_ros2('param', 'describe', NODE, 'lam', *SPIN).stdout
     assert 'Additional constraints: lam > 0 and lam <= 1e+09' in desc, desc
     assert 'Read only: true' in desc or 'Read only: True' in desc, desc
-    desc = ros2_call('param', 'describe', NODE, 'hessian', *SPIN).stdout
+    desc = run_ros2('param', 'describe', NODE, 'hessian', *SPIN).stdout
     assert 'one of exact, covariance, sampled, identity' in desc, desc
 
 
@@ -174,18 +174,18 @@ def test_param_set_refusals_and_accepted_change(learner, ros_context):
     assert ros_helpers.spin_until(ex, lambda: node.count_publishers('/diagnostics') > 0, TIMEOUT)
     out = _param_set('diagnostics_period', '0.2')
     assert out.strip() == 'Set parameter successful', out
-    assert ros2_call('param', 'get', NODE, 'diagnostics_period',
-                     *SPIN).stdout.strip() == 'Double value is: 0.2'
+    assert run_ros2('param', 'get', NODE, 'diagnostics_period',
+                    *SPIN).stdout.strip() == 'Double value is: 0.2'
     n = len(got)
     # at 5 s a report takes 5 s; at 0.2 s, ten arrive in 2 s (bounded wait, not a sleep)
     assert ros_helpers.spin_until(ex, lambda: len(got) >= n + 10, 20.0), len(got) - n
-    ros2_call('param', 'set', NODE, 'diagnostics_period', '5.0', *SPIN)
+    run_ros2('param', 'set', NODE, 'diagnostics_period', '5.0', *SPIN)
     ex.shutdown()
     node.destroy_node()
 
 
 def _param_set(*args):
-    proc = ros2_call('param', 'set', NODE, *args, *SPIN, check=False)
+    proc = run_ros2('param', 'set', NODE, *args, *SPIN, check=False)
     return proc.stdout + proc.stderr
 
 
@@ -222,19 +222,19 @@ def test_replay_progress_and_one_info_line_per_update(learner):
 def test_service_call_every_service(learner):
     summary = _replay(learner)
     assert summary['reward_timeouts'] == 0, summary
-    out = ros2_call('service', 'call', f'{NS}/list_tasks', 'elirl_msgs/srv/ListTasks').stdout
+    out = run_ros2('service', 'call', f'{NS}/list_tasks', 'elirl_msgs/srv/ListTasks').stdout
     assert "task_ids=['objectworld-000', 'objectworld-001'" in out, out
     assert 'version=64' in out, out
-    out = ros2_call('service', 'call', f'{NS}/get_task_reward', 'elirl_msgs/srv/GetTaskReward',
-                    '{task_id: objectworld-003}').stdout
+    out = run_ros2('service', 'call', f'{NS}/get_task_reward', 'elirl_msgs/srv/GetTaskReward',
+                   '{task_id: objectworld-003}').stdout
     assert 'found=True' in out and "task_id='objectworld-003'" in out, out
-    out = ros2_call('service', 'call', f'{NS}/get_task_reward', 'elirl_msgs/srv/GetTaskReward',
-                    '{task_id: nope}').stdout
+    out = run_ros2('service', 'call', f'{NS}/get_task_reward', 'elirl_msgs/srv/GetTaskReward',
+                   '{task_id: nope}').stdout
     assert 'found=False' in out and "task 'nope' is unknown" in out, out
     out = run_ros2('service', 'call', f'{NS}/reoptimize', 'std_srvs/srv/Trigger').stdout
     assert ('success=True' in out
             and "message='re-encoded 16 tasks against the current L; version 65'" in out), out
-    out = ros2_call('service', 'call', f'{NS}/save_knowledge_base', 'std_srvs/srv/Trigger').stdout
+    out = run_ros2('service', 'call', f'{NS}/save_knowledge_base', 'std_srvs/srv/Trigger').stdout
     assert 'success=True' in out and f'knowledge base saved in {learner.kb}' in out, out
 
 
@@ -259,7 +259,7 @@ def test_ros2_launch_learner_with_arguments(ros2, tmp_path):
     with proc:
         ros2_until(lambda p: p.stdout.strip() == 'Integer value is: 3', 'param', 'get', node,
                    'k', *SPIN, timeout=TIMEOUT)
-        out = ros2_call('param', 'get', node, 'knowledge_base', *SPIN).stdout.strip()
+        out = run_ros2('param', 'get', node, 'knowledge_base', *SPIN).stdout.strip()
         assert out == f'String value is: {kb}', out
         text = _stop_cleanly(proc)
     assert 'process has finished cleanly' in text, text
@@ -276,8 +276,8 @@ def test_ros2_launch_multi_robot(ros2, tmp_path):
                            timeout=TIMEOUT).stdout
         assert nodes
         for robot in ('robot1', 'robot2'):
-            out = ros2_call('param', 'get', f'/{robot}/elirl_learner', 'knowledge_base',
-                            *SPIN).stdout.strip()
+            out = run_ros2('param', 'get', f'/{robot}/elirl_learner', 'knowledge_base',
+                           *SPIN).stdout.strip()
             assert out == f'String value is: {tmp_path / robot}', out
         services = ros2_until(lambda p: '/robot2/list_tasks' in p.stdout, 'service', 'list',
                               *SPIN, timeout=TIMEOUT).stdout
@@ -342,8 +342,8 @@ def test_late_subscriber_gets_exactly_the_current_rewards(learner, ros_context):
 
 def test_topic_echo_once_returns_the_current_reward(learner):
     _replay(learner)
-    version = re.search(r'version=(\d+)', ros2_call('service', 'call', f'{NS}/list_tasks',
-                                                    'elirl_msgs/srv/ListTasks').stdout).group(1)
+    version = re.search(r'version=(\d+)', run_ros2('service', 'call', f'{NS}/list_tasks',
+                                                   'elirl_msgs/srv/ListTasks').stdout).group(1)
     # the README's command: an explicit type subscribes volatile unless the QoS is given
     out = run_ros2('topic', 'echo', '--once', '--qos-durability', 'transient_local',
                    '--qos-reliability', 'reliable', f'{NS}/task_rewards',

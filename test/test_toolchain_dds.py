@@ -238,32 +238,3 @@ def test_call_service_resends_a_request_whose_reply_was_lost():
             stop.set()
             thread.join(5)
             ex.shutdown()
-
-
-def test_ros2_call_reruns_an_attempt_that_got_no_reply(monkeypatch):
-    """``ros2_call`` kills an attempt past ``attempt_timeout`` and runs the verb again."""
-    import subprocess
-
-    import ros_helpers
-    calls = []
-
-    def fake_run_ros2(*args, timeout, check):
-        calls.append(timeout)
-        if len(calls) < 3:
-            raise subprocess.TimeoutExpired(['ros2', *args], timeout)
-        return subprocess.CompletedProcess(['ros2', *args], 0, 'Integer value is: 4\n', '')
-
-    monkeypatch.setattr(ros_helpers, 'run_ros2', fake_run_ros2)
-    proc = ros_helpers.ros2_call('param', 'get', '/n', 'k', timeout=60.0, attempt_timeout=5.0)
-    assert proc.stdout == 'Integer value is: 4\n' and calls == [5.0, 5.0, 5.0]
-    calls.clear()
-
-    def never_answers(*args, timeout, check):
-        calls.append(timeout)
-        time.sleep(0.1)
-        raise subprocess.TimeoutExpired(['ros2', *args], timeout)
-
-    monkeypatch.setattr(ros_helpers, 'run_ros2', never_answers)
-    with pytest.raises(AssertionError, match='no attempt finished within 0.5 s'):
-        ros_helpers.ros2_call('param', 'get', '/n', 'k', timeout=0.5, attempt_timeout=5.0)
-    assert 3 <= len(calls) <= 6 and all(t == 1.0 for t in calls)    # at least 1 s each
