@@ -543,25 +543,13 @@ def spin_until(node_or_executor, predicate, timeout=DEFAULT_TIMEOUT, step=0.05):
     return True
 
 
-#: Seconds :func:`call_service` waits for a reply before it sends the request again.
-RESEND_AFTER = 2.0
-
-
-def call_service(node_or_executor, client, request, timeout=DEFAULT_TIMEOUT,
-                 resend_after=RESEND_AFTER):
+def call_service(node_or_executor, client, request, timeout=DEFAULT_TIMEOUT):
     """
-    Wait for the service, call it, and spin until a response arrives.
+    Wait for the service, call it once, and spin until the response arrives.
 
-    A request without a reply within ``resend_after`` seconds is sent again (so
-    only idempotent requests belong here, or pass ``resend_after=None``). The
-    first call of a freshly discovered client can lose its reply: discovery is
-    two one-way announcements, ``service_is_ready`` says only that *this* side
-    matched the server's endpoints, and rmw_fastrtps's ``send_response`` waits
-    only the reply writer's ``max_blocking_time`` (100 ms) for the server side
-    to match the client's reply reader, then drops the reply with the warning
-    ``failed to send response (timeout): client will not receive response``
-    (CI: "no response" from rclpy's ``set_parameters`` in two fresh-clone runs;
-    not reproduced in 250 fresh-client calls here, idle or under load).
+    Sent once, never again: the package's nodes answer a fresh client's first
+    request (``elirl_ros.node.services.guard_replies``), and a test that resent
+    would hide a reply they lose.
 
     Parameters
     ----------
@@ -570,38 +558,24 @@ def call_service(node_or_executor, client, request, timeout=DEFAULT_TIMEOUT,
     client : rclpy Client
         The client to call with.
     request : the service's Request
-        What to send (again, on a resend).
+        What to send.
     timeout : float
-        Seconds to wait for the service, and then for a response.
-    resend_after : float or None
-        Seconds before each resend; None sends once.
+        Seconds to wait for the service, and then for the response.
 
     Returns
     -------
     response or None
-        The first response, or None when the service was not available or did
-        not answer within ``timeout``.
+        The response, or None when the service was not available or did not
+        answer within ``timeout`` (the request is then withdrawn).
 
     """
     if not spin_until(node_or_executor, client.service_is_ready, timeout):
         return None
-    futures = []
-    deadline = time.monotonic() + timeout
-    try:
-        while time.monotonic() < deadline:
-            futures.append(client.call_async(request))
-            left = deadline - time.monotonic()
-            wait = left if resend_after is None else min(resend_after, left)
-            if spin_until(node_or_executor, lambda: any(f.done() for f in futures), wait,
-                          step=0.02):
-                return next(f for f in futures if f.done()).result()
-            if resend_after is None:
-                break
-        return None
-    finally:
-        for f in futures:
-            if not f.done():
-                client.remove_pending_request(f)
+    future = client.call_async(request)
+    if spin_until(node_or_executor, future.done, timeout, step=0.02):
+        return future.result()
+    client.remove_pending_request(future)
+    return None
 
 
 @contextlib.contextmanager

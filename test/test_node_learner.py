@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from ros_helpers import RESEND_AFTER, call_service, require_ros, ros_context, spawn_executable
+from ros_helpers import call_service, require_ros, ros_context, spawn_executable
 
 rclpy = require_ros()
 
@@ -108,10 +108,9 @@ class Client:
                              and self.cli_list.service_is_ready(), timeout)
         assert ok, 'learner not discovered'
 
-    def call(self, client, request, timeout=TIMEOUT, idempotent=True):
-        """Call ``client``'s service; an idempotent request is resent if its reply is lost."""
-        resp = call_service(self.executor, client, request, timeout,
-                            resend_after=RESEND_AFTER if idempotent else None)
+    def call(self, client, request, timeout=TIMEOUT):
+        """Call ``client``'s service once; return the response."""
+        resp = call_service(self.executor, client, request, timeout)
         assert resp is not None, f'no response from {client.srv_name}'
         return resp
 
@@ -311,7 +310,7 @@ def test_node_reoptimize_and_save_services(client, sample, tmp_path):
         assert not resp.success and 'knowledge_base parameter is empty' in resp.message
         for kind, msg in messages:
             client.send(kind, msg)
-        resp = client.call(client.cli_reopt, Trigger.Request(), idempotent=False)
+        resp = client.call(client.cli_reopt, Trigger.Request())
         assert resp.success, resp.message
         version = client.list_tasks().version
         # after the re-encoding: the knowledge base and one current reward, new version

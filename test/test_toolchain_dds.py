@@ -8,7 +8,6 @@ transient_local, and every wait polls a real condition with a bound.
 """
 
 import os
-import time
 
 import pytest
 
@@ -190,51 +189,3 @@ def test_ros_context_destroys_the_nodes_a_failed_test_left_behind():
         observer = rclpy.create_node('leak_observer', context=ctx)
         # a live participant in this process is discovered well within 3 s
         assert not wait_until(lambda: observer.count_publishers(topic) > 0, 3.0)
-
-
-def test_call_service_resends_a_request_whose_reply_was_lost():
-    """
-    ``call_service`` resends a request whose reply never came; sending once fails.
-
-    The server takes its requests by hand and answers none of the first two, as
-    rmw_fastrtps drops a reply whose reader the server has not matched yet.
-    """
-    import threading
-
-    import rclpy
-    from elirl_msgs.srv import ListTasks
-
-    from ros_helpers import call_service, ros_context
-    with ros_context() as ctx:
-        server = rclpy.create_node('lossy_server', context=ctx)
-        srv = server.create_service(ListTasks, f'lossy{SUFFIX}', lambda req, resp: resp)
-        taken, stop = [], threading.Event()
-
-        def serve():                 # no executor spins the server: it drops two
-            while not stop.is_set():
-                got = srv.handle.service_take_request(srv.srv_type.Request)
-                if got is None or got[0] is None:
-                    time.sleep(0.005)
-                    continue
-                taken.append(got)
-                if len(taken) > 2:
-                    srv.send_response(ListTasks.Response(version=len(taken)), got[1])
-
-        from rclpy.executors import SingleThreadedExecutor
-        client_node = rclpy.create_node('lossy_client', context=ctx)
-        cli = client_node.create_client(ListTasks, f'lossy{SUFFIX}')
-        ex = SingleThreadedExecutor(context=ctx)
-        ex.add_node(client_node)
-        thread = threading.Thread(target=serve, daemon=True)
-        thread.start()
-        try:
-            assert call_service(ex, cli, ListTasks.Request(), timeout=1.5,
-                                resend_after=None) is None
-            assert len(taken) == 1
-            resp = call_service(ex, cli, ListTasks.Request(), timeout=10.0,
-                                resend_after=0.5)
-            assert resp is not None and resp.version == 3 and len(taken) == 3
-        finally:
-            stop.set()
-            thread.join(5)
-            ex.shutdown()

@@ -89,6 +89,7 @@ from elirl_ros.convert import (demo_from_msg, fill_task_fit,  # noqa: E402
                                task_spec_from_msg)
 from elirl_ros.engine.fitter import TaskFitter  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
+from elirl_ros.node.services import guard_replies  # noqa: E402
 from elirl_ros.node._cli import (first_sigint_only, report_crashes,  # noqa: E402
                                  run_then_shut_down)
 from elirl_ros.node.learner import (PARAMETERS as _LEARNER_PARAMETERS,  # noqa: E402
@@ -197,6 +198,7 @@ class FitterNode:
             qos.demonstrations_qos())
         self._timer = self.node.create_timer(values['diagnostics_period'],
                                              self._publish_diagnostics)
+        guard_replies(self.node, logger=self.log)     # its parameter services
         self._worker = threading.Thread(target=self._run, name='elirl_fitter_worker',
                                         daemon=True)
         self._worker.start()

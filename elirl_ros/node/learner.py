@@ -76,13 +76,14 @@ generation stays valid on disk.
 
 Services and discovery
 ----------------------
-Every service callback first waits (at most :data:`REPLY_DISCOVERY_WAIT_S`) until
+Every service callback, the learner's own and rclpy's parameter services alike,
+first waits (at most :data:`~elirl_ros.node.services.REPLY_DISCOVERY_WAIT_S`) until
 the learner's graph shows as many response readers on the service's reply topic
-as request writers on its request topic: rmw_fastrtps writes a response only to
-the client's response reader once it is matched and waits just 100 ms for that,
-so a request that arrives before the server has discovered the client's response
-reader (a fresh client on a loaded machine) would otherwise lose its response
-and leave the client waiting forever.
+as request writers on its request topic (:func:`elirl_ros.node.services.guard_replies`):
+rmw_fastrtps writes a response only to the client's response reader once it is
+matched and waits just 100 ms for that, so a request that arrives before the
+server has discovered the client's response reader (a fresh client on a loaded
+machine) would otherwise lose its response and leave the client waiting forever.
 
 Parameters are listed in :data:`PARAMETERS` (also ``config/learner.yaml``);
 learning parameters are read-only (they are fixed for a knowledge base).
@@ -111,6 +112,7 @@ from elirl_ros.engine import (  # noqa: E402
     HESSIAN_METHODS, REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine)
 from elirl_ros.engine.records import ENCODING_MODES  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
+from elirl_ros.node.services import guard_replies  # noqa: E402
 from elirl_ros.node._cli import (first_sigint_only, report_crashes,  # noqa: E402
                                  run_then_shut_down)
 from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
@@ -120,8 +122,6 @@ NODE_NAME = 'elirl_learner'
 #: Backoff of knowledge-base save retries after a failed save (seconds).
 SAVE_RETRY_MIN_S = 0.5
 SAVE_RETRY_MAX_S = 30.0
-#: Longest wait of a service callback for the client's response reader (seconds).
-REPLY_DISCOVERY_WAIT_S = 5.0
 HESSIANS = HESSIAN_METHODS
 
 #: Node-level reject reasons (the engine's are in ``elirl_ros.engine.REJECT_REASONS``).
@@ -477,6 +477,7 @@ class LearnerNode:
             Trigger, qos.SERVICE_REOPTIMIZE, self._on_reoptimize, callback_group=slow)
         self.srv_save = self.node.create_service(
             Trigger, qos.SERVICE_SAVE_KNOWLEDGE_BASE, self._on_save, callback_group=slow)
+        guard_replies(self.node, logger=self.log)
         self._timer = self.node.create_timer(values['diagnostics_period'],
                                              self._on_diagnostics_timer)
         self._worker = threading.Thread(target=self._run, name='elirl_learner_worker',
@@ -944,34 +945,7 @@ class LearnerNode:
         self._level_hint = 0
 
     # ---------------------------------------------------------------- services
-    def _await_reply_reader(self, service):
-        """
-        Wait until every client that can send ``service`` a request can receive a reply.
-
-        The learner's graph must show as many readers on the service's reply topic
-        (``rr<name>Reply``: each client's response reader) as writers on its
-        request topic (``rq<name>Request``); see the module docstring. Gives up
-        after :data:`REPLY_DISCOVERY_WAIT_S` seconds (the answer is then sent
-        anyway); returns whether the counts matched.
-        """
-        name = service.service_name
-        deadline = time.monotonic() + REPLY_DISCOVERY_WAIT_S
-        while True:
-            writers = len(self.node.get_publishers_info_by_topic(f'rq{name}Request',
-                                                                 no_mangle=True))
-            readers = len(self.node.get_subscriptions_info_by_topic(f'rr{name}Reply',
-                                                                    no_mangle=True))
-            if readers >= writers:
-                return True
-            if time.monotonic() >= deadline:
-                self.log.warning(f'{name}: {writers} client request writer(s) but only '
-                                 f'{readers} response reader(s) discovered after '
-                                 f'{REPLY_DISCOVERY_WAIT_S} s; answering anyway')
-                return False
-            time.sleep(0.005)
-
     def _on_get_task_reward(self, request, response):
-        self._await_reply_reader(self.srv_reward)
         snap = self._snapshot
         r = snap.rewards.get(request.task_id)
         if r is None:
@@ -988,7 +962,6 @@ class LearnerNode:
         return response
 
     def _on_list_tasks(self, request, response):
-        self._await_reply_reader(self.srv_list)
         snap = self._snapshot
         response.task_ids = [t.task_id for t in snap.tasks]
         response.group_ids = [t.group_id for t in snap.tasks]
@@ -1009,11 +982,9 @@ class LearnerNode:
         return response
 
     def _on_reoptimize(self, request, response):
-        self._await_reply_reader(self.srv_reopt)
         return self._run_command('reoptimize', response)
 
     def _on_save(self, request, response):
-        self._await_reply_reader(self.srv_save)
         return self._run_command('save', response)
 
     # ---------------------------------------------------------------- lifecycle
