@@ -124,10 +124,10 @@ def test_run_then_shut_down_keeps_the_safe_order_and_the_status():
         def shutdown(self, timeout_sec):
             calls.append('executor.shutdown')
 
-    real_end, real_arm = _cli.end_ros_signal_handling, _cli._arm_shutdown_watchdog
+    real_end, real_arm = _cli.end_ros_signal_handling, _cli._arm_watchdog
     _cli.end_ros_signal_handling = lambda: calls.append('end_ros_signal_handling')
     # (the real watchdog would end this test process 10 s later)
-    _cli._arm_shutdown_watchdog = lambda seconds: calls.append(f'watchdog {seconds:g}')
+    _cli._arm_watchdog = lambda seconds: calls.append(f'watchdog {seconds:g}')
     old = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:
         for body, status in ((lambda: 3, 3), (lambda: (_ for _ in ()).throw(KeyboardInterrupt), 0),
@@ -150,7 +150,7 @@ def test_run_then_shut_down_keeps_the_safe_order_and_the_status():
         assert calls == ['watchdog 10', 'end_ros_signal_handling', 'stop', 'watchdog 10',
                          'executor.shutdown', 'destroy']
     finally:
-        _cli.end_ros_signal_handling, _cli._arm_shutdown_watchdog = real_end, real_arm
+        _cli.end_ros_signal_handling, _cli._arm_watchdog = real_end, real_arm
         signal.signal(signal.SIGINT, old[0])
         signal.signal(signal.SIGTERM, old[1])
 
@@ -159,10 +159,9 @@ def test_a_hung_shutdown_prints_every_stack_and_exits():
     """
     A teardown that never returns ends the process within the watchdog's grace, with stacks.
 
-    In a child: ``run_then_shut_down`` whose ``destroy`` blocks for good (as a learner
-    stopped by ``ros2 launch`` once did in CI, ignoring SIGINT and SIGTERM, without a
-    word). The process exits with status 1 about ``TEARDOWN_GRACE_S`` after ``stop``
-    returned, and stderr holds the blocked frame.
+    In a child: ``run_then_shut_down`` whose ``destroy`` blocks for good (a middleware
+    teardown that never returns). The process exits with status 1 about
+    ``TEARDOWN_GRACE_S`` after ``stop`` returned, and stderr holds the blocked frame.
     """
     import subprocess
     import sys
@@ -186,3 +185,36 @@ def test_a_hung_shutdown_prints_every_stack_and_exits():
     assert proc.returncode == 1, (proc.returncode, proc.stderr)
     assert 'destroy_that_hangs' in proc.stderr and 'Timeout' in proc.stderr, proc.stderr
     assert _cli.TEARDOWN_GRACE_S <= took < _cli.TEARDOWN_GRACE_S + 30, took
+
+
+def test_the_startup_watchdog_ends_a_start_that_hangs_and_only_that():
+    """
+    ``startup_watchdog``: a block past its bound exits 1 with stacks; one that ends disarms it.
+
+    The hang it bounds: Fast DDS waiting in native code on an unsized port file
+    (test_shm_cleanup reproduces that against a real learner).
+    """
+    import subprocess
+    import sys
+
+    code = ('import sys, threading, time\nfrom elirl_ros.node import _cli\n'
+            'def node_init_that_hangs():\n    threading.Event().wait()\n'
+            "if sys.argv[1] == 'hang':\n"
+            '    with _cli.startup_watchdog(0.5):\n        node_init_that_hangs()\n'
+            "if sys.argv[1] == 'raise':\n"
+            '    try:\n        with _cli.startup_watchdog(0.5):\n'
+            "            raise ValueError('bad parameter')\n    except ValueError:\n        pass\n"
+            "if sys.argv[1] == 'ok':\n    with _cli.startup_watchdog(0.5):\n        pass\n"
+            "time.sleep(1.5)\nprint('still running', flush=True)\n")
+
+    def run(how):
+        return subprocess.run([sys.executable, '-c', code, how], capture_output=True,
+                              text=True, timeout=60)
+
+    hung = run('hang')
+    assert hung.returncode == 1, (hung.returncode, hung.stderr)
+    assert 'Timeout (0:00:00.500000)!' in hung.stderr, hung.stderr
+    assert 'node_init_that_hangs' in hung.stderr and 'still running' not in hung.stdout
+    for how in ('ok', 'raise'):
+        done = run(how)
+        assert done.returncode == 0 and done.stdout == 'still running\n', (how, done.stderr)

@@ -4,11 +4,12 @@ Helpers shared by the node executables: output, crash reports, Ctrl-C, shutdown 
 No ROS import at module level (rclpy is imported where a helper needs it).
 """
 
+import contextlib
 import faulthandler
 import json
 import signal
 import sys
-from typing import Callable, List, Mapping, Optional
+from typing import Callable, Iterator, List, Mapping, Optional
 
 
 def event_printer(json_lines: bool) -> Callable[..., None]:
@@ -69,6 +70,35 @@ def end_ros_signal_handling() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
+#: seconds an executable may take to start: ``rclpy.init`` and creating its node
+#: (the DDS participant), normally well under a second (:func:`startup_watchdog`)
+STARTUP_TIMEOUT_S = 60.0
+
+
+@contextlib.contextmanager
+def startup_watchdog(seconds: float = STARTUP_TIMEOUT_S) -> Iterator[None]:
+    """
+    Bound an executable's start: past ``seconds``, print every stack and exit 1.
+
+    Wrap ``rclpy.init`` and the node's creation. Fast DDS 2.14 waits for good,
+    in native code, when the shared-memory port its new participant opens is a
+    file that a killed process created and never sized (``/dev/shm/fastrtps_port
+    <N>``, 0 bytes): ``Node.__init__`` never returns, Python's signal handlers
+    never run, and the process ignores SIGINT and SIGTERM and prints nothing
+    (seen once in CI, under ``ros2 launch``; reproduced with a 0-byte port
+    file). The watchdog (:func:`faulthandler.dump_traceback_later`, a native
+    thread) then prints ``Timeout (0:01:00)!`` and the stacks, the main thread's
+    ending in ``rclpy/node.py ... __init__``, and exits with status 1; the README
+    (Troubleshooting) says how to clean such files. Cancelled when the block
+    ends, by return or exception.
+    """
+    _arm_watchdog(seconds)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
+
+
 #: seconds the middleware teardown and the interpreter's exit may take once the
 #: node's own work is done (:func:`run_then_shut_down`); ``ros2 launch`` escalates
 #: to SIGTERM 5 s after its SIGINT (ignored by then) and to SIGKILL 10 s later
@@ -108,8 +138,9 @@ def run_then_shut_down(body: Callable[[], int], interrupted: List[bool], executo
     starts, and re-armed for :data:`TEARDOWN_GRACE_S` once ``stop`` has returned
     (the knowledge base is saved by then). It stays armed through the interpreter's
     exit; if it fires, the process prints every thread's stack to stderr and exits
-    with status 1 (a hang once seen in CI: a learner stopped by ``ros2 launch``
-    ignored its SIGINT and SIGTERM until launch killed it, with no output).
+    with status 1. (The hang seen once in CI, a learner under ``ros2 launch`` that
+    ignored SIGINT and SIGTERM and printed nothing, was in its start, not here:
+    :func:`startup_watchdog`.)
 
     """
     import rclpy
@@ -122,10 +153,10 @@ def run_then_shut_down(body: Callable[[], int], interrupted: List[bool], executo
         pass
     finally:
         interrupted[0] = True
-        _arm_shutdown_watchdog((stop_budget_s or 0.0) + TEARDOWN_GRACE_S)
+        _arm_watchdog((stop_budget_s or 0.0) + TEARDOWN_GRACE_S)
         end_ros_signal_handling()
         stop()
-        _arm_shutdown_watchdog(TEARDOWN_GRACE_S)
+        _arm_watchdog(TEARDOWN_GRACE_S)
         executor.shutdown(timeout_sec=1.0)
         destroy()
         rclpy.try_shutdown()
@@ -133,8 +164,8 @@ def run_then_shut_down(body: Callable[[], int], interrupted: List[bool], executo
     return status
 
 
-def _arm_shutdown_watchdog(seconds: float) -> None:
-    """(Re-)arm the shutdown watchdog of :func:`run_then_shut_down`."""
+def _arm_watchdog(seconds: float) -> None:
+    """(Re-)arm the watchdog of :func:`startup_watchdog` and :func:`run_then_shut_down`."""
     sys.stderr.flush()
     faulthandler.dump_traceback_later(seconds, exit=True, file=sys.stderr)
 

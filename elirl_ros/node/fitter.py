@@ -91,7 +91,7 @@ from elirl_ros.engine.fitter import TaskFitter  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
 from elirl_ros.node.services import guard_replies  # noqa: E402
 from elirl_ros.node._cli import (first_sigint_only, report_crashes,  # noqa: E402
-                                 run_then_shut_down)
+                                 run_then_shut_down, startup_watchdog)
 from elirl_ros.node.learner import (PARAMETERS as _LEARNER_PARAMETERS,  # noqa: E402
                                     _Param, check_parameter, engine_config)
 
@@ -357,13 +357,14 @@ def main(argv: Optional[List[str]] = None) -> int:
         epilog='ROS arguments: --ros-args -r __ns:=/robot1 --params-file config/learner.yaml'
     ).parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
     interrupted = first_sigint_only()   # a second Ctrl-C does not abort the shutdown
-    rclpy.init(args=argv)
-    try:
-        fitter = FitterNode()
-    except Exception as exc:  # ParameterException, ValueError
-        print(f'fitter: cannot start: {exc}', file=sys.stderr, flush=True)
-        rclpy.try_shutdown()
-        return 2
+    with startup_watchdog():            # a start that hangs prints its stacks, exits 1
+        rclpy.init(args=argv)
+        try:
+            fitter = FitterNode()
+        except Exception as exc:  # ParameterException, ValueError
+            print(f'fitter: cannot start: {exc}', file=sys.stderr, flush=True)
+            rclpy.try_shutdown()
+            return 2
     executor = MultiThreadedExecutor(num_threads=2)
     executor.add_node(fitter.node)
 

@@ -113,8 +113,8 @@ from elirl_ros.engine import (  # noqa: E402
 from elirl_ros.engine.records import ENCODING_MODES  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
 from elirl_ros.node.services import guard_replies  # noqa: E402
-from elirl_ros.node._cli import (first_sigint_only, report_crashes,  # noqa: E402
-                                 run_then_shut_down)
+from elirl_ros.node._cli import (STARTUP_TIMEOUT_S, first_sigint_only,  # noqa: E402
+                                 report_crashes, run_then_shut_down, startup_watchdog)
 from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
                                fill_task_reward, fit_from_msg, task_spec_from_msg)
 
@@ -1041,6 +1041,10 @@ def _parse(argv):
                         help='seconds to wait for the service in --smoke mode (default 20)')
     parser.add_argument('--shutdown-timeout', type=float, default=30.0,
                         help='seconds to let a running fit finish on shutdown (default 30)')
+    parser.add_argument('--startup-timeout', type=float, default=STARTUP_TIMEOUT_S,
+                        help='seconds the start (rclpy.init, creating the node) may take '
+                             'before the learner prints its stacks and exits 1 '
+                             f'(default {STARTUP_TIMEOUT_S:g})')
     return parser.parse_args(argv)
 
 
@@ -1071,14 +1075,15 @@ def main(argv=None):
     # the clean shutdown (the running fit finishes, the knowledge base is saved;
     # --shutdown-timeout bounds it, SIGKILL still stops the process).
     interrupted = first_sigint_only()
-    rclpy.init(args=argv)
-    try:
-        learner = LearnerNode()
-    except (ParameterException, ValueError, KnowledgeBaseError) as exc:
-        # one line, once (the parameter callback stays silent during start-up)
-        print(f'learner: cannot start: {exc}', file=sys.stderr, flush=True)
-        rclpy.try_shutdown()
-        return 2
+    with startup_watchdog(args.startup_timeout):
+        rclpy.init(args=argv)
+        try:
+            learner = LearnerNode()
+        except (ParameterException, ValueError, KnowledgeBaseError) as exc:
+            # one line, once (the parameter callback stays silent during start-up)
+            print(f'learner: cannot start: {exc}', file=sys.stderr, flush=True)
+            rclpy.try_shutdown()
+            return 2
     executor = MultiThreadedExecutor(num_threads=3)
     executor.add_node(learner.node)
 

@@ -76,7 +76,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 from elirl_ros.bag.mcap_io import BagWriteError, BagWriter, QosProfile
 from elirl_ros.node import qos as _qos
-from elirl_ros.node._cli import counts_text, event_printer, report_crashes
+from elirl_ros.node._cli import counts_text, event_printer, report_crashes, startup_watchdog
 
 __all__ = ['DEFAULT_TOPICS', 'PARAMETERS', 'Recorder', 'message_class', 'adapted_qos',
            'main']
@@ -418,7 +418,8 @@ def main(argv=None):
     node = None
     recorder = None
     try:
-        node = rclpy.create_node('elirl_recorder')
+        with startup_watchdog():         # a start that hangs prints its stacks, exits 1
+            node = rclpy.create_node('elirl_recorder')
         try:
             writer.set_flush_policy(*_flush_parameters(node))
         except ValueError as exc:

@@ -93,7 +93,7 @@ from elirl_ros import interfaces
 from elirl_ros.bag.mcap_io import BagReader, QosProfile
 from elirl_ros.node import qos as _qos
 from elirl_ros.node._cli import (counts_text, end_ros_signal_handling, event_printer,
-                                 report_crashes)
+                                 report_crashes, startup_watchdog)
 
 __all__ = ['OUTPUT_TYPES', 'Replayer', 'ReplayError', 'replay_qos', 'main']
 
@@ -711,8 +711,9 @@ def main(argv=None):
 
     say = event_printer(args.json)
 
-    rclpy.init(args=argv)
-    node = rclpy.create_node('elirl_replay')
+    with startup_watchdog():             # a start that hangs prints its stacks, exits 1
+        rclpy.init(args=argv)
+        node = rclpy.create_node('elirl_replay')
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     replayer = None

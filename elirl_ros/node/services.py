@@ -106,5 +106,5 @@ def _guarded(callback, node, service_name, wait_s, logger):
         await_reply_readers(node, service_name, wait_s, logger)
         return callback(request, response)
 
-    answer.elirl_guarded = True
+    setattr(answer, 'elirl_guarded', True)     # guard_replies skips it next time
     return answer
