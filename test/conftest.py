@@ -16,7 +16,9 @@ Test-run set-up shared by every test in test/.
   killed process leaves its segments in /dev/shm; thousands of them had piled up
   on the development machine, and a new participant then hung for good in
   ``rclpy.create_node`` (spin-waiting in ``SharedMemGlobal::open_port_internal``)
-  and several ROS tests timed out.
+  and several ROS tests timed out. The unsized ones, the cause of that hang, are
+  also removed before every child and in-process participant starts
+  (``ros_helpers.remove_unsized_shm``).
 - Fails the test (or, for a module fixture's child, the run) during which a child
   process started through ``ros_helpers`` died of a fatal signal (a segfault at
   shutdown, say), with the child's stderr: the tests stop children with SIGINT,
@@ -24,11 +26,9 @@ Test-run set-up shared by every test in test/.
 - Offers a ``ros_context`` fixture: a private, initialised rclpy Context.
 """
 
-import fcntl
 import os
 import subprocess
 import sys
-import tempfile
 
 import pytest
 
@@ -37,25 +37,16 @@ for _p in (_TEST_DIR, os.path.dirname(_TEST_DIR)):
     if _p not in sys.path:
         sys.path.insert(0, _p)
 
+import ros_helpers  # noqa: E402  (test/ is on sys.path from here on)
+
 _DOMAIN_LOCK = None  # file descriptor held open (and locked) for the whole run
 
 
 def _reserve_domain_id():
     """Return a ROS domain id in 1..100 that no other test run on this machine holds."""
     global _DOMAIN_LOCK
-    start = os.getpid() % 100
-    for k in range(100):
-        domain = 1 + (start + k) % 100
-        path = os.path.join(tempfile.gettempdir(), f'elirl_ros_test_domain_{domain}.lock')
-        fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o666)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            continue
-        _DOMAIN_LOCK = fd
-        return domain
-    return 1 + start  # all 100 held: share one rather than fail
+    domain, _DOMAIN_LOCK = ros_helpers.reserve_domain_id(os.getpid())
+    return domain
 
 
 os.environ['ROS_DOMAIN_ID'] = os.environ.get('ELIRL_TEST_DOMAIN_ID') or str(_reserve_domain_id())
@@ -64,33 +55,12 @@ os.environ.pop('ROS_STATIC_PEERS', None)
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
 
-def _open_shm_files(shm_dir='/dev/shm'):
-    """Return the paths under ``shm_dir`` some live process has open (from /proc/*/fd)."""
-    prefix = os.path.join(os.path.realpath(shm_dir), '')
-    held = set()
-    for pid in os.listdir('/proc'):
-        if not pid.isdigit():
-            continue
-        fd_dir = f'/proc/{pid}/fd'
-        try:
-            for fd in os.listdir(fd_dir):
-                try:
-                    target = os.readlink(f'{fd_dir}/{fd}')
-                except OSError:
-                    continue
-                if target.startswith(prefix):
-                    held.add(target)
-        except OSError:
-            continue
-    return held
-
-
 def _clean_fastdds_shm():
     """
     Remove Fast DDS shared memory left by dead processes.
 
     ``fastdds shm clean`` (the ROS wheels' tool) removes zombie segments and ports
-    whose lock file no live process holds; :func:`_remove_unsized_shm` removes
+    whose lock file no live process holds; ``ros_helpers.remove_unsized_shm`` removes
     what it leaves.
     """
     import shutil
@@ -102,35 +72,7 @@ def _clean_fastdds_shm():
             subprocess.run([exe, 'shm', 'clean'], capture_output=True, timeout=120, check=False)
         except (OSError, subprocess.TimeoutExpired):
             pass
-    _remove_unsized_shm()
-
-
-def _remove_unsized_shm(shm_dir='/dev/shm', min_age_s=30.0):
-    """
-    Remove Fast DDS segments and ports that were created but never sized; return them.
-
-    ``fastdds shm clean`` leaves a segment whose creator was killed between
-    creating and sizing it (0 or 1 byte, no lock file): a new participant opening
-    that port spin-waits for its size forever. Such ``fastrtps_*`` files (not the
-    ``*_el`` lock files) are removed when no process has them open and they are
-    ``min_age_s`` seconds old (a live creator sizes its file at once).
-    """
-    import glob
-    import time
-    held = _open_shm_files(shm_dir)
-    now = time.time()
-    removed = []
-    for path in glob.glob(os.path.join(shm_dir, 'fastrtps_*')):
-        if path.endswith('_el') or os.path.realpath(path) in held:
-            continue
-        try:
-            st = os.stat(path)
-            if st.st_size <= 1 and now - st.st_mtime > min_age_s:
-                os.unlink(path)
-                removed.append(path)
-        except OSError:
-            continue
-    return removed
+    ros_helpers.remove_unsized_shm()
 
 
 def pytest_sessionstart(session):

@@ -49,6 +49,115 @@ FATAL_SIGNALS = (signal.SIGSEGV, signal.SIGABRT, signal.SIGBUS, signal.SIGFPE, s
 CRASHED = []
 
 
+# ---------------------------------------------------------------- domains
+
+def reserve_domain_id(seed):
+    """
+    Reserve a ROS domain id in 1..100 that no other holder on this machine has.
+
+    The reservation is an exclusive ``flock`` on
+    ``$TMPDIR/elirl_ros_test_domain_<id>.lock``, tried from ``seed % 100``
+    upwards, and lasts while the returned descriptor stays open (conftest holds
+    one for the whole run; a test that needs a domain of its own closes its).
+
+    Returns
+    -------
+    (int, int or None)
+        The domain id and the locked descriptor (None, sharing ``1 + seed % 100``,
+        when all 100 are held).
+
+    """
+    import fcntl
+    import tempfile
+
+    start = seed % 100
+    for k in range(100):
+        domain = 1 + (start + k) % 100
+        path = os.path.join(tempfile.gettempdir(), f'elirl_ros_test_domain_{domain}.lock')
+        fd = os.open(path, os.O_CREAT | os.O_RDWR, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue
+        return domain, fd
+    return 1 + start, None
+
+
+# ---------------------------------------------------------------- shared memory
+
+#: Where Fast DDS keeps its shared-memory segments and ports.
+SHM_DIR = '/dev/shm'
+
+
+def open_shm_files(shm_dir=SHM_DIR):
+    """Return the paths under ``shm_dir`` some live process has open (from /proc/*/fd)."""
+    prefix = os.path.join(os.path.realpath(shm_dir), '')
+    held = set()
+    for pid in os.listdir('/proc'):
+        if not pid.isdigit():
+            continue
+        fd_dir = f'/proc/{pid}/fd'
+        try:
+            for fd in os.listdir(fd_dir):
+                try:
+                    target = os.readlink(f'{fd_dir}/{fd}')
+                except OSError:
+                    continue
+                if target.startswith(prefix):
+                    held.add(target)
+        except OSError:
+            continue
+    return held
+
+
+def remove_unsized_shm(shm_dir=SHM_DIR, min_age_s=0.5):
+    """
+    Remove Fast DDS segments and ports that were created but never sized; return them.
+
+    A process killed between creating such a file and sizing it (a SIGKILL while
+    its participant opened a port) leaves it at 0 or 1 byte, and ``fastdds shm
+    clean`` leaves it too. The next participant that opens that port waits for
+    its size for good, in native code: ``rclpy.create_node`` never returns and
+    the process ignores SIGINT and SIGTERM (seen in CI: a learner under ``ros2
+    launch`` killed after printing nothing; reproduced with a 0-byte
+    ``fastrtps_port<N>``). The tests SIGKILL processes on purpose, so this runs
+    before every child (:class:`RosProcess`) and every in-process participant
+    (:func:`ros_context`) starts, and at the start of the run (conftest).
+
+    Removed: ``fastrtps_*`` files (never the ``*_el`` lock files) of at most one
+    byte, ``min_age_s`` seconds old, that no process has open and that are still
+    unsized after the /proc scan. A live creator holds its file open from
+    creating it until it has sized it, so none of its files qualifies, however
+    young (the file a process was creating when it was killed is young at a
+    restart right after); the age only spares processes whose /proc this one
+    cannot read. Cheap when there is nothing to remove (one ``glob`` and a
+    ``stat`` per file; /proc is read only otherwise).
+    """
+    import glob
+
+    def unsized(path):
+        try:
+            st = os.stat(path)
+        except OSError:
+            return False
+        return st.st_size <= 1 and time.time() - st.st_mtime > min_age_s
+
+    candidates = [p for p in glob.glob(os.path.join(shm_dir, 'fastrtps_*'))
+                  if not p.endswith('_el') and unsized(p)]
+    if not candidates:
+        return []
+    held = open_shm_files(shm_dir)
+    removed = []
+    for path in candidates:
+        if os.path.realpath(path) in held or not unsized(path):
+            continue
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+            removed.append(path)
+    return removed
+
+
 # ---------------------------------------------------------------- availability
 
 def ros_available():
@@ -167,6 +276,7 @@ def run_ros2(*args, timeout=DEFAULT_TIMEOUT, env=None, check=True, cwd=None):
     """
     global ROS2_USED
     ROS2_USED = True
+    remove_unsized_shm()          # else its participant may hang for good
     cmd = ['ros2', *map(str, args)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
                           env=ros_env() if env is None else env, cwd=cwd or REPO_ROOT)
@@ -288,6 +398,7 @@ class RosProcess:
         self._cond = threading.Condition()
         self._eof = False
         self._crash_noted = False  # a death by a fatal signal was put in CRASHED
+        remove_unsized_shm()      # else the child's participant may hang for good
         self.proc = subprocess.Popen(
             self.cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             env=ros_env() if env is None else env, cwd=cwd or REPO_ROOT, text=True,
@@ -594,6 +705,7 @@ def ros_context():
     """
     import rclpy
 
+    remove_unsized_shm()          # else this process's participant may hang for good
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     try:

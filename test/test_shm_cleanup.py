@@ -1,20 +1,27 @@
 """
-The test run's start-up clean-up of Fast DDS shared memory (no ROS needed).
+Fast DDS shared memory that would hang a new participant, and its clean-up.
 
 A Fast DDS port file that a killed process created and never sized (0 bytes, no
-``_el`` lock file) made every later participant picking that port spin-wait in
+``_el`` lock file) makes every later participant picking that port spin-wait in
 ``rclpy.create_node`` for good (seen on the development machine; gdb:
-``SharedMemGlobal::open_port_internal``), so ROS tests hung. conftest removes such
-files at the start of every run, and only such files: never a sized segment, a lock
-file, a file some process has open, or a fresh one (whose creator may be sizing it).
+``SharedMemGlobal::open_port_internal``; and in CI, a learner under ``ros2
+launch`` that printed nothing and ignored SIGINT and SIGTERM). The harness
+removes such files at the start of the run and before every child and
+in-process participant starts (``ros_helpers.remove_unsized_shm``), and only
+such files: never a sized segment, a lock file, a file some process has open, or
+a fresh one (whose creator may be sizing it). The executables' start-up
+watchdog turns such a hang, outside the tests, into stacks and exit status 1.
 """
 
+import contextlib
 import os
 import subprocess
 import sys
 import time
 
-import conftest
+import pytest
+
+import ros_helpers
 
 
 def _touch(path, size, age_s):
@@ -39,7 +46,7 @@ def test_only_old_unsized_unheld_fast_dds_files_are_removed(tmp_path):
                               stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == 'open'
-        removed = conftest._remove_unsized_shm(str(tmp_path), min_age_s=30.0)
+        removed = ros_helpers.remove_unsized_shm(str(tmp_path), min_age_s=30.0)
     finally:
         holder.kill()
         holder.wait()
@@ -49,4 +56,70 @@ def test_only_old_unsized_unheld_fast_dds_files_are_removed(tmp_path):
     for path in (stale, stale_1):
         assert not os.path.exists(path), path
     # the holder is gone: the last one goes on the next run
-    assert conftest._remove_unsized_shm(str(tmp_path), min_age_s=30.0) == [held]
+    assert ros_helpers.remove_unsized_shm(str(tmp_path), min_age_s=30.0) == [held]
+
+
+# ------------------------------------------------- a 0-byte port hangs a participant
+
+def _user_port(domain, participant_id):
+    """Return the user-traffic unicast port of a participant (PB + DG·domain + d3 + PG·id)."""
+    return 7400 + 250 * domain + 11 + 2 * participant_id
+
+
+class _UnsizedPorts:
+    """A domain of its own whose first participants' SHM ports are 0-byte files."""
+
+    def __enter__(self):
+        self.domain, self._fd = ros_helpers.reserve_domain_id(os.getpid() + 37)
+        assert self._fd is not None, 'no free domain'
+        self.paths = [os.path.join(ros_helpers.SHM_DIR,
+                                   f'fastrtps_port{_user_port(self.domain, i)}')
+                      for i in range(4)]
+        held = ros_helpers.open_shm_files()
+        for path in self.paths:                  # as a creator killed before sizing
+            if os.path.realpath(path) in held:
+                os.close(self._fd)
+                pytest.skip(f'{path} is in use: domain {self.domain} is not free')
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)                  # a dead process's segment, if any
+            with open(path, 'xb'):
+                pass
+            t = time.time() - 60
+            os.utime(path, (t, t))
+        self.env = ros_helpers.ros_env({'ROS_DOMAIN_ID': str(self.domain)})
+        return self
+
+    def __exit__(self, *exc):
+        for path in self.paths:
+            if os.path.exists(path) and os.path.getsize(path) <= 1:
+                os.unlink(path)
+        os.close(self._fd)
+
+
+def test_a_learner_started_by_the_harness_is_not_hung_by_an_unsized_port():
+    """Every RosProcess start removes what would hang its participant (CI: a hang)."""
+    ros_helpers.require_ros()
+    with _UnsizedPorts() as shm:
+        proc = ros_helpers.spawn_executable('learner', '--smoke', '--timeout', '5',
+                                            env=shm.env)
+        with proc:
+            rc = proc.wait(timeout=60)
+        assert not any(os.path.exists(p) and os.path.getsize(p) == 0 for p in shm.paths)
+    assert rc == 0, proc.describe()
+    assert 'learner up' in proc.stderr, proc.describe()
+
+
+def test_a_start_hung_on_an_unsized_port_prints_its_stacks_and_exits_1():
+    """Without the clean-up the learner hangs in Node.__init__; its watchdog ends it."""
+    ros_helpers.require_ros()
+    with _UnsizedPorts() as shm:
+        t0 = time.monotonic()
+        proc = subprocess.run([ros_helpers.executable('learner'), '--startup-timeout', '3'],
+                              env=shm.env, capture_output=True, text=True, timeout=60,
+                              cwd=ros_helpers.REPO_ROOT)
+        took = time.monotonic() - t0
+    assert proc.returncode == 1, (proc.returncode, proc.stderr)
+    assert 'Timeout (0:00:03)!' in proc.stderr, proc.stderr
+    assert 'rclpy/node.py' in proc.stderr and 'learner.py' in proc.stderr, proc.stderr
+    assert 'learner up' not in proc.stderr
+    assert took < 30, took
