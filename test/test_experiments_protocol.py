@@ -322,3 +322,15 @@ def test_variants_study_tiny(tmp_path):
     assert "| 5x5-d1 |" in text and (tmp_path / "v" / "evd_ratio.png").exists()
     with pytest.raises(FileExistsError):
         variants_study.main(out_dir=str(tmp_path / "v"), regimes=[regime], grid=grid)
+
+
+def test_variants_best_method_with_negative_and_tied_evd():
+    """The report's "best" column: an estimated soft EVD below 0 and ties (8x8-d8 crashed it)."""
+    from elirl_ros.experiments.variants_study import _best_method
+
+    def result(**means):
+        return {"evd": {k: {"train/soft": {"mean": v}} for k, v in means.items()}}
+
+    assert _best_method(result(maxent=0.29, paper=0.13, rowsparse=-0.07)) == "rowsparse"
+    assert _best_method(result(maxent=-0.2, paper=-0.3, map=-0.3 * (1 + 1e-12))) == "paper"
+    assert _best_method(result(maxent=1.0, paper=0.5, map=0.5)) == "paper"

@@ -293,6 +293,19 @@ TITLES = {"paper": "ELIRL paper", "direct": "ELIRL direct", "map": "ELIRL map",
           "refine": "ELIRL refine", "rowsparse": "ELIRL rowsparse"}
 
 
+def _best_method(result: Dict[str, Any], key: str = "train/soft") -> str:
+    """
+    Return the method of ``METHODS`` with the lowest mean EVD ``key`` in one regime's result.
+
+    Ties (within 1e-9 relative: ``map`` with prior weight 0 is the paper's mode)
+    go to the method listed first, the simpler one. An estimated soft EVD can be
+    below 0 (seen: rowsparse at 8x8-d8), so the tolerance is relative to |low|.
+    """
+    ran = [k for k in METHODS if _get(result, k, key) is not None]
+    low = min(result["evd"][k][key]["mean"] for k in ran)
+    return next(k for k in ran if result["evd"][k][key]["mean"] <= low + 1e-9 * abs(low))
+
+
 def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "") -> str:
     """Markdown report of the study (methods a regime did not run show "—")."""
     heads = " | ".join(TITLES[m] for m in ELIRL_METHODS)
@@ -319,10 +332,7 @@ def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "")
         for method in ELIRL_METHODS:
             e = _get(r, method, "train/soft")
             cells.append("—" if e is None else f"{_fmt(e)} ({e['mean'] / m:.2f}×)")
-        ran = [k for k in METHODS if _get(r, k, "train/soft") is not None]
-        low = min(r["evd"][k]["train/soft"]["mean"] for k in ran)
-        # ties (e.g. map with w = 0 is the paper's mode) go to the simpler method
-        best = next(k for k in ran if r["evd"][k]["train/soft"]["mean"] <= low * (1 + 1e-9))
+        best = _best_method(r)
         lines.append(f"| {r['regime']['name']} | {_fmt(r['evd']['maxent']['train/soft'])} | "
                      + " | ".join(cells) + f" | {best} |")
     for inst, title in (("train", "training layout"), ("transfer", "fresh layout (transfer)")):
