@@ -37,7 +37,7 @@ SOAK_N ?= 20
 SOAK_ARGS ?= test/test_node_learner.py test/test_record_replay.py test/test_faults.py \
 	test/test_rejections.py test/test_kb_guard.py test/test_toolchain_dds.py test/test_load.py \
 	test/test_node_fitter.py test/test_ros2cli.py test/test_node_fleet_netns.py \
-	test/test_crash_reports.py
+	test/test_crash_reports.py test/test_node_services.py test/test_shm_cleanup.py
 # SOAK_JOBS pytest-xdist workers per run (1: the modules one after another)
 SOAK_JOBS ?= 3
 soak: setup
