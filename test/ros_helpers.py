@@ -362,6 +362,35 @@ def ros_env(extra=None):
 
 # ---------------------------------------------------------------- child processes
 
+def native_stacks(pids, after_s, timeout=30.0):
+    """
+    Return every thread's native stack of each process in ``pids`` (gdb), as text.
+
+    For a child still running ``after_s`` seconds after its SIGINT: a hang inside
+    the middleware (a learner's teardown in ``destroy_node``, seen in CI) shows only
+    ``rclpy/node.py`` in the Python stacks the executables' watchdog prints; gdb
+    names the native frame. Empty when gdb is not installed.
+    """
+    import shutil
+
+    gdb = shutil.which('gdb')
+    if gdb is None:
+        return ''
+    out = []
+    for pid in pids:
+        try:
+            with open(f'/proc/{pid}/cmdline', 'rb') as fh:
+                cmd = fh.read().replace(b'\0', b' ').decode(errors='replace').strip()
+            res = subprocess.run([gdb, '-p', str(pid), '-batch', '-ex', 'thread apply all bt 40'],
+                                 capture_output=True, text=True, timeout=timeout)
+        except (OSError, subprocess.TimeoutExpired):
+            continue
+        frames = [ln for ln in res.stdout.splitlines() if ln.startswith(('#', 'Thread '))]
+        out.append(f'--- native stacks of {pid} ({cmd[:200]}), still running '
+                   f'{after_s:g} s after SIGINT ---\n' + '\n'.join(frames) + '\n')
+    return ''.join(out)
+
+
 class RosProcess:
     """
     A child process whose stdout JSON lines are read in the background.
@@ -507,9 +536,19 @@ class RosProcess:
                            + self.describe(tail=400))
         return rc
 
-    def stop(self, timeout=10.0):
+    def stop(self, timeout=10.0, stacks_after=None):
         """
         Stop the child: SIGINT (clean rclpy shutdown), then SIGTERM, then SIGKILL.
+
+        Parameters
+        ----------
+        timeout : float
+            Seconds to wait after SIGINT, and again after SIGTERM (half each).
+        stacks_after : float, optional
+            If the child and its descendants have not exited that many seconds
+            after SIGINT, their native stacks (:func:`native_stacks`) are added to
+            :attr:`stderr` (the ``ros2 launch`` tests, where a learner's teardown
+            hung in CI).
 
         Returns
         -------
@@ -529,6 +568,11 @@ class RosProcess:
                     else:
                         self.proc.send_signal(sig)
                 try:
+                    if sig == signal.SIGINT and stacks_after is not None:
+                        try:            # a clean stop is quick: a slow one's stacks, first
+                            self.proc.wait(timeout=min(stacks_after, timeout / 2))
+                        except subprocess.TimeoutExpired:
+                            self._stderr.append(native_stacks(self._family(), stacks_after))
                     self.proc.wait(timeout=timeout / 2)
                 except subprocess.TimeoutExpired:
                     continue
@@ -536,6 +580,24 @@ class RosProcess:
         for t in self._threads:
             t.join(timeout=2)
         return self._exited(rc)
+
+    def _family(self):
+        """Return the pids of the child and its live descendants (``ros2 launch``'s nodes)."""
+        parents = {}
+        for pid in os.listdir('/proc'):
+            if pid.isdigit():
+                try:
+                    with open(f'/proc/{pid}/stat') as fh:
+                        ppid = int(fh.read().rsplit(')', 1)[1].split()[1])
+                except (OSError, IndexError, ValueError):
+                    continue
+                parents.setdefault(ppid, []).append(int(pid))
+        family, todo = [], [self.proc.pid]
+        while todo:
+            pid = todo.pop()
+            family.append(pid)
+            todo.extend(parents.get(pid, []))
+        return family
 
     def __enter__(self):
         return self

@@ -78,3 +78,18 @@ def test_report_crashes_is_idempotent():
 
 if __name__ == '__main__':
     sys.exit(pytest.main([__file__, '-q']))
+
+
+def test_a_child_slow_to_stop_leaves_its_native_stacks():
+    """``stop(stacks_after=...)``: gdb's stacks of a child still running after its SIGINT."""
+    import shutil
+    if shutil.which('gdb') is None:
+        pytest.skip('gdb is not installed (apt install gdb)')
+    code = ('import signal, time\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n'
+            "print('ready', flush=True)\ntime.sleep(60)\n")
+    proc = ros_helpers.spawn_python(code, name='stubborn')
+    _wait_for_text(proc, 'ready')
+    assert proc.stop(timeout=10.0, stacks_after=1.0) == -signal.SIGTERM
+    assert f'--- native stacks of {proc.proc.pid} ' in proc.stderr, proc.stderr
+    assert 'still running 1 s after SIGINT' in proc.stderr and '#0 ' in proc.stderr
+    assert 'time_sleep' in proc.stderr or 'nanosleep' in proc.stderr, proc.stderr

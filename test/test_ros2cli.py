@@ -242,7 +242,7 @@ def test_service_call_every_service(learner):
 
 def _stop_cleanly(proc):
     """SIGINT to the launch's process group (a terminal's Ctrl-C); return the output."""
-    rc = proc.stop(timeout=60)
+    rc = proc.stop(timeout=60, stacks_after=4.0)    # a hung teardown's native stacks
     text = '\n'.join(proc.text) + proc.stderr
     assert rc == 0, text
     assert 'Traceback' not in text and 'process has died' not in text, text
