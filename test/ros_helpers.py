@@ -119,11 +119,11 @@ def remove_unsized_shm(shm_dir=SHM_DIR, min_age_s=0.5):
     its participant opened a port) leaves it at 0 or 1 byte, and ``fastdds shm
     clean`` leaves it too. The next participant that opens that port waits for
     its size for good, in native code: ``rclpy.create_node`` never returns and
-    the process ignores SIGINT and SIGTERM (seen in CI: a learner under ``ros2
-    launch`` killed after printing nothing; reproduced with a 0-byte
-    ``fastrtps_port<N>``). The tests SIGKILL processes on purpose, so this runs
-    before every child (:class:`RosProcess`) and every in-process participant
-    (:func:`ros_context`) starts, and at the start of the run (conftest).
+    the process ignores SIGINT and SIGTERM (seen on the development machine;
+    reproduced with a 0-byte ``fastrtps_port<N>``). The tests SIGKILL processes
+    on purpose, so this runs before every child (:class:`RosProcess`) and every
+    in-process participant (:func:`ros_context`) starts, and at the start of
+    the run (conftest).
 
     Removed: ``fastrtps_*`` files (never the ``*_el`` lock files) of at most one
     byte, ``min_age_s`` seconds old, that no process has open and that are still

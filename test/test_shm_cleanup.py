@@ -4,8 +4,8 @@ Fast DDS shared memory that would hang a new participant, and its clean-up.
 A Fast DDS port file that a killed process created and never sized (0 bytes, no
 ``_el`` lock file) makes every later participant picking that port spin-wait in
 ``rclpy.create_node`` for good (seen on the development machine; gdb:
-``SharedMemGlobal::open_port_internal``; and in CI, a learner under ``ros2
-launch`` that printed nothing and ignored SIGINT and SIGTERM). The harness
+``SharedMemGlobal::open_port_internal``; reproduced below: the process then
+ignores SIGINT and SIGTERM and prints nothing). The harness
 removes such files at the start of the run and before every child and
 in-process participant starts (``ros_helpers.remove_unsized_shm``), and only
 such files: never a sized segment, a lock file, a file some process has open, or

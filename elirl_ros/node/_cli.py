@@ -85,8 +85,8 @@ def startup_watchdog(seconds: float = STARTUP_TIMEOUT_S) -> Iterator[None]:
     file that a killed process created and never sized (``/dev/shm/fastrtps_port
     <N>``, 0 bytes): ``Node.__init__`` never returns, Python's signal handlers
     never run, and the process ignores SIGINT and SIGTERM and prints nothing
-    (seen once in CI, under ``ros2 launch``; reproduced with a 0-byte port
-    file). The watchdog (:func:`faulthandler.dump_traceback_later`, a native
+    (seen on the development machine; reproduced with a 0-byte port file). The
+    watchdog (:func:`faulthandler.dump_traceback_later`, a native
     thread) then prints ``Timeout (0:01:00)!`` and the stacks, the main thread's
     ending in ``rclpy/node.py ... __init__``, and exits with status 1; the README
     (Troubleshooting) says how to clean such files. Cancelled when the block
@@ -138,9 +138,9 @@ def run_then_shut_down(body: Callable[[], int], interrupted: List[bool], executo
     starts, and re-armed for :data:`TEARDOWN_GRACE_S` once ``stop`` has returned
     (the knowledge base is saved by then). It stays armed through the interpreter's
     exit; if it fires, the process prints every thread's stack to stderr and exits
-    with status 1. (The hang seen once in CI, a learner under ``ros2 launch`` that
-    ignored SIGINT and SIGTERM and printed nothing, was in its start, not here:
-    :func:`startup_watchdog`.)
+    with status 1. (Seen in CI: a learner of ``multi_robot.launch.py`` stopped by
+    Ctrl-C hung in rclpy's ``destroy_node``, inside the middleware's teardown, after
+    its work was saved; a start that hangs is :func:`startup_watchdog`'s.)
 
     """
     import rclpy
