@@ -4,8 +4,8 @@ Fast DDS shared memory that would hang a new participant, and its clean-up.
 A Fast DDS port file that a killed process created and never sized (0 bytes, no
 ``_el`` lock file) makes every later participant picking that port spin-wait in
 ``rclpy.create_node`` for good (seen on the development machine; gdb:
-``SharedMemGlobal::open_port_internal``; reproduced below: the process then
-ignores SIGINT and SIGTERM and prints nothing). The harness
+``SharedMemGlobal::open_port_internal``; reproduced with a 0-byte port file: the
+process then ignores SIGINT and SIGTERM and prints nothing). The harness
 removes such files at the start of the run and before every child and
 in-process participant starts (``ros_helpers.remove_unsized_shm``), and only
 such files: never a sized segment, a lock file, a file some process has open, or
@@ -67,14 +67,17 @@ def _user_port(domain, participant_id):
 
 
 class _UnsizedPorts:
-    """A domain of its own whose first participants' SHM ports are 0-byte files."""
+    """A domain of its own whose participants' SHM user-traffic ports are 0-byte files."""
 
     def __enter__(self):
         self.domain, self._fd = ros_helpers.reserve_domain_id(os.getpid() + 37)
         assert self._fd is not None, 'no free domain'
+        # every participant id a domain's ports leave room for (0..119): which one a new
+        # participant takes depends on who else is there (a soak run saw a learner take
+        # one past the first four and start)
         self.paths = [os.path.join(ros_helpers.SHM_DIR,
                                    f'fastrtps_port{_user_port(self.domain, i)}')
-                      for i in range(4)]
+                      for i in range(120)]
         held = ros_helpers.open_shm_files()
         for path in self.paths:                  # as a creator killed before sizing
             if os.path.realpath(path) in held:
@@ -109,17 +112,30 @@ def test_a_learner_started_by_the_harness_is_not_hung_by_an_unsized_port():
     assert 'learner up' in proc.stderr, proc.describe()
 
 
-def test_a_start_hung_on_an_unsized_port_prints_its_stacks_and_exits_1():
-    """Without the clean-up the learner hangs in Node.__init__; its watchdog ends it."""
+def test_a_learner_whose_start_hangs_prints_its_stacks_and_exits_1(tmp_path):
+    """
+    The learner's start is under its watchdog: a node creation that never returns ends.
+
+    Whether Fast DDS hangs on a 0-byte port depends on the other files of that port
+    (seen: it hung on one, and started without shared memory on another), so the
+    hang is made certain here: ``Node.__init__`` waits for good, as it does in
+    native code on such a port.
+    """
     ros_helpers.require_ros()
-    with _UnsizedPorts() as shm:
-        t0 = time.monotonic()
-        proc = subprocess.run([ros_helpers.executable('learner'), '--startup-timeout', '3'],
-                              env=shm.env, capture_output=True, text=True, timeout=60,
-                              cwd=ros_helpers.REPO_ROOT)
-        took = time.monotonic() - t0
+    (tmp_path / 'sitecustomize.py').write_text(
+        'import threading\nimport rclpy.node\n'
+        'def node_init_that_never_returns(self, *args, **kwargs):\n'
+        '    threading.Event().wait()\n'
+        'rclpy.node.Node.__init__ = node_init_that_never_returns\n')
+    env = ros_helpers.ros_env()
+    env['PYTHONPATH'] = os.pathsep.join([str(tmp_path), env.get('PYTHONPATH', '')])
+    t0 = time.monotonic()
+    proc = subprocess.run([ros_helpers.executable('learner'), '--startup-timeout', '3'],
+                          env=env, capture_output=True, text=True, timeout=60,
+                          cwd=ros_helpers.REPO_ROOT)
+    took = time.monotonic() - t0
     assert proc.returncode == 1, (proc.returncode, proc.stderr)
     assert 'Timeout (0:00:03)!' in proc.stderr, proc.stderr
-    assert 'rclpy/node.py' in proc.stderr and 'learner.py' in proc.stderr, proc.stderr
+    assert 'node_init_that_never_returns' in proc.stderr and 'learner.py' in proc.stderr
     assert 'learner up' not in proc.stderr
     assert took < 30, took
