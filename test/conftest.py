@@ -4,12 +4,27 @@ Test-run set-up shared by every test in test/.
 - Puts ``test/`` and the repo root on ``sys.path`` (so ``import ros_helpers`` and
   ``import elirl_ros`` work whatever pytest's import mode or the cwd).
 - Isolates ROS 2 traffic: one ``ROS_DOMAIN_ID`` per test run and
-  ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, set in ``os.environ`` before any
+  loopback-only traffic (next item), set in ``os.environ`` before any
   test imports rclpy, so this process and every child it starts use them. The
   domain (1..100) starts from the pid and is reserved with an exclusive lock on
   ``$TMPDIR/elirl_ros_test_domain_<id>.lock`` held for the whole run, so
   concurrent runs on one machine never share a domain. Set
   ``ELIRL_TEST_DOMAIN_ID`` to choose the domain yourself.
+- Runs every participant of the run over UDPv4 on 127.0.0.1 only, without Fast
+  DDS's shared-memory transport: ``FASTRTPS_DEFAULT_PROFILES_FILE`` is
+  ``config/fastdds_udp_loopback.xml`` (unicast discovery on loopback, no multicast,
+  no socket on another interface) and ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET``,
+  because rmw_fastrtps's LOCALHOST mode replaces a profile's transports with
+  shared memory + UDP. The tests SIGKILL learners, fitters and recorders on
+  purpose, and Fast DDS 2.14's shared memory does not survive a peer killed while
+  it holds a port's interprocess mutex: a later participant then hung in
+  ``destroy_node`` (CI, under ``ros2 launch``) or crashed there (a SIGSEGV in
+  ``SharedMemTransport::CloseInputChannel`` -> ``interprocess_mutex::lock``, in the
+  soak), and one hung at start-up on a port file that a killed process had left
+  unsized. ``ELIRL_TEST_TRANSPORTS=SHM`` runs the tests as before, with
+  ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and Fast DDS's shared memory; the
+  tests about shared memory choose that for their own children
+  (:func:`ros_helpers.shm_env`).
 - Removes Fast DDS's zombie shared-memory segments and ports at the start of the
   run (``fastdds shm clean``, from the ROS wheels: only those whose owner process
   is dead). The tests SIGKILL learners, fitters and recorders on purpose, and each
@@ -50,8 +65,8 @@ def _reserve_domain_id():
 
 
 os.environ['ROS_DOMAIN_ID'] = os.environ.get('ELIRL_TEST_DOMAIN_ID') or str(_reserve_domain_id())
-os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.pop('ROS_STATIC_PEERS', None)
+ros_helpers.transport_env(os.environ.get('ELIRL_TEST_TRANSPORTS') or 'UDP', os.environ)
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
 
@@ -121,7 +136,9 @@ def _stop_ros2_daemon():
 def pytest_report_header(config):
     """Show the ROS isolation settings in pytest's header."""
     return (f"ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']} "
-            f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']}")
+            f"ROS_AUTOMATIC_DISCOVERY_RANGE={os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']} "
+            'FASTRTPS_DEFAULT_PROFILES_FILE='
+            f"{os.environ.get('FASTRTPS_DEFAULT_PROFILES_FILE', '(none)')}")
 
 
 @pytest.fixture

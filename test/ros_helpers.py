@@ -16,9 +16,10 @@ Conventions
   ``"event"`` key (:func:`emit`); anything else they print is kept as text.
 - Every wait is bounded and polls a real condition (matched subscribers, a
   service being available, a count of received messages); none is a sleep.
-- The environment (``ROS_DOMAIN_ID`` per test run, ``ROS_AUTOMATIC_DISCOVERY_RANGE
-  =LOCALHOST``) is set by ``test/conftest.py`` in ``os.environ``, so children
-  inherit it; :func:`ros_env` adds ``test/`` and the repo root to ``PYTHONPATH``.
+- The environment (``ROS_DOMAIN_ID`` per test run, UDPv4 on 127.0.0.1 only:
+  :func:`transport_env`) is set by ``test/conftest.py`` in ``os.environ``, so
+  children inherit it; :func:`ros_env` adds ``test/`` and the repo root to
+  ``PYTHONPATH``.
 
 This module imports neither rclpy nor pytest at import time, so ROS-free tests
 and child processes can import it cheaply.
@@ -82,6 +83,44 @@ def reserve_domain_id(seed):
             continue
         return domain, fd
     return 1 + start, None
+
+
+# ---------------------------------------------------------------- transports
+
+#: Fast DDS profile of the test runs: UDPv4 on 127.0.0.1 only, unicast discovery.
+UDP_LOOPBACK_PROFILE = os.path.join(REPO_ROOT, 'config', 'fastdds_udp_loopback.xml')
+#: The test runs' transport choices (``ELIRL_TEST_TRANSPORTS``; conftest).
+TRANSPORTS = ('UDP', 'SHM')
+
+
+def transport_env(transports='UDP', env=None):
+    """
+    Return ``env`` (default: a new dict) set up for the test transports ``transports``.
+
+    ``"UDP"``: ``FASTRTPS_DEFAULT_PROFILES_FILE`` = :data:`UDP_LOOPBACK_PROFILE`
+    and ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` (rmw_fastrtps's LOCALHOST mode
+    would replace the profile's transports with shared memory + UDP; the profile
+    keeps discovery and data on 127.0.0.1). ``"SHM"``: ``LOCALHOST`` without a
+    profile, i.e. Fast DDS's shared memory plus UDP, as a user's node runs with
+    ``tools/env.sh``. A dict given as ``env`` is changed in place (keys removed
+    where the choice has none), so ``transport_env(..., os.environ)`` works.
+    """
+    if transports not in TRANSPORTS:
+        raise ValueError(f'transports must be one of {TRANSPORTS}; got {transports!r}')
+    env = {} if env is None else env
+    env.pop('FASTDDS_BUILTIN_TRANSPORTS', None)
+    if transports == 'UDP':
+        env['FASTRTPS_DEFAULT_PROFILES_FILE'] = UDP_LOOPBACK_PROFILE
+        env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SUBNET'
+    else:
+        env.pop('FASTRTPS_DEFAULT_PROFILES_FILE', None)
+        env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    return env
+
+
+def shm_env(extra=None):
+    """Return :func:`ros_env` with Fast DDS's shared memory (``"SHM"``) for a child."""
+    return transport_env('SHM', ros_env(extra))
 
 
 # ---------------------------------------------------------------- shared memory
@@ -338,7 +377,7 @@ def ros_env(extra=None):
 
     Adds ``test/`` and the repo root to ``PYTHONPATH`` (so children can import
     :mod:`ros_helpers` and ``elirl_ros``), forces unbuffered output and keeps
-    the test run's ``ROS_DOMAIN_ID`` / ``ROS_AUTOMATIC_DISCOVERY_RANGE``.
+    the test run's ``ROS_DOMAIN_ID`` and transports (:func:`transport_env`).
 
     Parameters
     ----------
@@ -354,7 +393,8 @@ def ros_env(extra=None):
             seen.append(p)
     env['PYTHONPATH'] = os.pathsep.join(seen)
     env['PYTHONUNBUFFERED'] = '1'
-    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    if 'ROS_AUTOMATIC_DISCOVERY_RANGE' not in env:
+        transport_env('UDP', env)
     if extra:
         env.update({k: str(v) for k, v in extra.items()})
     return env

@@ -97,6 +97,7 @@ def shutil_which(name):
 def spawn(ns, cmd, name):
     env = ros_env({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET',
                    'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'})
+    env.pop('FASTRTPS_DEFAULT_PROFILES_FILE', None)   # the run's loopback-only profile
     return RosProcess(['ip', 'netns', 'exec', ns, *map(str, cmd)], name=name, env=env)
 
 

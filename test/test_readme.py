@@ -60,6 +60,11 @@ REGISTRY = {
         '(a learner under /fleet and a fitter under /robot1 remapped into it); with '
         'state_dir: test_node_fitter.py::test_fitter_killed_and_restarted_on_its_state_dir_'
         'resumes',
+    ('### Persistence and restart',
+     'export FASTRTPS_DEFAULT_PROFILES_FILE=$(ros2 pkg prefix elirl_ros)/share/elirl_ros/'
+     'config/fastdds_udp_loopback.xml'):
+        'test_readme.py::test_udp_loopback_profile_block; the profile itself: '
+        'test_shm_cleanup.py::test_the_runs_children_talk_udp_on_loopback_only',
     ('## The algorithm core as a library', 'import numpy as np'):
         'test_readme.py::test_core_library_block_output',
     ('## Experiments and results', 'python -m elirl_ros.experiments '):
@@ -222,6 +227,30 @@ def test_env_block_smoke():
     proc = subprocess.run(['bash', '-c', 'set -e\n' + code], capture_output=True, text=True,
                           cwd=ROOT, timeout=120, env=ros_helpers.ros_env())
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert '"ok": true' in proc.stdout, proc.stdout
+
+
+def test_udp_loopback_profile_block():
+    """The block names the installed profile; a learner started after it answers itself."""
+    ros_helpers.require_ros2()
+    code, = [b for b in blocks('### Persistence and restart', 'bash')
+             if 'FASTRTPS_DEFAULT_PROFILES_FILE' in b]
+    script = ('set -e\nsource tools/env.sh\n' + code
+              + '\necho "profile=$FASTRTPS_DEFAULT_PROFILES_FILE"'
+              + '\necho "range=$ROS_AUTOMATIC_DISCOVERY_RANGE"'
+              + '\ninstall/elirl_ros/lib/elirl_ros/learner --smoke\n')
+    env = ros_helpers.ros_env()
+    env.pop('FASTRTPS_DEFAULT_PROFILES_FILE', None)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'    # as a user's shell has it
+    proc = subprocess.run(['bash', '-c', script], capture_output=True, text=True,
+                          cwd=ROOT, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    profile = re.search(r'^profile=(.*)$', proc.stdout, re.M).group(1)
+    assert profile == os.path.join(ros_helpers.INSTALL_DIR, 'elirl_ros', 'share', 'elirl_ros',
+                                   'config', 'fastdds_udp_loopback.xml'), profile
+    with open(profile) as installed, open(ros_helpers.UDP_LOOPBACK_PROFILE) as source:
+        assert installed.read() == source.read()
+    assert 'range=SUBNET' in proc.stdout, proc.stdout
     assert '"ok": true' in proc.stdout, proc.stdout
 
 

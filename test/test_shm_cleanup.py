@@ -11,6 +11,11 @@ in-process participant starts (``ros_helpers.remove_unsized_shm``), and only
 such files: never a sized segment, a lock file, a file some process has open, or
 a fresh one (whose creator may be sizing it). The executables' start-up
 watchdog turns such a hang, outside the tests, into stacks and exit status 1.
+
+These tests run their learners on Fast DDS's shared memory
+(:func:`ros_helpers.shm_env`); the rest of the run uses none (``conftest``:
+UDPv4 on 127.0.0.1 only), and the last test checks that a child of the run
+really maps no segment and binds no socket off loopback.
 """
 
 import contextlib
@@ -89,7 +94,7 @@ class _UnsizedPorts:
                 pass
             t = time.time() - 60
             os.utime(path, (t, t))
-        self.env = ros_helpers.ros_env({'ROS_DOMAIN_ID': str(self.domain)})
+        self.env = ros_helpers.shm_env({'ROS_DOMAIN_ID': str(self.domain)})
         return self
 
     def __exit__(self, *exc):
@@ -139,3 +144,63 @@ def test_a_learner_whose_start_hangs_prints_its_stacks_and_exits_1(tmp_path):
     assert 'node_init_that_never_returns' in proc.stderr and 'learner.py' in proc.stderr
     assert 'learner up' not in proc.stderr
     assert took < 30, took
+
+
+# ------------------------------------------------- the run's children map no shared memory
+
+def _fastdds_shm_mappings(pid):
+    """Return the Fast DDS shared-memory files (``/dev/shm/fastrtps_*``) ``pid`` maps."""
+    with open(f'/proc/{pid}/maps') as f:
+        return sorted({line.split()[-1] for line in f
+                       if os.path.basename(line.split()[-1]).startswith('fastrtps_')})
+
+
+def _udp_bound_addresses(pid):
+    """Return the local IPv4 addresses of the UDP sockets ``pid`` holds (``/proc/net/udp``)."""
+    inodes = set()
+    for fd in os.listdir(f'/proc/{pid}/fd'):
+        with contextlib.suppress(OSError):
+            link = os.readlink(f'/proc/{pid}/fd/{fd}')
+            if link.startswith('socket:['):
+                inodes.add(link[len('socket:['):-1])
+    addresses = set()
+    with open(f'/proc/{pid}/net/udp') as f:
+        for line in f.read().splitlines()[1:]:
+            fields = line.split()
+            if fields[9] in inodes:
+                ip_hex = fields[1].split(':')[0]
+                addresses.add('.'.join(str(b) for b in bytes.fromhex(ip_hex)[::-1]))
+    return sorted(addresses)
+
+
+@pytest.mark.parametrize('transports', ['run', 'SHM'])
+def test_the_runs_children_talk_udp_on_loopback_only(transports):
+    """
+    A learner of this run maps no Fast DDS segment and binds UDP on 127.0.0.1 only.
+
+    The ``SHM`` case (rmw_fastrtps's LOCALHOST mode, as ``tools/env.sh`` runs a
+    node) is the control: it maps segments and binds 0.0.0.0, so the first case
+    would fail if the run's profile were lost, and the product works on both.
+    """
+    ros_helpers.require_ros()
+    if transports == 'run':
+        if (os.environ.get('ELIRL_TEST_TRANSPORTS') or 'UDP') != 'UDP':
+            pytest.skip('ELIRL_TEST_TRANSPORTS=SHM: this run uses shared memory')
+        env = ros_helpers.ros_env()
+    else:
+        env = ros_helpers.shm_env()
+    proc = ros_helpers.spawn_executable('learner', env=env)
+    with proc:
+        assert ros_helpers.wait_until(
+            lambda: 'learner up' in proc.stderr or proc.proc.poll() is not None, 60)
+        assert 'learner up' in proc.stderr, proc.describe()
+        mapped = _fastdds_shm_mappings(proc.proc.pid)
+        bound = _udp_bound_addresses(proc.proc.pid)
+        proc.stop()
+    assert bound, 'the learner holds no UDP socket'
+    if transports == 'SHM':
+        assert mapped, 'a learner on Fast DDS shared memory maps no segment'
+        assert '0.0.0.0' in bound, bound
+    else:
+        assert mapped == [], mapped
+        assert bound == ['127.0.0.1'], bound

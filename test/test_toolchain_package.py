@@ -161,7 +161,14 @@ def test_ci_run_exit_code(tmp_path, pytest_args, ok, expect):
 def test_test_isolation_environment_is_set():
     # conftest.py sets these for this process and every child it starts
     assert 1 <= int(os.environ['ROS_DOMAIN_ID']) <= 101
-    assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    if (os.environ.get('ELIRL_TEST_TRANSPORTS') or 'UDP') == 'UDP':
+        # UDPv4 on 127.0.0.1 only (config/fastdds_udp_loopback.xml); SUBNET keeps its transports
+        assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SUBNET'
+        assert os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] == ros_helpers.UDP_LOOPBACK_PROFILE
+        assert os.path.isfile(ros_helpers.UDP_LOOPBACK_PROFILE)
+    else:
+        assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+        assert 'FASTRTPS_DEFAULT_PROFILES_FILE' not in os.environ
 
 
 # ------------------------------------------------------------ the colcon install tree
