@@ -43,6 +43,7 @@
     prior_weight: 1.0         # map only: weight of the prior at L s on alpha (>= 0; 0 = paper)
     map_rounds: 2             # map only: code / MAP-fit alternations per update (>= 1)
     rho: 0.0                  # group lasso on the rows of L (shared feature selection; 0 = paper)
+    support_size: 0           # > 0: rewards refitted on the top rows of L (with rho > 0; 0 = paper)
     # Buffers
     max_buffered_demos: 1000  # demonstrations held for tasks not described yet
     max_queued_messages: 100000   # messages waiting for the worker (runtime-settable)

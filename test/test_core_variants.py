@@ -14,7 +14,7 @@ from elirl_ros.core.maxent import MaxEntIRL, NLLObjective, negative_log_likeliho
 from elirl_ros.core.mdp import TabularMDP, sample_demos
 from elirl_ros.core.variants import (DirectCode, basis_informed_fit, direct_encode,
                                      direct_kkt_violation, revisit_tasks, row_group_kkt_violation,
-                                     row_sparse_basis)
+                                     row_sparse_basis, shared_support, support_refit)
 
 
 def _random_task(seed, S=9, A=3, d=4, n_demos=2, length=6):
@@ -517,3 +517,51 @@ def test_elirl_with_rho_keeps_the_row_sparse_l_step_optimal_and_round_trips(tmp_
     for bad in (-0.1, float("inf"), True, "x"):
         with pytest.raises(ValueError, match="rho"):
             ELIRL(2, 0.05, 0.1, rho=bad)
+
+
+# ------------------------------------------------ a shared support, refits inside it
+
+def test_shared_support_is_the_top_rows_by_norm_non_zero_only_ascending():
+    L = np.array([[0.0, 0.0], [3.0, 4.0], [0.1, 0.0], [1.0, 0.0], [0.0, -5.0], [0.0, 0.0]])
+    assert shared_support(L, 1).tolist() == [1]          # norm 5, tie with row 4: lower index
+    assert shared_support(L, 2).tolist() == [1, 4]
+    assert shared_support(L, 3).tolist() == [1, 3, 4]
+    assert shared_support(L, 10).tolist() == [1, 2, 3, 4]     # zero rows never selected
+    assert shared_support(np.zeros((4, 2)), 3).tolist() == []
+    # brute force on random bases: the chosen rows hold the largest possible norm sum
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        L = rng.normal(size=(7, 2)) * (rng.random((7, 1)) < 0.7)
+        r = int(rng.integers(1, 8))
+        rows = shared_support(L, r)
+        norms = np.linalg.norm(L, axis=1)
+        assert rows.size == min(r, np.count_nonzero(norms))
+        assert np.isclose(norms[rows].sum(), np.sort(norms)[::-1][:rows.size].sum())
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="size"):
+            shared_support(L, bad)
+    with pytest.raises(ValueError, match="L must be"):
+        shared_support(np.array([1.0, np.nan]), 1)
+
+
+def test_support_refit_on_every_feature_is_the_plain_fit_and_zero_outside_its_rows():
+    mdp, demos, _ = _random_task(4, d=5, n_demos=3)
+    learner = MaxEntIRL(l2=1e-2, tol=1e-9)
+    theta, fit = support_refit(learner, mdp, demos, np.arange(5))
+    np.testing.assert_allclose(theta, learner.fit(mdp, demos).alpha, rtol=1e-10, atol=1e-12)
+    theta, fit = support_refit(learner, mdp, demos, [0, 3])
+    assert theta.shape == (5,) and fit.alpha.shape == (2,)
+    assert np.all(theta[[1, 2, 4]] == 0.0)
+    # the refit is MaxEnt IRL on those features: its gradient vanishes there
+    reduced = mdp.restrict_features([0, 3])
+    np.testing.assert_array_equal(reduced.features, mdp.features[:, [0, 3]])
+    np.testing.assert_allclose(theta[[0, 3]], learner.fit(reduced, demos).alpha)
+    again, _ = support_refit(learner, mdp, demos, [0, 3])
+    np.testing.assert_array_equal(again, theta)                 # deterministic
+    empty, none = support_refit(learner, mdp, demos, [])
+    assert none is None and np.all(empty == 0.0) and empty.shape == (5,)
+    with pytest.raises(ValueError, match="restrict_features"):
+        support_refit(learner, object(), demos, [0])
+    for bad in ([], [0, 0], [5], [-1], [0.5]):
+        with pytest.raises(ValueError, match="rows must be"):
+            mdp.restrict_features(bad)

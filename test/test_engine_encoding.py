@@ -201,3 +201,80 @@ def test_map_mode_needs_a_prior_base_learner_and_direct_refuses_received_fits():
                     n_demos=1)
     sub = eng.submit_fit(fit)
     assert sub.reason == 'invalid_fit' and "encoding='direct'" in sub.message
+
+
+# ------------------------------------------------------------- the shared support (support_size)
+
+def test_support_size_config_validation_and_learning_params():
+    with pytest.raises(ValueError, match=r'support_size must be an integer >= 0'):
+        EngineConfig(support_size=-1)
+    with pytest.raises(ValueError, match=r'support_size must be an integer >= 0'):
+        EngineConfig(support_size=1.5)
+    with pytest.raises(ValueError, match=r'with cross_domain=True support_size must be 0'):
+        EngineConfig(support_size=3, cross_domain=True)
+    assert 'support_size' not in EngineConfig().learning_params()   # old knowledge bases resume
+    assert EngineConfig(support_size=4).learning_params()['support_size'] == 4
+
+
+def test_support_rewards_are_refits_on_the_top_rows_of_L_and_everything_else_is_unchanged(
+        tmp_path):
+    """theta_t = the task's MaxEnt refit on shared_support(L, r); L and the codes as with 0."""
+    pytest.importorskip('elirl_ros.core.elirl')
+    from elirl_ros.bag.__main__ import learn_from_bag
+    from elirl_ros.core.maxent import MaxEntIRL
+    from elirl_ros.core.mdp import TabularMDP, validate_demos
+    from elirl_ros.core.variants import shared_support, support_refit
+    msgs = stream(n_tasks=4, n_demos=2)
+    path = tmp_path / 'stream.mcap'
+    write_bag(path, msgs)
+    cfg = config(rho=0.05, support_size=2)
+    eng, _ = learn_from_bag(str(path), cfg)
+    plain, _ = learn_from_bag(str(path), config(rho=0.05))
+    assert np.array_equal(eng.elirl.L, plain.elirl.L)
+    for t in eng.elirl.task_ids:
+        assert np.array_equal(eng.elirl.code(t), plain.elirl.code(t))
+    # the rule written out with the core only
+    base = MaxEntIRL(hessian=cfg.hessian, l2=cfg.l2, tol=cfg.tol, max_iter=cfg.max_iter,
+                     n_sampled=cfg.n_sampled, seed=cfg.seed)
+    rows = shared_support(eng.elirl.L, 2)
+    assert rows.size == 2
+    mdps, demos = {}, {}
+    for m in msgs:
+        if isinstance(m, TaskSpec):
+            mdps[m.task_id] = TabularMDP.from_triples(
+                m.num_states, m.num_actions, m.transition_rows, m.transition_cols,
+                m.transition_probs, m.features.reshape(m.num_states, m.feature_dim),
+                discount=m.discount or None, horizon=m.horizon or None)
+            demos[m.task_id] = []
+        else:
+            demos[m.task_id] += validate_demos(
+                mdps[m.task_id], [(np.asarray(m.states), np.asarray(m.actions))])
+    got = thetas(eng)
+    for t, theta in got.items():
+        want, _ = support_refit(base, mdps[t], demos[t], rows)
+        np.testing.assert_allclose(theta, want, rtol=1e-10, atol=1e-12, err_msg=t)
+        assert np.count_nonzero(theta) <= 2
+        assert np.array_equal(eng.reward(t).theta, theta)            # the same on every query
+    paper = thetas(plain)
+    assert any(not np.allclose(paper[t], got[t]) for t in got)
+    # resumed from a knowledge base: the same rewards; other support sizes are refused
+    kb = tmp_path / 'kb'
+    feed(LearnerEngine(config(knowledge_base=str(kb), rho=0.05, support_size=2)), msgs)
+    resumed = LearnerEngine(config(knowledge_base=str(kb), rho=0.05, support_size=2))
+    for t, theta in thetas(resumed).items():
+        np.testing.assert_allclose(theta, got[t], rtol=1e-10, atol=1e-12)
+    del resumed
+    with pytest.raises(KnowledgeBaseError, match=r"different parameters \['support_size'\]"):
+        LearnerEngine(config(knowledge_base=str(kb), rho=0.05, support_size=3))
+
+
+def test_support_size_refuses_received_fits():
+    from elirl_ros.engine.fits import FitRecord
+    spec = stream(n_tasks=1, n_demos=0, revisit=False)[0]
+    d = spec.feature_dim
+    eng = LearnerEngine(config(support_size=2))
+    eng.submit_task(spec)
+    sub = eng.submit_fit(FitRecord(task_id=spec.task_id, alpha=np.zeros(d),
+                                   hessian=np.eye(d).ravel(), n_demos=1))
+    assert sub.reason == 'invalid_fit' and 'support_size=2' in sub.message
+    assert "needs the task's demonstrations" in sub.message

@@ -304,6 +304,37 @@ def test_run_ordering_with_a_row_sparse_basis(tiny_tasks, tiny_fits):
             Variant("x", rho=bad, **base)
 
 
+def test_run_ordering_with_a_shared_support(tiny_tasks, tiny_fits):
+    """support > 0: every task's reward is its MaxEnt refit on the top rows of the final L."""
+    from elirl_ros.core.maxent import MaxEntIRL
+    from elirl_ros.core.variants import shared_support, support_refit
+    base = dict(k=2, mu=0.05, lam=0.1, hessian="covariance", rho=0.05)
+    order = np.array([3, 0, 4, 1, 2])
+    kw = dict(tasks=tiny_tasks, l2=1e-2, maxent_kwargs={"tol": 1e-6})
+    sparse = run_ordering(tiny_fits, order, Variant("s", **base), [3, 5], seed=1)
+    run = run_ordering(tiny_fits, order, Variant("u", support=3, **base), [3, 5], seed=1, **kw)
+    np.testing.assert_array_equal(run["L"], sparse["L"])           # the same basis
+    learner = MaxEntIRL(hessian="identity", l2=1e-2, tol=1e-6)
+    for c in range(2):
+        rows = shared_support(run["L"][c], 3)
+        np.testing.assert_array_equal(run["support_rows"][c], rows)
+        for u, task in enumerate(tiny_tasks):
+            want, _ = support_refit(learner, task.mdp, task.demos, rows)
+            np.testing.assert_allclose(run["theta_reopt"][c, u], want, rtol=1e-9, atol=1e-12)
+            np.testing.assert_array_equal(run["theta_elirl"][c, u], run["theta_reopt"][c, u])
+    assert np.all(run["support_seconds"] >= 0)
+    np.testing.assert_array_equal(run["theta_learned"], sparse["theta_learned"])   # L s
+    again = run_ordering(tiny_fits, order, Variant("u", support=3, **base), [3, 5], seed=1, **kw)
+    np.testing.assert_array_equal(again["theta_reopt"], run["theta_reopt"])   # deterministic
+    with pytest.raises(ValueError, match="support=3 needs the tasks"):
+        run_ordering(tiny_fits, order, Variant("u", support=3, **base), [5], seed=1)
+    assert Variant("u", support=3, **base).to_dict()["support"] == 3
+    assert "support" not in Variant("s", **base).to_dict()
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="support must be an int >= 0"):
+            Variant("x", support=bad, **base)
+
+
 def test_variants_study_tiny(tmp_path):
     """The encoding-variants study runs end to end on a tiny regime and writes its report."""
     from elirl_ros.experiments import variants_study

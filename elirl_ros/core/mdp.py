@@ -329,6 +329,37 @@ class TabularMDP:
                 f"{th.shape}")
         return self._features @ th
 
+    def restrict_features(self, rows: npt.ArrayLike) -> "TabularMDP":
+        """
+        Return this MDP with only the feature columns ``rows`` (same transitions, time).
+
+        Parameters
+        ----------
+        rows : array-like of int, shape (r,)
+            Distinct column indices into the features, ``0 <= rows[i] < d``, r >= 1.
+
+        Returns
+        -------
+        TabularMDP
+            Features of shape (S, r), ``F[:, rows]``; ``P`` is shared (read-only).
+
+        Raises
+        ------
+        ValueError
+            On an empty, repeated or out-of-range ``rows``.
+
+        """
+        idx = np.asarray(rows)
+        if (idx.ndim != 1 or idx.size < 1 or not np.issubdtype(idx.dtype, np.integer)
+                or idx.min() < 0 or idx.max() >= self.n_features
+                or np.unique(idx).size != idx.size):
+            raise ValueError(f"rows must be distinct integers in [0, {self.n_features}), at "
+                             f"least one; got {np.asarray(rows).tolist()!r}")
+        out = TabularMDP.__new__(TabularMDP)
+        out.__dict__.update(self.__dict__)
+        out._features = _readonly(np.ascontiguousarray(self._features[:, idx]))
+        return out
+
     def __repr__(self) -> str:
         time = (f"horizon={self._horizon}" if self.is_finite_horizon
                 else f"discount={self._discount}")

@@ -84,6 +84,26 @@ A row-sparse basis (:func:`row_sparse_basis`, ``ELIRL(rho=...)``)
     target regime (``results/variants/rowsparse_check.py``) before it became
     an option.
 
+A shared support, then each task's own fit in it (:func:`shared_support`, :func:`support_refit`)
+    The row-sparse basis makes the tasks agree on which features matter; its
+    rewards are still ``L s_t``, a Taylor-step code in a k-dimensional span.
+    Here the basis only *selects*: the ``r`` features with the largest row
+    norms ``||L_i,:||_2`` (the ones the tasks share most), and each task's
+    reward is its base learner refitted on those features alone::
+
+        rows = top_r ||L_i,:||_2,     theta_t[rows] = argmin_a NLL_t(a; F[:, rows])
+                                                      + (l2/2) ||a||^2,  0 elsewhere
+
+    the relaxed (group) lasso's second stage (Meinshausen, "Relaxed Lasso",
+    Comput. Stat. Data Anal. 2007) on the multi-task group lasso's support
+    (Obozinski, Taskar & Jordan 2010, above), with a support *budget* ``r``
+    instead of the lasso's own support, which with one or two demonstrations
+    per task holds 30-40 of 106 features (``results/variants/
+    support_check.py``: refitting on all of them gave 0.89x MaxEnt's EVD;
+    ``select_check.py``: the top 12 gave 0.66x).  The refit is the plain
+    single-task fit on ``r`` instead of ``d`` features: fewer parameters to
+    pin down with few demonstrations, and no Taylor step.
+
 Both are deterministic functions of their inputs.  :class:`ELIRL`
 (``encoding="direct"`` / ``"map"``) uses them; the paper's encoder stays the
 default.
@@ -136,6 +156,8 @@ __all__ = [
     "RowSparseBasis",
     "row_sparse_basis",
     "row_group_kkt_violation",
+    "shared_support",
+    "support_refit",
 ]
 
 #: ELIRL's encoding modes: the paper's, direct encoding, the MAP base learner.
@@ -807,3 +829,77 @@ def row_sparse_basis(M: npt.ArrayLike, c: npt.ArrayLike, rho: float, d: int, k: 
                       ConvergenceWarning, stacklevel=2)
     return RowSparseBasis(L=L, objective=objective, kkt=kkt, iterations=it,
                           converged=converged)
+
+
+# --------------------------------------------------------------------------
+# a shared support, then each task's own fit inside it
+
+def shared_support(L: npt.ArrayLike, size: int) -> npt.NDArray[np.intp]:
+    """
+    Return the ``size`` rows of ``L`` with the largest norms (non-zero rows only), ascending.
+
+    Parameters
+    ----------
+    L : ndarray of shape (d, k)
+        A basis (the row-sparse one of ``ELIRL(rho=...)`` is made for this).
+    size : int >= 1
+        The support budget ``r``.
+
+    Returns
+    -------
+    ndarray of int, shape (min(size, number of non-zero rows),)
+        Row (feature) indices, ascending; ties in norm go to the lower index.
+
+    Raises
+    ------
+    ValueError
+        On an ``L`` that is not a finite 2-D array or a ``size`` below 1.
+
+    """
+    L_a = f64(L)
+    if L_a.ndim != 2 or not np.all(np.isfinite(L_a)):
+        raise ValueError(f"L must be a finite array of shape (d, k); got shape {L_a.shape}")
+    if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1:
+        raise ValueError(f"size must be an integer >= 1; got size={size!r}")
+    norms = np.linalg.norm(L_a, axis=1)
+    ranked = np.argsort(-norms, kind="stable")[:int(size)]
+    return np.sort(ranked[norms[ranked] > 0.0])
+
+
+def support_refit(learner: Any, task: Any, demos: Any, rows: npt.ArrayLike
+                  ) -> Tuple[FloatArray, Optional[TaskFit]]:
+    """
+    Refit one task's base learner on the features ``rows`` only (module docstring).
+
+    Parameters
+    ----------
+    learner : BaseLearner
+        E.g. :class:`elirl_ros.core.maxent.MaxEntIRL` (its own prior and settings).
+    task
+        What ``learner.fit`` takes, with ``restrict_features(rows)`` and
+        ``n_features`` (:class:`elirl_ros.core.mdp.TabularMDP`).
+    demos
+        The task's demonstrations (all of them).
+    rows : array-like of int, shape (r,)
+        The support (:func:`shared_support`); empty gives ``theta = 0``.
+
+    Returns
+    -------
+    theta : ndarray of shape (d,)
+        The refit's alpha on ``rows``, 0 elsewhere.
+    fit : TaskFit or None
+        The reduced fit (its ``alpha`` and ``hessian`` have shape (r,), (r, r));
+        None for an empty support.
+
+    """
+    restrict = getattr(task, "restrict_features", None)
+    if restrict is None:
+        raise ValueError(f"a support refit needs a task with restrict_features (a TabularMDP); "
+                         f"got {type(task).__name__}")
+    idx = np.asarray(rows, dtype=np.intp).reshape(-1)
+    theta = np.zeros(int(task.n_features))
+    if idx.size == 0:
+        return theta, None
+    fit = learner.fit(restrict(idx), demos)
+    theta[idx] = fit.alpha
+    return theta, fit

@@ -146,6 +146,8 @@ class LearnerEngine:
         self._pending_seq: Dict[str, int] = {}
         self._digests: Dict[str, str] = {}
         self._delta = Delta()              # changes since the last save (the update log)
+        # support_size > 0: task_id -> (support rows, n_fit, theta) of its last refit
+        self._support_cache: Dict[str, Tuple[Tuple[int, ...], int, np.ndarray]] = {}
         self._store: Optional[KnowledgeBaseStore] = None
         self._save_error: Optional[str] = None
         self.save_failures = 0
@@ -381,6 +383,12 @@ class LearnerEngine:
                                 f"TaskFit for {fit.task_id!r} refused: encoding='direct' "
                                 "encodes each task by its likelihood, which needs the "
                                 "task's demonstrations, not a fit", 'fit', fit.stamp_ns)
+        if self.config.support_size:
+            return self._reject('invalid_fit', fit.task_id,
+                                f'TaskFit for {fit.task_id!r} refused: support_size='
+                                f'{self.config.support_size} refits each task on the shared '
+                                "support, which needs the task's demonstrations, not a fit",
+                                'fit', fit.stamp_ns)
         if task.source == 'demos' or fit.task_id in self._s.pending:
             return self._reject('source_conflict', fit.task_id,
                                 f'task {fit.task_id!r} is learned from raw demonstrations '
@@ -560,6 +568,14 @@ class LearnerEngine:
         """
         elirl = self._elirl if self._elirl is not None else self._factory.new(self.config)
         mode = self.config.encoding if not self.config.cross_domain else 'paper'
+        if self.config.support_size:        # checked before anything changes
+            if demos is None:
+                raise ValueError(f'support_size={self.config.support_size} needs the '
+                                 "task's demonstrations; a TaskFit cannot be refitted")
+            if not hasattr(task.model, 'restrict_features'):
+                raise ValueError(f'support_size={self.config.support_size} refits on a '
+                                 'subset of the features, which needs a discrete task '
+                                 f'(TabularMDP); task {task.spec.task_id!r} is not one')
         if mode == 'map' and demos is not None:
             start = fit if fit is not None else TaskFit(
                 alpha=alpha, hessian=hessian, n_demos=int(n_demos), nll=float(nll),
@@ -602,7 +618,7 @@ class LearnerEngine:
         self._s.version += 1
         self._dirty = True
         return TaskUpdate(task.spec.task_id, task.spec.group_id,
-                          np.array(elirl.theta(task.spec.task_id), dtype=np.float64),
+                          self._theta(task.spec.task_id, task),
                           np.array(s, dtype=np.float64), alpha.copy(), task.n_fit,
                           self._s.version, task.converged, task.nll)
 
@@ -694,7 +710,7 @@ class LearnerEngine:
         if not task.fitted or self._elirl is None or task.alpha is None:
             raise UnknownTaskError(f'task {task_id!r} has no reward estimate yet '
                                    '(no demonstration fitted)')
-        theta = np.array(self._elirl.theta(task_id), dtype=np.float64)
+        theta = self._theta(task_id, task)
         s = np.array(self._elirl.code(task_id), dtype=np.float64)
         kind = find_kind(task.spec.kind)
         assert kind is not None
@@ -703,6 +719,33 @@ class LearnerEngine:
                           task.n_fit, self._s.version, task.converged, task.nll,
                           np.zeros(0) if rewards is None else rewards,
                           kind.learner_name(self._base(task.spec.kind)))
+
+    def _theta(self, task_id: str, task: TaskState) -> np.ndarray:
+        """
+        Return a task's reward parameters theta_t, ndarray of shape (d,) (a new array).
+
+        ``L s_t``; with ``support_size > 0`` the task's base learner refitted on the
+        shared support of the current ``L`` (:func:`elirl_ros.core.variants.
+        support_refit`), recomputed only when that support or the task's
+        demonstrations changed since its last refit.
+        """
+        assert self._elirl is not None
+        size = self.config.support_size
+        if not size:
+            return np.array(self._elirl.theta(task_id), dtype=np.float64)
+        from elirl_ros.core.variants import shared_support, support_refit
+        L = self._elirl.L
+        assert L is not None and task.demos is not None
+        rows = tuple(int(i) for i in shared_support(L, size))
+        hit = self._support_cache.get(task_id)
+        if hit is not None and hit[0] == rows and hit[1] == task.n_fit:
+            return hit[2].copy()
+        theta, _ = support_refit(self._base(task.spec.kind), task.model, list(task.demos),
+                                 np.asarray(rows, dtype=np.intp))
+        theta = np.asarray(theta, dtype=np.float64)
+        theta.setflags(write=False)
+        self._support_cache[task_id] = (rows, int(task.n_fit), theta)
+        return theta.copy()
 
     def rewards(self) -> List[TaskReward]:
         """Estimates of every task that has one, in arrival order."""

@@ -186,6 +186,16 @@ class EngineConfig:
         :func:`elirl_ros.core.variants.row_sparse_basis`); 0 (default) is the
         paper's step. Single-domain only; part of :meth:`learning_params` when
         not 0.
+    support_size : int
+        > 0: each task's reward is its base learner refitted on the
+        ``support_size`` features with the largest row norms of ``L`` (the
+        shared support: :func:`elirl_ros.core.variants.shared_support` and
+        ``support_refit``, beyond the paper; meant with ``rho > 0``), not
+        ``L s_t``; 0 (default) is the paper's ``theta_t = L s_t``. Needs each
+        task's demonstrations (a received TaskFit is refused) and discrete
+        tasks; single-domain only. ``L``, the codes and every update are the
+        same as with 0: only the rewards differ. Part of :meth:`learning_params`
+        when not 0.
 
     """
 
@@ -212,6 +222,7 @@ class EngineConfig:
     prior_weight: float = 1.0
     map_rounds: int = 2
     rho: float = 0.0
+    support_size: int = 0
 
     #: The fields that only the cross-domain learner reads.
     CROSS_DOMAIN_FIELDS = ('latent_dim', 'psi_ridge', 'psi_prior', 'rescale_hessian')
@@ -259,6 +270,7 @@ class EngineConfig:
         real('prior_weight', 0, False)
         integer('map_rounds', 1)
         real('rho', 0, False)
+        integer('support_size', 0)
         if self.encoding not in ENCODING_MODES:
             raise ValueError(
                 f'encoding must be one of {", ".join(map(repr, ENCODING_MODES))}; '
@@ -269,6 +281,9 @@ class EngineConfig:
         if self.cross_domain and self.rho:
             raise ValueError(f'rho={self.rho!r} needs the single-domain ELIRL; with '
                              'cross_domain=True rho must be 0')
+        if self.cross_domain and self.support_size:
+            raise ValueError(f'support_size={self.support_size!r} needs the single-domain '
+                             'ELIRL; with cross_domain=True support_size must be 0')
 
     @classmethod
     def from_dict(cls, values: Optional[Dict[str, Any]]) -> 'EngineConfig':
@@ -301,7 +316,8 @@ class EngineConfig:
         ``encoding`` is not ``'paper'`` (``prior_weight`` and ``map_rounds`` only
         with ``'map'``), so a knowledge base of the paper's mode saved before
         the modes existed resumes, and one learned in another mode does not
-        resume under different settings; ``rho`` likewise only when not 0.
+        resume under different settings; ``rho`` and ``support_size`` likewise
+        only when not 0.
         """
         d = dataclasses.asdict(self)
         for key in ('knowledge_base', 'max_buffered_demos'):
@@ -316,6 +332,8 @@ class EngineConfig:
                 d.pop(key)
         if not self.rho:
             d.pop('rho')
+        if not self.support_size:
+            d.pop('support_size')
         return d
 
 

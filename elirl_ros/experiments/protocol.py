@@ -45,7 +45,8 @@ import numpy as np
 from elirl_ros.core.base import TaskFit
 from elirl_ros.core.elirl import ELIRL
 from elirl_ros.core.maxent import MaxEntIRL, hessian_at
-from elirl_ros.core.variants import ENCODINGS, basis_informed_fit, revisit_tasks
+from elirl_ros.core.variants import (ENCODINGS, basis_informed_fit, revisit_tasks,
+                                     shared_support, support_refit)
 from elirl_ros.engine.records import HESSIAN_METHODS
 from elirl_ros.experiments.evaluation import TaskEvaluator
 
@@ -57,6 +58,7 @@ __all__ = [
     "fit_tasks",
     "hessians_for",
     "run_ordering",
+    "support_rewards",
     "evaluate_tasks",
     "run_experiment",
     "mean_se",
@@ -100,6 +102,11 @@ class Variant:
         Group-lasso weight over the rows of L in ELIRL's L step (shared
         feature selection, :func:`elirl_ros.core.variants.row_sparse_basis`);
         0 is the paper's step.
+    support : int, default 0
+        > 0: each task's reward is its MaxEnt IRL refitted on the ``support``
+        features with the largest row norms of the checkpoint's L
+        (:func:`elirl_ros.core.variants.shared_support`, ``support_refit``)
+        instead of ``L s``; needs the tasks in :func:`run_ordering`.
 
     """
 
@@ -113,6 +120,7 @@ class Variant:
     map_rounds: int = 2
     revisit_rounds: int = 0
     rho: float = 0.0
+    support: int = 0
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
@@ -135,6 +143,9 @@ class Variant:
                 f"revisit_rounds must be an int >= 0; got revisit_rounds={self.revisit_rounds!r}")
         if isinstance(self.rho, bool) or not (np.isfinite(self.rho) and self.rho >= 0):
             raise ValueError(f"rho must be finite and >= 0; got rho={self.rho!r}")
+        if (isinstance(self.support, bool) or not isinstance(self.support, (int, np.integer))
+                or self.support < 0):
+            raise ValueError(f"support must be an int >= 0; got support={self.support!r}")
 
     def to_dict(self):
         out = dataclasses.asdict(self)
@@ -145,6 +156,8 @@ class Variant:
             del out["revisit_rounds"]
         if not self.rho:
             del out["rho"]
+        if not self.support:
+            del out["support"]
         return out
 
 
@@ -433,8 +446,8 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
         ELIRL seed (L initialisation, column re-initialisations).
     tasks : list of Task, optional
         Required by the ``"direct"`` and ``"map"`` encodings (their
-        likelihoods / refits), with the ``l2`` and ``maxent_kwargs`` of
-        the fits.
+        likelihoods / refits) and by ``variant.support``, with the ``l2`` and
+        ``maxent_kwargs`` of the fits.
     l2 : float
         MaxEnt's L2 prior weight (``"map"`` refits).
     maxent_kwargs : dict, optional
@@ -458,16 +471,66 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
             whether the re-optimised code is all zero (theta = 0).
         ``revisit_seconds`` : float
             time of the revisit rounds after the last arrival (0 without).
+        ``L`` : ndarray of shape (C, d, k)
+            The basis at each checkpoint.
+        ``support_rows`` : list of C ndarrays of int
+            ``variant.support > 0`` only: each checkpoint's shared support; then
+            ``theta_elirl`` and ``theta_reopt`` are the support refits of every
+            task (``theta_learned`` stays ``L s``).
+        ``support_seconds`` : ndarray of shape (T,)
+            ``variant.support > 0`` only: each task's refit at the last checkpoint.
 
     """
     if variant.encoding != "paper" or variant.revisit_rounds:
-        return _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2,
-                                     maxent_kwargs)
+        out = _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2,
+                                    maxent_kwargs)
+    else:
+        out = _run_ordering_paper(fits, order, variant, checkpoints, seed)
+    if variant.support:
+        out = support_rewards(out, variant, tasks, seed, l2, maxent_kwargs)
+    return out
+
+
+def support_rewards(run, variant, tasks, seed, l2=1e-2, maxent_kwargs=None):
+    """
+    Return ``run`` (of :func:`run_ordering`) with every checkpoint's rewards refitted.
+
+    Each task's reward at checkpoint c becomes its MaxEnt IRL refit on the
+    ``variant.support`` rows of ``run["L"][c]`` with the largest norms
+    (``theta_elirl`` and ``theta_reopt``); adds ``support_rows`` and
+    ``support_seconds``. ``run`` itself is not changed, so one run of the
+    basis serves every support size (the variants study's tuning).
+    """
+    T = run["theta_reopt"].shape[1]
+    out = dict(run, theta_elirl=np.array(run["theta_elirl"]),
+               theta_reopt=np.array(run["theta_reopt"]))
+    if tasks is None or len(tasks) != T:
+        raise ValueError(f"support={variant.support} needs the tasks (one per fit); got "
+                         f"{None if tasks is None else len(tasks)} for {T} fits")
+    kwargs = dict(maxent_kwargs or {})
+    kwargs.pop("hessian", None)
+    learner = MaxEntIRL(hessian="identity", l2=l2, seed=_child_seed(seed, 29), **kwargs)
+    out["support_rows"] = []
+    out["support_seconds"] = np.full(T, np.nan)
+    for c, L in enumerate(out["L"]):
+        rows = shared_support(L, int(variant.support))
+        out["support_rows"].append(rows)
+        for u in range(T):
+            t0 = time.perf_counter()
+            theta, _ = support_refit(learner, tasks[u].mdp, tasks[u].demos, rows)
+            out["support_seconds"][u] = time.perf_counter() - t0
+            out["theta_elirl"][c, u] = out["theta_reopt"][c, u] = theta
+    return out
+
+
+def _run_ordering_paper(fits, order, variant, checkpoints, seed):
+    """:func:`run_ordering` for the paper's encoding, from the stored fits only."""
     T = len(fits)
     d = fits[0].alpha.shape[0]
     H = [f.hessians[variant.hessian] for f in fits]
     model = ELIRL(variant.k, variant.mu, variant.lam, seed=seed, rho=variant.rho)
     C = len(checkpoints)
+    bases = np.zeros((C, d, variant.k))
     theta_elirl = np.zeros((C, T, d))
     theta_reopt = np.zeros((C, T, d))
     trained = np.zeros((C, T), dtype=bool)
@@ -484,6 +547,7 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
         theta_learned[t] = model.theta(ids[t])
         if c < C and i + 1 == checkpoints[c]:
             L = np.array(model.L)
+            bases[c] = L
             is_trained = np.zeros(T, dtype=bool)
             is_trained[order[:i + 1]] = True
             for u in range(T):
@@ -497,7 +561,7 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
             trained[c] = is_trained
             c += 1
             while c < C and checkpoints[c] == checkpoints[c - 1]:   # e.g. 10 % and 30 % of 3
-                for arr in (theta_elirl, theta_reopt, trained, zero_code):
+                for arr in (theta_elirl, theta_reopt, trained, zero_code, bases):
                     arr[c] = arr[c - 1]
                 c += 1
     if c != C:
@@ -505,7 +569,8 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
             f"checkpoints must be non-decreasing and <= {T}; got {list(checkpoints)}")
     return dict(theta_elirl=theta_elirl, theta_reopt=theta_reopt, trained=trained,
                 theta_learned=theta_learned, observe_seconds=observe_seconds,
-                encode_seconds=encode_seconds, zero_code=zero_code, revisit_seconds=0.0)
+                encode_seconds=encode_seconds, zero_code=zero_code, revisit_seconds=0.0,
+                L=bases)
 
 
 def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, maxent_kwargs):
@@ -539,6 +604,7 @@ def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, ma
                       nll=float("nan"), iterations=f.iterations, converged=f.converged)
               for f in fits]
     C = len(checkpoints)
+    bases = np.zeros((C, d, variant.k))
     theta_elirl = np.zeros((C, T, d))
     theta_reopt = np.zeros((C, T, d))
     trained = np.zeros((C, T), dtype=bool)
@@ -576,6 +642,7 @@ def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, ma
             revisit_seconds = time.perf_counter() - t0
         if c < C and i + 1 == checkpoints[c]:
             L = np.array(model.L)
+            bases[c] = L
             is_trained = np.zeros(T, dtype=bool)
             is_trained[order[:i + 1]] = True
             for u in range(T):
@@ -589,7 +656,7 @@ def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, ma
             trained[c] = is_trained
             c += 1
             while c < C and checkpoints[c] == checkpoints[c - 1]:
-                for arr in (theta_elirl, theta_reopt, trained, zero_code):
+                for arr in (theta_elirl, theta_reopt, trained, zero_code, bases):
                     arr[c] = arr[c - 1]
                 c += 1
     if c != C:
@@ -598,7 +665,7 @@ def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, ma
     return dict(theta_elirl=theta_elirl, theta_reopt=theta_reopt, trained=trained,
                 theta_learned=theta_learned, observe_seconds=observe_seconds,
                 encode_seconds=encode_seconds, zero_code=zero_code,
-                revisit_seconds=revisit_seconds)
+                revisit_seconds=revisit_seconds, L=bases)
 
 
 def grid_points(grid):

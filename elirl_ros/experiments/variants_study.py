@@ -14,6 +14,10 @@ Compares, on Objectworld (spec 6.1 generator, a new layout per task):
 * ``rowsparse``: the paper's ELIRL with a group lasso over the rows of L in
   its L step (``ELIRL(rho=...)``: shared feature selection,
   :func:`elirl_ros.core.variants.row_sparse_basis`);
+* ``support``: the row-sparse basis as a feature selector only: each task's
+  reward is its MaxEnt IRL refitted on the ``r`` features with the largest row
+  norms of the final L (:func:`elirl_ros.core.variants.shared_support`,
+  :func:`~elirl_ros.core.variants.support_refit`);
 
 (:mod:`elirl_ros.core.variants`), all ELIRL modes with the ``covariance``
 Hessian (spec 3.3; settled by the regime study) for the basis update, all tasks
@@ -24,6 +28,8 @@ Hyper-parameters come from a separate *tuning* task set only (seed
 ``direct`` over its own ``mu`` grid with ``(k, lam)`` fixed at the paper
 mode's choice; ``rowsparse`` over ``k x rho`` with the paper mode's
 ``(mu, lam)`` (``rho = 0`` with the paper's ``k`` is the paper's mode);
+``support`` over ``k x rho x r`` (its own ``support_rho`` and ``support`` grids)
+with the paper mode's ``(mu, lam)``;
 ``map`` over ``mu x prior_weight`` (``prior_weight = 0`` is the paper's mode
 exactly) with the same ``(k, lam)`` (regimes with ``map_mu="paper"``:
 ``mu`` fixed at the paper mode's, only the prior weight tuned); ``refine``
@@ -48,7 +54,8 @@ import numpy as np
 
 from elirl_ros.experiments.evaluation import TaskEvaluator
 from elirl_ros.experiments.protocol import (Variant, _child_seed, _silent, evaluate_tasks,
-                                            fit_tasks, hessians_for, mean_se, run_ordering)
+                                            fit_tasks, hessians_for, mean_se, run_ordering,
+                                            support_rewards)
 from elirl_ros.experiments.report import write_json
 
 __all__ = ["StudyRegime", "STUDY_REGIMES", "QUICK_STUDY_REGIMES", "STUDY_GRID",
@@ -75,7 +82,7 @@ INTRO = ("Objectworld (spec 6.1 generator, a new layout per task, γ = 0.9). Met
          "pooled over the evaluation seeds).")
 L2 = 1e-2
 HESSIAN = "covariance"
-METHODS = ("maxent", "paper", "direct", "map", "refine", "rowsparse")
+METHODS = ("maxent", "paper", "direct", "map", "refine", "rowsparse", "support")
 ELIRL_METHODS = METHODS[1:]
 #: passes over all tasks after the last arrival (``refine``)
 REVISIT_ROUNDS = 2
@@ -85,11 +92,14 @@ REVISIT_ROUNDS = 2
 STUDY_GRID = dict(k=(5, 10), mu=(1e-2, 1e-1, 1.0), lam=(1e-2, 1e-1),
                   mu_direct=(1e-1, 1.0, 10.0, 100.0),
                   prior_weight=(0.0, 0.03, 0.1, 0.3, 1.0),
-                  rho=(0.0, 0.3, 1.0, 3.0, 10.0, 30.0))
+                  rho=(0.0, 0.3, 1.0, 3.0, 10.0, 30.0),
+                  support=(8, 12, 16, 24), support_rho=(3.0, 10.0))
 QUICK_GRID = dict(k=(5,), mu=(1e-1, 1.0), lam=(1e-1,), mu_direct=(1.0,),
-                  prior_weight=(0.0, 1.0), rho=(0.0, 1.0))
+                  prior_weight=(0.0, 1.0), rho=(0.0, 1.0), support=(8,), support_rho=(1.0,))
 #: ``rho`` grid for grids without one (reports written before ``rowsparse``)
 RHO_DEFAULT = (0.0, 1.0)
+#: ``support`` / ``support_rho`` grids for grids without them (before ``support``)
+SUPPORT_DEFAULT, SUPPORT_RHO_DEFAULT = (8, 12, 16, 24), (3.0, 10.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,6 +145,14 @@ STUDY_REGIMES = tuple(
                                 ("8x8-d1", 8, 1, 16), ("8x8-d2", 8, 2, 16),
                                 ("8x8-d4", 8, 4, 16), ("16x16-d2-T48", 16, 2, 48),
                                 ("8x8-d8", 8, 8, 16), ("8x8-d2-T48", 8, 2, 48),
+                                ("32x32-d1", 32, 1, 12), ("32x32-d2", 32, 2, 12))]
+    # the shared support with per-task refits, likewise
+    + [StudyRegime(f"{name}-support", size, n, T, methods=("paper", "support"))
+       for name, size, n, T in (("16x16-d2-T24", 16, 2, 24), ("16x16-d2", 16, 2, 12),
+                                ("16x16-d1", 16, 1, 12), ("16x16-d4", 16, 4, 12),
+                                ("8x8-d1", 8, 1, 16), ("8x8-d2", 8, 2, 16),
+                                ("8x8-d4", 8, 4, 16), ("16x16-d2-T48", 16, 2, 48),
+                                ("8x8-d8", 8, 8, 16), ("8x8-d2-T48", 8, 2, 48),
                                 ("32x32-d1", 32, 1, 12), ("32x32-d2", 32, 2, 12))])
 QUICK_STUDY_REGIMES = (StudyRegime("8x8-d2", 8, 2, 6),)
 
@@ -160,17 +178,28 @@ def _task_set(regime, seed, transfer):
 
 def _variant(method: str, point: Dict[str, Any]) -> Variant:
     refine = method == "refine"
-    encoding = "map" if refine else "paper" if method == "rowsparse" else method
+    encoding = "map" if refine else "paper" if method in ("rowsparse", "support") else method
     return Variant(method, k=int(point["k"]), mu=float(point["mu"]), lam=float(point["lam"]),
                    hessian=HESSIAN, encoding=encoding,
                    prior_weight=float(point.get("prior_weight", 1.0)),
                    revisit_rounds=REVISIT_ROUNDS if refine else 0,
-                   rho=float(point.get("rho", 0.0)))
+                   rho=float(point.get("rho", 0.0)), support=int(point.get("support", 0)))
 
 
 def _run(method, point, s, order, seed):
-    return run_ordering(s["fits"], order, _variant(method, point), [len(s["fits"])], seed,
-                        tasks=s["tasks"], l2=L2, maxent_kwargs=MAXENT)
+    variant = _variant(method, point)
+    if not variant.support:
+        return run_ordering(s["fits"], order, variant, [len(s["fits"])], seed,
+                            tasks=s["tasks"], l2=L2, maxent_kwargs=MAXENT)
+    # the basis does not depend on the support size: one run per (k, mu, lam, rho),
+    # kept with the task set, serves every r (run_ordering(..., support=r) exactly)
+    key = (order.tobytes(), seed, variant.k, variant.mu, variant.lam, variant.rho)
+    runs = s.setdefault("basis_runs", {})
+    if key not in runs:
+        runs[key] = run_ordering(s["fits"], order, dataclasses.replace(variant, support=0),
+                                 [len(s["fits"])], seed, tasks=s["tasks"], l2=L2,
+                                 maxent_kwargs=MAXENT)
+    return support_rewards(runs[key], variant, s["tasks"], seed, L2, MAXENT)
 
 
 def _tune(method, points, tune, seed):
@@ -218,6 +247,11 @@ def study_regime(regime: StudyRegime, grid: Dict[str, Sequence[float]], *, tune_
             elif method == "rowsparse":
                 points = [dict(k=k, mu=chosen["paper"]["mu"], lam=chosen["paper"]["lam"],
                                rho=r) for k in grid["k"] for r in grid.get("rho", RHO_DEFAULT)]
+            elif method == "support":
+                points = [dict(k=k, mu=chosen["paper"]["mu"], lam=chosen["paper"]["lam"],
+                               rho=r, support=int(n)) for k in grid["k"]
+                          for r in grid.get("support_rho", SUPPORT_RHO_DEFAULT)
+                          for n in grid.get("support", SUPPORT_DEFAULT)]
             else:
                 points = [dict(kl, mu=m) for m in grid.get("mu_direct", grid["mu"])]
         best, scores = _tune(method, points, tune, tune_seed)
@@ -249,10 +283,11 @@ def study_regime(regime: StudyRegime, grid: Dict[str, Sequence[float]], *, tune_
                 for p, v in vals.items():
                     per_task[method].setdefault(f"{inst}/{p}", []).extend(
                         v.mean(axis=0).tolist())
-            # per task: its observe plus its share of the revisit passes (refine)
+            # per task: its observe plus its share of the revisit passes (refine) plus
+            # its refit on the final support (support)
             seconds[method].extend(np.nanmean(
-                [r["observe_seconds"] + r["revisit_seconds"] / T for r in runs],
-                axis=0).tolist())
+                [r["observe_seconds"] + r["revisit_seconds"] / T
+                 + r.get("support_seconds", 0.0) for r in runs], axis=0).tolist())
         progress(f"{regime.name}: evaluated seed {seed} ({time.perf_counter() - t0:.0f} s)")
     out: Dict[str, Any] = dict(regime=dataclasses.asdict(regime), description=regime.describe(),
                                chosen=chosen, tune=tune_scores, maxent_tune_soft=maxent_tune,
@@ -286,11 +321,13 @@ def _point(p: Optional[Dict[str, Any]]) -> str:
         s += f", w={p['prior_weight']:g}"
     if "rho" in p:
         s += f", ρ={p['rho']:g}"
+    if p.get("support"):
+        s += f", r={p['support']}"
     return s
 
 
 TITLES = {"paper": "ELIRL paper", "direct": "ELIRL direct", "map": "ELIRL map",
-          "refine": "ELIRL refine", "rowsparse": "ELIRL rowsparse"}
+          "refine": "ELIRL refine", "rowsparse": "ELIRL rowsparse", "support": "ELIRL support"}
 
 
 def _best_method(result: Dict[str, Any], key: str = "train/soft") -> str:
@@ -320,7 +357,9 @@ def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "")
              f"{list(meta['grid'].get('mu_direct', meta['grid']['mu']))}; prior weight w ∈ "
              f"{list(meta['grid']['prior_weight'])} (map, refine); refine revisits every "
              f"task {REVISIT_ROUNDS} times; row weight ρ ∈ "
-             f"{list(meta['grid'].get('rho', RHO_DEFAULT))} (rowsparse). MaxEnt L2 prior "
+             f"{list(meta['grid'].get('rho', RHO_DEFAULT))} (rowsparse); support ρ ∈ "
+             f"{list(meta['grid'].get('support_rho', SUPPORT_RHO_DEFAULT))}, r ∈ "
+             f"{list(meta['grid'].get('support', SUPPORT_DEFAULT))} (support). MaxEnt L2 prior "
              f"{L2:g}; Hessian {HESSIAN}.", "",
              "Regimes: " + "; ".join(f"`{r['regime']['name']}` {r['description']}"
                                      for r in results) + ".", "",
@@ -394,7 +433,8 @@ def render(results: List[Dict[str, Any]], meta: Dict[str, Any], notes: str = "")
               "covariance Hessian adds little); ELIRL's observe (paper: encode + L update; "
               "direct: plus the proximal Newton encoding; map: plus the MAP refits; refine: "
               "map's plus its share of the revisit passes, i.e. their total / T; rowsparse: "
-              "the paper's with the group-lasso L step).", "",
+              "the paper's with the group-lasso L step; support: rowsparse's plus the task's "
+              "MaxEnt refit on the final support).", "",
               "![soft EVD ratio to MaxEnt](evd_ratio.png)", ""]
     if notes:
         lines += ["## Findings", "", notes.strip(), ""]

@@ -239,6 +239,11 @@ PARAMETERS: Dict[str, _Param] = {
     'rho': _Param(_DEF.rho, 'weight of a group lasso over the rows of L in the L step '
                   '(shared feature selection, beyond the paper, results/variants/report.md); '
                   '0 = the paper; single-domain only', 0.0, 1e9),
+    'support_size': _Param(_DEF.support_size, 'each reward is the task refitted (MaxEnt IRL) '
+                           'on the support_size features with the largest row norms of L (the '
+                           'shared support; use with rho > 0; results/variants/report.md) '
+                           'instead of L s; 0 = the paper; needs demonstrations (TaskFit '
+                           'messages refused), discrete tasks, single-domain', 0, 10**6),
     'max_queued_messages': _Param(100000, 'messages waiting for the worker before new ones '
                                           'are dropped (queue_overflow)', 1, 10**8,
                                   read_only=False),
@@ -260,7 +265,8 @@ PARAMETERS: Dict[str, _Param] = {
 ENGINE_PARAMETERS = ('k', 'mu', 'lam', 'seed', 'init_with_first_k', 'hessian', 'l2', 'tol',
                      'max_iter', 'vi_tol', 'n_sampled', 'warm_start', 'max_buffered_demos',
                      'knowledge_base', 'cross_domain', 'latent_dim', 'psi_ridge', 'psi_prior',
-                     'rescale_hessian', 'encoding', 'prior_weight', 'map_rounds', 'rho')
+                     'rescale_hessian', 'encoding', 'prior_weight', 'map_rounds', 'rho',
+                     'support_size')
 
 
 def check_parameter(name, value):
@@ -497,6 +503,8 @@ class LearnerNode:
             mode += ';'
         if values['rho']:
             mode += f' rho={values["rho"]};'
+        if values['support_size']:
+            mode += f' support_size={values["support_size"]};'
         self.log.info(f'learner up: k={values["k"]} mu={values["mu"]} lam={values["lam"]} '
                       f'hessian={values["hessian"]};{mode} knowledge base {kb}; '
                       f'{s["tasks"]} tasks, version {s["version"]}')

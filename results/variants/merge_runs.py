@@ -44,8 +44,8 @@ for name in names:
     grid.update(run["grid"])
     assert (run["tune_seed"], run["eval_seeds"]) == (old["tune_seed"], old["eval_seeds"]), name
     base, _, method = name.rpartition("-")
-    assert not fold or method in ("direct", "refine", "rowsparse"), name
-    if method in ("direct", "refine", "rowsparse"):
+    assert not fold or method in ("direct", "refine", "rowsparse", "support"), name
+    if method in ("direct", "refine", "rowsparse", "support"):
         (extra,) = run["results"]
         (row,) = [r for r in results if r["regime"]["name"] == base]
         assert extra["chosen"]["paper"] == row["chosen"]["paper"], f"{name}: other tasks"
