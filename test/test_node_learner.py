@@ -297,6 +297,29 @@ def test_node_map_encoding_learns_the_readme_sample_bag_as_offline(client):
     assert any(not np.allclose(p.theta, live[p.task_id]) for p in paper.rewards())
 
 
+def test_node_support_size_learns_the_readme_sample_bag_as_offline(client):
+    """A learner started with rho and support_size serves the offline refits, to rounding."""
+    from elirl_ros.core.variants import shared_support
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.path.join(root, 'bags', 'objectworld_sample.mcap')
+    mode = {'rho': 0.3, 'support_size': 6}
+    offline, _ = learn_from_bag(path, EngineConfig(**mode))
+    rows = shared_support(offline.elirl.L, 6)
+    messages = bag_messages(path)
+    with spawn_executable('learner', '--shutdown-timeout', 5,
+                          *ros_args(mode)) as learner:
+        client.connect()
+        for kind, msg in messages:
+            client.send(kind, msg)
+        ids = [r.task_id for r in offline.rewards()]
+        live = final_thetas(client, ids)
+        assert learner.proc.poll() is None
+    for r in offline.rewards():
+        np.testing.assert_allclose(live[r.task_id], r.theta, rtol=1e-9, atol=1e-12,
+                                   err_msg=r.task_id)
+        assert set(np.flatnonzero(live[r.task_id])) <= set(rows.tolist()), r.task_id
+
+
 def test_node_reoptimize_and_save_services(client, sample, tmp_path):
     path, tasks = sample
     messages = bag_messages(path)

@@ -42,6 +42,8 @@ def test_defaults_are_valid_and_match_engine_config():
     ('prior_weight', -0.1, r'prior_weight must be in \[0.0, 1000000000.0\]'),
     ('map_rounds', 0, r'map_rounds must be in \[1, 1000\]'),
     ('rho', -1.0, r'rho must be in \[0.0, 1000000000.0\]'),
+    ('support_size', -1, r'support_size must be in \[0, 1000000\]'),
+    ('support_size', 2.5, r'support_size must be of type int'),
 ])
 def test_check_parameter_reasons(name, value, match):
     import re
@@ -62,6 +64,8 @@ def test_engine_config_zero_means_none():
     with pytest.raises(ValueError, match='lam must be a finite number > 0'):
         engine_config({**values, 'lam': 0.0})
     assert cfg.rho == 0.0 and engine_config({**values, 'rho': 0.5}).rho == 0.5
+    assert cfg.support_size == 0
+    assert engine_config({**values, 'support_size': 12}).support_size == 12
 
 
 def test_params_file_is_valid_and_configures_offline_learning_identically():
