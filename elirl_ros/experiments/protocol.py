@@ -486,7 +486,7 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
                                     maxent_kwargs)
     else:
         out = _run_ordering_paper(fits, order, variant, checkpoints, seed)
-    if variant.support:
+    if getattr(variant, "support", 0):   # duck-typed variants (navigation's) have none
         out = support_rewards(out, variant, tasks, seed, l2, maxent_kwargs)
     return out
 
