@@ -15,7 +15,6 @@ def core_thetas(msgs, cfg):
     """Run the engine's rule written out with the core only: MaxEntIRL + ELIRL(encoding=...)."""
     from elirl_ros.core.elirl import ELIRL
     from elirl_ros.core.maxent import MaxEntIRL
-    from elirl_ros.core.mdp import TabularMDP, validate_demos
     base = MaxEntIRL(hessian=cfg.hessian, l2=cfg.l2, tol=cfg.tol, max_iter=cfg.max_iter,
                      n_sampled=cfg.n_sampled, seed=cfg.seed)
     model = ELIRL(k=cfg.k, mu=cfg.mu, lam=cfg.lam, seed=cfg.seed,
@@ -23,19 +22,28 @@ def core_thetas(msgs, cfg):
                   prior_weight=cfg.prior_weight, map_rounds=cfg.map_rounds, rho=cfg.rho)
     mdps, demos, alpha = {}, {}, {}
     for m in msgs:
-        if isinstance(m, TaskSpec):
-            mdps[m.task_id] = TabularMDP.from_triples(
-                m.num_states, m.num_actions, m.transition_rows, m.transition_cols,
-                m.transition_probs, m.features.reshape(m.num_states, m.feature_dim),
-                discount=m.discount or None, horizon=m.horizon or None)
-            demos[m.task_id] = []
+        if _add_message(m, mdps, demos):
             continue
         t = m.task_id
-        demos[t] += validate_demos(mdps[t], [(np.asarray(m.states), np.asarray(m.actions))])
         fit = base.fit(mdps[t], demos[t], init=alpha.get(t))
         fit, _ = model.observe_task(t, base, mdps[t], demos[t], start=fit)
         alpha[t] = np.asarray(fit.alpha, dtype=np.float64)
     return {t: np.asarray(model.theta(t)) for t in demos}, model
+
+
+def _add_message(m, mdps, demos):
+    """Add a TaskSpec's MDP (True) or a demonstration, validated (False), to the dicts."""
+    from elirl_ros.core.mdp import TabularMDP, validate_demos
+    if isinstance(m, TaskSpec):
+        mdps[m.task_id] = TabularMDP.from_triples(
+            m.num_states, m.num_actions, m.transition_rows, m.transition_cols,
+            m.transition_probs, m.features.reshape(m.num_states, m.feature_dim),
+            discount=m.discount or None, horizon=m.horizon or None)
+        demos[m.task_id] = []
+        return True
+    demos[m.task_id] += validate_demos(
+        mdps[m.task_id], [(np.asarray(m.states), np.asarray(m.actions))])
+    return False
 
 
 def write_bag(path, msgs):
@@ -222,7 +230,6 @@ def test_support_rewards_are_refits_on_the_top_rows_of_L_and_everything_else_is_
     pytest.importorskip('elirl_ros.core.elirl')
     from elirl_ros.bag.__main__ import learn_from_bag
     from elirl_ros.core.maxent import MaxEntIRL
-    from elirl_ros.core.mdp import TabularMDP, validate_demos
     from elirl_ros.core.variants import shared_support, support_refit
     msgs = stream(n_tasks=4, n_demos=2)
     path = tmp_path / 'stream.mcap'
@@ -240,15 +247,7 @@ def test_support_rewards_are_refits_on_the_top_rows_of_L_and_everything_else_is_
     assert rows.size == 2
     mdps, demos = {}, {}
     for m in msgs:
-        if isinstance(m, TaskSpec):
-            mdps[m.task_id] = TabularMDP.from_triples(
-                m.num_states, m.num_actions, m.transition_rows, m.transition_cols,
-                m.transition_probs, m.features.reshape(m.num_states, m.feature_dim),
-                discount=m.discount or None, horizon=m.horizon or None)
-            demos[m.task_id] = []
-        else:
-            demos[m.task_id] += validate_demos(
-                mdps[m.task_id], [(np.asarray(m.states), np.asarray(m.actions))])
+        _add_message(m, mdps, demos)
     got = thetas(eng)
     for t, theta in got.items():
         want, _ = support_refit(base, mdps[t], demos[t], rows)

@@ -275,22 +275,26 @@ def test_node_replay_matches_offline_and_core(client, sample, tmp_path):
     assert np.array_equal(np.array(last.theta), live[last.task_id])
 
 
-def test_node_map_encoding_learns_the_readme_sample_bag_as_offline(client):
-    """A learner started with encoding:=map equals offline learning in that mode, bit for bit."""
+def _sample_bag_live_and_offline(client, mode):
+    """Learn the README sample bag offline and in a learner started with ``mode``."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     path = os.path.join(root, 'bags', 'objectworld_sample.mcap')
-    mode = {'encoding': 'map', 'prior_weight': 0.1, 'map_rounds': 2}
     offline, _ = learn_from_bag(path, EngineConfig(**mode))
-    assert offline.elirl.encoding == 'map'
-    messages = bag_messages(path)
     with spawn_executable('learner', '--shutdown-timeout', 5,
                           *ros_args(mode)) as learner:
         client.connect()
-        for kind, msg in messages:
+        for kind, msg in bag_messages(path):
             client.send(kind, msg)
-        ids = [r.task_id for r in offline.rewards()]
-        live = final_thetas(client, ids)
+        live = final_thetas(client, [r.task_id for r in offline.rewards()])
         assert learner.proc.poll() is None
+    return path, offline, live
+
+
+def test_node_map_encoding_learns_the_readme_sample_bag_as_offline(client):
+    """A learner started with encoding:=map equals offline learning in that mode, bit for bit."""
+    mode = {'encoding': 'map', 'prior_weight': 0.1, 'map_rounds': 2}
+    path, offline, live = _sample_bag_live_and_offline(client, mode)
+    assert offline.elirl.encoding == 'map'
     for r in offline.rewards():
         assert np.array_equal(live[r.task_id], r.theta), r.task_id       # bit-identical
     paper, _ = learn_from_bag(path, EngineConfig())
@@ -300,20 +304,8 @@ def test_node_map_encoding_learns_the_readme_sample_bag_as_offline(client):
 def test_node_support_size_learns_the_readme_sample_bag_as_offline(client):
     """A learner started with rho and support_size serves the offline refits, to rounding."""
     from elirl_ros.core.variants import shared_support
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    path = os.path.join(root, 'bags', 'objectworld_sample.mcap')
-    mode = {'rho': 0.3, 'support_size': 6}
-    offline, _ = learn_from_bag(path, EngineConfig(**mode))
+    _, offline, live = _sample_bag_live_and_offline(client, {'rho': 0.3, 'support_size': 6})
     rows = shared_support(offline.elirl.L, 6)
-    messages = bag_messages(path)
-    with spawn_executable('learner', '--shutdown-timeout', 5,
-                          *ros_args(mode)) as learner:
-        client.connect()
-        for kind, msg in messages:
-            client.send(kind, msg)
-        ids = [r.task_id for r in offline.rewards()]
-        live = final_thetas(client, ids)
-        assert learner.proc.poll() is None
     for r in offline.rewards():
         np.testing.assert_allclose(live[r.task_id], r.theta, rtol=1e-9, atol=1e-12,
                                    err_msg=r.task_id)
