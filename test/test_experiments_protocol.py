@@ -305,7 +305,7 @@ def test_run_ordering_with_a_row_sparse_basis(tiny_tasks, tiny_fits):
 
 
 def test_run_ordering_with_a_shared_support(tiny_tasks, tiny_fits):
-    """support > 0: every task's reward is its MaxEnt refit on the top rows of the final L."""
+    """With support > 0 every task's reward is its MaxEnt refit on the top rows of L."""
     from elirl_ros.core.maxent import MaxEntIRL
     from elirl_ros.core.variants import shared_support, support_refit
     base = dict(k=2, mu=0.05, lam=0.1, hessian="covariance", rho=0.05)
