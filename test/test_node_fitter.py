@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from ros_helpers import call_service, require_ros, spawn_executable
+from ros_helpers import call_service, require_ros, spawn_executable, wait_until
 
 require_ros()
 
@@ -425,8 +425,10 @@ def test_fitter_killed_and_restarted_on_its_state_dir_resumes(sample, tmp_path, 
     (``after_fit``: kill -9 from here), inside its fit (``mid_fit``), or while
     writing its record (``torn_demo``: the demonstration is lost and sent again;
     ``torn_fit``: the fit's record, before publishing). The restarted fitter
-    refits nothing it had published, publishes what it had accepted and not
-    published, and the learner's final rewards equal offline learning from the
+    refits nothing it had published (``after_fit``: but a kill between publishing a
+    fit and recording it publishes that fit once more, which the learner refuses as a
+    repeat), publishes what it had accepted and not published, and the learner's
+    final rewards equal offline learning from the
     same demonstrations (the uninterrupted run, test above), bit for bit. A
     second fitter on the same state_dir exits 2 naming the holder's PID.
     """
@@ -445,12 +447,14 @@ def test_fitter_killed_and_restarted_on_its_state_dir_resumes(sample, tmp_path, 
 
     def wait_ready(client, fitter, learner, published):
         """Wait until the fitter matched the client and the learner and published all."""
+        allowed = published if isinstance(published, tuple) else (published,)
+
         def ready():
             d = client.fitter_diag
             return (client.pub_demos.get_subscription_count() >= 1 and d is not None
                     and int(d['task_fits_subscribers']) >= 1
                     and d['demonstrations_pending'] == '0'
-                    and int(d['fits_published']) == published
+                    and int(d['fits_published']) in allowed
                     and client.cli_reward.service_is_ready())
         assert client.spin_until(ready), (client.fitter_diag, fitter.describe(),
                                           learner.describe())
@@ -486,12 +490,21 @@ def test_fitter_killed_and_restarted_on_its_state_dir_resumes(sample, tmp_path, 
         if fault == 'torn_demo':
             kept[last] -= 1
         republished = 1 if fault in ('mid_fit', 'torn_fit') else 0
+        if fault == 'after_fit':
+            # the kill can land between publishing the fit and writing its ``published``
+            # record (FitterState: at least once): the restarted fitter then publishes that
+            # fit once more and the learner refuses the repeat (seen in a soak under load);
+            # either way nothing is applied twice
+            republished = (0, 1)
         with ros_context() as ctx, spawn_executable('fitter', *fitter_args,
                                                     name='fitter2') as second:
             client = RestartClient(ctx, 'restart_client_b')    # a fresh participant
             for m in task_msgs:                                # re-sent: duplicates, no-ops
                 client.pub_tasks.publish(m)
             wait_ready(client, second, learner, republished)
+            if fault == 'after_fit' and client.fitter_diag['fits_published'] == '1':
+                assert wait_until(lambda: 'a repeat or out of date, not applied'
+                                  in learner.stderr, TIMEOUT), learner.describe()
             got = client.wait_counts(kept)
             assert all(got.get(t, 0) == c for t, c in kept.items()), \
                 f'{got} != {kept}\n{second.describe()}\n{learner.describe()}'
