@@ -335,6 +335,29 @@ def test_run_ordering_with_a_shared_support(tiny_tasks, tiny_fits):
             Variant("x", support=bad, **base)
 
 
+def test_shared_support_refits_once_per_distinct_support(tiny_tasks, tiny_fits, monkeypatch):
+    """Checkpoints with the same support share one refit per task, with the same rewards."""
+    from elirl_ros.experiments import protocol
+    base = dict(k=2, mu=0.05, lam=0.1, hessian="covariance", rho=0.05)
+    order = np.array([3, 0, 4, 1, 2])
+    kw = dict(tasks=tiny_tasks, l2=1e-2, maxent_kwargs={"tol": 1e-6})
+    want = run_ordering(tiny_fits, order, Variant("u", support=3, **base), [3, 5], seed=1, **kw)
+    calls = []
+    refit = protocol.support_refit
+    monkeypatch.setattr(protocol, "support_refit",
+                        lambda *a, **k: calls.append(1) or refit(*a, **k))
+    run = run_ordering(tiny_fits, order, Variant("u", support=3, **base), [3, 3, 5, 5],
+                       seed=1, **kw)
+    distinct = {tuple(r) for r in run["support_rows"]}
+    assert len(calls) == len(distinct) * len(tiny_tasks)
+    for c, w in enumerate([0, 0, 1, 1]):
+        np.testing.assert_array_equal(run["theta_reopt"][c], want["theta_reopt"][w])
+        np.testing.assert_array_equal(run["theta_elirl"][c], want["theta_elirl"][w])
+    run["theta_reopt"][0, 0, 0] += 1.0                  # checkpoints do not share arrays
+    assert run["theta_reopt"][1, 0, 0] != run["theta_reopt"][0, 0, 0]
+    assert run["support_seconds"].shape == (len(tiny_tasks),)
+
+
 def test_variants_study_tiny(tmp_path):
     """The encoding-variants study runs end to end on a tiny regime and writes its report."""
     from elirl_ros.experiments import variants_study

@@ -55,6 +55,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple, Union, cast
 import numpy as np
 
 from elirl_ros.core.base import BaseLearner, TaskFit
+from elirl_ros.core.variants import shared_support, support_refit
 from elirl_ros.engine.fits import FitRecord, FitRejected, base_learner_name, check_fit, task_digest
 from elirl_ros.engine.fitter import FitPool, fit_task
 from elirl_ros.engine.journal import Delta, Update
@@ -733,7 +734,6 @@ class LearnerEngine:
         size = self.config.support_size
         if not size:
             return np.array(self._elirl.theta(task_id), dtype=np.float64)
-        from elirl_ros.core.variants import shared_support, support_refit
         L = self._elirl.L
         assert L is not None and task.demos is not None
         rows = tuple(int(i) for i in shared_support(L, size))

@@ -507,20 +507,33 @@ def support_rewards(run, variant, tasks, seed, l2=1e-2, maxent_kwargs=None):
     if tasks is None or len(tasks) != T:
         raise ValueError(f"support={variant.support} needs the tasks (one per fit); got "
                          f"{None if tasks is None else len(tasks)} for {T} fits")
-    kwargs = dict(maxent_kwargs or {})
-    kwargs.pop("hessian", None)
-    learner = MaxEntIRL(hessian="identity", l2=l2, seed=_child_seed(seed, 29), **kwargs)
+    learner = _base_learner("identity", l2, _child_seed(seed, 29), maxent_kwargs)
     out["support_rows"] = []
     out["support_seconds"] = np.full(T, np.nan)
+    refits = {}   # support rows -> (thetas (T, d), seconds (T,)): a refit depends on them only
     for c, L in enumerate(out["L"]):
         rows = shared_support(L, int(variant.support))
         out["support_rows"].append(rows)
-        for u in range(T):
-            t0 = time.perf_counter()
-            theta, _ = support_refit(learner, tasks[u].mdp, tasks[u].demos, rows)
-            out["support_seconds"][u] = time.perf_counter() - t0
-            out["theta_elirl"][c, u] = out["theta_reopt"][c, u] = theta
+        key = tuple(int(i) for i in rows)
+        if key not in refits:
+            thetas = np.zeros_like(out["theta_reopt"][c])
+            seconds = np.zeros(T)
+            for u in range(T):
+                t0 = time.perf_counter()
+                thetas[u], _ = support_refit(learner, tasks[u].mdp, tasks[u].demos, rows)
+                seconds[u] = time.perf_counter() - t0
+            refits[key] = (thetas, seconds)
+        thetas, out["support_seconds"] = refits[key]
+        out["theta_elirl"][c] = out["theta_reopt"][c] = thetas
+    out["support_seconds"] = np.array(out["support_seconds"])
     return out
+
+
+def _base_learner(hessian, l2, seed, maxent_kwargs):
+    """Return the study's MaxEnt IRL base learner (``maxent_kwargs`` cannot set ``hessian``)."""
+    kwargs = dict(maxent_kwargs or {})
+    kwargs.pop("hessian", None)
+    return MaxEntIRL(hessian=hessian, l2=l2, seed=seed, **kwargs)
 
 
 def _run_ordering_paper(fits, order, variant, checkpoints, seed):
@@ -594,9 +607,7 @@ def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, ma
                          f"{None if tasks is None else len(tasks)} for {len(fits)} fits")
     T = len(fits)
     d = fits[0].alpha.shape[0]
-    kwargs = dict(maxent_kwargs or {})
-    kwargs.pop("hessian", None)
-    learner = MaxEntIRL(hessian=variant.hessian, l2=l2, seed=_child_seed(seed, 23), **kwargs)
+    learner = _base_learner(variant.hessian, l2, _child_seed(seed, 23), maxent_kwargs)
     model = ELIRL(variant.k, variant.mu, variant.lam, seed=seed, encoding=variant.encoding,
                   prior_weight=variant.prior_weight, map_rounds=variant.map_rounds,
                   rho=variant.rho)
