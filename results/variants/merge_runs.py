@@ -14,9 +14,10 @@ whose method is folded into X's row after checking that the paper mode's choice
 and the MaxEnt numbers are identical (the same tasks) and printing how closely
 the paper mode was reproduced. The findings are ``results/variants/findings.md``.
 
-``--fold`` keeps every regime of the current summary and only folds the named
-one-method runs (e.g. ``16x16-d2-T24-rowsparse``) into their regimes' rows; a
-run's grid may add keys to the summary's (``rho``), not change its values.
+``--fold`` keeps every regime of the current summary, folds the named
+one-method runs (e.g. ``16x16-d2-T24-rowsparse``) into their regimes' rows and
+appends the named whole regimes (e.g. ``16x16-d8``, every method); a run's grid
+may add keys to the summary's (``rho``), not change its values.
 """
 import json
 import os
@@ -44,7 +45,6 @@ for name in names:
     grid.update(run["grid"])
     assert (run["tune_seed"], run["eval_seeds"]) == (old["tune_seed"], old["eval_seeds"]), name
     base, _, method = name.rpartition("-")
-    assert not fold or method in ("direct", "refine", "rowsparse", "support"), name
     if method in ("direct", "refine", "rowsparse", "support"):
         (extra,) = run["results"]
         (row,) = [r for r in results if r["regime"]["name"] == base]
@@ -59,6 +59,7 @@ for name in names:
         row["regime"]["methods"] = list(methods) + [m for m in [method] if m not in methods]
         row[f"seconds_total_{method}"] = extra["seconds_total"]
     else:
+        assert not any(r["regime"]["name"] == name for r in results), f"{name}: already in"
         results += run["results"]
 meta = {k: old[k] for k in ("tune_seed", "eval_seeds", "n_orderings")}
 meta["grid"] = grid
