@@ -133,6 +133,9 @@ STUDY_REGIMES = tuple(
     # regime with 24 tasks per set, 32x32 (d = 218) without direct encoding
     + [StudyRegime("8x8-d8", 8, 8, 16), StudyRegime("8x8-d2-T48", 8, 2, 48),
        StudyRegime("16x16-d2-T24", 16, 2, 24), StudyRegime("16x16-d2-T48", 16, 2, 48)]
+    # 8 demonstrations on 16x16 too, every method: does the shared support's map-size
+    # rule hold with many demonstrations (on 8x8-d8 it is 3.4x MaxEnt's soft EVD)?
+    + [StudyRegime("16x16-d8", 16, 8, 12)]
     + [StudyRegime(f"32x32-d{n}", 32, n, 12, methods=("paper", "map", "refine"),
                    map_mu="paper") for n in (1, 2)]
     # direct encoding on 32x32-d2's tasks (same seeds, so the same tasks and paper choice),
