@@ -509,23 +509,22 @@ def support_rewards(run, variant, tasks, seed, l2=1e-2, maxent_kwargs=None):
                          f"{None if tasks is None else len(tasks)} for {T} fits")
     learner = _base_learner("identity", l2, _child_seed(seed, 29), maxent_kwargs)
     out["support_rows"] = []
-    out["support_seconds"] = np.full(T, np.nan)
+    seconds = np.full(T, np.nan)   # the refits behind the last checkpoint's rewards
     refits = {}   # support rows -> (thetas (T, d), seconds (T,)): a refit depends on them only
     for c, L in enumerate(out["L"]):
         rows = shared_support(L, int(variant.support))
         out["support_rows"].append(rows)
         key = tuple(int(i) for i in rows)
         if key not in refits:
-            thetas = np.zeros_like(out["theta_reopt"][c])
-            seconds = np.zeros(T)
+            thetas, took = np.zeros_like(out["theta_reopt"][c]), np.zeros(T)
             for u in range(T):
                 t0 = time.perf_counter()
                 thetas[u], _ = support_refit(learner, tasks[u].mdp, tasks[u].demos, rows)
-                seconds[u] = time.perf_counter() - t0
-            refits[key] = (thetas, seconds)
-        thetas, out["support_seconds"] = refits[key]
+                took[u] = time.perf_counter() - t0
+            refits[key] = (thetas, took)
+        thetas, seconds = refits[key]
         out["theta_elirl"][c] = out["theta_reopt"][c] = thetas
-    out["support_seconds"] = np.array(out["support_seconds"])
+    out["support_seconds"] = np.array(seconds)
     return out
 
 
