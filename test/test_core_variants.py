@@ -94,8 +94,18 @@ def test_direct_encoding_of_a_quadratic_nll_equals_elirls_encoder():
         alpha, L = rng.normal(size=d), rng.normal(size=(d, k))
         for mu in (1e-3, 0.3, 3.0):
             paper = lasso.encode(alpha, H, L, mu)
-            cold = direct_encode(_Quadratic(alpha, H), L, mu, kkt_tol=1e-13)
-            np.testing.assert_allclose(cold.s, paper, rtol=1e-9, atol=1e-12)
+            f = _Quadratic(alpha, H)
+            cold = direct_encode(f, L, mu)
+            # Both minimise one convex objective: the proximal Newton code meets its
+            # (default) KKT tolerance and has the paper's objective value; the codes
+            # agree as well as that tolerance implies (2.6e-9 apart was seen; a
+            # tolerance of 1e-10 is not reached at mu=3: the line search stalls at
+            # round-off, KKT 1.3e-8, which is why it is not asked for here).
+            assert cold.converged, cold
+            value = f(L @ paper)[0] + mu * np.abs(paper).sum()
+            assert cold.objective == pytest.approx(value, rel=1e-13, abs=1e-13)
+            assert direct_kkt_violation(paper, L.T @ f(L @ paper)[1], mu) < 1e-12
+            np.testing.assert_allclose(cold.s, paper, rtol=1e-6, atol=1e-9)
             warm = direct_encode(_Quadratic(alpha, H), L, mu, s0=paper)
             np.testing.assert_array_equal(warm.s, paper)        # already optimal: exact
             assert warm.iterations == 0

@@ -4,6 +4,8 @@ import os
 
 import numpy as np
 
+import committed
+
 from elirl_ros import demo
 from elirl_ros.core.continuous import validate_continuous_demos
 
@@ -21,5 +23,6 @@ def test_read_continuous_tasks_matches_the_generator():
         assert tasks[t].n_features == 10 and np.array_equal(true[t], g.theta_true)
         assert len(demos[t]) == 3
         validate_continuous_demos(tasks[t], demos[t])
-        for (xs, us), (gx, gu) in zip(demos[t], g.demos):
-            assert np.array_equal(xs, gx) and np.array_equal(us, gu)
+        for (xs, us), (gx, gu) in zip(demos[t], g.demos):   # committed bag: tolerance
+            committed.assert_close(xs, gx, **committed.OPTIMISED, what=f'{t} states')
+            committed.assert_close(us, gu, **committed.OPTIMISED, what=f'{t} actions')

@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import committed
+
 from elirl_ros.core.io import read_checked_npz
 from elirl_ros.engine import (
     DemoRecord, DiscreteKind, KnowledgeBaseError, LearnerEngine, TaskSpec, find_kind,
@@ -193,22 +195,43 @@ def test_task_log_left_by_a_crashed_first_snapshot_is_replaced(tmp_path):
     assert np.array_equal(back.reward('a').theta, eng.reward('a').theta)
 
 
+def assert_rewards_close_to_committed(engine, ref):
+    """
+    ``engine``, loaded from a committed knowledge base, holds ``ref``'s rewards.
+
+    ``ref`` recomputes them here from the same messages; the fixture was written on
+    another machine, so floating-point fields are compared within
+    ``committed.LEARNED`` (another BLAS kernel passes, a changed demonstration does
+    not: :func:`test_committed_kb_comparison_refuses_a_changed_stream`), the rest
+    exactly.
+    """
+    ra, rb = engine.rewards(), ref.rewards()
+    assert [r.task_id for r in ra] == [r.task_id for r in rb]
+    for x, y in zip(ra, rb):
+        for field in ('theta', 's', 'alpha', 'state_rewards'):
+            committed.assert_close(getattr(x, field), getattr(y, field), **committed.LEARNED,
+                                   what=f'{x.task_id}.{field}')
+        committed.assert_close(x.nll, y.nll, **committed.LEARNED, what=f'{x.task_id}.nll')
+        assert (x.n_demos, x.version, x.converged) == (y.n_demos, y.version, y.converged)
+    committed.assert_close(engine.knowledge_base().L, ref.knowledge_base().L,
+                           **committed.LEARNED, what='L')
+
+
 def test_legacy_knowledge_base_is_migrated_on_load(tmp_path):
     needs_elirl()
     kb = tmp_path / 'kb'
     shutil.copytree(LEGACY_KB, kb)
+    shutil.copytree(LEGACY_KB, tmp_path / 'kb_once')
     assert json.loads((kb / 'MANIFEST.json').read_text())['format'] == 'elirl_ros.engine/1'
     msgs = legacy_stream()
     ref = LearnerEngine(config())
     feed(ref, msgs)
     eng = LearnerEngine(config(knowledge_base=str(kb)))
-    # Same state as the engine that wrote it ...
+    # Same state as the engine that wrote it (on another machine: within tolerance) ...
     assert eng.version == ref.version
     assert eng.stats() == ref.stats()
-    tr, te = thetas(ref), thetas(eng)
-    assert tr.keys() == te.keys() == {'t0', 't1'}
-    for k in tr:
-        assert np.array_equal(tr[k], te[k]), k
+    assert thetas(ref).keys() == thetas(eng).keys() == {'t0', 't1'}
+    assert_rewards_close_to_committed(eng, ref)
     # ... rewritten at once in the current layout, the old files gone.
     manifest = json.loads((kb / 'MANIFEST.json').read_text())
     assert manifest['format'] == store_mod.FORMAT
@@ -216,17 +239,34 @@ def test_legacy_knowledge_base_is_migrated_on_load(tmp_path):
     assert names == sorted([manifest['files']['elirl'], manifest['files']['engine']])
     assert manifest['tasks']['count'] == 2 and not (kb / 'tasks').exists()
     # Continuing after the migration (a revisit, the buffered task described, a new
-    # restart) is bit-identical to never having stopped.
+    # restart) is bit-identical to continuing from the same fixture without a stop
+    # (both computed here), and close to learning the whole stream here.
     more = [make_demo('t0', 5000), make_spec('late', 3), make_demo('t1', 5001)]
+    once = LearnerEngine(config(knowledge_base=str(tmp_path / 'kb_once')))
+    feed(once, more)
     feed(ref, more)
     feed(eng, more[:2])
     again = LearnerEngine(config(knowledge_base=str(kb)))
     feed(again, more[2:])
-    tr, ta = thetas(ref), thetas(again)
-    assert tr.keys() == ta.keys() == {'t0', 't1', 'late'}
-    for k in tr:
-        assert np.array_equal(tr[k], ta[k]), k
-    assert np.array_equal(ref.elirl.L, again.elirl.L)
+    to, ta = thetas(once), thetas(again)
+    assert to.keys() == ta.keys() == {'t0', 't1', 'late'}
+    for k in to:
+        assert np.array_equal(to[k], ta[k]), k
+    assert np.array_equal(once.elirl.L, again.elirl.L)
+    assert_rewards_close_to_committed(again, ref)
+
+
+def test_committed_kb_comparison_refuses_a_changed_stream(tmp_path):
+    """The tolerance that the migration tests use catches one demonstration changed."""
+    needs_elirl()
+    kb = tmp_path / 'kb'
+    shutil.copytree(LEGACY_KB, kb)
+    eng = LearnerEngine(config(knowledge_base=str(kb)))
+    msgs = legacy_stream()
+    changed = LearnerEngine(config())
+    feed(changed, msgs[:2] + [make_demo('t0', 1001 + 77)] + msgs[3:])
+    with pytest.raises(committed.Mismatch, match=r't0\.'):
+        assert_rewards_close_to_committed(eng, changed)
 
 
 def test_legacy_knowledge_base_with_a_bad_checksum_is_refused(tmp_path):
@@ -254,14 +294,16 @@ def test_v2_knowledge_base_with_a_log_is_migrated_on_load(tmp_path):
     from test_engine_journal import feed_any
     kb = tmp_path / 'kb'
     shutil.copytree(V2_KB, kb)
+    shutil.copytree(V2_KB, tmp_path / 'kb_once')
     assert json.loads((kb / 'MANIFEST.json').read_text())['format'] == store_mod.V2_FORMAT
     msgs = v2_stream()
     ref = LearnerEngine(config())
     feed_any(ref, msgs)
     eng = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=7)
-    # the same state as the engine that wrote it (snapshot + replayed log) ...
+    # the same state as the engine that wrote it (snapshot + replayed log; made on
+    # another machine: within tolerance) ...
     assert eng.stats() == ref.stats() and eng.version == ref.version
-    assert_same_rewards(ref, eng)
+    assert_rewards_close_to_committed(eng, ref)
     assert [t.task_id for t in eng.list_tasks()] == [t.task_id for t in ref.list_tasks()]
     # ... rewritten at once in the current layout, the old files gone
     manifest = json.loads((kb / 'MANIFEST.json').read_text())
@@ -272,17 +314,21 @@ def test_v2_knowledge_base_with_a_log_is_migrated_on_load(tmp_path):
         [manifest['files']['elirl'], manifest['files']['engine'], 'MANIFEST.json',
          store_mod.TASKS_LOG])
     # continuing (a revisit, the held demonstration's task described, a new fit
-    # task), with restarts in log mode, is bit-identical to never having stopped
+    # task), with restarts in log mode, is bit-identical to continuing from the
+    # same fixture without a stop (both here), and close to the whole stream here
     more = [make_demo('t0', 5000), make_spec('undescribed', 7), make_demo('t9', 92),
             make_spec('n1', 11), make_demo('n1', 12)]
+    once = LearnerEngine(config(knowledge_base=str(tmp_path / 'kb_once')), snapshot_every=7)
+    feed_any(once, more)
     feed_any(ref, more)
     feed_any(eng, more[:2])
     again = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=7)
     feed_any(again, more[2:])
-    assert_same_rewards(ref, again)
+    assert_same_rewards(once, again)
     last = LearnerEngine(config(knowledge_base=str(kb)), snapshot_every=7)
-    assert last.stats() == ref.stats()
-    assert_same_rewards(ref, last)
+    assert last.stats() == ref.stats() == once.stats()
+    assert_same_rewards(once, last)
+    assert_rewards_close_to_committed(last, ref)
 
 
 def test_unknown_manifest_format_names_both_accepted(tmp_path):

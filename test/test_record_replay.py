@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import committed
+
 from elirl_ros.bag import cdr, schemas
 from elirl_ros.bag.generate import (
     DEMO_QOS, DEMO_TYPE, REWARD_TYPE, TASK_QOS, TASK_TYPE, TRUTH_QOS, main as generate_main,
@@ -266,17 +268,96 @@ SAMPLES = json.loads((BAGS / 'samples.json').read_text()) if (BAGS / 'samples.js
     else {}
 
 
+#: The sample bags' fields that come out of an optimiser (the navigation
+#: demonstrations' trajectories): compared within committed.OPTIMISED; every
+#: other field, the topics, QoS, times and metadata exactly.
+OPTIMISER_FIELDS = committed.FieldRule(frozenset({'state_sequence', 'action_sequence'}),
+                                       **committed.OPTIMISED)
+
+
+def decoded_bag(path):
+    """``(topics, metadata, [(topic, log ns, publish ns, sequence, message)])`` of a bag."""
+    with BagReader(path) as r:
+        return r.topics, r.metadata, [
+            (m.topic, m.log_time_ns, m.publish_time_ns, m.sequence, msg)
+            for m, msg in r.read_messages()]
+
+
+def assert_same_bag_content(path, committed_path):
+    """A bag holds the committed bag's messages: exact, optimiser fields within tolerance."""
+    topics, meta, msgs = decoded_bag(path)
+    c_topics, c_meta, c_msgs = decoded_bag(committed_path)
+    assert topics == c_topics
+    assert meta == c_meta
+    assert len(msgs) == len(c_msgs)
+    for i, (got, want) in enumerate(zip(msgs, c_msgs)):
+        assert got[:4] == want[:4], (i, got[:4], want[:4])
+        committed.assert_same_message(got[4], want[4], tolerant=OPTIMISER_FIELDS,
+                                      what=f'message {i} on {got[0]}')
+
+
+@pytest.fixture(scope='module')
+def regenerated(tmp_path_factory):
+    """Each sample bag generated twice by its documented command (cached per name)."""
+    made = {}
+
+    def make(name):
+        if name not in made:
+            spec = SAMPLES[name]
+            outs = []
+            for i in range(2):
+                out = tmp_path_factory.mktemp(f'gen{i}') / name
+                assert generate_main(shlex.split(spec['args']) + [str(out)]) == 0
+                outs.append(out)
+            made[name] = outs
+        return made[name]
+    return make
+
+
 @pytest.mark.parametrize('name', sorted(SAMPLES))
-def test_sample_bags_regenerate_identically(tmp_path, name):
-    """Every committed sample bag is exactly what its documented command produces."""
+def test_sample_bags_regenerate_to_their_committed_content(regenerated, name):
+    """
+    Every committed sample bag is what its documented command produces.
+
+    Field by field against the committed bag (decoded), the optimised trajectories
+    within a tolerance that another BLAS kernel passes; bytes only between the two
+    generations of this run.
+    """
     spec = SAMPLES[name]
-    out = tmp_path / name
-    assert generate_main(shlex.split(spec['args']) + [str(out)]) == 0
-    assert out.read_bytes() == (BAGS / name).read_bytes(), (
-        f'bags/{name} differs from `{spec["command"]}`: regenerate it (bags/README.md)')
+    first, second = regenerated(name)
+    assert first.read_bytes() == second.read_bytes(), 'generation is not deterministic'
+    try:
+        assert_same_bag_content(first, BAGS / name)
+    except AssertionError as exc:
+        raise AssertionError(f'bags/{name} differs from `{spec["command"]}`: regenerate it '
+                             f'(bags/README.md): {exc}') from None
     with BagReader(BAGS / name) as r:
         assert {t: i.message_count for t, i in r.topics.items()} == spec['counts']
     assert len(read_true_rewards(BAGS / name)) == spec['counts']['/tasks']
+
+
+def test_sample_bag_comparison_refuses_a_perturbed_bag():
+    """The tolerance passes kernel noise (2e-9) and fails a 1e-5 change or any exact field."""
+    _, _, msgs = decoded_bag(BAGS / 'navigation_sample.mcap')
+    k, msg = next((k, m[4]) for k, m in enumerate(msgs) if m[0] == '/demonstrations')
+
+    def changed(**fields):
+        return type(msg)(**{**msg.__dict__, **fields})
+
+    def moved(scale):
+        seq = msg.state_sequence.copy()
+        seq[3] += scale * np.max(np.abs(seq))
+        return changed(state_sequence=seq)
+
+    committed.assert_same_message(moved(2e-9), msg, tolerant=OPTIMISER_FIELDS)
+    with pytest.raises(committed.Mismatch, match=r'\.state_sequence: entry \(3,\)'):
+        committed.assert_same_message(moved(1e-5), msg, tolerant=OPTIMISER_FIELDS)
+    with pytest.raises(committed.Mismatch, match=r'\.task_id'):
+        committed.assert_same_message(changed(task_id=msg.task_id + 'x'), msg,
+                                      tolerant=OPTIMISER_FIELDS)
+    with pytest.raises(committed.Mismatch, match=r'\.state_dim'):
+        committed.assert_same_message(changed(state_dim=msg.state_dim + 1), msg,
+                                      tolerant=OPTIMISER_FIELDS)
 
 
 def test_sample_bags_exist_and_small():
