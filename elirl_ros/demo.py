@@ -54,6 +54,11 @@ def _say(text):
     print(text, flush=True)
 
 
+def _z(x, digits):
+    """``x`` rounded to ``digits`` decimals, never -0.0 (so a table never prints ``-0.000``)."""
+    return round(float(x), digits) + 0.0
+
+
 def _find(kind, name):
     """Find an installed file of elirl_ros (``lib``/``share``) or the source tree's copy."""
     candidates = []
@@ -433,13 +438,15 @@ def main(argv=None):
     _say(head)
     _say('-' * len(head))
     for t in mdps:
-        _say(f'{t:20} {ndemos[t]:>5} {evd[t]["ELIRL"]:>10.4f} {evd[t]["reopt"]:>10.4f} '
-             f'{evd[t]["MaxEnt"]:>10.4f} {elirl_s.get(t, 0.0):>8.2f} {maxent_s[t]:>8.2f} '
+        e = {k: _z(v, 4) for k, v in evd[t].items()}
+        _say(f'{t:20} {ndemos[t]:>5} {e["ELIRL"]:>10.4f} {e["reopt"]:>10.4f} '
+             f'{e["MaxEnt"]:>10.4f} {elirl_s.get(t, 0.0):>8.2f} {maxent_s[t]:>8.2f} '
              f'{query_ms[t]:>8.1f}')
     mean = {k: float(np.mean([evd[t][k] for t in mdps])) for k in ('ELIRL', 'reopt', 'MaxEnt')}
     _say('-' * len(head))
-    _say(f'{"mean | total s":20} {"":>5} {mean["ELIRL"]:>10.4f} {mean["reopt"]:>10.4f} '
-         f'{mean["MaxEnt"]:>10.4f} {sum(elirl_s.values()):>8.2f} '
+    m = {k: _z(v, 4) for k, v in mean.items()}
+    _say(f'{"mean | total s":20} {"":>5} {m["ELIRL"]:>10.4f} {m["reopt"]:>10.4f} '
+         f'{m["MaxEnt"]:>10.4f} {sum(elirl_s.values()):>8.2f} '
          f'{sum(maxent_s.values()):>8.2f} {np.mean(list(query_ms.values())):>8.1f}')
     _say(f'EVD: soft-optimal policies on the training layout, lower is better (spec 6.5). '
          f'ELIRL s: live, from the previous update (or the first task description) to '
@@ -457,7 +464,7 @@ def main(argv=None):
     png = os.path.join(args.out, 'evd_vs_tasks.png')
     _plot_evd_curve(png, curve, mean['MaxEnt'])
     _say('[demo] EVD against tasks seen: ' + ', '.join(
-        f'{n}: {e:.3f}' for n, e, _ in curve[::max(1, len(curve) // 4)] + curve[-1:]))
+        f'{n}: {_z(e, 3):.3f}' for n, e, _ in curve[::max(1, len(curve) // 4)] + curve[-1:]))
     _say(f'[demo] wrote {png}')
     if args.continuous_bag != 'none':
         cbag = args.continuous_bag or _find('share', os.path.join('bags',
@@ -581,11 +588,13 @@ def continuous_demo(bag, params_file, env, out_dir, n_maps=3, n_starts=3):
     rows = []
     for i, t in enumerate(tasks):
         rows.append((ev.evd(i, learned[t]), ev.evd(i, reopt[t]), ev.evd(i, single[t])))
-        _say(f'{t:12} {len(demos[t]):>5} {rows[-1][0]:>10.3f} {rows[-1][1]:>10.3f} '
-             f'{rows[-1][2]:>12.3f} {single_s[t]:>9.2f}')
+        r = [_z(x, 3) for x in rows[-1]]
+        _say(f'{t:12} {len(demos[t]):>5} {r[0]:>10.3f} {r[1]:>10.3f} '
+             f'{r[2]:>12.3f} {single_s[t]:>9.2f}')
     _say('-' * len(head))
     means = np.mean(rows, axis=0)
-    _say(f'{"mean | total":12} {"":>5} {means[0]:>10.3f} {means[1]:>10.3f} {means[2]:>12.3f} '
+    mz = [_z(x, 3) for x in means]
+    _say(f'{"mean | total":12} {"":>5} {mz[0]:>10.3f} {mz[1]:>10.3f} {mz[2]:>12.3f} '
          f'{sum(single_s.values()):>9.2f}')
     _say(f'continuous EVD: true return of {T}-step plans under the true reward minus under '
          f'the learned one, mean over {n_starts} held-out starts (lower is better); mean '

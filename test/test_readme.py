@@ -110,18 +110,57 @@ def output_after(heading, first):
     raise AssertionError(f'no output block after {heading!r} / {first!r}')
 
 
-_NUM = re.compile(r'(?<![\w.])[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?')
+_NUM = re.compile(r'(?<![\w.])[-+]?\d+(?:\.\d*)?(?:e[-+]?\d+)?')
+_ANY_NUM = r'([-+]?\d+(?:\.\d*)?(?:e[-+]?\d+)?)'
+#: A printed negative zero (``-0``, ``-0.``, ``-0.000``): never printed by our code.
+NEGATIVE_ZERO = re.compile(r'(?<![\w.])-0(?:\.0*)?(?![\d.e])')
+
+#: README quotes were made on the development machine (test/committed.py's rule):
+#: a quoted decimal matches within TEXT_RTOL of itself + TEXT_ATOL of the line's
+#: largest quoted decimal + one unit in the line's last printed digit; integers
+#: (counts, versions, sizes) exactly. Another BLAS kernel moved quoted numbers by
+#: at most 2e-3 relative (the issue's table, test_quoted_numbers_tolerance).
+TEXT_RTOL = 1e-2
+TEXT_ATOL = 1e-3
+
+
+def _is_integer(token):
+    return re.fullmatch(r'[-+]?\d+', token) is not None
+
+
+def _decimals(token):
+    m = re.fullmatch(r'[-+]?\d+(?:\.(\d*))?(?:e([-+]?\d+))?', token)
+    return len(m.group(1) or '') - int(m.group(2) or 0)
 
 
 def _line_regex(quoted, free):
-    parts, pos, k = [], 0, 0
+    """A regex for one quoted line and its compared numbers ``[(k, quoted token)]``."""
+    parts, pos, k, compared = [], 0, 0, []
     for m in _NUM.finditer(quoted):
         parts.append(re.escape(quoted[pos:m.start()]))
-        parts.append(r'[-+]?[\d.]+(?:e[-+]?\d+)?' if free(quoted, k) else re.escape(m.group()))
+        if free(quoted, k):
+            parts.append(r'[-+]?[\d.]+(?:e[-+]?\d+)?')
+        else:
+            parts.append(_ANY_NUM)
+            compared.append(m.group())
         pos, k = m.end(), k + 1
     parts.append(re.escape(quoted[pos:]))
     rx = ''.join(parts).replace(re.escape('...'), '.*')
-    return re.compile(r'\s+'.join(p for p in re.split(r'(?:\\ )+', rx)) + r'\s*$')
+    return re.compile(r'\s+'.join(p for p in re.split(r'(?:\\ )+', rx)) + r'\s*$'), compared
+
+
+def numbers_match(quoted_tokens, actual_tokens):
+    """Whether printed numbers match the quoted ones (exact integers, decimals within TEXT_*)."""
+    decimals = [t for t in quoted_tokens if not _is_integer(t)]
+    scale = max((abs(float(t)) for t in decimals), default=0.0)
+    unit = 10.0 ** -max((_decimals(t) for t in decimals), default=0)
+    for q, a in zip(quoted_tokens, actual_tokens):
+        if _is_integer(q):
+            if not _is_integer(a) or int(q) != int(a):
+                return False
+        elif abs(float(a) - float(q)) > TEXT_RTOL * abs(float(q)) + TEXT_ATOL * scale + unit:
+            return False
+    return True
 
 
 def timing(quoted, k):
@@ -137,18 +176,24 @@ def quoted_output_matches(quoted, actual, free=timing):
 
     A line ``...`` skips any number of lines; ``...`` inside a line matches
     anything; a number ``free(line, k)`` says is timing-dependent matches any
-    number; every other character and number must be equal (runs of spaces
-    match runs of spaces).
+    number; every other number matches by :func:`numbers_match` (integers exactly,
+    decimals within the comparison rule's tolerance); every other character must be
+    equal (runs of spaces match runs of spaces). A matched line must not print a
+    negative zero.
     """
     lines = [ln for ln in actual.splitlines()]
     at = 0
     for q in quoted.rstrip('\n').splitlines():
         if q.strip() in ('...', ''):
             continue
-        rx = _line_regex(q.rstrip(), free)
-        while at < len(lines) and not rx.match(lines[at].rstrip()):
+        rx, compared = _line_regex(q.rstrip(), free)
+        while at < len(lines):
+            m = rx.match(lines[at].rstrip())
+            if m and numbers_match(compared, m.groups()):
+                break
             at += 1
         assert at < len(lines), f'quoted line not found (in order): {q!r}\nin:\n{actual}'
+        assert not NEGATIVE_ZERO.search(lines[at]), f'negative zero printed: {lines[at]!r}'
         at += 1
 
 
@@ -176,6 +221,45 @@ def test_quoted_output_matcher():
     quoted_output_matches(quoted, 'x\na 1  b 9.99 s\ny\nc zzz d 3\n')
     with pytest.raises(AssertionError, match='quoted line not found'):
         quoted_output_matches(quoted, 'a 2 b 2.50 s\nc z d 3\n')
+    with pytest.raises(AssertionError, match='negative zero printed'):
+        quoted_output_matches('v [ 0.19 0. ]', 'v [ 0.19 -0. ]')
+    for line in ('-0.', '-0', '-0.000', 'x -0.00 y'):
+        assert NEGATIVE_ZERO.search(line), line
+    for line in ('-0.05', '-0.5e-3', '10-0', '0.', 'a-0'):
+        assert not NEGATIVE_ZERO.search(line), line
+
+
+#: Quoted lines and what another BLAS kernel printed for them (measured on an AVX2
+#: machine against the README's AVX-512 quotes), and what a real change prints.
+KERNEL_PAIRS = [
+    ('True objectworld-000 50 theta[:3] = [-0.07546947210055077, 0.8485907439340326, '
+     '-1.1317338812083577] code = [1.0, 0.0, 0.0, 0.0, 0.0] n = 4 |S| = 64',
+     'True objectworld-000 50 theta[:3] = [-0.075607, 0.848340, -1.1318] '
+     'code = [1.0, 0.0, 0.0, 0.0, 0.0] n = 4 |S| = 64'),
+    ('objectworld-000          4     1.1610     1.0843     5.6663',
+     'objectworld-000          4     1.1608     1.0840     5.6663'),
+    ('   t0   12.5460', '   t0   12.5461'),
+    ('(6, 2) [ 0.19  1.58 -0.94  1.1  -1.63  0.  ] 6',
+     '(6, 2) [ 0.2   1.58 -0.94  1.1  -1.63  0.  ] 6'),
+]
+REGRESSIONS = [
+    ('objectworld-000          4     1.1610     1.0843     5.6663',
+     'objectworld-000          4     1.1920     1.0843     5.6663'),      # EVD 2.7 % off
+    ('True objectworld-000 50 theta[:3] = [-0.0754694, 0.8485907] n = 4',
+     'True objectworld-000 50 theta[:3] = [-0.0854694, 0.8485907] n = 4'),  # 0.01 of 0.85
+    ('version 64 tasks', 'version 65 tasks'),                                # integers: exact
+    ('(6, 2) [ 0.19  1.58 -0.94  1.1  -1.63  0.  ] 6',
+     '(6, 2) [ 0.22  1.58 -0.94  1.1  -1.63  0.  ] 6'),
+]
+
+
+def test_quoted_numbers_tolerance():
+    """Kernel-sized differences match; a real change (a few per cent, one count) does not."""
+    for quoted, printed in KERNEL_PAIRS:
+        quoted_output_matches(quoted, printed)
+    for quoted, printed in REGRESSIONS:
+        with pytest.raises(AssertionError, match='quoted line not found'):
+            quoted_output_matches(quoted, printed)
 
 
 # ----------------------------------------------------------------------------- ROS-free blocks
@@ -193,6 +277,17 @@ def test_core_library_block_output():
     code, = blocks('## The algorithm core as a library', 'python')
     quoted = output_after('## The algorithm core as a library', 'import numpy as np')
     quoted_output_matches(quoted, _run_python(code))
+
+
+@pytest.mark.parametrize('change', [('mu=0.1', 'mu=0.12'), ('lam=1e-3', 'lam=2e-3'),
+                                    ('20, 16, rng', '19, 16, rng')])
+def test_core_library_block_output_refuses_a_changed_input(change):
+    """The tolerance that passes another kernel fails the block run with one input changed."""
+    code, = blocks('## The algorithm core as a library', 'python')
+    quoted = output_after('## The algorithm core as a library', 'import numpy as np')
+    assert change[0] in code
+    with pytest.raises(AssertionError, match='quoted line not found'):
+        quoted_output_matches(quoted, _run_python(code.replace(*change)))
 
 
 @pytest.mark.slow
@@ -290,7 +385,7 @@ def test_services_python_block_output(tmp_path):
     ros_helpers.require_ros()
     code, = blocks('### Services', 'python')
     quoted = output_after('### Services', 'import rclpy')
-    kb = '/tmp/kb' if not os.path.exists('/tmp/kb') else str(tmp_path / 'kb')
+    kb = str(tmp_path / 'kb')                  # the README's /tmp/kb: nothing left behind
     quoted = quoted.replace('/tmp/kb', kb)
     with ros_helpers.spawn_executable('learner', '--ros-args', '--params-file',
                                       'config/learner.yaml', '-p', f'knowledge_base:={kb}',
@@ -300,9 +395,6 @@ def test_services_python_block_output(tmp_path):
         assert client.finish(TIMEOUT) == 0, client.describe()
         quoted_output_matches(quoted, '\n'.join(client.text))
         assert learner.proc.poll() is None
-    if kb == '/tmp/kb':
-        import shutil
-        shutil.rmtree(kb, ignore_errors=True)
 
 
 @pytest.mark.ros

@@ -121,7 +121,7 @@ def cmd_learn(args: Any) -> int:
     print(f'{"task":24} {"group":10} {"demos":>5} {"conv":>5} {"nll":>12} '
           f'{"|theta|":>10}  code')
     for rw in engine.rewards():
-        code = ' '.join(f'{x:+.3g}' for x in rw.s)
+        code = ' '.join(f'{x + 0.0:+.3g}' for x in rw.s)   # + 0.0: no '-0'
         print(f'{rw.task_id:24} {rw.group_id or "-":10} {rw.n_demos:>5} '
               f'{"yes" if rw.converged else "NO":>5} {rw.nll:>12.4f} '
               f'{float(np.linalg.norm(rw.theta)):>10.4f}  {code}')
