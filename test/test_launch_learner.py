@@ -10,19 +10,23 @@ and runs the post-shutdown tests (every process exited 0). Without launch_testin
 the module is skipped.
 """
 
+import importlib.util
 import os
 import unittest
 
 import pytest
 
+# Without launch_testing its pytest plugin is absent too and this is a plain module:
+# a module-level skip is fine there. With it, the plugin collects this module through
+# generate_test_description, and a module-level skip raised during that collection
+# ends the whole pytest run with "found no collectors" (0 tests): so the other
+# requirement (elirl_msgs and elirl_ros built) is checked per test instead.
 launch_testing = pytest.importorskip(
     'launch_testing', reason='launch_testing is not installed: tools/setup.sh installs it '
                              'with the ros2 CLI when ../shared/ros2cli exists')
-pytest.importorskip('elirl_msgs.msg', reason='elirl_msgs not built: run make setup')
 import launch  # noqa: E402
 import launch_testing.actions  # noqa: E402
 import launch_testing.asserts  # noqa: E402
-from ament_index_python.packages import get_package_share_directory  # noqa: E402
 from launch.launch_description_sources import PythonLaunchDescriptionSource  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.ros2cli, pytest.mark.slow]
@@ -30,9 +34,27 @@ pytestmark = [pytest.mark.ros, pytest.mark.ros2cli, pytest.mark.slow]
 NAMESPACE = 'lt'
 
 
+def _not_built():
+    """Why the launch cannot run here (elirl_msgs or elirl_ros not built), or ''."""
+    if importlib.util.find_spec('elirl_msgs') is None:
+        return 'elirl_msgs not built: run make setup'
+    from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+    try:
+        get_package_share_directory('elirl_ros')
+    except PackageNotFoundError:
+        return 'elirl_ros is not installed in AMENT_PREFIX_PATH: run make setup'
+    return ''
+
+
+NOT_BUILT = _not_built()
+
+
 @pytest.mark.launch_test
 def generate_test_description():
     """Include the installed learner.launch.py under /lt, then signal ReadyToTest."""
+    if NOT_BUILT:                  # at run time: this test skips, the run goes on
+        pytest.skip(NOT_BUILT)
+    from ament_index_python.packages import get_package_share_directory
     share = get_package_share_directory('elirl_ros')
     learner = launch.actions.IncludeLaunchDescription(
         PythonLaunchDescriptionSource(os.path.join(share, 'launch', 'learner.launch.py')),

@@ -259,3 +259,27 @@ def test_setup_never_builds_the_venv_with_its_own_interpreter(tmp_path):
         version = subprocess.run([out, '-c', 'import sys; print(sys.prefix)'],
                                  capture_output=True, text=True, check=True).stdout.strip()
         assert not version.startswith(str(venv)), version      # not the venv's environment
+
+
+def test_a_run_without_elirl_msgs_still_collects_every_module():
+    """launch_testing installed, elirl_msgs not importable: the launch test skips, saying why.
+
+    A module-level skip in test_launch_learner.py, collected by launch_testing's plugin,
+    ended the whole run with "found no collectors" and 0 tests.
+    """
+    import importlib.util
+    if importlib.util.find_spec('launch_testing') is None:
+        pytest.skip('launch_testing is not installed (the ros2 CLI kit brings it)')
+    env = dict(os.environ)
+    env['PYTHONPATH'] = os.pathsep.join(
+        p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p and 'elirl_msgs' not in p)
+    proc = subprocess.run(
+        [sys.executable, '-m', 'pytest', '-q', '-rs', '-p', 'no:cacheprovider',
+         'test/test_launch_learner.py', 'test/test_convert.py'],
+        capture_output=True, text=True, cwd=ros_helpers.REPO_ROOT, env=env, timeout=300)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out
+    assert 'found no collectors' not in out, out
+    assert re.search(r'SKIPPED \[1\] test/test_launch_learner\.py:\d+: elirl_msgs not built',
+                     out), out
+    assert re.search(r'\b[1-9]\d* passed', out), out
