@@ -150,8 +150,22 @@ ros2cli_dir="${ELIRL_ROS2CLI:-$ROOT/../shared/ros2cli}"
 if [ "$ros2cli_dir" = none ]; then
     say "ros2cli: skipped (ELIRL_ROS2CLI=none)"
 elif [ -x "$ros2cli_dir/install.sh" ] && [ -d "$ros2cli_dir/src" ]; then
-    step ros2cli "ros2 command line, launch, launch_testing from $ros2cli_dir (test tool)" \
-        bash "$ros2cli_dir/install.sh" "$ROOT" "$ros2cli_dir/src"
+    # The kit's own stamp check hashes every source file and runs its verification
+    # (ros2 extensions, three launch files, a pytest collection): ~4 s. A no-op
+    # set-up skips the kit when this stamp (the venv's, the installer's bytes and the
+    # sources' names, sizes and times) is unchanged and the kit's own stamp is there.
+    ros2cli_hash="$( { echo "$venv_hash"; cat "$ros2cli_dir/install.sh";
+                       find "$ros2cli_dir/src" -type f -printf '%P %s %T@\n' | LC_ALL=C sort; } \
+        | sha256sum | cut -c1-16)"
+    if [ "$(cat "$VENV/.elirl-ros2cli-stamp" 2>/dev/null)" = "$ros2cli_hash" ] \
+            && [ -s "$VENV/.ros2cli-stamp" ] && [ -x "$VENV/bin/ros2" ]; then
+        say "ros2cli: up to date (.venv, kit $ros2cli_hash)"
+    else
+        rm -f "$VENV/.elirl-ros2cli-stamp"
+        step ros2cli "ros2 command line, launch, launch_testing from $ros2cli_dir (test tool)" \
+            bash "$ros2cli_dir/install.sh" "$ROOT" "$ros2cli_dir/src"
+        echo "$ros2cli_hash" >"$VENV/.elirl-ros2cli-stamp"
+    fi
 else
     say "ros2cli: $ros2cli_dir not found; tests that need the ros2 command will skip"
 fi
