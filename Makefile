@@ -1,6 +1,7 @@
 # elirl_ros: two commands.
 #   make demo   set up (first time: a few minutes) and run the demo
 #   make test   set up and run the whole test suite
+#   make test-fast   the ROS-free tests that are not slow (the inner loop, < 3 min)
 # Set-up is idempotent and keyed on hashes of the pins and message sources
 # (tools/setup.sh); with nothing changed it takes seconds.
 #
@@ -19,7 +20,7 @@ PY := python
 PYTEST_ARGS ?=
 PYTEST_TIMEOUT ?= 900
 
-.PHONY: all setup demo test soak lint lock clean distclean
+.PHONY: all setup demo test test-fast soak lint lock clean distclean
 
 all: test
 
@@ -28,6 +29,13 @@ setup:
 
 test: setup
 	@cd $(ROOT) && $(ENV) $(PY) -m pytest --timeout=$(PYTEST_TIMEOUT) $(PYTEST_ARGS)
+
+# The inner loop: the ROS-free tests that are not slow (slow = marked in the code or
+# measured at >= 1 s: test/slow_tests.txt, tools/slow_tests.py). Under 3 min on 2 cores.
+FAST_MARKERS := not slow and not ros and not ros2cli
+test-fast: setup
+	@cd $(ROOT) && $(ENV) $(PY) -m pytest --timeout=$(PYTEST_TIMEOUT) -m "$(FAST_MARKERS)" \
+		$(PYTEST_ARGS)
 
 # Flakiness check: SOAK_N runs (default 20) of the ROS tests (SOAK_ARGS, default: every
 # module that starts ROS processes; the `ros` marker alone misses test_record_replay's

@@ -128,3 +128,35 @@ def assert_same_message(actual: Any, expected: Any, *, tolerant: Optional[FieldR
         return
     if type(actual) is not type(expected) or actual != expected:
         raise Mismatch(f'{what}: {actual!r} differs from the committed {expected!r}')
+
+
+#: A committed quick report (``results/*_quick/summary.json``) against the same run
+#: made here: its EVDs average many fits, which agreed across the kernels tried.
+REPORT = dict(rtol=1e-6, atol=1e-9)
+
+
+def flatten_numbers(obj: Any, prefix: str = '') -> dict:
+    """Every int/float leaf of nested dicts and lists as ``{'a/b/0': float}`` (bools left out)."""
+    out = {}
+
+    def walk(path, value):
+        if isinstance(value, dict):
+            for key, v in value.items():
+                walk(f'{path}/{key}', v)
+        elif isinstance(value, list):
+            for i, v in enumerate(value):
+                walk(f'{path}/{i}', v)
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            out[path] = float(value)
+    walk(prefix, obj)
+    return out
+
+
+def report_mismatches(got: dict, want: dict, *, rtol: float = REPORT['rtol'],
+                      atol: float = REPORT['atol']) -> dict:
+    """``{path: (got, committed)}`` of the numbers outside ``rtol``/``atol`` (or missing)."""
+    import math
+    keys = set(got) | set(want)
+    return {k: (got.get(k), want.get(k)) for k in sorted(keys)
+            if k not in got or k not in want
+            or not math.isclose(got[k], want[k], rel_tol=rtol, abs_tol=atol)}

@@ -39,6 +39,8 @@ Test-run set-up shared by every test in test/.
   shutdown, say), with the child's stderr: the tests stop children with SIGINT,
   SIGTERM or SIGKILL, so a passing test must not hide a crash.
 - Offers a ``ros_context`` fixture: a private, initialised rclpy Context.
+- Marks ``slow`` the tests that ``test/slow_tests.txt`` lists: measured at >= 1 s
+  (``tools/slow_tests.py``), so ``make test-fast`` leaves them out.
 """
 
 import os
@@ -68,6 +70,26 @@ os.environ['ROS_DOMAIN_ID'] = os.environ.get('ELIRL_TEST_DOMAIN_ID') or str(_res
 os.environ.pop('ROS_STATIC_PEERS', None)
 ros_helpers.transport_env(os.environ.get('ELIRL_TEST_TRANSPORTS') or 'UDP', os.environ)
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+
+
+#: Tests measured slow (tools/slow_tests.py writes the list from JUnit reports).
+SLOW_LIST = os.path.join(_TEST_DIR, 'slow_tests.txt')
+
+
+def _measured_slow():
+    """Return the node ids ``test/slow_tests.txt`` lists (empty when it is missing)."""
+    if not os.path.exists(SLOW_LIST):
+        return set()
+    with open(SLOW_LIST) as f:
+        return {line.split('\t', 1)[0] for line in f if line.strip() and line[0] != '#'}
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark ``slow`` every test that ``test/slow_tests.txt`` lists (by measurement)."""
+    slow = _measured_slow()
+    for item in items:
+        if item.nodeid in slow:
+            item.add_marker(pytest.mark.slow)
 
 
 def _clean_fastdds_shm():

@@ -11,11 +11,12 @@ End-to-end test of ``python -m elirl_ros.experiments objectworld --quick`` (issu
 
 import dataclasses
 import json
-import math
 import os
 from pathlib import Path
 
 import pytest
+
+import committed
 
 from elirl_ros.experiments import get_config, run_experiment
 from elirl_ros.experiments.__main__ import main
@@ -27,23 +28,10 @@ WINNING_VARIANT = "cv-covariance"
 
 def _numbers(summary):
     """Every EVD / reverse-transfer number of a summary as {path: float}."""
-    out = {}
-
-    def walk(prefix, obj):
-        if isinstance(obj, dict):
-            for key, value in obj.items():
-                walk(f"{prefix}/{key}", value)
-        elif isinstance(obj, list):
-            for i, value in enumerate(obj):
-                walk(f"{prefix}/{i}", value)
-        elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
-            out[prefix] = float(obj)
-
-    walk("maxent", summary["maxent"]["evd"])
+    out = committed.flatten_numbers(summary["maxent"]["evd"], "maxent")
     for name, vs in summary["variants"].items():
-        walk(f"{name}/evd", vs["evd"])
-        walk(f"{name}/reverse_transfer", vs["reverse_transfer"])
-        walk(f"{name}/zero_code_fraction", vs["zero_code_fraction"])
+        for key in ("evd", "reverse_transfer", "zero_code_fraction"):
+            out.update(committed.flatten_numbers(vs[key], f"{name}/{key}"))
     return out
 
 
@@ -55,12 +43,9 @@ def quick_run():
 @pytest.mark.slow
 def test_quick_objectworld_equals_committed_report(quick_run):
     summary, _ = quick_run
-    committed = json.loads(QUICK_SUMMARY.read_text())
-    assert committed["config"] == json.loads(json.dumps(summary["config"]))
-    got, want = _numbers(summary), _numbers(committed)
-    assert set(got) == set(want)
-    mismatched = {k: (got[k], want[k]) for k in want
-                  if not math.isclose(got[k], want[k], rel_tol=1e-6, abs_tol=1e-9)}
+    report = json.loads(QUICK_SUMMARY.read_text())
+    assert report["config"] == json.loads(json.dumps(summary["config"]))
+    mismatched = committed.report_mismatches(_numbers(summary), _numbers(report))
     assert not mismatched, f"quick run differs from the committed report: {mismatched}"
 
 

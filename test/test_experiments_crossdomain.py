@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import committed
+
 from elirl_ros.experiments import crossdomain as X
 from elirl_ros.experiments.__main__ import main
 
@@ -67,20 +69,9 @@ def test_full_config_is_spec_5s_group_structure_scaled_down():
 
 
 def _numbers(summary):
-    out = {}
-
-    def walk(prefix, obj):
-        if isinstance(obj, dict):
-            for key, value in obj.items():
-                walk(f"{prefix}/{key}", value)
-        elif isinstance(obj, list):
-            for i, value in enumerate(obj):
-                walk(f"{prefix}/{i}", value)
-        elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
-            out[prefix] = float(obj)
-
-    walk("evd", summary["evd"])
-    walk("tuning", {m: summary["tuning"][m]["scores"] for m in X.LIFELONG})
+    out = committed.flatten_numbers(summary["evd"], "evd")
+    out.update(committed.flatten_numbers(
+        {m: summary["tuning"][m]["scores"] for m in X.LIFELONG}, "tuning"))
     return out
 
 
@@ -92,13 +83,10 @@ def quick_run():
 @pytest.mark.slow
 def test_quick_crossdomain_equals_committed_report(quick_run):
     summary, _ = quick_run
-    committed = json.loads(QUICK_SUMMARY.read_text())
-    assert committed["config"] == summary["config"]
-    assert committed["params"] == json.loads(json.dumps(summary["params"]))
-    got, want = _numbers(summary), _numbers(committed)
-    assert set(got) == set(want)
-    bad = {k: (got[k], want[k]) for k in want
-           if not math.isclose(got[k], want[k], rel_tol=1e-6, abs_tol=1e-9)}
+    report = json.loads(QUICK_SUMMARY.read_text())
+    assert report["config"] == summary["config"]
+    assert report["params"] == json.loads(json.dumps(summary["params"]))
+    bad = committed.report_mismatches(_numbers(summary), _numbers(report))
     assert not bad, f"quick run differs from the committed report: {bad}"
 
 

@@ -134,7 +134,7 @@ def _decimals(token):
 
 
 def _line_regex(quoted, free):
-    """A regex for one quoted line and its compared numbers ``[(k, quoted token)]``."""
+    """Return a regex for one quoted line and the quoted tokens of its compared numbers."""
     parts, pos, k, compared = [], 0, 0, []
     for m in _NUM.finditer(quoted):
         parts.append(re.escape(quoted[pos:m.start()]))

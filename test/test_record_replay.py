@@ -284,7 +284,7 @@ def decoded_bag(path):
 
 
 def assert_same_bag_content(path, committed_path):
-    """A bag holds the committed bag's messages: exact, optimiser fields within tolerance."""
+    """Assert a bag holds the committed bag's messages (optimiser fields within tolerance)."""
     topics, meta, msgs = decoded_bag(path)
     c_topics, c_meta, c_msgs = decoded_bag(committed_path)
     assert topics == c_topics

@@ -262,10 +262,12 @@ def test_setup_never_builds_the_venv_with_its_own_interpreter(tmp_path):
 
 
 def test_a_run_without_elirl_msgs_still_collects_every_module():
-    """launch_testing installed, elirl_msgs not importable: the launch test skips, saying why.
+    """
+    Run pytest with launch_testing installed and elirl_msgs not importable.
 
-    A module-level skip in test_launch_learner.py, collected by launch_testing's plugin,
-    ended the whole run with "found no collectors" and 0 tests.
+    The launch test skips, saying why, and the rest is collected. A module-level skip
+    in test_launch_learner.py, collected by launch_testing's plugin, ended the whole
+    run with "found no collectors" and 0 tests.
     """
     import importlib.util
     if importlib.util.find_spec('launch_testing') is None:
