@@ -85,6 +85,9 @@ def test_metadata_record(tmp_path):
     assert tm['type'] == 'elirl_msgs/msg/TaskDescription'
     assert tm['serialization_format'] == 'cdr'
     assert tm['type_description_hash'] == schemas.type_hash(tm['type'])
+    # rosbag2 v9: a sequence of profiles in the bag metadata (yaml-cpp refuses a
+    # string there: 'bad conversion'); the channel metadata keeps the string
+    assert isinstance(tm['offered_qos_profiles'], list)
     assert parse_qos_profiles(tm['offered_qos_profiles']) == TOPICS['/elirl/tasks'][1]
     assert topics['/elirl/tasks']['message_count'] == 3
 

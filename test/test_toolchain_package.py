@@ -285,3 +285,13 @@ def test_a_run_without_elirl_msgs_still_collects_every_module():
     assert re.search(r'SKIPPED \[1\] test/test_launch_learner\.py:\d+: elirl_msgs not built',
                      out), out
     assert re.search(r'\b[1-9]\d* passed', out), out
+
+
+def test_env_sh_sets_ros_distro_as_a_ros_install_does():
+    """``ros2 bag record`` writes ROS_DISTRO into a bag's metadata (empty: a warning)."""
+    env = {k: v for k, v in os.environ.items() if k not in ('ROS_DISTRO', 'ROS_VERSION')}
+    out = subprocess.run(['bash', '-c', 'source tools/env.sh; echo "$ROS_DISTRO $ROS_VERSION"; '
+                          'ROS_DISTRO=rolling; source tools/env.sh; echo "$ROS_DISTRO"'],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split('\n')[:2] == ['jazzy 2', 'rolling']    # a user's value is kept

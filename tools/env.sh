@@ -18,6 +18,9 @@
 #                       start once to set LD_LIBRARY_PATH; we set it ourselves.
 #   ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (unless already set)
 #   RMW_IMPLEMENTATION=rmw_fastrtps_cpp (the only RMW the wheels ship)
+#   ROS_DISTRO=jazzy, ROS_VERSION=2 (unless already set), as a ROS install's setup
+#                       script sets them: `ros2 bag record` writes ROS_DISTRO into a
+#                       bag's metadata (and warns when it is empty), ros2cli reads it
 
 if [ -n "${BASH_SOURCE:-}" ]; then
     _elirl_here="${BASH_SOURCE[0]}"
@@ -76,3 +79,5 @@ unset _elirl_d _elirl_p _elirl_pkg _elirl_venv
 
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
+export ROS_DISTRO="${ROS_DISTRO:-jazzy}"
+export ROS_VERSION="${ROS_VERSION:-2}"

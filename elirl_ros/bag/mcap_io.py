@@ -17,7 +17,9 @@ version 9) writes them, so ``ros2 bag info/play`` and independent readers
 * messages: raw CDR bytes, ``log_time`` (receive time) and ``publish_time`` in
   integer nanoseconds, per-channel sequence numbers;
 * a metadata record ``rosbag2`` whose ``serialized_metadata`` is the bag
-  metadata YAML (version 9, storage ``mcap``, per-topic counts, ``ros_distro``).
+  metadata YAML (version 9, storage ``mcap``, per-topic counts, ``ros_distro``);
+  there, as in rosbag2 v9, each topic's ``offered_qos_profiles`` is a YAML
+  *sequence* of profiles (the channel metadata holds the same as a string).
 
 The library string is ours (``elirl_ros.bag ...``); rosbag2 itself writes
 ``libmcap <version>`` (1.1.0 in Jazzy). Readers do not interpret it.
@@ -215,16 +217,34 @@ def _load_yaml(text: str, what: str) -> Any:
         raise BagError(f'{what} is not valid YAML: {exc}') from None
 
 
+def parse_qos_profiles(value: Any) -> Tuple[QosProfile, ...]:
+    """
+    Parse ``offered_qos_profiles``: a YAML string or an already-decoded sequence.
+
+    The channel metadata holds a string; rosbag2's v9 bag metadata a sequence of
+    mappings. Policies may be v9 names or pre-v9 integers.
+    """
+    if isinstance(value, (list, tuple)):
+        return _profiles(list(value), repr(value)[:80])
+    if value is None:
+        return ()
+    return _parse_qos_text(str(value))
+
+
 @functools.lru_cache(maxsize=256)
-def parse_qos_profiles(text: str) -> Tuple[QosProfile, ...]:
-    """Parse an ``offered_qos_profiles`` string (v9 names or pre-v9 integers; cached)."""
+def _parse_qos_text(text: str) -> Tuple[QosProfile, ...]:
+    """Parse an ``offered_qos_profiles`` string (cached: one per topic type)."""
     if not text or not text.strip():
         return ()
     items = _load_yaml(text, 'offered_qos_profiles')
     if items is None:
         return ()
+    return _profiles(items, text[:80])
+
+
+def _profiles(items: Any, shown: str) -> Tuple[QosProfile, ...]:
     if not isinstance(items, list):
-        raise BagError(f'offered_qos_profiles must be a YAML list; got {text[:80]!r}')
+        raise BagError(f'offered_qos_profiles must be a YAML list; got {shown!r}')
     out = []
     for item in items:
         if not isinstance(item, dict):
@@ -559,6 +579,7 @@ class BagWriter:
             topic=topic, message_encoding='cdr', schema_id=self._schema_ids[full],
             metadata={'offered_qos_profiles': qos_text, 'topic_type_hash': digest})
         self._topics[topic] = {'type': full, 'channel': channel_id, 'qos': qos_text,
+                               'qos_list': [_qos_dict(p) for p in profiles],
                                'hash': digest, 'count': 0, 'seq': 0}
 
     def write(self, topic: str, data: bytes, log_time_ns: int,
@@ -638,7 +659,10 @@ class BagWriter:
             'topics_with_message_count': [
                 {'topic_metadata': {
                     'name': topic, 'type': info['type'], 'serialization_format': 'cdr',
-                    'offered_qos_profiles': info['qos'],
+                    # version 9: a YAML sequence here (rosbag2_storage's yaml.hpp
+                    # decodes a string only for versions 4-8); the channel
+                    # metadata keeps the string form, as rosbag2 writes both.
+                    'offered_qos_profiles': info['qos_list'],
                     'type_description_hash': info['hash']},
                  'message_count': info['count']}
                 for topic, info in self._topics.items()],
