@@ -272,6 +272,50 @@ def require_ros2():
     return exe
 
 
+#: The real ``ros2 bag`` (rosbag2 built from ``../shared/rosbag2`` by tools/setup.sh
+#: into a cache; ``.venv/opt/rosbag2`` links to it): its colcon setup script.
+ROSBAG2_SETUP = os.path.join(REPO_ROOT, '.venv', 'opt', 'rosbag2', 'local_setup.bash')
+
+
+def require_ros2_bag():
+    """
+    Skip the calling test unless the ``ros2`` CLI and the real ``ros2 bag`` exist.
+
+    Returns
+    -------
+    dict
+        :func:`rosbag2_env`: the environment to run ``ros2 bag`` (and rosbag2's
+        Python types, e.g. ``rosbag2_interfaces``) in.
+
+    """
+    import pytest
+
+    require_ros2()
+    if not os.path.exists(ROSBAG2_SETUP):
+        pytest.skip('the real ros2 bag is not installed: tools/setup.sh builds it (about '
+                    '10 min, once per machine) when ../shared/rosbag2 exists, or set '
+                    'ELIRL_ROSBAG2=DIR')
+    return rosbag2_env()
+
+
+def rosbag2_env(extra=None):
+    """
+    Return :func:`ros_env` with rosbag2's ``local_setup.bash`` sourced on top.
+
+    Only the tests that run ``ros2 bag`` use it; the others never see rosbag2's
+    libraries (it is a test tool, not a dependency).
+    """
+    env = ros_env(extra)
+    out = subprocess.run(['bash', '-c', f'source "{ROSBAG2_SETUP}" >/dev/null && env -0'],
+                         capture_output=True, env=env, timeout=60, check=True).stdout
+    for item in out.split(b'\0'):
+        if b'=' in item:
+            key, value = item.decode().split('=', 1)
+            if key not in ('_', 'SHLVL', 'PWD', 'OLDPWD'):
+                env[key] = value
+    return env
+
+
 #: Set once this process has run a ``ros2`` command: some verbs (``service call``,
 #: ``topic echo``, ``param``...) start a ros2 daemon for the run's domain, which
 #: outlives the test run unless :func:`stop_ros2_daemon` stops it.

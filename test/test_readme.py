@@ -65,6 +65,13 @@ REGISTRY = {
      'config/fastdds_udp_loopback.xml'):
         'test_readme.py::test_udp_loopback_profile_block; the profile itself: '
         'test_shm_cleanup.py::test_the_runs_children_talk_udp_on_loopback_only',
+    ('### With the real `ros2 bag`', 'source tools/env.sh && source .venv/opt/rosbag2/'):
+        'test_rosbag2.py::test_ros2_bag_info_readme_block (info), '
+        'test_rosbag2.py::test_ros2_bag_record_then_bag_learn_equals_learning_the_sample '
+        '(record, learn), test_rosbag2.py::test_a_bag_recorded_by_ros2_bag_replays_with_the_'
+        'package (replay)',
+    ('### With the real `ros2 bag`', 'ros2 run elirl_ros learner &'):
+        'test_rosbag2.py::test_ros2_bag_play_into_a_learner_equals_the_packages_replay',
     ('## The algorithm core as a library', 'import numpy as np'):
         'test_readme.py::test_core_library_block_output',
     ('## Experiments and results', 'python -m elirl_ros.experiments '):

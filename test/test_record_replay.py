@@ -825,3 +825,48 @@ def test_replay_fast_mode_loses_nothing(tmp_path):
         assert all(n == 50 for _, _, n in tasks.values())
         assert version <= 1000      # coalesced: usually far fewer fits than messages
         assert learner.proc.poll() is None
+
+
+_LATCHED_PUBLISHER = r'''
+import sys
+import rclpy
+from rclpy.serialization import deserialize_message
+from elirl_msgs.msg import Demonstration, TaskDescription
+from elirl_ros.bag.mcap_io import BagReader
+from ros_helpers import emit, reliable_qos
+rclpy.init()
+node = rclpy.create_node('latched_demos')
+types = {'/tasks': TaskDescription, '/demonstrations': Demonstration}
+pubs = {t: node.create_publisher(ty, t, reliable_qos(depth=100, transient_local=True))
+        for t, ty in types.items()}
+n = 0
+with BagReader(sys.argv[1]) as r:
+    for m in r.messages(list(types)):
+        pubs[m.topic].publish(deserialize_message(m.data, types[m.topic]))
+        n += 1
+emit('sent', messages=n)
+input()   # keep the publishers (and their history) alive
+'''
+
+
+def test_transient_local_demonstrations_reach_a_learner_started_after_them(tmp_path):
+    """
+    ``demonstrations_durability:=transient_local``: history sent before the learner ran.
+
+    Every demonstration published (transient_local) before the learner existed is
+    learned; a default (volatile) learner could not have matched that publisher.
+    """
+    h = _ros()
+    path = tmp_path / 'latched.mcap'
+    write_tasks_bag(path, tiny_tasks(n_tasks=2, n_demos=3))
+    with h.spawn_python(_LATCHED_PUBLISHER, path, name='latched publisher') as pub:
+        assert pub.wait_event('sent', timeout=60)['messages'] == 8
+        learner = h.spawn_executable('learner', '--ros-args', '-p',
+                                     'demonstrations_durability:=transient_local',
+                                     name='learner')
+        with learner:
+            def demos():
+                tasks, _ = query_learner(h)
+                return sorted(n for _, _, n in tasks.values())
+            assert h.wait_until(lambda: demos() == [3, 3], 120, interval=0.5), demos()
+            assert learner.proc.poll() is None, learner.describe()

@@ -11,6 +11,9 @@
 #                real `ros2` command line, launch and launch_testing into .venv with
 #                its install.sh (a test tool only, never a dependency; idempotent,
 #                its own stamp). Without it the tests that need `ros2` skip and say so.
+#   6. rosbag2 : when ../shared/rosbag2 exists (ELIRL_ROSBAG2=DIR or none), the real
+#                `ros2 bag`, built once per machine into ~/.cache/elirl_ros (a test
+#                tool: .venv/opt/rosbag2 links to it; source its local_setup.bash).
 #
 # Steps 2-3 are skipped when .venv/.elirl-stamp holds the hash of the pins and the
 # interpreter; step 4 when install/.elirl-stamp holds the hash of the message
@@ -168,5 +171,39 @@ elif [ -x "$ros2cli_dir/install.sh" ] && [ -d "$ros2cli_dir/src" ]; then
     fi
 else
     say "ros2cli: $ros2cli_dir not found; tests that need the ros2 command will skip"
+fi
+# 6. rosbag2: the real `ros2 bag` (C++, built from source against .venv in ~10 min on
+#    2 cores) when ../shared/rosbag2 exists (override with ELIRL_ROSBAG2=DIR, disable
+#    with ELIRL_ROSBAG2=none); a test tool, like ros2cli. It is built once per machine
+#    into a cache outside the checkout keyed by the kit's own content stamp and the
+#    venv's pins (ELIRL_KIT_CACHE, default ~/.cache/elirl_ros), so a fresh clone only
+#    links it (.venv/opt/rosbag2 -> the cache) and runs the kit's check (a few s).
+rosbag2_dir="${ELIRL_ROSBAG2:-$ROOT/../shared/rosbag2}"
+if [ "$rosbag2_dir" = none ]; then
+    say "rosbag2: skipped (ELIRL_ROSBAG2=none)"
+elif [ -x "$rosbag2_dir/install.sh" ] && [ -d "$rosbag2_dir/src" ] && [ -x "$VENV/bin/ros2" ]; then
+    rosbag2_quick="$( { echo "$venv_hash"; cat "$rosbag2_dir/install.sh";
+                        find "$rosbag2_dir" -type f -printf '%P %s %T@\n' | LC_ALL=C sort; } \
+        | sha256sum | cut -c1-16)"
+    if [ "$(cat "$VENV/.elirl-rosbag2-stamp" 2>/dev/null)" = "$rosbag2_quick" ] \
+            && [ -s "$VENV/opt/rosbag2/.rosbag2-stamp" ]; then
+        say "rosbag2: up to date (.venv/opt/rosbag2 -> $(readlink "$VENV/opt/rosbag2"))"
+    else
+        rm -f "$VENV/.elirl-rosbag2-stamp"
+        rosbag2_key="$( { echo "$venv_hash"; "$PYTHON" -c 'import sys; print(sys.version)';
+                          (cd "$rosbag2_dir" && find . -type f | LC_ALL=C sort \
+                               | xargs -d '\n' sha256sum); } | sha256sum | cut -c1-16)"
+        cache="${ELIRL_KIT_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/elirl_ros}/rosbag2-$rosbag2_key"
+        mkdir -p "$cache" "$VENV/opt"
+        step rosbag2 "ros2 bag (rosbag2 + MCAP plugin) from $rosbag2_dir into $cache (test tool; first build ~10 min)" \
+            bash "$rosbag2_dir/install.sh" "$ROOT" "$rosbag2_dir/src" "$cache"
+        if [ -e "$VENV/opt/rosbag2" ] && [ ! -L "$VENV/opt/rosbag2" ]; then
+            rm -rf "$VENV/opt/rosbag2"        # an install made inside the venv by hand
+        fi
+        ln -sfn "$cache" "$VENV/opt/rosbag2"
+        echo "$rosbag2_quick" >"$VENV/.elirl-rosbag2-stamp"
+    fi
+else
+    say "rosbag2: $rosbag2_dir not found (or no ros2 command line); tests that need ros2 bag will skip"
 fi
 say "environment ready in $((SECONDS - T0)) s; use it with: source tools/env.sh"

@@ -176,6 +176,11 @@ def _psi_prior(v):
     return None if v in ('zero', 'initial') else "must be one of ['zero', 'initial']"
 
 
+def _durability(v):
+    return None if v in ('volatile', 'transient_local') else \
+        "must be one of ['volatile', 'transient_local']"
+
+
 def _encoding(v):
     return None if v in ENCODING_MODES else f'must be one of {list(ENCODING_MODES)}'
 
@@ -249,6 +254,12 @@ PARAMETERS: Dict[str, _Param] = {
                                   read_only=False),
     'diagnostics_period': _Param(1.0, 'seconds between periodic /diagnostics messages',
                                  0.01, 3600.0, read_only=False),
+    'demonstrations_durability': _Param(
+        'volatile', "durability of the demonstrations subscription: 'volatile' (what "
+        "robots publish) or 'transient_local', which also receives what a transient_local "
+        'publisher sent before it was discovered (ros2 bag play with '
+        'config/rosbag2_play_qos.yaml) but matches no volatile publisher',
+        check=_durability, constraints='one of volatile, transient_local'),
     'frame_id': _Param('map', 'frame of the reward_map OccupancyGrid (grid tasks)',
                        read_only=False, constraints='a TF frame name'),
     'fit_workers': _Param(1, 'worker processes for the base-learner fits of one batch '
@@ -470,7 +481,7 @@ class LearnerNode:
             qos.tasks_qos())
         self.sub_demos = self.node.create_subscription(
             Demonstration, qos.TOPIC_DEMONSTRATIONS, lambda m: self._enqueue('demo', m),
-            qos.demonstrations_qos())
+            qos.demonstrations_qos(self.params['demonstrations_durability']))
         self.sub_fits = self.node.create_subscription(
             TaskFit, qos.TOPIC_TASK_FITS, lambda m: self._enqueue('fit', m),
             qos.task_fits_qos())
@@ -914,6 +925,9 @@ class LearnerNode:
             'fit_workers': self.params['fit_workers'],
             'rejected_total': s['rejected_total'],
             'queued_messages': queued, 'batches': self._batches,
+            # publishers matched with the subscriptions (0: nothing can arrive yet)
+            'task_publishers': self.sub_tasks.get_publisher_count(),
+            'demonstration_publishers': self.sub_demos.get_publisher_count(),
             'busy_seconds': 0.0 if busy is None else round(time.monotonic() - busy, 3),
             'last_fit_seconds': round(self._last_fit_s, 4),
             'knowledge_base': self.params['knowledge_base'],

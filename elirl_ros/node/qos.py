@@ -109,9 +109,22 @@ def tasks_qos() -> Any:
     return profile('tasks')
 
 
-def demonstrations_qos() -> Any:
-    """Return the rclpy QoS of ``demonstrations``: reliable, volatile, keep_last 1000."""
-    return profile('demonstrations')
+def demonstrations_qos(durability: str = 'volatile') -> Any:
+    """
+    Return the rclpy QoS of ``demonstrations``: reliable, volatile, keep_last 1000.
+
+    ``durability='transient_local'`` (the learner's ``demonstrations_durability``):
+    the same, transient_local, so a late-matched transient_local publisher's history
+    (``ros2 bag play`` with ``config/rosbag2_play_qos.yaml``) arrives too.
+    """
+    from rclpy.qos import DurabilityPolicy
+    out = profile('demonstrations')
+    if durability == 'transient_local':
+        out.durability = DurabilityPolicy.TRANSIENT_LOCAL
+    elif durability != 'volatile':
+        raise ValueError(f"durability must be 'volatile' or 'transient_local'; got "
+                         f'{durability!r}')
+    return out
 
 
 def task_rewards_qos() -> Any:
