@@ -33,9 +33,10 @@ test: setup
 # The inner loop: the ROS-free tests that are not slow (slow = marked in the code or
 # measured at >= 1 s: test/slow_tests.txt, tools/slow_tests.py). Under 3 min on 2 cores.
 FAST_MARKERS := not slow and not ros and not ros2cli
+# ELIRL_TEST_FAST=1 also skips every test that asks for ROS (ros_helpers.require_ros).
 test-fast: setup
-	@cd $(ROOT) && $(ENV) $(PY) -m pytest --timeout=$(PYTEST_TIMEOUT) -m "$(FAST_MARKERS)" \
-		$(PYTEST_ARGS)
+	@cd $(ROOT) && $(ENV) ELIRL_TEST_FAST=1 $(PY) -m pytest --timeout=$(PYTEST_TIMEOUT) \
+		-m "$(FAST_MARKERS)" $(PYTEST_ARGS)
 
 # Flakiness check: SOAK_N runs (default 20) of the ROS tests (SOAK_ARGS, default: every
 # module that starts ROS processes; the `ros` marker alone misses test_record_replay's
@@ -45,7 +46,8 @@ SOAK_N ?= 20
 SOAK_ARGS ?= test/test_node_learner.py test/test_record_replay.py test/test_faults.py \
 	test/test_rejections.py test/test_kb_guard.py test/test_toolchain_dds.py test/test_load.py \
 	test/test_node_fitter.py test/test_ros2cli.py test/test_node_fleet_netns.py \
-	test/test_crash_reports.py test/test_node_services.py test/test_shm_cleanup.py
+	test/test_crash_reports.py test/test_node_services.py test/test_shm_cleanup.py \
+	test/test_rosbag2.py
 # SOAK_JOBS pytest-xdist workers per run (1: the modules one after another)
 SOAK_JOBS ?= 3
 soak: setup

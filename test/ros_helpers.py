@@ -225,6 +225,9 @@ def require_ros():
     """
     import pytest
 
+    if os.environ.get('ELIRL_TEST_FAST') == '1':
+        pytest.skip('make test-fast leaves out the tests that need ROS (make test runs them)',
+                    allow_module_level=True)
     rclpy = pytest.importorskip(
         'rclpy', reason='rclpy not importable: run inside the dev env (make test, '
                         'or source tools/env.sh)')

@@ -300,5 +300,6 @@ def test_env_sh_sets_ros_distro_as_a_ros_install_does():
 def test_ros2_bag_tests_skip_with_a_reason_without_the_kit(monkeypatch):
     """Without the rosbag2 kit (no ../shared/rosbag2), test_rosbag2.py skips, saying why."""
     monkeypatch.setattr(ros_helpers, 'ROSBAG2_SETUP', '/nonexistent/local_setup.bash')
+    monkeypatch.delenv('ELIRL_TEST_FAST', raising=False)
     with pytest.raises(pytest.skip.Exception, match='not installed'):
         ros_helpers.require_ros2_bag()

@@ -43,7 +43,8 @@ def read_junit(path):
     """``{nodeid: seconds}`` of every testcase in a JUnit report."""
     out = {}
     for case in ET.parse(path).getroot().iter('testcase'):
-        out[nodeid(case.get('classname'), case.get('name'))] = float(case.get('time', 0))
+        if case.get('classname'):     # '' for a module skipped at collection
+            out[nodeid(case.get('classname'), case.get('name'))] = float(case.get('time', 0))
     return out
 
 
