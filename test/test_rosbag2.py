@@ -55,7 +55,7 @@ def bag_info(path, env, timeout=120):
 
 
 def expected_info(path):
-    """What the package's own reader says of a bag, in ``bag_info``'s form."""
+    """Return what the package's own reader says of a bag, in ``bag_info``'s form."""
     with BagReader(path) as r:
         return r.message_count, {t: (i.type_name, i.message_count, i.serialization_format)
                                  for t, i in r.topics.items()}
@@ -63,7 +63,7 @@ def expected_info(path):
 
 @pytest.fixture(scope='module')
 def bag_env():
-    """The environment with the real ``ros2 bag`` (skips without it)."""
+    """Return the environment with the real ``ros2 bag`` (skips without it)."""
     return h.require_ros2_bag()
 
 
