@@ -80,6 +80,68 @@ def test_nll_hessian_matches_fd(name):
     assert _rel(printed, fd) > 0.5
 
 
+def _problem_with_condition(rng, d, D, cond):
+    """Return ``theta`` (d,), ``g`` (d, D), ``H`` (d, D, D); ``-theta . H`` has condition cond."""
+    Q, _ = np.linalg.qr(rng.standard_normal((D, D)))
+    M = (Q * np.logspace(0.0, np.log10(cond), D)) @ Q.T
+    theta = rng.uniform(0.5, 2.0, d) * rng.choice([-1.0, 1.0], d)
+    theta[0] = abs(theta[0])
+    H = rng.standard_normal((d, D, D))
+    H = 0.5 * (H + H.transpose(0, 2, 1))
+    H[0] = -(M + np.tensordot(theta[1:], H[1:], axes=1)) / theta[0]
+    return theta, rng.standard_normal((d, D)), H, M
+
+
+@pytest.mark.parametrize("seed", range(15))
+def test_nll_hessian_equals_the_dense_formula_on_generated_problems(seed):
+    """Against ``V^T M^-1 V + tr(M^-1 H_i M^-1 H_j) / 2`` with M = -H_r, cond up to 1e4."""
+    rng = np.random.default_rng(seed)
+    d, D = int(rng.integers(1, 7)), int(rng.integers(2, 13))
+    cond = (1.0, 1e2, 1e4)[seed % 3]
+    theta, g, H, M = _problem_with_condition(rng, d, D, cond)
+    Minv = np.linalg.inv(M)
+    V = g - H @ (-Minv @ (theta @ g))                   # g_i - H_i h, h = H_r^-1 g_r
+    want = V @ Minv @ V.T + 0.5 * np.einsum("ab,ibc,cd,jda->ij", Minv, H, Minv, H)
+    got = nll_hessian(theta, g, H)
+    assert _rel(got, want) < 1e-9, (d, D, cond)
+    np.testing.assert_array_equal(got, got.T)
+
+
+#: (dynamics, its parameters, start, control weight, goal weight, T, demonstrations):
+#: the regimes where the old trace term was 4e-3 to 2e-1 off (-H_r far from c I).
+FD_REGIMES = [
+    ("point_mass", [0.1, 0.5], [0.1, -0.2, 0.3, 0.1], 1.0, 1.0, 30, 1),
+    ("point_mass", [0.1, 0.5], [0.1, -0.2, 0.3, 0.1], 0.1, 5.0, 30, 2),
+    ("point_mass", [0.2, 0.3], [0.0, 0.4, -0.2, 0.0], 0.5, 2.0, 50, 4),
+    ("unicycle", [0.1], [0.1, -0.2, 0.4], 1.0, 1.0, 30, 1),
+    ("unicycle", [0.1], [-0.3, 0.2, 0.1], 0.3, 3.0, 12, 3),
+]
+
+
+@pytest.mark.parametrize("regime", FD_REGIMES, ids=lambda r: f"{r[0]}-c{r[3]}-g{r[4]}-T{r[5]}")
+def test_nll_hessian_matches_fd_where_minus_h_r_is_ill_conditioned(regime):
+    """Each demonstration's Hessian equals central differences of its Laplace gradient."""
+    name, params, x0, c, goal, T, n = regime
+    task = make_task(name, params, FEATURES, PARAMS)
+    theta = np.array([0.3, -0.2, 0.5, c, goal])
+    rng = np.random.default_rng(T + n)
+    demos = []
+    for k in range(n):
+        u = 0.3 * rng.standard_normal((T - k, 2))
+        demos.append((rollout(task, np.asarray(x0) + 0.05 * k, u)[:-1], u))
+    batches, _ = demo_terms(task, demos)
+    eps = 1e-5 * np.maximum(1.0, np.abs(theta))
+    fd = np.stack([-(laplace_log_likelihood(theta + e * eps[i], batches)[1]
+                     - laplace_log_likelihood(theta - e * eps[i], batches)[1]) / (2 * eps[i])
+                   for i, e in enumerate(np.eye(theta.size))], axis=2)      # (n, d, d)
+    M = -np.tensordot(theta, reward_derivatives(task, demos[0][0][0], demos[0][1])[1], axes=1)
+    ev = np.linalg.eigvalsh(0.5 * (M + M.T))
+    assert ev.max() / ev.min() > 2.0        # not a multiple of the identity: the old bug shows
+    for k, (xs, us) in enumerate(demos):
+        g, H = reward_derivatives(task, xs[0], us)
+        assert _rel(nll_hessian(theta, g, H), fd[k]) < 1e-5, k
+
+
 def test_linear_quadratic_laplace_is_the_gaussian_density():
     """Linear dynamics, quadratic features: P(u) ∝ exp(R(u)) is Gaussian, Laplace exact."""
     task = make_task("point_mass", [0.1, 0.3], "control_cost+goal_distance", [0.7, -0.4])

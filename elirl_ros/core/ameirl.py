@@ -355,10 +355,13 @@ def nll_hessian(theta: np.ndarray, g: np.ndarray, H: np.ndarray) -> np.ndarray:
     h = -scipy.linalg.cho_solve((Lc, True), g_r)                  # H_r^{-1} g_r
     V = g - H @ h                                                  # (d, D)
     W = scipy.linalg.solve_triangular(Lc, V.T, lower=True)         # (D, d)
-    # X_i = L^{-1} H_i L^{-T}
+    # X_i = L^{-1} H_i L^{-T} (-H_r = L L^T), so tr(H_r^-1 H_i H_r^-1 H_j) = <X_i, X_j>_F.
+    # Y[a, (i, b)] = (L^{-1} H_i)[a, b]; its per-block transpose is H_i L^{-T} (H_i
+    # symmetric), and L^{-1} of that is X_i. (Solving against Y itself gave
+    # L^{-1} L^{-1} H_i: right only when -H_r is a multiple of the identity.)
     Y = scipy.linalg.solve_triangular(Lc, H.transpose(1, 0, 2).reshape(D, d * D), lower=True)
-    Y = Y.reshape(D, d, D).transpose(1, 2, 0).reshape(d * D, D)    # rows: (i, col) of H_i L^-T
-    X = scipy.linalg.solve_triangular(Lc, Y.T, lower=True)          # (D, d*D)
+    Z = Y.reshape(D, d, D).transpose(2, 1, 0).reshape(D, d * D)    # [a, (i, b)]: H_i L^-T
+    X = scipy.linalg.solve_triangular(Lc, Z, lower=True)            # [a, (i, b)]: X_i
     X = X.reshape(D, d, D).transpose(1, 0, 2).reshape(d, D * D)
     out: np.ndarray = W.T @ W + 0.5 * (X @ X.T)
     out = 0.5 * (out + out.T)
@@ -390,9 +393,11 @@ class AMEIRL(BaseLearner):
     hessian : {"exact", "covariance", "perturbed", "identity"}, default "covariance"
         ``covariance`` is the continuous default: in the navigation experiment
         (``results/navigation/``) ELIRL transfers with it (re-optimised EVD 0.39x
-        single-task AME-IRL's) and much less with ``exact`` (0.89x), although the
-        two agree to second order (the covariance adds the variance of the
-        non-quadratic features under the Laplace Gaussian).
+        single-task AME-IRL's) and much less with ``exact`` (0.89x; measured
+        before the exact Hessian's trace term was corrected, so that row is not
+        the exact Hessian's and is to be re-run), although the two agree to
+        second order (the covariance adds the variance of the non-quadratic
+        features under the Laplace Gaussian).
     l2 : float, default 1e-2
         Prior weight (``TaskFit.hessian`` excludes it).
     tol : float, default 1e-6
