@@ -33,6 +33,7 @@ import numpy as np
 from rosbags.serde import SerdeError
 
 from elirl_ros.bag.schemas import Field, get_spec, normalize_type_name, typestore
+from elirl_ros.core.errors import ElirlError
 
 __all__ = ['CdrError', 'serialize', 'deserialize', 'CDR_LE_HEADER']
 
@@ -55,7 +56,7 @@ _ARRAY_DTYPES = {t: np.dtype(np.bool_ if t == 'bool' else c) for t, c in _NP_COD
 _EMPTY_MEMBER = 'structure_needs_at_least_one_member'
 
 
-class CdrError(ValueError):
+class CdrError(ElirlError, ValueError):
     """Bytes that are not a valid CDR encoding of the type, or an unencodable value."""
 
 

@@ -42,6 +42,7 @@ import yaml
 
 from elirl_ros.bag import cdr as _cdr
 from elirl_ros.bag import schemas as _schemas
+from elirl_ros.core.errors import ElirlError
 
 __all__ = [
     'BagError', 'BagExistsError', 'BagNotFoundError', 'BagWriteError',
@@ -59,7 +60,7 @@ DEFAULT_CHUNK_SIZE = 768 * 1024
 LIBRARY = 'elirl_ros.bag 0.1 (rosbag2 jazzy layout)'
 
 
-class BagError(ValueError):
+class BagError(ElirlError, ValueError):
     """A bag cannot be written or read (corrupt, truncated, wrong profile, misuse)."""
 
 

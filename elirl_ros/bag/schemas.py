@@ -45,6 +45,8 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.base import TypesysError
 from rosbags.typesys.store import Typestore
 
+from elirl_ros.core.errors import ElirlError
+
 __all__ = [
     'Field',
     'MsgSpec',
@@ -62,7 +64,7 @@ __all__ = [
 ]
 
 
-class SchemaError(ValueError):
+class SchemaError(ElirlError, ValueError):
     """A message definition is missing or cannot be parsed."""
 
 

@@ -108,6 +108,7 @@ from elirl_ros.core.base import (BaseLearner, ConvergenceWarning, FitError, Task
 from elirl_ros.core.continuous import (ContinuousTask, StageTerms, reward_derivatives,
                                        feature_counts, stage_terms,
                                        validate_continuous_demos)
+from elirl_ros.core.errors import ElirlError
 
 __all__ = [
     "AME_HESSIAN_METHODS",
@@ -129,7 +130,7 @@ _LOG_2PI = math.log(2.0 * math.pi)
 _Objective = Callable[[np.ndarray], Tuple[float, np.ndarray]]
 
 
-class NotNegativeDefiniteError(ValueError):
+class NotNegativeDefiniteError(ElirlError, ValueError):
     """``-H_r`` is not positive definite: the Laplace likelihood is undefined."""
 
 

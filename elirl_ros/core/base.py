@@ -19,6 +19,8 @@ from typing import Any, Optional, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
+from elirl_ros.core.errors import ElirlError, ElirlWarning
+
 #: Float arrays of the core (alpha, hessian, L, s, theta, ...).
 FloatArray = npt.NDArray[np.float64]
 #: Integer arrays (states, actions).
@@ -41,11 +43,11 @@ def f64(x: npt.ArrayLike) -> FloatArray:
     return np.asarray(x, dtype=np.float64)
 
 
-class FitError(RuntimeError):
+class FitError(ElirlError, RuntimeError):
     """A base learner produced a non-finite result (NaN/inf in alpha or H)."""
 
 
-class ConvergenceWarning(UserWarning):
+class ConvergenceWarning(ElirlWarning):
     """A base learner stopped before its convergence test was met."""
 
 

@@ -30,6 +30,8 @@ from typing import IO, Any, Callable, Collection, Dict, Mapping, Tuple, Union
 import numpy as np
 import numpy.typing as npt
 
+from elirl_ros.core.errors import ElirlError
+
 #: A path argument: str or os.PathLike.
 PathArg = Union[str, "os.PathLike[str]"]
 
@@ -39,7 +41,7 @@ _HEADER = "__header__"
 _DIGEST = "__sha256__"
 
 
-class StateFileError(ValueError):
+class StateFileError(ElirlError, ValueError):
     """A state file is missing pieces, corrupt, tampered with or of another format."""
 
 

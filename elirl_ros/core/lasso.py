@@ -51,6 +51,7 @@ import numpy as np
 import numpy.typing as npt
 
 from elirl_ros.core.base import ConvergenceWarning, FloatArray, f64
+from elirl_ros.core.errors import ElirlError
 
 __all__ = [
     "KKT_RTOL",
@@ -76,7 +77,7 @@ class LassoConvergenceWarning(ConvergenceWarning):
     """The encoder's result violates the lasso KKT conditions by more than KKT_RTOL."""
 
 
-class LassoKKTError(RuntimeError):
+class LassoKKTError(ElirlError, RuntimeError):
     """Raised instead of the warning with ``on_violation="raise"``."""
 
 

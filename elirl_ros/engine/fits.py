@@ -31,6 +31,7 @@ from typing import Any, Tuple
 
 import numpy as np
 
+from elirl_ros.core.errors import ElirlError
 from elirl_ros.engine.records import TaskSpec, _array
 
 __all__ = ['FitRecord', 'FitRejected', 'canonical_task_bytes', 'task_digest', 'check_fit',
@@ -151,7 +152,7 @@ class FitRecord:
     __hash__ = None  # type: ignore[assignment]
 
 
-class FitRejected(Exception):
+class FitRejected(ElirlError):
     """:func:`check_fit` refused a fit: ``reason`` from ``REJECT_REASONS``."""
 
     def __init__(self, reason: str, message: str) -> None:

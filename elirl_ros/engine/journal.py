@@ -38,6 +38,8 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
+from elirl_ros.core.errors import ElirlError
+
 __all__ = ['LOG_MAGIC', 'RECORD_MAGIC', 'Update', 'Delta', 'LogError', 'encode_record',
            'read_log', 'append_record']
 
@@ -47,7 +49,7 @@ _HEAD = struct.Struct('<4sQ32s')
 _DTYPES = ('<f8', '<i8', '<b1')
 
 
-class LogError(ValueError):
+class LogError(ElirlError, ValueError):
     """The update log is damaged before its end (not only cut short)."""
 
 

@@ -19,6 +19,8 @@ from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
+from elirl_ros.core.errors import ElirlError
+
 __all__ = [
     'KIND_DISCRETE', 'KIND_CONTINUOUS', 'HESSIAN_METHODS', 'ENCODING_MODES', 'EngineConfig',
     'TaskSpec',
@@ -102,11 +104,11 @@ def task_memory_bytes(d: int, k: int) -> int:
 ENCODING_MODES = ('paper', 'direct', 'map')
 
 
-class KnowledgeBaseError(ValueError):
+class KnowledgeBaseError(ElirlError, ValueError):
     """The knowledge base on disk is missing pieces, corrupt, or from another config."""
 
 
-class UnknownTaskError(KeyError):
+class UnknownTaskError(ElirlError, KeyError):
     """The task is unknown or has no reward estimate yet."""
 
     def __str__(self) -> str:  # KeyError quotes its argument; keep messages readable
@@ -575,7 +577,7 @@ class TaskSummary(NamedTuple):
     has_reward: bool
 
 
-class DemoRejected(Exception):
+class DemoRejected(ElirlError):
     """A task kind refused a demonstration: ``reason`` from :data:`REJECT_REASONS`."""
 
     def __init__(self, reason: str, message: str) -> None:

@@ -91,6 +91,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 from elirl_ros import interfaces
 from elirl_ros.bag.mcap_io import BagReader, QosProfile
+from elirl_ros.core.errors import ElirlError
 from elirl_ros.node import qos as _qos
 from elirl_ros.node._cli import (counts_text, end_ros_signal_handling, event_printer,
                                  report_crashes, startup_watchdog)
@@ -116,7 +117,7 @@ DIAG_BUFFERED = 'demonstrations_buffered'
 OUTPUT_TYPES = (interfaces.REWARD_TYPE, interfaces.KNOWLEDGE_BASE_TYPE)
 
 
-class ReplayError(RuntimeError):
+class ReplayError(ElirlError, RuntimeError):
     """Replay could not proceed (no subscriber matched, no learner service, ...)."""
 
 
