@@ -30,8 +30,19 @@ name                   what                                module
 =====================  ==================================  =============================
 """
 
-import importlib
-from typing import Any, List
+from typing import TYPE_CHECKING
+
+from elirl_ros.core._lazy import lazy_attributes
+
+if TYPE_CHECKING:  # pragma: no cover - the lazy names below, for type checkers
+    from elirl_ros.core.ameirl import AMEIRL
+    from elirl_ros.core.base import BaseLearner, ConvergenceWarning, FitError, TaskFit
+    from elirl_ros.core.continuous import make_task
+    from elirl_ros.core.crossdomain import CrossDomainELIRL
+    from elirl_ros.core.elirl import ELIRL
+    from elirl_ros.core.errors import ElirlError, ElirlWarning
+    from elirl_ros.core.maxent import MaxEntIRL, soft_policy
+    from elirl_ros.core.mdp import TabularMDP, sample_demos
 
 _WHERE = {
     'ELIRL': 'elirl', 'CrossDomainELIRL': 'crossdomain', 'MaxEntIRL': 'maxent',
@@ -41,18 +52,9 @@ _WHERE = {
     'ConvergenceWarning': 'base',
 }
 
-__all__ = sorted(_WHERE)
-
-
-def __getattr__(name: str) -> Any:
-    """Load a public name's module on first use (PEP 562)."""
-    module = _WHERE.get(name)
-    if module is None:
-        raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
-    value = getattr(importlib.import_module(f'{__name__}.{module}'), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> List[str]:
-    return sorted(set(globals()) | set(__all__))
+__all__ = [
+    'AMEIRL', 'BaseLearner', 'ConvergenceWarning', 'CrossDomainELIRL', 'ELIRL', 'ElirlError',
+    'ElirlWarning', 'FitError', 'MaxEntIRL', 'TabularMDP', 'TaskFit', 'make_task',
+    'sample_demos', 'soft_policy',
+]
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE)

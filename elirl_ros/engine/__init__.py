@@ -17,8 +17,9 @@ learner protocol load on first use of their names, and the learning code
 (``core.maxent`` / ``core.elirl``) when a task is first fitted.
 """
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
+from elirl_ros.core._lazy import lazy_attributes
 from elirl_ros.engine.records import (
     HESSIAN_METHODS, KIND_CONTINUOUS, KIND_DISCRETE, REJECT_REASONS, DemoRecord,
     DemoRejected, EngineConfig, KnowledgeBaseError, KnowledgeBaseState, Rejection, Submission,
@@ -47,18 +48,7 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
-    import importlib
-    value = getattr(importlib.import_module(f'{__name__}.{module}'), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> 'list[str]':
-    return sorted(set(globals()) | set(_LAZY))
+__getattr__, __dir__ = lazy_attributes(__name__, _LAZY)
 
 
 __all__ = [
