@@ -579,8 +579,8 @@ class BagWriter:
         channel_id = self._writer.register_channel(
             topic=topic, message_encoding='cdr', schema_id=self._schema_ids[full],
             metadata={'offered_qos_profiles': qos_text, 'topic_type_hash': digest})
-        self._topics[topic] = {'type': full, 'channel': channel_id, 'qos': qos_text,
-                               'qos_list': [_qos_dict(p) for p in profiles],
+        self._topics[topic] = {'type': full, 'channel': channel_id,
+                               'qos': [_qos_dict(p) for p in profiles],
                                'hash': digest, 'count': 0, 'seq': 0}
 
     def write(self, topic: str, data: bytes, log_time_ns: int,
@@ -663,7 +663,7 @@ class BagWriter:
                     # version 9: a YAML sequence here (rosbag2_storage's yaml.hpp
                     # decodes a string only for versions 4-8); the channel
                     # metadata keeps the string form, as rosbag2 writes both.
-                    'offered_qos_profiles': info['qos_list'],
+                    'offered_qos_profiles': info['qos'],
                     'type_description_hash': info['hash']},
                  'message_count': info['count']}
                 for topic, info in self._topics.items()],
