@@ -72,16 +72,14 @@ ros_helpers.transport_env(os.environ.get('ELIRL_TEST_TRANSPORTS') or 'UDP', os.e
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
 
-#: Tests measured slow (tools/slow_tests.py writes the list from JUnit reports).
-SLOW_LIST = os.path.join(_TEST_DIR, 'slow_tests.txt')
-
-
 def _measured_slow():
-    """Return the node ids ``test/slow_tests.txt`` lists (empty when it is missing)."""
-    if not os.path.exists(SLOW_LIST):
-        return set()
-    with open(SLOW_LIST) as f:
-        return {line.split('\t', 1)[0] for line in f if line.strip() and line[0] != '#'}
+    """Return the node ids ``test/slow_tests.txt`` lists (``tools/slow_tests.py``'s reader)."""
+    import importlib.util
+    path = os.path.join(os.path.dirname(_TEST_DIR), 'tools', 'slow_tests.py')
+    spec = importlib.util.spec_from_file_location('elirl_slow_tests', path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return set(module.read_list())
 
 
 def pytest_collection_modifyitems(config, items):
