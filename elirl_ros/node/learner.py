@@ -177,8 +177,8 @@ def _psi_prior(v):
 
 
 def _durability(v):
-    return None if v in ('volatile', 'transient_local') else \
-        "must be one of ['volatile', 'transient_local']"
+    allowed = qos.DEMONSTRATION_DURABILITIES
+    return None if v in allowed else f'must be one of {list(allowed)}'
 
 
 def _encoding(v):

@@ -109,6 +109,10 @@ def tasks_qos() -> Any:
     return profile('tasks')
 
 
+#: Durabilities the demonstrations subscription may take (the learner's parameter).
+DEMONSTRATION_DURABILITIES = ('volatile', 'transient_local')
+
+
 def demonstrations_qos(durability: str = 'volatile') -> Any:
     """
     Return the rclpy QoS of ``demonstrations``: reliable, volatile, keep_last 1000.
@@ -121,9 +125,9 @@ def demonstrations_qos(durability: str = 'volatile') -> Any:
     out = profile('demonstrations')
     if durability == 'transient_local':
         out.durability = DurabilityPolicy.TRANSIENT_LOCAL
-    elif durability != 'volatile':
-        raise ValueError(f"durability must be 'volatile' or 'transient_local'; got "
-                         f'{durability!r}')
+    elif durability not in DEMONSTRATION_DURABILITIES:
+        raise ValueError(f'durability must be one of {list(DEMONSTRATION_DURABILITIES)}; '
+                         f'got {durability!r}')
     return out
 
 
