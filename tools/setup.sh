@@ -78,6 +78,14 @@ step() {
 
 hash_files() { cat "$@" | sha256sum | cut -c1-16; }
 
+# kit_stamp KIT TREE: a cheap stamp of a test kit in ../shared (the venv's hash, the
+# kit's installer and TREE's file names, sizes and times; no file is read), so that
+# a no-op set-up need not run the kit's own check, which hashes every file.
+kit_stamp() {
+    { echo "$venv_hash"; cat "$1/install.sh";
+      find "$2" -type f -printf '%P %s %T@\n' | LC_ALL=C sort; } | sha256sum | cut -c1-16
+}
+
 check_tools() {
     # (functions run by step() are in an `||` context, where set -e is off:
     # every command that can fail checks its status explicitly)
@@ -157,9 +165,7 @@ elif [ -x "$ros2cli_dir/install.sh" ] && [ -d "$ros2cli_dir/src" ]; then
     # (ros2 extensions, three launch files, a pytest collection): ~4 s. A no-op
     # set-up skips the kit when this stamp (the venv's, the installer's bytes and the
     # sources' names, sizes and times) is unchanged and the kit's own stamp is there.
-    ros2cli_hash="$( { echo "$venv_hash"; cat "$ros2cli_dir/install.sh";
-                       find "$ros2cli_dir/src" -type f -printf '%P %s %T@\n' | LC_ALL=C sort; } \
-        | sha256sum | cut -c1-16)"
+    ros2cli_hash="$(kit_stamp "$ros2cli_dir" "$ros2cli_dir/src")"
     if [ "$(cat "$VENV/.elirl-ros2cli-stamp" 2>/dev/null)" = "$ros2cli_hash" ] \
             && [ -s "$VENV/.ros2cli-stamp" ] && [ -x "$VENV/bin/ros2" ]; then
         say "ros2cli: up to date (.venv, kit $ros2cli_hash)"
@@ -182,9 +188,7 @@ rosbag2_dir="${ELIRL_ROSBAG2:-$ROOT/../shared/rosbag2}"
 if [ "$rosbag2_dir" = none ]; then
     say "rosbag2: skipped (ELIRL_ROSBAG2=none)"
 elif [ -x "$rosbag2_dir/install.sh" ] && [ -d "$rosbag2_dir/src" ] && [ -x "$VENV/bin/ros2" ]; then
-    rosbag2_quick="$( { echo "$venv_hash"; cat "$rosbag2_dir/install.sh";
-                        find "$rosbag2_dir" -type f -printf '%P %s %T@\n' | LC_ALL=C sort; } \
-        | sha256sum | cut -c1-16)"
+    rosbag2_quick="$(kit_stamp "$rosbag2_dir" "$rosbag2_dir")"
     if [ "$(cat "$VENV/.elirl-rosbag2-stamp" 2>/dev/null)" = "$rosbag2_quick" ] \
             && [ -s "$VENV/opt/rosbag2/.rosbag2-stamp" ]; then
         say "rosbag2: up to date (.venv/opt/rosbag2 -> $(readlink "$VENV/opt/rosbag2"))"
