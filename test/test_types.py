@@ -1,8 +1,9 @@
 """
 mypy runs as a test (issue 8 item 5): the typed public API stays typed.
 
-* ``elirl_ros/core/`` and the engine (``elirl_ros/engine/`` or
-  ``elirl_ros/engine.py``, whichever this tree has): ``mypy --strict``;
+* ``elirl_ros/core/``, the engine (``elirl_ros/engine/`` or
+  ``elirl_ros/engine.py``, whichever this tree has) and ``elirl_ros/bag/``:
+  ``mypy --strict``;
 * the rest of ``elirl_ros/``: ``mypy --check-untyped-defs``.
 
 Configuration in ``mypy.ini`` (cache under ``.mypy_cache/``, gitignored, so a
@@ -52,8 +53,8 @@ def _run_mypy(flag, targets):
 
 @pytest.fixture(scope='module')
 def strict_errors():
-    targets = ['elirl_ros/core'] + ([_engine_path()] if _engine_path() else [])
-    return _run_mypy('--strict', targets)
+    engine = [_engine_path()] if _engine_path() else []
+    return _run_mypy('--strict', ['elirl_ros/core', *engine, 'elirl_ros/bag'])
 
 
 @pytest.fixture(scope='module')
@@ -84,6 +85,11 @@ def test_engine_is_strict_clean(strict_errors):
     assert not errors, f'mypy --strict on {path}:\n' + '\n'.join(errors)
 
 
+def test_bag_is_strict_clean(strict_errors):
+    errors = _errors_under(strict_errors, 'elirl_ros/bag')
+    assert not errors, 'mypy --strict on elirl_ros/bag:\n' + '\n'.join(errors)
+
+
 REST = [
     pytest.param('elirl_ros/domains', id='domains'),
     pytest.param('elirl_ros/eval', id='eval'),
@@ -92,7 +98,6 @@ REST = [
     pytest.param('elirl_ros/convert.py', id='convert'),
     pytest.param('elirl_ros/interfaces.py', id='interfaces'),
     pytest.param('elirl_ros/blas.py', id='blas'),
-    pytest.param('elirl_ros/bag', id='bag'),
     pytest.param('elirl_ros/offline', id='offline'),
     pytest.param('elirl_ros/node', id='node'),
     pytest.param('elirl_ros/demo.py', id='demo'),
@@ -109,7 +114,7 @@ def test_rest_passes_check_untyped_defs(untyped_defs_errors, part):
 
 def test_every_module_is_covered():
     """Each top-level part of elirl_ros/ is checked by one of the tests above."""
-    covered = {'core', 'engine', 'engine.py', '__init__.py', 'py.typed', '__pycache__'}
+    covered = {'core', 'engine', 'engine.py', 'bag', '__init__.py', 'py.typed', '__pycache__'}
     covered |= {os.path.basename(p.values[0]) for p in REST}
     missing = sorted(set(os.listdir(PKG)) - covered)
     assert not missing, f'parts of elirl_ros/ no type test names: {missing}'

@@ -14,6 +14,7 @@ in no numpy, so ``python -m elirl_ros.bag`` can fix the BLAS threading in its
 """
 
 import importlib
+from typing import Any, List
 
 #: Public name -> the submodule that defines it.
 _EXPORTS = {
@@ -30,7 +31,7 @@ _SUBMODULES = ('cdr', 'mcap_io', 'schemas')
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name):
+def __getattr__(name: str) -> Any:
     """Import a public name (or a submodule) on first use."""
     if name in _EXPORTS:
         value = getattr(importlib.import_module(f'{__name__}.{_EXPORTS[name]}'), name)
@@ -41,5 +42,5 @@ def __getattr__(name):
     raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
 
 
-def __dir__():
+def __dir__() -> List[str]:
     return sorted(set(globals()) | set(_EXPORTS) | set(_SUBMODULES))

@@ -35,7 +35,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import (
-    IO, Any, Dict, Iterable, Iterator, List, NamedTuple, Optional, Sequence, Tuple,
+    IO, Any, Dict, Iterable, Iterator, List, NamedTuple, Optional, Protocol,
+    Sequence, Tuple, TypedDict, Union,
 )
 
 import yaml
@@ -58,6 +59,9 @@ DURATION_INFINITE = (9223372036, 854775807)
 #: MCAP chunk size rosbag2 uses by default (mcap C++ DefaultChunkSize).
 DEFAULT_CHUNK_SIZE = 768 * 1024
 LIBRARY = 'elirl_ros.bag 0.1 (rosbag2 jazzy layout)'
+
+#: A bag path argument: str or os.PathLike.
+_PathArg = Union[str, 'os.PathLike[str]']
 
 
 class BagError(ElirlError, ValueError):
@@ -141,7 +145,7 @@ class QosProfile:
     liveliness_lease_duration: Tuple[int, int] = DURATION_INFINITE
     avoid_ros_namespace_conventions: bool = False
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         set_ = object.__setattr__
         set_(self, 'history', _policy(_HISTORY, self.history, 'history'))
         set_(self, 'reliability', _policy(_RELIABILITY, self.reliability, 'reliability'))
@@ -283,7 +287,7 @@ def _represent_none(dumper: yaml.SafeDumper, _value: None) -> yaml.ScalarNode:
     return dumper.represent_scalar('tag:yaml.org,2002:null', '~')
 
 
-def _represent_dict(dumper: yaml.SafeDumper, value: dict) -> yaml.Node:
+def _represent_dict(dumper: yaml.SafeDumper, value: Dict[Any, Any]) -> yaml.Node:
     if not value:  # yaml-cpp writes an empty map node as null
         return _represent_none(dumper, None)
     return dumper.represent_mapping('tag:yaml.org,2002:map', value.items())
@@ -353,6 +357,42 @@ class BagMessage(NamedTuple):
 
 # --------------------------------------------------------------------------- writer
 
+class _McapWriter(Protocol):
+    """
+    The part of :class:`mcap.writer.Writer` the bag writer uses.
+
+    mcap (1.6) leaves some of these methods unannotated (``flush``, ``finish``;
+    the return of ``register_schema``); this states what they return.
+    """
+
+    def start(self, profile: str = ..., library: str = ...) -> None: ...
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int: ...
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int,
+                         metadata: Dict[str, str] = ...) -> int: ...
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes,
+                    publish_time: int, sequence: int = ...) -> None: ...
+
+    def add_metadata(self, name: str, data: Dict[str, str]) -> None: ...
+
+    def flush(self) -> None: ...
+
+    def finish(self) -> None: ...
+
+
+class _TopicRecord(TypedDict):
+    """What the writer keeps per topic (for the channel and the bag metadata)."""
+
+    type: str
+    channel: int
+    qos: List[Dict[str, Any]]
+    hash: str
+    count: int
+    seq: int
+
+
 class BagWriter:
     """
     Write a rosbag2-compatible ``.mcap`` file. A context manager.
@@ -392,11 +432,11 @@ class BagWriter:
 
     """
 
-    def __init__(self, path, *, compression: str = 'none',
+    def __init__(self, path: _PathArg, *, compression: str = 'none',
                  chunk_size: int = DEFAULT_CHUNK_SIZE, ros_distro: str = 'jazzy',
                  custom_data: Optional[Dict[str, str]] = None,
                  flush_every: Optional[int] = None,
-                 flush_interval_s: Optional[float] = None):
+                 flush_interval_s: Optional[float] = None) -> None:
         from mcap.writer import CompressionType, Writer
         comp = {'none': CompressionType.NONE, 'zstd': CompressionType.ZSTD,
                 'lz4': CompressionType.LZ4}.get(compression)
@@ -417,13 +457,14 @@ class BagWriter:
         except FileExistsError:
             raise BagExistsError(
                 f'bag {str(self.path)!r} already exists; refusing to overwrite it') from None
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=comp)
+        self._writer: _McapWriter = Writer(self._file, chunk_size=chunk_size,
+                                           compression=comp)
         self._writer.start(profile='ros2', library=LIBRARY)
         self._compression = compression
         self._ros_distro = ros_distro
         self._custom_data = dict(custom_data or {})
         self._schema_ids: Dict[str, int] = {}
-        self._topics: Dict[str, dict] = {}
+        self._topics: Dict[str, _TopicRecord] = {}
         self._min_time: Optional[int] = None
         self._max_time: Optional[int] = None
         self._count = 0
@@ -517,7 +558,7 @@ class BagWriter:
     def __enter__(self) -> 'BagWriter':
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     @property
@@ -632,7 +673,8 @@ class BagWriter:
         if self._flush_every is not None or self._flush_interval is not None:
             self.maybe_flush()
 
-    def write_message(self, topic: str, message: Any, log_time_ns: int, **kwargs) -> bytes:
+    def write_message(self, topic: str, message: Any, log_time_ns: int,
+                      **kwargs: Optional[int]) -> bytes:
         """
         Serialize ``message`` (object or dict) as the topic's type and write it.
 
@@ -795,7 +837,7 @@ class BagReader:
 
     """
 
-    def __init__(self, path, *, recover: bool = False):
+    def __init__(self, path: _PathArg, *, recover: bool = False) -> None:
         from mcap.reader import SeekingReader
         self.path = Path(path)
         if not self.path.exists():
@@ -807,7 +849,7 @@ class BagReader:
         self._reader: Any = None
         self._data_records: List[Tuple[int, int]] = []
         self.recovery: Optional[Recovery] = None
-        self.metadata: Optional[dict] = None
+        self.metadata: Optional[Dict[str, Any]] = None
         problem = None
         try:
             self._reader = SeekingReader(self._file, validate_crcs=True)
@@ -982,7 +1024,7 @@ class BagReader:
     def __enter__(self) -> 'BagReader':
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def close(self) -> None:
@@ -1074,7 +1116,7 @@ class _ChannelRef(NamedTuple):
 
 # --------------------------------------------------------------------------- recovery
 
-def recover_bag(src, dst) -> Tuple[Optional[Recovery], int]:
+def recover_bag(src: _PathArg, dst: _PathArg) -> Tuple[Optional[Recovery], int]:
     """
     Copy what is readable of ``src`` (a bag maybe not closed) to a new closed bag ``dst``.
 
