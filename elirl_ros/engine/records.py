@@ -13,13 +13,13 @@ without pulling in the learning loop.
 from __future__ import annotations
 
 import dataclasses
-import math
-import numbers
 from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
 from elirl_ros.core.errors import ElirlError
+from elirl_ros.engine.parameters import (CROSS_DOMAIN, ENCODING_MODES, HESSIAN_METHODS,
+                                         PARAMETERS, check_config, engine_default)
 
 __all__ = [
     'KIND_DISCRETE', 'KIND_CONTINUOUS', 'HESSIAN_METHODS', 'ENCODING_MODES', 'EngineConfig',
@@ -52,10 +52,6 @@ REJECT_REASONS = (
     'source_conflict',     # fits and raw demonstrations for one task (one source per task)
     'stale_fit',           # a TaskFit on no more demonstrations than the task's fit has
 )
-
-#: The base-learner Hessians of spec 3.3 (``MaxEntIRL(hessian=...)``); the one list
-#: the node's parameter check, the experiments and :class:`EngineConfig` use.
-HESSIAN_METHODS = ('exact', 'covariance', 'sampled', 'identity')
 
 #: Bytes of Python objects the engine and ELIRL hold per task besides its arrays:
 #: the records (TaskState, TaskRecord, the fit), their dicts and slots, the task id
@@ -99,11 +95,6 @@ def task_memory_bytes(d: int, k: int) -> int:
     return 8 * (d * d + 4 * d + 2 * k) + TASK_OBJECT_BYTES + TASK_ALLOCATOR_BYTES
 
 
-#: ELIRL's encoding modes (``elirl_ros.core.variants.ENCODINGS``; repeated here so that
-#: this module imports numpy only): the paper's, direct encoding, the MAP base learner.
-ENCODING_MODES = ('paper', 'direct', 'map')
-
-
 class KnowledgeBaseError(ElirlError, ValueError):
     """The knowledge base on disk is missing pieces, corrupt, or from another config."""
 
@@ -121,6 +112,12 @@ class UnknownTaskError(ElirlError, KeyError):
 class EngineConfig:
     """
     Hyper-parameters of the engine, ELIRL and the base learner.
+
+    Each field is a row of the one parameter table,
+    :data:`elirl_ros.engine.parameters.PARAMETERS`: its default, bounds and
+    allowed values come from there (the nodes declare the same rows), and so do
+    the refused combinations (:data:`~elirl_ros.engine.parameters.RULES`). An
+    invalid value raises ``ValueError`` naming the field and the value.
 
     Parameters
     ----------
@@ -201,95 +198,50 @@ class EngineConfig:
 
     """
 
-    k: int = 5
-    mu: float = 1.0
-    lam: float = 1e-2
-    seed: int = 0
-    init_with_first_k: bool = True
-    hessian: str = 'covariance'
-    l2: float = 1e-2
-    tol: float = 1e-9
-    max_iter: int = 500
-    vi_tol: Optional[float] = None
-    n_sampled: Optional[int] = None
-    warm_start: bool = True
-    max_buffered_demos: int = 1000
-    knowledge_base: Optional[str] = None
-    cross_domain: bool = False
-    latent_dim: int = 5
-    psi_ridge: float = 1e-2
-    psi_prior: str = 'zero'
-    rescale_hessian: bool = True
-    encoding: str = 'paper'
-    prior_weight: float = 1.0
-    map_rounds: int = 2
-    rho: float = 0.0
-    support_size: int = 0
+    k: int = engine_default('k')
+    mu: float = engine_default('mu')
+    lam: float = engine_default('lam')
+    seed: int = engine_default('seed')
+    init_with_first_k: bool = engine_default('init_with_first_k')
+    hessian: str = engine_default('hessian')
+    l2: float = engine_default('l2')
+    tol: float = engine_default('tol')
+    max_iter: int = engine_default('max_iter')
+    vi_tol: Optional[float] = engine_default('vi_tol')
+    n_sampled: Optional[int] = engine_default('n_sampled')
+    warm_start: bool = engine_default('warm_start')
+    max_buffered_demos: int = engine_default('max_buffered_demos')
+    knowledge_base: Optional[str] = engine_default('knowledge_base')
+    cross_domain: bool = engine_default('cross_domain')
+    latent_dim: int = engine_default('latent_dim')
+    psi_ridge: float = engine_default('psi_ridge')
+    psi_prior: str = engine_default('psi_prior')
+    rescale_hessian: bool = engine_default('rescale_hessian')
+    encoding: str = engine_default('encoding')
+    prior_weight: float = engine_default('prior_weight')
+    map_rounds: int = engine_default('map_rounds')
+    rho: float = engine_default('rho')
+    support_size: int = engine_default('support_size')
 
     #: The fields that only the cross-domain learner reads.
-    CROSS_DOMAIN_FIELDS = ('latent_dim', 'psi_ridge', 'psi_prior', 'rescale_hessian')
+    CROSS_DOMAIN_FIELDS = tuple(n for n, p in PARAMETERS.items()
+                                if tuple(p.learner_args) == (CROSS_DOMAIN,))
     #: The fields that only ``encoding='map'`` reads.
     MAP_FIELDS = ('prior_weight', 'map_rounds')
 
     def __post_init__(self) -> None:
-        def integer(name: str, lo: int) -> None:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < lo:
-                raise ValueError(f'{name} must be an integer >= {lo}; got {name}={v!r}')
-
-        def real(name: str, lo: float, strict: bool) -> None:
-            v = getattr(self, name)
-            ok = (not isinstance(v, bool) and isinstance(v, numbers.Real)
-                  and math.isfinite(v) and (float(v) > lo if strict else float(v) >= lo))
-            if not ok:
-                op = '>' if strict else '>='
-                raise ValueError(f'{name} must be a finite number {op} {lo}; got {name}={v!r}')
-
-        integer('k', 1)
-        integer('seed', 0)
-        integer('max_iter', 1)
-        integer('max_buffered_demos', 0)
-        real('mu', 0, False)
-        real('lam', 0, True)
-        real('l2', 0, False)
-        real('tol', 0, True)
-        if self.vi_tol is not None:
-            real('vi_tol', 0, True)
-        if self.n_sampled is not None:
-            integer('n_sampled', 1)
-        integer('latent_dim', 1)
-        real('psi_ridge', 0, True)
-        for name in ('cross_domain', 'rescale_hessian'):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise ValueError(f'{name} must be a bool; got {name}={getattr(self, name)!r}')
-        if self.psi_prior not in ('zero', 'initial'):
-            raise ValueError(f"psi_prior must be 'zero' or 'initial'; got "
-                             f"psi_prior={self.psi_prior!r}")
-        if self.hessian not in HESSIAN_METHODS:
-            raise ValueError(
-                f'hessian must be one of {", ".join(map(repr, HESSIAN_METHODS))}; '
-                f'got hessian={self.hessian!r}')
-        real('prior_weight', 0, False)
-        integer('map_rounds', 1)
-        real('rho', 0, False)
-        integer('support_size', 0)
-        if self.encoding not in ENCODING_MODES:
-            raise ValueError(
-                f'encoding must be one of {", ".join(map(repr, ENCODING_MODES))}; '
-                f'got encoding={self.encoding!r}')
-        if self.cross_domain and self.encoding != 'paper':
-            raise ValueError(f"encoding={self.encoding!r} needs the single-domain ELIRL; "
-                             "with cross_domain=True only encoding='paper' is available")
-        if self.cross_domain and self.rho:
-            raise ValueError(f'rho={self.rho!r} needs the single-domain ELIRL; with '
-                             'cross_domain=True rho must be 0')
-        if self.cross_domain and self.support_size:
-            raise ValueError(f'support_size={self.support_size!r} needs the single-domain '
-                             'ELIRL; with cross_domain=True support_size must be 0')
+        # every field's kind and bounds, then the refused combinations: from the
+        # one parameter table (elirl_ros.engine.parameters)
+        check_config(self)
 
     @classmethod
     def from_dict(cls, values: Optional[Dict[str, Any]]) -> 'EngineConfig':
-        """Build from a mapping (e.g. a YAML file); unknown keys are an error."""
+        """
+        Build from a mapping (e.g. a YAML file); unknown keys are an error.
+
+        As in the nodes' parameters, 0 / '' of ``vi_tol``, ``n_sampled`` and
+        ``knowledge_base`` mean None, and a numeric string is accepted for a float.
+        """
         if values is None:
             return cls()
         if not isinstance(values, dict):
@@ -299,13 +251,18 @@ class EngineConfig:
         if unknown:
             raise ValueError(f'unknown config keys {unknown}; expected some of {sorted(names)}')
         values = dict(values)
-        for key in ('mu', 'lam', 'l2', 'tol', 'vi_tol', 'psi_ridge', 'prior_weight', 'rho'):
-            # YAML 1.1 (PyYAML) reads "1e-2" as a string; accept numeric strings.
-            if isinstance(values.get(key), str):
+        for key, value in list(values.items()):
+            p = PARAMETERS[key]
+            if p.type is float and isinstance(value, str):
+                # YAML 1.1 (PyYAML) reads "1e-2" as a string; accept numeric strings.
                 try:
-                    values[key] = float(values[key])
+                    value = float(value)
                 except ValueError:
                     pass
+            if p.optional and isinstance(value, (int, float, str)) and not value \
+                    and not isinstance(value, bool):
+                value = None
+            values[key] = value
         return cls(**values)
 
     def learning_params(self) -> Dict[str, Any]:

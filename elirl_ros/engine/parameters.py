@@ -1,0 +1,565 @@
+"""
+The one table of parameters: the learner and fitter nodes', and :class:`EngineConfig`'s.
+
+Every parameter is one :class:`Parameter` row of :data:`PARAMETERS` (in the order
+the nodes declare them and ``EngineConfig`` lists its fields): its type, default,
+inclusive range (and whether the lower bound is strict, ``lam > 0``), allowed
+strings, help text, whether it is read-only at runtime, which nodes declare it,
+whether it is an ``EngineConfig`` field and which lifelong-learner constructor
+keyword it feeds. The combinations that are refused are the :data:`RULES`.
+
+Made from the table:
+
+* the nodes' ``ParameterDescriptor`` s (:mod:`elirl_ros.node.params`) and their
+  check of a value, :func:`check` (type, finiteness, range, choices: the messages
+  the learner logs and ``ros2 param set`` prints);
+* :class:`~elirl_ros.engine.records.EngineConfig`'s defaults and its validation,
+  :func:`check_config` (the field's kind and bounds, then :func:`check_rules`);
+* the keywords of the lifelong learner's constructor, :func:`learner_kwargs`;
+* the README's parameter table, :func:`markdown_table` (``test/test_parameters.py``
+  checks the README holds it).
+
+A new ELIRL knob ``ELIRL(gamma=...)`` is therefore one row here (with
+``learner_args={ELIRL: 'gamma'}``), the ``EngineConfig`` field ``gamma`` (typed,
+its default read from the row) and the one class that uses it.
+
+numpy and the standard library only (no ROS, no learning code).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+import os
+import types
+from typing import TYPE_CHECKING, Any, Dict, Mapping, Optional, Tuple, Type
+
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    from elirl_ros.engine.records import EngineConfig
+
+__all__ = [
+    'Parameter', 'Requires', 'PARAMETERS', 'RULES', 'LEARNER_NODE', 'FITTER_NODE', 'ELIRL',
+    'CROSS_DOMAIN', 'LEARNERS', 'HESSIAN_METHODS', 'ENCODING_MODES', 'PSI_PRIORS',
+    'DEMONSTRATION_DURABILITIES', 'check', 'check_config', 'check_rules', 'config_error',
+    'constraint_text', 'engine_default', 'engine_names', 'engine_values', 'learner_kwargs',
+    'markdown_table', 'node_parameters',
+]
+
+#: The nodes that declare parameters (:attr:`Parameter.nodes`).
+LEARNER_NODE = 'learner'
+FITTER_NODE = 'fitter'
+
+#: The lifelong learners whose constructor keywords the table feeds
+#: (:attr:`Parameter.learner_args`): :class:`elirl_ros.core.elirl.ELIRL` and
+#: :class:`elirl_ros.core.crossdomain.CrossDomainELIRL`.
+ELIRL = 'elirl'
+CROSS_DOMAIN = 'crossdomain'
+LEARNERS = (ELIRL, CROSS_DOMAIN)
+
+#: The base-learner Hessians of spec 3.3 (``MaxEntIRL(hessian=...)``).
+HESSIAN_METHODS = ('exact', 'covariance', 'sampled', 'identity')
+#: ELIRL's encoding modes (``elirl_ros.core.variants.ENCODINGS``; repeated here so that
+#: the engine's records import numpy only): the paper's, direct encoding, MAP.
+ENCODING_MODES = ('paper', 'direct', 'map')
+#: Centres of the cross-domain ridge on each Psi_g.
+PSI_PRIORS = ('zero', 'initial')
+#: Durabilities of the learner's ``demonstrations`` subscription.
+DEMONSTRATION_DURABILITIES = ('volatile', 'transient_local')
+
+_BOTH = (LEARNER_NODE, FITTER_NODE)
+
+
+@dataclasses.dataclass(frozen=True)
+class Parameter:
+    """
+    One parameter: what the nodes declare, what ``EngineConfig`` holds, what the README says.
+
+    Attributes
+    ----------
+    name : str
+    type : {bool, int, float, str}
+        The ROS type (``default`` has it).
+    default
+        The nodes' default (for :attr:`optional` ones the "none" value, 0 or '').
+    help : str
+        The ``ros2 param describe`` description.
+    readme : str
+        The README table's "meaning" (``help`` when empty).
+    lo, hi : float or int, optional
+        Inclusive range (declared as a ROS range); both or neither.
+    strict : bool
+        The lower bound is strict (``lam > 0``): ``lo`` itself is refused.
+    choices : tuple of str
+        The allowed strings (empty: any string).
+    optional : bool
+        0 / '' stand for None in ``EngineConfig`` (``vi_tol``, ``n_sampled``,
+        ``knowledge_base``): its default is then None and a value given must not
+        be the "none" one (so ``vi_tol > 0``, ``n_sampled >= 1``).
+    read_only : bool
+        Fixed after start-up (learning parameters: a knowledge base is tied to them).
+    nodes : tuple of str
+        Which nodes declare it: :data:`LEARNER_NODE` and/or :data:`FITTER_NODE`.
+    engine : bool
+        An :class:`~elirl_ros.engine.records.EngineConfig` field (same name).
+    learner_args : mapping
+        Lifelong learner (:data:`ELIRL`, :data:`CROSS_DOMAIN`) -> the keyword of its
+        constructor this parameter feeds, e.g. ``lam``: ``{'elirl': 'lam',
+        'crossdomain': 'basis_ridge'}`` (see :func:`learner_kwargs`).
+    constraints : str
+        ``additional_constraints`` of the descriptor (derived when empty, see
+        :func:`constraint_text`).
+    readme_range : str
+        The README table's "range" (derived when empty).
+
+    """
+
+    name: str
+    type: Type[Any]
+    default: Any
+    help: str
+    readme: str = ''
+    lo: Optional[float] = None
+    hi: Optional[float] = None
+    strict: bool = False
+    choices: Tuple[str, ...] = ()
+    optional: bool = False
+    read_only: bool = True
+    nodes: Tuple[str, ...] = (LEARNER_NODE,)
+    engine: bool = False
+    learner_args: Mapping[str, str] = dataclasses.field(default_factory=dict, hash=False)
+    constraints: str = ''
+    readme_range: str = ''
+
+    def __post_init__(self) -> None:
+        if type(self.default) is not self.type:
+            raise TypeError(f'{self.name}: default {self.default!r} is not a '
+                            f'{self.type.__name__}')
+        if (self.lo is None) != (self.hi is None) or (self.strict and self.lo is None):
+            raise TypeError(f'{self.name}: give both bounds or none (strict needs lo)')
+        unknown = set(self.learner_args) - set(LEARNERS)
+        if unknown:
+            raise TypeError(f'{self.name}: unknown learners {sorted(unknown)}')
+        object.__setattr__(self, 'learner_args', types.MappingProxyType(dict(self.learner_args)))
+
+    @property
+    def engine_default(self) -> Any:
+        """``EngineConfig``'s default: None for an optional parameter, else :attr:`default`."""
+        return None if self.optional else self.default
+
+
+@dataclasses.dataclass(frozen=True)
+class Requires:
+    """
+    A combination rule: ``name`` off its ``neutral`` value needs ``other == value``.
+
+    ``message`` is formatted with ``value`` (the value of ``name``).
+    """
+
+    name: str
+    neutral: Any
+    other: str
+    value: Any
+    message: str
+
+    def error(self, values: Mapping[str, Any]) -> Optional[str]:
+        """Return the message if ``values`` break the rule, else None."""
+        v = values[self.name]
+        if v != self.neutral and values[self.other] != self.value:
+            return self.message.format(value=v)
+        return None
+
+
+def _both(keyword: str) -> Dict[str, str]:
+    return {ELIRL: keyword, CROSS_DOMAIN: keyword}
+
+
+_WHICH_MODE = '[Which encoding mode to use](#which-encoding-mode-to-use)'
+
+_ROWS = (
+    Parameter('k', int, 5, 'ELIRL latent dimension: columns of the shared basis L (spec 1)',
+              'latent dimension: columns of the shared basis `L` (spec 1)', 1, 10000,
+              engine=True, learner_args=_both('k')),
+    Parameter('mu', float, 1.0, 'lasso weight on each task code s_t (spec 1)',
+              'lasso weight on each task code `s_t` (spec 1)', 0.0, 1e9,
+              engine=True, learner_args=_both('mu')),
+    Parameter('lam', float, 1e-2, 'ridge weight on L (spec 1); > 0',
+              'ridge weight on `L` (spec 1)', 0.0, 1e9, strict=True,
+              engine=True, learner_args={ELIRL: 'lam', CROSS_DOMAIN: 'basis_ridge'}),
+    Parameter('seed', int, 0, 'seed of ELIRL generator (L initialisation, column re-draws)',
+              "ELIRL's generator (`L` initialisation, column re-draws)", 0, 2**31 - 1,
+              nodes=_BOTH, engine=True, learner_args=_both('seed'),
+              readme_range='0 .. 2^31−1'),
+    Parameter('init_with_first_k', bool, True,
+              'one-hot codes for the first k tasks (spec 2, orig)',
+              'one-hot codes for the first `k` tasks (spec 2)',
+              engine=True, learner_args=_both('init_with_first_k')),
+    Parameter('hessian', str, 'covariance', 'base-learner Hessian (spec 3.3): exact, '
+              'covariance, sampled or identity', 'base-learner Hessian (spec 3.3)',
+              choices=HESSIAN_METHODS, nodes=_BOTH, engine=True),
+    Parameter('l2', float, 1e-2, 'MaxEnt IRL L2 prior weight',
+              'MaxEnt IRL L2 prior weight on alpha', 0.0, 1e9, nodes=_BOTH, engine=True),
+    Parameter('tol', float, 1e-9, 'MaxEnt IRL relative tolerance; > 0',
+              'MaxEnt IRL relative tolerance (L-BFGS)', 0.0, 1.0, strict=True, nodes=_BOTH,
+              engine=True),
+    Parameter('max_iter', int, 500, 'MaxEnt IRL L-BFGS iteration cap',
+              'MaxEnt IRL L-BFGS iteration cap', 1, 10**7, nodes=_BOTH, engine=True),
+    Parameter('vi_tol', float, 0.0, 'soft value-iteration tolerance; 0 = the base learner '
+              'default', 'soft value-iteration tolerance; 0 = default (1e-10)', 0.0, 1.0,
+              optional=True, nodes=_BOTH, engine=True),
+    Parameter('n_sampled', int, 0, "rollouts for hessian='sampled'; 0 = the base learner "
+              'default', 'rollouts for `hessian: sampled`; 0 = default (10 n)', 0, 10**7,
+              optional=True, nodes=_BOTH, engine=True),
+    Parameter('warm_start', bool, True, "start each refit from the task's previous alpha",
+              nodes=_BOTH, engine=True),
+    Parameter('max_buffered_demos', int, 1000, 'demonstrations held for tasks not described '
+              'yet (oldest dropped on overflow)',
+              'demonstrations held for tasks not described yet (oldest dropped)', 0, 10**7,
+              nodes=_BOTH, engine=True),
+    Parameter('knowledge_base', str, '', 'directory to persist to and resume from; empty = '
+              'no persistence', 'persist to and resume from it; empty = no persistence',
+              optional=True, engine=True, readme_range='directory',
+              constraints='a directory path (created if missing), or empty'),
+    Parameter('cross_domain', bool, False, 'learn groups of different feature dimensions '
+              "together (spec 5): theta = Psi_g L s in each task's own space, group from "
+              'TaskDescription.group_id; off = one ELIRL basis',
+              'learn groups (`TaskDescription.group_id`) of different feature dimensions '
+              "together (spec 5): `theta_t = Psi_g L s_t` in the task's own feature space; "
+              'the first task of a group fixes its `d_g` (another dimension later: '
+              '`group_dim_mismatch`); `KnowledgeBase.projections` carries every `Psi_g`. '
+              'Off: one ELIRL basis, exactly as without these keys', engine=True),
+    Parameter('latent_dim', int, 5, 'cross_domain only: rows d of the shared L',
+              '`cross_domain` only: rows `d` of `L` (`k`, `mu`, `lam` keep their meaning: '
+              'columns, lasso weight, ridge on `L`)', 1, 10000,
+              engine=True, learner_args={CROSS_DOMAIN: 'latent_dim'}),
+    Parameter('psi_ridge', float, 1e-2, 'cross_domain only: ridge weight on each Psi_g '
+              '(mu_2); > 0', '`cross_domain` only: ridge weight on each `Psi_g`', 0.0, 1e9,
+              strict=True, engine=True, learner_args={CROSS_DOMAIN: 'psi_ridge'}),
+    Parameter('psi_prior', str, 'zero', "cross_domain only: centre of the Psi_g ridge, "
+              "'zero' (spec C.1) or 'initial' (the group's random first Psi_g)",
+              "`cross_domain` only: centre of that ridge; `zero` is Appendix C's C.1, "
+              "`initial` the group's random first `Psi_g` (better in "
+              '`results/crossdomain/`)', choices=PSI_PRIORS,
+              engine=True, learner_args={CROSS_DOMAIN: 'psi_prior'}),
+    Parameter('rescale_hessian', bool, True, 'cross_domain only: rescale H by '
+              '1/(alpha^T H alpha) after encoding (orig)',
+              "`cross_domain` only: `H / (alpha^T H alpha)` after encoding (the original's)",
+              engine=True, learner_args={CROSS_DOMAIN: 'rescale_hessian'}),
+    Parameter('encoding', str, 'paper', "ELIRL's encoding mode (beyond the paper, "
+              "results/variants/report.md): 'paper' (the paper's Taylor code), 'direct' "
+              "(code from the task likelihood with L fixed; TaskFit messages refused) or "
+              "'map' (alpha refitted as a MAP estimate with a prior at L s before each "
+              'update); single-domain only',
+              f"ELIRL's encoding mode (beyond the paper; see {_WHICH_MODE}): `paper` the "
+              "paper's code from the Taylor expansion around alpha; `direct` the code "
+              "minimises the task's likelihood with `L` fixed (`TaskFit` messages are "
+              "refused: it needs the demonstrations); `map` each task's alpha is refitted "
+              'as a MAP estimate with a prior at `L s` before its update. Single-domain '
+              'only; a knowledge base keeps its mode (resuming it with another `encoding`, '
+              '`prior_weight` or `map_rounds` is refused)', choices=ENCODING_MODES,
+              engine=True, learner_args={ELIRL: 'encoding'}),
+    Parameter('prior_weight', float, 1.0, "encoding 'map' only: weight w of the prior "
+              '(w/2)|alpha - L s|^2 (units of the summed NLL); 0 = the paper',
+              '`encoding: map` only: weight `w` of the prior `(w/2)‖alpha − L s‖²` (units '
+              "of the summed NLL); 0 is the paper's mode", 0.0, 1e9,
+              engine=True, learner_args={ELIRL: 'prior_weight'}),
+    Parameter('map_rounds', int, 2, "encoding 'map' only: alternations of the code and the "
+              'MAP fit per update', '`encoding: map` only: alternations of the code and the '
+              'MAP fit per update', 1, 1000, engine=True, learner_args={ELIRL: 'map_rounds'}),
+    Parameter('rho', float, 0.0, 'weight of a group lasso over the rows of L in the L step '
+              '(shared feature selection, beyond the paper, results/variants/report.md); '
+              '0 = the paper; single-domain only',
+              'weight of a group lasso over the rows of `L` in the L step (shared feature '
+              f"selection across tasks, beyond the paper; see {_WHICH_MODE}); 0 is the "
+              "paper's step. Any `encoding`, single-domain only; a knowledge base keeps it "
+              '(resuming with another `rho` is refused)', 0.0, 1e9,
+              engine=True, learner_args={ELIRL: 'rho'}),
+    Parameter('support_size', int, 0, 'each reward is the task refitted (MaxEnt IRL) on the '
+              'support_size features with the largest row norms of L (the shared support; '
+              'use with rho > 0; results/variants/report.md) instead of L s; 0 = the paper; '
+              'needs demonstrations (TaskFit messages refused), discrete tasks, '
+              'single-domain',
+              "> 0: each task's reward is its MaxEnt IRL refitted on the `support_size` "
+              'features with the largest row norms of `L` (the features the tasks share '
+              f'most; meant with `rho` > 0, beyond the paper; see {_WHICH_MODE}) instead of '
+              "`L s_t`; 0 is the paper's. `L` and the codes are the same as with 0, so the "
+              "`knowledge_base` topic's `L s_t` is then not the reward: read `task_rewards` "
+              "or call `get_task_reward`. Needs each task's demonstrations (`TaskFit` "
+              'messages are refused with `invalid_fit`) and discrete tasks; single-domain '
+              'only; a knowledge base keeps it', 0, 10**6, engine=True),
+    Parameter('max_queued_messages', int, 100000, 'messages waiting for the worker before '
+              'new ones are dropped (queue_overflow)', 'messages waiting for the worker '
+              'before new ones are dropped (`queue_overflow`)', 1, 10**8, read_only=False,
+              nodes=_BOTH),
+    Parameter('diagnostics_period', float, 1.0, 'seconds between periodic /diagnostics '
+              'messages', 'seconds between `/diagnostics` reports', 0.01, 3600.0,
+              read_only=False, nodes=_BOTH),
+    Parameter('demonstrations_durability', str, 'volatile', 'durability of the '
+              "demonstrations subscription: 'volatile' (what robots publish) or "
+              "'transient_local', which also receives what a transient_local publisher sent "
+              'before it was discovered (ros2 bag play with config/rosbag2_play_qos.yaml) '
+              'but matches no volatile publisher',
+              'durability of the `demonstrations` subscription. `transient_local` also '
+              'receives what a transient_local publisher sent before discovery matched it '
+              '(`ros2 bag play` with the installed `config/rosbag2_play_qos.yaml`, see '
+              "[Bags](#bags)), but matches no volatile publisher (a robot's)",
+              choices=DEMONSTRATION_DURABILITIES),
+    Parameter('frame_id', str, 'map', 'frame of the reward_map OccupancyGrid (grid tasks)',
+              'frame of the `reward_map` OccupancyGrid', read_only=False,
+              constraints='a TF frame name', readme_range='TF frame name'),
+    Parameter('fit_workers', int, 1, 'worker processes for the base-learner fits of one '
+              'batch (different tasks in parallel; ELIRL updates stay in arrival order, so '
+              'rewards do not depend on it)', 'worker processes for the MaxEnt IRL fits of '
+              'one batch (different tasks in parallel); the ELIRL updates stay in arrival '
+              'order, so rewards are the same for any value', 1, 256),
+    Parameter('snapshot_every', int, 1000, 'with a knowledge_base: a full snapshot every '
+              'this many updates, an append-only update log in between (1 = a snapshot on '
+              'every update; 1000 keeps the amortised snapshot cost and the resume replay '
+              'both small, see benchmarks/results/fleet.md)', 'with `knowledge_base`: a full '
+              'snapshot every this many updates and a checksummed append-only update log in '
+              "between (1000: the snapshot's O(T d²) cost amortised to a few ms per update, "
+              'a resume replaying at most 1000 updates); 1 = a snapshot on every update',
+              1, 10**9),
+    Parameter('fitter_id', str, '', "put in every fit's fitter_id; empty = the node's fully "
+              'qualified name', nodes=(FITTER_NODE,)),
+    Parameter('state_dir', str, '', 'directory where the fitter keeps its tasks, '
+              'demonstrations and published fits, and resumes from after a restart; empty = '
+              'keep no state', nodes=(FITTER_NODE,),
+              constraints='a directory path (created if missing), or empty'),
+)
+
+#: Every parameter, name -> :class:`Parameter`, in declaration order.
+PARAMETERS: Mapping[str, Parameter] = types.MappingProxyType({p.name: p for p in _ROWS})
+
+#: The combinations :func:`check_rules` refuses (the cross-domain learner has one
+#: encoding and no row sparsity or support read-out).
+RULES: Tuple[Requires, ...] = (
+    Requires('encoding', 'paper', 'cross_domain', False,
+             "encoding={value!r} needs the single-domain ELIRL; with cross_domain=True only "
+             "encoding='paper' is available"),
+    Requires('rho', 0.0, 'cross_domain', False,
+             'rho={value!r} needs the single-domain ELIRL; with cross_domain=True rho must '
+             'be 0'),
+    Requires('support_size', 0, 'cross_domain', False,
+             'support_size={value!r} needs the single-domain ELIRL; with cross_domain=True '
+             'support_size must be 0'),
+)
+
+
+def node_parameters(node: str) -> Dict[str, Parameter]:
+    """Return the parameters ``node`` (:data:`LEARNER_NODE` / :data:`FITTER_NODE`) declares."""
+    return {n: p for n, p in PARAMETERS.items() if node in p.nodes}
+
+
+def engine_names() -> Tuple[str, ...]:
+    """Return the names of the :class:`EngineConfig` fields, in field order."""
+    return tuple(n for n, p in PARAMETERS.items() if p.engine)
+
+
+def engine_default(name: str) -> Any:
+    """Return the default of ``EngineConfig`` field ``name`` (:attr:`Parameter.engine_default`)."""
+    return PARAMETERS[name].engine_default
+
+
+def engine_values(values: Mapping[str, Any]) -> Dict[str, Any]:
+    """
+    Return the ``EngineConfig`` keywords among parameter values (name -> value).
+
+    Names that are not ``EngineConfig`` fields are left out; the "none" value (0,
+    '') of an optional parameter becomes None.
+    """
+    out: Dict[str, Any] = {}
+    for name, value in values.items():
+        p = PARAMETERS.get(name)
+        if p is not None and p.engine:
+            out[name] = None if p.optional and not value else value
+    return out
+
+
+def _fmt(x: Any) -> str:
+    return f'{x:g}' if isinstance(x, float) else str(x)
+
+
+def constraint_text(name: str) -> str:
+    """
+    Return what the nodes enforce for parameter ``name``, as ``ros2 param describe`` shows it.
+
+    The declared ROS range is inclusive; a strict lower bound and the allowed
+    strings are not expressible as a range, so the descriptor's
+    ``additional_constraints`` states the whole rule, e.g. ``'lam > 0 and lam <=
+    1e+09'``. Raises ``KeyError`` for an unknown name.
+    """
+    p = PARAMETERS[name]
+    if p.constraints:
+        return p.constraints
+    if p.type is bool:
+        return 'true or false'
+    if p.choices:
+        return 'one of ' + ', '.join(p.choices)
+    if p.strict:
+        return f'{name} > {_fmt(p.lo)} and {name} <= {_fmt(p.hi)}'
+    if p.lo is not None:
+        return f'{_fmt(p.lo)} <= {name} <= {_fmt(p.hi)}'
+    return ''
+
+
+def check(name: str, value: Any) -> Optional[str]:
+    """
+    Return why ``value`` is invalid for the node parameter ``name``, or None if it is valid.
+
+    Checks the ROS type (an int is accepted for a float), finiteness, the
+    inclusive range, a strict lower bound and the allowed strings. Unknown names
+    are valid (rclpy's parameters). Used at start-up and on a runtime change.
+    """
+    p = PARAMETERS.get(name)
+    if p is None:
+        return None
+    expected = p.type
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    got = f'; got {name}={value!r}'
+    if type(value) is not expected:
+        return (f'parameter {name} must be of type {expected.__name__}{got} '
+                f'({type(value).__name__})')
+    if expected is float and not math.isfinite(value):
+        return f'parameter {name} must be finite{got}'
+    if p.lo is not None and not (p.lo <= value <= p.hi):
+        return f'parameter {name} must be in [{p.lo}, {p.hi}]{got}'
+    if p.strict and not value > p.lo:
+        return f'parameter {name} must be > {_fmt(p.lo)}{got}'
+    if p.choices and value not in p.choices:
+        return f'parameter {name} must be one of {list(p.choices)}{got}'
+    return None
+
+
+def config_error(name: str, value: Any) -> Optional[str]:
+    """
+    Return why ``value`` is invalid for the ``EngineConfig`` field ``name``, or None.
+
+    Python types rather than ROS ones (numpy integers and bools, any real number
+    for a float); None for an optional field; a value given for an optional
+    field must not be its "none" one (``vi_tol > 0``, ``n_sampled >= 1``).
+    """
+    p = PARAMETERS[name]
+    got = f'; got {name}={value!r}'
+    if p.optional and value is None:
+        return None
+    strict = p.strict or p.optional
+    if p.type is bool:
+        ok = isinstance(value, (bool, np.bool_))
+        return None if ok else f'{name} must be a bool{got}'
+    if p.type is int:
+        lo = None if p.lo is None else (p.lo + 1 if strict else p.lo)
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or (
+                lo is not None and int(value) < lo):
+            return f'{name} must be an integer >= {lo}{got}'
+        if p.hi is not None and int(value) > p.hi:
+            return f'{name} must be an integer <= {p.hi}{got}'
+        return None
+    if p.type is float:
+        ok = not isinstance(value, bool) and isinstance(value, numbers.Real) and \
+            math.isfinite(value)
+        if not ok or (p.lo is not None and (value <= p.lo if strict else value < p.lo)):
+            return f'{name} must be a finite number {">" if strict else ">="} {_fmt(p.lo)}{got}'
+        if p.hi is not None and value > p.hi:
+            return f'{name} must be a finite number <= {_fmt(p.hi)}{got}'
+        return None
+    if p.choices:
+        if value in p.choices:
+            return None
+        quoted = [repr(c) for c in p.choices]
+        allowed = (' or '.join(quoted) if len(quoted) == 2 else
+                   'one of ' + ', '.join(quoted))
+        return f'{name} must be {allowed}{got}'
+    ok = isinstance(value, (str, os.PathLike))
+    return None if ok else f'{name} must be a str{got}'
+
+
+def check_rules(values: Mapping[str, Any]) -> Optional[str]:
+    """Return the message of the first of :data:`RULES` that ``values`` break, or None."""
+    for rule in RULES:
+        err = rule.error(values)
+        if err:
+            return err
+    return None
+
+
+def check_config(config: 'EngineConfig') -> None:
+    """
+    Check every field of ``config``, then the combinations (:func:`check_rules`).
+
+    Raises
+    ------
+    ValueError
+        With the first reason (``'k must be an integer >= 1; got k=0'``).
+
+    """
+    values = vars(config)
+    for name in engine_names():
+        err = config_error(name, values[name])
+        if err:
+            raise ValueError(err)
+    err = check_rules(values)
+    if err:
+        raise ValueError(err)
+
+
+def learner_kwargs(config: 'EngineConfig', learner: str) -> Dict[str, Any]:
+    """
+    Return the constructor keywords of lifelong ``learner`` from ``config``.
+
+    ``learner`` is :data:`ELIRL` (``ELIRL(**kwargs)``) or :data:`CROSS_DOMAIN`
+    (``CrossDomainELIRL(**kwargs)``); each parameter with ``learner`` in its
+    :attr:`Parameter.learner_args` gives one keyword (e.g. ``lam`` becomes
+    ``basis_ridge`` of the cross-domain learner).
+    """
+    if learner not in LEARNERS:
+        raise ValueError(f'learner must be one of {list(LEARNERS)}; got {learner!r}')
+    return {p.learner_args[learner]: getattr(config, p.name)
+            for p in PARAMETERS.values() if learner in p.learner_args}
+
+
+def _readme_number(x: Any) -> str:
+    return f'{float(x):g}'.replace('e+0', 'e').replace('e+', 'e')
+
+
+def _readme_default(p: Parameter) -> str:
+    if p.type is bool:
+        return 'true' if p.default else 'false'
+    if p.type is str:
+        return f'`{p.default}`' if p.default else "`''`"
+    if p.type is float:
+        return repr(p.default).replace('e-0', 'e-')
+    return str(p.default)
+
+
+def _readme_range(p: Parameter) -> str:
+    if p.readme_range:
+        return p.readme_range
+    if p.type is bool:
+        return 'bool'
+    if p.choices:
+        return ', '.join(f'`{c}`' for c in p.choices)
+    if p.strict:
+        return f'> {_readme_number(p.lo)}, ≤ {_readme_number(p.hi)}'
+    if p.lo is not None:
+        return f'{_readme_number(p.lo)} .. {_readme_number(p.hi)}'
+    return ''
+
+
+def markdown_table(node: str = LEARNER_NODE) -> str:
+    """
+    Return the README's table of ``node``'s parameters (Markdown, one row a parameter).
+
+    Columns: name, default, range, meaning (:attr:`Parameter.readme`, prefixed
+    ``runtime-settable:`` for a parameter that is not read-only).
+    """
+    lines = ['| name | default | range | meaning |', '|---|---|---|---|']
+    for p in node_parameters(node).values():
+        meaning = p.readme or p.help
+        if not p.read_only:
+            meaning = 'runtime-settable: ' + meaning
+        lines.append(f'| `{p.name}` | {_readme_default(p)} | {_readme_range(p)} | {meaning} |')
+    return '\n'.join(lines) + '\n'
