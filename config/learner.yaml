@@ -5,7 +5,7 @@
 #   python -m elirl_ros.bag learn BAG.mcap --config config/learner.yaml
 # Learning parameters are read-only at runtime (a knowledge base is tied to them).
 # Override single values with -p, e.g. --ros-args --params-file config/learner.yaml -p k:=3;
-# an invalid value (type or range, see PARAMETERS in elirl_ros/node/learner.py and the
+# an invalid value (type or range, see PARAMETERS in elirl_ros/engine/parameters.py and the
 # README's parameter table) makes the learner exit with status 2 and says why.
 # Live rewards equal offline learning's bit for bit only with the same BLAS threading in
 # both processes: set OPENBLAS_NUM_THREADS (e.g. 1) the same way for each.

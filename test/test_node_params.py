@@ -1,5 +1,6 @@
 """ROS-free checks of the node layer's parameters and QoS table (system python is enough)."""
 
+import ast
 import dataclasses
 import os
 
@@ -116,7 +117,35 @@ def test_descriptors_say_what_is_enforced():
         if p.lo is not None:
             assert constraint_text(name), name
             assert check_parameter(name, p.hi) is None, name
-            assert (check_parameter(name, p.lo) is None) == (p.check is None), name
+            assert (check_parameter(name, p.lo) is None) == (not p.strict), name
+
+
+@pytest.mark.ros
+def test_descriptors_are_made_from_the_table():
+    pytest.importorskip('rcl_interfaces')
+    from elirl_ros.node.params import descriptor
+    d = descriptor('lam')
+    assert d.read_only and d.additional_constraints == 'lam > 0 and lam <= 1e+09'
+    r = d.floating_point_range[0]
+    assert (r.from_value, r.to_value) == (0.0, 1e9) and not d.integer_range
+    assert d.description.startswith(PARAMETERS['lam'].help)
+    k = descriptor('k').integer_range[0]
+    assert (k.from_value, k.to_value, k.step) == (1, 10000, 1)
+    assert not descriptor('hessian').integer_range
+    assert descriptor('hessian').additional_constraints == (
+        'one of exact, covariance, sampled, identity')
+    assert not descriptor('diagnostics_period').read_only
+    assert descriptor('diagnostics_period', runtime=False).read_only   # the fitter's
+
+
+def test_fitter_declares_the_tables_rows_without_the_learner_module():
+    from elirl_ros.engine.parameters import PARAMETERS as TABLE
+    from elirl_ros.node.fitter import PARAMETERS as FITTER
+    assert all(FITTER[n] is TABLE[n] for n in FITTER)
+    assert all(FITTER[n] is PARAMETERS[n] for n in set(FITTER) & set(PARAMETERS))
+    tree = ast.parse(open(os.path.join(ROOT, 'elirl_ros', 'node', 'fitter.py')).read())
+    modules = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    assert 'elirl_ros.node.learner' not in modules   # no private name of the learner
 
 
 def test_unknown_parameter_names_the_closest_one():

@@ -92,22 +92,15 @@ from elirl_ros.node import qos  # noqa: E402
 from elirl_ros.node.services import guard_replies  # noqa: E402
 from elirl_ros.node._cli import (first_sigint_only, report_crashes,  # noqa: E402
                                  run_then_shut_down, startup_watchdog)
-from elirl_ros.node.learner import (PARAMETERS as _LEARNER_PARAMETERS,  # noqa: E402
-                                    _Param, check_parameter, engine_config)
+from elirl_ros.node.params import (FITTER_PARAMETERS, NODE_NAMES,  # noqa: E402
+                                   check_parameter, declare, engine_config)
 
-NODE_NAME = 'elirl_fitter'
+NODE_NAME = NODE_NAMES['fitter']
 
-#: The fitter's parameters: the learner's base-learner ones plus its own.
-PARAMETERS: Dict[str, _Param] = {
-    name: _LEARNER_PARAMETERS[name]
-    for name in ('seed', 'hessian', 'l2', 'tol', 'max_iter', 'vi_tol', 'n_sampled',
-                 'warm_start', 'max_buffered_demos', 'max_queued_messages',
-                 'diagnostics_period')}
-PARAMETERS['fitter_id'] = _Param('', "put in every fit's fitter_id; empty = the node's fully "
-                                     'qualified name')
-PARAMETERS['state_dir'] = _Param('', 'directory where the fitter keeps its tasks, '
-                                     'demonstrations and published fits, and resumes from '
-                                     'after a restart; empty = keep no state')
+#: The fitter's parameters (rows of :data:`elirl_ros.engine.parameters.PARAMETERS`): the
+#: learner's base-learner, queue and reporting ones plus its own ``fitter_id`` and
+#: ``state_dir``; name -> :class:`elirl_ros.engine.parameters.Parameter`.
+PARAMETERS = FITTER_PARAMETERS
 
 #: Seconds between checks of the ``task_fits`` match count while fits wait for a
 #: subscriber, besides the publisher's matched event (a safety net, not a delay:
@@ -149,25 +142,21 @@ class FitterNode:
                  node_name: str = NODE_NAME, namespace: Optional[str] = None) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from elirl_msgs.msg import Demonstration, TaskDescription, TaskFit
-        from rcl_interfaces.msg import ParameterDescriptor
         from rclpy.event_handler import PublisherEventCallbacks
         from rclpy.node import Node
 
         self.node = Node(node_name, context=context, namespace=namespace,
                          parameter_overrides=parameter_overrides or [])
         self.log = self.node.get_logger()
-        values: Dict[str, Any] = {}
-        for name, p in PARAMETERS.items():
-            self.node.declare_parameter(name, p.default, ParameterDescriptor(
-                name=name, description=p.description, read_only=True))
-            values[name] = self.node.get_parameter(name).value
-            err = check_parameter(name, values[name]) if name in _LEARNER_PARAMETERS else None
+        # read once: every parameter is read-only here
+        values: Dict[str, Any] = declare(self.node, PARAMETERS, runtime=False)
+        for name, value in values.items():
+            err = check_parameter(name, value)
             if err:
                 raise ValueError(err)
         self.params = values
         fitter_id = values['fitter_id'] or self.node.get_fully_qualified_name()
-        cfg_values = {k: v for k, v in values.items() if k in _LEARNER_PARAMETERS}
-        self.fitter = TaskFitter(engine_config(cfg_values), fitter_id=fitter_id,
+        self.fitter = TaskFitter(engine_config(values), fitter_id=fitter_id,
                                  state_dir=values['state_dir'] or None)
         if self.fitter.resumed is None:
             self.log.warning(NO_STATE_WARNING)

@@ -85,19 +85,19 @@ matched and waits just 100 ms for that, so a request that arrives before the
 server has discovered the client's response reader (a fresh client on a loaded
 machine) would otherwise lose its response and leave the client waiting forever.
 
-Parameters are listed in :data:`PARAMETERS` (also ``config/learner.yaml``);
+Parameters are the learner's rows of the one parameter table
+(:data:`elirl_ros.engine.parameters.PARAMETERS`; :data:`PARAMETERS` here, defaults
+also in ``config/learner.yaml``), declared by :mod:`elirl_ros.node.params`;
 learning parameters are read-only (they are fixed for a knowledge base).
 """
 
 import argparse
 import array
 import collections
-import math
-import os
 import sys
 import threading
 import time
-from typing import Any, Dict, NamedTuple, Optional, Tuple
+from typing import Any, Dict, NamedTuple, Tuple
 
 # One BLAS thread unless the caller chose otherwise (elirl_ros.blas): live learning
 # (the learner node) equals offline learning (``python -m elirl_ros.bag learn``, the
@@ -108,21 +108,29 @@ hold_blas_threads()
 
 import numpy as np  # noqa: E402
 
-from elirl_ros.engine import (  # noqa: E402
-    HESSIAN_METHODS, REJECT_REASONS, EngineConfig, KnowledgeBaseError, LearnerEngine)
-from elirl_ros.engine.records import ENCODING_MODES  # noqa: E402
+from elirl_ros.engine import REJECT_REASONS, KnowledgeBaseError, LearnerEngine  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
+from elirl_ros.node.params import (ENGINE_PARAMETERS, LEARNER_NODE,  # noqa: E402
+                                   LEARNER_PARAMETERS, NODE_NAMES, check_parameter,
+                                   constraint_text, declare, engine_config,
+                                   params_file_error, undeclared_overrides,
+                                   unknown_parameter_message)
 from elirl_ros.node.services import guard_replies  # noqa: E402
 from elirl_ros.node._cli import (STARTUP_TIMEOUT_S, first_sigint_only,  # noqa: E402
                                  report_crashes, run_then_shut_down, startup_watchdog)
 from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
                                fill_task_reward, fit_from_msg, task_spec_from_msg)
 
-NODE_NAME = 'elirl_learner'
+__all__ = ['LearnerNode', 'main', 'NODE_NAME', 'PARAMETERS', 'NODE_REJECT_REASONS',
+           'SAVE_RETRY_MIN_S', 'SAVE_RETRY_MAX_S', 'Snapshot', 'update_line',
+           # made in elirl_ros.node.params; importable from here as before
+           'ENGINE_PARAMETERS', 'check_parameter', 'constraint_text', 'engine_config',
+           'params_file_error', 'undeclared_overrides', 'unknown_parameter_message']
+
+NODE_NAME = NODE_NAMES[LEARNER_NODE]
 #: Backoff of knowledge-base save retries after a failed save (seconds).
 SAVE_RETRY_MIN_S = 0.5
 SAVE_RETRY_MAX_S = 30.0
-HESSIANS = HESSIAN_METHODS
 
 #: Node-level reject reasons (the engine's are in ``elirl_ros.engine.REJECT_REASONS``).
 NODE_REJECT_REASONS = (
@@ -131,211 +139,10 @@ NODE_REJECT_REASONS = (
 )
 
 
-class _Param(NamedTuple):
-    default: Any
-    description: str
-    lo: Optional[float] = None      # inclusive bounds (a FloatingPoint/IntegerRange)
-    hi: Optional[float] = None
-    read_only: bool = True
-    check: Optional[Any] = None     # extra check: value -> error text or None
-    constraints: str = ''
-
-
-def _positive(v):
-    return None if v > 0 else 'must be > 0'
-
-
-def _fmt(x):
-    return f'{x:g}' if isinstance(x, float) else str(x)
-
-
-def constraint_text(name: str) -> str:
-    """
-    Return what the node enforces for parameter ``name``, as shown by ``ros2 param describe``.
-
-    The declared ROS range is inclusive; the extra checks (``lam > 0``, the
-    Hessian names) are not expressible as a range, so the descriptor's
-    ``additional_constraints`` states the whole rule, e.g. ``'lam > 0 and lam
-    <= 1e+09'``. Raises ``KeyError`` for an unknown name.
-    """
-    p = PARAMETERS[name]
-    if p.constraints:
-        return p.constraints
-    if p.check is _positive:
-        return f'{name} > 0 and {name} <= {_fmt(p.hi)}'
-    if p.lo is not None:
-        return f'{_fmt(p.lo)} <= {name} <= {_fmt(p.hi)}'
-    return ''
-
-
-def _hessian(v):
-    return None if v in HESSIANS else f'must be one of {list(HESSIANS)}'
-
-
-def _psi_prior(v):
-    return None if v in ('zero', 'initial') else "must be one of ['zero', 'initial']"
-
-
-def _durability(v):
-    allowed = qos.DEMONSTRATION_DURABILITIES
-    return None if v in allowed else f'must be one of {list(allowed)}'
-
-
-def _encoding(v):
-    return None if v in ENCODING_MODES else f'must be one of {list(ENCODING_MODES)}'
-
-
-#: The learning parameters' defaults are EngineConfig's (one source of truth).
-_DEF = EngineConfig()
-
-#: Every parameter: name -> (default, description, range, read_only, check).
+#: The learner's parameters: name -> :class:`elirl_ros.engine.parameters.Parameter`.
 #: Engine parameters keep EngineConfig's names so that the same YAML file also
 #: configures ``python -m elirl_ros.bag learn --config config/learner.yaml``.
-PARAMETERS: Dict[str, _Param] = {
-    'k': _Param(_DEF.k, 'ELIRL latent dimension: columns of the shared basis L (spec 1)',
-                1, 10000),
-    'mu': _Param(_DEF.mu, 'lasso weight on each task code s_t (spec 1)', 0.0, 1e9),
-    'lam': _Param(_DEF.lam, 'ridge weight on L (spec 1); > 0', 0.0, 1e9, check=_positive),
-    'seed': _Param(_DEF.seed, 'seed of ELIRL generator (L initialisation, column re-draws)',
-                   0, 2**31 - 1),
-    'init_with_first_k': _Param(_DEF.init_with_first_k,
-                                'one-hot codes for the first k tasks (spec 2, orig)',
-                                constraints='true or false'),
-    'hessian': _Param(_DEF.hessian, 'base-learner Hessian (spec 3.3): exact, covariance, '
-                                    'sampled or identity', check=_hessian,
-                      constraints='one of exact, covariance, sampled, identity'),
-    'l2': _Param(_DEF.l2, 'MaxEnt IRL L2 prior weight', 0.0, 1e9),
-    'tol': _Param(_DEF.tol, 'MaxEnt IRL relative tolerance; > 0', 0.0, 1.0, check=_positive),
-    'max_iter': _Param(_DEF.max_iter, 'MaxEnt IRL L-BFGS iteration cap', 1, 10**7),
-    'vi_tol': _Param(0.0, 'soft value-iteration tolerance; 0 = the base learner default',
-                     0.0, 1.0),
-    'n_sampled': _Param(0, "rollouts for hessian='sampled'; 0 = the base learner default",
-                        0, 10**7),
-    'warm_start': _Param(_DEF.warm_start, "start each refit from the task's previous alpha",
-                         constraints='true or false'),
-    'max_buffered_demos': _Param(_DEF.max_buffered_demos, 'demonstrations held for tasks not '
-                                 'described yet (oldest dropped on overflow)', 0, 10**7),
-    'knowledge_base': _Param('', 'directory to persist to and resume from; empty = no '
-                                 'persistence',
-                             constraints='a directory path (created if missing), or empty'),
-    'cross_domain': _Param(_DEF.cross_domain, 'learn groups of different feature dimensions '
-                           'together (spec 5): theta = Psi_g L s in each task\'s own space, '
-                           'group from TaskDescription.group_id; off = one ELIRL basis'),
-    'latent_dim': _Param(_DEF.latent_dim, 'cross_domain only: rows d of the shared L', 1,
-                         10000),
-    'psi_ridge': _Param(_DEF.psi_ridge, 'cross_domain only: ridge weight on each Psi_g '
-                        '(mu_2); > 0', 0.0, 1e9, check=_positive),
-    'psi_prior': _Param(_DEF.psi_prior, "cross_domain only: centre of the Psi_g ridge, 'zero' "
-                        "(spec C.1) or 'initial' (the group's random first Psi_g)",
-                        check=_psi_prior, constraints='one of zero, initial'),
-    'rescale_hessian': _Param(_DEF.rescale_hessian, 'cross_domain only: rescale H by '
-                              '1/(alpha^T H alpha) after encoding (orig)'),
-    'encoding': _Param(_DEF.encoding, "ELIRL's encoding mode (beyond the paper, "
-                       "results/variants/report.md): 'paper' (the paper's Taylor code), "
-                       "'direct' (code from the task likelihood with L fixed; TaskFit "
-                       "messages refused) or 'map' (alpha refitted as a MAP estimate with a "
-                       "prior at L s before each update); single-domain only",
-                       check=_encoding, constraints='one of paper, direct, map'),
-    'prior_weight': _Param(_DEF.prior_weight, "encoding 'map' only: weight w of the prior "
-                           '(w/2)|alpha - L s|^2 (units of the summed NLL); 0 = the paper',
-                           0.0, 1e9),
-    'map_rounds': _Param(_DEF.map_rounds, "encoding 'map' only: alternations of the code "
-                         'and the MAP fit per update', 1, 1000),
-    'rho': _Param(_DEF.rho, 'weight of a group lasso over the rows of L in the L step '
-                  '(shared feature selection, beyond the paper, results/variants/report.md); '
-                  '0 = the paper; single-domain only', 0.0, 1e9),
-    'support_size': _Param(_DEF.support_size, 'each reward is the task refitted (MaxEnt IRL) '
-                           'on the support_size features with the largest row norms of L (the '
-                           'shared support; use with rho > 0; results/variants/report.md) '
-                           'instead of L s; 0 = the paper; needs demonstrations (TaskFit '
-                           'messages refused), discrete tasks, single-domain', 0, 10**6),
-    'max_queued_messages': _Param(100000, 'messages waiting for the worker before new ones '
-                                          'are dropped (queue_overflow)', 1, 10**8,
-                                  read_only=False),
-    'diagnostics_period': _Param(1.0, 'seconds between periodic /diagnostics messages',
-                                 0.01, 3600.0, read_only=False),
-    'demonstrations_durability': _Param(
-        'volatile', "durability of the demonstrations subscription: 'volatile' (what "
-        "robots publish) or 'transient_local', which also receives what a transient_local "
-        'publisher sent before it was discovered (ros2 bag play with '
-        'config/rosbag2_play_qos.yaml) but matches no volatile publisher',
-        check=_durability, constraints='one of volatile, transient_local'),
-    'frame_id': _Param('map', 'frame of the reward_map OccupancyGrid (grid tasks)',
-                       read_only=False, constraints='a TF frame name'),
-    'fit_workers': _Param(1, 'worker processes for the base-learner fits of one batch '
-                             '(different tasks in parallel; ELIRL updates stay in arrival '
-                             'order, so rewards do not depend on it)', 1, 256),
-    'snapshot_every': _Param(1000, 'with a knowledge_base: a full snapshot every this many '
-                                   'updates, an append-only update log in between (1 = a '
-                                   'snapshot on every update; 1000 keeps the amortised '
-                                   'snapshot cost and the resume replay both small, see '
-                                   'benchmarks/results/fleet.md)', 1, 10**9),
-}
-
-#: Parameters that go into :class:`elirl_ros.engine.EngineConfig` (0 / '' = None).
-ENGINE_PARAMETERS = ('k', 'mu', 'lam', 'seed', 'init_with_first_k', 'hessian', 'l2', 'tol',
-                     'max_iter', 'vi_tol', 'n_sampled', 'warm_start', 'max_buffered_demos',
-                     'knowledge_base', 'cross_domain', 'latent_dim', 'psi_ridge', 'psi_prior',
-                     'rescale_hessian', 'encoding', 'prior_weight', 'map_rounds', 'rho',
-                     'support_size')
-
-
-def check_parameter(name, value):
-    """
-    Return why ``value`` is invalid for parameter ``name``, or None if it is valid.
-
-    Checks the type (bool, int, float or str as the default's), the inclusive
-    range and the extra constraint of :data:`PARAMETERS`. Used both at start-up
-    and by the on-set-parameters callback.
-    """
-    spec = PARAMETERS.get(name)
-    if spec is None:
-        return None
-    expected = type(spec.default)
-    if expected is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if type(value) is not expected:
-        return (f'parameter {name} must be of type {expected.__name__}; got {name}={value!r} '
-                f'({type(value).__name__})')
-    if expected is float and not math.isfinite(value):
-        return f'parameter {name} must be finite; got {name}={value!r}'
-    if spec.lo is not None and not (spec.lo <= value <= spec.hi):
-        return f'parameter {name} must be in [{spec.lo}, {spec.hi}]; got {name}={value!r}'
-    if spec.check is not None:
-        err = spec.check(value)
-        if err:
-            return f'parameter {name} {err}; got {name}={value!r}'
-    return None
-
-
-def unknown_parameter_message(name: str, node_name: str = NODE_NAME) -> str:
-    """
-    Return the WARN text for an override ``name`` that the node does not declare.
-
-    Names the closest real parameter (:func:`difflib.get_close_matches`), e.g.
-    ``hesian`` -> ``hessian``; without a close one, lists every parameter.
-    """
-    import difflib
-
-    close = difflib.get_close_matches(name, list(PARAMETERS), n=1, cutoff=0.6)
-    hint = (f"did you mean '{close[0]}'?" if close else
-            f'the parameters are: {", ".join(PARAMETERS)}')
-    return (f"parameter '{name}' (from a params file or -p) is not a parameter of "
-            f'{node_name} and is ignored; {hint}')
-
-
-def undeclared_overrides(node: Any) -> list:
-    """
-    Return the names of ``node``'s parameter overrides that it never declared.
-
-    rclpy keeps the overrides of ``--params-file`` / ``-p`` that apply to the
-    node (its name or ``/**``) and ignores undeclared ones silently; the ones
-    rclpy itself declares (``use_sim_time``, ...) and ``qos_overrides.*`` are
-    not reported.
-    """
-    overrides = getattr(node, '_parameter_overrides', None) or {}
-    return [n for n in overrides
-            if not node.has_parameter(n) and not n.startswith('qos_overrides.')]
+PARAMETERS = LEARNER_PARAMETERS
 
 
 def update_line(update: Any, seconds: float, n_updates: int = 1, n_tasks: int = 0) -> str:
@@ -349,22 +156,6 @@ def update_line(update: Any, seconds: float, n_updates: int = 1, n_tasks: int = 
     shared = f' (one step, {n_updates} tasks)' if n_updates > 1 else ''
     return (f'update: task {update.task_id!r}, {update.n_demos} demos, fit + ELIRL update '
             f'{seconds:.3f} s{shared}, version {update.version}, {n_tasks} tasks')
-
-
-def engine_config(values):
-    """
-    Build the :class:`EngineConfig` from parameter values (dict name -> value).
-
-    ``vi_tol`` / ``n_sampled`` 0 and ``knowledge_base`` '' mean None (defaults /
-    no persistence). Raises ``ValueError`` (with the reason) on invalid values.
-    """
-    kw = {n: values[n] for n in ENGINE_PARAMETERS if n in values}
-    for n in ('vi_tol', 'n_sampled'):
-        if n in kw and not kw[n]:
-            kw[n] = None
-    if 'knowledge_base' in kw and not kw['knowledge_base']:
-        kw['knowledge_base'] = None
-    return EngineConfig(**kw)
 
 
 class Snapshot(NamedTuple):
@@ -437,10 +228,9 @@ class LearnerNode:
         # (and is reported once, by main(), not also as a refused runtime change).
         self._starting = True
         self.node.add_on_set_parameters_callback(self._on_set_parameters)
-        self._declare_parameters()
+        values = declare(self.node, PARAMETERS)
         self._starting = False
         self._warn_undeclared_overrides()
-        values = {n: self.node.get_parameter(n).value for n in PARAMETERS}
         self.params = values
         self.engine = LearnerEngine(engine_config(values), fit_workers=values['fit_workers'],
                                     snapshot_every=values['snapshot_every'],
@@ -521,25 +311,6 @@ class LearnerNode:
                       f'{s["tasks"]} tasks, version {s["version"]}')
 
     # ---------------------------------------------------------------- parameters
-    def _declare_parameters(self):
-        from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                        ParameterType)
-        types = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-                 float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
-        for name, p in PARAMETERS.items():
-            what = p.description + ('; read-only: fixed for a knowledge base' if p.read_only
-                                    else '; settable at runtime')
-            desc = ParameterDescriptor(name=name, type=types[type(p.default)],
-                                       description=what, read_only=p.read_only,
-                                       additional_constraints=constraint_text(name))
-            if p.lo is not None and p.hi is not None and isinstance(p.default, float):
-                desc.floating_point_range = [FloatingPointRange(
-                    from_value=float(p.lo), to_value=float(p.hi), step=0.0)]
-            elif p.lo is not None and p.hi is not None:
-                desc.integer_range = [IntegerRange(from_value=int(p.lo), to_value=int(p.hi),
-                                                   step=1)]
-            self.node.declare_parameter(name, p.default, desc)
-
     def _warn_undeclared_overrides(self):
         """WARN once for each override (params file or ``-p``) that names no parameter."""
         for name in sorted(undeclared_overrides(self.node)):
@@ -1120,29 +891,6 @@ def main(argv=None):
     return run_then_shut_down(body, interrupted, executor,
                               stop=lambda: learner.shutdown(args.shutdown_timeout),
                               destroy=learner.destroy, stop_budget_s=args.shutdown_timeout)
-
-
-def params_file_error(argv: list) -> Optional[str]:
-    """
-    Return why a ``--params-file`` in the ROS arguments of ``argv`` cannot be read, or None.
-
-    Checked before rclpy parses the arguments, whose own error is a traceback.
-    """
-    in_ros = False
-    for k, a in enumerate(argv):
-        if a == '--ros-args':
-            in_ros = True
-        elif a == '--':
-            in_ros = False
-        elif in_ros and a == '--params-file':
-            if k + 1 >= len(argv):
-                return '--params-file needs a file name'
-            path = argv[k + 1]
-            if not os.path.isfile(path):
-                return f"params file '{path}' does not exist"
-            if not os.access(path, os.R_OK):
-                return f"params file '{path}' is not readable"
-    return None
 
 
 def _smoke(node, executor, timeout):

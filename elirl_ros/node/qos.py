@@ -15,6 +15,9 @@ Use :func:`profile` (rclpy ``QoSProfile``) in nodes and :func:`bag_profile`
 from typing import Any, Dict, Tuple
 
 from elirl_ros import interfaces as _table
+# the durabilities the demonstrations subscription may take (the choices of the
+# learner's demonstrations_durability parameter)
+from elirl_ros.engine.parameters import DEMONSTRATION_DURABILITIES
 
 TOPIC_TASKS = _table.TOPICS['tasks'].name
 TOPIC_DEMONSTRATIONS = _table.TOPICS['demonstrations'].name
@@ -107,10 +110,6 @@ def bag_profile(name: str) -> Any:
 def tasks_qos() -> Any:
     """Return the rclpy QoS of ``tasks``: reliable, transient_local, keep_last 1000."""
     return profile('tasks')
-
-
-#: Durabilities the demonstrations subscription may take (the learner's parameter).
-DEMONSTRATION_DURABILITIES = ('volatile', 'transient_local')
 
 
 def demonstrations_qos(durability: str = 'volatile') -> Any:
