@@ -96,14 +96,15 @@ import numpy as np
 import numpy.typing as npt
 import scipy.linalg
 
-from elirl_ros.core.base import ConvergenceWarning
+from elirl_ros.core.base import ConvergenceWarning, TaskFit
 from elirl_ros.core.base import project_psd as _project_psd
-from elirl_ros.core.elirl import MetaValue, TaskId
-from elirl_ros.core.elirl import _check_metadata, _check_task_id
 from elirl_ros.core.io import StateFileError
-from elirl_ros.core.io import read_checked_npz as _read_checked_npz
 from elirl_ros.core.io import write_checked_npz as _write_checked_npz
 from elirl_ros.core.lasso import encode as _encode
+from elirl_ros.core.lifelong.base import (LifelongBase, MetaValue, TaskId, check_metadata,
+                                          check_task_id, copy_rng, pack_metadata,
+                                          unpack_metadata)
+from elirl_ros.core.lifelong.model import TaskDataLike
 
 __all__ = ["CrossDomainELIRL", "CrossDomainTaskRecord", "GroupState",
            "CrossDomainStateError", "RoundStats", "ridge_psi", "project_group",
@@ -143,12 +144,6 @@ def _ro(arr: Any) -> FloatArray:
     out: FloatArray = np.array(arr, dtype=np.float64, copy=True, order="C")
     out.flags.writeable = False
     return out
-
-
-def _copy_rng(rng: np.random.Generator) -> np.random.Generator:
-    bit_gen = type(rng.bit_generator)()
-    bit_gen.state = rng.bit_generator.state
-    return np.random.Generator(bit_gen)
 
 
 def _check_group_id(group: Any) -> GroupId:
@@ -472,7 +467,7 @@ def basis_column_sweeps(M: FloatArray, r: FloatArray, L: FloatArray, *, tol: flo
     return out, max_sweeps, False, float(rel)
 
 
-class CrossDomainELIRL:
+class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
     """
     ELIRL across groups of tasks with different feature spaces (spec 5, Eq. C.1).
 
@@ -520,11 +515,17 @@ class CrossDomainELIRL:
 
     """
 
+    FORMAT_NAME = FORMAT_NAME
+    SUPPORTED_VERSIONS = (FORMAT_VERSION,)
+    STATE_ERROR = CrossDomainStateError
+    one_feature_space = False
+
     def __init__(self, k: int = 6, latent_dim: int = 6, *, mu: float = 10.0,
                  psi_ridge: float = 10.0, basis_ridge: float = 1e-3, seed: int = 0,
                  init_with_first_k: bool = True, rescale_hessian: bool = True,
                  basis_tol: float = 1e-3, basis_max_sweeps: int = 100,
                  psi_prior: str = "zero") -> None:
+        super().__init__()
         self.k = _int("k", k, 1)
         self.latent_dim = _int("latent_dim", latent_dim, 1)
         self.mu = _real("mu", mu, positive=False)
@@ -546,9 +547,6 @@ class CrossDomainELIRL:
         self._L0: FloatArray = _ro(self._rng.standard_normal((self.latent_dim, self.k)))
         self._L: FloatArray = self._L0
         self._groups: Dict[GroupId, GroupState] = {}
-        self._records: Dict[TaskId, CrossDomainTaskRecord] = {}
-        self._order: List[TaskId] = []
-        self._update_count = 0
         self._without: Optional[_Without] = None
         self._last_round: Optional[RoundStats] = None
         self._psi_kept = 0
@@ -583,21 +581,6 @@ class CrossDomainELIRL:
         return tuple(self._groups)
 
     @property
-    def task_ids(self) -> Tuple[TaskId, ...]:
-        """Ids of the tasks seen (tuple), in arrival order."""
-        return tuple(self._order)
-
-    @property
-    def n_tasks(self) -> int:
-        """Number of distinct tasks that have updated ``L`` (all groups)."""
-        return len(self._order)
-
-    @property
-    def update_count(self) -> int:
-        """Version counter: +1 on every observe and every reencode_all."""
-        return self._update_count
-
-    @property
     def last_round(self) -> Optional[RoundStats]:
         """Statistics of the last update round (None before the first)."""
         return self._last_round
@@ -611,9 +594,6 @@ class CrossDomainELIRL:
     def unconverged_rounds(self) -> int:
         """How many L updates stopped at ``basis_max_sweeps`` before ``basis_tol``."""
         return self._unconverged_rounds
-
-    def __contains__(self, task_id: object) -> bool:
-        return task_id in self._records
 
     def group(self, group: GroupId) -> GroupState:
         """Return the :class:`GroupState` of ``group`` (KeyError naming the known ones)."""
@@ -631,22 +611,9 @@ class CrossDomainELIRL:
         """``Psi_g``, ndarray of shape (d_g, d), read-only (KeyError if unknown)."""
         return self.group(group).psi
 
-    def task(self, task_id: TaskId) -> CrossDomainTaskRecord:
-        """Return the frozen :class:`CrossDomainTaskRecord` (KeyError if unknown)."""
-        try:
-            return self._records[task_id]
-        except (KeyError, TypeError):
-            raise KeyError(
-                f"unknown task_id {task_id!r}; known tasks: {list(self._order)[:20]}"
-                + (" ..." if len(self._order) > 20 else "")) from None
-
     def group_of(self, task_id: TaskId) -> GroupId:
         """Return the group of a known task (KeyError if unknown)."""
         return self.task(task_id).group
-
-    def code(self, task_id: TaskId) -> FloatArray:
-        """Return the current code ``s_t``, ndarray of shape (k,) (KeyError if unknown)."""
-        return self.task(task_id).s
 
     def theta(self, task_id: TaskId) -> FloatArray:
         """``theta_t = Psi_g L s_t``, ndarray of shape (d_g,): the group's feature space."""
@@ -857,7 +824,7 @@ class CrossDomainELIRL:
             group's ``d_g``, non-finite input or bad metadata.  Nothing changes.
 
         """
-        tid = _check_task_id(task_id)
+        tid = check_task_id(task_id)
         old = self._records.get(tid)
         if group is None:
             if old is None:
@@ -875,9 +842,9 @@ class CrossDomainELIRL:
                 f"group {gid!r} has feature dimension d_g={known.dim} (fixed by its first "
                 f"task); got alpha of dimension {shape[0]} for task {tid!r}")
         a, h = self._check_pair(alpha, hessian)
-        meta = _check_metadata(metadata)
+        meta = check_metadata(metadata)
         k = self.k
-        rng = _copy_rng(self._rng)
+        rng = copy_rng(self._rng)
         groups = dict(self._groups)
         # ---- the state without this task
         if known is None:
@@ -904,12 +871,10 @@ class CrossDomainELIRL:
         without = _Without(tid, g, L, rng.bit_generator.state)
         # ---- encode against Psi_g L (or one-hot initialisation), then rescale H
         index = old.index if old is not None else len(self._order)
-        # One-hot codes as in ELIRL: the first k arrivals, and their revisits only
-        # while T <= k (later the basis without the task holds others' information).
-        in_init_phase = old is None or self.n_tasks <= k
-        if self.init_with_first_k and index < k and in_init_phase:
+        one_hot = self._one_hot_index(tid)   # as in ELIRL (LifelongBase)
+        if one_hot is not None:
             s: FloatArray = np.zeros(k)
-            s[index] = 1.0
+            s[one_hot] = 1.0
         else:
             s = _encode(a, h, g.psi @ L, self.mu, check_psd=False)
         scale = self._hessian_scale(a, h)
@@ -949,7 +914,7 @@ class CrossDomainELIRL:
     def set_metadata(self, task_id: TaskId, metadata: Mapping[str, Any]) -> None:
         """Replace the metadata dict of a known task (KeyError if unknown)."""
         rec = self.task(task_id)
-        meta = _check_metadata(metadata)
+        meta = check_metadata(metadata)
         self._records[rec.task_id] = dataclasses.replace(
             rec, metadata=meta if meta is not None else types.MappingProxyType({}))
 
@@ -974,6 +939,19 @@ class CrossDomainELIRL:
         self._update_count += 1
         return {tid: self._records[tid].s for tid in self._order}
 
+    def observe_fit(self, task_id: TaskId, fit: TaskFit, data: TaskDataLike, *,
+                    refit: bool = True) -> Tuple[TaskFit, FloatArray]:
+        """Observe a task's fit in its group ``data.group`` (the protocol's observe)."""
+        return fit, self.observe(task_id, fit.alpha, fit.hessian, group=data.group)
+
+    def reencode(self, data: Mapping[TaskId, TaskDataLike]) -> Dict[TaskId, FloatArray]:
+        """Return :meth:`reencode_all` (the encoder needs nothing of ``data``)."""
+        return self.reencode_all()
+
+    def projections(self) -> Tuple[Tuple[GroupId, FloatArray], ...]:
+        """Return ``(group, Psi_g)`` of every group, in order of their first task."""
+        return tuple((g.group, g.psi) for g in self._groups.values())
+
     # ------------------------------------------------------------ persistence
     def save(self, path: Union[str, "os.PathLike[str]"]) -> None:
         """
@@ -996,14 +974,7 @@ class CrossDomainELIRL:
             rec = self._records[tid]
             arrays[f"t{i}_alpha"], arrays[f"t{i}_hessian"] = rec.alpha, rec.hessian
             arrays[f"t{i}_s"], arrays[f"t{i}_s_basis"] = rec.s, rec.s_basis
-            scalars: Dict[str, List[Any]] = {}
-            array_keys: List[List[str]] = []
-            for j, (key, value) in enumerate(rec.metadata.items()):
-                if isinstance(value, np.ndarray):
-                    arrays[f"t{i}_meta{j}"] = value
-                    array_keys.append([key, f"t{i}_meta{j}"])
-                else:
-                    scalars[key] = [type(value).__name__, value]
+            scalars, array_keys = pack_metadata(i, rec.metadata, arrays)
             tasks.append({"task_id": tid, "group": rec.group, "index": rec.index,
                           "hessian_scale": rec.hessian_scale,
                           "n_observations": rec.n_observations,
@@ -1032,32 +1003,6 @@ class CrossDomainELIRL:
             "groups": groups, "tasks": tasks, "without": without,
         }
         _write_checked_npz(path, header, arrays)
-
-    @classmethod
-    def load(cls, path: Union[str, "os.PathLike[str]"]) -> "CrossDomainELIRL":
-        """
-        Read a learner written by :meth:`save`; it continues bit-identically.
-
-        Raises
-        ------
-        FileNotFoundError
-            If ``path`` does not exist.
-        CrossDomainStateError
-            (a ``ValueError``) if the file is truncated, corrupt, tampered with,
-            of another format or version, or inconsistent.
-
-        """
-        try:
-            header, arrays = _read_checked_npz(
-                path, expected_format=FORMAT_NAME, supported_versions={FORMAT_VERSION})
-        except StateFileError as exc:
-            raise CrossDomainStateError(str(exc)) from exc
-        try:
-            return cls._from_state(header, arrays)
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise CrossDomainStateError(
-                f"state file {os.fspath(path)!r} has a valid checksum but inconsistent "
-                f"contents: {exc!r}") from exc
 
     @classmethod
     def _from_state(cls, header: Dict[str, Any],
@@ -1091,19 +1036,13 @@ class CrossDomainELIRL:
             g = _group(entry, f"g{i}_")
             obj._groups[g.group] = g
         for i, t in enumerate(header["tasks"]):
-            meta: Dict[str, Any] = {}
-            for key, (kind, value) in t["meta_scalars"].items():
-                meta[key] = {"str": str, "int": int, "float": float, "bool": bool}[kind](value)
-            for key, name in t["meta_arrays"]:
-                meta[key] = arrays[name]
-            checked = _check_metadata(meta)
             rec = CrossDomainTaskRecord(
                 task_id=t["task_id"], group=t["group"], index=int(t["index"]),
                 alpha=_ro(arrays[f"t{i}_alpha"]), hessian=_ro(arrays[f"t{i}_hessian"]),
                 hessian_scale=float(t["hessian_scale"]), s=_ro(arrays[f"t{i}_s"]),
                 s_basis=_ro(arrays[f"t{i}_s_basis"]),
                 n_observations=int(t["n_observations"]),
-                metadata=checked if checked is not None else types.MappingProxyType({}))
+                metadata=unpack_metadata(t, arrays))
             if rec.alpha.shape != (obj._groups[rec.group].dim,):
                 raise ValueError(f"task {rec.task_id!r} disagrees with its group's d_g")
             obj._records[rec.task_id] = rec

@@ -57,7 +57,8 @@ against the final ``L``; ``A``, ``b`` and ``L`` are untouched, and the codes
 that are in ``A`` and ``b`` are kept separately (``TaskRecord.s_basis``) so
 later revisits subtract exactly what was added.
 
-Encoding modes (``encoding``, beyond the paper; :mod:`elirl_ros.core.variants`):
+Encoding modes (``encoding``, beyond the paper; the encoders of
+:mod:`elirl_ros.core.lifelong.encoders`, on :mod:`elirl_ros.core.variants`):
 
 * ``"paper"`` (default): step 3 as above, on the task's ``(alpha, H)``;
 * ``"direct"``: the code minimises ``(2/n) NLL_t(L s) + mu ||s||_1`` on the
@@ -91,10 +92,14 @@ import numpy as np
 import numpy.typing as npt
 import scipy.linalg
 
-from elirl_ros.core import lasso, variants
+from elirl_ros.core import variants
 from elirl_ros.core.base import FloatArray, TaskFit, f64, project_psd
-from elirl_ros.core.io import (PathArg, StateFileError, read_checked_npz,
-                               write_checked_npz)
+from elirl_ros.core.io import PathArg, StateFileError, write_checked_npz
+from elirl_ros.core.lifelong.base import (LifelongBase, MetaValue, TaskId, check_metadata,
+                                          check_task_id, copy_rng, pack_metadata,
+                                          unpack_metadata)
+from elirl_ros.core.lifelong.encoders import Encoder, make_encoder
+from elirl_ros.core.lifelong.model import TaskData, TaskDataLike
 
 __all__ = ["ELIRL", "TaskRecord", "ELIRLStateError", "project_psd"]
 
@@ -111,8 +116,6 @@ _TASK_ARRAYS = ("alpha", "hessian", "s", "s_basis")
 #: Squared column norm under which a column of L is re-drawn (spec 2 step 6).
 ZERO_COLUMN_TOL = 1e-10
 
-TaskId = Union[str, int]
-MetaValue = Union[npt.NDArray[Any], str, int, float, bool]
 #: A task's contribution to A and b: a TaskRecord or ``(s, hessian, alpha)``.
 Contribution = Union["TaskRecord", Tuple[FloatArray, FloatArray, FloatArray]]
 
@@ -186,56 +189,13 @@ class _Without(NamedTuple):
     rng_state: Dict[str, Any]
 
 
-def _check_task_id(task_id: object) -> TaskId:
-    if isinstance(task_id, bool) or not isinstance(task_id, (str, numbers.Integral)):
-        raise ValueError(
-            f"task_id must be a str or an int; got {task_id!r} of type {type(task_id).__name__}")
-    if isinstance(task_id, str):
-        if not task_id:
-            raise ValueError("task_id must be a non-empty string; got ''")
-        return task_id
-    return int(task_id)
+#: The shared validation helpers, under the names this module always had.
+_check_task_id = check_task_id
+_check_metadata = check_metadata
+_copy_rng = copy_rng
 
 
-def _check_metadata(metadata: object) -> Optional[Mapping[str, MetaValue]]:
-    """Validate and freeze a metadata dict (str -> ndarray/str/int/float/bool)."""
-    if metadata is None:
-        return None
-    if not isinstance(metadata, Mapping):
-        raise ValueError(f"metadata must be a dict; got {type(metadata).__name__}")
-    out: Dict[str, MetaValue] = {}
-    for key, value in metadata.items():
-        if not isinstance(key, str) or not key:
-            raise ValueError(f"metadata keys must be non-empty strings; got {key!r}")
-        if isinstance(value, (bool, np.bool_)):
-            out[key] = bool(value)
-        elif isinstance(value, str):
-            out[key] = value
-        elif isinstance(value, numbers.Integral):
-            out[key] = int(value)
-        elif isinstance(value, numbers.Real):
-            out[key] = float(value)
-        elif isinstance(value, np.ndarray):
-            if value.dtype.kind not in "biuf":
-                raise ValueError(
-                    f"metadata[{key!r}] must be a numeric or bool array; got dtype {value.dtype}")
-            arr = value.copy()
-            arr.flags.writeable = False
-            out[key] = arr
-        else:
-            raise ValueError(
-                f"metadata[{key!r}] must be an ndarray, str, int, float or bool; "
-                f"got {type(value).__name__}")
-    return types.MappingProxyType(out)
-
-
-def _copy_rng(rng: np.random.Generator) -> np.random.Generator:
-    bit_gen = type(rng.bit_generator)()
-    bit_gen.state = rng.bit_generator.state
-    return np.random.Generator(bit_gen)
-
-
-class ELIRL:
+class ELIRL(LifelongBase[TaskRecord]):
     """
     Efficient Lifelong IRL: online shared basis ``L`` and sparse codes (spec 2).
 
@@ -274,6 +234,10 @@ class ELIRL:
 
     """
 
+    FORMAT_NAME = FORMAT_NAME
+    SUPPORTED_VERSIONS = SUPPORTED_VERSIONS
+    STATE_ERROR = ELIRLStateError
+
     def __init__(self, k: int, mu: float, lam: float, seed: int = 0,
                  init_with_first_k: bool = True, *, encoding: str = "paper",
                  prior_weight: float = 1.0, map_rounds: int = 2, rho: float = 0.0) -> None:
@@ -293,27 +257,19 @@ class ELIRL:
         if not isinstance(init_with_first_k, (bool, np.bool_)):
             raise ValueError(
                 f"init_with_first_k must be a bool; got init_with_first_k={init_with_first_k!r}")
-        if encoding not in variants.ENCODINGS:
-            raise ValueError(
-                f"encoding must be one of {variants.ENCODINGS}; got encoding={encoding!r}")
-        try:
-            w = float(prior_weight)
-        except (TypeError, ValueError):
-            raise ValueError(f"prior_weight must be a real number; got {prior_weight!r}") from None
-        if not np.isfinite(w) or w < 0:
-            raise ValueError(f"prior_weight must be a finite number >= 0; got {prior_weight!r}")
-        if (isinstance(map_rounds, bool) or not isinstance(map_rounds, numbers.Integral)
-                or map_rounds < 1):
-            raise ValueError(f"map_rounds must be an integer >= 1; got map_rounds={map_rounds!r}")
+        #: The encoding mode (:mod:`elirl_ros.core.lifelong.encoders`): step 3.
+        self.encoder: Encoder = make_encoder(encoding, prior_weight=prior_weight,
+                                             map_rounds=map_rounds)
         try:
             rho_f = float(rho)
         except (TypeError, ValueError):
             raise ValueError(f"rho must be a real number; got rho={rho!r}") from None
         if isinstance(rho, bool) or not np.isfinite(rho_f) or rho_f < 0:
             raise ValueError(f"rho must be a finite number >= 0; got rho={rho!r}")
+        super().__init__()
         self.rho: float = rho_f
-        self.encoding: str = str(encoding)
-        self.prior_weight: float = w
+        self.encoding: str = self.encoder.name
+        self.prior_weight: float = float(prior_weight)
         self.map_rounds: int = int(map_rounds)
         self.k: int = int(k)
         self.mu: float = mu_f
@@ -326,16 +282,11 @@ class ELIRL:
         self._L0: Optional[np.ndarray] = None
         self._A: Optional[np.ndarray] = None
         self._b: Optional[np.ndarray] = None
-        self._records: Dict[TaskId, TaskRecord] = {}
-        self._order: List[TaskId] = []
-        self._update_count: int = 0
         self._without: Optional[_Without] = None
 
     def __repr__(self) -> str:
-        mode = "" if self.encoding == "paper" else (
-            f", encoding={self.encoding!r}" + (
-                f", prior_weight={self.prior_weight!r}, map_rounds={self.map_rounds}"
-                if self.encoding == "map" else ""))
+        mode = "" if self.encoding == "paper" else f", encoding={self.encoding!r}" + "".join(
+            f", {key}={value!r}" for key, value in self.encoder.params().items())
         if self.rho:
             mode += f", rho={self.rho!r}"
         return (f"ELIRL(k={self.k}, mu={self.mu!r}, lam={self.lam!r}, seed={self.seed}, "
@@ -367,37 +318,6 @@ class ELIRL:
     def L0(self) -> Optional[FloatArray]:
         """Initial random draw of L, ndarray of shape (d, k), read-only; None before."""
         return self._L0
-
-    @property
-    def task_ids(self) -> Tuple[TaskId, ...]:
-        """Ids of the tasks seen (tuple), in arrival order."""
-        return tuple(self._order)
-
-    @property
-    def n_tasks(self) -> int:
-        """T (int): the number of distinct tasks that have updated ``L``."""
-        return len(self._order)
-
-    @property
-    def update_count(self) -> int:
-        """Version counter (int): +1 on every observe and every reencode_all."""
-        return self._update_count
-
-    def __contains__(self, task_id: object) -> bool:
-        return task_id in self._records
-
-    def task(self, task_id: TaskId) -> TaskRecord:
-        """Return the frozen :class:`TaskRecord` of ``task_id`` (KeyError if unknown)."""
-        try:
-            return self._records[task_id]
-        except (KeyError, TypeError):
-            raise KeyError(
-                f"unknown task_id {task_id!r}; known tasks: {list(self._order)[:20]}"
-                + (" ..." if len(self._order) > 20 else "")) from None
-
-    def code(self, task_id: TaskId) -> FloatArray:
-        """Return the current code ``s_t``, ndarray of shape (k,) (KeyError if unknown)."""
-        return self.task(task_id).s
 
     def theta(self, task_id: TaskId) -> FloatArray:
         """Return ``theta_t = L s_t``, ndarray of shape (d,) (KeyError if unknown)."""
@@ -461,23 +381,7 @@ class ELIRL:
     def _code(self, alpha: FloatArray, hessian: FloatArray, L: FloatArray,
               objective: Optional[variants.EncodingObjective]) -> FloatArray:
         """Step 3 in this learner's mode: the paper's code, refined directly if asked."""
-        s = lasso.encode(alpha, hessian, L, self.mu, check_psd=False)
-        if self.encoding == "direct":
-            if objective is None:
-                raise ValueError("encoding='direct' needs the task's objective "
-                                 "(objective=..., e.g. MaxEntIRL().encoding_objective(mdp, "
-                                 "demos)); got objective=None")
-            s = variants.direct_encode(objective, L, self.mu, s0=s).s
-        return s
-
-    def _one_hot_index(self, task_id: TaskId) -> Optional[int]:
-        """Return the arrival index whose one-hot code ``task_id`` would get now, or None."""
-        old = self._records.get(task_id)
-        index = old.index if old is not None else len(self._order)
-        in_init_phase = old is None or self.n_tasks <= self.k
-        if self.init_with_first_k and index < self.k and in_init_phase:
-            return index
-        return None
+        return self.encoder.code(alpha, hessian, L, self.mu, objective)
 
     def encode(self, alpha: npt.ArrayLike, hessian: npt.ArrayLike,
                objective: Optional[variants.EncodingObjective] = None) -> FloatArray:
@@ -658,16 +562,52 @@ class ELIRL:
 
         """
         fit = start if start is not None else learner.fit(task, demos)
-        if self.encoding == "direct":
-            s = self.observe(task_id, fit.alpha, fit.hessian, metadata,
-                             objective=learner.encoding_objective(task, demos))
-            return fit, s
-        if (self.encoding == "map" and self._L is not None
-                and self._one_hot_index(_check_task_id(task_id)) is None):
-            fit, _ = variants.basis_informed_fit(
-                learner, task, demos, self._L, self.mu, prior_weight=self.prior_weight,
-                rounds=self.map_rounds, start=fit)
-        return fit, self.observe(task_id, fit.alpha, fit.hessian, metadata)
+        return self.observe_fit(task_id, fit, TaskData(task=task, demos=demos,
+                                                       base_learner=learner),
+                                metadata=metadata)
+
+    def observe_fit(self, task_id: TaskId, fit: TaskFit, data: TaskDataLike, *,
+                    refit: bool = True, metadata: Optional[Mapping[str, MetaValue]] = None
+                    ) -> Tuple[TaskFit, FloatArray]:
+        """
+        Observe a task's fit the way this learner's encoder needs (the protocol's observe).
+
+        The encoder (:meth:`Encoder.prepare
+        <elirl_ros.core.lifelong.encoders.Encoder.prepare>`) turns ``fit`` into the
+        fit to observe (``"map"``: the MAP refit against the current ``L``) and
+        the objective its code needs (``"direct"``: the task's likelihood), then
+        :meth:`observe` updates ``L``.
+
+        Parameters
+        ----------
+        task_id : str or int
+        fit : TaskFit
+            The plain fit on ALL the task's demonstrations.
+        data : TaskData
+            The task, its demonstrations (None: a fit made elsewhere) and its
+            base learner.
+        refit : bool
+            False: observe ``fit`` as it is (an update log replayed).
+        metadata : dict or None
+            As in :meth:`observe`.
+
+        Returns
+        -------
+        (fit, s) : TaskFit, ndarray of shape (k,)
+            As :meth:`observe_task` returns them.
+
+        """
+        task_id = _check_task_id(task_id)
+        fit, objective = self.encoder.prepare(self, task_id, fit, data, refit=refit)
+        return fit, self.observe(task_id, fit.alpha, fit.hessian, metadata, objective=objective)
+
+    def reencode(self, data: Mapping[TaskId, TaskDataLike]) -> Dict[TaskId, FloatArray]:
+        """Return :meth:`reencode_all` with the objectives the encoder builds from ``data``."""
+        return self.reencode_all(self.encoder.objectives(data))
+
+    def fit_refusal(self) -> Optional[str]:
+        """Why this learner's encoder cannot observe a fit made elsewhere; None if it can."""
+        return self.encoder.fit_refusal()
 
     def reencode_all(self, objectives: Optional[Mapping[TaskId, variants.EncodingObjective]]
                      = None) -> Dict[TaskId, FloatArray]:
@@ -696,7 +636,7 @@ class ELIRL:
         if self._L is None:
             return {}
         L = self._L
-        if self.encoding == "direct":
+        if self.encoder.needs_objective:
             missing = [tid for tid in self._order if objectives is None or tid not in objectives]
             if missing:
                 raise ValueError(
@@ -739,15 +679,7 @@ class ELIRL:
                         [getattr(r, name) for r in records[c:c + rows]])
         for i, tid in enumerate(self._order):
             rec = self._records[tid]
-            scalars: Dict[str, List[Any]] = {}
-            array_keys: List[List[str]] = []
-            for j, (key, value) in enumerate(rec.metadata.items()):
-                if isinstance(value, np.ndarray):
-                    arrays[f"t{i}_meta{j}"] = value
-                    array_keys.append([key, f"t{i}_meta{j}"])
-                else:
-                    kind = type(value).__name__
-                    scalars[key] = [kind, value]
+            scalars, array_keys = pack_metadata(i, rec.metadata, arrays)
             tasks.append({"task_id": tid, "index": rec.index,
                           "n_observations": rec.n_observations,
                           "meta_scalars": scalars, "meta_arrays": array_keys})
@@ -784,34 +716,6 @@ class ELIRL:
         write_checked_npz(path, header, arrays)
 
     @classmethod
-    def load(cls, path: PathArg) -> "ELIRL":
-        """
-        Read a learner written by :meth:`save`.
-
-        Raises
-        ------
-        FileNotFoundError
-            If ``path`` does not exist.
-        ELIRLStateError
-            (a ``ValueError``) if the file is truncated, corrupt, tampered
-            with, of another format or of an unsupported version.
-
-        """
-        try:
-            header, arrays = read_checked_npz(
-                path, expected_format=FORMAT_NAME, supported_versions=SUPPORTED_VERSIONS)
-        except ELIRLStateError:
-            raise
-        except StateFileError as exc:
-            raise ELIRLStateError(str(exc)) from exc
-        try:
-            return cls._from_state(header, arrays)
-        except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise ELIRLStateError(
-                f"state file {str(path)!r} has a valid checksum but inconsistent "
-                f"contents: {exc!r}") from exc
-
-    @classmethod
     def _from_state(cls, header: Dict[str, Any], arrays: Dict[str, npt.NDArray[Any]]
                     ) -> "ELIRL":
         p = header["params"]
@@ -846,18 +750,13 @@ class ELIRL:
             return _readonly(arrays[f"t{i}_{name}"])
 
         for i, t in enumerate(header["tasks"]):
-            meta: Dict[str, MetaValue] = {}
-            for key, (kind, value) in t["meta_scalars"].items():
-                meta[key] = {"str": str, "int": int, "float": float, "bool": bool}[kind](value)
-            for key, name in t["meta_arrays"]:
-                meta[key] = arrays[name]
             tid = t["task_id"]
             rec = TaskRecord(
                 task_id=tid, index=int(t["index"]),
                 alpha=row(i, "alpha"), hessian=row(i, "hessian"),
                 s=row(i, "s"), s_basis=row(i, "s_basis"),
                 n_observations=int(t["n_observations"]),
-                metadata=_check_metadata(meta) or types.MappingProxyType({}))
+                metadata=unpack_metadata(t, arrays))
             obj._records[tid] = rec
             obj._order.append(tid)
         if d is not None:

@@ -6,8 +6,9 @@ The lifelong learner engine (ROS-free), as a package whose modules show its part
   numpy only, importable without the learning loop.
 * :mod:`~elirl_ros.engine.kinds`: the task-kind seam (:class:`TaskKind`, one object
   per kind, a registry keyed by ``TaskSpec.kind``).
-* :mod:`~elirl_ros.engine.lifelong`: the :class:`LifelongLearner` protocol the loop
-  holds ELIRL through, and its factory.
+* :mod:`~elirl_ros.engine.lifelong`: the factories of the lifelong learner (ELIRL or
+  cross-domain ELIRL); the loop holds it through the core's protocol
+  (:mod:`elirl_ros.core.lifelong`), which carries every mode.
 * :mod:`~elirl_ros.engine.store`: the knowledge base on disk, on
   :mod:`elirl_ros.core.io`.
 * :mod:`~elirl_ros.engine.loop`: :class:`LearnerEngine`, the online loop.
@@ -31,7 +32,7 @@ if TYPE_CHECKING:  # pragma: no cover - the lazy names below, for type checkers
         DiscreteKind, TaskKind, find_kind, register_kind, registered_kinds,
     )
     from elirl_ros.engine.lifelong import (
-        CrossDomainFactory, ELIRLFactory, GroupedLearner, LearnerFactory, LifelongLearner,
+        CrossDomainFactory, ELIRLFactory, LearnerFactory, LifelongLearner,
     )
     from elirl_ros.engine.loop import LearnerEngine
     from elirl_ros.engine.store import KnowledgeBaseLockedError
@@ -43,7 +44,7 @@ _LAZY = {
     'TaskKind': 'kinds', 'DiscreteKind': 'kinds', 'register_kind': 'kinds',
     'find_kind': 'kinds', 'registered_kinds': 'kinds',
     'LifelongLearner': 'lifelong', 'LearnerFactory': 'lifelong', 'ELIRLFactory': 'lifelong',
-    'CrossDomainFactory': 'lifelong', 'GroupedLearner': 'lifelong',
+    'CrossDomainFactory': 'lifelong',
     'KnowledgeBaseLockedError': 'store',
 }
 
@@ -58,6 +59,6 @@ __all__ = [
     'KnowledgeBaseError', 'UnknownTaskError', 'REJECT_REASONS', 'Rejection',
     'HESSIAN_METHODS', 'DemoRejected',
     'TaskKind', 'DiscreteKind', 'register_kind', 'find_kind', 'registered_kinds',
-    'LifelongLearner', 'LearnerFactory', 'ELIRLFactory', 'CrossDomainFactory', 'GroupedLearner',
+    'LifelongLearner', 'LearnerFactory', 'ELIRLFactory', 'CrossDomainFactory',
     'KnowledgeBaseLockedError',
 ]

@@ -50,19 +50,18 @@ are kept, :attr:`~LearnerEngine.save_error` says why, and the next step or
 from __future__ import annotations
 
 from collections import OrderedDict, deque
-from typing import Any, Callable, Dict, List, Optional, Tuple, Union, cast
+from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
 from elirl_ros.core.base import BaseLearner, TaskFit
-from elirl_ros.core.variants import shared_support, support_refit
+from elirl_ros.core.lifelong.model import LifelongModel
 from elirl_ros.engine.fits import FitRecord, FitRejected, base_learner_name, check_fit, task_digest
 from elirl_ros.engine.fitter import FitPool, fit_task
 from elirl_ros.engine.journal import Delta, Update
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
-from elirl_ros.engine.lifelong import (
-    GroupedLearner, LearnerFactory, LifelongLearner, default_factory, direct_objective,
-    observe_task, reencode_all)
+from elirl_ros.engine.lifelong import (EngineTaskData, LearnerFactory, LifelongLearner,
+                                       default_factory, make_model)
 from elirl_ros.engine.records import (
     REJECT_REASONS, DemoRecord, DemoRejected, EngineConfig, KnowledgeBaseError,
     KnowledgeBaseState, Rejection, Submission, TaskReward, TaskSpec, TaskSummary, TaskUpdate,
@@ -71,16 +70,6 @@ from elirl_ros.engine.records import (
 from elirl_ros.engine.store import EngineState, KnowledgeBaseStore, TaskState, build_task
 
 __all__ = ['LearnerEngine', 'MAX_REJECTIONS']
-
-
-def _accepts_prior(base: Any) -> bool:
-    """Whether ``base.fit`` takes ``prior_mean`` and ``prior_weight`` (``encoding='map'``)."""
-    import inspect
-    try:
-        params = inspect.signature(base.fit).parameters
-    except (TypeError, ValueError):
-        return False
-    return 'prior_mean' in params and 'prior_weight' in params
 
 
 #: Rejections :meth:`LearnerEngine.take_rejections` holds at most (oldest dropped).
@@ -136,7 +125,8 @@ class LearnerEngine:
         self.config = config
         self._base_learner = base_learner
         self._factory: LearnerFactory = learner_factory or default_factory(config)
-        self._elirl: Optional[LifelongLearner] = None
+        self._model: Optional[LifelongModel] = None
+        self._probe: Optional[LifelongModel] = None   # a learner of this mode, no tasks
         self._s = EngineState()
         self._dirty = False
         self._rejections: 'deque[Rejection]' = deque(maxlen=MAX_REJECTIONS)
@@ -147,8 +137,6 @@ class LearnerEngine:
         self._pending_seq: Dict[str, int] = {}
         self._digests: Dict[str, str] = {}
         self._delta = Delta()              # changes since the last save (the update log)
-        # support_size > 0: task_id -> (support rows, n_fit, theta) of its last refit
-        self._support_cache: Dict[str, Tuple[Tuple[int, ...], int, np.ndarray]] = {}
         self._store: Optional[KnowledgeBaseStore] = None
         self._save_error: Optional[str] = None
         self.save_failures = 0
@@ -159,7 +147,9 @@ class LearnerEngine:
                 store.acquire()
             try:
                 if store.exists():
-                    self._s, self._elirl = store.load()
+                    self._s, learner = store.load()
+                    if learner is not None:
+                        self._model = make_model(learner, config)
             except OSError as exc:      # e.g. migrating a legacy knowledge base on a full disk
                 store.release()
                 raise KnowledgeBaseError(f'knowledge base {store.directory}: '
@@ -210,7 +200,24 @@ class LearnerEngine:
     @property
     def elirl(self) -> Optional[LifelongLearner]:
         """The underlying lifelong learner (``ELIRL``; None before the first fit)."""
-        return self._elirl
+        return self._model.learner if self._model is not None else None
+
+    @property
+    def model(self) -> Optional[LifelongModel]:
+        """The lifelong learner behind its protocol, with its read-out (None before)."""
+        return self._model
+
+    def _mode(self) -> LifelongModel:
+        """Return the lifelong learner, or one of its mode with no tasks, to ask about it."""
+        if self._model is not None:
+            return self._model
+        if self._probe is None:
+            self._probe = make_model(self._factory.new(self.config), self.config)
+        return self._probe
+
+    def _data(self, task: TaskState, demos: Optional[List[Demo]]) -> EngineTaskData:
+        """Return the lifelong learner's view of ``task`` (``demos`` None: a received fit)."""
+        return EngineTaskData(task, lambda: self._base(task.spec.kind), demos)
 
     # ---------------------------------------------------------------- tasks
     def submit_task(self, spec: TaskSpec) -> Submission:
@@ -246,7 +253,7 @@ class LearnerEngine:
                 f'{spec.group_id!r} has feature_dim={gdim} (fixed by its first task)',
                 source='task')
         ddim = next((t.spec.feature_dim for t in tasks.values()), None)
-        if not self.config.cross_domain and ddim is not None and ddim != spec.feature_dim:
+        if ddim is not None and ddim != spec.feature_dim and self._mode().one_feature_space:
             return self._reject(
                 'feature_dim_mismatch', tid,
                 f'task {tid!r} has feature_dim={spec.feature_dim} but the shared basis L '
@@ -379,17 +386,11 @@ class LearnerEngine:
         return check_fit(fit, task.spec, digest, self._expected_base_learner(task.spec))
 
     def _queue_fit(self, task: TaskState, fit: FitRecord) -> Submission:
-        if self.config.encoding == 'direct':
+        refusal = self._mode().fit_refusal()
+        if refusal is not None:
             return self._reject('invalid_fit', fit.task_id,
-                                f"TaskFit for {fit.task_id!r} refused: encoding='direct' "
-                                "encodes each task by its likelihood, which needs the "
-                                "task's demonstrations, not a fit", 'fit', fit.stamp_ns)
-        if self.config.support_size:
-            return self._reject('invalid_fit', fit.task_id,
-                                f'TaskFit for {fit.task_id!r} refused: support_size='
-                                f'{self.config.support_size} refits each task on the shared '
-                                "support, which needs the task's demonstrations, not a fit",
-                                'fit', fit.stamp_ns)
+                                f'TaskFit for {fit.task_id!r} refused: {refusal}', 'fit',
+                                fit.stamp_ns)
         if task.source == 'demos' or fit.task_id in self._s.pending:
             return self._reject('source_conflict', fit.task_id,
                                 f'task {fit.task_id!r} is learned from raw demonstrations '
@@ -562,42 +563,21 @@ class LearnerEngine:
         """
         One ELIRL update (spec 2 steps 3-6) with a task's fit; commit only on success.
 
-        In ``encoding='map'`` a task fitted here (``demos``) is refitted first
-        (:meth:`ELIRL.observe_task`: MAP fits with the prior at ``L s``), and that
-        fit is what is observed, stored and logged; ``'direct'`` passes the task's
-        likelihood on all ``demos``.
+        The lifelong learner observes it in its mode
+        (:meth:`~elirl_ros.core.lifelong.model.LifelongModel.observe`; ``demos``
+        None for a received fit); the fit it observed (``encoding='map'``: the
+        MAP refit) is what is stored and logged.
         """
-        elirl = self._elirl if self._elirl is not None else self._factory.new(self.config)
-        mode = self.config.encoding if not self.config.cross_domain else 'paper'
-        if self.config.support_size:        # checked before anything changes
-            if demos is None:
-                raise ValueError(f'support_size={self.config.support_size} needs the '
-                                 "task's demonstrations; a TaskFit cannot be refitted")
-            if not hasattr(task.model, 'restrict_features'):
-                raise ValueError(f'support_size={self.config.support_size} refits on a '
-                                 'subset of the features, which needs a discrete task '
-                                 f'(TabularMDP); task {task.spec.task_id!r} is not one')
-        if mode == 'map' and demos is not None:
-            start = fit if fit is not None else TaskFit(
-                alpha=alpha, hessian=hessian, n_demos=int(n_demos), nll=float(nll),
-                iterations=int(iterations), converged=bool(converged))
-            base = self._base(task.spec.kind)
-            if not _accepts_prior(base):
-                raise ValueError(f"encoding='map' needs a base learner whose fit takes "
-                                 f'prior_mean / prior_weight; {type(base).__name__} does not')
-            mapped, s = cast(Any, elirl).observe_task(task.spec.task_id, base, task.model,
-                                                      demos, start=start)
-            alpha = np.asarray(mapped.alpha, dtype=np.float64)
-            hessian = np.asarray(mapped.hessian, dtype=np.float64)
-            converged, nll, iterations = mapped.converged, mapped.nll, mapped.iterations
-        else:
-            objective = None
-            if mode == 'direct' and demos is not None:
-                objective = direct_objective(self.config, task.spec.kind, task.model, demos,
-                                             self._base(task.spec.kind))
-            s = observe_task(elirl, self.config, task.spec.task_id, task.spec.group_id,
-                             alpha, hessian, objective)
-        self._elirl = elirl
+        model = (self._model if self._model is not None
+                 else make_model(self._factory.new(self.config), self.config))
+        start = fit if fit is not None else TaskFit(
+            alpha=alpha, hessian=hessian, n_demos=int(n_demos), nll=float(nll),
+            iterations=int(iterations), converged=bool(converged))
+        observed, s = model.observe(task.spec.task_id, start, self._data(task, demos))
+        alpha = np.asarray(observed.alpha, dtype=np.float64)
+        hessian = np.asarray(observed.hessian, dtype=np.float64)
+        converged, nll, iterations = observed.converged, observed.nll, observed.iterations
+        self._model = model
         new_demos: Dict[str, np.ndarray] = {}
         if demos is not None:
             if self._store is not None:
@@ -629,14 +609,10 @@ class LearnerEngine:
 
         A, b and L stay untouched; codes (and so theta) change. Bumps the version.
         """
-        if self._elirl is None:
+        if self._model is None:
             return
-        objectives = None
-        if self.config.encoding == 'direct':
-            objectives = {tid: direct_objective(self.config, t.spec.kind, t.model, t.demos,
-                                                self._base(t.spec.kind))
-                          for tid, t in self._s.tasks.items() if t.fitted}
-        reencode_all(self._elirl, self.config, objectives)
+        self._model.reencode_all({tid: self._data(t, t.demos)
+                                  for tid, t in self._s.tasks.items() if t.fitted})
         self._delta.reencoded = True
         self._s.version += 1
         self._dirty = True
@@ -645,7 +621,7 @@ class LearnerEngine:
     def _save(self) -> None:
         if self._store is not None:
             try:
-                self._store.commit(self._s, self._elirl, self._delta)
+                self._store.commit(self._s, self.elirl, self._delta)
             except OSError as exc:   # full disk, read-only fs, ...: keep state; retry later
                 self._save_error = (f'saving the knowledge base {self._store.directory} '
                                     f'failed: {type(exc).__name__}: {exc}')
@@ -679,7 +655,7 @@ class LearnerEngine:
     def snapshot(self) -> None:
         """Write a full snapshot of the knowledge base now (no-op without one)."""
         if self._store is not None:
-            self._store.save(self._s, self._elirl)
+            self._store.save(self._s, self.elirl)
         self._delta = Delta()
         self._dirty = False
 
@@ -708,11 +684,11 @@ class LearnerEngine:
                 raise UnknownTaskError(
                     f'task {task_id!r} has buffered demonstrations but no description yet')
             raise UnknownTaskError(f'task {task_id!r} is unknown')
-        if not task.fitted or self._elirl is None or task.alpha is None:
+        if not task.fitted or self._model is None or task.alpha is None:
             raise UnknownTaskError(f'task {task_id!r} has no reward estimate yet '
                                    '(no demonstration fitted)')
         theta = self._theta(task_id, task)
-        s = np.array(self._elirl.code(task_id), dtype=np.float64)
+        s = np.array(self._model.code(task_id), dtype=np.float64)
         kind = find_kind(task.spec.kind)
         assert kind is not None
         rewards = kind.state_rewards(task.model, theta)
@@ -725,27 +701,12 @@ class LearnerEngine:
         """
         Return a task's reward parameters theta_t, ndarray of shape (d,) (a new array).
 
-        ``L s_t``; with ``support_size > 0`` the task's base learner refitted on the
-        shared support of the current ``L`` (:func:`elirl_ros.core.variants.
-        support_refit`), recomputed only when that support or the task's
-        demonstrations changed since its last refit.
+        The lifelong learner's read-out: ``L s_t``, or with ``support_size > 0``
+        the task refitted on the shared support (recomputed only when that support
+        or the task's demonstrations changed).
         """
-        assert self._elirl is not None
-        size = self.config.support_size
-        if not size:
-            return np.array(self._elirl.theta(task_id), dtype=np.float64)
-        L = self._elirl.L
-        assert L is not None and task.demos is not None
-        rows = tuple(int(i) for i in shared_support(L, size))
-        hit = self._support_cache.get(task_id)
-        if hit is not None and hit[0] == rows and hit[1] == task.n_fit:
-            return hit[2].copy()
-        theta, _ = support_refit(self._base(task.spec.kind), task.model, list(task.demos),
-                                 np.asarray(rows, dtype=np.intp))
-        theta = np.asarray(theta, dtype=np.float64)
-        theta.setflags(write=False)
-        self._support_cache[task_id] = (rows, int(task.n_fit), theta)
-        return theta.copy()
+        assert self._model is not None
+        return self._model.theta(task_id, self._data(task, task.demos))
 
     def rewards(self) -> List[TaskReward]:
         """Estimates of every task that has one, in arrival order."""
@@ -753,19 +714,16 @@ class LearnerEngine:
 
     def knowledge_base(self) -> KnowledgeBaseState:
         """Return L, the tasks that updated it (arrival order), their codes and the version."""
-        elirl = self._elirl
+        elirl = self._model
         if elirl is None or elirl.L is None:
             return KnowledgeBaseState(np.zeros((0, 0)), (), np.zeros((0, 0)), 0,
                                       self._s.version)
-        ids = tuple(elirl.task_ids)
+        ids = tuple(str(t) for t in elirl.task_ids)   # the engine's ids are str
         L = np.array(elirl.L, dtype=np.float64)
         codes = np.array([elirl.code(t) for t in ids], dtype=np.float64).reshape(
             len(ids), L.shape[1])
-        projections: Tuple[Tuple[str, np.ndarray], ...] = ()
-        if self.config.cross_domain:
-            grouped = cast(GroupedLearner, elirl)
-            projections = tuple((str(g), np.array(grouped.projection(g), dtype=np.float64))
-                                for g in grouped.groups)
+        projections = tuple((str(g), np.array(psi, dtype=np.float64))
+                            for g, psi in elirl.projections())
         return KnowledgeBaseState(L, ids, codes, int(elirl.n_tasks), self._s.version,
                                   projections)
 

@@ -79,12 +79,12 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
 
+from elirl_ros.core.base import TaskFit
 from elirl_ros.core.io import StateFileError, atomic_write, read_checked_npz, write_checked_npz
 from elirl_ros.engine.fits import FitRecord
 from elirl_ros.engine.journal import Delta, LogError, append_record, encode_record, read_log
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
-from elirl_ros.engine.lifelong import (LearnerFactory, LifelongLearner, direct_objective,
-                                       observe_task, reencode_all)
+from elirl_ros.engine.lifelong import EngineTaskData, LearnerFactory, LifelongLearner
 from elirl_ros.engine.records import (
     DemoRecord, EngineConfig, KnowledgeBaseError, TaskSpec,
 )
@@ -533,6 +533,17 @@ class KnowledgeBaseStore:
         except (LogError, OSError, ValueError, KeyError) as exc:
             raise KnowledgeBaseError(f'update log {path}: {exc}') from None
         kb = self.directory
+        bases: Dict[int, Any] = {}    # kind -> base learner (made when a mode reads one)
+
+        def data(task: TaskState) -> EngineTaskData:
+            def base() -> Any:
+                if task.spec.kind not in bases:
+                    kind = find_kind(task.spec.kind)
+                    assert kind is not None
+                    bases[task.spec.kind] = kind.make_learner(self.config)
+                return bases[task.spec.kind]
+            return EngineTaskData(task, base, task.demos)
+
         for header, arrays in records:
             if v2:
                 specs = [_read_spec_file(kb, tname, tdigest, tid)
@@ -555,22 +566,18 @@ class KnowledgeBaseStore:
                     assert kind is not None
                     task.demos = list(task.demos) + kind.unpack_demos(
                         {n: arrays[f'u{i}.{n}'] for n in u['demo_arrays']})
-                # 'direct': the update's likelihood, on all demonstrations up to it
-                objective = (direct_objective(self.config, task.spec.kind, task.model,
-                                              task.demos)
-                             if self.config.encoding == 'direct' else None)
-                observe_task(learner, self.config, u['task_id'], task.spec.group_id, alpha,
-                             arrays[f'u{i}.hessian'], objective)
+                # the logged fit as it was observed, with all demonstrations up to it
+                learner.observe_fit(u['task_id'], TaskFit(
+                    alpha=alpha, hessian=arrays[f'u{i}.hessian'], n_demos=int(u['n_fit']),
+                    nll=float(u['nll']), iterations=int(u['iterations']),
+                    converged=bool(u['converged'])), data(task), refit=False)
                 task.alpha = alpha.copy()
                 task.n_fit, task.converged = int(u['n_fit']), bool(u['converged'])
                 task.nll, task.iterations = float(u['nll']), int(u['iterations'])
                 task.fitted, task.source = True, str(u['source'])
                 self._logged += 1
             if header['reencoded'] and learner is not None:
-                objectives = ({tid: direct_objective(self.config, t.spec.kind, t.model, t.demos)
-                               for tid, t in state.tasks.items() if t.fitted}
-                              if self.config.encoding == 'direct' else None)
-                reencode_all(learner, self.config, objectives)
+                learner.reencode({tid: data(t) for tid, t in state.tasks.items() if t.fitted})
             if 'buffers' in header:
                 self._load_buffers(state, header['buffers'], arrays)
             _set_counters(state, header['counters'])

@@ -1,0 +1,112 @@
+"""
+Reward read-outs: how a lifelong learner's state becomes a task's ``theta_t``.
+
+* :class:`BasisReadout` (the paper): ``theta_t = L s_t`` (``Psi_g L s_t`` for
+  cross-domain ELIRL), the learner's own ``theta``;
+* :class:`SupportReadout` (``support_size > 0``, beyond the paper): the task's base
+  learner refitted on the ``size`` features with the largest row norms of ``L`` (the
+  shared support, :func:`elirl_ros.core.variants.shared_support` and
+  :func:`~elirl_ros.core.variants.support_refit`; meant with ``rho > 0``). ``L``, the
+  codes and every update are those of the basis read-out: only the rewards differ. A
+  refit is cached per task and recomputed only when the support or the task's
+  demonstrations change.
+
+:func:`make_readout` builds one from ``support_size``.
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import TYPE_CHECKING, Any, Dict, Optional, Tuple
+
+import numpy as np
+
+from elirl_ros.core.base import FloatArray
+from elirl_ros.core.variants import shared_support, support_refit
+
+if TYPE_CHECKING:  # pragma: no cover - typing only
+    from elirl_ros.core.lifelong.base import TaskId
+    from elirl_ros.core.lifelong.model import TaskDataLike
+
+__all__ = ['Readout', 'BasisReadout', 'SupportReadout', 'make_readout']
+
+
+class Readout:
+    """The paper's read-out, ``theta_t = L s_t``; the base of the others."""
+
+    size = 0
+
+    def __repr__(self) -> str:
+        return f'{type(self).__name__}()'
+
+    def check(self, task_id: 'TaskId', data: 'TaskDataLike') -> None:
+        """Raise ``ValueError`` if :meth:`theta` could not serve this task (before its update)."""
+
+    def theta(self, learner: Any, task_id: 'TaskId', data: Optional['TaskDataLike']) -> FloatArray:
+        """Return the task's reward parameters, a new ndarray (the learner's ``theta``)."""
+        return np.array(learner.theta(task_id), dtype=np.float64)
+
+    def fit_refusal(self) -> Optional[str]:
+        """Why a fit made elsewhere (no demonstrations) cannot be read out; None if it can."""
+        return None
+
+
+BasisReadout = Readout
+
+
+class SupportReadout(Readout):
+    """
+    Each reward is the task refitted on the shared support of ``L`` (module docstring).
+
+    Parameters
+    ----------
+    size : int >= 1
+        Number of features (rows of ``L``) in the shared support.
+
+    """
+
+    def __init__(self, size: int) -> None:
+        if isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1:
+            raise ValueError(f'support_size must be an integer >= 1; got {size!r}')
+        self.size = int(size)
+        # task_id -> (support rows, number of demonstrations, theta) of its last refit
+        self._cache: Dict[Any, Tuple[Tuple[int, ...], int, FloatArray]] = {}
+
+    def __repr__(self) -> str:
+        return f'SupportReadout(size={self.size})'
+
+    def check(self, task_id: 'TaskId', data: 'TaskDataLike') -> None:
+        """Refuse a task without demonstrations or whose features cannot be restricted."""
+        if data.demos is None:
+            raise ValueError(f'support_size={self.size} needs the '
+                             "task's demonstrations; a TaskFit cannot be refitted")
+        if not hasattr(data.task, 'restrict_features'):
+            raise ValueError(f'support_size={self.size} refits on a '
+                             'subset of the features, which needs a discrete task '
+                             f'(TabularMDP); task {task_id!r} is not one')
+
+    def theta(self, learner: Any, task_id: 'TaskId', data: Optional['TaskDataLike']) -> FloatArray:
+        """Return the task's refit on the current shared support (cached)."""
+        L = learner.L
+        assert L is not None and data is not None and data.demos is not None
+        rows = tuple(int(i) for i in shared_support(L, self.size))
+        n_demos = len(data.demos)
+        hit = self._cache.get(task_id)
+        if hit is not None and hit[0] == rows and hit[1] == n_demos:
+            return hit[2].copy()
+        theta, _ = support_refit(data.base_learner, data.task, list(data.demos),
+                                 np.asarray(rows, dtype=np.intp))
+        theta = np.asarray(theta, dtype=np.float64)
+        theta.setflags(write=False)
+        self._cache[task_id] = (rows, n_demos, theta)
+        return theta.copy()
+
+    def fit_refusal(self) -> Optional[str]:
+        """Return why a fit is refused: the refit needs the task's demonstrations."""
+        return (f'support_size={self.size} refits each task on the shared '
+                "support, which needs the task's demonstrations, not a fit")
+
+
+def make_readout(support_size: int = 0) -> Readout:
+    """Return :class:`SupportReadout` for ``support_size > 0``, else :class:`BasisReadout`."""
+    return SupportReadout(support_size) if support_size else BasisReadout()
