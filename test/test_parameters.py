@@ -144,6 +144,38 @@ def test_rules_are_data_and_engine_config_refuses_them():
         EngineConfig(**{**bad, rule.other: rule.value})      # allowed the other way
 
 
+def _learning_params_before_the_table(c):
+    """``EngineConfig.learning_params`` before the table (what knowledge bases hold)."""
+    d = dataclasses.asdict(c)
+    for key in ('knowledge_base', 'max_buffered_demos'):
+        d.pop(key)
+    if not c.cross_domain:
+        for key in ('cross_domain', 'latent_dim', 'psi_ridge', 'psi_prior', 'rescale_hessian'):
+            d.pop(key)
+    if c.encoding == 'paper':
+        d.pop('encoding')
+    if c.encoding != 'map':
+        for key in ('prior_weight', 'map_rounds'):
+            d.pop(key)
+    if not c.rho:
+        d.pop('rho')
+    if not c.support_size:
+        d.pop('support_size')
+    return d
+
+
+@pytest.mark.parametrize('over', [
+    {}, {'cross_domain': True}, {'cross_domain': True, 'latent_dim': 3, 'psi_prior': 'initial'},
+    {'encoding': 'direct'}, {'encoding': 'map', 'prior_weight': 0.5}, {'rho': 0.5},
+    {'rho': 0.5, 'support_size': 4}, {'knowledge_base': '/tmp/kb', 'max_buffered_demos': 3},
+    {'vi_tol': 1e-6, 'n_sampled': 20, 'hessian': 'sampled'}])
+def test_learning_params_keep_the_keys_knowledge_bases_were_saved_with(over):
+    cfg = EngineConfig(**over)
+    got = cfg.learning_params()
+    assert got == _learning_params_before_the_table(cfg)
+    assert list(got) == list(_learning_params_before_the_table(cfg))
+
+
 def test_from_dict_zero_means_none_as_for_the_node():
     cfg = EngineConfig.from_dict({'vi_tol': 0, 'n_sampled': 0, 'knowledge_base': '',
                                   'lam': '2e-2'})
@@ -179,35 +211,39 @@ CROSS_CONFIG = dict(k=3, mu=0.3, lam=0.2, seed=7, init_with_first_k=False, cross
                     latent_dim=4, psi_ridge=0.7, psi_prior='initial', rescale_hessian=False)
 
 
-@pytest.mark.parametrize('over', [{}, ELIRL_CONFIG])
-def test_learner_kwargs_build_what_the_elirl_factory_builds(over):
-    from elirl_ros.engine.lifelong import ELIRLFactory
-    cfg = EngineConfig(**over)
-    made = ELIRLFactory().new(cfg)
-    kwargs = learner_kwargs(cfg, ELIRL)
-    assert set(kwargs) == {'k', 'mu', 'lam', 'seed', 'init_with_first_k', 'encoding',
-                           'prior_weight', 'map_rounds', 'rho'}
-    _same_state(type(made)(**kwargs), made)
-    # and what the constructor is given explicitly (the factory before the table)
-    _same_state(type(made)(k=cfg.k, mu=cfg.mu, lam=cfg.lam, seed=cfg.seed,
-                           init_with_first_k=cfg.init_with_first_k, encoding=cfg.encoding,
-                           prior_weight=cfg.prior_weight, map_rounds=cfg.map_rounds,
-                           rho=cfg.rho), made)
+def _elirl_before_the_table(cls, c):
+    """``ELIRLFactory.new`` before the table: the keywords written out."""
+    return cls(k=c.k, mu=c.mu, lam=c.lam, seed=c.seed, init_with_first_k=c.init_with_first_k,
+               encoding=c.encoding, prior_weight=c.prior_weight, map_rounds=c.map_rounds,
+               rho=c.rho)
 
 
-@pytest.mark.parametrize('over', [{'cross_domain': True}, CROSS_CONFIG])
-def test_learner_kwargs_build_what_the_crossdomain_factory_builds(over):
-    from elirl_ros.engine.lifelong import CrossDomainFactory
+def _crossdomain_before_the_table(cls, c):
+    """``CrossDomainFactory.new`` before the table: the keywords written out."""
+    return cls(k=c.k, latent_dim=c.latent_dim, mu=c.mu, psi_ridge=c.psi_ridge,
+               basis_ridge=c.lam, seed=c.seed, init_with_first_k=c.init_with_first_k,
+               rescale_hessian=c.rescale_hessian, psi_prior=c.psi_prior)
+
+
+@pytest.mark.parametrize('factory, learner, over, before', [
+    ('ELIRLFactory', ELIRL, {}, _elirl_before_the_table),
+    ('ELIRLFactory', ELIRL, ELIRL_CONFIG, _elirl_before_the_table),
+    ('CrossDomainFactory', CROSS_DOMAIN, {'cross_domain': True},
+     _crossdomain_before_the_table),
+    ('CrossDomainFactory', CROSS_DOMAIN, CROSS_CONFIG, _crossdomain_before_the_table),
+])
+def test_learner_kwargs_build_what_the_factory_builds(factory, learner, over, before):
+    from elirl_ros.engine import lifelong
     cfg = EngineConfig(**over)
-    made = CrossDomainFactory().new(cfg)
-    kwargs = learner_kwargs(cfg, CROSS_DOMAIN)
-    assert kwargs['basis_ridge'] == cfg.lam and 'lam' not in kwargs
+    made = getattr(lifelong, factory)().new(cfg)
+    kwargs = learner_kwargs(cfg, learner)
+    if learner == ELIRL:
+        assert set(kwargs) == {'k', 'mu', 'lam', 'seed', 'init_with_first_k', 'encoding',
+                               'prior_weight', 'map_rounds', 'rho'}
+    else:
+        assert kwargs['basis_ridge'] == cfg.lam and 'lam' not in kwargs
     _same_state(type(made)(**kwargs), made)
-    _same_state(type(made)(k=cfg.k, latent_dim=cfg.latent_dim, mu=cfg.mu,
-                           psi_ridge=cfg.psi_ridge, basis_ridge=cfg.lam, seed=cfg.seed,
-                           init_with_first_k=cfg.init_with_first_k,
-                           rescale_hessian=cfg.rescale_hessian, psi_prior=cfg.psi_prior),
-                made)
+    _same_state(before(type(made), cfg), made)
 
 
 def test_learner_kwargs_unknown_learner():

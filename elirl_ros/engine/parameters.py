@@ -33,7 +33,7 @@ import math
 import numbers
 import os
 import types
-from typing import TYPE_CHECKING, Any, Dict, Mapping, Optional, Tuple, Type
+from typing import TYPE_CHECKING, Any, Callable, Dict, Mapping, Optional, Tuple, Type
 
 import numpy as np
 
@@ -45,7 +45,7 @@ __all__ = [
     'CROSS_DOMAIN', 'LEARNERS', 'HESSIAN_METHODS', 'ENCODING_MODES', 'PSI_PRIORS',
     'DEMONSTRATION_DURABILITIES', 'check', 'check_config', 'check_rules', 'config_error',
     'constraint_text', 'engine_default', 'engine_names', 'engine_values', 'learner_kwargs',
-    'markdown_table', 'node_parameters',
+    'learning_params', 'markdown_table', 'node_parameters',
 ]
 
 #: The nodes that declare parameters (:attr:`Parameter.nodes`).
@@ -113,6 +113,16 @@ class Parameter:
         :func:`constraint_text`).
     readme_range : str
         The README table's "range" (derived when empty).
+    learned : bool
+        An ``EngineConfig`` field that determines what is learned: part of
+        :func:`learning_params`, which a knowledge base is tied to (False for
+        ``knowledge_base``, ``max_buffered_demos``).
+    omit_at : tuple
+        Values at which :func:`learning_params` leaves the field out, so that
+        knowledge bases saved before it existed still resume (``rho`` 0).
+    only_when : (str, value), optional
+        :func:`learning_params` holds the field only when that other field has
+        that value (``prior_weight`` only with ``encoding`` ``'map'``).
 
     """
 
@@ -132,6 +142,9 @@ class Parameter:
     learner_args: Mapping[str, str] = dataclasses.field(default_factory=dict, hash=False)
     constraints: str = ''
     readme_range: str = ''
+    learned: bool = True
+    omit_at: Tuple[Any, ...] = ()
+    only_when: Optional[Tuple[str, Any]] = None
 
     def __post_init__(self) -> None:
         if type(self.default) is not self.type:
@@ -177,6 +190,9 @@ def _both(keyword: str) -> Dict[str, str]:
 
 
 _WHICH_MODE = '[Which encoding mode to use](#which-encoding-mode-to-use)'
+#: ``only_when`` of the cross-domain learner's fields and of ``encoding='map'``'s
+_CROSS = ('cross_domain', True)
+_MAP = ('encoding', 'map')
 
 _ROWS = (
     Parameter('k', int, 5, 'ELIRL latent dimension: columns of the shared basis L (spec 1)',
@@ -217,10 +233,10 @@ _ROWS = (
     Parameter('max_buffered_demos', int, 1000, 'demonstrations held for tasks not described '
               'yet (oldest dropped on overflow)',
               'demonstrations held for tasks not described yet (oldest dropped)', 0, 10**7,
-              nodes=_BOTH, engine=True),
+              nodes=_BOTH, engine=True, learned=False),
     Parameter('knowledge_base', str, '', 'directory to persist to and resume from; empty = '
               'no persistence', 'persist to and resume from it; empty = no persistence',
-              optional=True, engine=True, readme_range='directory',
+              optional=True, engine=True, learned=False, readme_range='directory',
               constraints='a directory path (created if missing), or empty'),
     Parameter('cross_domain', bool, False, 'learn groups of different feature dimensions '
               "together (spec 5): theta = Psi_g L s in each task's own space, group from "
@@ -229,24 +245,26 @@ _ROWS = (
               "together (spec 5): `theta_t = Psi_g L s_t` in the task's own feature space; "
               'the first task of a group fixes its `d_g` (another dimension later: '
               '`group_dim_mismatch`); `KnowledgeBase.projections` carries every `Psi_g`. '
-              'Off: one ELIRL basis, exactly as without these keys', engine=True),
+              'Off: one ELIRL basis, exactly as without these keys', engine=True,
+              omit_at=(False,)),
     Parameter('latent_dim', int, 5, 'cross_domain only: rows d of the shared L',
               '`cross_domain` only: rows `d` of `L` (`k`, `mu`, `lam` keep their meaning: '
-              'columns, lasso weight, ridge on `L`)', 1, 10000,
-              engine=True, learner_args={CROSS_DOMAIN: 'latent_dim'}),
+              'columns, lasso weight, ridge on `L`)', 1, 10000, engine=True,
+              learner_args={CROSS_DOMAIN: 'latent_dim'}, only_when=_CROSS),
     Parameter('psi_ridge', float, 1e-2, 'cross_domain only: ridge weight on each Psi_g '
               '(mu_2); > 0', '`cross_domain` only: ridge weight on each `Psi_g`', 0.0, 1e9,
-              strict=True, engine=True, learner_args={CROSS_DOMAIN: 'psi_ridge'}),
+              strict=True, engine=True, learner_args={CROSS_DOMAIN: 'psi_ridge'},
+              only_when=_CROSS),
     Parameter('psi_prior', str, 'zero', "cross_domain only: centre of the Psi_g ridge, "
               "'zero' (spec C.1) or 'initial' (the group's random first Psi_g)",
               "`cross_domain` only: centre of that ridge; `zero` is Appendix C's C.1, "
               "`initial` the group's random first `Psi_g` (better in "
-              '`results/crossdomain/`)', choices=PSI_PRIORS,
-              engine=True, learner_args={CROSS_DOMAIN: 'psi_prior'}),
+              '`results/crossdomain/`)', choices=PSI_PRIORS, engine=True,
+              learner_args={CROSS_DOMAIN: 'psi_prior'}, only_when=_CROSS),
     Parameter('rescale_hessian', bool, True, 'cross_domain only: rescale H by '
               '1/(alpha^T H alpha) after encoding (orig)',
               "`cross_domain` only: `H / (alpha^T H alpha)` after encoding (the original's)",
-              engine=True, learner_args={CROSS_DOMAIN: 'rescale_hessian'}),
+              engine=True, learner_args={CROSS_DOMAIN: 'rescale_hessian'}, only_when=_CROSS),
     Parameter('encoding', str, 'paper', "ELIRL's encoding mode (beyond the paper, "
               "results/variants/report.md): 'paper' (the paper's Taylor code), 'direct' "
               "(code from the task likelihood with L fixed; TaskFit messages refused) or "
@@ -259,15 +277,16 @@ _ROWS = (
               'as a MAP estimate with a prior at `L s` before its update. Single-domain '
               'only; a knowledge base keeps its mode (resuming it with another `encoding`, '
               '`prior_weight` or `map_rounds` is refused)', choices=ENCODING_MODES,
-              engine=True, learner_args={ELIRL: 'encoding'}),
+              engine=True, learner_args={ELIRL: 'encoding'}, omit_at=('paper',)),
     Parameter('prior_weight', float, 1.0, "encoding 'map' only: weight w of the prior "
               '(w/2)|alpha - L s|^2 (units of the summed NLL); 0 = the paper',
               '`encoding: map` only: weight `w` of the prior `(w/2)‖alpha − L s‖²` (units '
               "of the summed NLL); 0 is the paper's mode", 0.0, 1e9,
-              engine=True, learner_args={ELIRL: 'prior_weight'}),
+              engine=True, learner_args={ELIRL: 'prior_weight'}, only_when=_MAP),
     Parameter('map_rounds', int, 2, "encoding 'map' only: alternations of the code and the "
               'MAP fit per update', '`encoding: map` only: alternations of the code and the '
-              'MAP fit per update', 1, 1000, engine=True, learner_args={ELIRL: 'map_rounds'}),
+              'MAP fit per update', 1, 1000, engine=True, learner_args={ELIRL: 'map_rounds'},
+              only_when=_MAP),
     Parameter('rho', float, 0.0, 'weight of a group lasso over the rows of L in the L step '
               '(shared feature selection, beyond the paper, results/variants/report.md); '
               '0 = the paper; single-domain only',
@@ -275,7 +294,7 @@ _ROWS = (
               f"selection across tasks, beyond the paper; see {_WHICH_MODE}); 0 is the "
               "paper's step. Any `encoding`, single-domain only; a knowledge base keeps it "
               '(resuming with another `rho` is refused)', 0.0, 1e9,
-              engine=True, learner_args={ELIRL: 'rho'}),
+              engine=True, learner_args={ELIRL: 'rho'}, omit_at=(0.0,)),
     Parameter('support_size', int, 0, 'each reward is the task refitted (MaxEnt IRL) on the '
               'support_size features with the largest row norms of L (the shared support; '
               'use with rho > 0; results/variants/report.md) instead of L s; 0 = the paper; '
@@ -288,7 +307,7 @@ _ROWS = (
               "`knowledge_base` topic's `L s_t` is then not the reward: read `task_rewards` "
               "or call `get_task_reward`. Needs each task's demonstrations (`TaskFit` "
               'messages are refused with `invalid_fit`) and discrete tasks; single-domain '
-              'only; a knowledge base keeps it', 0, 10**6, engine=True),
+              'only; a knowledge base keeps it', 0, 10**6, engine=True, omit_at=(0,)),
     Parameter('max_queued_messages', int, 100000, 'messages waiting for the worker before '
               'new ones are dropped (queue_overflow)', 'messages waiting for the worker '
               'before new ones are dropped (`queue_overflow`)', 1, 10**8, read_only=False,
@@ -382,6 +401,21 @@ def _fmt(x: Any) -> str:
     return f'{x:g}' if isinstance(x, float) else str(x)
 
 
+def _rule_text(p: Parameter, given: str, boolean: str, choices: Callable[[Tuple[str, ...]], str],
+               number: Callable[[Any], str], strict: str, closed: str) -> str:
+    """Return a parameter's rule in words: ``given``, or made from its type and range."""
+    if given:
+        return given
+    if p.type is bool:
+        return boolean
+    if p.choices:
+        return choices(p.choices)
+    if p.lo is None:
+        return ''
+    return (strict if p.strict else closed).format(name=p.name, lo=number(p.lo),
+                                                   hi=number(p.hi))
+
+
 def constraint_text(name: str) -> str:
     """
     Return what the nodes enforce for parameter ``name``, as ``ros2 param describe`` shows it.
@@ -392,17 +426,8 @@ def constraint_text(name: str) -> str:
     1e+09'``. Raises ``KeyError`` for an unknown name.
     """
     p = PARAMETERS[name]
-    if p.constraints:
-        return p.constraints
-    if p.type is bool:
-        return 'true or false'
-    if p.choices:
-        return 'one of ' + ', '.join(p.choices)
-    if p.strict:
-        return f'{name} > {_fmt(p.lo)} and {name} <= {_fmt(p.hi)}'
-    if p.lo is not None:
-        return f'{_fmt(p.lo)} <= {name} <= {_fmt(p.hi)}'
-    return ''
+    return _rule_text(p, p.constraints, 'true or false', lambda c: 'one of ' + ', '.join(c),
+                      _fmt, '{name} > {lo} and {name} <= {hi}', '{lo} <= {name} <= {hi}')
 
 
 def check(name: str, value: Any) -> Optional[str]:
@@ -506,6 +531,29 @@ def check_config(config: 'EngineConfig') -> None:
         raise ValueError(err)
 
 
+def learning_params(config: 'EngineConfig') -> Dict[str, Any]:
+    """
+    Return the fields of ``config`` that determine what is learned (checked on resume).
+
+    The :attr:`Parameter.learned` fields, each left out at its
+    :attr:`Parameter.omit_at` values and unless its :attr:`Parameter.only_when`
+    holds: a single-domain paper-mode config has exactly the keys of the engine
+    before the cross-domain and encoding modes existed, so its knowledge bases
+    still resume, and one learned in another mode does not resume under other
+    settings.
+    """
+    values = vars(config)
+    out: Dict[str, Any] = {}
+    for name in engine_names():
+        p, value = PARAMETERS[name], values[name]
+        if not p.learned or value in p.omit_at:
+            continue
+        if p.only_when is not None and values[p.only_when[0]] != p.only_when[1]:
+            continue
+        out[name] = value
+    return out
+
+
 def learner_kwargs(config: 'EngineConfig', learner: str) -> Dict[str, Any]:
     """
     Return the constructor keywords of lifelong ``learner`` from ``config``.
@@ -536,17 +584,8 @@ def _readme_default(p: Parameter) -> str:
 
 
 def _readme_range(p: Parameter) -> str:
-    if p.readme_range:
-        return p.readme_range
-    if p.type is bool:
-        return 'bool'
-    if p.choices:
-        return ', '.join(f'`{c}`' for c in p.choices)
-    if p.strict:
-        return f'> {_readme_number(p.lo)}, ≤ {_readme_number(p.hi)}'
-    if p.lo is not None:
-        return f'{_readme_number(p.lo)} .. {_readme_number(p.hi)}'
-    return ''
+    return _rule_text(p, p.readme_range, 'bool', lambda c: ', '.join(f'`{x}`' for x in c),
+                      _readme_number, '> {lo}, ≤ {hi}', '{lo} .. {hi}')
 
 
 def markdown_table(node: str = LEARNER_NODE) -> str:

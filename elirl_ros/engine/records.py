@@ -18,8 +18,9 @@ from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 import numpy as np
 
 from elirl_ros.core.errors import ElirlError
-from elirl_ros.engine.parameters import (CROSS_DOMAIN, ENCODING_MODES, HESSIAN_METHODS,
-                                         PARAMETERS, check_config, engine_default)
+from elirl_ros.engine.parameters import (ENCODING_MODES, HESSIAN_METHODS, PARAMETERS,
+                                         check_config, engine_default)
+from elirl_ros.engine.parameters import learning_params as _learning_params
 
 __all__ = [
     'KIND_DISCRETE', 'KIND_CONTINUOUS', 'HESSIAN_METHODS', 'ENCODING_MODES', 'EngineConfig',
@@ -225,9 +226,9 @@ class EngineConfig:
 
     #: The fields that only the cross-domain learner reads.
     CROSS_DOMAIN_FIELDS = tuple(n for n, p in PARAMETERS.items()
-                                if tuple(p.learner_args) == (CROSS_DOMAIN,))
+                                if p.only_when == ('cross_domain', True))
     #: The fields that only ``encoding='map'`` reads.
-    MAP_FIELDS = ('prior_weight', 'map_rounds')
+    MAP_FIELDS = tuple(n for n, p in PARAMETERS.items() if p.only_when == ('encoding', 'map'))
 
     def __post_init__(self) -> None:
         # every field's kind and bounds, then the refused combinations: from the
@@ -276,24 +277,10 @@ class EngineConfig:
         with ``'map'``), so a knowledge base of the paper's mode saved before
         the modes existed resumes, and one learned in another mode does not
         resume under different settings; ``rho`` and ``support_size`` likewise
-        only when not 0.
+        only when not 0. Which field is left out when is in the parameter table
+        (:func:`elirl_ros.engine.parameters.learning_params`).
         """
-        d = dataclasses.asdict(self)
-        for key in ('knowledge_base', 'max_buffered_demos'):
-            d.pop(key)
-        if not self.cross_domain:
-            for key in ('cross_domain',) + self.CROSS_DOMAIN_FIELDS:
-                d.pop(key)
-        if self.encoding == 'paper':
-            d.pop('encoding')
-        if self.encoding != 'map':
-            for key in self.MAP_FIELDS:
-                d.pop(key)
-        if not self.rho:
-            d.pop('rho')
-        if not self.support_size:
-            d.pop('support_size')
-        return d
+        return _learning_params(self)
 
 
 # --------------------------------------------------------------------------- records
