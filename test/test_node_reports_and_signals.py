@@ -3,7 +3,7 @@
 import threading
 import time
 
-from elirl_ros.node.learner import LearnerNode
+from elirl_ros.node.diagnostics import Reporter
 
 
 class _Array:
@@ -32,15 +32,11 @@ def test_reports_go_out_in_the_order_they_were_built():
     Seen in a soak run: the periodic timer built its report, was preempted, the
     worker published a report with one more reject, then the timer's older report
     went out, and a client reading the latest report saw the counters go back.
-    Here the build is slowed so the two threads interleave every time.
+    Here the build is slowed so the two threads interleave every time (the
+    learner's and the fitter's /diagnostics go through this Reporter).
     """
-    learner = LearnerNode.__new__(LearnerNode)
-    learner._pub_lock = threading.Lock()
-    learner._diag_lock = threading.Lock()
-    learner._msg = {'DiagnosticArray': _Array}
-    learner.node = _Node()
     published = []
-    learner.pub_diag = type('P', (), {'publish': lambda self, m: published.append(m.status[0])})()
+    publisher = type('P', (), {'publish': lambda self, m: published.append(m.status[0])})()
     state = {'version': 0}
 
     def status(level=None):
@@ -48,19 +44,19 @@ def test_reports_go_out_in_the_order_they_were_built():
         time.sleep(0.002)             # ... and a preemption before it is published
         return seen
 
-    learner.diagnostics_status = status
+    reporter = Reporter(_Node(), publisher, status, _Array, threading.Lock())
     stop = threading.Event()
 
     def timer():
         while not stop.is_set():
-            learner._publish_diagnostics()
+            reporter.publish()
 
     t = threading.Thread(target=timer)
     t.start()
     try:
         for _ in range(100):          # the worker: one more reject, then its report
             state['version'] += 1
-            learner._publish_diagnostics(level=1)
+            reporter.publish(level=1)
     finally:
         stop.set()
         t.join()

@@ -92,6 +92,7 @@ from elirl_ros.node import qos  # noqa: E402
 from elirl_ros.node.services import guard_replies  # noqa: E402
 from elirl_ros.node._cli import (first_sigint_only, report_crashes,  # noqa: E402
                                  run_then_shut_down, startup_watchdog)
+from elirl_ros.node.diagnostics import Reporter, status  # noqa: E402
 from elirl_ros.node.params import (FITTER_PARAMETERS, NODE_NAMES,  # noqa: E402
                                    check_parameter, declare, engine_config)
 
@@ -165,7 +166,6 @@ class FitterNode:
         else:
             self.log.info(self.fitter.resumed.summary())
         self._TaskFit = TaskFit
-        self._DiagnosticArray = DiagnosticArray
         self._cv = threading.Condition()
         self._queue: collections.deque = collections.deque()
         self._stopping = False
@@ -177,8 +177,10 @@ class FitterNode:
         self.pub_fits = self.node.create_publisher(
             TaskFit, qos.TOPIC_TASK_FITS, qos.task_fits_qos(),
             event_callbacks=PublisherEventCallbacks(matched=self._on_fits_matched))
-        self.pub_diag = self.node.create_publisher(DiagnosticArray, qos.TOPIC_DIAGNOSTICS,
-                                                   qos.diagnostics_qos())
+        self.diagnostics = Reporter(
+            self.node, self.node.create_publisher(DiagnosticArray, qos.TOPIC_DIAGNOSTICS,
+                                                  qos.diagnostics_qos()),
+            self._status, DiagnosticArray)
         self.sub_tasks = self.node.create_subscription(
             TaskDescription, qos.TOPIC_TASKS, lambda m: self._enqueue('task', m),
             qos.tasks_qos())
@@ -186,7 +188,7 @@ class FitterNode:
             Demonstration, qos.TOPIC_DEMONSTRATIONS, lambda m: self._enqueue('demo', m),
             qos.demonstrations_qos())
         self._timer = self.node.create_timer(values['diagnostics_period'],
-                                             self._publish_diagnostics)
+                                             self.diagnostics.publish)
         guard_replies(self.node, logger=self.log)     # its parameter services
         self._worker = threading.Thread(target=self._run, name='elirl_fitter_worker',
                                         daemon=True)
@@ -281,14 +283,11 @@ class FitterNode:
                           f'in {time.perf_counter() - t0:.3f} s: '
                           f'{", ".join(f"{f.task_id} ({f.n_demos} demos)" for f in fits)}')
 
-    def _publish_diagnostics(self) -> None:
-        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+    def _status(self, level: Optional[int] = None) -> Any:
+        """Return the fitter's ``DiagnosticStatus`` (WARN once anything was rejected)."""
         s = self.fitter.stats()
-        status = DiagnosticStatus()
-        status.level = bytes([1 if s['rejected_total'] else 0])
-        status.name = f'{self.node.get_fully_qualified_name()}: task fitter'
         waiting = bool(s['demos_pending']) and not self._subscribed()
-        status.message = s['last_error'] or (
+        message = s['last_error'] or (
             f'{WAITING_MESSAGE}: {s["demos_pending"]} demonstration(s) to fit' if waiting
             else f'ok: {s["tasks"]} tasks, {s["fits"]} fits')
         values = {'tasks': s['tasks'], 'fits': s['fits'], 'fits_published': self.published,
@@ -298,11 +297,8 @@ class FitterNode:
                   'task_fits_subscribers': self.pub_fits.get_subscription_count(),
                   'state_dir': self.params['state_dir'] or '(none)'}
         values.update({f'rejects.{k}': v for k, v in s['rejects'].items()})
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
-        msg = self._DiagnosticArray()
-        msg.header.stamp = self.node.get_clock().now().to_msg()
-        msg.status = [status]
-        self.pub_diag.publish(msg)
+        return status(f'{self.node.get_fully_qualified_name()}: task fitter',
+                      1 if s['rejected_total'] else 0, message, values)
 
     def wait_idle(self, timeout: Optional[float] = None) -> bool:
         """Block until nothing is queued or running; return whether it became idle."""

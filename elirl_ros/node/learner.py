@@ -89,15 +89,19 @@ Parameters are the learner's rows of the one parameter table
 (:data:`elirl_ros.engine.parameters.PARAMETERS`; :data:`PARAMETERS` here, defaults
 also in ``config/learner.yaml``), declared by :mod:`elirl_ros.node.params`;
 learning parameters are read-only (they are fixed for a knowledge base).
+
+Modules of the node: :mod:`elirl_ros.node.params` (parameters),
+:mod:`elirl_ros.node.publishing` (the snapshot and the publications),
+:mod:`elirl_ros.node.diagnostics` (``/diagnostics``); this one holds the node, its
+worker thread, its services and ``main``.
 """
 
 import argparse
-import array
 import collections
 import sys
 import threading
 import time
-from typing import Any, Dict, NamedTuple, Tuple
+from typing import Any, Dict, Tuple
 
 # One BLAS thread unless the caller chose otherwise (elirl_ros.blas): live learning
 # (the learner node) equals offline learning (``python -m elirl_ros.bag learn``, the
@@ -106,38 +110,34 @@ from elirl_ros.blas import hold_blas_threads
 
 hold_blas_threads()
 
-import numpy as np  # noqa: E402
-
-from elirl_ros.engine import REJECT_REASONS, KnowledgeBaseError, LearnerEngine  # noqa: E402
+from elirl_ros.engine import KnowledgeBaseError, LearnerEngine  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
+from elirl_ros.node.diagnostics import (NODE_REJECT_REASONS, Reporter,  # noqa: E402
+                                        learner_status)
 from elirl_ros.node.params import (ENGINE_PARAMETERS, LEARNER_NODE,  # noqa: E402
                                    LEARNER_PARAMETERS, NODE_NAMES, check_parameter,
                                    constraint_text, declare, engine_config,
                                    params_file_error, undeclared_overrides,
                                    unknown_parameter_message)
+from elirl_ros.node.publishing import (Outputs, Snapshot, build_snapshot,  # noqa: E402
+                                       doubles)
 from elirl_ros.node.services import guard_replies  # noqa: E402
 from elirl_ros.node._cli import (STARTUP_TIMEOUT_S, first_sigint_only,  # noqa: E402
                                  report_crashes, run_then_shut_down, startup_watchdog)
-from elirl_ros.convert import (demo_from_msg, fill_knowledge_base,  # noqa: E402
-                               fill_task_reward, fit_from_msg, task_spec_from_msg)
+from elirl_ros.convert import (demo_from_msg, fill_task_reward,  # noqa: E402
+                               fit_from_msg, task_spec_from_msg)
 
-__all__ = ['LearnerNode', 'main', 'NODE_NAME', 'PARAMETERS', 'NODE_REJECT_REASONS',
-           'SAVE_RETRY_MIN_S', 'SAVE_RETRY_MAX_S', 'Snapshot', 'update_line',
-           # made in elirl_ros.node.params; importable from here as before
-           'ENGINE_PARAMETERS', 'check_parameter', 'constraint_text', 'engine_config',
-           'params_file_error', 'undeclared_overrides', 'unknown_parameter_message']
+__all__ = ['LearnerNode', 'main', 'NODE_NAME', 'PARAMETERS', 'SAVE_RETRY_MIN_S',
+           'SAVE_RETRY_MAX_S', 'update_line',
+           # made in the node's other modules; importable from here as before
+           'NODE_REJECT_REASONS', 'ENGINE_PARAMETERS', 'Snapshot', 'check_parameter',
+           'constraint_text', 'engine_config', 'params_file_error', 'undeclared_overrides',
+           'unknown_parameter_message']
 
 NODE_NAME = NODE_NAMES[LEARNER_NODE]
 #: Backoff of knowledge-base save retries after a failed save (seconds).
 SAVE_RETRY_MIN_S = 0.5
 SAVE_RETRY_MAX_S = 30.0
-
-#: Node-level reject reasons (the engine's are in ``elirl_ros.engine.REJECT_REASONS``).
-NODE_REJECT_REASONS = (
-    'malformed_message',   # the message could not be converted to an engine record
-    'queue_overflow',      # more than max_queued_messages waiting for the worker
-)
-
 
 #: The learner's parameters: name -> :class:`elirl_ros.engine.parameters.Parameter`.
 #: Engine parameters keep EngineConfig's names so that the same YAML file also
@@ -156,34 +156,6 @@ def update_line(update: Any, seconds: float, n_updates: int = 1, n_tasks: int = 
     shared = f' (one step, {n_updates} tasks)' if n_updates > 1 else ''
     return (f'update: task {update.task_id!r}, {update.n_demos} demos, fit + ELIRL update '
             f'{seconds:.3f} s{shared}, version {update.version}, {n_tasks} tasks')
-
-
-class Snapshot(NamedTuple):
-    """
-    Immutable view of the learner state that queries read (built by the worker).
-
-    ``rewards`` maps task_id -> :class:`elirl_ros.engine.TaskReward` (arrays
-    read-only), ``tasks`` is the engine's ``list_tasks()``, ``kb`` its
-    ``knowledge_base()``, ``stats`` its ``stats()`` merged with the node's own
-    counters.
-    """
-
-    rewards: Dict[str, Any]
-    tasks: Tuple[Any, ...]
-    kb: Any
-    stats: Dict[str, Any]
-    version: int
-
-
-def _frozen(a):
-    a = np.array(a, dtype=np.float64, copy=True)
-    a.setflags(write=False)
-    return a
-
-
-def _doubles(a):
-    """float64 sequence for an rclpy message field (array.array 'd': no per-item copy)."""
-    return array.array('d', np.ascontiguousarray(a, dtype=np.float64).tobytes())
 
 
 class LearnerNode:
@@ -210,19 +182,14 @@ class LearnerNode:
     def __init__(self, *, context=None, parameter_overrides=None, node_name=NODE_NAME,
                  namespace=None):
         from diagnostic_msgs.msg import DiagnosticArray
-        from elirl_msgs.msg import (Demonstration, KnowledgeBase, Rejection, TaskDescription,
-                                    TaskFit, TaskReward)
+        from elirl_msgs.msg import Demonstration, TaskDescription, TaskFit
         from elirl_msgs.srv import GetTaskReward, ListTasks
-        from nav_msgs.msg import OccupancyGrid
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
         from rclpy.node import Node
         from std_srvs.srv import Trigger
 
         self.node = Node(node_name, context=context, namespace=namespace,
                          parameter_overrides=parameter_overrides or [])
-        self._msg = {'TaskReward': TaskReward, 'KnowledgeBase': KnowledgeBase,
-                     'DiagnosticArray': DiagnosticArray, 'OccupancyGrid': OccupancyGrid,
-                     'Rejection': Rejection}
         self.log = self.node.get_logger()
         # Validation runs for declarations too: an invalid start-up value raises
         # (and is reported once, by main(), not also as a refused runtime change).
@@ -249,21 +216,14 @@ class LearnerNode:
         self._last_fit_s = 0.0
         self._level_hint = 0             # worst level since the last periodic report
         self._pub_lock = threading.Lock()
-        self._diag_lock = threading.Lock()   # one diagnostics report at a time, in order
-        self._last_refit = None          # task whose reward task_rewards latches
-        self._grids = {}                 # task_id -> reward_map.GridGeometry
-        self._last_map = None            # grid task whose reward reward_map latches
 
-        self.pub_rewards = self.node.create_publisher(
-            TaskReward, qos.TOPIC_TASK_REWARDS, qos.task_rewards_qos())
-        self.pub_kb = self.node.create_publisher(
-            KnowledgeBase, qos.TOPIC_KNOWLEDGE_BASE, qos.knowledge_base_qos())
-        self.pub_map = self.node.create_publisher(
-            OccupancyGrid, qos.TOPIC_REWARD_MAP, qos.profile('reward_map'))
-        self.pub_diag = self.node.create_publisher(
-            DiagnosticArray, qos.TOPIC_DIAGNOSTICS, qos.diagnostics_qos())
-        self.pub_rejections = self.node.create_publisher(
-            Rejection, qos.TOPIC_REJECTIONS, qos.rejections_qos())
+        self.out = Outputs(self.node, self._pub_lock)   # rewards, kb, reward_map, rejections
+        # /diagnostics, one report at a time and in order. Lock order: the reporter's,
+        # then _cv (inside diagnostics_status), then _pub_lock.
+        self.diagnostics = Reporter(
+            self.node, self.node.create_publisher(DiagnosticArray, qos.TOPIC_DIAGNOSTICS,
+                                                  qos.diagnostics_qos()),
+            self.diagnostics_status, DiagnosticArray, self._pub_lock)
         self._commit(updated=())        # latched state of a resumed knowledge base
 
         self.sub_tasks = self.node.create_subscription(
@@ -310,7 +270,6 @@ class LearnerNode:
                       f'hessian={values["hessian"]};{mode} knowledge base {kb}; '
                       f'{s["tasks"]} tasks, version {s["version"]}')
 
-    # ---------------------------------------------------------------- parameters
     def _warn_undeclared_overrides(self):
         """WARN once for each override (params file or ``-p``) that names no parameter."""
         for name in sorted(undeclared_overrides(self.node)):
@@ -352,58 +311,9 @@ class LearnerNode:
         self._last_error = f'{reason}: {message}'
         self._level_hint = max(self._level_hint, 1)
         self.log.warning(f'rejected ({reason}): {message}')
-        self._publish_rejection({'task': 'task', 'fit': 'fit'}.get(kind, 'demonstration'),
-                                str(getattr(msg, 'task_id', '')), reason, message,
-                                header=getattr(msg, 'header', None))
-
-    def _publish_rejection(self, source, task_id, reason, message, header=None, stamp_ns=0):
-        """
-        Publish one ``elirl_msgs/Rejection`` on ``rejections``.
-
-        ``header`` is the rejected message's header (copied to ``source_header``);
-        without one, ``source_header.stamp`` is set from ``stamp_ns``.
-        """
-        from elirl_ros.convert import ns_to_stamp
-        R = self._msg['Rejection']
-        out = R()
-        out.header.stamp = self.node.get_clock().now().to_msg()
-        out.source = {'task': R.SOURCE_TASK, 'fit': R.SOURCE_FIT}.get(
-            source, R.SOURCE_DEMONSTRATION)
-        out.task_id = task_id
-        if header is not None and hasattr(header, 'stamp'):
-            out.source_header.stamp.sec = int(header.stamp.sec)
-            out.source_header.stamp.nanosec = int(header.stamp.nanosec)
-            out.source_header.frame_id = str(getattr(header, 'frame_id', ''))
-        else:
-            t = ns_to_stamp(int(stamp_ns))
-            out.source_header.stamp.sec = int(t['sec'])
-            out.source_header.stamp.nanosec = int(t['nanosec'])
-        out.reason = reason
-        out.message = message
-        with self._pub_lock:
-            self.pub_rejections.publish(out)
-
-    def _report_engine_rejections(self, kind=None, msg=None):
-        """
-        Publish what the engine rejected since the last call.
-
-        A rejection of the message just submitted (``kind``, ``msg``) carries that
-        message's header; others (buffered demonstrations dropped, failed fits)
-        their ``DemoRecord.stamp_ns``.
-        """
-        from elirl_ros.convert import stamp_to_ns
-        mine_ns = None
-        if msg is not None and getattr(msg, 'header', None) is not None:
-            mine_ns = stamp_to_ns(msg.header.stamp)
-        for r in self.engine.take_rejections():
-            same = (msg is not None and r.task_id == str(getattr(msg, 'task_id', ''))
-                    and ((kind == 'task' and r.source == 'task')
-                         or (kind == 'demo' and r.source == 'demonstration'
-                             and r.stamp_ns == mine_ns)
-                         or (kind == 'fit' and r.source == 'fit'
-                             and r.stamp_ns == mine_ns)))
-            self._publish_rejection(r.source, r.task_id, r.reason, r.message,
-                                    header=msg.header if same else None, stamp_ns=r.stamp_ns)
+        self.out.publish_rejection({'task': 'task', 'fit': 'fit'}.get(kind, 'demonstration'),
+                                   str(getattr(msg, 'task_id', '')), reason, message,
+                                   header=getattr(msg, 'header', None))
 
     # ---------------------------------------------------------------- worker
     def _run(self):
@@ -474,9 +384,9 @@ class LearnerNode:
                                   f'{kind} message for task {getattr(msg, "task_id", "?")!r}: '
                                   f'{exc}', kind, msg)
                 continue
-            self._report_engine_rejections(kind, msg)
+            self.out.publish_rejections(eng.take_rejections(), kind, msg)
             if kind == 'task' and sub.accepted:
-                self._note_grid(msg)
+                self.out.note_grid(msg, self.log)
             if not sub.accepted:
                 self._last_error = f'{sub.reason}: {sub.message}'
                 self.log.warning(f'rejected {kind} for task {sub.task_id!r} '
@@ -497,19 +407,7 @@ class LearnerNode:
             self._level_hint = max(self._level_hint, 1)
         self._commit(updated=[u.task_id for u in updates] if updates else None)
         if failed or rejected:
-            self._publish_diagnostics(level=2 if failed else 1)
-
-    def _note_grid(self, msg):
-        """Remember an accepted description's grid geometry (``reward_map``), if any."""
-        from elirl_ros.node.reward_map import grid_geometry
-        try:
-            geometry = grid_geometry(msg)
-        except ValueError as exc:
-            self.log.warning(f'task {msg.task_id!r}: grid geometry ignored (no reward_map): '
-                             f'{exc}')
-            return
-        if geometry is not None:
-            self._grids[msg.task_id] = geometry
+            self.diagnostics.publish(level=2 if failed else 1)
 
     def _check_save(self):
         """After a save attempt: report a failed save (ERROR) and schedule its retry."""
@@ -520,7 +418,7 @@ class LearnerNode:
                               f'{self.engine.save_failures} failed attempt(s)')
                 self._reported_save_error = None
                 self._snapshot = self._build_snapshot()
-                self._publish_diagnostics()
+                self.diagnostics.publish()
             self._save_retry_at = None
             self._save_backoff = SAVE_RETRY_MIN_S
             return
@@ -535,12 +433,12 @@ class LearnerNode:
             f'{err}; the in-memory state is kept; retrying in {wait:.1f} s '
             f'(attempt {self.engine.save_failures})')
         self._snapshot = self._build_snapshot()
-        self._publish_diagnostics(level=2)
+        self.diagnostics.publish(level=2)
 
     def _step(self):
         t0 = time.perf_counter()
         updates = self.engine.step()
-        self._report_engine_rejections()
+        self.out.publish_rejections(self.engine.take_rejections())
         if updates:
             self._last_fit_s = time.perf_counter() - t0
             n_tasks = len(self.engine.list_tasks())
@@ -589,27 +487,9 @@ class LearnerNode:
             event.set()
 
     def _build_snapshot(self):
-        eng = self.engine
-        rewards = {}
-        for r in eng.rewards():
-            rewards[r.task_id] = r._replace(theta=_frozen(r.theta), s=_frozen(r.s),
-                                            alpha=_frozen(r.alpha),
-                                            state_rewards=_frozen(r.state_rewards))
-        stats = dict(eng.stats())
-        stats['rejects'] = dict(stats['rejects'])
-        for reason, n in self._node_rejects.items():
-            stats['rejects'][reason] = n
-        stats['rejected_total'] += sum(self._node_rejects.values())
-        stats['last_error'] = self._last_error
-        stats['save_error'] = eng.save_error or ''
-        stats['save_failures'] = eng.save_failures
-        return Snapshot(rewards, tuple(eng.list_tasks()), eng.knowledge_base(), stats,
-                        eng.version)
+        return build_snapshot(self.engine, self._node_rejects, self._last_error)
 
     # ---------------------------------------------------------------- output
-    def _now_ns(self):
-        return self.node.get_clock().now().nanoseconds
-
     def _commit(self, updated=None):
         """
         Replace the snapshot; then, unless ``updated`` is None, publish from it.
@@ -620,121 +500,26 @@ class LearnerNode:
         snap = self._build_snapshot()
         self._snapshot = snap
         if updated is not None:
-            self._publish_all(snap, updated)
-
-    def _publish_all(self, snap, updated):
-        """
-        Publish what changed: the refit tasks' rewards, then the knowledge base.
-
-        ``task_rewards`` gets the rewards of ``updated`` (the refit tasks); with
-        ``updated`` empty (a resumed knowledge base, ``reoptimize``) it gets the
-        most recently refit task's again, so its one latched sample always
-        carries the current ``version``. ``knowledge_base`` (L and every code)
-        follows; from it a late subscriber has every task's current theta_t = L
-        s_t (:func:`elirl_ros.node.qos.rewards_from_knowledge_base`). Bytes per
-        update: the refit tasks' TaskReward plus O(d k + T k), never the T
-        TaskRewards of every task (see the README, "Rewards a late subscriber can
-        trust").
-        """
-        rewards = snap.rewards
-        order = [t for t in updated if t in rewards]
-        if not order and self._last_refit in rewards:
-            order = [self._last_refit]
-        elif not order and not updated and rewards:
-            order = [next(reversed(rewards))]
-        if order:
-            self._last_refit = order[-1]
-        stamp = self._now_ns()
-        for t in order:
-            msg = fill_task_reward(self._msg['TaskReward'](), rewards[t], stamp)
-            self.pub_rewards.publish(msg)
-        if snap.kb.L.size or rewards:
-            self.pub_kb.publish(fill_knowledge_base(self._msg['KnowledgeBase'](), snap.kb,
-                                                    stamp))
-        self._publish_map(rewards, [t for t in order if t in self._grids])
-
-    def _publish_map(self, rewards, grid_tasks):
-        """
-        Publish the reward map of the most recently refit grid task (latched, depth 1).
-
-        One topic for the task whose reward just changed by its own fit: RViz /
-        Foxglove show learning as it happens, at O(S) bytes per update whatever
-        the number of tasks; any task's map follows from ``get_task_reward``'s
-        ``state_rewards``. With no grid task refit (resume, reoptimize), the
-        latched task's map is republished so it stays current.
-        """
-        from elirl_ros.node.reward_map import fill_reward_map
-        if grid_tasks:
-            self._last_map = grid_tasks[-1]
-        t = self._last_map
-        if t is None or t not in rewards or t not in self._grids:
-            return
-        msg = fill_reward_map(self._msg['OccupancyGrid'](), self._grids[t],
-                              rewards[t].state_rewards, self.params['frame_id'],
-                              self.node.get_clock().now().to_msg())
-        self.pub_map.publish(msg)
+            self.out.publish_all(snap, updated, self.params['frame_id'])
 
     def diagnostics_status(self, level=None):
         """Return the learner's ``diagnostic_msgs/DiagnosticStatus`` (from the snapshot)."""
-        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
         snap = self._snapshot
-        s = snap.stats
-        if level is None:
-            level = self._level_hint
-        if s.get('save_error'):
-            level = 2
         with self._cv:
             queued = len(self._queue)
             busy = self._busy_since
-        values = {
-            'tasks': s['tasks'], 'tasks_with_reward': s['tasks_with_reward'],
-            'demonstrations_accepted': s['demos_accepted'],
-            'demonstrations_pending': s['demos_pending'],
-            'demonstrations_buffered': s['demos_buffered'],
-            'fits': s['fits'], 'version': s['version'],
-            'fits_accepted': s['fits_accepted'], 'fits_buffered': s['fits_buffered'],
-            'fit_workers': self.params['fit_workers'],
-            'rejected_total': s['rejected_total'],
-            'queued_messages': queued, 'batches': self._batches,
-            # publishers matched with the subscriptions (0: nothing can arrive yet)
-            'task_publishers': self.sub_tasks.get_publisher_count(),
-            'demonstration_publishers': self.sub_demos.get_publisher_count(),
-            'busy_seconds': 0.0 if busy is None else round(time.monotonic() - busy, 3),
-            'last_fit_seconds': round(self._last_fit_s, 4),
-            'knowledge_base': self.params['knowledge_base'],
-            'last_error': s['last_error'],
-            'save_error': s.get('save_error', ''),
-            'save_failures': s.get('save_failures', 0),
-        }
-        for reason in REJECT_REASONS + NODE_REJECT_REASONS:
-            values[f'rejects.{reason}'] = s['rejects'].get(reason, 0)
-        status = DiagnosticStatus()
-        status.level = bytes([level])
-        status.name = f'{self.node.get_fully_qualified_name()}: lifelong IRL'
-        status.hardware_id = ''
-        if level == 0:
-            status.message = f'ok: {s["tasks"]} tasks, {s["fits"]} fits'
-        elif s.get('save_error'):
-            status.message = s['save_error']
-        else:
-            status.message = s['last_error'] or 'rejected input'
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
-        return status
-
-    def _publish_diagnostics(self, level=None):
-        # Built and published under one lock: the periodic timer and the worker both
-        # report, and a report built from an older snapshot must never go out after
-        # a newer one (the counters a client reads would go backwards). Lock order:
-        # _diag_lock, then _cv (inside diagnostics_status), then _pub_lock.
-        with self._diag_lock:
-            msg = self._msg['DiagnosticArray']()
-            msg.header.stamp = self.node.get_clock().now().to_msg()
-            msg.status = [self.diagnostics_status(level)]
-            with self._pub_lock:
-                self.pub_diag.publish(msg)
+        return learner_status(
+            f'{self.node.get_fully_qualified_name()}: lifelong IRL', snap.stats,
+            self._level_hint if level is None else level,
+            fit_workers=self.params['fit_workers'], queued=queued, batches=self._batches,
+            task_publishers=self.sub_tasks.get_publisher_count(),
+            demonstration_publishers=self.sub_demos.get_publisher_count(),
+            busy_seconds=0.0 if busy is None else round(time.monotonic() - busy, 3),
+            last_fit_seconds=round(self._last_fit_s, 4),
+            knowledge_base=self.params['knowledge_base'])
 
     def _on_diagnostics_timer(self):
-        self._publish_diagnostics()
+        self.diagnostics.publish()
         self._level_hint = 0
 
     # ---------------------------------------------------------------- services
@@ -750,8 +535,8 @@ class LearnerNode:
             return response
         response.found = True
         response.message = f'fitted by {r.base_learner}' if r.base_learner else ''
-        fill_task_reward(response.reward, r, self._now_ns())
-        response.state_rewards = _doubles(r.state_rewards)
+        fill_task_reward(response.reward, r, self.out.now_ns())
+        response.state_rewards = doubles(r.state_rewards)
         return response
 
     def _on_list_tasks(self, request, response):
