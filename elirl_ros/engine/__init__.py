@@ -11,6 +11,8 @@ The lifelong learner engine (ROS-free), as a package whose modules show its part
   (:mod:`elirl_ros.core.lifelong`), which carries every mode.
 * :mod:`~elirl_ros.engine.store`: the knowledge base on disk, on
   :mod:`elirl_ros.core.io`.
+* :mod:`~elirl_ros.engine.intake`: the checks and queues of the loop's input (the
+  reject reasons, the buffers of tasks not described yet).
 * :mod:`~elirl_ros.engine.loop`: :class:`LearnerEngine`, the online loop.
 
 Importing this package imports the records only; the loop, the kinds and the

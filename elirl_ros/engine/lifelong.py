@@ -24,6 +24,7 @@ from typing import Any, Callable, Optional, Protocol, Sequence
 from elirl_ros.core.lifelong.base import LifelongBase
 from elirl_ros.core.lifelong.model import LifelongModel
 from elirl_ros.core.lifelong.readout import make_readout
+from elirl_ros.engine.parameters import CROSS_DOMAIN, ELIRL, learner_kwargs
 from elirl_ros.engine.records import EngineConfig
 
 __all__ = ['LifelongLearner', 'LearnerFactory', 'ELIRLFactory', 'CrossDomainFactory',
@@ -47,12 +48,9 @@ class ELIRLFactory:
     """The default factory: :class:`elirl_ros.core.elirl.ELIRL` (k, mu, lam, seed, mode)."""
 
     def new(self, config: EngineConfig) -> LifelongLearner:
-        """Return ``ELIRL(k, mu, lam, seed, init_with_first_k, encoding=..., rho=...)``."""
-        from elirl_ros.core.elirl import ELIRL
-        return ELIRL(
-            k=config.k, mu=config.mu, lam=config.lam, seed=config.seed,
-            init_with_first_k=config.init_with_first_k, encoding=config.encoding,
-            prior_weight=config.prior_weight, map_rounds=config.map_rounds, rho=config.rho)
+        """Return ``ELIRL(**kwargs)`` with the parameter table's ELIRL keywords of ``config``."""
+        from elirl_ros.core.elirl import ELIRL as Learner
+        return Learner(**learner_kwargs(config, ELIRL))
 
     def load(self, path: str) -> LifelongLearner:
         """Return the ELIRL model saved at ``path`` (``ELIRL.load``)."""
@@ -64,13 +62,9 @@ class CrossDomainFactory:
     """Makes :class:`elirl_ros.core.crossdomain.CrossDomainELIRL` (``config.cross_domain``)."""
 
     def new(self, config: EngineConfig) -> LifelongLearner:
-        """Return ``CrossDomainELIRL`` with k, latent_dim, mu, psi_ridge, lam as basis ridge."""
+        """Return ``CrossDomainELIRL(**kwargs)`` (the table's keywords: ``lam`` is basis_ridge)."""
         from elirl_ros.core.crossdomain import CrossDomainELIRL
-        return CrossDomainELIRL(
-            k=config.k, latent_dim=config.latent_dim, mu=config.mu,
-            psi_ridge=config.psi_ridge, basis_ridge=config.lam, seed=config.seed,
-            init_with_first_k=config.init_with_first_k,
-            rescale_hessian=config.rescale_hessian, psi_prior=config.psi_prior)
+        return CrossDomainELIRL(**learner_kwargs(config, CROSS_DOMAIN))
 
     def load(self, path: str) -> LifelongLearner:
         """Return the cross-domain model saved at ``path`` (``CrossDomainELIRL.load``)."""

@@ -31,6 +31,11 @@ checked (:func:`elirl_ros.engine.fits.check_fit`), then one ELIRL update each,
 in arrival order, never coalesced. A task takes either fits or raw
 demonstrations (``source_conflict`` otherwise).
 
+Input: :class:`~elirl_ros.engine.intake.Intake` checks every description,
+demonstration and fit and queues it for the next step or rejects it with its reason;
+the lifelong learner (:class:`~elirl_ros.core.lifelong.model.LifelongModel`) carries
+every mode, so the loop has no mode branches.
+
 Diagnostics: :meth:`LearnerEngine.stats` (tasks, demonstrations accepted,
 rejects by reason, fits, last error, version).
 
@@ -49,31 +54,27 @@ are kept, :attr:`~LearnerEngine.save_error` says why, and the next step or
 
 from __future__ import annotations
 
-from collections import OrderedDict, deque
+from collections import OrderedDict
 from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
 from elirl_ros.core.base import BaseLearner, TaskFit
 from elirl_ros.core.lifelong.model import LifelongModel
-from elirl_ros.engine.fits import FitRecord, FitRejected, base_learner_name, check_fit, task_digest
+from elirl_ros.engine.fits import FitRecord, FitRejected, base_learner_name
 from elirl_ros.engine.fitter import FitPool, fit_task
-from elirl_ros.engine.journal import Delta, Update
-from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
+from elirl_ros.engine.intake import MAX_REJECTIONS, Intake, Unsaved
+from elirl_ros.engine.journal import Update
+from elirl_ros.engine.kinds import Demo, find_kind
 from elirl_ros.engine.lifelong import (EngineTaskData, LearnerFactory, LifelongLearner,
                                        default_factory, make_model)
 from elirl_ros.engine.records import (
-    REJECT_REASONS, DemoRecord, DemoRejected, EngineConfig, KnowledgeBaseError,
-    KnowledgeBaseState, Rejection, Submission, TaskReward, TaskSpec, TaskSummary, TaskUpdate,
-    UnknownTaskError,
+    REJECT_REASONS, DemoRecord, EngineConfig, KnowledgeBaseError, KnowledgeBaseState,
+    Rejection, Submission, TaskReward, TaskSpec, TaskSummary, TaskUpdate, UnknownTaskError,
 )
-from elirl_ros.engine.store import EngineState, KnowledgeBaseStore, TaskState, build_task
+from elirl_ros.engine.store import EngineState, KnowledgeBaseStore, TaskState
 
 __all__ = ['LearnerEngine', 'MAX_REJECTIONS']
-
-
-#: Rejections :meth:`LearnerEngine.take_rejections` holds at most (oldest dropped).
-MAX_REJECTIONS = 10000
 
 
 class LearnerEngine:
@@ -128,15 +129,10 @@ class LearnerEngine:
         self._model: Optional[LifelongModel] = None
         self._probe: Optional[LifelongModel] = None   # a learner of this mode, no tasks
         self._s = EngineState()
-        self._dirty = False
-        self._rejections: 'deque[Rejection]' = deque(maxlen=MAX_REJECTIONS)
+        self._unsaved = Unsaved()          # changes since the last save (the update log)
         self._learners: Dict[int, BaseLearner] = {}
         self._pool = FitPool(fit_workers)  # validates; starts processes on first use only
         self.fit_workers = fit_workers
-        self._seq = 0                      # arrival counter of queued demos and fits
-        self._pending_seq: Dict[str, int] = {}
-        self._digests: Dict[str, str] = {}
-        self._delta = Delta()              # changes since the last save (the update log)
         self._store: Optional[KnowledgeBaseStore] = None
         self._save_error: Optional[str] = None
         self.save_failures = 0
@@ -158,39 +154,14 @@ class LearnerEngine:
                 store.release()
                 raise
             self._store = store
-            for tid in self._s.pending:
-                self._pending_seq[tid] = self._next_seq()
-
-    def _next_seq(self) -> int:
-        self._seq += 1
-        return self._seq
+        self._in = Intake(config, self._s, self._unsaved, self._mode,
+                          self._expected_base_learner)
 
     def close(self) -> None:
         """Stop the fit worker processes (if any) and release the knowledge base's lock."""
         self._pool.close()
         if self._store is not None:
             self._store.release()
-
-    def _reject(self, reason: str, task_id: str, message: str, source: str = 'demonstration',
-                stamp_ns: int = 0) -> Submission:
-        assert reason in REJECT_REASONS, reason
-        self._s.rejects[reason] += 1
-        self._s.last_error = f'{reason}: {message}'
-        self._rejections.append(Rejection(source, task_id, reason, message, int(stamp_ns)))
-        return Submission('rejected', task_id, reason, message)
-
-    def take_rejections(self) -> List[Rejection]:
-        """
-        Return the inputs rejected since the last call (arrival order) and forget them.
-
-        Every counted reject is reported once, including demonstrations dropped
-        after they were taken in ('buffer_overflow', 'fit_failed', a released
-        buffered demonstration that its task refuses), each with its own
-        ``stamp_ns``. At most :data:`MAX_REJECTIONS` are held between calls.
-        """
-        out = list(self._rejections)
-        self._rejections.clear()
-        return out
 
     @property
     def version(self) -> int:
@@ -219,135 +190,22 @@ class LearnerEngine:
         """Return the lifelong learner's view of ``task`` (``demos`` None: a received fit)."""
         return EngineTaskData(task, lambda: self._base(task.spec.kind), demos)
 
-    # ---------------------------------------------------------------- tasks
+    # ---------------------------------------------------------------- input
     def submit_task(self, spec: TaskSpec) -> Submission:
-        """
-        Register a task description.
-
-        A re-sent identical description is a no-op ('duplicate'); a different
-        one for a known task id is rejected ('conflicting_task'). Demonstrations
-        buffered for the task are validated and queued for the next step.
-        """
-        if not isinstance(spec, TaskSpec):
-            raise TypeError(f'spec must be a TaskSpec; got {type(spec).__name__}')
-        tid, tasks = spec.task_id, self._s.tasks
-        if not tid:
-            return self._reject('empty_task_id', tid, 'task_id must be non-empty', 'task')
-        known = tasks.get(tid)
-        if known is not None:
-            if known.spec == spec:
-                return Submission('duplicate', tid)
-            return self._reject(
-                'conflicting_task', tid,
-                f'task {tid!r} was already described differently (fields '
-                f'{known.spec.differences(spec)} differ); a re-sent description must be '
-                'identical', source='task')
-        if find_kind(spec.kind) is None:
-            return self._reject('unsupported_kind', tid, unsupported_message(tid, spec.kind),
-                                'task')
-        gdim = self._s.groups.get(spec.group_id)
-        if gdim is not None and gdim != spec.feature_dim:
-            return self._reject(
-                'group_dim_mismatch', tid,
-                f'task {tid!r} has feature_dim={spec.feature_dim} but group '
-                f'{spec.group_id!r} has feature_dim={gdim} (fixed by its first task)',
-                source='task')
-        ddim = next((t.spec.feature_dim for t in tasks.values()), None)
-        if ddim is not None and ddim != spec.feature_dim and self._mode().one_feature_space:
-            return self._reject(
-                'feature_dim_mismatch', tid,
-                f'task {tid!r} has feature_dim={spec.feature_dim} but the shared basis L '
-                f'has {ddim} rows (cross-domain transfer is not enabled)', source='task')
-        try:
-            tasks[tid] = build_task(spec)
-        except ValueError as exc:
-            return self._reject('invalid_task', tid, f'task {tid!r}: {exc}', 'task')
-        self._s.groups.setdefault(spec.group_id, spec.feature_dim)
-        self._dirty = True
-        self._delta.new_tasks.append(tid)
-        # Release demonstrations buffered for this task, in arrival order.
-        mine = [d for d in self._s.buffered if d.task_id == tid]
-        self._s.buffered = [d for d in self._s.buffered if d.task_id != tid]
-        if mine:
-            self._delta.buffers_changed = True
-        for demo in mine:
-            self._queue_demo(tasks[tid], demo)
-        fits = [f for f in self._s.buffered_fits if f.task_id == tid]
-        self._s.buffered_fits = [f for f in self._s.buffered_fits if f.task_id != tid]
-        if fits:
-            self._delta.buffers_changed = True
-        for fit in fits:
-            self._queue_fit(tasks[tid], fit)
-        return Submission('accepted', tid)
-
-    # ---------------------------------------------------------------- demos
-    def _validate_demo(self, task: TaskState, demo: DemoRecord) -> Demo:
-        if demo.kind != task.spec.kind:
-            raise DemoRejected('kind_mismatch',
-                               f'demonstration for {demo.task_id!r} has kind={demo.kind}; '
-                               f'its task has kind={task.spec.kind}')
-        kind = find_kind(task.spec.kind)
-        assert kind is not None  # only tasks of registered kinds are accepted
-        return kind.validate_demo(task.model, demo)
-
-    def _queue_demo(self, task: TaskState, demo: DemoRecord) -> Submission:
-        if task.source == 'fits' or self._has_pending_fit(demo.task_id):
-            return self._reject('source_conflict', demo.task_id,
-                                f'task {demo.task_id!r} is learned from TaskFit messages (a '
-                                'fitter holds its demonstrations); a raw demonstration for it '
-                                'is refused (one source per task)')
-        try:
-            self._validate_demo(task, demo)
-        except DemoRejected as exc:
-            return self._reject(exc.reason, demo.task_id, exc.message,
-                                stamp_ns=demo.stamp_ns)
-        if demo.task_id not in self._s.pending:
-            self._pending_seq[demo.task_id] = self._next_seq()
-        self._s.pending.setdefault(demo.task_id, []).append(demo)
-        self._s.demos_accepted += 1
-        self._dirty = True
-        return Submission('accepted', demo.task_id)
-
-    def _hold(self, held: List[Any], item: Any, what: str, source: str) -> Submission:
-        """
-        Hold a demonstration or fit (``item``) of a task not described yet.
-
-        ``held`` is the buffer (``self._s.buffered`` or ``buffered_fits``),
-        bounded by ``config.max_buffered_demos``; on overflow the oldest is
-        dropped and rejected as 'buffer_overflow' (``what`` names it; ``source``
-        is the :class:`Rejection` source, 'demonstration' or 'fit').
-        """
-        limit = self.config.max_buffered_demos
-        held.append(item)
-        self._dirty = True
-        self._delta.buffers_changed = True
-        while len(held) > limit:
-            old = held.pop(0)
-            self._reject('buffer_overflow', old.task_id,
-                         f'dropped the oldest {what} (task {old.task_id!r}, not described '
-                         f'yet): more than {limit} held', source, old.stamp_ns)
-            if old is item:
-                return Submission('rejected', item.task_id, 'buffer_overflow',
-                                  self._s.last_error)
-        return Submission('buffered', item.task_id)
+        """Register a task description (:meth:`Intake.submit_task`)."""
+        return self._in.submit_task(spec)
 
     def submit_demo(self, demo: DemoRecord) -> Submission:
-        """
-        Queue a demonstration for the next :meth:`step`.
+        """Queue a demonstration for the next :meth:`step` (:meth:`Intake.submit_demo`)."""
+        return self._in.submit_demo(demo)
 
-        A demonstration of a task not yet described is buffered (bounded by
-        ``config.max_buffered_demos``; on overflow the oldest buffered one is
-        dropped and counted as 'buffer_overflow').
-        """
-        if not isinstance(demo, DemoRecord):
-            raise TypeError(f'demo must be a DemoRecord; got {type(demo).__name__}')
-        if not demo.task_id:
-            return self._reject('empty_task_id', '', 'demonstration task_id must be non-empty',
-                                stamp_ns=demo.stamp_ns)
-        task = self._s.tasks.get(demo.task_id)
-        if task is not None:
-            return self._queue_demo(task, demo)
-        return self._hold(self._s.buffered, demo, 'buffered demonstration', 'demonstration')
+    def submit_fit(self, fit: FitRecord) -> Submission:
+        """Queue a fit made elsewhere for the next :meth:`step` (:meth:`Intake.submit_fit`)."""
+        return self._in.submit_fit(fit)
+
+    def take_rejections(self) -> List[Rejection]:
+        """Return the inputs rejected since the last call and forget them (:class:`Intake`)."""
+        return self._in.take_rejections()
 
     @property
     def n_pending(self) -> int:
@@ -358,10 +216,6 @@ class LearnerEngine:
     def n_buffered(self) -> int:
         """Demonstrations held for tasks not yet described."""
         return len(self._s.buffered)
-
-    # ---------------------------------------------------------------- fits
-    def _has_pending_fit(self, task_id: str) -> bool:
-        return any(f.task_id == task_id for _, f in self._s.pending_fits)
 
     def _base(self, code: int) -> BaseLearner:
         """Return the base learner of a kind (for its name; fits use :func:`fit_task`)."""
@@ -377,70 +231,6 @@ class LearnerEngine:
         kind = find_kind(spec.kind)
         assert kind is not None
         return base_learner_name(kind, self.config, self._base(spec.kind))
-
-    def _check_fit(self, task: TaskState, fit: FitRecord) -> Tuple[np.ndarray, np.ndarray]:
-        tid = fit.task_id
-        digest = self._digests.get(tid)
-        if digest is None:
-            digest = self._digests[tid] = task_digest(task.spec)
-        return check_fit(fit, task.spec, digest, self._expected_base_learner(task.spec))
-
-    def _queue_fit(self, task: TaskState, fit: FitRecord) -> Submission:
-        refusal = self._mode().fit_refusal()
-        if refusal is not None:
-            return self._reject('invalid_fit', fit.task_id,
-                                f'TaskFit for {fit.task_id!r} refused: {refusal}', 'fit',
-                                fit.stamp_ns)
-        if task.source == 'demos' or fit.task_id in self._s.pending:
-            return self._reject('source_conflict', fit.task_id,
-                                f'task {fit.task_id!r} is learned from raw demonstrations '
-                                'here; a TaskFit for it is refused (one source per task)',
-                                'fit', fit.stamp_ns)
-        try:
-            self._check_fit(task, fit)
-        except FitRejected as exc:
-            return self._reject(exc.reason, fit.task_id, exc.message, 'fit', fit.stamp_ns)
-        # A fitter refits a task on all its demonstrations, so its fits of a task rest
-        # on ever more of them: one on no more than the learner already has (applied
-        # or queued) is a repeat (a fitter restarted between publishing a fit and
-        # logging that it did) or out of date. Applying it would be a second revisit
-        # with the same data (or a worse fit): exactly once, it is refused.
-        have = max([task.n_fit if task.source == 'fits' else 0]
-                   + [f.n_demos for _, f in self._s.pending_fits if f.task_id == fit.task_id])
-        if fit.n_demos <= have:
-            return self._reject('stale_fit', fit.task_id,
-                                f'TaskFit for {fit.task_id!r} rests on {fit.n_demos} '
-                                f'demonstration(s); the learner already has a fit of this '
-                                f'task on {have}: a repeat or out of date, not applied '
-                                '(a fitter refits a task on all its demonstrations)',
-                                'fit', fit.stamp_ns)
-        self._s.pending_fits.append((self._next_seq(), fit))
-        self._s.fits_accepted += 1
-        self._dirty = True
-        return Submission('accepted', fit.task_id)
-
-    def submit_fit(self, fit: FitRecord) -> Submission:
-        """
-        Queue a base-learner fit made elsewhere (a ``TaskFit``) for the next :meth:`step`.
-
-        The fit is checked against the task (:func:`~elirl_ros.engine.fits.check_fit`:
-        digest of the description, base learner, dimensions, finite values,
-        symmetric PSD Hessian); a bad one is rejected with its reason. An accepted
-        fit is applied by :meth:`step` as one ELIRL update (spec 2 steps 3-6; a
-        later fit of the same task is a revisit), never merged with another, so
-        what is learned does not depend on how fits are batched. A fit of a task
-        not described yet is held (with the demonstrations, bounded by
-        ``config.max_buffered_demos``) until its description arrives.
-        """
-        if not isinstance(fit, FitRecord):
-            raise TypeError(f'fit must be a FitRecord; got {type(fit).__name__}')
-        if not fit.task_id:
-            return self._reject('empty_task_id', '', 'fit task_id must be non-empty', 'fit',
-                                fit.stamp_ns)
-        task = self._s.tasks.get(fit.task_id)
-        if task is not None:
-            return self._queue_fit(task, fit)
-        return self._hold(self._s.buffered_fits, fit, 'held fit', 'fit')
 
     # ---------------------------------------------------------------- learning
     def step(self) -> List[TaskUpdate]:
@@ -466,15 +256,7 @@ class LearnerEngine:
         leaves the task and L as they were; other tasks are still processed.
 
         """
-        pending, self._s.pending = self._s.pending, OrderedDict()
-        fits, self._s.pending_fits = self._s.pending_fits, []
-        seqs, self._pending_seq = self._pending_seq, {}
-        # Work in arrival order: a task with new demonstrations at the arrival of
-        # its first one, a received fit at its own arrival.
-        work: List[Tuple[int, str, Any]] = [(seqs.get(t, 0), t, new)
-                                            for t, new in pending.items()]
-        work += [(seq, fit.task_id, fit) for seq, fit in fits]
-        work.sort(key=lambda w: w[0])
+        work, pending = self._in.take_pending()
         local = self._base_fits(pending)
         updates: List[TaskUpdate] = []
         for _, tid, item in work:
@@ -495,20 +277,8 @@ class LearnerEngine:
                         fit.converged, fit.nll, fit.iterations, demos, fit=fit))
             except (ValueError, RuntimeError, ArithmeticError, np.linalg.LinAlgError,
                     FitRejected) as exc:
-                n = 1 if isinstance(item, FitRecord) else len(item)
-                what = 'received fit' if isinstance(item, FitRecord) else \
-                    f'{n} new demonstration(s)'
-                self._s.rejects['fit_failed'] += n
-                self._s.last_error = (f'fit_failed: task {tid!r} with {what}: '
-                                      f'{type(exc).__name__}: {exc}')
-                if isinstance(item, FitRecord):
-                    self._rejections.append(Rejection('fit', tid, 'fit_failed',
-                                                      self._s.last_error, int(item.stamp_ns)))
-                else:
-                    self._rejections.extend(
-                        Rejection('demonstration', tid, 'fit_failed', self._s.last_error,
-                                  int(d.stamp_ns)) for d in item)
-        if self._dirty or updates:
+                self._in.fit_failed(tid, item, exc)
+        if self._unsaved.dirty or updates:
             self._save()
         return updates
 
@@ -527,7 +297,7 @@ class LearnerEngine:
         jobs = []
         for tid, new in pending.items():
             task = self._s.tasks[tid]
-            demos = list(task.demos) + [self._validate_demo(task, d) for d in new]
+            demos = list(task.demos) + [self._in.validate_demo(task, d) for d in new]
             init = task.alpha if (self.config.warm_start and task.alpha is not None) else None
             jobs.append((tid, demos, (task.spec.kind, task.model, demos, init, self.config,
                                       self._base_learner)))
@@ -593,11 +363,11 @@ class LearnerEngine:
         task.n_fit, task.converged = int(n_demos), bool(converged)
         task.nll, task.iterations, task.fitted = float(nll), int(iterations), True
         if self._store is not None:
-            self._delta.updates.append(Update(
+            self._unsaved.delta.updates.append(Update(
                 task.spec.task_id, alpha, hessian, task.n_fit, task.converged, task.nll,
                 task.iterations, task.source, new_demos))
         self._s.version += 1
-        self._dirty = True
+        self._unsaved.dirty = True
         return TaskUpdate(task.spec.task_id, task.spec.group_id,
                           self._theta(task.spec.task_id, task),
                           np.array(s, dtype=np.float64), alpha.copy(), task.n_fit,
@@ -613,23 +383,22 @@ class LearnerEngine:
             return
         self._model.reencode_all({tid: self._data(t, t.demos)
                                   for tid, t in self._s.tasks.items() if t.fitted})
-        self._delta.reencoded = True
+        self._unsaved.delta.reencoded = True
         self._s.version += 1
-        self._dirty = True
+        self._unsaved.dirty = True
         self._save()
 
     def _save(self) -> None:
         if self._store is not None:
             try:
-                self._store.commit(self._s, self.elirl, self._delta)
+                self._store.commit(self._s, self.elirl, self._unsaved.delta)
             except OSError as exc:   # full disk, read-only fs, ...: keep state; retry later
                 self._save_error = (f'saving the knowledge base {self._store.directory} '
                                     f'failed: {type(exc).__name__}: {exc}')
                 self.save_failures += 1
                 return
         self._save_error = None
-        self._delta = Delta()
-        self._dirty = False
+        self._unsaved.clear()
 
     def save(self) -> bool:
         """
@@ -638,7 +407,7 @@ class LearnerEngine:
         True without persistence or with nothing to save. On failure the state is
         kept and :attr:`save_error` says why.
         """
-        if self._store is not None and self._dirty:
+        if self._store is not None and self._unsaved.dirty:
             self._save()
         return self._save_error is None
 
@@ -650,14 +419,13 @@ class LearnerEngine:
     @property
     def unsaved(self) -> bool:
         """Whether a persistent engine has state its knowledge base does not hold yet."""
-        return self._store is not None and self._dirty
+        return self._store is not None and self._unsaved.dirty
 
     def snapshot(self) -> None:
         """Write a full snapshot of the knowledge base now (no-op without one)."""
         if self._store is not None:
             self._store.save(self._s, self.elirl)
-        self._delta = Delta()
-        self._dirty = False
+        self._unsaved.clear()
 
     @property
     def store(self) -> Optional[KnowledgeBaseStore]:
