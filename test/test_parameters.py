@@ -8,6 +8,8 @@ drifting apart.
 """
 
 import dataclasses
+import importlib.util
+import inspect
 import os
 import re
 import typing
@@ -24,19 +26,31 @@ from elirl_ros.engine.parameters import (CROSS_DOMAIN, ELIRL, FITTER_NODE, LEARN
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def _tool():
+    path = os.path.join(ROOT, 'tools', 'parameter_table.py')
+    spec = importlib.util.spec_from_file_location('elirl_parameter_table', path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def _readme_table():
     text = open(os.path.join(ROOT, 'README.md'), encoding='utf-8').read()
-    section = text[text.index('\n### Parameters\n'):]
-    lines = section.splitlines()
-    start = next(i for i, ln in enumerate(lines) if ln.startswith('| name |'))
-    end = next(i for i in range(start, len(lines)) if not lines[i].startswith('|'))
-    return '\n'.join(lines[start:end]) + '\n'
+    return _tool().readme_table(text)
 
 
 def test_readme_parameter_table_is_the_tables():
     assert _readme_table() == markdown_table(), (
         'README.md "### Parameters" differs from elirl_ros.engine.parameters.markdown_table(); '
-        'paste its output:\n' + markdown_table())
+        'run python tools/parameter_table.py')
+
+
+def test_parameter_table_tool_rewrites_only_the_table():
+    tool = _tool()
+    text = 'intro\n\n### Parameters\n\nwords\n\n| name | x |\n|---|\n| `a` | 1 |\n\nafter\n'
+    start, end = tool.table_span(text)
+    assert text[start:end] == '| name | x |\n|---|\n| `a` | 1 |\n'
+    assert text[:start].endswith('words\n\n') and text[end:] == '\nafter\n'
 
 
 def test_learner_yaml_holds_the_defaults():
@@ -144,9 +158,22 @@ def test_rules_are_data_and_engine_config_refuses_them():
         EngineConfig(**{**bad, rule.other: rule.value})      # allowed the other way
 
 
+#: EngineConfig's fields before the table (main at ae723e8)
+FIELDS_BEFORE = ('k', 'mu', 'lam', 'seed', 'init_with_first_k', 'hessian', 'l2', 'tol',
+                 'max_iter', 'vi_tol', 'n_sampled', 'warm_start', 'max_buffered_demos',
+                 'knowledge_base', 'cross_domain', 'latent_dim', 'psi_ridge', 'psi_prior',
+                 'rescale_hessian', 'encoding', 'prior_weight', 'map_rounds', 'rho',
+                 'support_size')
+
+
 def _learning_params_before_the_table(c):
-    """``EngineConfig.learning_params`` before the table (what knowledge bases hold)."""
-    d = dataclasses.asdict(c)
+    """
+    Return ``EngineConfig.learning_params`` as it was before the table (what KBs hold).
+
+    A field added since must be left out at its default (``omit_at``), or knowledge
+    bases saved before it existed no longer resume.
+    """
+    d = {name: getattr(c, name) for name in FIELDS_BEFORE}
     for key in ('knowledge_base', 'max_buffered_demos'):
         d.pop(key)
     if not c.cross_domain:
@@ -237,10 +264,8 @@ def test_learner_kwargs_build_what_the_factory_builds(factory, learner, over, be
     cfg = EngineConfig(**over)
     made = getattr(lifelong, factory)().new(cfg)
     kwargs = learner_kwargs(cfg, learner)
-    if learner == ELIRL:
-        assert set(kwargs) == {'k', 'mu', 'lam', 'seed', 'init_with_first_k', 'encoding',
-                               'prior_weight', 'map_rounds', 'rho'}
-    else:
+    assert set(kwargs) <= set(inspect.signature(type(made)).parameters)
+    if learner == CROSS_DOMAIN:
         assert kwargs['basis_ridge'] == cfg.lam and 'lam' not in kwargs
     _same_state(type(made)(**kwargs), made)
     _same_state(before(type(made), cfg), made)

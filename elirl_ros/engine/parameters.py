@@ -16,12 +16,16 @@ Made from the table:
 * :class:`~elirl_ros.engine.records.EngineConfig`'s defaults and its validation,
   :func:`check_config` (the field's kind and bounds, then :func:`check_rules`);
 * the keywords of the lifelong learner's constructor, :func:`learner_kwargs`;
-* the README's parameter table, :func:`markdown_table` (``test/test_parameters.py``
-  checks the README holds it).
+* what a knowledge base is tied to, :func:`learning_params`;
+* the README's parameter table, :func:`markdown_table` (``python
+  tools/parameter_table.py`` writes it; ``test/test_parameters.py`` checks the
+  README holds it).
 
 A new ELIRL knob ``ELIRL(gamma=...)`` is therefore one row here (with
-``learner_args={ELIRL: 'gamma'}``), the ``EngineConfig`` field ``gamma`` (typed,
-its default read from the row) and the one class that uses it.
+``learner_args={ELIRL: 'gamma'}``, and ``omit_at`` its paper value so that
+knowledge bases saved before it resume), the ``EngineConfig`` field ``gamma``
+(typed, ``= engine_default('gamma')``) and the one class that uses it; then
+``python tools/parameter_table.py`` for the README.
 
 numpy and the standard library only (no ROS, no learning code).
 """
