@@ -263,10 +263,10 @@ def test_run_ordering_with_revisit_rounds(tiny_tasks, tiny_fits, encoding):
         H = [f.hessians["covariance"] for f in tiny_fits]
         for t in list(order) + list(order):
             model.observe(f"task-{t}", tiny_fits[t].alpha, H[t])
+        codes = model.reencode_all()     # "re-optimised": the stored fits against the final L
         for t in range(5):
-            rec = model.task(f"task-{t}")
-            s = model.encode(rec.alpha, rec.hessian)
-            np.testing.assert_array_equal(once["theta_reopt"][0, t], np.asarray(model.L) @ s)
+            np.testing.assert_array_equal(once["theta_reopt"][0, t],
+                                          np.asarray(model.L) @ codes[f"task-{t}"])
     assert Variant("r", revisit_rounds=1, **base).to_dict()["revisit_rounds"] == 1
     assert "revisit_rounds" not in Variant("p", **base).to_dict()
     with pytest.raises(ValueError, match="revisit_rounds must be an int >= 0"):

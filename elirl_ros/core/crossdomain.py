@@ -944,6 +944,15 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
         """Observe a task's fit in its group ``data.group`` (the protocol's observe)."""
         return fit, self.observe(task_id, fit.alpha, fit.hessian, group=data.group)
 
+    def encode_task(self, task_id: Optional[TaskId], fit: TaskFit,
+                    data: TaskDataLike) -> FloatArray:
+        """Return a task's code against ``Psi_g L`` (a known task: its stored fit); no change."""
+        rec = self._records.get(task_id) if task_id is not None else None
+        if rec is None:
+            return self.encode(data.group, fit.alpha, fit.hessian)
+        return _encode(rec.alpha, rec.hessian, self._groups[rec.group].psi @ self._L, self.mu,
+                       check_psd=False)
+
     def reencode(self, data: Mapping[TaskId, TaskDataLike]) -> Dict[TaskId, FloatArray]:
         """Return :meth:`reencode_all` (the encoder needs nothing of ``data``)."""
         return self.reencode_all()

@@ -581,6 +581,7 @@ class ELIRL(LifelongBase[TaskRecord]):
         Parameters
         ----------
         task_id : str or int
+            The task (a new one is added).
         fit : TaskFit
             The plain fit on ALL the task's demonstrations.
         data : TaskData
@@ -600,6 +601,25 @@ class ELIRL(LifelongBase[TaskRecord]):
         task_id = _check_task_id(task_id)
         fit, objective = self.encoder.prepare(self, task_id, fit, data, refit=refit)
         return fit, self.observe(task_id, fit.alpha, fit.hessian, metadata, objective=objective)
+
+    def encode_task(self, task_id: Optional[TaskId], fit: TaskFit,
+                    data: TaskDataLike) -> FloatArray:
+        """
+        Return a task's code against the current ``L``; no state change.
+
+        A known task: its stored ``(alpha, hessian)`` re-encoded, as
+        :meth:`reencode_all` would (with the objective the encoder builds from
+        ``data``). Another (``task_id`` None or unknown): ``fit`` encoded as the
+        encoder would (:meth:`Encoder.encode_new
+        <elirl_ros.core.lifelong.encoders.Encoder.encode_new>`; ``"map"``: after
+        its MAP refit against ``L``).
+        """
+        if self._L is None:
+            raise ValueError("no task observed yet: the basis L is not initialised")
+        rec = self._records.get(task_id) if task_id is not None else None
+        if rec is None:
+            return self.encoder.encode_new(self, fit, data)
+        return self._code(rec.alpha, rec.hessian, self._L, self.encoder.objective(data))
 
     def reencode(self, data: Mapping[TaskId, TaskDataLike]) -> Dict[TaskId, FloatArray]:
         """Return :meth:`reencode_all` with the objectives the encoder builds from ``data``."""

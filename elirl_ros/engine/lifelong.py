@@ -107,20 +107,20 @@ class EngineTaskData:
 
     @property
     def group(self) -> Any:
-        """The task's group (``TaskSpec.group_id``)."""
+        """Return the task's group, ``TaskSpec.group_id``."""
         return self._task.spec.group_id
 
     @property
     def task(self) -> Any:
-        """The kind's model of the task (built on first use)."""
+        """Return the kind's model of the task, built on first use."""
         return self._task.model
 
     @property
     def demos(self) -> Optional[Sequence[Any]]:
-        """ALL the task's demonstrations, or None."""
+        """Return ALL the task's demonstrations, or None."""
         return self._demos
 
     @property
     def base_learner(self) -> Any:
-        """The task's base learner."""
+        """Return the task's base learner."""
         return self._base()

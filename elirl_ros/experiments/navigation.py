@@ -45,7 +45,7 @@ from elirl_ros.domains.navigation import (NavigationConfig, NavigationTask, navi
                                           restart_inits)
 from elirl_ros.eval.continuous import Plans, plan
 from elirl_ros.eval.metrics import normalised_reward_distance
-from elirl_ros.experiments.protocol import FitRecord, mean_se, run_ordering
+from elirl_ros.experiments.protocol import StudyFit, mean_se, run_ordering
 
 __all__ = ["ContinuousVariant", "NavigationExperimentConfig", "get_navigation_config",
            "run_navigation", "write_navigation_report", "main"]
@@ -193,7 +193,7 @@ def _field_features(config: NavigationConfig, task, n: int = 25):
 
 
 def fit_all(tasks: Sequence[NavigationTask], methods: Sequence[str], l2: float, spread: float,
-            progress: Callable[[str], None] = _silent) -> List[FitRecord]:
+            progress: Callable[[str], None] = _silent) -> List[StudyFit]:
     """Fit every task once (identity) and compute each Hessian method at its alpha."""
     fits = []
     for i, t in enumerate(tasks):
@@ -209,9 +209,9 @@ def fit_all(tasks: Sequence[NavigationTask], methods: Sequence[str], l2: float, 
             hessians[method] = AMEIRL(method, l2=l2, spread=spread if method == "perturbed"
                                       else 1.0, seed=i).hessian_at(t.task, demos, fit.alpha)
             seconds[method] = time.perf_counter() - t1
-        fits.append(FitRecord(alpha=fit.alpha, hessians=hessians, fit_seconds=fit_s,
-                              hessian_seconds=seconds, converged=fit.converged and not caught,
-                              iterations=fit.iterations, n_demos=fit.n_demos))
+        fits.append(StudyFit(alpha=fit.alpha, hessians=hessians, fit_seconds=fit_s,
+                             hessian_seconds=seconds, converged=fit.converged and not caught,
+                             iterations=fit.iterations, n_demos=fit.n_demos))
     progress(f"fitted {len(tasks)} tasks with AME-IRL ({', '.join(methods)} Hessians)")
     return fits
 

@@ -44,8 +44,9 @@ import numpy as np
 
 from elirl_ros.core.base import TaskFit
 from elirl_ros.core.elirl import ELIRL
+from elirl_ros.core.lifelong import LifelongModel, TaskData
 from elirl_ros.core.maxent import MaxEntIRL, hessian_at
-from elirl_ros.core.variants import (ENCODINGS, basis_informed_fit, revisit_tasks,
+from elirl_ros.core.variants import (ENCODINGS,
                                      shared_support, support_refit)
 from elirl_ros.engine.records import HESSIAN_METHODS
 from elirl_ros.experiments.evaluation import TaskEvaluator
@@ -53,7 +54,7 @@ from elirl_ros.experiments.evaluation import TaskEvaluator
 __all__ = [
     "Variant",
     "ExperimentConfig",
-    "FitRecord",
+    "StudyFit",
     "make_tasks",
     "fit_tasks",
     "hessians_for",
@@ -337,9 +338,13 @@ def make_tasks(domain, n_tasks, domain_kwargs, seed, transfer=True):
 
 
 @dataclasses.dataclass(frozen=True)
-class FitRecord:
+class StudyFit:
     """
-    A task's single-task fit, shared by every ordering and variant.
+    A task's single-task fit, shared by every ordering and variant of a study.
+
+    Not :class:`elirl_ros.engine.fits.FitRecord` (a fit made by a fitter node, with
+    its provenance, sent to a learner): this one holds one alpha and its Hessians
+    by method, with their timings, for :func:`run_ordering`.
 
     Attributes
     ----------
@@ -384,7 +389,7 @@ def fit_tasks(tasks, l2, maxent_kwargs=None, progress=_silent, seed=0):
 
     Returns
     -------
-    list of FitRecord
+    list of StudyFit
 
     """
     kwargs = dict(maxent_kwargs or {})
@@ -395,10 +400,10 @@ def fit_tasks(tasks, l2, maxent_kwargs=None, progress=_silent, seed=0):
         t0 = time.perf_counter()
         fit = learner.fit(task.mdp, task.demos)
         seconds = time.perf_counter() - t0
-        records.append(FitRecord(alpha=np.asarray(fit.alpha), hessians={"exact": fit.hessian},
-                                 fit_seconds=seconds, hessian_seconds={"exact": 0.0},
-                                 converged=bool(fit.converged), iterations=int(fit.iterations),
-                                 n_demos=int(fit.n_demos)))
+        records.append(StudyFit(alpha=np.asarray(fit.alpha), hessians={"exact": fit.hessian},
+                                fit_seconds=seconds, hessian_seconds={"exact": 0.0},
+                                converged=bool(fit.converged), iterations=int(fit.iterations),
+                                n_demos=int(fit.n_demos)))
         if (i + 1) % max(1, len(tasks) // 10) == 0 or i + 1 == len(tasks):
             progress(f"fit {i + 1}/{len(tasks)} tasks "
                      f"({time.perf_counter() - t_start:.1f} s, l2={l2:g})")
@@ -434,7 +439,7 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
 
     Parameters
     ----------
-    fits : list of FitRecord
+    fits : list of StudyFit
         Per-task fits (index = task index).
     order : ndarray of shape (T,)
         Permutation of task indices (arrival order).
@@ -481,11 +486,7 @@ def run_ordering(fits, order, variant, checkpoints, seed, tasks=None, l2=1e-2,
             ``variant.support > 0`` only: each task's refit at the last checkpoint.
 
     """
-    if variant.encoding != "paper" or variant.revisit_rounds:
-        out = _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2,
-                                    maxent_kwargs)
-    else:
-        out = _run_ordering_paper(fits, order, variant, checkpoints, seed)
+    out = _run_ordering(fits, order, variant, checkpoints, seed, tasks, l2, maxent_kwargs)
     if getattr(variant, "support", 0):   # duck-typed variants (navigation's) have none
         out = support_rewards(out, variant, tasks, seed, l2, maxent_kwargs)
     return out
@@ -535,84 +536,37 @@ def _base_learner(hessian, l2, seed, maxent_kwargs):
     return MaxEntIRL(hessian=hessian, l2=l2, seed=seed, **kwargs)
 
 
-def _run_ordering_paper(fits, order, variant, checkpoints, seed):
-    """:func:`run_ordering` for the paper's encoding, from the stored fits only."""
-    T = len(fits)
-    d = fits[0].alpha.shape[0]
-    H = [f.hessians[variant.hessian] for f in fits]
-    model = ELIRL(variant.k, variant.mu, variant.lam, seed=seed, rho=variant.rho)
-    C = len(checkpoints)
-    bases = np.zeros((C, d, variant.k))
-    theta_elirl = np.zeros((C, T, d))
-    theta_reopt = np.zeros((C, T, d))
-    trained = np.zeros((C, T), dtype=bool)
-    zero_code = np.zeros((C, T), dtype=bool)
-    theta_learned = np.full((T, d), np.nan)
-    observe_seconds = np.full(T, np.nan)
-    encode_seconds = np.full(T, np.nan)
-    ids = [f"task-{t}" for t in range(T)]
-    c = 0
-    for i, t in enumerate(order):
-        t0 = time.perf_counter()
-        model.observe(ids[t], fits[t].alpha, H[t])
-        observe_seconds[t] = time.perf_counter() - t0
-        theta_learned[t] = model.theta(ids[t])
-        if c < C and i + 1 == checkpoints[c]:
-            L = np.array(model.L)
-            bases[c] = L
-            is_trained = np.zeros(T, dtype=bool)
-            is_trained[order[:i + 1]] = True
-            for u in range(T):
-                t1 = time.perf_counter()
-                s = np.asarray(model.encode(fits[u].alpha, H[u]))
-                if c == C - 1:
-                    encode_seconds[u] = time.perf_counter() - t1
-                theta_reopt[c, u] = L @ s
-                zero_code[c, u] = not np.any(s)
-                theta_elirl[c, u] = model.theta(ids[u]) if is_trained[u] else L @ s
-            trained[c] = is_trained
-            c += 1
-            while c < C and checkpoints[c] == checkpoints[c - 1]:   # e.g. 10 % and 30 % of 3
-                for arr in (theta_elirl, theta_reopt, trained, zero_code, bases):
-                    arr[c] = arr[c - 1]
-                c += 1
-    if c != C:
-        raise ValueError(
-            f"checkpoints must be non-decreasing and <= {T}; got {list(checkpoints)}")
-    return dict(theta_elirl=theta_elirl, theta_reopt=theta_reopt, trained=trained,
-                theta_learned=theta_learned, observe_seconds=observe_seconds,
-                encode_seconds=encode_seconds, zero_code=zero_code, revisit_seconds=0.0,
-                L=bases)
-
-
-def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, maxent_kwargs):
+def _run_ordering(fits, order, variant, checkpoints, seed, tasks, l2, maxent_kwargs):
     """
-    Run :func:`run_ordering` for the ``"direct"`` and ``"map"`` encodings (same outputs).
+    Run :func:`run_ordering` through the lifelong-learner protocol (every encoding).
 
-    Also for any encoding with ``revisit_rounds > 0``: after the last arrival
-    every task is revisited that many rounds
-    (:func:`~elirl_ros.core.variants.revisit_tasks`, from its plain fit)
-    before the last checkpoint's snapshot.
-
-    Differences: a task's observe goes through :meth:`ELIRL.observe_task`
-    from its plain fit (so ``observe_seconds`` includes the direct encoding or
-    the MAP refits); at a checkpoint, a trained task is re-encoded from the
-    ``(alpha, H)`` ELIRL stores for it (the MAP fit in ``"map"``), an
-    untrained one from its plain fit (``"direct"``: with its likelihood;
-    ``"map"``: after a MAP fit against the checkpoint's L).
+    Each arrival is one ``LifelongModel.observe(task_id, fit, data)`` from the task's
+    stored fit (``"direct"``: with its likelihood; ``"map"``: after MAP refits), so
+    ``observe_seconds`` includes what the mode adds. With ``revisit_rounds > 0``
+    every task is then revisited that many rounds in arrival order before the last
+    checkpoint's snapshot. At a checkpoint a trained task's stored fit is
+    re-encoded against the checkpoint's ``L``, an untrained one's plain fit is
+    encoded as its mode would (``LifelongModel.encode``). The paper's mode needs
+    only the fits; the others need the tasks (their likelihoods and refits).
     """
-    if tasks is None or len(tasks) != len(fits):
+    if (variant.encoding != "paper" or variant.revisit_rounds) and (
+            tasks is None or len(tasks) != len(fits)):
         raise ValueError(f"encoding={variant.encoding!r} needs the tasks (one per fit); got "
                          f"{None if tasks is None else len(tasks)} for {len(fits)} fits")
     T = len(fits)
     d = fits[0].alpha.shape[0]
-    learner = _base_learner(variant.hessian, l2, _child_seed(seed, 23), maxent_kwargs)
-    model = ELIRL(variant.k, variant.mu, variant.lam, seed=seed, encoding=variant.encoding,
-                  prior_weight=variant.prior_weight, map_rounds=variant.map_rounds,
-                  rho=variant.rho)
+    model = LifelongModel(ELIRL(variant.k, variant.mu, variant.lam, seed=seed,
+                                encoding=getattr(variant, "encoding", "paper"),
+                                prior_weight=getattr(variant, "prior_weight", 1.0),
+                                map_rounds=getattr(variant, "map_rounds", 2), rho=variant.rho))
     starts = [TaskFit(alpha=f.alpha, hessian=f.hessians[variant.hessian], n_demos=f.n_demos,
                       nll=float("nan"), iterations=f.iterations, converged=f.converged)
               for f in fits]
+    if tasks is not None and len(tasks) == T:
+        learner = _base_learner(variant.hessian, l2, _child_seed(seed, 23), maxent_kwargs)
+        data = [TaskData(task=t.mdp, demos=t.demos, base_learner=learner) for t in tasks]
+    else:
+        data = [TaskData() for _ in fits]
     C = len(checkpoints)
     bases = np.zeros((C, d, variant.k))
     theta_elirl = np.zeros((C, T, d))
@@ -623,32 +577,18 @@ def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, ma
     observe_seconds = np.full(T, np.nan)
     encode_seconds = np.full(T, np.nan)
     ids = [f"task-{t}" for t in range(T)]
-
-    def code(u, is_trained, L):
-        task, start = tasks[u], starts[u]
-        if variant.encoding == "direct":
-            return model.encode(start.alpha, start.hessian,
-                                objective=learner.encoding_objective(task.mdp, task.demos))
-        if is_trained:
-            rec = model.task(ids[u])
-            return model.encode(rec.alpha, rec.hessian)
-        if variant.encoding == "paper":
-            return model.encode(start.alpha, start.hessian)
-        return basis_informed_fit(learner, task.mdp, task.demos, L, variant.mu,
-                                  prior_weight=variant.prior_weight,
-                                  rounds=variant.map_rounds, start=start)[1]
-
     c = 0
     revisit_seconds = 0.0
     for i, t in enumerate(order):
         t0 = time.perf_counter()
-        model.observe_task(ids[t], learner, tasks[t].mdp, tasks[t].demos, start=starts[t])
+        model.observe(ids[t], starts[t], data[t])
         observe_seconds[t] = time.perf_counter() - t0
         theta_learned[t] = model.theta(ids[t])
         if variant.revisit_rounds and i + 1 == len(order):
             t0 = time.perf_counter()
-            revisit_tasks(model, learner, {ids[u]: (tasks[u].mdp, tasks[u].demos, starts[u])
-                                           for u in order}, int(variant.revisit_rounds))
+            for _ in range(int(variant.revisit_rounds)):
+                for u in order:
+                    model.observe(ids[u], starts[u], data[u])
             revisit_seconds = time.perf_counter() - t0
         if c < C and i + 1 == checkpoints[c]:
             L = np.array(model.L)
@@ -657,7 +597,8 @@ def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, ma
             is_trained[order[:i + 1]] = True
             for u in range(T):
                 t1 = time.perf_counter()
-                s = np.asarray(code(u, is_trained[u], L))
+                s = np.asarray(model.encode(ids[u] if is_trained[u] else None, starts[u],
+                                            data[u]))
                 if c == C - 1:
                     encode_seconds[u] = time.perf_counter() - t1
                 theta_reopt[c, u] = L @ s
@@ -665,7 +606,7 @@ def _run_ordering_variant(fits, order, variant, checkpoints, seed, tasks, l2, ma
                 theta_elirl[c, u] = model.theta(ids[u]) if is_trained[u] else L @ s
             trained[c] = is_trained
             c += 1
-            while c < C and checkpoints[c] == checkpoints[c - 1]:
+            while c < C and checkpoints[c] == checkpoints[c - 1]:   # e.g. 10 % and 30 % of 3
                 for arr in (theta_elirl, theta_reopt, trained, zero_code, bases):
                     arr[c] = arr[c - 1]
                 c += 1
@@ -695,7 +636,7 @@ def select_by_validation(fits, evaluators, points, hessian, seed, order=None):
 
     Parameters
     ----------
-    fits : list of FitRecord
+    fits : list of StudyFit
         Fits of the tuning tasks (with ``hessian`` computed).
     evaluators : list of TaskEvaluator
         The tuning tasks' evaluators.

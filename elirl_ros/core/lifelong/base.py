@@ -245,6 +245,11 @@ class LifelongBase(Generic[R]):
         """Re-encode every task against the final basis (``data``: what the mode needs)."""
         raise NotImplementedError  # pragma: no cover - abstract
 
+    def encode_task(self, task_id: Optional[TaskId], fit: TaskFit,
+                    data: 'TaskDataLike') -> FloatArray:  # pragma: no cover - abstract
+        """Return a task's code against the current basis; nothing changes (see subclasses)."""
+        raise NotImplementedError
+
     def fit_refusal(self) -> Optional[str]:
         """Why a fit made elsewhere (no demonstrations) cannot be observed; None if it can."""
         return None

@@ -89,10 +89,24 @@ class Encoder:
         """Return ``s`` of shape (k,) for ``(alpha (d,), hessian (d, d))`` against ``L (d, k)``."""
         return lasso.encode(alpha, hessian, L, mu, check_psd=False)
 
+    def objective(self, data: 'TaskDataLike') -> Optional[variants.EncodingObjective]:
+        """Return the task's objective :meth:`code` needs (None: the mode needs none)."""
+        return None
+
     def objectives(self, data: Mapping['TaskId', 'TaskDataLike']
                    ) -> Optional[Dict['TaskId', variants.EncodingObjective]]:
         """Return every task's objective for a re-encoding (None: the mode needs none)."""
         return None
+
+    def encode_new(self, model: Any, fit: TaskFit, data: 'TaskDataLike') -> FloatArray:
+        """
+        Return the code a task that is not in the basis would get now; nothing changes.
+
+        ``model.encode`` of ``fit`` (with the objective the mode needs): the
+        experiments' "only encoded" tasks.
+        """
+        s: FloatArray = model.encode(fit.alpha, fit.hessian, objective=self.objective(data))
+        return s
 
     def fit_refusal(self) -> Optional[str]:
         """Why a fit made elsewhere cannot be observed in this mode; None if it can."""
@@ -130,6 +144,10 @@ class DirectEncoder(Encoder):
                 refit: bool = True) -> Tuple[TaskFit, Optional[variants.EncodingObjective]]:
         """Return the fit as it is and the task's likelihood on all its demonstrations."""
         return fit, task_objective(data)
+
+    def objective(self, data: 'TaskDataLike') -> Optional[variants.EncodingObjective]:
+        """Return the task's likelihood on all its demonstrations."""
+        return task_objective(data)
 
     def code(self, alpha: FloatArray, hessian: FloatArray, L: FloatArray, mu: float,
              objective: Optional[variants.EncodingObjective]) -> FloatArray:
@@ -219,6 +237,12 @@ class MapEncoder(Encoder):
             data.base_learner, data.task, data.demos, model.L, model.mu,
             prior_weight=self.prior_weight, rounds=self.map_rounds, start=fit)
         return mapped, None
+
+    def encode_new(self, model: Any, fit: TaskFit, data: 'TaskDataLike') -> FloatArray:
+        """Return the code of the task's MAP fit against the current ``L`` (nothing changes)."""
+        return variants.basis_informed_fit(
+            data.base_learner, data.task, data.demos, model.L, model.mu,
+            prior_weight=self.prior_weight, rounds=self.map_rounds, start=fit)[1]
 
 
 #: Encoder classes by mode name (``ELIRL(encoding=...)``).

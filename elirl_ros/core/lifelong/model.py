@@ -137,6 +137,7 @@ class LifelongModel:
         Parameters
         ----------
         task_id : str or int
+            The task (a new one is added).
         fit : TaskFit
             The base learner's fit on ALL the task's demonstrations (or a fit
             made elsewhere, ``data.demos`` None).
@@ -157,6 +158,16 @@ class LifelongModel:
         if not replay:
             self.readout.check(task_id, data)
         return self.learner.observe_fit(task_id, fit, data, refit=not replay)
+
+    def encode(self, task_id: Optional[TaskId], fit: TaskFit, data: TaskDataLike) -> FloatArray:
+        """
+        Return a task's code against the current basis; nothing changes.
+
+        A known task's stored fit is re-encoded (as :meth:`reencode_all` would);
+        another's ``fit`` is encoded as the learner's mode would (``"map"``: after
+        a MAP refit against ``L``): the experiments' "only encoded" tasks.
+        """
+        return self.learner.encode_task(task_id, fit, data)
 
     def theta(self, task_id: TaskId, data: Optional[TaskDataLike] = None) -> FloatArray:
         """Return a task's reward parameters, a new ndarray (``data``: for the read-out)."""
