@@ -244,14 +244,15 @@ def test_cli_info_learn_recover_on_a_cut_bag(tmp_path):
     out, err = io.StringIO(), io.StringIO()
     with redirect_stdout(out), redirect_stderr(err):
         assert main(['info', str(cut)]) == 0
-    assert 'the bag was not closed' in out.getvalue()
-    assert f'recovered {n} messages' in out.getvalue()
-    assert 'python -m elirl_ros.bag recover' in out.getvalue()
+    with BagReader(cut, recover=True) as r:   # every bag command says the same of it
+        warning = r.recovery.warning(str(cut))
+    assert warning.startswith(f'warning: {cut}: the bag was not closed')
+    assert f'recovered {n} messages' in warning and 'python -m elirl_ros.bag recover' in warning
+    assert warning in err.getvalue()
     out, err = io.StringIO(), io.StringIO()
     with redirect_stdout(out), redirect_stderr(err):
         assert main(['learn', str(cut)]) == 0
-    assert 'the bag was not closed' in err.getvalue()
-    assert f'recovered {n} messages' in err.getvalue()
+    assert warning in err.getvalue()
     fixed = tmp_path / 'fixed.mcap'
     out = io.StringIO()
     with redirect_stdout(out):
@@ -264,10 +265,35 @@ def test_cli_info_learn_recover_on_a_cut_bag(tmp_path):
     with redirect_stderr(err):
         assert main(['recover', str(cut), str(fixed)]) == 1      # never overwritten
     assert 'already exists; refusing to overwrite' in err.getvalue()
-    out = io.StringIO()
-    with redirect_stdout(out):
+    out, err = io.StringIO(), io.StringIO()
+    with redirect_stdout(out), redirect_stderr(err):
         assert main(['info', str(fixed)]) == 0
-    assert 'WARNING' not in out.getvalue()
+    assert 'warning' not in err.getvalue()
+
+
+def test_cli_info_and_learn_fail_when_nothing_is_recovered(tmp_path):
+    """A bag cut before its first complete chunk: info and learn say so and exit 1."""
+    from elirl_ros.bag.__main__ import main
+    from elirl_ros.bag.generate import make_tasks, write_tasks_bag
+    closed = tmp_path / 'closed.mcap'
+    write_tasks_bag(closed, make_tasks('objectworld_small', 1, n_demos=1, size=5, demo_len=8,
+                                       seed=0))
+    data = closed.read_bytes()
+    cut = tmp_path / 'cut.mcap'
+    for size in range(16, len(data)):      # the shortest file a recovery can open
+        cut.write_bytes(data[:size])
+        try:
+            with BagReader(cut, recover=True) as r:
+                assert r.recovery is not None and r.recovery.messages == 0
+            break
+        except BagError:
+            continue
+    for command, says in (('info', 'no message could be recovered'),
+                          ('learn', 'nothing was learned')):
+        out, err = io.StringIO(), io.StringIO()
+        with redirect_stdout(out), redirect_stderr(err):
+            assert main([command, str(cut)]) == 1, command
+        assert 'recovered 0 messages' in err.getvalue() and says in err.getvalue()
 
 
 # ---------------------------------------------------------------- a real recorder, SIGKILL

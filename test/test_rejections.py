@@ -91,13 +91,13 @@ def _run(h, name, *args, timeout=300):
                           capture_output=True, text=True, timeout=timeout)
 
 
-def _highway_into_an_objectworld_learner(tmp_path, n_tasks, *replay_args):
+def _highway_into_an_objectworld_learner(tmp_path, n_tasks, *replay_args, returncode=0):
     """
     Replay Objectworld tasks into a fresh learner, then the Highway sample bag.
 
     ``n_tasks`` tasks of 2 demonstrations each, then the Highway bag with
-    ``replay_args``; return the second replay's JSON events (the last is its
-    'done' summary).
+    ``replay_args``, which must exit with ``returncode``; return the second
+    replay's JSON events (the last is its 'done' summary).
     """
     h = _ros()
     from elirl_ros.bag.generate import make_tasks
@@ -112,7 +112,9 @@ def _highway_into_an_objectworld_learner(tmp_path, n_tasks, *replay_args):
         assert (done['rewarded'], done['rejected'], done['timed_out']) == (2 * n_tasks, 0, 0)
         proc = _run(h, 'replay', REPO / 'bags' / 'highway_sample.mcap', '--json',
                     *replay_args)
-    assert proc.returncode == 0, proc.stderr + proc.stdout
+    assert proc.returncode == returncode, proc.stderr + proc.stdout
+    if returncode:
+        assert 'the learner accepted none of the 36 messages sent' in proc.stderr
     events = [json.loads(line) for line in proc.stdout.splitlines()]
     assert events[-1]['event'] == 'done'
     return events
@@ -125,10 +127,12 @@ def test_replay_of_rejected_tasks_finishes_fast_and_reports(tmp_path):
 
     Every Highway description is rejected (group_dim_mismatch: d = 72 against the
     group's 21), so none of its 32 demonstrations is fitted: replay must say so at
-    once instead of waiting --reward-timeout per demonstration, and count them.
+    once instead of waiting --reward-timeout per demonstration, and count them; it
+    exits 1, since the learner took nothing of what it sent.
     """
     t0 = time.monotonic()
-    events = _highway_into_an_objectworld_learner(tmp_path, 2, '--reward-timeout', '120')
+    events = _highway_into_an_objectworld_learner(tmp_path, 2, '--reward-timeout', '120',
+                                                  returncode=1)
     elapsed = time.monotonic() - t0
     done = events[-1]
     assert (done['sent'], done['rewarded'], done['rejected'], done['timed_out']) == \

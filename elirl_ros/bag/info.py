@@ -8,9 +8,10 @@ to a new, closed and indexed bag (:func:`elirl_ros.bag.mcap_io.recover_bag`; nev
 in place, never over an existing file).
 """
 
+import sys
 from typing import Any
 
-from elirl_ros.bag.mcap_io import BagReader, recover_bag
+from elirl_ros.bag.mcap_io import BagReader, QosProfile, recover_bag
 
 __all__ = ['cmd_info', 'cmd_recover']
 
@@ -22,18 +23,32 @@ def cmd_info(args: Any) -> int:
         meta = r.metadata or {}
         print(f'bag:        {args.bag}')
         if r.recovery is not None:
-            print(f'WARNING:    {r.recovery.describe()}; `python -m elirl_ros.bag recover '
-                  f'{args.bag} OUT.mcap` writes a closed copy')
+            print(r.recovery.warning(args.bag), file=sys.stderr)
         print(f'library:    {r.library}')
         print(f'ros_distro: {meta.get("ros_distro", "?")}  metadata version: '
               f'{meta.get("version", "?")}')
         print(f'messages:   {r.message_count}   duration: {dur:.3f} s')
         print(f'{"topic":32} {"type":34} {"count":>6}  qos')
         for name, t in sorted(r.topics.items()):
-            qos = ', '.join(f'{q.reliability}/{q.durability}/{q.history}({q.depth})'
-                            for q in t.qos) or '-'
+            qos = '; '.join(qos_text(q) for q in t.qos) or '-'
             print(f'{name:32} {t.type_name:34} {t.message_count:>6}  {qos}')
+        if r.recovery is not None and r.message_count == 0:
+            print(f'error: {args.bag}: no message could be recovered', file=sys.stderr)
+            return 1
     return 0
+
+
+def qos_text(q: QosProfile) -> str:
+    """
+    Return a recorded QoS as rosbag2 records it: reliability, durability, then the history.
+
+    rosbag2 records the QoS a publisher offered, in which the history is not part
+    (``history: unknown``, ``depth: 0`` in its ``offered_qos_profiles``): that is
+    shown as nothing rather than ``unknown(0)``.
+    """
+    history = '' if q.history == 'unknown' else (
+        f', {q.history} {q.depth}' if q.history == 'keep_last' else f', {q.history}')
+    return f'{q.reliability}, {q.durability}{history}'
 
 
 def cmd_recover(args: Any) -> int:

@@ -787,6 +787,11 @@ class Recovery:
                 f'filled up); recovered {self.messages} messages from {self.chunks} complete '
                 f'chunks ({self.readable_bytes} of {self.file_size} bytes; {self.stopped})')
 
+    def warning(self, bag: str) -> str:
+        """Return the line every bag command prints for this bag: what, and how to recover it."""
+        return (f'warning: {bag}: {self.describe()}; `python -m elirl_ros.bag recover {bag} '
+                'OUT.mcap` writes a closed copy')
+
 
 def _records(body: bytes) -> List[Any]:
     """Parse one complete top-level record (chunks decompressed, CRCs checked)."""

@@ -264,8 +264,11 @@ class Replayer:
                              f'progress_every={progress_every!r}')
         self.progress_every = float(progress_every)
         self.log = log or (lambda event, text, **kw: None)
-        with BagReader(self.bag) as r:
+        with BagReader(self.bag, recover=True) as r:
             self.bag_topics = dict(r.topics)
+            if r.recovery is not None:      # what info and learn say of such a bag
+                self.log('recovered', r.recovery.warning(self.bag),
+                         messages=r.recovery.messages)
         if topics is None:
             chosen = [t for t, info in self.bag_topics.items()
                       if info.type_name not in OUTPUT_TYPES]
@@ -345,7 +348,7 @@ class Replayer:
         from elirl_ros.convert import stamp_to_ns
 
         out: List[Optional[Tuple[int, str, int]]] = []
-        with BagReader(self.bag) as r:
+        with BagReader(self.bag, recover=True) as r:
             for m in r.messages(self.topics):
                 if m.type_name not in (TASK_TYPE, DEMO_TYPE, FIT_TYPE):
                     out.append(None)
@@ -408,10 +411,11 @@ class Replayer:
         """
         if self.wait_for == 0:
             return
-        missing = lambda: [t for t, p in self.publishers.items()  # noqa: E731
+        missing = lambda: [p.topic_name for p in self.publishers.values()  # noqa: E731
                            if p.get_subscription_count() < self.wait_for]
+        resolved = [p.topic_name for p in self.publishers.values()]   # after remapping
         self.log('waiting', f'waiting for {self.wait_for} subscriber(s) on '
-                 f'{", ".join(self.publishers)}', topics=list(self.publishers))
+                 f'{", ".join(resolved)}', topics=resolved)
         if not self._spin_until(lambda: not missing(), self.wait_timeout):
             raise ReplayError(
                 f'topics {missing()} have fewer than {self.wait_for} matched subscriptions '
@@ -448,7 +452,7 @@ class Replayer:
         known = set(known_tasks)
         shadow = LearnerEngine(EngineConfig(max_buffered_demos=self.max_buffered_demos))
         out: List[Tuple[bool, Optional[int]]] = []
-        with BagReader(self.bag) as r:
+        with BagReader(self.bag, recover=True) as r:
             for m in r.messages(self.topics):
                 if m.type_name not in (TASK_TYPE, DEMO_TYPE, FIT_TYPE):
                     out.append((False, None))
@@ -528,7 +532,7 @@ class Replayer:
         t0_bag = None
         total = sum(self.bag_topics[t].message_count for t in self.topics)
         next_progress = t0_wall + self.progress_every
-        with BagReader(self.bag) as r:
+        with BagReader(self.bag, recover=True) as r:
             for i, m in enumerate(r.messages(self.topics)):
                 now = time.monotonic()
                 if self.progress_every and now >= next_progress:
@@ -660,6 +664,14 @@ class Replayer:
             self._rejection_sub = None
 
 
+def interrupted_summary(replayer: 'Replayer') -> str:
+    """Return what a replay stopped part-way had done: messages sent of the bag's, outcomes."""
+    summary = replayer.summary()
+    total = sum(replayer.bag_topics[t].message_count for t in replayer.topics)
+    return (f'{summary["sent"]} of {total} messages sent: {summary["rewarded"]} rewarded, '
+            f'{summary["rejected"]} rejected, {summary["timed_out"]} timed out')
+
+
 def _parse(argv):
     p = argparse.ArgumentParser(
         prog='replay', description='Publish a bag\'s messages (raw CDR) with the recorded '
@@ -744,12 +756,21 @@ def main(argv=None):
         say('done', counts_text(head, counts), counts=counts, messages=total, seconds=elapsed,
             rewards_waited=replayer.rewards_waited, reward_timeouts=replayer.reward_timeouts,
             **summary)
+        if summary['sent'] == 0:
+            print(f'replay: error: {args.bag} has no message to replay on {replayer.topics}',
+                  file=sys.stderr)
+            return 1
+        if summary['rejected'] >= summary['sent']:
+            print(f'replay: error: the learner accepted none of the {summary["sent"]} '
+                  'messages sent (see the rejections above)', file=sys.stderr)
+            return 1
         return 0
     except (ValueError, BagError, ReplayError) as exc:
         print(f'replay: error: {exc}', file=sys.stderr)
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
-        print('replay: interrupted', file=sys.stderr)
+        print('replay: interrupted' + (f' after {interrupted_summary(replayer)}'
+                                       if replayer is not None else ''), file=sys.stderr)
         return 130
     finally:
         end_ros_signal_handling()       # before anything is destroyed

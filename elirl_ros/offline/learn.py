@@ -52,7 +52,7 @@ def learn_from_bag(bag: str, config: Any, *, log: Optional[Callable[[str], Any]]
     types = (TASK_TYPE, DEMO_TYPE, FIT_TYPE)
     with BagReader(bag, recover=True) as r:
         if r.recovery is not None and log is not None:
-            log(f'warning: {bag}: {r.recovery.describe()}')
+            log(r.recovery.warning(bag))
         topics = [t for t, info in r.topics.items() if info.type_name in types]
         if any(r.topics[t].type_name == FIT_TYPE for t in topics):
             counts['fits'] = 0
@@ -113,6 +113,11 @@ def cmd_learn(args: Any) -> int:
         engine.reoptimize()
     unsaved = engine.save_error if not engine.save() else None
     engine.close()
+    read = counts['tasks'] + counts['demos'] + counts.get('fits', 0)
+    if read == 0:
+        print(f'error: {args.bag} has no TaskDescription, Demonstration or TaskFit message '
+              'that could be read: nothing was learned', file=sys.stderr)
+        return 1
     stats = engine.stats()
     fits = f', {counts["fits"]} fits' if counts.get('fits') else ''
     print(f'{counts["tasks"]} task descriptions, {counts["demos"]} demonstrations{fits} read; '
