@@ -14,7 +14,8 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config',
-         sorted(glob('config/*.yaml') + glob('config/*.xml'))),
+         sorted(glob('config/*.yaml') + glob('config/*.xml') + glob('config/*.rviz')
+                + glob('config/*.json'))),
         ('share/' + package_name + '/launch', sorted(glob('launch/*.launch.py'))),
         ('share/' + package_name + '/bags', sorted(glob('bags/*.mcap'))),
         # The elirl_msgs definitions, read at run time by the ROS-free bag layer

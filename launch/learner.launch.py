@@ -3,7 +3,7 @@ Start the ELIRL learner (``elirl_learner``) with the installed parameters.
 
     ros2 launch elirl_ros learner.launch.py [namespace:=robot1] \
         [params_file:=/path/to/learner.yaml] [knowledge_base:=/var/lib/elirl/kb] \
-        [log_level:=info]
+        [log_level:=info] [use_sim_time:=true]
 
 Launch arguments, each NAME:=VALUE:
 
@@ -14,6 +14,8 @@ params_file     parameters file (default: share/elirl_ros/config/learner.yaml; i
 knowledge_base  directory to persist to and resume from; '' = no persistence
                 (default: '', or the params file's value when it sets one)
 log_level       debug, info, warn, error or fatal (default: info)
+use_sim_time    true: the learner's clock is /clock (a bag replayed with a clock,
+                ``ros2 bag play --clock``; default: false)
 
 The learner exits on SIGINT after its running fit finishes (and saves when
 persistent); launch then ends with it.
@@ -27,16 +29,19 @@ from launch.actions import DeclareLaunchArgument
 from launch.conditions import IfCondition, UnlessCondition
 from launch.substitutions import LaunchConfiguration, PythonExpression
 from launch_ros.actions import Node
+from launch_ros.parameter_descriptions import ParameterValue
 
 
 def generate_launch_description():
-    """Return the launch description: four arguments and the learner node."""
+    """Return the launch description: five arguments and the learner node."""
     default_params = os.path.join(get_package_share_directory('elirl_ros'), 'config',
                                   'learner.yaml')
     namespace = LaunchConfiguration('namespace')
     params_file = LaunchConfiguration('params_file')
     knowledge_base = LaunchConfiguration('knowledge_base')
     log_level = LaunchConfiguration('log_level')
+    sim_time = {'use_sim_time': ParameterValue(LaunchConfiguration('use_sim_time'),
+                                               value_type=bool)}
     has_kb = PythonExpression(["'", knowledge_base, "' != ''"])
 
     def learner(condition, parameters):
@@ -56,7 +61,10 @@ def generate_launch_description():
                                           "file's value (none by default)"),
         DeclareLaunchArgument('log_level', default_value='info',
                               description='debug, info, warn, error or fatal'),
+        DeclareLaunchArgument('use_sim_time', default_value='false',
+                              description='true: use /clock (a bag played with --clock)'),
         # knowledge_base given: it overrides the params file; not given: the file decides
-        learner(IfCondition(has_kb), [params_file, {'knowledge_base': knowledge_base}]),
-        learner(UnlessCondition(has_kb), [params_file]),
+        learner(IfCondition(has_kb), [params_file, {'knowledge_base': knowledge_base},
+                                      sim_time]),
+        learner(UnlessCondition(has_kb), [params_file, sim_time]),
     ])

@@ -2,7 +2,8 @@ r"""
 Start one ELIRL learner per robot namespace (two robots, two learners).
 
     ros2 launch elirl_ros multi_robot.launch.py [robots:=robot1,robot2] \
-        [knowledge_base_root:=/var/lib/elirl] [params_file:=...] [log_level:=info]
+        [knowledge_base_root:=/var/lib/elirl] [params_file:=...] [log_level:=info] \
+        [use_sim_time:=true]
 
 Design: a learner's shared basis L is learned from every task it hears, so one
 learner serves one *family* of tasks that should share L. This example starts one
@@ -33,9 +34,12 @@ def _learners(context):
     root = LaunchConfiguration('knowledge_base_root').perform(context)
     params_file = LaunchConfiguration('params_file').perform(context)
     log_level = LaunchConfiguration('log_level').perform(context)
+    sim_time = LaunchConfiguration('use_sim_time').perform(context).strip().lower()
+    if sim_time not in ('true', 'false'):
+        raise ValueError(f'use_sim_time must be true or false; got {sim_time!r}')
     nodes = []
     for robot in robots:
-        parameters = [params_file]
+        parameters = [params_file, {'use_sim_time': sim_time == 'true'}]
         if root:
             parameters.append({'knowledge_base': os.path.join(root, robot)})
         nodes.append(Node(package='elirl_ros', executable='learner', name='elirl_learner',
@@ -58,5 +62,8 @@ def generate_launch_description():
                               description='parameters file for every learner'),
         DeclareLaunchArgument('log_level', default_value='info',
                               description='debug, info, warn, error or fatal'),
+        DeclareLaunchArgument('use_sim_time', default_value='false',
+                              description='true: every learner uses /clock (a bag played '
+                                          'with --clock)'),
         OpaqueFunction(function=_learners),
     ])

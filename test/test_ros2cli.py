@@ -267,6 +267,12 @@ def test_ros2_launch_learner_with_arguments(ros2, tmp_path):
     assert 'learner up' not in text, text
 
 
+@pytest.mark.parametrize('launch_file', ['learner.launch.py', 'multi_robot.launch.py'])
+def test_ros2_launch_shows_use_sim_time(ros2, launch_file):
+    out = run_ros2('launch', 'elirl_ros', launch_file, '--show-args').stdout
+    assert "'use_sim_time':" in out and "(default: 'false')" in out, out
+
+
 def test_ros2_launch_multi_robot(ros2, tmp_path):
     proc = spawn_ros2('launch', 'elirl_ros', 'multi_robot.launch.py',
                       f'knowledge_base_root:={tmp_path}')
