@@ -19,7 +19,13 @@ Rows (each the median of ``--repeats`` runs, ``OPENBLAS_NUM_THREADS=1``):
 * ``fit_identity``: ``AMEIRL("identity").fit`` (stage terms + L-BFGS only),
 * ``fit``: ``AMEIRL().fit`` with the continuous default Hessian
   (``covariance``: dense derivatives, one Cholesky and 200 sampled rollouts per
-  demonstration),
+  demonstration) and the default evaluation (``auto``: dense up to
+  ``DENSE_MAX_ACTIONS`` = 160 action entries per demonstration, Riccati above),
+* ``fit_riccati``: the same fit with ``evaluation="riccati"`` (the evaluation
+  before issue 24: one Riccati pass per evaluation, a Python loop over T),
+* ``fit_loglik``: the part of ``fit`` spent in likelihood evaluations (timed
+  inside the fit; the rest is stage terms, dense derivatives, the optimiser's
+  own work and the Hessian),
 * ``hessian_exact``: the exact (observed-information) Hessian at alpha,
   O(d (Tm)^3) per demonstration; skipped where ``d (Tm)^3 > 2e9``.
 
@@ -46,6 +52,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from elirl_ros.blas import hold_blas_threads  # noqa: E402
+from elirl_ros.core import ameirl  # noqa: E402
 from elirl_ros.core.ameirl import (AMEIRL, demo_terms, dense_log_likelihood,  # noqa: E402
                                    laplace_log_likelihood, nll_hessian)
 from elirl_ros.core.continuous import (make_task, optimise_actions,  # noqa: E402
@@ -55,6 +62,8 @@ ROWS = [("loglik", "log-likelihood + gradient (Riccati)"),
         ("loglik_dense", "log-likelihood, dense Cholesky (reference)"),
         ("fit_identity", "fit, identity Hessian"),
         ("fit", "fit, default (covariance) Hessian"),
+        ("fit_riccati", "fit, default Hessian, Riccati evaluation"),
+        ("fit_loglik", "of which likelihood evaluations"),
         ("hessian_exact", "exact Hessian at alpha")]
 EXACT_BUDGET = 2e9
 
@@ -86,6 +95,37 @@ def _median(fun, repeats: int) -> float:
     return statistics.median(times)
 
 
+def _timed_fit(task, demos, repeats: int):
+    """Median (fit seconds, seconds inside likelihood evaluations, evaluations) of AMEIRL().fit."""
+    spent = [0.0]
+    originals = {name: getattr(ameirl, name)
+                 for name in ("laplace_log_likelihood", "dense_laplace_log_likelihood")}
+
+    def wrap(fun):
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fun(*args, **kwargs)
+            finally:
+                spent[0] += time.perf_counter() - t0
+        return timed
+
+    runs = []
+    try:
+        for name, fun in originals.items():
+            setattr(ameirl, name, wrap(fun))
+        for _ in range(repeats):
+            spent[0] = 0.0
+            t0 = time.perf_counter()
+            fit = AMEIRL().fit(task, demos)
+            runs.append((time.perf_counter() - t0, spent[0], fit.n_evaluations))
+    finally:
+        for name, fun in originals.items():
+            setattr(ameirl, name, fun)
+    runs.sort()
+    return runs[len(runs) // 2]
+
+
 def measure(T: int, d: int, n_demos: int, repeats: int, seed: int = 0) -> dict:
     """Time every row for one (T, d); returns ``{row: seconds or None}``."""
     task, theta, demos = make_problem(T, d, n_demos, seed)
@@ -98,10 +138,11 @@ def measure(T: int, d: int, n_demos: int, repeats: int, seed: int = 0) -> dict:
         "loglik_dense": _median(lambda: [dense_log_likelihood(alpha, g, H) for g, H in dense],
                                 repeats),
         "fit_identity": _median(lambda: AMEIRL("identity").fit(task, demos), repeats),
-        "fit": _median(lambda: AMEIRL().fit(task, demos), repeats),
+        "fit_riccati": _median(lambda: AMEIRL(evaluation="riccati").fit(task, demos), repeats),
         "hessian_exact": None,
         "iterations": fit.iterations,
     }
+    out["fit"], out["fit_loglik"], out["evaluations"] = _timed_fit(task, demos, repeats)
     if d * (2 * T) ** 3 <= EXACT_BUDGET:
         out["hessian_exact"] = _median(
             lambda: [nll_hessian(alpha, *reward_derivatives(task, xs[0], us, terms=st))
@@ -148,6 +189,10 @@ def main(argv=None) -> int:
         lines.append("")
     lines += ["L-BFGS iterations of the identity fit: " + ", ".join(
         f"T={T} d={d}: {results[(T, d)]['iterations']}" for d in args.d for T in args.T), ""]
+    lines += ["Default fit (`fit`), its time split: " + "; ".join(
+        f"T={T} d={d}: {r['fit']:.3f} s = {r['fit_loglik']:.3f} s in {r['evaluations']} "
+        f"likelihood evaluations + {r['fit'] - r['fit_loglik']:.3f} s the rest"
+        for d in args.d for T in args.T for r in [results[(T, d)]]), ""]
     text = "\n".join(lines)
     sys.stdout.write(text)
     if args.output:

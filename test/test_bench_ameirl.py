@@ -18,8 +18,10 @@ def test_quick_run_prints_every_row(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = out.read_text()
     assert proc.stdout == text
-    for key in ("loglik", "loglik_dense", "fit_identity", "fit", "hessian_exact"):
+    for key in ("loglik", "loglik_dense", "fit_identity", "fit", "fit_riccati", "fit_loglik",
+                "hessian_exact"):
         assert f"(`{key}`)" in text
+    assert "likelihood evaluations + " in text      # the default fit's time split
     assert "OPENBLAS_NUM_THREADS=1" in text and "exponent in T" in text
 
 

@@ -7,10 +7,12 @@ import pytest
 import scipy.stats
 
 from elirl_ros.core.ameirl import (AMEIRL, NotNegativeDefiniteError, demo_terms,
-                                   dense_log_likelihood, laplace_log_likelihood, nll_hessian)
-from elirl_ros.core.base import BaseLearner, FitError
+                                   dense_laplace_log_likelihood, dense_log_likelihood,
+                                   dense_terms, laplace_log_likelihood, nll_hessian)
+from elirl_ros.core.base import BaseLearner, ConvergenceWarning, FitError
 from elirl_ros.core.continuous import (make_task, optimise_actions, reward_derivatives,
                                        rollout)
+from elirl_ros.core.errors import ElirlError
 
 FEATURES = "gaussian_bumps+control_cost+goal_distance"
 PARAMS = [3, 0.0, 0.0, 0.3, 0.2, -0.2, 0.1, 0.5, 0.4, 0.6, 0.25, -0.1]
@@ -237,8 +239,10 @@ def test_fit_returns_psd_per_demo_hessian(method):
 
 def test_fit_warm_start_reaches_same_alpha():
     task, demos = _demos("point_mass", n=4)
-    a = AMEIRL("identity", tol=1e-9).fit(task, demos)
-    b = AMEIRL("identity", tol=1e-9).fit(task, demos, init=a.alpha)
+    # tol 1e-8: at 1e-9 the relative-decrease test (1e-12) is at the objective's rounding,
+    # so the evaluation count is rounding noise (the dense evaluation took 36 vs 28 there)
+    a = AMEIRL("identity", tol=1e-8).fit(task, demos)
+    b = AMEIRL("identity", tol=1e-8).fit(task, demos, init=a.alpha)
     assert np.allclose(a.alpha, b.alpha, rtol=1e-5, atol=1e-6)
     assert b.n_evaluations < a.n_evaluations
 
@@ -280,3 +284,231 @@ def test_covariance_hessian_estimates_the_exact_one_for_quadratic_features():
     exact = AMEIRL("exact").hessian_at(task, demos, alpha)
     cov = AMEIRL("covariance", n_samples=40000, seed=0).hessian_at(task, demos, alpha)
     assert np.allclose(cov, exact, rtol=0.05, atol=0.02 * np.abs(exact).max())
+
+
+# ---------------------------------------------------------------------- #
+# property test of the exact Hessian: a seeded generator of problems (hypothesis is not
+# among the pinned development dependencies, so the generator draws them instead)
+def _generated_problem(seed):
+    """
+    Draw one derivative-test problem; its ``-H_r`` has a drawn condition number.
+
+    Dynamics alternate (point mass with random dt and damping, unicycle with random
+    dt); 1 to 4 bumps at random centres and widths plus control cost and goal
+    distance; 1 to 4 demonstrations of random start and actions, T from 2 to 50
+    (every fifth problem T = 50, the others' lengths differ by demonstration). The
+    bump and goal weights are random; the control weight is bisected (the largest
+    condition number over the demonstrations decreases in it) so that
+    cond(-H_r) hits a target drawn log-uniformly in a stratum of [1, 1e4].
+    """
+    rng = np.random.default_rng([24, seed])
+    name = ("point_mass", "unicycle")[seed % 2]
+    nb = int(rng.integers(1, 5))
+    fparams = ([nb] + list(rng.uniform(-1, 1, 2 * nb)) + list(rng.uniform(0.2, 0.6, nb))
+               + list(rng.uniform(-1, 1, 2)))
+    dparams = ([rng.uniform(0.05, 0.2), rng.uniform(0.0, 1.0)] if name == "point_mass"
+               else [rng.uniform(0.05, 0.2)])
+    task = make_task(name, dparams, FEATURES, fparams)
+    n = int(rng.integers(1, 5))
+    T = 50 if seed % 5 == 0 else int(rng.integers(2, 51))
+    demos = []
+    for k in range(n):
+        u = 0.3 * rng.standard_normal((max(2, T - int(rng.integers(0, 3)) * k), 2))
+        x0 = np.zeros(task.state_dim)
+        x0[:2] = rng.uniform(-1, 1, 2)
+        x0[2:] = 0.2 * rng.standard_normal(task.state_dim - 2)
+        demos.append((rollout(task, x0, u)[:-1], u))
+    target = 10.0 ** min(4.0, 0.5 * (seed % 8) + rng.uniform(0.0, 0.5))
+    fixed = np.concatenate([0.5 * rng.standard_normal(nb), [0.0, 10.0 ** rng.uniform(-1, 1)]])
+    derivs = [reward_derivatives(task, xs[0], us) for xs, us in demos]
+
+    def condition(theta):
+        worst = 0.0
+        for _, H in derivs:
+            ev = np.linalg.eigvalsh(-np.tensordot(theta, H, axes=1))
+            if ev.min() <= 0:
+                return np.inf
+            worst = max(worst, ev.max() / ev.min())
+        return worst
+
+    lo, hi = -8.0, 8.0                  # log10 of the control weight
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        fixed[nb] = 10.0 ** mid
+        if condition(fixed) > target:
+            lo = mid
+        else:
+            hi = mid
+    fixed[nb] = 10.0 ** hi
+    return task, demos, derivs, fixed.copy(), condition(fixed), target
+
+
+def _richardson_fd_hessian(theta, batches, derivs):
+    """
+    Per-demonstration NLL Hessians (n, d, d) from the Riccati gradient (an independent path).
+
+    Richardson-extrapolated central differences. Each step is small against
+    theta's size and against the distance to the feasibility boundary along that
+    coordinate (lambda_min(-H_r) / |H_i|_2), so cond 1e4 needs no looser tolerance.
+    """
+    lam = min(np.linalg.eigvalsh(-np.tensordot(theta, H, axes=1)).min() for _, H in derivs)
+    cols = []
+    for i in range(theta.size):
+        norm = max(np.linalg.norm(H[i], 2) for _, H in derivs)
+        h = min(1e-2 * max(1.0, abs(theta[i])), 2e-2 * lam / max(norm, 1e-300))
+
+        def central(step, i=i):
+            e = np.zeros_like(theta)
+            e[i] = step
+            return -(laplace_log_likelihood(theta + e, batches)[1]
+                     - laplace_log_likelihood(theta - e, batches)[1]) / (2 * step)
+        cols.append((4 * central(h / 2) - central(h)) / 3)
+    return np.stack(cols, axis=2)
+
+
+@pytest.mark.parametrize("seed", range(24))
+def test_exact_hessian_matches_fd_on_generated_problems(seed):
+    """Property: each demonstration's exact Hessian equals FD of its gradient to rtol 1e-6."""
+    task, demos, derivs, theta, cond, target = _generated_problem(seed)
+    assert cond <= 1e4 * 1.001 and cond == pytest.approx(target, rel=1e-3)
+    batches, _ = demo_terms(task, demos)
+    fd = _richardson_fd_hessian(theta, batches, derivs)
+    hessians = [nll_hessian(theta, g, H) for g, H in derivs]
+    for k, (hess, want) in enumerate(zip(hessians, fd)):
+        assert _rel(hess, want) < 1e-6, (seed, task.dynamics.name, len(demos), k, cond)
+        assert np.linalg.eigvalsh(hess).min() >= -1e-9 * np.abs(hess).max()
+    # the learner's exact Hessian is their mean (per-demonstration scale)
+    got = AMEIRL("exact").hessian_at(task, demos, theta)
+    assert np.allclose(got, np.mean(hessians, axis=0), rtol=1e-9, atol=1e-12 * np.abs(got).max())
+
+
+# ---------------------------------------------------------------------- #
+# edge cases (issue 24 item 2): a clear error or a warning, never NaN or a raw LinAlgError
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_theta_is_a_value_error(bad):
+    task, demos = _demos("point_mass")
+    batches, _ = demo_terms(task, demos)
+    theta = THETA.copy()
+    theta[1] = bad
+    for need_grad in (False, True):
+        with pytest.raises(ValueError, match=r"theta must be a finite ndarray of shape \(5,\)"):
+            laplace_log_likelihood(theta, batches, need_grad=need_grad)
+    xs, us = demos[0]
+    g, H = reward_derivatives(task, xs[0], us)
+    for function in (nll_hessian, dense_log_likelihood):
+        with pytest.raises(ValueError, match="theta must be a finite"):
+            function(theta, g, H)
+    with pytest.raises(ValueError, match=r"theta must be a finite ndarray of shape \(5,\)"):
+        laplace_log_likelihood(THETA[:3], batches)
+
+
+@pytest.mark.parametrize("method", ["exact", "covariance"])
+def test_hessian_at_infeasible_alpha_is_a_package_error(method):
+    task, demos = _demos("point_mass")
+    bad = THETA.copy()
+    bad[3] = -1.0                    # -H_r indefinite: no Laplace model
+    with pytest.raises(NotNegativeDefiniteError, match="not positive definite") as info:
+        AMEIRL(method).hessian_at(task, demos, bad)
+    assert not isinstance(info.value, np.linalg.LinAlgError)
+    assert isinstance(info.value, ElirlError) and isinstance(info.value, ValueError)
+
+
+@pytest.mark.parametrize("scale", [1e4, 1e6, 1e9])
+@pytest.mark.parametrize("method", ["exact", "covariance"])
+def test_huge_actions_are_a_fit_error_not_a_swamping_hessian(scale, method):
+    """Actions 1e4 to 1e9: control weight ~1/scale^2, curvature ~scale^4: refused."""
+    task = make_task("point_mass", [0.1, 0.5], FEATURES, PARAMS)
+    u = scale * np.random.default_rng(0).standard_normal((20, 2))
+    demos = [(rollout(task, np.array([0.1, -0.2, 0.3, 0.1]), u)[:-1], u)]
+    with pytest.raises(FitError, match=r"degenerate: .* largest eigenvalue .* exceeds "
+                       r"max_curvature=1e\+10 .* max\|u\| = "):
+        AMEIRL(method).fit(task, demos)
+    # a FitError is a RuntimeError: the engine's fit_failed reject path counts it
+    assert issubclass(FitError, RuntimeError)
+    # the same demonstrations at a sane scale fit
+    small = u / scale
+    fit = AMEIRL(method).fit(task, [(rollout(task, np.array([0.1, -0.2, 0.3, 0.1]),
+                                             small)[:-1], small)])
+    assert np.linalg.eigvalsh(fit.hessian).max() < 1e10
+
+
+def test_max_curvature_is_validated_and_adjustable():
+    task, demos = _demos("point_mass")
+    with pytest.raises(ValueError, match="max_curvature must be a finite float > 0"):
+        AMEIRL(max_curvature=0.0).fit(task, demos)
+    fit = AMEIRL("exact").fit(task, demos)
+    top = np.linalg.eigvalsh(fit.hessian).max()
+    with pytest.raises(FitError, match="degenerate"):
+        AMEIRL("exact", max_curvature=0.5 * top).fit(task, demos)
+
+
+def _optimal_demo():
+    task = make_task("point_mass", [0.1, 0.5], FEATURES, PARAMS)
+    x0 = np.array([0.1, -0.2, 0.3, 0.1])
+    u, _ = optimise_actions(task, np.array([0.3, -0.2, 0.5, 1.0, 0.4]), x0, 20,
+                            inits=[np.zeros((20, 2))], u_max=20.0, tol=1e-12)
+    return task, x0, u
+
+
+def test_unbounded_nll_without_prior_is_diverged_not_converged():
+    """l2 = 0 on an exactly optimal demonstration: no finite minimiser."""
+    task, x0, u = _optimal_demo()
+    demos = [(rollout(task, x0, u)[:-1], u)]
+    with pytest.warns(ConvergenceWarning, match="no finite minimiser"):
+        fit = AMEIRL("exact", l2=0.0).fit(task, demos)
+    assert fit.diverged and not fit.converged
+    assert fit.message.startswith("diverged")
+    assert np.max(np.abs(fit.alpha)) > 1e10
+    # with the default prior the same demonstration has a finite, converged fit
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        prior = AMEIRL("exact").fit(task, demos)
+    assert prior.converged and not prior.diverged and np.max(np.abs(prior.alpha)) < 1e3
+
+
+def test_bounded_nll_without_prior_is_not_diverged():
+    """l2 = 0 on noisy demonstrations: a finite optimum, reported converged."""
+    task, x0, u = _optimal_demo()
+    u = u + 0.1 * np.random.default_rng(1).standard_normal(u.shape)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fit = AMEIRL("exact", l2=0.0).fit(task, [(rollout(task, x0, u)[:-1], u)])
+    assert fit.converged and not fit.diverged and np.all(np.isfinite(fit.alpha))
+
+
+# ---------------------------------------------------------------------- #
+# the dense evaluation (issue 24 item 4): the Riccati values without a loop over time
+@pytest.mark.parametrize("seed", [0, 1, 5, 19, 22])
+def test_dense_evaluation_equals_riccati(seed):
+    task, demos, derivs, theta, _, _ = _generated_problem(seed)
+    batches, _ = demo_terms(task, demos)
+    dense = dense_terms(derivs)
+    for need_grad in (False, True):
+        lp_r, gr_r = laplace_log_likelihood(theta, batches, need_grad)
+        lp_d, gr_d = dense_laplace_log_likelihood(theta, dense, need_grad)
+        np.testing.assert_allclose(lp_d, lp_r, rtol=1e-10, atol=1e-10)
+        if need_grad:
+            assert _rel(gr_d, gr_r) < 1e-9
+        else:
+            assert gr_d is None
+    bad = theta.copy()
+    bad[task.features.index("control_cost")[0]] = -1e3
+    with pytest.raises(NotNegativeDefiniteError, match=r"demonstration\(s\) \[\d"):
+        dense_laplace_log_likelihood(bad, dense)
+    with pytest.raises(ValueError, match="theta must be a finite"):
+        dense_laplace_log_likelihood(np.full_like(theta, np.nan), dense)
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_dense_and_riccati_fits_agree(name):
+    task, demos = _demos(name, n=4)
+    fits = {ev: AMEIRL("exact", evaluation=ev).fit(task, demos)
+            for ev in ("riccati", "dense", "auto")}
+    for ev in ("dense", "auto"):
+        assert np.allclose(fits[ev].alpha, fits["riccati"].alpha, rtol=1e-6, atol=1e-8)
+        assert np.allclose(fits[ev].hessian, fits["riccati"].hessian, rtol=1e-5,
+                           atol=1e-8 * np.abs(fits["riccati"].hessian).max())
+        assert fits[ev].nll == pytest.approx(fits["riccati"].nll, rel=1e-9, abs=1e-9)
+    with pytest.raises(ValueError, match=r"evaluation must be one of \('auto', 'dense', "
+                       r"'riccati'\)"):
+        AMEIRL(evaluation="fast").fit(task, demos)

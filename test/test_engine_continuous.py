@@ -170,3 +170,25 @@ def test_mixed_kinds_need_one_feature_dimension(tasks):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert engine.reward(tasks[0].task_id).theta.shape == (10,)
+
+
+def test_huge_actions_are_a_counted_fit_failed_reject(tasks):
+    """A degenerate AME-IRL fit (actions 1e6) is refused; L and the other tasks unchanged."""
+    from elirl_ros.core.continuous import rollout
+    engine = LearnerEngine(CONFIG)
+    _feed(engine, tasks[:2])
+    before = {t.task_id: engine.reward(t.task_id).theta.copy() for t in tasks[:2]}
+    t = tasks[2]
+    assert engine.submit_task(task_spec_from_continuous(t.task_id, t.task)).accepted
+    xs, us = t.demos[0]
+    huge = 1e6 * np.random.default_rng(0).standard_normal(us.shape)
+    states = rollout(t.task, xs[0], huge)[:-1]
+    assert engine.submit_demo(demo_from_continuous(t.task_id, states, huge)).accepted
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        engine.step()
+    st = engine.stats()
+    assert st["rejects"]["fit_failed"] == 1
+    assert "degenerate" in st["last_error"] and "max_curvature" in st["last_error"]
+    for tid, theta in before.items():
+        assert np.array_equal(engine.reward(tid).theta, theta)

@@ -40,6 +40,18 @@ Evaluation in O(T) (per likelihood evaluation: linear in T)
     Cost O(T d (n+m)^2 + T (n+m)^3) per demonstration and evaluation, the
     stage terms computed once per fit (O(T d (n+m)^2)).
 
+Dense evaluation (``AMEIRL(evaluation="auto")``, the fit's default up to
+:data:`DENSE_MAX_ACTIONS` action entries per demonstration)
+    From the dense ``g_i``, ``H_i`` (built once per fit; the ``exact`` and
+    ``covariance`` Hessians reuse them): ``M = -theta . H`` in one product over
+    all demonstrations, its Cholesky ``L`` and ``M^{-1}`` (LAPACK ``potri``),
+    ``log P = -1/2 g_r^T M^{-1} g_r + sum log diag L - (D/2) log 2 pi`` and
+    ``dlogP/dtheta_i = g_i^T h - 1/2 <h h^T + M^{-1}, H_i>``.  O(d (Tm)^2 +
+    (Tm)^3) per demonstration and evaluation but a few BLAS/LAPACK calls instead
+    of the Riccati pass's Python loop over T: at 8 demonstrations x T = 50,
+    d = 20 an evaluation takes about a quarter of the time
+    (``benchmarks/results/ameirl.md``).  The same values to rounding (tests).
+
 Hessians handed to ELIRL (``TaskFit.hessian``, per demonstration, PSD)
     ``exact``: ``(1/n) hess NLL(alpha)``, the observed information.  With
     ``v_i = g_i - H_i h``, differentiating the gradient above gives::
@@ -98,7 +110,8 @@ from __future__ import annotations
 import math
 import numbers
 import warnings
-from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import (Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple,
+                    TypeVar)
 
 import numpy as np
 import scipy.linalg
@@ -112,6 +125,11 @@ from elirl_ros.core.errors import ElirlError
 
 __all__ = [
     "AME_HESSIAN_METHODS",
+    "AME_EVALUATIONS",
+    "DENSE_MAX_ACTIONS",
+    "DenseTerms",
+    "dense_terms",
+    "dense_laplace_log_likelihood",
     "NotNegativeDefiniteError",
     "DemoTerms",
     "demo_terms",
@@ -267,20 +285,153 @@ def laplace_log_likelihood(theta: np.ndarray, batches: Sequence[DemoTerms],
 
     Raises
     ------
+    ValueError
+        If theta is not a finite vector of shape (d,) (a NaN theta has no
+        likelihood: it is refused, not propagated).
     NotNegativeDefiniteError
         If ``-H_r`` is not positive definite for some demonstration.
 
     """
-    theta = np.asarray(theta, dtype=np.float64)
+    return _over_batches(theta, batches, batches[0].c.shape[1], _batch_loglik, need_grad)
+
+
+_B = TypeVar("_B", DemoTerms, "DenseTerms")
+
+
+def _over_batches(theta: object, batches: Sequence[_B], d: int,
+                  one: Callable[[np.ndarray, _B, bool], Tuple[np.ndarray, Optional[np.ndarray]]],
+                  need_grad: bool) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+    """Check theta, run ``one`` on every batch, scatter to input order: (logp, grad)."""
+    theta = _check_vector(theta, d, "theta")
     n_demos = sum(b.positions.size for b in batches)
-    d = batches[0].c.shape[1]
     logp = np.empty(n_demos)
     grad = np.empty((n_demos, d)) if need_grad else None
     for b in batches:
-        lp, gr = _batch_loglik(theta, b, need_grad)
+        lp, gr = one(theta, b, need_grad)
         logp[b.positions] = lp
         if grad is not None:
             grad[b.positions] = gr
+    return logp, grad
+
+
+#: ``AMEIRL(evaluation="auto")`` evaluates densely when every demonstration has at
+#: most this many action entries (T m) and the dense Hessians fit in
+#: :data:`DENSE_MAX_BYTES`; the Riccati recursion otherwise (its per-step work is
+#: Python-loop bound, the dense one is a few BLAS calls per demonstration but
+#: O((T m)^3)): at 8 demonstrations x T = 50 x m = 2, d = 20, about 4x faster.
+DENSE_MAX_ACTIONS = 160
+DENSE_MAX_BYTES = 256 * 2 ** 20
+
+#: Accepted values of ``AMEIRL(evaluation=...)``.
+AME_EVALUATIONS = ("auto", "dense", "riccati")
+
+
+class DenseTerms(NamedTuple):
+    """Dense derivatives of demonstrations of equal length, stacked (N demonstrations)."""
+
+    positions: np.ndarray   # (N,) positions of these demos in the fit's demo list
+    g: np.ndarray           # (N, d, D) per-feature gradients g_i = dR_i/du
+    H: np.ndarray           # (d, N, D, D) per-feature Hessians, feature-major
+
+
+def dense_terms(derivatives: Sequence[Tuple[np.ndarray, np.ndarray]]) -> List[DenseTerms]:
+    """
+    Stack :func:`~elirl_ros.core.continuous.reward_derivatives` outputs by length.
+
+    Parameters
+    ----------
+    derivatives : list of (g (d, D), H (d, D, D))
+        Per demonstration, in the fit's order.
+
+    Returns
+    -------
+    list of DenseTerms
+        One per distinct ``D = T m``.
+
+    """
+    by_D: Dict[int, List[int]] = {}
+    for k, (g, _) in enumerate(derivatives):
+        by_D.setdefault(g.shape[1], []).append(k)
+    out = []
+    for D in sorted(by_D):
+        idx = by_D[D]
+        out.append(DenseTerms(positions=np.array(idx),
+                              g=np.stack([derivatives[k][0] for k in idx]),
+                              H=np.ascontiguousarray(
+                                  np.stack([derivatives[k][1] for k in idx], axis=1))))
+    return out
+
+
+def dense_laplace_log_likelihood(theta: np.ndarray, batches: Sequence[DenseTerms],
+                                 need_grad: bool = True
+                                 ) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+    """
+    Compute :func:`laplace_log_likelihood` from dense derivatives (same values).
+
+    Per demonstration, with ``M = -H_r = L L^T``: ``log P = -1/2 g_r^T M^{-1} g_r +
+    sum log diag L - (D/2) log 2 pi`` and, with ``h = H_r^{-1} g_r`` and
+    ``Q = h h^T + M^{-1}``, ``dlogP/dtheta_i = g_i^T h - 1/2 <Q, H_i>``: one product
+    ``theta . H`` over all demonstrations, one Cholesky and one inverse each, one
+    matrix-vector product for the gradient; no loop over time steps.
+
+    Parameters
+    ----------
+    theta : ndarray of shape (d,)
+        Reward weights.
+    batches : list of DenseTerms
+        From :func:`dense_terms`.
+    need_grad : bool
+        Whether to compute the gradient.
+
+    Returns
+    -------
+    logp : ndarray of shape (n_demos,)
+    grad : ndarray of shape (n_demos, d) or None
+
+    Raises
+    ------
+    ValueError
+        If theta is not a finite vector of shape (d,).
+    NotNegativeDefiniteError
+        If ``-H_r`` is not positive definite for some demonstration.
+
+    """
+    return _over_batches(theta, batches, batches[0].g.shape[1], _dense_batch_loglik, need_grad)
+
+
+def _dense_batch_loglik(theta: np.ndarray, b: DenseTerms, need_grad: bool
+                        ) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+    """Dense evaluation of one batch: (log P (N,), grad (N, d) or None)."""
+    N, d, D = b.g.shape
+    g_r = np.einsum("i,nid->nd", theta, b.g)
+    M = (theta @ b.H.reshape(d, -1)).reshape(N, D, D)
+    M *= -1.0
+    try:
+        Lc = np.linalg.cholesky(M)
+    except np.linalg.LinAlgError:
+        bad = [int(b.positions[j]) for j in range(N)
+               if not np.all(np.isfinite(M[j])) or np.linalg.eigvalsh(M[j]).min() <= 0]
+        raise NotNegativeDefiniteError(
+            f"-H_r is not positive definite for demonstration(s) {bad}: the Laplace "
+            "likelihood is undefined at this theta") from None
+    logp = np.log(np.diagonal(Lc, axis1=1, axis2=2)).sum(axis=1) - 0.5 * D * _LOG_2PI
+    grad = np.empty((N, d)) if need_grad else None
+    for j in range(N):
+        if grad is None:
+            w = scipy.linalg.solve_triangular(Lc[j], g_r[j], lower=True)
+            logp[j] -= 0.5 * float(w @ w)
+            continue
+        # M^-1's lower triangle; the upper one stays L's (zeros)
+        low, info = scipy.linalg.lapack.dpotri(Lc[j], lower=1)
+        if info != 0:
+            raise NotNegativeDefiniteError(f"-H_r is singular for demonstration "
+                                           f"{int(b.positions[j])} (dpotri info {info})")
+        Minv = low + low.T
+        Minv.flat[::D + 1] *= 0.5
+        h = -(Minv @ g_r[j])                                  # H_r^{-1} g_r
+        logp[j] += 0.5 * float(g_r[j] @ h)
+        Minv += np.outer(h, h)                                # Q = h h^T + M^-1
+        grad[j] = b.g[j] @ h - 0.5 * (b.H[:, j].reshape(d, D * D) @ Minv.reshape(-1))
     return logp, grad
 
 
@@ -308,6 +459,7 @@ def dense_log_likelihood(theta: np.ndarray, g: np.ndarray, H: np.ndarray) -> flo
         If ``-H_r`` is not positive definite.
 
     """
+    theta = _check_vector(theta, g.shape[0], "theta")
     g_r = theta @ g
     M = -np.tensordot(theta, H, axes=1)
     try:
@@ -342,11 +494,14 @@ def nll_hessian(theta: np.ndarray, g: np.ndarray, H: np.ndarray) -> np.ndarray:
 
     Raises
     ------
+    ValueError
+        If theta is not finite.
     NotNegativeDefiniteError
         If ``-H_r`` is not positive definite.
 
     """
     d, D = g.shape
+    theta = _check_vector(theta, d, "theta")
     g_r = theta @ g
     M = -np.tensordot(theta, H, axes=1)
     try:
@@ -417,12 +572,38 @@ class AMEIRL(BaseLearner):
         Seed of the covariance samples.
     check_rollout : bool, default True
         Check that each demonstration's states are the rollout of its actions.
+    evaluation : {"auto", "dense", "riccati"}, default "auto"
+        How the fit evaluates the likelihood and its gradient: ``riccati``
+        (:func:`laplace_log_likelihood`, O(T) per evaluation), ``dense``
+        (:func:`dense_laplace_log_likelihood` from the dense derivatives, which
+        the ``exact`` and ``covariance`` Hessians reuse) or ``auto`` (dense up to
+        :data:`DENSE_MAX_ACTIONS` action entries per demonstration).  The same
+        values either way (to rounding).
+    max_curvature : float, default 1e10
+        Largest eigenvalue the fit's per-demonstration Hessian may have.  A larger
+        one means a degenerate fit (actions far larger than the features' scale
+        drive the concave weights towards 0 and the curvature, about
+        ``1 / weight^2``, towards 1e17 to 1e37): :meth:`fit` raises
+        :class:`~elirl_ros.core.base.FitError` (the engine's counted
+        ``fit_failed`` reject) instead of handing ELIRL a Hessian that would
+        swamp its shared basis.
+
+    Notes
+    -----
+    With ``l2 = 0`` the objective has no minimiser when the demonstrations are
+    (numerically) optimal under some reward: the likelihood grows like
+    ``(d_u / 2) log s`` along ``s theta``.  The optimiser's gradient test is then
+    met on the flat tail (the gradient falls like ``1 / |alpha|``), so :meth:`fit`
+    continues once in coordinates scaled by ``max|alpha|``; when alpha grows by
+    more than :data:`DIVERGENCE_GROWTH` there, the fit is ``diverged`` (not
+    ``converged``, with a :class:`~elirl_ros.core.base.ConvergenceWarning`).
 
     """
 
     def __init__(self, hessian: str = "covariance", *, l2: float = 1e-2, tol: float = 1e-6,
                  max_iter: int = 500, memory: int = 20, n_samples: int = 200,
-                 spread: float = 1.0, seed: int = 0, check_rollout: bool = True):
+                 spread: float = 1.0, seed: int = 0, check_rollout: bool = True,
+                 evaluation: str = "auto", max_curvature: float = 1e10):
         self.hessian = hessian
         self.l2 = l2
         self.tol = tol
@@ -432,17 +613,24 @@ class AMEIRL(BaseLearner):
         self.spread = spread
         self.seed = seed
         self.check_rollout = check_rollout
+        self.evaluation = evaluation
+        self.max_curvature = max_curvature
 
     def __repr__(self) -> str:
         return (f"AMEIRL(hessian={self.hessian!r}, l2={self.l2!r}, tol={self.tol!r}, "
                 f"max_iter={self.max_iter!r}, memory={self.memory!r}, "
-                f"n_samples={self.n_samples!r}, spread={self.spread!r}, seed={self.seed!r})")
+                f"n_samples={self.n_samples!r}, spread={self.spread!r}, seed={self.seed!r}, "
+                f"evaluation={self.evaluation!r}, max_curvature={self.max_curvature!r})")
 
     def _validate_params(self) -> None:
         if self.hessian not in AME_HESSIAN_METHODS:
             raise ValueError(f"hessian must be one of {AME_HESSIAN_METHODS}; got "
                              f"hessian={self.hessian!r}")
-        for name, low in (("l2", 0.0), ("tol", None), ("spread", None)):
+        if self.evaluation not in AME_EVALUATIONS:
+            raise ValueError(f"evaluation must be one of {AME_EVALUATIONS}; got "
+                             f"evaluation={self.evaluation!r}")
+        for name, low in (("l2", 0.0), ("tol", None), ("spread", None),
+                          ("max_curvature", None)):
             value = getattr(self, name)
             ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
             if ok:
@@ -491,40 +679,77 @@ class AMEIRL(BaseLearner):
         d = task.n_features
         x0 = np.zeros(d) if init is None else _check_vector(init, d, "init")
         batches, terms = demo_terms(task, demos)
+        derivs: Optional[List[Tuple[np.ndarray, np.ndarray]]] = None
+        dense: Optional[List[DenseTerms]] = None
+        if self._dense(demos, d):
+            derivs = [reward_derivatives(task, xs[0], us, terms=st)
+                      for (xs, us), st in zip(demos, terms)]
+            dense = dense_terms(derivs)
         l2 = float(self.l2)
         n_eval = [0]
 
+        def loglik(theta: np.ndarray, need_grad: bool
+                   ) -> Tuple[np.ndarray, Optional[np.ndarray]]:
+            if dense is not None:
+                return dense_laplace_log_likelihood(theta, dense, need_grad)
+            return laplace_log_likelihood(theta, batches, need_grad)
+
         def value_only(theta: np.ndarray) -> float:
             n_eval[0] += 1
-            lp, _ = laplace_log_likelihood(theta, batches, need_grad=False)
+            lp, _ = loglik(theta, False)
             return float(-lp.sum() + 0.5 * l2 * theta @ theta)
 
         def objective(theta: np.ndarray) -> Tuple[float, np.ndarray]:
             n_eval[0] += 1
-            lp, gr = laplace_log_likelihood(theta, batches, need_grad=True)
+            lp, gr = loglik(theta, True)
             assert gr is not None
             return float(-lp.sum() + 0.5 * l2 * theta @ theta), -gr.sum(axis=0) + l2 * theta
 
         theta = self._feasible_start(task, value_only, x0)
         theta, info = _lbfgs(objective, theta, tol=float(self.tol), max_iter=int(self.max_iter),
                              memory=int(self.memory))
+        diverged = False
+        if l2 == 0.0:
+            theta, info, diverged = _continue_scaled(objective, theta, info, tol=float(self.tol),
+                                                     max_iter=int(self.max_iter),
+                                                     memory=int(self.memory))
         alpha = theta
         value, grad = objective(alpha)
-        lp, _ = laplace_log_likelihood(alpha, batches, need_grad=False)
-        nll = float(-lp.sum())
+        nll = float(value - 0.5 * l2 * alpha @ alpha)
         grad_norm = float(np.max(np.abs(grad)))
         if not (np.all(np.isfinite(alpha)) and np.isfinite(nll) and np.isfinite(grad_norm)):
             raise FitError(f"AME-IRL produced a non-finite result (alpha={alpha!r}, nll={nll!r})")
-        if not info["converged"]:
+        if diverged:
+            warnings.warn(
+                f"AME-IRL did not converge after {info['iterations']} iterations: with l2 = 0 "
+                "the NLL has no finite minimiser (the demonstrations are near-optimal under "
+                "a reward direction, and alpha grows without bound while the NLL flattens; "
+                f"stopped at max|alpha| = {float(np.max(np.abs(alpha))):.3g}); use l2 > 0 "
+                "for a finite alpha", ConvergenceWarning, stacklevel=2)
+        elif not info["converged"]:
             warnings.warn(f"AME-IRL did not converge after {info['iterations']} iterations "
                           f"(max|grad J| = {grad_norm:.3g}, {info['message']})",
                           ConvergenceWarning, stacklevel=2)
-        hess = self._hessian(task, demos, terms, alpha)
+        hess = self._hessian(task, demos, terms, alpha, derivs)
         if not np.all(np.isfinite(hess)):
             raise FitError(f"{self.hessian} Hessian is not finite at alpha={alpha!r}")
-        result = TaskFit(alpha=alpha, hessian=project_psd(hess), n_demos=len(demos), nll=nll,
-                         iterations=info["iterations"], converged=info["converged"],
-                         message=info["message"], grad_norm=grad_norm,
+        hess = project_psd(hess)
+        top = float(np.linalg.eigvalsh(hess)[-1])
+        if top > float(self.max_curvature):
+            concave = task.features.index("control_cost") + task.features.index("goal_distance")
+            scale = max(float(np.max(np.abs(us))) for _, us in demos)
+            raise FitError(
+                f"AME-IRL fit is degenerate: the {self.hessian} Hessian's largest eigenvalue "
+                f"{top:.3g} exceeds max_curvature={float(self.max_curvature):g} (concave "
+                f"weights {np.round(alpha[concave], 12).tolist() if concave else '-'}, "
+                f"max|u| = {scale:.3g}): the actions are far larger than the features' "
+                "scale (rescale them); the fit is refused rather than swamp ELIRL's basis")
+        result = TaskFit(alpha=alpha, hessian=hess, n_demos=len(demos), nll=nll,
+                         iterations=info["iterations"],
+                         converged=info["converged"] and not diverged, diverged=diverged,
+                         message=(f"diverged: the NLL has no finite minimiser (l2 = 0); "
+                                  f"optimiser: {info['message']}" if diverged
+                                  else info["message"]), grad_norm=grad_norm,
                          hessian_method=self.hessian, objective=float(value),
                          n_evaluations=n_eval[0])
         self.result_ = result
@@ -586,16 +811,29 @@ class AMEIRL(BaseLearner):
             "demonstration at init + s * e for s up to 1e15 (e = the control_cost / "
             "goal_distance weights); add a control_cost feature or pass a feasible init")
 
+    def _dense(self, demos: Sequence[Tuple[np.ndarray, np.ndarray]], d: int) -> bool:
+        """Whether the fit evaluates densely (``evaluation``, the size limits)."""
+        if self.evaluation != "auto":
+            return bool(self.evaluation == "dense")
+        sizes = [us.size for _, us in demos]
+        return (max(sizes) <= DENSE_MAX_ACTIONS
+                and 8 * d * sum(D * D for D in sizes) <= DENSE_MAX_BYTES)
+
     def _hessian(self, task: ContinuousTask, demos: Sequence[Tuple[np.ndarray, np.ndarray]],
-                 terms: Sequence[StageTerms], alpha: np.ndarray) -> np.ndarray:
+                 terms: Sequence[StageTerms], alpha: np.ndarray,
+                 derivs: Optional[Sequence[Tuple[np.ndarray, np.ndarray]]] = None
+                 ) -> np.ndarray:
         d = task.n_features
         if self.hessian == "identity":
             return np.eye(d)
         n = len(demos)
+        if derivs is None and self.hessian in ("exact", "covariance"):
+            derivs = [reward_derivatives(task, xs[0], us, terms=st)
+                      for (xs, us), st in zip(demos, terms)]
         if self.hessian == "exact":
+            assert derivs is not None
             out = np.zeros((d, d))
-            for (xs, us), st in zip(demos, terms):
-                g, H = reward_derivatives(task, xs[0], us, terms=st)
+            for g, H in derivs:
                 out += nll_hessian(alpha, g, H)
             return out / n
         rng = np.random.default_rng(self.seed)
@@ -606,11 +844,17 @@ class AMEIRL(BaseLearner):
                 counts = feature_counts(task, xs[0], us + self.spread * eps)
                 out += np.cov(counts, rowvar=False).reshape(d, d)
             return out / n
-        for (xs, us), st in zip(demos, terms):
-            g, H = reward_derivatives(task, xs[0], us, terms=st)
+        assert derivs is not None
+        for j, ((xs, us), (g, H)) in enumerate(zip(demos, derivs)):
             g_r = alpha @ g
             M = -np.tensordot(alpha, H, axes=1)
-            Lc = np.linalg.cholesky(0.5 * (M + M.T))
+            try:
+                Lc = np.linalg.cholesky(0.5 * (M + M.T))
+            except np.linalg.LinAlgError:
+                raise NotNegativeDefiniteError(
+                    f"-H_r is not positive definite for demonstration {j} "
+                    "at this alpha: the Laplace model the covariance Hessian samples from is "
+                    "undefined (alpha must be feasible)") from None
             mode = us.reshape(-1) + scipy.linalg.cho_solve((Lc, True), g_r)   # u - h
             eps = rng.standard_normal((self.n_samples, mode.size))
             samples = mode + self.spread * scipy.linalg.solve_triangular(
@@ -618,6 +862,37 @@ class AMEIRL(BaseLearner):
             counts = feature_counts(task, xs[0], samples.reshape(self.n_samples, *us.shape))
             out += np.cov(counts, rowvar=False).reshape(d, d)
         return out / n
+
+
+#: Growth of max|alpha| in :func:`_continue_scaled` beyond which an ``l2 = 0`` fit diverged.
+DIVERGENCE_GROWTH = 100.0
+
+
+def _continue_scaled(objective: _Objective, theta: np.ndarray, info: Dict[str, Any], *,
+                     tol: float, max_iter: int, memory: int
+                     ) -> Tuple[np.ndarray, Dict[str, Any], bool]:
+    """
+    Continue an ``l2 = 0`` fit in coordinates scaled by ``max|theta|``: (theta, info, diverged).
+
+    The gradient test of :func:`_lbfgs` is absolute in theta, so on an unbounded
+    objective's flat tail it is met where ``|grad| ~ 1 / |theta|`` is small only
+    because theta is large.  In ``phi = theta / sigma`` the gradient is
+    ``sigma grad``; a bounded fit moves little, an unbounded one runs on.
+    """
+    sigma = max(1.0, float(np.max(np.abs(theta))))
+
+    def scaled(phi: np.ndarray) -> Tuple[float, np.ndarray]:
+        f, g = objective(phi * sigma)
+        return f, g * sigma
+
+    phi, more = _lbfgs(scaled, theta / sigma, tol=tol, max_iter=max_iter, memory=memory)
+    new = phi * sigma
+    if not np.all(np.isfinite(new)):
+        return theta, info, True
+    growth = float(np.max(np.abs(new))) / sigma
+    merged = {"iterations": info["iterations"] + more["iterations"],
+              "converged": more["converged"], "message": more["message"]}
+    return new, merged, growth > DIVERGENCE_GROWTH
 
 
 def _lbfgs(objective: _Objective, theta: np.ndarray, *, tol: float, max_iter: int,
