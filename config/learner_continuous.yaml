@@ -7,7 +7,9 @@
 # ELIRL transfers; the AME-IRL base learner uses the covariance Hessian (the
 # continuous default, elirl_ros.engine.kinds.CONTINUOUS_HESSIAN) and l2, max_iter and
 # seed from here; `hessian` and `tol` below only concern discrete (MaxEnt IRL) tasks.
-elirl_learner:
+# The key /** applies the values to the learner under any namespace and node name
+# (ros2 launch ... namespace:=cont, -r __ns:=/robot1), as in config/learner.yaml.
+/**:
   ros__parameters:
     k: 4                      # latent dimension: columns of the shared basis L
     mu: 0.1                   # lasso weight on the codes s_t

@@ -3,6 +3,7 @@
 import ast
 import dataclasses
 import os
+from pathlib import Path
 
 import pytest
 
@@ -193,3 +194,48 @@ def test_rewards_from_knowledge_base():
     with pytest.raises(ValueError, match='cross-domain knowledge base'):
         qos.rewards_from_knowledge_base(SimpleNamespace(**{**kb.__dict__,
                                                            'projections': [object()]}))
+
+
+def test_section_matches_follows_rcl_rules():
+    from elirl_ros.node.params import section_matches
+    assert section_matches('/**', '/cont/elirl_learner')
+    assert section_matches('elirl_learner', '/elirl_learner')
+    assert not section_matches('elirl_learner', '/cont/elirl_learner')
+    assert section_matches('/cont/elirl_learner', '/cont/elirl_learner')
+    assert section_matches('/**/elirl_learner', '/a/b/elirl_learner')
+    assert section_matches('/**/elirl_learner', '/elirl_learner')
+    assert section_matches('/*/elirl_learner', '/cont/elirl_learner')
+    assert not section_matches('/*/elirl_learner', '/elirl_learner')
+    assert section_matches('/cont/*', '/cont/elirl_learner')
+    assert not section_matches('elirl_fitter', '/elirl_learner')
+
+
+def test_params_file_sections_that_miss_the_node_are_reported(tmp_path):
+    """Issue 24: elirl_learner: under namespace:=cont ran silently on the defaults."""
+    from elirl_ros.node.params import unmatched_sections_messages
+    f = tmp_path / 'p.yaml'
+    f.write_text('elirl_learner:\n  ros__parameters:\n    k: 4\n    mu: 0.1\n'
+                 'elirl_lerner:\n  ros__parameters:\n    k: 4\n'
+                 'elirl_fitter:\n  ros__parameters:\n    l2: 0.1\n'
+                 'some_driver:\n  ros__parameters:\n    rate: 10\n'
+                 '/**:\n  ros__parameters:\n    seed: 1\n')
+    argv = ['learner', '--ros-args', '--params-file', str(f)]
+    got = unmatched_sections_messages(argv, '/cont/elirl_learner')
+    assert got == [
+        f"params file '{f}': section 'elirl_learner' matches no node here (this node is "
+        "'/cont/elirl_learner'), so its 2 parameters are ignored; key the section '/**' "
+        "(every node) or '/cont/elirl_learner'",
+        f"params file '{f}': section 'elirl_lerner' matches no node here (this node is "
+        "'/cont/elirl_learner'), so its 1 parameters are ignored; key the section '/**' "
+        "(every node) or '/cont/elirl_learner'"]
+    # without the namespace the bare name applies; the typo is still reported
+    assert len(unmatched_sections_messages(argv, '/elirl_learner')) == 1
+    assert unmatched_sections_messages(['learner'], '/cont/elirl_learner') == []
+
+
+def test_shipped_params_files_apply_under_any_namespace():
+    from elirl_ros.node.params import unmatched_sections_messages
+    root = Path(__file__).resolve().parents[1] / 'config'
+    for name in ('learner.yaml', 'learner_continuous.yaml'):
+        argv = ['learner', '--ros-args', '--params-file', str(root / name)]
+        assert unmatched_sections_messages(argv, '/cont/elirl_learner') == [], name

@@ -94,7 +94,8 @@ from elirl_ros.node._cli import (first_sigint_only, report_crashes,  # noqa: E40
                                  run_then_shut_down, startup_watchdog)
 from elirl_ros.node.diagnostics import Reporter, status  # noqa: E402
 from elirl_ros.node.params import (FITTER_PARAMETERS, NODE_NAMES,  # noqa: E402
-                                   check_parameter, declare, engine_config)
+                                   check_parameter, declare, engine_config,
+                                   unmatched_sections_messages)
 
 NODE_NAME = NODE_NAMES['fitter']
 
@@ -350,6 +351,8 @@ def main(argv: Optional[List[str]] = None) -> int:
             print(f'fitter: cannot start: {exc}', file=sys.stderr, flush=True)
             rclpy.try_shutdown()
             return 2
+    for text in unmatched_sections_messages(argv, fitter.node.get_fully_qualified_name()):
+        fitter.log.warning(text)
     executor = MultiThreadedExecutor(num_threads=2)
     executor.add_node(fitter.node)
 

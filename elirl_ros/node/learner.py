@@ -118,7 +118,7 @@ from elirl_ros.node.params import (ENGINE_PARAMETERS, LEARNER_NODE,  # noqa: E40
                                    LEARNER_PARAMETERS, NODE_NAMES, check_parameter,
                                    constraint_text, declare, engine_config,
                                    params_file_error, undeclared_overrides,
-                                   unknown_parameter_message)
+                                   unknown_parameter_message, unmatched_sections_messages)
 from elirl_ros.node.publishing import (Outputs, Snapshot, build_snapshot,  # noqa: E402
                                        doubles)
 from elirl_ros.node.services import guard_replies  # noqa: E402
@@ -662,6 +662,8 @@ def main(argv=None):
             print(f'learner: cannot start: {exc}', file=sys.stderr, flush=True)
             rclpy.try_shutdown()
             return 2
+    for text in unmatched_sections_messages(argv, learner.node.get_fully_qualified_name()):
+        learner.log.warning(text)
     executor = MultiThreadedExecutor(num_threads=3)
     executor.add_node(learner.node)
 

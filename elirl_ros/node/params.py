@@ -9,10 +9,12 @@ values into the :class:`~elirl_ros.engine.records.EngineConfig` they configure.
 The learner (``elirl_learner``) and the fitter (``elirl_fitter``) declare the
 rows of their node, so a parameter they share has one name, default and rule.
 Also here: the checks of the parameter sources (a ``--params-file`` that cannot
-be read, overrides that name no parameter).
+be read, overrides that name no parameter, sections of a params file that match
+no node: a section keyed ``elirl_learner`` is ignored under ``namespace:=cont``).
 """
 
 import os
+import re
 from typing import Any, Dict, Iterable, List, Optional
 
 from elirl_ros.engine.parameters import (FITTER_NODE, LEARNER_NODE, PARAMETERS, check,
@@ -22,7 +24,8 @@ from elirl_ros.engine.records import EngineConfig
 
 __all__ = ['NODE_NAMES', 'LEARNER_PARAMETERS', 'FITTER_PARAMETERS', 'ENGINE_PARAMETERS',
            'check_parameter', 'constraint_text', 'descriptor', 'declare', 'engine_config',
-           'unknown_parameter_message', 'undeclared_overrides', 'params_file_error']
+           'unknown_parameter_message', 'undeclared_overrides', 'params_file_error',
+           'params_files', 'section_matches', 'unmatched_sections_messages']
 
 #: The ROS node name of each node of the table.
 NODE_NAMES = {LEARNER_NODE: 'elirl_learner', FITTER_NODE: 'elirl_fitter'}
@@ -146,3 +149,84 @@ def params_file_error(argv: List[str]) -> Optional[str]:
             if not os.access(path, os.R_OK):
                 return f"params file '{path}' is not readable"
     return None
+
+
+def params_files(argv: List[str]) -> List[str]:
+    """Return the ``--params-file`` paths among the ROS arguments of ``argv``, in order."""
+    out, in_ros = [], False
+    for k, a in enumerate(argv):
+        if a == '--ros-args':
+            in_ros = True
+        elif a == '--':
+            in_ros = False
+        elif in_ros and a == '--params-file' and k + 1 < len(argv):
+            out.append(argv[k + 1])
+    return out
+
+
+def section_matches(key: str, fully_qualified_name: str) -> bool:
+    """
+    Whether a params-file section ``key`` applies to the node ``fully_qualified_name``.
+
+    rcl's rule: a key without a leading ``/`` is taken from the root (``elirl_learner``
+    is ``/elirl_learner``); ``*`` matches one name token, ``**`` any number of
+    tokens (``/**`` every node, ``/**/elirl_learner`` that name in any namespace).
+    """
+    key = str(key)
+    if not key.startswith('/'):
+        key = '/' + key
+    pattern = ''
+    for token in key.strip('/').split('/'):
+        if token == '**':
+            pattern += '(/[^/]+)*'
+        else:
+            pattern += '/' + re.escape(token).replace(r'\*', '[^/]+')
+    return re.fullmatch(pattern or '/', fully_qualified_name) is not None
+
+
+def _meant_for(key: str, node_name: str) -> bool:
+    """Whether a section's last name token is this node's name, a pattern of it or a typo."""
+    import difflib
+
+    last = str(key).rstrip('/').split('/')[-1]
+    if last in ('*', '**') or section_matches('/' + last, '/' + node_name):
+        return True
+    return (last not in NODE_NAMES.values()
+            and difflib.SequenceMatcher(None, last, node_name).ratio() >= 0.8)
+
+
+def unmatched_sections_messages(argv: List[str], fully_qualified_name: str) -> List[str]:
+    """
+    Return a WARN text for each params-file section meant for this node that misses it.
+
+    rclpy ignores a section that matches no node silently, so under a namespace
+    a file keyed by the bare node name (``elirl_learner:`` for ``/cont/elirl_learner``)
+    leaves every parameter at its default.  A section counts as meant for this
+    node when its last name token is the node's name, a wildcard pattern of it or
+    a near miss (``elirl_lerner``); sections for other nodes (the fitter, a
+    driver in a shared launch file) are not reported.  Files that cannot be
+    parsed, and top-level values that are not sections, are left to rclpy.
+    """
+    import yaml
+
+    node_name = fully_qualified_name.rstrip('/').split('/')[-1]
+
+    out = []
+    for path in params_files(argv):
+        try:
+            with open(path) as fh:
+                doc = yaml.safe_load(fh)
+        except (OSError, yaml.YAMLError):
+            continue
+        if not isinstance(doc, dict):
+            continue
+        for key, body in doc.items():
+            if (not isinstance(body, dict) or section_matches(key, fully_qualified_name)
+                    or not _meant_for(key, node_name)):
+                continue
+            out.append(f"params file '{path}': section '{key}' matches no node here "
+                       f"(this node is '{fully_qualified_name}'), so its "
+                       f"{len(body.get('ros__parameters') or {})} parameters are ignored; "
+                       "key the section '/**' (every node) or "
+                       f"'{fully_qualified_name}'")
+    return out
