@@ -200,3 +200,36 @@ def test_ament_lookup(tmp_path, monkeypatch):
     monkeypatch.setenv('AMENT_PREFIX_PATH', str(tmp_path))
     assert schemas.get_msg_text('demo_msgs/msg/Point') == 'float64 x\nfloat64 y\n'
     assert schemas.type_hash('demo_msgs/msg/Point').startswith('RIHS01_')
+
+
+def test_share_dirs_without_ament_prefix_path(monkeypatch):
+    """ament_index raises OSError when AMENT_PREFIX_PATH is unset: no ROS env is no error."""
+    monkeypatch.delenv('AMENT_PREFIX_PATH', raising=False)
+    assert isinstance(schemas._share_dirs(), list)
+    path = MSG_DIR / 'Demonstration.msg'
+    assert schemas.get_msg_text('elirl_msgs/msg/Demonstration') == path.read_text()
+
+
+def _plain_env():
+    """The environment of a plain Python: no tools/env.sh, no ROS variables."""
+    drop = ('AMENT_PREFIX_PATH', 'CMAKE_PREFIX_PATH', 'PYTHONPATH', 'LD_LIBRARY_PATH',
+            'ROS_DISTRO', 'ROS_VERSION', 'COLCON_PREFIX_PATH')
+    env = {k: v for k, v in os.environ.items() if k not in drop}
+    env['OPENBLAS_NUM_THREADS'] = '1'
+    return env
+
+
+@pytest.mark.parametrize('bag', ['navigation_sample.mcap', 'objectworld_sample.mcap',
+                                 'highway_sample.mcap'])
+def test_offline_learn_works_with_plain_python(bag):
+    """Issue 24: `python -m elirl_ros.bag learn` died in schemas with OSError without ROS."""
+    import subprocess
+    import sys
+    env = _plain_env()
+    assert 'AMENT_PREFIX_PATH' not in env
+    proc = subprocess.run([sys.executable, '-m', 'elirl_ros.bag', 'learn',
+                           str(ROOT / 'bags' / bag)], cwd=str(ROOT), env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert 'AMENT_PREFIX_PATH' not in proc.stderr and 'Traceback' not in proc.stderr
+    assert ' yes ' in proc.stdout           # the learned tasks' table

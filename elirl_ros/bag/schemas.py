@@ -155,8 +155,8 @@ def _share_dirs() -> List[Path]:
             PackageNotFoundError, get_package_share_directory)
         try:
             out.append(Path(get_package_share_directory('elirl_ros')))
-        except (PackageNotFoundError, ValueError):
-            pass
+        except (PackageNotFoundError, ValueError, OSError):
+            pass    # OSError: AMENT_PREFIX_PATH unset (plain Python, no ROS environment)
     except ImportError:  # plain Python without ROS: scan the prefixes ourselves
         pass
     prefixes = os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) + [sys.prefix]
