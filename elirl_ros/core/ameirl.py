@@ -549,11 +549,10 @@ class AMEIRL(BaseLearner):
     hessian : {"exact", "covariance", "perturbed", "identity"}, default "covariance"
         ``covariance`` is the continuous default: in the navigation experiment
         (``results/navigation/``) ELIRL transfers with it (re-optimised EVD 0.39x
-        single-task AME-IRL's) and much less with ``exact`` (0.89x; measured
-        before the exact Hessian's trace term was corrected, so that row is not
-        the exact Hessian's and is to be re-run), although the two agree to
-        second order (the covariance adds the variance of the non-quadratic
-        features under the Laplace Gaussian).
+        single-task AME-IRL's) and as much with ``exact`` (0.38x since its trace
+        term was corrected; paired, exact minus covariance is -0.17 +- 1.18): the
+        two agree to second order (the covariance adds the variance of the
+        non-quadratic features under the Laplace Gaussian, and sampling noise).
     l2 : float, default 1e-2
         Prior weight (``TaskFit.hessian`` excludes it).
     tol : float, default 1e-6
