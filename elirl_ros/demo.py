@@ -318,12 +318,30 @@ def _parse(argv):
                    help='directory for the PNG (default results/demo)')
     p.add_argument('--maps', type=int, default=3, help='tasks to draw (default 3)')
     p.add_argument('--domain-id', type=int, default=None,
-                   help='ROS_DOMAIN_ID for the demo (default: from the pid, 101..200)')
+                   help='ROS_DOMAIN_ID for the demo (default: yours when ROS_DOMAIN_ID is '
+                        'set, else one from the pid, 101..200)')
     p.add_argument('--continuous-bag', default=None,
                    help="default: bags/navigation_sample.mcap; 'none' skips the continuous part")
     p.add_argument('--continuous-params-file', default=None,
                    help='default: config/learner_continuous.yaml')
     return p.parse_args(argv)
+
+
+def demo_domain_id(chosen, yours):
+    """
+    Return the demo's ``ROS_DOMAIN_ID`` (str) and why it is that one.
+
+    ``--domain-id`` first; else the caller's ``ROS_DOMAIN_ID`` when set, so ``ros2
+    topic echo`` in the same shell sees the demo's learner; else one from the pid
+    (101..200), which keeps the demo apart from nodes on the default domain 0.
+    """
+    if chosen is not None:
+        return str(int(chosen)), '--domain-id'
+    if yours is not None and yours.strip():
+        return yours.strip(), 'yours, from ROS_DOMAIN_ID; --domain-id N for another'
+    return (str(101 + os.getpid() % 100),
+            'ROS_DOMAIN_ID is not set: one from the pid, apart from the default domain 0; '
+            'set it, or --domain-id N, to choose')
 
 
 def main(argv=None):
@@ -332,8 +350,7 @@ def main(argv=None):
     bag = args.bag or _find('share', os.path.join('bags', 'objectworld_sample.mcap'))
     params_file = args.params_file or _find('share', os.path.join('config', 'learner.yaml'))
     env = dict(os.environ)
-    env['ROS_DOMAIN_ID'] = str(args.domain_id if args.domain_id is not None
-                               else 101 + os.getpid() % 100)
+    env['ROS_DOMAIN_ID'], why = demo_domain_id(args.domain_id, os.environ.get('ROS_DOMAIN_ID'))
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     env['PYTHONUNBUFFERED'] = '1'
     os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE')})
@@ -345,7 +362,8 @@ def main(argv=None):
     from elirl_ros.eval.metrics import expected_value_difference
     from elirl_ros.offline.generate import read_true_rewards
 
-    _say(f'[demo] bag {bag}; parameters {params_file}; ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}')
+    _say(f'[demo] bag {bag}; parameters {params_file}; ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]} '
+         f'({why})')
     mdps, demos = read_tasks(bag)
     true = read_true_rewards(bag)
     params = read_params_file(params_file)

@@ -89,3 +89,13 @@ def test_params_file_is_found_in_the_tree():
     assert read_params_file(os.path.join(ROOT, 'config', 'learner.yaml'))['k'] == 5
     with pytest.raises(FileNotFoundError, match="'no_such_file' not found"):
         demo._find('share', 'no_such_file')
+
+
+def test_demo_honours_your_ros_domain_id():
+    """``--domain-id`` first, then the caller's ROS_DOMAIN_ID, else one apart from domain 0."""
+    from elirl_ros.demo import demo_domain_id
+    assert demo_domain_id(7, '77') == ('7', '--domain-id')
+    assert demo_domain_id(None, '77')[0] == '77' and 'yours' in demo_domain_id(None, '77')[1]
+    chosen, why = demo_domain_id(None, None)
+    assert 101 <= int(chosen) <= 200 and 'not set' in why
+    assert demo_domain_id(None, ' ')[0] == chosen
