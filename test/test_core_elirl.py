@@ -459,11 +459,34 @@ def test_load_truncated_file(tmp_path):
             ELIRL.load(bad)
 
 
+def _in_member_data(path):
+    """
+    Return a map of a byte position to the nearest one inside an archive member's data.
+
+    The zip reader takes the sizes from the central directory, so a flip in a local
+    header's zip64 extra field changes nothing it reads (the load then succeeds with
+    the right data); the checksum is about the data.
+    """
+    import zipfile
+    spans = []
+    with zipfile.ZipFile(path) as zf, open(path, "rb") as f:
+        for info in zf.infolist():
+            f.seek(info.header_offset + 26)
+            n_name, n_extra = np.frombuffer(f.read(4), dtype="<u2")
+            start = info.header_offset + 30 + int(n_name) + int(n_extra)
+            spans.append((start, start + info.compress_size))
+
+    def nearest(pos):
+        return min((min(max(pos, a), b - 1) for a, b in spans if b > a),
+                   key=lambda q: abs(q - pos))
+    return nearest
+
+
 def test_load_flipped_byte(tmp_path):
     path = tmp_path / "kb.npz"
     _trained().save(path)
     data = bytearray(path.read_bytes())
-    for pos in (len(data) // 3, len(data) // 2, 2 * len(data) // 3):
+    for pos in map(_in_member_data(path), (len(data) // 3, len(data) // 2, 2 * len(data) // 3)):
         flipped = bytearray(data)
         flipped[pos] ^= 0x01
         bad = tmp_path / f"flip{pos}.npz"

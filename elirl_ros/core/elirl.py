@@ -75,6 +75,15 @@ Tasks that get a one-hot code are the same in every mode (no basis to use).
 :meth:`ELIRL.observe` never calls a base learner; :meth:`ELIRL.observe_task`
 is the mode-aware convenience that does (fit, then observe).
 
+L-step solvers (``solver``, :mod:`elirl_ros.core.lifelong.solvers`): step 5 by
+``"exact"`` Cholesky factorisation of ``A/T + lam I`` on every update, or by
+``"iterative"`` preconditioned conjugate gradients warm started from the previous
+``L`` (the preconditioner: the Cholesky factor of an earlier system, kept with the
+state; the exact solve when the iteration does not converge within
+``solver_max_iter`` iterations, whose factor then preconditions the next steps).
+The iterative ``L`` agrees with the exact solve of the same system to 1e-9
+(relative); :meth:`ELIRL.solver_stats` counts factorisations and fallbacks.
+
 Persistence: :meth:`ELIRL.save` / :meth:`ELIRL.load` (atomic, no pickle,
 SHA-256 checked, see :mod:`elirl_ros.core.io`) round-trip everything,
 including the generator state, so a loaded learner behaves bit-identically to
@@ -90,16 +99,17 @@ from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Tuple, Union
 
 import numpy as np
 import numpy.typing as npt
-import scipy.linalg
 
 from elirl_ros.core import variants
-from elirl_ros.core.base import FloatArray, TaskFit, f64, project_psd
+from elirl_ros.core.base import FloatArray, TaskFit, project_psd
 from elirl_ros.core.io import PathArg, StateFileError, write_checked_npz
 from elirl_ros.core.lifelong.base import (LifelongBase, MetaValue, TaskId, check_metadata,
                                           check_task_id, copy_rng, pack_metadata,
                                           unpack_metadata)
 from elirl_ros.core.lifelong.encoders import Encoder, make_encoder
 from elirl_ros.core.lifelong.model import TaskData, TaskDataLike
+from elirl_ros.core.lifelong.solvers import (DEFAULT_MAX_ITER, BasisSolver, Factor, SolverStats,
+                                             Step, make_solver)
 
 __all__ = ["ELIRL", "TaskRecord", "ELIRLStateError", "project_psd"]
 
@@ -187,6 +197,7 @@ class _Without(NamedTuple):
     b: FloatArray
     L: FloatArray
     rng_state: Dict[str, Any]
+    factor: Optional[Factor] = None
 
 
 #: The shared validation helpers, under the names this module always had.
@@ -224,13 +235,21 @@ class ELIRL(LifelongBase[TaskRecord]):
         (:func:`elirl_ros.core.variants.row_sparse_basis`: shared feature
         selection, beyond the paper; any encoding mode).  0 is the paper's
         L step exactly.
+    solver : {"exact", "iterative"}, default "exact"
+        How step 5 is solved (module docstring): a Cholesky factorisation on
+        every update, or conjugate gradients preconditioned with an earlier
+        factorisation (the same ``L`` to 1e-9, relative).
+    solver_max_iter : int >= 1, default 25
+        ``"iterative"`` only: iterations before a step falls back to the exact
+        solve (and refreshes the preconditioner).
 
     Raises
     ------
     ValueError
         If ``k < 1``, ``mu < 0``, ``lam <= 0``, an unknown ``encoding``, a
-        negative ``prior_weight``, ``map_rounds < 1``, a negative ``rho``, or
-        a parameter has the wrong type.
+        negative ``prior_weight``, ``map_rounds < 1``, a negative ``rho``, an
+        unknown ``solver``, ``solver_max_iter < 1``, or a parameter has the
+        wrong type.
 
     """
 
@@ -240,7 +259,8 @@ class ELIRL(LifelongBase[TaskRecord]):
 
     def __init__(self, k: int, mu: float, lam: float, seed: int = 0,
                  init_with_first_k: bool = True, *, encoding: str = "paper",
-                 prior_weight: float = 1.0, map_rounds: int = 2, rho: float = 0.0) -> None:
+                 prior_weight: float = 1.0, map_rounds: int = 2, rho: float = 0.0,
+                 solver: str = "exact", solver_max_iter: int = DEFAULT_MAX_ITER) -> None:
         if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
             raise ValueError(f"k must be an integer >= 1; got k={k!r}")
         try:
@@ -266,8 +286,12 @@ class ELIRL(LifelongBase[TaskRecord]):
             raise ValueError(f"rho must be a real number; got rho={rho!r}") from None
         if isinstance(rho, bool) or not np.isfinite(rho_f) or rho_f < 0:
             raise ValueError(f"rho must be a finite number >= 0; got rho={rho!r}")
+        #: The L-step solver (:mod:`elirl_ros.core.lifelong.solvers`): step 5.
+        self.basis_solver: BasisSolver = make_solver(solver, max_iter=solver_max_iter)
         super().__init__()
         self.rho: float = rho_f
+        self.solver: str = self.basis_solver.name
+        self.solver_max_iter: int = int(solver_max_iter)
         self.encoding: str = self.encoder.name
         self.prior_weight: float = float(prior_weight)
         self.map_rounds: int = int(map_rounds)
@@ -283,12 +307,16 @@ class ELIRL(LifelongBase[TaskRecord]):
         self._A: Optional[np.ndarray] = None
         self._b: Optional[np.ndarray] = None
         self._without: Optional[_Without] = None
+        self._factor: Optional[Factor] = None
+        self._solver_stats: SolverStats = SolverStats()
 
     def __repr__(self) -> str:
         mode = "" if self.encoding == "paper" else f", encoding={self.encoding!r}" + "".join(
             f", {key}={value!r}" for key, value in self.encoder.params().items())
         if self.rho:
             mode += f", rho={self.rho!r}"
+        if self.solver != "exact":
+            mode += f", solver={self.solver!r}"
         return (f"ELIRL(k={self.k}, mu={self.mu!r}, lam={self.lam!r}, seed={self.seed}, "
                 f"init_with_first_k={self.init_with_first_k}{mode}; d={self._d}, "
                 f"n_tasks={self.n_tasks})")
@@ -351,24 +379,22 @@ class ELIRL(LifelongBase[TaskRecord]):
 
     # ---------------------------------------------------------------- algebra
     def _solve(self, A: FloatArray, b: FloatArray, T: int, rng: np.random.Generator,
-               d: int) -> FloatArray:
+               d: int, start: FloatArray, factor: Optional[Factor]
+               ) -> Tuple[FloatArray, Step]:
         """
         Solve vec(L) = (A/T + lam I)^{-1} (b/T), then re-draw zero columns (steps 5-6).
 
-        With ``rho > 0`` that solution starts the row-sparse L step
+        The solve is this learner's :attr:`basis_solver` (``start``: the previous
+        ``L`` (d, k), where the iterative solver starts; ``factor``: its
+        preconditioner, returned updated in the :class:`Step`). With ``rho > 0``
+        that solution starts the row-sparse L step
         (:func:`elirl_ros.core.variants.row_sparse_basis`), so the step stays a
-        pure function of ``(A, b, T)``.
+        pure function of ``(A, b, T)`` (and, iterative, of ``start`` and ``factor``).
         """
         k = self.k
-        # M in Fortran order, so LAPACK factors it in place: the same values as
-        # ``A / T`` (one division per entry), without f2py's slow transposing copy
-        # (A itself is kept in Fortran order, so this division is one plain pass).
-        M = np.empty((A.shape[0], A.shape[1]), order="F")
-        np.divide(A, T, out=M)
-        M[np.diag_indices_from(M)] += self.lam
-        factor = scipy.linalg.cho_factor(M, lower=False, overwrite_a=True, check_finite=False)
-        vec_L = f64(scipy.linalg.cho_solve(factor, b / T, check_finite=False))
-        L = vec_L.reshape((d, k), order="F").copy()
+        step = self.basis_solver.solve(A, b, T, self.lam, start.reshape(-1, order="F"),
+                                       factor)
+        L = step.vec_L.reshape((d, k), order="F").copy()
         if self.rho > 0.0 and T > 0:
             M_rho = np.divide(A, T)
             M_rho[np.diag_indices_from(M_rho)] += self.lam
@@ -376,7 +402,17 @@ class ELIRL(LifelongBase[TaskRecord]):
         for j in range(k):
             if L[:, j] @ L[:, j] < ZERO_COLUMN_TOL:
                 L[:, j] = rng.standard_normal(d)
-        return L
+        return L, step
+
+    def solver_stats(self) -> Dict[str, Any]:
+        """
+        Return the L step's counters (diagnostics): solver, solves, factorisations, ...
+
+        ``fallbacks``: iterative steps that did not converge within
+        ``solver_max_iter`` iterations and were solved exactly (see
+        :class:`~elirl_ros.core.lifelong.solvers.SolverStats`).
+        """
+        return {"solver": self.solver, **self._solver_stats.as_dict()}
 
     def _code(self, alpha: FloatArray, hessian: FloatArray, L: FloatArray,
               objective: Optional[variants.EncodingObjective]) -> FloatArray:
@@ -461,6 +497,8 @@ class ELIRL(LifelongBase[TaskRecord]):
         rng = _copy_rng(self._rng)
         old = self._records.get(task_id)
         L0 = self._L0
+        factor = self._factor
+        steps: List[Step] = []
         # ---- the state without this task
         A: FloatArray
         b: FloatArray
@@ -475,6 +513,7 @@ class ELIRL(LifelongBase[TaskRecord]):
         elif self._without is not None and self._without.task_id == task_id:
             A, b, L = self._without.A, self._without.b, self._without.L
             rng.bit_generator.state = self._without.rng_state
+            factor = self._without.factor
             T_base = self.n_tasks - 1
         else:
             T_base = self.n_tasks - 1
@@ -486,9 +525,11 @@ class ELIRL(LifelongBase[TaskRecord]):
                 s_o, H_o = old.s_basis, old.hessian
                 A = _freeze(_kron_update(self._A, s_o, H_o, np.subtract))
                 b = _freeze(self._b - np.kron(s_o, H_o @ old.alpha))
-                L = _freeze(self._solve(A, b, T_base, rng, d))
+                L, step = self._solve(A, b, T_base, rng, d, self._L, factor)
+                L, factor = _freeze(L), step.factor
+                steps.append(step)
         without = _Without(task_id, _readonly(A), _readonly(b), _readonly(L),
-                           dict(rng.bit_generator.state))   # arrays: fresh or frozen
+                           dict(rng.bit_generator.state), factor)   # arrays: fresh or frozen
         # ---- encode (step 3, or one-hot initialisation)
         index = old.index if old is not None else len(self._order)
         one_hot = self._one_hot_index(task_id)
@@ -499,7 +540,8 @@ class ELIRL(LifelongBase[TaskRecord]):
             s = self._code(alpha, hessian, L, objective)
         # ---- accumulate and solve (steps 4-6)
         A_new, b_new = _add_contribution(A, b, (s, hessian, alpha))
-        L_new = self._solve(A_new, b_new, T_base + 1, rng, d)
+        L_new, step = self._solve(A_new, b_new, T_base + 1, rng, d, L, factor)
+        steps.append(step)
         if not np.all(np.isfinite(L_new)):  # pragma: no cover - guarded by validation
             raise FloatingPointError("non-finite basis after the update")
         # ---- commit (nothing above mutated self)
@@ -520,6 +562,9 @@ class ELIRL(LifelongBase[TaskRecord]):
         self._b = _freeze(b_new)
         self._rng = rng
         self._without = without
+        self._factor = step.factor
+        for done in steps:
+            self._solver_stats.add(done)
         self._update_count += 1
         return s_ro
 
@@ -708,7 +753,11 @@ class ELIRL(LifelongBase[TaskRecord]):
         if self._without is not None:
             w = self._without
             arrays["without_A"], arrays["without_b"], arrays["without_L"] = w.A, w.b, w.L
-            without = {"task_id": w.task_id, "rng_state": w.rng_state}
+            without = {"task_id": w.task_id, "rng_state": w.rng_state,
+                       "factor": _factor_key(w.factor, self._factor)}
+            if without["factor"] == "own" and w.factor is not None:
+                arrays["without_factor"] = w.factor.c
+                without["factor_state"] = w.factor.state()
             # A and b are the state without the last task plus its contribution;
             # when that recomputation is bit-exact, store A and b only once.
             A_re, b_re = _add_contribution(w.A, w.b, self._records[w.task_id])
@@ -718,13 +767,16 @@ class ELIRL(LifelongBase[TaskRecord]):
             arrays["L"], arrays["L0"] = self._L, self._L0
             if not derived and self._A is not None and self._b is not None:
                 arrays["A"], arrays["b"] = self._A, self._b
+        if self._factor is not None:
+            arrays["factor"] = self._factor.c
         header = {
             "format": FORMAT_NAME,
             "version": FORMAT_VERSION,
             "params": {"k": self.k, "mu": self.mu, "lam": self.lam, "seed": self.seed,
                        "init_with_first_k": self.init_with_first_k,
                        "encoding": self.encoding, "prior_weight": self.prior_weight,
-                       "map_rounds": self.map_rounds, "rho": self.rho},
+                       "map_rounds": self.map_rounds, "rho": self.rho,
+                       "solver": self.solver, "solver_max_iter": self.solver_max_iter},
             "d": self._d,
             "update_count": self._update_count,
             "rng_state": self._rng.bit_generator.state,
@@ -732,6 +784,8 @@ class ELIRL(LifelongBase[TaskRecord]):
             "without": without,
             "A_b_derived": derived,
             "task_rows": task_rows,
+            "solver_stats": self._solver_stats.as_dict(),
+            "factor_state": self._factor.state() if self._factor is not None else None,
         }
         write_checked_npz(path, header, arrays)
 
@@ -744,15 +798,26 @@ class ELIRL(LifelongBase[TaskRecord]):
                   init_with_first_k=p["init_with_first_k"],
                   encoding=p.get("encoding", "paper"),
                   prior_weight=p.get("prior_weight", 1.0), map_rounds=p.get("map_rounds", 2),
-                  rho=p.get("rho", 0.0))
+                  rho=p.get("rho", 0.0),
+                  # files from before the iterative solver were learned with the exact one
+                  solver=p.get("solver", "exact"),
+                  solver_max_iter=p.get("solver_max_iter", DEFAULT_MAX_ITER))
+        obj._solver_stats = SolverStats(**header.get("solver_stats", {}))
+        if "factor" in arrays:
+            obj._factor = Factor(_readonly_fortran(arrays["factor"]), *header["factor_state"])
         obj._rng.bit_generator.state = header["rng_state"]
         obj._update_count = int(header["update_count"])
         d = header["d"]
         w = header["without"]
         if w is not None:
+            key = w.get("factor")
+            w_factor = (obj._factor if key == "current" else
+                        Factor(_readonly_fortran(arrays["without_factor"]),
+                               *w["factor_state"]) if key == "own"
+                        else None)
             obj._without = _Without(w["task_id"], _readonly(arrays["without_A"]),
                                     _readonly(arrays["without_b"]),
-                                    _readonly(arrays["without_L"]), w["rng_state"])
+                                    _readonly(arrays["without_L"]), w["rng_state"], w_factor)
         if d is not None:
             obj._d = int(d)
             obj._L, obj._L0 = _readonly(arrays["L"]), _readonly(arrays["L0"])
@@ -792,6 +857,20 @@ class ELIRL(LifelongBase[TaskRecord]):
                     or obj._A.shape != (dk, dk) or obj._b.shape != (dk,)):
                 raise ValueError("array shapes disagree with d and k")
         return obj
+
+
+def _factor_key(factor: Optional[Factor], current: Optional[Factor]) -> Optional[str]:
+    """Return how a file stores the "without" state's factor: None, "current" or "own"."""
+    if factor is None:
+        return None
+    return "current" if factor is current else "own"
+
+
+def _readonly_fortran(arr: npt.NDArray[Any]) -> FloatArray:
+    """Return a loaded factor as a read-only float64 array in Fortran order."""
+    out = np.asfortranarray(arr, dtype=np.float64)
+    out.flags.writeable = False
+    return out
 
 
 def _add_contribution(A: FloatArray, b: FloatArray, rec: Contribution

@@ -521,4 +521,12 @@ class LearnerEngine:
             'fits_buffered': len(s.buffered_fits),
             'version': s.version,
             'last_error': s.last_error,
+            # L steps the iterative solver handed to the exact one (ELIRL.solver_stats)
+            'solver_fallbacks': _solver_fallbacks(self.elirl),
         }
+
+
+def _solver_fallbacks(learner: Optional[LifelongLearner]) -> int:
+    """Return the learner's count of L-step fallbacks to the exact solve (0 if it has none)."""
+    stats = getattr(learner, 'solver_stats', None)
+    return int(stats()['fallbacks']) if stats is not None else 0

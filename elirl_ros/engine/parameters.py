@@ -46,7 +46,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     'Parameter', 'Requires', 'PARAMETERS', 'RULES', 'LEARNER_NODE', 'FITTER_NODE', 'ELIRL',
-    'CROSS_DOMAIN', 'LEARNERS', 'HESSIAN_METHODS', 'ENCODING_MODES', 'PSI_PRIORS',
+    'CROSS_DOMAIN', 'LEARNERS', 'HESSIAN_METHODS', 'ENCODING_MODES', 'PSI_PRIORS', 'SOLVERS',
     'DEMONSTRATION_DURABILITIES', 'check', 'check_config', 'check_rules', 'config_error',
     'constraint_text', 'engine_default', 'engine_names', 'engine_values', 'learner_kwargs',
     'learning_params', 'markdown_table', 'node_parameters',
@@ -68,6 +68,8 @@ HESSIAN_METHODS = ('exact', 'covariance', 'sampled', 'identity')
 #: ELIRL's encoding modes (``elirl_ros.core.variants.ENCODINGS``; repeated here so that
 #: the engine's records import numpy only): the paper's, direct encoding, MAP.
 ENCODING_MODES = ('paper', 'direct', 'map')
+#: ELIRL's L-step solvers (``elirl_ros.core.lifelong.solvers.SOLVERS``).
+SOLVERS = ('exact', 'iterative')
 #: Centres of the cross-domain ridge on each Psi_g.
 PSI_PRIORS = ('zero', 'initial')
 #: Durabilities of the learner's ``demonstrations`` subscription.
@@ -312,6 +314,29 @@ _ROWS = (
               "or call `get_task_reward`. Needs each task's demonstrations (`TaskFit` "
               'messages are refused with `invalid_fit`) and discrete tasks; single-domain '
               'only; a knowledge base keeps it', 0, 10**6, engine=True, omit_at=(0,)),
+    Parameter('solver', str, 'exact', "ELIRL's L-step solver: 'iterative' (conjugate "
+              'gradients warm started from the previous L, preconditioned with an earlier '
+              "Cholesky factor; the exact solve where it does not converge) or 'exact' (a "
+              'Cholesky factorisation every update); the same L to 1e-9 (relative); '
+              'faster from d k of about 1000; single-domain only; a knowledge base keeps the '
+              'solver it was saved with',
+              "how ELIRL's L step (spec 2 step 5) is solved: `iterative` conjugate gradients "
+              'warm started from the previous `L` and preconditioned with the Cholesky '
+              'factor of an earlier update (the exact solve, which refreshes that factor, '
+              'where it does not converge within `solver_max_iter` iterations); `exact` a '
+              'Cholesky factorisation on every update. The same `L` to 1e-9 (relative); '
+              '`iterative` is faster from `d k` of about 1000 on (`benchmarks/results/lstep.md`'
+              "); `exact` stays the default: no faster below that, and `encoding: map`'s "
+              'refits amplify the 1e-13 difference to 1e-4 over a few revisits. Single-domain '
+              'only; a knowledge base keeps the solver it was saved with (`exact` for those '
+              'saved before this key)',
+              choices=SOLVERS, engine=True, learner_args={ELIRL: 'solver'}, learned=False),
+    Parameter('solver_max_iter', int, 25, "solver 'iterative' only: conjugate-gradient "
+              'iterations before an update falls back to the exact solve',
+              '`solver: iterative` only: conjugate-gradient iterations before an update '
+              'falls back to the exact solve (counted in the `solver_fallbacks` '
+              'diagnostic)', 1, 10**6, engine=True,
+              learner_args={ELIRL: 'solver_max_iter'}, learned=False),
     Parameter('max_queued_messages', int, 100000, 'messages waiting for the worker before '
               'new ones are dropped (queue_overflow)', 'messages waiting for the worker '
               'before new ones are dropped (`queue_overflow`)', 1, 10**8, read_only=False,

@@ -196,6 +196,15 @@ class EngineConfig:
         tasks; single-domain only. ``L``, the codes and every update are the
         same as with 0: only the rewards differ. Part of :meth:`learning_params`
         when not 0.
+    solver : {'exact', 'iterative'}
+        How ELIRL's L step is solved (``ELIRL(solver=...)``,
+        :mod:`elirl_ros.core.lifelong.solvers`): a Cholesky factorisation on
+        every update (default), or preconditioned conjugate gradients warm
+        started from the previous L; the same L to 1e-9. Not part of
+        :meth:`learning_params`: a loaded knowledge base keeps its own.
+    solver_max_iter : int
+        ``solver='iterative'`` only: iterations before a step falls back to the
+        exact solve.
 
     """
 
@@ -223,6 +232,8 @@ class EngineConfig:
     map_rounds: int = engine_default('map_rounds')
     rho: float = engine_default('rho')
     support_size: int = engine_default('support_size')
+    solver: str = engine_default('solver')
+    solver_max_iter: int = engine_default('solver_max_iter')
 
     #: The fields that only the cross-domain learner reads.
     CROSS_DOMAIN_FIELDS = tuple(n for n, p in PARAMETERS.items()

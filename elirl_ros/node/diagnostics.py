@@ -65,6 +65,7 @@ def learner_status(name: str, stats: Mapping[str, Any], level: int, *, fit_worke
         'last_error': s['last_error'],
         'save_error': s.get('save_error', ''),
         'save_failures': s.get('save_failures', 0),
+        'solver_fallbacks': s.get('solver_fallbacks', 0),
     }
     for reason in REJECT_REASONS + NODE_REJECT_REASONS:
         values[f'rejects.{reason}'] = s['rejects'].get(reason, 0)

@@ -8,6 +8,8 @@ module                      what
                             ELIRL share (records, one-hot rule, files)
 :mod:`.encoders`            ELIRL's encoding modes (paper, direct, MAP)
 :mod:`.readout`             reward read-outs (``L s``, shared-support refit)
+:mod:`.solvers`             ELIRL's L-step solvers (exact Cholesky, warm-started
+                            preconditioned conjugate gradients)
 :mod:`.model`               :class:`LifelongModel` (``observe(task_id, fit,
                             data)``, ``theta``, save/load) and :class:`TaskData`
 ==========================  ===================================================

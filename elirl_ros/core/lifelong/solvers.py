@@ -1,0 +1,342 @@
+"""
+ELIRL's L step (spec 2 step 5): the linear solve ``vec(L) = (A/T + lam I)^{-1} (b/T)``.
+
+Two solvers (``ELIRL(solver=...)``), on the same ``(A, b, T)``:
+
+* :class:`ExactSolver` (``"exact"``): the Cholesky factorisation of
+  ``M = A/T + lam I`` (dk x dk) and a solve, from scratch on every update
+  (O((dk)^3): 18 ms at dk = 1090, 99 ms at dk = 2180 on the 2-core development
+  machine, one BLAS thread);
+* :class:`IterativeSolver` (``"iterative"``): preconditioned conjugate gradients
+  (:func:`pcg`) on ``M x = b/T``, warm started from the previous ``L`` and
+  preconditioned with the Cholesky factor of an EARLIER system ``M_0 = A_0/T_0 +
+  lam I`` (a :class:`Factor`, kept between updates): one iteration is a
+  symmetric matrix-vector product with ``A`` and two triangular solves with the
+  factor, O((dk)^2) (0.5 ms at dk = 1090). One task changes ``A`` by
+  ``(s s^T) kron H`` and ``T`` by one, so ``M_0^{-1} M`` has its eigenvalues in a
+  cluster near 1 (of width about ``(T - T_0) / T``) plus at most ``rank(H)``
+  outliers per update since ``T_0``, which CG removes in about as many
+  iterations. The iterations grow as the factor ages; it is refreshed (the next
+  step is the exact solve, whose factor preconditions the steps after it) when
+  the last step's iterations exceed the mean cost per step since the factor was
+  made, counting the factorisation as :func:`refresh_cost` iterations (the
+  rule that minimises the mean cost when the cost per step grows; a
+  deterministic cost model, not a timing, so the schedule is reproducible).
+  When the iteration has not met its tolerance after ``max_iter`` iterations
+  the step falls back to the exact solve at once (counted in
+  :attr:`SolverStats.fallbacks`).
+
+Stopping rule: ``||z|| <= CG_RTOL ||x||`` with ``z = M_0^{-1} r`` the
+preconditioned residual, i.e. the preconditioner's estimate of the error
+``x* - x = M^{-1} r``; :data:`CG_RTOL` (1e-12) leaves three orders of
+magnitude between that estimate and the promised agreement with the exact
+solve (relative 1e-9, checked by ``test/test_core_solvers.py`` on streams of
+1,000 tasks with revisits). Both solvers are deterministic: the same
+``(A, b, T, L, factor)`` give bit-identical results, so live and offline
+learning, any ``fit_workers`` and a saved and loaded ELIRL (which saves the
+factor) agree bit for bit.
+
+scipy and numpy only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import numbers
+from typing import Any, Dict, List, NamedTuple, Optional, Tuple
+
+import numpy as np
+import scipy.linalg
+from scipy.linalg import blas
+
+from elirl_ros.core.base import FloatArray, f64
+
+__all__ = ['SOLVERS', 'CG_RTOL', 'DEFAULT_MAX_ITER', 'Factor', 'Step', 'SolverStats',
+           'refresh_cost',
+           'BasisSolver', 'ExactSolver', 'IterativeSolver', 'make_solver', 'system_matrix',
+           'cholesky_step', 'pcg']
+
+#: The L-step solvers by name (``ELIRL(solver=...)``).
+SOLVERS = ('exact', 'iterative')
+#: PCG stops when the preconditioned residual is this small relative to ``x``.
+CG_RTOL = 1e-12
+#: Default iteration cap of the iterative solver before it falls back to the exact one.
+DEFAULT_MAX_ITER = 25
+
+
+class Factor(NamedTuple):
+    """
+    Upper Cholesky factor ``R`` of an earlier system ``M_0 = A_0/T_0 + lam I = R^T R``.
+
+    ``c`` : ndarray of shape (dk, dk), Fortran order, read-only; its upper
+    triangle is ``R`` (the lower one is not read). ``solves`` and
+    ``iterations``: the PCG steps preconditioned with it so far and their
+    iterations; ``refresh``: the next step factorises afresh.
+    """
+
+    c: FloatArray
+    solves: int = 0
+    iterations: int = 0
+    refresh: bool = False
+
+    def state(self) -> List[Any]:
+        """Return ``[solves, iterations, refresh]`` (what a file keeps besides ``c``)."""
+        return [self.solves, self.iterations, self.refresh]
+
+
+def refresh_cost(n: int) -> int:
+    """
+    Return what a factorisation of an (n, n) system costs, in PCG iterations (model).
+
+    Measured on the development machine (one BLAS thread): ``potrf`` takes as
+    long as 6 iterations at n = 250, 36 at 1090, 47 at 2180 (an iteration is one
+    ``symv`` and two ``trsv``), about n / 30; the system matrix's assembly
+    adds a few.
+    """
+    return 4 + n // 30
+
+
+class Step(NamedTuple):
+    """One L step: ``vec(L)`` (dk,), the preconditioner after it, what it did."""
+
+    vec_L: FloatArray
+    factor: Optional[Factor]
+    iterations: int
+    factorised: bool
+    fell_back: bool
+
+
+@dataclasses.dataclass
+class SolverStats:
+    """
+    Counters of a learner's L steps (diagnostics; they never change a result).
+
+    Attributes
+    ----------
+    solves : int
+        L steps solved.
+    factorisations : int
+        Cholesky factorisations (every exact step; the iterative solver's first
+        step and fallbacks).
+    fallbacks : int
+        Iterative steps that did not converge within ``max_iter`` and were solved
+        exactly instead.
+    iterations : int
+        PCG iterations, all steps together.
+
+    """
+
+    solves: int = 0
+    factorisations: int = 0
+    fallbacks: int = 0
+    iterations: int = 0
+
+    def add(self, step: Step) -> None:
+        """Count one step."""
+        self.solves += 1
+        self.factorisations += int(step.factorised)
+        self.fallbacks += int(step.fell_back)
+        self.iterations += step.iterations
+
+    def as_dict(self) -> Dict[str, int]:
+        """Return the counters by name."""
+        return dataclasses.asdict(self)
+
+
+def system_matrix(A: FloatArray, T: int, lam: float) -> FloatArray:
+    """
+    Return ``M = A/T + lam I`` (dk, dk) in Fortran order (what LAPACK factors in place).
+
+    The same values as ``A / T`` (one division per entry) without f2py's slow
+    transposing copy (``A`` itself is kept in Fortran order, so the division is
+    one plain pass).
+    """
+    M = np.empty((A.shape[0], A.shape[1]), order="F")
+    np.divide(A, T, out=M)
+    M[np.diag_indices_from(M)] += lam
+    return M
+
+
+def cholesky_step(A: FloatArray, b: FloatArray, T: int, lam: float
+                  ) -> Tuple[FloatArray, FloatArray]:
+    """
+    Return ``x = (A/T + lam I)^{-1} (b/T)`` (dk,) and the upper Cholesky factor (dk, dk).
+
+    Spec 2 step 5 (the exact solve), with LAPACK's ``potrf`` / ``potrs``.
+    """
+    c, lower = scipy.linalg.cho_factor(system_matrix(A, T, lam), lower=False,
+                                       overwrite_a=True, check_finite=False)
+    x = f64(scipy.linalg.cho_solve((c, lower), b / T, check_finite=False))
+    return x, f64(c)
+
+
+def _symmetric(A: FloatArray) -> FloatArray:
+    """Return ``A`` (symmetric) as a Fortran-ordered array without a copy when possible."""
+    if A.flags.f_contiguous:
+        return A
+    if A.flags.c_contiguous:
+        return f64(A.T)   # the same matrix, in Fortran order
+    return f64(np.asfortranarray(A))
+
+
+def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor: Factor,
+        rtol: float = CG_RTOL, max_iter: int = DEFAULT_MAX_ITER
+        ) -> Tuple[FloatArray, int, bool]:
+    """
+    Solve ``(A/T + lam I) x = b/T`` by preconditioned conjugate gradients.
+
+    Parameters
+    ----------
+    A : ndarray of shape (dk, dk)
+        Symmetric PSD (exactly symmetric: only its upper triangle is read).
+    b : ndarray of shape (dk,)
+        The accumulated ``sum_t vec(H_t alpha_t s_t^T)``.
+    T : int >= 1
+        The number of tasks.
+    lam : float > 0
+        The ridge weight.
+    x0 : ndarray of shape (dk,)
+        Starting point (the previous ``vec(L)``).
+    factor : Factor
+        Preconditioner ``P = R^T R`` (an earlier system's Cholesky factor).
+    rtol : float
+        Stop when ``||P^{-1} r|| <= rtol ||x||``.
+    max_iter : int >= 1
+        Iteration cap.
+
+    Returns
+    -------
+    x : ndarray of shape (dk,)
+    iterations : int
+    converged : bool
+
+    """
+    a_f = _symmetric(A)
+    c = factor.c
+    inv_t = 1.0 / T
+
+    def matvec(v: FloatArray) -> FloatArray:
+        # y = (1/T) A v + lam v, reading A's upper triangle once
+        return f64(blas.dsymv(inv_t, a_f, v, beta=lam, y=v, lower=0))
+
+    def precondition(v: FloatArray) -> FloatArray:
+        # R^T w = v, then R z = w
+        return f64(blas.dtrsv(c, blas.dtrsv(c, v, trans=1, lower=0), trans=0, lower=0))
+
+    x = np.array(x0, dtype=np.float64, copy=True)
+    r = b * inv_t - matvec(x)
+    z = precondition(r)
+    p = z.copy()
+    rz = float(r @ z)
+    for it in range(max_iter + 1):
+        if float(np.sqrt(z @ z)) <= rtol * float(np.sqrt(x @ x)):
+            return x, it, True
+        if it == max_iter or not rz > 0.0:
+            break
+        q = matvec(p)
+        pq = float(p @ q)
+        if not pq > 0.0:
+            break
+        step = rz / pq
+        x += step * p
+        r -= step * q
+        z = precondition(r)
+        rz_new = float(r @ z)
+        p *= rz_new / rz
+        p += z
+        rz = rz_new
+    return x, min(it, max_iter), False
+
+
+class BasisSolver:
+    """
+    The exact L step (:class:`ExactSolver`); the base of the iterative one.
+
+    :meth:`solve` is a pure function of its arguments: the preconditioner is
+    passed in and returned (the learner keeps it with its other state).
+    """
+
+    name = 'exact'
+
+    def __repr__(self) -> str:
+        return f'{type(self).__name__}()'
+
+    def params(self) -> Dict[str, Any]:
+        """Return the solver's own hyper-parameters (saved with the learner)."""
+        return {}
+
+    def solve(self, A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray,
+              factor: Optional[Factor]) -> Step:
+        """
+        Return the L step for ``(A (dk, dk), b (dk,), T)``, started at ``x0`` (dk,).
+
+        ``factor``: the preconditioner from the previous step (None: none).
+        """
+        x, _ = cholesky_step(A, b, T, lam)
+        return Step(x, None, 0, True, False)
+
+
+ExactSolver = BasisSolver
+
+
+class IterativeSolver(BasisSolver):
+    """
+    PCG warm started from the previous ``L``, exact solve as the fallback (module doc).
+
+    Parameters
+    ----------
+    max_iter : int >= 1, default :data:`DEFAULT_MAX_ITER`
+        Iterations before the step falls back to the exact solve (whose factor
+        then preconditions the following steps).
+
+    """
+
+    name = 'iterative'
+
+    def __init__(self, max_iter: int = DEFAULT_MAX_ITER) -> None:
+        if isinstance(max_iter, bool) or not isinstance(max_iter, numbers.Integral) \
+                or max_iter < 1:
+            raise ValueError(f'solver_max_iter must be an integer >= 1; got '
+                             f'solver_max_iter={max_iter!r}')
+        self.max_iter: int = int(max_iter)
+
+    def __repr__(self) -> str:
+        return f'IterativeSolver(max_iter={self.max_iter})'
+
+    def params(self) -> Dict[str, Any]:
+        """Return ``max_iter``."""
+        return {'solver_max_iter': self.max_iter}
+
+    def solve(self, A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray,
+              factor: Optional[Factor]) -> Step:
+        """
+        Return PCG's step, or the exact one with a new factor (module docstring).
+
+        The exact one: without a factor (the first step), when the last step
+        asked for a refresh, or when PCG does not converge (a fallback).
+        """
+        iterations = 0
+        usable = factor is not None and factor.c.shape == A.shape
+        if factor is not None and usable and not factor.refresh:
+            x, iterations, converged = pcg(A, b, T, lam, x0, factor, max_iter=self.max_iter)
+            if converged:
+                solves, total = factor.solves + 1, factor.iterations + iterations
+                refresh = iterations * solves > refresh_cost(A.shape[0]) + total
+                return Step(x, factor._replace(solves=solves, iterations=total,
+                                               refresh=refresh), iterations, False, False)
+        x, c = cholesky_step(A, b, T, lam)
+        c.flags.writeable = False
+        fell_back = factor is not None and usable and not factor.refresh
+        return Step(x, Factor(c), iterations, True, fell_back)
+
+
+def make_solver(name: str, *, max_iter: int = DEFAULT_MAX_ITER) -> BasisSolver:
+    """
+    Return the L-step solver ``name`` (``"exact"`` or ``"iterative"``).
+
+    ``max_iter`` is :class:`IterativeSolver`'s (validated for both).
+    """
+    if name not in SOLVERS:
+        raise ValueError(f'solver must be one of {SOLVERS}; got solver={name!r}')
+    iterative = IterativeSolver(max_iter)
+    return iterative if name == 'iterative' else ExactSolver()

@@ -1,0 +1,219 @@
+"""Tests for ELIRL's L-step solvers (elirl_ros.core.lifelong.solvers, issue 30)."""
+
+import numpy as np
+import pytest
+
+from elirl_ros.core import elirl as elirl_mod
+from elirl_ros.core.elirl import ELIRL
+from elirl_ros.core.io import read_checked_npz, write_checked_npz
+from elirl_ros.core.lasso import kkt_violation
+from elirl_ros.core.lifelong import solvers
+from elirl_ros.core.lifelong.solvers import (Factor, IterativeSolver, cholesky_step, make_solver,
+                                             pcg)
+from elirl_ros.engine import parameters
+
+#: The promised agreement of the iterative L with the exact solve (relative).
+L_RTOL = 1e-9
+
+
+def _stream(seed, n, d, rank, revisit=0.0):
+    """Return ``n`` observations (task_id, alpha (d,), H (d, d) of rank ``rank``)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        tid = int(rng.integers(0, i)) if i > 10 and rng.random() < revisit else i
+        B = rng.standard_normal((d, rank))
+        out.append((tid, rng.standard_normal(d), B @ B.T / rank))
+    return out
+
+
+def _exact_error(m):
+    """Return how far ``m.L`` is from the exact solve of its (A, b, T) (drawn columns out)."""
+    x, _ = cholesky_step(m.A, m.b, m.n_tasks, m.lam)
+    X = x.reshape(m.L.shape, order="F")
+    solved = (X * X).sum(axis=0) >= 1e-10        # the others were re-drawn (step 6)
+    return float(np.linalg.norm((m.L - X)[:, solved]) / np.linalg.norm(X[:, solved]))
+
+
+def _run(stream, check_every, **kwargs):
+    m = ELIRL(kwargs.pop("k", 4), kwargs.pop("mu", 0.5), 1e-2, seed=3, **kwargs)
+    worst = 0.0
+    for i, (tid, alpha, H) in enumerate(stream):
+        m.observe(tid, alpha, H)
+        if i % check_every == 0 or i == len(stream) - 1:
+            worst = max(worst, _exact_error(m))
+    return m, worst
+
+
+@pytest.mark.parametrize("d, k, rank, revisit", [(6, 3, 2, 0.0), (8, 4, 8, 0.2),
+                                                 (12, 5, 3, 0.1)])
+def test_iterative_L_equals_the_exact_solve_on_streams_of_1000_tasks(d, k, rank, revisit):
+    stream = _stream(d + k, 1000, d, rank, revisit)
+    it, worst = _run(stream, 10, k=k, solver="iterative")
+    assert worst <= L_RTOL
+    ex, _ = _run(stream, 10 ** 9, k=k, solver="exact")
+    st = it.solver_stats()
+    assert st["solver"] == "iterative" and st["solves"] >= 1000
+    # the factorisations are refreshes, not one per step (the point of the solver)
+    assert st["factorisations"] < st["solves"] / 3
+    assert ex.solver_stats()["factorisations"] == ex.solver_stats()["solves"]
+    # the two learners only differ by the solves' rounding, carried through the codes
+    np.testing.assert_allclose(it.L, ex.L, rtol=1e-6, atol=1e-9)
+
+
+def test_iterative_L_at_d_50():
+    stream = _stream(50, 1000, 50, 10)
+    it, worst = _run(stream, 50, k=5, solver="iterative")
+    assert worst <= L_RTOL
+    assert it.solver_stats()["factorisations"] < it.solver_stats()["solves"] / 3
+
+
+def test_codes_stay_kkt_optimal_with_the_iterative_solver():
+    mu = 0.5
+    m = ELIRL(4, mu, 1e-2, seed=3, init_with_first_k=False, solver="iterative")
+    for tid, alpha, H in _stream(7, 300, 8, 4, revisit=0.2):
+        m.observe(tid, alpha, H)
+        # the code was encoded against the basis without the task
+        rec = m.task(tid)
+        L_without = m._without.L
+        assert kkt_violation(rec.s, rec.alpha, rec.hessian, L_without, mu) <= 1e-6
+    m.reencode_all()
+    for tid in m.task_ids:
+        rec = m.task(tid)
+        assert kkt_violation(rec.s, rec.alpha, rec.hessian, m.L, mu) <= 1e-6
+
+
+def test_max_iter_1_falls_back_to_the_exact_solve_every_step():
+    stream = _stream(11, 200, 6, 3, revisit=0.2)
+    it, _ = _run(stream, 10 ** 9, solver="iterative", solver_max_iter=1)
+    ex, _ = _run(stream, 10 ** 9, solver="exact")
+    st = it.solver_stats()
+    # the first step has no factor yet; every later PCG misses its tolerance in 1 iteration
+    assert st["fallbacks"] == st["solves"] - 1 == st["factorisations"] - 1
+    assert st["iterations"] == st["fallbacks"]
+    # each fallback is the exact solve: bit-identical learners
+    assert np.array_equal(it.L, ex.L) and np.array_equal(it.A, ex.A)
+
+
+def test_pcg_reports_non_convergence_and_the_solver_falls_back():
+    rng = np.random.default_rng(0)
+    G = rng.standard_normal((20, 20))
+    A = np.asfortranarray(G @ G.T)
+    b = rng.standard_normal(20)
+    x_exact, c = cholesky_step(A, b, 3, 0.1)
+    stale, _ = cholesky_step(np.asfortranarray(np.eye(20)), b, 1, 0.1)
+    _, c_stale = cholesky_step(np.asfortranarray(np.eye(20)), b, 1, 0.1)
+    x, its, ok = pcg(A, b, 3, 0.1, np.zeros(20), Factor(c_stale), max_iter=2)
+    assert not ok and its == 2
+    x, its, ok = pcg(A, b, 3, 0.1, np.zeros(20), Factor(c_stale), max_iter=200)
+    assert ok and np.linalg.norm(x - x_exact) <= 1e-10 * np.linalg.norm(x_exact)
+    step = IterativeSolver(2).solve(A, b, 3, 0.1, np.zeros(20), Factor(c_stale))
+    assert step.fell_back and step.factorised and np.array_equal(step.vec_L, x_exact)
+    assert np.array_equal(step.factor.c, c)
+    # a good preconditioner and start: converged at once
+    x, its, ok = pcg(A, b, 3, 0.1, x_exact, Factor(c), max_iter=1)
+    assert ok and its <= 1
+
+
+def test_refresh_is_planned_by_the_cost_model():
+    stream = _stream(5, 400, 10, 10)
+    m = ELIRL(5, 0.5, 1e-2, seed=3, solver="iterative", solver_max_iter=10 ** 4)
+    for tid, alpha, H in stream:
+        m.observe(tid, alpha, H)
+    st = m.solver_stats()
+    assert st["fallbacks"] == 0 and 1 < st["factorisations"] < st["solves"] / 3
+    assert solvers.refresh_cost(1090) == 4 + 1090 // 30
+
+
+def test_save_load_continues_bit_identically(tmp_path):
+    stream = _stream(21, 160, 7, 3, revisit=0.25)
+    a = ELIRL(4, 0.5, 1e-2, seed=3, solver="iterative")
+    for tid, alpha, H in stream[:80]:
+        a.observe(tid, alpha, H)
+    a.save(tmp_path / "m.npz")
+    b = ELIRL.load(tmp_path / "m.npz")
+    assert b.solver == "iterative" and b.solver_stats() == a.solver_stats()
+    assert np.array_equal(a._factor.c, b._factor.c) and a._factor.state() == b._factor.state()
+    last = stream[79][0]
+    rest = [(last, stream[81][1], stream[81][2])] + stream[80:]   # a revisit of the last task
+    for tid, alpha, H in rest:
+        a.observe(tid, alpha, H)
+        b.observe(tid, alpha, H)
+        assert np.array_equal(a.L, b.L) and np.array_equal(a.A, b.A)
+        assert a.solver_stats() == b.solver_stats()
+    for tid in a.task_ids:
+        assert np.array_equal(a.code(tid), b.code(tid))
+
+
+def test_revisit_of_the_most_recent_task_equals_its_first_arrival():
+    stream = _stream(31, 120, 6, 3)
+    alpha_new, H_new = stream[-1][1] + 0.1, stream[-1][2] * 1.5
+    a = ELIRL(3, 0.5, 1e-2, seed=3, solver="iterative")
+    b = ELIRL(3, 0.5, 1e-2, seed=3, solver="iterative")
+    for tid, alpha, H in stream[:-1]:
+        a.observe(tid, alpha, H)
+        b.observe(tid, alpha, H)
+    a.observe("last", stream[-1][1], stream[-1][2])
+    a.observe("last", alpha_new, H_new)
+    b.observe("last", alpha_new, H_new)
+    assert np.array_equal(a.L, b.L) and np.array_equal(a.code("last"), b.code("last"))
+    assert np.array_equal(a._factor.c, b._factor.c)
+
+
+def test_a_file_from_before_the_solver_loads_as_exact(tmp_path):
+    m = ELIRL(3, 0.5, 1e-2, seed=3, solver="exact")
+    for tid, alpha, H in _stream(41, 20, 5, 2):
+        m.observe(tid, alpha, H)
+    m.save(tmp_path / "new.npz")
+    header, arrays = read_checked_npz(tmp_path / "new.npz", expected_format=elirl_mod.FORMAT_NAME,
+                                      supported_versions=set(elirl_mod.SUPPORTED_VERSIONS))
+    for key in ("solver", "solver_max_iter"):
+        del header["params"][key]
+    for key in ("solver_stats", "factor_state"):
+        del header[key]
+    write_checked_npz(tmp_path / "old.npz", header, arrays)
+    old = ELIRL.load(tmp_path / "old.npz")
+    assert old.solver == "exact" and old.solver_stats()["solves"] == 0
+    assert np.array_equal(old.L, m.L)
+    alpha, H = _stream(42, 1, 5, 2)[0][1:]
+    m.observe("x", alpha, H)
+    old.observe("x", alpha, H)
+    assert np.array_equal(old.L, m.L)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"solver": "cg"}, r"solver must be one of \('exact', 'iterative'\); got solver='cg'"),
+    ({"solver_max_iter": 0}, "solver_max_iter must be an integer >= 1; got solver_max_iter=0"),
+    ({"solver_max_iter": True}, "solver_max_iter must be an integer >= 1"),
+])
+def test_bad_solver_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ELIRL(3, 0.5, 1e-2, **kwargs)
+
+
+def test_solver_names_agree_with_the_parameter_table():
+    assert set(parameters.SOLVERS) == set(solvers.SOLVERS)
+    assert parameters.PARAMETERS["solver"].default == "exact" == ELIRL(2, 1.0, 1.0).solver
+    assert parameters.PARAMETERS["solver_max_iter"].default == solvers.DEFAULT_MAX_ITER
+    assert repr(make_solver("iterative", max_iter=7)) == "IterativeSolver(max_iter=7)"
+    assert "solver='iterative'" in repr(ELIRL(2, 1.0, 1.0, solver="iterative"))
+    assert "solver" not in repr(ELIRL(2, 1.0, 1.0))
+
+
+def test_a_failure_inside_the_iterative_step_leaves_the_state_unchanged(monkeypatch):
+    m = ELIRL(3, 0.5, 1e-2, seed=3, init_with_first_k=False, solver="iterative")
+    stream = _stream(51, 40, 5, 2)
+    for tid, alpha, H in stream[:-1]:
+        m.observe(tid, alpha, H)
+    before = (m.L, m.A, m.b, m._factor, m._without, m.solver_stats(), m.update_count)
+
+    def boom(*args, **kwargs):
+        raise FloatingPointError("simulated failure")
+
+    monkeypatch.setattr(solvers.blas, "dsymv", boom)           # inside PCG
+    monkeypatch.setattr(solvers, "cholesky_step", boom)        # a refresh or fallback
+    for tid in (99, 0, stream[-2][0]):   # new task, older revisit, most-recent revisit
+        with pytest.raises(FloatingPointError):
+            m.observe(tid, *stream[-1][1:])
+        after = (m.L, m.A, m.b, m._factor, m._without, m.solver_stats(), m.update_count)
+        assert all(x is y or x == y for x, y in zip(before, after))
