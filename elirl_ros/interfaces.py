@@ -45,8 +45,9 @@ Why these depths
   complete current state: a late subscriber gets exactly one message and
   every task's current reward from it
   (:func:`elirl_ros.node.qos.rewards_from_knowledge_base`).
-- ``reward_map``: the most recently refit grid task's reward as an
-  OccupancyGrid (:mod:`elirl_ros.node.reward_map`): depth 1.
+- ``reward_map``: the most recently refit grid or continuous task's reward
+  as an OccupancyGrid (a continuous task's sampled over its workspace,
+  :mod:`elirl_ros.node.reward_map`): depth 1.
 - ``task_fits``: base-learner fits from ``fitter`` nodes (fits where the data
   is): events like demonstrations (volatile: a learner started late must not
   apply a stale backlog twice), reliable and deep (1000) so a burst from many

@@ -65,14 +65,33 @@ def direct_core_thetas(messages, config):
 
 
 def test_node_continuous_replay_matches_offline_and_core(client):
+    from nav_msgs.msg import OccupancyGrid
+
+    from elirl_ros.convert import task_spec_from_msg
+    from elirl_ros.engine.kinds import ContinuousKind
+    from elirl_ros.node import qos
+    from elirl_ros.node.reward_map import reward_map_cells, workspace_map
     messages = bag_messages(BAG)
     offline, _ = learn_from_bag(BAG, engine_config())
     ids = [m.task_id for k, m in messages if k == 'task']
+    maps = []
+    client.node.create_subscription(OccupancyGrid, 'reward_map', maps.append,
+                                    qos.profile('reward_map'))
     with start_learner() as learner:
         client.connect()
         for kind, msg in messages:
             client.send(kind, msg)
         live = final_thetas(client, ids)
+        # reward_map: the last refit task's reward field over its workspace (issue 24)
+        last = [m for k, m in messages if k == 'demo'][-1].task_id
+        desc = next(m for k, m in messages if k == 'task' and m.task_id == last)
+        wmap = workspace_map(ContinuousKind().build_model(task_spec_from_msg(desc)))
+        want = reward_map_cells(wmap.state_rewards(live[last]))
+        assert client.spin_until(lambda: maps and np.array_equal(
+            np.array(maps[-1].data, dtype=np.int8), want))
+        grid = maps[-1].info
+        assert (grid.width, grid.height) == (wmap.geometry.width, wmap.geometry.height)
+        assert grid.origin.position.x == pytest.approx(wmap.geometry.origin_x)
         resp = client.reward(ids[0])
         assert resp.message == f'fitted by AMEIRL(hessian={CONTINUOUS_HESSIAN})'
         assert len(resp.state_rewards) == 0 and len(resp.reward.theta) == 10

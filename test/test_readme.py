@@ -72,6 +72,12 @@ REGISTRY = {
         'package (replay)',
     ('### With the real `ros2 bag`', 'ros2 run elirl_ros learner &'):
         'test_rosbag2.py::test_ros2_bag_play_into_a_learner_equals_the_packages_replay',
+    ('### Continuous tasks (AME-IRL)',
+     'ros2 launch elirl_ros learner.launch.py namespace:=cont \\'):
+        'test_readme.py::test_continuous_tasks_block (learn, with plain Python; the '
+        'learner under /cont with config/learner_continuous.yaml, started as the launch '
+        'file does); launch arguments: test_ros2cli.py::test_ros2_launch_learner_with_'
+        'arguments',
     ('## The algorithm core as a library', 'import numpy as np'):
         'test_readme.py::test_core_library_block_output',
     ('## Experiments and results', 'python -m elirl_ros.experiments '):
@@ -321,6 +327,36 @@ def test_bag_info_and_learn_output(tmp_path):
                            capture_output=True, text=True, cwd=ROOT, env=env, timeout=600)
     assert learn.returncode == 0, learn.stderr
     quoted_output_matches(learn_q.replace('wrote rewards.json', f'wrote {out}'), learn.stdout)
+
+
+def test_continuous_tasks_block(tmp_path):
+    """Offline learning of the continuous sample bag (plain Python) and its params file."""
+    head = '### Continuous tasks (AME-IRL)'
+    code, = blocks(head, 'bash')
+    quoted, = [b for b in blocks(head, '') if b.startswith('$ ')]
+    cmd, want = quoted.split('\n', 1)
+    assert ' '.join(code.split('\n', 2)[2].replace('\\\n', ' ').split()).startswith(
+        ' '.join(cmd[2:].split()))                          # the block's line, run as quoted
+    args = cmd.split()[6:]                  # after '$ OPENBLAS_NUM_THREADS=1 python -m ... learn'
+    out = tmp_path / 'nav_rewards.json'
+    args[args.index('nav_rewards.json')] = str(out)
+    env = {k: v for k, v in os.environ.items()
+           if k not in ('AMENT_PREFIX_PATH', 'PYTHONPATH', 'LD_LIBRARY_PATH')}
+    env['OPENBLAS_NUM_THREADS'] = '1'
+    learn = subprocess.run([sys.executable, '-m', 'elirl_ros.bag', 'learn', *args],
+                           capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    assert learn.returncode == 0, learn.stderr
+    quoted_output_matches(want.replace('wrote nav_rewards.json', f'wrote {out}'),
+                          learn.stdout)
+    # the params file applies under the launch's namespace (it is keyed /**)
+    ros_helpers.require_ros()
+    proc = subprocess.run(
+        [sys.executable, '-m', 'elirl_ros.node.learner', '--smoke', '--ros-args', '-r',
+         '__ns:=/cont', '--params-file', 'config/learner_continuous.yaml'],
+        capture_output=True, text=True, cwd=ROOT, env=ros_helpers.ros_env(), timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert 'learner up: k=4 mu=0.1 lam=0.1' in proc.stdout + proc.stderr
+    assert 'matches no node' not in proc.stdout + proc.stderr
 
 
 def test_env_block_smoke():

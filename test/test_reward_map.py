@@ -40,3 +40,36 @@ def test_cells_are_the_documented_scaling():
     np.testing.assert_array_equal(reward_map_cells(np.full(5, 3.0)), np.zeros(5))
     with pytest.raises(ValueError, match='non-empty finite 1-D'):
         reward_map_cells(np.array([1.0, np.nan]))
+
+
+def test_workspace_map_samples_the_continuous_reward_field():
+    """A continuous task's map: theta . phi at cell centres (zero velocity and action)."""
+    from elirl_ros.core.continuous import make_task
+    from elirl_ros.node.reward_map import WORKSPACE_CELLS, workspace_map
+    task = make_task('point_mass', [0.1, 0.5], 'gaussian_bumps+control_cost+goal_distance',
+                     [2, -1.0, 0.0, 1.0, 0.5, 0.3, 0.2, 2.0, 0.0])
+    wmap = workspace_map(task)
+    g = wmap.geometry
+    assert max(g.width, g.height) == WORKSPACE_CELLS and g.resolution > 0
+    # the box covers the bumps (+- 2 widths) and the goal, with a margin
+    assert g.origin_x < -1.6 and g.origin_x + g.width * g.resolution > 2.0
+    assert g.origin_y < -0.6 and g.origin_y + g.height * g.resolution > 0.9
+    theta = np.array([1.0, -2.0, 0.5, 0.3])
+    r = wmap.state_rewards(theta)
+    assert r.shape == (g.width * g.height,)
+    # cell (i, j) (x fastest) is the reward at its centre
+    i, j = 7, 11
+    x = g.origin_x + (i + 0.5) * g.resolution
+    y = g.origin_y + (j + 0.5) * g.resolution
+    phi = task.features.values(np.array([[x, y, 0.0, 0.0]]), np.zeros((1, 2)))[0]
+    assert r[j * g.width + i] == pytest.approx(phi @ theta)
+    cells = reward_map_cells(r)
+    assert cells.min() == 0 and cells.max() == 100
+
+
+def test_workspace_map_without_places_is_the_unit_box():
+    from elirl_ros.core.continuous import make_task
+    from elirl_ros.node.reward_map import workspace_map
+    g = workspace_map(make_task('unicycle', [0.1], 'control_cost', []), cells=10).geometry
+    assert (g.width, g.height) == (10, 10)
+    assert g.origin_x == pytest.approx(-1.2) and g.resolution == pytest.approx(0.24)

@@ -13,6 +13,7 @@ from typing import Any, Dict, Iterable, Mapping, NamedTuple, Optional, Sequence,
 import numpy as np
 
 from elirl_ros.convert import fill_knowledge_base, fill_task_reward
+from elirl_ros.engine.records import KIND_CONTINUOUS
 from elirl_ros.node import qos
 
 __all__ = ['Snapshot', 'build_snapshot', 'doubles', 'Outputs']
@@ -88,7 +89,7 @@ class Outputs:
         self._OccupancyGrid = OccupancyGrid
         self._Rejection = Rejection
         self.last_refit: Optional[str] = None   # task whose reward task_rewards latches
-        self.grids: Dict[str, Any] = {}         # task_id -> reward_map.GridGeometry
+        self.grids: Dict[str, Any] = {}         # task_id -> GridGeometry or WorkspaceMap
         self.last_map: Optional[str] = None     # grid task whose reward reward_map latches
         self.pub_rewards = node.create_publisher(
             TaskReward, qos.TOPIC_TASK_REWARDS, qos.task_rewards_qos())
@@ -137,7 +138,7 @@ class Outputs:
     def _publish_map(self, rewards: Mapping[str, Any], grid_tasks: Sequence[str],
                      frame_id: str) -> None:
         """
-        Publish the reward map of the most recently refit grid task (latched, depth 1).
+        Publish the reward map of the most recently refit grid or continuous task (latched).
 
         One topic for the task whose reward just changed by its own fit: RViz /
         Foxglove show learning as it happens, at O(S) bytes per update whatever
@@ -148,17 +149,34 @@ class Outputs:
         from elirl_ros.node.reward_map import fill_reward_map
         if grid_tasks:
             self.last_map = grid_tasks[-1]
+        from elirl_ros.node.reward_map import WorkspaceMap
         t = self.last_map
         if t is None or t not in rewards or t not in self.grids:
             return
-        msg = fill_reward_map(self._OccupancyGrid(), self.grids[t], rewards[t].state_rewards,
+        grid = self.grids[t]
+        if isinstance(grid, WorkspaceMap):     # continuous: theta over the workspace
+            geometry, values = grid.geometry, grid.state_rewards(rewards[t].theta)
+        else:
+            geometry, values = grid, rewards[t].state_rewards
+        msg = fill_reward_map(self._OccupancyGrid(), geometry, values,
                               frame_id, self.node.get_clock().now().to_msg())
         self.pub_map.publish(msg)
 
     def note_grid(self, msg: Any, log: Any) -> None:
-        """Remember an accepted description's grid geometry (``reward_map``), if any."""
-        from elirl_ros.node.reward_map import grid_geometry
+        """
+        Remember an accepted description's map (``reward_map``), if it has one.
+
+        A grid geometry for a discrete task; for a continuous task, its features
+        sampled over its workspace (:func:`~elirl_ros.node.reward_map.workspace_map`).
+        """
+        from elirl_ros.node.reward_map import grid_geometry, workspace_map
         try:
+            if int(msg.kind) == KIND_CONTINUOUS:
+                from elirl_ros.convert import task_spec_from_msg
+                from elirl_ros.engine.kinds import ContinuousKind
+                task = ContinuousKind().build_model(task_spec_from_msg(msg))
+                self.grids[msg.task_id] = workspace_map(task)
+                return
             geometry = grid_geometry(msg)
         except ValueError as exc:
             log.warning(f'task {msg.task_id!r}: grid geometry ignored (no reward_map): {exc}')

@@ -1,10 +1,19 @@
 """
-The reward of a grid task as a ``nav_msgs/OccupancyGrid`` (topic ``reward_map``).
+The reward of a grid or continuous task as a ``nav_msgs/OccupancyGrid`` (``reward_map``).
 
 A discrete task whose ``TaskDescription`` gives a grid geometry (``grid_width *
 grid_height == num_states``; state s is cell x = s % grid_width, y = s //
 grid_width) has its per-state reward r = F theta (spec 1: r(s) = phi(s)^T
 theta_t) drawn as a map RViz and Foxglove show directly.
+
+A continuous task (``kind`` 1, a :class:`~elirl_ros.core.continuous.ContinuousTask`
+whose state starts with a position ``(x, y)``) has its reward field drawn the same
+way (:class:`WorkspaceMap`): r(cell) = theta^T phi(state, 0) at each cell centre of a
+grid over the task's workspace, the other state entries (velocity, heading) and
+the action zero, as in ``results/navigation/reward_fields.png``.  The workspace is
+the box around what the features name (each bump's centre +- 2 widths, the goal)
+with a 10 % margin, or [-1, 1]^2 when they name no place; square cells,
+:data:`WORKSPACE_CELLS` along the longer side.
 
 Scaling (OccupancyGrid cells are int8 in 0..100): cell s = round(100 (r(s) -
 min r) / (max r - min r)), so 0 is the task's lowest reward and 100 its highest
@@ -13,7 +22,8 @@ min r) / (max r - min r)), so 0 is the task's lowest reward and 100 its highest
 classes (:func:`fill_reward_map`), so this module imports no ROS package.
 """
 
-from typing import Any, NamedTuple
+import math
+from typing import Any, List, NamedTuple
 
 import numpy as np
 
@@ -87,3 +97,61 @@ def fill_reward_map(msg: Any, geometry: GridGeometry, state_rewards: np.ndarray,
     msg.info.origin.orientation.w = 1.0
     msg.data = array.array('b', cells.tobytes())
     return msg
+
+
+#: Cells along the longer side of a continuous task's workspace map.
+WORKSPACE_CELLS = 60
+
+
+class WorkspaceMap(NamedTuple):
+    """A continuous task's map: its grid and the features at every cell (cells, d)."""
+
+    geometry: GridGeometry
+    features: np.ndarray
+
+    def state_rewards(self, theta: np.ndarray) -> np.ndarray:
+        """Return the reward at every cell, (width * height,), row-major from the origin."""
+        out: np.ndarray = self.features @ np.asarray(theta, dtype=np.float64)
+        return out
+
+
+def workspace_map(task: Any, cells: int = WORKSPACE_CELLS) -> WorkspaceMap:
+    """
+    Sample a continuous task's features over its workspace (module docstring).
+
+    Parameters
+    ----------
+    task : ContinuousTask
+        Its state's first two entries are the position.
+    cells : int
+        Cells along the longer side.
+
+    Returns
+    -------
+    WorkspaceMap
+
+    """
+    points: List[np.ndarray] = []
+    for comp in task.features.components:
+        if hasattr(comp, 'centres'):
+            reach = 2.0 * np.asarray(comp.widths)[:, None]
+            points += [comp.centres - reach, comp.centres + reach]
+        if hasattr(comp, 'goal'):
+            points.append(np.asarray(comp.goal, dtype=np.float64).reshape(1, 2))
+    if points:
+        pts = np.concatenate(points)
+        low, high = pts.min(axis=0), pts.max(axis=0)
+    else:
+        low, high = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    span = np.maximum(high - low, 1e-6)
+    low, span = low - 0.1 * span, 1.2 * span
+    res = float(span.max()) / int(cells)
+    width, height = (max(1, int(math.ceil(float(v) / res - 1e-9))) for v in span)
+    xs = low[0] + res * (np.arange(width) + 0.5)
+    ys = low[1] + res * (np.arange(height) + 0.5)
+    px, py = np.meshgrid(xs, ys, indexing='xy')        # row-major, x fastest
+    states = np.zeros((width * height, task.state_dim))
+    states[:, 0], states[:, 1] = px.ravel(), py.ravel()
+    feats = task.features.values(states, np.zeros((width * height, task.action_dim)))
+    return WorkspaceMap(GridGeometry(width, height, res, float(low[0]), float(low[1])),
+                        np.ascontiguousarray(feats))
