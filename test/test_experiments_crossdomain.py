@@ -96,6 +96,14 @@ def test_quick_crossdomain_cli_writes_a_report_and_refuses_to_overwrite(tmp_path
     assert main(["crossdomain", "--quick", "--quiet", "--out", str(out)]) == 0
     text = (out / "report.md").read_text()
     assert "tasks seen per group" in text and "cross-domain" in text
+    from elirl_ros.experiments.report import machine_description
+    assert f"s on {machine_description()}." in text        # the machine it ran on, measured
+    stored = json.loads((out / "summary.json").read_text())
+    shuffled = json.loads(json.dumps(stored, sort_keys=True))   # rounds "1" < "10" < "2"
+    for doc in (text, X.render_markdown(shuffled, "cmd")):
+        table = doc.split("All tasks (re-optimised codes):")[1].split("\n\n")[1]
+        rows = [int(line.split("|")[1]) for line in table.splitlines()[2:]]
+        assert rows == sorted(rows) and len(rows) > 1         # numeric order, not "1, 10, 2"
     assert (out / "evd_train_soft.png").stat().st_size > 1000
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["params"]) == set(X.LIFELONG)

@@ -57,7 +57,7 @@ from elirl_ros.core.elirl import ELIRL
 from elirl_ros.experiments.evaluation import TaskEvaluator
 from elirl_ros.experiments.protocol import (
     POLICIES, Progress, _child_seed, fit_tasks, hessians_for, mean_se)
-from elirl_ros.experiments.report import write_json
+from elirl_ros.experiments.report import machine_description, write_json
 
 __all__ = ["CrossDomainConfig", "get_crossdomain_config", "make_groups", "run_crossdomain",
            "write_crossdomain_report", "main", "FULL_GROUPS"]
@@ -440,6 +440,7 @@ def run_crossdomain(config: CrossDomainConfig,
         for p in policies:
             raw[f"evd/{inst}/{p}"] = evd[inst][p]     # (method, elirl|reopt, O, C, T)
     summary["total_seconds"] = time.perf_counter() - t_total
+    summary["machine"] = machine_description()
     return summary, raw
 
 
@@ -494,12 +495,22 @@ def _cell(entry: Dict[str, float]) -> str:
     return f"{entry['mean']:.3g} ± {entry['se']:.2g}"
 
 
+def _by_round(entry: Dict[str, Any]) -> List[Tuple[str, Any]]:
+    """Return a table's rows in numeric order of their round (JSON keys are strings)."""
+    return sorted(entry.items(), key=lambda kv: int(kv[0]))
+
+
+def _machine(summary: Dict[str, Any]) -> str:
+    """Return the machine the summary's run was on (recorded by the run itself)."""
+    return summary.get("machine") or "a machine the summary does not record"
+
+
 def render_markdown(summary: Dict[str, Any], command: str, notes: str = "") -> str:
     """Render the report's Markdown from a summary."""
     cfg = summary["config"]
     lines = [f"# Cross-domain transfer (spec 5, Appendix C): `{summary['name']}`", "",
              f"Command: `{command}` (`OPENBLAS_NUM_THREADS=1`); total "
-             f"{summary['total_seconds']:.0f} s on the shared 2-core development machine.", ""]
+             f"{summary['total_seconds']:.0f} s on {_machine(summary)}.", ""]
     if cfg.get("label"):
         lines += [f"**Scale:** {cfg['label']}.", ""]
     groups = ", ".join(f"{n}×{n}/c1={c}" for n, c in cfg["groups"])
@@ -526,7 +537,7 @@ def render_markdown(summary: Dict[str, Any], command: str, notes: str = "") -> s
             lines += [f"## EVD ({p}) on the {inst} layouts against tasks seen per group", "",
                       "All tasks (re-optimised codes):", "", head,
                       "|" + "---|" * (1 + len(METHODS) + len(cross))]
-            for r, row in entry.items():
+            for r, row in _by_round(entry):
                 c = row["all"]
                 cells = [_cell(c["maxent"])] + [_cell(c[f"{m}/elirl_reopt"]) for m in LIFELONG]
                 cells += [_cell(c[f"{m}_minus_pergroup"]) for m in cross]
@@ -534,7 +545,7 @@ def render_markdown(summary: Dict[str, Any], command: str, notes: str = "") -> s
             lines += ["", "Seen tasks only (codes as learned; pooled over orderings):", "",
                       "| tasks seen per group | " + " | ".join(METHODS) + " |",
                       "|" + "---|" * (1 + len(METHODS))]
-            for r, row in entry.items():
+            for r, row in _by_round(entry):
                 c = row["all"]
                 lines.append(f"| {r} | " + " | ".join(_cell(c[f"{m}/seen"])
                                                       for m in METHODS) + " |")
@@ -542,7 +553,7 @@ def render_markdown(summary: Dict[str, Any], command: str, notes: str = "") -> s
     lines += ["## By grid size (soft EVD, training layouts, all tasks, re-optimised codes)", "",
               "| tasks seen per group | groups | " + " | ".join(METHODS) + " |",
               "|" + "---|" * (2 + len(METHODS))]
-    for r, row in summary["evd"]["train"]["soft"].items():
+    for r, row in _by_round(summary["evd"]["train"]["soft"]):
         for band in ("n <= 12", "n > 12"):
             if band in row:
                 c = row[band]
@@ -734,6 +745,7 @@ def run_mixed(quick: bool = False, seed: int = 0,
                 entry["diff"][m] = [_stats(per_task[c] - base[c]) for c in range(len(rounds))]
         out["groups"][name] = entry
     out["total_seconds"] = time.perf_counter() - t0
+    out["machine"] = machine_description()
     return out
 
 
@@ -741,7 +753,7 @@ def render_mixed(mixed: Dict[str, Any], command: str, notes: str = "") -> str:
     """Render the mixed study's Markdown."""
     lines = ["# Discrete and continuous groups behind one L (issue 10 item 4)", "",
              f"Command: `{command}` (`OPENBLAS_NUM_THREADS=1`); total "
-             f"{mixed['total_seconds']:.0f} s on the shared 2-core development machine.", "",
+             f"{mixed['total_seconds']:.0f} s on {_machine(mixed)}.", "",
              f"Group `grid`: {mixed['n_tasks_per_group']} Objectworld 8×8 tasks (c1 = 3, "
              "c2 = 1, d = 29, 4 demonstrations of 16 steps; MaxEnt IRL, covariance Hessian; "
              "soft EVD). Group `nav`: "

@@ -27,7 +27,30 @@ import numpy as np
 
 from elirl_ros.core.io import atomic_write
 
-__all__ = ["write_report", "rerender_report", "format_mean_se", "render_markdown", "write_json"]
+
+def machine_description() -> str:
+    """
+    Return the machine a run is on, from the machine itself, for a report's header.
+
+    CPU model (``/proc/cpuinfo``, else :func:`platform.processor`), logical cores,
+    OS and architecture, Python and numpy versions, and ``OPENBLAS_NUM_THREADS``.
+    """
+    model = ''
+    try:
+        with open('/proc/cpuinfo') as fh:
+            model = next((line.split(':', 1)[1].strip() for line in fh
+                          if line.startswith('model name')), '')
+    except OSError:
+        pass
+    model = model or platform.processor() or 'unknown CPU'
+    return (f"{model}, {os.cpu_count()} logical cores, {platform.system()} "
+            f"{platform.machine()}, Python {platform.python_version()}, numpy "
+            f"{np.__version__}, OPENBLAS_NUM_THREADS="
+            f"{os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}")
+
+
+__all__ = ["write_report", "rerender_report", "format_mean_se", "render_markdown", "write_json",
+           "machine_description"]
 
 METHOD_LABELS = {"maxent": "MaxEnt IRL (single task)", "elirl": "ELIRL",
                  "elirl_reopt": "ELIRL re-optimised", "mtmlirl": "MTMLIRL"}
