@@ -12,6 +12,7 @@ text and numbers, ``...`` lines and ``...`` inside a line skipped, timings free)
 
 import os
 import re
+import shlex
 import subprocess
 import sys
 
@@ -78,6 +79,9 @@ REGISTRY = {
         'learner under /cont with config/learner_continuous.yaml, started as the launch '
         'file does); launch arguments: test_ros2cli.py::test_ros2_launch_learner_with_'
         'arguments',
+    ('### Cross-domain groups', 'source tools/env.sh'):
+        'test_readme.py::test_crossdomain_walkthrough (the real ros2 run, replay and '
+        'service call)',
     ('## The algorithm core as a library', 'import numpy as np'):
         'test_readme.py::test_core_library_block_output',
     ('## Experiments and results', 'python -m elirl_ros.experiments '):
@@ -481,3 +485,47 @@ def test_make_demo_output(tmp_path):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     quoted_output_matches(quoted, proc.stdout, free)
     assert (tmp_path / 'reward_maps.png').is_file() and (tmp_path / 'evd_vs_tasks.png').is_file()
+
+
+def test_crossdomain_offline_block(tmp_path):
+    """The cross-domain section's offline learning output, as quoted."""
+    head = '### Cross-domain groups'
+    quoted, = [b for b in blocks(head, '') if b.startswith('$ ')]
+    cmd, want = quoted.split('\n', 1)
+    args = cmd.split()[6:]                  # after '$ OPENBLAS_NUM_THREADS=1 python -m ... learn'
+    env = dict(os.environ, OPENBLAS_NUM_THREADS='1')
+    learn = subprocess.run([sys.executable, '-m', 'elirl_ros.bag', 'learn', *args],
+                           capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    assert learn.returncode == 0, learn.stderr
+    quoted_output_matches(want, learn.stdout)
+
+
+@pytest.mark.slow
+@pytest.mark.ros2cli
+def test_crossdomain_walkthrough():
+    """The cross-domain section's commands with the real ``ros2``, as a user types them."""
+    ros_helpers.require_ros2()
+    code, = blocks('### Cross-domain groups', 'bash')
+    lines = [ln for ln in code.splitlines() if ln and not ln.startswith(('#', 'source '))]
+    learner_cmd, replay_cmd, call_cmd, group_cmd = lines
+    assert learner_cmd.endswith(' &')
+    args = [os.path.join(ROOT, a) if a.startswith('config/') else a
+            for a in shlex.split(learner_cmd[:-2])[1:]]          # relative to the checkout
+    proc = ros_helpers.spawn_ros2(*args, name='learner')
+    with proc:
+        assert ros_helpers.wait_until(lambda: 'learner up' in proc.stderr
+                                      or proc.proc.poll() is not None, TIMEOUT), \
+            proc.describe()
+        assert 'cross_domain' in proc.stderr, proc.describe()
+        replay = ros_helpers.run_ros2(*shlex.split(replay_cmd)[1:], timeout=300)
+        assert 'replayed 40 messages' in replay.stdout, replay.stdout + replay.stderr
+        call = ros_helpers.run_ros2(*shlex.split(call_cmd)[1:], timeout=120)
+        assert 'found=True' in call.stdout and "group_id='ow8'" in call.stdout, call.stdout
+        theta = call.stdout.split('theta=', 1)[1].split(']', 1)[0]
+        assert theta.count(',') + 1 == 50, theta          # the group's own feature space
+        joined = ros_helpers.run_ros2(*shlex.split(group_cmd)[1:], timeout=600)
+        assert '0 rejected' in joined.stdout, joined.stdout + joined.stderr
+        call = ros_helpers.run_ros2('service', 'call', '/get_task_reward',
+                                    'elirl_msgs/srv/GetTaskReward', '{task_id: highway-000}',
+                                    timeout=120)
+        assert "group_id='highway'" in call.stdout, call.stdout

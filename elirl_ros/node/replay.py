@@ -224,6 +224,10 @@ class Replayer:
         the shadow engine.
     log : callable, optional
         ``log(event, text, **fields)`` for progress.
+    group : str, optional
+        Publish every TaskDescription and TaskFit with this ``group_id`` (e.g. a
+        single-domain bag replayed as one group of a cross-domain learner);
+        None: as recorded.
 
     Raises
     ------
@@ -240,7 +244,7 @@ class Replayer:
                  rate: Optional[float] = None, wait_for: int = 1, wait_timeout: float = 30.0,
                  wait_for_rewards: bool = True, reward_timeout: float = 120.0,
                  learner_namespace: Optional[str] = None, max_buffered_demos: int = 1000,
-                 log=None, progress_every: float = 5.0):
+                 log=None, progress_every: float = 5.0, group: Optional[str] = None):
         from elirl_ros.node.record import message_class
 
         if rate is not None and not (isinstance(rate, (int, float)) and rate > 0):
@@ -263,6 +267,7 @@ class Replayer:
             raise ValueError(f'progress_every must be a number >= 0 (0: never); got '
                              f'progress_every={progress_every!r}')
         self.progress_every = float(progress_every)
+        self.group = None if group is None else str(group)
         self.log = log or (lambda event, text, **kw: None)
         with BagReader(self.bag, recover=True) as r:
             self.bag_topics = dict(r.topics)
@@ -359,6 +364,21 @@ class Replayer:
                 out.append((source, str(msg.task_id), stamp_to_ns(msg.header.stamp)))
         return out
 
+    def _regrouped(self, msg, type_name: str):
+        """Return a decoded message with ``group`` as its group_id (descriptions and fits)."""
+        if self.group is None or type_name not in (TASK_TYPE, FIT_TYPE):
+            return msg
+        import dataclasses
+        return dataclasses.replace(msg, group_id=self.group)
+
+    def _payload(self, m) -> bytes:
+        """Return what to publish for bag message ``m``: its CDR, regrouped if asked."""
+        if self.group is None or m.type_name not in (TASK_TYPE, FIT_TYPE):
+            return m.data
+        from elirl_ros.bag import cdr
+        return cdr.serialize(self._regrouped(cdr.deserialize(m.data, m.type_name),
+                                             m.type_name), m.type_name)
+
     def _on_rejection(self, msg) -> None:
         from elirl_ros.convert import stamp_to_ns
         key = (int(msg.source), str(msg.task_id), stamp_to_ns(msg.source_header.stamp))
@@ -450,7 +470,10 @@ class Replayer:
         from elirl_ros.engine import EngineConfig, LearnerEngine
 
         known = set(known_tasks)
-        shadow = LearnerEngine(EngineConfig(max_buffered_demos=self.max_buffered_demos))
+        # cross_domain: the groups' own dimensions are accepted; a single-domain learner's
+        # feature_dim_mismatch then comes back as a rejection, which ends that wait
+        shadow = LearnerEngine(EngineConfig(max_buffered_demos=self.max_buffered_demos,
+                                            cross_domain=True))
         out: List[Tuple[bool, Optional[int]]] = []
         with BagReader(self.bag, recover=True) as r:
             for m in r.messages(self.topics):
@@ -459,7 +482,7 @@ class Replayer:
                     continue
                 pending = shadow.n_pending + shadow.stats()['fits_pending']
                 taken = shadow.stats()['demos_accepted'] + shadow.n_buffered
-                msg = cdr.deserialize(m.data, m.type_name)
+                msg = self._regrouped(cdr.deserialize(m.data, m.type_name), m.type_name)
                 if m.type_name == TASK_TYPE:
                     shadow.submit_task(task_spec_from_msg(msg))
                     fits = shadow.n_pending + shadow.stats()['fits_pending'] > pending
@@ -554,7 +577,7 @@ class Replayer:
                 if ident is not None:
                     self._identity.setdefault(ident, []).append(i)
                 pub = self.publishers[m.topic]
-                pub.publish(m.data)
+                pub.publish(self._payload(m))
                 self.counts[m.topic] += 1
                 if fits and ident is not None and ident[0] in (_SOURCE_DEMO, _SOURCE_FIT) \
                         and ident[1] in self._rejected_tasks:
@@ -694,6 +717,10 @@ def _parse(argv):
                    help='seconds to wait for one reward before warning (default 120)')
     p.add_argument('--learner-namespace', default=None,
                    help='namespace of the learner (default: that of the demonstrations topic)')
+    p.add_argument('--group', default=None, metavar='NAME',
+                   help='publish every task description (and TaskFit) in group NAME, e.g. '
+                        'a single-domain bag as one group of a cross_domain learner '
+                        '(default: the groups recorded)')
     p.add_argument('--max-buffered-demos', type=int, default=1000,
                    help="the learner's max_buffered_demos parameter (default 1000)")
     p.add_argument('--progress-every', type=float, default=5.0, metavar='S',
@@ -737,7 +764,7 @@ def main(argv=None):
             wait_for_rewards=args.wait_for_rewards, reward_timeout=args.reward_timeout,
             learner_namespace=args.learner_namespace,
             max_buffered_demos=args.max_buffered_demos, log=say,
-            progress_every=args.progress_every)
+            progress_every=args.progress_every, group=args.group)
         t0 = time.monotonic()
         counts = replayer.run()
         elapsed = time.monotonic() - t0

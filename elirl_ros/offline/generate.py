@@ -260,7 +260,7 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
                     compression: str = 'zstd', true_rewards: bool = True,
                     custom_data: Optional[Dict[str, str]] = None,
                     group_ids: Optional[Dict[str, str]] = None,
-                    grid: Optional[Tuple[int, int]] = None) -> Dict[str, int]:
+                    grid: Optional[Any] = None) -> Dict[str, int]:
     """
     Write domain tasks as a rosbag2 MCAP bag (see the module docstring).
 
@@ -286,9 +286,10 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
     group_ids : dict of str to str, optional
         Each task's ``group_id`` (cross-domain groups) by task id; a task not in it
         takes ``task.meta['group_id']`` if it has one, else '' (the default group).
-    grid : (int, int), optional
+    grid : (int, int) or dict of str to (int, int), optional
         ``(grid_width, grid_height)`` written into every task description (1 m
-        cells, origin 0) when the states are a grid's cells; None: not a grid.
+        cells, origin 0) when the states are a grid's cells, or such a pair per
+        task id (a task not in it is not a grid); None: not a grid.
 
     Returns
     -------
@@ -337,8 +338,9 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
                 spec = (task_spec_from_continuous(task.task_id, task.task, group) if continuous
                         else task_spec_from_mdp(task.task_id, task.mdp, group))
                 topic, msg = names['tasks'], task_spec_to_dict(spec, ts)
-                if grid is not None:
-                    msg.update(grid_width=int(grid[0]), grid_height=int(grid[1]),
+                cells = grid.get(task.task_id) if isinstance(grid, dict) else grid
+                if cells is not None:
+                    msg.update(grid_width=int(cells[0]), grid_height=int(cells[1]),
                                grid_resolution=1.0)
             elif kind == 'demo':
                 rec = (demo_from_continuous(task.task_id, demo[0], demo[1], stamp_ns=ts)
@@ -430,13 +432,19 @@ def build_parser(prog: str = 'python -m elirl_ros.offline.generate') -> argparse
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Add the generator's arguments to ``p``."""
     p.add_argument('out', help='the .mcap file to create (never overwritten)')
-    p.add_argument('--domain', choices=sorted(DOMAINS), default='objectworld')
+    p.add_argument('--domain', choices=sorted(DOMAINS), action='append', default=None,
+                   help='the domain (default objectworld); repeat it for one bag of several '
+                        'task sets, e.g. cross-domain groups (with --group per domain)')
+    p.add_argument('--group', action='append', default=None,
+                   help="each domain's task group (TaskDescription.group_id, cross-domain "
+                        "transfer); once per --domain; default '' (the default group)")
     p.add_argument('--tasks', type=int, default=6, help='number of tasks (default 6)')
     p.add_argument('--demos', type=int, default=None,
                    help='demonstrations per task (default: per domain)')
     p.add_argument('--demo-len', type=int, default=16, help='steps per demonstration')
-    p.add_argument('--size', type=int, default=None,
-                   help='grid side (objectworld) or road length (highway)')
+    p.add_argument('--size', type=int, action='append', default=None,
+                   help='grid side (objectworld) or road length (highway); once, or once '
+                        'per --domain'),
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--namespace', default='/',
                    help="topic namespace (default '/': /tasks, /demonstrations, ...)")
@@ -449,36 +457,64 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='leave out the true_rewards topic')
 
 
+def _per_domain(name: str, values: Optional[List[Any]], n: int, default: Any) -> List[Any]:
+    """Return one value per domain: none given (``default``), one for all, or one each."""
+    if not values:
+        return [default] * n
+    if len(values) == 1:
+        return list(values) * n
+    if len(values) != n:
+        raise ValueError(f'--{name} must be given once or once per --domain ({n}); got '
+                         f'{len(values)}')
+    return list(values)
+
+
 def run(args) -> int:
     """Execute parsed arguments; return the exit code."""
     if Path(args.out).exists():
         print(f'error: {args.out} exists; refusing to overwrite it', file=sys.stderr)
         return 2
-    tasks = make_tasks(args.domain, args.tasks, args.demos, args.size, args.demo_len,
-                       args.seed)
-    grid = None
-    if args.domain in GRID_DOMAINS:
-        side = int(round(tasks[0].mdp.n_states ** 0.5))
-        if side * side == tasks[0].mdp.n_states:
-            grid = (side, side)
+    domains = list(args.domain or ['objectworld'])
+    sizes = _per_domain('size', args.size, len(domains), None)
+    if args.group is not None and len(args.group) != len(domains):
+        raise ValueError(f'--group must be given once per --domain ({len(domains)}); got '
+                         f'{len(args.group)}')
+    groups = list(args.group or [''] * len(domains))
+    tasks: List[Any] = []
+    group_ids: Dict[str, str] = {}
+    grid: Dict[str, Tuple[int, int]] = {}
+    lines = []
+    for i, (domain, size, group) in enumerate(zip(domains, sizes, groups)):
+        # domain i draws with seed + i: the first (or only) one is the bag it always was
+        part = make_tasks(domain, args.tasks, args.demos, size, args.demo_len, args.seed + i)
+        side = int(round(part[0].mdp.n_states ** 0.5)) if domain in GRID_DOMAINS else 0
+        for t in part:
+            group_ids[t.task_id] = group
+            if side and side * side == t.mdp.n_states:
+                grid[t.task_id] = (side, side)
+        if hasattr(part[0], 'mdp'):
+            mdp = part[0].mdp
+            dims = f'S={mdp.n_states}, A={mdp.n_actions}, d={mdp.n_features}'
+        else:
+            task = part[0].task
+            dims = (f'{task.dynamics.name}, n={task.state_dim}, m={task.action_dim}, '
+                    f'd={task.n_features}')
+        where = f' in group {group!r}' if group else ''
+        lines.append(f'{len(part)} {domain} tasks{where} ({dims}), {len(part[0].demos)} '
+                     f'demonstrations of length {args.demo_len} each, seed {args.seed + i}')
+        tasks += part
+    custom = {'generator': 'elirl_ros.bag.generate', 'domain': ','.join(domains),
+              'seed': str(args.seed)}
+    if any(groups):
+        custom['groups'] = ','.join(groups)
     counts = write_tasks_bag(
         args.out, tasks, namespace=args.namespace, interleave=args.interleave,
         step_ns=args.step_ns, compression=args.compression,
         true_rewards=not args.no_true_rewards,
         # The generator's historical name: kept so that regenerated bags stay byte-identical.
-        custom_data={'generator': 'elirl_ros.bag.generate', 'domain': args.domain,
-                     'seed': str(args.seed)}, grid=grid)
-    size = Path(args.out).stat().st_size
-    if hasattr(tasks[0], 'mdp'):
-        mdp = tasks[0].mdp
-        dims = f'S={mdp.n_states}, A={mdp.n_actions}, d={mdp.n_features}'
-    else:
-        task = tasks[0].task
-        dims = (f'{task.dynamics.name}, n={task.state_dim}, m={task.action_dim}, '
-                f'd={task.n_features}')
-    print(f'wrote {args.out} ({size / 1024:.1f} KiB): {len(tasks)} {args.domain} tasks '
-          f'({dims}), {len(tasks[0].demos)} demonstrations of length {args.demo_len} each, '
-          f'seed {args.seed}')
+        custom_data=custom, group_ids=group_ids, grid=grid or None)
+    size_kib = Path(args.out).stat().st_size / 1024
+    print(f'wrote {args.out} ({size_kib:.1f} KiB): ' + '; '.join(lines))
     for topic, n in counts.items():
         print(f'  {topic:32} {n:6d} messages')
     return 0
