@@ -158,10 +158,15 @@ class LearnerEngine:
                           self._expected_base_learner)
 
     def close(self) -> None:
-        """Stop the fit worker processes (if any) and release the knowledge base's lock."""
+        """Stop the fit workers, fsync the update log (group commit), release the lock."""
         self._pool.close()
         if self._store is not None:
-            self._store.release()
+            try:
+                self._store.sync()
+            except OSError:   # durability only: the records are written (page cache)
+                pass
+            finally:
+                self._store.release()
 
     @property
     def version(self) -> int:

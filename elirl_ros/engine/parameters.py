@@ -370,6 +370,15 @@ _ROWS = (
               "between (1000: the snapshot's O(T d²) cost amortised to a few ms per update, "
               'a resume replaying at most 1000 updates); 1 = a snapshot on every update',
               1, 10**9),
+    Parameter('log_sync_every', int, 1, 'with a knowledge_base and snapshot_every > 1: fsync '
+              'the update log after every this many records (group commit; 1 = after each); '
+              'a process crash loses nothing, a power cut at most the last n - 1 updates',
+              'with `knowledge_base` and `snapshot_every` > 1: fsync the update log after '
+              'every this many records (group commit); a crash of the learner loses no '
+              'saved update (written records are in the page cache), a power cut or kernel '
+              'crash at most the last `log_sync_every` − 1 (see [Persistence and '
+              'restart](#persistence-and-restart)); 1 = an fsync per update', 1, 10**6,
+              engine=True, learned=False),
     Parameter('fitter_id', str, '', "put in every fit's fitter_id; empty = the node's fully "
               'qualified name', nodes=(FITTER_NODE,)),
     Parameter('state_dir', str, '', 'directory where the fitter keeps its tasks, '

@@ -205,6 +205,10 @@ class EngineConfig:
     solver_max_iter : int
         ``solver='iterative'`` only: iterations before a step falls back to the
         exact solve.
+    log_sync_every : int
+        With a knowledge base in log mode: fsync the update log after every this
+        many records (group commit, :mod:`elirl_ros.engine.store`); 1 (default)
+        after each. Not part of :meth:`learning_params`.
 
     """
 
@@ -234,6 +238,7 @@ class EngineConfig:
     support_size: int = engine_default('support_size')
     solver: str = engine_default('solver')
     solver_max_iter: int = engine_default('solver_max_iter')
+    log_sync_every: int = engine_default('log_sync_every')
 
     #: The fields that only the cross-domain learner reads.
     CROSS_DOMAIN_FIELDS = tuple(n for n, p in PARAMETERS.items()

@@ -26,7 +26,13 @@ the manifest's digests also tie the files of one generation together.
 
 Between snapshots (``snapshot_every`` > 1), :meth:`KnowledgeBaseStore.commit`
 appends one record per saved step to ``log-<gen>.bin`` (:mod:`.journal`),
-carrying the descriptions of the tasks it added; loading replays it.
+carrying the descriptions of the tasks it added; loading replays it. The log is
+fsynced after every record, or (``EngineConfig.log_sync_every = n > 1``, group
+commit) after every ``n``-th record, a snapshot and :meth:`KnowledgeBaseStore.sync`:
+a record is in the page cache once written, so a crash of the process loses
+nothing, and a power cut or kernel crash at most the ``n - 1`` records after the
+last fsync (measured: the fsync, about 3.5 ms, is most of a record's cost at any
+size, see ``benchmarks/results/lstep.md``).
 
 Loading reads three files and the task log's prefix whatever the number of
 tasks (no file per task), and builds a task's model (its MDP) only when it is
@@ -281,6 +287,7 @@ class KnowledgeBaseStore:
         self._logged = 0              # updates in the log since the snapshot
         self._log_bytes: Optional[int] = None   # valid length of the log (None: none yet)
         self._must_snapshot = False   # after a failed append
+        self._unsynced = 0            # log records written since its last fsync
         #: bytes written by the last :meth:`commit` (snapshot or log record)
         self.last_write_bytes = 0
         self._lock_fd: Optional[int] = None
@@ -414,13 +421,27 @@ class KnowledgeBaseStore:
             header['buffers'] = bh
             arrays.update(ba)
         record = encode_record(header, arrays)
+        group = max(1, int(getattr(self.config, 'log_sync_every', 1)))
+        fsync = self._unsynced + 1 >= group
         try:
-            self._log_bytes = append_record(self.log_path, record, valid_bytes=self._log_bytes)
+            self._log_bytes = append_record(self.log_path, record, valid_bytes=self._log_bytes,
+                                            fsync=fsync)
         except OSError:
             self._must_snapshot = True
             raise
+        self._unsynced = 0 if fsync else self._unsynced + 1
         self._logged += n
         self.last_write_bytes = len(record)
+
+    def sync(self) -> None:
+        """Fsync the update log if records were written since its last fsync (group commit)."""
+        if self._unsynced and self._log_bytes is not None:
+            fd = os.open(self.log_path, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        self._unsynced = 0
 
     @property
     def manifest_path(self) -> Path:
@@ -478,6 +499,7 @@ class KnowledgeBaseStore:
                       json.dumps(manifest, indent=1, sort_keys=True).encode())
         self.generation = gen
         self._logged, self._log_bytes, self._must_snapshot = 0, None, False
+        self._unsynced = 0
         self.last_write_bytes = written + sum((kb / f).stat().st_size for f in files.values())
         keep = set(files.values())
         for p in kb.iterdir():
