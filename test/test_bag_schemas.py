@@ -211,7 +211,7 @@ def test_share_dirs_without_ament_prefix_path(monkeypatch):
 
 
 def _plain_env():
-    """The environment of a plain Python: no tools/env.sh, no ROS variables."""
+    """Return the environment of a plain Python: no tools/env.sh, no ROS variables."""
     drop = ('AMENT_PREFIX_PATH', 'CMAKE_PREFIX_PATH', 'PYTHONPATH', 'LD_LIBRARY_PATH',
             'ROS_DISTRO', 'ROS_VERSION', 'COLCON_PREFIX_PATH')
     env = {k: v for k, v in os.environ.items() if k not in drop}
