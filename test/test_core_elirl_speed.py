@@ -6,6 +6,7 @@ import scipy.linalg
 
 from elirl_ros.core import elirl as elirl_mod
 from elirl_ros.core.elirl import ELIRL, ZERO_COLUMN_TOL
+from elirl_ros.core.lifelong.solvers import Step
 
 
 def reference_add(A, b, rec):
@@ -17,8 +18,13 @@ def reference_add(A, b, rec):
     return A + np.kron(np.outer(s, s), hessian), b + np.kron(s, hessian @ alpha)
 
 
-def reference_solve(self, A, b, T, rng, d):
-    """Spec 2 steps 5-6 as written: ``M = A / T + lam I`` factored from C order."""
+def reference_solve(self, A, b, T, rng, d, start=None, factor=None):
+    """
+    Spec 2 steps 5-6 as written: ``M = A / T + lam I`` factored from C order.
+
+    Returns ``(L, step)`` as ``ELIRL._solve`` does (the exact solver ignores
+    ``start`` and ``factor``; ``step`` records one factorisation).
+    """
     M = A / T
     M[np.diag_indices_from(M)] += self.lam
     factor = scipy.linalg.cho_factor(M, lower=False, overwrite_a=True, check_finite=False)
@@ -27,7 +33,7 @@ def reference_solve(self, A, b, T, rng, d):
     for j in range(self.k):
         if L[:, j] @ L[:, j] < ZERO_COLUMN_TOL:
             L[:, j] = rng.standard_normal(d)
-    return L
+    return L, Step(vec_L, None, 0, True, False)
 
 
 def psd(rng, d, rank):
@@ -54,9 +60,10 @@ def test_solve_equals_the_c_order_formula_bit_for_bit(symmetric):
     G = rng.normal(size=(d * k, d * k))
     A = G @ G.T + (0 if symmetric else 1e-3 * rng.normal(size=G.shape))
     b = rng.normal(size=d * k)
-    learner = ELIRL(k=k, mu=0.1, lam=1e-2)
-    got = learner._solve(A.copy(), b, T, np.random.default_rng(5), d)
-    want = reference_solve(learner, A.copy(), b, T, np.random.default_rng(5), d)
+    learner = ELIRL(k=k, mu=0.1, lam=1e-2, solver='exact')
+    start = np.zeros((d, k))
+    got, _ = learner._solve(A.copy(), b, T, np.random.default_rng(5), d, start, None)
+    want, _ = reference_solve(learner, A.copy(), b, T, np.random.default_rng(5), d)
     assert np.array_equal(got, want)
 
 
