@@ -130,3 +130,37 @@ def test_hold_blas_threads_forced_count_overrides_the_environment():
     assert (int(n), openblas, mkl.strip()) == (1, '1', '1')
     if blas != '[]':
         assert blas == '[1]'
+
+
+def test_unknown_config_key_warning_is_the_nodes_case_insensitive(tmp_path):
+    """Issue 29 item 2: one text, offline and live; ``Mu`` -> ``mu`` like ``hesian``."""
+    from elirl_ros.engine.params import unknown_parameter_message
+    from elirl_ros.node.params import unknown_parameter_message as node_message
+    ros = tmp_path / 'ros.yaml'
+    ros.write_text('/**:\n  ros__parameters:\n    k: 3\n    hesian: exact\n    Mu: 0.1\n'
+                   '    use_sim_time: true\n    frame_id: map\n'
+                   '    qos_overrides: {/tasks: {depth: 5}}\n')
+    warned: list = []
+    assert config_from_params_file(ros, warn=warned.append) == EngineConfig(k=3)
+    assert warned == [node_message('hesian'), node_message('Mu')]
+    assert warned[0] == ("parameter 'hesian' (from a params file or -p) is not a parameter "
+                         "of elirl_learner and is ignored; did you mean 'hessian'?")
+    assert warned[1].endswith("did you mean 'mu'?")
+    assert node_message('HESSIAN').endswith("did you mean 'hessian'?")
+    assert unknown_parameter_message('Queue', 'elirl_fitter', ['queue', 'k']).endswith(
+        "did you mean 'queue'?")
+
+
+def test_offline_learner_warns_about_unknown_config_keys(tmp_path, capsys):
+    """``python -m elirl_ros.bag learn --config`` names a typo as the node does."""
+    from elirl_ros.bag.__main__ import main
+    from elirl_ros.bag.mcap_io import BagWriter
+    bag = tmp_path / 'empty.mcap'
+    with BagWriter(bag):
+        pass
+    cfg = tmp_path / 'cfg.yaml'
+    cfg.write_text('elirl_learner:\n  ros__parameters:\n    k: 2\n    hesian: exact\n')
+    assert main(['learn', str(bag), '--config', str(cfg)]) == 1    # nothing in the bag
+    err = capsys.readouterr().err
+    assert ("warning: parameter 'hesian' (from a params file or -p) is not a parameter of "
+            "elirl_learner and is ignored; did you mean 'hessian'?") in err, err

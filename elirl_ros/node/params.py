@@ -20,6 +20,7 @@ from typing import Any, Dict, Iterable, List, Optional
 from elirl_ros.engine.parameters import (FITTER_NODE, LEARNER_NODE, PARAMETERS, check,
                                          constraint_text, engine_names, engine_values,
                                          node_parameters)
+from elirl_ros.engine.params import unknown_parameter_message as _unknown_parameter_message
 from elirl_ros.engine.records import EngineConfig
 
 __all__ = ['NODE_NAMES', 'LEARNER_PARAMETERS', 'FITTER_PARAMETERS', 'ENGINE_PARAMETERS',
@@ -101,17 +102,12 @@ def unknown_parameter_message(name: str, node_name: str = NODE_NAMES[LEARNER_NOD
     """
     Return the WARN text for an override ``name`` that the node does not declare.
 
-    Names the closest real parameter of ``names`` (:func:`difflib.get_close_matches`),
-    e.g. ``hesian`` -> ``hessian``; without a close one, lists every parameter.
+    The one text of :func:`elirl_ros.engine.params.unknown_parameter_message` (the
+    offline learner warns with it too): names the closest real parameter of
+    ``names``, case-insensitively (``hesian`` -> ``hessian``, ``Mu`` -> ``mu``);
+    without a close one, lists every parameter.
     """
-    import difflib
-
-    names = list(names)
-    close = difflib.get_close_matches(name, names, n=1, cutoff=0.6)
-    hint = (f"did you mean '{close[0]}'?" if close else
-            f'the parameters are: {", ".join(names)}')
-    return (f"parameter '{name}' (from a params file or -p) is not a parameter of "
-            f'{node_name} and is ignored; {hint}')
+    return _unknown_parameter_message(name, node_name, names)
 
 
 def undeclared_overrides(node: Any) -> List[str]:

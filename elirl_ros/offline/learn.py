@@ -89,7 +89,9 @@ def reward_json(engine: LearnerEngine) -> List[Dict[str, Any]]:
 
 def cmd_learn(args: Any) -> int:
     """Run ``learn`` with parsed arguments; return the exit code."""
-    config = config_from_params_file(args.config)
+    # the learner node's WARN for a key that is no parameter, word for word
+    config = config_from_params_file(
+        args.config, warn=lambda text: print(f'warning: {text}', file=sys.stderr, flush=True))
     if args.knowledge_base is not None:
         if (Path(args.knowledge_base) / 'MANIFEST.json').exists():
             print(f'error: knowledge base {args.knowledge_base} already exists; replaying the '
