@@ -101,9 +101,9 @@ from elirl_ros.core.base import project_psd as _project_psd
 from elirl_ros.core.io import StateFileError
 from elirl_ros.core.io import write_checked_npz as _write_checked_npz
 from elirl_ros.core.lasso import encode as _encode
-from elirl_ros.core.lifelong.base import (LifelongBase, MetaValue, TaskId, check_metadata,
-                                          check_task_id, copy_rng, pack_metadata,
-                                          unpack_metadata)
+from elirl_ros.core.lifelong.base import (LifelongBase, MetaValue, Progress, TaskId,
+                                          check_metadata, check_task_id, copy_rng,
+                                          pack_metadata, unpack_metadata)
 from elirl_ros.core.lifelong.model import TaskDataLike
 
 __all__ = ["CrossDomainELIRL", "CrossDomainTaskRecord", "GroupState",
@@ -918,11 +918,14 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
         self._records[rec.task_id] = dataclasses.replace(
             rec, metadata=meta if meta is not None else types.MappingProxyType({}))
 
-    def reencode_all(self) -> Dict[TaskId, FloatArray]:
+    def reencode_all(self, progress: Optional[Progress] = None) -> Dict[TaskId, FloatArray]:
         """
         Re-encode every task against ``Psi_g L`` ("ELIRL re-optimised").
 
         ``A_g``, ``b_g``, ``Psi_g`` and ``L`` are untouched; codes and theta change.
+        ``progress(done, total)``, when given, is called after each new code; every
+        code is computed before any is stored, so an exception it raises (a cancel)
+        leaves the learner exactly as before the call.
 
         Returns
         -------
@@ -932,8 +935,12 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
         if not self._records:
             return {}
         bases = {gid: g.psi @ self._L for gid, g in self._groups.items()}
-        new = {tid: _encode(rec.alpha, rec.hessian, bases[rec.group], self.mu, check_psd=False)
-               for tid, rec in self._records.items()}
+        new = {}
+        for done, (tid, rec) in enumerate(self._records.items(), 1):
+            new[tid] = _encode(rec.alpha, rec.hessian, bases[rec.group], self.mu,
+                               check_psd=False)
+            if progress is not None:
+                progress(done, len(self._records))
         for tid, s in new.items():
             self._records[tid] = dataclasses.replace(self._records[tid], s=_ro(s))
         self._update_count += 1
@@ -953,9 +960,10 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
         return _encode(rec.alpha, rec.hessian, self._groups[rec.group].psi @ self._L, self.mu,
                        check_psd=False)
 
-    def reencode(self, data: Mapping[TaskId, TaskDataLike]) -> Dict[TaskId, FloatArray]:
+    def reencode(self, data: Mapping[TaskId, TaskDataLike],
+                 progress: Optional[Progress] = None) -> Dict[TaskId, FloatArray]:
         """Return :meth:`reencode_all` (the encoder needs nothing of ``data``)."""
-        return self.reencode_all()
+        return self.reencode_all(progress)
 
     def projections(self) -> Tuple[Tuple[GroupId, FloatArray], ...]:
         """Return ``(group, Psi_g)`` of every group, in order of their first task."""

@@ -103,9 +103,9 @@ import numpy.typing as npt
 from elirl_ros.core import variants
 from elirl_ros.core.base import FloatArray, TaskFit, project_psd
 from elirl_ros.core.io import PathArg, StateFileError, write_checked_npz
-from elirl_ros.core.lifelong.base import (LifelongBase, MetaValue, TaskId, check_metadata,
-                                          check_task_id, copy_rng, pack_metadata,
-                                          unpack_metadata)
+from elirl_ros.core.lifelong.base import (LifelongBase, MetaValue, Progress, TaskId,
+                                          check_metadata, check_task_id, copy_rng,
+                                          pack_metadata, unpack_metadata)
 from elirl_ros.core.lifelong.encoders import Encoder, make_encoder
 from elirl_ros.core.lifelong.model import TaskData, TaskDataLike
 from elirl_ros.core.lifelong.solvers import (DEFAULT_MAX_ITER, BasisSolver, Factor, SolverStats,
@@ -666,16 +666,17 @@ class ELIRL(LifelongBase[TaskRecord]):
             return self.encoder.encode_new(self, fit, data)
         return self._code(rec.alpha, rec.hessian, self._L, self.encoder.objective(data))
 
-    def reencode(self, data: Mapping[TaskId, TaskDataLike]) -> Dict[TaskId, FloatArray]:
+    def reencode(self, data: Mapping[TaskId, TaskDataLike],
+                 progress: Optional[Progress] = None) -> Dict[TaskId, FloatArray]:
         """Return :meth:`reencode_all` with the objectives the encoder builds from ``data``."""
-        return self.reencode_all(self.encoder.objectives(data))
+        return self.reencode_all(self.encoder.objectives(data), progress)
 
     def fit_refusal(self) -> Optional[str]:
         """Why this learner's encoder cannot observe a fit made elsewhere; None if it can."""
         return self.encoder.fit_refusal()
 
     def reencode_all(self, objectives: Optional[Mapping[TaskId, variants.EncodingObjective]]
-                     = None) -> Dict[TaskId, FloatArray]:
+                     = None, progress: Optional[Progress] = None) -> Dict[TaskId, FloatArray]:
         """
         Re-run step 3 for every task against the final ``L`` ("ELIRL re-optimised").
 
@@ -686,6 +687,10 @@ class ELIRL(LifelongBase[TaskRecord]):
         objectives : mapping of task_id -> EncodingObjective, optional
             ``encoding="direct"``: each task's objective (required for every
             task); ignored in the other modes.
+        progress : callable (done, total), optional
+            Called after each task's new code is computed. Every code is computed
+            before any is stored, so an exception it raises (a cancel) propagates
+            with the learner exactly as before the call.
 
         Returns
         -------
@@ -708,8 +713,11 @@ class ELIRL(LifelongBase[TaskRecord]):
                     "encoding='direct': reencode_all needs objectives for every task; "
                     f"missing {missing[:10]}")
         obj = objectives or {}
-        new = {tid: self._code(rec.alpha, rec.hessian, L, obj.get(tid))
-               for tid, rec in self._records.items()}
+        new = {}
+        for done, (tid, rec) in enumerate(self._records.items(), 1):
+            new[tid] = self._code(rec.alpha, rec.hessian, L, obj.get(tid))
+            if progress is not None:
+                progress(done, len(self._records))
         for tid, s in new.items():
             self._records[tid] = _replace(self._records[tid], s=_readonly(s))
         self._update_count += 1

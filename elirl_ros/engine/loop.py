@@ -378,16 +378,21 @@ class LearnerEngine:
                           np.array(s, dtype=np.float64), alpha.copy(), task.n_fit,
                           self._s.version, task.converged, task.nll)
 
-    def reoptimize(self) -> None:
+    def reoptimize(self, progress: Optional[Callable[[int, int], None]] = None) -> None:
         """
         Re-encode every task against the final L ("ELIRL re-optimised", spec 2).
 
         A, b and L stay untouched; codes (and so theta) change. Bumps the version.
+        ``progress(done, total)``, optional, is called after each task's new code
+        (the learner's action feedback); an exception it raises (the action's
+        cancel) propagates with the engine exactly as before: every code is
+        computed before any is stored, and the version, the rewards and the
+        knowledge base are left as they were.
         """
         if self._model is None:
             return
         self._model.reencode_all({tid: self._data(t, t.demos)
-                                  for tid, t in self._s.tasks.items() if t.fitted})
+                                  for tid, t in self._s.tasks.items() if t.fitted}, progress)
         self._unsaved.delta.reencoded = True
         self._s.version += 1
         self._unsaved.dirty = True

@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import numbers
 import types
-from typing import (TYPE_CHECKING, Any, Dict, Generic, List, Mapping, Optional, Protocol,
-                    Sequence, Tuple, Type, TypeVar, Union)
+from typing import (TYPE_CHECKING, Any, Callable, Dict, Generic, List, Mapping, Optional,
+                    Protocol, Sequence, Tuple, Type, TypeVar, Union)
 
 import numpy as np
 import numpy.typing as npt
@@ -39,11 +39,14 @@ from elirl_ros.core.io import PathArg, StateFileError, read_checked_npz
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from elirl_ros.core.lifelong.model import TaskDataLike
 
-__all__ = ['TaskId', 'MetaValue', 'LifelongBase', 'TaskRecordLike', 'check_task_id',
+__all__ = ['TaskId', 'MetaValue', 'Progress', 'LifelongBase', 'TaskRecordLike', 'check_task_id',
            'check_metadata', 'copy_rng', 'pack_metadata', 'unpack_metadata']
 
 TaskId = Union[str, int]
 MetaValue = Union[npt.NDArray[Any], str, int, float, bool]
+#: A re-encode's progress callback: ``progress(done, total)`` after each task's new
+#: code (to report it, or to cancel by raising: nothing is stored before the last).
+Progress = Callable[[int, int], None]
 
 
 class TaskRecordLike(Protocol):
@@ -241,8 +244,15 @@ class LifelongBase(Generic[R]):
         """Observe one task's fit (and data its mode needs); return (observed fit, s)."""
         raise NotImplementedError
 
-    def reencode(self, data: Mapping[TaskId, 'TaskDataLike']) -> Dict[TaskId, FloatArray]:
-        """Re-encode every task against the final basis (``data``: what the mode needs)."""
+    def reencode(self, data: Mapping[TaskId, 'TaskDataLike'],
+                 progress: Optional[Progress] = None) -> Dict[TaskId, FloatArray]:
+        """
+        Re-encode every task against the final basis (``data``: what the mode needs).
+
+        ``progress(done, total)`` is called after each new code; every code is
+        computed before any is stored, so an exception it raises (a cancel) leaves
+        the learner as it was.
+        """
         raise NotImplementedError  # pragma: no cover - abstract
 
     def encode_task(self, task_id: Optional[TaskId], fit: TaskFit,

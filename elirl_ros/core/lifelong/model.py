@@ -25,7 +25,7 @@ from typing import Any, Mapping, Optional, Protocol, Sequence, Tuple
 
 from elirl_ros.core.base import FloatArray, TaskFit
 from elirl_ros.core.io import PathArg
-from elirl_ros.core.lifelong.base import LifelongBase, TaskId
+from elirl_ros.core.lifelong.base import LifelongBase, Progress, TaskId
 from elirl_ros.core.lifelong.readout import BasisReadout, Readout
 
 __all__ = ['TaskData', 'TaskDataLike', 'LifelongModel']
@@ -173,9 +173,16 @@ class LifelongModel:
         """Return a task's reward parameters, a new ndarray (``data``: for the read-out)."""
         return self.readout.theta(self.learner, task_id, data)
 
-    def reencode_all(self, data: Mapping[TaskId, TaskDataLike]) -> None:
-        """Re-encode every task against the final basis ("ELIRL re-optimised", spec 2)."""
-        self.learner.reencode(data)
+    def reencode_all(self, data: Mapping[TaskId, TaskDataLike],
+                     progress: Optional[Progress] = None) -> None:
+        """
+        Re-encode every task against the final basis ("ELIRL re-optimised", spec 2).
+
+        ``progress(done, total)``, optional, is called after each task's new code;
+        an exception it raises (a cancel) propagates with nothing changed: every
+        code is computed before any is stored.
+        """
+        self.learner.reencode(data, progress)
 
     def save(self, path: PathArg) -> None:
         """Write the learner's state to ``path`` (the read-out keeps nothing to save)."""
