@@ -434,7 +434,7 @@ class KnowledgeBaseStore:
         self.last_write_bytes = len(record)
 
     def sync(self) -> None:
-        """Fsync the update log if records were written since its last fsync (group commit)."""
+        """Flush the update log to disk if records were written since the last flush."""
         if self._unsynced and self._log_bytes is not None:
             fd = os.open(self.log_path, os.O_RDONLY)
             try:
