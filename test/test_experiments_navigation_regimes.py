@@ -49,3 +49,24 @@ def test_study_summary_and_report():
     assert row["n_tasks"] == 2 and set(row["variants"]) == set(nr.VARIANTS)
     text = nr.render_markdown(summary, "python -m elirl_ros.experiments.navigation_regimes")
     assert "| 2 | 0.1 |" in text and "Exploratory" in text
+
+
+def test_extra_variants_both_and_k(tmp_path):
+    """``both`` is normalised and summed at once; ``k6`` is the paper's with k = 6."""
+    from elirl_ros.domains.navigation import NavigationConfig, navigation_tasks
+    from elirl_ros.experiments.navigation import fit_all
+    tasks, _ = navigation_tasks(2, NavigationConfig(grid=2, horizon=8, k=2, n_demos=3),
+                                seed=0)
+    fits = fit_all(tasks, ["covariance"], 1e-2, 1.0)
+    both = nr._variant_fits(fits, tasks, "both")
+    for f, b in zip(fits, both):
+        c = f.alpha[-1]
+        assert np.allclose(b.alpha, f.alpha / c)
+        assert np.allclose(b.hessians["covariance"], 3 * c * c * f.hessians["covariance"])
+    assert nr._variant_fits(fits, tasks, "k6") is fits
+    cfg = dataclasses.replace(_tiny(), n_tasks=2, variants=("paper", "k3"))
+    cell = nr.run_cell(cfg, 2, 0.1, world=0)
+    assert set(cell["strong"]) == {"single", "paper", "k3"}
+    assert nr.main(["--quick", "--regime", "2x0.1", "--tasks", "2", "--variant", "both",
+                    "--out", str(tmp_path)]) == 0
+    assert "both − single" in (tmp_path / "report.md").read_text()

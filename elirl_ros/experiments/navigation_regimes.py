@@ -33,7 +33,10 @@ Variants (k, mu, lam of the navigation experiment: 4, 0.1, 0.1):
   its Hessian times c^2 (the same quadratic model in units where c = 1; the
   suspect "theta's scale follows the noise while mu and lam are absolute").
   Planning is invariant to a positive scale of the reward, so its EVD needs no
-  scaling back.
+  scaling back;
+* on request (``--variant``): ``both`` (normalised and summed) and ``kK``
+  (the paper's with k = K, e.g. ``k6``: the suspect "k against the true rank",
+  which is 4).
 
 Suspects measured per regime: the fitted control weight (true 0.2), the mean
 trace of the per-demonstration Hessian, and the fraction of re-optimised rewards
@@ -63,6 +66,8 @@ __all__ = ["StudyConfig", "get_study_config", "run_cell", "run_study", "render_m
            "main"]
 
 VARIANTS = ("paper", "summed", "normalised")
+#: Further variants ``--variant`` accepts (module docstring); ``kK`` for any K >= 1 too.
+EXTRA_VARIANTS = ("both",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +86,7 @@ class StudyConfig:
     mu: float = 0.1
     lam: float = 0.1
     l2: float = 1e-2
+    variants: Tuple[str, ...] = VARIANTS
 
 
 def get_study_config(quick: bool = False, dynamics: str = "point_mass") -> StudyConfig:
@@ -93,18 +99,19 @@ def get_study_config(quick: bool = False, dynamics: str = "point_mass") -> Study
 
 def _variant_fits(fits, tasks, name: str):
     """Return the per-task fits a variant hands ELIRL (module docstring)."""
-    if name == "paper":
-        return fits
+    if name not in ("summed", "normalised", "both"):
+        return fits                              # paper, kK
     out = []
     for f, t in zip(fits, tasks):
-        if name == "summed":
-            hess = {m: h * len(t.demos) for m, h in f.hessians.items()}
-            out.append(dataclasses.replace(f, hessians=hess))
-        else:
+        alpha, scale = f.alpha, 1.0
+        if name in ("summed", "both"):
+            scale = float(len(t.demos))
+        if name in ("normalised", "both"):
             c = float(f.alpha[-1])               # the control_cost weight
             c = c if c > 0 else 1.0              # (feasible fits have c > 0 here)
-            hess = {m: h * c * c for m, h in f.hessians.items()}
-            out.append(dataclasses.replace(f, alpha=f.alpha / c, hessians=hess))
+            alpha, scale = f.alpha / c, scale * c * c
+        hess = {m: h * scale for m, h in f.hessians.items()}
+        out.append(dataclasses.replace(f, alpha=alpha, hessians=hess))
     return out
 
 
@@ -163,9 +170,9 @@ def run_cell(cfg: StudyConfig, n_demos: int, noise: float, world: int) -> Dict[s
               for o in range(cfg.n_orderings)]
     thetas: Dict[str, np.ndarray] = {"single": np.stack([f.alpha for f in fits])[None]}
     feasible: Dict[str, float] = {}
-    for name in VARIANTS:
-        variant = ContinuousVariant(name, k=cfg.k, mu=cfg.mu, lam=cfg.lam,
-                                    hessian="covariance")
+    for name in cfg.variants:
+        k = int(name[1:]) if name[:1] == "k" and name[1:].isdigit() else cfg.k
+        variant = ContinuousVariant(name, k=k, mu=cfg.mu, lam=cfg.lam, hessian="covariance")
         vf = _variant_fits(fits, tasks, name)
         runs = [run_ordering(vf, order, variant, [T], seed=world + 7 * o)["theta_reopt"][0]
                 for o, order in enumerate(orders)]
@@ -202,7 +209,7 @@ def _summary(cells: List[dict], cfg: StudyConfig) -> List[dict]:
                "control_weight": float(np.mean([c["control_weight"] for c in mine])),
                "hessian_trace": float(np.mean([c["hessian_trace"] for c in mine])),
                "variants": {}}
-        for name in VARIANTS:
+        for name in cfg.variants:
             ev = np.concatenate([c["strong"][name] for c in mine])
             diff = ev - single
             row["variants"][name] = {
@@ -222,8 +229,8 @@ def run_study(cfg: StudyConfig, progress=print) -> dict:
             cells.append(run_cell(cfg, n_demos, noise, world))
             progress(f"[{time.perf_counter() - t0:7.1f} s] {cfg.dynamics} {n_demos} demos, "
                      f"noise {noise:g}, world {world}: single "
-                     f"{np.mean(cells[-1]['strong']['single']):.3f}, paper "
-                     f"{np.mean(cells[-1]['strong']['paper']):.3f}")
+                     f"{np.mean(cells[-1]['strong']['single']):.3f}, " + ", ".join(
+                         f"{v} {np.mean(cells[-1]['strong'][v]):.3f}" for v in cfg.variants))
     return {"config": dataclasses.asdict(cfg), "cells": cells, "regimes": _summary(cells, cfg),
             "seconds": time.perf_counter() - t0}
 
@@ -235,6 +242,7 @@ def _pm(ms) -> str:
 def render_markdown(summary: dict, command: str) -> str:
     """Render the regime table: single-task, every variant's EVD and paired difference."""
     cfg = summary["config"]
+    variants = cfg.get("variants", VARIANTS)
     lines = [f"# Navigation regime grid ({cfg['dynamics']})", "", f"Command: `{command}`", "",
              f"{len(cfg['worlds'])} worlds x {cfg['n_tasks']} tasks, {cfg['n_orderings']} "
              f"orderings, T = {cfg['horizon']}, k = {cfg['k']}, mu = {cfg['mu']:g}, lam = "
@@ -243,23 +251,23 @@ def render_markdown(summary: dict, command: str) -> str:
              f"differences ELIRL re-optimised minus single-task per task (orderings averaged), "
              f"mean ± s.e. over tasks. Exploratory (design data). {summary['seconds']:.0f} s.",
              "", "| demos | noise | single-task EVD | " + " | ".join(
-                 f"{v} EVD | {v} − single" for v in VARIANTS) + " |",
-             "|---|---|---|" + "---|---|" * len(VARIANTS)]
+                 f"{v} EVD | {v} − single" for v in variants) + " |",
+             "|---|---|---|" + "---|---|" * len(variants)]
     for r in summary["regimes"]:
         cells = [f"{_pm(r['variants'][v]['evd'])} | **{_pm(r['variants'][v]['diff'])}**"
-                 for v in VARIANTS]
+                 for v in variants]
         lines.append(f"| {r['n_demos']} | {r['noise']:g} | {_pm(r['single'])} | "
                      + " | ".join(cells) + " |")
     lines += ["", "Suspects per regime:", "",
               "| demos | noise | fitted control weight (true 0.2) | per-demo Hessian trace | "
-              + " | ".join(f"{v}: feasible θ" for v in VARIANTS)
+              + " | ".join(f"{v}: feasible θ" for v in variants)
               + " | weak EVD < −0.5 (count) | min strong EVD |",
-              "|---|---|---|---|" + "---|" * len(VARIANTS) + "---|---|"]
+              "|---|---|---|---|" + "---|" * len(variants) + "---|---|"]
     for r in summary["regimes"]:
         lines.append(f"| {r['n_demos']} | {r['noise']:g} | {r['control_weight']:.2f} | "
                      f"{r['hessian_trace']:.3g} | "
                      + " | ".join(f"{100 * r['variants'][v]['feasible']:.0f} %"
-                                  for v in VARIANTS)
+                                  for v in variants)
                      + f" | {r['weak_negative']} | {r['strong_min']:.3f} |")
     return "\n".join(lines) + "\n"
 
@@ -274,6 +282,9 @@ def main(argv=None) -> int:
                    help="DEMOSxNOISE, e.g. 2x0.1 (repeatable; default the 9-regime grid)")
     p.add_argument("--worlds", type=int, default=None, help="number of worlds (seeds 0..N-1)")
     p.add_argument("--tasks", type=int, default=None)
+    p.add_argument("--variant", action="append", default=None,
+                   help=f"ELIRL variant (repeatable; default {', '.join(VARIANTS)}): one of "
+                        f"{', '.join(VARIANTS + EXTRA_VARIANTS)} or kK (k = K)")
     p.add_argument("--out", default=None)
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     cfg = get_study_config(args.quick, args.dynamics)
@@ -284,6 +295,12 @@ def main(argv=None) -> int:
         cfg = dataclasses.replace(cfg, worlds=tuple(range(args.worlds)))
     if args.tasks:
         cfg = dataclasses.replace(cfg, n_tasks=args.tasks)
+    if args.variant:
+        bad = [v for v in args.variant if v not in VARIANTS + EXTRA_VARIANTS
+               and not (v[:1] == "k" and v[1:].isdigit() and int(v[1:]) >= 1)]
+        if bad:
+            p.error(f"unknown variant(s) {bad}")
+        cfg = dataclasses.replace(cfg, variants=tuple(args.variant))
     command = "python -m elirl_ros.experiments.navigation_regimes " + " ".join(
         sys.argv[1:] if argv is None else argv)
     summary = run_study(cfg, progress=lambda m: print(m, flush=True))
