@@ -47,7 +47,7 @@ SOAK_ARGS ?= test/test_node_learner.py test/test_record_replay.py test/test_faul
 	test/test_rejections.py test/test_kb_guard.py test/test_toolchain_dds.py test/test_load.py \
 	test/test_node_fitter.py test/test_ros2cli.py test/test_node_fleet_netns.py \
 	test/test_crash_reports.py test/test_node_services.py test/test_shm_cleanup.py \
-	test/test_rosbag2.py
+	test/test_rosbag2.py test/test_managed_learner.py test/test_node_actions.py
 # SOAK_JOBS pytest-xdist workers per run (1: the modules one after another)
 SOAK_JOBS ?= 3
 soak: setup

@@ -24,6 +24,8 @@ setup(
          sorted(glob('msg_schemas/msg/*.msg'))),
         ('share/' + package_name + '/interfaces/elirl_msgs/srv',
          sorted(glob('msg_schemas/srv/*.srv'))),
+        ('share/' + package_name + '/interfaces/elirl_msgs/action',
+         sorted(glob('msg_schemas/action/*.action'))),
     ],
     package_data={
         # PEP 561: the package is typed (mypy runs as a test, test/test_types.py)
@@ -41,6 +43,7 @@ setup(
     entry_points={
         'console_scripts': [
             'learner = elirl_ros.node.learner:main',
+            'managed_learner = elirl_ros.node.managed:main',
             'record = elirl_ros.node.record:main',
             'replay = elirl_ros.node.replay:main',
             'fitter = elirl_ros.node.fitter:main',

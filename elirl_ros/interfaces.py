@@ -70,7 +70,7 @@ from typing import Dict, Tuple
 __all__ = [
     'Qos', 'Topic', 'TASK_TYPE', 'DEMO_TYPE', 'REWARD_TYPE', 'KNOWLEDGE_BASE_TYPE',
     'DIAGNOSTICS_TYPE', 'REWARD_MAP_TYPE', 'FIT_TYPE', 'REJECTION_TYPE', 'TOPICS',
-    'NODE_TOPICS', 'FITTER_TOPICS', 'SERVICES', 'topic', 'qos',
+    'NODE_TOPICS', 'FITTER_TOPICS', 'SERVICES', 'ACTIONS', 'topic', 'qos',
 ]
 
 TASK_TYPE = 'elirl_msgs/msg/TaskDescription'
@@ -146,6 +146,12 @@ SERVICES: Dict[str, Tuple[str, str]] = {
     'list_tasks': ('list_tasks', 'elirl_msgs/srv/ListTasks'),
     'reoptimize': ('reoptimize', 'std_srvs/srv/Trigger'),
     'save_knowledge_base': ('save_knowledge_base', 'std_srvs/srv/Trigger'),
+}
+
+#: The learner's actions: key -> (relative name, type). ``reoptimize`` is also the
+#: Trigger service above (kept for compatibility); the action adds feedback and cancel.
+ACTIONS: Dict[str, Tuple[str, str]] = {
+    'reoptimize': ('reoptimize', 'elirl_msgs/action/Reoptimize'),
 }
 
 

@@ -3,7 +3,7 @@ Start the ELIRL learner (``elirl_learner``) with the installed parameters.
 
     ros2 launch elirl_ros learner.launch.py [namespace:=robot1] \
         [params_file:=/path/to/learner.yaml] [knowledge_base:=/var/lib/elirl/kb] \
-        [log_level:=info] [use_sim_time:=true]
+        [log_level:=info] [use_sim_time:=true] [managed:=true]
 
 Launch arguments, each NAME:=VALUE:
 
@@ -16,6 +16,9 @@ knowledge_base  directory to persist to and resume from; '' = no persistence
 log_level       debug, info, warn, error or fatal (default: info)
 use_sim_time    true: the learner's clock is /clock (a bag replayed with a clock,
                 ``ros2 bag play --clock``; default: false)
+managed         true: the managed (lifecycle) learner ``managed_learner``, which starts
+                unconfigured and is driven by ``ros2 lifecycle set`` or a lifecycle
+                manager (configure, activate, ...); default: false, the plain learner
 
 The learner exits on SIGINT after its running fit finishes (and saves when
 persistent); launch then ends with it.
@@ -33,7 +36,7 @@ from launch_ros.parameter_descriptions import ParameterValue
 
 
 def generate_launch_description():
-    """Return the launch description: five arguments and the learner node."""
+    """Return the launch description: six arguments and the learner node."""
     default_params = os.path.join(get_package_share_directory('elirl_ros'), 'config',
                                   'learner.yaml')
     namespace = LaunchConfiguration('namespace')
@@ -43,9 +46,11 @@ def generate_launch_description():
     sim_time = {'use_sim_time': ParameterValue(LaunchConfiguration('use_sim_time'),
                                                value_type=bool)}
     has_kb = PythonExpression(["'", knowledge_base, "' != ''"])
+    executable = PythonExpression(["'managed_learner' if '", LaunchConfiguration('managed'),
+                                   "'.lower() in ('true', '1') else 'learner'"])
 
     def learner(condition, parameters):
-        return Node(package='elirl_ros', executable='learner', name='elirl_learner',
+        return Node(package='elirl_ros', executable=executable, name='elirl_learner',
                     namespace=namespace, parameters=parameters, output='screen',
                     emulate_tty=False, ros_arguments=['--log-level', log_level],
                     condition=condition)
@@ -63,6 +68,9 @@ def generate_launch_description():
                               description='debug, info, warn, error or fatal'),
         DeclareLaunchArgument('use_sim_time', default_value='false',
                               description='true: use /clock (a bag played with --clock)'),
+        DeclareLaunchArgument('managed', default_value='false',
+                              description='true: the managed (lifecycle) learner, started '
+                                          'unconfigured'),
         # knowledge_base given: it overrides the params file; not given: the file decides
         learner(IfCondition(has_kb), [params_file, {'knowledge_base': knowledge_base},
                                       sim_time]),

@@ -15,6 +15,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/TaskFit.msg"
   "srv/GetTaskReward.srv"
   "srv/ListTasks.srv"
+  "action/Reoptimize.action"
   DEPENDENCIES std_msgs
 )
 

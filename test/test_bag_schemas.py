@@ -39,7 +39,7 @@ def test_dependency_texts_are_the_jazzy_files():
 
 
 def test_setup_installs_the_interfaces():
-    """setup.py ships every msg_schemas .msg/.srv to share/elirl_ros/interfaces/elirl_msgs."""
+    """setup.py ships every msg_schemas interface file to share/elirl_ros/interfaces/elirl_msgs."""
     setuptools = pytest.importorskip('setuptools')
     seen = {}
     with pytest.MonkeyPatch.context() as mp:
@@ -47,7 +47,7 @@ def test_setup_installs_the_interfaces():
         mp.chdir(ROOT)
         runpy.run_path(str(ROOT / 'setup.py'))
     data_files = dict(seen['data_files'])
-    for sub in ('msg', 'srv'):
+    for sub in ('msg', 'srv', 'action'):
         assert data_files[f'share/elirl_ros/interfaces/elirl_msgs/{sub}'] == \
             sorted(f'msg_schemas/{sub}/{p.name}' for p in (ROOT / 'msg_schemas' / sub).glob('*'))
     deps = seen['package_data']['elirl_ros.bag']
@@ -57,7 +57,7 @@ def test_setup_installs_the_interfaces():
     share = ROOT / 'install' / 'elirl_ros' / 'share' / 'elirl_ros' / 'interfaces' / 'elirl_msgs'
     if not share.is_dir():
         pytest.skip('elirl_ros not built (no install/elirl_ros/share/elirl_ros/interfaces)')
-    for sub in ('msg', 'srv'):
+    for sub in ('msg', 'srv', 'action'):
         src = sorted(p.name for p in (ROOT / 'msg_schemas' / sub).glob(f'*.{sub}'))
         assert src and sorted(p.name for p in (share / sub).glob(f'*.{sub}')) == src
         for name in src:

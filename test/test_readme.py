@@ -49,6 +49,15 @@ REGISTRY = {
         'test_ros2cli.py::test_service_call_every_service, '
         'test_ros2cli.py::test_param_list_get_describe, '
         'test_ros2cli.py::test_param_set_refusals_and_accepted_change',
+    ('### Actions', 'ros2 action list -t          # /reoptimize [elirl_msgs/action/Reoptimize] '
+                    '(asks the daemon: poll)'):
+        'test_node_actions.py::test_ros2_action_list_info_and_send_goal_with_feedback, '
+        'test_node_actions.py::test_ctrl_c_to_ros2_action_send_goal_cancels_and_changes_nothing',
+    ('### A managed (lifecycle) learner',
+     'ros2 run elirl_ros managed_learner --ros-args -p knowledge_base:=/tmp/kb'):
+        'test_managed_learner.py::test_lifecycle_from_unconfigured_to_shutdown (ros2 run, '
+        'every ros2 lifecycle verb); managed:=true: test_managed_learner.py::test_ros2_launch_'
+        'managed_learner',
     ('## Bags', "# record the learner's four topics (relative names: tasks, demonstrations,"):
         'test_readme.py::test_record_and_replay_output',
     ('## Bags', 'python -m elirl_ros.bag info bags/objectworld_sample.mcap      '

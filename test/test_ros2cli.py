@@ -238,6 +238,20 @@ def test_service_call_every_service(learner):
     assert 'success=True' in out and f'knowledge base saved in {learner.kb}' in out, out
 
 
+def test_logs_a_person_can_follow(learner):
+    """Issue 29 item 2: start-up (what differs from the defaults), reoptimize, saves."""
+    _replay(learner)
+    text = learner.stderr
+    assert (f"parameters that differ from the defaults: k=4, knowledge_base='{learner.kb}', "
+            'diagnostics_period=5.0') in text, text
+    # after test_service_call_every_service's reoptimize and save_knowledge_base
+    assert re.search(r'reoptimize: re-encoded 16 tasks against the current L in [0-9.]+ s; '
+                     rf'saved version 65 to {re.escape(str(learner.kb))}', text), text
+    assert f'saved version 65 to {learner.kb} (save_knowledge_base)' in text, text
+    # one save per update is DEBUG: no INFO line per update's save
+    assert text.count('saved version') == 2, text
+
+
 # ----------------------------------------------------------------------------- ros2 launch
 
 def _stop_cleanly(proc):

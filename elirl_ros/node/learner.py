@@ -36,6 +36,22 @@ Services
     (elirl_msgs/ListTasks), ``reoptimize`` (std_srvs/Trigger: re-encode every
     task against the current L -- "ELIRL re-optimised" -- and republish),
     ``save_knowledge_base`` (std_srvs/Trigger).
+Actions
+    ``reoptimize`` (elirl_msgs/Reoptimize): the same re-optimisation as the
+    service, with feedback (tasks done of total, at most every
+    :data:`FEEDBACK_PERIOD_S` and always for the first and last task) and cancel:
+    every new code is computed before any is stored, so a cancelled goal leaves
+    the learner exactly as before (codes, version, knowledge base).
+
+Logs (INFO unless said)
+-----------------------
+Start-up: the parameters that differ from the table's defaults, then ``learner
+up: ...``; one line per update (its version); ``saved version N to DIR`` for a
+``save_knowledge_base`` call and after ``reoptimize`` (with its task count and
+time); at exit ``saved version N to DIR; exiting`` (ERROR when the last save
+failed). The save after each update is logged at DEBUG only (``--log-level
+debug``): the update line already names the version, and with ``snapshot_every``
+1 an INFO line per save would double the log.
 
 Threading
 ---------
@@ -128,13 +144,16 @@ from elirl_ros.convert import (demo_from_msg, fill_task_reward,  # noqa: E402
                                fit_from_msg, task_spec_from_msg)
 
 __all__ = ['LearnerNode', 'main', 'NODE_NAME', 'PARAMETERS', 'SAVE_RETRY_MIN_S',
-           'SAVE_RETRY_MAX_S', 'update_line',
+           'SAVE_RETRY_MAX_S', 'FEEDBACK_PERIOD_S', 'update_line', 'changed_parameters_line',
            # made in the node's other modules; importable from here as before
            'NODE_REJECT_REASONS', 'ENGINE_PARAMETERS', 'Snapshot', 'check_parameter',
            'constraint_text', 'engine_config', 'params_file_error', 'undeclared_overrides',
            'unknown_parameter_message']
 
 NODE_NAME = NODE_NAMES[LEARNER_NODE]
+#: Least time between two feedback messages of a ``reoptimize`` goal (seconds); the
+#: first task and the last are always reported.
+FEEDBACK_PERIOD_S = 0.1
 #: Backoff of knowledge-base save retries after a failed save (seconds).
 SAVE_RETRY_MIN_S = 0.5
 SAVE_RETRY_MAX_S = 30.0
@@ -158,6 +177,26 @@ def update_line(update: Any, seconds: float, n_updates: int = 1, n_tasks: int = 
             f'{seconds:.3f} s{shared}, version {update.version}, {n_tasks} tasks')
 
 
+def changed_parameters_line(values: Dict[str, Any]) -> str:
+    """
+    Return the learner's start-up INFO line: the parameters that differ from the defaults.
+
+    ``values`` maps the learner's parameter names to their values; the defaults are
+    the table's (:data:`elirl_ros.engine.parameters.PARAMETERS`).
+    """
+    changed = [f'{name}={values[name]!r}' if isinstance(values[name], str)
+               else f'{name}={values[name]}'
+               for name, p in PARAMETERS.items()
+               if name in values and values[name] != p.default]
+    if not changed:
+        return 'parameters: all defaults'
+    return 'parameters that differ from the defaults: ' + ', '.join(changed)
+
+
+class _Cancelled(Exception):
+    """A reoptimize goal cancelled by its client (raised from the progress callback)."""
+
+
 class LearnerNode:
     """
     The ``elirl_learner`` node: see the module docstring.
@@ -168,6 +207,11 @@ class LearnerNode:
     parameter_overrides : list of rclpy.parameter.Parameter, optional
         For in-process use (tests); normally from ``--ros-args``.
     node_name, namespace : str, optional
+    node : rclpy.node.Node, optional
+        The node to use (the managed learner's LifecycleNode); made here if None.
+    start : bool, default True
+        Configure and activate now (the plain learner); False: declare the
+        parameters only, :meth:`configure` / :meth:`activate` follow (managed).
 
     Raises
     ------
@@ -180,16 +224,13 @@ class LearnerNode:
     """
 
     def __init__(self, *, context=None, parameter_overrides=None, node_name=NODE_NAME,
-                 namespace=None):
-        from diagnostic_msgs.msg import DiagnosticArray
-        from elirl_msgs.msg import Demonstration, TaskDescription, TaskFit
-        from elirl_msgs.srv import GetTaskReward, ListTasks
-        from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+                 namespace=None, node=None, start=True):
         from rclpy.node import Node
-        from std_srvs.srv import Trigger
 
-        self.node = Node(node_name, context=context, namespace=namespace,
-                         parameter_overrides=parameter_overrides or [])
+        if node is None:
+            node = Node(node_name, context=context, namespace=namespace,
+                        parameter_overrides=parameter_overrides or [])
+        self.node = node
         self.log = self.node.get_logger()
         # Validation runs for declarations too: an invalid start-up value raises
         # (and is reported once, by main(), not also as a refused runtime change).
@@ -198,6 +239,25 @@ class LearnerNode:
         values = declare(self.node, PARAMETERS)
         self._starting = False
         self._warn_undeclared_overrides()
+        self.params = values
+        self.engine: Any = None          # made by configure(), None again after cleanup()
+        self._worker: Any = None
+        self._active_entities: Tuple[Any, ...] = ()
+        if start:                        # the plain learner: configured and active now
+            self.configure()
+            self.activate()
+        else:                            # the managed one (node/managed.py): its lifecycle
+            guard_replies(self.node, logger=self.log)   # services wait for reply readers
+
+    # ---------------------------------------------------------------- phases
+    def configure(self):
+        """
+        Read the parameters and open the knowledge base (its lock): the configure phase.
+
+        The plain learner runs it in its constructor; the managed learner on the
+        ``configure`` transition. Raises as the constructor documents.
+        """
+        values = {name: self.node.get_parameter(name).value for name in PARAMETERS}
         self.params = values
         self.engine = LearnerEngine(engine_config(values), fit_workers=values['fit_workers'],
                                     snapshot_every=values['snapshot_every'],
@@ -216,7 +276,27 @@ class LearnerNode:
         self._last_fit_s = 0.0
         self._level_hint = 0             # worst level since the last periodic report
         self._pub_lock = threading.Lock()
+        self._snapshot = self._build_snapshot()
+        self.log.info(changed_parameters_line(values))
 
+    def activate(self):
+        """
+        Create the publishers, subscriptions, services, timer and worker: the activate phase.
+
+        Everything created here is destroyed again by :meth:`deactivate`.
+        """
+        from diagnostic_msgs.msg import DiagnosticArray
+        from elirl_msgs.action import Reoptimize
+        from elirl_msgs.msg import Demonstration, TaskDescription, TaskFit
+        from elirl_msgs.srv import GetTaskReward, ListTasks
+        from rclpy.action import ActionServer, CancelResponse
+        from rclpy.callback_groups import (MutuallyExclusiveCallbackGroup,
+                                           ReentrantCallbackGroup)
+        from std_srvs.srv import Trigger
+
+        before = self._entities()
+        values = self.params
+        self._stopping = False
         self.out = Outputs(self.node, self._pub_lock)   # rewards, kb, reward_map, rejections
         # /diagnostics, one report at a time and in order. Lock order: the reporter's,
         # then _cv (inside diagnostics_status), then _pub_lock.
@@ -244,12 +324,18 @@ class LearnerNode:
             Trigger, qos.SERVICE_REOPTIMIZE, self._on_reoptimize, callback_group=slow)
         self.srv_save = self.node.create_service(
             Trigger, qos.SERVICE_SAVE_KNOWLEDGE_BASE, self._on_save, callback_group=slow)
+        # the action: reentrant, so a cancel is taken while a goal executes
+        self.action_reopt = ActionServer(
+            self.node, Reoptimize, qos.ACTION_REOPTIMIZE, self._on_reoptimize_goal,
+            cancel_callback=lambda goal: CancelResponse.ACCEPT,
+            callback_group=ReentrantCallbackGroup())
         guard_replies(self.node, logger=self.log)
         self._timer = self.node.create_timer(values['diagnostics_period'],
                                              self._on_diagnostics_timer)
         self._worker = threading.Thread(target=self._run, name='elirl_learner_worker',
                                         daemon=True)
         self._worker.start()
+        self._active_entities = tuple(e for e in self._entities() if e not in before)
         kb = values['knowledge_base'] or '(no persistence)'
         s = self._snapshot.stats
         mode = ''
@@ -269,6 +355,39 @@ class LearnerNode:
         self.log.info(f'learner up: k={values["k"]} mu={values["mu"]} lam={values["lam"]} '
                       f'hessian={values["hessian"]};{mode} knowledge base {kb}; '
                       f'{s["tasks"]} tasks, version {s["version"]}')
+
+    def _entities(self):
+        """Every publisher, subscription, service, timer and action server of the node."""
+        return (list(self.node.publishers) + list(self.node.subscriptions)
+                + list(self.node.services) + list(self.node.timers)
+                + [w for w in self.node.waitables if hasattr(w, 'register_execute_callback')])
+
+    def deactivate(self, timeout=30.0):
+        """
+        Finish what is queued (and save), then destroy what :meth:`activate` created.
+
+        Returns False if the worker did not finish within ``timeout`` seconds.
+        """
+        ok = self._stop_worker(timeout)
+        for entity in reversed(self._active_entities):
+            if hasattr(entity, 'register_execute_callback'):
+                entity.destroy()                         # the action server
+            elif entity in self.node.publishers:
+                self.node.destroy_publisher(entity)
+            elif entity in self.node.subscriptions:
+                self.node.destroy_subscription(entity)
+            elif entity in self.node.services:
+                self.node.destroy_service(entity)
+            elif entity in self.node.timers:
+                self.node.destroy_timer(entity)
+        self._active_entities = ()
+        return ok
+
+    def cleanup(self):
+        """Close the engine: release the knowledge base's lock (the cleanup phase)."""
+        if self.engine is not None:
+            self.engine.close()
+            self.engine = None
 
     def _warn_undeclared_overrides(self):
         """WARN once for each override (params file or ``-p``) that names no parameter."""
@@ -415,7 +534,8 @@ class LearnerNode:
         if err is None or not self.engine.unsaved:
             if self._reported_save_error is not None:
                 self.log.info(f'knowledge base saved again after '
-                              f'{self.engine.save_failures} failed attempt(s)')
+                              f'{self.engine.save_failures} failed attempt(s): '
+                              f'{self._saved_text()}')
                 self._reported_save_error = None
                 self._snapshot = self._build_snapshot()
                 self.diagnostics.publish()
@@ -444,7 +564,22 @@ class LearnerNode:
             n_tasks = len(self.engine.list_tasks())
             for u in updates:
                 self.log.info(update_line(u, self._last_fit_s, len(updates), n_tasks))
+            if self.params['knowledge_base'] and not self.engine.unsaved:
+                # one save per update: DEBUG (the update line has the version); the
+                # explicit saves, reoptimize and the exit log theirs at INFO
+                self.log.debug(self._saved_text())
         return updates
+
+    def _saved_text(self):
+        """Return ``saved version N to DIR``, or why version N is not saved."""
+        kb = self.params['knowledge_base']
+        v = self.engine.version
+        if not kb:
+            return f'version {v} not saved (persistence is off: knowledge_base is empty)'
+        if self.engine.unsaved:
+            return (f'version {v} NOT saved to {kb} ({self.engine.save_error}); the '
+                    'knowledge base holds the last generation saved')
+        return f'saved version {v} to {kb}'
 
     def _command(self, name, done, updates):
         event, result = done
@@ -452,16 +587,7 @@ class LearnerNode:
             if updates:
                 self._commit(updated=[u.task_id for u in updates])
             if name == 'reoptimize':
-                if self.engine.elirl is None:
-                    result.update(success=False, message='nothing to re-optimise: no task '
-                                                         'has been fitted yet')
-                else:
-                    self.engine.reoptimize()
-                    self._commit(updated=())
-                    result.update(success=True,
-                                  message=f're-encoded {len(self.engine.rewards())} tasks '
-                                          f'against the current L; version '
-                                          f'{self.engine.version}')
+                self._reoptimize(result)
             elif name == 'save':
                 kb = self.engine.config.knowledge_base
                 if kb is None:
@@ -476,6 +602,7 @@ class LearnerNode:
                             ok = False
                             err = f'saving a snapshot failed: {type(exc).__name__}: {exc}'
                     if ok:
+                        self.log.info(f'{self._saved_text()} (save_knowledge_base)')
                         result.update(success=True, message=f'knowledge base saved in {kb} '
                                                             f'(version {self.engine.version})')
                     else:
@@ -485,6 +612,48 @@ class LearnerNode:
             self._snapshot = self._build_snapshot()
         finally:
             event.set()
+
+    def _reoptimize(self, result):
+        """Run a reoptimize command (the service's or the action's ``goal``): fill ``result``."""
+        goal = result.get('goal')
+        if self.engine.elirl is None:
+            result.update(success=False, message='nothing to re-optimise: no task '
+                                                 'has been fitted yet')
+            return
+        progress = None
+        if goal is not None:
+            from elirl_msgs.action import Reoptimize
+            last = [0.0]
+
+            def feedback(done, total):
+                if goal.is_cancel_requested:
+                    raise _Cancelled
+                now = time.monotonic()
+                if done in (1, total) or now - last[0] >= FEEDBACK_PERIOD_S:
+                    last[0] = now
+                    goal.publish_feedback(Reoptimize.Feedback(tasks_done=done,
+                                                              tasks_total=total))
+            progress = feedback
+        n = len([t for t in self.engine.list_tasks() if t.has_reward])
+        t0 = time.perf_counter()
+        try:
+            self.engine.reoptimize(progress)
+            if goal is not None and goal.is_cancel_requested:
+                raise _Cancelled             # after the last code: still nothing stored
+        except _Cancelled:
+            self.log.info(f'reoptimize cancelled after {time.perf_counter() - t0:.3f} s; '
+                          f'nothing changed (version {self.engine.version})')
+            result.update(success=False, canceled=True, tasks=0,
+                          message=f'cancelled: nothing changed (version '
+                                  f'{self.engine.version})')
+            return
+        seconds = time.perf_counter() - t0
+        self._commit(updated=())
+        self.log.info(f'reoptimize: re-encoded {n} tasks against the current L in '
+                      f'{seconds:.3f} s; {self._saved_text()}')
+        result.update(success=True, tasks=n,
+                      message=f're-encoded {n} tasks against the current L; version '
+                              f'{self.engine.version}')
 
     def _build_snapshot(self):
         return build_snapshot(self.engine, self._node_rejects, self._last_error)
@@ -565,6 +734,30 @@ class LearnerNode:
     def _on_save(self, request, response):
         return self._run_command('save', response)
 
+    def _on_reoptimize_goal(self, goal_handle):
+        """Execute a ``reoptimize`` action goal: queued behind the messages before it."""
+        from elirl_msgs.action import Reoptimize
+        done: Tuple[threading.Event, Dict[str, Any]] = (threading.Event(), {})
+        done[1]['goal'] = goal_handle
+        self._enqueue('command', 'reoptimize', done)
+        while not done[0].wait(0.5):
+            worker = self._worker
+            if worker is None or not worker.is_alive():
+                done[1].update(success=False, message='the learner stopped before the goal ran')
+                break
+        out = done[1]
+        result = Reoptimize.Result(success=bool(out.get('success', False)),
+                                   message=str(out.get('message', '')),
+                                   tasks_reencoded=int(out.get('tasks', 0)),
+                                   version=int(self.engine.version if self.engine else 0))
+        if out.get('canceled'):
+            goal_handle.canceled()
+        elif result.success:
+            goal_handle.succeed()
+        else:
+            goal_handle.abort()
+        return result
+
     # ---------------------------------------------------------------- lifecycle
     @property
     def snapshot(self):
@@ -582,24 +775,38 @@ class LearnerNode:
                 self._cv.wait(left)
         return True
 
-    def shutdown(self, timeout=30.0):
-        """
-        Stop the worker after it has processed what is queued (saves when persistent).
-
-        Returns False if the worker did not finish within ``timeout`` seconds (the
-        last saved generation on disk stays valid).
-        """
+    def _stop_worker(self, timeout):
+        """Let the worker process what is queued (and save), then stop it; False on timeout."""
+        if self._worker is None:
+            return True
         with self._cv:
             self._stopping = True
             self._cv.notify_all()
         self._worker.join(timeout)
-        if not self._worker.is_alive():
-            self.engine.close()
         if self._worker.is_alive():
             self.log.warning(f'learner worker still busy after {timeout} s; exiting with the '
                              'last saved knowledge base')
             return False
+        self._worker = None
+        return True
+
+    def shutdown(self, timeout=30.0):
+        """
+        Stop the worker after it has processed what is queued (saves when persistent).
+
+        Logs ``saved version N to DIR; exiting`` (INFO; ERROR when the last save
+        failed). Returns False if the worker did not finish within ``timeout``
+        seconds (the last saved generation on disk stays valid).
+        """
+        if not self._stop_worker(timeout):
+            return False
+        if self.engine is None:          # a managed learner never configured (or cleaned up)
+            self.log.info('exiting (not configured: no knowledge base open)')
+            return True
+        text = self._saved_text()
+        failed = self.engine.unsaved
         self.engine.close()          # release the knowledge base's lock
+        (self.log.error if failed else self.log.info)(f'{text}; exiting')
         return True
 
     def destroy(self):
@@ -626,6 +833,52 @@ def _parse(argv):
     return parser.parse_args(argv)
 
 
+def split_ros_args(argv, prog):
+    """
+    Return ``argv`` without its ROS arguments, or None after printing why they are bad.
+
+    A ``--params-file`` that cannot be read or invalid ROS arguments are one line,
+    ``PROG: cannot start: ...`` on stderr (the caller exits with status 2).
+    """
+    import rclpy
+
+    err = params_file_error(argv)
+    if err is None:
+        try:
+            return list(rclpy.utilities.remove_ros_args(argv))
+        except Exception as exc:   # RCLInvalidROSArgsError (not importable by name)
+            err = ' '.join(str(exc).split(', at /')[0].split())
+    print(f'{prog}: cannot start: {err}', file=sys.stderr, flush=True)
+    return None
+
+
+def start_node(argv, prog, make, startup_timeout, errors):
+    """
+    Initialise rclpy, ``make()`` the node; return ``(it, executor)``, or None if it failed.
+
+    ``make`` raising one of ``errors`` (an invalid start-up value) is one line on
+    stderr, ``PROG: cannot start: ...``, printed once (the parameter callback stays
+    silent during start-up). The params-file sections that miss the node are
+    WARN; the executor has three threads, the node added.
+    """
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+
+    with startup_watchdog(startup_timeout):
+        rclpy.init(args=argv)
+        try:
+            made = make()
+        except errors as exc:
+            print(f'{prog}: cannot start: {exc}', file=sys.stderr, flush=True)
+            rclpy.try_shutdown()
+            return None
+    for text in unmatched_sections_messages(argv, made.node.get_fully_qualified_name()):
+        made.log.warning(text)
+    executor = MultiThreadedExecutor(num_threads=3)
+    executor.add_node(made.node)
+    return made, executor
+
+
 def main(argv=None):
     """
     Run the learner until Ctrl-C / SIGTERM; return the exit status.
@@ -634,38 +887,22 @@ def main(argv=None):
     be resumed (the reason is logged), 0 after a clean shutdown.
     """
     report_crashes()
-    import rclpy
     from rclpy.exceptions import ParameterException
-    from rclpy.executors import MultiThreadedExecutor
 
     argv = list(sys.argv if argv is None else argv)
-    err = params_file_error(argv)
-    if err is None:
-        try:
-            ros_free = rclpy.utilities.remove_ros_args(argv)
-        except Exception as exc:   # RCLInvalidROSArgsError (not importable by name)
-            err = ' '.join(str(exc).split(', at /')[0].split())
-    if err is not None:
-        print(f'learner: cannot start: {err}', file=sys.stderr, flush=True)
+    ros_free = split_ros_args(argv, 'learner')
+    if ros_free is None:
         return 2
     args = _parse(ros_free[1:])
     # Only the first SIGINT (or SIGTERM) stops the node; later ones must not abort
     # the clean shutdown (the running fit finishes, the knowledge base is saved;
     # --shutdown-timeout bounds it, SIGKILL still stops the process).
     interrupted = first_sigint_only()
-    with startup_watchdog(args.startup_timeout):
-        rclpy.init(args=argv)
-        try:
-            learner = LearnerNode()
-        except (ParameterException, ValueError, KnowledgeBaseError) as exc:
-            # one line, once (the parameter callback stays silent during start-up)
-            print(f'learner: cannot start: {exc}', file=sys.stderr, flush=True)
-            rclpy.try_shutdown()
-            return 2
-    for text in unmatched_sections_messages(argv, learner.node.get_fully_qualified_name()):
-        learner.log.warning(text)
-    executor = MultiThreadedExecutor(num_threads=3)
-    executor.add_node(learner.node)
+    started = start_node(argv, 'learner', LearnerNode, args.startup_timeout,
+                         (ParameterException, ValueError, KnowledgeBaseError))
+    if started is None:
+        return 2
+    learner, executor = started
 
     def body():
         if not args.smoke:

@@ -32,6 +32,7 @@ SERVICE_GET_TASK_REWARD = _table.SERVICES['get_task_reward'][0]
 SERVICE_LIST_TASKS = _table.SERVICES['list_tasks'][0]
 SERVICE_REOPTIMIZE = _table.SERVICES['reoptimize'][0]
 SERVICE_SAVE_KNOWLEDGE_BASE = _table.SERVICES['save_knowledge_base'][0]
+ACTION_REOPTIMIZE = _table.ACTIONS['reoptimize'][0]
 
 TASKS_DEPTH = _table.TOPICS['tasks'].qos.depth
 DEMONSTRATIONS_DEPTH = _table.TOPICS['demonstrations'].qos.depth
