@@ -152,6 +152,45 @@ class FitPool:
         """Run :func:`fit_task` ``(*args)`` in a worker; return its future."""
         return self._executor().submit(fit_task, *args)
 
+    def start(self, jobs: Sequence[Tuple[str, Any, Tuple[Any, ...]]]
+              ) -> Dict[str, Tuple[Any, Callable[[], Any]]]:
+        """
+        Start the fit of every job ``(task_id, demos, fit_task arguments)``.
+
+        Returns task_id -> (demos, ``result``): ``result()`` returns the task's
+        TaskFit, or the error the fit raised (never raises itself). With more than
+        one worker the fits run in the worker processes, submitted in the jobs'
+        order, and ``result()`` waits for that one fit only, so the caller can apply
+        the first task's ELIRL update while later tasks are still being fitted (the
+        updates' order, and so every bit of the result, is that of one worker);
+        with one worker each fit runs here, in order, before this returns.
+        """
+        out: Dict[str, Tuple[Any, Callable[[], Any]]] = {}
+        errors = (ValueError, RuntimeError, ArithmeticError, np.linalg.LinAlgError)
+
+        def resolved(value: Any) -> Callable[[], Any]:
+            return lambda: value
+
+        def waited(fut: Any) -> Callable[[], Any]:
+            def result() -> Any:
+                try:
+                    return fut.result()
+                except errors as exc:   # BrokenProcessPool (a dead worker) is one
+                    return exc
+                except Exception as exc:  # e.g. unpicklable: that task's fit failed
+                    return RuntimeError(f'fit worker: {type(exc).__name__}: {exc}')
+            return result
+        if self.workers > 1 and jobs:
+            for tid, demos, args in jobs:
+                out[tid] = (demos, waited(self.submit(*args)))
+            return out
+        for tid, demos, args in jobs:
+            try:
+                out[tid] = (demos, resolved(fit_task(*args)))
+            except errors as exc:
+                out[tid] = (demos, resolved(exc))
+        return out
+
     def close(self) -> None:
         """Stop the workers (waits for running fits)."""
         if self._pool is not None:

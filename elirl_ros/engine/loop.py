@@ -62,7 +62,7 @@ import numpy as np
 from elirl_ros.core.base import BaseLearner, TaskFit
 from elirl_ros.core.lifelong.model import LifelongModel
 from elirl_ros.engine.fits import FitRecord, FitRejected, base_learner_name
-from elirl_ros.engine.fitter import FitPool, fit_task
+from elirl_ros.engine.fitter import FitPool
 from elirl_ros.engine.intake import MAX_REJECTIONS, Intake, Unsaved
 from elirl_ros.engine.journal import Update
 from elirl_ros.engine.kinds import Demo, find_kind
@@ -289,16 +289,7 @@ class LearnerEngine:
 
     def _base_fits(self, pending: 'OrderedDict[str, List[DemoRecord]]'
                    ) -> Dict[str, Tuple[List[Demo], Callable[[], Any]]]:
-        """
-        Start the fit of every task with new demonstrations.
-
-        Returns tid -> (all demos, ``result``): ``result()`` returns the task's
-        TaskFit, or the error the fit raised. With ``fit_workers`` > 1 the fits run
-        in the worker processes, submitted in arrival order, and ``result()`` waits
-        for that one fit only: :meth:`step` applies the ELIRL update of the first
-        task while the later tasks are still being fitted (the updates' order, and
-        so every bit of the result, is that of one worker).
-        """
+        """Start the fit of every task with new demonstrations (:meth:`FitPool.start`)."""
         jobs = []
         for tid, new in pending.items():
             task = self._s.tasks[tid]
@@ -306,31 +297,7 @@ class LearnerEngine:
             init = task.alpha if (self.config.warm_start and task.alpha is not None) else None
             jobs.append((tid, demos, (task.spec.kind, task.model, demos, init, self.config,
                                       self._base_learner)))
-        out: Dict[str, Tuple[List[Demo], Callable[[], Any]]] = {}
-        errors = (ValueError, RuntimeError, ArithmeticError, np.linalg.LinAlgError)
-
-        def resolved(value: Any) -> Callable[[], Any]:
-            return lambda: value
-
-        def waited(fut: Any) -> Callable[[], Any]:
-            def result() -> Any:
-                try:
-                    return fut.result()
-                except errors as exc:   # BrokenProcessPool (a dead worker) is one
-                    return exc
-                except Exception as exc:  # e.g. unpicklable: that task's fit failed
-                    return RuntimeError(f'fit worker: {type(exc).__name__}: {exc}')
-            return result
-        if self.fit_workers > 1 and jobs:
-            for tid, demos, args in jobs:
-                out[tid] = (demos, waited(self._pool.submit(*args)))
-            return out
-        for tid, demos, args in jobs:
-            try:
-                out[tid] = (demos, resolved(fit_task(*args)))
-            except errors as exc:
-                out[tid] = (demos, resolved(exc))
-        return out
+        return self._pool.start(jobs)
 
     def _update(self, task: TaskState, alpha: np.ndarray, hessian: np.ndarray, n_demos: int,
                 converged: bool, nll: float, iterations: int,
