@@ -111,6 +111,44 @@ def run(d, k, solver, milestones, kb_dir, log_sync_every, window=WINDOW):
     return rows
 
 
+def journal_costs(d=218, n=200):
+    """
+    Median ms to encode and append one update-log record, with and without its fsync.
+
+    Records as the store writes them (:func:`elirl_ros.engine.journal.encode_record`,
+    ``append_record``): alpha (d,) with the full Hessian (d, d), with its upper
+    triangle only, and without it; ``n`` appends each to a fresh log in a temporary
+    directory. Returns rows ``(what, bytes, fsync, encode ms, append ms, append p99 ms)``.
+    """
+    from elirl_ros.engine.journal import append_record, encode_record
+    rng = np.random.default_rng(0)
+    B = rng.normal(size=(d, 10))
+    H, alpha = B @ B.T / 10, rng.normal(size=d)
+    kinds = [('alpha + Hessian (d x d)', {'u0.alpha': alpha, 'u0.hessian': H}),
+             ('alpha + upper triangle', {'u0.alpha': alpha, 'u0.h': H[np.triu_indices(d)]}),
+             ('alpha only', {'u0.alpha': alpha})]
+    out = []
+    tmp = Path(tempfile.mkdtemp(prefix='bench_lstep_log_'))
+    try:
+        for what, arrays in kinds:
+            for fsync in (True, False):
+                path = tmp / 'log.bin'
+                path.unlink(missing_ok=True)
+                enc, app = [], []
+                for i in range(n):
+                    t0 = time.perf_counter()
+                    rec = encode_record({'kind': 'step', 'i': i}, arrays)
+                    t1 = time.perf_counter()
+                    append_record(path, rec, fsync=fsync)
+                    app.append(time.perf_counter() - t1)
+                    enc.append(t1 - t0)
+                out.append((what, len(rec), fsync, 1e3 * float(np.median(enc)),
+                            1e3 * float(np.median(app)), 1e3 * float(np.percentile(app, 99))))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
 def report(rows, args, elapsed):
     lines = ['# L step: exact vs iterative, through the engine (issue 30)', '',
              f'Measured {time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())} with '
@@ -143,6 +181,17 @@ def report(rows, args, elapsed):
               '(the exact solver factorises every update).',
               '* Scaled down for time: 10,000 tasks only at d = 50 and at d = 218, k = 5; '
               '1,000 at d = 218, k = 10 and d = 442, k = 5; 100 at d = 442, k = 10.']
+    if args.journal:
+        lines += ['', '## Update log: what one record costs (d = 218)', '',
+                  '| record | bytes | fsync | encode (ms) | append (ms) | append p99 (ms) |',
+                  '|---|---|---|---|---|---|']
+        for what, n, fsync, enc, app, p99 in journal_costs():
+            lines.append(f'| {what} | {n} | {"yes" if fsync else "no"} | {enc:.2f} | '
+                         f'{app:.2f} | {p99:.2f} |')
+        lines += ['', '* Median of 200 appends to a fresh log (`journal.encode_record`, '
+                  '`append_record`) on this machine\'s disk; "append" with fsync includes '
+                  'it. What the fsync adds depends on the disk\'s load as much as on the '
+                  'bytes: see the notes below.']
     return '\n'.join(lines) + '\n'
 
 
@@ -151,6 +200,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--quick', action='store_true', help='smoke run (small sizes)')
     p.add_argument('--log-sync-every', type=int, default=10)
+    p.add_argument('--journal', action='store_true',
+                   help='also measure what one update-log record costs (d = 218)')
     p.add_argument('--only', default='', help='comma-separated d:k pairs to run, e.g. 218:5')
     p.add_argument('--from-json', type=Path, nargs='*', default=None,
                    help='write the report from the rows of these --json files (no runs)')

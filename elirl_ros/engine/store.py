@@ -31,8 +31,8 @@ fsynced after every record, or (``EngineConfig.log_sync_every = n > 1``, group
 commit) after every ``n``-th record, a snapshot and :meth:`KnowledgeBaseStore.sync`:
 a record is in the page cache once written, so a crash of the process loses
 nothing, and a power cut or kernel crash at most the ``n - 1`` records after the
-last fsync (measured: the fsync, about 3.5 ms, is most of a record's cost at any
-size, see ``benchmarks/results/lstep.md``).
+last fsync (measured at d = 218: the fsync is 1.2 of a record's 1.6 ms on a quiet
+disk, 3.6 ms whatever the size on a busy one; ``benchmarks/results/lstep.md``).
 
 Loading reads three files and the task log's prefix whatever the number of
 tasks (no file per task), and builds a task's model (its MDP) only when it is
