@@ -438,13 +438,17 @@ def main(argv=None):
                          'replay_seconds': replay}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    text = report(res, args, time.perf_counter() - t0)
+    write_results(report(res, args, time.perf_counter() - t0), res, args)
+    return 0
+
+
+def write_results(text, raw, args):
+    """Print the report ``text``; write it to ``args.output`` and ``raw`` to ``args.json``."""
     print(text)
     if args.output is not None:
         args.output.write_text(text)
     if args.json is not None:
-        args.json.write_text(json.dumps(res, indent=1) + '\n')
-    return 0
+        args.json.write_text(json.dumps(raw, indent=1) + '\n')
 
 
 if __name__ == '__main__':

@@ -48,7 +48,7 @@ from elirl_ros.blas import hold_blas_threads  # noqa: E402
 
 hold_blas_threads(threads=1)
 
-from bench_fleet import _isolated, probe_ms, synthetic  # noqa: E402
+from bench_fleet import _isolated, probe_ms, synthetic, write_results  # noqa: E402
 from elirl_ros.core.lifelong.solvers import cholesky_step  # noqa: E402
 from elirl_ros.engine import EngineConfig, LearnerEngine  # noqa: E402
 
@@ -233,12 +233,7 @@ def main(argv=None):
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     rows.sort(key=lambda r: (r['d'], r['k'], r['tasks'], r['solver']))
-    text = report(rows, args, time.perf_counter() - t0)
-    print(text)
-    if args.output is not None:
-        args.output.write_text(text)
-    if args.json is not None:
-        args.json.write_text(json.dumps(rows, indent=1) + '\n')
+    write_results(report(rows, args, time.perf_counter() - t0), rows, args)
     return 0
 
 
