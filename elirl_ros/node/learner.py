@@ -127,6 +127,7 @@ from elirl_ros.blas import hold_blas_threads
 hold_blas_threads()
 
 from elirl_ros.engine import KnowledgeBaseError, LearnerEngine  # noqa: E402
+from elirl_ros.core.errors import ElirlError  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
 from elirl_ros.node.diagnostics import (NODE_REJECT_REASONS, Reporter,  # noqa: E402
                                         learner_status)
@@ -193,7 +194,7 @@ def changed_parameters_line(values: Dict[str, Any]) -> str:
     return 'parameters that differ from the defaults: ' + ', '.join(changed)
 
 
-class _Cancelled(Exception):
+class _Cancelled(ElirlError):
     """A reoptimize goal cancelled by its client (raised from the progress callback)."""
 
 
