@@ -9,6 +9,12 @@ from the code before the seam (main at ae723e8). Today's code replays the same b
 and must agree within the portability rule's ``LEARNED`` tolerance
 (``test/committed.py``); on the machine that recorded it the agreement was bit for
 bit.
+
+The replays run L-BFGS fits whose path another BLAS kernel changes: under OpenBLAS's
+Sandybridge kernel L moved by up to 3e-3 relative, far beyond ``LEARNED``. The
+fixture was recorded under the Haswell kernel, so the comparison runs only under
+that kernel and skips, saying why, under another (the portability rule: a committed
+number is compared only where the tolerance is known to hold).
 """
 
 import importlib.util
@@ -48,8 +54,22 @@ def test_fixture_covers_every_mode(committed):
     assert {k.split('/')[0] for k in committed} == set(MODES)
 
 
+#: The OpenBLAS kernel (threadpoolctl's ``architecture``) that recorded the fixture.
+RECORDED_KERNEL = 'Haswell'
+
+
+def _kernel():
+    from threadpoolctl import threadpool_info
+    return {i.get('architecture') for i in threadpool_info() if i.get('internal_api') ==
+            'openblas'}
+
+
 @pytest.mark.parametrize('mode', MODES)
 def test_mode_learns_what_it_learned_before_the_seam(mode, committed):
+    if _kernel() != {RECORDED_KERNEL}:
+        pytest.skip(f'the fixture was recorded under the {RECORDED_KERNEL} OpenBLAS kernel; '
+                    f'this run uses {sorted(map(str, _kernel()))}, whose L-BFGS paths differ '
+                    'by more than the LEARNED tolerance')
     now = _tool().mode_rewards(mode)
     expected = _of(committed, mode)
     assert sorted(now) == sorted(expected), 'tasks or stages differ from the fixture'
