@@ -153,6 +153,37 @@ def test_cancelled_goal_changes_nothing(learner, client, capfd):
                      rf'{version}\)', capfd.readouterr().err)
 
 
+def test_a_lost_early_status_is_republished_with_the_next_feedback(learner, client):
+    """
+    A client that lost ACCEPTED and EXECUTING learns the goal runs from the feedback's status.
+
+    rclpy's client drops a status that arrives before its goal response (the race of
+    ros2/rclcpp#2782); that is what failed CI once: ``ros2 action send_goal`` kept the
+    goal UNKNOWN and did not cancel on Ctrl-C. Here the loss is made certain (the goal
+    handle's status is reset after the first feedback); without the learner's
+    republished status it would stay UNKNOWN until the result.
+    """
+    from action_msgs.msg import GoalStatus
+    ac, ex, Reoptimize = client
+    learner.delay = 0.3
+    feedback = []
+    handle = _until(ex, ac.send_goal_async(Reoptimize.Goal(), feedback.append))
+    result = handle.get_result_async()
+    t0 = time.monotonic()
+    while not feedback and time.monotonic() - t0 < TIMEOUT:
+        ex.spin_once(timeout_sec=0.05)
+    assert feedback and not result.done()
+    handle._status = GoalStatus.STATUS_UNKNOWN     # the race's outcome, made certain
+    seen = []
+    while not result.done() and time.monotonic() - t0 < TIMEOUT:
+        ex.spin_once(timeout_sec=0.05)
+        if not result.done():
+            seen.append(handle.status)
+    learner.delay = 0.0
+    assert result.done() and result.result().status == GoalStatus.STATUS_SUCCEEDED
+    assert GoalStatus.STATUS_EXECUTING in seen, seen
+
+
 def test_ros2_action_list_info_and_send_goal_with_feedback(learner):
     ros_helpers.require_ros2()
     learner.delay = 0.0
@@ -180,10 +211,16 @@ def test_ctrl_c_to_ros2_action_send_goal_cancels_and_changes_nothing(learner):
     version, thetas = _state(learner)
     proc = spawn_ros2('action', 'send_goal', '--feedback', ACTION, TYPE, '{}')
     with proc:
-        # two feedbacks: send_goal cancels on Ctrl-C only once the goal's status
-        # (a separate topic) says it executes; a second of feedback later, it does
-        assert wait_until(lambda: sum('tasks_done' in ln for ln in proc.text) >= 2, TIMEOUT), \
-            proc.describe()
+        # send_goal cancels on Ctrl-C only once the goal's status (a separate topic)
+        # says it executes; a status that reached it before the goal response was
+        # dropped (ros2/rclcpp#2782), and the learner publishes the status again with
+        # every feedback: two feedbacks after 'Goal accepted' (the response taken) are
+        # a second, and a status, after it
+        def after_accept():
+            text = proc.text
+            i = next((j for j, ln in enumerate(text) if ln.startswith('Goal accepted')), None)
+            return i is not None and sum('tasks_done' in ln for ln in text[i:]) >= 2
+        assert wait_until(after_accept, TIMEOUT), proc.describe()
         os.killpg(proc.proc.pid, signal.SIGINT)       # a terminal's Ctrl-C
         proc.wait(TIMEOUT)
     learner.delay = 0.0

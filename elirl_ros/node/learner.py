@@ -41,7 +41,11 @@ Actions
     service, with feedback (tasks done of total, at most every
     :data:`FEEDBACK_PERIOD_S` and always for the first and last task) and cancel:
     every new code is computed before any is stored, so a cancelled goal leaves
-    the learner exactly as before (codes, version, knowledge base).
+    the learner exactly as before (codes, version, knowledge base). The goal's
+    status (EXECUTING) is published again with every feedback: a client drops a
+    status that arrives before its goal response (ros2/rclcpp#2782, the same in
+    rclpy), and without a second status ``ros2 action send_goal`` would not know
+    the goal runs and would not cancel it on Ctrl-C.
 
 Logs (INFO unless said)
 -----------------------
@@ -634,6 +638,7 @@ class LearnerNode:
                     last[0] = now
                     goal.publish_feedback(Reoptimize.Feedback(tasks_done=done,
                                                               tasks_total=total))
+                    self._republish_status()
             progress = feedback
         n = len([t for t in self.engine.list_tasks() if t.has_reward])
         t0 = time.perf_counter()
@@ -655,6 +660,24 @@ class LearnerNode:
         result.update(success=True, tasks=n,
                       message=f're-encoded {n} tasks against the current L; version '
                               f'{self.engine.version}')
+
+    def _republish_status(self):
+        """
+        Publish the action server's goal status array again (as at a state change).
+
+        rclpy's action client ignores a status for a goal whose goal response it
+        has not taken yet (ros2/rclcpp#2782 is the same race in rclcpp). The server
+        publishes ACCEPTED and EXECUTING right after the response, so a client can
+        lose both and keep the goal's status UNKNOWN until the result: Jazzy's
+        ``ros2 action send_goal`` then does not cancel on Ctrl-C. rclpy has no
+        public call for this: the server's handle is private, hence the guard.
+        """
+        server = self.action_reopt
+        try:
+            with server._lock:
+                server._handle.publish_status()
+        except (AttributeError, RuntimeError) as exc:    # a changed rclpy, a shut-down node
+            self.log.debug(f'reoptimize: goal status not republished: {exc!r}')
 
     def _build_snapshot(self):
         return build_snapshot(self.engine, self._node_rejects, self._last_error)
