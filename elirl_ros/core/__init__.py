@@ -6,28 +6,28 @@ elirl_ros.core`` alone stays cheap and loads no scipy)::
 
     from elirl_ros.core import ELIRL, MaxEntIRL, TabularMDP, sample_demos, soft_policy
 
-=====================  ==================================  =============================
-name                   what                                module
-=====================  ==================================  =============================
-``ELIRL``              the lifelong learner (basis L,      :mod:`elirl_ros.core.elirl`
-                       codes s; spec 1-2)
-``CrossDomainELIRL``   ELIRL over feature spaces of        :mod:`elirl_ros.core.crossdomain`
-                       different dimensions (spec 5)
-``MaxEntIRL``          the discrete base learner (spec 3)  :mod:`elirl_ros.core.maxent`
-``AMEIRL``             the continuous base learner         :mod:`elirl_ros.core.ameirl`
-                       (spec 4)
-``TabularMDP``         a discrete MDP, sparse transitions  :mod:`elirl_ros.core.mdp`
-``sample_demos``       demonstrations from a policy        :mod:`elirl_ros.core.mdp`
-``soft_policy``        the MaxEnt (soft-optimal) policy    :mod:`elirl_ros.core.maxent`
-``make_task``          a continuous task (dynamics +       :mod:`elirl_ros.core.continuous`
-                       features)
-``TaskFit``            a base learner's (alpha, hessian)   :mod:`elirl_ros.core.base`
-``BaseLearner``        the base-learner interface          :mod:`elirl_ros.core.base`
-``ElirlError``,        the bases of every error / warning  :mod:`elirl_ros.core.errors`
-``ElirlWarning``       the package raises / issues
-``FitError``,          a fit that fails / does not         :mod:`elirl_ros.core.base`
-``ConvergenceWarning`` converge
-=====================  ==================================  =============================
+=======================  ==================================  =============================
+name                     what                                module
+=======================  ==================================  =============================
+``ELIRL``                the lifelong learner (basis L,      :mod:`elirl_ros.core.elirl`
+                         codes s; spec 1-2)
+``CrossDomainELIRL``     ELIRL over feature spaces of        :mod:`elirl_ros.core.crossdomain`
+                         different dimensions (spec 5)
+``MaxEntIRL``            the discrete base learner (spec 3)  :mod:`elirl_ros.core.maxent`
+``AMEIRL``               the continuous base learner         :mod:`elirl_ros.core.ameirl`
+                         (spec 4)
+``TabularMDP``           a discrete MDP, sparse transitions  :mod:`elirl_ros.core.mdp`
+``sample_demos``         demonstrations from a policy        :mod:`elirl_ros.core.mdp`
+``soft_policy``          the MaxEnt (soft-optimal) policy    :mod:`elirl_ros.core.maxent`
+``make_task``            a continuous task (dynamics +       :mod:`elirl_ros.core.continuous`
+                         features)
+``TaskFit``              a base learner's (alpha, hessian)   :mod:`elirl_ros.core.base`
+``BaseLearner``          the base-learner interface          :mod:`elirl_ros.core.base`
+``ElirlError``,          the bases of every error / warning  :mod:`elirl_ros.core.errors`
+``ElirlWarning``         the package raises / issues
+``FitError``,            a fit that fails / does not         :mod:`elirl_ros.core.base`
+``ConvergenceWarning``   converge
+=======================  ==================================  =============================
 """
 
 from typing import TYPE_CHECKING

@@ -40,8 +40,9 @@ Evaluation in O(T) (per likelihood evaluation: linear in T)
     Cost O(T d (n+m)^2 + T (n+m)^3) per demonstration and evaluation, the
     stage terms computed once per fit (O(T d (n+m)^2)).
 
-Dense evaluation (``AMEIRL(evaluation="auto")``, the fit's default up to
-:data:`DENSE_MAX_ACTIONS` action entries per demonstration)
+Dense evaluation (``AMEIRL(evaluation="auto")``'s choice for short demonstrations)
+    The fit's default up to :data:`DENSE_MAX_ACTIONS` action entries per
+    demonstration.
     From the dense ``g_i``, ``H_i`` (built once per fit; the ``exact`` and
     ``covariance`` Hessians reuse them): ``M = -theta . H`` in one product over
     all demonstrations, its Cholesky ``L`` and ``M^{-1}`` (LAPACK ``potri``),

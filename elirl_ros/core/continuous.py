@@ -18,8 +18,9 @@ Dynamics families (``TaskDescription.dynamics`` / ``dynamics_params``)
     ``[speed, turn_rate]``, ``p' = p + dt speed (cos h, sin h)``,
     ``h' = h + dt turn_rate`` (nonlinear: its second derivatives are nonzero).
 
-Feature families (``feature_family`` / ``feature_params``); names joined by
-``+`` compose, their parameter blocks concatenated in the same order
+Feature families (``feature_family`` / ``feature_params``), composed by ``+``
+    Names joined by ``+`` compose, their parameter blocks concatenated in the
+    same order.
     ``gaussian_bumps``, params ``[m, c_1x, c_1y, ..., c_mx, c_my, w_1, ..., w_m]``
     (length ``1 + 3 m``): ``phi_j = exp(-|p - c_j|^2 / (2 w_j^2))`` of the
     position ``p = x[:2]``; m features.

@@ -436,9 +436,9 @@ def soft_value_iteration(mdp: TabularMDP, reward: npt.ArrayLike,
         State reward ``r[s]``.
     tol : float, default 1e-10
         Discounted only: stop when ``max_s |(T V)[s] - V[s]| < tol`` (floored at
-        1e-13 * max|V| for round-off), or when the Newton residual stagnates
-        (not halved in 3 steps) at rounding level (<= 1e-9 * max|V|; large
-        rewards put the floor of the linear solves above 1e-13 |V|); a
+        ``1e-13 * max|V|`` for round-off), or when the Newton residual stagnates
+        (not halved in 3 steps) at rounding level (``<= 1e-9 * max|V|``; large
+        rewards put the floor of the linear solves above ``1e-13 |V|``); a
         ConvergenceWarning only when neither holds after 100 Newton steps.
         Sweeps from ``V0`` (default 0) run
         until ``max|dV| < 1e-2``, then exact soft policy-iteration (Newton)

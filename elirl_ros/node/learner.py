@@ -5,9 +5,10 @@ A thin rclpy adapter over :class:`elirl_ros.engine.LearnerEngine`, which holds
 all of ELIRL's online loop (spec 2): messages are converted at the edge
 (:mod:`elirl_ros.convert`) and handed to the engine in arrival order.
 
-Interfaces (relative names, so namespaces and remapping work; QoS from
-:mod:`elirl_ros.node.qos`)
----------------------------------------------------------------------------
+Interfaces
+----------
+Relative names, so namespaces and remapping work; QoS from :mod:`elirl_ros.node.qos`.
+
 Subscriptions
     ``tasks`` (elirl_msgs/TaskDescription; reliable, transient_local, 1000),
     ``demonstrations`` (elirl_msgs/Demonstration; reliable, volatile, 1000),
