@@ -2,7 +2,8 @@
 ``make demo``: ELIRL live over DDS on the sample Objectworld bag.
 
     python -m elirl_ros.demo [--bag BAG.mcap] [--params-file config/learner.yaml]
-                             [--out results/demo] [--maps 3] [--domain-id N]
+                             [--out results/demo] [--maps 3] [--map-scale task|panel]
+                             [--domain-id N]
 
 1. starts the learner (the installed ``learner`` executable, a subprocess) with
    the parameter file;
@@ -14,7 +15,10 @@
    demonstrations, the expected value difference (spec 6.5, soft policies, EVD
    of ``elirl_ros.eval``) of ELIRL and of MaxEnt against the bag's true reward,
    and the times;
-5. writes a PNG of true vs learned reward maps of a few tasks to ``--out``;
+5. writes ``reward_maps.png`` (true vs learned reward maps of ``--maps`` tasks
+   spread over the stream) and ``evd_vs_tasks.png`` (mean EVD of the tasks seen
+   so far, with standard-error bars) to ``--out`` (:mod:`elirl_ros.plots`;
+   docs/pictures.md says what to look for);
 6. does the same for continuous tasks on ``bags/navigation_sample.mcap`` (a fresh
    learner, ``config/learner_continuous.yaml``: one learner holds one feature
    space): live replay, every reward
@@ -192,89 +196,61 @@ class _Client:
         rclpy.shutdown(context=self._ctx)
 
 
-def _plot(path, tasks, mdps, true, learned, maxent, evd, demos=None):
+def _plot(path, tasks, mdps, true, learned, maxent, evd, demos=None, *, positions=None,
+          n_tasks=None, option='', scale='task'):
     """
     Draw the reward maps of ``tasks`` (true, ELIRL, MaxEnt) into the PNG ``path``.
 
-    Grid tasks (S a square number: Objectworld, s = y * side + x) are images with
-    the demonstrations drawn on them (white lines, start marked); other tasks
-    (Highway) are r(s) against the state index, with the demonstrated states
-    marked. Each map is centred and scaled to [-1, 1]; every row has a colour bar.
+    :func:`elirl_ros.plots.reward_maps_figure`: one row per task, grid axes in
+    cells, the demonstrations drawn and named in a legend, one colour scale per
+    task (``scale='task'``) or per panel (``'panel'``), the tasks shown (stream
+    ``positions`` of ``n_tasks``, chosen by ``option``) named in the title.
     """
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-    rows = len(tasks)
-    fig, axes = plt.subplots(rows, 3, figsize=(10, 3.2 * rows), squeeze=False)
-    for i, t in enumerate(tasks):
-        F = mdps[t].features
-        side = int(round(np.sqrt(F.shape[0])))
-        grid = side * side == F.shape[0]
-        maps = [('true', F @ true[t]), ('ELIRL', F @ learned[t]), ('MaxEnt', F @ maxent[t])]
-        image = None
-        for j, (name, r) in enumerate(maps):
-            ax = axes[i, j]
-            r = r - r.mean()
-            r = r / (np.abs(r).max() or 1.0)
-            title = f'{t}: {name}'
-            if name != 'true':
-                title += f'\nEVD {evd[t][name]:.3f}'
-            ax.set_title(title, fontsize=8)
-            if grid:
-                image = ax.imshow(r.reshape(side, side), cmap='viridis', vmin=-1, vmax=1,
-                                  interpolation='nearest', origin='lower')
-                for states, _ in (demos or {}).get(t, ()):
-                    y, x = np.divmod(np.asarray(states), side)
-                    ax.plot(x, y, '-', color='white', lw=0.8, alpha=0.8)
-                    ax.plot(x[:1], y[:1], 'o', color='white', ms=2.5)
-                ax.set_xticks([])
-                ax.set_yticks([])
-            else:
-                ax.plot(np.arange(r.size), r, lw=0.6, color='tab:blue')
-                seen = [np.asarray(s, dtype=int) for s, _ in (demos or {}).get(t, ())]
-                visited = np.unique(np.concatenate(seen)) if seen else np.zeros(0, int)
-                if visited.size:
-                    ax.plot(visited, r[visited], '.', color='tab:red', ms=2,
-                            label='demonstrated')
-                ax.set_ylim(-1.05, 1.05)
-                ax.set_xlabel('state', fontsize=7)
-                ax.tick_params(labelsize=6)
-        if image is not None:
-            fig.colorbar(image, ax=list(axes[i]), fraction=0.02, pad=0.01,
-                         label='reward (centred, scaled)')
-    fig.suptitle('reward maps (centred, scaled to [-1, 1]); white: demonstrations',
-                 fontsize=10)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    from elirl_ros.plots import reward_maps_figure, save
+    features = {t: mdps[t].features for t in tasks}
+    thetas = {'true': true, 'ELIRL': learned, 'MaxEnt': maxent}
+    save(reward_maps_figure(tasks, features, thetas, demos, evd, positions=positions,
+                            n_tasks=n_tasks, option=option, scale=scale), path)
 
 
-def _plot_evd_curve(path, curve, maxent_mean):
-    """Plot mean EVD over the tasks seen so far against the number of tasks seen."""
-    import matplotlib
-    matplotlib.use('Agg')
-    import matplotlib.pyplot as plt
-    n = [c[0] for c in curve]
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    ax.plot(n, [c[1] for c in curve], 'o-', ms=3, label='ELIRL (tasks seen so far)')
-    ax.plot(n, [c[2] for c in curve], 's--', ms=3, label='single-task MaxEnt IRL')
-    ax.set_xlabel('tasks seen')
-    ax.set_ylabel('mean soft EVD')
-    ax.set_title('EVD against the number of tasks seen', fontsize=9)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+def _plot_evd_curve(path, curve, maxent_mean=None):
+    """
+    Plot mean EVD over the tasks seen so far against the number of tasks seen.
+
+    ``curve``: :func:`evd_per_task`'s ``(n, ELIRL EVDs, MaxEnt EVDs)`` (drawn with
+    standard-error bars over the n tasks), or :func:`evd_curve`'s ``(n, mean,
+    mean)`` (no error bars). ``maxent_mean`` is not used (kept for callers).
+    """
+    from elirl_ros.plots import curve_points, evd_curve_figure, save
+    points = curve_points([(n, np.atleast_1d(e), np.atleast_1d(m)) for n, e, m in curve])
+    save(evd_curve_figure(points, ['ELIRL (current rewards of the tasks seen)',
+                                   'single-task MaxEnt IRL (same tasks)'],
+                          error="standard error over the tasks seen (one ordering: the bag's; "
+                                "none at 1 task)"),
+         path)
 
 
 def evd_curve(bag, config, mdps, true, maxent_evd):
     """
     Return mean soft EVD against the number of tasks seen, replaying ``bag`` offline.
 
+    :func:`evd_per_task` averaged: a list of ``(n, mean EVD of ELIRL over the n
+    tasks seen, mean EVD of single-task MaxEnt over them)``.
+    """
+    return [(n, float(np.mean(e)), float(np.mean(m)))
+            for n, e, m in evd_per_task(bag, config, mdps, true, maxent_evd)]
+
+
+def evd_per_task(bag, config, mdps, true, maxent_evd):
+    """
+    Return the soft EVD of every task seen against the number seen, replaying ``bag``.
+
     The bag's messages go into a fresh :class:`elirl_ros.engine.LearnerEngine` in
     recorded order, one ``step()`` each (what the live learner computes); just
     before a task gets its first fit (and at the end) the current rewards of the
-    n tasks fitted so far are evaluated (spec 6.5). Returns a list of ``(n, mean
-    EVD of ELIRL over those tasks, mean EVD of single-task MaxEnt over them)``.
+    n tasks fitted so far are evaluated (spec 6.5). Returns a list of ``(n, EVDs
+    of ELIRL on those n tasks, EVDs of single-task MaxEnt on them)`` (lists of
+    float, in the engine's task order).
     """
     from elirl_ros.bag.mcap_io import BagReader
     from elirl_ros.convert import demo_from_msg, task_spec_from_msg
@@ -286,14 +262,14 @@ def evd_curve(bag, config, mdps, true, maxent_evd):
         topics = [t for t, i in r.topics.items() if i.type_name in (TASK_TYPE, DEMO_TYPE)]
         messages = [(m.type_name, msg) for m, msg in r.read_messages(topics)]
     engine = LearnerEngine(config)
-    curve: List[Tuple[int, float, float]] = []
+    curve: List[Tuple[int, List[float], List[float]]] = []
     fitted: Set[str] = set()
 
     def record():
         ids = [t.task_id for t in engine.rewards()]
-        curve.append((len(ids), float(np.mean([
+        curve.append((len(ids), [
             expected_value_difference(mdps[t.task_id], true[t.task_id], t.theta)
-            for t in engine.rewards()])), float(np.mean([maxent_evd[t] for t in ids]))))
+            for t in engine.rewards()], [maxent_evd[t] for t in ids]))
 
     for kind, msg in messages:
         if kind == DEMO_TYPE and msg.task_id not in fitted and fitted:
@@ -316,7 +292,13 @@ def _parse(argv):
     p.add_argument('--params-file', default=None, help='default: config/learner.yaml')
     p.add_argument('--out', default=os.path.join('results', 'demo'),
                    help='directory for the PNG (default results/demo)')
-    p.add_argument('--maps', type=int, default=3, help='tasks to draw (default 3)')
+    p.add_argument('--maps', type=int, default=3,
+                   help='tasks to draw, spread over the stream, first and last included '
+                        '(default 3; the number of tasks or more: every task; 0: none)')
+    p.add_argument('--map-scale', choices=('task', 'panel'), default=None,
+                   help='colour scale of the reward pictures: one per task (row) or one per '
+                        'panel (default: task for reward_maps.png, panel for '
+                        'reward_fields.png)')
     p.add_argument('--domain-id', type=int, default=None,
                    help='ROS_DOMAIN_ID for the demo (default: yours when ROS_DOMAIN_ID is '
                         'set, else one from the pid, 101..200)')
@@ -474,13 +456,22 @@ def main(argv=None):
          'in-process. reopt: after the reoptimize service (every task re-encoded on the '
          'final L).')
     os.makedirs(args.out, exist_ok=True)
+    from elirl_ros.plots import select_tasks
     png = os.path.join(args.out, 'reward_maps.png')
-    _plot(png, list(mdps)[:max(0, args.maps)], mdps, true, learned, maxent, evd, demos)
-    _say(f'[demo] wrote {png}')
-    curve = evd_curve(bag, config_from_params_file(params_file), mdps, true,
-                      {t: evd[t]['MaxEnt'] for t in mdps})
+    ids = list(mdps)
+    shown = select_tasks(len(ids), args.maps)
+    if shown:
+        _plot(png, [ids[i] for i in shown], mdps, true, learned, maxent, evd, demos,
+              positions=shown, n_tasks=len(ids), option=f'--maps {args.maps}',
+              scale=args.map_scale or 'task')
+        _say(f'[demo] wrote {png}')
+    else:
+        _say(f'[demo] --maps {args.maps}: no reward maps drawn')
+    per_task = evd_per_task(bag, config_from_params_file(params_file), mdps, true,
+                            {t: evd[t]['MaxEnt'] for t in mdps})
+    curve = [(n, float(np.mean(e)), float(np.mean(m))) for n, e, m in per_task]
     png = os.path.join(args.out, 'evd_vs_tasks.png')
-    _plot_evd_curve(png, curve, mean['MaxEnt'])
+    _plot_evd_curve(png, per_task)
     _say('[demo] EVD against tasks seen: ' + ', '.join(
         f'{n}: {_z(e, 3):.3f}' for n, e, _ in curve[::max(1, len(curve) // 4)] + curve[-1:]))
     _say(f'[demo] wrote {png}')
@@ -489,7 +480,8 @@ def main(argv=None):
                                                                   'navigation_sample.mcap'))
         cparams = args.continuous_params_file or _find(
             'share', os.path.join('config', 'learner_continuous.yaml'))
-        continuous_demo(cbag, cparams, env, args.out, args.maps)
+        continuous_demo(cbag, cparams, env, args.out, args.maps,
+                        scale=args.map_scale or 'panel')
     return 0
 
 
@@ -525,13 +517,20 @@ def read_continuous_tasks(bag):
     return tasks, demos
 
 
-def continuous_demo(bag, params_file, env, out_dir, n_maps=3, n_starts=3):
-    """Step 6 of the module docstring: continuous tasks live, checked, evaluated, drawn."""
+def continuous_demo(bag, params_file, env, out_dir, n_maps=3, n_starts=3, scale='panel'):
+    """
+    Run step 6 of the module docstring: continuous tasks live, checked, evaluated, drawn.
+
+    ``reward_fields.png`` shows ``n_maps`` tasks spread over the stream
+    (:func:`elirl_ros.plots.select_tasks`; none for 0) with one colour scale per
+    panel or per task (``scale``).
+    """
     from elirl_ros.core.ameirl import AMEIRL
     from elirl_ros.domains.navigation import NavigationConfig, NavigationTask, random_starts
     from elirl_ros.engine.kinds import CONTINUOUS_HESSIAN
     from elirl_ros.engine.params import config_from_params_file
-    from elirl_ros.experiments.navigation import _Evaluator, _field_features, plot_reward_fields
+    from elirl_ros.experiments.navigation import _Evaluator, _field_features
+    from elirl_ros.plots import plot_reward_fields, select_tasks
     from elirl_ros.offline.generate import read_true_rewards
     from elirl_ros.offline.learn import learn_from_bag
 
@@ -618,15 +617,20 @@ def continuous_demo(bag, params_file, env, out_dir, n_maps=3, n_starts=3):
          f'the learned one, mean over {n_starts} held-out starts (lower is better); mean '
          f'true return of the true plans '
          f'{np.mean([o.true_return.mean() for o in ev.optimal]):.2f}.')
+    shown = select_tasks(len(records), n_maps)
+    if not shown:
+        _say(f'[demo] --maps {n_maps}: no reward fields drawn')
+        return same
     lin, feats = _field_features(nav, records[0].task)
-    k = max(1, min(n_maps, len(records)))
-    fields = {'lin': lin, 'grid_features': feats, 'tasks': records[:k], 'evaluator': ev,
-              'theta': {'true': [r.theta_true for r in records[:k]],
-                        'single-task AME-IRL': [single[r.task_id] for r in records[:k]],
-                        'ELIRL (live)': [learned[r.task_id] for r in records[:k]],
-                        'ELIRL re-optimised': [reopt[r.task_id] for r in records[:k]]}}
+    drawn = [records[i] for i in shown]
+    fields = {'lin': lin, 'grid_features': feats, 'tasks': drawn, 'evaluator': ev,
+              'indices': shown, 'n_tasks': len(records), 'option': f'--maps {n_maps}',
+              'theta': {'true': [r.theta_true for r in drawn],
+                        'single-task AME-IRL': [single[r.task_id] for r in drawn],
+                        'ELIRL (live)': [learned[r.task_id] for r in drawn],
+                        'ELIRL re-optimised': [reopt[r.task_id] for r in drawn]}}
     os.makedirs(out_dir, exist_ok=True)
-    png = plot_reward_fields(fields, os.path.join(out_dir, 'reward_fields.png'))
+    png = plot_reward_fields(fields, os.path.join(out_dir, 'reward_fields.png'), scale=scale)
     _say(f'[demo] wrote {png}')
     return same
 

@@ -15,7 +15,8 @@ layer   units                                        what they are
                                                      thread limit -- none imports another
                                                      elirl_ros unit
 1       ``engine``, ``domains``, ``eval``,           the learner engine; benchmark
-        ``baselines``                                domains; metrics; MTMLIRL (on core)
+        ``baselines``, ``plots``                     domains; metrics; MTMLIRL (on core);
+                                                     the pictures (matplotlib)
 2       ``convert``, ``experiments``                 messages <-> engine records; the
                                                      paper's experiments
 3       ``bag``                                      MCAP bags: container, codec, schemas
@@ -52,7 +53,7 @@ PACKAGE = 'elirl_ros'
 
 LAYERS = {
     'core': 0, 'interfaces': 0, 'blas': 0,
-    'engine': 1, 'domains': 1, 'eval': 1, 'baselines': 1,
+    'engine': 1, 'domains': 1, 'eval': 1, 'baselines': 1, 'plots': 1,
     'convert': 2, 'experiments': 2,
     'bag': 3,
     'offline': 4,

@@ -46,6 +46,7 @@ from elirl_ros.domains.navigation import (NavigationConfig, NavigationTask, navi
 from elirl_ros.eval.continuous import Plans, plan
 from elirl_ros.eval.metrics import normalised_reward_distance
 from elirl_ros.experiments.protocol import StudyFit, mean_se, run_ordering
+from elirl_ros.plots import plot_reward_fields
 
 __all__ = ["ContinuousVariant", "NavigationExperimentConfig", "get_navigation_config",
            "run_navigation", "write_navigation_report", "main"]
@@ -305,6 +306,7 @@ def run_navigation(config: NavigationExperimentConfig,
     }
     first = config.variants[0].name
     fields = {"lin": lin, "grid_features": grid_feats, "tasks": tasks[:config.n_fields],
+              "n_tasks": len(tasks), "option": f"n_fields={config.n_fields}",
               "theta": {"true": [t.theta_true for t in tasks[:config.n_fields]],
                         "single-task AME-IRL": [f.alpha for f in fits[:config.n_fields]],
                         f"ELIRL re-opt. [{first}]": list(final_theta[first][:config.n_fields])},
@@ -436,66 +438,6 @@ def _plot_evd(summary: dict, out_dir: str) -> str:
     fig.tight_layout()
     path = os.path.join(out_dir, "evd.png")
     fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
-
-
-def plot_reward_fields(fields: dict, path: str) -> str:
-    """
-    Draw true and learned reward fields with demonstrated and re-planned paths.
-
-    One row per task, one column per reward; each panel is titled with the reward
-    and its continuous EVD on that task, has its own colour bar (reward at zero
-    velocity and action), and the figure has one legend for the path styles.
-    """
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.lines import Line2D
-
-    from elirl_ros.core.continuous import rollout
-
-    tasks = fields["tasks"]
-    ev = fields["evaluator"]
-    lin, feats = fields["lin"], fields["grid_features"]
-    names = list(fields["theta"])
-    n = len(lin)
-    fig, axes = plt.subplots(len(tasks), len(names), figsize=(3.9 * len(names),
-                                                              3.4 * len(tasks) + 0.8),
-                             squeeze=False)
-    for r, t in enumerate(tasks):
-        for c, name in enumerate(names):
-            ax = axes[r, c]
-            theta = fields["theta"][name][r]
-            field = (feats @ theta).reshape(n, n)
-            image = ax.imshow(field, origin="lower", extent=(lin[0], lin[-1], lin[0], lin[-1]),
-                              cmap="viridis")
-            fig.colorbar(image, ax=ax, fraction=0.046, pad=0.03).ax.tick_params(labelsize=7)
-            for xs, _ in t.demos:
-                ax.plot(xs[:, 0], xs[:, 1], color="w", lw=1.8)
-            planned = ev._plan(t, theta)
-            for x0, u in zip(t.eval_starts, planned.actions):
-                path_xy = rollout(t.task, x0, u)
-                ax.plot(path_xy[:, 0], path_xy[:, 1], color="k", lw=1.0, ls="--")
-                ax.plot(x0[0], x0[1], "ko", ms=4)
-            ax.set_xlim(lin[0], lin[-1])
-            ax.set_ylim(lin[0], lin[-1])
-            ax.set_title(f"{name}\n{t.task_id}: EVD {ev.evd(r, theta):.2f}", fontsize=8)
-            ax.tick_params(labelsize=7)
-            if c == 0:
-                ax.set_ylabel("y")
-            if r == len(tasks) - 1:
-                ax.set_xlabel("x")
-    handles = [Line2D([], [], color="w", lw=1.8, label="demonstrated path"),
-               Line2D([], [], color="k", lw=1.0, ls="--", marker="o", ms=4,
-                      label="re-planned under this reward from a held-out start (dot)")]
-    legend = fig.legend(handles=handles, loc="lower center", ncol=2, fontsize=8,
-                        facecolor="0.6", framealpha=1.0)
-    legend.get_frame().set_edgecolor("0.3")
-    fig.suptitle("Navigation reward fields (reward at zero velocity and action); EVD = true "
-                 "return lost by planning under the reward (lower is better)", fontsize=9)
-    fig.tight_layout(rect=(0, 0.05, 1, 0.97))
-    fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
 
