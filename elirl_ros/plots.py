@@ -32,6 +32,12 @@ _STYLE = {'font.size': FONT_SIZE, 'axes.titlesize': FONT_SIZE, 'axes.labelsize':
 _LEGEND_FACE = '0.6'       # grey, so that white demonstration paths show in the legend
 
 
+def _outlined():
+    """Return path effects that draw a white path with a dark outline (visible on yellow)."""
+    from matplotlib import patheffects
+    return [patheffects.Stroke(linewidth=3.0, foreground='0.15'), patheffects.Normal()]
+
+
 def select_tasks(n_tasks: int, n_maps: int) -> list:
     """
     Choose which of ``n_tasks`` tasks (stream positions) to draw.
@@ -222,7 +228,8 @@ def reward_maps_figure(task_ids: Sequence[str], features: Mapping[str, np.ndarra
         for ax in axes.ravel()[len(task_ids) * cols:]:
             ax.set_axis_off()
         if any_grid:
-            handles = [Line2D([], [], color='w', lw=1.5, label='demonstration (cells in order)'),
+            handles = [Line2D([], [], color='w', lw=1.5, path_effects=_outlined(),
+                              label='demonstration (cells in order)'),
                        Line2D([], [], ls='', marker='o', mfc='w', mec='k', ms=6,
                               label='start of a demonstration'),
                        Line2D([], [], ls='', marker='s', mfc='w', mec='k', ms=6,
@@ -255,7 +262,7 @@ def _grid_panel(ax, r, side, top, task_demos):
         y, x = np.divmod(np.asarray(states, dtype=int), side)
         off = 0.0 if m < 2 else 0.3 * (k / (m - 1) - 0.5)
         x, y = x + off, y + off
-        ax.plot(x, y, '-', color='w', lw=1.5, alpha=0.9)
+        ax.plot(x, y, '-', color='w', lw=1.5, path_effects=_outlined())
         ax.plot(x[:1], y[:1], 'o', mfc='w', mec='k', ms=6)
         ax.plot(x[-1:], y[-1:], 's', mfc='w', mec='k', ms=6)
     return image
@@ -411,7 +418,7 @@ def reward_fields_figure(fields: Dict[str, Any], *, scale: str = 'panel'):
                     fig.colorbar(image, ax=ax, shrink=0.85,
                                  label='reward' if c == len(names) - 1 else None)
                 for xs, _ in t.demos:
-                    ax.plot(xs[:, 0], xs[:, 1], color='w', lw=1.8)
+                    ax.plot(xs[:, 0], xs[:, 1], color='w', lw=1.8, path_effects=_outlined())
                 planned = ev._plan(t, theta)
                 for x0, u in zip(t.eval_starts, planned.actions):
                     path_xy = rollout(t.task, x0, u)
@@ -425,7 +432,8 @@ def reward_fields_figure(fields: Dict[str, Any], *, scale: str = 'panel'):
                 ax.set_ylabel('y (position)')
             if scale == 'task' and image is not None:
                 fig.colorbar(image, ax=list(axes[r]), shrink=0.9, label=_scale_label('task'))
-        handles = [Line2D([], [], color='w', lw=1.8, label='demonstrated path'),
+        handles = [Line2D([], [], color='w', lw=1.8, path_effects=_outlined(),
+                          label='demonstrated path'),
                    Line2D([], [], color='k', lw=1.0, ls='--', marker='o', ms=4,
                           label='planned under this reward from a held-out start (dot)')]
         legend = fig.legend(handles=handles, loc='outside lower center', ncol=2,
