@@ -2,6 +2,7 @@
 #   make demo   set up (first time: a few minutes) and run the demo
 #   make test   set up and run the whole test suite
 #   make test-fast   the ROS-free tests that are not slow (the inner loop, < 3 min)
+#   make docs   the documentation site (docs/) into build/docs
 # Set-up is idempotent and keyed on hashes of the pins and message sources
 # (tools/setup.sh); with nothing changed it takes seconds.
 #
@@ -20,7 +21,7 @@ PY := python
 PYTEST_ARGS ?=
 PYTEST_TIMEOUT ?= 900
 
-.PHONY: all setup demo test test-fast soak lint lock clean distclean
+.PHONY: all setup demo test test-fast soak lint lock docs clean distclean
 
 all: test
 
@@ -56,6 +57,13 @@ soak: setup
 # The main job: live learner + replay + queries + EVD table + PNG (elirl_ros/demo.py).
 demo: setup
 	@cd $(ROOT) && $(ENV) $(PY) -m elirl_ros.demo $(DEMO_ARGS)
+
+# The documentation site (docs/: Sphinx + myst-parser, the API reference from the
+# docstrings) into build/docs; open build/docs/index.html. Warnings are errors, as in
+# test/test_docs.py.
+docs: setup
+	@cd $(ROOT) && $(ENV) $(PY) -m sphinx -W --keep-going -q -b html docs build/docs
+	@echo "docs: $(ROOT)/build/docs/index.html"
 
 lint: setup
 	@cd $(ROOT) && $(ENV) $(PY) -m flake8 elirl_ros test tools benchmarks launch setup.py

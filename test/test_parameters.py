@@ -1,10 +1,10 @@
 """
 The one parameter table (elirl_ros.engine.parameters) and what is made from it.
 
-The README's parameter table, ``config/learner.yaml``'s values, ``EngineConfig``'s
-fields, defaults and validation, the lifelong learners' constructor keywords and the
-nodes' descriptors all come from :data:`PARAMETERS`; these tests keep them from
-drifting apart.
+The documentation's parameter table (``docs/parameters.md``), ``config/learner.yaml``'s
+values, ``EngineConfig``'s fields, defaults and validation, the lifelong learners'
+constructor keywords and the nodes' descriptors all come from :data:`PARAMETERS`; these
+tests keep them from drifting apart.
 """
 
 import dataclasses
@@ -34,20 +34,21 @@ def _tool():
     return module
 
 
-def _readme_table():
-    text = open(os.path.join(ROOT, 'README.md'), encoding='utf-8').read()
+def _docs_table():
+    text = open(os.path.join(ROOT, 'docs', 'parameters.md'), encoding='utf-8').read()
     return _tool().readme_table(text)
 
 
-def test_readme_parameter_table_is_the_tables():
-    assert _readme_table() == markdown_table(), (
-        'README.md "### Parameters" differs from elirl_ros.engine.parameters.markdown_table(); '
-        'run python tools/parameter_table.py')
+def test_docs_parameter_table_is_the_tables():
+    assert _docs_table() == markdown_table(), (
+        'docs/parameters.md "## The parameter table" differs from '
+        'elirl_ros.engine.parameters.markdown_table(); run python tools/parameter_table.py')
 
 
 def test_parameter_table_tool_rewrites_only_the_table():
     tool = _tool()
-    text = 'intro\n\n### Parameters\n\nwords\n\n| name | x |\n|---|\n| `a` | 1 |\n\nafter\n'
+    text = ('intro\n\n## The parameter table\n\nwords\n\n| name | x |\n|---|\n| `a` | 1 |\n'
+            '\nafter\n')
     start, end = tool.table_span(text)
     assert text[start:end] == '| name | x |\n|---|\n| `a` | 1 |\n'
     assert text[:start].endswith('words\n\n') and text[end:] == '\nafter\n'

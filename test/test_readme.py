@@ -1,15 +1,17 @@
 """
-README.md's command blocks, executed (so the README cannot go stale).
+The command blocks of README.md and docs/*.md, executed (so they cannot go stale).
 
 Every fenced ``bash`` / ``python`` block a user runs is listed in :data:`REGISTRY`
-under (section heading, first line), with the test that runs it (here or in
-another module) or, for the two blocks no test can run, the reason;
-:func:`test_every_command_block_is_registered` fails on a block that is not
-listed, so a new block needs a test. The tests here run blocks the way a user
-would and compare the README's quoted output (``quoted_output_matches``: exact
-text and numbers, ``...`` lines and ``...`` inside a line skipped, timings free).
+under (file, section heading, first line), with the test that runs it (here or in
+another module) or, for the blocks no test can run, the reason;
+:func:`test_every_command_block_is_registered` walks README.md and every page under
+docs/ and fails on a block that is not listed, so a new block needs a test. The
+tests here run blocks the way a user would and compare the quoted output
+(``quoted_output_matches``: exact text and numbers, ``...`` lines and ``...`` inside
+a line skipped, timings free).
 """
 
+import glob
 import os
 import re
 import shlex
@@ -22,89 +24,124 @@ import ros_helpers
 
 ROOT = ros_helpers.REPO_ROOT
 README = os.path.join(ROOT, 'README.md')
+ALGORITHM, BAGS, LEARNER = 'docs/algorithm.md', 'docs/bags.md', 'docs/learner.md'
+CROSSDOMAIN = 'docs/crossdomain.md'
 TIMEOUT = 90.0
 
-#: (heading, start of the block's first line) -> the test that runs it, or 'exempt: why'.
+#: (file, heading, start of the block's first line) -> the test that runs it, or
+#: 'exempt: why'.
 REGISTRY = {
-    ('## Quick start', 'make demo     # set up (first time: a few minutes), then run the demo'):
+    ('README.md', '## Quick start', 'make demo     # set up (first time: several minutes)'):
         'test_readme.py::test_make_demo_output (make demo); make test: exempt: it runs this '
         'suite, which cannot run itself (.ci/run, its CI form, is tested in '
         'test_toolchain_package.py::test_ci_run_exit_code)',
-    ('## Quick start', 'source tools/env.sh'): 'test_readme.py::test_env_block_smoke',
-    ('## On a real ROS 2 Jazzy install', 'source /opt/ros/jazzy/setup.bash'):
+    ('README.md', '## On a real ROS 2 Jazzy install', 'source /opt/ros/jazzy/setup.bash'):
         'test_workspace_install.py::test_readme_workspace_commands_build_both_packages_and_run',
-    ('## Using the learner', 'source tools/env.sh'):
+    ('README.md', '## Tutorial: five minutes with the learner', 'ros2 run elirl_ros learner'):
+        'test_readme.py::test_tutorial',
+    ('README.md', '## Tutorial: five minutes with the learner',
+     'ros2 run elirl_ros replay $(ros2 pkg prefix elirl_ros)'): 'test_readme.py::test_tutorial',
+    ('README.md', '## Tutorial: five minutes with the learner',
+     'ros2 service call /list_tasks elirl_msgs/srv/ListTasks'): 'test_readme.py::test_tutorial',
+    ('README.md', '## Tutorial: five minutes with the learner', 'rviz2 -d '):
+        'test_readme.py::test_tutorial (the configuration file it names is installed; '
+        'rviz2 itself is not in the environment: test_viz_configs.py checks the file)',
+    ('README.md', '## Tutorial: five minutes with the learner',
+     'ros2 topic echo --once --qos-durability transient_local --qos-reliability reliable \\'):
+        'test_readme.py::test_tutorial',
+    ('docs/setup.md', '## Using the environment in your shell', 'source tools/env.sh'):
+        'test_readme.py::test_env_block_smoke',
+    ('docs/setup.md', '## Keeping your nodes apart: `ROS_DOMAIN_ID`',
+     'export ROS_DOMAIN_ID=77'): 'test_readme.py::test_domain_id_block',
+    ('docs/setup.md', '## On a real ROS 2 Jazzy install', 'source /opt/ros/jazzy/setup.bash'):
+        "test_readme.py::test_setup_page_install_block_is_the_readmes (the README's block, "
+        'which test_workspace_install.py runs)',
+    ('docs/learner.md', '## Starting the learner', 'source tools/env.sh'):
         'test_ros2cli.py::learner (ros2 run ... --params-file), '
         'test_ros2cli.py::test_ros2_launch_learner_with_arguments, '
         'test_ros2cli.py::test_ros2_launch_multi_robot',
-    ('### Rewards a late subscriber can trust',
+    ('docs/learner.md', '## Rewards a late subscriber can trust',
      'ros2 topic echo --once --qos-durability transient_local --qos-reliability reliable \\'):
         'test_ros2cli.py::test_topic_echo_once_returns_the_current_reward',
-    ('### Rewards a late subscriber can trust', 'import rclpy'):
+    ('docs/learner.md', '## Rewards a late subscriber can trust', 'import rclpy'):
         'test_readme.py::test_python_publish_example_and_late_subscriber_example',
-    ('### Sending tasks and demonstrations from Python', 'import rclpy'):
+    ('docs/learner.md', '## Sending tasks and demonstrations from Python', 'import rclpy'):
         'test_readme.py::test_python_publish_example_and_late_subscriber_example',
-    ('### Services', 'import rclpy'): 'test_readme.py::test_services_python_block_output',
-    ('### Services', 'ros2 service call /list_tasks elirl_msgs/srv/ListTasks'):
+    ('docs/learner.md', '## Services', 'import rclpy'):
+        'test_readme.py::test_services_python_block_output',
+    ('docs/learner.md', '## Services', 'ros2 service call /list_tasks elirl_msgs/srv/ListTasks'):
         'test_ros2cli.py::test_service_call_every_service, '
         'test_ros2cli.py::test_param_list_get_describe, '
         'test_ros2cli.py::test_param_set_refusals_and_accepted_change',
-    ('### Actions', 'ros2 action list -t          # /reoptimize [elirl_msgs/action/Reoptimize] '
-                    '(asks the daemon: poll)'):
+    ('docs/learner.md', '## Actions',
+     'ros2 action list -t          # /reoptimize [elirl_msgs/action/Reoptimize] '
+     '(asks the daemon: poll)'):
         'test_node_actions.py::test_ros2_action_list_info_and_send_goal_with_feedback, '
         'test_node_actions.py::test_ctrl_c_to_ros2_action_send_goal_cancels_and_changes_nothing',
-    ('### A managed (lifecycle) learner',
+    ('docs/lifecycle.md', '# A managed (lifecycle) learner',
      'ros2 run elirl_ros managed_learner --ros-args -p knowledge_base:=/tmp/kb'):
         'test_managed_learner.py::test_lifecycle_from_unconfigured_to_shutdown (ros2 run, '
         'every ros2 lifecycle verb); managed:=true: test_managed_learner.py::test_ros2_launch_'
         'managed_learner',
-    ('## Bags', "# record the learner's four topics (relative names: tasks, demonstrations,"):
+    ('docs/bags.md', '# Bags',
+     "# record the learner's four topics (relative names: tasks, demonstrations,"):
         'test_readme.py::test_record_and_replay_output',
-    ('## Bags', 'python -m elirl_ros.bag info bags/objectworld_sample.mcap      '
-                '# topics, types, counts, QoS'):
+    ('docs/bags.md', '# Bags', 'python -m elirl_ros.bag info bags/objectworld_sample.mcap      '
+                               '# topics, types, counts, QoS'):
         'test_readme.py::test_bag_info_and_learn_output (info, learn); generate, synth: '
         'test_record_replay.py::test_generate_cli',
-    ('## A fleet: fitters, parallel fits, many tasks',
+    ('docs/fleet.md', '# A fleet: fitters, parallel fits, many tasks',
      'install/elirl_ros/lib/elirl_ros/learner --ros-args -r __ns:=/fleet \\'):
         'test_node_fitter.py::test_fitter_to_learner_equals_offline_and_bad_fits_are_rejected '
         '(a learner under /fleet and a fitter under /robot1 remapped into it); with '
         'state_dir: test_node_fitter.py::test_fitter_killed_and_restarted_on_its_state_dir_'
         'resumes',
-    ('### Persistence and restart',
+    ('docs/persistence.md', '# Persistence and restart',
      'export FASTRTPS_DEFAULT_PROFILES_FILE=$(ros2 pkg prefix elirl_ros)/share/elirl_ros/'
      'config/fastdds_udp_loopback.xml'):
         'test_readme.py::test_udp_loopback_profile_block; the profile itself: '
         'test_shm_cleanup.py::test_the_runs_children_talk_udp_on_loopback_only',
-    ('### With the real `ros2 bag`', 'source tools/env.sh && source .venv/opt/rosbag2/'):
+    ('docs/bags.md', '## With the real `ros2 bag`',
+     'source tools/env.sh && source .venv/opt/rosbag2/'):
         'test_rosbag2.py::test_ros2_bag_info_readme_block (info), '
         'test_rosbag2.py::test_ros2_bag_record_then_bag_learn_equals_learning_the_sample '
         '(record, learn), test_rosbag2.py::test_a_bag_recorded_by_ros2_bag_replays_with_the_'
         'package (replay)',
-    ('### With the real `ros2 bag`', 'ros2 run elirl_ros learner &'):
+    ('docs/bags.md', '## With the real `ros2 bag`', 'ros2 run elirl_ros learner &'):
         'test_rosbag2.py::test_ros2_bag_play_into_a_learner_equals_the_packages_replay',
-    ('### Continuous tasks (AME-IRL)',
+    ('docs/continuous.md', '# Continuous tasks (AME-IRL)',
      'ros2 launch elirl_ros learner.launch.py namespace:=cont \\'):
         'test_readme.py::test_continuous_tasks_block (learn, with plain Python; the '
         'learner under /cont with config/learner_continuous.yaml, started as the launch '
         'file does); launch arguments: test_ros2cli.py::test_ros2_launch_learner_with_'
         'arguments',
-    ('### Cross-domain groups', 'source tools/env.sh'):
+    ('docs/crossdomain.md', '# Cross-domain groups', 'source tools/env.sh'):
         'test_readme.py::test_crossdomain_walkthrough (the real ros2 run, replay and '
         'service call)',
-    ('## The algorithm core as a library', 'import numpy as np'):
+    ('docs/algorithm.md', '## The algorithm core as a library', 'import numpy as np'):
         'test_readme.py::test_core_library_block_output',
-    ('## Experiments and results', 'python -m elirl_ros.experiments '):
-        'test_experiments.py (python -m elirl_ros.experiments objectworld --quick)',
-    ('## Tests', 'make test                                          # everything, inside '
-                 'the env'):
+    ('docs/experiments.md', '# Experiments and results', 'python -m elirl_ros.experiments '):
+        'test_experiments.py (python -m elirl_ros.experiments objectworld --quick); the '
+        'experiment names: test_readme.py::test_experiments_usage_line_names_every_experiment',
+    ('docs/testing.md', '# Tests', 'make test                                          '
+                                   '# everything, inside the env'):
         'exempt: it runs this suite (make test PYTEST_ARGS=... selections are how these '
         'tests are run); .ci/run: test_toolchain_package.py::test_ci_run_exit_code',
 }
 
 
-def fenced_blocks(text=None):
-    """Return ``(heading, tag, body, end)`` of every fenced block, in order."""
-    text = open(README).read() if text is None else text
+def documents():
+    """Return the documents whose blocks are registered: README.md and docs/**/*.md."""
+    pages = sorted(os.path.relpath(p, ROOT) for p in glob.glob(
+        os.path.join(ROOT, 'docs', '**', '*.md'), recursive=True))
+    return ['README.md'] + [p for p in pages if not p.startswith(os.path.join('docs', '_'))]
+
+
+def fenced_blocks(text=None, doc='README.md'):
+    """Return ``(heading, tag, body, end)`` of every fenced block of ``doc``, in order."""
+    if text is None:
+        with open(os.path.join(ROOT, doc), encoding='utf-8') as f:
+            text = f.read()
     out, heading, pos = [], '', 0
     fence = re.compile(r'^```(\w*)\n(.*?)^```', re.M | re.S)
     head = re.compile(r'^(#{1,6} .*)$', re.M)
@@ -119,21 +156,21 @@ def fenced_blocks(text=None):
         pos = m.end()
 
 
-def blocks(heading, lang=None):
-    """Return the bodies of the fenced blocks under a heading, optionally of one tag."""
-    return [b for h, tag, b, _ in fenced_blocks() if h == heading
+def blocks(heading, lang=None, doc='README.md'):
+    """Return the bodies of the fenced blocks under a heading of ``doc``, optionally of one tag."""
+    return [b for h, tag, b, _ in fenced_blocks(doc=doc) if h == heading
             and (lang is None or tag == lang)]
 
 
-def output_after(heading, first):
+def output_after(heading, first, doc='README.md'):
     """Return the untagged block that follows the command block (heading, first line)."""
-    bl = fenced_blocks()
+    bl = fenced_blocks(doc=doc)
     for i, (h, tag, body, _) in enumerate(bl):
         if h == heading and body.splitlines()[0] == first:
             for h2, tag2, body2, _ in bl[i + 1:]:
                 if tag2 == '':
                     return body2
-    raise AssertionError(f'no output block after {heading!r} / {first!r}')
+    raise AssertionError(f'no output block after {doc} {heading!r} / {first!r}')
 
 
 _NUM = re.compile(r'(?<![\w.])[-+]?\d+(?:\.\d*)?(?:e[-+]?\d+)?')
@@ -226,20 +263,26 @@ def quoted_output_matches(quoted, actual, free=timing):
 # ----------------------------------------------------------------------------- registry
 
 def test_every_command_block_is_registered():
-    found = {(h, body.splitlines()[0]) for h, tag, body, _ in fenced_blocks()
-             if tag in ('bash', 'python')}
+    found = {(doc, h, body.splitlines()[0]) for doc in documents()
+             for h, tag, body, _ in fenced_blocks(doc=doc) if tag in ('bash', 'python')}
 
-    def listed(block, key):          # a key names its block's heading and first line's start
-        return block[0] == key[0] and block[1].startswith(key[1])
+    def listed(block, key):    # a key names its block's file, heading and first line's start
+        return block[:2] == key[:2] and block[2].startswith(key[2])
     missing = sorted(b for b in found if not any(listed(b, k) for k in REGISTRY))
-    assert not missing, f'README command blocks without a test (add them to REGISTRY): {missing}'
+    assert not missing, f'command blocks without a test (add them to REGISTRY): {missing}'
     stale = sorted(k for k in REGISTRY if not any(listed(b, k) for b in found))
-    assert not stale, f'REGISTRY entries no README block has any more: {stale}'
+    assert not stale, f'REGISTRY entries no README or docs block has any more: {stale}'
     # every named test exists
     for where in REGISTRY.values():
         for module, name in re.findall(r'(test_\w+\.py)::(\w+)', where):
             text = open(os.path.join(ros_helpers.TEST_DIR, module)).read()
             assert re.search(rf'^def {name}\(|^def {name}\b', text, re.M), (module, name)
+
+
+def test_documents_cover_the_readme_and_every_page():
+    docs = documents()
+    assert docs[0] == 'README.md' and 'docs/learner.md' in docs and 'docs/api.md' in docs
+    assert not any('_build' in d for d in docs)
 
 
 def test_quoted_output_matcher():
@@ -300,8 +343,9 @@ def _run_python(code, timeout=300):
 
 
 def test_core_library_block_output():
-    code, = blocks('## The algorithm core as a library', 'python')
-    quoted = output_after('## The algorithm core as a library', 'import numpy as np')
+    code, = blocks('## The algorithm core as a library', 'python', doc=ALGORITHM)
+    quoted = output_after('## The algorithm core as a library', 'import numpy as np',
+                          doc=ALGORITHM)
     quoted_output_matches(quoted, _run_python(code))
 
 
@@ -309,8 +353,9 @@ def test_core_library_block_output():
                                     ('20, 16, rng', '19, 16, rng')])
 def test_core_library_block_output_refuses_a_changed_input(change):
     """The tolerance that passes another kernel fails the block run with one input changed."""
-    code, = blocks('## The algorithm core as a library', 'python')
-    quoted = output_after('## The algorithm core as a library', 'import numpy as np')
+    code, = blocks('## The algorithm core as a library', 'python', doc=ALGORITHM)
+    quoted = output_after('## The algorithm core as a library', 'import numpy as np',
+                          doc=ALGORITHM)
     assert change[0] in code
     with pytest.raises(AssertionError, match='quoted line not found'):
         quoted_output_matches(quoted, _run_python(code.replace(*change)))
@@ -318,8 +363,8 @@ def test_core_library_block_output_refuses_a_changed_input(change):
 
 @pytest.mark.slow
 def test_bag_info_and_learn_output(tmp_path):
-    head = '## Bags'
-    quoted = [b for h, tag, b, _ in fenced_blocks() if h == head and tag == ''
+    head = '# Bags'
+    quoted = [b for h, tag, b, _ in fenced_blocks(doc=BAGS) if h == head and tag == ''
               and b.startswith('$ python -m elirl_ros.bag info')]
     assert len(quoted) == 1, 'the bag info / learn output block moved'
     text = quoted[0]
@@ -344,9 +389,9 @@ def test_bag_info_and_learn_output(tmp_path):
 
 def test_continuous_tasks_block(tmp_path):
     """Offline learning of the continuous sample bag (plain Python) and its params file."""
-    head = '### Continuous tasks (AME-IRL)'
-    code, = blocks(head, 'bash')
-    quoted, = [b for b in blocks(head, '') if b.startswith('$ ')]
+    head = '# Continuous tasks (AME-IRL)'
+    code, = blocks(head, 'bash', doc='docs/continuous.md')
+    quoted, = [b for b in blocks(head, '', doc='docs/continuous.md') if b.startswith('$ ')]
     cmd, want = quoted.split('\n', 1)
     assert ' '.join(code.split('\n', 2)[2].replace('\\\n', ' ').split()).startswith(
         ' '.join(cmd[2:].split()))                          # the block's line, run as quoted
@@ -374,7 +419,7 @@ def test_continuous_tasks_block(tmp_path):
 
 def test_env_block_smoke():
     ros_helpers.require_ros()
-    code, = blocks('## Quick start', 'bash')[1:]
+    code, = blocks('## Using the environment in your shell', 'bash', doc='docs/setup.md')
     proc = subprocess.run(['bash', '-c', 'set -e\n' + code], capture_output=True, text=True,
                           cwd=ROOT, timeout=120, env=ros_helpers.ros_env())
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -384,7 +429,7 @@ def test_env_block_smoke():
 def test_udp_loopback_profile_block():
     """The block names the installed profile; a learner started after it answers itself."""
     ros_helpers.require_ros2()
-    code, = [b for b in blocks('### Persistence and restart', 'bash')
+    code, = [b for b in blocks('# Persistence and restart', 'bash', doc='docs/persistence.md')
              if 'FASTRTPS_DEFAULT_PROFILES_FILE' in b]
     script = ('set -e\nsource tools/env.sh\n' + code
               + '\necho "profile=$FASTRTPS_DEFAULT_PROFILES_FILE"'
@@ -411,8 +456,8 @@ def test_udp_loopback_profile_block():
 @pytest.mark.slow
 def test_python_publish_example_and_late_subscriber_example():
     ros_helpers.require_ros()
-    publish, = blocks('### Sending tasks and demonstrations from Python', 'python')
-    late, = blocks('### Rewards a late subscriber can trust', 'python')
+    publish, = blocks('## Sending tasks and demonstrations from Python', 'python', doc=LEARNER)
+    late, = blocks('## Rewards a late subscriber can trust', 'python', doc=LEARNER)
     with ros_helpers.spawn_executable('learner', name='learner') as learner:
         assert ros_helpers.wait_until(lambda: 'learner up' in learner.stderr, TIMEOUT), \
             learner.describe()
@@ -439,8 +484,8 @@ def _replay_sample(*extra):
 def test_services_python_block_output(tmp_path):
     """The learner as the README starts it, the sample bag replayed, the block's output."""
     ros_helpers.require_ros()
-    code, = blocks('### Services', 'python')
-    quoted = output_after('### Services', 'import rclpy')
+    code, = blocks('## Services', 'python', doc=LEARNER)
+    quoted = output_after('## Services', 'import rclpy', doc=LEARNER)
     kb = str(tmp_path / 'kb')                  # the README's /tmp/kb: nothing left behind
     quoted = quoted.replace('/tmp/kb', kb)
     with ros_helpers.spawn_executable('learner', '--ros-args', '--params-file',
@@ -458,8 +503,8 @@ def test_services_python_block_output(tmp_path):
 def test_record_and_replay_output(tmp_path):
     """A learner, a recorder and a replay of the Highway bag, as the Bags section says."""
     ros_helpers.require_ros()
-    quoted = output_after('## Bags', "# record the learner's four topics (relative names: "
-                                     'tasks, demonstrations,')
+    quoted = output_after('# Bags', "# record the learner's four topics (relative names: "
+                                    'tasks, demonstrations,', doc=BAGS)
     rec_path = tmp_path / 'run.mcap'
     with ros_helpers.spawn_executable('learner', name='learner'):
         # --count instead of the README's --duration 25: stops as soon as all arrived
@@ -482,7 +527,8 @@ def test_record_and_replay_output(tmp_path):
 def test_make_demo_output(tmp_path):
     """``make demo`` (set-up is a no-op here) and the quoted lines, timings excepted."""
     ros_helpers.require_ros()
-    quoted, = [b for h, tag, b, _ in fenced_blocks() if h == '## What `make demo` does']
+    quoted, = [b for h, tag, b, _ in fenced_blocks(doc='docs/demo.md')
+               if h == '# What `make demo` does']
 
     def free(line, k):
         if line.startswith(('objectworld-', 'mean |')):
@@ -498,8 +544,8 @@ def test_make_demo_output(tmp_path):
 
 def test_crossdomain_offline_block(tmp_path):
     """The cross-domain section's offline learning output, as quoted."""
-    head = '### Cross-domain groups'
-    quoted, = [b for b in blocks(head, '') if b.startswith('$ ')]
+    head = '# Cross-domain groups'
+    quoted, = [b for b in blocks(head, '', doc=CROSSDOMAIN) if b.startswith('$ ')]
     cmd, want = quoted.split('\n', 1)
     args = cmd.split()[6:]                  # after '$ OPENBLAS_NUM_THREADS=1 python -m ... learn'
     env = dict(os.environ, OPENBLAS_NUM_THREADS='1')
@@ -514,7 +560,7 @@ def test_crossdomain_offline_block(tmp_path):
 def test_crossdomain_walkthrough():
     """The cross-domain section's commands with the real ``ros2``, as a user types them."""
     ros_helpers.require_ros2()
-    code, = blocks('### Cross-domain groups', 'bash')
+    code, = blocks('# Cross-domain groups', 'bash', doc=CROSSDOMAIN)
     lines = [ln for ln in code.splitlines() if ln and not ln.startswith(('#', 'source '))]
     learner_cmd, replay_cmd, call_cmd, group_cmd = lines
     assert learner_cmd.endswith(' &')
@@ -538,3 +584,92 @@ def test_crossdomain_walkthrough():
                                     'elirl_msgs/srv/GetTaskReward', '{task_id: highway-000}',
                                     timeout=120)
         assert "group_id='highway'" in call.stdout, call.stdout
+
+
+# ----------------------------------------------------------------------------- the tutorial
+
+TUTORIAL = '## Tutorial: five minutes with the learner'
+
+
+def _bash(command, timeout=600):
+    """Run one tutorial command line in bash, as a user's shell would; return its stdout."""
+    proc = subprocess.run(['bash', '-c', command], capture_output=True, text=True, cwd=ROOT,
+                          env=ros_helpers.ros_env(), timeout=timeout, start_new_session=True)
+    assert proc.returncode == 0, (command, proc.stdout[-3000:], proc.stderr[-3000:])
+    return proc.stdout
+
+
+def _list_field(text, name):
+    """Return the numbers of ``name=[...]`` in a printed ROS message (the first one)."""
+    m = re.search(rf'\b{name}=\[([^\]]*)\]', text)
+    assert m, (name, text[-2000:])
+    return [float(x) for x in m.group(1).split(',') if x.strip()]
+
+
+@pytest.mark.slow
+@pytest.mark.ros2cli
+def test_tutorial():
+    """The README's tutorial, its four steps as written (RViz: the file it opens)."""
+    ros_helpers.require_ros2()
+    start, replay, query, rviz, echo = blocks(TUTORIAL, 'bash')
+    assert start.strip() == 'ros2 run elirl_ros learner'
+    learner = ros_helpers.spawn_ros2(*shlex.split(start)[1:], name='learner')
+    with learner:
+        assert ros_helpers.wait_until(lambda: 'learner up' in learner.stderr
+                                      or learner.proc.poll() is not None, TIMEOUT), \
+            learner.describe()
+        quoted_output_matches(output_after(TUTORIAL, start.strip()), learner.stderr)
+        # 2. replay
+        out = _bash(replay.strip())
+        quoted_output_matches(output_after(TUTORIAL, replay.strip()), out)
+        # 3. query
+        listed_cmd, get_cmd = query.strip().splitlines()
+        listed = _bash(listed_cmd, timeout=120)
+        assert listed.count("'objectworld-0") == 16, listed
+        got = _bash(get_cmd, timeout=120)
+        assert "found=True, message='fitted by MaxEntIRL(hessian=covariance)'" in got, got
+        assert 'version=64' in got, got
+        assert len(_list_field(got, 'theta')) == 50 and len(_list_field(got, 'code')) == 5
+        assert len(_list_field(got, 'state_rewards')) == 64
+        # 4. RViz: the configuration it opens is installed; the map it shows is published
+        assert rviz.split()[:2] == ['rviz2', '-d'], rviz
+        path = _bash(f'echo {rviz.split(None, 2)[2]}', timeout=60).strip()
+        assert os.path.isfile(path), path
+        assert path.startswith(ros_helpers.INSTALL_DIR), path
+        shown = _bash(echo.replace('\\\n', ' '), timeout=120)
+        quoted_output_matches(output_after(TUTORIAL, echo.splitlines()[0]), shown)
+        assert learner.proc.poll() is None, learner.describe()
+
+
+def test_domain_id_block():
+    """The setup page's ``export ROS_DOMAIN_ID`` is the one ``make demo`` then uses."""
+    code, = blocks('## Keeping your nodes apart: `ROS_DOMAIN_ID`', 'bash', doc='docs/setup.md')
+    probe = ('import os; from elirl_ros.demo import demo_domain_id; '
+             "print(demo_domain_id(None, os.environ.get('ROS_DOMAIN_ID'))[0])")
+    env = {k: v for k, v in os.environ.items() if k != 'ROS_DOMAIN_ID'}
+    env['PYTHONPATH'] = os.pathsep.join([ROOT] + [p for p in os.environ.get(
+        'PYTHONPATH', '').split(os.pathsep) if p])
+    proc = subprocess.run(['bash', '-c', code + f'\n{shlex.quote(sys.executable)} -c '
+                           + shlex.quote(probe)], capture_output=True, text=True, cwd=ROOT,
+                          env=env, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == '77', proc.stdout
+
+
+def test_setup_page_install_block_is_the_readmes():
+    """The setup page repeats the README's real-install commands, unchanged."""
+    head = '## On a real ROS 2 Jazzy install'
+    assert blocks(head, 'bash', doc='docs/setup.md') == blocks(head, 'bash')
+
+
+def test_experiments_usage_line_names_every_experiment():
+    """The experiments page's usage line lists exactly the command line's experiments."""
+    code, = blocks('# Experiments and results', 'bash', doc='docs/experiments.md')
+    listed = code.split('python -m elirl_ros.experiments ', 1)[1].split()[0].split('|')
+    proc = subprocess.run([sys.executable, '-m', 'elirl_ros.experiments', '--help'],
+                          capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    choices = re.search(r'\{([a-z_,]+)\}', proc.stdout).group(1).split(',')
+    assert sorted(listed) == sorted(choices), (listed, choices)
+    options = set(re.findall(r'(--[a-z][a-z-]+)', proc.stdout)) - {'--help'}
+    assert options <= set(re.findall(r'(--[a-z][a-z-]+)', code)), options

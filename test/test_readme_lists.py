@@ -1,7 +1,7 @@
 """
-Lists in the README that the code defines: they are compared with it, so they cannot go stale.
+Lists in the docs that the code defines: they are compared with it, so they cannot go stale.
 
-* the diagnostics keys (``### Diagnostics``) against what
+* the diagnostics keys (``## Diagnostics`` in ``docs/learner.md``) against what
   :func:`elirl_ros.node.diagnostics.learner_status` reports, and the reject reasons
   against ``REJECT_REASONS`` + ``NODE_REJECT_REASONS``, in that order;
 * the sample bags (``bags/README.md``) against ``bags/samples.json``.
@@ -26,7 +26,8 @@ def test_diagnostics_keys_and_reject_reasons_are_the_codes():
     pytest.importorskip('diagnostic_msgs.msg', reason='needs the ROS wheels')
     from elirl_ros.engine import REJECT_REASONS
     from elirl_ros.node.diagnostics import NODE_REJECT_REASONS, learner_status
-    block = _section((REPO / 'README.md').read_text(), '### Diagnostics').split('```')[1]
+    page = (REPO / 'docs' / 'learner.md').read_text()
+    block = _section(page, '\n## Diagnostics\n').split('```')[1]
     keys_text, reasons_text = block.split('rejects.<reason> for reason in')
     keys = re.findall(r'\b[a-z][a-z_]+\b', re.sub(r'\([^)]*\)', '', keys_text))
     reasons = re.findall(r'\b[a-z][a-z_]+\b', reasons_text)

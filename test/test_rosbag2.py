@@ -78,11 +78,12 @@ def test_ros2_bag_info_reads_every_sample_bag(bag_env, name):
 
 
 def test_ros2_bag_info_readme_block(bag_env):
-    """The README's ``ros2 bag info`` output (topic lines in any order)."""
+    """The Bags page's ``ros2 bag info`` output (topic lines in any order)."""
     import test_readme
-    heading = '### With the real `ros2 bag`'
+    heading = '## With the real `ros2 bag`'
     quoted = test_readme.output_after(heading, 'source tools/env.sh && source '
-                                               '.venv/opt/rosbag2/local_setup.bash')
+                                               '.venv/opt/rosbag2/local_setup.bash',
+                                      doc='docs/bags.md')
     assert quoted.startswith('$ ros2 bag info bags/objectworld_sample.mcap\n')
     out = h.run_ros2('bag', 'info', 'bags/objectworld_sample.mcap', env=bag_env).stdout
     head, _, topic_lines = quoted.split('\n', 1)[1].partition('Topic information:')

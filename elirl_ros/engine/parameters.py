@@ -202,13 +202,13 @@ _MAP = ('encoding', 'map')
 
 _ROWS = (
     Parameter('k', int, 5, 'ELIRL latent dimension: columns of the shared basis L (spec 1)',
-              'latent dimension: columns of the shared basis `L` (spec 1)', 1, 10000,
+              'latent dimension: columns of the shared basis `L` (the paper\'s Eq. 4)', 1, 10000,
               engine=True, learner_args=_both('k')),
     Parameter('mu', float, 1.0, 'lasso weight on each task code s_t (spec 1)',
-              'lasso weight on each task code `s_t` (spec 1)', 0.0, 1e9,
+              'lasso weight on each task code `s_t` (the paper\'s Eq. 4)', 0.0, 1e9,
               engine=True, learner_args=_both('mu')),
     Parameter('lam', float, 1e-2, 'ridge weight on L (spec 1); > 0',
-              'ridge weight on `L` (spec 1)', 0.0, 1e9, strict=True,
+              'ridge weight on `L` (the paper\'s Eq. 4)', 0.0, 1e9, strict=True,
               engine=True, learner_args={ELIRL: 'lam', CROSS_DOMAIN: 'basis_ridge'}),
     Parameter('seed', int, 0, 'seed of ELIRL generator (L initialisation, column re-draws)',
               "ELIRL's generator (`L` initialisation, column re-draws)", 0, 2**31 - 1,
@@ -216,10 +216,11 @@ _ROWS = (
               readme_range='0 .. 2^31−1'),
     Parameter('init_with_first_k', bool, True,
               'one-hot codes for the first k tasks (spec 2, orig)',
-              'one-hot codes for the first `k` tasks (spec 2)',
+              'one-hot codes for the first `k` tasks (as the authors\' code initialises)',
               engine=True, learner_args=_both('init_with_first_k')),
     Parameter('hessian', str, 'covariance', 'base-learner Hessian (spec 3.3): exact, '
-              'covariance, sampled or identity', 'base-learner Hessian (spec 3.3)',
+              'covariance, sampled or identity',
+              'base-learner Hessian ([The algorithm](algorithm.md#33-the-hessian))',
               choices=HESSIAN_METHODS, nodes=_BOTH, engine=True),
     Parameter('l2', float, 1e-2, 'MaxEnt IRL L2 prior weight',
               'MaxEnt IRL L2 prior weight on alpha', 0.0, 1e9, nodes=_BOTH, engine=True),
@@ -248,7 +249,8 @@ _ROWS = (
               "together (spec 5): theta = Psi_g L s in each task's own space, group from "
               'TaskDescription.group_id; off = one ELIRL basis',
               'learn groups (`TaskDescription.group_id`) of different feature dimensions '
-              "together (spec 5): `theta_t = Psi_g L s_t` in the task's own feature space; "
+              "together (the paper's Appendix C): `theta_t = Psi_g L s_t` in the task's own "
+              'feature space; '
               'the first task of a group fixes its `d_g` (another dimension later: '
               '`group_dim_mismatch`); `KnowledgeBase.projections` carries every `Psi_g`. '
               'Off: one ELIRL basis, exactly as without these keys', engine=True,
@@ -320,7 +322,8 @@ _ROWS = (
               'Cholesky factorisation every update); the same L to 1e-9 (relative); '
               'faster from d k of about 1000; single-domain only; a knowledge base keeps the '
               'solver it was saved with',
-              "how ELIRL's L step (spec 2 step 5) is solved: `iterative` conjugate gradients "
+              "how ELIRL's L step (step 5 of [the per-task update](algorithm.md#2-per-task-"
+              "update)) is solved: `iterative` conjugate gradients "
               'warm started from the previous `L` and preconditioned with the Cholesky '
               'factor of an earlier update (the exact solve, which refreshes that factor, '
               'where it does not converge within `solver_max_iter` iterations); `exact` a '
@@ -352,7 +355,7 @@ _ROWS = (
               'durability of the `demonstrations` subscription. `transient_local` also '
               'receives what a transient_local publisher sent before discovery matched it '
               '(`ros2 bag play` with the installed `config/rosbag2_play_qos.yaml`, see '
-              "[Bags](#bags)), but matches no volatile publisher (a robot's)",
+              "[Bags](bags.md)), but matches no volatile publisher (a robot's)",
               choices=DEMONSTRATION_DURABILITIES),
     Parameter('frame_id', str, 'map', 'frame of the reward_map OccupancyGrid (grid tasks)',
               'frame of the `reward_map` OccupancyGrid', read_only=False,
@@ -377,7 +380,7 @@ _ROWS = (
               'every this many records (group commit); a crash of the learner loses no '
               'saved update (written records are in the page cache), a power cut or kernel '
               'crash at most the last `log_sync_every` − 1 (see [Persistence and '
-              'restart](#persistence-and-restart)); 1 = an fsync per update', 1, 10**6,
+              'restart](persistence.md)); 1 = an fsync per update', 1, 10**6,
               engine=True, learned=False),
     Parameter('fitter_id', str, '', "put in every fit's fitter_id; empty = the node's fully "
               'qualified name', nodes=(FITTER_NODE,)),
