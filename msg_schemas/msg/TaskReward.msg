@@ -1,5 +1,7 @@
 # What the lifelong learner currently believes one task rewards.
-# Published latched (transient_local) per task after every update of the task or of L.
+# Published on task_rewards (latched: transient_local, depth 1) after each update, for
+# the refit task(s) only, at the new version; every task's current theta_t = L s_t
+# follows from the KnowledgeBase message, and get_task_reward answers with one.
 
 std_msgs/Header header      # stamp: when this estimate was computed
 string task_id
