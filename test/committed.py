@@ -32,6 +32,14 @@ LEARNED = dict(rtol=1e-6, atol=1e-9)
 #: kernels differ by ~2e-9 of the trajectory's scale (measured under Haswell,
 #: Sandybridge and Zen against the committed bag).
 OPTIMISED = dict(rtol=1e-6, atol=1e-7)
+#: Every task's theta, code and alpha, and L, after replaying a discrete sample bag
+#: (MaxEnt L-BFGS fits capped at 50 iterations, then the lifelong updates) against a
+#: committed fixture (``test/data/mode_rewards.npz``): under OpenBLAS's Sandybridge
+#: kernel the arrays of a fixture recorded under Haswell differ by up to 1.7e-2 of
+#: their scale (highway theta; 4e-4 to 1.1e-2 on objectworld), and a rounding-level
+#: change of the Hessians (not clipping eigenvalues of 1e-16 relative) moved the
+#: ``map`` encoding's L by 1.2e-3; two different modes differ by 0.37 to 10.
+REPLAYED = dict(rtol=0.0, atol=5e-2)
 
 
 class Mismatch(AssertionError):

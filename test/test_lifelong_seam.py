@@ -6,15 +6,15 @@ Every learning mode learns what it learned before the lifelong-learner seam (iss
 exact Hessian; objectworld, highway and navigation sample bags), every task's theta,
 code and alpha after replaying the bag and after ``reoptimize()``, and L: recorded
 from the code before the seam (main at ae723e8). Today's code replays the same bags
-and must agree within the portability rule's ``LEARNED`` tolerance
-(``test/committed.py``); on the machine that recorded it the agreement was bit for
-bit.
+and must agree within the portability rule's tolerance (``test/committed.py``) for
+the mode: ``REPLAYED`` for the discrete bags, ``LEARNED`` for navigation.
 
-The replays run L-BFGS fits whose path another BLAS kernel changes: under OpenBLAS's
-Sandybridge kernel L moved by up to 3e-3 relative, far beyond ``LEARNED``. The
-fixture was recorded under the Haswell kernel, so the comparison runs only under
-that kernel and skips, saying why, under another (the portability rule: a committed
-number is compared only where the tolerance is known to hold).
+The discrete replays run L-BFGS fits (capped at 50 iterations) whose path another
+BLAS kernel changes: under OpenBLAS's Sandybridge kernel the arrays moved by up to
+1.7e-2 of their scale against the Haswell recording, far beyond ``LEARNED`` and
+within ``REPLAYED`` (5e-2), which still tells every two modes apart (they differ
+by 0.37 or more: :func:`test_the_tolerance_tells_modes_apart`). The navigation
+replays (AME-IRL) moved by 3e-13 and keep ``LEARNED``.
 """
 
 import importlib.util
@@ -23,7 +23,7 @@ import os
 import numpy as np
 import pytest
 
-from committed import LEARNED, Mismatch, assert_close
+from committed import LEARNED, REPLAYED, Mismatch, assert_close
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FIXTURE = os.path.join(ROOT, 'test', 'data', 'mode_rewards.npz')
@@ -54,27 +54,18 @@ def test_fixture_covers_every_mode(committed):
     assert {k.split('/')[0] for k in committed} == set(MODES)
 
 
-#: The OpenBLAS kernel (threadpoolctl's ``architecture``) that recorded the fixture.
-RECORDED_KERNEL = 'Haswell'
-
-
-def _kernel():
-    from threadpoolctl import threadpool_info
-    return {i.get('architecture') for i in threadpool_info() if i.get('internal_api') ==
-            'openblas'}
+def tolerance(mode):
+    """Return the comparison tolerance of ``mode`` (its bag's kind)."""
+    return LEARNED if mode.startswith('navigation') else REPLAYED
 
 
 @pytest.mark.parametrize('mode', MODES)
 def test_mode_learns_what_it_learned_before_the_seam(mode, committed):
-    if _kernel() != {RECORDED_KERNEL}:
-        pytest.skip(f'the fixture was recorded under the {RECORDED_KERNEL} OpenBLAS kernel; '
-                    f'this run uses {sorted(map(str, _kernel()))}, whose L-BFGS paths differ '
-                    'by more than the LEARNED tolerance')
     now = _tool().mode_rewards(mode)
     expected = _of(committed, mode)
     assert sorted(now) == sorted(expected), 'tasks or stages differ from the fixture'
     for key in sorted(expected):
-        assert_close(now[key], expected[key], what=key, **LEARNED)
+        assert_close(now[key], expected[key], what=key, **tolerance(mode))
 
 
 @pytest.mark.parametrize('a,b', [('objectworld-paper', 'objectworld-exact'),
@@ -89,4 +80,4 @@ def test_the_tolerance_tells_modes_apart(a, b, committed):
     keys = [k for k in ta if k.endswith('/theta') and '/reoptimized/' not in k]
     with pytest.raises(Mismatch):
         for key in keys:
-            assert_close(tb[key], ta[key], what=key, **LEARNED)
+            assert_close(tb[key], ta[key], what=key, **tolerance(a))
