@@ -408,3 +408,36 @@ def assert_same_rewards_dict(a, b):
     assert [r.task_id for r in a] == [r.task_id for r in b]
     for ra, rb in zip(a, b):
         assert np.array_equal(ra.theta, rb.theta), ra.task_id
+
+
+@pytest.mark.parametrize('seed', range(4))
+def test_the_psd_check_decides_as_the_smallest_eigenvalue_does(seed):
+    """
+    The fit check's Cholesky certificate accepts and refuses as ``eigvalsh`` would.
+
+    Hessians with one eigenvalue set to a multiple of the threshold
+    ``-PSD_RTOL max(1, max|w|)`` (d = 6, so the fit's own task): clearly above it
+    accepted, clearly below it refused with the eigenvalue in the message; a
+    rank-deficient PSD Hessian (zeros at rounding level) accepted.
+    """
+    from elirl_ros.engine.fits import PSD_RTOL
+    spec, fit = _one_fit()
+    d = spec.feature_dim
+    rng = np.random.default_rng(seed)
+    Q, _ = np.linalg.qr(rng.standard_normal((d, d)))
+    scale = 10.0 ** rng.uniform(-2, 4)
+    for factor, ok in ((0.0, True), (0.5, True), (0.9, True), (1.1, False), (10.0, False)):
+        w = scale * rng.uniform(0.1, 1.0, d)
+        w[0] = -factor * PSD_RTOL * max(1.0, float(np.max(np.abs(w[1:]))))
+        H = (Q * w) @ Q.T
+        H = 0.5 * (H + H.T)
+        bad = dataclasses.replace(fit, hessian=H.reshape(-1))
+        if ok:
+            check_fit(bad, spec, task_digest(spec), 'MaxEntIRL(hessian=covariance)')
+        else:
+            with pytest.raises(Exception, match='positive semi-definite; its smallest '
+                                                'eigenvalue is -'):
+                check_fit(bad, spec, task_digest(spec), 'MaxEntIRL(hessian=covariance)')
+    B = rng.standard_normal((d, 2))
+    low_rank = dataclasses.replace(fit, hessian=(B @ B.T).reshape(-1))
+    check_fit(low_rank, spec, task_digest(spec), 'MaxEntIRL(hessian=covariance)')

@@ -32,6 +32,8 @@ __all__ = [
     "FitError",
     "ConvergenceWarning",
     "project_psd",
+    "positive_definite_after_shift",
+    "rounding_tolerance",
     "FloatArray",
     "IntArray",
     "f64",
@@ -51,6 +53,64 @@ class ConvergenceWarning(ElirlWarning):
     """A base learner stopped before its convergence test was met."""
 
 
+def positive_definite_after_shift(sym: FloatArray, shift: float) -> bool:
+    """
+    Say whether ``sym + shift I`` has a Cholesky factor (LAPACK ``potrf`` succeeds).
+
+    A cheap certificate that the smallest eigenvalue of ``sym`` is at least about
+    ``-shift``: a Cholesky factorisation costs ``d^3 / 3`` flops, an eigenvalue
+    decomposition first reduces to tridiagonal form (``4 d^3 / 3``) and at d = 218
+    measured 20-30x the factorisation's time. Factorisation succeeding means the
+    shifted matrix is positive definite up to the factorisation's backward error
+    (``O(d eps ||sym||)``); failing means it is not, up to the same error.
+
+    Parameters
+    ----------
+    sym : ndarray of shape (d, d)
+        A finite symmetric matrix (its lower triangle is read).
+    shift : float
+        Added to the diagonal (of a copy).
+
+    Returns
+    -------
+    bool
+        True when the factorisation succeeded.
+
+    """
+    from scipy.linalg.lapack import dpotrf
+    d = sym.shape[0]
+    if d == 0:
+        return True
+    a = np.array(sym, dtype=np.float64, order="F", copy=True)
+    a.flat[::d + 1] += shift
+    _, info = dpotrf(a, lower=1, clean=0, overwrite_a=1)
+    return int(info) == 0
+
+
+def rounding_tolerance(sym: FloatArray) -> float:
+    """
+    Return ``4 d eps ||sym||_F``: eigenvalues above its negative are zero up to rounding.
+
+    The clipped product ``V max(w, 0) V^T`` of :func:`project_psd`, evaluated in
+    floating point, has eigenvalues of this size itself (negative ones included),
+    so clipping eigenvalues above ``-rounding_tolerance`` would change the matrix
+    without making it any more PSD.
+
+    Parameters
+    ----------
+    sym : ndarray of shape (d, d)
+        A finite symmetric matrix.
+
+    Returns
+    -------
+    float
+        A number >= 0.
+
+    """
+    tol: float = 4.0 * sym.shape[0] * float(np.finfo(np.float64).eps) * float(np.linalg.norm(sym))
+    return tol
+
+
 def project_psd(hessian: npt.ArrayLike) -> FloatArray:
     """
     Symmetrise a square matrix and clip its negative eigenvalues to 0.
@@ -64,8 +124,12 @@ def project_psd(hessian: npt.ArrayLike) -> FloatArray:
     -------
     ndarray of shape (d, d)
         ``V max(w, 0) V^T`` for the eigendecomposition ``(H + H^T)/2 = V w V^T``
-        (spec 2, step 2), exactly symmetric; ``(H + H^T)/2`` itself when that
-        has no negative eigenvalue (so PSD input is not perturbed).
+        (spec 2, step 2), exactly symmetric; ``(H + H^T)/2`` itself when it has
+        no eigenvalue below ``-rounding_tolerance`` (certified by a Cholesky
+        factorisation, :func:`positive_definite_after_shift`), so PSD input, and
+        PSD input whose zero eigenvalues came out at rounding level below zero,
+        is not perturbed. The eigendecomposition runs only when there is
+        something to clip.
 
     Raises
     ------
@@ -79,9 +143,9 @@ def project_psd(hessian: npt.ArrayLike) -> FloatArray:
     if not np.all(np.isfinite(hessian)):
         raise ValueError("hessian must be finite; got NaN or inf entries")
     sym: FloatArray = 0.5 * (hessian + hessian.T)
-    w, V = np.linalg.eigh(sym)
-    if w.size and w.min() >= 0.0:
+    if positive_definite_after_shift(sym, rounding_tolerance(sym)):
         return sym
+    w, V = np.linalg.eigh(sym)
     out: FloatArray = (V * np.maximum(w, 0.0)) @ V.T
     return 0.5 * (out + out.T)
 

@@ -31,6 +31,7 @@ from typing import Any, Tuple
 
 import numpy as np
 
+from elirl_ros.core.base import positive_definite_after_shift
 from elirl_ros.core.errors import ElirlError
 from elirl_ros.engine.records import TaskSpec, _array
 
@@ -226,9 +227,15 @@ def check_fit(fit: FitRecord, spec: TaskSpec, digest: str, expected_base_learner
     if asym > SYMMETRY_RTOL * scale:
         raise bad(f'hessian must be symmetric; max|H - H^T| = {asym:.3g} > '
                   f'{SYMMETRY_RTOL:g} * {scale:.3g}')
-    w = np.linalg.eigvalsh(0.5 * (H + H.T))
-    wscale = max(1.0, float(np.max(np.abs(w))))
-    if float(w[0]) < -PSD_RTOL * wscale:
-        raise bad(f'hessian must be positive semi-definite; its smallest eigenvalue is '
-                  f'{float(w[0]):.3g} < -{PSD_RTOL:g} * {wscale:.3g}')
+    sym = 0.5 * (H + H.T)
+    # Certified cheaply first: sym + delta I positive definite means its smallest
+    # eigenvalue is >= -delta, and delta = PSD_RTOL max(1, max|diag|) is at most
+    # PSD_RTOL max(1, max|w|) (|H_ii| <= ||H||_2). Otherwise decide exactly.
+    delta = PSD_RTOL * max(1.0, float(np.max(np.abs(np.diag(sym)))) if d else 1.0)
+    if not positive_definite_after_shift(sym, delta):
+        w = np.linalg.eigvalsh(sym)
+        wscale = max(1.0, float(np.max(np.abs(w))))
+        if float(w[0]) < -PSD_RTOL * wscale:
+            raise bad(f'hessian must be positive semi-definite; its smallest eigenvalue is '
+                      f'{float(w[0]):.3g} < -{PSD_RTOL:g} * {wscale:.3g}')
     return fit.alpha.copy(), H.copy()
