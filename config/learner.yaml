@@ -6,7 +6,7 @@
 # Learning parameters are read-only at runtime (a knowledge base is tied to them).
 # Override single values with -p, e.g. --ros-args --params-file config/learner.yaml -p k:=3;
 # an invalid value (type or range, see PARAMETERS in elirl_ros/engine/parameters.py and the
-# README's parameter table) makes the learner exit with status 2 and says why.
+# parameter table in docs/parameters.md) makes the learner exit with status 2 and says why.
 # Live rewards equal offline learning's bit for bit only with the same BLAS threading in
 # both processes: set OPENBLAS_NUM_THREADS (e.g. 1) the same way for each.
 # The key /** applies the values to the learner under any namespace and node name
@@ -36,8 +36,8 @@
     psi_ridge: 0.01           # cross_domain only: ridge on each Psi_g (> 0)
     psi_prior: zero           # cross_domain only: zero (spec C.1) | initial (results/crossdomain)
     rescale_hessian: true     # cross_domain only: H / (alpha^T H alpha) after encoding
-    # ELIRL's encoding mode (beyond the paper; which to use: README "Which encoding mode
-    # to use", numbers in results/variants/report.md). A knowledge base keeps its mode:
+    # ELIRL's encoding mode (beyond the paper; which to use: docs/parameters.md, "Which
+    # encoding mode to use"; numbers in results/variants/report.md). A knowledge base keeps its mode:
     # resuming it with another encoding / prior_weight / map_rounds is refused.
     encoding: paper           # paper | direct | map
     prior_weight: 1.0         # map only: weight of the prior at L s on alpha (>= 0; 0 = paper)

@@ -1,6 +1,6 @@
-# Cross-domain groups (spec 5, Appendix C): tasks of different feature spaces share one
+# Cross-domain groups (the paper's Appendix C): tasks of different feature spaces share one
 # latent basis L through each group's projection Psi_g. Used with the multi-group sample
-# bag bags/crossdomain_sample.mcap (README, "Cross-domain groups"); every other
+# bag bags/crossdomain_sample.mcap (docs/crossdomain.md); every other
 # parameter keeps its default (config/learner.yaml, the parameter table).
 /**:
   ros__parameters:

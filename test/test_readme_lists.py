@@ -4,7 +4,7 @@ Lists in the docs that the code defines: they are compared with it, so they cann
 * the diagnostics keys (``## Diagnostics`` in ``docs/learner.md``) against what
   :func:`elirl_ros.node.diagnostics.learner_status` reports, and the reject reasons
   against ``REJECT_REASONS`` + ``NODE_REJECT_REASONS``, in that order;
-* the sample bags (``bags/README.md``) against ``bags/samples.json``.
+* the sample bags (``bags/README.md`` and ``docs/bags.md``) against ``bags/samples.json``.
 """
 
 import json
@@ -49,3 +49,10 @@ def test_bags_readme_lists_every_sample_bag_with_its_command():
     for name, spec in samples.items():
         assert name in text, name
         assert spec['args'] in text, (name, spec['args'])
+
+
+def test_bags_page_lists_every_sample_bag():
+    samples = json.loads((REPO / 'bags' / 'samples.json').read_text())
+    page = (REPO / 'docs' / 'bags.md').read_text()
+    listed = page[page.index('Sample bags (installed'):page.index('## With the real')]
+    assert sorted(re.findall(r'`bags/(\w+\.mcap)`', listed)) == sorted(samples)

@@ -17,15 +17,15 @@ Made from the table:
   :func:`check_config` (the field's kind and bounds, then :func:`check_rules`);
 * the keywords of the lifelong learner's constructor, :func:`learner_kwargs`;
 * what a knowledge base is tied to, :func:`learning_params`;
-* the README's parameter table, :func:`markdown_table` (``python
-  tools/parameter_table.py`` writes it; ``test/test_parameters.py`` checks the
-  README holds it).
+* the documentation's parameter table, :func:`markdown_table` (``python
+  tools/parameter_table.py`` writes it into ``docs/parameters.md``;
+  ``test/test_parameters.py`` checks the page holds it).
 
 A new ELIRL knob ``ELIRL(gamma=...)`` is therefore one row here (with
 ``learner_args={ELIRL: 'gamma'}``, and ``omit_at`` its paper value so that
 knowledge bases saved before it resume), the ``EngineConfig`` field ``gamma``
 (typed, ``= engine_default('gamma')``) and the one class that uses it; then
-``python tools/parameter_table.py`` for the README.
+``python tools/parameter_table.py`` for the docs.
 
 numpy and the standard library only (no ROS, no learning code).
 """
@@ -81,7 +81,7 @@ _BOTH = (LEARNER_NODE, FITTER_NODE)
 @dataclasses.dataclass(frozen=True)
 class Parameter:
     """
-    One parameter: what the nodes declare, what ``EngineConfig`` holds, what the README says.
+    One parameter: what the nodes declare, what ``EngineConfig`` holds, what the docs say.
 
     Attributes
     ----------
@@ -93,7 +93,7 @@ class Parameter:
     help : str
         The ``ros2 param describe`` description.
     readme : str
-        The README table's "meaning" (``help`` when empty).
+        The docs table's "meaning" (``help`` when empty).
     lo, hi : float or int, optional
         Inclusive range (declared as a ROS range); both or neither.
     strict : bool
@@ -118,7 +118,7 @@ class Parameter:
         ``additional_constraints`` of the descriptor (derived when empty, see
         :func:`constraint_text`).
     readme_range : str
-        The README table's "range" (derived when empty).
+        The docs table's "range" (derived when empty).
     learned : bool
         An ``EngineConfig`` field that determines what is learned: part of
         :func:`learning_params`, which a knowledge base is tied to (False for
@@ -631,7 +631,7 @@ def _readme_range(p: Parameter) -> str:
 
 def markdown_table(node: str = LEARNER_NODE) -> str:
     """
-    Return the README's table of ``node``'s parameters (Markdown, one row a parameter).
+    Return the docs' table of ``node``'s parameters (Markdown, one row a parameter).
 
     Columns: name, default, range, meaning (:attr:`Parameter.readme`, prefixed
     ``runtime-settable:`` for a parameter that is not read-only).

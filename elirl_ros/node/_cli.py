@@ -88,8 +88,8 @@ def startup_watchdog(seconds: float = STARTUP_TIMEOUT_S) -> Iterator[None]:
     (seen on the development machine; reproduced with a 0-byte port file). The
     watchdog (:func:`faulthandler.dump_traceback_later`, a native
     thread) then prints ``Timeout (0:01:00)!`` and the stacks, the main thread's
-    ending in ``rclpy/node.py ... __init__``, and exits with status 1; the README
-    (Troubleshooting) says how to clean such files. Cancelled when the block
+    ending in ``rclpy/node.py ... __init__``, and exits with status 1; docs/persistence.md
+    says how to clean such files. Cancelled when the block
     ends, by return or exception.
     """
     _arm_watchdog(seconds)

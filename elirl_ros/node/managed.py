@@ -28,7 +28,7 @@ shutdown
 Ctrl-C / SIGTERM in any state does the same as shutdown. The plain ``learner``
 stays the default executable: it is what every tool, test and launch file of the
 package has used, and a managed learner is only useful with something that
-drives its transitions (README, "A managed learner").
+drives its transitions (docs/lifecycle.md).
 """
 
 import argparse

@@ -116,7 +116,7 @@ class Outputs:
         follows; from it a late subscriber has every task's current theta_t = L
         s_t (:func:`elirl_ros.node.qos.rewards_from_knowledge_base`). Bytes per
         update: the refit tasks' TaskReward plus O(d k + T k), never the T
-        TaskRewards of every task (see the README, "Rewards a late subscriber can
+        TaskRewards of every task (see docs/learner.md, "Rewards a late subscriber can
         trust"). The reward map of a grid task follows (``frame_id``).
         """
         rewards = snap.rewards
