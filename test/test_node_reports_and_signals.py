@@ -138,6 +138,26 @@ def test_run_then_shut_down_keeps_the_safe_order_and_the_status():
             assert calls == ['watchdog 40', 'end_ros_signal_handling', 'stop', 'watchdog 10',
                              'executor.shutdown', 'destroy']
             assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        # rclpy's signal thread shut the context down mid-call: RCLError, an interruption
+        import rclpy
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        assert not rclpy.ok()                      # this process has no default context
+        calls.clear()
+        assert _cli.run_then_shut_down(
+            lambda: (_ for _ in ()).throw(_rclpy.RCLError('the given context is not valid')),
+            [False], _Executor(), stop=lambda: calls.append('stop'),
+            destroy=lambda: calls.append('destroy')) == 0
+        assert calls == ['watchdog 10', 'end_ros_signal_handling', 'stop', 'watchdog 10',
+                         'executor.shutdown', 'destroy']
+        real_ok = rclpy.ok
+        rclpy.ok = lambda *a, **k: True            # the context up: a RuntimeError is a bug
+        try:
+            with pytest.raises(RuntimeError):
+                _cli.run_then_shut_down(
+                    lambda: (_ for _ in ()).throw(RuntimeError('a bug')), [False],
+                    _Executor(), stop=lambda: None, destroy=lambda: None)
+        finally:
+            rclpy.ok = real_ok
         calls.clear()
         with pytest.raises(ValueError):            # other errors still propagate, after
             _cli.run_then_shut_down(lambda: int('x'), [False], _Executor(),   # the shutdown

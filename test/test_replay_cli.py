@@ -56,6 +56,48 @@ def test_ctrl_c_prints_the_counts_so_far():
            '0 timed out' in rp.stderr, rp.describe()
 
 
+#: A child that runs replay's main with the signal race made certain: the 5th
+#: spin_once finds the context shut down (as rclpy's signal thread does on SIGINT)
+#: and fails as the wait-set build then does, with RCLError, before any
+#: KeyboardInterrupt.
+RACE = """
+import sys
+import rclpy
+import rclpy.executors as executors
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+calls = [0]
+real = executors.SingleThreadedExecutor.spin_once
+def spin_once(self, timeout_sec=None):
+    calls[0] += 1
+    if calls[0] == 5:
+        rclpy.shutdown()
+        raise _rclpy.RCLError('failed to initialize wait set: the given context is not '
+                              'valid, either rcl_init() was not called or rcl_shutdown() '
+                              'was called.')
+    return real(self, timeout_sec=timeout_sec)
+executors.SingleThreadedExecutor.spin_once = spin_once
+from elirl_ros.node.replay import main
+sys.exit(main(['replay', sys.argv[1], '--wait-timeout', '60']))
+"""
+
+
+def test_a_signal_that_shuts_the_context_mid_call_is_an_interruption():
+    """
+    The race CI once hit: Ctrl-C while waiting for subscribers, the context shut first.
+
+    rclpy's signal thread shut the context down between the executor's check and
+    its wait-set build: ``RCLError`` instead of KeyboardInterrupt, and replay
+    exited 1 with a traceback. It is an interruption: counts so far, exit 130.
+    """
+    import sys
+    h = _ros()
+    proc = subprocess.run([sys.executable, '-c', RACE, str(SAMPLE)], env=h.ros_env(),
+                          cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 130, proc.stderr
+    assert 'Traceback' not in proc.stderr, proc.stderr
+    assert 'replay: interrupted after 0 of 80 messages sent' in proc.stderr, proc.stderr
+
+
 def test_a_bag_that_was_not_closed_replays_as_far_as_it_goes(tmp_path):
     h = _ros()
     from elirl_ros.bag.generate import make_tasks, write_tasks_bag

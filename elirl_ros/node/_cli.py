@@ -105,13 +105,42 @@ def startup_watchdog(seconds: float = STARTUP_TIMEOUT_S) -> Iterator[None]:
 TEARDOWN_GRACE_S = 10.0
 
 
+def shut_down_under_us(exc: BaseException) -> bool:
+    """
+    Say whether ``exc`` is rclpy's context shut down under a running call (a signal's race).
+
+    On SIGINT or SIGTERM rclpy's signal thread shuts the default context down. The
+    executor checks the context before it builds a wait set and raises
+    ``ExternalShutdownException`` when it is down, but a signal between that check
+    and the build makes the build fail with ``RCLError`` ("the given context is not
+    valid", a ``RuntimeError``) instead, before Python has raised the
+    KeyboardInterrupt. Seen in CI: ``replay`` interrupted while it waited for
+    subscribers exited 1 with that traceback instead of 130. Any ``RuntimeError``
+    once the context is down is that interruption.
+
+    Parameters
+    ----------
+    exc : BaseException
+        What the call raised.
+
+    Returns
+    -------
+    bool
+        True when ``exc`` is a ``RuntimeError`` and ``rclpy.ok()`` is False.
+
+    """
+    import rclpy
+    return isinstance(exc, RuntimeError) and not rclpy.ok()
+
+
 def run_then_shut_down(body: Callable[[], int], interrupted: List[bool], executor,
                        stop: Callable[[], object], destroy: Callable[[], object],
                        stop_budget_s: Optional[float] = None) -> int:
     """
     Run ``body()`` (the executor's spin), then shut a node down in the one safe order.
 
-    Ctrl-C, SIGTERM and an external ``rclpy`` shutdown end ``body`` quietly; its
+    Ctrl-C, SIGTERM and an external ``rclpy`` shutdown end ``body`` quietly (also
+    when the shutdown surfaces as an ``RCLError``: :func:`shut_down_under_us`); its
     return value is the exit status (0 when it was interrupted). The order, the same
     for every long-running executable: SIGINT ignored from now on (``interrupted``,
     from :func:`first_sigint_only`), rclpy's signal thread taken down
@@ -151,6 +180,9 @@ def run_then_shut_down(body: Callable[[], int], interrupted: List[bool], executo
         status = body()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError as exc:
+        if not shut_down_under_us(exc):
+            raise
     finally:
         interrupted[0] = True
         _arm_watchdog((stop_budget_s or 0.0) + TEARDOWN_GRACE_S)

@@ -94,7 +94,7 @@ from elirl_ros.bag.mcap_io import BagReader, QosProfile
 from elirl_ros.core.errors import ElirlError
 from elirl_ros.node import qos as _qos
 from elirl_ros.node._cli import (counts_text, end_ros_signal_handling, event_printer,
-                                 report_crashes, startup_watchdog)
+                                 report_crashes, shut_down_under_us, startup_watchdog)
 
 __all__ = ['OUTPUT_TYPES', 'Replayer', 'ReplayError', 'replay_qos', 'main']
 
@@ -795,7 +795,9 @@ def main(argv=None):
     except (ValueError, BagError, ReplayError) as exc:
         print(f'replay: error: {exc}', file=sys.stderr)
         return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except (KeyboardInterrupt, ExternalShutdownException, RuntimeError) as exc:
+        if isinstance(exc, RuntimeError) and not shut_down_under_us(exc):
+            raise
         print('replay: interrupted' + (f' after {interrupted_summary(replayer)}'
                                        if replayer is not None else ''), file=sys.stderr)
         return 130
