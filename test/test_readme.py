@@ -673,3 +673,17 @@ def test_experiments_usage_line_names_every_experiment():
     assert sorted(listed) == sorted(choices), (listed, choices)
     options = set(re.findall(r'(--[a-z][a-z-]+)', proc.stdout)) - {'--help'}
     assert options <= set(re.findall(r'(--[a-z][a-z-]+)', code)), options
+
+
+def test_demo_usage_line_names_every_option():
+    """The demo page's usage line lists exactly the options of ``python -m elirl_ros.demo``."""
+    with open(os.path.join(ROOT, 'docs', 'demo.md')) as f:
+        text = f.read()
+    usage = text.split('`python -m elirl_ros.demo ', 1)[1].split('`', 1)[0]
+    listed = set(re.findall(r'(--[a-z][a-z-]+)', usage))
+    proc = subprocess.run([sys.executable, '-m', 'elirl_ros.demo', '--help'],
+                          capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    options = proc.stdout.split('options:', 1)[1]
+    assert listed == set(re.findall(r'^\s+(--[a-z][a-z-]+)', options, re.M)) - {'--help'}, \
+        (listed, options)
