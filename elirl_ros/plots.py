@@ -104,7 +104,8 @@ def _figure(width: float, height: float):
 
 def _style():
     import matplotlib
-    return matplotlib.rc_context(_STYLE)
+    rc: Any = _STYLE        # matplotlib types its keys as a Literal of every rc name
+    return matplotlib.rc_context(rc)
 
 
 def save(fig, path: str) -> str:

@@ -101,6 +101,7 @@ REST = [
     pytest.param('elirl_ros/offline', id='offline'),
     pytest.param('elirl_ros/node', id='node'),
     pytest.param('elirl_ros/demo.py', id='demo'),
+    pytest.param('elirl_ros/plots.py', id='plots'),
 ]
 
 
