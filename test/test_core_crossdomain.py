@@ -443,7 +443,7 @@ def test_bad_observe_raises_and_leaves_state_unchanged(kwargs, match):
     (dict(basis_max_sweeps=0), "basis_max_sweeps"),
     (dict(rescale_hessian=1), "rescale_hessian must be a bool"),
     (dict(seed=-1), "seed must be"),
-    (dict(psi_prior="random"), "psi_prior must be 'zero' or 'initial'"),
+    (dict(psi_prior="random"), "psi_prior must be one of 'zero', 'initial', 'correspondence'"),
 ])
 def test_bad_hyper_parameters(kwargs, match):
     with pytest.raises(ValueError, match=match):

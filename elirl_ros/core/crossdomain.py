@@ -79,8 +79,39 @@ With one group whose projection is fixed to the identity
 learner is plain ELIRL with ``lam = basis_ridge`` (tested to rounding, with
 a tight ``basis_tol``).
 
+Correspondence-anchored priors (ours, beyond the spec; ``psi_prior="correspondence"``).
+A group may say what its features mean: one name per feature (``feature_names``
+of its first task, e.g. Objectworld's ``"outer2_d3"`` = "within distance 3 of
+outer colour 2").  The learner's ``vocabulary`` (V distinct names, V <= d) is
+the shared space: latent coordinate ``j < V`` means ``vocabulary[j]``.  The
+names of a group induce the map (:func:`correspondence_map`)::
+
+    P_g[i, j] = 1 if feature_names[i] == vocabulary[j] else 0        (d_g, d)
+
+which is the named group's ``Psi0_g`` (its initial projection and the centre
+of its ridge: ``psi_ridge ||Psi_g - P_g||_F^2`` in C.1).  ``Psi_g`` is still
+learned; its ridge step is solved in the ``d_g k`` unknowns of ``Q = Psi_g L``
+instead of the ``d_g d`` of ``Psi_g`` (:func:`ridge_psi_reduced`, exact)::
+
+    (rho T_g I + (G kron I_{d_g}) A_g) vec(Q) = rho T_g vec(P_g L) + (G kron I_{d_g}) b_g
+    Psi_g = P_g + (B_g - mat(A_g vec(Q))) L^T / (rho T_g)
+
+with ``rho = psi_ridge``, ``G = L^T L`` (k, k) and ``vec(B_g) = b_g``.  While a
+named group is young (``T_g <= young_tasks`` after the new task arrives) the
+update round is followed by ``young_alternations`` alternations: every task of
+the group is re-encoded against ``Psi_g L``, ``A_g`` and ``b_g`` are rebuilt
+from the new codes, and one round (``Psi_g`` ridge, ``L`` columns) is run.
+Observing the most recent task of such a group again is then a revisit
+computed by subtraction, not the bit-for-bit restore.  Groups without names
+behave exactly as with ``psi_prior="initial"`` (random ``Psi0_g``, the ridge
+of :func:`ridge_psi`, no alternations); under ``"zero"`` and ``"initial"``
+names are only kept (validated, saved), not used.
+
 Persistence: :meth:`CrossDomainELIRL.save` / :meth:`CrossDomainELIRL.load`
-(atomic, no pickle, SHA-256 checked, :mod:`elirl_ros.core.io`).
+(atomic, no pickle, SHA-256 checked, :mod:`elirl_ros.core.io`).  A learner
+with neither the correspondence prior nor named groups writes version 1,
+exactly as before; otherwise version 2 (vocabulary, young-group settings and
+each group's names; ``Psi0_g`` holds the map).
 """
 
 from __future__ import annotations
@@ -108,13 +139,18 @@ from elirl_ros.core.lifelong.model import TaskDataLike
 
 __all__ = ["CrossDomainELIRL", "CrossDomainTaskRecord", "GroupState",
            "CrossDomainStateError", "RoundStats", "ridge_psi", "project_group",
-           "basis_system", "basis_column_sweeps"]
+           "basis_system", "basis_column_sweeps", "ridge_psi_reduced", "correspondence_map",
+           "check_feature_names", "PSI_PRIORS"]
 
 FloatArray = npt.NDArray[np.float64]
 GroupId = Union[str, int]
 
 FORMAT_NAME = "elirl_ros.core.crossdomain.CrossDomainELIRL"
 FORMAT_VERSION = 1
+#: Version written when the correspondence prior or feature names are in use.
+FORMAT_VERSION_NAMES = 2
+#: The centres of the Psi_g ridge (``psi_prior``).
+PSI_PRIORS = ("zero", "initial", "correspondence")
 #: Squared column norm under which a column of L is re-drawn (spec 2 step 6).
 ZERO_COLUMN_TOL = 1e-10
 #: Squared Frobenius norm under which a ridge-updated Psi_g counts as zero.
@@ -248,6 +284,8 @@ class GroupState:
         The group's tasks in arrival order (``T_g = len(task_ids)``).
     fixed : bool
         ``Psi_g`` is fixed (:meth:`CrossDomainELIRL.fix_projection`), not learned.
+    names : tuple of str
+        What each of the ``d_g`` features means (empty: the group is unnamed).
 
     """
 
@@ -259,6 +297,7 @@ class GroupState:
     b: FloatArray
     task_ids: Tuple[TaskId, ...]
     fixed: bool
+    names: Tuple[str, ...] = ()
 
     @property
     def n_tasks(self) -> int:
@@ -341,6 +380,133 @@ def ridge_psi(A: FloatArray, b: FloatArray, L: FloatArray, n_tasks: int,
     psi: FloatArray = np.ascontiguousarray(
         np.asarray(vec_psi, dtype=np.float64).reshape((dg, d), order="F"))
     return psi
+
+
+def ridge_psi_reduced(A: FloatArray, b: FloatArray, L: FloatArray, n_tasks: int,
+                      psi_ridge: float, prior: FloatArray) -> FloatArray:
+    """
+    Solve the ridge update of :func:`ridge_psi` in ``d_g k`` unknowns instead of ``d_g d``.
+
+    Minimises ``1/T_g sum_t (alpha_t - Psi L s_t)^T H_t (alpha_t - Psi L s_t)
+    + rho ||Psi - P||_F^2`` (``rho = psi_ridge``).  Its stationarity condition
+    ``rho (Psi - P) = (B - mat(A vec(Psi L))) L^T / T_g`` gives, for
+    ``Q = Psi L`` of shape (d_g, k) and ``G = L^T L``::
+
+        (rho T_g I + (G kron I_{d_g}) A) vec(Q) = rho T_g vec(P L) + (G kron I_{d_g}) b
+        Psi = P + (B - mat(A vec(Q))) L^T / (rho T_g)
+
+    (``vec`` column-major, ``vec(B) = b``, ``mat`` its inverse), so one
+    (d_g k, d_g k) solve replaces the (d_g d, d_g d) Cholesky of
+    :func:`ridge_psi`: the one to use when ``d`` (e.g. a shared vocabulary) is
+    larger than ``k``.  ``(G kron I) A`` is a product of two PSD matrices, so
+    the system matrix has eigenvalues ``>= rho T_g > 0``.
+
+    Parameters
+    ----------
+    A : ndarray of shape (d_g k, d_g k)
+        The group's ``sum (s s^T) kron H``.
+    b : ndarray of shape (d_g k,)
+        The group's ``sum vec(H alpha s^T)``.
+    L : ndarray of shape (d, k)
+        Current shared basis.
+    n_tasks : int >= 1
+        ``T_g``.
+    psi_ridge : float > 0
+        ``rho`` (mu_2).
+    prior : ndarray of shape (d_g, d)
+        Centre ``P`` of the ridge.
+
+    Returns
+    -------
+    psi : ndarray of shape (d_g, d)
+
+    """
+    d, k = L.shape
+    dg = b.shape[0] // k
+    G = L.T @ L                                     # (k, k)
+    A4 = A.reshape(k, dg, k, dg)
+    GA = np.einsum("ji,iakb->jakb", G, A4, optimize=True).reshape(k * dg, k * dg)
+    rho_t = psi_ridge * n_tasks
+    system = GA.copy()
+    system[np.diag_indices_from(system)] += rho_t
+    PL = prior @ L                                  # (d_g, k)
+    Gb = (b.reshape(k, dg).T @ G).reshape(-1, order="F")      # (G kron I) b = vec(B G)
+    rhs = rho_t * PL.reshape(-1, order="F") + Gb
+    q = scipy.linalg.solve(system, rhs, check_finite=False)
+    Aq = (A @ q).reshape(k, dg).T                   # mat(A vec(Q)), (d_g, k)
+    B = b.reshape(k, dg).T
+    psi: FloatArray = np.ascontiguousarray(
+        np.asarray(prior + ((B - Aq) @ L.T) / rho_t, dtype=np.float64))
+    return psi
+
+
+def check_feature_names(names: Any) -> Tuple[str, ...]:
+    """
+    Return ``names`` as a tuple of distinct non-empty strings (None or empty: ``()``).
+
+    Raises
+    ------
+    ValueError
+        On a name that is not a non-empty str, or on a duplicate name.
+
+    """
+    if names is None:
+        return ()
+    if isinstance(names, str):
+        raise ValueError(f"feature_names must be a sequence of str, not one str; got {names!r}")
+    out = tuple(names)
+    for i, n in enumerate(out):
+        if not isinstance(n, str) or not n:
+            raise ValueError(f"feature_names[{i}] must be a non-empty str; got {n!r}")
+    if len(set(out)) != len(out):
+        dups = sorted(n for n in set(out) if out.count(n) > 1)
+        raise ValueError(f"feature_names must be distinct; duplicated: {dups[:10]}")
+    return out
+
+
+def correspondence_map(names: Any, vocabulary: Any, latent_dim: int) -> FloatArray:
+    """
+    Return the map a group's feature names induce into the shared space, ``P_g``.
+
+    ``P_g[i, j] = 1`` if ``names[i] == vocabulary[j]``, else 0: feature ``i`` of
+    the group is latent coordinate ``vocabulary.index(names[i])``; coordinates
+    ``j >= len(vocabulary)`` are no name's (their columns are 0).
+
+    Parameters
+    ----------
+    names : sequence of str, length d_g
+        Distinct names of the group's features.
+    vocabulary : sequence of str, length V <= latent_dim
+        Distinct names of the shared space's first V coordinates.
+    latent_dim : int
+        ``d``, rows of ``L``.
+
+    Returns
+    -------
+    P : ndarray of shape (d_g, latent_dim), read-only
+
+    Raises
+    ------
+    ValueError
+        On no names, duplicate names (in either), a vocabulary longer than
+        ``latent_dim``, or a name the vocabulary does not hold.
+
+    """
+    n = check_feature_names(names)
+    if not n:
+        raise ValueError("feature_names is empty: an unnamed group has no correspondence map")
+    vocab = check_feature_names(vocabulary)
+    if len(vocab) > latent_dim:
+        raise ValueError(f"vocabulary has {len(vocab)} names, more than latent_dim="
+                         f"{latent_dim} (one latent coordinate per name)")
+    where = {v: j for j, v in enumerate(vocab)}
+    unknown = [x for x in n if x not in where]
+    if unknown:
+        raise ValueError(f"{len(unknown)} feature name(s) not in the vocabulary "
+                         f"({len(vocab)} names): {unknown[:10]}")
+    P: FloatArray = np.zeros((len(n), latent_dim))
+    P[np.arange(len(n)), [where[x] for x in n]] = 1.0
+    return _ro(P)
 
 
 def project_group(psi: FloatArray, A: FloatArray, b: FloatArray,
@@ -498,15 +664,29 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
         Relative tolerance of the block-coordinate update of ``L``.
     basis_max_sweeps : int >= 1
         Sweep cap of that update.
-    psi_prior : {"zero", "initial"}
+    psi_prior : {"zero", "initial", "correspondence"}
         Centre of the ridge on ``Psi_g``: ``"zero"`` is C.1 (the original);
         ``"initial"`` (ours, beyond the spec) penalises
-        ``psi_ridge ||Psi_g - Psi0_g||_F^2`` instead.  With the zero centre the
+        ``psi_ridge ||Psi_g - Psi0_g||_F^2`` instead; ``"correspondence"``
+        (ours) centres a named group's ridge on the map its feature names
+        induce (module docstring) and an unnamed group's on ``Psi0_g`` as
+        ``"initial"`` does.  With the zero centre the
         ridge solution's row space lies in the span of the group's ``L s_t``,
         so its rank is at most the number of distinct code directions the
         group has produced, and codes encoded against a rank-r ``Psi_g L``
         tend to stay in that span: a group can stay at rank 1.  The random
         initial ``Psi0_g`` keeps the other directions alive.
+    vocabulary : sequence of str, optional
+        ``"correspondence"`` only (required there): the V <= ``latent_dim``
+        distinct names of the shared space's first V latent coordinates.
+    young_tasks : int >= 0
+        ``"correspondence"`` only: a named group is young while it has at most
+        this many tasks (0, the default: never; in the cross-domain experiment's
+        development runs the alternations made the reward after one task per
+        group worse, see ``results/crossdomain/report.md``).
+    young_alternations : int >= 0
+        ``"correspondence"`` only: re-encode-and-round alternations after each
+        update of a young named group.
 
     Raises
     ------
@@ -516,7 +696,7 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
     """
 
     FORMAT_NAME = FORMAT_NAME
-    SUPPORTED_VERSIONS = (FORMAT_VERSION,)
+    SUPPORTED_VERSIONS = (FORMAT_VERSION, FORMAT_VERSION_NAMES)
     STATE_ERROR = CrossDomainStateError
     one_feature_space = False
 
@@ -524,7 +704,8 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
                  psi_ridge: float = 10.0, basis_ridge: float = 1e-3, seed: int = 0,
                  init_with_first_k: bool = True, rescale_hessian: bool = True,
                  basis_tol: float = 1e-3, basis_max_sweeps: int = 100,
-                 psi_prior: str = "zero") -> None:
+                 psi_prior: str = "zero", vocabulary: Optional[Any] = None,
+                 young_tasks: int = 0, young_alternations: int = 3) -> None:
         super().__init__()
         self.k = _int("k", k, 1)
         self.latent_dim = _int("latent_dim", latent_dim, 1)
@@ -540,9 +721,24 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
         self.rescale_hessian = bool(rescale_hessian)
         self.basis_tol = _real("basis_tol", basis_tol, positive=False)
         self.basis_max_sweeps = _int("basis_max_sweeps", basis_max_sweeps, 1)
-        if psi_prior not in ("zero", "initial"):
-            raise ValueError(f"psi_prior must be 'zero' or 'initial'; got psi_prior={psi_prior!r}")
+        if psi_prior not in PSI_PRIORS:
+            raise ValueError("psi_prior must be one of 'zero', 'initial', 'correspondence'; "
+                             f"got psi_prior={psi_prior!r}")
         self.psi_prior = str(psi_prior)
+        vocab = check_feature_names(vocabulary)
+        if self.psi_prior == "correspondence":
+            if not vocab:
+                raise ValueError("psi_prior='correspondence' needs a vocabulary (the names "
+                                 "of the shared space's coordinates); got none")
+            if len(vocab) > self.latent_dim:
+                raise ValueError(f"vocabulary has {len(vocab)} names, more than latent_dim="
+                                 f"{self.latent_dim} (one latent coordinate per name)")
+        elif vocab:
+            raise ValueError(f"a vocabulary is used only with psi_prior='correspondence'; "
+                             f"got psi_prior={self.psi_prior!r} and {len(vocab)} names")
+        self.vocabulary: Tuple[str, ...] = vocab
+        self.young_tasks = _int("young_tasks", young_tasks, 0)
+        self.young_alternations = _int("young_alternations", young_alternations, 0)
         self._rng = np.random.default_rng(self.seed)
         self._L0: FloatArray = _ro(self._rng.standard_normal((self.latent_dim, self.k)))
         self._L: FloatArray = self._L0
@@ -603,6 +799,14 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
             raise KeyError(f"unknown group {group!r}; known groups: "
                            f"{list(self._groups)[:20]}") from None
 
+    def feature_names(self, group: GroupId) -> Tuple[str, ...]:
+        """Names of a known group's features (empty: unnamed; KeyError if unknown)."""
+        return self.group(group).names
+
+    def _anchored(self, g: GroupState) -> bool:
+        """``Psi_g``'s ridge is centred on the correspondence map (named, learned group)."""
+        return self.psi_prior == "correspondence" and bool(g.names) and not g.fixed
+
     def group_dim(self, group: GroupId) -> int:
         """Feature dimension ``d_g`` of a known group (KeyError if unknown)."""
         return self.group(group).dim
@@ -625,7 +829,8 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
         """
         Value of C.1 at the stored codes (``s_basis``), ``Psi_g`` and ``L``.
 
-        With ``psi_prior="initial"`` the ridge term is ``||Psi_g - Psi0_g||_F^2``.
+        With ``psi_prior="initial"`` or ``"correspondence"`` the ridge term is
+        ``||Psi_g - Psi0_g||_F^2`` (``Psi0_g`` of a named group is its map ``P_g``).
 
         Computed directly from the task records, not from ``A_g``, ``b_g``.
         """
@@ -638,7 +843,7 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
                 res = rec.alpha - g.psi @ (self._L @ rec.s_basis)
                 part += float(res @ rec.scaled_hessian @ res) + self.mu * float(
                     np.abs(rec.s_basis).sum())
-            centre = g.psi - g.psi0 if self.psi_prior == "initial" else g.psi
+            centre = g.psi - g.psi0 if self.psi_prior != "zero" else g.psi
             total += part / g.n_tasks + self.psi_ridge * float(np.sum(centre ** 2))
         if active:
             total /= len(active)
@@ -765,9 +970,15 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
         kept = False
         if g.n_tasks == 0:
             g = dataclasses.replace(g, psi=g.psi0)
+        elif self._anchored(g):
+            psi = ridge_psi_reduced(g.A, g.b, L, g.n_tasks, self.psi_ridge, g.psi0)
+            if float(np.sum(psi ** 2)) < ZERO_PSI_TOL:
+                kept = True                         # pragma: no cover - P_g != 0
+            else:
+                g = dataclasses.replace(g, psi=_ro(psi))
         elif not g.fixed:
             psi = ridge_psi(g.A, g.b, L, g.n_tasks, self.psi_ridge,
-                            g.psi0 if self.psi_prior == "initial" else None)
+                            g.psi0 if self.psi_prior != "zero" else None)
             if float(np.sum(psi ** 2)) < ZERO_PSI_TOL:
                 kept = True
             else:
@@ -793,7 +1004,8 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
 
     def observe(self, task_id: TaskId, alpha: Any, hessian: Any,
                 metadata: Optional[Mapping[str, Any]] = None, *,
-                group: Optional[GroupId] = None) -> FloatArray:
+                group: Optional[GroupId] = None,
+                feature_names: Optional[Any] = None) -> FloatArray:
         """
         Add a task, or revisit one, and run one update round (spec 5; revisits spec 2).
 
@@ -810,7 +1022,12 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
         group : str or int, keyword-only
             The task's group: required for a new task, optional (must match)
             for a known one.  A new group gets ``d_g = len(alpha)`` and a
-            random ``Psi_g``.
+            random ``Psi_g`` (or, named under ``psi_prior="correspondence"``,
+            its correspondence map).
+        feature_names : sequence of str, keyword-only, optional
+            What each of the ``d_g`` features means.  A new group's first task
+            names the group (None or empty: unnamed); a later task may omit
+            them or repeat the group's names exactly.
 
         Returns
         -------
@@ -821,7 +1038,9 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
         ------
         ValueError
             On a bad id, a missing or changed group, a dimension other than the
-            group's ``d_g``, non-finite input or bad metadata.  Nothing changes.
+            group's ``d_g``, non-finite input, bad metadata, or feature names
+            that are not ``d_g`` distinct strings, differ from the group's, or
+            (correspondence prior) are not all in the vocabulary.  Nothing changes.
 
         """
         tid = check_task_id(task_id)
@@ -843,15 +1062,29 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
                 f"task); got alpha of dimension {shape[0]} for task {tid!r}")
         a, h = self._check_pair(alpha, hessian)
         meta = check_metadata(metadata)
+        names = check_feature_names(feature_names)
+        if names and len(names) != a.shape[0]:
+            raise ValueError(f"task {tid!r} has {a.shape[0]} features but {len(names)} "
+                             "feature_names (one name per feature)")
+        if names and known is not None and names != known.names:
+            why = ("the group is unnamed: its first task fixed that" if not known.names else
+                   "first difference at feature " + str(next(
+                       i for i, (x, y) in enumerate(zip(names, known.names)) if x != y)))
+            raise ValueError(f"feature_names of task {tid!r} differ from those of its group "
+                             f"{gid!r} ({why})")
         k = self.k
         rng = copy_rng(self._rng)
         groups = dict(self._groups)
         # ---- the state without this task
         if known is None:
             dim = a.shape[0]
-            psi0 = _ro(rng.standard_normal((dim, self.latent_dim)) / np.sqrt(self.latent_dim))
+            if names and self.psi_prior == "correspondence":
+                psi0 = correspondence_map(names, self.vocabulary, self.latent_dim)
+            else:
+                psi0 = _ro(rng.standard_normal((dim, self.latent_dim))
+                           / np.sqrt(self.latent_dim))
             groups[gid] = GroupState(gid, dim, psi0, psi0, _ro(np.zeros((dim * k, dim * k))),
-                                     _ro(np.zeros(dim * k)), (), False)
+                                     _ro(np.zeros(dim * k)), (), False, names)
             L = self._L
         elif old is None:
             L = self._L
@@ -883,6 +1116,28 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
         groups[gid] = dataclasses.replace(g, A=_ro(g.A + dA), b=_ro(g.b + db), task_ids=ids)
         # ---- one round: Psi_g ridge, L columns, zero columns
         groups[gid], L_new, stats = self._round(groups, gid, L, rng)
+        # ---- a young named group: alternate (codes of its tasks, round)
+        recoded: Dict[TaskId, FloatArray] = {}
+        if self._anchored(groups[gid]) and groups[gid].n_tasks <= self.young_tasks:
+            pairs = {t: (self._records[t].alpha, self._records[t].hessian,
+                         self._records[t].hessian_scale) for t in groups[gid].task_ids
+                     if t != tid}
+            pairs[tid] = (a, h, scale)
+            for _ in range(self.young_alternations):
+                g = groups[gid]
+                basis = g.psi @ L_new
+                A_new: FloatArray = np.zeros_like(g.A)
+                b_new: FloatArray = np.zeros_like(g.b)
+                for t in g.task_ids:
+                    a_t, h_t, sc_t = pairs[t]
+                    recoded[t] = _encode(a_t, h_t, basis, self.mu, check_psd=False)
+                    dA, db = _contribution(recoded[t], _scaled(h_t, sc_t), a_t)
+                    A_new += dA
+                    b_new += db
+                groups[gid] = dataclasses.replace(g, A=_ro(A_new), b=_ro(b_new))
+                groups[gid], L_new, stats = self._round(groups, gid, L_new, rng)
+            if recoded:
+                s = recoded.pop(tid)
         if not (np.all(np.isfinite(L_new)) and np.all(np.isfinite(groups[gid].psi))):
             raise FloatingPointError("non-finite L or Psi after the update")  # pragma: no cover
         # ---- commit (nothing above mutated self)
@@ -894,12 +1149,16 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
             hessian_scale=scale, s=s_ro, s_basis=s_ro,
             n_observations=(old.n_observations + 1) if old is not None else 1,
             metadata=meta)
+        for t, s_t in recoded.items():
+            self._records[t] = dataclasses.replace(self._records[t], s=_ro(s_t),
+                                                   s_basis=_ro(s_t))
         if old is None:
             self._order.append(tid)
         self._groups = groups
         self._L = L_new
         self._rng = rng
-        self._without = without
+        # Other tasks' codes changed: the state "without tid" no longer matches them.
+        self._without = None if recoded else without
         self._last_round = stats
         self._psi_kept += int(stats.psi_kept)
         self._update_count += 1
@@ -948,8 +1207,13 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
 
     def observe_fit(self, task_id: TaskId, fit: TaskFit, data: TaskDataLike, *,
                     refit: bool = True) -> Tuple[TaskFit, FloatArray]:
-        """Observe a task's fit in its group ``data.group`` (the protocol's observe)."""
-        return fit, self.observe(task_id, fit.alpha, fit.hessian, group=data.group)
+        """
+        Observe a task's fit in its group ``data.group`` (the protocol's observe).
+
+        ``data.feature_names`` (when ``data`` has it) is passed on as ``feature_names``.
+        """
+        return fit, self.observe(task_id, fit.alpha, fit.hessian, group=data.group,
+                                 feature_names=getattr(data, "feature_names", None))
 
     def encode_task(self, task_id: Optional[TaskId], fit: TaskFit,
                     data: TaskDataLike) -> FloatArray:
@@ -980,12 +1244,17 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
         hyper-parameters, the counters and the last round's statistics.
         """
         arrays: Dict[str, Any] = {"L": self._L, "L0": self._L0}
-        groups = []
+        # Version 1 (byte for byte as before) unless names or the correspondence prior are used.
+        named = self.psi_prior == "correspondence" or any(
+            g.names for g in self._groups.values())
+        groups: List[Dict[str, Any]] = []
         for i, g in enumerate(self._groups.values()):
             arrays[f"g{i}_psi"], arrays[f"g{i}_psi0"] = g.psi, g.psi0
             arrays[f"g{i}_A"], arrays[f"g{i}_b"] = g.A, g.b
             groups.append({"group": g.group, "dim": g.dim, "task_ids": list(g.task_ids),
                            "fixed": g.fixed})
+            if named:
+                groups[-1]["names"] = list(g.names)
         tasks = []
         for i, tid in enumerate(self._order):
             rec = self._records[tid]
@@ -1004,8 +1273,10 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
             arrays["w_A"], arrays["w_b"] = wg.A, wg.b
             without = {"task_id": w.task_id, "rng_state": w.rng_state, "group": wg.group,
                        "dim": wg.dim, "task_ids": list(wg.task_ids), "fixed": wg.fixed}
-        header = {
-            "format": FORMAT_NAME, "version": FORMAT_VERSION,
+            if named:
+                without["names"] = list(wg.names)
+        header: Dict[str, Any] = {
+            "format": FORMAT_NAME, "version": FORMAT_VERSION_NAMES if named else FORMAT_VERSION,
             "params": {"k": self.k, "latent_dim": self.latent_dim, "mu": self.mu,
                        "psi_prior": self.psi_prior,
                        "psi_ridge": self.psi_ridge, "basis_ridge": self.basis_ridge,
@@ -1019,6 +1290,10 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
             "rng_state": self._rng.bit_generator.state,
             "groups": groups, "tasks": tasks, "without": without,
         }
+        if named:
+            header["params"].update(vocabulary=list(self.vocabulary),
+                                    young_tasks=self.young_tasks,
+                                    young_alternations=self.young_alternations)
         _write_checked_npz(path, header, arrays)
 
     @classmethod
@@ -1042,10 +1317,11 @@ class CrossDomainELIRL(LifelongBase[CrossDomainTaskRecord]):
             g = GroupState(entry["group"], dim, _ro(arrays[f"{prefix}psi"]),
                            _ro(arrays[f"{prefix}psi0"]), _ro(arrays[f"{prefix}A"]),
                            _ro(arrays[f"{prefix}b"]), tuple(entry["task_ids"]),
-                           bool(entry["fixed"]))
+                           bool(entry["fixed"]), check_feature_names(entry.get("names")))
             dk = dim * obj.k
             if (g.psi.shape != (dim, obj.latent_dim) or g.psi0.shape != g.psi.shape
-                    or g.A.shape != (dk, dk) or g.b.shape != (dk,)):
+                    or g.A.shape != (dk, dk) or g.b.shape != (dk,)
+                    or (g.names and len(g.names) != dim)):
                 raise ValueError(f"arrays of group {g.group!r} disagree with d_g={dim}")
             return g
 
