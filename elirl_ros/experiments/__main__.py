@@ -9,7 +9,7 @@ import shlex
 import sys
 
 NAMES = ("objectworld", "highway", "objectworld_small", "regimes", "variants", "navigation",
-         "crossdomain")
+         "crossdomain", "confirmatory")
 
 
 def _parser():
@@ -33,7 +33,11 @@ def _parser():
     p.add_argument("--mixed", action="store_true",
                    help="crossdomain only: one discrete and one continuous group behind one L")
     p.add_argument("--regime", action="append", default=None,
-                   help="variants study only: run just this regime (repeatable), e.g. 8x8-d2")
+                   help="variants study only: run just this regime (repeatable), e.g. 8x8-d2; "
+                        "confirmatory: only with a development plan")
+    p.add_argument("--plan", default=None,
+                   help="confirmatory only: the plan (JSON, default "
+                        "results/confirmatory/plan.json)")
     return p
 
 
@@ -55,6 +59,18 @@ def main(argv=None):
                                    progress=progress, seed=args.seed, notes=notes,
                                    overwrite=args.overwrite)
         except FileExistsError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(path)
+        return 0
+    if args.name == "confirmatory":
+        from elirl_ros.experiments import confirmatory
+        try:
+            plan = confirmatory.load_plan(args.plan or confirmatory.PLAN_FILE)
+            out = args.out or os.path.dirname(args.plan or confirmatory.PLAN_FILE)
+            path = confirmatory.run_plan(plan, out, command=command, progress=progress,
+                                         overwrite=args.overwrite, only=args.regime)
+        except (FileExistsError, ValueError, OSError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         print(path)

@@ -1,0 +1,449 @@
+"""
+A confirmatory protocol for few-demonstration transfer, and selection without ground truth.
+
+Why: a method designed by looking at evaluation results (the variants study's
+checks reported on its evaluation seeds before its design was chosen) is
+optimistic on those seeds; its numbers do not have to travel. Here:
+
+* **Development** (``dev``): any seeds and regimes, as often as wanted, to design
+  methods. Nothing a report or the README claims comes from it.
+* **Confirmatory** (``confirm``): a plan (:data:`PLAN_FILE`, committed before the
+  run) fixes fresh seeds (never used by a design step) and generator variants
+  (object density, number of colours, which features carry reward and how many,
+  demonstration length, discount). Each *method version* (:data:`METHOD_VERSION`)
+  runs on it once: the run refuses to start if that version's result exists.
+  The report gives mean ± standard error over tasks and paired differences
+  against single-task MaxEnt IRL.
+
+Methods (all on the same fits, orderings and tasks):
+
+* ``maxent``: single-task MaxEnt IRL, ``theta_t = alpha_t``;
+* ``paper``: ELIRL with the learner's default settings (k = 5, mu = 1,
+  lam = 0.01, covariance Hessian), rewards re-encoded against the final L;
+* ``support``: the shared support the README recommended before this protocol
+  (``rho = 3``, ``support_size = 8``, k = 5, mu = 1, lam = 0.01);
+* ``select``: :class:`elirl_ros.core.selection.PrequentialSelector` over
+  :data:`SELECT_GRID` (paper and shared-support configurations) and the task's own
+  fit (single-task MaxEnt), serving the configuration with the lowest prequential
+  held-out NLL; uses no true reward;
+* ``select-fallback``: the same with the per-task fallback (a task whose held-out
+  demonstrations its own fit predicted better keeps it): a diagnostic, since on
+  development data the per-task held-out likelihood did not predict the per-task
+  EVD (it made ``select`` worse at 16×16 and 8×8 with 2 demonstrations);
+* ``grid:<name>``: each candidate alone (what an oracle that knew the true
+  rewards would pick from; not a method).
+
+EVD (spec 6.5, soft and greedy) on the training layouts, all tasks training L.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import platform
+import time
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from elirl_ros.core.lifelong import LifelongModel, TaskData
+from elirl_ros.core.maxent import MaxEntIRL
+from elirl_ros.core.mdp import TabularMDP
+from elirl_ros.core.selection import (DEFAULT_GRID, OWN, PrequentialSelector, Setting,
+                                      held_out_folds)
+from elirl_ros.domains import objectworld as ow
+from elirl_ros.domains.common import Task, slip_transitions, soft_optimal_demos, task_rngs
+from elirl_ros.experiments.evaluation import TaskEvaluator
+from elirl_ros.experiments.protocol import _child_seed, _silent, evaluate_tasks, mean_se
+
+__all__ = ["Regime", "PLAN_FILE", "METHOD_VERSION", "SELECT_GRID", "FIXED",
+           "variant_task", "variant_tasks", "run_regime", "load_plan", "plan_regimes",
+           "run_plan", "render"]
+
+PLAN_FILE = os.path.join("results", "confirmatory", "plan.json")
+#: bump when any method's code or settings change; a version runs once per plan
+METHOD_VERSION = "1"
+L2 = 1e-2
+MAXENT = {"tol": 1e-5, "max_iter": 500}
+HESSIAN = "covariance"
+POLICIES = ("soft", "greedy")
+
+
+#: fixed comparison methods (the learner's defaults, the earlier recommendation)
+FIXED = (Setting("paper", 5, 1.0, 0.01), Setting("support", 5, 1.0, 0.01, 3.0, 8))
+#: the selection's candidates (designed on development data only)
+SELECT_GRID = DEFAULT_GRID
+
+
+@dataclasses.dataclass(frozen=True)
+class Regime:
+    """
+    One Objectworld generator variant (spec 6.1 with its constants made parameters).
+
+    Parameters
+    ----------
+    name : str
+        Label (unique in a plan).
+    size, n_demos, n_tasks : int
+        Grid side, demonstrations per task, tasks per set.
+    n_outer, n_inner : int
+        Outer (reward-carrying) and inner (distractor) colours.
+    placement : float
+        Probability that a placement round puts an object in an empty cell
+        (object density; spec 6.1: 0.05).
+    reward_delta : int
+        Distance threshold of the features that carry reward (spec 6.1: 3).
+    n_reward : (int, int)
+        The number of rewarded outer colours is uniform on this closed range,
+        capped at ``n_outer`` (spec 6.1: 2..4).
+    demo_len : int
+        Steps per demonstration (spec 6.1: 16).
+    discount : float
+        gamma (spec 6.1: 0.9).
+
+    """
+
+    name: str
+    size: int
+    n_demos: int
+    n_tasks: int
+    n_outer: int = 5
+    n_inner: int = 2
+    placement: float = ow.PLACEMENT_PROB
+    reward_delta: int = ow.REWARD_DELTA
+    n_reward: Tuple[int, int] = (2, 4)
+    demo_len: int = 16
+    discount: float = ow.DISCOUNT
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "n_reward", tuple(int(v) for v in self.n_reward))
+        if not (1 <= self.n_reward[0] <= self.n_reward[1]):
+            raise ValueError(f"n_reward must be (low, high) with 1 <= low <= high; got "
+                             f"{self.n_reward}")
+        if not (0 < self.placement < 1):
+            raise ValueError(f"placement must be in (0, 1); got {self.placement}")
+        if not (1 <= self.reward_delta < self.size):
+            raise ValueError(f"reward_delta must be in [1, size); got {self.reward_delta}")
+        if not (0 < self.discount < 1):
+            raise ValueError(f"discount must be in (0, 1); got {self.discount}")
+        if min(self.size, self.n_demos, self.n_tasks, self.n_outer, self.n_inner,
+               self.demo_len) < 1:
+            raise ValueError(f"regime {self.name!r}: sizes and counts must be >= 1")
+
+    def to_dict(self) -> Dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["n_reward"] = list(self.n_reward)
+        return out
+
+
+def _layout(size: int, n_outer: int, n_inner: int, placement: float, rng: Any
+            ) -> Tuple[np.ndarray, np.ndarray]:
+    """:func:`objectworld_layout` with the placement probability as a parameter."""
+    S = size * size
+    outer = np.full(S, -1, dtype=np.int64)
+    inner = np.full(S, -1, dtype=np.int64)
+    for rnd in range(-(-n_outer // 2)):
+        first = 2 * rnd
+        n_choice = 1 if first + 1 == n_outer else 2
+        prob = placement * (0.5 if n_choice == 1 else 1.0)
+        place = (rng.random(S) < prob) & (outer < 0)
+        count = int(place.sum())
+        outer[place] = first + rng.integers(0, n_choice, size=count)
+        inner[place] = rng.integers(0, n_inner, size=count)
+    return outer, inner
+
+
+def variant_task(task_id: str, rng: Any, regime: Regime) -> Task:
+    """
+    One task of a generator variant: a new layout, reward and demonstrations.
+
+    Returns
+    -------
+    Task
+        ``theta_true`` non-zero only on the ``reward_delta`` features of the
+        rewarded outer colours, weights ``5 (3u - 2)`` (spec 6.1).
+
+    """
+    rng = np.random.default_rng(rng)
+    r = regime
+    outer, inner = _layout(r.size, r.n_outer, r.n_inner, r.placement, rng)
+    m = min(int(rng.integers(r.n_reward[0], r.n_reward[1] + 1)), r.n_outer)
+    chosen = rng.choice(r.n_outer, size=m, replace=False)
+    weights = np.zeros(r.n_outer)
+    weights[chosen] = ow.R_SCALE * (3.0 * rng.random(m) - 2.0)
+    features = ow.objectworld_features(outer, inner, r.size, r.n_outer, r.n_inner)
+    n_colours = r.n_outer + r.n_inner
+    theta = np.zeros(features.shape[1])
+    theta[[ow.feature_index(c, r.reward_delta, n_colours) for c in range(r.n_outer)]] = weights
+    P = slip_transitions(ow.grid_successors(r.size), ow.P_INTENDED)
+    mdp = TabularMDP(P, features, discount=r.discount)
+    demos = soft_optimal_demos(mdp, theta, r.n_demos, r.demo_len, rng)
+    meta = dict(domain="objectworld", regime=r.name, weights=weights)
+    return Task(task_id, mdp, theta, tuple(demos), meta)
+
+
+def variant_tasks(regime: Regime, seed: int) -> List[Task]:
+    """``regime.n_tasks`` tasks, each from its own generator spawned from ``seed``."""
+    return [variant_task(f"{regime.name}-{i:03d}", rng, regime)
+            for i, rng in enumerate(task_rngs(seed, regime.n_tasks))]
+
+
+def _final_theta(model: LifelongModel, setting: Setting, task_id: str, fit: Any,
+                 data: TaskData) -> np.ndarray:
+    """Return the setting's reward of a task against the final L (re-optimised or refit)."""
+    if setting.support:
+        return np.asarray(model.theta(task_id, data), dtype=float)
+    L = model.L
+    assert L is not None
+    return np.asarray(L @ model.encode(task_id, fit, data), dtype=float)
+
+
+def run_regime(regime: Regime, seed: int, n_orderings: int,
+               progress: Callable[[str], None] = _silent) -> Dict[str, Any]:
+    """
+    Every method on one task set of a regime.
+
+    Returns
+    -------
+    dict with
+        ``evd`` : dict method -> policy -> ndarray of shape (n_orderings, T)
+        ``served`` : list (per ordering) of the selector's summaries
+        ``seconds`` : dict of wall-clock totals (fits, folds, ELIRL, evaluation)
+
+    """
+    t0 = time.perf_counter()
+    tasks = variant_tasks(regime, seed)
+    learner = MaxEntIRL(hessian=HESSIAN, l2=L2, seed=_child_seed(seed, 3), **MAXENT)
+    refit_learner = MaxEntIRL(hessian="identity", l2=L2, seed=_child_seed(seed, 29), **MAXENT)
+    fits = [learner.fit(t.mdp, t.demos) for t in tasks]
+    t_fit = time.perf_counter() - t0
+    folds = [held_out_folds(learner, t.mdp, t.demos) for t in tasks]
+    t_folds = time.perf_counter() - t0 - t_fit
+    progress(f"{regime.name} seed {seed}: {len(tasks)} fits {t_fit:.1f} s, folds "
+             f"{t_folds:.1f} s")
+    data = [TaskData(task=t.mdp, demos=t.demos, base_learner=refit_learner) for t in tasks]
+    ids = [t.task_id for t in tasks]
+    T = len(tasks)
+    methods = ["maxent", *(s.name for s in FIXED), "select", "select-fallback",
+               *(f"grid:{s.name}" for s in SELECT_GRID)]
+    thetas = {m: np.zeros((n_orderings, T, tasks[0].mdp.n_features)) for m in methods}
+    served = []
+    t1 = time.perf_counter()
+    for o in range(n_orderings):
+        order = np.random.default_rng(_child_seed(seed, 17, o)).permutation(T)
+        elirl_seed = _child_seed(seed, 2, o)
+        cands = {s.name: s.candidate(elirl_seed) for s in SELECT_GRID}
+        selector = PrequentialSelector(cands, fallback=True)   # falls_back() read below
+        for t in order:
+            selector.observe(ids[t], fits[t], data[t], folds[t])
+        by_name = {s.name: s for s in SELECT_GRID}
+        finals = {}
+        for name, cand in cands.items():
+            finals[name] = np.stack([_final_theta(cand.model, by_name[name], ids[u], fits[u],
+                                                  data[u]) for u in range(T)])
+        for s in FIXED:
+            thetas[s.name][o] = finals[s.name]
+        for name in cands:
+            thetas[f"grid:{name}"][o] = finals[name]
+        thetas["maxent"][o] = np.stack([f.alpha for f in fits])
+        serving = selector.serving
+        for u in range(T):
+            own = np.asarray(fits[u].alpha, dtype=float)
+            shared = own if serving == OWN else finals[serving][u]
+            thetas["select"][o, u] = shared
+            thetas["select-fallback"][o, u] = own if selector.falls_back(ids[u]) else shared
+        summary = selector.summary()
+        served.append(summary)
+        progress(f"{regime.name} seed {seed} ordering {o + 1}/{n_orderings}: serving "
+                 f"{serving} ({summary['n_fallbacks']}/{T} tasks keep their own fit)")
+    t_elirl = time.perf_counter() - t1
+    evaluators = [TaskEvaluator(t.mdp, t.theta_true) for t in tasks]
+    t2 = time.perf_counter()
+    evd = {m: evaluate_tasks(evaluators, thetas[m], POLICIES) for m in methods}
+    t_eval = time.perf_counter() - t2
+    return dict(evd={m: {p: np.asarray(v[p]) for p in POLICIES} for m, v in evd.items()},
+                served=served, seconds=dict(fits=t_fit, folds=t_folds, elirl=t_elirl,
+                                            evaluation=t_eval))
+
+
+# ---------------------------------------------------------------------- #
+# plans, runs, reports
+def plan_regimes(plan: Dict[str, Any]) -> List[Regime]:
+    """Return the plan's regimes."""
+    return [Regime(**r) for r in plan["regimes"]]
+
+
+def load_plan(path: str = PLAN_FILE) -> Dict[str, Any]:
+    """Read a plan (JSON: ``seeds``, ``n_orderings``, ``regimes``); adds its ``sha256``."""
+    with open(path, "rb") as fh:
+        raw = fh.read()
+    plan: Dict[str, Any] = json.loads(raw)
+    for key in ("seeds", "n_orderings", "regimes", "stage"):
+        if key not in plan:
+            raise ValueError(f"plan {path} has no {key!r}")
+    plan["sha256"] = hashlib.sha256(raw).hexdigest()
+    plan_regimes(plan)   # validates
+    return plan
+
+
+def _machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+
+
+def run_plan(plan: Dict[str, Any], out_dir: str, *, command: str = "",
+             progress: Callable[[str], None] = _silent, overwrite: bool = False,
+             only: Optional[Sequence[str]] = None) -> str:
+    """
+    Run every method on every regime and seed of a plan; write JSON + Markdown.
+
+    A confirmatory plan (``stage == "confirm"``) runs once per
+    :data:`METHOD_VERSION`: an existing result refuses the run (``overwrite`` is
+    refused too: bump the version instead). A development plan can be rerun.
+
+    Returns
+    -------
+    str
+        Path of the written report.
+
+    """
+    os.makedirs(out_dir, exist_ok=True)
+    result_path = os.path.join(out_dir, f"result-v{METHOD_VERSION}.json")
+    if os.path.exists(result_path):
+        if plan["stage"] == "confirm":
+            raise FileExistsError(
+                f"{result_path} exists: a confirmatory plan runs once per method version "
+                f"(bump METHOD_VERSION in {__name__} after changing a method)")
+        if not overwrite:
+            raise FileExistsError(f"{result_path} exists; pass --overwrite to replace it")
+    regimes = plan_regimes(plan)
+    if only:
+        unknown = sorted(set(only) - {r.name for r in regimes})
+        if unknown:
+            raise ValueError(f"unknown regime(s) {unknown}")
+        if plan["stage"] == "confirm":
+            raise ValueError("a confirmatory plan runs whole (no regime subset)")
+        regimes = [r for r in regimes if r.name in only]
+    rows = []
+    started = time.perf_counter()
+    for regime in regimes:
+        per_seed = [run_regime(regime, int(seed), int(plan["n_orderings"]), progress)
+                    for seed in plan["seeds"]]
+        evd = {m: {p: np.concatenate([r["evd"][m][p] for r in per_seed], axis=1).tolist()
+                   for p in POLICIES} for m in per_seed[0]["evd"]}
+        rows.append(dict(regime=regime.to_dict(), evd=evd,
+                         served=[s for r in per_seed for s in r["served"]],
+                         seconds={k: sum(r["seconds"][k] for r in per_seed)
+                                  for k in per_seed[0]["seconds"]}))
+        progress(f"{regime.name} done ({time.perf_counter() - started:.0f} s)")
+    result = dict(plan=plan, method_version=METHOD_VERSION, command=command,
+                  machine=_machine(), seconds=time.perf_counter() - started,
+                  select_grid=[dataclasses.asdict(s) for s in SELECT_GRID],
+                  fixed=[dataclasses.asdict(s) for s in FIXED], rows=rows)
+    with open(result_path, "w") as fh:
+        json.dump(result, fh, indent=1)
+    report = os.path.join(out_dir, "report.md")
+    with open(report, "w") as fh:
+        fh.write(render(result))
+    return report
+
+
+def _paired(values: np.ndarray, base: np.ndarray) -> Tuple[float, float]:
+    """Mean ± SE over tasks of the ordering-averaged difference (values − base)."""
+    diff = np.asarray(values).mean(axis=0) - np.asarray(base).mean(axis=0)
+    mean, se = mean_se(diff)
+    return float(mean), float(se)
+
+
+def _verdict(mean: float, se: float) -> str:
+    if mean < -2 * se:
+        return "better"
+    if mean > se:
+        return "**worse**"
+    return "same"
+
+
+def render(result: Dict[str, Any]) -> str:
+    """Return the Markdown report of a run (:func:`run_plan`)."""
+    plan = result["plan"]
+    methods = list(result["rows"][0]["evd"])
+    lines = [f"# Confirmatory run: few-demonstration transfer ({plan['stage']})", ""]
+    if plan["stage"] != "confirm":
+        lines += ["**Development run: design data, not evidence.** Nothing here is a claim.", ""]
+    lines += [
+        f"Plan `{PLAN_FILE if plan['stage'] == 'confirm' else 'development'}` "
+        f"(sha256 `{plan['sha256'][:12]}`), seeds {plan['seeds']}, {plan['n_orderings']} "
+        f"orderings, method version {result['method_version']}. Command: "
+        f"`{result['command']}`. Machine: {result['machine']}; "
+        f"{result['seconds'] / 60:.1f} min.", "",
+        "Methods: `maxent` single-task MaxEnt IRL; `paper` ELIRL with the learner's "
+        "defaults; `support` the shared support (ρ = 3, r = 8); `select` the prequential "
+        "held-out-likelihood selection over the grid below and single-task fits (no true "
+        "reward used); `select-fallback` the same with the per-task fallback; `grid:NAME` "
+        "each candidate alone (for reading only: picking among them by EVD would need the "
+        "true rewards). Numbers: mean soft / greedy EVD over tasks (each averaged over its "
+        "orderings; seeds pooled), the ratio to MaxEnt's mean, and the paired difference "
+        "to MaxEnt (mean ± standard error over tasks; *better*: below by more than 2 SE, "
+        "*worse*: above by more than 1 SE).", "",
+        "Selection grid: " + "; ".join(f"`{s['name']}` (k={s['k']}, μ={s['mu']:g}, "
+                                       f"λ={s['lam']:g}"
+                                       + (f", ρ={s['rho']:g}, r={s['support']}"
+                                          if s['support'] else "") + ")"
+                                       for s in result["select_grid"]) + ".", ""]
+    primary = [m for m in methods if m in ("maxent", "paper", "support", "select")]
+    tables = [("## {policy} EVD", primary),
+              ("### {policy} EVD: the fallback and each candidate alone (diagnostics)",
+               ["maxent", *(m for m in methods if m not in primary)])]
+    for policy in POLICIES:
+        for title, columns in tables:
+            lines += [title.format(policy=policy), "",
+                      "| regime | " + " | ".join(columns) + " |",
+                      "|---|" + "---|" * len(columns)]
+            for row in result["rows"]:
+                base = np.asarray(row["evd"]["maxent"][policy])
+                cells = []
+                for m in columns:
+                    vals = np.asarray(row["evd"][m][policy])
+                    mean, se = mean_se(vals.mean(axis=0))
+                    cell = f"{mean:.2f} ± {se:.2f}"
+                    if m != "maxent":
+                        ratio = mean / base.mean() if base.mean() else float("nan")
+                        dm, ds = _paired(vals, base)
+                        cell += f" ({ratio:.2f}×; {dm:+.2f} ± {ds:.2f}, {_verdict(dm, ds)})"
+                    cells.append(cell)
+                lines.append(f"| {row['regime']['name']} | " + " | ".join(cells) + " |")
+            lines.append("")
+    lines += ["## What the selection served", "",
+              "| regime | served configuration per task set and ordering | tasks keeping "
+              "their own fit |", "|---|---|---|"]
+    for row in result["rows"]:
+        served = [s["serving"] for s in row["served"]]
+        fb = [f"{s['n_fallbacks']}/{s['n_tasks']}" for s in row["served"]]
+        lines.append(f"| {row['regime']['name']} | {', '.join(served)} | {', '.join(fb)} |")
+    lines += ["", "## Regimes", "", "| regime | settings |", "|---|---|"]
+    defaults = Regime("x", 16, 1, 1).to_dict()
+    for row in result["rows"]:
+        r = row["regime"]
+        extra = ", ".join(f"{k}={r[k]}" for k in r
+                          if k not in ("name", "size", "n_demos", "n_tasks")
+                          and r[k] != defaults[k])
+        lines.append(f"| {r['name']} | {r['size']}×{r['size']}, {r['n_demos']} demos, "
+                     f"{r['n_tasks']} tasks{', ' + extra if extra else ''} |")
+    lines += ["", "## Cost (seconds, summed over seeds)", "",
+              "| regime | fits | held-out folds | ELIRL (all candidates, all orderings) | "
+              "evaluation |", "|---|---|---|---|---|"]
+    for row in result["rows"]:
+        s = row["seconds"]
+        lines.append(f"| {row['regime']['name']} | {s['fits']:.1f} | {s['folds']:.1f} | "
+                     f"{s['elirl']:.1f} | {s['evaluation']:.1f} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,111 @@
+"""The confirmatory protocol: generator variants, plans that run once, the report."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from elirl_ros.domains.objectworld import feature_index, objectworld_task
+from elirl_ros.experiments import confirmatory as C
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_the_default_variant_is_the_spec_generator_draw_for_draw():
+    regime = C.Regime("x", 8, 3, 1)
+    got = C.variant_task("t", 11, regime)
+    want = objectworld_task("t", 11, size=8, n_outer=5, n_inner=2, n_demos=3, demo_len=16)
+    np.testing.assert_array_equal(got.theta_true, want.theta_true)
+    np.testing.assert_array_equal(got.mdp.features, want.mdp.features)
+    for (s1, a1), (s2, a2) in zip(got.demos, want.demos):
+        np.testing.assert_array_equal(s1, s2)
+        np.testing.assert_array_equal(a1, a2)
+
+
+@pytest.mark.parametrize("changes", [dict(reward_delta=5), dict(n_reward=(1, 1)),
+                                     dict(n_outer=3), dict(discount=0.8), dict(demo_len=5),
+                                     dict(placement=0.2)])
+def test_variants_change_what_they_say(changes):
+    regime = C.Regime("v", 10, 2, 4, **changes)
+    tasks = C.variant_tasks(regime, 3)
+    C_ = regime.n_outer + regime.n_inner
+    rewarded = {feature_index(c, regime.reward_delta, C_) for c in range(regime.n_outer)}
+    for task in tasks:
+        assert set(np.flatnonzero(task.theta_true)) <= rewarded
+        assert task.mdp.n_features == C_ * (regime.size - 1) + 1
+        assert all(s.shape == (regime.demo_len,) for s, _ in task.demos)
+        assert task.mdp.discount == pytest.approx(regime.discount)
+    if changes.get("n_reward") == (1, 1):
+        assert all(np.count_nonzero(t.theta_true) == 1 for t in tasks)
+    if "placement" in changes:
+        dense = C.variant_tasks(regime, 3)[0].meta
+        assert dense["regime"] == "v"
+
+
+@pytest.mark.parametrize("bad, match", [(dict(n_reward=(3, 2)), "n_reward"),
+                                        (dict(placement=0.0), "placement"),
+                                        (dict(reward_delta=16), "reward_delta"),
+                                        (dict(discount=1.0), "discount")])
+def test_bad_regimes_are_refused(bad, match):
+    with pytest.raises(ValueError, match=match):
+        C.Regime("b", 16, 2, 4, **bad)
+
+
+def _plan(tmp_path, stage):
+    plan = dict(stage=stage, seeds=[5], n_orderings=1,
+                regimes=[dict(name="tiny", size=5, n_demos=2, n_tasks=3, demo_len=6)])
+    path = tmp_path / "plan.json"
+    path.write_text(json.dumps(plan))
+    return C.load_plan(str(path))
+
+
+def test_a_run_writes_every_method_and_a_confirmatory_plan_runs_once(tmp_path):
+    plan = _plan(tmp_path, "confirm")
+    out = tmp_path / "out"
+    report = C.run_plan(plan, str(out), command="cmd")
+    text = open(report).read()
+    for method in ("maxent", "paper", "support", "select", "select-fallback",
+                   *(f"grid:{s.name}" for s in C.SELECT_GRID)):
+        assert method in text
+    assert "Development run" not in text
+    result = json.load(open(out / f"result-v{C.METHOD_VERSION}.json"))
+    evd = np.asarray(result["rows"][0]["evd"]["select"]["soft"])
+    assert evd.shape == (1, 3) and np.all(np.isfinite(evd))
+    assert result["plan"]["sha256"] == plan["sha256"]
+    with pytest.raises(FileExistsError, match="runs once per method version"):
+        C.run_plan(plan, str(out), overwrite=True)
+    with pytest.raises(ValueError, match="runs whole"):
+        C.run_plan(plan, str(tmp_path / "other"), only=["tiny"])
+
+
+def test_a_development_run_says_so_and_can_be_rerun(tmp_path):
+    plan = _plan(tmp_path, "dev")
+    out = tmp_path / "dev"
+    C.run_plan(plan, str(out))
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        C.run_plan(plan, str(out))
+    text = open(C.run_plan(plan, str(out), overwrite=True)).read()
+    assert "Development run: design data, not evidence" in text
+
+
+def test_select_is_maxent_where_it_falls_back_and_the_served_basis_elsewhere(tmp_path):
+    regime = C.Regime("tiny", 5, 2, 4, demo_len=6)
+    out = C.run_regime(regime, 9, 1)
+    served = out["served"][0]
+    evd = out["evd"]
+    if served["serving"] == "single-task":
+        np.testing.assert_allclose(evd["select"]["soft"], evd["maxent"]["soft"], rtol=0,
+                                   atol=1e-12)
+    assert served["n_tasks"] == 4
+
+
+def test_the_committed_plan_is_valid_and_uses_fresh_seeds():
+    plan = C.load_plan(os.path.join(ROOT, C.PLAN_FILE))
+    assert plan["stage"] == "confirm"
+    # development used seeds 0, 1 and 1000 (the variants study) and 0-3 here
+    assert not set(plan["seeds"]) & {0, 1, 2, 3, 1000}
+    names = [r["name"] for r in plan["regimes"]]
+    assert len(set(names)) == len(names)
+    grid = {(r["size"], r["n_demos"]) for r in plan["regimes"]}
+    assert {(s, m) for s in (8, 16, 32) for m in (1, 2, 4, 8)} <= grid
