@@ -49,6 +49,24 @@ def test_study_summary_and_report():
     assert row["n_tasks"] == 2 and set(row["variants"]) == set(nr.VARIANTS)
     text = nr.render_markdown(summary, "python -m elirl_ros.experiments.navigation_regimes")
     assert "| 2 | 0.1 |" in text and "Exploratory" in text
+    assert "Target (issue 24" in text and "regimes (needs 1)" in text
+    confirm = dict(summary, config=dict(summary["config"], confirmatory=True, worlds=[7]))
+    text = nr.render_markdown(confirm, "cmd")
+    assert "Confirmatory: worlds [7] were used by no design step" in text
+
+
+def test_verdicts_follow_the_target_rule():
+    assert nr._verdict((-2.1, 1.0)) == "better"
+    assert nr._verdict((-1.9, 1.0)) == "same"
+    assert nr._verdict((1.1, 1.0)) == "worse"
+    assert nr._verdict((0.9, 1.0)) == "same"
+
+
+def test_confirmatory_needs_fresh_worlds(capsys):
+    import pytest
+    with pytest.raises(SystemExit):
+        nr.main(["--confirmatory", "--first-world", "1"])
+    assert "worlds 0-2 were design data" in capsys.readouterr().err
 
 
 def test_extra_variants_both_and_k(tmp_path):

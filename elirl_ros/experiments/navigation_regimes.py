@@ -87,6 +87,8 @@ class StudyConfig:
     lam: float = 0.1
     l2: float = 1e-2
     variants: Tuple[str, ...] = VARIANTS
+    #: the worlds were never used by a design step (issue 25's protocol): the report says so
+    confirmatory: bool = False
 
 
 def get_study_config(quick: bool = False, dynamics: str = "point_mass") -> StudyConfig:
@@ -235,6 +237,20 @@ def run_study(cfg: StudyConfig, progress=print) -> dict:
             "seconds": time.perf_counter() - t0}
 
 
+def _stage(cfg: dict) -> str:
+    """Return how the report's worlds relate to design (issue 25's protocol)."""
+    if cfg.get("confirmatory"):
+        return (f"Confirmatory: worlds {list(cfg['worlds'])} were used by no design step "
+                "(design used worlds 0-2); the variants were fixed before the run.")
+    return "Exploratory (design data)."
+
+
+def _verdict(diff) -> str:
+    """Return better (below by > 2 s.e.), worse (above by > 1 s.e.) or same."""
+    mean, se = diff
+    return "better" if mean < -2 * se else ("worse" if mean > se else "same")
+
+
 def _pm(ms) -> str:
     return f"{ms[0]:.2f} ± {ms[1]:.2f}"
 
@@ -249,15 +265,24 @@ def render_markdown(summary: dict, command: str) -> str:
              f"{cfg['lam']:g}, covariance Hessian; EVD with the warm-started reference "
              f"(module docstring of `elirl_ros.experiments.navigation_regimes`); paired "
              f"differences ELIRL re-optimised minus single-task per task (orderings averaged), "
-             f"mean ± s.e. over tasks. Exploratory (design data). {summary['seconds']:.0f} s.",
+             f"mean ± s.e. over tasks. {_stage(cfg)} {summary['seconds']:.0f} s.",
              "", "| demos | noise | single-task EVD | " + " | ".join(
                  f"{v} EVD | {v} − single" for v in variants) + " |",
              "|---|---|---|" + "---|---|" * len(variants)]
     for r in summary["regimes"]:
-        cells = [f"{_pm(r['variants'][v]['evd'])} | **{_pm(r['variants'][v]['diff'])}**"
-                 for v in variants]
+        cells = [f"{_pm(r['variants'][v]['evd'])} | **{_pm(r['variants'][v]['diff'])}** "
+                 f"({_verdict(r['variants'][v]['diff'])})" for v in variants]
         lines.append(f"| {r['n_demos']} | {r['noise']:g} | {_pm(r['single'])} | "
                      + " | ".join(cells) + " |")
+    lines += ["", "Target (issue 24: never worse than single-task by more than one s.e., "
+              "better by more than two in at least half the regimes), per variant:", ""]
+    n = len(summary["regimes"])
+    for v in variants:
+        verdicts = [_verdict(r["variants"][v]["diff"]) for r in summary["regimes"]]
+        better, worse = verdicts.count("better"), verdicts.count("worse")
+        met = worse == 0 and 2 * better >= n
+        lines.append(f"* `{v}`: better in {better} of {n} regimes (needs {-(-n // 2)}), worse "
+                     f"in {worse} (needs 0): **{'met' if met else 'not met'}**.")
     lines += ["", "Suspects per regime:", "",
               "| demos | noise | fitted control weight (true 0.2) | per-demo Hessian trace | "
               + " | ".join(f"{v}: feasible θ" for v in variants)
@@ -285,14 +310,24 @@ def main(argv=None) -> int:
     p.add_argument("--variant", action="append", default=None,
                    help=f"ELIRL variant (repeatable; default {', '.join(VARIANTS)}): one of "
                         f"{', '.join(VARIANTS + EXTRA_VARIANTS)} or kK (k = K)")
+    p.add_argument("--first-world", type=int, default=None,
+                   help="worlds W..W+N-1 instead of 0..N-1 (fresh worlds for a confirmatory run)")
+    p.add_argument("--confirmatory", action="store_true",
+                   help="label the report confirmatory: its worlds were used by no design step")
     p.add_argument("--out", default=None)
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     cfg = get_study_config(args.quick, args.dynamics)
     if args.regime:
         cfg = dataclasses.replace(cfg, regimes=tuple(
             (int(r.split("x")[0]), float(r.split("x")[1])) for r in args.regime))
-    if args.worlds:
-        cfg = dataclasses.replace(cfg, worlds=tuple(range(args.worlds)))
+    if args.worlds or args.first_world is not None:
+        first = args.first_world or 0
+        count = args.worlds or len(cfg.worlds)
+        cfg = dataclasses.replace(cfg, worlds=tuple(range(first, first + count)))
+    if args.confirmatory:
+        if not args.first_world or args.first_world < 3:
+            p.error("--confirmatory needs --first-world >= 3 (worlds 0-2 were design data)")
+        cfg = dataclasses.replace(cfg, confirmatory=True)
     if args.tasks:
         cfg = dataclasses.replace(cfg, n_tasks=args.tasks)
     if args.variant:
