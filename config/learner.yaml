@@ -44,6 +44,12 @@
     map_rounds: 2             # map only: code / MAP-fit alternations per update (>= 1)
     rho: 0.0                  # group lasso on the rows of L (shared feature selection; 0 = paper)
     support_size: 0           # > 0: rewards refitted on the top rows of L (with rho > 0; 0 = paper)
+    # Configuration selection (docs/learner.md, "Configuration selection"): run a grid
+    # of ELIRL configurations side by side and serve the one whose bases predict held-out
+    # demonstrations best; selection_grid '' = the default grid (k, mu, lam, rho and
+    # support_size then come from each configuration).
+    select_configuration: false
+    selection_grid: ''
     # Buffers
     max_buffered_demos: 1000  # demonstrations held for tasks not described yet
     max_queued_messages: 100000   # messages waiting for the worker (runtime-settable)

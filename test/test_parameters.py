@@ -148,7 +148,7 @@ def test_engine_config_messages():
 def test_rules_are_data_and_engine_config_refuses_them():
     defaults = dataclasses.asdict(EngineConfig())
     assert check_rules(defaults) is None
-    off = {'encoding': 'map', 'rho': 0.5, 'support_size': 3}
+    off = {'encoding': 'map', 'rho': 0.5, 'support_size': 3, 'select_configuration': True}
     assert {r.name for r in RULES} == set(off)
     for rule in RULES:
         bad = {**defaults, rule.name: off[rule.name], rule.other: not rule.value}

@@ -419,3 +419,27 @@ class PrequentialSelector:
         return dict(serving=self.serving, totals=dict(self.totals),
                     labels={n: c.label for n, c in self.candidates.items()},
                     n_tasks=len(self.task_scores), n_fallbacks=len(fallbacks))
+
+    def record(self, task_id: str, alpha: FloatArray, scores: Mapping[str, float]) -> None:
+        """
+        Add a task's scores made elsewhere (what :meth:`observe` adds; no candidate learns).
+
+        For a learner that lets the candidates observe itself
+        (:class:`elirl_ros.core.lifelong.selecting.SelectingELIRL`) and for replays of
+        logged scores: ``scores`` (one entry per candidate and :data:`OWN`) are added
+        to the totals in the order given, exactly as :meth:`observe` adds them.
+
+        Raises
+        ------
+        ValueError
+            ``task_id`` was already scored, or ``scores`` name other candidates.
+
+        """
+        if task_id in self.task_scores:
+            raise ValueError(f"task {task_id!r} was already observed; a task is scored once")
+        if set(scores) != set(self.totals):
+            raise ValueError(f"scores name {sorted(scores)}; expected {sorted(self.totals)}")
+        for name, value in scores.items():
+            self.totals[name] += value
+        self.task_scores[task_id] = dict(scores)
+        self._alpha[task_id] = np.array(alpha, dtype=float)

@@ -60,7 +60,10 @@ class Update:
 
     ``alpha`` (d,), ``hessian`` (d, d) as passed to ``observe``; ``new_demos``
     packed by the task's kind (``pack_demos``) for the demonstrations this
-    update added (empty for a received fit).
+    update added (empty for a received fit). ``note``: what the lifelong learner
+    must be handed back to redo the update (``LifelongBase.update_note``; the
+    held-out scores of ``select_configuration``), None for ELIRL: a record
+    without one is exactly as before.
     """
 
     task_id: str
@@ -72,6 +75,7 @@ class Update:
     iterations: int
     source: str
     new_demos: Dict[str, np.ndarray]
+    note: Optional[Dict[str, Any]] = None
 
 
 @dataclasses.dataclass

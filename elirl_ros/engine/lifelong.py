@@ -10,8 +10,10 @@ engine calls ``observe(task_id, fit, data)``, ``theta(task_id, data)``,
 
 A :class:`LearnerFactory` makes a fresh learner from the config (constructors
 differ between learners) and loads a saved one; :func:`default_factory` picks
-:class:`ELIRLFactory` or :class:`CrossDomainFactory`; :func:`make_model` puts the
-config's read-out on it. :class:`EngineTaskData` is the
+:class:`ELIRLFactory`, :class:`CrossDomainFactory` or :class:`SelectingFactory`
+(``select_configuration``: a grid of ELIRL configurations side by side, the one the
+held-out likelihood prefers serving); :func:`make_model` puts the config's read-out
+on it. :class:`EngineTaskData` is the
 :class:`~elirl_ros.core.lifelong.model.TaskDataLike` of an engine task: its model
 and base learner are made only when a mode reads them (a resumed task's model is
 built on first use).
@@ -72,13 +74,42 @@ class CrossDomainFactory:
         return CrossDomainELIRL.load(path)
 
 
+class SelectingFactory:
+    """
+    Makes :class:`elirl_ros.core.lifelong.selecting.SelectingELIRL` (``select_configuration``).
+
+    Every configuration of ``config.selection_grid`` (default grid when empty) gets
+    ``seed``, ``init_with_first_k``, ``solver`` and ``solver_max_iter`` of the config.
+    """
+
+    def new(self, config: EngineConfig) -> LifelongLearner:
+        """Return a learner with no tasks running the config's grid."""
+        from elirl_ros.core.lifelong.selecting import SelectingELIRL, parse_grid
+        return SelectingELIRL(parse_grid(config.selection_grid), config.seed,
+                              init_with_first_k=config.init_with_first_k,
+                              solver=config.solver, solver_max_iter=config.solver_max_iter)
+
+    def load(self, path: str) -> LifelongLearner:
+        """Return the learner saved at ``path`` (``SelectingELIRL.load``)."""
+        from elirl_ros.core.lifelong.selecting import SelectingELIRL
+        return SelectingELIRL.load(path)
+
+
 def default_factory(config: EngineConfig) -> LearnerFactory:
-    """Return the factory ``config`` asks for: cross-domain or plain ELIRL."""
-    return CrossDomainFactory() if config.cross_domain else ELIRLFactory()
+    """Return the factory ``config`` asks for: cross-domain, selecting or plain ELIRL."""
+    if config.cross_domain:
+        return CrossDomainFactory()
+    return SelectingFactory() if config.select_configuration else ELIRLFactory()
 
 
 def make_model(learner: LifelongLearner, config: EngineConfig) -> LifelongModel:
     """Return ``learner`` behind the protocol, with the read-out ``config`` asks for."""
+    if config.select_configuration:
+        from elirl_ros.core.lifelong.selecting import SelectingELIRL, selecting_model
+        if not isinstance(learner, SelectingELIRL):
+            raise ValueError('select_configuration=True needs a SelectingELIRL learner; got '
+                             f'{type(learner).__name__}')
+        return selecting_model(learner)
     return LifelongModel(learner, make_readout(config.support_size))
 
 

@@ -337,7 +337,7 @@ class LearnerEngine:
         if self._store is not None:
             self._unsaved.delta.updates.append(Update(
                 task.spec.task_id, alpha, hessian, task.n_fit, task.converged, task.nll,
-                task.iterations, task.source, new_demos))
+                task.iterations, task.source, new_demos, model.learner.update_note()))
         self._s.version += 1
         self._unsaved.dirty = True
         return TaskUpdate(task.spec.task_id, task.spec.group_id,
@@ -437,10 +437,12 @@ class LearnerEngine:
         kind = find_kind(task.spec.kind)
         assert kind is not None
         rewards = kind.state_rewards(task.model, theta)
+        selection = self._model.learner.selection()
         return TaskReward(task_id, task.spec.group_id, theta, s, task.alpha.copy(),
                           task.n_fit, self._s.version, task.converged, task.nll,
                           np.zeros(0) if rewards is None else rewards,
-                          kind.learner_name(self._base(task.spec.kind)))
+                          kind.learner_name(self._base(task.spec.kind)),
+                          '' if selection is None else str(selection['serving']))
 
     def _theta(self, task_id: str, task: TaskState) -> np.ndarray:
         """
@@ -484,7 +486,7 @@ class LearnerEngine:
     def stats(self) -> Dict[str, Any]:
         """Counters for diagnostics."""
         s = self._s
-        return {
+        out: Dict[str, Any] = {
             'tasks': len(s.tasks),
             'tasks_with_reward': sum(t.fitted for t in s.tasks.values()),
             'demos_accepted': s.demos_accepted,
@@ -501,6 +503,13 @@ class LearnerEngine:
             # L steps the iterative solver handed to the exact one (ELIRL.solver_stats)
             'solver_fallbacks': _solver_fallbacks(self.elirl),
         }
+        # select_configuration: the served configuration and the totals (absent when off)
+        model = self._model if self._model is not None else (
+            self._mode() if self.config.select_configuration else None)
+        selection = model.learner.selection() if model is not None else None
+        if selection is not None:
+            out['selection'] = selection
+        return out
 
 
 def _solver_fallbacks(learner: Optional[LifelongLearner]) -> int:

@@ -316,6 +316,33 @@ _ROWS = (
               "or call `get_task_reward`. Needs each task's demonstrations (`TaskFit` "
               'messages are refused with `invalid_fit`) and discrete tasks; single-domain '
               'only; a knowledge base keeps it', 0, 10**6, engine=True, omit_at=(0,)),
+    Parameter('select_configuration', bool, False, 'run every ELIRL configuration of '
+              'selection_grid side by side and serve the one whose bases predicted held-out '
+              "demonstrations best (each new task's two folds scored before it updates any "
+              'basis; issue 25); the grid replaces k, mu, lam, rho and support_size; discrete '
+              'tasks, paper encoding, single-domain; off = one configuration',
+              'run every ELIRL configuration of `selection_grid` on the same tasks and serve '
+              "the one whose bases predict held-out demonstrations best: each new task's "
+              'demonstrations are split in two folds, each fitted alone and scored on the '
+              "other under every configuration's current basis and under the task's own fit "
+              '(`single-task`: no configuration helps) before the task updates any basis; '
+              'the lowest summed MaxEnt NLL serves (see [Configuration selection]'
+              '(learner.md#configuration-selection)). The grid replaces `k`, `mu`, `lam`, '
+              '`rho` and `support_size`; discrete tasks, `encoding: paper`, single-domain '
+              'only; a knowledge base keeps it. Off: one configuration, exactly as without '
+              'this key', engine=True, omit_at=(False,)),
+    Parameter('selection_grid', str, '', "select_configuration only: the configurations, "
+              "';'-separated, each a default-grid name (paper, paper-k10, paper-k10-lam0.1, "
+              "support, support-r16) or 'name: k=5 mu=1 lam=0.01 rho=0 support=0'; empty = "
+              'the default grid',
+              '`select_configuration` only: the configurations, separated by `;`, each a name '
+              'of the default grid (`paper`, `paper-k10`, `paper-k10-lam0.1`, `support`, '
+              '`support-r16`) or `name: k=5 mu=1 lam=0.01 rho=0 support=0` (keys not given '
+              "as `paper`'s); empty = the default grid (`elirl_ros.core.selection."
+              'DEFAULT_GRID`)', engine=True, only_when=('select_configuration', True),
+              constraints="entries separated by ';': a default-grid name or "
+                          "'name: key=value ...' (keys k, mu, lam, rho, support)",
+              readme_range='grid'),
     Parameter('solver', str, 'exact', "ELIRL's L-step solver: 'iterative' (conjugate "
               'gradients warm started from the previous L, preconditioned with an earlier '
               "Cholesky factor; the exact solve where it does not converge) or 'exact' (a "
@@ -405,6 +432,9 @@ RULES: Tuple[Requires, ...] = (
     Requires('support_size', 0, 'cross_domain', False,
              'support_size={value!r} needs the single-domain ELIRL; with cross_domain=True '
              'support_size must be 0'),
+    Requires('select_configuration', False, 'cross_domain', False,
+             'select_configuration=True needs the single-domain ELIRL; with cross_domain=True '
+             'select_configuration must be false'),
 )
 
 
@@ -567,9 +597,37 @@ def check_config(config: 'EngineConfig') -> None:
         err = config_error(name, values[name])
         if err:
             raise ValueError(err)
-    err = check_rules(values)
+    err = check_rules(values) or _grid_error(values)
     if err:
         raise ValueError(err)
+
+
+def _grid_error(values: Mapping[str, Any]) -> Optional[str]:
+    """
+    Return why ``select_configuration`` / ``selection_grid`` are refused, or None.
+
+    The grid is given only with selection on, and parses
+    (:func:`elirl_ros.core.lifelong.selecting.parse_grid`); with selection on,
+    ``encoding`` is ``'paper'`` and ``rho``, ``support_size`` are 0 (each
+    configuration of the grid has its own).
+    """
+    grid = values.get('selection_grid', '')
+    if not values.get('select_configuration', False):
+        return (f'selection_grid is used only with select_configuration=True; got '
+                f'selection_grid={grid!r}') if grid else None
+    if values.get('encoding', 'paper') != 'paper':
+        return ("select_configuration=True runs the paper's encoding in every "
+                f"configuration; encoding must be 'paper', got encoding={values['encoding']!r}")
+    for name in ('rho', 'support_size'):
+        if values.get(name, 0):
+            return (f'select_configuration=True takes {name} from each configuration of '
+                    f'selection_grid; {name} must be 0, got {name}={values[name]!r}')
+    from elirl_ros.core.lifelong.selecting import parse_grid   # the learning code, on use
+    try:
+        parse_grid(grid)
+    except ValueError as exc:
+        return str(exc)
+    return None
 
 
 def learning_params(config: 'EngineConfig') -> Dict[str, Any]:

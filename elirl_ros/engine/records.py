@@ -196,6 +196,18 @@ class EngineConfig:
         tasks; single-domain only. ``L``, the codes and every update are the
         same as with 0: only the rewards differ. Part of :meth:`learning_params`
         when not 0.
+    select_configuration : bool
+        Run every configuration of ``selection_grid`` side by side and serve the
+        one whose bases predicted held-out demonstrations best
+        (:class:`elirl_ros.core.lifelong.selecting.SelectingELIRL`, issue 25):
+        ``k``, ``mu``, ``lam``, ``rho`` and ``support_size`` then come from each
+        configuration (``rho`` and ``support_size`` must be 0 here). Discrete
+        tasks, ``encoding='paper'``, single-domain only. Off (default): one
+        configuration, exactly as before; part of :meth:`learning_params` when on.
+    selection_grid : str
+        ``select_configuration`` only: the configurations
+        (:func:`elirl_ros.core.lifelong.selecting.parse_grid`); '' = the default
+        grid (:data:`elirl_ros.core.selection.DEFAULT_GRID`).
     solver : {'exact', 'iterative'}
         How ELIRL's L step is solved (``ELIRL(solver=...)``,
         :mod:`elirl_ros.core.lifelong.solvers`): a Cholesky factorisation on
@@ -236,6 +248,8 @@ class EngineConfig:
     map_rounds: int = engine_default('map_rounds')
     rho: float = engine_default('rho')
     support_size: int = engine_default('support_size')
+    select_configuration: bool = engine_default('select_configuration')
+    selection_grid: str = engine_default('selection_grid')
     solver: str = engine_default('solver')
     solver_max_iter: int = engine_default('solver_max_iter')
     log_sync_every: int = engine_default('log_sync_every')
@@ -495,6 +509,9 @@ class TaskReward(NamedTuple):
     ``state_rewards`` has shape (S,) = F theta for discrete tasks, else (0,).
     ``base_learner`` names the base learner that fitted alpha, e.g.
     ``'MaxEntIRL(hessian=covariance)'`` or ``'AMEIRL(hessian=covariance)'``.
+    ``configuration`` names the ELIRL configuration that serves theta with
+    ``select_configuration`` on (a ``selection_grid`` name, or ``'single-task'``:
+    theta is the task's own alpha); '' otherwise.
     """
 
     task_id: str
@@ -508,6 +525,7 @@ class TaskReward(NamedTuple):
     nll: float
     state_rewards: np.ndarray
     base_learner: str = ''
+    configuration: str = ''
 
 
 class KnowledgeBaseState(NamedTuple):

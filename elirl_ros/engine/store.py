@@ -412,6 +412,8 @@ class KnowledgeBaseStore:
                                       'converged': u.converged, 'nll': _json_float(u.nll),
                                       'iterations': u.iterations, 'source': u.source,
                                       'demo_arrays': sorted(u.new_demos)})
+            if u.note is not None:
+                header['updates'][-1]['note'] = u.note
             arrays[f'u{i}.alpha'] = u.alpha
             arrays[f'u{i}.hessian'] = u.hessian
             for name, arr in u.new_demos.items():
@@ -588,6 +590,8 @@ class KnowledgeBaseStore:
                     assert kind is not None
                     task.demos = list(task.demos) + kind.unpack_demos(
                         {n: arrays[f'u{i}.{n}'] for n in u['demo_arrays']})
+                if 'note' in u:   # what the learner keeps besides the fit (selection)
+                    learner.expect_note(u['note'])
                 # the logged fit as it was observed, with all demonstrations up to it
                 learner.observe_fit(u['task_id'], TaskFit(
                     alpha=alpha, hessian=arrays[f'u{i}.hessian'], n_demos=int(u['n_fit']),

@@ -41,7 +41,11 @@ def learner_status(name: str, stats: Mapping[str, Any], level: int, *, fit_worke
     Return the learner's ``DiagnosticStatus``: engine ``stats`` and the node's counters.
 
     ``stats`` is the snapshot's (the engine's ``stats()`` merged with the node's
-    rejects); a save error makes the level ERROR (2) whatever ``level`` says.
+    rejects); a save error makes the level ERROR (2) whatever ``level`` says. With
+    ``select_configuration`` on, ``selection.serving`` names the served configuration
+    and ``selection.total.<name>`` is each configuration's summed held-out NLL (nats;
+    ``single-task`` included), with ``selection.scored_tasks``,
+    ``selection.unscored_tasks`` and ``selection.revisits``.
     """
     s = stats
     if s.get('save_error'):
@@ -69,6 +73,14 @@ def learner_status(name: str, stats: Mapping[str, Any], level: int, *, fit_worke
     }
     for reason in REJECT_REASONS + NODE_REJECT_REASONS:
         values[f'rejects.{reason}'] = s['rejects'].get(reason, 0)
+    selection = s.get('selection')
+    if selection:   # select_configuration: which configuration serves, and every total
+        values['selection.serving'] = selection['serving']
+        values['selection.scored_tasks'] = selection['scored']
+        values['selection.unscored_tasks'] = selection['unscored']
+        values['selection.revisits'] = selection['revisits']
+        for name, total in selection['totals'].items():
+            values[f'selection.total.{name}'] = total
     if level == 0:
         message = f'ok: {s["tasks"]} tasks, {s["fits"]} fits'
     elif s.get('save_error'):

@@ -358,6 +358,9 @@ class LearnerNode:
             mode += f' rho={values["rho"]};'
         if values['support_size']:
             mode += f' support_size={values["support_size"]};'
+        if values['select_configuration']:
+            mode += (f' select_configuration grid='
+                     f'{values["selection_grid"] or "(default)"};')
         self.log.info(f'learner up: k={values["k"]} mu={values["mu"]} lam={values["lam"]} '
                       f'hessian={values["hessian"]};{mode} knowledge base {kb}; '
                       f'{s["tasks"]} tasks, version {s["version"]}')
@@ -729,6 +732,7 @@ class LearnerNode:
             return response
         response.found = True
         response.message = f'fitted by {r.base_learner}' if r.base_learner else ''
+        response.configuration = r.configuration
         fill_task_reward(response.reward, r, self.out.now_ns())
         response.state_rewards = doubles(r.state_rewards)
         return response

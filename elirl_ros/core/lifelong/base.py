@@ -268,6 +268,23 @@ class LifelongBase(Generic[R]):
         """Return ``(group, Psi_g)`` of every group (none for a single-domain learner)."""
         return ()
 
+    def selection(self) -> Optional[Dict[str, Any]]:
+        """Return what configuration selection reports (served configuration); None without it."""
+        return None
+
+    def update_note(self) -> Optional[Dict[str, Any]]:
+        """
+        Return what an update log must keep of the last observe to redo it, or None.
+
+        JSON-ready; None for a learner whose logged fit is enough (ELIRL, cross-domain).
+        :meth:`expect_note` hands it back before the replayed ``observe_fit``.
+        """
+        return None
+
+    def expect_note(self, note: Mapping[str, Any]) -> None:
+        """Take a logged :meth:`update_note` for the next ``observe_fit(refit=False)``."""
+        raise ValueError(f'{type(self).__name__} keeps no update notes; got {dict(note)!r}')
+
     # ------------------------------------------------------------ persistence
     def save(self, path: PathArg) -> None:  # pragma: no cover - abstract
         """Write the whole learner state to ``path`` atomically."""
