@@ -3,8 +3,9 @@ The interface files' comments (msg_schemas/) say what the learner does.
 
 ``TaskReward.msg`` says that ``task_rewards`` carries the refit task's reward after each
 update (not every task's), and ``GetTaskReward.srv`` what its ``message`` holds when a
-reward is found and when it is not; both are checked against the node's code, with a
-small engine and stand-ins for the rclpy node (the messages are the built ones).
+reward is found and when it is not, and its ``configuration`` (``select_configuration``);
+all are checked against the node's code, with a small engine and stand-ins for the rclpy
+node (the messages are the built ones).
 """
 
 import os
@@ -52,10 +53,10 @@ def test_field_comment_reader():
     assert text.startswith('discrete tasks:') and text.endswith('empty for continuous tasks')
 
 
-def _engine(n_tasks=3):
+def _engine(n_tasks=3, **over):
     pytest.importorskip('elirl_ros.core.elirl')
     from elirl_ros.engine import LearnerEngine
-    engine = LearnerEngine(config(hessian='covariance'))
+    engine = LearnerEngine(config(hessian='covariance', **over))
     msgs = []
     for t in range(n_tasks):
         msgs += [make_spec(f't{t}', 100 + t), make_demo(f't{t}', 1000 + t)]
@@ -122,3 +123,27 @@ def test_get_task_reward_message_comment_is_what_the_service_answers():
     assert found.found and found.message == example            # the learner's default
     missing = call('nope')
     assert not missing.found and missing.message == "task 'nope' is unknown"
+
+
+def test_get_task_reward_configuration_comment_is_what_the_service_answers():
+    """``configuration``: the served configuration with selection on; empty off or not found."""
+    srv = pytest.importorskip('elirl_msgs.srv', reason='needs the built interfaces')
+    pytest.importorskip('nav_msgs.msg', reason='needs the ROS wheels')
+    from elirl_ros.node.learner import LearnerNode
+    from elirl_ros.node.publishing import build_snapshot
+    comment = field_comment('srv/GetTaskReward.srv', 'configuration')
+    assert comment.startswith('select_configuration on: the ELIRL configuration that serves '
+                              'theta (a selection_grid name, or "single-task"'), comment
+    assert comment.endswith('empty when it is off or not found'), comment
+
+    def call(engine, task_id):
+        node = types.SimpleNamespace(_snapshot=build_snapshot(engine, {}, ''),
+                                     out=types.SimpleNamespace(now_ns=lambda: 1))
+        return LearnerNode._on_get_task_reward(node, srv.GetTaskReward.Request(task_id=task_id),
+                                               srv.GetTaskReward.Response())
+    on = _engine(2, select_configuration=True, selection_grid='paper; k3: k=3')
+    serving = on.stats()['selection']['serving']
+    assert serving in ('paper', 'k3', 'single-task')
+    assert call(on, 't0').configuration == serving
+    assert call(on, 'nope').configuration == ''
+    assert call(_engine(1), 't0').configuration == ''

@@ -46,6 +46,8 @@ def test_defaults_are_valid_and_match_engine_config():
     ('rho', -1.0, r'rho must be in \[0.0, 1000000000.0\]'),
     ('support_size', -1, r'support_size must be in \[0, 1000000\]'),
     ('support_size', 2.5, r'support_size must be of type int'),
+    ('select_configuration', 1, r'select_configuration must be of type bool'),
+    ('selection_grid', 5, r'selection_grid must be of type str'),
 ])
 def test_check_parameter_reasons(name, value, match):
     import re
@@ -68,6 +70,13 @@ def test_engine_config_zero_means_none():
     assert cfg.rho == 0.0 and engine_config({**values, 'rho': 0.5}).rho == 0.5
     assert cfg.support_size == 0
     assert engine_config({**values, 'support_size': 12}).support_size == 12
+    assert not cfg.select_configuration and cfg.selection_grid == ''
+    sel = engine_config({**values, 'select_configuration': True, 'selection_grid': 'paper'})
+    assert sel.select_configuration and sel.selection_grid == 'paper'
+    with pytest.raises(ValueError, match='selection_grid is used only with'):
+        engine_config({**values, 'selection_grid': 'paper'})
+    with pytest.raises(ValueError, match='support_size must be 0'):
+        engine_config({**values, 'select_configuration': True, 'support_size': 4})
 
 
 def test_params_file_is_valid_and_configures_offline_learning_identically():
