@@ -34,7 +34,12 @@
     cross_domain: false       # off: one ELIRL basis, as without these keys
     latent_dim: 5             # cross_domain only: rows d of L
     psi_ridge: 0.01           # cross_domain only: ridge on each Psi_g (> 0)
-    psi_prior: zero           # cross_domain only: zero (spec C.1) | initial (results/crossdomain)
+    psi_prior: zero           # cross_domain only: zero (spec C.1) | initial | correspondence
+    # correspondence only (docs/crossdomain.md): the shared feature names that
+    # TaskDescription.feature_names refer to, separated by commas or spaces (required there)
+    feature_vocabulary: ''
+    young_tasks: 0            # correspondence only: a named group is young up to this many tasks
+    young_alternations: 3     # correspondence only: re-encode / update alternations when young
     rescale_hessian: true     # cross_domain only: H / (alpha^T H alpha) after encoding
     # ELIRL's encoding mode (beyond the paper; which to use: docs/parameters.md, "Which
     # encoding mode to use"; numbers in results/variants/report.md). A knowledge base keeps its mode:

@@ -60,7 +60,8 @@ def task_spec_from_msg(msg: Any) -> TaskSpec:
         state_dim=msg.state_dim, action_dim=msg.action_dim, dynamics=msg.dynamics,
         dynamics_params=np.asarray(msg.dynamics_params, dtype=np.float64),
         feature_family=msg.feature_family,
-        feature_params=np.asarray(msg.feature_params, dtype=np.float64))
+        feature_params=np.asarray(msg.feature_params, dtype=np.float64),
+        feature_names=tuple(getattr(msg, 'feature_names', None) or ()))
 
 
 def demo_from_msg(msg: Any) -> DemoRecord:
@@ -151,7 +152,7 @@ def task_spec_to_dict(spec: TaskSpec, stamp_ns: int = 0, frame_id: str = '') -> 
         # grid geometry: not part of the engine's TaskSpec; 0 = not a grid (see
         # TaskDescription.msg); the generator sets it for grid domains
         'grid_width': 0, 'grid_height': 0, 'grid_resolution': 0.0, 'grid_origin_x': 0.0,
-        'grid_origin_y': 0.0,
+        'grid_origin_y': 0.0, 'feature_names': list(spec.feature_names),
     }
 
 

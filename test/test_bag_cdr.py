@@ -30,7 +30,8 @@ def sample_messages(rng):
             'transition_probs': np.ones(s * a), 'discount': 0.9, 'horizon': 0,
             'state_dim': 0, 'action_dim': 0, 'dynamics': '', 'dynamics_params': [],
             'feature_family': '', 'feature_params': [], 'grid_width': 2, 'grid_height': 2,
-            'grid_resolution': 0.5, 'grid_origin_x': -1.0, 'grid_origin_y': 2.5},
+            'grid_resolution': 0.5, 'grid_origin_x': -1.0, 'grid_origin_y': 2.5,
+            'feature_names': ['outer0_d1', 'né_d2', 'bias']},
         'elirl_msgs/msg/Demonstration': {
             'header': _header(-1, 999999999, ''), 'task_id': 't', 'kind': 1,
             'states': [], 'actions': [], 'state_dim': 2, 'action_dim': 1,

@@ -184,7 +184,7 @@ def test_resume_through_the_update_log_covers_groups(groups, tmp_path, snapshot_
 @pytest.mark.parametrize('over, match', [
     (dict(latent_dim=0), 'latent_dim must be an integer >= 1'),
     (dict(psi_ridge=0.0), 'psi_ridge must be a finite number > 0'),
-    (dict(psi_prior='one'), "psi_prior must be 'zero' or 'initial'"),
+    (dict(psi_prior='one'), "psi_prior must be one of 'zero', 'initial', 'correspondence'"),
     (dict(cross_domain=1), 'cross_domain must be a bool'),
     (dict(rescale_hessian='yes'), 'rescale_hessian must be a bool'),
 ])

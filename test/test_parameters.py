@@ -136,7 +136,8 @@ def test_engine_config_messages():
                       (dict(n_sampled=0), r'n_sampled must be an integer >= 1'),
                       (dict(hessian='bfgs'), r"hessian must be one of 'exact', 'covariance', "
                                              r"'sampled', 'identity'; got hessian='bfgs'"),
-                      (dict(psi_prior='one'), r"psi_prior must be 'zero' or 'initial'"),
+                      (dict(psi_prior='one'), r"psi_prior must be one of 'zero', 'initial', "
+                                              r"'correspondence'"),
                       (dict(warm_start=1), r'warm_start must be a bool; got warm_start=1'),
                       (dict(knowledge_base=5), r'knowledge_base must be a str')]:
         with pytest.raises(ValueError, match=match):

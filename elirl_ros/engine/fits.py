@@ -16,8 +16,10 @@ it was computed on: SHA-256 of the canonical bytes of the :class:`TaskSpec`
 declaration order, each as ``name`` (UTF-8, length-prefixed) followed by its
 value: a string as its UTF-8 bytes, length-prefixed; an integer as little-endian
 int64; a float as little-endian IEEE-754 float64; an array as its dtype
-(``<i8`` / ``<f8``), its length (int64) and its little-endian bytes. Lengths
-are little-endian uint64. Two descriptions have the same digest iff they are
+(``<i8`` / ``<f8``), its length (int64) and its little-endian bytes;
+``feature_names`` only when not empty, as ``l``, its count (int64) and each name
+length-prefixed (so an unnamed task's digest is what it was before the field
+existed). Lengths are little-endian uint64. Two descriptions have the same digest iff they are
 equal as :class:`TaskSpec` (the header is not part of a TaskSpec).
 """
 
@@ -71,6 +73,11 @@ def canonical_task_bytes(spec: TaskSpec) -> bytes:
     out = [b'elirl_ros.TaskSpec/1']
     for f in dataclasses.fields(spec):
         value = getattr(spec, f.name)
+        if f.name == 'feature_names':
+            if value:     # left out when empty: an unnamed task's digest is as before
+                out.append(_lp(b'feature_names') + b'l' + struct.pack('<q', len(value))
+                           + b''.join(_lp(n.encode('utf-8')) for n in value))
+            continue
         out.append(_lp(f.name.encode('utf-8')))
         if isinstance(value, np.ndarray):
             dt = '<i8' if np.issubdtype(value.dtype, np.integer) else '<f8'

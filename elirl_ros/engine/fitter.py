@@ -260,8 +260,7 @@ class ResumeReport:
 
 
 def _spec_record(spec: TaskSpec) -> Tuple[Dict[str, Any], Dict[str, np.ndarray]]:
-    scalars = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)
-               if f.name not in TaskSpec._ARRAYS}
+    scalars = spec.scalars()
     return ({'type': 'task', 'spec': scalars},
             {n: np.asarray(getattr(spec, n)) for n in TaskSpec._ARRAYS})
 

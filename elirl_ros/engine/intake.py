@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections import OrderedDict, deque
-from typing import Any, Callable, Dict, List, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -26,6 +26,8 @@ from elirl_ros.core.lifelong.model import LifelongModel
 from elirl_ros.engine.fits import FitRecord, FitRejected, check_fit, task_digest
 from elirl_ros.engine.journal import Delta
 from elirl_ros.engine.kinds import Demo, find_kind, unsupported_message
+from elirl_ros.engine.lifelong import group_feature_names
+from elirl_ros.engine.parameters import vocabulary_names
 from elirl_ros.engine.records import (REJECT_REASONS, DemoRecord, DemoRejected, EngineConfig,
                                       Rejection, Submission, TaskSpec)
 from elirl_ros.engine.store import EngineState, TaskState, build_task
@@ -146,6 +148,9 @@ class Intake:
                 'feature_dim_mismatch', tid,
                 f'task {tid!r} has feature_dim={spec.feature_dim} but the shared basis L '
                 f'has {ddim} rows (cross-domain transfer is not enabled)', source='task')
+        bad_names = self._names_error(spec, gdim is not None)
+        if bad_names:
+            return self._reject('invalid_task', tid, f'task {tid!r}: {bad_names}', 'task')
         try:
             tasks[tid] = build_task(spec)
         except ValueError as exc:
@@ -169,6 +174,42 @@ class Intake:
         return Submission('accepted', tid)
 
     # ---------------------------------------------------------------- demos
+    def _names_error(self, spec: TaskSpec, group_known: bool) -> Optional[str]:
+        """
+        Return why ``spec.feature_names`` are refused, or None.
+
+        ``feature_dim`` distinct non-empty names; a group keeps the names of its
+        first task (a later task sends none or the same); with ``psi_prior``
+        ``'correspondence'`` every name is in ``feature_vocabulary``.
+        """
+        names = spec.feature_names
+        if not names:
+            return None
+        if len(names) != spec.feature_dim:
+            return (f'{len(names)} feature_names for feature_dim={spec.feature_dim} '
+                    '(one name per feature, or none)')
+        if any(not n for n in names) or len(set(names)) != len(names):
+            dups = sorted(n for n in set(names) if names.count(n) > 1)
+            return f'feature_names must be distinct and non-empty; duplicated: {dups[:10]}'
+        if group_known:
+            group = group_feature_names(TaskSpec(task_id='', group_id=spec.group_id),
+                                        self._s.tasks)
+            if not group:
+                return (f'feature_names for group {spec.group_id!r}, which is unnamed (its '
+                        'first task sent none)')
+            if group != names:
+                first = next(i for i, (a, b) in enumerate(zip(names, group)) if a != b)
+                return (f'feature_names differ from those of group {spec.group_id!r} (first '
+                        f'difference at feature {first}: {names[first]!r}, the group has '
+                        f'{group[first]!r})')
+        if self.config.cross_domain and self.config.psi_prior == 'correspondence':
+            vocab = set(vocabulary_names(self.config.feature_vocabulary))
+            unknown = [n for n in names if n not in vocab]
+            if unknown:
+                return (f'{len(unknown)} feature name(s) not in feature_vocabulary: '
+                        f'{unknown[:10]}')
+        return None
+
     def validate_demo(self, task: TaskState, demo: DemoRecord) -> Demo:
         if demo.kind != task.spec.kind:
             raise DemoRejected('kind_mismatch',

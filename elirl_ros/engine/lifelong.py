@@ -21,7 +21,7 @@ built on first use).
 
 from __future__ import annotations
 
-from typing import Any, Callable, Optional, Protocol, Sequence
+from typing import Any, Callable, Mapping, Optional, Protocol, Sequence, Tuple
 
 from elirl_ros.core.lifelong.base import LifelongBase
 from elirl_ros.core.lifelong.model import LifelongModel
@@ -30,7 +30,7 @@ from elirl_ros.engine.parameters import CROSS_DOMAIN, ELIRL, learner_kwargs
 from elirl_ros.engine.records import EngineConfig
 
 __all__ = ['LifelongLearner', 'LearnerFactory', 'ELIRLFactory', 'CrossDomainFactory',
-           'default_factory', 'make_model', 'EngineTaskData']
+           'default_factory', 'make_model', 'EngineTaskData', 'group_feature_names']
 
 #: What a factory makes: ``ELIRL`` or ``CrossDomainELIRL`` (their common base).
 LifelongLearner = LifelongBase[Any]
@@ -113,6 +113,23 @@ def make_model(learner: LifelongLearner, config: EngineConfig) -> LifelongModel:
     return LifelongModel(learner, make_readout(config.support_size))
 
 
+def group_feature_names(spec: Any, tasks: Optional[Mapping[str, Any]]) -> Tuple[str, ...]:
+    """
+    Return the feature names of the group of the task described by ``spec``.
+
+    ``spec.feature_names`` when it has them, else those of the first task in
+    ``tasks`` (task_id -> TaskState) of the same ``group_id`` that has them;
+    ``()`` for an unnamed group.
+    """
+    names: Tuple[str, ...] = tuple(spec.feature_names)
+    if names or not tasks:
+        return names
+    for task in tasks.values():
+        if task.spec.group_id == spec.group_id and task.spec.feature_names:
+            return tuple(task.spec.feature_names)
+    return ()
+
+
 class EngineTaskData:
     """
     A task's data for the lifelong learner's mode, read on use (``TaskDataLike``).
@@ -125,16 +142,31 @@ class EngineTaskData:
         Returns the task's base learner (made on first use).
     demos : sequence or None
         ALL the task's demonstrations (None: a fit made elsewhere).
+    tasks : mapping of task_id -> TaskState, optional
+        The engine's tasks, where :attr:`feature_names` looks for the names of
+        an unnamed task's group.
 
     """
 
-    __slots__ = ('_task', '_base', '_demos')
+    __slots__ = ('_task', '_base', '_demos', '_tasks')
 
     def __init__(self, task: Any, base_learner: Callable[[], Any],
-                 demos: Optional[Sequence[Any]]) -> None:
+                 demos: Optional[Sequence[Any]],
+                 tasks: Optional[Mapping[str, Any]] = None) -> None:
         self._task = task
         self._base = base_learner
         self._demos = demos
+        self._tasks = tasks
+
+    @property
+    def feature_names(self) -> Tuple[str, ...]:
+        """
+        Return the names of the task's group's features (empty: the group is unnamed).
+
+        The task's own ``TaskSpec.feature_names``, else those of a task of its group
+        that has them (the intake lets a group have one set of names only).
+        """
+        return group_feature_names(self._task.spec, self._tasks)
 
     @property
     def group(self) -> Any:

@@ -193,7 +193,7 @@ class LearnerEngine:
 
     def _data(self, task: TaskState, demos: Optional[List[Demo]]) -> EngineTaskData:
         """Return the lifelong learner's view of ``task`` (``demos`` None: a received fit)."""
-        return EngineTaskData(task, lambda: self._base(task.spec.kind), demos)
+        return EngineTaskData(task, lambda: self._base(task.spec.kind), demos, self._s.tasks)
 
     # ---------------------------------------------------------------- input
     def submit_task(self, spec: TaskSpec) -> Submission:

@@ -49,7 +49,7 @@ __all__ = [
     'CROSS_DOMAIN', 'LEARNERS', 'HESSIAN_METHODS', 'ENCODING_MODES', 'PSI_PRIORS', 'SOLVERS',
     'DEMONSTRATION_DURABILITIES', 'check', 'check_config', 'check_rules', 'config_error',
     'constraint_text', 'engine_default', 'engine_names', 'engine_values', 'learner_kwargs',
-    'learning_params', 'markdown_table', 'node_parameters',
+    'learning_params', 'markdown_table', 'node_parameters', 'vocabulary_names',
 ]
 
 #: The nodes that declare parameters (:attr:`Parameter.nodes`).
@@ -71,7 +71,7 @@ ENCODING_MODES = ('paper', 'direct', 'map')
 #: ELIRL's L-step solvers (``elirl_ros.core.lifelong.solvers.SOLVERS``).
 SOLVERS = ('exact', 'iterative')
 #: Centres of the cross-domain ridge on each Psi_g.
-PSI_PRIORS = ('zero', 'initial')
+PSI_PRIORS = ('zero', 'initial', 'correspondence')
 #: Durabilities of the learner's ``demonstrations`` subscription.
 DEMONSTRATION_DURABILITIES = ('volatile', 'transient_local')
 
@@ -199,6 +199,7 @@ _WHICH_MODE = '[Which encoding mode to use](#which-encoding-mode-to-use)'
 #: ``only_when`` of the cross-domain learner's fields and of ``encoding='map'``'s
 _CROSS = ('cross_domain', True)
 _MAP = ('encoding', 'map')
+_NAMED = ('psi_prior', 'correspondence')
 
 _ROWS = (
     Parameter('k', int, 5, 'ELIRL latent dimension: columns of the shared basis L (spec 1)',
@@ -264,11 +265,38 @@ _ROWS = (
               strict=True, engine=True, learner_args={CROSS_DOMAIN: 'psi_ridge'},
               only_when=_CROSS),
     Parameter('psi_prior', str, 'zero', "cross_domain only: centre of the Psi_g ridge, "
-              "'zero' (spec C.1) or 'initial' (the group's random first Psi_g)",
+              "'zero' (spec C.1), 'initial' (the group's random first Psi_g) or "
+              "'correspondence' (a named group: the map its TaskDescription.feature_names "
+              'induce into feature_vocabulary; unnamed groups as initial)',
               "`cross_domain` only: centre of that ridge; `zero` is Appendix C's C.1, "
-              "`initial` the group's random first `Psi_g` (better in "
-              '`results/crossdomain/`)', choices=PSI_PRIORS, engine=True,
-              learner_args={CROSS_DOMAIN: 'psi_prior'}, only_when=_CROSS),
+              "`initial` the group's random first `Psi_g`, `correspondence` (a group whose "
+              'tasks send `TaskDescription.feature_names`) the map those names induce into '
+              '`feature_vocabulary` (unnamed groups as `initial`; see [Cross-domain '
+              'groups](cross-domain.md) and `results/crossdomain/`)', choices=PSI_PRIORS,
+              engine=True, learner_args={CROSS_DOMAIN: 'psi_prior'}, only_when=_CROSS),
+    Parameter('feature_vocabulary', str, '', "psi_prior 'correspondence' only (required "
+              'there): the shared feature names, separated by commas or spaces; latent '
+              'coordinate j is name j (at most latent_dim names)',
+              "`psi_prior: correspondence` only (required there): the names of the shared "
+              'space, separated by commas or spaces; latent coordinate `j` is name `j` (at '
+              'most `latent_dim` names; a task whose `feature_names` hold another is '
+              '`invalid_task`)', engine=True,
+              learner_args={CROSS_DOMAIN: 'vocabulary'}, only_when=_NAMED,
+              constraints='distinct names separated by commas or spaces; empty unless '
+                          "psi_prior is 'correspondence'",
+              readme_range='names'),
+    Parameter('young_tasks', int, 0, "psi_prior 'correspondence' only: a named group is "
+              'young while it has at most this many tasks; 0 = never',
+              "`psi_prior: correspondence` only: a named group is young while it has at "
+              'most this many tasks (its updates then re-encode its tasks); 0 = never',
+              0, 10**6, engine=True, learner_args={CROSS_DOMAIN: 'young_tasks'},
+              only_when=_NAMED),
+    Parameter('young_alternations', int, 3, "psi_prior 'correspondence' only: "
+              're-encode-and-update alternations after each update of a young group',
+              "`psi_prior: correspondence` only: alternations (re-encode the group's "
+              'tasks, update `Psi_g` and `L`) after each update of a young group', 0, 1000,
+              engine=True, learner_args={CROSS_DOMAIN: 'young_alternations'},
+              only_when=_NAMED),
     Parameter('rescale_hessian', bool, True, 'cross_domain only: rescale H by '
               '1/(alpha^T H alpha) after encoding (orig)',
               "`cross_domain` only: `H / (alpha^T H alpha)` after encoding (the original's)",
@@ -574,12 +602,40 @@ def config_error(name: str, value: Any) -> Optional[str]:
 
 
 def check_rules(values: Mapping[str, Any]) -> Optional[str]:
-    """Return the message of the first of :data:`RULES` that ``values`` break, or None."""
+    """
+    Return the message of the first of :data:`RULES` that ``values`` break, or None.
+
+    Then the vocabulary's: ``feature_vocabulary`` is given exactly when
+    ``psi_prior`` is ``'correspondence'``, and holds distinct names.
+    """
     for rule in RULES:
         err = rule.error(values)
         if err:
             return err
+    if 'feature_vocabulary' not in values or 'psi_prior' not in values:
+        return None
+    vocab = vocabulary_names(values['feature_vocabulary'])
+    named = values['psi_prior'] == 'correspondence'
+    if named and not vocab:
+        return ("psi_prior='correspondence' needs feature_vocabulary (the shared feature "
+                'names, separated by commas or spaces); got none')
+    if vocab and not named:
+        return (f'feature_vocabulary ({len(vocab)} names) is used only with '
+                f"psi_prior='correspondence'; got psi_prior={values['psi_prior']!r}")
+    if len(set(vocab)) != len(vocab):
+        dups = sorted(n for n in set(vocab) if vocab.count(n) > 1)
+        return f'feature_vocabulary must hold distinct names; duplicated: {dups[:10]}'
+    if named and len(vocab) > values.get('latent_dim', len(vocab)):
+        return (f'feature_vocabulary has {len(vocab)} names, more than latent_dim='
+                f"{values['latent_dim']} (one latent coordinate per name)")
     return None
+
+
+def vocabulary_names(text: Any) -> Tuple[str, ...]:
+    """Split a ``feature_vocabulary`` string at commas and whitespace (None, '': ``()``)."""
+    if not text:
+        return ()
+    return tuple(n for n in str(text).replace(',', ' ').split() if n)
 
 
 def check_config(config: 'EngineConfig') -> None:
@@ -664,8 +720,11 @@ def learner_kwargs(config: 'EngineConfig', learner: str) -> Dict[str, Any]:
     """
     if learner not in LEARNERS:
         raise ValueError(f'learner must be one of {list(LEARNERS)}; got {learner!r}')
-    return {p.learner_args[learner]: getattr(config, p.name)
-            for p in PARAMETERS.values() if learner in p.learner_args}
+    out = {p.learner_args[learner]: getattr(config, p.name)
+           for p in PARAMETERS.values() if learner in p.learner_args}
+    if 'vocabulary' in out:
+        out['vocabulary'] = vocabulary_names(out['vocabulary'])
+    return out
 
 
 def _readme_number(x: Any) -> str:

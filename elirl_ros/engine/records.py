@@ -160,10 +160,21 @@ class EngineConfig:
         Cross-domain only: rows d of the shared L (the latent feature dimension).
     psi_ridge : float
         Cross-domain only: ridge weight mu_2 on every projection Psi_g.
-    psi_prior : {'zero', 'initial'}
+    psi_prior : {'zero', 'initial', 'correspondence'}
         Cross-domain only: centre of that ridge (``'zero'`` is C.1; ``'initial'``
-        centres it at the group's random initial Psi_g, see
+        centres it at the group's random initial Psi_g; ``'correspondence'`` at
+        the map a named group's ``TaskSpec.feature_names`` induce into
+        ``feature_vocabulary``, unnamed groups as ``'initial'``; see
         ``results/crossdomain/report.md``).
+    feature_vocabulary : str
+        ``psi_prior='correspondence'`` only (required there): the shared feature
+        names, separated by commas or whitespace (latent coordinate j = name j).
+    young_tasks : int
+        ``psi_prior='correspondence'`` only: a named group is young while it has
+        at most this many tasks; 0 = never.
+    young_alternations : int
+        ``psi_prior='correspondence'`` only: re-encode-and-update alternations
+        after each update of a young group.
     rescale_hessian : bool
         Cross-domain only: rescale H by 1/(alpha^T H alpha) after encoding (orig).
     encoding : {'paper', 'direct', 'map'}
@@ -242,6 +253,9 @@ class EngineConfig:
     latent_dim: int = engine_default('latent_dim')
     psi_ridge: float = engine_default('psi_ridge')
     psi_prior: str = engine_default('psi_prior')
+    feature_vocabulary: str = engine_default('feature_vocabulary')
+    young_tasks: int = engine_default('young_tasks')
+    young_alternations: int = engine_default('young_alternations')
     rescale_hessian: bool = engine_default('rescale_hessian')
     encoding: str = engine_default('encoding')
     prior_weight: float = engine_default('prior_weight')
@@ -345,6 +359,8 @@ class TaskSpec:
     Arrays are flat, as in the message: ``features`` has shape (S * d,) row-major,
     ``transition_rows/cols/probs`` shape (nnz,). Equality compares every field
     exactly (arrays element-wise), so a re-sent identical description is equal.
+    ``feature_names`` (tuple of str, empty = unnamed) says what each of the
+    ``feature_dim`` features means (``TaskDescription.feature_names``).
     """
 
     task_id: str
@@ -365,6 +381,7 @@ class TaskSpec:
     dynamics_params: np.ndarray = _EMPTY
     feature_family: str = ''
     feature_params: np.ndarray = _EMPTY
+    feature_names: Tuple[str, ...] = ()
 
     _ARRAYS = ('features', 'transition_rows', 'transition_cols', 'transition_probs',
                'dynamics_params', 'feature_params')
@@ -375,6 +392,10 @@ class TaskSpec:
         set_(self, 'group_id', str(self.group_id))
         set_(self, 'dynamics', str(self.dynamics))
         set_(self, 'feature_family', str(self.feature_family))
+        names = self.feature_names
+        if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+            raise ValueError(f'feature_names must be a sequence of str; got {names!r}')
+        set_(self, 'feature_names', tuple(names))
         for name in ('kind', 'num_states', 'num_actions', 'feature_dim', 'horizon',
                      'state_dim', 'action_dim'):
             set_(self, name, int(getattr(self, name)))
@@ -397,6 +418,25 @@ class TaskSpec:
         return True
 
     __hash__ = None  # type: ignore[assignment]  # mutable arrays: unhashable, like ndarray
+
+    def scalars(self) -> Dict[str, Any]:
+        """
+        Return the fields that are not arrays, as JSON-ready values (name -> value).
+
+        ``feature_names`` is left out when empty, so that the records of an unnamed
+        task are exactly what they were before the field existed.
+        """
+        out: Dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            if f.name in self._ARRAYS:
+                continue
+            value = getattr(self, f.name)
+            if f.name == 'feature_names':
+                if not value:
+                    continue
+                value = list(value)
+            out[f.name] = value
+        return out
 
     def differences(self, other: 'TaskSpec') -> List[str]:
         """Names of the fields that differ from ``other``."""

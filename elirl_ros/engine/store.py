@@ -129,8 +129,6 @@ _DEMO_SCALARS = ('task_id', 'kind', 'state_dim', 'action_dim', 'stamp_ns')
 _DEMO_ARRAYS = ('states', 'actions', 'state_sequence', 'action_sequence')
 _FIT_SCALARS = ('task_id', 'group_id', 'base_learner', 'n_demos', 'nll', 'converged',
                 'fitter_id', 'task_digest', 'stamp_ns')
-_SPEC_SCALARS = tuple(f.name for f in dataclasses.fields(TaskSpec)
-                      if f.name not in TaskSpec._ARRAYS)
 
 
 @dataclasses.dataclass
@@ -566,7 +564,7 @@ class KnowledgeBaseStore:
                     assert kind is not None
                     bases[task.spec.kind] = kind.make_learner(self.config)
                 return bases[task.spec.kind]
-            return EngineTaskData(task, base, task.demos)
+            return EngineTaskData(task, base, task.demos, state.tasks)
 
         for header, arrays in records:
             if v2:
@@ -810,7 +808,7 @@ def _spec_members(specs: List[TaskSpec], prefix: str
     meta: List[Dict[str, Any]] = []
     arrays: Dict[str, np.ndarray] = {}
     for j, spec in enumerate(specs):
-        meta.append({name: getattr(spec, name) for name in _SPEC_SCALARS})
+        meta.append(spec.scalars())
         for name in TaskSpec._ARRAYS:
             arrays[f'{prefix}{j}.{name}'] = np.asarray(getattr(spec, name))
     return meta, arrays

@@ -132,6 +132,7 @@ from elirl_ros.blas import hold_blas_threads
 hold_blas_threads()
 
 from elirl_ros.engine import KnowledgeBaseError, LearnerEngine  # noqa: E402
+from elirl_ros.engine.parameters import vocabulary_names  # noqa: E402
 from elirl_ros.core.errors import ElirlError  # noqa: E402
 from elirl_ros.node import qos  # noqa: E402
 from elirl_ros.node.diagnostics import (NODE_REJECT_REASONS, Reporter,  # noqa: E402
@@ -348,6 +349,11 @@ class LearnerNode:
         if values['cross_domain']:
             mode = (f' cross_domain latent_dim={values["latent_dim"]} '
                     f'psi_ridge={values["psi_ridge"]} psi_prior={values["psi_prior"]};')
+            if values['psi_prior'] == 'correspondence':
+                mode = mode[:-1] + (
+                    f' feature_vocabulary={len(vocabulary_names(values["feature_vocabulary"]))}'
+                    f' names young_tasks={values["young_tasks"]}'
+                    f' young_alternations={values["young_alternations"]};')
         if values['encoding'] != 'paper':
             mode += f' encoding={values["encoding"]}'
             if values['encoding'] == 'map':

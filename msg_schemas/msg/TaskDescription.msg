@@ -45,3 +45,12 @@ uint32 grid_height          # cells along y
 float64 grid_resolution     # metres per cell; 0 = 1.0
 float64 grid_origin_x       # map-frame position of the corner of cell (0, 0), metres
 float64 grid_origin_y
+
+# Feature names (optional; both kinds). One name per feature column, feature_dim names,
+# distinct and non-empty, e.g. "outer2_d3" = "within distance 3 of outer colour 2": what
+# each feature means, so that a cross-domain learner with psi_prior "correspondence" maps
+# the group's features into its shared vocabulary (feature_vocabulary) and centres the
+# group's Psi_g on that map. The first task of a group names the group; a later task of it
+# sends no names or the same ones. Empty (the default) = unnamed; every message without
+# this field stays valid.
+string[] feature_names
