@@ -272,7 +272,7 @@ _ROWS = (
               "`initial` the group's random first `Psi_g`, `correspondence` (a group whose "
               'tasks send `TaskDescription.feature_names`) the map those names induce into '
               '`feature_vocabulary` (unnamed groups as `initial`; see [Cross-domain '
-              'groups](cross-domain.md) and `results/crossdomain/`)', choices=PSI_PRIORS,
+              'groups](crossdomain.md) and `results/crossdomain/`)', choices=PSI_PRIORS,
               engine=True, learner_args={CROSS_DOMAIN: 'psi_prior'}, only_when=_CROSS),
     Parameter('feature_vocabulary', str, '', "psi_prior 'correspondence' only (required "
               'there): the shared feature names, separated by commas or spaces; latent '
