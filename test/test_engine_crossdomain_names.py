@@ -41,7 +41,7 @@ def config(**over):
 
 @pytest.fixture(scope='module')
 def groups():
-    """Return two named groups (d = 13 and 21) and one unnamed, 2 tasks each."""
+    """Return 2 tasks of each of three groups: two named (d = 13 and 21), one unnamed."""
     a = objectworld_tasks(2, size=5, n_outer=2, n_inner=1, n_demos=2, seed=1)
     b = objectworld_tasks(2, size=6, n_outer=3, n_inner=1, n_demos=2, seed=2)
     c = objectworld_tasks(2, size=4, n_outer=2, n_inner=1, n_demos=2, seed=3)

@@ -118,6 +118,8 @@ REGISTRY = {
     ('docs/crossdomain.md', '# Cross-domain groups', 'source tools/env.sh'):
         'test_readme.py::test_crossdomain_walkthrough (the real ros2 run, replay and '
         'service call)',
+    ('docs/crossdomain.md', '## Feature names: the correspondence prior', 'import dataclasses'):
+        'test_docs_crossdomain_names.py::test_the_correspondence_block_prints_what_it_says',
     ('docs/algorithm.md', '## The algorithm core as a library', 'import numpy as np'):
         'test_readme.py::test_core_library_block_output',
     ('docs/experiments.md', '# Experiments and results', 'python -m elirl_ros.experiments '):

@@ -22,7 +22,14 @@ Hessian at it, spec 3.3):
   With the zero centre a group's ``Psi_g`` has rank at most the number of
   distinct directions ``L s_t`` its tasks produced, and codes encoded against
   a low-rank ``Psi_g L`` stay in that span, so a group can stay at rank 1; the
-  report counts the ranks (``psi_rank``).
+  report counts the ranks (``psi_rank``);
+* ``crossdomain_names`` (ours): ``psi_prior="correspondence"``.  Every group
+  names its features from Objectworld's colour x distance-threshold structure
+  (:func:`objectworld_feature_names`: ``"outer2_d3"`` is
+  ``1[dist to outer colour 2 < 3]``, ``"bias"`` the constant); the shared
+  vocabulary is the union of the groups' names (``latent_dim`` = its size), so
+  each ``Psi_g`` is learned with its ridge centred on the map those names
+  induce, and a young group's tasks are re-encoded over a few alternations.
 
 Protocol (ours; the appendix gives none).  An ordering presents the tasks in
 *rounds*: round ``r`` holds the r-th task of every group (each group's tasks
@@ -60,17 +67,48 @@ from elirl_ros.experiments.protocol import (
 from elirl_ros.experiments.report import machine_description, write_json
 
 __all__ = ["CrossDomainConfig", "get_crossdomain_config", "make_groups", "run_crossdomain",
-           "write_crossdomain_report", "main", "FULL_GROUPS"]
+           "write_crossdomain_report", "main", "FULL_GROUPS", "objectworld_feature_names",
+           "shared_vocabulary"]
 
 #: Spec 5: 40 groups, n from 24 down to 5, c1 = 3 or 5.
 FULL_GROUPS = tuple((n, c1) for n in range(24, 4, -1) for c1 in (3, 5))
-LIFELONG = ("pergroup", "crossdomain", "crossdomain_psi0")
+LIFELONG = ("pergroup", "crossdomain", "crossdomain_psi0", "crossdomain_names")
 METHODS = ("maxent",) + LIFELONG
 LABELS = {"maxent": "MaxEnt IRL (single task)", "pergroup": "per-group ELIRL",
           "crossdomain": "cross-domain ELIRL (C.1)",
-          "crossdomain_psi0": "cross-domain ELIRL, ridge to Psi0 (ours)"}
+          "crossdomain_psi0": "cross-domain ELIRL, ridge to Psi0 (ours)",
+          "crossdomain_names": "cross-domain ELIRL, ridge to the feature-name map (ours)"}
 COLOURS = {"maxent": "k", "pergroup": "tab:blue", "crossdomain": "tab:red",
-           "crossdomain_psi0": "tab:green"}
+           "crossdomain_psi0": "tab:green", "crossdomain_names": "tab:purple"}
+
+
+def objectworld_feature_names(size: int, n_outer: int, n_inner: int = 1) -> List[str]:
+    """
+    Name every feature of an Objectworld group (``d_g = (c1 + c2)(n - 1) + 1`` names).
+
+    Feature :func:`~elirl_ros.domains.objectworld.feature_index` ``(c, delta, C)`` is
+    ``1[dist_c < delta]``: named ``"outer<c>_d<delta>"`` for an outer colour and
+    ``"inner<c - c1>_d<delta>"`` for an inner one; the last column is ``"bias"``.
+    """
+    from elirl_ros.domains.objectworld import feature_index
+
+    C = n_outer + n_inner
+    names = [""] * (C * (size - 1) + 1)
+    for delta in range(1, size):
+        for c in range(C):
+            colour = f"outer{c}" if c < n_outer else f"inner{c - n_outer}"
+            names[feature_index(c, delta, C)] = f"{colour}_d{delta}"
+    names[-1] = "bias"
+    return names
+
+
+def shared_vocabulary(names: Sequence[Optional[Sequence[str]]]) -> List[str]:
+    """Return the union of the groups' names (None: unnamed), in order of first use."""
+    seen: Dict[str, None] = {}
+    for group in names:
+        for n in group or ():
+            seen.setdefault(n, None)
+    return list(seen)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,6 +196,15 @@ _CD0_GRID = [dict(k=5, latent_dim=ld, mu=0.1, psi_ridge=pr, basis_ridge=1e-3,
                   psi_prior="initial")
              for ld in (5, 10) for pr in (1e-2, 1.0)]
 _PG_GRID = [dict(k=k, mu=mu, lam=0.1) for k in (3, 5) for mu in (0.1, 1.0)]
+#: The correspondence prior (latent_dim = the vocabulary's size, set by ``_pass``): the
+#: points kept after the development runs (seed 5, 8 groups n = 5 .. 13 x 6 tasks):
+#: a light ridge to the map without and with the young-group alternations, and a
+#: heavier one. There, ridge 0.01 without alternations was the best after 1, 2 and 3
+#: tasks per group (alternations cost about 0.9 EVD after 1 task per group).
+_CDN_GRID = ([dict(k=5, mu=0.1, psi_ridge=pr, basis_ridge=1e-3, psi_prior="correspondence",
+                   young_tasks=0) for pr in (1e-2, 1e-1)]
+             + [dict(k=5, mu=0.1, psi_ridge=1e-2, basis_ridge=1e-3,
+                     psi_prior="correspondence", young_tasks=3, young_alternations=3)])
 #: Spec 5's shapes thinned to 16 groups (8 sizes from 24 down to 5, both colour counts).
 FULL_RUN_GROUPS = tuple((n, c1) for n in (24, 20, 16, 13, 10, 8, 6, 5) for c1 in (3, 5))
 TUNING_GROUPS = tuple((n, c1) for n in (22, 12, 7, 5) for c1 in (3, 5))
@@ -184,7 +231,8 @@ def get_crossdomain_config(quick: bool = False) -> CrossDomainConfig:
                                   basis_ridge=1e-3) for mu in (0.1, 1.0)],
                 crossdomain_psi0=[dict(k=5, latent_dim=5, mu=mu, psi_ridge=1e-2,
                                        basis_ridge=1e-3, psi_prior="initial")
-                                  for mu in (0.1, 1.0)])),
+                                  for mu in (0.1, 1.0)],
+                crossdomain_names=_CDN_GRID[:1] + _CDN_GRID[2:])),
             label="quick: 6 small groups x 4 tasks, 4 demos, 2 orderings, no transfer "
                   "layouts, 2-point tuning grids")
     return CrossDomainConfig(
@@ -192,7 +240,7 @@ def get_crossdomain_config(quick: bool = False) -> CrossDomainConfig:
         rounds=(1, 2, 3, 5, 10), seed=0, n_orderings=2, transfer=True,
         tuning=dict(seed=1000, groups=TUNING_GROUPS, tasks_per_group=6,
                     grids=dict(pergroup=_PG_GRID, crossdomain=_CD_GRID,
-                               crossdomain_psi0=_CD0_GRID)),
+                               crossdomain_psi0=_CD0_GRID, crossdomain_names=_CDN_GRID)),
         label="scaled down from spec 5 (40 groups x 10 tasks, n = 24 .. 5, c1 = 3 or 5) to "
               "16 groups x 10 tasks (n = 24, 20, 16, 13, 10, 8, 6, 5; c1 = 3 and 5), "
               "2 orderings, tuning on 8 other "
@@ -250,9 +298,14 @@ def round_orderings(group_index: Sequence[int], n_orderings: int,
 # --------------------------------------------------------------- learners
 def _pass(method: str, params: Dict[str, Any], fits: list, hessian: str,
           group_index: Sequence[int], rounds: List[List[int]], checkpoints: Sequence[int],
-          seed: int) -> Dict[str, Any]:
+          seed: int, names: Optional[Sequence[Optional[Sequence[str]]]] = None
+          ) -> Dict[str, Any]:
     """
     One ordering of one lifelong method; rewards of every task at each checkpoint.
+
+    ``names[g]``: feature names of group ``g`` (None: unnamed), given to a
+    learner with ``psi_prior="correspondence"``, whose vocabulary is then
+    :func:`shared_vocabulary` of them and ``latent_dim`` its size (unless set).
 
     Returns ``theta_elirl[c][t]``, ``theta_reopt[c][t]`` (arrays of shape (d_g,)),
     ``observe_seconds`` (T,) and the learner's diagnostics.
@@ -260,6 +313,12 @@ def _pass(method: str, params: Dict[str, Any], fits: list, hessian: str,
     T = len(fits)
     G = max(group_index) + 1
     cross = method != "pergroup"
+    named = params.get("psi_prior") == "correspondence"
+    if named:
+        if names is None:
+            raise ValueError(f"{method} needs the groups' feature names")
+        vocab = shared_vocabulary(names)
+        params = dict({"latent_dim": len(vocab)}, **params, vocabulary=vocab)
     if cross:
         model = CrossDomainELIRL(seed=seed, **params)
     else:
@@ -275,7 +334,9 @@ def _pass(method: str, params: Dict[str, Any], fits: list, hessian: str,
             if cross:
                 with warnings.catch_warnings():       # counted: model.unconverged_rounds
                     warnings.simplefilter("ignore", ConvergenceWarning)
-                    model.observe(t, f.alpha, f.hessians[hessian], group=group_index[t])
+                    model.observe(t, f.alpha, f.hessians[hessian], group=group_index[t],
+                                  feature_names=names[group_index[t]] if named and names
+                                  else None)
             else:
                 models[group_index[t]].observe(t, f.alpha, f.hessians[hessian])
             observe_seconds[t] = time.perf_counter() - t0
@@ -346,6 +407,7 @@ def _tune(config: CrossDomainConfig, progress: Callable[[str], None]) -> Dict[st
     evs = [TaskEvaluator(t.mdp, t.theta_true) for t in tasks]
     order = round_orderings(gidx, 1, seed)[0]
     rounds = [r for r in config.rounds if r <= int(tu["tasks_per_group"])]
+    names = [objectworld_feature_names(n, c1) for n, c1 in tu["groups"]]
     maxent = _evaluate(evs, [[[f.alpha for f in fits]]], ("soft",))["soft"].mean()
     out: Dict[str, Any] = {"seed": seed, "groups": [list(g) for g in tu["groups"]],
                            "tasks_per_group": int(tu["tasks_per_group"]),
@@ -355,7 +417,7 @@ def _tune(config: CrossDomainConfig, progress: Callable[[str], None]) -> Dict[st
         scores = []
         for point in grid:
             run = _pass(method, point, fits, config.hessian, gidx, order, rounds,
-                        _child_seed(seed, 2))
+                        _child_seed(seed, 2), names)
             evd = _evaluate(evs, [run["theta_reopt"]], ("soft",))["soft"]
             scores.append(float(evd.mean()))
         best = int(np.argmin(scores))
@@ -406,6 +468,7 @@ def run_crossdomain(config: CrossDomainConfig,
         assert transfer_tasks is not None
         instances["transfer"] = [TaskEvaluator(t.mdp, t.theta_true) for t in transfer_tasks]
     orders = round_orderings(gidx, config.n_orderings, config.seed)
+    names = [objectworld_feature_names(n, c1) for n, c1 in config.groups]
     C, T = len(config.rounds), len(tasks)
     policies = POLICIES
     raw: Dict[str, np.ndarray] = {
@@ -426,7 +489,7 @@ def run_crossdomain(config: CrossDomainConfig,
     for o, order in enumerate(orders):
         for mi, method in enumerate(LIFELONG, start=1):
             run = _pass(method, params[method], fits, config.hessian, gidx, order,
-                        config.rounds, _child_seed(config.seed, 2, o))
+                        config.rounds, _child_seed(config.seed, 2, o), names)
             times[method].append(run["observe_seconds"])
             if run["diag"]:
                 diag.append(run["diag"])
@@ -474,6 +537,8 @@ def _summarise(config: CrossDomainConfig, evd: Dict[str, Dict[str, np.ndarray]],
                         if m != "pergroup":   # paired per task, re-optimised codes
                             cell[f"{m}_minus_pergroup"] = _stats(
                                 per_task[mi, 1, ci, sel] - per_task[1, 1, ci, sel])
+                            cell[f"{m}_minus_maxent"] = _stats(
+                                per_task[mi, 1, ci, sel] - per_task[0, 0, ci, sel])
                     row[band] = cell
                 entry[str(r)] = row
             table[inst][p] = entry
@@ -505,6 +570,34 @@ def _machine(summary: Dict[str, Any]) -> str:
     return summary.get("machine") or "a machine the summary does not record"
 
 
+def _targets(summary: Dict[str, Any], method: str = "crossdomain_names") -> List[str]:
+    """Rows of the targets of the correspondence method (soft EVD, training layouts)."""
+    entry = summary["evd"].get("train", {}).get("soft", {})
+    rows = _by_round(entry)
+    if not rows or f"{method}_minus_pergroup" not in rows[0][1]["all"]:
+        return []
+    lines = [f"## Targets: `{method}` (soft EVD, training layouts, all tasks)", "",
+             "Paired per task, re-optimised codes; z = mean / standard error. Targets: "
+             "better than per-group ELIRL after 1, 2 and 3 tasks per group by more than two "
+             "standard errors (z < −2), never worse by more than one later (z <= 1), not "
+             "worse than single-task MaxEnt at the end.", "",
+             "| tasks seen per group | − pergroup | z | target | − maxent | z |",
+             "|---|---|---|---|---|---|"]
+    last = rows[-1][0]
+    for r, row in rows:
+        d, dm = row["all"][f"{method}_minus_pergroup"], row["all"][f"{method}_minus_maxent"]
+        z = d["mean"] / d["se"] if d["se"] > 0 else float("nan")
+        zm = dm["mean"] / dm["se"] if dm["se"] > 0 else float("nan")
+        if int(r) <= 3:
+            ok = "met" if z < -2 else "missed"
+        else:
+            ok = "met" if z <= 1 else "missed"
+        if r == last:
+            ok += "; vs MaxEnt " + ("met" if dm["mean"] <= 0 or zm <= 1 else "missed")
+        lines.append(f"| {r} | {_cell(d)} | {z:.2f} | {ok} | {_cell(dm)} | {zm:.2f} |")
+    return lines + [""]
+
+
 def render_markdown(summary: Dict[str, Any], command: str, notes: str = "") -> str:
     """Render the report's Markdown from a summary."""
     cfg = summary["config"]
@@ -530,6 +623,7 @@ def render_markdown(summary: Dict[str, Any], command: str, notes: str = "") -> s
         "Hyper-parameters (chosen on the tuning set, see below): "
         + "; ".join(f"{m} `{summary['params'][m]}`" for m in LIFELONG) + ".", ""]
     cross = [m for m in LIFELONG if m != "pergroup"]
+    lines += _targets(summary)
     for inst, by_pol in summary["evd"].items():
         for p, entry in by_pol.items():
             head = ("| tasks seen per group | " + " | ".join(METHODS) + " | "
@@ -674,6 +768,12 @@ MIXED_PARAMS: Dict[str, Dict[str, Any]] = {
     "crossdomain": dict(k=5, latent_dim=5, mu=0.1, psi_ridge=1e-2, basis_ridge=1e-3),
     "crossdomain_psi0": dict(k=5, latent_dim=10, mu=0.1, psi_ridge=1e-2, basis_ridge=1e-3,
                              psi_prior="initial"),
+    # the grid group is named (its vocabulary: latent_dim 29), the navigation group not
+    # (random Psi0_g centre, as crossdomain_psi0); psi_ridge 0.01 (crossdomain_psi0's)
+    # rather than the Objectworld tuning's 0.1, chosen on development seed 3: with 0.1
+    # the unnamed navigation group was worse by 8 +- 2.5 after ten tasks, with 0.01 level
+    "crossdomain_names": dict(k=5, mu=0.1, psi_ridge=1e-2, basis_ridge=1e-3,
+                              psi_prior="correspondence", young_tasks=0),
 }
 
 
@@ -728,7 +828,7 @@ def run_mixed(quick: bool = False, seed: int = 0,
     for o, order in enumerate(orders):
         for m in LIFELONG:
             run = _pass(m, MIXED_PARAMS[m], fits, "covariance", gidx, order, rounds,
-                        _child_seed(seed, 2, o))
+                        _child_seed(seed, 2, o), [objectworld_feature_names(8, 3), None])
             for c in range(len(rounds)):
                 vals[m][o, c] = [evd(t, run["theta_reopt"][c][t]) for t in range(2 * n)]
         progress(f"mixed: ordering {o + 1}/{n_orderings} done")
