@@ -38,9 +38,19 @@ def test_variants_change_what_they_say(changes):
         assert task.mdp.discount == pytest.approx(regime.discount)
     if changes.get("n_reward") == (1, 1):
         assert all(np.count_nonzero(t.theta_true) == 1 for t in tasks)
-    if "placement" in changes:
-        dense = C.variant_tasks(regime, 3)[0].meta
-        assert dense["regime"] == "v"
+    assert all(t.meta["regime"] == "v" for t in tasks)
+
+
+def test_placement_is_the_object_density():
+    from elirl_ros.domains.objectworld import objectworld_layout
+    counts = {p: np.mean([np.count_nonzero(objectworld_layout(16, 5, 2, seed, p)[0] >= 0)
+                          for seed in range(20)]) for p in (0.02, 0.05, 0.2)}
+    assert counts[0.02] < counts[0.05] < counts[0.2]
+    # the default is the spec's 0.05, draw for draw
+    np.testing.assert_array_equal(objectworld_layout(16, 5, 2, 4)[0],
+                                  objectworld_layout(16, 5, 2, 4, 0.05)[0])
+    with pytest.raises(ValueError, match="placement"):
+        objectworld_layout(16, 5, 2, 4, 1.0)
 
 
 @pytest.mark.parametrize("bad, match", [(dict(n_reward=(3, 2)), "n_reward"),

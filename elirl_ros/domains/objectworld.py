@@ -87,7 +87,8 @@ def grid_successors(size: int) -> np.ndarray:
     return np.stack([y * size + x, up, right, down, left], axis=1).astype(np.int64)
 
 
-def objectworld_layout(size: int, n_outer: int, n_inner: int, rng):
+def objectworld_layout(size: int, n_outer: int, n_inner: int, rng,
+                       placement: float = PLACEMENT_PROB):
     """
     Place coloured objects (spec 6.1, the original's rounds).
 
@@ -99,6 +100,9 @@ def objectworld_layout(size: int, n_outer: int, n_inner: int, rng):
         Numbers of outer (c1 >= 1) and inner (c2 >= 1) colours.
     rng : np.random.Generator or int
         Source of randomness.
+    placement : float in (0, 1), default 0.05
+        Probability that a round puts an object in an empty cell (object density;
+        halved for a single-colour round).
 
     Returns
     -------
@@ -111,6 +115,8 @@ def objectworld_layout(size: int, n_outer: int, n_inner: int, rng):
     size = _check_int("size", size, 2)
     n_outer = _check_int("n_outer", n_outer, 1)
     n_inner = _check_int("n_inner", n_inner, 1)
+    if not (0.0 < float(placement) < 1.0):
+        raise ValueError(f"placement must be in (0, 1); got placement={placement!r}")
     rng = np.random.default_rng(rng)
     S = size * size
     outer = np.full(S, -1, dtype=np.int64)
@@ -118,7 +124,7 @@ def objectworld_layout(size: int, n_outer: int, n_inner: int, rng):
     for rnd in range(-(-n_outer // 2)):
         first = 2 * rnd
         n_choice = 1 if first + 1 == n_outer else 2
-        prob = PLACEMENT_PROB * (0.5 if n_choice == 1 else 1.0)
+        prob = float(placement) * (0.5 if n_choice == 1 else 1.0)
         place = (rng.random(S) < prob) & (outer < 0)
         count = int(place.sum())
         outer[place] = first + rng.integers(0, n_choice, size=count)

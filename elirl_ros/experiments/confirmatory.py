@@ -138,23 +138,6 @@ class Regime:
         return out
 
 
-def _layout(size: int, n_outer: int, n_inner: int, placement: float, rng: Any
-            ) -> Tuple[np.ndarray, np.ndarray]:
-    """:func:`objectworld_layout` with the placement probability as a parameter."""
-    S = size * size
-    outer = np.full(S, -1, dtype=np.int64)
-    inner = np.full(S, -1, dtype=np.int64)
-    for rnd in range(-(-n_outer // 2)):
-        first = 2 * rnd
-        n_choice = 1 if first + 1 == n_outer else 2
-        prob = placement * (0.5 if n_choice == 1 else 1.0)
-        place = (rng.random(S) < prob) & (outer < 0)
-        count = int(place.sum())
-        outer[place] = first + rng.integers(0, n_choice, size=count)
-        inner[place] = rng.integers(0, n_inner, size=count)
-    return outer, inner
-
-
 def variant_task(task_id: str, rng: Any, regime: Regime) -> Task:
     """
     One task of a generator variant: a new layout, reward and demonstrations.
@@ -168,7 +151,7 @@ def variant_task(task_id: str, rng: Any, regime: Regime) -> Task:
     """
     rng = np.random.default_rng(rng)
     r = regime
-    outer, inner = _layout(r.size, r.n_outer, r.n_inner, r.placement, rng)
+    outer, inner = ow.objectworld_layout(r.size, r.n_outer, r.n_inner, rng, r.placement)
     m = min(int(rng.integers(r.n_reward[0], r.n_reward[1] + 1)), r.n_outer)
     chosen = rng.choice(r.n_outer, size=m, replace=False)
     weights = np.zeros(r.n_outer)
