@@ -381,7 +381,7 @@ def test_reoptimize_reencodes_every_configuration(ow_tasks):
 
 # ------------------------------------------------------------------------- offline learner
 
-def test_offline_bag_learner_takes_the_keys_from_its_config_file(tmp_path, ow_tasks):
+def test_offline_bag_learner_takes_the_keys_from_its_config_file(tmp_path, ow_tasks, capsys):
     from elirl_ros.bag.__main__ import main
     msgs = []
     for spec, demos in ow_tasks:
@@ -400,5 +400,10 @@ def test_offline_bag_learner_takes_the_keys_from_its_config_file(tmp_path, ow_ta
     feed(engine, msgs)
     want = thetas(engine)
     assert {t['task_id'] for t in doc['tasks']} == set(want)
+    serving = engine.stats()['selection']['serving']
     for t in doc['tasks']:
         assert np.array_equal(np.array(t['theta']), want[t['task_id']]), t['task_id']
+        assert t['configuration'] == serving
+    assert doc['stats']['selection']['serving'] == serving
+    assert doc['config']['select_configuration'] is True
+    assert f'configuration selection: {serving} serves' in capsys.readouterr().out

@@ -40,7 +40,7 @@ def client(ros_context):
 
 @pytest.fixture(scope='module')
 def bag(tmp_path_factory):
-    """A small Objectworld bag: 4 tasks (6x6) x 3 demonstrations, interleaved."""
+    """Write a small Objectworld bag: 4 tasks (6x6) x 3 demonstrations, interleaved."""
     path = tmp_path_factory.mktemp('bag') / 'ow.mcap'
     tasks = small_objectworld_tasks(n_tasks=4, size=6, n_demos=3, seed=5)
     write_task_bag(path, tasks, interleave=True)

@@ -84,6 +84,8 @@ def reward_json(engine: LearnerEngine) -> List[Dict[str, Any]]:
             'theta': rw.theta.tolist(), 'code': rw.s.tolist(), 'alpha': rw.alpha.tolist(),
             'num_demonstrations': rw.n_demos, 'converged': rw.converged,
             'nll': rw.nll, 'state_rewards': rw.state_rewards.tolist()})
+        if rw.configuration:   # select_configuration: the configuration that serves it
+            tasks[-1]['configuration'] = rw.configuration
     return tasks
 
 
@@ -125,6 +127,11 @@ def cmd_learn(args: Any) -> int:
     print(f'{counts["tasks"]} task descriptions, {counts["demos"]} demonstrations{fits} read; '
           f'{stats["fits"]} fits, version {stats["version"]}, '
           f'{stats["rejected_total"]} rejected {stats["rejects"] or ""}')
+    if 'selection' in stats:
+        sel = stats['selection']
+        totals = ', '.join(f'{n} {v:.4g}' for n, v in sel['totals'].items())
+        print(f'configuration selection: {sel["serving"]} serves ({sel["scored"]} tasks '
+              f'scored; held-out NLL totals: {totals})')
     print(f'{"task":24} {"group":10} {"demos":>5} {"conv":>5} {"nll":>12} '
           f'{"|theta|":>10}  code')
     for rw in engine.rewards():

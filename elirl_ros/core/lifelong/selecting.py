@@ -155,16 +155,16 @@ def _copy_models(models: Sequence[LifelongModel]) -> List[LifelongModel]:
     """
     Return independent copies of lifelong models (to restore or swap in).
 
-    A task record's metadata is a read-only mapping proxy (which ``deepcopy`` cannot
-    copy); being immutable it is shared by the copy.
+    The per-task records are frozen (read-only arrays, a read-only metadata proxy,
+    which ``deepcopy`` cannot copy) and replaced, never changed, by an update: the
+    copies share them, so a copy costs the basis state (``L``, ``A``, ``b``: O(d^2
+    k^2)) and O(T) references, not O(T d^2).
     """
     memo: Dict[int, Any] = {}
     for model in models:
         records: Mapping[Any, Any] = getattr(model.learner, '_records', {})
         for rec in records.values():
-            meta = getattr(rec, 'metadata', None)
-            if meta is not None:
-                memo[id(meta)] = meta
+            memo[id(rec)] = rec
     return copy.deepcopy(list(models), memo)
 
 
