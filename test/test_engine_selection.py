@@ -264,6 +264,20 @@ def test_selection_off_is_the_engine_without_it():
     assert off.elirl.update_note() is None and off.elirl.selection() is None
 
 
+
+def test_selection_off_writes_the_update_log_as_before(tmp_path):
+    """Off: the log's update records carry no 'note' (their keys are the ones they had)."""
+    from elirl_ros.engine.journal import read_log
+    engine = LearnerEngine(config(knowledge_base=str(tmp_path / 'kb')), snapshot_every=100)
+    feed(engine, stream())
+    engine.close()
+    (log,) = sorted((tmp_path / 'kb').glob('log-*.bin'))
+    records, _, _ = read_log(log)
+    updates = [u for h, _ in records for u in h['updates']]
+    assert updates and all(sorted(u) == ['converged', 'demo_arrays', 'iterations', 'n_fit',
+                                         'nll', 'source', 'task_id'] for u in updates)
+
+
 # ------------------------------------------------------------------------- persistence
 
 def _same_selection(a, b):
