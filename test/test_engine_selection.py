@@ -152,7 +152,7 @@ def test_continuous_tasks_are_refused_with_a_reason():
 
 # ------------------------------------------------------------------------- what is served
 
-@pytest.mark.parametrize('grid', ['', GRID])
+@pytest.mark.parametrize('grid', ['', GRID], ids=['default-grid', 'small-grid'])
 def test_engine_serves_what_a_direct_selector_serves(ow_tasks, grid):
     cfg = config(select_configuration=True, selection_grid=grid)
     engine = LearnerEngine(cfg)
@@ -262,7 +262,6 @@ def test_selection_off_is_the_engine_without_it():
     assert all(np.array_equal(a[t], b[t]) for t in a)
     assert all(r.configuration == '' for r in off.rewards())
     assert off.elirl.update_note() is None and off.elirl.selection() is None
-
 
 
 def test_selection_off_writes_the_update_log_as_before(tmp_path):

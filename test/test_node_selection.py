@@ -117,7 +117,7 @@ def test_node_without_selection_reports_no_selection(client, bag):
     ({'select_configuration': True, 'selection_grid': 'nope'},
      "'nope' is not a configuration of the default grid"),
     ({'selection_grid': 'paper'}, 'selection_grid is used only with select_configuration'),
-])
+], ids=['rho', 'unknown-name', 'grid-without-selection'])
 def test_node_refuses_what_selection_cannot_do(override, reason):
     with start_learner(override) as proc:
         rc = proc.wait(TIMEOUT)
