@@ -15,7 +15,11 @@ Resuming loads the snapshot and re-applies the log's records in order: each
 update is ``LifelongLearner.observe(task_id, alpha, hessian)`` with the logged
 arrays, the same call on the same state as the live engine made, so the
 resumed L, codes and theta are bit-identical (no solve is skipped or
-approximated; the resume cost is one ELIRL update per logged update).
+approximated; the resume cost is one ELIRL update per logged update). A learner
+that needs more than the fit to redo an update (``select_configuration``: the
+task's held-out scores) puts it in the update's ``note``
+(``LifelongBase.update_note``), handed back before the replayed observe, so a
+replay fits no folds; records without one are exactly as before.
 
 File layout: the 8-byte magic :data:`LOG_MAGIC`, then records, each
 ``RECORD_MAGIC (4 bytes) | body length (uint64 LE) | SHA-256 of the body (32
