@@ -66,7 +66,7 @@ PLAN_FILE = os.path.join("results", "confirmatory", "plan.json")
 #: bump when any method's code or settings change; a version runs once per plan
 METHOD_VERSION = "1"
 L2 = 1e-2
-MAXENT = {"tol": 1e-5, "max_iter": 500}
+MAXENT_TOL, MAXENT_MAX_ITER = 1e-5, 500
 HESSIAN = "covariance"
 POLICIES = ("soft", "greedy")
 
@@ -198,8 +198,10 @@ def run_regime(regime: Regime, seed: int, n_orderings: int,
     """
     t0 = time.perf_counter()
     tasks = variant_tasks(regime, seed)
-    learner = MaxEntIRL(hessian=HESSIAN, l2=L2, seed=_child_seed(seed, 3), **MAXENT)
-    refit_learner = MaxEntIRL(hessian="identity", l2=L2, seed=_child_seed(seed, 29), **MAXENT)
+    learner = MaxEntIRL(hessian=HESSIAN, l2=L2, seed=_child_seed(seed, 3),
+                        tol=MAXENT_TOL, max_iter=MAXENT_MAX_ITER)
+    refit_learner = MaxEntIRL(hessian="identity", l2=L2, seed=_child_seed(seed, 29),
+                              tol=MAXENT_TOL, max_iter=MAXENT_MAX_ITER)
     fits = [learner.fit(t.mdp, t.demos) for t in tasks]
     t_fit = time.perf_counter() - t0
     folds = [held_out_folds(learner, t.mdp, t.demos) for t in tasks]
