@@ -58,13 +58,12 @@ from elirl_ros.domains.common import Task, slip_transitions, soft_optimal_demos,
 from elirl_ros.experiments.evaluation import TaskEvaluator
 from elirl_ros.experiments.protocol import _child_seed, _silent, evaluate_tasks, mean_se
 
-__all__ = ["Regime", "PLAN_FILE", "METHOD_VERSION", "SELECT_GRID", "FIXED",
+__all__ = ["Regime", "PLAN_FILE", "METHOD_VERSION", "VERSIONS", "MethodVersion",
+           "SELECT_GRID", "FIXED",
            "variant_task", "variant_tasks", "run_regime", "load_plan", "plan_regimes",
            "run_plan", "render"]
 
 PLAN_FILE = os.path.join("results", "confirmatory", "plan.json")
-#: bump when any method's code or settings change; a version runs once per plan
-METHOD_VERSION = "1"
 L2 = 1e-2
 MAXENT_TOL, MAXENT_MAX_ITER = 1e-5, 500
 HESSIAN = "covariance"
@@ -75,6 +74,48 @@ POLICIES = ("soft", "greedy")
 FIXED = (Setting("paper", 5, 1.0, 0.01), Setting("support", 5, 1.0, 0.01, 3.0, 8))
 #: the selection's candidates (designed on development data only)
 SELECT_GRID = DEFAULT_GRID
+
+
+@dataclasses.dataclass(frozen=True)
+class MethodVersion:
+    """
+    What one method version runs: fixed settings, and the selection or not.
+
+    Attributes
+    ----------
+    fixed : tuple of Setting
+        Methods run as they are (``L s`` re-encoded, or the support refit).
+    select : bool
+        Also run :data:`SELECT_GRID` side by side with the selection (``select``,
+        ``select-fallback`` and ``grid:NAME``).
+    designed_on : tuple of str
+        sha256 of the plans whose results informed this version's design: it may
+        not run on them (they are its development data).
+    about : str
+        What changed and why.
+
+    """
+
+    fixed: Tuple[Setting, ...]
+    select: bool
+    designed_on: Tuple[str, ...] = ()
+    about: str = ""
+
+
+#: plan 1 (``results/confirmatory/plan.json``, seed 48213)
+PLAN_1_SHA256 = "b81d70b6e6af864d73e81c8aa877e5ded88436e6ddac941c81083823ade521cb"
+VERSIONS: Dict[str, MethodVersion] = {
+    "1": MethodVersion(FIXED, True, (), "the selection over SELECT_GRID, designed on "
+                       "development seeds 0 and 1"),
+    "2": MethodVersion(
+        (Setting("support", 5, 1.0, 0.01, 3.0, 8), SELECT_GRID[-1]), False, (PLAN_1_SHA256,),
+        "the shared support with k = 10, mu = 0.1, rho = 10, r = 16 as a fixed method: on "
+        "plan 1 (its design data) it was the only configuration never worse than MaxEnt "
+        "by more than one s.e.; the selection is not rerun (plan 1 confirmed it fails)"),
+}
+#: the current version (bump when a method's code or settings change; each runs once
+#: per plan)
+METHOD_VERSION = "2"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,9 +225,10 @@ def _final_theta(model: LifelongModel, setting: Setting, task_id: str, fit: Any,
 
 
 def run_regime(regime: Regime, seed: int, n_orderings: int,
-               progress: Callable[[str], None] = _silent) -> Dict[str, Any]:
+               progress: Callable[[str], None] = _silent,
+               version: str = METHOD_VERSION) -> Dict[str, Any]:
     """
-    Every method on one task set of a regime.
+    Every method of a version (:data:`VERSIONS`) on one task set of a regime.
 
     Returns
     -------
@@ -202,23 +244,35 @@ def run_regime(regime: Regime, seed: int, n_orderings: int,
                         tol=MAXENT_TOL, max_iter=MAXENT_MAX_ITER)
     refit_learner = MaxEntIRL(hessian="identity", l2=L2, seed=_child_seed(seed, 29),
                               tol=MAXENT_TOL, max_iter=MAXENT_MAX_ITER)
+    spec = VERSIONS[version]
     fits = [learner.fit(t.mdp, t.demos) for t in tasks]
     t_fit = time.perf_counter() - t0
-    folds = [held_out_folds(learner, t.mdp, t.demos) for t in tasks]
+    folds = [held_out_folds(learner, t.mdp, t.demos) if spec.select else () for t in tasks]
     t_folds = time.perf_counter() - t0 - t_fit
     progress(f"{regime.name} seed {seed}: {len(tasks)} fits {t_fit:.1f} s, folds "
              f"{t_folds:.1f} s")
     data = [TaskData(task=t.mdp, demos=t.demos, base_learner=refit_learner) for t in tasks]
     ids = [t.task_id for t in tasks]
     T = len(tasks)
-    methods = ["maxent", *(s.name for s in FIXED), "select", "select-fallback",
-               *(f"grid:{s.name}" for s in SELECT_GRID)]
+    methods = ["maxent", *(s.name for s in spec.fixed)]
+    if spec.select:
+        methods += ["select", "select-fallback", *(f"grid:{s.name}" for s in SELECT_GRID)]
     thetas = {m: np.zeros((n_orderings, T, tasks[0].mdp.n_features)) for m in methods}
     served = []
     t1 = time.perf_counter()
     for o in range(n_orderings):
         order = np.random.default_rng(_child_seed(seed, 17, o)).permutation(T)
         elirl_seed = _child_seed(seed, 2, o)
+        thetas["maxent"][o] = np.stack([f.alpha for f in fits])
+        if not spec.select:
+            for setting in spec.fixed:
+                model = setting.model(elirl_seed)
+                for t in order:
+                    model.observe(ids[t], fits[t], data[t])
+                thetas[setting.name][o] = np.stack([
+                    _final_theta(model, setting, ids[u], fits[u], data[u]) for u in range(T)])
+            progress(f"{regime.name} seed {seed} ordering {o + 1}/{n_orderings}")
+            continue
         cands = {s.name: s.candidate(elirl_seed) for s in SELECT_GRID}
         selector = PrequentialSelector(cands, fallback=True)   # falls_back() read below
         for t in order:
@@ -228,11 +282,10 @@ def run_regime(regime: Regime, seed: int, n_orderings: int,
         for name, cand in cands.items():
             finals[name] = np.stack([_final_theta(cand.model, by_name[name], ids[u], fits[u],
                                                   data[u]) for u in range(T)])
-        for s in FIXED:
-            thetas[s.name][o] = finals[s.name]
+        for setting in spec.fixed:
+            thetas[setting.name][o] = finals[setting.name]
         for name in cands:
             thetas[f"grid:{name}"][o] = finals[name]
-        thetas["maxent"][o] = np.stack([f.alpha for f in fits])
         serving = selector.serving
         for u in range(T):
             own = np.asarray(fits[u].alpha, dtype=float)
@@ -269,6 +322,7 @@ def load_plan(path: str = PLAN_FILE) -> Dict[str, Any]:
         if key not in plan:
             raise ValueError(f"plan {path} has no {key!r}")
     plan["sha256"] = hashlib.sha256(raw).hexdigest()
+    plan["path"] = path
     plan_regimes(plan)   # validates
     return plan
 
@@ -283,18 +337,21 @@ def _machine() -> str:
                     break
     except OSError:
         pass
-    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+    blas = os.environ.get("OPENBLAS_NUM_THREADS", "unset")
+    return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
+            f"OPENBLAS_NUM_THREADS={blas}")
 
 
 def run_plan(plan: Dict[str, Any], out_dir: str, *, command: str = "",
              progress: Callable[[str], None] = _silent, overwrite: bool = False,
-             only: Optional[Sequence[str]] = None) -> str:
+             only: Optional[Sequence[str]] = None, version: str = METHOD_VERSION) -> str:
     """
     Run every method on every regime and seed of a plan; write JSON + Markdown.
 
-    A confirmatory plan (``stage == "confirm"``) runs once per
-    :data:`METHOD_VERSION`: an existing result refuses the run (``overwrite`` is
-    refused too: bump the version instead). A development plan can be rerun.
+    A confirmatory plan (``stage == "confirm"``) runs once per method version
+    (:data:`VERSIONS`): an existing result refuses the run (``overwrite`` is
+    refused too: bump the version instead), and so does a plan the version was
+    designed on. A development plan can be rerun.
 
     Returns
     -------
@@ -302,8 +359,14 @@ def run_plan(plan: Dict[str, Any], out_dir: str, *, command: str = "",
         Path of the written report.
 
     """
+    if version not in VERSIONS:
+        raise ValueError(f"unknown method version {version!r}; known: {sorted(VERSIONS)}")
+    spec = VERSIONS[version]
+    if plan["stage"] == "confirm" and plan["sha256"] in spec.designed_on:
+        raise ValueError(f"method version {version} was designed on this plan's results "
+                         "(its development data); confirm it on a fresh plan")
     os.makedirs(out_dir, exist_ok=True)
-    result_path = os.path.join(out_dir, f"result-v{METHOD_VERSION}.json")
+    result_path = os.path.join(out_dir, f"result-v{version}.json")
     if os.path.exists(result_path):
         if plan["stage"] == "confirm":
             raise FileExistsError(
@@ -322,7 +385,7 @@ def run_plan(plan: Dict[str, Any], out_dir: str, *, command: str = "",
     rows = []
     started = time.perf_counter()
     for regime in regimes:
-        per_seed = [run_regime(regime, int(seed), int(plan["n_orderings"]), progress)
+        per_seed = [run_regime(regime, int(seed), int(plan["n_orderings"]), progress, version)
                     for seed in plan["seeds"]]
         evd = {m: {p: np.concatenate([r["evd"][m][p] for r in per_seed], axis=1).tolist()
                    for p in POLICIES} for m in per_seed[0]["evd"]}
@@ -331,10 +394,10 @@ def run_plan(plan: Dict[str, Any], out_dir: str, *, command: str = "",
                          seconds={k: sum(r["seconds"][k] for r in per_seed)
                                   for k in per_seed[0]["seconds"]}))
         progress(f"{regime.name} done ({time.perf_counter() - started:.0f} s)")
-    result = dict(plan=plan, method_version=METHOD_VERSION, command=command,
+    result = dict(plan=plan, method_version=version, about=spec.about, command=command,
                   machine=_machine(), seconds=time.perf_counter() - started,
-                  select_grid=[dataclasses.asdict(s) for s in SELECT_GRID],
-                  fixed=[dataclasses.asdict(s) for s in FIXED], rows=rows)
+                  select_grid=[dataclasses.asdict(s) for s in SELECT_GRID] if spec.select
+                  else [], fixed=[dataclasses.asdict(s) for s in spec.fixed], rows=rows)
     with open(result_path, "w") as fh:
         json.dump(result, fh, indent=1)
     report = os.path.join(out_dir, "report.md")
@@ -365,30 +428,36 @@ def render(result: Dict[str, Any]) -> str:
     lines = [f"# Confirmatory run: few-demonstration transfer ({plan['stage']})", ""]
     if plan["stage"] != "confirm":
         lines += ["**Development run: design data, not evidence.** Nothing here is a claim.", ""]
+    fixed = "; ".join(f"`{f['name']}` ELIRL (k={f['k']}, μ={f['mu']:g}, λ={f['lam']:g}"
+                      + (f", ρ={f['rho']:g}, shared support r={f['support']}"
+                         if f["support"] else "") + ")" for f in result["fixed"])
     lines += [
-        f"Plan `{PLAN_FILE if plan['stage'] == 'confirm' else 'development'}` "
+        f"Plan `{plan.get('path', PLAN_FILE)}` "
         f"(sha256 `{plan['sha256'][:12]}`), seeds {plan['seeds']}, {plan['n_orderings']} "
-        f"orderings, method version {result['method_version']}. Command: "
+        f"orderings, method version {result['method_version']}"
+        + (f" ({result['about']})" if result.get("about") else "") + ". Command: "
         f"`{result['command']}`. Machine: {result['machine']}; "
         f"{result['seconds'] / 60:.1f} min.", "",
-        "Methods: `maxent` single-task MaxEnt IRL; `paper` ELIRL with the learner's "
-        "defaults; `support` the shared support (ρ = 3, r = 8); `select` the prequential "
-        "held-out-likelihood selection over the grid below and single-task fits (no true "
-        "reward used); `select-fallback` the same with the per-task fallback; `grid:NAME` "
-        "each candidate alone (for reading only: picking among them by EVD would need the "
-        "true rewards). Numbers: mean soft / greedy EVD over tasks (each averaged over its "
+        f"Methods: `maxent` single-task MaxEnt IRL; {fixed}."
+        + (" `select`: the prequential held-out-likelihood selection over the grid below "
+           "and single-task fits (no true reward used); `select-fallback` the same with the "
+           "per-task fallback; `grid:NAME` each candidate alone (for reading only: picking "
+           "among them by EVD would need the true rewards)." if result["select_grid"] else "")
+        + " Numbers: mean soft / greedy EVD over tasks (each averaged over its "
         "orderings; seeds pooled), the ratio to MaxEnt's mean, and the paired difference "
         "to MaxEnt (mean ± standard error over tasks; *better*: below by more than 2 SE, "
-        "*worse*: above by more than 1 SE).", "",
-        "Selection grid: " + "; ".join(f"`{s['name']}` (k={s['k']}, μ={s['mu']:g}, "
-                                       f"λ={s['lam']:g}"
-                                       + (f", ρ={s['rho']:g}, r={s['support']}"
-                                          if s['support'] else "") + ")"
-                                       for s in result["select_grid"]) + ".", ""]
-    primary = [m for m in methods if m in ("maxent", "paper", "support", "select")]
-    tables = [("## {policy} EVD", primary),
-              ("### {policy} EVD: the fallback and each candidate alone (diagnostics)",
-               ["maxent", *(m for m in methods if m not in primary)])]
+        "*worse*: above by more than 1 SE).", ""]
+    if result["select_grid"]:
+        lines += ["Selection grid: " + "; ".join(
+            f"`{s['name']}` (k={s['k']}, μ={s['mu']:g}, λ={s['lam']:g}"
+            + (f", ρ={s['rho']:g}, r={s['support']}" if s['support'] else "") + ")"
+            for s in result["select_grid"]) + ".", ""]
+    primary = [m for m in methods if m in ("maxent", "paper", "support", "select")
+               or not result["select_grid"]]
+    tables = [("## {policy} EVD", primary)]
+    if len(primary) < len(methods):
+        tables.append(("### {policy} EVD: the fallback and each candidate alone (diagnostics)",
+                       ["maxent", *(m for m in methods if m not in primary)]))
     for policy in POLICIES:
         for title, columns in tables:
             lines += [title.format(policy=policy), "",
@@ -408,13 +477,15 @@ def render(result: Dict[str, Any]) -> str:
                     cells.append(cell)
                 lines.append(f"| {row['regime']['name']} | " + " | ".join(cells) + " |")
             lines.append("")
-    lines += ["## What the selection served", "",
-              "| regime | served configuration per task set and ordering | tasks keeping "
-              "their own fit |", "|---|---|---|"]
-    for row in result["rows"]:
-        served = [s["serving"] for s in row["served"]]
-        fb = [f"{s['n_fallbacks']}/{s['n_tasks']}" for s in row["served"]]
-        lines.append(f"| {row['regime']['name']} | {', '.join(served)} | {', '.join(fb)} |")
+    if result["select_grid"]:
+        lines += ["## What the selection served", "",
+                  "| regime | served configuration per task set and ordering | tasks keeping "
+                  "their own fit |", "|---|---|---|"]
+        for row in result["rows"]:
+            served = [s["serving"] for s in row["served"]]
+            fb = [f"{s['n_fallbacks']}/{s['n_tasks']}" for s in row["served"]]
+            lines.append(f"| {row['regime']['name']} | {', '.join(served)} | "
+                         f"{', '.join(fb)} |")
     lines += ["", "## Regimes", "", "| regime | settings |", "|---|---|"]
     defaults = Regime("x", 16, 1, 1).to_dict()
     for row in result["rows"]:
