@@ -70,23 +70,44 @@ def _plan(tmp_path, stage):
     return C.load_plan(str(path))
 
 
-def test_a_run_writes_every_method_and_a_confirmatory_plan_runs_once(tmp_path):
+def test_version_1_runs_the_selection_and_a_confirmatory_plan_runs_once(tmp_path):
     plan = _plan(tmp_path, "confirm")
     out = tmp_path / "out"
-    report = C.run_plan(plan, str(out), command="cmd")
+    report = C.run_plan(plan, str(out), command="cmd", version="1")
     text = open(report).read()
     for method in ("maxent", "paper", "support", "select", "select-fallback",
                    *(f"grid:{s.name}" for s in C.SELECT_GRID)):
         assert method in text
-    assert "Development run" not in text
-    result = json.load(open(out / f"result-v{C.METHOD_VERSION}.json"))
+    assert "Development run" not in text and "What the selection served" in text
+    result = json.load(open(out / "result-v1.json"))
     evd = np.asarray(result["rows"][0]["evd"]["select"]["soft"])
     assert evd.shape == (1, 3) and np.all(np.isfinite(evd))
     assert result["plan"]["sha256"] == plan["sha256"]
     with pytest.raises(FileExistsError, match="runs once per method version"):
-        C.run_plan(plan, str(out), overwrite=True)
+        C.run_plan(plan, str(out), overwrite=True, version="1")
     with pytest.raises(ValueError, match="runs whole"):
-        C.run_plan(plan, str(tmp_path / "other"), only=["tiny"])
+        C.run_plan(plan, str(tmp_path / "other"), only=["tiny"], version="1")
+
+
+def test_version_2_runs_its_fixed_methods_only(tmp_path):
+    plan = _plan(tmp_path, "confirm")
+    report = C.run_plan(plan, str(tmp_path / "v2"), version="2")
+    result = json.load(open(tmp_path / "v2" / "result-v2.json"))
+    assert set(result["rows"][0]["evd"]) == {"maxent", "support", "support-r16"}
+    assert result["select_grid"] == []
+    text = open(report).read()
+    assert "What the selection served" not in text and "support-r16" in text
+    with pytest.raises(ValueError, match="unknown method version"):
+        C.run_plan(plan, str(tmp_path / "v9"), version="9")
+
+
+def test_a_version_does_not_run_on_the_plan_it_was_designed_on(tmp_path, monkeypatch):
+    plan = _plan(tmp_path, "confirm")
+    monkeypatch.setitem(C.VERSIONS, "2", C.MethodVersion(C.VERSIONS["2"].fixed, False,
+                                                         (plan["sha256"],)))
+    with pytest.raises(ValueError, match="designed on this plan"):
+        C.run_plan(plan, str(tmp_path / "x"), version="2")
+    assert not (tmp_path / "x").exists()
 
 
 def test_a_development_run_says_so_and_can_be_rerun(tmp_path):
@@ -101,7 +122,7 @@ def test_a_development_run_says_so_and_can_be_rerun(tmp_path):
 
 def test_select_is_maxent_where_it_falls_back_and_the_served_basis_elsewhere(tmp_path):
     regime = C.Regime("tiny", 5, 2, 4, demo_len=6)
-    out = C.run_regime(regime, 9, 1)
+    out = C.run_regime(regime, 9, 1, version="1")
     served = out["served"][0]
     evd = out["evd"]
     if served["serving"] == "single-task":
@@ -110,12 +131,18 @@ def test_select_is_maxent_where_it_falls_back_and_the_served_basis_elsewhere(tmp
     assert served["n_tasks"] == 4
 
 
-def test_the_committed_plan_is_valid_and_uses_fresh_seeds():
-    plan = C.load_plan(os.path.join(ROOT, C.PLAN_FILE))
-    assert plan["stage"] == "confirm"
+def test_the_committed_plans_are_valid_and_use_fresh_seeds():
+    plan1 = C.load_plan(os.path.join(ROOT, C.PLAN_FILE))
+    plan2 = C.load_plan(os.path.join(ROOT, "results", "confirmatory_2", "plan.json"))
     # development used seeds 0, 1 and 1000 (the variants study) and 0-3 here
-    assert not set(plan["seeds"]) & {0, 1, 2, 3, 1000}
-    names = [r["name"] for r in plan["regimes"]]
-    assert len(set(names)) == len(names)
-    grid = {(r["size"], r["n_demos"]) for r in plan["regimes"]}
-    assert {(s, m) for s in (8, 16, 32) for m in (1, 2, 4, 8)} <= grid
+    for plan in (plan1, plan2):
+        assert plan["stage"] == "confirm"
+        assert not set(plan["seeds"]) & {0, 1, 2, 3, 1000}
+        names = [r["name"] for r in plan["regimes"]]
+        assert len(set(names)) == len(names)
+        grid = {(r["size"], r["n_demos"]) for r in plan["regimes"]}
+        assert {(s, m) for s in (8, 16, 32) for m in (1, 2, 4, 8)} <= grid
+    assert not set(plan1["seeds"]) & set(plan2["seeds"])
+    # version 2 was designed on plan 1's results: the guard names plan 1 exactly
+    assert C.VERSIONS["2"].designed_on == (plan1["sha256"],)
+    assert plan2["sha256"] not in C.VERSIONS["2"].designed_on
