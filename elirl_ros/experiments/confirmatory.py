@@ -15,7 +15,12 @@ optimistic on those seeds; its numbers do not have to travel. Here:
   The report gives mean ± standard error over tasks and paired differences
   against single-task MaxEnt IRL.
 
-Methods (all on the same fits, orderings and tasks):
+Method versions (:data:`VERSIONS`): version 1 (plan 1, ``results/confirmatory``) runs
+the methods below; version 2 (plan 2, ``results/confirmatory_2``; designed on plan 1's
+results) runs ``maxent`` and the shared supports ``support`` and ``support-r16``
+(:data:`SELECT_GRID`'s last entry) only.
+
+Methods of version 1 (all on the same fits, orderings and tasks):
 
 * ``maxent``: single-task MaxEnt IRL, ``theta_t = alpha_t``;
 * ``paper``: ELIRL with the learner's default settings (k = 5, mu = 1,
