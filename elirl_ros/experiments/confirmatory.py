@@ -47,7 +47,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import platform
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -62,6 +61,7 @@ from elirl_ros.domains import objectworld as ow
 from elirl_ros.domains.common import Task, slip_transitions, soft_optimal_demos, task_rngs
 from elirl_ros.experiments.evaluation import TaskEvaluator
 from elirl_ros.experiments.protocol import _child_seed, _silent, evaluate_tasks, mean_se
+from elirl_ros.experiments.report import machine_description
 
 __all__ = ["Regime", "PLAN_FILE", "METHOD_VERSION", "VERSIONS", "MethodVersion",
            "SELECT_GRID", "FIXED",
@@ -332,21 +332,6 @@ def load_plan(path: str = PLAN_FILE) -> Dict[str, Any]:
     return plan
 
 
-def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    blas = os.environ.get("OPENBLAS_NUM_THREADS", "unset")
-    return (f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
-            f"OPENBLAS_NUM_THREADS={blas}")
-
-
 def run_plan(plan: Dict[str, Any], out_dir: str, *, command: str = "",
              progress: Callable[[str], None] = _silent, overwrite: bool = False,
              only: Optional[Sequence[str]] = None, version: str = METHOD_VERSION) -> str:
@@ -400,7 +385,7 @@ def run_plan(plan: Dict[str, Any], out_dir: str, *, command: str = "",
                                   for k in per_seed[0]["seconds"]}))
         progress(f"{regime.name} done ({time.perf_counter() - started:.0f} s)")
     result = dict(plan=plan, method_version=version, about=spec.about, command=command,
-                  machine=_machine(), seconds=time.perf_counter() - started,
+                  machine=machine_description(), seconds=time.perf_counter() - started,
                   select_grid=[dataclasses.asdict(s) for s in SELECT_GRID] if spec.select
                   else [], fixed=[dataclasses.asdict(s) for s in spec.fixed], rows=rows)
     with open(result_path, "w") as fh:
