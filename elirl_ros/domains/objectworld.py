@@ -42,6 +42,7 @@ __all__ = [
     "P_INTENDED",
     "REWARD_DELTA",
     "feature_index",
+    "objectworld_feature_names",
     "grid_successors",
     "objectworld_features",
     "objectworld_layout",
@@ -335,3 +336,21 @@ def small_objectworld_tasks(n_tasks: int = 30, size: int = 8, n_outer: int = 3,
                              n_inner=n_inner, n_demos=n_demos, demo_len=demo_len,
                              layout=layout)
             for i, rng in enumerate(rngs)]
+
+
+def objectworld_feature_names(size: int, n_outer: int, n_inner: int = 1) -> list:
+    """
+    Name every feature of an Objectworld group (``d_g = (c1 + c2)(n - 1) + 1`` names).
+
+    Feature :func:`~elirl_ros.domains.objectworld.feature_index` ``(c, delta, C)`` is
+    ``1[dist_c < delta]``: named ``"outer<c>_d<delta>"`` for an outer colour and
+    ``"inner<c - c1>_d<delta>"`` for an inner one; the last column is ``"bias"``.
+    """
+    C = n_outer + n_inner
+    names = [""] * (C * (size - 1) + 1)
+    for delta in range(1, size):
+        for c in range(C):
+            colour = f"outer{c}" if c < n_outer else f"inner{c - n_outer}"
+            names[feature_index(c, delta, C)] = f"{colour}_d{delta}"
+    names[-1] = "bias"
+    return names

@@ -61,6 +61,7 @@ import numpy as np
 from elirl_ros.core.base import ConvergenceWarning
 from elirl_ros.core.crossdomain import CrossDomainELIRL
 from elirl_ros.core.elirl import ELIRL
+from elirl_ros.domains.objectworld import objectworld_feature_names
 from elirl_ros.experiments.evaluation import TaskEvaluator
 from elirl_ros.experiments.protocol import (
     POLICIES, Progress, _child_seed, fit_tasks, hessians_for, mean_se)
@@ -80,26 +81,6 @@ LABELS = {"maxent": "MaxEnt IRL (single task)", "pergroup": "per-group ELIRL",
           "crossdomain_names": "cross-domain ELIRL, ridge to the feature-name map (ours)"}
 COLOURS = {"maxent": "k", "pergroup": "tab:blue", "crossdomain": "tab:red",
            "crossdomain_psi0": "tab:green", "crossdomain_names": "tab:purple"}
-
-
-def objectworld_feature_names(size: int, n_outer: int, n_inner: int = 1) -> List[str]:
-    """
-    Name every feature of an Objectworld group (``d_g = (c1 + c2)(n - 1) + 1`` names).
-
-    Feature :func:`~elirl_ros.domains.objectworld.feature_index` ``(c, delta, C)`` is
-    ``1[dist_c < delta]``: named ``"outer<c>_d<delta>"`` for an outer colour and
-    ``"inner<c - c1>_d<delta>"`` for an inner one; the last column is ``"bias"``.
-    """
-    from elirl_ros.domains.objectworld import feature_index
-
-    C = n_outer + n_inner
-    names = [""] * (C * (size - 1) + 1)
-    for delta in range(1, size):
-        for c in range(C):
-            colour = f"outer{c}" if c < n_outer else f"inner{c - n_outer}"
-            names[feature_index(c, delta, C)] = f"{colour}_d{delta}"
-    names[-1] = "bias"
-    return names
 
 
 def shared_vocabulary(names: Sequence[Optional[Sequence[str]]]) -> List[str]:

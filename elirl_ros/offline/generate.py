@@ -4,7 +4,7 @@ Write demonstration bags from the benchmark domains (ROS-free).
     python -m elirl_ros.bag generate
         --domain objectworld|objectworld_small|highway|chain|navigation
         [--tasks N] [--demos M] [--demo-len T] [--size N] [--seed S]
-        [--namespace /] [--interleave] [--compression zstd|none|lz4] OUT.mcap
+        [--namespace /] [--interleave] [--compression zstd|none|lz4] [--feature-names] OUT.mcap
 
 (also ``python -m elirl_ros.offline.generate ...`` and, for older scripts,
 ``python -m elirl_ros.bag.generate ...``).
@@ -45,6 +45,7 @@ transient_local (latched), demonstrations reliable + volatile; keep_last 1000.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -54,6 +55,7 @@ import numpy as np
 from elirl_ros import interfaces
 from elirl_ros.bag.mcap_io import BagReader, BagWriter
 from elirl_ros.bag.qos import bag_profile
+from elirl_ros.domains.objectworld import objectworld_feature_names
 from elirl_ros.interfaces import DEMO_TYPE, REWARD_TYPE, TASK_TYPE
 
 __all__ = [
@@ -70,6 +72,8 @@ TRUTH_QOS = bag_profile('true_rewards')
 #: Domains whose states are the cells of a square grid (s = y * size + x): their task
 #: descriptions carry the grid geometry (1 m cells, origin 0), so the learner maps them.
 GRID_DOMAINS = ('objectworld', 'objectworld_small')
+#: domains whose features ``--feature-names`` can name
+NAMED_DOMAINS = GRID_DOMAINS
 
 #: Domain name -> (generator description, default size, default demos per task).
 DOMAINS = {
@@ -260,7 +264,9 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
                     compression: str = 'zstd', true_rewards: bool = True,
                     custom_data: Optional[Dict[str, str]] = None,
                     group_ids: Optional[Dict[str, str]] = None,
-                    grid: Optional[Any] = None) -> Dict[str, int]:
+                    grid: Optional[Any] = None,
+                    feature_names: Optional[Dict[str, Sequence[str]]] = None
+                    ) -> Dict[str, int]:
     """
     Write domain tasks as a rosbag2 MCAP bag (see the module docstring).
 
@@ -290,6 +296,10 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
         ``(grid_width, grid_height)`` written into every task description (1 m
         cells, origin 0) when the states are a grid's cells, or such a pair per
         task id (a task not in it is not a grid); None: not a grid.
+    feature_names : dict of str to sequence of str, optional
+        ``TaskDescription.feature_names`` by task id (one name per feature, what
+        each feature means: cross-domain ELIRL's correspondence prior); a task not
+        in it is unnamed.
 
     Returns
     -------
@@ -337,6 +347,9 @@ def write_tasks_bag(path, tasks: Sequence, *, namespace: str = '/', interleave: 
                 group = _group_of(task, group_ids)
                 spec = (task_spec_from_continuous(task.task_id, task.task, group) if continuous
                         else task_spec_from_mdp(task.task_id, task.mdp, group))
+                if feature_names and task.task_id in feature_names:
+                    spec = dataclasses.replace(
+                        spec, feature_names=tuple(feature_names[task.task_id]))
                 topic, msg = names['tasks'], task_spec_to_dict(spec, ts)
                 cells = grid.get(task.task_id) if isinstance(grid, dict) else grid
                 if cells is not None:
@@ -446,6 +459,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help='grid side (objectworld) or road length (highway); once, or once '
                         'per --domain'),
     p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--feature-names', action='store_true',
+                   help='name every feature in the task descriptions (TaskDescription.'
+                        'feature_names; Objectworld domains: "outer<c>_d<delta>", '
+                        '"inner<c>_d<delta>", "bias")')
     p.add_argument('--namespace', default='/',
                    help="topic namespace (default '/': /tasks, /demonstrations, ...)")
     p.add_argument('--interleave', action='store_true',
@@ -482,14 +499,22 @@ def run(args) -> int:
     groups = list(args.group or [''] * len(domains))
     tasks: List[Any] = []
     group_ids: Dict[str, str] = {}
+    names: Dict[str, List[str]] = {}
     grid: Dict[str, Tuple[int, int]] = {}
     lines = []
     for i, (domain, size, group) in enumerate(zip(domains, sizes, groups)):
         # domain i draws with seed + i: the first (or only) one is the bag it always was
         part = make_tasks(domain, args.tasks, args.demos, size, args.demo_len, args.seed + i)
         side = int(round(part[0].mdp.n_states ** 0.5)) if domain in GRID_DOMAINS else 0
+        if args.feature_names and domain not in NAMED_DOMAINS:
+            raise ValueError(f'--feature-names: domain {domain!r} has no feature names '
+                             f'(named: {", ".join(sorted(NAMED_DOMAINS))})')
         for t in part:
             group_ids[t.task_id] = group
+            if args.feature_names:
+                m = t.meta
+                names[t.task_id] = objectworld_feature_names(m['size'], m['n_outer'],
+                                                             m['n_inner'])
             if side and side * side == t.mdp.n_states:
                 grid[t.task_id] = (side, side)
         if hasattr(part[0], 'mdp'):
@@ -512,7 +537,8 @@ def run(args) -> int:
         step_ns=args.step_ns, compression=args.compression,
         true_rewards=not args.no_true_rewards,
         # The generator's historical name: kept so that regenerated bags stay byte-identical.
-        custom_data=custom, group_ids=group_ids, grid=grid or None)
+        custom_data=custom, group_ids=group_ids, grid=grid or None,
+        feature_names=names or None)
     size_kib = Path(args.out).stat().st_size / 1024
     print(f'wrote {args.out} ({size_kib:.1f} KiB): ' + '; '.join(lines))
     for topic, n in counts.items():
