@@ -22,7 +22,7 @@ rclpy = require_ros()
 
 from elirl_ros.bag.__main__ import learn_from_bag  # noqa: E402
 from elirl_ros.bag.__main__ import _load_config  # noqa: E402
-from test_bag_crossdomain_names import NAMES, VOCAB, _named_bag  # noqa: E402
+from test_bag_crossdomain_names import NAMES, SAMPLE, VOCAB  # noqa: E402
 from test_node_learner import Client, bag_messages, final_thetas, ros_args  # noqa: E402
 
 pytestmark = pytest.mark.ros
@@ -34,7 +34,7 @@ PARAMS = {'k': 3, 'mu': 0.1, 'lam': 1e-2, 'seed': 3, 'cross_domain': True,
 
 
 def test_named_groups_live_equal_offline(tmp_path):
-    bag = _named_bag(tmp_path)
+    bag = SAMPLE                       # the sample names its features
     params_file = tmp_path / 'learner.yaml'
     params_file.write_text('elirl_learner:\n  ros__parameters:\n' + ''.join(
         f'    {k}: {json.dumps(v) if isinstance(v, str) else str(v).lower()}\n'
