@@ -499,7 +499,7 @@ def run(args) -> int:
     groups = list(args.group or [''] * len(domains))
     tasks: List[Any] = []
     group_ids: Dict[str, str] = {}
-    names: Dict[str, List[str]] = {}
+    names: Dict[str, Sequence[str]] = {}
     grid: Dict[str, Tuple[int, int]] = {}
     lines = []
     for i, (domain, size, group) in enumerate(zip(domains, sizes, groups)):
