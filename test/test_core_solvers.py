@@ -109,7 +109,8 @@ def test_pcg_reports_non_convergence_and_the_solver_falls_back():
     assert ok and np.linalg.norm(x - x_exact) <= 1e-10 * np.linalg.norm(x_exact)
     step = IterativeSolver(2).solve(A, b, 3, 0.1, np.zeros(20), Factor(c_stale))
     assert step.fell_back and step.factorised and np.array_equal(step.vec_L, x_exact)
-    assert np.array_equal(step.factor.c, c)
+    assert step.factor.c.dtype == np.float32
+    assert np.array_equal(step.factor.c, c.astype(np.float32))
     # a good preconditioner and start: converged at once
     x, its, ok = pcg(A, b, 3, 0.1, x_exact, Factor(c), max_iter=1)
     assert ok and its <= 1
@@ -179,6 +180,55 @@ def test_a_file_from_before_the_solver_loads_as_exact(tmp_path):
     m.observe("x", alpha, H)
     old.observe("x", alpha, H)
     assert np.array_equal(old.L, m.L)
+
+
+def test_a_file_with_a_double_precision_factor_continues_in_double_precision(tmp_path):
+    # files from before the single-precision preconditioner hold a float64 factor:
+    # it is kept as it is (dtrsv), so such a learner continues as it would have
+    stream = _stream(43, 120, 6, 2, revisit=0.2)
+    m = ELIRL(3, 0.5, 1e-2, seed=3, solver="iterative")
+    for tid, alpha, H in stream[:60]:
+        m.observe(tid, alpha, H)
+    m.save(tmp_path / "new.npz")
+    header, arrays = read_checked_npz(tmp_path / "new.npz", expected_format=elirl_mod.FORMAT_NAME,
+                                      supported_versions=set(elirl_mod.SUPPORTED_VERSIONS))
+    assert arrays["factor"].dtype == np.float32
+    arrays["factor"] = arrays["factor"].astype(np.float64)
+    write_checked_npz(tmp_path / "old.npz", header, arrays)
+    a, b = ELIRL.load(tmp_path / "old.npz"), ELIRL.load(tmp_path / "old.npz")
+    assert a._factor.c.dtype == np.float64 and a._factor.c.flags.f_contiguous
+    for tid, alpha, H in stream[60:]:
+        a.observe(tid, alpha, H)
+        b.observe(tid, alpha, H)
+        assert np.array_equal(a.L, b.L)
+    assert _exact_error(a) <= L_RTOL
+    assert a._factor.c.dtype == np.float32     # refreshed since: single precision again
+
+
+@pytest.mark.parametrize("scale", [1e-30, 1.0, 1e30])
+@pytest.mark.parametrize("cond", [1e2, 1e3, 1e8])
+def test_pcg_with_a_single_precision_factor_reaches_the_double_precision_solve(scale, cond):
+    # ill-conditioned systems and residuals far outside float32's range: the factor is
+    # rounded to float32, the answer is still the exact solve to the promised tolerance
+    rng = np.random.default_rng(int(np.log10(cond)))
+    n = 60
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    A = np.asfortranarray((Q * np.geomspace(1.0, cond, n)) @ Q.T)
+    A = np.asfortranarray(0.5 * (A + A.T))
+    b = scale * rng.standard_normal(n)
+    x_exact, c = cholesky_step(A, b, 4, 1e-3)
+    A2 = np.asfortranarray(A + 0.05 * np.diag(rng.random(n)) * cond)   # the system moved on
+    x2, _ = cholesky_step(A2, b, 5, 1e-3)
+    rcond = solvers.reciprocal_condition(A, 4, 1e-3, c)
+    assert rcond == pytest.approx(1.0 / np.linalg.cond(A / 4 + 1e-3 * np.eye(n), 1), rel=0.5)
+    if rcond < solvers.SINGLE_RCOND:
+        # the solver keeps such a factor in double precision: a fresh step says which
+        step = IterativeSolver().solve(A, b, 4, 1e-3, np.zeros(n), None)
+        assert step.factor.c.dtype == np.float64 and np.array_equal(step.factor.c, c)
+        return
+    x, its, ok = pcg(A2, b, 5, 1e-3, x_exact, Factor(solvers.single_precision(c)),
+                     max_iter=200)
+    assert ok and np.linalg.norm(x - x2) <= L_RTOL * np.linalg.norm(x2)
 
 
 @pytest.mark.parametrize("kwargs, match", [

@@ -10,9 +10,11 @@ Two solvers (``ELIRL(solver=...)``), on the same ``(A, b, T)``:
 * :class:`IterativeSolver` (``"iterative"``): preconditioned conjugate gradients
   (:func:`pcg`) on ``M x = b/T``, warm started from the previous ``L`` and
   preconditioned with the Cholesky factor of an EARLIER system ``M_0 = A_0/T_0 +
-  lam I`` (a :class:`Factor`, kept between updates): one iteration is a
-  symmetric matrix-vector product with ``A`` and two triangular solves with the
-  factor, O((dk)^2) (0.5 ms at dk = 1090). One task changes ``A`` by
+  lam I`` (a :class:`Factor`, kept between updates; in single precision when
+  that system is well conditioned, :data:`SINGLE_RCOND`): one iteration is a
+  symmetric matrix-vector product with ``A`` in double precision and two
+  triangular solves with the factor, O((dk)^2) (0.33 ms at dk = 1090 with a
+  single-precision factor, 0.45 ms with a double-precision one). One task changes ``A`` by
   ``(s s^T) kron H`` and ``T`` by one, so ``M_0^{-1} M`` has its eigenvalues in a
   cluster near 1 (of width about ``(T - T_0) / T``) plus at most ``rank(H)``
   outliers per update since ``T_0``, which CG removes in about as many
@@ -46,20 +48,29 @@ import numbers
 from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
+import numpy.typing as npt
 import scipy.linalg
-from scipy.linalg import blas
+from scipy.linalg import blas, lapack
 
 from elirl_ros.core.base import FloatArray, f64
 
-__all__ = ['SOLVERS', 'CG_RTOL', 'DEFAULT_MAX_ITER', 'Factor', 'Step', 'SolverStats',
-           'refresh_cost',
+#: A Cholesky factor in the precision it is kept in (float32 or float64).
+FactorArray = npt.NDArray[Any]
+
+__all__ = ['SOLVERS', 'CG_RTOL', 'SINGLE_RCOND', 'DEFAULT_MAX_ITER', 'Factor', 'Step',
+           'SolverStats', 'refresh_cost',
            'BasisSolver', 'ExactSolver', 'IterativeSolver', 'make_solver', 'system_matrix',
-           'cholesky_step', 'pcg']
+           'cholesky_step', 'reciprocal_condition', 'single_precision', 'pcg']
 
 #: The L-step solvers by name (``ELIRL(solver=...)``).
 SOLVERS = ('exact', 'iterative')
 #: PCG stops when the preconditioned residual is this small relative to ``x``.
 CG_RTOL = 1e-12
+#: A refreshed factor is kept in single precision when LAPACK's estimate of the
+#: system's reciprocal condition number is at least this (cond <= 1e4): float32's
+#: rounding (6e-8, relative) then moves the preconditioned spectrum by about
+#: 6e-4 at most; a worse conditioned system keeps its factor in double precision.
+SINGLE_RCOND = 1e-4
 #: Default iteration cap of the iterative solver before it falls back to the exact one.
 DEFAULT_MAX_ITER = 25
 
@@ -68,13 +79,15 @@ class Factor(NamedTuple):
     """
     Upper Cholesky factor ``R`` of an earlier system ``M_0 = A_0/T_0 + lam I = R^T R``.
 
-    ``c`` : ndarray of shape (dk, dk), Fortran order, read-only; its upper
-    triangle is ``R`` (the lower one is not read). ``solves`` and
+    ``c`` : ndarray of shape (dk, dk), Fortran order, read-only, float32 (float64
+    for a badly conditioned system, :data:`SINGLE_RCOND`, and in files from
+    before the single-precision factor); its upper triangle is ``R`` (the lower
+    one is not read). ``solves`` and
     ``iterations``: the PCG steps preconditioned with it so far and their
     iterations; ``refresh``: the next step factorises afresh.
     """
 
-    c: FloatArray
+    c: FactorArray
     solves: int = 0
     iterations: int = 0
     refresh: bool = False
@@ -170,6 +183,40 @@ def cholesky_step(A: FloatArray, b: FloatArray, T: int, lam: float
     return x, f64(c)
 
 
+def reciprocal_condition(A: FloatArray, T: int, lam: float, c: FactorArray) -> float:
+    """
+    Return LAPACK's estimate (``pocon``) of ``1 / cond_1(M)``, ``M = A/T + lam I = R^T R``.
+
+    ``c``: the upper factor ``R`` of ``M`` (what :func:`cholesky_step` returns);
+    ``||M||_1 = max_j sum_i |A_ij| / T + lam`` exactly (``A``'s diagonal is
+    non-negative). O((dk)^2): one pass over ``A`` and a few triangular solves.
+    """
+    anorm = float(np.max(np.sum(np.abs(A), axis=0))) / T + lam
+    rcond, info = lapack.dpocon(c, anorm, uplo='U')
+    return float(rcond) if info == 0 else 0.0
+
+
+def _frozen(c: FloatArray) -> FactorArray:
+    out = np.asfortranarray(c)
+    out.flags.writeable = False
+    return out
+
+
+def single_precision(c: FloatArray) -> FactorArray:
+    """
+    Return the factor ``c`` (dk, dk) in single precision, Fortran order, read-only.
+
+    The preconditioner only steers the iteration (the residual and ``x`` stay in
+    double precision), so rounding ``R`` to float32 changes how fast PCG
+    converges, not what it converges to; it halves the bytes that the two
+    triangular solves of an iteration read. ``R^T R`` stays positive definite
+    (a triangular ``R`` with a positive diagonal, rounded, keeps one).
+    """
+    out = np.asfortranarray(c, dtype=np.float32)
+    out.flags.writeable = False
+    return out
+
+
 def _symmetric(A: FloatArray) -> FloatArray:
     """Return ``A`` (symmetric) as a Fortran-ordered array without a copy when possible."""
     if A.flags.f_contiguous:
@@ -219,9 +266,20 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
         # y = (1/T) A v + lam v, reading A's upper triangle once
         return f64(blas.dsymv(inv_t, a_f, v, beta=lam, y=v, lower=0))
 
+    trsv = blas.strsv if c.dtype == np.float32 else blas.dtrsv
+
     def precondition(v: FloatArray) -> FloatArray:
-        # R^T w = v, then R z = w
-        return f64(blas.dtrsv(c, blas.dtrsv(c, v, trans=1, lower=0), trans=0, lower=0))
+        # R^T w = v, then R z = w, in the factor's precision. A single-precision
+        # factor gets v scaled by a power of two (exact), so that no residual
+        # over- or underflows float32; z comes back in double precision.
+        scale = 1.0
+        if c.dtype == np.float32:
+            top = float(np.max(np.abs(v))) if v.size else 0.0
+            if top > 0.0 and np.isfinite(top):
+                scale = float(np.ldexp(1.0, int(np.frexp(top)[1])))
+            v = (v / scale).astype(np.float32)
+        w = trsv(c, trsv(c, v, trans=1, lower=0), trans=0, lower=0)
+        return f64(np.asarray(w, dtype=np.float64) * scale)
 
     x = np.array(x0, dtype=np.float64, copy=True)
     r = b * inv_t - matvec(x)
@@ -242,7 +300,11 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
         r -= step * q
         z = precondition(r)
         rz_new = float(r @ z)
-        p *= rz_new / rz
+        # Polak-Ribiere: beta = z^T (r - r_old) / (z_old^T r_old) = (rz_new - z^T r_old) / rz,
+        # the same as rz_new / rz for an exactly linear preconditioner, and robust to
+        # the rounding of a single-precision one ("flexible" CG, Notay 2000).
+        beta = (rz_new - float(z @ (r + step * q))) / rz
+        p *= beta
         p += z
         rz = rz_new
     return x, min(it, max_iter), False
@@ -324,8 +386,9 @@ class IterativeSolver(BasisSolver):
                 refresh = iterations * solves > refresh_cost(A.shape[0]) + total
                 return Step(x, factor._replace(solves=solves, iterations=total,
                                                refresh=refresh), iterations, False, False)
-        x, c = cholesky_step(A, b, T, lam)
-        c.flags.writeable = False
+        x, c64 = cholesky_step(A, b, T, lam)
+        c = single_precision(c64) if reciprocal_condition(A, T, lam, c64) >= SINGLE_RCOND \
+            else _frozen(c64)
         fell_back = factor is not None and usable and not factor.refresh
         return Step(x, Factor(c), iterations, True, fell_back)
 
