@@ -149,6 +149,33 @@ def journal_costs(d=218, n=200):
     return out
 
 
+#: Timing fields of a row: over repeated runs of one (d, k, solver, tasks) the report
+#: gives their median (the other fields are deterministic and equal across runs).
+TIMED = ('p50_ms', 'p99_ms', 'tasks_per_s', 'probe_ms')
+
+
+def merge_runs(rows):
+    """
+    Return one row per (d, k, solver, tasks): medians of :data:`TIMED` over its runs.
+
+    Each merged row has ``runs`` (how many) and ``tasks_per_s_range`` (min, max).
+    """
+    groups = {}
+    for r in rows:
+        groups.setdefault((r['d'], r['k'], r['solver'], r['tasks']), []).append(r)
+    out = []
+    for key in sorted(groups, key=lambda g: (g[0], g[1], g[3], g[2])):
+        runs = groups[key]
+        merged = dict(runs[0])
+        for field in TIMED:
+            merged[field] = float(np.median([r[field] for r in runs]))
+        rates = [r['tasks_per_s'] for r in runs]
+        merged['runs'] = len(runs)
+        merged['tasks_per_s_range'] = (min(rates), max(rates))
+        out.append(merged)
+    return out
+
+
 def report(rows, args, elapsed):
     lines = ['# L step: exact vs iterative, through the engine (issue 30)', '',
              f'Measured {time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())} with '
@@ -157,13 +184,16 @@ def report(rows, args, elapsed):
              f'{os.cpu_count()} CPUs shared with other engineers\' test runs (load average '
              f'at the end {", ".join(f"{x:.2f}" for x in os.getloadavg())}); '
              'OPENBLAS_NUM_THREADS=OMP_NUM_THREADS=MKL_NUM_THREADS=1; run with `nice`.', '',
-             '| d | k | dk | solver | tasks | p50 (ms) | p99 (ms) | tasks/s | PCG iterations '
-             '/update | factorisations /update | fallbacks (total) | L error vs exact solve '
-             '| probe (ms) |', '|' + '---|' * 13]
-    for r in rows:
+             '| d | k | dk | solver | tasks | runs | p50 (ms) | p99 (ms) | tasks/s (range) '
+             '| PCG iterations /update | factorisations /update | fallbacks (total) '
+             '| L error vs exact solve | probe (ms) |', '|' + '---|' * 14]
+    for r in merge_runs(rows):
+        lo, hi = r['tasks_per_s_range']
+        spread = f' ({lo:.1f} - {hi:.1f})' if r['runs'] > 1 else ''
         lines.append(
             f'| {r["d"]} | {r["k"]} | {r["d"] * r["k"]} | {r["solver"]} | {r["tasks"]} | '
-            f'{r["p50_ms"]:.1f} | {r["p99_ms"]:.1f} | {r["tasks_per_s"]:.1f} | '
+            f'{r["runs"]} | {r["p50_ms"]:.1f} | {r["p99_ms"]:.1f} | '
+            f'{r["tasks_per_s"]:.1f}{spread} | '
             f'{r["iterations_per_update"]:.1f} | {r["factorisations_per_update"]:.2f} | '
             f'{r["fallbacks"]} | {r["L_error"]:.1e} | {r["probe_ms"]:.2f} |')
     lines += ['', f'* Stream of fits from fitters (`submit_task` + `submit_fit` + `step()` per '
@@ -171,8 +201,11 @@ def report(rows, args, elapsed):
               f'alpha), knowledge base in log mode, update log fsynced every '
               f'{args.log_sync_every} record(s) (`log_sync_every`). p50 / p99 / tasks/s: the '
               f'last {WINDOW} updates before the milestone (tasks/s = 1 / their mean); the '
-              'first update (the snapshot) is left out. One run per row (the 10,000-task '
-              'rows take minutes each): the machine is shared, compare rows through the '
+              'first update (the snapshot) is left out. `runs`: runs of the row, each in '
+              'a fresh process (`--repeats`, or several `--from-json` files holding the '
+              'row); with more than one, p50, p99, tasks/s and the probe are medians over '
+              'them and the range is that of tasks/s (the 10,000-task rows take minutes '
+              'each). The machine is shared: compare rows through the '
               'probe (a 500 x 500 Cholesky factorisation and solve measured at the '
               'milestone) and iterations, not only through milliseconds.',
               '* L error: ||L - L*|| / ||L*|| with L* the exact (Cholesky) solve of the '
@@ -203,6 +236,11 @@ def main(argv=None):
     p.add_argument('--journal', action='store_true',
                    help='also measure what one update-log record costs (d = 218)')
     p.add_argument('--only', default='', help='comma-separated d:k pairs to run, e.g. 218:5')
+    p.add_argument('--solvers', default='exact,iterative',
+                   help='comma-separated solvers to run (default both)')
+    p.add_argument('--repeats', type=int, default=1,
+                   help='runs of each (d, k, solver), each in a fresh process; the report '
+                        'gives medians')
     p.add_argument('--from-json', type=Path, nargs='*', default=None,
                    help='write the report from the rows of these --json files (no runs)')
     p.add_argument('--output', type=Path, default=None, help='write the Markdown table here')
@@ -213,6 +251,10 @@ def main(argv=None):
     for path in (args.output, args.json):
         if path is not None and path.exists() and not args.overwrite:
             p.error(f'{path} exists; pass --overwrite')
+    unknown = set(args.solvers.split(',')) - {'exact', 'iterative'}
+    if unknown or args.repeats < 1:
+        p.error(f'--solvers takes exact and/or iterative (got {args.solvers!r}); '
+                f'--repeats >= 1 (got {args.repeats})')
     grid = QUICK if args.quick else GRID
     if args.only:
         keep = {tuple(int(x) for x in pair.split(':')) for pair in args.only.split(',')}
@@ -226,10 +268,11 @@ def main(argv=None):
             rows += json.loads(path.read_text())
     try:
         for d, k, milestones in grid:
-            for solver in ('exact', 'iterative'):
-                kb = tmp / f'kb-{d}-{k}-{solver}'
-                rows += _isolated(run, d, k, solver, milestones, kb, args.log_sync_every)
-                shutil.rmtree(kb, ignore_errors=True)
+            for solver in args.solvers.split(','):
+                for rep in range(args.repeats):
+                    kb = tmp / f'kb-{d}-{k}-{solver}-{rep}'
+                    rows += _isolated(run, d, k, solver, milestones, kb, args.log_sync_every)
+                    shutil.rmtree(kb, ignore_errors=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     rows.sort(key=lambda r: (r['d'], r['k'], r['tasks'], r['solver']))
