@@ -35,6 +35,13 @@ def _exact_error(m):
     return float(np.linalg.norm((m.L - X)[:, solved]) / np.linalg.norm(X[:, solved]))
 
 
+def _saved_state(m, path):
+    """Save ``m`` to ``path``; return the file's (header, arrays), to edit into an old one."""
+    m.save(path)
+    return read_checked_npz(path, expected_format=elirl_mod.FORMAT_NAME,
+                            supported_versions=set(elirl_mod.SUPPORTED_VERSIONS))
+
+
 def _run(stream, check_every, **kwargs):
     m = ELIRL(kwargs.pop("k", 4), kwargs.pop("mu", 0.5), 1e-2, seed=3, **kwargs)
     worst = 0.0
@@ -165,9 +172,7 @@ def test_a_file_from_before_the_solver_loads_as_exact(tmp_path):
     m = ELIRL(3, 0.5, 1e-2, seed=3, solver="exact")
     for tid, alpha, H in _stream(41, 20, 5, 2):
         m.observe(tid, alpha, H)
-    m.save(tmp_path / "new.npz")
-    header, arrays = read_checked_npz(tmp_path / "new.npz", expected_format=elirl_mod.FORMAT_NAME,
-                                      supported_versions=set(elirl_mod.SUPPORTED_VERSIONS))
+    header, arrays = _saved_state(m, tmp_path / "new.npz")
     for key in ("solver", "solver_max_iter"):
         del header["params"][key]
     for key in ("solver_stats", "factor_state"):
@@ -189,9 +194,7 @@ def test_a_file_with_a_double_precision_factor_continues_in_double_precision(tmp
     m = ELIRL(3, 0.5, 1e-2, seed=3, solver="iterative")
     for tid, alpha, H in stream[:60]:
         m.observe(tid, alpha, H)
-    m.save(tmp_path / "new.npz")
-    header, arrays = read_checked_npz(tmp_path / "new.npz", expected_format=elirl_mod.FORMAT_NAME,
-                                      supported_versions=set(elirl_mod.SUPPORTED_VERSIONS))
+    header, arrays = _saved_state(m, tmp_path / "new.npz")
     assert arrays["factor"].dtype == np.float32
     arrays["factor"] = arrays["factor"].astype(np.float64)
     write_checked_npz(tmp_path / "old.npz", header, arrays)

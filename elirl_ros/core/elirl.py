@@ -109,7 +109,7 @@ from elirl_ros.core.lifelong.base import (LifelongBase, MetaValue, Progress, Tas
 from elirl_ros.core.lifelong.encoders import Encoder, make_encoder
 from elirl_ros.core.lifelong.model import TaskData, TaskDataLike
 from elirl_ros.core.lifelong.solvers import (DEFAULT_MAX_ITER, BasisSolver, Factor, SolverStats,
-                                             Step, make_solver)
+                                             Step, frozen_factor, make_solver)
 
 __all__ = ["ELIRL", "TaskRecord", "ELIRLStateError", "project_psd"]
 
@@ -812,7 +812,7 @@ class ELIRL(LifelongBase[TaskRecord]):
                   solver_max_iter=p.get("solver_max_iter", DEFAULT_MAX_ITER))
         obj._solver_stats = SolverStats(**header.get("solver_stats", {}))
         if "factor" in arrays:
-            obj._factor = Factor(_readonly_fortran(arrays["factor"]), *header["factor_state"])
+            obj._factor = Factor(frozen_factor(arrays["factor"]), *header["factor_state"])
         obj._rng.bit_generator.state = header["rng_state"]
         obj._update_count = int(header["update_count"])
         d = header["d"]
@@ -820,7 +820,7 @@ class ELIRL(LifelongBase[TaskRecord]):
         if w is not None:
             key = w.get("factor")
             w_factor = (obj._factor if key == "current" else
-                        Factor(_readonly_fortran(arrays["without_factor"]),
+                        Factor(frozen_factor(arrays["without_factor"]),
                                *w["factor_state"]) if key == "own"
                         else None)
             obj._without = _Without(w["task_id"], _readonly(arrays["without_A"]),
@@ -872,19 +872,6 @@ def _factor_key(factor: Optional[Factor], current: Optional[Factor]) -> Optional
     if factor is None:
         return None
     return "current" if factor is current else "own"
-
-
-def _readonly_fortran(arr: npt.NDArray[Any]) -> npt.NDArray[Any]:
-    """
-    Return a loaded factor as a read-only array in Fortran order, in its own precision.
-
-    float32 since the single-precision preconditioner; a file from before it
-    keeps its float64 factor (and so continues bit-identically).
-    """
-    dtype = np.float32 if np.asarray(arr).dtype == np.float32 else np.float64
-    out = np.asfortranarray(arr, dtype=dtype)
-    out.flags.writeable = False
-    return out
 
 
 def _add_contribution(A: FloatArray, b: FloatArray, rec: Contribution

@@ -60,7 +60,8 @@ FactorArray = npt.NDArray[Any]
 __all__ = ['SOLVERS', 'CG_RTOL', 'SINGLE_RCOND', 'DEFAULT_MAX_ITER', 'Factor', 'Step',
            'SolverStats', 'refresh_cost',
            'BasisSolver', 'ExactSolver', 'IterativeSolver', 'make_solver', 'system_matrix',
-           'cholesky_step', 'reciprocal_condition', 'single_precision', 'pcg']
+           'cholesky_step', 'reciprocal_condition', 'frozen_factor', 'single_precision',
+           'pcg']
 
 #: The L-step solvers by name (``ELIRL(solver=...)``).
 SOLVERS = ('exact', 'iterative')
@@ -196,15 +197,26 @@ def reciprocal_condition(A: FloatArray, T: int, lam: float, c: FactorArray) -> f
     return float(rcond) if info == 0 else 0.0
 
 
-def _frozen(c: FloatArray) -> FactorArray:
-    out = np.asfortranarray(c)
+def frozen_factor(c: npt.ArrayLike, dtype: Optional[Any] = None) -> FactorArray:
+    """
+    Return the factor ``c`` (dk, dk) as a read-only, Fortran-ordered array.
+
+    ``dtype``: float32 or float64; None keeps ``c``'s own precision (float32
+    stays float32, anything else becomes float64), which is how a loaded
+    factor comes back: float32 since the single-precision preconditioner, and
+    a file from before it keeps its float64 factor (so it continues
+    bit-identically).
+    """
+    if dtype is None:
+        dtype = np.float32 if np.asarray(c).dtype == np.float32 else np.float64
+    out = np.asfortranarray(c, dtype=dtype)
     out.flags.writeable = False
     return out
 
 
 def single_precision(c: FloatArray) -> FactorArray:
     """
-    Return the factor ``c`` (dk, dk) in single precision, Fortran order, read-only.
+    Return the factor ``c`` (dk, dk) in single precision (:func:`frozen_factor`).
 
     The preconditioner only steers the iteration (the residual and ``x`` stay in
     double precision), so rounding ``R`` to float32 changes how fast PCG
@@ -212,9 +224,7 @@ def single_precision(c: FloatArray) -> FactorArray:
     triangular solves of an iteration read. ``R^T R`` stays positive definite
     (a triangular ``R`` with a positive diagonal, rounded, keeps one).
     """
-    out = np.asfortranarray(c, dtype=np.float32)
-    out.flags.writeable = False
-    return out
+    return frozen_factor(c, np.float32)
 
 
 def _symmetric(A: FloatArray) -> FloatArray:
@@ -266,20 +276,22 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
         # y = (1/T) A v + lam v, reading A's upper triangle once
         return f64(blas.dsymv(inv_t, a_f, v, beta=lam, y=v, lower=0))
 
-    trsv = blas.strsv if c.dtype == np.float32 else blas.dtrsv
+    def precondition_double(v: FloatArray) -> FloatArray:
+        # R^T w = v, then R z = w
+        return f64(blas.dtrsv(c, blas.dtrsv(c, v, trans=1, lower=0), trans=0, lower=0))
 
-    def precondition(v: FloatArray) -> FloatArray:
-        # R^T w = v, then R z = w, in the factor's precision. A single-precision
-        # factor gets v scaled by a power of two (exact), so that no residual
-        # over- or underflows float32; z comes back in double precision.
+    def precondition_single(v: FloatArray) -> FloatArray:
+        # the same in float32, v scaled by a power of two (exact) first so that no
+        # residual over- or underflows float32; z comes back in double precision
         scale = 1.0
-        if c.dtype == np.float32:
-            top = float(np.max(np.abs(v))) if v.size else 0.0
-            if top > 0.0 and np.isfinite(top):
-                scale = float(np.ldexp(1.0, int(np.frexp(top)[1])))
-            v = (v / scale).astype(np.float32)
-        w = trsv(c, trsv(c, v, trans=1, lower=0), trans=0, lower=0)
+        top = float(np.max(np.abs(v))) if v.size else 0.0
+        if top > 0.0 and np.isfinite(top):
+            scale = float(np.ldexp(1.0, int(np.frexp(top)[1])))
+        w = blas.strsv(c, blas.strsv(c, (v / scale).astype(np.float32), trans=1, lower=0),
+                       trans=0, lower=0)
         return f64(np.asarray(w, dtype=np.float64) * scale)
+
+    precondition = precondition_single if c.dtype == np.float32 else precondition_double
 
     x = np.array(x0, dtype=np.float64, copy=True)
     r = b * inv_t - matvec(x)
@@ -388,7 +400,7 @@ class IterativeSolver(BasisSolver):
                                                refresh=refresh), iterations, False, False)
         x, c64 = cholesky_step(A, b, T, lam)
         c = single_precision(c64) if reciprocal_condition(A, T, lam, c64) >= SINGLE_RCOND \
-            else _frozen(c64)
+            else frozen_factor(c64)
         fell_back = factor is not None and usable and not factor.refresh
         return Step(x, Factor(c), iterations, True, fell_back)
 
