@@ -9,7 +9,7 @@ import shlex
 import sys
 
 NAMES = ("objectworld", "highway", "objectworld_small", "regimes", "variants", "navigation",
-         "crossdomain", "confirmatory")
+         "crossdomain", "confirmatory", "support_selection")
 
 
 def _parser():
@@ -38,6 +38,8 @@ def _parser():
     p.add_argument("--plan", default=None,
                    help="confirmatory only: the plan (JSON, default "
                         "results/confirmatory/plan.json)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="support_selection only: task sets run in this many processes")
     return p
 
 
@@ -71,6 +73,20 @@ def main(argv=None):
             path = confirmatory.run_plan(plan, out, command=command, progress=progress,
                                          overwrite=args.overwrite, only=args.regime)
         except (FileExistsError, ValueError, OSError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(path)
+        return 0
+    if args.name == "support_selection":
+        from elirl_ros.experiments import support_selection as S
+        out = args.out or os.path.join(
+            "results", "support_selection_quick" if args.quick else "support_selection")
+        seeds = (args.seed,) if args.seed is not None else S.DEV_SEEDS
+        try:
+            path = S.run_study(out, S.QUICK_REGIMES if args.quick else S.REGIMES, seeds,
+                               workers=args.workers, command=command,
+                               overwrite=args.overwrite, progress=progress)
+        except FileExistsError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         print(path)
