@@ -86,5 +86,6 @@ def test_a_study_runs_end_to_end_and_refuses_to_overwrite(tmp_path):
     text = open(report).read()
     assert "Development run: design data, not evidence" in text
     assert "| tiny | 3 |" in text
+    assert text.count("| mean / worst |") == 2
     with pytest.raises(FileExistsError):
         S.run_study(out, [TINY], seeds=(3,), sizes=(2, 4))

@@ -155,8 +155,8 @@ def study_regime(regime: Regime, seed: int, sizes: Sequence[int] = SIZES,
         makers[f"r{r}"] = (lambda rows: lambda task: support(rows, task))(
             shared_support(L, int(r)))
     thetas = {name: np.stack([make(t)(t.demos) for t in tasks]) for name, make in makers.items()}
-    criteria: Dict[str, Dict[str, List[float]]] = {name: {c: [] for c in CRITERIA}
-                                                  for name in makers}
+    criteria: Dict[str, Dict[str, List[float]]] = {
+        name: {c: [] for c in CRITERIA} for name in makers}
     for name, make in makers.items():
         for t in tasks:
             for c, v in fold_scores(t.mdp, t.demos, make(t)).items():
@@ -281,7 +281,8 @@ def render(result: Dict[str, Any]) -> str:
         f"chosen on the held-out steps (over {result['scales']}), `agreement` the share of "
         "held-out actions among the policy's most probable. Cells: mean EVD over MaxEnt's "
         "(`own`); a pick is `whole-set choice → its ratio / per-task choices' ratio`; the "
-        "oracle (lowest mean EVD) needs the true rewards. Command: "
+        "oracle (lowest mean EVD) needs the true rewards; the last row is the mean and the "
+        "worst over task sets (of the whole-set picks for a criterion). Command: "
         f"`{result['command']}`. Machine: {result['machine']}; "
         f"{result['seconds'] / 60:.1f} min.", ""]
     for policy in POLICIES:
@@ -299,6 +300,13 @@ def render(result: Dict[str, Any]) -> str:
                              f"{p['per_task_ratio']:.2f}")
             lines.append(f"| {e['name']} | {e['seed']} | " + " | ".join(cells) + " |")
         n = len(s["rows"])
+        cells = []
+        for o in [*options, "oracle", *CRITERIA]:
+            vals = np.array([e["ratio"][e["oracle"]] if o == "oracle" else
+                             e["picks"][o]["whole_ratio"] if o in CRITERIA else e["ratio"][o]
+                             for e in s["rows"]])
+            cells.append(f"{vals.mean():.2f} / {vals.max():.2f}")
+        lines.append("| mean / worst | | " + " | ".join(cells) + " |")
         lines += ["", "Whole-set pick equal to the oracle's: " + ", ".join(
             f"`{c}` {s['agree'][c]}/{n}" for c in CRITERIA) + ".", ""]
     return "\n".join(lines) + "\n"
