@@ -65,8 +65,8 @@ from elirl_ros.experiments.report import machine_description
 
 __all__ = ["Regime", "PLAN_FILE", "METHOD_VERSION", "VERSIONS", "MethodVersion",
            "SELECT_GRID", "FIXED",
-           "variant_task", "variant_tasks", "run_regime", "load_plan", "plan_regimes",
-           "run_plan", "render"]
+           "variant_task", "variant_tasks", "base_learners", "run_regime", "load_plan",
+           "plan_regimes", "run_plan", "write_result", "render"]
 
 PLAN_FILE = os.path.join("results", "confirmatory", "plan.json")
 L2 = 1e-2
@@ -229,6 +229,19 @@ def _final_theta(model: LifelongModel, setting: Setting, task_id: str, fit: Any,
     return np.asarray(L @ model.encode(task_id, fit, data), dtype=float)
 
 
+def base_learners(seed: int) -> Tuple[MaxEntIRL, MaxEntIRL]:
+    """
+    Return the task set's MaxEnt IRL learners: the fits' (covariance Hessian) and the refits'.
+
+    Both ``l2 = L2``; the refit learner (identity Hessian, used where only ``alpha``
+    matters: the shared support's refits) is ``TaskData.base_learner``.
+    """
+    return (MaxEntIRL(hessian=HESSIAN, l2=L2, seed=_child_seed(seed, 3),
+                      tol=MAXENT_TOL, max_iter=MAXENT_MAX_ITER),
+            MaxEntIRL(hessian="identity", l2=L2, seed=_child_seed(seed, 29),
+                      tol=MAXENT_TOL, max_iter=MAXENT_MAX_ITER))
+
+
 def run_regime(regime: Regime, seed: int, n_orderings: int,
                progress: Callable[[str], None] = _silent,
                version: str = METHOD_VERSION) -> Dict[str, Any]:
@@ -245,10 +258,7 @@ def run_regime(regime: Regime, seed: int, n_orderings: int,
     """
     t0 = time.perf_counter()
     tasks = variant_tasks(regime, seed)
-    learner = MaxEntIRL(hessian=HESSIAN, l2=L2, seed=_child_seed(seed, 3),
-                        tol=MAXENT_TOL, max_iter=MAXENT_MAX_ITER)
-    refit_learner = MaxEntIRL(hessian="identity", l2=L2, seed=_child_seed(seed, 29),
-                              tol=MAXENT_TOL, max_iter=MAXENT_MAX_ITER)
+    learner, refit_learner = base_learners(seed)
     spec = VERSIONS[version]
     fits = [learner.fit(t.mdp, t.demos) for t in tasks]
     t_fit = time.perf_counter() - t0
@@ -388,11 +398,16 @@ def run_plan(plan: Dict[str, Any], out_dir: str, *, command: str = "",
                   machine=machine_description(), seconds=time.perf_counter() - started,
                   select_grid=[dataclasses.asdict(s) for s in SELECT_GRID] if spec.select
                   else [], fixed=[dataclasses.asdict(s) for s in spec.fixed], rows=rows)
+    return write_result(result_path, result, render(result))
+
+
+def write_result(result_path: str, result: Dict[str, Any], markdown: str) -> str:
+    """Write ``result`` (JSON) to ``result_path`` and ``markdown`` to ``report.md`` beside it."""
     with open(result_path, "w") as fh:
         json.dump(result, fh, indent=1)
-    report = os.path.join(out_dir, "report.md")
+    report = os.path.join(os.path.dirname(result_path), "report.md")
     with open(report, "w") as fh:
-        fh.write(render(result))
+        fh.write(markdown)
     return report
 
 

@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import json
 import os
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
@@ -48,11 +47,11 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from elirl_ros.core.lifelong import TaskData
-from elirl_ros.core.maxent import MaxEntIRL, negative_log_likelihood, soft_policy
+from elirl_ros.core.maxent import negative_log_likelihood, soft_policy
 from elirl_ros.core.selection import Setting, split_demos
 from elirl_ros.core.variants import shared_support, support_refit
-from elirl_ros.experiments.confirmatory import (HESSIAN, L2, MAXENT_MAX_ITER, MAXENT_TOL,
-                                                POLICIES, Regime, variant_tasks)
+from elirl_ros.experiments.confirmatory import (POLICIES, Regime, base_learners,
+                                                variant_tasks, write_result)
 from elirl_ros.experiments.evaluation import TaskEvaluator
 from elirl_ros.experiments.protocol import _child_seed, _silent, evaluate_tasks
 from elirl_ros.experiments.report import machine_description
@@ -131,10 +130,7 @@ def study_regime(regime: Regime, seed: int, sizes: Sequence[int] = SIZES,
     """
     t0 = time.perf_counter()
     tasks = variant_tasks(regime, seed)
-    learner = MaxEntIRL(hessian=HESSIAN, l2=L2, seed=_child_seed(seed, 3),
-                        tol=MAXENT_TOL, max_iter=MAXENT_MAX_ITER)
-    refit = MaxEntIRL(hessian="identity", l2=L2, seed=_child_seed(seed, 29),
-                      tol=MAXENT_TOL, max_iter=MAXENT_MAX_ITER)
+    learner, refit = base_learners(seed)
     fits = [learner.fit(t.mdp, t.demos) for t in tasks]
     T = len(tasks)
     model = basis.model(_child_seed(seed, 2, 0))
@@ -208,12 +204,7 @@ def run_study(out_dir: str, regimes: Sequence[Regime] = REGIMES,
     result = dict(command=command, machine=machine_description(),
                   seconds=time.perf_counter() - started, basis=dataclasses.asdict(BASIS),
                   sizes=list(sizes), scales=list(SCALES), seeds=list(seeds), rows=rows)
-    with open(result_path, "w") as fh:
-        json.dump(result, fh, indent=1)
-    report = os.path.join(out_dir, "report.md")
-    with open(report, "w") as fh:
-        fh.write(render(result))
-    return report
+    return write_result(result_path, result, render(result))
 
 
 def picks(row: Dict[str, Any], criterion: str) -> Tuple[str, List[str]]:
