@@ -575,3 +575,63 @@ def test_support_refit_on_every_feature_is_the_plain_fit_and_zero_outside_its_ro
     for bad in ([], [0, 0], [5], [-1], [0.5]):
         with pytest.raises(ValueError, match="rows must be"):
             mdp.restrict_features(bad)
+
+
+@pytest.mark.parametrize("seed, outside_l2, feature_scale", [
+    (0, 1.0, 1.0), (1, 0.3, 1.0), (2, 30.0, 1.0),
+    (3, 1.0, 1e-3), (4, 1.0, 1e3),            # badly scaled features (ill-conditioned fits)
+    (5, 1e4, 1.0)])                            # nearly the hard support
+def test_soft_support_refit_is_stationary_for_the_per_feature_prior(
+        seed, outside_l2, feature_scale):
+    mdp, demos, rng = _random_task(seed, d=6, n_demos=3)
+    mdp = mdp.scale_features(np.r_[1.0, feature_scale, 1.0, 1.0, 1.0, 1.0])
+    learner = MaxEntIRL(l2=1e-2, tol=1e-11, max_iter=5000)
+    rows = np.sort(rng.choice(6, size=3, replace=False))
+    theta = variants.soft_support_refit(learner, mdp, demos, rows, outside_l2)
+    assert theta.shape == (6,)
+    # the gradient of NLL(theta) + sum_j w_j theta_j^2 / 2 vanishes (MAP's KKT condition)
+    w = np.full(6, outside_l2)
+    w[rows] = 1e-2
+    # in the coordinates the learner works in, beta = theta / scale (its own stopping
+    # rule: a small gradient there)
+    scale = np.sqrt(1e-2 / w)
+    value, grad = negative_log_likelihood(mdp, demos, theta)[:2]
+    stationarity = np.abs(scale * (grad + w * theta)).max()
+    if feature_scale == 1.0:
+        assert stationarity <= 1e-6 * max(1.0, value), (stationarity, value)
+
+    def J(th):
+        v, g = negative_log_likelihood(mdp, demos, th)[:2]
+        return v + 0.5 * float(w @ th ** 2), g + w * th
+
+    # the MAP objective, minimised independently (BFGS on theta itself, from zero):
+    # no lower value than the soft refit's
+    best = scipy.optimize.minimize(J, np.zeros(6), jac=True, method="BFGS",
+                                   options=dict(gtol=1e-10, maxiter=10000))
+    assert J(theta)[0] <= best.fun + 1e-9 * max(1.0, abs(best.fun)), (J(theta)[0], best.fun)
+
+
+def test_soft_support_refit_limits_and_refusals():
+    mdp, demos, _ = _random_task(7, d=5, n_demos=3)
+    learner = MaxEntIRL(l2=1e-2, tol=1e-10, max_iter=5000)
+    # outside_l2 = l2: the plain fit on every feature
+    np.testing.assert_allclose(variants.soft_support_refit(learner, mdp, demos, [0, 3], 1e-2),
+                               learner.fit(mdp, demos).alpha, rtol=1e-6, atol=1e-8)
+    # a very strong prior outside: the hard support's refit
+    hard, _ = support_refit(learner, mdp, demos, [0, 3])
+    soft = variants.soft_support_refit(learner, mdp, demos, [0, 3], 1e8)
+    np.testing.assert_allclose(soft, hard, atol=1e-4)
+    assert np.abs(soft[[1, 2, 4]]).max() < 1e-4
+    for bad in (0.0, -1.0, np.inf, True):
+        with pytest.raises(ValueError, match="outside_l2"):
+            variants.soft_support_refit(learner, mdp, demos, [0], bad)
+    with pytest.raises(ValueError, match="l2 > 0"):
+        variants.soft_support_refit(MaxEntIRL(l2=0.0), mdp, demos, [0], 1.0)
+    with pytest.raises(ValueError, match="scale_features"):
+        variants.soft_support_refit(learner, object(), demos, [0], 1.0)
+    for bad in (np.ones(4), np.r_[np.ones(4), 0.0], np.r_[np.ones(4), np.nan]):
+        with pytest.raises(ValueError, match="scale must be"):
+            mdp.scale_features(bad)
+    scaled = mdp.scale_features(np.arange(1.0, 6.0))
+    np.testing.assert_array_equal(scaled.features, mdp.features * np.arange(1.0, 6.0))
+    assert not scaled.features.flags.writeable

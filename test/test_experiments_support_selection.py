@@ -72,11 +72,12 @@ def test_picks_follow_each_criterion_direction():
 
 def test_a_study_runs_end_to_end_and_refuses_to_overwrite(tmp_path):
     out = str(tmp_path / "study")
-    report = S.run_study(out, [TINY], seeds=(3,), sizes=(2, 4), command="test")
+    report = S.run_study(out, [TINY], seeds=(3,), sizes=(2, 4), soft=((2, 1.0),),
+                         command="test")
     with open(os.path.join(out, "result.json")) as fh:
         result = json.load(fh)
     row = result["rows"][0]
-    assert row["options"] == ["own", "r2", "r4"]
+    assert row["options"] == ["own", "r2", "r4", "soft2-1"]
     for option in row["options"]:
         for policy in ("soft", "greedy"):
             values = np.asarray(row["evd"][option][policy])

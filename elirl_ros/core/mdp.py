@@ -360,6 +360,40 @@ class TabularMDP:
         out._features = _readonly(np.ascontiguousarray(self._features[:, idx]))
         return out
 
+    def scale_features(self, scale: npt.ArrayLike) -> "TabularMDP":
+        """
+        Return this MDP with feature column ``j`` multiplied by ``scale[j]`` (same transitions).
+
+        A MaxEnt IRL fit of the scaled MDP with the prior ``(l2 / 2) ||beta||^2``
+        is the fit of this one with the per-feature prior ``sum_j (l2 / scale_j^2)
+        theta_j^2 / 2``, ``theta = scale * beta``
+        (:func:`elirl_ros.core.variants.soft_support_refit`).
+
+        Parameters
+        ----------
+        scale : array-like of shape (d,)
+            Finite, > 0.
+
+        Returns
+        -------
+        TabularMDP
+            Features of shape (S, d), ``F * scale``; ``P`` is shared (read-only).
+
+        Raises
+        ------
+        ValueError
+            On a ``scale`` of another shape, or with an entry that is not finite and > 0.
+
+        """
+        sc = np.asarray(scale, dtype=np.float64)
+        if sc.shape != (self.n_features,) or not np.all(np.isfinite(sc)) or np.any(sc <= 0):
+            raise ValueError(f"scale must be {self.n_features} finite values > 0; got shape "
+                             f"{sc.shape}")
+        out = TabularMDP.__new__(TabularMDP)
+        out.__dict__.update(self.__dict__)
+        out._features = _readonly(np.ascontiguousarray(self._features * sc))
+        return out
+
     def __repr__(self) -> str:
         time = (f"horizon={self._horizon}" if self.is_finite_horizon
                 else f"discount={self._discount}")

@@ -131,6 +131,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import warnings
 from typing import (TYPE_CHECKING, Any, Dict, Mapping, Optional, Protocol, Tuple, Union,
                     runtime_checkable)
@@ -158,6 +159,7 @@ __all__ = [
     "row_group_kkt_violation",
     "shared_support",
     "support_refit",
+    "soft_support_refit",
 ]
 
 #: ELIRL's encoding modes: the paper's, direct encoding, the MAP base learner.
@@ -864,6 +866,59 @@ def shared_support(L: npt.ArrayLike, size: int) -> npt.NDArray[np.intp]:
     norms = np.linalg.norm(L_a, axis=1)
     ranked = np.argsort(-norms, kind="stable")[:int(size)]
     return np.sort(ranked[norms[ranked] > 0.0])
+
+
+def soft_support_refit(learner: Any, task: Any, demos: Any, rows: npt.ArrayLike,
+                       outside_l2: float) -> FloatArray:
+    """
+    Refit one task on all features, with a stronger prior outside the support ``rows``.
+
+    The MAP reward of MaxEnt IRL with the prior ``sum_j w_j theta_j^2 / 2``, ``w_j =
+    learner.l2`` on ``rows`` and ``outside_l2`` elsewhere: a feature outside the
+    shared support is not removed (as :func:`support_refit` does) but has to earn
+    its weight, so a task whose reward uses a feature the support missed can still
+    use it. Computed as the learner's own fit on the MDP with the features outside
+    ``rows`` scaled by ``sqrt(l2 / outside_l2)``
+    (:meth:`elirl_ros.core.mdp.TabularMDP.scale_features`).
+
+    Parameters
+    ----------
+    learner : MaxEntIRL
+        Its ``l2`` (> 0) is the prior on the support.
+    task : TabularMDP
+        The task.
+    demos
+        The task's demonstrations.
+    rows : array-like of int, shape (r,)
+        The support (:func:`shared_support`).
+    outside_l2 : float > 0
+        The prior's weight on every other feature.
+
+    Returns
+    -------
+    ndarray of shape (d,)
+
+    Raises
+    ------
+    ValueError
+        On a learner without a positive ``l2``, a task that cannot scale its
+        features, or an ``outside_l2`` that is not finite and > 0.
+
+    """
+    l2 = getattr(learner, "l2", None)
+    if isinstance(l2, bool) or not isinstance(l2, numbers.Real) or not float(l2) > 0:
+        raise ValueError(f"a soft support needs a base learner with l2 > 0; got l2={l2!r}")
+    if isinstance(outside_l2, bool) or not isinstance(outside_l2, numbers.Real) \
+            or not np.isfinite(outside_l2) or outside_l2 <= 0:
+        raise ValueError(f"outside_l2 must be a finite float > 0; got {outside_l2!r}")
+    scale_features = getattr(task, "scale_features", None)
+    if scale_features is None:
+        raise ValueError(f"a soft support needs a task with scale_features (a TabularMDP); "
+                         f"got {type(task).__name__}")
+    scale = np.full(int(task.n_features), float(np.sqrt(float(l2) / float(outside_l2))))
+    scale[np.asarray(rows, dtype=np.intp).reshape(-1)] = 1.0
+    fit = learner.fit(scale_features(scale), demos)
+    return f64(np.asarray(fit.alpha, dtype=np.float64) * scale)
 
 
 def support_refit(learner: Any, task: Any, demos: Any, rows: npt.ArrayLike

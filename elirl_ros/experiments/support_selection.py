@@ -13,6 +13,10 @@ For one basis configuration (:data:`BASIS`, method version 2's ``support-r16``
 basis), one ordering per task set, and each *option* (the support refit at each
 size in :data:`SIZES`, and ``own``: the task's MaxEnt IRL on all features):
 
+and two *soft supports* (:data:`SOFT`: all features, the ones outside the 16-feature
+support under a stronger prior, :func:`elirl_ros.core.variants.soft_support_refit`;
+a design for issue 25's "no all-or-nothing feature lottery"):
+
 * EVD (spec 6.5, soft and greedy) of the option's reward refitted on all the task's
   demonstrations (what the option would serve);
 * three held-out criteria from the task's two folds
@@ -49,20 +53,23 @@ import numpy as np
 from elirl_ros.core.lifelong import TaskData
 from elirl_ros.core.maxent import negative_log_likelihood, soft_policy
 from elirl_ros.core.selection import Setting, split_demos
-from elirl_ros.core.variants import shared_support, support_refit
+from elirl_ros.core.variants import shared_support, soft_support_refit, support_refit
 from elirl_ros.experiments.confirmatory import (POLICIES, Regime, base_learners,
                                                 variant_tasks, write_result)
 from elirl_ros.experiments.evaluation import TaskEvaluator
 from elirl_ros.experiments.protocol import _child_seed, _silent, evaluate_tasks
 from elirl_ros.experiments.report import machine_description
 
-__all__ = ["BASIS", "SIZES", "SCALES", "CRITERIA", "DEV_SEEDS", "REGIMES", "fold_scores",
+__all__ = ["BASIS", "SIZES", "SOFT", "SCALES", "CRITERIA", "DEV_SEEDS", "REGIMES", "fold_scores",
            "study_regime", "run_study", "render"]
 
 #: the basis the supports are read from (method version 2's ``support-r16`` basis)
 BASIS = Setting("basis", 10, 0.1, 0.01, 10.0, 16)
 #: support sizes compared (with ``own``, all features)
 SIZES = (4, 8, 16, 32)
+#: soft supports compared: (size, prior weight outside the support); the learner's
+#: l2 (0.01) on the support (:func:`elirl_ros.core.variants.soft_support_refit`)
+SOFT = ((16, 0.3), (16, 3.0))
 #: reward scales the ``calibrated`` criterion minimises over
 SCALES = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
 #: criterion -> +1 (lower is better) or -1 (higher is better)
@@ -115,14 +122,15 @@ def fold_scores(mdp: Any, demos: Sequence[Any],
 
 
 def study_regime(regime: Regime, seed: int, sizes: Sequence[int] = SIZES,
-                 basis: Setting = BASIS) -> Dict[str, Any]:
+                 basis: Setting = BASIS,
+                 soft: Sequence[Tuple[int, float]] = SOFT) -> Dict[str, Any]:
     """
     Every option's EVD and held-out criteria on one task set (module docstring).
 
     Returns
     -------
     dict with
-        ``options`` : list of str (``own``, then ``r<size>``)
+        ``options`` : list of str (``own``, ``r<size>``, then ``soft<size>-<outside>``)
         ``evd`` : dict option -> policy -> list of T floats
         ``criteria`` : dict option -> criterion -> list of T floats
         ``seconds`` : float
@@ -146,10 +154,17 @@ def study_regime(regime: Regime, seed: int, sizes: Sequence[int] = SIZES,
     def support(rows: np.ndarray, task: Any) -> Callable[[Sequence[Any]], np.ndarray]:
         return lambda demos: support_refit(refit, task.mdp, list(demos), rows)[0]
 
+    def soft_rule(rows: np.ndarray, outside: float, task: Any
+                  ) -> Callable[[Sequence[Any]], np.ndarray]:
+        return lambda demos: soft_support_refit(refit, task.mdp, list(demos), rows, outside)
+
     makers: Dict[str, Callable[[Any], Callable[[Sequence[Any]], np.ndarray]]] = {"own": own}
     for r in sizes:
         makers[f"r{r}"] = (lambda rows: lambda task: support(rows, task))(
             shared_support(L, int(r)))
+    for r, outside in soft:
+        makers[f"soft{r}-{outside:g}"] = (lambda rows, w: lambda task: soft_rule(rows, w, task))(
+            shared_support(L, int(r)), float(outside))
     thetas = {name: np.stack([make(t)(t.demos) for t in tasks]) for name, make in makers.items()}
     criteria: Dict[str, Dict[str, List[float]]] = {
         name: {c: [] for c in CRITERIA} for name in makers}
@@ -164,14 +179,18 @@ def study_regime(regime: Regime, seed: int, sizes: Sequence[int] = SIZES,
                 criteria=criteria, seconds=time.perf_counter() - t0)
 
 
-def _run_one(args: Tuple[Regime, int, Tuple[int, ...]]) -> Dict[str, Any]:
-    regime, seed, sizes = args
-    return study_regime(regime, seed, sizes)
+Job = Tuple[Regime, int, Tuple[int, ...], Tuple[Tuple[int, float], ...]]
+
+
+def _run_one(job: Job) -> Dict[str, Any]:
+    regime, seed, sizes, soft = job
+    return study_regime(regime, seed, sizes, soft=soft)
 
 
 def run_study(out_dir: str, regimes: Sequence[Regime] = REGIMES,
-              seeds: Sequence[int] = DEV_SEEDS, sizes: Sequence[int] = SIZES, *,
-              workers: int = 1, command: str = "", overwrite: bool = False,
+              seeds: Sequence[int] = DEV_SEEDS, sizes: Sequence[int] = SIZES,
+              soft: Sequence[Tuple[int, float]] = SOFT, *, workers: int = 1,
+              command: str = "", overwrite: bool = False,
               progress: Callable[[str], None] = _silent) -> str:
     """
     Run :func:`study_regime` on every regime and seed; write ``result.json`` and ``report.md``.
@@ -186,7 +205,9 @@ def run_study(out_dir: str, regimes: Sequence[Regime] = REGIMES,
     if os.path.exists(result_path) and not overwrite:
         raise FileExistsError(f"{result_path} exists; pass --overwrite to replace it")
     os.makedirs(out_dir, exist_ok=True)
-    jobs = [(r, int(s), tuple(int(v) for v in sizes)) for r in regimes for s in seeds]
+    soft_t = tuple((int(r), float(w)) for r, w in soft)
+    jobs: List[Job] = [(r, int(s), tuple(int(v) for v in sizes), soft_t)
+                       for r in regimes for s in seeds]
     started = time.perf_counter()
     rows: List[Optional[Dict[str, Any]]] = [None] * len(jobs)
     if workers > 1:
@@ -203,7 +224,8 @@ def run_study(out_dir: str, regimes: Sequence[Regime] = REGIMES,
             progress(f"{job[0].name} seed {job[1]} done ({time.perf_counter() - started:.0f} s)")
     result = dict(command=command, machine=machine_description(),
                   seconds=time.perf_counter() - started, basis=dataclasses.asdict(BASIS),
-                  sizes=list(sizes), scales=list(SCALES), seeds=list(seeds), rows=rows)
+                  sizes=list(sizes), soft=[list(x) for x in soft_t], scales=list(SCALES),
+                  seeds=list(seeds), rows=rows)
     return write_result(result_path, result, render(result))
 
 
@@ -266,7 +288,9 @@ def render(result: Dict[str, Any]) -> str:
         f"{result['seeds']} are development seeds (no confirmatory plan uses them).", "",
         f"Basis: ELIRL k={b['k']}, μ={b['mu']:g}, λ={b['lam']:g}, ρ={b['rho']:g} (method "
         "version 2's), one ordering per task set. Options: `own` (each task's MaxEnt IRL on "
-        "all features) and `rR` (the task refitted on the R largest rows of L). Criteria "
+        "all features), `rR` (the task refitted on the R largest rows of L) and `softR-W` "
+        "(the task refitted on all features with the prior weight W instead of l2 = 0.01 "
+        "outside the R largest rows: a soft support). Criteria "
         "from the task's two held-out folds (no true reward): `nll` held-out MaxEnt NLL "
         "(what the selection serves by), `calibrated` the same with the reward's scale "
         f"chosen on the held-out steps (over {result['scales']}), `agreement` the share of "
