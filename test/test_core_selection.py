@@ -8,7 +8,7 @@ import pytest
 from elirl_ros.core.elirl import ELIRL
 from elirl_ros.core.lifelong import LifelongModel, TaskData
 from elirl_ros.core.maxent import MaxEntIRL, negative_log_likelihood
-from elirl_ros.core.selection import (OWN, Candidate, PrequentialSelector,
+from elirl_ros.core.selection import (OWN, Candidate, PrequentialSelector, Setting,
                                       held_out_folds, held_out_nll, paper_reward,
                                       split_demos, support_reward)
 from elirl_ros.domains.objectworld import objectworld_task
@@ -178,6 +178,40 @@ def test_support_rule_refits_on_the_fold_only(tasks, learner):
     want, _ = support_refit(refit, task.mdp, list(fold.train), rows)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
     assert np.count_nonzero(got) <= 3
+
+
+def test_soft_support_reads_out_and_scores_folds_with_the_soft_refit(tasks, learner):
+    from elirl_ros.core.lifelong.readout import SoftSupportReadout, make_readout
+    from elirl_ros.core.variants import shared_support, soft_support_refit
+
+    refit = MaxEntIRL(hessian="identity", l2=1e-2, tol=1e-6)
+    setting = Setting("soft", 2, 0.1, 0.01, 1.0, 3, 0.5)
+    assert setting.label().endswith("r=3, outside l2=0.5")
+    model = setting.model(0)
+    assert isinstance(model.readout, SoftSupportReadout)
+    datas = [TaskData(task=t.mdp, demos=t.demos, base_learner=refit) for t in tasks[:4]]
+    for task, data in zip(tasks[:4], datas):
+        model.observe(task.task_id, learner.fit(task.mdp, task.demos), data)
+    rows = shared_support(model.L, 3)
+    for task, data in zip(tasks[:4], datas):
+        got = model.theta(task.task_id, data)
+        want = soft_support_refit(refit, task.mdp, list(task.demos), rows, 0.5)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        # every feature may carry weight (the hard support's refit has 3 at most)
+        assert np.count_nonzero(got) > 3
+        np.testing.assert_array_equal(model.theta(task.task_id, data), got)   # cached
+    task = tasks[4]
+    fold = held_out_folds(learner, task.mdp, task.demos)[0]
+    data = TaskData(task=task.mdp, demos=task.demos, base_learner=refit)
+    np.testing.assert_allclose(setting.candidate(0).reward(model, fold, data),
+                               soft_support_refit(refit, task.mdp, list(fold.train), rows,
+                                                  0.5), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="needs support_size"):
+        make_readout(0, 0.5)
+    for bad in (-1.0, float("inf"), True):
+        with pytest.raises(ValueError, match="support_outside_l2"):
+            make_readout(3, bad)
+    assert type(make_readout(3, 0.0)).__name__ == "SupportReadout"
 
 
 def test_tasks_with_one_shared_reward_direction_are_served_by_the_basis(learner):

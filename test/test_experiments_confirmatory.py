@@ -101,6 +101,17 @@ def test_version_2_runs_its_fixed_methods_only(tmp_path):
         C.run_plan(plan, str(tmp_path / "v9"), version="9")
 
 
+def test_version_3_runs_the_hard_and_the_soft_support(tmp_path):
+    plan = _plan(tmp_path, "confirm")
+    report = C.run_plan(plan, str(tmp_path / "v3"), version="3")
+    result = json.load(open(tmp_path / "v3" / "result-v3.json"))
+    assert set(result["rows"][0]["evd"]) == {"maxent", "support-r16", "soft-support"}
+    soft = np.asarray(result["rows"][0]["evd"]["soft-support"]["soft"])
+    assert soft.shape == (1, 3) and np.all(np.isfinite(soft))
+    text = open(report).read()
+    assert "soft: prior weight 3 outside the support" in text
+
+
 def test_a_version_does_not_run_on_the_plan_it_was_designed_on(tmp_path, monkeypatch):
     plan = _plan(tmp_path, "confirm")
     monkeypatch.setitem(C.VERSIONS, "2", C.MethodVersion(C.VERSIONS["2"].fixed, False,
@@ -142,7 +153,15 @@ def test_the_committed_plans_are_valid_and_use_fresh_seeds():
         assert len(set(names)) == len(names)
         grid = {(r["size"], r["n_demos"]) for r in plan["regimes"]}
         assert {(s, m) for s in (8, 16, 32) for m in (1, 2, 4, 8)} <= grid
+    plan3 = C.load_plan(os.path.join(ROOT, "results", "confirmatory_3", "plan.json"))
+    assert plan3["stage"] == "confirm" and plan3["regimes"] == plan2["regimes"]
+    from elirl_ros.experiments.support_selection import DEV_SEEDS
+    assert not set(plan3["seeds"]) & (set(plan1["seeds"]) | set(plan2["seeds"])
+                                      | set(DEV_SEEDS) | {0, 1, 2, 3, 1000})
     assert not set(plan1["seeds"]) & set(plan2["seeds"])
     # version 2 was designed on plan 1's results: the guard names plan 1 exactly
     assert C.VERSIONS["2"].designed_on == (plan1["sha256"],)
     assert plan2["sha256"] not in C.VERSIONS["2"].designed_on
+    # version 3 on plans 1 and 2 (and the development study)
+    assert C.VERSIONS["3"].designed_on == (plan1["sha256"], plan2["sha256"])
+    assert plan3["sha256"] not in C.VERSIONS["3"].designed_on

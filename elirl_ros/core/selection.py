@@ -41,7 +41,7 @@ from elirl_ros.core.base import FloatArray, TaskFit
 from elirl_ros.core.lifelong import LifelongModel, TaskDataLike
 from elirl_ros.core.maxent import negative_log_likelihood
 from elirl_ros.core.mdp import Demo, TabularMDP
-from elirl_ros.core.variants import shared_support, support_refit
+from elirl_ros.core.variants import shared_support, soft_support_refit, support_refit
 
 __all__ = ["OWN", "split_demos", "HeldOut", "held_out_folds", "held_out_nll", "paper_reward",
            "support_reward", "Candidate", "Setting", "DEFAULT_GRID", "PrequentialSelector"]
@@ -174,14 +174,15 @@ def paper_reward(model: LifelongModel, fold: HeldOut, data: TaskDataLike) -> Flo
     return np.asarray(L @ model.encode(None, fold.fit, data), dtype=float)
 
 
-def support_reward(size: int) -> RewardRule:
+def support_reward(size: int, outside_l2: float = 0.0) -> RewardRule:
     """
     Rule for a shared-support configuration (``support_size = size``).
 
     The fold's reward is the base learner (``data.base_learner``) refitted on the
     fold's training demonstrations over the ``size`` features with the largest
     row norms of the current ``L`` (:func:`elirl_ros.core.variants.shared_support`,
-    :func:`~elirl_ros.core.variants.support_refit`); zeros before any ``L``.
+    :func:`~elirl_ros.core.variants.support_refit`; with ``outside_l2 > 0`` every
+    feature, :func:`~elirl_ros.core.variants.soft_support_refit`); zeros before any ``L``.
     """
     size = int(size)
     if size < 1:
@@ -192,6 +193,9 @@ def support_reward(size: int) -> RewardRule:
         if L is None:
             return np.zeros(np.asarray(fold.fit.alpha).shape[0])
         rows = np.asarray(shared_support(L, size), dtype=np.intp)
+        if outside_l2:
+            return soft_support_refit(data.base_learner, data.task, list(fold.train), rows,
+                                      outside_l2)
         theta, _ = support_refit(data.base_learner, data.task, list(fold.train), rows)
         return np.asarray(theta, dtype=float)
 
@@ -235,6 +239,9 @@ class Setting:
         Group-lasso weight over the rows of L (0: the paper's L step).
     support : int
         > 0: rewards refitted on the ``support`` largest rows of L (shared support).
+    outside_l2 : float
+        > 0 (with ``support``): the soft support, every feature refitted with this
+        prior weight outside the support (:func:`elirl_ros.core.variants.soft_support_refit`).
 
     """
 
@@ -244,6 +251,7 @@ class Setting:
     lam: float
     rho: float = 0.0
     support: int = 0
+    outside_l2: float = 0.0
 
     def label(self) -> str:
         """Short human-readable settings."""
@@ -252,6 +260,8 @@ class Setting:
             out += f", ρ={self.rho:g}"
         if self.support:
             out += f", r={self.support}"
+        if self.outside_l2:
+            out += f", outside l2={self.outside_l2:g}"
         return out
 
     def model(self, seed: int = 0) -> LifelongModel:
@@ -259,11 +269,11 @@ class Setting:
         from elirl_ros.core.elirl import ELIRL
         from elirl_ros.core.lifelong import make_readout
         return LifelongModel(ELIRL(self.k, self.mu, self.lam, seed=seed, rho=self.rho),
-                             make_readout(self.support))
+                             make_readout(self.support, self.outside_l2))
 
     def candidate(self, seed: int = 0) -> "Candidate":
         """Return a :class:`Candidate` of this configuration (with its fold reward rule)."""
-        rule = support_reward(self.support) if self.support else paper_reward
+        rule = support_reward(self.support, self.outside_l2) if self.support else paper_reward
         return Candidate(self.model(seed), rule, self.label())
 
 

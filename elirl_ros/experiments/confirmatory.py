@@ -18,7 +18,10 @@ optimistic on those seeds; its numbers do not have to travel. Here:
 Method versions (:data:`VERSIONS`): version 1 (plan 1, ``results/confirmatory``) runs
 the methods below; version 2 (plan 2, ``results/confirmatory_2``; designed on plan 1's
 results) runs ``maxent`` and the shared supports ``support`` and ``support-r16``
-(:data:`SELECT_GRID`'s last entry) only.
+(:data:`SELECT_GRID`'s last entry) only; version 3 (plan 3, ``results/confirmatory_3``;
+designed on plans 1 and 2 and the development study
+:mod:`elirl_ros.experiments.support_selection`) runs ``maxent``, ``support-r16`` and
+the soft shared support ``soft-support`` (:data:`SOFT_SUPPORT`).
 
 Methods of version 1 (all on the same fits, orderings and tasks):
 
@@ -64,7 +67,7 @@ from elirl_ros.experiments.protocol import _child_seed, _silent, evaluate_tasks,
 from elirl_ros.experiments.report import machine_description
 
 __all__ = ["Regime", "PLAN_FILE", "METHOD_VERSION", "VERSIONS", "MethodVersion",
-           "SELECT_GRID", "FIXED",
+           "SELECT_GRID", "FIXED", "SOFT_SUPPORT",
            "variant_task", "variant_tasks", "base_learners", "run_regime", "load_plan",
            "plan_regimes", "run_plan", "write_result", "render"]
 
@@ -118,9 +121,20 @@ VERSIONS: Dict[str, MethodVersion] = {
         "plan 1 (its design data) it was the only configuration never worse than MaxEnt "
         "by more than one s.e.; the selection is not rerun (plan 1 confirmed it fails)"),
 }
+#: plan 2 (``results/confirmatory_2/plan.json``, seed 61729)
+PLAN_2_SHA256 = "e8ebff279074707a74498df8ec0b281df098ec493e8e1e2540b935ffbd455b11"
+#: method version 3's method: the soft shared support
+SOFT_SUPPORT = Setting("soft-support", 10, 0.1, 0.01, 10.0, 16, 3.0)
+VERSIONS["3"] = MethodVersion(
+    (SELECT_GRID[-1], SOFT_SUPPORT), False, (PLAN_1_SHA256, PLAN_2_SHA256),
+    "the soft shared support (soft-support: k = 10, mu = 0.1, rho = 10, every feature refitted "
+    "with l2 = 0.01 on the 16 largest rows of L and the prior weight 3 outside them), designed "
+    "on the development study results/support_selection (seeds 101, 102: mean 0.88x MaxEnt's "
+    "soft EVD, worst task set 1.33x, against 0.91x and 1.55x for the hard support) and on plans "
+    "1 and 2; support-r16 (version 2's method) beside it")
 #: the current version (bump when a method's code or settings change; each runs once
 #: per plan)
-METHOD_VERSION = "2"
+METHOD_VERSION = "3"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -435,7 +449,9 @@ def render(result: Dict[str, Any]) -> str:
         lines += ["**Development run: design data, not evidence.** Nothing here is a claim.", ""]
     fixed = "; ".join(f"`{f['name']}` ELIRL (k={f['k']}, μ={f['mu']:g}, λ={f['lam']:g}"
                       + (f", ρ={f['rho']:g}, shared support r={f['support']}"
-                         if f["support"] else "") + ")" for f in result["fixed"])
+                         if f["support"] else "")
+                      + (f", soft: prior weight {f['outside_l2']:g} outside the support"
+                         if f.get("outside_l2") else "") + ")" for f in result["fixed"])
     lines += [
         f"Plan `{plan.get('path', PLAN_FILE)}` "
         f"(sha256 `{plan['sha256'][:12]}`), seeds {plan['seeds']}, {plan['n_orderings']} "

@@ -9,9 +9,13 @@ Reward read-outs: how a lifelong learner's state becomes a task's ``theta_t``.
   :func:`~elirl_ros.core.variants.support_refit`; meant with ``rho > 0``). ``L``, the
   codes and every update are those of the basis read-out: only the rewards differ. A
   refit is cached per task and recomputed only when the support or the task's
-  demonstrations change.
+  demonstrations change;
+* :class:`SoftSupportReadout` (``support_size > 0`` and ``outside_l2 > 0``): the same
+  refit on every feature, the ones outside the support under the prior weight
+  ``outside_l2`` instead of removed
+  (:func:`~elirl_ros.core.variants.soft_support_refit`).
 
-:func:`make_readout` builds one from ``support_size``.
+:func:`make_readout` builds one from ``support_size`` and ``outside_l2``.
 """
 
 from __future__ import annotations
@@ -22,13 +26,13 @@ from typing import TYPE_CHECKING, Any, Dict, Optional, Tuple
 import numpy as np
 
 from elirl_ros.core.base import FloatArray
-from elirl_ros.core.variants import shared_support, support_refit
+from elirl_ros.core.variants import shared_support, soft_support_refit, support_refit
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from elirl_ros.core.lifelong.base import TaskId
     from elirl_ros.core.lifelong.model import TaskDataLike
 
-__all__ = ['Readout', 'BasisReadout', 'SupportReadout', 'make_readout']
+__all__ = ['Readout', 'BasisReadout', 'SupportReadout', 'SoftSupportReadout', 'make_readout']
 
 
 class Readout:
@@ -94,12 +98,16 @@ class SupportReadout(Readout):
         hit = self._cache.get(task_id)
         if hit is not None and hit[0] == rows and hit[1] == n_demos:
             return hit[2].copy()
-        theta, _ = support_refit(data.base_learner, data.task, list(data.demos),
-                                 np.asarray(rows, dtype=np.intp))
-        theta = np.asarray(theta, dtype=np.float64)
+        theta = np.asarray(self._refit(data, np.asarray(rows, dtype=np.intp)),
+                           dtype=np.float64)
         theta.setflags(write=False)
         self._cache[task_id] = (rows, n_demos, theta)
         return theta.copy()
+
+    def _refit(self, data: 'TaskDataLike', rows: 'np.ndarray') -> FloatArray:
+        """Return the task's reward refitted on the support ``rows`` (r,): (d,)."""
+        theta, _ = support_refit(data.base_learner, data.task, list(data.demos or ()), rows)
+        return theta
 
     def fit_refusal(self) -> Optional[str]:
         """Return why a fit is refused: the refit needs the task's demonstrations."""
@@ -107,6 +115,57 @@ class SupportReadout(Readout):
                 "support, which needs the task's demonstrations, not a fit")
 
 
-def make_readout(support_size: int = 0) -> Readout:
-    """Return :class:`SupportReadout` for ``support_size > 0``, else :class:`BasisReadout`."""
-    return SupportReadout(support_size) if support_size else BasisReadout()
+class SoftSupportReadout(SupportReadout):
+    """
+    Each reward is the task refitted on every feature, with a stronger prior off the support.
+
+    :func:`elirl_ros.core.variants.soft_support_refit`: the base learner's ``l2`` on
+    the ``size`` features with the largest row norms of ``L``, ``outside_l2`` on
+    the others (a feature the support missed can still carry reward, at a price).
+
+    Parameters
+    ----------
+    size : int >= 1
+        Number of features (rows of ``L``) in the shared support.
+    outside_l2 : float > 0
+        The prior weight on the features outside it.
+
+    """
+
+    def __init__(self, size: int, outside_l2: float) -> None:
+        super().__init__(size)
+        if isinstance(outside_l2, bool) or not isinstance(outside_l2, numbers.Real) \
+                or not np.isfinite(outside_l2) or outside_l2 <= 0:
+            raise ValueError(f'support_outside_l2 must be a finite float > 0; got '
+                             f'{outside_l2!r}')
+        self.outside_l2: float = float(outside_l2)
+
+    def __repr__(self) -> str:
+        return f'SoftSupportReadout(size={self.size}, outside_l2={self.outside_l2!r})'
+
+    def check(self, task_id: 'TaskId', data: 'TaskDataLike') -> None:
+        """Refuse what :class:`SupportReadout` refuses, and a task that cannot scale features."""
+        super().check(task_id, data)
+        if not hasattr(data.task, 'scale_features'):
+            raise ValueError(f'support_outside_l2 refits with scaled features, which needs '
+                             f'a discrete task (TabularMDP); task {task_id!r} is not one')
+
+    def _refit(self, data: 'TaskDataLike', rows: 'np.ndarray') -> FloatArray:
+        return soft_support_refit(data.base_learner, data.task, list(data.demos or ()), rows,
+                                  self.outside_l2)
+
+
+def make_readout(support_size: int = 0, outside_l2: float = 0.0) -> Readout:
+    """
+    Return the read-out of ``support_size`` and ``outside_l2`` (module docstring).
+
+    :class:`BasisReadout` for ``support_size = 0``; :class:`SupportReadout` for
+    ``support_size > 0`` and ``outside_l2 = 0``; :class:`SoftSupportReadout` for both
+    > 0. ``outside_l2 > 0`` without a support is refused (``ValueError``).
+    """
+    if outside_l2 and not support_size:
+        raise ValueError(f'support_outside_l2={outside_l2!r} needs support_size > 0')
+    if not support_size:
+        return BasisReadout()
+    return SoftSupportReadout(support_size, outside_l2) if outside_l2 \
+        else SupportReadout(support_size)
