@@ -267,6 +267,46 @@ def test_support_rewards_are_refits_on_the_top_rows_of_L_and_everything_else_is_
         LearnerEngine(config(knowledge_base=str(kb), rho=0.05, support_size=3))
 
 
+def test_a_soft_support_is_validated_kept_and_reads_out_the_soft_refit(tmp_path):
+    """support_outside_l2 > 0: theta_t = soft_support_refit(L's support); L as without it."""
+    with pytest.raises(ValueError, match=r'needs support_size > 0'):
+        EngineConfig(support_outside_l2=1.0)
+    with pytest.raises(ValueError, match=r'support_outside_l2 must be'):
+        EngineConfig(support_size=2, support_outside_l2=-1.0)
+    with pytest.raises(ValueError, match=r'support_size must be 0'):
+        EngineConfig(support_size=2, support_outside_l2=1.0, cross_domain=True)
+    assert 'support_outside_l2' not in EngineConfig(support_size=2).learning_params()
+    assert EngineConfig(support_size=2, support_outside_l2=0.5).learning_params()[
+        'support_outside_l2'] == 0.5
+    from elirl_ros.bag.__main__ import learn_from_bag
+    from elirl_ros.core.maxent import MaxEntIRL
+    from elirl_ros.core.variants import shared_support, soft_support_refit
+    msgs = stream(n_tasks=4, n_demos=2)
+    path = tmp_path / 'stream.mcap'
+    write_bag(path, msgs)
+    cfg = config(rho=0.05, support_size=2, support_outside_l2=0.5)
+    eng, _ = learn_from_bag(str(path), cfg)
+    hard, _ = learn_from_bag(str(path), config(rho=0.05, support_size=2))
+    assert np.array_equal(eng.elirl.L, hard.elirl.L)
+    base = MaxEntIRL(hessian=cfg.hessian, l2=cfg.l2, tol=cfg.tol, max_iter=cfg.max_iter,
+                     n_sampled=cfg.n_sampled, seed=cfg.seed)
+    rows = shared_support(eng.elirl.L, 2)
+    mdps, demos = {}, {}
+    for m in msgs:
+        _add_message(m, mdps, demos)
+    got = thetas(eng)
+    for t, theta in got.items():
+        want = soft_support_refit(base, mdps[t], demos[t], rows, 0.5)
+        np.testing.assert_allclose(theta, want, rtol=1e-10, atol=1e-12, err_msg=t)
+        assert np.count_nonzero(theta) > 2
+    # a knowledge base keeps it: resuming with another weight is refused
+    kb = tmp_path / 'kb'
+    feed(LearnerEngine(config(knowledge_base=str(kb), rho=0.05, support_size=2,
+                              support_outside_l2=0.5)), msgs)
+    with pytest.raises(KnowledgeBaseError, match=r"different parameters \['support_outside_l2'\]"):
+        LearnerEngine(config(knowledge_base=str(kb), rho=0.05, support_size=2))
+
+
 def test_support_size_refuses_received_fits():
     from elirl_ros.engine.fits import FitRecord
     spec = stream(n_tasks=1, n_demos=0, revisit=False)[0]

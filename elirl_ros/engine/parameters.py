@@ -344,6 +344,18 @@ _ROWS = (
               "or call `get_task_reward`. Needs each task's demonstrations (`TaskFit` "
               'messages are refused with `invalid_fit`) and discrete tasks; single-domain '
               'only; a knowledge base keeps it', 0, 10**6, engine=True, omit_at=(0,)),
+    Parameter('support_outside_l2', float, 0.0, 'with support_size > 0: > 0 refits each '
+              'task on every feature, the L2 weight of its MaxEnt IRL on the support and this '
+              'weight on the features outside it (a soft support: a feature the support '
+              'missed can still carry reward); 0 = the features outside are removed',
+              'with `support_size` > 0: > 0 makes the support soft. Each task is refitted on '
+              'every feature, with the MaxEnt IRL prior weight `l2` on the `support_size` '
+              'features of the support and this weight on the others, so a feature that the '
+              'support missed can still carry reward if the demonstrations ask for it '
+              '(results/support_selection/report.md; method version 3 of the confirmatory '
+              f'protocol, see {_WHICH_MODE}). 0 removes the features outside the support. '
+              'Needs `support_size` > 0; single-domain only; a knowledge base keeps it',
+              0.0, 1e9, engine=True, omit_at=(0.0,)),
     Parameter('select_configuration', bool, False, 'run every ELIRL configuration of '
               'selection_grid side by side and serve the one whose bases predicted held-out '
               "demonstrations best (each new task's two folds scored before it updates any "
@@ -654,9 +666,18 @@ def check_config(config: 'EngineConfig') -> None:
         err = config_error(name, values[name])
         if err:
             raise ValueError(err)
-    err = check_rules(values) or _grid_error(values)
+    err = check_rules(values) or _support_error(values) or _grid_error(values)
     if err:
         raise ValueError(err)
+
+
+def _support_error(values: Mapping[str, Any]) -> Optional[str]:
+    """Return why ``support_outside_l2`` is refused (it needs ``support_size`` > 0), or None."""
+    outside = values.get('support_outside_l2', 0.0)
+    if outside and not values.get('support_size', 0):
+        return (f'support_outside_l2={outside!r} softens the shared support, which needs '
+                'support_size > 0; got support_size=0')
+    return None
 
 
 def _grid_error(values: Mapping[str, Any]) -> Optional[str]:

@@ -207,6 +207,12 @@ class EngineConfig:
         tasks; single-domain only. ``L``, the codes and every update are the
         same as with 0: only the rewards differ. Part of :meth:`learning_params`
         when not 0.
+    support_outside_l2 : float
+        With ``support_size > 0``: > 0 makes the support soft, each task refitted
+        on every feature with this prior weight outside the support and the base
+        learner's ``l2`` on it (:func:`elirl_ros.core.variants.soft_support_refit`);
+        0 (default) removes the features outside. Part of :meth:`learning_params`
+        when not 0.
     select_configuration : bool
         Run every configuration of ``selection_grid`` side by side and serve the
         one whose bases predicted held-out demonstrations best
@@ -262,6 +268,7 @@ class EngineConfig:
     map_rounds: int = engine_default('map_rounds')
     rho: float = engine_default('rho')
     support_size: int = engine_default('support_size')
+    support_outside_l2: float = engine_default('support_outside_l2')
     select_configuration: bool = engine_default('select_configuration')
     selection_grid: str = engine_default('selection_grid')
     solver: str = engine_default('solver')

@@ -363,7 +363,10 @@ class LearnerNode:
         if values['rho']:
             mode += f' rho={values["rho"]};'
         if values['support_size']:
-            mode += f' support_size={values["support_size"]};'
+            mode += f' support_size={values["support_size"]}'
+            if values['support_outside_l2']:
+                mode += f' support_outside_l2={values["support_outside_l2"]}'
+            mode += ';'
         if values['select_configuration']:
             mode += (f' select_configuration grid='
                      f'{values["selection_grid"] or "(default)"};')
