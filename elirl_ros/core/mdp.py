@@ -355,10 +355,7 @@ class TabularMDP:
                 or np.unique(idx).size != idx.size):
             raise ValueError(f"rows must be distinct integers in [0, {self.n_features}), at "
                              f"least one; got {np.asarray(rows).tolist()!r}")
-        out = TabularMDP.__new__(TabularMDP)
-        out.__dict__.update(self.__dict__)
-        out._features = _readonly(np.ascontiguousarray(self._features[:, idx]))
-        return out
+        return self._with_features(self._features[:, idx])
 
     def scale_features(self, scale: npt.ArrayLike) -> "TabularMDP":
         """
@@ -389,9 +386,13 @@ class TabularMDP:
         if sc.shape != (self.n_features,) or not np.all(np.isfinite(sc)) or np.any(sc <= 0):
             raise ValueError(f"scale must be {self.n_features} finite values > 0; got shape "
                              f"{sc.shape}")
+        return self._with_features(self._features * sc)
+
+    def _with_features(self, features: FloatArray) -> "TabularMDP":
+        """Return this MDP with other features (S, d'): transitions and time shared."""
         out = TabularMDP.__new__(TabularMDP)
         out.__dict__.update(self.__dict__)
-        out._features = _readonly(np.ascontiguousarray(self._features * sc))
+        out._features = _readonly(np.ascontiguousarray(features))
         return out
 
     def __repr__(self) -> str:

@@ -41,7 +41,7 @@ from elirl_ros.core.base import FloatArray, TaskFit
 from elirl_ros.core.lifelong import LifelongModel, TaskDataLike
 from elirl_ros.core.maxent import negative_log_likelihood
 from elirl_ros.core.mdp import Demo, TabularMDP
-from elirl_ros.core.variants import shared_support, soft_support_refit, support_refit
+from elirl_ros.core.variants import shared_support, support_theta
 
 __all__ = ["OWN", "split_demos", "HeldOut", "held_out_folds", "held_out_nll", "paper_reward",
            "support_reward", "Candidate", "Setting", "DEFAULT_GRID", "PrequentialSelector"]
@@ -193,11 +193,7 @@ def support_reward(size: int, outside_l2: float = 0.0) -> RewardRule:
         if L is None:
             return np.zeros(np.asarray(fold.fit.alpha).shape[0])
         rows = np.asarray(shared_support(L, size), dtype=np.intp)
-        if outside_l2:
-            return soft_support_refit(data.base_learner, data.task, list(fold.train), rows,
-                                      outside_l2)
-        theta, _ = support_refit(data.base_learner, data.task, list(fold.train), rows)
-        return np.asarray(theta, dtype=float)
+        return support_theta(data.base_learner, data.task, list(fold.train), rows, outside_l2)
 
     return rule
 

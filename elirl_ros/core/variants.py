@@ -160,6 +160,7 @@ __all__ = [
     "shared_support",
     "support_refit",
     "soft_support_refit",
+    "support_theta",
 ]
 
 #: ELIRL's encoding modes: the paper's, direct encoding, the MAP base learner.
@@ -919,6 +920,20 @@ def soft_support_refit(learner: Any, task: Any, demos: Any, rows: npt.ArrayLike,
     scale[np.asarray(rows, dtype=np.intp).reshape(-1)] = 1.0
     fit = learner.fit(scale_features(scale), demos)
     return f64(np.asarray(fit.alpha, dtype=np.float64) * scale)
+
+
+def support_theta(learner: Any, task: Any, demos: Any, rows: npt.ArrayLike,
+                  outside_l2: float = 0.0) -> FloatArray:
+    """
+    Return a task's reward (d,) read out on the support ``rows``, hard or soft.
+
+    ``outside_l2 = 0``: :func:`support_refit`'s (the features outside ``rows``
+    removed); ``> 0``: :func:`soft_support_refit`'s (kept, under that prior weight).
+    """
+    if outside_l2:
+        return soft_support_refit(learner, task, demos, rows, outside_l2)
+    theta, _ = support_refit(learner, task, demos, rows)
+    return f64(theta)
 
 
 def support_refit(learner: Any, task: Any, demos: Any, rows: npt.ArrayLike

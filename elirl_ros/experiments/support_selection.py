@@ -10,12 +10,11 @@ demonstration-only criterion points the same way as the EVD, on development seed
 only (nothing here is a claim: it is design data, and says so in its report).
 
 For one basis configuration (:data:`BASIS`, method version 2's ``support-r16``
-basis), one ordering per task set, and each *option* (the support refit at each
-size in :data:`SIZES`, and ``own``: the task's MaxEnt IRL on all features):
-
-and two *soft supports* (:data:`SOFT`: all features, the ones outside the 16-feature
-support under a stronger prior, :func:`elirl_ros.core.variants.soft_support_refit`;
-a design for issue 25's "no all-or-nothing feature lottery"):
+basis), one ordering per task set, and each *option* (``own``: the task's MaxEnt
+IRL on all features; the support refit at each size in :data:`SIZES`; and the
+*soft supports* of :data:`SOFT`: all features, the ones outside the support under
+a stronger prior, :func:`elirl_ros.core.variants.soft_support_refit`, a design for
+issue 25's "no all-or-nothing feature lottery"):
 
 * EVD (spec 6.5, soft and greedy) of the option's reward refitted on all the task's
   demonstrations (what the option would serve);
@@ -46,14 +45,14 @@ import concurrent.futures
 import dataclasses
 import os
 import time
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from elirl_ros.core.lifelong import TaskData
 from elirl_ros.core.maxent import negative_log_likelihood, soft_policy
 from elirl_ros.core.selection import Setting, split_demos
-from elirl_ros.core.variants import shared_support, soft_support_refit, support_refit
+from elirl_ros.core.variants import shared_support, support_theta
 from elirl_ros.experiments.confirmatory import (POLICIES, Regime, base_learners,
                                                 variant_tasks, write_result)
 from elirl_ros.experiments.evaluation import TaskEvaluator
@@ -148,34 +147,30 @@ def study_regime(regime: Regime, seed: int, sizes: Sequence[int] = SIZES,
     L = model.L
     assert L is not None
 
-    def own(task: Any) -> Callable[[Sequence[Any]], np.ndarray]:
-        return lambda demos: np.asarray(refit.fit(task.mdp, list(demos)).alpha)
-
-    def support(rows: np.ndarray, task: Any) -> Callable[[Sequence[Any]], np.ndarray]:
-        return lambda demos: support_refit(refit, task.mdp, list(demos), rows)[0]
-
-    def soft_rule(rows: np.ndarray, outside: float, task: Any
-                  ) -> Callable[[Sequence[Any]], np.ndarray]:
-        return lambda demos: soft_support_refit(refit, task.mdp, list(demos), rows, outside)
-
-    makers: Dict[str, Callable[[Any], Callable[[Sequence[Any]], np.ndarray]]] = {"own": own}
+    # option -> (support rows, prior weight outside them); None: the task's own fit
+    supports: Dict[str, Optional[Tuple[np.ndarray, float]]] = {"own": None}
     for r in sizes:
-        makers[f"r{r}"] = (lambda rows: lambda task: support(rows, task))(
-            shared_support(L, int(r)))
+        supports[f"r{r}"] = (shared_support(L, int(r)), 0.0)
     for r, outside in soft:
-        makers[f"soft{r}-{outside:g}"] = (lambda rows, w: lambda task: soft_rule(rows, w, task))(
-            shared_support(L, int(r)), float(outside))
-    thetas = {name: np.stack([make(t)(t.demos) for t in tasks]) for name, make in makers.items()}
-    criteria: Dict[str, Dict[str, List[float]]] = {
-        name: {c: [] for c in CRITERIA} for name in makers}
-    for name, make in makers.items():
+        supports[f"soft{r}-{outside:g}"] = (shared_support(L, int(r)), float(outside))
+
+    def reward_of(option: str, task: Any) -> Callable[[Sequence[Any]], np.ndarray]:
+        support = supports[option]
+        if support is None:
+            return lambda demos: np.asarray(refit.fit(task.mdp, list(demos)).alpha)
+        return lambda demos: support_theta(refit, task.mdp, list(demos), *support)
+
+    thetas = {o: np.stack([reward_of(o, t)(t.demos) for t in tasks]) for o in supports}
+    criteria: Dict[str, Dict[str, List[float]]] = {o: {c: [] for c in CRITERIA}
+                                                   for o in supports}
+    for o in supports:
         for t in tasks:
-            for c, v in fold_scores(t.mdp, t.demos, make(t)).items():
-                criteria[name][c].append(v)
+            for c, v in fold_scores(t.mdp, t.demos, reward_of(o, t)).items():
+                criteria[o][c].append(v)
     evaluators = [TaskEvaluator(t.mdp, t.theta_true) for t in tasks]
     evd = {name: {p: v.tolist() for p, v in evaluate_tasks(evaluators, th, POLICIES).items()}
            for name, th in thetas.items()}
-    return dict(regime=regime.to_dict(), seed=int(seed), options=list(makers), evd=evd,
+    return dict(regime=regime.to_dict(), seed=int(seed), options=list(supports), evd=evd,
                 criteria=criteria, seconds=time.perf_counter() - t0)
 
 
@@ -185,6 +180,18 @@ Job = Tuple[Regime, int, Tuple[int, ...], Tuple[Tuple[int, float], ...]]
 def _run_one(job: Job) -> Dict[str, Any]:
     regime, seed, sizes, soft = job
     return study_regime(regime, seed, sizes, soft=soft)
+
+
+def _finished(jobs: Sequence[Job], workers: int) -> Iterator[Tuple[int, Dict[str, Any]]]:
+    """Yield ``(index, result)`` of every job as it finishes (in ``workers`` processes)."""
+    if workers <= 1:
+        for i, job in enumerate(jobs):
+            yield i, _run_one(job)
+        return
+    with concurrent.futures.ProcessPoolExecutor(workers) as pool:
+        futures = {pool.submit(_run_one, job): i for i, job in enumerate(jobs)}
+        for fut in concurrent.futures.as_completed(futures):
+            yield futures[fut], fut.result()
 
 
 def run_study(out_dir: str, regimes: Sequence[Regime] = REGIMES,
@@ -210,18 +217,10 @@ def run_study(out_dir: str, regimes: Sequence[Regime] = REGIMES,
                        for r in regimes for s in seeds]
     started = time.perf_counter()
     rows: List[Optional[Dict[str, Any]]] = [None] * len(jobs)
-    if workers > 1:
-        with concurrent.futures.ProcessPoolExecutor(workers) as pool:
-            futures = {pool.submit(_run_one, job): i for i, job in enumerate(jobs)}
-            for fut in concurrent.futures.as_completed(futures):
-                i = futures[fut]
-                rows[i] = fut.result()
-                progress(f"{jobs[i][0].name} seed {jobs[i][1]} done "
-                         f"({time.perf_counter() - started:.0f} s)")
-    else:
-        for i, job in enumerate(jobs):
-            rows[i] = _run_one(job)
-            progress(f"{job[0].name} seed {job[1]} done ({time.perf_counter() - started:.0f} s)")
+    for i, row in _finished(jobs, workers):
+        rows[i] = row
+        progress(f"{jobs[i][0].name} seed {jobs[i][1]} done "
+                 f"({time.perf_counter() - started:.0f} s)")
     result = dict(command=command, machine=machine_description(),
                   seconds=time.perf_counter() - started, basis=dataclasses.asdict(BASIS),
                   sizes=list(sizes), soft=[list(x) for x in soft_t], scales=list(SCALES),

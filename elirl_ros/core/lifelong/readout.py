@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any, Dict, Optional, Tuple
 import numpy as np
 
 from elirl_ros.core.base import FloatArray
-from elirl_ros.core.variants import shared_support, soft_support_refit, support_refit
+from elirl_ros.core.variants import shared_support, support_theta
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from elirl_ros.core.lifelong.base import TaskId
@@ -69,6 +69,9 @@ class SupportReadout(Readout):
 
     """
 
+    #: the prior weight on the features outside the support; 0: they are removed
+    outside_l2: float = 0.0
+
     def __init__(self, size: int) -> None:
         if isinstance(size, bool) or not isinstance(size, numbers.Integral) or size < 1:
             raise ValueError(f'support_size must be an integer >= 1; got {size!r}')
@@ -98,16 +101,11 @@ class SupportReadout(Readout):
         hit = self._cache.get(task_id)
         if hit is not None and hit[0] == rows and hit[1] == n_demos:
             return hit[2].copy()
-        theta = np.asarray(self._refit(data, np.asarray(rows, dtype=np.intp)),
-                           dtype=np.float64)
+        theta = support_theta(data.base_learner, data.task, list(data.demos),
+                              np.asarray(rows, dtype=np.intp), self.outside_l2)
         theta.setflags(write=False)
         self._cache[task_id] = (rows, n_demos, theta)
         return theta.copy()
-
-    def _refit(self, data: 'TaskDataLike', rows: 'np.ndarray') -> FloatArray:
-        """Return the task's reward refitted on the support ``rows`` (r,): (d,)."""
-        theta, _ = support_refit(data.base_learner, data.task, list(data.demos or ()), rows)
-        return theta
 
     def fit_refusal(self) -> Optional[str]:
         """Return why a fit is refused: the refit needs the task's demonstrations."""
@@ -138,7 +136,7 @@ class SoftSupportReadout(SupportReadout):
                 or not np.isfinite(outside_l2) or outside_l2 <= 0:
             raise ValueError(f'support_outside_l2 must be a finite float > 0; got '
                              f'{outside_l2!r}')
-        self.outside_l2: float = float(outside_l2)
+        self.outside_l2 = float(outside_l2)
 
     def __repr__(self) -> str:
         return f'SoftSupportReadout(size={self.size}, outside_l2={self.outside_l2!r})'
@@ -149,10 +147,6 @@ class SoftSupportReadout(SupportReadout):
         if not hasattr(data.task, 'scale_features'):
             raise ValueError(f'support_outside_l2 refits with scaled features, which needs '
                              f'a discrete task (TabularMDP); task {task_id!r} is not one')
-
-    def _refit(self, data: 'TaskDataLike', rows: 'np.ndarray') -> FloatArray:
-        return soft_support_refit(data.base_learner, data.task, list(data.demos or ()), rows,
-                                  self.outside_l2)
 
 
 def make_readout(support_size: int = 0, outside_l2: float = 0.0) -> Readout:
