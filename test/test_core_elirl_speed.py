@@ -9,8 +9,8 @@ from elirl_ros.core.elirl import ELIRL, ZERO_COLUMN_TOL
 from elirl_ros.core.lifelong.solvers import Step
 
 
-def reference_add(A, b, rec):
-    """Spec 2 step 4 as written: ``A + (s s^T) kron H``, ``b + s kron (H alpha)``."""
+def reference_add(A, b, rec, out=None):
+    """Spec 2 step 4 as written: ``A + (s s^T) kron H``, ``b + s kron (H alpha)`` (full A)."""
     if isinstance(rec, elirl_mod.TaskRecord):
         s, hessian, alpha = rec.s_basis, rec.hessian, rec.alpha
     else:
@@ -41,16 +41,90 @@ def psd(rng, d, rank):
     return B @ B.T / rank
 
 
+def lower_blocks(M, d, k):
+    """Return the blocks of ``M`` strictly below the block diagonal, flattened."""
+    return np.concatenate([M[(j + 1) * d:, j * d:(j + 1) * d].ravel() for j in range(k)])
+
+
+def upper_blocks(M, d, k):
+    """Return the blocks on and above the block diagonal, flattened."""
+    return np.concatenate([M[:(j + 1) * d, j * d:(j + 1) * d].ravel() for j in range(k)])
+
+
 @pytest.mark.parametrize('order', ['C', 'F'])
 @pytest.mark.parametrize('op', [np.add, np.subtract])
-def test_kron_update_equals_kron_bit_for_bit(op, order):
+def test_kron_update_equals_kron_bit_for_bit_on_the_upper_block_triangle(op, order):
     rng = np.random.default_rng(1)
     d, k = 7, 3
     A = np.asarray(rng.normal(size=(d * k, d * k)), order=order)
     s, H = rng.normal(size=k), rng.normal(size=(d, d))   # not even symmetric
+    want = op(A, np.kron(np.outer(s, s), H))
     got = elirl_mod._kron_update(A, s, H, op)
-    assert got.shape == (d * k, d * k)
-    assert np.array_equal(got, op(A, np.kron(np.outer(s, s), H)))
+    assert got.shape == (d * k, d * k) and got.flags.f_contiguous
+    assert np.array_equal(upper_blocks(got, d, k), upper_blocks(want, d, k))
+    assert not lower_blocks(got, d, k).any()          # block-upper storage
+    # into a used buffer (upper blocks overwritten, lower ones zero): the same bits
+    buf = elirl_mod._block_upper(rng.normal(size=(d * k, d * k)), k)
+    assert elirl_mod._kron_update(A, s, H, op, out=buf) is buf
+    assert np.array_equal(buf, got)
+
+
+def test_block_upper_storage_round_trips_a_symmetric_matrix():
+    rng = np.random.default_rng(7)
+    for d, k in [(1, 1), (5, 1), (4, 3), (6, 5)]:
+        G = rng.normal(size=(d * k, d * k))
+        M = G + G.T
+        stored = elirl_mod._block_upper(M, k)
+        assert not lower_blocks(stored, d, k).any()
+        assert np.array_equal(upper_blocks(stored, d, k), upper_blocks(M, d, k))
+        assert np.array_equal(elirl_mod._symmetrized(stored, k), M)
+        assert np.array_equal(elirl_mod._symmetrized(M, k), M)
+    odd = rng.normal(size=(5, 4))                       # not (dk, dk): a plain copy
+    assert np.array_equal(elirl_mod._block_upper(odd, 2), odd)
+
+
+def test_the_kronecker_update_reuses_a_buffer_with_the_same_results(monkeypatch):
+    rng = np.random.default_rng(8)
+    d, k = 6, 3
+    # mostly new tasks; every 7th a revisit of an older task, every 11th of the last one
+    ids = [f't{i - 5}' if i % 7 == 6 else f't{i - 1}' if i % 11 == 10 else f't{i}'
+           for i in range(40)]
+    stream = [(t, rng.normal(size=d), psd(rng, d, 3)) for t in ids]
+    # an update allocates when no buffer is spare: the first two, and a revisit of an
+    # older task (it writes two: the state without the task, then with it)
+    older = sum(1 for i, (t, _, _) in enumerate(stream)
+                if any(u == t for u, _, _ in stream[:i]) and stream[i - 1][0] != t)
+    spare = ELIRL._spare
+
+    def run():
+        learner = ELIRL(k=k, mu=0.05, lam=1e-3, seed=4, solver='iterative')
+        fresh = []
+
+        def counted(self, dk):
+            buf = spare(self, dk)
+            fresh.append(buf is None)
+            return buf
+
+        with monkeypatch.context() as patch:
+            patch.setattr(ELIRL, '_spare', counted)
+            for t, a, H in stream:
+                learner.observe(t, a, H)
+        return learner, sum(fresh)
+
+    fast, allocations = run()
+    assert older == 5 and allocations <= 2 + older
+    assert len(fast._spares) <= 1
+    spare = (lambda self, dk: None)   # noqa: E731 (no reuse at all)
+    plain, plain_allocations = run()
+    assert plain_allocations == len(stream) + older
+    for name in ('L', 'A', 'b'):
+        assert np.array_equal(getattr(fast, name), getattr(plain, name)), name
+    assert fast.solver_stats() == plain.solver_stats()
+    held = fast.A                                      # a copy: later updates leave it alone
+    kept = held.copy()
+    fast.observe('t3', *stream[3][1:])
+    fast.observe('new', *stream[4][1:])
+    assert np.array_equal(held, kept) and not np.array_equal(fast.A, held)
 
 
 @pytest.mark.parametrize('symmetric', [True, False])

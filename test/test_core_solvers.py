@@ -258,7 +258,8 @@ def test_a_failure_inside_the_iterative_step_leaves_the_state_unchanged(monkeypa
     stream = _stream(51, 40, 5, 2)
     for tid, alpha, H in stream[:-1]:
         m.observe(tid, alpha, H)
-    before = (m.L, m.A, m.b, m._factor, m._without, m.solver_stats(), m.update_count)
+    before = (m.L, m._A, m.b, m._factor, m._without, m.solver_stats(), m.update_count)
+    values = (m.A, m._without.A.copy())      # the spare buffers a failed step wrote are not these
 
     def boom(*args, **kwargs):
         raise FloatingPointError("simulated failure")
@@ -268,5 +269,6 @@ def test_a_failure_inside_the_iterative_step_leaves_the_state_unchanged(monkeypa
     for tid in (99, 0, stream[-2][0]):   # new task, older revisit, most-recent revisit
         with pytest.raises(FloatingPointError):
             m.observe(tid, *stream[-1][1:])
-        after = (m.L, m.A, m.b, m._factor, m._without, m.solver_stats(), m.update_count)
+        after = (m.L, m._A, m.b, m._factor, m._without, m.solver_stats(), m.update_count)
         assert all(x is y or x == y for x, y in zip(before, after))
+        assert np.array_equal(m.A, values[0]) and np.array_equal(m._without.A, values[1])

@@ -84,6 +84,13 @@ state; the exact solve when the iteration does not converge within
 The iterative ``L`` agrees with the exact solve of the same system to 1e-9
 (relative); :meth:`ELIRL.solver_stats` counts factorisations and fallbacks.
 
+Storage of ``A`` (dk, dk): the learner keeps its upper block triangle only (the
+(d, d) blocks on and above the diagonal, :func:`_kron_update`), which is all the
+solves read, so step 4 writes about half of the matrix; :attr:`ELIRL.A` and the
+saved file give the whole symmetric matrix. The buffer that the state let go of
+(the state without the previous task) is written by the next update instead of a
+new one, so a stream of updates reuses three (dk, dk) buffers.
+
 Persistence: :meth:`ELIRL.save` / :meth:`ELIRL.load` (atomic, no pickle,
 SHA-256 checked, see :mod:`elirl_ros.core.io`) round-trip everything,
 including the generator state, so a loaded learner behaves bit-identically to
@@ -93,6 +100,7 @@ one that was never saved.
 from __future__ import annotations
 
 import numbers
+import sys
 import types
 from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Tuple, Union
@@ -309,6 +317,10 @@ class ELIRL(LifelongBase[TaskRecord]):
         self._without: Optional[_Without] = None
         self._factor: Optional[Factor] = None
         self._solver_stats: SolverStats = SolverStats()
+        #: At most one (dk, dk) buffer that no state array uses any more, filled by
+        #: the next Kronecker update instead of a fresh allocation (not part of the
+        #: state; with the state's two, as many as an update held before).
+        self._spares: List[np.ndarray] = []
 
     def __repr__(self) -> str:
         mode = "" if self.encoding == "paper" else f", encoding={self.encoding!r}" + "".join(
@@ -334,8 +346,13 @@ class ELIRL(LifelongBase[TaskRecord]):
 
     @property
     def A(self) -> Optional[FloatArray]:
-        """Accumulator sum of (s s^T) kron H, ndarray of shape (d*k, d*k), read-only."""
-        return self._A
+        """
+        Accumulator sum of (s s^T) kron H, ndarray of shape (d*k, d*k), read-only.
+
+        A fresh symmetric array on every access (O((dk)^2)): the learner keeps only
+        the upper block triangle (:func:`_kron_update`), which is all its solves read.
+        """
+        return None if self._A is None else _freeze(_symmetrized(self._A, self.k))
 
     @property
     def b(self) -> Optional[FloatArray]:
@@ -396,13 +413,41 @@ class ELIRL(LifelongBase[TaskRecord]):
                                        factor)
         L = step.vec_L.reshape((d, k), order="F").copy()
         if self.rho > 0.0 and T > 0:
-            M_rho = np.divide(A, T)
+            M_rho = np.divide(_symmetrized(A, k), T)
             M_rho[np.diag_indices_from(M_rho)] += self.lam
             L = variants.row_sparse_basis(M_rho, b / T, self.rho, d, k, start=L).L
         for j in range(k):
             if L[:, j] @ L[:, j] < ZERO_COLUMN_TOL:
                 L[:, j] = rng.standard_normal(d)
         return L, step
+
+    def _spare(self, dk: int) -> Optional[np.ndarray]:
+        """Return a (dk, dk) buffer for the next Kronecker update, or None (allocate one)."""
+        while self._spares:
+            buf = self._spares.pop()
+            if buf.shape == (dk, dk):
+                buf.flags.writeable = True
+                return buf
+        return None
+
+    def _recycle(self, dropped: Tuple[Optional[np.ndarray], ...]) -> None:
+        """
+        Keep the (dk, dk) arrays that the state just let go of as spare buffers.
+
+        Only arrays that nothing else can hold: no state array, no view, and no
+        reference beyond the caller's tuple (:attr:`A` hands out copies, so
+        outside code never holds one; the count is a second guard).
+        """
+        keep = (self._A, self._without.A if self._without is not None else None)
+        for buf in dropped:
+            if (buf is None or any(buf is x for x in keep)
+                    or any(buf is x for x in self._spares) or len(self._spares) >= 1
+                    or buf.base is not None or not buf.flags.owndata
+                    or not buf.flags.f_contiguous):
+                continue
+            # references: the caller's tuple, this loop's name, getrefcount's argument
+            if sys.getrefcount(buf) <= 3:
+                self._spares.append(buf)
 
     def solver_stats(self) -> Dict[str, Any]:
         """
@@ -523,7 +568,8 @@ class ELIRL(LifelongBase[TaskRecord]):
                 L = L0
             else:
                 s_o, H_o = old.s_basis, old.hessian
-                A = _freeze(_kron_update(self._A, s_o, H_o, np.subtract))
+                A = _freeze(_kron_update(self._A, s_o, H_o, np.subtract,
+                                         out=self._spare(d * k)))
                 b = _freeze(self._b - np.kron(s_o, H_o @ old.alpha))
                 L, step = self._solve(A, b, T_base, rng, d, self._L, factor)
                 L, factor = _freeze(L), step.factor
@@ -539,7 +585,7 @@ class ELIRL(LifelongBase[TaskRecord]):
         else:
             s = self._code(alpha, hessian, L, objective)
         # ---- accumulate and solve (steps 4-6)
-        A_new, b_new = _add_contribution(A, b, (s, hessian, alpha))
+        A_new, b_new = _add_contribution(A, b, (s, hessian, alpha), out=self._spare(d * k))
         L_new, step = self._solve(A_new, b_new, T_base + 1, rng, d, L, factor)
         steps.append(step)
         if not np.all(np.isfinite(L_new)):  # pragma: no cover - guarded by validation
@@ -558,10 +604,12 @@ class ELIRL(LifelongBase[TaskRecord]):
         self._d = d
         self._L0 = L0
         self._L = _freeze(L_new)
+        dropped = (self._A, self._without.A if self._without is not None else None)
         self._A = _freeze(A_new)
         self._b = _freeze(b_new)
         self._rng = rng
         self._without = without
+        self._recycle(dropped)
         self._factor = step.factor
         for done in steps:
             self._solver_stats.add(done)
@@ -760,7 +808,8 @@ class ELIRL(LifelongBase[TaskRecord]):
         derived = False
         if self._without is not None:
             w = self._without
-            arrays["without_A"], arrays["without_b"], arrays["without_L"] = w.A, w.b, w.L
+            arrays["without_A"] = _symmetrized(w.A, self.k)
+            arrays["without_b"], arrays["without_L"] = w.b, w.L
             without = {"task_id": w.task_id, "rng_state": w.rng_state,
                        "factor": _factor_key(w.factor, self._factor)}
             if without["factor"] == "own" and w.factor is not None:
@@ -774,7 +823,7 @@ class ELIRL(LifelongBase[TaskRecord]):
         if self._L is not None and self._L0 is not None:
             arrays["L"], arrays["L0"] = self._L, self._L0
             if not derived and self._A is not None and self._b is not None:
-                arrays["A"], arrays["b"] = self._A, self._b
+                arrays["A"], arrays["b"] = _symmetrized(self._A, self.k), self._b
         if self._factor is not None:
             arrays["factor"] = self._factor.c
         header = {
@@ -823,14 +872,15 @@ class ELIRL(LifelongBase[TaskRecord]):
                         Factor(frozen_factor(arrays["without_factor"]),
                                *w["factor_state"]) if key == "own"
                         else None)
-            obj._without = _Without(w["task_id"], _readonly(arrays["without_A"]),
+            obj._without = _Without(w["task_id"],
+                                    _freeze(_block_upper(arrays["without_A"], obj.k)),
                                     _readonly(arrays["without_b"]),
                                     _readonly(arrays["without_L"]), w["rng_state"], w_factor)
         if d is not None:
             obj._d = int(d)
             obj._L, obj._L0 = _readonly(arrays["L"]), _readonly(arrays["L0"])
             if not header["A_b_derived"]:
-                obj._A, obj._b = _readonly(arrays["A"]), _readonly(arrays["b"])
+                obj._A, obj._b = _freeze(_block_upper(arrays["A"], obj.k)), _readonly(arrays["b"])
         rows: Dict[str, int] = header.get("task_rows", {}) if int(header["version"]) >= 2 else {}
         for key, arr in arrays.items():
             if key.startswith("task_"):
@@ -874,10 +924,12 @@ def _factor_key(factor: Optional[Factor], current: Optional[Factor]) -> Optional
     return "current" if factor is current else "own"
 
 
-def _add_contribution(A: FloatArray, b: FloatArray, rec: Contribution
-                      ) -> Tuple[FloatArray, FloatArray]:
+def _add_contribution(A: FloatArray, b: FloatArray, rec: Contribution,
+                      out: Optional[np.ndarray] = None) -> Tuple[FloatArray, FloatArray]:
     """
     Return ``A + (s s^T) kron H`` and ``b + vec(H alpha s^T)`` (spec 2 step 4).
+
+    ``A`` and the result in block-upper storage (:func:`_kron_update`, ``out``).
 
     ``rec`` is a :class:`TaskRecord` (its ``s_basis``) or a tuple
     ``(s, hessian, alpha)``.  ``vec(H alpha s^T) = s kron (H alpha)``
@@ -887,45 +939,88 @@ def _add_contribution(A: FloatArray, b: FloatArray, rec: Contribution
         s, hessian, alpha = rec.s_basis, rec.hessian, rec.alpha
     else:
         s, hessian, alpha = rec
-    return _kron_update(A, s, hessian, np.add), b + np.kron(s, hessian @ alpha)
+    return _kron_update(A, s, hessian, np.add, out=out), b + np.kron(s, hessian @ alpha)
 
 
-def _kron_update(A: FloatArray, s: FloatArray, hessian: FloatArray, op: Any) -> FloatArray:
+def _kron_update(A: FloatArray, s: FloatArray, hessian: FloatArray, op: Any,
+                 out: Optional[np.ndarray] = None) -> FloatArray:
     """
-    Return ``op(A, (s s^T) kron H)``, ``op`` being ``np.add`` or ``np.subtract``.
+    Return ``op(A, (s s^T) kron H)`` in block-upper storage, ``op`` ``np.add`` or ``np.subtract``.
 
-    Bit-identical to ``op(A, np.kron(np.outer(s, s), hessian))`` (every entry is
-    the same product ``(s_i s_j) H_ab`` combined with the same entry of ``A``),
-    but built block by block in one (d*k, d*k) array through a (k, d, k, d)
-    view, without ``kron``'s temporaries. The result is in Fortran order (the
-    order LAPACK factors in place, see :meth:`ELIRL._solve`): entry
-    ``(i d + a, j d + b)`` is ``out.T[j d + b, i d + a]``, so the C-order view
-    of ``out.T`` is filled with ``ss[j, i] H[b, a]``.
+    Block-upper storage of a symmetric (d*k, d*k) matrix: its (d, d) blocks
+    ``(i, j)`` with ``i <= j`` (the diagonal blocks in full), the blocks below the
+    diagonal zero. That is all a solve reads (``symv``, ``potrf`` and ``pocon``
+    read the upper triangle), and it halves what an update writes;
+    :func:`_symmetrized` gives the whole matrix. Every stored entry is
+    bit-identical to ``op(A, np.kron(np.outer(s, s), hessian))`` (the same product
+    ``(s_i s_j) H_ab`` combined with the same entry of ``A``); ``A``'s blocks
+    below the diagonal are not read.
+
+    The result is in Fortran order (the order LAPACK factors in place), filled
+    one column panel (``d`` columns) at a time.
 
     Parameters
     ----------
     A : ndarray of shape (d*k, d*k)
-        The accumulator (any memory order).
+        The accumulator (any memory order; block-upper or full).
     s : ndarray of shape (k,)
         The task's code.
     hessian : ndarray of shape (d, d)
-        The task's (projected) Hessian.
+        The task's (projected, exactly symmetric) Hessian.
     op : numpy ufunc
         ``np.add`` (add the contribution) or ``np.subtract`` (remove it).
+    out : ndarray of shape (d*k, d*k), optional
+        A Fortran-ordered buffer in block-upper storage (its blocks below the
+        diagonal zero) that nothing else uses, written over; None: a new one.
 
     """
     k, d = s.shape[0], hessian.shape[0]
-    ss_t = np.ascontiguousarray(np.outer(s, s).T)
+    ss = np.outer(s, s)
     h_t = np.ascontiguousarray(np.asarray(hessian).T)
-    out = np.empty((d * k, d * k), order="F")
-    view = out.T.reshape(k, d, k, d)
-    a_view = np.asarray(A).T.reshape(k, d, k, d)   # a view when A is Fortran-ordered
-    # One column panel (d columns, dk * d entries) at a time: the product is
-    # still in cache when A is combined with it (15-30 % faster than two
-    # passes over the whole array at d = 218, k = 5-10), the same operations.
+    if out is None:
+        out = np.zeros((d * k, d * k), order="F")
+    A_f = np.asarray(A)
+    term = np.empty(k * d * d)
+    # column panel j: the blocks (i, j), i <= j, i.e. rows :(j + 1) d of d columns;
+    # the panel's term (ss[i, j] H) is built contiguously, then combined with A's
     for j in range(k):
-        np.multiply(ss_t[j][None, :, None], h_t[:, None, :], out=view[j])
-        op(a_view[j], view[j], out=view[j])
+        m = (j + 1) * d
+        np.multiply(ss[:j + 1, j][None, :, None], h_t[:, None, :],
+                    out=term[:m * d].reshape(d, j + 1, d))   # [b, i, a] = ss[i, j] H[a, b]
+        cols = slice(j * d, (j + 1) * d)
+        op(A_f[:m, cols], term[:m * d].reshape(d, m).T, out=out[:m, cols])
+    return out
+
+
+def _symmetrized(A: FloatArray, k: int) -> FloatArray:
+    """
+    Return the whole symmetric matrix (d*k, d*k) of ``A`` in block-upper storage.
+
+    A new Fortran-ordered array: the blocks ``(i, j)``, ``i <= j``, of ``A`` and
+    below the diagonal their transposes (:func:`_kron_update`).
+    """
+    full = np.array(A, dtype=np.float64, order="F", copy=True)
+    d = full.shape[0] // k
+    for j in range(k):
+        for i in range(j + 1, k):
+            full[i * d:(i + 1) * d, j * d:(j + 1) * d] = full[j * d:(j + 1) * d,
+                                                              i * d:(i + 1) * d].T
+    return full
+
+
+def _block_upper(A: npt.ArrayLike, k: int) -> np.ndarray:
+    """
+    Return a symmetric (d*k, d*k) matrix (a file's ``A``) in block-upper storage.
+
+    A new Fortran-ordered float64 array; an array of another shape is returned
+    as a plain copy (the caller's shape check reports it).
+    """
+    out = np.array(A, dtype=np.float64, order="F", copy=True)
+    if out.ndim != 2 or out.shape[0] != out.shape[1] or k < 1 or out.shape[0] % k:
+        return out
+    d = out.shape[0] // k
+    for j in range(k):
+        out[(j + 1) * d:, j * d:(j + 1) * d] = 0.0
     return out
 
 

@@ -30,10 +30,15 @@ Two solvers (``ELIRL(solver=...)``), on the same ``(A, b, T)``:
 
 Stopping rule: ``||z|| <= CG_RTOL ||x||`` with ``z = M_0^{-1} r`` the
 preconditioned residual, i.e. the preconditioner's estimate of the error
-``x* - x = M^{-1} r``; :data:`CG_RTOL` (1e-12) leaves three orders of
-magnitude between that estimate and the promised agreement with the exact
-solve (relative 1e-9, checked by ``test/test_core_solvers.py`` on streams of
-1,000 tasks with revisits). Both solvers are deterministic: the same
+``x* - x = M^{-1} r``. The two differ by the factor ``M^{-1} M_0``, whose
+eigenvalues are those of the preconditioned system (near 1; at most
+``T / T_0`` above it while tasks are only added), so :data:`CG_RTOL` (1e-10)
+leaves an order of magnitude between the estimate and the promised agreement
+with the exact solve (relative 1e-9, checked by ``test/test_core_solvers.py``
+on streams of 1,000 tasks with revisits, whose worst error is 9.6e-11; the
+iterations this tolerance saves over 1e-12 are 1.5 of 8.8 at d = 218, k = 5).
+``A`` is read through its upper triangle only (ELIRL keeps the upper block
+triangle, :func:`elirl_ros.core.elirl._kron_update`). Both solvers are deterministic: the same
 ``(A, b, T, L, factor)`` give bit-identical results, so live and offline
 learning, any ``fit_workers`` and a saved and loaded ELIRL (which saves the
 factor) agree bit for bit.
@@ -66,7 +71,7 @@ __all__ = ['SOLVERS', 'CG_RTOL', 'SINGLE_RCOND', 'DEFAULT_MAX_ITER', 'Factor', '
 #: The L-step solvers by name (``ELIRL(solver=...)``).
 SOLVERS = ('exact', 'iterative')
 #: PCG stops when the preconditioned residual is this small relative to ``x``.
-CG_RTOL = 1e-12
+CG_RTOL = 1e-10
 #: A refreshed factor is kept in single precision when LAPACK's estimate of the
 #: system's reciprocal condition number is at least this (cond <= 1e4): float32's
 #: rounding (6e-8, relative) then moves the preconditioned spectrum by about
@@ -74,6 +79,8 @@ CG_RTOL = 1e-12
 SINGLE_RCOND = 1e-4
 #: Default iteration cap of the iterative solver before it falls back to the exact one.
 DEFAULT_MAX_ITER = 25
+#: Columns per panel when :func:`reciprocal_condition` sums ``|A|`` (small temporaries).
+_PANEL = 128
 
 
 class Factor(NamedTuple):
@@ -190,9 +197,20 @@ def reciprocal_condition(A: FloatArray, T: int, lam: float, c: FactorArray) -> f
 
     ``c``: the upper factor ``R`` of ``M`` (what :func:`cholesky_step` returns);
     ``||M||_1 = max_j sum_i |A_ij| / T + lam`` exactly (``A``'s diagonal is
-    non-negative). O((dk)^2): one pass over ``A`` and a few triangular solves.
+    non-negative). Only ``A``'s upper triangle is read (column ``j`` of the
+    symmetric matrix is column ``j`` of the triangle and row ``j`` of it), so
+    ``A`` may be in ELIRL's block-upper storage. O((dk)^2): a pass over ``A``
+    and a few triangular solves.
     """
-    anorm = float(np.max(np.sum(np.abs(A), axis=0))) / T + lam
+    n = A.shape[0]
+    col = np.zeros(n)          # column sums of |A| (the symmetric matrix), panel by panel
+    for start in range(0, n, _PANEL):
+        end = min(start + _PANEL, n)
+        P = np.abs(A[:end, start:end])            # rows :end of these columns
+        D = np.triu(P[start:])                    # the diagonal block's upper triangle
+        col[start:end] += P[:start].sum(axis=0) + D.sum(axis=0) + D.sum(axis=1) - np.diag(D)
+        col[:start] += P[:start].sum(axis=1)      # the same entries below the diagonal
+    anorm = float(np.max(col)) / T + lam if n else lam
     rcond, info = lapack.dpocon(c, anorm, uplo='U')
     return float(rcond) if info == 0 else 0.0
 
@@ -271,35 +289,36 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
     a_f = _symmetric(A)
     c = factor.c
     inv_t = 1.0 / T
+    single = c.dtype == np.float32
+    v32 = np.empty(b.shape[0], dtype=np.float32) if single else None
 
     def matvec(v: FloatArray) -> FloatArray:
         # y = (1/T) A v + lam v, reading A's upper triangle once
         return f64(blas.dsymv(inv_t, a_f, v, beta=lam, y=v, lower=0))
 
-    def precondition_double(v: FloatArray) -> FloatArray:
+    def precondition(v: FloatArray) -> FloatArray:
         # R^T w = v, then R z = w
-        return f64(blas.dtrsv(c, blas.dtrsv(c, v, trans=1, lower=0), trans=0, lower=0))
-
-    def precondition_single(v: FloatArray) -> FloatArray:
+        if v32 is None:
+            return f64(blas.dtrsv(c, blas.dtrsv(c, v, trans=1, lower=0), trans=0, lower=0))
         # the same in float32, v scaled by a power of two (exact) first so that no
         # residual over- or underflows float32; z comes back in double precision
         scale = 1.0
-        top = float(np.max(np.abs(v))) if v.size else 0.0
+        top = abs(float(v[blas.idamax(v)])) if v.size else 0.0
         if top > 0.0 and np.isfinite(top):
             scale = float(np.ldexp(1.0, int(np.frexp(top)[1])))
-        w = blas.strsv(c, blas.strsv(c, (v / scale).astype(np.float32), trans=1, lower=0),
-                       trans=0, lower=0)
-        return f64(np.asarray(w, dtype=np.float64) * scale)
-
-    precondition = precondition_single if c.dtype == np.float32 else precondition_double
+        np.divide(v, scale, out=v32, casting='unsafe')
+        w = blas.strsv(c, blas.strsv(c, v32, trans=1, lower=0), trans=0, lower=0,
+                       overwrite_x=1)
+        return np.multiply(w, scale, dtype=np.float64)
 
     x = np.array(x0, dtype=np.float64, copy=True)
     r = b * inv_t - matvec(x)
     z = precondition(r)
     p = z.copy()
     rz = float(r @ z)
+    bound = rtol * float(np.sqrt(x @ x))
     for it in range(max_iter + 1):
-        if float(np.sqrt(z @ z)) <= rtol * float(np.sqrt(x @ x)):
+        if float(np.sqrt(z @ z)) <= bound:
             return x, it, True
         if it == max_iter or not rz > 0.0:
             break
@@ -309,13 +328,14 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
             break
         step = rz / pq
         x += step * p
+        bound = rtol * float(np.sqrt(x @ x))
         r -= step * q
         z = precondition(r)
         rz_new = float(r @ z)
-        # Polak-Ribiere: beta = z^T (r - r_old) / (z_old^T r_old) = (rz_new - z^T r_old) / rz,
+        # Polak-Ribiere: beta = z^T (r - r_old) / (z_old^T r_old) = -step z^T q / rz,
         # the same as rz_new / rz for an exactly linear preconditioner, and robust to
-        # the rounding of a single-precision one ("flexible" CG, Notay 2000).
-        beta = (rz_new - float(z @ (r + step * q))) / rz
+        # the rounding of a single-precision one ("flexible" CG, Notay 2000)
+        beta = -step * float(z @ q) / rz
         p *= beta
         p += z
         rz = rz_new
