@@ -209,11 +209,15 @@ def quadratic_kkt_violation(s: npt.ArrayLike, Q: npt.ArrayLike, c: npt.ArrayLike
         (absolute, in the objective's units).
 
     """
-    s_a = np.asarray(s, dtype=np.float64)
-    g = 2.0 * (np.asarray(Q, dtype=np.float64) @ s_a - np.asarray(c, dtype=np.float64))
-    nz = s_a != 0
-    viol = np.where(nz, np.abs(g + mu * np.sign(s_a)), np.maximum(np.abs(g) - mu, 0.0))
-    return float(np.max(viol)) if viol.size else 0.0
+    return _kkt(np.asarray(s, dtype=np.float64), np.asarray(Q, dtype=np.float64),
+                np.asarray(c, dtype=np.float64), mu)
+
+
+def _kkt(s: FloatArray, Q: FloatArray, c: FloatArray, mu: float) -> float:
+    """Implement :func:`quadratic_kkt_violation` on float arrays."""
+    g = 2.0 * (Q @ s - c)
+    viol = np.where(s != 0, np.abs(g + mu * np.sign(s)), np.maximum(np.abs(g) - mu, 0.0))
+    return float(viol.max()) if viol.size else 0.0
 
 
 def relative_kkt_violation(s: npt.ArrayLike, Q: npt.ArrayLike, c: npt.ArrayLike,
@@ -375,11 +379,12 @@ def _solve_quadratic_lasso(Q: FloatArray, c: FloatArray, mu_in: float,
         max_iter = 50 * k + 100
     Qe = Q + (1e-13 * dmax) * np.eye(k)
     half_mu = 0.5 * mu
-    best, best_viol = s.copy(), quadratic_kkt_violation(s, Q, c, mu)
+    c_max = float(np.max(np.abs(c)))
+    best, best_viol = s.copy(), _kkt(s, Q, c, mu)
     n_steps = 0
     for n_steps in range(1, max_iter + 1):
         g = 2.0 * (Qe @ s - c)
-        scale = max(float(np.max(np.abs(c))), mu, float(np.max(np.abs(Q @ s))))
+        scale = max(c_max, mu, float(np.max(np.abs(Q @ s))))
         tol = 1e-12 * scale
         nz = s != 0
         signs = np.sign(s)
@@ -395,7 +400,8 @@ def _solve_quadratic_lasso(Q: FloatArray, c: FloatArray, mu_in: float,
         act = np.flatnonzero(nz)
         th = signs[act]
         x0 = s[act]
-        x1 = np.linalg.solve(Qe[np.ix_(act, act)], c[act] - half_mu * th)
+        Q_act = Qe[np.ix_(act, act)]
+        x1 = np.linalg.solve(Q_act, c[act] - half_mu * th)
         # Candidate points: x1 and each zero crossing of a nonzero x0_j on the segment.
         cands: list[FloatArray] = []
         step = x1 - x0
@@ -413,7 +419,7 @@ def _solve_quadratic_lasso(Q: FloatArray, c: FloatArray, mu_in: float,
         d_best, x_best = np.inf, cands[-1]
         for x in cands:
             delta = x - x0
-            d_f = float(delta @ Qe[np.ix_(act, act)] @ delta + g_act @ delta
+            d_f = float(delta @ Q_act @ delta + g_act @ delta
                         + mu * (np.sum(np.abs(x)) - l1_cur))
             if d_f < d_best:
                 d_best, x_best = d_f, x
@@ -421,12 +427,12 @@ def _solve_quadratic_lasso(Q: FloatArray, c: FloatArray, mu_in: float,
             break
         s = np.zeros(k)
         s[act] = x_best
-        viol = quadratic_kkt_violation(s, Q, c, mu)
+        viol = _kkt(s, Q, c, mu)
         if viol < best_viol:
             best, best_viol = s.copy(), viol
     # Polish on the final support with the unregularised Q (removes the eps term).
     polished = _polish(Q, c, mu, best)
-    if polished is not None and quadratic_kkt_violation(polished, Q, c, mu) < best_viol:
+    if polished is not None and _kkt(polished, Q, c, mu) < best_viol:
         best = polished
     _check_kkt(best, Q, c, mu, on_violation, n_steps)
     return best
