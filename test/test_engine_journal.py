@@ -168,3 +168,76 @@ def test_config_change_is_still_refused_with_a_log(tmp_path):
     feed_any(eng, stream(n_tasks=1, n_demos=2, revisit=False))
     with pytest.raises(KnowledgeBaseError, match=r"different parameters \['k'\]"):
         LearnerEngine(dataclasses.replace(config(knowledge_base=kb), k=3), snapshot_every=100)
+
+
+# --------------------------------------------------------------------------- packed Hessians
+
+def test_a_symmetric_matrix_packs_to_its_upper_triangle_and_back_bit_for_bit():
+    from elirl_ros.engine.store import pack_symmetric, unpack_symmetric
+    rng = np.random.default_rng(3)
+    for d in (0, 1, 2, 7, 218):
+        G = rng.normal(size=(d, d)) * np.geomspace(1e-300, 1e300, d * d).reshape(d, d)
+        H = G + G.T
+        packed = pack_symmetric(H)
+        assert packed.shape == (d * (d + 1) // 2,)
+        back = unpack_symmetric(packed, d, 'test')
+        assert back.dtype == np.float64 and np.array_equal(back, H)
+        assert np.array_equal(np.signbit(back), np.signbit(H))   # -0.0 stays -0.0
+    H = rng.normal(size=(5, 5))
+    H = H + H.T
+    H[0, 1] = np.nextafter(H[1, 0], np.inf)             # one bit off: kept whole
+    assert pack_symmetric(H) is None
+    assert pack_symmetric(np.ones((2, 3))) is None and pack_symmetric(np.ones(4)) is None
+    assert pack_symmetric(np.eye(3, dtype=np.float32)) is None
+    with pytest.raises(KnowledgeBaseError, match='d = 3 has 6 entries; got shape'):
+        unpack_symmetric(np.ones(5), 3, 'test')
+
+
+def _fit_stream(d, n, asymmetric_every=0):
+    """Descriptions and fits of ``n`` tasks (d features; some Hessians not bit-symmetric)."""
+    from elirl_ros.engine.fits import task_digest
+    rng = np.random.default_rng(d)
+    out = []
+    for i in range(n):
+        spec = TaskSpec(task_id=f'f{i}', num_states=1, num_actions=1, feature_dim=d,
+                        features=rng.normal(size=d), transition_rows=[0],
+                        transition_cols=[0], transition_probs=[1.0], discount=0.9)
+        B = rng.normal(size=(d, 3))
+        H = B @ B.T
+        H = H + H.T
+        if asymmetric_every and i % asymmetric_every == 0:
+            H[0, 1] *= 1.0 + 1e-14                    # within the fit check's tolerance
+        out.append(spec)
+        out.append(FitRecord(task_id=spec.task_id, base_learner='MaxEntIRL(hessian=covariance)',
+                             alpha=rng.normal(size=d), hessian=H.reshape(-1), n_demos=2,
+                             nll=1.0, converged=True, fitter_id='/fitter',
+                             task_digest=task_digest(spec)))
+    return out
+
+
+def test_the_log_keeps_a_symmetric_hessian_as_its_upper_triangle(tmp_path):
+    d = 40
+    msgs = _fit_stream(d, 8, asymmetric_every=3)
+    ref = LearnerEngine(config())
+    feed_any(ref, msgs)
+    kb = str(tmp_path / 'kb')
+    eng = LearnerEngine(config(knowledge_base=kb), snapshot_every=10 ** 6)
+    sizes = []
+    for spec, fit in zip(msgs[::2], msgs[1::2]):
+        feed_any(eng, [spec, fit])
+        sizes.append(eng.store.last_write_bytes)
+    records, _, _ = read_log(eng.store.log_path)
+    updates = [arrays for header, arrays in records if header['updates']]
+    # tasks 0, 3 and 6 have a Hessian one rounding step off symmetric: logged whole
+    packed = ['u0.hessian_upper' in arrays for arrays in updates]
+    assert packed == [i % 3 != 0 for i in range(8)]
+    for arrays in updates:
+        assert ('u0.hessian' in arrays) != ('u0.hessian_upper' in arrays)
+        if 'u0.hessian_upper' in arrays:
+            assert arrays['u0.hessian_upper'].shape == (d * (d + 1) // 2,)
+    # a packed record is about half the size of a whole one (the Hessian dominates)
+    assert sizes[1] < 0.6 * sizes[0], sizes
+    eng.close()
+    back = LearnerEngine(config(knowledge_base=kb), snapshot_every=10 ** 6)
+    assert_same_rewards(ref, back)
+    assert back.stats() == ref.stats()

@@ -265,7 +265,12 @@ def test_selection_off_is_the_engine_without_it():
 
 
 def test_selection_off_writes_the_update_log_as_before(tmp_path):
-    """Off: the log's update records carry no 'note' (their keys are the ones they had)."""
+    """
+    Off: the log's update records carry no 'note'.
+
+    Their keys are the ones they had, with 'hessian_d' where the Hessian is kept as
+    its upper triangle.
+    """
     from elirl_ros.engine.journal import read_log
     engine = LearnerEngine(config(knowledge_base=str(tmp_path / 'kb')), snapshot_every=100)
     feed(engine, stream())
@@ -273,8 +278,9 @@ def test_selection_off_writes_the_update_log_as_before(tmp_path):
     (log,) = sorted((tmp_path / 'kb').glob('log-*.bin'))
     records, _, _ = read_log(log)
     updates = [u for h, _ in records for u in h['updates']]
-    assert updates and all(sorted(u) == ['converged', 'demo_arrays', 'iterations', 'n_fit',
-                                         'nll', 'source', 'task_id'] for u in updates)
+    assert updates and all(sorted(set(u) - {'hessian_d'}) == [
+        'converged', 'demo_arrays', 'iterations', 'n_fit', 'nll', 'source', 'task_id']
+        for u in updates)
 
 
 # ------------------------------------------------------------------------- persistence

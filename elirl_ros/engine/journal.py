@@ -8,8 +8,13 @@ updates and, in between, appends one record per saved step to
 the last save, every ELIRL update's inputs (task, alpha (d,), per-demonstration
 Hessian (d, d), fit statistics, the demonstrations it added), whether the codes
 were re-encoded, the held (buffered) messages when they changed, and the
-engine's counters. A record's size depends on d, k and what the step did, not on
-the number of tasks, so the bytes written per update stay flat.
+engine's counters. A Hessian that equals its transpose bit for bit (what the base
+learners produce) is kept as its upper triangle, ``u<i>.hessian_upper`` with
+its ``hessian_d`` in the update's header (half the bytes: 193 KB instead of
+382 KB at d = 218; ``store.pack_symmetric``); any other is kept whole,
+``u<i>.hessian``, so the replay observes the same array either way. A record's
+size depends on d, k and what the step did, not on the number of tasks, so the
+bytes written per update stay flat.
 
 Resuming loads the snapshot and re-applies the log's records in order: each
 update is ``LifelongLearner.observe(task_id, alpha, hessian)`` with the logged

@@ -73,6 +73,7 @@ from __future__ import annotations
 import dataclasses
 import errno
 import fcntl
+import functools
 import hashlib
 import itertools
 import json
@@ -202,6 +203,44 @@ def _read_pid(fd: int) -> Optional[int]:
         return int(text) if text else None
     except (OSError, ValueError):
         return None
+
+
+@functools.lru_cache(maxsize=8)
+def _upper_indices(d: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Return ``np.triu_indices(d)`` (cached: every update of a knowledge base has one d)."""
+    return np.triu_indices(d)
+
+
+def pack_symmetric(hessian: Any) -> Optional[np.ndarray]:
+    """
+    Return the upper triangle (d (d + 1) / 2,) of an exactly symmetric (d, d) matrix.
+
+    Row by row (``np.triu_indices`` order); None when ``hessian`` is not a square
+    float matrix equal to its transpose bit for bit (the log then keeps all of it,
+    so that a replay observes exactly the array the live engine observed).
+    """
+    H = np.asarray(hessian)
+    if (H.ndim != 2 or H.shape[0] != H.shape[1] or H.dtype != np.float64
+            or not np.array_equal(H, H.T)):
+        return None
+    return H[_upper_indices(H.shape[0])]
+
+
+def unpack_symmetric(packed: np.ndarray, d: int, where: str) -> np.ndarray:
+    """
+    Return the (d, d) symmetric matrix whose upper triangle is ``packed`` (d (d + 1) / 2,).
+
+    The inverse of :func:`pack_symmetric`, bit for bit; a wrong length is a
+    :class:`KnowledgeBaseError` naming ``where``.
+    """
+    if d < 0 or packed.shape != (d * (d + 1) // 2,):
+        raise KnowledgeBaseError(f'{where}: a packed Hessian of d = {d} has '
+                                 f'{d * (d + 1) // 2} entries; got shape {packed.shape}')
+    H = np.empty((d, d))
+    rows, cols = _upper_indices(d)
+    H[rows, cols] = packed
+    H[cols, rows] = packed
+    return H
 
 
 def _json_float(x: float) -> Any:
@@ -413,7 +452,12 @@ class KnowledgeBaseStore:
             if u.note is not None:
                 header['updates'][-1]['note'] = u.note
             arrays[f'u{i}.alpha'] = u.alpha
-            arrays[f'u{i}.hessian'] = u.hessian
+            packed = pack_symmetric(u.hessian)
+            if packed is None:
+                arrays[f'u{i}.hessian'] = u.hessian
+            else:   # an exactly symmetric Hessian: its upper triangle, half the bytes
+                header['updates'][-1]['hessian_d'] = int(np.shape(u.hessian)[0])
+                arrays[f'u{i}.hessian_upper'] = packed
             for name, arr in u.new_demos.items():
                 arrays[f'u{i}.{name}'] = arr
         if delta.buffers_changed:
@@ -591,8 +635,13 @@ class KnowledgeBaseStore:
                 if 'note' in u:   # what the learner keeps besides the fit (selection)
                     learner.expect_note(u['note'])
                 # the logged fit as it was observed, with all demonstrations up to it
+                if 'hessian_d' in u:
+                    hessian = unpack_symmetric(arrays[f'u{i}.hessian_upper'],
+                                               int(u['hessian_d']), f'update log {path}')
+                else:
+                    hessian = arrays[f'u{i}.hessian']
                 learner.observe_fit(u['task_id'], TaskFit(
-                    alpha=alpha, hessian=arrays[f'u{i}.hessian'], n_demos=int(u['n_fit']),
+                    alpha=alpha, hessian=hessian, n_demos=int(u['n_fit']),
                     nll=float(u['nll']), iterations=int(u['iterations']),
                     converged=bool(u['converged'])), data(task), refit=False)
                 task.alpha = alpha.copy()
