@@ -203,8 +203,9 @@ def report(args, results, costs, elapsed):
     per_it = costs[0][2] + costs[2][2]
     lines += ['', f'* An iteration with the single-precision factor: {per_it:.2f} ms, so '
               f'{its:.1f} iterations are at least {its * per_it:.1f} ms of each update; '
-              f'the Kronecker update reads `A` and writes a new one '
-              f'({n * n * 8 / 1e6:.1f} MB each).']
+              f'the Kronecker update reads the upper block triangle of `A` and writes it '
+              f'into the buffer the state let go of ({d * d * k * (k + 1) // 2 * 8 / 1e6:.1f} '
+              f'MB each).']
     return '\n'.join(lines) + '\n'
 
 
