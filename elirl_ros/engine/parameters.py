@@ -398,7 +398,8 @@ _ROWS = (
               'Cholesky factorisation on every update. The same `L` to 1e-9 (relative); '
               '`iterative` is faster from `d k` of about 1000 on (`benchmarks/results/lstep.md`'
               "); `exact` stays the default: no faster below that, and `encoding: map`'s "
-              'refits amplify the 1e-13 difference to 1e-4 over a few revisits. Single-domain '
+              'refits amplify the difference over a few revisits (measured: 1e-13 grew to '
+              '1e-4 when PCG stopped at 1e-12; it stops at 1e-10 now). Single-domain '
               'only; a knowledge base keeps the solver it was saved with (`exact` for those '
               'saved before this key)',
               choices=SOLVERS, engine=True, learner_args={ELIRL: 'solver'}, learned=False),
