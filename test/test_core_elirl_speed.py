@@ -1,5 +1,7 @@
 """The ELIRL update's fast paths give bit-identical results to the plain formulas."""
 
+import types
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -114,17 +116,26 @@ def test_the_kronecker_update_reuses_a_buffer_with_the_same_results(monkeypatch)
     fast, allocations = run()
     assert older == 5 and allocations <= 2 + older
     assert len(fast._spares) <= 1
+    # the state's own arrays are never taken as spares, even without the reference count
+    with monkeypatch.context() as patch:
+        patch.setattr(elirl_mod, 'sys', types.SimpleNamespace(getrefcount=lambda obj: 0))
+        uncounted, _ = run()
     spare = (lambda self, dk: None)   # noqa: E731 (no reuse at all)
     plain, plain_allocations = run()
     assert plain_allocations == len(stream) + older
-    for name in ('L', 'A', 'b'):
-        assert np.array_equal(getattr(fast, name), getattr(plain, name)), name
-    assert fast.solver_stats() == plain.solver_stats()
+    for other in (fast, uncounted):
+        for name in ('L', 'A', 'b'):
+            assert np.array_equal(getattr(other, name), getattr(plain, name)), name
+        assert other.solver_stats() == plain.solver_stats()
     held = fast.A                                      # a copy: later updates leave it alone
     kept = held.copy()
-    fast.observe('t3', *stream[3][1:])
+    inner = fast._without.A                  # an internal array someone still holds
+    inner_kept = inner.copy()
     fast.observe('new', *stream[4][1:])
+    fast.observe('newer', *stream[5][1:])
+    fast.observe('t3', *stream[3][1:])
     assert np.array_equal(held, kept) and not np.array_equal(fast.A, held)
+    assert np.array_equal(inner, inner_kept)   # the reference count kept it from reuse
 
 
 @pytest.mark.parametrize('symmetric', [True, False])

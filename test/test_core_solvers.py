@@ -1,5 +1,7 @@
 """Tests for ELIRL's L-step solvers (elirl_ros.core.lifelong.solvers, issue 30)."""
 
+import types
+
 import numpy as np
 import pytest
 
@@ -253,7 +255,10 @@ def test_solver_names_agree_with_the_parameter_table():
     assert "solver" not in repr(ELIRL(2, 1.0, 1.0))
 
 
-def test_a_failure_inside_the_iterative_step_leaves_the_state_unchanged(monkeypatch):
+@pytest.mark.parametrize("counted", [True, False])
+def test_a_failure_inside_the_iterative_step_leaves_the_state_unchanged(monkeypatch, counted):
+    if not counted:   # the spare buffers' other guard alone: never a state array
+        monkeypatch.setattr(elirl_mod, "sys", types.SimpleNamespace(getrefcount=lambda o: 0))
     m = ELIRL(3, 0.5, 1e-2, seed=3, init_with_first_k=False, solver="iterative")
     stream = _stream(51, 40, 5, 2)
     for tid, alpha, H in stream[:-1]:
