@@ -223,7 +223,8 @@ def pack_symmetric(hessian: Any) -> Optional[np.ndarray]:
     if (H.ndim != 2 or H.shape[0] != H.shape[1] or H.dtype != np.float64
             or not np.array_equal(H, H.T)):
         return None
-    return H[_upper_indices(H.shape[0])]
+    packed: np.ndarray = H[_upper_indices(H.shape[0])]
+    return packed
 
 
 def unpack_symmetric(packed: np.ndarray, d: int, where: str) -> np.ndarray:

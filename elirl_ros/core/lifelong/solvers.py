@@ -309,7 +309,7 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
         np.divide(v, scale, out=v32, casting='unsafe')
         w = blas.strsv(c, blas.strsv(c, v32, trans=1, lower=0), trans=0, lower=0,
                        overwrite_x=1)
-        return np.multiply(w, scale, dtype=np.float64)
+        return f64(np.multiply(w, scale, dtype=np.float64))
 
     x = np.array(x0, dtype=np.float64, copy=True)
     r = b * inv_t - matvec(x)
