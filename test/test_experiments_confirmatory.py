@@ -165,3 +165,87 @@ def test_the_committed_plans_are_valid_and_use_fresh_seeds():
     # version 3 on plans 1 and 2 (and the development study)
     assert C.VERSIONS["3"].designed_on == (plan1["sha256"], plan2["sha256"])
     assert plan3["sha256"] not in C.VERSIONS["3"].designed_on
+
+
+def _fake_result(evd):
+    """Return a stored result (the fields render and plot read) with the EVDs ``evd``."""
+    plan = dict(stage="confirm", seeds=[7], n_orderings=2, sha256="ab" * 32,
+                regimes=[dict(name=n, size=8, n_demos=2, n_tasks=4) for n in evd])
+    rows = [dict(regime=C.Regime(n, 8, 2, 4).to_dict(), evd=e, served=[],
+                 seconds=dict(fits=1.0, folds=0.0, elirl=2.0, evaluation=0.5))
+            for n, e in evd.items()]
+    return dict(plan=plan, method_version="3", about="", command="cmd", machine="m",
+                seconds=60.0, select_grid=[], fixed=[], rows=rows)
+
+
+def test_the_ratio_table_is_the_reports_verdict_by_hand():
+    base = np.array([[4.0, 2.0, 6.0, 8.0], [4.0, 2.0, 6.0, 8.0]])        # orderings x tasks
+    better = base * 0.5 + np.array([[0.1, -0.1, 0.0, 0.2], [0.0, 0.1, -0.2, 0.0]])
+    worse = base + np.array([[1.0, 1.5, 0.5, 2.0], [1.2, 0.8, 0.9, 1.4]])
+    noisy = base + np.array([[3.0, -3.0, 2.0, -2.0], [3.0, -3.0, 2.0, -2.0]])
+    evd = {"r": {"maxent": dict(soft=base.tolist(), greedy=base.tolist()),
+                 "a": dict(soft=better.tolist(), greedy=noisy.tolist()),
+                 "b": dict(soft=worse.tolist(), greedy=worse.tolist())}}
+    table = C.ratio_table(_fake_result(evd), "soft")
+    assert set(table) == {"a", "b"}
+    ratio, err, verdict = table["a"]
+    diff = better.mean(axis=0) - base.mean(axis=0)
+    assert ratio[0] == pytest.approx(better.mean() / 5.0)
+    assert err[0] == pytest.approx(diff.std(ddof=1) / 2.0 / 5.0)
+    assert list(verdict) == ["better"]
+    assert list(table["b"][2]) == ["**worse**"]
+    assert list(C.ratio_table(_fake_result(evd), "greedy")["a"][2]) == ["same"]
+
+
+def test_a_run_draws_its_plot_and_rerender_keeps_the_findings(tmp_path):
+    plan = _plan(tmp_path, "dev")
+    out = tmp_path / "run"
+    report = C.run_plan(plan, str(out), command="cmd", version="3")
+    png = out / C.PLOT_FILE
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert f"]({C.PLOT_FILE})" in open(report).read()
+    written = open(report).read()
+    findings = "## Findings (by hand, after the run)\n\n* a finding, kept as written.\n"
+    with open(report, "a") as fh:
+        fh.write("\n" + findings)
+    png.unlink()
+    assert C.rerender(str(out)) == report
+    assert open(report).read() == written + "\n" + findings
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # twice is the same
+    C.rerender(str(out), version="3")
+    assert open(report).read() == written + "\n" + findings
+    with pytest.raises(FileNotFoundError, match="result-v2"):
+        C.rerender(str(out), version="2")
+    (out / "result-v1.json").write_text((out / "result-v3.json").read_text())
+    with pytest.raises(ValueError, match="several results"):
+        C.rerender(str(out))
+    with pytest.raises(FileNotFoundError, match="no result"):
+        C.rerender(str(tmp_path))
+
+
+def test_the_command_line_rerenders_without_running(tmp_path, capsys, monkeypatch):
+    from elirl_ros.experiments.__main__ import main
+    run = tmp_path / "r"
+    run.mkdir()
+    evd = {"x": {"maxent": dict(soft=[[1.0, 2.0]], greedy=[[1.0, 2.0]]),
+                 "m": dict(soft=[[0.5, 1.0]], greedy=[[1.5, 2.5]])}}
+    (run / "result-v3.json").write_text(json.dumps(_fake_result(evd)))
+    monkeypatch.setattr(C, "run_plan", lambda *a, **k: pytest.fail("ran the plan"))
+    assert main(["confirmatory", "--rerender", "--out", str(run), "--quiet"]) == 0
+    assert capsys.readouterr().out.strip() == str(run / "report.md")
+    assert "0.50×" in (run / "report.md").read_text() and (run / C.PLOT_FILE).exists()
+    assert main(["confirmatory", "--rerender", "--out", str(tmp_path), "--quiet"]) == 2
+
+
+@pytest.mark.parametrize("name", ["confirmatory", "confirmatory_2", "confirmatory_3"])
+def test_each_committed_report_is_what_its_stored_result_renders(tmp_path, name):
+    """The committed tables come from the committed result (no hand edits above the findings)."""
+    import shutil
+    src = os.path.join(ROOT, "results", name)
+    shutil.copytree(src, tmp_path / name)
+    C.rerender(str(tmp_path / name))
+    assert (tmp_path / name / "report.md").read_text() == open(
+        os.path.join(src, "report.md")).read()
+    with open(os.path.join(src, C.PLOT_FILE), "rb") as fh:
+        assert fh.read(8) == b"\x89PNG\r\n\x1a\n"

@@ -38,6 +38,9 @@ def _parser():
     p.add_argument("--plan", default=None,
                    help="confirmatory only: the plan (JSON, default "
                         "results/confirmatory/plan.json)")
+    p.add_argument("--rerender", action="store_true",
+                   help="confirmatory only: rewrite report.md (keeping its findings) and "
+                        "evd_ratio.png from the run's stored result, without rerunning")
     p.add_argument("--workers", type=int, default=1,
                    help="support_selection only: task sets run in this many processes")
     return p
@@ -68,8 +71,11 @@ def main(argv=None):
     if args.name == "confirmatory":
         from elirl_ros.experiments import confirmatory
         try:
-            plan = confirmatory.load_plan(args.plan or confirmatory.PLAN_FILE)
             out = args.out or os.path.dirname(args.plan or confirmatory.PLAN_FILE)
+            if args.rerender:
+                print(confirmatory.rerender(out))
+                return 0
+            plan = confirmatory.load_plan(args.plan or confirmatory.PLAN_FILE)
             path = confirmatory.run_plan(plan, out, command=command, progress=progress,
                                          overwrite=args.overwrite, only=args.regime)
         except (FileExistsError, ValueError, OSError) as exc:

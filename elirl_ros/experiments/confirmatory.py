@@ -69,13 +69,17 @@ from elirl_ros.experiments.report import machine_description
 __all__ = ["Regime", "PLAN_FILE", "METHOD_VERSION", "VERSIONS", "MethodVersion",
            "SELECT_GRID", "FIXED", "SOFT_SUPPORT",
            "variant_task", "variant_tasks", "base_learners", "run_regime", "load_plan",
-           "plan_regimes", "run_plan", "write_result", "render"]
+           "plan_regimes", "run_plan", "write_result", "render", "plot", "rerender",
+           "ratio_table", "PLOT_FILE"]
 
 PLAN_FILE = os.path.join("results", "confirmatory", "plan.json")
 L2 = 1e-2
 MAXENT_TOL, MAXENT_MAX_ITER = 1e-5, 500
 HESSIAN = "covariance"
 POLICIES = ("soft", "greedy")
+PLOT_FILE = "evd_ratio.png"
+#: where a report's hand-written part starts; :func:`rerender` keeps it
+FINDINGS = "## Findings"
 
 
 #: fixed comparison methods (the learner's defaults, the earlier recommendation)
@@ -412,7 +416,9 @@ def run_plan(plan: Dict[str, Any], out_dir: str, *, command: str = "",
                   machine=machine_description(), seconds=time.perf_counter() - started,
                   select_grid=[dataclasses.asdict(s) for s in SELECT_GRID] if spec.select
                   else [], fixed=[dataclasses.asdict(s) for s in spec.fixed], rows=rows)
-    return write_result(result_path, result, render(result))
+    report = write_result(result_path, result, render(result))
+    plot(result, os.path.join(out_dir, PLOT_FILE))
+    return report
 
 
 def write_result(result_path: str, result: Dict[str, Any], markdown: str) -> str:
@@ -438,6 +444,138 @@ def _verdict(mean: float, se: float) -> str:
     if mean > se:
         return "**worse**"
     return "same"
+
+
+def _primary(result: Dict[str, Any]) -> List[str]:
+    """Return the methods of a report's first table (and of its plot), ``maxent`` first."""
+    methods = list(result["rows"][0]["evd"])
+    return [m for m in methods if m in ("maxent", "paper", "support", "select")
+            or not result["select_grid"]]
+
+
+def ratio_table(result: Dict[str, Any], policy: str
+                ) -> Dict[str, Tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """
+    Return, per method but MaxEnt, its ratios to MaxEnt's mean EVD under ``policy``.
+
+    Returns
+    -------
+    dict
+        ``method -> (ratio, err, verdict)``, each of shape (n_regimes,): ``mean EVD
+        / MaxEnt's mean EVD``, the paired standard error of the per-task difference
+        over ``|MaxEnt's mean|`` (NaN where that mean is 0), and the report's verdict
+        (``"better"``, ``"same"`` or ``"**worse**"``, :func:`_verdict`).
+
+    """
+    out = {}
+    for method in result["rows"][0]["evd"]:
+        if method == "maxent":
+            continue
+        ratio, err, verdict = [], [], []
+        for row in result["rows"]:
+            base = np.asarray(row["evd"]["maxent"][policy], dtype=float)
+            vals = np.asarray(row["evd"][method][policy], dtype=float)
+            scale = float(base.mean())
+            dm, ds = _paired(vals, base)
+            ratio.append(float(vals.mean()) / scale if scale else float("nan"))
+            err.append(ds / abs(scale) if scale else float("nan"))
+            verdict.append(_verdict(dm, ds))
+        out[method] = (np.asarray(ratio), np.asarray(err), np.asarray(verdict))
+    return out
+
+
+def plot(result: Dict[str, Any], path: str) -> str:
+    """
+    Draw the run's mean EVD ratios to MaxEnt's, per regime and policy; save a PNG at ``path``.
+
+    One panel per policy (soft, greedy); per regime one bar per method of the
+    report's first table (MaxEnt excluded): ``mean EVD / MaxEnt's mean EVD``, the
+    error bar the paired standard error of the per-task difference (ordering
+    averaged, :func:`_paired`) over MaxEnt's mean, a star where the method is
+    *better* and a cross where it is *worse* (:func:`_verdict`).
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = result["rows"]
+    methods = [m for m in _primary(result) if m != "maxent"]
+    names = [row["regime"]["name"] for row in rows]
+    x = np.arange(len(names))
+    width = 0.8 / max(len(methods), 1)
+    fig, axes = plt.subplots(len(POLICIES), 1, figsize=(max(8.0, 0.6 * len(names)), 7.5),
+                             sharex=True)
+    plan = result["plan"]
+    for ax, policy in zip(np.atleast_1d(axes), POLICIES):
+        table = ratio_table(result, policy)
+        for i, method in enumerate(methods):
+            ratio, err, verdict = table[method]
+            offset = (i - (len(methods) - 1) / 2) * width
+            ax.bar(x + offset, ratio, width, yerr=err, capsize=2, label=method)
+            top = ratio + np.nan_to_num(err) + 0.04
+            for mark, marker, colour in (("better", "*", "k"), ("**worse**", "x", "tab:red")):
+                at = np.flatnonzero(verdict == mark)
+                if at.size:
+                    ax.plot(x[at] + offset, top[at], ls="none", marker=marker, color=colour,
+                            ms=6)
+        ax.axhline(1.0, color="k", lw=1)
+        ax.axhline(0.7, color="grey", lw=1, ls="--")
+        ax.set_ylabel(f"{policy} EVD / MaxEnt's", fontsize=8)
+        ax.set_title(f"{policy} EVD ratio to single-task MaxEnt IRL ({plan['stage']} plan "
+                     f"{plan['sha256'][:12]}, seeds {plan['seeds']}, method version "
+                     f"{result['method_version']}; star: better, cross: worse)", fontsize=9)
+    last = np.atleast_1d(axes)[-1]
+    last.set_xticks(x)
+    last.set_xticklabels(names, rotation=35, ha="right", fontsize=8)
+    np.atleast_1d(axes)[0].legend(fontsize=8, ncol=max(len(methods), 1))
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def rerender(out_dir: str, version: Optional[str] = None) -> str:
+    """
+    Rewrite ``report.md`` and the plot of a finished run from its stored result.
+
+    ``out_dir``: the run's folder (``result-v<version>.json`` in it; ``version``
+    None: the only one there). The report's hand-written part (from
+    :data:`FINDINGS` on) is kept as it is; nothing is recomputed: the tables and
+    the plot come from the stored EVDs. Returns the report's path.
+
+    Raises
+    ------
+    FileNotFoundError
+        Without a result in ``out_dir`` (or without the one of ``version``).
+    ValueError
+        With several results and no ``version``.
+
+    """
+    found = sorted(f for f in os.listdir(out_dir)
+                   if f.startswith("result-v") and f.endswith(".json"))
+    if version is not None:
+        found = [f for f in found if f == f"result-v{version}.json"]
+    if not found:
+        raise FileNotFoundError(f"no result{'' if version is None else '-v' + version}"
+                                f" JSON in {out_dir}")
+    if len(found) > 1:
+        raise ValueError(f"several results in {out_dir} ({found}): say which version")
+    with open(os.path.join(out_dir, found[0])) as fh:
+        result = json.load(fh)
+    report = os.path.join(out_dir, "report.md")
+    kept = ""
+    if os.path.exists(report):
+        with open(report) as fh:
+            old = fh.read()
+        at = old.find(FINDINGS)
+        kept = old[at:] if at >= 0 else ""
+    plot(result, os.path.join(out_dir, PLOT_FILE))
+    text = render(result)
+    if kept:
+        text = text + "\n" + kept
+    with open(report, "w") as fh:
+        fh.write(text)
+    return report
 
 
 def render(result: Dict[str, Any]) -> str:
@@ -473,8 +611,7 @@ def render(result: Dict[str, Any]) -> str:
             f"`{s['name']}` (k={s['k']}, μ={s['mu']:g}, λ={s['lam']:g}"
             + (f", ρ={s['rho']:g}, r={s['support']}" if s['support'] else "") + ")"
             for s in result["select_grid"]) + ".", ""]
-    primary = [m for m in methods if m in ("maxent", "paper", "support", "select")
-               or not result["select_grid"]]
+    primary = _primary(result)
     tables = [("## {policy} EVD", primary)]
     if len(primary) < len(methods):
         tables.append(("### {policy} EVD: the fallback and each candidate alone (diagnostics)",
@@ -498,6 +635,12 @@ def render(result: Dict[str, Any]) -> str:
                     cells.append(cell)
                 lines.append(f"| {row['regime']['name']} | " + " | ".join(cells) + " |")
             lines.append("")
+    lines += [f"![mean EVD / MaxEnt's per regime, the methods of the first table; bars: "
+              f"the paired standard error over tasks, scaled by MaxEnt's mean]({PLOT_FILE})",
+              "", f"`{PLOT_FILE}`: each method's mean EVD over MaxEnt's (below 1: better), "
+              "the error bar the paired standard error of the difference over MaxEnt's mean; "
+              "a star marks *better* (more than 2 SE below), a cross *worse* (more than 1 SE "
+              "above); dashed: the 0.7× target of 16×16 with 2 demonstrations.", ""]
     if result["select_grid"]:
         lines += ["## What the selection served", "",
                   "| regime | served configuration per task set and ordering | tasks keeping "
