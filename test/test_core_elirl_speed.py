@@ -115,7 +115,7 @@ def test_the_kronecker_update_reuses_a_buffer_with_the_same_results(monkeypatch)
 
     fast, allocations = run()
     assert older == 5 and allocations <= 2 + older
-    assert len(fast._spares) <= 1
+    assert fast._spare_buffer is None or fast._spare_buffer.shape == (d * k, d * k)
     # the state's own arrays are never taken as spares, even without the reference count
     with monkeypatch.context() as patch:
         patch.setattr(elirl_mod, 'sys', types.SimpleNamespace(getrefcount=lambda obj: 0))

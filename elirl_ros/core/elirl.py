@@ -317,10 +317,10 @@ class ELIRL(LifelongBase[TaskRecord]):
         self._without: Optional[_Without] = None
         self._factor: Optional[Factor] = None
         self._solver_stats: SolverStats = SolverStats()
-        #: At most one (dk, dk) buffer that no state array uses any more, filled by
-        #: the next Kronecker update instead of a fresh allocation (not part of the
+        #: A (dk, dk) buffer that no state array uses any more, filled by the next
+        #: Kronecker update instead of a fresh allocation, or None (not part of the
         #: state; with the state's two, as many as an update held before).
-        self._spares: List[np.ndarray] = []
+        self._spare_buffer: Optional[np.ndarray] = None
 
     def __repr__(self) -> str:
         mode = "" if self.encoding == "paper" else f", encoding={self.encoding!r}" + "".join(
@@ -413,7 +413,8 @@ class ELIRL(LifelongBase[TaskRecord]):
                                        factor)
         L = step.vec_L.reshape((d, k), order="F").copy()
         if self.rho > 0.0 and T > 0:
-            M_rho = np.divide(_symmetrized(A, k), T)
+            M_rho = _symmetrized(A, k)           # a new array: divided in place
+            M_rho /= T
             M_rho[np.diag_indices_from(M_rho)] += self.lam
             L = variants.row_sparse_basis(M_rho, b / T, self.rho, d, k, start=L).L
         for j in range(k):
@@ -423,31 +424,30 @@ class ELIRL(LifelongBase[TaskRecord]):
 
     def _spare(self, dk: int) -> Optional[np.ndarray]:
         """Return a (dk, dk) buffer for the next Kronecker update, or None (allocate one)."""
-        while self._spares:
-            buf = self._spares.pop()
-            if buf.shape == (dk, dk):
-                buf.flags.writeable = True
-                return buf
-        return None
+        buf, self._spare_buffer = self._spare_buffer, None
+        if buf is None or buf.shape != (dk, dk):
+            return None
+        buf.flags.writeable = True
+        return buf
 
     def _recycle(self, dropped: Tuple[Optional[np.ndarray], ...]) -> None:
         """
-        Keep the (dk, dk) arrays that the state just let go of as spare buffers.
+        Keep one (dk, dk) array that the state just let go of as the spare buffer.
 
-        Only arrays that nothing else can hold: no state array, no view, and no
+        Only an array that nothing else can hold: no state array, no view, and no
         reference beyond the caller's tuple (:attr:`A` hands out copies, so
         outside code never holds one; the count is a second guard).
         """
         keep = (self._A, self._without.A if self._without is not None else None)
         for buf in dropped:
-            if (buf is None or any(buf is x for x in keep)
-                    or any(buf is x for x in self._spares) or len(self._spares) >= 1
+            if (buf is None or self._spare_buffer is not None
+                    or any(buf is x for x in keep)
                     or buf.base is not None or not buf.flags.owndata
                     or not buf.flags.f_contiguous):
                 continue
             # references: the caller's tuple, this loop's name, getrefcount's argument
             if sys.getrefcount(buf) <= 3:
-                self._spares.append(buf)
+                self._spare_buffer = buf
 
     def solver_stats(self) -> Dict[str, Any]:
         """
