@@ -165,6 +165,14 @@ def test_the_committed_plans_are_valid_and_use_fresh_seeds():
     # version 3 on plans 1 and 2 (and the development study)
     assert C.VERSIONS["3"].designed_on == (plan1["sha256"], plan2["sha256"])
     assert plan3["sha256"] not in C.VERSIONS["3"].designed_on
+    # plan 4 replicates version 3 on a fresh seed, with plan 3's regimes and orderings
+    plan4 = C.load_plan(os.path.join(ROOT, "results", "confirmatory_4", "plan.json"))
+    assert plan4["stage"] == "confirm" and plan4["regimes"] == plan3["regimes"]
+    assert plan4["n_orderings"] == plan3["n_orderings"]
+    assert not set(plan4["seeds"]) & (set(plan1["seeds"]) | set(plan2["seeds"])
+                                      | set(plan3["seeds"]) | set(DEV_SEEDS)
+                                      | {0, 1, 2, 3, 1000})
+    assert plan4["sha256"] not in C.VERSIONS["3"].designed_on
 
 
 def _fake_result(evd):
