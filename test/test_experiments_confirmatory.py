@@ -257,3 +257,74 @@ def test_each_committed_report_is_what_its_stored_result_renders(tmp_path, name)
         os.path.join(src, "report.md")).read()
     with open(os.path.join(src, C.PLOT_FILE), "rb") as fh:
         assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def _stored(path, evd, seed, **changes):
+    result = _fake_result(evd)
+    result["plan"].update(seeds=[seed], sha256=f"{seed:064x}", path=f"plan{seed}.json")
+    result.update(changes)
+    path.mkdir()
+    (path / "result-v3.json").write_text(json.dumps(result))
+    return result
+
+
+def test_pooling_runs_concatenates_their_tasks_and_says_where_they_came_from(tmp_path):
+    rng = np.random.default_rng(3)
+    evds = []
+    for i in range(2):
+        base = rng.uniform(2, 6, size=(2, 4))
+        evds.append({"r": {"maxent": dict(soft=base.tolist(), greedy=base.tolist()),
+                           "m": dict(soft=(0.8 * base).tolist(),
+                                     greedy=(base + 0.1).tolist())}})
+    _stored(tmp_path / "a", evds[0], 11)
+    _stored(tmp_path / "b", evds[1], 12)
+    pooled = C.pool([str(tmp_path / "a"), str(tmp_path / "b")], command="pool cmd")
+    for m in ("maxent", "m"):
+        got = np.asarray(pooled["rows"][0]["evd"][m]["soft"])
+        want = np.concatenate([np.asarray(e["r"][m]["soft"]) for e in evds], axis=1)
+        np.testing.assert_array_equal(got, want)
+    assert pooled["plan"]["seeds"] == [11, 12]
+    assert [p["seeds"] for p in pooled["pooled_from"]] == [[11], [12]]
+    ratio, err, verdict = C.ratio_table(pooled, "soft")["m"]
+    assert ratio[0] == pytest.approx(0.8)
+    report = C.write_pooled([str(tmp_path / "a"), str(tmp_path / "b")], str(tmp_path / "p"),
+                            command="pool cmd")
+    text = open(report).read()
+    assert text.startswith("# Confirmatory runs pooled")
+    assert "`plan11.json`" in text and "`plan12.json`" in text and "0.80×" in text
+    assert (tmp_path / "p" / C.PLOT_FILE).exists()
+
+
+@pytest.mark.parametrize("change, match", [
+    (dict(method_version="2"), "method_version differs"),
+    (dict(regime="other"), "regimes or methods differ"),
+    (dict(stage="dev"), "development run"),
+    (dict(seed=11), "share seeds"),
+])
+def test_runs_that_disagree_are_not_pooled(tmp_path, change, match):
+    evd = {"r": {"maxent": dict(soft=[[1.0, 2.0]], greedy=[[1.0, 2.0]]),
+                 "m": dict(soft=[[0.5, 1.0]], greedy=[[1.5, 2.5]])}}
+    _stored(tmp_path / "a", evd, 11)
+    other = {change.get("regime", "r"): evd["r"]}
+    res = _stored(tmp_path / "b", other, change.get("seed", 12),
+                  **{k: v for k, v in change.items() if k == "method_version"})
+    if "stage" in change:
+        res["plan"]["stage"] = "dev"
+        (tmp_path / "b" / "result-v3.json").write_text(json.dumps(res))
+    with pytest.raises(ValueError, match=match):
+        C.pool([str(tmp_path / "a"), str(tmp_path / "b")])
+    with pytest.raises(ValueError, match="at least two"):
+        C.pool([str(tmp_path / "a")])
+
+
+def test_the_command_line_pools_without_running(tmp_path, capsys):
+    from elirl_ros.experiments.__main__ import main
+    evd = {"r": {"maxent": dict(soft=[[1.0, 2.0]], greedy=[[1.0, 2.0]]),
+                 "m": dict(soft=[[0.5, 1.0]], greedy=[[1.5, 2.5]])}}
+    _stored(tmp_path / "a", evd, 11)
+    _stored(tmp_path / "b", evd, 12)
+    args = ["confirmatory", "--pool", str(tmp_path / "a"), "--pool", str(tmp_path / "b")]
+    assert main(args + ["--quiet"]) == 2          # no --out
+    assert "--pool needs --out" in capsys.readouterr().err
+    assert main(args + ["--out", str(tmp_path / "p"), "--quiet"]) == 0
+    assert (tmp_path / "p" / "report.md").exists()

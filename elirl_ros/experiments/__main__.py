@@ -41,6 +41,9 @@ def _parser():
     p.add_argument("--rerender", action="store_true",
                    help="confirmatory only: rewrite report.md (keeping its findings) and "
                         "evd_ratio.png from the run's stored result, without rerunning")
+    p.add_argument("--pool", action="append", default=None, metavar="DIR",
+                   help="confirmatory only (repeatable): pool the stored results of these "
+                        "runs of one method version into --out, without rerunning")
     p.add_argument("--workers", type=int, default=1,
                    help="support_selection only: task sets run in this many processes")
     return p
@@ -72,6 +75,11 @@ def main(argv=None):
         from elirl_ros.experiments import confirmatory
         try:
             out = args.out or os.path.dirname(args.plan or confirmatory.PLAN_FILE)
+            if args.pool:
+                if not args.out:
+                    raise ValueError("--pool needs --out (the pooled report's folder)")
+                print(confirmatory.write_pooled(args.pool, args.out, command=command))
+                return 0
             if args.rerender:
                 print(confirmatory.rerender(out))
                 return 0

@@ -70,7 +70,7 @@ __all__ = ["Regime", "PLAN_FILE", "METHOD_VERSION", "VERSIONS", "MethodVersion",
            "SELECT_GRID", "FIXED", "SOFT_SUPPORT",
            "variant_task", "variant_tasks", "base_learners", "run_regime", "load_plan",
            "plan_regimes", "run_plan", "write_result", "render", "plot", "rerender",
-           "ratio_table", "PLOT_FILE"]
+           "ratio_table", "pool", "write_pooled", "PLOT_FILE"]
 
 PLAN_FILE = os.path.join("results", "confirmatory", "plan.json")
 L2 = 1e-2
@@ -521,9 +521,11 @@ def plot(result: Dict[str, Any], path: str) -> str:
         ax.axhline(1.0, color="k", lw=1)
         ax.axhline(0.7, color="grey", lw=1, ls="--")
         ax.set_ylabel(f"{policy} EVD / MaxEnt's", fontsize=8)
-        ax.set_title(f"{policy} EVD ratio to single-task MaxEnt IRL ({plan['stage']} plan "
-                     f"{plan['sha256'][:12]}, seeds {plan['seeds']}, method version "
-                     f"{result['method_version']}; star: better, cross: worse)", fontsize=9)
+        source = (f"pooled plans {', '.join(p['sha256'][:12] for p in result['pooled_from'])}"
+                  if result.get("pooled_from") else f"{plan['stage']} plan {plan['sha256'][:12]}")
+        ax.set_title(f"{policy} EVD ratio to single-task MaxEnt IRL ({source}, seeds "
+                     f"{plan['seeds']}, method version {result['method_version']}; star: "
+                     "better, cross: worse)", fontsize=9)
     last = np.atleast_1d(axes)[-1]
     last.set_xticks(x)
     last.set_xticklabels(names, rotation=35, ha="right", fontsize=8)
@@ -532,6 +534,99 @@ def plot(result: Dict[str, Any], path: str) -> str:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def pool(out_dirs: Sequence[str], command: str = "") -> Dict[str, Any]:
+    """
+    Return the runs of one method version on several confirmatory plans as one result.
+
+    Each of ``out_dirs`` holds one stored result (:func:`rerender`'s rule). Their
+    regimes (names and settings, in order), methods and orderings must agree, and
+    every plan must be a confirmatory one; the EVDs (orderings, tasks) of each
+    regime are concatenated over tasks, like a plan's seeds (:func:`run_plan`).
+    The result renders and plots as a run does, and says where it came from
+    (``pooled_from``).
+
+    Raises
+    ------
+    ValueError
+        Fewer than two runs, runs that disagree, or a development run.
+
+    """
+    results = [_load_result(out) for out in out_dirs]
+    if len(results) < 2:
+        raise ValueError("pooling needs the results of at least two runs")
+    first = results[0]
+    for out, res in zip(out_dirs, results):
+        if res["plan"]["stage"] != "confirm":
+            raise ValueError(f"{out}: a development run is not pooled with confirmatory ones")
+        if res.get("pooled_from"):
+            raise ValueError(f"{out}: already a pooled result")
+        for key in ("method_version", "select_grid", "fixed"):
+            if res[key] != first[key]:
+                raise ValueError(f"{out}: its {key} differs from {out_dirs[0]}'s")
+        if res["plan"]["n_orderings"] != first["plan"]["n_orderings"]:
+            raise ValueError(f"{out}: its number of orderings differs from {out_dirs[0]}'s")
+        if ([r["regime"] for r in res["rows"]] != [r["regime"] for r in first["rows"]]
+                or [list(r["evd"]) for r in res["rows"]]
+                != [list(r["evd"]) for r in first["rows"]]):
+            raise ValueError(f"{out}: its regimes or methods differ from {out_dirs[0]}'s")
+    seeds = [s for res in results for s in res["plan"]["seeds"]]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"the runs share seeds ({seeds}): their tasks would count twice")
+    rows = []
+    for i, row in enumerate(first["rows"]):
+        parts = [res["rows"][i] for res in results]
+        evd = {m: {p: np.concatenate([np.asarray(r["evd"][m][p]) for r in parts],
+                                     axis=1).tolist() for p in POLICIES}
+               for m in row["evd"]}
+        rows.append(dict(regime=row["regime"], evd=evd,
+                         served=[s for r in parts for s in r["served"]],
+                         seconds={k: sum(r["seconds"][k] for r in parts)
+                                  for k in row["seconds"]}))
+    plan = dict(stage="confirm", seeds=seeds, n_orderings=first["plan"]["n_orderings"],
+                sha256=hashlib.sha256("".join(res["plan"]["sha256"] for res in results)
+                                      .encode()).hexdigest(),
+                path=" + ".join(res["plan"].get("path", "") for res in results))
+    sources = [dict(path=res["plan"].get("path", out), sha256=res["plan"]["sha256"],
+                    seeds=res["plan"]["seeds"], command=res["command"],
+                    seconds=res["seconds"]) for out, res in zip(out_dirs, results)]
+    return dict(plan=plan, method_version=first["method_version"], about=first["about"],
+                command=command, machine="; ".join(sorted({r["machine"] for r in results})),
+                seconds=sum(r["seconds"] for r in results),
+                select_grid=first["select_grid"], fixed=first["fixed"], rows=rows,
+                pooled_from=sources)
+
+
+def write_pooled(out_dirs: Sequence[str], out_dir: str, command: str = "") -> str:
+    """
+    Pool the runs in ``out_dirs`` (:func:`pool`) into ``out_dir``; return its report's path.
+
+    Writes ``result-v<version>.json``, ``report.md`` and the plot there, keeping a
+    hand-written part of an existing report (:func:`rerender` redraws it later).
+    """
+    result = pool(out_dirs, command)
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, f"result-v{result['method_version']}.json")
+    with open(path, "w") as fh:
+        json.dump(result, fh, indent=1)
+    return rerender(out_dir, result["method_version"])
+
+
+def _load_result(out_dir: str, version: Optional[str] = None) -> Dict[str, Any]:
+    """Return the one stored result in ``out_dir`` (:func:`rerender`'s rule)."""
+    found = sorted(f for f in os.listdir(out_dir)
+                   if f.startswith("result-v") and f.endswith(".json"))
+    if version is not None:
+        found = [f for f in found if f == f"result-v{version}.json"]
+    if not found:
+        raise FileNotFoundError(f"no result{'' if version is None else '-v' + version}"
+                                f" JSON in {out_dir}")
+    if len(found) > 1:
+        raise ValueError(f"several results in {out_dir} ({found}): say which version")
+    with open(os.path.join(out_dir, found[0])) as fh:
+        result: Dict[str, Any] = json.load(fh)
+    return result
 
 
 def rerender(out_dir: str, version: Optional[str] = None) -> str:
@@ -551,17 +646,7 @@ def rerender(out_dir: str, version: Optional[str] = None) -> str:
         With several results and no ``version``.
 
     """
-    found = sorted(f for f in os.listdir(out_dir)
-                   if f.startswith("result-v") and f.endswith(".json"))
-    if version is not None:
-        found = [f for f in found if f == f"result-v{version}.json"]
-    if not found:
-        raise FileNotFoundError(f"no result{'' if version is None else '-v' + version}"
-                                f" JSON in {out_dir}")
-    if len(found) > 1:
-        raise ValueError(f"several results in {out_dir} ({found}): say which version")
-    with open(os.path.join(out_dir, found[0])) as fh:
-        result = json.load(fh)
+    result = _load_result(out_dir, version)
     report = os.path.join(out_dir, "report.md")
     kept = ""
     if os.path.exists(report):
@@ -590,13 +675,27 @@ def render(result: Dict[str, Any]) -> str:
                          if f["support"] else "")
                       + (f", soft: prior weight {f['outside_l2']:g} outside the support"
                          if f.get("outside_l2") else "") + ")" for f in result["fixed"])
+    if result.get("pooled_from"):
+        lines[0] = "# Confirmatory runs pooled: few-demonstration transfer"
+        sources = "; ".join(
+            f"`{src['path']}` (sha256 `{src['sha256'][:12]}`, seeds {src['seeds']}, "
+            f"command `{src['command']}`, {src['seconds'] / 60:.1f} min)"
+            for src in result["pooled_from"])
+        lines += [
+            f"Every confirmatory run of method version {result['method_version']}, pooled: "
+            f"{sources}. {plan['n_orderings']} orderings each; the tasks of all plans "
+            "together (the tasks of different seeds are independent draws of one "
+            "generator), so each regime's mean, standard error and paired difference are "
+            f"over all of them. Pooled by `{result['command']}`; nothing was rerun.", ""]
+    else:
+        lines += [
+            f"Plan `{plan.get('path', PLAN_FILE)}` "
+            f"(sha256 `{plan['sha256'][:12]}`), seeds {plan['seeds']}, {plan['n_orderings']} "
+            f"orderings, method version {result['method_version']}"
+            + (f" ({result['about']})" if result.get("about") else "") + ". Command: "
+            f"`{result['command']}`. Machine: {result['machine']}; "
+            f"{result['seconds'] / 60:.1f} min.", ""]
     lines += [
-        f"Plan `{plan.get('path', PLAN_FILE)}` "
-        f"(sha256 `{plan['sha256'][:12]}`), seeds {plan['seeds']}, {plan['n_orderings']} "
-        f"orderings, method version {result['method_version']}"
-        + (f" ({result['about']})" if result.get("about") else "") + ". Command: "
-        f"`{result['command']}`. Machine: {result['machine']}; "
-        f"{result['seconds'] / 60:.1f} min.", "",
         f"Methods: `maxent` single-task MaxEnt IRL; {fixed}."
         + (" `select`: the prequential held-out-likelihood selection over the grid below "
            "and single-task fits (no true reward used); `select-fallback` the same with the "
