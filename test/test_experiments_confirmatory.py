@@ -246,7 +246,8 @@ def test_the_command_line_rerenders_without_running(tmp_path, capsys, monkeypatc
     assert main(["confirmatory", "--rerender", "--out", str(tmp_path), "--quiet"]) == 2
 
 
-@pytest.mark.parametrize("name", ["confirmatory", "confirmatory_2", "confirmatory_3"])
+@pytest.mark.parametrize("name", ["confirmatory", "confirmatory_2", "confirmatory_3",
+                                  "confirmatory_4", "confirmatory_v3_pooled"])
 def test_each_committed_report_is_what_its_stored_result_renders(tmp_path, name):
     """The committed tables come from the committed result (no hand edits above the findings)."""
     import shutil
@@ -328,3 +329,19 @@ def test_the_command_line_pools_without_running(tmp_path, capsys):
     assert "--pool needs --out" in capsys.readouterr().err
     assert main(args + ["--out", str(tmp_path / "p"), "--quiet"]) == 0
     assert (tmp_path / "p" / "report.md").exists()
+
+
+def test_the_committed_pool_is_plans_3_and_4_together(tmp_path):
+    """The pooled report is what pooling the two stored runs gives, nothing left out."""
+    pooled = C._load_result(os.path.join(ROOT, "results", "confirmatory_v3_pooled"))
+    runs = ("confirmatory_3", "confirmatory_4")
+    again = C.pool([os.path.join(ROOT, "results", d) for d in runs])
+    assert pooled["rows"] == json.loads(json.dumps(again["rows"]))
+    assert [p["sha256"] for p in pooled["pooled_from"]] == [
+        C.load_plan(os.path.join(ROOT, "results", d, "plan.json"))["sha256"]
+        for d in runs]
+    # every confirmatory run of version 3 is in it
+    found = [d for d in os.listdir(os.path.join(ROOT, "results"))
+             if os.path.exists(os.path.join(ROOT, "results", d, "result-v3.json"))
+             and d != "confirmatory_v3_pooled"]
+    assert sorted(found) == list(runs)

@@ -21,7 +21,11 @@ results) runs ``maxent`` and the shared supports ``support`` and ``support-r16``
 (:data:`SELECT_GRID`'s last entry) only; version 3 (plan 3, ``results/confirmatory_3``;
 designed on plans 1 and 2 and the development study
 :mod:`elirl_ros.experiments.support_selection`) runs ``maxent``, ``support-r16`` and
-the soft shared support ``soft-support`` (:data:`SOFT_SUPPORT`).
+the soft shared support ``soft-support`` (:data:`SOFT_SUPPORT`); plan 4
+(``results/confirmatory_4``) reruns version 3 unchanged on a fresh seed, and
+:func:`pool` puts the runs of one version together (``results/confirmatory_v3_pooled``).
+Each run's report has a plot (:func:`plot`); :func:`rerender` redraws both from the
+stored result.
 
 Methods of version 1 (all on the same fits, orderings and tasks):
 
