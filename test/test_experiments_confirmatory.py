@@ -196,13 +196,15 @@ def test_the_ratio_table_is_the_reports_verdict_by_hand():
                  "b": dict(soft=worse.tolist(), greedy=worse.tolist())}}
     table = C.ratio_table(_fake_result(evd), "soft")
     assert set(table) == {"a", "b"}
-    ratio, err, verdict = table["a"]
+    a = table["a"]
     diff = better.mean(axis=0) - base.mean(axis=0)
-    assert ratio[0] == pytest.approx(better.mean() / 5.0)
-    assert err[0] == pytest.approx(diff.std(ddof=1) / 2.0 / 5.0)
-    assert list(verdict) == ["better"]
-    assert list(table["b"][2]) == ["**worse**"]
-    assert list(C.ratio_table(_fake_result(evd), "greedy")["a"][2]) == ["same"]
+    assert a.ratio[0] == pytest.approx(better.mean() / 5.0)
+    assert a.err[0] == pytest.approx(diff.std(ddof=1) / 2.0 / 5.0)
+    assert a.diff[0] == pytest.approx(diff.mean())
+    assert a.diff_se[0] == pytest.approx(diff.std(ddof=1) / 2.0)
+    assert list(a.verdict) == ["better"]
+    assert list(table["b"].verdict) == ["**worse**"]
+    assert list(C.ratio_table(_fake_result(evd), "greedy")["a"].verdict) == ["same"]
 
 
 def test_a_run_draws_its_plot_and_rerender_keeps_the_findings(tmp_path):
@@ -286,8 +288,7 @@ def test_pooling_runs_concatenates_their_tasks_and_says_where_they_came_from(tmp
         np.testing.assert_array_equal(got, want)
     assert pooled["plan"]["seeds"] == [11, 12]
     assert [p["seeds"] for p in pooled["pooled_from"]] == [[11], [12]]
-    ratio, err, verdict = C.ratio_table(pooled, "soft")["m"]
-    assert ratio[0] == pytest.approx(0.8)
+    assert C.ratio_table(pooled, "soft")["m"].ratio[0] == pytest.approx(0.8)
     report = C.write_pooled([str(tmp_path / "a"), str(tmp_path / "b")], str(tmp_path / "p"),
                             command="pool cmd")
     text = open(report).read()

@@ -55,7 +55,7 @@ import hashlib
 import json
 import os
 import time
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -74,7 +74,7 @@ __all__ = ["Regime", "PLAN_FILE", "METHOD_VERSION", "VERSIONS", "MethodVersion",
            "SELECT_GRID", "FIXED", "SOFT_SUPPORT",
            "variant_task", "variant_tasks", "base_learners", "run_regime", "load_plan",
            "plan_regimes", "run_plan", "write_result", "render", "plot", "rerender",
-           "ratio_table", "pool", "write_pooled", "PLOT_FILE"]
+           "ratio_table", "Ratios", "pool", "write_pooled", "PLOT_FILE"]
 
 PLAN_FILE = os.path.join("results", "confirmatory", "plan.json")
 L2 = 1e-2
@@ -457,34 +457,40 @@ def _primary(result: Dict[str, Any]) -> List[str]:
             or not result["select_grid"]]
 
 
-def ratio_table(result: Dict[str, Any], policy: str
-                ) -> Dict[str, Tuple[np.ndarray, np.ndarray, np.ndarray]]:
+class Ratios(NamedTuple):
+    """One method against MaxEnt under one policy, each field of shape (n_regimes,)."""
+
+    ratio: np.ndarray     #: mean EVD over MaxEnt's mean EVD (NaN where that mean is 0)
+    err: np.ndarray       #: ``diff_se`` over ``|MaxEnt's mean|`` (NaN where it is 0)
+    diff: np.ndarray      #: mean over tasks of the paired difference (:func:`_paired`)
+    diff_se: np.ndarray   #: its standard error
+    verdict: np.ndarray   #: ``"better"``, ``"same"`` or ``"**worse**"`` (:func:`_verdict`)
+
+
+def ratio_table(result: Dict[str, Any], policy: str) -> Dict[str, Ratios]:
     """
-    Return, per method but MaxEnt, its ratios to MaxEnt's mean EVD under ``policy``.
+    Return, per method but MaxEnt, its :class:`Ratios` to MaxEnt under ``policy``.
 
-    Returns
-    -------
-    dict
-        ``method -> (ratio, err, verdict)``, each of shape (n_regimes,): ``mean EVD
-        / MaxEnt's mean EVD``, the paired standard error of the per-task difference
-        over ``|MaxEnt's mean|`` (NaN where that mean is 0), and the report's verdict
-        (``"better"``, ``"same"`` or ``"**worse**"``, :func:`_verdict`).
-
+    What the report's cells (:func:`render`) and the plot (:func:`plot`) show: the
+    mean EVD over tasks (each averaged over its orderings) over MaxEnt's, and
+    the paired difference per task with its standard error and verdict.
     """
     out = {}
     for method in result["rows"][0]["evd"]:
         if method == "maxent":
             continue
-        ratio, err, verdict = [], [], []
+        cols: List[List[Any]] = [[], [], [], [], []]
         for row in result["rows"]:
             base = np.asarray(row["evd"]["maxent"][policy], dtype=float)
             vals = np.asarray(row["evd"][method][policy], dtype=float)
             scale = float(base.mean())
+            mean, _ = mean_se(vals.mean(axis=0))
             dm, ds = _paired(vals, base)
-            ratio.append(float(vals.mean()) / scale if scale else float("nan"))
-            err.append(ds / abs(scale) if scale else float("nan"))
-            verdict.append(_verdict(dm, ds))
-        out[method] = (np.asarray(ratio), np.asarray(err), np.asarray(verdict))
+            for col, value in zip(cols, (mean / scale if scale else float("nan"),
+                                         ds / abs(scale) if scale else float("nan"),
+                                         dm, ds, _verdict(dm, ds))):
+                col.append(value)
+        out[method] = Ratios(*(np.asarray(col) for col in cols))
     return out
 
 
@@ -510,10 +516,12 @@ def plot(result: Dict[str, Any], path: str) -> str:
     fig, axes = plt.subplots(len(POLICIES), 1, figsize=(max(8.0, 0.6 * len(names)), 7.5),
                              sharex=True)
     plan = result["plan"]
+    source = (f"pooled plans {', '.join(p['sha256'][:12] for p in result['pooled_from'])}"
+              if result.get("pooled_from") else f"{plan['stage']} plan {plan['sha256'][:12]}")
     for ax, policy in zip(np.atleast_1d(axes), POLICIES):
         table = ratio_table(result, policy)
         for i, method in enumerate(methods):
-            ratio, err, verdict = table[method]
+            ratio, err, verdict = table[method].ratio, table[method].err, table[method].verdict
             offset = (i - (len(methods) - 1) / 2) * width
             ax.bar(x + offset, ratio, width, yerr=err, capsize=2, label=method)
             top = ratio + np.nan_to_num(err) + 0.04
@@ -525,8 +533,6 @@ def plot(result: Dict[str, Any], path: str) -> str:
         ax.axhline(1.0, color="k", lw=1)
         ax.axhline(0.7, color="grey", lw=1, ls="--")
         ax.set_ylabel(f"{policy} EVD / MaxEnt's", fontsize=8)
-        source = (f"pooled plans {', '.join(p['sha256'][:12] for p in result['pooled_from'])}"
-                  if result.get("pooled_from") else f"{plan['stage']} plan {plan['sha256'][:12]}")
         ax.set_title(f"{policy} EVD ratio to single-task MaxEnt IRL ({source}, seeds "
                      f"{plan['seeds']}, method version {result['method_version']}; star: "
                      "better, cross: worse)", fontsize=9)
@@ -588,10 +594,8 @@ def pool(out_dirs: Sequence[str], command: str = "") -> Dict[str, Any]:
                          served=[s for r in parts for s in r["served"]],
                          seconds={k: sum(r["seconds"][k] for r in parts)
                                   for k in row["seconds"]}))
-    plan = dict(stage="confirm", seeds=seeds, n_orderings=first["plan"]["n_orderings"],
-                sha256=hashlib.sha256("".join(res["plan"]["sha256"] for res in results)
-                                      .encode()).hexdigest(),
-                path=" + ".join(res["plan"].get("path", "") for res in results))
+    # no sha256 or path of its own: the plans are ``pooled_from``'s
+    plan = dict(stage="confirm", seeds=seeds, n_orderings=first["plan"]["n_orderings"])
     sources = [dict(path=res["plan"].get("path", out), sha256=res["plan"]["sha256"],
                     seeds=res["plan"]["seeds"], command=res["command"],
                     seconds=res["seconds"]) for out, res in zip(out_dirs, results)]
@@ -720,21 +724,20 @@ def render(result: Dict[str, Any]) -> str:
         tables.append(("### {policy} EVD: the fallback and each candidate alone (diagnostics)",
                        ["maxent", *(m for m in methods if m not in primary)]))
     for policy in POLICIES:
+        table = ratio_table(result, policy)
         for title, columns in tables:
             lines += [title.format(policy=policy), "",
                       "| regime | " + " | ".join(columns) + " |",
                       "|---|" + "---|" * len(columns)]
-            for row in result["rows"]:
-                base = np.asarray(row["evd"]["maxent"][policy])
+            for j, row in enumerate(result["rows"]):
                 cells = []
                 for m in columns:
-                    vals = np.asarray(row["evd"][m][policy])
-                    mean, se = mean_se(vals.mean(axis=0))
+                    mean, se = mean_se(np.asarray(row["evd"][m][policy]).mean(axis=0))
                     cell = f"{mean:.2f} ± {se:.2f}"
                     if m != "maxent":
-                        ratio = mean / base.mean() if base.mean() else float("nan")
-                        dm, ds = _paired(vals, base)
-                        cell += f" ({ratio:.2f}×; {dm:+.2f} ± {ds:.2f}, {_verdict(dm, ds)})"
+                        r = table[m]
+                        cell += (f" ({r.ratio[j]:.2f}×; {r.diff[j]:+.2f} ± {r.diff_se[j]:.2f}, "
+                                 f"{r.verdict[j]})")
                     cells.append(cell)
                 lines.append(f"| {row['regime']['name']} | " + " | ".join(cells) + " |")
             lines.append("")
