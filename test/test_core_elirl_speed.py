@@ -20,12 +20,12 @@ def reference_add(A, b, rec, out=None):
     return A + np.kron(np.outer(s, s), hessian), b + np.kron(s, hessian @ alpha)
 
 
-def reference_solve(self, A, b, T, rng, d, start=None, factor=None):
+def reference_solve(self, A, b, T, rng, d, start=None, factor=None, update=None):
     """
     Spec 2 steps 5-6 as written: ``M = A / T + lam I`` factored from C order.
 
     Returns ``(L, step)`` as ``ELIRL._solve`` does (the exact solver ignores
-    ``start`` and ``factor``; ``step`` records one factorisation).
+    ``start``, ``factor`` and ``update``; ``step`` records one factorisation).
     """
     M = A / T
     M[np.diag_indices_from(M)] += self.lam

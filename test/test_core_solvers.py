@@ -277,3 +277,108 @@ def test_a_failure_inside_the_iterative_step_leaves_the_state_unchanged(monkeypa
         after = (m.L, m._A, m.b, m._factor, m._without, m.solver_stats(), m.update_count)
         assert all(x is y or x == y for x, y in zip(before, after))
         assert np.array_equal(m.A, values[0]) and np.array_equal(m._without.A, values[1])
+
+
+# ---- the low-rank terms of the preconditioner (the tasks added since its factor)
+
+def test_update_directions_take_in_a_low_rank_hessian_exactly():
+    rng = np.random.default_rng(7)
+    d, k = 9, 3
+    B = rng.standard_normal((d, 4))
+    H = B @ B.T
+    s = rng.standard_normal(k)
+    W = solvers.update_directions(s, H, 5, 1e-2)
+    assert W.shape == (d * k, 4)          # rank(H) columns, fewer than UPDATE_RANK
+    full = np.kron(np.outer(s, s), H)
+    assert np.allclose(W @ W.T, full, rtol=0, atol=1e-12 * np.abs(full).max())
+    assert solvers.update_directions(np.zeros(k), H, 5, 1e-2) is None
+    assert solvers.update_directions(s, 1e-12 * H, 5, 1e-2) is None   # too small to matter
+
+
+@pytest.mark.parametrize("cond", [1e2, 1e8])
+def test_update_directions_leave_only_a_small_psd_remainder(cond):
+    # a full-rank Hessian: what W leaves is PSD and below UPDATE_RTOL lam along every
+    # coordinate (the stopping rule), or UPDATE_RANK columns were taken
+    rng = np.random.default_rng(int(np.log10(cond)))
+    d, k, T, lam = 30, 2, 7, 1e-3
+    Q, _ = np.linalg.qr(rng.standard_normal((d, d)))
+    H = (Q * np.geomspace(1.0, 1.0 / cond, d)) @ Q.T
+    H = 0.5 * (H + H.T)
+    s = rng.standard_normal(k)
+    W = solvers.update_directions(s, H, T, lam)
+    rest = np.kron(np.outer(s, s), H) - W @ W.T
+    assert np.linalg.eigvalsh(rest).min() >= -1e-12
+    if W.shape[1] < solvers.UPDATE_RANK:
+        assert np.diag(rest).max() / T <= solvers.UPDATE_RTOL * lam * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("single", [False, True])
+def test_an_extended_factor_preconditions_with_the_updated_system(single):
+    # A1 = A0 + W W^T at the same T: the extended factor is exactly M1's inverse
+    # (Woodbury), so PCG needs one iteration; the bordered Gram matrix is Z^T Z
+    rng = np.random.default_rng(11)
+    n, T, lam = 48, 6, 1e-2
+    G0 = rng.standard_normal((n, n))
+    A0 = np.asfortranarray(G0 @ G0.T)
+    b = rng.standard_normal(n)
+    _, c = cholesky_step(A0, b, T, lam)
+    factor = Factor(solvers.single_precision(c) if single else solvers.frozen_factor(c))
+    W1, W2 = rng.standard_normal((n, 3)), rng.standard_normal((n, 2))
+    ext = solvers.extend_factor(solvers.extend_factor(factor, W1), W2)
+    assert ext.rank == 5 and solvers.extend_factor(factor, None) is factor
+    R = np.triu(np.asarray(ext.c, dtype=np.float64))
+    W = np.hstack([W1, W2])
+    tol = 1e-5 if single else 1e-12
+    assert np.allclose(R.T @ ext.Z, W, rtol=0, atol=tol * np.abs(W).max())
+    assert np.allclose(ext.G, ext.Z.T @ ext.Z, rtol=1e-12, atol=0)
+    A1 = np.asfortranarray(A0 + W @ W.T)
+    x1, _ = cholesky_step(A1, b, T, lam)
+    x, its, ok = pcg(A1, b, T, lam, np.zeros(n), ext, max_iter=50)
+    assert ok and np.linalg.norm(x - x1) <= L_RTOL * np.linalg.norm(x1)
+    _, its_plain, _ = pcg(A1, b, T, lam, np.zeros(n), factor, max_iter=50)
+    assert its <= (3 if single else 2) < its_plain
+    # no more than max_update_rank columns: past it the factor is left as it is
+    big = rng.standard_normal((n, solvers.max_update_rank(n) - 4))
+    assert solvers.extend_factor(ext, big) is ext
+
+
+def test_the_low_rank_terms_are_saved_and_continue_bit_identically(tmp_path):
+    stream = _stream(51, 90, 20, 2, revisit=0.2)
+    a = ELIRL(4, 0.5, 1e-2, seed=3, solver="iterative")
+    for tid, alpha, H in stream[:60]:
+        a.observe(tid, alpha, H)
+    assert a._factor.rank > 0
+    header, arrays = _saved_state(a, tmp_path / "m.npz")
+    assert np.array_equal(arrays["factor_Z"], a._factor.Z)
+    b = ELIRL.load(tmp_path / "m.npz")
+    assert np.array_equal(b._factor.Z, a._factor.Z) and np.array_equal(b._factor.G, a._factor.G)
+    # a file from before the low-rank terms: no Z, the factor alone preconditions
+    for key in [k for k in arrays if k.endswith(("_Z", "_G"))]:
+        del arrays[key]
+    write_checked_npz(tmp_path / "old.npz", header, arrays)
+    old = ELIRL.load(tmp_path / "old.npz")
+    assert old._factor.rank == 0
+    for tid, alpha, H in stream[60:]:
+        for m in (a, b, old):
+            m.observe(tid, alpha, H)
+        assert np.array_equal(a.L, b.L) and a.solver_stats() == b.solver_stats()
+    assert _exact_error(old) <= L_RTOL and _exact_error(a) <= L_RTOL
+
+
+def test_the_low_rank_terms_cut_the_iterations():
+    # the same stream with and without them (a solver that ignores the directions)
+    stream = _stream(61, 300, 16, 2)
+    plain_solver = IterativeSolver()
+    plain_solver.uses_updates = False
+    with_terms = ELIRL(5, 0.5, 1e-3, seed=3, solver="iterative")
+    plain = ELIRL(5, 0.5, 1e-3, seed=3, solver="iterative")
+    plain.basis_solver = plain_solver
+    for tid, alpha, H in stream:
+        with_terms.observe(tid, alpha, H)
+        plain.observe(tid, alpha, H)
+    a, b = with_terms.solver_stats(), plain.solver_stats()
+    refresh = solvers.refresh_cost(80)
+    cost_a = a["iterations"] + a["factorisations"] * refresh
+    cost_b = b["iterations"] + b["factorisations"] * refresh
+    assert cost_a < 0.8 * cost_b
+    assert _exact_error(with_terms) <= L_RTOL

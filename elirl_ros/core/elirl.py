@@ -78,9 +78,10 @@ is the mode-aware convenience that does (fit, then observe).
 L-step solvers (``solver``, :mod:`elirl_ros.core.lifelong.solvers`): step 5 by
 ``"exact"`` Cholesky factorisation of ``A/T + lam I`` on every update, or by
 ``"iterative"`` preconditioned conjugate gradients warm started from the previous
-``L`` (the preconditioner: the Cholesky factor of an earlier system, kept with the
-state; the exact solve when the iteration does not converge within
-``solver_max_iter`` iterations, whose factor then preconditions the next steps).
+``L`` (the preconditioner: the Cholesky factor of an earlier system and the leading
+directions of the tasks added since, kept with the state; the exact solve when the
+iteration does not converge within ``solver_max_iter`` iterations, whose factor
+then preconditions the next steps).
 The iterative ``L`` agrees with the exact solve of the same system to 1e-9
 (relative); :meth:`ELIRL.solver_stats` counts factorisations and fallbacks.
 
@@ -117,7 +118,8 @@ from elirl_ros.core.lifelong.base import (LifelongBase, MetaValue, Progress, Tas
 from elirl_ros.core.lifelong.encoders import Encoder, make_encoder
 from elirl_ros.core.lifelong.model import TaskData, TaskDataLike
 from elirl_ros.core.lifelong.solvers import (DEFAULT_MAX_ITER, BasisSolver, Factor, SolverStats,
-                                             Step, frozen_factor, make_solver)
+                                             Step, frozen_factor, make_solver,
+                                             update_directions)
 
 __all__ = ["ELIRL", "TaskRecord", "ELIRLStateError", "project_psd"]
 
@@ -396,21 +398,23 @@ class ELIRL(LifelongBase[TaskRecord]):
 
     # ---------------------------------------------------------------- algebra
     def _solve(self, A: FloatArray, b: FloatArray, T: int, rng: np.random.Generator,
-               d: int, start: FloatArray, factor: Optional[Factor]
-               ) -> Tuple[FloatArray, Step]:
+               d: int, start: FloatArray, factor: Optional[Factor],
+               update: Optional[FloatArray] = None) -> Tuple[FloatArray, Step]:
         """
         Solve vec(L) = (A/T + lam I)^{-1} (b/T), then re-draw zero columns (steps 5-6).
 
         The solve is this learner's :attr:`basis_solver` (``start``: the previous
         ``L`` (d, k), where the iterative solver starts; ``factor``: its
-        preconditioner, returned updated in the :class:`Step`). With ``rho > 0``
+        preconditioner, returned updated in the :class:`Step`; ``update``: the
+        leading directions of the task just added, which the iterative solver
+        takes into it). With ``rho > 0``
         that solution starts the row-sparse L step
         (:func:`elirl_ros.core.variants.row_sparse_basis`), so the step stays a
         pure function of ``(A, b, T)`` (and, iterative, of ``start`` and ``factor``).
         """
         k = self.k
         step = self.basis_solver.solve(A, b, T, self.lam, start.reshape(-1, order="F"),
-                                       factor)
+                                       factor, update)
         L = step.vec_L.reshape((d, k), order="F").copy()
         if self.rho > 0.0 and T > 0:
             M_rho = _symmetrized(A, k)           # a new array: divided in place
@@ -586,7 +590,9 @@ class ELIRL(LifelongBase[TaskRecord]):
             s = self._code(alpha, hessian, L, objective)
         # ---- accumulate and solve (steps 4-6)
         A_new, b_new = _add_contribution(A, b, (s, hessian, alpha), out=self._spare(d * k))
-        L_new, step = self._solve(A_new, b_new, T_base + 1, rng, d, L, factor)
+        update = (update_directions(s, hessian, T_base + 1, self.lam)
+                  if factor is not None and self.basis_solver.uses_updates else None)
+        L_new, step = self._solve(A_new, b_new, T_base + 1, rng, d, L, factor, update)
         steps.append(step)
         if not np.all(np.isfinite(L_new)):  # pragma: no cover - guarded by validation
             raise FloatingPointError("non-finite basis after the update")
@@ -813,8 +819,12 @@ class ELIRL(LifelongBase[TaskRecord]):
             without = {"task_id": w.task_id, "rng_state": w.rng_state,
                        "factor": _factor_key(w.factor, self._factor)}
             if without["factor"] == "own" and w.factor is not None:
-                arrays["without_factor"] = w.factor.c
+                if self._factor is not None and w.factor.c is self._factor.c:
+                    without["factor"] = "own_shared_c"   # the current factor, fewer directions
+                else:
+                    arrays["without_factor"] = w.factor.c
                 without["factor_state"] = w.factor.state()
+                _put_directions(arrays, "without_factor", w.factor)
             # A and b are the state without the last task plus its contribution;
             # when that recomputation is bit-exact, store A and b only once.
             A_re, b_re = _add_contribution(w.A, w.b, self._records[w.task_id])
@@ -826,6 +836,7 @@ class ELIRL(LifelongBase[TaskRecord]):
                 arrays["A"], arrays["b"] = _symmetrized(self._A, self.k), self._b
         if self._factor is not None:
             arrays["factor"] = self._factor.c
+            _put_directions(arrays, "factor", self._factor)
         header = {
             "format": FORMAT_NAME,
             "version": FORMAT_VERSION,
@@ -861,7 +872,8 @@ class ELIRL(LifelongBase[TaskRecord]):
                   solver_max_iter=p.get("solver_max_iter", DEFAULT_MAX_ITER))
         obj._solver_stats = SolverStats(**header.get("solver_stats", {}))
         if "factor" in arrays:
-            obj._factor = Factor(frozen_factor(arrays["factor"]), *header["factor_state"])
+            obj._factor = _loaded_factor(frozen_factor(arrays["factor"]),
+                                         header["factor_state"], arrays, "factor")
         obj._rng.bit_generator.state = header["rng_state"]
         obj._update_count = int(header["update_count"])
         d = header["d"]
@@ -869,8 +881,12 @@ class ELIRL(LifelongBase[TaskRecord]):
         if w is not None:
             key = w.get("factor")
             w_factor = (obj._factor if key == "current" else
-                        Factor(frozen_factor(arrays["without_factor"]),
-                               *w["factor_state"]) if key == "own"
+                        _loaded_factor(frozen_factor(arrays["without_factor"]),
+                                       w["factor_state"], arrays, "without_factor")
+                        if key == "own" else
+                        _loaded_factor(obj._factor.c, w["factor_state"], arrays,
+                                       "without_factor")
+                        if key == "own_shared_c" and obj._factor is not None
                         else None)
             obj._without = _Without(w["task_id"],
                                     _freeze(_block_upper(arrays["without_A"], obj.k)),
@@ -915,6 +931,22 @@ class ELIRL(LifelongBase[TaskRecord]):
                     or obj._A.shape != (dk, dk) or obj._b.shape != (dk,)):
                 raise ValueError("array shapes disagree with d and k")
         return obj
+
+
+def _put_directions(arrays: Dict[str, npt.NDArray[Any]], key: str, factor: Factor) -> None:
+    """Store a factor's low-rank terms ``Z`` (dk, m) and ``G`` (m, m) as ``key_Z``, ``key_G``."""
+    if factor.Z is not None and factor.G is not None:
+        arrays[f"{key}_Z"], arrays[f"{key}_G"] = factor.Z, factor.G
+
+
+def _loaded_factor(c: Any, state: List[Any], arrays: Mapping[str, npt.NDArray[Any]],
+                   key: str) -> Factor:
+    """Return a file's factor: ``c``, its ``state`` and the ``Z``, ``G`` stored at ``key``."""
+    if f"{key}_Z" not in arrays or f"{key}_G" not in arrays:     # none, or an older file
+        return Factor(c, *state)
+    Z = _readonly(np.asfortranarray(arrays[f"{key}_Z"], dtype=np.float64))
+    G = _readonly(np.ascontiguousarray(arrays[f"{key}_G"], dtype=np.float64))
+    return Factor(c, *state)._replace(Z=Z, G=G)
 
 
 def _factor_key(factor: Optional[Factor], current: Optional[Factor]) -> Optional[str]:

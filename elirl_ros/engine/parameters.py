@@ -393,7 +393,8 @@ _ROWS = (
               "update)) is solved: `iterative` conjugate gradients "
               'warm started from the previous `L` and preconditioned with the Cholesky '
               'factor of an earlier update, kept in single precision when that system\'s '
-              'condition number is at most 1e4 (the exact solve, which refreshes that factor, '
+              'condition number is at most 1e4, and the leading directions of the tasks '
+              'added since (Woodbury; the exact solve, which refreshes that factor, '
               'where it does not converge within `solver_max_iter` iterations); `exact` a '
               'Cholesky factorisation on every update. The same `L` to 1e-9 (relative); '
               '`iterative` is faster from `d k` of about 1000 on (`benchmarks/results/lstep.md`'

@@ -11,14 +11,22 @@ Two solvers (``ELIRL(solver=...)``), on the same ``(A, b, T)``:
   (:func:`pcg`) on ``M x = b/T``, warm started from the previous ``L`` and
   preconditioned with the Cholesky factor of an EARLIER system ``M_0 = A_0/T_0 +
   lam I`` (a :class:`Factor`, kept between updates; in single precision when
-  that system is well conditioned, :data:`SINGLE_RCOND`): one iteration is a
-  symmetric matrix-vector product with ``A`` in double precision and two
-  triangular solves with the factor, O((dk)^2) (0.33 ms at dk = 1090 with a
-  single-precision factor, 0.45 ms with a double-precision one). One task changes ``A`` by
-  ``(s s^T) kron H`` and ``T`` by one, so ``M_0^{-1} M`` has its eigenvalues in a
-  cluster near 1 (of width about ``(T - T_0) / T``) plus at most ``rank(H)``
-  outliers per update since ``T_0``, which CG removes in about as many
-  iterations. The iterations grow as the factor ages; it is refreshed (the next
+  that system is well conditioned, :data:`SINGLE_RCOND`) and the leading
+  directions of the tasks added since: ``P = R^T R + W W^T / T``
+  (:func:`update_directions`, :func:`extend_factor`; applied by Woodbury's
+  identity). One iteration is a symmetric matrix-vector product with ``A`` in
+  double precision, two triangular solves with the factor, O((dk)^2) (0.33 ms
+  at dk = 1090 with a single-precision factor, 0.45 ms with a double-precision
+  one), and two thin products with ``Z`` (dk, m), ``m <=``
+  :func:`max_update_rank`. One task changes ``A`` by ``(s s^T) kron H`` and
+  ``T`` by one, so ``M_0^{-1} M`` has its eigenvalues in a cluster near 1 (of
+  width about ``(T - T_0) / T``) plus at most ``rank(H)`` outliers per update
+  since ``T_0``; ``W`` takes the large ones into the preconditioner (a
+  low-rank ``H`` exactly), so CG is left mostly with the cluster (at d = 218,
+  rank-10 Hessians: 2.8 instead of 10.5 iterations per update at k = 10,
+  1,000 tasks; 4.4 instead of 13 at k = 5, 100 tasks, without the fallbacks).
+  The iterations grow as the factor ages (and once ``m`` is at its cap); it is
+  refreshed (the next
   step is the exact solve, whose factor preconditions the steps after it) when
   the last step's iterations exceed the mean cost per step since the factor was
   made, counting the factorisation as :func:`refresh_cost` iterations (the
@@ -39,9 +47,9 @@ on streams of 1,000 tasks with revisits, whose worst error is 9.6e-11; the
 iterations this tolerance saves over 1e-12 are 1.5 of 8.8 at d = 218, k = 5).
 ``A`` is read through its upper triangle only (ELIRL keeps the upper block
 triangle, :func:`elirl_ros.core.elirl._kron_update`). Both solvers are deterministic: the same
-``(A, b, T, L, factor)`` give bit-identical results, so live and offline
+``(A, b, T, L, factor, update)`` give bit-identical results, so live and offline
 learning, any ``fit_workers`` and a saved and loaded ELIRL (which saves the
-factor) agree bit for bit.
+factor with its ``Z`` and ``G``) agree bit for bit.
 
 scipy and numpy only.
 """
@@ -62,8 +70,9 @@ from elirl_ros.core.base import FloatArray, f64
 #: A Cholesky factor in the precision it is kept in (float32 or float64).
 FactorArray = npt.NDArray[Any]
 
-__all__ = ['SOLVERS', 'CG_RTOL', 'SINGLE_RCOND', 'DEFAULT_MAX_ITER', 'Factor', 'Step',
-           'SolverStats', 'refresh_cost',
+__all__ = ['SOLVERS', 'CG_RTOL', 'SINGLE_RCOND', 'DEFAULT_MAX_ITER', 'UPDATE_RANK',
+           'UPDATE_RTOL', 'Factor', 'Step', 'SolverStats', 'refresh_cost', 'max_update_rank',
+           'update_directions', 'extend_factor',
            'BasisSolver', 'ExactSolver', 'IterativeSolver', 'make_solver', 'system_matrix',
            'cholesky_step', 'reciprocal_condition', 'frozen_factor', 'single_precision',
            'pcg']
@@ -79,29 +88,50 @@ CG_RTOL = 1e-10
 SINGLE_RCOND = 1e-4
 #: Default iteration cap of the iterative solver before it falls back to the exact one.
 DEFAULT_MAX_ITER = 25
+#: At most this many eigen-directions of one task's contribution enter the preconditioner.
+UPDATE_RANK = 16
+#: ... those that change the system by at least this much relative to ``lam``
+#: (:func:`update_directions`); smaller changes stay in the cluster near 1.
+UPDATE_RTOL = 0.1
 #: Columns per panel when :func:`reciprocal_condition` sums ``|A|`` (small temporaries).
 _PANEL = 128
 
 
 class Factor(NamedTuple):
     """
-    Upper Cholesky factor ``R`` of an earlier system ``M_0 = A_0/T_0 + lam I = R^T R``.
+    The preconditioner: an earlier system's Cholesky factor and the tasks added since.
+
+    ``P = R^T R + W W^T / T`` with ``R^T R = M_0 = A_0/T_0 + lam I`` (an earlier
+    system) and ``W`` (dk, m) the leading eigen-directions of the contributions
+    ``(s s^T) kron H`` added to ``A`` since (:func:`update_directions`), ``T`` the
+    current number of tasks. The factor itself is kept as ``Z = R^{-T} W`` and
+    its Gram matrix, so that (Woodbury) ``P^{-1} = R^{-1} (I - Z (T I + Z^T Z)^{-1}
+    Z^T) R^{-T}`` costs two triangular solves and two thin products.
 
     ``c`` : ndarray of shape (dk, dk), Fortran order, read-only, float32 (float64
     for a badly conditioned system, :data:`SINGLE_RCOND`, and in files from
     before the single-precision factor); its upper triangle is ``R`` (the lower
     one is not read). ``solves`` and
     ``iterations``: the PCG steps preconditioned with it so far and their
-    iterations; ``refresh``: the next step factorises afresh.
+    iterations; ``refresh``: the next step factorises afresh. ``Z`` : ndarray of
+    shape (dk, m) and ``G = Z^T Z`` of shape (m, m), float64, read-only (None:
+    ``m = 0``, as in files from before the low-rank terms).
     """
 
     c: FactorArray
     solves: int = 0
     iterations: int = 0
     refresh: bool = False
+    Z: Optional[FloatArray] = None
+    G: Optional[FloatArray] = None
+
+    @property
+    def rank(self) -> int:
+        """Return ``m``, the columns of ``W`` (tasks' directions added since ``R``)."""
+        return 0 if self.Z is None else int(self.Z.shape[1])
 
     def state(self) -> List[Any]:
-        """Return ``[solves, iterations, refresh]`` (what a file keeps besides ``c``)."""
+        """Return ``[solves, iterations, refresh]`` (what a file keeps besides the arrays)."""
         return [self.solves, self.iterations, self.refresh]
 
 
@@ -115,6 +145,96 @@ def refresh_cost(n: int) -> int:
     adds a few.
     """
     return 4 + n // 30
+
+
+def max_update_rank(n: int) -> int:
+    """
+    Return the most columns ``W`` (:class:`Factor`) may have for an (n, n) system.
+
+    ``n // 8``: the two thin products of a preconditioner application then read at
+    most a quarter of the bytes the ``symv`` with ``A`` reads (``2 n m`` float64
+    against ``n^2 / 2``).
+    """
+    return n // 8
+
+
+def update_directions(s: FloatArray, hessian: FloatArray, T: int, lam: float
+                      ) -> Optional[FloatArray]:
+    """
+    Return ``W`` (dk, r): the leading directions of one task's ``(s s^T) kron H``.
+
+    ``W = s kron B`` with ``B B^T`` (d, r) the partial pivoted Cholesky factor of
+    ``H`` (d, d) (greedy: each column takes the largest remaining diagonal
+    entry), stopped after :data:`UPDATE_RANK` columns or when what is left
+    changes the system ``M = A/T + lam I`` by less than :data:`UPDATE_RTOL`
+    ``lam`` along every coordinate (largest remaining diagonal times
+    ``||s||^2 / T``): the task's contribution less ``W W^T`` is then small
+    against ``M``'s smallest possible eigenvalue, and stays in the cluster near
+    1. A low-rank ``H`` is taken in exactly (up to rounding) in ``rank(H)``
+    columns. None when nothing is that large (``s = 0``, a negligible ``H``).
+    O(d r^2), deterministic (ties go to the first index).
+    """
+    d = hessian.shape[0]
+    ss = float(s @ s)
+    if ss == 0.0 or T < 1 or d == 0:
+        return None
+    floor = UPDATE_RTOL * lam * T / ss          # a remaining diagonal entry below it stops
+    diag = np.array(np.diagonal(hessian), dtype=np.float64)
+    B = np.zeros((d, min(UPDATE_RANK, d)), order="F")
+    r = 0
+    while r < B.shape[1]:
+        i = int(np.argmax(diag))
+        pivot = float(diag[i])
+        if not pivot > floor:
+            break
+        col = hessian[:, i] - B[:, :r] @ B[i, :r]
+        col /= np.sqrt(pivot)
+        B[:, r] = col
+        diag -= col * col
+        diag[i] = 0.0
+        r += 1
+    if r == 0:
+        return None
+    return f64(np.kron(s[:, None], B[:, :r]))
+
+
+def extend_factor(factor: Factor, W: Optional[FloatArray]) -> Factor:
+    """
+    Return ``factor`` with the directions ``W`` (dk, r) appended (:class:`Factor`).
+
+    ``Z_W = R^{-T} W`` by one triangular solve with ``r`` right-hand sides, and the
+    Gram matrix bordered. ``factor`` itself when ``W`` is None or would take
+    ``m`` past :func:`max_update_rank` (the preconditioner then ages as
+    before, and the refresh rule renews it).
+    """
+    if W is None:
+        return factor
+    c = factor.c
+    n, r = W.shape
+    m = factor.rank
+    if m + r > max_update_rank(n):
+        return factor
+    if c.dtype == np.float32:
+        top = float(np.max(np.abs(W))) if W.size else 0.0
+        scale = float(np.ldexp(1.0, int(np.frexp(top)[1]))) if top > 0.0 else 1.0
+        Zw = f64(blas.strsm(1.0, c, np.asfortranarray(W / scale, dtype=np.float32),
+                            lower=0, trans_a=1)) * scale
+    else:
+        Zw = f64(blas.dtrsm(1.0, c, np.asfortranarray(W), lower=0, trans_a=1))
+    if factor.Z is None or factor.G is None:
+        Z, G = Zw, Zw.T @ Zw
+    else:
+        cross = factor.Z.T @ Zw
+        Z = np.hstack([factor.Z, Zw])
+        G = np.block([[factor.G, cross], [cross.T, Zw.T @ Zw]])
+    G = np.ascontiguousarray(0.5 * (G + G.T))
+    return factor._replace(Z=_frozen(np.asfortranarray(Z)), G=_frozen(G))
+
+
+def _frozen(a: FloatArray) -> FloatArray:
+    """Return ``a`` read-only."""
+    a.flags.writeable = False
+    return a
 
 
 class Step(NamedTuple):
@@ -273,7 +393,8 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
     x0 : ndarray of shape (dk,)
         Starting point (the previous ``vec(L)``).
     factor : Factor
-        Preconditioner ``P = R^T R`` (an earlier system's Cholesky factor).
+        Preconditioner ``P = R^T R + W W^T / T`` (an earlier system's Cholesky
+        factor and the directions added since, :class:`Factor`).
     rtol : float
         Stop when ``||P^{-1} r|| <= rtol ||x||``.
     max_iter : int >= 1
@@ -291,15 +412,29 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
     inv_t = 1.0 / T
     single = c.dtype == np.float32
     v32 = np.empty(b.shape[0], dtype=np.float32) if single else None
+    Z, G = factor.Z, factor.G
+    capacitance = None
+    if Z is not None and G is not None and Z.shape[1]:
+        C = np.array(G, dtype=np.float64, copy=True)       # T I + Z^T Z, (m, m)
+        C[np.diag_indices_from(C)] += T
+        capacitance = scipy.linalg.cho_factor(C, lower=False, overwrite_a=True,
+                                              check_finite=False)
 
     def matvec(v: FloatArray) -> FloatArray:
         # y = (1/T) A v + lam v, reading A's upper triangle once
         return f64(blas.dsymv(inv_t, a_f, v, beta=lam, y=v, lower=0))
 
+    def woodbury(y: FloatArray) -> FloatArray:
+        # (I + Z Z^T / T)^{-1} y = y - Z (T I + Z^T Z)^{-1} Z^T y
+        if capacitance is None or Z is None:
+            return y
+        return f64(y - Z @ scipy.linalg.cho_solve(capacitance, Z.T @ y, check_finite=False))
+
     def precondition(v: FloatArray) -> FloatArray:
-        # R^T w = v, then R z = w
+        # R^T w = v, the low-rank correction, then R z = w
         if v32 is None:
-            return f64(blas.dtrsv(c, blas.dtrsv(c, v, trans=1, lower=0), trans=0, lower=0))
+            w64 = woodbury(f64(blas.dtrsv(c, v, trans=1, lower=0)))
+            return f64(blas.dtrsv(c, w64, trans=0, lower=0))
         # the same in float32, v scaled by a power of two (exact) first so that no
         # residual over- or underflows float32; z comes back in double precision
         scale = 1.0
@@ -307,8 +442,10 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
         if top > 0.0 and np.isfinite(top):
             scale = float(np.ldexp(1.0, int(np.frexp(top)[1])))
         np.divide(v, scale, out=v32, casting='unsafe')
-        w = blas.strsv(c, blas.strsv(c, v32, trans=1, lower=0), trans=0, lower=0,
-                       overwrite_x=1)
+        w = blas.strsv(c, v32, trans=1, lower=0)
+        if capacitance is not None:   # linear: the scaling commutes with it
+            w = np.asarray(woodbury(w.astype(np.float64)), dtype=np.float32)
+        w = blas.strsv(c, w, trans=0, lower=0, overwrite_x=1)
         return f64(np.multiply(w, scale, dtype=np.float64))
 
     x = np.array(x0, dtype=np.float64, copy=True)
@@ -359,12 +496,17 @@ class BasisSolver:
         """Return the solver's own hyper-parameters (saved with the learner)."""
         return {}
 
+    #: Whether :meth:`solve` uses the ``update`` directions (the caller may skip them).
+    uses_updates = False
+
     def solve(self, A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray,
-              factor: Optional[Factor]) -> Step:
+              factor: Optional[Factor], update: Optional[FloatArray] = None) -> Step:
         """
         Return the L step for ``(A (dk, dk), b (dk,), T)``, started at ``x0`` (dk,).
 
-        ``factor``: the preconditioner from the previous step (None: none).
+        ``factor``: the preconditioner from the previous step (None: none);
+        ``update``: the leading directions ``W`` (dk, r) of what the step's task
+        added to ``A`` (:func:`update_directions`; None: none, or a removal).
         """
         x, _ = cholesky_step(A, b, T, lam)
         return Step(x, None, 0, True, False)
@@ -401,17 +543,21 @@ class IterativeSolver(BasisSolver):
         """Return ``max_iter``."""
         return {'solver_max_iter': self.max_iter}
 
+    uses_updates = True
+
     def solve(self, A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray,
-              factor: Optional[Factor]) -> Step:
+              factor: Optional[Factor], update: Optional[FloatArray] = None) -> Step:
         """
         Return PCG's step, or the exact one with a new factor (module docstring).
 
         The exact one: without a factor (the first step), when the last step
-        asked for a refresh, or when PCG does not converge (a fallback).
+        asked for a refresh, or when PCG does not converge (a fallback). A PCG
+        step first takes ``update`` into the preconditioner (:func:`extend_factor`).
         """
         iterations = 0
         usable = factor is not None and factor.c.shape == A.shape
         if factor is not None and usable and not factor.refresh:
+            factor = extend_factor(factor, update)
             x, iterations, converged = pcg(A, b, T, lam, x0, factor, max_iter=self.max_iter)
             if converged:
                 solves, total = factor.solves + 1, factor.iterations + iterations
