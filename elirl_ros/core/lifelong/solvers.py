@@ -23,8 +23,9 @@ Two solvers (``ELIRL(solver=...)``), on the same ``(A, b, T)``:
   width about ``(T - T_0) / T``) plus at most ``rank(H)`` outliers per update
   since ``T_0``; ``W`` takes the large ones into the preconditioner (a
   low-rank ``H`` exactly), so CG is left mostly with the cluster (at d = 218,
-  rank-10 Hessians: 2.8 instead of 10.5 iterations per update at k = 10,
-  1,000 tasks; 4.4 instead of 13 at k = 5, 100 tasks, without the fallbacks).
+  rank-10 Hessians: 3.5 instead of 11.1 iterations per update at k = 10,
+  1,000 tasks; 4.4 instead of 20.3 at k = 5, 100 tasks, and no fallbacks;
+  ``benchmarks/results/lstep_lowrank.md``).
   The iterations grow as the factor ages (and once ``m`` is at its cap); it is
   refreshed (the next
   step is the exact solve, whose factor preconditions the steps after it) when
@@ -151,11 +152,14 @@ def max_update_rank(n: int) -> int:
     """
     Return the most columns ``W`` (:class:`Factor`) may have for an (n, n) system.
 
-    ``n // 8``: the two thin products of a preconditioner application then read at
-    most a quarter of the bytes the ``symv`` with ``A`` reads (``2 n m`` float64
-    against ``n^2 / 2``).
+    ``n // 4``: the two thin products of a preconditioner application then read
+    at most as many bytes as the ``symv`` with ``A`` (``2 n m`` float64 against
+    ``n^2 / 2``), half of that on average between refreshes. Chosen on the
+    iterations plus :func:`refresh_cost` per update at d = 218, 1,000 tasks
+    (rank-10 and full-rank Hessians, k = 5 and 10): ``n // 4`` 3.9-4.5,
+    ``n // 8`` 5.1-6.4 (it refreshes about twice as often).
     """
-    return n // 8
+    return n // 4
 
 
 def update_directions(s: FloatArray, hessian: FloatArray, T: int, lam: float
