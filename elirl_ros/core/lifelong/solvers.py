@@ -89,7 +89,7 @@ CG_RTOL = 1e-10
 SINGLE_RCOND = 1e-4
 #: Default iteration cap of the iterative solver before it falls back to the exact one.
 DEFAULT_MAX_ITER = 25
-#: At most this many eigen-directions of one task's contribution enter the preconditioner.
+#: At most this many directions of one task's contribution enter the preconditioner.
 UPDATE_RANK = 16
 #: ... those that change the system by at least this much relative to ``lam``
 #: (:func:`update_directions`); smaller changes stay in the cluster near 1.
@@ -103,9 +103,9 @@ class Factor(NamedTuple):
     The preconditioner: an earlier system's Cholesky factor and the tasks added since.
 
     ``P = R^T R + W W^T / T`` with ``R^T R = M_0 = A_0/T_0 + lam I`` (an earlier
-    system) and ``W`` (dk, m) the leading eigen-directions of the contributions
+    system) and ``W`` (dk, m) the leading directions of the contributions
     ``(s s^T) kron H`` added to ``A`` since (:func:`update_directions`), ``T`` the
-    current number of tasks. The factor itself is kept as ``Z = R^{-T} W`` and
+    current number of tasks. ``W`` itself is kept as ``Z = R^{-T} W`` and
     its Gram matrix, so that (Woodbury) ``P^{-1} = R^{-1} (I - Z (T I + Z^T Z)^{-1}
     Z^T) R^{-T}`` costs two triangular solves and two thin products.
 
