@@ -350,15 +350,23 @@ def test_the_low_rank_terms_are_saved_and_continue_bit_identically(tmp_path):
     assert a._factor.rank > 0
     header, arrays = _saved_state(a, tmp_path / "m.npz")
     assert np.array_equal(arrays["factor_Z"], a._factor.Z)
+    # the "without" state's factor: the same R, the first m directions: stored once
+    w = a._without.factor
+    assert w.c is a._factor.c and 0 < w.rank < a._factor.rank
+    assert header["without"]["factor"] == "own_shared_c"
+    assert header["without"]["factor_rank"] == w.rank and "without_factor_Z" not in arrays
     b = ELIRL.load(tmp_path / "m.npz")
     assert np.array_equal(b._factor.Z, a._factor.Z) and np.array_equal(b._factor.G, a._factor.G)
+    assert np.array_equal(b._without.factor.Z, w.Z) and np.array_equal(b._without.factor.G, w.G)
     # a file from before the low-rank terms: no Z, the factor alone preconditions
     for key in [k for k in arrays if k.endswith(("_Z", "_G"))]:
         del arrays[key]
     write_checked_npz(tmp_path / "old.npz", header, arrays)
     old = ELIRL.load(tmp_path / "old.npz")
     assert old._factor.rank == 0
-    for tid, alpha, H in stream[60:]:
+    last = stream[59][0]
+    rest = [(last, stream[61][1], stream[61][2])] + stream[60:]   # a revisit of the last task
+    for tid, alpha, H in rest:
         for m in (a, b, old):
             m.observe(tid, alpha, H)
         assert np.array_equal(a.L, b.L) and a.solver_stats() == b.solver_stats()

@@ -824,7 +824,11 @@ class ELIRL(LifelongBase[TaskRecord]):
                 else:
                     arrays["without_factor"] = w.factor.c
                 without["factor_state"] = w.factor.state()
-                _put_directions(arrays, "without_factor", w.factor)
+                m = _prefix_rank(w.factor, self._factor)
+                if m is not None:       # its directions: the first m of the current factor's
+                    without["factor_rank"] = m
+                else:
+                    _put_directions(arrays, "without_factor", w.factor)
             # A and b are the state without the last task plus its contribution;
             # when that recomputation is bit-exact, store A and b only once.
             A_re, b_re = _add_contribution(w.A, w.b, self._records[w.task_id])
@@ -885,7 +889,8 @@ class ELIRL(LifelongBase[TaskRecord]):
                                        w["factor_state"], arrays, "without_factor")
                         if key == "own" else
                         _loaded_factor(obj._factor.c, w["factor_state"], arrays,
-                                       "without_factor")
+                                       "without_factor", prefix_of=obj._factor,
+                                       rank=w.get("factor_rank"))
                         if key == "own_shared_c" and obj._factor is not None
                         else None)
             obj._without = _Without(w["task_id"],
@@ -939,13 +944,40 @@ def _put_directions(arrays: Dict[str, npt.NDArray[Any]], key: str, factor: Facto
         arrays[f"{key}_Z"], arrays[f"{key}_G"] = factor.Z, factor.G
 
 
+def _prefix_rank(factor: Factor, current: Optional[Factor]) -> Optional[int]:
+    """
+    Return ``m`` when ``factor``'s low-rank terms are the first ``m`` of ``current``'s.
+
+    That is the "without" state's factor after a PCG step (the step appended the
+    task's directions), so a file stores them once. None otherwise.
+    """
+    if (current is None or factor.Z is None or factor.G is None or current.Z is None
+            or current.G is None or factor.rank > current.rank):
+        return None
+    m = factor.rank
+    same_Z = np.array_equal(current.Z[:, :m], factor.Z)
+    return m if same_Z and np.array_equal(current.G[:m, :m], factor.G) else None
+
+
 def _loaded_factor(c: Any, state: List[Any], arrays: Mapping[str, npt.NDArray[Any]],
-                   key: str) -> Factor:
-    """Return a file's factor: ``c``, its ``state`` and the ``Z``, ``G`` stored at ``key``."""
-    if f"{key}_Z" not in arrays or f"{key}_G" not in arrays:     # none, or an older file
+                   key: str, prefix_of: Optional[Factor] = None,
+                   rank: Optional[int] = None) -> Factor:
+    """
+    Return a file's factor: ``c``, its ``state`` and the ``Z``, ``G`` stored at ``key``.
+
+    With ``rank``: ``Z`` and ``G`` are the first ``rank`` of ``prefix_of``'s
+    (:func:`_prefix_rank`).
+    """
+    if rank is not None and prefix_of is not None and prefix_of.Z is not None \
+            and prefix_of.G is not None:
+        m = int(rank)
+        Z_src, G_src = prefix_of.Z[:, :m], prefix_of.G[:m, :m]
+    elif f"{key}_Z" in arrays and f"{key}_G" in arrays:
+        Z_src, G_src = arrays[f"{key}_Z"], arrays[f"{key}_G"]
+    else:                                   # none, or a file from before the terms
         return Factor(c, *state)
-    Z = _readonly(np.asfortranarray(arrays[f"{key}_Z"], dtype=np.float64))
-    G = _readonly(np.ascontiguousarray(arrays[f"{key}_G"], dtype=np.float64))
+    Z = _readonly(np.asfortranarray(Z_src, dtype=np.float64))
+    G = _readonly(np.ascontiguousarray(G_src, dtype=np.float64))
     return Factor(c, *state)._replace(Z=Z, G=G)
 
 
