@@ -410,7 +410,8 @@ class ELIRL(LifelongBase[TaskRecord]):
         takes into it). With ``rho > 0``
         that solution starts the row-sparse L step
         (:func:`elirl_ros.core.variants.row_sparse_basis`), so the step stays a
-        pure function of ``(A, b, T)`` (and, iterative, of ``start`` and ``factor``).
+        pure function of ``(A, b, T)`` (and, iterative, of ``start``, ``factor`` and
+        ``update``).
         """
         k = self.k
         step = self.basis_solver.solve(A, b, T, self.lam, start.reshape(-1, order="F"),
@@ -819,12 +820,13 @@ class ELIRL(LifelongBase[TaskRecord]):
             without = {"task_id": w.task_id, "rng_state": w.rng_state,
                        "factor": _factor_key(w.factor, self._factor)}
             if without["factor"] == "own" and w.factor is not None:
+                without["factor_state"] = w.factor.state()
+                m = None
                 if self._factor is not None and w.factor.c is self._factor.c:
                     without["factor"] = "own_shared_c"   # the current factor, fewer directions
+                    m = _prefix_rank(w.factor, self._factor)
                 else:
                     arrays["without_factor"] = w.factor.c
-                without["factor_state"] = w.factor.state()
-                m = _prefix_rank(w.factor, self._factor)
                 if m is not None:       # its directions: the first m of the current factor's
                     without["factor_rank"] = m
                 else:
@@ -884,15 +886,16 @@ class ELIRL(LifelongBase[TaskRecord]):
         w = header["without"]
         if w is not None:
             key = w.get("factor")
-            w_factor = (obj._factor if key == "current" else
-                        _loaded_factor(frozen_factor(arrays["without_factor"]),
-                                       w["factor_state"], arrays, "without_factor")
-                        if key == "own" else
-                        _loaded_factor(obj._factor.c, w["factor_state"], arrays,
-                                       "without_factor", prefix_of=obj._factor,
-                                       rank=w.get("factor_rank"))
-                        if key == "own_shared_c" and obj._factor is not None
-                        else None)
+            w_factor: Optional[Factor] = None
+            if key == "current":
+                w_factor = obj._factor
+            elif key == "own":
+                w_factor = _loaded_factor(frozen_factor(arrays["without_factor"]),
+                                          w["factor_state"], arrays, "without_factor")
+            elif key == "own_shared_c" and obj._factor is not None:
+                w_factor = _loaded_factor(obj._factor.c, w["factor_state"], arrays,
+                                          "without_factor", prefix_of=obj._factor,
+                                          rank=w.get("factor_rank"))
             obj._without = _Without(w["task_id"],
                                     _freeze(_block_upper(arrays["without_A"], obj.k)),
                                     _readonly(arrays["without_b"]),

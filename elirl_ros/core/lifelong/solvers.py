@@ -219,8 +219,7 @@ def extend_factor(factor: Factor, W: Optional[FloatArray]) -> Factor:
     if m + r > max_update_rank(n):
         return factor
     if c.dtype == np.float32:
-        top = float(np.max(np.abs(W))) if W.size else 0.0
-        scale = float(np.ldexp(1.0, int(np.frexp(top)[1]))) if top > 0.0 else 1.0
+        scale = _power_of_two_above(float(np.max(np.abs(W))) if W.size else 0.0)
         Zw = f64(blas.strsm(1.0, c, np.asfortranarray(W / scale, dtype=np.float32),
                             lower=0, trans_a=1)) * scale
     else:
@@ -233,6 +232,18 @@ def extend_factor(factor: Factor, W: Optional[FloatArray]) -> Factor:
         G = np.block([[factor.G, cross], [cross.T, Zw.T @ Zw]])
     G = np.ascontiguousarray(0.5 * (G + G.T))
     return factor._replace(Z=_frozen(np.asfortranarray(Z)), G=_frozen(G))
+
+
+def _power_of_two_above(top: float) -> float:
+    """
+    Return the power of two just above ``top`` >= 0 (1.0 for 0 or a non-finite ``top``).
+
+    Dividing by it is exact and brings ``top`` into [0.5, 1): what is rounded to
+    float32 for the single-precision factor then neither over- nor underflows.
+    """
+    if top > 0.0 and np.isfinite(top):
+        return float(np.ldexp(1.0, int(np.frexp(top)[1])))
+    return 1.0
 
 
 def _frozen(a: FloatArray) -> FloatArray:
@@ -441,10 +452,7 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
             return f64(blas.dtrsv(c, w64, trans=0, lower=0))
         # the same in float32, v scaled by a power of two (exact) first so that no
         # residual over- or underflows float32; z comes back in double precision
-        scale = 1.0
-        top = abs(float(v[blas.idamax(v)])) if v.size else 0.0
-        if top > 0.0 and np.isfinite(top):
-            scale = float(np.ldexp(1.0, int(np.frexp(top)[1])))
+        scale = _power_of_two_above(abs(float(v[blas.idamax(v)])) if v.size else 0.0)
         np.divide(v, scale, out=v32, casting='unsafe')
         w = blas.strsv(c, v32, trans=1, lower=0)
         if capacitance is not None:   # linear: the scaling commutes with it
