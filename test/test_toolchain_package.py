@@ -25,6 +25,8 @@ REQUIRED_EXEC_DEPENDS = {'rclpy', 'std_msgs', 'std_srvs', 'diagnostic_msgs', 'el
 ROSDEP_PYTHON_KEYS = {'python3-numpy', 'python3-scipy', 'python3-yaml', 'python3-matplotlib',
                       'python3-pytest', 'python3-rosbags-pip'}
 LAUNCH_PACKAGES = {'launch_ros', 'ros2launch', 'launch_testing', 'launch_testing_ros'}
+#: What the ros2 CLI kit (../shared/ros2cli/install.sh) installs besides: not on PyPI
+CLI_KIT_PACKAGES = LAUNCH_PACKAGES | {'ament_copyright'}
 DEPEND_TAGS = ('depend', 'build_depend', 'buildtool_depend', 'exec_depend', 'test_depend',
                'build_export_depend')
 
@@ -64,9 +66,10 @@ def test_every_dependency_is_a_real_rosdep_key(path):
         except PackageNotFoundError:
             missing.append(k)
     if ros_helpers.ros2_command() is None:
-        # the launch packages come with the ros2 CLI (tools/setup.sh installs it when
-        # ../shared/ros2cli exists); a real Jazzy install has them
-        missing = [k for k in missing if k not in LAUNCH_PACKAGES]
+        # the launch packages and ament_copyright come with the ros2 CLI kit
+        # (tools/setup.sh installs it when ../shared/ros2cli exists); a real Jazzy
+        # install has them
+        missing = [k for k in missing if k not in CLI_KIT_PACKAGES]
     assert not missing, f'not ROS packages of this Jazzy environment: {missing}'
 
 
