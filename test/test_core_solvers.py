@@ -1,5 +1,6 @@
 """Tests for ELIRL's L-step solvers (elirl_ros.core.lifelong.solvers, issue 30)."""
 
+import copy
 import types
 
 import numpy as np
@@ -390,3 +391,64 @@ def test_the_low_rank_terms_cut_the_iterations():
     cost_b = b["iterations"] + b["factorisations"] * refresh
     assert cost_a < 0.8 * cost_b
     assert _exact_error(with_terms) <= L_RTOL
+
+
+def test_extending_appends_in_place_and_never_changes_a_factor_handed_out():
+    # successive extensions share one buffer (no copy of Z per update); extending a
+    # factor that is not the newest (a revisit continues from the "without" state's)
+    # copies it instead, so no Z or G handed out ever changes
+    rng = np.random.default_rng(12)
+    n, T, lam = 48, 6, 1e-2
+    G0 = rng.standard_normal((n, n))
+    A0 = np.asfortranarray(G0 @ G0.T)
+    _, c = cholesky_step(A0, rng.standard_normal(n), T, lam)
+    factor = Factor(solvers.frozen_factor(c))
+    W1, W2, W3 = (rng.standard_normal((n, r)) for r in (3, 2, 4))
+    f1 = solvers.extend_factor(factor, W1)
+    f2 = solvers.extend_factor(f1, W2)
+    assert f2.store is f1.store and np.shares_memory(f1.Z, f2.Z)
+    assert not f2.Z.flags.writeable and not f2.G.flags.writeable
+    before = [a.copy() for a in (f1.Z, f1.G, f2.Z, f2.G)]
+    branch = solvers.extend_factor(f1, W3)
+    assert branch.store is not f1.store and branch.rank == 7
+    for a, b in zip((f1.Z, f1.G, f2.Z, f2.G), before):
+        assert np.array_equal(a, b)
+    # the branch holds what extending a store-less copy of f1 gives, the bordered Gram
+    plain = solvers.extend_factor(f1._replace(Z=before[0], G=before[1], store=None), W3)
+    assert np.array_equal(branch.Z, plain.Z) and np.array_equal(branch.G, plain.G)
+    R = np.triu(c)
+    Z = np.linalg.solve(R.T, np.hstack([W1, W3]))
+    assert np.allclose(branch.Z, Z, rtol=0, atol=1e-12 * np.abs(Z).max())
+    assert np.array_equal(branch.G, branch.G.T)
+    assert np.allclose(branch.G, Z.T @ Z, rtol=1e-12, atol=1e-12 * np.abs(Z.T @ Z).max())
+
+
+def test_the_exact_steps_buffer_never_holds_a_factor_in_use():
+    # the iterative solver assembles an exact step's system in a buffer it keeps;
+    # a factor kept in double precision (a badly conditioned system) is that array,
+    # so the next exact step must not write into it; results equal a fresh solve
+    rng = np.random.default_rng(13)
+    n, T, lam = 40, 3, 1e-6
+    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    ill = np.asfortranarray((Q * np.logspace(0, 8, n)) @ Q.T)
+    good = np.asfortranarray(ill + 1e7 * np.eye(n))
+    b, x0 = rng.standard_normal(n), np.zeros(n)
+    solver = IterativeSolver()
+    kept = solver.solve(ill, b, T, lam, x0, None)
+    assert kept.factor is not None and kept.factor.c.dtype == np.float64
+    c_kept = np.array(kept.factor.c)
+    assert solver._scratch is None
+    for A in (good, good, ill):
+        step = solver.solve(A, b, T, lam, x0, None)
+        assert np.array_equal(step.vec_L, cholesky_step(A, b, T, lam)[0])
+        assert np.array_equal(kept.factor.c, c_kept)
+    single = solver.solve(good, b, T, lam, x0, None)
+    assert single.factor is not None and single.factor.c.dtype == np.float32
+    assert solver._scratch is not None and not np.shares_memory(solver._scratch,
+                                                                single.factor.c)
+    assert copy.deepcopy(solver)._scratch is None
+    exact = make_solver("exact")
+    for A in (good, ill, good):
+        assert np.array_equal(exact.solve(A, b, T, lam, x0, None).vec_L,
+                              cholesky_step(A, b, T, lam)[0])
+    assert exact._scratch is not None

@@ -72,8 +72,8 @@ from elirl_ros.core.base import FloatArray, f64
 FactorArray = npt.NDArray[Any]
 
 __all__ = ['SOLVERS', 'CG_RTOL', 'SINGLE_RCOND', 'DEFAULT_MAX_ITER', 'UPDATE_RANK',
-           'UPDATE_RTOL', 'Factor', 'Step', 'SolverStats', 'refresh_cost', 'max_update_rank',
-           'update_directions', 'extend_factor',
+           'UPDATE_RTOL', 'DirectionStore', 'Factor', 'Step', 'SolverStats', 'refresh_cost',
+           'max_update_rank', 'update_directions', 'extend_factor',
            'BasisSolver', 'ExactSolver', 'IterativeSolver', 'make_solver', 'system_matrix',
            'cholesky_step', 'reciprocal_condition', 'frozen_factor', 'single_precision',
            'pcg']
@@ -98,6 +98,32 @@ UPDATE_RTOL = 0.1
 _PANEL = 128
 
 
+class DirectionStore:
+    """
+    Buffers that ``Z`` (dk, cap) and ``G`` (cap, cap) of successive factors are views of.
+
+    :func:`extend_factor` appends a task's columns in place when the factor it
+    extends holds every column written so far (``used == m``), so an update
+    costs its own columns, not a copy of ``Z`` (dk x m float64: up to 9.5 MB at
+    dk = 2180). Columns below ``used`` are never written again, so every view
+    handed out keeps its values; extending a factor that is not the newest (a
+    revisit continues from the "without" state's factor) copies its columns
+    into a new store instead. ``cap`` is :func:`max_update_rank`.
+    """
+
+    __slots__ = ('Z', 'G', 'used')
+
+    def __init__(self, n: int, cap: int) -> None:
+        self.Z: FloatArray = np.empty((n, cap), order='F')
+        self.G: FloatArray = np.empty((cap, cap))
+        self.used = 0
+
+    @property
+    def capacity(self) -> int:
+        """Return ``cap``, the columns the buffers hold."""
+        return int(self.Z.shape[1])
+
+
 class Factor(NamedTuple):
     """
     The preconditioner: an earlier system's Cholesky factor and the tasks added since.
@@ -116,7 +142,9 @@ class Factor(NamedTuple):
     ``iterations``: the PCG steps preconditioned with it so far and their
     iterations; ``refresh``: the next step factorises afresh. ``Z`` : ndarray of
     shape (dk, m) and ``G = Z^T Z`` of shape (m, m), float64, read-only (None:
-    ``m = 0``, as in files from before the low-rank terms).
+    ``m = 0``, as in files from before the low-rank terms). ``store``: the
+    buffers ``Z`` and ``G`` are views of when :func:`extend_factor` made them
+    (:class:`DirectionStore`; None otherwise). It never changes a value.
     """
 
     c: FactorArray
@@ -125,6 +153,7 @@ class Factor(NamedTuple):
     refresh: bool = False
     Z: Optional[FloatArray] = None
     G: Optional[FloatArray] = None
+    store: Optional[DirectionStore] = None
 
     @property
     def rank(self) -> int:
@@ -207,9 +236,11 @@ def extend_factor(factor: Factor, W: Optional[FloatArray]) -> Factor:
     Return ``factor`` with the directions ``W`` (dk, r) appended (:class:`Factor`).
 
     ``Z_W = R^{-T} W`` by one triangular solve with ``r`` right-hand sides, and the
-    Gram matrix bordered. ``factor`` itself when ``W`` is None or would take
-    ``m`` past :func:`max_update_rank` (the preconditioner then ages as
-    before, and the refresh rule renews it).
+    Gram matrix bordered, both written in place into the factor's
+    :class:`DirectionStore` (a new one when it has none or is not its newest).
+    ``factor`` itself when ``W`` is None or would take ``m`` past
+    :func:`max_update_rank` (the preconditioner then ages as before, and the
+    refresh rule renews it).
     """
     if W is None:
         return factor
@@ -224,14 +255,21 @@ def extend_factor(factor: Factor, W: Optional[FloatArray]) -> Factor:
                             lower=0, trans_a=1)) * scale
     else:
         Zw = f64(blas.dtrsm(1.0, c, np.asfortranarray(W), lower=0, trans_a=1))
-    if factor.Z is None or factor.G is None:
-        Z, G = Zw, Zw.T @ Zw
-    else:
+    store = factor.store
+    if store is None or store.used != m or store.capacity != max_update_rank(n):
+        store = DirectionStore(n, max_update_rank(n))
+        if factor.Z is not None and factor.G is not None and m:
+            store.Z[:, :m], store.G[:m, :m] = factor.Z, factor.G
+    end = m + r
+    store.Z[:, m:end] = Zw
+    if m and factor.Z is not None:
         cross = factor.Z.T @ Zw
-        Z = np.hstack([factor.Z, Zw])
-        G = np.block([[factor.G, cross], [cross.T, Zw.T @ Zw]])
-    G = np.ascontiguousarray(0.5 * (G + G.T))
-    return factor._replace(Z=_frozen(np.asfortranarray(Z)), G=_frozen(G))
+        store.G[:m, m:end], store.G[m:end, :m] = cross, cross.T
+    g = Zw.T @ Zw
+    store.G[m:end, m:end] = 0.5 * (g + g.T)
+    store.used = end
+    return factor._replace(Z=_frozen(store.Z[:, :end]), G=_frozen(store.G[:end, :end]),
+                           store=store)
 
 
 def _power_of_two_above(top: float) -> float:
@@ -299,28 +337,38 @@ class SolverStats:
         return dataclasses.asdict(self)
 
 
-def system_matrix(A: FloatArray, T: int, lam: float) -> FloatArray:
+def system_matrix(A: FloatArray, T: int, lam: float,
+                  out: Optional[FloatArray] = None) -> FloatArray:
     """
     Return ``M = A/T + lam I`` (dk, dk) in Fortran order (what LAPACK factors in place).
 
     The same values as ``A / T`` (one division per entry) without f2py's slow
     transposing copy (``A`` itself is kept in Fortran order, so the division is
-    one plain pass).
+    one plain pass). ``out``: a Fortran-ordered float64 (dk, dk) buffer written
+    over (None: a new array). A fresh array of this size costs more than the
+    division here: its first touch faults in every page (20-25 ms for 9.5 MB on
+    the development machine, where numpy asks for huge pages and the kernel
+    compacts memory to find them, against 0.5 ms for the division).
     """
-    M = np.empty((A.shape[0], A.shape[1]), order="F")
+    shape = (A.shape[0], A.shape[1])
+    usable = out is not None and out.shape == shape and out.dtype == np.float64 \
+        and out.flags.f_contiguous and out.flags.writeable
+    M = out if usable and out is not None else np.empty(shape, order="F")
     np.divide(A, T, out=M)
     M[np.diag_indices_from(M)] += lam
     return M
 
 
-def cholesky_step(A: FloatArray, b: FloatArray, T: int, lam: float
-                  ) -> Tuple[FloatArray, FloatArray]:
+def cholesky_step(A: FloatArray, b: FloatArray, T: int, lam: float,
+                  out: Optional[FloatArray] = None) -> Tuple[FloatArray, FloatArray]:
     """
     Return ``x = (A/T + lam I)^{-1} (b/T)`` (dk,) and the upper Cholesky factor (dk, dk).
 
-    Spec 2 step 5 (the exact solve), with LAPACK's ``potrf`` / ``potrs``.
+    Spec 2 step 5 (the exact solve), with LAPACK's ``potrf`` / ``potrs``. ``out``:
+    a buffer for the system matrix, which is factored in place (:func:`system_matrix`);
+    the factor returned is then that buffer.
     """
-    c, lower = scipy.linalg.cho_factor(system_matrix(A, T, lam), lower=False,
+    c, lower = scipy.linalg.cho_factor(system_matrix(A, T, lam, out), lower=False,
                                        overwrite_a=True, check_finite=False)
     x = f64(scipy.linalg.cho_solve((c, lower), b / T, check_finite=False))
     return x, f64(c)
@@ -500,9 +548,35 @@ class BasisSolver:
     """
 
     name = 'exact'
+    #: A (dk, dk) float64 buffer that no result holds: the next exact step's system
+    #: matrix is assembled and factored in it (:func:`system_matrix`). Never saved
+    #: or copied with the solver, never changes a result.
+    _scratch: Optional[FloatArray] = None
 
     def __repr__(self) -> str:
         return f'{type(self).__name__}()'
+
+    def __getstate__(self) -> Dict[str, Any]:
+        """Return the solver's attributes less its scratch buffer (copies start without)."""
+        state = dict(self.__dict__)
+        state.pop('_scratch', None)
+        return state
+
+    def _exact_step(self, A: FloatArray, b: FloatArray, T: int, lam: float
+                    ) -> Tuple[FloatArray, FloatArray]:
+        """Return :func:`cholesky_step` of ``(A, b, T, lam)``, assembled in the scratch buffer.
+
+        The factor returned is the buffer: the caller gives it back with
+        :meth:`_release` once nothing refers to it.
+        """
+        buf, self._scratch = self._scratch, None
+        return cholesky_step(A, b, T, lam, out=buf)
+
+    def _release(self, c64: FloatArray) -> None:
+        """Keep ``c64`` (a factor :meth:`_exact_step` returned, no longer referred to)."""
+        if c64.flags.owndata and c64.flags.f_contiguous and c64.dtype == np.float64:
+            c64.flags.writeable = True
+            self._scratch = c64
 
     def params(self) -> Dict[str, Any]:
         """Return the solver's own hyper-parameters (saved with the learner)."""
@@ -520,7 +594,8 @@ class BasisSolver:
         ``update``: the leading directions ``W`` (dk, r) of what the step's task
         added to ``A`` (:func:`update_directions`; None: none, or a removal).
         """
-        x, _ = cholesky_step(A, b, T, lam)
+        x, c64 = self._exact_step(A, b, T, lam)
+        self._release(c64)
         return Step(x, None, 0, True, False)
 
 
@@ -576,9 +651,12 @@ class IterativeSolver(BasisSolver):
                 refresh = iterations * solves > refresh_cost(A.shape[0]) + total
                 return Step(x, factor._replace(solves=solves, iterations=total,
                                                refresh=refresh), iterations, False, False)
-        x, c64 = cholesky_step(A, b, T, lam)
-        c = single_precision(c64) if reciprocal_condition(A, T, lam, c64) >= SINGLE_RCOND \
-            else frozen_factor(c64)
+        x, c64 = self._exact_step(A, b, T, lam)
+        if reciprocal_condition(A, T, lam, c64) >= SINGLE_RCOND:
+            c = single_precision(c64)
+            self._release(c64)
+        else:
+            c = frozen_factor(c64)         # c64 itself, from now on the factor's
         fell_back = factor is not None and usable and not factor.refresh
         return Step(x, Factor(c), iterations, True, fell_back)
 
