@@ -290,7 +290,7 @@ def test_update_directions_take_in_a_low_rank_hessian_exactly():
     s = rng.standard_normal(k)
     W = solvers.update_directions(s, H, 5, 1e-2)
     assert W.shape == (d * k, 4)          # rank(H) columns, fewer than UPDATE_RANK
-    full = np.kron(np.outer(s, s), H)
+    full = np.kron(np.outer(s, s), H) / 5    # what the task adds to M = A/T + lam I
     assert np.allclose(W @ W.T, full, rtol=0, atol=1e-12 * np.abs(full).max())
     assert solvers.update_directions(np.zeros(k), H, 5, 1e-2) is None
     assert solvers.update_directions(s, 1e-12 * H, 5, 1e-2) is None   # too small to matter
@@ -307,16 +307,17 @@ def test_update_directions_leave_only_a_small_psd_remainder(cond):
     H = 0.5 * (H + H.T)
     s = rng.standard_normal(k)
     W = solvers.update_directions(s, H, T, lam)
-    rest = np.kron(np.outer(s, s), H) - W @ W.T
+    rest = np.kron(np.outer(s, s), H) / T - W @ W.T
     assert np.linalg.eigvalsh(rest).min() >= -1e-12
     if W.shape[1] < solvers.UPDATE_RANK:
-        assert np.diag(rest).max() / T <= solvers.UPDATE_RTOL * lam * (1 + 1e-9)
+        assert np.diag(rest).max() <= solvers.UPDATE_RTOL * lam * (1 + 1e-9)
 
 
 @pytest.mark.parametrize("single", [False, True])
 def test_an_extended_factor_preconditions_with_the_updated_system(single):
-    # A1 = A0 + W W^T at the same T: the extended factor is exactly M1's inverse
-    # (Woodbury), so PCG needs one iteration; the bordered Gram matrix is Z^T Z
+    # A1 = A0 + T W W^T at the same T (M1 = M0 + W W^T): the extended factor is exactly
+    # M1's inverse (Woodbury), so PCG needs one iteration; the bordered U is the
+    # Cholesky factor of I + Z^T Z
     rng = np.random.default_rng(11)
     n, T, lam = 48, 6, 1e-2
     G0 = rng.standard_normal((n, n))
@@ -331,8 +332,10 @@ def test_an_extended_factor_preconditions_with_the_updated_system(single):
     W = np.hstack([W1, W2])
     tol = 1e-5 if single else 1e-12
     assert np.allclose(R.T @ ext.Z, W, rtol=0, atol=tol * np.abs(W).max())
-    assert np.allclose(ext.G, ext.Z.T @ ext.Z, rtol=1e-12, atol=0)
-    A1 = np.asfortranarray(A0 + W @ W.T)
+    C = np.eye(5) + ext.Z.T @ ext.Z
+    assert np.array_equal(ext.U, np.triu(ext.U))
+    assert np.allclose(ext.U.T @ ext.U, C, rtol=0, atol=1e-12 * np.abs(C).max())
+    A1 = np.asfortranarray(A0 + T * (W @ W.T))
     x1, _ = cholesky_step(A1, b, T, lam)
     x, its, ok = pcg(A1, b, T, lam, np.zeros(n), ext, max_iter=50)
     assert ok and np.linalg.norm(x - x1) <= L_RTOL * np.linalg.norm(x1)
@@ -350,19 +353,21 @@ def test_the_low_rank_terms_are_saved_and_continue_bit_identically(tmp_path):
         a.observe(tid, alpha, H)
     assert a._factor.rank > 0
     header, arrays = _saved_state(a, tmp_path / "m.npz")
-    assert np.array_equal(arrays["factor_Z"], a._factor.Z)
+    assert np.array_equal(arrays["factor_lowrank_Z"], a._factor.Z)
     # the "without" state's factor: the same R, the first m directions: stored once
     w = a._without.factor
     assert w.c is a._factor.c and 0 < w.rank < a._factor.rank
     assert header["without"]["factor"] == "own_shared_c"
-    assert header["without"]["factor_rank"] == w.rank and "without_factor_Z" not in arrays
+    assert header["without"]["factor_rank"] == w.rank
+    assert not any(key.startswith("without_factor") for key in arrays)
     b = ELIRL.load(tmp_path / "m.npz")
-    assert np.array_equal(b._factor.Z, a._factor.Z) and np.array_equal(b._factor.G, a._factor.G)
-    assert np.array_equal(b._without.factor.Z, w.Z) and np.array_equal(b._without.factor.G, w.G)
-    # a file from before the low-rank terms: no Z, the factor alone preconditions
-    for key in [k for k in arrays if k.endswith(("_Z", "_G"))]:
-        del arrays[key]
-    write_checked_npz(tmp_path / "old.npz", header, arrays)
+    assert np.array_equal(b._factor.Z, a._factor.Z) and np.array_equal(b._factor.U, a._factor.U)
+    assert np.array_equal(b._without.factor.Z, w.Z) and np.array_equal(b._without.factor.U, w.U)
+    # a file from before the low-rank terms (no Z), or from the version that kept
+    # them unscaled as key_Z, key_G: the factor alone preconditions
+    renamed = {key.replace("_lowrank_Z", "_Z").replace("_lowrank_U", "_G"): value
+               for key, value in arrays.items()}
+    write_checked_npz(tmp_path / "old.npz", header, renamed)
     old = ELIRL.load(tmp_path / "old.npz")
     assert old._factor.rank == 0
     last = stream[59][0]
@@ -407,20 +412,23 @@ def test_extending_appends_in_place_and_never_changes_a_factor_handed_out():
     f1 = solvers.extend_factor(factor, W1)
     f2 = solvers.extend_factor(f1, W2)
     assert f2.store is f1.store and np.shares_memory(f1.Z, f2.Z)
-    assert not f2.Z.flags.writeable and not f2.G.flags.writeable
-    before = [a.copy() for a in (f1.Z, f1.G, f2.Z, f2.G)]
+    assert not f2.Z.flags.writeable and not f2.U.flags.writeable
+    before = [a.copy() for a in (f1.Z, f1.U, f2.Z, f2.U)]
     branch = solvers.extend_factor(f1, W3)
     assert branch.store is not f1.store and branch.rank == 7
-    for a, b in zip((f1.Z, f1.G, f2.Z, f2.G), before):
+    for a, b in zip((f1.Z, f1.U, f2.Z, f2.U), before):
         assert np.array_equal(a, b)
-    # the branch holds what extending a store-less copy of f1 gives, the bordered Gram
-    plain = solvers.extend_factor(f1._replace(Z=before[0], G=before[1], store=None), W3)
-    assert np.array_equal(branch.Z, plain.Z) and np.array_equal(branch.G, plain.G)
+    # the branch holds what extending a store-less copy of f1 gives: Z = R^{-T} W and
+    # U the upper Cholesky factor of I + Z^T Z (bordered: f1's U is its leading block)
+    plain = solvers.extend_factor(f1._replace(Z=before[0], U=before[1], store=None), W3)
+    assert np.array_equal(branch.Z, plain.Z) and np.array_equal(branch.U, plain.U)
+    assert np.array_equal(branch.U[:3, :3], f1.U)
     R = np.triu(c)
     Z = np.linalg.solve(R.T, np.hstack([W1, W3]))
     assert np.allclose(branch.Z, Z, rtol=0, atol=1e-12 * np.abs(Z).max())
-    assert np.array_equal(branch.G, branch.G.T)
-    assert np.allclose(branch.G, Z.T @ Z, rtol=1e-12, atol=1e-12 * np.abs(Z.T @ Z).max())
+    U = np.linalg.cholesky(np.eye(7) + Z.T @ Z).T
+    assert np.array_equal(branch.U, np.triu(branch.U))
+    assert np.allclose(branch.U, U, rtol=0, atol=1e-10 * np.abs(U).max())
 
 
 def test_the_exact_steps_buffer_never_holds_a_factor_in_use():

@@ -942,9 +942,16 @@ class ELIRL(LifelongBase[TaskRecord]):
 
 
 def _put_directions(arrays: Dict[str, npt.NDArray[Any]], key: str, factor: Factor) -> None:
-    """Store a factor's low-rank terms ``Z`` (dk, m) and ``G`` (m, m) as ``key_Z``, ``key_G``."""
-    if factor.Z is not None and factor.G is not None:
-        arrays[f"{key}_Z"], arrays[f"{key}_G"] = factor.Z, factor.G
+    """
+    Store a factor's low-rank terms ``Z`` (dk, m) and ``U`` (m, m) as ``key_lowrank_Z``, ``_U``.
+
+    (The file layout of ``ELIRL.save``; the keys ``key_Z`` and ``key_G`` of the
+    version before, whose directions were scaled by the current number of
+    tasks, are not read: such a file loads without its low-rank terms, as one
+    from before them does.)
+    """
+    if factor.Z is not None and factor.U is not None:
+        arrays[f"{key}_lowrank_Z"], arrays[f"{key}_lowrank_U"] = factor.Z, factor.U
 
 
 def _prefix_rank(factor: Factor, current: Optional[Factor]) -> Optional[int]:
@@ -954,34 +961,35 @@ def _prefix_rank(factor: Factor, current: Optional[Factor]) -> Optional[int]:
     That is the "without" state's factor after a PCG step (the step appended the
     task's directions), so a file stores them once. None otherwise.
     """
-    if (current is None or factor.Z is None or factor.G is None or current.Z is None
-            or current.G is None or factor.rank > current.rank):
+    if (current is None or factor.Z is None or factor.U is None or current.Z is None
+            or current.U is None or factor.rank > current.rank):
         return None
     m = factor.rank
     same_Z = np.array_equal(current.Z[:, :m], factor.Z)
-    return m if same_Z and np.array_equal(current.G[:m, :m], factor.G) else None
+    return m if same_Z and np.array_equal(current.U[:m, :m], factor.U) else None
 
 
 def _loaded_factor(c: Any, state: List[Any], arrays: Mapping[str, npt.NDArray[Any]],
                    key: str, prefix_of: Optional[Factor] = None,
                    rank: Optional[int] = None) -> Factor:
     """
-    Return a file's factor: ``c``, its ``state`` and the ``Z``, ``G`` stored at ``key``.
+    Return a file's factor: ``c``, its ``state`` and the ``Z``, ``U`` stored at ``key``.
 
-    With ``rank``: ``Z`` and ``G`` are the first ``rank`` of ``prefix_of``'s
-    (:func:`_prefix_rank`).
+    With ``rank``: ``Z`` and ``U`` are the first ``rank`` of ``prefix_of``'s
+    (:func:`_prefix_rank`; the leading block of a bordered Cholesky factor is
+    the factor of the leading block).
     """
     if rank is not None and prefix_of is not None and prefix_of.Z is not None \
-            and prefix_of.G is not None:
+            and prefix_of.U is not None:
         m = int(rank)
-        Z_src, G_src = prefix_of.Z[:, :m], prefix_of.G[:m, :m]
-    elif f"{key}_Z" in arrays and f"{key}_G" in arrays:
-        Z_src, G_src = arrays[f"{key}_Z"], arrays[f"{key}_G"]
-    else:                                   # none, or a file from before the terms
+        Z_src, U_src = prefix_of.Z[:, :m], prefix_of.U[:m, :m]
+    elif f"{key}_lowrank_Z" in arrays and f"{key}_lowrank_U" in arrays:
+        Z_src, U_src = arrays[f"{key}_lowrank_Z"], arrays[f"{key}_lowrank_U"]
+    else:                       # none, or a file from before the terms (or their scaling)
         return Factor(c, *state)
     Z = _readonly(np.asfortranarray(Z_src, dtype=np.float64))
-    G = _readonly(np.ascontiguousarray(G_src, dtype=np.float64))
-    return Factor(c, *state)._replace(Z=Z, G=G)
+    U = _readonly(np.asfortranarray(U_src, dtype=np.float64))
+    return Factor(c, *state)._replace(Z=Z, U=U)
 
 
 def _factor_key(factor: Optional[Factor], current: Optional[Factor]) -> Optional[str]:

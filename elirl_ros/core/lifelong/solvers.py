@@ -12,7 +12,8 @@ Two solvers (``ELIRL(solver=...)``), on the same ``(A, b, T)``:
   preconditioned with the Cholesky factor of an EARLIER system ``M_0 = A_0/T_0 +
   lam I`` (a :class:`Factor`, kept between updates; in single precision when
   that system is well conditioned, :data:`SINGLE_RCOND`) and the leading
-  directions of the tasks added since: ``P = R^T R + W W^T / T``
+  directions of the tasks added since: ``P = R^T R + W W^T``, each task's
+  columns scaled by the number of tasks of the step that added it
   (:func:`update_directions`, :func:`extend_factor`; applied by Woodbury's
   identity). One iteration is a symmetric matrix-vector product with ``A`` in
   double precision, two triangular solves with the factor, O((dk)^2) (0.33 ms
@@ -50,7 +51,7 @@ iterations this tolerance saves over 1e-12 are 1.5 of 8.8 at d = 218, k = 5).
 triangle, :func:`elirl_ros.core.elirl._kron_update`). Both solvers are deterministic: the same
 ``(A, b, T, L, factor, update)`` give bit-identical results, so live and offline
 learning, any ``fit_workers`` and a saved and loaded ELIRL (which saves the
-factor with its ``Z`` and ``G``) agree bit for bit.
+factor with its ``Z`` and ``U``) agree bit for bit.
 
 scipy and numpy only.
 """
@@ -100,7 +101,7 @@ _PANEL = 128
 
 class DirectionStore:
     """
-    Buffers that ``Z`` (dk, cap) and ``G`` (cap, cap) of successive factors are views of.
+    Buffers that ``Z`` (dk, cap) and ``U`` (cap, cap) of successive factors are views of.
 
     :func:`extend_factor` appends a task's columns in place when the factor it
     extends holds every column written so far (``used == m``), so an update
@@ -111,11 +112,11 @@ class DirectionStore:
     into a new store instead. ``cap`` is :func:`max_update_rank`.
     """
 
-    __slots__ = ('Z', 'G', 'used')
+    __slots__ = ('Z', 'U', 'used')
 
     def __init__(self, n: int, cap: int) -> None:
         self.Z: FloatArray = np.empty((n, cap), order='F')
-        self.G: FloatArray = np.empty((cap, cap))
+        self.U: FloatArray = np.zeros((cap, cap), order='F')
         self.used = 0
 
     @property
@@ -128,12 +129,17 @@ class Factor(NamedTuple):
     """
     The preconditioner: an earlier system's Cholesky factor and the tasks added since.
 
-    ``P = R^T R + W W^T / T`` with ``R^T R = M_0 = A_0/T_0 + lam I`` (an earlier
+    ``P = R^T R + W W^T`` with ``R^T R = M_0 = A_0/T_0 + lam I`` (an earlier
     system) and ``W`` (dk, m) the leading directions of the contributions
-    ``(s s^T) kron H`` added to ``A`` since (:func:`update_directions`), ``T`` the
-    current number of tasks. ``W`` itself is kept as ``Z = R^{-T} W`` and
-    its Gram matrix, so that (Woodbury) ``P^{-1} = R^{-1} (I - Z (T I + Z^T Z)^{-1}
-    Z^T) R^{-T}`` costs two triangular solves and two thin products.
+    ``(s s^T) kron H / T_j`` added to ``M`` since, each scaled by the number of
+    tasks ``T_j`` of the step that added it (:func:`update_directions`; the
+    contributions made before the factor are scaled by ``T_0`` in ``M_0`` in
+    the same way). ``W`` itself is kept as ``Z = R^{-T} W`` and the upper
+    Cholesky factor ``U`` of the capacitance matrix ``I + Z^T Z``, so that
+    (Woodbury) ``P^{-1} = R^{-1} (I - Z (I + Z^T Z)^{-1} Z^T) R^{-T}`` costs two
+    triangular solves with ``R``, two thin products with ``Z`` and two small
+    ones with ``U``; ``U`` grows by bordering (:func:`extend_factor`), so no
+    step refactors it.
 
     ``c`` : ndarray of shape (dk, dk), Fortran order, read-only, float32 (float64
     for a badly conditioned system, :data:`SINGLE_RCOND`, and in files from
@@ -141,10 +147,11 @@ class Factor(NamedTuple):
     one is not read). ``solves`` and
     ``iterations``: the PCG steps preconditioned with it so far and their
     iterations; ``refresh``: the next step factorises afresh. ``Z`` : ndarray of
-    shape (dk, m) and ``G = Z^T Z`` of shape (m, m), float64, read-only (None:
-    ``m = 0``, as in files from before the low-rank terms). ``store``: the
-    buffers ``Z`` and ``G`` are views of when :func:`extend_factor` made them
-    (:class:`DirectionStore`; None otherwise). It never changes a value.
+    shape (dk, m) and ``U`` of shape (m, m) (upper triangular, ``U^T U = I +
+    Z^T Z``), float64, read-only (None: ``m = 0``, as in files from before the
+    low-rank terms). ``store``: the buffers ``Z`` and ``U`` are views of when
+    :func:`extend_factor` made them (:class:`DirectionStore`; None otherwise).
+    It never changes a value.
     """
 
     c: FactorArray
@@ -152,7 +159,7 @@ class Factor(NamedTuple):
     iterations: int = 0
     refresh: bool = False
     Z: Optional[FloatArray] = None
-    G: Optional[FloatArray] = None
+    U: Optional[FloatArray] = None
     store: Optional[DirectionStore] = None
 
     @property
@@ -194,9 +201,10 @@ def max_update_rank(n: int) -> int:
 def update_directions(s: FloatArray, hessian: FloatArray, T: int, lam: float
                       ) -> Optional[FloatArray]:
     """
-    Return ``W`` (dk, r): the leading directions of one task's ``(s s^T) kron H``.
+    Return ``W`` (dk, r): the leading directions of one task's ``(s s^T) kron H / T``.
 
-    ``W = s kron B`` with ``B B^T`` (d, r) the partial pivoted Cholesky factor of
+    ``W = s kron B / sqrt(T)`` (what the task adds to ``M = A/T + lam I`` at the
+    step that adds it, ``T`` tasks) with ``B B^T`` (d, r) the partial pivoted Cholesky factor of
     ``H`` (d, d) (greedy: each column takes the largest remaining diagonal
     entry), stopped after :data:`UPDATE_RANK` columns or when what is left
     changes the system ``M = A/T + lam I`` by less than :data:`UPDATE_RTOL`
@@ -228,19 +236,22 @@ def update_directions(s: FloatArray, hessian: FloatArray, T: int, lam: float
         r += 1
     if r == 0:
         return None
-    return f64(np.kron(s[:, None], B[:, :r]))
+    return f64(np.kron(s[:, None], B[:, :r]) / np.sqrt(T))
 
 
 def extend_factor(factor: Factor, W: Optional[FloatArray]) -> Factor:
     """
     Return ``factor`` with the directions ``W`` (dk, r) appended (:class:`Factor`).
 
-    ``Z_W = R^{-T} W`` by one triangular solve with ``r`` right-hand sides, and the
-    Gram matrix bordered, both written in place into the factor's
-    :class:`DirectionStore` (a new one when it has none or is not its newest).
-    ``factor`` itself when ``W`` is None or would take ``m`` past
-    :func:`max_update_rank` (the preconditioner then ages as before, and the
-    refresh rule renews it).
+    ``Z_W = R^{-T} W`` by one triangular solve with ``r`` right-hand sides, and
+    ``U`` bordered: ``U_12 = U^{-T} Z^T Z_W``, ``U_22`` the Cholesky factor of
+    the Schur complement ``I + Z_W^T Z_W - U_12^T U_12`` (O(m^2 r + dk m r)),
+    both written in place into the factor's :class:`DirectionStore` (a new one
+    when it has none or is not its newest). ``factor`` itself when ``W`` is None
+    or would take ``m`` past :func:`max_update_rank` (the preconditioner then
+    ages as before, and the refresh rule renews it), or when rounding leaves
+    the Schur complement (whose eigenvalues are at least 1) not positive
+    definite.
     """
     if W is None:
         return factor
@@ -255,20 +266,28 @@ def extend_factor(factor: Factor, W: Optional[FloatArray]) -> Factor:
                             lower=0, trans_a=1)) * scale
     else:
         Zw = f64(blas.dtrsm(1.0, c, np.asfortranarray(W), lower=0, trans_a=1))
+    schur = Zw.T @ Zw
+    U12 = None
+    if m and factor.Z is not None and factor.U is not None:
+        U12 = f64(blas.dtrsm(1.0, factor.U, factor.Z.T @ Zw, lower=0, trans_a=1))
+        schur -= U12.T @ U12
+    schur = 0.5 * (schur + schur.T)
+    schur[np.diag_indices_from(schur)] += 1.0
+    U22, info = lapack.dpotrf(schur, lower=0, clean=1)
+    if info != 0:
+        return factor
     store = factor.store
     if store is None or store.used != m or store.capacity != max_update_rank(n):
         store = DirectionStore(n, max_update_rank(n))
-        if factor.Z is not None and factor.G is not None and m:
-            store.Z[:, :m], store.G[:m, :m] = factor.Z, factor.G
+        if factor.Z is not None and factor.U is not None and m:
+            store.Z[:, :m], store.U[:m, :m] = factor.Z, factor.U
     end = m + r
     store.Z[:, m:end] = Zw
-    if m and factor.Z is not None:
-        cross = factor.Z.T @ Zw
-        store.G[:m, m:end], store.G[m:end, :m] = cross, cross.T
-    g = Zw.T @ Zw
-    store.G[m:end, m:end] = 0.5 * (g + g.T)
+    if U12 is not None:
+        store.U[:m, m:end] = U12
+    store.U[m:end, m:end] = U22
     store.used = end
-    return factor._replace(Z=_frozen(store.Z[:, :end]), G=_frozen(store.G[:end, :end]),
+    return factor._replace(Z=_frozen(store.Z[:, :end]), U=_frozen(store.U[:end, :end]),
                            store=store)
 
 
@@ -456,7 +475,7 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
     x0 : ndarray of shape (dk,)
         Starting point (the previous ``vec(L)``).
     factor : Factor
-        Preconditioner ``P = R^T R + W W^T / T`` (an earlier system's Cholesky
+        Preconditioner ``P = R^T R + W W^T`` (an earlier system's Cholesky
         factor and the directions added since, :class:`Factor`).
     rtol : float
         Stop when ``||P^{-1} r|| <= rtol ||x||``.
@@ -475,23 +494,21 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
     inv_t = 1.0 / T
     single = c.dtype == np.float32
     v32 = np.empty(b.shape[0], dtype=np.float32) if single else None
-    Z, G = factor.Z, factor.G
-    capacitance = None
-    if Z is not None and G is not None and Z.shape[1]:
-        C = np.array(G, dtype=np.float64, copy=True)       # T I + Z^T Z, (m, m)
-        C[np.diag_indices_from(C)] += T
-        capacitance = scipy.linalg.cho_factor(C, lower=False, overwrite_a=True,
-                                              check_finite=False)
+    Z = factor.Z
+    capacitance = None          # the upper Cholesky factor of I + Z^T Z, (m, m)
+    if Z is not None and factor.U is not None and Z.shape[1]:
+        capacitance = np.asfortranarray(factor.U)         # contiguous: no copy per call
 
     def matvec(v: FloatArray) -> FloatArray:
         # y = (1/T) A v + lam v, reading A's upper triangle once
         return f64(blas.dsymv(inv_t, a_f, v, beta=lam, y=v, lower=0))
 
     def woodbury(y: FloatArray) -> FloatArray:
-        # (I + Z Z^T / T)^{-1} y = y - Z (T I + Z^T Z)^{-1} Z^T y
+        # (I + Z Z^T)^{-1} y = y - Z (I + Z^T Z)^{-1} Z^T y
         if capacitance is None or Z is None:
             return y
-        return f64(y - Z @ scipy.linalg.cho_solve(capacitance, Z.T @ y, check_finite=False))
+        u, _ = lapack.dpotrs(capacitance, Z.T @ y, lower=0)
+        return f64(y - Z @ u)
 
     def precondition(v: FloatArray) -> FloatArray:
         # R^T w = v, the low-rank correction, then R z = w
