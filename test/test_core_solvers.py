@@ -290,7 +290,7 @@ def test_update_directions_take_in_a_low_rank_hessian_exactly():
     s = rng.standard_normal(k)
     W = solvers.update_directions(s, H, 5, 1e-2)
     assert W.shape == (d * k, 4)          # rank(H) columns, fewer than UPDATE_RANK
-    full = np.kron(np.outer(s, s), H) / 5    # what the task adds to M = A/T + lam I
+    full = np.kron(np.outer(s, s), H)
     assert np.allclose(W @ W.T, full, rtol=0, atol=1e-12 * np.abs(full).max())
     assert solvers.update_directions(np.zeros(k), H, 5, 1e-2) is None
     assert solvers.update_directions(s, 1e-12 * H, 5, 1e-2) is None   # too small to matter
@@ -307,35 +307,35 @@ def test_update_directions_leave_only_a_small_psd_remainder(cond):
     H = 0.5 * (H + H.T)
     s = rng.standard_normal(k)
     W = solvers.update_directions(s, H, T, lam)
-    rest = np.kron(np.outer(s, s), H) / T - W @ W.T
+    rest = np.kron(np.outer(s, s), H) - W @ W.T
     assert np.linalg.eigvalsh(rest).min() >= -1e-12
     if W.shape[1] < solvers.UPDATE_RANK:
-        assert np.diag(rest).max() <= solvers.UPDATE_RTOL * lam * (1 + 1e-9)
+        assert np.diag(rest).max() / T <= solvers.UPDATE_RTOL * lam * (1 + 1e-9)
 
 
 @pytest.mark.parametrize("single", [False, True])
 def test_an_extended_factor_preconditions_with_the_updated_system(single):
-    # A1 = A0 + T W W^T at the same T (M1 = M0 + W W^T): the extended factor is exactly
-    # M1's inverse (Woodbury), so PCG needs one iteration; the bordered U is the
-    # Cholesky factor of I + Z^T Z
+    # A1 = A0 + W W^T at the factor's T: the extended factor is exactly M1's inverse
+    # (Woodbury), so PCG needs one iteration; the bordered U is the Cholesky factor
+    # of I + Z^T Z, Z = R^{-T} W / sqrt(T)
     rng = np.random.default_rng(11)
     n, T, lam = 48, 6, 1e-2
     G0 = rng.standard_normal((n, n))
     A0 = np.asfortranarray(G0 @ G0.T)
     b = rng.standard_normal(n)
     _, c = cholesky_step(A0, b, T, lam)
-    factor = Factor(solvers.single_precision(c) if single else solvers.frozen_factor(c))
+    factor = Factor(solvers.single_precision(c) if single else solvers.frozen_factor(c), T0=T)
     W1, W2 = rng.standard_normal((n, 3)), rng.standard_normal((n, 2))
     ext = solvers.extend_factor(solvers.extend_factor(factor, W1), W2)
     assert ext.rank == 5 and solvers.extend_factor(factor, None) is factor
     R = np.triu(np.asarray(ext.c, dtype=np.float64))
     W = np.hstack([W1, W2])
     tol = 1e-5 if single else 1e-12
-    assert np.allclose(R.T @ ext.Z, W, rtol=0, atol=tol * np.abs(W).max())
+    assert np.allclose(R.T @ ext.Z * np.sqrt(T), W, rtol=0, atol=tol * np.abs(W).max())
     C = np.eye(5) + ext.Z.T @ ext.Z
     assert np.array_equal(ext.U, np.triu(ext.U))
     assert np.allclose(ext.U.T @ ext.U, C, rtol=0, atol=1e-12 * np.abs(C).max())
-    A1 = np.asfortranarray(A0 + T * (W @ W.T))
+    A1 = np.asfortranarray(A0 + W @ W.T)
     x1, _ = cholesky_step(A1, b, T, lam)
     x, its, ok = pcg(A1, b, T, lam, np.zeros(n), ext, max_iter=50)
     assert ok and np.linalg.norm(x - x1) <= L_RTOL * np.linalg.norm(x1)
@@ -365,11 +365,16 @@ def test_the_low_rank_terms_are_saved_and_continue_bit_identically(tmp_path):
     assert np.array_equal(b._without.factor.Z, w.Z) and np.array_equal(b._without.factor.U, w.U)
     # a file from before the low-rank terms (no Z), or from the version that kept
     # them unscaled as key_Z, key_G: the factor alone preconditions
+    # and whose factor state does not say T0 (taken as the number of tasks)
     renamed = {key.replace("_lowrank_Z", "_Z").replace("_lowrank_U", "_G"): value
                for key, value in arrays.items()}
+    header["factor_state"] = header["factor_state"][:3]
+    header["without"]["factor_state"] = header["without"]["factor_state"][:3]
     write_checked_npz(tmp_path / "old.npz", header, renamed)
     old = ELIRL.load(tmp_path / "old.npz")
-    assert old._factor.rank == 0
+    assert old._factor.rank == 0 and old._factor.T0 == old.n_tasks == a.n_tasks
+    assert old._without.factor.T0 == a.n_tasks        # the shared R's
+    assert b._factor.T0 == a._factor.T0 < a.n_tasks
     last = stream[59][0]
     rest = [(last, stream[61][1], stream[61][2])] + stream[60:]   # a revisit of the last task
     for tid, alpha, H in rest:

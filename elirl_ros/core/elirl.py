@@ -879,7 +879,8 @@ class ELIRL(LifelongBase[TaskRecord]):
         obj._solver_stats = SolverStats(**header.get("solver_stats", {}))
         if "factor" in arrays:
             obj._factor = _loaded_factor(frozen_factor(arrays["factor"]),
-                                         header["factor_state"], arrays, "factor")
+                                         header["factor_state"], arrays, "factor",
+                                         len(header["tasks"]))
         obj._rng.bit_generator.state = header["rng_state"]
         obj._update_count = int(header["update_count"])
         d = header["d"]
@@ -891,11 +892,12 @@ class ELIRL(LifelongBase[TaskRecord]):
                 w_factor = obj._factor
             elif key == "own":
                 w_factor = _loaded_factor(frozen_factor(arrays["without_factor"]),
-                                          w["factor_state"], arrays, "without_factor")
+                                          w["factor_state"], arrays, "without_factor",
+                                          len(header["tasks"]) - 1)
             elif key == "own_shared_c" and obj._factor is not None:
                 w_factor = _loaded_factor(obj._factor.c, w["factor_state"], arrays,
-                                          "without_factor", prefix_of=obj._factor,
-                                          rank=w.get("factor_rank"))
+                                          "without_factor", obj._factor.T0,
+                                          prefix_of=obj._factor, rank=w.get("factor_rank"))
             obj._without = _Without(w["task_id"],
                                     _freeze(_block_upper(arrays["without_A"], obj.k)),
                                     _readonly(arrays["without_b"]),
@@ -970,15 +972,20 @@ def _prefix_rank(factor: Factor, current: Optional[Factor]) -> Optional[int]:
 
 
 def _loaded_factor(c: Any, state: List[Any], arrays: Mapping[str, npt.NDArray[Any]],
-                   key: str, prefix_of: Optional[Factor] = None,
+                   key: str, n_tasks: int, prefix_of: Optional[Factor] = None,
                    rank: Optional[int] = None) -> Factor:
     """
     Return a file's factor: ``c``, its ``state`` and the ``Z``, ``U`` stored at ``key``.
 
     With ``rank``: ``Z`` and ``U`` are the first ``rank`` of ``prefix_of``'s
     (:func:`_prefix_rank`; the leading block of a bordered Cholesky factor is
-    the factor of the leading block).
+    the factor of the leading block). ``n_tasks``: the ``T0`` of a factor from
+    a file that does not say it (older files: then its state's number of
+    tasks, an upper bound that only steers the preconditioner).
     """
+    state = list(state)[:4]
+    if len(state) < 4:
+        state.append(max(int(n_tasks), 1))
     if rank is not None and prefix_of is not None and prefix_of.Z is not None \
             and prefix_of.U is not None:
         m = int(rank)

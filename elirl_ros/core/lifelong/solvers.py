@@ -12,8 +12,7 @@ Two solvers (``ELIRL(solver=...)``), on the same ``(A, b, T)``:
   preconditioned with the Cholesky factor of an EARLIER system ``M_0 = A_0/T_0 +
   lam I`` (a :class:`Factor`, kept between updates; in single precision when
   that system is well conditioned, :data:`SINGLE_RCOND`) and the leading
-  directions of the tasks added since: ``P = R^T R + W W^T``, each task's
-  columns scaled by the number of tasks of the step that added it
+  directions of the tasks added since: ``P = R^T R + W W^T / T_0``
   (:func:`update_directions`, :func:`extend_factor`; applied by Woodbury's
   identity). One iteration is a symmetric matrix-vector product with ``A`` in
   double precision, two triangular solves with the factor, O((dk)^2) (0.33 ms
@@ -129,24 +128,30 @@ class Factor(NamedTuple):
     """
     The preconditioner: an earlier system's Cholesky factor and the tasks added since.
 
-    ``P = R^T R + W W^T`` with ``R^T R = M_0 = A_0/T_0 + lam I`` (an earlier
-    system) and ``W`` (dk, m) the leading directions of the contributions
-    ``(s s^T) kron H / T_j`` added to ``M`` since, each scaled by the number of
-    tasks ``T_j`` of the step that added it (:func:`update_directions`; the
-    contributions made before the factor are scaled by ``T_0`` in ``M_0`` in
-    the same way). ``W`` itself is kept as ``Z = R^{-T} W`` and the upper
-    Cholesky factor ``U`` of the capacitance matrix ``I + Z^T Z``, so that
-    (Woodbury) ``P^{-1} = R^{-1} (I - Z (I + Z^T Z)^{-1} Z^T) R^{-T}`` costs two
-    triangular solves with ``R``, two thin products with ``Z`` and two small
-    ones with ``U``; ``U`` grows by bordering (:func:`extend_factor`), so no
-    step refactors it.
+    ``P = R^T R + W W^T / T_0`` with ``R^T R = M_0 = A_0/T_0 + lam I`` (an
+    earlier system, ``T_0`` tasks) and ``W`` (dk, m) the leading directions of
+    the contributions ``(s s^T) kron H`` added to ``A`` since
+    (:func:`update_directions`): ``P`` is the system of ``T_0`` tasks with the
+    tasks since taken in, so ``P^{-1} M`` has one cluster (near ``T_0 / T``
+    along what ``A`` holds, near 1 along what ``lam`` dominates). Scaling the
+    directions by the current ``T`` instead moves them to 1 (the old
+    contributions stay at ``T_0 / T``) but changes the capacitance matrix with
+    every step; scaling each by its own step's ``T`` spreads them over ``[T_0 /
+    T, 1]`` (d = 218, rank-10 Hessians, 100 tasks: 6.1 iterations per update
+    against 4.4). ``W / sqrt(T_0)`` itself is kept as ``Z = R^{-T} W /
+    sqrt(T_0)`` and the upper Cholesky factor ``U`` of the capacitance matrix
+    ``I + Z^T Z``, so that (Woodbury) ``P^{-1} = R^{-1} (I - Z (I + Z^T Z)^{-1}
+    Z^T) R^{-T}`` costs two triangular solves with ``R``, two thin products
+    with ``Z`` and two small ones with ``U``; ``U`` grows by bordering
+    (:func:`extend_factor`), so no step refactors it.
 
     ``c`` : ndarray of shape (dk, dk), Fortran order, read-only, float32 (float64
     for a badly conditioned system, :data:`SINGLE_RCOND`, and in files from
     before the single-precision factor); its upper triangle is ``R`` (the lower
     one is not read). ``solves`` and
     ``iterations``: the PCG steps preconditioned with it so far and their
-    iterations; ``refresh``: the next step factorises afresh. ``Z`` : ndarray of
+    iterations; ``refresh``: the next step factorises afresh; ``T0``: the
+    number of tasks of the system ``R`` factors (>= 1). ``Z`` : ndarray of
     shape (dk, m) and ``U`` of shape (m, m) (upper triangular, ``U^T U = I +
     Z^T Z``), float64, read-only (None: ``m = 0``, as in files from before the
     low-rank terms). ``store``: the buffers ``Z`` and ``U`` are views of when
@@ -158,6 +163,7 @@ class Factor(NamedTuple):
     solves: int = 0
     iterations: int = 0
     refresh: bool = False
+    T0: int = 1
     Z: Optional[FloatArray] = None
     U: Optional[FloatArray] = None
     store: Optional[DirectionStore] = None
@@ -168,8 +174,8 @@ class Factor(NamedTuple):
         return 0 if self.Z is None else int(self.Z.shape[1])
 
     def state(self) -> List[Any]:
-        """Return ``[solves, iterations, refresh]`` (what a file keeps besides the arrays)."""
-        return [self.solves, self.iterations, self.refresh]
+        """Return ``[solves, iterations, refresh, T0]`` (what a file keeps besides arrays)."""
+        return [self.solves, self.iterations, self.refresh, self.T0]
 
 
 def refresh_cost(n: int) -> int:
@@ -201,15 +207,14 @@ def max_update_rank(n: int) -> int:
 def update_directions(s: FloatArray, hessian: FloatArray, T: int, lam: float
                       ) -> Optional[FloatArray]:
     """
-    Return ``W`` (dk, r): the leading directions of one task's ``(s s^T) kron H / T``.
+    Return ``W`` (dk, r): the leading directions of one task's ``(s s^T) kron H``.
 
-    ``W = s kron B / sqrt(T)`` (what the task adds to ``M = A/T + lam I`` at the
-    step that adds it, ``T`` tasks) with ``B B^T`` (d, r) the partial pivoted Cholesky factor of
+    ``W = s kron B`` with ``B B^T`` (d, r) the partial pivoted Cholesky factor of
     ``H`` (d, d) (greedy: each column takes the largest remaining diagonal
     entry), stopped after :data:`UPDATE_RANK` columns or when what is left
-    changes the system ``M = A/T + lam I`` by less than :data:`UPDATE_RTOL`
-    ``lam`` along every coordinate (largest remaining diagonal times
-    ``||s||^2 / T``): the task's contribution less ``W W^T`` is then small
+    changes the system ``M = A/T + lam I`` of ``T`` tasks by less than
+    :data:`UPDATE_RTOL` ``lam`` along every coordinate (largest remaining
+    diagonal times ``||s||^2 / T``): the task's contribution less ``W W^T`` is then small
     against ``M``'s smallest possible eigenvalue, and stays in the cluster near
     1. A low-rank ``H`` is taken in exactly (up to rounding) in ``rank(H)``
     columns. None when nothing is that large (``s = 0``, a negligible ``H``).
@@ -236,14 +241,14 @@ def update_directions(s: FloatArray, hessian: FloatArray, T: int, lam: float
         r += 1
     if r == 0:
         return None
-    return f64(np.kron(s[:, None], B[:, :r]) / np.sqrt(T))
+    return f64(np.kron(s[:, None], B[:, :r]))
 
 
 def extend_factor(factor: Factor, W: Optional[FloatArray]) -> Factor:
     """
     Return ``factor`` with the directions ``W`` (dk, r) appended (:class:`Factor`).
 
-    ``Z_W = R^{-T} W`` by one triangular solve with ``r`` right-hand sides, and
+    ``Z_W = R^{-T} W / sqrt(T_0)`` by one triangular solve with ``r`` right-hand sides, and
     ``U`` bordered: ``U_12 = U^{-T} Z^T Z_W``, ``U_22`` the Cholesky factor of
     the Schur complement ``I + Z_W^T Z_W - U_12^T U_12`` (O(m^2 r + dk m r)),
     both written in place into the factor's :class:`DirectionStore` (a new one
@@ -260,6 +265,7 @@ def extend_factor(factor: Factor, W: Optional[FloatArray]) -> Factor:
     m = factor.rank
     if m + r > max_update_rank(n):
         return factor
+    W = W / np.sqrt(max(int(factor.T0), 1))
     if c.dtype == np.float32:
         scale = _power_of_two_above(float(np.max(np.abs(W))) if W.size else 0.0)
         Zw = f64(blas.strsm(1.0, c, np.asfortranarray(W / scale, dtype=np.float32),
@@ -675,7 +681,7 @@ class IterativeSolver(BasisSolver):
         else:
             c = frozen_factor(c64)         # c64 itself, from now on the factor's
         fell_back = factor is not None and usable and not factor.refresh
-        return Step(x, Factor(c), iterations, True, fell_back)
+        return Step(x, Factor(c, T0=int(T)), iterations, True, fell_back)
 
 
 def make_solver(name: str, *, max_iter: int = DEFAULT_MAX_ITER) -> BasisSolver:
