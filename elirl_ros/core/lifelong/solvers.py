@@ -25,7 +25,8 @@ Two solvers (``ELIRL(solver=...)``), on the same ``(A, b, T)``:
   low-rank ``H`` exactly), so CG is left mostly with the cluster (at d = 218,
   rank-10 Hessians: 3.5 instead of 11.1 iterations per update at k = 10,
   1,000 tasks; 4.4 instead of 20.3 at k = 5, 100 tasks, and no fallbacks;
-  ``benchmarks/results/lstep_lowrank.md``).
+  ``benchmarks/results/lstep_lowrank.md``; 2.0 at k = 10, 1,000 tasks, since
+  they are scaled by ``T_0``, :class:`Factor`, ``benchmarks/results/lstep_t0.md``).
   The iterations grow as the factor ages (and once ``m`` is at its cap); it is
   refreshed (the next
   step is the exact solve, whose factor preconditions the steps after it) when
