@@ -482,7 +482,7 @@ def pcg(A: FloatArray, b: FloatArray, T: int, lam: float, x0: FloatArray, factor
     x0 : ndarray of shape (dk,)
         Starting point (the previous ``vec(L)``).
     factor : Factor
-        Preconditioner ``P = R^T R + W W^T`` (an earlier system's Cholesky
+        Preconditioner ``P = R^T R + W W^T / T_0`` (an earlier system's Cholesky
         factor and the directions added since, :class:`Factor`).
     rtol : float
         Stop when ``||P^{-1} r|| <= rtol ||x||``.
