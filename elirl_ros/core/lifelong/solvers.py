@@ -588,7 +588,8 @@ class BasisSolver:
 
     def _exact_step(self, A: FloatArray, b: FloatArray, T: int, lam: float
                     ) -> Tuple[FloatArray, FloatArray]:
-        """Return :func:`cholesky_step` of ``(A, b, T, lam)``, assembled in the scratch buffer.
+        """
+        Return :func:`cholesky_step` of ``(A, b, T, lam)``, assembled in the scratch buffer.
 
         The factor returned is the buffer: the caller gives it back with
         :meth:`_release` once nothing refers to it.
