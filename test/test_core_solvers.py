@@ -465,3 +465,29 @@ def test_the_exact_steps_buffer_never_holds_a_factor_in_use():
         assert np.array_equal(exact.solve(A, b, T, lam, x0, None).vec_L,
                               cholesky_step(A, b, T, lam)[0])
     assert exact._scratch is not None
+
+
+def test_the_direction_buffer_grows_by_doubling_and_keeps_every_view():
+    # the memory follows m (a full store is copied into one of twice the columns, at
+    # most max_update_rank); every Z and U handed out on the way keeps its values
+    rng = np.random.default_rng(14)
+    n, T, lam = 400, 5, 1e-2
+    G0 = rng.standard_normal((n, 40))
+    A0 = np.asfortranarray(G0 @ G0.T)
+    _, c = cholesky_step(A0, rng.standard_normal(n), T, lam)
+    factor = Factor(solvers.frozen_factor(c), T0=T)
+    cap = solvers.max_update_rank(n)
+    seen, capacities = [], []
+    while factor.rank + 7 <= cap:
+        factor = solvers.extend_factor(factor, rng.standard_normal((n, 7)))
+        seen.append((factor.Z, factor.Z.copy(), factor.U, factor.U.copy()))
+        capacities.append(factor.store.capacity)
+    assert capacities[0] == 32 and capacities[-1] <= cap and factor.rank == 7 * len(seen)
+    # 32 columns first; full at 35 (twice: 70); full at 77 (twice, capped: 100)
+    assert cap == 100 and sorted(set(capacities)) == [32, 70, 100]
+    for Z, Z_then, U, U_then in seen:
+        assert np.array_equal(Z, Z_then) and np.array_equal(U, U_then)
+    Z = factor.Z
+    assert np.allclose(factor.U.T @ factor.U, np.eye(Z.shape[1]) + Z.T @ Z, rtol=0,
+                       atol=1e-10 * (1 + np.abs(Z.T @ Z).max()))
+    assert solvers.extend_factor(factor, rng.standard_normal((n, 7))) is factor  # past cap

@@ -97,6 +97,8 @@ UPDATE_RANK = 16
 UPDATE_RTOL = 0.1
 #: Columns per panel when :func:`reciprocal_condition` sums ``|A|`` (small temporaries).
 _PANEL = 128
+#: Columns of a factor's first :class:`DirectionStore` (it doubles when full).
+_FIRST_CAPACITY = 32
 
 
 class DirectionStore:
@@ -104,12 +106,14 @@ class DirectionStore:
     Buffers that ``Z`` (dk, cap) and ``U`` (cap, cap) of successive factors are views of.
 
     :func:`extend_factor` appends a task's columns in place when the factor it
-    extends holds every column written so far (``used == m``), so an update
-    costs its own columns, not a copy of ``Z`` (dk x m float64: up to 9.5 MB at
-    dk = 2180). Columns below ``used`` are never written again, so every view
-    handed out keeps its values; extending a factor that is not the newest (a
-    revisit continues from the "without" state's factor) copies its columns
-    into a new store instead. ``cap`` is :func:`max_update_rank`.
+    extends holds every column written so far (``used == m``) and they fit, so
+    an update costs its own columns, not a copy of ``Z`` (dk x m float64: up to
+    9.5 MB at dk = 2180). Columns below ``used`` are never written again, so
+    every view handed out keeps its values; extending a factor that is not the
+    newest (a revisit continues from the "without" state's factor) copies its
+    columns into a new store instead, and so does a full one (into one of
+    twice the columns, at most :func:`max_update_rank`: the memory follows
+    ``m``, and the copies cost O(1) per column on average).
     """
 
     __slots__ = ('Z', 'U', 'used')
@@ -284,11 +288,11 @@ def extend_factor(factor: Factor, W: Optional[FloatArray]) -> Factor:
     if info != 0:
         return factor
     store = factor.store
-    if store is None or store.used != m or store.capacity != max_update_rank(n):
-        store = DirectionStore(n, max_update_rank(n))
+    end = m + r
+    if store is None or store.used != m or store.capacity < end or store.Z.shape[0] != n:
+        store = DirectionStore(n, min(max_update_rank(n), max(2 * end, _FIRST_CAPACITY)))
         if factor.Z is not None and factor.U is not None and m:
             store.Z[:, :m], store.U[:m, :m] = factor.Z, factor.U
-    end = m + r
     store.Z[:, m:end] = Zw
     if U12 is not None:
         store.U[:m, m:end] = U12
