@@ -38,6 +38,15 @@ def _exact_error(m):
     return float(np.linalg.norm((m.L - X)[:, solved]) / np.linalg.norm(X[:, solved]))
 
 
+def _random_system(rng, n, T, lam, rank=None):
+    """Return ``A0`` (n, n) = G G^T (G of ``rank`` columns, default n), ``b`` and R of M0."""
+    G0 = rng.standard_normal((n, rank or n))
+    A0 = np.asfortranarray(G0 @ G0.T)
+    b = rng.standard_normal(n)
+    _, c = cholesky_step(A0, b, T, lam)
+    return A0, b, c
+
+
 def _saved_state(m, path):
     """Save ``m`` to ``path``; return the file's (header, arrays), to edit into an old one."""
     m.save(path)
@@ -320,10 +329,7 @@ def test_an_extended_factor_preconditions_with_the_updated_system(single):
     # of I + Z^T Z, Z = R^{-T} W / sqrt(T)
     rng = np.random.default_rng(11)
     n, T, lam = 48, 6, 1e-2
-    G0 = rng.standard_normal((n, n))
-    A0 = np.asfortranarray(G0 @ G0.T)
-    b = rng.standard_normal(n)
-    _, c = cholesky_step(A0, b, T, lam)
+    A0, b, c = _random_system(rng, n, T, lam)
     factor = Factor(solvers.single_precision(c) if single else solvers.frozen_factor(c), T0=T)
     W1, W2 = rng.standard_normal((n, 3)), rng.standard_normal((n, 2))
     ext = solvers.extend_factor(solvers.extend_factor(factor, W1), W2)
@@ -406,12 +412,10 @@ def test_the_low_rank_terms_cut_the_iterations():
 def test_extending_appends_in_place_and_never_changes_a_factor_handed_out():
     # successive extensions share one buffer (no copy of Z per update); extending a
     # factor that is not the newest (a revisit continues from the "without" state's)
-    # copies it instead, so no Z or G handed out ever changes
+    # copies it instead, so no Z or U handed out ever changes
     rng = np.random.default_rng(12)
     n, T, lam = 48, 6, 1e-2
-    G0 = rng.standard_normal((n, n))
-    A0 = np.asfortranarray(G0 @ G0.T)
-    _, c = cholesky_step(A0, rng.standard_normal(n), T, lam)
+    _, _, c = _random_system(rng, n, T, lam)
     factor = Factor(solvers.frozen_factor(c))
     W1, W2, W3 = (rng.standard_normal((n, r)) for r in (3, 2, 4))
     f1 = solvers.extend_factor(factor, W1)
@@ -472,9 +476,7 @@ def test_the_direction_buffer_grows_by_doubling_and_keeps_every_view():
     # most max_update_rank); every Z and U handed out on the way keeps its values
     rng = np.random.default_rng(14)
     n, T, lam = 400, 5, 1e-2
-    G0 = rng.standard_normal((n, 40))
-    A0 = np.asfortranarray(G0 @ G0.T)
-    _, c = cholesky_step(A0, rng.standard_normal(n), T, lam)
+    _, _, c = _random_system(rng, n, T, lam, rank=40)
     factor = Factor(solvers.frozen_factor(c), T0=T)
     cap = solvers.max_update_rank(n)
     seen, capacities = [], []
