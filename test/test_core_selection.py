@@ -235,3 +235,57 @@ def test_tasks_with_one_shared_reward_direction_are_served_by_the_basis(learner)
     assert shared.serving == "a"
     assert shared.totals["a"] < shared.totals[OWN]
     assert all(isinstance(v, float) for v in shared.task_scores["t3"].values())
+
+
+@pytest.mark.parametrize("outside_l2", [0.5, 0.0])
+def test_evidence_support_reads_out_on_the_fits_evidence(tasks, learner, outside_l2):
+    """support_rank='evidence': the rows are evidence_support of the stored fits' scores."""
+    from elirl_ros.core.lifelong.readout import EvidenceSupportReadout, make_readout
+    from elirl_ros.core.variants import (evidence_scores, evidence_support, shared_support,
+                                         support_theta)
+
+    refit = MaxEntIRL(hessian="identity", l2=1e-2, tol=1e-6)
+    setting = Setting("ev", 2, 0.1, 0.01, 1.0, 3, outside_l2, "evidence")
+    assert setting.label().endswith("r=3" + (", outside l2=0.5" if outside_l2 else "")
+                                    + ", ranked by evidence")
+    model = setting.model(0)
+    assert isinstance(model.readout, EvidenceSupportReadout)
+    datas = [TaskData(task=t.mdp, demos=t.demos, base_learner=refit) for t in tasks[:4]]
+    fits = [learner.fit(t.mdp, t.demos) for t in tasks[:4]]
+    for task, fit, data in zip(tasks[:3], fits, datas):
+        model.observe(task.task_id, fit, data)
+
+    def want_rows(n):
+        z = evidence_scores(np.stack([f.alpha for f in fits[:n]]),
+                            np.stack([f.hessian for f in fits[:n]]), refit.l2)
+        return evidence_support(z, 3)
+
+    rows = want_rows(3)
+    for task, data in zip(tasks[:3], datas):
+        np.testing.assert_allclose(model.theta(task.task_id, data),
+                                   support_theta(refit, task.mdp, list(task.demos), rows,
+                                                 outside_l2), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(model.readout.rows(model.learner, datas[0]), rows)
+    # each task's term is cached: a new task adds one, the others are reused as they are
+    terms = {tid: hit[3] for tid, hit in model.readout._evidence.items()}
+    model.observe(tasks[3].task_id, fits[3], datas[3])
+    rows4 = want_rows(4)
+    np.testing.assert_array_equal(model.readout.rows(model.learner, datas[0]), rows4)
+    assert all(model.readout._evidence[tid][3] is term for tid, term in terms.items())
+    assert len(model.readout._evidence) == 4
+    # the ranking is not the basis's (on these tasks; else this test proves nothing)
+    assert not np.array_equal(rows4, shared_support(model.L, 3))
+    # the fold rule refits on the evidence rows too
+    task = tasks[4]
+    fold = held_out_folds(learner, task.mdp, task.demos)[0]
+    data = TaskData(task=task.mdp, demos=task.demos, base_learner=refit)
+    np.testing.assert_allclose(setting.candidate(0).reward(model, fold, data),
+                               support_theta(refit, task.mdp, list(fold.train), rows4,
+                                             outside_l2), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="needs l2 > 0"):
+        model.readout.check("x", TaskData(task=task.mdp, demos=task.demos,
+                                          base_learner=MaxEntIRL(l2=0.0)))
+    with pytest.raises(ValueError, match="support_rank must be one of"):
+        make_readout(3, 0.0, "rows")
+    with pytest.raises(ValueError, match="needs support_size > 0"):
+        make_readout(0, 0.0, "evidence")

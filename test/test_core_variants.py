@@ -635,3 +635,88 @@ def test_soft_support_refit_limits_and_refusals():
     scaled = mdp.scale_features(np.arange(1.0, 6.0))
     np.testing.assert_array_equal(scaled.features, mdp.features * np.arange(1.0, 6.0))
     assert not scaled.features.flags.writeable
+
+
+# --------------------------------------------------------------------------
+# the evidence support
+
+def _hessians(rng, T, d, kind):
+    """T symmetric PSD (d, d) Hessians: well-conditioned, ill-conditioned or rank-deficient."""
+    out = []
+    for _ in range(T):
+        Q, _ = np.linalg.qr(rng.normal(size=(d, d)))
+        if kind == "friendly":
+            ev = rng.uniform(0.5, 2.0, size=d)
+        elif kind == "ill":
+            ev = 10.0 ** rng.uniform(-9, 4, size=d)        # condition numbers ~ 1e13
+        else:                                               # rank-deficient
+            ev = np.r_[rng.uniform(0.1, 10.0, size=d // 2), np.zeros(d - d // 2)]
+        out.append((Q * ev) @ Q.T)
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("kind", ["friendly", "ill", "rank-deficient"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_evidence_scores_are_the_summed_wald_statistics(kind, seed):
+    """z_j = sum_t alpha_tj^2 / [(H_t + l2 I)^{-1}]_jj, against an explicit inverse."""
+    rng = np.random.default_rng(seed)
+    T, d, l2 = 6, 7, 10.0 ** rng.uniform(-3, 0)
+    alphas = rng.normal(size=(T, d)) * 10.0 ** rng.uniform(-2, 2, size=d)
+    H = _hessians(rng, T, d, kind)
+    z = variants.evidence_scores(alphas, H, l2)
+    want = np.zeros(d)
+    for a, h in zip(alphas, H):
+        cov = np.linalg.inv(h + l2 * np.eye(d))
+        want += a ** 2 / np.diag(cov)
+    np.testing.assert_allclose(z, want, rtol=1e-8)
+    assert np.all(z >= 0)
+    # a permutation of the features permutes the scores; the task order does not matter
+    perm = rng.permutation(d)
+    np.testing.assert_allclose(variants.evidence_scores(alphas[:, perm],
+                                                        H[:, perm][:, :, perm], l2),
+                               z[perm], rtol=1e-10)
+    np.testing.assert_allclose(variants.evidence_scores(alphas[::-1], H[::-1], l2), z,
+                               rtol=1e-12)
+
+
+def test_evidence_scores_count_what_the_demonstrations_pin_down():
+    """Same weights: a well-determined feature scores high, a prior-held one near 0."""
+    alphas = np.array([[1.0, 1.0, 0.0]])
+    H = np.diag([100.0, 0.0, 100.0])[None]
+    z = variants.evidence_scores(alphas, H, 1e-2)
+    np.testing.assert_allclose(z, [100.01, 0.01, 0.0])
+    np.testing.assert_array_equal(variants.evidence_support(z, 2), [0, 1])
+    # two exact duplicates (information along their sum only): neither can be told
+    # from the other, so neither gets the evidence one of them alone would
+    dup = np.array([[1.0, 1.0]])
+    Hd = np.full((1, 2, 2), 50.0)
+    zd = variants.evidence_scores(dup, Hd, 1e-2)
+    np.testing.assert_allclose(zd, 1.0 / np.diag(np.linalg.inv(Hd[0] + 1e-2 * np.eye(2))))
+    assert zd[0] < 0.01 * variants.evidence_scores([[1.0]], [[[100.0]]], 1e-2)[0]
+    # a slightly indefinite Hessian (rounding) is projected onto the PSD cone first
+    Hn = np.diag([100.0, -1e-12, 100.0])[None]
+    np.testing.assert_allclose(variants.evidence_scores(alphas, Hn, 1e-2), z, rtol=1e-9)
+
+
+def test_evidence_support_ranks_and_refuses():
+    z = np.array([0.0, 3.0, 1.0, 3.0, 0.5])
+    np.testing.assert_array_equal(variants.evidence_support(z, 2), [1, 3])
+    np.testing.assert_array_equal(variants.evidence_support(z, 3), [1, 2, 3])
+    np.testing.assert_array_equal(variants.evidence_support(z, 10), [1, 2, 3, 4])
+    np.testing.assert_array_equal(variants.evidence_support([0.0, 2.0, 2.0], 1), [1])
+    np.testing.assert_array_equal(variants.evidence_scores(np.zeros((0, 3)),
+                                                           np.zeros((0, 3, 3)), 1.0),
+                                  np.zeros(3))
+    for bad in (np.ones((2, 2)), [np.nan, 1.0]):
+        with pytest.raises(ValueError, match="scores must be"):
+            variants.evidence_support(bad, 1)
+    with pytest.raises(ValueError, match="size must be"):
+        variants.evidence_support(z, 0)
+    a, H = np.ones((2, 3)), np.stack([np.eye(3)] * 2)
+    with pytest.raises(ValueError, match="shape"):
+        variants.evidence_scores(a, H[:, :2], 1.0)
+    with pytest.raises(ValueError, match="finite"):
+        variants.evidence_scores(np.r_[a[:1], [[np.inf, 0, 0]]], H, 1.0)
+    for bad in (0.0, -1.0, np.nan, True):
+        with pytest.raises(ValueError, match="l2 must be"):
+            variants.evidence_scores(a, H, bad)

@@ -183,6 +183,8 @@ def support_reward(size: int, outside_l2: float = 0.0) -> RewardRule:
     row norms of the current ``L`` (:func:`elirl_ros.core.variants.shared_support`,
     :func:`~elirl_ros.core.variants.support_refit`; with ``outside_l2 > 0`` every
     feature, :func:`~elirl_ros.core.variants.soft_support_refit`); zeros before any ``L``.
+    A model whose read-out ranks its support otherwise (``support_rank='evidence'``,
+    :class:`~elirl_ros.core.lifelong.readout.EvidenceSupportReadout`) gives the rows.
     """
     size = int(size)
     if size < 1:
@@ -192,7 +194,9 @@ def support_reward(size: int, outside_l2: float = 0.0) -> RewardRule:
         L = model.L
         if L is None:
             return np.zeros(np.asarray(fold.fit.alpha).shape[0])
-        rows = np.asarray(shared_support(L, size), dtype=np.intp)
+        ranked = getattr(model.readout, 'rows', None)
+        rows = np.asarray(ranked(model.learner, data) if ranked is not None
+                          else shared_support(L, size), dtype=np.intp)
         return support_theta(data.base_learner, data.task, list(fold.train), rows, outside_l2)
 
     return rule
@@ -238,6 +242,9 @@ class Setting:
     outside_l2 : float
         > 0 (with ``support``): the soft support, every feature refitted with this
         prior weight outside the support (:func:`elirl_ros.core.variants.soft_support_refit`).
+    rank : {"basis", "evidence"}
+        How the support is ranked: the rows of L, or the evidence of the tasks' own
+        fits (:func:`elirl_ros.core.variants.evidence_scores`).
 
     """
 
@@ -248,6 +255,7 @@ class Setting:
     rho: float = 0.0
     support: int = 0
     outside_l2: float = 0.0
+    rank: str = "basis"
 
     def label(self) -> str:
         """Short human-readable settings."""
@@ -258,6 +266,8 @@ class Setting:
             out += f", r={self.support}"
         if self.outside_l2:
             out += f", outside l2={self.outside_l2:g}"
+        if self.rank != "basis":
+            out += f", ranked by {self.rank}"
         return out
 
     def model(self, seed: int = 0) -> LifelongModel:
@@ -265,7 +275,7 @@ class Setting:
         from elirl_ros.core.elirl import ELIRL
         from elirl_ros.core.lifelong import make_readout
         return LifelongModel(ELIRL(self.k, self.mu, self.lam, seed=seed, rho=self.rho),
-                             make_readout(self.support, self.outside_l2))
+                             make_readout(self.support, self.outside_l2, self.rank))
 
     def candidate(self, seed: int = 0) -> "Candidate":
         """Return a :class:`Candidate` of this configuration (with its fold reward rule)."""

@@ -104,6 +104,28 @@ A shared support, then each task's own fit in it (:func:`shared_support`, :func:
     single-task fit on ``r`` instead of ``d`` features: fewer parameters to
     pin down with few demonstrations, and no Taylor step.
 
+The evidence support (:func:`evidence_scores`, :func:`evidence_support`)
+    The rows of ``L`` are a poor ranking with one or two demonstrations per
+    task: ``A`` weights each task's features by its Hessian, so frequently
+    visited features that carry no reward get large rows (on development seeds,
+    none of the five rewarded features among ``L``'s five largest rows in one
+    of four task sets).  Ranked instead by the evidence the tasks' own fits give
+    each feature, the sum over tasks of its Wald statistic under the Laplace
+    approximation of each fit::
+
+        z_j = sum_t alpha_tj^2 / [(H_t + l2 I)^{-1}]_jj
+
+    (``H_t`` ELIRL's per-demonstration Hessian, ``l2`` the base learner's
+    prior; with equal demonstration counts a constant multiple of the Wald
+    statistic of the posterior ``N(alpha_t, (n H_t + n l2 I)^{-1})``), a
+    weight that is large relative to how well the demonstrations pin it down
+    counts, one that only the prior holds near zero does not.  The marginal
+    variance ``[(H + l2 I)^{-1}]_jj`` includes the other features, so a
+    feature whose effect another one can take over (a near-duplicate) gets
+    less evidence than it would alone, and the budget is not spent on both
+    (``results/evidence_support/``: the design study).  The refit on the
+    support is the soft one above.
+
 Both are deterministic functions of their inputs.  :class:`ELIRL`
 (``encoding="direct"`` / ``"map"``) uses them; the paper's encoder stays the
 default.
@@ -138,6 +160,7 @@ from typing import (TYPE_CHECKING, Any, Dict, Mapping, Optional, Protocol, Tuple
 
 import numpy as np
 import numpy.typing as npt
+import scipy.linalg
 
 from elirl_ros.core import lasso
 from elirl_ros.core.base import ConvergenceWarning, FloatArray, TaskFit, f64, project_psd
@@ -161,6 +184,8 @@ __all__ = [
     "support_refit",
     "soft_support_refit",
     "support_theta",
+    "evidence_scores",
+    "evidence_support",
 ]
 
 #: ELIRL's encoding modes: the paper's, direct encoding, the MAP base learner.
@@ -867,6 +892,78 @@ def shared_support(L: npt.ArrayLike, size: int) -> npt.NDArray[np.intp]:
     norms = np.linalg.norm(L_a, axis=1)
     ranked = np.argsort(-norms, kind="stable")[:int(size)]
     return np.sort(ranked[norms[ranked] > 0.0])
+
+
+def evidence_scores(alphas: npt.ArrayLike, hessians: npt.ArrayLike, l2: float
+                    ) -> FloatArray:
+    """
+    Return each feature's evidence over the tasks, ``z_j`` (module docstring).
+
+    ``z_j = sum_t alpha_tj^2 / [(H_t + l2 I)^{-1}]_jj``; the inverse's diagonal
+    from a Cholesky factor of ``H_t + l2 I`` (``H_t`` projected onto the PSD cone
+    first, as ELIRL's updates use it).
+
+    Parameters
+    ----------
+    alphas : array-like of shape (T, d)
+        The tasks' single-task optima ``alpha_t``.
+    hessians : array-like of shape (T, d, d)
+        Their per-demonstration Hessians ``H_t`` (symmetric).
+    l2 : float > 0
+        The base learner's prior weight.
+
+    Returns
+    -------
+    ndarray of shape (d,)
+        ``z >= 0``; zeros for ``T = 0``.
+
+    Raises
+    ------
+    ValueError
+        On shapes that do not match, non-finite entries or ``l2`` not > 0.
+
+    """
+    a = f64(alphas)
+    H = f64(hessians)
+    if a.ndim != 2 or H.shape != (a.shape[0], a.shape[1], a.shape[1]):
+        raise ValueError(f"alphas must have shape (T, d) and hessians (T, d, d); got "
+                         f"{a.shape} and {H.shape}")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(H))):
+        raise ValueError("alphas and hessians must be finite")
+    if isinstance(l2, bool) or not isinstance(l2, numbers.Real) or not np.isfinite(l2) \
+            or not l2 > 0:
+        raise ValueError(f"l2 must be a finite float > 0; got {l2!r}")
+    z = np.zeros(a.shape[1])
+    eye = np.eye(a.shape[1])
+    for alpha, hess in zip(a, H):
+        # diag((H + l2 I)^{-1}) = squared column norms of C^{-1} (C C^T = H + l2 I)
+        C = np.linalg.cholesky(project_psd(hess) + float(l2) * eye)
+        Cinv = scipy.linalg.solve_triangular(C, eye, lower=True)
+        z += alpha * alpha / np.einsum("ij,ij->j", Cinv, Cinv)
+    return z
+
+
+def evidence_support(scores: npt.ArrayLike, size: int) -> npt.NDArray[np.intp]:
+    """
+    Return the ``size`` features with the largest evidence (non-zero only), ascending.
+
+    Parameters
+    ----------
+    scores : array-like of shape (d,)
+        :func:`evidence_scores`.
+    size : int >= 1
+        The support budget ``r``.
+
+    Returns
+    -------
+    ndarray of int, shape (min(size, number of non-zero scores),)
+        Ties go to the lower index (as :func:`shared_support`).
+
+    """
+    z = f64(scores)
+    if z.ndim != 1 or not np.all(np.isfinite(z)):
+        raise ValueError(f"scores must be a finite array of shape (d,); got shape {z.shape}")
+    return shared_support(z[:, None], size)
 
 
 def soft_support_refit(learner: Any, task: Any, demos: Any, rows: npt.ArrayLike,

@@ -110,7 +110,8 @@ def make_model(learner: LifelongLearner, config: EngineConfig) -> LifelongModel:
             raise ValueError('select_configuration=True needs a SelectingELIRL learner; got '
                              f'{type(learner).__name__}')
         return selecting_model(learner)
-    return LifelongModel(learner, make_readout(config.support_size, config.support_outside_l2))
+    readout = make_readout(config.support_size, config.support_outside_l2, config.support_rank)
+    return LifelongModel(learner, readout)
 
 
 def group_feature_names(spec: Any, tasks: Optional[Mapping[str, Any]]) -> Tuple[str, ...]:

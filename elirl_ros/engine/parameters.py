@@ -46,7 +46,8 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     'Parameter', 'Requires', 'PARAMETERS', 'RULES', 'LEARNER_NODE', 'FITTER_NODE', 'ELIRL',
-    'CROSS_DOMAIN', 'LEARNERS', 'HESSIAN_METHODS', 'ENCODING_MODES', 'PSI_PRIORS', 'SOLVERS',
+    'CROSS_DOMAIN', 'LEARNERS', 'HESSIAN_METHODS', 'ENCODING_MODES', 'SUPPORT_RANKS',
+    'PSI_PRIORS', 'SOLVERS',
     'DEMONSTRATION_DURABILITIES', 'check', 'check_config', 'check_rules', 'config_error',
     'constraint_text', 'engine_default', 'engine_names', 'engine_values', 'learner_kwargs',
     'learning_params', 'markdown_table', 'node_parameters', 'vocabulary_names',
@@ -68,6 +69,8 @@ HESSIAN_METHODS = ('exact', 'covariance', 'sampled', 'identity')
 #: ELIRL's encoding modes (``elirl_ros.core.variants.ENCODINGS``; repeated here so that
 #: the engine's records import numpy only): the paper's, direct encoding, MAP.
 ENCODING_MODES = ('paper', 'direct', 'map')
+#: how a shared support ranks the features (elirl_ros.core.lifelong.readout.SUPPORT_RANKS)
+SUPPORT_RANKS = ('basis', 'evidence')
 #: ELIRL's L-step solvers (``elirl_ros.core.lifelong.solvers.SOLVERS``).
 SOLVERS = ('exact', 'iterative')
 #: Centres of the cross-domain ridge on each Psi_g.
@@ -356,6 +359,18 @@ _ROWS = (
               f'protocol, see {_WHICH_MODE}). 0 removes the features outside the support. '
               'Needs `support_size` > 0; single-domain only; a knowledge base keeps it',
               0.0, 1e9, engine=True, omit_at=(0.0,)),
+    Parameter('support_rank', str, 'basis', "with support_size > 0: how the support is "
+              "ranked: 'basis' (the largest rows of L) or 'evidence' (the features with the "
+              "most evidence in the tasks' own fits: each weight's Wald statistic summed over "
+              'the tasks)',
+              'with `support_size` > 0: how the shared support is ranked. `basis` takes the '
+              '`support_size` largest rows of `L`; `evidence` the features with the most '
+              "evidence in the tasks' own fits (each weight's Wald statistic under the "
+              "Laplace approximation, `alpha_tj^2 / [(H_t + l2 I)^-1]_jj`, summed over the "
+              'tasks; results/evidence_support/; method version 4 of the confirmatory '
+              f'protocol, see {_WHICH_MODE}). Needs `support_size` > 0; single-domain only; '
+              'a knowledge base keeps it', choices=SUPPORT_RANKS, engine=True,
+              omit_at=('basis',)),
     Parameter('select_configuration', bool, False, 'run every ELIRL configuration of '
               'selection_grid side by side and serve the one whose bases predicted held-out '
               "demonstrations best (each new task's two folds scored before it updates any "
@@ -674,10 +689,14 @@ def check_config(config: 'EngineConfig') -> None:
 
 
 def _support_error(values: Mapping[str, Any]) -> Optional[str]:
-    """Return why ``support_outside_l2`` is refused (it needs ``support_size`` > 0), or None."""
+    """Return why ``support_outside_l2`` or ``support_rank`` is refused (no support), or None."""
     outside = values.get('support_outside_l2', 0.0)
     if outside and not values.get('support_size', 0):
         return (f'support_outside_l2={outside!r} softens the shared support, which needs '
+                'support_size > 0; got support_size=0')
+    rank = values.get('support_rank', 'basis')
+    if rank != 'basis' and not values.get('support_size', 0):
+        return (f'support_rank={rank!r} ranks the shared support, which needs '
                 'support_size > 0; got support_size=0')
     return None
 

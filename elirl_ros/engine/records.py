@@ -213,6 +213,12 @@ class EngineConfig:
         learner's ``l2`` on it (:func:`elirl_ros.core.variants.soft_support_refit`);
         0 (default) removes the features outside. Part of :meth:`learning_params`
         when not 0.
+    support_rank : {'basis', 'evidence'}
+        With ``support_size > 0``: how the support is ranked. ``'basis'``
+        (default) the largest rows of ``L``; ``'evidence'`` the features with the
+        most evidence in the tasks' own fits
+        (:class:`elirl_ros.core.lifelong.readout.EvidenceSupportReadout`). Part
+        of :meth:`learning_params` when not ``'basis'``.
     select_configuration : bool
         Run every configuration of ``selection_grid`` side by side and serve the
         one whose bases predicted held-out demonstrations best
@@ -269,6 +275,7 @@ class EngineConfig:
     rho: float = engine_default('rho')
     support_size: int = engine_default('support_size')
     support_outside_l2: float = engine_default('support_outside_l2')
+    support_rank: str = engine_default('support_rank')
     select_configuration: bool = engine_default('select_configuration')
     selection_grid: str = engine_default('selection_grid')
     solver: str = engine_default('solver')

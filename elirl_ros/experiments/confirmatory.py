@@ -140,9 +140,25 @@ VERSIONS["3"] = MethodVersion(
     "on the development study results/support_selection (seeds 101, 102: mean 0.88x MaxEnt's "
     "soft EVD, worst task set 1.33x, against 0.91x and 1.55x for the hard support) and on plans "
     "1 and 2; support-r16 (version 2's method) beside it")
+#: plans 3 and 4 (``results/confirmatory_3/``, ``_4/``: seeds 73958, 61803)
+PLAN_3_SHA256 = "6e956de96a508f0c016f550b92c8c99ba5dcbd62ca4fc366e9578c2c00c7a006"
+PLAN_4_SHA256 = "36d0facfbc05715218e637e93641c06557105b5b355ee52781a72ee6a31442dc"
+#: method version 4's method: the soft support ranked by the fits' evidence
+EVIDENCE_SUPPORT = Setting("evidence-r12", 10, 0.1, 0.01, 10.0, 12, 3.0, "evidence")
+VERSIONS["4"] = MethodVersion(
+    (SOFT_SUPPORT, EVIDENCE_SUPPORT), False,
+    (PLAN_1_SHA256, PLAN_2_SHA256, PLAN_3_SHA256, PLAN_4_SHA256),
+    "the evidence support (evidence-r12: the soft support of version 3, prior weight 3 "
+    "outside, on the 12 features with the largest summed Wald statistic "
+    "alpha_tj^2 / [(H_t + l2 I)^-1]_jj of the tasks' own fits instead of the 16 largest rows "
+    "of L), designed on development seeds 101-104 (results/evidence_support: at 16x16 with 2 "
+    "demos a support of the rewarded features alone gives 0.33-0.48x MaxEnt's soft EVD, L's "
+    "rows 0.69-0.74x, the evidence 0.57-0.76x; over 12 regimes on seeds 101, 102 the 12 "
+    "features were never above 1.02x, the 8 features up to 1.47x); soft-support (version 3's "
+    "method) beside it")
 #: the current version (bump when a method's code or settings change; each runs once
 #: per plan)
-METHOD_VERSION = "3"
+METHOD_VERSION = "4"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -366,6 +366,8 @@ class LearnerNode:
             mode += f' support_size={values["support_size"]}'
             if values['support_outside_l2']:
                 mode += f' support_outside_l2={values["support_outside_l2"]}'
+            if values['support_rank'] != 'basis':
+                mode += f' support_rank={values["support_rank"]}'
             mode += ';'
         if values['select_configuration']:
             mode += (f' select_configuration grid='

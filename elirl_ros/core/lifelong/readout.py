@@ -13,9 +13,14 @@ Reward read-outs: how a lifelong learner's state becomes a task's ``theta_t``.
 * :class:`SoftSupportReadout` (``support_size > 0`` and ``outside_l2 > 0``): the same
   refit on every feature, the ones outside the support under the prior weight
   ``outside_l2`` instead of removed
-  (:func:`~elirl_ros.core.variants.soft_support_refit`).
+  (:func:`~elirl_ros.core.variants.soft_support_refit`);
+* :class:`EvidenceSupportReadout` (``support_rank='evidence'``): the same refits, on
+  the ``size`` features with the most evidence in the tasks' own fits
+  (:func:`~elirl_ros.core.variants.evidence_scores`: the sum over tasks of each
+  weight's Wald statistic, from the ``(alpha_t, H_t)`` pairs the learner keeps)
+  instead of the largest rows of ``L``.
 
-:func:`make_readout` builds one from ``support_size`` and ``outside_l2``.
+:func:`make_readout` builds one from ``support_size``, ``outside_l2`` and ``rank``.
 """
 
 from __future__ import annotations
@@ -26,13 +31,18 @@ from typing import TYPE_CHECKING, Any, Dict, Optional, Tuple
 import numpy as np
 
 from elirl_ros.core.base import FloatArray
-from elirl_ros.core.variants import shared_support, support_theta
+from elirl_ros.core.variants import (evidence_scores, evidence_support, shared_support,
+                                     support_theta)
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from elirl_ros.core.lifelong.base import TaskId
     from elirl_ros.core.lifelong.model import TaskDataLike
 
-__all__ = ['Readout', 'BasisReadout', 'SupportReadout', 'SoftSupportReadout', 'make_readout']
+__all__ = ['Readout', 'BasisReadout', 'SupportReadout', 'SoftSupportReadout',
+           'EvidenceSupportReadout', 'SUPPORT_RANKS', 'make_readout']
+
+#: how a shared support ranks the features: by the rows of ``L``, or by evidence
+SUPPORT_RANKS = ('basis', 'evidence')
 
 
 class Readout:
@@ -92,11 +102,16 @@ class SupportReadout(Readout):
                              'subset of the features, which needs a discrete task '
                              f'(TabularMDP); task {task_id!r} is not one')
 
+    def rows(self, learner: Any, data: 'TaskDataLike') -> Tuple[int, ...]:
+        """Return the current shared support: the ``size`` largest rows of ``L``."""
+        L = learner.L
+        assert L is not None
+        return tuple(int(i) for i in shared_support(L, self.size))
+
     def theta(self, learner: Any, task_id: 'TaskId', data: Optional['TaskDataLike']) -> FloatArray:
         """Return the task's refit on the current shared support (cached)."""
-        L = learner.L
-        assert L is not None and data is not None and data.demos is not None
-        rows = tuple(int(i) for i in shared_support(L, self.size))
+        assert data is not None and data.demos is not None
+        rows = self.rows(learner, data)
         n_demos = len(data.demos)
         hit = self._cache.get(task_id)
         if hit is not None and hit[0] == rows and hit[1] == n_demos:
@@ -149,17 +164,92 @@ class SoftSupportReadout(SupportReadout):
                              f'a discrete task (TabularMDP); task {task_id!r} is not one')
 
 
-def make_readout(support_size: int = 0, outside_l2: float = 0.0) -> Readout:
+class EvidenceSupportReadout(SoftSupportReadout):
     """
-    Return the read-out of ``support_size`` and ``outside_l2`` (module docstring).
+    A shared support ranked by the evidence of the tasks' own fits (module docstring).
+
+    The support is :func:`~elirl_ros.core.variants.evidence_support` of
+    :func:`~elirl_ros.core.variants.evidence_scores` over every task the learner
+    keeps (its stored ``(alpha_t, H_t)``), with the queried task's base learner's
+    ``l2``; each reward is the refit of :class:`SupportReadout` (``outside_l2 = 0``)
+    or :class:`SoftSupportReadout` (``> 0``) on it. Each task's statistic is
+    cached while its stored pair and ``l2`` stay the same.
+
+    Parameters
+    ----------
+    size : int >= 1
+        Number of features in the support.
+    outside_l2 : float >= 0
+        The prior weight outside it; 0 removes those features.
+
+    """
+
+    def __init__(self, size: int, outside_l2: float = 0.0) -> None:
+        if outside_l2:
+            super().__init__(size, outside_l2)
+        else:
+            SupportReadout.__init__(self, size)
+        # task_id -> (alpha, hessian, l2, the task's term of evidence_scores)
+        self._evidence: Dict[Any, Tuple[FloatArray, FloatArray, float, FloatArray]] = {}
+
+    def __repr__(self) -> str:
+        return (f'EvidenceSupportReadout(size={self.size}, '
+                f'outside_l2={self.outside_l2!r})')
+
+    def check(self, task_id: 'TaskId', data: 'TaskDataLike') -> None:
+        """Refuse what the hard or soft support refuses, and a base learner without l2 > 0."""
+        if self.outside_l2:
+            super().check(task_id, data)
+        else:
+            SupportReadout.check(self, task_id, data)
+        l2 = getattr(data.base_learner, 'l2', None)
+        if isinstance(l2, bool) or not isinstance(l2, numbers.Real) or not float(l2) > 0:
+            raise ValueError("support_rank='evidence' weighs each fit by its base learner's "
+                             f'prior; it needs l2 > 0, got l2={l2!r}')
+
+    def scores(self, learner: Any, l2: float) -> FloatArray:
+        """Return the evidence of every feature over the learner's tasks, shape (d,)."""
+        total: Optional[FloatArray] = None
+        kept = {}
+        for tid in learner.task_ids:
+            rec = learner.task(tid)
+            hit = self._evidence.get(tid)
+            if hit is None or hit[0] is not rec.alpha or hit[1] is not rec.hessian \
+                    or hit[2] != l2:
+                term = evidence_scores(rec.alpha[None], rec.hessian[None], l2)
+                hit = (rec.alpha, rec.hessian, l2, term)
+            kept[tid] = hit
+            total = hit[3].copy() if total is None else total + hit[3]
+        self._evidence = kept
+        assert total is not None
+        return total
+
+    def rows(self, learner: Any, data: 'TaskDataLike') -> Tuple[int, ...]:
+        """Return the ``size`` features with the most evidence."""
+        z = self.scores(learner, float(data.base_learner.l2))
+        return tuple(int(i) for i in evidence_support(z, self.size))
+
+
+def make_readout(support_size: int = 0, outside_l2: float = 0.0,
+                 rank: str = 'basis') -> Readout:
+    """
+    Return the read-out of ``support_size``, ``outside_l2`` and ``rank`` (module docstring).
 
     :class:`BasisReadout` for ``support_size = 0``; :class:`SupportReadout` for
     ``support_size > 0`` and ``outside_l2 = 0``; :class:`SoftSupportReadout` for both
-    > 0. ``outside_l2 > 0`` without a support is refused (``ValueError``).
+    > 0; :class:`EvidenceSupportReadout` for ``rank='evidence'``. ``outside_l2 > 0``
+    or ``rank='evidence'`` without a support is refused (``ValueError``).
     """
+    if rank not in SUPPORT_RANKS:
+        raise ValueError(f'support_rank must be one of {SUPPORT_RANKS}; got {rank!r}')
     if outside_l2 and not support_size:
         raise ValueError(f'support_outside_l2={outside_l2!r} needs support_size > 0')
+    if rank != 'basis' and not support_size:
+        raise ValueError(f'support_rank={rank!r} ranks a shared support, which needs '
+                         'support_size > 0')
     if not support_size:
         return BasisReadout()
+    if rank == 'evidence':
+        return EvidenceSupportReadout(support_size, outside_l2)
     return SoftSupportReadout(support_size, outside_l2) if outside_l2 \
         else SupportReadout(support_size)
