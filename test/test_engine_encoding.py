@@ -317,3 +317,47 @@ def test_support_size_refuses_received_fits():
                                    hessian=np.eye(d).ravel(), n_demos=1))
     assert sub.reason == 'invalid_fit' and 'support_size=2' in sub.message
     assert "needs the task's demonstrations" in sub.message
+
+
+def test_an_evidence_support_is_validated_kept_and_reads_out_on_the_evidence_rows(tmp_path):
+    """support_rank='evidence': rows from the stored fits' evidence; L as with 'basis'."""
+    with pytest.raises(ValueError, match=r'needs support_size > 0'):
+        EngineConfig(support_rank='evidence')
+    with pytest.raises(ValueError, match=r"support_rank must be 'basis' or 'evidence'"):
+        EngineConfig(support_size=2, support_rank='rows')
+    assert 'support_rank' not in EngineConfig(support_size=2).learning_params()
+    assert EngineConfig(support_size=2, support_rank='evidence').learning_params()[
+        'support_rank'] == 'evidence'
+    from elirl_ros.bag.__main__ import learn_from_bag
+    from elirl_ros.core.maxent import MaxEntIRL
+    from elirl_ros.core.variants import (evidence_scores, evidence_support, shared_support,
+                                         soft_support_refit)
+    msgs = stream(n_tasks=4, n_demos=2)
+    path = tmp_path / 'stream.mcap'
+    write_bag(path, msgs)
+    cfg = config(rho=0.05, support_size=1, support_outside_l2=0.5, support_rank='evidence')
+    eng, _ = learn_from_bag(str(path), cfg)
+    basis, _ = learn_from_bag(str(path), config(rho=0.05, support_size=1,
+                                                support_outside_l2=0.5))
+    assert np.array_equal(eng.elirl.L, basis.elirl.L)
+    base = MaxEntIRL(hessian=cfg.hessian, l2=cfg.l2, tol=cfg.tol, max_iter=cfg.max_iter,
+                     n_sampled=cfg.n_sampled, seed=cfg.seed)
+    recs = [eng.elirl.task(t) for t in eng.elirl.task_ids]
+    rows = evidence_support(evidence_scores(np.stack([r.alpha for r in recs]),
+                                            np.stack([r.hessian for r in recs]), cfg.l2), 1)
+    # on this stream the evidence picks another feature than L's largest row
+    assert not np.array_equal(rows, shared_support(eng.elirl.L, 1))
+    mdps, demos = {}, {}
+    for m in msgs:
+        _add_message(m, mdps, demos)
+    got = thetas(eng)
+    assert got.keys() == set(eng.elirl.task_ids)
+    for t, theta in got.items():
+        want = soft_support_refit(base, mdps[t], demos[t], rows, 0.5)
+        np.testing.assert_allclose(theta, want, rtol=1e-10, atol=1e-12, err_msg=t)
+    # a knowledge base keeps it: resuming with the basis's ranking is refused
+    kb = tmp_path / 'kb'
+    feed(LearnerEngine(config(knowledge_base=str(kb), rho=0.05, support_size=2,
+                              support_rank='evidence')), msgs)
+    with pytest.raises(KnowledgeBaseError, match=r"different parameters \['support_rank'\]"):
+        LearnerEngine(config(knowledge_base=str(kb), rho=0.05, support_size=2))
