@@ -469,11 +469,35 @@ def test_row_sparse_basis_finishes_badly_conditioned_steps_by_newton(seed, monke
                                                       axis=1))))
     assert res.converged and row_group_kkt_violation(res.L, G, rho) <= 1e-6 * scale
     assert res.objective <= fista.objective
+    # FISTA hands over when it stalls, not at its cap (there it ran all 2000 iterations)
+    assert fista.iterations == 2000 and res.iterations <= 2 * variants.STALL_WINDOW
     assert 0 < int(np.sum(np.linalg.norm(res.L, axis=1) > 0)) < d      # a real support
     for i in range(d):                                                  # no row to drop
         Z = res.L.copy()
         Z[i] = 0.0
         assert _group_objective(M, c, rho, Z) >= res.objective - 1e-9 * abs(res.objective)
+
+
+def test_row_sparse_basis_resumes_fista_when_the_newton_finish_fails(monkeypatch):
+    """A stall's Newton finish that fails: FISTA goes on from its iterate, then Newton again."""
+    M, c, d, k, rho = _ill_conditioned_problem(0)
+    real = variants._active_set_newton
+    calls = []
+
+    def fail_once(M, c, rho, d, k, x, tol):
+        calls.append(x.copy())
+        if len(calls) == 1:
+            return x + 1e-3, float("inf"), 0          # moved, not finished
+        return real(M, c, rho, d, k, x, tol)
+
+    monkeypatch.setattr(variants, "_active_set_newton", fail_once)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)
+        res = row_sparse_basis(M, c, rho, d, k, max_iter=2000)
+    assert res.converged and len(calls) == 2
+    assert variants.STALL_WINDOW < res.iterations < 2000        # a second FISTA round ran
+    want = row_sparse_basis(M, c, rho, d, k, max_iter=2000, kkt_tol=1e-10)
+    np.testing.assert_allclose(res.L, want.L, atol=1e-4 * np.abs(want.L).max())
 
 
 def _quadratic_stream(n_tasks=8, d=6, seed=0):

@@ -155,8 +155,8 @@ import dataclasses
 import math
 import numbers
 import warnings
-from typing import (TYPE_CHECKING, Any, Dict, Mapping, Optional, Protocol, Tuple, Union,
-                    runtime_checkable)
+from typing import (TYPE_CHECKING, Any, Callable, Dict, Mapping, Optional, Protocol, Tuple,
+                    Union, runtime_checkable)
 
 import numpy as np
 import numpy.typing as npt
@@ -732,6 +732,55 @@ def _active_set_newton(M: FloatArray, c: FloatArray, rho: float, d: int, k: int,
     return x, kkt, steps
 
 
+#: FISTA hands over to the active-set finish when its best KKT violation has not
+#: halved for this many iterations (a stall: seen at d = 217, k = 10, where all 5000
+#: iterations ran at 57 ms each before Newton finished in seconds)
+STALL_WINDOW = 100
+
+
+def _fista(M: FloatArray, c: FloatArray, rho: float, mat: Callable[[FloatArray], FloatArray],
+           vec: Callable[[FloatArray], FloatArray],
+           kkt_at: Callable[[FloatArray, FloatArray], float], x: FloatArray, Mx: FloatArray,
+           kkt: float, lip: float, tol: float, it: int, max_iter: int
+           ) -> Tuple[FloatArray, FloatArray, float, int]:
+    """
+    FISTA iterations of :func:`row_sparse_basis` from ``x`` (``Mx = M x``, momentum reset).
+
+    Stops when the KKT violation is at most ``tol``, at ``max_iter`` iterations in
+    all (``it`` counts those already made), or when the best violation has not
+    halved in :data:`STALL_WINDOW` iterations. Returns ``(x, M x, kkt, it)``.
+    """
+    y, My, x_prev, Mx_prev, t = x.copy(), Mx.copy(), x.copy(), Mx.copy(), 1.0
+    best, best_it = kkt, it
+    while kkt > tol and it < max_iter:
+        it += 1
+        g = 2.0 * (My - c)
+        f_y = float(y @ My) - 2.0 * float(c @ y)
+        for _ in range(60):
+            x_new = vec(_row_prox(mat(y - g / lip), rho / lip))
+            Mx_new = M @ x_new
+            f_x = float(x_new @ Mx_new) - 2.0 * float(c @ x_new)
+            diff = x_new - y
+            bound = f_y + float(g @ diff) + 0.5 * lip * float(diff @ diff)
+            if f_x <= bound + 8.0 * np.finfo(float).eps * max(abs(f_y), 1.0):
+                break
+            lip *= 2.0
+        if float((y - x_new) @ (x_new - x)) > 0.0:       # adaptive restart
+            t = 1.0
+        t_new = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
+        beta = (t - 1.0) / t_new
+        x_prev, Mx_prev, x, Mx = x, Mx, x_new, Mx_new
+        y = x + beta * (x - x_prev)
+        My = Mx + beta * (Mx - Mx_prev)
+        t = t_new
+        kkt = kkt_at(x, Mx)
+        if kkt <= 0.5 * best:
+            best, best_it = kkt, it
+        elif it - best_it >= STALL_WINDOW:
+            break
+    return x, Mx, kkt, it
+
+
 def row_sparse_basis(M: npt.ArrayLike, c: npt.ArrayLike, rho: float, d: int, k: int, *,
                      start: Optional[npt.ArrayLike] = None, kkt_tol: float = 1e-6,
                      max_iter: int = 5000) -> RowSparseBasis:
@@ -762,8 +811,11 @@ def row_sparse_basis(M: npt.ArrayLike, c: npt.ArrayLike, rho: float, d: int, k: 
         hundred iterations on the study's problems (16x16 Objectworld, d =
         106, k = 10: 0.1-2 s per update), where 1e-7 sometimes took 20000.
     max_iter : int, default 5000
-        FISTA iteration cap.  When it is hit, :func:`_active_set_newton`
-        finishes from FISTA's last iterate; a ConvergenceWarning only if that
+        FISTA iteration cap (over all its rounds).  When FISTA stalls (its best
+        KKT violation has not halved in :data:`STALL_WINDOW` iterations) or hits
+        the cap, :func:`_active_set_newton` finishes from its last iterate; if
+        that does not finish either, FISTA resumes from Newton's iterate until
+        the next stall or the cap.  A ConvergenceWarning only if the last finish
         fails too (the result is then the last iterate).
 
     Returns
@@ -817,34 +869,19 @@ def row_sparse_basis(M: npt.ArrayLike, c: npt.ArrayLike, rho: float, d: int, k: 
             break
         u = w / norm
     lip = max(2.0 * float(u @ (M_a @ u)), 1e-300)
-    y, My, x_prev, Mx_prev, t = x.copy(), Mx.copy(), x.copy(), Mx.copy(), 1.0
-    it = 0
-    while kkt > tol and it < int(max_iter):
-        it += 1
-        g = 2.0 * (My - c_a)
-        f_y = float(y @ My) - 2.0 * float(c_a @ y)
-        for _ in range(60):
-            x_new = vec(_row_prox(mat(y - g / lip), rho / lip))
-            Mx_new = M_a @ x_new
-            f_x = float(x_new @ Mx_new) - 2.0 * float(c_a @ x_new)
-            diff = x_new - y
-            bound = f_y + float(g @ diff) + 0.5 * lip * float(diff @ diff)
-            if f_x <= bound + 8.0 * np.finfo(float).eps * max(abs(f_y), 1.0):
-                break
-            lip *= 2.0
-        if float((y - x_new) @ (x_new - x)) > 0.0:       # adaptive restart
-            t = 1.0
-        t_new = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
-        beta = (t - 1.0) / t_new
-        x_prev, Mx_prev, x, Mx = x, Mx, x_new, Mx_new
-        y = x + beta * (x - x_prev)
-        My = Mx + beta * (Mx - Mx_prev)
-        t = t_new
-        kkt = kkt_at(x, Mx)
-    newton = 0
-    if kkt > tol:                 # FISTA too slow here: finish by Newton on the support
-        x, kkt, newton = _active_set_newton(M_a, c_a, rho, int(d), int(k), x, tol)
+    it = newton = 0
+    while True:
+        x, Mx, kkt, it = _fista(M_a, c_a, rho, mat, vec, kkt_at, x, Mx, kkt, lip, tol, it,
+                                int(max_iter))
+        if kkt <= tol:
+            break
+        # FISTA stalled or hit its cap: finish by Newton on the support
+        x, kkt, steps = _active_set_newton(M_a, c_a, rho, int(d), int(k), x, tol)
+        newton += steps
         Mx = M_a @ x
+        if kkt <= tol or it >= int(max_iter):
+            break
+        kkt = kkt_at(x, Mx)        # Newton did not finish: FISTA resumes from its iterate
     L = mat(x).copy()
     L[np.linalg.norm(L, axis=1) == 0.0] = 0.0
     objective = (float(x @ Mx) - 2.0 * float(c_a @ x)
