@@ -285,6 +285,11 @@ def test_evidence_support_reads_out_on_the_fits_evidence(tasks, learner, outside
     with pytest.raises(ValueError, match="needs l2 > 0"):
         model.readout.check("x", TaskData(task=task.mdp, demos=task.demos,
                                           base_learner=MaxEntIRL(l2=0.0)))
+    with pytest.raises(ValueError, match="none yet"):
+        setting.model(0).readout.scores(setting.model(0).learner, refit.l2)
+    for bad in (-1.0, float("inf"), True):
+        with pytest.raises(ValueError, match="support_outside_l2 must be"):
+            EvidenceSupportReadout(3, bad)
     with pytest.raises(ValueError, match="support_rank must be one of"):
         make_readout(3, 0.0, "rows")
     with pytest.raises(ValueError, match="needs support_size > 0"):

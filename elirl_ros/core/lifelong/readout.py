@@ -147,11 +147,7 @@ class SoftSupportReadout(SupportReadout):
 
     def __init__(self, size: int, outside_l2: float) -> None:
         super().__init__(size)
-        if isinstance(outside_l2, bool) or not isinstance(outside_l2, numbers.Real) \
-                or not np.isfinite(outside_l2) or outside_l2 <= 0:
-            raise ValueError(f'support_outside_l2 must be a finite float > 0; got '
-                             f'{outside_l2!r}')
-        self.outside_l2 = float(outside_l2)
+        self.outside_l2 = _outside_l2(outside_l2)
 
     def __repr__(self) -> str:
         return f'SoftSupportReadout(size={self.size}, outside_l2={self.outside_l2!r})'
@@ -159,12 +155,25 @@ class SoftSupportReadout(SupportReadout):
     def check(self, task_id: 'TaskId', data: 'TaskDataLike') -> None:
         """Refuse what :class:`SupportReadout` refuses, and a task that cannot scale features."""
         super().check(task_id, data)
-        if not hasattr(data.task, 'scale_features'):
-            raise ValueError(f'support_outside_l2 refits with scaled features, which needs '
-                             f'a discrete task (TabularMDP); task {task_id!r} is not one')
+        _check_scalable(task_id, data)
 
 
-class EvidenceSupportReadout(SoftSupportReadout):
+def _outside_l2(value: float) -> float:
+    """Return a soft support's ``outside_l2`` as a float; ``ValueError`` unless finite and > 0."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) \
+            or not np.isfinite(value) or value <= 0:
+        raise ValueError(f'support_outside_l2 must be a finite float > 0; got {value!r}')
+    return float(value)
+
+
+def _check_scalable(task_id: 'TaskId', data: 'TaskDataLike') -> None:
+    """Refuse a task whose features cannot be scaled (the soft refit needs it)."""
+    if not hasattr(data.task, 'scale_features'):
+        raise ValueError(f'support_outside_l2 refits with scaled features, which needs '
+                         f'a discrete task (TabularMDP); task {task_id!r} is not one')
+
+
+class EvidenceSupportReadout(SupportReadout):
     """
     A shared support ranked by the evidence of the tasks' own fits (module docstring).
 
@@ -185,10 +194,8 @@ class EvidenceSupportReadout(SoftSupportReadout):
     """
 
     def __init__(self, size: int, outside_l2: float = 0.0) -> None:
-        if outside_l2:
-            super().__init__(size, outside_l2)
-        else:
-            SupportReadout.__init__(self, size)
+        super().__init__(size)
+        self.outside_l2 = _outside_l2(outside_l2) if outside_l2 else 0.0
         # task_id -> (alpha, hessian, l2, the task's term of evidence_scores)
         self._evidence: Dict[Any, Tuple[FloatArray, FloatArray, float, FloatArray]] = {}
 
@@ -198,10 +205,9 @@ class EvidenceSupportReadout(SoftSupportReadout):
 
     def check(self, task_id: 'TaskId', data: 'TaskDataLike') -> None:
         """Refuse what the hard or soft support refuses, and a base learner without l2 > 0."""
+        super().check(task_id, data)
         if self.outside_l2:
-            super().check(task_id, data)
-        else:
-            SupportReadout.check(self, task_id, data)
+            _check_scalable(task_id, data)
         l2 = getattr(data.base_learner, 'l2', None)
         if isinstance(l2, bool) or not isinstance(l2, numbers.Real) or not float(l2) > 0:
             raise ValueError("support_rank='evidence' weighs each fit by its base learner's "
@@ -221,7 +227,8 @@ class EvidenceSupportReadout(SoftSupportReadout):
             kept[tid] = hit
             total = hit[3].copy() if total is None else total + hit[3]
         self._evidence = kept
-        assert total is not None
+        if total is None:
+            raise ValueError("support_rank='evidence' ranks by the tasks seen; none yet")
         return total
 
     def rows(self, learner: Any, data: 'TaskDataLike') -> Tuple[int, ...]:
